@@ -1,0 +1,23 @@
+//! What the Glimpse coordinator and workers share.
+//!
+//! The pipeline: a job file ([`job`]) names a scene ([`scene`], loaded by [`gltf_loader`] or
+//! [`obj_loader`]) and a camera path ([`camera_path`]) that yields one [`camera::Camera`] per
+//! frame. Workers render [`frame::Frame`]s and exchange them only through the content-addressed
+//! EXR [`cache`]. [`aqm_params`] carries the perceptual metric's parameters in job files and
+//! task messages.
+
+pub mod aqm_params;
+pub mod cache;
+pub mod camera;
+pub mod camera_path;
+pub mod error;
+pub mod example;
+pub mod frame;
+pub mod gltf_loader;
+pub mod job;
+pub mod obj_loader;
+pub mod rng;
+pub mod scene;
+pub mod shared_dir;
+
+pub use error::{Error, Result};

@@ -1,0 +1,19 @@
+//! `glimpse bench …`: benchmarks that print ratios measured in one run.
+
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// Ray-tracer throughput against bare obvhs traversal.
+    Raytrace(crate::cli::render::BenchRaytraceArgs),
+    /// AQM time per pair against its FFT bound.
+    Aqm(crate::cli::aqm::BenchAqmArgs),
+    /// Dispatch throughput and lease latency through the real gRPC path.
+    Dispatch(crate::cli::service::BenchDispatchArgs),
+}
+
+pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Raytrace(args) => crate::cli::render::bench_raytrace(args),
+        BenchCommand::Aqm(args) => crate::cli::aqm::bench_aqm(args),
+        BenchCommand::Dispatch(args) => crate::cli::service::bench_dispatch(args),
+    }
+}

@@ -1,0 +1,1 @@
+//! The Animation Quality Metric (being written).

@@ -1,0 +1,12 @@
+//! Glimpse workers and the compute kernels they run.
+//!
+//! * [`render`] — the ray tracer on an obvhs BVH: full frames or only a pixel mask.
+//! * [`aqm`] — the Animation Quality Metric (Daly's VDP with a spatiovelocity CSF).
+//! * [`daemon`] — the stateless worker process: register, lease, run a kernel, write the cache,
+//!   report.
+//!
+//! CPU work runs on rayon, never on the async runtime.
+
+pub mod aqm;
+pub mod daemon;
+pub mod render;
