@@ -16,8 +16,10 @@ pub mod frame;
 pub mod gltf_loader;
 pub mod job;
 pub mod obj_loader;
+pub mod render_settings;
 pub mod rng;
 pub mod scene;
 pub mod shared_dir;
+pub mod task;
 
 pub use error::{Error, Result};

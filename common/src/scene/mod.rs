@@ -227,3 +227,27 @@ impl Scene {
         .expect("auto camera from a finite bounding box is valid")
     }
 }
+
+/// How to load a scene.
+#[derive(Clone, Debug, Default)]
+pub struct LoadOptions {
+    /// Add a default light (a headlight-style directional light plus a dim sky) when the scene
+    /// has none, instead of refusing it. For viewing test assets that carry no lights.
+    pub default_light: bool,
+}
+
+/// Load a glTF (`.gltf`, `.glb`) or Wavefront OBJ (`.obj`) scene, by extension.
+pub fn load(path: &std::path::Path, options: &LoadOptions) -> crate::Result<Scene> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("gltf") | Some("glb") => crate::gltf_loader::load(path, options),
+        Some("obj") => crate::obj_loader::load(path, options),
+        _ => Err(crate::Error::scene(
+            path,
+            "unknown scene format: expected .gltf, .glb or .obj",
+        )),
+    }
+}
