@@ -13,6 +13,7 @@ pub mod camera_path;
 pub mod error;
 pub mod example;
 pub mod frame;
+pub mod frame_io;
 pub mod gltf_loader;
 pub mod job;
 pub mod obj_loader;

@@ -7,13 +7,13 @@ pub enum BenchCommand {
     /// AQM time per pair against its FFT bound.
     Aqm(crate::cli::aqm::BenchAqmArgs),
     /// Dispatch throughput and lease latency through the real gRPC path.
-    Dispatch(crate::cli::service::BenchDispatchArgs),
+    Dispatch(crate::cli::serve::BenchDispatchArgs),
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Raytrace(args) => crate::cli::render::bench_raytrace(args),
         BenchCommand::Aqm(args) => crate::cli::aqm::bench_aqm(args),
-        BenchCommand::Dispatch(args) => crate::cli::service::bench_dispatch(args),
+        BenchCommand::Dispatch(args) => crate::cli::serve::bench_dispatch(args),
     }
 }

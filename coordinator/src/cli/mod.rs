@@ -9,7 +9,8 @@ pub mod bench;
 pub mod example;
 pub mod logging;
 pub mod render;
-pub mod service;
+pub mod client;
+pub mod serve;
 
 #[derive(Debug, Parser)]
 #[command(name = "glimpse", version, about = "Perceptually guided distributed animation rendering")]
@@ -33,19 +34,19 @@ pub enum Command {
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Run a job end to end on this machine: a coordinator plus local workers over loopback gRPC.
-    Run(service::RunArgs),
+    Run(client::RunArgs),
     /// Serve the coordinator.
-    Serve(service::ServeArgs),
+    Serve(serve::ServeArgs),
     /// Submit a job to a coordinator.
-    Submit(service::SubmitArgs),
+    Submit(client::SubmitArgs),
     /// Watch a job's progress and logs.
-    Watch(service::WatchArgs),
+    Watch(client::WatchArgs),
     /// Show one job or all jobs.
-    Status(service::StatusArgs),
+    Status(client::StatusArgs),
     /// Cancel a job.
-    Cancel(service::CancelArgs),
+    Cancel(client::CancelArgs),
     /// List the workers a coordinator knows.
-    Workers(service::WorkersArgs),
+    Workers(client::WorkersArgs),
 }
 
 pub fn run(cli: Cli) -> ExitCode {
@@ -55,13 +56,13 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Example(args) => example::run(args),
         Command::Aqm(args) => aqm::run(args),
         Command::Bench(cmd) => bench::run(cmd),
-        Command::Run(args) => service::run_local(args),
-        Command::Serve(args) => service::serve(args),
-        Command::Submit(args) => service::submit(args),
-        Command::Watch(args) => service::watch(args),
-        Command::Status(args) => service::status(args),
-        Command::Cancel(args) => service::cancel(args),
-        Command::Workers(args) => service::workers(args),
+        Command::Run(args) => client::run_local(args),
+        Command::Serve(args) => serve::serve(args),
+        Command::Submit(args) => client::submit(args),
+        Command::Watch(args) => client::watch(args),
+        Command::Status(args) => client::status(args),
+        Command::Cancel(args) => client::cancel(args),
+        Command::Workers(args) => client::workers(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

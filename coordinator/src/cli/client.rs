@@ -1,5 +1,4 @@
-//! The service subcommands: `run`, `serve`, `submit`, `watch`, `status`, `cancel`, `workers`,
-//! `bench dispatch` (being written).
+//! The client subcommands: `run`, `submit`, `watch`, `status`, `cancel`, `workers` (being written).
 
 macro_rules! not_built {
     ($($args:ident => $f:ident),* $(,)?) => {$(
@@ -13,11 +12,9 @@ macro_rules! not_built {
 
 not_built!(
     RunArgs => run_local,
-    ServeArgs => serve,
     SubmitArgs => submit,
     WatchArgs => watch,
     StatusArgs => status,
     CancelArgs => cancel,
     WorkersArgs => workers,
-    BenchDispatchArgs => bench_dispatch,
 );

@@ -1,0 +1,1 @@
+//! Frame EXR/PNG reading and writing (being written).
