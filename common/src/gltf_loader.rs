@@ -1,8 +1,692 @@
-//! glTF 2.0 loader (being written).
+//! glTF 2.0 loader (`.gltf` + `.bin` + images, or `.glb`): flattens the default scene's node
+//! hierarchy into world-space [`Scene`] meshes, materials, lights and cameras.
+//!
+//! - **Geometry.** Every mesh primitive instanced by a node becomes one [`Mesh`] with its own
+//!   object id (1, 2, … in depth-first node order). Positions are transformed by the node's
+//!   world matrix (f64), normals by its inverse transpose; a mirroring transform (negative
+//!   determinant) flips the winding so faces keep their orientation. `TRIANGLES`,
+//!   `TRIANGLE_STRIP` and `TRIANGLE_FAN` are converted to triangle lists; points and lines are
+//!   skipped with a warning. Skins and morph targets are ignored (bind pose) with a warning.
+//! - **Materials.** Base colour = `baseColorFactor` × texture (decoded from sRGB to linear RGB
+//!   into [`Scene::textures`], with `KHR_texture_transform`); metallic and roughness factors;
+//!   emission = `emissiveFactor` × `KHR_materials_emissive_strength`, read as radiance in
+//!   W·sr⁻¹·m⁻²; `KHR_materials_transmission` and `KHR_materials_ior` (transmitted light is
+//!   tinted by the base colour, as glTF prescribes). A material with metallic = 1 and
+//!   roughness = 0 is a perfect mirror (`mirror = true`, `mirror_color` = base colour). Our
+//!   material model has no per-texel metallic, roughness, transmission or emission, so those
+//!   textures are averaged into their factors (with a warning). Primitives without a material
+//!   get [`Material::default`] (diffuse 0.8 grey), not glTF's default white metal.
+//!   Alpha modes, `KHR_materials_volume` attenuation and other extensions are ignored with a
+//!   warning; an unsupported *required* extension is an error.
+//! - **Lights.** `KHR_lights_punctual` point, spot and directional lights. glTF gives point
+//!   and spot intensities in candela (lm·sr⁻¹) and directional ones in lux (lm·m⁻²); we
+//!   convert photometric to radiometric units at **683 lm/W** (the luminous efficacy of
+//!   555 nm light) per RGB channel: `intensity_W_per_sr = colour × candela / 683`,
+//!   `irradiance_W_per_m2 = colour × lux / 683`.
+//! - **Cameras.** Perspective cameras instanced by nodes, in node order, named by the camera's
+//!   name, else the node's name, else `camera<index>`; found with [`Scene::find_camera`] by
+//!   name or index. Orthographic cameras are skipped with a warning.
+//! - Malformed files are [`crate::Error::Scene`] naming the file, missing ones
+//!   [`crate::Error::Io`]; nothing panics.
+
+use std::collections::HashMap;
 use std::path::Path;
 
-use crate::scene::{LoadOptions, Scene};
+use glam::{DMat3, DMat4, DQuat, DVec3, Vec2, Vec3};
+use gltf::mesh::Mode;
 
-pub fn load(path: &Path, _options: &LoadOptions) -> crate::Result<Scene> {
-    Err(crate::Error::scene(path, "glTF loading is not built yet"))
+use crate::error::{Error, Result};
+use crate::scene::{
+    LoadOptions, Material, Mesh, PunctualLight, Scene, SceneCamera, Texture, TextureRef,
+};
+
+/// Luminous efficacy used to turn glTF's photometric light units into radiometric ones, lm/W.
+pub const LUMENS_PER_WATT: f32 = 683.0;
+
+/// Extensions this loader reads (some partly, see the module header).
+const SUPPORTED_EXTENSIONS: &[&str] = &[
+    "KHR_lights_punctual",
+    "KHR_materials_transmission",
+    "KHR_materials_ior",
+    "KHR_materials_emissive_strength",
+    "KHR_materials_volume",
+    "KHR_texture_transform",
+];
+
+pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
+    std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    let (document, buffers, images) = gltf::import(path).map_err(|e| match e {
+        gltf::Error::Io(io) => Error::io(path, io),
+        other => Error::scene(path, format!("not a valid glTF 2.0 file: {other}")),
+    })?;
+    // The gltf crate's accessor readers trust the (already validated) document; a panic deep
+    // in them must still come out as an error naming the file.
+    let built = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        Builder::new(path, &document, &buffers, &images).build()
+    }))
+    .map_err(|panic| {
+        let what = panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default();
+        Error::scene(path, format!("malformed glTF data: {what}"))
+    })??;
+    built.finish_load(path, options, "")
+}
+
+struct Builder<'a> {
+    path: &'a Path,
+    document: &'a gltf::Document,
+    buffers: &'a [gltf::buffer::Data],
+    images: &'a [gltf::image::Data],
+    scene: Scene,
+    /// glTF material index (None: no material) → index into `scene.materials`.
+    material_map: HashMap<Option<usize>, u32>,
+    /// glTF image index → index into `scene.textures`.
+    texture_map: HashMap<usize, u32>,
+    /// Warnings already given, to say each once per file.
+    warned: std::collections::BTreeSet<String>,
+}
+
+impl<'a> Builder<'a> {
+    fn new(
+        path: &'a Path,
+        document: &'a gltf::Document,
+        buffers: &'a [gltf::buffer::Data],
+        images: &'a [gltf::image::Data],
+    ) -> Self {
+        Builder {
+            path,
+            document,
+            buffers,
+            images,
+            scene: Scene::default(),
+            material_map: HashMap::new(),
+            texture_map: HashMap::new(),
+            warned: Default::default(),
+        }
+    }
+
+    fn warn_once(&mut self, message: String) {
+        if self.warned.insert(message.clone()) {
+            tracing::warn!(path = %self.path.display(), "{message}");
+        }
+    }
+
+    fn build(mut self) -> Result<Scene> {
+        for ext in self.document.extensions_required() {
+            if !SUPPORTED_EXTENSIONS.contains(&ext) {
+                return Err(Error::scene(
+                    self.path,
+                    format!("the file requires the glTF extension `{ext}`, which Glimpse does not support"),
+                ));
+            }
+        }
+        for ext in self.document.extensions_used() {
+            if !SUPPORTED_EXTENSIONS.contains(&ext) {
+                self.warn_once(format!("ignoring unknown glTF extension `{ext}`"));
+            }
+        }
+        if self.document.animations().next().is_some() {
+            self.warn_once(
+                "glTF animations are not applied: the scene is loaded in its rest pose".into(),
+            );
+        }
+
+        let roots: Vec<gltf::Node> = match self
+            .document
+            .default_scene()
+            .or_else(|| self.document.scenes().next())
+        {
+            Some(scene) => scene.nodes().collect(),
+            None => {
+                // No scene at all: every node that is nobody's child is a root.
+                let mut is_child = vec![false; self.document.nodes().len()];
+                for n in self.document.nodes() {
+                    for c in n.children() {
+                        is_child[c.index()] = true;
+                    }
+                }
+                self.document
+                    .nodes()
+                    .filter(|n| !is_child[n.index()])
+                    .collect()
+            }
+        };
+        let mut on_path = vec![false; self.document.nodes().len()];
+        for node in roots {
+            self.visit(&node, DMat4::IDENTITY, &mut on_path)?;
+        }
+        Ok(self.scene)
+    }
+
+    fn visit(&mut self, node: &gltf::Node, parent: DMat4, on_path: &mut [bool]) -> Result<()> {
+        if on_path[node.index()] {
+            return Err(Error::scene(
+                self.path,
+                format!("node {} is its own ancestor (cyclic node hierarchy)", node.index()),
+            ));
+        }
+        on_path[node.index()] = true;
+        let local = glam::Mat4::from_cols_array_2d(&node.transform().matrix()).as_dmat4();
+        let world = parent * local;
+        if !world.is_finite() {
+            return Err(Error::scene(
+                self.path,
+                format!("node {} has a non-finite transform", node.index()),
+            ));
+        }
+        if node.skin().is_some() {
+            self.warn_once("skins are ignored: skinned meshes are loaded in their bind pose".into());
+        }
+        if let Some(mesh) = node.mesh() {
+            self.add_mesh(node, &mesh, world)?;
+        }
+        if let Some(camera) = node.camera() {
+            self.add_camera(node, &camera, world);
+        }
+        if let Some(light) = node.light() {
+            self.add_light(&light, world);
+        }
+        for child in node.children() {
+            self.visit(&child, world, on_path)?;
+        }
+        on_path[node.index()] = false;
+        Ok(())
+    }
+
+    fn add_mesh(&mut self, node: &gltf::Node, mesh: &gltf::Mesh, world: DMat4) -> Result<()> {
+        let linear = DMat3::from_mat4(world);
+        let det = linear.determinant();
+        if det.abs() < 1e-30 {
+            self.warn_once(format!(
+                "node {} has a singular transform (zero scale): its mesh is skipped",
+                node.index()
+            ));
+            return Ok(());
+        }
+        let normal_matrix = linear.inverse().transpose();
+        let flip = det < 0.0;
+        let base_name = node
+            .name()
+            .or(mesh.name())
+            .map(str::to_string)
+            .unwrap_or_else(|| format!("mesh{}", mesh.index()));
+
+        for primitive in mesh.primitives() {
+            let what = format!("mesh {} primitive {}", mesh.index(), primitive.index());
+            let mode = primitive.mode();
+            if !matches!(
+                mode,
+                Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+            ) {
+                self.warn_once(format!("{what}: {mode:?} primitives are skipped (only triangles are rendered)"));
+                continue;
+            }
+            if primitive.morph_targets().next().is_some() {
+                self.warn_once(format!("{what}: morph targets are ignored"));
+            }
+            let buffers = self.buffers;
+            let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+            let Some(positions) = reader.read_positions() else {
+                self.warn_once(format!("{what}: no POSITION attribute, skipped"));
+                continue;
+            };
+            let positions: Vec<Vec3> = positions
+                .map(|p| world.transform_point3(Vec3::from(p).as_dvec3()).as_vec3())
+                .collect();
+            if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+                return Err(Error::scene(
+                    self.path,
+                    format!("{what}: vertex {i} has a non-finite position"),
+                ));
+            }
+            let vertex_count = positions.len();
+
+            let normals = reader.read_normals().map(|ns| {
+                ns.map(|n| {
+                    let t = (normal_matrix * Vec3::from(n).as_dvec3()).normalize_or_zero();
+                    t.as_vec3()
+                })
+                .collect::<Vec<Vec3>>()
+            });
+            let normals = match normals {
+                Some(ns) if ns.len() == vertex_count && ns.iter().all(|n| n.is_finite()) => {
+                    Some(ns)
+                }
+                Some(_) => {
+                    self.warn_once(format!("{what}: unusable NORMAL attribute, using face normals"));
+                    None
+                }
+                None => None,
+            };
+
+            let gltf_material = primitive.material();
+            let uv_set = gltf_material
+                .pbr_metallic_roughness()
+                .base_color_texture()
+                .map(|info| {
+                    info.texture_transform()
+                        .and_then(|t| t.tex_coord())
+                        .unwrap_or(info.tex_coord())
+                })
+                .unwrap_or(0);
+            let uvs = reader
+                .read_tex_coords(uv_set)
+                .map(|uv| uv.into_f32().map(Vec2::from).collect::<Vec<Vec2>>())
+                .filter(|uv| uv.len() == vertex_count);
+
+            let raw: Vec<u32> = match reader.read_indices() {
+                Some(ix) => ix.into_u32().collect(),
+                None => (0..vertex_count as u32).collect(),
+            };
+            if let Some(&bad) = raw.iter().find(|&&i| i as usize >= vertex_count) {
+                return Err(Error::scene(
+                    self.path,
+                    format!("{what}: index {bad} is out of range ({vertex_count} vertices)"),
+                ));
+            }
+            let mut indices = triangles(mode, &raw);
+            if flip {
+                for t in &mut indices {
+                    t.swap(1, 2);
+                }
+            }
+            indices.retain(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2]);
+            if indices.is_empty() {
+                continue;
+            }
+
+            let material = self.material(&gltf_material)?;
+            let object_id = self.scene.meshes.len() as u32 + 1;
+            let name = if mesh.primitives().len() > 1 {
+                format!("{base_name}#{}", primitive.index())
+            } else {
+                base_name.clone()
+            };
+            self.scene.meshes.push(Mesh {
+                object_id,
+                name,
+                material,
+                positions,
+                normals,
+                uvs,
+                indices,
+            });
+        }
+        Ok(())
+    }
+
+    fn material(&mut self, m: &gltf::Material) -> Result<u32> {
+        if let Some(&i) = self.material_map.get(&m.index()) {
+            return Ok(i);
+        }
+        let index = self.scene.materials.len() as u32;
+        let material = match m.index() {
+            None => Material {
+                name: "default".into(),
+                ..Material::default()
+            },
+            Some(gltf_index) => self.convert_material(m, gltf_index)?,
+        };
+        self.scene.materials.push(material);
+        self.material_map.insert(m.index(), index);
+        Ok(index)
+    }
+
+    fn convert_material(&mut self, m: &gltf::Material, gltf_index: usize) -> Result<Material> {
+        let name = m
+            .name()
+            .map(str::to_string)
+            .unwrap_or_else(|| format!("material{gltf_index}"));
+        let pbr = m.pbr_metallic_roughness();
+        let [r, g, b, _alpha] = pbr.base_color_factor();
+        let base_color = [r, g, b];
+
+        let base_color_texture = match pbr.base_color_texture() {
+            Some(info) => {
+                let texture = self.texture(info.texture().source().index(), true)?;
+                let uv_transform = match info.texture_transform() {
+                    Some(t) => uv_matrix(t.offset(), t.rotation(), t.scale()),
+                    None => IDENTITY_UV,
+                };
+                Some(TextureRef {
+                    texture,
+                    uv_transform,
+                })
+            }
+            None => None,
+        };
+
+        let mut metallic = pbr.metallic_factor();
+        let mut roughness = pbr.roughness_factor();
+        if let Some(info) = pbr.metallic_roughness_texture() {
+            let image = info.texture().source().index();
+            // glTF packs roughness in G and metalness in B, linear.
+            roughness *= self.image_mean(image, 1, false);
+            metallic *= self.image_mean(image, 2, false);
+            self.warn_once(format!(
+                "material `{name}`: metallic-roughness texture averaged into its factors"
+            ));
+        }
+
+        let strength = m.emissive_strength().unwrap_or(1.0);
+        let mut emission = m.emissive_factor().map(|e| e * strength);
+        if let Some(info) = m.emissive_texture() {
+            let image = info.texture().source().index();
+            for (c, e) in emission.iter_mut().enumerate() {
+                *e *= self.image_mean(image, c, true);
+            }
+            self.warn_once(format!(
+                "material `{name}`: emissive texture averaged into its emissive factor"
+            ));
+        }
+
+        let mut transmission = 0.0;
+        if let Some(t) = m.transmission() {
+            transmission = t.transmission_factor();
+            if let Some(info) = t.transmission_texture() {
+                transmission *= self.image_mean(info.texture().source().index(), 0, false);
+                self.warn_once(format!(
+                    "material `{name}`: transmission texture averaged into its factor"
+                ));
+            }
+        }
+        if m.volume().is_some() {
+            self.warn_once(format!(
+                "material `{name}`: KHR_materials_volume (thickness, attenuation) is ignored: \
+                 transmissive surfaces are thin-walled"
+            ));
+        }
+        if !matches!(m.alpha_mode(), gltf::material::AlphaMode::Opaque) {
+            self.warn_once(format!(
+                "material `{name}`: alpha mode {:?} is ignored (rendered opaque)",
+                m.alpha_mode()
+            ));
+        }
+
+        let scalars = [metallic, roughness, transmission];
+        let mut values = base_color.iter().chain(emission.iter()).chain(scalars.iter());
+        if values.any(|v| !v.is_finite()) {
+            return Err(Error::scene(
+                self.path,
+                format!("material `{name}` has a non-finite factor"),
+            ));
+        }
+        let metallic = metallic.clamp(0.0, 1.0);
+        let roughness = roughness.clamp(0.0, 1.0);
+        let mirror = metallic == 1.0 && roughness == 0.0 && transmission == 0.0;
+        Ok(Material {
+            name,
+            base_color,
+            base_color_texture,
+            emission: emission.map(|e| e.max(0.0)),
+            metallic,
+            roughness,
+            mirror,
+            mirror_color: if mirror { base_color } else { [1.0; 3] },
+            transmission: transmission.clamp(0.0, 1.0),
+            ior: m.ior().filter(|i| i.is_finite() && *i >= 1.0).unwrap_or(1.5),
+            transmission_color: base_color,
+            double_sided: m.double_sided(),
+        })
+    }
+
+    /// The scene texture for glTF image `image`, decoded to linear RGB once.
+    fn texture(&mut self, image: usize, srgb: bool) -> Result<u32> {
+        if let Some(&i) = self.texture_map.get(&image) {
+            return Ok(i);
+        }
+        let data = self.images.get(image).ok_or_else(|| {
+            Error::scene(self.path, format!("image {image} was not decoded"))
+        })?;
+        let texels = decode_texels(data, srgb).ok_or_else(|| {
+            Error::scene(self.path, format!("image {image}: unsupported pixel format"))
+        })?;
+        let name = self
+            .document
+            .images()
+            .nth(image)
+            .and_then(|i| i.name().map(str::to_string))
+            .unwrap_or_else(|| format!("image{image}"));
+        let index = self.scene.textures.len() as u32;
+        self.scene.textures.push(Texture {
+            name,
+            width: data.width,
+            height: data.height,
+            texels,
+        });
+        self.texture_map.insert(image, index);
+        Ok(index)
+    }
+
+    /// Mean of one channel of an image (linear, or sRGB-decoded), 1 when it cannot be read.
+    fn image_mean(&self, image: usize, channel: usize, srgb: bool) -> f32 {
+        let Some(texels) = self.images.get(image).and_then(|d| decode_texels(d, srgb)) else {
+            return 1.0;
+        };
+        if texels.is_empty() {
+            return 1.0;
+        }
+        let sum: f64 = texels.iter().map(|t| t[channel.min(2)] as f64).sum();
+        (sum / texels.len() as f64) as f32
+    }
+
+    fn add_camera(&mut self, node: &gltf::Node, camera: &gltf::Camera, world: DMat4) {
+        let name = camera
+            .name()
+            .or(node.name())
+            .map(str::to_string)
+            .unwrap_or_else(|| format!("camera{}", camera.index()));
+        match camera.projection() {
+            gltf::camera::Projection::Orthographic(_) => {
+                self.warn_once(format!(
+                    "camera `{name}` is orthographic: skipped (only perspective cameras are supported)"
+                ));
+            }
+            gltf::camera::Projection::Perspective(p) => {
+                let yfov_deg = (p.yfov() as f64).to_degrees();
+                if !(yfov_deg.is_finite() && yfov_deg > 0.0 && yfov_deg < 180.0) {
+                    self.warn_once(format!(
+                        "camera `{name}` has an invalid yfov of {yfov_deg}°: skipped"
+                    ));
+                    return;
+                }
+                let (_scale, rotation, position) = world.to_scale_rotation_translation();
+                let rotation = orthonormal_rotation(world).unwrap_or(rotation);
+                self.scene.cameras.push(SceneCamera {
+                    name,
+                    position,
+                    rotation,
+                    yfov_deg,
+                    aspect_ratio: p
+                        .aspect_ratio()
+                        .map(|a| a as f64)
+                        .filter(|a| a.is_finite() && *a > 0.0),
+                });
+            }
+        }
+    }
+
+    fn add_light(&mut self, light: &gltf::khr_lights_punctual::Light, world: DMat4) {
+        let colour = light.color();
+        let photometric = light.intensity();
+        let radiometric = colour.map(|c| c * photometric / LUMENS_PER_WATT);
+        if radiometric.iter().any(|v| !v.is_finite() || *v < 0.0) {
+            self.warn_once(format!(
+                "light {} has an invalid colour or intensity: skipped",
+                light.index()
+            ));
+            return;
+        }
+        let position = world.transform_point3(DVec3::ZERO).as_vec3();
+        let direction = world
+            .transform_vector3(DVec3::NEG_Z)
+            .normalize_or_zero()
+            .as_vec3();
+        let range = light.range().filter(|r| r.is_finite() && *r > 0.0);
+        let converted = match light.kind() {
+            gltf::khr_lights_punctual::Kind::Point => PunctualLight::Point {
+                position,
+                intensity: radiometric,
+                range,
+            },
+            gltf::khr_lights_punctual::Kind::Spot {
+                inner_cone_angle,
+                outer_cone_angle,
+            } => PunctualLight::Spot {
+                position,
+                direction,
+                intensity: radiometric,
+                range,
+                inner_cone_rad: inner_cone_angle.clamp(0.0, outer_cone_angle),
+                outer_cone_rad: outer_cone_angle,
+            },
+            gltf::khr_lights_punctual::Kind::Directional => PunctualLight::Directional {
+                direction,
+                irradiance: radiometric,
+            },
+        };
+        if direction == Vec3::ZERO && !matches!(converted, PunctualLight::Point { .. }) {
+            self.warn_once(format!(
+                "light {} has a degenerate orientation: skipped",
+                light.index()
+            ));
+            return;
+        }
+        self.scene.lights.push(converted);
+    }
+}
+
+/// Triangle list from a primitive's index stream.
+fn triangles(mode: Mode, ix: &[u32]) -> Vec<[u32; 3]> {
+    match mode {
+        Mode::Triangles => ix.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        Mode::TriangleStrip => (0..ix.len().saturating_sub(2))
+            .map(|i| {
+                if i % 2 == 0 {
+                    [ix[i], ix[i + 1], ix[i + 2]]
+                } else {
+                    [ix[i + 1], ix[i], ix[i + 2]]
+                }
+            })
+            .collect(),
+        Mode::TriangleFan => (1..ix.len().saturating_sub(1))
+            .map(|i| [ix[0], ix[i], ix[i + 1]])
+            .collect(),
+        _ => Vec::new(),
+    }
+}
+
+const IDENTITY_UV: [[f32; 3]; 2] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+
+/// `KHR_texture_transform`: uv' = T · R · S · uv, as a row-major 2×3 matrix.
+fn uv_matrix(offset: [f32; 2], rotation: f32, scale: [f32; 2]) -> [[f32; 3]; 2] {
+    let (s, c) = rotation.sin_cos();
+    [
+        [c * scale[0], s * scale[1], offset[0]],
+        [-s * scale[0], c * scale[1], offset[1]],
+    ]
+}
+
+/// The rotation of a world matrix with its (possibly non-uniform) scale removed.
+fn orthonormal_rotation(world: DMat4) -> Option<DQuat> {
+    let m = DMat3::from_mat4(world);
+    let x = m.x_axis.normalize_or_zero();
+    let y = (m.y_axis - x * x.dot(m.y_axis)).normalize_or_zero();
+    let z = x.cross(y);
+    if x == DVec3::ZERO || y == DVec3::ZERO {
+        return None;
+    }
+    Some(DQuat::from_mat3(&DMat3::from_cols(x, y, z)).normalize())
+}
+
+/// The sRGB transfer function, decoded.
+pub fn srgb_to_linear(v: f32) -> f32 {
+    if v <= 0.04045 {
+        v / 12.92
+    } else {
+        ((v + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+/// Texels of a decoded glTF image as linear RGB (grey images replicate their channel).
+fn decode_texels(data: &gltf::image::Data, srgb: bool) -> Option<Vec<[f32; 3]>> {
+    use gltf::image::Format;
+    let (channels, bytes_per_channel) = match data.format {
+        Format::R8 => (1, 1),
+        Format::R8G8 => (2, 1),
+        Format::R8G8B8 => (3, 1),
+        Format::R8G8B8A8 => (4, 1),
+        Format::R16 => (1, 2),
+        Format::R16G16 => (2, 2),
+        Format::R16G16B16 => (3, 2),
+        Format::R16G16B16A16 => (4, 2),
+        Format::R32G32B32FLOAT => (3, 4),
+        Format::R32G32B32A32FLOAT => (4, 4),
+    };
+    let count = data.width as usize * data.height as usize;
+    let stride = channels * bytes_per_channel;
+    if data.pixels.len() < count * stride {
+        return None;
+    }
+    let read = |texel: &[u8], c: usize| -> f32 {
+        let b = &texel[c * bytes_per_channel..(c + 1) * bytes_per_channel];
+        let v = match bytes_per_channel {
+            1 => b[0] as f32 / 255.0,
+            2 => u16::from_ne_bytes([b[0], b[1]]) as f32 / 65535.0,
+            _ => return f32::from_ne_bytes([b[0], b[1], b[2], b[3]]),
+        };
+        if srgb { srgb_to_linear(v) } else { v }
+    };
+    Some(
+        data.pixels
+            .chunks_exact(stride)
+            .take(count)
+            .map(|t| {
+                if channels < 3 {
+                    let g = read(t, 0);
+                    [g, g, g]
+                } else {
+                    [read(t, 0), read(t, 1), read(t, 2)]
+                }
+            })
+            .collect(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strips_and_fans_become_triangle_lists() {
+        assert_eq!(
+            triangles(Mode::TriangleStrip, &[0, 1, 2, 3, 4]),
+            vec![[0, 1, 2], [2, 1, 3], [2, 3, 4]]
+        );
+        assert_eq!(
+            triangles(Mode::TriangleFan, &[0, 1, 2, 3]),
+            vec![[0, 1, 2], [0, 2, 3]]
+        );
+        assert!(triangles(Mode::Triangles, &[0, 1]).is_empty());
+    }
+
+    #[test]
+    fn texture_transform_matches_the_extension() {
+        // Offset (0.5, 0), rotation 90°, scale 2: uv (1, 0) → S (2, 0) → R (0, -2) → T (0.5, -2).
+        let m = uv_matrix([0.5, 0.0], std::f32::consts::FRAC_PI_2, [2.0, 2.0]);
+        let (u, v) = (1.0, 0.0);
+        let x = m[0][0] * u + m[0][1] * v + m[0][2];
+        let y = m[1][0] * u + m[1][1] * v + m[1][2];
+        assert!((x - 0.5).abs() < 1e-6 && (y + 2.0).abs() < 1e-6, "{x} {y}");
+    }
+
+    #[test]
+    fn srgb_decoding_hits_known_points() {
+        assert_eq!(srgb_to_linear(0.0), 0.0);
+        assert!((srgb_to_linear(1.0) - 1.0).abs() < 1e-6);
+        assert!((srgb_to_linear(0.5) - 0.214_041).abs() < 1e-5);
+    }
 }

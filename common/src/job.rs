@@ -1,1 +1,675 @@
-//! (being written)
+//! The job specification: a TOML file that names a scene and says what to render, validated up
+//! front so a bad job fails before any work is scheduled.
+//!
+//! ```toml
+//! scene = "scenes/atrium.gltf"      # relative to the job file
+//! mode = "walkthrough"              # "dynamic", or "full" (every frame fully ray traced)
+//! frames = 200
+//! fps = 25
+//! size = [640, 480]
+//! seed = 1
+//! [camera]                          # optional if the scene has a camera
+//! keys = [ { t = 0.0, from = [0, 1.6, 8], at = [0, 1.6, 0], fov_deg = 50 }, ... ]
+//! [display]                         # viewing conditions of the AQM
+//! screen_width_m = 0.5
+//! viewing_distance_m = 0.6
+//! peak_luminance = 100.0
+//! [quality]
+//! preset = "balanced"               # draft | balanced | final
+//! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
+//! [render]                          # glimpse_common::render_settings::RenderSettings
+//! [photons]                         # photon tracing (fields come with the photon issue)
+//! ```
+//!
+//! Only `scene` and `frames` are required (and `[camera]` when the scene has no camera: that
+//! is checked against the loaded scene by [`JobSpec::validate_for_scene`]). Every table
+//! refuses unknown keys, so typos are errors that name the key. Errors are
+//! [`Error::JobField`] with the dotted field (`camera.keys[2].fov_deg`) and the line, or
+//! [`Error::JobSyntax`] with the line for TOML syntax errors. Fields the scene cannot use are
+//! reported by [`JobSpec::warnings_for_scene`], never silently ignored.
+//!
+//! Adding a field: put it (with `#[serde(default)]` semantics) into the table's struct, a check
+//! into [`JobSpec::validate`] if it has a range, and a rule into [`UNUSED_FIELD_RULES`] if some
+//! scenes or modes cannot use it.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use glam::DVec3;
+use serde::{Deserialize, Serialize};
+
+use crate::aqm_params::AqmParams;
+use crate::camera::{Camera, validate_size};
+use crate::camera_path::{CameraKey, CameraPath};
+use crate::error::{Error, Result};
+use crate::render_settings::RenderSettings;
+use crate::scene::Scene;
+
+/// Most frames a job may have.
+pub const MAX_FRAMES: u32 = 1_000_000;
+/// Highest frame rate accepted, frames per second.
+pub const MAX_FPS: f64 = 1000.0;
+
+/// How a job renders its frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Static scene, moving camera: keyframes ray traced, in-betweens 3D-warped (paper §4).
+    #[default]
+    Walkthrough,
+    /// Moving objects: photon-traced indirect lighting collected across frames (paper §5).
+    Dynamic,
+    /// Every frame fully ray traced (the reference).
+    Full,
+}
+
+/// `[quality] preset`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QualityPreset {
+    Draft,
+    #[default]
+    Balanced,
+    Final,
+}
+
+/// One `[camera] keys` entry as written in the file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraKeySpec {
+    /// Time, seconds.
+    pub t: f64,
+    pub from: [f64; 3],
+    pub at: [f64; 3],
+    /// Vertical field of view, degrees.
+    pub fov_deg: f64,
+    /// Up direction; default [0, 1, 0].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub up: Option<[f64; 3]>,
+}
+
+/// `[camera]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    pub keys: Vec<CameraKeySpec>,
+}
+
+/// `[display]`: the viewing conditions the perceptual metric assumes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DisplaySpec {
+    /// Physical width of the image on the screen, metres.
+    pub screen_width_m: f64,
+    /// Distance from the eye to the screen, metres.
+    pub viewing_distance_m: f64,
+    /// Luminance of display white (radiance 1 after exposure), cd/m².
+    pub peak_luminance: f64,
+}
+
+impl Default for DisplaySpec {
+    fn default() -> Self {
+        DisplaySpec {
+            screen_width_m: 0.5,
+            viewing_distance_m: 0.6,
+            peak_luminance: 100.0,
+        }
+    }
+}
+
+impl DisplaySpec {
+    /// Pixels per degree of visual angle for an image `width_px` wide:
+    /// `W_px / (2·atan(W_m / (2·D_m)) · 180/π)`.
+    pub fn pixels_per_degree(&self, width_px: u32) -> f64 {
+        let angle_deg = 2.0
+            * (self.screen_width_m / (2.0 * self.viewing_distance_m))
+                .atan()
+                .to_degrees();
+        width_px as f64 / angle_deg
+    }
+}
+
+/// `[quality]`. Later issues add the walkthrough thresholds here (each an `Option` that
+/// overrides the preset's value).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct QualitySpec {
+    pub preset: QualityPreset,
+    /// `[quality.aqm]`.
+    pub aqm: AqmParams,
+}
+
+/// `[photons]`: photon tracing settings. Empty for now; the photon issue adds its fields
+/// (with defaults) here.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PhotonSpec {}
+
+/// A validated job.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// The scene file, resolved against the job file's directory.
+    pub scene: PathBuf,
+    #[serde(default)]
+    pub mode: Mode,
+    /// Number of frames (≥ 1); frame k is at time k / fps.
+    pub frames: u32,
+    /// Frames per second.
+    #[serde(default = "default_fps")]
+    pub fps: f64,
+    /// Image width and height, pixels.
+    #[serde(default = "default_size")]
+    pub size: [u32; 2],
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraSpec>,
+    #[serde(default)]
+    pub display: DisplaySpec,
+    #[serde(default)]
+    pub quality: QualitySpec,
+    #[serde(default)]
+    pub render: RenderSettings,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub photons: Option<PhotonSpec>,
+
+    /// The job file this came from (for messages).
+    #[serde(skip)]
+    pub source: PathBuf,
+    /// Dotted keys present in the file (`render.spp`, `quality`, …), to tell "set by the user"
+    /// from "defaulted" when warning about unused fields.
+    #[serde(skip)]
+    explicit: BTreeSet<String>,
+    #[serde(skip)]
+    camera_path: Option<CameraPath>,
+}
+
+fn default_fps() -> f64 {
+    25.0
+}
+fn default_size() -> [u32; 2] {
+    [640, 480]
+}
+fn default_seed() -> u64 {
+    1
+}
+
+/// A field some scenes or modes cannot use: when the user set `field` (or anything under it)
+/// and `unused` holds, [`JobSpec::warnings_for_scene`] says so.
+pub struct UnusedFieldRule {
+    pub field: &'static str,
+    pub unused: fn(&JobSpec, &Scene) -> bool,
+    pub why: &'static str,
+}
+
+fn has_reflective_or_refractive(scene: &Scene) -> bool {
+    scene
+        .materials
+        .iter()
+        .any(|m| m.mirror || m.transmission > 0.0)
+}
+
+fn has_emissive_triangles(scene: &Scene) -> bool {
+    scene.meshes.iter().any(|m| {
+        !m.indices.is_empty()
+            && scene
+                .materials
+                .get(m.material as usize)
+                .is_some_and(|mat| mat.is_emissive())
+    })
+}
+
+/// Fields that only some scenes or modes use.
+pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
+    UnusedFieldRule {
+        field: "render.max_specular_depth",
+        unused: |_, scene| !has_reflective_or_refractive(scene),
+        why: "the scene has no mirror or transmissive material",
+    },
+    UnusedFieldRule {
+        field: "render.light_samples",
+        unused: |_, scene| !has_emissive_triangles(scene),
+        why: "the scene has no emissive (area-light) triangles",
+    },
+    UnusedFieldRule {
+        field: "quality",
+        unused: |job, _| job.mode == Mode::Full,
+        why: "mode \"full\" ray traces every frame and never runs the perceptual metric",
+    },
+    UnusedFieldRule {
+        field: "display",
+        unused: |job, _| job.mode == Mode::Full,
+        why: "mode \"full\" never runs the perceptual metric, which is what the display \
+              conditions are for",
+    },
+    UnusedFieldRule {
+        field: "photons",
+        unused: |job, _| job.mode == Mode::Full,
+        why: "mode \"full\" does not trace photons",
+    },
+];
+
+impl JobSpec {
+    /// Read and validate a job file.
+    pub fn load(path: &Path) -> Result<JobSpec> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        JobSpec::parse(&text, path)
+    }
+
+    /// Parse and validate job text. `job_path` names the file in messages, and its directory
+    /// is where a relative `scene` is resolved.
+    pub fn parse(text: &str, job_path: &Path) -> Result<JobSpec> {
+        let doc = toml::de::DeTable::parse(text).map_err(|e| Error::JobSyntax {
+            path: job_path.to_path_buf(),
+            line: e.span().map(|s| line_of(text, s.start)).unwrap_or(1),
+            message: e.message().trim().to_string(),
+        })?;
+        let doc = doc.into_inner();
+        let mut spec: JobSpec =
+            toml::from_str(text).map_err(|e| serde_error(job_path, text, &doc, &e))?;
+        spec.source = job_path.to_path_buf();
+        let mut explicit = BTreeSet::new();
+        collect_keys(&doc, "", &mut explicit);
+        spec.explicit = explicit;
+        if spec.scene.is_relative() {
+            let base = job_path.parent().unwrap_or(Path::new(""));
+            spec.scene = base.join(&spec.scene);
+        }
+        spec.validate().map_err(|e| match e {
+            Error::Invalid { field, message } => {
+                let message = match span_of(&doc, &field) {
+                    Some(pos) => format!("{message} (line {})", line_of(text, pos)),
+                    None => message,
+                };
+                Error::JobField {
+                    path: job_path.to_path_buf(),
+                    field,
+                    message,
+                }
+            }
+            other => other,
+        })?;
+        Ok(spec)
+    }
+
+    /// Range checks; errors are [`Error::Invalid`] naming the field (`parse` adds file and
+    /// line). Also builds the camera path.
+    fn validate(&mut self) -> Result<()> {
+        let invalid = |field: &str, message: String| Err(Error::invalid(field, message));
+        if self.scene.as_os_str().is_empty() {
+            return invalid("scene", "must name a scene file".into());
+        }
+        let ext = self
+            .scene
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase());
+        if !matches!(ext.as_deref(), Some("gltf" | "glb" | "obj")) {
+            return invalid(
+                "scene",
+                format!(
+                    "`{}`: unknown scene format, expected a .gltf, .glb or .obj file",
+                    self.scene.display()
+                ),
+            );
+        }
+        if self.frames == 0 || self.frames > MAX_FRAMES {
+            return invalid(
+                "frames",
+                format!("must be in 1..={MAX_FRAMES}, got {}", self.frames),
+            );
+        }
+        if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= MAX_FPS) {
+            return invalid(
+                "fps",
+                format!("must be in (0, {MAX_FPS}] frames per second, got {}", self.fps),
+            );
+        }
+        validate_size(self.size[0], self.size[1])?;
+        for (field, v) in [
+            ("display.screen_width_m", self.display.screen_width_m),
+            ("display.viewing_distance_m", self.display.viewing_distance_m),
+            ("display.peak_luminance", self.display.peak_luminance),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return invalid(field, format!("must be a positive number, got {v}"));
+            }
+        }
+        let r = &self.render;
+        if r.spp == 0 || r.spp > 65_536 {
+            return invalid("render.spp", format!("must be in 1..=65536, got {}", r.spp));
+        }
+        if r.light_samples == 0 || r.light_samples > 4096 {
+            return invalid(
+                "render.light_samples",
+                format!("must be in 1..=4096, got {}", r.light_samples),
+            );
+        }
+        if r.max_specular_depth > 64 {
+            return invalid(
+                "render.max_specular_depth",
+                format!("must be at most 64, got {}", r.max_specular_depth),
+            );
+        }
+        if r.background.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
+            return invalid(
+                "render.background",
+                format!("must be finite and non-negative, got {:?}", r.background),
+            );
+        }
+
+        self.camera_path = match &self.camera {
+            None => None,
+            Some(spec) => {
+                let keys = spec
+                    .keys
+                    .iter()
+                    .map(|k| CameraKey {
+                        t: k.t,
+                        from: DVec3::from(k.from),
+                        at: DVec3::from(k.at),
+                        fov_deg: k.fov_deg,
+                        up: DVec3::from(k.up.unwrap_or([0.0, 1.0, 0.0])),
+                    })
+                    .collect();
+                let path = CameraPath::new(keys)?;
+                // Every frame's camera must exist (interpolated `from` and `at` could meet).
+                for frame in 0..self.frames {
+                    let t = self.frame_time(frame);
+                    if path.camera_at(t, self.size[0], self.size[1]).is_err() {
+                        return invalid(
+                            "camera.keys",
+                            format!(
+                                "at frame {frame} (t = {t} s) the interpolated `from` and `at` \
+                                 coincide: the path has no view direction there"
+                            ),
+                        );
+                    }
+                }
+                Some(path)
+            }
+        };
+        Ok(())
+    }
+
+    /// Time of frame `frame`, seconds: `frame / fps`.
+    pub fn frame_time(&self, frame: u32) -> f64 {
+        frame as f64 / self.fps
+    }
+
+    /// The job's camera path, if it has a `[camera]`.
+    pub fn camera_path(&self) -> Option<&CameraPath> {
+        self.camera_path.as_ref()
+    }
+
+    /// Was `field` (a dotted key, or a table) written in the job file?
+    pub fn is_set(&self, field: &str) -> bool {
+        self.explicit.contains(field)
+    }
+
+    fn job_error(&self, field: &str, message: String) -> Error {
+        Error::JobField {
+            path: self.source.clone(),
+            field: field.to_string(),
+            message,
+        }
+    }
+
+    /// Checks that need the loaded scene: a camera must come from somewhere.
+    pub fn validate_for_scene(&self, scene: &Scene) -> Result<()> {
+        if self.camera_path.is_none() && scene.cameras.is_empty() {
+            return Err(self.job_error(
+                "camera",
+                format!(
+                    "the scene {} has no camera, so the job needs a `[camera]` table with `keys`",
+                    self.scene.display()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The camera of frame `frame`: the job's path at t = frame / fps, or, without a
+    /// `[camera]`, the scene's first camera, static.
+    pub fn camera_at_frame(&self, scene: &Scene, frame: u32) -> Result<Camera> {
+        if frame >= self.frames {
+            return Err(Error::invalid(
+                "frame",
+                format!(
+                    "frame {frame} is out of range: the job has {} frames (0..={})",
+                    self.frames,
+                    self.frames - 1
+                ),
+            ));
+        }
+        let [width, height] = self.size;
+        match &self.camera_path {
+            Some(path) => path.camera_at(self.frame_time(frame), width, height),
+            None => {
+                self.validate_for_scene(scene)?;
+                let camera = scene.cameras[0].to_camera(width, height);
+                camera.validate()?;
+                Ok(camera)
+            }
+        }
+    }
+
+    /// Everything the job sets that this scene (or the job's mode) cannot use, and other
+    /// surprises, one sentence each.
+    pub fn warnings_for_scene(&self, scene: &Scene) -> Vec<String> {
+        let mut warnings = Vec::new();
+        for rule in UNUSED_FIELD_RULES {
+            let prefix = format!("{}.", rule.field);
+            let set = self
+                .explicit
+                .iter()
+                .any(|k| k == rule.field || k.starts_with(&prefix));
+            if set && (rule.unused)(self, scene) {
+                warnings.push(format!(
+                    "{}: `{}` is ignored: {}",
+                    self.source.display(),
+                    rule.field,
+                    rule.why
+                ));
+            }
+        }
+        let [width, height] = self.size;
+        match &self.camera_path {
+            None => {
+                if let Some(cam) = scene.cameras.first()
+                    && let Some(aspect) = cam.aspect_ratio
+                {
+                    let ours = width as f64 / height as f64;
+                    if (ours / aspect - 1.0).abs() > 0.01 {
+                        warnings.push(format!(
+                            "{}: `size` {width}×{height} (aspect {ours:.3}) differs from the \
+                             aspect {aspect:.3} of the scene camera `{}`: its vertical field of \
+                             view is kept",
+                            self.source.display(),
+                            cam.name
+                        ));
+                    }
+                }
+            }
+            Some(path) => {
+                let (first, last) = path.time_range();
+                let end = self.frame_time(self.frames - 1);
+                if path.keys().len() > 1 && end < last - 1e-9 {
+                    warnings.push(format!(
+                        "{}: `camera.keys` run to t = {last} s but the last frame is at t = {end} s \
+                         ({} frames at {} fps): the rest of the path is not rendered",
+                        self.source.display(),
+                        self.frames,
+                        self.fps
+                    ));
+                }
+                if end > last + 1e-9 && path.keys().len() > 1 {
+                    warnings.push(format!(
+                        "{}: the last frame is at t = {end} s but `camera.keys` end at t = {last} \
+                         s: the camera holds still after that",
+                        self.source.display()
+                    ));
+                }
+                if first > 1e-9 {
+                    warnings.push(format!(
+                        "{}: `camera.keys` start at t = {first} s: the camera holds still until then",
+                        self.source.display()
+                    ));
+                }
+            }
+        }
+        warnings
+    }
+
+    /// The spec as canonical JSON (fixed field order, defaults filled in, scene path resolved):
+    /// equal for equal jobs however they were written.
+    pub fn canonical_json(&self) -> String {
+        serde_json::to_string(self).expect("a job spec serialises to JSON")
+    }
+
+    /// blake3 (hex) of the canonical spec with the scene *path* replaced by the scene's content
+    /// digest: a key that changes when anything that determines the pixels changes, and not
+    /// when the files move.
+    pub fn content_hash(&self, scene: &Scene) -> String {
+        let mut value = serde_json::to_value(self).expect("a job spec serialises to JSON");
+        if let Some(map) = value.as_object_mut() {
+            map.insert(
+                "scene".into(),
+                serde_json::Value::String(scene.digest.clone()),
+            );
+        }
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(b"glimpse-job-v1\n");
+        hasher.update(value.to_string().as_bytes());
+        hasher.finalize().to_hex().to_string()
+    }
+}
+
+/// 1-based line of byte offset `pos`.
+fn line_of(text: &str, pos: usize) -> usize {
+    text.as_bytes()[..pos.min(text.len())]
+        .iter()
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
+}
+
+/// A serde error (unknown key, wrong type, missing field) as a [`Error::JobField`] naming the
+/// dotted field and the line.
+fn serde_error(
+    job_path: &Path,
+    text: &str,
+    doc: &toml::de::DeTable,
+    e: &toml::de::Error,
+) -> Error {
+    let message = e.message().trim().to_string();
+    let mut field = e
+        .span()
+        .and_then(|s| field_at(doc, "", s.start))
+        .unwrap_or_default();
+    // "missing field `x`" points at the table that lacks it.
+    if let Some(name) = backticked_after(&message, "missing field ") {
+        field = if field.is_empty() {
+            name
+        } else {
+            format!("{field}.{name}")
+        };
+    }
+    if field.is_empty() {
+        field = "(top level)".into();
+    }
+    let message = match e.span() {
+        Some(s) => format!("{message} (line {})", line_of(text, s.start)),
+        None => message,
+    };
+    Error::JobField {
+        path: job_path.to_path_buf(),
+        field,
+        message,
+    }
+}
+
+fn backticked_after(message: &str, prefix: &str) -> Option<String> {
+    let rest = &message[message.find(prefix)? + prefix.len()..];
+    let rest = rest.strip_prefix('`')?;
+    Some(rest[..rest.find('`')?].to_string())
+}
+
+/// The dotted path of the deepest key or value whose span contains `pos`.
+fn field_at(table: &toml::de::DeTable, prefix: &str, pos: usize) -> Option<String> {
+    for (key, value) in table.iter() {
+        let path = join(prefix, key.get_ref());
+        let in_key = key.span().contains(&pos);
+        let in_value = value.span().contains(&pos) || value.span().start == pos;
+        if let Some(deeper) = field_in_value(value.get_ref(), &path, pos) {
+            return Some(deeper);
+        }
+        if in_key || in_value {
+            return Some(path);
+        }
+    }
+    None
+}
+
+fn field_in_value(value: &toml::de::DeValue, path: &str, pos: usize) -> Option<String> {
+    match value {
+        toml::de::DeValue::Table(t) => field_at(t, path, pos),
+        toml::de::DeValue::Array(a) => a.iter().enumerate().find_map(|(i, v)| {
+            let element = format!("{path}[{i}]");
+            field_in_value(v.get_ref(), &element, pos)
+                .or_else(|| v.span().contains(&pos).then_some(element))
+        }),
+        _ => None,
+    }
+}
+
+fn join(prefix: &str, key: &str) -> String {
+    if prefix.is_empty() {
+        key.to_string()
+    } else {
+        format!("{prefix}.{key}")
+    }
+}
+
+/// Every key path in the document (tables and leaves; arrays are not entered).
+fn collect_keys(table: &toml::de::DeTable, prefix: &str, out: &mut BTreeSet<String>) {
+    for (key, value) in table.iter() {
+        let path = join(prefix, key.get_ref());
+        if let toml::de::DeValue::Table(t) = value.get_ref() {
+            collect_keys(t, &path, out);
+        }
+        out.insert(path);
+    }
+}
+
+/// Byte offset of a dotted field (`camera.keys[2].fov_deg`) in the document.
+fn span_of(doc: &toml::de::DeTable, field: &str) -> Option<usize> {
+    let mut table = doc;
+    let mut found = None;
+    let mut parts = field.split('.').peekable();
+    while let Some(part) = parts.next() {
+        let (name, index) = match part.find('[') {
+            Some(b) => (&part[..b], part[b + 1..].trim_end_matches(']').parse().ok()),
+            None => (part, None),
+        };
+        let (key, value) = table.iter().find(|(k, _)| k.get_ref() == name)?;
+        found = Some(key.span().start);
+        let mut value = value;
+        if let Some(i) = index {
+            let toml::de::DeValue::Array(a) = value.get_ref() else {
+                return found;
+            };
+            value = a.iter().nth(i)?;
+            found = Some(value.span().start);
+        }
+        if parts.peek().is_none() {
+            break;
+        }
+        match value.get_ref() {
+            toml::de::DeValue::Table(t) => table = t,
+            _ => return found,
+        }
+    }
+    found
+}

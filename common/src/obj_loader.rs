@@ -1,8 +1,323 @@
-//! Wavefront OBJ/MTL loader (being written).
+//! Wavefront OBJ/MTL loader (with `tobj`): every OBJ object/group × material becomes one
+//! [`Mesh`] with its own object id (1, 2, … in file order); OBJ has no hierarchy, so positions
+//! are already in world space (metres are assumed).
+//!
+//! - Polygons (quads, n-gons) are fan-triangulated; CRLF line endings are fine; points and
+//!   lines are skipped. Texture coordinates get v flipped to the glTF convention of
+//!   [`Mesh::uvs`]. Normals are used when every vertex of a group has one.
+//! - MTL: `Kd` → base colour (`map_Kd` → texture, sRGB-decoded); `Ke` → emitted radiance
+//!   (W·sr⁻¹·m⁻²). Phong `Ks`/`Ns` (when `Ks` > 0) → a glossy lobe: roughness from the
+//!   Beckmann-equivalent α = √(2/(Ns+2)) (Walter et al. 2007), roughness = √α, and metallic =
+//!   max(Ks)/(max(Ks)+max(Kd)), the specular share of the reflected energy (an approximation:
+//!   the metallic/roughness model cannot hold an independent specular colour). `illum 5` is a
+//!   perfect mirror with `mirror_color = Ks`; `illum 7` is glass: transmission 1, `ior = Ni`
+//!   (1.5 if absent), `transmission_color = Tf` (white if absent).
+//! - `Ka` is ambient reflectance and is **never** emission. Some files (the "measured" Cornell
+//!   box of tinyobjloader/Embree) put the light's power in `Ka`; such a scene has no light, and
+//!   loading it fails with a message that points at that `Ka`, unless
+//!   [`LoadOptions::default_light`] is set. Give it a `Ke` line to light it.
+//! - A missing or malformed MTL file is not fatal when the OBJ is fine: a warning, and every
+//!   object gets the default material. A malformed OBJ is [`crate::Error::Scene`] naming the
+//!   file (and the line, when it can be found); a missing one [`crate::Error::Io`].
+
 use std::path::Path;
 
-use crate::scene::{LoadOptions, Scene};
+use glam::{Vec2, Vec3};
 
-pub fn load(path: &Path, _options: &LoadOptions) -> crate::Result<Scene> {
-    Err(crate::Error::scene(path, "OBJ loading is not built yet"))
+use crate::error::{Error, Result};
+use crate::scene::{LoadOptions, Material, Mesh, Scene, Texture, TextureRef};
+
+pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
+    let text = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let load_options = tobj::LoadOptions {
+        single_index: true,
+        triangulate: true,
+        ignore_points: true,
+        ignore_lines: true,
+    };
+    let (models, materials) = tobj::load_obj(path, &load_options).map_err(|e| {
+        let at = String::from_utf8_lossy(&text);
+        match locate_bad_line(&at) {
+            Some((line, why)) => Error::scene(
+                path,
+                format!("not a valid OBJ file: line {line}: {why} ({e})"),
+            ),
+            None => Error::scene(path, format!("not a valid OBJ file: {e}")),
+        }
+    })?;
+    let base_dir = path.parent().unwrap_or(Path::new("."));
+
+    let mut scene = Scene::default();
+    let obj_materials = match materials {
+        Ok(m) => m,
+        Err(e) => {
+            tracing::warn!(
+                path = %path.display(),
+                "could not load the MTL file ({e}): every object gets the default material"
+            );
+            Vec::new()
+        }
+    };
+    let mut no_light_hint = String::new();
+    for m in &obj_materials {
+        let material = convert_material(path, base_dir, m, &mut scene)?;
+        if let Some(ka) = m.ambient
+            && !material.is_emissive()
+            && ka.iter().any(|&a| a > 1.0)
+        {
+            tracing::warn!(
+                path = %path.display(),
+                "material `{}` has Ka {} {} {}: Ka is ambient reflectance, not emission (use Ke)",
+                m.name, ka[0], ka[1], ka[2]
+            );
+            if no_light_hint.is_empty() {
+                no_light_hint = format!(
+                    " (material `{}` has `Ka {} {} {}`, which some files use for emission, but \
+                     Glimpse reads emission only from `Ke`)",
+                    m.name, ka[0], ka[1], ka[2]
+                );
+            }
+        }
+        scene.materials.push(material);
+    }
+    let mut default_material = None;
+
+    for model in models {
+        let mesh = model.mesh;
+        let vertex_count = mesh.positions.len() / 3;
+        let positions: Vec<Vec3> = mesh
+            .positions
+            .chunks_exact(3)
+            .map(|p| Vec3::new(p[0], p[1], p[2]))
+            .collect();
+        if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+            return Err(Error::scene(
+                path,
+                format!("object `{}`: vertex {i} has a non-finite position", model.name),
+            ));
+        }
+        let indices: Vec<[u32; 3]> = mesh
+            .indices
+            .chunks_exact(3)
+            .map(|t| [t[0], t[1], t[2]])
+            .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
+            .collect();
+        if let Some(bad) = indices.iter().flatten().find(|&&i| i as usize >= vertex_count) {
+            return Err(Error::scene(
+                path,
+                format!("object `{}`: vertex index {bad} out of range", model.name),
+            ));
+        }
+        if indices.is_empty() {
+            continue;
+        }
+        let normals = (mesh.normals.len() == mesh.positions.len())
+            .then(|| {
+                mesh.normals
+                    .chunks_exact(3)
+                    .map(|n| Vec3::new(n[0], n[1], n[2]).normalize_or_zero())
+                    .collect::<Vec<Vec3>>()
+            })
+            .filter(|ns| ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO));
+        let uvs = (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty())
+            .then(|| {
+                mesh.texcoords
+                    .chunks_exact(2)
+                    .map(|t| Vec2::new(t[0], 1.0 - t[1]))
+                    .collect::<Vec<Vec2>>()
+            });
+        let material = match mesh.material_id {
+            Some(i) if i < obj_materials.len() => i as u32,
+            _ => *default_material.get_or_insert_with(|| {
+                scene.materials.push(Material {
+                    name: "default".into(),
+                    ..Material::default()
+                });
+                scene.materials.len() as u32 - 1
+            }),
+        };
+        scene.meshes.push(Mesh {
+            object_id: scene.meshes.len() as u32 + 1,
+            name: model.name,
+            material,
+            positions,
+            normals,
+            uvs,
+            indices,
+        });
+    }
+    scene.finish_load(path, options, &no_light_hint)
+}
+
+fn convert_material(
+    path: &Path,
+    base_dir: &Path,
+    m: &tobj::Material,
+    scene: &mut Scene,
+) -> Result<Material> {
+    let name = m.name.clone();
+    let kd = m.diffuse.unwrap_or([0.8; 3]);
+    let ke = m.emissive.unwrap_or([0.0; 3]);
+    let ks = m.specular.unwrap_or([0.0; 3]);
+    let tf = m
+        .unknown_param
+        .get("Tf")
+        .map(|v| parse_colour(v))
+        .transpose()
+        .map_err(|why| Error::scene(path, format!("material `{name}`: Tf: {why}")))?;
+    for (what, v) in [("Kd", kd), ("Ke", ke), ("Ks", ks), ("Tf", tf.unwrap_or([1.0; 3]))] {
+        if v.iter().any(|c| !c.is_finite() || *c < 0.0) {
+            return Err(Error::scene(
+                path,
+                format!("material `{name}`: {what} must be finite and non-negative, got {v:?}"),
+            ));
+        }
+    }
+    let illum = m.illumination_model.unwrap_or(2);
+    let mut material = Material {
+        name: name.clone(),
+        base_color: kd,
+        emission: ke,
+        ..Material::default()
+    };
+    let ks_max = ks.iter().cloned().fold(0.0f32, f32::max);
+    let kd_max = kd.iter().cloned().fold(0.0f32, f32::max);
+    match illum {
+        5 => {
+            material.mirror = true;
+            material.mirror_color = ks;
+            material.metallic = 1.0;
+            material.roughness = 0.0;
+        }
+        7 => {
+            material.transmission = 1.0;
+            material.ior = m
+                .optical_density
+                .filter(|n| n.is_finite() && *n >= 1.0)
+                .unwrap_or(1.5);
+            material.transmission_color = tf.unwrap_or([1.0; 3]);
+            material.roughness = 0.0;
+        }
+        _ if ks_max > 0.0 => {
+            let ns = m.shininess.unwrap_or(0.0).max(0.0);
+            let alpha = (2.0 / (ns + 2.0)).sqrt();
+            material.roughness = alpha.sqrt().clamp(0.0, 1.0);
+            material.metallic = (ks_max / (ks_max + kd_max)).clamp(0.0, 1.0);
+        }
+        _ => {}
+    }
+    if let Some(d) = m.dissolve
+        && d < 1.0
+        && illum != 7
+    {
+        tracing::warn!(
+            path = %path.display(),
+            "material `{name}`: dissolve d {d} is ignored (rendered opaque)"
+        );
+    }
+    if let Some(file) = &m.diffuse_texture {
+        match load_texture(&base_dir.join(file)) {
+            Ok(texture) => {
+                scene.textures.push(texture);
+                material.base_color_texture = Some(TextureRef {
+                    texture: scene.textures.len() as u32 - 1,
+                    uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+                });
+            }
+            Err(e) => tracing::warn!(
+                path = %path.display(),
+                "material `{name}`: texture {file} not loaded ({e}): using Kd alone"
+            ),
+        }
+    }
+    Ok(material)
+}
+
+fn parse_colour(v: &str) -> std::result::Result<[f32; 3], String> {
+    let parts: Vec<f32> = v
+        .split_whitespace()
+        .take_while(|w| !w.starts_with('#'))
+        .map(|w| w.parse::<f32>().map_err(|_| format!("`{w}` is not a number")))
+        .collect::<std::result::Result<_, _>>()?;
+    match parts.as_slice() {
+        [g] => Ok([*g; 3]),
+        [r, g, b] => Ok([*r, *g, *b]),
+        _ => Err(format!("expected 1 or 3 numbers, got `{v}`")),
+    }
+}
+
+fn load_texture(file: &Path) -> std::result::Result<Texture, String> {
+    let image = image::open(file).map_err(|e| e.to_string())?.to_rgb32f();
+    let (width, height) = image.dimensions();
+    let texels = image
+        .pixels()
+        .map(|p| p.0.map(crate::gltf_loader::srgb_to_linear))
+        .collect();
+    Ok(Texture {
+        name: file.display().to_string(),
+        width,
+        height,
+        texels,
+    })
+}
+
+/// Find the first OBJ line tobj would refuse (for an error message with a line number).
+fn locate_bad_line(text: &str) -> Option<(usize, String)> {
+    let (mut v, mut vt, mut vn) = (0i64, 0i64, 0i64);
+    for (n, line) in text.lines().enumerate() {
+        let mut words = line.split_whitespace();
+        let Some(key) = words.next() else { continue };
+        let args: Vec<&str> = words.collect();
+        let numbers = |need: usize, most: usize| -> Option<String> {
+            if args.len() < need || args.len() > most {
+                return Some(format!("`{key}` needs {need} numbers, got {}", args.len()));
+            }
+            args.iter()
+                .find(|a| a.parse::<f64>().is_err())
+                .map(|a| format!("`{a}` is not a number"))
+        };
+        let bad = match key {
+            "v" => {
+                v += 1;
+                numbers(3, 7)
+            }
+            "vt" => {
+                vt += 1;
+                numbers(1, 3)
+            }
+            "vn" => {
+                vn += 1;
+                numbers(3, 3)
+            }
+            "f" => {
+                if args.len() < 3 {
+                    Some(format!("a face needs at least 3 vertices, got {}", args.len()))
+                } else {
+                    args.iter().find_map(|a| {
+                        for (k, part) in a.split('/').enumerate() {
+                            if part.is_empty() && k > 0 {
+                                continue;
+                            }
+                            let count = [v, vt, vn][k.min(2)];
+                            match part.parse::<i64>() {
+                                Ok(i) if i != 0 && i.abs() <= count => {}
+                                Ok(i) => {
+                                    return Some(format!(
+                                        "face index {i} refers to a missing element ({count} defined)"
+                                    ));
+                                }
+                                Err(_) => return Some(format!("`{a}` is not a face vertex")),
+                            }
+                        }
+                        None
+                    })
+                }
+            }
+            _ => None,
+        };
+        if let Some(why) = bad {
+            return Some((n + 1, why));
+        }
+    }
+    None
 }

@@ -39,7 +39,8 @@ pub struct Mesh {
     pub positions: Vec<Vec3>,
     /// Per-vertex shading normals (unit); `None`: use face normals.
     pub normals: Option<Vec<Vec3>>,
-    /// Per-vertex texture coordinates (`TEXCOORD_0`).
+    /// Per-vertex texture coordinates of the base-colour texture, glTF convention: (0, 0) is the
+    /// top-left corner of the image, v grows downwards (the OBJ loader flips v to match).
     pub uvs: Option<Vec<Vec2>>,
     pub indices: Vec<[u32; 3]>,
 }
@@ -231,9 +232,228 @@ impl Scene {
 /// How to load a scene.
 #[derive(Clone, Debug, Default)]
 pub struct LoadOptions {
-    /// Add a default light (a headlight-style directional light plus a dim sky) when the scene
-    /// has none, instead of refusing it. For viewing test assets that carry no lights.
+    /// When the scene has no light at all, add [`Scene::default_light`] (one directional
+    /// "headlight") and warn, instead of refusing the scene. For viewing test assets that carry
+    /// no lights.
     pub default_light: bool,
+}
+
+/// Irradiance of the default light on a surface facing it, W·m⁻²: π, so that a white
+/// Lambertian surface facing it has radiance 1.
+pub const DEFAULT_LIGHT_IRRADIANCE: f32 = std::f32::consts::PI;
+
+impl Scene {
+    /// The blake3 digest (hex) of everything in the scene that can change a pixel or a camera
+    /// lookup: meshes (ids, names, materials, positions, normals, uvs, indices), materials,
+    /// textures, lights and cameras, fed in a fixed order as little-endian bytes. Loaders
+    /// store it in [`Scene::digest`].
+    pub fn compute_digest(&self) -> String {
+        let mut h = DigestWriter(blake3::Hasher::new());
+        h.bytes(b"glimpse-scene-v1");
+        h.u64(self.meshes.len() as u64);
+        for m in &self.meshes {
+            h.u32(m.object_id);
+            h.str(&m.name);
+            h.u32(m.material);
+            h.u64(m.positions.len() as u64);
+            for p in &m.positions {
+                h.f32s(&p.to_array());
+            }
+            match &m.normals {
+                Some(ns) => {
+                    h.u8(1);
+                    for n in ns {
+                        h.f32s(&n.to_array());
+                    }
+                }
+                None => h.u8(0),
+            }
+            match &m.uvs {
+                Some(uvs) => {
+                    h.u8(1);
+                    for uv in uvs {
+                        h.f32s(&uv.to_array());
+                    }
+                }
+                None => h.u8(0),
+            }
+            h.u64(m.indices.len() as u64);
+            for t in &m.indices {
+                h.u32(t[0]);
+                h.u32(t[1]);
+                h.u32(t[2]);
+            }
+        }
+        h.u64(self.materials.len() as u64);
+        for m in &self.materials {
+            h.str(&m.name);
+            h.f32s(&m.base_color);
+            match &m.base_color_texture {
+                Some(t) => {
+                    h.u8(1);
+                    h.u32(t.texture);
+                    h.f32s(&t.uv_transform[0]);
+                    h.f32s(&t.uv_transform[1]);
+                }
+                None => h.u8(0),
+            }
+            h.f32s(&m.emission);
+            h.f32s(&[m.metallic, m.roughness]);
+            h.u8(m.mirror as u8);
+            h.f32s(&m.mirror_color);
+            h.f32s(&[m.transmission, m.ior]);
+            h.f32s(&m.transmission_color);
+            h.u8(m.double_sided as u8);
+        }
+        h.u64(self.textures.len() as u64);
+        for t in &self.textures {
+            h.str(&t.name);
+            h.u32(t.width);
+            h.u32(t.height);
+            h.u64(t.texels.len() as u64);
+            for texel in &t.texels {
+                h.f32s(texel);
+            }
+        }
+        h.u64(self.lights.len() as u64);
+        for l in &self.lights {
+            match l {
+                PunctualLight::Point {
+                    position,
+                    intensity,
+                    range,
+                } => {
+                    h.u8(0);
+                    h.f32s(&position.to_array());
+                    h.f32s(intensity);
+                    h.f32s(&[range.unwrap_or(f32::INFINITY)]);
+                }
+                PunctualLight::Spot {
+                    position,
+                    direction,
+                    intensity,
+                    range,
+                    inner_cone_rad,
+                    outer_cone_rad,
+                } => {
+                    h.u8(1);
+                    h.f32s(&position.to_array());
+                    h.f32s(&direction.to_array());
+                    h.f32s(intensity);
+                    h.f32s(&[range.unwrap_or(f32::INFINITY), *inner_cone_rad, *outer_cone_rad]);
+                }
+                PunctualLight::Directional {
+                    direction,
+                    irradiance,
+                } => {
+                    h.u8(2);
+                    h.f32s(&direction.to_array());
+                    h.f32s(irradiance);
+                }
+            }
+        }
+        h.u64(self.cameras.len() as u64);
+        for c in &self.cameras {
+            h.str(&c.name);
+            h.f64s(&c.position.to_array());
+            h.f64s(&c.rotation.to_array());
+            h.f64s(&[c.yfov_deg, c.aspect_ratio.unwrap_or(0.0)]);
+        }
+        h.0.finalize().to_hex().to_string()
+    }
+
+    /// A scene camera by name, or else by its index in [`Scene::cameras`] (`"0"`, `"1"`, …).
+    pub fn find_camera(&self, name_or_index: &str) -> Option<&SceneCamera> {
+        if let Some(c) = self.cameras.iter().find(|c| c.name == name_or_index) {
+            return Some(c);
+        }
+        name_or_index
+            .trim()
+            .parse::<usize>()
+            .ok()
+            .and_then(|i| self.cameras.get(i))
+    }
+
+    /// The light [`LoadOptions::default_light`] adds: one directional light of irradiance
+    /// [`DEFAULT_LIGHT_IRRADIANCE`] travelling along the view direction of the scene's first
+    /// camera, or of [`Scene::auto_camera`] when it has none (a "headlight": everything the
+    /// camera sees is lit, nothing else is added).
+    pub fn default_light(&self) -> PunctualLight {
+        let direction = match self.cameras.first() {
+            Some(c) => c.rotation * DVec3::NEG_Z,
+            None => self.auto_camera(64, 64).forward(),
+        };
+        PunctualLight::Directional {
+            direction: direction.normalize().as_vec3(),
+            irradiance: [DEFAULT_LIGHT_IRRADIANCE; 3],
+        }
+    }
+
+    /// What both loaders do last: refuse empty or unlit scenes (or add the default light),
+    /// and fill [`Scene::digest`]. `no_light_hint` is appended to the no-light error.
+    pub(crate) fn finish_load(
+        mut self,
+        path: &std::path::Path,
+        options: &LoadOptions,
+        no_light_hint: &str,
+    ) -> crate::Result<Scene> {
+        if self.triangle_count() == 0 {
+            return Err(crate::Error::scene(path, "the scene has no triangles"));
+        }
+        if !self.has_lights() {
+            if options.default_light {
+                tracing::warn!(
+                    path = %path.display(),
+                    "the scene has no light (no emissive surface, no punctual light): adding a \
+                     default directional headlight"
+                );
+                let light = self.default_light();
+                self.lights.push(light);
+            } else {
+                return Err(crate::Error::scene(
+                    path,
+                    format!(
+                        "the scene has no light: no emissive material on any triangle and no \
+                         punctual light{no_light_hint}; add a light to the scene, or load it with \
+                         the default-light option to view it under a headlight"
+                    ),
+                ));
+            }
+        }
+        self.digest = self.compute_digest();
+        Ok(self)
+    }
+}
+
+struct DigestWriter(blake3::Hasher);
+
+impl DigestWriter {
+    fn bytes(&mut self, b: &[u8]) {
+        self.0.update(b);
+    }
+    fn u8(&mut self, v: u8) {
+        self.0.update(&[v]);
+    }
+    fn u32(&mut self, v: u32) {
+        self.0.update(&v.to_le_bytes());
+    }
+    fn u64(&mut self, v: u64) {
+        self.0.update(&v.to_le_bytes());
+    }
+    fn str(&mut self, s: &str) {
+        self.u64(s.len() as u64);
+        self.0.update(s.as_bytes());
+    }
+    fn f32s(&mut self, vs: &[f32]) {
+        for v in vs {
+            self.0.update(&v.to_bits().to_le_bytes());
+        }
+    }
+    fn f64s(&mut self, vs: &[f64]) {
+        for v in vs {
+            self.0.update(&v.to_bits().to_le_bytes());
+        }
+    }
 }
 
 /// Load a glTF (`.gltf`, `.glb`) or Wavefront OBJ (`.obj`) scene, by extension.
