@@ -1,0 +1,656 @@
+//! Scene loaders: every shared test scene, the exact values of known files, synthetic glTF
+//! and OBJ files written here (hierarchy, transforms, lights, cameras, `.glb`, CRLF n-gons),
+//! and bad input.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use glimpse_common::Error;
+use glimpse_common::scene::{self, LoadOptions, PunctualLight, Scene};
+use glimpse_common::shared_dir::shared_scenes_dir;
+use serde_json::json;
+
+fn load(path: &Path) -> glimpse_common::Result<Scene> {
+    scene::load(path, &LoadOptions::default())
+}
+
+fn load_lit(path: &Path) -> Scene {
+    scene::load(
+        path,
+        &LoadOptions {
+            default_light: true,
+        },
+    )
+    .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn scene_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .collect();
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            scene_files(&p, out);
+        } else if matches!(
+            p.extension().and_then(|e| e.to_str()),
+            Some("gltf" | "glb" | "obj")
+        ) {
+            out.push(p);
+        }
+    }
+}
+
+/// Structural invariants every loaded scene must satisfy.
+fn check_invariants(path: &Path, s: &Scene) {
+    let name = path.display();
+    assert!(s.triangle_count() > 0, "{name}: no triangles");
+    assert!(s.has_lights(), "{name}: no lights");
+    assert_eq!(s.digest.len(), 64, "{name}: digest {:?}", s.digest);
+    assert_eq!(s.digest, s.compute_digest(), "{name}: stale digest");
+    for (i, m) in s.meshes.iter().enumerate() {
+        assert_eq!(m.object_id, i as u32 + 1, "{name}: object ids must be 1, 2, …");
+        assert!((m.material as usize) < s.materials.len(), "{name}: material index");
+        assert!(
+            m.positions.iter().all(|p| p.is_finite()),
+            "{name}: non-finite position in {}",
+            m.name
+        );
+        let n = m.positions.len() as u32;
+        assert!(m.indices.iter().flatten().all(|&i| i < n), "{name}: index range");
+        if let Some(ns) = &m.normals {
+            assert_eq!(ns.len(), m.positions.len());
+            assert!(
+                ns.iter().all(|v| (v.length() - 1.0).abs() < 1e-3),
+                "{name}: normals must be unit"
+            );
+        }
+        if let Some(uvs) = &m.uvs {
+            assert_eq!(uvs.len(), m.positions.len());
+        }
+    }
+    for m in &s.materials {
+        if let Some(t) = &m.base_color_texture {
+            let tex = &s.textures[t.texture as usize];
+            assert_eq!(tex.texels.len(), (tex.width * tex.height) as usize);
+            assert!(tex.texels.iter().flatten().all(|v| v.is_finite() && *v >= 0.0));
+        }
+    }
+}
+
+#[test]
+fn every_shared_scene_loads() {
+    let mut files = Vec::new();
+    scene_files(&shared_scenes_dir(), &mut files);
+    assert!(
+        files.len() >= 16,
+        "expected the shared scenes in {}, found {files:?}",
+        shared_scenes_dir().display()
+    );
+    for path in &files {
+        let scene = match load(path) {
+            Ok(s) => s,
+            Err(Error::Scene { message, .. }) if message.contains("no light") => {
+                // Unlit assets: refused with that reason, and fine with the default light.
+                let s = load_lit(path);
+                assert!(
+                    matches!(s.lights.last(), Some(PunctualLight::Directional { .. })),
+                    "{}: the default light is a directional light",
+                    path.display()
+                );
+                s
+            }
+            Err(e) => panic!("{}: {e}", path.display()),
+        };
+        check_invariants(path, &scene);
+        eprintln!(
+            "{}: {} meshes, {} triangles, {} materials, {} textures, {} lights, {} cameras",
+            path.display(),
+            scene.meshes.len(),
+            scene.triangle_count(),
+            scene.materials.len(),
+            scene.textures.len(),
+            scene.lights.len(),
+            scene.cameras.len()
+        );
+    }
+}
+
+fn material<'a>(s: &'a Scene, name: &str) -> &'a glimpse_common::scene::Material {
+    s.materials
+        .iter()
+        .find(|m| m.name == name)
+        .unwrap_or_else(|| panic!("no material {name}"))
+}
+
+#[test]
+fn cornell_box_original_light_and_albedos_are_exact() {
+    let path = shared_scenes_dir().join("cornell-box-mcguire/CornellBox-Original.obj");
+    let s = load(&path).unwrap();
+    assert_eq!(s.triangle_count(), 36);
+    assert_eq!(material(&s, "light").emission, [17.0, 12.0, 4.0]);
+    assert_eq!(material(&s, "leftWall").base_color, [0.63, 0.065, 0.05]);
+    assert_eq!(material(&s, "rightWall").base_color, [0.14, 0.45, 0.091]);
+    for white in ["floor", "ceiling", "backWall", "shortBox", "tallBox"] {
+        assert_eq!(material(&s, white).base_color, [0.725, 0.71, 0.68], "{white}");
+        assert!(!material(&s, white).is_emissive());
+    }
+    // The light is a mesh of its own, so it is an area light.
+    let light_mesh = s
+        .meshes
+        .iter()
+        .find(|m| s.materials[m.material as usize].name == "light")
+        .expect("a light mesh");
+    assert_eq!(light_mesh.indices.len(), 2);
+    assert!(s.lights.is_empty(), "no punctual lights were invented");
+}
+
+#[test]
+fn cornell_mirror_glass_and_glossy_materials() {
+    let dir = shared_scenes_dir().join("cornell-box-mcguire");
+    let sphere = load(&dir.join("CornellBox-Sphere.obj")).unwrap();
+    let mirror = material(&sphere, "leftSphere");
+    assert!(mirror.mirror);
+    assert_eq!(mirror.mirror_color, [0.95, 0.95, 0.95]);
+    let glass = material(&sphere, "rightSphere");
+    assert_eq!(glass.transmission, 1.0);
+    assert_eq!(glass.ior, 2.5);
+    assert_eq!(glass.transmission_color, [0.1, 0.1, 0.1]);
+    assert!(!glass.mirror);
+    assert_eq!(material(&sphere, "light").emission, [10.0, 10.0, 10.0]);
+
+    let tall = material(&load(&dir.join("CornellBox-Mirror.obj")).unwrap(), "tallBox").clone();
+    assert!(tall.mirror);
+
+    let glossy = load(&dir.join("CornellBox-Glossy.obj")).unwrap();
+    use glimpse_common::frame::MaterialClass;
+    assert_eq!(material(&glossy, "floor").class(), MaterialClass::Glossy);
+    assert_eq!(material(&glossy, "sphere").class(), MaterialClass::Glossy);
+    assert_eq!(material(&glossy, "backWall").class(), MaterialClass::Diffuse);
+}
+
+#[test]
+fn ambient_is_not_emission_in_the_measured_cornell_box() {
+    let path = shared_scenes_dir().join("cornell-box-measured/cornell_box.obj");
+    let err = load(&path).unwrap_err();
+    let text = err.to_string();
+    assert!(
+        text.contains("no light") && text.contains("Ka 20 20 20") && text.contains("Ke"),
+        "{text}"
+    );
+    assert!(text.contains("cornell_box.obj"), "{text}");
+    let lit = load_lit(&path);
+    assert_eq!(lit.lights.len(), 1);
+    assert!(lit.materials.iter().all(|m| !m.is_emissive()));
+    assert_eq!(lit.triangle_count(), 36);
+}
+
+#[test]
+fn gltf_cameras_by_name_and_index() {
+    let path = shared_scenes_dir().join("Cameras/glTF/Cameras.gltf");
+    let s = load_lit(&path);
+    assert_eq!(s.cameras.len(), 1, "the orthographic camera is skipped");
+    let by_index = s.find_camera("0").expect("camera 0");
+    let by_name = s.find_camera("camera0").expect("camera0");
+    assert_eq!(by_index.name, by_name.name);
+    assert!((by_index.yfov_deg - (0.7f32 as f64).to_degrees()).abs() < 1e-9);
+    assert_eq!(by_index.aspect_ratio, Some(1.0));
+    assert!((by_index.position - glam::DVec3::new(0.5, 0.5, 3.0)).length() < 1e-6);
+    assert!(by_index.rotation.angle_between(glam::DQuat::IDENTITY) < 1e-9);
+    assert!(s.find_camera("1").is_none());
+    assert!(s.find_camera("nope").is_none());
+
+    let t = load(&shared_scenes_dir().join("TransmissionTest/glTF/TransmissionTest.gltf")).unwrap();
+    let cam = t.find_camera("render_camera").expect("render_camera by name");
+    assert!((cam.yfov_deg - (0.602_415_7f32 as f64).to_degrees()).abs() < 1e-6);
+    assert!(t.materials.iter().any(|m| m.transmission == 1.0));
+}
+
+#[test]
+fn emissive_strength_multiplies_the_emissive_factor() {
+    let path = shared_scenes_dir().join("EmissiveStrengthTest/glTF/EmissiveStrengthTest.gltf");
+    let s = load(&path).unwrap();
+    let factor = [0.1f32, 0.5, 0.9];
+    for strength in [1.0f32, 2.0, 4.0, 8.0, 16.0] {
+        let m = material(&s, &format!("Emit{strength}"));
+        assert_eq!(m.emission, factor.map(|f| f * strength), "Emit{strength}");
+    }
+    assert!(!material(&s, "FlatBackdrop").is_emissive());
+    assert!(material(&s, "FlatBackdrop").base_color_texture.is_some());
+}
+
+// ---------------------------------------------------------------------------------------------
+// Synthetic glTF
+
+fn f32s(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// A glTF document exercising hierarchy, transforms, primitive modes, lights, cameras and
+/// materials, with its binary buffer.
+fn synthetic_gltf() -> (serde_json::Value, Vec<u8>) {
+    let s3 = 1.0 / 3f32.sqrt();
+    let mut bin = Vec::new();
+    bin.extend(f32s(&[0., 0., 0., 1., 0., 0., 0., 1., 0.])); // 0: tri positions, 36 B
+    bin.extend(f32s(&[s3, s3, s3, s3, s3, s3, s3, s3, s3])); // 36: normals, 36 B
+    bin.extend([0u8, 0, 1, 0, 2, 0, 0, 0]); // 72: u16 indices + pad, 8 B
+    bin.extend(f32s(&[0., 0., 0., 1., 0., 0., 0., 1., 0., 1., 1., 0.])); // 80: strip, 48 B
+    assert_eq!(bin.len(), 128);
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    let doc = json!({
+        "asset": {"version": "2.0"},
+        "extensionsUsed": ["KHR_lights_punctual", "KHR_materials_transmission",
+                           "KHR_materials_ior", "KHR_materials_emissive_strength",
+                           "EXT_made_up_for_this_test"],
+        "scene": 0,
+        "scenes": [{"nodes": [0, 2, 3, 4, 5, 6, 7, 8]}],
+        "nodes": [
+            {"name": "parent", "translation": [10, 0, 0], "scale": [2, 1, 1], "children": [1]},
+            {"name": "child", "rotation": [0, 0, h, h], "mesh": 0},
+            {"name": "mirrored", "scale": [-1, 1, 1], "mesh": 0},
+            {"name": "strips", "mesh": 1},
+            {"name": "cam-node", "translation": [0, 0, 5], "camera": 0},
+            {"translation": [0, 0, 5], "camera": 1},
+            {"translation": [0, 3, 0], "extensions": {"KHR_lights_punctual": {"light": 0}}},
+            {"translation": [0, 4, 0], "rotation": [-h, 0, 0, h],
+             "extensions": {"KHR_lights_punctual": {"light": 1}}},
+            {"extensions": {"KHR_lights_punctual": {"light": 2}}}
+        ],
+        "cameras": [
+            {"name": "overview", "type": "perspective",
+             "perspective": {"yfov": 0.8, "aspectRatio": 1.5, "znear": 0.1}},
+            {"type": "orthographic",
+             "orthographic": {"xmag": 1, "ymag": 1, "znear": 0.1, "zfar": 10}}
+        ],
+        "extensions": {"KHR_lights_punctual": {"lights": [
+            {"type": "point", "color": [1, 0.5, 0.25], "intensity": 683},
+            {"type": "spot", "intensity": 1366, "spot": {"innerConeAngle": 0.2, "outerConeAngle": 0.5}},
+            {"type": "directional", "intensity": 1366}
+        ]}},
+        "materials": [
+            {"name": "chrome", "pbrMetallicRoughness":
+                {"baseColorFactor": [0.9, 0.8, 0.7, 1], "metallicFactor": 1, "roughnessFactor": 0}},
+            {"name": "glass", "pbrMetallicRoughness": {"metallicFactor": 0, "roughnessFactor": 0},
+             "extensions": {"KHR_materials_transmission": {"transmissionFactor": 1},
+                            "KHR_materials_ior": {"ior": 1.33}}},
+            {"name": "lamp", "emissiveFactor": [1, 0.5, 1],
+             "extensions": {"KHR_materials_emissive_strength": {"emissiveStrength": 5}}}
+        ],
+        "meshes": [
+            {"name": "tri", "primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1},
+                                             "indices": 2, "material": 0}]},
+            {"name": "strip", "primitives": [
+                {"attributes": {"POSITION": 3}, "mode": 5, "material": 1},
+                {"attributes": {"POSITION": 3}, "mode": 0, "material": 2}
+            ]}
+        ],
+        "buffers": [{"uri": "synthetic.bin", "byteLength": 128}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 36, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 72, "byteLength": 6},
+            {"buffer": 0, "byteOffset": 80, "byteLength": 48}
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"bufferView": 1, "componentType": 5126, "count": 3, "type": "VEC3"},
+            {"bufferView": 2, "componentType": 5123, "count": 3, "type": "SCALAR"},
+            {"bufferView": 3, "componentType": 5126, "count": 4, "type": "VEC3",
+             "min": [0, 0, 0], "max": [1, 1, 0]}
+        ]
+    });
+    (doc, bin)
+}
+
+fn write_gltf(dir: &Path, doc: &serde_json::Value, bin: &[u8]) -> PathBuf {
+    std::fs::write(dir.join("synthetic.bin"), bin).unwrap();
+    let path = dir.join("synthetic.gltf");
+    std::fs::write(&path, serde_json::to_vec_pretty(doc).unwrap()).unwrap();
+    path
+}
+
+fn write_glb(path: &Path, doc: &serde_json::Value, bin: &[u8]) {
+    let mut doc = doc.clone();
+    doc["buffers"][0].as_object_mut().unwrap().remove("uri");
+    let mut json_chunk = serde_json::to_vec(&doc).unwrap();
+    while json_chunk.len() % 4 != 0 {
+        json_chunk.push(b' ');
+    }
+    let mut bin_chunk = bin.to_vec();
+    while bin_chunk.len() % 4 != 0 {
+        bin_chunk.push(0);
+    }
+    let total = 12 + 8 + json_chunk.len() + 8 + bin_chunk.len();
+    let mut out = Vec::new();
+    out.extend(b"glTF");
+    out.extend(2u32.to_le_bytes());
+    out.extend((total as u32).to_le_bytes());
+    out.extend((json_chunk.len() as u32).to_le_bytes());
+    out.extend(b"JSON");
+    out.extend(json_chunk);
+    out.extend((bin_chunk.len() as u32).to_le_bytes());
+    out.extend(b"BIN\0");
+    out.extend(bin_chunk);
+    std::fs::write(path, out).unwrap();
+}
+
+fn close(a: Vec3, b: Vec3) -> bool {
+    (a - b).length() < 1e-5
+}
+
+#[test]
+fn gltf_hierarchy_transforms_primitives_lights_and_cameras() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    let s = load(&write_gltf(dir.path(), &doc, &bin)).unwrap();
+
+    // Meshes: the child triangle, the mirrored triangle, the strip (points skipped).
+    assert_eq!(s.meshes.len(), 3);
+    assert_eq!(
+        s.meshes.iter().map(|m| m.object_id).collect::<Vec<_>>(),
+        [1, 2, 3]
+    );
+    // parent (T 10,0,0 · S 2,1,1) · child (R 90° about z).
+    let child = &s.meshes[0];
+    assert!(close(child.positions[0], Vec3::new(10.0, 0.0, 0.0)));
+    assert!(close(child.positions[1], Vec3::new(10.0, 1.0, 0.0)));
+    assert!(close(child.positions[2], Vec3::new(8.0, 0.0, 0.0)));
+    // Normal (1,1,1)/√3 → rotated (-1,1,1) → inverse-transpose of the x-scale halves x.
+    let expected = Vec3::new(-0.5, 1.0, 1.0).normalize();
+    assert!(close(child.normals.as_ref().unwrap()[0], expected));
+
+    // Mirroring flips the winding so the face keeps facing +z.
+    let m = &s.meshes[1];
+    let [a, b, c] = m.indices[0].map(|i| m.positions[i as usize]);
+    assert!((b - a).cross(c - a).z > 0.0);
+    assert!(close(m.positions[1], Vec3::new(-1.0, 0.0, 0.0)));
+
+    // The strip became two triangles covering the unit square.
+    let strip = &s.meshes[2];
+    assert_eq!(strip.indices.len(), 2);
+    let area: f32 = strip
+        .indices
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| strip.positions[i as usize]);
+            0.5 * (b - a).cross(c - a).length()
+        })
+        .sum();
+    assert!((area - 1.0).abs() < 1e-6);
+
+    // Materials: metallic 1 + roughness 0 is a mirror; transmission + ior; the lamp's
+    // emission belongs to the skipped points primitive, so no material for it was needed.
+    let chrome = &s.materials[child.material as usize];
+    assert!(chrome.mirror);
+    assert_eq!(chrome.mirror_color, [0.9, 0.8, 0.7]);
+    let glass = &s.materials[strip.material as usize];
+    assert_eq!((glass.transmission, glass.ior), (1.0, 1.33));
+    assert!(!glass.mirror);
+    assert!(s.materials.iter().all(|m| m.name != "lamp"));
+
+    // Lights, photometric → radiometric at 683 lm/W.
+    assert_eq!(s.lights.len(), 3);
+    match &s.lights[0] {
+        PunctualLight::Point {
+            position,
+            intensity,
+            range,
+        } => {
+            assert!(close(*position, Vec3::new(0.0, 3.0, 0.0)));
+            assert_eq!(*intensity, [1.0, 0.5, 0.25]);
+            assert_eq!(*range, None);
+        }
+        other => panic!("{other:?}"),
+    }
+    match &s.lights[1] {
+        PunctualLight::Spot {
+            position,
+            direction,
+            intensity,
+            inner_cone_rad,
+            outer_cone_rad,
+            ..
+        } => {
+            assert!(close(*position, Vec3::new(0.0, 4.0, 0.0)));
+            assert!(close(*direction, Vec3::NEG_Y), "{direction}");
+            assert_eq!(*intensity, [2.0; 3]);
+            assert_eq!((*inner_cone_rad, *outer_cone_rad), (0.2, 0.5));
+        }
+        other => panic!("{other:?}"),
+    }
+    match &s.lights[2] {
+        PunctualLight::Directional {
+            direction,
+            irradiance,
+        } => {
+            assert!(close(*direction, Vec3::NEG_Z));
+            assert_eq!(*irradiance, [2.0; 3]);
+        }
+        other => panic!("{other:?}"),
+    }
+
+    // Cameras: the perspective one by name and index, the orthographic one skipped.
+    assert_eq!(s.cameras.len(), 1);
+    let cam = s.find_camera("overview").unwrap();
+    assert_eq!(s.find_camera("0").unwrap().name, "overview");
+    assert!((cam.yfov_deg - (0.8f32 as f64).to_degrees()).abs() < 1e-9);
+    assert_eq!(cam.aspect_ratio, Some(1.5));
+    assert!((cam.position - glam::DVec3::new(0.0, 0.0, 5.0)).length() < 1e-9);
+    let camera = cam.to_camera(30, 20);
+    assert!((camera.forward() - glam::DVec3::NEG_Z).length() < 1e-9);
+
+    // The same content as .glb gives the same digest; other content another digest.
+    let glb = dir.path().join("synthetic.glb");
+    write_glb(&glb, &doc, &bin);
+    let from_glb = load(&glb).unwrap();
+    assert_eq!(from_glb.digest, s.digest);
+    let mut changed = s.clone();
+    changed.materials[0].base_color[0] = 0.5;
+    assert_ne!(changed.compute_digest(), s.digest);
+}
+
+#[test]
+fn gltf_without_lights_needs_the_default_light() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut doc, bin) = synthetic_gltf();
+    let nodes = doc["scenes"][0]["nodes"].as_array_mut().unwrap();
+    nodes.retain(|n| n.as_u64().unwrap() < 6); // drop the light nodes
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let err = load(&path).unwrap_err();
+    assert!(matches!(&err, Error::Scene { message, .. } if message.contains("no light")), "{err}");
+    let lit = load_lit(&path);
+    // The default light travels along the first scene camera's view direction.
+    match lit.lights.as_slice() {
+        [PunctualLight::Directional { direction, .. }] => {
+            assert!(close(*direction, Vec3::NEG_Z))
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn malformed_gltf_is_an_error_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+
+    let garbage = dir.path().join("garbage.gltf");
+    std::fs::write(&garbage, b"{ this is not json").unwrap();
+    let err = load(&garbage).unwrap_err();
+    assert!(matches!(err, Error::Scene { ref path, .. } if path == &garbage), "{err}");
+
+    let empty_glb = dir.path().join("empty.glb");
+    std::fs::write(&empty_glb, b"glTF").unwrap();
+    assert!(matches!(load(&empty_glb), Err(Error::Scene { .. })));
+
+    // A buffer shorter than it claims.
+    let short = dir.path().join("short");
+    std::fs::create_dir(&short).unwrap();
+    let path = write_gltf(&short, &doc, &bin[..100]);
+    let err = load(&path).unwrap_err();
+    assert!(matches!(err, Error::Scene { .. }), "{err}");
+
+    // An index past the end of the vertex array.
+    let bad_index = dir.path().join("bad_index");
+    std::fs::create_dir(&bad_index).unwrap();
+    let mut bin2 = bin.clone();
+    bin2[74] = 9; // second index → 9 (only 3 vertices)
+    let path = write_gltf(&bad_index, &doc, &bin2);
+    let err = load(&path).unwrap_err().to_string();
+    assert!(err.contains("out of range") && err.contains("synthetic.gltf"), "{err}");
+
+    // A reference to a missing accessor.
+    let dangling = dir.path().join("dangling");
+    std::fs::create_dir(&dangling).unwrap();
+    let mut doc2 = doc.clone();
+    doc2["meshes"][0]["primitives"][0]["indices"] = json!(42);
+    let path = write_gltf(&dangling, &doc2, &bin);
+    assert!(matches!(load(&path), Err(Error::Scene { .. })));
+
+    // A required extension we do not know.
+    let required = dir.path().join("required");
+    std::fs::create_dir(&required).unwrap();
+    let mut doc3 = doc.clone();
+    doc3["extensionsRequired"] = json!(["EXT_made_up_for_this_test"]);
+    let path = write_gltf(&required, &doc3, &bin);
+    let err = load(&path).unwrap_err().to_string();
+    assert!(err.contains("EXT_made_up_for_this_test"), "{err}");
+}
+
+#[test]
+fn missing_files_are_io_errors_with_the_path() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["nope.gltf", "nope.glb", "nope.obj"] {
+        let path = dir.path().join(name);
+        match load(&path) {
+            Err(Error::Io { path: p, .. }) => assert_eq!(p, path),
+            other => panic!("{name}: {other:?}"),
+        }
+    }
+    let ply = dir.path().join("model.ply");
+    std::fs::write(&ply, b"ply").unwrap();
+    assert!(load(&ply).unwrap_err().to_string().contains("unknown scene format"));
+}
+
+// ---------------------------------------------------------------------------------------------
+// OBJ
+
+fn crlf(lines: &[&str]) -> String {
+    lines.iter().map(|l| format!("{l}\r\n")).collect()
+}
+
+#[test]
+fn crlf_obj_with_quads_and_ngons_triangulates() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = crlf(&[
+        "# quads and n-gons, CRLF",
+        "mtllib shapes.mtl",
+        "o quad",
+        "v 0 0 0",
+        "v 2 0 0",
+        "v 2 1 0",
+        "v 0 1 0",
+        "usemtl lamp",
+        "f 1 2 3 4",
+        "o pentagon",
+        "v 0 0 1",
+        "v 1 0 1",
+        "v 1.5 1 1",
+        "v 0.5 2 1",
+        "v -0.5 1 1",
+        "usemtl matte",
+        "f 5 6 7 8 9",
+        "o hexagon",
+        "v 0 0 2",
+        "v 1 0 2",
+        "v 1.5 0.866 2",
+        "v 1 1.732 2",
+        "v 0 1.732 2",
+        "v -0.5 0.866 2",
+        "usemtl mirror",
+        "f -6 -5 -4 -3 -2 -1",
+    ]);
+    let mtl = crlf(&[
+        "newmtl lamp",
+        "Kd 0.5 0.5 0.5",
+        "Ke 3 2 1",
+        "newmtl matte",
+        "Kd 0.2 0.4 0.6",
+        "newmtl mirror",
+        "Ks 0.9 0.9 0.9",
+        "illum 5",
+    ]);
+    std::fs::write(dir.path().join("shapes.obj"), obj).unwrap();
+    std::fs::write(dir.path().join("shapes.mtl"), mtl).unwrap();
+    let s = load(&dir.path().join("shapes.obj")).unwrap();
+
+    let counts: Vec<usize> = s.meshes.iter().map(|m| m.indices.len()).collect();
+    assert_eq!(counts, [2, 3, 4]);
+    let names: Vec<&str> = s.meshes.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(names, ["quad", "pentagon", "hexagon"]);
+    // Triangle areas sum to the polygon areas (shoelace), and every triangle is proper.
+    let polygon_area = |m: &glimpse_common::scene::Mesh| -> f32 {
+        m.indices
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| m.positions[i as usize]);
+                let area = 0.5 * (b - a).cross(c - a).length();
+                assert!(area > 1e-4);
+                assert!((b - a).cross(c - a).z > 0.0, "winding kept");
+                area
+            })
+            .sum()
+    };
+    assert!((polygon_area(&s.meshes[0]) - 2.0).abs() < 1e-5);
+    assert!((polygon_area(&s.meshes[1]) - 2.5).abs() < 1e-5);
+    assert!((polygon_area(&s.meshes[2]) - 2.598).abs() < 1e-3);
+
+    let lamp = &s.materials[s.meshes[0].material as usize];
+    assert_eq!(lamp.emission, [3.0, 2.0, 1.0]);
+    assert_eq!(s.materials[s.meshes[1].material as usize].base_color, [0.2, 0.4, 0.6]);
+    assert!(s.materials[s.meshes[2].material as usize].mirror);
+    assert!(s.has_lights());
+}
+
+#[test]
+fn obj_with_a_missing_mtl_still_loads_with_the_default_material() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nomtl.obj");
+    std::fs::write(
+        &path,
+        "mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl whatever\nf 1 2 3\n",
+    )
+    .unwrap();
+    let err = load(&path).unwrap_err();
+    assert!(err.to_string().contains("no light"), "{err}");
+    let s = load_lit(&path);
+    assert_eq!(s.materials.len(), 1);
+    assert_eq!(s.materials[0].name, "default");
+    assert_eq!(s.triangle_count(), 1);
+}
+
+#[test]
+fn malformed_obj_is_an_error_naming_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_number = dir.path().join("bad_number.obj");
+    std::fs::write(&bad_number, "v 0 0 0\nv 1 0 0\nv 0 x 0\nf 1 2 3\n").unwrap();
+    let err = load(&bad_number).unwrap_err();
+    let text = err.to_string();
+    assert!(matches!(err, Error::Scene { .. }));
+    assert!(text.contains("bad_number.obj") && text.contains("line 3"), "{text}");
+
+    let bad_face = dir.path().join("bad_face.obj");
+    std::fs::write(&bad_face, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n").unwrap();
+    let text = load(&bad_face).unwrap_err().to_string();
+    assert!(text.contains("line 4"), "{text}");
+
+    let empty = dir.path().join("empty.obj");
+    std::fs::write(&empty, "# nothing here\n").unwrap();
+    let text = load(&empty).unwrap_err().to_string();
+    assert!(text.contains("no triangles"), "{text}");
+
+    let binary = dir.path().join("binary.obj");
+    std::fs::write(&binary, [0u8, 159, 146, 150, 255, 10, 1, 2]).unwrap();
+    assert!(load(&binary).is_err());
+}
