@@ -564,18 +564,20 @@ fn serde_error(
     e: &toml::de::Error,
 ) -> Error {
     let message = e.message().trim().to_string();
-    let mut field = e
-        .span()
-        .and_then(|s| field_at(doc, "", s.start))
-        .unwrap_or_default();
-    // "missing field `x`" points at the table that lacks it.
-    if let Some(name) = backticked_after(&message, "missing field ") {
-        field = if field.is_empty() {
-            name
-        } else {
-            format!("{field}.{name}")
-        };
-    }
+    let span = e.span();
+    let field = if let Some(name) = backticked_after(&message, "missing field ") {
+        // "missing field `x`" points at the table that lacks it.
+        let table = span
+            .as_ref()
+            .and_then(|s| table_at(doc, "", s))
+            .unwrap_or_default();
+        join(&table, &name)
+    } else {
+        span.as_ref()
+            .and_then(|s| field_at(doc, "", s.start))
+            .unwrap_or_default()
+    };
+    let mut field = field;
     if field.is_empty() {
         field = "(top level)".into();
     }
@@ -594,6 +596,45 @@ fn backticked_after(message: &str, prefix: &str) -> Option<String> {
     let rest = &message[message.find(prefix)? + prefix.len()..];
     let rest = rest.strip_prefix('`')?;
     Some(rest[..rest.find('`')?].to_string())
+}
+
+/// The dotted path of the deepest table (or array element) whose span contains `span`
+/// (`None`: the document itself).
+fn table_at(
+    table: &toml::de::DeTable,
+    prefix: &str,
+    span: &std::ops::Range<usize>,
+) -> Option<String> {
+    let inside = |s: std::ops::Range<usize>| s.start <= span.start && span.end <= s.end;
+    // Header tables' spans need not cover their contents: search depth first.
+    for (key, value) in table.iter() {
+        let path = join(prefix, key.get_ref());
+        match value.get_ref() {
+            toml::de::DeValue::Table(t) => {
+                if let Some(deeper) = table_at(t, &path, span) {
+                    return Some(deeper);
+                }
+                if inside(value.span()) {
+                    return Some(path);
+                }
+            }
+            toml::de::DeValue::Array(a) => {
+                for (i, v) in a.iter().enumerate() {
+                    if let toml::de::DeValue::Table(t) = v.get_ref() {
+                        let element = format!("{path}[{i}]");
+                        if let Some(deeper) = table_at(t, &element, span) {
+                            return Some(deeper);
+                        }
+                        if inside(v.span()) {
+                            return Some(element);
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    None
 }
 
 /// The dotted path of the deepest key or value whose span contains `pos`.

@@ -1,0 +1,426 @@
+//! Job specification: the issue's format, defaults, field-naming errors with lines, camera
+//! paths per frame, warnings for fields a scene cannot use, canonical hashing.
+
+use std::path::{Path, PathBuf};
+
+use glam::{DQuat, DVec3};
+use glimpse_common::Error;
+use glimpse_common::job::{JobSpec, Mode, QualityPreset};
+use glimpse_common::scene::{Material, Mesh, Scene, SceneCamera};
+
+const ISSUE_EXAMPLE: &str = r#"
+scene = "scenes/atrium.gltf"      # relative to the job file
+mode = "walkthrough"              # "dynamic", or "full" (every frame fully ray traced)
+frames = 200
+fps = 25
+size = [640, 480]
+seed = 1
+[camera]                          # optional if the scene has an animated camera
+keys = [ { t = 0.0, from = [0,1.6,8], at = [0,1.6,0], fov_deg = 50 },
+         { t = 4.0, from = [3,1.6,2], at = [0,1.6,-2], fov_deg = 55 },
+         { t = 8.0, from = [0,1.7,-6], at = [-4,1.5,-6], fov_deg = 50, up = [0, 1, 0] } ]
+[display]                         # all optional, sensible defaults
+screen_width_m = 0.5
+viewing_distance_m = 0.6
+peak_luminance = 100.0
+[quality]
+preset = "balanced"               # draft | balanced | final; individual thresholds override it
+"#;
+
+fn job_path() -> PathBuf {
+    PathBuf::from("/jobs/demo/walk.toml")
+}
+
+fn parse(text: &str) -> glimpse_common::Result<JobSpec> {
+    JobSpec::parse(text, &job_path())
+}
+
+/// The (field, message) of a JobField error, or a panic.
+fn field_error(text: &str) -> (String, String) {
+    match parse(text) {
+        Err(Error::JobField {
+            path,
+            field,
+            message,
+        }) => {
+            assert_eq!(path, job_path());
+            (field, message)
+        }
+        other => panic!("expected a field error for:\n{text}\ngot {other:?}"),
+    }
+}
+
+fn minimal(extra: &str) -> String {
+    format!("scene = \"s.gltf\"\nframes = 10\n{extra}")
+}
+
+#[test]
+fn the_issue_example_parses() {
+    let job = parse(ISSUE_EXAMPLE).unwrap();
+    assert_eq!(job.scene, PathBuf::from("/jobs/demo/scenes/atrium.gltf"));
+    assert_eq!(job.mode, Mode::Walkthrough);
+    assert_eq!(job.frames, 200);
+    assert_eq!(job.fps, 25.0);
+    assert_eq!(job.size, [640, 480]);
+    assert_eq!(job.seed, 1);
+    assert_eq!(job.quality.preset, QualityPreset::Balanced);
+    assert_eq!(job.display.peak_luminance, 100.0);
+    let keys = &job.camera.as_ref().unwrap().keys;
+    assert_eq!(keys.len(), 3);
+    assert_eq!(keys[1].from, [3.0, 1.6, 2.0]);
+    assert_eq!(keys[2].up, Some([0.0, 1.0, 0.0]));
+    assert_eq!(job.camera_path().unwrap().keys().len(), 3);
+    assert!(job.photons.is_none());
+
+    // The same keys as an array of tables.
+    let tables = r#"
+scene = "a.glb"
+frames = 3
+[[camera.keys]]
+t = 0
+from = [0, 1.6, 8]
+at = [0, 1.6, 0]
+fov_deg = 50
+[[camera.keys]]
+t = 1
+from = [1, 1.6, 8]
+at = [0, 1.6, 0]
+fov_deg = 50
+"#;
+    assert_eq!(parse(tables).unwrap().camera_path().unwrap().keys().len(), 2);
+}
+
+#[test]
+fn only_scene_and_frames_are_required() {
+    let job = parse(&minimal("")).unwrap();
+    assert_eq!(job.mode, Mode::Walkthrough);
+    assert_eq!((job.fps, job.size, job.seed), (25.0, [640, 480], 1));
+    assert_eq!(job.display.screen_width_m, 0.5);
+    assert_eq!(job.display.viewing_distance_m, 0.6);
+    assert_eq!(job.quality, Default::default());
+    assert_eq!(job.render, Default::default());
+    assert!(job.camera.is_none() && job.photons.is_none());
+    assert!((job.frame_time(50) - 2.0).abs() < 1e-12);
+
+    assert_eq!(field_error("frames = 10\n").0, "scene");
+    let (field, message) = field_error("scene = \"s.gltf\"\n");
+    assert_eq!(field, "frames");
+    assert!(message.contains("missing"), "{message}");
+    // A camera key without its fov.
+    let (field, _) = field_error(&minimal(
+        "[camera]\nkeys = [ { t = 0, from = [0,0,1], at = [0,0,0] } ]\n",
+    ));
+    assert_eq!(field, "camera.keys[0].fov_deg");
+}
+
+#[test]
+fn unknown_keys_are_errors_naming_the_key_and_line() {
+    let (field, message) = field_error("scene = \"s.gltf\"\nframes = 10\nfsp = 30\n");
+    assert_eq!(field, "fsp");
+    assert!(message.contains("line 3") && message.contains("fsp"), "{message}");
+
+    let (field, _) = field_error(&minimal("[display]\nscreen_width = 0.4\n"));
+    assert_eq!(field, "display.screen_width");
+    let (field, _) = field_error(&minimal("[render]\nsamples = 4\n"));
+    assert_eq!(field, "render.samples");
+    let (field, _) = field_error(&minimal("[quality.aqm]\nfoo = 1\n"));
+    assert_eq!(field, "quality.aqm.foo");
+    let (field, _) = field_error(&minimal("[photonz]\n"));
+    assert_eq!(field, "photonz");
+    let (field, message) = field_error(&minimal(
+        "[camera]\nkeys = [\n  { t = 0, from = [0,0,1], at = [0,0,0], fov_deg = 40 },\n  { t = 1, from = [0,0,2], at = [0,0,0], fov = 40 },\n]\n",
+    ));
+    assert_eq!(field, "camera.keys[1].fov");
+    assert!(message.contains("line 6"), "{message}");
+}
+
+#[test]
+fn wrong_types_and_values_name_the_field() {
+    assert_eq!(field_error(&minimal("mode = \"fast\"")).0, "mode");
+    assert_eq!(field_error("scene = \"s.gltf\"\nframes = \"ten\"\n").0, "frames");
+    assert_eq!(field_error(&minimal("size = [640]")).0, "size");
+    assert_eq!(field_error(&minimal("size = [640, -480]")).0, "size[1]");
+    assert_eq!(field_error(&minimal("[quality]\npreset = \"best\"")).0, "quality.preset");
+    assert_eq!(field_error("scene = \"s.gltf\"\nframes = 0\n").0, "frames");
+    assert_eq!(field_error(&minimal("fps = 0")).0, "fps");
+    assert_eq!(field_error(&minimal("fps = nan")).0, "fps");
+    assert_eq!(field_error(&minimal("[display]\npeak_luminance = -1")).0, "display.peak_luminance");
+    assert_eq!(field_error(&minimal("[render]\nspp = 0")).0, "render.spp");
+    assert_eq!(field_error("scene = \"s.ply\"\nframes = 1\n").0, "scene");
+}
+
+#[test]
+fn image_size_limits() {
+    let (field, message) = field_error(&minimal("size = [0, 480]"));
+    assert_eq!(field, "size");
+    assert!(message.contains("at least 1×1"), "{message}");
+    let (field, message) = field_error(&minimal("size = [100000, 100000]"));
+    assert_eq!(field, "size");
+    assert!(
+        message.contains("limit") && message.contains("16384") && message.contains("line 3"),
+        "{message}"
+    );
+}
+
+fn keys(entries: &[&str]) -> String {
+    minimal(&format!("[camera]\nkeys = [\n{}\n]\n", entries.join(",\n")))
+}
+
+#[test]
+fn bad_camera_keys_name_the_key() {
+    let good = "{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }";
+    let (field, message) = field_error(&keys(&[
+        good,
+        "{ t = 1, from = [nan, 1, 5], at = [0,1,0], fov_deg = 50 }",
+    ]));
+    assert_eq!(field, "camera.keys[1].from");
+    assert!(message.contains("finite") && message.contains("line 6"), "{message}");
+
+    for fov in ["0", "180", "-10", "nan", "inf"] {
+        let (field, message) = field_error(&keys(&[
+            good,
+            good.replace("t = 0", "t = 1").as_str(),
+            &format!("{{ t = 2, from = [0,1,5], at = [0,1,0], fov_deg = {fov} }}"),
+        ]));
+        assert_eq!(field, "camera.keys[2].fov_deg", "fov {fov}");
+        assert!(message.contains("(0, 180)"), "{message}");
+    }
+    let (field, _) = field_error(&keys(&[good, good]));
+    assert_eq!(field, "camera.keys[1].t", "times must increase");
+    let (field, _) = field_error(&keys(&[]));
+    assert_eq!(field, "camera.keys");
+    let (field, _) = field_error(&keys(&["{ t = 0, from = [0,1,5], at = [0,1,5], fov_deg = 50 }"]));
+    assert_eq!(field, "camera.keys[0].at");
+    let (field, _) = field_error(&keys(&["{ t = 0, from = [0,5,0], at = [0,0,0], fov_deg = 50 }"]));
+    assert_eq!(field, "camera.keys[0].up", "looking straight down with the default up");
+    let (field, _) = field_error(&keys(&[
+        "{ t = 0, from = [0,5,0], at = [0,0,0], fov_deg = 50, up = [0,0,-1] }",
+        "{ t = 1, from = [0,5,0], at = [0,0,0], fov_deg = 50, up = [0,0,0] }",
+    ]));
+    assert_eq!(field, "camera.keys[1].up");
+    // Interpolated `from` and `at` meeting mid-path is caught up front.
+    let (field, message) = field_error(&keys(&[
+        "{ t = 0, from = [0,0,1], at = [0,0,-1], fov_deg = 50 }",
+        "{ t = 0.16, from = [0,0,-1], at = [0,0,1], fov_deg = 50 }",
+    ]));
+    assert_eq!(field, "camera.keys");
+    assert!(message.contains("frame 2"), "{message}");
+}
+
+#[test]
+fn toml_syntax_errors_give_the_line() {
+    let text = "scene = \"s.gltf\"\nframes = 10\n[camera\nkeys = []\n";
+    match parse(text) {
+        Err(Error::JobSyntax { path, line, message }) => {
+            assert_eq!(path, job_path());
+            assert_eq!(line, 3, "{message}");
+            let shown = parse(text).unwrap_err().to_string();
+            assert!(shown.starts_with("/jobs/demo/walk.toml:3:"), "{shown}");
+        }
+        other => panic!("{other:?}"),
+    }
+    match parse("scene = \"s.gltf\"\nframes = 10\nframes = 11\n") {
+        Err(Error::JobSyntax { line, .. }) => assert_eq!(line, 3),
+        other => panic!("duplicate key: {other:?}"),
+    }
+}
+
+fn scene_with(camera: Option<SceneCamera>, material: Material) -> Scene {
+    let mut scene = Scene {
+        meshes: vec![Mesh {
+            object_id: 1,
+            name: "tri".into(),
+            material: 0,
+            positions: vec![DVec3::ZERO.as_vec3(), glam::Vec3::X, glam::Vec3::Y],
+            indices: vec![[0, 1, 2]],
+            ..Default::default()
+        }],
+        materials: vec![material],
+        cameras: camera.into_iter().collect(),
+        ..Default::default()
+    };
+    scene.digest = scene.compute_digest();
+    scene
+}
+
+fn a_scene_camera() -> SceneCamera {
+    SceneCamera {
+        name: "cam".into(),
+        position: DVec3::new(1.0, 2.0, 3.0),
+        rotation: DQuat::from_rotation_y(0.3),
+        yfov_deg: 40.0,
+        aspect_ratio: Some(4.0 / 3.0),
+    }
+}
+
+#[test]
+fn cameras_per_frame() {
+    let job = parse(ISSUE_EXAMPLE).unwrap();
+    let scene = scene_with(None, Material::default());
+    // Frame 0 is key 0; frame 100 (t = 4 s) is key 1, exactly.
+    let c0 = job.camera_at_frame(&scene, 0).unwrap();
+    assert!((c0.position - DVec3::new(0.0, 1.6, 8.0)).length() < 1e-12);
+    assert!((c0.forward() - DVec3::NEG_Z).length() < 1e-12);
+    assert_eq!((c0.width, c0.height, c0.yfov_deg), (640, 480, 50.0));
+    let c100 = job.camera_at_frame(&scene, 100).unwrap();
+    assert!((c100.position - DVec3::new(3.0, 1.6, 2.0)).length() < 1e-12);
+    assert!((c100.yfov_deg - 55.0).abs() < 1e-12);
+    // In between: moving, fov between its keys.
+    let c50 = job.camera_at_frame(&scene, 50).unwrap();
+    assert!(c50.yfov_deg > 50.0 && c50.yfov_deg < 55.0);
+    assert!((c50.position - c0.position).length() > 0.1);
+    let c199 = job.camera_at_frame(&scene, 199).unwrap();
+    assert!(c199.position.is_finite());
+    let err = job.camera_at_frame(&scene, 200).unwrap_err().to_string();
+    assert!(err.contains("out of range"), "{err}");
+
+    // No [camera]: the scene's first camera, the same every frame.
+    let job = parse(&minimal("size = [320, 240]")).unwrap();
+    let with_cam = scene_with(Some(a_scene_camera()), Material::default());
+    let a = job.camera_at_frame(&with_cam, 0).unwrap();
+    let b = job.camera_at_frame(&with_cam, 9).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a.position, DVec3::new(1.0, 2.0, 3.0));
+    assert_eq!((a.width, a.height, a.yfov_deg), (320, 240, 40.0));
+    assert!(job.validate_for_scene(&with_cam).is_ok());
+
+    // Neither: an error that says `[camera]` is required.
+    match job.camera_at_frame(&scene, 0) {
+        Err(Error::JobField { field, message, .. }) => {
+            assert_eq!(field, "camera");
+            assert!(message.contains("[camera]"), "{message}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(job.validate_for_scene(&scene).is_err());
+}
+
+#[test]
+fn warnings_for_fields_the_scene_cannot_use() {
+    let diffuse = scene_with(Some(a_scene_camera()), Material::default());
+    let mirror = scene_with(
+        Some(a_scene_camera()),
+        Material {
+            mirror: true,
+            ..Material::default()
+        },
+    );
+    let plain = parse(&minimal("")).unwrap();
+    assert!(plain.warnings_for_scene(&diffuse).is_empty(), "{:?}", plain.warnings_for_scene(&diffuse));
+
+    let depth = parse(&minimal("[render]\nmax_specular_depth = 3\n")).unwrap();
+    let w = depth.warnings_for_scene(&diffuse);
+    assert!(w.len() == 1 && w[0].contains("render.max_specular_depth"), "{w:?}");
+    assert!(depth.warnings_for_scene(&mirror).is_empty());
+
+    let area = parse(&minimal("[render]\nlight_samples = 4\n")).unwrap();
+    assert!(area.warnings_for_scene(&diffuse)[0].contains("light_samples"));
+    let lamp = scene_with(
+        None,
+        Material {
+            emission: [1.0; 3],
+            ..Material::default()
+        },
+    );
+    assert!(area.warnings_for_scene(&lamp).is_empty());
+
+    let full = parse(&minimal("mode = \"full\"\n[photons]\n[quality]\npreset = \"final\"\n")).unwrap();
+    let w = full.warnings_for_scene(&diffuse).join("\n");
+    assert!(w.contains("`photons`") && w.contains("`quality`"), "{w}");
+    let walk = parse(&minimal("[photons]\n[quality]\npreset = \"final\"\n")).unwrap();
+    assert!(walk.warnings_for_scene(&diffuse).is_empty());
+
+    // Aspect mismatch with the scene camera the job falls back to.
+    let square = parse(&minimal("size = [256, 256]")).unwrap();
+    assert!(square.warnings_for_scene(&diffuse)[0].contains("aspect"));
+
+    // A path longer than the frames, and frames beyond the path.
+    let short = parse(&keys(&[
+        "{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }",
+        "{ t = 100, from = [1,1,5], at = [0,1,0], fov_deg = 50 }",
+    ]))
+    .unwrap();
+    assert!(short.warnings_for_scene(&diffuse)[0].contains("not rendered"));
+    let long = parse(&keys(&[
+        "{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }",
+        "{ t = 0.1, from = [1,1,5], at = [0,1,0], fov_deg = 50 }",
+    ]))
+    .unwrap();
+    assert!(long.warnings_for_scene(&diffuse)[0].contains("holds still"));
+}
+
+#[test]
+fn canonical_form_and_content_hash() {
+    let scene = scene_with(None, Material::default());
+    let a = parse(&minimal("seed = 1\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]")).unwrap();
+    // Same job, written differently: other order, defaults spelled out, integers as floats.
+    let b = JobSpec::parse(
+        "frames = 10\nfps = 25.0\nmode = \"walkthrough\"\nscene = \"s.gltf\"\n[camera]\nkeys = [{ fov_deg = 50.0, at = [0.0,1,0], from = [0,1.0,5], t = 0.0, up = [0,1,0] }]\n",
+        Path::new("/elsewhere/job.toml"),
+    )
+    .unwrap();
+    assert_ne!(a.canonical_json(), b.canonical_json(), "scene paths differ");
+    let b_here = JobSpec::parse(
+        "frames = 10\nfps = 25.0\nmode = \"walkthrough\"\nscene = \"s.gltf\"\n[camera]\nkeys = [{ fov_deg = 50.0, at = [0.0,1,0], from = [0,1.0,5], t = 0.0 }]\n",
+        &job_path(),
+    )
+    .unwrap();
+    assert_eq!(a.canonical_json(), b_here.canonical_json());
+    assert_eq!(a.content_hash(&scene), b_here.content_hash(&scene));
+    // The content hash ignores where the scene file is, not what it holds or the settings.
+    let b_up = JobSpec::parse(
+        "frames = 10\nscene = \"s.gltf\"\n[camera]\nkeys = [{ fov_deg = 50, at = [0,1,0], from = [0,1,5], t = 0, up = [0,1,0] }]\n",
+        Path::new("/elsewhere/job.toml"),
+    )
+    .unwrap();
+    assert_ne!(a.content_hash(&scene), b_up.content_hash(&scene), "explicit up is part of the spec");
+    let seed2 = parse(&minimal("seed = 2\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]")).unwrap();
+    assert_ne!(a.content_hash(&scene), seed2.content_hash(&scene));
+    let other_scene = scene_with(None, Material { base_color: [0.1; 3], ..Material::default() });
+    assert_ne!(a.content_hash(&scene), a.content_hash(&other_scene));
+    let moved = JobSpec::parse(&minimal("seed = 1\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]"), Path::new("/moved/job.toml")).unwrap();
+    assert_eq!(a.content_hash(&scene), moved.content_hash(&scene));
+}
+
+#[test]
+fn load_reads_the_file_and_resolves_the_scene_next_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("job.toml");
+    std::fs::write(&path, minimal("")).unwrap();
+    let job = JobSpec::load(&path).unwrap();
+    assert_eq!(job.scene, dir.path().join("s.gltf"));
+    assert_eq!(job.source, path);
+    let missing = dir.path().join("missing.toml");
+    match JobSpec::load(&missing) {
+        Err(Error::Io { path, .. }) => assert_eq!(path, missing),
+        other => panic!("{other:?}"),
+    }
+    let absolute = parse("scene = \"/data/x.obj\"\nframes = 1\n").unwrap();
+    assert_eq!(absolute.scene, PathBuf::from("/data/x.obj"));
+}
+
+#[test]
+fn the_repository_example_job_parses() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/atrium-walkthrough.toml");
+    if !path.exists() {
+        eprintln!("{} not written yet", path.display());
+        return;
+    }
+    let job = JobSpec::load(&path).unwrap_or_else(|e| panic!("{e}"));
+    assert!(job.frames >= 1);
+    assert!(job.camera_path().is_some(), "the example walks its own camera path");
+}
+
+#[test]
+fn messages_read_as_file_field_and_line() {
+    let shown = parse(&minimal("[camera]\n")).unwrap_err().to_string();
+    assert_eq!(
+        shown,
+        "/jobs/demo/walk.toml: field `camera.keys`: missing field `keys` (line 3)"
+    );
+    let shown = parse(&minimal("[render]\nspp = -1")).unwrap_err().to_string();
+    assert!(
+        shown.starts_with("/jobs/demo/walk.toml: field `render.spp`:") && shown.ends_with("(line 4)"),
+        "{shown}"
+    );
+}
