@@ -70,7 +70,10 @@ impl CameraPath {
         for (i, k) in keys.iter().enumerate() {
             let field = |name: &str| format!("camera.keys[{i}].{name}");
             if !k.t.is_finite() {
-                return Err(Error::invalid(field("t"), format!("time must be finite, got {}", k.t)));
+                return Err(Error::invalid(
+                    field("t"),
+                    format!("time must be finite, got {}", k.t),
+                ));
             }
             for (name, v) in [("from", k.from), ("at", k.at), ("up", k.up)] {
                 if !v.is_finite() {
@@ -105,7 +108,7 @@ impl CameraPath {
                     "`up` (default [0, 1, 0]) is parallel to the view direction; give another `up`",
                 ));
             }
-            if i > 0 && !(k.t > keys[i - 1].t) {
+            if i > 0 && k.t <= keys[i - 1].t {
                 return Err(Error::invalid(
                     field("t"),
                     format!(
@@ -240,9 +243,11 @@ mod tests {
 
     #[test]
     fn two_keys_move_linearly_and_evenly_spaced_keys_are_uniform_catmull_rom() {
-        let path =
-            CameraPath::new(vec![key(0.0, [0.0; 3], 40.0), key(2.0, [2.0, 0.0, 0.0], 40.0)])
-                .unwrap();
+        let path = CameraPath::new(vec![
+            key(0.0, [0.0; 3], 40.0),
+            key(2.0, [2.0, 0.0, 0.0], 40.0),
+        ])
+        .unwrap();
         for &t in &[0.25, 0.5, 1.0, 1.7] {
             assert!((path.pose_at(t).from.x - t).abs() < 1e-12);
         }

@@ -119,7 +119,9 @@ impl<'a> Builder<'a> {
             if !SUPPORTED_EXTENSIONS.contains(&ext) {
                 return Err(Error::scene(
                     self.path,
-                    format!("the file requires the glTF extension `{ext}`, which Glimpse does not support"),
+                    format!(
+                        "the file requires the glTF extension `{ext}`, which Glimpse does not support"
+                    ),
                 ));
             }
         }
@@ -165,7 +167,10 @@ impl<'a> Builder<'a> {
         if on_path[node.index()] {
             return Err(Error::scene(
                 self.path,
-                format!("node {} is its own ancestor (cyclic node hierarchy)", node.index()),
+                format!(
+                    "node {} is its own ancestor (cyclic node hierarchy)",
+                    node.index()
+                ),
             ));
         }
         on_path[node.index()] = true;
@@ -178,7 +183,9 @@ impl<'a> Builder<'a> {
             ));
         }
         if node.skin().is_some() {
-            self.warn_once("skins are ignored: skinned meshes are loaded in their bind pose".into());
+            self.warn_once(
+                "skins are ignored: skinned meshes are loaded in their bind pose".into(),
+            );
         }
         if let Some(mesh) = node.mesh() {
             self.add_mesh(node, &mesh, world)?;
@@ -221,7 +228,9 @@ impl<'a> Builder<'a> {
                 mode,
                 Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
             ) {
-                self.warn_once(format!("{what}: {mode:?} primitives are skipped (only triangles are rendered)"));
+                self.warn_once(format!(
+                    "{what}: {mode:?} primitives are skipped (only triangles are rendered)"
+                ));
                 continue;
             }
             if primitive.morph_targets().next().is_some() {
@@ -256,7 +265,9 @@ impl<'a> Builder<'a> {
                     Some(ns)
                 }
                 Some(_) => {
-                    self.warn_once(format!("{what}: unusable NORMAL attribute, using face normals"));
+                    self.warn_once(format!(
+                        "{what}: unusable NORMAL attribute, using face normals"
+                    ));
                     None
                 }
                 None => None,
@@ -407,7 +418,10 @@ impl<'a> Builder<'a> {
         }
 
         let scalars = [metallic, roughness, transmission];
-        let mut values = base_color.iter().chain(emission.iter()).chain(scalars.iter());
+        let mut values = base_color
+            .iter()
+            .chain(emission.iter())
+            .chain(scalars.iter());
         if values.any(|v| !v.is_finite()) {
             return Err(Error::scene(
                 self.path,
@@ -427,7 +441,10 @@ impl<'a> Builder<'a> {
             mirror,
             mirror_color: if mirror { base_color } else { [1.0; 3] },
             transmission: transmission.clamp(0.0, 1.0),
-            ior: m.ior().filter(|i| i.is_finite() && *i >= 1.0).unwrap_or(1.5),
+            ior: m
+                .ior()
+                .filter(|i| i.is_finite() && *i >= 1.0)
+                .unwrap_or(1.5),
             transmission_color: base_color,
             double_sided: m.double_sided(),
         })
@@ -438,11 +455,15 @@ impl<'a> Builder<'a> {
         if let Some(&i) = self.texture_map.get(&image) {
             return Ok(i);
         }
-        let data = self.images.get(image).ok_or_else(|| {
-            Error::scene(self.path, format!("image {image} was not decoded"))
-        })?;
+        let data = self
+            .images
+            .get(image)
+            .ok_or_else(|| Error::scene(self.path, format!("image {image} was not decoded")))?;
         let texels = decode_texels(data, srgb).ok_or_else(|| {
-            Error::scene(self.path, format!("image {image}: unsupported pixel format"))
+            Error::scene(
+                self.path,
+                format!("image {image}: unsupported pixel format"),
+            )
         })?;
         let name = self
             .document

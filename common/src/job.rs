@@ -323,13 +323,19 @@ impl JobSpec {
         if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= MAX_FPS) {
             return invalid(
                 "fps",
-                format!("must be in (0, {MAX_FPS}] frames per second, got {}", self.fps),
+                format!(
+                    "must be in (0, {MAX_FPS}] frames per second, got {}",
+                    self.fps
+                ),
             );
         }
         validate_size(self.size[0], self.size[1])?;
         for (field, v) in [
             ("display.screen_width_m", self.display.screen_width_m),
-            ("display.viewing_distance_m", self.display.viewing_distance_m),
+            (
+                "display.viewing_distance_m",
+                self.display.viewing_distance_m,
+            ),
             ("display.peak_luminance", self.display.peak_luminance),
         ] {
             if !(v.is_finite() && v > 0.0) {
@@ -557,12 +563,7 @@ fn line_of(text: &str, pos: usize) -> usize {
 
 /// A serde error (unknown key, wrong type, missing field) as a [`Error::JobField`] naming the
 /// dotted field and the line.
-fn serde_error(
-    job_path: &Path,
-    text: &str,
-    doc: &toml::de::DeTable,
-    e: &toml::de::Error,
-) -> Error {
+fn serde_error(job_path: &Path, text: &str, doc: &toml::de::DeTable, e: &toml::de::Error) -> Error {
     let message = e.message().trim().to_string();
     let span = e.span();
     let field = if let Some(name) = backticked_after(&message, "missing field ") {
@@ -691,7 +692,10 @@ fn span_of(doc: &toml::de::DeTable, field: &str) -> Option<usize> {
     let mut parts = field.split('.').peekable();
     while let Some(part) = parts.next() {
         let (name, index) = match part.find('[') {
-            Some(b) => (&part[..b], part[b + 1..].trim_end_matches(']').parse().ok()),
+            Some(b) => (
+                &part[..b],
+                part[b + 1..].trim_end_matches(']').parse::<usize>().ok(),
+            ),
             None => (part, None),
         };
         let (key, value) = table.iter().find(|(k, _)| k.get_ref() == name)?;
@@ -701,7 +705,7 @@ fn span_of(doc: &toml::de::DeTable, field: &str) -> Option<usize> {
             let toml::de::DeValue::Array(a) = value.get_ref() else {
                 return found;
             };
-            value = a.iter().nth(i)?;
+            value = a.get(i)?;
             found = Some(value.span().start);
         }
         if parts.peek().is_none() {

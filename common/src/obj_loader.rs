@@ -93,7 +93,10 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
         if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
             return Err(Error::scene(
                 path,
-                format!("object `{}`: vertex {i} has a non-finite position", model.name),
+                format!(
+                    "object `{}`: vertex {i} has a non-finite position",
+                    model.name
+                ),
             ));
         }
         let indices: Vec<[u32; 3]> = mesh
@@ -102,7 +105,11 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
             .map(|t| [t[0], t[1], t[2]])
             .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
             .collect();
-        if let Some(bad) = indices.iter().flatten().find(|&&i| i as usize >= vertex_count) {
+        if let Some(bad) = indices
+            .iter()
+            .flatten()
+            .find(|&&i| i as usize >= vertex_count)
+        {
             return Err(Error::scene(
                 path,
                 format!("object `{}`: vertex index {bad} out of range", model.name),
@@ -119,8 +126,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
                     .collect::<Vec<Vec3>>()
             })
             .filter(|ns| ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO));
-        let uvs = (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty())
-            .then(|| {
+        let uvs =
+            (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty()).then(|| {
                 mesh.texcoords
                     .chunks_exact(2)
                     .map(|t| Vec2::new(t[0], 1.0 - t[1]))
@@ -165,7 +172,12 @@ fn convert_material(
         .map(|v| parse_colour(v))
         .transpose()
         .map_err(|why| Error::scene(path, format!("material `{name}`: Tf: {why}")))?;
-    for (what, v) in [("Kd", kd), ("Ke", ke), ("Ks", ks), ("Tf", tf.unwrap_or([1.0; 3]))] {
+    for (what, v) in [
+        ("Kd", kd),
+        ("Ke", ke),
+        ("Ks", ks),
+        ("Tf", tf.unwrap_or([1.0; 3])),
+    ] {
         if v.iter().any(|c| !c.is_finite() || *c < 0.0) {
             return Err(Error::scene(
                 path,
@@ -237,7 +249,10 @@ fn parse_colour(v: &str) -> std::result::Result<[f32; 3], String> {
     let parts: Vec<f32> = v
         .split_whitespace()
         .take_while(|w| !w.starts_with('#'))
-        .map(|w| w.parse::<f32>().map_err(|_| format!("`{w}` is not a number")))
+        .map(|w| {
+            w.parse::<f32>()
+                .map_err(|_| format!("`{w}` is not a number"))
+        })
         .collect::<std::result::Result<_, _>>()?;
     match parts.as_slice() {
         [g] => Ok([*g; 3]),
@@ -291,7 +306,10 @@ fn locate_bad_line(text: &str) -> Option<(usize, String)> {
             }
             "f" => {
                 if args.len() < 3 {
-                    Some(format!("a face needs at least 3 vertices, got {}", args.len()))
+                    Some(format!(
+                        "a face needs at least 3 vertices, got {}",
+                        args.len()
+                    ))
                 } else {
                     args.iter().find_map(|a| {
                         for (k, part) in a.split('/').enumerate() {

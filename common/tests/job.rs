@@ -87,7 +87,10 @@ from = [1, 1.6, 8]
 at = [0, 1.6, 0]
 fov_deg = 50
 "#;
-    assert_eq!(parse(tables).unwrap().camera_path().unwrap().keys().len(), 2);
+    assert_eq!(
+        parse(tables).unwrap().camera_path().unwrap().keys().len(),
+        2
+    );
 }
 
 #[test]
@@ -117,7 +120,10 @@ fn only_scene_and_frames_are_required() {
 fn unknown_keys_are_errors_naming_the_key_and_line() {
     let (field, message) = field_error("scene = \"s.gltf\"\nframes = 10\nfsp = 30\n");
     assert_eq!(field, "fsp");
-    assert!(message.contains("line 3") && message.contains("fsp"), "{message}");
+    assert!(
+        message.contains("line 3") && message.contains("fsp"),
+        "{message}"
+    );
 
     let (field, _) = field_error(&minimal("[display]\nscreen_width = 0.4\n"));
     assert_eq!(field, "display.screen_width");
@@ -137,14 +143,23 @@ fn unknown_keys_are_errors_naming_the_key_and_line() {
 #[test]
 fn wrong_types_and_values_name_the_field() {
     assert_eq!(field_error(&minimal("mode = \"fast\"")).0, "mode");
-    assert_eq!(field_error("scene = \"s.gltf\"\nframes = \"ten\"\n").0, "frames");
+    assert_eq!(
+        field_error("scene = \"s.gltf\"\nframes = \"ten\"\n").0,
+        "frames"
+    );
     assert_eq!(field_error(&minimal("size = [640]")).0, "size");
     assert_eq!(field_error(&minimal("size = [640, -480]")).0, "size[1]");
-    assert_eq!(field_error(&minimal("[quality]\npreset = \"best\"")).0, "quality.preset");
+    assert_eq!(
+        field_error(&minimal("[quality]\npreset = \"best\"")).0,
+        "quality.preset"
+    );
     assert_eq!(field_error("scene = \"s.gltf\"\nframes = 0\n").0, "frames");
     assert_eq!(field_error(&minimal("fps = 0")).0, "fps");
     assert_eq!(field_error(&minimal("fps = nan")).0, "fps");
-    assert_eq!(field_error(&minimal("[display]\npeak_luminance = -1")).0, "display.peak_luminance");
+    assert_eq!(
+        field_error(&minimal("[display]\npeak_luminance = -1")).0,
+        "display.peak_luminance"
+    );
     assert_eq!(field_error(&minimal("[render]\nspp = 0")).0, "render.spp");
     assert_eq!(field_error("scene = \"s.ply\"\nframes = 1\n").0, "scene");
 }
@@ -174,7 +189,10 @@ fn bad_camera_keys_name_the_key() {
         "{ t = 1, from = [nan, 1, 5], at = [0,1,0], fov_deg = 50 }",
     ]));
     assert_eq!(field, "camera.keys[1].from");
-    assert!(message.contains("finite") && message.contains("line 6"), "{message}");
+    assert!(
+        message.contains("finite") && message.contains("line 6"),
+        "{message}"
+    );
 
     for fov in ["0", "180", "-10", "nan", "inf"] {
         let (field, message) = field_error(&keys(&[
@@ -189,10 +207,17 @@ fn bad_camera_keys_name_the_key() {
     assert_eq!(field, "camera.keys[1].t", "times must increase");
     let (field, _) = field_error(&keys(&[]));
     assert_eq!(field, "camera.keys");
-    let (field, _) = field_error(&keys(&["{ t = 0, from = [0,1,5], at = [0,1,5], fov_deg = 50 }"]));
+    let (field, _) = field_error(&keys(&[
+        "{ t = 0, from = [0,1,5], at = [0,1,5], fov_deg = 50 }",
+    ]));
     assert_eq!(field, "camera.keys[0].at");
-    let (field, _) = field_error(&keys(&["{ t = 0, from = [0,5,0], at = [0,0,0], fov_deg = 50 }"]));
-    assert_eq!(field, "camera.keys[0].up", "looking straight down with the default up");
+    let (field, _) = field_error(&keys(&[
+        "{ t = 0, from = [0,5,0], at = [0,0,0], fov_deg = 50 }",
+    ]));
+    assert_eq!(
+        field, "camera.keys[0].up",
+        "looking straight down with the default up"
+    );
     let (field, _) = field_error(&keys(&[
         "{ t = 0, from = [0,5,0], at = [0,0,0], fov_deg = 50, up = [0,0,-1] }",
         "{ t = 1, from = [0,5,0], at = [0,0,0], fov_deg = 50, up = [0,0,0] }",
@@ -211,7 +236,11 @@ fn bad_camera_keys_name_the_key() {
 fn toml_syntax_errors_give_the_line() {
     let text = "scene = \"s.gltf\"\nframes = 10\n[camera\nkeys = []\n";
     match parse(text) {
-        Err(Error::JobSyntax { path, line, message }) => {
+        Err(Error::JobSyntax {
+            path,
+            line,
+            message,
+        }) => {
             assert_eq!(path, job_path());
             assert_eq!(line, 3, "{message}");
             let shown = parse(text).unwrap_err().to_string();
@@ -306,11 +335,18 @@ fn warnings_for_fields_the_scene_cannot_use() {
         },
     );
     let plain = parse(&minimal("")).unwrap();
-    assert!(plain.warnings_for_scene(&diffuse).is_empty(), "{:?}", plain.warnings_for_scene(&diffuse));
+    assert!(
+        plain.warnings_for_scene(&diffuse).is_empty(),
+        "{:?}",
+        plain.warnings_for_scene(&diffuse)
+    );
 
     let depth = parse(&minimal("[render]\nmax_specular_depth = 3\n")).unwrap();
     let w = depth.warnings_for_scene(&diffuse);
-    assert!(w.len() == 1 && w[0].contains("render.max_specular_depth"), "{w:?}");
+    assert!(
+        w.len() == 1 && w[0].contains("render.max_specular_depth"),
+        "{w:?}"
+    );
     assert!(depth.warnings_for_scene(&mirror).is_empty());
 
     let area = parse(&minimal("[render]\nlight_samples = 4\n")).unwrap();
@@ -324,7 +360,10 @@ fn warnings_for_fields_the_scene_cannot_use() {
     );
     assert!(area.warnings_for_scene(&lamp).is_empty());
 
-    let full = parse(&minimal("mode = \"full\"\n[photons]\n[quality]\npreset = \"final\"\n")).unwrap();
+    let full = parse(&minimal(
+        "mode = \"full\"\n[photons]\n[quality]\npreset = \"final\"\n",
+    ))
+    .unwrap();
     let w = full.warnings_for_scene(&diffuse).join("\n");
     assert!(w.contains("`photons`") && w.contains("`quality`"), "{w}");
     let walk = parse(&minimal("[photons]\n[quality]\npreset = \"final\"\n")).unwrap();
@@ -352,7 +391,10 @@ fn warnings_for_fields_the_scene_cannot_use() {
 #[test]
 fn canonical_form_and_content_hash() {
     let scene = scene_with(None, Material::default());
-    let a = parse(&minimal("seed = 1\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]")).unwrap();
+    let a = parse(&minimal(
+        "seed = 1\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]",
+    ))
+    .unwrap();
     // Same job, written differently: other order, defaults spelled out, integers as floats.
     let b = JobSpec::parse(
         "frames = 10\nfps = 25.0\nmode = \"walkthrough\"\nscene = \"s.gltf\"\n[camera]\nkeys = [{ fov_deg = 50.0, at = [0.0,1,0], from = [0,1.0,5], t = 0.0, up = [0,1,0] }]\n",
@@ -373,12 +415,31 @@ fn canonical_form_and_content_hash() {
         Path::new("/elsewhere/job.toml"),
     )
     .unwrap();
-    assert_ne!(a.content_hash(&scene), b_up.content_hash(&scene), "explicit up is part of the spec");
-    let seed2 = parse(&minimal("seed = 2\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]")).unwrap();
+    assert_ne!(
+        a.content_hash(&scene),
+        b_up.content_hash(&scene),
+        "explicit up is part of the spec"
+    );
+    let seed2 = parse(&minimal(
+        "seed = 2\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]",
+    ))
+    .unwrap();
     assert_ne!(a.content_hash(&scene), seed2.content_hash(&scene));
-    let other_scene = scene_with(None, Material { base_color: [0.1; 3], ..Material::default() });
+    let other_scene = scene_with(
+        None,
+        Material {
+            base_color: [0.1; 3],
+            ..Material::default()
+        },
+    );
     assert_ne!(a.content_hash(&scene), a.content_hash(&other_scene));
-    let moved = JobSpec::parse(&minimal("seed = 1\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]"), Path::new("/moved/job.toml")).unwrap();
+    let moved = JobSpec::parse(
+        &minimal(
+            "seed = 1\n[camera]\nkeys = [{ t = 0, from = [0,1,5], at = [0,1,0], fov_deg = 50 }]",
+        ),
+        Path::new("/moved/job.toml"),
+    )
+    .unwrap();
     assert_eq!(a.content_hash(&scene), moved.content_hash(&scene));
 }
 
@@ -408,7 +469,10 @@ fn the_repository_example_job_parses() {
     }
     let job = JobSpec::load(&path).unwrap_or_else(|e| panic!("{e}"));
     assert!(job.frames >= 1);
-    assert!(job.camera_path().is_some(), "the example walks its own camera path");
+    assert!(
+        job.camera_path().is_some(),
+        "the example walks its own camera path"
+    );
 }
 
 #[test]
@@ -418,9 +482,12 @@ fn messages_read_as_file_field_and_line() {
         shown,
         "/jobs/demo/walk.toml: field `camera.keys`: missing field `keys` (line 3)"
     );
-    let shown = parse(&minimal("[render]\nspp = -1")).unwrap_err().to_string();
+    let shown = parse(&minimal("[render]\nspp = -1"))
+        .unwrap_err()
+        .to_string();
     assert!(
-        shown.starts_with("/jobs/demo/walk.toml: field `render.spp`:") && shown.ends_with("(line 4)"),
+        shown.starts_with("/jobs/demo/walk.toml: field `render.spp`:")
+            && shown.ends_with("(line 4)"),
         "{shown}"
     );
 }

@@ -50,15 +50,25 @@ fn check_invariants(path: &Path, s: &Scene) {
     assert_eq!(s.digest.len(), 64, "{name}: digest {:?}", s.digest);
     assert_eq!(s.digest, s.compute_digest(), "{name}: stale digest");
     for (i, m) in s.meshes.iter().enumerate() {
-        assert_eq!(m.object_id, i as u32 + 1, "{name}: object ids must be 1, 2, …");
-        assert!((m.material as usize) < s.materials.len(), "{name}: material index");
+        assert_eq!(
+            m.object_id,
+            i as u32 + 1,
+            "{name}: object ids must be 1, 2, …"
+        );
+        assert!(
+            (m.material as usize) < s.materials.len(),
+            "{name}: material index"
+        );
         assert!(
             m.positions.iter().all(|p| p.is_finite()),
             "{name}: non-finite position in {}",
             m.name
         );
         let n = m.positions.len() as u32;
-        assert!(m.indices.iter().flatten().all(|&i| i < n), "{name}: index range");
+        assert!(
+            m.indices.iter().flatten().all(|&i| i < n),
+            "{name}: index range"
+        );
         if let Some(ns) = &m.normals {
             assert_eq!(ns.len(), m.positions.len());
             assert!(
@@ -74,7 +84,12 @@ fn check_invariants(path: &Path, s: &Scene) {
         if let Some(t) = &m.base_color_texture {
             let tex = &s.textures[t.texture as usize];
             assert_eq!(tex.texels.len(), (tex.width * tex.height) as usize);
-            assert!(tex.texels.iter().flatten().all(|v| v.is_finite() && *v >= 0.0));
+            assert!(
+                tex.texels
+                    .iter()
+                    .flatten()
+                    .all(|v| v.is_finite() && *v >= 0.0)
+            );
         }
     }
 }
@@ -133,7 +148,11 @@ fn cornell_box_original_light_and_albedos_are_exact() {
     assert_eq!(material(&s, "leftWall").base_color, [0.63, 0.065, 0.05]);
     assert_eq!(material(&s, "rightWall").base_color, [0.14, 0.45, 0.091]);
     for white in ["floor", "ceiling", "backWall", "shortBox", "tallBox"] {
-        assert_eq!(material(&s, white).base_color, [0.725, 0.71, 0.68], "{white}");
+        assert_eq!(
+            material(&s, white).base_color,
+            [0.725, 0.71, 0.68],
+            "{white}"
+        );
         assert!(!material(&s, white).is_emissive());
     }
     // The light is a mesh of its own, so it is an area light.
@@ -160,14 +179,21 @@ fn cornell_mirror_glass_and_glossy_materials() {
     assert!(!glass.mirror);
     assert_eq!(material(&sphere, "light").emission, [10.0, 10.0, 10.0]);
 
-    let tall = material(&load(&dir.join("CornellBox-Mirror.obj")).unwrap(), "tallBox").clone();
+    let tall = material(
+        &load(&dir.join("CornellBox-Mirror.obj")).unwrap(),
+        "tallBox",
+    )
+    .clone();
     assert!(tall.mirror);
 
     let glossy = load(&dir.join("CornellBox-Glossy.obj")).unwrap();
     use glimpse_common::frame::MaterialClass;
     assert_eq!(material(&glossy, "floor").class(), MaterialClass::Glossy);
     assert_eq!(material(&glossy, "sphere").class(), MaterialClass::Glossy);
-    assert_eq!(material(&glossy, "backWall").class(), MaterialClass::Diffuse);
+    assert_eq!(
+        material(&glossy, "backWall").class(),
+        MaterialClass::Diffuse
+    );
 }
 
 #[test]
@@ -202,7 +228,9 @@ fn gltf_cameras_by_name_and_index() {
     assert!(s.find_camera("nope").is_none());
 
     let t = load(&shared_scenes_dir().join("TransmissionTest/glTF/TransmissionTest.gltf")).unwrap();
-    let cam = t.find_camera("render_camera").expect("render_camera by name");
+    let cam = t
+        .find_camera("render_camera")
+        .expect("render_camera by name");
     assert!((cam.yfov_deg - (0.602_415_7f32 as f64).to_degrees()).abs() < 1e-6);
     assert!(t.materials.iter().any(|m| m.transmission == 1.0));
 }
@@ -315,11 +343,11 @@ fn write_glb(path: &Path, doc: &serde_json::Value, bin: &[u8]) {
     let mut doc = doc.clone();
     doc["buffers"][0].as_object_mut().unwrap().remove("uri");
     let mut json_chunk = serde_json::to_vec(&doc).unwrap();
-    while json_chunk.len() % 4 != 0 {
+    while !json_chunk.len().is_multiple_of(4) {
         json_chunk.push(b' ');
     }
     let mut bin_chunk = bin.to_vec();
-    while bin_chunk.len() % 4 != 0 {
+    while !bin_chunk.len().is_multiple_of(4) {
         bin_chunk.push(0);
     }
     let total = 12 + 8 + json_chunk.len() + 8 + bin_chunk.len();
@@ -459,7 +487,10 @@ fn gltf_without_lights_needs_the_default_light() {
     nodes.retain(|n| n.as_u64().unwrap() < 6); // drop the light nodes
     let path = write_gltf(dir.path(), &doc, &bin);
     let err = load(&path).unwrap_err();
-    assert!(matches!(&err, Error::Scene { message, .. } if message.contains("no light")), "{err}");
+    assert!(
+        matches!(&err, Error::Scene { message, .. } if message.contains("no light")),
+        "{err}"
+    );
     let lit = load_lit(&path);
     // The default light travels along the first scene camera's view direction.
     match lit.lights.as_slice() {
@@ -478,7 +509,10 @@ fn malformed_gltf_is_an_error_naming_the_file() {
     let garbage = dir.path().join("garbage.gltf");
     std::fs::write(&garbage, b"{ this is not json").unwrap();
     let err = load(&garbage).unwrap_err();
-    assert!(matches!(err, Error::Scene { ref path, .. } if path == &garbage), "{err}");
+    assert!(
+        matches!(err, Error::Scene { ref path, .. } if path == &garbage),
+        "{err}"
+    );
 
     let empty_glb = dir.path().join("empty.glb");
     std::fs::write(&empty_glb, b"glTF").unwrap();
@@ -498,7 +532,10 @@ fn malformed_gltf_is_an_error_naming_the_file() {
     bin2[74] = 9; // second index → 9 (only 3 vertices)
     let path = write_gltf(&bad_index, &doc, &bin2);
     let err = load(&path).unwrap_err().to_string();
-    assert!(err.contains("out of range") && err.contains("synthetic.gltf"), "{err}");
+    assert!(
+        err.contains("out of range") && err.contains("synthetic.gltf"),
+        "{err}"
+    );
 
     // A reference to a missing accessor.
     let dangling = dir.path().join("dangling");
@@ -530,7 +567,12 @@ fn missing_files_are_io_errors_with_the_path() {
     }
     let ply = dir.path().join("model.ply");
     std::fs::write(&ply, b"ply").unwrap();
-    assert!(load(&ply).unwrap_err().to_string().contains("unknown scene format"));
+    assert!(
+        load(&ply)
+            .unwrap_err()
+            .to_string()
+            .contains("unknown scene format")
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -608,7 +650,10 @@ fn crlf_obj_with_quads_and_ngons_triangulates() {
 
     let lamp = &s.materials[s.meshes[0].material as usize];
     assert_eq!(lamp.emission, [3.0, 2.0, 1.0]);
-    assert_eq!(s.materials[s.meshes[1].material as usize].base_color, [0.2, 0.4, 0.6]);
+    assert_eq!(
+        s.materials[s.meshes[1].material as usize].base_color,
+        [0.2, 0.4, 0.6]
+    );
     assert!(s.materials[s.meshes[2].material as usize].mirror);
     assert!(s.has_lights());
 }
@@ -638,7 +683,10 @@ fn malformed_obj_is_an_error_naming_file_and_line() {
     let err = load(&bad_number).unwrap_err();
     let text = err.to_string();
     assert!(matches!(err, Error::Scene { .. }));
-    assert!(text.contains("bad_number.obj") && text.contains("line 3"), "{text}");
+    assert!(
+        text.contains("bad_number.obj") && text.contains("line 3"),
+        "{text}"
+    );
 
     let bad_face = dir.path().join("bad_face.obj");
     std::fs::write(&bad_face, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n").unwrap();

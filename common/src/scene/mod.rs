@@ -340,7 +340,11 @@ impl Scene {
                     h.f32s(&position.to_array());
                     h.f32s(&direction.to_array());
                     h.f32s(intensity);
-                    h.f32s(&[range.unwrap_or(f32::INFINITY), *inner_cone_rad, *outer_cone_rad]);
+                    h.f32s(&[
+                        range.unwrap_or(f32::INFINITY),
+                        *inner_cone_rad,
+                        *outer_cone_rad,
+                    ]);
                 }
                 PunctualLight::Directional {
                     direction,
