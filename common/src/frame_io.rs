@@ -1,1 +1,584 @@
-//! Frame EXR/PNG reading and writing (being written).
+//! Frames on disk: a [`Frame`] as one OpenEXR file, and a tone-mapped sRGB PNG preview.
+//!
+//! This is the format of the frame cache ([`crate::cache`]) and of `glimpse render -o out.exr`.
+//! Workers share frames only through these files, so the format is exact: warping and the AQM
+//! read back precisely what the ray tracer wrote.
+//!
+//! # EXR layout (single part, scanlines, ZIP16 — lossless, deterministic bytes)
+//! | channel | type | meaning |
+//! |---|---|---|
+//! | `R`, `G`, `B` | **f32** | linear radiance, W·sr⁻¹·m⁻² (f32, not f16: bit-exact round trip) |
+//! | `Z` | f32 | view depth, metres; +∞ for background |
+//! | `id` | u32 | item buffer: object id, 0 = background |
+//! | `class` | u32 | [`MaterialClass`] as its `u8` value (0 diffuse, 1 glossy, 2 mirror, 3 transmissive) |
+//!
+//! Header: one string attribute `glimpse.frame` ([`FRAME_ATTRIBUTE`]; a single attribute keeps
+//! the header bytes deterministic), one `key=value` per line:
+//! ```text
+//! format=1                                   (FRAME_FORMAT_VERSION)
+//! camera.position=0.30000000000000004 1.6 -3.25
+//! camera.rotation=0 0.14943813247359922 0 0.9887710779360422   (camera-to-world quaternion x y z w)
+//! camera.yfov_deg=47.5
+//! camera.size=640 360
+//! checksum=<blake3 hex over the camera and every sample, see frame_checksum>
+//! ```
+//! The f64 values are written in shortest round-trip decimal form, so they parse back exactly
+//! (in Rust and in Python). The checksum detects a truncated or corrupted file even where the
+//! EXR decoder would accept it.
+//!
+//! Files are written atomically ([`write_file_atomic`]): a reader never sees a partial file.
+
+use std::fs::File;
+use std::io::{Cursor, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use exr::prelude::*;
+use glam::{DQuat, DVec3};
+
+use crate::camera::{Camera, MAX_IMAGE_PIXELS, validate_size};
+use crate::error::{Error, Result};
+use crate::frame::{Frame, MaterialClass};
+
+/// Version of the EXR frame layout above; bumped on any change.
+pub const FRAME_FORMAT_VERSION: i32 = 1;
+
+/// The one custom header attribute (a string), so that the header's bytes are deterministic:
+/// the `exr` crate writes custom attributes in hash-map order.
+pub const FRAME_ATTRIBUTE: &str = "glimpse.frame";
+
+/// Lossless and deterministic: ZIP over 16 scanlines, chunks in increasing order (so the bytes
+/// do not depend on how many threads compressed them).
+const ENCODING: Encoding = Encoding {
+    compression: Compression::ZIP16,
+    blocks: Blocks::ScanLines,
+    line_order: LineOrder::Increasing,
+};
+
+fn frame_error(path: &Path, message: impl Into<String>) -> Error {
+    Error::Frame {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Checks that every buffer of the frame has one entry per pixel of its camera.
+fn check_buffers(path: &Path, frame: &Frame) -> Result<usize> {
+    validate_size(frame.camera.width, frame.camera.height)?;
+    let n = frame.camera.width as usize * frame.camera.height as usize;
+    let lens = [
+        frame.radiance.len(),
+        frame.depth.len(),
+        frame.object_id.len(),
+        frame.material_class.len(),
+    ];
+    if lens.iter().any(|&l| l != n) {
+        return Err(frame_error(
+            path,
+            format!(
+                "buffers have lengths {lens:?} (radiance, depth, id, class) but the camera is {}×{} = {n} pixels",
+                frame.camera.width, frame.camera.height
+            ),
+        ));
+    }
+    Ok(n)
+}
+
+/// blake3 (hex) over the camera and every sample, in a fixed little-endian layout. Stored in the
+/// file's header and checked on read.
+pub fn frame_checksum(frame: &Frame) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(b"glimpse-frame-v1");
+    let c = &frame.camera;
+    for v in [c.position.x, c.position.y, c.position.z] {
+        h.update(&v.to_le_bytes());
+    }
+    for v in [c.rotation.x, c.rotation.y, c.rotation.z, c.rotation.w] {
+        h.update(&v.to_le_bytes());
+    }
+    h.update(&c.yfov_deg.to_le_bytes());
+    h.update(&c.width.to_le_bytes());
+    h.update(&c.height.to_le_bytes());
+    let mut buf = Vec::with_capacity(frame.radiance.len() * 24);
+    for ((rgb, &z), (&id, &class)) in frame
+        .radiance
+        .iter()
+        .zip(&frame.depth)
+        .zip(frame.object_id.iter().zip(&frame.material_class))
+    {
+        for v in rgb {
+            buf.extend_from_slice(&v.to_bits().to_le_bytes());
+        }
+        buf.extend_from_slice(&z.to_bits().to_le_bytes());
+        buf.extend_from_slice(&id.to_le_bytes());
+        buf.extend_from_slice(&(class as u8 as u32).to_le_bytes());
+    }
+    h.update(&buf);
+    h.finalize().to_hex().to_string()
+}
+
+/// Encodes a frame as EXR bytes (the exact content [`write_exr`] puts on disk).
+pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>> {
+    let path = Path::new("<memory>");
+    check_buffers(path, frame)?;
+    let size = (frame.camera.width as usize, frame.camera.height as usize);
+    let channel = |name: &str, samples: FlatSamples| AnyChannel::new(name, samples);
+    let r = frame.radiance.iter().map(|p| p[0]).collect();
+    let g = frame.radiance.iter().map(|p| p[1]).collect();
+    let b = frame.radiance.iter().map(|p| p[2]).collect();
+    let class = frame
+        .material_class
+        .iter()
+        .map(|&c| c as u8 as u32)
+        .collect();
+    let channels = AnyChannels::sort(smallvec_of(vec![
+        channel("R", FlatSamples::F32(r)),
+        channel("G", FlatSamples::F32(g)),
+        channel("B", FlatSamples::F32(b)),
+        channel("Z", FlatSamples::F32(frame.depth.clone())),
+        channel("id", FlatSamples::U32(frame.object_id.clone())),
+        channel("class", FlatSamples::U32(class)),
+    ]));
+
+    let mut attributes = LayerAttributes::default();
+    attributes.other.insert(
+        Text::from(FRAME_ATTRIBUTE),
+        AttributeValue::Text(Text::from(frame_attribute_text(frame).as_str())),
+    );
+
+    let image = Image::from_layer(Layer::new(size, attributes, ENCODING, channels));
+    let mut bytes = Vec::new();
+    image
+        .write()
+        .to_buffered(Cursor::new(&mut bytes))
+        .map_err(|e| frame_error(path, format!("EXR encoding failed: {e}")))?;
+    Ok(bytes)
+}
+
+/// Writes a frame as EXR, atomically (see the module docs for the layout).
+pub fn write_exr(path: &Path, frame: &Frame) -> Result<()> {
+    check_buffers(path, frame)?;
+    let bytes = encode_exr(frame)?;
+    write_file_atomic(path, &bytes)
+}
+
+/// Reads a frame written by [`write_exr`]. Any deviation — not an EXR, truncated, missing
+/// channels or attributes, wrong sizes, checksum mismatch — is an error naming the file.
+pub fn read_exr(path: &Path) -> Result<Frame> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_exr(path, &bytes)
+}
+
+/// Decodes EXR bytes as [`read_exr`] does; `path` only names the source in errors.
+pub fn decode_exr(path: &Path, bytes: &[u8]) -> Result<Frame> {
+    let image = decode_any(path, bytes)?;
+    let layer = &image.layer_data;
+    let attrs = &layer.attributes.other;
+
+    let text = match attrs.get(&Text::from(FRAME_ATTRIBUTE)) {
+        Some(AttributeValue::Text(t)) => t.to_string(),
+        _ => {
+            return Err(frame_error(
+                path,
+                format!("not a Glimpse frame: header attribute `{FRAME_ATTRIBUTE}` is missing"),
+            ));
+        }
+    };
+    let meta = parse_frame_attribute(&text)
+        .map_err(|m| frame_error(path, format!("header attribute `{FRAME_ATTRIBUTE}`: {m}")))?;
+    let size = layer.size;
+    if (meta.width as usize, meta.height as usize) != (size.0, size.1) {
+        return Err(frame_error(
+            path,
+            format!(
+                "camera size {}×{} does not match the data window {}×{}",
+                meta.width, meta.height, size.0, size.1
+            ),
+        ));
+    }
+    let camera = Camera {
+        position: meta.position,
+        rotation: meta.rotation,
+        yfov_deg: meta.yfov_deg,
+        width: meta.width,
+        height: meta.height,
+    };
+    let checksum = meta.checksum;
+    let n = size.0 * size.1;
+
+    let find = |name: &str| -> Result<&FlatSamples> {
+        let ch = layer
+            .channel_data
+            .list
+            .iter()
+            .find(|c| c.name == Text::from(name))
+            .ok_or_else(|| frame_error(path, format!("channel `{name}` is missing")))?;
+        if ch.sample_data.len() != n {
+            return Err(frame_error(
+                path,
+                format!(
+                    "channel `{name}` has {} samples, expected {n}",
+                    ch.sample_data.len()
+                ),
+            ));
+        }
+        Ok(&ch.sample_data)
+    };
+    let f32s = |name: &str| -> Result<&Vec<f32>> {
+        match find(name)? {
+            FlatSamples::F32(v) => Ok(v),
+            _ => Err(frame_error(path, format!("channel `{name}` must be f32"))),
+        }
+    };
+    let u32s = |name: &str| -> Result<&Vec<u32>> {
+        match find(name)? {
+            FlatSamples::U32(v) => Ok(v),
+            _ => Err(frame_error(path, format!("channel `{name}` must be u32"))),
+        }
+    };
+    let (r, g, b) = (f32s("R")?, f32s("G")?, f32s("B")?);
+    let depth = f32s("Z")?.clone();
+    let object_id = u32s("id")?.clone();
+    let classes = u32s("class")?;
+    if let Some(bad) = classes
+        .iter()
+        .find(|&&c| c > MaterialClass::Transmissive as u32)
+    {
+        return Err(frame_error(
+            path,
+            format!("channel `class` holds {bad}, not a material class"),
+        ));
+    }
+    let frame = Frame {
+        camera,
+        radiance: (0..n).map(|i| [r[i], g[i], b[i]]).collect(),
+        depth,
+        object_id,
+        material_class: classes
+            .iter()
+            .map(|&c| MaterialClass::from_u8(c as u8))
+            .collect(),
+    };
+    let actual = frame_checksum(&frame);
+    if actual != checksum {
+        return Err(frame_error(
+            path,
+            format!("checksum mismatch: header says {checksum}, pixels hash to {actual}"),
+        ));
+    }
+    Ok(frame)
+}
+
+fn smallvec_of(list: Vec<AnyChannel<FlatSamples>>) -> SmallVec<[AnyChannel<FlatSamples>; 4]> {
+    SmallVec::from_vec(list)
+}
+
+/// The text of the [`FRAME_ATTRIBUTE`] header attribute.
+fn frame_attribute_text(frame: &Frame) -> String {
+    let c = &frame.camera;
+    format!(
+        "format={FRAME_FORMAT_VERSION}\ncamera.position={:?} {:?} {:?}\ncamera.rotation={:?} {:?} {:?} {:?}\n\
+         camera.yfov_deg={:?}\ncamera.size={} {}\nchecksum={}\n",
+        c.position.x,
+        c.position.y,
+        c.position.z,
+        c.rotation.x,
+        c.rotation.y,
+        c.rotation.z,
+        c.rotation.w,
+        c.yfov_deg,
+        c.width,
+        c.height,
+        frame_checksum(frame)
+    )
+}
+
+struct FrameMeta {
+    position: DVec3,
+    rotation: DQuat,
+    yfov_deg: f64,
+    width: u32,
+    height: u32,
+    checksum: String,
+}
+
+fn parse_frame_attribute(text: &str) -> std::result::Result<FrameMeta, String> {
+    let mut fields = std::collections::HashMap::new();
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let (k, v) = line
+            .split_once('=')
+            .ok_or_else(|| format!("malformed line {line:?}"))?;
+        fields.insert(k.trim(), v.trim());
+    }
+    let get = |k: &str| {
+        fields
+            .get(k)
+            .copied()
+            .ok_or_else(|| format!("`{k}` is missing"))
+    };
+    fn numbers<T: std::str::FromStr>(
+        k: &str,
+        v: &str,
+        n: usize,
+    ) -> std::result::Result<Vec<T>, String> {
+        let out: Vec<T> = v
+            .split_whitespace()
+            .map(|t| t.parse::<T>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| format!("`{k}` is not {n} numbers: {v:?}"))?;
+        if out.len() != n {
+            return Err(format!("`{k}` is not {n} numbers: {v:?}"));
+        }
+        Ok(out)
+    }
+    let format: i32 = numbers("format", get("format")?, 1)?[0];
+    if format != FRAME_FORMAT_VERSION {
+        return Err(format!(
+            "frame format version {format}, this build reads {FRAME_FORMAT_VERSION}"
+        ));
+    }
+    let p: Vec<f64> = numbers("camera.position", get("camera.position")?, 3)?;
+    let q: Vec<f64> = numbers("camera.rotation", get("camera.rotation")?, 4)?;
+    let fov: Vec<f64> = numbers("camera.yfov_deg", get("camera.yfov_deg")?, 1)?;
+    let size: Vec<u32> = numbers("camera.size", get("camera.size")?, 2)?;
+    Ok(FrameMeta {
+        position: DVec3::new(p[0], p[1], p[2]),
+        rotation: DQuat::from_xyzw(q[0], q[1], q[2], q[3]),
+        yfov_deg: fov[0],
+        width: size[0],
+        height: size[1],
+        checksum: get("checksum")?.to_string(),
+    })
+}
+
+type AnyImage = Image<Layer<AnyChannels<FlatSamples>>>;
+
+/// Decodes the first layer of any scanline/tiled EXR, refusing absurd sizes before allocating.
+fn decode_any(path: &Path, bytes: &[u8]) -> Result<AnyImage> {
+    let meta = exr::meta::MetaData::read_from_buffered(Cursor::new(bytes), false)
+        .map_err(|e| frame_error(path, format!("not a readable EXR file: {e}")))?;
+    for header in meta.headers.iter() {
+        let s = header.layer_size;
+        if s.0 == 0 || s.1 == 0 || (s.0 as u64) * (s.1 as u64) > MAX_IMAGE_PIXELS {
+            return Err(frame_error(
+                path,
+                format!("EXR data window {}×{} is outside the limits", s.0, s.1),
+            ));
+        }
+    }
+    read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_buffered(Cursor::new(bytes))
+        .map_err(|e| frame_error(path, format!("EXR decoding failed: {e}")))
+}
+
+/// An RGB image read from an arbitrary EXR file (e.g. one written by another renderer).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RgbImage {
+    pub width: u32,
+    pub height: u32,
+    /// Linear RGB, row-major from the top.
+    pub pixels: Vec<[f32; 3]>,
+}
+
+/// Reads the `R`, `G`, `B` channels (any sample type; a layer prefix such as `beauty.R` is
+/// accepted; a lone `Y` channel is read as grey) of the first layer of any EXR file.
+pub fn read_exr_rgb(path: &Path) -> Result<RgbImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let image = decode_any(path, &bytes)?;
+    let layer = &image.layer_data;
+    let (w, h) = (layer.size.0, layer.size.1);
+    let find = |name: &str| {
+        layer.channel_data.list.iter().find(|c| {
+            let full = c.name.to_string();
+            full == name || full.rsplit('.').next() == Some(name)
+        })
+    };
+    let values =
+        |c: &AnyChannel<FlatSamples>| -> Vec<f32> { c.sample_data.values_as_f32().collect() };
+    let pixels: Vec<[f32; 3]> = match (find("R"), find("G"), find("B"), find("Y")) {
+        (Some(r), Some(g), Some(b), _) => {
+            let (r, g, b) = (values(r), values(g), values(b));
+            (0..w * h).map(|i| [r[i], g[i], b[i]]).collect()
+        }
+        (_, _, _, Some(y)) => values(y).into_iter().map(|v| [v; 3]).collect(),
+        _ => {
+            return Err(frame_error(path, "EXR has neither R, G, B nor Y channels"));
+        }
+    };
+    Ok(RgbImage {
+        width: w as u32,
+        height: h as u32,
+        pixels,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Preview
+
+/// Linear-light value that the exposure maps the frame's log-average luminance to ("middle grey",
+/// Reinhard et al. 2002's key value).
+pub const PREVIEW_KEY: f64 = 0.18;
+
+/// The exposure multiplier the preview applies: `PREVIEW_KEY / L̄`, where `L̄` is the log-average
+/// (geometric mean) of the Rec. 709 luminance of every finite pixel, with a floor of 1e-4 of the
+/// 99th-percentile luminance so that a mostly black frame with a few lit pixels is not blown out.
+/// A black (or non-finite) frame gets exposure 1.
+pub fn preview_exposure(radiance: &[[f32; 3]]) -> f64 {
+    let mut lums: Vec<f64> = radiance
+        .iter()
+        .map(|p| 0.2126 * p[0] as f64 + 0.7152 * p[1] as f64 + 0.0722 * p[2] as f64)
+        .filter(|l| l.is_finite() && *l > 0.0)
+        .collect();
+    if lums.is_empty() {
+        return 1.0;
+    }
+    let p99_index = ((lums.len() - 1) as f64 * 0.99) as usize;
+    let p99 = *lums
+        .select_nth_unstable_by(p99_index, |a, b| a.total_cmp(b))
+        .1;
+    let floor = (p99 * 1e-4).max(1e-30);
+    // Every pixel counts, black ones at the floor, so a dark frame stays dark.
+    let total = radiance.len() as f64;
+    let black = total - lums.len() as f64;
+    let log_sum: f64 = lums.iter().map(|&l| l.max(floor).ln()).sum::<f64>() + black * floor.ln();
+    let log_avg = (log_sum / total).exp();
+    let exposure = PREVIEW_KEY / log_avg;
+    if exposure.is_finite() && exposure > 0.0 {
+        exposure
+    } else {
+        1.0
+    }
+}
+
+/// The filmic curve (Narkowicz's fit of the ACES RRT+ODT), per channel, on exposed linear values;
+/// maps [0, ∞) to [0, 1).
+pub fn filmic(x: f64) -> f64 {
+    if x == f64::INFINITY {
+        return 1.0;
+    }
+    let x = x.max(0.0);
+    ((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0)
+}
+
+/// The sRGB opto-electronic transfer function (IEC 61966-2-1), [0, 1] → [0, 1].
+pub fn srgb_oetf(v: f64) -> f64 {
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// Tone maps linear radiance to 8-bit sRGB, row-major RGB triplets: exposure from
+/// [`preview_exposure`], then [`filmic`], then [`srgb_oetf`]. NaN and negative values show black;
+/// +∞ shows white.
+pub fn tone_map_srgb8(radiance: &[[f32; 3]]) -> Vec<u8> {
+    let exposure = preview_exposure(radiance);
+    let mut out = Vec::with_capacity(radiance.len() * 3);
+    for p in radiance {
+        for &c in p {
+            let v = if c.is_nan() {
+                0.0
+            } else {
+                filmic(c as f64 * exposure)
+            };
+            out.push((srgb_oetf(v) * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
+        }
+    }
+    out
+}
+
+/// Writes the frame's radiance as a tone-mapped sRGB PNG (see [`tone_map_srgb8`]), atomically.
+pub fn write_png_preview(path: &Path, frame: &Frame) -> Result<()> {
+    check_buffers(path, frame)?;
+    let rgb = tone_map_srgb8(&frame.radiance);
+    let image = image::RgbImage::from_raw(frame.camera.width, frame.camera.height, rgb)
+        .ok_or_else(|| frame_error(path, "preview buffer has the wrong size"))?;
+    let mut bytes = Vec::new();
+    image
+        .write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Png)
+        .map_err(|e| frame_error(path, format!("PNG encoding failed: {e}")))?;
+    write_file_atomic(path, &bytes)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Atomic files
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// Prefix of the temporary files [`write_file_atomic`] creates beside their target.
+pub const TEMP_PREFIX: &str = ".glimpse-tmp.";
+
+/// The temporary path used to write `path`: same directory (so the rename is atomic), unique per
+/// process and call.
+fn temp_path_for(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let unique = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    path.with_file_name(format!(
+        "{TEMP_PREFIX}{name}.{}.{unique}.{nanos}",
+        std::process::id()
+    ))
+}
+
+/// Writes `bytes` to `path` so that a reader sees either the old file or the complete new one:
+/// a temporary file in the same directory, written, flushed and fsynced, then renamed over
+/// `path`, then the directory fsynced. Concurrent writers of one path each rename a complete file;
+/// the last rename wins. On error the temporary file is removed. A full disk surfaces as
+/// [`Error::Io`] for which [`Error::is_disk_full`] is true.
+pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let temp = temp_path_for(path);
+    let result = (|| -> std::io::Result<()> {
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&temp)?;
+        file.write_all(bytes)?;
+        file.flush()?;
+        file.sync_all()?;
+        drop(file);
+        std::fs::rename(&temp, path)?;
+        Ok(())
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&temp);
+        return Err(Error::io(path, e));
+    }
+    // Make the rename itself durable.
+    File::open(&dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| Error::io(&dir, e))
+}
+
+impl Error {
+    /// Is this a full disk (ENOSPC / EDQUOT)? Workers classify it apart from other failures: the
+    /// task may succeed on another worker, and this one should stop taking work.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            Error::Io { source, .. } => {
+                source.kind() == std::io::ErrorKind::StorageFull
+                    || source.kind() == std::io::ErrorKind::QuotaExceeded
+                    || matches!(
+                        source.raw_os_error(),
+                        Some(libc::ENOSPC) | Some(libc::EDQUOT)
+                    )
+            }
+            _ => false,
+        }
+    }
+}
