@@ -6,6 +6,7 @@
 //! EXR [`cache`]. [`aqm_params`] carries the perceptual metric's parameters in job files and
 //! task messages.
 
+pub mod animation;
 pub mod aqm_params;
 pub mod cache;
 pub mod camera;

@@ -2,6 +2,8 @@
 //!
 //! * [`render`] — the ray tracer on an obvhs BVH: full frames or only a pixel mask.
 //! * [`aqm`] — the Animation Quality Metric (Daly's VDP with a spatiovelocity CSF).
+//! * [`warp`] — 3D warping of keyframes, compositing, masks, antialiasing (walkthroughs).
+//! * [`photon`] — density-estimation photon tracing with temporal collection (dynamic scenes).
 //! * [`daemon`] — the stateless worker process: register, lease, run a kernel, write the cache,
 //!   report.
 //!
@@ -9,4 +11,6 @@
 
 pub mod aqm;
 pub mod daemon;
+pub mod photon;
 pub mod render;
+pub mod warp;

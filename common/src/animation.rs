@@ -1,0 +1,1 @@
+//! Scene animation: glTF node animations sampled per frame (being written).

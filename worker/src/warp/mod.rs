@@ -1,0 +1,1 @@
+//! 3D warping, compositing, masks and motion-compensated antialiasing for walkthroughs (being written).
