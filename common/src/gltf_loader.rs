@@ -236,6 +236,29 @@ impl<'a> Builder<'a> {
             if primitive.morph_targets().next().is_some() {
                 self.warn_once(format!("{what}: morph targets are ignored"));
             }
+            // The crate's readers assert on mistyped or short accessors: check them first.
+            use gltf::accessor::{DataType as T, Dimensions as D};
+            use gltf::mesh::Semantic;
+            let vec3_f32 = |t, d| t == T::F32 && d == D::Vec3;
+            if let Some(a) = primitive.get(&Semantic::Positions) {
+                self.check_accessor(&a, &what, "POSITION", vec3_f32)?;
+            }
+            if let Some(a) = primitive.get(&Semantic::Normals) {
+                self.check_accessor(&a, &what, "NORMAL", vec3_f32)?;
+            }
+            for a in primitive
+                .attributes()
+                .filter_map(|(s, a)| matches!(s, Semantic::TexCoords(_)).then_some(a))
+            {
+                self.check_accessor(&a, &what, "TEXCOORD", |t, d| {
+                    d == D::Vec2 && matches!(t, T::F32 | T::U8 | T::U16)
+                })?;
+            }
+            if let Some(a) = primitive.indices() {
+                self.check_accessor(&a, &what, "indices", |t, d| {
+                    d == D::Scalar && matches!(t, T::U8 | T::U16 | T::U32)
+                })?;
+            }
             let buffers = self.buffers;
             let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
             let Some(positions) = reader.read_positions() else {
@@ -325,6 +348,59 @@ impl<'a> Builder<'a> {
                 uvs,
                 indices,
             });
+        }
+        Ok(())
+    }
+
+    fn check_accessor(
+        &self,
+        accessor: &gltf::Accessor,
+        what: &str,
+        semantic: &str,
+        type_ok: fn(gltf::accessor::DataType, gltf::accessor::Dimensions) -> bool,
+    ) -> Result<()> {
+        let index = accessor.index();
+        if !type_ok(accessor.data_type(), accessor.dimensions()) {
+            return Err(Error::scene(
+                self.path,
+                format!(
+                    "{what}: accessor {index} for {semantic} has the wrong type ({:?} {:?})",
+                    accessor.data_type(),
+                    accessor.dimensions()
+                ),
+            ));
+        }
+        if accessor.sparse().is_some() {
+            return Err(Error::scene(
+                self.path,
+                format!(
+                    "{what}: accessor {index} for {semantic} is sparse, which is not supported"
+                ),
+            ));
+        }
+        let Some(view) = accessor.view() else {
+            return Ok(());
+        };
+        let buffer_len = self
+            .buffers
+            .get(view.buffer().index())
+            .map_or(0, |b| b.0.len());
+        let element = accessor.size();
+        let stride = view.stride().unwrap_or(element).max(element);
+        let needed = match accessor.count() {
+            0 => 0,
+            n => accessor.offset() + stride * (n - 1) + element,
+        };
+        if view.offset() + view.length() > buffer_len || needed > view.length() {
+            return Err(Error::scene(
+                self.path,
+                format!(
+                    "{what}: accessor {index} for {semantic} reads past the end of its buffer \
+                     view ({needed} bytes needed, view {} has {} bytes of a {buffer_len}-byte buffer)",
+                    view.index(),
+                    view.length()
+                ),
+            ));
         }
         Ok(())
     }

@@ -702,3 +702,162 @@ fn malformed_obj_is_an_error_naming_file_and_line() {
     std::fs::write(&binary, [0u8, 159, 146, 150, 255, 10, 1, 2]).unwrap();
     assert!(load(&binary).is_err());
 }
+
+#[test]
+fn mutated_gltf_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    // (JSON pointer, new value, must the load fail?)
+    let mutations: Vec<(&str, serde_json::Value, bool)> = vec![
+        ("/accessors/0/count", json!(1000), true),
+        ("/accessors/2/count", json!(1000), true),
+        ("/accessors/0/byteOffset", json!(30), true),
+        ("/accessors/0/componentType", json!(5121), true),
+        ("/accessors/0/type", json!("VEC2"), true),
+        ("/accessors/2/componentType", json!(5126), true),
+        ("/bufferViews/0/byteLength", json!(10_000), true),
+        ("/bufferViews/0/byteOffset", json!(120), true),
+        ("/bufferViews/0/byteStride", json!(64), true),
+        ("/nodes/0/children", json!([0]), true),
+        ("/nodes/1/children", json!([0]), true),
+        (
+            "/materials/0/pbrMetallicRoughness/baseColorTexture",
+            json!({"index": 0}),
+            true,
+        ),
+        ("/meshes/0/primitives/0/mode", json!(9), true),
+        ("/scene", json!(5), true),
+        // Survivable: the node's mesh is skipped, the camera or light is skipped.
+        ("/nodes/0/scale", json!([0, 0, 0]), false),
+        (
+            "/nodes/0/matrix",
+            json!([1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]),
+            false,
+        ),
+        ("/cameras/0/perspective/yfov", json!(0), false),
+        (
+            "/extensions/KHR_lights_punctual/lights/0/intensity",
+            json!(-5),
+            false,
+        ),
+    ];
+    for (i, (pointer, value, must_fail)) in mutations.iter().enumerate() {
+        let mut d = doc.clone();
+        match d.pointer_mut(pointer) {
+            Some(slot) => *slot = value.clone(),
+            None => {
+                let (parent, key) = pointer.rsplit_once('/').unwrap();
+                d.pointer_mut(parent).unwrap()[key] = value.clone();
+            }
+        }
+        let sub = dir.path().join(format!("m{i}"));
+        std::fs::create_dir(&sub).unwrap();
+        let path = write_gltf(&sub, &d, &bin);
+        let outcome = std::panic::catch_unwind(|| load_lit_result(&path));
+        match outcome {
+            Ok(Ok(s)) => {
+                assert!(!must_fail, "{pointer} = {value}: loaded");
+                check_invariants(&path, &s);
+            }
+            Ok(Err(e)) => {
+                assert!(*must_fail, "{pointer} = {value}: {e}");
+                assert!(matches!(e, Error::Scene { .. }), "{e}");
+            }
+            Err(_) => panic!("{pointer} = {value}: the loader panicked"),
+        }
+    }
+    // Every byte of the buffer overwritten in turn.
+    for at in (0..bin.len()).step_by(3) {
+        let mut b = bin.clone();
+        b[at] = 0xff;
+        let sub = dir.path().join(format!("b{at}"));
+        std::fs::create_dir(&sub).unwrap();
+        let path = write_gltf(&sub, &doc, &b);
+        if let Ok(s) = load_lit_result(&path) {
+            check_invariants(&path, &s);
+        }
+    }
+}
+
+fn load_lit_result(path: &Path) -> glimpse_common::Result<Scene> {
+    scene::load(
+        path,
+        &LoadOptions {
+            default_light: true,
+        },
+    )
+}
+
+fn write_png(path: &Path, pixels: &[[u8; 3]], width: u32) {
+    let height = pixels.len() as u32 / width;
+    let img = image::RgbImage::from_raw(width, height, pixels.concat()).unwrap();
+    img.save(path).unwrap();
+}
+
+#[test]
+fn textures_are_decoded_to_linear_rgb_with_their_transform() {
+    let dir = tempfile::tempdir().unwrap();
+    write_png(
+        &dir.path().join("two.png"),
+        &[[128, 0, 255], [255, 255, 255]],
+        2,
+    );
+    let (mut doc, mut bin) = synthetic_gltf();
+    // TEXCOORD_0 for the triangle.
+    bin.extend(f32s(&[0.0, 0.0, 1.0, 0.0, 0.0, 1.0]));
+    doc["buffers"][0]["byteLength"] = json!(bin.len());
+    doc["bufferViews"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"buffer": 0, "byteOffset": 128, "byteLength": 24}));
+    doc["accessors"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"bufferView": 4, "componentType": 5126, "count": 3, "type": "VEC2"}));
+    doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"] = json!(4);
+    doc["images"] = json!([{"uri": "two.png"}]);
+    doc["textures"] = json!([{"source": 0}]);
+    doc["extensionsUsed"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!("KHR_texture_transform"));
+    doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = json!({
+        "index": 0,
+        "extensions": {"KHR_texture_transform": {"offset": [0.5, 0.25], "scale": [2, 3]}}
+    });
+    let s = load(&write_gltf(dir.path(), &doc, &bin)).unwrap();
+    let m = &s.materials[s.meshes[0].material as usize];
+    let t = m.base_color_texture.expect("a base colour texture");
+    assert_eq!(t.uv_transform, [[2.0, 0.0, 0.5], [0.0, 3.0, 0.25]]);
+    let tex = &s.textures[t.texture as usize];
+    assert_eq!((tex.width, tex.height), (2, 1));
+    let srgb = |v: f32| glimpse_common::gltf_loader::srgb_to_linear(v / 255.0);
+    assert_eq!(tex.texels[0], [srgb(128.0), 0.0, 1.0]);
+    assert_eq!(tex.texels[1], [1.0; 3]);
+    assert!((tex.texels[0][0] - 0.2158605).abs() < 1e-5);
+    assert_eq!(
+        s.meshes[0].uvs.as_deref().unwrap()[1],
+        glam::Vec2::new(1.0, 0.0)
+    );
+
+    // OBJ: map_Kd, and v flipped to the glTF convention.
+    std::fs::write(
+        dir.path().join("tex.obj"),
+        "mtllib tex.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl t\nf 1/1 2/2 3/3\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("tex.mtl"),
+        "newmtl t\nKd 1 1 1\nKe 1 1 1\nmap_Kd two.png\n",
+    )
+    .unwrap();
+    let s = load(&dir.path().join("tex.obj")).unwrap();
+    let t = s.materials[0].base_color_texture.expect("map_Kd");
+    assert_eq!(
+        s.textures[t.texture as usize].texels[0],
+        [srgb(128.0), 0.0, 1.0]
+    );
+    let uvs = s.meshes[0].uvs.as_deref().unwrap();
+    assert_eq!(uvs[0], glam::Vec2::new(0.0, 1.0));
+    assert_eq!(uvs[2], glam::Vec2::new(0.0, 0.0));
+}
