@@ -26,6 +26,9 @@
 //! - **Cameras.** Perspective cameras instanced by nodes, in node order, named by the camera's
 //!   name, else the node's name, else `camera<index>`; found with [`Scene::find_camera`] by
 //!   name or index. Orthographic cameras are skipped with a warning.
+//! - **Animations.** [`load`] gives the rest pose; [`load_with_animation`] also returns the
+//!   node animations as a [`SceneAnimation`] bound to the baked meshes and lights (the dynamic
+//!   mode poses the scene per frame with it).
 //! - Malformed files are [`crate::Error::Scene`] naming the file, missing ones
 //!   [`crate::Error::Io`]; nothing panics.
 
@@ -35,6 +38,9 @@ use std::path::Path;
 use glam::{DMat3, DMat4, DQuat, DVec3, Vec2, Vec3};
 use gltf::mesh::Mode;
 
+use crate::animation::{
+    AnimNode, Channel, Interpolation, LightBinding, MeshBinding, SceneAnimation, Trs,
+};
 use crate::error::{Error, Result};
 use crate::scene::{
     LoadOptions, Material, Mesh, PunctualLight, Scene, SceneCamera, Texture, TextureRef,
@@ -54,15 +60,45 @@ const SUPPORTED_EXTENSIONS: &[&str] = &[
 ];
 
 pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
+    let (scene, animation) = import(path, options, false)?;
+    if !animation.nodes.is_empty() {
+        tracing::info!(
+            path = %path.display(),
+            "the file has animations: loaded in its rest pose (the dynamic mode reads them \
+             with `load_with_animation`)"
+        );
+    }
+    Ok(scene)
+}
+
+/// [`load`], plus the file's node animations as a [`SceneAnimation`] bound to the baked
+/// meshes and lights (every node on the way to a mesh or light is an animation node, in
+/// depth-first order, so parents come first). All animations of the file play together;
+/// morph-target weight channels are ignored with a warning. When the file animates
+/// anything, [`Scene::digest`] also covers the animation (it determines the posed pixels).
+pub fn load_with_animation(path: &Path, options: &LoadOptions) -> Result<(Scene, SceneAnimation)> {
+    import(path, options, true)
+}
+
+fn import(
+    path: &Path,
+    options: &LoadOptions,
+    with_animation: bool,
+) -> Result<(Scene, SceneAnimation)> {
     std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     let (document, buffers, images) = gltf::import(path).map_err(|e| match e {
         gltf::Error::Io(io) => Error::io(path, io),
         other => Error::scene(path, format!("not a valid glTF 2.0 file: {other}")),
     })?;
-    // The gltf crate's accessor readers trust the (already validated) document; a panic deep
-    // in them must still come out as an error naming the file.
+    // Accessors are checked before they are read, but a panic deep in the gltf crate's
+    // readers must still come out as an error naming the file.
     let built = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        Builder::new(path, &document, &buffers, &images).build()
+        let mut builder = Builder::new(path, &document, &buffers, &images);
+        builder.build()?;
+        if with_animation {
+            builder.read_animations()?;
+        }
+        Ok::<_, Error>((builder.scene, builder.animation, builder.has_channels))
     }))
     .map_err(|panic| {
         let what = panic
@@ -71,8 +107,28 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
             .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
             .unwrap_or_default();
         Error::scene(path, format!("malformed glTF data: {what}"))
-    })??;
-    built.finish_load(path, options, "")
+    })?;
+    let (scene, mut animation, has_channels) = built?;
+    let mut scene = scene.finish_load(path, options, "")?;
+    if !with_animation {
+        return Ok((scene, animation));
+    }
+    if !has_channels {
+        animation = SceneAnimation::default();
+    } else {
+        animation
+            .validate(&scene)
+            .map_err(|e| Error::scene(path, format!("animation: {e}")))?;
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(scene.digest.as_bytes());
+        hasher.update(
+            serde_json::to_string(&animation)
+                .expect("an animation serialises")
+                .as_bytes(),
+        );
+        scene.digest = hasher.finalize().to_hex().to_string();
+    }
+    Ok((scene, animation))
 }
 
 struct Builder<'a> {
@@ -87,6 +143,11 @@ struct Builder<'a> {
     texture_map: HashMap<usize, u32>,
     /// Warnings already given, to say each once per file.
     warned: std::collections::BTreeSet<String>,
+    /// Every visited node as an animation node (depth-first, parents first) …
+    animation: SceneAnimation,
+    /// … and where each glTF node went in `animation.nodes`.
+    anim_index: HashMap<usize, usize>,
+    has_channels: bool,
 }
 
 impl<'a> Builder<'a> {
@@ -105,6 +166,9 @@ impl<'a> Builder<'a> {
             material_map: HashMap::new(),
             texture_map: HashMap::new(),
             warned: Default::default(),
+            animation: SceneAnimation::default(),
+            anim_index: HashMap::new(),
+            has_channels: false,
         }
     }
 
@@ -114,7 +178,7 @@ impl<'a> Builder<'a> {
         }
     }
 
-    fn build(mut self) -> Result<Scene> {
+    fn build(&mut self) -> Result<()> {
         for ext in self.document.extensions_required() {
             if !SUPPORTED_EXTENSIONS.contains(&ext) {
                 return Err(Error::scene(
@@ -129,11 +193,6 @@ impl<'a> Builder<'a> {
             if !SUPPORTED_EXTENSIONS.contains(&ext) {
                 self.warn_once(format!("ignoring unknown glTF extension `{ext}`"));
             }
-        }
-        if self.document.animations().next().is_some() {
-            self.warn_once(
-                "glTF animations are not applied: the scene is loaded in its rest pose".into(),
-            );
         }
 
         let roots: Vec<gltf::Node> = match self
@@ -158,12 +217,80 @@ impl<'a> Builder<'a> {
         };
         let mut on_path = vec![false; self.document.nodes().len()];
         for node in roots {
-            self.visit(&node, DMat4::IDENTITY, &mut on_path)?;
+            self.visit(&node, DMat4::IDENTITY, None, &mut on_path)?;
         }
-        Ok(self.scene)
+        Ok(())
     }
 
-    fn visit(&mut self, node: &gltf::Node, parent: DMat4, on_path: &mut [bool]) -> Result<()> {
+    /// Channels of every animation, onto the animation nodes recorded by `visit`.
+    fn read_animations(&mut self) -> Result<()> {
+        use gltf::animation::Interpolation as GltfInterpolation;
+        use gltf::animation::util::ReadOutputs;
+        let buffers = self.buffers;
+        for anim in self.document.animations() {
+            for channel in anim.channels() {
+                let target = channel.target();
+                let Some(&node) = self.anim_index.get(&target.node().index()) else {
+                    continue; // a node outside the loaded scene
+                };
+                let what = format!("animation {} channel {}", anim.index(), channel.index());
+                let sampler = channel.sampler();
+                for (semantic, a) in [("input", sampler.input()), ("output", sampler.output())] {
+                    self.check_accessor(&a, &what, semantic, |t, _| {
+                        t == gltf::accessor::DataType::F32
+                    })?;
+                }
+                let interpolation = match sampler.interpolation() {
+                    GltfInterpolation::Step => Interpolation::Step,
+                    GltfInterpolation::Linear => Interpolation::Linear,
+                    GltfInterpolation::CubicSpline => Interpolation::CubicSpline,
+                };
+                let reader = channel.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+                let Some(times) = reader.read_inputs() else {
+                    continue;
+                };
+                let times: Vec<f32> = times.collect();
+                let n = &mut self.animation.nodes[node];
+                match reader.read_outputs() {
+                    Some(ReadOutputs::Translations(v)) => {
+                        n.translation = Some(Channel {
+                            interpolation,
+                            times,
+                            values: v.map(Vec3::from).collect(),
+                        });
+                    }
+                    Some(ReadOutputs::Scales(v)) => {
+                        n.scale = Some(Channel {
+                            interpolation,
+                            times,
+                            values: v.map(Vec3::from).collect(),
+                        });
+                    }
+                    Some(ReadOutputs::Rotations(v)) => {
+                        n.rotation = Some(Channel {
+                            interpolation,
+                            times,
+                            values: v.into_f32().map(glam::Quat::from_array).collect(),
+                        });
+                    }
+                    Some(ReadOutputs::MorphTargetWeights(_)) | None => {
+                        self.warn_once(format!("{what}: morph-target weights are not animated"));
+                        continue;
+                    }
+                }
+                self.has_channels = true;
+            }
+        }
+        Ok(())
+    }
+
+    fn visit(
+        &mut self,
+        node: &gltf::Node,
+        parent: DMat4,
+        parent_anim: Option<usize>,
+        on_path: &mut [bool],
+    ) -> Result<()> {
         if on_path[node.index()] {
             return Err(Error::scene(
                 self.path,
@@ -182,6 +309,24 @@ impl<'a> Builder<'a> {
                 format!("node {} has a non-finite transform", node.index()),
             ));
         }
+        let (translation, rotation, scale) = node.transform().decomposed();
+        let anim_node = self.animation.nodes.len();
+        self.animation.nodes.push(AnimNode {
+            name: node
+                .name()
+                .map(str::to_string)
+                .unwrap_or_else(|| format!("node{}", node.index())),
+            parent: parent_anim,
+            rest: Trs {
+                translation: Vec3::from(translation),
+                rotation: glam::Quat::from_array(rotation),
+                scale: Vec3::from(scale),
+            },
+            ..AnimNode::default()
+        });
+        self.anim_index.insert(node.index(), anim_node);
+        let baked = world.as_mat4();
+        let (meshes_before, lights_before) = (self.scene.meshes.len(), self.scene.lights.len());
         if node.skin().is_some() {
             self.warn_once(
                 "skins are ignored: skinned meshes are loaded in their bind pose".into(),
@@ -196,8 +341,22 @@ impl<'a> Builder<'a> {
         if let Some(light) = node.light() {
             self.add_light(&light, world);
         }
+        for mesh in meshes_before..self.scene.meshes.len() {
+            self.animation.meshes.push(MeshBinding {
+                mesh,
+                node: anim_node,
+                baked,
+            });
+        }
+        for light in lights_before..self.scene.lights.len() {
+            self.animation.lights.push(LightBinding {
+                light,
+                node: anim_node,
+                baked,
+            });
+        }
         for child in node.children() {
-            self.visit(&child, world, on_path)?;
+            self.visit(&child, world, Some(anim_node), on_path)?;
         }
         on_path[node.index()] = false;
         Ok(())

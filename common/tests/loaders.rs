@@ -861,3 +861,46 @@ fn textures_are_decoded_to_linear_rgb_with_their_transform() {
     assert_eq!(uvs[0], glam::Vec2::new(0.0, 1.0));
     assert_eq!(uvs[2], glam::Vec2::new(0.0, 0.0));
 }
+
+#[test]
+fn gltf_animation_is_bound_to_the_baked_meshes() {
+    use glimpse_common::gltf_loader::load_with_animation;
+    let opts = LoadOptions {
+        default_light: true,
+    };
+    let path = shared_scenes_dir().join("BoxAnimated/glTF/BoxAnimated.gltf");
+    let (scene, anim) = load_with_animation(&path, &opts).unwrap();
+    assert!(!anim.is_static());
+    anim.validate(&scene).unwrap();
+    assert_eq!(anim.meshes.len(), scene.meshes.len());
+    assert_ne!(
+        scene.digest,
+        load_lit(&path).digest,
+        "the animation is part of the digest"
+    );
+    // One box (the inner one) rises by 2.52 over the clip; the other never moves.
+    let centroid_y = |s: &Scene, m: usize| {
+        let p = &s.meshes[m].positions;
+        p.iter().map(|v| v.y).sum::<f32>() / p.len() as f32
+    };
+    let mut ranges = vec![(f32::INFINITY, f32::NEG_INFINITY); scene.meshes.len()];
+    for k in 0..=75 {
+        let posed = anim.pose_scene(&scene, k as f32 * 0.05);
+        for (m, r) in ranges.iter_mut().enumerate() {
+            let y = centroid_y(&posed, m);
+            *r = (r.0.min(y), r.1.max(y));
+        }
+    }
+    let mut rises: Vec<f32> = ranges.iter().map(|r| r.1 - r.0).collect();
+    rises.sort_by(f32::total_cmp);
+    assert!(
+        rises[0] < 1e-4 && (rises[1] - 2.52).abs() < 0.05,
+        "{rises:?}"
+    );
+
+    // A file without animations gives an empty one and the plain digest.
+    let cams = shared_scenes_dir().join("Cameras/glTF/Cameras.gltf");
+    let (scene, anim) = load_with_animation(&cams, &opts).unwrap();
+    assert!(anim.nodes.is_empty() && anim.is_static());
+    assert_eq!(scene.digest, load_lit(&cams).digest);
+}
