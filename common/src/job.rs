@@ -181,8 +181,6 @@ pub struct JobSpec {
     /// from "defaulted" when warning about unused fields.
     #[serde(skip)]
     explicit: BTreeSet<String>,
-    #[serde(skip)]
-    camera_path: Option<CameraPath>,
 }
 
 fn default_fps() -> f64 {
@@ -365,38 +363,31 @@ impl JobSpec {
             );
         }
 
-        self.camera_path = match &self.camera {
-            None => None,
-            Some(spec) => {
-                let keys = spec
-                    .keys
-                    .iter()
-                    .map(|k| CameraKey {
-                        t: k.t,
-                        from: DVec3::from(k.from),
-                        at: DVec3::from(k.at),
-                        fov_deg: k.fov_deg,
-                        up: DVec3::from(k.up.unwrap_or([0.0, 1.0, 0.0])),
-                    })
-                    .collect();
-                let path = CameraPath::new(keys)?;
-                // Every frame's camera must exist (interpolated `from` and `at` could meet).
-                for frame in 0..self.frames {
-                    let t = self.frame_time(frame);
-                    if path.camera_at(t, self.size[0], self.size[1]).is_err() {
-                        return invalid(
-                            "camera.keys",
-                            format!(
-                                "at frame {frame} (t = {t} s) the interpolated `from` and `at` \
-                                 coincide: the path has no view direction there"
-                            ),
-                        );
-                    }
+        if let Some(path) = self.camera_path()? {
+            // Every frame's camera must exist (interpolated `from` and `at` could meet).
+            for frame in 0..self.frames {
+                let t = self.frame_time(frame);
+                if path.camera_at(t, self.size[0], self.size[1]).is_err() {
+                    return invalid(
+                        "camera.keys",
+                        format!(
+                            "at frame {frame} (t = {t} s) the interpolated `from` and `at` \
+                             coincide: the path has no view direction there"
+                        ),
+                    );
                 }
-                Some(path)
             }
-        };
+        }
         Ok(())
+    }
+
+    /// A spec from its [`JobSpec::canonical_json`] (e.g. sent to a worker), validated again.
+    /// It knows no job file: `source` is empty and no field counts as explicitly set.
+    pub fn from_canonical_json(json: &str) -> Result<JobSpec> {
+        let mut spec: JobSpec = serde_json::from_str(json)
+            .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
+        spec.validate()?;
+        Ok(spec)
     }
 
     /// Time of frame `frame`, seconds: `frame / fps`.
@@ -404,9 +395,24 @@ impl JobSpec {
         frame as f64 / self.fps
     }
 
-    /// The job's camera path, if it has a `[camera]`.
-    pub fn camera_path(&self) -> Option<&CameraPath> {
-        self.camera_path.as_ref()
+    /// The job's camera path, if it has a `[camera]` (errors name the bad key; a parsed spec
+    /// has none).
+    pub fn camera_path(&self) -> Result<Option<CameraPath>> {
+        let Some(spec) = &self.camera else {
+            return Ok(None);
+        };
+        let keys = spec
+            .keys
+            .iter()
+            .map(|k| CameraKey {
+                t: k.t,
+                from: DVec3::from(k.from),
+                at: DVec3::from(k.at),
+                fov_deg: k.fov_deg,
+                up: DVec3::from(k.up.unwrap_or([0.0, 1.0, 0.0])),
+            })
+            .collect();
+        CameraPath::new(keys).map(Some)
     }
 
     /// Was `field` (a dotted key, or a table) written in the job file?
@@ -424,7 +430,7 @@ impl JobSpec {
 
     /// Checks that need the loaded scene: a camera must come from somewhere.
     pub fn validate_for_scene(&self, scene: &Scene) -> Result<()> {
-        if self.camera_path.is_none() && scene.cameras.is_empty() {
+        if self.camera.is_none() && scene.cameras.is_empty() {
             return Err(self.job_error(
                 "camera",
                 format!(
@@ -445,12 +451,12 @@ impl JobSpec {
                 format!(
                     "frame {frame} is out of range: the job has {} frames (0..={})",
                     self.frames,
-                    self.frames - 1
+                    self.frames.saturating_sub(1)
                 ),
             ));
         }
         let [width, height] = self.size;
-        match &self.camera_path {
+        match self.camera_path()? {
             Some(path) => path.camera_at(self.frame_time(frame), width, height),
             None => {
                 self.validate_for_scene(scene)?;
@@ -481,7 +487,7 @@ impl JobSpec {
             }
         }
         let [width, height] = self.size;
-        match &self.camera_path {
+        match self.camera_path().ok().flatten() {
             None => {
                 if let Some(cam) = scene.cameras.first()
                     && let Some(aspect) = cam.aspect_ratio

@@ -69,7 +69,7 @@ fn the_issue_example_parses() {
     assert_eq!(keys.len(), 3);
     assert_eq!(keys[1].from, [3.0, 1.6, 2.0]);
     assert_eq!(keys[2].up, Some([0.0, 1.0, 0.0]));
-    assert_eq!(job.camera_path().unwrap().keys().len(), 3);
+    assert_eq!(job.camera_path().unwrap().unwrap().keys().len(), 3);
     assert!(job.photons.is_none());
 
     // The same keys as an array of tables.
@@ -88,7 +88,13 @@ at = [0, 1.6, 0]
 fov_deg = 50
 "#;
     assert_eq!(
-        parse(tables).unwrap().camera_path().unwrap().keys().len(),
+        parse(tables)
+            .unwrap()
+            .camera_path()
+            .unwrap()
+            .unwrap()
+            .keys()
+            .len(),
         2
     );
 }
@@ -470,7 +476,7 @@ fn the_repository_example_job_parses() {
     let job = JobSpec::load(&path).unwrap_or_else(|e| panic!("{e}"));
     assert!(job.frames >= 1);
     assert!(
-        job.camera_path().is_some(),
+        job.camera_path().unwrap().is_some(),
         "the example walks its own camera path"
     );
 }
@@ -490,4 +496,27 @@ fn messages_read_as_file_field_and_line() {
             && shown.ends_with("(line 4)"),
         "{shown}"
     );
+}
+
+#[test]
+fn canonical_json_round_trips_through_a_worker() {
+    let job = parse(ISSUE_EXAMPLE).unwrap();
+    let back = JobSpec::from_canonical_json(&job.canonical_json()).unwrap();
+    let scene = scene_with(None, Material::default());
+    assert_eq!(back.canonical_json(), job.canonical_json());
+    for frame in [0, 37, 199] {
+        assert_eq!(
+            back.camera_at_frame(&scene, frame).unwrap(),
+            job.camera_at_frame(&scene, frame).unwrap()
+        );
+    }
+    // Validation runs again on the way in.
+    let bad = job
+        .canonical_json()
+        .replace("\"fov_deg\":55.0", "\"fov_deg\":180.0");
+    assert_ne!(bad, job.canonical_json());
+    match JobSpec::from_canonical_json(&bad) {
+        Err(Error::Invalid { field, .. }) => assert_eq!(field, "camera.keys[1].fov_deg"),
+        other => panic!("{other:?}"),
+    }
 }
