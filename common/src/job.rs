@@ -540,6 +540,15 @@ impl JobSpec {
         serde_json::to_string(self).expect("a job spec serialises to JSON")
     }
 
+    /// blake3 (hex) of [`JobSpec::canonical_json`]: identifies the job as written (scene by
+    /// path).
+    pub fn canonical_hash(&self) -> String {
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(b"glimpse-job-v1\n");
+        hasher.update(self.canonical_json().as_bytes());
+        hasher.finalize().to_hex().to_string()
+    }
+
     /// blake3 (hex) of the canonical spec with the scene *path* replaced by the scene's content
     /// digest: a key that changes when anything that determines the pixels changes, and not
     /// when the files move.

@@ -6,12 +6,12 @@
 //!   lines are skipped. Texture coordinates get v flipped to the glTF convention of
 //!   [`Mesh::uvs`]. Normals are used when every vertex of a group has one.
 //! - MTL: `Kd` → base colour (`map_Kd` → texture, sRGB-decoded); `Ke` → emitted radiance
-//!   (W·sr⁻¹·m⁻²). Phong `Ks`/`Ns` (when `Ks` > 0) → a glossy lobe: roughness from the
-//!   Beckmann-equivalent α = √(2/(Ns+2)) (Walter et al. 2007), roughness = √α, and metallic =
-//!   max(Ks)/(max(Ks)+max(Kd)), the specular share of the reflected energy (an approximation:
-//!   the metallic/roughness model cannot hold an independent specular colour). `illum 5` is a
-//!   perfect mirror with `mirror_color = Ks`; `illum 7` is glass: transmission 1, `ior = Ni`
-//!   (1.5 if absent), `transmission_color = Tf` (white if absent).
+//!   (W·sr⁻¹·m⁻²). Phong `Ks`/`Ns` (when `Ks` > 0 and `illum` ≥ 2) → a glossy lobe: roughness
+//!   from the Beckmann-equivalent α = √(2/(Ns+2)) (Walter et al. 2007), roughness = √α, and
+//!   metallic = max(Ks)/(max(Ks)+max(Kd)), the specular share of the reflected energy (an
+//!   approximation: the metallic/roughness model cannot hold an independent specular colour).
+//!   `illum 5` is a perfect mirror with `mirror_color = Ks`; `illum 7` is glass: transmission 1,
+//!   `ior = Ni` (1.5 if absent), `transmission_color = Tf` (white if absent).
 //! - `Ka` is ambient reflectance and is **never** emission. Some files (the "measured" Cornell
 //!   box of tinyobjloader/Embree) put the light's power in `Ka`; such a scene has no light, and
 //!   loading it fails with a message that points at that `Ka`, unless
@@ -210,6 +210,8 @@ fn convert_material(
             material.transmission_color = tf.unwrap_or([1.0; 3]);
             material.roughness = 0.0;
         }
+        // illum 0 and 1 have no specular term, whatever Ks says.
+        0 | 1 => {}
         _ if ks_max > 0.0 => {
             let ns = m.shininess.unwrap_or(0.0).max(0.0);
             let alpha = (2.0 / (ns + 2.0)).sqrt();

@@ -414,6 +414,8 @@ fn canonical_form_and_content_hash() {
     )
     .unwrap();
     assert_eq!(a.canonical_json(), b_here.canonical_json());
+    assert_eq!(a.canonical_hash(), b_here.canonical_hash());
+    assert_ne!(a.canonical_hash(), b.canonical_hash());
     assert_eq!(a.content_hash(&scene), b_here.content_hash(&scene));
     // The content hash ignores where the scene file is, not what it holds or the settings.
     let b_up = JobSpec::parse(

@@ -193,10 +193,13 @@ impl Scene {
     /// Does the scene have any light at all (punctual or emissive triangles)?
     pub fn has_lights(&self) -> bool {
         !self.lights.is_empty()
-            || self
-                .meshes
-                .iter()
-                .any(|m| self.materials[m.material as usize].is_emissive() && !m.indices.is_empty())
+            || self.meshes.iter().any(|m| {
+                !m.indices.is_empty()
+                    && self
+                        .materials
+                        .get(m.material as usize)
+                        .is_some_and(Material::is_emissive)
+            })
     }
 
     pub fn bounds(&self) -> Option<Bounds> {
