@@ -904,3 +904,62 @@ fn gltf_animation_is_bound_to_the_baked_meshes() {
     assert!(anim.nodes.is_empty() && anim.is_static());
     assert_eq!(scene.digest, load_lit(&cams).digest);
 }
+
+/// Collects what `tracing` logs while a closure runs.
+fn captured_logs(f: impl FnOnce()) -> String {
+    #[derive(Clone, Default)]
+    struct Buffer(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+    impl std::io::Write for Buffer {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    let buffer = Buffer::default();
+    let writer = buffer.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .with_max_level(tracing::Level::WARN)
+        .finish();
+    tracing::subscriber::with_default(subscriber, f);
+    String::from_utf8(buffer.0.lock().unwrap().clone()).unwrap()
+}
+
+#[test]
+fn ignored_features_are_warned_about_not_silent() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let logs = captured_logs(|| {
+        load(&path).unwrap();
+    });
+    assert!(logs.contains("WARN"), "{logs}");
+    assert!(
+        logs.contains("EXT_made_up_for_this_test"),
+        "unknown extension: {logs}"
+    );
+    assert!(logs.contains("orthographic"), "skipped camera: {logs}");
+    assert!(logs.contains("Points"), "skipped points primitive: {logs}");
+
+    let measured = shared_scenes_dir().join("cornell-box-measured/cornell_box.obj");
+    let logs = captured_logs(|| {
+        load_lit(&measured);
+    });
+    assert!(logs.contains("Ka 20 20 20"), "{logs}");
+    assert!(logs.contains("default directional headlight"), "{logs}");
+
+    let nomtl = dir.path().join("nomtl.obj");
+    std::fs::write(
+        &nomtl,
+        "mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+    )
+    .unwrap();
+    let logs = captured_logs(|| {
+        load_lit(&nomtl);
+    });
+    assert!(logs.contains("MTL"), "{logs}");
+}
