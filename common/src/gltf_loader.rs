@@ -49,6 +49,9 @@ use crate::scene::{
 /// Luminous efficacy used to turn glTF's photometric light units into radiometric ones, lm/W.
 pub const LUMENS_PER_WATT: f32 = 683.0;
 
+/// Deepest node hierarchy accepted (the traversal recurses).
+const MAX_NODE_DEPTH: usize = 256;
+
 /// Extensions this loader reads (some partly, see the module header).
 const SUPPORTED_EXTENSIONS: &[&str] = &[
     "KHR_lights_punctual",
@@ -217,7 +220,7 @@ impl<'a> Builder<'a> {
         };
         let mut on_path = vec![false; self.document.nodes().len()];
         for node in roots {
-            self.visit(&node, DMat4::IDENTITY, None, &mut on_path)?;
+            self.visit(&node, DMat4::IDENTITY, None, 0, &mut on_path)?;
         }
         Ok(())
     }
@@ -289,6 +292,7 @@ impl<'a> Builder<'a> {
         node: &gltf::Node,
         parent: DMat4,
         parent_anim: Option<usize>,
+        depth: usize,
         on_path: &mut [bool],
     ) -> Result<()> {
         if on_path[node.index()] {
@@ -298,6 +302,21 @@ impl<'a> Builder<'a> {
                     "node {} is its own ancestor (cyclic node hierarchy)",
                     node.index()
                 ),
+            ));
+        }
+        if self.anim_index.contains_key(&node.index()) {
+            return Err(Error::scene(
+                self.path,
+                format!(
+                    "node {} is reached twice: a glTF node may have only one parent",
+                    node.index()
+                ),
+            ));
+        }
+        if depth >= MAX_NODE_DEPTH {
+            return Err(Error::scene(
+                self.path,
+                format!("the node hierarchy is deeper than {MAX_NODE_DEPTH} levels"),
             ));
         }
         on_path[node.index()] = true;
@@ -356,7 +375,7 @@ impl<'a> Builder<'a> {
             });
         }
         for child in node.children() {
-            self.visit(&child, world, Some(anim_node), on_path)?;
+            self.visit(&child, world, Some(anim_node), depth + 1, on_path)?;
         }
         on_path[node.index()] = false;
         Ok(())

@@ -556,6 +556,23 @@ fn malformed_gltf_is_an_error_naming_the_file() {
 }
 
 #[test]
+fn absurdly_deep_hierarchies_are_refused_without_overflowing_the_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut doc, bin) = synthetic_gltf();
+    let chain = 5000;
+    let mut nodes: Vec<serde_json::Value> = (0..chain)
+        .map(|i| json!({"children": [i + 1], "translation": [0.001, 0, 0]}))
+        .collect();
+    nodes.push(json!({"mesh": 0}));
+    doc["nodes"] = json!(nodes);
+    doc["scenes"] = json!([{"nodes": [0]}]);
+    doc.as_object_mut().unwrap().remove("cameras");
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let err = load_lit_result(&path).unwrap_err().to_string();
+    assert!(err.contains("deeper than"), "{err}");
+}
+
+#[test]
 fn missing_files_are_io_errors_with_the_path() {
     let dir = tempfile::tempdir().unwrap();
     for name in ["nope.gltf", "nope.glb", "nope.obj"] {
@@ -720,6 +737,7 @@ fn mutated_gltf_never_panics() {
         ("/bufferViews/0/byteStride", json!(64), true),
         ("/nodes/0/children", json!([0]), true),
         ("/nodes/1/children", json!([0]), true),
+        ("/nodes/3/children", json!([1]), true), // a second parent for node 1
         (
             "/materials/0/pbrMetallicRoughness/baseColorTexture",
             json!({"index": 0}),
