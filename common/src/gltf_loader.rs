@@ -462,7 +462,10 @@ impl<'a> Builder<'a> {
                 .collect::<Vec<Vec3>>()
             });
             let normals = match normals {
-                Some(ns) if ns.len() == vertex_count && ns.iter().all(|n| n.is_finite()) => {
+                Some(ns)
+                    if ns.len() == vertex_count
+                        && ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO) =>
+                {
                     Some(ns)
                 }
                 Some(_) => {
