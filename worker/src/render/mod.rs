@@ -1,1 +1,466 @@
-//! The ray tracer (being written).
+//! The ray tracer: renders [`Frame`]s of a [`Scene`] on an obvhs BVH, whole or only the pixels
+//! of a [`PixelMask`].
+//!
+//! * [`accel`] — the BVH (CWBVH by default) with closest-hit and occlusion queries.
+//! * [`camera`] — camera rays and the ray-distance → view-depth factor.
+//! * [`sampling`] — per-pixel random streams, stratified pixel and light samples.
+//! * [`surface`] — the surface interaction at a hit.
+//! * [`material`] — Lambert + GGX lobes, mirror, smooth dielectric.
+//! * [`light`] — area lights (emissive triangles) and punctual lights.
+//! * [`integrator`] — direct lighting, specular recursion, the [`IndirectDiffuse`] hook.
+//!
+//! A [`Renderer`] is built once per scene (the BVH build is the expensive part) and shared by
+//! all threads. Every pixel draws its random numbers from a stream seeded by (seed, pixel
+//! index) only, so a frame is bit-identical whatever the thread count, and tracing a mask and
+//! then its complement gives exactly the full frame. Per pixel the frame receives the
+//! supersampled radiance plus the item buffer (view depth, object id, material class) of the
+//! pixel-centre primary ray.
+
+pub mod accel;
+pub mod camera;
+pub mod integrator;
+pub mod light;
+pub mod material;
+pub mod sampling;
+pub mod surface;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use glam::{Vec2, Vec3};
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::{BACKGROUND_ID, Frame, MaterialClass, PixelMask};
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::{Material, Scene};
+use glimpse_common::{Error, Result};
+use rayon::prelude::*;
+
+pub use accel::{Accel, AccelKind};
+pub use integrator::{IndirectDiffuse, RayCounts};
+pub use surface::SurfaceHit;
+
+use accel::{Bvh2Accel, CwBvhAccel, SceneTriangles};
+use camera::CameraRays;
+use integrator::{PathContext, Tracer, sanitize_radiance};
+use light::{LightSet, MAX_LIGHT_GROUPS};
+use material::ShadingMaterial;
+use sampling::{Sampler, pixel_offsets};
+
+/// Largest supported samples per pixel.
+pub const MAX_SPP: u32 = 65_536;
+/// Largest supported shadow samples per area light.
+pub const MAX_LIGHT_SAMPLES: u32 = 4_096;
+/// Largest supported specular depth.
+pub const MAX_SPECULAR_DEPTH: u32 = 64;
+
+/// Pixels per parallel work item.
+const CHUNK: usize = 64;
+
+/// What one pixel contributes to a frame.
+#[derive(Clone, Copy, Debug)]
+struct PixelOutput {
+    radiance: [f32; 3],
+    depth: f32,
+    object_id: u32,
+    class: MaterialClass,
+}
+
+/// Counts of one render call.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RenderStats {
+    pub pixels: u64,
+    pub rays: RayCounts,
+}
+
+/// A scene ready to ray trace.
+pub struct Renderer {
+    scene: Arc<Scene>,
+    accel: Box<dyn Accel>,
+    materials: Vec<ShadingMaterial>,
+    material_of_mesh: Vec<u32>,
+    lights: LightSet,
+    indirect: Option<Arc<dyn IndirectDiffuse>>,
+    scene_epsilon: f32,
+    build_time: Duration,
+    pixels: AtomicU64,
+    primary: AtomicU64,
+    shadow: AtomicU64,
+    secondary: AtomicU64,
+}
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("triangles", &self.accel.triangle_count())
+            .field("area_light_groups", &self.lights.area_groups.len())
+            .field("punctual_lights", &self.lights.punctual.len())
+            .field("indirect", &self.indirect.is_some())
+            .finish()
+    }
+}
+
+impl Renderer {
+    /// Build the BVH (CWBVH) and light tables. Fails on a scene without usable triangles.
+    pub fn new(scene: Arc<Scene>) -> Result<Renderer> {
+        Renderer::with_accel(scene, AccelKind::CwBvh)
+    }
+
+    /// As [`Renderer::new`], with a chosen BVH layout.
+    pub fn with_accel(scene: Arc<Scene>, kind: AccelKind) -> Result<Renderer> {
+        let triangles = SceneTriangles::collect(&scene);
+        if triangles.triangles.is_empty() {
+            return Err(Error::invalid(
+                "scene",
+                "the scene has no renderable triangles (empty, or all degenerate or non-finite)",
+            ));
+        }
+        let start = std::time::Instant::now();
+        let accel: Box<dyn Accel> = match kind {
+            AccelKind::CwBvh => Box::new(CwBvhAccel::build(&triangles)),
+            AccelKind::Bvh2 => Box::new(Bvh2Accel::build(&triangles)),
+        };
+        let build_time = start.elapsed();
+        let mut materials: Vec<ShadingMaterial> = scene
+            .materials
+            .iter()
+            .map(|m| ShadingMaterial::new(m, &scene.textures))
+            .collect();
+        let fallback = materials.len() as u32;
+        materials.push(ShadingMaterial::new(&Material::default(), &scene.textures));
+        let material_of_mesh: Vec<u32> = scene
+            .meshes
+            .iter()
+            .map(|m| {
+                if (m.material as usize) < scene.materials.len() {
+                    m.material
+                } else {
+                    fallback
+                }
+            })
+            .collect();
+        let lights = LightSet::new(&scene, &materials, &material_of_mesh);
+        let diagonal = scene
+            .bounds()
+            .map(|b| (b.max - b.min).length())
+            .filter(|d| d.is_finite())
+            .unwrap_or(1.0);
+        Ok(Renderer {
+            scene,
+            accel,
+            materials,
+            material_of_mesh,
+            lights,
+            indirect: None,
+            scene_epsilon: (1e-5 * diagonal).max(1e-7),
+            build_time,
+            pixels: AtomicU64::new(0),
+            primary: AtomicU64::new(0),
+            shadow: AtomicU64::new(0),
+            secondary: AtomicU64::new(0),
+        })
+    }
+
+    /// Wall time of the BVH build.
+    pub fn build_time(&self) -> Duration {
+        self.build_time
+    }
+
+    /// Add an indirect-diffuse provider (the photon tracer's lighting mesh).
+    pub fn with_indirect(mut self, indirect: Arc<dyn IndirectDiffuse>) -> Renderer {
+        self.indirect = Some(indirect);
+        self
+    }
+
+    pub fn scene(&self) -> &Arc<Scene> {
+        &self.scene
+    }
+
+    /// The acceleration structure (for benchmarks and other kernels that trace rays).
+    pub fn accel(&self) -> &dyn Accel {
+        self.accel.as_ref()
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.accel.triangle_count()
+    }
+
+    /// Rays and pixels traced by this renderer so far, over all calls.
+    pub fn counters(&self) -> RenderStats {
+        RenderStats {
+            pixels: self.pixels.load(Ordering::Relaxed),
+            rays: RayCounts {
+                primary: self.primary.load(Ordering::Relaxed),
+                shadow: self.shadow.load(Ordering::Relaxed),
+                secondary: self.secondary.load(Ordering::Relaxed),
+            },
+        }
+    }
+
+    /// Render a whole frame.
+    pub fn render(&self, camera: &Camera, settings: &RenderSettings, seed: u64) -> Result<Frame> {
+        camera.validate()?;
+        let mut frame = Frame::new(*camera);
+        let mask = PixelMask::full(camera.width, camera.height);
+        self.render_masked(camera, settings, seed, &mask, &mut frame)?;
+        Ok(frame)
+    }
+
+    /// Trace only the pixels in `mask` and write them into `frame`; every other pixel of
+    /// `frame` is left untouched. Cost is proportional to the number of pixels in the mask.
+    pub fn render_masked(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        mask: &PixelMask,
+        frame: &mut Frame,
+    ) -> Result<RenderStats> {
+        self.render_masked_with_progress(camera, settings, seed, mask, frame, &|_| {})
+    }
+
+    /// As [`Renderer::render_masked`], calling `progress(n)` as each batch of `n` pixels is done
+    /// (from worker threads).
+    pub fn render_masked_with_progress(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        mask: &PixelMask,
+        frame: &mut Frame,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<RenderStats> {
+        camera.validate()?;
+        validate_settings(settings)?;
+        let (w, h) = (camera.width, camera.height);
+        if mask.width != w || mask.height != h {
+            return Err(Error::invalid(
+                "mask",
+                format!(
+                    "mask is {}×{} but the camera is {w}×{h}",
+                    mask.width, mask.height
+                ),
+            ));
+        }
+        let n = w as usize * h as usize;
+        if frame.width() != w
+            || frame.height() != h
+            || frame.radiance.len() != n
+            || frame.depth.len() != n
+            || frame.object_id.len() != n
+            || frame.material_class.len() != n
+        {
+            return Err(Error::invalid(
+                "frame",
+                format!(
+                    "frame is {}×{} but the camera is {w}×{h}",
+                    frame.width(),
+                    frame.height()
+                ),
+            ));
+        }
+        let indices: Vec<usize> = mask.indices().collect();
+        let rays = CameraRays::new(camera);
+        let tracer = self.tracer(settings);
+        let results: Vec<(Vec<PixelOutput>, RayCounts)> = indices
+            .par_chunks(CHUNK)
+            .map(|chunk| {
+                let mut counts = RayCounts::default();
+                let mut offsets = Vec::new();
+                let out = chunk
+                    .iter()
+                    .map(|&i| {
+                        self.render_pixel(&tracer, &rays, settings, seed, i, &mut offsets, &mut counts)
+                    })
+                    .collect();
+                progress(chunk.len());
+                (out, counts)
+            })
+            .collect();
+        frame.camera = *camera;
+        let mut counts = RayCounts::default();
+        for (chunk, (outputs, c)) in indices.chunks(CHUNK).zip(&results) {
+            counts.add(c);
+            for (&i, o) in chunk.iter().zip(outputs) {
+                frame.radiance[i] = o.radiance;
+                frame.depth[i] = o.depth;
+                frame.object_id[i] = o.object_id;
+                frame.material_class[i] = o.class;
+            }
+        }
+        let stats = RenderStats {
+            pixels: indices.len() as u64,
+            rays: counts,
+        };
+        self.record(&stats);
+        Ok(stats)
+    }
+
+    /// The item buffer only: one pixel-centre primary ray per pixel, no shading (radiance 0).
+    pub fn item_buffer(&self, camera: &Camera) -> Result<Frame> {
+        camera.validate()?;
+        let settings = RenderSettings::default();
+        let tracer = self.tracer(&settings);
+        let rays = CameraRays::new(camera);
+        let w = camera.width as usize;
+        let n = w * camera.height as usize;
+        let items: Vec<(f32, u32, MaterialClass)> = (0..n)
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|i| {
+                let r = rays.ray((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                self.item(&tracer, r).1
+            })
+            .collect();
+        let mut frame = Frame::new(*camera);
+        for (i, (d, id, class)) in items.into_iter().enumerate() {
+            frame.depth[i] = d;
+            frame.object_id[i] = id;
+            frame.material_class[i] = class;
+        }
+        self.record(&RenderStats {
+            pixels: n as u64,
+            rays: RayCounts {
+                primary: n as u64,
+                ..Default::default()
+            },
+        });
+        Ok(frame)
+    }
+
+    fn record(&self, stats: &RenderStats) {
+        self.pixels.fetch_add(stats.pixels, Ordering::Relaxed);
+        self.primary.fetch_add(stats.rays.primary, Ordering::Relaxed);
+        self.shadow.fetch_add(stats.rays.shadow, Ordering::Relaxed);
+        self.secondary
+            .fetch_add(stats.rays.secondary, Ordering::Relaxed);
+    }
+
+    pub(crate) fn tracer<'a>(&'a self, settings: &'a RenderSettings) -> Tracer<'a> {
+        let bg = Vec3::from(settings.background);
+        Tracer {
+            scene: &self.scene,
+            accel: self.accel.as_ref(),
+            materials: &self.materials,
+            material_of_mesh: &self.material_of_mesh,
+            lights: &self.lights,
+            indirect: self.indirect.as_deref(),
+            settings,
+            background: Vec3::from(sanitize_radiance(bg)),
+            scene_epsilon: self.scene_epsilon,
+        }
+    }
+
+    /// Trace a camera ray; the hit and its item-buffer entry (depth, id, class).
+    #[inline]
+    fn item(
+        &self,
+        tracer: &Tracer<'_>,
+        ray: camera::CameraRay,
+    ) -> (Option<SurfaceHit>, (f32, u32, MaterialClass)) {
+        match tracer.intersect(ray.origin, ray.direction, 0.0) {
+            None => (None, (f32::INFINITY, BACKGROUND_ID, MaterialClass::Diffuse)),
+            Some(hit) => {
+                let depth = hit.t * ray.depth_per_t;
+                let class = self.materials[hit.material as usize].class;
+                (Some(hit), (depth, hit.object_id, class))
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn render_pixel(
+        &self,
+        tracer: &Tracer<'_>,
+        rays: &CameraRays,
+        settings: &RenderSettings,
+        seed: u64,
+        index: usize,
+        offsets: &mut Vec<Vec2>,
+        counts: &mut RayCounts,
+    ) -> PixelOutput {
+        let w = rays.width() as usize;
+        let (px, py) = ((index % w) as f64, (index / w) as f64);
+        let mut sampler = Sampler::for_pixel(seed, index);
+        let mut light_offsets = [0.0f32; MAX_LIGHT_GROUPS];
+        for o in light_offsets
+            .iter_mut()
+            .take(self.lights.area_groups.len().min(MAX_LIGHT_GROUPS))
+        {
+            *o = sampler.next_1d();
+        }
+        let spp = settings.spp.max(1);
+        pixel_offsets(spp, &mut sampler, offsets);
+        let mut ctx = PathContext {
+            sampler,
+            counts: RayCounts::default(),
+            light_offsets,
+            sample_index: 0,
+            spp,
+        };
+
+        let centre = rays.ray(px + 0.5, py + 0.5);
+        let (centre_hit, (depth, object_id, class)) = self.item(tracer, centre);
+        ctx.counts.primary += 1;
+
+        let mut sum = Vec3::ZERO;
+        for (s, off) in offsets.iter().enumerate() {
+            ctx.sample_index = s as u32;
+            let (ray, hit) = if spp == 1 {
+                (centre, centre_hit)
+            } else {
+                let r = rays.ray(px + off.x as f64, py + off.y as f64);
+                ctx.counts.primary += 1;
+                (r, tracer.intersect(r.origin, r.direction, 0.0))
+            };
+            let l = match hit {
+                None => tracer.background,
+                Some(hit) => tracer.shade(&hit, -ray.direction, 0, Vec3::ONE, true, &mut ctx),
+            };
+            // Keep one bad sample from poisoning the pixel.
+            sum += Vec3::from(sanitize_radiance(l));
+        }
+        counts.add(&ctx.counts);
+        PixelOutput {
+            radiance: sanitize_radiance(sum / spp as f32),
+            depth,
+            object_id,
+            class,
+        }
+    }
+}
+
+/// Refuse settings that would make a render unboundedly slow.
+pub fn validate_settings(s: &RenderSettings) -> Result<()> {
+    if s.spp == 0 || s.spp > MAX_SPP {
+        return Err(Error::invalid(
+            "spp",
+            format!("samples per pixel must be in 1..={MAX_SPP}, got {}", s.spp),
+        ));
+    }
+    if s.light_samples == 0 || s.light_samples > MAX_LIGHT_SAMPLES {
+        return Err(Error::invalid(
+            "light_samples",
+            format!(
+                "light samples must be in 1..={MAX_LIGHT_SAMPLES}, got {}",
+                s.light_samples
+            ),
+        ));
+    }
+    if s.max_specular_depth > MAX_SPECULAR_DEPTH {
+        return Err(Error::invalid(
+            "max_specular_depth",
+            format!(
+                "specular depth must be at most {MAX_SPECULAR_DEPTH}, got {}",
+                s.max_specular_depth
+            ),
+        ));
+    }
+    if !s.background.iter().all(|v| v.is_finite() && *v >= 0.0) {
+        return Err(Error::invalid(
+            "background",
+            "background radiance must be finite and non-negative",
+        ));
+    }
+    Ok(())
+}

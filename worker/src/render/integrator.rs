@@ -1,0 +1,330 @@
+//! The light-transport integrator: Whitted-style recursive ray tracing with exact direct
+//! lighting.
+//!
+//! At each hit: emission (when the path may count it), direct light from punctual lights and
+//! stratified area-light samples with shadow rays through the diffuse and GGX lobes, an optional
+//! indirect-diffuse term from an [`IndirectDiffuse`] provider, and recursion through perfect
+//! mirrors, smooth dielectrics (Fresnel-weighted reflection and refraction, total internal
+//! reflection) and one GGX-sampled ray for glossy-class surfaces, up to `max_specular_depth`.
+//! A glossy-sampled ray does not count the emission it hits: light sampling already covered it.
+
+use glam::{Vec2, Vec3};
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::Scene;
+
+use super::accel::{Accel, make_ray};
+use super::light::{LightSet, MAX_LIGHT_GROUPS};
+use super::material::{
+    Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract,
+};
+use super::sampling::{Sampler, sample_ggx_half_vector, stratified_1d};
+use super::surface::SurfaceHit;
+
+/// Indirect diffuse illumination supplied from outside the ray tracer (the photon tracer's
+/// lighting mesh). Without one, diffuse surfaces receive direct light only.
+pub trait IndirectDiffuse: Send + Sync {
+    /// Indirect irradiance arriving at the side of `hit` the ray came from, W·m⁻² per channel.
+    /// The ray tracer adds `ρ_d/π · irradiance` to the outgoing radiance.
+    fn irradiance(&self, hit: &SurfaceHit) -> [f32; 3];
+}
+
+/// Paths whose throughput drops below this are not continued.
+const MIN_THROUGHPUT: f32 = 1e-4;
+
+/// Rays traced, by kind.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RayCounts {
+    /// Camera rays (including the pixel-centre item-buffer ray).
+    pub primary: u64,
+    /// Occlusion rays towards lights.
+    pub shadow: u64,
+    /// Mirror, glass and glossy rays.
+    pub secondary: u64,
+}
+
+impl RayCounts {
+    pub fn add(&mut self, o: &RayCounts) {
+        self.primary += o.primary;
+        self.shadow += o.shadow;
+        self.secondary += o.secondary;
+    }
+    pub fn total(&self) -> u64 {
+        self.primary + self.shadow + self.secondary
+    }
+}
+
+/// Per-pixel mutable state.
+pub struct PathContext {
+    pub sampler: Sampler,
+    pub counts: RayCounts,
+    /// Cranley–Patterson rotation of each area-light group's strata for this pixel.
+    pub light_offsets: [f32; MAX_LIGHT_GROUPS],
+    /// Index of the current camera sample within the pixel, and the pixel's sample count.
+    pub sample_index: u32,
+    pub spp: u32,
+}
+
+/// Read-only everything the integrator needs.
+pub struct Tracer<'a> {
+    pub scene: &'a Scene,
+    pub accel: &'a dyn Accel,
+    pub materials: &'a [ShadingMaterial],
+    pub material_of_mesh: &'a [u32],
+    pub lights: &'a LightSet,
+    pub indirect: Option<&'a dyn IndirectDiffuse>,
+    pub settings: &'a RenderSettings,
+    pub background: Vec3,
+    /// Ray-origin offset scale: 1e-5 of the scene diagonal.
+    pub scene_epsilon: f32,
+}
+
+impl Tracer<'_> {
+    /// Closest hit of a unit-direction ray, as a surface interaction.
+    #[inline]
+    pub fn intersect(&self, origin: Vec3, dir: Vec3, tmin: f32) -> Option<SurfaceHit> {
+        if !(origin.is_finite() && dir.is_finite()) || dir == Vec3::ZERO {
+            return None;
+        }
+        let ray = make_ray(origin, dir, tmin, f32::INFINITY);
+        let hit = self.accel.closest_hit(&ray)?;
+        let source = self.accel.source(hit.prim);
+        let material = self.material_of_mesh[source.mesh as usize];
+        Some(SurfaceHit::new(
+            self.scene, source, material, origin, dir, hit.t,
+        ))
+    }
+
+    /// Offset distance for a ray leaving point `p`.
+    #[inline]
+    fn epsilon_at(&self, p: Vec3) -> f32 {
+        self.scene_epsilon + p.abs().max_element() * 1e-6
+    }
+
+    /// Is the segment from `p` (offset along `ng` towards `wi`) to distance `dist` free?
+    #[inline]
+    fn visible(&self, p: Vec3, ng: Vec3, wi: Vec3, dist: f32, ctx: &mut PathContext) -> bool {
+        let eps = self.epsilon_at(p);
+        let origin = p + ng * eps;
+        let tmax = if dist.is_finite() {
+            dist * (1.0 - 1e-4) - 2.0 * eps
+        } else {
+            f32::INFINITY
+        };
+        if !(tmax > 0.0) {
+            return true;
+        }
+        ctx.counts.shadow += 1;
+        !self.accel.occluded(&make_ray(origin, wi, 0.0, tmax))
+    }
+
+    /// Radiance arriving at `origin` from direction `-dir` (unit `dir`).
+    pub fn radiance(
+        &self,
+        origin: Vec3,
+        dir: Vec3,
+        depth: u32,
+        throughput: Vec3,
+        count_emission: bool,
+        ctx: &mut PathContext,
+    ) -> Vec3 {
+        match self.intersect(origin, dir, 0.0) {
+            None => self.background,
+            Some(hit) => self.shade(&hit, -dir, depth, throughput, count_emission, ctx),
+        }
+    }
+
+    /// Outgoing radiance at `hit` towards `wo`.
+    pub fn shade(
+        &self,
+        hit: &SurfaceHit,
+        wo: Vec3,
+        depth: u32,
+        throughput: Vec3,
+        count_emission: bool,
+        ctx: &mut PathContext,
+    ) -> Vec3 {
+        let mat = &self.materials[hit.material as usize];
+        let mut l = Vec3::ZERO;
+        if count_emission && mat.emits_towards(hit.front_face) {
+            l += mat.emission;
+        }
+        let bsdf = mat.bsdf(hit.uv, &self.scene.textures);
+        let can_recurse = depth < self.settings.max_specular_depth;
+        let p = hit.position;
+        let ng = hit.geometric_normal;
+        let n = hit.shading_normal;
+
+        if let Some(mirror) = bsdf.mirror {
+            if can_recurse {
+                let t = throughput * mirror;
+                if t.max_element() >= MIN_THROUGHPUT {
+                    let mut r = reflect(wo, n);
+                    if r.dot(ng) <= 0.0 {
+                        r = reflect(wo, ng);
+                    }
+                    ctx.counts.secondary += 1;
+                    let o = p + ng * self.epsilon_at(p);
+                    l += mirror * self.radiance(o, r, depth + 1, t, true, ctx);
+                }
+            }
+            return l;
+        }
+
+        if bsdf.has_non_delta() {
+            l += self.direct_light(hit, &bsdf, wo, ctx);
+            if let Some(indirect) = self.indirect
+                && bsdf.diffuse.max_element() > 0.0
+            {
+                let e = Vec3::from(indirect.irradiance(hit));
+                if e.is_finite() {
+                    l += bsdf.diffuse * std::f32::consts::FRAC_1_PI * e.max(Vec3::ZERO);
+                }
+            }
+        }
+
+        if can_recurse && bsdf.trace_glossy && bsdf.has_glossy {
+            let h = sample_ggx_half_vector(n, bsdf.alpha, ctx.sampler.next_2d());
+            let (wi, w) = bsdf.glossy_sample_weight(n, wo, h);
+            let t = throughput * w;
+            if t.max_element() >= MIN_THROUGHPUT && wi.dot(ng) > 0.0 {
+                ctx.counts.secondary += 1;
+                let o = p + ng * self.epsilon_at(p);
+                l += w * self.radiance(o, wi, depth + 1, t, false, ctx);
+            }
+        }
+
+        if can_recurse && bsdf.transmission > 0.0 {
+            l += self.dielectric(hit, &bsdf, wo, depth, throughput, ctx);
+        }
+        l
+    }
+
+    /// Fresnel-weighted reflection and refraction at a smooth dielectric interface.
+    fn dielectric(
+        &self,
+        hit: &SurfaceHit,
+        bsdf: &Bsdf,
+        wo: Vec3,
+        depth: u32,
+        throughput: Vec3,
+        ctx: &mut PathContext,
+    ) -> Vec3 {
+        let p = hit.position;
+        let ng = hit.geometric_normal;
+        let n = hit.shading_normal;
+        let eps = self.epsilon_at(p);
+        // Entering through the front face, leaving through the back.
+        let eta = if hit.front_face {
+            1.0 / bsdf.ior
+        } else {
+            bsdf.ior
+        };
+        let cos_i = n.dot(wo).max(0.0);
+        let (fresnel, cos_t) = fresnel_dielectric(cos_i, eta);
+        let mut l = Vec3::ZERO;
+
+        let w_reflect = Vec3::splat(bsdf.transmission * fresnel);
+        let t = throughput * w_reflect;
+        if t.max_element() >= MIN_THROUGHPUT {
+            let mut r = reflect(wo, n);
+            if r.dot(ng) <= 0.0 {
+                r = reflect(wo, ng);
+            }
+            ctx.counts.secondary += 1;
+            l += w_reflect * self.radiance(p + ng * eps, r, depth + 1, t, true, ctx);
+        }
+
+        if fresnel < 1.0 {
+            let w_refract = bsdf.transmission_color * (bsdf.transmission * (1.0 - fresnel));
+            let t = throughput * w_refract;
+            if t.max_element() >= MIN_THROUGHPUT {
+                let mut d = refract(wo, n, eta, cos_t);
+                if d.dot(ng) >= 0.0 {
+                    // The shading normal bent the refraction outwards: refract about the face.
+                    let (_, cos_tg) = fresnel_dielectric(ng.dot(wo).max(0.0), eta);
+                    d = refract(wo, ng, eta, cos_tg);
+                }
+                if d.dot(ng) < 0.0 {
+                    ctx.counts.secondary += 1;
+                    l += w_refract * self.radiance(p - ng * eps, d, depth + 1, t, true, ctx);
+                }
+            }
+        }
+        l
+    }
+
+    /// Direct light through the diffuse and glossy lobes.
+    fn direct_light(&self, hit: &SurfaceHit, bsdf: &Bsdf, wo: Vec3, ctx: &mut PathContext) -> Vec3 {
+        let p = hit.position;
+        let ng = hit.geometric_normal;
+        let n = hit.shading_normal;
+        let mut l = Vec3::ZERO;
+
+        for light in &self.lights.punctual {
+            let Some(s) = light.illuminate(p) else {
+                continue;
+            };
+            let cos = n.dot(s.wi);
+            if cos <= 0.0 || ng.dot(s.wi) <= 0.0 {
+                continue;
+            }
+            let f = bsdf.eval(n, wo, s.wi);
+            let c = f * s.irradiance * cos;
+            if c.max_element() <= 0.0 {
+                continue;
+            }
+            if self.visible(p, ng, s.wi, s.distance, ctx) {
+                l += c;
+            }
+        }
+
+        let m = self.settings.light_samples.max(1);
+        let strata = ctx.spp.max(1).saturating_mul(m);
+        for (g, group) in self.lights.area_groups.iter().enumerate() {
+            let offset = ctx.light_offsets[g % MAX_LIGHT_GROUPS];
+            let inv_m = 1.0 / m as f32;
+            for j in 0..m {
+                let k = ctx.sample_index.saturating_mul(m).saturating_add(j);
+                let xi = ctx.sampler.next_2d();
+                let u = Vec2::new(stratified_1d(k % strata, strata, xi.x, offset), xi.y);
+                let Some(ls) = group.sample(u) else {
+                    continue;
+                };
+                let d = ls.position - p;
+                let dist2 = d.length_squared();
+                if !(dist2 > 0.0) {
+                    continue;
+                }
+                let dist = dist2.sqrt();
+                let wi = d / dist;
+                let cos_x = n.dot(wi);
+                if cos_x <= 0.0 || ng.dot(wi) <= 0.0 {
+                    continue;
+                }
+                let mut cos_l = -ls.normal.dot(wi);
+                if ls.double_sided {
+                    cos_l = cos_l.abs();
+                }
+                if cos_l <= 0.0 {
+                    continue;
+                }
+                let f = bsdf.eval(n, wo, wi);
+                let c = f * ls.radiance * (cos_x * cos_l * inv_m / (dist2 * ls.pdf_area));
+                if !(c.max_element() > 0.0) || !c.is_finite() {
+                    continue;
+                }
+                if self.visible(p, ng, wi, dist, ctx) {
+                    l += c;
+                }
+            }
+        }
+        l
+    }
+}
+
+/// Make a radiance value safe to store: NaN → 0, clamped to [0, MAX_RADIANCE].
+#[inline]
+pub fn sanitize_radiance(c: Vec3) -> [f32; 3] {
+    c.to_array()
+        .map(|v| if v.is_nan() { 0.0 } else { v.clamp(0.0, MAX_RADIANCE) })
+}

@@ -1,0 +1,403 @@
+//! Light sources: emissive triangles grouped into area lights, and glTF punctual lights.
+//!
+//! Area lights are sampled by area (a group's triangles share one radiance per mesh, so area is
+//! power), stratified over the unit interval so that the `light_samples` shadow rays of one
+//! camera sample spread across the light. Each emissive mesh is its own group, which gives every
+//! light its own samples; a scene with more than [`MAX_LIGHT_GROUPS`] emissive meshes pools them
+//! into one group sampled by power instead, so the cost per shading point stays bounded.
+
+use glam::{Vec2, Vec3};
+use glimpse_common::scene::{PunctualLight, Scene};
+
+use super::accel::{is_usable_triangle, triangle_positions};
+use super::material::{MAX_RADIANCE, ShadingMaterial};
+use super::sampling::uniform_triangle;
+
+/// Above this many emissive meshes, all emissive triangles form a single power-sampled group.
+pub const MAX_LIGHT_GROUPS: usize = 8;
+
+/// One emissive triangle.
+#[derive(Clone, Copy, Debug)]
+pub struct EmissiveTriangle {
+    pub p0: Vec3,
+    pub e1: Vec3,
+    pub e2: Vec3,
+    /// Unit face normal (winding front).
+    pub normal: Vec3,
+    pub area: f32,
+    /// Emitted radiance, W·sr⁻¹·m⁻².
+    pub radiance: Vec3,
+    pub double_sided: bool,
+}
+
+/// A set of emissive triangles sampled together.
+#[derive(Clone, Debug)]
+pub struct AreaLightGroup {
+    pub triangles: Vec<EmissiveTriangle>,
+    /// Cumulative selection probabilities, last = 1.
+    cdf: Vec<f32>,
+    /// Selection probability of each triangle.
+    pmf: Vec<f32>,
+}
+
+/// A point on an area light chosen for a shadow ray.
+#[derive(Clone, Copy, Debug)]
+pub struct LightSample {
+    pub position: Vec3,
+    pub normal: Vec3,
+    pub radiance: Vec3,
+    pub double_sided: bool,
+    /// Probability density per unit area of choosing this point.
+    pub pdf_area: f32,
+}
+
+fn luminance(c: Vec3) -> f32 {
+    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+}
+
+impl AreaLightGroup {
+    fn new(triangles: Vec<EmissiveTriangle>) -> Option<AreaLightGroup> {
+        let weights: Vec<f64> = triangles
+            .iter()
+            .map(|t| {
+                let sides = if t.double_sided { 2.0 } else { 1.0 };
+                t.area as f64 * luminance(t.radiance).max(1e-12) as f64 * sides
+            })
+            .collect();
+        let total: f64 = weights.iter().sum();
+        if !(total > 0.0 && total.is_finite()) {
+            return None;
+        }
+        let mut acc = 0.0;
+        let mut cdf = Vec::with_capacity(weights.len());
+        let mut pmf = Vec::with_capacity(weights.len());
+        for w in &weights {
+            acc += w;
+            cdf.push((acc / total) as f32);
+            pmf.push((w / total) as f32);
+        }
+        *cdf.last_mut()? = 1.0;
+        Some(AreaLightGroup {
+            triangles,
+            cdf,
+            pmf,
+        })
+    }
+
+    /// Choose a point: `u.x` picks the triangle (and is reused within it, keeping
+    /// stratification), `u.y` the rest.
+    #[inline]
+    pub fn sample(&self, u: Vec2) -> Option<LightSample> {
+        let i = self.cdf.partition_point(|&c| c <= u.x).min(self.cdf.len() - 1);
+        let lo = if i == 0 { 0.0 } else { self.cdf[i - 1] };
+        let p = self.pmf[i];
+        if p <= 0.0 {
+            return None;
+        }
+        let ux = ((u.x - lo) / p).clamp(0.0, 1.0);
+        let tri = &self.triangles[i];
+        let b = uniform_triangle(Vec2::new(ux, u.y));
+        Some(LightSample {
+            position: tri.p0 + tri.e1 * b.x + tri.e2 * b.y,
+            normal: tri.normal,
+            radiance: tri.radiance,
+            double_sided: tri.double_sided,
+            pdf_area: p / tri.area,
+        })
+    }
+}
+
+/// A punctual light's contribution at a shading point.
+#[derive(Clone, Copy, Debug)]
+pub struct PunctualSample {
+    /// Unit direction from the shading point towards the light.
+    pub wi: Vec3,
+    /// Distance to the light (∞ for directional lights).
+    pub distance: f32,
+    /// Irradiance on a surface facing the light, W·m⁻² (multiply by BRDF·cosθ).
+    pub irradiance: Vec3,
+}
+
+/// A sanitised punctual light.
+#[derive(Clone, Copy, Debug)]
+pub enum Punctual {
+    Point {
+        position: Vec3,
+        intensity: Vec3,
+        range: Option<f32>,
+    },
+    Spot {
+        position: Vec3,
+        direction: Vec3,
+        intensity: Vec3,
+        range: Option<f32>,
+        cos_inner: f32,
+        cos_outer: f32,
+    },
+    Directional {
+        /// Unit direction towards the light.
+        to_light: Vec3,
+        irradiance: Vec3,
+    },
+}
+
+fn clean_rgb(c: [f32; 3]) -> Vec3 {
+    Vec3::from(c.map(|v| if v.is_nan() || v <= 0.0 { 0.0 } else { v.min(MAX_RADIANCE) }))
+}
+
+fn clean_range(r: Option<f32>) -> Option<f32> {
+    r.filter(|r| r.is_finite() && *r > 0.0)
+}
+
+/// glTF `KHR_lights_punctual` recommended range window, times inverse-square falloff.
+#[inline]
+fn distance_falloff(d2: f32, range: Option<f32>) -> f32 {
+    let inv = 1.0 / d2.max(1e-12);
+    match range {
+        None => inv,
+        Some(r) => {
+            let q = d2 * d2 / (r * r * r * r);
+            let w = (1.0 - q).clamp(0.0, 1.0);
+            w * w * inv
+        }
+    }
+}
+
+impl Punctual {
+    pub fn new(light: &PunctualLight) -> Option<Punctual> {
+        let finite = |v: glam::Vec3| v.is_finite();
+        match *light {
+            PunctualLight::Point {
+                position,
+                intensity,
+                range,
+            } => finite(position).then_some(Punctual::Point {
+                position,
+                intensity: clean_rgb(intensity),
+                range: clean_range(range),
+            }),
+            PunctualLight::Spot {
+                position,
+                direction,
+                intensity,
+                range,
+                inner_cone_rad,
+                outer_cone_rad,
+            } => {
+                let direction = direction.normalize_or_zero();
+                if !finite(position) || direction == Vec3::ZERO {
+                    return None;
+                }
+                let outer = if outer_cone_rad.is_finite() {
+                    outer_cone_rad.clamp(0.0, std::f32::consts::FRAC_PI_2)
+                } else {
+                    std::f32::consts::FRAC_PI_4
+                };
+                let inner = if inner_cone_rad.is_finite() {
+                    inner_cone_rad.clamp(0.0, outer)
+                } else {
+                    0.0
+                };
+                Some(Punctual::Spot {
+                    position,
+                    direction,
+                    intensity: clean_rgb(intensity),
+                    range: clean_range(range),
+                    cos_inner: inner.cos(),
+                    cos_outer: outer.cos(),
+                })
+            }
+            PunctualLight::Directional {
+                direction,
+                irradiance,
+            } => {
+                let d = direction.normalize_or_zero();
+                (d != Vec3::ZERO).then_some(Punctual::Directional {
+                    to_light: -d,
+                    irradiance: clean_rgb(irradiance),
+                })
+            }
+        }
+    }
+
+    /// The light's contribution at `p`, `None` when it gives nothing there.
+    #[inline]
+    pub fn illuminate(&self, p: Vec3) -> Option<PunctualSample> {
+        match *self {
+            Punctual::Point {
+                position,
+                intensity,
+                range,
+            } => {
+                let d = position - p;
+                let d2 = d.length_squared();
+                let dist = d2.sqrt();
+                if !(dist > 0.0) {
+                    return None;
+                }
+                let e = intensity * distance_falloff(d2, range);
+                (e.max_element() > 0.0).then_some(PunctualSample {
+                    wi: d / dist,
+                    distance: dist,
+                    irradiance: e,
+                })
+            }
+            Punctual::Spot {
+                position,
+                direction,
+                intensity,
+                range,
+                cos_inner,
+                cos_outer,
+            } => {
+                let d = position - p;
+                let d2 = d.length_squared();
+                let dist = d2.sqrt();
+                if !(dist > 0.0) {
+                    return None;
+                }
+                let wi = d / dist;
+                let cd = direction.dot(-wi);
+                // glTF cone falloff: squared linear ramp in cosθ between the cones.
+                let cone = if cos_inner > cos_outer {
+                    let t = ((cd - cos_outer) / (cos_inner - cos_outer)).clamp(0.0, 1.0);
+                    t * t
+                } else if cd >= cos_outer {
+                    1.0
+                } else {
+                    0.0
+                };
+                let e = intensity * (cone * distance_falloff(d2, range));
+                (e.max_element() > 0.0).then_some(PunctualSample {
+                    wi,
+                    distance: dist,
+                    irradiance: e,
+                })
+            }
+            Punctual::Directional {
+                to_light,
+                irradiance,
+            } => (irradiance.max_element() > 0.0).then_some(PunctualSample {
+                wi: to_light,
+                distance: f32::INFINITY,
+                irradiance,
+            }),
+        }
+    }
+}
+
+/// All lights of a scene.
+#[derive(Clone, Debug, Default)]
+pub struct LightSet {
+    pub area_groups: Vec<AreaLightGroup>,
+    pub punctual: Vec<Punctual>,
+}
+
+impl LightSet {
+    /// `materials` are the sanitised scene materials; `material_of_mesh` the range-checked
+    /// material index of every mesh.
+    pub fn new(scene: &Scene, materials: &[ShadingMaterial], material_of_mesh: &[u32]) -> LightSet {
+        let mut groups: Vec<Vec<EmissiveTriangle>> = Vec::new();
+        for (mi, mesh) in scene.meshes.iter().enumerate() {
+            let mat = &materials[material_of_mesh[mi] as usize];
+            if !mat.is_emissive() {
+                continue;
+            }
+            let mut tris = Vec::new();
+            for idx in &mesh.indices {
+                let Some(p) = triangle_positions(&mesh.positions, idx) else {
+                    continue;
+                };
+                if !is_usable_triangle(p) {
+                    continue;
+                }
+                let e1 = p[1] - p[0];
+                let e2 = p[2] - p[0];
+                let c = e1.cross(e2);
+                let area = 0.5 * c.length();
+                if !(area > 0.0 && area.is_finite()) {
+                    continue;
+                }
+                tris.push(EmissiveTriangle {
+                    p0: p[0],
+                    e1,
+                    e2,
+                    normal: c.normalize(),
+                    area,
+                    radiance: mat.emission,
+                    double_sided: mat.double_sided,
+                });
+            }
+            if !tris.is_empty() {
+                groups.push(tris);
+            }
+        }
+        if groups.len() > MAX_LIGHT_GROUPS {
+            groups = vec![groups.into_iter().flatten().collect()];
+        }
+        LightSet {
+            area_groups: groups.into_iter().filter_map(AreaLightGroup::new).collect(),
+            punctual: scene.lights.iter().filter_map(Punctual::new).collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spot_cone_follows_gltf_falloff() {
+        let spot = Punctual::new(&PunctualLight::Spot {
+            position: Vec3::new(0.0, 2.0, 0.0),
+            direction: Vec3::NEG_Y,
+            intensity: [10.0; 3],
+            range: None,
+            inner_cone_rad: 0.2,
+            outer_cone_rad: 0.4,
+        })
+        .unwrap();
+        let on_axis = spot.illuminate(Vec3::ZERO).unwrap();
+        assert!((on_axis.irradiance.x - 10.0 / 4.0).abs() < 1e-5);
+        // Halfway (in cosθ) between the cones: (½)² of the axis value, times the distance ratio.
+        let c = 0.5 * (0.2f32.cos() + 0.4f32.cos());
+        let angle = c.acos();
+        let p = Vec3::new(2.0 * angle.tan(), 0.0, 0.0);
+        let s = spot.illuminate(p).unwrap();
+        let d2 = (Vec3::new(0.0, 2.0, 0.0) - p).length_squared();
+        assert!((s.irradiance.x - 0.25 * 10.0 / d2).abs() < 1e-4);
+        assert!(spot.illuminate(Vec3::new(5.0, 0.0, 0.0)).is_none());
+    }
+
+    #[test]
+    fn range_window_cuts_off_point_lights() {
+        let p = Punctual::new(&PunctualLight::Point {
+            position: Vec3::ZERO,
+            intensity: [1.0; 3],
+            range: Some(2.0),
+        })
+        .unwrap();
+        assert!(p.illuminate(Vec3::new(2.5, 0.0, 0.0)).is_none());
+        let near = p.illuminate(Vec3::new(0.1, 0.0, 0.0)).unwrap();
+        assert!((near.irradiance.x - 100.0).abs() < 0.1);
+    }
+
+    #[test]
+    fn area_sampling_is_area_weighted() {
+        let tri = |scale: f32| EmissiveTriangle {
+            p0: Vec3::ZERO,
+            e1: Vec3::X * scale,
+            e2: Vec3::Y * scale,
+            normal: Vec3::Z,
+            area: 0.5 * scale * scale,
+            radiance: Vec3::ONE,
+            double_sided: false,
+        };
+        let g = AreaLightGroup::new(vec![tri(1.0), tri(2.0)]).unwrap();
+        // Triangle areas 0.5 and 2: the first takes the first fifth of the unit interval.
+        let s = g.sample(Vec2::new(0.1, 0.5)).unwrap();
+        assert!((s.pdf_area - 0.2 / 0.5).abs() < 1e-5);
+        let s = g.sample(Vec2::new(0.5, 0.5)).unwrap();
+        assert!((s.pdf_area - 0.8 / 2.0).abs() < 1e-5);
+    }
+}
