@@ -188,6 +188,31 @@ impl Bvh2Accel {
     }
 }
 
+/// Barycentric slack: triangles are widened by this fraction so that a ray exactly through a
+/// shared edge (common in procedural scenes: pixel centres on a quad's diagonal) hits at least
+/// one of the two triangles. obvhs's own test rejects −0.0 weights and can miss both.
+const BARY_SLACK: f32 = 1e-6;
+
+/// Möller–Trumbore on obvhs's precomputed layout, with inclusive, slightly widened edges.
+/// Returns `t`, or ∞ for a miss.
+#[inline(always)]
+pub fn intersect_triangle(tri: &RtTriangle, ray: &Ray) -> f32 {
+    let c = tri.v0 - ray.origin;
+    let r = ray.direction.cross(c);
+    let det = tri.ng.dot(ray.direction);
+    let inv_det = 1.0 / det;
+    let u = r.dot(tri.e2) * inv_det;
+    let v = r.dot(tri.e1) * inv_det;
+    let w = 1.0 - u - v;
+    if det != 0.0 && u >= -BARY_SLACK && v >= -BARY_SLACK && w >= -BARY_SLACK {
+        let t = tri.ng.dot(c) * inv_det;
+        if t >= ray.tmin && t <= ray.tmax {
+            return t;
+        }
+    }
+    f32::INFINITY
+}
+
 /// The closest-hit closure shared by both layouts: keeps the nearest hit, ties to the earlier
 /// scene-order triangle.
 #[inline(always)]
@@ -197,7 +222,7 @@ fn closest_visitor<'a>(
     best: &'a mut Option<Hit>,
 ) -> impl FnMut(&Ray, usize) -> f32 + 'a {
     move |r: &Ray, id: usize| {
-        let t = tris[id].intersect(r);
+        let t = intersect_triangle(&tris[id], r);
         if t.is_finite() {
             let better = match *best {
                 None => true,
@@ -232,7 +257,7 @@ impl Accel for CwBvhAccel {
         let tris = &self.tris;
         !self
             .bvh
-            .ray_traverse_miss(*ray, |r, id| tris[id].intersect(r))
+            .ray_traverse_miss(*ray, |r, id| intersect_triangle(&tris[id], r))
     }
 
     fn source(&self, prim: u32) -> TriangleSource {
@@ -262,7 +287,7 @@ impl Accel for Bvh2Accel {
         let tris = &self.tris;
         !self
             .bvh
-            .ray_traverse_miss(*ray, |r, id| tris[id].intersect(r))
+            .ray_traverse_miss(*ray, |r, id| intersect_triangle(&tris[id], r))
     }
 
     fn source(&self, prim: u32) -> TriangleSource {

@@ -8,6 +8,7 @@
 //! * [`material`] — Lambert + GGX lobes, mirror, smooth dielectric.
 //! * [`light`] — area lights (emissive triangles) and punctual lights.
 //! * [`integrator`] — direct lighting, specular recursion, the [`IndirectDiffuse`] hook.
+//! * [`scenes`] — scenes built in code for tests and the benchmark.
 //!
 //! A [`Renderer`] is built once per scene (the BVH build is the expensive part) and shared by
 //! all threads. Every pixel draws its random numbers from a stream seeded by (seed, pixel
@@ -22,6 +23,7 @@ pub mod integrator;
 pub mod light;
 pub mod material;
 pub mod sampling;
+pub mod scenes;
 pub mod surface;
 
 use std::sync::Arc;

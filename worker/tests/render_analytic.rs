@@ -1,0 +1,354 @@
+//! Analytic checks of the ray tracer: closed-form answers for a point-lit diffuse plane, a
+//! mirror reflecting a known pattern, energy through a glass slab, and the irradiance of a small
+//! square area light.
+
+use std::sync::Arc;
+
+use glam::{DVec3, Vec3};
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::MaterialClass;
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::{Material, PunctualLight, Scene};
+use glimpse_worker::render::scenes::{SceneBuilder, quad};
+use glimpse_worker::render::{IndirectDiffuse, Renderer, SurfaceHit};
+
+fn camera(from: [f64; 3], at: [f64; 3], fov: f64, w: u32, h: u32) -> Camera {
+    Camera::look_at(DVec3::from(from), DVec3::from(at), DVec3::Y, fov, w, h).unwrap()
+}
+
+fn settings(spp: u32, light_samples: u32) -> RenderSettings {
+    RenderSettings {
+        spp,
+        light_samples,
+        max_specular_depth: 12,
+        background: [0.0; 3],
+    }
+}
+
+fn rel_err(a: f32, b: f32) -> f32 {
+    (a - b).abs() / b.abs().max(1e-6)
+}
+
+/// The world point a pixel's centre ray hit, from the frame's view depth.
+fn hit_point(cam: &Camera, x: u32, y: u32, depth: f32) -> Vec3 {
+    cam.unproject(x as f64 + 0.5, y as f64 + 0.5, depth as f64)
+        .as_vec3()
+}
+
+fn diffuse(rgb: [f32; 3]) -> Material {
+    Material {
+        base_color: rgb,
+        roughness: 1.0,
+        metallic: 0.0,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn diffuse_plane_under_point_light_matches_inverse_square_cosine_law() {
+    let albedo = [0.6f32, 0.5, 0.4];
+    let intensity = [10.0f32, 20.0, 30.0];
+    let light_pos = Vec3::new(0.7, 2.0, -0.3);
+    let mut b = SceneBuilder::new();
+    let m = b.material(diffuse(albedo));
+    let plane = b.mesh("plane", m, quad(Vec3::ZERO, Vec3::X * 5.0, Vec3::NEG_Z * 5.0));
+    b.light(PunctualLight::Point {
+        position: light_pos,
+        intensity,
+        range: None,
+    });
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 3.0, 4.0], [0.0, 0.0, -0.5], 50.0, 48, 36);
+    let frame = renderer.render(&cam, &settings(1, 1), 7).unwrap();
+
+    let mut checked = 0;
+    for y in 0..cam.height {
+        for x in 0..cam.width {
+            let i = frame.index(x, y);
+            if frame.object_id[i] != plane {
+                continue;
+            }
+            assert_eq!(frame.material_class[i], MaterialClass::Diffuse);
+            let p = hit_point(&cam, x, y, frame.depth[i]);
+            assert!(p.y.abs() < 1e-4, "the hit lies on the plane: {p}");
+            let d = light_pos - p;
+            let r2 = d.length_squared();
+            let cos = d.y / r2.sqrt();
+            for c in 0..3 {
+                let expected = albedo[c] / std::f32::consts::PI * intensity[c] * cos / r2;
+                let got = frame.radiance[i][c];
+                assert!(
+                    rel_err(got, expected) < 1e-3,
+                    "pixel ({x},{y}) channel {c}: {got} vs {expected}"
+                );
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked > 48 * 36 / 2, "only {checked} plane pixels");
+}
+
+#[test]
+fn mirror_reflects_a_known_pattern() {
+    let tint = [0.9f32, 0.8, 0.7];
+    let mut b = SceneBuilder::new();
+    let mirror = b.material(Material {
+        mirror: true,
+        mirror_color: tint,
+        ..Default::default()
+    });
+    let red = b.material(Material {
+        base_color: [0.0; 3],
+        emission: [5.0, 0.0, 0.0],
+        double_sided: false,
+        ..Default::default()
+    });
+    let green = b.material(Material {
+        base_color: [0.0; 3],
+        emission: [0.0, 5.0, 0.0],
+        double_sided: false,
+        ..Default::default()
+    });
+    // Mirror in z = 0 facing +z; the pattern at z = 4 facing −z, behind the camera.
+    let mirror_id = b.mesh("mirror", mirror, quad(Vec3::ZERO, Vec3::X * 3.0, Vec3::Y * 3.0));
+    b.mesh(
+        "left",
+        red,
+        quad(Vec3::new(-1.5, 0.0, 4.0), Vec3::X * 1.5, Vec3::NEG_Y * 3.0),
+    );
+    b.mesh(
+        "right",
+        green,
+        quad(Vec3::new(1.5, 0.0, 4.0), Vec3::X * 1.5, Vec3::NEG_Y * 3.0),
+    );
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.3, 0.2, 2.0], [0.0, 0.0, 0.0], 60.0, 40, 30);
+    let frame = renderer.render(&cam, &settings(1, 1), 3).unwrap();
+
+    let (mut reds, mut greens) = (0, 0);
+    for y in 0..cam.height {
+        for x in 0..cam.width {
+            let i = frame.index(x, y);
+            let d = cam.ray_through(x as f64 + 0.5, y as f64 + 0.5).normalize();
+            let o = cam.position;
+            // Independent expectation: hit z = 0, reflect, hit z = 4.
+            let t = -o.z / d.z;
+            let p = o + d * t;
+            if p.x.abs() > 2.95 || p.y.abs() > 2.95 {
+                continue;
+            }
+            assert_eq!(frame.object_id[i], mirror_id);
+            assert_eq!(frame.material_class[i], MaterialClass::Mirror);
+            let r = DVec3::new(d.x, d.y, -d.z);
+            let s = (4.0 - p.z) / r.z;
+            let q = p + r * s;
+            let got = frame.radiance[i];
+            if q.x.abs() < 0.05 || q.x.abs() > 2.95 || q.y.abs() > 2.95 {
+                continue;
+            }
+            let expected = if q.x < 0.0 {
+                reds += 1;
+                [5.0 * tint[0], 0.0, 0.0]
+            } else {
+                greens += 1;
+                [0.0, 5.0 * tint[1], 0.0]
+            };
+            for c in 0..3 {
+                assert!(
+                    (got[c] - expected[c]).abs() < 1e-5,
+                    "pixel ({x},{y}): {got:?} vs {expected:?}"
+                );
+            }
+        }
+    }
+    assert!(reds > 100 && greens > 100, "reds {reds}, greens {greens}");
+}
+
+/// A closed box of glass, `half` extents, centred at `c`.
+fn glass_box(b: &mut SceneBuilder, material: u32, c: Vec3, half: Vec3) -> u32 {
+    let mut mesh = glimpse_common::scene::Mesh::default();
+    let faces = [
+        (Vec3::Z, Vec3::X, Vec3::Y),
+        (Vec3::NEG_Z, Vec3::NEG_X, Vec3::Y),
+        (Vec3::X, Vec3::NEG_Z, Vec3::Y),
+        (Vec3::NEG_X, Vec3::Z, Vec3::Y),
+        (Vec3::Y, Vec3::X, Vec3::NEG_Z),
+        (Vec3::NEG_Y, Vec3::X, Vec3::Z),
+    ];
+    for (n, u, v) in faces {
+        let q = quad(c + n * half, u * half, v * half);
+        let base = mesh.positions.len() as u32;
+        mesh.positions.extend(q.positions);
+        mesh.indices
+            .extend(q.indices.iter().map(|t| t.map(|i| i + base)));
+    }
+    b.mesh("glass", material, mesh)
+}
+
+fn glass() -> Material {
+    Material {
+        base_color: [1.0; 3],
+        roughness: 0.0,
+        transmission: 1.0,
+        ior: 1.5,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn glass_slab_conserves_energy_in_a_uniform_surround() {
+    let mut b = SceneBuilder::new();
+    let g = b.material(glass());
+    let id = glass_box(&mut b, g, Vec3::ZERO, Vec3::new(2.0, 2.0, 0.1));
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let background = [0.7f32, 0.5, 0.3];
+    let s = RenderSettings {
+        background,
+        ..settings(1, 1)
+    };
+    for from in [[0.0, 0.0, 3.0], [0.8, 0.4, 3.0], [-1.0, -0.6, 2.5]] {
+        let cam = camera(from, [0.0, 0.0, 0.0], 30.0, 24, 18);
+        let frame = renderer.render(&cam, &s, 1).unwrap();
+        let mut glass_pixels = 0;
+        for (i, l) in frame.radiance.iter().enumerate() {
+            if frame.object_id[i] == id {
+                glass_pixels += 1;
+                assert_eq!(frame.material_class[i], MaterialClass::Transmissive);
+            }
+            for c in 0..3 {
+                assert!(
+                    rel_err(l[c], background[c]) < 1e-3,
+                    "pixel {i}: {l:?} vs background {background:?}"
+                );
+            }
+        }
+        assert!(glass_pixels > 24 * 18 / 2);
+    }
+}
+
+#[test]
+fn glass_slab_transmits_per_fresnel_at_normal_incidence() {
+    let le = 4.0f32;
+    let mut b = SceneBuilder::new();
+    let g = b.material(glass());
+    let panel = b.material(Material {
+        base_color: [0.0; 3],
+        emission: [le; 3],
+        double_sided: false,
+        ..Default::default()
+    });
+    glass_box(&mut b, g, Vec3::ZERO, Vec3::new(2.0, 2.0, 0.1));
+    b.mesh(
+        "panel",
+        panel,
+        quad(Vec3::new(0.0, 0.0, -2.0), Vec3::X * 3.0, Vec3::Y * 3.0),
+    );
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 0.0, 3.0], [0.0, 0.0, 0.0], 2.0, 8, 8);
+    let frame = renderer.render(&cam, &settings(1, 1), 1).unwrap();
+    // Two interfaces with all internal reflections: T = (1 − R)² / (1 − R²) = (1 − R)/(1 + R).
+    let r = 0.04f32;
+    let expected = le * (1.0 - r) / (1.0 + r);
+    for l in &frame.radiance {
+        assert!(
+            rel_err(l[0], expected) < 1e-3,
+            "{l:?} vs {expected} (no slab would give {le})"
+        );
+    }
+}
+
+/// Irradiance at `p` (surface normal `n`) from a uniform polygonal emitter of radiance `le`
+/// (Lambert's closed form: E = L/2 · Σ Θ_i · n·(a_i × a_{i+1})/|a_i × a_{i+1}|).
+fn polygon_irradiance(p: Vec3, n: Vec3, verts: &[Vec3], le: f32) -> f32 {
+    let mut sum = 0.0f64;
+    for i in 0..verts.len() {
+        let a = (verts[i] - p).as_dvec3().normalize();
+        let b = (verts[(i + 1) % verts.len()] - p).as_dvec3().normalize();
+        let theta = a.dot(b).clamp(-1.0, 1.0).acos();
+        let g = a.cross(b).normalize();
+        sum += theta * n.as_dvec3().dot(g);
+    }
+    (0.5 * le as f64 * sum.abs()) as f32
+}
+
+#[test]
+fn small_square_area_light_irradiance_matches_closed_form() {
+    let le = 30.0f32;
+    let albedo = 0.5f32;
+    let mut b = SceneBuilder::new();
+    let floor = b.material(diffuse([albedo; 3]));
+    let light = b.material(Material {
+        base_color: [0.0; 3],
+        emission: [le; 3],
+        double_sided: false,
+        ..Default::default()
+    });
+    let plane = b.mesh("floor", floor, quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0));
+    let centre = Vec3::new(0.2, 1.0, -0.1);
+    let half = 0.1f32;
+    // Facing down (X × Z = −Y).
+    b.mesh(
+        "light",
+        light,
+        quad(centre, Vec3::X * half, Vec3::Z * half),
+    );
+    let verts = [
+        centre + Vec3::new(-half, 0.0, -half),
+        centre + Vec3::new(half, 0.0, -half),
+        centre + Vec3::new(half, 0.0, half),
+        centre + Vec3::new(-half, 0.0, half),
+    ];
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 1.5, 2.5], [0.0, 0.0, -0.2], 40.0, 24, 18);
+    // One sample at each pixel centre (so the expectation is the centre's irradiance), 1024
+    // stratified shadow rays.
+    let frame = renderer.render(&cam, &settings(1, 1024), 11).unwrap();
+    let mut checked = 0;
+    let mut max_err = 0.0f32;
+    for y in 0..cam.height {
+        for x in 0..cam.width {
+            let i = frame.index(x, y);
+            if frame.object_id[i] != plane {
+                continue;
+            }
+            let p = hit_point(&cam, x, y, frame.depth[i]);
+            let e = polygon_irradiance(p, Vec3::Y, &verts, le);
+            let expected = albedo / std::f32::consts::PI * e;
+            let got = frame.radiance[i][0];
+            let err = rel_err(got, expected);
+            max_err = max_err.max(err);
+            assert!(err < 0.01, "pixel ({x},{y}) at {p}: {got} vs {expected}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 100, "checked {checked}");
+    println!("max relative error {max_err}");
+}
+
+struct ConstantIrradiance([f32; 3]);
+
+impl IndirectDiffuse for ConstantIrradiance {
+    fn irradiance(&self, _hit: &SurfaceHit) -> [f32; 3] {
+        self.0
+    }
+}
+
+#[test]
+fn indirect_diffuse_provider_adds_albedo_over_pi_times_irradiance() {
+    let mut b = SceneBuilder::new();
+    let m = b.material(diffuse([0.5, 0.25, 1.0]));
+    b.mesh("plane", m, quad(Vec3::ZERO, Vec3::X * 5.0, Vec3::NEG_Z * 5.0));
+    let scene: Scene = b.build();
+    let renderer = Renderer::new(Arc::new(scene))
+        .unwrap()
+        .with_indirect(Arc::new(ConstantIrradiance([2.0, 4.0, 1.0])));
+    let cam = camera([0.0, 2.0, 0.0], [0.0, 0.0, -0.01], 30.0, 8, 8);
+    let frame = renderer.render(&cam, &settings(1, 1), 0).unwrap();
+    let pi = std::f32::consts::PI;
+    for l in &frame.radiance {
+        assert!(rel_err(l[0], 0.5 * 2.0 / pi) < 1e-5);
+        assert!(rel_err(l[1], 0.25 * 4.0 / pi) < 1e-5);
+        assert!(rel_err(l[2], 1.0 / pi) < 1e-5);
+    }
+}
+
