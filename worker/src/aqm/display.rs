@@ -1,0 +1,204 @@
+//! Sanitisation (spec §3.2), luminance, shared exposure and the display model (§3.3), and the
+//! area-average downscale (§3.4): radiance in, displayed luminance L (cd/m²) out.
+
+use glimpse_common::aqm_params::{AqmParams, DisplayModel};
+use rayon::prelude::*;
+
+/// Rec.709 luminance of linear RGB.
+#[inline]
+pub fn luminance(rgb: [f32; 3]) -> f32 {
+    0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2]
+}
+
+/// NaN and −∞ → 0, negatives → 0, +∞ kept (the display clips it). Returns the value and
+/// whether it was non-finite.
+#[inline]
+pub fn sanitize(v: f32) -> (f32, bool) {
+    if v.is_nan() {
+        (0.0, true)
+    } else if v == f32::INFINITY {
+        (v, true)
+    } else if v == f32::NEG_INFINITY {
+        (0.0, true)
+    } else {
+        (v.max(0.0), false)
+    }
+}
+
+/// Sanitised luminance of one image and the number of pixels that had a non-finite value.
+pub fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
+    let out: Vec<(f32, bool)> = match pixels {
+        super::Pixels::Rgb(p) => p
+            .par_iter()
+            .map(|c| {
+                let (r, a) = sanitize(c[0]);
+                let (g, b) = sanitize(c[1]);
+                let (bl, d) = sanitize(c[2]);
+                (luminance([r, g, bl]), a || b || d)
+            })
+            .collect(),
+        super::Pixels::Luminance(p) => p.par_iter().map(|&v| sanitize(v)).collect(),
+    };
+    let bad = out.iter().filter(|x| x.1).count();
+    (out.into_iter().map(|x| x.0).collect(), bad)
+}
+
+/// Linear-interpolated percentile `q` ∈ [0, 1] of `v` (reordered in place).
+pub fn percentile(v: &mut [f32], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let pos = q * (v.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let frac = pos - lo as f64;
+    let (_, &mut a, rest) = v.select_nth_unstable_by(lo, |x, y| x.total_cmp(y));
+    let b = if frac > 0.0 && !rest.is_empty() {
+        rest.iter().copied().fold(f32::INFINITY, f32::min)
+    } else {
+        a
+    };
+    a as f64 + frac * (b as f64 - a as f64)
+}
+
+/// The exposure e shared by both images: the given one, or `1 / Y_white` with `Y_white` the
+/// 99.5th percentile of the finite values of both images (1 if that is ≤ 0). The
+/// `Absolute` display uses 1 when not given.
+pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
+    if let Some(e) = params.exposure {
+        return e;
+    }
+    if params.display == DisplayModel::Absolute {
+        return 1.0;
+    }
+    let mut union: Vec<f32> = ya
+        .iter()
+        .chain(yb.iter())
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
+    let white = percentile(&mut union, 0.995);
+    if white > 0.0 { 1.0 / white } else { 1.0 }
+}
+
+/// Displayed luminance of every pixel, in place.
+pub fn apply_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
+    let e32 = e as f32;
+    match params.display {
+        DisplayModel::Clipped => {
+            let black = params.black_luminance as f32;
+            let range = (params.peak_luminance - params.black_luminance) as f32;
+            let amb = params.ambient_luminance as f32;
+            y.par_iter_mut().for_each(|v| {
+                let x = (*v * e32).clamp(0.0, 1.0);
+                let x = if x.is_nan() { 0.0 } else { x };
+                *v = black + range * x + amb;
+            });
+        }
+        DisplayModel::Absolute => {
+            let amb = params.ambient_luminance as f32;
+            y.par_iter_mut().for_each(|v| {
+                let x = if *v == f32::INFINITY { max_finite } else { *v };
+                let l = x * e32;
+                *v = if l.is_finite() { l } else { f32::MAX } + amb;
+            });
+        }
+    }
+}
+
+/// Largest finite value of two images (0 if none).
+pub fn max_finite(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .chain(b)
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(0.0, f32::max)
+}
+
+/// Area-average (box-integration) resampling weights from `n_in` to `n_out` samples:
+/// for each output sample, the (input index, weight) pairs, weights summing to 1.
+pub fn box_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
+    let scale = n_in as f64 / n_out as f64;
+    (0..n_out)
+        .map(|o| {
+            let x0 = o as f64 * scale;
+            let x1 = (o + 1) as f64 * scale;
+            let mut w = Vec::new();
+            let mut i = x0.floor() as usize;
+            while (i as f64) < x1 && i < n_in {
+                let lo = x0.max(i as f64);
+                let hi = x1.min(i as f64 + 1.0);
+                if hi > lo {
+                    w.push((i, ((hi - lo) / scale) as f32));
+                }
+                i += 1;
+            }
+            w
+        })
+        .collect()
+}
+
+/// Separable box resampling of a `h × w` map of `C`-vectors to `ho × wo`.
+pub fn box_resample<const C: usize>(
+    src: &[[f32; C]],
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+) -> Vec<[f32; C]> {
+    let wx = box_weights(w, wo);
+    let wy = box_weights(h, ho);
+    // Horizontal pass: h × wo.
+    let mut tmp = vec![[0f32; C]; h * wo];
+    tmp.par_chunks_mut(wo).enumerate().for_each(|(y, row)| {
+        for (o, ws) in wx.iter().enumerate() {
+            let mut acc = [0f32; C];
+            for &(i, wt) in ws {
+                for c in 0..C {
+                    acc[c] += wt * src[y * w + i][c];
+                }
+            }
+            row[o] = acc;
+        }
+    });
+    let mut out = vec![[0f32; C]; ho * wo];
+    out.par_chunks_mut(wo).enumerate().for_each(|(o, row)| {
+        for &(i, wt) in &wy[o] {
+            for (x, v) in row.iter_mut().enumerate() {
+                for c in 0..C {
+                    v[c] += wt * tmp[i * wo + x][c];
+                }
+            }
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_weights_sum_to_one_and_average() {
+        for (n, m) in [(10, 3), (1024, 256), (7, 7), (5, 2)] {
+            for ws in box_weights(n, m) {
+                let s: f32 = ws.iter().map(|w| w.1).sum();
+                assert!((s - 1.0).abs() < 1e-5);
+            }
+        }
+        let src: Vec<[f32; 1]> = (0..16).map(|i| [i as f32]).collect();
+        let out = box_resample(&src, 4, 4, 2, 2);
+        assert_eq!(out, vec![[2.5], [4.5], [10.5], [12.5]]);
+    }
+
+    #[test]
+    fn sanitize_and_percentile() {
+        assert_eq!(sanitize(f32::NAN), (0.0, true));
+        assert_eq!(sanitize(f32::NEG_INFINITY), (0.0, true));
+        assert_eq!(sanitize(-3.0), (0.0, false));
+        assert_eq!(sanitize(f32::INFINITY), (f32::INFINITY, true));
+        let mut v: Vec<f32> = (0..=200).map(|i| i as f32).collect();
+        assert!((percentile(&mut v, 0.995) - 199.0).abs() < 1e-9);
+        let mut v = vec![0.0, 10.0];
+        assert!((percentile(&mut v, 0.5) - 5.0).abs() < 1e-9);
+    }
+}
