@@ -1,0 +1,262 @@
+//! The coordinator's domain types: jobs, tasks, leases, workers and job events, as the
+//! scheduler holds them in memory and the [`crate::store`] journals them. The gRPC messages
+//! are mapped to and from these in [`crate::convert`] only.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+/// Milliseconds since the Unix epoch (wall clock; used for display and journal timestamps).
+pub type UnixMs = i64;
+
+pub fn now_unix_ms() -> UnixMs {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "queued" => JobState::Queued,
+            "running" => JobState::Running,
+            "succeeded" => JobState::Succeeded,
+            "failed" => JobState::Failed,
+            "cancelled" => JobState::Cancelled,
+            _ => return None,
+        })
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskState {
+    /// Waiting for a worker.
+    Queued,
+    /// Leased to a worker.
+    Running,
+    Succeeded,
+    /// Out of attempts (or failed permanently).
+    Failed,
+    /// Its job ended before it ran to completion.
+    Cancelled,
+}
+
+impl TaskState {
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            TaskState::Succeeded | TaskState::Failed | TaskState::Cancelled
+        )
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TaskState::Queued => "queued",
+            TaskState::Running => "running",
+            TaskState::Succeeded => "succeeded",
+            TaskState::Failed => "failed",
+            TaskState::Cancelled => "cancelled",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "queued" => TaskState::Queued,
+            "running" => TaskState::Running,
+            "succeeded" => TaskState::Succeeded,
+            "failed" => TaskState::Failed,
+            "cancelled" => TaskState::Cancelled,
+            _ => return None,
+        })
+    }
+}
+
+/// What a task does; mirrors `glimpse.v1.TaskKind`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskKind {
+    RayTrace,
+    Warp,
+    Photon,
+    Aqm,
+    Composite,
+    Reconstruct,
+    Noop,
+}
+
+impl TaskKind {
+    pub const ALL: [TaskKind; 7] = [
+        TaskKind::RayTrace,
+        TaskKind::Warp,
+        TaskKind::Photon,
+        TaskKind::Aqm,
+        TaskKind::Composite,
+        TaskKind::Reconstruct,
+        TaskKind::Noop,
+    ];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TaskKind::RayTrace => "ray_trace",
+            TaskKind::Warp => "warp",
+            TaskKind::Photon => "photon",
+            TaskKind::Aqm => "aqm",
+            TaskKind::Composite => "composite",
+            TaskKind::Reconstruct => "reconstruct",
+            TaskKind::Noop => "noop",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        TaskKind::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// One job as journalled.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    pub id: String,
+    pub name: String,
+    /// Empty: none (every submission creates a job).
+    pub idempotency_key: String,
+    pub job_toml: String,
+    pub base_dir: String,
+    /// The plan's name (`full`, …).
+    pub mode: String,
+    pub frames: u32,
+    pub priority: i32,
+    /// Global submission order (FIFO among equal priorities).
+    pub seq: u64,
+    pub state: JobState,
+    /// Why the job failed or was cancelled.
+    pub reason: String,
+    pub submitted_unix_ms: UnixMs,
+    pub finished_unix_ms: UnixMs,
+    /// Cache key of every finished frame ("" while not done), one per frame.
+    pub frame_keys: Vec<String>,
+    /// The plan's own state (JSON), journalled with every step so that a plan whose tasks
+    /// come from earlier results resumes after a restart.
+    pub plan_state: String,
+}
+
+/// The lease a running task is held under.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Lease {
+    pub lease_id: String,
+    pub worker_id: String,
+    /// The holder's session epoch when the lease was granted (or re-bound on re-register).
+    pub epoch: u64,
+    pub granted_unix_ms: UnixMs,
+}
+
+/// One task as journalled.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskRecord {
+    pub id: String,
+    pub job_id: String,
+    pub kind: TaskKind,
+    /// Plan stage for progress display ("frames", "keyframes", "aqm", …).
+    pub stage: String,
+    pub params_json: String,
+    pub input_keys: Vec<String>,
+    pub output_keys: Vec<String>,
+    pub priority: i32,
+    /// Global creation order.
+    pub seq: u64,
+    pub state: TaskState,
+    /// Leases granted so far; the current lease is attempt `attempt`.
+    pub attempt: u32,
+    /// Failures that count against `max_attempts` (task faults and lease expiries).
+    pub failures: u32,
+    pub max_attempts: u32,
+    pub lease: Option<Lease>,
+    /// Workers this task failed on; it is not retried there while others can run it.
+    pub failed_workers: Vec<String>,
+    /// The attempt whose completion was accepted (0: none).
+    pub completed_attempt: u32,
+    pub result_json: String,
+    pub error: String,
+    pub worker_id: String,
+    pub cpu_seconds: f64,
+    pub wall_seconds: f64,
+}
+
+/// A worker as journalled (so ids and epochs survive a coordinator restart).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorkerRecord {
+    pub id: String,
+    pub hostname: String,
+    pub threads: u32,
+    pub capabilities: Vec<TaskKind>,
+    pub epoch: u64,
+    pub tasks_completed: u64,
+    pub tasks_failed: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LogLevel {
+    Debug,
+    Info,
+    Warn,
+    Error,
+}
+
+/// A decision a plan took from a task result ("segment 3 split, d_AQM 14.2 %").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Decision {
+    pub stage: String,
+    pub message: String,
+    pub detail: BTreeMap<String, String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LogLine {
+    pub unix_ms: UnixMs,
+    pub level: LogLevel,
+    pub message: String,
+    pub worker_id: String,
+    pub task_id: String,
+}
+
+/// A journalled job event; progress snapshots are derived, never journalled.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventBody {
+    Decision(Decision),
+    Log(LogLine),
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EventRecord {
+    pub job_id: String,
+    /// Monotone per job.
+    pub sequence: u64,
+    pub body: EventBody,
+}

@@ -1,0 +1,87 @@
+//! Job plans: how a job becomes tasks. A plan produces the initial tasks from the job spec
+//! and turns every task result into new tasks, decisions and, eventually, the job's end. The
+//! scheduler journals a result and the step the plan derived from it in one transaction, so
+//! plans whose tasks depend on earlier results (walkthrough: an AQM result decides a split;
+//! dynamic: another decides photon doubling) survive coordinator restarts.
+//!
+//! Plans are pure: they read the job and the completed task and return a [`PlanStep`]; state
+//! they need across steps lives in `JobRecord::plan_state` (JSON), which the step replaces.
+
+mod full;
+mod noop;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use glimpse_common::task::{TaskOutcome, TaskParams};
+
+pub use full::{FullPlan, frame_in_cache, frame_key};
+pub use noop::NoopPlan;
+
+use crate::jobspec::JobSummary;
+use crate::model::{Decision, JobRecord, TaskKind, TaskRecord};
+
+/// What a plan sees of its job.
+pub struct JobContext<'a> {
+    pub job: &'a JobRecord,
+    pub summary: &'a JobSummary,
+    /// The shared frame cache as the coordinator sees it (to skip frames already there).
+    pub cache_dir: &'a Path,
+    /// Tasks of the job not yet terminal, not counting the one just completed.
+    pub open_tasks: usize,
+}
+
+/// A task a plan asks for.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NewTask {
+    pub kind: TaskKind,
+    /// Progress stage ("frames", "keyframes", "aqm", …).
+    pub stage: String,
+    pub params: TaskParams,
+    pub input_keys: Vec<String>,
+    pub output_keys: Vec<String>,
+    /// Added to the job's priority (a plan runs critical-path tasks first).
+    pub priority_offset: i32,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum PlanEnd {
+    Succeeded,
+    Failed(String),
+}
+
+/// What a plan decided from the spec or from one result.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlanStep {
+    pub new_tasks: Vec<NewTask>,
+    pub decisions: Vec<Decision>,
+    /// Frames finished by this step: (frame index, cache key).
+    pub frames_done: Vec<(u32, String)>,
+    /// Replaces `JobRecord::plan_state` when set.
+    pub plan_state: Option<String>,
+    /// The job ends after this step.
+    pub done: Option<PlanEnd>,
+}
+
+/// A completed task as the plan receives it.
+pub struct CompletedTask<'a> {
+    pub task: &'a TaskRecord,
+    pub params: TaskParams,
+    pub outcome: TaskOutcome,
+}
+
+pub trait Plan: Send + Sync {
+    fn name(&self) -> &'static str;
+    /// The first tasks of a job (and frames found already done).
+    fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep;
+    /// What follows from one accepted task result.
+    fn on_task_complete(&self, ctx: &JobContext<'_>, done: &CompletedTask<'_>) -> PlanStep;
+}
+
+/// The plan for a job's mode. Modes whose plans are not built yet run `full`.
+pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
+    match mode {
+        "noop" => Arc::new(NoopPlan),
+        _ => Arc::new(FullPlan),
+    }
+}
