@@ -1,7 +1,168 @@
-//! The worker process (being written).
+//! The stateless worker process, `glimpse-worker`.
+//!
+//! All of its state is the shared cache and the coordinator: it registers, long-polls for
+//! leases, heartbeats, runs each task on a dedicated rayon pool, writes the task's outputs
+//! atomically to the cache under their content keys and only then reports completion.
+//!
+//! * [`session`] — the protocol loop (register, lease, heartbeat, report, shutdown).
+//! * [`execute`] — running one task: parameters, per-job scene + BVH cache, cancellable tracing.
+//! * [`kernels`] — the adapter to the job spec, scene loaders, ray tracer and frame cache.
+//! * [`connect`] — the coordinator channel, TLS and bearer tokens (shared with `glimpse`).
+//! * [`sys`] — CPU time and free disk space from the OS.
+
+pub mod connect;
+pub mod execute;
+pub mod kernels;
+pub mod session;
+pub mod sys;
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::Parser;
+
+use connect::Secret;
+pub use session::{Exit, WorkerConfig};
+
+/// Exit code when the coordinator refuses the worker's token.
+pub const EXIT_UNAUTHENTICATED: u8 = 2;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Text on a terminal, JSON otherwise.
+    Auto,
+    Text,
+    Json,
+}
+
+/// A stateless Glimpse worker: leases tasks from a coordinator and writes their results to the
+/// shared frame cache.
+#[derive(Parser)]
+#[command(name = "glimpse-worker", version)]
+pub struct WorkerArgs {
+    /// Coordinator gRPC URL, e.g. http://127.0.0.1:7300 (https:// with --ca-cert for TLS).
+    #[arg(long, env = "GLIMPSE_COORDINATOR")]
+    pub coordinator: String,
+    /// The shared frame cache directory (the same storage the coordinator and other workers
+    /// see, e.g. an NFS mount).
+    #[arg(long, env = "GLIMPSE_CACHE")]
+    pub cache: PathBuf,
+    /// Ray-tracing threads (default: all cores).
+    #[arg(long, env = "GLIMPSE_WORKER_THREADS")]
+    pub threads: Option<usize>,
+    /// File holding the worker token (takes precedence over GLIMPSE_WORKER_TOKEN).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Worker token; prefer --token-file or the environment over the command line.
+    #[arg(long, env = "GLIMPSE_WORKER_TOKEN", hide_env_values = true)]
+    pub token: Option<Secret>,
+    /// PEM CA certificate to verify the coordinator's TLS certificate.
+    #[arg(long)]
+    pub ca_cert: Option<PathBuf>,
+    /// Name reported to the coordinator (default: the host name).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Longest wait of one lease request, milliseconds.
+    #[arg(long, default_value_t = 5000)]
+    pub lease_wait_ms: u64,
+    /// Do not lease while the cache has fewer free bytes than this.
+    #[arg(long, default_value_t = 256 * 1024 * 1024)]
+    pub min_free_bytes: u64,
+    /// After SIGTERM, seconds the current task may still run before it is released.
+    #[arg(long, default_value_t = 60)]
+    pub drain_timeout_s: u64,
+    /// Log format on stderr (filter with RUST_LOG, default info).
+    #[arg(long, value_enum, default_value_t = LogFormat::Auto)]
+    pub log_format: LogFormat,
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let json = match format {
+        LogFormat::Auto => !std::io::stderr().is_terminal(),
+        LogFormat::Text => false,
+        LogFormat::Json => true,
+    };
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if json {
+        builder.json().flatten_event(true).try_init()
+    } else {
+        builder.try_init()
+    };
+}
+
+fn hostname() -> String {
+    std::env::var("HOSTNAME")
+        .ok()
+        .filter(|h| !h.is_empty())
+        .or_else(|| {
+            std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .ok()
+                .map(|h| h.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+impl WorkerArgs {
+    pub fn into_config(self) -> anyhow::Result<WorkerConfig> {
+        let threads = self.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        });
+        anyhow::ensure!(threads >= 1, "--threads must be at least 1");
+        Ok(WorkerConfig {
+            coordinator: connect::normalize_url(&self.coordinator),
+            cache_dir: self.cache,
+            threads,
+            token: connect::resolve_token(self.token.as_ref(), self.token_file.as_deref())?,
+            ca_cert: self.ca_cert,
+            hostname: self.name.unwrap_or_else(hostname),
+            lease_wait: Duration::from_millis(self.lease_wait_ms.clamp(10, 60_000)),
+            min_free_bytes: self.min_free_bytes,
+            drain_timeout: Duration::from_secs(self.drain_timeout_s),
+        })
+    }
+}
 
 /// Entry point of `glimpse-worker`.
-pub fn main() -> std::process::ExitCode {
-    eprintln!("glimpse-worker: not built yet");
-    std::process::ExitCode::FAILURE
+pub fn main() -> ExitCode {
+    let args = WorkerArgs::parse();
+    init_logging(args.log_format);
+    let config = match args.into_config() {
+        Ok(config) => config,
+        Err(err) => {
+            eprintln!("glimpse-worker: {err:#}");
+            return ExitCode::FAILURE;
+        }
+    };
+    // The runtime only does I/O (gRPC, timers); tracing runs on the executor's rayon pool.
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("glimpse-worker-io")
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(err) => {
+            eprintln!("glimpse-worker: cannot start the async runtime: {err}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(session::run(config)) {
+        Ok(Exit::Graceful) => ExitCode::SUCCESS,
+        Ok(Exit::Unauthenticated(message)) => {
+            eprintln!("glimpse-worker: {message}");
+            ExitCode::from(EXIT_UNAUTHENTICATED)
+        }
+        Err(err) => {
+            eprintln!("glimpse-worker: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -1,0 +1,187 @@
+//! Client side of the coordinator connection, shared by the worker daemon and the `glimpse`
+//! client subcommands: a lazily connecting tonic channel (it reconnects by itself after a
+//! coordinator restart), optional TLS with a given CA, and a bearer-token interceptor.
+//!
+//! Tokens are wrapped in [`Secret`], whose `Debug` and `Display` never show the value, and the
+//! metadata value is marked sensitive so tonic's own logging hides it too.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use anyhow::Context;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+
+/// A bearer token. Never printed.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    pub fn new(value: impl Into<String>) -> Secret {
+        Secret(value.into())
+    }
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(***)")
+    }
+}
+
+impl std::fmt::Display for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("***")
+    }
+}
+
+impl FromStr for Secret {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Secret(s.to_string()))
+    }
+}
+
+/// The token from `--token-file` if given, else from the flag/environment value; empty
+/// values count as none.
+pub fn resolve_token(
+    value: Option<&Secret>,
+    token_file: Option<&Path>,
+) -> anyhow::Result<Option<Secret>> {
+    if let Some(path) = token_file {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading token file {}", path.display()))?;
+        let token = text.trim();
+        anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
+        return Ok(Some(Secret::new(token)));
+    }
+    Ok(value
+        .map(|s| s.expose().trim())
+        .filter(|s| !s.is_empty())
+        .map(Secret::new))
+}
+
+/// `127.0.0.1:7300` → `http://127.0.0.1:7300`; URLs with a scheme are kept.
+pub fn normalize_url(url: &str) -> String {
+    if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("http://{url}")
+    }
+}
+
+/// A channel to the coordinator. Connects on first use and reconnects after failures.
+pub fn channel(url: &str, ca_cert: Option<&Path>) -> anyhow::Result<Channel> {
+    let url = normalize_url(url);
+    let mut endpoint = Endpoint::from_shared(url.clone())
+        .with_context(|| format!("bad coordinator URL {url:?}"))?
+        .connect_timeout(Duration::from_secs(5))
+        .tcp_nodelay(true)
+        .tcp_keepalive(Some(Duration::from_secs(30)))
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(10))
+        .keep_alive_while_idle(true);
+    if url.starts_with("https://") || ca_cert.is_some() {
+        let mut tls = ClientTlsConfig::new();
+        match ca_cert {
+            Some(path) => {
+                let pem = std::fs::read(path)
+                    .with_context(|| format!("reading CA certificate {}", path.display()))?;
+                tls = tls.ca_certificate(Certificate::from_pem(pem));
+            }
+            None => anyhow::bail!("{url} uses TLS: pass the coordinator's CA with --ca-cert"),
+        }
+        endpoint = endpoint
+            .tls_config(tls)
+            .context("configuring TLS for the coordinator connection")?;
+    }
+    Ok(endpoint.connect_lazy())
+}
+
+/// Adds `authorization: Bearer <token>` to every request when a token is set.
+#[derive(Clone, Default)]
+pub struct BearerAuth {
+    header: Option<MetadataValue<Ascii>>,
+}
+
+impl BearerAuth {
+    pub fn new(token: Option<&Secret>) -> anyhow::Result<BearerAuth> {
+        let header = match token {
+            Some(token) => {
+                let mut value = MetadataValue::try_from(format!("Bearer {}", token.expose()))
+                    .map_err(|_| {
+                        anyhow::anyhow!(
+                            "the token contains characters not allowed in an HTTP header"
+                        )
+                    })?;
+                value.set_sensitive(true);
+                Some(value)
+            }
+            None => None,
+        };
+        Ok(BearerAuth { header })
+    }
+}
+
+impl Interceptor for BearerAuth {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.header {
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn secrets_never_print() {
+        let s = Secret::new("hunter2");
+        assert!(!format!("{s:?} {s}").contains("hunter2"));
+    }
+
+    #[test]
+    fn token_file_wins_and_is_trimmed() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("t");
+        std::fs::write(&f, "abc\n").unwrap();
+        let t = resolve_token(Some(&Secret::new("flag")), Some(&f))
+            .unwrap()
+            .unwrap();
+        assert_eq!(t.expose(), "abc");
+        assert!(
+            resolve_token(Some(&Secret::new(" ")), None)
+                .unwrap()
+                .is_none()
+        );
+        std::fs::write(&f, "\n").unwrap();
+        assert!(resolve_token(None, Some(&f)).is_err());
+    }
+
+    #[test]
+    fn interceptor_sets_the_header() {
+        let mut auth = BearerAuth::new(Some(&Secret::new("abc"))).unwrap();
+        let req = auth.call(tonic::Request::new(())).unwrap();
+        assert_eq!(req.metadata().get("authorization").unwrap(), "Bearer abc");
+        let mut none = BearerAuth::new(None).unwrap();
+        assert!(
+            none.call(tonic::Request::new(()))
+                .unwrap()
+                .metadata()
+                .get("authorization")
+                .is_none()
+        );
+        assert_eq!(normalize_url("127.0.0.1:1"), "http://127.0.0.1:1");
+    }
+}

@@ -1,0 +1,398 @@
+//! Running one leased task: decode its parameters, get the job's scene and BVH (from the
+//! per-job in-memory cache, or load and build them), trace on the worker's dedicated rayon
+//! pool in row bands so a cancellation stops the work within one band, and write the output
+//! atomically to the shared cache under the task's content key.
+//!
+//! Everything here is blocking and CPU-bound; the daemon calls [`Executor::run`] from a
+//! blocking thread, never from the async runtime.
+
+use std::collections::BTreeMap;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use glimpse_common::frame::{Frame, PixelMask};
+use glimpse_common::task::{TaskOutcome, TaskParams};
+use glimpse_proto::pb;
+
+use super::kernels::{Cache, JobContext, KernelError, Tracer, load_scene};
+use super::sys;
+
+/// Rows traced between two looks at the cancellation flag.
+const BAND_ROWS: u32 = 8;
+/// Jobs (parsed spec + scene + BVH) kept in memory; older ones are dropped.
+const JOBS_KEPT: usize = 2;
+
+/// How a task run ended.
+#[derive(Debug)]
+pub enum Outcome {
+    Done {
+        output_keys: Vec<String>,
+        result_json: String,
+        metrics: pb::TaskMetrics,
+    },
+    Failed {
+        error: KernelError,
+        metrics: pb::TaskMetrics,
+    },
+    /// The cancellation flag was raised; nothing was written.
+    Cancelled,
+}
+
+struct LoadedJob {
+    job_id: String,
+    ctx: JobContext,
+    tracer: Arc<Tracer>,
+}
+
+/// Runs tasks on a dedicated rayon pool; keeps the loaded scenes of recent jobs.
+pub struct Executor {
+    pool: rayon::ThreadPool,
+    cache: Result<Cache, KernelError>,
+    /// Most recently used last. Keyed by job id; tracers are shared between jobs with the same
+    /// scene digest.
+    jobs: Mutex<Vec<Arc<LoadedJob>>>,
+}
+
+impl Executor {
+    /// `threads` rayon threads. A cache that cannot be opened is not fatal: every task then
+    /// fails as a worker fault, so the coordinator sees it and stops sending work here.
+    pub fn new(threads: usize, cache_dir: &Path) -> anyhow::Result<Executor> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("glimpse-trace-{i}"))
+            .build()?;
+        let cache = Cache::open(cache_dir).map_err(|e| {
+            KernelError::worker(format!("cache {} is not usable: {e}", cache_dir.display()))
+        });
+        if let Err(err) = &cache {
+            tracing::error!(error = %err, "cache unusable; every task will fail as a worker fault");
+        }
+        Ok(Executor {
+            pool,
+            cache,
+            jobs: Mutex::new(Vec::new()),
+        })
+    }
+
+    pub fn threads(&self) -> usize {
+        self.pool.current_num_threads()
+    }
+
+    /// Free bytes in the cache directory; 0 when the cache is unusable.
+    pub fn cache_free_bytes(&self) -> u64 {
+        match &self.cache {
+            Ok(cache) => cache.free_bytes().unwrap_or(0),
+            Err(_) => 0,
+        }
+    }
+
+    /// CPU seconds consumed so far by the pool's threads.
+    fn pool_cpu_seconds(&self) -> f64 {
+        self.pool
+            .broadcast(|_| sys::thread_cpu_seconds())
+            .into_iter()
+            .sum()
+    }
+
+    /// Run one task to its end. Blocking.
+    pub fn run(&self, task: &pb::Task, cancel: &AtomicBool) -> Outcome {
+        let wall = Instant::now();
+        let cpu_before = self.pool_cpu_seconds() + sys::thread_cpu_seconds();
+        let result = catch_unwind(AssertUnwindSafe(|| self.run_inner(task, cancel)))
+            .unwrap_or_else(|panic| {
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                Err(RunError::Kernel(KernelError::task(format!(
+                    "kernel panicked: {what}"
+                ))))
+            });
+        let cpu_seconds =
+            (self.pool_cpu_seconds() + sys::thread_cpu_seconds() - cpu_before).max(0.0);
+        let mut metrics = pb::TaskMetrics {
+            cpu_seconds,
+            wall_seconds: wall.elapsed().as_secs_f64(),
+            ..Default::default()
+        };
+        match result {
+            Ok(outcome) => {
+                metrics.pixels_traced = outcome.pixels_traced;
+                Outcome::Done {
+                    output_keys: outcome.outputs.clone(),
+                    result_json: serde_json::to_string(&outcome)
+                        .expect("a TaskOutcome always serialises"),
+                    metrics,
+                }
+            }
+            Err(RunError::Cancelled) => Outcome::Cancelled,
+            Err(RunError::Kernel(error)) => Outcome::Failed { error, metrics },
+        }
+    }
+
+    fn run_inner(&self, task: &pb::Task, cancel: &AtomicBool) -> Result<TaskOutcome, RunError> {
+        let params: TaskParams = serde_json::from_str(&task.params_json).map_err(|e| {
+            KernelError::permanent(format!("task {}: bad params_json: {e}", task.task_id))
+        })?;
+        match params {
+            TaskParams::Noop => Ok(TaskOutcome::default()),
+            TaskParams::RayTrace {
+                frame,
+                mask_key,
+                base_key,
+                output_key,
+            } => self.ray_trace(
+                task,
+                frame,
+                mask_key.as_deref(),
+                base_key.as_deref(),
+                &output_key,
+                cancel,
+            ),
+        }
+    }
+
+    fn ray_trace(
+        &self,
+        task: &pb::Task,
+        frame_index: u32,
+        mask_key: Option<&str>,
+        base_key: Option<&str>,
+        output_key: &str,
+        cancel: &AtomicBool,
+    ) -> Result<TaskOutcome, RunError> {
+        let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+        let mut measures = BTreeMap::new();
+        let mut outputs = vec![output_key.to_string()];
+        for key in &task.output_keys {
+            if !outputs.contains(key) {
+                outputs.push(key.clone());
+            }
+        }
+        // Content-addressed: an existing entry is exactly what we would write.
+        if cache.contains(output_key) {
+            measures.insert("reused_cached_output".into(), 1.0);
+            return Ok(TaskOutcome {
+                outputs,
+                pixels_traced: 0,
+                measures,
+            });
+        }
+        let load_start = Instant::now();
+        let job = self.loaded_job(task)?;
+        measures.insert(
+            "scene_ready_seconds".into(),
+            load_start.elapsed().as_secs_f64(),
+        );
+        let camera = job.ctx.camera_at_frame(frame_index, &job.tracer.scene)?;
+        let mut frame = match base_key {
+            Some(key) => {
+                let mut base = cache.get_frame(key)?;
+                if base.width() != camera.width || base.height() != camera.height {
+                    return Err(KernelError::permanent(format!(
+                        "base frame {key} is {}×{}, the camera is {}×{}",
+                        base.width(),
+                        base.height(),
+                        camera.width,
+                        camera.height
+                    ))
+                    .into());
+                }
+                base.camera = camera;
+                base
+            }
+            None => Frame::new(camera),
+        };
+        let mask = match mask_key {
+            Some(key) => {
+                let mask = cache.get_mask(key)?;
+                if mask.width != camera.width || mask.height != camera.height {
+                    return Err(KernelError::permanent(format!(
+                        "mask {key} is {}×{}, the camera is {}×{}",
+                        mask.width, mask.height, camera.width, camera.height
+                    ))
+                    .into());
+                }
+                Some(mask)
+            }
+            None => None,
+        };
+        let seed = job.ctx.frame_seed(frame_index);
+        let mut pixels_traced = 0u64;
+        for band in row_bands(camera.height, BAND_ROWS) {
+            if cancel.load(Ordering::Relaxed) {
+                return Err(RunError::Cancelled);
+            }
+            let band_mask = band_mask(camera.width, camera.height, band, mask.as_ref());
+            pixels_traced += band_mask.count() as u64;
+            self.pool.install(|| {
+                job.tracer
+                    .render_masked(&camera, &job.ctx.settings, seed, &band_mask, &mut frame)
+            });
+        }
+        if cancel.load(Ordering::Relaxed) {
+            return Err(RunError::Cancelled);
+        }
+        cache.put_frame(output_key, &frame)?;
+        Ok(TaskOutcome {
+            outputs,
+            pixels_traced,
+            measures,
+        })
+    }
+
+    /// The job's parsed spec and traced scene: from memory, or parsed, loaded and built now
+    /// (on the pool, where the BVH build parallelises).
+    fn loaded_job(&self, task: &pb::Task) -> Result<Arc<LoadedJob>, KernelError> {
+        {
+            let mut jobs = self.jobs.lock().expect("job cache lock");
+            if let Some(pos) = jobs.iter().position(|j| j.job_id == task.job_id) {
+                let job = jobs.remove(pos);
+                jobs.push(job.clone());
+                return Ok(job);
+            }
+        }
+        let ctx = JobContext::parse(&task.job_toml, Path::new(&task.base_dir))?;
+        let scene = load_scene(&ctx.scene_path, &ctx.load_options)?;
+        let shared = {
+            let jobs = self.jobs.lock().expect("job cache lock");
+            jobs.iter()
+                .find(|j| j.tracer.scene.digest == scene.digest && !scene.digest.is_empty())
+                .map(|j| j.tracer.clone())
+        };
+        let tracer = match shared {
+            Some(tracer) => tracer,
+            None => {
+                let scene = Arc::new(scene);
+                Arc::new(self.pool.install(|| Tracer::new(scene)))
+            }
+        };
+        tracing::info!(
+            job = %task.job_id,
+            scene = %ctx.scene_path.display(),
+            digest = %tracer.scene.digest,
+            triangles = tracer.scene.triangle_count(),
+            "scene ready"
+        );
+        let job = Arc::new(LoadedJob {
+            job_id: task.job_id.clone(),
+            ctx,
+            tracer,
+        });
+        let mut jobs = self.jobs.lock().expect("job cache lock");
+        jobs.push(job.clone());
+        while jobs.len() > JOBS_KEPT {
+            jobs.remove(0);
+        }
+        Ok(job)
+    }
+}
+
+enum RunError {
+    Cancelled,
+    Kernel(KernelError),
+}
+
+impl From<KernelError> for RunError {
+    fn from(e: KernelError) -> Self {
+        RunError::Kernel(e)
+    }
+}
+
+/// Row ranges `[start, end)` of at most `rows` rows covering `0..height`.
+fn row_bands(height: u32, rows: u32) -> impl Iterator<Item = (u32, u32)> {
+    (0..height.div_ceil(rows)).map(move |b| (b * rows, ((b + 1) * rows).min(height)))
+}
+
+/// The pixels of rows `band` that are also in `mask` (all of them without a mask).
+fn band_mask(width: u32, height: u32, band: (u32, u32), mask: Option<&PixelMask>) -> PixelMask {
+    let mut out = PixelMask::empty(width, height);
+    let start = band.0 as usize * width as usize;
+    let end = band.1 as usize * width as usize;
+    for i in start..end {
+        if mask.is_none_or(|m| m.get(i)) {
+            out.set(i, true);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bands_partition_the_rows_and_respect_the_mask() {
+        let bands: Vec<_> = row_bands(21, 8).collect();
+        assert_eq!(bands, vec![(0, 8), (8, 16), (16, 21)]);
+        let mask = PixelMask::from_fn(5, 21, |x, y| (x + y) % 3 == 0);
+        let total: usize = bands
+            .iter()
+            .map(|&b| band_mask(5, 21, b, Some(&mask)).count())
+            .sum();
+        assert_eq!(total, mask.count());
+        let full: usize = bands
+            .iter()
+            .map(|&b| band_mask(5, 21, b, None).count())
+            .sum();
+        assert_eq!(full, 5 * 21);
+        assert!(row_bands(0, 8).next().is_none());
+    }
+
+    fn task(params: &TaskParams) -> pb::Task {
+        pb::Task {
+            task_id: "t1".into(),
+            job_id: "j1".into(),
+            kind: pb::TaskKind::Noop as i32,
+            attempt: 1,
+            lease_id: "l1".into(),
+            params_json: serde_json::to_string(params).unwrap(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn noop_completes_and_bad_params_fail_permanently() {
+        let dir = tempfile::tempdir().unwrap();
+        let exec = Executor::new(1, dir.path()).unwrap();
+        let cancel = AtomicBool::new(false);
+        match exec.run(&task(&TaskParams::Noop), &cancel) {
+            Outcome::Done { output_keys, .. } => assert!(output_keys.is_empty()),
+            other => panic!("{other:?}"),
+        }
+        let mut bad = task(&TaskParams::Noop);
+        bad.params_json = "{\"kind\":\"nope\"}".into();
+        match exec.run(&bad, &cancel) {
+            Outcome::Failed { error, .. } => {
+                assert!(error.permanent && !error.worker_fault, "{error:?}");
+                assert!(error.message.contains("params_json"));
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn an_unusable_cache_fails_ray_trace_as_a_worker_fault() {
+        let dir = tempfile::tempdir().unwrap();
+        let not_a_dir = dir.path().join("file");
+        std::fs::write(&not_a_dir, b"x").unwrap();
+        let exec = Executor::new(1, &not_a_dir).unwrap();
+        let params = TaskParams::RayTrace {
+            frame: 0,
+            mask_key: None,
+            base_key: None,
+            output_key: "k".into(),
+        };
+        match exec.run(&task(&params), &AtomicBool::new(false)) {
+            Outcome::Failed { error, .. } => {
+                assert!(error.worker_fault && !error.permanent, "{error:?}")
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(exec.cache_free_bytes(), 0);
+    }
+}

@@ -1,0 +1,260 @@
+//! The one place where the worker daemon touches the compute kernels and the shared cache:
+//! job spec parsing, scene loading, the ray tracer and the EXR frame cache. Everything else
+//! in the daemon deals only in these adapter types, so a kernel's API change is absorbed here.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::{Frame, PixelMask};
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::{LoadOptions, Scene};
+
+/// A kernel failure, classified for the coordinator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KernelError {
+    pub message: String,
+    /// The worker's storage is at fault (disk full, unwritable cache), not the task.
+    pub worker_fault: bool,
+    /// Retrying cannot help (the job's input is invalid).
+    pub permanent: bool,
+}
+
+impl KernelError {
+    pub fn task(message: impl Into<String>) -> Self {
+        KernelError {
+            message: message.into(),
+            worker_fault: false,
+            permanent: false,
+        }
+    }
+    pub fn permanent(message: impl Into<String>) -> Self {
+        KernelError {
+            message: message.into(),
+            worker_fault: false,
+            permanent: true,
+        }
+    }
+    pub fn worker(message: impl Into<String>) -> Self {
+        KernelError {
+            message: message.into(),
+            worker_fault: true,
+            permanent: false,
+        }
+    }
+}
+
+impl std::fmt::Display for KernelError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+fn common_error(err: glimpse_common::Error, worker_fault_on_io: bool) -> KernelError {
+    use glimpse_common::Error as E;
+    match &err {
+        E::Io { source, .. } if worker_fault_on_io || super::sys::is_storage_fault(source) => {
+            KernelError::worker(err.to_string())
+        }
+        E::Io { .. } => KernelError::task(err.to_string()),
+        E::Scene { .. } | E::JobField { .. } | E::JobSyntax { .. } | E::Invalid { .. } => {
+            KernelError::permanent(err.to_string())
+        }
+        E::Frame { .. } => KernelError::task(err.to_string()),
+    }
+}
+
+/// A parsed job: what a ray-trace task needs from the job file.
+pub struct JobContext {
+    pub scene_path: PathBuf,
+    pub load_options: LoadOptions,
+    pub settings: RenderSettings,
+    pub seed: u64,
+    spec: JobSpecImpl,
+}
+
+impl JobContext {
+    pub fn parse(job_toml: &str, base_dir: &Path) -> Result<JobContext, KernelError> {
+        let spec = JobSpecImpl::parse(job_toml, base_dir).map_err(|e| common_error(e, false))?;
+        Ok(JobContext {
+            scene_path: spec.scene_path(),
+            load_options: spec.load_options(),
+            settings: spec.render_settings(),
+            seed: spec.seed(),
+            spec,
+        })
+    }
+
+    /// The seed of one frame's samples: a function of the job seed and the frame only, so a
+    /// frame is the same whichever worker traces it.
+    pub fn frame_seed(&self, frame: u32) -> u64 {
+        glimpse_common::rng::derive_seed(&[self.seed, frame as u64])
+    }
+
+    pub fn camera_at_frame(&self, frame: u32, scene: &Scene) -> Result<Camera, KernelError> {
+        self.spec
+            .camera_at_frame(frame, scene)
+            .map_err(|e| common_error(e, false))
+    }
+}
+
+pub fn load_scene(path: &Path, options: &LoadOptions) -> Result<Scene, KernelError> {
+    glimpse_common::scene::load(path, options).map_err(|e| common_error(e, false))
+}
+
+/// A scene with its acceleration structure built, ready to trace.
+pub struct Tracer {
+    pub scene: Arc<Scene>,
+    renderer: RendererImpl,
+}
+
+impl Tracer {
+    /// Builds the BVH; runs on the calling rayon pool.
+    pub fn new(scene: Arc<Scene>) -> Tracer {
+        Tracer {
+            renderer: RendererImpl::new(scene.clone()),
+            scene,
+        }
+    }
+
+    /// Trace the pixels of `mask` into `frame`, leaving the others untouched.
+    pub fn render_masked(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        mask: &PixelMask,
+        frame: &mut Frame,
+    ) {
+        self.renderer
+            .render_masked(camera, settings, seed, mask, frame)
+    }
+}
+
+/// The shared EXR frame cache as the worker uses it.
+pub struct Cache {
+    dir: PathBuf,
+    inner: CacheImpl,
+}
+
+impl Cache {
+    pub fn open(dir: &Path) -> Result<Cache, KernelError> {
+        Ok(Cache {
+            dir: dir.to_path_buf(),
+            inner: CacheImpl::open(dir).map_err(|e| common_error(e, true))?,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn contains(&self, key: &str) -> bool {
+        self.inner.contains(key)
+    }
+
+    /// Write atomically; storage failures are the worker's fault.
+    pub fn put_frame(&self, key: &str, frame: &Frame) -> Result<(), KernelError> {
+        self.inner
+            .put_frame(key, frame)
+            .map_err(|e| common_error(e, true))
+    }
+
+    pub fn get_frame(&self, key: &str) -> Result<Frame, KernelError> {
+        self.inner
+            .get_frame(key)
+            .map_err(|e| common_error(e, false))
+    }
+
+    pub fn get_mask(&self, key: &str) -> Result<PixelMask, KernelError> {
+        self.inner.get_mask(key).map_err(|e| common_error(e, false))
+    }
+
+    pub fn free_bytes(&self) -> std::io::Result<u64> {
+        super::sys::free_bytes(&self.dir)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Bindings to the kernels. Interim versions until `glimpse_common::job`, `glimpse_common::cache`
+// and `glimpse_worker::render` land: they refuse ray-trace work with a clear message.
+// ---------------------------------------------------------------------------------------------
+
+struct JobSpecImpl;
+
+impl JobSpecImpl {
+    fn parse(_job_toml: &str, base_dir: &Path) -> glimpse_common::Result<JobSpecImpl> {
+        Err(glimpse_common::Error::invalid(
+            "job",
+            format!(
+                "this worker cannot parse job files yet (job spec not built); base dir {}",
+                base_dir.display()
+            ),
+        ))
+    }
+    fn scene_path(&self) -> PathBuf {
+        PathBuf::new()
+    }
+    fn load_options(&self) -> LoadOptions {
+        LoadOptions::default()
+    }
+    fn render_settings(&self) -> RenderSettings {
+        RenderSettings::default()
+    }
+    fn seed(&self) -> u64 {
+        0
+    }
+    fn camera_at_frame(&self, _frame: u32, scene: &Scene) -> glimpse_common::Result<Camera> {
+        Ok(scene.auto_camera(1, 1))
+    }
+}
+
+struct RendererImpl;
+
+impl RendererImpl {
+    fn new(_scene: Arc<Scene>) -> RendererImpl {
+        RendererImpl
+    }
+    fn render_masked(
+        &self,
+        _camera: &Camera,
+        _settings: &RenderSettings,
+        _seed: u64,
+        _mask: &PixelMask,
+        _frame: &mut Frame,
+    ) {
+    }
+}
+
+struct CacheImpl;
+
+impl CacheImpl {
+    fn open(dir: &Path) -> glimpse_common::Result<CacheImpl> {
+        std::fs::create_dir_all(dir).map_err(|e| glimpse_common::Error::io(dir, e))?;
+        let probe = dir.join(".glimpse-worker-probe");
+        std::fs::write(&probe, b"").map_err(|e| glimpse_common::Error::io(&probe, e))?;
+        let _ = std::fs::remove_file(&probe);
+        Ok(CacheImpl)
+    }
+    fn contains(&self, _key: &str) -> bool {
+        false
+    }
+    fn put_frame(&self, key: &str, _frame: &Frame) -> glimpse_common::Result<()> {
+        Err(glimpse_common::Error::invalid(
+            "cache",
+            format!("frame cache not built yet: cannot store {key}"),
+        ))
+    }
+    fn get_frame(&self, key: &str) -> glimpse_common::Result<Frame> {
+        Err(glimpse_common::Error::invalid(
+            "cache",
+            format!("frame cache not built yet: cannot read {key}"),
+        ))
+    }
+    fn get_mask(&self, key: &str) -> glimpse_common::Result<PixelMask> {
+        Err(glimpse_common::Error::invalid(
+            "cache",
+            format!("frame cache not built yet: cannot read mask {key}"),
+        ))
+    }
+}

@@ -1,0 +1,124 @@
+//! What the worker measures from the operating system: CPU time of a thread or of the whole
+//! process (reported per task in `TaskMetrics.cpu_seconds`) and free space on the cache's
+//! filesystem (checked before leasing, reported in every lease request and heartbeat).
+//!
+//! The worker's only `unsafe`: three libc calls that fill a struct through a valid pointer.
+#![allow(unsafe_code)]
+
+use std::ffi::CString;
+use std::io;
+use std::os::unix::ffi::OsStrExt;
+use std::path::Path;
+
+fn timeval_seconds(tv: libc::timeval) -> f64 {
+    tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6
+}
+
+fn rusage_seconds(who: libc::c_int) -> f64 {
+    // SAFETY: `rusage` is plain old data; all-zero is a valid value, and getrusage writes one
+    // through the pointer we pass, which is valid for the duration of the call.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(who, &mut usage) };
+    if rc != 0 {
+        return 0.0;
+    }
+    timeval_seconds(usage.ru_utime) + timeval_seconds(usage.ru_stime)
+}
+
+/// User + system CPU seconds consumed so far by the calling thread.
+pub fn thread_cpu_seconds() -> f64 {
+    rusage_seconds(libc::RUSAGE_THREAD)
+}
+
+/// User + system CPU seconds consumed so far by the whole process.
+pub fn process_cpu_seconds() -> f64 {
+    rusage_seconds(libc::RUSAGE_SELF)
+}
+
+/// Bytes available to an unprivileged user on the filesystem holding `path`.
+pub fn free_bytes(path: &Path) -> io::Result<u64> {
+    let c_path = CString::new(path.as_os_str().as_bytes())
+        .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, "path contains a NUL byte"))?;
+    // SAFETY: `statvfs` is plain old data; statvfs() reads a NUL-terminated path and writes
+    // one struct through a pointer valid for the call.
+    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::statvfs(c_path.as_ptr(), &mut stat) };
+    if rc != 0 {
+        return Err(io::Error::last_os_error());
+    }
+    Ok(stat.f_bavail as u64 * stat.f_frsize as u64)
+}
+
+/// Does this I/O error mean the worker's storage is at fault (full, read-only, no
+/// permission, not a directory, over quota) rather than the task?
+pub fn is_storage_fault(err: &io::Error) -> bool {
+    matches!(
+        err.raw_os_error(),
+        Some(
+            libc::ENOSPC
+                | libc::EDQUOT
+                | libc::EROFS
+                | libc::EACCES
+                | libc::EPERM
+                | libc::ENOTDIR
+                | libc::EFBIG
+                | libc::EIO
+                | libc::ESTALE
+        )
+    ) || matches!(
+        err.kind(),
+        io::ErrorKind::StorageFull
+            | io::ErrorKind::ReadOnlyFilesystem
+            | io::ErrorKind::PermissionDenied
+            | io::ErrorKind::NotADirectory
+            | io::ErrorKind::QuotaExceeded
+            | io::ErrorKind::FileTooLarge
+            | io::ErrorKind::StaleNetworkFileHandle
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thread_cpu_time_grows_with_work() {
+        let before = thread_cpu_seconds();
+        let mut x = 0u64;
+        let start = std::time::Instant::now();
+        while start.elapsed() < std::time::Duration::from_millis(50) {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(std::hint::black_box(1));
+        }
+        std::hint::black_box(x);
+        let after = thread_cpu_seconds();
+        assert!(after > before, "{before} -> {after}");
+        assert!(process_cpu_seconds() >= after - before);
+    }
+
+    #[test]
+    fn free_bytes_of_a_tempdir_and_error_of_a_missing_path() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(free_bytes(dir.path()).unwrap() > 0);
+        let err = free_bytes(&dir.path().join("missing")).unwrap_err();
+        assert_eq!(err.kind(), io::ErrorKind::NotFound);
+    }
+
+    #[test]
+    fn storage_faults_are_told_apart_from_task_errors() {
+        assert!(is_storage_fault(&io::Error::from_raw_os_error(
+            libc::ENOSPC
+        )));
+        assert!(is_storage_fault(&io::Error::from_raw_os_error(
+            libc::ENOTDIR
+        )));
+        assert!(!is_storage_fault(&io::Error::from_raw_os_error(
+            libc::ENOENT
+        )));
+        assert!(!is_storage_fault(&io::Error::new(
+            io::ErrorKind::InvalidData,
+            "bad"
+        )));
+    }
+}
