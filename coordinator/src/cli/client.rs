@@ -1,20 +1,1113 @@
-//! The client subcommands: `run`, `submit`, `watch`, `status`, `cancel`, `workers` (being written).
+//! The client subcommands of `glimpse`: `submit`, `watch`, `status`, `cancel`, `workers`
+//! (clients of the coordinator's `JobService`), and `run`, the embedded default: a coordinator
+//! in this process with its SQLite journal in the output directory, N local `glimpse-worker`
+//! processes over real gRPC on loopback, and the finished frames copied out of the cache as
+//! `DIR/frames/NNNN.exr` + `.png` with a `DIR/report.json`.
+//!
+//! Progress goes to stderr (indicatif bars per stage plus the job's log stream); results
+//! (job ids, tables, JSON) go to stdout. A refused RPC is printed with its gRPC code and the
+//! server's message, and the command exits non-zero.
 
-macro_rules! not_built {
-    ($($args:ident => $f:ident),* $(,)?) => {$(
-        #[derive(Debug, clap::Args)]
-        pub struct $args {}
-        pub fn $f(_args: $args) -> anyhow::Result<()> {
-            anyhow::bail!(concat!("`glimpse ", stringify!($f), "` is not built yet"))
-        }
-    )*};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use glimpse_proto::pb;
+use glimpse_proto::pb::job_service_client::JobServiceClient;
+use glimpse_worker::daemon::connect::{self, BearerAuth, Secret};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use tonic::codegen::InterceptedService;
+use tonic::transport::Channel;
+
+type JobClient = JobServiceClient<InterceptedService<Channel, BearerAuth>>;
+
+/// Where the coordinator is and how to authenticate.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ConnectArgs {
+    /// Coordinator gRPC URL.
+    #[arg(
+        long,
+        env = "GLIMPSE_COORDINATOR",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    pub coordinator: String,
+    /// Submit token (prefer --token-file or the environment over the command line).
+    #[arg(long, env = "GLIMPSE_TOKEN", hide_env_values = true)]
+    pub token: Option<Secret>,
+    /// File holding the submit token.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// PEM CA certificate to verify the coordinator's TLS certificate.
+    #[arg(long)]
+    pub ca_cert: Option<PathBuf>,
 }
 
-not_built!(
-    RunArgs => run_local,
-    SubmitArgs => submit,
-    WatchArgs => watch,
-    StatusArgs => status,
-    CancelArgs => cancel,
-    WorkersArgs => workers,
-);
+impl ConnectArgs {
+    fn client(&self) -> anyhow::Result<JobClient> {
+        let token = connect::resolve_token(self.token.as_ref(), self.token_file.as_deref())?;
+        let channel = connect::channel(&self.coordinator, self.ca_cert.as_deref())?;
+        Ok(JobServiceClient::with_interceptor(
+            channel,
+            BearerAuth::new(token.as_ref())?,
+        ))
+    }
+}
+
+/// A refused or failed RPC, printed as `<what>: <gRPC code>: <server message>`.
+fn rpc_error(what: &str, status: tonic::Status) -> anyhow::Error {
+    let code = status.code();
+    let hint = match code {
+        tonic::Code::Unavailable => " (is the coordinator running at that address?)",
+        tonic::Code::Unauthenticated => {
+            " (pass the submit token with --token-file or GLIMPSE_TOKEN)"
+        }
+        _ => "",
+    };
+    anyhow::anyhow!("{what}: {code:?}: {}{hint}", status.message())
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+// ---------------------------------------------------------------------------------------------
+// submit
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Debug, clap::Args)]
+pub struct SubmitArgs {
+    /// The job file (TOML).
+    pub job: PathBuf,
+    /// Watch the job until it ends (exit code says how it ended).
+    #[arg(long)]
+    pub watch: bool,
+    /// Idempotency key: submitting again with the same key returns the same job
+    /// (default: a fresh key, so every submission is a new job).
+    #[arg(long)]
+    pub idempotency_key: Option<String>,
+    /// Human-readable job name (default: the job file's stem).
+    #[arg(long)]
+    pub name: Option<String>,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+}
+
+/// A submission read from a job file: its text and the absolute directory it lives in.
+struct JobFile {
+    toml: String,
+    base_dir: PathBuf,
+    name: String,
+}
+
+fn read_job_file(path: &Path) -> anyhow::Result<JobFile> {
+    let toml = std::fs::read_to_string(path)
+        .with_context(|| format!("reading job file {}", path.display()))?;
+    let absolute = std::fs::canonicalize(path)
+        .with_context(|| format!("resolving job file {}", path.display()))?;
+    let base_dir = absolute
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("/"));
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok(JobFile {
+        toml,
+        base_dir,
+        name,
+    })
+}
+
+/// A key unique to this invocation.
+fn fresh_key() -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(&std::process::id().to_le_bytes());
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    h.update(&now.as_nanos().to_le_bytes());
+    let random = std::collections::hash_map::RandomState::new();
+    h.update(&std::hash::BuildHasher::hash_one(&random, 0u8).to_le_bytes());
+    h.finalize().to_hex()[..24].to_string()
+}
+
+async fn submit_job(
+    client: &mut JobClient,
+    job: &JobFile,
+    name: Option<&str>,
+    idempotency_key: Option<&str>,
+) -> anyhow::Result<pb::SubmitJobResponse> {
+    let request = pb::SubmitJobRequest {
+        job_toml: job.toml.clone(),
+        base_dir: job.base_dir.display().to_string(),
+        idempotency_key: idempotency_key
+            .map(str::to_string)
+            .unwrap_or_else(fresh_key),
+        name: name.unwrap_or(&job.name).to_string(),
+        ..Default::default()
+    };
+    let response = client
+        .submit_job(request)
+        .await
+        .map_err(|s| rpc_error("submit refused", s))?
+        .into_inner();
+    for warning in &response.warnings {
+        eprintln!("warning: {warning}");
+    }
+    Ok(response)
+}
+
+pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
+    let job = read_job_file(&args.job)?;
+    runtime()?.block_on(async {
+        let mut client = args.connect.client()?;
+        let response = submit_job(
+            &mut client,
+            &job,
+            args.name.as_deref(),
+            args.idempotency_key.as_deref(),
+        )
+        .await?;
+        println!("{}", response.job_id);
+        if !response.created {
+            eprintln!("(an existing job: the idempotency key was used before)");
+        }
+        if args.watch {
+            let status = watch_job(&mut client, &response.job_id, 0).await?;
+            ensure_succeeded(&status)?;
+        }
+        Ok(())
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// watch
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Debug, clap::Args)]
+pub struct WatchArgs {
+    /// Job id.
+    pub job: String,
+    /// Replay this many past log lines first (0: the coordinator's default).
+    #[arg(long, default_value_t = 0)]
+    pub backlog: u32,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+}
+
+pub fn watch(args: WatchArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let mut client = args.connect.client()?;
+        let status = watch_job(&mut client, &args.job, args.backlog).await?;
+        ensure_succeeded(&status)
+    })
+}
+
+fn ensure_succeeded(status: &pb::JobStatus) -> anyhow::Result<()> {
+    match pb::JobState::try_from(status.state) {
+        Ok(pb::JobState::Succeeded) => Ok(()),
+        _ => bail!(
+            "job {} {}{}",
+            status.job_id,
+            state_name(status.state),
+            if status.reason.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", status.reason)
+            }
+        ),
+    }
+}
+
+fn state_name(state: i32) -> &'static str {
+    match pb::JobState::try_from(state) {
+        Ok(pb::JobState::Queued) => "queued",
+        Ok(pb::JobState::Running) => "running",
+        Ok(pb::JobState::Succeeded) => "succeeded",
+        Ok(pb::JobState::Failed) => "failed",
+        Ok(pb::JobState::Cancelled) => "cancelled",
+        _ => "unknown",
+    }
+}
+
+fn is_terminal_state(state: i32) -> bool {
+    matches!(
+        pb::JobState::try_from(state),
+        Ok(pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled)
+    )
+}
+
+/// Progress bars per stage plus the log stream, on stderr.
+struct ProgressView {
+    multi: MultiProgress,
+    bars: HashMap<String, ProgressBar>,
+    style: ProgressStyle,
+}
+
+impl ProgressView {
+    fn new() -> ProgressView {
+        let style =
+            ProgressStyle::with_template("{prefix:>12} [{bar:32}] {pos}/{len} {msg} ({elapsed})")
+                .expect("valid template")
+                .progress_chars("=> ");
+        ProgressView {
+            multi: MultiProgress::new(),
+            bars: HashMap::new(),
+            style,
+        }
+    }
+
+    fn line(&self, text: &str) {
+        if self.multi.is_hidden() {
+            eprintln!("{text}");
+        } else {
+            let _ = self.multi.println(text);
+        }
+    }
+
+    fn update(&mut self, status: &pb::JobStatus) {
+        let mut stages = status.stages.clone();
+        if stages.is_empty() {
+            stages.push(pb::StageProgress {
+                stage: "frames".into(),
+                done: status.frames_done as u64,
+                total: status.frames as u64,
+                ..Default::default()
+            });
+        }
+        for stage in stages {
+            let bar = self.bars.entry(stage.stage.clone()).or_insert_with(|| {
+                let bar = self.multi.add(ProgressBar::new(stage.total));
+                bar.set_style(self.style.clone());
+                bar.set_prefix(stage.stage.clone());
+                bar
+            });
+            bar.set_length(stage.total);
+            bar.set_position(stage.done);
+            let mut msg = String::new();
+            if stage.running > 0 {
+                msg.push_str(&format!("{} running", stage.running));
+            }
+            if stage.failed > 0 {
+                if !msg.is_empty() {
+                    msg.push_str(", ");
+                }
+                msg.push_str(&format!("{} failed", stage.failed));
+            }
+            bar.set_message(msg);
+        }
+    }
+
+    fn finish(&self) {
+        for bar in self.bars.values() {
+            bar.abandon();
+        }
+    }
+}
+
+fn format_log(line: &pb::LogLine) -> String {
+    let level = match pb::LogLevel::try_from(line.level) {
+        Ok(pb::LogLevel::Debug) => "debug",
+        Ok(pb::LogLevel::Warn) => "warn",
+        Ok(pb::LogLevel::Error) => "error",
+        _ => "info",
+    };
+    let mut who = String::new();
+    if !line.worker_id.is_empty() {
+        who.push_str(&format!(" worker={}", line.worker_id));
+    }
+    if !line.task_id.is_empty() {
+        who.push_str(&format!(" task={}", line.task_id));
+    }
+    format!("{level:>5}{who} {}", line.message)
+}
+
+/// Follow a job's events until it ends; returns its final status. Reconnects (bounded) when
+/// the coordinator goes away and comes back.
+async fn watch_job(
+    client: &mut JobClient,
+    job_id: &str,
+    backlog: u32,
+) -> anyhow::Result<pb::JobStatus> {
+    let mut view = ProgressView::new();
+    let mut last_sequence = 0u64;
+    let mut reconnects = 0u32;
+    let mut last: Option<pb::JobStatus> = None;
+    loop {
+        let request = pb::WatchJobRequest {
+            job_id: job_id.to_string(),
+            backlog_lines: backlog,
+        };
+        let mut stream = match client.watch_job(request).await {
+            Ok(response) => response.into_inner(),
+            Err(status) if status.code() == tonic::Code::Unavailable && reconnects < 30 => {
+                reconnects += 1;
+                tokio::time::sleep(Duration::from_millis(500)).await;
+                continue;
+            }
+            Err(status) => {
+                view.finish();
+                return Err(rpc_error("watch refused", status));
+            }
+        };
+        let ended = loop {
+            match stream.message().await {
+                Ok(Some(event)) => {
+                    let replay = event.sequence != 0 && event.sequence <= last_sequence;
+                    last_sequence = last_sequence.max(event.sequence);
+                    match event.event {
+                        Some(pb::job_event::Event::Snapshot(s))
+                        | Some(pb::job_event::Event::Progress(s)) => {
+                            view.update(&s);
+                            last = Some(s);
+                        }
+                        Some(pb::job_event::Event::Decision(d)) if !replay => {
+                            view.line(&format!("{:>12}: {}", d.stage, d.message))
+                        }
+                        Some(pb::job_event::Event::Log(l)) if !replay => view.line(&format_log(&l)),
+                        _ => {}
+                    }
+                }
+                Ok(None) => break true,
+                Err(status) if status.code() == tonic::Code::Unavailable && reconnects < 30 => {
+                    reconnects += 1;
+                    view.line("coordinator connection lost; reconnecting");
+                    tokio::time::sleep(Duration::from_millis(500)).await;
+                    break false;
+                }
+                Err(status) => {
+                    view.finish();
+                    return Err(rpc_error("watch stream failed", status));
+                }
+            }
+        };
+        if ended {
+            // The stream closes when the job ends; confirm with the final state.
+            let status = client
+                .get_job(pb::GetJobRequest {
+                    job_id: job_id.to_string(),
+                })
+                .await
+                .map_err(|s| rpc_error("get job", s))?
+                .into_inner();
+            if is_terminal_state(status.state) {
+                view.update(&status);
+                view.finish();
+                view.line(&format!(
+                    "job {} {}{}",
+                    status.job_id,
+                    state_name(status.state),
+                    if status.reason.is_empty() {
+                        String::new()
+                    } else {
+                        format!(": {}", status.reason)
+                    }
+                ));
+                return Ok(status);
+            }
+            let _ = last.take();
+            // Closed early (coordinator shutting down): reconnect.
+            reconnects += 1;
+            if reconnects > 30 {
+                view.finish();
+                bail!("watch of job {job_id} kept closing before the job ended");
+            }
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// status, cancel, workers
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Debug, clap::Args)]
+pub struct StatusArgs {
+    /// Job id (default: list every job).
+    pub job: Option<String>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+}
+
+fn status_json(s: &pb::JobStatus) -> serde_json::Value {
+    serde_json::json!({
+        "job_id": s.job_id,
+        "name": s.name,
+        "state": state_name(s.state),
+        "mode": s.mode,
+        "frames": s.frames,
+        "frames_done": s.frames_done,
+        "reason": s.reason,
+        "submitted_unix_ms": s.submitted_unix_ms,
+        "finished_unix_ms": s.finished_unix_ms,
+        "idempotency_key": s.idempotency_key,
+        "frame_keys": s.frame_keys,
+        "stages": s.stages.iter().map(|st| serde_json::json!({
+            "stage": st.stage, "done": st.done, "total": st.total,
+            "running": st.running, "failed": st.failed,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+fn print_status_table(jobs: &[pb::JobStatus]) {
+    println!(
+        "{:<26} {:<10} {:<12} {:>13}  {:<20} REASON",
+        "JOB", "STATE", "MODE", "FRAMES", "NAME"
+    );
+    for s in jobs {
+        println!(
+            "{:<26} {:<10} {:<12} {:>13}  {:<20} {}",
+            s.job_id,
+            state_name(s.state),
+            s.mode,
+            format!("{}/{}", s.frames_done, s.frames),
+            s.name,
+            s.reason
+        );
+    }
+}
+
+pub fn status(args: StatusArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let mut client = args.connect.client()?;
+        let jobs = match &args.job {
+            Some(id) => vec![
+                client
+                    .get_job(pb::GetJobRequest { job_id: id.clone() })
+                    .await
+                    .map_err(|s| rpc_error("status refused", s))?
+                    .into_inner(),
+            ],
+            None => {
+                client
+                    .list_jobs(pb::ListJobsRequest::default())
+                    .await
+                    .map_err(|s| rpc_error("list jobs refused", s))?
+                    .into_inner()
+                    .jobs
+            }
+        };
+        if args.json {
+            let value = match &args.job {
+                Some(_) => status_json(&jobs[0]),
+                None => serde_json::Value::Array(jobs.iter().map(status_json).collect()),
+            };
+            println!("{}", serde_json::to_string_pretty(&value)?);
+        } else {
+            print_status_table(&jobs);
+            if args.job.is_some() {
+                for st in &jobs[0].stages {
+                    println!(
+                        "  stage {:<12} {}/{} done, {} running, {} failed",
+                        st.stage, st.done, st.total, st.running, st.failed
+                    );
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CancelArgs {
+    /// Job id.
+    pub job: String,
+    /// Why (recorded with the job).
+    #[arg(long, default_value = "cancelled by the user")]
+    pub reason: String,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+}
+
+pub fn cancel(args: CancelArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let mut client = args.connect.client()?;
+        let status = client
+            .cancel_job(pb::CancelJobRequest {
+                job_id: args.job.clone(),
+                reason: args.reason.clone(),
+            })
+            .await
+            .map_err(|s| rpc_error("cancel refused", s))?
+            .into_inner();
+        println!("{} {}", status.job_id, state_name(status.state));
+        Ok(())
+    })
+}
+
+#[derive(Debug, clap::Args)]
+pub struct WorkersArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+}
+
+pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let mut client = args.connect.client()?;
+        let workers = client
+            .list_workers(pb::ListWorkersRequest {})
+            .await
+            .map_err(|s| rpc_error("list workers refused", s))?
+            .into_inner()
+            .workers;
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis() as i64)
+            .unwrap_or(0);
+        if args.json {
+            let value: Vec<_> = workers
+                .iter()
+                .map(|w| {
+                    serde_json::json!({
+                        "worker_id": w.worker_id, "hostname": w.hostname, "threads": w.threads,
+                        "alive": w.alive, "last_heartbeat_unix_ms": w.last_heartbeat_unix_ms,
+                        "running_task_ids": w.running_task_ids,
+                        "tasks_completed": w.tasks_completed, "tasks_failed": w.tasks_failed,
+                    })
+                })
+                .collect();
+            println!("{}", serde_json::to_string_pretty(&value)?);
+            return Ok(());
+        }
+        println!(
+            "{:<26} {:<20} {:>7} {:<6} {:>9} {:>9} {:>7} RUNNING",
+            "WORKER", "HOST", "THREADS", "ALIVE", "SEEN", "COMPLETED", "FAILED"
+        );
+        for w in &workers {
+            let seen = if w.last_heartbeat_unix_ms > 0 {
+                format!(
+                    "{:.1}s ago",
+                    (now - w.last_heartbeat_unix_ms).max(0) as f64 / 1000.0
+                )
+            } else {
+                "-".into()
+            };
+            println!(
+                "{:<26} {:<20} {:>7} {:<6} {:>9} {:>9} {:>7} {}",
+                w.worker_id,
+                w.hostname,
+                w.threads,
+                if w.alive { "yes" } else { "no" },
+                seen,
+                w.tasks_completed,
+                w.tasks_failed,
+                w.running_task_ids.join(",")
+            );
+        }
+        Ok(())
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// run: the embedded default
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The job file (TOML).
+    pub job: PathBuf,
+    /// Local worker processes (default: 1 worker using every core — one scene load and one BVH
+    /// in memory, parallel inside each frame, no oversubscription).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Ray-tracing threads per worker (default: cores / workers, at least 1).
+    #[arg(long)]
+    pub threads_per_worker: Option<usize>,
+    /// Output directory: frames/, report.json, the journal (state.db) and, by default, the
+    /// cache (default: `glimpse-out/<job file stem>`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Frame cache directory (default: OUT/cache). Re-running a job reuses the frames there.
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+}
+
+/// How the local farm is laid out: workers × threads covering the cores once.
+fn local_layout(workers: Option<usize>, threads: Option<usize>, cores: usize) -> (usize, usize) {
+    let cores = cores.max(1);
+    let workers = workers.unwrap_or(1).max(1);
+    let threads = threads.unwrap_or((cores / workers).max(1)).max(1);
+    (workers, threads)
+}
+
+/// `glimpse-worker` next to the running executable, else from `PATH`.
+fn worker_binary() -> PathBuf {
+    if let Ok(exe) = std::env::current_exe()
+        && let Some(dir) = exe.parent()
+    {
+        let candidate = dir.join("glimpse-worker");
+        if candidate.is_file() {
+            return candidate;
+        }
+        // Test executables live in target/<profile>/deps/.
+        if let Some(up) = dir.parent() {
+            let candidate = up.join("glimpse-worker");
+            if candidate.is_file() {
+                return candidate;
+            }
+        }
+    }
+    PathBuf::from("glimpse-worker")
+}
+
+struct LocalWorker {
+    child: tokio::process::Child,
+    index: usize,
+}
+
+fn spawn_workers(
+    count: usize,
+    threads: usize,
+    url: &str,
+    cache: &Path,
+    logs: &Path,
+    token: &Secret,
+) -> anyhow::Result<Vec<LocalWorker>> {
+    let binary = worker_binary();
+    std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
+    let mut workers = Vec::with_capacity(count);
+    for index in 0..count {
+        let log_path = logs.join(format!("worker-{index}.log"));
+        let log = std::fs::File::create(&log_path)
+            .with_context(|| format!("creating {}", log_path.display()))?;
+        let child = tokio::process::Command::new(&binary)
+            .arg("--coordinator")
+            .arg(url)
+            .arg("--cache")
+            .arg(cache)
+            .arg("--threads")
+            .arg(threads.to_string())
+            .arg("--name")
+            .arg(format!("local-{index}"))
+            .arg("--lease-wait-ms")
+            .arg("1000")
+            .arg("--log-format")
+            .arg("json")
+            .env("GLIMPSE_WORKER_TOKEN", token.expose())
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(log)
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| {
+                format!(
+                    "starting {} (build it with `cargo build --bin glimpse-worker`, or put it on PATH)",
+                    binary.display()
+                )
+            })?;
+        workers.push(LocalWorker { child, index });
+    }
+    Ok(workers)
+}
+
+#[allow(unsafe_code)]
+fn send_sigterm(pid: u32) {
+    // SAFETY: kill(2) with a pid we spawned and a valid signal number has no memory effects.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+/// SIGTERM every worker (they finish or release their lease and exit 0); kill the ones still
+/// running after `grace`.
+async fn stop_workers(workers: &mut [LocalWorker], grace: Duration) {
+    for w in workers.iter() {
+        if let Some(pid) = w.child.id() {
+            send_sigterm(pid);
+        }
+    }
+    let deadline = Instant::now() + grace;
+    for w in workers.iter_mut() {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match tokio::time::timeout(left, w.child.wait()).await {
+            Ok(Ok(status)) if !status.success() => {
+                tracing::warn!(worker = w.index, %status, "local worker exited with an error")
+            }
+            Ok(_) => {}
+            Err(_) => {
+                tracing::warn!(
+                    worker = w.index,
+                    "local worker did not stop in time; killing it"
+                );
+                let _ = w.child.kill().await;
+            }
+        }
+    }
+}
+
+/// Fail fast if a local worker died (bad binary, refused token …) while we wait.
+fn dead_worker(workers: &mut [LocalWorker], logs: &Path) -> Option<String> {
+    for w in workers.iter_mut() {
+        if let Ok(Some(status)) = w.child.try_wait() {
+            return Some(format!(
+                "local worker {} exited ({status}); see {}",
+                w.index,
+                logs.join(format!("worker-{}.log", w.index)).display()
+            ));
+        }
+    }
+    None
+}
+
+pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
+    let wall = Instant::now();
+    let job = read_job_file(&args.job)?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("glimpse-out").join(if job.name.is_empty() {
+            "job"
+        } else {
+            &job.name
+        })
+    });
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let out = std::fs::canonicalize(&out)?;
+    let cache = args.cache.clone().unwrap_or_else(|| out.join("cache"));
+    std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let (worker_count, threads) = local_layout(args.workers, args.threads_per_worker, cores);
+    // Frames the cache already holds (a re-run), decided before submission.
+    let provenance = embedded::frames_already_cached(&job, &cache)?;
+
+    runtime()?.block_on(async {
+        let worker_token = Secret::new(fresh_key() + &fresh_key());
+        let coordinator =
+            embedded::start(&out.join("state.db"), &cache, worker_token.clone()).await?;
+        let url = coordinator.url();
+        eprintln!(
+            "coordinator at {url}; {worker_count} local worker(s) × {threads} thread(s); output in {}",
+            out.display()
+        );
+        let logs = out.join("logs");
+        let mut workers =
+            spawn_workers(worker_count, threads, &url, &cache, &logs, &worker_token)?;
+        let result = async {
+            let channel = connect::channel(&url, None)?;
+            let mut client = JobServiceClient::with_interceptor(channel, BearerAuth::new(None)?);
+            // Same job file, same output directory: the same job (and its cached frames).
+            let key = {
+                let mut h = blake3::Hasher::new();
+                h.update(job.toml.as_bytes());
+                h.update(job.base_dir.display().to_string().as_bytes());
+                h.finalize().to_hex()[..24].to_string()
+            };
+            let submitted = submit_job(&mut client, &job, None, Some(&key)).await?;
+            let job_id = submitted.job_id.clone();
+            let status = tokio::select! {
+                s = watch_job(&mut client, &job_id, 0) => s?,
+                dead = wait_for_dead_worker(&mut workers, &logs) => bail!(dead),
+            };
+            anyhow::Ok(status)
+        }
+        .await;
+        stop_workers(&mut workers, Duration::from_secs(15)).await;
+        let status = match result {
+            Ok(status) => status,
+            Err(err) => {
+                let _ = coordinator.shutdown().await;
+                return Err(err);
+            }
+        };
+        let tasks = embedded::task_summaries(&coordinator, &status.job_id);
+        coordinator.shutdown().await?;
+        ensure_succeeded(&status)?;
+        let frames = export_frames(&status, &cache, &out)?;
+        let report = build_report(ReportInput {
+            job_file: &args.job,
+            status: &status,
+            frames: &frames,
+            cached_before: &provenance,
+            tasks: &tasks,
+            workers: worker_count,
+            threads,
+            wall_seconds: wall.elapsed().as_secs_f64(),
+        });
+        let report_path = out.join("report.json");
+        std::fs::write(&report_path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("writing {}", report_path.display()))?;
+        eprintln!(
+            "{} frames in {}; report {}",
+            frames.len(),
+            out.join("frames").display(),
+            report_path.display()
+        );
+        Ok(())
+    })
+}
+
+async fn wait_for_dead_worker(workers: &mut [LocalWorker], logs: &Path) -> String {
+    loop {
+        if let Some(dead) = dead_worker(workers, logs) {
+            return dead;
+        }
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+}
+
+/// One exported frame.
+struct ExportedFrame {
+    frame: u32,
+    key: String,
+    exr: PathBuf,
+    png: PathBuf,
+}
+
+/// Copy every finished frame out of the cache: `OUT/frames/NNNN.exr` + `NNNN.png`.
+fn export_frames(
+    status: &pb::JobStatus,
+    cache_dir: &Path,
+    out: &Path,
+) -> anyhow::Result<Vec<ExportedFrame>> {
+    let frames_dir = out.join("frames");
+    std::fs::create_dir_all(&frames_dir)
+        .with_context(|| format!("creating {}", frames_dir.display()))?;
+    let cache = glimpse_worker::daemon::kernels::Cache::open(cache_dir)
+        .map_err(|e| anyhow::anyhow!("opening cache {}: {e}", cache_dir.display()))?;
+    let mut exported = Vec::new();
+    for (index, key) in status.frame_keys.iter().enumerate() {
+        anyhow::ensure!(
+            !key.is_empty(),
+            "frame {index} has no cache key although the job succeeded"
+        );
+        let frame = cache
+            .get_frame(key)
+            .map_err(|e| anyhow::anyhow!("frame {index} ({key}): {e}"))?;
+        let exr = frames_dir.join(format!("{index:04}.exr"));
+        let png = frames_dir.join(format!("{index:04}.png"));
+        glimpse_worker::daemon::kernels::write_exr(&exr, &frame)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", exr.display()))?;
+        glimpse_worker::daemon::kernels::write_png_preview(&png, &frame)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
+        exported.push(ExportedFrame {
+            frame: index as u32,
+            key: key.clone(),
+            exr,
+            png,
+        });
+    }
+    Ok(exported)
+}
+
+/// One task as the report counts it.
+#[derive(Clone, Debug)]
+pub struct TaskSummary {
+    pub kind: String,
+    pub state: String,
+    pub frame: Option<u32>,
+    pub cpu_seconds: f64,
+    pub wall_seconds: f64,
+    pub attempts: u32,
+    pub worker_id: String,
+    /// The worker found the output already in the cache.
+    pub reused_output: bool,
+}
+
+struct ReportInput<'a> {
+    job_file: &'a Path,
+    status: &'a pb::JobStatus,
+    frames: &'a [ExportedFrame],
+    cached_before: &'a [bool],
+    tasks: &'a [TaskSummary],
+    workers: usize,
+    threads: usize,
+    wall_seconds: f64,
+}
+
+fn build_report(input: ReportInput<'_>) -> serde_json::Value {
+    use serde_json::json;
+    let mut by_kind: std::collections::BTreeMap<String, (u64, f64, f64)> = Default::default();
+    for t in input.tasks {
+        let entry = by_kind.entry(t.kind.clone()).or_default();
+        entry.0 += 1;
+        entry.1 += t.cpu_seconds;
+        entry.2 += t.wall_seconds;
+    }
+    let frame_task: HashMap<u32, &TaskSummary> = input
+        .tasks
+        .iter()
+        .filter(|t| t.state == "succeeded")
+        .filter_map(|t| t.frame.map(|f| (f, t)))
+        .collect();
+    let mut traced = 0u64;
+    let mut from_cache = 0u64;
+    let frames: Vec<_> = input
+        .frames
+        .iter()
+        .map(|f| {
+            let cached = input
+                .cached_before
+                .get(f.frame as usize)
+                .copied()
+                .unwrap_or(false)
+                || frame_task.get(&f.frame).is_some_and(|t| t.reused_output);
+            let produced = if cached { "from cache" } else { "ray traced" };
+            if cached {
+                from_cache += 1;
+            } else {
+                traced += 1;
+            }
+            let task = frame_task.get(&f.frame);
+            json!({
+                "frame": f.frame,
+                "produced": produced,
+                "cache_key": f.key,
+                "exr": f.exr.file_name().map(|n| format!("frames/{}", n.to_string_lossy())),
+                "png": f.png.file_name().map(|n| format!("frames/{}", n.to_string_lossy())),
+                "cpu_seconds": task.map(|t| t.cpu_seconds),
+                "worker_id": task.map(|t| t.worker_id.clone()),
+                "attempts": task.map(|t| t.attempts),
+            })
+        })
+        .collect();
+    let tasks: serde_json::Map<String, serde_json::Value> = by_kind
+        .iter()
+        .map(|(kind, (count, cpu, wall))| {
+            (
+                kind.clone(),
+                json!({ "count": count, "cpu_seconds": cpu, "wall_seconds": wall }),
+            )
+        })
+        .collect();
+    let cpu_total: f64 = input.tasks.iter().map(|t| t.cpu_seconds).sum();
+    json!({
+        "job_file": input.job_file.display().to_string(),
+        "job_id": input.status.job_id,
+        "mode": input.status.mode,
+        "state": state_name(input.status.state),
+        "workers": input.workers,
+        "threads_per_worker": input.threads,
+        "tasks": tasks,
+        "frames": frames,
+        "totals": {
+            "frames": input.frames.len(),
+            "frames_ray_traced": traced,
+            "frames_from_cache": from_cache,
+            "tasks": input.tasks.len(),
+            "cpu_seconds": cpu_total,
+            "wall_seconds": input.wall_seconds,
+        },
+    })
+}
+
+/// The coordinator pieces `run` uses in-process (its library API).
+mod embedded {
+    use super::*;
+
+    pub struct Embedded;
+
+    impl Embedded {
+        pub fn url(&self) -> String {
+            String::new()
+        }
+        pub async fn shutdown(self) -> anyhow::Result<()> {
+            Ok(())
+        }
+    }
+
+    pub async fn start(
+        _state: &Path,
+        _cache: &Path,
+        _worker_token: Secret,
+    ) -> anyhow::Result<Embedded> {
+        bail!("the embedded coordinator is not built yet")
+    }
+
+    /// Per frame: already in the cache before this run.
+    pub fn frames_already_cached(_job: &JobFile, _cache: &Path) -> anyhow::Result<Vec<bool>> {
+        Ok(Vec::new())
+    }
+
+    pub fn task_summaries(_coordinator: &Embedded, _job_id: &str) -> Vec<TaskSummary> {
+        Vec::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_uses_every_core_once() {
+        assert_eq!(local_layout(None, None, 8), (1, 8));
+        assert_eq!(local_layout(Some(2), None, 8), (2, 4));
+        assert_eq!(local_layout(Some(3), None, 2), (3, 1));
+        assert_eq!(local_layout(Some(2), Some(3), 2), (2, 3));
+        assert_eq!(local_layout(Some(0), None, 0), (1, 1));
+    }
+
+    #[test]
+    fn rpc_errors_name_code_and_message() {
+        let e = rpc_error(
+            "submit refused",
+            tonic::Status::invalid_argument("field `frames`: bad"),
+        );
+        let text = e.to_string();
+        assert!(
+            text.contains("InvalidArgument") && text.contains("field `frames`"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn fresh_keys_differ() {
+        assert_ne!(fresh_key(), fresh_key());
+    }
+
+    #[test]
+    fn report_counts_kinds_and_provenance() {
+        let status = pb::JobStatus {
+            job_id: "j".into(),
+            state: pb::JobState::Succeeded as i32,
+            mode: "full".into(),
+            ..Default::default()
+        };
+        let frames: Vec<ExportedFrame> = (0..3)
+            .map(|i| ExportedFrame {
+                frame: i,
+                key: format!("k{i}"),
+                exr: PathBuf::from(format!("/o/frames/{i:04}.exr")),
+                png: PathBuf::from(format!("/o/frames/{i:04}.png")),
+            })
+            .collect();
+        let task = |frame, cpu| TaskSummary {
+            kind: "ray_trace".into(),
+            state: "succeeded".into(),
+            frame: Some(frame),
+            cpu_seconds: cpu,
+            wall_seconds: 0.5,
+            attempts: 1,
+            worker_id: "w".into(),
+            reused_output: false,
+        };
+        let tasks = vec![task(1, 1.5), task(2, 2.0)];
+        let report = build_report(ReportInput {
+            job_file: Path::new("job.toml"),
+            status: &status,
+            frames: &frames,
+            cached_before: &[true, false, false],
+            tasks: &tasks,
+            workers: 2,
+            threads: 1,
+            wall_seconds: 3.0,
+        });
+        assert_eq!(report["tasks"]["ray_trace"]["count"], 2);
+        assert_eq!(report["tasks"]["ray_trace"]["cpu_seconds"], 3.5);
+        assert_eq!(report["frames"][0]["produced"], "from cache");
+        assert_eq!(report["frames"][1]["produced"], "ray traced");
+        assert_eq!(report["totals"]["frames_from_cache"], 1);
+        assert_eq!(report["frames"][2]["exr"], "frames/0002.exr");
+    }
+}

@@ -6,14 +6,18 @@ use clap::{Parser, Subcommand};
 
 pub mod aqm;
 pub mod bench;
+pub mod client;
 pub mod example;
 pub mod logging;
 pub mod render;
-pub mod client;
 pub mod serve;
 
 #[derive(Debug, Parser)]
-#[command(name = "glimpse", version, about = "Perceptually guided distributed animation rendering")]
+#[command(
+    name = "glimpse",
+    version,
+    about = "Perceptually guided distributed animation rendering"
+)]
 pub struct Cli {
     /// Log format on stderr.
     #[arg(long, global = true, value_enum, default_value_t = logging::LogFormat::Auto)]

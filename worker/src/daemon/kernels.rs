@@ -258,3 +258,19 @@ impl CacheImpl {
         ))
     }
 }
+
+/// Write a frame as an EXR file (for `glimpse run`'s exported frames).
+pub fn write_exr(path: &Path, _frame: &Frame) -> Result<(), KernelError> {
+    Err(KernelError::task(format!(
+        "{}: EXR writing not built yet",
+        path.display()
+    )))
+}
+
+/// Write a tone-mapped PNG preview of a frame.
+pub fn write_png_preview(path: &Path, _frame: &Frame) -> Result<(), KernelError> {
+    Err(KernelError::task(format!(
+        "{}: PNG preview not built yet",
+        path.display()
+    )))
+}
