@@ -122,6 +122,7 @@ impl Executor {
         match result {
             Ok(outcome) => {
                 metrics.pixels_traced = outcome.pixels_traced;
+                metrics.rays = outcome.measures.get("rays").copied().unwrap_or(0.0) as u64;
                 Outcome::Done {
                     output_keys: outcome.outputs.clone(),
                     result_json: serde_json::to_string(&outcome)
@@ -223,17 +224,19 @@ impl Executor {
         };
         let seed = job.ctx.frame_seed(frame_index);
         let mut pixels_traced = 0u64;
+        let mut rays = 0u64;
         for band in row_bands(camera.height, BAND_ROWS) {
             if cancel.load(Ordering::Relaxed) {
                 return Err(RunError::Cancelled);
             }
             let band_mask = band_mask(camera.width, camera.height, band, mask.as_ref());
             pixels_traced += band_mask.count() as u64;
-            self.pool.install(|| {
+            rays += self.pool.install(|| {
                 job.tracer
                     .render_masked(&camera, &job.ctx.settings, seed, &band_mask, &mut frame)
-            });
+            })?;
         }
+        measures.insert("rays".into(), rays as f64);
         if cancel.load(Ordering::Relaxed) {
             return Err(RunError::Cancelled);
         }
@@ -268,7 +271,7 @@ impl Executor {
             Some(tracer) => tracer,
             None => {
                 let scene = Arc::new(scene);
-                Arc::new(self.pool.install(|| Tracer::new(scene)))
+                Arc::new(self.pool.install(|| Tracer::new(scene))?)
             }
         };
         tracing::info!(

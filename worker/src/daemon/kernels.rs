@@ -53,7 +53,9 @@ impl std::fmt::Display for KernelError {
 fn common_error(err: glimpse_common::Error, worker_fault_on_io: bool) -> KernelError {
     use glimpse_common::Error as E;
     match &err {
-        E::Io { source, .. } if worker_fault_on_io || super::sys::is_storage_fault(source) => {
+        E::Io { source, .. }
+            if worker_fault_on_io || err.is_disk_full() || super::sys::is_storage_fault(source) =>
+        {
             KernelError::worker(err.to_string())
         }
         E::Io { .. } => KernelError::task(err.to_string()),
@@ -110,14 +112,16 @@ pub struct Tracer {
 
 impl Tracer {
     /// Builds the BVH; runs on the calling rayon pool.
-    pub fn new(scene: Arc<Scene>) -> Tracer {
-        Tracer {
-            renderer: RendererImpl::new(scene.clone()),
+    pub fn new(scene: Arc<Scene>) -> Result<Tracer, KernelError> {
+        Ok(Tracer {
+            renderer: RendererImpl::new(scene.clone()).map_err(|e| common_error(e, false))?,
             scene,
-        }
+        })
     }
 
-    /// Trace the pixels of `mask` into `frame`, leaving the others untouched.
+    /// Trace the pixels of `mask` into `frame`, leaving the others untouched; returns the
+    /// rays cast. Each pixel depends only on (seed, pixel), so tracing a frame in parts gives
+    /// exactly the frame traced at once.
     pub fn render_masked(
         &self,
         camera: &Camera,
@@ -125,9 +129,10 @@ impl Tracer {
         seed: u64,
         mask: &PixelMask,
         frame: &mut Frame,
-    ) {
+    ) -> Result<u64, KernelError> {
         self.renderer
             .render_masked(camera, settings, seed, mask, frame)
+            .map_err(|e| common_error(e, false))
     }
 }
 
@@ -170,50 +175,52 @@ impl Cache {
         self.inner.get_mask(key).map_err(|e| common_error(e, false))
     }
 
-    pub fn free_bytes(&self) -> std::io::Result<u64> {
-        super::sys::free_bytes(&self.dir)
+    pub fn free_bytes(&self) -> Result<u64, KernelError> {
+        self.inner.0.free_bytes().map_err(|e| common_error(e, true))
     }
 }
 
 // ---------------------------------------------------------------------------------------------
-// Bindings to the kernels. Interim versions until `glimpse_common::job`, `glimpse_common::cache`
-// and `glimpse_worker::render` land: they refuse ray-trace work with a clear message.
+// Bindings to the kernels.
 // ---------------------------------------------------------------------------------------------
 
-struct JobSpecImpl;
+type JobSpecImpl = JobSpecBinding;
 
-impl JobSpecImpl {
-    fn parse(_job_toml: &str, base_dir: &Path) -> glimpse_common::Result<JobSpecImpl> {
-        Err(glimpse_common::Error::invalid(
-            "job",
-            format!(
-                "this worker cannot parse job files yet (job spec not built); base dir {}",
-                base_dir.display()
-            ),
-        ))
+/// `glimpse_common::job::JobSpec`, with a job path made from the task's base directory.
+struct JobSpecBinding(glimpse_common::job::JobSpec);
+
+impl JobSpecBinding {
+    fn parse(job_toml: &str, base_dir: &Path) -> glimpse_common::Result<JobSpecBinding> {
+        // The spec resolves a relative scene against its file's directory.
+        let job_path = base_dir.join("job.toml");
+        glimpse_common::job::JobSpec::parse(job_toml, &job_path).map(JobSpecBinding)
     }
     fn scene_path(&self) -> PathBuf {
-        PathBuf::new()
+        self.0.scene.clone()
     }
     fn load_options(&self) -> LoadOptions {
         LoadOptions::default()
     }
     fn render_settings(&self) -> RenderSettings {
-        RenderSettings::default()
+        self.0.render.clone()
     }
     fn seed(&self) -> u64 {
-        0
+        self.0.seed
     }
-    fn camera_at_frame(&self, _frame: u32, scene: &Scene) -> glimpse_common::Result<Camera> {
-        Ok(scene.auto_camera(1, 1))
+    fn camera_at_frame(&self, frame: u32, scene: &Scene) -> glimpse_common::Result<Camera> {
+        self.0.camera_at_frame(scene, frame)
     }
 }
 
+/// Interim until `glimpse_worker::render` lands: refuses to trace.
 struct RendererImpl;
 
 impl RendererImpl {
-    fn new(_scene: Arc<Scene>) -> RendererImpl {
-        RendererImpl
+    fn new(_scene: Arc<Scene>) -> glimpse_common::Result<RendererImpl> {
+        Err(glimpse_common::Error::invalid(
+            "render",
+            "this worker has no ray tracer yet",
+        ))
     }
     fn render_masked(
         &self,
@@ -222,55 +229,51 @@ impl RendererImpl {
         _seed: u64,
         _mask: &PixelMask,
         _frame: &mut Frame,
-    ) {
+    ) -> glimpse_common::Result<u64> {
+        Ok(0)
     }
 }
 
-struct CacheImpl;
+/// `glimpse_common::cache::FrameCache` with keys as the task messages carry them.
+struct CacheImpl(glimpse_common::cache::FrameCache);
+
+fn cache_key(key: &str) -> glimpse_common::Result<glimpse_common::cache::CacheKey> {
+    glimpse_common::cache::CacheKey::parse(key)
+}
 
 impl CacheImpl {
     fn open(dir: &Path) -> glimpse_common::Result<CacheImpl> {
-        std::fs::create_dir_all(dir).map_err(|e| glimpse_common::Error::io(dir, e))?;
-        let probe = dir.join(".glimpse-worker-probe");
+        let cache = glimpse_common::cache::FrameCache::open(dir)?;
+        // Fail now, not at the first task, when the directory is not writable.
+        let probe = dir.join(format!(".glimpse-worker-probe-{}", std::process::id()));
         std::fs::write(&probe, b"").map_err(|e| glimpse_common::Error::io(&probe, e))?;
         let _ = std::fs::remove_file(&probe);
-        Ok(CacheImpl)
+        Ok(CacheImpl(cache))
     }
-    fn contains(&self, _key: &str) -> bool {
-        false
+    fn contains(&self, key: &str) -> bool {
+        cache_key(key).is_ok_and(|k| self.0.contains(&k))
     }
-    fn put_frame(&self, key: &str, _frame: &Frame) -> glimpse_common::Result<()> {
-        Err(glimpse_common::Error::invalid(
-            "cache",
-            format!("frame cache not built yet: cannot store {key}"),
-        ))
+    fn put_frame(&self, key: &str, frame: &Frame) -> glimpse_common::Result<()> {
+        self.0.put_frame(&cache_key(key)?, frame)
     }
     fn get_frame(&self, key: &str) -> glimpse_common::Result<Frame> {
-        Err(glimpse_common::Error::invalid(
-            "cache",
-            format!("frame cache not built yet: cannot read {key}"),
-        ))
+        self.0.get_frame(&cache_key(key)?)?.ok_or_else(|| {
+            glimpse_common::Error::invalid("cache", format!("no frame under key {key}"))
+        })
     }
     fn get_mask(&self, key: &str) -> glimpse_common::Result<PixelMask> {
-        Err(glimpse_common::Error::invalid(
-            "cache",
-            format!("frame cache not built yet: cannot read mask {key}"),
-        ))
+        self.0.get_json(&cache_key(key)?)?.ok_or_else(|| {
+            glimpse_common::Error::invalid("cache", format!("no pixel mask under key {key}"))
+        })
     }
 }
 
 /// Write a frame as an EXR file (for `glimpse run`'s exported frames).
-pub fn write_exr(path: &Path, _frame: &Frame) -> Result<(), KernelError> {
-    Err(KernelError::task(format!(
-        "{}: EXR writing not built yet",
-        path.display()
-    )))
+pub fn write_exr(path: &Path, frame: &Frame) -> Result<(), KernelError> {
+    glimpse_common::frame_io::write_exr(path, frame).map_err(|e| common_error(e, true))
 }
 
 /// Write a tone-mapped PNG preview of a frame.
-pub fn write_png_preview(path: &Path, _frame: &Frame) -> Result<(), KernelError> {
-    Err(KernelError::task(format!(
-        "{}: PNG preview not built yet",
-        path.display()
-    )))
+pub fn write_png_preview(path: &Path, frame: &Frame) -> Result<(), KernelError> {
+    glimpse_common::frame_io::write_png_preview(path, frame).map_err(|e| common_error(e, true))
 }

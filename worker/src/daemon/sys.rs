@@ -1,14 +1,11 @@
 //! What the worker measures from the operating system: CPU time of a thread or of the whole
-//! process (reported per task in `TaskMetrics.cpu_seconds`) and free space on the cache's
-//! filesystem (checked before leasing, reported in every lease request and heartbeat).
+//! process (reported per task in `TaskMetrics.cpu_seconds`), and which I/O errors are the
+//! worker's storage's fault rather than the task's.
 //!
-//! The worker's only `unsafe`: three libc calls that fill a struct through a valid pointer.
+//! The daemon's only `unsafe`: getrusage filling a struct through a valid pointer.
 #![allow(unsafe_code)]
 
-use std::ffi::CString;
 use std::io;
-use std::os::unix::ffi::OsStrExt;
-use std::path::Path;
 
 fn timeval_seconds(tv: libc::timeval) -> f64 {
     tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6
@@ -33,20 +30,6 @@ pub fn thread_cpu_seconds() -> f64 {
 /// User + system CPU seconds consumed so far by the whole process.
 pub fn process_cpu_seconds() -> f64 {
     rusage_seconds(libc::RUSAGE_SELF)
-}
-
-/// Bytes available to an unprivileged user on the filesystem holding `path`.
-pub fn free_bytes(path: &Path) -> io::Result<u64> {
-    let c_path = CString::new(path.as_os_str().as_bytes())
-        .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, "path contains a NUL byte"))?;
-    // SAFETY: `statvfs` is plain old data; statvfs() reads a NUL-terminated path and writes
-    // one struct through a pointer valid for the call.
-    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
-    let rc = unsafe { libc::statvfs(c_path.as_ptr(), &mut stat) };
-    if rc != 0 {
-        return Err(io::Error::last_os_error());
-    }
-    Ok(stat.f_bavail as u64 * stat.f_frsize as u64)
 }
 
 /// Does this I/O error mean the worker's storage is at fault (full, read-only, no
@@ -95,14 +78,6 @@ mod tests {
         let after = thread_cpu_seconds();
         assert!(after > before, "{before} -> {after}");
         assert!(process_cpu_seconds() >= after - before);
-    }
-
-    #[test]
-    fn free_bytes_of_a_tempdir_and_error_of_a_missing_path() {
-        let dir = tempfile::tempdir().unwrap();
-        assert!(free_bytes(dir.path()).unwrap() > 0);
-        let err = free_bytes(&dir.path().join("missing")).unwrap_err();
-        assert_eq!(err.kind(), io::ErrorKind::NotFound);
     }
 
     #[test]
