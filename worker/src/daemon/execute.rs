@@ -50,7 +50,10 @@ struct LoadedJob {
 /// Runs tasks on a dedicated rayon pool; keeps the loaded scenes of recent jobs.
 pub struct Executor {
     pool: rayon::ThreadPool,
+    cache_dir: std::path::PathBuf,
     cache: Result<Cache, KernelError>,
+    /// Fault injection for the chaos tests: sleep this long before each band.
+    band_delay: std::time::Duration,
     /// Most recently used last. Keyed by job id; tracers are shared between jobs with the same
     /// scene digest.
     jobs: Mutex<Vec<Arc<LoadedJob>>>,
@@ -59,7 +62,11 @@ pub struct Executor {
 impl Executor {
     /// `threads` rayon threads. A cache that cannot be opened is not fatal: every task then
     /// fails as a worker fault, so the coordinator sees it and stops sending work here.
-    pub fn new(threads: usize, cache_dir: &Path) -> anyhow::Result<Executor> {
+    pub fn new(
+        threads: usize,
+        cache_dir: &Path,
+        band_delay: std::time::Duration,
+    ) -> anyhow::Result<Executor> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("glimpse-trace-{i}"))
@@ -72,7 +79,9 @@ impl Executor {
         }
         Ok(Executor {
             pool,
+            cache_dir: cache_dir.to_path_buf(),
             cache,
+            band_delay,
             jobs: Mutex::new(Vec::new()),
         })
     }
@@ -81,11 +90,13 @@ impl Executor {
         self.pool.current_num_threads()
     }
 
-    /// Free bytes in the cache directory; 0 when the cache is unusable.
+    /// Free bytes on the cache's file system (0 when it cannot be asked). Measured on the
+    /// configured path even when the cache is unusable (not a directory, not writable), so
+    /// such a worker still leases, fails as a worker fault and is blocklisted.
     pub fn cache_free_bytes(&self) -> u64 {
         match &self.cache {
             Ok(cache) => cache.free_bytes().unwrap_or(0),
-            Err(_) => 0,
+            Err(_) => glimpse_common::cache::free_bytes(&self.cache_dir).unwrap_or(0),
         }
     }
 
@@ -226,6 +237,9 @@ impl Executor {
         let mut pixels_traced = 0u64;
         let mut rays = 0u64;
         for band in row_bands(camera.height, BAND_ROWS) {
+            if !self.band_delay.is_zero() {
+                std::thread::sleep(self.band_delay);
+            }
             if cancel.load(Ordering::Relaxed) {
                 return Err(RunError::Cancelled);
             }
@@ -240,7 +254,13 @@ impl Executor {
         if cancel.load(Ordering::Relaxed) {
             return Err(RunError::Cancelled);
         }
-        cache.put_frame(output_key, &frame)?;
+        // Another attempt may have committed meanwhile (this one was paused past its lease):
+        // the entry there is the same content and stays untouched.
+        if cache.contains(output_key) {
+            measures.insert("reused_cached_output".into(), 1.0);
+        } else {
+            cache.put_frame(output_key, &frame)?;
+        }
         Ok(TaskOutcome {
             outputs,
             pixels_traced,
@@ -361,7 +381,7 @@ mod tests {
     #[test]
     fn noop_completes_and_bad_params_fail_permanently() {
         let dir = tempfile::tempdir().unwrap();
-        let exec = Executor::new(1, dir.path()).unwrap();
+        let exec = Executor::new(1, dir.path(), Default::default()).unwrap();
         let cancel = AtomicBool::new(false);
         match exec.run(&task(&TaskParams::Noop), &cancel) {
             Outcome::Done { output_keys, .. } => assert!(output_keys.is_empty()),
@@ -383,7 +403,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let not_a_dir = dir.path().join("file");
         std::fs::write(&not_a_dir, b"x").unwrap();
-        let exec = Executor::new(1, &not_a_dir).unwrap();
+        let exec = Executor::new(1, &not_a_dir, Default::default()).unwrap();
         let params = TaskParams::RayTrace {
             frame: 0,
             mask_key: None,
@@ -396,6 +416,6 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        assert_eq!(exec.cache_free_bytes(), 0);
+        assert!(exec.cache_free_bytes() > 0, "free space is still measured");
     }
 }

@@ -73,6 +73,10 @@ pub struct WorkerArgs {
     /// After SIGTERM, seconds the current task may still run before it is released.
     #[arg(long, default_value_t = 60)]
     pub drain_timeout_s: u64,
+    /// Fault injection for tests: sleep this many milliseconds before each band of rows, so
+    /// a task is reliably "in the middle" when a test kills or pauses the worker.
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub fault_band_delay_ms: u64,
     /// Log format on stderr (filter with RUST_LOG, default info).
     #[arg(long, value_enum, default_value_t = LogFormat::Auto)]
     pub log_format: LogFormat,
@@ -126,6 +130,7 @@ impl WorkerArgs {
             lease_wait: Duration::from_millis(self.lease_wait_ms.clamp(10, 60_000)),
             min_free_bytes: self.min_free_bytes,
             drain_timeout: Duration::from_secs(self.drain_timeout_s),
+            band_delay: Duration::from_millis(self.fault_band_delay_ms),
         })
     }
 }

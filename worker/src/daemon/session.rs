@@ -46,6 +46,8 @@ pub struct WorkerConfig {
     pub min_free_bytes: u64,
     /// After SIGTERM, how long the current task may run before it is released.
     pub drain_timeout: Duration,
+    /// Fault injection (chaos tests): sleep this long before each traced band of rows.
+    pub band_delay: Duration,
 }
 
 /// Why the daemon stopped.
@@ -113,7 +115,7 @@ pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
     let channel = super::connect::channel(&config.coordinator, config.ca_cert.as_deref())?;
     let auth = BearerAuth::new(config.token.as_ref())?;
     let client = WorkerServiceClient::with_interceptor(channel, auth);
-    let executor = Arc::new(Executor::new(config.threads, &config.cache_dir)?);
+    let executor = Arc::new(Executor::new(config.threads, &config.cache_dir, config.band_delay)?);
     tracing::info!(
         coordinator = %config.coordinator,
         cache = %config.cache_dir.display(),
