@@ -1,0 +1,75 @@
+//! Micro-benchmark of the 3D warp (not a timed test): a wall with a column, warped after a
+//! sideways camera step. Run it in release, on one core, with
+//! `cargo test --release -p glimpse-worker --test warp_bench -- --ignored --nocapture`.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use glam::DVec3;
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::Frame;
+
+use super::reproject::{WarpParams, warp_frame};
+use super::synthetic::{Quad, SyntheticScene, constant};
+
+/// A textured wall at z = −10 with a column at z = −4, and a camera at the origin.
+pub fn wall_and_column(width: u32, height: u32) -> (SyntheticScene, Camera) {
+    let wall_tex = Arc::new(|p: DVec3| {
+        let c = 0.5 + 0.25 * (p.x * 3.0).sin() * (p.y * 2.0).cos();
+        [c as f32, 0.4, 0.3]
+    });
+    let scene = SyntheticScene {
+        quads: vec![
+            Quad::rect_z(1, -10.0, [-40.0, 40.0], [-30.0, 30.0], wall_tex),
+            Quad::rect_z(2, -4.0, [-0.4, 0.4], [-5.0, 5.0], constant([0.8, 0.1, 0.1])),
+        ],
+        background: [0.1, 0.2, 0.4],
+    };
+    let camera = Camera::look_at(DVec3::ZERO, DVec3::NEG_Z, DVec3::Y, 50.0, width, height)
+        .expect("valid camera");
+    (scene, camera)
+}
+
+/// What one benchmark run measured.
+#[derive(Clone, Debug)]
+pub struct WarpBench {
+    pub width: u32,
+    pub height: u32,
+    pub runs: u32,
+    /// Fastest of the runs (least disturbed by other processes).
+    pub best: Duration,
+    pub mean: Duration,
+    pub holes: usize,
+}
+
+/// Warp a `width × height` keyframe to a camera moved 0.1 m sideways, `runs` times, on the
+/// current rayon pool.
+pub fn bench_warp(width: u32, height: u32, runs: u32) -> WarpBench {
+    let (scene, camera) = wall_and_column(width, height);
+    let key: Frame = scene.render(&camera, 1);
+    let target = Camera {
+        position: camera.position + DVec3::new(0.1, 0.0, 0.0),
+        ..camera
+    };
+    let params = WarpParams::default();
+    let runs = runs.max(1);
+    let mut best = Duration::MAX;
+    let mut total = Duration::ZERO;
+    let mut holes = 0;
+    for _ in 0..runs {
+        let t = Instant::now();
+        let w = warp_frame(&key, &target, &params);
+        let dt = t.elapsed();
+        holes = w.holes.count();
+        best = best.min(dt);
+        total += dt;
+    }
+    WarpBench {
+        width,
+        height,
+        runs,
+        best,
+        mean: total / runs,
+        holes,
+    }
+}

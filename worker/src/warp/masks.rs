@@ -1,0 +1,371 @@
+//! The pixels of an in-between frame that warping cannot do well, in the paper's order
+//! (§4.1 step 4, render-spec B5), and the split rule (B6).
+//!
+//! * (a) **slow pixel flow**: |PF| below [`MaskParams::slow_flow_deg_s`] (0.5 deg/s): the eye
+//!   sees the resampling blur of slowly moving patterns.
+//! * (b) **specular objects** whose two warped predictions differ visibly, decided once per
+//!   segment at its middle frame by [`select_specular_objects`] and applied to that object's
+//!   item-buffer pixels in every in-between of the segment.
+//! * (c) **holes** that neither keyframe covers, plus item-buffer validation failures.
+//!
+//! [`InbetweenMasks::build`] assigns every pixel one reason in that priority (the report's
+//! Table 1 counts); [`global_measure`] is the AQM share that decides a split.
+//!
+//! JND scale [aqm-spec §3.14]: P(n JND) = 1 − 4⁻ⁿ, so 1 JND = 0.75, 2 JND = 0.9375.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use glimpse_common::frame::{BACKGROUND_ID, Frame, PixelMask};
+use serde::{Deserialize, Serialize};
+
+/// Denominator of the global measure (B6).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitDenominator {
+    /// All pixels of the frame, masked ones counting as no difference (default).
+    #[default]
+    AllPixels,
+    /// Only the unmasked pixels.
+    Unmasked,
+}
+
+/// Parameters of the masks and the split rule, with the seed's defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MaskParams {
+    /// Mask (a): pixel-flow speed below this is ray traced, deg/s.
+    pub slow_flow_deg_s: f64,
+    /// Mask (b) rule (i): a connected group over this many JND selects the object.
+    pub specular_jnd: f64,
+    /// Mask (b) rule (ii): more than this share of the object's pixels over 1 JND selects it.
+    pub specular_fraction: f64,
+    /// Smallest connected group (8-connected pixels) that counts for rule (i).
+    pub specular_min_group_px: u32,
+    /// Split a segment when the global measure exceeds this, percent.
+    pub split_threshold_pct: f64,
+    pub split_denominator: SplitDenominator,
+}
+
+impl Default for MaskParams {
+    fn default() -> Self {
+        MaskParams {
+            slow_flow_deg_s: 0.5,
+            specular_jnd: 2.0,
+            specular_fraction: 0.25,
+            specular_min_group_px: 1,
+            split_threshold_pct: 10.0,
+            split_denominator: SplitDenominator::AllPixels,
+        }
+    }
+}
+
+/// Detection probability of `jnd` just-noticeable differences: 1 − 4^−jnd.
+pub fn probability_of_jnd(jnd: f64) -> f64 {
+    1.0 - 0.25f64.powf(jnd)
+}
+
+/// JND of a detection probability: −log₄(1 − P), P clamped to ≤ 1 − 1e-12.
+pub fn jnd_of_probability(p: f64) -> f64 {
+    let p = if p.is_finite() { p.clamp(0.0, 1.0 - 1e-12) } else { 0.0 };
+    ((1.0 - p).ln() / 0.25f64.ln()).max(0.0)
+}
+
+/// Mask (a): pixels whose flow speed (deg/s) is below `threshold_deg_s`. A non-finite speed
+/// counts as slow (ray tracing is always safe).
+pub fn slow_mask(speed_deg_s: &[f32], width: u32, height: u32, threshold_deg_s: f64) -> PixelMask {
+    let mut m = PixelMask::empty(width, height);
+    for (i, &s) in speed_deg_s.iter().enumerate().take(m.len_pixels()) {
+        if !((s as f64) >= threshold_deg_s) {
+            m.set(i, true);
+        }
+    }
+    m
+}
+
+/// Why a specular object was selected for ray tracing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpecularReason {
+    /// (i): a connected group of its pixels is over [`MaskParams::specular_jnd`].
+    GroupOverJnd,
+    /// (ii): more than [`MaskParams::specular_fraction`] of its pixels are over 1 JND.
+    FractionOver1Jnd,
+}
+
+/// The decision for one specular candidate at a segment's middle frame (logged).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SpecularDecision {
+    pub object_id: u32,
+    /// The object's pixels the test looked at (not already taken by mask a).
+    pub pixels: u64,
+    /// Largest JND over those pixels.
+    pub max_jnd: f64,
+    /// Share of those pixels over 1 JND.
+    pub fraction_over_1jnd: f64,
+    /// `None`: the object stays image-based.
+    pub reason: Option<SpecularReason>,
+}
+
+/// The specular objects of one segment that must be ray traced in all its in-betweens.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SpecularSelection {
+    /// One entry per candidate object, by ascending id.
+    pub decisions: Vec<SpecularDecision>,
+}
+
+impl SpecularSelection {
+    pub fn is_selected(&self, object_id: u32) -> bool {
+        self.decisions
+            .binary_search_by_key(&object_id, |d| d.object_id)
+            .is_ok_and(|i| self.decisions[i].reason.is_some())
+    }
+
+    pub fn selected_ids(&self) -> Vec<u32> {
+        self.decisions
+            .iter()
+            .filter(|d| d.reason.is_some())
+            .map(|d| d.object_id)
+            .collect()
+    }
+
+    /// Mask (b) of an in-between: its item-buffer pixels that show a selected object.
+    pub fn mask(&self, item_buffer: &Frame) -> PixelMask {
+        let mut m = PixelMask::empty(item_buffer.width(), item_buffer.height());
+        if self.decisions.iter().all(|d| d.reason.is_none()) {
+            return m;
+        }
+        for (i, &id) in item_buffer.object_id.iter().enumerate().take(m.len_pixels()) {
+            if id != BACKGROUND_ID && self.is_selected(id) {
+                m.set(i, true);
+            }
+        }
+        m
+    }
+}
+
+/// True if the item buffer shows any specular material: otherwise the specular test is skipped.
+pub fn has_specular_pixels(item_buffer: &Frame) -> bool {
+    item_buffer.material_class.iter().any(|c| c.is_specular())
+}
+
+/// Decide mask (b) once per segment (B5): at the middle frame, with the AQM probability map
+/// `pmap` of its two warped predictions, its item buffer, and mask (a) of that frame.
+///
+/// Candidates are objects with a specular material class in the item buffer. Per candidate,
+/// over its pixels not in `slow`: (i) any 8-connected group of at least
+/// `specular_min_group_px` pixels with P > P(`specular_jnd`) selects it; otherwise (ii) it is
+/// selected if the share with P > 0.75 exceeds `specular_fraction`.
+pub fn select_specular_objects(
+    pmap: &[f32],
+    item_buffer: &Frame,
+    slow: &PixelMask,
+    params: &MaskParams,
+) -> SpecularSelection {
+    let (w, h) = (item_buffer.width() as usize, item_buffer.height() as usize);
+    let n = w * h;
+    if pmap.len() != n || item_buffer.object_id.len() != n || slow.len_pixels() != n {
+        tracing::warn!("specular test: PMap, item buffer and mask sizes differ; nothing selected");
+        return SpecularSelection::default();
+    }
+    let ids = &item_buffer.object_id;
+    let mut candidate: BTreeMap<u32, (u64, f64, u64)> = BTreeMap::new();
+    for i in 0..n {
+        if ids[i] != BACKGROUND_ID && item_buffer.material_class[i].is_specular() {
+            candidate.entry(ids[i]).or_insert((0, 0.0, 0));
+        }
+    }
+    if candidate.is_empty() {
+        return SpecularSelection::default();
+    }
+    let p_group = probability_of_jnd(params.specular_jnd);
+    let p_one = probability_of_jnd(1.0);
+    let p = |i: usize| {
+        let v = pmap[i] as f64;
+        if v.is_finite() { v } else { 0.0 }
+    };
+    let considered_px: Vec<bool> = (0..n)
+        .map(|i| candidate.contains_key(&ids[i]) && !slow.get(i))
+        .collect();
+    let considered = |i: usize| considered_px[i];
+    for i in 0..n {
+        if considered(i)
+            && let Some(c) = candidate.get_mut(&ids[i])
+        {
+            c.0 += 1;
+            c.1 = c.1.max(jnd_of_probability(p(i)));
+            if p(i) > p_one {
+                c.2 += 1;
+            }
+        }
+    }
+    // Rule (i): connected groups of over-threshold pixels of one object.
+    let mut group_hit: BTreeMap<u32, bool> = BTreeMap::new();
+    let over = |i: usize| considered(i) && p(i) > p_group;
+    let min_group = params.specular_min_group_px.max(1) as usize;
+    let mut seen = vec![false; n];
+    let mut queue = VecDeque::new();
+    for start in 0..n {
+        if seen[start] || !over(start) || group_hit.get(&ids[start]).copied().unwrap_or(false) {
+            continue;
+        }
+        let id = ids[start];
+        let mut size = 0usize;
+        seen[start] = true;
+        queue.push_back(start);
+        while let Some(i) = queue.pop_front() {
+            size += 1;
+            if size >= min_group {
+                break;
+            }
+            let (x, y) = ((i % w) as i64, (i / w) as i64);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                        continue;
+                    }
+                    let j = ny as usize * w + nx as usize;
+                    if !seen[j] && ids[j] == id && over(j) {
+                        seen[j] = true;
+                        queue.push_back(j);
+                    }
+                }
+            }
+        }
+        queue.clear();
+        if size >= min_group {
+            group_hit.insert(id, true);
+        }
+    }
+    let decisions = candidate
+        .into_iter()
+        .map(|(object_id, (pixels, max_jnd, over1))| {
+            let fraction = if pixels > 0 {
+                over1 as f64 / pixels as f64
+            } else {
+                0.0
+            };
+            let reason = if group_hit.get(&object_id).copied().unwrap_or(false) {
+                Some(SpecularReason::GroupOverJnd)
+            } else if pixels > 0 && fraction > params.specular_fraction {
+                Some(SpecularReason::FractionOver1Jnd)
+            } else {
+                None
+            };
+            tracing::debug!(object_id, max_jnd, fraction, ?reason, "specular test");
+            SpecularDecision {
+                object_id,
+                pixels,
+                max_jnd,
+                fraction_over_1jnd: fraction,
+                reason,
+            }
+        })
+        .collect();
+    SpecularSelection { decisions }
+}
+
+/// Pixels of one frame by the reason they are ray traced or derived (report Table 1).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReasonCounts {
+    pub slow: u64,
+    pub specular: u64,
+    pub holes: u64,
+    pub validation: u64,
+    /// Derived by warping (not ray traced).
+    pub ibr: u64,
+}
+
+impl ReasonCounts {
+    pub fn total(&self) -> u64 {
+        self.slow + self.specular + self.holes + self.validation + self.ibr
+    }
+    pub fn ray_traced(&self) -> u64 {
+        self.slow + self.specular + self.holes + self.validation
+    }
+}
+
+/// The masks of one in-between, each pixel assigned one reason in the priority
+/// slow > specular > holes > validation (the masks are disjoint).
+#[derive(Clone, Debug, PartialEq)]
+pub struct InbetweenMasks {
+    pub slow: PixelMask,
+    pub specular: PixelMask,
+    pub holes: PixelMask,
+    pub validation: PixelMask,
+    /// Everything to ray trace: the union of the four.
+    pub ray_trace: PixelMask,
+    pub counts: ReasonCounts,
+}
+
+impl InbetweenMasks {
+    /// Combine the raw masks (which may overlap) of one frame. All must have the same size.
+    pub fn build(
+        slow: &PixelMask,
+        specular: &PixelMask,
+        holes: &PixelMask,
+        validation: &PixelMask,
+    ) -> InbetweenMasks {
+        let (w, h) = (slow.width, slow.height);
+        let n = slow.len_pixels();
+        let mut out = InbetweenMasks {
+            slow: PixelMask::empty(w, h),
+            specular: PixelMask::empty(w, h),
+            holes: PixelMask::empty(w, h),
+            validation: PixelMask::empty(w, h),
+            ray_trace: PixelMask::empty(w, h),
+            counts: ReasonCounts::default(),
+        };
+        let get = |m: &PixelMask, i: usize| m.len_pixels() == n && m.get(i);
+        for i in 0..n {
+            let (mask, count) = if get(slow, i) {
+                (&mut out.slow, &mut out.counts.slow)
+            } else if get(specular, i) {
+                (&mut out.specular, &mut out.counts.specular)
+            } else if get(holes, i) {
+                (&mut out.holes, &mut out.counts.holes)
+            } else if get(validation, i) {
+                (&mut out.validation, &mut out.counts.validation)
+            } else {
+                out.counts.ibr += 1;
+                continue;
+            };
+            mask.set(i, true);
+            *count += 1;
+            out.ray_trace.set(i, true);
+        }
+        out
+    }
+}
+
+/// B6: the percentage of pixels not in `masked` with P > 0.75 (1 JND), over all pixels or over
+/// the unmasked ones. 0 for an empty denominator.
+pub fn global_measure(pmap: &[f32], masked: &PixelMask, denominator: SplitDenominator) -> f64 {
+    let n = pmap.len().min(masked.len_pixels());
+    let p_one = probability_of_jnd(1.0);
+    let mut over = 0u64;
+    let mut unmasked = 0u64;
+    for (i, &p) in pmap.iter().enumerate().take(n) {
+        if masked.get(i) {
+            continue;
+        }
+        unmasked += 1;
+        if (p as f64) > p_one {
+            over += 1;
+        }
+    }
+    let denom = match denominator {
+        SplitDenominator::AllPixels => n as u64,
+        SplitDenominator::Unmasked => unmasked,
+    };
+    if denom == 0 {
+        0.0
+    } else {
+        100.0 * over as f64 / denom as f64
+    }
+}
+
+/// Split the segment when the global measure exceeds the threshold.
+pub fn should_split(global_measure_pct: f64, params: &MaskParams) -> bool {
+    global_measure_pct > params.split_threshold_pct
+}
