@@ -12,9 +12,15 @@
 //!   rule, evaluated canonically per edge so shared edges are watertight with no double
 //!   coverage; 1/d′ linear in screen space, attributes by perspective-correct barycentrics.
 //!   Every valid sample is also splatted as a point into the pixel containing its projection.
-//! * **Z-buffer** (B3.3): one `AtomicU64` per target pixel holding
+//!   Where a triangle covers the pixel centre, a point replaces it only if it is of another
+//!   object and nearer [D]: in minified and grazing regions many points of the triangle's own
+//!   surface fall into one pixel, and the nearest of them is an off-centre sample (at 80°
+//!   obliquity the depth changes by >10 % across a pixel), while the triangle is interpolated
+//!   exactly at the centre.
+//! * **Z-buffer** (B3.3): per target pixel an `AtomicU64` holding
 //!   (f32 bits of d′) << 32 | primitive id, reduced with `fetch_min`: the nearest primitive wins
-//!   and ties go to the smaller id, whatever the thread order. A second pass re-evaluates the
+//!   and ties go to the smaller id, whatever the thread order. Triangles and points have one
+//!   buffer each (the rule above picks between their winners). A second pass re-evaluates the
 //!   winner. Hence bit-identical output for any number of threads.
 //! * **Holes** (B3.4): target pixels no primitive reached.
 //! * **Identity shortcut** (B3.6): the keyframe's own camera gives a bitwise copy.
@@ -387,6 +393,7 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
     };
     let s = &mesh.samples[..];
     let zbuf: Vec<AtomicU64> = (0..tn).map(|_| AtomicU64::new(u64::MAX)).collect();
+    let pbuf: Vec<AtomicU64> = (0..tn).map(|_| AtomicU64::new(u64::MAX)).collect();
 
     // Pass 1: depth test of every primitive.
     if sw >= 2 && sh >= 2 {
@@ -422,7 +429,7 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
             let (fx, fy) = (p.tx.floor(), p.ty.floor());
             if fx >= 0.0 && fy >= 0.0 && fx < tw as f64 && fy < th as f64 {
                 let t = fy as usize * tw + fx as usize;
-                zbuf[t].fetch_min(key(p.depth, (2 * n + i) as u32), Ordering::Relaxed);
+                pbuf[t].fetch_min(key(p.depth, (2 * n + i) as u32), Ordering::Relaxed);
             }
         });
     }
@@ -451,7 +458,18 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
     let resolved: Vec<Resolved> = (0..tn)
         .into_par_iter()
         .map(|t| {
-            let k = zbuf[t].load(Ordering::Relaxed);
+            let (kt, kp) = (zbuf[t].load(Ordering::Relaxed), pbuf[t].load(Ordering::Relaxed));
+            let k = if kt == u64::MAX {
+                kp
+            } else if kp == u64::MAX {
+                kt
+            } else {
+                let dt = f32::from_bits((kt >> 32) as u32) as f64;
+                let i = (kp & 0xFFFF_FFFF) as usize - 2 * n;
+                let dp = s[i].depth as f64;
+                let tri_id = source.object_id[tri_vertex(&mesh, (kt & 0xFFFF_FFFF) as usize)];
+                if source.object_id[i] != tri_id && dp < dt { kp } else { kt }
+            };
             if k == u64::MAX {
                 return hole;
             }
@@ -463,7 +481,7 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                 let (sx, sy) = centre(i);
                 return Resolved {
                     rgb: source.radiance[i],
-                    depth,
+                    depth: s[i].depth,
                     id: source.object_id[i],
                     class: source.material_class[i],
                     stretch: 1.0,
@@ -526,6 +544,15 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
         }
     }
     out
+}
+
+/// The first vertex of triangle primitive `prim` (its object id is the triangle's).
+fn tri_vertex(mesh: &Mesh, prim: usize) -> usize {
+    let (q, half) = (prim / 2, prim % 2);
+    match mesh.quad_triangles(q)[half] {
+        Some(v) => v[0],
+        None => q,
+    }
 }
 
 /// B3.6: the keyframe itself. Pixels with an invalid depth (NaN, ≤ 0) are holes.
