@@ -1,1 +1,25 @@
-//! Density-estimation photon tracing on a dense mesh with temporal photon collection (being written).
+//! Density-estimation photon tracing for dynamic scenes (render-spec Part A, paper §5).
+//!
+//! The worker-side kernels the coordinator's photon-budget loop calls:
+//! * [`mesh`] — the dense lighting mesh (A3): dyadic subdivision, welding, vertex areas, point
+//!   location.
+//! * [`emit`] — the per-frame emitter table (A2.1).
+//! * [`trace`] — the photon kernel (A2.2): one batch of one frame, seeded from (job seed, frame,
+//!   batch), bucketing into [`accum`] fixed-point element accumulators (A4.1).
+//! * [`temporal`] — temporal photon collection with the energy-based error metric (A5),
+//!   barriers, and segmentation (A6).
+//! * [`reconstruct`] — vertex irradiance from pooled accumulators (A4.2) and its interpolation at
+//!   a ray hit (for the renderer's indirect-diffuse hook, A8).
+//! * [`accel`] — the ray-casting trait the tracer uses, with a private obvhs CWBVH adapter.
+
+pub mod accel;
+pub mod accum;
+pub mod emit;
+pub mod mesh;
+pub mod reconstruct;
+pub mod temporal;
+pub mod trace;
+
+pub use accum::{BatchRecord, ElemAccum, FrameAccum, Tallies};
+pub use mesh::{LightingMesh, MeshParams};
+pub use trace::{PhotonScene, PhotonSettings, trace_batch, trace_batches};

@@ -1,0 +1,218 @@
+//! Photon accumulators (render-spec A4.1): per element and corner, fixed-point i64 with unit
+//! 2⁻²⁴, so merging batches is integer addition — associative, hence bit-identical in any order
+//! and under any parallel split — plus per-batch energy tallies (f64, merged in batch order).
+
+use std::ops::AddAssign;
+
+/// Fixed-point unit: one deposit of weight 1.0 is 2²⁴.
+pub const FIXED_ONE: f64 = 16_777_216.0;
+
+/// Luminance of linear RGB (Rec. 709).
+pub fn luminance(c: [f64; 3]) -> f64 {
+    0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+}
+
+fn to_fixed(x: f64) -> i64 {
+    if x.is_finite() {
+        (x * FIXED_ONE).round() as i64
+    } else {
+        0
+    }
+}
+
+/// The deposits on one element: corner sums of the dimensionless photon weight β̃ (RGB), the
+/// deposit count, Σ Y(β̃) and Σ Y(β̃)².
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ElemAccum {
+    pub corner: [[i64; 3]; 3],
+    pub n: u32,
+    pub s: i64,
+    pub q: i64,
+}
+
+impl ElemAccum {
+    /// Add one deposit of weight `beta` at local corner weights `w` (Σw = 1). Each channel is
+    /// conserved exactly: corner 2 takes the rounding remainder.
+    pub fn deposit(&mut self, beta: [f64; 3], w: [f64; 3]) {
+        for ch in 0..3 {
+            let total = to_fixed(beta[ch]);
+            let c0 = to_fixed(beta[ch] * w[0]);
+            let c1 = to_fixed(beta[ch] * w[1]);
+            self.corner[0][ch] += c0;
+            self.corner[1][ch] += c1;
+            self.corner[2][ch] += total - c0 - c1;
+        }
+        let y = luminance(beta);
+        self.n += 1;
+        self.s += to_fixed(y);
+        self.q += to_fixed(y * y);
+    }
+
+    /// Σ over corners, per channel, in fixed point.
+    pub fn total_fixed(&self) -> [i64; 3] {
+        let mut t = [0i64; 3];
+        for c in &self.corner {
+            for ch in 0..3 {
+                t[ch] += c[ch];
+            }
+        }
+        t
+    }
+
+    /// Σ Y(β̃) as f64.
+    pub fn s_f64(&self) -> f64 {
+        self.s as f64 / FIXED_ONE
+    }
+
+    /// Σ Y(β̃)² as f64.
+    pub fn q_f64(&self) -> f64 {
+        self.q as f64 / FIXED_ONE
+    }
+}
+
+impl AddAssign<&ElemAccum> for ElemAccum {
+    fn add_assign(&mut self, o: &ElemAccum) {
+        for c in 0..3 {
+            for ch in 0..3 {
+                self.corner[c][ch] += o.corner[c][ch];
+            }
+        }
+        self.n += o.n;
+        self.s += o.s;
+        self.q += o.q;
+    }
+}
+
+/// Energy bookkeeping in β̃ units (RGB). In expectation
+/// `emitted = absorbed_expected + escaped + truncated`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Tallies {
+    pub emitted: [f64; 3],
+    /// β̃_in ⊙ (1 - ρ_total), added at every interaction.
+    pub absorbed_expected: [f64; 3],
+    pub escaped: [f64; 3],
+    /// Weight left when the depth limit stopped a photon.
+    pub truncated: [f64; 3],
+    /// Weight arriving at the back of single-sided diffuse surfaces (not deposited).
+    pub backface: [f64; 3],
+    pub deposited_indirect: [f64; 3],
+    pub deposited_direct: [f64; 3],
+    /// Deposits that fell on degenerate elements.
+    pub lost: [f64; 3],
+}
+
+pub(crate) fn add3(a: &mut [f64; 3], b: [f64; 3]) {
+    for ch in 0..3 {
+        a[ch] += b[ch];
+    }
+}
+
+impl AddAssign<&Tallies> for Tallies {
+    fn add_assign(&mut self, o: &Tallies) {
+        add3(&mut self.emitted, o.emitted);
+        add3(&mut self.absorbed_expected, o.absorbed_expected);
+        add3(&mut self.escaped, o.escaped);
+        add3(&mut self.truncated, o.truncated);
+        add3(&mut self.backface, o.backface);
+        add3(&mut self.deposited_indirect, o.deposited_indirect);
+        add3(&mut self.deposited_direct, o.deposited_direct);
+        add3(&mut self.lost, o.lost);
+    }
+}
+
+/// The result of one photon task: one batch of one frame, sparse (hit elements only, sorted).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BatchRecord {
+    pub frame: u32,
+    pub batch: u32,
+    /// Photons this batch stands for (N_f counts these, even when Φ_Y = 0 and none were traced).
+    pub photons: u32,
+    /// Total luminance flux Φ_Y(f) of the frame's emitters, W.
+    pub phi_y: f64,
+    /// L→(S)→…→D deposits with depth ≥ 1 (indirect lighting).
+    pub indirect: Vec<(u32, ElemAccum)>,
+    /// First-hit (direct) deposits; only with `deposit_direct`.
+    pub direct: Vec<(u32, ElemAccum)>,
+    pub tallies: Tallies,
+}
+
+/// Dense accumulators of one frame (one parity or both): the sum of its batches.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameAccum {
+    pub frame: u32,
+    /// N_f: photons summed over the merged batches.
+    pub photons: u64,
+    pub phi_y: f64,
+    pub batches: u32,
+    pub indirect: Vec<ElemAccum>,
+    pub direct: Vec<ElemAccum>,
+    /// Summed in the order batches were added (add them in ascending batch index).
+    pub tallies: Tallies,
+}
+
+impl FrameAccum {
+    pub fn new(frame: u32, n_elems: usize) -> Self {
+        FrameAccum {
+            frame,
+            indirect: vec![ElemAccum::default(); n_elems],
+            direct: vec![ElemAccum::default(); n_elems],
+            ..Default::default()
+        }
+    }
+
+    /// Add one batch. Integer parts are order-free; the f64 tallies are exact only when batches
+    /// are added in a fixed (ascending) order.
+    pub fn add_batch(&mut self, rec: &BatchRecord) {
+        for (e, a) in &rec.indirect {
+            self.indirect[*e as usize] += a;
+        }
+        for (e, a) in &rec.direct {
+            self.direct[*e as usize] += a;
+        }
+        self.photons += rec.photons as u64;
+        self.phi_y = rec.phi_y;
+        self.batches += 1;
+        self.tallies += &rec.tallies;
+    }
+
+    /// Merge batches given in any order: they are sorted by batch index first, so the result
+    /// is bit-identical however they were produced.
+    pub fn from_batches(frame: u32, n_elems: usize, records: &[&BatchRecord]) -> Self {
+        let mut sorted: Vec<&BatchRecord> = records.to_vec();
+        sorted.sort_by_key(|r| r.batch);
+        let mut acc = FrameAccum::new(frame, n_elems);
+        for r in sorted {
+            acc.add_batch(r);
+        }
+        acc
+    }
+
+    /// Even + odd = full: add another accumulator of the same frame.
+    pub fn merge(&mut self, other: &FrameAccum) {
+        for (a, b) in self.indirect.iter_mut().zip(&other.indirect) {
+            *a += b;
+        }
+        for (a, b) in self.direct.iter_mut().zip(&other.direct) {
+            *a += b;
+        }
+        self.photons += other.photons;
+        if other.batches > 0 {
+            self.phi_y = other.phi_y;
+        }
+        self.batches += other.batches;
+        self.tallies += &other.tallies;
+    }
+}
+
+/// Sort a list of single deposits by element and reduce it (integer sums: order-free).
+pub(crate) fn reduce_sparse(mut v: Vec<(u32, ElemAccum)>) -> Vec<(u32, ElemAccum)> {
+    v.sort_unstable_by_key(|(e, _)| *e);
+    let mut out: Vec<(u32, ElemAccum)> = Vec::new();
+    for (e, a) in v {
+        match out.last_mut() {
+            Some((le, la)) if *le == e => *la += &a,
+            _ => out.push((e, a)),
+        }
+    }
+    out
+}

@@ -1,0 +1,346 @@
+//! The emitter table of one frame (render-spec A2.1): punctual lights and emissive triangles
+//! with their RGB flux, picked in proportion to luminance flux through an alias table, and photon
+//! emission from each kind.
+
+use std::f64::consts::PI;
+
+use glam::{DVec3, Vec3};
+use glimpse_common::rng::Pcg32;
+use glimpse_common::scene::{PunctualLight, Scene};
+
+use super::accum::luminance;
+
+/// Which scene entity an emitter comes from (stable across frames: used to detect emitters
+/// appearing or disappearing, a temporal barrier).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum EmitterKey {
+    Light(u32),
+    Triangle(u32),
+}
+
+#[derive(Clone, Debug)]
+pub enum EmitterKind {
+    Point {
+        position: DVec3,
+    },
+    Spot {
+        position: DVec3,
+        direction: DVec3,
+        intensity: [f64; 3],
+        cos_inner: f64,
+        cos_outer: f64,
+    },
+    Directional {
+        direction: DVec3,
+        centre: DVec3,
+        radius: f64,
+    },
+    Area {
+        p0: DVec3,
+        p1: DVec3,
+        p2: DVec3,
+        normal: DVec3,
+        double_sided: bool,
+    },
+}
+
+#[derive(Clone, Debug)]
+pub struct Emitter {
+    pub key: EmitterKey,
+    /// RGB flux, W.
+    pub flux: [f64; 3],
+    pub kind: EmitterKind,
+}
+
+/// All emitters of a frame.
+#[derive(Clone, Debug, Default)]
+pub struct EmitterTable {
+    pub emitters: Vec<Emitter>,
+    /// Φ_Y: total luminance flux, W.
+    pub phi_y: f64,
+    alias_prob: Vec<f64>,
+    alias_idx: Vec<u32>,
+}
+
+/// An emitted photon: origin, unit direction and weight β̃ (Y(β̃) = 1 unless a spot falloff or
+/// a textured emitter scales it).
+pub struct EmittedPhoton {
+    pub origin: DVec3,
+    pub dir: DVec3,
+    pub beta: [f64; 3],
+    /// The geometric normal of an area emitter (to offset the origin), else zero.
+    pub normal: DVec3,
+}
+
+fn f3(c: [f32; 3]) -> [f64; 3] {
+    c.map(|x| if x.is_finite() { x.max(0.0) as f64 } else { 0.0 })
+}
+
+fn dv(v: Vec3) -> DVec3 {
+    v.as_dvec3()
+}
+
+/// An orthonormal basis around unit `n` (Duff et al. 2017).
+pub(crate) fn basis(n: DVec3) -> (DVec3, DVec3) {
+    let s = if n.z >= 0.0 { 1.0 } else { -1.0 };
+    let a = -1.0 / (s + n.z);
+    let b = n.x * n.y * a;
+    (
+        DVec3::new(1.0 + s * n.x * n.x * a, s * b, -s * n.x),
+        DVec3::new(b, s + n.y * n.y * a, -n.y),
+    )
+}
+
+/// Cosine-weighted direction about unit `n`.
+pub(crate) fn cosine_dir(n: DVec3, u1: f64, u2: f64) -> DVec3 {
+    let r = u1.sqrt();
+    let phi = 2.0 * PI * u2;
+    let (t, b) = basis(n);
+    (t * (r * phi.cos()) + b * (r * phi.sin()) + n * (1.0 - u1).max(0.0).sqrt()).normalize()
+}
+
+impl EmitterTable {
+    /// Build the table for a (posed) scene. `bounds_centre`/`radius` is the scene bounding
+    /// sphere used by directional lights.
+    pub fn build(scene: &Scene, centre: DVec3, radius: f64) -> Self {
+        let mut emitters = Vec::new();
+        for (li, light) in scene.lights.iter().enumerate() {
+            let key = EmitterKey::Light(li as u32);
+            match light {
+                PunctualLight::Point {
+                    position,
+                    intensity,
+                    ..
+                } => emitters.push(Emitter {
+                    key,
+                    flux: f3(*intensity).map(|i| 4.0 * PI * i),
+                    kind: EmitterKind::Point {
+                        position: dv(*position),
+                    },
+                }),
+                PunctualLight::Spot {
+                    position,
+                    direction,
+                    intensity,
+                    inner_cone_rad,
+                    outer_cone_rad,
+                    ..
+                } => {
+                    let outer = (*outer_cone_rad as f64).clamp(1e-6, PI / 2.0);
+                    let inner = (*inner_cone_rad as f64).clamp(0.0, outer);
+                    let (ci, co) = (inner.cos(), outer.cos());
+                    let i = f3(*intensity);
+                    let k = 2.0 * PI * ((1.0 - ci) + (ci - co) / 3.0);
+                    emitters.push(Emitter {
+                        key,
+                        flux: i.map(|x| k * x),
+                        kind: EmitterKind::Spot {
+                            position: dv(*position),
+                            direction: dv(*direction).normalize_or_zero(),
+                            intensity: i,
+                            cos_inner: ci,
+                            cos_outer: co,
+                        },
+                    })
+                }
+                PunctualLight::Directional {
+                    direction,
+                    irradiance,
+                } => {
+                    let r = radius.max(1e-6);
+                    emitters.push(Emitter {
+                        key,
+                        flux: f3(*irradiance).map(|e| e * PI * r * r),
+                        kind: EmitterKind::Directional {
+                            direction: dv(*direction).normalize_or_zero(),
+                            centre,
+                            radius: r,
+                        },
+                    })
+                }
+            }
+        }
+        let mut gtri = 0u32;
+        for m in &scene.meshes {
+            let mat = scene.materials.get(m.material as usize);
+            let le = mat.map(|m| f3(m.emission)).unwrap_or([0.0; 3]);
+            let emissive = luminance(le) > 0.0;
+            let double_sided = mat.is_some_and(|m| m.double_sided);
+            for t in &m.indices {
+                if emissive {
+                    let p = t.map(|i| dv(m.positions[i as usize]));
+                    let cross = (p[1] - p[0]).cross(p[2] - p[0]);
+                    let area = 0.5 * cross.length();
+                    if area > 0.0 && area.is_finite() {
+                        let sides = if double_sided { 2.0 } else { 1.0 };
+                        emitters.push(Emitter {
+                            key: EmitterKey::Triangle(gtri),
+                            flux: le.map(|l| PI * l * area * sides),
+                            kind: EmitterKind::Area {
+                                p0: p[0],
+                                p1: p[1],
+                                p2: p[2],
+                                normal: cross.normalize(),
+                                double_sided,
+                            },
+                        });
+                    }
+                }
+                gtri += 1;
+            }
+        }
+        emitters.retain(|e| {
+            let y = luminance(e.flux);
+            y > 0.0 && y.is_finite()
+        });
+        let phi_y: f64 = emitters.iter().map(|e| luminance(e.flux)).sum();
+        let mut table = EmitterTable {
+            emitters,
+            phi_y,
+            ..Default::default()
+        };
+        table.build_alias();
+        table
+    }
+
+    /// The emitters present (non-zero flux), in table order.
+    pub fn keys(&self) -> Vec<EmitterKey> {
+        self.emitters.iter().map(|e| e.key).collect()
+    }
+
+    /// Vose's alias method, in emitter order (deterministic).
+    fn build_alias(&mut self) {
+        let n = self.emitters.len();
+        self.alias_prob = vec![1.0; n];
+        self.alias_idx = (0..n as u32).collect();
+        if n == 0 || self.phi_y <= 0.0 {
+            return;
+        }
+        let scaled: Vec<f64> = self
+            .emitters
+            .iter()
+            .map(|e| luminance(e.flux) / self.phi_y * n as f64)
+            .collect();
+        let mut prob = scaled.clone();
+        let (mut small, mut large): (Vec<usize>, Vec<usize>) = (Vec::new(), Vec::new());
+        for (i, &p) in prob.iter().enumerate() {
+            if p < 1.0 {
+                small.push(i)
+            } else {
+                large.push(i)
+            }
+        }
+        while let (Some(s), Some(&l)) = (small.pop(), large.last()) {
+            self.alias_prob[s] = prob[s];
+            self.alias_idx[s] = l as u32;
+            prob[l] = prob[l] + prob[s] - 1.0;
+            if prob[l] < 1.0 {
+                large.pop();
+                small.push(l);
+            }
+        }
+        for i in small.into_iter().chain(large) {
+            self.alias_prob[i] = 1.0;
+        }
+    }
+
+    fn pick(&self, u: f64) -> usize {
+        let n = self.emitters.len();
+        let x = u * n as f64;
+        let i = (x.floor() as usize).min(n - 1);
+        if x - (i as f64) < self.alias_prob[i] {
+            i
+        } else {
+            self.alias_idx[i] as usize
+        }
+    }
+
+    /// Emit one photon. Call only when the table is non-empty (Φ_Y > 0).
+    pub fn emit(&self, rng: &mut Pcg32) -> EmittedPhoton {
+        let e = &self.emitters[self.pick(rng.next_f64())];
+        let y = luminance(e.flux);
+        let beta0 = e.flux.map(|c| c / y);
+        let (u1, u2) = (rng.next_f64(), rng.next_f64());
+        match &e.kind {
+            EmitterKind::Point { position } => {
+                let z = 1.0 - 2.0 * u1;
+                let r = (1.0 - z * z).max(0.0).sqrt();
+                let phi = 2.0 * PI * u2;
+                EmittedPhoton {
+                    origin: *position,
+                    dir: DVec3::new(r * phi.cos(), r * phi.sin(), z),
+                    beta: beta0,
+                    normal: DVec3::ZERO,
+                }
+            }
+            EmitterKind::Spot {
+                position,
+                direction,
+                intensity,
+                cos_inner,
+                cos_outer,
+            } => {
+                let cos_t = 1.0 - u1 * (1.0 - cos_outer);
+                let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+                let phi = 2.0 * PI * u2;
+                let (t, b) = basis(*direction);
+                let dir = (t * (sin_t * phi.cos()) + b * (sin_t * phi.sin()) + *direction * cos_t)
+                    .normalize();
+                let ramp = if cos_inner - cos_outer > 1e-12 {
+                    ((cos_t - cos_outer) / (cos_inner - cos_outer)).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
+                let falloff = ramp * ramp;
+                let solid = 2.0 * PI * (1.0 - cos_outer);
+                EmittedPhoton {
+                    origin: *position,
+                    dir,
+                    beta: intensity.map(|i| falloff * solid * i / y),
+                    normal: DVec3::ZERO,
+                }
+            }
+            EmitterKind::Directional {
+                direction,
+                centre,
+                radius,
+            } => {
+                let r = radius * u1.sqrt();
+                let phi = 2.0 * PI * u2;
+                let (t, b) = basis(*direction);
+                let origin = *centre - *direction * (radius * (1.0 + 1e-3))
+                    + t * (r * phi.cos())
+                    + b * (r * phi.sin());
+                EmittedPhoton {
+                    origin,
+                    dir: *direction,
+                    beta: beta0,
+                    normal: DVec3::ZERO,
+                }
+            }
+            EmitterKind::Area {
+                p0,
+                p1,
+                p2,
+                normal,
+                double_sided,
+            } => {
+                let su = u1.sqrt();
+                let (a, b) = (1.0 - su, u2 * su);
+                let origin = *p0 + (*p1 - *p0) * (1.0 - a - b) + (*p2 - *p0) * b;
+                // (1-a-b) and b are the weights of p1 and p2; a of p0 — uniform on the triangle.
+                let mut n = *normal;
+                let (v1, v2) = (rng.next_f64(), rng.next_f64());
+                if *double_sided && rng.next_f32() < 0.5 {
+                    n = -n;
+                }
+                EmittedPhoton {
+                    origin,
+                    dir: cosine_dir(n, v1, v2),
+                    beta: beta0,
+                    normal: n,
+                }
+            }
+        }
+    }
+}

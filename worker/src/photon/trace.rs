@@ -1,0 +1,429 @@
+//! The photon tracing kernel (render-spec A2): photons from the frame's emitter table, traced
+//! through the posed scene with diffuse, mirror, glossy (GGX) and dielectric (Fresnel) events
+//! chosen by luminance (Russian roulette), each deposit bucketed into the lighting-mesh element
+//! under the hit by its barycentric corner weights; the photon is discarded right after.
+
+use std::f64::consts::PI;
+
+use glam::{DVec3, Vec3, Vec3A};
+use glimpse_common::rng::{Pcg32, derive_seed};
+use glimpse_common::scene::{Material, Scene};
+use obvhs::triangle::Triangle;
+use rayon::prelude::*;
+
+use super::accel::{CwbvhCaster, RayCast};
+use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_sparse};
+use super::emit::{EmitterTable, basis, cosine_dir};
+use super::mesh::LightingMesh;
+
+/// Seed tag of photon batches (other purposes use other tags).
+pub const TAG_PHOTON: u64 = 0x5048_4f54_4f4e_0001;
+
+/// Settings of the photon kernel.
+#[derive(Clone, Debug)]
+pub struct PhotonSettings {
+    pub job_seed: u64,
+    /// Photons per batch (B).
+    pub batch_size: u32,
+    /// Surface interactions after which a photon stops (tallied `truncated`).
+    pub max_depth: u32,
+    /// Also bucket first hits (direct lighting) into the direct-diagnostic accumulators.
+    pub deposit_direct: bool,
+}
+
+impl Default for PhotonSettings {
+    fn default() -> Self {
+        PhotonSettings {
+            job_seed: 0,
+            batch_size: 1000,
+            max_depth: 16,
+            deposit_direct: false,
+        }
+    }
+}
+
+/// The RNG of one batch: seeded from (job seed, frame), streamed by the batch index.
+pub fn batch_rng(job_seed: u64, frame: u32, batch: u32) -> Pcg32 {
+    Pcg32::new(derive_seed(&[TAG_PHOTON, job_seed, frame as u64]), batch as u64)
+}
+
+/// How a material scatters photons.
+#[derive(Clone, Copy, Debug)]
+pub struct SurfaceModel {
+    pub base: [f64; 3],
+    pub metallic: f64,
+    pub transmission: f64,
+    pub transmission_color: [f64; 3],
+    pub ior: f64,
+    /// GGX α (= roughness²); `None`: a perfect mirror lobe.
+    pub alpha: Option<f64>,
+    pub kind: SurfaceKind,
+    pub double_sided: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SurfaceKind {
+    /// Pure Lambertian (rough dielectric: the class `Diffuse` with no metal).
+    Lambert,
+    /// A perfect mirror (`Material::mirror`).
+    Mirror,
+    /// glTF metal/rough with a specular lobe and optional transmission.
+    Layered,
+}
+
+impl SurfaceModel {
+    pub fn from_material(m: &Material) -> Self {
+        let f = |c: [f32; 3]| c.map(|x| if x.is_finite() { x.clamp(0.0, 1.0) as f64 } else { 0.0 });
+        let base = f(m.base_color);
+        let metallic = (m.metallic as f64).clamp(0.0, 1.0);
+        let transmission = (m.transmission as f64).clamp(0.0, 1.0);
+        let kind = if m.mirror {
+            SurfaceKind::Mirror
+        } else if m.class() == glimpse_common::frame::MaterialClass::Diffuse && metallic == 0.0 {
+            SurfaceKind::Lambert
+        } else {
+            SurfaceKind::Layered
+        };
+        let roughness = (m.roughness as f64).clamp(0.0, 1.0);
+        SurfaceModel {
+            base: if kind == SurfaceKind::Mirror {
+                f(m.mirror_color)
+            } else {
+                base
+            },
+            metallic,
+            transmission,
+            transmission_color: f(m.transmission_color),
+            ior: if m.ior.is_finite() && m.ior > 1.0 {
+                m.ior as f64
+            } else {
+                1.5
+            },
+            alpha: (roughness >= 0.1).then_some((roughness * roughness).max(1e-4)),
+            kind,
+            double_sided: m.double_sided,
+        }
+    }
+
+    /// (ρ_d, ρ_s, ρ_t) at a hit with incidence cosine `cos_i` (≥ 0), each channel of the sum
+    /// clamped to ≤ 1.
+    pub fn albedos(&self, cos_i: f64, entering: bool) -> ([f64; 3], [f64; 3], [f64; 3]) {
+        match self.kind {
+            SurfaceKind::Lambert => (self.base, [0.0; 3], [0.0; 3]),
+            SurfaceKind::Mirror => ([0.0; 3], self.base, [0.0; 3]),
+            SurfaceKind::Layered => {
+                let f0 = ((self.ior - 1.0) / (self.ior + 1.0)).powi(2);
+                let (eta_i, eta_t) = if entering {
+                    (1.0, self.ior)
+                } else {
+                    (self.ior, 1.0)
+                };
+                // Schlick on the denser side's cosine; total internal reflection → F = 1.
+                let sin_t2 = (eta_i / eta_t).powi(2) * (1.0 - cos_i * cos_i).max(0.0);
+                let fres = if self.transmission > 0.0 && sin_t2 >= 1.0 {
+                    1.0
+                } else {
+                    let c = if eta_i > eta_t {
+                        (1.0 - sin_t2).max(0.0).sqrt()
+                    } else {
+                        cos_i
+                    };
+                    f0 + (1.0 - f0) * (1.0 - c).powi(5)
+                };
+                let m = self.metallic;
+                let mut d = [0.0; 3];
+                let mut s = [0.0; 3];
+                let mut t = [0.0; 3];
+                for ch in 0..3 {
+                    d[ch] = self.base[ch] * (1.0 - m) * (1.0 - self.transmission);
+                    s[ch] = m * self.base[ch] + (1.0 - m) * fres;
+                    t[ch] =
+                        (1.0 - m) * self.transmission * (1.0 - fres) * self.transmission_color[ch];
+                    let sum = d[ch] + s[ch] + t[ch];
+                    if sum > 1.0 {
+                        d[ch] /= sum;
+                        s[ch] /= sum;
+                        t[ch] /= sum;
+                    }
+                }
+                (d, s, t)
+            }
+        }
+    }
+}
+
+/// One frame's scene as the photon tracer sees it: posed triangles in a BVH, per-triangle
+/// geometry and material, and the emitter table.
+pub struct PhotonScene {
+    caster: Box<dyn RayCast>,
+    tri_verts: Vec<[DVec3; 3]>,
+    tri_normal: Vec<DVec3>,
+    tri_surface: Vec<u32>,
+    surfaces: Vec<SurfaceModel>,
+    pub emitters: EmitterTable,
+    /// Ray-origin offset ε = 1e-5·diag, metres.
+    pub epsilon: f64,
+}
+
+impl PhotonScene {
+    /// Build from a posed scene (world space at the frame's time).
+    pub fn build(scene: &Scene) -> Self {
+        let mut tris = Vec::with_capacity(scene.triangle_count());
+        let mut tri_verts = Vec::with_capacity(scene.triangle_count());
+        let mut tri_normal = Vec::with_capacity(scene.triangle_count());
+        let mut tri_surface = Vec::with_capacity(scene.triangle_count());
+        let mut surfaces: Vec<SurfaceModel> =
+            scene.materials.iter().map(SurfaceModel::from_material).collect();
+        let fallback = surfaces.len() as u32;
+        surfaces.push(SurfaceModel::from_material(&Material::default()));
+        for m in &scene.meshes {
+            let s = if (m.material as usize) < scene.materials.len() {
+                m.material
+            } else {
+                fallback
+            };
+            for t in &m.indices {
+                let p = t.map(|i| m.positions[i as usize]);
+                tris.push(Triangle {
+                    v0: Vec3A::from(p[0]),
+                    v1: Vec3A::from(p[1]),
+                    v2: Vec3A::from(p[2]),
+                });
+                let pd = p.map(|v| v.as_dvec3());
+                tri_normal.push((pd[1] - pd[0]).cross(pd[2] - pd[0]).normalize_or_zero());
+                tri_verts.push(pd);
+                tri_surface.push(s);
+            }
+        }
+        let (centre, radius, diag) = match scene.bounds() {
+            Some(b) => {
+                let (lo, hi) = (b.min.as_dvec3(), b.max.as_dvec3());
+                let d = (hi - lo).length();
+                ((lo + hi) * 0.5, (0.5 * d).max(1e-6), d.max(1e-6))
+            }
+            None => (DVec3::ZERO, 1.0, 1.0),
+        };
+        PhotonScene {
+            caster: Box::new(CwbvhCaster::build(tris)),
+            tri_verts,
+            tri_normal,
+            tri_surface,
+            surfaces,
+            emitters: EmitterTable::build(scene, centre, radius),
+            epsilon: 1e-5 * diag,
+        }
+    }
+
+    /// Replace the ray caster (e.g. by the shared render accel over the same triangles).
+    pub fn with_caster(mut self, caster: Box<dyn RayCast>) -> Self {
+        self.caster = caster;
+        self
+    }
+}
+
+fn mul3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] * b[0], a[1] * b[1], a[2] * b[2]]
+}
+
+fn scale3(a: [f64; 3], k: f64) -> [f64; 3] {
+    a.map(|x| x * k)
+}
+
+fn reflect(d: DVec3, n: DVec3) -> DVec3 {
+    d - n * (2.0 * d.dot(n))
+}
+
+/// GGX D(h)·cosθ_h sampling of a half vector about `n`.
+fn ggx_half(n: DVec3, alpha: f64, u1: f64, u2: f64) -> DVec3 {
+    let tan2 = alpha * alpha * u1 / (1.0 - u1).max(1e-12);
+    let cos_t = 1.0 / (1.0 + tan2).sqrt();
+    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+    let phi = 2.0 * PI * u2;
+    let (t, b) = basis(n);
+    (t * (sin_t * phi.cos()) + b * (sin_t * phi.sin()) + n * cos_t).normalize()
+}
+
+fn smith_g1(n_dot: f64, alpha: f64) -> f64 {
+    let c2 = n_dot * n_dot;
+    let tan2 = (1.0 - c2).max(0.0) / c2.max(1e-12);
+    2.0 / (1.0 + (1.0 + alpha * alpha * tan2).sqrt())
+}
+
+/// Trace one batch of one frame. A pure function of its inputs.
+pub fn trace_batch(
+    scene: &PhotonScene,
+    mesh: &LightingMesh,
+    settings: &PhotonSettings,
+    frame: u32,
+    batch: u32,
+) -> BatchRecord {
+    let mut rec = BatchRecord {
+        frame,
+        batch,
+        photons: settings.batch_size,
+        phi_y: scene.emitters.phi_y,
+        ..Default::default()
+    };
+    if scene.emitters.phi_y <= 0.0 || scene.emitters.emitters.is_empty() {
+        return rec;
+    }
+    let mut rng = batch_rng(settings.job_seed, frame, batch);
+    let mut indirect: Vec<(u32, ElemAccum)> = Vec::new();
+    let mut direct: Vec<(u32, ElemAccum)> = Vec::new();
+    let t = &mut rec.tallies;
+    let eps = scene.epsilon;
+    for _ in 0..settings.batch_size {
+        let e = scene.emitters.emit(&mut rng);
+        let mut beta = e.beta;
+        add3(&mut t.emitted, beta);
+        let mut origin = e.origin + e.normal * eps;
+        let mut dir = e.dir;
+        let mut depth = 0u32;
+        loop {
+            if luminance(beta) <= 0.0 {
+                break;
+            }
+            let Some(hit) = scene.caster.closest(
+                Vec3::new(origin.x as f32, origin.y as f32, origin.z as f32),
+                Vec3::new(dir.x as f32, dir.y as f32, dir.z as f32),
+                f32::INFINITY,
+            ) else {
+                add3(&mut t.escaped, beta);
+                break;
+            };
+            let tri = hit.tri as usize;
+            let ng = scene.tri_normal[tri];
+            let surf = &scene.surfaces[scene.tri_surface[tri] as usize];
+            let cos_g = dir.dot(ng);
+            let front = cos_g < 0.0;
+            // Hit point from the barycentrics (more accurate than origin + t·dir).
+            let v = &scene.tri_verts[tri];
+            let (b1, b2) = (hit.b1 as f64, hit.b2 as f64);
+            let x = v[0] + (v[1] - v[0]) * b1 + (v[2] - v[0]) * b2;
+            let n_in = if front { ng } else { -ng }; // facing the incident side
+            let cos_i = cos_g.abs();
+            let entering = front;
+            let (rd, rs, rt) = surf.albedos(cos_i, entering);
+            // 1. Deposit.
+            if luminance(rd) > 0.0 {
+                if front || surf.double_sided {
+                    if depth >= 1 || settings.deposit_direct {
+                        let (elem, w) = mesh.locate(hit.tri, hit.b1, hit.b2);
+                        if mesh.elem_area[elem as usize] > 0.0 {
+                            let mut a = ElemAccum::default();
+                            a.deposit(beta, w);
+                            if depth >= 1 {
+                                indirect.push((elem, a));
+                                add3(&mut t.deposited_indirect, beta);
+                            } else {
+                                direct.push((elem, a));
+                                add3(&mut t.deposited_direct, beta);
+                            }
+                        } else {
+                            add3(&mut t.lost, beta);
+                        }
+                    }
+                } else {
+                    add3(&mut t.backface, beta);
+                }
+            }
+            // Expected absorption at this interaction.
+            let mut absorbed = [0.0; 3];
+            for ch in 0..3 {
+                absorbed[ch] = beta[ch] * (1.0 - rd[ch] - rs[ch] - rt[ch]).max(0.0);
+            }
+            add3(&mut t.absorbed_expected, absorbed);
+            // 2. Choose an event by luminance.
+            let yb = luminance(beta);
+            let pd = luminance(mul3(beta, rd)) / yb;
+            let ps = luminance(mul3(beta, rs)) / yb;
+            let pt = luminance(mul3(beta, rt)) / yb;
+            let sum = pd + ps + pt;
+            let (pd, ps, pt) = if sum > 1.0 {
+                (pd / sum, ps / sum, pt / sum)
+            } else {
+                (pd, ps, pt)
+            };
+            let u = rng.next_f64();
+            let (new_dir, new_beta, offset_n) = if u < pd {
+                let b = scale3(mul3(beta, rd), 1.0 / pd);
+                (cosine_dir(n_in, rng.next_f64(), rng.next_f64()), b, n_in)
+            } else if u < pd + ps {
+                let b = scale3(mul3(beta, rs), 1.0 / ps);
+                match surf.alpha.filter(|_| surf.kind == SurfaceKind::Layered) {
+                    None => (reflect(dir, n_in), b, n_in),
+                    Some(alpha) => {
+                        let h = ggx_half(n_in, alpha, rng.next_f64(), rng.next_f64());
+                        let wo = -dir;
+                        let wi = reflect(dir, h);
+                        let (nv, nl, nh, vh) =
+                            (n_in.dot(wo), n_in.dot(wi), n_in.dot(h), wo.dot(h));
+                        if nl <= 0.0 || nv <= 0.0 || nh <= 0.0 || vh <= 0.0 {
+                            // Sampled below the surface: the lobe absorbs it.
+                            break;
+                        }
+                        let g = smith_g1(nv, alpha) * smith_g1(nl, alpha);
+                        let k = g * vh / (nv * nh);
+                        (wi, scale3(b, k), n_in)
+                    }
+                }
+            } else if u < pd + ps + pt {
+                let b = scale3(mul3(beta, rt), 1.0 / pt);
+                let eta = if entering { 1.0 / surf.ior } else { surf.ior };
+                let c = cos_i;
+                let k = 1.0 - eta * eta * (1.0 - c * c);
+                if k < 0.0 {
+                    (reflect(dir, n_in), b, n_in)
+                } else {
+                    let d = dir * eta + n_in * (eta * c - k.sqrt());
+                    (d.normalize(), b, -n_in)
+                }
+            } else {
+                break; // absorbed
+            };
+            // Renormalise (not after glossy events, whose weight may drift by design).
+            let glossy = surf.kind == SurfaceKind::Layered
+                && surf.alpha.is_some()
+                && u >= pd
+                && u < pd + ps;
+            beta = if glossy {
+                new_beta
+            } else {
+                let y = luminance(new_beta);
+                if y > 0.0 { scale3(new_beta, 1.0 / y) } else { new_beta }
+            };
+            depth += 1;
+            if depth >= settings.max_depth {
+                add3(&mut t.truncated, beta);
+                break;
+            }
+            origin = x + offset_n * eps;
+            dir = new_dir;
+        }
+    }
+    rec.indirect = reduce_sparse(indirect);
+    rec.direct = reduce_sparse(direct);
+    rec
+}
+
+/// Trace batches `batches` of one frame on the current rayon pool; records come back in
+/// ascending batch order.
+pub fn trace_batches(
+    scene: &PhotonScene,
+    mesh: &LightingMesh,
+    settings: &PhotonSettings,
+    frame: u32,
+    batches: std::ops::Range<u32>,
+) -> Vec<BatchRecord> {
+    batches
+        .into_par_iter()
+        .map(|b| trace_batch(scene, mesh, settings, frame, b))
+        .collect()
+}
+
+#[allow(dead_code)]
+fn _assert_send_sync() {
+    fn f<T: Send + Sync>() {}
+    f::<PhotonScene>();
+    let _ = Tallies::default();
+}
