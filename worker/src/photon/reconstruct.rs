@@ -1,0 +1,150 @@
+//! Vertex irradiance from pooled accumulators (render-spec A4.2) and its Gouraud interpolation
+//! at a ray hit (A8): the renderer's indirect-diffuse hook is `VertexIrradiance::at`.
+
+use super::accum::{ElemAccum, FIXED_ONE};
+use super::mesh::LightingMesh;
+use super::temporal::Windows;
+
+/// One frame's accumulators as reconstruction and temporal collection read them.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameData<'a> {
+    /// Dense, one per element (indirect or direct, as the caller chooses).
+    pub accum: &'a [ElemAccum],
+    /// N_f: photons traced for the frame (in this half, for even/odd).
+    pub photons: u64,
+    /// Φ_Y(f), W.
+    pub phi_y: f64,
+}
+
+/// Pooled corner flux Ĉ_{t,c}(W) in W (RGB) for element `t` over frames `lo..=hi`.
+pub fn pooled_corner_flux(frames: &[FrameData], t: usize, lo: usize, hi: usize) -> [[f64; 3]; 3] {
+    let mut sum = [[0.0f64; 3]; 3];
+    let mut n = 0u64;
+    for f in &frames[lo..=hi] {
+        n += f.photons;
+        let a = &f.accum[t];
+        let k = f.phi_y / FIXED_ONE;
+        for c in 0..3 {
+            for ch in 0..3 {
+                sum[c][ch] += k * a.corner[c][ch] as f64;
+            }
+        }
+    }
+    if n == 0 {
+        return [[0.0; 3]; 3];
+    }
+    let inv = 1.0 / n as f64;
+    sum.map(|c| c.map(|x| x * inv))
+}
+
+/// Per-vertex irradiance E_v, W/m² (RGB).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct VertexIrradiance {
+    pub e: Vec<[f64; 3]>,
+}
+
+impl VertexIrradiance {
+    /// Reconstruct frame `k`. `windows`: the temporal windows of frame `k` (per element
+    /// offsets); `None` uses frame `k` alone.
+    pub fn reconstruct(
+        mesh: &LightingMesh,
+        frames: &[FrameData],
+        k: usize,
+        windows: Option<&Windows>,
+    ) -> Self {
+        let ne = mesh.element_count();
+        let flux: Vec<[[f64; 3]; 3]> = (0..ne)
+            .map(|t| {
+                let (lo, hi) = match windows {
+                    Some(w) => w.range(k, t),
+                    None => (k, k),
+                };
+                pooled_corner_flux(frames, t, lo, hi)
+            })
+            .collect();
+        Self::from_corner_flux(mesh, &flux)
+    }
+
+    /// E_v = Σ_{(t,c)→v} Ĉ_{t,c} / A_v, summed in stored incidence order (f64).
+    pub fn from_corner_flux(mesh: &LightingMesh, flux: &[[[f64; 3]; 3]]) -> Self {
+        let e = (0..mesh.vertex_count())
+            .map(|v| {
+                let a = mesh.vert_area[v];
+                if a <= 0.0 {
+                    return [0.0; 3];
+                }
+                let mut s = [0.0; 3];
+                for &(t, c) in mesh.incidence(v) {
+                    let f = flux[t as usize][c as usize];
+                    for ch in 0..3 {
+                        s[ch] += f[ch];
+                    }
+                }
+                s.map(|x| x / a)
+            })
+            .collect();
+        VertexIrradiance { e }
+    }
+
+    /// Σ_v E_v·A_v: the flux the reconstruction holds, W (RGB).
+    pub fn total_flux(&self, mesh: &LightingMesh) -> [f64; 3] {
+        let mut s = [0.0; 3];
+        for (e, a) in self.e.iter().zip(&mesh.vert_area) {
+            for ch in 0..3 {
+                s[ch] += e[ch] * a;
+            }
+        }
+        s
+    }
+
+    /// Irradiance at a hit: global source triangle `src_tri`, barycentrics `(b1, b2)` of its
+    /// second and third vertex (what the BVH returns). Gouraud interpolation in the element the
+    /// point falls in.
+    pub fn at(&self, mesh: &LightingMesh, src_tri: u32, b1: f32, b2: f32) -> [f32; 3] {
+        if src_tri as usize >= mesh.src_tri.len() {
+            return [0.0; 3];
+        }
+        let (elem, w) = mesh.locate(src_tri, b1, b2);
+        let vs = mesh.elems[elem as usize];
+        let mut out = [0.0f64; 3];
+        for c in 0..3 {
+            let e = self.e[vs[c] as usize];
+            for ch in 0..3 {
+                out[ch] += w[c] * e[ch];
+            }
+        }
+        out.map(|x| x as f32)
+    }
+
+    /// The same for triangle `tri` of scene mesh `mesh_index`.
+    pub fn at_mesh_tri(
+        &self,
+        mesh: &LightingMesh,
+        mesh_index: usize,
+        tri: usize,
+        b1: f32,
+        b2: f32,
+    ) -> [f32; 3] {
+        self.at(mesh, mesh.global_tri(mesh_index, tri), b1, b2)
+    }
+}
+
+impl super::accum::FrameAccum {
+    /// The indirect accumulators as reconstruction/temporal input.
+    pub fn indirect_data(&self) -> FrameData<'_> {
+        FrameData {
+            accum: &self.indirect,
+            photons: self.photons,
+            phi_y: self.phi_y,
+        }
+    }
+
+    /// The direct-diagnostic accumulators (filled only with `deposit_direct`).
+    pub fn direct_data(&self) -> FrameData<'_> {
+        FrameData {
+            accum: &self.direct,
+            photons: self.photons,
+            phi_y: self.phi_y,
+        }
+    }
+}
