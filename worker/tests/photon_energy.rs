@@ -1,0 +1,416 @@
+//! Photon energy (render-spec A11.3–7, issue 6): conservation in a closed box, irradiance under
+//! a point light, variance ∝ 1/N, and the extremes.
+
+mod photon_scenes;
+
+use glam::Vec3;
+use glimpse_common::scene::{Material, Scene};
+use glimpse_worker::photon::accum::{ElemAccum, FIXED_ONE, luminance};
+use glimpse_worker::photon::reconstruct::VertexIrradiance;
+use glimpse_worker::photon::*;
+use photon_scenes::*;
+
+fn settings(seed: u64, direct: bool) -> PhotonSettings {
+    PhotonSettings {
+        job_seed: seed,
+        batch_size: 1000,
+        max_depth: 16,
+        deposit_direct: direct,
+    }
+}
+
+fn mean_sd(x: &[f64]) -> (f64, f64) {
+    let n = x.len() as f64;
+    let m = x.iter().sum::<f64>() / n;
+    let v = x.iter().map(|a| (a - m) * (a - m)).sum::<f64>() / (n - 1.0);
+    (m, v.sqrt())
+}
+
+#[test]
+fn deposits_are_conserved_exactly_in_fixed_point() {
+    let mut rng = glimpse_common::rng::Pcg32::new(3, 3);
+    let mut acc = ElemAccum::default();
+    let mut want = [0i64; 3];
+    for _ in 0..10_000 {
+        let beta = [
+            rng.next_f64() * 13.0,
+            rng.next_f64() * 2.0,
+            rng.next_f64() * 5.0,
+        ];
+        let (a, b) = (rng.next_f64(), rng.next_f64());
+        let (a, b) = if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) };
+        acc.deposit(beta, [1.0 - a - b, a, b]);
+        for ch in 0..3 {
+            want[ch] += (beta[ch] * FIXED_ONE).round() as i64;
+        }
+    }
+    assert_eq!(acc.total_fixed(), want);
+    assert_eq!(acc.n, 10_000);
+}
+
+/// Run `batches` batches of frame 0 and merge them.
+fn run(scene: &Scene, mesh: &LightingMesh, s: &PhotonSettings, batches: u32) -> Vec<BatchRecord> {
+    let ps = PhotonScene::build(scene);
+    trace_batches(&ps, mesh, s, 0, 0..batches)
+}
+
+#[test]
+fn closed_diffuse_box_conserves_energy() {
+    let rho = 0.5;
+    let scene = closed_box(2.0, rho as f32, 5.0);
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 1500,
+            ..Default::default()
+        },
+    );
+    let s = settings(11, true);
+    let recs = run(&scene, &mesh, &s, 60);
+    // Per batch (β̃ units, luminance): emitted - absorbed - truncated - escaped, and the total
+    // deposited (incident) weight.
+    let mut balance = Vec::new();
+    let mut incident = Vec::new();
+    let mut indirect = Vec::new();
+    let mut escaped = 0.0;
+    for r in &recs {
+        let t = &r.tallies;
+        balance.push(
+            luminance(t.emitted)
+                - luminance(t.absorbed_expected)
+                - luminance(t.truncated)
+                - luminance(t.escaped),
+        );
+        incident.push(luminance(t.deposited_direct) + luminance(t.deposited_indirect));
+        indirect.push(luminance(t.deposited_indirect));
+        escaped += luminance(t.escaped);
+        assert_eq!(luminance(t.lost), 0.0);
+        assert!((luminance(t.emitted) - 1000.0).abs() < 1e-6);
+    }
+    let nb = recs.len() as f64;
+    // A closed box: no photon leaves (allowing for a ray through an exact edge, 1e-4).
+    assert!(escaped < 1e-4 * 1000.0 * nb, "escaped {escaped}");
+    let (m, sd) = mean_sd(&balance);
+    assert!(m.abs() <= 4.0 * sd / nb.sqrt() + 1e-9, "balance {m} ± {sd}");
+    // Incident flux Φ/(1-ρ), indirect-only ρΦ/(1-ρ) (per 1000 photons).
+    let (m, sd) = mean_sd(&incident);
+    eprintln!("incident per 1000 photons: {m} ± {sd}; escaped {escaped}");
+    let want = 1000.0 / (1.0 - rho);
+    assert!((m - want).abs() <= 4.0 * sd / nb.sqrt(), "incident {m} ± {sd} vs {want}");
+    let (m, sd) = mean_sd(&indirect);
+    let want = 1000.0 * rho / (1.0 - rho);
+    assert!((m - want).abs() <= 4.0 * sd / nb.sqrt(), "indirect {m} ± {sd} vs {want}");
+
+    // Reconstruction holds exactly the deposited flux: Σ_v E_v A_v = Φ_Y·Σβ̃/N.
+    let acc = FrameAccum::from_batches(0, mesh.element_count(), &recs.iter().collect::<Vec<_>>());
+    let e_ind = VertexIrradiance::reconstruct(&mesh, &[acc.indirect_data()], 0, None);
+    let e_dir = VertexIrradiance::reconstruct(&mesh, &[acc.direct_data()], 0, None);
+    let phi_y = acc.phi_y;
+    assert!((phi_y - 4.0 * std::f64::consts::PI * 5.0).abs() < 1e-9);
+    let held = luminance(e_ind.total_flux(&mesh)) + luminance(e_dir.total_flux(&mesh));
+    let dep = luminance(acc.tallies.deposited_indirect) + luminance(acc.tallies.deposited_direct);
+    let want = phi_y * dep / acc.photons as f64;
+    assert!((held - want).abs() <= 1e-9 * want, "{held} vs {want}");
+}
+
+#[test]
+fn open_box_lets_light_escape_and_still_balances() {
+    let rho = 0.5f32;
+    let scene = Scene {
+        meshes: box_walls(2.0, 0, Some(5)),
+        materials: vec![grey(rho)],
+        lights: vec![point_light(Vec3::splat(1.0), 5.0)],
+        ..Default::default()
+    };
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 500,
+            ..Default::default()
+        },
+    );
+    let recs = run(&scene, &mesh, &settings(5, false), 40);
+    let mut balance = Vec::new();
+    let mut escaped = 0.0;
+    for r in &recs {
+        let t = &r.tallies;
+        balance.push(
+            luminance(t.emitted)
+                - luminance(t.absorbed_expected)
+                - luminance(t.truncated)
+                - luminance(t.escaped),
+        );
+        escaped += luminance(t.escaped);
+    }
+    assert!(escaped > 0.05 * 40_000.0, "escaped {escaped}");
+    let (m, sd) = mean_sd(&balance);
+    assert!(m.abs() <= 4.0 * sd / (recs.len() as f64).sqrt() + 1e-9);
+}
+
+/// Hat-weighted analytic average of E(x) = I·cosθ/r² over the elements around each vertex.
+fn analytic_vertex_irradiance(mesh: &LightingMesh, light: Vec3, intensity: f64) -> Vec<f64> {
+    let e_at = |x: glam::DVec3| {
+        let d = light.as_dvec3() - x;
+        let r2 = d.length_squared();
+        intensity * (d.y / r2.sqrt()) / r2
+    };
+    let q = 12; // quadrature: q² sub-triangles' centroids per element
+    let mut num = vec![0.0; mesh.vertex_count()];
+    for (t, e) in mesh.elems.iter().enumerate() {
+        let p = e.map(|v| {
+            let v = mesh.verts[v as usize];
+            glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+        });
+        let area = mesh.elem_area[t];
+        let cell = area / (q * q) as f64;
+        for j in 0..q {
+            for i in 0..(q - j) {
+                for down in [false, true] {
+                    if down && i + j + 1 >= q {
+                        continue;
+                    }
+                    let (b1, b2) = if down {
+                        ((i as f64 + 2.0 / 3.0) / q as f64, (j as f64 + 2.0 / 3.0) / q as f64)
+                    } else {
+                        ((i as f64 + 1.0 / 3.0) / q as f64, (j as f64 + 1.0 / 3.0) / q as f64)
+                    };
+                    let w = [1.0 - b1 - b2, b1, b2];
+                    let x = p[0] + (p[1] - p[0]) * b1 + (p[2] - p[0]) * b2;
+                    let ex = e_at(x);
+                    for c in 0..3 {
+                        num[e[c] as usize] += ex * w[c] * cell;
+                    }
+                }
+            }
+        }
+    }
+    num.iter()
+        .zip(&mesh.vert_area)
+        .map(|(n, a)| if *a > 0.0 { n / a } else { 0.0 })
+        .collect()
+}
+
+#[test]
+fn point_light_over_a_plane_matches_i_cos_over_r2() {
+    let intensity = 10.0f32;
+    let light = Vec3::new(0.3, 1.0, -0.2);
+    let scene = Scene {
+        meshes: vec![plane(1.5)],
+        materials: vec![grey(0.0)], // black: direct deposits only, nothing bounces
+        lights: vec![point_light(light, intensity)],
+        ..Default::default()
+    };
+    let mut scene_d = scene.clone();
+    scene_d.materials = vec![grey(0.5)];
+    let diag = (2.0f64).sqrt() * 3.0;
+    let mesh = LightingMesh::build(
+        &scene_d,
+        &MeshParams {
+            element_size: Some(diag / 8.0),
+            ..Default::default()
+        },
+    );
+    // Albedo 0 would disable deposits (no diffuse part), so trace with ρ = 0.5 and use the
+    // direct (first-hit) accumulators only.
+    let recs = run(&scene_d, &mesh, &settings(21, true), 100);
+    let n_elems = mesh.element_count();
+    let want = analytic_vertex_irradiance(&mesh, light, intensity as f64);
+    // Estimate per batch groups of 10 batches: 10 independent estimates per vertex.
+    let groups: Vec<Vec<f64>> = recs
+        .chunks(10)
+        .map(|c| {
+            let acc = FrameAccum::from_batches(0, n_elems, &c.iter().collect::<Vec<_>>());
+            VertexIrradiance::reconstruct(&mesh, &[acc.direct_data()], 0, None)
+                .e
+                .iter()
+                .map(|e| luminance(*e))
+                .collect()
+        })
+        .collect();
+    let acc = FrameAccum::from_batches(0, n_elems, &recs.iter().collect::<Vec<_>>());
+    let full = VertexIrradiance::reconstruct(&mesh, &[acc.direct_data()], 0, None);
+    let ng = groups.len() as f64;
+    let mut chi2 = 0.0;
+    let mut outliers = 0;
+    for v in 0..mesh.vertex_count() {
+        let xs: Vec<f64> = groups.iter().map(|g| g[v]).collect();
+        let (_, sd) = mean_sd(&xs);
+        let sigma = sd / ng.sqrt();
+        let e = luminance(full.e[v]);
+        let z = (e - want[v]) / sigma;
+        chi2 += z * z;
+        if z.abs() > 4.0 {
+            outliers += 1;
+        }
+        // A bias check independent of the noise estimate: within 15 %.
+        assert!((e - want[v]).abs() < 0.15 * want[v] + 4.0 * sigma, "v{v}: {e} vs {}", want[v]);
+    }
+    let dof = mesh.vertex_count() as f64;
+    eprintln!("χ²/dof = {} over {dof} vertices, {outliers} beyond 4σ", chi2 / dof);
+    // σ from 10 groups is itself noisy (χ² of a t-like statistic has mean ≈ 9/7).
+    assert!(chi2 / dof < 1.29 * 1.3, "χ²/dof = {}", chi2 / dof);
+    assert!(outliers <= mesh.vertex_count() / 50, "{outliers} outliers");
+    // The vertex under the light: pointwise I/h² to within the hat-function average.
+    let below = mesh
+        .verts
+        .iter()
+        .enumerate()
+        .min_by(|a, b| {
+            let d = |v: &[f32; 3]| (v[0] - light.x).powi(2) + (v[2] - light.z).powi(2);
+            d(a.1).total_cmp(&d(b.1))
+        })
+        .unwrap()
+        .0;
+    assert!(want[below] > 0.8 * intensity as f64 && want[below] <= intensity as f64);
+}
+
+#[test]
+fn doubling_photons_halves_the_variance() {
+    let scene = Scene {
+        meshes: vec![plane(1.0)],
+        materials: vec![grey(0.5)],
+        lights: vec![point_light(Vec3::new(0.0, 0.8, 0.0), 3.0)],
+        ..Default::default()
+    };
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            element_size: Some(2.0 * 2f64.sqrt() / 4.0),
+            ..Default::default()
+        },
+    );
+    let ps = PhotonScene::build(&scene);
+    let nv = mesh.vertex_count();
+    let estimates = |batches: u32| -> Vec<Vec<f64>> {
+        (0..64u64)
+            .map(|seed| {
+                let s = settings(1000 + seed, true);
+                let recs = trace_batches(&ps, &mesh, &s, 0, 0..batches);
+                let acc = FrameAccum::from_batches(
+                    0,
+                    mesh.element_count(),
+                    &recs.iter().collect::<Vec<_>>(),
+                );
+                VertexIrradiance::reconstruct(&mesh, &[acc.direct_data()], 0, None)
+                    .e
+                    .iter()
+                    .map(|e| luminance(*e))
+                    .collect()
+            })
+            .collect()
+    };
+    let rel_var = |est: &[Vec<f64>]| {
+        let mut sum = 0.0;
+        let mut count = 0;
+        for v in 0..nv {
+            let xs: Vec<f64> = est.iter().map(|e| e[v]).collect();
+            let (m, sd) = mean_sd(&xs);
+            if m > 0.0 {
+                sum += (sd / m).powi(2);
+                count += 1;
+            }
+        }
+        sum / count as f64
+    };
+    let v1 = rel_var(&estimates(2));
+    let v2 = rel_var(&estimates(4));
+    let ratio = v1 / v2;
+    eprintln!("relative variance {v1} at N, {v2} at 2N: ratio {ratio}");
+    assert!((1.8..=2.2).contains(&ratio), "variance ratio {ratio}");
+}
+
+#[test]
+fn extremes_stay_finite() {
+    let base = closed_box(2.0, 0.5, 5.0);
+    let mesh = LightingMesh::build(
+        &base,
+        &MeshParams {
+            target_elements: 300,
+            ..Default::default()
+        },
+    );
+    let ne = mesh.element_count();
+    let finite = |acc: &FrameAccum| {
+        let e = VertexIrradiance::reconstruct(&mesh, &[acc.indirect_data()], 0, None);
+        assert!(e.e.iter().flatten().all(|x| x.is_finite() && *x >= 0.0));
+        e
+    };
+    // One photon per frame.
+    let one = PhotonSettings {
+        batch_size: 1,
+        ..settings(1, true)
+    };
+    let recs = run(&base, &mesh, &one, 1);
+    assert_eq!(recs[0].photons, 1);
+    finite(&FrameAccum::from_batches(0, ne, &[&recs[0]]));
+
+    // A light of zero power: no photons are traced, Φ_Y = 0, the reconstruction is black.
+    let mut dark = base.clone();
+    dark.lights = vec![point_light(Vec3::ONE, 0.0)];
+    let recs = run(&dark, &mesh, &settings(1, true), 2);
+    let acc = FrameAccum::from_batches(0, ne, &recs.iter().collect::<Vec<_>>());
+    assert_eq!(acc.phi_y, 0.0);
+    assert_eq!(acc.photons, 2000);
+    assert!(finite(&acc).e.iter().flatten().all(|&x| x == 0.0));
+    // No lights at all: the same.
+    dark.lights.clear();
+    let recs = run(&dark, &mesh, &settings(1, true), 1);
+    assert!(recs[0].indirect.is_empty() && recs[0].direct.is_empty());
+
+    // No diffuse surfaces (a closed mirror box): nothing deposits, photons stop at d_max.
+    let mut mirrors = base.clone();
+    mirrors.materials = vec![Material {
+        mirror: true,
+        mirror_color: [0.9; 3],
+        ..Default::default()
+    }];
+    let recs = run(&mirrors, &mesh, &settings(2, true), 2);
+    for r in &recs {
+        assert!(r.indirect.is_empty() && r.direct.is_empty());
+        let t = &r.tallies;
+        let sum = luminance(t.absorbed_expected) + luminance(t.truncated) + luminance(t.escaped);
+        assert!(sum.is_finite() && sum > 0.0);
+        assert!(luminance(t.truncated) > 0.0, "some photons reach d_max");
+    }
+    // Glass and glossy surfaces alongside diffuse ones: finite, and energy still balances.
+    let mut mixed = base.clone();
+    mixed.materials.push(Material {
+        transmission: 1.0,
+        roughness: 0.0,
+        base_color: [1.0; 3],
+        ..Default::default()
+    });
+    mixed.materials.push(Material {
+        metallic: 1.0,
+        roughness: 0.3,
+        base_color: [0.9, 0.6, 0.3],
+        ..Default::default()
+    });
+    mixed.meshes.push(cube("glass", 10, 1, Vec3::splat(0.3), Vec3::splat(0.8)));
+    mixed.meshes.push(cube("metal", 11, 2, Vec3::new(1.2, 0.2, 1.2), Vec3::splat(1.7)));
+    let mixed_mesh = LightingMesh::build(
+        &mixed,
+        &MeshParams {
+            target_elements: 300,
+            ..Default::default()
+        },
+    );
+    let recs = run(&mixed, &mixed_mesh, &settings(3, true), 4);
+    let acc = FrameAccum::from_batches(
+        0,
+        mixed_mesh.element_count(),
+        &recs.iter().collect::<Vec<_>>(),
+    );
+    let e = VertexIrradiance::reconstruct(&mixed_mesh, &[acc.indirect_data()], 0, None);
+    assert!(e.e.iter().flatten().all(|x| x.is_finite()));
+    assert!(luminance(acc.tallies.deposited_indirect) > 0.0);
+
+    // A huge emitter: β̃ is dimensionless, so the accumulators cannot overflow.
+    let mut hot = base.clone();
+    hot.lights = vec![point_light(Vec3::ONE, 1e30)];
+    let recs = run(&hot, &mesh, &settings(4, true), 2);
+    let acc = FrameAccum::from_batches(0, ne, &recs.iter().collect::<Vec<_>>());
+    let e = finite(&acc);
+    let peak = e.e.iter().map(|x| luminance(*x)).fold(0.0, f64::max);
+    assert!(peak > 1e27 && peak.is_finite(), "{peak}");
+}
