@@ -414,3 +414,152 @@ fn extremes_stay_finite() {
     let peak = e.e.iter().map(|x| luminance(*x)).fold(0.0, f64::max);
     assert!(peak > 1e27 && peak.is_finite(), "{peak}");
 }
+
+#[test]
+fn lambertian_disk_over_a_plane() {
+    // A11.6: a disk of radius R at height h facing down, radiance L_e: below its centre
+    // E = π·L_e·R²/(h² + R²). The vertex estimate is compared with the hat-weighted average
+    // of E(x), E(x) by quadrature over the disk.
+    let (r, h, le) = (0.5f64, 1.0f64, 2.0f32);
+    let segments = 96;
+    let mut positions = vec![Vec3::new(0.0, h as f32, 0.0)];
+    for i in 0..segments {
+        let a = 2.0 * std::f64::consts::PI * i as f64 / segments as f64;
+        positions.push(Vec3::new((r * a.cos()) as f32, h as f32, (r * a.sin()) as f32));
+    }
+    // Winding so the face normal points down (-y).
+    let indices: Vec<[u32; 3]> = (0..segments as u32)
+        .map(|i| [0, 1 + i, 1 + (i + 1) % segments as u32])
+        .collect();
+    let disk = glimpse_common::scene::Mesh {
+        object_id: 2,
+        name: "disk".into(),
+        material: 1,
+        positions,
+        normals: None,
+        uvs: None,
+        indices,
+    };
+    let scene = Scene {
+        meshes: vec![plane(2.0), disk],
+        materials: vec![
+            grey(0.5),
+            Material {
+                base_color: [0.0; 3],
+                emission: [le; 3],
+                double_sided: false,
+                ..Default::default()
+            },
+        ],
+        ..Default::default()
+    };
+    let ps = PhotonScene::build(&scene);
+    let e = &ps.emitters.emitters[0];
+    let n = (e.kind_normal()).expect("area emitter");
+    assert!(n.y < -0.99, "the disk faces down: {n}");
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            element_size: Some(4.0 * 2f64.sqrt() / 16.0),
+            ..Default::default()
+        },
+    );
+    let s = settings(77, true);
+    let recs = trace_batches(&ps, &mesh, &s, 0, 0..120);
+    let centre = mesh
+        .verts
+        .iter()
+        .position(|v| v[1] == 0.0 && v[0].abs() < 1e-6 && v[2].abs() < 1e-6)
+        .expect("a vertex under the centre");
+    let estimate = |c: &[BatchRecord]| {
+        let acc = FrameAccum::from_batches(0, mesh.element_count(), &c.iter().collect::<Vec<_>>());
+        luminance(VertexIrradiance::reconstruct(&mesh, &[acc.direct_data()], 0, None).e[centre])
+    };
+    let groups: Vec<f64> = recs.chunks(12).map(estimate).collect();
+    let (_, sd) = mean_sd(&groups);
+    let sigma = sd / (groups.len() as f64).sqrt();
+    let got = estimate(&recs);
+    // E(x) at a point of the plane by polar quadrature over the disk.
+    let e_at = |x: f64, z: f64| {
+        let (nr, na) = (80, 160);
+        let mut sum = 0.0;
+        for i in 0..nr {
+            let rr = r * (i as f64 + 0.5) / nr as f64;
+            for j in 0..na {
+                let a = 2.0 * std::f64::consts::PI * (j as f64 + 0.5) / na as f64;
+                let (dx, dz) = (rr * a.cos() - x, rr * a.sin() - z);
+                let d2 = dx * dx + dz * dz + h * h;
+                let da = rr * (r / nr as f64) * (2.0 * std::f64::consts::PI / na as f64);
+                sum += le as f64 * h * h / (d2 * d2) * da;
+            }
+        }
+        sum
+    };
+    let on_axis = e_at(0.0, 0.0);
+    let exact = std::f64::consts::PI * le as f64 * r * r / (h * h + r * r);
+    assert!((on_axis - exact).abs() < 1e-3 * exact, "quadrature {on_axis} vs {exact}");
+    // Hat-weighted average around the centre vertex.
+    let (mut num, mut den) = (0.0, 0.0);
+    for &(t, c) in mesh.incidence(centre) {
+        let vs = mesh.elems[t as usize].map(|v| mesh.verts[v as usize]);
+        let q = 8;
+        for j in 0..q {
+            for i in 0..q - j {
+                let (b1, b2) = ((i as f64 + 1.0 / 3.0) / q as f64, (j as f64 + 1.0 / 3.0) / q as f64);
+                let w = [1.0 - b1 - b2, b1, b2];
+                let x = vs[0][0] as f64 * w[0] + vs[1][0] as f64 * w[1] + vs[2][0] as f64 * w[2];
+                let z = vs[0][2] as f64 * w[0] + vs[1][2] as f64 * w[1] + vs[2][2] as f64 * w[2];
+                num += e_at(x, z) * w[c as usize];
+                den += w[c as usize];
+            }
+        }
+    }
+    let want = num / den;
+    eprintln!("disk: E = {got:.4} ± {sigma:.4}, hat-averaged analytic {want:.4}, on-axis {exact:.4}");
+    assert!((got - want).abs() <= 4.0 * sigma + 0.005 * want, "{got} vs {want}");
+}
+
+#[test]
+fn interpolated_irradiance_at_a_hit() {
+    let scene = closed_box(2.0, 0.5, 5.0);
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 500,
+            ..Default::default()
+        },
+    );
+    // Constant vertex irradiance interpolates to that constant everywhere.
+    let constant = VertexIrradiance {
+        e: vec![[2.0, 1.0, 0.5]; mesh.vertex_count()],
+    };
+    let mut rng = glimpse_common::rng::Pcg32::new(1, 2);
+    for _ in 0..1000 {
+        let mi = (rng.next_u32() % 6) as usize;
+        let ti = (rng.next_u32() % 2) as usize;
+        let (a, b) = (rng.next_f32(), rng.next_f32());
+        let (a, b) = if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) };
+        let e = constant.at_mesh_tri(&mesh, mi, ti, a, b);
+        for (x, y) in e.iter().zip([2.0, 1.0, 0.5]) {
+            assert!((x - y).abs() < 1e-6);
+        }
+    }
+    // At a source vertex the interpolation returns that lighting-mesh vertex's value, and
+    // linear data is reproduced inside elements.
+    let linear = VertexIrradiance {
+        e: mesh.verts.iter().map(|v| [v[0] as f64, v[1] as f64, v[2] as f64]).collect(),
+    };
+    for _ in 0..1000 {
+        let mi = (rng.next_u32() % 6) as usize;
+        let ti = (rng.next_u32() % 2) as usize;
+        let (a, b) = (rng.next_f32(), rng.next_f32());
+        let (a, b) = if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) };
+        let m = &scene.meshes[mi];
+        let p = m.indices[ti].map(|i| m.positions[i as usize]);
+        let x = p[0] + (p[1] - p[0]) * a + (p[2] - p[0]) * b;
+        let e = linear.at_mesh_tri(&mesh, mi, ti, a, b);
+        assert!((Vec3::from(e) - x).length() < 1e-5, "{e:?} vs {x}");
+    }
+    // Out-of-range triangles give black, not a panic.
+    assert_eq!(constant.at(&mesh, 1_000_000, 0.2, 0.2), [0.0; 3]);
+}

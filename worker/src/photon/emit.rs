@@ -52,6 +52,16 @@ pub struct Emitter {
     pub kind: EmitterKind,
 }
 
+impl Emitter {
+    /// The emitting face normal of an area emitter.
+    pub fn kind_normal(&self) -> Option<DVec3> {
+        match self.kind {
+            EmitterKind::Area { normal, .. } => Some(normal),
+            _ => None,
+        }
+    }
+}
+
 /// All emitters of a frame.
 #[derive(Clone, Debug, Default)]
 pub struct EmitterTable {
@@ -168,7 +178,7 @@ impl EmitterTable {
             let double_sided = mat.is_some_and(|m| m.double_sided);
             for t in &m.indices {
                 if emissive {
-                    let p = t.map(|i| dv(m.positions[i as usize]));
+                    let p = super::mesh::source_triangle(m, t);
                     let cross = (p[1] - p[0]).cross(p[2] - p[0]);
                     let area = 0.5 * cross.length();
                     if area > 0.0 && area.is_finite() {

@@ -100,6 +100,18 @@ impl UnionFind {
     }
 }
 
+/// The positions of triangle `t` of `m`, in f64; an out-of-range index or a non-finite
+/// position gives a degenerate triangle at the origin (level 0, area 0: deposits are `lost`).
+pub fn source_triangle(m: &glimpse_common::scene::Mesh, t: &[u32; 3]) -> [DVec3; 3] {
+    let p = t.map(|i| m.positions.get(i as usize).copied());
+    match p {
+        [Some(a), Some(b), Some(c)] if a.is_finite() && b.is_finite() && c.is_finite() => {
+            [a.as_dvec3(), b.as_dvec3(), c.as_dvec3()]
+        }
+        _ => [DVec3::ZERO; 3],
+    }
+}
+
 fn tri_area(a: DVec3, b: DVec3, c: DVec3) -> f64 {
     0.5 * (b - a).cross(c - a).length()
 }
@@ -107,7 +119,6 @@ fn tri_area(a: DVec3, b: DVec3, c: DVec3) -> f64 {
 impl LightingMesh {
     /// Build the lighting mesh of `scene` (its rest pose).
     pub fn build(scene: &Scene, params: &MeshParams) -> LightingMesh {
-        let dv = |p: glam::Vec3| p.as_dvec3();
         // Source triangles, scene order.
         let mut mesh_first_tri = Vec::with_capacity(scene.meshes.len());
         let mut max_edges = Vec::new();
@@ -115,7 +126,7 @@ impl LightingMesh {
         for m in &scene.meshes {
             mesh_first_tri.push(max_edges.len() as u32);
             for tri in &m.indices {
-                let p = tri.map(|i| dv(m.positions[i as usize]));
+                let p = source_triangle(m, tri);
                 let e = (p[1] - p[0])
                     .length()
                     .max((p[2] - p[1]).length())
@@ -181,7 +192,7 @@ impl LightingMesh {
                 .indices
                 .iter()
                 .map(|t| {
-                    let p = t.map(|i| dv(m.positions[i as usize]));
+                    let p = source_triangle(m, t);
                     (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero()
                 })
                 .collect();
@@ -193,7 +204,8 @@ impl LightingMesh {
             let mut edge_tris: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
             for (ti, t) in m.indices.iter().enumerate() {
                 for e in 0..3 {
-                    let (a, b) = (canon[t[e] as usize], canon[t[(e + 1) % 3] as usize]);
+                    let cv = |k: usize| canon.get(t[k] as usize).copied().unwrap_or(u32::MAX - 1);
+                    let (a, b) = (cv(e), cv((e + 1) % 3));
                     if a != b {
                         edge_tris
                             .entry((a.min(b), a.max(b)))
@@ -232,8 +244,9 @@ impl LightingMesh {
                 let gtri = out.src_tri.len();
                 let level = levels[gtri];
                 let n = 1u32 << level;
-                let p = t.map(|i| dv(m.positions[i as usize]));
-                let c = t.map(|i| canon[i as usize]);
+                let p = source_triangle(m, t);
+                // Out-of-range indices map to a private canonical id (never welded).
+                let c = t.map(|i| canon.get(i as usize).copied().unwrap_or(u32::MAX - 1));
                 let comp = uf.find(ti as u32);
                 // Grid vertex ids, index (i, j) → j*(n+1)+i.
                 let stride = (n + 1) as usize;

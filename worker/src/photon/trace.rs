@@ -183,13 +183,13 @@ impl PhotonScene {
                 fallback
             };
             for t in &m.indices {
-                let p = t.map(|i| m.positions[i as usize]);
+                let pd = super::mesh::source_triangle(m, t);
+                let p = pd.map(|v| Vec3A::new(v.x as f32, v.y as f32, v.z as f32));
                 tris.push(Triangle {
-                    v0: Vec3A::from(p[0]),
-                    v1: Vec3A::from(p[1]),
-                    v2: Vec3A::from(p[2]),
+                    v0: p[0],
+                    v1: p[1],
+                    v2: p[2],
                 });
-                let pd = p.map(|v| v.as_dvec3());
                 tri_normal.push((pd[1] - pd[0]).cross(pd[2] - pd[0]).normalize_or_zero());
                 tri_verts.push(pd);
                 tri_surface.push(s);
