@@ -8,6 +8,7 @@
 //! fps = 25
 //! size = [640, 480]
 //! seed = 1
+//! default_light = false             # true: light a scene without lights with a headlight
 //! [camera]                          # optional if the scene has a camera
 //! keys = [ { t = 0.0, from = [0, 1.6, 8], at = [0, 1.6, 0], fov_deg = 50 }, ... ]
 //! [display]                         # viewing conditions of the AQM
@@ -43,7 +44,7 @@ use crate::camera::{Camera, validate_size};
 use crate::camera_path::{CameraKey, CameraPath};
 use crate::error::{Error, Result};
 use crate::render_settings::RenderSettings;
-use crate::scene::Scene;
+use crate::scene::{LoadOptions, Scene};
 
 /// Most frames a job may have.
 pub const MAX_FRAMES: u32 = 1_000_000;
@@ -163,6 +164,10 @@ pub struct JobSpec {
     pub size: [u32; 2],
     #[serde(default = "default_seed")]
     pub seed: u64,
+    /// Light a scene that has no light of its own with the loader's default headlight
+    /// ([`crate::scene::LoadOptions::default_light`]) instead of refusing it.
+    #[serde(default)]
+    pub default_light: bool,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<CameraSpec>,
     #[serde(default)]
@@ -388,6 +393,13 @@ impl JobSpec {
             .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// How to load this job's scene.
+    pub fn load_options(&self) -> LoadOptions {
+        LoadOptions {
+            default_light: self.default_light,
+        }
     }
 
     /// Time of frame `frame`, seconds: `frame / fps`.

@@ -109,6 +109,13 @@ fn only_scene_and_frames_are_required() {
     assert_eq!(job.quality, Default::default());
     assert_eq!(job.render, Default::default());
     assert!(job.camera.is_none() && job.photons.is_none());
+    assert!(!job.default_light && !job.load_options().default_light);
+    assert!(
+        parse(&minimal("default_light = true"))
+            .unwrap()
+            .load_options()
+            .default_light
+    );
     assert!((job.frame_time(50) - 2.0).abs() < 1e-12);
 
     assert_eq!(field_error("frames = 10\n").0, "scene");
