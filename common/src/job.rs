@@ -519,10 +519,13 @@ impl JobSpec {
             Some(path) => {
                 let (first, last) = path.time_range();
                 let end = self.frame_time(self.frames - 1);
-                if path.keys().len() > 1 && end < last - 1e-9 {
+                // Frames cover [0, frames / fps): a path ending there is fully used.
+                let covered = self.frame_time(self.frames);
+                if path.keys().len() > 1 && last > covered + 1e-9 {
                     warnings.push(format!(
-                        "{}: `camera.keys` run to t = {last} s but the last frame is at t = {end} s \
-                         ({} frames at {} fps): the rest of the path is not rendered",
+                        "{}: `camera.keys` run to t = {last} s but the frames cover only \
+                         t < {covered} s ({} frames at {} fps): the rest of the path is not \
+                         rendered",
                         self.source.display(),
                         self.frames,
                         self.fps

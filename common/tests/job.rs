@@ -347,6 +347,12 @@ fn warnings_for_fields_the_scene_cannot_use() {
             ..Material::default()
         },
     );
+    let example = parse(ISSUE_EXAMPLE).unwrap();
+    assert!(
+        example.warnings_for_scene(&diffuse).is_empty(),
+        "200 frames at 25 fps use a path to t = 8 s fully: {:?}",
+        example.warnings_for_scene(&diffuse)
+    );
     let plain = parse(&minimal("")).unwrap();
     assert!(
         plain.warnings_for_scene(&diffuse).is_empty(),
