@@ -9,6 +9,7 @@
 //! * [`light`] — area lights (emissive triangles) and punctual lights.
 //! * [`integrator`] — direct lighting, specular recursion, the [`IndirectDiffuse`] hook.
 //! * [`scenes`] — scenes built in code for tests and the benchmark.
+//! * [`bench`] — throughput against bare obvhs traversal (`glimpse bench raytrace`).
 //!
 //! A [`Renderer`] is built once per scene (the BVH build is the expensive part) and shared by
 //! all threads. Every pixel draws its random numbers from a stream seeded by (seed, pixel
@@ -18,6 +19,7 @@
 //! pixel-centre primary ray.
 
 pub mod accel;
+pub mod bench;
 pub mod camera;
 pub mod integrator;
 pub mod light;
@@ -430,6 +432,13 @@ impl Renderer {
             class,
         }
     }
+}
+
+/// The seed of frame `frame` of a job with seed `job_seed`: what every renderer of that frame
+/// (a keyframe task, a masked in-between task, `glimpse render --job`) passes to
+/// [`Renderer::render`], so that they all agree pixel for pixel.
+pub fn frame_seed(job_seed: u64, frame: u32) -> u64 {
+    glimpse_common::rng::derive_seed(&[job_seed, frame as u64])
 }
 
 /// Refuse settings that would make a render unboundedly slow.

@@ -1,0 +1,268 @@
+//! The ray-tracer benchmark behind `glimpse bench raytrace`: throughput of our renderer against
+//! bare obvhs traversal of the very same rays, measured in one run.
+//!
+//! * **Primary**: one ray through every pixel centre. Bare: obvhs `ray_traverse` with obvhs's
+//!   own `Triangle::intersect` through `primitive_indices` (the crate's documented usage). Ours:
+//!   the renderer's closest-hit query, the surface interaction (barycentrics, normals, UVs),
+//!   the material lookup and a BRDF evaluation towards a light ("primary + shade").
+//! * **Shadow**: one occlusion ray from every primary hit to a light sample. Bare: obvhs
+//!   `ray_traverse_miss`; ours: the renderer's occlusion query.
+//! * **Full render**: a complete 1-spp frame through [`Renderer::render`], all ray kinds.
+//!
+//! Rates are per core: the work runs on a rayon pool of `threads` threads and the rate is
+//! divided by the thread count.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use glam::Vec3;
+use glimpse_common::camera::Camera;
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::Scene;
+use obvhs::ray::{Ray, RayHit};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::accel::{CwBvhAccel, SceneTriangles, make_ray};
+use super::camera::CameraRays;
+use super::{Renderer, Result};
+
+/// What the benchmark measured. Rates are Mrays/s per core.
+#[derive(Clone, Debug, Serialize)]
+pub struct RaytraceBenchReport {
+    pub scene: String,
+    pub triangles: usize,
+    pub width: u32,
+    pub height: u32,
+    pub threads: usize,
+    pub repeats: u32,
+    /// CWBVH build (obvhs medium preset) on the pool, seconds.
+    pub bvh_build_s: f64,
+    pub primary_rays: u64,
+    pub primary_hits: u64,
+    pub bare_primary_mrays_per_core: f64,
+    pub ours_primary_shade_mrays_per_core: f64,
+    /// ours / bare (target ≥ 0.8).
+    pub primary_ratio: f64,
+    pub shadow_rays: u64,
+    pub shadow_occluded: u64,
+    /// Rays whose occlusion answer differs between the two (edge slack of our intersector).
+    pub shadow_disagreements: u64,
+    pub bare_shadow_mrays_per_core: f64,
+    pub ours_shadow_mrays_per_core: f64,
+    pub shadow_ratio: f64,
+    /// A full 1-spp render: all rays it traced per second per core.
+    pub full_render_mrays_per_core: f64,
+    pub full_render_s: f64,
+}
+
+/// Run the benchmark on `scene` seen by `camera`.
+pub fn run(
+    scene: Arc<Scene>,
+    scene_name: &str,
+    camera: &Camera,
+    threads: usize,
+    repeats: u32,
+) -> Result<RaytraceBenchReport> {
+    let threads = threads.max(1);
+    let repeats = repeats.max(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| glimpse_common::Error::invalid("threads", e.to_string()))?;
+    pool.install(|| run_in_pool(scene, scene_name, camera, threads, repeats))
+}
+
+fn per_core(rays: u64, time: Duration, threads: usize) -> f64 {
+    rays as f64 / time.as_secs_f64().max(1e-9) / 1e6 / threads as f64
+}
+
+/// Best of `repeats` timings (least disturbed by other load on the machine).
+fn best_of<T>(repeats: u32, mut f: impl FnMut() -> T) -> (T, Duration) {
+    let mut best = Duration::MAX;
+    let mut out = None;
+    for _ in 0..repeats {
+        let start = Instant::now();
+        let v = f();
+        best = best.min(start.elapsed());
+        out = Some(v);
+    }
+    (out.expect("at least one repeat"), best)
+}
+
+fn run_in_pool(
+    scene: Arc<Scene>,
+    scene_name: &str,
+    camera: &Camera,
+    threads: usize,
+    repeats: u32,
+) -> Result<RaytraceBenchReport> {
+    let renderer = Renderer::new(scene.clone())?;
+    let bvh_build_s = renderer.build_time().as_secs_f64();
+    let triangles = SceneTriangles::collect(&scene);
+    // The bare baseline: obvhs's own BVH and triangles, used as its docs show.
+    let bare = CwBvhAccel::build(&triangles);
+    let bare_bvh = bare.bvh();
+    let bare_tris = &triangles.triangles;
+
+    let cam_rays = CameraRays::new(camera);
+    let w = camera.width as usize;
+    let n = w * camera.height as usize;
+    let primary: Vec<Ray> = (0..n)
+        .map(|i| {
+            let r = cam_rays.ray((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+            make_ray(r.origin, r.direction, 0.0, f32::INFINITY)
+        })
+        .collect();
+
+    let (bare_hits, bare_primary_t) = best_of(repeats, || {
+        primary
+            .par_chunks(256)
+            .map(|chunk| {
+                let mut hits = 0u64;
+                for ray in chunk {
+                    let mut hit = RayHit::none();
+                    if bare_bvh.ray_traverse(*ray, &mut hit, |r, id| {
+                        bare_tris[bare_bvh.primitive_indices[id] as usize].intersect(r)
+                    }) {
+                        hits += 1;
+                    }
+                }
+                hits
+            })
+            .sum::<u64>()
+    });
+
+    let settings = RenderSettings {
+        spp: 1,
+        light_samples: 1,
+        ..Default::default()
+    };
+    let tracer = renderer.tracer(&settings);
+    let light_pos = bench_light_position(&renderer, &scene);
+    // Primary + shade, producing the shadow rays as a by-product.
+    let ((shade_sum, shadow), ours_primary_t) = best_of(repeats, || {
+        let parts: Vec<(f32, Vec<Ray>)> = primary
+            .par_chunks(256)
+            .map(|chunk| {
+                let mut sum = 0.0f32;
+                let mut shadow = Vec::with_capacity(chunk.len());
+                for ray in chunk {
+                    let o = Vec3::from(ray.origin);
+                    let d = Vec3::from(ray.direction);
+                    let Some(hit) = tracer.intersect(o, d, 0.0) else {
+                        continue;
+                    };
+                    let mat = &renderer.materials[hit.material as usize];
+                    let bsdf = mat.bsdf(hit.uv, &scene.textures);
+                    let to_light = light_pos - hit.position;
+                    let dist = to_light.length();
+                    let wi = to_light / dist.max(1e-12);
+                    let f = bsdf.eval(hit.shading_normal, -d, wi);
+                    sum += f.x * hit.shading_normal.dot(wi).max(0.0);
+                    let eps = renderer.scene_epsilon + hit.position.abs().max_element() * 1e-6;
+                    let origin = hit.position + hit.geometric_normal * eps;
+                    let tmax = (dist * (1.0 - 1e-4) - 2.0 * eps).max(0.0);
+                    shadow.push(make_ray(origin, wi, 0.0, tmax));
+                }
+                (sum, shadow)
+            })
+            .collect();
+        let sum: f32 = parts.iter().map(|p| p.0).sum();
+        let rays: Vec<Ray> = parts.into_iter().flat_map(|p| p.1).collect();
+        (sum, rays)
+    });
+    std::hint::black_box(shade_sum);
+
+    let (bare_occ, bare_shadow_t) = best_of(repeats, || {
+        shadow
+            .par_chunks(256)
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .map(|ray| {
+                        !bare_bvh.ray_traverse_miss(*ray, |r, id| {
+                            bare_tris[bare_bvh.primitive_indices[id] as usize].intersect(r)
+                        })
+                    })
+                    .collect::<Vec<bool>>()
+            })
+            .flatten()
+            .collect::<Vec<bool>>()
+    });
+    let accel = renderer.accel();
+    let (ours_occ, ours_shadow_t) = best_of(repeats, || {
+        shadow
+            .par_chunks(256)
+            .map(|chunk| chunk.iter().map(|ray| accel.occluded(ray)).collect::<Vec<_>>())
+            .flatten()
+            .collect::<Vec<bool>>()
+    });
+    let disagreements = bare_occ
+        .iter()
+        .zip(&ours_occ)
+        .filter(|(a, b)| a != b)
+        .count() as u64;
+
+    let before = renderer.counters();
+    let (frame, full_t) = best_of(1, || renderer.render(camera, &settings, 1));
+    frame?;
+    let after = renderer.counters();
+    let full_rays = after.rays.total() - before.rays.total();
+
+    let bare_primary = per_core(n as u64, bare_primary_t, threads);
+    let ours_primary = per_core(n as u64, ours_primary_t, threads);
+    let bare_shadow = per_core(shadow.len() as u64, bare_shadow_t, threads);
+    let ours_shadow = per_core(shadow.len() as u64, ours_shadow_t, threads);
+    Ok(RaytraceBenchReport {
+        scene: scene_name.to_string(),
+        triangles: renderer.triangle_count(),
+        width: camera.width,
+        height: camera.height,
+        threads,
+        repeats,
+        bvh_build_s,
+        primary_rays: n as u64,
+        primary_hits: bare_hits,
+        bare_primary_mrays_per_core: bare_primary,
+        ours_primary_shade_mrays_per_core: ours_primary,
+        primary_ratio: ours_primary / bare_primary.max(1e-12),
+        shadow_rays: shadow.len() as u64,
+        shadow_occluded: ours_occ.iter().filter(|&&o| o).count() as u64,
+        shadow_disagreements: disagreements,
+        bare_shadow_mrays_per_core: bare_shadow,
+        ours_shadow_mrays_per_core: ours_shadow,
+        shadow_ratio: ours_shadow / bare_shadow.max(1e-12),
+        full_render_mrays_per_core: per_core(full_rays, full_t, threads),
+        full_render_s: full_t.as_secs_f64(),
+    })
+}
+
+/// A light position for the shadow rays: the first punctual light with a position, else the
+/// centre of the first area light, else above the scene.
+fn bench_light_position(renderer: &Renderer, scene: &Scene) -> Vec3 {
+    use super::light::Punctual;
+    for l in &renderer.lights.punctual {
+        match *l {
+            Punctual::Point { position, .. } | Punctual::Spot { position, .. } => return position,
+            Punctual::Directional { to_light, .. } => {
+                let b = scene.bounds();
+                let (c, r) = b
+                    .map(|b| ((b.min + b.max) * 0.5, (b.max - b.min).length()))
+                    .unwrap_or((Vec3::ZERO, 1.0));
+                return c + to_light * r * 2.0;
+            }
+        }
+    }
+    if let Some(t) = renderer
+        .lights
+        .area_groups
+        .first()
+        .and_then(|g| g.triangles.first())
+    {
+        return t.p0 + (t.e1 + t.e2) / 3.0 + t.normal * 1e-3;
+    }
+    let b = scene.bounds();
+    b.map(|b| Vec3::new((b.min.x + b.max.x) * 0.5, b.max.y * 2.0 - b.min.y, (b.min.z + b.max.z) * 0.5))
+        .unwrap_or(Vec3::Y * 10.0)
+}
