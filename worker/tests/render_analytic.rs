@@ -51,7 +51,11 @@ fn diffuse_plane_under_point_light_matches_inverse_square_cosine_law() {
     let light_pos = Vec3::new(0.7, 2.0, -0.3);
     let mut b = SceneBuilder::new();
     let m = b.material(diffuse(albedo));
-    let plane = b.mesh("plane", m, quad(Vec3::ZERO, Vec3::X * 5.0, Vec3::NEG_Z * 5.0));
+    let plane = b.mesh(
+        "plane",
+        m,
+        quad(Vec3::ZERO, Vec3::X * 5.0, Vec3::NEG_Z * 5.0),
+    );
     b.light(PunctualLight::Point {
         position: light_pos,
         intensity,
@@ -110,7 +114,11 @@ fn mirror_reflects_a_known_pattern() {
         ..Default::default()
     });
     // Mirror in z = 0 facing +z; the pattern at z = 4 facing −z, behind the camera.
-    let mirror_id = b.mesh("mirror", mirror, quad(Vec3::ZERO, Vec3::X * 3.0, Vec3::Y * 3.0));
+    let mirror_id = b.mesh(
+        "mirror",
+        mirror,
+        quad(Vec3::ZERO, Vec3::X * 3.0, Vec3::Y * 3.0),
+    );
     b.mesh(
         "left",
         red,
@@ -283,15 +291,15 @@ fn small_square_area_light_irradiance_matches_closed_form() {
         double_sided: false,
         ..Default::default()
     });
-    let plane = b.mesh("floor", floor, quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0));
+    let plane = b.mesh(
+        "floor",
+        floor,
+        quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0),
+    );
     let centre = Vec3::new(0.2, 1.0, -0.1);
     let half = 0.1f32;
     // Facing down (X × Z = −Y).
-    b.mesh(
-        "light",
-        light,
-        quad(centre, Vec3::X * half, Vec3::Z * half),
-    );
+    b.mesh("light", light, quad(centre, Vec3::X * half, Vec3::Z * half));
     let verts = [
         centre + Vec3::new(-half, 0.0, -half),
         centre + Vec3::new(half, 0.0, -half),
@@ -337,7 +345,11 @@ impl IndirectDiffuse for ConstantIrradiance {
 fn indirect_diffuse_provider_adds_albedo_over_pi_times_irradiance() {
     let mut b = SceneBuilder::new();
     let m = b.material(diffuse([0.5, 0.25, 1.0]));
-    b.mesh("plane", m, quad(Vec3::ZERO, Vec3::X * 5.0, Vec3::NEG_Z * 5.0));
+    b.mesh(
+        "plane",
+        m,
+        quad(Vec3::ZERO, Vec3::X * 5.0, Vec3::NEG_Z * 5.0),
+    );
     let scene: Scene = b.build();
     let renderer = Renderer::new(Arc::new(scene))
         .unwrap()
@@ -351,4 +363,3 @@ fn indirect_diffuse_provider_adds_albedo_over_pi_times_irradiance() {
         assert!(rel_err(l[2], 1.0 / pi) < 1e-5);
     }
 }
-

@@ -49,7 +49,11 @@ fn feature_scene() -> Scene {
         double_sided: false,
         ..Default::default()
     });
-    b.mesh("floor", floor, quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0));
+    b.mesh(
+        "floor",
+        floor,
+        quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0),
+    );
     b.mesh(
         "wall",
         wall,
@@ -58,11 +62,27 @@ fn feature_scene() -> Scene {
     b.mesh(
         "mirror",
         mirror,
-        quad(Vec3::new(-2.5, 1.2, -1.0), Vec3::new(0.5, 0.0, 0.6), Vec3::Y),
+        quad(
+            Vec3::new(-2.5, 1.2, -1.0),
+            Vec3::new(0.5, 0.0, 0.6),
+            Vec3::Y,
+        ),
     );
-    b.mesh("glass", glass, sphere(Vec3::new(0.6, 0.7, -0.5), 0.6, 24, 12));
-    b.mesh("metal", metal, sphere(Vec3::new(-0.9, 0.5, 0.2), 0.5, 20, 10));
-    b.mesh("column", wall, column(Vec3::new(2.0, 0.0, -1.5), 0.3, 3.0, 16, 2));
+    b.mesh(
+        "glass",
+        glass,
+        sphere(Vec3::new(0.6, 0.7, -0.5), 0.6, 24, 12),
+    );
+    b.mesh(
+        "metal",
+        metal,
+        sphere(Vec3::new(-0.9, 0.5, 0.2), 0.5, 20, 10),
+    );
+    b.mesh(
+        "column",
+        wall,
+        column(Vec3::new(2.0, 0.0, -1.5), 0.3, 3.0, 16, 2),
+    );
     b.mesh(
         "lamp",
         lamp,
@@ -134,11 +154,17 @@ fn render_in_pool(threads: usize, seed: u64) -> Frame {
 fn same_seed_is_bit_identical_at_one_and_two_threads() {
     let one = render_in_pool(1, 42);
     let two = render_in_pool(2, 42);
-    assert!(bits(&one) == bits(&two), "1-thread and 2-thread frames differ");
+    assert!(
+        bits(&one) == bits(&two),
+        "1-thread and 2-thread frames differ"
+    );
     // The frame has content, and the seed matters (the test could fail).
     assert!(one.radiance.iter().any(|c| c[0] > 0.1));
     let other = render_in_pool(2, 43);
-    assert!(bits(&one).0 != bits(&other).0, "a different seed changed nothing");
+    assert!(
+        bits(&one).0 != bits(&other).0,
+        "a different seed changed nothing"
+    );
     // The frame records its camera.
     assert_eq!(one.camera, camera());
 }
@@ -192,24 +218,39 @@ fn mask_then_complement_equals_the_full_frame_and_leaves_others_untouched() {
     let stats = r.render_masked(&cam, &s, 9, &mask, &mut frame).unwrap();
     assert_eq!(stats.pixels as usize, mask.count());
     // Cost proportional to the mask: one centre ray plus spp camera rays per masked pixel.
-    assert_eq!(stats.rays.primary as usize, mask.count() * (1 + s.spp as usize));
+    assert_eq!(
+        stats.rays.primary as usize,
+        mask.count() * (1 + s.spp as usize)
+    );
     for i in 0..frame.pixel_count() {
         if !mask.get(i) {
             assert_eq!(frame.radiance[i], [-1.0; 3]);
             assert_eq!(frame.depth[i], -2.0);
             assert_eq!(frame.object_id[i], 777);
         } else {
-            assert_eq!(frame.radiance[i].map(f32::to_bits), full.radiance[i].map(f32::to_bits));
+            assert_eq!(
+                frame.radiance[i].map(f32::to_bits),
+                full.radiance[i].map(f32::to_bits)
+            );
         }
     }
     r.render_masked(&cam, &s, 9, &mask.complement(), &mut frame)
         .unwrap();
-    assert!(bits(&frame) == bits(&full), "mask + complement differs from the full frame");
+    assert!(
+        bits(&frame) == bits(&full),
+        "mask + complement differs from the full frame"
+    );
 
     // An empty mask costs nothing and changes nothing.
     let before = bits(&frame);
     let stats = r
-        .render_masked(&cam, &s, 9, &PixelMask::empty(cam.width, cam.height), &mut frame)
+        .render_masked(
+            &cam,
+            &s,
+            9,
+            &PixelMask::empty(cam.width, cam.height),
+            &mut frame,
+        )
         .unwrap();
     assert_eq!(stats.rays.total(), 0);
     assert!(bits(&frame) == before);
@@ -258,7 +299,12 @@ fn hostile_scenes_render_without_nan_and_empty_ones_are_refused() {
         object_id: 99,
         name: "degenerate emitter".into(),
         material: hot,
-        positions: vec![Vec3::ZERO, Vec3::X, Vec3::X * 2.0, Vec3::new(f32::NAN, 0.0, 0.0)],
+        positions: vec![
+            Vec3::ZERO,
+            Vec3::X,
+            Vec3::X * 2.0,
+            Vec3::new(f32::NAN, 0.0, 0.0),
+        ],
         normals: None,
         uvs: None,
         indices: vec![[0, 1, 2], [0, 1, 3], [0, 0, 0]],
@@ -300,5 +346,10 @@ fn hostile_scenes_render_without_nan_and_empty_ones_are_refused() {
         spp: 0,
         ..settings()
     };
-    assert!(r.render(&camera(), &bad, 1).unwrap_err().to_string().contains("spp"));
+    assert!(
+        r.render(&camera(), &bad, 1)
+            .unwrap_err()
+            .to_string()
+            .contains("spp")
+    );
 }

@@ -19,7 +19,10 @@ fn scene_files(dir: &Path, out: &mut Vec<PathBuf>) {
         if path.is_dir() {
             scene_files(&path, out);
         } else if matches!(
-            path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref(),
+            path.extension()
+                .and_then(|e| e.to_str())
+                .map(str::to_ascii_lowercase)
+                .as_deref(),
             Some("gltf" | "glb" | "obj")
         ) {
             out.push(path);
@@ -45,7 +48,12 @@ fn every_shared_scene_renders_a_lit_nan_free_frame() {
     };
     let mut failures = Vec::new();
     for path in &files {
-        let scene = match load(path, &LoadOptions { default_light: true }) {
+        let scene = match load(
+            path,
+            &LoadOptions {
+                default_light: true,
+            },
+        ) {
             Ok(s) => s,
             Err(e) => {
                 failures.push(format!("{}: load failed: {e}", path.display()));
@@ -65,15 +73,27 @@ fn every_shared_scene_renders_a_lit_nan_free_frame() {
             }
         };
         let frame = renderer.render(&camera, &settings, 1).unwrap();
-        let finite = frame.radiance.iter().flatten().all(|v| v.is_finite() && *v >= 0.0);
-        let lit = frame.radiance.iter().filter(|c| c.iter().any(|&v| v > 1e-6)).count();
+        let finite = frame
+            .radiance
+            .iter()
+            .flatten()
+            .all(|v| v.is_finite() && *v >= 0.0);
+        let lit = frame
+            .radiance
+            .iter()
+            .filter(|c| c.iter().any(|&v| v > 1e-6))
+            .count();
         if !finite {
             failures.push(format!("{}: NaN or negative radiance", path.display()));
         }
         if lit == 0 {
             failures.push(format!("{}: black frame", path.display()));
         }
-        println!("{}: {lit} lit pixels of {}", path.display(), frame.pixel_count());
+        println!(
+            "{}: {lit} lit pixels of {}",
+            path.display(),
+            frame.pixel_count()
+        );
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

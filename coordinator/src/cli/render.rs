@@ -32,7 +32,12 @@ pub struct RenderArgs {
     #[arg(long, conflicts_with_all = ["from", "job"])]
     pub camera: Option<String>,
     /// Camera position `x,y,z` (metres); needs --at.
-    #[arg(long, requires = "at", conflicts_with = "job", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        requires = "at",
+        conflicts_with = "job",
+        allow_hyphen_values = true
+    )]
     pub from: Option<String>,
     /// Point the camera looks at, `x,y,z`.
     #[arg(long, requires = "from", allow_hyphen_values = true)]
@@ -211,8 +216,8 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
 
     let start = Instant::now();
     let triangles = scene.triangle_count();
-    let renderer = Renderer::new(Arc::new(scene))
-        .with_context(|| format!("{}", scene_path.display()))?;
+    let renderer =
+        Renderer::new(Arc::new(scene)).with_context(|| format!("{}", scene_path.display()))?;
     tracing::info!(
         scene = %scene_path.display(),
         triangles,

@@ -194,7 +194,12 @@ fn run_in_pool(
     let (ours_occ, ours_shadow_t) = best_of(repeats, || {
         shadow
             .par_chunks(256)
-            .map(|chunk| chunk.iter().map(|ray| accel.occluded(ray)).collect::<Vec<_>>())
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .map(|ray| accel.occluded(ray))
+                    .collect::<Vec<_>>()
+            })
             .flatten()
             .collect::<Vec<bool>>()
     });
@@ -242,7 +247,7 @@ fn run_in_pool(
 /// centre of the first area light, else above the scene.
 fn bench_light_position(renderer: &Renderer, scene: &Scene) -> Vec3 {
     use super::light::Punctual;
-    for l in &renderer.lights.punctual {
+    if let Some(l) = renderer.lights.punctual.first() {
         match *l {
             Punctual::Point { position, .. } | Punctual::Spot { position, .. } => return position,
             Punctual::Directional { to_light, .. } => {
@@ -263,6 +268,12 @@ fn bench_light_position(renderer: &Renderer, scene: &Scene) -> Vec3 {
         return t.p0 + (t.e1 + t.e2) / 3.0 + t.normal * 1e-3;
     }
     let b = scene.bounds();
-    b.map(|b| Vec3::new((b.min.x + b.max.x) * 0.5, b.max.y * 2.0 - b.min.y, (b.min.z + b.max.z) * 0.5))
-        .unwrap_or(Vec3::Y * 10.0)
+    b.map(|b| {
+        Vec3::new(
+            (b.min.x + b.max.x) * 0.5,
+            b.max.y * 2.0 - b.min.y,
+            (b.min.z + b.max.z) * 0.5,
+        )
+    })
+    .unwrap_or(Vec3::Y * 10.0)
 }

@@ -14,9 +14,7 @@ use glimpse_common::scene::Scene;
 
 use super::accel::{Accel, make_ray};
 use super::light::{LightSet, MAX_LIGHT_GROUPS};
-use super::material::{
-    Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract,
-};
+use super::material::{Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract};
 use super::sampling::{Sampler, sample_ggx_half_vector, stratified_1d};
 use super::surface::SurfaceHit;
 
@@ -110,7 +108,7 @@ impl Tracer<'_> {
         } else {
             f32::INFINITY
         };
-        if !(tmax > 0.0) {
+        if tmax.is_nan() || tmax <= 0.0 {
             return true;
         }
         ctx.counts.shadow += 1;
@@ -292,7 +290,7 @@ impl Tracer<'_> {
                 };
                 let d = ls.position - p;
                 let dist2 = d.length_squared();
-                if !(dist2 > 0.0) {
+                if dist2.is_nan() || dist2 <= 0.0 {
                     continue;
                 }
                 let dist = dist2.sqrt();
@@ -310,7 +308,7 @@ impl Tracer<'_> {
                 }
                 let f = bsdf.eval(n, wo, wi);
                 let c = f * ls.radiance * (cos_x * cos_l * inv_m / (dist2 * ls.pdf_area));
-                if !(c.max_element() > 0.0) || !c.is_finite() {
+                if !c.is_finite() || c.max_element() <= 0.0 {
                     continue;
                 }
                 if self.visible(p, ng, wi, dist, ctx) {
@@ -325,6 +323,11 @@ impl Tracer<'_> {
 /// Make a radiance value safe to store: NaN → 0, clamped to [0, MAX_RADIANCE].
 #[inline]
 pub fn sanitize_radiance(c: Vec3) -> [f32; 3] {
-    c.to_array()
-        .map(|v| if v.is_nan() { 0.0 } else { v.clamp(0.0, MAX_RADIANCE) })
+    c.to_array().map(|v| {
+        if v.is_nan() {
+            0.0
+        } else {
+            v.clamp(0.0, MAX_RADIANCE)
+        }
+    })
 }

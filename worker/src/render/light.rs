@@ -88,7 +88,10 @@ impl AreaLightGroup {
     /// stratification), `u.y` the rest.
     #[inline]
     pub fn sample(&self, u: Vec2) -> Option<LightSample> {
-        let i = self.cdf.partition_point(|&c| c <= u.x).min(self.cdf.len() - 1);
+        let i = self
+            .cdf
+            .partition_point(|&c| c <= u.x)
+            .min(self.cdf.len() - 1);
         let lo = if i == 0 { 0.0 } else { self.cdf[i - 1] };
         let p = self.pmf[i];
         if p <= 0.0 {
@@ -142,7 +145,13 @@ pub enum Punctual {
 }
 
 fn clean_rgb(c: [f32; 3]) -> Vec3 {
-    Vec3::from(c.map(|v| if v.is_nan() || v <= 0.0 { 0.0 } else { v.min(MAX_RADIANCE) }))
+    Vec3::from(c.map(|v| {
+        if v.is_nan() || v <= 0.0 {
+            0.0
+        } else {
+            v.min(MAX_RADIANCE)
+        }
+    }))
 }
 
 fn clean_range(r: Option<f32>) -> Option<f32> {
@@ -232,7 +241,7 @@ impl Punctual {
                 let d = position - p;
                 let d2 = d.length_squared();
                 let dist = d2.sqrt();
-                if !(dist > 0.0) {
+                if dist.is_nan() || dist <= 0.0 {
                     return None;
                 }
                 let e = intensity * distance_falloff(d2, range);
@@ -253,7 +262,7 @@ impl Punctual {
                 let d = position - p;
                 let d2 = d.length_squared();
                 let dist = d2.sqrt();
-                if !(dist > 0.0) {
+                if dist.is_nan() || dist <= 0.0 {
                     return None;
                 }
                 let wi = d / dist;

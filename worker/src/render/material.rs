@@ -4,14 +4,14 @@
 //! Scene materials are sanitised once (finite, clamped to their ranges), so no parameter can
 //! turn into a NaN while shading. Lobe mapping (as in the render spec's photon tracer):
 //! ρ_d = base·(1−metallic)·(1−transmission), specular F0 = mix(0.04, base, metallic),
-//! transmission weight = (1−metallic)·transmission. Rough dielectrics (roughness ≥
-//! [`GLOSSY_ROUGHNESS`], metallic 0) are pure Lambertian: their material class is "diffuse",
-//! and a diffuse-class surface shades exactly view-independently, which is what 3D warping
-//! assumes of it.
+//! transmission weight = (1−metallic)·transmission. Surfaces whose material class is
+//! "diffuse" (rough dielectrics and rough metals, see `Material::class`) are shaded as pure
+//! Lambertian with albedo = base colour: a diffuse-class pixel is then exactly
+//! view-independent, which is what 3D warping assumes of it.
 
 use glam::{Vec2, Vec3};
 use glimpse_common::frame::MaterialClass;
-use glimpse_common::scene::{GLOSSY_ROUGHNESS, Material, Texture, TextureRef};
+use glimpse_common::scene::{Material, Texture, TextureRef};
 
 use std::f32::consts::FRAC_1_PI;
 
@@ -38,11 +38,19 @@ pub struct ShadingMaterial {
 }
 
 fn unit(v: f32, default: f32) -> f32 {
-    if v.is_finite() { v.clamp(0.0, 1.0) } else { default }
+    if v.is_finite() {
+        v.clamp(0.0, 1.0)
+    } else {
+        default
+    }
 }
 
 fn unit3(c: [f32; 3], default: f32) -> Vec3 {
-    Vec3::new(unit(c[0], default), unit(c[1], default), unit(c[2], default))
+    Vec3::new(
+        unit(c[0], default),
+        unit(c[1], default),
+        unit(c[2], default),
+    )
 }
 
 /// Radiance is clamped to a finite range so that sums of many huge emitters stay finite.
@@ -128,7 +136,7 @@ impl ShadingMaterial {
             };
         }
         let transmission = (1.0 - self.metallic) * self.transmission;
-        let has_glossy = self.metallic > 0.0 || self.roughness < GLOSSY_ROUGHNESS;
+        let has_glossy = self.class != MaterialClass::Diffuse;
         let (diffuse, specular_f0) = if has_glossy {
             let f0 = Vec3::splat(DIELECTRIC_F0).lerp(base, self.metallic);
             (
@@ -176,7 +184,11 @@ pub fn sample_texture(tex: &Texture, tref: &TextureRef, uv: Vec2) -> Vec3 {
     let top = texel(xi, yi).lerp(texel(xi + 1, yi), fx);
     let bottom = texel(xi, yi + 1).lerp(texel(xi + 1, yi + 1), fx);
     let c = top.lerp(bottom, fy);
-    if c.is_finite() { c.max(Vec3::ZERO) } else { Vec3::ONE }
+    if c.is_finite() {
+        c.max(Vec3::ZERO)
+    } else {
+        Vec3::ONE
+    }
 }
 
 /// The scattering lobes at one hit.
@@ -202,7 +214,8 @@ pub struct Bsdf {
 impl Bsdf {
     /// Does the BSDF respond to light from a direction (diffuse or glossy lobe)?
     pub fn has_non_delta(&self) -> bool {
-        self.diffuse.max_element() > 0.0 || (self.has_glossy && self.specular_f0.max_element() > 0.0)
+        self.diffuse.max_element() > 0.0
+            || (self.has_glossy && self.specular_f0.max_element() > 0.0)
     }
 
     /// BRDF value f(wo, wi) of the non-delta lobes, sr⁻¹. `n` is the unit shading normal on the
@@ -375,8 +388,13 @@ mod tests {
             let theta = (i as f32 + 0.5) / nt as f32 * std::f32::consts::FRAC_PI_2;
             for j in 0..np {
                 let phi = (j as f32 + 0.5) / np as f32 * std::f32::consts::TAU;
-                let wi = Vec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos());
-                let dw = theta.sin() * (std::f32::consts::FRAC_PI_2 / nt as f32)
+                let wi = Vec3::new(
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                );
+                let dw = theta.sin()
+                    * (std::f32::consts::FRAC_PI_2 / nt as f32)
                     * (std::f32::consts::TAU / np as f32);
                 albedo += b.eval(n, wo, wi).x * wi.z * dw;
             }

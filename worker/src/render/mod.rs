@@ -274,7 +274,15 @@ impl Renderer {
                 let out = chunk
                     .iter()
                     .map(|&i| {
-                        self.render_pixel(&tracer, &rays, settings, seed, i, &mut offsets, &mut counts)
+                        self.render_pixel(
+                            &tracer,
+                            &rays,
+                            settings,
+                            seed,
+                            i,
+                            &mut offsets,
+                            &mut counts,
+                        )
                     })
                     .collect();
                 progress(chunk.len());
@@ -334,7 +342,8 @@ impl Renderer {
 
     fn record(&self, stats: &RenderStats) {
         self.pixels.fetch_add(stats.pixels, Ordering::Relaxed);
-        self.primary.fetch_add(stats.rays.primary, Ordering::Relaxed);
+        self.primary
+            .fetch_add(stats.rays.primary, Ordering::Relaxed);
         self.shadow.fetch_add(stats.rays.shadow, Ordering::Relaxed);
         self.secondary
             .fetch_add(stats.rays.secondary, Ordering::Relaxed);

@@ -73,10 +73,17 @@ pub fn sphere(centre: Vec3, radius: f32, segments: u32, rings: u32) -> Mesh {
         let theta = std::f32::consts::PI * r as f32 / rings as f32;
         for s in 0..=segments {
             let phi = std::f32::consts::TAU * s as f32 / segments as f32;
-            let n = Vec3::new(theta.sin() * phi.cos(), theta.cos(), -theta.sin() * phi.sin());
+            let n = Vec3::new(
+                theta.sin() * phi.cos(),
+                theta.cos(),
+                -theta.sin() * phi.sin(),
+            );
             positions.push(centre + n * radius);
             normals.push(n);
-            uvs.push(Vec2::new(s as f32 / segments as f32, r as f32 / rings as f32));
+            uvs.push(Vec2::new(
+                s as f32 / segments as f32,
+                r as f32 / rings as f32,
+            ));
         }
     }
     let row = segments + 1;
@@ -198,22 +205,38 @@ pub fn bench_scene(detail: u32) -> Scene {
     b.mesh(
         "back",
         wall,
-        quad(Vec3::new(0.0, h / 2.0, -hz), Vec3::X * hx, Vec3::Y * (h / 2.0)),
+        quad(
+            Vec3::new(0.0, h / 2.0, -hz),
+            Vec3::X * hx,
+            Vec3::Y * (h / 2.0),
+        ),
     );
     b.mesh(
         "front",
         wall,
-        quad(Vec3::new(0.0, h / 2.0, hz), Vec3::NEG_X * hx, Vec3::Y * (h / 2.0)),
+        quad(
+            Vec3::new(0.0, h / 2.0, hz),
+            Vec3::NEG_X * hx,
+            Vec3::Y * (h / 2.0),
+        ),
     );
     b.mesh(
         "left",
         wall,
-        quad(Vec3::new(-hx, h / 2.0, 0.0), Vec3::NEG_Z * hz, Vec3::Y * (h / 2.0)),
+        quad(
+            Vec3::new(-hx, h / 2.0, 0.0),
+            Vec3::NEG_Z * hz,
+            Vec3::Y * (h / 2.0),
+        ),
     );
     b.mesh(
         "right",
         wall,
-        quad(Vec3::new(hx, h / 2.0, 0.0), Vec3::Z * hz, Vec3::Y * (h / 2.0)),
+        quad(
+            Vec3::new(hx, h / 2.0, 0.0),
+            Vec3::Z * hz,
+            Vec3::Y * (h / 2.0),
+        ),
     );
     b.mesh(
         "panel",
