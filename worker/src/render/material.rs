@@ -366,6 +366,21 @@ mod tests {
     }
 
     #[test]
+    fn rough_metal_is_diffuse_class_and_lambertian_with_base_albedo() {
+        let m = Material {
+            base_color: [0.9, 0.6, 0.3],
+            metallic: 1.0,
+            roughness: 0.8,
+            ..Default::default()
+        };
+        let sm = ShadingMaterial::new(&m, &[]);
+        assert_eq!(sm.class, MaterialClass::Diffuse);
+        let b = sm.bsdf(Vec2::ZERO, &[]);
+        assert!(!b.has_glossy);
+        assert_eq!(b.diffuse, Vec3::new(0.9, 0.6, 0.3));
+    }
+
+    #[test]
     fn ggx_reciprocity_and_energy_bound() {
         let m = Material {
             base_color: [0.9, 0.9, 0.9],

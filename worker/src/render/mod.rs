@@ -189,6 +189,37 @@ impl Renderer {
         self.accel.triangle_count()
     }
 
+    /// Closest hit of the ray from `origin` along unit `dir` (for other kernels that trace rays
+    /// through the same BVH, e.g. photon tracing).
+    pub fn intersect(&self, origin: Vec3, dir: Vec3) -> Option<SurfaceHit> {
+        let settings = RenderSettings::default();
+        self.tracer(&settings).intersect(origin, dir, 0.0)
+    }
+
+    /// Is the segment from `origin` along unit `dir` blocked before `tmax`?
+    pub fn occluded(&self, origin: Vec3, dir: Vec3, tmax: f32) -> bool {
+        if !(origin.is_finite() && dir.is_finite()) || tmax.is_nan() || tmax <= 0.0 {
+            return false;
+        }
+        self.accel
+            .occluded(&accel::make_ray(origin, dir, 0.0, tmax))
+    }
+
+    /// The sanitised material of a hit (`hit.material`).
+    pub fn shading_material(&self, hit: &SurfaceHit) -> &ShadingMaterial {
+        &self.materials[hit.material as usize]
+    }
+
+    /// The lights as the renderer samples them.
+    pub fn lights(&self) -> &LightSet {
+        &self.lights
+    }
+
+    /// Ray-origin offset for secondary rays leaving `p` (scene-scaled plus f32 precision).
+    pub fn ray_epsilon(&self, p: Vec3) -> f32 {
+        self.scene_epsilon + p.abs().max_element() * 1e-6
+    }
+
     /// Rays and pixels traced by this renderer so far, over all calls.
     pub fn counters(&self) -> RenderStats {
         RenderStats {
@@ -483,4 +514,23 @@ pub fn validate_settings(s: &RenderSettings) -> Result<()> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn renderer_is_shareable_across_threads() {
+        fn assert_send_sync<T: Send + Sync>() {}
+        assert_send_sync::<Renderer>();
+        assert_send_sync::<Arc<Renderer>>();
+    }
+
+    #[test]
+    fn frame_seeds_differ_per_frame_and_job() {
+        assert_ne!(frame_seed(1, 0), frame_seed(1, 1));
+        assert_ne!(frame_seed(1, 0), frame_seed(2, 0));
+        assert_eq!(frame_seed(7, 3), frame_seed(7, 3));
+    }
 }
