@@ -122,7 +122,7 @@ mod tests {
                 // The factorised per-band form agrees.
                 let b = BandCsf::new(rho, DALY98);
                 let f = (b.ln_scale + ln_velocity_factor(*vi, 1.7) - b.alpha * vi).exp();
-                assert!(rel(f, want) < 1e-9);
+                assert!(rel(f, got) < 1e-9);
             }
         }
         assert_eq!(sensitivity(4.0, 0.0, DALY98), 0.0);
@@ -148,7 +148,8 @@ mod tests {
             (80.0, 0.07901, 91.1709),
         ];
         for (v, rho, s) in rows {
-            assert!(rel(peak_frequency(v, DALY98), rho) < 1e-5, "{v}");
+            // ρ_peak is printed to 5 decimals.
+            assert!((peak_frequency(v, DALY98) - rho).abs() < 5.1e-6, "{v}");
             // S_peak(1.7647) sits on the log-term zero, where 4 printed digits of v matter.
             let tol = if v == 1.7647 { 1e-4 } else { 1e-5 };
             assert!(rel(peak_sensitivity(v, DALY98), s) < tol, "{v}");

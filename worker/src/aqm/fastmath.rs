@@ -25,7 +25,7 @@ pub fn exp2(x: f32) -> f32 {
     p * f32::from_bits(bits)
 }
 
-/// e^x, relative error < 3e-7; underflows to ~1e-38 for x < −87 (callers treat that as 0).
+/// e^x, relative error < 2e-7·(1 + |x|) (f32 range reduction); underflows to ~1e-38 for x < −87 (callers treat that as 0).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     exp2(x * std::f32::consts::LOG2_E)
@@ -69,8 +69,11 @@ mod tests {
         let mut worst_ln = 0.0f64;
         let mut x = -80.0f64;
         while x < 80.0 {
-            let e = exp(x as f32) as f64;
-            worst_exp = worst_exp.max((e / x.exp() - 1.0).abs());
+            let xf = x as f32;
+            let e = exp(xf) as f64;
+            // f32 range reduction costs ~6e−8·|x·log2 e| relative on top of the polynomial.
+            let err = (e / (xf as f64).exp() - 1.0).abs() / (1.0 + x.abs());
+            worst_exp = worst_exp.max(err);
             x += 0.0137;
         }
         let mut y = 1e-30f64;

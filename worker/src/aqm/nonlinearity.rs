@@ -51,6 +51,7 @@ mod tests {
         assert!((log_slope(50.0) - 0.27664).abs() < 1e-5);
         assert_eq!(response(f64::NAN), 0.0);
         assert!(response(f64::INFINITY) == 100.0);
-        assert!(response_f32(1e30) < 100.0 && response_f32(1e30) > 99.0);
+        // R(1e30) = 100·(1 − 1e−10): 100 in f32, still finite and in range.
+        assert!(response_f32(1e30) <= 100.0 && response_f32(1e30) > 99.0);
     }
 }
