@@ -1,15 +1,635 @@
-//! `glimpse aqm` (being written).
+//! `glimpse aqm` — compare two frames with the Animation Quality Metric — and
+//! `glimpse bench aqm` — its time per pair against the bare FFT bound.
+//!
+//! Inputs: any RGB(A) OpenEXR file (linear radiance; read with the `exr` crate) or a PNG
+//! (8/16-bit sRGB, decoded to linear). Both must have the same size.
+//!
+//! `--velocity v.exr`: an OpenEXR file of the same size whose channels **R and G are the
+//! image-plane velocity vx, vy in degrees of visual angle per second** (x to the right, **y
+//! downward**, i.e. along increasing rows), B/A ignored. Non-finite vectors are sanitised to 0
+//! and counted. Without it the frame is treated as static.
+//!
+//! Outputs: a one-line summary (or one JSON object with `--json`), optionally the P and JND
+//! maps as an EXR (`--map`, channels `P` and `JND`, f32) and a false-colour PNG (`--png`):
+//! image a in grey, differences painted over it from green (P ≈ 0.5) through yellow (1 JND,
+//! P = 0.75) to red (≥ 2 JND).
 
-#[derive(Debug, clap::Args)]
-pub struct AqmArgs {}
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-pub fn run(_args: AqmArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`glimpse aqm` is not built yet")
+use anyhow::{Context, bail};
+use glimpse_common::aqm_params::{AqmParams, DisplayModel, EyeModel, Masking, ppd_centre};
+use glimpse_worker::aqm::{self, AqmReport, ImageRef, VelocityMap, fft::Fft2d};
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum MaskingArg {
+    PerChannel,
+    RadialOnly,
+    None,
+}
+
+impl From<MaskingArg> for Masking {
+    fn from(m: MaskingArg) -> Masking {
+        match m {
+            MaskingArg::PerChannel => Masking::PerChannel,
+            MaskingArg::RadialOnly => Masking::RadialOnly,
+            MaskingArg::None => Masking::None,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum EyeArg {
+    Tracked,
+    Fixed,
+    DalyPursuit,
+}
+
+impl From<EyeArg> for EyeModel {
+    fn from(e: EyeArg) -> EyeModel {
+        match e {
+            EyeArg::Tracked => EyeModel::Tracked,
+            EyeArg::Fixed => EyeModel::Fixed,
+            EyeArg::DalyPursuit => EyeModel::DalyPursuit,
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
-pub struct BenchAqmArgs {}
+pub struct AqmArgs {
+    /// First rendering (EXR or PNG).
+    pub a: PathBuf,
+    /// Second rendering of the same frame (EXR or PNG).
+    pub b: PathBuf,
+    /// Image-plane velocity map: EXR with R, G = vx, vy in deg/s (y down).
+    #[arg(long)]
+    pub velocity: Option<PathBuf>,
+    /// Pixels per visual degree (instead of the screen geometry).
+    #[arg(long, conflicts_with_all = ["screen_width_m", "viewing_distance_m"])]
+    pub ppd: Option<f64>,
+    /// Physical width of the displayed image, metres (default 0.5313, a 24" 16:9 screen).
+    #[arg(long)]
+    pub screen_width_m: Option<f64>,
+    /// Viewing distance, metres (default 0.6).
+    #[arg(long)]
+    pub viewing_distance_m: Option<f64>,
+    #[arg(long, value_enum, default_value = "per-channel")]
+    pub masking: MaskingArg,
+    #[arg(long, value_enum, default_value = "daly-pursuit")]
+    pub eye: EyeArg,
+    /// Downscale the longer side to this many pixels first (the seed used 256).
+    #[arg(long)]
+    pub downscale: Option<u32>,
+    /// Exposure shared by both images (default: auto, 1 / 99.5th percentile).
+    #[arg(long)]
+    pub exposure: Option<f64>,
+    /// Display white, cd/m² (default 100).
+    #[arg(long)]
+    pub peak_luminance: Option<f64>,
+    /// Inputs already are luminance in cd/m²: bypass the display model.
+    #[arg(long)]
+    pub absolute: bool,
+    /// Non-finite pixels are an error instead of being sanitised.
+    #[arg(long)]
+    pub strict: bool,
+    /// Write the P and JND maps to this EXR.
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// Write a false-colour PNG of the differences over the grey image.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Print one JSON object instead of a summary line.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn bench_aqm(_args: BenchAqmArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`glimpse bench aqm` is not built yet")
+/// A decoded input: linear RGB, row-major.
+#[derive(Debug)]
+pub struct LinearRgb {
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<[f32; 3]>,
+}
+
+fn srgb_to_linear(v: f32) -> f32 {
+    if v <= 0.04045 {
+        v / 12.92
+    } else {
+        ((v + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+fn linear_to_srgb(v: f32) -> f32 {
+    let v = v.clamp(0.0, 1.0);
+    if v <= 0.003_130_8 {
+        v * 12.92
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+fn is_exr(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("exr"))
+}
+
+fn read_exr_rgb(path: &Path) -> anyhow::Result<LinearRgb> {
+    let image = exr::prelude::read_first_rgba_layer_from_file(
+        path,
+        |res, _| (res.width(), vec![[0f32; 3]; res.width() * res.height()]),
+        |(w, px): &mut (usize, Vec<[f32; 3]>), pos, (r, g, b, _a): (f32, f32, f32, f32)| {
+            px[pos.y() * *w + pos.x()] = [r, g, b];
+        },
+    )
+    .with_context(|| format!("{}: not a readable RGB OpenEXR file", path.display()))?;
+    let size = image.layer_data.size;
+    let (_, pixels) = image.layer_data.channel_data.pixels;
+    Ok(LinearRgb {
+        width: size.width(),
+        height: size.height(),
+        pixels,
+    })
+}
+
+/// Read an EXR (linear) or PNG (sRGB → linear) image.
+pub fn read_linear(path: &Path) -> anyhow::Result<LinearRgb> {
+    if is_exr(path) {
+        return read_exr_rgb(path);
+    }
+    let img = image::open(path)
+        .with_context(|| format!("{}: cannot decode image", path.display()))?
+        .into_rgb32f();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let pixels = img
+        .pixels()
+        .map(|p| {
+            [
+                srgb_to_linear(p.0[0]),
+                srgb_to_linear(p.0[1]),
+                srgb_to_linear(p.0[2]),
+            ]
+        })
+        .collect();
+    Ok(LinearRgb {
+        width: w,
+        height: h,
+        pixels,
+    })
+}
+
+fn read_velocity(path: &Path, w: usize, h: usize) -> anyhow::Result<VelocityMap> {
+    if !is_exr(path) {
+        bail!("{}: the velocity map must be an OpenEXR file (R, G = vx, vy in deg/s)", path.display());
+    }
+    let v = read_exr_rgb(path)?;
+    if v.width != w || v.height != h {
+        bail!(
+            "{}: velocity map is {}×{}, the images are {w}×{h}",
+            path.display(),
+            v.width,
+            v.height
+        );
+    }
+    Ok(VelocityMap {
+        width: w,
+        height: h,
+        data: v.pixels.iter().map(|p| [p[0], p[1]]).collect(),
+    })
+}
+
+fn write_map(path: &Path, r: &AqmReport) -> anyhow::Result<()> {
+    use exr::prelude::*;
+    let channels = AnyChannels::sort(SmallVec::from_vec(vec![
+        AnyChannel::new("P", FlatSamples::F32(r.p_map.clone())),
+        AnyChannel::new("JND", FlatSamples::F32(r.jnd_map.clone())),
+    ]));
+    let layer = Layer::new(
+        (r.width, r.height),
+        LayerAttributes::named("aqm"),
+        Encoding::FAST_LOSSLESS,
+        channels,
+    );
+    Image::from_layer(layer)
+        .write()
+        .to_file(path)
+        .with_context(|| format!("{}: cannot write the EXR map", path.display()))
+}
+
+/// Colour of a probability: none below 0.25, green → yellow (0.75) → red (≥ 0.9375), and
+/// its opacity.
+fn false_colour(p: f32) -> ([f32; 3], f32) {
+    let alpha = ((p - 0.25) / 0.5).clamp(0.0, 1.0) * 0.85;
+    let c = if p < 0.75 {
+        let t = ((p - 0.5) / 0.25).clamp(0.0, 1.0);
+        [t, 1.0, 0.0]
+    } else {
+        let t = ((p - 0.75) / 0.1875).clamp(0.0, 1.0);
+        [1.0, 1.0 - t, 0.0]
+    };
+    (c, alpha)
+}
+
+fn write_png(path: &Path, a: &LinearRgb, r: &AqmReport) -> anyhow::Result<()> {
+    // Grey image at the map's resolution (box-averaged when the metric downscaled).
+    let lum: Vec<[f32; 1]> = a
+        .pixels
+        .iter()
+        .map(|p| [aqm::display::luminance(*p) * r.exposure as f32])
+        .collect();
+    let grey = if (a.width, a.height) == (r.width, r.height) {
+        lum
+    } else {
+        aqm::display::box_resample(&lum, a.height, a.width, r.height, r.width)
+    };
+    let mut out = image::RgbImage::new(r.width as u32, r.height as u32);
+    for (i, px) in out.pixels_mut().enumerate() {
+        let g = linear_to_srgb(if grey[i][0].is_finite() { grey[i][0] } else { 1.0 });
+        let (c, alpha) = false_colour(r.p_map[i]);
+        let mix = |k: usize| (((1.0 - alpha) * g + alpha * c[k]) * 255.0).round() as u8;
+        *px = image::Rgb([mix(0), mix(1), mix(2)]);
+    }
+    out.save(path)
+        .with_context(|| format!("{}: cannot write the PNG", path.display()))
+}
+
+pub fn run(args: AqmArgs) -> anyhow::Result<()> {
+    let a = read_linear(&args.a)?;
+    let b = read_linear(&args.b)?;
+    if (a.width, a.height) != (b.width, b.height) {
+        bail!(
+            "{} is {}×{} but {} is {}×{}: the AQM compares two renderings of the same frame",
+            args.a.display(),
+            a.width,
+            a.height,
+            args.b.display(),
+            b.width,
+            b.height
+        );
+    }
+    let velocity = args
+        .velocity
+        .as_deref()
+        .map(|p| read_velocity(p, a.width, a.height))
+        .transpose()?;
+    let mut params = AqmParams {
+        ppd: args.ppd,
+        masking: args.masking.into(),
+        eye_model: args.eye.into(),
+        downscale: args.downscale.unwrap_or(0),
+        exposure: args.exposure,
+        strict: args.strict,
+        ..AqmParams::default()
+    };
+    if let Some(w) = args.screen_width_m {
+        params.screen_width_m = w;
+    }
+    if let Some(d) = args.viewing_distance_m {
+        params.viewing_distance_m = d;
+    }
+    if let Some(l) = args.peak_luminance {
+        params.peak_luminance = l;
+    }
+    if args.absolute {
+        params.display = DisplayModel::Absolute;
+        params.black_luminance = 0.0;
+    }
+    let start = Instant::now();
+    let report = aqm::compare(
+        &ImageRef::rgb(a.width, a.height, &a.pixels),
+        &ImageRef::rgb(b.width, b.height, &b.pixels),
+        velocity.as_ref(),
+        None,
+        &params,
+    )?;
+    let millis = start.elapsed().as_secs_f64() * 1e3;
+    if let Some(path) = &args.map {
+        write_map(path, &report)?;
+    }
+    if let Some(path) = &args.png {
+        write_png(path, &a, &report)?;
+    }
+    if args.json {
+        let j = serde_json::json!({
+            "pct_over_1jnd": report.pct_over_1jnd,
+            "mean_p": report.mean_p,
+            "mean_jnd": report.mean_jnd,
+            "p95_jnd": report.p95_jnd,
+            "effective_ppd": report.effective_ppd,
+            "width": report.width,
+            "height": report.height,
+            "input_width": a.width,
+            "input_height": a.height,
+            "millis": millis,
+            "sanitized_pixels": report.sanitized_pixels,
+            "sanitized_velocities": report.sanitized_velocities,
+            "exposure": report.exposure,
+            "ffts": report.ffts,
+            "params": report.param_string,
+        });
+        println!("{j}");
+    } else {
+        println!(
+            "d_AQM {:.3} % of pixels > 1 JND, mean P {:.5}, mean JND {:.5}, p95 JND {:.4}, \
+             {}×{} at {:.3} ppd, {:.1} ms{}",
+            report.pct_over_1jnd,
+            report.mean_p,
+            report.mean_jnd,
+            report.p95_jnd,
+            report.width,
+            report.height,
+            report.effective_ppd,
+            millis,
+            if report.sanitized_pixels != [0, 0] {
+                format!(
+                    " ({} + {} non-finite pixels sanitised)",
+                    report.sanitized_pixels[0], report.sanitized_pixels[1]
+                )
+            } else {
+                String::new()
+            }
+        );
+        println!("{}", report.param_string);
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchAqmArgs {
+    /// Print one JSON object per size and mode (one per line).
+    #[arg(long)]
+    pub json: bool,
+    /// Timed pairs per measurement at 256² (1080p uses a fifth of it, at least 3).
+    #[arg(long, default_value_t = 20)]
+    pub reps: usize,
+}
+
+/// A textured frame with a mild vignette (radiance ≈ 0…1), and the same with noise.
+fn bench_pair(w: usize, h: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, VelocityMap) {
+    let mut a = vec![[0f32; 3]; w * h];
+    let mut b = vec![[0f32; 3]; w * h];
+    let mut v = VelocityMap::zeros(w, h);
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    for y in 0..h {
+        for x in 0..w {
+            let (fx, fy) = (x as f32 / w as f32, y as f32 / h as f32);
+            let tex = 0.5
+                + 0.25 * (40.0 * fx).sin() * (27.0 * fy).cos()
+                + 0.1 * ((x / 16 + y / 16) % 2) as f32;
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let n = (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
+            let i = y * w + x;
+            a[i] = [tex * 0.9, tex, tex * 1.1];
+            let t = tex * (1.0 + 0.06 * n);
+            b[i] = [t * 0.9, t, t * 1.1];
+            // A camera pan with some rotation: non-uniform flow, 0…12 deg/s.
+            v.data[i] = [6.0 + 4.0 * (fy - 0.5), 2.0 * (fx - 0.5)];
+        }
+    }
+    (a, b, v)
+}
+
+fn reset_peak_rss() {
+    // "5" resets the peak RSS counter (VmHWM) of this process (Linux ≥ 4.0).
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Time of `forward` + `inverse` bare 2D FFTs of `hp × wp`, same plans and threads.
+fn fft_bound_millis(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
+    let plan = Fft2d::get(hp, wp);
+    let mut real: Vec<f32> = (0..hp * wp).map(|i| (i % 251) as f32 * 0.01).collect();
+    let mut spec = plan.new_spectrum();
+    let mut tmp = plan.new_spectrum();
+    let start = Instant::now();
+    for _ in 0..forward {
+        plan.forward(&mut real, &mut spec, &mut tmp);
+    }
+    for _ in 0..inverse {
+        plan.inverse(&mut spec, &mut real, &mut tmp);
+        // Keep magnitudes bounded (unnormalised round trips grow).
+        spec.iter_mut().for_each(|c| *c *= 1e-6);
+    }
+    start.elapsed().as_secs_f64() * 1e3
+}
+
+pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
+    let threads = rayon::current_num_threads();
+    if !args.json {
+        println!("AQM benchmark: {threads} threads, f32 FFTs (realfft/rustfft), velocity map on");
+        println!(
+            "{:>11} {:>12} {:>10} {:>6} {:>14} {:>7} {:>9}  target",
+            "size", "masking", "ms/pair", "ffts", "fft bound ms", "ratio", "peak MB"
+        );
+    }
+    for (w, h) in [(256usize, 256usize), (1920, 1080)] {
+        let (a, b, v) = bench_pair(w, h);
+        let reps = if w * h > 100_000 {
+            (args.reps / 5).max(3)
+        } else {
+            args.reps.max(3)
+        };
+        for masking in [Masking::PerChannel, Masking::RadialOnly, Masking::None] {
+            let params = AqmParams {
+                masking,
+                ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
+                ..AqmParams::default()
+            };
+            let run = || {
+                aqm::compare(
+                    &ImageRef::rgb(w, h, &a),
+                    &ImageRef::rgb(w, h, &b),
+                    Some(&v),
+                    None,
+                    &params,
+                )
+            };
+            reset_peak_rss();
+            let first = run()?; // warm-up: plans, filter bank, scratch
+            let rss = peak_rss_mb();
+            let mut times = Vec::with_capacity(reps);
+            let mut bounds = Vec::with_capacity(reps);
+            for _ in 0..reps {
+                let t = Instant::now();
+                let r = run()?;
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+                std::hint::black_box(&r);
+                bounds.push(fft_bound_millis(
+                    first.padded.0,
+                    first.padded.1,
+                    first.ffts_forward,
+                    first.ffts - first.ffts_forward,
+                ));
+            }
+            let (ms, bound) = (median(&mut times), median(&mut bounds));
+            let target = match (masking, w) {
+                (Masking::RadialOnly, 256) => "≤ 10 ms, ≤ 1.5× bound",
+                (_, 1920) => "≤ 500 ms, ≤ 1.5× bound",
+                _ => "≤ 1.5× bound",
+            };
+            if args.json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "width": w,
+                        "height": h,
+                        "masking": masking.name(),
+                        "millis": ms,
+                        "ffts": first.ffts,
+                        "fft_bound_millis": bound,
+                        "ratio": ms / bound,
+                        "peak_rss_mb": rss,
+                        "padded": [first.padded.0, first.padded.1],
+                        "threads": threads,
+                        "reps": reps,
+                    })
+                );
+            } else {
+                println!(
+                    "{:>11} {:>12} {:>10.2} {:>6} {:>14.2} {:>7.2} {:>9.0}  {target}",
+                    format!("{w}×{h}"),
+                    masking.name(),
+                    ms,
+                    first.ffts,
+                    bound,
+                    ms / bound,
+                    rss
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(a: &Path, b: &Path) -> AqmArgs {
+        AqmArgs {
+            a: a.to_path_buf(),
+            b: b.to_path_buf(),
+            velocity: None,
+            ppd: Some(32.0),
+            screen_width_m: None,
+            viewing_distance_m: None,
+            masking: MaskingArg::RadialOnly,
+            eye: EyeArg::DalyPursuit,
+            downscale: None,
+            exposure: None,
+            peak_luminance: None,
+            absolute: false,
+            strict: false,
+            map: None,
+            png: None,
+            json: true,
+        }
+    }
+
+    fn pattern(x: usize, y: usize, amp: f32) -> f32 {
+        0.4 + amp * (((x / 3) + (y / 3)) % 2) as f32
+    }
+
+    #[test]
+    fn exr_and_png_pairs_with_velocity_map_and_outputs() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (96usize, 72usize);
+        let pa = dir.path().join("a.exr");
+        let pb = dir.path().join("b.exr");
+        let pv = dir.path().join("v.exr");
+        exr::prelude::write_rgb_file(&pa, w, h, |x, y| {
+            let v = pattern(x, y, 0.1);
+            (v, v, v)
+        })
+        .unwrap();
+        exr::prelude::write_rgb_file(&pb, w, h, |x, y| {
+            let v = pattern(x, y, if x > w / 2 { 0.3 } else { 0.1 });
+            (v, v, v)
+        })
+        .unwrap();
+        exr::prelude::write_rgb_file(&pv, w, h, |_, _| (1e6f32, 0.0f32, 0.0f32)).unwrap();
+
+        let a = read_linear(&pa).unwrap();
+        assert_eq!((a.width, a.height), (w, h));
+        assert!((a.pixels[0][1] - 0.4).abs() < 1e-6);
+
+        let mut args1 = args(&pa, &pb);
+        args1.map = Some(dir.path().join("map.exr"));
+        args1.png = Some(dir.path().join("map.png"));
+        run(args1).unwrap();
+        // The map holds P and JND; the differences are in the right half.
+        let map = exr::prelude::read_all_flat_layers_from_file(dir.path().join("map.exr")).unwrap();
+        let layer = &map.layer_data[0];
+        let names: Vec<String> = layer
+            .channel_data
+            .list
+            .iter()
+            .map(|c| c.name.to_string())
+            .collect();
+        assert_eq!(names, vec!["JND".to_string(), "P".to_string()]);
+        let p: Vec<f32> = layer.channel_data.list[1].sample_data.values_as_f32().collect();
+        let left: f32 = (0..w * h).filter(|i| i % w < w / 2 - 8).map(|i| p[i]).sum();
+        let right: f32 = (0..w * h).filter(|i| i % w > w / 2 + 8).map(|i| p[i]).sum();
+        assert!(right > 10.0 * left.max(1e-3), "{left} {right}");
+        let png = image::open(dir.path().join("map.png")).unwrap().into_rgb8();
+        assert_eq!((png.width() as usize, png.height() as usize), (w, h));
+        // Differences are painted (red/yellow dominate green-less grey on the right).
+        let px = png.get_pixel((w - 10) as u32, (h / 2) as u32).0;
+        assert!(px[0] > px[2], "{px:?}");
+
+        // PNG inputs (sRGB) and a velocity map.
+        let qa = dir.path().join("a.png");
+        let qb = dir.path().join("b.png");
+        let enc = |v: f32| (linear_to_srgb(v) * 255.0).round() as u8;
+        image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let v = enc(pattern(x as usize, y as usize, 0.1));
+            image::Rgb([v, v, v])
+        })
+        .save(&qa)
+        .unwrap();
+        image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let v = enc(pattern(x as usize, y as usize, 0.3));
+            image::Rgb([v, v, v])
+        })
+        .save(&qb)
+        .unwrap();
+        let la = read_linear(&qa).unwrap();
+        assert!((la.pixels[0][0] - 0.4).abs() < 3e-3);
+        run(args(&qa, &qb)).unwrap();
+        let mut with_v = args(&qa, &qb);
+        with_v.velocity = Some(pv.clone());
+        run(with_v).unwrap();
+        let v = read_velocity(&pv, w, h).unwrap();
+        assert_eq!(v.data[0], [1e6, 0.0]);
+        // Size mismatches and bad files are errors naming the file.
+        let e = read_velocity(&pv, w + 1, h).unwrap_err().to_string();
+        assert!(e.contains("v.exr"), "{e}");
+        let e = read_linear(&dir.path().join("missing.png")).unwrap_err();
+        assert!(format!("{e:#}").contains("missing.png"));
+    }
+
+    #[test]
+    fn false_colour_ramp() {
+        assert_eq!(false_colour(0.1).1, 0.0);
+        assert_eq!(false_colour(0.75).0, [1.0, 1.0, 0.0]);
+        assert_eq!(false_colour(1.0).0, [1.0, 0.0, 0.0]);
+    }
 }

@@ -141,6 +141,8 @@ pub struct AqmReport {
     pub padded: (usize, usize),
     /// 2D FFTs run (forward + inverse).
     pub ffts: usize,
+    /// Of which forward.
+    pub ffts_forward: usize,
     /// One line with every parameter that shaped the result.
     pub param_string: String,
 }

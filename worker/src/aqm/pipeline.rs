@@ -215,6 +215,7 @@ pub fn compare(
         black: false,
         padded: (h, w),
         ffts: 0,
+        ffts_forward: 0,
         param_string: params.describe(ppd),
     };
     if !(mu >= 1e-6) {
@@ -227,6 +228,7 @@ pub fn compare(
     let mut run = Channels::new(&geometry, &ra, &rb, retinal.as_deref(), mu, ppd, params);
     let acc = run.run();
     report.ffts = run.ffts;
+    report.ffts_forward = run.ffts_forward;
 
     // §3.13–3.14 probability, JND and summaries.
     let pj: Vec<(f32, f32)> = acc
@@ -475,6 +477,7 @@ struct Channels<'p> {
     mu: f64,
     inv_n: f32,
     ffts: usize,
+    ffts_forward: usize,
     // Work buffers.
     spec: Vec<Complex>,
     tmp: Vec<Complex>,
@@ -540,6 +543,7 @@ impl<'p> Channels<'p> {
             mu,
             inv_n: 1.0 / n as f32,
             ffts: 2,
+            ffts_forward: 2,
             spec,
             tmp,
             buf_a,
@@ -628,6 +632,7 @@ impl<'p> Channels<'p> {
         };
         self.plan.inverse(&mut self.spec, buf, &mut self.tmp);
         self.ffts += 2;
+        self.ffts_forward += 1;
     }
 
     /// Convert buf_a / buf_b (band images) into contrast-normalised Te maps in place, writing
