@@ -86,6 +86,9 @@ pub struct FilterBank {
     pub radial: [Vec<f32>; 6],
     /// `fans[l-1]` = fan_l.
     pub fans: [Vec<f32>; 6],
+    /// `lowpass[k-1]` = mesa(ρ; 2^−(k−1)) = Σ_{i ≥ k} dom_i + base, k = 1…5: the
+    /// phase-uncertainty filter of band k.
+    pub lowpass: [Vec<f32>; 5],
 }
 
 impl FilterBank {
@@ -150,11 +153,17 @@ impl FilterBank {
                 }
             }
         }
+        let lowpass = std::array::from_fn(|k| {
+            (0..n)
+                .map(|i| radial[k..].iter().map(|r| r[i]).sum::<f32>().min(1.0))
+                .collect()
+        });
         FilterBank {
             height,
             width,
             radial,
             fans,
+            lowpass,
         }
     }
 }

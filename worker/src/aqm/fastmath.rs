@@ -7,10 +7,16 @@
 //! (`csf`, `masking`) stay in f64; only the image loops use these.
 
 /// 2^x for x in f32, relative error < 2e-7; x is clamped to [−126, 127].
+///
+/// Rounding uses the 1.5·2²³ magic constant instead of `f32::round` (a libm call without
+/// SSE4.1), and the integer part is read from the same bits, so the body is plain SSE2.
 #[inline(always)]
 pub fn exp2(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2^23
     let x = x.clamp(-126.0, 127.0);
-    let xi = x.round();
+    let t = x + MAGIC;
+    let xi = t - MAGIC; // round to nearest
+    let i = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
     let f = (x - xi) * std::f32::consts::LN_2; // |f| ≤ ln2/2
     // Taylor series of e^f to degree 7: truncation < 6e-9 on |f| ≤ 0.347.
     let p = 1.0 / 5040.0_f32;
@@ -21,7 +27,7 @@ pub fn exp2(x: f32) -> f32 {
     let p = p * f + 0.5;
     let p = p * f + 1.0;
     let p = p * f + 1.0;
-    let bits = ((xi as i32 + 127) as u32) << 23;
+    let bits = ((i + 127) as u32) << 23;
     p * f32::from_bits(bits)
 }
 

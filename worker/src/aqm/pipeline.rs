@@ -364,16 +364,23 @@ enum Sens<'a> {
 }
 
 impl Sens<'_> {
-    #[inline(always)]
-    fn at(&self, i: usize) -> f32 {
+    /// `out[j] = S(start + j) · mult`.
+    #[inline]
+    fn fill(&self, start: usize, out: &mut [f32], mult: f32) {
         match *self {
-            Sens::Const(s) => s,
+            Sens::Const(s) => out.fill(s * mult),
             Sens::Map {
                 h,
                 v,
                 ln_scale,
                 alpha,
-            } => fastmath::exp(ln_scale + h[i] - alpha * v[i]),
+            } => {
+                let n = out.len();
+                let (h, v) = (&h[start..start + n], &v[start..start + n]);
+                for ((o, &hh), &vv) in out.iter_mut().zip(h).zip(v) {
+                    *o = fastmath::exp(ln_scale + hh - alpha * vv) * mult;
+                }
+            }
         }
     }
 }
@@ -428,21 +435,19 @@ impl ClassState {
         self.class_h
             .par_chunks_mut(CHUNK)
             .zip(self.class_v.par_chunks_mut(CHUNK))
-            .enumerate()
-            .for_each(|(ci, (hs, vs))| {
-                let base = ci * CHUNK;
-                for j in 0..hs.len() {
-                    let (x, y) = (vx[base + j], vy[base + j]);
+            .zip(vx.par_chunks(CHUNK).zip(vy.par_chunks(CHUNK)))
+            .for_each(|((hs, vs), (xs, ys))| {
+                for (((h, v), &x), &y) in hs.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys) {
                     let s = match dir {
                         Some((c, sn)) => (x * c + y * sn).abs(),
                         None => (x * x + y * y).sqrt(),
                     };
-                    let v = s.max(vmin);
-                    let lv = fastmath::ln(v);
+                    let sp = s.max(vmin);
+                    let lv = fastmath::ln(sp);
                     let l10 = (lv + ln_c) * inv_ln10;
                     let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
-                    hs[j] = lv + fastmath::ln(k);
-                    vs[j] = v;
+                    *h = lv + fastmath::ln(k);
+                    *v = sp;
                 }
             });
     }
@@ -463,7 +468,109 @@ impl ClassState {
             },
         }
     }
+}
 
+/// A spectral filter: the product of one or two tabulated profiles.
+#[derive(Clone, Copy)]
+struct Filt<'a> {
+    t1: &'a [f32],
+    t2: Option<&'a [f32]>,
+}
+
+impl<'a> Filt<'a> {
+    /// Channel (k, l): k = 0…4 oriented, k = 5 the baseband (no orientation).
+    fn channel(bank: &'a FilterBank, k: usize, l: usize) -> Filt<'a> {
+        Filt {
+            t1: &bank.radial[k],
+            t2: (k < BANDS).then(|| &bank.fans[l][..]),
+        }
+    }
+    /// Un-oriented radial band k (0…4 DOM, 5 base).
+    fn radial(bank: &'a FilterBank, k: usize) -> Filt<'a> {
+        Filt {
+            t1: &bank.radial[k],
+            t2: None,
+        }
+    }
+    /// Phase-uncertainty low-pass of band k (its upper mesa; the baseband itself for k = 5).
+    fn lowpass(bank: &'a FilterBank, k: usize) -> Filt<'a> {
+        Filt {
+            t1: if k < BANDS {
+                &bank.lowpass[k]
+            } else {
+                &bank.radial[BANDS]
+            },
+            t2: None,
+        }
+    }
+}
+
+/// `dst = (src − sub) · filter / n` over the half spectrum (`sub` optional).
+fn apply_filter(dst: &mut [Complex], src: &[Complex], sub: Option<&[Complex]>, f: Filt<'_>, inv_n: f32) {
+    dst.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, d)| {
+        let r = ci * CHUNK..ci * CHUNK + d.len();
+        let s = &src[r.clone()];
+        let a = &f.t1[r.clone()];
+        match (sub, f.t2) {
+            (None, None) => {
+                for ((o, x), &g) in d.iter_mut().zip(s).zip(a) {
+                    *o = x * (g * inv_n);
+                }
+            }
+            (None, Some(t2)) => {
+                let b = &t2[r];
+                for (((o, x), &g), &h) in d.iter_mut().zip(s).zip(a).zip(b) {
+                    *o = x * (g * h * inv_n);
+                }
+            }
+            (Some(sub), None) => {
+                let y = &sub[r];
+                for (((o, x), &g), yy) in d.iter_mut().zip(s).zip(a).zip(y) {
+                    *o = (x - yy) * (g * inv_n);
+                }
+            }
+            (Some(sub), Some(t2)) => {
+                let (y, b) = (&sub[r.clone()], &t2[r]);
+                for ((((o, x), &g), &h), yy) in d.iter_mut().zip(s).zip(a).zip(b).zip(y) {
+                    *o = (x - yy) * (g * h * inv_n);
+                }
+            }
+        }
+    });
+}
+
+/// `dst *= filter / n` in place.
+fn scale_in_place(dst: &mut [Complex], f: Filt<'_>, inv_n: f32) {
+    dst.par_chunks_mut(CHUNK)
+        .zip(f.t1.par_chunks(CHUNK))
+        .for_each(|(d, a)| {
+            for (o, &g) in d.iter_mut().zip(a) {
+                *o *= g * inv_n;
+            }
+        });
+}
+
+/// acc −= min(x^β, clamp) over the crop; `ratio(row, p0, c0, out)` writes the row's
+/// x = |ΔCn|/Te values, `p0`/`c0` being the row start in the padded / cropped grid.
+fn accumulate(
+    acc: &mut [f64],
+    g: &PadGeometry,
+    params: &AqmParams,
+    ratio: impl Fn(usize, usize, &mut [f32], &mut [f32]) + Sync,
+) {
+    let beta = params.beta as f32;
+    let b35 = params.beta == 3.5;
+    let clamp = MAX_NEG_LN_1MP as f32;
+    let w = g.w;
+    acc.par_chunks_mut(w).enumerate().for_each_init(
+        || (vec![0f32; w], vec![0f32; w]),
+        |(xs, work), (y, row)| {
+            ratio(g.crop_row(y), y * w, xs, work);
+            for (a, &x) in row.iter_mut().zip(xs.iter()) {
+                *a -= masking::pow_beta(x, beta, b35).min(clamp) as f64;
+            }
+        },
+    );
 }
 
 struct Channels<'p> {
@@ -521,7 +628,8 @@ impl<'p> Channels<'p> {
                 (Some((vx, vy)), [0.0, 0.0])
             }
         };
-        let band_csf = std::array::from_fn(|k| BandCsf::new(params.band_rho[k] * ppd, params.csf_c));
+        let band_csf =
+            std::array::from_fn(|k| BandCsf::new(params.band_rho[k] * ppd, params.csf_c));
         let has_maps = vel.is_some();
         let spec = plan.new_spectrum();
         Channels {
@@ -553,56 +661,18 @@ impl<'p> Channels<'p> {
         }
     }
 
-    /// `dst = src · filter(bin) / n` over the half spectrum.
-    fn filter(src: &[Complex], dst: &mut [Complex], inv_n: f32, f: impl Fn(usize) -> f32 + Sync) {
-        dst.par_chunks_mut(CHUNK)
-            .enumerate()
-            .for_each(|(ci, d)| {
-                let base = ci * CHUNK;
-                for (j, o) in d.iter_mut().enumerate() {
-                    let i = base + j;
-                    *o = src[i] * (f(i) * inv_n);
-                }
-            });
-    }
-
-    /// Spectrum filter of channel (k, l): k = 0…4 oriented (l = 0…5), k = 5 baseband.
-    fn channel_filter(bank: &FilterBank, k: usize, l: usize) -> impl Fn(usize) -> f32 + Sync + '_ {
-        let r = &bank.radial[k];
-        let f = &bank.fans[l.min(ORIENTATIONS - 1)];
-        let oriented = k < BANDS;
-        move |i| if oriented { r[i] * f[i] } else { r[i] }
-    }
-
-    /// Un-oriented radial band k (0…4 DOM, 5 base).
-    fn radial_filter(bank: &FilterBank, k: usize) -> impl Fn(usize) -> f32 + Sync + '_ {
-        let r = &bank.radial[k];
-        move |i| r[i]
-    }
-
-    /// Phase-uncertainty low-pass of band k: the band's upper mesa `Σ_{i ≥ k} dom_i + base`
-    /// (k = 0…4), or the baseband itself (k = 5).
-    fn lowpass_filter(bank: &FilterBank, k: usize) -> impl Fn(usize) -> f32 + Sync + '_ {
-        move |i| {
-            let mut s = 0.0;
-            for r in &bank.radial[k..] {
-                s += r[i];
-            }
-            s.min(1.0)
-        }
-    }
-
-    /// Inverse transform of `F · filter` into `out`.
-    fn band_into(&mut self, which: Src, f: impl Fn(usize) -> f32 + Sync, out: Out) {
-        let src: &[Complex] = match which {
-            Src::A => &self.fa,
-            Src::B => &self.fb,
+    /// Band image of a or b through `f` into buf_a / buf_b.
+    fn band_into(&mut self, which: Out, k: usize, l: Option<usize>) {
+        let bank = self.bank.clone();
+        let f = match l {
+            Some(l) => Filt::channel(&bank, k, l),
+            None => Filt::radial(&bank, k),
         };
-        Self::filter(src, &mut self.spec, self.inv_n, f);
-        let dst = match out {
-            Out::A => &mut self.buf_a,
-            Out::B => &mut self.buf_b,
+        let (src, dst) = match which {
+            Out::A => (&self.fa, &mut self.buf_a),
+            Out::B => (&self.fb, &mut self.buf_b),
         };
+        apply_filter(&mut self.spec, src, None, f, self.inv_n);
         self.plan.inverse(&mut self.spec, dst, &mut self.tmp);
         self.ffts += 1;
     }
@@ -614,29 +684,14 @@ impl<'p> Channels<'p> {
             Out::B => &mut self.buf_b,
         };
         self.plan.forward(buf, &mut self.spec, &mut self.tmp);
-        let inv_n = self.inv_n;
-        let bank = self.bank.clone();
-        let lp = Self::lowpass_filter(&bank, k);
-        self.spec
-            .par_chunks_mut(CHUNK)
-            .enumerate()
-            .for_each(|(ci, d)| {
-                let base = ci * CHUNK;
-                for (j, o) in d.iter_mut().enumerate() {
-                    *o *= lp(base + j) * inv_n;
-                }
-            });
-        let buf = match which {
-            Out::A => &mut self.buf_a,
-            Out::B => &mut self.buf_b,
-        };
+        scale_in_place(&mut self.spec, Filt::lowpass(&self.bank, k), self.inv_n);
         self.plan.inverse(&mut self.spec, buf, &mut self.tmp);
         self.ffts += 2;
         self.ffts_forward += 1;
     }
 
-    /// Convert buf_a / buf_b (band images) into contrast-normalised Te maps in place, writing
-    /// |Cn_a − Cn_b| into `diff` when asked.
+    /// Turn buf_a / buf_b (band images) into Te maps of their CSF-normalised contrasts in
+    /// place, writing |Cn_a − Cn_b| into `diff` when asked.
     fn to_threshold_elevation(&mut self, k: usize, with_diff: bool) {
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
@@ -644,91 +699,97 @@ impl<'p> Channels<'p> {
         let s = self.params.masking_slope[k] as f32;
         let unit = s == 1.0;
         let n = self.buf_a.len();
-        if with_diff && self.diff.len() != n {
+        if self.diff.len() != n {
             self.diff = vec![0.0; n];
         }
-        let diff: &mut [f32] = if with_diff { &mut self.diff } else { &mut [] };
-        let work = self
-            .buf_a
+        let diff_chunks = self.diff.par_chunks_mut(CHUNK);
+        self.buf_a
             .par_chunks_mut(CHUNK)
             .zip(self.buf_b.par_chunks_mut(CHUNK))
-            .enumerate();
-        if with_diff {
-            work.zip(diff.par_chunks_mut(CHUNK))
-                .for_each(|((ci, (ba, bb)), d)| {
-                    let base = ci * CHUNK;
-                    for j in 0..ba.len() {
-                        let sc = sens.at(base + j) * inv_mu;
-                        let ca = (ba[j] - sub) * sc;
-                        let cb = (bb[j] - sub) * sc;
-                        d[j] = (ca - cb).abs();
-                        ba[j] = masking::threshold_elevation_f32(ca, s, unit);
-                        bb[j] = masking::threshold_elevation_f32(cb, s, unit);
+            .zip(diff_chunks)
+            .enumerate()
+            .for_each_init(
+                || vec![0f32; CHUNK],
+                |sc, (ci, ((ba, bb), d))| {
+                    let sc = &mut sc[..ba.len()];
+                    sens.fill(ci * CHUNK, sc, inv_mu);
+                    if with_diff {
+                        for ((o, &a), (&b, &f)) in d.iter_mut().zip(ba.iter()).zip(bb.iter().zip(sc.iter())) {
+                            *o = ((a - sub) * f - (b - sub) * f).abs();
+                        }
                     }
-                });
-        } else {
-            work.for_each(|(ci, (ba, bb))| {
-                let base = ci * CHUNK;
-                for j in 0..ba.len() {
-                    let sc = sens.at(base + j) * inv_mu;
-                    ba[j] = masking::threshold_elevation_f32((ba[j] - sub) * sc, s, unit);
-                    bb[j] = masking::threshold_elevation_f32((bb[j] - sub) * sc, s, unit);
-                }
-            });
-        }
+                    for (x, &f) in ba.iter_mut().zip(sc.iter()) {
+                        *x = masking::threshold_elevation_f32((*x - sub) * f, s, unit);
+                    }
+                    for (x, &f) in bb.iter_mut().zip(sc.iter()) {
+                        *x = masking::threshold_elevation_f32((*x - sub) * f, s, unit);
+                    }
+                },
+            );
     }
 
     /// A full channel with per-channel masking: band images of a and b, Te of each
     /// (phase-uncertainty filtered), mutual masking, psychometric function.
     fn masked_channel(&mut self, k: usize, l: usize) {
-        let bank = self.bank.clone();
-        self.band_into(Src::A, Self::channel_filter(&bank, k, l), Out::A);
-        self.band_into(Src::B, Self::channel_filter(&bank, k, l), Out::B);
+        self.band_into(Out::A, k, Some(l));
+        self.band_into(Out::B, k, Some(l));
         self.to_threshold_elevation(k, true);
         if self.params.phase_uncertainty {
             self.smooth(Out::A, k);
             self.smooth(Out::B, k);
         }
         let (ta, tb, d) = (&self.buf_a, &self.buf_b, &self.diff);
-        accumulate(&mut self.acc, self.g, self.params, |i| d[i], |i, _| {
-            ta[i].min(tb[i]).max(1.0)
+        let w = self.g.w;
+        accumulate(&mut self.acc, self.g, self.params, |p0, _, xs, _| {
+            let r = p0..p0 + w;
+            for ((x, &dd), (&a, &b)) in xs
+                .iter_mut()
+                .zip(&d[r.clone()])
+                .zip(ta[r.clone()].iter().zip(&tb[r]))
+            {
+                *x = dd / a.min(b).max(1.0);
+            }
         });
     }
 
     /// A difference-only channel: `IFFT((F_a − F_b)·H)` (Te from `te_crop`, or 1).
     fn difference_channel(&mut self, k: usize, l: usize, te_crop: Option<&[f32]>) {
         let bank = self.bank.clone();
-        let filt = Self::channel_filter(&bank, k, l);
-        {
-            let (fa, fb, inv_n) = (&self.fa, &self.fb, self.inv_n);
-            self.spec
-                .par_chunks_mut(CHUNK)
-                .enumerate()
-                .for_each(|(ci, d)| {
-                    let base = ci * CHUNK;
-                    for (j, o) in d.iter_mut().enumerate() {
-                        let i = base + j;
-                        *o = (fa[i] - fb[i]) * (filt(i) * inv_n);
-                    }
-                });
-        }
+        apply_filter(
+            &mut self.spec,
+            &self.fa,
+            Some(&self.fb),
+            Filt::channel(&bank, k, l),
+            self.inv_n,
+        );
         self.plan.inverse(&mut self.spec, &mut self.buf_a, &mut self.tmp);
         self.ffts += 1;
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
         let band = &self.buf_a;
-        let value = |i: usize| band[i].abs() * sens.at(i) * inv_mu;
-        match te_crop {
-            Some(te) => accumulate(&mut self.acc, self.g, self.params, value, |_, c| te[c]),
-            None => accumulate(&mut self.acc, self.g, self.params, value, |_, _| 1.0),
-        }
+        let w = self.g.w;
+        accumulate(&mut self.acc, self.g, self.params, |p0, c0, xs, sc| {
+            sens.fill(p0, sc, inv_mu);
+            let bnd = &band[p0..p0 + w];
+            match te_crop {
+                Some(te) => {
+                    for (((x, &b), &f), &t) in xs.iter_mut().zip(bnd).zip(sc.iter()).zip(&te[c0..c0 + w]) {
+                        *x = b.abs() * f / t;
+                    }
+                }
+                None => {
+                    for ((x, &b), &f) in xs.iter_mut().zip(bnd).zip(sc.iter()) {
+                        *x = b.abs() * f;
+                    }
+                }
+            }
+        });
     }
 
     /// Threshold elevation of radial band k from the un-oriented band (RadialOnly), cropped.
     fn radial_mask(&mut self, k: usize) -> Vec<f32> {
-        let bank = self.bank.clone();
-        self.band_into(Src::A, Self::radial_filter(&bank, k), Out::A);
-        self.band_into(Src::B, Self::radial_filter(&bank, k), Out::B);
+        self.band_into(Out::A, k, None);
+        self.band_into(Out::B, k, None);
         self.to_threshold_elevation(k, false);
         if self.params.phase_uncertainty {
             self.smooth(Out::A, k);
@@ -739,8 +800,8 @@ impl<'p> Channels<'p> {
         let (ta, tb) = (&self.buf_a, &self.buf_b);
         te.par_chunks_mut(g.w).enumerate().for_each(|(y, row)| {
             let p0 = g.crop_row(y);
-            for (x, t) in row.iter_mut().enumerate() {
-                *t = ta[p0 + x].min(tb[p0 + x]).max(1.0);
+            for ((t, &a), &b) in row.iter_mut().zip(&ta[p0..p0 + g.w]).zip(&tb[p0..p0 + g.w]) {
+                *t = a.min(b).max(1.0);
             }
         });
         te
@@ -783,35 +844,6 @@ impl<'p> Channels<'p> {
         }
         std::mem::take(&mut self.acc)
     }
-}
-
-/// acc −= min((d / Te)^β, clamp) over the crop, with `value(padded_index)` the contrast
-/// difference and `te(padded_index, crop_index)` the elevation.
-fn accumulate(
-    acc: &mut [f64],
-    g: &PadGeometry,
-    params: &AqmParams,
-    value: impl Fn(usize) -> f32 + Sync,
-    te: impl Fn(usize, usize) -> f32 + Sync,
-) {
-    let beta = params.beta as f32;
-    let b35 = params.beta == 3.5;
-    let clamp = MAX_NEG_LN_1MP as f32;
-    acc.par_chunks_mut(g.w).enumerate().for_each(|(y, row)| {
-        let p0 = g.crop_row(y);
-        let c0 = y * g.w;
-        for (x, a) in row.iter_mut().enumerate() {
-            let x_ = value(p0 + x) / te(p0 + x, c0 + x);
-            let t = masking::pow_beta(x_, beta, b35).min(clamp);
-            *a -= t as f64;
-        }
-    });
-}
-
-#[derive(Clone, Copy)]
-enum Src {
-    A,
-    B,
 }
 
 #[derive(Clone, Copy)]
