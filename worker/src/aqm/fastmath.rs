@@ -7,10 +7,16 @@
 //! (`csf`, `masking`) stay in f64; only the image loops use these.
 
 /// 2^x for x in f32, relative error < 2e-7; x is clamped to [−126, 127].
+///
+/// Rounding uses the 1.5·2²³ magic constant instead of `f32::round` (a libm call without
+/// SSE4.1), and the integer part is read from the same bits, so the body is plain SSE2.
 #[inline(always)]
 pub fn exp2(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2^23
     let x = x.clamp(-126.0, 127.0);
-    let xi = x.round();
+    let t = x + MAGIC;
+    let xi = t - MAGIC; // round to nearest
+    let i = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
     let f = (x - xi) * std::f32::consts::LN_2; // |f| ≤ ln2/2
     // Taylor series of e^f to degree 7: truncation < 6e-9 on |f| ≤ 0.347.
     let p = 1.0 / 5040.0_f32;
@@ -21,11 +27,11 @@ pub fn exp2(x: f32) -> f32 {
     let p = p * f + 0.5;
     let p = p * f + 1.0;
     let p = p * f + 1.0;
-    let bits = ((xi as i32 + 127) as u32) << 23;
+    let bits = ((i + 127) as u32) << 23;
     p * f32::from_bits(bits)
 }
 
-/// e^x, relative error < 3e-7; underflows to ~1e-38 for x < −87 (callers treat that as 0).
+/// e^x, relative error < 2e-7·(1 + |x|) (f32 range reduction); underflows to ~1e-38 for x < −87 (callers treat that as 0).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     exp2(x * std::f32::consts::LOG2_E)
@@ -69,8 +75,11 @@ mod tests {
         let mut worst_ln = 0.0f64;
         let mut x = -80.0f64;
         while x < 80.0 {
-            let e = exp(x as f32) as f64;
-            worst_exp = worst_exp.max((e / x.exp() - 1.0).abs());
+            let xf = x as f32;
+            let e = exp(xf) as f64;
+            // f32 range reduction costs ~6e−8·|x·log2 e| relative on top of the polynomial.
+            let err = (e / (xf as f64).exp() - 1.0).abs() / (1.0 + x.abs());
+            worst_exp = worst_exp.max(err);
             x += 0.0137;
         }
         let mut y = 1e-30f64;
