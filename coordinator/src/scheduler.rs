@@ -715,7 +715,7 @@ impl Scheduler {
                 },
             );
             self.update_alive_gauge(&st);
-            tracing::info!(worker = %id, epoch, "worker registered");
+            tracing::debug!(worker = %id, epoch, "worker registered");
             (
                 RegisterResponse {
                     worker_id: id,
@@ -1204,13 +1204,17 @@ impl State {
             self.decision(job_id, d, tx);
         }
         let job = self.jobs.get_mut(job_id).expect("job exists");
+        // The job record is rewritten only when it changed (it holds every frame key).
+        let mut changed = false;
         for (frame, key) in step.frames_done {
             if let Some(slot) = job.record.frame_keys.get_mut(frame as usize) {
                 *slot = key;
+                changed = true;
             }
         }
         if let Some(s) = step.plan_state {
             job.record.plan_state = s;
+            changed = true;
         }
         let job_seq = job.record.seq;
         let priority = job.record.priority;
@@ -1268,7 +1272,9 @@ impl State {
             }
             Some(PlanEnd::Failed(reason)) => self.finish_job(job_id, JobState::Failed, reason, tx),
             None => {
-                tx.push(Mutation::PutJob(self.jobs[job_id].record.clone()));
+                if changed {
+                    tx.push(Mutation::PutJob(self.jobs[job_id].record.clone()));
+                }
                 self.progress(job_id);
             }
         }
