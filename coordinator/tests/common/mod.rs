@@ -41,6 +41,10 @@ pub async fn jobs(c: &RunningCoordinator, token: Option<&str>) -> Jobs {
     JobServiceClient::with_interceptor(channel(c).await, AttachToken(token.map(Secret::new)))
 }
 
+pub async fn workers(c: &RunningCoordinator, token: Option<&str>) -> Workers {
+    WorkerServiceClient::with_interceptor(channel(c).await, AttachToken(token.map(Secret::new)))
+}
+
 pub fn full_job(frames: u32) -> String {
     format!("scene = \"scenes/box.gltf\"\nmode = \"full\"\nframes = {frames}\nsize = [8, 8]\n")
 }
@@ -97,8 +101,7 @@ pub fn lease_ref(t: &pb::Task) -> pb::LeaseRef {
 
 impl SimWorker {
     pub async fn register(c: &RunningCoordinator, token: Option<&str>) -> SimWorker {
-        let mut client =
-            WorkerServiceClient::with_interceptor(channel(c).await, AttachToken(token.map(Secret::new)));
+        let mut client = workers(c, token).await;
         let r = client
             .register(pb::RegisterRequest {
                 hostname: "sim".into(),
