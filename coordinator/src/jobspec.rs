@@ -1,11 +1,18 @@
-//! Validation of a submitted job file on the coordinator: what the scheduler needs (mode,
-//! frame count) and a canonical form that content keys are derived from. Errors name the
-//! field so `SubmitJob` answers `InvalidArgument: field \`frames\`: …`.
+//! Validation of a submitted job file on the coordinator. Errors name the field so
+//! `SubmitJob` answers `InvalidArgument: field \`frames\`: …`.
 //!
-//! The full job model is `glimpse_common::job` (scene, camera path, display, quality); the
-//! workers parse it. This module checks only what dispatch depends on, so a coordinator
-//! need not read scenes.
+//! Two levels: [`validate`] checks, from the TOML alone, what dispatch depends on (mode,
+//! frame count); it is also how a restarted coordinator re-reads journalled jobs. [`prepare`]
+//! (at submission) parses the full job model (`glimpse_common::job::JobSpec`), loads the
+//! scene from the shared filesystem (a missing or broken scene is an error now, not after
+//! every worker failed on it), collects the scene-dependent warnings and derives every
+//! frame's content key (`glimpse_common::cache::CacheKey::for_frame`: scene digest, camera,
+//! render settings, frame, seed, code version).
 
+use std::path::Path;
+
+use glimpse_common::cache::{CacheKey, FrameKeyInputs};
+use glimpse_common::job::JobSpec;
 use serde_json::Value;
 
 /// Upper bound on frames per job (a typo guard; 10 minutes at 60 fps is 36,000).
@@ -18,9 +25,12 @@ pub const MODES: [&str; 4] = ["full", "walkthrough", "dynamic", "noop"];
 pub struct JobSummary {
     pub mode: String,
     pub frames: u32,
-    /// The job as sorted JSON (every field), for content keys.
+    /// The job as sorted JSON (every field).
     pub canonical: Value,
     pub warnings: Vec<String>,
+    /// Cache key of every fully ray-traced frame (set by [`prepare`]; empty for `noop` jobs
+    /// and for jobs rebuilt from the journal).
+    pub frame_keys: Vec<String>,
 }
 
 /// A job-file error: `field` is the dotted TOML path ("" for a syntax error).
@@ -107,7 +117,60 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         frames,
         canonical,
         warnings,
+        frame_keys: Vec::new(),
     })
+}
+
+fn from_common(err: glimpse_common::Error) -> JobError {
+    use glimpse_common::Error;
+    match err {
+        Error::JobField { field, message, .. } | Error::Invalid { field, message } => {
+            JobError { field, message }
+        }
+        Error::JobSyntax { line, message, .. } => JobError {
+            field: String::new(),
+            message: format!("line {line}: {message}"),
+        },
+        other @ (Error::Scene { .. } | Error::Io { .. }) => JobError {
+            field: "scene".into(),
+            message: other.to_string(),
+        },
+        other => JobError {
+            field: String::new(),
+            message: other.to_string(),
+        },
+    }
+}
+
+/// Full validation at submission (blocking: reads the scene). `base_dir` is where relative
+/// paths in the job resolve.
+pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> {
+    let mut summary = validate(job_toml)?;
+    if summary.mode == "noop" {
+        return Ok(summary);
+    }
+    let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
+    let scene = glimpse_common::scene::load(&spec.scene, &Default::default()).map_err(from_common)?;
+    spec.validate_for_scene(&scene).map_err(from_common)?;
+    summary.warnings.extend(spec.warnings_for_scene(&scene));
+    summary.frame_keys = (0..spec.frames)
+        .map(|frame| {
+            let camera = spec.camera_at_frame(&scene, frame).map_err(from_common)?;
+            Ok(CacheKey::for_frame(&FrameKeyInputs {
+                kind: "raytrace",
+                scene_digest: &scene.digest,
+                camera: &camera,
+                settings: &spec.render,
+                frame,
+                seed: spec.seed,
+                mask: None,
+                base: None,
+                extra: &[],
+            })
+            .to_string())
+        })
+        .collect::<Result<_, JobError>>()?;
+    Ok(summary)
 }
 
 #[cfg(test)]

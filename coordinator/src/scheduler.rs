@@ -437,16 +437,34 @@ impl Scheduler {
     // ---------------------------------------------------------------------------------
 
     pub async fn submit(&self, req: SubmitRequest) -> Result<SubmitResponse, SchedError> {
-        let summary = jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
-            field: e.field,
-            message: e.message,
-        })?;
         if !req.base_dir.is_empty() && !std::path::Path::new(&req.base_dir).is_absolute() {
             return Err(SchedError::InvalidArgument {
                 field: "base_dir".into(),
                 message: format!("must be an absolute path, got {:?}", req.base_dir),
             });
         }
+        // Cheap checks first, then (off the async runtime) the scene and the frame keys.
+        jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
+            field: e.field,
+            message: e.message,
+        })?;
+        if !req.idempotency_key.is_empty()
+            && let Some(id) = self.lock().idempotency.get(&req.idempotency_key)
+        {
+            return Ok(SubmitResponse {
+                job_id: id.clone(),
+                created: false,
+                warnings: Vec::new(),
+            });
+        }
+        let (toml, base) = (req.job_toml.clone(), PathBuf::from(&req.base_dir));
+        let summary = tokio::task::spawn_blocking(move || jobspec::prepare(&toml, &base))
+            .await
+            .map_err(|e| SchedError::Internal(format!("job validation panicked: {e}")))?
+            .map_err(|e| SchedError::InvalidArgument {
+                field: e.field,
+                message: e.message,
+            })?;
         let plan = plan::for_mode(&summary.mode);
         let (resp, commit) = {
             let mut st = self.lock();

@@ -64,6 +64,21 @@ async fn malformed_jobs_are_invalid_arguments_naming_the_field() {
         assert_eq!(err.code(), tonic::Code::InvalidArgument, "{toml}");
         assert!(err.message().contains(&format!("`{field}`")), "{toml}: {}", err.message());
     }
+    // Errors found by the full job model and the scene loader name their field too.
+    for (toml, field) in [
+        (format!("fps = -1.0\n{}", full_job(2)), "fps"),
+        ("scene = \"/nonexistent/box.obj\"\nmode = \"full\"\nframes = 2\n".to_string(), "scene"),
+    ] {
+        let err = j
+            .submit_job(pb::SubmitJobRequest {
+                job_toml: toml.clone(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::InvalidArgument, "{toml}");
+        assert!(err.message().contains(&format!("`{field}`")), "{toml}: {}", err.message());
+    }
     let err = j
         .submit_job(pb::SubmitJobRequest {
             job_toml: "scene = [\n".into(),
@@ -257,8 +272,10 @@ async fn frames_already_in_the_cache_are_not_recomputed() {
     let mut w = SimWorker::register(&c, None).await;
     let t = w.lease().await;
     // The worker writes its frame to the cache, then completes.
-    std::fs::create_dir_all(dir.path().join("cache")).unwrap();
-    std::fs::write(dir.path().join("cache").join(format!("{}.exr", t.output_keys[0])), b"exr").unwrap();
+    let cache = glimpse_common::cache::FrameCache::open(dir.path().join("cache")).unwrap();
+    let path = cache.path_of(&glimpse_common::cache::CacheKey::parse(&t.output_keys[0]).unwrap());
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, b"exr").unwrap();
     assert!(w.complete(&t).await);
     jobs(&c, None)
         .await

@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use glimpse_common::task::{TaskOutcome, TaskParams};
 
-pub use full::{FullPlan, frame_in_cache, frame_key};
+pub use full::{FullPlan, frame_in_cache};
 pub use noop::NoopPlan;
 
 use crate::jobspec::JobSummary;

@@ -45,8 +45,31 @@ pub async fn workers(c: &RunningCoordinator, token: Option<&str>) -> Workers {
     WorkerServiceClient::with_interceptor(channel(c).await, AttachToken(token.map(Secret::new)))
 }
 
+/// A small room with an area light (Wavefront OBJ), written once per test process.
+fn box_scene() -> &'static std::path::Path {
+    static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let obj = "mtllib box.mtl\nv -1 0 -1\nv 1 0 -1\nv 1 0 1\nv -1 0 1\nv -1 2 -1\nv 1 2 -1\n\
+                   v 1 2 1\nv -1 2 1\nv -0.3 1.98 -0.3\nv 0.3 1.98 -0.3\nv 0.3 1.98 0.3\nv -0.3 1.98 0.3\n\
+                   o room\nusemtl white\nf 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nusemtl red\nf 1 5 8 4\n\
+                   o light\nusemtl light\nf 9 10 11 12\n";
+        let mtl = "newmtl white\nKd 0.7 0.7 0.7\nnewmtl red\nKd 0.7 0.1 0.1\nnewmtl light\nKd 0 0 0\nKe 12 12 12\n";
+        std::fs::write(dir.path().join("box.obj"), obj).unwrap();
+        std::fs::write(dir.path().join("box.mtl"), mtl).unwrap();
+        dir
+    })
+    .path()
+}
+
+/// A `full` job of `frames` frames of the box scene (absolute scene path).
 pub fn full_job(frames: u32) -> String {
-    format!("scene = \"scenes/box.gltf\"\nmode = \"full\"\nframes = {frames}\nsize = [8, 8]\n")
+    format!(
+        "scene = {:?}\nmode = \"full\"\nframes = {frames}\nsize = [8, 8]\n\
+         [camera]\nkeys = [ {{ t = 0.0, from = [0.0, 1.0, 3.2], at = [0.0, 0.9, 0.0], fov_deg = 55 }},\n\
+         {{ t = 1.0, from = [0.6, 1.1, 3.0], at = [0.0, 0.9, 0.0], fov_deg = 55 }} ]\n",
+        box_scene().join("box.obj").display().to_string()
+    )
 }
 
 pub fn noop_job(frames: u32) -> String {
