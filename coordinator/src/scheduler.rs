@@ -553,6 +553,20 @@ impl Scheduler {
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))
     }
 
+    /// Every task of a job (finished ones included), in creation order: for reports such as
+    /// `glimpse run`'s `report.json`.
+    pub fn job_tasks(&self, job_id: &str) -> Vec<TaskRecord> {
+        let st = self.lock();
+        let mut tasks: Vec<TaskRecord> = st
+            .tasks
+            .values()
+            .filter(|t| t.record.job_id == job_id)
+            .map(|t| t.record.clone())
+            .collect();
+        tasks.sort_by_key(|t| t.seq);
+        tasks
+    }
+
     pub fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {
         let st = self.lock();
         let limit = if limit == 0 { usize::MAX } else { limit };

@@ -47,10 +47,17 @@ pub fn binaries() -> &'static Binaries {
         let target_dir = dir.parent().expect("target dir").to_path_buf();
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "--bin", "glimpse", "--bin", "glimpse-worker"])
-            .arg("--manifest-path")
-            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml"))
-            .env("CARGO_TARGET_DIR", &target_dir);
+        cmd.args([
+            "build",
+            "--quiet",
+            "--bin",
+            "glimpse",
+            "--bin",
+            "glimpse-worker",
+        ])
+        .arg("--manifest-path")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml"))
+        .env("CARGO_TARGET_DIR", &target_dir);
         match profile.as_str() {
             "debug" => {}
             "release" => {
@@ -61,12 +68,19 @@ pub fn binaries() -> &'static Binaries {
             }
         }
         let status = cmd.status().expect("running cargo build for the binaries");
-        assert!(status.success(), "cargo build of glimpse and glimpse-worker failed");
+        assert!(
+            status.success(),
+            "cargo build of glimpse and glimpse-worker failed"
+        );
         let b = Binaries {
             glimpse: dir.join("glimpse"),
             worker: dir.join("glimpse-worker"),
         };
-        assert!(b.glimpse.is_file() && b.worker.is_file(), "binaries missing in {}", dir.display());
+        assert!(
+            b.glimpse.is_file() && b.worker.is_file(),
+            "binaries missing in {}",
+            dir.display()
+        );
         b
     })
 }
@@ -96,7 +110,8 @@ fn signal(pid: u32, sig: libc::c_int) {
 
 impl Process {
     pub fn spawn(name: &str, mut cmd: Command, log: PathBuf) -> anyhow::Result<Process> {
-        let file = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let file =
+            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
         let child = cmd
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -220,7 +235,11 @@ pub struct Coordinator {
 
 impl Coordinator {
     /// Start and wait (bounded) until it accepts connections.
-    pub fn start(options: CoordinatorOptions, log_dir: &Path, name: &str) -> anyhow::Result<Coordinator> {
+    pub fn start(
+        options: CoordinatorOptions,
+        log_dir: &Path,
+        name: &str,
+    ) -> anyhow::Result<Coordinator> {
         let mut cmd = Command::new(&binaries().glimpse);
         cmd.arg("--log-format")
             .arg("json")
@@ -254,7 +273,10 @@ impl Coordinator {
                 bail!("coordinator exited at start:\n{}", process.log_text());
             }
             if Instant::now() > deadline {
-                bail!("coordinator did not listen within 30 s:\n{}", process.log_text());
+                bail!(
+                    "coordinator did not listen within 30 s:\n{}",
+                    process.log_text()
+                );
             }
             std::thread::sleep(Duration::from_millis(25));
         }
@@ -290,7 +312,12 @@ impl WorkerOptions {
 }
 
 /// Start a `glimpse-worker` process against `url`.
-pub fn start_worker(url: &str, options: &WorkerOptions, log_dir: &Path, name: &str) -> anyhow::Result<Process> {
+pub fn start_worker(
+    url: &str,
+    options: &WorkerOptions,
+    log_dir: &Path,
+    name: &str,
+) -> anyhow::Result<Process> {
     let mut cmd = Command::new(&binaries().worker);
     cmd.arg("--coordinator")
         .arg(url)
@@ -390,7 +417,11 @@ pub async fn wait_job_until(
 }
 
 /// Wait until the job ends (any terminal state).
-pub async fn wait_job_end(client: &mut JobClient, job_id: &str, timeout: Duration) -> anyhow::Result<pb::JobStatus> {
+pub async fn wait_job_end(
+    client: &mut JobClient,
+    job_id: &str,
+    timeout: Duration,
+) -> anyhow::Result<pb::JobStatus> {
     wait_job_until(client, job_id, timeout, |s| is_terminal(s.state)).await
 }
 
@@ -403,7 +434,11 @@ pub async fn workers(client: &mut JobClient) -> anyhow::Result<Vec<pb::WorkerInf
 }
 
 /// Wait (bounded) until `count` workers are alive.
-pub async fn wait_workers(client: &mut JobClient, count: usize, timeout: Duration) -> anyhow::Result<()> {
+pub async fn wait_workers(
+    client: &mut JobClient,
+    count: usize,
+    timeout: Duration,
+) -> anyhow::Result<()> {
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
         if let Ok(w) = workers(client).await
@@ -417,7 +452,11 @@ pub async fn wait_workers(client: &mut JobClient, count: usize, timeout: Duratio
 }
 
 /// Wait (bounded) until the worker named `name` runs a task; returns its task id.
-pub async fn wait_running(client: &mut JobClient, name: &str, timeout: Duration) -> anyhow::Result<String> {
+pub async fn wait_running(
+    client: &mut JobClient,
+    name: &str,
+    timeout: Duration,
+) -> anyhow::Result<String> {
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
         if let Ok(ws) = workers(client).await
@@ -513,7 +552,10 @@ pub fn write_box_job(dir: &Path, job_toml: &str) -> PathBuf {
 }
 
 /// The frames a finished job names, read from the cache.
-pub fn read_frames(cache: &Path, status: &pb::JobStatus) -> anyhow::Result<Vec<glimpse_common::frame::Frame>> {
+pub fn read_frames(
+    cache: &Path,
+    status: &pb::JobStatus,
+) -> anyhow::Result<Vec<glimpse_common::frame::Frame>> {
     let cache = glimpse_common::cache::FrameCache::open(cache)?;
     status
         .frame_keys
@@ -528,7 +570,10 @@ pub fn read_frames(cache: &Path, status: &pb::JobStatus) -> anyhow::Result<Vec<g
 }
 
 /// Bit-for-bit equality of every buffer of two frames.
-pub fn frames_identical(a: &glimpse_common::frame::Frame, b: &glimpse_common::frame::Frame) -> bool {
+pub fn frames_identical(
+    a: &glimpse_common::frame::Frame,
+    b: &glimpse_common::frame::Frame,
+) -> bool {
     let bits = |f: &glimpse_common::frame::Frame| -> Vec<u32> {
         f.radiance
             .iter()
@@ -551,11 +596,18 @@ pub fn frame_path(cache: &Path, key: &str) -> PathBuf {
 pub fn file_identity(path: &Path) -> (u64, i128) {
     use std::os::unix::fs::MetadataExt;
     let m = std::fs::metadata(path).expect("metadata");
-    (m.ino(), m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128)
+    (
+        m.ino(),
+        m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128,
+    )
 }
 
 /// Sum of `tasks_completed` over all workers: equals the task count when no completion was
 /// committed twice.
 pub async fn total_completed(client: &mut JobClient) -> anyhow::Result<u64> {
-    Ok(workers(client).await?.iter().map(|w| w.tasks_completed).sum())
+    Ok(workers(client)
+        .await?
+        .iter()
+        .map(|w| w.tasks_completed)
+        .sum())
 }

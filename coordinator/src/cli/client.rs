@@ -797,14 +797,28 @@ pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
         let result = async {
             let channel = connect::channel(&url, None)?;
             let mut client = JobServiceClient::with_interceptor(channel, BearerAuth::new(None)?);
-            // Same job file, same output directory: the same job (and its cached frames).
-            let key = {
-                let mut h = blake3::Hasher::new();
-                h.update(job.toml.as_bytes());
-                h.update(job.base_dir.display().to_string().as_bytes());
-                h.finalize().to_hex()[..24].to_string()
-            };
-            let submitted = submit_job(&mut client, &job, None, Some(&key)).await?;
+            // A job left unfinished by an interrupted earlier run in this directory would
+            // compete with this one; its finished frames are in the cache and are reused.
+            let leftovers = client
+                .list_jobs(pb::ListJobsRequest {
+                    states: vec![pb::JobState::Queued as i32, pb::JobState::Running as i32],
+                    limit: 0,
+                })
+                .await
+                .map_err(|s| rpc_error("list jobs", s))?
+                .into_inner()
+                .jobs;
+            for old in leftovers {
+                client
+                    .cancel_job(pb::CancelJobRequest {
+                        job_id: old.job_id.clone(),
+                        reason: "superseded by a new `glimpse run`".into(),
+                    })
+                    .await
+                    .map_err(|s| rpc_error("cancel leftover job", s))?;
+            }
+            // A new job every run: frames already in the cache are not traced again.
+            let submitted = submit_job(&mut client, &job, None, None).await?;
             let job_id = submitted.job_id.clone();
             let status = tokio::select! {
                 s = watch_job(&mut client, &job_id, 0) => s?,
@@ -981,7 +995,7 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
             )
         })
         .collect();
-    let cpu_total: f64 = input.tasks.iter().map(|t| t.cpu_seconds).sum();
+    let cpu_total = input.tasks.iter().fold(0.0, |sum, t| sum + t.cpu_seconds);
     json!({
         "job_file": input.job_file.display().to_string(),
         "job_id": input.status.job_id,
@@ -1005,33 +1019,80 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
 /// The coordinator pieces `run` uses in-process (its library API).
 mod embedded {
     use super::*;
+    use crate::server::{CoordinatorConfig, RunningCoordinator};
 
-    pub struct Embedded;
+    pub struct Embedded(RunningCoordinator);
 
     impl Embedded {
         pub fn url(&self) -> String {
-            String::new()
+            self.0.url()
         }
         pub async fn shutdown(self) -> anyhow::Result<()> {
-            Ok(())
+            self.0.shutdown().await
         }
     }
 
+    /// A coordinator on a free loopback port, journal in `state`, open to local clients,
+    /// workers must present `worker_token`.
     pub async fn start(
-        _state: &Path,
-        _cache: &Path,
-        _worker_token: Secret,
+        state: &Path,
+        cache: &Path,
+        worker_token: Secret,
     ) -> anyhow::Result<Embedded> {
-        bail!("the embedded coordinator is not built yet")
+        let config = CoordinatorConfig {
+            listen: std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
+            state_path: Some(state.to_path_buf()),
+            cache_dir: cache.to_path_buf(),
+            worker_token: Some(crate::auth::Secret::new(worker_token.expose())),
+            ..CoordinatorConfig::default()
+        };
+        Ok(Embedded(crate::server::start(config).await?))
     }
 
-    /// Per frame: already in the cache before this run.
-    pub fn frames_already_cached(_job: &JobFile, _cache: &Path) -> anyhow::Result<Vec<bool>> {
-        Ok(Vec::new())
+    /// Per frame: already in the cache before this run (so the plan will not trace it).
+    pub fn frames_already_cached(job: &JobFile, cache: &Path) -> anyhow::Result<Vec<bool>> {
+        let summary =
+            crate::jobspec::validate(&job.toml).map_err(|e| anyhow::anyhow!("job file: {e}"))?;
+        if summary.mode == "noop" {
+            return Ok(vec![false; summary.frames as usize]);
+        }
+        let base_dir = job.base_dir.display().to_string();
+        Ok((0..summary.frames)
+            .map(|f| {
+                let key = crate::plan::frame_key(&summary.canonical, &base_dir, f);
+                crate::plan::frame_in_cache(cache, &key)
+            })
+            .collect())
     }
 
-    pub fn task_summaries(_coordinator: &Embedded, _job_id: &str) -> Vec<TaskSummary> {
-        Vec::new()
+    pub fn task_summaries(coordinator: &Embedded, job_id: &str) -> Vec<TaskSummary> {
+        coordinator
+            .0
+            .scheduler()
+            .job_tasks(job_id)
+            .into_iter()
+            .map(|t| {
+                let frame = match serde_json::from_str(&t.params_json) {
+                    Ok(glimpse_common::task::TaskParams::RayTrace { frame, .. }) => Some(frame),
+                    _ => None,
+                };
+                let reused_output =
+                    serde_json::from_str::<glimpse_common::task::TaskOutcome>(&t.result_json)
+                        .is_ok_and(|o| {
+                            o.measures.get("reused_cached_output").copied() == Some(1.0)
+                        });
+                TaskSummary {
+                    kind: t.kind.as_str().to_string(),
+                    state: t.state.as_str().to_string(),
+                    frame,
+                    cpu_seconds: t.cpu_seconds,
+                    wall_seconds: t.wall_seconds,
+                    attempts: t.attempt,
+                    worker_id: t.worker_id,
+                    reused_output,
+                }
+            })
+            .collect()
     }
 }
 

@@ -32,7 +32,8 @@ pub fn frame_key(canonical: &serde_json::Value, base_dir: &str, frame: u32) -> S
     h.update(b"\0");
     h.update(pixel_fields.to_string().as_bytes());
     h.update(&frame.to_le_bytes());
-    format!("frame-{}", &h.finalize().to_hex()[..32])
+    // 64 hex digits: a `glimpse_common::cache::CacheKey`.
+    h.finalize().to_hex().to_string()
 }
 
 /// Whether the frame cache already holds `key`.
@@ -41,7 +42,7 @@ pub fn frame_key(canonical: &serde_json::Value, base_dir: &str, frame: u32) -> S
 pub fn frame_in_cache(cache_dir: &Path, key: &str) -> bool {
     let flat = cache_dir.join(format!("{key}.exr"));
     let sharded = cache_dir
-        .join(key.get(6..8).unwrap_or("00"))
+        .join(key.get(0..2).unwrap_or("00"))
         .join(format!("{key}.exr"));
     flat.is_file() || sharded.is_file()
 }

@@ -212,25 +212,24 @@ impl JobSpecBinding {
     }
 }
 
-/// Interim until `glimpse_worker::render` lands: refuses to trace.
-struct RendererImpl;
+/// `glimpse_worker::render::Renderer`.
+struct RendererImpl(crate::render::Renderer);
 
 impl RendererImpl {
-    fn new(_scene: Arc<Scene>) -> glimpse_common::Result<RendererImpl> {
-        Err(glimpse_common::Error::invalid(
-            "render",
-            "this worker has no ray tracer yet",
-        ))
+    fn new(scene: Arc<Scene>) -> glimpse_common::Result<RendererImpl> {
+        crate::render::Renderer::new(scene).map(RendererImpl)
     }
     fn render_masked(
         &self,
-        _camera: &Camera,
-        _settings: &RenderSettings,
-        _seed: u64,
-        _mask: &PixelMask,
-        _frame: &mut Frame,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        mask: &PixelMask,
+        frame: &mut Frame,
     ) -> glimpse_common::Result<u64> {
-        Ok(0)
+        self.0
+            .render_masked(camera, settings, seed, mask, frame)
+            .map(|stats| stats.rays.total())
     }
 }
 
