@@ -1,6 +1,8 @@
 //! Compositing the two warped keyframes (render-spec B4, test B11.6), validation against the
 //! item buffer (B3.5), AQM hole filling (B6) and the final in-between assembly (B7).
 
+#![allow(clippy::needless_range_loop)]
+
 use glam::DVec3;
 use glimpse_common::camera::Camera;
 use glimpse_common::frame::{Frame, MaterialClass, PixelMask};
@@ -39,7 +41,10 @@ fn keyframes_seeing_either_side_of_an_occluder_leave_holes_only_where_neither_se
         let i = (y * 96 + x) as usize;
         a.holes.get(i) && b.holes.get(i)
     });
-    assert_eq!(c.holes, both, "composite holes must be exactly where neither warp has a sample");
+    assert_eq!(
+        c.holes, both,
+        "composite holes must be exactly where neither warp has a sample"
+    );
     // Behind the column each keyframe sees one side: A's disocclusion is filled from B.
     let filled = a.holes.indices().filter(|&i| !b.holes.get(i)).count();
     assert!(filled > 10);
@@ -75,7 +80,13 @@ fn segment_ends_return_the_keyframes_exactly() {
     // j = 0: k′ is k0 warped to its own camera (the identity shortcut), k″ is kN warped there.
     let a = warp_frame(&k0, &c0, &params);
     let b = warp_frame(&kn, &c0, &params);
-    let c = composite(&a, &b, time_weight_b(0, 24), None, &CompositeParams::default());
+    let c = composite(
+        &a,
+        &b,
+        time_weight_b(0, 24),
+        None,
+        &CompositeParams::default(),
+    );
     assert_eq!(c.holes.count(), 0);
     for i in 0..k0.pixel_count() {
         for ch in 0..3 {
@@ -87,7 +98,13 @@ fn segment_ends_return_the_keyframes_exactly() {
     // j = N: kN exactly.
     let a = warp_frame(&k0, &cn, &params);
     let b = warp_frame(&kn, &cn, &params);
-    let c = composite(&a, &b, time_weight_b(24, 24), None, &CompositeParams::default());
+    let c = composite(
+        &a,
+        &b,
+        time_weight_b(24, 24),
+        None,
+        &CompositeParams::default(),
+    );
     assert_eq!(c.radiance, kn.radiance);
     assert_eq!(c.depth, kn.depth);
 }
@@ -134,8 +151,18 @@ fn agreeing_samples_blend_by_time_and_stretch_and_disagreeing_take_the_nearer() 
     }
     // Contact line (depths agree, ids differ): the larger weight.
     let other = flat(&cam, [0.0, 1.0, 0.0], 5.01, 3, 1.0);
-    assert!(composite(&a, &other, 0.3, None, &p).object_id.iter().all(|&id| id == 1));
-    assert!(composite(&a, &other, 0.7, None, &p).object_id.iter().all(|&id| id == 3));
+    assert!(
+        composite(&a, &other, 0.3, None, &p)
+            .object_id
+            .iter()
+            .all(|&id| id == 1)
+    );
+    assert!(
+        composite(&a, &other, 0.7, None, &p)
+            .object_id
+            .iter()
+            .all(|&id| id == 3)
+    );
     // One hole: the other sample. Both: a hole.
     let mut ah = a.clone();
     ah.holes.set(0, true);
@@ -154,7 +181,13 @@ fn validation_catches_a_thin_occluder_neither_keyframe_saw() {
     let a = warp_frame(&k0, &mid, &WarpParams::default());
     let b = warp_frame(&kn, &mid, &WarpParams::default());
     // A post that appears only in the in-between's item buffer.
-    scene.quads.push(Quad::rect_z(7, -2.0, [0.55, 0.6], [-3.0, 3.0], constant([1.0; 3])));
+    scene.quads.push(Quad::rect_z(
+        7,
+        -2.0,
+        [0.55, 0.6],
+        [-3.0, 3.0],
+        constant([1.0; 3]),
+    ));
     let item = scene.render(&mid, 1);
     let post = item.object_id.iter().filter(|&&id| id == 7).count();
     assert!(post > 0);
@@ -165,7 +198,11 @@ fn validation_catches_a_thin_occluder_neither_keyframe_saw() {
         }
     }
     // Elsewhere validation is rare (silhouette pixels only).
-    let other = c.validation.indices().filter(|&i| item.object_id[i] != 7).count();
+    let other = c
+        .validation
+        .indices()
+        .filter(|&i| item.object_id[i] != 7)
+        .count();
     assert!(other <= 2 * 64, "{other} validation failures off the post");
     let off = composite(
         &a,
@@ -261,7 +298,10 @@ fn composite_is_bit_identical_with_one_and_two_threads() {
     let (scene, k0, kn, mid) = segment();
     let item = scene.render(&mid, 1);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         pool.install(|| {
             let a = warp_frame(&k0, &mid, &WarpParams::default());
             let b = warp_frame(&kn, &mid, &WarpParams::default());
@@ -270,7 +310,10 @@ fn composite_is_bit_identical_with_one_and_two_threads() {
     };
     let (x, y) = (run(1), run(2));
     let bits = |c: &glimpse_worker::warp::Composited| {
-        c.radiance.iter().flat_map(|r| r.map(f32::to_bits)).collect::<Vec<_>>()
+        c.radiance
+            .iter()
+            .flat_map(|r| r.map(f32::to_bits))
+            .collect::<Vec<_>>()
     };
     assert_eq!(bits(&x), bits(&y));
     assert_eq!(x.holes, y.holes);

@@ -1,6 +1,8 @@
 //! The masks of an in-between (render-spec B5, tests B11.7, B11.8, B11.11) and the split rule
 //! (B6, B11.9 first half).
 
+#![allow(clippy::needless_range_loop)]
+
 use glam::{DQuat, DVec3};
 use glimpse_common::camera::Camera;
 use glimpse_common::frame::{Frame, MaterialClass, PixelMask};
@@ -15,21 +17,32 @@ use glimpse_worker::warp::masks::{
 fn uniform_rotation_below_the_threshold_masks_everything_and_above_nothing() {
     let (w, h) = (64u32, 48u32);
     let cam = Camera::look_at(DVec3::ZERO, DVec3::NEG_Z, DVec3::Y, 20.0, w, h).unwrap();
-    let fps = 25.0;
+    let fps: f64 = 25.0;
     // The display shows the camera's image at its own angular scale.
     let ppd = cam.focal_px() * std::f64::consts::PI / 180.0;
     let depth: Vec<f32> = (0..w * h).map(|i| 2.0 + (i % 7) as f32).collect();
     for (deg_s, expect_all) in [(0.4, true), (0.6, false)] {
-        let step = (deg_s / fps as f64).to_radians();
+        let step = (deg_s / fps).to_radians();
         let turn = |a: f64| Camera {
             rotation: cam.rotation * DQuat::from_rotation_y(a),
             ..cam
         };
-        let speed =
-            pixel_speed_deg_s(&cam, &depth, Some(&turn(-step)), Some(&turn(step)), fps, ppd, 1e-6);
+        let speed = pixel_speed_deg_s(
+            &cam,
+            &depth,
+            Some(&turn(-step)),
+            Some(&turn(step)),
+            fps,
+            ppd,
+            1e-6,
+        );
         // Rotation: independent of depth, ≈ the angular rate at the image centre.
         let c = (h / 2 * w + w / 2) as usize;
-        assert!((speed[c] as f64 - deg_s).abs() < 0.01 * deg_s, "{}", speed[c]);
+        assert!(
+            (speed[c] as f64 - deg_s).abs() < 0.01 * deg_s,
+            "{}",
+            speed[c]
+        );
         let m = slow_mask(&speed, w, h, MaskParams::default().slow_flow_deg_s);
         let expected = if expect_all { (w * h) as usize } else { 0 };
         assert_eq!(m.count(), expected, "{deg_s} deg/s");
@@ -77,7 +90,11 @@ fn specular_rule_selects_by_group_over_2_jnd_or_share_over_1_jnd() {
     let mut pmap = vec![0.1f32; 100];
     pmap[object5[17]] = 0.95;
     let sel = select_specular_objects(&pmap, &item, &none, &params);
-    assert_eq!(sel.decisions.len(), 1, "only the glossy object is a candidate");
+    assert_eq!(
+        sel.decisions.len(),
+        1,
+        "only the glossy object is a candidate"
+    );
     assert_eq!(sel.decisions[0].reason, Some(SpecularReason::GroupOverJnd));
     assert!(sel.decisions[0].max_jnd > 2.0);
 
@@ -119,7 +136,16 @@ fn specular_rule_selects_by_group_over_2_jnd_or_share_over_1_jnd() {
         ..MaskParams::default()
     };
     let mut pmap = vec![0.1f32; 100];
-    for &(x, y) in &[(0, 0), (2, 0), (4, 0), (0, 2), (2, 2), (4, 4), (0, 9), (3, 7)] {
+    for &(x, y) in &[
+        (0, 0),
+        (2, 0),
+        (4, 0),
+        (0, 2),
+        (2, 2),
+        (4, 4),
+        (0, 9),
+        (3, 7),
+    ] {
         pmap[y * 10 + x] = 0.99;
     }
     assert!(!select_specular_objects(&pmap, &item, &none, &grouped).is_selected(5));
@@ -141,7 +167,12 @@ fn the_segment_decision_applies_to_the_objects_pixels_in_every_inbetween() {
     let item = item_buffer();
     let mut pmap = vec![0.0f32; 100];
     pmap[0] = 0.99;
-    let sel = select_specular_objects(&pmap, &item, &PixelMask::empty(10, 10), &MaskParams::default());
+    let sel = select_specular_objects(
+        &pmap,
+        &item,
+        &PixelMask::empty(10, 10),
+        &MaskParams::default(),
+    );
     // Another in-between: the object has moved right by two columns.
     let mut later = item.clone();
     for y in 0..10 {
@@ -157,9 +188,16 @@ fn the_segment_decision_applies_to_the_objects_pixels_in_every_inbetween() {
     let mut diffuse = item.clone();
     diffuse.material_class.fill(MaterialClass::Diffuse);
     assert!(!has_specular_pixels(&diffuse) && has_specular_pixels(&item));
-    assert!(select_specular_objects(&pmap, &diffuse, &PixelMask::empty(10, 10), &MaskParams::default())
+    assert!(
+        select_specular_objects(
+            &pmap,
+            &diffuse,
+            &PixelMask::empty(10, 10),
+            &MaskParams::default()
+        )
         .decisions
-        .is_empty());
+        .is_empty()
+    );
 }
 
 #[test]
@@ -204,12 +242,18 @@ fn split_rule_counts_unmasked_pixels_over_1_jnd() {
     let mut pmap = vec![0.75f32; n];
     pmap[..300].fill(0.99);
     let masked = PixelMask::from_fn(100, 10, |x, y| y * 100 + x < 300);
-    assert_eq!(global_measure(&pmap, &masked, SplitDenominator::AllPixels), 0.0);
+    assert_eq!(
+        global_measure(&pmap, &masked, SplitDenominator::AllPixels),
+        0.0
+    );
     let mut pmap = vec![0.0f32; n];
     pmap[..100].fill(0.9);
     pmap[500..550].fill(0.9);
     let masked = PixelMask::from_fn(100, 10, |_, y| y >= 5);
     assert!((global_measure(&pmap, &masked, SplitDenominator::AllPixels) - 10.0).abs() < 1e-9);
     assert!((global_measure(&pmap, &masked, SplitDenominator::Unmasked) - 20.0).abs() < 1e-9);
-    assert_eq!(global_measure(&pmap, &PixelMask::full(100, 10), SplitDenominator::Unmasked), 0.0);
+    assert_eq!(
+        global_measure(&pmap, &PixelMask::full(100, 10), SplitDenominator::Unmasked),
+        0.0
+    );
 }

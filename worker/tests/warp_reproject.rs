@@ -2,6 +2,8 @@
 //! reprojection of a plane, true holes behind a column, no false holes under expansion and
 //! obliquity, determinism across thread counts, degenerate inputs.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use glam::{DQuat, DVec3};
@@ -24,7 +26,10 @@ fn linear_texture() -> glimpse_worker::warp::synthetic::Texture {
 
 fn assert_finite(w: &WarpedFrame) {
     for i in 0..w.pixel_count() {
-        assert!(w.radiance[i].iter().all(|c| c.is_finite()), "NaN radiance at {i}");
+        assert!(
+            w.radiance[i].iter().all(|c| c.is_finite()),
+            "NaN radiance at {i}"
+        );
         assert!(!w.depth[i].is_nan() && w.depth[i] > 0.0, "bad depth at {i}");
         assert!(w.stretch[i].is_finite() && w.flow[i].iter().all(|f| f.is_finite()));
     }
@@ -40,8 +45,15 @@ fn mixed_scene(w: u32, h: u32) -> (SyntheticScene, Camera) {
         ],
         background: [0.2, 0.3, 0.7],
     };
-    let cam = Camera::look_at(DVec3::new(0.2, 0.1, 0.0), DVec3::new(0.0, 0.0, -10.0), DVec3::Y, 45.0, w, h)
-        .unwrap();
+    let cam = Camera::look_at(
+        DVec3::new(0.2, 0.1, 0.0),
+        DVec3::new(0.0, 0.0, -10.0),
+        DVec3::Y,
+        45.0,
+        w,
+        h,
+    )
+    .unwrap();
     (scene, cam)
 }
 
@@ -49,7 +61,10 @@ fn mixed_scene(w: u32, h: u32) -> (SyntheticScene, Camera) {
 fn identity_shortcut_is_a_bitwise_copy_and_general_path_reproduces_the_keyframe() {
     let (scene, cam) = mixed_scene(80, 60);
     let key = scene.render(&cam, 1);
-    assert!(key.depth.iter().any(|d| d.is_infinite()), "scene must show background");
+    assert!(
+        key.depth.iter().any(|d| d.is_infinite()),
+        "scene must show background"
+    );
 
     let copy = warp_frame(&key, &cam, &WarpParams::default());
     assert_eq!(copy.holes.count(), 0);
@@ -64,12 +79,19 @@ fn identity_shortcut_is_a_bitwise_copy_and_general_path_reproduces_the_keyframe(
 
     let warped = warp_frame(&key, &cam, &general());
     assert_finite(&warped);
-    assert_eq!(warped.holes.count(), 0, "general identity warp opened holes");
+    assert_eq!(
+        warped.holes.count(),
+        0,
+        "general identity warp opened holes"
+    );
     assert_eq!(warped.object_id, key.object_id);
     for i in 0..key.pixel_count() {
         for c in 0..3 {
             let (a, b) = (warped.radiance[i][c], key.radiance[i][c]);
-            assert!((a - b).abs() <= 1e-5 * b.abs().max(1e-3), "pixel {i}: {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-5 * b.abs().max(1e-3),
+                "pixel {i}: {a} vs {b}"
+            );
         }
         let (a, b) = (warped.depth[i], key.depth[i]);
         if b.is_infinite() {
@@ -86,7 +108,13 @@ fn sideways_motion_before_a_plane_matches_analytic_reprojection() {
     let (w, h) = (96u32, 64u32);
     let d = 5.0;
     let scene = SyntheticScene {
-        quads: vec![Quad::rect_z(1, -d, [-50.0, 50.0], [-50.0, 50.0], linear_texture())],
+        quads: vec![Quad::rect_z(
+            1,
+            -d,
+            [-50.0, 50.0],
+            [-50.0, 50.0],
+            linear_texture(),
+        )],
         background: [0.0; 3],
     };
     let cam = Camera::look_at(DVec3::ZERO, DVec3::NEG_Z, DVec3::Y, 40.0, w, h).unwrap();
@@ -112,13 +140,21 @@ fn sideways_motion_before_a_plane_matches_analytic_reprojection() {
             assert!(!warped.holes.get(i), "hole at ({x},{y})");
             // Interior rows come from the mesh (exact for a linear texture); the edge rows of
             // the keyframe are point splats, off by up to half a pixel (0.1·½·5/f_px).
-            let tol = if y == 0 || y == h - 1 { 0.1 * 0.6 * d / cam.focal_px() } else { 2e-5 };
+            let tol = if y == 0 || y == h - 1 {
+                0.1 * 0.6 * d / cam.focal_px()
+            } else {
+                2e-5
+            };
             for c in 0..3 {
                 let (a, t) = (warped.radiance[i][c] as f64, truth.radiance[i][c] as f64);
                 assert!((a - t).abs() < tol, "({x},{y}) ch {c}: {a} vs {t}");
             }
             assert!((warped.depth[i] - d as f32).abs() < 1e-4);
-            assert!((warped.flow[i][0] as f64 + shift).abs() < 1e-3, "flow {:?}", warped.flow[i]);
+            assert!(
+                (warped.flow[i][0] as f64 + shift).abs() < 1e-3,
+                "flow {:?}",
+                warped.flow[i]
+            );
             assert!(warped.flow[i][1].abs() < 1e-3);
             checked += 1;
         }
@@ -126,7 +162,10 @@ fn sideways_motion_before_a_plane_matches_analytic_reprojection() {
     assert!(checked > (w * h) as usize * 3 / 4);
     // The strip the keyframe never saw is a hole: ⌈shift⌉ columns, ±1.
     let strip = warped.holes.count() as f64 / h as f64;
-    assert!((strip - shift).abs() <= 1.0, "strip {strip} vs shift {shift}");
+    assert!(
+        (strip - shift).abs() <= 1.0,
+        "strip {strip} vs shift {shift}"
+    );
 }
 
 /// Dilate a mask by one pixel (8-neighbourhood).
@@ -162,21 +201,36 @@ fn disocclusion_behind_a_column_opens_holes_exactly_where_the_geometry_says() {
             return false;
         }
         let p = target.unproject(x as f64 + 0.5, y as f64 + 0.5, truth.depth[i] as f64);
-        let Some(q) = cam.project(p, 1e-6) else { return true };
+        let Some(q) = cam.project(p, 1e-6) else {
+            return true;
+        };
         if q.x < 0.0 || q.y < 0.0 || q.x >= w as f64 || q.y >= h as f64 {
             return true;
         }
         let hit = scene.trace(cam.position, cam.ray_through(q.x, q.y));
         hit.is_some_and(|(_, k)| scene.quads[k].id != 1)
     });
-    assert!(expected.count() > 20, "test geometry must disocclude something");
+    assert!(
+        expected.count() > 20,
+        "test geometry must disocclude something"
+    );
     let holes = &warped.holes;
     let (dh, de) = (dilate(holes), dilate(&expected));
     for i in holes.indices() {
-        assert!(de.get(i), "false hole at {i} ({}, {})", i % w as usize, i / w as usize);
+        assert!(
+            de.get(i),
+            "false hole at {i} ({}, {})",
+            i % w as usize,
+            i / w as usize
+        );
     }
     for i in expected.indices() {
-        assert!(dh.get(i), "missed hole at {i} ({}, {})", i % w as usize, i / w as usize);
+        assert!(
+            dh.get(i),
+            "missed hole at {i} ({}, {})",
+            i % w as usize,
+            i / w as usize
+        );
     }
     // Outside the holes the ids match what the target really sees, except within a pixel of
     // a hole or a silhouette.
@@ -214,7 +268,12 @@ fn zooming_in_by_two_and_four_opens_no_holes() {
         let warped = warp_frame(&key, &target, &WarpParams::default());
         assert_finite(&warped);
         assert_eq!(warped.holes.count(), 0, "zoom {zoom}× opened holes");
-        assert!(warped.stretch.iter().any(|&s| s > zoom as f32 * zoom as f32 * 0.9));
+        assert!(
+            warped
+                .stretch
+                .iter()
+                .any(|&s| s > zoom as f32 * zoom as f32 * 0.9)
+        );
         let truth = scene.render(&target, 1);
         for i in 0..warped.pixel_count() {
             assert!((warped.depth[i] - truth.depth[i]).abs() < 1e-4 * truth.depth[i]);
@@ -233,8 +292,16 @@ fn rotating_to_80_degrees_obliquity_opens_no_holes_where_the_keyframe_saw() {
         let angle = 80f64.to_radians();
         let eye = centre + 3.0 * DVec3::new(angle.sin(), 0.0, angle.cos());
         let oblique = Camera::look_at(eye, centre, DVec3::Y, 30.0, 64, 48).unwrap();
-        let (src_cam, dst_cam) = if from_oblique { (oblique, cam) } else { (cam, oblique) };
-        let src = if from_oblique { scene.render(&oblique, 1) } else { key.clone() };
+        let (src_cam, dst_cam) = if from_oblique {
+            (oblique, cam)
+        } else {
+            (cam, oblique)
+        };
+        let src = if from_oblique {
+            scene.render(&oblique, 1)
+        } else {
+            key.clone()
+        };
         let warped = warp_frame(&src, &dst_cam, &WarpParams::default());
         assert_finite(&warped);
         let truth = scene.render(&dst_cam, 1);
@@ -246,7 +313,9 @@ fn rotating_to_80_degrees_obliquity_opens_no_holes_where_the_keyframe_saw() {
                     continue;
                 }
                 let p = dst_cam.unproject(x as f64 + 0.5, y as f64 + 0.5, truth.depth[i] as f64);
-                let Some(q) = src_cam.project(p, 1e-6) else { continue };
+                let Some(q) = src_cam.project(p, 1e-6) else {
+                    continue;
+                };
                 let m = 1.5;
                 if q.x < m || q.y < m || q.x > 64.0 - m || q.y > 48.0 - m {
                     continue;
@@ -258,7 +327,10 @@ fn rotating_to_80_degrees_obliquity_opens_no_holes_where_the_keyframe_saw() {
                     continue;
                 }
                 seen += 1;
-                assert!(!warped.holes.get(i), "false hole at ({x},{y}), oblique source {from_oblique}");
+                assert!(
+                    !warped.holes.get(i),
+                    "false hole at ({x},{y}), oblique source {from_oblique}"
+                );
                 assert!(
                     (warped.depth[i] - truth.depth[i]).abs() < 1e-3 * truth.depth[i],
                     "({x},{y}) oblique source {from_oblique}: depth {} vs {} stretch {}",
@@ -268,7 +340,10 @@ fn rotating_to_80_degrees_obliquity_opens_no_holes_where_the_keyframe_saw() {
                 );
             }
         }
-        assert!(seen > if from_oblique { 50 } else { 200 }, "only {seen} pixels checked");
+        assert!(
+            seen > if from_oblique { 50 } else { 200 },
+            "only {seen} pixels checked"
+        );
     }
 }
 
@@ -296,7 +371,10 @@ fn warp_is_bit_identical_with_one_and_two_threads() {
         ..cam
     };
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         pool.install(|| warp_frame(&key, &target, &WarpParams::default()))
     };
     let (a, b, c) = (run(1), run(2), run(4));
@@ -334,19 +412,44 @@ fn degenerate_inputs_do_not_panic_or_produce_nan() {
     let w = warp_frame(&sky, &rotated, &general());
     assert_finite(&w);
     // Rotation of the sky: only the strip that enters the view is a hole.
-    assert!(w.holes.count() < w.pixel_count() / 4, "{} holes", w.holes.count());
+    assert!(
+        w.holes.count() < w.pixel_count() / 4,
+        "{} holes",
+        w.holes.count()
+    );
     // Teleport far away and backwards; a camera behind the geometry looking away.
     for target in [
         Camera {
             position: DVec3::new(1e6, -3e5, 2e7),
             ..cam
         },
-        Camera::look_at(DVec3::new(0.0, 0.0, -20.0), DVec3::new(0.0, 0.0, -40.0), DVec3::Y, 45.0, 40, 30)
-            .unwrap(),
-        Camera::look_at(DVec3::new(0.0, 0.0, -9.99), DVec3::new(0.0, 0.0, 0.0), DVec3::Y, 45.0, 40, 30)
-            .unwrap(),
-        Camera::look_at(DVec3::new(0.0, 0.0, -4.9), DVec3::new(0.5, 0.1, -4.9), DVec3::Y, 170.0, 40, 30)
-            .unwrap(),
+        Camera::look_at(
+            DVec3::new(0.0, 0.0, -20.0),
+            DVec3::new(0.0, 0.0, -40.0),
+            DVec3::Y,
+            45.0,
+            40,
+            30,
+        )
+        .unwrap(),
+        Camera::look_at(
+            DVec3::new(0.0, 0.0, -9.99),
+            DVec3::new(0.0, 0.0, 0.0),
+            DVec3::Y,
+            45.0,
+            40,
+            30,
+        )
+        .unwrap(),
+        Camera::look_at(
+            DVec3::new(0.0, 0.0, -4.9),
+            DVec3::new(0.5, 0.1, -4.9),
+            DVec3::Y,
+            170.0,
+            40,
+            30,
+        )
+        .unwrap(),
     ] {
         assert_finite(&warp_frame(&key, &target, &general()));
     }

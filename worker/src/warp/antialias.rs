@@ -81,13 +81,20 @@ fn project(cam: &CameraXform, p: Point, near: f64) -> Option<ScreenPoint> {
 
 fn frame_ok(f: &Frame) -> bool {
     let n = f.width() as usize * f.height() as usize;
-    f.radiance.len() == n && f.depth.len() == n && f.object_id.len() == n && f.material_class.len() == n
+    f.radiance.len() == n
+        && f.depth.len() == n
+        && f.object_id.len() == n
+        && f.material_class.len() == n
 }
 
 /// Filter frame `frames[k]` using its neighbours in `frames` (consecutive finished frames of the
 /// sequence; the window is clipped to the slice). Returns the filtered radiance of frame k.
 /// Out-of-range `k` gives an empty vector.
-pub fn motion_compensated_filter(frames: &[&Frame], k: usize, params: &AntialiasParams) -> Vec<[f32; 3]> {
+pub fn motion_compensated_filter(
+    frames: &[&Frame],
+    k: usize,
+    params: &AntialiasParams,
+) -> Vec<[f32; 3]> {
     let Some(&centre) = frames.get(k) else {
         return Vec::new();
     };
@@ -142,7 +149,9 @@ pub fn motion_compensated_filter(frames: &[&Frame], k: usize, params: &Antialias
                 }
                 let other = frames[f];
                 let cam_f = &cams[f];
-                let Some(q) = project(cam_f, x, near) else { continue };
+                let Some(q) = project(cam_f, x, near) else {
+                    continue;
+                };
                 let di = f as f64 - k as f64;
                 let wt = (-(di * di) / (2.0 * sigma_t * sigma_t)).exp();
                 let (fw, fh) = (other.width() as i64, other.height() as i64);
@@ -177,7 +186,9 @@ pub fn motion_compensated_filter(frames: &[&Frame], k: usize, params: &Antialias
                             (Point::Dir(_), Point::Dir(_)) => {}
                             _ => continue,
                         }
-                        let Some(back) = project(cam_k, y, near) else { continue };
+                        let Some(back) = project(cam_k, y, near) else {
+                            continue;
+                        };
                         let (dx, dy) = (back.x - cx, back.y - cy);
                         let ws = wt * (-(dx * dx + dy * dy) / (2.0 * sigma_s * sigma_s)).exp();
                         let c = other.radiance[j];

@@ -30,7 +30,9 @@ pub enum AssemblyError {
          (first at pixel {first})"
     )]
     UnfilledHoles { count: usize, first: usize },
-    #[error("in-between assembly: {count} pixels have non-finite radiance (first at pixel {first})")]
+    #[error(
+        "in-between assembly: {count} pixels have non-finite radiance (first at pixel {first})"
+    )]
     NonFinite { count: usize, first: usize },
 }
 

@@ -117,7 +117,11 @@ pub fn composite(
     if !b_usable {
         tracing::warn!("composite: the two warps differ in size; using the first only");
     }
-    let t_b = if t_b.is_finite() { t_b.clamp(0.0, 1.0) } else { 0.0 };
+    let t_b = if t_b.is_finite() {
+        t_b.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let t_a = 1.0 - t_b;
 
     struct Px {
@@ -185,7 +189,11 @@ pub fn composite(
             } else {
                 a.depth[i] <= b.depth[i]
             };
-            if take_a { from(a, i, 1.0) } else { from(b, i, 0.0) }
+            if take_a {
+                from(a, i, 1.0)
+            } else {
+                from(b, i, 0.0)
+            }
         })
         .collect();
     fn hole_px() -> Px {
@@ -304,9 +312,16 @@ pub fn fill_holes_for_aqm(a: &WarpedFrame, b: &WarpedFrame) -> (Vec<[f32; 3]>, V
 
 /// Push–pull hole filling: average the known pixels down a 2×2 pyramid, then fill each unknown
 /// pixel from the coarsest level that has a value there. All unknown → zeros.
-pub fn push_pull(values: &[[f32; 3]], known: &[bool], width: usize, height: usize) -> Vec<[f32; 3]> {
+pub fn push_pull(
+    values: &[[f32; 3]],
+    known: &[bool],
+    width: usize,
+    height: usize,
+) -> Vec<[f32; 3]> {
     // Level 0.
-    let mut levels: Vec<(usize, usize, Vec<[f64; 3]>, Vec<f64>)> = Vec::new();
+    // (width, height, values, weights) per pyramid level.
+    type Level = (usize, usize, Vec<[f64; 3]>, Vec<f64>);
+    let mut levels: Vec<Level> = Vec::new();
     let v0: Vec<[f64; 3]> = values
         .iter()
         .zip(known)

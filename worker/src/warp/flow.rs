@@ -14,6 +14,8 @@ use glam::{DMat3, DVec3};
 use glimpse_common::camera::Camera;
 use rayon::prelude::*;
 
+use super::reproject::same_camera;
+
 /// A camera with its projection constants precomputed.
 #[derive(Clone, Copy, Debug)]
 pub struct CameraXform {
@@ -59,7 +61,12 @@ impl CameraXform {
 
     /// Direction through pixel position (x, y), with unit component along the viewing axis.
     pub fn ray_through(&self, x: f64, y: f64) -> DVec3 {
-        self.to_world * DVec3::new((x - self.cx) / self.focal, -(y - self.cy) / self.focal, -1.0)
+        self.to_world
+            * DVec3::new(
+                (x - self.cx) / self.focal,
+                -(y - self.cy) / self.focal,
+                -1.0,
+            )
     }
 
     /// The world point at pixel position (x, y) and view depth `depth` (finite).
@@ -161,8 +168,9 @@ pub fn pixel_speed_deg_s(
     near: f64,
 ) -> Vec<f32> {
     let from = CameraXform::new(camera);
-    let prev = prev.map(CameraXform::new);
-    let next = next.map(CameraXform::new);
+    // The same camera gives exactly zero flow (not a round-trip residue).
+    let xform = |c: Option<&Camera>| c.map(|c| (CameraXform::new(c), same_camera(camera, c)));
+    let (prev, next) = (xform(prev), xform(next));
     let w = camera.width as usize;
     let scale = if pixels_per_degree > 0.0 && fps.is_finite() && pixels_per_degree.is_finite() {
         fps / pixels_per_degree
@@ -173,8 +181,12 @@ pub fn pixel_speed_deg_s(
         .into_par_iter()
         .map(|i| {
             let (px, py) = ((i % w) as u32, (i / w) as u32);
-            let side = |to: &Option<CameraXform>| -> Option<f64> {
-                let q = from.reproject_pixel(px, py, depth[i], to.as_ref()?, near)?;
+            let side = |to: &Option<(CameraXform, bool)>| -> Option<f64> {
+                let (to, same) = to.as_ref()?;
+                if *same {
+                    return (depth[i] > 0.0).then_some(0.0);
+                }
+                let q = from.reproject_pixel(px, py, depth[i], to, near)?;
                 let len = (q.x - (px as f64 + 0.5)).hypot(q.y - (py as f64 + 0.5));
                 len.is_finite().then_some(len)
             };
@@ -262,5 +274,36 @@ mod tests {
         let speed = pixel_speed_deg_s(&c, &depth, None, Some(&moved), 25.0, 30.0, 1e-6);
         let want = expected.abs() * 25.0 / 30.0;
         assert!(speed.iter().all(|&s| (s as f64 - want).abs() < 1e-3));
+    }
+
+    #[test]
+    fn pure_rotation_flow_is_the_homography_and_independent_of_depth() {
+        let c = cam();
+        let turned = Camera {
+            rotation: c.rotation * glam::DQuat::from_euler(glam::EulerRot::YXZ, 0.03, -0.02, 0.01),
+            ..c
+        };
+        let near = vec![1.5f32; 64 * 48];
+        let far = vec![400.0f32; 64 * 48];
+        let sky = vec![f32::INFINITY; 64 * 48];
+        let (a, b, s) = (
+            displacement_field(&c, &near, &turned, 1e-6),
+            displacement_field(&c, &far, &turned, 1e-6),
+            displacement_field(&c, &sky, &turned, 1e-6),
+        );
+        // Homography K R K⁻¹ with R = R_target⁻¹ R_source, applied to the pixel centre.
+        let f = c.focal_px();
+        let (cx, cy) = c.principal_point();
+        let r = glam::DMat3::from_quat(turned.rotation.inverse() * c.rotation);
+        for i in 0..64 * 48 {
+            let (x, y) = ((i % 64) as f64 + 0.5, (i / 64) as f64 + 0.5);
+            let v = r * DVec3::new((x - cx) / f, -(y - cy) / f, -1.0);
+            let (hx, hy) = (cx + f * v.x / -v.z, cy - f * v.y / -v.z);
+            let want = [(hx - x) as f32, (hy - y) as f32];
+            for field in [&a, &b, &s] {
+                let got = field[i].unwrap();
+                assert!((got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4);
+            }
+        }
     }
 }

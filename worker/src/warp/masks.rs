@@ -66,7 +66,11 @@ pub fn probability_of_jnd(jnd: f64) -> f64 {
 
 /// JND of a detection probability: −log₄(1 − P), P clamped to ≤ 1 − 1e-12.
 pub fn jnd_of_probability(p: f64) -> f64 {
-    let p = if p.is_finite() { p.clamp(0.0, 1.0 - 1e-12) } else { 0.0 };
+    let p = if p.is_finite() {
+        p.clamp(0.0, 1.0 - 1e-12)
+    } else {
+        0.0
+    };
     ((1.0 - p).ln() / 0.25f64.ln()).max(0.0)
 }
 
@@ -134,7 +138,12 @@ impl SpecularSelection {
         if self.decisions.iter().all(|d| d.reason.is_none()) {
             return m;
         }
-        for (i, &id) in item_buffer.object_id.iter().enumerate().take(m.len_pixels()) {
+        for (i, &id) in item_buffer
+            .object_id
+            .iter()
+            .enumerate()
+            .take(m.len_pixels())
+        {
             if id != BACKGROUND_ID && self.is_selected(id) {
                 m.set(i, true);
             }

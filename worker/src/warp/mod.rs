@@ -22,6 +22,9 @@
 //! [`synthetic`] ray casts analytic scenes for tests and [`bench`]; [`flow`] holds the pixel-flow geometry warping needs (B2). Every kernel is a pure function of
 //! its inputs, runs on rayon and gives bit-identical output whatever the thread count.
 
+// The kernels walk several per-pixel buffers in step; index loops say that most plainly.
+#![allow(clippy::needless_range_loop)]
+
 pub mod antialias;
 pub mod assemble;
 pub mod bench;

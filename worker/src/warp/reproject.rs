@@ -246,7 +246,8 @@ struct Raster {
 
 fn setup(s: &[Sample], v: [usize; 3], tw: usize, th: usize, max_px: f64) -> Option<Raster> {
     let [a, b, c] = v;
-    let area2 = (s[b].tx - s[a].tx) * (s[c].ty - s[a].ty) - (s[b].ty - s[a].ty) * (s[c].tx - s[a].tx);
+    let area2 =
+        (s[b].tx - s[a].tx) * (s[c].ty - s[a].ty) - (s[b].ty - s[a].ty) * (s[c].tx - s[a].tx);
     if !(area2.is_finite() && area2 != 0.0) {
         return None;
     }
@@ -288,7 +289,11 @@ fn setup(s: &[Sample], v: [usize; 3], tw: usize, th: usize, max_px: f64) -> Opti
 fn coverage(s: &[Sample], r: &Raster, px: usize, py: usize) -> Option<[f64; 3]> {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let [a, b, c] = r.v;
-    let e = [edge(s, b, c, x, y), edge(s, c, a, x, y), edge(s, a, b, x, y)];
+    let e = [
+        edge(s, b, c, x, y),
+        edge(s, c, a, x, y),
+        edge(s, a, b, x, y),
+    ];
     for k in 0..3 {
         if e[k] < 0.0 || (e[k] == 0.0 && !r.owns[k]) {
             return None;
@@ -411,7 +416,8 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                             if let Some(l) = coverage(s, &r, px, py) {
                                 let (_, depth) = perspective(s, r.v, l);
                                 if depth > 0.0 {
-                                    zbuf[py * tw + px].fetch_min(key(depth, prim), Ordering::Relaxed);
+                                    zbuf[py * tw + px]
+                                        .fetch_min(key(depth, prim), Ordering::Relaxed);
                                 }
                             }
                         }
@@ -458,7 +464,10 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
     let resolved: Vec<Resolved> = (0..tn)
         .into_par_iter()
         .map(|t| {
-            let (kt, kp) = (zbuf[t].load(Ordering::Relaxed), pbuf[t].load(Ordering::Relaxed));
+            let (kt, kp) = (
+                zbuf[t].load(Ordering::Relaxed),
+                pbuf[t].load(Ordering::Relaxed),
+            );
             let k = if kt == u64::MAX {
                 kp
             } else if kp == u64::MAX {
@@ -468,7 +477,11 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                 let i = (kp & 0xFFFF_FFFF) as usize - 2 * n;
                 let dp = s[i].depth as f64;
                 let tri_id = source.object_id[tri_vertex(&mesh, (kt & 0xFFFF_FFFF) as usize)];
-                if source.object_id[i] != tri_id && dp < dt { kp } else { kt }
+                if source.object_id[i] != tri_id && dp < dt {
+                    kp
+                } else {
+                    kt
+                }
             };
             if k == u64::MAX {
                 return hole;
@@ -491,9 +504,15 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
             }
             let (q, half) = (prim / 2, prim % 2);
             // The winner was drawn in pass 1 by the same arithmetic, so these all succeed.
-            let Some(v) = mesh.quad_triangles(q)[half] else { return hole };
-            let Some(r) = setup(s, v, tw, th, f64::INFINITY) else { return hole };
-            let Some(l) = coverage(s, &r, t % tw, t / tw) else { return hole };
+            let Some(v) = mesh.quad_triangles(q)[half] else {
+                return hole;
+            };
+            let Some(r) = setup(s, v, tw, th, f64::INFINITY) else {
+                return hole;
+            };
+            let Some(l) = coverage(s, &r, t % tw, t / tw) else {
+                return hole;
+            };
             let (w, _) = perspective(s, r.v, l);
             let mut rgb = [0.0f64; 3];
             let (mut sx, mut sy) = (0.0, 0.0);

@@ -112,14 +112,19 @@ impl SyntheticScene {
                         for sx in 0..spp {
                             let ox = (sx as f64 + 0.5) / spp as f64;
                             let oy = (sy as f64 + 0.5) / spp as f64;
-                            let c = self.radiance(camera.position, camera.ray_through(x + ox, y + oy));
+                            let c =
+                                self.radiance(camera.position, camera.ray_through(x + ox, y + oy));
                             for k in 0..3 {
                                 acc[k] += c[k] as f64;
                             }
                         }
                     }
                     let n = (spp * spp) as f64;
-                    [(acc[0] / n) as f32, (acc[1] / n) as f32, (acc[2] / n) as f32]
+                    [
+                        (acc[0] / n) as f32,
+                        (acc[1] / n) as f32,
+                        (acc[2] / n) as f32,
+                    ]
                 };
                 (depth, id, class, rgb)
             })
