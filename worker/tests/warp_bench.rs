@@ -12,11 +12,12 @@ fn warp_1080p_on_one_core() {
         .num_threads(1)
         .build()
         .unwrap();
-    let b = pool.install(|| bench_warp(1920, 1080, 5));
+    let b = pool.install(|| bench_warp(1920, 1080, 3));
     println!(
-        "3D warp {}×{} on 1 core: best {:.1} ms, mean {:.1} ms over {} runs ({} holes)",
+        "3D warp {}×{} on 1 core: CPU {:.1} ms per frame; wall best {:.1} ms, mean {:.1} ms over {} runs ({} holes)",
         b.width,
         b.height,
+        b.cpu_per_run.map_or(f64::NAN, |d| d.as_secs_f64() * 1e3),
         b.best.as_secs_f64() * 1e3,
         b.mean.as_secs_f64() * 1e3,
         b.runs,

@@ -39,6 +39,9 @@ pub struct WarpBench {
     /// Fastest of the runs (least disturbed by other processes).
     pub best: Duration,
     pub mean: Duration,
+    /// CPU time of the calling thread per run (meaningful on a one-thread rayon pool, where
+    /// all the work runs on it; wall time on a loaded machine is not); `None` if unavailable.
+    pub cpu_per_run: Option<Duration>,
     pub holes: usize,
 }
 
@@ -56,6 +59,7 @@ pub fn bench_warp(width: u32, height: u32, runs: u32) -> WarpBench {
     let mut best = Duration::MAX;
     let mut total = Duration::ZERO;
     let mut holes = 0;
+    let cpu0 = thread_cpu_time();
     for _ in 0..runs {
         let t = Instant::now();
         let w = warp_frame(&key, &target, &params);
@@ -64,12 +68,27 @@ pub fn bench_warp(width: u32, height: u32, runs: u32) -> WarpBench {
         best = best.min(dt);
         total += dt;
     }
+    let cpu_per_run = cpu0
+        .zip(thread_cpu_time())
+        .map(|(a, b)| b.saturating_sub(a) / runs);
     WarpBench {
         width,
         height,
         runs,
         best,
         mean: total / runs,
+        cpu_per_run,
         holes,
     }
+}
+
+/// CPU time of the calling thread (user + system), from `/proc/thread-self/stat`; `None` where
+/// that is unavailable. Resolution: one clock tick (10 ms); sum over several runs.
+pub fn thread_cpu_time() -> Option<Duration> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: u64 = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(Duration::from_millis(ticks * 10))
 }

@@ -138,72 +138,91 @@ const INVALID: u8 = 0;
 const FINITE: u8 = 1;
 const BACKGROUND: u8 = 2;
 
-/// One keyframe sample prepared for the mesh.
+/// Connectivity bits of a sample p (row width w): to p+1, p+w, p+w+1, and p+1 to p+w.
+const RIGHT: u8 = 1;
+const DOWN: u8 = 2;
+const DIAG: u8 = 4;
+const ANTI: u8 = 8;
+
+/// A keyframe sample in world space (first pass, for connectivity).
 #[derive(Clone, Copy)]
-struct Sample {
+struct Surfel {
     /// World point, or for background the direction of the pixel's ray.
     world: DVec3,
     /// Expected spacing s_p of neighbouring samples on the surface, metres.
     spacing: f64,
-    /// Target screen position and view depth (+∞ for background).
-    tx: f64,
-    ty: f64,
-    inv_depth: f64,
+    kind: u8,
+}
+
+/// A keyframe sample projected into the target, 16 bytes: the warp is memory-bound, and f32
+/// positions keep 1e-4 px at 2K (the edge functions are evaluated in f64 from them; a
+/// keyframe warped to its own camera lands exactly on the f32 pixel centres).
+#[derive(Clone, Copy)]
+struct Sample {
+    /// Target screen position.
+    tx: f32,
+    ty: f32,
+    /// Target view depth (+∞ for background).
     depth: f32,
     kind: u8,
     /// Projected in front of the target camera.
     projected: bool,
+    /// [`RIGHT`] | [`DOWN`] | [`DIAG`] | [`ANTI`] mesh connectivity.
+    conn: u8,
 }
 
-struct Mesh<'a> {
-    samples: Vec<Sample>,
-    ids: &'a [u32],
-    width: usize,
-    kappa: f64,
-}
-
-impl Mesh<'_> {
-    fn connected(&self, p: usize, q: usize) -> bool {
-        let (a, b) = (&self.samples[p], &self.samples[q]);
-        match (a.kind, b.kind) {
-            (FINITE, FINITE) => {
-                let id = self.ids[p];
-                if id == BACKGROUND_ID || id != self.ids[q] {
-                    return false;
-                }
-                let limit = self.kappa * a.spacing.max(b.spacing);
-                (a.world - b.world).length_squared() <= limit * limit
+fn connected(a: &Surfel, b: &Surfel, id_a: u32, id_b: u32, kappa: f64) -> bool {
+    match (a.kind, b.kind) {
+        (FINITE, FINITE) => {
+            if id_a == BACKGROUND_ID || id_a != id_b {
+                return false;
             }
-            (BACKGROUND, BACKGROUND) => true,
-            _ => false,
+            let limit = kappa * a.spacing.max(b.spacing);
+            (a.world - b.world).length_squared() <= limit * limit
         }
+        (BACKGROUND, BACKGROUND) => true,
+        _ => false,
     }
+}
 
+struct Mesh {
+    samples: Vec<Sample>,
+    width: usize,
+}
+
+impl Mesh {
     /// The triangles (vertex indices) of quad `q` (top-left sample index), by half: a–d
     /// diagonal first, else b–c; a triangle only when its three edges are connected and its
     /// vertices project in front of the target.
+    #[inline]
     fn quad_triangles(&self, q: usize) -> [Option<[usize; 3]>; 2] {
+        let s = &self.samples;
         let (a, b) = (q, q + 1);
         let (c, d) = (q + self.width, q + self.width + 1);
+        let (ca, cb, cc) = (s[a].conn, s[b].conn, s[c].conn);
+        let ab = ca & RIGHT != 0;
+        let ac = ca & DOWN != 0;
+        let bd = cb & DOWN != 0;
+        let cd = cc & RIGHT != 0;
         let mut out = [None, None];
-        if self.connected(a, d) {
-            if self.connected(a, b) && self.connected(b, d) {
+        if ca & DIAG != 0 {
+            if ab && bd {
                 out[0] = Some([a, b, d]);
             }
-            if self.connected(d, c) && self.connected(a, c) {
+            if cd && ac {
                 out[1] = Some([a, d, c]);
             }
-        } else if self.connected(b, c) {
-            if self.connected(a, b) && self.connected(a, c) {
+        } else if ca & ANTI != 0 {
+            if ab && ac {
                 out[0] = Some([a, b, c]);
             }
-            if self.connected(b, d) && self.connected(d, c) {
+            if bd && cd {
                 out[1] = Some([b, d, c]);
             }
         }
         for t in out.iter_mut() {
             if let Some(v) = t
-                && !v.iter().all(|&i| self.samples[i].projected)
+                && !v.iter().all(|&i| s[i].projected)
             {
                 *t = None;
             }
@@ -212,13 +231,26 @@ impl Mesh<'_> {
     }
 }
 
+/// ⌊v⌋ and ⌈v⌉ as integers without a libm call (saturating for huge v; v is finite).
+#[inline]
+fn floor_i(v: f64) -> i64 {
+    let i = v as i64;
+    if (i as f64) > v { i - 1 } else { i }
+}
+#[inline]
+fn ceil_i(v: f64) -> i64 {
+    let i = v as i64;
+    if (i as f64) < v { i + 1 } else { i }
+}
+
 /// Edge function of the directed edge i→j at point (px, py), evaluated with the endpoints in
 /// index order so that the two triangles sharing an edge get exactly opposite values.
 #[inline]
 fn edge(s: &[Sample], i: usize, j: usize, px: f64, py: f64) -> f64 {
     let raw = |i: usize, j: usize| {
-        let (a, b) = (&s[i], &s[j]);
-        (b.tx - a.tx) * (py - a.ty) - (b.ty - a.ty) * (px - a.tx)
+        let (ax, ay) = (s[i].tx as f64, s[i].ty as f64);
+        let (bx, by) = (s[j].tx as f64, s[j].ty as f64);
+        (bx - ax) * (py - ay) - (by - ay) * (px - ax)
     };
     if i < j { raw(i, j) } else { -raw(j, i) }
 }
@@ -227,66 +259,67 @@ fn edge(s: &[Sample], i: usize, j: usize, px: f64, py: f64) -> f64 {
 /// belongs to it iff this holds; the reversed edge gets the opposite answer.
 #[inline]
 fn owns_edge(s: &[Sample], i: usize, j: usize) -> bool {
-    let dx = s[j].tx - s[i].tx;
-    let dy = s[j].ty - s[i].ty;
+    let dx = s[j].tx as f64 - s[i].tx as f64;
+    let dy = s[j].ty as f64 - s[i].ty as f64;
     dy > 0.0 || (dy == 0.0 && dx < 0.0)
 }
 
 /// A triangle ready to rasterise: positively oriented vertices.
-struct Raster {
+struct Oriented {
     v: [usize; 3],
     owns: [bool; 3],
-    x0: usize,
-    x1: usize,
-    y0: usize,
-    y1: usize,
-    /// Twice the signed target area (> 0).
+    /// Twice the target area (> 0).
     area2: f64,
 }
 
-fn setup(s: &[Sample], v: [usize; 3], tw: usize, th: usize, max_px: f64) -> Option<Raster> {
+#[inline]
+fn orient(s: &[Sample], v: [usize; 3]) -> Option<Oriented> {
     let [a, b, c] = v;
-    let area2 =
-        (s[b].tx - s[a].tx) * (s[c].ty - s[a].ty) - (s[b].ty - s[a].ty) * (s[c].tx - s[a].tx);
+    let (ax, ay) = (s[a].tx as f64, s[a].ty as f64);
+    let (bx, by) = (s[b].tx as f64 - ax, s[b].ty as f64 - ay);
+    let (cx, cy) = (s[c].tx as f64 - ax, s[c].ty as f64 - ay);
+    let area2 = bx * cy - by * cx;
     if !(area2.is_finite() && area2 != 0.0) {
         return None;
     }
     let v = if area2 > 0.0 { [a, b, c] } else { [a, c, b] };
-    let area2 = area2.abs();
-    let xs = [s[v[0]].tx, s[v[1]].tx, s[v[2]].tx];
-    let ys = [s[v[0]].ty, s[v[1]].ty, s[v[2]].ty];
-    let (minx, maxx) = (xs[0].min(xs[1]).min(xs[2]), xs[0].max(xs[1]).max(xs[2]));
-    let (miny, maxy) = (ys[0].min(ys[1]).min(ys[2]), ys[0].max(ys[1]).max(ys[2]));
-    // Pixel px's centre is px + ½.
-    let x0 = (minx - 0.5).ceil().max(0.0);
-    let x1 = (maxx - 0.5).floor().min(tw as f64 - 1.0);
-    let y0 = (miny - 0.5).ceil().max(0.0);
-    let y1 = (maxy - 0.5).floor().min(th as f64 - 1.0);
-    if !(x0 <= x1 && y0 <= y1) {
-        return None;
-    }
-    if (x1 - x0 + 1.0) * (y1 - y0 + 1.0) > max_px {
-        return None;
-    }
-    Some(Raster {
+    Some(Oriented {
         v,
         owns: [
             owns_edge(s, v[1], v[2]),
             owns_edge(s, v[2], v[0]),
             owns_edge(s, v[0], v[1]),
         ],
-        x0: x0 as usize,
-        x1: x1 as usize,
-        y0: y0 as usize,
-        y1: y1 as usize,
-        area2,
+        area2: area2.abs(),
     })
+}
+
+/// The target pixels whose centres the triangle's bounding box contains (inclusive ranges),
+/// or `None` if empty or larger than `max_px`.
+#[inline]
+fn pixel_box(s: &[Sample], v: [usize; 3], tw: usize, th: usize, max_px: f64) -> Option<[usize; 4]> {
+    let xs = [s[v[0]].tx as f64, s[v[1]].tx as f64, s[v[2]].tx as f64];
+    let ys = [s[v[0]].ty as f64, s[v[1]].ty as f64, s[v[2]].ty as f64];
+    let (minx, maxx) = (xs[0].min(xs[1]).min(xs[2]), xs[0].max(xs[1]).max(xs[2]));
+    let (miny, maxy) = (ys[0].min(ys[1]).min(ys[2]), ys[0].max(ys[1]).max(ys[2]));
+    // Pixel px's centre is px + ½.
+    let x0 = ceil_i(minx - 0.5).max(0);
+    let x1 = floor_i(maxx - 0.5).min(tw as i64 - 1);
+    let y0 = ceil_i(miny - 0.5).max(0);
+    let y1 = floor_i(maxy - 0.5).min(th as i64 - 1);
+    if x0 > x1 || y0 > y1 {
+        return None;
+    }
+    if ((x1 - x0 + 1) as f64) * ((y1 - y0 + 1) as f64) > max_px {
+        return None;
+    }
+    Some([x0 as usize, x1 as usize, y0 as usize, y1 as usize])
 }
 
 /// Screen-space barycentrics of pixel (px, py) in `r`, or `None` if the top-left rule says the
 /// centre is outside.
 #[inline]
-fn coverage(s: &[Sample], r: &Raster, px: usize, py: usize) -> Option<[f64; 3]> {
+fn coverage(s: &[Sample], r: &Oriented, px: usize, py: usize) -> Option<[f64; 3]> {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let [a, b, c] = r.v;
     let e = [
@@ -313,9 +346,9 @@ fn perspective(s: &[Sample], v: [usize; 3], l: [f64; 3]) -> ([f64; 3], f32) {
         return (l, f32::INFINITY);
     }
     let q = [
-        l[0] * s[v[0]].inv_depth,
-        l[1] * s[v[1]].inv_depth,
-        l[2] * s[v[2]].inv_depth,
+        l[0] / s[v[0]].depth as f64,
+        l[1] / s[v[1]].depth as f64,
+        l[2] / s[v[2]].depth as f64,
     ];
     let inv = q[0] + q[1] + q[2];
     ([q[0] / inv, q[1] / inv, q[2] / inv], (1.0 / inv) as f32)
@@ -349,56 +382,104 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
     let near = near_plane(&source.depth, params.near_rel);
     let alpha_px = 1.0 / src.focal_px();
     let spacing_per_depth = alpha_px / params.normal_dot_view.abs().max(0.1);
+    let ids = &source.object_id;
 
-    let samples: Vec<Sample> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            let (x, y) = ((i % sw) as f64 + 0.5, (i / sw) as f64 + 0.5);
-            let d = source.depth[i];
-            let mut s = Sample {
+    // Pass 0: per row, world points of this row and the next (for connectivity), then the
+    // projections and mesh connectivity of this row.
+    let surfel = |i: usize| -> Surfel {
+        let (x, y) = ((i % sw) as f64 + 0.5, (i / sw) as f64 + 0.5);
+        let d = source.depth[i];
+        if d == f32::INFINITY {
+            Surfel {
+                world: src.ray_through(x, y),
+                spacing: 0.0,
+                kind: BACKGROUND,
+            }
+        } else if d.is_finite() && d > 0.0 {
+            Surfel {
+                world: src.unproject(x, y, d as f64),
+                spacing: d as f64 * spacing_per_depth,
+                kind: FINITE,
+            }
+        } else {
+            Surfel {
                 world: DVec3::ZERO,
                 spacing: 0.0,
-                tx: 0.0,
-                ty: 0.0,
-                inv_depth: 0.0,
-                depth: f32::INFINITY,
                 kind: INVALID,
-                projected: false,
-            };
-            let projected = if d == f32::INFINITY {
-                s.kind = BACKGROUND;
-                s.world = src.ray_through(x, y);
-                dst.project_direction(s.world)
-            } else if d.is_finite() && d > 0.0 {
-                s.kind = FINITE;
-                s.world = src.unproject(x, y, d as f64);
-                s.spacing = d as f64 * spacing_per_depth;
-                dst.project(s.world, near)
-            } else {
-                None
-            };
-            if let Some(p) = projected
-                && p.x.is_finite()
-                && p.y.is_finite()
-            {
-                s.tx = p.x;
-                s.ty = p.y;
-                s.depth = p.depth as f32;
-                s.inv_depth = 1.0 / p.depth;
-                s.projected = s.depth > 0.0;
             }
-            s
-        })
-        .collect();
-    let mesh = Mesh {
-        samples,
-        ids: &source.object_id,
-        width: sw,
-        kappa: params.kappa,
+        }
     };
+    let kappa = params.kappa;
+    let blank = Sample {
+        tx: 0.0,
+        ty: 0.0,
+        depth: f32::INFINITY,
+        kind: INVALID,
+        projected: false,
+        conn: 0,
+    };
+    let mut samples = vec![blank; n];
+    samples
+        .par_chunks_mut(sw.max(1))
+        .enumerate()
+        .for_each(|(y, row)| {
+            let here: Vec<Surfel> = (0..sw).map(|x| surfel(y * sw + x)).collect();
+            let below: Vec<Surfel> = if y + 1 < sh {
+                (0..sw).map(|x| surfel((y + 1) * sw + x)).collect()
+            } else {
+                Vec::new()
+            };
+            for (x, out) in row.iter_mut().enumerate() {
+                let i = y * sw + x;
+                let p = &here[x];
+                let mut conn = 0;
+                if x + 1 < sw && connected(p, &here[x + 1], ids[i], ids[i + 1], kappa) {
+                    conn |= RIGHT;
+                }
+                if y + 1 < sh {
+                    let j = i + sw;
+                    if connected(p, &below[x], ids[i], ids[j], kappa) {
+                        conn |= DOWN;
+                    }
+                    if x + 1 < sw {
+                        if connected(p, &below[x + 1], ids[i], ids[j + 1], kappa) {
+                            conn |= DIAG;
+                        }
+                        if connected(&here[x + 1], &below[x], ids[i + 1], ids[j], kappa) {
+                            conn |= ANTI;
+                        }
+                    }
+                }
+                let projected = match p.kind {
+                    BACKGROUND => dst.project_direction(p.world),
+                    FINITE => dst.project(p.world, near),
+                    _ => None,
+                };
+                *out = Sample {
+                    kind: p.kind,
+                    conn,
+                    ..blank
+                };
+                if let Some(q) = projected {
+                    let (tx, ty, depth) = (q.x as f32, q.y as f32, q.depth as f32);
+                    if tx.is_finite() && ty.is_finite() && depth > 0.0 {
+                        out.tx = tx;
+                        out.ty = ty;
+                        out.depth = depth;
+                        out.projected = true;
+                    }
+                }
+            }
+        });
+    let mesh = Mesh { samples, width: sw };
     let s = &mesh.samples[..];
-    let zbuf: Vec<AtomicU64> = (0..tn).map(|_| AtomicU64::new(u64::MAX)).collect();
-    let pbuf: Vec<AtomicU64> = (0..tn).map(|_| AtomicU64::new(u64::MAX)).collect();
+    let empty = || -> Vec<AtomicU64> {
+        (0..tn)
+            .into_par_iter()
+            .map(|_| AtomicU64::new(u64::MAX))
+            .collect()
+    };
+    let (zbuf, pbuf) = (empty(), empty());
 
     // Pass 1: depth test of every primitive.
     if sw >= 2 && sh >= 2 {
@@ -407,12 +488,14 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                 let q = y * sw + x;
                 for (half, tri) in mesh.quad_triangles(q).into_iter().enumerate() {
                     let Some(v) = tri else { continue };
-                    let Some(r) = setup(s, v, tw, th, params.max_triangle_px) else {
+                    let Some(r) = orient(s, v) else { continue };
+                    let Some([x0, x1, y0, y1]) = pixel_box(s, v, tw, th, params.max_triangle_px)
+                    else {
                         continue;
                     };
                     let prim = (2 * q + half) as u32;
-                    for py in r.y0..=r.y1 {
-                        for px in r.x0..=r.x1 {
+                    for py in y0..=y1 {
+                        for px in x0..=x1 {
                             if let Some(l) = coverage(s, &r, px, py) {
                                 let (_, depth) = perspective(s, r.v, l);
                                 if depth > 0.0 {
@@ -432,95 +515,78 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
             if !p.projected {
                 return;
             }
-            let (fx, fy) = (p.tx.floor(), p.ty.floor());
-            if fx >= 0.0 && fy >= 0.0 && fx < tw as f64 && fy < th as f64 {
+            let (fx, fy) = (floor_i(p.tx as f64), floor_i(p.ty as f64));
+            if fx >= 0 && fy >= 0 && fx < tw as i64 && fy < th as i64 {
                 let t = fy as usize * tw + fx as usize;
                 pbuf[t].fetch_min(key(p.depth, (2 * n + i) as u32), Ordering::Relaxed);
             }
         });
     }
 
-    // Pass 2: re-evaluate each pixel's winner.
-    #[derive(Clone, Copy)]
-    struct Resolved {
-        rgb: [f32; 3],
-        depth: f32,
-        id: u32,
-        class: MaterialClass,
-        stretch: f32,
-        flow: [f32; 2],
-        hole: bool,
-    }
-    let hole = Resolved {
-        rgb: [0.0; 3],
-        depth: f32::INFINITY,
-        id: BACKGROUND_ID,
-        class: MaterialClass::Diffuse,
-        stretch: 0.0,
-        flow: [0.0; 2],
-        hole: true,
-    };
+    // Pass 2: re-evaluate each pixel's winner, straight into the output buffers.
+    let mut out = WarpedFrame::all_holes(target);
+    let mut hole = vec![true; tn];
     let centre = |i: usize| ((i % sw) as f64 + 0.5, (i / sw) as f64 + 0.5);
-    let resolved: Vec<Resolved> = (0..tn)
+    (
+        out.radiance.par_iter_mut(),
+        out.depth.par_iter_mut(),
+        out.object_id.par_iter_mut(),
+        out.material_class.par_iter_mut(),
+        out.stretch.par_iter_mut(),
+        out.flow.par_iter_mut(),
+        hole.par_iter_mut(),
+    )
         .into_par_iter()
-        .map(|t| {
+        .enumerate()
+        .for_each(|(t, (rgb, depth, id, class, stretch, flow, is_hole))| {
             let (kt, kp) = (
                 zbuf[t].load(Ordering::Relaxed),
                 pbuf[t].load(Ordering::Relaxed),
             );
-            let k = if kt == u64::MAX {
-                kp
-            } else if kp == u64::MAX {
-                kt
-            } else {
-                let dt = f32::from_bits((kt >> 32) as u32) as f64;
-                let i = (kp & 0xFFFF_FFFF) as usize - 2 * n;
-                let dp = s[i].depth as f64;
-                let tri_id = source.object_id[tri_vertex(&mesh, (kt & 0xFFFF_FFFF) as usize)];
-                if source.object_id[i] != tri_id && dp < dt {
-                    kp
-                } else {
-                    kt
-                }
-            };
-            if k == u64::MAX {
-                return hole;
-            }
-            let depth = f32::from_bits((k >> 32) as u32);
-            let prim = (k & 0xFFFF_FFFF) as usize;
             let (tx, ty) = ((t % tw) as f64 + 0.5, (t / tw) as f64 + 0.5);
-            if prim >= 2 * n {
-                let i = prim - 2 * n;
-                let (sx, sy) = centre(i);
-                return Resolved {
-                    rgb: source.radiance[i],
-                    depth: s[i].depth,
-                    id: source.object_id[i],
-                    class: source.material_class[i],
-                    stretch: 1.0,
-                    flow: [(s[i].tx - sx) as f32, (s[i].ty - sy) as f32],
-                    hole: false,
+            // The triangle's winner, re-evaluated (it was drawn in pass 1 by the same
+            // arithmetic, so this succeeds).
+            let tri = (kt != u64::MAX)
+                .then(|| {
+                    let prim = (kt & 0xFFFF_FFFF) as usize;
+                    let v = mesh.quad_triangles(prim / 2)[prim % 2]?;
+                    let r = orient(s, v)?;
+                    let l = coverage(s, &r, t % tw, t / tw)?;
+                    Some((r, l))
+                })
+                .flatten();
+            // A point wins only where no triangle covers the centre, or if it is of another
+            // object and nearer.
+            if kp != u64::MAX {
+                let i = (kp & 0xFFFF_FFFF) as usize - 2 * n;
+                let point_wins = match &tri {
+                    None => true,
+                    Some((r, _)) => {
+                        let dt = f32::from_bits((kt >> 32) as u32);
+                        ids[i] != ids[r.v[0]] && s[i].depth < dt
+                    }
                 };
+                if point_wins {
+                    let (sx, sy) = centre(i);
+                    *rgb = source.radiance[i];
+                    *depth = s[i].depth;
+                    *id = ids[i];
+                    *class = source.material_class[i];
+                    *stretch = 1.0;
+                    *flow = [(s[i].tx as f64 - sx) as f32, (s[i].ty as f64 - sy) as f32];
+                    *is_hole = false;
+                    return;
+                }
             }
-            let (q, half) = (prim / 2, prim % 2);
-            // The winner was drawn in pass 1 by the same arithmetic, so these all succeed.
-            let Some(v) = mesh.quad_triangles(q)[half] else {
-                return hole;
-            };
-            let Some(r) = setup(s, v, tw, th, f64::INFINITY) else {
-                return hole;
-            };
-            let Some(l) = coverage(s, &r, t % tw, t / tw) else {
-                return hole;
-            };
+            let Some((r, l)) = tri else { return };
             let (w, _) = perspective(s, r.v, l);
-            let mut rgb = [0.0f64; 3];
+            let mut acc = [0.0f64; 3];
             let (mut sx, mut sy) = (0.0, 0.0);
             let mut best = 0;
             for k in 0..3 {
                 let c = source.radiance[r.v[k]];
                 for ch in 0..3 {
-                    rgb[ch] += w[k] * c[ch] as f64;
+                    acc[ch] += w[k] * c[ch] as f64;
                 }
                 let (cx, cy) = centre(r.v[k]);
                 sx += w[k] * cx;
@@ -529,49 +595,23 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                     best = k;
                 }
             }
-            Resolved {
-                rgb: [rgb[0] as f32, rgb[1] as f32, rgb[2] as f32],
-                depth,
-                id: source.object_id[r.v[0]],
-                class: source.material_class[r.v[best]],
-                stretch: r.area2 as f32,
-                flow: [(tx - sx) as f32, (ty - sy) as f32],
-                hole: false,
-            }
-        })
-        .collect();
-
-    let mut out = WarpedFrame {
-        camera: *target,
-        radiance: Vec::with_capacity(tn),
-        depth: Vec::with_capacity(tn),
-        object_id: Vec::with_capacity(tn),
-        material_class: Vec::with_capacity(tn),
-        stretch: Vec::with_capacity(tn),
-        flow: Vec::with_capacity(tn),
-        holes: PixelMask::empty(target.width, target.height),
-    };
-    for (t, r) in resolved.iter().enumerate() {
-        out.radiance.push(r.rgb);
-        out.depth.push(r.depth);
-        out.object_id.push(r.id);
-        out.material_class.push(r.class);
-        out.stretch.push(r.stretch);
-        out.flow.push(r.flow);
-        if r.hole {
-            out.holes.set(t, true);
+            *rgb = [acc[0] as f32, acc[1] as f32, acc[2] as f32];
+            *depth = f32::from_bits((kt >> 32) as u32);
+            *id = ids[r.v[0]];
+            *class = source.material_class[r.v[best]];
+            *stretch = r.area2 as f32;
+            *flow = [(tx - sx) as f32, (ty - sy) as f32];
+            *is_hole = false;
+        });
+    let mut holes = PixelMask::empty(target.width, target.height);
+    for (t, &h) in hole.iter().enumerate() {
+        if !h {
+            continue;
         }
+        holes.set(t, true);
     }
+    out.holes = holes;
     out
-}
-
-/// The first vertex of triangle primitive `prim` (its object id is the triangle's).
-fn tri_vertex(mesh: &Mesh, prim: usize) -> usize {
-    let (q, half) = (prim / 2, prim % 2);
-    match mesh.quad_triangles(q)[half] {
-        Some(v) => v[0],
-        None => q,
-    }
 }
 
 /// B3.6: the keyframe itself. Pixels with an invalid depth (NaN, ≤ 0) are holes.
