@@ -12,7 +12,7 @@ fn warp_1080p_on_one_core() {
         .num_threads(1)
         .build()
         .unwrap();
-    let b = pool.install(|| bench_warp(1920, 1080, 3));
+    let b = pool.install(|| bench_warp(1920, 1080, 10));
     println!(
         "3D warp {}×{} on 1 core: CPU {:.1} ms per frame; wall best {:.1} ms, mean {:.1} ms over {} runs ({} holes)",
         b.width,

@@ -216,6 +216,14 @@ fn every_pixel_gets_exactly_one_reason_in_priority_order() {
     assert_eq!(c.validation, 2 * 7); // columns 10–11 below row 0
     assert_eq!(c.ibr, 4 * 7);
     assert_eq!(m.ray_trace.count() as u64, c.ray_traced());
+    assert_eq!(c.keyframe, 0);
+    let pct = c.percentages();
+    assert!((pct.iter().sum::<f64>() - 100.0).abs() < 1e-9);
+    assert_eq!(pct[3], 100.0 * (22 + 14) as f64 / 128.0);
+    // A keyframe is 100 % "keyframe".
+    let key = glimpse_worker::warp::ReasonCounts::keyframe(128);
+    assert_eq!(key.percentages(), [100.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(key.ray_traced(), 128);
     for i in 0..(w * h) as usize {
         let n = [&m.slow, &m.specular, &m.holes, &m.validation]
             .iter()

@@ -179,7 +179,10 @@ pub fn motion_compensated_filter(
                         match (y, x) {
                             (Point::At(yw), Point::At(_)) => {
                                 let dk = cam_k.view_depth(yw);
-                                if !((dk - d as f64).abs() <= params.depth_tol_rel * d as f64) {
+                                // NaN-safe: only a difference known to be within tolerance passes.
+                                let within =
+                                    (dk - d as f64).abs() <= params.depth_tol_rel * d as f64;
+                                if !within {
                                     continue;
                                 }
                             }
@@ -192,7 +195,7 @@ pub fn motion_compensated_filter(
                         let (dx, dy) = (back.x - cx, back.y - cy);
                         let ws = wt * (-(dx * dx + dy * dy) / (2.0 * sigma_s * sigma_s)).exp();
                         let c = other.radiance[j];
-                        if !(ws > 0.0) || !c.iter().all(|v| v.is_finite()) {
+                        if ws.is_nan() || ws <= 0.0 || !c.iter().all(|v| v.is_finite()) {
                             continue;
                         }
                         for ch in 0..3 {

@@ -258,7 +258,8 @@ pub fn validation_failures(c: &Composited, item: &Frame, depth_rel: f64) -> Pixe
             if d == f32::INFINITY || e == f32::INFINITY {
                 return d != e;
             }
-            !((d as f64 - e as f64).abs() <= depth_rel * e as f64)
+            let within = (d as f64 - e as f64).abs() <= depth_rel * e as f64;
+            !within
         })
         .collect();
     let mut mask = PixelMask::empty(w, h);

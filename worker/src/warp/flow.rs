@@ -78,7 +78,7 @@ impl CameraXform {
     pub fn project(&self, point: DVec3, near: f64) -> Option<ScreenPoint> {
         let local = self.to_local * (point - self.position);
         let depth = -local.z;
-        if !(depth > near) || !depth.is_finite() {
+        if depth.is_nan() || depth <= near || !depth.is_finite() {
             return None;
         }
         Some(ScreenPoint {
@@ -92,7 +92,7 @@ impl CameraXform {
     pub fn project_direction(&self, dir: DVec3) -> Option<ScreenPoint> {
         let local = self.to_local * dir;
         let depth = -local.z;
-        if !(depth > 1e-12) || !depth.is_finite() {
+        if depth.is_nan() || depth <= 1e-12 || !depth.is_finite() {
             return None;
         }
         Some(ScreenPoint {

@@ -79,7 +79,7 @@ pub fn jnd_of_probability(p: f64) -> f64 {
 pub fn slow_mask(speed_deg_s: &[f32], width: u32, height: u32, threshold_deg_s: f64) -> PixelMask {
     let mut m = PixelMask::empty(width, height);
     for (i, &s) in speed_deg_s.iter().enumerate().take(m.len_pixels()) {
-        if !((s as f64) >= threshold_deg_s) {
+        if s.is_nan() || (s as f64) < threshold_deg_s {
             m.set(i, true);
         }
     }
@@ -274,9 +274,13 @@ pub fn select_specular_objects(
     SpecularSelection { decisions }
 }
 
-/// Pixels of one frame by the reason they are ray traced or derived (report Table 1).
+/// Pixels of one frame by the reason they are ray traced or derived (report Table 1, B9): each
+/// pixel has exactly one reason, in the priority keyframe > slow > specular > holes >
+/// validation > IBR-derived.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ReasonCounts {
+    /// All pixels of a keyframe.
+    pub keyframe: u64,
     pub slow: u64,
     pub specular: u64,
     pub holes: u64,
@@ -286,11 +290,34 @@ pub struct ReasonCounts {
 }
 
 impl ReasonCounts {
+    /// A keyframe: every pixel ray traced, reason "keyframe".
+    pub fn keyframe(pixels: u64) -> ReasonCounts {
+        ReasonCounts {
+            keyframe: pixels,
+            ..ReasonCounts::default()
+        }
+    }
     pub fn total(&self) -> u64 {
-        self.slow + self.specular + self.holes + self.validation + self.ibr
+        self.keyframe + self.slow + self.specular + self.holes + self.validation + self.ibr
     }
     pub fn ray_traced(&self) -> u64 {
-        self.slow + self.specular + self.holes + self.validation
+        self.keyframe + self.slow + self.specular + self.holes + self.validation
+    }
+    /// Percentages of the frame: (keyframe, slow, specular, IBR occlusions = holes +
+    /// validation, IBR-derived); they sum to 100 (0 for an empty frame).
+    pub fn percentages(&self) -> [f64; 5] {
+        let t = self.total();
+        if t == 0 {
+            return [0.0; 5];
+        }
+        let pct = |v: u64| 100.0 * v as f64 / t as f64;
+        [
+            pct(self.keyframe),
+            pct(self.slow),
+            pct(self.specular),
+            pct(self.holes + self.validation),
+            pct(self.ibr),
+        ]
     }
 }
 

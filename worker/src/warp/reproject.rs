@@ -320,6 +320,14 @@ fn pixel_box(s: &[Sample], v: [usize; 3], tw: usize, th: usize, max_px: f64) -> 
 /// centre is outside.
 #[inline]
 fn coverage(s: &[Sample], r: &Oriented, px: usize, py: usize) -> Option<[f64; 3]> {
+    let (e, sum) = edge_values(s, r, px, py)?;
+    Some([e[0] / sum, e[1] / sum, e[2] / sum])
+}
+
+/// The three edge functions at pixel (px, py) and their sum (twice the area), if the centre is
+/// inside under the top-left rule.
+#[inline]
+fn edge_values(s: &[Sample], r: &Oriented, px: usize, py: usize) -> Option<([f64; 3], f64)> {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let [a, b, c] = r.v;
     let e = [
@@ -333,10 +341,10 @@ fn coverage(s: &[Sample], r: &Oriented, px: usize, py: usize) -> Option<[f64; 3]
         }
     }
     let sum = e[0] + e[1] + e[2];
-    if !(sum > 0.0) {
+    if sum.is_nan() || sum <= 0.0 {
         return None;
     }
-    Some([e[0] / sum, e[1] / sum, e[2] / sum])
+    Some((e, sum))
 }
 
 /// Perspective-correct weights and view depth from screen barycentrics.
@@ -488,16 +496,23 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                 let q = y * sw + x;
                 for (half, tri) in mesh.quad_triangles(q).into_iter().enumerate() {
                     let Some(v) = tri else { continue };
-                    let Some(r) = orient(s, v) else { continue };
                     let Some([x0, x1, y0, y1]) = pixel_box(s, v, tw, th, params.max_triangle_px)
                     else {
                         continue;
                     };
+                    let Some(r) = orient(s, v) else { continue };
                     let prim = (2 * q + half) as u32;
+                    // 1/d′ is linear in screen space: d′ = Σe / Σ(e_k / d_k).
+                    let background = s[r.v[0]].kind == BACKGROUND;
+                    let inv = r.v.map(|k| 1.0 / s[k].depth as f64);
                     for py in y0..=y1 {
                         for px in x0..=x1 {
-                            if let Some(l) = coverage(s, &r, px, py) {
-                                let (_, depth) = perspective(s, r.v, l);
+                            if let Some((e, sum)) = edge_values(s, &r, px, py) {
+                                let depth = if background {
+                                    f32::INFINITY
+                                } else {
+                                    (sum / (e[0] * inv[0] + e[1] * inv[1] + e[2] * inv[2])) as f32
+                                };
                                 if depth > 0.0 {
                                     zbuf[py * tw + px]
                                         .fetch_min(key(depth, prim), Ordering::Relaxed);
@@ -619,7 +634,7 @@ fn identity_copy(source: &Frame) -> WarpedFrame {
     let n = source.pixel_count();
     let mut holes = PixelMask::empty(source.width(), source.height());
     for (i, d) in source.depth.iter().enumerate() {
-        if !(*d > 0.0) {
+        if d.is_nan() || *d <= 0.0 {
             holes.set(i, true);
         }
     }

@@ -44,7 +44,7 @@ impl Quad {
             return None;
         }
         let t = n.dot(self.origin - from) / denom;
-        if !(t > 0.0) {
+        if t.is_nan() || t <= 0.0 {
             return None;
         }
         let w = from + t * dir - self.origin;
