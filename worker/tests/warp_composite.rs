@@ -11,8 +11,8 @@ use glimpse_worker::warp::composite::{fill_holes_for_aqm, push_pull};
 use glimpse_worker::warp::masks::InbetweenMasks;
 use glimpse_worker::warp::synthetic::{Quad, SyntheticScene, constant};
 use glimpse_worker::warp::{
-    AssemblyError, CompositeParams, WarpParams, WarpedFrame, assemble_inbetween, composite,
-    time_weight_b, warp_frame,
+    AssemblyError, CompositeParams, WarpParams, WarpedFrame, aqm_inputs, assemble_inbetween,
+    composite, predict_inbetween, time_weight_b, warp_frame,
 };
 
 fn shifted(cam: &Camera, dx: f64) -> Camera {
@@ -291,6 +291,21 @@ fn aqm_inputs_have_holes_filled_identically() {
     let filled = push_pull(&vals, &known, 3, 3);
     assert_eq!(filled[4], [2.0, 4.0, 6.0]);
     assert_eq!(push_pull(&vals, &[false; 9], 3, 3)[0], [0.0; 3]);
+}
+
+#[test]
+fn task_level_helpers_chain_the_kernels() {
+    let (scene, k0, kn, mid) = segment();
+    let item = scene.render(&mid, 1);
+    let (wp, cp) = (WarpParams::default(), CompositeParams::default());
+    let c = predict_inbetween(&k0, &kn, &mid, 12, 24, Some(&item), &wp, &cp);
+    let a = warp_frame(&k0, &mid, &wp);
+    let b = warp_frame(&kn, &mid, &wp);
+    assert_eq!(c, composite(&a, &b, 0.5, Some(&item), &cp));
+    let inputs = aqm_inputs(&k0, &kn, &mid, &wp);
+    assert_eq!(inputs.holes, c.holes);
+    let (fa, fb) = fill_holes_for_aqm(&a, &b);
+    assert_eq!((inputs.from_start, inputs.from_end), (fa, fb));
 }
 
 #[test]

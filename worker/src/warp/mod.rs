@@ -19,7 +19,8 @@
 //! 5. [`antialias`] — motion-compensated spatiotemporal filtering along pixel trajectories with
 //!    occlusion-aware rejection (B8).
 //!
-//! [`synthetic`] ray casts analytic scenes for tests and [`bench`]; [`flow`] holds the pixel-flow geometry warping needs (B2). Every kernel is a pure function of
+//! [`predict`] chains them for the plan's tasks (an in-between from its keyframes; the AQM
+//! inputs of a segment's middle frame). [`synthetic`] ray casts analytic scenes for tests and [`bench`]; [`flow`] holds the pixel-flow geometry warping needs (B2). Every kernel is a pure function of
 //! its inputs, runs on rayon and gives bit-identical output whatever the thread count.
 
 // The kernels walk several per-pixel buffers in step; index loops say that most plainly.
@@ -31,6 +32,7 @@ pub mod bench;
 pub mod composite;
 pub mod flow;
 pub mod masks;
+pub mod predict;
 pub mod reproject;
 pub mod synthetic;
 
@@ -38,4 +40,5 @@ pub use antialias::{AntialiasParams, motion_compensated_filter};
 pub use assemble::{AssemblyError, assemble_inbetween};
 pub use composite::{CompositeParams, Composited, composite, time_weight_b};
 pub use masks::{InbetweenMasks, MaskParams, ReasonCounts, SpecularSelection};
+pub use predict::{AqmInputs, aqm_inputs, predict_inbetween, warp_both};
 pub use reproject::{WarpParams, WarpedFrame, warp_frame};
