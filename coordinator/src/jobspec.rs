@@ -1,0 +1,200 @@
+//! Validation of a submitted job file on the coordinator. Errors name the field so
+//! `SubmitJob` answers `InvalidArgument: field \`frames\`: …`.
+//!
+//! Two levels: [`validate`] checks, from the TOML alone, what dispatch depends on (mode,
+//! frame count); it is also how a restarted coordinator re-reads journalled jobs. [`prepare`]
+//! (at submission) parses the full job model (`glimpse_common::job::JobSpec`), loads the
+//! scene from the shared filesystem (a missing or broken scene is an error now, not after
+//! every worker failed on it), collects the scene-dependent warnings and derives every
+//! frame's content key (`glimpse_common::cache::CacheKey::for_frame`: scene digest, camera,
+//! render settings, frame, seed, code version).
+
+use std::path::Path;
+
+use glimpse_common::cache::{CacheKey, FrameKeyInputs};
+use glimpse_common::job::JobSpec;
+use serde_json::Value;
+
+/// Upper bound on frames per job (a typo guard; 10 minutes at 60 fps is 36,000).
+pub const MAX_FRAMES: u32 = 1_000_000;
+
+/// Modes a job file may name. `noop` is the dispatch benchmark's job: `frames` no-op tasks.
+pub const MODES: [&str; 4] = ["full", "walkthrough", "dynamic", "noop"];
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobSummary {
+    pub mode: String,
+    pub frames: u32,
+    /// The job as sorted JSON (every field).
+    pub canonical: Value,
+    pub warnings: Vec<String>,
+    /// Cache key of every fully ray-traced frame (set by [`prepare`]; empty for `noop` jobs
+    /// and for jobs rebuilt from the journal).
+    pub frame_keys: Vec<String>,
+}
+
+/// A job-file error: `field` is the dotted TOML path ("" for a syntax error).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{}{message}", if field.is_empty() { String::new() } else { format!("field `{field}`: ") })]
+pub struct JobError {
+    pub field: String,
+    pub message: String,
+}
+
+fn field_error(field: &str, message: impl Into<String>) -> JobError {
+    JobError {
+        field: field.to_string(),
+        message: message.into(),
+    }
+}
+
+pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
+    let table: toml::Table = job_toml.parse().map_err(|e: toml::de::Error| {
+        let line = e
+            .span()
+            .map(|s| job_toml[..s.start.min(job_toml.len())].lines().count().max(1))
+            .unwrap_or(1);
+        JobError {
+            field: String::new(),
+            message: format!("line {line}: {}", e.message()),
+        }
+    })?;
+    let mode = match table.get("mode") {
+        None => "walkthrough".to_string(),
+        Some(toml::Value::String(m)) if MODES.contains(&m.as_str()) => m.clone(),
+        Some(other) => {
+            return Err(field_error(
+                "mode",
+                format!("expected one of {MODES:?}, got {other}"),
+            ));
+        }
+    };
+    let frames = match table.get("frames") {
+        None => return Err(field_error("frames", "missing (the number of frames to render)")),
+        Some(toml::Value::Integer(n)) if (1..=MAX_FRAMES as i64).contains(n) => *n as u32,
+        Some(other) => {
+            return Err(field_error(
+                "frames",
+                format!("expected an integer in 1..={MAX_FRAMES}, got {other}"),
+            ));
+        }
+    };
+    if mode != "noop" {
+        match table.get("scene") {
+            Some(toml::Value::String(s)) if !s.trim().is_empty() => {}
+            None => return Err(field_error("scene", "missing (path of the scene file)")),
+            Some(other) => {
+                return Err(field_error(
+                    "scene",
+                    format!("expected a path string, got {other}"),
+                ));
+            }
+        }
+    }
+    if let Some(size) = table.get("size") {
+        let ok = size.as_array().is_some_and(|a| {
+            a.len() == 2
+                && a.iter()
+                    .all(|v| v.as_integer().is_some_and(|n| (1..=65536).contains(&n)))
+        });
+        if !ok {
+            return Err(field_error(
+                "size",
+                format!("expected [width, height] in pixels (1..=65536), got {size}"),
+            ));
+        }
+    }
+    let mut warnings = Vec::new();
+    if mode == "walkthrough" || mode == "dynamic" {
+        warnings.push(format!(
+            "mode `{mode}`: its plan is not built yet; every frame is fully ray traced (`full`)"
+        ));
+    }
+    let canonical = serde_json::to_value(&table)
+        .map_err(|e| field_error("", format!("cannot canonicalise the job: {e}")))?;
+    Ok(JobSummary {
+        mode,
+        frames,
+        canonical,
+        warnings,
+        frame_keys: Vec::new(),
+    })
+}
+
+fn from_common(err: glimpse_common::Error) -> JobError {
+    use glimpse_common::Error;
+    match err {
+        Error::JobField { field, message, .. } | Error::Invalid { field, message } => {
+            JobError { field, message }
+        }
+        Error::JobSyntax { line, message, .. } => JobError {
+            field: String::new(),
+            message: format!("line {line}: {message}"),
+        },
+        other @ (Error::Scene { .. } | Error::Io { .. }) => JobError {
+            field: "scene".into(),
+            message: other.to_string(),
+        },
+        other => JobError {
+            field: String::new(),
+            message: other.to_string(),
+        },
+    }
+}
+
+/// Full validation at submission (blocking: reads the scene). `base_dir` is where relative
+/// paths in the job resolve.
+pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> {
+    let mut summary = validate(job_toml)?;
+    if summary.mode == "noop" {
+        return Ok(summary);
+    }
+    let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
+    let scene = glimpse_common::scene::load(&spec.scene, &Default::default()).map_err(from_common)?;
+    spec.validate_for_scene(&scene).map_err(from_common)?;
+    summary.warnings.extend(spec.warnings_for_scene(&scene));
+    summary.frame_keys = (0..spec.frames)
+        .map(|frame| {
+            let camera = spec.camera_at_frame(&scene, frame).map_err(from_common)?;
+            Ok(CacheKey::for_frame(&FrameKeyInputs {
+                kind: "raytrace",
+                scene_digest: &scene.digest,
+                camera: &camera,
+                settings: &spec.render,
+                frame,
+                seed: spec.seed,
+                mask: None,
+                base: None,
+                extra: &[],
+            })
+            .to_string())
+        })
+        .collect::<Result<_, JobError>>()?;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_the_bad_field() {
+        let err = validate("scene = \"a.gltf\"\nframes = -3\n").unwrap_err();
+        assert_eq!(err.field, "frames");
+        let err = validate("frames = 3\n").unwrap_err();
+        assert_eq!(err.field, "scene");
+        let err = validate("scene = \"a\"\nframes = 3\nmode = \"fast\"\n").unwrap_err();
+        assert_eq!(err.field, "mode");
+        let err = validate("scene = \"a\"\nframes = 3\nsize = [0, 2]\n").unwrap_err();
+        assert_eq!(err.field, "size");
+        let err = validate("scene = \nframes = 3\n").unwrap_err();
+        assert!(err.message.starts_with("line 1"), "{err}");
+    }
+
+    #[test]
+    fn accepts_a_full_job() {
+        let s = validate("scene = \"a.gltf\"\nmode = \"full\"\nframes = 12\n").unwrap();
+        assert_eq!((s.mode.as_str(), s.frames), ("full", 12));
+        assert!(s.warnings.is_empty());
+    }
+}
