@@ -142,9 +142,7 @@ fn windows_shrink_next_to_a_moving_object() {
     let scenes: Vec<Scene> = (0..nf)
         .map(|f| anim.pose_scene(&scene, f as f32 / fps))
         .collect();
-    let jumps: Vec<bool> = (0..nf)
-        .map(|f| f > 0 && anim.has_step_in((f - 1) as f32 / fps, f as f32 / fps))
-        .collect();
+    let jumps = animation_jumps(&anim, nf, fps);
     let (accs, keys) = trace_frames(&scenes, &mesh, &settings(true), 40);
     let phi: Vec<f64> = accs.iter().map(|a| a.phi_y).collect();
     let barrier = barriers(&keys, &phi, &jumps);
@@ -399,4 +397,76 @@ impl<'a, I: Iterator<Item = &'a bool>> Positions for I {
     fn positions(self) -> Vec<usize> {
         self.enumerate().filter(|(_, b)| **b).map(|(i, _)| i).collect()
     }
+}
+
+#[test]
+fn pooling_w_static_frames_cuts_the_variance_w_fold() {
+    // A11.7 (second half): in a static scene, pooling W = 8 frames divides the relative
+    // variance of vertex irradiance by W ± 15 %; tent weights give less reduction than box.
+    let scene = closed_box(2.0, 0.5, 5.0);
+    let mesh = coarse(&scene, 100);
+    let ps = PhotonScene::build(&scene);
+    let ne = mesh.element_count();
+    let nf = 8;
+    let full = Windows {
+        n_elems: ne,
+        first: 4,
+        count: 1,
+        lo: vec![-4; ne],
+        hi: vec![3; ne],
+    };
+    let mut single = Vec::new();
+    let mut pooled = Vec::new();
+    let mut tent = Vec::new();
+    for seed in 0..32u64 {
+        let s = PhotonSettings {
+            job_seed: 500 + seed,
+            batch_size: 1000,
+            ..Default::default()
+        };
+        let accs: Vec<FrameAccum> = (0..nf as u32)
+            .map(|f| {
+                let recs = trace_batches(&ps, &mesh, &s, f, 0..2);
+                FrameAccum::from_batches(f, ne, &recs.iter().collect::<Vec<_>>())
+            })
+            .collect();
+        let data: Vec<FrameData> = accs.iter().map(|a| a.indirect_data()).collect();
+        let y = |e: reconstruct::VertexIrradiance| {
+            e.e.iter().map(|x| accum::luminance(*x)).collect::<Vec<f64>>()
+        };
+        single.push(y(reconstruct::VertexIrradiance::reconstruct(&mesh, &data, 4, None)));
+        pooled.push(y(reconstruct::VertexIrradiance::reconstruct(
+            &mesh,
+            &data,
+            4,
+            Some(&full),
+        )));
+        tent.push(y(reconstruct::VertexIrradiance::reconstruct_with(
+            &mesh,
+            &data,
+            4,
+            Some(&full),
+            reconstruct::TemporalKernel::Tent,
+        )));
+    }
+    let rel_var = |est: &[Vec<f64>]| {
+        let nv = est[0].len();
+        let mut sum = 0.0;
+        let mut count = 0;
+        for v in 0..nv {
+            let xs: Vec<f64> = est.iter().map(|e| e[v]).collect();
+            let m = xs.iter().sum::<f64>() / xs.len() as f64;
+            let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (xs.len() - 1) as f64;
+            if m > 0.0 {
+                sum += var / (m * m);
+                count += 1;
+            }
+        }
+        sum / count as f64
+    };
+    let (v1, v8, vt) = (rel_var(&single), rel_var(&pooled), rel_var(&tent));
+    let ratio = v1 / v8;
+    eprintln!("pooling 8 frames: variance ratio {ratio:.2} (box), {:.2} (tent)", v1 / vt);
+    assert!((8.0 * 0.85..=8.0 * 1.15).contains(&ratio), "ratio {ratio}");
+    assert!(vt > v8 && vt < v1);
 }

@@ -16,24 +16,48 @@ pub struct FrameData<'a> {
     pub phi_y: f64,
 }
 
-/// Pooled corner flux Ĉ_{t,c}(W) in W (RGB) for element `t` over frames `lo..=hi`.
-pub fn pooled_corner_flux(frames: &[FrameData], t: usize, lo: usize, hi: usize) -> [[f64; 3]; 3] {
+/// How frames inside a temporal window are weighted (A5.3).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TemporalKernel {
+    /// Every photon in the window counts equally (least variance; the default).
+    #[default]
+    Box,
+    /// Frame weight 1 - |f-k|/(r+1), r the window's larger half-width.
+    Tent,
+}
+
+/// Pooled corner flux Ĉ_{t,c}(W) in W (RGB) for element `t` over frames `lo..=hi` around `k`
+/// (A4.2): Σ Φ_Y(f)·C̃(f) / Σ N_f, frames ascending, with the kernel's frame weights applied
+/// to both sums.
+pub fn pooled_corner_flux(
+    frames: &[FrameData],
+    t: usize,
+    k: usize,
+    lo: usize,
+    hi: usize,
+    kernel: TemporalKernel,
+) -> [[f64; 3]; 3] {
     let mut sum = [[0.0f64; 3]; 3];
-    let mut n = 0u64;
-    for f in &frames[lo..=hi] {
-        n += f.photons;
-        let a = &f.accum[t];
-        let k = f.phi_y / FIXED_ONE;
+    let mut n = 0.0f64;
+    let r = (k - lo).max(hi - k) as f64;
+    for (f, fd) in frames.iter().enumerate().take(hi + 1).skip(lo) {
+        let w = match kernel {
+            TemporalKernel::Box => 1.0,
+            TemporalKernel::Tent => 1.0 - (f as f64 - k as f64).abs() / (r + 1.0),
+        };
+        n += w * fd.photons as f64;
+        let a = &fd.accum[t];
+        let scale = w * fd.phi_y / FIXED_ONE;
         for c in 0..3 {
             for ch in 0..3 {
-                sum[c][ch] += k * a.corner[c][ch] as f64;
+                sum[c][ch] += scale * a.corner[c][ch] as f64;
             }
         }
     }
-    if n == 0 {
+    if n <= 0.0 {
         return [[0.0; 3]; 3];
     }
-    let inv = 1.0 / n as f64;
+    let inv = 1.0 / n;
     sum.map(|c| c.map(|x| x * inv))
 }
 
@@ -52,6 +76,17 @@ impl VertexIrradiance {
         k: usize,
         windows: Option<&Windows>,
     ) -> Self {
+        Self::reconstruct_with(mesh, frames, k, windows, TemporalKernel::Box)
+    }
+
+    /// [`Self::reconstruct`] with a choice of temporal kernel.
+    pub fn reconstruct_with(
+        mesh: &LightingMesh,
+        frames: &[FrameData],
+        k: usize,
+        windows: Option<&Windows>,
+        kernel: TemporalKernel,
+    ) -> Self {
         let ne = mesh.element_count();
         let flux: Vec<[[f64; 3]; 3]> = (0..ne)
             .map(|t| {
@@ -59,7 +94,7 @@ impl VertexIrradiance {
                     Some(w) => w.range(k, t),
                     None => (k, k),
                 };
-                pooled_corner_flux(frames, t, lo, hi)
+                pooled_corner_flux(frames, t, k, lo, hi, kernel)
             })
             .collect();
         Self::from_corner_flux(mesh, &flux)

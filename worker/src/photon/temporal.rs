@@ -287,6 +287,17 @@ pub fn barriers(emitter_keys: &[Vec<EmitterKey>], phi_y: &[f64], jumps: &[bool])
         .collect()
 }
 
+/// `jumps[f]` for frames at `fps`: does the animation jump (a STEP key) between f-1 and f?
+pub fn animation_jumps(
+    animation: &glimpse_common::animation::SceneAnimation,
+    frames: usize,
+    fps: f32,
+) -> Vec<bool> {
+    (0..frames)
+        .map(|f| f > 0 && animation.has_step_in((f - 1) as f32 / fps, f as f32 / fps))
+        .collect()
+}
+
 /// Segmentation parameters (A6).
 #[derive(Clone, Debug)]
 pub struct SegmentParams {

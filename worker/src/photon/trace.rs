@@ -214,6 +214,20 @@ impl PhotonScene {
         }
     }
 
+    /// Build frame time `t` of an animated scene: pose it, then build (BVH rebuilt per frame;
+    /// refitting is a later optimisation).
+    pub fn build_posed(
+        scene: &Scene,
+        animation: &glimpse_common::animation::SceneAnimation,
+        t: f32,
+    ) -> Self {
+        if animation.is_static() {
+            Self::build(scene)
+        } else {
+            Self::build(&animation.pose_scene(scene, t))
+        }
+    }
+
     /// Replace the ray caster (e.g. by the shared render accel over the same triangles).
     pub fn with_caster(mut self, caster: Box<dyn RayCast>) -> Self {
         self.caster = caster;
