@@ -76,8 +76,26 @@ fn photons_per_cpu_second() {
         ..Default::default()
     };
     let mesh = LightingMesh::build(&scene, &MeshParams::default());
+    if std::env::var_os("ROTATE").is_some() {
+        let mut scene = scene.clone();
+        let q = glam::Quat::from_euler(glam::EulerRot::XYZ, 0.3, 0.5, 0.7);
+        for m in &mut scene.meshes {
+            for p in &mut m.positions {
+                *p = q * *p;
+            }
+        }
+        scene.lights = vec![point_light(q * Vec3::new(2.0, 3.5, 2.0), 20.0)];
+        measure(&scene, &mesh, accel::AccelChoice::CwBvh);
+        return;
+    }
+    for accel in [accel::AccelChoice::CwBvh, accel::AccelChoice::Bvh2] {
+        measure(&scene, &mesh, accel);
+    }
+}
+
+fn measure(scene: &Scene, mesh: &LightingMesh, accel: accel::AccelChoice) {
     let t0 = std::time::Instant::now();
-    let ps = PhotonScene::build(&scene);
+    let ps = PhotonScene::build_with(scene, accel);
     let build_s = t0.elapsed().as_secs_f64();
     let s = PhotonSettings {
         job_seed: 1,
@@ -85,13 +103,13 @@ fn photons_per_cpu_second() {
         ..Default::default()
     };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    let batches = 400u32;
+    let batches = 100u32;
     let (cpu_ns, wall, segments) = pool.install(|| {
         let c0 = thread_cpu_ns().unwrap_or(0);
         let w0 = std::time::Instant::now();
         let mut deposits = 0u64;
         for b in 0..batches {
-            let r = trace_batch(&ps, &mesh, &s, 0, b);
+            let r = trace_batch(&ps, mesh, &s, 0, b);
             deposits += r.indirect.iter().map(|(_, a)| a.n as u64).sum::<u64>();
         }
         (
@@ -103,7 +121,7 @@ fn photons_per_cpu_second() {
     let photons = batches as f64 * 1000.0;
     let cpu_s = cpu_ns as f64 * 1e-9;
     println!(
-        "{} source triangles, {} elements, {} vertices; BVH build {:.3} s",
+        "{accel:?}: {} source triangles, {} elements, {} vertices; BVH build {:.3} s",
         scene.triangle_count(),
         mesh.element_count(),
         mesh.vertex_count(),
@@ -116,4 +134,64 @@ fn photons_per_cpu_second() {
         wall,
         segments as f64 / photons
     );
+}
+
+#[test]
+#[ignore]
+fn traversal_cost_probe() {
+    use obvhs::ray::{Ray, RayHit};
+    let walls = box_walls(4.0, 0, None);
+    for n in [1u32, 8, 68] {
+        let meshes: Vec<Mesh> = walls
+            .iter()
+            .enumerate()
+            .map(|(i, w)| {
+                let p = [w.positions[0], w.positions[3], w.positions[2], w.positions[1]];
+                grid(&w.name, i as u32 + 1, p, n)
+            })
+            .collect();
+        let tris: Vec<obvhs::triangle::Triangle> = meshes
+            .iter()
+            .flat_map(|m| {
+                m.indices.iter().map(|t| obvhs::triangle::Triangle {
+                    v0: m.positions[t[0] as usize].into(),
+                    v1: m.positions[t[1] as usize].into(),
+                    v2: m.positions[t[2] as usize].into(),
+                })
+            })
+            .collect();
+        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
+            &tris,
+            obvhs::BvhBuildParams::medium_build(),
+            &mut std::time::Duration::default(),
+        );
+        let mut rng = glimpse_common::rng::Pcg32::new(1, 1);
+        let mut calls = 0u64;
+        let rays = 100_000;
+        let c0 = thread_cpu_ns().unwrap_or(0);
+        for _ in 0..rays {
+            let o = Vec3::new(
+                0.5 + 3.0 * rng.next_f32(),
+                0.5 + 3.0 * rng.next_f32(),
+                0.5 + 3.0 * rng.next_f32(),
+            );
+            let z = 1.0 - 2.0 * rng.next_f32();
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            let phi = 6.2831855 * rng.next_f32();
+            let d = Vec3::new(r * phi.cos(), r * phi.sin(), z);
+            let ray = Ray::new(o.into(), d.into(), 0.0, f32::INFINITY);
+            let mut hit = RayHit::none();
+            bvh.ray_traverse(ray, &mut hit, |r, id| {
+                calls += 1;
+                tris[bvh.primitive_indices[id] as usize].intersect(r)
+            });
+        }
+        let cpu = (thread_cpu_ns().unwrap_or(0) - c0) as f64 * 1e-9;
+        println!(
+            "grid {n}: {} tris, {:.1} triangle tests per ray, {:.2} M rays per CPU-second",
+            tris.len(),
+            calls as f64 / rays as f64,
+            rays as f64 / cpu / 1e6
+        );
+    }
 }

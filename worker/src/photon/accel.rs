@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use glam::{Vec3, Vec3A};
 use obvhs::BvhBuildParams;
+use obvhs::bvh2::Bvh2;
 use obvhs::cwbvh::CwBvh;
 use obvhs::ray::{Ray, RayHit};
 use obvhs::triangle::Triangle;
@@ -90,5 +91,66 @@ impl RayCast for CwbvhCaster {
         } else {
             None
         }
+    }
+}
+
+/// Binary BVH (obvhs, medium build): the alternative layout, for comparison.
+pub struct Bvh2Caster {
+    bvh: Option<Bvh2>,
+    tris: Vec<Triangle>,
+}
+
+impl Bvh2Caster {
+    pub fn build(tris: Vec<Triangle>) -> Self {
+        let bvh = if tris.is_empty() {
+            None
+        } else {
+            Some(obvhs::bvh2::builder::build_bvh2_from_tris(
+                &tris,
+                BvhBuildParams::medium_build(),
+                &mut Duration::default(),
+            ))
+        };
+        Bvh2Caster { bvh, tris }
+    }
+}
+
+impl RayCast for Bvh2Caster {
+    fn closest(&self, origin: Vec3, dir: Vec3, tmax: f32) -> Option<Hit> {
+        let bvh = self.bvh.as_ref()?;
+        let o = Vec3A::from(origin);
+        let d = Vec3A::from(dir);
+        let ray = Ray::new(o, d, 0.0, tmax);
+        let mut hit = RayHit::none();
+        let tris = &self.tris;
+        let idx = &bvh.primitive_indices;
+        if bvh.ray_traverse(ray, &mut hit, |r, id| tris[idx[id] as usize].intersect(r)) {
+            let tri = idx[hit.primitive_id as usize];
+            let (b1, b2) = barycentrics(&tris[tri as usize], o, d);
+            Some(Hit {
+                tri,
+                t: hit.t,
+                b1,
+                b2,
+            })
+        } else {
+            None
+        }
+    }
+}
+
+/// Which BVH layout the photon tracer builds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum AccelChoice {
+    #[default]
+    CwBvh,
+    Bvh2,
+}
+
+/// Build the chosen caster over `tris` (scene order).
+pub fn build_caster(tris: Vec<Triangle>, choice: AccelChoice) -> Box<dyn RayCast> {
+    match choice {
+        AccelChoice::CwBvh => Box::new(CwbvhCaster::build(tris)),
+        AccelChoice::Bvh2 => Box::new(Bvh2Caster::build(tris)),
     }
 }

@@ -11,7 +11,7 @@ use glimpse_common::scene::{Material, Scene};
 use obvhs::triangle::Triangle;
 use rayon::prelude::*;
 
-use super::accel::{CwbvhCaster, RayCast};
+use super::accel::{AccelChoice, RayCast, build_caster};
 use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_sparse};
 use super::emit::{EmitterTable, basis, cosine_dir};
 use super::mesh::LightingMesh;
@@ -168,6 +168,11 @@ pub struct PhotonScene {
 impl PhotonScene {
     /// Build from a posed scene (world space at the frame's time).
     pub fn build(scene: &Scene) -> Self {
+        Self::build_with(scene, AccelChoice::default())
+    }
+
+    /// [`Self::build`] with a choice of BVH layout.
+    pub fn build_with(scene: &Scene, accel: AccelChoice) -> Self {
         let mut tris = Vec::with_capacity(scene.triangle_count());
         let mut tri_verts = Vec::with_capacity(scene.triangle_count());
         let mut tri_normal = Vec::with_capacity(scene.triangle_count());
@@ -204,7 +209,7 @@ impl PhotonScene {
             None => (DVec3::ZERO, 1.0, 1.0),
         };
         PhotonScene {
-            caster: Box::new(CwbvhCaster::build(tris)),
+            caster: build_caster(tris, accel),
             tri_verts,
             tri_normal,
             tri_surface,
