@@ -1,18 +1,14 @@
-//! Ray casting for the photon tracer, behind a small trait.
+//! Ray casting for the photon tracer: a small trait over the shared render accel
+//! ([`crate::render::accel`], obvhs CWBVH or BVH2 with robust shared-edge hits and
+//! deterministic tie-breaks), reporting hits as global source-triangle index + barycentrics.
 //!
-//! A private obvhs CWBVH adapter for now: the shared ray-tracer accel (worker/src/render) was not
-//! on `main` when this module was written. Swapping it in means implementing [`RayCast`] for it.
 //! Dynamic scenes rebuild the BVH per frame from the posed triangles (refit is a later
 //! optimisation).
 
-use std::time::Duration;
+use glam::{DVec3, Vec3};
+use glimpse_common::scene::Scene;
 
-use glam::{Vec3, Vec3A};
-use obvhs::BvhBuildParams;
-use obvhs::bvh2::Bvh2;
-use obvhs::cwbvh::CwBvh;
-use obvhs::ray::{Ray, RayHit};
-use obvhs::triangle::Triangle;
+use crate::render::accel::{Accel, Bvh2Accel, CwBvhAccel, SceneTriangles, make_ray};
 
 /// Closest hit on a source triangle.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -27,116 +23,8 @@ pub struct Hit {
 
 /// What the photon tracer needs from an acceleration structure.
 pub trait RayCast: Send + Sync {
-    /// Closest hit along `origin + t·dir`, t ∈ (0, tmax].
+    /// Closest hit along `origin + t·dir`, t ∈ [0, tmax].
     fn closest(&self, origin: Vec3, dir: Vec3, tmax: f32) -> Option<Hit>;
-}
-
-/// CWBVH (obvhs, medium build) over world-space triangles in scene order.
-pub struct CwbvhCaster {
-    bvh: Option<CwBvh>,
-    tris: Vec<Triangle>,
-}
-
-impl CwbvhCaster {
-    pub fn build(tris: Vec<Triangle>) -> Self {
-        let bvh = if tris.is_empty() {
-            None
-        } else {
-            Some(obvhs::cwbvh::builder::build_cwbvh_from_tris(
-                &tris,
-                BvhBuildParams::medium_build(),
-                &mut Duration::default(),
-            ))
-        };
-        CwbvhCaster { bvh, tris }
-    }
-}
-
-/// Möller–Trumbore returning (t, b1, b2); the same arithmetic as the BVH's hit test is not needed,
-/// only consistent barycentrics for the triangle already chosen.
-fn barycentrics(tri: &Triangle, origin: Vec3A, dir: Vec3A) -> (f32, f32) {
-    let e1 = tri.v1 - tri.v0;
-    let e2 = tri.v2 - tri.v0;
-    let p = dir.cross(e2);
-    let det = e1.dot(p);
-    if det == 0.0 || !det.is_finite() {
-        return (0.0, 0.0);
-    }
-    let inv = 1.0 / det;
-    let s = origin - tri.v0;
-    let b1 = s.dot(p) * inv;
-    let q = s.cross(e1);
-    let b2 = dir.dot(q) * inv;
-    (b1, b2)
-}
-
-impl RayCast for CwbvhCaster {
-    fn closest(&self, origin: Vec3, dir: Vec3, tmax: f32) -> Option<Hit> {
-        let bvh = self.bvh.as_ref()?;
-        let o = Vec3A::from(origin);
-        let d = Vec3A::from(dir);
-        let ray = Ray::new(o, d, 0.0, tmax);
-        let mut hit = RayHit::none();
-        let tris = &self.tris;
-        let idx = &bvh.primitive_indices;
-        if bvh.ray_traverse(ray, &mut hit, |r, id| tris[idx[id] as usize].intersect(r)) {
-            let tri = idx[hit.primitive_id as usize];
-            let (b1, b2) = barycentrics(&tris[tri as usize], o, d);
-            Some(Hit {
-                tri,
-                t: hit.t,
-                b1,
-                b2,
-            })
-        } else {
-            None
-        }
-    }
-}
-
-/// Binary BVH (obvhs, medium build): the alternative layout, for comparison.
-pub struct Bvh2Caster {
-    bvh: Option<Bvh2>,
-    tris: Vec<Triangle>,
-}
-
-impl Bvh2Caster {
-    pub fn build(tris: Vec<Triangle>) -> Self {
-        let bvh = if tris.is_empty() {
-            None
-        } else {
-            Some(obvhs::bvh2::builder::build_bvh2_from_tris(
-                &tris,
-                BvhBuildParams::medium_build(),
-                &mut Duration::default(),
-            ))
-        };
-        Bvh2Caster { bvh, tris }
-    }
-}
-
-impl RayCast for Bvh2Caster {
-    fn closest(&self, origin: Vec3, dir: Vec3, tmax: f32) -> Option<Hit> {
-        let bvh = self.bvh.as_ref()?;
-        let o = Vec3A::from(origin);
-        let d = Vec3A::from(dir);
-        let ray = Ray::new(o, d, 0.0, tmax);
-        let mut hit = RayHit::none();
-        let tris = &self.tris;
-        let idx = &bvh.primitive_indices;
-        if bvh.ray_traverse(ray, &mut hit, |r, id| tris[idx[id] as usize].intersect(r)) {
-            let tri = idx[hit.primitive_id as usize];
-            let (b1, b2) = barycentrics(&tris[tri as usize], o, d);
-            Some(Hit {
-                tri,
-                t: hit.t,
-                b1,
-                b2,
-            })
-        } else {
-            None
-        }
-    }
 }
 
 /// Which BVH layout the photon tracer builds.
@@ -147,10 +35,74 @@ pub enum AccelChoice {
     Bvh2,
 }
 
-/// Build the chosen caster over `tris` (scene order).
-pub fn build_caster(tris: Vec<Triangle>, choice: AccelChoice) -> Box<dyn RayCast> {
-    match choice {
-        AccelChoice::CwBvh => Box::new(CwbvhCaster::build(tris)),
-        AccelChoice::Bvh2 => Box::new(Bvh2Caster::build(tris)),
+/// The render accel over a (posed) scene, with the scene-order triangle numbering of the
+/// lighting mesh.
+pub struct SharedAccelCaster {
+    accel: Option<Box<dyn Accel>>,
+    mesh_first_tri: Vec<u32>,
+    /// World positions per global source triangle (f64), for barycentrics.
+    tri_verts: Vec<[DVec3; 3]>,
+}
+
+impl SharedAccelCaster {
+    /// `tri_verts` are the scene's triangles in scene order (as the lighting mesh numbers them).
+    pub fn build(scene: &Scene, tri_verts: Vec<[DVec3; 3]>, choice: AccelChoice) -> Self {
+        let input = SceneTriangles::collect(scene);
+        let accel: Option<Box<dyn Accel>> = if input.triangles.is_empty() {
+            None
+        } else {
+            Some(match choice {
+                AccelChoice::CwBvh => Box::new(CwBvhAccel::build(&input)),
+                AccelChoice::Bvh2 => Box::new(Bvh2Accel::build(&input)),
+            })
+        };
+        let mut mesh_first_tri = Vec::with_capacity(scene.meshes.len());
+        let mut n = 0u32;
+        for m in &scene.meshes {
+            mesh_first_tri.push(n);
+            n += m.indices.len() as u32;
+        }
+        SharedAccelCaster {
+            accel,
+            mesh_first_tri,
+            tri_verts,
+        }
+    }
+}
+
+/// Barycentrics (b1, b2) of the point where the ray meets the plane of `p` (f64).
+fn barycentrics(p: &[DVec3; 3], origin: DVec3, dir: DVec3) -> (f32, f32) {
+    let e1 = p[1] - p[0];
+    let e2 = p[2] - p[0];
+    let q = dir.cross(e2);
+    let det = e1.dot(q);
+    if det == 0.0 || !det.is_finite() {
+        return (0.0, 0.0);
+    }
+    let inv = 1.0 / det;
+    let s = origin - p[0];
+    let b1 = s.dot(q) * inv;
+    let r = s.cross(e1);
+    let b2 = dir.dot(r) * inv;
+    (b1 as f32, b2 as f32)
+}
+
+impl RayCast for SharedAccelCaster {
+    fn closest(&self, origin: Vec3, dir: Vec3, tmax: f32) -> Option<Hit> {
+        let accel = self.accel.as_ref()?;
+        let hit = accel.closest_hit(&make_ray(origin, dir, 0.0, tmax))?;
+        let src = accel.source(hit.prim);
+        let tri = self.mesh_first_tri[src.mesh as usize] + src.triangle;
+        let (b1, b2) = barycentrics(
+            &self.tri_verts[tri as usize],
+            origin.as_dvec3(),
+            dir.as_dvec3(),
+        );
+        Some(Hit {
+            tri,
+            t: hit.t,
+            b1,
+            b2,
+        })
     }
 }

@@ -10,7 +10,7 @@
 //!   barriers, and segmentation (A6).
 //! * [`reconstruct`] — vertex irradiance from pooled accumulators (A4.2) and its interpolation at
 //!   a ray hit (for the renderer's indirect-diffuse hook, A8).
-//! * [`accel`] — the ray-casting trait the tracer uses, with a private obvhs CWBVH adapter.
+//! * [`accel`] — the ray-casting trait the tracer uses, over the shared render accel.
 
 pub mod accel;
 pub mod accum;

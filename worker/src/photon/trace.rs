@@ -5,13 +5,12 @@
 
 use std::f64::consts::PI;
 
-use glam::{DVec3, Vec3, Vec3A};
+use glam::{DVec3, Vec3};
 use glimpse_common::rng::{Pcg32, derive_seed};
 use glimpse_common::scene::{Material, Scene};
-use obvhs::triangle::Triangle;
 use rayon::prelude::*;
 
-use super::accel::{AccelChoice, RayCast, build_caster};
+use super::accel::{AccelChoice, RayCast, SharedAccelCaster};
 use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_sparse};
 use super::emit::{EmitterTable, basis, cosine_dir};
 use super::mesh::LightingMesh;
@@ -173,7 +172,6 @@ impl PhotonScene {
 
     /// [`Self::build`] with a choice of BVH layout.
     pub fn build_with(scene: &Scene, accel: AccelChoice) -> Self {
-        let mut tris = Vec::with_capacity(scene.triangle_count());
         let mut tri_verts = Vec::with_capacity(scene.triangle_count());
         let mut tri_normal = Vec::with_capacity(scene.triangle_count());
         let mut tri_surface = Vec::with_capacity(scene.triangle_count());
@@ -189,12 +187,6 @@ impl PhotonScene {
             };
             for t in &m.indices {
                 let pd = super::mesh::source_triangle(m, t);
-                let p = pd.map(|v| Vec3A::new(v.x as f32, v.y as f32, v.z as f32));
-                tris.push(Triangle {
-                    v0: p[0],
-                    v1: p[1],
-                    v2: p[2],
-                });
                 tri_normal.push((pd[1] - pd[0]).cross(pd[2] - pd[0]).normalize_or_zero());
                 tri_verts.push(pd);
                 tri_surface.push(s);
@@ -209,7 +201,7 @@ impl PhotonScene {
             None => (DVec3::ZERO, 1.0, 1.0),
         };
         PhotonScene {
-            caster: build_caster(tris, accel),
+            caster: Box::new(SharedAccelCaster::build(scene, tri_verts.clone(), accel)),
             tri_verts,
             tri_normal,
             tri_surface,
