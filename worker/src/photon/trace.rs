@@ -5,13 +5,12 @@
 
 use std::f64::consts::PI;
 
-use glam::{DVec3, Vec3, Vec3A};
+use glam::{DVec3, Vec3};
 use glimpse_common::rng::{Pcg32, derive_seed};
 use glimpse_common::scene::{Material, Scene};
-use obvhs::triangle::Triangle;
 use rayon::prelude::*;
 
-use super::accel::{CwbvhCaster, RayCast};
+use super::accel::{AccelChoice, RayCast, SharedAccelCaster};
 use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_sparse};
 use super::emit::{EmitterTable, basis, cosine_dir};
 use super::mesh::LightingMesh;
@@ -168,7 +167,11 @@ pub struct PhotonScene {
 impl PhotonScene {
     /// Build from a posed scene (world space at the frame's time).
     pub fn build(scene: &Scene) -> Self {
-        let mut tris = Vec::with_capacity(scene.triangle_count());
+        Self::build_with(scene, AccelChoice::default())
+    }
+
+    /// [`Self::build`] with a choice of BVH layout.
+    pub fn build_with(scene: &Scene, accel: AccelChoice) -> Self {
         let mut tri_verts = Vec::with_capacity(scene.triangle_count());
         let mut tri_normal = Vec::with_capacity(scene.triangle_count());
         let mut tri_surface = Vec::with_capacity(scene.triangle_count());
@@ -184,12 +187,6 @@ impl PhotonScene {
             };
             for t in &m.indices {
                 let pd = super::mesh::source_triangle(m, t);
-                let p = pd.map(|v| Vec3A::new(v.x as f32, v.y as f32, v.z as f32));
-                tris.push(Triangle {
-                    v0: p[0],
-                    v1: p[1],
-                    v2: p[2],
-                });
                 tri_normal.push((pd[1] - pd[0]).cross(pd[2] - pd[0]).normalize_or_zero());
                 tri_verts.push(pd);
                 tri_surface.push(s);
@@ -204,13 +201,27 @@ impl PhotonScene {
             None => (DVec3::ZERO, 1.0, 1.0),
         };
         PhotonScene {
-            caster: Box::new(CwbvhCaster::build(tris)),
+            caster: Box::new(SharedAccelCaster::build(scene, tri_verts.clone(), accel)),
             tri_verts,
             tri_normal,
             tri_surface,
             surfaces,
             emitters: EmitterTable::build(scene, centre, radius),
             epsilon: 1e-5 * diag,
+        }
+    }
+
+    /// Build frame time `t` of an animated scene: pose it, then build (BVH rebuilt per frame;
+    /// refitting is a later optimisation).
+    pub fn build_posed(
+        scene: &Scene,
+        animation: &glimpse_common::animation::SceneAnimation,
+        t: f32,
+    ) -> Self {
+        if animation.is_static() {
+            Self::build(scene)
+        } else {
+            Self::build(&animation.pose_scene(scene, t))
         }
     }
 
