@@ -60,7 +60,7 @@ impl CacheKey {
         let camera = camera_bytes(inputs.camera);
         let frame = inputs.frame.to_le_bytes();
         let seed = inputs.seed.to_le_bytes();
-        fn opt<'k>(k: Option<&'k CacheKey>) -> &'k [u8] {
+        fn opt(k: Option<&CacheKey>) -> &[u8] {
             k.map_or(&b""[..], |k| k.0.as_bytes())
         }
         let mut parts: Vec<&[u8]> = vec![
@@ -360,5 +360,7 @@ pub fn free_bytes(path: &Path) -> Result<u64> {
     }
     // SAFETY: statvfs returned 0, so it filled the struct (and it was zeroed before).
     let stat = unsafe { stat.assume_init() };
+    // The field types differ between platforms (u32 on some), hence the casts.
+    #[allow(clippy::unnecessary_cast)]
     Ok((stat.f_bavail as u64).saturating_mul(stat.f_frsize as u64))
 }

@@ -211,7 +211,7 @@ pub fn decode_exr(path: &Path, bytes: &[u8]) -> Result<Frame> {
             .channel_data
             .list
             .iter()
-            .find(|c| c.name == Text::from(name))
+            .find(|c| c.name == *name)
             .ok_or_else(|| frame_error(path, format!("channel `{name}` is missing")))?;
         if ch.sample_data.len() != n {
             return Err(frame_error(

@@ -1,8 +1,33 @@
-//! `glimpse example` (being written).
+//! `glimpse example <scene> <dir>`: writes an example scene generated in code
+//! ([`glimpse_common::example`]) as glTF and prints the path of the `.gltf` file.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
 
 #[derive(Debug, clap::Args)]
-pub struct ExampleArgs {}
+pub struct ExampleArgs {
+    /// Which scene.
+    #[arg(value_enum)]
+    pub scene: ExampleScene,
+    /// Directory to write `<scene>.gltf` and `<scene>.bin` into (created if needed).
+    pub dir: PathBuf,
+}
 
-pub fn run(_args: ExampleArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`glimpse example` is not built yet")
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExampleScene {
+    /// The two-storey atrium of the README's walkthrough: arcades, glossy floor, mirrors, glass.
+    Atrium,
+    /// A small closed room with one ceiling light and every material class, for tests.
+    Room,
+}
+
+pub fn run(args: ExampleArgs) -> anyhow::Result<()> {
+    let path = match args.scene {
+        ExampleScene::Atrium => glimpse_common::example::write_atrium(&args.dir),
+        ExampleScene::Room => glimpse_common::example::write_room(&args.dir),
+    }
+    .with_context(|| format!("writing the example scene into {}", args.dir.display()))?;
+    println!("{}", path.display());
+    Ok(())
 }
