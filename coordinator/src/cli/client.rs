@@ -1051,17 +1051,15 @@ mod embedded {
 
     /// Per frame: already in the cache before this run (so the plan will not trace it).
     pub fn frames_already_cached(job: &JobFile, cache: &Path) -> anyhow::Result<Vec<bool>> {
-        let summary =
-            crate::jobspec::validate(&job.toml).map_err(|e| anyhow::anyhow!("job file: {e}"))?;
+        let summary = crate::jobspec::prepare(&job.toml, &job.base_dir)
+            .map_err(|e| anyhow::anyhow!("job file: {e}"))?;
         if summary.mode == "noop" {
             return Ok(vec![false; summary.frames as usize]);
         }
-        let base_dir = job.base_dir.display().to_string();
-        Ok((0..summary.frames)
-            .map(|f| {
-                let key = crate::plan::frame_key(&summary.canonical, &base_dir, f);
-                crate::plan::frame_in_cache(cache, &key)
-            })
+        Ok(summary
+            .frame_keys
+            .iter()
+            .map(|key| crate::plan::frame_in_cache(cache, key))
             .collect())
     }
 
