@@ -130,14 +130,139 @@ impl DisplaySpec {
     }
 }
 
-/// `[quality]`. Later issues add the walkthrough thresholds here (each an `Option` that
-/// overrides the preset's value).
+/// `[quality]`: the preset and the walkthrough thresholds (paper §4, render-spec B1–B8). Each
+/// threshold is an `Option` that overrides the preset's value; [`QualitySpec::walkthrough`]
+/// resolves them.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct QualitySpec {
     pub preset: QualityPreset,
+    /// Frames per initial walkthrough segment, N+1 (keyframes included; ≥ 2).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub initial_segment: Option<u32>,
+    /// Split a segment when the AQM global measure at its middle frame exceeds this, percent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub split_threshold_pct: Option<f64>,
+    /// Mask (a): pixels whose flow is slower than this are ray traced, deg/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub slow_flow_deg_s: Option<f64>,
+    /// Mask (b) rule (i): a connected group of a specular object over this many JND selects it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub specular_jnd: Option<f64>,
+    /// Mask (b) rule (ii): more than this share (0..1) of its pixels over 1 JND selects it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub specular_fraction: Option<f64>,
+    /// Motion-compensated spatiotemporal antialiasing as the last step (B8).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub antialias: Option<bool>,
     /// `[quality.aqm]`.
     pub aqm: AqmParams,
+}
+
+/// The walkthrough thresholds after the preset and the overrides are applied.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WalkthroughQuality {
+    pub initial_segment: u32,
+    pub split_threshold_pct: f64,
+    pub slow_flow_deg_s: f64,
+    pub specular_jnd: f64,
+    pub specular_fraction: f64,
+    pub antialias: bool,
+}
+
+impl QualityPreset {
+    /// The preset's walkthrough thresholds. `balanced` is the seed's (25 frames, 10 %,
+    /// 0.5 deg/s, 2 JND, 25 %, antialiased); `draft` warps more and checks less; `final`
+    /// splits earlier and ray traces more.
+    pub fn walkthrough(self) -> WalkthroughQuality {
+        match self {
+            QualityPreset::Draft => WalkthroughQuality {
+                initial_segment: 33,
+                split_threshold_pct: 15.0,
+                slow_flow_deg_s: 0.3,
+                specular_jnd: 3.0,
+                specular_fraction: 0.4,
+                antialias: false,
+            },
+            QualityPreset::Balanced => WalkthroughQuality {
+                initial_segment: 25,
+                split_threshold_pct: 10.0,
+                slow_flow_deg_s: 0.5,
+                specular_jnd: 2.0,
+                specular_fraction: 0.25,
+                antialias: true,
+            },
+            QualityPreset::Final => WalkthroughQuality {
+                initial_segment: 17,
+                split_threshold_pct: 5.0,
+                slow_flow_deg_s: 0.8,
+                specular_jnd: 1.5,
+                specular_fraction: 0.15,
+                antialias: true,
+            },
+        }
+    }
+}
+
+impl QualitySpec {
+    /// The preset's walkthrough thresholds with every field set in the file overriding it.
+    pub fn walkthrough(&self) -> WalkthroughQuality {
+        let p = self.preset.walkthrough();
+        WalkthroughQuality {
+            initial_segment: self.initial_segment.unwrap_or(p.initial_segment),
+            split_threshold_pct: self.split_threshold_pct.unwrap_or(p.split_threshold_pct),
+            slow_flow_deg_s: self.slow_flow_deg_s.unwrap_or(p.slow_flow_deg_s),
+            specular_jnd: self.specular_jnd.unwrap_or(p.specular_jnd),
+            specular_fraction: self.specular_fraction.unwrap_or(p.specular_fraction),
+            antialias: self.antialias.unwrap_or(p.antialias),
+        }
+    }
+
+    /// Range checks of the walkthrough fields, naming the field (`quality.split_threshold_pct`).
+    fn validate(&self) -> Result<()> {
+        let bad = |field: &str, message: String| Err(Error::invalid(field, message));
+        if let Some(n) = self.initial_segment
+            && !(2..=MAX_FRAMES).contains(&n)
+        {
+            return bad(
+                "quality.initial_segment",
+                format!("must be in 2..={MAX_FRAMES} frames (keyframes included), got {n}"),
+            );
+        }
+        if let Some(v) = self.split_threshold_pct
+            && !(v.is_finite() && v > 0.0 && v <= 100.0)
+        {
+            return bad(
+                "quality.split_threshold_pct",
+                format!("must be a percentage in (0, 100], got {v}"),
+            );
+        }
+        if let Some(v) = self.slow_flow_deg_s
+            && !(v.is_finite() && v >= 0.0)
+        {
+            return bad(
+                "quality.slow_flow_deg_s",
+                format!("must be a finite speed >= 0 deg/s, got {v}"),
+            );
+        }
+        if let Some(v) = self.specular_jnd
+            && !(v.is_finite() && v > 0.0 && v <= 19.0)
+        {
+            return bad(
+                "quality.specular_jnd",
+                format!("must be in (0, 19] JND, got {v}"),
+            );
+        }
+        if let Some(v) = self.specular_fraction
+            && !(v.is_finite() && (0.0..=1.0).contains(&v))
+        {
+            return bad(
+                "quality.specular_fraction",
+                format!("must be a share in [0, 1], got {v}"),
+            );
+        }
+        Ok(())
+    }
 }
 
 /// `[photons]`: photon tracing settings. Empty for now; the photon issue adds its fields
@@ -345,6 +470,7 @@ impl JobSpec {
                 return invalid(field, format!("must be a positive number, got {v}"));
             }
         }
+        self.quality.validate()?;
         let r = &self.render;
         if r.spp == 0 || r.spp > 65_536 {
             return invalid("render.spp", format!("must be in 1..=65536, got {}", r.spp));

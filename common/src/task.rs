@@ -21,6 +21,78 @@ pub enum TaskParams {
     },
     /// Does nothing (dispatch benchmark).
     Noop,
+
+    // ---- Walkthrough mode (paper §4, render-spec B1–B8) ----------------------------------
+    /// Evaluate walkthrough segment (k0 … k1) at its middle frame `mid`: warp both ray-traced
+    /// keyframes (cache keys `key_k0`, `key_k1`) to `mid`, mask (a) slow flow, (b) specular
+    /// objects (decided here, once per segment), (c) holes, run the AQM on the two predictions
+    /// and report the global measure. Measures: see [`walk_measures`]; the worker may store its
+    /// detailed evaluation (JSON) under `output_key`.
+    EvaluateSegment {
+        k0: u32,
+        k1: u32,
+        mid: u32,
+        key_k0: String,
+        key_k1: String,
+        output_key: String,
+    },
+    /// Assemble in-between `frame` of segment (k0 … k1) from the two ray-traced keyframes:
+    /// warp, composite, ray trace exactly the masked pixels (slow flow, the segment's selected
+    /// `specular_objects`, holes), composite them in; store the frame under `output_key`.
+    /// Measures: [`walk_measures`] pixel counts per reason.
+    AssembleInbetween {
+        frame: u32,
+        k0: u32,
+        k1: u32,
+        key_k0: String,
+        key_k1: String,
+        specular_objects: Vec<u32>,
+        output_key: String,
+    },
+    /// Motion-compensated spatiotemporal antialiasing (B8) of `frame` (cache key `key`) with
+    /// its finished neighbours `neighbour_keys` = frames `first_frame ..` in order (the frame
+    /// itself included); the filtered frame goes to `output_key`.
+    Antialias {
+        frame: u32,
+        key: String,
+        first_frame: u32,
+        neighbour_keys: Vec<String>,
+        output_key: String,
+    },
+}
+
+/// Names of the [`TaskOutcome::measures`] the walkthrough tasks report.
+pub mod walk_measures {
+    /// AQM global measure at the middle frame, % of pixels (B6).
+    pub const D_GLOBAL: &str = "d_global";
+    /// Pixels of the frame ray traced (or, for an evaluation, masked) for slow flow (a).
+    pub const SLOW_PX: &str = "slow_px";
+    /// … for a selected specular object (b).
+    pub const SPECULAR_PX: &str = "specular_px";
+    /// … for holes (c).
+    pub const HOLES_PX: &str = "holes_px";
+    /// … for item-buffer validation failures (reported with holes as IBR occlusions).
+    pub const VALIDATION_PX: &str = "validation_px";
+    /// Pixels taken from the warps.
+    pub const IBR_PX: &str = "ibr_px";
+    /// Pixels of the frame.
+    pub const TOTAL_PX: &str = "total_px";
+    /// 1 if the specular test ran (the middle frame shows a specular material), else 0.
+    pub const SPECULAR_TESTED: &str = "specular_tested";
+    /// Prefix of one measure per selected specular object: `specular_object.<id>` = 1 for
+    /// rule (i) (a group over 2 JND), 2 for rule (ii) (share over 1 JND).
+    pub const SPECULAR_OBJECT_PREFIX: &str = "specular_object.";
+
+    /// The selected specular object ids of an evaluation outcome, ascending.
+    pub fn specular_objects(measures: &std::collections::BTreeMap<String, f64>) -> Vec<u32> {
+        let mut ids: Vec<u32> = measures
+            .keys()
+            .filter_map(|k| k.strip_prefix(SPECULAR_OBJECT_PREFIX)?.parse().ok())
+            .collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids
+    }
 }
 
 /// What a finished task reports; serialised into `CompleteTaskRequest.result_json`.

@@ -165,6 +165,15 @@ impl Executor {
                 &output_key,
                 cancel,
             ),
+            // Walkthrough task bodies: `crate::walkthrough` (dispatch not wired yet).
+            TaskParams::EvaluateSegment { .. }
+            | TaskParams::AssembleInbetween { .. }
+            | TaskParams::Antialias { .. } => {
+                Err(RunError::Kernel(KernelError::permanent(format!(
+                    "task {}: walkthrough tasks are not wired into the worker daemon yet",
+                    task.task_id
+                ))))
+            }
         }
     }
 
