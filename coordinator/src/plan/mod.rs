@@ -9,6 +9,7 @@
 
 mod full;
 mod noop;
+mod walkthrough;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -17,6 +18,7 @@ use glimpse_common::task::{TaskOutcome, TaskParams};
 
 pub use full::{FullPlan, frame_in_cache};
 pub use noop::NoopPlan;
+pub use walkthrough::{WalkState, WalkthroughPlan};
 
 use crate::jobspec::JobSummary;
 use crate::model::{Decision, JobRecord, TaskKind, TaskRecord};
@@ -82,6 +84,7 @@ pub trait Plan: Send + Sync {
 pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
     match mode {
         "noop" => Arc::new(NoopPlan),
+        "walkthrough" => Arc::new(WalkthroughPlan),
         _ => Arc::new(FullPlan),
     }
 }
