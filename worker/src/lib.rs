@@ -13,4 +13,5 @@ pub mod aqm;
 pub mod daemon;
 pub mod photon;
 pub mod render;
+pub mod walkthrough;
 pub mod warp;

@@ -1,0 +1,296 @@
+//! Worker-side bodies of the walkthrough tasks (paper §4.1, render-spec B1–B8), built from the
+//! kernels in [`crate::warp`], [`crate::aqm`] and [`crate::render`]; the daemon dispatches
+//! `TaskParams::{EvaluateSegment, AssembleInbetween, Antialias}` to them after loading the
+//! frames from the cache.
+//!
+//! * [`evaluate_segment`] — both ray-traced keyframes warped to the middle frame, holes filled
+//!   identically, the AQM on the two predictions with the middle frame's pixel flow, masks in
+//!   the paper's order (a) slow flow → (b) specular objects (decided here, once per segment) →
+//!   (c) holes, and the global measure that decides a split.
+//! * [`assemble_inbetween_frame`] — the final in-between: both keyframes warped and composited,
+//!   exactly the union of the masks ray traced with `render_masked`, composited in.
+//! * [`antialias_frame`] — motion-compensated filtering of a finished frame with its neighbours.
+
+use std::collections::BTreeMap;
+
+use glimpse_common::aqm_params::AqmParams;
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::{Frame, PixelMask};
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::task::walk_measures as m;
+
+use crate::aqm::{self, ImageRef, VelocityMap};
+use crate::render::Renderer;
+use crate::warp::antialias::{AntialiasParams, motion_compensated_filter};
+use crate::warp::composite::CompositeParams;
+use crate::warp::flow::{near_plane, pixel_speed_deg_s};
+use crate::warp::masks::{
+    self, InbetweenMasks, MaskParams, ReasonCounts, SpecularSelection, global_measure,
+    has_specular_pixels, select_specular_objects, slow_mask,
+};
+use crate::warp::reproject::{WarpParams, same_camera};
+use crate::warp::{aqm_inputs, predict_inbetween};
+
+/// Everything the walkthrough tasks take from the job.
+#[derive(Clone, Debug)]
+pub struct WalkParams {
+    pub masks: MaskParams,
+    pub warp: WarpParams,
+    pub composite: CompositeParams,
+    pub aqm: AqmParams,
+    /// Frame rate of the job.
+    pub fps: f64,
+    /// Pixels per degree of the viewing conditions (`DisplaySpec::pixels_per_degree`).
+    pub ppd: f64,
+}
+
+/// The cameras around a target frame (pixel flow needs j−1 and j+1; `None` at sequence ends).
+#[derive(Clone, Copy, Debug)]
+pub struct Neighbours<'a> {
+    pub camera: &'a Camera,
+    pub prev: Option<&'a Camera>,
+    pub next: Option<&'a Camera>,
+}
+
+/// The result of evaluating a segment at its middle frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SegmentEvaluation {
+    /// AQM global measure, % (B6).
+    pub d_global: f64,
+    /// Masked pixels at the middle frame per reason (disjoint, priority a → b → c).
+    pub counts: ReasonCounts,
+    /// Whether the specular test ran (the middle frame shows a specular material).
+    pub specular_tested: bool,
+    pub specular: SpecularSelection,
+    /// The warps and the AQM were skipped: all three cameras are equal.
+    pub static_camera: bool,
+}
+
+impl SegmentEvaluation {
+    /// The `TaskOutcome::measures` the plan reads (`glimpse_common::task::walk_measures`).
+    pub fn measures(&self) -> BTreeMap<String, f64> {
+        let mut out = BTreeMap::new();
+        out.insert(m::D_GLOBAL.into(), self.d_global);
+        out.insert(m::SLOW_PX.into(), self.counts.slow as f64);
+        out.insert(m::SPECULAR_PX.into(), self.counts.specular as f64);
+        out.insert(m::HOLES_PX.into(), self.counts.holes as f64);
+        out.insert(m::VALIDATION_PX.into(), self.counts.validation as f64);
+        out.insert(m::IBR_PX.into(), self.counts.ibr as f64);
+        out.insert(m::TOTAL_PX.into(), self.counts.total() as f64);
+        out.insert(
+            m::SPECULAR_TESTED.into(),
+            f64::from(u8::from(self.specular_tested)),
+        );
+        for d in &self.specular.decisions {
+            if let Some(reason) = d.reason {
+                let code = match reason {
+                    masks::SpecularReason::GroupOverJnd => 1.0,
+                    masks::SpecularReason::FractionOver1Jnd => 2.0,
+                };
+                out.insert(
+                    format!("{}{}", m::SPECULAR_OBJECT_PREFIX, d.object_id),
+                    code,
+                );
+            }
+        }
+        out
+    }
+}
+
+/// Per-reason pixel counts of one assembled frame (Table 1).
+pub type FrameStats = ReasonCounts;
+
+fn speed(item: &Frame, cams: &Neighbours<'_>, p: &WalkParams) -> Vec<f32> {
+    pixel_speed_deg_s(
+        cams.camera,
+        &item.depth,
+        cams.prev,
+        cams.next,
+        p.fps,
+        p.ppd,
+        near_plane(&item.depth, p.warp.near_rel),
+    )
+}
+
+/// Nearest-neighbour resampling of a map from the AQM's working size to the frame's.
+fn to_frame_size(map: &[f32], mw: usize, mh: usize, w: usize, h: usize) -> Vec<f32> {
+    if mw == w && mh == h {
+        return map.to_vec();
+    }
+    let mut out = vec![0.0; w * h];
+    for y in 0..h {
+        let sy = (y * mh / h).min(mh.saturating_sub(1));
+        for x in 0..w {
+            let sx = (x * mw / w).min(mw.saturating_sub(1));
+            out[y * w + x] = map.get(sy * mw + sx).copied().unwrap_or(0.0);
+        }
+    }
+    out
+}
+
+/// Evaluate segment (k0 … k1) at its middle frame `mid` (B1, B5, B6).
+pub fn evaluate_segment(
+    renderer: &Renderer,
+    k0: &Frame,
+    k1: &Frame,
+    mid: Neighbours<'_>,
+    params: &WalkParams,
+) -> Result<SegmentEvaluation, String> {
+    let (w, h) = (mid.camera.width, mid.camera.height);
+    let n = w as usize * h as usize;
+    if same_camera(&k0.camera, mid.camera) && same_camera(&k1.camera, mid.camera) {
+        let mut counts = ReasonCounts::default();
+        counts.ibr = n as u64;
+        return Ok(SegmentEvaluation {
+            d_global: 0.0,
+            counts,
+            specular_tested: false,
+            specular: SpecularSelection::default(),
+            static_camera: true,
+        });
+    }
+    let item = renderer
+        .item_buffer(mid.camera)
+        .map_err(|e| format!("item buffer of the middle frame: {e}"))?;
+    let inputs = aqm_inputs(k0, k1, mid.camera, &params.warp);
+    let speed = speed(&item, &mid, params);
+    let slow = slow_mask(&speed, w, h, params.masks.slow_flow_deg_s);
+    // The AQM's velocity input: the middle frame's pixel flow, deg/s.
+    let velocity: VelocityMap = aqm::pixel_flow(
+        &item.depth,
+        mid.camera,
+        mid.prev,
+        mid.next,
+        None,
+        params.fps,
+        params.ppd,
+    );
+    let report = aqm::compare(
+        &ImageRef::rgb(w as usize, h as usize, &inputs.from_start),
+        &ImageRef::rgb(w as usize, h as usize, &inputs.from_end),
+        Some(&velocity),
+        None,
+        &params.aqm,
+    )
+    .map_err(|e| format!("AQM of the middle frame: {e}"))?;
+    let pmap = to_frame_size(
+        &report.p_map,
+        report.width,
+        report.height,
+        w as usize,
+        h as usize,
+    );
+    let specular_tested = has_specular_pixels(&item);
+    let specular = if specular_tested {
+        select_specular_objects(&pmap, &item, &slow, &params.masks)
+    } else {
+        SpecularSelection::default()
+    };
+    let spec_mask = specular.mask(&item);
+    let built = InbetweenMasks::build(&slow, &spec_mask, &inputs.holes, &PixelMask::empty(w, h));
+    let d_global = global_measure(&pmap, &built.ray_trace, params.masks.split_denominator);
+    Ok(SegmentEvaluation {
+        d_global,
+        counts: built.counts,
+        specular_tested,
+        specular,
+        static_camera: false,
+    })
+}
+
+/// Pixels of the objects `ids` in an item buffer.
+fn object_mask(item: &Frame, ids: &[u32]) -> PixelMask {
+    let mut mask = PixelMask::empty(item.width(), item.height());
+    if ids.is_empty() {
+        return mask;
+    }
+    for (i, id) in item.object_id.iter().enumerate() {
+        if ids.binary_search(id).is_ok() {
+            mask.set(i, true);
+        }
+    }
+    mask
+}
+
+/// In-between `j` (0 < j < n) of segment (k0 … k0+n) with camera `cams.camera` (B1, B4, B5,
+/// B7): both ray-traced keyframes warped and composited, validated against the frame's item
+/// buffer, the union of masks (a) slow flow, (b) the segment's `specular_objects`, (c) holes
+/// and validation failures ray traced with `render_masked` (`settings`, `seed` = the frame's
+/// seed, as for a full render, so traced pixels match it bit for bit) and composited in.
+#[allow(clippy::too_many_arguments)]
+pub fn assemble_inbetween_frame(
+    renderer: &Renderer,
+    settings: &RenderSettings,
+    seed: u64,
+    k0: &Frame,
+    k1: &Frame,
+    j: u32,
+    n: u32,
+    cams: Neighbours<'_>,
+    specular_objects: &[u32],
+    params: &WalkParams,
+) -> Result<(Frame, FrameStats), String> {
+    let camera = cams.camera;
+    let (w, h) = (camera.width, camera.height);
+    if same_camera(&k0.camera, camera) && same_camera(&k1.camera, camera) {
+        // Static camera: the frame is the keyframe (B3.6 identity shortcut).
+        let mut stats = ReasonCounts::default();
+        stats.ibr = k0.pixel_count() as u64;
+        return Ok((k0.clone(), stats));
+    }
+    let item = renderer
+        .item_buffer(camera)
+        .map_err(|e| format!("item buffer of frame: {e}"))?;
+    let comp = predict_inbetween(
+        k0,
+        k1,
+        camera,
+        j,
+        n,
+        Some(&item),
+        &params.warp,
+        &params.composite,
+    );
+    let speed = speed(&item, &cams, params);
+    let slow = slow_mask(&speed, w, h, params.masks.slow_flow_deg_s);
+    let mut ids = specular_objects.to_vec();
+    ids.sort_unstable();
+    let spec = object_mask(&item, &ids);
+    let built = InbetweenMasks::build(&slow, &spec, &comp.holes, &comp.validation);
+    let mut traced = comp.to_frame();
+    renderer
+        .render_masked(camera, settings, seed, &built.ray_trace, &mut traced)
+        .map_err(|e| format!("masked ray trace: {e}"))?;
+    let frame = crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
+        .map_err(|e| e.to_string())?;
+    Ok((frame, built.counts))
+}
+
+/// The `TaskOutcome::measures` of an assembled in-between.
+pub fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
+    [
+        (m::SLOW_PX, stats.slow),
+        (m::SPECULAR_PX, stats.specular),
+        (m::HOLES_PX, stats.holes),
+        (m::VALIDATION_PX, stats.validation),
+        (m::IBR_PX, stats.ibr),
+        (m::TOTAL_PX, stats.total()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v as f64))
+    .collect()
+}
+
+/// Antialias `frames[k]` with its neighbours in `frames` (consecutive finished frames; B8).
+pub fn antialias_frame(frames: &[&Frame], k: usize, params: &AntialiasParams) -> Option<Frame> {
+    let centre = *frames.get(k)?;
+    let radiance = motion_compensated_filter(frames, k, params);
+    let mut out = centre.clone();
+    if radiance.len() == out.radiance.len() {
+        out.radiance = radiance;
+    }
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,265 @@
+//! The walkthrough task bodies on a small scene built in code (64×48, sideways camera motion).
+
+use std::sync::Arc;
+
+use glam::{DVec3, Vec3};
+use glimpse_common::scene::{Material, PunctualLight, Scene};
+
+use super::*;
+use crate::render::scenes::{SceneBuilder, column, quad, sphere};
+
+fn scene() -> Scene {
+    let mut b = SceneBuilder::new();
+    let floor = b.material(Material {
+        base_color: [0.6, 0.55, 0.5],
+        roughness: 0.9,
+        ..Default::default()
+    });
+    let wall = b.material(Material {
+        base_color: [0.3, 0.5, 0.7],
+        roughness: 0.9,
+        ..Default::default()
+    });
+    let metal = b.material(Material {
+        base_color: [0.9, 0.8, 0.6],
+        metallic: 1.0,
+        roughness: 0.1,
+        ..Default::default()
+    });
+    b.mesh(
+        "floor",
+        floor,
+        quad(Vec3::ZERO, Vec3::X * 6.0, Vec3::NEG_Z * 6.0),
+    );
+    b.mesh(
+        "wall",
+        wall,
+        quad(Vec3::new(0.0, 3.0, -4.0), Vec3::X * 6.0, Vec3::Y * 3.0),
+    );
+    b.mesh(
+        "col1",
+        wall,
+        column(Vec3::new(-1.0, 0.0, -1.0), 0.3, 2.5, 16, 2),
+    );
+    b.mesh(
+        "col2",
+        floor,
+        column(Vec3::new(1.2, 0.0, -2.0), 0.3, 2.5, 16, 2),
+    );
+    b.mesh("ball", metal, sphere(Vec3::new(0.2, 0.6, 0.0), 0.6, 24, 12));
+    b.light(PunctualLight::Point {
+        position: Vec3::new(1.0, 4.0, 3.0),
+        intensity: [40.0, 40.0, 40.0],
+        range: None,
+    });
+    b.build()
+}
+
+fn camera(x: f64) -> Camera {
+    Camera::look_at(
+        DVec3::new(x, 1.5, 4.0),
+        DVec3::new(x, 1.0, -2.0),
+        DVec3::Y,
+        50.0,
+        64,
+        48,
+    )
+    .unwrap()
+}
+
+fn params() -> WalkParams {
+    WalkParams {
+        masks: MaskParams::default(),
+        warp: WarpParams::default(),
+        composite: CompositeParams::default(),
+        aqm: AqmParams::default(),
+        fps: 25.0,
+        ppd: glimpse_common::job::DisplaySpec::default().pixels_per_degree(64),
+    }
+}
+
+struct Fixture {
+    renderer: Renderer,
+    settings: RenderSettings,
+}
+
+fn fixture() -> Fixture {
+    Fixture {
+        renderer: Renderer::new(Arc::new(scene())).unwrap(),
+        settings: RenderSettings::default(),
+    }
+}
+
+const SEED: u64 = 7;
+
+fn psnr(a: &Frame, b: &Frame) -> f64 {
+    let mut se = 0.0f64;
+    for (p, q) in a.radiance.iter().zip(&b.radiance) {
+        for c in 0..3 {
+            let (x, y) = (p[c].clamp(0.0, 1.0) as f64, q[c].clamp(0.0, 1.0) as f64);
+            se += (x - y) * (x - y);
+        }
+    }
+    let mse = se / (3.0 * a.radiance.len() as f64);
+    if mse == 0.0 {
+        f64::INFINITY
+    } else {
+        10.0 * (1.0 / mse).log10()
+    }
+}
+
+/// Frame `f` of a sideways move over `frames` frames, 0.05 m per frame.
+fn cam_at(f: u32) -> Camera {
+    camera(f as f64 * 0.05)
+}
+
+#[test]
+fn a_static_camera_gives_no_difference_and_no_traced_pixels() {
+    let fx = fixture();
+    let c = camera(0.0);
+    let key = fx.renderer.render(&c, &fx.settings, SEED).unwrap();
+    let mid = Neighbours {
+        camera: &c,
+        prev: Some(&c),
+        next: Some(&c),
+    };
+    let eval = evaluate_segment(&fx.renderer, &key, &key, mid, &params()).unwrap();
+    assert_eq!(eval.d_global, 0.0);
+    assert!(eval.static_camera);
+    assert_eq!(eval.counts.ray_traced(), 0);
+    let (frame, stats) = assemble_inbetween_frame(
+        &fx.renderer,
+        &fx.settings,
+        SEED,
+        &key,
+        &key,
+        1,
+        2,
+        mid,
+        &[],
+        &params(),
+    )
+    .unwrap();
+    assert_eq!(frame, key);
+    assert_eq!(stats.ray_traced(), 0);
+}
+
+#[test]
+fn an_inbetween_is_complete_and_close_to_the_full_render() {
+    let fx = fixture();
+    let p = params();
+    let (n, j) = (4u32, 2u32);
+    let k0 = fx.renderer.render(&cam_at(0), &fx.settings, SEED).unwrap();
+    let k1 = fx.renderer.render(&cam_at(n), &fx.settings, SEED).unwrap();
+    let (cp, cj, cn) = (cam_at(j - 1), cam_at(j), cam_at(j + 1));
+    let cams = Neighbours {
+        camera: &cj,
+        prev: Some(&cp),
+        next: Some(&cn),
+    };
+    let eval = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
+    assert!(!eval.static_camera);
+    assert!((0.0..=100.0).contains(&eval.d_global), "{}", eval.d_global);
+    assert_eq!(eval.counts.total(), 64 * 48);
+    assert!(
+        eval.specular_tested,
+        "the metal ball is a specular candidate"
+    );
+    let measures = eval.measures();
+    assert_eq!(measures[m::D_GLOBAL], eval.d_global);
+    let spec = glimpse_common::task::walk_measures::specular_objects(&measures);
+    assert_eq!(spec, eval.specular.selected_ids());
+
+    let (frame, stats) = assemble_inbetween_frame(
+        &fx.renderer,
+        &fx.settings,
+        SEED,
+        &k0,
+        &k1,
+        j,
+        n,
+        cams,
+        &spec,
+        &p,
+    )
+    .unwrap();
+    assert_eq!(stats.total(), 64 * 48);
+    assert!(stats.ibr > 0, "some pixels come from the warps: {stats:?}");
+    assert!(
+        frame
+            .radiance
+            .iter()
+            .all(|c| c.iter().all(|v| v.is_finite() && *v >= 0.0))
+    );
+    let full = fx.renderer.render(&cj, &fx.settings, SEED).unwrap();
+    assert_eq!(frame.object_id, full.object_id, "ids from the item buffer");
+    let db = psnr(&frame, &full);
+    assert!(
+        db > 28.0,
+        "in-between vs full render: {db:.1} dB ({stats:?})"
+    );
+    // A warp from far keyframes is worse than from near ones, and neither is exact.
+    assert!(db.is_finite());
+
+    // Determinism: the same inputs give the same frame bit for bit.
+    let (again, stats2) = assemble_inbetween_frame(
+        &fx.renderer,
+        &fx.settings,
+        SEED,
+        &k0,
+        &k1,
+        j,
+        n,
+        cams,
+        &spec,
+        &p,
+    )
+    .unwrap();
+    assert_eq!(again, frame);
+    assert_eq!(stats2, stats);
+    let eval2 = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
+    assert_eq!(eval2, eval);
+}
+
+#[test]
+fn selecting_every_pixel_specular_traces_the_full_frame_exactly() {
+    // Ray-traced pixels use the keyframe renderer's seed, so they match the full render.
+    let fx = fixture();
+    let p = params();
+    let k0 = fx.renderer.render(&cam_at(0), &fx.settings, SEED).unwrap();
+    let k1 = fx.renderer.render(&cam_at(2), &fx.settings, SEED).unwrap();
+    let (c0, c1, c2) = (cam_at(0), cam_at(1), cam_at(2));
+    let cams = Neighbours {
+        camera: &c1,
+        prev: Some(&c0),
+        next: Some(&c2),
+    };
+    let all_ids: Vec<u32> = (0..=10).collect();
+    let (frame, stats) = assemble_inbetween_frame(
+        &fx.renderer,
+        &fx.settings,
+        SEED,
+        &k0,
+        &k1,
+        1,
+        2,
+        cams,
+        &all_ids,
+        &p,
+    )
+    .unwrap();
+    let full = fx.renderer.render(&c1, &fx.settings, SEED).unwrap();
+    assert_eq!(stats.ibr, 0, "{stats:?}");
+    assert_eq!(frame.radiance, full.radiance);
+}
+
+#[test]
+fn antialiasing_a_static_sequence_is_the_identity() {
+    let fx = fixture();
+    let c = camera(0.0);
+    let key = fx.renderer.render(&c, &fx.settings, SEED).unwrap();
+    let frames = [&key, &key, &key];
+    let out = antialias_frame(&frames, 1, &AntialiasParams::default()).unwrap();
+    assert_eq!(out.radiance, key.radiance);
+    assert!(antialias_frame(&frames, 5, &AntialiasParams::default()).is_none());
+}
