@@ -139,11 +139,12 @@ pub fn evaluate_segment(
     let (w, h) = (mid.camera.width, mid.camera.height);
     let n = w as usize * h as usize;
     if same_camera(&k0.camera, mid.camera) && same_camera(&k1.camera, mid.camera) {
-        let mut counts = ReasonCounts::default();
-        counts.ibr = n as u64;
         return Ok(SegmentEvaluation {
             d_global: 0.0,
-            counts,
+            counts: ReasonCounts {
+                ibr: n as u64,
+                ..ReasonCounts::default()
+            },
             specular_tested: false,
             specular: SpecularSelection::default(),
             static_camera: true,
@@ -234,8 +235,10 @@ pub fn assemble_inbetween_frame(
     let (w, h) = (camera.width, camera.height);
     if same_camera(&k0.camera, camera) && same_camera(&k1.camera, camera) {
         // Static camera: the frame is the keyframe (B3.6 identity shortcut).
-        let mut stats = ReasonCounts::default();
-        stats.ibr = k0.pixel_count() as u64;
+        let stats = ReasonCounts {
+            ibr: k0.pixel_count() as u64,
+            ..ReasonCounts::default()
+        };
         return Ok((k0.clone(), stats));
     }
     let item = renderer

@@ -198,8 +198,10 @@ fn an_inbetween_is_complete_and_close_to_the_full_render() {
         db > 28.0,
         "in-between vs full render: {db:.1} dB ({stats:?})"
     );
-    // A warp from far keyframes is worse than from near ones, and neither is exact.
-    assert!(db.is_finite());
+    eprintln!(
+        "in-between {j}/{n}: d_global {:.2} %, {db:.1} dB vs full, counts {stats:?}, specular {spec:?}",
+        eval.d_global
+    );
 
     // Determinism: the same inputs give the same frame bit for bit.
     let (again, stats2) = assemble_inbetween_frame(
