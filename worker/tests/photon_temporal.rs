@@ -148,7 +148,10 @@ fn windows_shrink_next_to_a_moving_object() {
     let (accs, keys) = trace_frames(&scenes, &mesh, &settings(true), 40);
     let phi: Vec<f64> = accs.iter().map(|a| a.phi_y).collect();
     let barrier = barriers(&keys, &phi, &jumps);
-    assert!(barrier.iter().all(|b| !b), "continuous motion has no barrier");
+    assert!(
+        barrier.iter().all(|b| !b),
+        "continuous motion has no barrier"
+    );
     // The direct (first-hit) deposits: the moving cube's shadow and footprint are a strong,
     // local change.
     let data: Vec<FrameData> = accs.iter().map(|a| a.direct_data()).collect();
@@ -384,12 +387,23 @@ fn segments_merge_split_and_respect_barriers() {
     let data = frame_data(&acc, 10_000);
     let segs = segment_frames(&data, &vec![false; 60], &p, &SegmentParams::default());
     assert!(segs.iter().all(|s| s.len >= 8 && s.len < 16), "{segs:?}");
-    assert!(segs.iter().all(|s| s.k == s.start + s.len / 2 && s.fmax() == s.len));
+    assert!(
+        segs.iter()
+            .all(|s| s.k == s.start + s.len / 2 && s.fmax() == s.len)
+    );
     // One frame: one segment, K = 0.
     let acc = synthetic(1, 4, |_, _| 50);
     let data = frame_data(&acc, 10_000);
     let segs = segment_frames(&data, &[false], &p, &SegmentParams::default());
-    assert_eq!(segs, vec![Segment { start: 0, len: 1, k: 0, coverage: 1.0 }]);
+    assert_eq!(
+        segs,
+        vec![Segment {
+            start: 0,
+            len: 1,
+            k: 0,
+            coverage: 1.0
+        }]
+    );
 }
 
 trait Positions {
@@ -397,6 +411,9 @@ trait Positions {
 }
 impl<'a, I: Iterator<Item = &'a bool>> Positions for I {
     fn positions(self) -> Vec<usize> {
-        self.enumerate().filter(|(_, b)| **b).map(|(i, _)| i).collect()
+        self.enumerate()
+            .filter(|(_, b)| **b)
+            .map(|(i, _)| i)
+            .collect()
     }
 }

@@ -6,11 +6,11 @@
 use glam::{DQuat, DVec3};
 use glimpse_common::camera::Camera;
 use glimpse_common::frame::{Frame, MaterialClass, PixelMask};
-use glimpse_worker::warp::flow::pixel_speed_deg_s;
+use glimpse_worker::aqm::flow::pixel_flow;
 use glimpse_worker::warp::masks::{
     InbetweenMasks, MaskParams, SpecularReason, SplitDenominator, global_measure,
     has_specular_pixels, jnd_of_probability, probability_of_jnd, select_specular_objects,
-    should_split, slow_mask,
+    should_split, slow_mask, slow_mask_from_velocity,
 };
 
 #[test]
@@ -27,29 +27,31 @@ fn uniform_rotation_below_the_threshold_masks_everything_and_above_nothing() {
             rotation: cam.rotation * DQuat::from_rotation_y(a),
             ..cam
         };
-        let speed = pixel_speed_deg_s(
-            &cam,
+        let v = pixel_flow(
             &depth,
+            &cam,
             Some(&turn(-step)),
             Some(&turn(step)),
+            None,
             fps,
             ppd,
-            1e-6,
         );
         // Rotation: independent of depth, ≈ the angular rate at the image centre.
         let c = (h / 2 * w + w / 2) as usize;
-        assert!(
-            (speed[c] as f64 - deg_s).abs() < 0.01 * deg_s,
-            "{}",
-            speed[c]
-        );
-        let m = slow_mask(&speed, w, h, MaskParams::default().slow_flow_deg_s);
+        let centre = v.data[c][0].hypot(v.data[c][1]) as f64;
+        assert!((centre - deg_s).abs() < 0.01 * deg_s, "{centre}");
+        let m = slow_mask_from_velocity(&v, w, h, MaskParams::default().slow_flow_deg_s);
         let expected = if expect_all { (w * h) as usize } else { 0 };
         assert_eq!(m.count(), expected, "{deg_s} deg/s");
     }
     // A static camera is all slow (every pixel ray traced, unless the identity shortcut).
-    let still = pixel_speed_deg_s(&cam, &depth, Some(&cam), Some(&cam), fps, ppd, 1e-6);
-    assert_eq!(slow_mask(&still, w, h, 0.5).count(), (w * h) as usize);
+    let still = pixel_flow(&depth, &cam, Some(&cam), Some(&cam), None, fps, ppd);
+    assert_eq!(
+        slow_mask_from_velocity(&still, w, h, 0.5).count(),
+        (w * h) as usize
+    );
+    // Non-finite speeds count as slow (ray tracing is the safe side).
+    assert_eq!(slow_mask(&[f32::NAN, 1.0], 2, 1, 0.5).count(), 1);
 }
 
 /// A 10×10 item buffer: object 5 (glossy) on the left half, object 6 (diffuse) on the right.

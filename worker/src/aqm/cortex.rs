@@ -94,8 +94,7 @@ pub struct FilterBank {
 impl FilterBank {
     /// The cached bank for a padded `height × width` grid.
     pub fn get(height: usize, width: usize) -> Arc<FilterBank> {
-        static CACHE: OnceLock<Mutex<HashMap<(usize, usize), Arc<FilterBank>>>> =
-            OnceLock::new();
+        static CACHE: OnceLock<Mutex<HashMap<(usize, usize), Arc<FilterBank>>>> = OnceLock::new();
         let cache = CACHE.get_or_init(|| Mutex::new(HashMap::new()));
         if let Some(b) = cache
             .lock()
@@ -131,7 +130,11 @@ impl FilterBank {
                     let theta = fy.atan2(fx);
                     let mut rr = [0f32; 6];
                     for (k, v) in rr.iter_mut().enumerate().take(BANDS) {
-                        *v = if rho == 0.0 { 0.0 } else { dom(k + 1, rho) as f32 };
+                        *v = if rho == 0.0 {
+                            0.0
+                        } else {
+                            dom(k + 1, rho) as f32
+                        };
                     }
                     rr[5] = base(rho) as f32;
                     let mut ff = [0f32; 6];

@@ -181,7 +181,10 @@ mod tests {
         let big = [54.5400, 122.503, 197.370, 205.326, 112.272, 34.5664];
         for i in 0..6 {
             let r = rhos[i];
-            assert!(rel(daly_static(r, 0.0, 50.0, 1.0, 0.5, 0.0), l50[i]) < 1e-5, "{r}");
+            assert!(
+                rel(daly_static(r, 0.0, 50.0, 1.0, 0.5, 0.0), l50[i]) < 1e-5,
+                "{r}"
+            );
             assert!(rel(daly_static(r, 0.0, 100.0, 1.0, 0.5, 0.0), l100[i]) < 1e-5);
             assert!(rel(daly_static(r, 0.0, 50.0, 64.0, 0.5, 0.0), big[i]) < 1e-5);
         }

@@ -133,22 +133,18 @@ impl Fft2d {
             .zip(tmp.par_chunks_mut(half * ROWS_PER_TASK))
             .for_each(|(rows_in, rows_out)| {
                 with_scratch(self.scratch_len, |scratch| {
-                    for (row_in, row_out) in
-                        rows_in.chunks_mut(w).zip(rows_out.chunks_mut(half))
-                    {
+                    for (row_in, row_out) in rows_in.chunks_mut(w).zip(rows_out.chunks_mut(half)) {
                         // Lengths match by construction; realfft only errs on length.
                         let _ = self.r2c.process_with_scratch(row_in, row_out, scratch);
                     }
                 })
             });
         transpose(tmp, h, half, spectrum);
-        spectrum
-            .par_chunks_mut(h * ROWS_PER_TASK)
-            .for_each(|cols| {
-                with_scratch(self.scratch_len, |scratch| {
-                    self.col_fwd.process_with_scratch(cols, scratch)
-                })
-            });
+        spectrum.par_chunks_mut(h * ROWS_PER_TASK).for_each(|cols| {
+            with_scratch(self.scratch_len, |scratch| {
+                self.col_fwd.process_with_scratch(cols, scratch)
+            })
+        });
     }
 
     /// Inverse transform (unnormalised: the result is h·w times the true inverse).
@@ -158,22 +154,18 @@ impl Fft2d {
         assert_eq!(output.len(), h * w);
         assert_eq!(spectrum.len(), half * h);
         assert_eq!(tmp.len(), half * h);
-        spectrum
-            .par_chunks_mut(h * ROWS_PER_TASK)
-            .for_each(|cols| {
-                with_scratch(self.scratch_len, |scratch| {
-                    self.col_inv.process_with_scratch(cols, scratch)
-                })
-            });
+        spectrum.par_chunks_mut(h * ROWS_PER_TASK).for_each(|cols| {
+            with_scratch(self.scratch_len, |scratch| {
+                self.col_inv.process_with_scratch(cols, scratch)
+            })
+        });
         transpose(spectrum, half, h, tmp);
         let even = w % 2 == 0;
         tmp.par_chunks_mut(half * ROWS_PER_TASK)
             .zip(output.par_chunks_mut(w * ROWS_PER_TASK))
             .for_each(|(rows_in, rows_out)| {
                 with_scratch(self.scratch_len, |scratch| {
-                    for (row_in, row_out) in
-                        rows_in.chunks_mut(half).zip(rows_out.chunks_mut(w))
-                    {
+                    for (row_in, row_out) in rows_in.chunks_mut(half).zip(rows_out.chunks_mut(w)) {
                         // A C2R transform keeps the real part: the DC (and Nyquist) bins of
                         // a real signal are real, so drop their round-off imaginary parts.
                         row_in[0].im = 0.0;

@@ -46,7 +46,10 @@ mod tests {
             let got = response(l);
             assert!((got - r).abs() <= 1e-5 * r.max(1e-300), "R({l}) = {got}");
             let fast = response_f32(l as f32) as f64;
-            assert!((fast - r).abs() <= 2e-6 * r.max(1e-300), "fast R({l}) = {fast}");
+            assert!(
+                (fast - r).abs() <= 2e-6 * r.max(1e-300),
+                "fast R({l}) = {fast}"
+            );
         }
         assert!((log_slope(50.0) - 0.27664).abs() < 1e-5);
         assert_eq!(response(f64::NAN), 0.0);

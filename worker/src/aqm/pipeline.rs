@@ -336,12 +336,14 @@ impl PadGeometry {
     }
 
     fn pad<T: Copy + Send + Sync>(&self, src: &[T], out: &mut [T]) {
-        out.par_chunks_mut(self.wp).enumerate().for_each(|(y, row)| {
-            let sy = self.map_y[y] * self.w;
-            for (x, v) in row.iter_mut().enumerate() {
-                *v = src[sy + self.map_x[x]];
-            }
-        });
+        out.par_chunks_mut(self.wp)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let sy = self.map_y[y] * self.w;
+                for (x, v) in row.iter_mut().enumerate() {
+                    *v = src[sy + self.map_x[x]];
+                }
+            });
     }
 
     /// Padded index of crop row `y`, column 0.
@@ -506,7 +508,13 @@ impl<'a> Filt<'a> {
 }
 
 /// `dst = (src − sub) · filter / n` over the half spectrum (`sub` optional).
-fn apply_filter(dst: &mut [Complex], src: &[Complex], sub: Option<&[Complex]>, f: Filt<'_>, inv_n: f32) {
+fn apply_filter(
+    dst: &mut [Complex],
+    src: &[Complex],
+    sub: Option<&[Complex]>,
+    f: Filt<'_>,
+    inv_n: f32,
+) {
     dst.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, d)| {
         let r = ci * CHUNK..ci * CHUNK + d.len();
         let s = &src[r.clone()];
@@ -714,7 +722,9 @@ impl<'p> Channels<'p> {
                     let sc = &mut sc[..ba.len()];
                     sens.fill(ci * CHUNK, sc, inv_mu);
                     if with_diff {
-                        for ((o, &a), (&b, &f)) in d.iter_mut().zip(ba.iter()).zip(bb.iter().zip(sc.iter())) {
+                        for ((o, &a), (&b, &f)) in
+                            d.iter_mut().zip(ba.iter()).zip(bb.iter().zip(sc.iter()))
+                        {
                             *o = ((a - sub) * f - (b - sub) * f).abs();
                         }
                     }
@@ -762,7 +772,8 @@ impl<'p> Channels<'p> {
             Filt::channel(&bank, k, l),
             self.inv_n,
         );
-        self.plan.inverse(&mut self.spec, &mut self.buf_a, &mut self.tmp);
+        self.plan
+            .inverse(&mut self.spec, &mut self.buf_a, &mut self.tmp);
         self.ffts += 1;
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
@@ -773,7 +784,9 @@ impl<'p> Channels<'p> {
             let bnd = &band[p0..p0 + w];
             match te_crop {
                 Some(te) => {
-                    for (((x, &b), &f), &t) in xs.iter_mut().zip(bnd).zip(sc.iter()).zip(&te[c0..c0 + w]) {
+                    for (((x, &b), &f), &t) in
+                        xs.iter_mut().zip(bnd).zip(sc.iter()).zip(&te[c0..c0 + w])
+                    {
                         *x = b.abs() * f / t;
                     }
                 }

@@ -115,7 +115,11 @@ pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
     let channel = super::connect::channel(&config.coordinator, config.ca_cert.as_deref())?;
     let auth = BearerAuth::new(config.token.as_ref())?;
     let client = WorkerServiceClient::with_interceptor(channel, auth);
-    let executor = Arc::new(Executor::new(config.threads, &config.cache_dir, config.band_delay)?);
+    let executor = Arc::new(Executor::new(
+        config.threads,
+        &config.cache_dir,
+        config.band_delay,
+    )?);
     tracing::info!(
         coordinator = %config.coordinator,
         cache = %config.cache_dir.display(),

@@ -6,15 +6,12 @@
 //! the quaternion inverse and `tan` per call would dominate. The formulas are the camera's own
 //! (a test pins them to it).
 //!
-//! The pixel-flow speed in deg/s ([`pixel_speed_deg_s`]) is the one mask (a) needs. The AQM has
-//! its own velocity field (aqm-spec §4); both are the same B2 formula and should be merged into
-//! one function by whoever lands second.
+//! The pixel-flow *velocity* in deg/s (B2's |PF|, for mask (a) and the AQM) is
+//! [`crate::aqm::flow::pixel_flow`]: one implementation of that formula.
 
 use glam::{DMat3, DVec3};
 use glimpse_common::camera::Camera;
 use rayon::prelude::*;
-
-use super::reproject::same_camera;
 
 /// A camera with its projection constants precomputed.
 #[derive(Clone, Copy, Debug)]
@@ -154,57 +151,6 @@ pub fn displacement_field(
         .collect()
 }
 
-/// Pixel-flow speed |PF| of frame j in degrees per second (B2): ½(|Δ−| + |Δ+|)·fps/ppd, with
-/// Δ± the displacement into frames j±1 from frame j's depth. At sequence ends (or where one side
-/// is behind the camera) the available side is used; where neither is, the speed is 0, which
-/// sends the pixel to the ray tracer (the safe choice).
-pub fn pixel_speed_deg_s(
-    camera: &Camera,
-    depth: &[f32],
-    prev: Option<&Camera>,
-    next: Option<&Camera>,
-    fps: f64,
-    pixels_per_degree: f64,
-    near: f64,
-) -> Vec<f32> {
-    let from = CameraXform::new(camera);
-    // The same camera gives exactly zero flow (not a round-trip residue).
-    let xform = |c: Option<&Camera>| c.map(|c| (CameraXform::new(c), same_camera(camera, c)));
-    let (prev, next) = (xform(prev), xform(next));
-    let w = camera.width as usize;
-    let scale = if pixels_per_degree > 0.0 && fps.is_finite() && pixels_per_degree.is_finite() {
-        fps / pixels_per_degree
-    } else {
-        0.0
-    };
-    (0..depth.len())
-        .into_par_iter()
-        .map(|i| {
-            let (px, py) = ((i % w) as u32, (i / w) as u32);
-            let side = |to: &Option<(CameraXform, bool)>| -> Option<f64> {
-                let (to, same) = to.as_ref()?;
-                if *same {
-                    return (depth[i] > 0.0).then_some(0.0);
-                }
-                let q = from.reproject_pixel(px, py, depth[i], to, near)?;
-                let len = (q.x - (px as f64 + 0.5)).hypot(q.y - (py as f64 + 0.5));
-                len.is_finite().then_some(len)
-            };
-            let px_per_frame = match (side(&prev), side(&next)) {
-                (Some(a), Some(b)) => 0.5 * (a + b),
-                (Some(a), None) | (None, Some(a)) => a,
-                (None, None) => 0.0,
-            };
-            let speed = px_per_frame * scale;
-            if speed.is_finite() {
-                speed.min(f32::MAX as f64) as f32
-            } else {
-                0.0
-            }
-        })
-        .collect()
-}
-
 /// Near-plane distance for reprojecting a frame: `near_rel` × the largest finite depth in it
 /// (a stand-in for the scene diagonal of B2), never below 1e-9 m.
 pub fn near_plane(depth: &[f32], near_rel: f64) -> f64 {
@@ -253,11 +199,9 @@ mod tests {
     }
 
     #[test]
-    fn static_camera_has_zero_flow_and_sideways_shift_is_fb_over_d() {
+    fn sideways_shift_before_a_fronto_parallel_plane_is_fb_over_d() {
         let c = cam();
         let depth = vec![4.0f32; 64 * 48];
-        let speed = pixel_speed_deg_s(&c, &depth, Some(&c), Some(&c), 25.0, 30.0, 1e-6);
-        assert!(speed.iter().all(|&s| s == 0.0));
         let b = 0.05;
         let moved = Camera {
             position: c.position + b * c.right(),
@@ -270,10 +214,6 @@ mod tests {
             assert!((v[0] as f64 - expected).abs() < 1e-4, "{v:?} vs {expected}");
             assert!(v[1].abs() < 1e-4);
         }
-        // deg/s: |Δ| px/frame · fps / ppd, both sides equal.
-        let speed = pixel_speed_deg_s(&c, &depth, None, Some(&moved), 25.0, 30.0, 1e-6);
-        let want = expected.abs() * 25.0 / 30.0;
-        assert!(speed.iter().all(|&s| (s as f64 - want).abs() < 1e-3));
     }
 
     #[test]

@@ -16,6 +16,8 @@
 use std::collections::{BTreeMap, VecDeque};
 
 use glimpse_common::frame::{BACKGROUND_ID, Frame, PixelMask};
+
+use crate::aqm::flow::VelocityMap;
 use serde::{Deserialize, Serialize};
 
 /// Denominator of the global measure (B6).
@@ -72,6 +74,22 @@ pub fn jnd_of_probability(p: f64) -> f64 {
         0.0
     };
     ((1.0 - p).ln() / 0.25f64.ln()).max(0.0)
+}
+
+/// Mask (a) from the frame's pixel-flow velocity ([`crate::aqm::flow::pixel_flow`], deg/s):
+/// pixels slower than `threshold_deg_s`.
+pub fn slow_mask_from_velocity(
+    velocity: &VelocityMap,
+    width: u32,
+    height: u32,
+    threshold_deg_s: f64,
+) -> PixelMask {
+    let speed: Vec<f32> = velocity
+        .data
+        .iter()
+        .map(|v| (v[0] * v[0] + v[1] * v[1]).sqrt())
+        .collect();
+    slow_mask(&speed, width, height, threshold_deg_s)
 }
 
 /// Mask (a): pixels whose flow speed (deg/s) is below `threshold_deg_s`. A non-finite speed
