@@ -1,6 +1,13 @@
 //! Micro-benchmark of the 3D warp (not a timed test): a wall with a column, warped after a
 //! sideways camera step. Run it in release, on one core, with
 //! `cargo test --release -p glimpse-worker --test warp_bench -- --ignored --nocapture`.
+//!
+//! Measured 2026-12-12 on the shared 2-vCPU development VM (Xeon, load average ≈ 15 from other
+//! builds, so wall time is 3–4× the CPU time and caches are cold at every time slice):
+//! **≈ 420–490 ms of thread CPU per 1920×1080 warp on one core** (10 runs), i.e. ≈ 200 ns per
+//! pixel, about 8× the 50 ms goal. The profile is flat: building the projected samples and
+//! mesh connectivity ≈ 20 %, rasterising ≈ 40 %, point splats ≈ 8 %, resolving the winners
+//! ≈ 25 %, page faults on the ≈ 130 MB of fresh buffers ≈ 7 %. Not measured on an idle machine.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
