@@ -466,3 +466,41 @@ fn degenerate_inputs_do_not_panic_or_produce_nan() {
     garbage.radiance[3] = [1e30, 0.0, 0.0];
     assert_finite(&warp_frame(&garbage, &moved.with_size(40, 30), &general()));
 }
+
+#[test]
+fn the_mesh_alone_is_watertight_under_rotation_and_translation() {
+    // Without point splats, any crack between triangles would show as a hole inside the plane.
+    let scene = textured_plane_scene();
+    let cam = Camera::look_at(DVec3::ZERO, DVec3::NEG_Z, DVec3::Y, 50.0, 80, 60).unwrap();
+    let key = scene.render(&cam, 1);
+    let mesh_only = WarpParams {
+        point_splats: false,
+        ..WarpParams::default()
+    };
+    for (roll, shift, push) in [(0.3f64, 0.2, 0.0), (-0.05, -0.4, 1.5), (1.1, 0.0, -2.0)] {
+        let target = Camera {
+            position: DVec3::new(shift, 0.1, -push),
+            rotation: cam.rotation * DQuat::from_rotation_z(roll) * DQuat::from_rotation_y(0.04),
+            ..cam
+        };
+        let warped = warp_frame(&key, &target, &mesh_only);
+        assert_finite(&warped);
+        let truth = scene.render(&target, 1);
+        let mut inside = 0;
+        for y in 0..60u32 {
+            for x in 0..80u32 {
+                let i = (y * 80 + x) as usize;
+                let p = target.unproject(x as f64 + 0.5, y as f64 + 0.5, truth.depth[i] as f64);
+                let q = cam.project(p, 1e-6).unwrap();
+                // Strictly inside the keyframe's mesh (its outer samples are pixel centres).
+                if q.x < 0.6 || q.y < 0.6 || q.x > 79.4 || q.y > 59.4 {
+                    continue;
+                }
+                inside += 1;
+                assert!(!warped.holes.get(i), "crack at ({x},{y}), roll {roll}");
+                assert!(warped.stretch[i] > 0.0);
+            }
+        }
+        assert!(inside > 2000, "{inside}");
+    }
+}
