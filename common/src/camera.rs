@@ -137,7 +137,8 @@ impl Camera {
     pub fn project(&self, point: DVec3, near: f64) -> Option<Projected> {
         let local = self.rotation.inverse() * (point - self.position);
         let depth = -local.z;
-        if !(depth > near) {
+        // NaN depth (degenerate input) is behind the camera too.
+        if depth.is_nan() || depth <= near {
             return None;
         }
         let f = self.focal_px();
@@ -153,7 +154,7 @@ impl Camera {
     pub fn project_direction(&self, dir: DVec3) -> Option<Projected> {
         let local = self.rotation.inverse() * dir;
         let depth = -local.z;
-        if !(depth > 1e-12) {
+        if depth.is_nan() || depth <= 1e-12 {
             return None;
         }
         let f = self.focal_px();
