@@ -55,7 +55,12 @@ fn photons_per_cpu_second() {
         .iter()
         .enumerate()
         .map(|(i, w)| {
-            let p = [w.positions[0], w.positions[3], w.positions[2], w.positions[1]];
+            let p = [
+                w.positions[0],
+                w.positions[3],
+                w.positions[2],
+                w.positions[1],
+            ];
             grid(&w.name, i as u32 + 1, p, 68)
         })
         .collect();
@@ -76,6 +81,36 @@ fn photons_per_cpu_second() {
         ..Default::default()
     };
     let mesh = LightingMesh::build(&scene, &MeshParams::default());
+    // `PHOTON_BENCH_OBJ=path/to/kitchen.obj` (e.g. obvhs's assets/kitchen.obj.zst, unpacked
+    // outside the repo): the scene crates-notes §3.2 measured, with a point light at the centre.
+    if let Some(path) = std::env::var_os("PHOTON_BENCH_OBJ") {
+        let mut scene = glimpse_common::scene::load(
+            std::path::Path::new(&path),
+            &glimpse_common::scene::LoadOptions::default(),
+        )
+        .or_else(|_| {
+            glimpse_common::scene::load(
+                std::path::Path::new(&path),
+                &glimpse_common::scene::LoadOptions {
+                    default_light: true,
+                },
+            )
+        })
+        .expect("load the OBJ");
+        let b = scene.bounds().unwrap();
+        scene.lights = vec![point_light((b.min + b.max) * 0.5, 20.0)];
+        for m in &mut scene.materials {
+            m.emission = [0.0; 3];
+            m.base_color = [0.6; 3];
+            m.mirror = false;
+            m.transmission = 0.0;
+            m.metallic = 0.0;
+            m.roughness = 1.0;
+        }
+        let mesh = LightingMesh::build(&scene, &MeshParams::default());
+        measure(&scene, &mesh, accel::AccelChoice::CwBvh);
+        return;
+    }
     if std::env::var_os("ROTATE").is_some() {
         let mut scene = scene.clone();
         let q = glam::Quat::from_euler(glam::EulerRot::XYZ, 0.3, 0.5, 0.7);
@@ -102,7 +137,10 @@ fn measure(scene: &Scene, mesh: &LightingMesh, accel: accel::AccelChoice) {
         batch_size: 1000,
         ..Default::default()
     };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     let batches = 100u32;
     let (cpu_ns, wall, segments) = pool.install(|| {
         let c0 = thread_cpu_ns().unwrap_or(0);
@@ -146,7 +184,12 @@ fn traversal_cost_probe() {
             .iter()
             .enumerate()
             .map(|(i, w)| {
-                let p = [w.positions[0], w.positions[3], w.positions[2], w.positions[1]];
+                let p = [
+                    w.positions[0],
+                    w.positions[3],
+                    w.positions[2],
+                    w.positions[1],
+                ];
                 grid(&w.name, i as u32 + 1, p, n)
             })
             .collect();

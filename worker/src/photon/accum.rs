@@ -34,10 +34,10 @@ impl ElemAccum {
     /// Add one deposit of weight `beta` at local corner weights `w` (Σw = 1). Each channel is
     /// conserved exactly: corner 2 takes the rounding remainder.
     pub fn deposit(&mut self, beta: [f64; 3], w: [f64; 3]) {
-        for ch in 0..3 {
-            let total = to_fixed(beta[ch]);
-            let c0 = to_fixed(beta[ch] * w[0]);
-            let c1 = to_fixed(beta[ch] * w[1]);
+        for (ch, &b) in beta.iter().enumerate() {
+            let total = to_fixed(b);
+            let c0 = to_fixed(b * w[0]);
+            let c1 = to_fixed(b * w[1]);
             self.corner[0][ch] += c0;
             self.corner[1][ch] += c1;
             self.corner[2][ch] += total - c0 - c1;

@@ -48,9 +48,9 @@ pub fn pooled_corner_flux(
         n += w * fd.photons as f64;
         let a = &fd.accum[t];
         let scale = w * fd.phi_y / FIXED_ONE;
-        for c in 0..3 {
-            for ch in 0..3 {
-                sum[c][ch] += scale * a.corner[c][ch] as f64;
+        for (s, corner) in sum.iter_mut().zip(&a.corner) {
+            for (x, &v) in s.iter_mut().zip(corner) {
+                *x += scale * v as f64;
             }
         }
     }
