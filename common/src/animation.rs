@@ -345,6 +345,36 @@ impl SceneAnimation {
         Ok(())
     }
 
+    /// The dynamic mode keeps lighting-mesh areas fixed, so moved meshes must stay rigid: an
+    /// error names the first object whose node (or an ancestor) animates its scale.
+    pub fn check_rigid(&self, scene: &Scene) -> crate::Result<()> {
+        for b in &self.meshes {
+            let mut n = Some(b.node);
+            while let Some(i) = n {
+                let node = &self.nodes[i];
+                let scales = node.scale.as_ref().is_some_and(|c| {
+                    let first = c.sample(f32::NEG_INFINITY);
+                    c.values
+                        .iter()
+                        .any(|v| (*v - first).abs().max_element() > 1e-6)
+                });
+                if scales {
+                    let name = scene.meshes.get(b.mesh).map_or("?", |m| m.name.as_str());
+                    return Err(crate::Error::invalid(
+                        "animation",
+                        format!(
+                            "object {name:?}: scale animation (node {:?}) is not supported in \
+                             dynamic mode (lighting-mesh areas are fixed)",
+                            node.name
+                        ),
+                    ));
+                }
+                n = node.parent;
+            }
+        }
+        Ok(())
+    }
+
     /// True if nothing moves: photons of any frame are valid for every frame.
     pub fn is_static(&self) -> bool {
         let animated = |node: usize| {

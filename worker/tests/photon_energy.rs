@@ -375,6 +375,14 @@ fn extremes_stay_finite() {
     assert_eq!(acc.phi_y, 0.0);
     assert_eq!(acc.photons, 2000);
     assert!(finite(&acc).e.iter().flatten().all(|&x| x == 0.0));
+    // A light but no geometry: every photon escapes.
+    let void = Scene {
+        lights: vec![point_light(Vec3::ZERO, 1.0)],
+        ..Default::default()
+    };
+    let void_mesh = LightingMesh::build(&void, &MeshParams::default());
+    let recs = run(&void, &void_mesh, &settings(1, true), 1);
+    assert!((luminance(recs[0].tallies.escaped) - 1000.0).abs() < 1e-6);
     // No lights at all: the same.
     dark.lights.clear();
     let recs = run(&dark, &mesh, &settings(1, true), 1);
@@ -620,4 +628,46 @@ fn interpolated_irradiance_at_a_hit() {
     }
     // Out-of-range triangles give black, not a panic.
     assert_eq!(constant.at(&mesh, 1_000_000, 0.2, 0.2), [0.0; 3]);
+}
+
+#[test]
+fn mesh_irradiance_feeds_the_renderers_indirect_hook() {
+    use glimpse_worker::render::IndirectDiffuse;
+    let scene = closed_box(2.0, 0.5, 5.0);
+    let mesh = std::sync::Arc::new(LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 200,
+            ..Default::default()
+        },
+    ));
+    let e: Vec<[f64; 3]> = (0..mesh.vertex_count())
+        .map(|v| [v as f64, 1.0, 2.0])
+        .collect();
+    let hook = reconstruct::MeshIndirect {
+        mesh: mesh.clone(),
+        irradiance: VertexIrradiance { e: e.clone() },
+    };
+    // A hit at corner 0 of triangle 1 of wall 3 returns that vertex's value.
+    let m = 3usize;
+    let hit = glimpse_worker::render::SurfaceHit {
+        position: scene.meshes[m].positions[0],
+        geometric_normal: Vec3::Y,
+        shading_normal: Vec3::Y,
+        front_face: true,
+        uv: glam::Vec2::ZERO,
+        mesh: m as u32,
+        triangle: 1,
+        barycentric: glam::Vec2::ZERO,
+        object_id: 4,
+        material: 0,
+        t: 1.0,
+    };
+    let got = hook.irradiance(&hit);
+    let (elem, _) = mesh.locate(mesh.global_tri(m, 1), 0.0, 0.0);
+    let v = mesh.elems[elem as usize][0] as usize;
+    assert_eq!(got, [v as f32, 1.0, 2.0]);
+    // An unknown mesh is black.
+    let far = glimpse_worker::render::SurfaceHit { mesh: 99, ..hit };
+    assert_eq!(hook.irradiance(&far), [0.0; 3]);
 }

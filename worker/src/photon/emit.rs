@@ -360,3 +360,104 @@ impl EmitterTable {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene_with(lights: Vec<PunctualLight>) -> Scene {
+        Scene {
+            lights,
+            ..Default::default()
+        }
+    }
+
+    fn point(i: f32) -> PunctualLight {
+        PunctualLight::Point {
+            position: Vec3::ZERO,
+            intensity: [i; 3],
+            range: None,
+        }
+    }
+
+    #[test]
+    fn emitters_are_picked_in_proportion_to_power() {
+        let t = EmitterTable::build(
+            &scene_with(vec![point(1.0), point(0.0), point(2.0), point(7.0)]),
+            DVec3::ZERO,
+            1.0,
+        );
+        // The zero-power light is dropped.
+        assert_eq!(
+            t.keys(),
+            vec![
+                EmitterKey::Light(0),
+                EmitterKey::Light(2),
+                EmitterKey::Light(3)
+            ]
+        );
+        assert!((t.phi_y - 4.0 * PI * 10.0).abs() < 1e-9);
+        let mut counts = [0u32; 3];
+        let mut rng = Pcg32::new(1, 2);
+        let n = 200_000;
+        for _ in 0..n {
+            counts[t.pick(rng.next_f64())] += 1;
+        }
+        for (c, want) in counts.iter().zip([0.1, 0.2, 0.7]) {
+            let p = *c as f64 / n as f64;
+            let sd = (want * (1.0 - want) / n as f64).sqrt();
+            assert!((p - want).abs() < 5.0 * sd, "{p} vs {want}");
+        }
+    }
+
+    #[test]
+    fn spot_photon_weights_average_to_the_flux() {
+        let spot = PunctualLight::Spot {
+            position: Vec3::ZERO,
+            direction: Vec3::NEG_Y,
+            intensity: [3.0, 2.0, 1.0],
+            range: None,
+            inner_cone_rad: 0.3,
+            outer_cone_rad: 0.7,
+        };
+        let t = EmitterTable::build(&scene_with(vec![spot]), DVec3::ZERO, 1.0);
+        let flux = t.emitters[0].flux;
+        let y = luminance(flux);
+        let mut rng = Pcg32::new(3, 4);
+        let n = 200_000;
+        let mut mean = [0.0; 3];
+        for _ in 0..n {
+            let p = t.emit(&mut rng);
+            assert!(p.dir.y <= -(0.7f64.cos()) + 1e-9, "inside the outer cone");
+            for ch in 0..3 {
+                mean[ch] += p.beta[ch] / n as f64;
+            }
+        }
+        for ch in 0..3 {
+            let want = flux[ch] / y;
+            assert!(
+                (mean[ch] - want).abs() < 0.01 * want,
+                "{mean:?} vs {flux:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn directional_photons_start_outside_the_scene_and_cover_its_disc() {
+        let dir = PunctualLight::Directional {
+            direction: Vec3::NEG_Y,
+            irradiance: [2.0; 3],
+        };
+        let (centre, r) = (DVec3::new(1.0, 2.0, 3.0), 5.0);
+        let t = EmitterTable::build(&scene_with(vec![dir]), centre, r);
+        assert!((t.phi_y - 2.0 * PI * r * r).abs() < 1e-9);
+        let mut rng = Pcg32::new(5, 6);
+        for _ in 0..10_000 {
+            let p = t.emit(&mut rng);
+            let rel = p.origin - centre;
+            assert!(rel.y > r, "outside the bounding sphere");
+            assert!((rel.x * rel.x + rel.z * rel.z).sqrt() <= r + 1e-9);
+            assert_eq!(p.dir, DVec3::NEG_Y);
+        }
+    }
+}

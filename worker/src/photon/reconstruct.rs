@@ -183,3 +183,25 @@ impl super::accum::FrameAccum {
         }
     }
 }
+
+/// The renderer's indirect-diffuse hook backed by a reconstructed lighting mesh (A8): Gouraud
+/// interpolation of vertex irradiance at the hit. `Renderer::with_indirect(Arc::new(..))`.
+pub struct MeshIndirect {
+    pub mesh: std::sync::Arc<LightingMesh>,
+    pub irradiance: VertexIrradiance,
+}
+
+impl crate::render::IndirectDiffuse for MeshIndirect {
+    fn irradiance(&self, hit: &crate::render::SurfaceHit) -> [f32; 3] {
+        if hit.mesh as usize >= self.mesh.mesh_first_tri.len() {
+            return [0.0; 3];
+        }
+        self.irradiance.at_mesh_tri(
+            &self.mesh,
+            hit.mesh as usize,
+            hit.triangle as usize,
+            hit.barycentric.x,
+            hit.barycentric.y,
+        )
+    }
+}
