@@ -429,8 +429,8 @@ mod tests {
         for _ in 0..n {
             let p = t.emit(&mut rng);
             assert!(p.dir.y <= -(0.7f64.cos()) + 1e-9, "inside the outer cone");
-            for ch in 0..3 {
-                mean[ch] += p.beta[ch] / n as f64;
+            for (m, b) in mean.iter_mut().zip(p.beta) {
+                *m += b / n as f64;
             }
         }
         for ch in 0..3 {
