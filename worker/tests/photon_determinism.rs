@@ -160,3 +160,40 @@ fn even_and_odd_halves_are_uncorrelated() {
     let corr = sab / (saa * sbb).sqrt();
     assert!(corr.abs() < 0.05, "correlation {corr}");
 }
+
+#[test]
+fn batch_records_round_trip_through_bytes() {
+    let scene = room();
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 500,
+            ..Default::default()
+        },
+    );
+    let ps = PhotonScene::build(&scene);
+    let s = PhotonSettings {
+        job_seed: 7,
+        batch_size: 300,
+        deposit_direct: true,
+        ..Default::default()
+    };
+    let rec = trace_batch(&ps, &mesh, &s, 2, 5);
+    assert!(!rec.indirect.is_empty() && !rec.direct.is_empty());
+    let bytes = rec.to_bytes();
+    let back = BatchRecord::from_bytes(&bytes, mesh.element_count()).unwrap();
+    assert_eq!(back, rec);
+    assert_eq!(back.to_bytes(), bytes);
+    // Damaged input is an error, never a panic.
+    for cut in [0, 7, 8, 30, bytes.len() / 2, bytes.len() - 1] {
+        assert!(BatchRecord::from_bytes(&bytes[..cut], mesh.element_count()).is_err());
+    }
+    let mut longer = bytes.clone();
+    longer.push(0);
+    assert!(BatchRecord::from_bytes(&longer, mesh.element_count()).is_err());
+    let mut bad = bytes.clone();
+    bad[0] ^= 1;
+    assert!(BatchRecord::from_bytes(&bad, mesh.element_count()).is_err());
+    // Element ids beyond a smaller mesh are refused.
+    assert!(BatchRecord::from_bytes(&bytes, 3).is_err());
+}

@@ -216,3 +216,158 @@ pub(crate) fn reduce_sparse(mut v: Vec<(u32, ElemAccum)>) -> Vec<(u32, ElemAccum
     }
     out
 }
+
+/// Magic and version of the [`BatchRecord`] byte format.
+const RECORD_MAGIC: &[u8; 8] = b"GLPHOT01";
+
+/// Why a byte string is not a batch record.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("photon batch record: {0}")]
+pub struct RecordFormatError(pub String);
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn take<const N: usize>(&mut self) -> Result<[u8; N], RecordFormatError> {
+        let end = self.at.checked_add(N).filter(|&e| e <= self.b.len());
+        let end = end.ok_or_else(|| RecordFormatError(format!("truncated at byte {}", self.at)))?;
+        let mut out = [0u8; N];
+        out.copy_from_slice(&self.b[self.at..end]);
+        self.at = end;
+        Ok(out)
+    }
+    fn u32(&mut self) -> Result<u32, RecordFormatError> {
+        Ok(u32::from_le_bytes(self.take()?))
+    }
+    fn i64(&mut self) -> Result<i64, RecordFormatError> {
+        Ok(i64::from_le_bytes(self.take()?))
+    }
+    fn f64(&mut self) -> Result<f64, RecordFormatError> {
+        Ok(f64::from_le_bytes(self.take()?))
+    }
+}
+
+impl BatchRecord {
+    /// A compact, deterministic little-endian encoding (for the cache): header, tallies,
+    /// then the sparse indirect and direct lists.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(128 + 96 * (self.indirect.len() + self.direct.len()));
+        out.extend_from_slice(RECORD_MAGIC);
+        for v in [self.frame, self.batch, self.photons] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&self.phi_y.to_le_bytes());
+        let t = &self.tallies;
+        for a in [
+            t.emitted,
+            t.absorbed_expected,
+            t.escaped,
+            t.truncated,
+            t.backface,
+            t.deposited_indirect,
+            t.deposited_direct,
+            t.lost,
+        ] {
+            for x in a {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        for list in [&self.indirect, &self.direct] {
+            out.extend_from_slice(&(list.len() as u32).to_le_bytes());
+            for (e, a) in list {
+                out.extend_from_slice(&e.to_le_bytes());
+                for c in &a.corner {
+                    for x in c {
+                        out.extend_from_slice(&x.to_le_bytes());
+                    }
+                }
+                out.extend_from_slice(&a.n.to_le_bytes());
+                out.extend_from_slice(&a.s.to_le_bytes());
+                out.extend_from_slice(&a.q.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Decode [`Self::to_bytes`]; `n_elems` bounds the element ids (the lighting mesh size).
+    pub fn from_bytes(bytes: &[u8], n_elems: usize) -> Result<BatchRecord, RecordFormatError> {
+        let mut r = Reader { b: bytes, at: 0 };
+        if &r.take::<8>()? != RECORD_MAGIC {
+            return Err(RecordFormatError("bad magic or version".into()));
+        }
+        let (frame, batch, photons) = (r.u32()?, r.u32()?, r.u32()?);
+        let phi_y = r.f64()?;
+        let mut arrays = [[0.0f64; 3]; 8];
+        for a in &mut arrays {
+            for x in a.iter_mut() {
+                *x = r.f64()?;
+            }
+        }
+        let [
+            emitted,
+            absorbed_expected,
+            escaped,
+            truncated,
+            backface,
+            deposited_indirect,
+            deposited_direct,
+            lost,
+        ] = arrays;
+        let mut lists: [Vec<(u32, ElemAccum)>; 2] = [Vec::new(), Vec::new()];
+        for list in &mut lists {
+            let len = r.u32()? as usize;
+            if len > n_elems {
+                return Err(RecordFormatError(format!(
+                    "{len} entries for {n_elems} elements"
+                )));
+            }
+            list.reserve(len);
+            for _ in 0..len {
+                let e = r.u32()?;
+                if e as usize >= n_elems || list.last().is_some_and(|(p, _)| *p >= e) {
+                    return Err(RecordFormatError(format!(
+                        "element {e} out of range or out of order"
+                    )));
+                }
+                let mut a = ElemAccum::default();
+                for c in &mut a.corner {
+                    for x in c.iter_mut() {
+                        *x = r.i64()?;
+                    }
+                }
+                a.n = r.u32()?;
+                a.s = r.i64()?;
+                a.q = r.i64()?;
+                list.push((e, a));
+            }
+        }
+        if r.at != bytes.len() {
+            return Err(RecordFormatError(format!(
+                "{} trailing bytes",
+                bytes.len() - r.at
+            )));
+        }
+        let [indirect, direct] = lists;
+        Ok(BatchRecord {
+            frame,
+            batch,
+            photons,
+            phi_y,
+            indirect,
+            direct,
+            tallies: Tallies {
+                emitted,
+                absorbed_expected,
+                escaped,
+                truncated,
+                backface,
+                deposited_indirect,
+                deposited_direct,
+                lost,
+            },
+        })
+    }
+}
