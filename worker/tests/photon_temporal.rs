@@ -356,7 +356,7 @@ fn a_one_percent_change_never_truncates() {
     // +0.5 % per frame with 10⁵ deposits (single-frame noise ~ 0.45 %).
     let acc = synthetic(60, 1, |f, _| (100_000.0 * (1.0 + 0.005 * f as f64)) as u64);
     let data = frame_data(&acc, 1_000_000);
-    let (lo, hi, _) = grow_window(&data, &vec![false; 60], 0, 30, 60, (0, 59), &p);
+    let (lo, hi, _) = grow_window(&data, &[false; 60], 0, 30, 60, (0, 59), &p);
     assert!(hi - lo + 1 < 30, "drift window {lo}..{hi}");
 }
 
@@ -370,7 +370,7 @@ fn segments_merge_split_and_respect_barriers() {
         initial_len: 10,
         ..Default::default()
     };
-    let segs = segment_frames(&data, &vec![false; 90], &p, &sp);
+    let segs = segment_frames(&data, &[false; 90], &p, &sp);
     assert_eq!(segs.iter().map(|s| s.len).sum::<usize>(), 90);
     assert!(segs.iter().all(|s| s.len <= 45 && s.coverage >= 0.9));
     assert_eq!(segs[0].len, 40, "{segs:?}");
@@ -383,7 +383,7 @@ fn segments_merge_split_and_respect_barriers() {
     // Lighting that changes every frame: split down to L_min (8) and no further.
     let acc = synthetic(60, 4, |f, _| 50 + 40 * f as u64);
     let data = frame_data(&acc, 10_000);
-    let segs = segment_frames(&data, &vec![false; 60], &p, &SegmentParams::default());
+    let segs = segment_frames(&data, &[false; 60], &p, &SegmentParams::default());
     assert!(segs.iter().all(|s| s.len >= 8 && s.len < 16), "{segs:?}");
     assert!(
         segs.iter()
@@ -449,9 +449,13 @@ fn pooling_w_static_frames_cuts_the_variance_w_fold() {
             .collect();
         let data: Vec<FrameData> = accs.iter().map(|a| a.indirect_data()).collect();
         let y = |e: reconstruct::VertexIrradiance| {
-            e.e.iter().map(|x| accum::luminance(*x)).collect::<Vec<f64>>()
+            e.e.iter()
+                .map(|x| accum::luminance(*x))
+                .collect::<Vec<f64>>()
         };
-        single.push(y(reconstruct::VertexIrradiance::reconstruct(&mesh, &data, 4, None)));
+        single.push(y(reconstruct::VertexIrradiance::reconstruct(
+            &mesh, &data, 4, None,
+        )));
         pooled.push(y(reconstruct::VertexIrradiance::reconstruct(
             &mesh,
             &data,
@@ -483,7 +487,10 @@ fn pooling_w_static_frames_cuts_the_variance_w_fold() {
     };
     let (v1, v8, vt) = (rel_var(&single), rel_var(&pooled), rel_var(&tent));
     let ratio = v1 / v8;
-    eprintln!("pooling 8 frames: variance ratio {ratio:.2} (box), {:.2} (tent)", v1 / vt);
+    eprintln!(
+        "pooling 8 frames: variance ratio {ratio:.2} (box), {:.2} (tent)",
+        v1 / vt
+    );
     assert!((8.0 * 0.85..=8.0 * 1.15).contains(&ratio), "ratio {ratio}");
     assert!(vt > v8 && vt < v1);
 }

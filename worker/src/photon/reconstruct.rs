@@ -48,9 +48,9 @@ pub fn pooled_corner_flux(
         n += w * fd.photons as f64;
         let a = &fd.accum[t];
         let scale = w * fd.phi_y / FIXED_ONE;
-        for c in 0..3 {
-            for ch in 0..3 {
-                sum[c][ch] += scale * a.corner[c][ch] as f64;
+        for (s, corner) in sum.iter_mut().zip(&a.corner) {
+            for (x, &v) in s.iter_mut().zip(corner) {
+                *x += scale * v as f64;
             }
         }
     }
@@ -181,5 +181,27 @@ impl super::accum::FrameAccum {
             photons: self.photons,
             phi_y: self.phi_y,
         }
+    }
+}
+
+/// The renderer's indirect-diffuse hook backed by a reconstructed lighting mesh (A8): Gouraud
+/// interpolation of vertex irradiance at the hit. `Renderer::with_indirect(Arc::new(..))`.
+pub struct MeshIndirect {
+    pub mesh: std::sync::Arc<LightingMesh>,
+    pub irradiance: VertexIrradiance,
+}
+
+impl crate::render::IndirectDiffuse for MeshIndirect {
+    fn irradiance(&self, hit: &crate::render::SurfaceHit) -> [f32; 3] {
+        if hit.mesh as usize >= self.mesh.mesh_first_tri.len() {
+            return [0.0; 3];
+        }
+        self.irradiance.at_mesh_tri(
+            &self.mesh,
+            hit.mesh as usize,
+            hit.triangle as usize,
+            hit.barycentric.x,
+            hit.barycentric.y,
+        )
     }
 }
