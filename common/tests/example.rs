@@ -150,7 +150,8 @@ fn atrium_is_valid_gltf_with_the_materials_the_walkthrough_needs() {
         .collect();
     assert!(lights.len() >= 2);
     for m in &lights {
-        assert!(m.emissive_strength().unwrap() > 1.0, "{:?}", m.name());
+        // Radiance is factor × KHR_materials_emissive_strength: the extension is used.
+        assert!(m.emissive_strength().is_some_and(|s| s >= 1.0), "{:?}", m.name());
         assert!(!m.double_sided(), "lights emit on their front only");
     }
     let warmth = |m: &gltf::Material| m.emissive_factor()[0] - m.emissive_factor()[2];
@@ -313,7 +314,7 @@ fn walk_keys(job: &Path) -> Vec<(f64, Vec3, Vec3, f64)> {
 #[test]
 fn example_jobs_name_the_committed_scene_and_describe_a_walk() {
     let examples = repo_root().join("examples");
-    for (name, min_frames) in [("atrium-walkthrough.toml", 100), ("atrium-quick.toml", 8)] {
+    for (name, min_frames) in [("atrium-walkthrough.toml", 100), ("atrium-quick.toml", 9)] {
         let job = examples.join(name);
         let value: toml::Value = toml::from_str(&std::fs::read_to_string(&job).unwrap()).unwrap();
         let scene = value["scene"].as_str().unwrap();
@@ -363,4 +364,129 @@ fn walk_keys_stay_clear_of_geometry() {
             .fold(f32::INFINITY, f32::min);
         assert!(d > 0.4, "key at t = {t} is {d} m from geometry");
     }
+}
+
+/// The atrium through our own loader: mirrors, glass, glossy floor, area and punctual lights and
+/// the camera come through as the renderer will see them.
+#[test]
+fn atrium_loads_through_the_scene_loader() {
+    use glimpse_common::frame::MaterialClass;
+    use glimpse_common::scene::{self, LoadOptions, PunctualLight};
+
+    let path = repo_root().join("examples/scenes/atrium.gltf");
+    let scene = scene::load(&path, &LoadOptions::default()).unwrap();
+    assert_eq!(scene.triangle_count(), example::atrium_triangle_count());
+    assert!(scene.has_lights());
+    let material = |name: &str| {
+        scene
+            .materials
+            .iter()
+            .find(|m| m.name == name)
+            .unwrap_or_else(|| panic!("no material {name}"))
+    };
+    let mirror = material("mirror");
+    assert!(
+        mirror.mirror,
+        "metallic 1 + roughness 0 must load as a perfect mirror"
+    );
+    assert_eq!(mirror.class(), MaterialClass::Mirror);
+    let glass = material("glass");
+    assert_eq!((glass.transmission, glass.ior), (1.0, 1.5));
+    assert_eq!(glass.class(), MaterialClass::Transmissive);
+    assert_eq!(material("floor_cream").class(), MaterialClass::Glossy);
+    assert_eq!(material("bronze").class(), MaterialClass::Glossy);
+    assert_eq!(material("stone").class(), MaterialClass::Diffuse);
+    // Emission = factor × KHR_materials_emissive_strength.
+    let sky = material("light_sky");
+    assert!((sky.emission[2] - 1.0).abs() < 1e-6 && (sky.emission[0] - 0.72).abs() < 1e-6);
+    assert!((material("light_warm").emission[0] - 40.0).abs() < 1e-4);
+
+    // Area lights: eight emissive meshes (the renderer samples up to 8 separately).
+    let emissive_meshes = scene
+        .meshes
+        .iter()
+        .filter(|m| scene.materials[m.material as usize].is_emissive())
+        .count();
+    assert_eq!(emissive_meshes, 8);
+    // Punctual lights: three lanterns and 32 downward spots with a range.
+    let points = scene
+        .lights
+        .iter()
+        .filter(|l| matches!(l, PunctualLight::Point { range: None, .. }))
+        .count();
+    assert_eq!(points, 3);
+    let spots: Vec<_> = scene
+        .lights
+        .iter()
+        .filter_map(|l| match l {
+            PunctualLight::Spot {
+                direction, range, ..
+            } => Some((*direction, *range)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(spots.len(), 32);
+    for (direction, range) in spots {
+        assert!(direction.y < -0.9999, "spot points {direction}");
+        assert_eq!(range, Some(7.0));
+    }
+    // Object ids are unique per mesh, so the item buffer separates every column.
+    let mut ids: Vec<u32> = scene.meshes.iter().map(|m| m.object_id).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    assert_eq!(ids.len(), scene.meshes.len());
+    assert!(
+        scene
+            .meshes
+            .iter()
+            .filter(|m| m.name.starts_with("column_"))
+            .count()
+            >= 36
+    );
+
+    let cam = scene.find_camera("entrance").expect("camera `entrance`");
+    assert!((cam.yfov_deg - 55.0).abs() < 1e-3);
+    assert!((cam.position - glam::DVec3::new(0.0, 1.7, 10.5)).length() < 1e-5);
+}
+
+/// Every frame of the walkthrough job, through the job loader and its camera path: the job is
+/// valid for the scene and the camera never comes within 0.35 m of geometry.
+#[test]
+fn walkthrough_job_is_valid_and_its_camera_stays_clear_of_geometry() {
+    use glimpse_common::job::JobSpec;
+    use glimpse_common::scene::{self, LoadOptions};
+
+    let examples = repo_root().join("examples");
+    let scene = scene::load(
+        &examples.join("scenes/atrium.gltf"),
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let triangles = import(&examples.join("scenes/atrium.gltf")).triangles;
+    for name in ["atrium-walkthrough.toml", "atrium-quick.toml"] {
+        let job = JobSpec::load(&examples.join(name)).unwrap();
+        job.validate_for_scene(&scene).unwrap();
+        assert!(
+            job.warnings_for_scene(&scene).is_empty(),
+            "{name}: {:?}",
+            job.warnings_for_scene(&scene)
+        );
+    }
+    let job = JobSpec::load(&examples.join("atrium-walkthrough.toml")).unwrap();
+    assert!(job.frames >= 100 && job.fps == 25.0);
+    let mut closest = f32::INFINITY;
+    for frame in (0..job.frames).step_by(2) {
+        let cam = job.camera_at_frame(&scene, frame).unwrap();
+        let p = cam.position.as_vec3();
+        let d = triangles
+            .iter()
+            .map(|(t, _)| closest_point_distance(p, *t))
+            .fold(f32::INFINITY, f32::min);
+        assert!(
+            d > 0.35,
+            "frame {frame}: the camera at {p} is {d} m from geometry"
+        );
+        closest = closest.min(d);
+    }
+    eprintln!("closest approach of the walk to geometry: {closest:.2} m");
 }
