@@ -148,8 +148,11 @@ pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>> {
 
     let image = Image::from_layer(Layer::new(size, attributes, ENCODING, channels));
     let mut bytes = Vec::new();
+    // Single-threaded: workers already keep every core busy with tasks, and `exr` would build a
+    // thread pool per call.
     image
         .write()
+        .non_parallel()
         .to_buffered(Cursor::new(&mut bytes))
         .map_err(|e| frame_error(path, format!("EXR encoding failed: {e}")))?;
     Ok(bytes)
@@ -372,6 +375,7 @@ fn decode_any(path: &Path, bytes: &[u8]) -> Result<AnyImage> {
         .all_channels()
         .first_valid_layer()
         .all_attributes()
+        .non_parallel()
         .from_buffered(Cursor::new(bytes))
         .map_err(|e| frame_error(path, format!("EXR decoding failed: {e}")))
 }
