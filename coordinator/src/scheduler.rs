@@ -437,16 +437,34 @@ impl Scheduler {
     // ---------------------------------------------------------------------------------
 
     pub async fn submit(&self, req: SubmitRequest) -> Result<SubmitResponse, SchedError> {
-        let summary = jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
-            field: e.field,
-            message: e.message,
-        })?;
         if !req.base_dir.is_empty() && !std::path::Path::new(&req.base_dir).is_absolute() {
             return Err(SchedError::InvalidArgument {
                 field: "base_dir".into(),
                 message: format!("must be an absolute path, got {:?}", req.base_dir),
             });
         }
+        // Cheap checks first, then (off the async runtime) the scene and the frame keys.
+        jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
+            field: e.field,
+            message: e.message,
+        })?;
+        if !req.idempotency_key.is_empty()
+            && let Some(id) = self.lock().idempotency.get(&req.idempotency_key)
+        {
+            return Ok(SubmitResponse {
+                job_id: id.clone(),
+                created: false,
+                warnings: Vec::new(),
+            });
+        }
+        let (toml, base) = (req.job_toml.clone(), PathBuf::from(&req.base_dir));
+        let summary = tokio::task::spawn_blocking(move || jobspec::prepare(&toml, &base))
+            .await
+            .map_err(|e| SchedError::Internal(format!("job validation panicked: {e}")))?
+            .map_err(|e| SchedError::InvalidArgument {
+                field: e.field,
+                message: e.message,
+            })?;
         let plan = plan::for_mode(&summary.mode);
         let (resp, commit) = {
             let mut st = self.lock();
@@ -551,6 +569,20 @@ impl Scheduler {
             .get(job_id)
             .map(job_view)
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))
+    }
+
+    /// Every task of a job (finished ones included), in creation order: for reports such as
+    /// `glimpse run`'s `report.json`.
+    pub fn job_tasks(&self, job_id: &str) -> Vec<TaskRecord> {
+        let st = self.lock();
+        let mut tasks: Vec<TaskRecord> = st
+            .tasks
+            .values()
+            .filter(|t| t.record.job_id == job_id)
+            .map(|t| t.record.clone())
+            .collect();
+        tasks.sort_by_key(|t| t.seq);
+        tasks
     }
 
     pub fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {
@@ -715,7 +747,7 @@ impl Scheduler {
                 },
             );
             self.update_alive_gauge(&st);
-            tracing::info!(worker = %id, epoch, "worker registered");
+            tracing::debug!(worker = %id, epoch, "worker registered");
             (
                 RegisterResponse {
                     worker_id: id,
@@ -1204,13 +1236,17 @@ impl State {
             self.decision(job_id, d, tx);
         }
         let job = self.jobs.get_mut(job_id).expect("job exists");
+        // The job record is rewritten only when it changed (it holds every frame key).
+        let mut changed = false;
         for (frame, key) in step.frames_done {
             if let Some(slot) = job.record.frame_keys.get_mut(frame as usize) {
                 *slot = key;
+                changed = true;
             }
         }
         if let Some(s) = step.plan_state {
             job.record.plan_state = s;
+            changed = true;
         }
         let job_seq = job.record.seq;
         let priority = job.record.priority;
@@ -1268,7 +1304,9 @@ impl State {
             }
             Some(PlanEnd::Failed(reason)) => self.finish_job(job_id, JobState::Failed, reason, tx),
             None => {
-                tx.push(Mutation::PutJob(self.jobs[job_id].record.clone()));
+                if changed {
+                    tx.push(Mutation::PutJob(self.jobs[job_id].record.clone()));
+                }
                 self.progress(job_id);
             }
         }
