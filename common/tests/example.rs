@@ -151,7 +151,11 @@ fn atrium_is_valid_gltf_with_the_materials_the_walkthrough_needs() {
     assert!(lights.len() >= 2);
     for m in &lights {
         // Radiance is factor × KHR_materials_emissive_strength: the extension is used.
-        assert!(m.emissive_strength().is_some_and(|s| s >= 1.0), "{:?}", m.name());
+        assert!(
+            m.emissive_strength().is_some_and(|s| s >= 1.0),
+            "{:?}",
+            m.name()
+        );
         assert!(!m.double_sided(), "lights emit on their front only");
     }
     let warmth = |m: &gltf::Material| m.emissive_factor()[0] - m.emissive_factor()[2];
