@@ -96,9 +96,14 @@ impl ServeArgs {
             );
         }
         if self.tls_cert.is_none() && !self.listen.ip().is_loopback() {
-            tracing::warn!("serving without TLS on a non-loopback address: tokens travel in clear text");
+            tracing::warn!(
+                "serving without TLS on a non-loopback address: tokens travel in clear text"
+            );
         }
-        anyhow::ensure!(self.lease_ttl_ms >= 50, "--lease-ttl-ms must be at least 50");
+        anyhow::ensure!(
+            self.lease_ttl_ms >= 50,
+            "--lease-ttl-ms must be at least 50"
+        );
         let lease_ttl = Duration::from_millis(self.lease_ttl_ms);
         let heartbeat_interval =
             Duration::from_millis(self.heartbeat_ms.unwrap_or(self.lease_ttl_ms / 3));
@@ -234,9 +239,11 @@ fn rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
+            s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<f64>().ok())
+            })
         })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
@@ -258,7 +265,10 @@ async fn connect(url: &str) -> anyhow::Result<Channel> {
         .await?)
 }
 
-async fn register(client: &mut WorkerServiceClient<Channel>, name: String) -> anyhow::Result<(String, u64)> {
+async fn register(
+    client: &mut WorkerServiceClient<Channel>,
+    name: String,
+) -> anyhow::Result<(String, u64)> {
     let r = client
         .register(pb::RegisterRequest {
             hostname: name,
@@ -431,7 +441,10 @@ async fn bench_run(
 
 /// Time from a worker's last sign of life (it leased a task, then died: no heartbeat, no
 /// completion) until another worker holds that task.
-async fn requeue_after_death(coord: &tokio::runtime::Handle, ttl: Duration) -> anyhow::Result<Duration> {
+async fn requeue_after_death(
+    coord: &tokio::runtime::Handle,
+    ttl: Duration,
+) -> anyhow::Result<Duration> {
     let dir = tempfile::tempdir()?;
     let config = CoordinatorConfig {
         listen: "127.0.0.1:0".parse()?,
@@ -542,7 +555,11 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
         if let Some(f) = figures.iter().find(|f| f.workers == 100) {
             println!(
                 "targets at 100 workers: ≥ 5000 tasks/s ({}), p99 < 5 ms ({})",
-                if f.tasks_per_s >= 5000.0 { "met" } else { "missed" },
+                if f.tasks_per_s >= 5000.0 {
+                    "met"
+                } else {
+                    "missed"
+                },
                 if f.p99_ms < 5.0 { "met" } else { "missed" }
             );
         }
@@ -550,4 +567,56 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
     drop(client_rt);
     drop(coord_rt);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn config(args: &[&str]) -> anyhow::Result<CoordinatorConfig> {
+        let cli = Cli::try_parse_from(std::iter::once("serve").chain(args.iter().copied()))?;
+        cli.serve.config()
+    }
+
+    #[test]
+    fn refuses_a_public_address_without_tokens() {
+        let err = config(&["--listen", "0.0.0.0:50051", "--in-memory"]).unwrap_err();
+        assert!(err.to_string().contains("refusing"), "{err}");
+        let dir = tempfile::tempdir().unwrap();
+        let submit = dir.path().join("submit");
+        std::fs::write(&submit, "s3cret\n").unwrap();
+        let err = config(&[
+            "--listen",
+            "0.0.0.0:50051",
+            "--submit-token-file",
+            submit.to_str().unwrap(),
+        ])
+        .unwrap_err();
+        assert!(err.to_string().contains("refusing"), "one token is not enough: {err}");
+        let worker = dir.path().join("worker");
+        std::fs::write(&worker, "w0rker").unwrap();
+        let c = config(&[
+            "--listen",
+            "0.0.0.0:50051",
+            "--submit-token-file",
+            submit.to_str().unwrap(),
+            "--worker-token-file",
+            worker.to_str().unwrap(),
+        ])
+        .unwrap();
+        assert_eq!(c.submit_token.as_ref().unwrap().expose(), "s3cret");
+        assert!(!format!("{c:?}").contains("s3cret"), "tokens must not print");
+        // Loopback needs no token.
+        let c = config(&["--in-memory"]).unwrap();
+        assert!(c.state_path.is_none() && c.submit_token.is_none());
+        assert!(c.heartbeat_interval < c.lease_ttl);
+    }
 }
