@@ -203,6 +203,8 @@ struct JobEntry {
     record: JobRecord,
     summary: JobSummary,
     plan: Arc<dyn Plan>,
+    /// The job's tasks in creation order.
+    task_ids: Vec<String>,
     open_tasks: usize,
     stages: BTreeMap<String, StageCounts>,
     /// Failures per (worker, kind).
@@ -304,6 +306,7 @@ impl Scheduler {
                 JobEntry {
                     summary,
                     plan,
+                    task_ids: Vec::new(),
                     open_tasks: 0,
                     stages: BTreeMap::new(),
                     failures_by_worker: HashMap::new(),
@@ -346,6 +349,7 @@ impl Scheduler {
             let Some(job) = state.jobs.get_mut(&task.job_id) else {
                 continue;
             };
+            job.task_ids.push(task.id.clone());
             let counts = job.stages.entry(task.stage.clone()).or_default();
             counts.total += 1;
             // A job that ended while its tasks' last writes were in flight.
@@ -509,6 +513,7 @@ impl Scheduler {
                 record,
                 summary: summary.clone(),
                 plan: plan.clone(),
+                task_ids: Vec::new(),
                 open_tasks: 0,
                 stages: BTreeMap::new(),
                 failures_by_worker: HashMap::new(),
@@ -580,17 +585,15 @@ impl Scheduler {
     /// CPU and wall seconds, result).
     pub fn job_tasks(&self, job_id: &str) -> Result<Vec<TaskRecord>, SchedError> {
         let st = self.lock();
-        if !st.jobs.contains_key(job_id) {
-            return Err(SchedError::NotFound(format!("job {job_id}")));
-        }
-        let mut tasks: Vec<TaskRecord> = st
-            .tasks
-            .values()
-            .filter(|t| t.record.job_id == job_id)
-            .map(|t| t.record.clone())
-            .collect();
-        tasks.sort_by_key(|t| t.seq);
-        Ok(tasks)
+        let job = st
+            .jobs
+            .get(job_id)
+            .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))?;
+        Ok(job
+            .task_ids
+            .iter()
+            .filter_map(|id| st.tasks.get(id).map(|t| t.record.clone()))
+            .collect())
     }
 
     pub fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {
@@ -1296,6 +1299,7 @@ impl State {
             let c = job.stages.entry(record.stage.clone()).or_default();
             c.total += 1;
             job.open_tasks += 1;
+            job.task_ids.push(record.id.clone());
             tx.push(Mutation::PutTask(record.clone()));
             added.push(TaskEntry {
                 record,
@@ -1556,11 +1560,15 @@ impl State {
         if job.record.state.is_terminal() {
             return;
         }
-        let open: Vec<String> = self
-            .tasks
-            .values()
-            .filter(|t| t.record.job_id == job_id && !t.record.state.is_terminal())
-            .map(|t| t.record.id.clone())
+        let open: Vec<String> = job
+            .task_ids
+            .iter()
+            .filter(|id| {
+                self.tasks
+                    .get(*id)
+                    .is_some_and(|t| !t.record.state.is_terminal())
+            })
+            .cloned()
             .collect();
         for id in open {
             self.set_task_terminal(&id, TaskState::Cancelled, tx);

@@ -600,7 +600,10 @@ mod tests {
             submit.to_str().unwrap(),
         ])
         .unwrap_err();
-        assert!(err.to_string().contains("refusing"), "one token is not enough: {err}");
+        assert!(
+            err.to_string().contains("refusing"),
+            "one token is not enough: {err}"
+        );
         let worker = dir.path().join("worker");
         std::fs::write(&worker, "w0rker").unwrap();
         let c = config(&[
@@ -613,7 +616,10 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(c.submit_token.as_ref().unwrap().expose(), "s3cret");
-        assert!(!format!("{c:?}").contains("s3cret"), "tokens must not print");
+        assert!(
+            !format!("{c:?}").contains("s3cret"),
+            "tokens must not print"
+        );
         // Loopback needs no token.
         let c = config(&["--in-memory"]).unwrap();
         assert!(c.state_path.is_none() && c.submit_token.is_none());
