@@ -69,7 +69,7 @@ fn the_issue_example_parses() {
     assert_eq!(keys.len(), 3);
     assert_eq!(keys[1].from, [3.0, 1.6, 2.0]);
     assert_eq!(keys[2].up, Some([0.0, 1.0, 0.0]));
-    assert_eq!(job.camera_path().unwrap().keys().len(), 3);
+    assert_eq!(job.camera_path().unwrap().unwrap().keys().len(), 3);
     assert!(job.photons.is_none());
 
     // The same keys as an array of tables.
@@ -88,7 +88,13 @@ at = [0, 1.6, 0]
 fov_deg = 50
 "#;
     assert_eq!(
-        parse(tables).unwrap().camera_path().unwrap().keys().len(),
+        parse(tables)
+            .unwrap()
+            .camera_path()
+            .unwrap()
+            .unwrap()
+            .keys()
+            .len(),
         2
     );
 }
@@ -103,6 +109,13 @@ fn only_scene_and_frames_are_required() {
     assert_eq!(job.quality, Default::default());
     assert_eq!(job.render, Default::default());
     assert!(job.camera.is_none() && job.photons.is_none());
+    assert!(!job.default_light && !job.load_options().default_light);
+    assert!(
+        parse(&minimal("default_light = true"))
+            .unwrap()
+            .load_options()
+            .default_light
+    );
     assert!((job.frame_time(50) - 2.0).abs() < 1e-12);
 
     assert_eq!(field_error("frames = 10\n").0, "scene");
@@ -334,6 +347,12 @@ fn warnings_for_fields_the_scene_cannot_use() {
             ..Material::default()
         },
     );
+    let example = parse(ISSUE_EXAMPLE).unwrap();
+    assert!(
+        example.warnings_for_scene(&diffuse).is_empty(),
+        "200 frames at 25 fps use a path to t = 8 s fully: {:?}",
+        example.warnings_for_scene(&diffuse)
+    );
     let plain = parse(&minimal("")).unwrap();
     assert!(
         plain.warnings_for_scene(&diffuse).is_empty(),
@@ -408,6 +427,8 @@ fn canonical_form_and_content_hash() {
     )
     .unwrap();
     assert_eq!(a.canonical_json(), b_here.canonical_json());
+    assert_eq!(a.canonical_hash(), b_here.canonical_hash());
+    assert_ne!(a.canonical_hash(), b.canonical_hash());
     assert_eq!(a.content_hash(&scene), b_here.content_hash(&scene));
     // The content hash ignores where the scene file is, not what it holds or the settings.
     let b_up = JobSpec::parse(
@@ -470,7 +491,7 @@ fn the_repository_example_job_parses() {
     let job = JobSpec::load(&path).unwrap_or_else(|e| panic!("{e}"));
     assert!(job.frames >= 1);
     assert!(
-        job.camera_path().is_some(),
+        job.camera_path().unwrap().is_some(),
         "the example walks its own camera path"
     );
 }
@@ -490,4 +511,27 @@ fn messages_read_as_file_field_and_line() {
             && shown.ends_with("(line 4)"),
         "{shown}"
     );
+}
+
+#[test]
+fn canonical_json_round_trips_through_a_worker() {
+    let job = parse(ISSUE_EXAMPLE).unwrap();
+    let back = JobSpec::from_canonical_json(&job.canonical_json()).unwrap();
+    let scene = scene_with(None, Material::default());
+    assert_eq!(back.canonical_json(), job.canonical_json());
+    for frame in [0, 37, 199] {
+        assert_eq!(
+            back.camera_at_frame(&scene, frame).unwrap(),
+            job.camera_at_frame(&scene, frame).unwrap()
+        );
+    }
+    // Validation runs again on the way in.
+    let bad = job
+        .canonical_json()
+        .replace("\"fov_deg\":55.0", "\"fov_deg\":180.0");
+    assert_ne!(bad, job.canonical_json());
+    match JobSpec::from_canonical_json(&bad) {
+        Err(Error::Invalid { field, .. }) => assert_eq!(field, "camera.keys[1].fov_deg"),
+        other => panic!("{other:?}"),
+    }
 }

@@ -556,6 +556,23 @@ fn malformed_gltf_is_an_error_naming_the_file() {
 }
 
 #[test]
+fn absurdly_deep_hierarchies_are_refused_without_overflowing_the_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut doc, bin) = synthetic_gltf();
+    let chain = 5000;
+    let mut nodes: Vec<serde_json::Value> = (0..chain)
+        .map(|i| json!({"children": [i + 1], "translation": [0.001, 0, 0]}))
+        .collect();
+    nodes.push(json!({"mesh": 0}));
+    doc["nodes"] = json!(nodes);
+    doc["scenes"] = json!([{"nodes": [0]}]);
+    doc.as_object_mut().unwrap().remove("cameras");
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let err = load_lit_result(&path).unwrap_err().to_string();
+    assert!(err.contains("deeper than"), "{err}");
+}
+
+#[test]
 fn missing_files_are_io_errors_with_the_path() {
     let dir = tempfile::tempdir().unwrap();
     for name in ["nope.gltf", "nope.glb", "nope.obj"] {
@@ -720,6 +737,7 @@ fn mutated_gltf_never_panics() {
         ("/bufferViews/0/byteStride", json!(64), true),
         ("/nodes/0/children", json!([0]), true),
         ("/nodes/1/children", json!([0]), true),
+        ("/nodes/3/children", json!([1]), true), // a second parent for node 1
         (
             "/materials/0/pbrMetallicRoughness/baseColorTexture",
             json!({"index": 0}),
@@ -860,4 +878,106 @@ fn textures_are_decoded_to_linear_rgb_with_their_transform() {
     let uvs = s.meshes[0].uvs.as_deref().unwrap();
     assert_eq!(uvs[0], glam::Vec2::new(0.0, 1.0));
     assert_eq!(uvs[2], glam::Vec2::new(0.0, 0.0));
+}
+
+#[test]
+fn gltf_animation_is_bound_to_the_baked_meshes() {
+    use glimpse_common::gltf_loader::load_with_animation;
+    let opts = LoadOptions {
+        default_light: true,
+    };
+    let path = shared_scenes_dir().join("BoxAnimated/glTF/BoxAnimated.gltf");
+    let (scene, anim) = load_with_animation(&path, &opts).unwrap();
+    assert!(!anim.is_static());
+    anim.validate(&scene).unwrap();
+    assert_eq!(anim.meshes.len(), scene.meshes.len());
+    assert_ne!(
+        scene.digest,
+        load_lit(&path).digest,
+        "the animation is part of the digest"
+    );
+    // One box (the inner one) rises by 2.52 over the clip; the other never moves.
+    let centroid_y = |s: &Scene, m: usize| {
+        let p = &s.meshes[m].positions;
+        p.iter().map(|v| v.y).sum::<f32>() / p.len() as f32
+    };
+    let mut ranges = vec![(f32::INFINITY, f32::NEG_INFINITY); scene.meshes.len()];
+    for k in 0..=75 {
+        let posed = anim.pose_scene(&scene, k as f32 * 0.05);
+        for (m, r) in ranges.iter_mut().enumerate() {
+            let y = centroid_y(&posed, m);
+            *r = (r.0.min(y), r.1.max(y));
+        }
+    }
+    let mut rises: Vec<f32> = ranges.iter().map(|r| r.1 - r.0).collect();
+    rises.sort_by(f32::total_cmp);
+    assert!(
+        rises[0] < 1e-4 && (rises[1] - 2.52).abs() < 0.05,
+        "{rises:?}"
+    );
+
+    // A file without animations gives an empty one and the plain digest.
+    let cams = shared_scenes_dir().join("Cameras/glTF/Cameras.gltf");
+    let (scene, anim) = load_with_animation(&cams, &opts).unwrap();
+    assert!(anim.nodes.is_empty() && anim.is_static());
+    assert_eq!(scene.digest, load_lit(&cams).digest);
+}
+
+/// Collects what `tracing` logs while a closure runs.
+fn captured_logs(f: impl FnOnce()) -> String {
+    #[derive(Clone, Default)]
+    struct Buffer(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+    impl std::io::Write for Buffer {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    let buffer = Buffer::default();
+    let writer = buffer.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .with_max_level(tracing::Level::WARN)
+        .finish();
+    tracing::subscriber::with_default(subscriber, f);
+    String::from_utf8(buffer.0.lock().unwrap().clone()).unwrap()
+}
+
+#[test]
+fn ignored_features_are_warned_about_not_silent() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let logs = captured_logs(|| {
+        load(&path).unwrap();
+    });
+    assert!(logs.contains("WARN"), "{logs}");
+    assert!(
+        logs.contains("EXT_made_up_for_this_test"),
+        "unknown extension: {logs}"
+    );
+    assert!(logs.contains("orthographic"), "skipped camera: {logs}");
+    assert!(logs.contains("Points"), "skipped points primitive: {logs}");
+
+    let measured = shared_scenes_dir().join("cornell-box-measured/cornell_box.obj");
+    let logs = captured_logs(|| {
+        load_lit(&measured);
+    });
+    assert!(logs.contains("Ka 20 20 20"), "{logs}");
+    assert!(logs.contains("default directional headlight"), "{logs}");
+
+    let nomtl = dir.path().join("nomtl.obj");
+    std::fs::write(
+        &nomtl,
+        "mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+    )
+    .unwrap();
+    let logs = captured_logs(|| {
+        load_lit(&nomtl);
+    });
+    assert!(logs.contains("MTL"), "{logs}");
 }

@@ -581,19 +581,17 @@ impl Scheduler {
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))
     }
 
-    /// Every task of a job in creation order (for reports: kind, state, attempts, worker,
-    /// CPU and wall seconds, result).
-    pub fn job_tasks(&self, job_id: &str) -> Result<Vec<TaskRecord>, SchedError> {
+    /// Every task of a job (finished ones included), in creation order: for reports such as
+    /// `glimpse run`'s `report.json`. Empty for an unknown job.
+    pub fn job_tasks(&self, job_id: &str) -> Vec<TaskRecord> {
         let st = self.lock();
-        let job = st
-            .jobs
-            .get(job_id)
-            .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))?;
-        Ok(job
-            .task_ids
+        let Some(job) = st.jobs.get(job_id) else {
+            return Vec::new();
+        };
+        job.task_ids
             .iter()
             .filter_map(|id| st.tasks.get(id).map(|t| t.record.clone()))
-            .collect())
+            .collect()
     }
 
     pub fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {

@@ -61,7 +61,7 @@ async fn heartbeats_keep_a_lease_alive() {
     let mut idle = SimWorker::register(&c, None).await;
     let t = w.lease().await;
     // Three TTLs of heartbeats: the lease stays, nobody else gets the task.
-    let until = Instant::now() + Duration::from_millis(1800);
+    let until = Instant::now() + Duration::from_millis(3000);
     while Instant::now() < until {
         let hb = w.heartbeat(&[&t]).await;
         assert!(hb.cancelled.is_empty(), "a renewed lease was cancelled");
