@@ -360,6 +360,10 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
         r.bare_primary_mrays_per_core, r.primary_rays, r.primary_hits
     );
     println!(
+        "primary  ours (closest hit)    {:>8.2} Mrays/s/core  ({} hits)",
+        r.ours_primary_traverse_mrays_per_core, r.ours_primary_hits
+    );
+    println!(
         "primary  ours (trace + shade)  {:>8.2} Mrays/s/core  ratio {:.2} (target ≥ 0.80)",
         r.ours_primary_shade_mrays_per_core, r.primary_ratio
     );

@@ -213,43 +213,43 @@ pub fn intersect_triangle(tri: &RtTriangle, ray: &Ray) -> f32 {
     f32::INFINITY
 }
 
-/// The closest-hit closure shared by both layouts: keeps the nearest hit, ties to the earlier
+/// Closest hit over a BVH's `ray_traverse`: keeps the nearest hit, ties to the earlier
 /// scene-order triangle.
-#[inline(always)]
-fn closest_visitor<'a>(
-    tris: &'a [RtTriangle],
-    order: &'a [u32],
-    best: &'a mut Option<Hit>,
-) -> impl FnMut(&Ray, usize) -> f32 + 'a {
-    move |r: &Ray, id: usize| {
-        let t = intersect_triangle(&tris[id], r);
-        if t.is_finite() {
-            let better = match *best {
-                None => true,
-                Some(b) => t < b.t || (t == b.t && order[id] < order[b.prim as usize]),
-            };
-            if better {
-                *best = Some(Hit { prim: id as u32, t });
-            }
-            // Shrink the traversal ray only to just past `t`, so that nodes and triangles at
-            // exactly `t` are still visited and the tie-break above sees them.
-            return t.next_up();
-        }
-        t
-    }
+macro_rules! closest_hit_impl {
+    ($self:ident, $ray:ident) => {{
+        let tris = &$self.tris;
+        let order = &$self.order;
+        let mut best_t = f32::INFINITY;
+        let mut best_prim = u32::MAX;
+        let mut hit = RayHit::none();
+        $self
+            .bvh
+            .ray_traverse(*$ray, &mut hit, |r: &Ray, id: usize| {
+                let t = intersect_triangle(&tris[id], r);
+                if t < best_t {
+                    best_t = t;
+                    best_prim = id as u32;
+                } else if t == best_t && t < f32::INFINITY && order[id] < order[best_prim as usize]
+                {
+                    best_prim = id as u32;
+                } else {
+                    return t;
+                }
+                // Shrink the traversal ray only to just past `t`, so that nodes and triangles at
+                // exactly `t` are still visited and the tie-break above sees them.
+                t.next_up()
+            });
+        (best_prim != u32::MAX).then_some(Hit {
+            prim: best_prim,
+            t: best_t,
+        })
+    }};
 }
 
 impl Accel for CwBvhAccel {
     #[inline]
     fn closest_hit(&self, ray: &Ray) -> Option<Hit> {
-        let mut best = None;
-        let mut hit = RayHit::none();
-        self.bvh.ray_traverse(
-            *ray,
-            &mut hit,
-            closest_visitor(&self.tris, &self.order, &mut best),
-        );
-        best
+        closest_hit_impl!(self, ray)
     }
 
     #[inline]
@@ -272,14 +272,7 @@ impl Accel for CwBvhAccel {
 impl Accel for Bvh2Accel {
     #[inline]
     fn closest_hit(&self, ray: &Ray) -> Option<Hit> {
-        let mut best = None;
-        let mut hit = RayHit::none();
-        self.bvh.ray_traverse(
-            *ray,
-            &mut hit,
-            closest_visitor(&self.tris, &self.order, &mut best),
-        );
-        best
+        closest_hit_impl!(self, ray)
     }
 
     #[inline]

@@ -41,6 +41,9 @@ pub struct RaytraceBenchReport {
     pub primary_rays: u64,
     pub primary_hits: u64,
     pub bare_primary_mrays_per_core: f64,
+    /// Our closest-hit query alone (no surface interaction or shading).
+    pub ours_primary_traverse_mrays_per_core: f64,
+    pub ours_primary_hits: u64,
     pub ours_primary_shade_mrays_per_core: f64,
     /// ours / bare (target ≥ 0.8).
     pub primary_ratio: f64,
@@ -115,7 +118,7 @@ fn run_in_pool(
         })
         .collect();
 
-    let (bare_hits, bare_primary_t) = best_of(repeats, || {
+    let bare_primary_phase = || {
         primary
             .par_chunks(256)
             .map(|chunk| {
@@ -131,8 +134,20 @@ fn run_in_pool(
                 hits
             })
             .sum::<u64>()
-    });
+    };
 
+    let accel = renderer.accel();
+    let ours_traverse_phase = || {
+        primary
+            .par_chunks(256)
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .filter(|ray| accel.closest_hit(ray).is_some())
+                    .count() as u64
+            })
+            .sum::<u64>()
+    };
     let settings = RenderSettings {
         spp: 1,
         light_samples: 1,
@@ -141,16 +156,20 @@ fn run_in_pool(
     let tracer = renderer.tracer(&settings);
     let light_pos = bench_light_position(&renderer, &scene);
     // Primary + shade, producing the shadow rays as a by-product.
-    let ((shade_sum, shadow), ours_primary_t) = best_of(repeats, || {
-        let parts: Vec<(f32, Vec<Ray>)> = primary
+    // Shadow rays land in preallocated slots (a miss leaves an empty ray), so the timing holds
+    // no allocation.
+    let empty = make_ray(Vec3::ZERO, Vec3::Z, 0.0, 0.0);
+    let ours_shade_phase = |slots: &mut [Ray]| -> f32 {
+        primary
             .par_chunks(256)
-            .map(|chunk| {
+            .zip(slots.par_chunks_mut(256))
+            .map(|(chunk, out)| {
                 let mut sum = 0.0f32;
-                let mut shadow = Vec::with_capacity(chunk.len());
-                for ray in chunk {
+                for (ray, slot) in chunk.iter().zip(out.iter_mut()) {
                     let o = Vec3::from(ray.origin);
                     let d = Vec3::from(ray.direction);
                     let Some(hit) = tracer.intersect(o, d, 0.0) else {
+                        *slot = empty;
                         continue;
                     };
                     let mat = &renderer.materials[hit.material as usize];
@@ -160,21 +179,16 @@ fn run_in_pool(
                     let wi = to_light / dist.max(1e-12);
                     let f = bsdf.eval(hit.shading_normal, -d, wi);
                     sum += f.x * hit.shading_normal.dot(wi).max(0.0);
-                    let eps = renderer.scene_epsilon + hit.position.abs().max_element() * 1e-6;
+                    let eps = renderer.ray_epsilon(hit.position);
                     let origin = hit.position + hit.geometric_normal * eps;
                     let tmax = (dist * (1.0 - 1e-4) - 2.0 * eps).max(0.0);
-                    shadow.push(make_ray(origin, wi, 0.0, tmax));
+                    *slot = make_ray(origin, wi, 0.0, tmax);
                 }
-                (sum, shadow)
+                sum
             })
-            .collect();
-        let sum: f32 = parts.iter().map(|p| p.0).sum();
-        let rays: Vec<Ray> = parts.into_iter().flat_map(|p| p.1).collect();
-        (sum, rays)
-    });
-    std::hint::black_box(shade_sum);
-
-    let (bare_occ, bare_shadow_t) = best_of(repeats, || {
+            .sum()
+    };
+    let bare_shadow_phase = |shadow: &[Ray]| {
         shadow
             .par_chunks(256)
             .map(|chunk| {
@@ -189,9 +203,8 @@ fn run_in_pool(
             })
             .flatten()
             .collect::<Vec<bool>>()
-    });
-    let accel = renderer.accel();
-    let (ours_occ, ours_shadow_t) = best_of(repeats, || {
+    };
+    let ours_shadow_phase = |shadow: &[Ray]| {
         shadow
             .par_chunks(256)
             .map(|chunk| {
@@ -202,7 +215,44 @@ fn run_in_pool(
             })
             .flatten()
             .collect::<Vec<bool>>()
-    });
+    };
+
+    // Interleave the phases and keep each one's best time: load on a shared machine drifts,
+    // and interleaving exposes bare and ours to the same drift.
+    let mut best = [Duration::MAX; 5];
+    let mut keep = |slot: usize, start: Instant| best[slot] = best[slot].min(start.elapsed());
+    let (mut bare_hits, mut ours_hits) = (0, 0);
+    let mut shadow = Vec::new();
+    let mut slots = vec![empty; n];
+    let (mut bare_occ, mut ours_occ) = (Vec::new(), Vec::new());
+    for _ in 0..repeats {
+        let t = Instant::now();
+        bare_hits = bare_primary_phase();
+        keep(0, t);
+        let t = Instant::now();
+        ours_hits = ours_traverse_phase();
+        keep(1, t);
+        let t = Instant::now();
+        let shade_sum = ours_shade_phase(&mut slots);
+        keep(2, t);
+        std::hint::black_box(shade_sum);
+        if shadow.is_empty() {
+            shadow = slots.iter().filter(|r| r.tmax > 0.0).copied().collect();
+        }
+        let t = Instant::now();
+        bare_occ = bare_shadow_phase(&shadow);
+        keep(3, t);
+        let t = Instant::now();
+        ours_occ = ours_shadow_phase(&shadow);
+        keep(4, t);
+    }
+    let [
+        bare_primary_t,
+        ours_traverse_t,
+        ours_primary_t,
+        bare_shadow_t,
+        ours_shadow_t,
+    ] = best;
     let disagreements = bare_occ
         .iter()
         .zip(&ours_occ)
@@ -230,6 +280,8 @@ fn run_in_pool(
         primary_rays: n as u64,
         primary_hits: bare_hits,
         bare_primary_mrays_per_core: bare_primary,
+        ours_primary_traverse_mrays_per_core: per_core(n as u64, ours_traverse_t, threads),
+        ours_primary_hits: ours_hits,
         ours_primary_shade_mrays_per_core: ours_primary,
         primary_ratio: ours_primary / bare_primary.max(1e-12),
         shadow_rays: shadow.len() as u64,
