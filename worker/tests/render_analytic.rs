@@ -363,3 +363,46 @@ fn indirect_diffuse_provider_adds_albedo_over_pi_times_irradiance() {
         assert!(rel_err(l[2], 1.0 / pi) < 1e-5);
     }
 }
+
+#[test]
+fn glossy_mis_is_unbiased_against_pure_light_sampling() {
+    // A smooth metal floor under a square area light: with specular depth 0 the highlight comes
+    // from light sampling alone; with depth > 0 light samples and glossy-lobe rays share it by
+    // multiple importance sampling. Both estimate the same image.
+    let mut b = SceneBuilder::new();
+    let metal = b.material(Material {
+        base_color: [0.9, 0.9, 0.9],
+        metallic: 1.0,
+        roughness: 0.25,
+        ..Default::default()
+    });
+    let lamp = b.material(Material {
+        base_color: [0.0; 3],
+        emission: [10.0; 3],
+        double_sided: false,
+        ..Default::default()
+    });
+    b.mesh("floor", metal, quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0));
+    b.mesh(
+        "lamp",
+        lamp,
+        quad(Vec3::new(0.0, 1.5, -1.0), Vec3::X * 0.3, Vec3::Z * 0.3),
+    );
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 0.8, 1.5], [0.0, 0.0, -0.6], 45.0, 24, 18);
+    let mean = |depth: u32| -> f64 {
+        let s = RenderSettings {
+            spp: 64,
+            light_samples: 4,
+            max_specular_depth: depth,
+            background: [0.0; 3],
+        };
+        let f = renderer.render(&cam, &s, 5).unwrap();
+        f.radiance.iter().map(|c| c[0] as f64).sum::<f64>() / f.pixel_count() as f64
+    };
+    let light_only = mean(0);
+    let mis = mean(4);
+    assert!(light_only > 0.01, "the highlight is in view: {light_only}");
+    let rel = (mis - light_only).abs() / light_only;
+    assert!(rel < 0.03, "MIS {mis} vs light sampling {light_only} ({rel:.3})");
+}

@@ -6,7 +6,9 @@
 //! indirect-diffuse term from an [`IndirectDiffuse`] provider, and recursion through perfect
 //! mirrors, smooth dielectrics (Fresnel-weighted reflection and refraction, total internal
 //! reflection) and one GGX-sampled ray for glossy-class surfaces, up to `max_specular_depth`.
-//! A glossy-sampled ray does not count the emission it hits: light sampling already covered it.
+//! Area lights reflected by a glossy lobe are reached both by light sampling and by the traced
+//! glossy ray; the two are combined by multiple importance sampling (power heuristic), which
+//! keeps sharp highlights on smooth floors free of fireflies.
 
 use glam::{Vec2, Vec3};
 use glimpse_common::render_settings::RenderSettings;
@@ -24,6 +26,30 @@ pub trait IndirectDiffuse: Send + Sync {
     /// Indirect irradiance arriving at the side of `hit` the ray came from, W·m⁻² per channel.
     /// The ray tracer adds `ρ_d/π · irradiance` to the outgoing radiance.
     fn irradiance(&self, hit: &SurfaceHit) -> [f32; 3];
+}
+
+/// How a path counts the emission of the surface it hits next.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Emission {
+    /// Fully: camera, mirror and glass paths (light sampling cannot reach these).
+    Count,
+    /// With the multiple-importance weight of a glossy-lobe sample drawn with this solid-angle
+    /// density (light sampling covered the same emitter; the power heuristic splits it).
+    Glossy { pdf: f32 },
+}
+
+/// Power-heuristic weight of a strategy with density `a` (taken `na` times) against one with
+/// density `b` (taken `nb` times).
+#[inline]
+fn power_heuristic(na: f32, a: f32, nb: f32, b: f32) -> f32 {
+    let (x, y) = ((na * a) * (na * a), (nb * b) * (nb * b));
+    if x + y > 0.0 && (x + y).is_finite() {
+        x / (x + y)
+    } else if a.is_infinite() {
+        1.0
+    } else {
+        0.0
+    }
 }
 
 /// Paths whose throughput drops below this are not continued.
@@ -122,12 +148,31 @@ impl Tracer<'_> {
         dir: Vec3,
         depth: u32,
         throughput: Vec3,
-        count_emission: bool,
+        emission: Emission,
         ctx: &mut PathContext,
     ) -> Vec3 {
         match self.intersect(origin, dir, 0.0) {
             None => self.background,
-            Some(hit) => self.shade(&hit, -dir, depth, throughput, count_emission, ctx),
+            Some(hit) => self.shade(&hit, -dir, depth, throughput, emission, ctx),
+        }
+    }
+
+    /// The weight with which a path arriving by `emission` counts the light emitted at `hit`.
+    fn emission_weight(&self, hit: &SurfaceHit, wo: Vec3, emission: Emission) -> f32 {
+        match emission {
+            Emission::Count => 1.0,
+            Emission::Glossy { pdf } => {
+                let Some(pdf_area) = self.lights.area_pdf(hit.mesh, hit.triangle) else {
+                    return 1.0;
+                };
+                let cos_l = wo.dot(hit.geometric_normal).abs();
+                if cos_l <= 0.0 {
+                    return 1.0;
+                }
+                let light_pdf = pdf_area * hit.t * hit.t / cos_l;
+                let m = self.settings.light_samples.max(1) as f32;
+                power_heuristic(1.0, pdf, m, light_pdf)
+            }
         }
     }
 
@@ -138,13 +183,13 @@ impl Tracer<'_> {
         wo: Vec3,
         depth: u32,
         throughput: Vec3,
-        count_emission: bool,
+        emission: Emission,
         ctx: &mut PathContext,
     ) -> Vec3 {
         let mat = &self.materials[hit.material as usize];
         let mut l = Vec3::ZERO;
-        if count_emission && mat.emits_towards(hit.front_face) {
-            l += mat.emission;
+        if mat.emits_towards(hit.front_face) {
+            l += mat.emission * self.emission_weight(hit, wo, emission);
         }
         let bsdf = mat.bsdf(hit.uv, &self.scene.textures);
         let can_recurse = depth < self.settings.max_specular_depth;
@@ -162,14 +207,15 @@ impl Tracer<'_> {
                     }
                     ctx.counts.secondary += 1;
                     let o = p + ng * self.epsilon_at(p);
-                    l += mirror * self.radiance(o, r, depth + 1, t, true, ctx);
+                    l += mirror * self.radiance(o, r, depth + 1, t, Emission::Count, ctx);
                 }
             }
             return l;
         }
 
+        let glossy_ray = can_recurse && bsdf.trace_glossy && bsdf.has_glossy;
         if bsdf.has_non_delta() {
-            l += self.direct_light(hit, &bsdf, wo, ctx);
+            l += self.direct_light(hit, &bsdf, wo, glossy_ray, ctx);
             if let Some(indirect) = self.indirect
                 && bsdf.diffuse.max_element() > 0.0
             {
@@ -180,14 +226,15 @@ impl Tracer<'_> {
             }
         }
 
-        if can_recurse && bsdf.trace_glossy && bsdf.has_glossy {
+        if glossy_ray {
             let h = sample_ggx_half_vector(n, bsdf.alpha, ctx.sampler.next_2d());
             let (wi, w) = bsdf.glossy_sample_weight(n, wo, h);
             let t = throughput * w;
             if t.max_element() >= MIN_THROUGHPUT && wi.dot(ng) > 0.0 {
                 ctx.counts.secondary += 1;
                 let o = p + ng * self.epsilon_at(p);
-                l += w * self.radiance(o, wi, depth + 1, t, false, ctx);
+                let pdf = bsdf.glossy_pdf(n, wo, wi);
+                l += w * self.radiance(o, wi, depth + 1, t, Emission::Glossy { pdf }, ctx);
             }
         }
 
@@ -229,7 +276,7 @@ impl Tracer<'_> {
                 r = reflect(wo, ng);
             }
             ctx.counts.secondary += 1;
-            l += w_reflect * self.radiance(p + ng * eps, r, depth + 1, t, true, ctx);
+            l += w_reflect * self.radiance(p + ng * eps, r, depth + 1, t, Emission::Count, ctx);
         }
 
         if fresnel < 1.0 {
@@ -244,15 +291,25 @@ impl Tracer<'_> {
                 }
                 if d.dot(ng) < 0.0 {
                     ctx.counts.secondary += 1;
-                    l += w_refract * self.radiance(p - ng * eps, d, depth + 1, t, true, ctx);
+                    l += w_refract
+                        * self.radiance(p - ng * eps, d, depth + 1, t, Emission::Count, ctx);
                 }
             }
         }
         l
     }
 
-    /// Direct light through the diffuse and glossy lobes.
-    fn direct_light(&self, hit: &SurfaceHit, bsdf: &Bsdf, wo: Vec3, ctx: &mut PathContext) -> Vec3 {
+    /// Direct light through the diffuse and glossy lobes. With `glossy_mis`, a glossy-lobe ray
+    /// is also traced from this point, and area-light samples weight the glossy part by the
+    /// power heuristic.
+    fn direct_light(
+        &self,
+        hit: &SurfaceHit,
+        bsdf: &Bsdf,
+        wo: Vec3,
+        glossy_mis: bool,
+        ctx: &mut PathContext,
+    ) -> Vec3 {
         let p = hit.position;
         let ng = hit.geometric_normal;
         let n = hit.shading_normal;
@@ -306,7 +363,14 @@ impl Tracer<'_> {
                 if cos_l <= 0.0 {
                     continue;
                 }
-                let f = bsdf.eval(n, wo, wi);
+                let f = if glossy_mis {
+                    let (fd, fs) = bsdf.eval_parts(n, wo, wi);
+                    let light_pdf = ls.pdf_area * dist2 / cos_l;
+                    let w = power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
+                    fd + fs * w
+                } else {
+                    bsdf.eval(n, wo, wi)
+                };
                 let c = f * ls.radiance * (cos_x * cos_l * inv_m / (dist2 * ls.pdf_area));
                 if !c.is_finite() || c.max_element() <= 0.0 {
                     continue;

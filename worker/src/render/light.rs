@@ -300,6 +300,9 @@ impl Punctual {
 pub struct LightSet {
     pub area_groups: Vec<AreaLightGroup>,
     pub punctual: Vec<Punctual>,
+    /// Per scene mesh: its area-light group and, per mesh triangle, the index in that group
+    /// (`u32::MAX` for a triangle that is not a light). `None` for non-emissive meshes.
+    mesh_lights: Vec<Option<(u32, Vec<u32>)>>,
 }
 
 impl LightSet {
@@ -307,13 +310,15 @@ impl LightSet {
     /// material index of every mesh.
     pub fn new(scene: &Scene, materials: &[ShadingMaterial], material_of_mesh: &[u32]) -> LightSet {
         let mut groups: Vec<Vec<EmissiveTriangle>> = Vec::new();
+        let mut mesh_lights: Vec<Option<(u32, Vec<u32>)>> = vec![None; scene.meshes.len()];
         for (mi, mesh) in scene.meshes.iter().enumerate() {
             let mat = &materials[material_of_mesh[mi] as usize];
             if !mat.is_emissive() {
                 continue;
             }
             let mut tris = Vec::new();
-            for idx in &mesh.indices {
+            let mut index = vec![u32::MAX; mesh.indices.len()];
+            for (ti, idx) in mesh.indices.iter().enumerate() {
                 let Some(p) = triangle_positions(&mesh.positions, idx) else {
                     continue;
                 };
@@ -327,6 +332,7 @@ impl LightSet {
                 if !(area > 0.0 && area.is_finite()) {
                     continue;
                 }
+                index[ti] = tris.len() as u32;
                 tris.push(EmissiveTriangle {
                     p0: p[0],
                     e1,
@@ -338,16 +344,65 @@ impl LightSet {
                 });
             }
             if !tris.is_empty() {
+                mesh_lights[mi] = Some((groups.len() as u32, index));
                 groups.push(tris);
             }
         }
         if groups.len() > MAX_LIGHT_GROUPS {
+            // Pool every group into one: shift each mesh's indices by the triangles before it.
+            let offsets: Vec<u32> = groups
+                .iter()
+                .scan(0u32, |acc, g| {
+                    let o = *acc;
+                    *acc += g.len() as u32;
+                    Some(o)
+                })
+                .collect();
+            for (g, index) in mesh_lights.iter_mut().flatten() {
+                let off = offsets[*g as usize];
+                index
+                    .iter_mut()
+                    .filter(|i| **i != u32::MAX)
+                    .for_each(|i| *i += off);
+                *g = 0;
+            }
             groups = vec![groups.into_iter().flatten().collect()];
         }
-        LightSet {
-            area_groups: groups.into_iter().filter_map(AreaLightGroup::new).collect(),
-            punctual: scene.lights.iter().filter_map(Punctual::new).collect(),
+        // A group whose power is zero is dropped; a mesh pointing at it loses its entry.
+        let mut area_groups = Vec::new();
+        let mut renumber = Vec::new();
+        for tris in groups {
+            match AreaLightGroup::new(tris) {
+                Some(g) => {
+                    renumber.push(Some(area_groups.len() as u32));
+                    area_groups.push(g);
+                }
+                None => renumber.push(None),
+            }
         }
+        for entry in mesh_lights.iter_mut() {
+            if let Some((g, _)) = entry {
+                match renumber[*g as usize] {
+                    Some(new) => *g = new,
+                    None => *entry = None,
+                }
+            }
+        }
+        LightSet {
+            area_groups,
+            punctual: scene.lights.iter().filter_map(Punctual::new).collect(),
+            mesh_lights,
+        }
+    }
+
+    /// Area density with which light sampling picks a point on triangle `triangle` of mesh
+    /// `mesh` (within its group), if that triangle is an area light.
+    pub fn area_pdf(&self, mesh: u32, triangle: u32) -> Option<f32> {
+        let (g, index) = self.mesh_lights.get(mesh as usize)?.as_ref()?;
+        let i = *index.get(triangle as usize)?;
+        let group = self.area_groups.get(*g as usize)?;
+        let tri = group.triangles.get(i as usize)?;
+        Some(group.pmf[i as usize] / tri.area)
     }
 }
 

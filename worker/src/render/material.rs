@@ -222,12 +222,20 @@ impl Bsdf {
     /// side of `wo`; both directions point away from the surface.
     #[inline]
     pub fn eval(&self, n: Vec3, wo: Vec3, wi: Vec3) -> Vec3 {
+        let (d, g) = self.eval_parts(n, wo, wi);
+        d + g
+    }
+
+    /// The diffuse and glossy parts of [`Bsdf::eval`] separately.
+    #[inline]
+    pub fn eval_parts(&self, n: Vec3, wo: Vec3, wi: Vec3) -> (Vec3, Vec3) {
         let cos_i = n.dot(wi);
         let cos_o = n.dot(wo);
         if cos_i <= 0.0 || cos_o <= 0.0 {
-            return Vec3::ZERO;
+            return (Vec3::ZERO, Vec3::ZERO);
         }
-        let mut f = self.diffuse * FRAC_1_PI;
+        let diffuse = self.diffuse * FRAC_1_PI;
+        let mut glossy = Vec3::ZERO;
         if self.has_glossy {
             let h = (wi + wo).normalize_or_zero();
             if h != Vec3::ZERO {
@@ -235,10 +243,23 @@ impl Bsdf {
                 let d = ggx_d(cos_h, self.alpha);
                 let g = smith_g2(cos_o, cos_i, self.alpha);
                 let fr = schlick(self.specular_f0, wo.dot(h).max(0.0));
-                f += fr * (d * g / (4.0 * cos_o * cos_i));
+                glossy = fr * (d * g / (4.0 * cos_o * cos_i));
             }
         }
-        f
+        (diffuse, glossy)
+    }
+
+    /// Solid-angle density of sampling `wi` through the glossy lobe (half vectors distributed
+    /// as D(h)·(n·h)).
+    #[inline]
+    pub fn glossy_pdf(&self, n: Vec3, wo: Vec3, wi: Vec3) -> f32 {
+        let h = (wi + wo).normalize_or_zero();
+        let o_h = wo.dot(h);
+        let cos_h = n.dot(h);
+        if h == Vec3::ZERO || o_h <= 0.0 || cos_h <= 0.0 {
+            return 0.0;
+        }
+        ggx_d(cos_h, self.alpha) * cos_h / (4.0 * o_h)
     }
 
     /// Weight f·cos/pdf of a glossy-lobe reflection through microfacet normal `h` sampled with

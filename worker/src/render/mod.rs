@@ -459,7 +459,14 @@ impl Renderer {
             };
             let l = match hit {
                 None => tracer.background,
-                Some(hit) => tracer.shade(&hit, -ray.direction, 0, Vec3::ONE, true, &mut ctx),
+                Some(hit) => tracer.shade(
+                    &hit,
+                    -ray.direction,
+                    0,
+                    Vec3::ONE,
+                    integrator::Emission::Count,
+                    &mut ctx,
+                ),
             };
             // Keep one bad sample from poisoning the pixel.
             sum += Vec3::from(sanitize_radiance(l));
