@@ -193,10 +193,13 @@ impl Scene {
     /// Does the scene have any light at all (punctual or emissive triangles)?
     pub fn has_lights(&self) -> bool {
         !self.lights.is_empty()
-            || self
-                .meshes
-                .iter()
-                .any(|m| self.materials[m.material as usize].is_emissive() && !m.indices.is_empty())
+            || self.meshes.iter().any(|m| {
+                !m.indices.is_empty()
+                    && self
+                        .materials
+                        .get(m.material as usize)
+                        .is_some_and(Material::is_emissive)
+            })
     }
 
     pub fn bounds(&self) -> Option<Bounds> {
@@ -340,7 +343,11 @@ impl Scene {
                     h.f32s(&position.to_array());
                     h.f32s(&direction.to_array());
                     h.f32s(intensity);
-                    h.f32s(&[range.unwrap_or(f32::INFINITY), *inner_cone_rad, *outer_cone_rad]);
+                    h.f32s(&[
+                        range.unwrap_or(f32::INFINITY),
+                        *inner_cone_rad,
+                        *outer_cone_rad,
+                    ]);
                 }
                 PunctualLight::Directional {
                     direction,
