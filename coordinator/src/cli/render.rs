@@ -379,6 +379,10 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
         "full 1-spp render              {:>8.2} Mrays/s/core  ({:.3} s)",
         r.full_render_mrays_per_core, r.full_render_s
     );
+    println!(
+        "BVH2 (for comparison)          build {:.3} s, primary {:.2}, shadow {:.2} Mrays/s/core",
+        r.bvh2_build_s, r.bvh2_primary_mrays_per_core, r.bvh2_shadow_mrays_per_core
+    );
     if r.shadow_disagreements > 0 {
         println!(
             "note: {} shadow rays answered differently (edge slack of our intersector)",

@@ -8,6 +8,8 @@
 //! * **Shadow**: one occlusion ray from every primary hit to a light sample. Bare: obvhs
 //!   `ray_traverse_miss`; ours: the renderer's occlusion query.
 //! * **Full render**: a complete 1-spp frame through [`Renderer::render`], all ray kinds.
+//! * **BVH2**: the same closest-hit and occlusion queries on obvhs's binary BVH, for choosing
+//!   the layout per workload.
 //!
 //! Rates are per core: the work runs on a rayon pool of `threads` threads and the rate is
 //! divided by the thread count.
@@ -23,7 +25,7 @@ use obvhs::ray::{Ray, RayHit};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::accel::{CwBvhAccel, SceneTriangles, make_ray};
+use super::accel::{Accel, Bvh2Accel, CwBvhAccel, SceneTriangles, make_ray};
 use super::camera::CameraRays;
 use super::{Renderer, Result};
 
@@ -56,6 +58,10 @@ pub struct RaytraceBenchReport {
     pub shadow_ratio: f64,
     /// A full 1-spp render: all rays it traced per second per core.
     pub full_render_mrays_per_core: f64,
+    /// The same closest-hit and occlusion queries on a binary BVH (obvhs BVH2, medium).
+    pub bvh2_build_s: f64,
+    pub bvh2_primary_mrays_per_core: f64,
+    pub bvh2_shadow_mrays_per_core: f64,
     pub full_render_s: f64,
 }
 
@@ -107,6 +113,9 @@ fn run_in_pool(
     let bare = CwBvhAccel::build(&triangles);
     let bare_bvh = bare.bvh();
     let bare_tris = &triangles.triangles;
+    let bvh2_start = Instant::now();
+    let bvh2 = Bvh2Accel::build(&triangles);
+    let bvh2_build_s = bvh2_start.elapsed().as_secs_f64();
 
     let cam_rays = CameraRays::new(camera);
     let w = camera.width as usize;
@@ -219,7 +228,24 @@ fn run_in_pool(
 
     // Interleave the phases and keep each one's best time: load on a shared machine drifts,
     // and interleaving exposes bare and ours to the same drift.
-    let mut best = [Duration::MAX; 5];
+    let bvh2_primary_phase = || {
+        primary
+            .par_chunks(256)
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .filter(|ray| bvh2.closest_hit(ray).is_some())
+                    .count()
+            })
+            .sum::<usize>()
+    };
+    let bvh2_shadow_phase = |shadow: &[Ray]| {
+        shadow
+            .par_chunks(256)
+            .map(|chunk| chunk.iter().filter(|ray| bvh2.occluded(ray)).count())
+            .sum::<usize>()
+    };
+    let mut best = [Duration::MAX; 7];
     let mut keep = |slot: usize, start: Instant| best[slot] = best[slot].min(start.elapsed());
     let (mut bare_hits, mut ours_hits) = (0, 0);
     let mut shadow = Vec::new();
@@ -245,6 +271,12 @@ fn run_in_pool(
         let t = Instant::now();
         ours_occ = ours_shadow_phase(&shadow);
         keep(4, t);
+        let t = Instant::now();
+        std::hint::black_box(bvh2_primary_phase());
+        keep(5, t);
+        let t = Instant::now();
+        std::hint::black_box(bvh2_shadow_phase(&shadow));
+        keep(6, t);
     }
     let [
         bare_primary_t,
@@ -252,6 +284,8 @@ fn run_in_pool(
         ours_primary_t,
         bare_shadow_t,
         ours_shadow_t,
+        bvh2_primary_t,
+        bvh2_shadow_t,
     ] = best;
     let disagreements = bare_occ
         .iter()
@@ -292,6 +326,9 @@ fn run_in_pool(
         shadow_ratio: ours_shadow / bare_shadow.max(1e-12),
         full_render_mrays_per_core: per_core(full_rays, full_t, threads),
         full_render_s: full_t.as_secs_f64(),
+        bvh2_build_s,
+        bvh2_primary_mrays_per_core: per_core(n as u64, bvh2_primary_t, threads),
+        bvh2_shadow_mrays_per_core: per_core(shadow.len() as u64, bvh2_shadow_t, threads),
     })
 }
 
