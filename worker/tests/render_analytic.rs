@@ -382,7 +382,11 @@ fn glossy_mis_is_unbiased_against_pure_light_sampling() {
         double_sided: false,
         ..Default::default()
     });
-    b.mesh("floor", metal, quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0));
+    b.mesh(
+        "floor",
+        metal,
+        quad(Vec3::ZERO, Vec3::X * 4.0, Vec3::NEG_Z * 4.0),
+    );
     b.mesh(
         "lamp",
         lamp,
@@ -404,5 +408,8 @@ fn glossy_mis_is_unbiased_against_pure_light_sampling() {
     let mis = mean(4);
     assert!(light_only > 0.01, "the highlight is in view: {light_only}");
     let rel = (mis - light_only).abs() / light_only;
-    assert!(rel < 0.03, "MIS {mis} vs light sampling {light_only} ({rel:.3})");
+    assert!(
+        rel < 0.03,
+        "MIS {mis} vs light sampling {light_only} ({rel:.3})"
+    );
 }
