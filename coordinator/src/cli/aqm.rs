@@ -362,6 +362,9 @@ pub struct BenchAqmArgs {
     /// Timed pairs per measurement at 256² (1080p uses a fifth of it, at least 3).
     #[arg(long, default_value_t = 20)]
     pub reps: usize,
+    /// Only the 256² pair (a quick look).
+    #[arg(long)]
+    pub small_only: bool,
 }
 
 /// A textured frame with a mild vignette (radiance ≈ 0…1), and the same with noise.
@@ -413,22 +416,31 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-/// Time of `forward` + `inverse` bare 2D FFTs of `hp × wp`, same plans and threads.
+/// Time of `forward` + `inverse` bare 2D FFTs of `hp × wp`, same plans and threads. The
+/// forward transform destroys its input, so each one starts from a fresh copy; the copies
+/// are timed separately and subtracted.
 fn fft_bound_millis(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
     let plan = Fft2d::get(hp, wp);
-    let mut real: Vec<f32> = (0..hp * wp).map(|i| (i % 251) as f32 * 0.01).collect();
+    let pristine: Vec<f32> = (0..hp * wp).map(|i| (i % 251) as f32 * 0.01).collect();
+    let mut real = pristine.clone();
     let mut spec = plan.new_spectrum();
     let mut tmp = plan.new_spectrum();
     let start = Instant::now();
     for _ in 0..forward {
+        real.copy_from_slice(&pristine);
         plan.forward(&mut real, &mut spec, &mut tmp);
     }
     for _ in 0..inverse {
-        plan.inverse(&mut spec, &mut real, &mut tmp);
-        // Keep magnitudes bounded (unnormalised round trips grow).
-        spec.iter_mut().for_each(|c| *c *= 1e-6);
+        plan.inverse(&spec, &mut real, &mut tmp);
     }
-    start.elapsed().as_secs_f64() * 1e3
+    let total = start.elapsed().as_secs_f64();
+    let start = Instant::now();
+    for _ in 0..forward {
+        real.copy_from_slice(&pristine);
+        std::hint::black_box(&real);
+    }
+    let copies = start.elapsed().as_secs_f64();
+    (total - copies).max(0.0) * 1e3
 }
 
 pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
@@ -440,7 +452,12 @@ pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
             "size", "masking", "ms/pair", "ffts", "fft bound ms", "ratio", "peak MB"
         );
     }
-    for (w, h) in [(256usize, 256usize), (1920, 1080)] {
+    let sizes: &[(usize, usize)] = if args.small_only {
+        &[(256, 256)]
+    } else {
+        &[(256, 256), (1920, 1080)]
+    };
+    for &(w, h) in sizes {
         let (a, b, v) = bench_pair(w, h);
         let reps = if w * h > 100_000 {
             (args.reps / 5).max(3)

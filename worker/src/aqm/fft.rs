@@ -3,14 +3,21 @@
 //! Layout: a real `height × width` image (row-major) transforms to its half spectrum stored
 //! *transposed*: `half = width/2 + 1` rows (one per horizontal frequency `fx` index `u`) of
 //! `height` complex values (vertical frequency `fy` index `w`), i.e. bin `(u, w)` is at
-//! `u·height + w`. The filters in [`super::cortex`] are tabulated in the same layout, so a
-//! forward transform never needs its final transpose back.
+//! `u·height + w`. The filters in [`super::cortex`] are tabulated in the same layout.
 //!
-//! Rows and columns are transformed in parallel on rayon; every thread keeps its own scratch
-//! buffer (thread-local), so repeated calls allocate nothing but their outputs. Neither
-//! direction normalises: the caller folds 1/(h·w) into the filter it multiplies with.
-//! Transforms are f32: the FFT round-off (~1e-7 relative) is far below the spec's end-to-end
-//! tolerances (1 %), and f32 halves memory traffic.
+//! Each transform is a row pass (real FFTs of the rows) and a column pass (complex FFTs over
+//! `fy`) done in blocks of [`BLOCK`] spectrum rows: a block is gathered (the transpose), then
+//! transformed while it is in cache. The inverse takes a closure that *produces* each block
+//! (e.g. spectrum × filter), and [`Fft2d::filter_real`] runs forward → multiply → inverse with
+//! the spectrum never leaving the block, so filtering costs no extra passes over memory.
+//! Inverse blocks are written tile-major (block, row, column-in-block) so every rayon task
+//! owns a contiguous output; the row pass gathers rows from the tiles.
+//!
+//! Rows and blocks run in parallel on rayon; every thread keeps its own scratch buffers
+//! (thread-local), so repeated calls allocate nothing. Neither direction normalises: the
+//! caller folds 1/(h·w) into its filter. Transforms are f32: the FFT round-off (~1e-7
+//! relative) is far below the spec's end-to-end tolerances (1 %), and f32 halves memory
+//! traffic.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -55,10 +62,15 @@ fn planners() -> &'static Mutex<Planners> {
 
 thread_local! {
     static SCRATCH: RefCell<Vec<Complex>> = const { RefCell::new(Vec::new()) };
+    static BLOCK_BUF: RefCell<Vec<Complex>> = const { RefCell::new(Vec::new()) };
 }
 
-fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Complex]) -> R) -> R {
-    SCRATCH.with(|s| {
+fn with_buf<R>(
+    key: &'static std::thread::LocalKey<RefCell<Vec<Complex>>>,
+    len: usize,
+    f: impl FnOnce(&mut [Complex]) -> R,
+) -> R {
+    key.with(|s| {
         let mut s = s.borrow_mut();
         if s.len() < len {
             s.resize(len, Complex::new(0.0, 0.0));
@@ -67,8 +79,14 @@ fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Complex]) -> R) -> R {
     })
 }
 
-/// Rows handed to one rayon task at a time (keeps task overhead small at 256²).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Complex]) -> R) -> R {
+    with_buf(&SCRATCH, len, f)
+}
+
+/// Rows handed to one rayon task at a time in the row passes.
 const ROWS_PER_TASK: usize = 8;
+/// Spectrum rows (horizontal frequencies) per column-pass block.
+pub const BLOCK: usize = 16;
 
 impl Fft2d {
     /// The cached plan for `height × width` (planned once per size per process).
@@ -121,16 +139,13 @@ impl Fft2d {
         vec![Complex::new(0.0, 0.0); self.spectrum_len()]
     }
 
-    /// Forward transform. `input` (len h·w) is destroyed; `tmp` is a spectrum-sized work
-    /// buffer.
-    pub fn forward(&self, input: &mut [f32], spectrum: &mut [Complex], tmp: &mut [Complex]) {
-        let (h, w, half) = (self.height, self.width, self.half);
-        assert_eq!(input.len(), h * w);
-        assert_eq!(spectrum.len(), half * h);
-        assert_eq!(tmp.len(), half * h);
+    /// Row pass of the forward transform: real FFT of every row of `input` (destroyed) into
+    /// `rows_out` (h × half, row-major).
+    fn forward_rows(&self, input: &mut [f32], rows_out: &mut [Complex]) {
+        let (w, half) = (self.width, self.half);
         input
             .par_chunks_mut(w * ROWS_PER_TASK)
-            .zip(tmp.par_chunks_mut(half * ROWS_PER_TASK))
+            .zip(rows_out.par_chunks_mut(half * ROWS_PER_TASK))
             .for_each(|(rows_in, rows_out)| {
                 with_scratch(self.scratch_len, |scratch| {
                     for (row_in, row_out) in
@@ -141,70 +156,151 @@ impl Fft2d {
                     }
                 })
             });
-        transpose(tmp, h, half, spectrum);
-        spectrum
-            .par_chunks_mut(h * ROWS_PER_TASK)
-            .for_each(|cols| {
-                with_scratch(self.scratch_len, |scratch| {
-                    self.col_fwd.process_with_scratch(cols, scratch)
-                })
-            });
     }
 
-    /// Inverse transform (unnormalised: the result is h·w times the true inverse).
-    /// `spectrum` is destroyed; `tmp` is a spectrum-sized work buffer.
-    pub fn inverse(&self, spectrum: &mut [Complex], output: &mut [f32], tmp: &mut [Complex]) {
-        let (h, w, half) = (self.height, self.width, self.half);
-        assert_eq!(output.len(), h * w);
-        assert_eq!(spectrum.len(), half * h);
-        assert_eq!(tmp.len(), half * h);
-        spectrum
-            .par_chunks_mut(h * ROWS_PER_TASK)
-            .for_each(|cols| {
-                with_scratch(self.scratch_len, |scratch| {
-                    self.col_inv.process_with_scratch(cols, scratch)
-                })
-            });
-        transpose(spectrum, half, h, tmp);
-        let even = w % 2 == 0;
-        tmp.par_chunks_mut(half * ROWS_PER_TASK)
-            .zip(output.par_chunks_mut(w * ROWS_PER_TASK))
-            .for_each(|(rows_in, rows_out)| {
-                with_scratch(self.scratch_len, |scratch| {
-                    for (row_in, row_out) in
-                        rows_in.chunks_mut(half).zip(rows_out.chunks_mut(w))
-                    {
-                        // A C2R transform keeps the real part: the DC (and Nyquist) bins of
-                        // a real signal are real, so drop their round-off imaginary parts.
-                        row_in[0].im = 0.0;
-                        if even {
-                            row_in[half - 1].im = 0.0;
-                        }
-                        let _ = self.c2r.process_with_scratch(row_in, row_out, scratch);
-                    }
-                })
-            });
-    }
-}
-
-/// `dst[c·rows + r] = src[r·cols + c]` for a `rows × cols` matrix, in parallel blocks.
-fn transpose(src: &[Complex], rows: usize, cols: usize, dst: &mut [Complex]) {
-    const B: usize = 16;
-    dst.par_chunks_mut(rows * B)
-        .enumerate()
-        .for_each(|(blk, out)| {
-            let c0 = blk * B;
-            let nc = out.len() / rows;
-            for r0 in (0..rows).step_by(B) {
-                let r1 = (r0 + B).min(rows);
-                for dc in 0..nc {
-                    let o = &mut out[dc * rows..(dc + 1) * rows];
-                    for r in r0..r1 {
-                        o[r] = src[r * cols + c0 + dc];
-                    }
-                }
+    /// Gather spectrum rows `u0 .. u0 + block.len()/h` from the row-major `rows` (the
+    /// transpose) and run the forward column FFTs on them.
+    fn gather_forward(&self, rows: &[Complex], u0: usize, block: &mut [Complex], scratch: &mut [Complex]) {
+        let (h, half) = (self.height, self.half);
+        let nb = block.len() / h;
+        for r in 0..h {
+            let src = &rows[r * half + u0..r * half + u0 + nb];
+            for (j, &v) in src.iter().enumerate() {
+                block[j * h + r] = v;
             }
-        });
+        }
+        self.col_fwd.process_with_scratch(block, scratch);
+    }
+
+    /// Inverse column FFTs of `block` (spectrum rows from `u0`), written tile-major into
+    /// `tile` (row r, column j at `r·nb + j`).
+    fn inverse_scatter(&self, block: &mut [Complex], tile: &mut [Complex], scratch: &mut [Complex]) {
+        let h = self.height;
+        let nb = block.len() / h;
+        self.col_inv.process_with_scratch(block, scratch);
+        for j in 0..nb {
+            let col = &block[j * h..(j + 1) * h];
+            for (r, &v) in col.iter().enumerate() {
+                tile[r * nb + j] = v;
+            }
+        }
+    }
+
+    /// Row pass of the inverse: assemble each row from the tiles and run the real inverse.
+    fn inverse_rows(&self, tiles: &[Complex], output: &mut [f32]) {
+        let (h, w, half) = (self.height, self.width, self.half);
+        let even = w % 2 == 0;
+        output
+            .par_chunks_mut(w * ROWS_PER_TASK)
+            .enumerate()
+            .for_each(|(ci, rows_out)| {
+                with_buf(&BLOCK_BUF, half, |row| {
+                    with_scratch(self.scratch_len, |scratch| {
+                        for (ri, row_out) in rows_out.chunks_mut(w).enumerate() {
+                            let r = ci * ROWS_PER_TASK + ri;
+                            for u0 in (0..half).step_by(BLOCK) {
+                                let nb = BLOCK.min(half - u0);
+                                let t = u0 * h + r * nb;
+                                row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
+                            }
+                            // A C2R transform keeps the real part: the DC (and Nyquist)
+                            // bins of a real signal are real; drop round-off imaginaries.
+                            row[0].im = 0.0;
+                            if even {
+                                row[half - 1].im = 0.0;
+                            }
+                            let _ = self.c2r.process_with_scratch(row, row_out, scratch);
+                        }
+                    })
+                })
+            });
+    }
+
+    /// Forward transform. `input` (len h·w) is destroyed; `tmp` is a spectrum-sized work
+    /// buffer.
+    pub fn forward(&self, input: &mut [f32], spectrum: &mut [Complex], tmp: &mut [Complex]) {
+        let h = self.height;
+        assert_eq!(input.len(), h * self.width);
+        assert_eq!(spectrum.len(), self.spectrum_len());
+        assert_eq!(tmp.len(), self.spectrum_len());
+        self.forward_rows(input, tmp);
+        let rows = &*tmp;
+        spectrum
+            .par_chunks_mut(h * BLOCK)
+            .enumerate()
+            .for_each(|(b, block)| {
+                with_scratch(self.scratch_len, |scratch| {
+                    self.gather_forward(rows, b * BLOCK, block, scratch)
+                })
+            });
+    }
+
+    /// Inverse transform (unnormalised: h·w times the true inverse) of the spectrum whose
+    /// rows `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows). `tmp` is a
+    /// spectrum-sized work buffer.
+    pub fn inverse_with(
+        &self,
+        fill: impl Fn(usize, &mut [Complex]) + Sync,
+        output: &mut [f32],
+        tmp: &mut [Complex],
+    ) {
+        let h = self.height;
+        assert_eq!(output.len(), h * self.width);
+        assert_eq!(tmp.len(), self.spectrum_len());
+        tmp.par_chunks_mut(h * BLOCK)
+            .enumerate()
+            .for_each(|(b, tile)| {
+                with_buf(&BLOCK_BUF, tile.len(), |block| {
+                    with_scratch(self.scratch_len, |scratch| {
+                        fill(b * BLOCK, block);
+                        self.inverse_scatter(block, tile, scratch);
+                    })
+                })
+            });
+        self.inverse_rows(tmp, output);
+    }
+
+    /// Inverse transform of a stored spectrum (not modified).
+    pub fn inverse(&self, spectrum: &[Complex], output: &mut [f32], tmp: &mut [Complex]) {
+        let h = self.height;
+        assert_eq!(spectrum.len(), self.spectrum_len());
+        self.inverse_with(
+            |u0, block| block.copy_from_slice(&spectrum[u0 * h..u0 * h + block.len()]),
+            output,
+            tmp,
+        );
+    }
+
+    /// Filter a real image in place: forward transform, `apply(u0, block)` on each block of
+    /// spectrum rows, inverse transform (one forward + one inverse FFT; the spectrum stays in
+    /// cache). `tmp_a`, `tmp_b` are spectrum-sized work buffers.
+    pub fn filter_real(
+        &self,
+        image: &mut [f32],
+        tmp_a: &mut [Complex],
+        tmp_b: &mut [Complex],
+        apply: impl Fn(usize, &mut [Complex]) + Sync,
+    ) {
+        let h = self.height;
+        assert_eq!(image.len(), h * self.width);
+        assert_eq!(tmp_a.len(), self.spectrum_len());
+        assert_eq!(tmp_b.len(), self.spectrum_len());
+        self.forward_rows(image, tmp_a);
+        let rows = &*tmp_a;
+        tmp_b
+            .par_chunks_mut(h * BLOCK)
+            .enumerate()
+            .for_each(|(b, tile)| {
+                with_buf(&BLOCK_BUF, tile.len(), |block| {
+                    with_scratch(self.scratch_len, |scratch| {
+                        self.gather_forward(rows, b * BLOCK, block, scratch);
+                        apply(b * BLOCK, block);
+                        self.inverse_scatter(block, tile, scratch);
+                    })
+                })
+            });
+        self.inverse_rows(tmp_b, image);
+    }
 }
 
 #[cfg(test)]
@@ -223,11 +319,37 @@ mod tests {
             let sum: f32 = img.iter().sum();
             assert!((spec[0].re - sum).abs() < 1e-3 * sum.max(1.0));
             let mut out = vec![0.0; h * w];
-            plan.inverse(&mut spec, &mut out, &mut tmp);
+            plan.inverse(&spec, &mut out, &mut tmp);
             let n = (h * w) as f32;
             for (a, b) in img.iter().zip(&out) {
                 assert!((a - b / n).abs() < 1e-4, "{h}x{w}: {a} vs {}", b / n);
             }
+        }
+    }
+
+    #[test]
+    fn filter_real_equals_forward_multiply_inverse() {
+        let (h, w) = (40, 70);
+        let plan = Fft2d::get(h, w);
+        let img: Vec<f32> = (0..h * w).map(|i| ((i * 13 % 7) as f32).sin()).collect();
+        let gain = |i: usize| 1.0 / (1.0 + (i % 97) as f32);
+        // Reference: forward, multiply, inverse.
+        let mut inp = img.clone();
+        let mut spec = plan.new_spectrum();
+        let mut tmp = plan.new_spectrum();
+        plan.forward(&mut inp, &mut spec, &mut tmp);
+        spec.iter_mut().enumerate().for_each(|(i, c)| *c *= gain(i));
+        let mut want = vec![0.0; h * w];
+        plan.inverse(&spec, &mut want, &mut tmp);
+        let mut got = img.clone();
+        let mut tmp2 = plan.new_spectrum();
+        plan.filter_real(&mut got, &mut tmp, &mut tmp2, |u0, block| {
+            for (j, c) in block.iter_mut().enumerate() {
+                *c *= gain(u0 * h + j);
+            }
+        });
+        for (a, b) in want.iter().zip(&got) {
+            assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{a} vs {b}");
         }
     }
 

@@ -505,49 +505,32 @@ impl<'a> Filt<'a> {
     }
 }
 
-/// `dst = (src − sub) · filter / n` over the half spectrum (`sub` optional).
-fn apply_filter(dst: &mut [Complex], src: &[Complex], sub: Option<&[Complex]>, f: Filt<'_>, inv_n: f32) {
-    dst.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, d)| {
-        let r = ci * CHUNK..ci * CHUNK + d.len();
-        let s = &src[r.clone()];
-        let a = &f.t1[r.clone()];
-        match (sub, f.t2) {
-            (None, None) => {
-                for ((o, x), &g) in d.iter_mut().zip(s).zip(a) {
-                    *o = x * (g * inv_n);
-                }
-            }
-            (None, Some(t2)) => {
-                let b = &t2[r];
-                for (((o, x), &g), &h) in d.iter_mut().zip(s).zip(a).zip(b) {
-                    *o = x * (g * h * inv_n);
-                }
-            }
-            (Some(sub), None) => {
-                let y = &sub[r];
-                for (((o, x), &g), yy) in d.iter_mut().zip(s).zip(a).zip(y) {
-                    *o = (x - yy) * (g * inv_n);
-                }
-            }
-            (Some(sub), Some(t2)) => {
-                let (y, b) = (&sub[r.clone()], &t2[r]);
-                for ((((o, x), &g), &h), yy) in d.iter_mut().zip(s).zip(a).zip(b).zip(y) {
-                    *o = (x - yy) * (g * h * inv_n);
-                }
+/// `block = src · filter / n` for the spectrum bins `base .. base + block.len()`.
+fn fill_block(block: &mut [Complex], base: usize, src: &[Complex], f: Filt<'_>, inv_n: f32) {
+    let r = base..base + block.len();
+    let s = &src[r.clone()];
+    let a = &f.t1[r.clone()];
+    match f.t2 {
+        None => {
+            for ((o, x), &g) in block.iter_mut().zip(s).zip(a) {
+                *o = x * (g * inv_n);
             }
         }
-    });
+        Some(t2) => {
+            let b = &t2[r];
+            for (((o, x), &g), &h) in block.iter_mut().zip(s).zip(a).zip(b) {
+                *o = x * (g * h * inv_n);
+            }
+        }
+    }
 }
 
-/// `dst *= filter / n` in place.
-fn scale_in_place(dst: &mut [Complex], f: Filt<'_>, inv_n: f32) {
-    dst.par_chunks_mut(CHUNK)
-        .zip(f.t1.par_chunks(CHUNK))
-        .for_each(|(d, a)| {
-            for (o, &g) in d.iter_mut().zip(a) {
-                *o *= g * inv_n;
-            }
-        });
+/// `block *= filter / n` for the bins `base ..`.
+fn scale_block(block: &mut [Complex], base: usize, f: Filt<'_>, inv_n: f32) {
+    let a = &f.t1[base..base + block.len()];
+    for (o, &g) in block.iter_mut().zip(a) {
+        *o *= g * inv_n;
+    }
 }
 
 /// acc −= min(x^β, clamp) over the crop; `ratio(row, p0, c0, out)` writes the row's
@@ -661,19 +644,19 @@ impl<'p> Channels<'p> {
         }
     }
 
-    /// Band image of a or b through `f` into buf_a / buf_b.
+    /// Band image of a or b through channel (k, l) (or the radial band k) into buf_a / buf_b.
     fn band_into(&mut self, which: Out, k: usize, l: Option<usize>) {
-        let bank = self.bank.clone();
         let f = match l {
-            Some(l) => Filt::channel(&bank, k, l),
-            None => Filt::radial(&bank, k),
+            Some(l) => Filt::channel(&self.bank, k, l),
+            None => Filt::radial(&self.bank, k),
         };
         let (src, dst) = match which {
             Out::A => (&self.fa, &mut self.buf_a),
             Out::B => (&self.fb, &mut self.buf_b),
         };
-        apply_filter(&mut self.spec, src, None, f, self.inv_n);
-        self.plan.inverse(&mut self.spec, dst, &mut self.tmp);
+        let inv_n = self.inv_n;
+        self.plan
+            .inverse_with(|u0, blk| fill_block(blk, u0 * self.g.hp, src, f, inv_n), dst, &mut self.tmp);
         self.ffts += 1;
     }
 
@@ -683,9 +666,11 @@ impl<'p> Channels<'p> {
             Out::A => &mut self.buf_a,
             Out::B => &mut self.buf_b,
         };
-        self.plan.forward(buf, &mut self.spec, &mut self.tmp);
-        scale_in_place(&mut self.spec, Filt::lowpass(&self.bank, k), self.inv_n);
-        self.plan.inverse(&mut self.spec, buf, &mut self.tmp);
+        let f = Filt::lowpass(&self.bank, k);
+        let (inv_n, hp) = (self.inv_n, self.g.hp);
+        self.plan.filter_real(buf, &mut self.tmp, &mut self.spec, |u0, blk| {
+            scale_block(blk, u0 * hp, f, inv_n)
+        });
         self.ffts += 2;
         self.ffts_forward += 1;
     }
@@ -752,17 +737,13 @@ impl<'p> Channels<'p> {
         });
     }
 
-    /// A difference-only channel: `IFFT((F_a − F_b)·H)` (Te from `te_crop`, or 1).
+    /// A difference-only channel: `IFFT((F_a − F_b)·H)` (Te from `te_crop`, or 1). Needs
+    /// [`Self::use_difference_spectrum`] first.
     fn difference_channel(&mut self, k: usize, l: usize, te_crop: Option<&[f32]>) {
-        let bank = self.bank.clone();
-        apply_filter(
-            &mut self.spec,
-            &self.fa,
-            Some(&self.fb),
-            Filt::channel(&bank, k, l),
-            self.inv_n,
-        );
-        self.plan.inverse(&mut self.spec, &mut self.buf_a, &mut self.tmp);
+        let f = Filt::channel(&self.bank, k, l);
+        let (d, inv_n, hp) = (&self.fa, self.inv_n, self.g.hp);
+        self.plan
+            .inverse_with(|u0, blk| fill_block(blk, u0 * hp, d, f, inv_n), &mut self.buf_a, &mut self.tmp);
         self.ffts += 1;
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
@@ -807,6 +788,15 @@ impl<'p> Channels<'p> {
         te
     }
 
+    /// Replace F_a by F_a − F_b and drop F_b: the difference channels are linear in it.
+    fn use_difference_spectrum(&mut self) {
+        let fb = std::mem::take(&mut self.fb);
+        self.fa
+            .par_chunks_mut(CHUNK)
+            .zip(fb.par_chunks(CHUNK))
+            .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(x, y)| *x -= y));
+    }
+
     /// All 31 channels in a fixed order; returns Σ ln(1 − P_kl) per crop pixel.
     fn run(&mut self) -> Vec<f64> {
         match self.params.masking {
@@ -824,6 +814,7 @@ impl<'p> Channels<'p> {
                 self.cls.set_class(NORM_CLASS, self.params);
                 let te: Vec<Vec<f32>> = (0..BANDS).map(|k| self.radial_mask(k)).collect();
                 self.masked_channel(BANDS, 0);
+                self.use_difference_spectrum();
                 for l in 0..ORIENTATIONS {
                     self.cls.set_class(l, self.params);
                     for (k, t) in te.iter().enumerate() {
@@ -832,6 +823,7 @@ impl<'p> Channels<'p> {
                 }
             }
             Masking::None => {
+                self.use_difference_spectrum();
                 for l in 0..ORIENTATIONS {
                     self.cls.set_class(l, self.params);
                     for k in 0..BANDS {
