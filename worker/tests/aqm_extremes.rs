@@ -9,9 +9,23 @@ use glimpse_worker::aqm::{
 const MODES: [Masking; 3] = [Masking::PerChannel, Masking::RadialOnly, Masking::None];
 
 fn finite(r: &AqmReport) {
-    assert!(r.p_map.iter().all(|p| p.is_finite() && (0.0..=1.0).contains(p)));
-    assert!(r.jnd_map.iter().all(|j| j.is_finite() && (0.0..=19.94).contains(j)));
-    for v in [r.pct_over_1jnd, r.mean_p, r.mean_jnd, r.p95_jnd, r.effective_ppd] {
+    assert!(
+        r.p_map
+            .iter()
+            .all(|p| p.is_finite() && (0.0..=1.0).contains(p))
+    );
+    assert!(
+        r.jnd_map
+            .iter()
+            .all(|j| j.is_finite() && (0.0..=19.94).contains(j))
+    );
+    for v in [
+        r.pct_over_1jnd,
+        r.mean_p,
+        r.mean_jnd,
+        r.p95_jnd,
+        r.effective_ppd,
+    ] {
         assert!(v.is_finite());
     }
 }
@@ -20,7 +34,14 @@ fn rgb(w: usize, h: usize, f: impl Fn(usize, usize) -> f32) -> Vec<[f32; 3]> {
     (0..w * h).map(|i| [f(i % w, i / w); 3]).collect()
 }
 
-fn cmp(w: usize, h: usize, a: &[[f32; 3]], b: &[[f32; 3]], v: Option<&VelocityMap>, p: &AqmParams) -> AqmReport {
+fn cmp(
+    w: usize,
+    h: usize,
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    v: Option<&VelocityMap>,
+    p: &AqmParams,
+) -> AqmReport {
     let r = aqm::compare(&ImageRef::rgb(w, h, a), &ImageRef::rgb(w, h, b), v, None, p).unwrap();
     finite(&r);
     r
@@ -29,7 +50,11 @@ fn cmp(w: usize, h: usize, a: &[[f32; 3]], b: &[[f32; 3]], v: Option<&VelocityMa
 #[test]
 fn black_and_constant_frames() {
     for masking in MODES {
-        let p = AqmParams { masking, ppd: Some(32.0), ..AqmParams::default() };
+        let p = AqmParams {
+            masking,
+            ppd: Some(32.0),
+            ..AqmParams::default()
+        };
         let black = rgb(64, 64, |_, _| 0.0);
         let r = cmp(64, 64, &black, &black, None, &p);
         assert_eq!(r.mean_p, 0.0);
@@ -38,10 +63,17 @@ fn black_and_constant_frames() {
         // Different constants: only the baseband differs → P uniform.
         let brighter = rgb(64, 64, |_, _| 0.7);
         let r = cmp(64, 64, &grey, &brighter, None, &p);
-        let (lo, hi) = r.p_map.iter().fold((1f32, 0f32), |(l, h), &x| (l.min(x), h.max(x)));
+        let (lo, hi) = r
+            .p_map
+            .iter()
+            .fold((1f32, 0f32), |(l, h), &x| (l.min(x), h.max(x)));
         assert!(hi > 0.5 && hi - lo < 1e-3 * hi, "{masking:?}: {lo}..{hi}");
         // Absolute display with L_black = 0 and black frames: μ = 0 → zeros, flagged.
-        let abs = AqmParams { display: DisplayModel::Absolute, masking, ..AqmParams::default() };
+        let abs = AqmParams {
+            display: DisplayModel::Absolute,
+            masking,
+            ..AqmParams::default()
+        };
         let r = cmp(64, 64, &black, &black, None, &abs);
         assert!(r.black && r.mean_p == 0.0);
     }
@@ -51,7 +83,10 @@ fn black_and_constant_frames() {
 fn tiny_images() {
     for (w, h) in [(1, 1), (7, 5), (1, 40), (3, 2)] {
         for masking in MODES {
-            let p = AqmParams { masking, ..AqmParams::default() };
+            let p = AqmParams {
+                masking,
+                ..AqmParams::default()
+            };
             let a = rgb(w, h, |x, y| 0.2 + 0.1 * ((x + y) % 2) as f32);
             let b = rgb(w, h, |x, y| 0.2 + 0.3 * ((x * y) % 3) as f32);
             let r = cmp(w, h, &a, &b, None, &p);
@@ -65,15 +100,33 @@ fn tiny_images() {
 fn large_image_4096_downscaled() {
     let n = 4096;
     let a = rgb(n, n, |x, y| 0.3 + 0.2 * (((x / 64) + (y / 64)) % 2) as f32);
-    let b = rgb(n, n, |x, y| 0.3 + 0.2 * (((x / 64) + (y / 64)) % 2) as f32 + if x > 2048 && (x / 64) % 2 == 0 { 0.05 } else { 0.0 });
+    let b = rgb(n, n, |x, y| {
+        0.3 + 0.2 * (((x / 64) + (y / 64)) % 2) as f32
+            + if x > 2048 && (x / 64) % 2 == 0 {
+                0.05
+            } else {
+                0.0
+            }
+    });
     // ppd 512 at 4096 px → 32 after the 16× downscale.
-    let p = AqmParams { downscale: 256, masking: Masking::RadialOnly, ppd: Some(512.0), ..AqmParams::default() };
+    let p = AqmParams {
+        downscale: 256,
+        masking: Masking::RadialOnly,
+        ppd: Some(512.0),
+        ..AqmParams::default()
+    };
     let r = cmp(n, n, &a, &b, None, &p);
     assert_eq!((r.width, r.height), (256, 256));
     assert!((r.effective_ppd - 32.0).abs() < 1e-9);
     // The brighter right half is where the differences are.
-    let left: f32 = (0..256 * 256).filter(|i| i % 256 < 100).map(|i| r.p_map[i]).sum();
-    let right: f32 = (0..256 * 256).filter(|i| i % 256 > 156).map(|i| r.p_map[i]).sum();
+    let left: f32 = (0..256 * 256)
+        .filter(|i| i % 256 < 100)
+        .map(|i| r.p_map[i])
+        .sum();
+    let right: f32 = (0..256 * 256)
+        .filter(|i| i % 256 > 156)
+        .map(|i| r.p_map[i])
+        .sum();
     assert!(right > 2.0 * left + 1.0, "{left} {right}");
 }
 
@@ -82,7 +135,11 @@ fn huge_values_and_non_finite_pixels() {
     let (w, h) = (96, 80);
     for display in [DisplayModel::Clipped, DisplayModel::Absolute] {
         for masking in MODES {
-            let p = AqmParams { display, masking, ..AqmParams::default() };
+            let p = AqmParams {
+                display,
+                masking,
+                ..AqmParams::default()
+            };
             let a = rgb(w, h, |x, y| if (x + y) % 13 == 0 { 1e30 } else { 0.5 });
             let mut b = a.clone();
             b[10] = [f32::NAN, 0.0, 0.0];
@@ -91,9 +148,25 @@ fn huge_values_and_non_finite_pixels() {
             b[40] = [1e30; 3];
             let r = cmp(w, h, &a, &b, None, &p);
             assert_eq!(r.sanitized_pixels, [0, 3]);
-            let strict = AqmParams { strict: true, ..p.clone() };
-            let e = aqm::compare(&ImageRef::rgb(w, h, &a), &ImageRef::rgb(w, h, &b), None, None, &strict).unwrap_err();
-            assert_eq!(e, AqmError::NonFinite { what: "image b", count: 3 });
+            let strict = AqmParams {
+                strict: true,
+                ..p.clone()
+            };
+            let e = aqm::compare(
+                &ImageRef::rgb(w, h, &a),
+                &ImageRef::rgb(w, h, &b),
+                None,
+                None,
+                &strict,
+            )
+            .unwrap_err();
+            assert_eq!(
+                e,
+                AqmError::NonFinite {
+                    what: "image b",
+                    count: 3
+                }
+            );
         }
     }
     // Non-finite velocities are sanitised and counted.
@@ -111,7 +184,11 @@ fn zero_and_extreme_velocity_and_ppd_range() {
     let a = rgb(w, h, |x, y| 0.3 + 0.1 * ((x / 3 + y / 5) % 2) as f32);
     let b = rgb(w, h, |x, y| 0.3 + 0.12 * ((x / 3 + y / 5) % 2) as f32);
     for eye in [EyeModel::Fixed, EyeModel::DalyPursuit, EyeModel::Tracked] {
-        let p = AqmParams { eye_model: eye, ppd: Some(30.0), ..AqmParams::default() };
+        let p = AqmParams {
+            eye_model: eye,
+            ppd: Some(30.0),
+            ..AqmParams::default()
+        };
         let still = cmp(w, h, &a, &b, Some(&VelocityMap::zeros(w, h)), &p);
         let none = cmp(w, h, &a, &b, None, &p);
         assert_eq!(still.mean_p.to_bits(), none.mean_p.to_bits());
@@ -126,7 +203,11 @@ fn zero_and_extreme_velocity_and_ppd_range() {
     }
     for ppd in [1.0, 3.0, 30.0, 100.0, 300.0] {
         for masking in MODES {
-            let p = AqmParams { ppd: Some(ppd), masking, ..AqmParams::default() };
+            let p = AqmParams {
+                ppd: Some(ppd),
+                masking,
+                ..AqmParams::default()
+            };
             cmp(w, h, &a, &b, None, &p);
         }
     }
@@ -137,16 +218,66 @@ fn bad_inputs_are_errors_not_panics() {
     let a = vec![[0.5f32; 3]; 16];
     let b = vec![[0.5f32; 3]; 12];
     let p = AqmParams::default();
-    let e = aqm::compare(&ImageRef::rgb(4, 4, &a), &ImageRef::rgb(4, 3, &b), None, None, &p).unwrap_err();
-    assert!(matches!(e, AqmError::SizeMismatch { what: "image b", .. }));
-    let e = aqm::compare(&ImageRef::rgb(0, 4, &[]), &ImageRef::rgb(0, 4, &[]), None, None, &p).unwrap_err();
+    let e = aqm::compare(
+        &ImageRef::rgb(4, 4, &a),
+        &ImageRef::rgb(4, 3, &b),
+        None,
+        None,
+        &p,
+    )
+    .unwrap_err();
+    assert!(matches!(
+        e,
+        AqmError::SizeMismatch {
+            what: "image b",
+            ..
+        }
+    ));
+    let e = aqm::compare(
+        &ImageRef::rgb(0, 4, &[]),
+        &ImageRef::rgb(0, 4, &[]),
+        None,
+        None,
+        &p,
+    )
+    .unwrap_err();
     assert!(matches!(e, AqmError::Empty { .. }));
-    let e = aqm::compare(&ImageRef::rgb(4, 4, &a), &ImageRef::rgb(4, 4, &a[..15]), None, None, &p).unwrap_err();
+    let e = aqm::compare(
+        &ImageRef::rgb(4, 4, &a),
+        &ImageRef::rgb(4, 4, &a[..15]),
+        None,
+        None,
+        &p,
+    )
+    .unwrap_err();
     assert!(matches!(e, AqmError::BadLength { .. }));
     let v = VelocityMap::zeros(3, 3);
-    let e = aqm::compare(&ImageRef::rgb(4, 4, &a), &ImageRef::rgb(4, 4, &a), Some(&v), None, &p).unwrap_err();
-    assert!(matches!(e, AqmError::SizeMismatch { what: "velocity", .. }));
-    let bad = AqmParams { ppd: Some(0.0), ..AqmParams::default() };
-    let e = aqm::compare(&ImageRef::rgb(4, 4, &a), &ImageRef::rgb(4, 4, &a), None, None, &bad).unwrap_err();
+    let e = aqm::compare(
+        &ImageRef::rgb(4, 4, &a),
+        &ImageRef::rgb(4, 4, &a),
+        Some(&v),
+        None,
+        &p,
+    )
+    .unwrap_err();
+    assert!(matches!(
+        e,
+        AqmError::SizeMismatch {
+            what: "velocity",
+            ..
+        }
+    ));
+    let bad = AqmParams {
+        ppd: Some(0.0),
+        ..AqmParams::default()
+    };
+    let e = aqm::compare(
+        &ImageRef::rgb(4, 4, &a),
+        &ImageRef::rgb(4, 4, &a),
+        None,
+        None,
+        &bad,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("ppd"));
 }

@@ -18,10 +18,24 @@ fn cam_at(x: f64, w: u32, h: u32, fov: f64) -> Camera {
 
 #[test]
 fn static_camera_and_own_camera_give_zero_flow() {
-    let c = Camera::look_at(DVec3::new(1.0, 2.0, 3.0), DVec3::ZERO, DVec3::Y, 50.0, 64, 48).unwrap();
+    let c = Camera::look_at(
+        DVec3::new(1.0, 2.0, 3.0),
+        DVec3::ZERO,
+        DVec3::Y,
+        50.0,
+        64,
+        48,
+    )
+    .unwrap();
     let depth: Vec<f32> = (0..64 * 48).map(|i| 1.0 + (i % 17) as f32 * 0.3).collect();
     let v = pixel_flow(&depth, &c, Some(&c), Some(&c), None, 25.0, 30.0);
-    assert!(v.data.iter().all(|d| d[0].abs() < 1e-9 && d[1].abs() < 1e-9), "{}", v.max_speed());
+    assert!(
+        v.data
+            .iter()
+            .all(|d| d[0].abs() < 1e-9 && d[1].abs() < 1e-9),
+        "{}",
+        v.max_speed()
+    );
     // Only one neighbour (sequence end), also the own camera.
     let v = pixel_flow(&depth, &c, None, Some(&c), None, 25.0, 30.0);
     assert!(v.max_speed() < 1e-9);
@@ -45,7 +59,10 @@ fn sideways_translation_over_a_plane_gives_the_analytic_flow() {
         let x = i % w as usize;
         // Pixels whose reprojection leaves the image use one side; the speed is the same.
         if x > 2 && x < w as usize - 3 {
-            assert!(((vel[0] as f64) - want).abs() < 1e-5 * want.abs(), "{vel:?} vs {want}");
+            assert!(
+                ((vel[0] as f64) - want).abs() < 1e-5 * want.abs(),
+                "{vel:?} vs {want}"
+            );
             assert!(vel[1].abs() < 1e-6);
             checked += 1;
         }
@@ -60,7 +77,15 @@ fn sideways_translation_over_a_plane_gives_the_analytic_flow() {
     assert!(v.max_speed() < 1e-9);
     // Pixels of tracked (animated) objects get 0.
     let tracked = vec![true; (w * h) as usize];
-    let v = pixel_flow(&depth, &t, Some(&prev), Some(&next), Some(&tracked), fps, ppd);
+    let v = pixel_flow(
+        &depth,
+        &t,
+        Some(&prev),
+        Some(&next),
+        Some(&tracked),
+        fps,
+        ppd,
+    );
     assert_eq!(v.max_speed(), 0.0);
 }
 
@@ -82,7 +107,10 @@ fn pure_rotation_is_independent_of_depth() {
     // Rotating left (about +y) moves content to the right at the centre.
     let centre = a.data[(32 * w + 32) as usize];
     let want = t.focal_px() * 0.01f64.tan() * 25.0 / 30.0;
-    assert!((centre[0] as f64 - want).abs() < 1e-3 * want, "{centre:?} vs {want}");
+    assert!(
+        (centre[0] as f64 - want).abs() < 1e-3 * want,
+        "{centre:?} vs {want}"
+    );
 }
 
 #[test]
@@ -92,7 +120,10 @@ fn worked_example_of_spec_4_3() {
     let next = cam_at(0.1, 1920, 1080, 60.0);
     let (px, py) = (1200.5, 300.5);
     let world = t.unproject(px, py, 10.0);
-    assert!((world - DVec3::new(2.571347, 2.560655, -10.0)).length() < 1e-5, "{world}");
+    assert!(
+        (world - DVec3::new(2.571347, 2.560655, -10.0)).length() < 1e-5,
+        "{world}"
+    );
     let dm = displacement(&t, &prev, px, py, 10.0).unwrap();
     let dp = displacement(&t, &next, px, py, 10.0).unwrap();
     assert!((dm[0] - 9.35307).abs() < 1e-5 && dm[1].abs() < 1e-9);
@@ -103,5 +134,8 @@ fn worked_example_of_spec_4_3() {
     depth[300 * 1920 + 1200] = 10.0;
     let v = pixel_flow(&depth, &t, Some(&prev), Some(&next), None, 30.0, ppd);
     let got = v.data[300 * 1920 + 1200];
-    assert!((got[0] as f64 + 7.4146).abs() < 1e-3 && got[1].abs() < 1e-6, "{got:?}");
+    assert!(
+        (got[0] as f64 + 7.4146).abs() < 1e-3 && got[1].abs() < 1e-6,
+        "{got:?}"
+    );
 }

@@ -46,7 +46,14 @@ fn params() -> AqmParams {
 
 fn cmp(a: &[f32], b: &[f32], v: Option<&VelocityMap>, p: &AqmParams) -> AqmReport {
     let n = (a.len() as f64).sqrt() as usize;
-    aqm::compare(&ImageRef::luminance(n, n, a), &ImageRef::luminance(n, n, b), v, None, p).unwrap()
+    aqm::compare(
+        &ImageRef::luminance(n, n, a),
+        &ImageRef::luminance(n, n, b),
+        v,
+        None,
+        p,
+    )
+    .unwrap()
 }
 
 /// A smooth, non-uniform velocity field (exercises the per-pixel CSF path).
@@ -71,7 +78,10 @@ fn identical_frames_are_exactly_zero_for_any_velocity_and_after_sanitisation() {
     a[900] = -3.0;
     let vel = swirl(N, 1.0);
     for masking in MODES {
-        let p = AqmParams { masking, ..params() };
+        let p = AqmParams {
+            masking,
+            ..params()
+        };
         for v in [None, Some(&vel)] {
             let r = cmp(&a, &a, v, &p);
             assert!(r.p_map.iter().all(|x| x.to_bits() == 0), "{masking:?}");
@@ -88,12 +98,18 @@ fn symmetric_in_a_and_b_bit_for_bit() {
     let b = noisy(&a, 0.04, 1);
     let vel = swirl(N, 1.0);
     for masking in MODES {
-        let p = AqmParams { masking, ..params() };
+        let p = AqmParams {
+            masking,
+            ..params()
+        };
         let ab = cmp(&a, &b, Some(&vel), &p);
         let ba = cmp(&b, &a, Some(&vel), &p);
         assert!(ab.mean_p > 0.0);
         assert!(
-            ab.p_map.iter().zip(&ba.p_map).all(|(x, y)| x.to_bits() == y.to_bits()),
+            ab.p_map
+                .iter()
+                .zip(&ba.p_map)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
             "{masking:?}"
         );
     }
@@ -103,19 +119,28 @@ fn symmetric_in_a_and_b_bit_for_bit() {
 fn monotone_in_noise_amplitude() {
     let a = texture(N);
     for masking in MODES {
-        let p = AqmParams { masking, ..params() };
+        let p = AqmParams {
+            masking,
+            ..params()
+        };
         let mut last = (0.0, 0.0, 0.0);
         let mut summaries = Vec::new();
         for sigma in [0.0, 0.005, 0.01, 0.02, 0.04, 0.08, 0.16] {
             let r = cmp(&a, &noisy(&a, sigma, 7), None, &p);
             let now = (r.pct_over_1jnd, r.mean_p, r.mean_jnd);
-            assert!(now.0 >= last.0 && now.1 >= last.1 && now.2 >= last.2, "{masking:?} σ = {sigma}: {now:?} < {last:?}");
+            assert!(
+                now.0 >= last.0 && now.1 >= last.1 && now.2 >= last.2,
+                "{masking:?} σ = {sigma}: {now:?} < {last:?}"
+            );
             last = now;
             summaries.push(now);
         }
         // The sweep spans invisible to plainly visible.
         assert_eq!(summaries[0], (0.0, 0.0, 0.0));
-        assert!(summaries[1].0 == 0.0 && summaries[6].0 > 50.0, "{masking:?}: {summaries:?}");
+        assert!(
+            summaries[1].0 == 0.0 && summaries[6].0 > 50.0,
+            "{masking:?}: {summaries:?}"
+        );
     }
 }
 
@@ -132,11 +157,19 @@ fn velocity_lowers_high_frequency_sensitivity() {
             v *= 1.1;
         }
     }
-    assert!((csf::sensitivity(16.0, 1.0, csf::DALY98) / csf::sensitivity(16.0, 0.15, csf::DALY98) - 0.0396).abs() < 1e-3);
+    assert!(
+        (csf::sensitivity(16.0, 1.0, csf::DALY98) / csf::sensitivity(16.0, 0.15, csf::DALY98)
+            - 0.0396)
+            .abs()
+            < 1e-3
+    );
     // PF × 1, × 3, × 5 (fixed eye) on a high-frequency difference: d_AQM falls.
     let a = texture(N);
     let b = noisy(&a, 0.08, 3);
-    let p = AqmParams { eye_model: EyeModel::Fixed, ..params() };
+    let p = AqmParams {
+        eye_model: EyeModel::Fixed,
+        ..params()
+    };
     let d: Vec<f64> = [1.0, 3.0, 5.0]
         .iter()
         .map(|&s| cmp(&a, &b, Some(&swirl(N, s)), &p).pct_over_1jnd)
@@ -148,15 +181,26 @@ fn velocity_lowers_high_frequency_sensitivity() {
 fn per_pixel_csf_path_matches_the_uniform_path() {
     let a = texture(N);
     let b = noisy(&a, 0.1, 5);
-    let p = AqmParams { eye_model: EyeModel::Fixed, ..params() };
+    let p = AqmParams {
+        eye_model: EyeModel::Fixed,
+        ..params()
+    };
     let uniform = VelocityMap::uniform(N, N, [4.0, 1.0]);
     let mut nudged = uniform.clone();
     nudged.data[0] = [4.0, 1.0001]; // forces the per-pixel maps
     for masking in MODES {
-        let p = AqmParams { masking, ..p.clone() };
+        let p = AqmParams {
+            masking,
+            ..p.clone()
+        };
         let u = cmp(&a, &b, Some(&uniform), &p);
         let m = cmp(&a, &b, Some(&nudged), &p);
-        let worst = u.p_map.iter().zip(&m.p_map).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        let worst = u
+            .p_map
+            .iter()
+            .zip(&m.p_map)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
         assert!(worst < 2e-4, "{masking:?}: {worst}");
         assert!(u.mean_p > 0.01);
     }
@@ -168,23 +212,48 @@ fn downscaling_keeps_low_frequency_and_loses_high_frequency_differences() {
     let a = vec![50f32; n * n];
     // Low frequency: 32-px period at ppd 32 = 1 cpd (< ppd'/4 = 2 cpd after 512 → 128).
     let low: Vec<f32> = (0..n * n)
-        .map(|i| (50.0 * (1.0 + 0.15 * (2.0 * std::f64::consts::PI * (i % n) as f64 / 32.0 + 0.3).sin())) as f32)
+        .map(|i| {
+            (50.0 * (1.0 + 0.15 * (2.0 * std::f64::consts::PI * (i % n) as f64 / 32.0 + 0.3).sin()))
+                as f32
+        })
         .collect();
     // High frequency: 4-px period (8 cpd at full res; the 4-px box average removes it).
     let high: Vec<f32> = (0..n * n)
-        .map(|i| (50.0 * (1.0 + 0.1 * (2.0 * std::f64::consts::PI * (i % n) as f64 / 4.0 + 0.3).sin())) as f32)
+        .map(|i| {
+            (50.0 * (1.0 + 0.1 * (2.0 * std::f64::consts::PI * (i % n) as f64 / 4.0 + 0.3).sin()))
+                as f32
+        })
         .collect();
-    let p = AqmParams { masking: Masking::None, ..params() };
-    let ds = AqmParams { downscale: 128, ..p.clone() };
+    let p = AqmParams {
+        masking: Masking::None,
+        ..params()
+    };
+    let ds = AqmParams {
+        downscale: 128,
+        ..p.clone()
+    };
     let full_low = cmp(&a, &low, None, &p);
     let small_low = cmp(&a, &low, None, &ds);
     assert_eq!(small_low.width, 128);
     assert!((small_low.effective_ppd - 8.0).abs() < 1e-9);
-    assert!(full_low.pct_over_1jnd > 50.0 && small_low.pct_over_1jnd > 50.0, "{} {}", full_low.pct_over_1jnd, small_low.pct_over_1jnd);
+    assert!(
+        full_low.pct_over_1jnd > 50.0 && small_low.pct_over_1jnd > 50.0,
+        "{} {}",
+        full_low.pct_over_1jnd,
+        small_low.pct_over_1jnd
+    );
     let full_high = cmp(&a, &high, None, &p);
     let small_high = cmp(&a, &high, None, &ds);
-    assert!(full_high.pct_over_1jnd > 50.0, "{}", full_high.pct_over_1jnd);
-    assert!(small_high.pct_over_1jnd < full_high.pct_over_1jnd / 2.0, "{}", small_high.pct_over_1jnd);
+    assert!(
+        full_high.pct_over_1jnd > 50.0,
+        "{}",
+        full_high.pct_over_1jnd
+    );
+    assert!(
+        small_high.pct_over_1jnd < full_high.pct_over_1jnd / 2.0,
+        "{}",
+        small_high.pct_over_1jnd
+    );
 }
 
 #[test]
@@ -199,7 +268,12 @@ fn deterministic_across_thread_counts() {
         .build()
         .unwrap()
         .install(|| cmp(&a, &b, Some(&vel), &p));
-    assert!(many.p_map.iter().zip(&one.p_map).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert!(
+        many.p_map
+            .iter()
+            .zip(&one.p_map)
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+    );
     assert_eq!(many.mean_jnd.to_bits(), one.mean_jnd.to_bits());
 }
 
@@ -216,7 +290,19 @@ fn valid_mask_restricts_the_summaries() {
     let right: Vec<bool> = (0..N * N).map(|i| i % N >= N / 2 + 16).collect();
     let p = params();
     let all = cmp(&a, &b, None, &p);
-    let r = aqm::compare(&ImageRef::luminance(N, N, &a), &ImageRef::luminance(N, N, &b), None, Some(&right), &p).unwrap();
+    let r = aqm::compare(
+        &ImageRef::luminance(N, N, &a),
+        &ImageRef::luminance(N, N, &b),
+        None,
+        Some(&right),
+        &p,
+    )
+    .unwrap();
     assert_eq!(r.valid_pixels, right.iter().filter(|&&x| x).count());
-    assert!(all.pct_over_1jnd > 30.0 && r.pct_over_1jnd < all.pct_over_1jnd / 3.0, "{} {}", all.pct_over_1jnd, r.pct_over_1jnd);
+    assert!(
+        all.pct_over_1jnd > 30.0 && r.pct_over_1jnd < all.pct_over_1jnd / 3.0,
+        "{} {}",
+        all.pct_over_1jnd,
+        r.pct_over_1jnd
+    );
 }

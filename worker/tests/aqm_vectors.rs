@@ -30,12 +30,7 @@ fn grating(c: f64, period: f64) -> Vec<f32> {
     v
 }
 
-fn run(
-    a: &[f32],
-    b: &[f32],
-    vel: Option<[f32; 2]>,
-    params: &AqmParams,
-) -> aqm::AqmReport {
+fn run(a: &[f32], b: &[f32], vel: Option<[f32; 2]>, params: &AqmParams) -> aqm::AqmReport {
     let v = vel.map(|v| VelocityMap::uniform(N, N, v));
     aqm::compare(
         &ImageRef::luminance(N, N, a),
@@ -113,13 +108,27 @@ fn e3_multiples_of_the_threshold() {
     let p = spec_params(EyeModel::Tracked);
     let flat = vec![50f32; N * N];
     let c_star = 0.01691;
-    let rows = [(0.25, 0.0108, 0.0), (0.5, 0.1153, 0.0), (2.0, 1.0, 66.67), (4.0, 1.0, 100.0), (10.0, 1.0, 100.0)];
+    let rows = [
+        (0.25, 0.0108, 0.0),
+        (0.5, 0.1153, 0.0),
+        (2.0, 1.0, 66.67),
+        (4.0, 1.0, 100.0),
+        (10.0, 1.0, 100.0),
+    ];
     for (m, want_max, want_pct) in rows {
         let r = run(&flat, &grating(m * c_star, 6.0), None, &p);
         assert_rel(max_p(&r), want_max, 0.03, &format!("E3 max P at m = {m}"));
-        assert!((r.pct_over_1jnd - want_pct).abs() < 0.05, "E3 m = {m}: {}", r.pct_over_1jnd);
+        assert!(
+            (r.pct_over_1jnd - want_pct).abs() < 0.05,
+            "E3 m = {m}: {}",
+            r.pct_over_1jnd
+        );
     }
-    let per_sample = [(1.0, [0.01371, 0.75, 0.37206]), (2.0, [0.14460, 1.0, 0.99483]), (4.0, [0.82916, 1.0, 1.0])];
+    let per_sample = [
+        (1.0, [0.01371, 0.75, 0.37206]),
+        (2.0, [0.14460, 1.0, 0.99483]),
+        (4.0, [0.82916, 1.0, 1.0]),
+    ];
     for (m, want) in per_sample {
         let r = run(&flat, &grating(m * c_star, 6.0), None, &p);
         let got = samples(&r);
@@ -155,7 +164,11 @@ fn e7_motion_helps_a_low_frequency_grating() {
     let fixed = spec_params(EyeModel::Fixed);
     let c0 = threshold(12.0, None, &tracked);
     assert_rel(c0, 0.02244, 0.01, "E7 static");
-    for (v, want, ratio) in [(1.0, 0.01655, 0.738), (2.0, 0.01934, 0.862), (4.0, 0.04841, 2.157)] {
+    for (v, want, ratio) in [
+        (1.0, 0.01655, 0.738),
+        (2.0, 0.01934, 0.862),
+        (4.0, 0.04841, 2.157),
+    ] {
         let c = threshold(12.0, Some([v, 0.0]), &fixed);
         assert_rel(c, want, 0.01, &format!("E7 v = {v}"));
         assert_rel(c / c0, ratio, 0.015, &format!("E7 ratio v = {v}"));
@@ -166,11 +179,22 @@ fn e7_motion_helps_a_low_frequency_grating() {
 fn e8_uniform_luminance_steps() {
     let p = spec_params(EyeModel::Tracked);
     let a = vec![50f32; N * N];
-    for (lb, want_p, want_pct) in [(51.0, 0.00111f64, 0.0), (52.5, 0.02547, 0.0), (55.0, 0.22680, 0.0), (60.0, 0.86835, 100.0)] {
+    for (lb, want_p, want_pct) in [
+        (51.0, 0.00111f64, 0.0),
+        (52.5, 0.02547, 0.0),
+        (55.0, 0.22680, 0.0),
+        (60.0, 0.86835, 100.0),
+    ] {
         let b = vec![lb as f32; N * N];
         let r = run(&a, &b, None, &p);
-        let (lo, hi) = r.p_map.iter().fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
-        assert!((hi - lo) as f64 <= 1e-4 * want_p.max(1e-3), "E8 P not uniform: {lo}..{hi}");
+        let (lo, hi) = r
+            .p_map
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+        assert!(
+            (hi - lo) as f64 <= 1e-4 * want_p.max(1e-3),
+            "E8 P not uniform: {lo}..{hi}"
+        );
         assert_rel(hi as f64, want_p, 0.03, &format!("E8 L_b = {lb}"));
         assert_eq!(r.pct_over_1jnd, want_pct);
     }
@@ -183,7 +207,8 @@ fn e10_y_axis_sign_convention() {
     let mut b = vec![0f32; N * N];
     for y in 0..N {
         for x in 0..N {
-            let ph = 2.0 * std::f64::consts::PI * (36.0 * x as f64 + 21.0 * y as f64) / N as f64 + 0.3;
+            let ph =
+                2.0 * std::f64::consts::PI * (36.0 * x as f64 + 21.0 * y as f64) / N as f64 + 0.3;
             b[y * N + x] = (50.0 * (1.0 + 0.03 * ph.sin())) as f32;
         }
     }

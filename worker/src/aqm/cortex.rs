@@ -78,6 +78,10 @@ pub fn freq(i: usize, n: usize) -> f64 {
     }
 }
 
+type BankCache = HashMap<(usize, usize), Arc<FilterBank>>;
+/// One spectrum row's radial and fan values.
+type ProfileRow = (Vec<[f32; 6]>, Vec<[f32; 6]>);
+
 /// Radial and fan profiles tabulated on one padded size's half-spectrum grid (f32).
 pub struct FilterBank {
     pub height: usize,
@@ -94,8 +98,7 @@ pub struct FilterBank {
 impl FilterBank {
     /// The cached bank for a padded `height × width` grid.
     pub fn get(height: usize, width: usize) -> Arc<FilterBank> {
-        static CACHE: OnceLock<Mutex<HashMap<(usize, usize), Arc<FilterBank>>>> =
-            OnceLock::new();
+        static CACHE: OnceLock<Mutex<BankCache>> = OnceLock::new();
         let cache = CACHE.get_or_init(|| Mutex::new(HashMap::new()));
         if let Some(b) = cache
             .lock()
@@ -119,7 +122,7 @@ impl FilterBank {
         let mut radial: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; n]);
         let mut fans: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; n]);
         // Fill per u-row (transposed layout: bin (u, w) at u·height + w).
-        let rows: Vec<(Vec<[f32; 6]>, Vec<[f32; 6]>)> = (0..half)
+        let rows: Vec<ProfileRow> = (0..half)
             .into_par_iter()
             .map(|u| {
                 let fx = freq(u, width);
@@ -131,7 +134,11 @@ impl FilterBank {
                     let theta = fy.atan2(fx);
                     let mut rr = [0f32; 6];
                     for (k, v) in rr.iter_mut().enumerate().take(BANDS) {
-                        *v = if rho == 0.0 { 0.0 } else { dom(k + 1, rho) as f32 };
+                        *v = if rho == 0.0 {
+                            0.0
+                        } else {
+                            dom(k + 1, rho) as f32
+                        };
                     }
                     rr[5] = base(rho) as f32;
                     let mut ff = [0f32; 6];
@@ -173,6 +180,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::approx_constant)] // 0.70710 is the spec table's corner row, verbatim
     fn filter_values_of_spec_6_3() {
         #[rustfmt::skip]
         let table: [(f64, [f64; 6]); 11] = [

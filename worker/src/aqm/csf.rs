@@ -13,7 +13,7 @@ pub const DALY98: [f64; 3] = [1.14, 0.67, 1.7];
 /// S(ρ [cpd], v [deg/s]). For v ≤ 0 the limit 0 (v·|log v|³ → 0); ρ = 0 gives 0.
 pub fn sensitivity(rho_cpd: f64, v: f64, c: [f64; 3]) -> f64 {
     let [c0, c1, c2] = c;
-    if !(v > 0.0) || !(rho_cpd > 0.0) {
+    if v.is_nan() || v <= 0.0 || rho_cpd.is_nan() || rho_cpd <= 0.0 {
         return 0.0;
     }
     let k = 6.1 + 7.3 * (c2 * v / 3.0).log10().abs().powi(3);
@@ -181,7 +181,10 @@ mod tests {
         let big = [54.5400, 122.503, 197.370, 205.326, 112.272, 34.5664];
         for i in 0..6 {
             let r = rhos[i];
-            assert!(rel(daly_static(r, 0.0, 50.0, 1.0, 0.5, 0.0), l50[i]) < 1e-5, "{r}");
+            assert!(
+                rel(daly_static(r, 0.0, 50.0, 1.0, 0.5, 0.0), l50[i]) < 1e-5,
+                "{r}"
+            );
             assert!(rel(daly_static(r, 0.0, 100.0, 1.0, 0.5, 0.0), l100[i]) < 1e-5);
             assert!(rel(daly_static(r, 0.0, 50.0, 64.0, 0.5, 0.0), big[i]) < 1e-5);
         }

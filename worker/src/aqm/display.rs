@@ -60,9 +60,56 @@ pub fn percentile(v: &mut [f32], q: f64) -> f64 {
     a as f64 + frac * (b as f64 - a as f64)
 }
 
+/// The `k`-th smallest (0-based) of the finite non-negative values of `a` ∪ `b`, exactly, in
+/// two parallel histogram passes over the f32 bit patterns (monotone for x ≥ 0): the top 16
+/// bits pick the bucket, then only that bucket is sorted. `None` if there are ≤ k values.
+fn kth_nonnegative(a: &[f32], b: &[f32], k: usize) -> Option<f32> {
+    const CH: usize = 1 << 18;
+    let ok = |v: f32| v.is_finite() && v >= 0.0;
+    let hist = |xs: &[f32]| -> Vec<u32> {
+        xs.par_chunks(CH)
+            .map(|c| {
+                let mut h = vec![0u32; 1 << 16];
+                for &v in c {
+                    if ok(v) {
+                        h[(v.to_bits() >> 16) as usize] += 1;
+                    }
+                }
+                h
+            })
+            .reduce(
+                || vec![0u32; 1 << 16],
+                |mut x, y| {
+                    x.iter_mut().zip(&y).for_each(|(p, q)| *p += q);
+                    x
+                },
+            )
+    };
+    let (ha, hb) = (hist(a), hist(b));
+    let mut seen = 0usize;
+    let mut bucket = None;
+    for i in 0..1 << 16 {
+        let c = (ha[i] + hb[i]) as usize;
+        if seen + c > k {
+            bucket = Some(i as u32);
+            break;
+        }
+        seen += c;
+    }
+    let bucket = bucket?;
+    let mut vals: Vec<f32> = a
+        .iter()
+        .chain(b)
+        .copied()
+        .filter(|&v| ok(v) && v.to_bits() >> 16 == bucket)
+        .collect();
+    vals.sort_unstable_by(f32::total_cmp);
+    vals.get(k - seen).copied()
+}
+
 /// The exposure e shared by both images: the given one, or `1 / Y_white` with `Y_white` the
-/// 99.5th percentile of the finite values of both images (1 if that is ≤ 0). The
-/// `Absolute` display uses 1 when not given.
+/// 99.5th percentile (linear interpolation) of the finite values of both images (1 if that is
+/// ≤ 0). The `Absolute` display uses 1 when not given.
 pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
     if let Some(e) = params.exposure {
         return e;
@@ -70,13 +117,26 @@ pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
     if params.display == DisplayModel::Absolute {
         return 1.0;
     }
-    let mut union: Vec<f32> = ya
-        .iter()
-        .chain(yb.iter())
-        .copied()
+    let count: usize = ya
+        .par_iter()
+        .chain(yb.par_iter())
         .filter(|v| v.is_finite())
-        .collect();
-    let white = percentile(&mut union, 0.995);
+        .count();
+    if count == 0 {
+        return 1.0;
+    }
+    let pos = 0.995 * (count - 1) as f64;
+    let lo = pos.floor() as usize;
+    let frac = pos - lo as f64;
+    let Some(a) = kth_nonnegative(ya, yb, lo) else {
+        return 1.0;
+    };
+    let b = if frac > 0.0 {
+        kth_nonnegative(ya, yb, lo + 1).unwrap_or(a)
+    } else {
+        a
+    };
+    let white = a as f64 + frac * (b as f64 - a as f64);
     if white > 0.0 { 1.0 / white } else { 1.0 }
 }
 
@@ -176,6 +236,7 @@ pub fn box_resample<const C: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use glimpse_common::aqm_params::AqmParams;
 
     #[test]
     fn box_weights_sum_to_one_and_average() {
@@ -200,5 +261,21 @@ mod tests {
         assert!((percentile(&mut v, 0.995) - 199.0).abs() < 1e-9);
         let mut v = vec![0.0, 10.0];
         assert!((percentile(&mut v, 0.5) - 5.0).abs() < 1e-9);
+        // The histogram selection agrees with sorting, Inf excluded.
+        let a: Vec<f32> = (0..5000)
+            .map(|i| ((i * 7919) % 1000) as f32 * 0.37)
+            .collect();
+        let mut b: Vec<f32> = (0..3001).map(|i| (i as f32).sqrt()).collect();
+        b[7] = f32::INFINITY;
+        let mut all: Vec<f32> = a
+            .iter()
+            .chain(&b)
+            .copied()
+            .filter(|v| v.is_finite())
+            .collect();
+        let want = percentile(&mut all, 0.995);
+        let p = AqmParams::default();
+        assert!((1.0 / exposure(&a, &b, &p) - want).abs() < 1e-9 * want);
+        assert_eq!(exposure(&[0.0; 4], &[0.0; 4], &p), 1.0);
     }
 }

@@ -148,9 +148,7 @@ impl Fft2d {
             .zip(rows_out.par_chunks_mut(half * ROWS_PER_TASK))
             .for_each(|(rows_in, rows_out)| {
                 with_scratch(self.scratch_len, |scratch| {
-                    for (row_in, row_out) in
-                        rows_in.chunks_mut(w).zip(rows_out.chunks_mut(half))
-                    {
+                    for (row_in, row_out) in rows_in.chunks_mut(w).zip(rows_out.chunks_mut(half)) {
                         // Lengths match by construction; realfft only errs on length.
                         let _ = self.r2c.process_with_scratch(row_in, row_out, scratch);
                     }
@@ -160,7 +158,13 @@ impl Fft2d {
 
     /// Gather spectrum rows `u0 .. u0 + block.len()/h` from the row-major `rows` (the
     /// transpose) and run the forward column FFTs on them.
-    fn gather_forward(&self, rows: &[Complex], u0: usize, block: &mut [Complex], scratch: &mut [Complex]) {
+    fn gather_forward(
+        &self,
+        rows: &[Complex],
+        u0: usize,
+        block: &mut [Complex],
+        scratch: &mut [Complex],
+    ) {
         let (h, half) = (self.height, self.half);
         let nb = block.len() / h;
         for r in 0..h {
@@ -174,7 +178,12 @@ impl Fft2d {
 
     /// Inverse column FFTs of `block` (spectrum rows from `u0`), written tile-major into
     /// `tile` (row r, column j at `r·nb + j`).
-    fn inverse_scatter(&self, block: &mut [Complex], tile: &mut [Complex], scratch: &mut [Complex]) {
+    fn inverse_scatter(
+        &self,
+        block: &mut [Complex],
+        tile: &mut [Complex],
+        scratch: &mut [Complex],
+    ) {
         let h = self.height;
         let nb = block.len() / h;
         self.col_inv.process_with_scratch(block, scratch);

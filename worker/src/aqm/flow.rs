@@ -54,7 +54,13 @@ impl VelocityMap {
 /// Displacement (px, x right / y down) of the pixel whose centre is (px, py) at view depth
 /// `depth` in `cam`, reprojected into `other`; `None` when it leaves the image or falls
 /// behind the camera.
-pub fn displacement(cam: &Camera, other: &Camera, px: f64, py: f64, depth: f64) -> Option<[f64; 2]> {
+pub fn displacement(
+    cam: &Camera,
+    other: &Camera,
+    px: f64,
+    py: f64,
+    depth: f64,
+) -> Option<[f64; 2]> {
     let q = if depth.is_finite() && depth > 0.0 {
         other.project(cam.unproject(px, py, depth), 1e-9 * depth)?
     } else {
@@ -164,7 +170,7 @@ pub fn retinal_velocity(v: [f32; 2], params: &AqmParams) -> [f32; 2] {
         return [0.0, 0.0];
     }
     let s = (vx * vx + vy * vy).sqrt();
-    if !(s > 0.0) || !s.is_finite() {
+    if s.is_nan() || s <= 0.0 || !s.is_finite() {
         return [0.0, 0.0];
     }
     let r = retinal_speed_signed(s, params);

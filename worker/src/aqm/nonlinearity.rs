@@ -4,7 +4,7 @@
 
 /// R(L) in f64 (reference). L = 0 gives 0 exactly (0^−0.37 = ∞).
 pub fn response(l: f64) -> f64 {
-    if !(l > 0.0) {
+    if l.is_nan() || l <= 0.0 {
         return 0.0;
     }
     100.0 / (1.0 + 12.6 * l.powf(-0.37))
@@ -18,7 +18,7 @@ pub fn log_slope(l: f64) -> f64 {
 /// R(L) for the image loops (f32 result, f32 fast power; relative error < 1e-6).
 #[inline]
 pub fn response_f32(l: f32) -> f32 {
-    if !(l > 0.0) {
+    if l.is_nan() || l <= 0.0 {
         return 0.0;
     }
     let p = super::fastmath::exp2(-0.37 * super::fastmath::ln(l) * std::f32::consts::LOG2_E);
@@ -46,7 +46,10 @@ mod tests {
             let got = response(l);
             assert!((got - r).abs() <= 1e-5 * r.max(1e-300), "R({l}) = {got}");
             let fast = response_f32(l as f32) as f64;
-            assert!((fast - r).abs() <= 2e-6 * r.max(1e-300), "fast R({l}) = {fast}");
+            assert!(
+                (fast - r).abs() <= 2e-6 * r.max(1e-300),
+                "fast R({l}) = {fast}"
+            );
         }
         assert!((log_slope(50.0) - 0.27664).abs() < 1e-5);
         assert_eq!(response(f64::NAN), 0.0);

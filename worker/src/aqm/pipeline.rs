@@ -218,7 +218,7 @@ pub fn compare(
         ffts_forward: 0,
         param_string: params.describe(ppd),
     };
-    if !(mu >= 1e-6) {
+    if mu.is_nan() || mu < 1e-6 {
         report.black = true;
         return Ok(report);
     }
@@ -266,7 +266,7 @@ fn smooth_size(n: usize) -> usize {
     loop {
         let mut r = m;
         for p in [2, 3, 5] {
-            while r % p == 0 {
+            while r.is_multiple_of(p) {
                 r /= p;
             }
         }
@@ -336,12 +336,14 @@ impl PadGeometry {
     }
 
     fn pad<T: Copy + Send + Sync>(&self, src: &[T], out: &mut [T]) {
-        out.par_chunks_mut(self.wp).enumerate().for_each(|(y, row)| {
-            let sy = self.map_y[y] * self.w;
-            for (x, v) in row.iter_mut().enumerate() {
-                *v = src[sy + self.map_x[x]];
-            }
-        });
+        out.par_chunks_mut(self.wp)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let sy = self.map_y[y] * self.w;
+                for (x, v) in row.iter_mut().enumerate() {
+                    *v = src[sy + self.map_x[x]];
+                }
+            });
     }
 
     /// Padded index of crop row `y`, column 0.
@@ -655,8 +657,11 @@ impl<'p> Channels<'p> {
             Out::B => (&self.fb, &mut self.buf_b),
         };
         let inv_n = self.inv_n;
-        self.plan
-            .inverse_with(|u0, blk| fill_block(blk, u0 * self.g.hp, src, f, inv_n), dst, &mut self.tmp);
+        self.plan.inverse_with(
+            |u0, blk| fill_block(blk, u0 * self.g.hp, src, f, inv_n),
+            dst,
+            &mut self.tmp,
+        );
         self.ffts += 1;
     }
 
@@ -668,16 +673,17 @@ impl<'p> Channels<'p> {
         };
         let f = Filt::lowpass(&self.bank, k);
         let (inv_n, hp) = (self.inv_n, self.g.hp);
-        self.plan.filter_real(buf, &mut self.tmp, &mut self.spec, |u0, blk| {
-            scale_block(blk, u0 * hp, f, inv_n)
-        });
+        self.plan
+            .filter_real(buf, &mut self.tmp, &mut self.spec, |u0, blk| {
+                scale_block(blk, u0 * hp, f, inv_n)
+            });
         self.ffts += 2;
         self.ffts_forward += 1;
     }
 
     /// Turn buf_a / buf_b (band images) into Te maps of their CSF-normalised contrasts in
     /// place, writing |Cn_a − Cn_b| into `diff` when asked.
-    fn to_threshold_elevation(&mut self, k: usize, with_diff: bool) {
+    fn threshold_elevation_maps(&mut self, k: usize, with_diff: bool) {
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
         let sub = if k == BANDS { self.mu as f32 } else { 0.0 };
@@ -699,7 +705,9 @@ impl<'p> Channels<'p> {
                     let sc = &mut sc[..ba.len()];
                     sens.fill(ci * CHUNK, sc, inv_mu);
                     if with_diff {
-                        for ((o, &a), (&b, &f)) in d.iter_mut().zip(ba.iter()).zip(bb.iter().zip(sc.iter())) {
+                        for ((o, &a), (&b, &f)) in
+                            d.iter_mut().zip(ba.iter()).zip(bb.iter().zip(sc.iter()))
+                        {
                             *o = ((a - sub) * f - (b - sub) * f).abs();
                         }
                     }
@@ -718,7 +726,7 @@ impl<'p> Channels<'p> {
     fn masked_channel(&mut self, k: usize, l: usize) {
         self.band_into(Out::A, k, Some(l));
         self.band_into(Out::B, k, Some(l));
-        self.to_threshold_elevation(k, true);
+        self.threshold_elevation_maps(k, true);
         if self.params.phase_uncertainty {
             self.smooth(Out::A, k);
             self.smooth(Out::B, k);
@@ -742,8 +750,11 @@ impl<'p> Channels<'p> {
     fn difference_channel(&mut self, k: usize, l: usize, te_crop: Option<&[f32]>) {
         let f = Filt::channel(&self.bank, k, l);
         let (d, inv_n, hp) = (&self.fa, self.inv_n, self.g.hp);
-        self.plan
-            .inverse_with(|u0, blk| fill_block(blk, u0 * hp, d, f, inv_n), &mut self.buf_a, &mut self.tmp);
+        self.plan.inverse_with(
+            |u0, blk| fill_block(blk, u0 * hp, d, f, inv_n),
+            &mut self.buf_a,
+            &mut self.tmp,
+        );
         self.ffts += 1;
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
@@ -754,7 +765,9 @@ impl<'p> Channels<'p> {
             let bnd = &band[p0..p0 + w];
             match te_crop {
                 Some(te) => {
-                    for (((x, &b), &f), &t) in xs.iter_mut().zip(bnd).zip(sc.iter()).zip(&te[c0..c0 + w]) {
+                    for (((x, &b), &f), &t) in
+                        xs.iter_mut().zip(bnd).zip(sc.iter()).zip(&te[c0..c0 + w])
+                    {
                         *x = b.abs() * f / t;
                     }
                 }
@@ -771,7 +784,7 @@ impl<'p> Channels<'p> {
     fn radial_mask(&mut self, k: usize) -> Vec<f32> {
         self.band_into(Out::A, k, None);
         self.band_into(Out::B, k, None);
-        self.to_threshold_elevation(k, false);
+        self.threshold_elevation_maps(k, false);
         if self.params.phase_uncertainty {
             self.smooth(Out::A, k);
             self.smooth(Out::B, k);
