@@ -170,7 +170,7 @@ pub fn retinal_velocity(v: [f32; 2], params: &AqmParams) -> [f32; 2] {
         return [0.0, 0.0];
     }
     let s = (vx * vx + vy * vy).sqrt();
-    if !(s > 0.0) || !s.is_finite() {
+    if s.is_nan() || s <= 0.0 || !s.is_finite() {
         return [0.0, 0.0];
     }
     let r = retinal_speed_signed(s, params);
