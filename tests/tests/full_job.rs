@@ -1,0 +1,165 @@
+//! `full` jobs end to end: real `glimpse serve` / `glimpse run` and `glimpse-worker`
+//! processes on 127.0.0.1. Determinism across worker counts, and `glimpse run`'s output
+//! directory (frames, report, re-runs from the cache).
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use glimpse_proto::pb;
+use glimpse_tests::*;
+
+const FRAMES: u32 = 12;
+
+/// Run the job on a fresh coordinator with `workers` workers; returns the final status and
+/// the frames from that run's cache.
+async fn render_with(
+    dir: &Path,
+    job_dir: &Path,
+    job_toml: &str,
+    workers: usize,
+) -> anyhow::Result<(pb::JobStatus, Vec<glimpse_common::frame::Frame>, u64)> {
+    std::fs::create_dir_all(dir)?;
+    let options = CoordinatorOptions::in_dir(dir);
+    let coordinator = Coordinator::start(options.clone(), dir, "coordinator")?;
+    let mut procs = Vec::new();
+    for i in 0..workers {
+        procs.push(start_worker(
+            &coordinator.url(),
+            &WorkerOptions::new(&options.cache),
+            dir,
+            &format!("worker-{i}"),
+        )?);
+    }
+    let mut client = job_client(&coordinator.url(), None);
+    wait_workers(&mut client, workers, Duration::from_secs(30)).await?;
+    let job_id = client
+        .submit_job(submit_request(job_toml, job_dir, "determinism"))
+        .await?
+        .into_inner()
+        .job_id;
+    let status = wait_job_end(&mut client, &job_id, Duration::from_secs(120)).await?;
+    let completed = total_completed(&mut client).await?;
+    let frames = read_frames(&options.cache, &status)?;
+    Ok((status, frames, completed))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_workers_give_bit_identical_frames_to_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let job_toml = full_job_toml(FRAMES, 32, 24, 4);
+    let job_dir = tmp.path().join("job");
+    write_box_job(&job_dir, &job_toml);
+
+    let (one, frames_one, completed_one) =
+        render_with(&tmp.path().join("one"), &job_dir, &job_toml, 1)
+            .await
+            .unwrap();
+    let (three, frames_three, completed_three) =
+        render_with(&tmp.path().join("three"), &job_dir, &job_toml, 3)
+            .await
+            .unwrap();
+
+    for status in [&one, &three] {
+        assert_eq!(status.state, pb::JobState::Succeeded as i32, "{status:?}");
+        assert_eq!(status.frames_done, FRAMES);
+        assert_eq!(status.frame_keys.len(), FRAMES as usize);
+    }
+    // Each frame committed exactly once.
+    assert_eq!(completed_one, FRAMES as u64);
+    assert_eq!(completed_three, FRAMES as u64);
+    assert_eq!(one.frame_keys, three.frame_keys);
+    assert_eq!(frames_one.len(), frames_three.len());
+    for (i, (a, b)) in frames_one.iter().zip(&frames_three).enumerate() {
+        assert!(
+            frames_identical(a, b),
+            "frame {i} differs between 1 and 3 workers"
+        );
+        // Not a trivially black frame: the light and walls are visible.
+        assert!(a.radiance.iter().any(|p| p[0] > 0.0), "frame {i} is black");
+    }
+    // Frames along the camera path differ from each other.
+    assert!(!frames_identical(
+        &frames_one[0],
+        &frames_one[FRAMES as usize - 1]
+    ));
+}
+
+fn read_report(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
+fn glimpse_run(job: &Path, out: &Path, workers: usize) -> std::process::Output {
+    let output = Command::new(&binaries().glimpse)
+        .arg("run")
+        .arg(job)
+        .arg("--out")
+        .arg(out)
+        .arg("--workers")
+        .arg(workers.to_string())
+        .arg("--threads-per-worker")
+        .arg("1")
+        .output()
+        .expect("run glimpse run");
+    assert!(
+        output.status.success(),
+        "glimpse run failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+#[test]
+fn glimpse_run_writes_frames_and_report_then_reuses_the_cache() {
+    let tmp = tempfile::tempdir().unwrap();
+    let job = write_box_job(&tmp.path().join("job"), &full_job_toml(FRAMES, 32, 24, 2));
+    let out = tmp.path().join("out");
+
+    glimpse_run(&job, &out, 2);
+    let report = read_report(&out);
+    assert_eq!(report["state"], "succeeded");
+    assert_eq!(report["tasks"]["ray_trace"]["count"], FRAMES);
+    assert!(
+        report["tasks"]["ray_trace"]["cpu_seconds"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    assert_eq!(report["totals"]["frames_ray_traced"], FRAMES);
+    assert!(report["totals"]["wall_seconds"].as_f64().unwrap() > 0.0);
+    let cache = glimpse_common::cache::FrameCache::open(out.join("cache")).unwrap();
+    for f in 0..FRAMES as usize {
+        let entry = &report["frames"][f];
+        assert_eq!(entry["frame"], f);
+        assert_eq!(entry["produced"], "ray traced");
+        let exr = out.join(format!("frames/{f:04}.exr"));
+        assert!(out.join(format!("frames/{f:04}.png")).is_file());
+        // The exported EXR is the cached frame, bit for bit.
+        let exported = glimpse_common::frame_io::read_exr(&exr).unwrap();
+        let key =
+            glimpse_common::cache::CacheKey::parse(entry["cache_key"].as_str().unwrap()).unwrap();
+        let cached = cache.get_frame(&key).unwrap().unwrap();
+        assert!(frames_identical(&exported, &cached), "frame {f}");
+    }
+    let first_exr = std::fs::read(out.join("frames/0003.exr")).unwrap();
+
+    // The same job again in the same directory: nothing is traced, every frame comes from
+    // the cache, and the exported frames are the same.
+    glimpse_run(&job, &out, 1);
+    let again = read_report(&out);
+    assert_eq!(again["state"], "succeeded");
+    assert_eq!(again["totals"]["tasks"], 0, "{again}");
+    assert_eq!(again["totals"]["frames_from_cache"], FRAMES);
+    assert_eq!(again["totals"]["frames_ray_traced"], 0);
+    for f in 0..FRAMES as usize {
+        assert_eq!(again["frames"][f]["produced"], "from cache");
+        assert_eq!(
+            again["frames"][f]["cache_key"],
+            report["frames"][f]["cache_key"]
+        );
+    }
+    assert_eq!(
+        std::fs::read(out.join("frames/0003.exr")).unwrap(),
+        first_exr
+    );
+}
