@@ -34,48 +34,101 @@ pub fn target_profile_dir() -> PathBuf {
     }
 }
 
-/// Builds `glimpse` and `glimpse-worker` (once per test process, so they are never stale) in
-/// the same target directory and profile as the tests, and returns their paths.
+/// Newest modification time of the sources the binaries are built from.
+fn newest_source(root: &Path) -> std::time::SystemTime {
+    fn walk(dir: &Path, newest: &mut std::time::SystemTime) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                walk(&path, newest);
+            } else if let Ok(m) = entry.metadata().and_then(|m| m.modified()) {
+                *newest = (*newest).max(m);
+            }
+        }
+    }
+    let mut newest = std::time::UNIX_EPOCH;
+    for dir in ["proto", "common/src", "worker/src", "coordinator/src"] {
+        walk(&root.join(dir), &mut newest);
+    }
+    for file in [
+        "Cargo.toml",
+        "Cargo.lock",
+        "proto/Cargo.toml",
+        "common/Cargo.toml",
+        "worker/Cargo.toml",
+        "coordinator/Cargo.toml",
+    ] {
+        if let Ok(m) = std::fs::metadata(root.join(file)).and_then(|m| m.modified()) {
+            newest = newest.max(m);
+        }
+    }
+    newest
+}
+
+/// `glimpse` and `glimpse-worker` from the tests' own target directory and profile, built
+/// first (once per test process) when missing or older than their sources.
+///
+/// The build selects the same packages as `cargo test -p glimpse-tests` (which depends on
+/// both crates), so both builds resolve the same dependency features and do not rebuild each
+/// other's artifacts.
 pub fn binaries() -> &'static Binaries {
     static BINARIES: OnceLock<Binaries> = OnceLock::new();
     BINARIES.get_or_init(|| {
         let dir = target_profile_dir();
-        let profile = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "debug".into());
-        let target_dir = dir.parent().expect("target dir").to_path_buf();
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.args([
-            "build",
-            "--quiet",
-            "--bin",
-            "glimpse",
-            "--bin",
-            "glimpse-worker",
-        ])
-        .arg("--manifest-path")
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml"))
-        .env("CARGO_TARGET_DIR", &target_dir);
-        match profile.as_str() {
-            "debug" => {}
-            "release" => {
-                cmd.arg("--release");
-            }
-            other => {
-                cmd.args(["--profile", other]);
-            }
-        }
-        let status = cmd.status().expect("running cargo build for the binaries");
-        assert!(
-            status.success(),
-            "cargo build of glimpse and glimpse-worker failed"
-        );
         let b = Binaries {
             glimpse: dir.join("glimpse"),
             worker: dir.join("glimpse-worker"),
         };
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let built = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        let sources = newest_source(&root);
+        let fresh = [&b.glimpse, &b.worker]
+            .iter()
+            .all(|p| built(p).is_some_and(|t| t >= sources));
+        if !fresh {
+            let profile = dir
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "debug".into());
+            let target_dir = dir.parent().expect("target dir").to_path_buf();
+            let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+            let mut cmd = Command::new(cargo);
+            cmd.current_dir(&root)
+                .args([
+                    "build",
+                    "--quiet",
+                    "-p",
+                    "glimpse-tests",
+                    "-p",
+                    "glimpse-coordinator",
+                ])
+                .args([
+                    "-p",
+                    "glimpse-worker",
+                    "--bin",
+                    "glimpse",
+                    "--bin",
+                    "glimpse-worker",
+                ])
+                .env("CARGO_TARGET_DIR", &target_dir);
+            match profile.as_str() {
+                "debug" => {}
+                "release" => {
+                    cmd.arg("--release");
+                }
+                other => {
+                    cmd.args(["--profile", other]);
+                }
+            }
+            let status = cmd.status().expect("running cargo build for the binaries");
+            assert!(
+                status.success(),
+                "cargo build of glimpse and glimpse-worker failed"
+            );
+        }
         assert!(
             b.glimpse.is_file() && b.worker.is_file(),
             "binaries missing in {}",
