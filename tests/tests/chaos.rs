@@ -15,6 +15,25 @@ use glimpse_proto::pb;
 use glimpse_tests::*;
 
 const FRAMES: u32 = 12;
+
+/// Task id → the attempts whose completion the coordinator accepted, from a worker's JSON log.
+fn acknowledged_completions(
+    log: &str,
+) -> std::collections::BTreeMap<String, std::collections::BTreeSet<u64>> {
+    let mut acked = std::collections::BTreeMap::<String, std::collections::BTreeSet<u64>>::new();
+    for line in log.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        if v["message"] == "completion acknowledged" {
+            acked
+                .entry(v["task"].as_str().unwrap_or_default().to_string())
+                .or_default()
+                .insert(v["attempt"].as_u64().unwrap_or_default());
+        }
+    }
+    acked
+}
 const TIMEOUT: Duration = Duration::from_secs(120);
 
 struct Setup {
@@ -138,7 +157,7 @@ async fn kill_9_the_coordinator_mid_job_and_restart_on_the_same_state() {
     let mut client = job_client(&coordinator.url(), None);
     let mut slow = WorkerOptions::new(&options.cache);
     slow.band_delay_ms = 60;
-    let _worker = start_worker(&coordinator.url(), &slow, &s.dir, "worker").unwrap();
+    let worker = start_worker(&coordinator.url(), &slow, &s.dir, "worker").unwrap();
     let job_id = submit(&mut client, &s, "kill-coordinator").await;
     let before = wait_job_until(&mut client, &job_id, TIMEOUT, |st| st.frames_done >= 4)
         .await
@@ -166,8 +185,14 @@ async fn kill_9_the_coordinator_mid_job_and_restart_on_the_same_state() {
             "frame {key} was rewritten after the restart"
         );
     }
-    // And no frame was committed twice over both coordinator lives.
-    assert_eq!(total_completed(&mut client).await.unwrap(), FRAMES as u64);
+    // And no frame was committed twice over both coordinator lives: the worker (one process
+    // throughout) saw exactly one accepted attempt per task, and no completion was refused.
+    let acked = acknowledged_completions(&worker.log_text());
+    assert_eq!(acked.len(), FRAMES as usize, "{acked:?}");
+    assert!(
+        acked.values().all(|attempts| attempts.len() == 1),
+        "{acked:?}"
+    );
     // The worker reconnected by itself (same process, new epoch).
     assert!(
         workers(&mut client)

@@ -373,13 +373,19 @@ impl Daemon {
                     tracing::warn!(
                         free_bytes = free,
                         min_free_bytes = self.config.min_free_bytes,
-                        "cache nearly full or unusable: not leasing"
+                        "cache nearly full: not leasing until space is freed"
                     );
                     low_space_logged = true;
                 }
-                // Still ask, so the coordinator learns our free space, but it should hold work
-                // back; a task we get anyway fails as a worker fault when the write fails.
-            } else {
+                // Heartbeats keep reporting the free space meanwhile.
+                tokio::select! {
+                    _ = tokio::time::sleep(self.heartbeat_interval()) => {}
+                    _ = self.shutdown.cancelled() => return,
+                }
+                continue;
+            }
+            if low_space_logged {
+                tracing::info!(free_bytes = free, "cache has space again: leasing");
                 low_space_logged = false;
             }
             let wait = self.config.lease_wait;
@@ -589,14 +595,15 @@ impl Daemon {
             };
             let mut client = self.client.clone();
             let task_id = task_id.clone();
+            let attempt = lease.attempt;
             async move {
                 let response = client
                     .complete_task(with_timeout(request, RPC_TIMEOUT))
                     .await?;
                 if response.into_inner().accepted {
-                    tracing::info!(task = %task_id, "completion acknowledged");
+                    tracing::info!(task = %task_id, attempt, "completion acknowledged");
                 } else {
-                    tracing::warn!(task = %task_id, "completion rejected: the lease is no longer ours; result dropped");
+                    tracing::warn!(task = %task_id, attempt, "completion rejected: the lease is no longer ours; result dropped");
                 }
                 Ok(())
             }
