@@ -8,6 +8,7 @@
 //! fps = 25
 //! size = [640, 480]
 //! seed = 1
+//! default_light = false             # true: light a scene without lights with a headlight
 //! [camera]                          # optional if the scene has a camera
 //! keys = [ { t = 0.0, from = [0, 1.6, 8], at = [0, 1.6, 0], fov_deg = 50 }, ... ]
 //! [display]                         # viewing conditions of the AQM
@@ -43,7 +44,7 @@ use crate::camera::{Camera, validate_size};
 use crate::camera_path::{CameraKey, CameraPath};
 use crate::error::{Error, Result};
 use crate::render_settings::RenderSettings;
-use crate::scene::Scene;
+use crate::scene::{LoadOptions, Scene};
 
 /// Most frames a job may have.
 pub const MAX_FRAMES: u32 = 1_000_000;
@@ -163,6 +164,10 @@ pub struct JobSpec {
     pub size: [u32; 2],
     #[serde(default = "default_seed")]
     pub seed: u64,
+    /// Light a scene that has no light of its own with the loader's default headlight
+    /// ([`crate::scene::LoadOptions::default_light`]) instead of refusing it.
+    #[serde(default)]
+    pub default_light: bool,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<CameraSpec>,
     #[serde(default)]
@@ -181,8 +186,6 @@ pub struct JobSpec {
     /// from "defaulted" when warning about unused fields.
     #[serde(skip)]
     explicit: BTreeSet<String>,
-    #[serde(skip)]
-    camera_path: Option<CameraPath>,
 }
 
 fn default_fps() -> f64 {
@@ -323,13 +326,19 @@ impl JobSpec {
         if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= MAX_FPS) {
             return invalid(
                 "fps",
-                format!("must be in (0, {MAX_FPS}] frames per second, got {}", self.fps),
+                format!(
+                    "must be in (0, {MAX_FPS}] frames per second, got {}",
+                    self.fps
+                ),
             );
         }
         validate_size(self.size[0], self.size[1])?;
         for (field, v) in [
             ("display.screen_width_m", self.display.screen_width_m),
-            ("display.viewing_distance_m", self.display.viewing_distance_m),
+            (
+                "display.viewing_distance_m",
+                self.display.viewing_distance_m,
+            ),
             ("display.peak_luminance", self.display.peak_luminance),
         ] {
             if !(v.is_finite() && v > 0.0) {
@@ -359,38 +368,38 @@ impl JobSpec {
             );
         }
 
-        self.camera_path = match &self.camera {
-            None => None,
-            Some(spec) => {
-                let keys = spec
-                    .keys
-                    .iter()
-                    .map(|k| CameraKey {
-                        t: k.t,
-                        from: DVec3::from(k.from),
-                        at: DVec3::from(k.at),
-                        fov_deg: k.fov_deg,
-                        up: DVec3::from(k.up.unwrap_or([0.0, 1.0, 0.0])),
-                    })
-                    .collect();
-                let path = CameraPath::new(keys)?;
-                // Every frame's camera must exist (interpolated `from` and `at` could meet).
-                for frame in 0..self.frames {
-                    let t = self.frame_time(frame);
-                    if path.camera_at(t, self.size[0], self.size[1]).is_err() {
-                        return invalid(
-                            "camera.keys",
-                            format!(
-                                "at frame {frame} (t = {t} s) the interpolated `from` and `at` \
-                                 coincide: the path has no view direction there"
-                            ),
-                        );
-                    }
+        if let Some(path) = self.camera_path()? {
+            // Every frame's camera must exist (interpolated `from` and `at` could meet).
+            for frame in 0..self.frames {
+                let t = self.frame_time(frame);
+                if path.camera_at(t, self.size[0], self.size[1]).is_err() {
+                    return invalid(
+                        "camera.keys",
+                        format!(
+                            "at frame {frame} (t = {t} s) the interpolated `from` and `at` \
+                             coincide: the path has no view direction there"
+                        ),
+                    );
                 }
-                Some(path)
             }
-        };
+        }
         Ok(())
+    }
+
+    /// A spec from its [`JobSpec::canonical_json`] (e.g. sent to a worker), validated again.
+    /// It knows no job file: `source` is empty and no field counts as explicitly set.
+    pub fn from_canonical_json(json: &str) -> Result<JobSpec> {
+        let mut spec: JobSpec = serde_json::from_str(json)
+            .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    /// How to load this job's scene.
+    pub fn load_options(&self) -> LoadOptions {
+        LoadOptions {
+            default_light: self.default_light,
+        }
     }
 
     /// Time of frame `frame`, seconds: `frame / fps`.
@@ -398,9 +407,24 @@ impl JobSpec {
         frame as f64 / self.fps
     }
 
-    /// The job's camera path, if it has a `[camera]`.
-    pub fn camera_path(&self) -> Option<&CameraPath> {
-        self.camera_path.as_ref()
+    /// The job's camera path, if it has a `[camera]` (errors name the bad key; a parsed spec
+    /// has none).
+    pub fn camera_path(&self) -> Result<Option<CameraPath>> {
+        let Some(spec) = &self.camera else {
+            return Ok(None);
+        };
+        let keys = spec
+            .keys
+            .iter()
+            .map(|k| CameraKey {
+                t: k.t,
+                from: DVec3::from(k.from),
+                at: DVec3::from(k.at),
+                fov_deg: k.fov_deg,
+                up: DVec3::from(k.up.unwrap_or([0.0, 1.0, 0.0])),
+            })
+            .collect();
+        CameraPath::new(keys).map(Some)
     }
 
     /// Was `field` (a dotted key, or a table) written in the job file?
@@ -418,7 +442,7 @@ impl JobSpec {
 
     /// Checks that need the loaded scene: a camera must come from somewhere.
     pub fn validate_for_scene(&self, scene: &Scene) -> Result<()> {
-        if self.camera_path.is_none() && scene.cameras.is_empty() {
+        if self.camera.is_none() && scene.cameras.is_empty() {
             return Err(self.job_error(
                 "camera",
                 format!(
@@ -439,12 +463,12 @@ impl JobSpec {
                 format!(
                     "frame {frame} is out of range: the job has {} frames (0..={})",
                     self.frames,
-                    self.frames - 1
+                    self.frames.saturating_sub(1)
                 ),
             ));
         }
         let [width, height] = self.size;
-        match &self.camera_path {
+        match self.camera_path()? {
             Some(path) => path.camera_at(self.frame_time(frame), width, height),
             None => {
                 self.validate_for_scene(scene)?;
@@ -475,7 +499,7 @@ impl JobSpec {
             }
         }
         let [width, height] = self.size;
-        match &self.camera_path {
+        match self.camera_path().ok().flatten() {
             None => {
                 if let Some(cam) = scene.cameras.first()
                     && let Some(aspect) = cam.aspect_ratio
@@ -495,10 +519,13 @@ impl JobSpec {
             Some(path) => {
                 let (first, last) = path.time_range();
                 let end = self.frame_time(self.frames - 1);
-                if path.keys().len() > 1 && end < last - 1e-9 {
+                // Frames cover [0, frames / fps): a path ending there is fully used.
+                let covered = self.frame_time(self.frames);
+                if path.keys().len() > 1 && last > covered + 1e-9 {
                     warnings.push(format!(
-                        "{}: `camera.keys` run to t = {last} s but the last frame is at t = {end} s \
-                         ({} frames at {} fps): the rest of the path is not rendered",
+                        "{}: `camera.keys` run to t = {last} s but the frames cover only \
+                         t < {covered} s ({} frames at {} fps): the rest of the path is not \
+                         rendered",
                         self.source.display(),
                         self.frames,
                         self.fps
@@ -526,6 +553,15 @@ impl JobSpec {
     /// equal for equal jobs however they were written.
     pub fn canonical_json(&self) -> String {
         serde_json::to_string(self).expect("a job spec serialises to JSON")
+    }
+
+    /// blake3 (hex) of [`JobSpec::canonical_json`]: identifies the job as written (scene by
+    /// path).
+    pub fn canonical_hash(&self) -> String {
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(b"glimpse-job-v1\n");
+        hasher.update(self.canonical_json().as_bytes());
+        hasher.finalize().to_hex().to_string()
     }
 
     /// blake3 (hex) of the canonical spec with the scene *path* replaced by the scene's content
@@ -557,25 +593,22 @@ fn line_of(text: &str, pos: usize) -> usize {
 
 /// A serde error (unknown key, wrong type, missing field) as a [`Error::JobField`] naming the
 /// dotted field and the line.
-fn serde_error(
-    job_path: &Path,
-    text: &str,
-    doc: &toml::de::DeTable,
-    e: &toml::de::Error,
-) -> Error {
+fn serde_error(job_path: &Path, text: &str, doc: &toml::de::DeTable, e: &toml::de::Error) -> Error {
     let message = e.message().trim().to_string();
-    let mut field = e
-        .span()
-        .and_then(|s| field_at(doc, "", s.start))
-        .unwrap_or_default();
-    // "missing field `x`" points at the table that lacks it.
-    if let Some(name) = backticked_after(&message, "missing field ") {
-        field = if field.is_empty() {
-            name
-        } else {
-            format!("{field}.{name}")
-        };
-    }
+    let span = e.span();
+    let field = if let Some(name) = backticked_after(&message, "missing field ") {
+        // "missing field `x`" points at the table that lacks it.
+        let table = span
+            .as_ref()
+            .and_then(|s| table_at(doc, "", s))
+            .unwrap_or_default();
+        join(&table, &name)
+    } else {
+        span.as_ref()
+            .and_then(|s| field_at(doc, "", s.start))
+            .unwrap_or_default()
+    };
+    let mut field = field;
     if field.is_empty() {
         field = "(top level)".into();
     }
@@ -594,6 +627,45 @@ fn backticked_after(message: &str, prefix: &str) -> Option<String> {
     let rest = &message[message.find(prefix)? + prefix.len()..];
     let rest = rest.strip_prefix('`')?;
     Some(rest[..rest.find('`')?].to_string())
+}
+
+/// The dotted path of the deepest table (or array element) whose span contains `span`
+/// (`None`: the document itself).
+fn table_at(
+    table: &toml::de::DeTable,
+    prefix: &str,
+    span: &std::ops::Range<usize>,
+) -> Option<String> {
+    let inside = |s: std::ops::Range<usize>| s.start <= span.start && span.end <= s.end;
+    // Header tables' spans need not cover their contents: search depth first.
+    for (key, value) in table.iter() {
+        let path = join(prefix, key.get_ref());
+        match value.get_ref() {
+            toml::de::DeValue::Table(t) => {
+                if let Some(deeper) = table_at(t, &path, span) {
+                    return Some(deeper);
+                }
+                if inside(value.span()) {
+                    return Some(path);
+                }
+            }
+            toml::de::DeValue::Array(a) => {
+                for (i, v) in a.iter().enumerate() {
+                    if let toml::de::DeValue::Table(t) = v.get_ref() {
+                        let element = format!("{path}[{i}]");
+                        if let Some(deeper) = table_at(t, &element, span) {
+                            return Some(deeper);
+                        }
+                        if inside(v.span()) {
+                            return Some(element);
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    None
 }
 
 /// The dotted path of the deepest key or value whose span contains `pos`.
@@ -650,7 +722,10 @@ fn span_of(doc: &toml::de::DeTable, field: &str) -> Option<usize> {
     let mut parts = field.split('.').peekable();
     while let Some(part) = parts.next() {
         let (name, index) = match part.find('[') {
-            Some(b) => (&part[..b], part[b + 1..].trim_end_matches(']').parse().ok()),
+            Some(b) => (
+                &part[..b],
+                part[b + 1..].trim_end_matches(']').parse::<usize>().ok(),
+            ),
             None => (part, None),
         };
         let (key, value) = table.iter().find(|(k, _)| k.get_ref() == name)?;
@@ -660,7 +735,7 @@ fn span_of(doc: &toml::de::DeTable, field: &str) -> Option<usize> {
             let toml::de::DeValue::Array(a) = value.get_ref() else {
                 return found;
             };
-            value = a.iter().nth(i)?;
+            value = a.get(i)?;
             found = Some(value.span().start);
         }
         if parts.peek().is_none() {

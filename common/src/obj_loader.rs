@@ -6,12 +6,12 @@
 //!   lines are skipped. Texture coordinates get v flipped to the glTF convention of
 //!   [`Mesh::uvs`]. Normals are used when every vertex of a group has one.
 //! - MTL: `Kd` → base colour (`map_Kd` → texture, sRGB-decoded); `Ke` → emitted radiance
-//!   (W·sr⁻¹·m⁻²). Phong `Ks`/`Ns` (when `Ks` > 0) → a glossy lobe: roughness from the
-//!   Beckmann-equivalent α = √(2/(Ns+2)) (Walter et al. 2007), roughness = √α, and metallic =
-//!   max(Ks)/(max(Ks)+max(Kd)), the specular share of the reflected energy (an approximation:
-//!   the metallic/roughness model cannot hold an independent specular colour). `illum 5` is a
-//!   perfect mirror with `mirror_color = Ks`; `illum 7` is glass: transmission 1, `ior = Ni`
-//!   (1.5 if absent), `transmission_color = Tf` (white if absent).
+//!   (W·sr⁻¹·m⁻²). Phong `Ks`/`Ns` (when `Ks` > 0 and `illum` ≥ 2) → a glossy lobe: roughness
+//!   from the Beckmann-equivalent α = √(2/(Ns+2)) (Walter et al. 2007), roughness = √α, and
+//!   metallic = max(Ks)/(max(Ks)+max(Kd)), the specular share of the reflected energy (an
+//!   approximation: the metallic/roughness model cannot hold an independent specular colour).
+//!   `illum 5` is a perfect mirror with `mirror_color = Ks`; `illum 7` is glass: transmission 1,
+//!   `ior = Ni` (1.5 if absent), `transmission_color = Tf` (white if absent).
 //! - `Ka` is ambient reflectance and is **never** emission. Some files (the "measured" Cornell
 //!   box of tinyobjloader/Embree) put the light's power in `Ka`; such a scene has no light, and
 //!   loading it fails with a message that points at that `Ka`, unless
@@ -93,7 +93,10 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
         if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
             return Err(Error::scene(
                 path,
-                format!("object `{}`: vertex {i} has a non-finite position", model.name),
+                format!(
+                    "object `{}`: vertex {i} has a non-finite position",
+                    model.name
+                ),
             ));
         }
         let indices: Vec<[u32; 3]> = mesh
@@ -102,7 +105,11 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
             .map(|t| [t[0], t[1], t[2]])
             .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
             .collect();
-        if let Some(bad) = indices.iter().flatten().find(|&&i| i as usize >= vertex_count) {
+        if let Some(bad) = indices
+            .iter()
+            .flatten()
+            .find(|&&i| i as usize >= vertex_count)
+        {
             return Err(Error::scene(
                 path,
                 format!("object `{}`: vertex index {bad} out of range", model.name),
@@ -119,8 +126,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
                     .collect::<Vec<Vec3>>()
             })
             .filter(|ns| ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO));
-        let uvs = (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty())
-            .then(|| {
+        let uvs =
+            (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty()).then(|| {
                 mesh.texcoords
                     .chunks_exact(2)
                     .map(|t| Vec2::new(t[0], 1.0 - t[1]))
@@ -165,7 +172,12 @@ fn convert_material(
         .map(|v| parse_colour(v))
         .transpose()
         .map_err(|why| Error::scene(path, format!("material `{name}`: Tf: {why}")))?;
-    for (what, v) in [("Kd", kd), ("Ke", ke), ("Ks", ks), ("Tf", tf.unwrap_or([1.0; 3]))] {
+    for (what, v) in [
+        ("Kd", kd),
+        ("Ke", ke),
+        ("Ks", ks),
+        ("Tf", tf.unwrap_or([1.0; 3])),
+    ] {
         if v.iter().any(|c| !c.is_finite() || *c < 0.0) {
             return Err(Error::scene(
                 path,
@@ -198,6 +210,8 @@ fn convert_material(
             material.transmission_color = tf.unwrap_or([1.0; 3]);
             material.roughness = 0.0;
         }
+        // illum 0 and 1 have no specular term, whatever Ks says.
+        0 | 1 => {}
         _ if ks_max > 0.0 => {
             let ns = m.shininess.unwrap_or(0.0).max(0.0);
             let alpha = (2.0 / (ns + 2.0)).sqrt();
@@ -237,7 +251,10 @@ fn parse_colour(v: &str) -> std::result::Result<[f32; 3], String> {
     let parts: Vec<f32> = v
         .split_whitespace()
         .take_while(|w| !w.starts_with('#'))
-        .map(|w| w.parse::<f32>().map_err(|_| format!("`{w}` is not a number")))
+        .map(|w| {
+            w.parse::<f32>()
+                .map_err(|_| format!("`{w}` is not a number"))
+        })
         .collect::<std::result::Result<_, _>>()?;
     match parts.as_slice() {
         [g] => Ok([*g; 3]),
@@ -291,7 +308,10 @@ fn locate_bad_line(text: &str) -> Option<(usize, String)> {
             }
             "f" => {
                 if args.len() < 3 {
-                    Some(format!("a face needs at least 3 vertices, got {}", args.len()))
+                    Some(format!(
+                        "a face needs at least 3 vertices, got {}",
+                        args.len()
+                    ))
                 } else {
                     args.iter().find_map(|a| {
                         for (k, part) in a.split('/').enumerate() {

@@ -50,15 +50,25 @@ fn check_invariants(path: &Path, s: &Scene) {
     assert_eq!(s.digest.len(), 64, "{name}: digest {:?}", s.digest);
     assert_eq!(s.digest, s.compute_digest(), "{name}: stale digest");
     for (i, m) in s.meshes.iter().enumerate() {
-        assert_eq!(m.object_id, i as u32 + 1, "{name}: object ids must be 1, 2, …");
-        assert!((m.material as usize) < s.materials.len(), "{name}: material index");
+        assert_eq!(
+            m.object_id,
+            i as u32 + 1,
+            "{name}: object ids must be 1, 2, …"
+        );
+        assert!(
+            (m.material as usize) < s.materials.len(),
+            "{name}: material index"
+        );
         assert!(
             m.positions.iter().all(|p| p.is_finite()),
             "{name}: non-finite position in {}",
             m.name
         );
         let n = m.positions.len() as u32;
-        assert!(m.indices.iter().flatten().all(|&i| i < n), "{name}: index range");
+        assert!(
+            m.indices.iter().flatten().all(|&i| i < n),
+            "{name}: index range"
+        );
         if let Some(ns) = &m.normals {
             assert_eq!(ns.len(), m.positions.len());
             assert!(
@@ -74,7 +84,12 @@ fn check_invariants(path: &Path, s: &Scene) {
         if let Some(t) = &m.base_color_texture {
             let tex = &s.textures[t.texture as usize];
             assert_eq!(tex.texels.len(), (tex.width * tex.height) as usize);
-            assert!(tex.texels.iter().flatten().all(|v| v.is_finite() && *v >= 0.0));
+            assert!(
+                tex.texels
+                    .iter()
+                    .flatten()
+                    .all(|v| v.is_finite() && *v >= 0.0)
+            );
         }
     }
 }
@@ -133,7 +148,11 @@ fn cornell_box_original_light_and_albedos_are_exact() {
     assert_eq!(material(&s, "leftWall").base_color, [0.63, 0.065, 0.05]);
     assert_eq!(material(&s, "rightWall").base_color, [0.14, 0.45, 0.091]);
     for white in ["floor", "ceiling", "backWall", "shortBox", "tallBox"] {
-        assert_eq!(material(&s, white).base_color, [0.725, 0.71, 0.68], "{white}");
+        assert_eq!(
+            material(&s, white).base_color,
+            [0.725, 0.71, 0.68],
+            "{white}"
+        );
         assert!(!material(&s, white).is_emissive());
     }
     // The light is a mesh of its own, so it is an area light.
@@ -160,14 +179,21 @@ fn cornell_mirror_glass_and_glossy_materials() {
     assert!(!glass.mirror);
     assert_eq!(material(&sphere, "light").emission, [10.0, 10.0, 10.0]);
 
-    let tall = material(&load(&dir.join("CornellBox-Mirror.obj")).unwrap(), "tallBox").clone();
+    let tall = material(
+        &load(&dir.join("CornellBox-Mirror.obj")).unwrap(),
+        "tallBox",
+    )
+    .clone();
     assert!(tall.mirror);
 
     let glossy = load(&dir.join("CornellBox-Glossy.obj")).unwrap();
     use glimpse_common::frame::MaterialClass;
     assert_eq!(material(&glossy, "floor").class(), MaterialClass::Glossy);
     assert_eq!(material(&glossy, "sphere").class(), MaterialClass::Glossy);
-    assert_eq!(material(&glossy, "backWall").class(), MaterialClass::Diffuse);
+    assert_eq!(
+        material(&glossy, "backWall").class(),
+        MaterialClass::Diffuse
+    );
 }
 
 #[test]
@@ -202,7 +228,9 @@ fn gltf_cameras_by_name_and_index() {
     assert!(s.find_camera("nope").is_none());
 
     let t = load(&shared_scenes_dir().join("TransmissionTest/glTF/TransmissionTest.gltf")).unwrap();
-    let cam = t.find_camera("render_camera").expect("render_camera by name");
+    let cam = t
+        .find_camera("render_camera")
+        .expect("render_camera by name");
     assert!((cam.yfov_deg - (0.602_415_7f32 as f64).to_degrees()).abs() < 1e-6);
     assert!(t.materials.iter().any(|m| m.transmission == 1.0));
 }
@@ -315,11 +343,11 @@ fn write_glb(path: &Path, doc: &serde_json::Value, bin: &[u8]) {
     let mut doc = doc.clone();
     doc["buffers"][0].as_object_mut().unwrap().remove("uri");
     let mut json_chunk = serde_json::to_vec(&doc).unwrap();
-    while json_chunk.len() % 4 != 0 {
+    while !json_chunk.len().is_multiple_of(4) {
         json_chunk.push(b' ');
     }
     let mut bin_chunk = bin.to_vec();
-    while bin_chunk.len() % 4 != 0 {
+    while !bin_chunk.len().is_multiple_of(4) {
         bin_chunk.push(0);
     }
     let total = 12 + 8 + json_chunk.len() + 8 + bin_chunk.len();
@@ -459,7 +487,10 @@ fn gltf_without_lights_needs_the_default_light() {
     nodes.retain(|n| n.as_u64().unwrap() < 6); // drop the light nodes
     let path = write_gltf(dir.path(), &doc, &bin);
     let err = load(&path).unwrap_err();
-    assert!(matches!(&err, Error::Scene { message, .. } if message.contains("no light")), "{err}");
+    assert!(
+        matches!(&err, Error::Scene { message, .. } if message.contains("no light")),
+        "{err}"
+    );
     let lit = load_lit(&path);
     // The default light travels along the first scene camera's view direction.
     match lit.lights.as_slice() {
@@ -478,7 +509,10 @@ fn malformed_gltf_is_an_error_naming_the_file() {
     let garbage = dir.path().join("garbage.gltf");
     std::fs::write(&garbage, b"{ this is not json").unwrap();
     let err = load(&garbage).unwrap_err();
-    assert!(matches!(err, Error::Scene { ref path, .. } if path == &garbage), "{err}");
+    assert!(
+        matches!(err, Error::Scene { ref path, .. } if path == &garbage),
+        "{err}"
+    );
 
     let empty_glb = dir.path().join("empty.glb");
     std::fs::write(&empty_glb, b"glTF").unwrap();
@@ -498,7 +532,10 @@ fn malformed_gltf_is_an_error_naming_the_file() {
     bin2[74] = 9; // second index → 9 (only 3 vertices)
     let path = write_gltf(&bad_index, &doc, &bin2);
     let err = load(&path).unwrap_err().to_string();
-    assert!(err.contains("out of range") && err.contains("synthetic.gltf"), "{err}");
+    assert!(
+        err.contains("out of range") && err.contains("synthetic.gltf"),
+        "{err}"
+    );
 
     // A reference to a missing accessor.
     let dangling = dir.path().join("dangling");
@@ -519,6 +556,23 @@ fn malformed_gltf_is_an_error_naming_the_file() {
 }
 
 #[test]
+fn absurdly_deep_hierarchies_are_refused_without_overflowing_the_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut doc, bin) = synthetic_gltf();
+    let chain = 5000;
+    let mut nodes: Vec<serde_json::Value> = (0..chain)
+        .map(|i| json!({"children": [i + 1], "translation": [0.001, 0, 0]}))
+        .collect();
+    nodes.push(json!({"mesh": 0}));
+    doc["nodes"] = json!(nodes);
+    doc["scenes"] = json!([{"nodes": [0]}]);
+    doc.as_object_mut().unwrap().remove("cameras");
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let err = load_lit_result(&path).unwrap_err().to_string();
+    assert!(err.contains("deeper than"), "{err}");
+}
+
+#[test]
 fn missing_files_are_io_errors_with_the_path() {
     let dir = tempfile::tempdir().unwrap();
     for name in ["nope.gltf", "nope.glb", "nope.obj"] {
@@ -530,7 +584,12 @@ fn missing_files_are_io_errors_with_the_path() {
     }
     let ply = dir.path().join("model.ply");
     std::fs::write(&ply, b"ply").unwrap();
-    assert!(load(&ply).unwrap_err().to_string().contains("unknown scene format"));
+    assert!(
+        load(&ply)
+            .unwrap_err()
+            .to_string()
+            .contains("unknown scene format")
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -608,7 +667,10 @@ fn crlf_obj_with_quads_and_ngons_triangulates() {
 
     let lamp = &s.materials[s.meshes[0].material as usize];
     assert_eq!(lamp.emission, [3.0, 2.0, 1.0]);
-    assert_eq!(s.materials[s.meshes[1].material as usize].base_color, [0.2, 0.4, 0.6]);
+    assert_eq!(
+        s.materials[s.meshes[1].material as usize].base_color,
+        [0.2, 0.4, 0.6]
+    );
     assert!(s.materials[s.meshes[2].material as usize].mirror);
     assert!(s.has_lights());
 }
@@ -638,7 +700,10 @@ fn malformed_obj_is_an_error_naming_file_and_line() {
     let err = load(&bad_number).unwrap_err();
     let text = err.to_string();
     assert!(matches!(err, Error::Scene { .. }));
-    assert!(text.contains("bad_number.obj") && text.contains("line 3"), "{text}");
+    assert!(
+        text.contains("bad_number.obj") && text.contains("line 3"),
+        "{text}"
+    );
 
     let bad_face = dir.path().join("bad_face.obj");
     std::fs::write(&bad_face, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n").unwrap();
@@ -653,4 +718,266 @@ fn malformed_obj_is_an_error_naming_file_and_line() {
     let binary = dir.path().join("binary.obj");
     std::fs::write(&binary, [0u8, 159, 146, 150, 255, 10, 1, 2]).unwrap();
     assert!(load(&binary).is_err());
+}
+
+#[test]
+fn mutated_gltf_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    // (JSON pointer, new value, must the load fail?)
+    let mutations: Vec<(&str, serde_json::Value, bool)> = vec![
+        ("/accessors/0/count", json!(1000), true),
+        ("/accessors/2/count", json!(1000), true),
+        ("/accessors/0/byteOffset", json!(30), true),
+        ("/accessors/0/componentType", json!(5121), true),
+        ("/accessors/0/type", json!("VEC2"), true),
+        ("/accessors/2/componentType", json!(5126), true),
+        ("/bufferViews/0/byteLength", json!(10_000), true),
+        ("/bufferViews/0/byteOffset", json!(120), true),
+        ("/bufferViews/0/byteStride", json!(64), true),
+        ("/nodes/0/children", json!([0]), true),
+        ("/nodes/1/children", json!([0]), true),
+        ("/nodes/3/children", json!([1]), true), // a second parent for node 1
+        (
+            "/materials/0/pbrMetallicRoughness/baseColorTexture",
+            json!({"index": 0}),
+            true,
+        ),
+        ("/meshes/0/primitives/0/mode", json!(9), true),
+        ("/scene", json!(5), true),
+        // Survivable: the node's mesh is skipped, the camera or light is skipped.
+        ("/nodes/0/scale", json!([0, 0, 0]), false),
+        (
+            "/nodes/0/matrix",
+            json!([1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]),
+            false,
+        ),
+        ("/cameras/0/perspective/yfov", json!(0), false),
+        (
+            "/extensions/KHR_lights_punctual/lights/0/intensity",
+            json!(-5),
+            false,
+        ),
+    ];
+    for (i, (pointer, value, must_fail)) in mutations.iter().enumerate() {
+        let mut d = doc.clone();
+        match d.pointer_mut(pointer) {
+            Some(slot) => *slot = value.clone(),
+            None => {
+                let (parent, key) = pointer.rsplit_once('/').unwrap();
+                d.pointer_mut(parent).unwrap()[key] = value.clone();
+            }
+        }
+        let sub = dir.path().join(format!("m{i}"));
+        std::fs::create_dir(&sub).unwrap();
+        let path = write_gltf(&sub, &d, &bin);
+        let outcome = std::panic::catch_unwind(|| load_lit_result(&path));
+        match outcome {
+            Ok(Ok(s)) => {
+                assert!(!must_fail, "{pointer} = {value}: loaded");
+                check_invariants(&path, &s);
+            }
+            Ok(Err(e)) => {
+                assert!(*must_fail, "{pointer} = {value}: {e}");
+                assert!(matches!(e, Error::Scene { .. }), "{e}");
+            }
+            Err(_) => panic!("{pointer} = {value}: the loader panicked"),
+        }
+    }
+    // Every byte of the buffer overwritten in turn.
+    for at in (0..bin.len()).step_by(3) {
+        let mut b = bin.clone();
+        b[at] = 0xff;
+        let sub = dir.path().join(format!("b{at}"));
+        std::fs::create_dir(&sub).unwrap();
+        let path = write_gltf(&sub, &doc, &b);
+        if let Ok(s) = load_lit_result(&path) {
+            check_invariants(&path, &s);
+        }
+    }
+}
+
+fn load_lit_result(path: &Path) -> glimpse_common::Result<Scene> {
+    scene::load(
+        path,
+        &LoadOptions {
+            default_light: true,
+        },
+    )
+}
+
+fn write_png(path: &Path, pixels: &[[u8; 3]], width: u32) {
+    let height = pixels.len() as u32 / width;
+    let img = image::RgbImage::from_raw(width, height, pixels.concat()).unwrap();
+    img.save(path).unwrap();
+}
+
+#[test]
+fn textures_are_decoded_to_linear_rgb_with_their_transform() {
+    let dir = tempfile::tempdir().unwrap();
+    write_png(
+        &dir.path().join("two.png"),
+        &[[128, 0, 255], [255, 255, 255]],
+        2,
+    );
+    let (mut doc, mut bin) = synthetic_gltf();
+    // TEXCOORD_0 for the triangle.
+    bin.extend(f32s(&[0.0, 0.0, 1.0, 0.0, 0.0, 1.0]));
+    doc["buffers"][0]["byteLength"] = json!(bin.len());
+    doc["bufferViews"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"buffer": 0, "byteOffset": 128, "byteLength": 24}));
+    doc["accessors"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"bufferView": 4, "componentType": 5126, "count": 3, "type": "VEC2"}));
+    doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"] = json!(4);
+    doc["images"] = json!([{"uri": "two.png"}]);
+    doc["textures"] = json!([{"source": 0}]);
+    doc["extensionsUsed"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!("KHR_texture_transform"));
+    doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = json!({
+        "index": 0,
+        "extensions": {"KHR_texture_transform": {"offset": [0.5, 0.25], "scale": [2, 3]}}
+    });
+    let s = load(&write_gltf(dir.path(), &doc, &bin)).unwrap();
+    let m = &s.materials[s.meshes[0].material as usize];
+    let t = m.base_color_texture.expect("a base colour texture");
+    assert_eq!(t.uv_transform, [[2.0, 0.0, 0.5], [0.0, 3.0, 0.25]]);
+    let tex = &s.textures[t.texture as usize];
+    assert_eq!((tex.width, tex.height), (2, 1));
+    let srgb = |v: f32| glimpse_common::gltf_loader::srgb_to_linear(v / 255.0);
+    assert_eq!(tex.texels[0], [srgb(128.0), 0.0, 1.0]);
+    assert_eq!(tex.texels[1], [1.0; 3]);
+    assert!((tex.texels[0][0] - 0.2158605).abs() < 1e-5);
+    assert_eq!(
+        s.meshes[0].uvs.as_deref().unwrap()[1],
+        glam::Vec2::new(1.0, 0.0)
+    );
+
+    // OBJ: map_Kd, and v flipped to the glTF convention.
+    std::fs::write(
+        dir.path().join("tex.obj"),
+        "mtllib tex.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl t\nf 1/1 2/2 3/3\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("tex.mtl"),
+        "newmtl t\nKd 1 1 1\nKe 1 1 1\nmap_Kd two.png\n",
+    )
+    .unwrap();
+    let s = load(&dir.path().join("tex.obj")).unwrap();
+    let t = s.materials[0].base_color_texture.expect("map_Kd");
+    assert_eq!(
+        s.textures[t.texture as usize].texels[0],
+        [srgb(128.0), 0.0, 1.0]
+    );
+    let uvs = s.meshes[0].uvs.as_deref().unwrap();
+    assert_eq!(uvs[0], glam::Vec2::new(0.0, 1.0));
+    assert_eq!(uvs[2], glam::Vec2::new(0.0, 0.0));
+}
+
+#[test]
+fn gltf_animation_is_bound_to_the_baked_meshes() {
+    use glimpse_common::gltf_loader::load_with_animation;
+    let opts = LoadOptions {
+        default_light: true,
+    };
+    let path = shared_scenes_dir().join("BoxAnimated/glTF/BoxAnimated.gltf");
+    let (scene, anim) = load_with_animation(&path, &opts).unwrap();
+    assert!(!anim.is_static());
+    anim.validate(&scene).unwrap();
+    assert_eq!(anim.meshes.len(), scene.meshes.len());
+    assert_ne!(
+        scene.digest,
+        load_lit(&path).digest,
+        "the animation is part of the digest"
+    );
+    // One box (the inner one) rises by 2.52 over the clip; the other never moves.
+    let centroid_y = |s: &Scene, m: usize| {
+        let p = &s.meshes[m].positions;
+        p.iter().map(|v| v.y).sum::<f32>() / p.len() as f32
+    };
+    let mut ranges = vec![(f32::INFINITY, f32::NEG_INFINITY); scene.meshes.len()];
+    for k in 0..=75 {
+        let posed = anim.pose_scene(&scene, k as f32 * 0.05);
+        for (m, r) in ranges.iter_mut().enumerate() {
+            let y = centroid_y(&posed, m);
+            *r = (r.0.min(y), r.1.max(y));
+        }
+    }
+    let mut rises: Vec<f32> = ranges.iter().map(|r| r.1 - r.0).collect();
+    rises.sort_by(f32::total_cmp);
+    assert!(
+        rises[0] < 1e-4 && (rises[1] - 2.52).abs() < 0.05,
+        "{rises:?}"
+    );
+
+    // A file without animations gives an empty one and the plain digest.
+    let cams = shared_scenes_dir().join("Cameras/glTF/Cameras.gltf");
+    let (scene, anim) = load_with_animation(&cams, &opts).unwrap();
+    assert!(anim.nodes.is_empty() && anim.is_static());
+    assert_eq!(scene.digest, load_lit(&cams).digest);
+}
+
+/// Collects what `tracing` logs while a closure runs.
+fn captured_logs(f: impl FnOnce()) -> String {
+    #[derive(Clone, Default)]
+    struct Buffer(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+    impl std::io::Write for Buffer {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    let buffer = Buffer::default();
+    let writer = buffer.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .with_max_level(tracing::Level::WARN)
+        .finish();
+    tracing::subscriber::with_default(subscriber, f);
+    String::from_utf8(buffer.0.lock().unwrap().clone()).unwrap()
+}
+
+#[test]
+fn ignored_features_are_warned_about_not_silent() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let logs = captured_logs(|| {
+        load(&path).unwrap();
+    });
+    assert!(logs.contains("WARN"), "{logs}");
+    assert!(
+        logs.contains("EXT_made_up_for_this_test"),
+        "unknown extension: {logs}"
+    );
+    assert!(logs.contains("orthographic"), "skipped camera: {logs}");
+    assert!(logs.contains("Points"), "skipped points primitive: {logs}");
+
+    let measured = shared_scenes_dir().join("cornell-box-measured/cornell_box.obj");
+    let logs = captured_logs(|| {
+        load_lit(&measured);
+    });
+    assert!(logs.contains("Ka 20 20 20"), "{logs}");
+    assert!(logs.contains("default directional headlight"), "{logs}");
+
+    let nomtl = dir.path().join("nomtl.obj");
+    std::fs::write(
+        &nomtl,
+        "mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+    )
+    .unwrap();
+    let logs = captured_logs(|| {
+        load_lit(&nomtl);
+    });
+    assert!(logs.contains("MTL"), "{logs}");
 }

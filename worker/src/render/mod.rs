@@ -9,6 +9,7 @@
 //! * [`light`] — area lights (emissive triangles) and punctual lights.
 //! * [`integrator`] — direct lighting, specular recursion, the [`IndirectDiffuse`] hook.
 //! * [`scenes`] — scenes built in code for tests and the benchmark.
+//! * [`bench`] — throughput against bare obvhs traversal (`glimpse bench raytrace`).
 //!
 //! A [`Renderer`] is built once per scene (the BVH build is the expensive part) and shared by
 //! all threads. Every pixel draws its random numbers from a stream seeded by (seed, pixel
@@ -18,6 +19,7 @@
 //! pixel-centre primary ray.
 
 pub mod accel;
+pub mod bench;
 pub mod camera;
 pub mod integrator;
 pub mod light;
@@ -187,6 +189,37 @@ impl Renderer {
         self.accel.triangle_count()
     }
 
+    /// Closest hit of the ray from `origin` along unit `dir` (for other kernels that trace rays
+    /// through the same BVH, e.g. photon tracing).
+    pub fn intersect(&self, origin: Vec3, dir: Vec3) -> Option<SurfaceHit> {
+        let settings = RenderSettings::default();
+        self.tracer(&settings).intersect(origin, dir, 0.0)
+    }
+
+    /// Is the segment from `origin` along unit `dir` blocked before `tmax`?
+    pub fn occluded(&self, origin: Vec3, dir: Vec3, tmax: f32) -> bool {
+        if !(origin.is_finite() && dir.is_finite()) || tmax.is_nan() || tmax <= 0.0 {
+            return false;
+        }
+        self.accel
+            .occluded(&accel::make_ray(origin, dir, 0.0, tmax))
+    }
+
+    /// The sanitised material of a hit (`hit.material`).
+    pub fn shading_material(&self, hit: &SurfaceHit) -> &ShadingMaterial {
+        &self.materials[hit.material as usize]
+    }
+
+    /// The lights as the renderer samples them.
+    pub fn lights(&self) -> &LightSet {
+        &self.lights
+    }
+
+    /// Ray-origin offset for secondary rays leaving `p` (scene-scaled plus f32 precision).
+    pub fn ray_epsilon(&self, p: Vec3) -> f32 {
+        self.scene_epsilon + p.abs().max_element() * 1e-6
+    }
+
     /// Rays and pixels traced by this renderer so far, over all calls.
     pub fn counters(&self) -> RenderStats {
         RenderStats {
@@ -272,7 +305,15 @@ impl Renderer {
                 let out = chunk
                     .iter()
                     .map(|&i| {
-                        self.render_pixel(&tracer, &rays, settings, seed, i, &mut offsets, &mut counts)
+                        self.render_pixel(
+                            &tracer,
+                            &rays,
+                            settings,
+                            seed,
+                            i,
+                            &mut offsets,
+                            &mut counts,
+                        )
                     })
                     .collect();
                 progress(chunk.len());
@@ -332,7 +373,8 @@ impl Renderer {
 
     fn record(&self, stats: &RenderStats) {
         self.pixels.fetch_add(stats.pixels, Ordering::Relaxed);
-        self.primary.fetch_add(stats.rays.primary, Ordering::Relaxed);
+        self.primary
+            .fetch_add(stats.rays.primary, Ordering::Relaxed);
         self.shadow.fetch_add(stats.rays.shadow, Ordering::Relaxed);
         self.secondary
             .fetch_add(stats.rays.secondary, Ordering::Relaxed);
@@ -432,6 +474,13 @@ impl Renderer {
     }
 }
 
+/// The seed of frame `frame` of a job with seed `job_seed`: what every renderer of that frame
+/// (a keyframe task, a masked in-between task, `glimpse render --job`) passes to
+/// [`Renderer::render`], so that they all agree pixel for pixel.
+pub fn frame_seed(job_seed: u64, frame: u32) -> u64 {
+    glimpse_common::rng::derive_seed(&[job_seed, frame as u64])
+}
+
 /// Refuse settings that would make a render unboundedly slow.
 pub fn validate_settings(s: &RenderSettings) -> Result<()> {
     if s.spp == 0 || s.spp > MAX_SPP {
@@ -465,4 +514,23 @@ pub fn validate_settings(s: &RenderSettings) -> Result<()> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn renderer_is_shareable_across_threads() {
+        fn assert_send_sync<T: Send + Sync>() {}
+        assert_send_sync::<Renderer>();
+        assert_send_sync::<Arc<Renderer>>();
+    }
+
+    #[test]
+    fn frame_seeds_differ_per_frame_and_job() {
+        assert_ne!(frame_seed(1, 0), frame_seed(1, 1));
+        assert_ne!(frame_seed(1, 0), frame_seed(2, 0));
+        assert_eq!(frame_seed(7, 3), frame_seed(7, 3));
+    }
 }
