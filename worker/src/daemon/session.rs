@@ -591,7 +591,7 @@ impl Daemon {
                 lease: Some(lease.clone()),
                 output_keys: output_keys.clone(),
                 result_json: result_json.clone(),
-                metrics: Some(metrics.clone()),
+                metrics: Some(metrics),
             };
             let mut client = self.client.clone();
             let task_id = task_id.clone();
