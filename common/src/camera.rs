@@ -84,10 +84,7 @@ impl Camera {
     /// Checks the fields: finite, fov in (0, 180), size within limits.
     pub fn validate(&self) -> Result<()> {
         if !self.position.is_finite() || !self.rotation.is_finite() {
-            return Err(Error::invalid(
-                "camera",
-                "position and rotation must be finite",
-            ));
+            return Err(Error::invalid("camera", "position and rotation must be finite"));
         }
         if !(self.yfov_deg.is_finite() && self.yfov_deg > 0.0 && self.yfov_deg < 180.0) {
             return Err(Error::invalid(
@@ -140,7 +137,8 @@ impl Camera {
     pub fn project(&self, point: DVec3, near: f64) -> Option<Projected> {
         let local = self.rotation.inverse() * (point - self.position);
         let depth = -local.z;
-        if !(depth > near) {
+        // NaN depth (degenerate input) is behind the camera too.
+        if depth.is_nan() || depth <= near {
             return None;
         }
         let f = self.focal_px();
@@ -156,7 +154,7 @@ impl Camera {
     pub fn project_direction(&self, dir: DVec3) -> Option<Projected> {
         let local = self.rotation.inverse() * dir;
         let depth = -local.z;
-        if !(depth > 1e-12) {
+        if depth.is_nan() || depth <= 1e-12 {
             return None;
         }
         let f = self.focal_px();

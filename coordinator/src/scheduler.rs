@@ -203,6 +203,8 @@ struct JobEntry {
     record: JobRecord,
     summary: JobSummary,
     plan: Arc<dyn Plan>,
+    /// The job's tasks in creation order.
+    task_ids: Vec<String>,
     open_tasks: usize,
     stages: BTreeMap<String, StageCounts>,
     /// Failures per (worker, kind).
@@ -304,6 +306,7 @@ impl Scheduler {
                 JobEntry {
                     summary,
                     plan,
+                    task_ids: Vec::new(),
                     open_tasks: 0,
                     stages: BTreeMap::new(),
                     failures_by_worker: HashMap::new(),
@@ -346,6 +349,7 @@ impl Scheduler {
             let Some(job) = state.jobs.get_mut(&task.job_id) else {
                 continue;
             };
+            job.task_ids.push(task.id.clone());
             let counts = job.stages.entry(task.stage.clone()).or_default();
             counts.total += 1;
             // A job that ended while its tasks' last writes were in flight.
@@ -509,6 +513,7 @@ impl Scheduler {
                 record,
                 summary: summary.clone(),
                 plan: plan.clone(),
+                task_ids: Vec::new(),
                 open_tasks: 0,
                 stages: BTreeMap::new(),
                 failures_by_worker: HashMap::new(),
@@ -577,17 +582,16 @@ impl Scheduler {
     }
 
     /// Every task of a job (finished ones included), in creation order: for reports such as
-    /// `glimpse run`'s `report.json`.
+    /// `glimpse run`'s `report.json`. Empty for an unknown job.
     pub fn job_tasks(&self, job_id: &str) -> Vec<TaskRecord> {
         let st = self.lock();
-        let mut tasks: Vec<TaskRecord> = st
-            .tasks
-            .values()
-            .filter(|t| t.record.job_id == job_id)
-            .map(|t| t.record.clone())
-            .collect();
-        tasks.sort_by_key(|t| t.seq);
-        tasks
+        let Some(job) = st.jobs.get(job_id) else {
+            return Vec::new();
+        };
+        job.task_ids
+            .iter()
+            .filter_map(|id| st.tasks.get(id).map(|t| t.record.clone()))
+            .collect()
     }
 
     pub fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {
@@ -1293,6 +1297,7 @@ impl State {
             let c = job.stages.entry(record.stage.clone()).or_default();
             c.total += 1;
             job.open_tasks += 1;
+            job.task_ids.push(record.id.clone());
             tx.push(Mutation::PutTask(record.clone()));
             added.push(TaskEntry {
                 record,
@@ -1553,11 +1558,15 @@ impl State {
         if job.record.state.is_terminal() {
             return;
         }
-        let open: Vec<String> = self
-            .tasks
-            .values()
-            .filter(|t| t.record.job_id == job_id && !t.record.state.is_terminal())
-            .map(|t| t.record.id.clone())
+        let open: Vec<String> = job
+            .task_ids
+            .iter()
+            .filter(|id| {
+                self.tasks
+                    .get(*id)
+                    .is_some_and(|t| !t.record.state.is_terminal())
+            })
+            .cloned()
             .collect();
         for id in open {
             self.set_task_terminal(&id, TaskState::Cancelled, tx);

@@ -57,6 +57,27 @@ async fn restart_recovers_jobs_tasks_and_leases() {
     assert!(r.epoch > a.epoch, "a new session epoch");
     a.epoch = r.epoch;
     assert!(a.heartbeat(&[&held]).await.cancelled.is_empty());
+    // a keeps heartbeating its lease (as the real worker does) while the test goes on.
+    let beating = {
+        let (mut client, id, epoch, lease) =
+            (a.client.clone(), a.id.clone(), a.epoch, lease_ref(&held));
+        tokio::spawn(async move {
+            loop {
+                let r = client
+                    .heartbeat(pb::HeartbeatRequest {
+                        worker_id: id.clone(),
+                        epoch,
+                        leases: vec![lease.clone()],
+                        cache_free_bytes: u64::MAX,
+                    })
+                    .await
+                    .unwrap()
+                    .into_inner();
+                assert!(r.cancelled.is_empty(), "the held lease was cancelled");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
 
     // b never comes back: its task is requeued after one TTL, not before; the task that
     // was still queued is available at once.
@@ -71,10 +92,12 @@ async fn restart_recovers_jobs_tasks_and_leases() {
     assert_eq!(t.task_id, orphan.task_id, "the orphaned task is requeued");
     assert!(t.attempt > orphan.attempt);
     assert!(
-        waited >= Duration::from_millis(400),
+        waited >= Duration::from_millis(700),
         "requeued after {waited:?}, before its worker had one TTL to return"
     );
     // The re-registered worker's completion is accepted; the rest finishes.
+    assert!(!beating.is_finished(), "the heartbeat loop failed");
+    beating.abort();
     assert!(a.complete(&held).await);
     assert!(fresh.complete(&t).await);
     let s = wait_state(&mut j, &id, pb::JobState::Succeeded).await;

@@ -81,6 +81,36 @@ fn photons_per_cpu_second() {
         ..Default::default()
     };
     let mesh = LightingMesh::build(&scene, &MeshParams::default());
+    // `PHOTON_BENCH_OBJ=path/to/kitchen.obj` (e.g. obvhs's assets/kitchen.obj.zst, unpacked
+    // outside the repo): the scene crates-notes §3.2 measured, with a point light at the centre.
+    if let Some(path) = std::env::var_os("PHOTON_BENCH_OBJ") {
+        let mut scene = glimpse_common::scene::load(
+            std::path::Path::new(&path),
+            &glimpse_common::scene::LoadOptions::default(),
+        )
+        .or_else(|_| {
+            glimpse_common::scene::load(
+                std::path::Path::new(&path),
+                &glimpse_common::scene::LoadOptions {
+                    default_light: true,
+                },
+            )
+        })
+        .expect("load the OBJ");
+        let b = scene.bounds().unwrap();
+        scene.lights = vec![point_light((b.min + b.max) * 0.5, 20.0)];
+        for m in &mut scene.materials {
+            m.emission = [0.0; 3];
+            m.base_color = [0.6; 3];
+            m.mirror = false;
+            m.transmission = 0.0;
+            m.metallic = 0.0;
+            m.roughness = 1.0;
+        }
+        let mesh = LightingMesh::build(&scene, &MeshParams::default());
+        measure(&scene, &mesh, accel::AccelChoice::CwBvh);
+        return;
+    }
     if std::env::var_os("ROTATE").is_some() {
         let mut scene = scene.clone();
         let q = glam::Quat::from_euler(glam::EulerRot::XYZ, 0.3, 0.5, 0.7);

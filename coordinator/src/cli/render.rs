@@ -360,6 +360,10 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
         r.bare_primary_mrays_per_core, r.primary_rays, r.primary_hits
     );
     println!(
+        "primary  ours (closest hit)    {:>8.2} Mrays/s/core  ({} hits)",
+        r.ours_primary_traverse_mrays_per_core, r.ours_primary_hits
+    );
+    println!(
         "primary  ours (trace + shade)  {:>8.2} Mrays/s/core  ratio {:.2} (target ≥ 0.80)",
         r.ours_primary_shade_mrays_per_core, r.primary_ratio
     );
@@ -374,6 +378,10 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
     println!(
         "full 1-spp render              {:>8.2} Mrays/s/core  ({:.3} s)",
         r.full_render_mrays_per_core, r.full_render_s
+    );
+    println!(
+        "BVH2 (for comparison)          build {:.3} s, primary {:.2}, shadow {:.2} Mrays/s/core",
+        r.bvh2_build_s, r.bvh2_primary_mrays_per_core, r.bvh2_shadow_mrays_per_core
     );
     if r.shadow_disagreements > 0 {
         println!(

@@ -568,3 +568,61 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
     drop(coord_rt);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn config(args: &[&str]) -> anyhow::Result<CoordinatorConfig> {
+        let cli = Cli::try_parse_from(std::iter::once("serve").chain(args.iter().copied()))?;
+        cli.serve.config()
+    }
+
+    #[test]
+    fn refuses_a_public_address_without_tokens() {
+        let err = config(&["--listen", "0.0.0.0:50051", "--in-memory"]).unwrap_err();
+        assert!(err.to_string().contains("refusing"), "{err}");
+        let dir = tempfile::tempdir().unwrap();
+        let submit = dir.path().join("submit");
+        std::fs::write(&submit, "s3cret\n").unwrap();
+        let err = config(&[
+            "--listen",
+            "0.0.0.0:50051",
+            "--submit-token-file",
+            submit.to_str().unwrap(),
+        ])
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("refusing"),
+            "one token is not enough: {err}"
+        );
+        let worker = dir.path().join("worker");
+        std::fs::write(&worker, "w0rker").unwrap();
+        let c = config(&[
+            "--listen",
+            "0.0.0.0:50051",
+            "--submit-token-file",
+            submit.to_str().unwrap(),
+            "--worker-token-file",
+            worker.to_str().unwrap(),
+        ])
+        .unwrap();
+        assert_eq!(c.submit_token.as_ref().unwrap().expose(), "s3cret");
+        assert!(
+            !format!("{c:?}").contains("s3cret"),
+            "tokens must not print"
+        );
+        // Loopback needs no token.
+        let c = config(&["--in-memory"]).unwrap();
+        assert!(c.state_path.is_none() && c.submit_token.is_none());
+        assert!(c.heartbeat_interval < c.lease_ttl);
+    }
+}

@@ -23,8 +23,8 @@ pub fn config(dir: &std::path::Path) -> CoordinatorConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         state_path: Some(dir.join("state.db")),
         cache_dir: dir.join("cache"),
-        lease_ttl: Duration::from_millis(600),
-        heartbeat_interval: Duration::from_millis(150),
+        lease_ttl: Duration::from_millis(1000),
+        heartbeat_interval: Duration::from_millis(250),
         ..CoordinatorConfig::default()
     }
 }
