@@ -23,10 +23,9 @@ use crate::aqm::{self, ImageRef, VelocityMap};
 use crate::render::Renderer;
 use crate::warp::antialias::{AntialiasParams, motion_compensated_filter};
 use crate::warp::composite::CompositeParams;
-use crate::warp::flow::{near_plane, pixel_speed_deg_s};
 use crate::warp::masks::{
     self, InbetweenMasks, MaskParams, ReasonCounts, SpecularSelection, global_measure,
-    has_specular_pixels, select_specular_objects, slow_mask,
+    has_specular_pixels, select_specular_objects, slow_mask_from_velocity,
 };
 use crate::warp::reproject::{WarpParams, same_camera};
 use crate::warp::{aqm_inputs, predict_inbetween};
@@ -100,15 +99,16 @@ impl SegmentEvaluation {
 /// Per-reason pixel counts of one assembled frame (Table 1).
 pub type FrameStats = ReasonCounts;
 
-fn speed(item: &Frame, cams: &Neighbours<'_>, p: &WalkParams) -> Vec<f32> {
-    pixel_speed_deg_s(
-        cams.camera,
+/// The frame's pixel flow, deg/s (B2), from its item-buffer depth.
+fn velocity(item: &Frame, cams: &Neighbours<'_>, p: &WalkParams) -> VelocityMap {
+    aqm::pixel_flow(
         &item.depth,
+        cams.camera,
         cams.prev,
         cams.next,
+        None,
         p.fps,
         p.ppd,
-        near_plane(&item.depth, p.warp.near_rel),
     )
 }
 
@@ -154,18 +154,9 @@ pub fn evaluate_segment(
         .item_buffer(mid.camera)
         .map_err(|e| format!("item buffer of the middle frame: {e}"))?;
     let inputs = aqm_inputs(k0, k1, mid.camera, &params.warp);
-    let speed = speed(&item, &mid, params);
-    let slow = slow_mask(&speed, w, h, params.masks.slow_flow_deg_s);
-    // The AQM's velocity input: the middle frame's pixel flow, deg/s.
-    let velocity: VelocityMap = aqm::pixel_flow(
-        &item.depth,
-        mid.camera,
-        mid.prev,
-        mid.next,
-        None,
-        params.fps,
-        params.ppd,
-    );
+    // The middle frame's pixel flow: mask (a) and the AQM's velocity input.
+    let velocity = velocity(&item, &mid, params);
+    let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
     let report = aqm::compare(
         &ImageRef::rgb(w as usize, h as usize, &inputs.from_start),
         &ImageRef::rgb(w as usize, h as usize, &inputs.from_end),
@@ -254,8 +245,12 @@ pub fn assemble_inbetween_frame(
         &params.warp,
         &params.composite,
     );
-    let speed = speed(&item, &cams, params);
-    let slow = slow_mask(&speed, w, h, params.masks.slow_flow_deg_s);
+    let slow = slow_mask_from_velocity(
+        &velocity(&item, &cams, params),
+        w,
+        h,
+        params.masks.slow_flow_deg_s,
+    );
     let mut ids = specular_objects.to_vec();
     ids.sort_unstable();
     let spec = object_mask(&item, &ids);
