@@ -165,15 +165,182 @@ impl Executor {
                 &output_key,
                 cancel,
             ),
-            // Walkthrough task bodies: `crate::walkthrough` (dispatch not wired yet).
-            TaskParams::EvaluateSegment { .. }
+            walk @ (TaskParams::EvaluateSegment { .. }
             | TaskParams::AssembleInbetween { .. }
-            | TaskParams::Antialias { .. } => {
-                Err(RunError::Kernel(KernelError::permanent(format!(
-                    "task {}: walkthrough tasks are not wired into the worker daemon yet",
-                    task.task_id
-                ))))
+            | TaskParams::Antialias { .. }) => self.walkthrough_task(task, walk, cancel),
+        }
+    }
+
+    /// The walkthrough task kinds (`crate::walkthrough`): evaluate a segment at its middle
+    /// frame, assemble an in-between, antialias a finished frame.
+    fn walkthrough_task(
+        &self,
+        task: &pb::Task,
+        params: TaskParams,
+        cancel: &AtomicBool,
+    ) -> Result<TaskOutcome, RunError> {
+        use crate::walkthrough::{self as walk, Neighbours, WalkParams};
+        let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+        let job = self.loaded_job(task)?;
+        let spec = job.ctx.spec();
+        let scene = &job.tracer.scene;
+        let quality = spec.quality.walkthrough();
+        let walk_params = WalkParams {
+            masks: crate::warp::masks::MaskParams {
+                slow_flow_deg_s: quality.slow_flow_deg_s,
+                specular_jnd: quality.specular_jnd,
+                specular_fraction: quality.specular_fraction,
+                split_threshold_pct: quality.split_threshold_pct,
+                ..Default::default()
+            },
+            warp: Default::default(),
+            composite: Default::default(),
+            aqm: spec.quality.aqm.clone(),
+            fps: spec.fps,
+            ppd: spec.display.pixels_per_degree(spec.size[0]),
+        };
+        let camera = |frame: u32| job.ctx.camera_at_frame(frame, scene);
+        let neighbour =
+            |frame: i64| -> Result<Option<glimpse_common::camera::Camera>, KernelError> {
+                if frame < 0 || frame >= spec.frames as i64 {
+                    Ok(None)
+                } else {
+                    camera(frame as u32).map(Some)
+                }
+            };
+        let kernel =
+            |e: String| RunError::Kernel(KernelError::task(format!("task {}: {e}", task.task_id)));
+        if cancel.load(Ordering::Relaxed) {
+            return Err(RunError::Cancelled);
+        }
+        match params {
+            TaskParams::EvaluateSegment {
+                mid,
+                key_k0,
+                key_k1,
+                output_key,
+                ..
+            } => {
+                let (k0, k1) = (cache.get_frame(&key_k0)?, cache.get_frame(&key_k1)?);
+                let (cam, prev, next) = (
+                    camera(mid)?,
+                    neighbour(mid as i64 - 1)?,
+                    neighbour(mid as i64 + 1)?,
+                );
+                let cams = Neighbours {
+                    camera: &cam,
+                    prev: prev.as_ref(),
+                    next: next.as_ref(),
+                };
+                let eval = self
+                    .pool
+                    .install(|| {
+                        walk::evaluate_segment(job.tracer.renderer(), &k0, &k1, cams, &walk_params)
+                    })
+                    .map_err(kernel)?;
+                let measures = eval.measures();
+                Ok(TaskOutcome {
+                    outputs: vec![output_key],
+                    pixels_traced: 0,
+                    measures,
+                })
             }
+            TaskParams::AssembleInbetween {
+                frame,
+                k0,
+                k1,
+                key_k0,
+                key_k1,
+                specular_objects,
+                output_key,
+            } => {
+                if cache.contains(&output_key) {
+                    return Ok(TaskOutcome {
+                        outputs: vec![output_key],
+                        measures: [("reused_cached_output".to_string(), 1.0)]
+                            .into_iter()
+                            .collect(),
+                        ..Default::default()
+                    });
+                }
+                let (f0, f1) = (cache.get_frame(&key_k0)?, cache.get_frame(&key_k1)?);
+                let (cam, prev, next) = (
+                    camera(frame)?,
+                    neighbour(frame as i64 - 1)?,
+                    neighbour(frame as i64 + 1)?,
+                );
+                let cams = Neighbours {
+                    camera: &cam,
+                    prev: prev.as_ref(),
+                    next: next.as_ref(),
+                };
+                let (out, stats) = self
+                    .pool
+                    .install(|| {
+                        walk::assemble_inbetween_frame(
+                            job.tracer.renderer(),
+                            &job.ctx.settings,
+                            job.ctx.frame_seed(frame),
+                            &f0,
+                            &f1,
+                            frame - k0,
+                            k1 - k0,
+                            cams,
+                            &specular_objects,
+                            &walk_params,
+                        )
+                    })
+                    .map_err(kernel)?;
+                if cancel.load(Ordering::Relaxed) {
+                    return Err(RunError::Cancelled);
+                }
+                if !cache.contains(&output_key) {
+                    cache.put_frame(&output_key, &out)?;
+                }
+                Ok(TaskOutcome {
+                    outputs: vec![output_key],
+                    pixels_traced: stats.ray_traced(),
+                    measures: walk::frame_measures(&stats),
+                })
+            }
+            TaskParams::Antialias {
+                frame,
+                first_frame,
+                neighbour_keys,
+                output_key,
+                ..
+            } => {
+                if cache.contains(&output_key) {
+                    return Ok(TaskOutcome {
+                        outputs: vec![output_key],
+                        ..Default::default()
+                    });
+                }
+                let frames = neighbour_keys
+                    .iter()
+                    .map(|k| cache.get_frame(k))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let refs: Vec<&Frame> = frames.iter().collect();
+                let k = frame.checked_sub(first_frame).map(|k| k as usize).filter(|&k| k < refs.len()).ok_or_else(|| {
+                    RunError::Kernel(KernelError::permanent(format!(
+                        "task {}: frame {frame} is not among its {} neighbours from {first_frame}",
+                        task.task_id,
+                        refs.len()
+                    )))
+                })?;
+                let out = self
+                    .pool
+                    .install(|| walk::antialias_frame(&refs, k, &Default::default()))
+                    .ok_or_else(|| kernel("antialiasing produced no frame".into()))?;
+                if !cache.contains(&output_key) {
+                    cache.put_frame(&output_key, &out)?;
+                }
+                Ok(TaskOutcome {
+                    outputs: vec![output_key],
+                    ..Default::default()
+                })
+            }
+            _ => unreachable!("only walkthrough tasks reach walkthrough_task"),
         }
     }
 

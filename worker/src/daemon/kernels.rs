@@ -93,6 +93,11 @@ impl JobContext {
         glimpse_common::rng::derive_seed(&[self.seed, frame as u64])
     }
 
+    /// The whole parsed job (quality, display, frame rate) for tasks beyond ray tracing.
+    pub fn spec(&self) -> &glimpse_common::job::JobSpec {
+        &self.spec.0
+    }
+
     pub fn camera_at_frame(&self, frame: u32, scene: &Scene) -> Result<Camera, KernelError> {
         self.spec
             .camera_at_frame(frame, scene)
@@ -111,6 +116,11 @@ pub struct Tracer {
 }
 
 impl Tracer {
+    /// The ray tracer itself, for kernels that combine it with others (walkthrough tasks).
+    pub fn renderer(&self) -> &crate::render::Renderer {
+        &self.renderer.0
+    }
+
     /// Builds the BVH; runs on the calling rayon pool.
     pub fn new(scene: Arc<Scene>) -> Result<Tracer, KernelError> {
         Ok(Tracer {
@@ -199,7 +209,7 @@ impl JobSpecBinding {
         self.0.scene.clone()
     }
     fn load_options(&self) -> LoadOptions {
-        LoadOptions::default()
+        self.0.load_options()
     }
     fn render_settings(&self) -> RenderSettings {
         self.0.render.clone()
