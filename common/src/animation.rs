@@ -118,21 +118,28 @@ impl<T: Animatable> Channel<T> {
             1
         };
         if self.times.is_empty() {
-            return Err(crate::Error::invalid("animation", format!("{what}: no keyframes")));
+            return Err(crate::Error::invalid(
+                "animation",
+                format!("{what}: no keyframes"),
+            ));
         }
         if self.values.len() != per_key * self.times.len() {
-            return Err(crate::Error::invalid("animation", format!(
-                "{what}: {} values for {} keyframes (expected {})",
-                self.values.len(),
-                self.times.len(),
-                per_key * self.times.len()
-            )));
+            return Err(crate::Error::invalid(
+                "animation",
+                format!(
+                    "{what}: {} values for {} keyframes (expected {})",
+                    self.values.len(),
+                    self.times.len(),
+                    per_key * self.times.len()
+                ),
+            ));
         }
         if self.times.iter().any(|t| !t.is_finite()) || self.times.windows(2).any(|w| w[1] <= w[0])
         {
-            return Err(crate::Error::invalid("animation", format!(
-                "{what}: keyframe times must be finite and strictly increasing"
-            )));
+            return Err(crate::Error::invalid(
+                "animation",
+                format!("{what}: keyframe times must be finite and strictly increasing"),
+            ));
         }
         Ok(())
     }
@@ -251,8 +258,13 @@ impl AnimNode {
     }
 
     fn has_step_in(&self, t0: f32, t1: f32) -> bool {
-        self.translation.as_ref().is_some_and(|c| c.has_step_in(t0, t1))
-            || self.rotation.as_ref().is_some_and(|c| c.has_step_in(t0, t1))
+        self.translation
+            .as_ref()
+            .is_some_and(|c| c.has_step_in(t0, t1))
+            || self
+                .rotation
+                .as_ref()
+                .is_some_and(|c| c.has_step_in(t0, t1))
             || self.scale.as_ref().is_some_and(|c| c.has_step_in(t0, t1))
     }
 }
@@ -290,10 +302,13 @@ impl SceneAnimation {
             if let Some(p) = n.parent
                 && p >= i
             {
-                return Err(crate::Error::invalid("animation", format!(
-                    "animation node {i} ({}): parent {p} must come before it",
-                    n.name
-                )));
+                return Err(crate::Error::invalid(
+                    "animation",
+                    format!(
+                        "animation node {i} ({}): parent {p} must come before it",
+                        n.name
+                    ),
+                ));
             }
             if let Some(c) = &n.translation {
                 c.validate(&format!("node {} translation", n.name))?;
@@ -307,18 +322,24 @@ impl SceneAnimation {
         }
         for b in &self.meshes {
             if b.mesh >= scene.meshes.len() || b.node >= self.nodes.len() {
-                return Err(crate::Error::invalid("animation", format!(
-                    "animation binding: mesh {} / node {} out of range",
-                    b.mesh, b.node
-                )));
+                return Err(crate::Error::invalid(
+                    "animation",
+                    format!(
+                        "animation binding: mesh {} / node {} out of range",
+                        b.mesh, b.node
+                    ),
+                ));
             }
         }
         for b in &self.lights {
             if b.light >= scene.lights.len() || b.node >= self.nodes.len() {
-                return Err(crate::Error::invalid("animation", format!(
-                    "animation binding: light {} / node {} out of range",
-                    b.light, b.node
-                )));
+                return Err(crate::Error::invalid(
+                    "animation",
+                    format!(
+                        "animation binding: light {} / node {} out of range",
+                        b.light, b.node
+                    ),
+                ));
             }
         }
         Ok(())
@@ -430,16 +451,16 @@ impl SceneAnimation {
             .map(|(i, _)| i)
             .collect();
         if meshes.is_empty() {
-            return Err(crate::Error::invalid("animation", format!(
-                "motion: no object named {:?} in the scene",
-                motion.object
-            )));
+            return Err(crate::Error::invalid(
+                "animation",
+                format!("motion: no object named {:?} in the scene", motion.object),
+            ));
         }
         if motion.keys.is_empty() {
-            return Err(crate::Error::invalid("animation", format!(
-                "motion for {:?}: no keys",
-                motion.object
-            )));
+            return Err(crate::Error::invalid(
+                "animation",
+                format!("motion for {:?}: no keys", motion.object),
+            ));
         }
         let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
         for &i in &meshes {
@@ -481,10 +502,13 @@ impl SceneAnimation {
                 .collect(),
         };
         if motion.interpolation == Interpolation::CubicSpline {
-            return Err(crate::Error::invalid("animation", format!(
-                "motion for {:?}: interpolation must be \"step\" or \"linear\"",
-                motion.object
-            )));
+            return Err(crate::Error::invalid(
+                "animation",
+                format!(
+                    "motion for {:?}: interpolation must be \"step\" or \"linear\"",
+                    motion.object
+                ),
+            ));
         }
         let what = format!("motion for {:?}", motion.object);
         translation.validate(&what)?;

@@ -64,9 +64,17 @@ fn linear_rotation_is_slerp_on_the_short_arc() {
     };
     // Slerp: a quarter of the way is a rotation by 22.5°, not the normalised lerp.
     let q = c.sample(0.25);
-    assert!(closeq(q, Quat::from_rotation_z(std::f32::consts::PI / 8.0), 1e-6));
+    assert!(closeq(
+        q,
+        Quat::from_rotation_z(std::f32::consts::PI / 8.0),
+        1e-6
+    ));
     let q = c.sample(0.5);
-    assert!(closeq(q, Quat::from_rotation_z(std::f32::consts::FRAC_PI_4), 1e-6));
+    assert!(closeq(
+        q,
+        Quat::from_rotation_z(std::f32::consts::FRAC_PI_4),
+        1e-6
+    ));
 }
 
 #[test]
@@ -192,18 +200,29 @@ fn posing_moves_bound_meshes_relative_to_their_baked_pose() {
     anim.validate(&scene).unwrap();
     assert!(!anim.is_static());
     let at0 = anim.pose_scene(&scene, 0.0);
-    for (a, b) in at0.meshes[0].positions.iter().zip(&scene.meshes[0].positions) {
+    for (a, b) in at0.meshes[0]
+        .positions
+        .iter()
+        .zip(&scene.meshes[0].positions)
+    {
         assert!(close3(*a, *b, 1e-5));
     }
     let at1 = anim.pose_scene(&scene, 1.0);
     // Local (1, 0, 0) → rotated to (0, 1, 0) → world (10, 1, 0).
-    assert!(close3(at1.meshes[0].positions[1], Vec3::new(10.0, 1.0, 0.0), 1e-5));
+    assert!(close3(
+        at1.meshes[0].positions[1],
+        Vec3::new(10.0, 1.0, 0.0),
+        1e-5
+    ));
     // Mesh b is not bound: unchanged.
     assert_eq!(at1.meshes[1].positions, scene.meshes[1].positions);
     // The light baked at (0, 0, 1) is local (-10, 0, 1) → rotated (0, -10, 1) → world (10, -10, 1).
     match &at1.lights[0] {
         PunctualLight::Point { position, .. } => {
-            assert!(close3(*position, Vec3::new(10.0, -10.0, 1.0), 1e-4), "{position}")
+            assert!(
+                close3(*position, Vec3::new(10.0, -10.0, 1.0), 1e-4),
+                "{position}"
+            )
         }
         _ => unreachable!(),
     }
@@ -234,7 +253,11 @@ fn keyed_motion_from_a_job_file() {
     // Half way: +1 in x and 45° about the quad's centre (0.5, 0.5, 0).
     // Vertex (0,0,0): relative (-0.5,-0.5) → rotated (0, -√½) → (0.5, 0.5-√½) + (1, 0).
     let h = std::f32::consts::FRAC_1_SQRT_2;
-    assert!(close3(posed.meshes[0].positions[0], Vec3::new(1.5, 0.5 - h, 0.0), 1e-5));
+    assert!(close3(
+        posed.meshes[0].positions[0],
+        Vec3::new(1.5, 0.5 - h, 0.0),
+        1e-5
+    ));
     let bad = KeyedMotion {
         object: "nope".into(),
         ..motion.clone()

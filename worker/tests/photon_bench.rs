@@ -55,7 +55,12 @@ fn photons_per_cpu_second() {
         .iter()
         .enumerate()
         .map(|(i, w)| {
-            let p = [w.positions[0], w.positions[3], w.positions[2], w.positions[1]];
+            let p = [
+                w.positions[0],
+                w.positions[3],
+                w.positions[2],
+                w.positions[1],
+            ];
             grid(&w.name, i as u32 + 1, p, 68)
         })
         .collect();
@@ -102,7 +107,10 @@ fn measure(scene: &Scene, mesh: &LightingMesh, accel: accel::AccelChoice) {
         batch_size: 1000,
         ..Default::default()
     };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     let batches = 100u32;
     let (cpu_ns, wall, segments) = pool.install(|| {
         let c0 = thread_cpu_ns().unwrap_or(0);
@@ -146,7 +154,12 @@ fn traversal_cost_probe() {
             .iter()
             .enumerate()
             .map(|(i, w)| {
-                let p = [w.positions[0], w.positions[3], w.positions[2], w.positions[1]];
+                let p = [
+                    w.positions[0],
+                    w.positions[3],
+                    w.positions[2],
+                    w.positions[1],
+                ];
                 grid(&w.name, i as u32 + 1, p, n)
             })
             .collect();

@@ -21,12 +21,16 @@ fn room() -> glimpse_common::scene::Scene {
         ..Default::default()
     });
     s.meshes[2].material = 1; // a red wall: colour bleeding
-    s.meshes.push(cube("glass", 20, 2, Vec3::splat(0.5), Vec3::splat(1.2)));
+    s.meshes
+        .push(cube("glass", 20, 2, Vec3::splat(0.5), Vec3::splat(1.2)));
     s
 }
 
 fn pool(n: usize) -> rayon::ThreadPool {
-    rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap()
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build()
+        .unwrap()
 }
 
 #[test]

@@ -38,7 +38,11 @@ fn deposits_are_conserved_exactly_in_fixed_point() {
             rng.next_f64() * 5.0,
         ];
         let (a, b) = (rng.next_f64(), rng.next_f64());
-        let (a, b) = if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) };
+        let (a, b) = if a + b > 1.0 {
+            (1.0 - a, 1.0 - b)
+        } else {
+            (a, b)
+        };
         acc.deposit(beta, [1.0 - a - b, a, b]);
         for ch in 0..3 {
             want[ch] += (beta[ch] * FIXED_ONE).round() as i64;
@@ -96,10 +100,16 @@ fn closed_diffuse_box_conserves_energy() {
     let (m, sd) = mean_sd(&incident);
     eprintln!("incident per 1000 photons: {m} ± {sd}; escaped {escaped}");
     let want = 1000.0 / (1.0 - rho);
-    assert!((m - want).abs() <= 4.0 * sd / nb.sqrt(), "incident {m} ± {sd} vs {want}");
+    assert!(
+        (m - want).abs() <= 4.0 * sd / nb.sqrt(),
+        "incident {m} ± {sd} vs {want}"
+    );
     let (m, sd) = mean_sd(&indirect);
     let want = 1000.0 * rho / (1.0 - rho);
-    assert!((m - want).abs() <= 4.0 * sd / nb.sqrt(), "indirect {m} ± {sd} vs {want}");
+    assert!(
+        (m - want).abs() <= 4.0 * sd / nb.sqrt(),
+        "indirect {m} ± {sd} vs {want}"
+    );
 
     // Reconstruction holds exactly the deposited flux: Σ_v E_v A_v = Φ_Y·Σβ̃/N.
     let acc = FrameAccum::from_batches(0, mesh.element_count(), &recs.iter().collect::<Vec<_>>());
@@ -170,9 +180,15 @@ fn analytic_vertex_irradiance(mesh: &LightingMesh, light: Vec3, intensity: f64) 
                         continue;
                     }
                     let (b1, b2) = if down {
-                        ((i as f64 + 2.0 / 3.0) / q as f64, (j as f64 + 2.0 / 3.0) / q as f64)
+                        (
+                            (i as f64 + 2.0 / 3.0) / q as f64,
+                            (j as f64 + 2.0 / 3.0) / q as f64,
+                        )
                     } else {
-                        ((i as f64 + 1.0 / 3.0) / q as f64, (j as f64 + 1.0 / 3.0) / q as f64)
+                        (
+                            (i as f64 + 1.0 / 3.0) / q as f64,
+                            (j as f64 + 1.0 / 3.0) / q as f64,
+                        )
                     };
                     let w = [1.0 - b1 - b2, b1, b2];
                     let x = p[0] + (p[1] - p[0]) * b1 + (p[2] - p[0]) * b2;
@@ -243,10 +259,17 @@ fn point_light_over_a_plane_matches_i_cos_over_r2() {
             outliers += 1;
         }
         // A bias check independent of the noise estimate: within 15 %.
-        assert!((e - want[v]).abs() < 0.15 * want[v] + 4.0 * sigma, "v{v}: {e} vs {}", want[v]);
+        assert!(
+            (e - want[v]).abs() < 0.15 * want[v] + 4.0 * sigma,
+            "v{v}: {e} vs {}",
+            want[v]
+        );
     }
     let dof = mesh.vertex_count() as f64;
-    eprintln!("χ²/dof = {} over {dof} vertices, {outliers} beyond 4σ", chi2 / dof);
+    eprintln!(
+        "χ²/dof = {} over {dof} vertices, {outliers} beyond 4σ",
+        chi2 / dof
+    );
     // σ from 10 groups is itself noisy (χ² of a t-like statistic has mean ≈ 9/7).
     assert!(chi2 / dof < 1.29 * 1.3, "χ²/dof = {}", chi2 / dof);
     assert!(outliers <= mesh.vertex_count() / 50, "{outliers} outliers");
@@ -386,8 +409,16 @@ fn extremes_stay_finite() {
         base_color: [0.9, 0.6, 0.3],
         ..Default::default()
     });
-    mixed.meshes.push(cube("glass", 10, 1, Vec3::splat(0.3), Vec3::splat(0.8)));
-    mixed.meshes.push(cube("metal", 11, 2, Vec3::new(1.2, 0.2, 1.2), Vec3::splat(1.7)));
+    mixed
+        .meshes
+        .push(cube("glass", 10, 1, Vec3::splat(0.3), Vec3::splat(0.8)));
+    mixed.meshes.push(cube(
+        "metal",
+        11,
+        2,
+        Vec3::new(1.2, 0.2, 1.2),
+        Vec3::splat(1.7),
+    ));
     let mixed_mesh = LightingMesh::build(
         &mixed,
         &MeshParams {
@@ -425,7 +456,11 @@ fn lambertian_disk_over_a_plane() {
     let mut positions = vec![Vec3::new(0.0, h as f32, 0.0)];
     for i in 0..segments {
         let a = 2.0 * std::f64::consts::PI * i as f64 / segments as f64;
-        positions.push(Vec3::new((r * a.cos()) as f32, h as f32, (r * a.sin()) as f32));
+        positions.push(Vec3::new(
+            (r * a.cos()) as f32,
+            h as f32,
+            (r * a.sin()) as f32,
+        ));
     }
     // Winding so the face normal points down (-y).
     let indices: Vec<[u32; 3]> = (0..segments as u32)
@@ -497,7 +532,10 @@ fn lambertian_disk_over_a_plane() {
     };
     let on_axis = e_at(0.0, 0.0);
     let exact = std::f64::consts::PI * le as f64 * r * r / (h * h + r * r);
-    assert!((on_axis - exact).abs() < 1e-3 * exact, "quadrature {on_axis} vs {exact}");
+    assert!(
+        (on_axis - exact).abs() < 1e-3 * exact,
+        "quadrature {on_axis} vs {exact}"
+    );
     // Hat-weighted average around the centre vertex.
     let (mut num, mut den) = (0.0, 0.0);
     for &(t, c) in mesh.incidence(centre) {
@@ -505,7 +543,10 @@ fn lambertian_disk_over_a_plane() {
         let q = 8;
         for j in 0..q {
             for i in 0..q - j {
-                let (b1, b2) = ((i as f64 + 1.0 / 3.0) / q as f64, (j as f64 + 1.0 / 3.0) / q as f64);
+                let (b1, b2) = (
+                    (i as f64 + 1.0 / 3.0) / q as f64,
+                    (j as f64 + 1.0 / 3.0) / q as f64,
+                );
                 let w = [1.0 - b1 - b2, b1, b2];
                 let x = vs[0][0] as f64 * w[0] + vs[1][0] as f64 * w[1] + vs[2][0] as f64 * w[2];
                 let z = vs[0][2] as f64 * w[0] + vs[1][2] as f64 * w[1] + vs[2][2] as f64 * w[2];
@@ -515,8 +556,13 @@ fn lambertian_disk_over_a_plane() {
         }
     }
     let want = num / den;
-    eprintln!("disk: E = {got:.4} ± {sigma:.4}, hat-averaged analytic {want:.4}, on-axis {exact:.4}");
-    assert!((got - want).abs() <= 4.0 * sigma + 0.005 * want, "{got} vs {want}");
+    eprintln!(
+        "disk: E = {got:.4} ± {sigma:.4}, hat-averaged analytic {want:.4}, on-axis {exact:.4}"
+    );
+    assert!(
+        (got - want).abs() <= 4.0 * sigma + 0.005 * want,
+        "{got} vs {want}"
+    );
 }
 
 #[test]
@@ -538,7 +584,11 @@ fn interpolated_irradiance_at_a_hit() {
         let mi = (rng.next_u32() % 6) as usize;
         let ti = (rng.next_u32() % 2) as usize;
         let (a, b) = (rng.next_f32(), rng.next_f32());
-        let (a, b) = if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) };
+        let (a, b) = if a + b > 1.0 {
+            (1.0 - a, 1.0 - b)
+        } else {
+            (a, b)
+        };
         let e = constant.at_mesh_tri(&mesh, mi, ti, a, b);
         for (x, y) in e.iter().zip([2.0, 1.0, 0.5]) {
             assert!((x - y).abs() < 1e-6);
@@ -547,13 +597,21 @@ fn interpolated_irradiance_at_a_hit() {
     // At a source vertex the interpolation returns that lighting-mesh vertex's value, and
     // linear data is reproduced inside elements.
     let linear = VertexIrradiance {
-        e: mesh.verts.iter().map(|v| [v[0] as f64, v[1] as f64, v[2] as f64]).collect(),
+        e: mesh
+            .verts
+            .iter()
+            .map(|v| [v[0] as f64, v[1] as f64, v[2] as f64])
+            .collect(),
     };
     for _ in 0..1000 {
         let mi = (rng.next_u32() % 6) as usize;
         let ti = (rng.next_u32() % 2) as usize;
         let (a, b) = (rng.next_f32(), rng.next_f32());
-        let (a, b) = if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) };
+        let (a, b) = if a + b > 1.0 {
+            (1.0 - a, 1.0 - b)
+        } else {
+            (a, b)
+        };
         let m = &scene.meshes[mi];
         let p = m.indices[ti].map(|i| m.positions[i as usize]);
         let x = p[0] + (p[1] - p[0]) * a + (p[2] - p[0]) * b;

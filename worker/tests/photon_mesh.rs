@@ -56,7 +56,11 @@ fn point_location_recovers_the_source_point() {
         let mut samples: Vec<(f32, f32)> = (0..100_000 / 9)
             .map(|_| {
                 let (a, b) = (rng.next_f32(), rng.next_f32());
-                if a + b > 1.0 { (1.0 - a, 1.0 - b) } else { (a, b) }
+                if a + b > 1.0 {
+                    (1.0 - a, 1.0 - b)
+                } else {
+                    (a, b)
+                }
             })
             .collect();
         // Boundaries: b1 + b2 = 1, b1 = 0, b2 = 0, and the corners.
@@ -148,8 +152,16 @@ fn cube_creases_keep_faces_apart() {
 #[test]
 fn neighbours_at_different_levels_share_their_common_edge_points() {
     // A: level L (max edge √2). B shares A's edge (0,0)-(1,0) and has max edge ≈ 2.06: level L+1.
-    let a = [Vec3::ZERO, Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 1.0, 0.0)];
-    let b = [Vec3::ZERO, Vec3::new(0.5, -2.0, 0.0), Vec3::new(1.0, 0.0, 0.0)];
+    let a = [
+        Vec3::ZERO,
+        Vec3::new(1.0, 0.0, 0.0),
+        Vec3::new(0.0, 1.0, 0.0),
+    ];
+    let b = [
+        Vec3::ZERO,
+        Vec3::new(0.5, -2.0, 0.0),
+        Vec3::new(1.0, 0.0, 0.0),
+    ];
     let m = Mesh {
         object_id: 1,
         name: "ab".into(),
@@ -185,7 +197,11 @@ fn default_element_size_follows_the_target_count() {
     // against the longest edge (a right triangle's hypotenuse): at most 8× here.
     let n = mesh.element_count();
     assert!((2000..=16_000).contains(&n), "{n} elements");
-    assert!(mesh.elem_mesh.iter().all(|&m| (m as usize) < scene.meshes.len()));
+    assert!(
+        mesh.elem_mesh
+            .iter()
+            .all(|&m| (m as usize) < scene.meshes.len())
+    );
     let area: f64 = mesh.elem_area.iter().sum();
     assert!((area - 6.0 * 16.0).abs() < 1e-6);
     // The cap wins over the target.

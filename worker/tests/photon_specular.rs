@@ -35,7 +35,10 @@ fn ceiling(h: f32, y: f32, material: u32) -> glimpse_common::scene::Mesh {
 
 /// Mean and standard error of a per-batch tally.
 fn tally_mean(recs: &[BatchRecord], f: impl Fn(&Tallies) -> f64) -> (f64, f64) {
-    let x: Vec<f64> = recs.iter().map(|r| f(&r.tallies) / r.photons as f64).collect();
+    let x: Vec<f64> = recs
+        .iter()
+        .map(|r| f(&r.tallies) / r.photons as f64)
+        .collect();
     let n = x.len() as f64;
     let m = x.iter().sum::<f64>() / n;
     let v = x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / (n - 1.0);
@@ -78,7 +81,12 @@ fn a_mirror_floor_reflects_the_light_onto_the_ceiling() {
     // The mirror itself takes no deposits (no diffuse part).
     let floor_elems = mesh.src_tri[0].first_elem..mesh.src_tri[2].first_elem;
     for r in &recs {
-        assert!(r.indirect.iter().chain(&r.direct).all(|(e, _)| !floor_elems.contains(e)));
+        assert!(
+            r.indirect
+                .iter()
+                .chain(&r.direct)
+                .all(|(e, _)| !floor_elems.contains(e))
+        );
     }
     // Direct deposits on the ceiling: the solid angle of the square at 1 m, 4·asin(9/10).
     let (m, se) = tally_mean(&recs, |t| luminance(t.deposited_direct));

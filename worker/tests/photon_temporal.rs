@@ -146,7 +146,10 @@ fn windows_shrink_next_to_a_moving_object() {
     let (accs, keys) = trace_frames(&scenes, &mesh, &settings(true), 40);
     let phi: Vec<f64> = accs.iter().map(|a| a.phi_y).collect();
     let barrier = barriers(&keys, &phi, &jumps);
-    assert!(barrier.iter().all(|b| !b), "continuous motion has no barrier");
+    assert!(
+        barrier.iter().all(|b| !b),
+        "continuous motion has no barrier"
+    );
     // The direct (first-hit) deposits: the moving cube's shadow and footprint are a strong,
     // local change.
     let data: Vec<FrameData> = accs.iter().map(|a| a.direct_data()).collect();
@@ -382,12 +385,23 @@ fn segments_merge_split_and_respect_barriers() {
     let data = frame_data(&acc, 10_000);
     let segs = segment_frames(&data, &vec![false; 60], &p, &SegmentParams::default());
     assert!(segs.iter().all(|s| s.len >= 8 && s.len < 16), "{segs:?}");
-    assert!(segs.iter().all(|s| s.k == s.start + s.len / 2 && s.fmax() == s.len));
+    assert!(
+        segs.iter()
+            .all(|s| s.k == s.start + s.len / 2 && s.fmax() == s.len)
+    );
     // One frame: one segment, K = 0.
     let acc = synthetic(1, 4, |_, _| 50);
     let data = frame_data(&acc, 10_000);
     let segs = segment_frames(&data, &[false], &p, &SegmentParams::default());
-    assert_eq!(segs, vec![Segment { start: 0, len: 1, k: 0, coverage: 1.0 }]);
+    assert_eq!(
+        segs,
+        vec![Segment {
+            start: 0,
+            len: 1,
+            k: 0,
+            coverage: 1.0
+        }]
+    );
 }
 
 trait Positions {
@@ -395,7 +409,10 @@ trait Positions {
 }
 impl<'a, I: Iterator<Item = &'a bool>> Positions for I {
     fn positions(self) -> Vec<usize> {
-        self.enumerate().filter(|(_, b)| **b).map(|(i, _)| i).collect()
+        self.enumerate()
+            .filter(|(_, b)| **b)
+            .map(|(i, _)| i)
+            .collect()
     }
 }
 
@@ -432,9 +449,13 @@ fn pooling_w_static_frames_cuts_the_variance_w_fold() {
             .collect();
         let data: Vec<FrameData> = accs.iter().map(|a| a.indirect_data()).collect();
         let y = |e: reconstruct::VertexIrradiance| {
-            e.e.iter().map(|x| accum::luminance(*x)).collect::<Vec<f64>>()
+            e.e.iter()
+                .map(|x| accum::luminance(*x))
+                .collect::<Vec<f64>>()
         };
-        single.push(y(reconstruct::VertexIrradiance::reconstruct(&mesh, &data, 4, None)));
+        single.push(y(reconstruct::VertexIrradiance::reconstruct(
+            &mesh, &data, 4, None,
+        )));
         pooled.push(y(reconstruct::VertexIrradiance::reconstruct(
             &mesh,
             &data,
@@ -466,7 +487,10 @@ fn pooling_w_static_frames_cuts_the_variance_w_fold() {
     };
     let (v1, v8, vt) = (rel_var(&single), rel_var(&pooled), rel_var(&tent));
     let ratio = v1 / v8;
-    eprintln!("pooling 8 frames: variance ratio {ratio:.2} (box), {:.2} (tent)", v1 / vt);
+    eprintln!(
+        "pooling 8 frames: variance ratio {ratio:.2} (box), {:.2} (tent)",
+        v1 / vt
+    );
     assert!((8.0 * 0.85..=8.0 * 1.15).contains(&ratio), "ratio {ratio}");
     assert!(vt > v8 && vt < v1);
 }

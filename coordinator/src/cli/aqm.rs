@@ -427,6 +427,11 @@ fn median(v: &mut [f64]) -> f64 {
 /// forward transform destroys its input, so each one starts from a fresh copy; the copies
 /// are timed separately and subtracted.
 fn fft_bound_millis(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
+    // On a pool thread, like `aqm::compare`.
+    rayon::scope(|_| fft_bound_in_pool(hp, wp, forward, inverse))
+}
+
+fn fft_bound_in_pool(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
     let plan = Fft2d::get(hp, wp);
     let pristine: Vec<f32> = (0..hp * wp).map(|i| (i % 251) as f32 * 0.01).collect();
     let mut real = pristine.clone();

@@ -45,6 +45,21 @@ pub fn compare(
     mask: Option<&[bool]>,
     params: &AqmParams,
 ) -> Result<AqmReport, AqmError> {
+    // Run on a rayon worker: the many short parallel loops then fork from inside the pool
+    // instead of each one blocking an outside caller on a futex.
+    if rayon::current_thread_index().is_none() {
+        return rayon::scope(|_| compare_in_pool(a, b, velocity, mask, params));
+    }
+    compare_in_pool(a, b, velocity, mask, params)
+}
+
+fn compare_in_pool(
+    a: &ImageRef<'_>,
+    b: &ImageRef<'_>,
+    velocity: Option<&VelocityMap>,
+    mask: Option<&[bool]>,
+    params: &AqmParams,
+) -> Result<AqmReport, AqmError> {
     params
         .validate()
         .map_err(|(field, message)| AqmError::Param { field, message })?;
@@ -551,8 +566,22 @@ fn accumulate(
         || (vec![0f32; w], vec![0f32; w]),
         |(xs, work), (y, row)| {
             ratio(g.crop_row(y), y * w, xs, work);
-            for (a, &x) in row.iter_mut().zip(xs.iter()) {
-                *a -= masking::pow_beta(x, beta, b35).min(clamp) as f64;
+            // Separate f32 and f64 loops (both vectorise); x below 1e-8 contributes < 1e-28
+            // and is flushed so x^β never goes subnormal.
+            if b35 {
+                for x in xs.iter_mut() {
+                    let c = x.max(1e-8);
+                    let t = (c * c * c * c.sqrt()).min(clamp);
+                    *x = if *x < 1e-8 { 0.0 } else { t };
+                }
+            } else {
+                for x in xs.iter_mut() {
+                    let t = masking::pow_beta(x.max(1e-8), beta, false).min(clamp);
+                    *x = if *x < 1e-8 { 0.0 } else { t };
+                }
+            }
+            for (a, &t) in row.iter_mut().zip(xs.iter()) {
+                *a -= t as f64;
             }
         },
     );

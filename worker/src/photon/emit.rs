@@ -83,7 +83,13 @@ pub struct EmittedPhoton {
 }
 
 fn f3(c: [f32; 3]) -> [f64; 3] {
-    c.map(|x| if x.is_finite() { x.max(0.0) as f64 } else { 0.0 })
+    c.map(|x| {
+        if x.is_finite() {
+            x.max(0.0) as f64
+        } else {
+            0.0
+        }
+    })
 }
 
 fn dv(v: Vec3) -> DVec3 {

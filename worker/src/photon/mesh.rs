@@ -455,7 +455,10 @@ impl LightingMesh {
             }
             ((base + 2 * i) as u32, w)
         } else {
-            ((base + 2 * i + 1) as u32, [1.0 - ft, fs + ft - 1.0, 1.0 - fs])
+            (
+                (base + 2 * i + 1) as u32,
+                [1.0 - ft, fs + ft - 1.0, 1.0 - fs],
+            )
         }
     }
 }

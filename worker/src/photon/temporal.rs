@@ -164,8 +164,8 @@ pub fn grow_window(
             let cand = Block::of(&frames[c], t);
             let w = left.plus(centre).plus(right);
             let u = w.plus(cand);
-            let ok = consistent(cand, w, u, p)
-                && consistent(left.plus(cand), centre.plus(right), u, p);
+            let ok =
+                consistent(cand, w, u, p) && consistent(left.plus(cand), centre.plus(right), u, p);
             if ok {
                 left = left.plus(cand);
                 lo = c;
@@ -185,8 +185,8 @@ pub fn grow_window(
             let cand = Block::of(&frames[c], t);
             let w = left.plus(centre).plus(right);
             let u = w.plus(cand);
-            let ok = consistent(cand, w, u, p)
-                && consistent(right.plus(cand), centre.plus(left), u, p);
+            let ok =
+                consistent(cand, w, u, p) && consistent(right.plus(cand), centre.plus(left), u, p);
             if ok {
                 right = right.plus(cand);
                 hi = c;
@@ -242,7 +242,10 @@ pub fn collect_windows(
         };
         let mut collected = 0u64;
         for (t, &(lo, hi, cut)) in out.iter().enumerate() {
-            let (a, b) = ((k as i64 + lo as i64) as usize, (k as i64 + hi as i64) as usize);
+            let (a, b) = (
+                (k as i64 + lo as i64) as usize,
+                (k as i64 + hi as i64) as usize,
+            );
             let n: u64 = frames[a..=b].iter().map(|f| f.accum[t].n as u64).sum();
             if n >= 1 {
                 d.active += 1;

@@ -43,7 +43,10 @@ impl Default for PhotonSettings {
 
 /// The RNG of one batch: seeded from (job seed, frame), streamed by the batch index.
 pub fn batch_rng(job_seed: u64, frame: u32, batch: u32) -> Pcg32 {
-    Pcg32::new(derive_seed(&[TAG_PHOTON, job_seed, frame as u64]), batch as u64)
+    Pcg32::new(
+        derive_seed(&[TAG_PHOTON, job_seed, frame as u64]),
+        batch as u64,
+    )
 }
 
 /// How a material scatters photons.
@@ -72,7 +75,15 @@ pub enum SurfaceKind {
 
 impl SurfaceModel {
     pub fn from_material(m: &Material) -> Self {
-        let f = |c: [f32; 3]| c.map(|x| if x.is_finite() { x.clamp(0.0, 1.0) as f64 } else { 0.0 });
+        let f = |c: [f32; 3]| {
+            c.map(|x| {
+                if x.is_finite() {
+                    x.clamp(0.0, 1.0) as f64
+                } else {
+                    0.0
+                }
+            })
+        };
         let base = f(m.base_color);
         let metallic = (m.metallic as f64).clamp(0.0, 1.0);
         let transmission = (m.transmission as f64).clamp(0.0, 1.0);
@@ -175,8 +186,11 @@ impl PhotonScene {
         let mut tri_verts = Vec::with_capacity(scene.triangle_count());
         let mut tri_normal = Vec::with_capacity(scene.triangle_count());
         let mut tri_surface = Vec::with_capacity(scene.triangle_count());
-        let mut surfaces: Vec<SurfaceModel> =
-            scene.materials.iter().map(SurfaceModel::from_material).collect();
+        let mut surfaces: Vec<SurfaceModel> = scene
+            .materials
+            .iter()
+            .map(SurfaceModel::from_material)
+            .collect();
         let fallback = surfaces.len() as u32;
         surfaces.push(SurfaceModel::from_material(&Material::default()));
         for m in &scene.meshes {
@@ -367,8 +381,7 @@ pub fn trace_batch(
                         let h = ggx_half(n_in, alpha, rng.next_f64(), rng.next_f64());
                         let wo = -dir;
                         let wi = reflect(dir, h);
-                        let (nv, nl, nh, vh) =
-                            (n_in.dot(wo), n_in.dot(wi), n_in.dot(h), wo.dot(h));
+                        let (nv, nl, nh, vh) = (n_in.dot(wo), n_in.dot(wi), n_in.dot(h), wo.dot(h));
                         if nl <= 0.0 || nv <= 0.0 || nh <= 0.0 || vh <= 0.0 {
                             // Sampled below the surface: the lobe absorbs it.
                             break;
@@ -393,15 +406,17 @@ pub fn trace_batch(
                 break; // absorbed
             };
             // Renormalise (not after glossy events, whose weight may drift by design).
-            let glossy = surf.kind == SurfaceKind::Layered
-                && surf.alpha.is_some()
-                && u >= pd
-                && u < pd + ps;
+            let glossy =
+                surf.kind == SurfaceKind::Layered && surf.alpha.is_some() && u >= pd && u < pd + ps;
             beta = if glossy {
                 new_beta
             } else {
                 let y = luminance(new_beta);
-                if y > 0.0 { scale3(new_beta, 1.0 / y) } else { new_beta }
+                if y > 0.0 {
+                    scale3(new_beta, 1.0 / y)
+                } else {
+                    new_beta
+                }
             };
             depth += 1;
             if depth >= settings.max_depth {

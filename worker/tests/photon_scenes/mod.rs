@@ -31,12 +31,30 @@ pub fn quad(name: &str, id: u32, material: u32, p: [Vec3; 4]) -> Mesh {
 pub fn box_walls(s: f32, material: u32, skip: Option<usize>) -> Vec<Mesh> {
     let v = |x: f32, y: f32, z: f32| Vec3::new(x * s, y * s, z * s);
     let walls = [
-        ("floor", [v(0., 0., 0.), v(0., 0., 1.), v(1., 0., 1.), v(1., 0., 0.)]),
-        ("ceiling", [v(0., 1., 0.), v(1., 1., 0.), v(1., 1., 1.), v(0., 1., 1.)]),
-        ("wall_nx", [v(0., 0., 0.), v(0., 1., 0.), v(0., 1., 1.), v(0., 0., 1.)]),
-        ("wall_px", [v(1., 0., 0.), v(1., 0., 1.), v(1., 1., 1.), v(1., 1., 0.)]),
-        ("wall_nz", [v(0., 0., 0.), v(1., 0., 0.), v(1., 1., 0.), v(0., 1., 0.)]),
-        ("wall_pz", [v(0., 0., 1.), v(0., 1., 1.), v(1., 1., 1.), v(1., 0., 1.)]),
+        (
+            "floor",
+            [v(0., 0., 0.), v(0., 0., 1.), v(1., 0., 1.), v(1., 0., 0.)],
+        ),
+        (
+            "ceiling",
+            [v(0., 1., 0.), v(1., 1., 0.), v(1., 1., 1.), v(0., 1., 1.)],
+        ),
+        (
+            "wall_nx",
+            [v(0., 0., 0.), v(0., 1., 0.), v(0., 1., 1.), v(0., 0., 1.)],
+        ),
+        (
+            "wall_px",
+            [v(1., 0., 0.), v(1., 0., 1.), v(1., 1., 1.), v(1., 1., 0.)],
+        ),
+        (
+            "wall_nz",
+            [v(0., 0., 0.), v(1., 0., 0.), v(1., 1., 0.), v(0., 1., 0.)],
+        ),
+        (
+            "wall_pz",
+            [v(0., 0., 1.), v(0., 1., 1.), v(1., 1., 1.), v(1., 0., 1.)],
+        ),
     ];
     walls
         .iter()
@@ -55,16 +73,48 @@ pub fn cube(name: &str, id: u32, material: u32, lo: Vec3, hi: Vec3) -> Mesh {
             if z == 1 { hi.z } else { lo.z },
         )
     };
-    let positions: Vec<Vec3> = (0..8).map(|i| c(i & 1, (i >> 1) & 1, (i >> 2) & 1)).collect();
+    let positions: Vec<Vec3> = (0..8)
+        .map(|i| c(i & 1, (i >> 1) & 1, (i >> 2) & 1))
+        .collect();
     let id_of = |x: u32, y: u32, z: u32| x | (y << 1) | (z << 2);
     // Each face: 4 corners counter-clockwise seen from outside.
     let faces = [
-        [id_of(0, 0, 0), id_of(0, 0, 1), id_of(0, 1, 1), id_of(0, 1, 0)], // -x
-        [id_of(1, 0, 0), id_of(1, 1, 0), id_of(1, 1, 1), id_of(1, 0, 1)], // +x
-        [id_of(0, 0, 0), id_of(1, 0, 0), id_of(1, 0, 1), id_of(0, 0, 1)], // -y
-        [id_of(0, 1, 0), id_of(0, 1, 1), id_of(1, 1, 1), id_of(1, 1, 0)], // +y
-        [id_of(0, 0, 0), id_of(0, 1, 0), id_of(1, 1, 0), id_of(1, 0, 0)], // -z
-        [id_of(0, 0, 1), id_of(1, 0, 1), id_of(1, 1, 1), id_of(0, 1, 1)], // +z
+        [
+            id_of(0, 0, 0),
+            id_of(0, 0, 1),
+            id_of(0, 1, 1),
+            id_of(0, 1, 0),
+        ], // -x
+        [
+            id_of(1, 0, 0),
+            id_of(1, 1, 0),
+            id_of(1, 1, 1),
+            id_of(1, 0, 1),
+        ], // +x
+        [
+            id_of(0, 0, 0),
+            id_of(1, 0, 0),
+            id_of(1, 0, 1),
+            id_of(0, 0, 1),
+        ], // -y
+        [
+            id_of(0, 1, 0),
+            id_of(0, 1, 1),
+            id_of(1, 1, 1),
+            id_of(1, 1, 0),
+        ], // +y
+        [
+            id_of(0, 0, 0),
+            id_of(0, 1, 0),
+            id_of(1, 1, 0),
+            id_of(1, 0, 0),
+        ], // -z
+        [
+            id_of(0, 0, 1),
+            id_of(1, 0, 1),
+            id_of(1, 1, 1),
+            id_of(0, 1, 1),
+        ], // +z
     ];
     let mut indices = Vec::new();
     for f in faces {
