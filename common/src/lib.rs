@@ -18,10 +18,12 @@ pub mod frame_io;
 pub mod gltf_loader;
 pub mod job;
 pub mod obj_loader;
+pub mod photon_settings;
 pub mod render_settings;
 pub mod rng;
 pub mod scene;
 pub mod shared_dir;
 pub mod task;
+pub mod task_dynamic;
 
 pub use error::{Error, Result};

@@ -21,6 +21,8 @@ pub enum TaskParams {
     },
     /// Does nothing (dispatch benchmark).
     Noop,
+    /// A dynamic-mode task (photon batch, segmentation, noise test, frame render).
+    Dynamic(crate::task_dynamic::DynamicTask),
 }
 
 /// What a finished task reports; serialised into `CompleteTaskRequest.result_json`.

@@ -1,0 +1,112 @@
+//! Dynamic-mode task parameters (render-spec A9): photon batches, segmentation, the even/odd
+//! AQM noise test of a segment's central frame, and final frame renders. Folded into
+//! [`crate::task::TaskParams`] as `TaskParams::Dynamic(DynamicTask)`.
+//!
+//! Bulk data travels through the cache only; these carry indices and keys. A worker's
+//! [`crate::task::TaskOutcome`] answers with the measures named by the `MEASURE_*` constants.
+
+use serde::{Deserialize, Serialize};
+
+/// `TaskOutcome::measures` key of a noise test's d_AQM (a fraction, 0.03 = 3 %).
+pub const MEASURE_D_AQM: &str = "d_aqm";
+/// `TaskOutcome::measures` key: number of segments found by a [`DynamicTask::Segment`] task.
+pub const MEASURE_SEGMENTS: &str = "segments";
+/// `TaskOutcome::measures` key prefix: `seg_len.<i>` is the length of segment i (segments are
+/// consecutive from frame 0).
+pub const MEASURE_SEG_LEN: &str = "seg_len";
+/// `TaskOutcome::measures` key: 1 when the scene is static (photons valid for every frame).
+pub const MEASURE_STATIC: &str = "static";
+/// `TaskOutcome::measures` key of a noise test's mean temporal window (frames) at K.
+pub const MEASURE_MEAN_WINDOW: &str = "mean_window";
+
+/// One frame's photon count and window cap, for reconstruction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FrameBudget {
+    pub frame: u32,
+    /// Batches traced for the frame (indices 0..batches).
+    pub batches: u32,
+    /// The frame's segment's Fmax (its length).
+    pub fmax: u32,
+}
+
+/// A dynamic-mode task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "dynamic", rename_all = "snake_case")]
+pub enum DynamicTask {
+    /// Trace photon batch `batch` (of `photons` photons) of frame `frame`, seeded from
+    /// (job seed, frame, batch); store the `BatchRecord` bytes under `output_key`.
+    PhotonBatch {
+        frame: u32,
+        batch: u32,
+        photons: u64,
+        output_key: String,
+    },
+    /// Segment frames 0..frames from the initial `batches` batches per frame (A6). Answers
+    /// with `segments`, `seg_len.<i>` and `static`.
+    Segment {
+        frames: u32,
+        batches: u32,
+        max_len: u32,
+    },
+    /// The even/odd noise test of segment `segment` (frames `start..start+len`) at its
+    /// central frame `k` with `batches` batches per frame (A7). Answers with `d_aqm`.
+    NoiseTest {
+        segment: u32,
+        start: u32,
+        len: u32,
+        k: u32,
+        batches: u32,
+    },
+    /// Render frame `frame` from the mesh solution (A8): every frame's budget is given so the
+    /// window may cross into neighbouring segments. Stores the frame under `output_key`.
+    RenderFrame {
+        frame: u32,
+        budgets: Vec<FrameBudget>,
+        output_key: String,
+    },
+}
+
+impl DynamicTask {
+    /// Cache key of a photon batch record: a pure function of (job, frame, batch, photons).
+    pub fn batch_key(job_id: &str, frame: u32, batch: u32, photons: u64) -> String {
+        format!("photon-{job_id}-f{frame}-b{batch}-n{photons}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_through_json() {
+        let t = DynamicTask::NoiseTest {
+            segment: 2,
+            start: 30,
+            len: 32,
+            k: 46,
+            batches: 40,
+        };
+        let s = serde_json::to_string(&t).unwrap();
+        assert!(s.contains("\"dynamic\":\"noise_test\""), "{s}");
+        assert_eq!(serde_json::from_str::<DynamicTask>(&s).unwrap(), t);
+    }
+}
+
+#[cfg(test)]
+mod fold_tests {
+    use super::*;
+    use crate::task::TaskParams;
+
+    #[test]
+    fn folds_into_task_params() {
+        let t = TaskParams::Dynamic(DynamicTask::PhotonBatch {
+            frame: 3,
+            batch: 1,
+            photons: 1000,
+            output_key: "k".into(),
+        });
+        let s = serde_json::to_string(&t).unwrap();
+        assert!(s.contains("\"kind\":\"dynamic\""), "{s}");
+        assert_eq!(serde_json::from_str::<TaskParams>(&s).unwrap(), t);
+    }
+}
