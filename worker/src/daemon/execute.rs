@@ -152,6 +152,10 @@ impl Executor {
         })?;
         match params {
             TaskParams::Noop => Ok(TaskOutcome::default()),
+            TaskParams::Dynamic(_) => Err(RunError::Kernel(KernelError::permanent(format!(
+                "task {}: dynamic-mode tasks are not wired into the daemon yet",
+                task.task_id
+            )))),
             TaskParams::RayTrace {
                 frame,
                 mask_key,
