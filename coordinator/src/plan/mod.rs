@@ -7,6 +7,7 @@
 //! Plans are pure: they read the job and the completed task and return a [`PlanStep`]; state
 //! they need across steps lives in `JobRecord::plan_state` (JSON), which the step replaces.
 
+mod dynamic;
 mod full;
 mod noop;
 
@@ -15,6 +16,7 @@ use std::sync::Arc;
 
 use glimpse_common::task::{TaskOutcome, TaskParams};
 
+pub use dynamic::{DynamicPlan, DynamicState};
 pub use full::{FullPlan, frame_in_cache};
 pub use noop::NoopPlan;
 
@@ -82,6 +84,7 @@ pub trait Plan: Send + Sync {
 pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
     match mode {
         "noop" => Arc::new(NoopPlan),
+        "dynamic" => Arc::new(DynamicPlan),
         _ => Arc::new(FullPlan),
     }
 }

@@ -1,0 +1,953 @@
+//! The `dynamic` plan: the photon-budget loop of render-spec A1/A6/A7 (paper §5.1–5.2) as a
+//! pure state machine whose state lives in `JobRecord::plan_state`.
+//!
+//! 1. Initial pass: N0 photons for every frame, as [`DynamicTask::PhotonBatch`] tasks (batch
+//!    size B; seeds are derived by the worker from (job seed, frame, batch)).
+//! 2. One [`DynamicTask::Segment`] task segments the frames from those photons (A6); a static
+//!    scene becomes one segment for all frames.
+//! 3. Per segment (independently): a [`DynamicTask::NoiseTest`] at the central frame K with the
+//!    segment's N_frame. If d_AQM ≥ d_thr, N_frame doubles for the whole segment (only the
+//!    missing batches `[N_old/B, N/B)` of its frames are traced) and the test repeats, up to
+//!    `max_doublings`; at the cap the segment keeps N_max and is flagged
+//!    `noise_floor_not_reached`.
+//! 4. When every segment has its N_frame: one [`DynamicTask::RenderFrame`] per frame.
+//!
+//! The state ([`DynamicState`]) records the paper's Table 2 (per segment N_frame, length, mean
+//! window) and Figure 8b (d_AQM against N_frame at each K). Every quantity it records depends
+//! only on task results, never on their completion order.
+
+use glimpse_common::photon_settings::PhotonSettings;
+use glimpse_common::task::TaskParams;
+use glimpse_common::task_dynamic::{
+    DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_MEAN_WINDOW, MEASURE_SEG_LEN,
+    MEASURE_SEGMENTS, MEASURE_STATIC,
+};
+use serde::{Deserialize, Serialize};
+
+use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
+use crate::model::{Decision, TaskKind};
+
+pub struct DynamicPlan;
+
+/// Where the job is.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    #[default]
+    Initial,
+    Segmenting,
+    Budget,
+    Render,
+    Done,
+}
+
+/// A segment's budget status.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SegStatus {
+    /// Waiting for its frames' batches.
+    Tracing,
+    /// A noise test is out.
+    Testing,
+    /// d_AQM < d_thr at the current N_frame.
+    Accepted,
+    /// The cap was reached without passing.
+    NoiseFloorNotReached,
+}
+
+/// One noise test: N_frame and its d_AQM (Figure 8b).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NoisePoint {
+    pub photons_per_frame: u64,
+    pub d_aqm: f64,
+    /// Mean temporal window at K (frames), when the worker reported it.
+    pub mean_window: Option<f64>,
+}
+
+/// One segment (a row of Table 2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SegmentState {
+    pub start: u32,
+    pub len: u32,
+    pub k: u32,
+    /// Current (final once accepted or capped) batches per frame.
+    pub batches: u32,
+    pub doublings: u32,
+    pub status: SegStatus,
+    pub history: Vec<NoisePoint>,
+}
+
+impl SegmentState {
+    fn end(&self) -> u32 {
+        self.start + self.len
+    }
+    fn finished(&self) -> bool {
+        matches!(
+            self.status,
+            SegStatus::Accepted | SegStatus::NoiseFloorNotReached
+        )
+    }
+}
+
+/// The plan's state in `JobRecord::plan_state`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct DynamicState {
+    pub phase: Phase,
+    pub frames: u32,
+    /// Effective batch size B (photons).
+    pub batch: u64,
+    pub initial_batches: u32,
+    pub max_doublings: u32,
+    pub d_thr: f64,
+    pub max_window: u32,
+    /// Prefix of every photon-batch cache key (hash of the job's canonical form).
+    pub scope: String,
+    /// Per frame: batches 0..requested[f] asked for, completed[f] of them done.
+    pub requested: Vec<u32>,
+    pub completed: Vec<u32>,
+    pub static_scene: bool,
+    pub segments: Vec<SegmentState>,
+    pub frames_rendered: u32,
+}
+
+impl DynamicState {
+    /// Photons traced so far, all frames.
+    pub fn photons_total(&self) -> u64 {
+        self.completed.iter().map(|&c| c as u64 * self.batch).sum()
+    }
+
+    fn photons(&self, batches: u32) -> u64 {
+        batches as u64 * self.batch
+    }
+
+    fn frame_ready(&self, f: u32, batches: u32) -> bool {
+        let f = f as usize;
+        self.completed[f] == self.requested[f] && self.completed[f] >= batches
+    }
+
+    fn batch_task(&self, frame: u32, batch: u32) -> NewTask {
+        let output_key = DynamicTask::batch_key(&self.scope, frame, batch, self.batch);
+        NewTask {
+            kind: TaskKind::Photon,
+            stage: "photons".into(),
+            params: TaskParams::Dynamic(DynamicTask::PhotonBatch {
+                frame,
+                batch,
+                photons: self.batch,
+                output_key: output_key.clone(),
+            }),
+            input_keys: Vec::new(),
+            output_keys: vec![output_key],
+            priority_offset: 0,
+        }
+    }
+
+    fn input_batches(&self, frames: std::ops::Range<u32>) -> Vec<String> {
+        let mut keys = Vec::new();
+        for f in frames {
+            for b in 0..self.requested[f as usize] {
+                keys.push(DynamicTask::batch_key(&self.scope, f, b, self.batch));
+            }
+        }
+        keys
+    }
+
+    fn noise_task(&self, i: usize) -> NewTask {
+        let s = &self.segments[i];
+        NewTask {
+            kind: TaskKind::Aqm,
+            stage: "noise_test".into(),
+            params: TaskParams::Dynamic(DynamicTask::NoiseTest {
+                segment: i as u32,
+                start: s.start,
+                len: s.len,
+                k: s.k,
+                batches: s.batches,
+            }),
+            input_keys: self.input_batches(s.start..s.end()),
+            output_keys: Vec::new(),
+            priority_offset: 10,
+        }
+    }
+
+    fn segment_of(&self, f: u32) -> Option<usize> {
+        self.segments
+            .iter()
+            .position(|s| (s.start..s.end()).contains(&f))
+    }
+
+    fn label(&self, i: usize) -> String {
+        let s = &self.segments[i];
+        format!(
+            "segment {} (frames {}–{})",
+            i + 1,
+            s.start,
+            s.end().saturating_sub(1)
+        )
+    }
+}
+
+/// Cache key of dynamic frame `frame`'s final image.
+pub fn frame_key(scope: &str, frame: u32) -> String {
+    format!("dynframe-{scope}-f{frame}")
+}
+
+fn decision(stage: &str, message: String, detail: &[(&str, String)]) -> Decision {
+    Decision {
+        stage: stage.into(),
+        message,
+        detail: detail
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect(),
+    }
+}
+
+fn fail(msg: String) -> PlanStep {
+    PlanStep {
+        done: Some(PlanEnd::Failed(msg)),
+        ..Default::default()
+    }
+}
+
+/// The job's `[photons]` settings from its canonical form.
+pub fn photon_settings(canonical: &serde_json::Value) -> Result<PhotonSettings, String> {
+    let s: PhotonSettings = match canonical.get("photons") {
+        Some(v) => {
+            serde_json::from_value(v.clone()).map_err(|e| format!("field `photons`: {e}"))?
+        }
+        None => PhotonSettings::default(),
+    };
+    s.validate().map_err(|e| e.to_string())?;
+    Ok(s)
+}
+
+impl DynamicPlan {
+    fn load(ctx: &JobContext<'_>) -> Result<DynamicState, String> {
+        serde_json::from_str(&ctx.job.plan_state)
+            .map_err(|e| format!("dynamic plan state unreadable: {e}"))
+    }
+
+    fn save(state: &DynamicState, step: &mut PlanStep) {
+        step.plan_state = Some(serde_json::to_string(state).expect("plan state serialises"));
+    }
+
+    fn on_batch(state: &mut DynamicState, frame: u32, step: &mut PlanStep) {
+        if let Some(c) = state.completed.get_mut(frame as usize) {
+            *c += 1;
+        }
+        match state.phase {
+            Phase::Initial => {
+                if (0..state.frames).all(|f| state.frame_ready(f, state.initial_batches)) {
+                    state.phase = Phase::Segmenting;
+                    step.new_tasks.push(NewTask {
+                        kind: TaskKind::Reconstruct,
+                        stage: "segments".into(),
+                        params: TaskParams::Dynamic(DynamicTask::Segment {
+                            frames: state.frames,
+                            batches: state.initial_batches,
+                            max_len: state.max_window,
+                        }),
+                        input_keys: state.input_batches(0..state.frames),
+                        output_keys: Vec::new(),
+                        priority_offset: 10,
+                    });
+                }
+            }
+            Phase::Budget => {
+                if let Some(i) = state.segment_of(frame) {
+                    Self::maybe_test(state, i, step);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn maybe_test(state: &mut DynamicState, i: usize, step: &mut PlanStep) {
+        let s = &state.segments[i];
+        if s.status == SegStatus::Tracing
+            && (s.start..s.end()).all(|f| state.frame_ready(f, s.batches))
+        {
+            step.new_tasks.push(state.noise_task(i));
+            state.segments[i].status = SegStatus::Testing;
+        }
+    }
+
+    fn on_segments(
+        state: &mut DynamicState,
+        done: &CompletedTask<'_>,
+        step: &mut PlanStep,
+    ) -> Result<(), String> {
+        let m = &done.outcome.measures;
+        state.static_scene = m.get(MEASURE_STATIC).copied().unwrap_or(0.0) > 0.5;
+        let mut lens = Vec::new();
+        if state.static_scene {
+            lens.push(state.frames);
+        } else {
+            let n = m
+                .get(MEASURE_SEGMENTS)
+                .copied()
+                .ok_or("segmentation reported no `segments`")?;
+            for i in 0..n as usize {
+                let len = m
+                    .get(&format!("{MEASURE_SEG_LEN}.{i}"))
+                    .copied()
+                    .ok_or_else(|| format!("segmentation reported no `{MEASURE_SEG_LEN}.{i}`"))?;
+                if !(len >= 1.0 && len.fract() == 0.0) {
+                    return Err(format!("segmentation: segment {i} has length {len}"));
+                }
+                lens.push(len as u32);
+            }
+            if lens.iter().sum::<u32>() != state.frames {
+                return Err(format!(
+                    "segmentation: lengths {lens:?} do not cover {} frames",
+                    state.frames
+                ));
+            }
+        }
+        let mut start = 0;
+        for len in lens {
+            state.segments.push(SegmentState {
+                start,
+                len,
+                k: start + len / 2,
+                batches: state.initial_batches,
+                doublings: 0,
+                status: SegStatus::Tracing,
+                history: Vec::new(),
+            });
+            start += len;
+        }
+        let list: Vec<String> = state
+            .segments
+            .iter()
+            .map(|s| format!("{}–{} (K {})", s.start, s.end() - 1, s.k))
+            .collect();
+        step.decisions.push(decision(
+            "segments",
+            format!(
+                "{} segment(s){}: {}",
+                state.segments.len(),
+                if state.static_scene {
+                    ", static scene: photons valid for every frame"
+                } else {
+                    ""
+                },
+                list.join(", ")
+            ),
+            &[
+                ("segments", state.segments.len().to_string()),
+                ("static", state.static_scene.to_string()),
+            ],
+        ));
+        state.phase = Phase::Budget;
+        for i in 0..state.segments.len() {
+            Self::maybe_test(state, i, step);
+        }
+        Ok(())
+    }
+
+    fn on_noise(
+        state: &mut DynamicState,
+        i: usize,
+        batches: u32,
+        done: &CompletedTask<'_>,
+        step: &mut PlanStep,
+    ) -> Result<(), String> {
+        let label = state.label(i);
+        let Some(seg) = state.segments.get(i) else {
+            return Err(format!("noise test of unknown segment {i}"));
+        };
+        if seg.status != SegStatus::Testing || seg.batches != batches {
+            return Ok(()); // a stale result (cannot happen with one result per task)
+        }
+        let d = done
+            .outcome
+            .measures
+            .get(MEASURE_D_AQM)
+            .copied()
+            .filter(|d| d.is_finite() && *d >= 0.0)
+            .ok_or_else(|| format!("noise test of {label} reported no valid `{MEASURE_D_AQM}`"))?;
+        let n = state.photons(batches);
+        let mean_window = done.outcome.measures.get(MEASURE_MEAN_WINDOW).copied();
+        let (d_thr, max_doublings) = (state.d_thr, state.max_doublings);
+        let seg = &mut state.segments[i];
+        seg.history.push(NoisePoint {
+            photons_per_frame: n,
+            d_aqm: d,
+            mean_window,
+        });
+        let detail = [
+            ("segment", (i + 1).to_string()),
+            ("k", seg.k.to_string()),
+            ("n_frame", n.to_string()),
+            ("d_aqm_pct", format!("{:.2}", d * 100.0)),
+        ];
+        if d < d_thr {
+            seg.status = SegStatus::Accepted;
+            step.decisions.push(decision(
+                "noise_test",
+                format!(
+                    "{label}: N_frame {n} accepted, d_AQM {:.1} % < {:.1} %",
+                    d * 100.0,
+                    d_thr * 100.0
+                ),
+                &detail,
+            ));
+        } else if seg.doublings >= max_doublings {
+            seg.status = SegStatus::NoiseFloorNotReached;
+            step.decisions.push(decision(
+                "noise_test",
+                format!(
+                    "{label}: cap reached (noise_floor_not_reached) — N_frame {n} after {} doubling(s), d_AQM {:.1} % ≥ {:.1} %",
+                    seg.doublings,
+                    d * 100.0,
+                    d_thr * 100.0
+                ),
+                &detail,
+            ));
+        } else {
+            seg.doublings += 1;
+            seg.batches = batches * 2;
+            seg.status = SegStatus::Tracing;
+            let (start, end, new) = (seg.start, seg.end(), seg.batches);
+            step.decisions.push(decision(
+                "noise_test",
+                format!(
+                    "{label}: N_frame {n} → {}, d_AQM {:.1} %",
+                    state.photons(new),
+                    d * 100.0
+                ),
+                &detail,
+            ));
+            for f in start..end {
+                let have = state.requested[f as usize];
+                for b in have..new {
+                    step.new_tasks.push(state.batch_task(f, b));
+                }
+                state.requested[f as usize] = have.max(new);
+            }
+            Self::maybe_test(state, i, step);
+        }
+        if state.segments.iter().all(SegmentState::finished) {
+            Self::start_render(state, step);
+        }
+        Ok(())
+    }
+
+    fn start_render(state: &mut DynamicState, step: &mut PlanStep) {
+        state.phase = Phase::Render;
+        let mut budgets = Vec::with_capacity(state.frames as usize);
+        for s in &state.segments {
+            for f in s.start..s.end() {
+                budgets.push(FrameBudget {
+                    frame: f,
+                    batches: s.batches,
+                    fmax: s.len,
+                });
+            }
+        }
+        for f in 0..state.frames {
+            let lo = f.saturating_sub(state.max_window) as usize;
+            let hi = (f + state.max_window + 1).min(state.frames) as usize;
+            let key = frame_key(&state.scope, f);
+            step.new_tasks.push(NewTask {
+                kind: TaskKind::RayTrace,
+                stage: "frames".into(),
+                params: TaskParams::Dynamic(DynamicTask::RenderFrame {
+                    frame: f,
+                    budgets: budgets[lo..hi].to_vec(),
+                    output_key: key.clone(),
+                }),
+                input_keys: state.input_batches(lo as u32..hi as u32),
+                output_keys: vec![key],
+                priority_offset: 0,
+            });
+        }
+    }
+}
+
+impl Plan for DynamicPlan {
+    fn name(&self) -> &'static str {
+        "dynamic"
+    }
+
+    fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep {
+        let settings = match photon_settings(&ctx.summary.canonical) {
+            Ok(s) => s,
+            Err(e) => return fail(e),
+        };
+        let frames = ctx.job.frames;
+        if frames == 0 {
+            return fail("a dynamic job needs at least one frame".into());
+        }
+        let hash = blake3::hash(ctx.summary.canonical.to_string().as_bytes());
+        let mut state = DynamicState {
+            phase: Phase::Initial,
+            frames,
+            batch: settings.effective_batch(),
+            initial_batches: settings.initial_batches() as u32,
+            max_doublings: settings.max_doublings,
+            d_thr: settings.d_thr(),
+            max_window: settings.max_window_frames,
+            scope: hash.to_hex()[..16].to_string(),
+            requested: vec![0; frames as usize],
+            completed: vec![0; frames as usize],
+            ..Default::default()
+        };
+        let mut step = PlanStep::default();
+        let n0 = state.photons(state.initial_batches);
+        if n0 != settings.initial_per_frame {
+            step.decisions.push(decision(
+                "photons",
+                format!(
+                    "photons.initial_per_frame {} rounded up to {n0} ({} batches of {}: the even and odd halves need equal batches)",
+                    settings.initial_per_frame, state.initial_batches, state.batch
+                ),
+                &[("n0", n0.to_string())],
+            ));
+        }
+        for f in 0..frames {
+            for b in 0..state.initial_batches {
+                step.new_tasks.push(state.batch_task(f, b));
+            }
+            state.requested[f as usize] = state.initial_batches;
+        }
+        Self::save(&state, &mut step);
+        step
+    }
+
+    fn on_task_complete(&self, ctx: &JobContext<'_>, done: &CompletedTask<'_>) -> PlanStep {
+        let mut state = match Self::load(ctx) {
+            Ok(s) => s,
+            Err(e) => return fail(e),
+        };
+        let TaskParams::Dynamic(task) = &done.params else {
+            return PlanStep::default();
+        };
+        let mut step = PlanStep::default();
+        let result = match task {
+            DynamicTask::PhotonBatch { frame, .. } => {
+                Self::on_batch(&mut state, *frame, &mut step);
+                Ok(())
+            }
+            DynamicTask::Segment { .. } => Self::on_segments(&mut state, done, &mut step),
+            DynamicTask::NoiseTest {
+                segment, batches, ..
+            } => Self::on_noise(&mut state, *segment as usize, *batches, done, &mut step),
+            DynamicTask::RenderFrame {
+                frame, output_key, ..
+            } => {
+                step.frames_done.push((*frame, output_key.clone()));
+                state.frames_rendered += 1;
+                if state.frames_rendered >= state.frames {
+                    state.phase = Phase::Done;
+                    let total = state.photons_total();
+                    step.decisions.push(decision(
+                        "frames",
+                        format!(
+                            "{} frames rendered; {total} photons traced ({:.0} per frame)",
+                            state.frames,
+                            total as f64 / state.frames as f64
+                        ),
+                        &[("photons_total", total.to_string())],
+                    ));
+                    step.done = Some(PlanEnd::Succeeded);
+                }
+                Ok(())
+            }
+        };
+        if let Err(e) = result {
+            return fail(e);
+        }
+        Self::save(&state, &mut step);
+        step
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use glimpse_common::task::TaskOutcome;
+    use serde_json::json;
+
+    use super::*;
+    use crate::jobspec::JobSummary;
+    use crate::model::{JobRecord, JobState, TaskRecord, TaskState};
+
+    fn job(frames: u32) -> JobRecord {
+        JobRecord {
+            id: "job-1".into(),
+            name: "t".into(),
+            idempotency_key: String::new(),
+            job_toml: String::new(),
+            base_dir: String::new(),
+            mode: "dynamic".into(),
+            frames,
+            priority: 0,
+            seq: 1,
+            state: JobState::Running,
+            reason: String::new(),
+            submitted_unix_ms: 0,
+            finished_unix_ms: 0,
+            frame_keys: vec![String::new(); frames as usize],
+            plan_state: String::new(),
+        }
+    }
+
+    fn task_record(t: &NewTask) -> TaskRecord {
+        TaskRecord {
+            id: "t".into(),
+            job_id: "job-1".into(),
+            kind: t.kind,
+            stage: t.stage.clone(),
+            params_json: serde_json::to_string(&t.params).unwrap(),
+            input_keys: t.input_keys.clone(),
+            output_keys: t.output_keys.clone(),
+            priority: 0,
+            seq: 0,
+            state: TaskState::Succeeded,
+            attempt: 1,
+            failures: 0,
+            max_attempts: 3,
+            lease: None,
+            failed_workers: Vec::new(),
+            completed_attempt: 1,
+            result_json: String::new(),
+            error: String::new(),
+            worker_id: String::new(),
+            cpu_seconds: 0.0,
+            wall_seconds: 0.0,
+        }
+    }
+
+    /// What the mock workers answer.
+    struct Mock {
+        /// Segment lengths the segmentation task reports.
+        seg_lens: Vec<u32>,
+        static_scene: bool,
+        /// d_AQM for (segment, photons per frame).
+        aqm: fn(u32, u64) -> f64,
+        batch: u64,
+    }
+
+    impl Mock {
+        fn outcome(&self, p: &TaskParams) -> TaskOutcome {
+            let mut measures = BTreeMap::new();
+            match p {
+                TaskParams::Dynamic(DynamicTask::Segment { .. }) => {
+                    measures.insert(MEASURE_SEGMENTS.into(), self.seg_lens.len() as f64);
+                    for (i, l) in self.seg_lens.iter().enumerate() {
+                        measures.insert(format!("{MEASURE_SEG_LEN}.{i}"), *l as f64);
+                    }
+                    measures.insert(MEASURE_STATIC.into(), self.static_scene as u8 as f64);
+                }
+                TaskParams::Dynamic(DynamicTask::NoiseTest {
+                    segment, batches, ..
+                }) => {
+                    let d = (self.aqm)(*segment, *batches as u64 * self.batch);
+                    measures.insert(MEASURE_D_AQM.into(), d);
+                    measures.insert(MEASURE_MEAN_WINDOW.into(), 7.0);
+                }
+                _ => {}
+            }
+            TaskOutcome {
+                measures,
+                ..Default::default()
+            }
+        }
+    }
+
+    #[derive(Debug)]
+    struct Run {
+        state: DynamicState,
+        issued: Vec<String>,
+        decisions: Vec<String>,
+        frames_done: Vec<(u32, String)>,
+        end: Option<PlanEnd>,
+    }
+
+    /// Drives the plan to its end, completing the queued task `pick(queue_len)` each step.
+    fn run(
+        photons: serde_json::Value,
+        frames: u32,
+        mock: &Mock,
+        mut pick: impl FnMut(usize) -> usize,
+    ) -> Run {
+        let summary = JobSummary {
+            mode: "dynamic".into(),
+            frames,
+            canonical: json!({ "photons": photons, "frames": frames }),
+            warnings: Vec::new(),
+            frame_keys: Vec::new(),
+        };
+        let mut job = job(frames);
+        let dir = std::path::PathBuf::from("/nonexistent");
+        let plan = DynamicPlan;
+        let ctx = JobContext {
+            job: &job,
+            summary: &summary,
+            cache_dir: &dir,
+            open_tasks: 0,
+        };
+        let mut step = plan.initial_tasks(&ctx);
+        let mut queue: Vec<NewTask> = Vec::new();
+        let mut out = Run {
+            state: DynamicState::default(),
+            issued: Vec::new(),
+            decisions: Vec::new(),
+            frames_done: Vec::new(),
+            end: None,
+        };
+        for _ in 0..1_000_000 {
+            for t in &step.new_tasks {
+                out.issued.push(serde_json::to_string(&t.params).unwrap());
+            }
+            queue.extend(step.new_tasks.drain(..));
+            out.decisions
+                .extend(step.decisions.drain(..).map(|d| d.message));
+            out.frames_done.append(&mut step.frames_done);
+            if let Some(s) = step.plan_state.take() {
+                job.plan_state = s;
+            }
+            if let Some(end) = step.done.take() {
+                out.end = Some(end);
+                break;
+            }
+            assert!(!queue.is_empty(), "plan stalled: {:?}", job.plan_state);
+            let t = queue.remove(pick(queue.len()));
+            let rec = task_record(&t);
+            let done = CompletedTask {
+                task: &rec,
+                params: t.params.clone(),
+                outcome: mock.outcome(&t.params),
+            };
+            let ctx = JobContext {
+                job: &job,
+                summary: &summary,
+                cache_dir: &dir,
+                open_tasks: queue.len(),
+            };
+            step = plan.on_task_complete(&ctx, &done);
+        }
+        if !job.plan_state.is_empty() {
+            out.state = serde_json::from_str(&job.plan_state).unwrap();
+        }
+        out
+    }
+
+    fn fifo(_: usize) -> usize {
+        0
+    }
+
+    #[test]
+    fn doubles_until_below_threshold() {
+        let mock = Mock {
+            seg_lens: vec![10],
+            static_scene: false,
+            // 12 %, 6 %, 3 % (not < 3 %: strict), 1.5 %.
+            aqm: |_, n| 0.12 * 2000.0 / n as f64,
+            batch: 1000,
+        };
+        let r = run(
+            json!({ "initial_per_frame": 2000, "batch_size": 1000 }),
+            10,
+            &mock,
+            fifo,
+        );
+        assert_eq!(r.end, Some(PlanEnd::Succeeded));
+        let s = &r.state.segments[0];
+        assert_eq!(s.status, SegStatus::Accepted);
+        assert_eq!(s.doublings, 3);
+        assert_eq!(s.batches, 16);
+        let ns: Vec<u64> = s.history.iter().map(|p| p.photons_per_frame).collect();
+        assert_eq!(ns, vec![2000, 4000, 8000, 16000]);
+        assert_eq!((s.start, s.len, s.k), (0, 10, 5));
+        assert_eq!(r.state.photons_total(), 10 * 16000);
+        assert!(
+            r.decisions
+                .iter()
+                .any(|d| d == "segment 1 (frames 0–9): N_frame 2000 → 4000, d_AQM 12.0 %"),
+            "{:?}",
+            r.decisions
+        );
+        assert!(
+            r.decisions
+                .iter()
+                .any(|d| d.contains("N_frame 16000 accepted"))
+        );
+        // Only the missing batches were traced: 16 distinct batches per frame, no repeats.
+        let batches = r
+            .issued
+            .iter()
+            .filter(|t| t.contains("photon_batch"))
+            .count();
+        assert_eq!(batches, 10 * 16);
+        let mut frames: Vec<u32> = r.frames_done.iter().map(|f| f.0).collect();
+        frames.sort();
+        assert_eq!(frames, (0..10).collect::<Vec<_>>());
+        assert_eq!(r.state.phase, Phase::Done);
+    }
+
+    #[test]
+    fn cap_reached_is_reported_and_the_job_still_renders() {
+        let mock = Mock {
+            seg_lens: vec![3, 3],
+            static_scene: false,
+            aqm: |seg, _| if seg == 0 { 0.5 } else { 0.01 },
+            batch: 500,
+        };
+        let r = run(
+            json!({ "initial_per_frame": 1000, "batch_size": 500, "max_doublings": 2 }),
+            6,
+            &mock,
+            fifo,
+        );
+        assert_eq!(r.end, Some(PlanEnd::Succeeded));
+        let s0 = &r.state.segments[0];
+        assert_eq!(s0.status, SegStatus::NoiseFloorNotReached);
+        assert_eq!(s0.doublings, 2);
+        assert_eq!(s0.history.len(), 3);
+        assert_eq!(s0.batches, 8);
+        let s1 = &r.state.segments[1];
+        assert_eq!(s1.status, SegStatus::Accepted);
+        assert_eq!(s1.batches, 2);
+        assert!(
+            r.decisions.iter().any(|d| d
+                .contains("segment 1 (frames 0–2): cap reached (noise_floor_not_reached)")
+                && d.contains("50.0 %")),
+            "{:?}",
+            r.decisions
+        );
+        assert_eq!(r.frames_done.len(), 6);
+        // The render of frame 4 sees both segments' budgets.
+        let render4 = r
+            .issued
+            .iter()
+            .find(|t| t.contains("render_frame") && t.contains("\"frame\":4,\"budgets\""))
+            .unwrap();
+        let p: TaskParams = serde_json::from_str(render4).unwrap();
+        let TaskParams::Dynamic(DynamicTask::RenderFrame { budgets, .. }) = p else {
+            panic!()
+        };
+        assert_eq!(budgets.len(), 6);
+        assert_eq!(budgets[0].batches, 8);
+        assert_eq!(budgets[5].batches, 2);
+        assert_eq!(budgets[5].fmax, 3);
+    }
+
+    #[test]
+    fn plan_is_independent_of_completion_order() {
+        let mock = Mock {
+            seg_lens: vec![4, 6, 5],
+            static_scene: false,
+            aqm: |seg, n| (0.02 + 0.03 * seg as f64) * 4000.0 / n as f64,
+            batch: 1000,
+        };
+        let settings = json!({ "initial_per_frame": 2000, "max_doublings": 3 });
+        let a = run(settings.clone(), 15, &mock, fifo);
+        let b = run(settings.clone(), 15, &mock, |n| n - 1);
+        let mut x: u64 = 12345;
+        let c = run(settings, 15, &mock, move |n| {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((x >> 33) % n as u64) as usize
+        });
+        for r in [&a, &b, &c] {
+            assert_eq!(r.end, Some(PlanEnd::Succeeded));
+        }
+        let norm = |r: &Run| {
+            let mut issued = r.issued.clone();
+            issued.sort();
+            let mut frames = r.frames_done.clone();
+            frames.sort();
+            let mut decisions = r.decisions.clone();
+            decisions.sort();
+            (issued, frames, decisions)
+        };
+        assert_eq!(norm(&a), norm(&b));
+        assert_eq!(norm(&a), norm(&c));
+        let strip = |r: &Run| {
+            let mut s = r.state.clone();
+            s.frames_rendered = 0;
+            s
+        };
+        assert_eq!(strip(&a), strip(&b));
+        assert_eq!(strip(&a), strip(&c));
+        // The mock's d halves per doubling: segment 0 passes at 4000 photons (2 %), segment 1
+        // at 8000 (2.5 %), segment 2 at 16000 (2 %).
+        let n: Vec<u32> = a.state.segments.iter().map(|s| s.batches).collect();
+        assert_eq!(n, vec![4, 8, 16]);
+        // Segment order differs between runs (FIFO vs LIFO), so some decision order did too.
+        assert_ne!(a.decisions, b.decisions);
+    }
+
+    #[test]
+    fn static_scene_is_one_segment_for_all_frames() {
+        let mock = Mock {
+            seg_lens: vec![30, 30, 40],
+            static_scene: true,
+            aqm: |_, _| 0.01,
+            batch: 1000,
+        };
+        let r = run(json!({}), 100, &mock, fifo);
+        assert_eq!(r.end, Some(PlanEnd::Succeeded));
+        assert!(r.state.static_scene);
+        assert_eq!(r.state.segments.len(), 1);
+        let s = &r.state.segments[0];
+        assert_eq!((s.start, s.len, s.k), (0, 100, 50));
+        assert_eq!(s.history[0].photons_per_frame, 10_000);
+        assert!(r.decisions.iter().any(|d| d.contains("static scene")));
+        assert_eq!(r.frames_done.len(), 100);
+    }
+
+    #[test]
+    fn one_photon_per_frame_runs_to_the_cap() {
+        let mock = Mock {
+            seg_lens: vec![2],
+            static_scene: false,
+            aqm: |_, _| 1.0,
+            batch: 1,
+        };
+        let r = run(json!({ "initial_per_frame": 1 }), 2, &mock, fifo);
+        assert_eq!(r.end, Some(PlanEnd::Succeeded));
+        assert_eq!(r.state.batch, 1);
+        assert_eq!(r.state.initial_batches, 2);
+        assert!(
+            r.decisions[0].contains("rounded up to 2"),
+            "{:?}",
+            r.decisions
+        );
+        let s = &r.state.segments[0];
+        assert_eq!(s.status, SegStatus::NoiseFloorNotReached);
+        assert_eq!(s.history.last().unwrap().photons_per_frame, 2 << 7);
+    }
+
+    #[test]
+    fn bad_settings_and_bad_results_fail_with_a_reason() {
+        let mock = Mock {
+            seg_lens: vec![2],
+            static_scene: false,
+            aqm: |_, _| f64::NAN,
+            batch: 1000,
+        };
+        let r = run(json!({ "d_thr_pct": -1.0 }), 2, &mock, fifo);
+        let Some(PlanEnd::Failed(msg)) = r.end else {
+            panic!("{:?}", r.end)
+        };
+        assert!(msg.contains("photons.d_thr_pct"), "{msg}");
+        let r = run(json!({}), 2, &mock, fifo);
+        let Some(PlanEnd::Failed(msg)) = r.end else {
+            panic!("{:?}", r.end)
+        };
+        assert!(msg.contains("d_aqm"), "{msg}");
+        let bad = Mock {
+            seg_lens: vec![1],
+            ..mock
+        };
+        let r = run(json!({}), 2, &bad, fifo);
+        assert!(matches!(r.end, Some(PlanEnd::Failed(m)) if m.contains("do not cover")));
+    }
+}
