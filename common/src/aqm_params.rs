@@ -134,14 +134,7 @@ impl Default for AqmParams {
             pad_px: None,
             beta: 3.5,
             masking_slope: [1.0, 1.0, 1.0, 0.8, 0.8, 0.7],
-            band_rho: [
-                0.5,
-                1.0 / 3.0,
-                1.0 / 6.0,
-                1.0 / 12.0,
-                1.0 / 24.0,
-                1.0 / 48.0,
-            ],
+            band_rho: [0.5, 1.0 / 3.0, 1.0 / 6.0, 1.0 / 12.0, 1.0 / 24.0, 1.0 / 48.0],
             csf_c: [1.14, 0.67, 1.7],
             csf_lut_levels: 0,
             pursuit_gain: 0.82,
@@ -158,11 +151,7 @@ impl AqmParams {
     pub fn resolve_ppd(&self, width_px: usize) -> f64 {
         match self.ppd {
             Some(p) => p,
-            None => ppd_centre(
-                width_px as f64,
-                self.screen_width_m,
-                self.viewing_distance_m,
-            ),
+            None => ppd_centre(width_px as f64, self.screen_width_m, self.viewing_distance_m),
         }
     }
 

@@ -82,10 +82,7 @@ impl tonic::service::Interceptor for BearerAuth {
         if constant_time_eq(presented.as_bytes(), expected.expose().as_bytes()) {
             Ok(req)
         } else {
-            Err(Status::unauthenticated(format!(
-                "wrong {} token",
-                self.role
-            )))
+            Err(Status::unauthenticated(format!("wrong {} token", self.role)))
         }
     }
 }

@@ -5,9 +5,7 @@ use glimpse_proto::pb;
 use tonic::Status;
 
 use crate::model::{JobState, LogLevel, LogLine, TaskKind};
-use crate::scheduler::{
-    JobEvent, JobEventKind, JobView, LeaseRef, LeasedTask, SchedError, WorkerView,
-};
+use crate::scheduler::{JobEvent, JobEventKind, JobView, LeaseRef, LeasedTask, SchedError, WorkerView};
 
 impl From<SchedError> for Status {
     fn from(err: SchedError) -> Self {
@@ -188,12 +186,7 @@ pub fn lease_ref_to_pb(l: &LeaseRef) -> pb::LeaseRef {
 }
 
 pub fn task_to_pb(t: LeasedTask) -> pb::Task {
-    let lease_id = t
-        .task
-        .lease
-        .as_ref()
-        .map(|l| l.lease_id.clone())
-        .unwrap_or_default();
+    let lease_id = t.task.lease.as_ref().map(|l| l.lease_id.clone()).unwrap_or_default();
     pb::Task {
         task_id: t.task.id,
         job_id: t.task.job_id,

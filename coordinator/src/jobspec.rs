@@ -52,12 +52,7 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
     let table: toml::Table = job_toml.parse().map_err(|e: toml::de::Error| {
         let line = e
             .span()
-            .map(|s| {
-                job_toml[..s.start.min(job_toml.len())]
-                    .lines()
-                    .count()
-                    .max(1)
-            })
+            .map(|s| job_toml[..s.start.min(job_toml.len())].lines().count().max(1))
             .unwrap_or(1);
         JobError {
             field: String::new(),
@@ -75,12 +70,7 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         }
     };
     let frames = match table.get("frames") {
-        None => {
-            return Err(field_error(
-                "frames",
-                "missing (the number of frames to render)",
-            ));
-        }
+        None => return Err(field_error("frames", "missing (the number of frames to render)")),
         Some(toml::Value::Integer(n)) if (1..=MAX_FRAMES as i64).contains(n) => *n as u32,
         Some(other) => {
             return Err(field_error(
@@ -160,8 +150,7 @@ pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> 
         return Ok(summary);
     }
     let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
-    let scene =
-        glimpse_common::scene::load(&spec.scene, &Default::default()).map_err(from_common)?;
+    let scene = glimpse_common::scene::load(&spec.scene, &Default::default()).map_err(from_common)?;
     spec.validate_for_scene(&scene).map_err(from_common)?;
     summary.warnings.extend(spec.warnings_for_scene(&scene));
     summary.frame_keys = (0..spec.frames)

@@ -371,9 +371,7 @@ impl Scheduler {
             }
             if task.state == TaskState::Succeeded {
                 for key in &task.output_keys {
-                    state
-                        .produced_by
-                        .insert(key.clone(), task.worker_id.clone());
+                    state.produced_by.insert(key.clone(), task.worker_id.clone());
                 }
             }
             let job_seq = job.record.seq;
@@ -430,9 +428,7 @@ impl Scheduler {
         match commit.await {
             Ok(Ok(())) => Ok(()),
             Ok(Err(e)) => Err(SchedError::Internal(e)),
-            Err(_) => Err(SchedError::Internal(
-                "the journal writer has stopped".into(),
-            )),
+            Err(_) => Err(SchedError::Internal("the journal writer has stopped".into())),
         }
     }
 
@@ -532,8 +528,7 @@ impl Scheduler {
                 };
                 plan.initial_tasks(&ctx)
             };
-            metrics::counter!("glimpse_frames_cached_total")
-                .increment(step.frames_done.len() as u64);
+            metrics::counter!("glimpse_frames_cached_total").increment(step.frames_done.len() as u64);
             metrics::counter!("glimpse_jobs_submitted_total").increment(1);
             let n_tasks = step.new_tasks.len();
             st.log(
@@ -632,11 +627,7 @@ impl Scheduler {
             .get(job_id)
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))?;
         let live = (!job.record.state.is_terminal()).then(|| job.events.subscribe());
-        let backlog_lines = if backlog_lines == 0 {
-            100
-        } else {
-            backlog_lines
-        };
+        let backlog_lines = if backlog_lines == 0 { 100 } else { backlog_lines };
         let skip = job.logs.len().saturating_sub(backlog_lines);
         Ok(Watch {
             snapshot: JobEvent {
@@ -700,14 +691,11 @@ impl Scheduler {
                 }
             };
             let epoch = st.workers.get(&id).map_or(1, |w| w.record.epoch + 1);
-            let (completed, failed) = st.workers.get(&id).map_or((0, 0), |w| {
-                (w.record.tasks_completed, w.record.tasks_failed)
-            });
-            let held: HashSet<&str> = req
-                .held_leases
-                .iter()
-                .map(|l| l.lease_id.as_str())
-                .collect();
+            let (completed, failed) = st
+                .workers
+                .get(&id)
+                .map_or((0, 0), |w| (w.record.tasks_completed, w.record.tasks_failed));
+            let held: HashSet<&str> = req.held_leases.iter().map(|l| l.lease_id.as_str()).collect();
             let previous_running: Vec<String> = st
                 .workers
                 .get(&id)
@@ -779,7 +767,12 @@ impl Scheduler {
         metrics::gauge!("glimpse_workers_alive").set(alive as f64);
     }
 
-    fn check_session(&self, st: &mut State, worker_id: &str, epoch: u64) -> Result<(), SchedError> {
+    fn check_session(
+        &self,
+        st: &mut State,
+        worker_id: &str,
+        epoch: u64,
+    ) -> Result<(), SchedError> {
         match st.workers.get_mut(worker_id) {
             Some(w) if w.connected && w.record.epoch == epoch => {
                 w.last_seen = Instant::now();
@@ -833,7 +826,8 @@ impl Scheduler {
 
     fn eligible(&self, st: &State, task: &TaskEntry, worker: &WorkerEntry) -> bool {
         let t = &task.record;
-        if !worker.record.capabilities.is_empty() && !worker.record.capabilities.contains(&t.kind) {
+        if !worker.record.capabilities.is_empty() && !worker.record.capabilities.contains(&t.kind)
+        {
             return false;
         }
         let Some(job) = st.jobs.get(&t.job_id) else {
@@ -1006,9 +1000,7 @@ impl Scheduler {
             let r = &task.record;
             if r.state == TaskState::Succeeded
                 && r.completed_attempt == req.lease.attempt
-                && r.lease
-                    .as_ref()
-                    .is_some_and(|l| l.lease_id == req.lease.lease_id)
+                && r.lease.as_ref().is_some_and(|l| l.lease_id == req.lease.lease_id)
             {
                 return Ok(true);
             }
@@ -1152,12 +1144,7 @@ fn describe(t: &TaskRecord) -> String {
 
 fn job_view(job: &JobEntry) -> JobView {
     JobView {
-        frames_done: job
-            .record
-            .frame_keys
-            .iter()
-            .filter(|k| !k.is_empty())
-            .count() as u32,
+        frames_done: job.record.frame_keys.iter().filter(|k| !k.is_empty()).count() as u32,
         stages: job
             .stages
             .iter()
@@ -1439,8 +1426,7 @@ impl State {
             return;
         }
         let task = &self.tasks[&task_id].record;
-        let params =
-            serde_json::from_str::<TaskParams>(&task.params_json).unwrap_or(TaskParams::Noop);
+        let params = serde_json::from_str::<TaskParams>(&task.params_json).unwrap_or(TaskParams::Noop);
         let outcome = if task.result_json.is_empty() {
             TaskOutcome::default()
         } else {
@@ -1480,11 +1466,7 @@ impl State {
             w.record.tasks_failed += 1;
         }
         let what = describe(&self.tasks[&task_id].record);
-        let fault = if req.worker_fault {
-            "worker fault"
-        } else {
-            "task fault"
-        };
+        let fault = if req.worker_fault { "worker fault" } else { "task fault" };
         self.log(
             &job_id,
             LogLevel::Warn,
@@ -1540,13 +1522,7 @@ impl State {
 
     /// Ends a job: every open task is cancelled (running ones reach their workers through
     /// the next heartbeat answer), the end is journalled and announced.
-    fn finish_job(
-        &mut self,
-        job_id: &str,
-        state: JobState,
-        reason: String,
-        tx: &mut Vec<Mutation>,
-    ) {
+    fn finish_job(&mut self, job_id: &str, state: JobState, reason: String, tx: &mut Vec<Mutation>) {
         let Some(job) = self.jobs.get(job_id) else {
             return;
         };

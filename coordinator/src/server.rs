@@ -120,11 +120,7 @@ impl RunningCoordinator {
     }
     /// `http://ADDR` (or `https://` with TLS), for clients and workers.
     pub fn url(&self) -> String {
-        format!(
-            "{}://{}",
-            if self.tls { "https" } else { "http" },
-            self.addr
-        )
+        format!("{}://{}", if self.tls { "https" } else { "http" }, self.addr)
     }
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
         self.metrics_addr
@@ -270,17 +266,15 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
     if let Some(tls) = &config.tls {
         let cert = std::fs::read(&tls.cert)
             .with_context(|| format!("TLS certificate {}", tls.cert.display()))?;
-        let key =
-            std::fs::read(&tls.key).with_context(|| format!("TLS key {}", tls.key.display()))?;
+        let key = std::fs::read(&tls.key)
+            .with_context(|| format!("TLS key {}", tls.key.display()))?;
         let mut tls_config = tonic::transport::ServerTlsConfig::new()
             .identity(tonic::transport::Identity::from_pem(cert, key));
         if let Some(ca) = &tls.client_ca {
             let ca = std::fs::read(ca).with_context(|| format!("client CA {}", ca.display()))?;
             tls_config = tls_config.client_ca_root(tonic::transport::Certificate::from_pem(ca));
         }
-        builder = builder
-            .tls_config(tls_config)
-            .context("TLS configuration")?;
+        builder = builder.tls_config(tls_config).context("TLS configuration")?;
     }
     let router = builder
         .add_service(health_service)
@@ -355,11 +349,11 @@ async fn serve_metrics(
             };
             tokio::spawn(async move {
                 let mut buf = vec![0u8; 4096];
-                let n =
-                    match tokio::time::timeout(Duration::from_secs(5), conn.read(&mut buf)).await {
-                        Ok(Ok(n)) => n,
-                        _ => return,
-                    };
+                let n = match tokio::time::timeout(Duration::from_secs(5), conn.read(&mut buf)).await
+                {
+                    Ok(Ok(n)) => n,
+                    _ => return,
+                };
                 let request = String::from_utf8_lossy(&buf[..n]);
                 let path = request.split_whitespace().nth(1).unwrap_or("/");
                 let (status, body) = match path {

@@ -25,40 +25,17 @@ async fn wrong_or_missing_tokens_are_unauthenticated() {
     let c = boot(secured(dir.path())).await;
     let list = pb::ListJobsRequest::default();
     for token in [None, Some("nope"), Some("worker-secret")] {
-        let err = jobs(&c, token)
-            .await
-            .list_jobs(list.clone())
-            .await
-            .unwrap_err();
+        let err = jobs(&c, token).await.list_jobs(list.clone()).await.unwrap_err();
         assert_eq!(err.code(), tonic::Code::Unauthenticated, "token {token:?}");
     }
-    assert!(
-        jobs(&c, Some("submit-secret"))
-            .await
-            .list_jobs(list)
-            .await
-            .is_ok()
-    );
+    assert!(jobs(&c, Some("submit-secret")).await.list_jobs(list).await.is_ok());
     let reg = pb::RegisterRequest::default();
     for token in [None, Some("nope"), Some("submit-secret")] {
-        let err = workers(&c, token)
-            .await
-            .register(reg.clone())
-            .await
-            .unwrap_err();
+        let err = workers(&c, token).await.register(reg.clone()).await.unwrap_err();
         assert_eq!(err.code(), tonic::Code::Unauthenticated, "token {token:?}");
-        assert!(
-            !err.message().contains("secret"),
-            "the message leaks a token"
-        );
+        assert!(!err.message().contains("secret"), "the message leaks a token");
     }
-    assert!(
-        workers(&c, Some("worker-secret"))
-            .await
-            .register(reg)
-            .await
-            .is_ok()
-    );
+    assert!(workers(&c, Some("worker-secret")).await.register(reg).await.is_ok());
     // The config can be logged: tokens do not print.
     assert!(!format!("{:?}", secured(dir.path())).contains("secret\""));
     assert!(!format!("{:?}", secured(dir.path())).contains("submit-secret"));
@@ -85,19 +62,12 @@ async fn malformed_jobs_are_invalid_arguments_naming_the_field() {
             .await
             .unwrap_err();
         assert_eq!(err.code(), tonic::Code::InvalidArgument, "{toml}");
-        assert!(
-            err.message().contains(&format!("`{field}`")),
-            "{toml}: {}",
-            err.message()
-        );
+        assert!(err.message().contains(&format!("`{field}`")), "{toml}: {}", err.message());
     }
     // Errors found by the full job model and the scene loader name their field too.
     for (toml, field) in [
         (format!("fps = -1.0\n{}", full_job(2)), "fps"),
-        (
-            "scene = \"/nonexistent/box.obj\"\nmode = \"full\"\nframes = 2\n".to_string(),
-            "scene",
-        ),
+        ("scene = \"/nonexistent/box.obj\"\nmode = \"full\"\nframes = 2\n".to_string(), "scene"),
     ] {
         let err = j
             .submit_job(pb::SubmitJobRequest {
@@ -107,11 +77,7 @@ async fn malformed_jobs_are_invalid_arguments_naming_the_field() {
             .await
             .unwrap_err();
         assert_eq!(err.code(), tonic::Code::InvalidArgument, "{toml}");
-        assert!(
-            err.message().contains(&format!("`{field}`")),
-            "{toml}: {}",
-            err.message()
-        );
+        assert!(err.message().contains(&format!("`{field}`")), "{toml}: {}", err.message());
     }
     let err = j
         .submit_job(pb::SubmitJobRequest {
@@ -131,20 +97,8 @@ async fn malformed_jobs_are_invalid_arguments_naming_the_field() {
         .await
         .unwrap_err();
     assert!(err.message().contains("base_dir"), "{}", err.message());
-    assert!(
-        j.list_jobs(pb::ListJobsRequest::default())
-            .await
-            .unwrap()
-            .into_inner()
-            .jobs
-            .is_empty()
-    );
-    let err = j
-        .get_job(pb::GetJobRequest {
-            job_id: "job-x".into(),
-        })
-        .await
-        .unwrap_err();
+    assert!(j.list_jobs(pb::ListJobsRequest::default()).await.unwrap().into_inner().jobs.is_empty());
+    let err = j.get_job(pb::GetJobRequest { job_id: "job-x".into() }).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::NotFound);
     c.shutdown().await.unwrap();
 }
@@ -178,19 +132,8 @@ async fn the_same_idempotency_key_returns_the_same_job_even_after_a_restart() {
     let c = boot(config(dir.path())).await;
     let mut j = jobs(&c, None).await;
     let after = j.submit_job(request).await.unwrap().into_inner();
-    assert_eq!(
-        (after.job_id.as_str(), after.created),
-        (first.job_id.as_str(), false)
-    );
-    assert_eq!(
-        j.list_jobs(pb::ListJobsRequest::default())
-            .await
-            .unwrap()
-            .into_inner()
-            .jobs
-            .len(),
-        2
-    );
+    assert_eq!((after.job_id.as_str(), after.created), (first.job_id.as_str(), false));
+    assert_eq!(j.list_jobs(pb::ListJobsRequest::default()).await.unwrap().into_inner().jobs.len(), 2);
     c.shutdown().await.unwrap();
 }
 
@@ -217,9 +160,7 @@ async fn watch_all(mut j: Jobs, id: String) -> Vec<pb::JobEvent> {
 
 fn final_state(events: &[pb::JobEvent]) -> Option<i32> {
     events.iter().rev().find_map(|e| match &e.event {
-        Some(pb::job_event::Event::Progress(s) | pb::job_event::Event::Snapshot(s)) => {
-            Some(s.state)
-        }
+        Some(pb::job_event::Event::Progress(s) | pb::job_event::Event::Snapshot(s)) => Some(s.state),
         _ => None,
     })
 }
@@ -246,24 +187,15 @@ async fn watchers_get_a_snapshot_then_events_until_the_end() {
     assert_eq!(final_state(&events), Some(pb::JobState::Succeeded as i32));
     let seqs: Vec<u64> = events.iter().skip(1).map(|e| e.sequence).collect();
     // Live events (after the backlog replay) are in order.
-    let live: Vec<u64> = seqs
-        .iter()
-        .copied()
-        .filter(|s| *s > events[0].sequence)
-        .collect();
+    let live: Vec<u64> = seqs.iter().copied().filter(|s| *s > events[0].sequence).collect();
     assert!(live.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
     // A watcher joining after the end gets the final snapshot and the stream closes.
     let late = watch_all(jobs(&c, None).await, id.clone()).await;
-    assert!(matches!(
-        late[0].event,
-        Some(pb::job_event::Event::Snapshot(_))
-    ));
+    assert!(matches!(late[0].event, Some(pb::job_event::Event::Snapshot(_))));
     assert_eq!(final_state(&late), Some(pb::JobState::Succeeded as i32));
-    assert!(
-        late.iter().any(|e| matches!(&e.event,
+    assert!(late.iter().any(|e| matches!(&e.event,
         Some(pb::job_event::Event::Log(l)) if l.message.contains("job succeeded"))),
-        "the backlog carries the job's log"
-    );
+        "the backlog carries the job's log");
     c.shutdown().await.unwrap();
 }
 
@@ -347,10 +279,7 @@ async fn frames_already_in_the_cache_are_not_recomputed() {
     assert!(w.complete(&t).await);
     jobs(&c, None)
         .await
-        .cancel_job(pb::CancelJobRequest {
-            job_id: id,
-            reason: String::new(),
-        })
+        .cancel_job(pb::CancelJobRequest { job_id: id, reason: String::new() })
         .await
         .unwrap();
     // The same job again: the cached frame is skipped, the other two are computed.
@@ -360,10 +289,7 @@ async fn frames_already_in_the_cache_are_not_recomputed() {
     assert!(s.frame_keys.contains(&t.output_keys[0]));
     let mut leased = Vec::new();
     while let Some(t2) = w.try_lease(200).await {
-        assert_ne!(
-            t2.output_keys, t.output_keys,
-            "a cached frame was recomputed"
-        );
+        assert_ne!(t2.output_keys, t.output_keys, "a cached frame was recomputed");
         leased.push(t2.clone());
         assert!(w.complete(&t2).await);
         assert!(leased.len() <= 2);
@@ -385,16 +311,11 @@ async fn health_reflection_and_metrics_are_served() {
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel(&c).await);
     for service in ["", "glimpse.v1.JobService", "glimpse.v1.WorkerService"] {
         let r = health
-            .check(tonic_health::pb::HealthCheckRequest {
-                service: service.into(),
-            })
+            .check(tonic_health::pb::HealthCheckRequest { service: service.into() })
             .await
             .unwrap()
             .into_inner();
-        assert_eq!(
-            r.status,
-            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-        );
+        assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
     }
     // Some traffic, then the counters show it.
     let mut j = jobs(&c, Some("submit-secret")).await;
@@ -409,15 +330,10 @@ async fn health_reflection_and_metrics_are_served() {
     let body = {
         use tokio::io::{AsyncReadExt, AsyncWriteExt};
         let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-            .await
-            .unwrap();
+        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").await.unwrap();
         let mut out = String::new();
         let deadline = Instant::now() + PATIENCE;
-        tokio::time::timeout_at(deadline.into(), s.read_to_string(&mut out))
-            .await
-            .unwrap()
-            .unwrap();
+        tokio::time::timeout_at(deadline.into(), s.read_to_string(&mut out)).await.unwrap().unwrap();
         out
     };
     assert!(body.starts_with("HTTP/1.1 200"), "{body}");
@@ -428,10 +344,7 @@ async fn health_reflection_and_metrics_are_served() {
         "glimpse_workers_alive",
         "glimpse_task_duration_seconds",
     ] {
-        assert!(
-            body.contains(metric),
-            "{metric} missing from /metrics:\n{body}"
-        );
+        assert!(body.contains(metric), "{metric} missing from /metrics:\n{body}");
     }
     c.shutdown().await.unwrap();
 }

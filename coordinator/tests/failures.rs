@@ -37,10 +37,7 @@ async fn a_task_out_of_attempts_fails_its_job_with_a_reason() {
         }
         let (i, t) = got.expect("the task is offered again after each failure");
         assert_eq!(t.attempt, attempt);
-        assert!(
-            !seen.contains(&i),
-            "retried on worker {i}, where it failed before"
-        );
+        assert!(!seen.contains(&i), "retried on worker {i}, where it failed before");
         seen.push(i);
         ws[i].fail(&t, false).await;
     }
@@ -81,10 +78,7 @@ async fn a_faulty_worker_is_blocklisted_and_the_job_finishes_elsewhere() {
         bad.fail(&t, true).await;
     }
     // Now it gets nothing of this job, though tasks remain.
-    assert!(
-        bad.try_lease(200).await.is_none(),
-        "a blocklisted worker got a task"
-    );
+    assert!(bad.try_lease(200).await.is_none(), "a blocklisted worker got a task");
     let mut done = 0;
     while let Some(t) = good.try_lease(300).await {
         assert!(good.complete(&t).await);

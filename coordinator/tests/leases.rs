@@ -36,10 +36,7 @@ async fn expired_lease_is_requeued_and_its_late_completion_rejected() {
 
     assert!(other.complete(&second).await, "the current lease completes");
     // SIGCONT: the late completion under the old lease is rejected…
-    assert!(
-        !stalled.complete(&first).await,
-        "a stale lease must be rejected"
-    );
+    assert!(!stalled.complete(&first).await, "a stale lease must be rejected");
     let s = wait_state(&mut jobs, &id, pb::JobState::Succeeded).await;
     // …and the committed result is the current lease's.
     let tasks = c.scheduler().list_workers();
@@ -65,10 +62,7 @@ async fn heartbeats_keep_a_lease_alive() {
     while Instant::now() < until {
         let hb = w.heartbeat(&[&t]).await;
         assert!(hb.cancelled.is_empty(), "a renewed lease was cancelled");
-        assert!(
-            idle.try_lease(100).await.is_none(),
-            "a renewed task was re-leased"
-        );
+        assert!(idle.try_lease(100).await.is_none(), "a renewed task was re-leased");
     }
     assert!(w.complete(&t).await);
     c.shutdown().await.unwrap();
@@ -158,11 +152,7 @@ async fn cancel_reaches_the_worker_in_its_next_heartbeat() {
     assert_eq!(s.state, pb::JobState::Cancelled as i32);
     assert!(s.reason.contains("test"), "{}", s.reason);
     let hb = w.heartbeat(&[&t]).await;
-    assert_eq!(
-        hb.cancelled.len(),
-        1,
-        "the cancelled lease comes back in the heartbeat"
-    );
+    assert_eq!(hb.cancelled.len(), 1, "the cancelled lease comes back in the heartbeat");
     assert_eq!(hb.cancelled[0].task_id, t.task_id);
     // No more tasks of the cancelled job, and its late completion is not accepted.
     assert!(w.try_lease(200).await.is_none());
@@ -188,10 +178,7 @@ async fn a_worker_low_on_cache_space_gets_no_lease() {
         .await
         .unwrap()
         .into_inner();
-    assert!(
-        r.task.is_none(),
-        "a worker with 1 MiB free must get no work"
-    );
+    assert!(r.task.is_none(), "a worker with 1 MiB free must get no work");
     assert!(w.try_lease(200).await.is_some(), "with space it does");
     c.shutdown().await.unwrap();
 }
@@ -208,10 +195,7 @@ async fn long_poll_wakes_when_work_arrives() {
     });
     tokio::time::sleep(Duration::from_millis(100)).await;
     submit(&mut jobs, &noop_job(1)).await;
-    let (_, t) = tokio::time::timeout(PATIENCE, waiting)
-        .await
-        .unwrap()
-        .unwrap();
+    let (_, t) = tokio::time::timeout(PATIENCE, waiting).await.unwrap().unwrap();
     assert!(t.is_some(), "the waiting worker received the new task");
     c.shutdown().await.unwrap();
 }

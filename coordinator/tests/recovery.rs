@@ -35,10 +35,7 @@ async fn restart_recovers_jobs_tasks_and_leases() {
     // a's old session is unknown to the new process: its heartbeat asks it to re-register…
     a.client = workers(&c, None).await;
     let hb = a.heartbeat(&[&held]).await;
-    assert!(
-        hb.reregister,
-        "a worker from before the restart must re-register"
-    );
+    assert!(hb.reregister, "a worker from before the restart must re-register");
     // …and it does, keeping the lease it still holds.
     let r = a
         .client

@@ -180,10 +180,7 @@ pub fn read_linear(path: &Path) -> anyhow::Result<LinearRgb> {
 
 fn read_velocity(path: &Path, w: usize, h: usize) -> anyhow::Result<VelocityMap> {
     if !is_exr(path) {
-        bail!(
-            "{}: the velocity map must be an OpenEXR file (R, G = vx, vy in deg/s)",
-            path.display()
-        );
+        bail!("{}: the velocity map must be an OpenEXR file (R, G = vx, vy in deg/s)", path.display());
     }
     let v = read_exr_rgb(path)?;
     if v.width != w || v.height != h {
@@ -247,11 +244,7 @@ fn write_png(path: &Path, a: &LinearRgb, r: &AqmReport) -> anyhow::Result<()> {
     };
     let mut out = image::RgbImage::new(r.width as u32, r.height as u32);
     for (i, px) in out.pixels_mut().enumerate() {
-        let g = linear_to_srgb(if grey[i][0].is_finite() {
-            grey[i][0]
-        } else {
-            1.0
-        });
+        let g = linear_to_srgb(if grey[i][0].is_finite() { grey[i][0] } else { 1.0 });
         let (c, alpha) = false_colour(r.p_map[i]);
         let mix = |k: usize| (((1.0 - alpha) * g + alpha * c[k]) * 255.0).round() as u8;
         *px = image::Rgb([mix(0), mix(1), mix(2)]);
@@ -592,10 +585,7 @@ mod tests {
             .map(|c| c.name.to_string())
             .collect();
         assert_eq!(names, vec!["JND".to_string(), "P".to_string()]);
-        let p: Vec<f32> = layer.channel_data.list[1]
-            .sample_data
-            .values_as_f32()
-            .collect();
+        let p: Vec<f32> = layer.channel_data.list[1].sample_data.values_as_f32().collect();
         let left: f32 = (0..w * h).filter(|i| i % w < w / 2 - 8).map(|i| p[i]).sum();
         let right: f32 = (0..w * h).filter(|i| i % w > w / 2 + 8).map(|i| p[i]).sum();
         assert!(right > 10.0 * left.max(1e-3), "{left} {right}");

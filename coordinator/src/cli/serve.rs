@@ -96,14 +96,9 @@ impl ServeArgs {
             );
         }
         if self.tls_cert.is_none() && !self.listen.ip().is_loopback() {
-            tracing::warn!(
-                "serving without TLS on a non-loopback address: tokens travel in clear text"
-            );
+            tracing::warn!("serving without TLS on a non-loopback address: tokens travel in clear text");
         }
-        anyhow::ensure!(
-            self.lease_ttl_ms >= 50,
-            "--lease-ttl-ms must be at least 50"
-        );
+        anyhow::ensure!(self.lease_ttl_ms >= 50, "--lease-ttl-ms must be at least 50");
         let lease_ttl = Duration::from_millis(self.lease_ttl_ms);
         let heartbeat_interval =
             Duration::from_millis(self.heartbeat_ms.unwrap_or(self.lease_ttl_ms / 3));
@@ -239,11 +234,9 @@ fn rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| {
-                l.split_whitespace()
-                    .nth(1)
-                    .and_then(|v| v.parse::<f64>().ok())
-            })
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
         })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
@@ -265,10 +258,7 @@ async fn connect(url: &str) -> anyhow::Result<Channel> {
         .await?)
 }
 
-async fn register(
-    client: &mut WorkerServiceClient<Channel>,
-    name: String,
-) -> anyhow::Result<(String, u64)> {
+async fn register(client: &mut WorkerServiceClient<Channel>, name: String) -> anyhow::Result<(String, u64)> {
     let r = client
         .register(pb::RegisterRequest {
             hostname: name,
@@ -441,10 +431,7 @@ async fn bench_run(
 
 /// Time from a worker's last sign of life (it leased a task, then died: no heartbeat, no
 /// completion) until another worker holds that task.
-async fn requeue_after_death(
-    coord: &tokio::runtime::Handle,
-    ttl: Duration,
-) -> anyhow::Result<Duration> {
+async fn requeue_after_death(coord: &tokio::runtime::Handle, ttl: Duration) -> anyhow::Result<Duration> {
     let dir = tempfile::tempdir()?;
     let config = CoordinatorConfig {
         listen: "127.0.0.1:0".parse()?,
@@ -555,11 +542,7 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
         if let Some(f) = figures.iter().find(|f| f.workers == 100) {
             println!(
                 "targets at 100 workers: ≥ 5000 tasks/s ({}), p99 < 5 ms ({})",
-                if f.tasks_per_s >= 5000.0 {
-                    "met"
-                } else {
-                    "missed"
-                },
+                if f.tasks_per_s >= 5000.0 { "met" } else { "missed" },
                 if f.p99_ms < 5.0 { "met" } else { "missed" }
             );
         }

@@ -66,19 +66,13 @@ impl Store for SqliteStore {
         let mut snapshot = Snapshot::default();
         let mut stmt = self.conn.prepare("SELECT record FROM jobs ORDER BY seq")?;
         for row in stmt.query_map([], |r| r.get::<_, String>(0))? {
-            snapshot
-                .jobs
-                .push(serde_json::from_str::<JobRecord>(&row?)?);
+            snapshot.jobs.push(serde_json::from_str::<JobRecord>(&row?)?);
         }
         let mut stmt = self.conn.prepare("SELECT record FROM tasks ORDER BY seq")?;
         for row in stmt.query_map([], |r| r.get::<_, String>(0))? {
-            snapshot
-                .tasks
-                .push(serde_json::from_str::<TaskRecord>(&row?)?);
+            snapshot.tasks.push(serde_json::from_str::<TaskRecord>(&row?)?);
         }
-        let mut stmt = self
-            .conn
-            .prepare("SELECT record FROM workers ORDER BY id")?;
+        let mut stmt = self.conn.prepare("SELECT record FROM workers ORDER BY id")?;
         for row in stmt.query_map([], |r| r.get::<_, String>(0))? {
             snapshot
                 .workers

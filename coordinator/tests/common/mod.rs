@@ -34,11 +34,7 @@ pub async fn boot(config: CoordinatorConfig) -> RunningCoordinator {
 }
 
 pub async fn channel(c: &RunningCoordinator) -> Channel {
-    Channel::from_shared(c.url())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap()
+    Channel::from_shared(c.url()).unwrap().connect().await.unwrap()
 }
 
 pub async fn jobs(c: &RunningCoordinator, token: Option<&str>) -> Jobs {
@@ -107,10 +103,7 @@ pub async fn wait_state(jobs: &mut Jobs, id: &str, state: pb::JobState) -> pb::J
         if s.state == state as i32 {
             return s;
         }
-        assert!(
-            Instant::now() < deadline,
-            "job {id} never reached {state:?}: {s:?}"
-        );
+        assert!(Instant::now() < deadline, "job {id} never reached {state:?}: {s:?}");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
@@ -136,7 +129,10 @@ impl SimWorker {
             .register(pb::RegisterRequest {
                 hostname: "sim".into(),
                 threads: 1,
-                capabilities: vec![pb::TaskKind::RayTrace as i32, pb::TaskKind::Noop as i32],
+                capabilities: vec![
+                    pb::TaskKind::RayTrace as i32,
+                    pb::TaskKind::Noop as i32,
+                ],
                 ..Default::default()
             })
             .await
@@ -185,10 +181,7 @@ impl SimWorker {
                 epoch,
                 lease: Some(lease_ref(t)),
                 output_keys: t.output_keys.clone(),
-                result_json: format!(
-                    r#"{{"outputs":{:?},"pixels_traced":64,"measures":{{}}}}"#,
-                    t.output_keys
-                ),
+                result_json: format!(r#"{{"outputs":{:?},"pixels_traced":64,"measures":{{}}}}"#, t.output_keys),
                 metrics: Some(pb::TaskMetrics {
                     cpu_seconds: 0.01,
                     wall_seconds: 0.01,
