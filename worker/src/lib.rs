@@ -11,6 +11,7 @@
 
 pub mod aqm;
 pub mod daemon;
+pub mod dynamic;
 pub mod photon;
 pub mod render;
 pub mod warp;

@@ -1,0 +1,220 @@
+//! Worker-side bodies of the dynamic-mode tasks (`glimpse_common::task_dynamic::DynamicTask`),
+//! built from the photon kernels ([`crate::photon`]), the renderer and the AQM, so the daemon
+//! dispatches each task kind with one call:
+//!
+//! * `PhotonBatch` → [`trace_batch_bytes`] on the frame's posed scene; store the bytes.
+//! * `NoiseTest` → [`noise_test`] on the segment's decoded batch records ([`decode_batch`]);
+//!   report `d_aqm` and `mean_window`.
+//! * `RenderFrame` → [`render_frame`] on the window's records; store the frame.
+//!
+//! Everything is a pure function of its inputs (seeds from job seed, frame, batch), so results
+//! are identical however tasks are spread over workers.
+
+use std::sync::Arc;
+
+use glimpse_common::aqm_params::{AqmParams, Masking};
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::Frame;
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::Scene;
+
+use crate::aqm::{ImageRef, compare};
+use crate::photon::accum::{BatchRecord, FrameAccum};
+use crate::photon::reconstruct::{FrameData, MeshIndirect, VertexIrradiance};
+use crate::photon::temporal::{TemporalParams, Windows, collect_windows};
+use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, trace_batch};
+use crate::render::Renderer;
+
+/// The longer side of the noise test's images (render-spec A7, paper §5.2).
+pub const NOISE_TEST_SIDE: u32 = 256;
+
+/// Trace batch `batch` (of `photons` photons) of frame `frame` on `posed` (the scene at the
+/// frame's time) into `mesh`; the `BatchRecord` bytes to store under the task's output key.
+pub fn trace_batch_bytes(
+    posed: &Scene,
+    mesh: &LightingMesh,
+    job_seed: u64,
+    frame: u32,
+    batch: u32,
+    photons: u32,
+) -> Vec<u8> {
+    let scene = PhotonScene::build(posed);
+    let settings = PhotonSettings {
+        job_seed,
+        batch_size: photons,
+        ..Default::default()
+    };
+    trace_batch(&scene, mesh, &settings, frame, batch).to_bytes()
+}
+
+/// Decode a stored batch record.
+pub fn decode_batch(bytes: &[u8], mesh: &LightingMesh) -> Result<BatchRecord, String> {
+    BatchRecord::from_bytes(bytes, mesh.element_count()).map_err(|e| e.0)
+}
+
+/// Per-frame accumulators of `records` (frames in order; each frame's batches), keeping only
+/// batches of `parity` (`None`: all), merged in batch order.
+fn accumulate(mesh: &LightingMesh, records: &[Vec<BatchRecord>], parity: Option<u32>) -> Vec<FrameAccum> {
+    records
+        .iter()
+        .enumerate()
+        .map(|(i, recs)| {
+            let mut sorted: Vec<&BatchRecord> = recs
+                .iter()
+                .filter(|r| parity.is_none_or(|p| r.batch % 2 == p))
+                .collect();
+            sorted.sort_by_key(|r| r.batch);
+            let frame = recs.first().map_or(i as u32, |r| r.frame);
+            FrameAccum::from_batches(frame, mesh.element_count(), &sorted)
+        })
+        .collect()
+}
+
+/// Windows of local frame `k` (cap `fmax`, candidates clipped to all given frames), or `None`
+/// without temporal processing.
+fn windows_at(data: &[FrameData], k: usize, fmax: usize, temporal: bool) -> Option<Windows> {
+    if !temporal || data.is_empty() {
+        return None;
+    }
+    let nf = data.len();
+    let barriers = vec![false; nf + 1];
+    let caps = vec![fmax.max(1); nf];
+    let ranges = vec![(0, nf - 1); nf];
+    let (w, _) = collect_windows(
+        data,
+        &barriers,
+        &caps,
+        Some(&ranges),
+        k..k + 1,
+        &TemporalParams::default(),
+    );
+    Some(w)
+}
+
+fn mean_window(w: Option<&Windows>, k: usize) -> f64 {
+    match w {
+        Some(w) if w.n_elems > 0 => {
+            (0..w.n_elems).map(|t| w.len(k, t) as f64).sum::<f64>() / w.n_elems as f64
+        }
+        _ => 1.0,
+    }
+}
+
+fn reconstruct(
+    mesh: &LightingMesh,
+    accums: &[FrameAccum],
+    k: usize,
+    fmax: usize,
+    temporal: bool,
+) -> (VertexIrradiance, f64) {
+    let data: Vec<FrameData> = accums.iter().map(FrameAccum::indirect_data).collect();
+    let w = windows_at(&data, k, fmax, temporal);
+    let e = VertexIrradiance::reconstruct(mesh, &data, k, w.as_ref());
+    (e, mean_window(w.as_ref(), k))
+}
+
+fn render_with(
+    scene: &Arc<Scene>,
+    mesh: &Arc<LightingMesh>,
+    irradiance: VertexIrradiance,
+    camera: &Camera,
+    settings: &RenderSettings,
+    seed: u64,
+) -> Result<Frame, String> {
+    let renderer = Renderer::new(scene.clone())
+        .map_err(|e| e.to_string())?
+        .with_indirect(Arc::new(MeshIndirect {
+            mesh: mesh.clone(),
+            irradiance,
+        }));
+    renderer
+        .render(camera, settings, seed)
+        .map_err(|e| e.to_string())
+}
+
+/// The result of a noise test.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NoiseOutcome {
+    /// d_AQM as a fraction (0.03 = 3 %).
+    pub d_aqm: f64,
+    /// Mean temporal window (frames) at K over the mesh elements, even half.
+    pub mean_window: f64,
+}
+
+/// The even/odd noise test of a segment (A7): `records[i]` holds every batch of the
+/// segment's i-th frame, `k` is the local index of the central frame, `scene_k` the scene
+/// posed at K and `camera` K's full-size camera. Both halves go through the same temporal
+/// collection (cap = segment length), are rendered with identical seeds at 256 px on the longer
+/// side, and compared with the AQM at a proportionally reduced viewing distance and radial-only
+/// masking.
+#[allow(clippy::too_many_arguments)]
+pub fn noise_test(
+    mesh: &Arc<LightingMesh>,
+    records: &[Vec<BatchRecord>],
+    k: usize,
+    temporal: bool,
+    scene_k: &Arc<Scene>,
+    camera: &Camera,
+    settings: &RenderSettings,
+    seed: u64,
+    aqm: &AqmParams,
+) -> Result<NoiseOutcome, String> {
+    if k >= records.len() {
+        return Err(format!("central frame {k} outside the segment's {} frames", records.len()));
+    }
+    let fmax = records.len();
+    let (w_full, h_full) = (camera.width.max(1), camera.height.max(1));
+    let scale = (NOISE_TEST_SIDE as f64 / w_full.max(h_full) as f64).min(1.0);
+    let mut small = camera.clone();
+    small.width = ((w_full as f64 * scale).round() as u32).max(1);
+    small.height = ((h_full as f64 * scale).round() as u32).max(1);
+    let mut frames = Vec::with_capacity(2);
+    let mut window = 1.0;
+    for parity in [0, 1] {
+        let accums = accumulate(mesh, records, Some(parity));
+        let (e, mw) = reconstruct(mesh, &accums, k, fmax, temporal);
+        if parity == 0 {
+            window = mw;
+        }
+        frames.push(render_with(scene_k, mesh, e, &small, settings, seed)?);
+    }
+    let mut params = aqm.clone();
+    params.viewing_distance_m *= small.width as f64 / w_full as f64;
+    params.masking = Masking::RadialOnly;
+    let (w, h) = (small.width as usize, small.height as usize);
+    let report = compare(
+        &ImageRef::rgb(w, h, &frames[0].radiance),
+        &ImageRef::rgb(w, h, &frames[1].radiance),
+        None,
+        None,
+        &params,
+    )
+    .map_err(|e| e.to_string())?;
+    Ok(NoiseOutcome {
+        d_aqm: report.pct_over_1jnd / 100.0,
+        mean_window: window,
+    })
+}
+
+/// Render a final frame (A8): `records[i]` holds every batch of the i-th frame of the window
+/// around the frame (local index `k`), `fmax` its segment's length; direct lighting and
+/// specular paths from the ray tracer, indirect diffuse from the reconstructed mesh.
+#[allow(clippy::too_many_arguments)]
+pub fn render_frame(
+    mesh: &Arc<LightingMesh>,
+    records: &[Vec<BatchRecord>],
+    k: usize,
+    fmax: usize,
+    temporal: bool,
+    scene: &Arc<Scene>,
+    camera: &Camera,
+    settings: &RenderSettings,
+    seed: u64,
+) -> Result<Frame, String> {
+    if k >= records.len() {
+        return Err(format!("frame {k} outside the {} frames given", records.len()));
+    }
+    let accums = accumulate(mesh, records, None);
+    let (e, _) = reconstruct(mesh, &accums, k, fmax, temporal);
+    render_with(scene, mesh, e, camera, settings, seed)
+}
