@@ -54,7 +54,11 @@ pub fn decode_batch(bytes: &[u8], mesh: &LightingMesh) -> Result<BatchRecord, St
 
 /// Per-frame accumulators of `records` (frames in order; each frame's batches), keeping only
 /// batches of `parity` (`None`: all), merged in batch order.
-fn accumulate(mesh: &LightingMesh, records: &[Vec<BatchRecord>], parity: Option<u32>) -> Vec<FrameAccum> {
+fn accumulate(
+    mesh: &LightingMesh,
+    records: &[Vec<BatchRecord>],
+    parity: Option<u32>,
+) -> Vec<FrameAccum> {
     records
         .iter()
         .enumerate()
@@ -160,7 +164,10 @@ pub fn noise_test(
     aqm: &AqmParams,
 ) -> Result<NoiseOutcome, String> {
     if k >= records.len() {
-        return Err(format!("central frame {k} outside the segment's {} frames", records.len()));
+        return Err(format!(
+            "central frame {k} outside the segment's {} frames",
+            records.len()
+        ));
     }
     let fmax = records.len();
     let (w_full, h_full) = (camera.width.max(1), camera.height.max(1));
@@ -212,9 +219,192 @@ pub fn render_frame(
     seed: u64,
 ) -> Result<Frame, String> {
     if k >= records.len() {
-        return Err(format!("frame {k} outside the {} frames given", records.len()));
+        return Err(format!(
+            "frame {k} outside the {} frames given",
+            records.len()
+        ));
     }
     let accums = accumulate(mesh, records, None);
     let (e, _) = reconstruct(mesh, &accums, k, fmax, temporal);
     render_with(scene, mesh, e, camera, settings, seed)
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::{DVec3, Vec3};
+    use glimpse_common::scene::{Material, PunctualLight};
+
+    use super::*;
+    use crate::photon::MeshParams;
+    use crate::render::scenes::{SceneBuilder, quad, sphere};
+
+    /// A 2 m room (white walls, a red left wall), a point light under the ceiling and a
+    /// ball moving along x with the frame.
+    fn room(frame: u32) -> Scene {
+        let mut b = SceneBuilder::new();
+        let white = b.material(Material {
+            base_color: [0.7, 0.7, 0.7],
+            ..Default::default()
+        });
+        let red = b.material(Material {
+            base_color: [0.8, 0.1, 0.1],
+            ..Default::default()
+        });
+        let blue = b.material(Material {
+            base_color: [0.1, 0.2, 0.8],
+            ..Default::default()
+        });
+        b.mesh("floor", white, quad(Vec3::ZERO, Vec3::X, Vec3::NEG_Z));
+        b.mesh(
+            "ceiling",
+            white,
+            quad(Vec3::new(0.0, 2.0, 0.0), Vec3::X, Vec3::Z),
+        );
+        b.mesh(
+            "back",
+            white,
+            quad(Vec3::new(0.0, 1.0, -1.0), Vec3::X, Vec3::Y),
+        );
+        b.mesh(
+            "left",
+            red,
+            quad(Vec3::new(-1.0, 1.0, 0.0), Vec3::NEG_Z, Vec3::Y),
+        );
+        b.mesh(
+            "right",
+            white,
+            quad(Vec3::new(1.0, 1.0, 0.0), Vec3::Y, Vec3::NEG_Z),
+        );
+        let x = -0.4 + 0.1 * frame as f32;
+        b.mesh("ball", blue, sphere(Vec3::new(x, 0.3, -0.2), 0.3, 8, 6));
+        b.light(PunctualLight::Point {
+            position: Vec3::new(0.0, 1.8, 0.0),
+            intensity: [4.0, 4.0, 4.0],
+            range: None,
+        });
+        b.build()
+    }
+
+    fn camera() -> Camera {
+        Camera::look_at(
+            DVec3::new(0.0, 1.0, 2.9),
+            DVec3::new(0.0, 0.8, 0.0),
+            DVec3::Y,
+            60.0,
+            48,
+            36,
+        )
+        .unwrap()
+    }
+
+    fn mesh() -> Arc<LightingMesh> {
+        Arc::new(LightingMesh::build(
+            &room(0),
+            &MeshParams {
+                target_elements: 1500,
+                ..Default::default()
+            },
+        ))
+    }
+
+    fn records(mesh: &LightingMesh, frames: u32, batches: u32) -> Vec<Vec<BatchRecord>> {
+        (0..frames)
+            .map(|f| {
+                let scene = room(f);
+                (0..batches)
+                    .map(|b| {
+                        decode_batch(&trace_batch_bytes(&scene, mesh, 7, f, b, 10), mesh).unwrap()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn batches_are_deterministic_and_decode() {
+        let mesh = mesh();
+        let scene = room(1);
+        let a = trace_batch_bytes(&scene, &mesh, 7, 1, 3, 300);
+        assert_eq!(a, trace_batch_bytes(&scene, &mesh, 7, 1, 3, 300));
+        assert_ne!(a, trace_batch_bytes(&scene, &mesh, 7, 1, 4, 300));
+        let rec = decode_batch(&a, &mesh).unwrap();
+        assert_eq!((rec.frame, rec.batch, rec.photons), (1, 3, 300));
+        assert!(!rec.indirect.is_empty());
+    }
+
+    #[test]
+    fn noise_test_falls_as_photons_double_and_frames_render() {
+        let mesh = mesh();
+        let all = records(&mesh, 5, 64);
+        let scene_k = Arc::new(room(2));
+        let settings = RenderSettings::default();
+        let aqm = AqmParams::default();
+        let mut ds = Vec::new();
+        for n in [2usize, 8, 64] {
+            let recs: Vec<Vec<BatchRecord>> = all.iter().map(|r| r[..n].to_vec()).collect();
+            let out = noise_test(
+                &mesh,
+                &recs,
+                2,
+                true,
+                &scene_k,
+                &camera(),
+                &settings,
+                3,
+                &aqm,
+            )
+            .unwrap();
+            let again = noise_test(
+                &mesh,
+                &recs,
+                2,
+                true,
+                &scene_k,
+                &camera(),
+                &settings,
+                3,
+                &aqm,
+            )
+            .unwrap();
+            assert_eq!(out, again, "noise test not deterministic");
+            assert!(out.d_aqm.is_finite() && (0.0..=1.0).contains(&out.d_aqm));
+            assert!(out.mean_window >= 1.0);
+            ds.push(out.d_aqm);
+        }
+        assert!(
+            ds[0] > 0.0,
+            "no visible noise with 2 batches of 10 photons: {ds:?}"
+        );
+        eprintln!("d_AQM at 20, 80, 640 photons per frame: {ds:?}");
+        assert!(ds[2] < ds[0], "d_AQM did not fall with 32× photons: {ds:?}");
+        assert!(
+            ds[2] <= ds[1] && ds[1] <= ds[0],
+            "d_AQM not monotone: {ds:?}"
+        );
+
+        let frame =
+            render_frame(&mesh, &all, 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+        assert_eq!(frame.radiance.len(), 48 * 36);
+        assert!(frame.radiance.iter().flatten().all(|v| v.is_finite()));
+        let lit = frame
+            .radiance
+            .iter()
+            .filter(|p| p[0] + p[1] + p[2] > 0.0)
+            .count();
+        assert!(lit > 48 * 36 / 2, "only {lit} lit pixels");
+        let again =
+            render_frame(&mesh, &all, 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+        assert_eq!(frame.radiance, again.radiance);
+        // Indirect light adds energy over a render with no photons.
+        let none: Vec<Vec<BatchRecord>> = all.iter().map(|_| Vec::new()).collect();
+        let dark =
+            render_frame(&mesh, &none, 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+        let sum = |f: &Frame| f.radiance.iter().flatten().map(|&v| v as f64).sum::<f64>();
+        assert!(
+            sum(&frame) > sum(&dark) * 1.05,
+            "{} vs {}",
+            sum(&frame),
+            sum(&dark)
+        );
+    }
 }
