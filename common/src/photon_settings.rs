@@ -84,13 +84,13 @@ impl PhotonSettings {
                 format!("expected 1..=1000 frames, got {}", self.max_window_frames),
             ));
         }
-        if let Some(size) = self.element_size {
-            if !(size.is_finite() && size > 0.0) {
-                return Err(err(
-                    "element_size",
-                    format!("expected a positive length, got {size}"),
-                ));
-            }
+        if let Some(size) = self.element_size
+            && !(size.is_finite() && size > 0.0)
+        {
+            return Err(err(
+                "element_size",
+                format!("expected a positive length, got {size}"),
+            ));
         }
         if self.batch_size == 0 || self.batch_size > u32::MAX as u64 {
             return Err(err(

@@ -172,7 +172,7 @@ pub fn noise_test(
     let fmax = records.len();
     let (w_full, h_full) = (camera.width.max(1), camera.height.max(1));
     let scale = (NOISE_TEST_SIDE as f64 / w_full.max(h_full) as f64).min(1.0);
-    let mut small = camera.clone();
+    let mut small = *camera;
     small.width = ((w_full as f64 * scale).round() as u32).max(1);
     small.height = ((h_full as f64 * scale).round() as u32).max(1);
     let mut frames = Vec::with_capacity(2);

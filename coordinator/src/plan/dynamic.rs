@@ -237,22 +237,22 @@ impl DynamicPlan {
             *c += 1;
         }
         match state.phase {
-            Phase::Initial => {
-                if (0..state.frames).all(|f| state.frame_ready(f, state.initial_batches)) {
-                    state.phase = Phase::Segmenting;
-                    step.new_tasks.push(NewTask {
-                        kind: TaskKind::Reconstruct,
-                        stage: "segments".into(),
-                        params: TaskParams::Dynamic(DynamicTask::Segment {
-                            frames: state.frames,
-                            batches: state.initial_batches,
-                            max_len: state.max_window,
-                        }),
-                        input_keys: state.input_batches(0..state.frames),
-                        output_keys: Vec::new(),
-                        priority_offset: 10,
-                    });
-                }
+            Phase::Initial
+                if (0..state.frames).all(|f| state.frame_ready(f, state.initial_batches)) =>
+            {
+                state.phase = Phase::Segmenting;
+                step.new_tasks.push(NewTask {
+                    kind: TaskKind::Reconstruct,
+                    stage: "segments".into(),
+                    params: TaskParams::Dynamic(DynamicTask::Segment {
+                        frames: state.frames,
+                        batches: state.initial_batches,
+                        max_len: state.max_window,
+                    }),
+                    input_keys: state.input_batches(0..state.frames),
+                    output_keys: Vec::new(),
+                    priority_offset: 10,
+                });
             }
             Phase::Budget => {
                 if let Some(i) = state.segment_of(frame) {
@@ -704,7 +704,7 @@ mod tests {
             for t in &step.new_tasks {
                 out.issued.push(serde_json::to_string(&t.params).unwrap());
             }
-            queue.extend(step.new_tasks.drain(..));
+            queue.append(&mut step.new_tasks);
             out.decisions
                 .extend(step.decisions.drain(..).map(|d| d.message));
             out.frames_done.append(&mut step.frames_done);
