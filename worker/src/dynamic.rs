@@ -3,6 +3,7 @@
 //! dispatches each task kind with one call:
 //!
 //! * `PhotonBatch` → [`trace_batch_bytes`] on the frame's posed scene; store the bytes.
+//! * `Segment` → [`segment`] on every frame's initial batch records; report its measures.
 //! * `NoiseTest` → [`noise_test`] on the segment's decoded batch records ([`decode_batch`]);
 //!   report `d_aqm` and `mean_window`.
 //! * `RenderFrame` → [`render_frame`] on the window's records; store the frame.
@@ -134,6 +135,45 @@ fn render_with(
     renderer
         .render(camera, settings, seed)
         .map_err(|e| e.to_string())
+}
+
+/// The `Segment` task (A6): segments frames 0..F from their initial photons (`records[f]`:
+/// frame f's batches), cutting at `barrier_before[f]` (from [`crate::photon::temporal::barriers`];
+/// may be empty), with segments at most `max_len` frames. A `static_scene` (no animation, the
+/// daemon knows from the scene) is one segment. Returns the task's `TaskOutcome::measures`:
+/// `segments`, `seg_len.<i>`, `static`.
+pub fn segment(
+    mesh: &LightingMesh,
+    records: &[Vec<BatchRecord>],
+    barrier_before: &[bool],
+    static_scene: bool,
+    max_len: u32,
+) -> std::collections::BTreeMap<String, f64> {
+    use glimpse_common::task_dynamic::{MEASURE_SEG_LEN, MEASURE_SEGMENTS, MEASURE_STATIC};
+    let nf = records.len();
+    let lens: Vec<usize> = if static_scene || nf <= 1 {
+        vec![nf.max(1)]
+    } else {
+        let accums = accumulate(mesh, records, None);
+        let data: Vec<FrameData> = accums.iter().map(FrameAccum::indirect_data).collect();
+        let mut barriers = barrier_before.to_vec();
+        barriers.resize(nf + 1, false);
+        let mut sp = crate::photon::temporal::SegmentParams::default();
+        sp.max_len = (max_len as usize).max(1);
+        sp.initial_len = sp.initial_len.min(sp.max_len);
+        sp.min_len = sp.min_len.min(sp.initial_len);
+        crate::photon::temporal::segment_frames(&data, &barriers, &TemporalParams::default(), &sp)
+            .iter()
+            .map(|s| s.len)
+            .collect()
+    };
+    let mut m = std::collections::BTreeMap::new();
+    m.insert(MEASURE_SEGMENTS.to_string(), lens.len() as f64);
+    for (i, l) in lens.iter().enumerate() {
+        m.insert(format!("{MEASURE_SEG_LEN}.{i}"), *l as f64);
+    }
+    m.insert(MEASURE_STATIC.to_string(), static_scene as u8 as f64);
+    m
 }
 
 /// The result of a noise test.
@@ -318,6 +358,33 @@ mod tests {
                     .collect()
             })
             .collect()
+    }
+
+    #[test]
+    fn segmentation_covers_every_frame() {
+        let mesh = mesh();
+        let recs = records(&mesh, 12, 2);
+        let m = segment(&mesh, &recs, &[], false, 45);
+        let n = m["segments"] as usize;
+        let total: f64 = (0..n).map(|i| m[&format!("seg_len.{i}")]).sum();
+        assert_eq!(total, 12.0);
+        assert_eq!(m, segment(&mesh, &recs, &[], false, 45));
+        let m = segment(&mesh, &recs, &[], true, 45);
+        assert_eq!(
+            (m["segments"], m["seg_len.0"], m["static"]),
+            (1.0, 12.0, 1.0)
+        );
+        // A barrier always cuts.
+        let mut barriers = vec![false; 13];
+        barriers[5] = true;
+        let m = segment(&mesh, &recs, &barriers, false, 45);
+        let mut start = 0.0;
+        let mut starts = Vec::new();
+        for i in 0..m["segments"] as usize {
+            starts.push(start);
+            start += m[&format!("seg_len.{i}")];
+        }
+        assert!(starts.contains(&5.0), "{starts:?}");
     }
 
     #[test]
