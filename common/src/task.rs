@@ -59,6 +59,8 @@ pub enum TaskParams {
         neighbour_keys: Vec<String>,
         output_key: String,
     },
+    /// A dynamic-mode task (photon batch, segmentation, noise test, frame render).
+    Dynamic(crate::task_dynamic::DynamicTask),
 }
 
 /// Names of the [`TaskOutcome::measures`] the walkthrough tasks report.

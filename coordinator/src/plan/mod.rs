@@ -7,6 +7,7 @@
 //! Plans are pure: they read the job and the completed task and return a [`PlanStep`]; state
 //! they need across steps lives in `JobRecord::plan_state` (JSON), which the step replaces.
 
+mod dynamic;
 mod full;
 mod noop;
 mod walkthrough;
@@ -16,6 +17,7 @@ use std::sync::Arc;
 
 use glimpse_common::task::{TaskOutcome, TaskParams};
 
+pub use dynamic::{DynamicPlan, DynamicState};
 pub use full::{FullPlan, frame_in_cache};
 pub use noop::NoopPlan;
 pub use walkthrough::{WalkState, WalkthroughPlan};
@@ -85,6 +87,7 @@ pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
     match mode {
         "noop" => Arc::new(NoopPlan),
         "walkthrough" => Arc::new(WalkthroughPlan),
+        // The dynamic plan's tasks are not dispatched by workers yet: dynamic jobs run `full`.
         _ => Arc::new(FullPlan),
     }
 }
