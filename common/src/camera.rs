@@ -84,7 +84,10 @@ impl Camera {
     /// Checks the fields: finite, fov in (0, 180), size within limits.
     pub fn validate(&self) -> Result<()> {
         if !self.position.is_finite() || !self.rotation.is_finite() {
-            return Err(Error::invalid("camera", "position and rotation must be finite"));
+            return Err(Error::invalid(
+                "camera",
+                "position and rotation must be finite",
+            ));
         }
         if !(self.yfov_deg.is_finite() && self.yfov_deg > 0.0 && self.yfov_deg < 180.0) {
             return Err(Error::invalid(

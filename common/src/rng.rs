@@ -11,9 +11,9 @@ pub fn splitmix64(mut x: u64) -> u64 {
 
 /// Derive one seed from several integers (order matters).
 pub fn derive_seed(parts: &[u64]) -> u64 {
-    parts
-        .iter()
-        .fold(0x853C_49E6_748F_EA9B, |acc, &p| splitmix64(acc ^ splitmix64(p)))
+    parts.iter().fold(0x853C_49E6_748F_EA9B, |acc, &p| {
+        splitmix64(acc ^ splitmix64(p))
+    })
 }
 
 /// PCG32 (XSH RR), O'Neill 2014.

@@ -115,7 +115,7 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         }
     }
     let mut warnings = Vec::new();
-    if mode == "walkthrough" || mode == "dynamic" {
+    if mode == "dynamic" {
         warnings.push(format!(
             "mode `{mode}`: its plan is not built yet; every frame is fully ray traced (`full`)"
         ));
@@ -161,7 +161,7 @@ pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> 
     }
     let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
     let scene =
-        glimpse_common::scene::load(&spec.scene, &Default::default()).map_err(from_common)?;
+        glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?;
     spec.validate_for_scene(&scene).map_err(from_common)?;
     summary.warnings.extend(spec.warnings_for_scene(&scene));
     summary.frame_keys = (0..spec.frames)

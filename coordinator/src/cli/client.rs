@@ -642,6 +642,19 @@ fn local_layout(workers: Option<usize>, threads: Option<usize>, cores: usize) ->
     (workers, threads)
 }
 
+/// The worker command: `glimpse-worker` next to the running executable, else this executable's
+/// hidden `worker` subcommand (so `cargo run --bin glimpse -- run …` needs no second binary).
+fn worker_command() -> (PathBuf, Vec<&'static str>) {
+    let binary = worker_binary();
+    if binary.is_file() {
+        return (binary, Vec::new());
+    }
+    match std::env::current_exe() {
+        Ok(exe) if exe.file_stem().is_some_and(|s| s == "glimpse") => (exe, vec!["worker"]),
+        _ => (binary, Vec::new()),
+    }
+}
+
 /// `glimpse-worker` next to the running executable, else from `PATH`.
 fn worker_binary() -> PathBuf {
     if let Ok(exe) = std::env::current_exe()
@@ -675,7 +688,7 @@ fn spawn_workers(
     logs: &Path,
     token: &Secret,
 ) -> anyhow::Result<Vec<LocalWorker>> {
-    let binary = worker_binary();
+    let (binary, prefix) = worker_command();
     std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
     let mut workers = Vec::with_capacity(count);
     for index in 0..count {
@@ -683,6 +696,7 @@ fn spawn_workers(
         let log = std::fs::File::create(&log_path)
             .with_context(|| format!("creating {}", log_path.display()))?;
         let child = tokio::process::Command::new(&binary)
+            .args(&prefix)
             .arg("--coordinator")
             .arg(url)
             .arg("--cache")

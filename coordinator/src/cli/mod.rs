@@ -51,9 +51,21 @@ pub enum Command {
     Cancel(client::CancelArgs),
     /// List the workers a coordinator knows.
     Workers(client::WorkersArgs),
+    /// Run a worker (the same as `glimpse-worker …`; `glimpse run` uses it when the separate
+    /// binary is not built).
+    #[command(hide = true)]
+    Worker {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
 }
 
 pub fn run(cli: Cli) -> ExitCode {
+    if let Command::Worker { args } = cli.command {
+        // The worker sets up its own logging.
+        let argv = std::iter::once(std::ffi::OsString::from("glimpse-worker")).chain(args);
+        return glimpse_worker::daemon::main_from(argv);
+    }
     logging::init(cli.log_format);
     let result = match cli.command {
         Command::Render(args) => render::run(args),
@@ -67,6 +79,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Status(args) => client::status(args),
         Command::Cancel(args) => client::cancel(args),
         Command::Workers(args) => client::workers(args),
+        Command::Worker { .. } => unreachable!("handled above"),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

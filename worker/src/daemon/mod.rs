@@ -137,7 +137,17 @@ impl WorkerArgs {
 
 /// Entry point of `glimpse-worker`.
 pub fn main() -> ExitCode {
-    let args = WorkerArgs::parse();
+    main_from(std::env::args_os())
+}
+
+/// The worker with the given command line (the first item is the program name); also run by
+/// `glimpse worker …`, so a local run needs only the `glimpse` binary.
+pub fn main_from<I, T>(args: I) -> ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let args = WorkerArgs::parse_from(args);
     init_logging(args.log_format);
     let config = match args.into_config() {
         Ok(config) => config,

@@ -245,7 +245,14 @@ impl Daemon {
             let request = pb::RegisterRequest {
                 hostname: self.config.hostname.clone(),
                 threads: self.executor.threads() as u32,
-                capabilities: vec![pb::TaskKind::RayTrace as i32, pb::TaskKind::Noop as i32],
+                // The kinds `Executor::run` dispatches (walkthrough evaluation is an AQM task,
+                // assembly and antialiasing are composite tasks).
+                capabilities: vec![
+                    pb::TaskKind::RayTrace as i32,
+                    pb::TaskKind::Aqm as i32,
+                    pb::TaskKind::Composite as i32,
+                    pb::TaskKind::Noop as i32,
+                ],
                 cache_dir: self.config.cache_dir.display().to_string(),
                 version: env!("CARGO_PKG_VERSION").to_string(),
                 previous_worker_id: previous.clone(),
