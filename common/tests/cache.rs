@@ -36,7 +36,7 @@ fn awkward_frame(width: u32, height: u32, seed: u64) -> Frame {
     ];
     for i in 0..f.pixel_count() {
         let mut v = || {
-            if rng.next_u32() % 17 == 0 {
+            if rng.next_u32().is_multiple_of(17) {
                 specials[rng.next_u32() as usize % specials.len()]
             } else {
                 f32::from_bits(rng.next_u32() & 0x7f7f_ffff) // any finite positive
@@ -391,7 +391,8 @@ fn blobs_round_trip_and_damaged_blobs_are_misses() {
     }
     let path = cache.blob_path_of(&k);
     let good = std::fs::read(&path).unwrap();
-    let damages: Vec<Box<dyn Fn(&mut Vec<u8>)>> = vec![
+    type Damage = Box<dyn Fn(&mut Vec<u8>)>;
+    let damages: Vec<Damage> = vec![
         Box::new(|b| b.truncate(b.len() - 1)),
         Box::new(|b| b.truncate(10)),
         Box::new(|b| {
