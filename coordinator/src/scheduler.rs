@@ -581,6 +581,22 @@ impl Scheduler {
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))
     }
 
+    /// The job's plan report (`Plan::report`) and its mode.
+    pub fn job_report(&self, job_id: &str) -> Result<(String, serde_json::Value), SchedError> {
+        let st = self.lock();
+        let job = st
+            .jobs
+            .get(job_id)
+            .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))?;
+        let ctx = JobContext {
+            job: &job.record,
+            summary: &job.summary,
+            cache_dir: &self.policy.cache_dir,
+            open_tasks: job.open_tasks,
+        };
+        Ok((job.plan.name().to_string(), job.plan.report(&ctx)))
+    }
+
     /// Every task of a job (finished ones included), in creation order: for reports such as
     /// `glimpse run`'s `report.json`. Empty for an unknown job.
     pub fn job_tasks(&self, job_id: &str) -> Vec<TaskRecord> {

@@ -422,6 +422,19 @@ impl JobService for JobApi {
         Ok(Response::new(convert::job_status(&view)))
     }
 
+    async fn get_job_report(
+        &self,
+        request: Request<pb::GetJobReportRequest>,
+    ) -> Result<Response<pb::JobReport>, Status> {
+        let job_id = request.into_inner().job_id;
+        let (mode, report) = self.sched.job_report(&job_id)?;
+        Ok(Response::new(pb::JobReport {
+            job_id,
+            mode,
+            report_json: report.to_string(),
+        }))
+    }
+
     async fn list_jobs(
         &self,
         request: Request<pb::ListJobsRequest>,

@@ -116,7 +116,7 @@ async fn malformed_jobs_are_invalid_argument_naming_the_field() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_same_idempotency_key_returns_the_same_job() {
+async fn the_same_idempotency_key_returns_the_same_job_and_its_report() {
     let tmp = tempfile::tempdir().unwrap();
     let coordinator = Coordinator::start(
         CoordinatorOptions::in_dir(tmp.path()),
@@ -151,6 +151,31 @@ async fn the_same_idempotency_key_returns_the_same_job() {
         .into_inner()
         .jobs;
     assert_eq!(jobs.len(), 2);
+
+    // The plan report: the noop plan has none; an unknown job is NOT_FOUND naming it.
+    let report = client
+        .get_job_report(pb::GetJobReportRequest {
+            job_id: first.job_id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (report.mode.as_str(), report.report_json.as_str()),
+        ("noop", "null")
+    );
+    let missing = client
+        .get_job_report(pb::GetJobReportRequest {
+            job_id: "job-nope".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::NotFound);
+    assert!(
+        missing.message().contains("job-nope"),
+        "{}",
+        missing.message()
+    );
 
     // `glimpse submit --idempotency-key` prints the same id.
     let path = tmp.path().join("noop.toml");

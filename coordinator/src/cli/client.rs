@@ -98,10 +98,19 @@ pub struct SubmitArgs {
 }
 
 /// A submission read from a job file: its text and the absolute directory it lives in.
-struct JobFile {
-    toml: String,
-    base_dir: PathBuf,
-    name: String,
+#[derive(Clone, Debug)]
+pub struct JobFile {
+    pub toml: String,
+    /// Relative scene paths resolve against this directory.
+    pub base_dir: PathBuf,
+    /// The job's name (the file stem).
+    pub name: String,
+}
+
+impl JobFile {
+    pub fn read(path: &Path) -> anyhow::Result<JobFile> {
+        read_job_file(path)
+    }
 }
 
 fn read_job_file(path: &Path) -> anyhow::Result<JobFile> {
@@ -179,7 +188,7 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
             eprintln!("(an existing job: the idempotency key was used before)");
         }
         if args.watch {
-            let status = watch_job(&mut client, &response.job_id, 0).await?;
+            let status = watch_job(&mut client, &response.job_id, 0, false).await?;
             ensure_succeeded(&status)?;
         }
         Ok(())
@@ -204,7 +213,7 @@ pub struct WatchArgs {
 pub fn watch(args: WatchArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let mut client = args.connect.client()?;
-        let status = watch_job(&mut client, &args.job, args.backlog).await?;
+        let status = watch_job(&mut client, &args.job, args.backlog, false).await?;
         ensure_succeeded(&status)
     })
 }
@@ -245,25 +254,35 @@ fn is_terminal_state(state: i32) -> bool {
 
 /// Progress bars per stage plus the log stream, on stderr.
 struct ProgressView {
+    /// Neither bars nor lines (a benchmark runs many jobs).
+    quiet: bool,
     multi: MultiProgress,
     bars: HashMap<String, ProgressBar>,
     style: ProgressStyle,
 }
 
 impl ProgressView {
-    fn new() -> ProgressView {
+    fn new(quiet: bool) -> ProgressView {
         let style =
             ProgressStyle::with_template("{prefix:>12} [{bar:32}] {pos}/{len} {msg} ({elapsed})")
                 .expect("valid template")
                 .progress_chars("=> ");
+        let multi = MultiProgress::new();
+        if quiet {
+            multi.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
         ProgressView {
-            multi: MultiProgress::new(),
+            quiet,
+            multi,
             bars: HashMap::new(),
             style,
         }
     }
 
     fn line(&self, text: &str) {
+        if self.quiet {
+            return;
+        }
         if self.multi.is_hidden() {
             eprintln!("{text}");
         } else {
@@ -334,8 +353,9 @@ async fn watch_job(
     client: &mut JobClient,
     job_id: &str,
     backlog: u32,
+    quiet: bool,
 ) -> anyhow::Result<pb::JobStatus> {
-    let mut view = ProgressView::new();
+    let mut view = ProgressView::new(quiet);
     let mut last_sequence = 0u64;
     let mut reconnects = 0u32;
     let mut last: Option<pb::JobStatus> = None;
@@ -776,8 +796,7 @@ fn dead_worker(workers: &mut [LocalWorker], logs: &Path) -> Option<String> {
 }
 
 pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
-    let wall = Instant::now();
-    let job = read_job_file(&args.job)?;
+    let job = JobFile::read(&args.job)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("glimpse-out").join(if job.name.is_empty() {
             "job"
@@ -785,26 +804,79 @@ pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
             &job.name
         })
     });
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let out = std::fs::canonicalize(&out)?;
-    let cache = args.cache.clone().unwrap_or_else(|| out.join("cache"));
+    let run = run_job_locally(
+        &job,
+        &LocalRunOptions {
+            out,
+            cache: args.cache.clone(),
+            workers: args.workers,
+            threads_per_worker: args.threads_per_worker,
+            quiet: false,
+        },
+    )?;
+    eprintln!(
+        "{} frames in {}; report {}",
+        run.frame_exrs.len(),
+        run.report_path.with_file_name("frames").display(),
+        run.report_path.display()
+    );
+    Ok(())
+}
+
+/// How [`run_job_locally`] lays out its farm and output.
+#[derive(Clone, Debug)]
+pub struct LocalRunOptions {
+    /// Output directory: frames/, report.json, plots, the journal (state.db), logs/.
+    pub out: PathBuf,
+    /// Frame cache (default: OUT/cache).
+    pub cache: Option<PathBuf>,
+    pub workers: Option<usize>,
+    pub threads_per_worker: Option<usize>,
+    /// No progress on stderr (benchmarks running many configurations).
+    pub quiet: bool,
+}
+
+/// A finished local run.
+#[derive(Clone, Debug)]
+pub struct LocalRun {
+    /// `report.json` as written.
+    pub report: serde_json::Value,
+    pub report_path: PathBuf,
+    /// The exported frames, in frame order.
+    pub frame_exrs: Vec<PathBuf>,
+    pub wall_seconds: f64,
+    /// Σ worker CPU seconds over the job's tasks.
+    pub cpu_seconds: f64,
+}
+
+/// Run one job on this machine: an embedded coordinator, local worker processes, the frames
+/// exported to `OUT/frames`, `OUT/report.json` (with the plan's own section under `"plan"`)
+/// and the mode's plots. Used by `glimpse run` and the trade-off benchmarks.
+pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<LocalRun> {
+    let wall = Instant::now();
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let out = std::fs::canonicalize(out)?;
+    let cache = opts.cache.clone().unwrap_or_else(|| out.join("cache"));
     std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
-    let (worker_count, threads) = local_layout(args.workers, args.threads_per_worker, cores);
+    let (worker_count, threads) = local_layout(opts.workers, opts.threads_per_worker, cores);
     // Frames the cache already holds (a re-run), decided before submission.
-    let provenance = embedded::frames_already_cached(&job, &cache)?;
+    let provenance = embedded::frames_already_cached(job, &cache)?;
 
     runtime()?.block_on(async {
         let worker_token = Secret::new(fresh_key() + &fresh_key());
         let coordinator =
             embedded::start(&out.join("state.db"), &cache, worker_token.clone()).await?;
         let url = coordinator.url();
-        eprintln!(
-            "coordinator at {url}; {worker_count} local worker(s) × {threads} thread(s); output in {}",
-            out.display()
-        );
+        if !opts.quiet {
+            eprintln!(
+                "coordinator at {url}; {worker_count} local worker(s) × {threads} thread(s); output in {}",
+                out.display()
+            );
+        }
         let logs = out.join("logs");
         let mut workers =
             spawn_workers(worker_count, threads, &url, &cache, &logs, &worker_token)?;
@@ -832,18 +904,25 @@ pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
                     .map_err(|s| rpc_error("cancel leftover job", s))?;
             }
             // A new job every run: frames already in the cache are not traced again.
-            let submitted = submit_job(&mut client, &job, None, None).await?;
+            let submitted = submit_job(&mut client, job, None, None).await?;
             let job_id = submitted.job_id.clone();
             let status = tokio::select! {
-                s = watch_job(&mut client, &job_id, 0) => s?,
+                s = watch_job(&mut client, &job_id, 0, opts.quiet) => s?,
                 dead = wait_for_dead_worker(&mut workers, &logs) => bail!(dead),
             };
-            anyhow::Ok(status)
+            let plan_report = client
+                .get_job_report(pb::GetJobReportRequest {
+                    job_id: job_id.clone(),
+                })
+                .await
+                .map_err(|s| rpc_error("get job report", s))?
+                .into_inner();
+            anyhow::Ok((status, plan_report))
         }
         .await;
         stop_workers(&mut workers, Duration::from_secs(15)).await;
-        let status = match result {
-            Ok(status) => status,
+        let (status, plan_report) = match result {
+            Ok(done) => done,
             Err(err) => {
                 let _ = coordinator.shutdown().await;
                 return Err(err);
@@ -853,8 +932,11 @@ pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
         coordinator.shutdown().await?;
         ensure_succeeded(&status)?;
         let frames = export_frames(&status, &cache, &out)?;
-        let report = build_report(ReportInput {
-            job_file: &args.job,
+        let plan: serde_json::Value = serde_json::from_str(&plan_report.report_json)
+            .context("the coordinator's job report is not JSON")?;
+        let plots = crate::report::write_plots(&plan_report.mode, &plan, &out)?;
+        let mut report = build_report(ReportInput {
+            job_file: &job.base_dir.join(format!("{}.toml", job.name)),
             status: &status,
             frames: &frames,
             cached_before: &provenance,
@@ -863,16 +945,28 @@ pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
             threads,
             wall_seconds: wall.elapsed().as_secs_f64(),
         });
+        report["plan"] = plan;
+        report["plots"] = plots
+            .iter()
+            .map(|p| {
+                p.strip_prefix(&out)
+                    .unwrap_or(p)
+                    .display()
+                    .to_string()
+                    .into()
+            })
+            .collect::<Vec<serde_json::Value>>()
+            .into();
         let report_path = out.join("report.json");
         std::fs::write(&report_path, serde_json::to_string_pretty(&report)? + "\n")
             .with_context(|| format!("writing {}", report_path.display()))?;
-        eprintln!(
-            "{} frames in {}; report {}",
-            frames.len(),
-            out.join("frames").display(),
-            report_path.display()
-        );
-        Ok(())
+        Ok(LocalRun {
+            cpu_seconds: tasks.iter().map(|t| t.cpu_seconds).sum(),
+            report,
+            report_path,
+            frame_exrs: frames.into_iter().map(|f| f.exr).collect(),
+            wall_seconds: wall.elapsed().as_secs_f64(),
+        })
     })
 }
 

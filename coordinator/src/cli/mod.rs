@@ -6,6 +6,8 @@ use clap::{Parser, Subcommand};
 
 pub mod aqm;
 pub mod bench;
+pub mod bench_dynamic;
+pub mod bench_walkthrough;
 pub mod client;
 pub mod example;
 pub mod logging;

@@ -472,6 +472,13 @@ impl Plan for DynamicPlan {
         "dynamic"
     }
 
+    fn report(&self, ctx: &JobContext<'_>) -> serde_json::Value {
+        match Self::load(ctx) {
+            Ok(state) => report::plan_report(&state),
+            Err(_) => serde_json::Value::Null,
+        }
+    }
+
     fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep {
         let settings = match photon_settings(&ctx.summary.canonical) {
             Ok(s) => s,
@@ -564,6 +571,8 @@ impl Plan for DynamicPlan {
         step
     }
 }
+
+pub mod report;
 
 #[cfg(test)]
 mod tests {

@@ -80,6 +80,11 @@ pub trait Plan: Send + Sync {
     fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep;
     /// What follows from one accepted task result.
     fn on_task_complete(&self, ctx: &JobContext<'_>, done: &CompletedTask<'_>) -> PlanStep;
+    /// The mode's section of `report.json`, built from `ctx.job.plan_state` (Null when the mode
+    /// has none). Served by `GetJobReport`.
+    fn report(&self, _ctx: &JobContext<'_>) -> serde_json::Value {
+        serde_json::Value::Null
+    }
 }
 
 /// The plan for a job's mode. Modes whose plans are not built yet run `full`.

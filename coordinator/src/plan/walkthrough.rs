@@ -681,7 +681,15 @@ impl Plan for WalkthroughPlan {
         let step = state.on_complete(&done.params, &done.outcome, &cached);
         with_state(step, &state)
     }
+
+    fn report(&self, ctx: &JobContext<'_>) -> serde_json::Value {
+        match serde_json::from_str::<WalkState>(&ctx.job.plan_state) {
+            Ok(state) => report::plan_report(&state),
+            Err(_) => serde_json::Value::Null,
+        }
+    }
 }
 
+pub mod report;
 #[cfg(test)]
 mod tests;
