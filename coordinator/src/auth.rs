@@ -2,44 +2,10 @@
 //! as `authorization: Bearer <token>` metadata, checked by a tonic interceptor in constant
 //! time. Tokens are held in [`Secret`], whose `Debug` never prints them.
 
-use std::fmt;
-use std::sync::Arc;
-
 use tonic::{Request, Status};
 
-/// A credential. `Debug` and `Display` print `Secret(***)`, so configs can be logged.
-#[derive(Clone, PartialEq, Eq)]
-pub struct Secret(Arc<str>);
-
-impl Secret {
-    pub fn new(value: impl Into<String>) -> Self {
-        Secret(Arc::from(value.into()))
-    }
-    /// The token text (for building an `authorization` header; never log it).
-    pub fn expose(&self) -> &str {
-        &self.0
-    }
-    /// Reads a token file, trimming whitespace; an empty file is an error.
-    pub fn from_file(path: &std::path::Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("token file {}: {e}", path.display()))?;
-        let token = text.trim();
-        anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
-        Ok(Secret::new(token))
-    }
-}
-
-impl fmt::Debug for Secret {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("Secret(***)")
-    }
-}
-
-impl fmt::Display for Secret {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("***")
-    }
-}
+/// One credential type for both sides of the connection.
+pub use glimpse_worker::daemon::connect::Secret;
 
 /// Compares without an early exit, so the time taken does not reveal a matching prefix.
 pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {

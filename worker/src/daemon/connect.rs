@@ -14,7 +14,9 @@ use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
-/// A bearer token. Never printed.
+/// A credential (bearer token), on both sides of the connection: the coordinator checks
+/// them, workers and clients present them. `Debug` and `Display` print `***`, so configs can
+/// be logged.
 #[derive(Clone, PartialEq, Eq)]
 pub struct Secret(String);
 
@@ -22,8 +24,17 @@ impl Secret {
     pub fn new(value: impl Into<String>) -> Secret {
         Secret(value.into())
     }
+    /// The token text (for building an `authorization` header; never log it).
     pub fn expose(&self) -> &str {
         &self.0
+    }
+    /// Reads a token file, trimming whitespace; an empty file is an error.
+    pub fn from_file(path: &Path) -> anyhow::Result<Secret> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading token file {}", path.display()))?;
+        let token = text.trim();
+        anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
+        Ok(Secret::new(token))
     }
 }
 
@@ -53,11 +64,7 @@ pub fn resolve_token(
     token_file: Option<&Path>,
 ) -> anyhow::Result<Option<Secret>> {
     if let Some(path) = token_file {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading token file {}", path.display()))?;
-        let token = text.trim();
-        anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
-        return Ok(Some(Secret::new(token)));
+        return Secret::from_file(path).map(Some);
     }
     Ok(value
         .map(|s| s.expose().trim())

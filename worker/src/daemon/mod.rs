@@ -82,7 +82,10 @@ pub struct WorkerArgs {
     pub log_format: LogFormat,
 }
 
-fn init_logging(format: LogFormat) {
+/// `tracing` on stderr for the worker and the `glimpse` command line: human-readable on a
+/// terminal, JSON otherwise or on request; filtered by `RUST_LOG` (default `info`). A second
+/// init (tests calling `run` twice) keeps the first subscriber.
+pub fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let json = match format {
