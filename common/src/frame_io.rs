@@ -429,9 +429,10 @@ pub fn read_exr_rgb(path: &Path) -> Result<RgbImage> {
 pub const PREVIEW_KEY: f64 = 0.18;
 
 /// The exposure multiplier the preview applies: `PREVIEW_KEY / L̄`, where `L̄` is the log-average
-/// (geometric mean) of the Rec. 709 luminance of every finite pixel, with a floor of 1e-4 of the
-/// 99th-percentile luminance so that a mostly black frame with a few lit pixels is not blown out.
-/// A black (or non-finite) frame gets exposure 1.
+/// (geometric mean) of the Rec. 709 luminance of the lit finite pixels, each floored at 1e-4 of
+/// the 99th-percentile luminance so that a few very dark pixels do not drag it down. Black
+/// pixels (sky, unlit background) do not count: counting them overexposed every frame with a
+/// large black area. A black (or non-finite) frame gets exposure 1.
 pub fn preview_exposure(radiance: &[[f32; 3]]) -> f64 {
     let mut lums: Vec<f64> = radiance
         .iter()
@@ -446,11 +447,8 @@ pub fn preview_exposure(radiance: &[[f32; 3]]) -> f64 {
         .select_nth_unstable_by(p99_index, |a, b| a.total_cmp(b))
         .1;
     let floor = (p99 * 1e-4).max(1e-30);
-    // Every pixel counts, black ones at the floor, so a dark frame stays dark.
-    let total = radiance.len() as f64;
-    let black = total - lums.len() as f64;
-    let log_sum: f64 = lums.iter().map(|&l| l.max(floor).ln()).sum::<f64>() + black * floor.ln();
-    let log_avg = (log_sum / total).exp();
+    let log_sum: f64 = lums.iter().map(|&l| l.max(floor).ln()).sum::<f64>();
+    let log_avg = (log_sum / lums.len() as f64).exp();
     let exposure = PREVIEW_KEY / log_avg;
     if exposure.is_finite() && exposure > 0.0 {
         exposure
@@ -482,7 +480,12 @@ pub fn srgb_oetf(v: f64) -> f64 {
 /// [`preview_exposure`], then [`filmic`], then [`srgb_oetf`]. NaN and negative values show black;
 /// +∞ shows white.
 pub fn tone_map_srgb8(radiance: &[[f32; 3]]) -> Vec<u8> {
-    let exposure = preview_exposure(radiance);
+    tone_map_srgb8_exposed(radiance, preview_exposure(radiance))
+}
+
+/// [`tone_map_srgb8`] with a given exposure (an animation's frames share one, so the preview
+/// does not flicker with per-frame auto exposure).
+pub fn tone_map_srgb8_exposed(radiance: &[[f32; 3]], exposure: f64) -> Vec<u8> {
     let mut out = Vec::with_capacity(radiance.len() * 3);
     for p in radiance {
         for &c in p {
@@ -499,8 +502,13 @@ pub fn tone_map_srgb8(radiance: &[[f32; 3]]) -> Vec<u8> {
 
 /// Writes the frame's radiance as a tone-mapped sRGB PNG (see [`tone_map_srgb8`]), atomically.
 pub fn write_png_preview(path: &Path, frame: &Frame) -> Result<()> {
+    write_png_preview_exposed(path, frame, preview_exposure(&frame.radiance))
+}
+
+/// [`write_png_preview`] with a given exposure (one for every frame of an animation).
+pub fn write_png_preview_exposed(path: &Path, frame: &Frame, exposure: f64) -> Result<()> {
     check_buffers(path, frame)?;
-    let rgb = tone_map_srgb8(&frame.radiance);
+    let rgb = tone_map_srgb8_exposed(&frame.radiance, exposure);
     let image = image::RgbImage::from_raw(frame.camera.width, frame.camera.height, rgb)
         .ok_or_else(|| frame_error(path, "preview buffer has the wrong size"))?;
     let mut bytes = Vec::new();

@@ -987,38 +987,50 @@ struct ExportedFrame {
     png: PathBuf,
 }
 
-/// Copy every finished frame out of the cache: `OUT/frames/NNNN.exr` + `NNNN.png`.
+/// Copy every finished frame out of the cache: `OUT/frames/NNNN.exr` + `NNNN.png`. The PNG
+/// previews share one exposure (the median of the frames' own), so the animation does not
+/// flicker with per-frame auto exposure.
 fn export_frames(
     status: &pb::JobStatus,
     cache_dir: &Path,
     out: &Path,
 ) -> anyhow::Result<Vec<ExportedFrame>> {
+    use glimpse_common::frame_io;
     let frames_dir = out.join("frames");
     std::fs::create_dir_all(&frames_dir)
         .with_context(|| format!("creating {}", frames_dir.display()))?;
     let cache = glimpse_worker::daemon::kernels::Cache::open(cache_dir)
         .map_err(|e| anyhow::anyhow!("opening cache {}: {e}", cache_dir.display()))?;
+    let read = |index: usize, key: &str| {
+        cache
+            .get_frame(key)
+            .map_err(|e| anyhow::anyhow!("frame {index} ({key}): {e}"))
+    };
     let mut exported = Vec::new();
+    let mut exposures = Vec::new();
     for (index, key) in status.frame_keys.iter().enumerate() {
         anyhow::ensure!(
             !key.is_empty(),
             "frame {index} has no cache key although the job succeeded"
         );
-        let frame = cache
-            .get_frame(key)
-            .map_err(|e| anyhow::anyhow!("frame {index} ({key}): {e}"))?;
+        let frame = read(index, key)?;
         let exr = frames_dir.join(format!("{index:04}.exr"));
-        let png = frames_dir.join(format!("{index:04}.png"));
         glimpse_worker::daemon::kernels::write_exr(&exr, &frame)
             .map_err(|e| anyhow::anyhow!("{}: {e}", exr.display()))?;
-        glimpse_worker::daemon::kernels::write_png_preview(&png, &frame)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
+        exposures.push(frame_io::preview_exposure(&frame.radiance));
         exported.push(ExportedFrame {
             frame: index as u32,
             key: key.clone(),
             exr,
-            png,
+            png: frames_dir.join(format!("{index:04}.png")),
         });
+    }
+    exposures.sort_by(f64::total_cmp);
+    let exposure = exposures.get(exposures.len() / 2).copied().unwrap_or(1.0);
+    for f in &exported {
+        let frame = read(f.frame as usize, &f.key)?;
+        frame_io::write_png_preview_exposed(&f.png, &frame, exposure)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", f.png.display()))?;
     }
     Ok(exported)
 }

@@ -281,8 +281,3 @@ impl CacheImpl {
 pub fn write_exr(path: &Path, frame: &Frame) -> Result<(), KernelError> {
     glimpse_common::frame_io::write_exr(path, frame).map_err(|e| common_error(e, true))
 }
-
-/// Write a tone-mapped PNG preview of a frame.
-pub fn write_png_preview(path: &Path, frame: &Frame) -> Result<(), KernelError> {
-    glimpse_common::frame_io::write_png_preview(path, frame).map_err(|e| common_error(e, true))
-}
