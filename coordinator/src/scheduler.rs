@@ -1451,6 +1451,8 @@ impl State {
         }
         if let Some(w) = self.workers.get_mut(&req.worker_id) {
             w.record.tasks_completed += 1;
+            // Journalled with the result, so the counters survive a coordinator restart.
+            tx.push(Mutation::PutWorker(w.record.clone()));
         }
         self.set_task_terminal(&task_id, TaskState::Succeeded, tx);
         let Some(job) = self.jobs.get(&job_id) else {
@@ -1499,6 +1501,7 @@ impl State {
         metrics::counter!("glimpse_tasks_failed_total", "kind" => kind.as_str()).increment(1);
         if let Some(w) = self.workers.get_mut(&req.worker_id) {
             w.record.tasks_failed += 1;
+            tx.push(Mutation::PutWorker(w.record.clone()));
         }
         let what = describe(&self.tasks[&task_id].record);
         let fault = if req.worker_fault {

@@ -31,6 +31,15 @@ async fn restart_recovers_jobs_tasks_and_leases() {
     assert_eq!(s.frames_done, 1, "the completed frame stays completed");
     let frames = s.stages.iter().find(|s| s.stage == "frames").unwrap();
     assert_eq!((frames.done, frames.running, frames.total), (1, 2, 4));
+    // Worker counters are journalled with the results they count.
+    let listed = j
+        .list_workers(pb::ListWorkersRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .workers;
+    let counted = listed.iter().find(|w| w.worker_id == a.id).unwrap();
+    assert_eq!((counted.tasks_completed, counted.tasks_failed), (1, 0));
 
     // a's old session is unknown to the new process: its heartbeat asks it to re-register…
     a.client = workers(&c, None).await;
