@@ -19,7 +19,7 @@
 //! preset = "balanced"               # draft | balanced | final
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
-//! [photons]                         # photon tracing (fields come with the photon issue)
+//! [photons]                         # dynamic mode: glimpse_common::photon_settings::PhotonSettings
 //! ```
 //!
 //! Only `scene` and `frames` are required (and `[camera]` when the scene has no camera: that
@@ -265,11 +265,10 @@ impl QualitySpec {
     }
 }
 
-/// `[photons]`: photon tracing settings. Empty for now; the photon issue adds its fields
-/// (with defaults) here.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PhotonSpec {}
+/// `[photons]`: the dynamic mode's photon settings, exactly
+/// [`crate::photon_settings::PhotonSettings`] (its fields, defaults and ranges);
+/// [`JobSpec::photon_settings`] is the one place a job's settings are resolved.
+pub type PhotonSpec = crate::photon_settings::PhotonSettings;
 
 /// A validated job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -373,8 +372,8 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
     },
     UnusedFieldRule {
         field: "photons",
-        unused: |job, _| job.mode == Mode::Full,
-        why: "mode \"full\" does not trace photons",
+        unused: |job, _| job.mode != Mode::Dynamic,
+        why: "only mode \"dynamic\" traces photons",
     },
 ];
 
@@ -471,6 +470,10 @@ impl JobSpec {
             }
         }
         self.quality.validate()?;
+        if let Some(p) = &self.photons {
+            p.validate()
+                .map_err(|e| Error::invalid(&e.field, e.message))?;
+        }
         let r = &self.render;
         if r.spp == 0 || r.spp > 65_536 {
             return invalid("render.spp", format!("must be in 1..=65536, got {}", r.spp));
@@ -519,6 +522,11 @@ impl JobSpec {
             .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// The dynamic mode's photon settings: `[photons]` with every field not written defaulted.
+    pub fn photon_settings(&self) -> crate::photon_settings::PhotonSettings {
+        self.photons.clone().unwrap_or_default()
     }
 
     /// How to load this job's scene.

@@ -386,7 +386,10 @@ fn warnings_for_fields_the_scene_cannot_use() {
     let w = full.warnings_for_scene(&diffuse).join("\n");
     assert!(w.contains("`photons`") && w.contains("`quality`"), "{w}");
     let walk = parse(&minimal("[photons]\n[quality]\npreset = \"final\"\n")).unwrap();
-    assert!(walk.warnings_for_scene(&diffuse).is_empty());
+    let w = walk.warnings_for_scene(&diffuse).join("\n");
+    assert!(w.contains("`photons`") && !w.contains("`quality`"), "{w}");
+    let dynamic = parse(&minimal("mode = \"dynamic\"\n[photons]\n")).unwrap();
+    assert!(dynamic.warnings_for_scene(&diffuse).is_empty());
 
     // Aspect mismatch with the scene camera the job falls back to.
     let square = parse(&minimal("size = [256, 256]")).unwrap();
@@ -534,4 +537,40 @@ fn canonical_json_round_trips_through_a_worker() {
         Err(Error::Invalid { field, .. }) => assert_eq!(field, "camera.keys[1].fov_deg"),
         other => panic!("{other:?}"),
     }
+}
+
+#[test]
+fn photon_fields_parse_and_errors_name_field_and_line() {
+    let job = parse(&minimal(
+        "mode = \"dynamic\"\n[photons]\ninitial_per_frame = 2000\nd_thr_pct = 5.0\n\
+         max_doublings = 3\nmax_window_frames = 12\nelement_size = 0.05\ntemporal = false\n",
+    ))
+    .unwrap();
+    let p = job.photon_settings();
+    assert_eq!(p.initial_per_frame, 2000);
+    assert_eq!(p.d_thr_pct, 5.0);
+    assert_eq!(p.max_doublings, 3);
+    assert_eq!(p.max_window_frames, 12);
+    assert_eq!(p.element_size, Some(0.05));
+    assert!(!p.temporal);
+    // Unset: the spec's defaults (element size derived from the scene).
+    let p = parse(&minimal("mode = \"dynamic\"\n")).unwrap().photon_settings();
+    assert_eq!(p, glimpse_common::photon_settings::PhotonSettings::default());
+    assert_eq!(p.element_size, None);
+
+    let (field, message) = field_error(&minimal("[photons]\n\nd_thr_pct = -2\n"));
+    assert_eq!(field, "photons.d_thr_pct");
+    assert!(message.contains("line 5"), "{message}");
+    let (field, message) = field_error(&minimal("[photons]\nelement_size = 0.0\n"));
+    assert_eq!(field, "photons.element_size");
+    assert!(message.contains("line 4"), "{message}");
+    let (field, _) = field_error(&minimal("[photons]\nphotons_per_frame = 10\n"));
+    assert_eq!(field, "photons.photons_per_frame");
+    let (field, message) = field_error(&minimal("[photons]\ntemporal = \"yes\"\n"));
+    assert_eq!(field, "photons.temporal");
+    assert!(message.contains("line 4"), "{message}");
+    // The canonical form round-trips with the photon settings.
+    let job = parse(&minimal("mode = \"dynamic\"\n[photons]\nmax_doublings = 2\n")).unwrap();
+    let back = JobSpec::from_canonical_json(&job.canonical_json()).unwrap();
+    assert_eq!(back.photon_settings().max_doublings, 2);
 }
