@@ -564,6 +564,28 @@ impl SceneAnimation {
     }
 }
 
+/// Load a scene with its animation: glTF files with their node animations
+/// ([`crate::gltf_loader::load_with_animation`], whose digest then covers the animation), other
+/// formats static. The dynamic mode loads every scene this way (coordinator and workers alike,
+/// so both see the same digest); the moved meshes must stay rigid ([`SceneAnimation::check_rigid`]).
+pub fn load_animated(
+    path: &std::path::Path,
+    options: &crate::scene::LoadOptions,
+) -> crate::Result<(Scene, SceneAnimation)> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase());
+    let (scene, animation) = match ext.as_deref() {
+        Some("gltf") | Some("glb") => crate::gltf_loader::load_with_animation(path, options)?,
+        _ => (crate::scene::load(path, options)?, SceneAnimation::default()),
+    };
+    animation
+        .check_rigid(&scene)
+        .map_err(|e| crate::Error::scene(path, e.to_string()))?;
+    Ok((scene, animation))
+}
+
 /// Job-file object motion: keys of translation and rotation for the object(s) of one name.
 /// Offsets are relative to the object's rest pose; rotation acts about its rest centre.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

@@ -16,6 +16,9 @@ pub const MEASURE_SEGMENTS: &str = "segments";
 pub const MEASURE_SEG_LEN: &str = "seg_len";
 /// `TaskOutcome::measures` key: 1 when the scene is static (photons valid for every frame).
 pub const MEASURE_STATIC: &str = "static";
+/// `TaskOutcome::measures` key of a [`DynamicTask::Segment`] task: frames whose lights emit no
+/// power (their indirect and direct light is black).
+pub const MEASURE_DARK_FRAMES: &str = "dark_frames";
 /// `TaskOutcome::measures` key of a noise test's mean temporal window (frames) at K.
 pub const MEASURE_MEAN_WINDOW: &str = "mean_window";
 
@@ -33,13 +36,16 @@ pub struct FrameBudget {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "dynamic", rename_all = "snake_case")]
 pub enum DynamicTask {
-    /// Trace photon batch `batch` (of `photons` photons) of frame `frame`, seeded from
-    /// (job seed, frame, batch); store the `BatchRecord` bytes under `output_key`.
+    /// Trace photon batches `batch..batch+count` (of `photons` photons each) of frame
+    /// `frame`, each seeded from (job seed, frame, batch) and traced in parallel; store batch
+    /// `batch+i`'s `BatchRecord` bytes under `output_keys[i]`.
     PhotonBatch {
         frame: u32,
         batch: u32,
+        #[serde(default = "one")]
+        count: u32,
         photons: u64,
-        output_key: String,
+        output_keys: Vec<String>,
     },
     /// Segment frames 0..frames from the initial `batches` batches per frame (A6). Answers
     /// with `segments`, `seg_len.<i>` and `static`.
@@ -66,10 +72,25 @@ pub enum DynamicTask {
     },
 }
 
+fn one() -> u32 {
+    1
+}
+
 impl DynamicTask {
-    /// Cache key of a photon batch record: a pure function of (job, frame, batch, photons).
-    pub fn batch_key(job_id: &str, frame: u32, batch: u32, photons: u64) -> String {
-        format!("photon-{job_id}-f{frame}-b{batch}-n{photons}")
+    /// Cache key of a photon batch record: a content key of (`scope`, frame, batch, photons),
+    /// where `scope` is a content key of everything else the photons depend on (scene and
+    /// animation digest, job settings, seed; see the dynamic plan).
+    pub fn batch_key(scope: &str, frame: u32, batch: u32, photons: u64) -> String {
+        crate::cache::CacheKey::derive(
+            "photon-batch",
+            &[
+                scope.as_bytes(),
+                &frame.to_le_bytes(),
+                &batch.to_le_bytes(),
+                &photons.to_le_bytes(),
+            ],
+        )
+        .to_string()
     }
 }
 
@@ -90,6 +111,21 @@ mod tests {
         assert!(s.contains("\"dynamic\":\"noise_test\""), "{s}");
         assert_eq!(serde_json::from_str::<DynamicTask>(&s).unwrap(), t);
     }
+
+    #[test]
+    fn batch_keys_are_content_keys() {
+        let k = DynamicTask::batch_key("scope", 1, 2, 1000);
+        assert!(crate::cache::CacheKey::parse(&k).is_ok(), "{k}");
+        assert_eq!(k, DynamicTask::batch_key("scope", 1, 2, 1000));
+        for other in [
+            DynamicTask::batch_key("scope2", 1, 2, 1000),
+            DynamicTask::batch_key("scope", 2, 2, 1000),
+            DynamicTask::batch_key("scope", 1, 3, 1000),
+            DynamicTask::batch_key("scope", 1, 2, 999),
+        ] {
+            assert_ne!(k, other);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -102,8 +138,9 @@ mod fold_tests {
         let t = TaskParams::Dynamic(DynamicTask::PhotonBatch {
             frame: 3,
             batch: 1,
+            count: 2,
             photons: 1000,
-            output_key: "k".into(),
+            output_keys: vec!["k".into(), "l".into()],
         });
         let s = serde_json::to_string(&t).unwrap();
         assert!(s.contains("\"kind\":\"dynamic\""), "{s}");

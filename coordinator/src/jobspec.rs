@@ -5,7 +5,8 @@
 //! frame count); it is also how a restarted coordinator re-reads journalled jobs. [`prepare`]
 //! (at submission) parses the full job model (`glimpse_common::job::JobSpec`), loads the
 //! scene from the shared filesystem (a missing or broken scene is an error now, not after
-//! every worker failed on it), collects the scene-dependent warnings and derives every
+//! every worker failed on it; dynamic jobs load it with its animation), collects the
+//! scene-dependent warnings and derives every
 //! frame's content key (`glimpse_common::cache::CacheKey::for_frame`: scene digest, camera,
 //! render settings, frame, seed, code version).
 
@@ -114,12 +115,7 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
             ));
         }
     }
-    let mut warnings = Vec::new();
-    if mode == "dynamic" {
-        warnings.push(format!(
-            "mode `{mode}`: its plan is not built yet; every frame is fully ray traced (`full`)"
-        ));
-    }
+    let warnings = Vec::new();
     let canonical = serde_json::to_value(&table)
         .map_err(|e| field_error("", format!("cannot canonicalise the job: {e}")))?;
     Ok(JobSummary {
@@ -160,8 +156,15 @@ pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> 
         return Ok(summary);
     }
     let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
-    let scene =
-        glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?;
+    // Dynamic jobs load the scene's animation too (its digest then covers it; moved objects
+    // must be rigid), exactly as the workers do.
+    let scene = if spec.mode == glimpse_common::job::Mode::Dynamic {
+        glimpse_common::animation::load_animated(&spec.scene, &spec.load_options())
+            .map_err(from_common)?
+            .0
+    } else {
+        glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?
+    };
     spec.validate_for_scene(&scene).map_err(from_common)?;
     summary.warnings.extend(spec.warnings_for_scene(&scene));
     summary.frame_keys = (0..spec.frames)
@@ -207,5 +210,8 @@ mod tests {
         let s = validate("scene = \"a.gltf\"\nmode = \"full\"\nframes = 12\n").unwrap();
         assert_eq!((s.mode.as_str(), s.frames), ("full", 12));
         assert!(s.warnings.is_empty());
+        let s = validate("scene = \"a.gltf\"\nmode = \"dynamic\"\nframes = 12\n").unwrap();
+        assert_eq!(s.mode, "dynamic");
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
     }
 }

@@ -2,11 +2,14 @@
 //! built from the photon kernels ([`crate::photon`]), the renderer and the AQM, so the daemon
 //! dispatches each task kind with one call:
 //!
-//! * `PhotonBatch` → [`trace_batch_bytes`] on the frame's posed scene; store the bytes.
+//! * `PhotonBatch` → [`trace_batches_bytes`] on the frame's posed scene; store the bytes.
 //! * `Segment` → [`segment`] on every frame's initial batch records; report its measures.
 //! * `NoiseTest` → [`noise_test`] on the segment's decoded batch records ([`decode_batch`]);
 //!   report `d_aqm` and `mean_window`.
 //! * `RenderFrame` → [`render_frame`] on the window's records; store the frame.
+//!
+//! Windows never cross a barrier ([`window_barriers`]: an emitter appearing or disappearing,
+//! Φ_Y = 0, a STEP jump), so a light switching on is never smeared across the switch.
 //!
 //! Everything is a pure function of its inputs (seeds from job seed, frame, batch), so results
 //! are identical however tasks are spread over workers.
@@ -48,6 +51,56 @@ pub fn trace_batch_bytes(
     trace_batch(&scene, mesh, &settings, frame, batch).to_bytes()
 }
 
+/// Trace batches `batches` of frame `frame` on `posed` in parallel on the current rayon pool
+/// (one photon scene for all of them); the records' bytes in batch order. Each batch is the
+/// same as [`trace_batch_bytes`] would give.
+pub fn trace_batches_bytes(
+    posed: &Scene,
+    mesh: &LightingMesh,
+    job_seed: u64,
+    frame: u32,
+    batches: std::ops::Range<u32>,
+    photons: u32,
+) -> Vec<Vec<u8>> {
+    let scene = PhotonScene::build(posed);
+    let settings = PhotonSettings {
+        job_seed,
+        batch_size: photons,
+        ..Default::default()
+    };
+    crate::photon::trace_batches(&scene, mesh, &settings, frame, batches)
+        .iter()
+        .map(BatchRecord::to_bytes)
+        .collect()
+}
+
+/// The emitters present in a posed scene and its total luminous power Φ_Y (what the
+/// barriers compare between frames).
+pub fn frame_emitters(posed: &Scene) -> (Vec<crate::photon::emit::EmitterKey>, f64) {
+    let (centre, radius) = match posed.bounds() {
+        Some(b) => {
+            let (lo, hi) = (b.min.as_dvec3(), b.max.as_dvec3());
+            ((lo + hi) * 0.5, (0.5 * (hi - lo).length()).max(1e-6))
+        }
+        None => (glam::DVec3::ZERO, 1.0),
+    };
+    let table = crate::photon::emit::EmitterTable::build(posed, centre, radius);
+    (table.keys(), table.phi_y)
+}
+
+/// `barrier_before[i]` for consecutive frames given by their emitters
+/// ([`frame_emitters`]) and `jumps[i]` (a STEP key between frame i-1 and i).
+pub fn window_barriers(
+    emitters: &[(Vec<crate::photon::emit::EmitterKey>, f64)],
+    jumps: &[bool],
+) -> Vec<bool> {
+    let keys: Vec<_> = emitters.iter().map(|e| e.0.clone()).collect();
+    let phi: Vec<f64> = emitters.iter().map(|e| e.1).collect();
+    let mut b = crate::photon::temporal::barriers(&keys, &phi, jumps);
+    b.push(false);
+    b
+}
+
 /// Decode a stored batch record.
 pub fn decode_batch(bytes: &[u8], mesh: &LightingMesh) -> Result<BatchRecord, String> {
     BatchRecord::from_bytes(bytes, mesh.element_count()).map_err(|e| e.0)
@@ -75,14 +128,21 @@ fn accumulate(
         .collect()
 }
 
-/// Windows of local frame `k` (cap `fmax`, candidates clipped to all given frames), or `None`
-/// without temporal processing.
-fn windows_at(data: &[FrameData], k: usize, fmax: usize, temporal: bool) -> Option<Windows> {
+/// Windows of local frame `k` (cap `fmax`, candidates clipped to all given frames, never
+/// across `barrier_before`), or `None` without temporal processing.
+fn windows_at(
+    data: &[FrameData],
+    barrier_before: &[bool],
+    k: usize,
+    fmax: usize,
+    temporal: bool,
+) -> Option<Windows> {
     if !temporal || data.is_empty() {
         return None;
     }
     let nf = data.len();
-    let barriers = vec![false; nf + 1];
+    let mut barriers = barrier_before.to_vec();
+    barriers.resize(nf + 1, false);
     let caps = vec![fmax.max(1); nf];
     let ranges = vec![(0, nf - 1); nf];
     let (w, _) = collect_windows(
@@ -108,12 +168,13 @@ fn mean_window(w: Option<&Windows>, k: usize) -> f64 {
 fn reconstruct(
     mesh: &LightingMesh,
     accums: &[FrameAccum],
+    barrier_before: &[bool],
     k: usize,
     fmax: usize,
     temporal: bool,
 ) -> (VertexIrradiance, f64) {
     let data: Vec<FrameData> = accums.iter().map(FrameAccum::indirect_data).collect();
-    let w = windows_at(&data, k, fmax, temporal);
+    let w = windows_at(&data, barrier_before, k, fmax, temporal);
     let e = VertexIrradiance::reconstruct(mesh, &data, k, w.as_ref());
     (e, mean_window(w.as_ref(), k))
 }
@@ -186,8 +247,9 @@ pub struct NoiseOutcome {
 }
 
 /// The even/odd noise test of a segment (A7): `records[i]` holds every batch of the
-/// segment's i-th frame, `k` is the local index of the central frame, `scene_k` the scene
-/// posed at K and `camera` K's full-size camera. Both halves go through the same temporal
+/// segment's i-th frame, `barrier_before` its barriers ([`window_barriers`]; may be empty),
+/// `k` is the local index of the central frame, `scene_k` the scene posed at K and `camera`
+/// K's full-size camera. Both halves go through the same temporal
 /// collection (cap = segment length), are rendered with identical seeds at 256 px on the longer
 /// side, and compared with the AQM at a proportionally reduced viewing distance and radial-only
 /// masking.
@@ -195,6 +257,7 @@ pub struct NoiseOutcome {
 pub fn noise_test(
     mesh: &Arc<LightingMesh>,
     records: &[Vec<BatchRecord>],
+    barrier_before: &[bool],
     k: usize,
     temporal: bool,
     scene_k: &Arc<Scene>,
@@ -219,7 +282,7 @@ pub fn noise_test(
     let mut window = 1.0;
     for parity in [0, 1] {
         let accums = accumulate(mesh, records, Some(parity));
-        let (e, mw) = reconstruct(mesh, &accums, k, fmax, temporal);
+        let (e, mw) = reconstruct(mesh, &accums, barrier_before, k, fmax, temporal);
         if parity == 0 {
             window = mw;
         }
@@ -244,12 +307,14 @@ pub fn noise_test(
 }
 
 /// Render a final frame (A8): `records[i]` holds every batch of the i-th frame of the window
-/// around the frame (local index `k`), `fmax` its segment's length; direct lighting and
+/// around the frame (local index `k`, barriers `barrier_before`, may be empty), `fmax` its
+/// segment's length; direct lighting and
 /// specular paths from the ray tracer, indirect diffuse from the reconstructed mesh.
 #[allow(clippy::too_many_arguments)]
 pub fn render_frame(
     mesh: &Arc<LightingMesh>,
     records: &[Vec<BatchRecord>],
+    barrier_before: &[bool],
     k: usize,
     fmax: usize,
     temporal: bool,
@@ -265,7 +330,7 @@ pub fn render_frame(
         ));
     }
     let accums = accumulate(mesh, records, None);
-    let (e, _) = reconstruct(mesh, &accums, k, fmax, temporal);
+    let (e, _) = reconstruct(mesh, &accums, barrier_before, k, fmax, temporal);
     render_with(scene, mesh, e, camera, settings, seed)
 }
 
@@ -412,6 +477,7 @@ mod tests {
             let out = noise_test(
                 &mesh,
                 &recs,
+                &[],
                 2,
                 true,
                 &scene_k,
@@ -424,6 +490,7 @@ mod tests {
             let again = noise_test(
                 &mesh,
                 &recs,
+                &[],
                 2,
                 true,
                 &scene_k,
@@ -450,7 +517,7 @@ mod tests {
         );
 
         let frame =
-            render_frame(&mesh, &all, 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+            render_frame(&mesh, &all, &[], 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
         assert_eq!(frame.radiance.len(), 48 * 36);
         assert!(frame.radiance.iter().flatten().all(|v| v.is_finite()));
         let lit = frame
@@ -460,12 +527,12 @@ mod tests {
             .count();
         assert!(lit > 48 * 36 / 2, "only {lit} lit pixels");
         let again =
-            render_frame(&mesh, &all, 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+            render_frame(&mesh, &all, &[], 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
         assert_eq!(frame.radiance, again.radiance);
         // Indirect light adds energy over a render with no photons.
         let none: Vec<Vec<BatchRecord>> = all.iter().map(|_| Vec::new()).collect();
         let dark =
-            render_frame(&mesh, &none, 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+            render_frame(&mesh, &none, &[], 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
         let sum = |f: &Frame| f.radiance.iter().flatten().map(|&v| v as f64).sum::<f64>();
         assert!(
             sum(&frame) > sum(&dark) * 1.05,

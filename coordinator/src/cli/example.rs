@@ -20,12 +20,15 @@ pub enum ExampleScene {
     Atrium,
     /// A small closed room with one ceiling light and every material class, for tests.
     Room,
+    /// The dynamic-mode example: a room with coloured walls and a rolling ball (animated).
+    RoomDynamic,
 }
 
 pub fn run(args: ExampleArgs) -> anyhow::Result<()> {
     let path = match args.scene {
         ExampleScene::Atrium => glimpse_common::example::write_atrium(&args.dir),
         ExampleScene::Room => glimpse_common::example::write_room(&args.dir),
+        ExampleScene::RoomDynamic => glimpse_common::example::write_room_dynamic(&args.dir),
     }
     .with_context(|| format!("writing the example scene into {}", args.dir.display()))?;
     println!("{}", path.display());

@@ -16,10 +16,11 @@
 //! window) and Figure 8b (d_AQM against N_frame at each K). Every quantity it records depends
 //! only on task results, never on their completion order.
 
+use glimpse_common::cache::CacheKey;
 use glimpse_common::photon_settings::PhotonSettings;
 use glimpse_common::task::TaskParams;
 use glimpse_common::task_dynamic::{
-    DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_MEAN_WINDOW, MEASURE_SEG_LEN,
+    DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_DARK_FRAMES, MEASURE_MEAN_WINDOW, MEASURE_SEG_LEN,
     MEASURE_SEGMENTS, MEASURE_STATIC,
 };
 use serde::{Deserialize, Serialize};
@@ -64,7 +65,16 @@ pub struct NoisePoint {
     pub mean_window: Option<f64>,
 }
 
-/// One segment (a row of Table 2).
+/// One segment (a row of Table 2). Serde-stable: report code reads these fields from
+/// `plan_state`.
+///
+/// * N_frame chosen = `batches × DynamicState::batch` photons per frame (final once `status`
+///   is `accepted` or `noise_floor_not_reached`);
+/// * length = `len` frames from `start`, central frame `k`;
+/// * window sizes: `history[i].mean_window` (mean temporal window at K, frames, per test);
+/// * d_AQM per N_frame tried: `history` (one [`NoisePoint`] per noise test, in order);
+/// * photons traced: `photons_traced` (all frames of the segment, once finished);
+/// * stop reason: `stop_reason` (a sentence; empty while the loop runs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SegmentState {
     pub start: u32,
@@ -75,6 +85,12 @@ pub struct SegmentState {
     pub doublings: u32,
     pub status: SegStatus,
     pub history: Vec<NoisePoint>,
+    /// Photons traced for the segment's frames (N_frame × len), set when it finishes.
+    #[serde(default)]
+    pub photons_traced: u64,
+    /// Why the budget loop stopped for this segment (empty while it runs).
+    #[serde(default)]
+    pub stop_reason: String,
 }
 
 impl SegmentState {
@@ -89,7 +105,11 @@ impl SegmentState {
     }
 }
 
-/// The plan's state in `JobRecord::plan_state`.
+/// The plan's state in `JobRecord::plan_state` (serde-stable; report code reads it).
+///
+/// Per segment see [`SegmentState`]. Job-wide: `photons_total()` photons traced,
+/// `completed[f] × batch` photons traced for frame f, `static_scene` when the scene does not
+/// move (one segment, photons valid for every frame), `phase` where the job is.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct DynamicState {
     pub phase: Phase,
@@ -125,19 +145,24 @@ impl DynamicState {
         self.completed[f] == self.requested[f] && self.completed[f] >= batches
     }
 
-    fn batch_task(&self, frame: u32, batch: u32) -> NewTask {
-        let output_key = DynamicTask::batch_key(&self.scope, frame, batch, self.batch);
+    /// One task tracing batches `batches` of `frame` (in parallel on its worker).
+    fn batch_task(&self, frame: u32, batches: std::ops::Range<u32>) -> NewTask {
+        let output_keys: Vec<String> = batches
+            .clone()
+            .map(|b| DynamicTask::batch_key(&self.scope, frame, b, self.batch))
+            .collect();
         NewTask {
             kind: TaskKind::Photon,
             stage: "photons".into(),
             params: TaskParams::Dynamic(DynamicTask::PhotonBatch {
                 frame,
-                batch,
+                batch: batches.start,
+                count: batches.len() as u32,
                 photons: self.batch,
-                output_key: output_key.clone(),
+                output_keys: output_keys.clone(),
             }),
             input_keys: Vec::new(),
-            output_keys: vec![output_key],
+            output_keys,
             priority_offset: 0,
         }
     }
@@ -187,9 +212,26 @@ impl DynamicState {
     }
 }
 
-/// Cache key of dynamic frame `frame`'s final image.
-pub fn frame_key(scope: &str, frame: u32) -> String {
-    format!("dynframe-{scope}-f{frame}")
+/// Cache key of dynamic frame `frame`'s final image: a content key of the job scope, the
+/// frame and the photon budgets of its window (which batches its reconstruction reads).
+pub fn frame_key(scope: &str, frame: u32, budgets: &[FrameBudget]) -> String {
+    let budgets = serde_json::to_vec(budgets).expect("budgets serialise");
+    CacheKey::derive(
+        "dynamic-frame",
+        &[scope.as_bytes(), &frame.to_le_bytes(), &budgets],
+    )
+    .to_string()
+}
+
+/// The content scope of a dynamic job's photons and frames: the job as written (canonical
+/// form: settings, seed, fps, size) and every frame's ray-trace key (scene and animation
+/// digest, camera, render settings, seed, code version). Equal jobs on equal scenes share it,
+/// so a re-run reuses every cached batch and frame.
+pub fn job_scope(canonical: &serde_json::Value, frame_keys: &[String]) -> String {
+    let canonical = canonical.to_string();
+    let mut parts: Vec<&[u8]> = vec![canonical.as_bytes()];
+    parts.extend(frame_keys.iter().map(|k| k.as_bytes()));
+    CacheKey::derive("dynamic-scope", &parts).to_string()
 }
 
 fn decision(stage: &str, message: String, detail: &[(&str, String)]) -> Decision {
@@ -232,9 +274,9 @@ impl DynamicPlan {
         step.plan_state = Some(serde_json::to_string(state).expect("plan state serialises"));
     }
 
-    fn on_batch(state: &mut DynamicState, frame: u32, step: &mut PlanStep) {
+    fn on_batch(state: &mut DynamicState, frame: u32, count: u32, step: &mut PlanStep) {
         if let Some(c) = state.completed.get_mut(frame as usize) {
-            *c += 1;
+            *c += count;
         }
         match state.phase {
             Phase::Initial
@@ -315,6 +357,8 @@ impl DynamicPlan {
                 doublings: 0,
                 status: SegStatus::Tracing,
                 history: Vec::new(),
+                photons_traced: 0,
+                stop_reason: String::new(),
             });
             start += len;
         }
@@ -340,6 +384,17 @@ impl DynamicPlan {
                 ("static", state.static_scene.to_string()),
             ],
         ));
+        let dark = m.get(MEASURE_DARK_FRAMES).copied().unwrap_or(0.0) as u32;
+        if dark > 0 {
+            step.decisions.push(decision(
+                "segments",
+                format!(
+                    "{dark} of {} frame(s) have lights of zero power: no photons are emitted there and those frames render black",
+                    state.frames
+                ),
+                &[("dark_frames", dark.to_string())],
+            ));
+        }
         state.phase = Phase::Budget;
         for i in 0..state.segments.len() {
             Self::maybe_test(state, i, step);
@@ -385,6 +440,12 @@ impl DynamicPlan {
         ];
         if d < d_thr {
             seg.status = SegStatus::Accepted;
+            seg.photons_traced = n * seg.len as u64;
+            seg.stop_reason = format!(
+                "accepted: d_AQM {:.2} % < d_thr {:.2} % at N_frame {n}",
+                d * 100.0,
+                d_thr * 100.0
+            );
             step.decisions.push(decision(
                 "noise_test",
                 format!(
@@ -396,6 +457,12 @@ impl DynamicPlan {
             ));
         } else if seg.doublings >= max_doublings {
             seg.status = SegStatus::NoiseFloorNotReached;
+            seg.photons_traced = n * seg.len as u64;
+            seg.stop_reason = format!(
+                "cap: max_doublings {max_doublings} reached at N_frame {n} with d_AQM {:.2} % ≥ d_thr {:.2} % (noise_floor_not_reached)",
+                d * 100.0,
+                d_thr * 100.0
+            );
             step.decisions.push(decision(
                 "noise_test",
                 format!(
@@ -422,8 +489,8 @@ impl DynamicPlan {
             ));
             for f in start..end {
                 let have = state.requested[f as usize];
-                for b in have..new {
-                    step.new_tasks.push(state.batch_task(f, b));
+                if have < new {
+                    step.new_tasks.push(state.batch_task(f, have..new));
                 }
                 state.requested[f as usize] = have.max(new);
             }
@@ -450,7 +517,7 @@ impl DynamicPlan {
         for f in 0..state.frames {
             let lo = f.saturating_sub(state.max_window) as usize;
             let hi = (f + state.max_window + 1).min(state.frames) as usize;
-            let key = frame_key(&state.scope, f);
+            let key = frame_key(&state.scope, f, &budgets[lo..hi]);
             step.new_tasks.push(NewTask {
                 kind: TaskKind::RayTrace,
                 stage: "frames".into(),
@@ -481,7 +548,6 @@ impl Plan for DynamicPlan {
         if frames == 0 {
             return fail("a dynamic job needs at least one frame".into());
         }
-        let hash = blake3::hash(ctx.summary.canonical.to_string().as_bytes());
         let mut state = DynamicState {
             phase: Phase::Initial,
             frames,
@@ -490,7 +556,7 @@ impl Plan for DynamicPlan {
             max_doublings: settings.max_doublings,
             d_thr: settings.d_thr(),
             max_window: settings.max_window_frames,
-            scope: hash.to_hex()[..16].to_string(),
+            scope: job_scope(&ctx.summary.canonical, &ctx.summary.frame_keys),
             requested: vec![0; frames as usize],
             completed: vec![0; frames as usize],
             ..Default::default()
@@ -508,9 +574,8 @@ impl Plan for DynamicPlan {
             ));
         }
         for f in 0..frames {
-            for b in 0..state.initial_batches {
-                step.new_tasks.push(state.batch_task(f, b));
-            }
+            step.new_tasks
+                .push(state.batch_task(f, 0..state.initial_batches));
             state.requested[f as usize] = state.initial_batches;
         }
         Self::save(&state, &mut step);
@@ -527,8 +592,8 @@ impl Plan for DynamicPlan {
         };
         let mut step = PlanStep::default();
         let result = match task {
-            DynamicTask::PhotonBatch { frame, .. } => {
-                Self::on_batch(&mut state, *frame, &mut step);
+            DynamicTask::PhotonBatch { frame, count, .. } => {
+                Self::on_batch(&mut state, *frame, *count, &mut step);
                 Ok(())
             }
             DynamicTask::Segment { .. } => Self::on_segments(&mut state, done, &mut step),
@@ -777,13 +842,30 @@ mod tests {
                 .iter()
                 .any(|d| d.contains("N_frame 16000 accepted"))
         );
-        // Only the missing batches were traced: 16 distinct batches per frame, no repeats.
-        let batches = r
-            .issued
-            .iter()
-            .filter(|t| t.contains("photon_batch"))
-            .count();
-        assert_eq!(batches, 10 * 16);
+        // Only the missing batches were traced: 16 distinct batches per frame, no repeats,
+        // one task per frame and round (initial + 3 doublings).
+        let mut traced = std::collections::BTreeSet::new();
+        let mut tasks = 0;
+        for t in &r.issued {
+            if let Ok(TaskParams::Dynamic(DynamicTask::PhotonBatch {
+                frame,
+                batch,
+                count,
+                output_keys,
+                ..
+            })) = serde_json::from_str(t)
+            {
+                tasks += 1;
+                assert_eq!(output_keys.len(), count as usize);
+                for b in batch..batch + count {
+                    assert!(traced.insert((frame, b)), "batch {b} of frame {frame} twice");
+                }
+            }
+        }
+        assert_eq!(traced.len(), 10 * 16);
+        assert_eq!(tasks, 10 * 4);
+        assert_eq!(s.photons_traced, 16000 * 10);
+        assert!(s.stop_reason.starts_with("accepted"), "{}", s.stop_reason);
         let mut frames: Vec<u32> = r.frames_done.iter().map(|f| f.0).collect();
         frames.sort();
         assert_eq!(frames, (0..10).collect::<Vec<_>>());
@@ -810,6 +892,12 @@ mod tests {
         assert_eq!(s0.doublings, 2);
         assert_eq!(s0.history.len(), 3);
         assert_eq!(s0.batches, 8);
+        assert!(
+            s0.stop_reason.starts_with("cap: max_doublings 2"),
+            "{}",
+            s0.stop_reason
+        );
+        assert_eq!(s0.photons_traced, 8 * 500 * 3);
         let s1 = &r.state.segments[1];
         assert_eq!(s1.status, SegStatus::Accepted);
         assert_eq!(s1.batches, 2);
@@ -882,6 +970,27 @@ mod tests {
         assert_eq!(n, vec![4, 8, 16]);
         // Segment order differs between runs (FIFO vs LIFO), so some decision order did too.
         assert_ne!(a.decisions, b.decisions);
+    }
+
+    #[test]
+    fn keys_are_content_keys_of_the_job() {
+        let canonical = json!({ "frames": 2, "photons": {} });
+        let keys = vec!["a".to_string(), "b".to_string()];
+        let scope = job_scope(&canonical, &keys);
+        assert!(CacheKey::parse(&scope).is_ok());
+        assert_eq!(scope, job_scope(&canonical, &keys));
+        assert_ne!(scope, job_scope(&canonical, &["a".into(), "c".into()]));
+        assert_ne!(scope, job_scope(&json!({ "frames": 2, "seed": 3 }), &keys));
+        let b = |batches| FrameBudget {
+            frame: 0,
+            batches,
+            fmax: 2,
+        };
+        let f = frame_key(&scope, 0, &[b(2)]);
+        assert!(CacheKey::parse(&f).is_ok());
+        assert_eq!(f, frame_key(&scope, 0, &[b(2)]));
+        assert_ne!(f, frame_key(&scope, 0, &[b(4)]));
+        assert_ne!(f, frame_key(&scope, 1, &[b(2)]));
     }
 
     #[test]

@@ -82,12 +82,12 @@ pub trait Plan: Send + Sync {
     fn on_task_complete(&self, ctx: &JobContext<'_>, done: &CompletedTask<'_>) -> PlanStep;
 }
 
-/// The plan for a job's mode. Modes whose plans are not built yet run `full`.
+/// The plan for a job's mode (`full` for "full").
 pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
     match mode {
         "noop" => Arc::new(NoopPlan),
         "walkthrough" => Arc::new(WalkthroughPlan),
-        // The dynamic plan's tasks are not dispatched by workers yet: dynamic jobs run `full`.
+        "dynamic" => Arc::new(DynamicPlan),
         _ => Arc::new(FullPlan),
     }
 }

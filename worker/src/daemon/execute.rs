@@ -57,6 +57,8 @@ pub struct Executor {
     /// Most recently used last. Keyed by job id; tracers are shared between jobs with the same
     /// scene digest.
     jobs: Mutex<Vec<Arc<LoadedJob>>>,
+    /// Loaded dynamic-mode jobs (scene with animation, lighting mesh).
+    dynamic: super::dynamic::DynamicJobs,
 }
 
 impl Executor {
@@ -83,6 +85,7 @@ impl Executor {
             cache,
             band_delay,
             jobs: Mutex::new(Vec::new()),
+            dynamic: Default::default(),
         })
     }
 
@@ -152,10 +155,15 @@ impl Executor {
         })?;
         match params {
             TaskParams::Noop => Ok(TaskOutcome::default()),
-            TaskParams::Dynamic(_) => Err(RunError::Kernel(KernelError::permanent(format!(
-                "task {}: dynamic-mode tasks are not wired into the daemon yet",
-                task.task_id
-            )))),
+            TaskParams::Dynamic(dynamic) => {
+                let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+                if cancel.load(Ordering::Relaxed) {
+                    return Err(RunError::Cancelled);
+                }
+                self.dynamic
+                    .run(&self.pool, cache, task, &dynamic, cancel)?
+                    .ok_or(RunError::Cancelled)
+            }
             TaskParams::RayTrace {
                 frame,
                 mask_key,

@@ -109,6 +109,14 @@ pub fn load_scene(path: &Path, options: &LoadOptions) -> Result<Scene, KernelErr
     glimpse_common::scene::load(path, options).map_err(|e| common_error(e, false))
 }
 
+/// The scene with its animation (dynamic mode; `glimpse_common::animation::load_animated`).
+pub fn load_animated_scene(
+    path: &Path,
+    options: &LoadOptions,
+) -> Result<(Scene, glimpse_common::animation::SceneAnimation), KernelError> {
+    glimpse_common::animation::load_animated(path, options).map_err(|e| common_error(e, false))
+}
+
 /// A scene with its acceleration structure built, ready to trace.
 pub struct Tracer {
     pub scene: Arc<Scene>,
@@ -183,6 +191,29 @@ impl Cache {
 
     pub fn get_mask(&self, key: &str) -> Result<PixelMask, KernelError> {
         self.inner.get_mask(key).map_err(|e| common_error(e, false))
+    }
+
+    /// Is there a blob (photon records, …) under `key`?
+    pub fn contains_blob(&self, key: &str) -> bool {
+        cache_key(key).is_ok_and(|k| self.inner.0.contains_blob(&k))
+    }
+
+    /// Write a blob atomically; storage failures are the worker's fault.
+    pub fn put_blob(&self, key: &str, data: &[u8]) -> Result<(), KernelError> {
+        cache_key(key)
+            .and_then(|k| self.inner.0.put_blob(&k, data))
+            .map_err(|e| common_error(e, true))
+    }
+
+    /// The blob under `key`; a missing one fails the task (retryable: its producer may be
+    /// rerun).
+    pub fn get_blob(&self, key: &str) -> Result<Vec<u8>, KernelError> {
+        let k = cache_key(key).map_err(|e| common_error(e, false))?;
+        self.inner
+            .0
+            .get_blob(&k)
+            .map_err(|e| common_error(e, false))?
+            .ok_or_else(|| KernelError::task(format!("no blob under key {key} in the cache")))
     }
 
     pub fn free_bytes(&self) -> Result<u64, KernelError> {

@@ -6,11 +6,13 @@
 //!
 //! * [`session`] — the protocol loop (register, lease, heartbeat, report, shutdown).
 //! * [`execute`] — running one task: parameters, per-job scene + BVH cache, cancellable tracing.
+//! * [`dynamic`] — the dynamic-mode tasks (photon batches, segmentation, noise tests, frames).
 //! * [`kernels`] — the adapter to the job spec, scene loaders, ray tracer and frame cache.
 //! * [`connect`] — the coordinator channel, TLS and bearer tokens (shared with `glimpse`).
 //! * [`sys`] — CPU time and free disk space from the OS.
 
 pub mod connect;
+pub mod dynamic;
 pub mod execute;
 pub mod kernels;
 pub mod session;

@@ -246,11 +246,14 @@ impl Daemon {
                 hostname: self.config.hostname.clone(),
                 threads: self.executor.threads() as u32,
                 // The kinds `Executor::run` dispatches (walkthrough evaluation is an AQM task,
-                // assembly and antialiasing are composite tasks).
+                // assembly and antialiasing are composite tasks; dynamic mode: photon batches,
+                // segmentation as reconstruct, noise tests as AQM, frames as ray trace).
                 capabilities: vec![
                     pb::TaskKind::RayTrace as i32,
                     pb::TaskKind::Aqm as i32,
                     pb::TaskKind::Composite as i32,
+                    pb::TaskKind::Photon as i32,
+                    pb::TaskKind::Reconstruct as i32,
                     pb::TaskKind::Noop as i32,
                 ],
                 cache_dir: self.config.cache_dir.display().to_string(),

@@ -1,0 +1,385 @@
+//! Dynamic-mode tasks in the daemon (`TaskParams::Dynamic`, render-spec A9): the job's scene is
+//! loaded once with its animation and its lighting mesh built once (both kept per job, like the
+//! executor's tracers), each task's batch records are read from the shared cache, and the pure
+//! task bodies of [`crate::dynamic`] run on the executor's rayon pool. Outputs (photon records,
+//! frames) are written atomically under their content keys; an output already in the cache is
+//! the same content and is not recomputed.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use glimpse_common::animation::SceneAnimation;
+use glimpse_common::photon_settings::PhotonSettings;
+use glimpse_common::scene::Scene;
+use glimpse_common::task::TaskOutcome;
+use glimpse_common::task_dynamic::{
+    DynamicTask, MEASURE_D_AQM, MEASURE_DARK_FRAMES, MEASURE_MEAN_WINDOW,
+};
+use glimpse_proto::pb;
+use rayon::prelude::*;
+
+use super::kernels::{Cache, JobContext, KernelError, load_animated_scene};
+use crate::dynamic as kernel;
+use crate::photon::{BatchRecord, LightingMesh, MeshParams};
+
+/// Dynamic jobs kept in memory; older ones are dropped.
+const JOBS_KEPT: usize = 2;
+
+/// A dynamic job as its tasks need it.
+pub struct DynamicJob {
+    job_id: String,
+    ctx: JobContext,
+    /// The scene at rest.
+    scene: Arc<Scene>,
+    animation: SceneAnimation,
+    mesh: Arc<LightingMesh>,
+    photons: PhotonSettings,
+}
+
+impl DynamicJob {
+    fn load(task: &pb::Task) -> Result<DynamicJob, KernelError> {
+        let ctx = JobContext::parse(&task.job_toml, Path::new(&task.base_dir))?;
+        let (scene, animation) = load_animated_scene(&ctx.scene_path, &ctx.load_options)?;
+        let photons = ctx.spec().photon_settings();
+        let mesh = LightingMesh::build(
+            &scene,
+            &MeshParams {
+                element_size: photons.element_size,
+                ..Default::default()
+            },
+        );
+        tracing::info!(
+            job = %task.job_id,
+            elements = mesh.element_count(),
+            element_size_m = mesh.element_size,
+            animated = !animation.is_static(),
+            "dynamic job ready"
+        );
+        Ok(DynamicJob {
+            job_id: task.job_id.clone(),
+            ctx,
+            scene: Arc::new(scene),
+            animation,
+            mesh: Arc::new(mesh),
+            photons,
+        })
+    }
+
+    fn time(&self, frame: u32) -> f32 {
+        self.ctx.spec().frame_time(frame) as f32
+    }
+
+    /// The scene posed at frame `frame`'s time.
+    fn posed(&self, frame: u32) -> Arc<Scene> {
+        if self.animation.is_static() {
+            self.scene.clone()
+        } else {
+            Arc::new(self.animation.pose_scene(&self.scene, self.time(frame)))
+        }
+    }
+
+    /// Barriers between the frames `first..first+n` (local indices, A5.4).
+    fn barriers(&self, first: u32, n: u32) -> Vec<bool> {
+        let emitters: Vec<_> = (first..first + n)
+            .into_par_iter()
+            .map(|f| kernel::frame_emitters(&self.posed(f)))
+            .collect();
+        let jumps: Vec<bool> = (first..first + n)
+            .map(|f| {
+                f > first
+                    && self
+                        .animation
+                        .has_step_in(self.time(f.saturating_sub(1)), self.time(f))
+            })
+            .collect();
+        kernel::window_barriers(&emitters, &jumps)
+    }
+}
+
+/// The per-job cache of dynamic jobs.
+#[derive(Default)]
+pub struct DynamicJobs {
+    /// Most recently used last.
+    jobs: Mutex<Vec<Arc<DynamicJob>>>,
+}
+
+impl DynamicJobs {
+    fn get(&self, pool: &rayon::ThreadPool, task: &pb::Task) -> Result<Arc<DynamicJob>, KernelError> {
+        {
+            let mut jobs = self.jobs.lock().expect("dynamic job cache lock");
+            if let Some(pos) = jobs.iter().position(|j| j.job_id == task.job_id) {
+                let job = jobs.remove(pos);
+                jobs.push(job.clone());
+                return Ok(job);
+            }
+        }
+        let job = Arc::new(pool.install(|| DynamicJob::load(task))?);
+        let mut jobs = self.jobs.lock().expect("dynamic job cache lock");
+        jobs.push(job.clone());
+        while jobs.len() > JOBS_KEPT {
+            jobs.remove(0);
+        }
+        Ok(job)
+    }
+
+    /// Run one dynamic task. `Ok(None)`: cancelled, nothing written.
+    pub fn run(
+        &self,
+        pool: &rayon::ThreadPool,
+        cache: &Cache,
+        task: &pb::Task,
+        params: &DynamicTask,
+        cancel: &AtomicBool,
+    ) -> Result<Option<TaskOutcome>, KernelError> {
+        let cancelled = || cancel.load(Ordering::Relaxed);
+        let failed = |e: String| KernelError::task(format!("task {}: {e}", task.task_id));
+        match params {
+            DynamicTask::PhotonBatch {
+                frame,
+                batch,
+                count,
+                photons,
+                output_keys,
+            } => {
+                if output_keys.len() != *count as usize {
+                    return Err(KernelError::permanent(format!(
+                        "task {}: {} output keys for {count} batches",
+                        task.task_id,
+                        output_keys.len()
+                    )));
+                }
+                let photons = u32::try_from(*photons).map_err(|_| {
+                    KernelError::permanent(format!(
+                        "task {}: {photons} photons per batch is more than 2^32-1",
+                        task.task_id
+                    ))
+                })?;
+                let mut measures = BTreeMap::new();
+                if output_keys.iter().all(|k| cache.contains_blob(k)) {
+                    measures.insert("reused_cached_output".into(), 1.0);
+                    return Ok(Some(TaskOutcome {
+                        outputs: output_keys.clone(),
+                        pixels_traced: 0,
+                        measures,
+                    }));
+                }
+                let job = self.get(pool, task)?;
+                if cancelled() {
+                    return Ok(None);
+                }
+                let posed = job.posed(*frame);
+                let seed = job.ctx.seed;
+                let bytes = pool.install(|| {
+                    kernel::trace_batches_bytes(
+                        &posed,
+                        &job.mesh,
+                        seed,
+                        *frame,
+                        *batch..*batch + *count,
+                        photons,
+                    )
+                });
+                if cancelled() {
+                    return Ok(None);
+                }
+                for (key, data) in output_keys.iter().zip(&bytes) {
+                    if !cache.contains_blob(key) {
+                        cache.put_blob(key, data)?;
+                    }
+                }
+                measures.insert("photons".into(), photons as f64 * *count as f64);
+                Ok(Some(TaskOutcome {
+                    outputs: output_keys.clone(),
+                    pixels_traced: 0,
+                    measures,
+                }))
+            }
+            DynamicTask::Segment {
+                frames,
+                batches,
+                max_len,
+            } => {
+                let job = self.get(pool, task)?;
+                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let per_frame = by_frame(records, 0, *frames, |_| *batches);
+                if cancelled() {
+                    return Ok(None);
+                }
+                let (measures, dark) = pool.install(|| {
+                    let barriers = job.barriers(0, *frames);
+                    let dark = (0..*frames)
+                        .filter(|&f| kernel::frame_emitters(&job.posed(f)).1 <= 0.0)
+                        .count();
+                    let m = kernel::segment(
+                        &job.mesh,
+                        &per_frame,
+                        &barriers,
+                        job.animation.is_static(),
+                        *max_len,
+                    );
+                    (m, dark)
+                });
+                let mut measures = measures;
+                measures.insert(MEASURE_DARK_FRAMES.into(), dark as f64);
+                Ok(Some(TaskOutcome {
+                    outputs: Vec::new(),
+                    pixels_traced: 0,
+                    measures,
+                }))
+            }
+            DynamicTask::NoiseTest {
+                start,
+                len,
+                k,
+                batches,
+                ..
+            } => {
+                if !(*start..start + len).contains(k) {
+                    return Err(KernelError::permanent(format!(
+                        "task {}: central frame {k} outside frames {start}..{}",
+                        task.task_id,
+                        start + len
+                    )));
+                }
+                let job = self.get(pool, task)?;
+                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let per_frame = by_frame(records, *start, *len, |_| *batches);
+                if cancelled() {
+                    return Ok(None);
+                }
+                let scene_k = job.posed(*k);
+                let camera = job.ctx.camera_at_frame(*k, &scene_k)?;
+                let spec = job.ctx.spec();
+                let out = pool
+                    .install(|| {
+                        let barriers = job.barriers(*start, *len);
+                        kernel::noise_test(
+                            &job.mesh,
+                            &per_frame,
+                            &barriers,
+                            (k - start) as usize,
+                            job.photons.temporal,
+                            &scene_k,
+                            &camera,
+                            &job.ctx.settings,
+                            job.ctx.frame_seed(*k),
+                            &spec.quality.aqm,
+                        )
+                    })
+                    .map_err(failed)?;
+                let measures = [
+                    (MEASURE_D_AQM.to_string(), out.d_aqm),
+                    (MEASURE_MEAN_WINDOW.to_string(), out.mean_window),
+                ]
+                .into_iter()
+                .collect();
+                Ok(Some(TaskOutcome {
+                    outputs: Vec::new(),
+                    pixels_traced: 0,
+                    measures,
+                }))
+            }
+            DynamicTask::RenderFrame {
+                frame,
+                budgets,
+                output_key,
+            } => {
+                let outputs = vec![output_key.clone()];
+                if cache.contains(output_key) {
+                    return Ok(Some(TaskOutcome {
+                        outputs,
+                        pixels_traced: 0,
+                        measures: [("reused_cached_output".to_string(), 1.0)]
+                            .into_iter()
+                            .collect(),
+                    }));
+                }
+                let first = budgets.first().map_or(*frame, |b| b.frame);
+                let n = budgets.len() as u32;
+                let own = budgets
+                    .iter()
+                    .position(|b| b.frame == *frame)
+                    .filter(|_| budgets.iter().enumerate().all(|(i, b)| b.frame == first + i as u32))
+                    .ok_or_else(|| {
+                        KernelError::permanent(format!(
+                            "task {}: the budgets do not list consecutive frames around frame {frame}",
+                            task.task_id
+                        ))
+                    })?;
+                let job = self.get(pool, task)?;
+                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let per_frame = by_frame(records, first, n, |f| budgets[(f - first) as usize].batches);
+                if cancelled() {
+                    return Ok(None);
+                }
+                let scene = job.posed(*frame);
+                let camera = job.ctx.camera_at_frame(*frame, &scene)?;
+                let out = pool
+                    .install(|| {
+                        let barriers = job.barriers(first, n);
+                        kernel::render_frame(
+                            &job.mesh,
+                            &per_frame,
+                            &barriers,
+                            own,
+                            budgets[own].fmax as usize,
+                            job.photons.temporal,
+                            &scene,
+                            &camera,
+                            &job.ctx.settings,
+                            job.ctx.frame_seed(*frame),
+                        )
+                    })
+                    .map_err(failed)?;
+                if cancelled() {
+                    return Ok(None);
+                }
+                if !cache.contains(output_key) {
+                    cache.put_frame(output_key, &out)?;
+                }
+                Ok(Some(TaskOutcome {
+                    outputs,
+                    pixels_traced: camera.width as u64 * camera.height as u64,
+                    measures: BTreeMap::new(),
+                }))
+            }
+        }
+    }
+}
+
+/// Read and decode every record of `keys` (in parallel).
+fn read_records(
+    pool: &rayon::ThreadPool,
+    cache: &Cache,
+    mesh: &LightingMesh,
+    keys: &[String],
+) -> Result<Vec<BatchRecord>, KernelError> {
+    pool.install(|| {
+        keys.par_iter()
+            .map(|key| {
+                let bytes = cache.get_blob(key)?;
+                kernel::decode_batch(&bytes, mesh).map_err(|e| {
+                    KernelError::task(format!("photon record {key} unreadable: {e}"))
+                })
+            })
+            .collect()
+    })
+}
+
+/// Records of frames `first..first+n`, per frame, keeping batches below `batches(frame)`.
+fn by_frame(
+    records: Vec<BatchRecord>,
+    first: u32,
+    n: u32,
+    batches: impl Fn(u32) -> u32,
+) -> Vec<Vec<BatchRecord>> {
+    let mut out: Vec<Vec<BatchRecord>> = (0..n).map(|_| Vec::new()).collect();
+    for r in records {
+        if (first..first + n).contains(&r.frame) && r.batch < batches(r.frame) {
+            out[(r.frame - first) as usize].push(r);
+        }
+    }
+    out
+}
