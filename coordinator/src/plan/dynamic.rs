@@ -27,6 +27,8 @@ use serde::{Deserialize, Serialize};
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
 use crate::model::{Decision, TaskKind};
 
+pub mod report;
+
 pub struct DynamicPlan;
 
 /// Where the job is.
@@ -108,6 +110,19 @@ pub struct DynamicState {
     pub static_scene: bool,
     pub segments: Vec<SegmentState>,
     pub frames_rendered: u32,
+    /// Completed tasks and their worker time by task stage (`photons`, `segments`,
+    /// `noise_test`, `frames`), for the report's time per frame. Summed in completion order,
+    /// so only these sums may differ (in their last bits) between runs.
+    #[serde(default)]
+    pub stage_times: std::collections::BTreeMap<String, StageTally>,
+}
+
+/// Completed tasks of one stage and their summed CPU and wall seconds.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTally {
+    pub tasks: u32,
+    pub cpu_seconds: f64,
+    pub wall_seconds: f64,
 }
 
 impl DynamicState {
@@ -526,6 +541,10 @@ impl Plan for DynamicPlan {
             return PlanStep::default();
         };
         let mut step = PlanStep::default();
+        let tally = state.stage_times.entry(done.task.stage.clone()).or_default();
+        tally.tasks += 1;
+        tally.cpu_seconds += done.task.cpu_seconds;
+        tally.wall_seconds += done.task.wall_seconds;
         let result = match task {
             DynamicTask::PhotonBatch { frame, .. } => {
                 Self::on_batch(&mut state, *frame, &mut step);

@@ -1,0 +1,360 @@
+//! The dynamic plan's section of `report.json` (render-spec A7.8), built from its
+//! [`DynamicState`] alone:
+//!
+//! * `segments`: one row per segment — the paper's Table 2 (`n_frame`, `fmax` = the segment's
+//!   length, `mean_window_at_k` = the mean temporal window at K in frames) plus the Figure 8b
+//!   curve (`d_aqm_curve`: d_AQM for every N_frame tried at K) and why the loop stopped
+//!   (`stop.reason`: `threshold_met`, `cap_reached`, or `running` while the job is not there yet).
+//! * `photons`: traced in total and per frame.
+//! * `time`: worker time per frame from the per-stage task tallies the state keeps
+//!   (`DynamicState::stage_times`); `null` when the state has none (then `report.json`'s
+//!   `tasks` / `totals.cpu_seconds`, written by the client, are the only timing).
+//!
+//! d_AQM values are percentages here (`d_aqm_pct`), as the plots and decisions print them.
+//! `crate::report::dynamic::write_plots` draws Figure 8b and the photons-per-frame chart from
+//! this value, so its field names are that module's input format.
+
+use serde_json::{Value, json};
+
+use super::{DynamicState, SegStatus};
+
+/// Why a segment's doubling loop ended.
+fn stop(state: &DynamicState, s: &super::SegmentState) -> Value {
+    let last = s.history.last();
+    let d_thr_pct = state.d_thr * 100.0;
+    let n = s.batches as u64 * state.batch;
+    match (s.status, last) {
+        (SegStatus::Accepted, Some(p)) => json!({
+            "reason": "threshold_met",
+            "message": format!(
+                "d_AQM {:.2} % < d_thr {:.2} % at N_frame {} after {} doubling(s)",
+                p.d_aqm * 100.0, d_thr_pct, p.photons_per_frame, s.doublings
+            ),
+        }),
+        (SegStatus::NoiseFloorNotReached, Some(p)) => json!({
+            "reason": "cap_reached",
+            "message": format!(
+                "cap of {} doubling(s) reached at N_frame {}: d_AQM {:.2} % ≥ d_thr {:.2} % (noise_floor_not_reached)",
+                state.max_doublings, p.photons_per_frame, p.d_aqm * 100.0, d_thr_pct
+            ),
+        }),
+        (SegStatus::Testing, _) => json!({
+            "reason": "running",
+            "message": format!("noise test at N_frame {n} under way"),
+        }),
+        _ => json!({
+            "reason": "running",
+            "message": format!("tracing photons for N_frame {n}"),
+        }),
+    }
+}
+
+fn status_name(s: SegStatus) -> &'static str {
+    match s {
+        SegStatus::Tracing => "tracing",
+        SegStatus::Testing => "testing",
+        SegStatus::Accepted => "accepted",
+        SegStatus::NoiseFloorNotReached => "noise_floor_not_reached",
+    }
+}
+
+/// `x / n`, or `null` when there is nothing to divide by.
+fn per(x: f64, n: u64) -> Value {
+    if n == 0 || !x.is_finite() {
+        Value::Null
+    } else {
+        json!(x / n as f64)
+    }
+}
+
+fn photons_of_frame(state: &DynamicState, f: u32) -> u64 {
+    state.completed.get(f as usize).copied().unwrap_or(0) as u64 * state.batch
+}
+
+fn time(state: &DynamicState) -> Value {
+    if state.stage_times.is_empty() {
+        return Value::Null;
+    }
+    let frames = state.frames as u64;
+    let cpu = |stage: &str| state.stage_times.get(stage).map_or(0.0, |t| t.cpu_seconds);
+    let total: f64 = state.stage_times.values().map(|t| t.cpu_seconds).sum();
+    let wall: f64 = state.stage_times.values().map(|t| t.wall_seconds).sum();
+    // The paper's "time of the indirect lighting computation per frame": photon tracing,
+    // segmentation and the noise tests, without the final renders.
+    let indirect = cpu("photons") + cpu("segments") + cpu("noise_test");
+    let tests: u64 = state.segments.iter().map(|s| s.history.len() as u64).sum();
+    let by_stage: serde_json::Map<String, Value> = state
+        .stage_times
+        .iter()
+        .map(|(stage, t)| {
+            (
+                stage.clone(),
+                json!({
+                    "tasks": t.tasks,
+                    "cpu_seconds": t.cpu_seconds,
+                    "wall_seconds": t.wall_seconds,
+                }),
+            )
+        })
+        .collect();
+    json!({
+        "source": "plan_state",
+        "cpu_seconds": total,
+        "task_wall_seconds": wall,
+        "cpu_seconds_per_frame": per(total, frames),
+        "indirect_cpu_seconds_per_frame": per(indirect, frames),
+        "render_cpu_seconds_per_frame": per(cpu("frames"), frames),
+        "noise_test_cpu_seconds_per_iteration": per(cpu("noise_test"), tests),
+        "by_stage": by_stage,
+    })
+}
+
+/// The dynamic plan's `report.json` section (see the module header for its fields).
+pub fn plan_report(state: &DynamicState) -> Value {
+    let segments: Vec<Value> = state
+        .segments
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let end = s.start + s.len;
+            let curve: Vec<Value> = s
+                .history
+                .iter()
+                .map(|p| {
+                    json!({
+                        "n_frame": p.photons_per_frame,
+                        "d_aqm_pct": p.d_aqm * 100.0,
+                        "mean_window": p.mean_window,
+                    })
+                })
+                .collect();
+            let photons: u64 = (s.start..end).map(|f| photons_of_frame(state, f)).sum();
+            json!({
+                "segment": i + 1,
+                "start": s.start,
+                "end": end.saturating_sub(1),
+                "frames": s.len,
+                "k": s.k,
+                "n_frame": s.batches as u64 * state.batch,
+                "fmax": s.len,
+                "mean_window_at_k": s.history.last().and_then(|p| p.mean_window),
+                "doublings": s.doublings,
+                "status": status_name(s.status),
+                "stop": stop(state, s),
+                "d_aqm_curve": curve,
+                "photons": photons,
+            })
+        })
+        .collect();
+    let per_frame: Vec<u64> = (0..state.frames)
+        .map(|f| photons_of_frame(state, f))
+        .collect();
+    let total = state.photons_total();
+    let initial = state.initial_batches as u64 * state.batch;
+    json!({
+        "mode": "dynamic",
+        "phase": state.phase,
+        "frames": state.frames,
+        "static_scene": state.static_scene,
+        "d_thr_pct": state.d_thr * 100.0,
+        "batch_size": state.batch,
+        "initial_per_frame": initial,
+        "max_doublings": state.max_doublings,
+        "n_max": 1u64
+            .checked_shl(state.max_doublings)
+            .and_then(|m| initial.checked_mul(m))
+            .unwrap_or(u64::MAX),
+        "max_window_frames": state.max_window,
+        "segments": segments,
+        "photons": {
+            "total": total,
+            "mean_per_frame": per(total as f64, state.frames as u64),
+            "min_per_frame": per_frame.iter().min(),
+            "max_per_frame": per_frame.iter().max(),
+            "per_frame": per_frame,
+        },
+        "time": time(state),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{NoisePoint, Phase, SegmentState, StageTally};
+    use super::*;
+
+    fn point(n: u64, d: f64, w: f64) -> NoisePoint {
+        NoisePoint {
+            photons_per_frame: n,
+            d_aqm: d,
+            mean_window: Some(w),
+        }
+    }
+
+    /// Two segments as the plan leaves them: 0–5 accepted after two doublings, 6–9 capped.
+    fn finished() -> DynamicState {
+        let mut completed = vec![40u32; 6];
+        completed.extend([80u32; 4]);
+        DynamicState {
+            phase: Phase::Done,
+            frames: 10,
+            batch: 1000,
+            initial_batches: 10,
+            max_doublings: 3,
+            d_thr: 0.03,
+            max_window: 45,
+            scope: "abc".into(),
+            requested: completed.clone(),
+            completed,
+            static_scene: false,
+            segments: vec![
+                SegmentState {
+                    start: 0,
+                    len: 6,
+                    k: 3,
+                    batches: 40,
+                    doublings: 2,
+                    status: SegStatus::Accepted,
+                    history: vec![
+                        point(10_000, 0.12, 5.5),
+                        point(20_000, 0.05, 5.8),
+                        point(40_000, 0.021, 5.9),
+                    ],
+                },
+                SegmentState {
+                    start: 6,
+                    len: 4,
+                    k: 8,
+                    batches: 80,
+                    doublings: 3,
+                    status: SegStatus::NoiseFloorNotReached,
+                    history: vec![
+                        point(10_000, 0.4, 2.0),
+                        point(20_000, 0.3, 2.1),
+                        point(40_000, 0.2, 2.2),
+                        point(80_000, 0.1, 2.5),
+                    ],
+                },
+            ],
+            frames_rendered: 10,
+            stage_times: [
+                ("photons", 480, 30.0),
+                ("segments", 1, 2.0),
+                ("noise_test", 7, 14.0),
+                ("frames", 10, 20.0),
+            ]
+            .into_iter()
+            .map(|(s, n, c)| {
+                (
+                    s.to_string(),
+                    StageTally {
+                        tasks: n,
+                        cpu_seconds: c,
+                        wall_seconds: c / 2.0,
+                    },
+                )
+            })
+            .collect(),
+        }
+    }
+
+    #[test]
+    fn table2_and_figure8b_rows_per_segment() {
+        let r = plan_report(&finished());
+        let segs = r["segments"].as_array().unwrap();
+        assert_eq!(segs.len(), 2);
+        let s0 = &segs[0];
+        assert_eq!(
+            (&s0["start"], &s0["end"], &s0["frames"], &s0["k"]),
+            (&json!(0), &json!(5), &json!(6), &json!(3))
+        );
+        assert_eq!(s0["n_frame"], 40_000);
+        assert_eq!(s0["fmax"], 6);
+        assert_eq!(s0["mean_window_at_k"], 5.9);
+        assert_eq!(s0["status"], "accepted");
+        assert_eq!(s0["stop"]["reason"], "threshold_met");
+        let msg = s0["stop"]["message"].as_str().unwrap();
+        assert!(msg.contains("2.10 % < d_thr 3.00 %"), "{msg}");
+        let curve = s0["d_aqm_curve"].as_array().unwrap();
+        let ns: Vec<u64> = curve.iter().map(|p| p["n_frame"].as_u64().unwrap()).collect();
+        assert_eq!(ns, vec![10_000, 20_000, 40_000]);
+        assert!((curve[1]["d_aqm_pct"].as_f64().unwrap() - 5.0).abs() < 1e-9);
+        assert_eq!(s0["photons"], 6 * 40_000);
+
+        let s1 = &segs[1];
+        assert_eq!(s1["status"], "noise_floor_not_reached");
+        assert_eq!(s1["stop"]["reason"], "cap_reached");
+        assert!(
+            s1["stop"]["message"]
+                .as_str()
+                .unwrap()
+                .contains("cap of 3 doubling(s) reached at N_frame 80000"),
+            "{}",
+            s1["stop"]
+        );
+        assert_eq!(s1["d_aqm_curve"].as_array().unwrap().len(), 4);
+        assert_eq!(r["n_max"], 80_000);
+        assert_eq!(r["d_thr_pct"], 3.0);
+        assert_eq!(r["phase"], "done");
+    }
+
+    #[test]
+    fn photons_in_total_and_per_frame() {
+        let r = plan_report(&finished());
+        let p = &r["photons"];
+        assert_eq!(p["total"], 6 * 40_000 + 4 * 80_000);
+        assert_eq!(p["per_frame"][0], 40_000);
+        assert_eq!(p["per_frame"][9], 80_000);
+        assert_eq!(p["per_frame"].as_array().unwrap().len(), 10);
+        assert_eq!(p["min_per_frame"], 40_000);
+        assert_eq!(p["max_per_frame"], 80_000);
+        assert_eq!(p["mean_per_frame"], 56_000.0);
+        let total: u64 = r["segments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["photons"].as_u64().unwrap())
+            .sum();
+        assert_eq!(p["total"], total);
+    }
+
+    #[test]
+    fn time_per_frame_from_the_stage_tallies() {
+        let r = plan_report(&finished());
+        let t = &r["time"];
+        assert_eq!(t["source"], "plan_state");
+        assert_eq!(t["cpu_seconds"], 66.0);
+        assert_eq!(t["cpu_seconds_per_frame"], 6.6);
+        assert_eq!(t["indirect_cpu_seconds_per_frame"], 4.6);
+        assert_eq!(t["render_cpu_seconds_per_frame"], 2.0);
+        assert_eq!(t["noise_test_cpu_seconds_per_iteration"], 2.0);
+        assert_eq!(t["by_stage"]["photons"]["tasks"], 480);
+        assert_eq!(t["task_wall_seconds"], 33.0);
+    }
+
+    #[test]
+    fn a_job_under_way_and_an_empty_state_report_without_nan() {
+        let mut s = finished();
+        s.phase = Phase::Budget;
+        s.segments[1].status = SegStatus::Testing;
+        s.stage_times.clear();
+        let r = plan_report(&s);
+        assert_eq!(r["segments"][1]["stop"]["reason"], "running");
+        assert_eq!(r["time"], Value::Null);
+
+        let r = plan_report(&DynamicState::default());
+        assert_eq!(r["segments"], json!([]));
+        assert_eq!(r["photons"]["total"], 0);
+        assert_eq!(r["photons"]["mean_per_frame"], Value::Null);
+        assert_eq!(r["photons"]["min_per_frame"], Value::Null);
+        // Everything serialises (no NaN or infinity anywhere).
+        let text = serde_json::to_string(&r).unwrap();
+        assert!(!text.contains("NaN") && !text.contains("inf"), "{text}");
+
+        // A huge cap does not overflow.
+        let mut s = finished();
+        s.max_doublings = 70;
+        assert_eq!(plan_report(&s)["n_max"], u64::MAX);
+        s.max_doublings = 60;
+        assert_eq!(plan_report(&s)["n_max"], u64::MAX);
+    }
+}
