@@ -27,8 +27,6 @@ use serde::{Deserialize, Serialize};
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
 use crate::model::{Decision, TaskKind};
 
-pub mod report;
-
 pub struct DynamicPlan;
 
 /// Where the job is.
@@ -487,6 +485,13 @@ impl Plan for DynamicPlan {
         "dynamic"
     }
 
+    fn report(&self, ctx: &JobContext<'_>) -> serde_json::Value {
+        match Self::load(ctx) {
+            Ok(state) => report::plan_report(&state),
+            Err(_) => serde_json::Value::Null,
+        }
+    }
+
     fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep {
         let settings = match photon_settings(&ctx.summary.canonical) {
             Ok(s) => s,
@@ -583,6 +588,8 @@ impl Plan for DynamicPlan {
         step
     }
 }
+
+pub mod report;
 
 #[cfg(test)]
 mod tests {
