@@ -545,11 +545,11 @@ impl Plan for DynamicPlan {
         let TaskParams::Dynamic(task) = &done.params else {
             return PlanStep::default();
         };
-        let mut step = PlanStep::default();
         let tally = state.stage_times.entry(done.task.stage.clone()).or_default();
         tally.tasks += 1;
         tally.cpu_seconds += done.task.cpu_seconds;
         tally.wall_seconds += done.task.wall_seconds;
+        let mut step = PlanStep::default();
         let result = match task {
             DynamicTask::PhotonBatch { frame, .. } => {
                 Self::on_batch(&mut state, *frame, &mut step);

@@ -20,8 +20,8 @@ pub const FIG8B_PNG: &str = "fig8b-daqm-vs-photons.png";
 /// File name of the photons-per-frame plot.
 pub const PHOTONS_PNG: &str = "photons-per-frame.png";
 
-const WIDTH: u32 = 800;
-const HEIGHT: u32 = 500;
+const WIDTH: u32 = 960;
+const HEIGHT: u32 = 540;
 
 fn color(i: usize) -> [u8; 3] {
     PALETTE[i % PALETTE.len()]
@@ -31,20 +31,19 @@ fn segments(plan: &Value) -> &[Value] {
     plan["segments"].as_array().map_or(&[], Vec::as_slice)
 }
 
+/// A legend entry (the legend fits about 20 characters).
 fn label(seg: &Value, i: usize) -> String {
     format!(
-        "segment {} (K = {}, frames {}-{})",
+        "seg {}, K = {}",
         seg["segment"].as_u64().unwrap_or(i as u64 + 1),
-        seg["k"],
-        seg["start"],
-        seg["end"]
+        seg["k"]
     )
 }
 
 /// Figure 8b, or `None` when no segment has a noise-test result.
 pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
     let mut chart = Chart::new(
-        "d_AQM of the even/odd noise test at K vs photons per frame (Figure 8b)",
+        "Figure 8b: noise-test d_AQM at K vs N_frame",
         "N_frame, photons per frame (log2)",
         "d_AQM, % pixels > 1 JND",
     );
@@ -86,6 +85,9 @@ pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
         .chain(chart.hlines.iter().map(|h| h.y))
         .fold(0.0f64, f64::max);
     chart.y_range = Some((0.0, (y_max * 1.1).max(1.0)));
+    let xs = chart.series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+    let (x_min, x_max) = xs.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    chart.x_range = Some((x_min / 1.5, x_max * 1.5));
     Some(chart)
 }
 
@@ -100,10 +102,7 @@ pub fn photons_chart(plan: &Value) -> Option<Chart> {
         return None;
     }
     let mut chart = Chart::new(
-        &format!(
-            "Photons traced per frame ({} in total)",
-            plan["photons"]["total"]
-        ),
+        format!("Photons per frame ({} in total)", plan["photons"]["total"]),
         "frame",
         "photons",
     );
