@@ -370,7 +370,14 @@ pub fn flicker(frames: &[Frame], reference: &[Frame], exposure: f64) -> anyhow::
             }
         }
     }
-    Ok((if count > 0 { 100.0 * sum / count as f64 } else { 0.0 }, count))
+    Ok((
+        if count > 0 {
+            100.0 * sum / count as f64
+        } else {
+            0.0
+        },
+        count,
+    ))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -496,7 +503,12 @@ impl Measurer {
             mean_d_aqm: d.iter().sum::<f64>() / d.len().max(1) as f64,
             d_aqm_per_frame: d,
             flicker,
-            out: run.local.report_path.parent().map(Path::to_path_buf).unwrap_or_default(),
+            out: run
+                .local
+                .report_path
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_default(),
         })
     }
 }
@@ -506,12 +518,24 @@ fn sweep_name(d: f64) -> String {
 }
 
 /// Runs every configuration (module header) and writes `tradeoff.png` into `out`.
-fn run_bench(bench: &Bench, sweep: &[f64], ref_photons: Option<u64>) -> anyhow::Result<BenchResult> {
+fn run_bench(
+    bench: &Bench,
+    sweep: &[f64],
+    ref_photons: Option<u64>,
+) -> anyhow::Result<BenchResult> {
     // (b): the job as written.
     let b = bench.run("temporal", &Edits::default())?;
-    let spec_text = edit_job(&bench.job.toml, bench.frames, bench.scale, &Edits::default())?;
-    let spec = JobSpec::parse(&spec_text, &bench.job.base_dir.join(format!("{}.toml", bench.job.name)))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let spec_text = edit_job(
+        &bench.job.toml,
+        bench.frames,
+        bench.scale,
+        &Edits::default(),
+    )?;
+    let spec = JobSpec::parse(
+        &spec_text,
+        &bench.job.base_dir.join(format!("{}.toml", bench.job.name)),
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
     let b_thr = b.plan["d_thr_pct"].as_f64().unwrap_or(3.0);
     let n0 = plan_u64(&b.plan, &["initial_per_frame"])?.max(1);
     let batch = plan_u64(&b.plan, &["batch_size"])?.max(1);
@@ -596,7 +620,11 @@ fn run_bench(bench: &Bench, sweep: &[f64], ref_photons: Option<u64>) -> anyhow::
         )?;
         sweep_rows.push(m.measure(&name, &run, true, Some(d))?);
     }
-    sweep_rows.sort_by(|x, y| x.d_thr_pct.partial_cmp(&y.d_thr_pct).unwrap_or(std::cmp::Ordering::Equal));
+    sweep_rows.sort_by(|x, y| {
+        x.d_thr_pct
+            .partial_cmp(&y.d_thr_pct)
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
 
     let mut result = BenchResult {
         reference,
@@ -627,7 +655,10 @@ pub fn tradeoff_chart(r: &BenchResult) -> Chart {
         points: r.sweep.iter().map(|c| (c.mean_d_aqm, c.cpu_s)).collect(),
     });
     chart.series.push(Series {
-        name: format!("(b) temporal, d_thr {} %", r.temporal.d_thr_pct.unwrap_or(0.0)),
+        name: format!(
+            "(b) temporal, d_thr {} %",
+            r.temporal.d_thr_pct.unwrap_or(0.0)
+        ),
         color: PALETTE[1],
         kind: SeriesKind::Points,
         points: vec![(r.temporal.mean_d_aqm, r.temporal.cpu_s)],
@@ -651,13 +682,21 @@ pub fn tradeoff_chart(r: &BenchResult) -> Chart {
 fn print_table(r: &BenchResult) {
     println!(
         "{:<24} {:>6} {:>9} {:>13} {:>14} {:>9} {:>8} {:>12} {:>10}",
-        "configuration", "d_thr%", "temporal", "photons/frame", "photons total", "CPU s", "wall s", "mean d_AQM%", "flicker%"
+        "configuration",
+        "d_thr%",
+        "temporal",
+        "photons/frame",
+        "photons total",
+        "CPU s",
+        "wall s",
+        "mean d_AQM%",
+        "flicker%"
     );
     for c in r.rows() {
         println!(
             "{:<24} {:>6} {:>9} {:>13.0} {:>14} {:>9.1} {:>8.1} {:>12.3} {:>10.4}",
             match c.name.as_str() {
-                "baseline_try" => format!("  (a) try"),
+                "baseline_try" => "  (a) try".to_string(),
                 "baseline" => "(a) baseline".to_string(),
                 "temporal" => "(b) temporal + AQM".to_string(),
                 "reference" => "(c) reference".to_string(),
@@ -681,12 +720,20 @@ fn print_table(r: &BenchResult) {
     println!(
         "measured: (a)/(b) photons {}{ratio:.2}× ({}), d_AQM (b) {:.3} % vs (a) {:.3} %, flicker (b) {:.4} % vs (a) {:.4} % ({}); CPU (a)/(b) {:.2}×",
         if r.baseline_reached { "" } else { "≥ " },
-        if ratio >= TARGET_RATIO { "met" } else { "not met" },
+        if ratio >= TARGET_RATIO {
+            "met"
+        } else {
+            "not met"
+        },
         r.temporal.mean_d_aqm,
         r.baseline.mean_d_aqm,
         r.temporal.flicker,
         r.baseline.flicker,
-        if r.temporal.flicker < r.baseline.flicker { "lower" } else { "not lower" },
+        if r.temporal.flicker < r.baseline.flicker {
+            "lower"
+        } else {
+            "not lower"
+        },
         r.baseline.cpu_s / r.temporal.cpu_s.max(1e-9),
     );
     if !r.baseline_reached {
@@ -719,7 +766,11 @@ pub fn run(args: BenchDynamicArgs) -> anyhow::Result<()> {
         quiet: args.json,
     };
     let result = run_bench(&bench, &args.sweep, args.ref_photons)?;
-    let lines: Vec<String> = result.rows().iter().map(|c| c.to_json().to_string()).collect();
+    let lines: Vec<String> = result
+        .rows()
+        .iter()
+        .map(|c| c.to_json().to_string())
+        .collect();
     std::fs::write(out.join("bench.json"), lines.join("\n") + "\n")
         .with_context(|| format!("writing {}", out.join("bench.json").display()))?;
     if args.json {
@@ -734,8 +785,8 @@ pub fn run(args: BenchDynamicArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use glimpse_common::camera::Camera;
     use glam::DVec3;
+    use glimpse_common::camera::Camera;
 
     use super::*;
 
@@ -807,7 +858,8 @@ mod tests {
 
     #[test]
     fn job_edits_set_mode_frames_size_and_photons() {
-        let text = "scene = \"s.gltf\"\nframes = 40\nsize = [320, 240]\n[photons]\nd_thr_pct = 3.0\n";
+        let text =
+            "scene = \"s.gltf\"\nframes = 40\nsize = [320, 240]\n[photons]\nd_thr_pct = 3.0\n";
         let out = edit_job(
             text,
             Some(5),
@@ -831,7 +883,13 @@ mod tests {
         assert_eq!(p["max_doublings"].as_integer(), Some(0));
         assert_eq!(p["d_thr_pct"].as_float(), Some(6.0));
         // --frames never adds frames; no [photons] table is created when nothing is set.
-        let out = edit_job("scene = \"s.gltf\"\nframes = 3\n", Some(10), None, &Edits::default()).unwrap();
+        let out = edit_job(
+            "scene = \"s.gltf\"\nframes = 3\n",
+            Some(10),
+            None,
+            &Edits::default(),
+        )
+        .unwrap();
         let doc: toml::Table = toml::from_str(&out).unwrap();
         assert_eq!(doc["frames"].as_integer(), Some(3));
         assert!(!doc.contains_key("photons"));

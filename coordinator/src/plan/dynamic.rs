@@ -545,7 +545,10 @@ impl Plan for DynamicPlan {
         let TaskParams::Dynamic(task) = &done.params else {
             return PlanStep::default();
         };
-        let tally = state.stage_times.entry(done.task.stage.clone()).or_default();
+        let tally = state
+            .stage_times
+            .entry(done.task.stage.clone())
+            .or_default();
         tally.tasks += 1;
         tally.cpu_seconds += done.task.cpu_seconds;
         tally.wall_seconds += done.task.wall_seconds;

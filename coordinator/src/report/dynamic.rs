@@ -85,8 +85,13 @@ pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
         .chain(chart.hlines.iter().map(|h| h.y))
         .fold(0.0f64, f64::max);
     chart.y_range = Some((0.0, (y_max * 1.1).max(1.0)));
-    let xs = chart.series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
-    let (x_min, x_max) = xs.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    let xs = chart
+        .series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0));
+    let (x_min, x_max) = xs.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| {
+        (lo.min(x), hi.max(x))
+    });
     chart.x_range = Some((x_min / 1.5, x_max * 1.5));
     Some(chart)
 }
@@ -204,7 +209,11 @@ mod tests {
             assert!(other > 2000, "{} nearly blank: {other} pixels", p.display());
             // Both segments' colours are drawn.
             for c in [PALETTE[0], PALETTE[1]] {
-                assert!(count_color(&img, c) > 20, "{}: colour {c:?} missing", p.display());
+                assert!(
+                    count_color(&img, c) > 20,
+                    "{}: colour {c:?} missing",
+                    p.display()
+                );
             }
         }
     }

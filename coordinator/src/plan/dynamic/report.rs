@@ -275,7 +275,10 @@ mod tests {
         let msg = s0["stop"]["message"].as_str().unwrap();
         assert!(msg.contains("2.10 % < d_thr 3.00 %"), "{msg}");
         let curve = s0["d_aqm_curve"].as_array().unwrap();
-        let ns: Vec<u64> = curve.iter().map(|p| p["n_frame"].as_u64().unwrap()).collect();
+        let ns: Vec<u64> = curve
+            .iter()
+            .map(|p| p["n_frame"].as_u64().unwrap())
+            .collect();
         assert_eq!(ns, vec![10_000, 20_000, 40_000]);
         assert!((curve[1]["d_aqm_pct"].as_f64().unwrap() - 5.0).abs() < 1e-9);
         assert_eq!(s0["photons"], 6 * 40_000);
