@@ -265,3 +265,48 @@ fn antialiasing_a_static_sequence_is_the_identity() {
     assert_eq!(out.radiance, key.radiance);
     assert!(antialias_frame(&frames, 5, &AntialiasParams::default()).is_none());
 }
+
+/// The scene of [`scene`] with every material diffuse (rough, not metallic, no transmission).
+fn diffuse_scene() -> Scene {
+    let mut s = scene();
+    for m in &mut s.materials {
+        m.metallic = 0.0;
+        m.roughness = 0.9;
+        m.transmission = 0.0;
+        m.mirror = false;
+    }
+    s
+}
+
+#[test]
+fn a_scene_without_glossy_or_transmissive_materials_never_runs_the_specular_test() {
+    let renderer = Renderer::new(Arc::new(diffuse_scene())).unwrap();
+    let settings = RenderSettings::default();
+    let p = params();
+    let k0 = renderer.render(&cam_at(0), &settings, SEED).unwrap();
+    let k1 = renderer.render(&cam_at(4), &settings, SEED).unwrap();
+    let (cp, cj, cn) = (cam_at(1), cam_at(2), cam_at(3));
+    let cams = Neighbours {
+        camera: &cj,
+        prev: Some(&cp),
+        next: Some(&cn),
+    };
+    let eval = evaluate_segment(&renderer, &k0, &k1, cams, &p).unwrap();
+    assert!(!eval.static_camera);
+    assert!(!eval.specular_tested, "no specular material in the scene");
+    assert!(eval.specular.decisions.is_empty());
+    assert_eq!(eval.counts.specular, 0);
+    let measures = eval.measures();
+    assert_eq!(measures[m::SPECULAR_TESTED], 0.0);
+    assert!(
+        !measures
+            .keys()
+            .any(|k| k.starts_with(m::SPECULAR_OBJECT_PREFIX))
+    );
+    // The same camera path in the scene with the metal ball does run it (the test can fail).
+    let fx = fixture();
+    let k0 = fx.renderer.render(&cam_at(0), &fx.settings, SEED).unwrap();
+    let k1 = fx.renderer.render(&cam_at(4), &fx.settings, SEED).unwrap();
+    let eval = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
+    assert!(eval.specular_tested);
+}
