@@ -152,6 +152,10 @@ pub struct QualitySpec {
     /// Mask (b) rule (ii): more than this share (0..1) of its pixels over 1 JND selects it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub specular_fraction: Option<f64>,
+    /// Mask (b) rule (i): the smallest 8-connected group of pixels over `specular_jnd` that
+    /// selects an object, pixels.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub specular_min_group_px: Option<u32>,
     /// Motion-compensated spatiotemporal antialiasing as the last step (B8).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub antialias: Option<bool>,
@@ -167,6 +171,9 @@ pub struct WalkthroughQuality {
     pub slow_flow_deg_s: f64,
     pub specular_jnd: f64,
     pub specular_fraction: f64,
+    /// Smallest group for rule (i), pixels (older serialised values lack it: 0 reads as 1).
+    #[serde(default)]
+    pub specular_min_group_px: u32,
     pub antialias: bool,
 }
 
@@ -182,6 +189,7 @@ impl QualityPreset {
                 slow_flow_deg_s: 0.3,
                 specular_jnd: 3.0,
                 specular_fraction: 0.4,
+                specular_min_group_px: 8,
                 antialias: false,
             },
             QualityPreset::Balanced => WalkthroughQuality {
@@ -190,6 +198,7 @@ impl QualityPreset {
                 slow_flow_deg_s: 0.5,
                 specular_jnd: 2.0,
                 specular_fraction: 0.25,
+                specular_min_group_px: 1,
                 antialias: true,
             },
             QualityPreset::Final => WalkthroughQuality {
@@ -198,6 +207,7 @@ impl QualityPreset {
                 slow_flow_deg_s: 0.8,
                 specular_jnd: 1.5,
                 specular_fraction: 0.15,
+                specular_min_group_px: 1,
                 antialias: true,
             },
         }
@@ -214,6 +224,9 @@ impl QualitySpec {
             slow_flow_deg_s: self.slow_flow_deg_s.unwrap_or(p.slow_flow_deg_s),
             specular_jnd: self.specular_jnd.unwrap_or(p.specular_jnd),
             specular_fraction: self.specular_fraction.unwrap_or(p.specular_fraction),
+            specular_min_group_px: self
+                .specular_min_group_px
+                .unwrap_or(p.specular_min_group_px),
             antialias: self.antialias.unwrap_or(p.antialias),
         }
     }
@@ -259,6 +272,14 @@ impl QualitySpec {
             return bad(
                 "quality.specular_fraction",
                 format!("must be a share in [0, 1], got {v}"),
+            );
+        }
+        if let Some(g) = self.specular_min_group_px
+            && !(1..=1_000_000).contains(&g)
+        {
+            return bad(
+                "quality.specular_min_group_px",
+                format!("must be in 1..=1000000 pixels, got {g}"),
             );
         }
         Ok(())

@@ -22,7 +22,7 @@ use glimpse_common::task::walk_measures as m;
 use crate::aqm::{self, ImageRef, VelocityMap};
 use crate::render::Renderer;
 use crate::warp::antialias::{AntialiasParams, motion_compensated_filter};
-use crate::warp::composite::CompositeParams;
+use crate::warp::composite::{CompositeParams, median3x3};
 use crate::warp::masks::{
     self, InbetweenMasks, MaskParams, ReasonCounts, SpecularSelection, global_measure,
     has_specular_pixels, select_specular_objects, slow_mask_from_velocity,
@@ -41,6 +41,10 @@ pub struct WalkParams {
     pub fps: f64,
     /// Pixels per degree of the viewing conditions (`DisplaySpec::pixels_per_degree`).
     pub ppd: f64,
+    /// 3×3-median both predictions before the AQM compares them ([`median3x3`]): the two
+    /// keyframes carry independent Monte-Carlo noise, and isolated outliers in it would
+    /// otherwise read as visible differences (and select glossy objects by rule (i)).
+    pub aqm_median: bool,
 }
 
 /// The cameras around a target frame (pixel flow needs j−1 and j+1; `None` at sequence ends).
@@ -157,9 +161,17 @@ pub fn evaluate_segment(
     // The middle frame's pixel flow: mask (a) and the AQM's velocity input.
     let velocity = velocity(&item, &mid, params);
     let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
+    let (from_start, from_end) = if params.aqm_median {
+        rayon::join(
+            || median3x3(&inputs.from_start, w as usize, h as usize),
+            || median3x3(&inputs.from_end, w as usize, h as usize),
+        )
+    } else {
+        (inputs.from_start, inputs.from_end)
+    };
     let report = aqm::compare(
-        &ImageRef::rgb(w as usize, h as usize, &inputs.from_start),
-        &ImageRef::rgb(w as usize, h as usize, &inputs.from_end),
+        &ImageRef::rgb(w as usize, h as usize, &from_start),
+        &ImageRef::rgb(w as usize, h as usize, &from_end),
         Some(&velocity),
         None,
         &params.aqm,

@@ -194,6 +194,7 @@ impl Executor {
                 slow_flow_deg_s: quality.slow_flow_deg_s,
                 specular_jnd: quality.specular_jnd,
                 specular_fraction: quality.specular_fraction,
+                specular_min_group_px: quality.specular_min_group_px.max(1),
                 split_threshold_pct: quality.split_threshold_pct,
                 ..Default::default()
             },
@@ -202,6 +203,7 @@ impl Executor {
             aqm: spec.quality.aqm.clone(),
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(spec.size[0]),
+            aqm_median: true,
         };
         let camera = |frame: u32| job.ctx.camera_at_frame(frame, scene);
         let neighbour =

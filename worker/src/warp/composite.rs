@@ -311,6 +311,37 @@ pub fn fill_holes_for_aqm(a: &WarpedFrame, b: &WarpedFrame) -> (Vec<[f32; 3]>, V
     (ra, rb)
 }
 
+/// 3×3 median per channel (borders clamped), row-parallel and deterministic. Applied to both
+/// AQM inputs of a segment evaluation, it removes isolated Monte-Carlo outliers (fireflies of
+/// glossy and area-light sampling, which differ between the two keyframes' noise) so that the
+/// AQM measures warping error rather than sampling noise, while edges, highlights and
+/// reflections wider than a pixel survive.
+pub fn median3x3(values: &[[f32; 3]], w: usize, h: usize) -> Vec<[f32; 3]> {
+    let mut out = vec![[0.0f32; 3]; values.len()];
+    if w == 0 || h == 0 || values.len() != w * h {
+        return values.to_vec();
+    }
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let ys = [y.saturating_sub(1), y, (y + 1).min(h - 1)];
+        for (x, o) in row.iter_mut().enumerate() {
+            let xs = [x.saturating_sub(1), x, (x + 1).min(w - 1)];
+            for c in 0..3 {
+                let mut v = [0.0f32; 9];
+                let mut k = 0;
+                for &yy in &ys {
+                    for &xx in &xs {
+                        v[k] = values[yy * w + xx][c];
+                        k += 1;
+                    }
+                }
+                v.sort_unstable_by(f32::total_cmp);
+                o[c] = v[4];
+            }
+        }
+    });
+    out
+}
+
 /// Push–pull hole filling: average the known pixels down a 2×2 pyramid, then fill each unknown
 /// pixel from the coarsest level that has a value there. All unknown → zeros.
 pub fn push_pull(
