@@ -75,6 +75,7 @@ fn params() -> WalkParams {
         aqm: AqmParams::default(),
         fps: 25.0,
         ppd: glimpse_common::job::DisplaySpec::default().pixels_per_degree(64),
+        aqm_median: true,
     }
 }
 
