@@ -683,5 +683,7 @@ impl Plan for WalkthroughPlan {
     }
 }
 
+pub mod report;
+
 #[cfg(test)]
 mod tests;

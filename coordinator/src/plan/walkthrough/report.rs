@@ -1,0 +1,445 @@
+//! The walkthrough plan's section of `report.json` (render-spec B9), built from the finished
+//! [`WalkState`]:
+//!
+//! * `frames` — per frame its role (`keyframe`, `in-between`, `static copy`), the segment that
+//!   produced it, and the % of its pixels ray traced per reason — slow motion (a), specular (b),
+//!   holes (c: holes + item-buffer validation failures, the paper's "IBR occlusions"), keyframe
+//!   (100 % for a keyframe) — and their total;
+//! * `table1` — the mean over all frames of each percentage (the paper's Table 1);
+//! * `segments` — every node of the split tree: k0, k1, mid, depth, d_global, the outcome
+//!   (`split`, `assembled`, `leaf`, `static`, or `pending` while the job runs);
+//! * `splits` — the AQM measure before and after each split: a parent's d_global and its two
+//!   children's (Figure 6a; a child of 2 frames is never evaluated: `null`);
+//! * `bottomed_out` — the segments where the recursion reached 2 frames;
+//! * `tasks` — how many ray-trace, evaluate, assemble and antialias tasks the plan created.
+//!
+//! `crate::report::walkthrough` draws Figures 6a and 6b from this value, and
+//! `glimpse bench walkthrough` reads `table1.total` as the job's % of pixels ray traced.
+
+use serde_json::{Value, json};
+
+use super::{Segment, SegmentState, WalkState};
+use glimpse_common::task::walk_measures as m;
+
+/// The role of a frame in the walkthrough.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameRole {
+    /// Ray traced in full.
+    Keyframe,
+    /// Derived from the two keyframes of its segment by warping (plus masked ray tracing).
+    Inbetween,
+    /// A frame of a static-camera segment: a copy of its keyframe.
+    StaticCopy,
+}
+
+impl FrameRole {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FrameRole::Keyframe => "keyframe",
+            FrameRole::Inbetween => "in-between",
+            FrameRole::StaticCopy => "static copy",
+        }
+    }
+}
+
+/// % of a frame's pixels ray traced, per reason (disjoint; B9's priority order).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ReasonPct {
+    pub slow_motion: f64,
+    pub specular: f64,
+    /// Holes and validation failures ("IBR occlusions").
+    pub holes: f64,
+    pub keyframe: f64,
+}
+
+impl ReasonPct {
+    pub fn total(&self) -> f64 {
+        self.slow_motion + self.specular + self.holes + self.keyframe
+    }
+
+    fn to_json(self) -> Value {
+        json!({
+            "slow_motion": self.slow_motion,
+            "specular": self.specular,
+            "holes": self.holes,
+            "keyframe": self.keyframe,
+            "total": self.total(),
+        })
+    }
+}
+
+fn outcome(state: SegmentState) -> &'static str {
+    match state {
+        SegmentState::Split => "split",
+        SegmentState::Assembling => "assembled",
+        SegmentState::Leaf => "leaf",
+        SegmentState::Static => "static",
+        SegmentState::Keys | SegmentState::Evaluating => "pending",
+    }
+}
+
+/// The unsplit segment that produced non-key frame `f`: the one holding it strictly inside, or
+/// a static segment ending at it (the job's last frame copies k0).
+fn producing_segment(state: &WalkState, f: u32) -> Option<&Segment> {
+    state
+        .segments
+        .iter()
+        .filter(|s| s.state != SegmentState::Split)
+        .find(|s| (s.k0 < f && f < s.k1) || (s.state == SegmentState::Static && f == s.k1))
+}
+
+/// The role of frame `f` and the segment that produced it (`None` for a keyframe).
+pub fn frame_role(state: &WalkState, f: u32) -> (FrameRole, Option<&Segment>) {
+    if state.frames[f as usize].is_key {
+        return (FrameRole::Keyframe, None);
+    }
+    match producing_segment(state, f) {
+        Some(s) if s.state == SegmentState::Static => (FrameRole::StaticCopy, Some(s)),
+        seg => (FrameRole::Inbetween, seg),
+    }
+}
+
+/// The % of frame `f`'s pixels ray traced per reason.
+pub fn frame_pct(state: &WalkState, f: u32) -> ReasonPct {
+    let slot = &state.frames[f as usize];
+    if slot.is_key {
+        return ReasonPct {
+            keyframe: 100.0,
+            ..ReasonPct::default()
+        };
+    }
+    let count = |name: &str| slot.counts.get(name).copied().unwrap_or(0.0).max(0.0);
+    let total = count(m::TOTAL_PX);
+    if total <= 0.0 {
+        // A static copy (or an in-between not assembled yet): nothing ray traced.
+        return ReasonPct::default();
+    }
+    let pct = |px: f64| 100.0 * px / total;
+    ReasonPct {
+        slow_motion: pct(count(m::SLOW_PX)),
+        specular: pct(count(m::SPECULAR_PX)),
+        holes: pct(count(m::HOLES_PX) + count(m::VALIDATION_PX)),
+        keyframe: 0.0,
+    }
+}
+
+/// The mean over all frames of each percentage (Table 1).
+pub fn table1(state: &WalkState) -> ReasonPct {
+    let n = state.frames.len();
+    if n == 0 {
+        return ReasonPct::default();
+    }
+    let mut sum = ReasonPct::default();
+    for f in 0..n as u32 {
+        let p = frame_pct(state, f);
+        sum.slow_motion += p.slow_motion;
+        sum.specular += p.specular;
+        sum.holes += p.holes;
+        sum.keyframe += p.keyframe;
+    }
+    let n = n as f64;
+    ReasonPct {
+        slow_motion: sum.slow_motion / n,
+        specular: sum.specular / n,
+        holes: sum.holes / n,
+        keyframe: sum.keyframe / n,
+    }
+}
+
+/// The walkthrough section of `report.json` (see the module docs for its layout).
+pub fn plan_report(state: &WalkState) -> Value {
+    let frames: Vec<Value> = (0..state.frames.len() as u32)
+        .map(|f| {
+            let (role, seg) = frame_role(state, f);
+            let slot = &state.frames[f as usize];
+            let pixels: serde_json::Map<String, Value> = slot
+                .counts
+                .iter()
+                .map(|(k, v)| (k.clone(), json!(v)))
+                .collect();
+            json!({
+                "frame": f,
+                "role": role.as_str(),
+                "segment": seg.map(|s| json!([s.k0, s.k1])),
+                "ray_traced_pct": frame_pct(state, f).to_json(),
+                "pixels": pixels,
+            })
+        })
+        .collect();
+
+    let segments: Vec<Value> = state
+        .segments
+        .iter()
+        .map(|s| {
+            json!({
+                "k0": s.k0,
+                "k1": s.k1,
+                "mid": s.mid(),
+                "depth": s.depth,
+                "d_global": s.d_global,
+                "outcome": outcome(s.state),
+                "specular_objects": s.specular_objects,
+            })
+        })
+        .collect();
+
+    let child_d = |a: u32, b: u32| {
+        state
+            .segments
+            .iter()
+            .find(|c| c.k0 == a && c.k1 == b)
+            .and_then(|c| c.d_global)
+    };
+    let splits: Vec<Value> = state
+        .segments
+        .iter()
+        .filter(|s| s.state == SegmentState::Split)
+        .map(|s| {
+            let mid = s.mid();
+            json!({
+                "k0": s.k0,
+                "k1": s.k1,
+                "mid": mid,
+                "depth": s.depth,
+                "d_global_before": s.d_global,
+                "d_global_after": [child_d(s.k0, mid), child_d(mid, s.k1)],
+            })
+        })
+        .collect();
+
+    let count_frames = |p: &dyn Fn(&super::FrameSlot) -> bool| state.frames.iter().filter(|s| p(s)).count();
+    let evaluated = state
+        .segments
+        .iter()
+        .filter(|s| {
+            matches!(
+                s.state,
+                SegmentState::Evaluating | SegmentState::Split | SegmentState::Assembling
+            )
+        })
+        .count();
+    let assembled = (0..state.frames.len() as u32)
+        .filter(|&f| frame_role(state, f).0 == FrameRole::Inbetween)
+        .filter(|&f| producing_segment(state, f).is_some_and(|s| s.state == SegmentState::Assembling))
+        .count();
+    let roles = |r: FrameRole| {
+        (0..state.frames.len() as u32)
+            .filter(|&f| frame_role(state, f).0 == r)
+            .count()
+    };
+
+    json!({
+        "mode": "walkthrough",
+        "config": {
+            "frames": state.config.frames,
+            "initial_segment": state.config.initial_segment,
+            "split_threshold_pct": state.config.split_threshold_pct,
+            "antialias": state.config.antialias,
+            "aa_radius": state.config.aa_radius,
+        },
+        "keyframes": state.keyframes(),
+        "frame_roles": {
+            "keyframe": roles(FrameRole::Keyframe),
+            "in-between": roles(FrameRole::Inbetween),
+            "static copy": roles(FrameRole::StaticCopy),
+        },
+        "table1": table1(state).to_json(),
+        "frames": frames,
+        "segments": segments,
+        "splits": splits,
+        "bottomed_out": state.bottomed_out.iter().map(|&(a, b)| json!([a, b])).collect::<Vec<_>>(),
+        "tasks": {
+            // Keyframes found in the cache were not traced again; they are counted here.
+            "ray_trace": count_frames(&|s| s.trace_requested),
+            "evaluate": evaluated,
+            "assemble": assembled,
+            "antialias": count_frames(&|s| s.aa_requested),
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::super::{AA_RADIUS, FrameSlot, WalkConfig};
+    use super::*;
+
+    fn seg(k0: u32, k1: u32, depth: u32, state: SegmentState, d: Option<f64>) -> Segment {
+        Segment {
+            k0,
+            k1,
+            depth,
+            state,
+            d_global: d,
+            specular_objects: Vec::new(),
+            measures: BTreeMap::new(),
+        }
+    }
+
+    fn counts(slow: f64, specular: f64, holes: f64, validation: f64, total: f64) -> BTreeMap<String, f64> {
+        [
+            (m::SLOW_PX, slow),
+            (m::SPECULAR_PX, specular),
+            (m::HOLES_PX, holes),
+            (m::VALIDATION_PX, validation),
+            (m::IBR_PX, total - slow - specular - holes - validation),
+            (m::TOTAL_PX, total),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    }
+
+    /// 11 frames of 100 pixels. Tree: 0–8 (split, d 30) → 0–4 (assembled, d 4), 4–8 (split, d 12) → 4–6 (assembled,
+    /// d 2), 6–8 (assembled, d 3); 8–10 static. Keyframes 0, 4, 6, 8.
+    fn state() -> WalkState {
+        let frames = 11;
+        let mut slots: Vec<FrameSlot> = (0..frames)
+            .map(|f| FrameSlot {
+                full_key: format!("k{f}"),
+                assembled: Some(format!("a{f}")),
+                final_key: Some(format!("f{f}")),
+                aa_requested: f < 8,
+                ..FrameSlot::default()
+            })
+            .collect();
+        for k in [0, 4, 6, 8] {
+            slots[k].is_key = true;
+            slots[k].trace_requested = true;
+        }
+        slots[1].counts = counts(10.0, 20.0, 5.0, 5.0, 100.0);
+        slots[2].counts = counts(0.0, 0.0, 0.0, 0.0, 100.0);
+        slots[3].counts = counts(50.0, 0.0, 0.0, 0.0, 100.0);
+        slots[5].counts = counts(0.0, 10.0, 0.0, 0.0, 100.0);
+        slots[7].counts = counts(0.0, 0.0, 1.0, 0.0, 100.0);
+        WalkState {
+            config: WalkConfig {
+                frames,
+                initial_segment: 9,
+                split_threshold_pct: 10.0,
+                antialias: true,
+                aa_radius: AA_RADIUS,
+            },
+            camera_class: (0..frames).map(|f| f.min(8)).collect(),
+            segments: vec![
+                seg(0, 4, 1, SegmentState::Assembling, Some(4.0)),
+                seg(0, 8, 0, SegmentState::Split, Some(30.0)),
+                seg(4, 6, 2, SegmentState::Assembling, Some(2.0)),
+                seg(4, 8, 1, SegmentState::Split, Some(12.0)),
+                seg(6, 8, 2, SegmentState::Assembling, Some(3.0)),
+                seg(8, 10, 0, SegmentState::Static, None),
+            ],
+            frames: slots,
+            bottomed_out: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn frames_get_their_roles_and_reasons() {
+        let r = plan_report(&state());
+        let f = &r["frames"];
+        assert_eq!(f[0]["role"], "keyframe");
+        assert_eq!(f[0]["ray_traced_pct"]["keyframe"], 100.0);
+        assert_eq!(f[0]["ray_traced_pct"]["total"], 100.0);
+        assert_eq!(f[1]["role"], "in-between");
+        assert_eq!(f[1]["segment"], json!([0, 4]));
+        assert_eq!(f[1]["ray_traced_pct"]["slow_motion"], 10.0);
+        assert_eq!(f[1]["ray_traced_pct"]["specular"], 20.0);
+        // Validation failures are reported with the holes.
+        assert_eq!(f[1]["ray_traced_pct"]["holes"], 10.0);
+        assert_eq!(f[1]["ray_traced_pct"]["total"], 40.0);
+        assert_eq!(f[5]["segment"], json!([4, 6]));
+        assert_eq!(f[7]["segment"], json!([6, 8]));
+        assert_eq!(f[9]["role"], "static copy");
+        assert_eq!(f[10]["role"], "static copy");
+        assert_eq!(f[10]["segment"], json!([8, 10]));
+        assert_eq!(f[10]["ray_traced_pct"]["total"], 0.0);
+        assert_eq!(r["frame_roles"]["keyframe"], 4);
+        assert_eq!(r["frame_roles"]["in-between"], 5);
+        assert_eq!(r["frame_roles"]["static copy"], 2);
+    }
+
+    #[test]
+    fn table1_averages_over_every_frame() {
+        let t = table1(&state());
+        let n = 11.0;
+        assert!((t.keyframe - 400.0 / n).abs() < 1e-12);
+        assert!((t.slow_motion - 60.0 / n).abs() < 1e-12);
+        assert!((t.specular - 30.0 / n).abs() < 1e-12);
+        assert!((t.holes - 11.0 / n).abs() < 1e-12);
+        assert!((t.total() - 501.0 / n).abs() < 1e-12);
+        let r = plan_report(&state());
+        assert!((r["table1"]["total"].as_f64().unwrap() - 501.0 / n).abs() < 1e-12);
+    }
+
+    #[test]
+    fn splits_record_the_measure_before_and_after() {
+        let r = plan_report(&state());
+        let splits = r["splits"].as_array().unwrap();
+        assert_eq!(splits.len(), 2);
+        assert_eq!(splits[0]["k0"], 0);
+        assert_eq!(splits[0]["mid"], 4);
+        assert_eq!(splits[0]["d_global_before"], 30.0);
+        assert_eq!(splits[0]["d_global_after"], json!([4.0, 12.0]));
+        assert_eq!(splits[1]["d_global_before"], 12.0);
+        assert_eq!(splits[1]["d_global_after"], json!([2.0, 3.0]));
+        let segs = r["segments"].as_array().unwrap();
+        assert_eq!(segs.len(), 6);
+        let outcomes: Vec<&str> = segs.iter().map(|s| s["outcome"].as_str().unwrap()).collect();
+        assert_eq!(
+            outcomes,
+            ["assembled", "split", "assembled", "split", "assembled", "static"]
+        );
+        assert_eq!(segs[5]["d_global"], Value::Null);
+    }
+
+    #[test]
+    fn task_counts_follow_the_tree() {
+        let r = plan_report(&state());
+        assert_eq!(r["tasks"]["ray_trace"], 4);
+        // 0–8, 0–4, 4–8, 4–6, 6–8 were evaluated; the static one was not.
+        assert_eq!(r["tasks"]["evaluate"], 5);
+        assert_eq!(r["tasks"]["assemble"], 5);
+        assert_eq!(r["tasks"]["antialias"], 8);
+        assert_eq!(r["keyframes"], json!([0, 4, 6, 8]));
+    }
+
+    #[test]
+    fn bottomed_out_segments_are_leaves_with_no_measure() {
+        // A 3-frame job: 0–2 split at 1 into two 2-frame segments, where the recursion ends.
+        let mut st = state();
+        st.config.frames = 3;
+        st.frames.truncate(3);
+        st.camera_class = vec![0, 1, 2];
+        for s in &mut st.frames {
+            s.is_key = true;
+            s.trace_requested = true;
+            s.counts.clear();
+        }
+        st.segments = vec![
+            seg(0, 1, 1, SegmentState::Leaf, None),
+            seg(0, 2, 0, SegmentState::Split, Some(50.0)),
+            seg(1, 2, 1, SegmentState::Leaf, None),
+        ];
+        st.bottomed_out = vec![(0, 1), (1, 2)];
+        let r = plan_report(&st);
+        assert_eq!(r["bottomed_out"], json!([[0, 1], [1, 2]]));
+        assert_eq!(r["splits"][0]["d_global_after"], json!([null, null]));
+        assert_eq!(r["segments"][0]["outcome"], "leaf");
+        assert_eq!(r["table1"]["total"], 100.0);
+        assert_eq!(r["tasks"]["evaluate"], 1);
+        assert_eq!(r["tasks"]["assemble"], 0);
+    }
+
+    #[test]
+    fn an_unassembled_inbetween_counts_nothing_and_is_pending() {
+        let mut st = state();
+        st.frames[1].counts.clear();
+        st.segments[0].state = SegmentState::Evaluating;
+        let r = plan_report(&st);
+        assert_eq!(r["frames"][1]["ray_traced_pct"]["total"], 0.0);
+        assert_eq!(r["segments"][0]["outcome"], "pending");
+        assert_eq!(r["tasks"]["assemble"], 2);
+    }
+}
