@@ -1,0 +1,713 @@
+//! `glimpse bench walkthrough [job.toml]`: the speed / quality trade of walkthrough mode,
+//! measured in one invocation on this machine.
+//!
+//! Every configuration is the same job (default `examples/atrium-walkthrough.toml`, optionally
+//! shortened to its first `--frames` frames and resized by `--scale`) run end to end with
+//! [`run_job_locally`] into its own output directory and its own frame cache
+//! (`OUT/<name>/`, emptied first, so nothing is reused across configurations):
+//!
+//! * `full` — every frame ray traced (the reference);
+//! * one walkthrough run per preset (`--presets`, default `draft,balanced,final`);
+//! * a sweep of `split_threshold_pct` (`--sweep`, default 5, 10, 20, 40) at the job's own
+//!   preset (a sweep value that reproduces a preset run exactly is not run twice).
+//!
+//! For each: wall seconds, worker CPU seconds (Σ task CPU of the report), % of pixels ray
+//! traced (the plan section's Table 1 total; 100 for `full`), and quality against the `full`
+//! frames: per-frame AQM d_AQM (% of pixels over 1 JND) with the pixel flow of the sequence
+//! (from the full frames' depth and cameras, the job's `[quality.aqm]`, `fps` and `[display]`
+//! ppd — exactly as the worker's segment evaluation calls it), its mean and max over frames,
+//! and PSNR. PSNR is on display-mapped linear RGB: radiance × e clipped to [0, 1], e the AQM's
+//! auto exposure of the full frame (1 / 99.5th percentile luminance, or `[quality.aqm]
+//! exposure`), peak 1, MSE over every pixel, channel and frame; identical sequences give ∞
+//! (`null` in JSON). The quality evaluation runs on rayon, one frame per task.
+//!
+//! Output: a table with ratios against `full` and the issue's targets for the default preset
+//! (≤ 25 % ray traced, ≥ 3× less CPU, mean d_AQM ≤ 5 %), `OUT/pareto.png` (CPU seconds vs mean
+//! d_AQM, one point per configuration and the Pareto front), and with `--json` one JSON object
+//! per configuration per line instead of the table.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use glimpse_common::aqm_params::AqmParams;
+use glimpse_common::camera::Camera;
+use glimpse_common::frame::Frame;
+use glimpse_common::job::{JobSpec, QualityPreset};
+use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
+use rayon::prelude::*;
+use serde_json::{Value, json};
+
+use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
+use crate::plot::{Chart, PALETTE, Series, SeriesKind};
+
+/// The walkthrough fields a preset sets (cleared from `[quality]` for a preset run).
+const PRESET_FIELDS: [&str; 6] = [
+    "initial_segment",
+    "split_threshold_pct",
+    "slow_flow_deg_s",
+    "specular_jnd",
+    "specular_fraction",
+    "antialias",
+];
+
+/// The targets at the default preset.
+const TARGET_PCT_RAY_TRACED: f64 = 25.0;
+const TARGET_CPU_RATIO: f64 = 3.0;
+const TARGET_MEAN_D_AQM: f64 = 5.0;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchWalkthroughArgs {
+    /// The job file (default: examples/atrium-walkthrough.toml).
+    pub job: Option<PathBuf>,
+    /// Only the first N frames of the job.
+    #[arg(long)]
+    pub frames: Option<u32>,
+    /// Scale the image size by S (e.g. 0.5: half width and height).
+    #[arg(long)]
+    pub scale: Option<f64>,
+    /// Print one JSON object per configuration (one per line) instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Output directory: one subdirectory per configuration (emptied first) and pareto.png
+    /// (default: glimpse-out/bench-walkthrough).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Walkthrough presets to run.
+    #[arg(long, value_delimiter = ',', default_value = "draft,balanced,final")]
+    pub presets: Vec<String>,
+    /// `split_threshold_pct` values to sweep at the job's preset (`--sweep ''`: none).
+    #[arg(long, value_delimiter = ',', default_value = "5,10,20,40")]
+    pub sweep: Vec<String>,
+    /// Local worker processes per run (default: one using every core).
+    #[arg(long)]
+    pub workers: Option<usize>,
+}
+
+impl Default for BenchWalkthroughArgs {
+    fn default() -> Self {
+        BenchWalkthroughArgs {
+            job: None,
+            frames: None,
+            scale: None,
+            json: false,
+            out: None,
+            presets: vec!["draft".into(), "balanced".into(), "final".into()],
+            sweep: ["5", "10", "20", "40"].map(String::from).to_vec(),
+            workers: None,
+        }
+    }
+}
+
+/// One configuration of the bench: a name and the job it runs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchConfig {
+    pub name: String,
+    pub mode: String,
+    /// The preset the run used (`None` for `full`).
+    pub preset: Option<String>,
+    /// The effective split threshold (`None` for `full`).
+    pub split_threshold_pct: Option<f64>,
+    pub toml: String,
+}
+
+/// What one configuration measured.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchResult {
+    pub config: BenchConfig,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub pct_ray_traced: f64,
+    pub quality: Quality,
+    pub keyframes: Option<usize>,
+}
+
+impl BenchResult {
+    /// The `--json` object.
+    pub fn to_json(&self, full_cpu_s: f64) -> Value {
+        json!({
+            "name": self.config.name,
+            "mode": self.config.mode,
+            "preset": self.config.preset,
+            "split_threshold_pct": self.config.split_threshold_pct,
+            "wall_s": self.wall_s,
+            "cpu_s": self.cpu_s,
+            "cpu_ratio_vs_full": ratio(full_cpu_s, self.cpu_s),
+            "pct_ray_traced": self.pct_ray_traced,
+            "mean_d_aqm": self.quality.mean_d_aqm,
+            "max_d_aqm": self.quality.max_d_aqm,
+            // null: identical to full (PSNR = ∞).
+            "psnr_db": finite(self.quality.psnr_db),
+            "frames": self.quality.per_frame_d_aqm.len(),
+            "keyframes": self.keyframes,
+        })
+    }
+}
+
+fn finite(v: f64) -> Option<f64> {
+    v.is_finite().then_some(v)
+}
+
+fn ratio(a: f64, b: f64) -> Option<f64> {
+    (b > 0.0).then(|| a / b)
+}
+
+/// The quality of a sequence against the full frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Quality {
+    pub per_frame_d_aqm: Vec<f64>,
+    pub mean_d_aqm: f64,
+    pub max_d_aqm: f64,
+    /// dB; +∞ when the sequences are identical.
+    pub psnr_db: f64,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Configurations
+// ---------------------------------------------------------------------------------------------
+
+fn parse_preset(name: &str) -> anyhow::Result<QualityPreset> {
+    Ok(match name.trim() {
+        "draft" => QualityPreset::Draft,
+        "balanced" => QualityPreset::Balanced,
+        "final" => QualityPreset::Final,
+        other => bail!("--presets: unknown preset `{other}` (draft | balanced | final)"),
+    })
+}
+
+fn preset_name(p: QualityPreset) -> &'static str {
+    match p {
+        QualityPreset::Draft => "draft",
+        QualityPreset::Balanced => "balanced",
+        QualityPreset::Final => "final",
+    }
+}
+
+/// The job shortened to `frames` and resized by `scale`.
+fn shrink(table: &mut toml::Table, frames: Option<u32>, scale: Option<f64>) -> anyhow::Result<()> {
+    if let Some(n) = frames {
+        anyhow::ensure!(n >= 1, "--frames must be at least 1");
+        let have = table
+            .get("frames")
+            .and_then(toml::Value::as_integer)
+            .unwrap_or(i64::MAX);
+        table.insert("frames".into(), toml::Value::Integer(have.min(n as i64)));
+    }
+    if let Some(s) = scale {
+        anyhow::ensure!(
+            s.is_finite() && s > 0.0,
+            "--scale must be a positive number, got {s}"
+        );
+        let size = match table.get("size").and_then(toml::Value::as_array) {
+            Some(a) => {
+                let dim = |i: usize| a.get(i).and_then(toml::Value::as_integer);
+                match (dim(0), dim(1)) {
+                    (Some(w), Some(h)) => [w, h],
+                    _ => bail!("job field `size` must be [width, height]"),
+                }
+            }
+            None => [640, 480],
+        };
+        let scaled = size.map(|d| toml::Value::Integer(((d as f64 * s).round() as i64).max(1)));
+        table.insert("size".into(), toml::Value::Array(scaled.to_vec()));
+    }
+    Ok(())
+}
+
+fn quality_table(table: &mut toml::Table) -> &mut toml::Table {
+    let entry = table
+        .entry("quality")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if !entry.is_table() {
+        *entry = toml::Value::Table(toml::Table::new());
+    }
+    entry.as_table_mut().expect("a table")
+}
+
+/// What a job renders, independent of how its `[quality]` was written (a preset, or the same
+/// values as overrides): two configurations with equal keys are the same run.
+fn run_key(text: &str, job_path: &Path) -> anyhow::Result<(String, f64)> {
+    let mut spec = JobSpec::parse(text, job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let q = spec.quality.walkthrough();
+    spec.quality = glimpse_common::job::QualitySpec {
+        preset: QualityPreset::Balanced,
+        initial_segment: Some(q.initial_segment),
+        split_threshold_pct: Some(q.split_threshold_pct),
+        slow_flow_deg_s: Some(q.slow_flow_deg_s),
+        specular_jnd: Some(q.specular_jnd),
+        specular_fraction: Some(q.specular_fraction),
+        antialias: Some(q.antialias),
+        aqm: spec.quality.aqm.clone(),
+    };
+    Ok((spec.canonical_json(), q.split_threshold_pct))
+}
+
+/// The configurations of one bench: `full`, the presets, the sweep (a configuration that
+/// renders the same job as an earlier one is dropped).
+pub fn configurations(
+    job_toml: &str,
+    job_path: &Path,
+    args: &BenchWalkthroughArgs,
+) -> anyhow::Result<Vec<BenchConfig>> {
+    let mut base: toml::Table = toml::from_str(job_toml)
+        .with_context(|| format!("parsing job file {}", job_path.display()))?;
+    shrink(&mut base, args.frames, args.scale)?;
+    let job_preset = JobSpec::parse(job_toml, job_path)
+        .map_err(|e| anyhow::anyhow!("{e}"))?
+        .quality
+        .preset;
+
+    let mut configs: Vec<BenchConfig> = Vec::new();
+    let mut keys: Vec<String> = Vec::new();
+    let mut push = |name: String, preset: Option<&str>, table: toml::Table| -> anyhow::Result<()> {
+        let toml = toml::to_string(&table)?;
+        let (key, threshold) = run_key(&toml, job_path)?;
+        if keys.contains(&key) {
+            return Ok(());
+        }
+        keys.push(key);
+        let full = preset.is_none();
+        configs.push(BenchConfig {
+            name,
+            mode: if full { "full" } else { "walkthrough" }.into(),
+            preset: preset.map(str::to_string),
+            split_threshold_pct: (!full).then_some(threshold),
+            toml,
+        });
+        Ok(())
+    };
+
+    let mut full = base.clone();
+    full.insert("mode".into(), toml::Value::String("full".into()));
+    push("full".into(), None, full)?;
+
+    for name in &args.presets {
+        if name.trim().is_empty() {
+            continue;
+        }
+        let preset = preset_name(parse_preset(name)?);
+        let mut t = base.clone();
+        t.insert("mode".into(), toml::Value::String("walkthrough".into()));
+        let q = quality_table(&mut t);
+        for field in PRESET_FIELDS {
+            q.remove(field);
+        }
+        q.insert("preset".into(), toml::Value::String(preset.into()));
+        push(preset.into(), Some(preset), t)?;
+    }
+
+    let job_preset = preset_name(job_preset);
+    for value in &args.sweep {
+        if value.trim().is_empty() {
+            continue;
+        }
+        let pct: f64 = value
+            .trim()
+            .parse()
+            .with_context(|| format!("--sweep: `{value}` is not a number"))?;
+        let mut t = base.clone();
+        t.insert("mode".into(), toml::Value::String("walkthrough".into()));
+        let q = quality_table(&mut t);
+        q.insert("preset".into(), toml::Value::String(job_preset.into()));
+        q.insert("split_threshold_pct".into(), toml::Value::Float(pct));
+        push(format!("{job_preset}@split{}", fmt_pct(pct)), Some(job_preset), t)?;
+    }
+    Ok(configs)
+}
+
+fn fmt_pct(v: f64) -> String {
+    if v.fract() == 0.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{v}")
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Quality against the full frames
+// ---------------------------------------------------------------------------------------------
+
+/// One full frame, ready to compare against.
+pub struct Reference {
+    pub width: usize,
+    pub height: usize,
+    pub radiance: Vec<[f32; 3]>,
+    /// The sequence's pixel flow at this frame, deg/s.
+    pub velocity: VelocityMap,
+    /// Display exposure for PSNR.
+    pub exposure: f64,
+}
+
+/// Everything the comparisons need from the job.
+#[derive(Clone, Debug)]
+pub struct QualityParams {
+    pub aqm: AqmParams,
+    pub fps: f64,
+    /// Pixels per degree of the job's display.
+    pub ppd: f64,
+}
+
+impl QualityParams {
+    pub fn of(spec: &JobSpec) -> QualityParams {
+        QualityParams {
+            aqm: spec.quality.aqm.clone(),
+            fps: spec.fps,
+            ppd: spec.display.pixels_per_degree(spec.size[0]),
+        }
+    }
+}
+
+fn luminance(radiance: &[[f32; 3]]) -> Vec<f32> {
+    radiance.iter().map(|&p| aqm::display::luminance(p)).collect()
+}
+
+/// The references of a sequence of full frames: pixel flow from each frame's depth and the
+/// cameras of its neighbours (B2), exposure from its luminance.
+pub fn references(full: Vec<Frame>, params: &QualityParams) -> Vec<Reference> {
+    let cameras: Vec<Camera> = full.iter().map(|f| f.camera.clone()).collect();
+    full.into_par_iter()
+        .enumerate()
+        .map(|(i, frame)| {
+            let prev = i.checked_sub(1).map(|j| &cameras[j]);
+            let next = cameras.get(i + 1);
+            let velocity = aqm::pixel_flow(
+                &frame.depth,
+                &frame.camera,
+                prev,
+                next,
+                None,
+                params.fps,
+                params.ppd,
+            );
+            let y = luminance(&frame.radiance);
+            let exposure = aqm::display::exposure(&y, &y, &params.aqm);
+            Reference {
+                width: frame.camera.width as usize,
+                height: frame.camera.height as usize,
+                radiance: frame.radiance,
+                velocity,
+                exposure,
+            }
+        })
+        .collect()
+}
+
+/// Σ squared error of display-mapped RGB (see the module docs) and the number of samples.
+fn squared_error(reference: &Reference, test: &[[f32; 3]]) -> (f64, usize) {
+    let e = reference.exposure;
+    let map = |v: f32| {
+        if v.is_nan() {
+            0.0
+        } else {
+            (v as f64 * e).clamp(0.0, 1.0)
+        }
+    };
+    let sum = reference
+        .radiance
+        .iter()
+        .zip(test)
+        .map(|(a, b)| (0..3).map(|c| (map(a[c]) - map(b[c])).powi(2)).sum::<f64>())
+        .sum();
+    (sum, 3 * test.len())
+}
+
+/// d_AQM of `test` against `reference` (%, with the sequence's pixel flow) and its squared
+/// error.
+pub fn compare_frame(
+    reference: &Reference,
+    test: &[[f32; 3]],
+    params: &QualityParams,
+) -> anyhow::Result<(f64, f64, usize)> {
+    anyhow::ensure!(
+        test.len() == reference.radiance.len(),
+        "frame has {} pixels, the full frame {}",
+        test.len(),
+        reference.radiance.len()
+    );
+    let report = aqm::compare(
+        &ImageRef::rgb(reference.width, reference.height, &reference.radiance),
+        &ImageRef::rgb(reference.width, reference.height, test),
+        Some(&reference.velocity),
+        None,
+        &params.aqm,
+    )
+    .map_err(|e| anyhow::anyhow!("AQM: {e}"))?;
+    let (se, n) = squared_error(reference, test);
+    Ok((report.pct_over_1jnd, se, n))
+}
+
+/// The quality of a sequence (`load(f)` gives frame f's radiance) against the references, one
+/// frame per rayon task.
+pub fn sequence_quality(
+    references: &[Reference],
+    load: &(dyn Fn(usize) -> anyhow::Result<Vec<[f32; 3]>> + Sync),
+    params: &QualityParams,
+) -> anyhow::Result<Quality> {
+    let per_frame: Vec<(f64, f64, usize)> = references
+        .par_iter()
+        .enumerate()
+        .map(|(f, r)| {
+            let test = load(f)?;
+            compare_frame(r, &test, params).with_context(|| format!("frame {f}"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let d: Vec<f64> = per_frame.iter().map(|p| p.0).collect();
+    let (se, n) = per_frame
+        .iter()
+        .fold((0.0, 0usize), |(s, n), p| (s + p.1, n + p.2));
+    let mse = if n > 0 { se / n as f64 } else { 0.0 };
+    let psnr_db = if mse > 0.0 {
+        -10.0 * mse.log10()
+    } else {
+        f64::INFINITY
+    };
+    let mean = if d.is_empty() {
+        0.0
+    } else {
+        d.iter().sum::<f64>() / d.len() as f64
+    };
+    Ok(Quality {
+        mean_d_aqm: mean,
+        max_d_aqm: d.iter().copied().fold(0.0, f64::max),
+        per_frame_d_aqm: d,
+        psnr_db,
+    })
+}
+
+fn read_frame(path: &Path) -> anyhow::Result<Frame> {
+    glimpse_common::frame_io::read_exr(path).map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Running
+// ---------------------------------------------------------------------------------------------
+
+fn default_job() -> PathBuf {
+    let local = PathBuf::from("examples/atrium-walkthrough.toml");
+    if local.is_file() {
+        return local;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/atrium-walkthrough.toml")
+}
+
+/// The % of pixels ray traced of a run: the plan section's Table 1 total (100 for `full`).
+fn pct_ray_traced(config: &BenchConfig, run: &LocalRun) -> anyhow::Result<f64> {
+    if config.mode == "full" {
+        return Ok(100.0);
+    }
+    run.report["plan"]["table1"]["total"]
+        .as_f64()
+        .with_context(|| {
+            format!(
+                "{}: report {} has no plan.table1.total",
+                config.name,
+                run.report_path.display()
+            )
+        })
+}
+
+/// Run every configuration and measure it (the bench without its output).
+pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>, PathBuf)> {
+    let job_path = args.job.clone().unwrap_or_else(default_job);
+    let job = JobFile::read(&job_path)?;
+    let configs = configurations(&job.toml, &job_path, args)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("glimpse-out/bench-walkthrough"));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+
+    let mut runs: Vec<(BenchConfig, LocalRun)> = Vec::new();
+    for config in configs {
+        let dir = out.join(config.name.replace(['@', '/'], "_"));
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir)
+                .with_context(|| format!("emptying {}", dir.display()))?;
+        }
+        eprintln!("bench walkthrough: running {} …", config.name);
+        let run_job = JobFile {
+            toml: config.toml.clone(),
+            base_dir: job.base_dir.clone(),
+            name: format!("{}-{}", job.name, config.name),
+        };
+        let run = run_job_locally(
+            &run_job,
+            &LocalRunOptions {
+                out: dir.clone(),
+                cache: Some(dir.join("cache")),
+                workers: args.workers,
+                threads_per_worker: None,
+                quiet: true,
+            },
+        )
+        .with_context(|| format!("configuration {}", config.name))?;
+        eprintln!(
+            "bench walkthrough: {} done in {:.1} s wall, {:.1} s CPU",
+            config.name, run.wall_seconds, run.cpu_seconds
+        );
+        runs.push((config, run));
+    }
+
+    let (full_config, full_run) = &runs[0];
+    let spec = JobSpec::parse(&full_config.toml, &job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let params = QualityParams::of(&spec);
+    eprintln!("bench walkthrough: evaluating quality against full …");
+    let full_frames: Vec<Frame> = full_run
+        .frame_exrs
+        .par_iter()
+        .map(|p| read_frame(p))
+        .collect::<anyhow::Result<_>>()?;
+    let refs = references(full_frames, &params);
+
+    let mut results = Vec::with_capacity(runs.len());
+    for (config, run) in &runs {
+        anyhow::ensure!(
+            run.frame_exrs.len() == refs.len(),
+            "{}: {} frames, full has {}",
+            config.name,
+            run.frame_exrs.len(),
+            refs.len()
+        );
+        let load = |f: usize| read_frame(&run.frame_exrs[f]).map(|fr| fr.radiance);
+        let quality = sequence_quality(&refs, &load, &params)
+            .with_context(|| format!("quality of {}", config.name))?;
+        results.push(BenchResult {
+            pct_ray_traced: pct_ray_traced(config, run)?,
+            wall_s: run.wall_seconds,
+            cpu_s: run.cpu_seconds,
+            keyframes: run.report["plan"]["keyframes"].as_array().map(Vec::len),
+            quality,
+            config: config.clone(),
+        });
+    }
+    Ok((results, out))
+}
+
+/// The configurations no other beats on both CPU and mean d_AQM, by CPU.
+pub fn pareto_front(points: &[(f64, f64)]) -> Vec<usize> {
+    let mut front: Vec<usize> = (0..points.len())
+        .filter(|&i| {
+            let (c, d) = points[i];
+            !points.iter().enumerate().any(|(j, &(cj, dj))| {
+                j != i && cj <= c && dj <= d && (cj < c || dj < d)
+            })
+        })
+        .collect();
+    front.sort_by(|&a, &b| points[a].0.total_cmp(&points[b].0));
+    front
+}
+
+/// `OUT/pareto.png`: CPU seconds vs mean d_AQM, one point per configuration, the front as a
+/// line.
+pub fn write_pareto(results: &[BenchResult], path: &Path) -> anyhow::Result<()> {
+    let points: Vec<(f64, f64)> = results
+        .iter()
+        .map(|r| (r.cpu_s, r.quality.mean_d_aqm))
+        .collect();
+    let mut chart = Chart::new(
+        "walkthrough: worker CPU vs quality",
+        "worker CPU, s",
+        "mean d_AQM vs full, %",
+    );
+    for (i, (r, &p)) in results.iter().zip(&points).enumerate() {
+        chart.series.push(Series {
+            name: r.config.name.clone(),
+            color: PALETTE[i % PALETTE.len()],
+            kind: SeriesKind::Points,
+            points: vec![p],
+        });
+    }
+    chart.series.push(Series {
+        name: "Pareto front".into(),
+        color: [40, 40, 40],
+        kind: SeriesKind::Line,
+        points: pareto_front(&points).into_iter().map(|i| points[i]).collect(),
+    });
+    chart.save_png(path)
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(v) => format!("{v:.digits$}"),
+        None => "–".into(),
+    }
+}
+
+fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>) {
+    let full = &results[0];
+    let frames = full.quality.per_frame_d_aqm.len();
+    println!("walkthrough bench: {job}, {frames} frames; quality against `full` (d_AQM: % pixels over 1 JND with the sequence's pixel flow; PSNR on display-mapped RGB)");
+    println!(
+        "{:<18} {:>8} {:>9} {:>7} {:>9} {:>8} {:>8} {:>8} {:>6}",
+        "config", "wall s", "CPU s", "CPU ×", "% traced", "mean d", "max d", "PSNR dB", "keys"
+    );
+    for r in results {
+        let psnr = if r.quality.psnr_db.is_finite() {
+            format!("{:.2}", r.quality.psnr_db)
+        } else {
+            "∞".into()
+        };
+        println!(
+            "{:<18} {:>8.1} {:>9.1} {:>7} {:>9.1} {:>8.2} {:>8.2} {:>8} {:>6}",
+            r.config.name,
+            r.wall_s,
+            r.cpu_s,
+            fmt_opt(ratio(full.cpu_s, r.cpu_s), 2),
+            r.pct_ray_traced,
+            r.quality.mean_d_aqm,
+            r.quality.max_d_aqm,
+            psnr,
+            r.keyframes.map(|k| k.to_string()).unwrap_or_else(|| "all".into()),
+        );
+    }
+    let Some(preset) = default_preset else {
+        return;
+    };
+    let Some(r) = results
+        .iter()
+        .find(|r| r.config.mode == "walkthrough" && r.config.name == preset)
+    else {
+        return;
+    };
+    let ok = |b: bool| if b { "met" } else { "NOT met" };
+    let cpu_ratio = ratio(full.cpu_s, r.cpu_s).unwrap_or(f64::INFINITY);
+    println!("targets at the default preset `{preset}`:");
+    println!(
+        "  % pixels ray traced {:.1} ≤ {TARGET_PCT_RAY_TRACED}: {} (paper: 49.5)",
+        r.pct_ray_traced,
+        ok(r.pct_ray_traced <= TARGET_PCT_RAY_TRACED)
+    );
+    println!(
+        "  worker CPU {cpu_ratio:.2}× less than full ≥ {TARGET_CPU_RATIO}×: {}",
+        ok(cpu_ratio >= TARGET_CPU_RATIO)
+    );
+    println!(
+        "  mean d_AQM {:.2} % ≤ {TARGET_MEAN_D_AQM} %: {}",
+        r.quality.mean_d_aqm,
+        ok(r.quality.mean_d_aqm <= TARGET_MEAN_D_AQM)
+    );
+}
+
+/// `glimpse bench walkthrough`.
+pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
+    let (results, out) = measure(&args)?;
+    let pareto = out.join("pareto.png");
+    write_pareto(&results, &pareto)?;
+    let full_cpu = results[0].cpu_s;
+    if args.json {
+        for r in &results {
+            println!("{}", r.to_json(full_cpu));
+        }
+    } else {
+        let job = args.job.clone().unwrap_or_else(default_job);
+        let default_preset = std::fs::read_to_string(&job)
+            .ok()
+            .and_then(|t| JobSpec::parse(&t, &job).ok())
+            .map(|s| preset_name(s.quality.preset));
+        print_table(&results, &job.display().to_string(), default_preset);
+        println!("plot: {}", pareto.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests;

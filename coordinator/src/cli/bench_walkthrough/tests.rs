@@ -1,0 +1,174 @@
+//! The bench's configurations, its quality measures on synthetic frames, and one real run of a
+//! tiny atrium job.
+
+use glam::DVec3;
+
+use super::*;
+
+fn atrium_job() -> (String, PathBuf) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/atrium-walkthrough.toml");
+    (std::fs::read_to_string(&path).unwrap(), path)
+}
+
+fn args(presets: &[&str], sweep: &[&str]) -> BenchWalkthroughArgs {
+    BenchWalkthroughArgs {
+        presets: presets.iter().map(|s| s.to_string()).collect(),
+        sweep: sweep.iter().map(|s| s.to_string()).collect(),
+        ..BenchWalkthroughArgs::default()
+    }
+}
+
+#[test]
+fn configurations_cover_full_presets_and_the_sweep_once_each() {
+    let (toml, path) = atrium_job();
+    let mut a = BenchWalkthroughArgs {
+        frames: Some(30),
+        scale: Some(0.1),
+        ..BenchWalkthroughArgs::default()
+    };
+    a.sweep = ["5", "10", "20", "40"].map(String::from).to_vec();
+    let configs = configurations(&toml, &path, &a).unwrap();
+    let names: Vec<&str> = configs.iter().map(|c| c.name.as_str()).collect();
+    // The atrium's preset is balanced (10 %): its 10 % sweep point is the balanced run.
+    assert_eq!(
+        names,
+        [
+            "full",
+            "draft",
+            "balanced",
+            "final",
+            "balanced@split5",
+            "balanced@split20",
+            "balanced@split40"
+        ]
+    );
+    let thresholds: Vec<Option<f64>> = configs.iter().map(|c| c.split_threshold_pct).collect();
+    assert_eq!(
+        thresholds,
+        [None, Some(15.0), Some(10.0), Some(5.0), Some(5.0), Some(20.0), Some(40.0)]
+    );
+    for c in &configs {
+        let spec = JobSpec::parse(&c.toml, &path).unwrap();
+        assert_eq!(spec.frames, 30, "{}", c.name);
+        assert_eq!(spec.size, [64, 36], "{}", c.name);
+        let want = if c.name == "full" {
+            glimpse_common::job::Mode::Full
+        } else {
+            glimpse_common::job::Mode::Walkthrough
+        };
+        assert_eq!(spec.mode, want, "{}", c.name);
+    }
+    // The final preset and a 5 % sweep at balanced are different jobs (other thresholds).
+    let final_q = JobSpec::parse(&configs[3].toml, &path).unwrap().quality.walkthrough();
+    let split5_q = JobSpec::parse(&configs[4].toml, &path).unwrap().quality.walkthrough();
+    assert_eq!(final_q.initial_segment, 17);
+    assert_eq!(split5_q.initial_segment, 25);
+}
+
+#[test]
+fn bad_arguments_are_named() {
+    let (toml, path) = atrium_job();
+    let e = configurations(&toml, &path, &args(&["fast"], &[])).unwrap_err();
+    assert!(e.to_string().contains("fast"), "{e}");
+    let e = configurations(&toml, &path, &args(&[], &["ten"])).unwrap_err();
+    assert!(format!("{e:#}").contains("ten"), "{e:#}");
+    let bad_scale = BenchWalkthroughArgs {
+        scale: Some(0.0),
+        ..args(&[], &[])
+    };
+    assert!(configurations(&toml, &path, &bad_scale).is_err());
+}
+
+#[test]
+fn the_pareto_front_keeps_the_undominated_by_cpu() {
+    let points = [(10.0, 0.0), (3.0, 4.0), (4.0, 5.0), (2.0, 9.0), (3.0, 4.0 + 1e-9)];
+    assert_eq!(pareto_front(&points), vec![3, 1, 0]);
+}
+
+/// A frame of a plane 4 m in front of the camera, textured, seen from `x`.
+fn plane_frame(x: f64, w: u32, h: u32) -> Frame {
+    let camera = Camera::look_at(
+        DVec3::new(x, 0.0, 0.0),
+        DVec3::new(x, 0.0, -4.0),
+        DVec3::Y,
+        50.0,
+        w,
+        h,
+    )
+    .unwrap();
+    let mut frame = Frame::new(camera);
+    for y in 0..h {
+        for xx in 0..w {
+            let i = (y * w + xx) as usize;
+            let v = 0.3 + 0.2 * ((xx / 4 + y / 4) % 2) as f32;
+            frame.radiance[i] = [v, v * 0.9, v * 0.8];
+            frame.depth[i] = 4.0;
+        }
+    }
+    frame
+}
+
+fn params() -> QualityParams {
+    // The AQM's own ppd default follows the image width (under 1 ppd at 48 px): fix it.
+    QualityParams {
+        aqm: AqmParams {
+            ppd: Some(30.0),
+            ..AqmParams::default()
+        },
+        fps: 25.0,
+        ppd: 30.0,
+    }
+}
+
+#[test]
+fn a_sequence_matches_itself_and_an_altered_one_does_not() {
+    let (w, h) = (48, 32);
+    let full: Vec<Frame> = (0..3).map(|f| plane_frame(0.05 * f as f64, w, h)).collect();
+    let refs = references(full.clone(), &params());
+    // The camera moves sideways: the pixel flow is not zero.
+    assert!(refs[1].velocity.max_speed() > 0.0);
+    let same = |f: usize| Ok(full[f].radiance.clone());
+    let q = sequence_quality(&refs, &same, &params()).unwrap();
+    assert_eq!(q.per_frame_d_aqm, vec![0.0; 3]);
+    assert_eq!(q.mean_d_aqm, 0.0);
+    assert!(q.psnr_db.is_infinite());
+
+    // Frame 1 with its checker inverted in the left half: visible there only; PSNR finite.
+    let altered = |f: usize| {
+        let mut r = full[f].radiance.clone();
+        if f == 1 {
+            for y in 0..h {
+                for x in 0..w / 2 {
+                    let p = &mut r[(y * w + x) as usize];
+                    *p = p.map(|c| 0.8 - c);
+                }
+            }
+        }
+        Ok(r)
+    };
+    let q = sequence_quality(&refs, &altered, &params()).unwrap();
+    assert_eq!(q.per_frame_d_aqm[0], 0.0);
+    assert!(q.per_frame_d_aqm[1] > 1.0, "{:?}", q.per_frame_d_aqm);
+    assert_eq!(q.max_d_aqm, q.per_frame_d_aqm[1]);
+    assert!((q.mean_d_aqm - q.per_frame_d_aqm[1] / 3.0).abs() < 1e-9);
+    assert!(q.psnr_db.is_finite() && q.psnr_db > 0.0);
+}
+
+#[test]
+fn psnr_is_on_display_mapped_values() {
+    // One frame: a constant 0.5 reference (exposure 1/0.5 = 2 → displayed 1.0) against 0.25
+    // (displayed 0.5): MSE 0.25 → PSNR 10·log10(4) dB.
+    let camera = Camera::look_at(DVec3::ZERO, -DVec3::Z, DVec3::Y, 50.0, 8, 8).unwrap();
+    let mut full = Frame::new(camera);
+    full.radiance.fill([0.5; 3]);
+    let refs = references(vec![full], &params());
+    assert!((refs[0].exposure - 2.0).abs() < 1e-6, "{}", refs[0].exposure);
+    let dim = |_: usize| Ok(vec![[0.25f32; 3]; 64]);
+    let q = sequence_quality(&refs, &dim, &params()).unwrap();
+    assert!((q.psnr_db - 10.0 * 4f64.log10()).abs() < 1e-6, "{}", q.psnr_db);
+    // Wrong size: an error naming the frame.
+    let short = |_: usize| Ok(vec![[0.25f32; 3]; 10]);
+    let e = sequence_quality(&refs, &short, &params()).unwrap_err();
+    assert!(format!("{e:#}").contains("frame 0"), "{e:#}");
+}
+
