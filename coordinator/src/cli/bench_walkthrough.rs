@@ -309,7 +309,11 @@ pub fn configurations(
         let q = quality_table(&mut t);
         q.insert("preset".into(), toml::Value::String(job_preset.into()));
         q.insert("split_threshold_pct".into(), toml::Value::Float(pct));
-        push(format!("{job_preset}@split{}", fmt_pct(pct)), Some(job_preset), t)?;
+        push(
+            format!("{job_preset}@split{}", fmt_pct(pct)),
+            Some(job_preset),
+            t,
+        )?;
     }
     Ok(configs)
 }
@@ -357,7 +361,10 @@ impl QualityParams {
 }
 
 fn luminance(radiance: &[[f32; 3]]) -> Vec<f32> {
-    radiance.iter().map(|&p| aqm::display::luminance(p)).collect()
+    radiance
+        .iter()
+        .map(|&p| aqm::display::luminance(p))
+        .collect()
 }
 
 /// The references of a sequence of full frames: pixel flow from each frame's depth and the
@@ -520,8 +527,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
     for config in configs {
         let dir = out.join(config.name.replace(['@', '/'], "_"));
         if dir.exists() {
-            std::fs::remove_dir_all(&dir)
-                .with_context(|| format!("emptying {}", dir.display()))?;
+            std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
         }
         eprintln!("bench walkthrough: running {} …", config.name);
         let run_job = JobFile {
@@ -587,9 +593,10 @@ pub fn pareto_front(points: &[(f64, f64)]) -> Vec<usize> {
     let mut front: Vec<usize> = (0..points.len())
         .filter(|&i| {
             let (c, d) = points[i];
-            !points.iter().enumerate().any(|(j, &(cj, dj))| {
-                j != i && cj <= c && dj <= d && (cj < c || dj < d)
-            })
+            !points
+                .iter()
+                .enumerate()
+                .any(|(j, &(cj, dj))| j != i && cj <= c && dj <= d && (cj < c || dj < d))
         })
         .collect();
     front.sort_by(|&a, &b| points[a].0.total_cmp(&points[b].0));
@@ -620,7 +627,10 @@ pub fn write_pareto(results: &[BenchResult], path: &Path) -> anyhow::Result<()> 
         name: "Pareto front".into(),
         color: [40, 40, 40],
         kind: SeriesKind::Line,
-        points: pareto_front(&points).into_iter().map(|i| points[i]).collect(),
+        points: pareto_front(&points)
+            .into_iter()
+            .map(|i| points[i])
+            .collect(),
     });
     chart.save_png(path)
 }
@@ -635,7 +645,9 @@ fn fmt_opt(v: Option<f64>, digits: usize) -> String {
 fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>) {
     let full = &results[0];
     let frames = full.quality.per_frame_d_aqm.len();
-    println!("walkthrough bench: {job}, {frames} frames; quality against `full` (d_AQM: % pixels over 1 JND with the sequence's pixel flow; PSNR on display-mapped RGB)");
+    println!(
+        "walkthrough bench: {job}, {frames} frames; quality against `full` (d_AQM: % pixels over 1 JND with the sequence's pixel flow; PSNR on display-mapped RGB)"
+    );
     println!(
         "{:<18} {:>8} {:>9} {:>7} {:>9} {:>8} {:>8} {:>8} {:>6}",
         "config", "wall s", "CPU s", "CPU ×", "% traced", "mean d", "max d", "PSNR dB", "keys"
@@ -656,7 +668,9 @@ fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>)
             r.quality.mean_d_aqm,
             r.quality.max_d_aqm,
             psnr,
-            r.keyframes.map(|k| k.to_string()).unwrap_or_else(|| "all".into()),
+            r.keyframes
+                .map(|k| k.to_string())
+                .unwrap_or_else(|| "all".into()),
         );
     }
     let Some(preset) = default_preset else {

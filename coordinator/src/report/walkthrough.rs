@@ -6,6 +6,8 @@
 //!   threshold as a line: a split parent lies above it, its children below (or split again);
 //! * `fig6b-ray-traced-by-reason.png` — per frame, the % of pixels ray traced, stacked by
 //!   reason (slow motion, specular, holes, keyframe).
+//!
+//! [`produced`] names how a frame was made for `report.json`'s per-frame `produced`.
 
 use std::path::{Path, PathBuf};
 
@@ -143,6 +145,25 @@ pub fn write_plots(plan: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// How frame `frame` was produced, for `report.json`'s per-frame `produced`, from a plan
+/// section written by `plan_report`: `keyframe`, `warped (+N % ray traced)`, `static copy`,
+/// or `from cache` for a keyframe the cache already held (`cached`). `None` when `plan` is not
+/// a walkthrough section or lacks the frame.
+pub fn produced(plan: &Value, frame: u32, cached: bool) -> Option<String> {
+    if plan["mode"] != "walkthrough" {
+        return None;
+    }
+    let f = plan["frames"].as_array()?.get(frame as usize)?;
+    Some(match f["role"].as_str()? {
+        "keyframe" if cached => "from cache".into(),
+        "in-between" => {
+            let pct = f["ray_traced_pct"]["total"].as_f64().unwrap_or(0.0);
+            format!("warped (+{pct:.1} % ray traced)")
+        }
+        role => role.into(),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,10 +182,12 @@ mod tests {
                 } else {
                     pct(3.0, 30.0, 2.0, 0.0)
                 };
-                json!({ "frame": f, "ray_traced_pct": p })
+                let role = if f % 4 == 0 { "keyframe" } else { "in-between" };
+                json!({ "frame": f, "role": role, "ray_traced_pct": p })
             })
             .collect();
         json!({
+            "mode": "walkthrough",
             "config": { "frames": 9, "split_threshold_pct": 10.0 },
             "frames": frames,
             "segments": [
@@ -174,6 +197,22 @@ mod tests {
             ],
             "table1": { "total": 52.0 },
         })
+    }
+
+    #[test]
+    fn produced_names_the_role() {
+        let r = plan();
+        assert_eq!(produced(&r, 0, false).as_deref(), Some("keyframe"));
+        assert_eq!(produced(&r, 0, true).as_deref(), Some("from cache"));
+        assert_eq!(
+            produced(&r, 1, false).as_deref(),
+            Some("warped (+35.0 % ray traced)")
+        );
+        assert_eq!(produced(&r, 9, false), None);
+        let copy = json!({ "mode": "walkthrough", "frames": [{ "role": "static copy" }] });
+        assert_eq!(produced(&copy, 0, true).as_deref(), Some("static copy"));
+        assert_eq!(produced(&json!({"mode": "dynamic"}), 0, false), None);
+        assert_eq!(produced(&Value::Null, 0, false), None);
     }
 
     fn count_colour(img: &image::RgbImage, c: [u8; 3]) -> usize {

@@ -45,7 +45,15 @@ fn configurations_cover_full_presets_and_the_sweep_once_each() {
     let thresholds: Vec<Option<f64>> = configs.iter().map(|c| c.split_threshold_pct).collect();
     assert_eq!(
         thresholds,
-        [None, Some(15.0), Some(10.0), Some(5.0), Some(5.0), Some(20.0), Some(40.0)]
+        [
+            None,
+            Some(15.0),
+            Some(10.0),
+            Some(5.0),
+            Some(5.0),
+            Some(20.0),
+            Some(40.0)
+        ]
     );
     for c in &configs {
         let spec = JobSpec::parse(&c.toml, &path).unwrap();
@@ -59,8 +67,14 @@ fn configurations_cover_full_presets_and_the_sweep_once_each() {
         assert_eq!(spec.mode, want, "{}", c.name);
     }
     // The final preset and a 5 % sweep at balanced are different jobs (other thresholds).
-    let final_q = JobSpec::parse(&configs[3].toml, &path).unwrap().quality.walkthrough();
-    let split5_q = JobSpec::parse(&configs[4].toml, &path).unwrap().quality.walkthrough();
+    let final_q = JobSpec::parse(&configs[3].toml, &path)
+        .unwrap()
+        .quality
+        .walkthrough();
+    let split5_q = JobSpec::parse(&configs[4].toml, &path)
+        .unwrap()
+        .quality
+        .walkthrough();
     assert_eq!(final_q.initial_segment, 17);
     assert_eq!(split5_q.initial_segment, 25);
 }
@@ -81,7 +95,13 @@ fn bad_arguments_are_named() {
 
 #[test]
 fn the_pareto_front_keeps_the_undominated_by_cpu() {
-    let points = [(10.0, 0.0), (3.0, 4.0), (4.0, 5.0), (2.0, 9.0), (3.0, 4.0 + 1e-9)];
+    let points = [
+        (10.0, 0.0),
+        (3.0, 4.0),
+        (4.0, 5.0),
+        (2.0, 9.0),
+        (3.0, 4.0 + 1e-9),
+    ];
     assert_eq!(pareto_front(&points), vec![3, 1, 0]);
 }
 
@@ -162,13 +182,20 @@ fn psnr_is_on_display_mapped_values() {
     let mut full = Frame::new(camera);
     full.radiance.fill([0.5; 3]);
     let refs = references(vec![full], &params());
-    assert!((refs[0].exposure - 2.0).abs() < 1e-6, "{}", refs[0].exposure);
+    assert!(
+        (refs[0].exposure - 2.0).abs() < 1e-6,
+        "{}",
+        refs[0].exposure
+    );
     let dim = |_: usize| Ok(vec![[0.25f32; 3]; 64]);
     let q = sequence_quality(&refs, &dim, &params()).unwrap();
-    assert!((q.psnr_db - 10.0 * 4f64.log10()).abs() < 1e-6, "{}", q.psnr_db);
+    assert!(
+        (q.psnr_db - 10.0 * 4f64.log10()).abs() < 1e-6,
+        "{}",
+        q.psnr_db
+    );
     // Wrong size: an error naming the frame.
     let short = |_: usize| Ok(vec![[0.25f32; 3]; 10]);
     let e = sequence_quality(&refs, &short, &params()).unwrap_err();
     assert!(format!("{e:#}").contains("frame 0"), "{e:#}");
 }
-

@@ -207,7 +207,8 @@ pub fn plan_report(state: &WalkState) -> Value {
         })
         .collect();
 
-    let count_frames = |p: &dyn Fn(&super::FrameSlot) -> bool| state.frames.iter().filter(|s| p(s)).count();
+    let count_frames =
+        |p: &dyn Fn(&super::FrameSlot) -> bool| state.frames.iter().filter(|s| p(s)).count();
     let evaluated = state
         .segments
         .iter()
@@ -220,7 +221,9 @@ pub fn plan_report(state: &WalkState) -> Value {
         .count();
     let assembled = (0..state.frames.len() as u32)
         .filter(|&f| frame_role(state, f).0 == FrameRole::Inbetween)
-        .filter(|&f| producing_segment(state, f).is_some_and(|s| s.state == SegmentState::Assembling))
+        .filter(|&f| {
+            producing_segment(state, f).is_some_and(|s| s.state == SegmentState::Assembling)
+        })
         .count();
     let roles = |r: FrameRole| {
         (0..state.frames.len() as u32)
@@ -277,7 +280,13 @@ mod tests {
         }
     }
 
-    fn counts(slow: f64, specular: f64, holes: f64, validation: f64, total: f64) -> BTreeMap<String, f64> {
+    fn counts(
+        slow: f64,
+        specular: f64,
+        holes: f64,
+        validation: f64,
+        total: f64,
+    ) -> BTreeMap<String, f64> {
         [
             (m::SLOW_PX, slow),
             (m::SPECULAR_PX, specular),
@@ -386,10 +395,20 @@ mod tests {
         assert_eq!(splits[1]["d_global_after"], json!([2.0, 3.0]));
         let segs = r["segments"].as_array().unwrap();
         assert_eq!(segs.len(), 6);
-        let outcomes: Vec<&str> = segs.iter().map(|s| s["outcome"].as_str().unwrap()).collect();
+        let outcomes: Vec<&str> = segs
+            .iter()
+            .map(|s| s["outcome"].as_str().unwrap())
+            .collect();
         assert_eq!(
             outcomes,
-            ["assembled", "split", "assembled", "split", "assembled", "static"]
+            [
+                "assembled",
+                "split",
+                "assembled",
+                "split",
+                "assembled",
+                "static"
+            ]
         );
         assert_eq!(segs[5]["d_global"], Value::Null);
     }
@@ -430,6 +449,96 @@ mod tests {
         assert_eq!(r["table1"]["total"], 100.0);
         assert_eq!(r["tasks"]["evaluate"], 1);
         assert_eq!(r["tasks"]["assemble"], 0);
+    }
+
+    /// Drive the real plan to the end with a mock AQM `d(k0, k1)`; every in-between reports
+    /// 100 pixels of which `f % 7` slow and 10 specular.
+    fn drive(frames: u32, class: Vec<u32>, d: impl Fn(u32, u32) -> f64) -> (WalkState, usize) {
+        use glimpse_common::task::{TaskOutcome, TaskParams};
+        let cfg = WalkConfig {
+            frames,
+            initial_segment: 9,
+            split_threshold_pct: 10.0,
+            antialias: true,
+            aa_radius: AA_RADIUS,
+        };
+        let keys = (0..frames).map(|f| format!("full{f}")).collect();
+        let no_cache = |_: &str| false;
+        let (mut st, step) = WalkState::start(cfg, keys, class, &no_cache);
+        let mut pending: std::collections::VecDeque<_> = step.new_tasks.into();
+        let mut tasks = 0;
+        while let Some(task) = pending.pop_front() {
+            tasks += 1;
+            let measures = match &task.params {
+                TaskParams::EvaluateSegment { k0, k1, .. } => {
+                    [(m::D_GLOBAL.to_string(), d(*k0, *k1))]
+                        .into_iter()
+                        .collect()
+                }
+                TaskParams::AssembleInbetween { frame, .. } => {
+                    counts(f64::from(frame % 7), 10.0, 0.0, 0.0, 100.0)
+                }
+                _ => BTreeMap::new(),
+            };
+            let outcome = TaskOutcome {
+                measures,
+                ..TaskOutcome::default()
+            };
+            let step = st.on_complete(&task.params, &outcome, &no_cache);
+            pending.extend(step.new_tasks);
+        }
+        (st, tasks)
+    }
+
+    #[test]
+    fn the_report_of_a_real_run_adds_up() {
+        // 17 frames: 0–8 splits once (d 30), its halves and 8–16 pass.
+        let (st, tasks) = drive(17, (0..17).collect(), |k0, k1| {
+            if (k0, k1) == (0, 8) { 30.0 } else { 4.0 }
+        });
+        let r = plan_report(&st);
+        assert_eq!(r["keyframes"], json!([0, 4, 8, 16]));
+        assert_eq!(r["frame_roles"]["in-between"], 13);
+        let t = &r["tasks"];
+        let sum: u64 = ["ray_trace", "evaluate", "assemble", "antialias"]
+            .iter()
+            .map(|k| t[k].as_u64().unwrap())
+            .sum();
+        assert_eq!(sum as usize, tasks, "{t}");
+        assert_eq!(t["evaluate"], 4);
+        assert_eq!(r["splits"][0]["d_global_after"], json!([4.0, 4.0]));
+        // Table 1 from the in-betweens' counts and 4 keyframes.
+        let inbetweens: Vec<u32> = (0..17).filter(|f| ![0, 4, 8, 16].contains(f)).collect();
+        assert_eq!(inbetweens.len(), 13);
+        let slow: f64 = inbetweens.iter().map(|f| f64::from(f % 7)).sum::<f64>() / 17.0;
+        let t1 = &r["table1"];
+        assert!((t1["slow_motion"].as_f64().unwrap() - slow).abs() < 1e-9);
+        assert!((t1["specular"].as_f64().unwrap() - 130.0 / 17.0).abs() < 1e-9);
+        assert!((t1["keyframe"].as_f64().unwrap() - 400.0 / 17.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_static_stretch_is_reported_as_copies() {
+        // Frames 0–9 share one camera (longer than a segment), then the camera moves.
+        let class: Vec<u32> = (0..20).map(|f| if f < 10 { 0 } else { f }).collect();
+        let (st, _) = drive(20, class, |_, _| 1.0);
+        let r = plan_report(&st);
+        let roles: Vec<&str> = (0..20)
+            .map(|f| r["frames"][f]["role"].as_str().unwrap())
+            .collect();
+        assert_eq!(roles[0], "keyframe");
+        assert_eq!(&roles[1..9], ["static copy"; 8]);
+        assert_eq!(r["frames"][5]["segment"], json!([0, 9]));
+        assert_eq!(roles[10], "in-between");
+        assert!(roles.iter().all(|&x| x != "pending"));
+        let outcomes: Vec<&str> = r["segments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["outcome"].as_str().unwrap())
+            .collect();
+        assert!(outcomes.contains(&"static"), "{outcomes:?}");
+        assert!(!outcomes.contains(&"pending"), "{outcomes:?}");
     }
 
     #[test]
