@@ -940,6 +940,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             status: &status,
             frames: &frames,
             cached_before: &provenance,
+            plan: &plan,
             tasks: &tasks,
             workers: worker_count,
             threads,
@@ -1042,6 +1043,8 @@ struct ReportInput<'a> {
     status: &'a pb::JobStatus,
     frames: &'a [ExportedFrame],
     cached_before: &'a [bool],
+    /// The plan's section of the report (Null when none): names how each frame was produced.
+    plan: &'a serde_json::Value,
     tasks: &'a [TaskSummary],
     workers: usize,
     threads: usize,
@@ -1075,7 +1078,8 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
                 .copied()
                 .unwrap_or(false)
                 || frame_task.get(&f.frame).is_some_and(|t| t.reused_output);
-            let produced = if cached { "from cache" } else { "ray traced" };
+            let produced = crate::report::walkthrough::produced(input.plan, f.frame, cached)
+                .unwrap_or_else(|| if cached { "from cache" } else { "ray traced" }.into());
             if cached {
                 from_cache += 1;
             } else {
@@ -1265,6 +1269,7 @@ mod tests {
             status: &status,
             frames: &frames,
             cached_before: &[true, false, false],
+            plan: &serde_json::Value::Null,
             tasks: &tasks,
             workers: 2,
             threads: 1,
