@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use glimpse_common::aqm_params::{AqmParams, DisplayModel, EyeModel, Masking, ppd_centre};
-use glimpse_worker::aqm::{self, AqmReport, ImageRef, VelocityMap, fft::Fft2d};
+use glimpse_common::aqm_params::{AqmParams, DisplayModel, EyeModel, Masking};
+use glimpse_worker::aqm::{self, AqmReport, ImageRef, VelocityMap};
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum MaskingArg {
@@ -374,87 +374,6 @@ pub struct BenchAqmArgs {
     pub small_only: bool,
 }
 
-/// A textured frame with a mild vignette (radiance ≈ 0…1), and the same with noise.
-fn bench_pair(w: usize, h: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, VelocityMap) {
-    let mut a = vec![[0f32; 3]; w * h];
-    let mut b = vec![[0f32; 3]; w * h];
-    let mut v = VelocityMap::zeros(w, h);
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    for y in 0..h {
-        for x in 0..w {
-            let (fx, fy) = (x as f32 / w as f32, y as f32 / h as f32);
-            let tex = 0.5
-                + 0.25 * (40.0 * fx).sin() * (27.0 * fy).cos()
-                + 0.1 * ((x / 16 + y / 16) % 2) as f32;
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            let n = (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
-            let i = y * w + x;
-            a[i] = [tex * 0.9, tex, tex * 1.1];
-            let t = tex * (1.0 + 0.06 * n);
-            b[i] = [t * 0.9, t, t * 1.1];
-            // A camera pan with some rotation: non-uniform flow, 0…12 deg/s.
-            v.data[i] = [6.0 + 4.0 * (fy - 0.5), 2.0 * (fx - 0.5)];
-        }
-    }
-    (a, b, v)
-}
-
-fn reset_peak_rss() {
-    // "5" resets the peak RSS counter (VmHWM) of this process (Linux ≥ 4.0).
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
-}
-
-fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
-/// Time of `forward` + `inverse` bare 2D FFTs of `hp × wp`, same plans and threads. The
-/// forward transform destroys its input, so each one starts from a fresh copy; the copies
-/// are timed separately and subtracted.
-fn fft_bound_millis(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
-    // On a pool thread, like `aqm::compare`.
-    rayon::scope(|_| fft_bound_in_pool(hp, wp, forward, inverse))
-}
-
-fn fft_bound_in_pool(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
-    let plan = Fft2d::get(hp, wp);
-    let pristine: Vec<f32> = (0..hp * wp).map(|i| (i % 251) as f32 * 0.01).collect();
-    let mut real = pristine.clone();
-    let mut spec = plan.new_spectrum();
-    let mut tmp = plan.new_spectrum();
-    let start = Instant::now();
-    for _ in 0..forward {
-        real.copy_from_slice(&pristine);
-        plan.forward(&mut real, &mut spec, &mut tmp);
-    }
-    for _ in 0..inverse {
-        plan.inverse(&spec, &mut real, &mut tmp);
-    }
-    let total = start.elapsed().as_secs_f64();
-    let start = Instant::now();
-    for _ in 0..forward {
-        real.copy_from_slice(&pristine);
-        std::hint::black_box(&real);
-    }
-    let copies = start.elapsed().as_secs_f64();
-    (total - copies).max(0.0) * 1e3
-}
-
 pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
     let threads = rayon::current_num_threads();
     if !args.json {
@@ -469,82 +388,23 @@ pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
     } else {
         &[(256, 256), (1920, 1080)]
     };
-    for &(w, h) in sizes {
-        let (a, b, v) = bench_pair(w, h);
-        let reps = if w * h > 100_000 {
-            (args.reps / 5).max(3)
+    aqm::bench::run(sizes, args.reps, |r| {
+        if args.json {
+            println!("{}", serde_json::to_string(r).unwrap_or_default());
         } else {
-            args.reps.max(3)
-        };
-        for masking in [Masking::PerChannel, Masking::RadialOnly, Masking::None] {
-            let params = AqmParams {
-                masking,
-                ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
-                ..AqmParams::default()
-            };
-            let run = || {
-                aqm::compare(
-                    &ImageRef::rgb(w, h, &a),
-                    &ImageRef::rgb(w, h, &b),
-                    Some(&v),
-                    None,
-                    &params,
-                )
-            };
-            reset_peak_rss();
-            let first = run()?; // warm-up: plans, filter bank, scratch
-            let rss = peak_rss_mb();
-            let mut times = Vec::with_capacity(reps);
-            let mut bounds = Vec::with_capacity(reps);
-            for _ in 0..reps {
-                let t = Instant::now();
-                let r = run()?;
-                times.push(t.elapsed().as_secs_f64() * 1e3);
-                std::hint::black_box(&r);
-                bounds.push(fft_bound_millis(
-                    first.padded.0,
-                    first.padded.1,
-                    first.ffts_forward,
-                    first.ffts - first.ffts_forward,
-                ));
-            }
-            let (ms, bound) = (median(&mut times), median(&mut bounds));
-            let target = match (masking, w) {
-                (Masking::RadialOnly, 256) => "≤ 10 ms, ≤ 1.5× bound",
-                (_, 1920) => "≤ 500 ms, ≤ 1.5× bound",
-                _ => "≤ 1.5× bound",
-            };
-            if args.json {
-                println!(
-                    "{}",
-                    serde_json::json!({
-                        "width": w,
-                        "height": h,
-                        "masking": masking.name(),
-                        "millis": ms,
-                        "ffts": first.ffts,
-                        "fft_bound_millis": bound,
-                        "ratio": ms / bound,
-                        "peak_rss_mb": rss,
-                        "padded": [first.padded.0, first.padded.1],
-                        "threads": threads,
-                        "reps": reps,
-                    })
-                );
-            } else {
-                println!(
-                    "{:>11} {:>12} {:>10.2} {:>6} {:>14.2} {:>7.2} {:>9.0}  {target}",
-                    format!("{w}×{h}"),
-                    masking.name(),
-                    ms,
-                    first.ffts,
-                    bound,
-                    ms / bound,
-                    rss
-                );
-            }
+            println!(
+                "{:>11} {:>12} {:>10.2} {:>6} {:>14.2} {:>7.2} {:>9.0}  {}",
+                format!("{}×{}", r.width, r.height),
+                r.masking,
+                r.millis,
+                r.ffts,
+                r.fft_bound_millis,
+                r.ratio,
+                r.peak_rss_mb,
+                r.target()
+            );
         }
-    }
+    })?;
     Ok(())
 }
 

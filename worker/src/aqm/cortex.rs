@@ -93,6 +93,20 @@ pub struct FilterBank {
     /// `lowpass[k-1]` = mesa(ρ; 2^−(k−1)) = Σ_{i ≥ k} dom_i + base, k = 1…5: the
     /// phase-uncertainty filter of band k.
     pub lowpass: [Vec<f32>; 5],
+    /// Support of each table in spectrum rows: row `u ≥ limit` is all zero (the FFTs skip
+    /// those columns). `radial_limit[k]`, `lowpass_limit[k]`, and `channel_limit[k][l]` for
+    /// the product dom_k · fan_l.
+    pub radial_limit: [usize; 6],
+    pub lowpass_limit: [usize; 5],
+    pub channel_limit: [[usize; 6]; 5],
+}
+
+/// 1 + the last spectrum row (of `height` bins each) where `f(i)` is nonzero; 0 if none.
+fn row_limit(n: usize, height: usize, f: impl Fn(usize) -> bool) -> usize {
+    (0..n / height)
+        .rev()
+        .find(|&u| (u * height..(u + 1) * height).any(&f))
+        .map_or(0, |u| u + 1)
 }
 
 impl FilterBank {
@@ -160,10 +174,18 @@ impl FilterBank {
                 }
             }
         }
-        let lowpass = std::array::from_fn(|k| {
+        let lowpass: [Vec<f32>; 5] = std::array::from_fn(|k| {
             (0..n)
                 .map(|i| radial[k..].iter().map(|r| r[i]).sum::<f32>().min(1.0))
                 .collect()
+        });
+        let radial_limit = std::array::from_fn(|k| row_limit(n, height, |i| radial[k][i] != 0.0));
+        let lowpass_limit: [usize; 5] =
+            std::array::from_fn(|k| row_limit(n, height, |i| lowpass[k][i] != 0.0));
+        let channel_limit = std::array::from_fn(|k| {
+            std::array::from_fn(|l| {
+                row_limit(n, height, |i| radial[k][i] * fans[l][i] != 0.0)
+            })
         });
         FilterBank {
             height,
@@ -171,6 +193,9 @@ impl FilterBank {
             radial,
             fans,
             lowpass,
+            radial_limit,
+            lowpass_limit,
+            channel_limit,
         }
     }
 }
@@ -234,6 +259,33 @@ mod tests {
             let s: f64 = (1..=6).map(|l| fan(l, t)).sum();
             assert!(near(s, 1.0));
         }
+    }
+
+    #[test]
+    fn row_limits_bound_the_support() {
+        let bank = FilterBank::build(96, 80);
+        let h = 96;
+        let check = |t: &[f32], lim: usize| {
+            assert!(t[lim * h..].iter().all(|&v| v == 0.0));
+            assert!(lim == 0 || t[(lim - 1) * h..lim * h].iter().any(|&v| v != 0.0));
+        };
+        for k in 0..6 {
+            check(&bank.radial[k], bank.radial_limit[k]);
+        }
+        for k in 0..5 {
+            check(&bank.lowpass[k], bank.lowpass_limit[k]);
+            for l in 0..6 {
+                let p: Vec<f32> = bank.radial[k]
+                    .iter()
+                    .zip(&bank.fans[l])
+                    .map(|(a, b)| a * b)
+                    .collect();
+                check(&p, bank.channel_limit[k][l]);
+            }
+        }
+        // Low bands are band-limited: the baseband uses < 1/10 of the 41 spectrum rows.
+        assert!(bank.radial_limit[5] <= 4 && bank.radial_limit[0] == 41);
+        assert!(bank.channel_limit[0][3] < 41);
     }
 
     #[test]

@@ -195,33 +195,49 @@ impl Fft2d {
         }
     }
 
+    /// Assemble spectrum row set `r` (all horizontal frequencies of vertical position `r`)
+    /// from the tiles into `row`; bins `u ≥ limit` are zero.
+    fn gather_row(&self, tiles: &[Complex], limit: usize, r: usize, row: &mut [Complex]) {
+        let (h, half) = (self.height, self.half);
+        let lim = limit.min(half);
+        let mut u0 = 0;
+        while u0 < lim {
+            let nb = BLOCK.min(half - u0);
+            let t = u0 * h + r * nb;
+            row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
+            u0 += BLOCK;
+        }
+        row[u0.min(half)..].fill(Complex::new(0.0, 0.0));
+        // A C2R transform keeps the real part: the DC (and Nyquist) bins of a real signal
+        // are real; drop round-off imaginaries.
+        row[0].im = 0.0;
+        if self.width % 2 == 0 {
+            row[half - 1].im = 0.0;
+        }
+    }
+
+    /// Row `r` of the inverse transform whose column pass ([`Self::inverse_columns`], same
+    /// `limit`) left `tiles`, into `out` (len `width`). Allocation-free (thread-local
+    /// buffers); call it from any thread, e.g. inside the caller's own parallel row loop.
+    pub fn inverse_row(&self, tiles: &[Complex], limit: usize, r: usize, out: &mut [f32]) {
+        with_buf(&BLOCK_BUF, self.half, |row| {
+            self.gather_row(tiles, limit, r, row);
+            with_scratch(self.scratch_len, |scratch| {
+                let _ = self.c2r.process_with_scratch(row, out, scratch);
+            })
+        })
+    }
+
     /// Row pass of the inverse: assemble each row from the tiles and run the real inverse.
-    fn inverse_rows(&self, tiles: &[Complex], output: &mut [f32]) {
-        let (h, w, half) = (self.height, self.width, self.half);
-        let even = w % 2 == 0;
+    fn inverse_rows(&self, tiles: &[Complex], limit: usize, output: &mut [f32]) {
+        let w = self.width;
         output
             .par_chunks_mut(w * ROWS_PER_TASK)
             .enumerate()
             .for_each(|(ci, rows_out)| {
-                with_buf(&BLOCK_BUF, half, |row| {
-                    with_scratch(self.scratch_len, |scratch| {
-                        for (ri, row_out) in rows_out.chunks_mut(w).enumerate() {
-                            let r = ci * ROWS_PER_TASK + ri;
-                            for u0 in (0..half).step_by(BLOCK) {
-                                let nb = BLOCK.min(half - u0);
-                                let t = u0 * h + r * nb;
-                                row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
-                            }
-                            // A C2R transform keeps the real part: the DC (and Nyquist)
-                            // bins of a real signal are real; drop round-off imaginaries.
-                            row[0].im = 0.0;
-                            if even {
-                                row[half - 1].im = 0.0;
-                            }
-                            let _ = self.c2r.process_with_scratch(row, row_out, scratch);
-                        }
-                    })
-                })
+                for (ri, row_out) in rows_out.chunks_mut(w).enumerate() {
+                    self.inverse_row(tiles, limit, ci * ROWS_PER_TASK + ri, row_out);
+                }
             });
     }
 
@@ -244,19 +260,22 @@ impl Fft2d {
             });
     }
 
-    /// Inverse transform (unnormalised: h·w times the true inverse) of the spectrum whose
-    /// rows `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows). `tmp` is a
-    /// spectrum-sized work buffer.
-    pub fn inverse_with(
+    /// Column pass of an inverse transform (unnormalised) of the spectrum whose rows
+    /// `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows), into `tiles` (a
+    /// spectrum-sized buffer) for [`Self::inverse_row`]. Spectrum rows `u ≥ limit` must be
+    /// zero (a band filter's support): their blocks are skipped, which is exact.
+    pub fn inverse_columns(
         &self,
         fill: impl Fn(usize, &mut [Complex]) + Sync,
-        output: &mut [f32],
-        tmp: &mut [Complex],
+        limit: usize,
+        tiles: &mut [Complex],
     ) {
         let h = self.height;
-        assert_eq!(output.len(), h * self.width);
-        assert_eq!(tmp.len(), self.spectrum_len());
-        tmp.par_chunks_mut(h * BLOCK)
+        assert_eq!(tiles.len(), self.spectrum_len());
+        let blocks = limit.min(self.half).div_ceil(BLOCK);
+        tiles
+            .par_chunks_mut(h * BLOCK)
+            .take(blocks)
             .enumerate()
             .for_each(|(b, tile)| {
                 with_buf(&BLOCK_BUF, tile.len(), |block| {
@@ -266,7 +285,31 @@ impl Fft2d {
                     })
                 })
             });
-        self.inverse_rows(tmp, output);
+    }
+
+    /// Inverse transform (unnormalised: h·w times the true inverse) of the spectrum whose
+    /// rows `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows). `tmp` is a
+    /// spectrum-sized work buffer.
+    pub fn inverse_with(
+        &self,
+        fill: impl Fn(usize, &mut [Complex]) + Sync,
+        output: &mut [f32],
+        tmp: &mut [Complex],
+    ) {
+        self.inverse_with_limit(fill, self.half, output, tmp)
+    }
+
+    /// [`Self::inverse_with`] for a spectrum that is zero in rows `u ≥ limit`.
+    pub fn inverse_with_limit(
+        &self,
+        fill: impl Fn(usize, &mut [Complex]) + Sync,
+        limit: usize,
+        output: &mut [f32],
+        tmp: &mut [Complex],
+    ) {
+        assert_eq!(output.len(), self.height * self.width);
+        self.inverse_columns(fill, limit, tmp);
+        self.inverse_rows(tmp, limit, output);
     }
 
     /// Inverse transform of a stored spectrum (not modified).
@@ -282,12 +325,29 @@ impl Fft2d {
 
     /// Filter a real image in place: forward transform, `apply(u0, block)` on each block of
     /// spectrum rows, inverse transform (one forward + one inverse FFT; the spectrum stays in
-    /// cache). `tmp_a`, `tmp_b` are spectrum-sized work buffers.
+    /// cache). The filter is zero in rows `u ≥ limit` (those column FFTs are skipped).
+    /// `tmp_a`, `tmp_b` are spectrum-sized work buffers.
     pub fn filter_real(
         &self,
         image: &mut [f32],
         tmp_a: &mut [Complex],
         tmp_b: &mut [Complex],
+        limit: usize,
+        apply: impl Fn(usize, &mut [Complex]) + Sync,
+    ) {
+        self.filter_columns(image, tmp_a, tmp_b, limit, apply);
+        self.inverse_rows(tmp_b, limit, image);
+    }
+
+    /// The first half of [`Self::filter_real`]: forward rows of `image` (destroyed), then per
+    /// block forward columns, `apply`, inverse columns into the tiles `tmp_b`; finish with
+    /// [`Self::inverse_row`] (same `limit`) per row.
+    pub fn filter_columns(
+        &self,
+        image: &mut [f32],
+        tmp_a: &mut [Complex],
+        tmp_b: &mut [Complex],
+        limit: usize,
         apply: impl Fn(usize, &mut [Complex]) + Sync,
     ) {
         let h = self.height;
@@ -296,8 +356,10 @@ impl Fft2d {
         assert_eq!(tmp_b.len(), self.spectrum_len());
         self.forward_rows(image, tmp_a);
         let rows = &*tmp_a;
+        let blocks = limit.min(self.half).div_ceil(BLOCK);
         tmp_b
             .par_chunks_mut(h * BLOCK)
+            .take(blocks)
             .enumerate()
             .for_each(|(b, tile)| {
                 with_buf(&BLOCK_BUF, tile.len(), |block| {
@@ -308,7 +370,6 @@ impl Fft2d {
                     })
                 })
             });
-        self.inverse_rows(tmp_b, image);
     }
 }
 
@@ -352,7 +413,7 @@ mod tests {
         plan.inverse(&spec, &mut want, &mut tmp);
         let mut got = img.clone();
         let mut tmp2 = plan.new_spectrum();
-        plan.filter_real(&mut got, &mut tmp, &mut tmp2, |u0, block| {
+        plan.filter_real(&mut got, &mut tmp, &mut tmp2, plan.half, |u0, block| {
             for (j, c) in block.iter_mut().enumerate() {
                 *c *= gain(u0 * h + j);
             }

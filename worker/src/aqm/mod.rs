@@ -26,6 +26,7 @@ pub mod flow;
 pub mod geometry;
 pub mod masking;
 pub mod nonlinearity;
+pub mod bench;
 pub mod pipeline;
 
 pub use flow::{VelocityMap, pixel_flow};

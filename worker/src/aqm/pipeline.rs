@@ -15,7 +15,8 @@
 //! Channels run in a fixed order and every per-pixel loop is element-wise, so the result is
 //! bit-identical for any thread count, and symmetric in (a, b).
 
-use std::sync::Arc;
+use std::cell::RefCell;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use rayon::prelude::*;
 
@@ -29,6 +30,37 @@ use super::masking::{self, MAX_NEG_LN_1MP};
 use super::nonlinearity;
 use super::{AqmError, AqmReport, ImageRef};
 use glimpse_common::aqm_params::{AqmParams, Boundary, Masking};
+
+/// Compile a per-row kernel twice, for the baseline target and for AVX2, and pick at run
+/// time. Kernels are element-wise f32/f64 arithmetic without FMA (Rust never contracts), so
+/// both builds round identically: a job's numbers do not depend on the worker's CPU; AVX2
+/// only widens the vectors.
+macro_rules! kernel {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                #[allow(clippy::too_many_arguments)]
+                fn avx2($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked just above); the only unsafety of
+                    // a target-feature call is running it on a CPU without the feature.
+                    #[allow(unsafe_code)]
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
 
 /// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (spec §5).
 const MIN_SIDE: usize = 64;
@@ -244,6 +276,7 @@ fn compare_in_pool(
     let acc = run.run();
     report.ffts = run.ffts;
     report.ffts_forward = run.ffts_forward;
+    run.finish();
 
     // §3.13–3.14 probability, JND and summaries.
     let pj: Vec<(f32, f32)> = acc
@@ -361,9 +394,19 @@ impl PadGeometry {
             });
     }
 
-    /// Padded index of crop row `y`, column 0.
-    fn crop_row(&self, y: usize) -> usize {
-        (y + self.oy) * self.wp + self.ox
+    /// Pad a vector field into its two component planes.
+    fn pad_split(&self, src: &[[f32; 2]], xs: &mut [f32], ys: &mut [f32]) {
+        xs.par_chunks_mut(self.wp)
+            .zip(ys.par_chunks_mut(self.wp))
+            .enumerate()
+            .for_each(|(y, (rx, ry))| {
+                let sy = self.map_y[y] * self.w;
+                for ((vx, vy), &mx) in rx.iter_mut().zip(ry.iter_mut()).zip(&self.map_x) {
+                    let v = src[sy + mx];
+                    *vx = v[0];
+                    *vy = v[1];
+                }
+            });
     }
 }
 
@@ -382,7 +425,7 @@ enum Sens<'a> {
 
 impl Sens<'_> {
     /// `out[j] = S(start + j) · mult`.
-    #[inline]
+    #[inline(always)]
     fn fill(&self, start: usize, out: &mut [f32], mult: f32) {
         match *self {
             Sens::Const(s) => out.fill(s * mult),
@@ -398,6 +441,34 @@ impl Sens<'_> {
                     *o = fastmath::exp(ln_scale + hh - alpha * vv) * mult;
                 }
             }
+        }
+    }
+}
+
+kernel! {
+    /// Velocity-class maps of one run of pixels: `v` = the floored channel speed (projection
+    /// on `dir`, or the speed when `None`), `h = ln(v·k(v))` of the CSF (spec §3.9–3.10).
+    fn class_maps(
+        xs: &[f32],
+        ys: &[f32],
+        dir: Option<(f32, f32)>,
+        vmin: f32,
+        ln_c: f32,
+        hs: &mut [f32],
+        vs: &mut [f32],
+    ) {
+        let inv_ln10 = std::f32::consts::LOG10_E;
+        for (((h, v), &x), &y) in hs.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys) {
+            let s = match dir {
+                Some((c, sn)) => (x * c + y * sn).abs(),
+                None => (x * x + y * y).sqrt(),
+            };
+            let sp = s.max(vmin);
+            let lv = fastmath::ln(sp);
+            let l10 = (lv + ln_c) * inv_ln10;
+            let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
+            *h = lv + fastmath::ln(k);
+            *v = sp;
         }
     }
 }
@@ -447,26 +518,12 @@ impl ClassState {
         let Some((vx, vy)) = &self.vel else { return };
         let vmin = params.drift_velocity as f32;
         let ln_c = (params.csf_c[2] / 3.0).ln() as f32;
-        let inv_ln10 = std::f32::consts::LOG10_E;
         let dir = Self::direction(class);
         self.class_h
             .par_chunks_mut(CHUNK)
             .zip(self.class_v.par_chunks_mut(CHUNK))
             .zip(vx.par_chunks(CHUNK).zip(vy.par_chunks(CHUNK)))
-            .for_each(|((hs, vs), (xs, ys))| {
-                for (((h, v), &x), &y) in hs.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys) {
-                    let s = match dir {
-                        Some((c, sn)) => (x * c + y * sn).abs(),
-                        None => (x * x + y * y).sqrt(),
-                    };
-                    let sp = s.max(vmin);
-                    let lv = fastmath::ln(sp);
-                    let l10 = (lv + ln_c) * inv_ln10;
-                    let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
-                    *h = lv + fastmath::ln(k);
-                    *v = sp;
-                }
-            });
+            .for_each(|((hs, vs), (xs, ys))| class_maps(xs, ys, dir, vmin, ln_c, hs, vs));
     }
 
     /// CSF of radial band `k` (0…4, 5 = baseband) for the current class.
@@ -487,19 +544,26 @@ impl ClassState {
     }
 }
 
-/// A spectral filter: the product of one or two tabulated profiles.
+/// A spectral filter: the product of one or two tabulated profiles, zero in spectrum rows
+/// `u ≥ limit`.
 #[derive(Clone, Copy)]
 struct Filt<'a> {
     t1: &'a [f32],
     t2: Option<&'a [f32]>,
+    limit: usize,
 }
 
 impl<'a> Filt<'a> {
     /// Channel (k, l): k = 0…4 oriented, k = 5 the baseband (no orientation).
     fn channel(bank: &'a FilterBank, k: usize, l: usize) -> Filt<'a> {
-        Filt {
-            t1: &bank.radial[k],
-            t2: (k < BANDS).then(|| &bank.fans[l][..]),
+        if k < BANDS {
+            Filt {
+                t1: &bank.radial[k],
+                t2: Some(&bank.fans[l][..]),
+                limit: bank.channel_limit[k][l],
+            }
+        } else {
+            Filt::radial(bank, k)
         }
     }
     /// Un-oriented radial band k (0…4 DOM, 5 base).
@@ -507,17 +571,19 @@ impl<'a> Filt<'a> {
         Filt {
             t1: &bank.radial[k],
             t2: None,
+            limit: bank.radial_limit[k],
         }
     }
     /// Phase-uncertainty low-pass of band k (its upper mesa; the baseband itself for k = 5).
     fn lowpass(bank: &'a FilterBank, k: usize) -> Filt<'a> {
-        Filt {
-            t1: if k < BANDS {
-                &bank.lowpass[k]
-            } else {
-                &bank.radial[BANDS]
-            },
-            t2: None,
+        if k < BANDS {
+            Filt {
+                t1: &bank.lowpass[k],
+                t2: None,
+                limit: bank.lowpass_limit[k],
+            }
+        } else {
+            Filt::radial(bank, BANDS)
         }
     }
 }
@@ -550,41 +616,232 @@ fn scale_block(block: &mut [Complex], base: usize, f: Filt<'_>, inv_n: f32) {
     }
 }
 
-/// acc −= min(x^β, clamp) over the crop; `ratio(row, p0, c0, out)` writes the row's
-/// x = |ΔCn|/Te values, `p0`/`c0` being the row start in the padded / cropped grid.
-fn accumulate(
-    acc: &mut [f64],
-    g: &PadGeometry,
-    params: &AqmParams,
-    ratio: impl Fn(usize, usize, &mut [f32], &mut [f32]) + Sync,
-) {
-    let beta = params.beta as f32;
-    let b35 = params.beta == 3.5;
-    let clamp = MAX_NEG_LN_1MP as f32;
-    let w = g.w;
-    acc.par_chunks_mut(w).enumerate().for_each_init(
-        || (vec![0f32; w], vec![0f32; w]),
-        |(xs, work), (y, row)| {
-            ratio(g.crop_row(y), y * w, xs, work);
-            // Separate f32 and f64 loops (both vectorise); x below 1e-8 contributes < 1e-28
-            // and is flushed so x^β never goes subnormal.
-            if b35 {
-                for x in xs.iter_mut() {
-                    let c = x.max(1e-8);
-                    let t = (c * c * c * c.sqrt()).min(clamp);
-                    *x = if *x < 1e-8 { 0.0 } else { t };
-                }
-            } else {
-                for x in xs.iter_mut() {
-                    let t = masking::pow_beta(x.max(1e-8), beta, false).min(clamp);
-                    *x = if *x < 1e-8 { 0.0 } else { t };
-                }
+/// The psychometric step's constants: `ln(1 − P_kl) = −min(x^β, clamp)`.
+#[derive(Clone, Copy)]
+struct Psy {
+    beta: f32,
+    b35: bool,
+    clamp: f32,
+}
+
+impl Psy {
+    fn new(params: &AqmParams) -> Psy {
+        Psy {
+            beta: params.beta as f32,
+            b35: params.beta == 3.5,
+            clamp: MAX_NEG_LN_1MP as f32,
+        }
+    }
+}
+
+/// `−ln(1 − P)` of x = |ΔCn|/Te with β = 3.5: x³·√x, clamped; x below 1e-8 contributes
+/// < 1e-28 and is flushed so x^β never goes subnormal.
+#[inline(always)]
+fn neg_ln_1mp_35(x: f32, clamp: f32) -> f32 {
+    let c = x.max(1e-8);
+    let t = (c * c * c * c.sqrt()).min(clamp);
+    if x < 1e-8 { 0.0 } else { t }
+}
+
+/// `−ln(1 − P)` for any β.
+#[inline(always)]
+fn neg_ln_1mp(x: f32, beta: f32, clamp: f32) -> f32 {
+    let t = masking::pow_beta(x.max(1e-8), beta, false).min(clamp);
+    if x < 1e-8 { 0.0 } else { t }
+}
+
+kernel! {
+    /// `out[j] = S(start + j) · mult`.
+    fn sens_row(sens: Sens<'_>, start: usize, out: &mut [f32], mult: f32) {
+        sens.fill(start, out, mult)
+    }
+}
+
+kernel! {
+    /// `acc −= x^β` with `x = ratio[j]` (already |ΔCn|/Te).
+    fn acc_ratio_row(ratio: &[f32], acc: &mut [f64], psy: Psy) {
+        let ratio = &ratio[..acc.len()];
+        if psy.b35 {
+            for (a, &x) in acc.iter_mut().zip(ratio) {
+                *a -= neg_ln_1mp_35(x, psy.clamp) as f64;
             }
-            for (a, &t) in row.iter_mut().zip(xs.iter()) {
-                *a -= t as f64;
+        } else {
+            for (a, &x) in acc.iter_mut().zip(ratio) {
+                *a -= neg_ln_1mp(x, psy.beta, psy.clamp) as f64;
             }
-        },
-    );
+        }
+    }
+}
+
+kernel! {
+    /// A difference channel's crop row: `x = |band|·S/Te` (Te ≡ 1 when `te` is empty) into
+    /// `work`, then `acc −= x^β`.
+    fn diff_row(band: &[f32], sens: &[f32], te: &[f32], work: &mut [f32], acc: &mut [f64], psy: Psy) {
+        let n = acc.len();
+        let (band, sens, work) = (&band[..n], &sens[..n], &mut work[..n]);
+        if te.is_empty() {
+            for ((x, &b), &f) in work.iter_mut().zip(band).zip(sens) {
+                *x = b.abs() * f;
+            }
+        } else {
+            let te = &te[..n];
+            for (((x, &b), &f), &t) in work.iter_mut().zip(band).zip(sens).zip(te) {
+                *x = b.abs() * f / t;
+            }
+        }
+        acc_ratio_row(work, acc, psy)
+    }
+}
+
+kernel! {
+    /// A masked channel's crop row: `x = d / max(1, min(Te_a, Te_b))` into `work`, then
+    /// `acc −= x^β`.
+    fn masked_row(d: &[f32], ta: &[f32], tb: &[f32], work: &mut [f32], acc: &mut [f64], psy: Psy) {
+        let n = acc.len();
+        let (d, ta, tb, work) = (&d[..n], &ta[..n], &tb[..n], &mut work[..n]);
+        for (((x, &dd), &a), &b) in work.iter_mut().zip(d).zip(ta).zip(tb) {
+            *x = dd / a.min(b).max(1.0);
+        }
+        acc_ratio_row(work, acc, psy)
+    }
+}
+
+kernel! {
+    /// `out = Te((band − sub)·S)` (masking slope `s`; `unit`: s = 1).
+    fn te_row(band: &[f32], sens: &[f32], sub: f32, s: f32, unit: bool, out: &mut [f32]) {
+        let n = out.len();
+        let (band, sens) = (&band[..n], &sens[..n]);
+        if unit {
+            for ((o, &b), &f) in out.iter_mut().zip(band).zip(sens) {
+                *o = masking::threshold_elevation_f32((b - sub) * f, 1.0, true);
+            }
+        } else {
+            for ((o, &b), &f) in out.iter_mut().zip(band).zip(sens) {
+                *o = masking::threshold_elevation_f32((b - sub) * f, s, false);
+            }
+        }
+    }
+}
+
+kernel! {
+    /// `a_then_d = |(a − sub)·S − (b − sub)·S|` = |Cn_a − Cn_b|, in place over a's band.
+    fn cn_diff_row(a_then_d: &mut [f32], b: &[f32], sens: &[f32], sub: f32) {
+        let n = a_then_d.len();
+        let (b, sens) = (&b[..n], &sens[..n]);
+        for ((x, &bb), &f) in a_then_d.iter_mut().zip(b).zip(sens) {
+            *x = ((*x - sub) * f - (bb - sub) * f).abs();
+        }
+    }
+}
+
+kernel! {
+    /// `out = max(1, min(a, b))`: mutual masking.
+    fn mutual_row(a: &[f32], b: &[f32], out: &mut [f32]) {
+        let n = out.len();
+        let (a, b) = (&a[..n], &b[..n]);
+        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+            *o = x.min(y).max(1.0);
+        }
+    }
+}
+
+thread_local! {
+    /// Per-thread rows for the fused row loops (real row, CSF row, work row).
+    static ROWS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Three zeroed-on-first-use work rows of `len` from this thread's buffer. `f` must not
+/// start rayon work (a stolen task on this thread would find the buffer borrowed).
+fn with_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32], &mut [f32]) -> R) -> R {
+    ROWS.with(|b| {
+        let mut b = b.borrow_mut();
+        if b.len() < 3 * len {
+            b.resize(3 * len, 0.0);
+        }
+        let (r0, rest) = b.split_at_mut(len);
+        let (r1, r2) = rest.split_at_mut(len);
+        f(r0, r1, &mut r2[..len])
+    })
+}
+
+/// Rows per rayon task in the fused row loops.
+const MIN_ROWS: usize = 4;
+
+/// Which image's spectrum a band comes from.
+#[derive(Clone, Copy, PartialEq)]
+enum Out {
+    A,
+    B,
+}
+
+/// Reusable buffers of one padded size, kept between comparisons (the walkthrough and the
+/// dynamic planner compare many frames of one size).
+struct Workspace {
+    key: (usize, usize, usize, usize),
+    fa: Vec<Complex>,
+    fb: Vec<Complex>,
+    spec: Vec<Complex>,
+    tmp: Vec<Complex>,
+    buf_a: Vec<f32>,
+    buf_b: Vec<f32>,
+    band: Vec<f32>,
+    class_h: Vec<f32>,
+    class_v: Vec<f32>,
+    vx: Vec<f32>,
+    vy: Vec<f32>,
+    te: Vec<Vec<f32>>,
+}
+
+/// Workspaces of at most this many padded pixels are pooled (≈ 20 MB each at the limit);
+/// larger ones are freed after the comparison.
+const POOL_MAX_PIXELS: usize = 1 << 19;
+/// At most this many pooled workspaces (concurrent comparisons of small frames).
+const POOL_MAX: usize = 4;
+
+fn pool() -> &'static Mutex<Vec<Workspace>> {
+    static POOL: OnceLock<Mutex<Vec<Workspace>>> = OnceLock::new();
+    POOL.get_or_init(|| Mutex::new(Vec::new()))
+}
+
+impl Workspace {
+    fn take(g: &PadGeometry, spectrum_len: usize) -> Workspace {
+        let key = (g.hp, g.wp, g.h, g.w);
+        {
+            let mut p = pool().lock().unwrap_or_else(|e| e.into_inner());
+            if let Some(i) = p.iter().position(|w| w.key == key) {
+                return p.swap_remove(i);
+            }
+        }
+        let n = g.hp * g.wp;
+        let zc = || vec![Complex::new(0.0, 0.0); spectrum_len];
+        let zf = || vec![0f32; n];
+        Workspace {
+            key,
+            fa: zc(),
+            fb: zc(),
+            spec: zc(),
+            tmp: zc(),
+            buf_a: zf(),
+            buf_b: zf(),
+            band: zf(),
+            class_h: Vec::new(),
+            class_v: Vec::new(),
+            vx: Vec::new(),
+            vy: Vec::new(),
+            te: Vec::new(),
+        }
+    }
+
+    fn give_back(self) {
+        if self.key.0 * self.key.1 > POOL_MAX_PIXELS {
+            return;
+        }
+        let mut p = pool().lock().unwrap_or_else(|e| e.into_inner());
+        if p.len() >= POOL_MAX {
+            p.remove(0);
+        }
+        p.push(self);
+    }
 }
 
 struct Channels<'p> {
@@ -592,19 +849,13 @@ struct Channels<'p> {
     params: &'p AqmParams,
     plan: Arc<Fft2d>,
     bank: Arc<FilterBank>,
-    fa: Vec<Complex>,
-    fb: Vec<Complex>,
+    ws: Workspace,
     cls: ClassState,
     mu: f64,
     inv_n: f32,
+    psy: Psy,
     ffts: usize,
     ffts_forward: usize,
-    // Work buffers.
-    spec: Vec<Complex>,
-    tmp: Vec<Complex>,
-    buf_a: Vec<f32>,
-    buf_b: Vec<f32>,
-    diff: Vec<f32>,
     acc: Vec<f64>,
 }
 
@@ -621,221 +872,262 @@ impl<'p> Channels<'p> {
         let plan = Fft2d::get(g.hp, g.wp);
         let bank = FilterBank::get(g.hp, g.wp);
         let n = g.hp * g.wp;
-        let mut buf_a = vec![0f32; n];
-        let mut buf_b = vec![0f32; n];
-        g.pad(ra, &mut buf_a);
-        g.pad(rb, &mut buf_b);
-        let mut fa = plan.new_spectrum();
-        let mut fb = plan.new_spectrum();
-        let mut tmp = plan.new_spectrum();
-        plan.forward(&mut buf_a, &mut fa, &mut tmp);
-        plan.forward(&mut buf_b, &mut fb, &mut tmp);
+        let mut ws = Workspace::take(g, plan.spectrum_len());
+        g.pad(ra, &mut ws.buf_a);
+        g.pad(rb, &mut ws.buf_b);
+        plan.forward(&mut ws.buf_a, &mut ws.fa, &mut ws.tmp);
+        plan.forward(&mut ws.buf_b, &mut ws.fb, &mut ws.tmp);
 
         let (vel, uniform_v) = match retinal {
             None => (None, [0.0, 0.0]),
             Some(r) if r.iter().all(|v| v == &r[0]) => (None, [r[0][0] as f64, r[0][1] as f64]),
             Some(r) => {
-                let mut padded = vec![[0f32; 2]; n];
-                g.pad(r, &mut padded);
-                let vx = padded.iter().map(|v| v[0]).collect();
-                let vy = padded.iter().map(|v| v[1]).collect();
+                let mut vx = std::mem::take(&mut ws.vx);
+                let mut vy = std::mem::take(&mut ws.vy);
+                vx.resize(n, 0.0);
+                vy.resize(n, 0.0);
+                g.pad_split(r, &mut vx, &mut vy);
                 (Some((vx, vy)), [0.0, 0.0])
             }
         };
         let band_csf =
             std::array::from_fn(|k| BandCsf::new(params.band_rho[k] * ppd, params.csf_c));
-        let has_maps = vel.is_some();
-        let spec = plan.new_spectrum();
+        let (mut class_h, mut class_v) = (Vec::new(), Vec::new());
+        if vel.is_some() {
+            class_h = std::mem::take(&mut ws.class_h);
+            class_v = std::mem::take(&mut ws.class_v);
+            class_h.resize(n, 0.0);
+            class_v.resize(n, 0.0);
+        }
         Channels {
             g,
             params,
             plan,
             bank,
-            fa,
-            fb,
+            ws,
             cls: ClassState {
                 vel,
                 uniform_v,
-                class_h: if has_maps { vec![0.0; n] } else { Vec::new() },
-                class_v: if has_maps { vec![0.0; n] } else { Vec::new() },
+                class_h,
+                class_v,
                 class: usize::MAX,
                 band_csf,
                 ppd,
             },
             mu,
             inv_n: 1.0 / n as f32,
+            psy: Psy::new(params),
             ffts: 2,
             ffts_forward: 2,
-            spec,
-            tmp,
-            buf_a,
-            buf_b,
-            diff: Vec::new(),
             acc: vec![0.0; g.h * g.w],
         }
     }
 
-    /// Band image of a or b through channel (k, l) (or the radial band k) into buf_a / buf_b.
-    fn band_into(&mut self, which: Out, k: usize, l: Option<usize>) {
-        let f = match l {
-            Some(l) => Filt::channel(&self.bank, k, l),
-            None => Filt::radial(&self.bank, k),
+    /// Return the buffers to the pool.
+    fn finish(mut self) {
+        if let Some((vx, vy)) = self.cls.vel.take() {
+            self.ws.vx = vx;
+            self.ws.vy = vy;
+            self.ws.class_h = std::mem::take(&mut self.cls.class_h);
+            self.ws.class_v = std::mem::take(&mut self.cls.class_v);
+        }
+        self.ws.give_back();
+    }
+
+    /// Te map of image `which` through filter `f` (band k) over the whole padded grid, into
+    /// buf_a / buf_b, fused with the band's inverse row pass. With `diff`, image a's raw band
+    /// is kept in `band` and image b's pass turns it into |Cn_a − Cn_b| on the crop rows.
+    fn te_map(&mut self, which: Out, k: usize, f: Filt<'_>, diff: bool) {
+        let (g, plan, params) = (self.g, &*self.plan, self.params);
+        let (wp, hp, inv_n) = (g.wp, g.hp, self.inv_n);
+        let src = match which {
+            Out::A => &self.ws.fa,
+            Out::B => &self.ws.fb,
         };
-        let (src, dst) = match which {
-            Out::A => (&self.fa, &mut self.buf_a),
-            Out::B => (&self.fb, &mut self.buf_b),
-        };
-        let inv_n = self.inv_n;
-        self.plan.inverse_with(
-            |u0, blk| fill_block(blk, u0 * self.g.hp, src, f, inv_n),
-            dst,
-            &mut self.tmp,
+        plan.inverse_columns(
+            |u0, blk| fill_block(blk, u0 * hp, src, f, inv_n),
+            f.limit,
+            &mut self.ws.tmp,
         );
         self.ffts += 1;
-    }
-
-    /// Phase-uncertainty filtering of a Te map in place (forward, low-pass, inverse).
-    fn smooth(&mut self, which: Out, k: usize) {
-        let buf = match which {
-            Out::A => &mut self.buf_a,
-            Out::B => &mut self.buf_b,
-        };
-        let f = Filt::lowpass(&self.bank, k);
-        let (inv_n, hp) = (self.inv_n, self.g.hp);
-        self.plan
-            .filter_real(buf, &mut self.tmp, &mut self.spec, |u0, blk| {
-                scale_block(blk, u0 * hp, f, inv_n)
-            });
-        self.ffts += 2;
-        self.ffts_forward += 1;
-    }
-
-    /// Turn buf_a / buf_b (band images) into Te maps of their CSF-normalised contrasts in
-    /// place, writing |Cn_a − Cn_b| into `diff` when asked.
-    fn threshold_elevation_maps(&mut self, k: usize, with_diff: bool) {
-        let sens = self.cls.sens(k, self.params);
+        let sens = self.cls.sens(k, params);
         let inv_mu = (1.0 / self.mu) as f32;
         let sub = if k == BANDS { self.mu as f32 } else { 0.0 };
-        let s = self.params.masking_slope[k] as f32;
+        let s = params.masking_slope[k] as f32;
         let unit = s == 1.0;
-        let n = self.buf_a.len();
-        if self.diff.len() != n {
-            self.diff = vec![0.0; n];
-        }
-        let diff_chunks = self.diff.par_chunks_mut(CHUNK);
-        self.buf_a
-            .par_chunks_mut(CHUNK)
-            .zip(self.buf_b.par_chunks_mut(CHUNK))
-            .zip(diff_chunks)
+        let tiles = &self.ws.tmp;
+        let out = match which {
+            Out::A => &mut self.ws.buf_a,
+            Out::B => &mut self.ws.buf_b,
+        };
+        let crop = g.oy..g.oy + g.h;
+        let (ox, w) = (g.ox, g.w);
+        out.par_chunks_mut(wp)
+            .zip(self.ws.band.par_chunks_mut(wp))
             .enumerate()
-            .for_each_init(
-                || vec![0f32; CHUNK],
-                |sc, (ci, ((ba, bb), d))| {
-                    let sc = &mut sc[..ba.len()];
-                    sens.fill(ci * CHUNK, sc, inv_mu);
-                    if with_diff {
-                        for ((o, &a), (&b, &f)) in
-                            d.iter_mut().zip(ba.iter()).zip(bb.iter().zip(sc.iter()))
-                        {
-                            *o = ((a - sub) * f - (b - sub) * f).abs();
+            .with_min_len(MIN_ROWS)
+            .for_each(|(r, (te, raw))| {
+                with_rows(wp, |row, sc, _| {
+                    sens_row(sens, r * wp, sc, inv_mu);
+                    if diff && which == Out::A {
+                        plan.inverse_row(tiles, f.limit, r, raw);
+                        te_row(raw, sc, sub, s, unit, te);
+                    } else {
+                        plan.inverse_row(tiles, f.limit, r, row);
+                        te_row(row, sc, sub, s, unit, te);
+                        if diff && crop.contains(&r) {
+                            let c = ox..ox + w;
+                            cn_diff_row(&mut raw[c.clone()], &row[c.clone()], &sc[c], sub);
                         }
                     }
-                    for (x, &f) in ba.iter_mut().zip(sc.iter()) {
-                        *x = masking::threshold_elevation_f32((*x - sub) * f, s, unit);
-                    }
-                    for (x, &f) in bb.iter_mut().zip(sc.iter()) {
-                        *x = masking::threshold_elevation_f32((*x - sub) * f, s, unit);
-                    }
-                },
+                })
+            });
+    }
+
+    /// Phase-uncertainty low-pass of buf_a (crop rows only are valid afterwards).
+    fn smooth_a(&mut self, k: usize) {
+        let (g, plan) = (self.g, &*self.plan);
+        let f = Filt::lowpass(&self.bank, k);
+        let (inv_n, hp, wp) = (self.inv_n, g.hp, g.wp);
+        plan.filter_columns(
+            &mut self.ws.buf_a,
+            &mut self.ws.spec,
+            &mut self.ws.tmp,
+            f.limit,
+            |u0, blk| scale_block(blk, u0 * hp, f, inv_n),
+        );
+        self.ffts += 2;
+        self.ffts_forward += 1;
+        let tiles = &self.ws.tmp;
+        self.ws.buf_a[g.oy * wp..(g.oy + g.h) * wp]
+            .par_chunks_mut(wp)
+            .enumerate()
+            .with_min_len(MIN_ROWS)
+            .for_each(|(y, row)| plan.inverse_row(tiles, f.limit, g.oy + y, row));
+    }
+
+    /// The last step of a masked band: Te_b (phase-uncertainty filtered when on) row by row
+    /// over the crop, handed with the crop rows of Te_a, `band` and a work row to
+    /// `op(y, te_a, te_b, band, work, out_row)` for output rows of `w` values.
+    fn finish_b<T: Send>(
+        &mut self,
+        k: usize,
+        out: &mut [T],
+        op: impl Fn(usize, &[f32], &[f32], &[f32], &mut [f32], &mut [T]) + Sync,
+    ) {
+        let (g, plan) = (self.g, &*self.plan);
+        let (wp, hp, w, ox, oy) = (g.wp, g.hp, g.w, g.ox, g.oy);
+        let pu = self.params.phase_uncertainty;
+        let f = Filt::lowpass(&self.bank, k);
+        if pu {
+            let inv_n = self.inv_n;
+            plan.filter_columns(
+                &mut self.ws.buf_b,
+                &mut self.ws.spec,
+                &mut self.ws.tmp,
+                f.limit,
+                |u0, blk| scale_block(blk, u0 * hp, f, inv_n),
             );
-    }
-
-    /// A full channel with per-channel masking: band images of a and b, Te of each
-    /// (phase-uncertainty filtered), mutual masking, psychometric function.
-    fn masked_channel(&mut self, k: usize, l: usize) {
-        self.band_into(Out::A, k, Some(l));
-        self.band_into(Out::B, k, Some(l));
-        self.threshold_elevation_maps(k, true);
-        if self.params.phase_uncertainty {
-            self.smooth(Out::A, k);
-            self.smooth(Out::B, k);
+            self.ffts += 2;
+            self.ffts_forward += 1;
         }
-        let (ta, tb, d) = (&self.buf_a, &self.buf_b, &self.diff);
-        let w = self.g.w;
-        accumulate(&mut self.acc, self.g, self.params, |p0, _, xs, _| {
-            let r = p0..p0 + w;
-            for ((x, &dd), (&a, &b)) in xs
-                .iter_mut()
-                .zip(&d[r.clone()])
-                .zip(ta[r.clone()].iter().zip(&tb[r]))
-            {
-                *x = dd / a.min(b).max(1.0);
-            }
-        });
+        let (tiles, ta, tb, band) = (&self.ws.tmp, &self.ws.buf_a, &self.ws.buf_b, &self.ws.band);
+        out.par_chunks_mut(w)
+            .enumerate()
+            .with_min_len(MIN_ROWS)
+            .for_each(|(y, o)| {
+                let r = oy + y;
+                let c = r * wp + ox..r * wp + ox + w;
+                with_rows(wp, |row, work, _| {
+                    let tb_row = if pu {
+                        plan.inverse_row(tiles, f.limit, r, row);
+                        &row[ox..ox + w]
+                    } else {
+                        &tb[c.clone()]
+                    };
+                    op(y, &ta[c.clone()], tb_row, &band[c], work, o)
+                })
+            });
     }
 
-    /// A difference-only channel: `IFFT((F_a − F_b)·H)` (Te from `te_crop`, or 1). Needs
+    /// A full channel with per-channel masking: Te of a and b (phase-uncertainty filtered),
+    /// mutual masking, psychometric function, accumulated.
+    fn masked_channel(&mut self, k: usize, l: usize) {
+        let bank = self.bank.clone();
+        let f = Filt::channel(&bank, k, l);
+        self.te_map(Out::A, k, f, true);
+        self.te_map(Out::B, k, f, true);
+        if self.params.phase_uncertainty {
+            self.smooth_a(k);
+        }
+        let psy = self.psy;
+        let mut acc = std::mem::take(&mut self.acc);
+        self.finish_b(k, &mut acc, |_, ta, tb, d, work, acc_row| {
+            masked_row(d, ta, tb, work, acc_row, psy)
+        });
+        self.acc = acc;
+    }
+
+    /// Threshold elevation of radial band k from the un-oriented band (RadialOnly), cropped,
+    /// into `te[k]`.
+    fn radial_mask(&mut self, k: usize) {
+        let bank = self.bank.clone();
+        let f = Filt::radial(&bank, k);
+        self.te_map(Out::A, k, f, false);
+        self.te_map(Out::B, k, f, false);
+        if self.params.phase_uncertainty {
+            self.smooth_a(k);
+        }
+        let mut te = std::mem::take(&mut self.ws.te);
+        te.resize_with(BANDS, Vec::new);
+        te[k].resize(self.g.h * self.g.w, 0.0);
+        self.finish_b(k, &mut te[k], |_, ta, tb, _, _, o| mutual_row(ta, tb, o));
+        self.ws.te = te;
+    }
+
+    /// A difference-only channel: `IFFT((F_a − F_b)·H)` (Te from `te[k]`, or 1), fused with
+    /// the accumulation; only crop rows are inverse transformed. Needs
     /// [`Self::use_difference_spectrum`] first.
-    fn difference_channel(&mut self, k: usize, l: usize, te_crop: Option<&[f32]>) {
+    fn difference_channel(&mut self, k: usize, l: usize, masked: bool) {
+        let (g, plan) = (self.g, &*self.plan);
         let f = Filt::channel(&self.bank, k, l);
-        let (d, inv_n, hp) = (&self.fa, self.inv_n, self.g.hp);
-        self.plan.inverse_with(
+        let (d, inv_n, hp, wp) = (&self.ws.fa, self.inv_n, g.hp, g.wp);
+        plan.inverse_columns(
             |u0, blk| fill_block(blk, u0 * hp, d, f, inv_n),
-            &mut self.buf_a,
-            &mut self.tmp,
+            f.limit,
+            &mut self.ws.tmp,
         );
         self.ffts += 1;
         let sens = self.cls.sens(k, self.params);
         let inv_mu = (1.0 / self.mu) as f32;
-        let band = &self.buf_a;
-        let w = self.g.w;
-        accumulate(&mut self.acc, self.g, self.params, |p0, c0, xs, sc| {
-            sens.fill(p0, sc, inv_mu);
-            let bnd = &band[p0..p0 + w];
-            match te_crop {
-                Some(te) => {
-                    for (((x, &b), &f), &t) in
-                        xs.iter_mut().zip(bnd).zip(sc.iter()).zip(&te[c0..c0 + w])
-                    {
-                        *x = b.abs() * f / t;
-                    }
-                }
-                None => {
-                    for ((x, &b), &f) in xs.iter_mut().zip(bnd).zip(sc.iter()) {
-                        *x = b.abs() * f;
-                    }
-                }
-            }
-        });
+        let (w, ox, oy, psy) = (g.w, g.ox, g.oy, self.psy);
+        let tiles = &self.ws.tmp;
+        let te: &[f32] = if masked { &self.ws.te[k] } else { &[] };
+        self.acc
+            .par_chunks_mut(w)
+            .enumerate()
+            .with_min_len(MIN_ROWS)
+            .for_each(|(y, acc_row)| {
+                let r = oy + y;
+                with_rows(wp, |row, sc, work| {
+                    plan.inverse_row(tiles, f.limit, r, row);
+                    sens_row(sens, r * wp + ox, &mut sc[..w], inv_mu);
+                    let te_row: &[f32] = if te.is_empty() {
+                        &[]
+                    } else {
+                        &te[y * w..(y + 1) * w]
+                    };
+                    diff_row(&row[ox..ox + w], sc, te_row, work, acc_row, psy);
+                })
+            });
     }
 
-    /// Threshold elevation of radial band k from the un-oriented band (RadialOnly), cropped.
-    fn radial_mask(&mut self, k: usize) -> Vec<f32> {
-        self.band_into(Out::A, k, None);
-        self.band_into(Out::B, k, None);
-        self.threshold_elevation_maps(k, false);
-        if self.params.phase_uncertainty {
-            self.smooth(Out::A, k);
-            self.smooth(Out::B, k);
-        }
-        let g = self.g;
-        let mut te = vec![0f32; g.h * g.w];
-        let (ta, tb) = (&self.buf_a, &self.buf_b);
-        te.par_chunks_mut(g.w).enumerate().for_each(|(y, row)| {
-            let p0 = g.crop_row(y);
-            for ((t, &a), &b) in row.iter_mut().zip(&ta[p0..p0 + g.w]).zip(&tb[p0..p0 + g.w]) {
-                *t = a.min(b).max(1.0);
-            }
-        });
-        te
-    }
-
-    /// Replace F_a by F_a − F_b and drop F_b: the difference channels are linear in it.
+    /// Replace F_a by F_a − F_b: the difference channels are linear in it.
     fn use_difference_spectrum(&mut self) {
-        let fb = std::mem::take(&mut self.fb);
-        self.fa
+        self.ws
+            .fa
             .par_chunks_mut(CHUNK)
-            .zip(fb.par_chunks(CHUNK))
+            .zip(self.ws.fb.par_chunks(CHUNK))
             .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(x, y)| *x -= y));
     }
 
@@ -854,13 +1146,15 @@ impl<'p> Channels<'p> {
             }
             Masking::RadialOnly => {
                 self.cls.set_class(NORM_CLASS, self.params);
-                let te: Vec<Vec<f32>> = (0..BANDS).map(|k| self.radial_mask(k)).collect();
+                for k in 0..BANDS {
+                    self.radial_mask(k);
+                }
                 self.masked_channel(BANDS, 0);
                 self.use_difference_spectrum();
                 for l in 0..ORIENTATIONS {
                     self.cls.set_class(l, self.params);
-                    for (k, t) in te.iter().enumerate() {
-                        self.difference_channel(k, l, Some(t));
+                    for k in 0..BANDS {
+                        self.difference_channel(k, l, true);
                     }
                 }
             }
@@ -869,21 +1163,15 @@ impl<'p> Channels<'p> {
                 for l in 0..ORIENTATIONS {
                     self.cls.set_class(l, self.params);
                     for k in 0..BANDS {
-                        self.difference_channel(k, l, None);
+                        self.difference_channel(k, l, false);
                     }
                 }
                 self.cls.set_class(NORM_CLASS, self.params);
-                self.difference_channel(BANDS, 0, None);
+                self.difference_channel(BANDS, 0, false);
             }
         }
         std::mem::take(&mut self.acc)
     }
-}
-
-#[derive(Clone, Copy)]
-enum Out {
-    A,
-    B,
 }
 
 #[cfg(test)]
