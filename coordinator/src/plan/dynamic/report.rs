@@ -219,6 +219,8 @@ mod tests {
                         point(20_000, 0.05, 5.8),
                         point(40_000, 0.021, 5.9),
                     ],
+                    photons_traced: 40 * 10_000,
+                    stop_reason: "d_AQM at or below d_thr".into(),
                 },
                 SegmentState {
                     start: 6,
@@ -233,6 +235,8 @@ mod tests {
                         point(40_000, 0.2, 2.2),
                         point(80_000, 0.1, 2.5),
                     ],
+                    photons_traced: 80 * 10_000,
+                    stop_reason: "cap of 3 doublings reached".into(),
                 },
             ],
             frames_rendered: 10,
