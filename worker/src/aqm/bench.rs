@@ -5,7 +5,9 @@
 //! same run and right after each timed pair, the same number of bare forward and inverse 2D
 //! FFTs of the same padded size with the same plans and threads (the *FFT bound*). The ratio
 //! of the two is what the issue's `≤ 1.5×` target is about. Peak RSS is the process's VmHWM
-//! after resetting it before the mode's first run (Linux; 0 elsewhere).
+//! after trimming malloc's free lists and resetting it before the mode's first run (Linux;
+//! 0 elsewhere); it includes the benchmark's own input frames (at 1080p two RGB f32 frames
+//! and a velocity map, ≈ 66 MB).
 //!
 //! The pipeline's transforms skip the column FFTs of spectrum rows its band filters zero
 //! (exact), so one of its "FFTs" can cost less than one bare FFT; the count is still one.
@@ -74,6 +76,14 @@ pub fn bench_pair(w: usize, h: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Velocity
 }
 
 fn reset_peak_rss() {
+    // Hand freed heap back to the OS first, so the peak is this mode's own use rather than
+    // what an earlier mode left in malloc's free lists.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free memory; it has no preconditions.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::malloc_trim(0);
+    }
     // "5" resets the peak RSS counter (VmHWM) of this process (Linux ≥ 4.0).
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }

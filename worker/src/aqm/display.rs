@@ -27,20 +27,39 @@ pub fn sanitize(v: f32) -> (f32, bool) {
 
 /// Sanitised luminance of one image and the number of pixels that had a non-finite value.
 pub fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
-    let out: Vec<(f32, bool)> = match pixels {
-        super::Pixels::Rgb(p) => p
-            .par_iter()
-            .map(|c| {
-                let (r, a) = sanitize(c[0]);
-                let (g, b) = sanitize(c[1]);
-                let (bl, d) = sanitize(c[2]);
-                (luminance([r, g, bl]), a || b || d)
+    const CH: usize = 8192;
+    let mut out = vec![0f32; pixels.len()];
+    let bad = match pixels {
+        super::Pixels::Rgb(p) => out
+            .par_chunks_mut(CH)
+            .zip(p.par_chunks(CH))
+            .map(|(o, c)| {
+                let mut bad = 0;
+                for (o, c) in o.iter_mut().zip(c) {
+                    let (r, a) = sanitize(c[0]);
+                    let (g, b) = sanitize(c[1]);
+                    let (bl, d) = sanitize(c[2]);
+                    *o = luminance([r, g, bl]);
+                    bad += (a || b || d) as usize;
+                }
+                bad
             })
-            .collect(),
-        super::Pixels::Luminance(p) => p.par_iter().map(|&v| sanitize(v)).collect(),
+            .sum(),
+        super::Pixels::Luminance(p) => out
+            .par_chunks_mut(CH)
+            .zip(p.par_chunks(CH))
+            .map(|(o, c)| {
+                let mut bad = 0;
+                for (o, &v) in o.iter_mut().zip(c) {
+                    let (x, a) = sanitize(v);
+                    *o = x;
+                    bad += a as usize;
+                }
+                bad
+            })
+            .sum(),
     };
-    let bad = out.iter().filter(|x| x.1).count();
-    (out.into_iter().map(|x| x.0).collect(), bad)
+    (out, bad)
 }
 
 /// Linear-interpolated percentile `q` ∈ [0, 1] of `v` (reordered in place).

@@ -424,6 +424,41 @@ mod tests {
     }
 
     #[test]
+    fn pruned_transforms_equal_full_ones() {
+        // A filter zero in spectrum rows u ≥ 5: the pruned inverse and filter give the same
+        // bits as the full ones (skipped column FFTs would only have produced zeros).
+        let (h, w) = (48, 70);
+        let plan = Fft2d::get(h, w);
+        let img: Vec<f32> = (0..h * w).map(|i| ((i * 7 % 13) as f32).cos()).collect();
+        let gain = |i: usize| if i / h < 5 { 1.0 / (1.0 + (i % h) as f32) } else { 0.0 };
+        let mut inp = img.clone();
+        let mut spec = plan.new_spectrum();
+        let mut tmp = plan.new_spectrum();
+        plan.forward(&mut inp, &mut spec, &mut tmp);
+        let fill = |u0: usize, block: &mut [Complex]| {
+            for (j, c) in block.iter_mut().enumerate() {
+                *c = spec[u0 * h + j] * gain(u0 * h + j);
+            }
+        };
+        let mut full = vec![0.0; h * w];
+        let mut pruned = vec![0.0; h * w];
+        plan.inverse_with(fill, &mut full, &mut tmp);
+        plan.inverse_with_limit(fill, 5, &mut pruned, &mut tmp);
+        assert!(full.iter().zip(&pruned).all(|(a, b)| a == b));
+        assert!(full.iter().any(|&v| v != 0.0));
+        let apply = |u0: usize, block: &mut [Complex]| {
+            for (j, c) in block.iter_mut().enumerate() {
+                *c *= gain(u0 * h + j);
+            }
+        };
+        let mut tmp2 = plan.new_spectrum();
+        let (mut f_full, mut f_pruned) = (img.clone(), img.clone());
+        plan.filter_real(&mut f_full, &mut tmp, &mut tmp2, plan.half, apply);
+        plan.filter_real(&mut f_pruned, &mut tmp, &mut tmp2, 5, apply);
+        assert!(f_full.iter().zip(&f_pruned).all(|(a, b)| a == b));
+    }
+
+    #[test]
     fn bin_layout_is_transposed_half_spectrum() {
         // cos(2π·3x/16) puts its energy at u = 3, w = 0.
         let (h, w) = (8, 16);

@@ -15,14 +15,14 @@ pub fn log_slope(l: f64) -> f64 {
     0.37 * (1.0 - response(l) / 100.0)
 }
 
-/// R(L) for the image loops (f32 result, f32 fast power; relative error < 1e-6).
-#[inline]
+/// R(L) for the image loops (f32 result, f32 fast power; relative error < 1e-6). Branch-free
+/// (a select) so the loops calling it vectorise; L ≤ 0 or NaN gives 0.
+#[inline(always)]
 pub fn response_f32(l: f32) -> f32 {
-    if l.is_nan() || l <= 0.0 {
-        return 0.0;
-    }
-    let p = super::fastmath::exp2(-0.37 * super::fastmath::ln(l) * std::f32::consts::LOG2_E);
-    100.0 / (1.0 + 12.6 * p)
+    let x = l.max(f32::MIN_POSITIVE);
+    let p = super::fastmath::exp2(-0.37 * super::fastmath::ln(x) * std::f32::consts::LOG2_E);
+    let r = 100.0 / (1.0 + 12.6 * p);
+    if l > 0.0 { r } else { 0.0 }
 }
 
 #[cfg(test)]

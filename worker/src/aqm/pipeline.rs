@@ -218,10 +218,8 @@ fn compare_in_pool(
     }
 
     // §3.5 amplitude nonlinearity.
-    la.par_iter_mut()
-        .for_each(|v| *v = nonlinearity::response_f32(*v));
-    lb.par_iter_mut()
-        .for_each(|v| *v = nonlinearity::response_f32(*v));
+    la.par_chunks_mut(CHUNK).for_each(response_row);
+    lb.par_chunks_mut(CHUNK).for_each(response_row);
     let (ra, rb) = (la, lb);
 
     // §3.8 common mean of R over the unpadded images (deterministic chunked sum).
@@ -235,14 +233,15 @@ fn compare_in_pool(
     let mu = 0.5 * (mean(&ra) + mean(&rb));
 
     // Retinal velocity (eye model) at the working resolution.
-    let retinal: Option<Vec<[f32; 2]>> = vel.map(|v| {
-        v.par_iter()
-            .map(|&x| flow::retinal_velocity(x, params))
-            .collect()
+    let retinal: Option<Vec<[f32; 2]>> = vel.map(|mut v| {
+        v.par_iter_mut()
+            .for_each(|x| *x = flow::retinal_velocity(*x, params));
+        v
     });
 
-    let valid: Vec<bool> = mask_owned.unwrap_or_else(|| vec![true; w * h]);
-    let valid_pixels = valid.iter().filter(|&&v| v).count();
+    let valid_pixels = mask_owned
+        .as_ref()
+        .map_or(w * h, |m| m.iter().filter(|&&v| v).count());
 
     let mut report = AqmReport {
         width: w,
@@ -273,33 +272,52 @@ fn compare_in_pool(
     let geometry = PadGeometry::new(h, w, params);
     report.padded = (geometry.hp, geometry.wp);
     let mut run = Channels::new(&geometry, &ra, &rb, retinal.as_deref(), mu, ppd, params);
+    // Padded copies live in the workspace now; free the originals before the channel loop.
+    drop((ra, rb, retinal));
     let acc = run.run();
     report.ffts = run.ffts;
     report.ffts_forward = run.ffts_forward;
     run.finish();
 
-    // §3.13–3.14 probability, JND and summaries.
-    let pj: Vec<(f32, f32)> = acc
-        .par_iter()
-        .map(|&s| {
-            let p = (-s.exp_m1()).clamp(0.0, 1.0) + 0.0;
-            let j = (-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0;
-            (p as f32, j as f32)
+    // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
+    // added in chunk order (deterministic for any thread count).
+    let valid = mask_owned.as_deref();
+    let parts: Vec<(f64, f64, usize)> = report
+        .p_map
+        .par_chunks_mut(CHUNK)
+        .zip(report.jnd_map.par_chunks_mut(CHUNK))
+        .zip(acc.par_chunks(CHUNK))
+        .enumerate()
+        .map(|(ci, ((ps, js), ss))| {
+            let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
+            for (i, ((p_out, j_out), &s)) in ps.iter_mut().zip(js.iter_mut()).zip(ss).enumerate() {
+                let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
+                let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
+                *p_out = p;
+                *j_out = j;
+                if valid.is_none_or(|v| v[ci * CHUNK + i]) {
+                    sp += p as f64;
+                    sj += j as f64;
+                    over += (p > 0.75) as usize;
+                }
+            }
+            (sp, sj, over)
         })
         .collect();
-    let mut jv: Vec<f32> = Vec::with_capacity(valid_pixels);
-    let (mut sum_p, mut sum_j, mut over) = (0f64, 0f64, 0usize);
-    for (i, &(p, j)) in pj.iter().enumerate() {
-        report.p_map[i] = p;
-        report.jnd_map[i] = j;
-        if valid[i] {
-            sum_p += p as f64;
-            sum_j += j as f64;
-            over += (p > 0.75) as usize;
-            jv.push(j);
-        }
-    }
+    let (sum_p, sum_j, over) = parts
+        .iter()
+        .fold((0f64, 0f64, 0usize), |t, p| (t.0 + p.0, t.1 + p.1, t.2 + p.2));
     if valid_pixels > 0 {
+        let mut jv: Vec<f32> = match valid {
+            None => report.jnd_map.clone(),
+            Some(v) => report
+                .jnd_map
+                .iter()
+                .zip(v)
+                .filter(|(_, ok)| **ok)
+                .map(|(&j, _)| j)
+                .collect(),
+        };
         report.mean_p = sum_p / valid_pixels as f64;
         report.mean_jnd = sum_j / valid_pixels as f64;
         report.pct_over_1jnd = 100.0 * over as f64 / valid_pixels as f64;
@@ -441,6 +459,15 @@ impl Sens<'_> {
                     *o = fastmath::exp(ln_scale + hh - alpha * vv) * mult;
                 }
             }
+        }
+    }
+}
+
+kernel! {
+    /// The amplitude nonlinearity in place.
+    fn response_row(l: &mut [f32]) {
+        for v in l.iter_mut() {
+            *v = nonlinearity::response_f32(*v);
         }
     }
 }
@@ -1177,6 +1204,83 @@ impl<'p> Channels<'p> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    use glimpse_common::aqm_params::DisplayModel;
+
+    fn pair(w: usize, h: usize, seed: u32) -> (Vec<f32>, Vec<f32>, VelocityMap) {
+        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            s as f32 / u32::MAX as f32 - 0.5
+        };
+        let a: Vec<f32> = (0..w * h)
+            .map(|i| 50.0 * (1.0 + 0.3 * ((i % w) as f32 * 0.4).sin() * ((i / w) as f32 * 0.23).cos()))
+            .collect();
+        let b: Vec<f32> = a.iter().map(|&x| x * (1.0 + 0.15 * rnd())).collect();
+        let mut v = VelocityMap::zeros(w, h);
+        for (i, d) in v.data.iter_mut().enumerate() {
+            *d = [3.0 + 0.05 * (i % w) as f32, -1.0 + 0.03 * (i / w) as f32];
+        }
+        (a, b, v)
+    }
+
+    fn run(a: &[f32], b: &[f32], v: &VelocityMap, masking: Masking) -> AqmReport {
+        let (w, h) = (v.width, v.height);
+        let p = AqmParams {
+            ppd: Some(30.0),
+            display: DisplayModel::Absolute,
+            masking,
+            ..AqmParams::default()
+        };
+        compare(
+            &ImageRef::luminance(w, h, a),
+            &ImageRef::luminance(w, h, b),
+            Some(v),
+            None,
+            &p,
+        )
+        .unwrap()
+    }
+
+    fn same(x: &AqmReport, y: &AqmReport) -> bool {
+        x.p_map.iter().zip(&y.p_map).all(|(a, b)| a.to_bits() == b.to_bits())
+            && x.mean_jnd.to_bits() == y.mean_jnd.to_bits()
+            && x.p95_jnd.to_bits() == y.p95_jnd.to_bits()
+    }
+
+    const MODES: [Masking; 3] = [Masking::PerChannel, Masking::RadialOnly, Masking::None];
+
+    #[test]
+    fn every_mode_is_deterministic_across_thread_counts_and_symmetric() {
+        let (a, b, v) = pair(83, 70, 3);
+        for m in MODES {
+            let many = run(&a, &b, &v, m);
+            assert!(many.mean_p > 0.01, "{m:?}: {}", many.mean_p);
+            let one = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap()
+                .install(|| run(&a, &b, &v, m));
+            assert!(same(&many, &one), "{m:?}: thread count changed the result");
+            assert!(same(&many, &run(&b, &a, &v, m)), "{m:?}: not symmetric");
+        }
+    }
+
+    #[test]
+    fn pooled_workspaces_carry_no_state_between_comparisons() {
+        let (a, b, v) = pair(90, 66, 5);
+        let (c, d, _) = pair(90, 66, 11);
+        let still = VelocityMap::zeros(90, 66);
+        for m in MODES {
+            let first = run(&a, &b, &v, m);
+            // Same size, other content and a uniform velocity (no class maps), then again.
+            let other = run(&c, &d, &still, m);
+            assert!(!same(&first, &other));
+            assert!(same(&first, &run(&a, &b, &v, m)), "{m:?}");
+        }
+    }
 
     #[test]
     fn padding_geometry() {
