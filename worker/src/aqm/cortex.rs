@@ -183,9 +183,7 @@ impl FilterBank {
         let lowpass_limit: [usize; 5] =
             std::array::from_fn(|k| row_limit(n, height, |i| lowpass[k][i] != 0.0));
         let channel_limit = std::array::from_fn(|k| {
-            std::array::from_fn(|l| {
-                row_limit(n, height, |i| radial[k][i] * fans[l][i] != 0.0)
-            })
+            std::array::from_fn(|l| row_limit(n, height, |i| radial[k][i] * fans[l][i] != 0.0))
         });
         FilterBank {
             height,

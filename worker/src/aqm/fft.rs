@@ -211,7 +211,7 @@ impl Fft2d {
         // A C2R transform keeps the real part: the DC (and Nyquist) bins of a real signal
         // are real; drop round-off imaginaries.
         row[0].im = 0.0;
-        if self.width % 2 == 0 {
+        if self.width.is_multiple_of(2) {
             row[half - 1].im = 0.0;
         }
     }
@@ -430,7 +430,13 @@ mod tests {
         let (h, w) = (48, 70);
         let plan = Fft2d::get(h, w);
         let img: Vec<f32> = (0..h * w).map(|i| ((i * 7 % 13) as f32).cos()).collect();
-        let gain = |i: usize| if i / h < 5 { 1.0 / (1.0 + (i % h) as f32) } else { 0.0 };
+        let gain = |i: usize| {
+            if i / h < 5 {
+                1.0 / (1.0 + (i % h) as f32)
+            } else {
+                0.0
+            }
+        };
         let mut inp = img.clone();
         let mut spec = plan.new_spectrum();
         let mut tmp = plan.new_spectrum();

@@ -17,6 +17,7 @@
 //! * [`flow`] — pixel flow and the retinal-velocity eye models; [`geometry`] — ppd;
 //! * [`pipeline`] — the streaming channel loop that ties them together.
 
+pub mod bench;
 pub mod cortex;
 pub mod csf;
 pub mod display;
@@ -26,7 +27,6 @@ pub mod flow;
 pub mod geometry;
 pub mod masking;
 pub mod nonlinearity;
-pub mod bench;
 pub mod pipeline;
 
 pub use flow::{VelocityMap, pixel_flow};

@@ -8,12 +8,46 @@
 //! *is* `ln(1 − P_kl)`), which needs no exp/log1p per channel. FFT counts per comparison
 //! (padded size n, real FFTs):
 //! * `PerChannel`: 2 + 31·(2 inverse + 2 forward + 2 inverse masking) = 188;
-//! * `RadialOnly`: 2 + 5·(2 + 2 + 2) + 6 (baseband) + 25 = 63 — the oriented *differences*
-//!   use the linearity of the transform, `IFFT((F_a − F_b)·H)`, one inverse each;
+//! * `RadialOnly`: 2 + 5·(2 + 2 + 2) masks + 6 (masked baseband) + 30 = 68 — the oriented
+//!   *differences* use the linearity of the transform, `IFFT((F_a − F_b)·H)`, one inverse
+//!   each;
 //! * `None`: 2 + 31 = 33 (the same linearity).
 //!
-//! Channels run in a fixed order and every per-pixel loop is element-wise, so the result is
-//! bit-identical for any thread count, and symmetric in (a, b).
+//! Speed (measured with `glimpse bench aqm`, which compares against the same number of bare
+//! FFTs):
+//! * Fused row passes: the column pass of a band's inverse leaves tiles; the row pass is run
+//!   row by row ([`Fft2d::inverse_row`]) inside the pipeline's own parallel row loop, and each
+//!   real row goes straight into the per-pixel kernel (CSF, Te, |ΔCn|, psychometric
+//!   function, accumulation) while it is in cache. No band image is written and re-read;
+//!   difference channels and the last phase-uncertainty inverse transform only the crop rows.
+//! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
+//!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
+//!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
+//! * Kernels: per-row element-wise functions compiled for the baseline target and for AVX2
+//!   (picked at run time, no FMA): the rounding is the same in both, so results do not depend
+//!   on the CPU. Transcendentals use [`fastmath`] (f32, ≤ 3e-7 relative).
+//! * f32 everywhere except the means, the `Σ ln(1 − P)` accumulator and the summaries (f64):
+//!   the transforms, band images, CSF and Te maps are f32. The FFT round-off (~1e-7 relative
+//!   to the band energy) is four orders of magnitude below the spec's tightest end-to-end
+//!   tolerance (±1 % on the §6.7 thresholds), which the tests check.
+//! * Work buffers (spectra, padded maps, masks) come from a small pool keyed by size, so the
+//!   walkthrough's and the dynamic planner's repeated comparisons of one size allocate only
+//!   their outputs; workspaces above [`POOL_MAX_PIXELS`] (e.g. 1080p) are freed after use.
+//!   Peak memory at 1080p is two spectra, three padded work maps, four velocity-class maps,
+//!   five crop-size RadialOnly masks and the f64 accumulator, not the 31 band images.
+//!
+//! Channels run in a fixed order, every per-pixel loop is element-wise and every reduction
+//! is over fixed chunks added in order, so the result is bit-identical for any thread count,
+//! and symmetric in (a, b).
+//!
+//! ppd: a `ppd` parameter is used as given; otherwise the display geometry gives the
+//! *centre-pixel* ppd (AQM spec §4.5), not the average over the width that render-spec B2
+//! writes. Reason: the centre pixel subtends the largest angle, so its ppd is the lowest on
+//! the screen and maps every cy/px to the lowest cpd — the more sensitive, conservative side
+//! of the CSF for the high bands — and it is the value cvvdp reports and FLIP's small-angle
+//! formula approximates, so the §7.6 cross-checks share it. The difference is small (24"
+//! FHD at 0.6 m: 37.84 vs 40.20). Pixel flow (`flow`) converts px/frame to deg/s with the
+//! same value.
 
 use std::cell::RefCell;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -304,9 +338,9 @@ fn compare_in_pool(
             (sp, sj, over)
         })
         .collect();
-    let (sum_p, sum_j, over) = parts
-        .iter()
-        .fold((0f64, 0f64, 0usize), |t, p| (t.0 + p.0, t.1 + p.1, t.2 + p.2));
+    let (sum_p, sum_j, over) = parts.iter().fold((0f64, 0f64, 0usize), |t, p| {
+        (t.0 + p.0, t.1 + p.1, t.2 + p.2)
+    });
     if valid_pixels > 0 {
         let mut jv: Vec<f32> = match valid {
             None => report.jnd_map.clone(),
@@ -1216,7 +1250,9 @@ mod tests {
             s as f32 / u32::MAX as f32 - 0.5
         };
         let a: Vec<f32> = (0..w * h)
-            .map(|i| 50.0 * (1.0 + 0.3 * ((i % w) as f32 * 0.4).sin() * ((i / w) as f32 * 0.23).cos()))
+            .map(|i| {
+                50.0 * (1.0 + 0.3 * ((i % w) as f32 * 0.4).sin() * ((i / w) as f32 * 0.23).cos())
+            })
             .collect();
         let b: Vec<f32> = a.iter().map(|&x| x * (1.0 + 0.15 * rnd())).collect();
         let mut v = VelocityMap::zeros(w, h);
@@ -1245,7 +1281,10 @@ mod tests {
     }
 
     fn same(x: &AqmReport, y: &AqmReport) -> bool {
-        x.p_map.iter().zip(&y.p_map).all(|(a, b)| a.to_bits() == b.to_bits())
+        x.p_map
+            .iter()
+            .zip(&y.p_map)
+            .all(|(a, b)| a.to_bits() == b.to_bits())
             && x.mean_jnd.to_bits() == y.mean_jnd.to_bits()
             && x.p95_jnd.to_bits() == y.p95_jnd.to_bits()
     }
