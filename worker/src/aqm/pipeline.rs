@@ -1045,13 +1045,17 @@ impl<'p> Channels<'p> {
             });
     }
 
-    /// Phase-uncertainty low-pass of buf_a (crop rows only are valid afterwards).
-    fn smooth_a(&mut self, k: usize) {
-        let (g, plan) = (self.g, &*self.plan);
+    /// Forward transform of the Te map of `which`, phase-uncertainty low-pass of band k and
+    /// the inverse column pass, leaving the tiles in `tmp`; returns the filter (its limit).
+    fn lowpass_columns(&mut self, which: Out, k: usize) -> usize {
         let f = Filt::lowpass(&self.bank, k);
-        let (inv_n, hp, wp) = (self.inv_n, g.hp, g.wp);
-        plan.filter_columns(
-            &mut self.ws.buf_a,
+        let (inv_n, hp) = (self.inv_n, self.g.hp);
+        let te = match which {
+            Out::A => &mut self.ws.buf_a,
+            Out::B => &mut self.ws.buf_b,
+        };
+        self.plan.filter_columns(
+            te,
             &mut self.ws.spec,
             &mut self.ws.tmp,
             f.limit,
@@ -1059,12 +1063,19 @@ impl<'p> Channels<'p> {
         );
         self.ffts += 2;
         self.ffts_forward += 1;
+        f.limit
+    }
+
+    /// Phase-uncertainty low-pass of buf_a (crop rows only are valid afterwards).
+    fn smooth_a(&mut self, k: usize) {
+        let limit = self.lowpass_columns(Out::A, k);
+        let (g, plan, wp) = (self.g, &*self.plan, self.g.wp);
         let tiles = &self.ws.tmp;
         self.ws.buf_a[g.oy * wp..(g.oy + g.h) * wp]
             .par_chunks_mut(wp)
             .enumerate()
             .with_min_len(MIN_ROWS)
-            .for_each(|(y, row)| plan.inverse_row(tiles, f.limit, g.oy + y, row));
+            .for_each(|(y, row)| plan.inverse_row(tiles, limit, g.oy + y, row));
     }
 
     /// The last step of a masked band: Te_b (phase-uncertainty filtered when on) row by row
@@ -1076,22 +1087,14 @@ impl<'p> Channels<'p> {
         out: &mut [T],
         op: impl Fn(usize, &[f32], &[f32], &[f32], &mut [f32], &mut [T]) + Sync,
     ) {
-        let (g, plan) = (self.g, &*self.plan);
-        let (wp, hp, w, ox, oy) = (g.wp, g.hp, g.w, g.ox, g.oy);
         let pu = self.params.phase_uncertainty;
-        let f = Filt::lowpass(&self.bank, k);
-        if pu {
-            let inv_n = self.inv_n;
-            plan.filter_columns(
-                &mut self.ws.buf_b,
-                &mut self.ws.spec,
-                &mut self.ws.tmp,
-                f.limit,
-                |u0, blk| scale_block(blk, u0 * hp, f, inv_n),
-            );
-            self.ffts += 2;
-            self.ffts_forward += 1;
-        }
+        let limit = if pu {
+            self.lowpass_columns(Out::B, k)
+        } else {
+            0
+        };
+        let (g, plan) = (self.g, &*self.plan);
+        let (wp, w, ox, oy) = (g.wp, g.w, g.ox, g.oy);
         let (tiles, ta, tb, band) = (&self.ws.tmp, &self.ws.buf_a, &self.ws.buf_b, &self.ws.band);
         out.par_chunks_mut(w)
             .enumerate()
@@ -1101,7 +1104,7 @@ impl<'p> Channels<'p> {
                 let c = r * wp + ox..r * wp + ox + w;
                 with_rows(wp, |row, work, _| {
                     let tb_row = if pu {
-                        plan.inverse_row(tiles, f.limit, r, row);
+                        plan.inverse_row(tiles, limit, r, row);
                         &row[ox..ox + w]
                     } else {
                         &tb[c.clone()]
