@@ -119,14 +119,15 @@ impl Default for DisplaySpec {
 }
 
 impl DisplaySpec {
-    /// Pixels per degree of visual angle for an image `width_px` wide:
-    /// `W_px / (2·atan(W_m / (2·D_m)) · 180/π)`.
+    /// Pixels per degree of visual angle at the screen centre for an image `width_px` wide
+    /// (AQM spec §4.5; the lowest ppd on the screen, so the conservative choice — the AQM's own
+    /// display model uses the same, see `worker::aqm::pipeline`).
     pub fn pixels_per_degree(&self, width_px: u32) -> f64 {
-        let angle_deg = 2.0
-            * (self.screen_width_m / (2.0 * self.viewing_distance_m))
-                .atan()
-                .to_degrees();
-        width_px as f64 / angle_deg
+        crate::aqm_params::ppd_centre(
+            width_px as f64,
+            self.screen_width_m,
+            self.viewing_distance_m,
+        )
     }
 }
 
