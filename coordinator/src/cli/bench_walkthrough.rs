@@ -370,7 +370,7 @@ fn luminance(radiance: &[[f32; 3]]) -> Vec<f32> {
 /// The references of a sequence of full frames: pixel flow from each frame's depth and the
 /// cameras of its neighbours (B2), exposure from its luminance.
 pub fn references(full: Vec<Frame>, params: &QualityParams) -> Vec<Reference> {
-    let cameras: Vec<Camera> = full.iter().map(|f| f.camera.clone()).collect();
+    let cameras: Vec<Camera> = full.iter().map(|f| f.camera).collect();
     full.into_par_iter()
         .enumerate()
         .map(|(i, frame)| {
@@ -623,6 +623,16 @@ pub fn write_pareto(results: &[BenchResult], path: &Path) -> anyhow::Result<()> 
             points: vec![p],
         });
     }
+    // From the origin, with room around the extreme points.
+    let top = |f: fn(&(f64, f64)) -> f64| {
+        points
+            .iter()
+            .map(f)
+            .filter(|v| v.is_finite())
+            .fold(0.0, f64::max)
+    };
+    chart.x_range = Some((0.0, (top(|p| p.0) * 1.1).max(1e-3)));
+    chart.y_range = Some((0.0, (top(|p| p.1) * 1.1).max(1.0)));
     chart.series.push(Series {
         name: "Pareto front".into(),
         color: [40, 40, 40],

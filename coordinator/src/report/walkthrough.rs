@@ -41,9 +41,9 @@ fn last_frame(plan: &Value) -> f64 {
 pub fn fig6a(plan: &Value) -> Chart {
     let threshold = plan["config"]["split_threshold_pct"].as_f64();
     let mut chart = Chart::new(
-        "Figure 6a: AQM global measure per segment (% pixels over 1 JND)",
+        "Figure 6a: AQM global measure per segment",
         "frame",
-        "d_AQM, %",
+        "d_AQM, % of pixels over 1 JND",
     );
     chart.width = WIDTH;
     chart.height = HEIGHT;
@@ -61,8 +61,10 @@ pub fn fig6a(plan: &Value) -> Chart {
         if by_depth.len() <= depth {
             by_depth.resize(depth + 1, Vec::new());
         }
-        // One bar over the segment's frames; NaN ends it.
-        by_depth[depth].extend([(k0, d), (k1, d), (k1, f64::NAN)]);
+        // One bar over the segment's frames, marked at its ends and its middle frame (where
+        // the AQM ran); NaN ends it.
+        let mid = s["mid"].as_f64().unwrap_or((k0 + k1) / 2.0);
+        by_depth[depth].extend([(k0, d), (mid, d), (k1, d), (k1, f64::NAN)]);
         top = top.max(d);
     }
     for (depth, points) in by_depth.into_iter().enumerate() {
@@ -76,7 +78,7 @@ pub fn fig6a(plan: &Value) -> Chart {
                 format!("split depth {depth}")
             },
             color: PALETTE[depth % PALETTE.len()],
-            kind: SeriesKind::Line,
+            kind: SeriesKind::LinePoints,
             points,
         });
     }
@@ -191,9 +193,9 @@ mod tests {
             "config": { "frames": 9, "split_threshold_pct": 10.0 },
             "frames": frames,
             "segments": [
-                { "k0": 0, "k1": 4, "depth": 1, "d_global": 6.0 },
-                { "k0": 0, "k1": 8, "depth": 0, "d_global": 25.0 },
-                { "k0": 4, "k1": 8, "depth": 1, "d_global": 8.0 },
+                { "k0": 0, "k1": 4, "mid": 2, "depth": 1, "d_global": 6.0 },
+                { "k0": 0, "k1": 8, "mid": 4, "depth": 0, "d_global": 25.0 },
+                { "k0": 4, "k1": 8, "mid": 6, "depth": 1, "d_global": 8.0 },
             ],
             "table1": { "total": 52.0 },
         })
