@@ -37,16 +37,22 @@ fn last_frame(plan: &Value) -> f64 {
         .map_or(1.0, |n| (n - 1.0).max(1.0))
 }
 
+/// A chart over the job's frames.
+fn frame_chart(title: &str, y_label: &str) -> Chart {
+    Chart {
+        width: WIDTH,
+        height: HEIGHT,
+        ..Chart::new(title, "frame", y_label)
+    }
+}
+
 /// Figure 6a.
 pub fn fig6a(plan: &Value) -> Chart {
     let threshold = plan["config"]["split_threshold_pct"].as_f64();
-    let mut chart = Chart::new(
+    let mut chart = frame_chart(
         "Figure 6a: AQM global measure per segment",
-        "frame",
         "d_AQM, % of pixels over 1 JND",
     );
-    chart.width = WIDTH;
-    chart.height = HEIGHT;
     let mut by_depth: Vec<Vec<(f64, f64)>> = Vec::new();
     let mut top: f64 = threshold.unwrap_or(0.0);
     for s in plan["segments"].as_array().into_iter().flatten() {
@@ -96,13 +102,10 @@ pub fn fig6a(plan: &Value) -> Chart {
 
 /// Figure 6b.
 pub fn fig6b(plan: &Value) -> Chart {
-    let mut chart = Chart::new(
+    let mut chart = frame_chart(
         "Figure 6b: pixels ray traced per frame, by reason",
-        "frame",
         "ray traced, % of pixels",
     );
-    chart.width = WIDTH;
-    chart.height = HEIGHT;
     let frames: Vec<&Value> = plan["frames"].as_array().into_iter().flatten().collect();
     for (key, label, color) in REASONS {
         let points: Vec<(f64, f64)> = frames
