@@ -19,7 +19,7 @@
 //! preset = "balanced"               # draft | balanced | final
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
-//! [photons]                         # photon tracing (fields come with the photon issue)
+//! [photons]                         # dynamic mode: glimpse_common::photon_settings::PhotonSettings
 //! ```
 //!
 //! Only `scene` and `frames` are required (and `[camera]` when the scene has no camera: that
@@ -152,6 +152,10 @@ pub struct QualitySpec {
     /// Mask (b) rule (ii): more than this share (0..1) of its pixels over 1 JND selects it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub specular_fraction: Option<f64>,
+    /// Mask (b) rule (i): the smallest 8-connected group of pixels over `specular_jnd` that
+    /// selects an object, pixels.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub specular_min_group_px: Option<u32>,
     /// Motion-compensated spatiotemporal antialiasing as the last step (B8).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub antialias: Option<bool>,
@@ -167,6 +171,9 @@ pub struct WalkthroughQuality {
     pub slow_flow_deg_s: f64,
     pub specular_jnd: f64,
     pub specular_fraction: f64,
+    /// Smallest group for rule (i), pixels (older serialised values lack it: 0 reads as 1).
+    #[serde(default)]
+    pub specular_min_group_px: u32,
     pub antialias: bool,
 }
 
@@ -182,6 +189,7 @@ impl QualityPreset {
                 slow_flow_deg_s: 0.3,
                 specular_jnd: 3.0,
                 specular_fraction: 0.4,
+                specular_min_group_px: 8,
                 antialias: false,
             },
             QualityPreset::Balanced => WalkthroughQuality {
@@ -190,6 +198,7 @@ impl QualityPreset {
                 slow_flow_deg_s: 0.5,
                 specular_jnd: 2.0,
                 specular_fraction: 0.25,
+                specular_min_group_px: 1,
                 antialias: true,
             },
             QualityPreset::Final => WalkthroughQuality {
@@ -198,6 +207,7 @@ impl QualityPreset {
                 slow_flow_deg_s: 0.8,
                 specular_jnd: 1.5,
                 specular_fraction: 0.15,
+                specular_min_group_px: 1,
                 antialias: true,
             },
         }
@@ -214,6 +224,9 @@ impl QualitySpec {
             slow_flow_deg_s: self.slow_flow_deg_s.unwrap_or(p.slow_flow_deg_s),
             specular_jnd: self.specular_jnd.unwrap_or(p.specular_jnd),
             specular_fraction: self.specular_fraction.unwrap_or(p.specular_fraction),
+            specular_min_group_px: self
+                .specular_min_group_px
+                .unwrap_or(p.specular_min_group_px),
             antialias: self.antialias.unwrap_or(p.antialias),
         }
     }
@@ -261,15 +274,22 @@ impl QualitySpec {
                 format!("must be a share in [0, 1], got {v}"),
             );
         }
+        if let Some(g) = self.specular_min_group_px
+            && !(1..=1_000_000).contains(&g)
+        {
+            return bad(
+                "quality.specular_min_group_px",
+                format!("must be in 1..=1000000 pixels, got {g}"),
+            );
+        }
         Ok(())
     }
 }
 
-/// `[photons]`: photon tracing settings. Empty for now; the photon issue adds its fields
-/// (with defaults) here.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PhotonSpec {}
+/// `[photons]`: the dynamic mode's photon settings, exactly
+/// [`crate::photon_settings::PhotonSettings`] (its fields, defaults and ranges);
+/// [`JobSpec::photon_settings`] is the one place a job's settings are resolved.
+pub type PhotonSpec = crate::photon_settings::PhotonSettings;
 
 /// A validated job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -373,8 +393,8 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
     },
     UnusedFieldRule {
         field: "photons",
-        unused: |job, _| job.mode == Mode::Full,
-        why: "mode \"full\" does not trace photons",
+        unused: |job, _| job.mode != Mode::Dynamic,
+        why: "only mode \"dynamic\" traces photons",
     },
 ];
 
@@ -471,6 +491,10 @@ impl JobSpec {
             }
         }
         self.quality.validate()?;
+        if let Some(p) = &self.photons {
+            p.validate()
+                .map_err(|e| Error::invalid(&e.field, e.message))?;
+        }
         let r = &self.render;
         if r.spp == 0 || r.spp > 65_536 {
             return invalid("render.spp", format!("must be in 1..=65536, got {}", r.spp));
@@ -519,6 +543,11 @@ impl JobSpec {
             .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// The dynamic mode's photon settings: `[photons]` with every field not written defaulted.
+    pub fn photon_settings(&self) -> crate::photon_settings::PhotonSettings {
+        self.photons.clone().unwrap_or_default()
     }
 
     /// How to load this job's scene.

@@ -57,6 +57,8 @@ pub struct Executor {
     /// Most recently used last. Keyed by job id; tracers are shared between jobs with the same
     /// scene digest.
     jobs: Mutex<Vec<Arc<LoadedJob>>>,
+    /// Loaded dynamic-mode jobs (scene with animation, lighting mesh).
+    dynamic: super::dynamic::DynamicJobs,
 }
 
 impl Executor {
@@ -83,6 +85,7 @@ impl Executor {
             cache,
             band_delay,
             jobs: Mutex::new(Vec::new()),
+            dynamic: Default::default(),
         })
     }
 
@@ -152,10 +155,15 @@ impl Executor {
         })?;
         match params {
             TaskParams::Noop => Ok(TaskOutcome::default()),
-            TaskParams::Dynamic(_) => Err(RunError::Kernel(KernelError::permanent(format!(
-                "task {}: dynamic-mode tasks are not wired into the daemon yet",
-                task.task_id
-            )))),
+            TaskParams::Dynamic(dynamic) => {
+                let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+                if cancel.load(Ordering::Relaxed) {
+                    return Err(RunError::Cancelled);
+                }
+                self.dynamic
+                    .run(&self.pool, cache, task, &dynamic, cancel)?
+                    .ok_or(RunError::Cancelled)
+            }
             TaskParams::RayTrace {
                 frame,
                 mask_key,
@@ -194,6 +202,7 @@ impl Executor {
                 slow_flow_deg_s: quality.slow_flow_deg_s,
                 specular_jnd: quality.specular_jnd,
                 specular_fraction: quality.specular_fraction,
+                specular_min_group_px: quality.specular_min_group_px.max(1),
                 split_threshold_pct: quality.split_threshold_pct,
                 ..Default::default()
             },
@@ -202,6 +211,7 @@ impl Executor {
             aqm: spec.quality.aqm.clone(),
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(spec.size[0]),
+            aqm_median: true,
         };
         let camera = |frame: u32| job.ctx.camera_at_frame(frame, scene);
         let neighbour =

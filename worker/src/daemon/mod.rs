@@ -6,11 +6,13 @@
 //!
 //! * [`session`] — the protocol loop (register, lease, heartbeat, report, shutdown).
 //! * [`execute`] — running one task: parameters, per-job scene + BVH cache, cancellable tracing.
+//! * [`dynamic`] — the dynamic-mode tasks (photon batches, segmentation, noise tests, frames).
 //! * [`kernels`] — the adapter to the job spec, scene loaders, ray tracer and frame cache.
 //! * [`connect`] — the coordinator channel, TLS and bearer tokens (shared with `glimpse`).
 //! * [`sys`] — CPU time and free disk space from the OS.
 
 pub mod connect;
+pub mod dynamic;
 pub mod execute;
 pub mod kernels;
 pub mod session;
@@ -82,7 +84,10 @@ pub struct WorkerArgs {
     pub log_format: LogFormat,
 }
 
-fn init_logging(format: LogFormat) {
+/// `tracing` on stderr for the worker and the `glimpse` command line: human-readable on a
+/// terminal, JSON otherwise or on request; filtered by `RUST_LOG` (default `info`). A second
+/// init (tests calling `run` twice) keeps the first subscriber.
+pub fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let json = match format {
