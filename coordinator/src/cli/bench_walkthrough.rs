@@ -40,15 +40,8 @@ use serde_json::{Value, json};
 use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
 
-/// The walkthrough fields a preset sets (cleared from `[quality]` for a preset run).
-const PRESET_FIELDS: [&str; 6] = [
-    "initial_segment",
-    "split_threshold_pct",
-    "slow_flow_deg_s",
-    "specular_jnd",
-    "specular_fraction",
-    "antialias",
-];
+/// The `[quality]` keys a preset run keeps: every other key overrides a preset's threshold.
+const NOT_PRESET_FIELDS: [&str; 2] = ["preset", "aqm"];
 
 /// The targets at the default preset.
 const TARGET_PCT_RAY_TRACED: f64 = 25.0;
@@ -226,19 +219,11 @@ fn quality_table(table: &mut toml::Table) -> &mut toml::Table {
 /// What a job renders, independent of how its `[quality]` was written (a preset, or the same
 /// values as overrides): two configurations with equal keys are the same run.
 fn run_key(text: &str, job_path: &Path) -> anyhow::Result<(String, f64)> {
-    let mut spec = JobSpec::parse(text, job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let spec = JobSpec::parse(text, job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
     let q = spec.quality.walkthrough();
-    spec.quality = glimpse_common::job::QualitySpec {
-        preset: QualityPreset::Balanced,
-        initial_segment: Some(q.initial_segment),
-        split_threshold_pct: Some(q.split_threshold_pct),
-        slow_flow_deg_s: Some(q.slow_flow_deg_s),
-        specular_jnd: Some(q.specular_jnd),
-        specular_fraction: Some(q.specular_fraction),
-        antialias: Some(q.antialias),
-        aqm: spec.quality.aqm.clone(),
-    };
-    Ok((spec.canonical_json(), q.split_threshold_pct))
+    let mut key = serde_json::to_value(&spec)?;
+    key["quality"] = json!({ "resolved": q, "aqm": spec.quality.aqm });
+    Ok((key.to_string(), q.split_threshold_pct))
 }
 
 /// The configurations of one bench: `full`, the presets, the sweep (a configuration that
@@ -288,9 +273,7 @@ pub fn configurations(
         let mut t = base.clone();
         t.insert("mode".into(), toml::Value::String("walkthrough".into()));
         let q = quality_table(&mut t);
-        for field in PRESET_FIELDS {
-            q.remove(field);
-        }
+        q.retain(|key, _| NOT_PRESET_FIELDS.contains(&key));
         q.insert("preset".into(), toml::Value::String(preset.into()));
         push(preset.into(), Some(preset), t)?;
     }
