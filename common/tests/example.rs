@@ -494,3 +494,45 @@ fn walkthrough_job_is_valid_and_its_camera_stays_clear_of_geometry() {
     }
     eprintln!("closest approach of the walk to geometry: {closest:.2} m");
 }
+
+#[test]
+fn room_dynamic_matches_the_committed_copy_and_moves_its_ball() {
+    let a = tempfile::tempdir().unwrap();
+    let path = example::write_room_dynamic(a.path()).unwrap();
+    let committed = repo_root().join("examples/scenes");
+    for name in ["room-dynamic.gltf", "room-dynamic.bin"] {
+        let fresh = std::fs::read(a.path().join(name)).unwrap();
+        let checked_in = std::fs::read(committed.join(name)).unwrap_or_else(|e| {
+            panic!("examples/scenes/{name}: {e}; regenerate with `glimpse example room-dynamic examples/scenes`")
+        });
+        assert!(
+            fresh == checked_in,
+            "examples/scenes/{name} differs from what the code generates: regenerate it with \
+             `cargo run -p glimpse-coordinator -- example room-dynamic examples/scenes`"
+        );
+    }
+    let (scene, animation) = glimpse_common::animation::load_animated(
+        &path,
+        &glimpse_common::scene::LoadOptions::default(),
+    )
+    .unwrap();
+    assert!(!animation.is_static());
+    let ball = scene.meshes.iter().position(|m| m.name == "ball").unwrap();
+    let at = |t: f32| {
+        let posed = animation.pose_scene(&scene, t);
+        let p = &posed.meshes[ball].positions;
+        p.iter().map(|v| v.x).sum::<f32>() / p.len() as f32
+    };
+    let end = example::ROOM_DYNAMIC_SECONDS;
+    assert!((at(end) - at(0.0) - 2.6).abs() < 1e-3, "{} {}", at(0.0), at(end));
+    assert!(at(0.0) < at(end / 2.0) && at(end / 2.0) < at(end));
+    // Colour bleeding needs the coloured walls, and only the ball moves.
+    for name in ["left", "right", "floor", "box", "light"] {
+        let i = scene.meshes.iter().position(|m| m.name == name).unwrap();
+        assert_eq!(
+            animation.pose_scene(&scene, 1.0).meshes[i].positions,
+            scene.meshes[i].positions,
+            "{name} moved"
+        );
+    }
+}

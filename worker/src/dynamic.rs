@@ -541,4 +541,137 @@ mod tests {
             sum(&dark)
         );
     }
+
+    fn with_light(mut scene: Scene, intensity: f32) -> Scene {
+        for l in &mut scene.lights {
+            if let PunctualLight::Point { intensity: i, .. } = l {
+                *i = [intensity; 3];
+            }
+        }
+        scene
+    }
+
+    fn frame_sum(f: &Frame) -> f64 {
+        f.radiance.iter().flatten().map(|&v| v as f64).sum()
+    }
+
+    #[test]
+    fn a_light_switching_on_is_never_smeared_into_the_rendered_frame() {
+        let mesh = mesh();
+        // Frames 0–2 dark, 3–5 lit; the ball does not move (frame 0's pose throughout).
+        let scenes: Vec<Scene> = (0..6)
+            .map(|f| with_light(room(0), if f < 3 { 0.0 } else { 4.0 }))
+            .collect();
+        let emitters: Vec<_> = scenes.iter().map(frame_emitters).collect();
+        let barriers = window_barriers(&emitters, &[]);
+        assert_eq!(barriers.len(), 7);
+        assert!(barriers[3], "the switch is a barrier: {barriers:?}");
+        assert!(!barriers[4] && !barriers[5], "{barriers:?}");
+        let records: Vec<Vec<BatchRecord>> = scenes
+            .iter()
+            .enumerate()
+            .map(|(f, sc)| {
+                (0..8)
+                    .map(|b| {
+                        decode_batch(&trace_batch_bytes(sc, &mesh, 7, f as u32, b, 200), &mesh)
+                            .unwrap()
+                    })
+                    .collect()
+            })
+            .collect();
+        let settings = RenderSettings::default();
+        let lit = Arc::new(scenes[3].clone());
+        // Frame 3 rendered from the whole window equals frame 3 rendered from the lit frames
+        // alone: nothing of the dark frames got in.
+        let all = render_frame(
+            &mesh, &records, &barriers, 3, 6, true, &lit, &camera(), &settings, 3,
+        )
+        .unwrap();
+        let only_lit = render_frame(
+            &mesh,
+            &records[3..],
+            &barriers[3..],
+            0,
+            6,
+            true,
+            &lit,
+            &camera(),
+            &settings,
+            3,
+        )
+        .unwrap();
+        assert_eq!(all.radiance, only_lit.radiance);
+        // Without the barrier the dark frames would dilute frame 3's indirect light.
+        let smeared = render_frame(
+            &mesh, &records, &[], 3, 6, true, &lit, &camera(), &settings, 3,
+        )
+        .unwrap();
+        assert!(frame_sum(&smeared) < frame_sum(&all), "no dilution without barriers");
+        // A dark frame renders black.
+        let dark = Arc::new(scenes[1].clone());
+        let black = render_frame(
+            &mesh, &records, &barriers, 1, 6, true, &dark, &camera(), &settings, 3,
+        )
+        .unwrap();
+        assert_eq!(frame_sum(&black), 0.0);
+    }
+
+    #[test]
+    fn extremes_render_finite_frames_and_finite_noise_tests() {
+        let mesh = mesh();
+        let settings = RenderSettings::default();
+        let aqm = AqmParams::default();
+        let check = |scene: Scene, photons: u32, what: &str| -> (Frame, NoiseOutcome) {
+            let records: Vec<Vec<BatchRecord>> = (0..3)
+                .map(|f| {
+                    (0..2)
+                        .map(|b| {
+                            decode_batch(&trace_batch_bytes(&scene, &mesh, 9, f, b, photons), &mesh)
+                                .unwrap()
+                        })
+                        .collect()
+                })
+                .collect();
+            let emitters = vec![frame_emitters(&scene); 3];
+            let barriers = window_barriers(&emitters, &[]);
+            let scene = Arc::new(scene);
+            let frame = render_frame(
+                &mesh, &records, &barriers, 1, 3, true, &scene, &camera(), &settings, 1,
+            )
+            .unwrap();
+            assert!(
+                frame.radiance.iter().flatten().all(|v| v.is_finite() && *v >= 0.0),
+                "{what}: non-finite pixels"
+            );
+            let noise = noise_test(
+                &mesh, &records, &barriers, 1, true, &scene, &camera(), &settings, 1, &aqm,
+            )
+            .unwrap();
+            assert!(
+                noise.d_aqm.is_finite() && (0.0..=1.0).contains(&noise.d_aqm),
+                "{what}: d_AQM {}",
+                noise.d_aqm
+            );
+            (frame, noise)
+        };
+        // One photon per batch.
+        check(room(1), 1, "one photon");
+        // A light of zero power: black frames, and no visible noise (two black halves).
+        let (frame, noise) = check(with_light(room(1), 0.0), 100, "zero power");
+        assert_eq!(frame_sum(&frame), 0.0);
+        assert_eq!(noise.d_aqm, 0.0);
+        // No diffuse surfaces: everything a mirror.
+        let mut mirrors = room(1);
+        for m in &mut mirrors.materials {
+            *m = Material {
+                mirror: true,
+                mirror_color: [0.9; 3],
+                ..Default::default()
+            };
+        }
+        check(mirrors, 100, "mirrors only");
+        // A huge emitter.
+        let (frame, _) = check(with_light(room(1), 1e20), 100, "huge emitter");
+        assert!(frame_sum(&frame) > 1e18);
+    }
 }

@@ -157,6 +157,11 @@ impl Executor {
             TaskParams::Noop => Ok(TaskOutcome::default()),
             TaskParams::Dynamic(dynamic) => {
                 let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+                // Fault injection (chaos tests): a dynamic task has no row bands, so it sleeps
+                // once before it starts.
+                if !self.band_delay.is_zero() {
+                    std::thread::sleep(self.band_delay);
+                }
                 if cancel.load(Ordering::Relaxed) {
                     return Err(RunError::Cancelled);
                 }
