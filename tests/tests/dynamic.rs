@@ -198,3 +198,24 @@ async fn extremes_finish_without_nan_and_stop_at_the_cap_with_a_reason() {
         assert!(f.radiance.iter().flatten().all(|v| v.is_finite()));
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_static_scene_in_dynamic_mode_is_detected() {
+    let tmp = tempfile::tempdir().unwrap();
+    let job_dir = tmp.path().join("job");
+    glimpse_common::example::write_room(&job_dir).unwrap();
+    let toml = job_toml("").replace("room-dynamic.gltf", "room.gltf");
+    std::fs::write(job_dir.join("job.toml"), &toml).unwrap();
+    let r = run(&tmp.path().join("static"), &job_dir, &toml, 1, false).await;
+    assert_succeeded(&r);
+    let all = r.events.join("\n");
+    assert!(
+        all.contains("1 segment(s), static scene: photons valid for every frame: 0–3"),
+        "{all}"
+    );
+    // Nothing moves and the camera stands still: every frame pools the same photons, so the
+    // frames differ only by their own sample seeds, not by their lighting.
+    for f in &r.frames {
+        assert!(f.radiance.iter().flatten().all(|v| v.is_finite()));
+    }
+}
