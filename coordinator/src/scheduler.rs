@@ -581,6 +581,22 @@ impl Scheduler {
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))
     }
 
+    /// The job's plan report (`Plan::report`) and its mode.
+    pub fn job_report(&self, job_id: &str) -> Result<(String, serde_json::Value), SchedError> {
+        let st = self.lock();
+        let job = st
+            .jobs
+            .get(job_id)
+            .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))?;
+        let ctx = JobContext {
+            job: &job.record,
+            summary: &job.summary,
+            cache_dir: &self.policy.cache_dir,
+            open_tasks: job.open_tasks,
+        };
+        Ok((job.plan.name().to_string(), job.plan.report(&ctx)))
+    }
+
     /// Every task of a job (finished ones included), in creation order: for reports such as
     /// `glimpse run`'s `report.json`. Empty for an unknown job.
     pub fn job_tasks(&self, job_id: &str) -> Vec<TaskRecord> {
@@ -1435,6 +1451,8 @@ impl State {
         }
         if let Some(w) = self.workers.get_mut(&req.worker_id) {
             w.record.tasks_completed += 1;
+            // Journalled with the result, so the counters survive a coordinator restart.
+            tx.push(Mutation::PutWorker(w.record.clone()));
         }
         self.set_task_terminal(&task_id, TaskState::Succeeded, tx);
         let Some(job) = self.jobs.get(&job_id) else {
@@ -1483,6 +1501,7 @@ impl State {
         metrics::counter!("glimpse_tasks_failed_total", "kind" => kind.as_str()).increment(1);
         if let Some(w) = self.workers.get_mut(&req.worker_id) {
             w.record.tasks_failed += 1;
+            tx.push(Mutation::PutWorker(w.record.clone()));
         }
         let what = describe(&self.tasks[&task_id].record);
         let fault = if req.worker_fault {

@@ -128,6 +128,19 @@ pub struct DynamicState {
     pub static_scene: bool,
     pub segments: Vec<SegmentState>,
     pub frames_rendered: u32,
+    /// Completed tasks and their worker time by task stage (`photons`, `segments`,
+    /// `noise_test`, `frames`), for the report's time per frame. Summed in completion order,
+    /// so only these sums may differ (in their last bits) between runs.
+    #[serde(default)]
+    pub stage_times: std::collections::BTreeMap<String, StageTally>,
+}
+
+/// Completed tasks of one stage and their summed CPU and wall seconds.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTally {
+    pub tasks: u32,
+    pub cpu_seconds: f64,
+    pub wall_seconds: f64,
 }
 
 impl DynamicState {
@@ -539,6 +552,13 @@ impl Plan for DynamicPlan {
         "dynamic"
     }
 
+    fn report(&self, ctx: &JobContext<'_>) -> serde_json::Value {
+        match Self::load(ctx) {
+            Ok(state) => report::plan_report(&state),
+            Err(_) => serde_json::Value::Null,
+        }
+    }
+
     fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep {
         let settings = match photon_settings(&ctx.summary.canonical) {
             Ok(s) => s,
@@ -590,6 +610,13 @@ impl Plan for DynamicPlan {
         let TaskParams::Dynamic(task) = &done.params else {
             return PlanStep::default();
         };
+        let tally = state
+            .stage_times
+            .entry(done.task.stage.clone())
+            .or_default();
+        tally.tasks += 1;
+        tally.cpu_seconds += done.task.cpu_seconds;
+        tally.wall_seconds += done.task.wall_seconds;
         let mut step = PlanStep::default();
         let result = match task {
             DynamicTask::PhotonBatch { frame, count, .. } => {
@@ -629,6 +656,8 @@ impl Plan for DynamicPlan {
         step
     }
 }
+
+pub mod report;
 
 #[cfg(test)]
 mod tests {
