@@ -235,6 +235,7 @@ fn run_key(text: &str, job_path: &Path) -> anyhow::Result<(String, f64)> {
         slow_flow_deg_s: Some(q.slow_flow_deg_s),
         specular_jnd: Some(q.specular_jnd),
         specular_fraction: Some(q.specular_fraction),
+        specular_min_group_px: Some(q.specular_min_group_px),
         antialias: Some(q.antialias),
         aqm: spec.quality.aqm.clone(),
     };

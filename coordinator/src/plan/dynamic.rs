@@ -1,20 +1,24 @@
 //! The `dynamic` plan: the photon-budget loop of render-spec A1/A6/A7 (paper §5.1–5.2) as a
 //! pure state machine whose state lives in `JobRecord::plan_state`.
 //!
-//! 1. Initial pass: N0 photons for every frame, as [`DynamicTask::PhotonBatch`] tasks (batch
-//!    size B; seeds are derived by the worker from (job seed, frame, batch)).
+//! 1. Initial pass: N0 photons for every frame, one [`DynamicTask::PhotonBatch`] task per
+//!    frame tracing its batches (size B) in parallel on its worker; every batch is its own
+//!    record under its own content key, seeded by the worker from (job seed, frame, batch).
 //! 2. One [`DynamicTask::Segment`] task segments the frames from those photons (A6); a static
 //!    scene becomes one segment for all frames.
 //! 3. Per segment (independently): a [`DynamicTask::NoiseTest`] at the central frame K with the
 //!    segment's N_frame. If d_AQM ≥ d_thr, N_frame doubles for the whole segment (only the
-//!    missing batches `[N_old/B, N/B)` of its frames are traced) and the test repeats, up to
-//!    `max_doublings`; at the cap the segment keeps N_max and is flagged
-//!    `noise_floor_not_reached`.
+//!    missing batches `[N_old/B, N/B)` of its frames are traced, one task per frame) and the
+//!    test repeats, up to `max_doublings`; at the cap the segment keeps N_max and is flagged
+//!    `noise_floor_not_reached` with its stop reason.
 //! 4. When every segment has its N_frame: one [`DynamicTask::RenderFrame`] per frame.
 //!
 //! The state ([`DynamicState`]) records the paper's Table 2 (per segment N_frame, length, mean
 //! window) and Figure 8b (d_AQM against N_frame at each K). Every quantity it records depends
-//! only on task results, never on their completion order.
+//! only on task results, never on their completion order. Every key is a content key
+//! ([`job_scope`]: the canonical job and every frame's ray-trace key, which covers the scene and
+//! animation digest), so a re-run of the same job reuses the cached batches and frames and the
+//! frames are bit-identical however the tasks were spread.
 
 use glimpse_common::cache::CacheKey;
 use glimpse_common::photon_settings::PhotonSettings;
