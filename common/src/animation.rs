@@ -578,7 +578,10 @@ pub fn load_animated(
         .map(|e| e.to_ascii_lowercase());
     let (scene, animation) = match ext.as_deref() {
         Some("gltf") | Some("glb") => crate::gltf_loader::load_with_animation(path, options)?,
-        _ => (crate::scene::load(path, options)?, SceneAnimation::default()),
+        _ => (
+            crate::scene::load(path, options)?,
+            SceneAnimation::default(),
+        ),
     };
     animation
         .check_rigid(&scene)

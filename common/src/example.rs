@@ -472,7 +472,11 @@ impl SceneBuilder {
             nodes.push(json!({ "name": mesh.name, "mesh": meshes.len() - 1 }));
         }
         let mut animations = Vec::new();
-        let drawn: Vec<&MeshBuilder> = self.meshes.iter().filter(|m| !m.indices.is_empty()).collect();
+        let drawn: Vec<&MeshBuilder> = self
+            .meshes
+            .iter()
+            .filter(|m| !m.indices.is_empty())
+            .collect();
         for motion in &self.motions {
             let node = drawn
                 .iter()
@@ -1117,8 +1121,15 @@ pub fn write_room_dynamic(dir: &Path) -> Result<PathBuf> {
     });
     s.cameras.push((
         "door".into(),
-        Camera::look_at(v(0.0, 1.5, 2.4), v(0.0, 0.9, -0.5), DVec3::Y, 62.0, 320, 240)
-            .expect("the door camera is valid"),
+        Camera::look_at(
+            v(0.0, 1.5, 2.4),
+            v(0.0, 0.9, -0.5),
+            DVec3::Y,
+            62.0,
+            320,
+            240,
+        )
+        .expect("the door camera is valid"),
     ));
     s.write(dir, ROOM_DYNAMIC_NAME)
 }

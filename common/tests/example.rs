@@ -524,7 +524,12 @@ fn room_dynamic_matches_the_committed_copy_and_moves_its_ball() {
         p.iter().map(|v| v.x).sum::<f32>() / p.len() as f32
     };
     let end = example::ROOM_DYNAMIC_SECONDS;
-    assert!((at(end) - at(0.0) - 2.6).abs() < 1e-3, "{} {}", at(0.0), at(end));
+    assert!(
+        (at(end) - at(0.0) - 2.6).abs() < 1e-3,
+        "{} {}",
+        at(0.0),
+        at(end)
+    );
     assert!(at(0.0) < at(end / 2.0) && at(end / 2.0) < at(end));
     // Colour bleeding needs the coloured walls, and only the ball moves.
     for name in ["left", "right", "floor", "box", "light"] {

@@ -554,8 +554,13 @@ fn photon_fields_parse_and_errors_name_field_and_line() {
     assert_eq!(p.element_size, Some(0.05));
     assert!(!p.temporal);
     // Unset: the spec's defaults (element size derived from the scene).
-    let p = parse(&minimal("mode = \"dynamic\"\n")).unwrap().photon_settings();
-    assert_eq!(p, glimpse_common::photon_settings::PhotonSettings::default());
+    let p = parse(&minimal("mode = \"dynamic\"\n"))
+        .unwrap()
+        .photon_settings();
+    assert_eq!(
+        p,
+        glimpse_common::photon_settings::PhotonSettings::default()
+    );
     assert_eq!(p.element_size, None);
 
     let (field, message) = field_error(&minimal("[photons]\n\nd_thr_pct = -2\n"));
@@ -570,7 +575,10 @@ fn photon_fields_parse_and_errors_name_field_and_line() {
     assert_eq!(field, "photons.temporal");
     assert!(message.contains("line 4"), "{message}");
     // The canonical form round-trips with the photon settings.
-    let job = parse(&minimal("mode = \"dynamic\"\n[photons]\nmax_doublings = 2\n")).unwrap();
+    let job = parse(&minimal(
+        "mode = \"dynamic\"\n[photons]\nmax_doublings = 2\n",
+    ))
+    .unwrap();
     let back = JobSpec::from_canonical_json(&job.canonical_json()).unwrap();
     assert_eq!(back.photon_settings().max_doublings, 2);
 }

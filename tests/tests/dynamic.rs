@@ -156,11 +156,21 @@ async fn a_dynamic_job_runs_through_the_service_with_the_photon_budget_loop() {
             f.radiance.iter().flatten().all(|v| v.is_finite()),
             "frame {i} has a non-finite value"
         );
-        let lit = f.radiance.iter().filter(|p| p[0] + p[1] + p[2] > 0.0).count();
-        assert!(lit > f.radiance.len() / 2, "frame {i}: only {lit} lit pixels");
+        let lit = f
+            .radiance
+            .iter()
+            .filter(|p| p[0] + p[1] + p[2] > 0.0)
+            .count();
+        assert!(
+            lit > f.radiance.len() / 2,
+            "frame {i}: only {lit} lit pixels"
+        );
     }
     // The ball moves: the first and last frames differ.
-    assert!(!frames_identical(&r.frames[0], &r.frames[FRAMES as usize - 1]));
+    assert!(!frames_identical(
+        &r.frames[0],
+        &r.frames[FRAMES as usize - 1]
+    ));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -516,8 +516,19 @@ mod tests {
             "d_AQM not monotone: {ds:?}"
         );
 
-        let frame =
-            render_frame(&mesh, &all, &[], 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+        let frame = render_frame(
+            &mesh,
+            &all,
+            &[],
+            2,
+            5,
+            true,
+            &scene_k,
+            &camera(),
+            &settings,
+            3,
+        )
+        .unwrap();
         assert_eq!(frame.radiance.len(), 48 * 36);
         assert!(frame.radiance.iter().flatten().all(|v| v.is_finite()));
         let lit = frame
@@ -526,13 +537,35 @@ mod tests {
             .filter(|p| p[0] + p[1] + p[2] > 0.0)
             .count();
         assert!(lit > 48 * 36 / 2, "only {lit} lit pixels");
-        let again =
-            render_frame(&mesh, &all, &[], 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+        let again = render_frame(
+            &mesh,
+            &all,
+            &[],
+            2,
+            5,
+            true,
+            &scene_k,
+            &camera(),
+            &settings,
+            3,
+        )
+        .unwrap();
         assert_eq!(frame.radiance, again.radiance);
         // Indirect light adds energy over a render with no photons.
         let none: Vec<Vec<BatchRecord>> = all.iter().map(|_| Vec::new()).collect();
-        let dark =
-            render_frame(&mesh, &none, &[], 2, 5, true, &scene_k, &camera(), &settings, 3).unwrap();
+        let dark = render_frame(
+            &mesh,
+            &none,
+            &[],
+            2,
+            5,
+            true,
+            &scene_k,
+            &camera(),
+            &settings,
+            3,
+        )
+        .unwrap();
         let sum = |f: &Frame| f.radiance.iter().flatten().map(|&v| v as f64).sum::<f64>();
         assert!(
             sum(&frame) > sum(&dark) * 1.05,
@@ -584,7 +617,16 @@ mod tests {
         // Frame 3 rendered from the whole window equals frame 3 rendered from the lit frames
         // alone: nothing of the dark frames got in.
         let all = render_frame(
-            &mesh, &records, &barriers, 3, 6, true, &lit, &camera(), &settings, 3,
+            &mesh,
+            &records,
+            &barriers,
+            3,
+            6,
+            true,
+            &lit,
+            &camera(),
+            &settings,
+            3,
         )
         .unwrap();
         let only_lit = render_frame(
@@ -603,14 +645,35 @@ mod tests {
         assert_eq!(all.radiance, only_lit.radiance);
         // Without the barrier the dark frames would dilute frame 3's indirect light.
         let smeared = render_frame(
-            &mesh, &records, &[], 3, 6, true, &lit, &camera(), &settings, 3,
+            &mesh,
+            &records,
+            &[],
+            3,
+            6,
+            true,
+            &lit,
+            &camera(),
+            &settings,
+            3,
         )
         .unwrap();
-        assert!(frame_sum(&smeared) < frame_sum(&all), "no dilution without barriers");
+        assert!(
+            frame_sum(&smeared) < frame_sum(&all),
+            "no dilution without barriers"
+        );
         // A dark frame renders black.
         let dark = Arc::new(scenes[1].clone());
         let black = render_frame(
-            &mesh, &records, &barriers, 1, 6, true, &dark, &camera(), &settings, 3,
+            &mesh,
+            &records,
+            &barriers,
+            1,
+            6,
+            true,
+            &dark,
+            &camera(),
+            &settings,
+            3,
         )
         .unwrap();
         assert_eq!(frame_sum(&black), 0.0);
@@ -636,15 +699,37 @@ mod tests {
             let barriers = window_barriers(&emitters, &[]);
             let scene = Arc::new(scene);
             let frame = render_frame(
-                &mesh, &records, &barriers, 1, 3, true, &scene, &camera(), &settings, 1,
+                &mesh,
+                &records,
+                &barriers,
+                1,
+                3,
+                true,
+                &scene,
+                &camera(),
+                &settings,
+                1,
             )
             .unwrap();
             assert!(
-                frame.radiance.iter().flatten().all(|v| v.is_finite() && *v >= 0.0),
+                frame
+                    .radiance
+                    .iter()
+                    .flatten()
+                    .all(|v| v.is_finite() && *v >= 0.0),
                 "{what}: non-finite pixels"
             );
             let noise = noise_test(
-                &mesh, &records, &barriers, 1, true, &scene, &camera(), &settings, 1, &aqm,
+                &mesh,
+                &records,
+                &barriers,
+                1,
+                true,
+                &scene,
+                &camera(),
+                &settings,
+                1,
+                &aqm,
             )
             .unwrap();
             assert!(

@@ -24,8 +24,8 @@ use glimpse_common::cache::CacheKey;
 use glimpse_common::photon_settings::PhotonSettings;
 use glimpse_common::task::TaskParams;
 use glimpse_common::task_dynamic::{
-    DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_DARK_FRAMES, MEASURE_MEAN_WINDOW, MEASURE_SEG_LEN,
-    MEASURE_SEGMENTS, MEASURE_STATIC,
+    DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_DARK_FRAMES, MEASURE_MEAN_WINDOW,
+    MEASURE_SEG_LEN, MEASURE_SEGMENTS, MEASURE_STATIC,
 };
 use serde::{Deserialize, Serialize};
 
@@ -77,8 +77,10 @@ pub struct NoisePoint {
 /// * length = `len` frames from `start`, central frame `k`;
 /// * window sizes: `history[i].mean_window` (mean temporal window at K, frames, per test);
 /// * d_AQM per N_frame tried: `history` (one [`NoisePoint`] per noise test, in order);
-/// * photons traced: `photons_traced` (all frames of the segment, once finished);
-/// * stop reason: `stop_reason` (a sentence; empty while the loop runs).
+/// * photons traced: [`SegmentState::photons_traced`] (N_frame × len);
+/// * stop reason: `status` (`accepted`: d_AQM < d_thr at the last `history` point;
+///   `noise_floor_not_reached`: `doublings` reached `max_doublings`), with the sentence in
+///   the segment's last `noise_test` decision.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SegmentState {
     pub start: u32,
@@ -89,15 +91,14 @@ pub struct SegmentState {
     pub doublings: u32,
     pub status: SegStatus,
     pub history: Vec<NoisePoint>,
-    /// Photons traced for the segment's frames (N_frame × len), set when it finishes.
-    #[serde(default)]
-    pub photons_traced: u64,
-    /// Why the budget loop stopped for this segment (empty while it runs).
-    #[serde(default)]
-    pub stop_reason: String,
 }
 
 impl SegmentState {
+    /// Photons traced for the segment's frames at its current N_frame (`batch`: B, photons).
+    pub fn photons_traced(&self, batch: u64) -> u64 {
+        self.batches as u64 * batch * self.len as u64
+    }
+
     fn end(&self) -> u32 {
         self.start + self.len
     }
@@ -374,8 +375,6 @@ impl DynamicPlan {
                 doublings: 0,
                 status: SegStatus::Tracing,
                 history: Vec::new(),
-                photons_traced: 0,
-                stop_reason: String::new(),
             });
             start += len;
         }
@@ -457,12 +456,6 @@ impl DynamicPlan {
         ];
         if d < d_thr {
             seg.status = SegStatus::Accepted;
-            seg.photons_traced = n * seg.len as u64;
-            seg.stop_reason = format!(
-                "accepted: d_AQM {:.2} % < d_thr {:.2} % at N_frame {n}",
-                d * 100.0,
-                d_thr * 100.0
-            );
             step.decisions.push(decision(
                 "noise_test",
                 format!(
@@ -474,12 +467,6 @@ impl DynamicPlan {
             ));
         } else if seg.doublings >= max_doublings {
             seg.status = SegStatus::NoiseFloorNotReached;
-            seg.photons_traced = n * seg.len as u64;
-            seg.stop_reason = format!(
-                "cap: max_doublings {max_doublings} reached at N_frame {n} with d_AQM {:.2} % ≥ d_thr {:.2} % (noise_floor_not_reached)",
-                d * 100.0,
-                d_thr * 100.0
-            );
             step.decisions.push(decision(
                 "noise_test",
                 format!(
@@ -891,14 +878,16 @@ mod tests {
                 tasks += 1;
                 assert_eq!(output_keys.len(), count as usize);
                 for b in batch..batch + count {
-                    assert!(traced.insert((frame, b)), "batch {b} of frame {frame} twice");
+                    assert!(
+                        traced.insert((frame, b)),
+                        "batch {b} of frame {frame} twice"
+                    );
                 }
             }
         }
         assert_eq!(traced.len(), 10 * 16);
         assert_eq!(tasks, 10 * 4);
-        assert_eq!(s.photons_traced, 16000 * 10);
-        assert!(s.stop_reason.starts_with("accepted"), "{}", s.stop_reason);
+        assert_eq!(s.photons_traced(r.state.batch), 16000 * 10);
         let mut frames: Vec<u32> = r.frames_done.iter().map(|f| f.0).collect();
         frames.sort();
         assert_eq!(frames, (0..10).collect::<Vec<_>>());
@@ -925,12 +914,7 @@ mod tests {
         assert_eq!(s0.doublings, 2);
         assert_eq!(s0.history.len(), 3);
         assert_eq!(s0.batches, 8);
-        assert!(
-            s0.stop_reason.starts_with("cap: max_doublings 2"),
-            "{}",
-            s0.stop_reason
-        );
-        assert_eq!(s0.photons_traced, 8 * 500 * 3);
+        assert_eq!(s0.photons_traced(r.state.batch), 8 * 500 * 3);
         let s1 = &r.state.segments[1];
         assert_eq!(s1.status, SegStatus::Accepted);
         assert_eq!(s1.batches, 2);

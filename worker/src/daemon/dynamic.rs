@@ -106,7 +106,11 @@ pub struct DynamicJobs {
 }
 
 impl DynamicJobs {
-    fn get(&self, pool: &rayon::ThreadPool, task: &pb::Task) -> Result<Arc<DynamicJob>, KernelError> {
+    fn get(
+        &self,
+        pool: &rayon::ThreadPool,
+        task: &pb::Task,
+    ) -> Result<Arc<DynamicJob>, KernelError> {
         {
             let mut jobs = self.jobs.lock().expect("dynamic job cache lock");
             if let Some(pos) = jobs.iter().position(|j| j.job_id == task.job_id) {
@@ -310,7 +314,8 @@ impl DynamicJobs {
                     })?;
                 let job = self.get(pool, task)?;
                 let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
-                let per_frame = by_frame(records, first, n, |f| budgets[(f - first) as usize].batches);
+                let per_frame =
+                    by_frame(records, first, n, |f| budgets[(f - first) as usize].batches);
                 if cancelled() {
                     return Ok(None);
                 }
@@ -360,9 +365,8 @@ fn read_records(
         keys.par_iter()
             .map(|key| {
                 let bytes = cache.get_blob(key)?;
-                kernel::decode_batch(&bytes, mesh).map_err(|e| {
-                    KernelError::task(format!("photon record {key} unreadable: {e}"))
-                })
+                kernel::decode_batch(&bytes, mesh)
+                    .map_err(|e| KernelError::task(format!("photon record {key} unreadable: {e}")))
             })
             .collect()
     })
