@@ -77,10 +77,8 @@ pub struct NoisePoint {
 /// * length = `len` frames from `start`, central frame `k`;
 /// * window sizes: `history[i].mean_window` (mean temporal window at K, frames, per test);
 /// * d_AQM per N_frame tried: `history` (one [`NoisePoint`] per noise test, in order);
-/// * photons traced: [`SegmentState::photons_traced`] (N_frame × len);
-/// * stop reason: `status` (`accepted`: d_AQM < d_thr at the last `history` point;
-///   `noise_floor_not_reached`: `doublings` reached `max_doublings`), with the sentence in
-///   the segment's last `noise_test` decision.
+/// * photons traced: `photons_traced` (all frames of the segment, once finished);
+/// * stop reason: `stop_reason` (a sentence; empty while the loop runs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SegmentState {
     pub start: u32,
@@ -91,14 +89,15 @@ pub struct SegmentState {
     pub doublings: u32,
     pub status: SegStatus,
     pub history: Vec<NoisePoint>,
+    /// Photons traced for the segment's frames (N_frame × len), set when it finishes.
+    #[serde(default)]
+    pub photons_traced: u64,
+    /// Why the budget loop stopped for this segment (empty while it runs).
+    #[serde(default)]
+    pub stop_reason: String,
 }
 
 impl SegmentState {
-    /// Photons traced for the segment's frames at its current N_frame (`batch`: B, photons).
-    pub fn photons_traced(&self, batch: u64) -> u64 {
-        self.batches as u64 * batch * self.len as u64
-    }
-
     fn end(&self) -> u32 {
         self.start + self.len
     }
@@ -375,6 +374,8 @@ impl DynamicPlan {
                 doublings: 0,
                 status: SegStatus::Tracing,
                 history: Vec::new(),
+                photons_traced: 0,
+                stop_reason: String::new(),
             });
             start += len;
         }
@@ -456,6 +457,12 @@ impl DynamicPlan {
         ];
         if d < d_thr {
             seg.status = SegStatus::Accepted;
+            seg.photons_traced = n * seg.len as u64;
+            seg.stop_reason = format!(
+                "accepted: d_AQM {:.2} % < d_thr {:.2} % at N_frame {n}",
+                d * 100.0,
+                d_thr * 100.0
+            );
             step.decisions.push(decision(
                 "noise_test",
                 format!(
@@ -467,6 +474,12 @@ impl DynamicPlan {
             ));
         } else if seg.doublings >= max_doublings {
             seg.status = SegStatus::NoiseFloorNotReached;
+            seg.photons_traced = n * seg.len as u64;
+            seg.stop_reason = format!(
+                "cap: max_doublings {max_doublings} reached at N_frame {n} with d_AQM {:.2} % ≥ d_thr {:.2} % (noise_floor_not_reached)",
+                d * 100.0,
+                d_thr * 100.0
+            );
             step.decisions.push(decision(
                 "noise_test",
                 format!(
@@ -887,7 +900,8 @@ mod tests {
         }
         assert_eq!(traced.len(), 10 * 16);
         assert_eq!(tasks, 10 * 4);
-        assert_eq!(s.photons_traced(r.state.batch), 16000 * 10);
+        assert_eq!(s.photons_traced, 16000 * 10);
+        assert!(s.stop_reason.starts_with("accepted"), "{}", s.stop_reason);
         let mut frames: Vec<u32> = r.frames_done.iter().map(|f| f.0).collect();
         frames.sort();
         assert_eq!(frames, (0..10).collect::<Vec<_>>());
@@ -914,7 +928,12 @@ mod tests {
         assert_eq!(s0.doublings, 2);
         assert_eq!(s0.history.len(), 3);
         assert_eq!(s0.batches, 8);
-        assert_eq!(s0.photons_traced(r.state.batch), 8 * 500 * 3);
+        assert!(
+            s0.stop_reason.starts_with("cap: max_doublings 2"),
+            "{}",
+            s0.stop_reason
+        );
+        assert_eq!(s0.photons_traced, 8 * 500 * 3);
         let s1 = &r.state.segments[1];
         assert_eq!(s1.status, SegStatus::Accepted);
         assert_eq!(s1.batches, 2);
