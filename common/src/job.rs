@@ -400,6 +400,18 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
 ];
 
 impl JobSpec {
+    /// The AQM parameters every AQM run of this job uses: `[quality.aqm]`, with the viewing
+    /// geometry and display white of `[display]` (one description of the viewer per job; an
+    /// explicit `[quality.aqm] ppd` still wins).
+    pub fn aqm_params(&self) -> crate::aqm_params::AqmParams {
+        crate::aqm_params::AqmParams {
+            screen_width_m: self.display.screen_width_m,
+            viewing_distance_m: self.display.viewing_distance_m,
+            peak_luminance: self.display.peak_luminance,
+            ..self.quality.aqm.clone()
+        }
+    }
+
     /// Read and validate a job file.
     pub fn load(path: &Path) -> Result<JobSpec> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;

@@ -238,7 +238,7 @@ pub struct Viewing {
 impl Viewing {
     pub fn of_job(spec: &JobSpec, width: u32) -> Viewing {
         Viewing {
-            aqm: spec.quality.aqm.clone(),
+            aqm: spec.aqm_params(),
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(width),
         }

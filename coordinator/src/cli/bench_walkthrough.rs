@@ -336,7 +336,7 @@ pub struct QualityParams {
 impl QualityParams {
     pub fn of(spec: &JobSpec) -> QualityParams {
         QualityParams {
-            aqm: spec.quality.aqm.clone(),
+            aqm: spec.aqm_params(),
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(spec.size[0]),
         }

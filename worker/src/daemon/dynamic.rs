@@ -269,7 +269,7 @@ impl DynamicJobs {
                             &camera,
                             &job.ctx.settings,
                             job.ctx.frame_seed(*k),
-                            &spec.quality.aqm,
+                            &spec.aqm_params(),
                         )
                     })
                     .map_err(failed)?;

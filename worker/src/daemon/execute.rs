@@ -213,7 +213,7 @@ impl Executor {
             },
             warp: Default::default(),
             composite: Default::default(),
-            aqm: spec.quality.aqm.clone(),
+            aqm: spec.aqm_params(),
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(spec.size[0]),
             aqm_median: true,
