@@ -4,7 +4,8 @@
 //! * `segments`: one row per segment — the paper's Table 2 (`n_frame`, `fmax` = the segment's
 //!   length, `mean_window_at_k` = the mean temporal window at K in frames) plus the Figure 8b
 //!   curve (`d_aqm_curve`: d_AQM for every N_frame tried at K) and why the loop stopped
-//!   (`stop.reason`: `threshold_met`, `cap_reached`, or `running` while the job is not there yet).
+//!   (`stop.reason`: `threshold_met`, `cap_reached`, or `running` while the job is not there yet;
+//!   `stop.message`: the plan's sentence).
 //! * `photons`: traced in total and per frame.
 //! * `time`: worker time per frame from the per-stage task tallies the state keeps
 //!   (`DynamicState::stage_times`); `null` when the state has none (then `report.json`'s
@@ -18,35 +19,15 @@ use serde_json::{Value, json};
 
 use super::{DynamicState, SegStatus};
 
-/// Why a segment's doubling loop ended.
-fn stop(state: &DynamicState, s: &super::SegmentState) -> Value {
-    let last = s.history.last();
-    let d_thr_pct = state.d_thr * 100.0;
-    let n = s.batches as u64 * state.batch;
-    match (s.status, last) {
-        (SegStatus::Accepted, Some(p)) => json!({
-            "reason": "threshold_met",
-            "message": format!(
-                "d_AQM {:.2} % < d_thr {:.2} % at N_frame {} after {} doubling(s)",
-                p.d_aqm * 100.0, d_thr_pct, p.photons_per_frame, s.doublings
-            ),
-        }),
-        (SegStatus::NoiseFloorNotReached, Some(p)) => json!({
-            "reason": "cap_reached",
-            "message": format!(
-                "cap of {} doubling(s) reached at N_frame {}: d_AQM {:.2} % ≥ d_thr {:.2} % (noise_floor_not_reached)",
-                state.max_doublings, p.photons_per_frame, p.d_aqm * 100.0, d_thr_pct
-            ),
-        }),
-        (SegStatus::Testing, _) => json!({
-            "reason": "running",
-            "message": format!("noise test at N_frame {n} under way"),
-        }),
-        _ => json!({
-            "reason": "running",
-            "message": format!("tracing photons for N_frame {n}"),
-        }),
-    }
+/// Why a segment's doubling loop ended: a reason code and the plan's own sentence
+/// (`SegmentState::stop_reason`).
+fn stop(s: &super::SegmentState) -> Value {
+    let reason = match s.status {
+        SegStatus::Accepted => "threshold_met",
+        SegStatus::NoiseFloorNotReached => "cap_reached",
+        SegStatus::Tracing | SegStatus::Testing => "running",
+    };
+    json!({ "reason": reason, "message": s.stop_reason })
 }
 
 fn status_name(s: SegStatus) -> &'static str {
@@ -140,7 +121,7 @@ pub fn plan_report(state: &DynamicState) -> Value {
                 "mean_window_at_k": s.history.last().and_then(|p| p.mean_window),
                 "doublings": s.doublings,
                 "status": status_name(s.status),
-                "stop": stop(state, s),
+                "stop": stop(s),
                 "d_aqm_curve": curve,
                 "photons": photons,
             })
@@ -219,6 +200,8 @@ mod tests {
                         point(20_000, 0.05, 5.8),
                         point(40_000, 0.021, 5.9),
                     ],
+                    photons_traced: 6 * 40_000,
+                    stop_reason: "accepted: d_AQM 2.10 % < d_thr 3.00 % at N_frame 40000".into(),
                 },
                 SegmentState {
                     start: 6,
@@ -233,6 +216,8 @@ mod tests {
                         point(40_000, 0.2, 2.2),
                         point(80_000, 0.1, 2.5),
                     ],
+                    photons_traced: 4 * 80_000,
+                    stop_reason: "cap: max_doublings 3 reached at N_frame 80000".into(),
                 },
             ],
             frames_rendered: 10,
@@ -272,8 +257,10 @@ mod tests {
         assert_eq!(s0["mean_window_at_k"], 5.9);
         assert_eq!(s0["status"], "accepted");
         assert_eq!(s0["stop"]["reason"], "threshold_met");
-        let msg = s0["stop"]["message"].as_str().unwrap();
-        assert!(msg.contains("2.10 % < d_thr 3.00 %"), "{msg}");
+        assert_eq!(
+            s0["stop"]["message"],
+            "accepted: d_AQM 2.10 % < d_thr 3.00 % at N_frame 40000"
+        );
         let curve = s0["d_aqm_curve"].as_array().unwrap();
         let ns: Vec<u64> = curve
             .iter()
@@ -286,14 +273,6 @@ mod tests {
         let s1 = &segs[1];
         assert_eq!(s1["status"], "noise_floor_not_reached");
         assert_eq!(s1["stop"]["reason"], "cap_reached");
-        assert!(
-            s1["stop"]["message"]
-                .as_str()
-                .unwrap()
-                .contains("cap of 3 doubling(s) reached at N_frame 80000"),
-            "{}",
-            s1["stop"]
-        );
         assert_eq!(s1["d_aqm_curve"].as_array().unwrap().len(), 4);
         assert_eq!(r["n_max"], 80_000);
         assert_eq!(r["d_thr_pct"], 3.0);
@@ -339,6 +318,7 @@ mod tests {
         let mut s = finished();
         s.phase = Phase::Budget;
         s.segments[1].status = SegStatus::Testing;
+        s.segments[1].stop_reason.clear();
         s.stage_times.clear();
         let r = plan_report(&s);
         assert_eq!(r["segments"][1]["stop"]["reason"], "running");
