@@ -649,7 +649,7 @@ pub fn tradeoff_chart(r: &BenchResult) -> Chart {
         "worker CPU s",
     );
     chart.series.push(Series {
-        name: "temporal + AQM loop, d_thr sweep".into(),
+        name: "(b) d_thr sweep".into(),
         color: PALETTE[0],
         kind: SeriesKind::LinePoints,
         points: r.sweep.iter().map(|c| (c.mean_d_aqm, c.cpu_s)).collect(),
@@ -671,7 +671,7 @@ pub fn tradeoff_chart(r: &BenchResult) -> Chart {
         .collect();
     base.sort_by(|a, b| a.0.total_cmp(&b.0));
     chart.series.push(Series {
-        name: "(a) no temporal, photons doubling".into(),
+        name: "(a) no temporal".into(),
         color: PALETTE[2],
         kind: SeriesKind::LinePoints,
         points: base,
@@ -736,6 +736,17 @@ fn print_table(r: &BenchResult) {
         },
         r.baseline.cpu_s / r.temporal.cpu_s.max(1e-9),
     );
+    if let Some(last) = r.baseline_tries.last().filter(|_| r.baseline_reached) {
+        // Doubling brackets the baseline's equal-quality count between its last failing try
+        // and the one that passed.
+        println!(
+            "bracket: (a) fails at {:.0} photons/frame (d_AQM {:.3} %) and passes at {:.0}: the equal-d_AQM ratio lies in ({:.2}×, {ratio:.2}×]",
+            last.photons_per_frame,
+            last.mean_d_aqm,
+            r.baseline.photons_per_frame,
+            last.photons_total as f64 / r.temporal.photons_total.max(1) as f64,
+        );
+    }
     if !r.baseline_reached {
         println!(
             "note: the baseline did not reach (b)'s d_AQM below half the reference's photons; the ratio is a lower bound"
