@@ -23,7 +23,7 @@ fn bench_dynamic_json_has_every_configuration_with_finite_measures() {
             "--sweep",
             "12",
             "--ref-photons",
-            "320",
+            "160",
             "--workers",
             "1",
         ])
@@ -55,7 +55,7 @@ fn bench_dynamic_json_has_every_configuration_with_finite_measures() {
     }
     let reference = row("reference");
     assert_eq!(reference["mean_d_aqm"], 0.0, "reference against itself");
-    assert_eq!(reference["photons_total"], 3 * 320);
+    assert_eq!(reference["photons_total"], 3 * 160);
     let temporal = row("temporal");
     let baseline = row("baseline");
     assert_eq!(temporal["temporal"], true);
