@@ -211,7 +211,7 @@ impl Fft2d {
         // A C2R transform keeps the real part: the DC (and Nyquist) bins of a real signal
         // are real; drop round-off imaginaries.
         row[0].im = 0.0;
-        if self.width % 2 == 0 {
+        if self.width.is_multiple_of(2) {
             row[half - 1].im = 0.0;
         }
     }
@@ -421,6 +421,47 @@ mod tests {
         for (a, b) in want.iter().zip(&got) {
             assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{a} vs {b}");
         }
+    }
+
+    #[test]
+    fn pruned_transforms_equal_full_ones() {
+        // A filter zero in spectrum rows u ≥ 5: the pruned inverse and filter give the same
+        // bits as the full ones (skipped column FFTs would only have produced zeros).
+        let (h, w) = (48, 70);
+        let plan = Fft2d::get(h, w);
+        let img: Vec<f32> = (0..h * w).map(|i| ((i * 7 % 13) as f32).cos()).collect();
+        let gain = |i: usize| {
+            if i / h < 5 {
+                1.0 / (1.0 + (i % h) as f32)
+            } else {
+                0.0
+            }
+        };
+        let mut inp = img.clone();
+        let mut spec = plan.new_spectrum();
+        let mut tmp = plan.new_spectrum();
+        plan.forward(&mut inp, &mut spec, &mut tmp);
+        let fill = |u0: usize, block: &mut [Complex]| {
+            for (j, c) in block.iter_mut().enumerate() {
+                *c = spec[u0 * h + j] * gain(u0 * h + j);
+            }
+        };
+        let mut full = vec![0.0; h * w];
+        let mut pruned = vec![0.0; h * w];
+        plan.inverse_with(fill, &mut full, &mut tmp);
+        plan.inverse_with_limit(fill, 5, &mut pruned, &mut tmp);
+        assert!(full.iter().zip(&pruned).all(|(a, b)| a == b));
+        assert!(full.iter().any(|&v| v != 0.0));
+        let apply = |u0: usize, block: &mut [Complex]| {
+            for (j, c) in block.iter_mut().enumerate() {
+                *c *= gain(u0 * h + j);
+            }
+        };
+        let mut tmp2 = plan.new_spectrum();
+        let (mut f_full, mut f_pruned) = (img.clone(), img.clone());
+        plan.filter_real(&mut f_full, &mut tmp, &mut tmp2, plan.half, apply);
+        plan.filter_real(&mut f_pruned, &mut tmp, &mut tmp2, 5, apply);
+        assert!(f_full.iter().zip(&f_pruned).all(|(a, b)| a == b));
     }
 
     #[test]

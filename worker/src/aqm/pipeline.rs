@@ -8,12 +8,46 @@
 //! *is* `ln(1 − P_kl)`), which needs no exp/log1p per channel. FFT counts per comparison
 //! (padded size n, real FFTs):
 //! * `PerChannel`: 2 + 31·(2 inverse + 2 forward + 2 inverse masking) = 188;
-//! * `RadialOnly`: 2 + 5·(2 + 2 + 2) + 6 (baseband) + 25 = 63 — the oriented *differences*
-//!   use the linearity of the transform, `IFFT((F_a − F_b)·H)`, one inverse each;
+//! * `RadialOnly`: 2 + 5·(2 + 2 + 2) masks + 6 (masked baseband) + 30 = 68 — the oriented
+//!   *differences* use the linearity of the transform, `IFFT((F_a − F_b)·H)`, one inverse
+//!   each;
 //! * `None`: 2 + 31 = 33 (the same linearity).
 //!
-//! Channels run in a fixed order and every per-pixel loop is element-wise, so the result is
-//! bit-identical for any thread count, and symmetric in (a, b).
+//! Speed (measured with `glimpse bench aqm`, which compares against the same number of bare
+//! FFTs):
+//! * Fused row passes: the column pass of a band's inverse leaves tiles; the row pass is run
+//!   row by row ([`Fft2d::inverse_row`]) inside the pipeline's own parallel row loop, and each
+//!   real row goes straight into the per-pixel kernel (CSF, Te, |ΔCn|, psychometric
+//!   function, accumulation) while it is in cache. No band image is written and re-read;
+//!   difference channels and the last phase-uncertainty inverse transform only the crop rows.
+//! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
+//!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
+//!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
+//! * Kernels: per-row element-wise functions compiled for the baseline target and for AVX2
+//!   (picked at run time, no FMA): the rounding is the same in both, so results do not depend
+//!   on the CPU. Transcendentals use [`fastmath`] (f32, ≤ 3e-7 relative).
+//! * f32 everywhere except the means, the `Σ ln(1 − P)` accumulator and the summaries (f64):
+//!   the transforms, band images, CSF and Te maps are f32. The FFT round-off (~1e-7 relative
+//!   to the band energy) is four orders of magnitude below the spec's tightest end-to-end
+//!   tolerance (±1 % on the §6.7 thresholds), which the tests check.
+//! * Work buffers (spectra, padded maps, masks) come from a small pool keyed by size, so the
+//!   walkthrough's and the dynamic planner's repeated comparisons of one size allocate only
+//!   their outputs; workspaces above [`POOL_MAX_PIXELS`] (e.g. 1080p) are freed after use.
+//!   Peak memory at 1080p is two spectra, three padded work maps, four velocity-class maps,
+//!   five crop-size RadialOnly masks and the f64 accumulator, not the 31 band images.
+//!
+//! Channels run in a fixed order, every per-pixel loop is element-wise and every reduction
+//! is over fixed chunks added in order, so the result is bit-identical for any thread count,
+//! and symmetric in (a, b).
+//!
+//! ppd: a `ppd` parameter is used as given; otherwise the display geometry gives the
+//! *centre-pixel* ppd (AQM spec §4.5), not the average over the width that render-spec B2
+//! writes. Reason: the centre pixel subtends the largest angle, so its ppd is the lowest on
+//! the screen and maps every cy/px to the lowest cpd — the more sensitive, conservative side
+//! of the CSF for the high bands — and it is the value cvvdp reports and FLIP's small-angle
+//! formula approximates, so the §7.6 cross-checks share it. The difference is small (24"
+//! FHD at 0.6 m: 37.84 vs 40.20). Pixel flow (`flow`) converts px/frame to deg/s with the
+//! same value.
 
 use std::cell::RefCell;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -218,10 +252,8 @@ fn compare_in_pool(
     }
 
     // §3.5 amplitude nonlinearity.
-    la.par_iter_mut()
-        .for_each(|v| *v = nonlinearity::response_f32(*v));
-    lb.par_iter_mut()
-        .for_each(|v| *v = nonlinearity::response_f32(*v));
+    la.par_chunks_mut(CHUNK).for_each(response_row);
+    lb.par_chunks_mut(CHUNK).for_each(response_row);
     let (ra, rb) = (la, lb);
 
     // §3.8 common mean of R over the unpadded images (deterministic chunked sum).
@@ -235,14 +267,15 @@ fn compare_in_pool(
     let mu = 0.5 * (mean(&ra) + mean(&rb));
 
     // Retinal velocity (eye model) at the working resolution.
-    let retinal: Option<Vec<[f32; 2]>> = vel.map(|v| {
-        v.par_iter()
-            .map(|&x| flow::retinal_velocity(x, params))
-            .collect()
+    let retinal: Option<Vec<[f32; 2]>> = vel.map(|mut v| {
+        v.par_iter_mut()
+            .for_each(|x| *x = flow::retinal_velocity(*x, params));
+        v
     });
 
-    let valid: Vec<bool> = mask_owned.unwrap_or_else(|| vec![true; w * h]);
-    let valid_pixels = valid.iter().filter(|&&v| v).count();
+    let valid_pixels = mask_owned
+        .as_ref()
+        .map_or(w * h, |m| m.iter().filter(|&&v| v).count());
 
     let mut report = AqmReport {
         width: w,
@@ -273,33 +306,52 @@ fn compare_in_pool(
     let geometry = PadGeometry::new(h, w, params);
     report.padded = (geometry.hp, geometry.wp);
     let mut run = Channels::new(&geometry, &ra, &rb, retinal.as_deref(), mu, ppd, params);
+    // Padded copies live in the workspace now; free the originals before the channel loop.
+    drop((ra, rb, retinal));
     let acc = run.run();
     report.ffts = run.ffts;
     report.ffts_forward = run.ffts_forward;
     run.finish();
 
-    // §3.13–3.14 probability, JND and summaries.
-    let pj: Vec<(f32, f32)> = acc
-        .par_iter()
-        .map(|&s| {
-            let p = (-s.exp_m1()).clamp(0.0, 1.0) + 0.0;
-            let j = (-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0;
-            (p as f32, j as f32)
+    // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
+    // added in chunk order (deterministic for any thread count).
+    let valid = mask_owned.as_deref();
+    let parts: Vec<(f64, f64, usize)> = report
+        .p_map
+        .par_chunks_mut(CHUNK)
+        .zip(report.jnd_map.par_chunks_mut(CHUNK))
+        .zip(acc.par_chunks(CHUNK))
+        .enumerate()
+        .map(|(ci, ((ps, js), ss))| {
+            let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
+            for (i, ((p_out, j_out), &s)) in ps.iter_mut().zip(js.iter_mut()).zip(ss).enumerate() {
+                let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
+                let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
+                *p_out = p;
+                *j_out = j;
+                if valid.is_none_or(|v| v[ci * CHUNK + i]) {
+                    sp += p as f64;
+                    sj += j as f64;
+                    over += (p > 0.75) as usize;
+                }
+            }
+            (sp, sj, over)
         })
         .collect();
-    let mut jv: Vec<f32> = Vec::with_capacity(valid_pixels);
-    let (mut sum_p, mut sum_j, mut over) = (0f64, 0f64, 0usize);
-    for (i, &(p, j)) in pj.iter().enumerate() {
-        report.p_map[i] = p;
-        report.jnd_map[i] = j;
-        if valid[i] {
-            sum_p += p as f64;
-            sum_j += j as f64;
-            over += (p > 0.75) as usize;
-            jv.push(j);
-        }
-    }
+    let (sum_p, sum_j, over) = parts.iter().fold((0f64, 0f64, 0usize), |t, p| {
+        (t.0 + p.0, t.1 + p.1, t.2 + p.2)
+    });
     if valid_pixels > 0 {
+        let mut jv: Vec<f32> = match valid {
+            None => report.jnd_map.clone(),
+            Some(v) => report
+                .jnd_map
+                .iter()
+                .zip(v)
+                .filter(|(_, ok)| **ok)
+                .map(|(&j, _)| j)
+                .collect(),
+        };
         report.mean_p = sum_p / valid_pixels as f64;
         report.mean_jnd = sum_j / valid_pixels as f64;
         report.pct_over_1jnd = 100.0 * over as f64 / valid_pixels as f64;
@@ -441,6 +493,15 @@ impl Sens<'_> {
                     *o = fastmath::exp(ln_scale + hh - alpha * vv) * mult;
                 }
             }
+        }
+    }
+}
+
+kernel! {
+    /// The amplitude nonlinearity in place.
+    fn response_row(l: &mut [f32]) {
+        for v in l.iter_mut() {
+            *v = nonlinearity::response_f32(*v);
         }
     }
 }
@@ -984,13 +1045,17 @@ impl<'p> Channels<'p> {
             });
     }
 
-    /// Phase-uncertainty low-pass of buf_a (crop rows only are valid afterwards).
-    fn smooth_a(&mut self, k: usize) {
-        let (g, plan) = (self.g, &*self.plan);
+    /// Forward transform of the Te map of `which`, phase-uncertainty low-pass of band k and
+    /// the inverse column pass, leaving the tiles in `tmp`; returns the filter (its limit).
+    fn lowpass_columns(&mut self, which: Out, k: usize) -> usize {
         let f = Filt::lowpass(&self.bank, k);
-        let (inv_n, hp, wp) = (self.inv_n, g.hp, g.wp);
-        plan.filter_columns(
-            &mut self.ws.buf_a,
+        let (inv_n, hp) = (self.inv_n, self.g.hp);
+        let te = match which {
+            Out::A => &mut self.ws.buf_a,
+            Out::B => &mut self.ws.buf_b,
+        };
+        self.plan.filter_columns(
+            te,
             &mut self.ws.spec,
             &mut self.ws.tmp,
             f.limit,
@@ -998,12 +1063,19 @@ impl<'p> Channels<'p> {
         );
         self.ffts += 2;
         self.ffts_forward += 1;
+        f.limit
+    }
+
+    /// Phase-uncertainty low-pass of buf_a (crop rows only are valid afterwards).
+    fn smooth_a(&mut self, k: usize) {
+        let limit = self.lowpass_columns(Out::A, k);
+        let (g, plan, wp) = (self.g, &*self.plan, self.g.wp);
         let tiles = &self.ws.tmp;
         self.ws.buf_a[g.oy * wp..(g.oy + g.h) * wp]
             .par_chunks_mut(wp)
             .enumerate()
             .with_min_len(MIN_ROWS)
-            .for_each(|(y, row)| plan.inverse_row(tiles, f.limit, g.oy + y, row));
+            .for_each(|(y, row)| plan.inverse_row(tiles, limit, g.oy + y, row));
     }
 
     /// The last step of a masked band: Te_b (phase-uncertainty filtered when on) row by row
@@ -1015,22 +1087,14 @@ impl<'p> Channels<'p> {
         out: &mut [T],
         op: impl Fn(usize, &[f32], &[f32], &[f32], &mut [f32], &mut [T]) + Sync,
     ) {
-        let (g, plan) = (self.g, &*self.plan);
-        let (wp, hp, w, ox, oy) = (g.wp, g.hp, g.w, g.ox, g.oy);
         let pu = self.params.phase_uncertainty;
-        let f = Filt::lowpass(&self.bank, k);
-        if pu {
-            let inv_n = self.inv_n;
-            plan.filter_columns(
-                &mut self.ws.buf_b,
-                &mut self.ws.spec,
-                &mut self.ws.tmp,
-                f.limit,
-                |u0, blk| scale_block(blk, u0 * hp, f, inv_n),
-            );
-            self.ffts += 2;
-            self.ffts_forward += 1;
-        }
+        let limit = if pu {
+            self.lowpass_columns(Out::B, k)
+        } else {
+            0
+        };
+        let (g, plan) = (self.g, &*self.plan);
+        let (wp, w, ox, oy) = (g.wp, g.w, g.ox, g.oy);
         let (tiles, ta, tb, band) = (&self.ws.tmp, &self.ws.buf_a, &self.ws.buf_b, &self.ws.band);
         out.par_chunks_mut(w)
             .enumerate()
@@ -1040,7 +1104,7 @@ impl<'p> Channels<'p> {
                 let c = r * wp + ox..r * wp + ox + w;
                 with_rows(wp, |row, work, _| {
                     let tb_row = if pu {
-                        plan.inverse_row(tiles, f.limit, r, row);
+                        plan.inverse_row(tiles, limit, r, row);
                         &row[ox..ox + w]
                     } else {
                         &tb[c.clone()]
@@ -1177,6 +1241,88 @@ impl<'p> Channels<'p> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    use glimpse_common::aqm_params::DisplayModel;
+
+    fn pair(w: usize, h: usize, seed: u32) -> (Vec<f32>, Vec<f32>, VelocityMap) {
+        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            s as f32 / u32::MAX as f32 - 0.5
+        };
+        let a: Vec<f32> = (0..w * h)
+            .map(|i| {
+                50.0 * (1.0 + 0.3 * ((i % w) as f32 * 0.4).sin() * ((i / w) as f32 * 0.23).cos())
+            })
+            .collect();
+        let b: Vec<f32> = a.iter().map(|&x| x * (1.0 + 0.15 * rnd())).collect();
+        let mut v = VelocityMap::zeros(w, h);
+        for (i, d) in v.data.iter_mut().enumerate() {
+            *d = [3.0 + 0.05 * (i % w) as f32, -1.0 + 0.03 * (i / w) as f32];
+        }
+        (a, b, v)
+    }
+
+    fn run(a: &[f32], b: &[f32], v: &VelocityMap, masking: Masking) -> AqmReport {
+        let (w, h) = (v.width, v.height);
+        let p = AqmParams {
+            ppd: Some(30.0),
+            display: DisplayModel::Absolute,
+            masking,
+            ..AqmParams::default()
+        };
+        compare(
+            &ImageRef::luminance(w, h, a),
+            &ImageRef::luminance(w, h, b),
+            Some(v),
+            None,
+            &p,
+        )
+        .unwrap()
+    }
+
+    fn same(x: &AqmReport, y: &AqmReport) -> bool {
+        x.p_map
+            .iter()
+            .zip(&y.p_map)
+            .all(|(a, b)| a.to_bits() == b.to_bits())
+            && x.mean_jnd.to_bits() == y.mean_jnd.to_bits()
+            && x.p95_jnd.to_bits() == y.p95_jnd.to_bits()
+    }
+
+    const MODES: [Masking; 3] = [Masking::PerChannel, Masking::RadialOnly, Masking::None];
+
+    #[test]
+    fn every_mode_is_deterministic_across_thread_counts_and_symmetric() {
+        let (a, b, v) = pair(83, 70, 3);
+        for m in MODES {
+            let many = run(&a, &b, &v, m);
+            assert!(many.mean_p > 0.01, "{m:?}: {}", many.mean_p);
+            let one = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap()
+                .install(|| run(&a, &b, &v, m));
+            assert!(same(&many, &one), "{m:?}: thread count changed the result");
+            assert!(same(&many, &run(&b, &a, &v, m)), "{m:?}: not symmetric");
+        }
+    }
+
+    #[test]
+    fn pooled_workspaces_carry_no_state_between_comparisons() {
+        let (a, b, v) = pair(90, 66, 5);
+        let (c, d, _) = pair(90, 66, 11);
+        let still = VelocityMap::zeros(90, 66);
+        for m in MODES {
+            let first = run(&a, &b, &v, m);
+            // Same size, other content and a uniform velocity (no class maps), then again.
+            let other = run(&c, &d, &still, m);
+            assert!(!same(&first, &other));
+            assert!(same(&first, &run(&a, &b, &v, m)), "{m:?}");
+        }
+    }
 
     #[test]
     fn padding_geometry() {
