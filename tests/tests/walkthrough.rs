@@ -175,12 +175,13 @@ async fn killing_a_worker_mid_job_gives_the_same_frames() {
 async fn a_teleporting_camera_finishes_with_complete_frames() {
     let tmp = tempfile::tempdir().unwrap();
     let job_dir = tmp.path().join("job");
-    // Frames are at t = f/9 s; the camera jumps to the other side of the room between frames
-    // 4 (t = 0.444) and 5 (t = 0.556).
+    // Frames are at t = f/9 s; between frames 4 (t = 0.444) and 5 (t = 0.556) the camera jumps
+    // 1.3 m into the room and turns to the block (still in front of the open side, so the
+    // spline's overshoot stays in the room).
     let keys = "[\n  { t = 0.0, from = [0.0, 1.0, 3.2], at = [0.0, 0.9, 0.0], fov_deg = 55 },\n  \
                 { t = 0.45, from = [0.05, 1.0, 3.2], at = [0.0, 0.9, 0.0], fov_deg = 55 },\n  \
-                { t = 0.55, from = [0.7, 1.6, 0.8], at = [-0.6, 0.4, -0.5], fov_deg = 55 },\n  \
-                { t = 1.0, from = [0.75, 1.6, 0.8], at = [-0.6, 0.4, -0.5], fov_deg = 55 },\n]";
+                { t = 0.55, from = [0.4, 1.3, 1.9], at = [-0.3, 0.4, -0.3], fov_deg = 55 },\n  \
+                { t = 1.0, from = [0.45, 1.3, 1.9], at = [-0.3, 0.4, -0.3], fov_deg = 55 },\n]";
     let walk = job("walkthrough", keys);
     write_box_job(&job_dir, &walk);
     let (_, frames) = render_with(&tmp.path().join("walk"), &job_dir, &walk, 1).await;
