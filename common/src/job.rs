@@ -19,7 +19,7 @@
 //! preset = "balanced"               # draft | balanced | final
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
-//! [photons]                         # photon tracing (fields come with the photon issue)
+//! [photons]                         # dynamic mode: glimpse_common::photon_settings::PhotonSettings
 //! ```
 //!
 //! Only `scene` and `frames` are required (and `[camera]` when the scene has no camera: that
@@ -119,14 +119,15 @@ impl Default for DisplaySpec {
 }
 
 impl DisplaySpec {
-    /// Pixels per degree of visual angle for an image `width_px` wide:
-    /// `W_px / (2·atan(W_m / (2·D_m)) · 180/π)`.
+    /// Pixels per degree of visual angle at the screen centre for an image `width_px` wide
+    /// (AQM spec §4.5; the lowest ppd on the screen, so the conservative choice — the AQM's own
+    /// display model uses the same, see `worker::aqm::pipeline`).
     pub fn pixels_per_degree(&self, width_px: u32) -> f64 {
-        let angle_deg = 2.0
-            * (self.screen_width_m / (2.0 * self.viewing_distance_m))
-                .atan()
-                .to_degrees();
-        width_px as f64 / angle_deg
+        crate::aqm_params::ppd_centre(
+            width_px as f64,
+            self.screen_width_m,
+            self.viewing_distance_m,
+        )
     }
 }
 
@@ -286,11 +287,10 @@ impl QualitySpec {
     }
 }
 
-/// `[photons]`: photon tracing settings. Empty for now; the photon issue adds its fields
-/// (with defaults) here.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PhotonSpec {}
+/// `[photons]`: the dynamic mode's photon settings, exactly
+/// [`crate::photon_settings::PhotonSettings`] (its fields, defaults and ranges);
+/// [`JobSpec::photon_settings`] is the one place a job's settings are resolved.
+pub type PhotonSpec = crate::photon_settings::PhotonSettings;
 
 /// A validated job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -394,8 +394,8 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
     },
     UnusedFieldRule {
         field: "photons",
-        unused: |job, _| job.mode == Mode::Full,
-        why: "mode \"full\" does not trace photons",
+        unused: |job, _| job.mode != Mode::Dynamic,
+        why: "only mode \"dynamic\" traces photons",
     },
 ];
 
@@ -492,6 +492,10 @@ impl JobSpec {
             }
         }
         self.quality.validate()?;
+        if let Some(p) = &self.photons {
+            p.validate()
+                .map_err(|e| Error::invalid(&e.field, e.message))?;
+        }
         let r = &self.render;
         if r.spp == 0 || r.spp > 65_536 {
             return invalid("render.spp", format!("must be in 1..=65536, got {}", r.spp));
@@ -540,6 +544,11 @@ impl JobSpec {
             .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// The dynamic mode's photon settings: `[photons]` with every field not written defaulted.
+    pub fn photon_settings(&self) -> crate::photon_settings::PhotonSettings {
+        self.photons.clone().unwrap_or_default()
     }
 
     /// How to load this job's scene.

@@ -87,12 +87,12 @@ pub trait Plan: Send + Sync {
     }
 }
 
-/// The plan for a job's mode. Modes whose plans are not built yet run `full`.
+/// The plan for a job's mode (`full` for "full").
 pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
     match mode {
         "noop" => Arc::new(NoopPlan),
         "walkthrough" => Arc::new(WalkthroughPlan),
-        // The dynamic plan's tasks are not dispatched by workers yet: dynamic jobs run `full`.
+        "dynamic" => Arc::new(DynamicPlan),
         _ => Arc::new(FullPlan),
     }
 }
