@@ -20,6 +20,9 @@
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
 //! [photons]                         # dynamic mode: glimpse_common::photon_settings::PhotonSettings
+//! [[motion]]                        # dynamic mode: move a named object by keys
+//! object = "ball"                   # glimpse_common::animation::KeyedMotion
+//! keys = [ { t = 0.0 }, { t = 2.0, translation = [1, 0, 0], rotation_deg = [0, 90, 0] } ]
 //! ```
 //!
 //! Only `scene` and `frames` are required (and `[camera]` when the scene has no camera: that
@@ -324,6 +327,10 @@ pub struct JobSpec {
     pub render: RenderSettings,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub photons: Option<PhotonSpec>,
+    /// `[[motion]]`: objects moved by keys in the job file (dynamic mode), on top of the
+    /// scene's own glTF animation.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub motion: Vec<crate::animation::KeyedMotion>,
 
     /// The job file this came from (for messages).
     #[serde(skip)]
@@ -391,6 +398,11 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
         unused: |job, _| job.mode == Mode::Full,
         why: "mode \"full\" never runs the perceptual metric, which is what the display \
               conditions are for",
+    },
+    UnusedFieldRule {
+        field: "motion",
+        unused: |job, _| job.mode != Mode::Dynamic,
+        why: "only mode \"dynamic\" moves objects (walkthroughs are of static scenes)",
     },
     UnusedFieldRule {
         field: "photons",
@@ -564,6 +576,20 @@ impl JobSpec {
     }
 
     /// How to load this job's scene.
+    /// The scene with everything that moves it: its own (glTF) animation and the job's
+    /// `[[motion]]` keys. Dynamic mode loads scenes this way on the coordinator and on workers,
+    /// so both see the same poses.
+    pub fn load_animated_scene(&self) -> Result<(Scene, crate::animation::SceneAnimation)> {
+        let (scene, mut animation) =
+            crate::animation::load_animated(&self.scene, &self.load_options())?;
+        for (i, motion) in self.motion.iter().enumerate() {
+            animation
+                .add_keyed_motion(&scene, motion)
+                .map_err(|e| Error::invalid(format!("motion[{i}]"), e.to_string()))?;
+        }
+        Ok((scene, animation))
+    }
+
     pub fn load_options(&self) -> LoadOptions {
         LoadOptions {
             default_light: self.default_light,

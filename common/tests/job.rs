@@ -582,3 +582,58 @@ fn photon_fields_parse_and_errors_name_field_and_line() {
     let back = JobSpec::from_canonical_json(&job.canonical_json()).unwrap();
     assert_eq!(back.photon_settings().max_doublings, 2);
 }
+
+/// `[[motion]]`: job-file keys move a named object of the scene in dynamic mode; a wrong object
+/// name or key is an error naming the field; other modes warn that it is ignored.
+#[test]
+fn job_file_motion_moves_the_named_object() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene_path = glimpse_common::example::write_room(dir.path()).unwrap();
+    let job = |mode: &str, object: &str| {
+        format!(
+            "scene = {:?}\nmode = \"{mode}\"\nframes = 3\nfps = 1\n\
+             [[motion]]\nobject = \"{object}\"\n\
+             keys = [ {{ t = 0.0 }}, {{ t = 2.0, translation = [1.0, 0.0, 0.0] }} ]\n",
+            scene_path.display().to_string()
+        )
+    };
+    let job_path = dir.path().join("job.toml");
+    let spec = JobSpec::parse(&job("dynamic", "box_diffuse"), &job_path).unwrap();
+    assert_eq!(spec.motion.len(), 1);
+    let (scene, animation) = spec.load_animated_scene().unwrap();
+    assert!(!animation.is_static());
+    let moved = animation.pose_scene(&scene, 1.0);
+    let index = scene
+        .meshes
+        .iter()
+        .position(|m| m.name == "box_diffuse")
+        .unwrap();
+    let (rest, posed) = (&scene.meshes[index], &moved.meshes[index]);
+    for (a, b) in rest.positions.iter().zip(&posed.positions) {
+        assert!(
+            (b.x - a.x - 0.5).abs() < 1e-4 && (b.y - a.y).abs() < 1e-5,
+            "{a} → {b}"
+        );
+    }
+    let floor = scene.meshes.iter().position(|m| m.name == "floor").unwrap();
+    assert_eq!(scene.meshes[floor].positions, moved.meshes[floor].positions);
+    assert!(spec.warnings_for_scene(&scene).is_empty());
+
+    let wrong = JobSpec::parse(&job("dynamic", "no_such_object"), &job_path).unwrap();
+    let err = wrong.load_animated_scene().unwrap_err().to_string();
+    assert!(
+        err.contains("motion[0]") && err.contains("no_such_object"),
+        "{err}"
+    );
+    let typo = job("dynamic", "box_diffuse").replace("translation", "translate");
+    assert!(matches!(
+        JobSpec::parse(&typo, &job_path),
+        Err(Error::JobField { ref field, .. }) if field.starts_with("motion")
+    ));
+    let walk = JobSpec::parse(&job("walkthrough", "box_diffuse"), &job_path).unwrap();
+    let warnings = walk.warnings_for_scene(&scene);
+    assert!(
+        warnings.iter().any(|w| w.contains("`motion` is ignored")),
+        "{warnings:?}"
+    );
+}

@@ -156,12 +156,10 @@ pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> 
         return Ok(summary);
     }
     let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
-    // Dynamic jobs load the scene's animation too (its digest then covers it; moved objects
-    // must be rigid), exactly as the workers do.
+    // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
+    // covers its animation; moved objects must be rigid), exactly as the workers do.
     let scene = if spec.mode == glimpse_common::job::Mode::Dynamic {
-        glimpse_common::animation::load_animated(&spec.scene, &spec.load_options())
-            .map_err(from_common)?
-            .0
+        spec.load_animated_scene().map_err(from_common)?.0
     } else {
         glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?
     };

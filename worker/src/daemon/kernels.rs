@@ -109,12 +109,13 @@ pub fn load_scene(path: &Path, options: &LoadOptions) -> Result<Scene, KernelErr
     glimpse_common::scene::load(path, options).map_err(|e| common_error(e, false))
 }
 
-/// The scene with its animation (dynamic mode; `glimpse_common::animation::load_animated`).
+/// The job's scene with its animation and `[[motion]]` keys (dynamic mode;
+/// `JobSpec::load_animated_scene`).
 pub fn load_animated_scene(
-    path: &Path,
-    options: &LoadOptions,
+    spec: &glimpse_common::job::JobSpec,
 ) -> Result<(Scene, glimpse_common::animation::SceneAnimation), KernelError> {
-    glimpse_common::animation::load_animated(path, options).map_err(|e| common_error(e, false))
+    spec.load_animated_scene()
+        .map_err(|e| common_error(e, false))
 }
 
 /// A scene with its acceleration structure built, ready to trace.
