@@ -41,7 +41,7 @@ pub struct DynamicJob {
 impl DynamicJob {
     fn load(task: &pb::Task) -> Result<DynamicJob, KernelError> {
         let ctx = JobContext::parse(&task.job_toml, Path::new(&task.base_dir))?;
-        let (scene, animation) = load_animated_scene(&ctx.spec())?;
+        let (scene, animation) = load_animated_scene(ctx.spec())?;
         let photons = ctx.spec().photon_settings();
         let mesh = LightingMesh::build(
             &scene,
