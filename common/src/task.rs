@@ -49,6 +49,16 @@ pub enum TaskParams {
         specular_objects: Vec<u32>,
         output_key: String,
     },
+    /// Ray trace walkthrough keyframe `frame` whole: the frame under `output_key` (the same
+    /// content as a `RayTrace` of it) and its view-independent part (emission + diffuse
+    /// light at the first hit, same depth and ids) under `view_independent_key`
+    /// ([`view_independent_key`]), which in-betweens warp under the view-dependent part they
+    /// trace on selected specular objects.
+    TraceKeyframe {
+        frame: u32,
+        output_key: String,
+        view_independent_key: String,
+    },
     /// Motion-compensated spatiotemporal antialiasing (B8) of `frame` (cache key `key`) with
     /// its finished neighbours `neighbour_keys` = frames `first_frame ..` in order (the frame
     /// itself included); the filtered frame goes to `output_key`.
@@ -61,6 +71,14 @@ pub enum TaskParams {
     },
     /// A dynamic-mode task (photon batch, segmentation, noise test, frame render).
     Dynamic(crate::task_dynamic::DynamicTask),
+}
+
+/// The cache key of the view-independent part of the walkthrough keyframe stored under
+/// `keyframe_key` (written by [`TaskParams::TraceKeyframe`], read by in-between assembly).
+pub fn view_independent_key(keyframe_key: &str) -> String {
+    crate::cache::CacheKey::derive("walk-view-independent", &[keyframe_key.as_bytes()])
+        .as_str()
+        .to_string()
 }
 
 /// Names of the [`TaskOutcome::measures`] the walkthrough tasks report.
@@ -77,6 +95,9 @@ pub mod walk_measures {
     pub const VALIDATION_PX: &str = "validation_px";
     /// Pixels taken from the warps.
     pub const IBR_PX: &str = "ibr_px";
+    /// Of the specular pixels, those traced for their view-dependent part only (on top of the
+    /// warped view-independent part).
+    pub const VIEW_DEPENDENT_PX: &str = "view_dependent_px";
     /// Pixels of the frame.
     pub const TOTAL_PX: &str = "total_px";
     /// 1 if the specular test ran (the middle frame shows a specular material), else 0.

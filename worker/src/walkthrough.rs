@@ -7,8 +7,11 @@
 //!   identically, the AQM on the two predictions with the middle frame's pixel flow, masks in
 //!   the paper's order (a) slow flow → (b) specular objects (decided here, once per segment) →
 //!   (c) holes, and the global measure that decides a split.
+//! * [`trace_keyframe`] — a keyframe and its view-independent part (split radiance).
 //! * [`assemble_inbetween_frame`] — the final in-between: both keyframes warped and composited,
-//!   exactly the union of the masks ray traced with `render_masked`, composited in.
+//!   exactly the union of the masks ray traced with `render_masked`, composited in; selected
+//!   specular pixels get the warped view-independent part plus their traced view-dependent
+//!   part.
 //! * [`antialias_frame`] — motion-compensated filtering of a finished frame with its neighbours.
 
 use std::collections::BTreeMap;
@@ -100,8 +103,34 @@ impl SegmentEvaluation {
     }
 }
 
-/// Per-reason pixel counts of one assembled frame (Table 1).
-pub type FrameStats = ReasonCounts;
+/// What one assembled in-between traced.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FrameStats {
+    /// Per-reason pixel counts (Table 1).
+    pub counts: ReasonCounts,
+    /// Of `counts.specular`, the pixels traced for their view-dependent part only.
+    pub view_dependent: u64,
+}
+
+impl FrameStats {
+    /// Pixels ray traced (in full or their view-dependent part).
+    pub fn ray_traced(&self) -> u64 {
+        self.counts.ray_traced()
+    }
+}
+
+/// Ray trace keyframe `camera` whole: the frame (bit-identical to [`Renderer::render`], so it
+/// is the `full` plan's frame) and its view-independent part ([`Renderer::render_split`]).
+pub fn trace_keyframe(
+    renderer: &Renderer,
+    camera: &Camera,
+    settings: &RenderSettings,
+    seed: u64,
+) -> Result<(Frame, Frame), String> {
+    renderer
+        .render_split(camera, settings, seed)
+        .map_err(|e| format!("keyframe ray trace: {e}"))
+}
 
 /// The frame's pixel flow, deg/s (B2), from its item-buffer depth.
 fn velocity(item: &Frame, cams: &Neighbours<'_>, p: &WalkParams) -> VelocityMap {
@@ -221,6 +250,13 @@ fn object_mask(item: &Frame, ids: &[u32]) -> PixelMask {
 /// buffer, the union of masks (a) slow flow, (b) the segment's `specular_objects`, (c) holes
 /// and validation failures ray traced with `render_masked` (`settings`, `seed` = the frame's
 /// seed, as for a full render, so traced pixels match it bit for bit) and composited in.
+///
+/// With the keyframes' `view_independent` parts ([`trace_keyframe`]), the pixels of mask (b)
+/// that both warps cover and the item buffer confirms are split: their view-independent part
+/// (emission, diffuse light — what warping moves correctly) is warped and composited like the
+/// frame, and only the view-dependent part (glossy lobe, mirror, glass) is ray traced on top
+/// ([`Renderer::render_masked_view_dependent`], same pixel seeds, a fraction of the shadow
+/// rays). Without them, mask (b) is traced in full.
 #[allow(clippy::too_many_arguments)]
 pub fn assemble_inbetween_frame(
     renderer: &Renderer,
@@ -228,6 +264,7 @@ pub fn assemble_inbetween_frame(
     seed: u64,
     k0: &Frame,
     k1: &Frame,
+    view_independent: Option<(&Frame, &Frame)>,
     j: u32,
     n: u32,
     cams: Neighbours<'_>,
@@ -238,11 +275,17 @@ pub fn assemble_inbetween_frame(
     let (w, h) = (camera.width, camera.height);
     if same_camera(&k0.camera, camera) && same_camera(&k1.camera, camera) {
         // Static camera: the frame is the keyframe (B3.6 identity shortcut).
-        let stats = ReasonCounts {
+        let counts = ReasonCounts {
             ibr: k0.pixel_count() as u64,
             ..ReasonCounts::default()
         };
-        return Ok((k0.clone(), stats));
+        return Ok((
+            k0.clone(),
+            FrameStats {
+                counts,
+                view_dependent: 0,
+            },
+        ));
     }
     let item = renderer
         .item_buffer(camera)
@@ -267,24 +310,75 @@ pub fn assemble_inbetween_frame(
     ids.sort_unstable();
     let spec = object_mask(&item, &ids);
     let built = InbetweenMasks::build(&slow, &spec, &comp.holes, &comp.validation);
+    // The view-independent composite (same geometry as the frame's, so the same surfaces and
+    // weights) and the specular pixels it covers.
+    let split = view_independent.map(|(v0, v1)| {
+        let vi = predict_inbetween(
+            v0,
+            v1,
+            camera,
+            j,
+            n,
+            Some(&item),
+            &params.warp,
+            &params.composite,
+        );
+        let mut view_dependent = PixelMask::empty(w, h);
+        for i in built.specular.indices() {
+            let covered = |c: &crate::warp::Composited| !c.holes.get(i) && !c.validation.get(i);
+            if covered(&comp) && covered(&vi) {
+                view_dependent.set(i, true);
+            }
+        }
+        (vi, view_dependent)
+    });
+    let mut in_full = built.ray_trace.clone();
+    if let Some((_, vd)) = &split {
+        for i in vd.indices() {
+            in_full.set(i, false);
+        }
+    }
     let mut traced = comp.to_frame();
     renderer
-        .render_masked(camera, settings, seed, &built.ray_trace, &mut traced)
+        .render_masked(camera, settings, seed, &in_full, &mut traced)
         .map_err(|e| format!("masked ray trace: {e}"))?;
+    let mut view_dependent = 0;
+    if let Some((vi, vd)) = &split {
+        let mut part = comp.to_frame();
+        renderer
+            .render_masked_view_dependent(camera, settings, seed, vd, &mut part)
+            .map_err(|e| format!("view-dependent ray trace: {e}"))?;
+        for i in vd.indices() {
+            let (a, b) = (vi.radiance[i], part.radiance[i]);
+            traced.radiance[i] = [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
+            traced.depth[i] = part.depth[i];
+            traced.object_id[i] = part.object_id[i];
+            traced.material_class[i] = part.material_class[i];
+        }
+        view_dependent = vd.count() as u64;
+    }
     let frame = crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
         .map_err(|e| e.to_string())?;
-    Ok((frame, built.counts))
+    Ok((
+        frame,
+        FrameStats {
+            counts: built.counts,
+            view_dependent,
+        },
+    ))
 }
 
 /// The `TaskOutcome::measures` of an assembled in-between.
 pub fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
+    let c = &stats.counts;
     [
-        (m::SLOW_PX, stats.slow),
-        (m::SPECULAR_PX, stats.specular),
-        (m::HOLES_PX, stats.holes),
-        (m::VALIDATION_PX, stats.validation),
-        (m::IBR_PX, stats.ibr),
-        (m::TOTAL_PX, stats.total()),
+        (m::SLOW_PX, c.slow),
+        (m::SPECULAR_PX, c.specular),
+        (m::VIEW_DEPENDENT_PX, stats.view_dependent),
+        (m::HOLES_PX, c.holes),
+        (m::VALIDATION_PX, c.validation),
+        (m::IBR_PX, c.ibr),
+        (m::TOTAL_PX, c.total()),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v as f64))

@@ -3,8 +3,9 @@
 //!
 //! 1. The frames are cut into initial segments of `initial_segment` = N+1 frames (keyframes
 //!    included; the last segment may be shorter).
-//! 2. Every keyframe is ray traced once (a [`TaskParams::RayTrace`] of the whole frame under the
-//!    same content key as the `full` plan's frame), even when two segments share it.
+//! 2. Every keyframe is ray traced once (a [`TaskParams::TraceKeyframe`] of the whole frame
+//!    under the same content key as the `full` plan's frame, plus its view-independent part),
+//!    even when two segments share it.
 //! 3. When both keyframes of a segment are done, one [`TaskParams::EvaluateSegment`] task warps
 //!    them to the middle frame ⌊(k0+k1)/2⌋ and reports the AQM global measure `d_global`.
 //! 4. `d_global > split_threshold_pct`: split at the middle frame (which becomes a keyframe) and
@@ -27,7 +28,7 @@ use std::path::Path;
 
 use glimpse_common::cache::{CacheKey, camera_bytes};
 use glimpse_common::job::JobSpec;
-use glimpse_common::task::{TaskOutcome, TaskParams, walk_measures};
+use glimpse_common::task::{TaskOutcome, TaskParams, view_independent_key, walk_measures};
 use serde::{Deserialize, Serialize};
 
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep, frame_in_cache};
@@ -271,21 +272,22 @@ impl WalkState {
         slot.trace_requested = true;
         slot.is_key = true;
         let key = slot.full_key.clone();
-        if cached(&key) {
+        let vi_key = view_independent_key(&key);
+        // In-betweens warp the keyframe's view-independent part too: reuse needs both.
+        if cached(&key) && cached(&vi_key) {
             slot.assembled = Some(key);
             return;
         }
         step.new_tasks.push(NewTask {
             kind: TaskKind::RayTrace,
             stage: "keyframes".into(),
-            params: TaskParams::RayTrace {
+            params: TaskParams::TraceKeyframe {
                 frame: k,
-                mask_key: None,
-                base_key: None,
                 output_key: key.clone(),
+                view_independent_key: vi_key.clone(),
             },
             input_keys: Vec::new(),
-            output_keys: vec![key],
+            output_keys: vec![key, vi_key],
             priority_offset: 20,
         });
     }
@@ -440,6 +442,9 @@ impl WalkState {
         match params {
             TaskParams::RayTrace {
                 frame, output_key, ..
+            }
+            | TaskParams::TraceKeyframe {
+                frame, output_key, ..
             } => {
                 if let Some(slot) = self.frames.get_mut(*frame as usize) {
                     slot.assembled = Some(output_key.clone());
@@ -587,7 +592,12 @@ impl WalkState {
                     specular_objects: seg.specular_objects.clone(),
                     output_key: output_key.clone(),
                 },
-                input_keys: vec![a.clone(), b.clone()],
+                input_keys: vec![
+                    a.clone(),
+                    b.clone(),
+                    view_independent_key(&a),
+                    view_independent_key(&b),
+                ],
                 output_keys: vec![output_key],
                 priority_offset: 5,
             });

@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use glimpse_common::frame::{Frame, PixelMask};
-use glimpse_common::task::{TaskOutcome, TaskParams};
+use glimpse_common::task::{TaskOutcome, TaskParams, view_independent_key};
 use glimpse_proto::pb;
 
 use super::kernels::{Cache, JobContext, KernelError, Tracer, load_scene};
@@ -183,6 +183,7 @@ impl Executor {
                 cancel,
             ),
             walk @ (TaskParams::EvaluateSegment { .. }
+            | TaskParams::TraceKeyframe { .. }
             | TaskParams::AssembleInbetween { .. }
             | TaskParams::Antialias { .. }) => self.walkthrough_task(task, walk, cancel),
         }
@@ -233,6 +234,51 @@ impl Executor {
             return Err(RunError::Cancelled);
         }
         match params {
+            TaskParams::TraceKeyframe {
+                frame,
+                output_key,
+                view_independent_key,
+            } => {
+                let outputs = vec![output_key.clone(), view_independent_key.clone()];
+                if cache.contains(&output_key) && cache.contains(&view_independent_key) {
+                    return Ok(TaskOutcome {
+                        outputs,
+                        measures: [("reused_cached_output".to_string(), 1.0)]
+                            .into_iter()
+                            .collect(),
+                        ..Default::default()
+                    });
+                }
+                let cam = camera(frame)?;
+                let (full, view_independent) = self
+                    .pool
+                    .install(|| {
+                        walk::trace_keyframe(
+                            job.tracer.renderer(),
+                            &cam,
+                            &job.ctx.settings,
+                            job.ctx.frame_seed(frame),
+                        )
+                    })
+                    .map_err(kernel)?;
+                if cancel.load(Ordering::Relaxed) {
+                    return Err(RunError::Cancelled);
+                }
+                // The part first: a keyframe visible in the cache always has it.
+                for (key, f) in [
+                    (&view_independent_key, &view_independent),
+                    (&output_key, &full),
+                ] {
+                    if !cache.contains(key) {
+                        cache.put_frame(key, f)?;
+                    }
+                }
+                Ok(TaskOutcome {
+                    outputs,
+                    pixels_traced: full.pixel_count() as u64,
+                    ..Default::default()
+                })
+            }
             TaskParams::EvaluateSegment {
                 mid,
                 key_k0,
@@ -283,6 +329,10 @@ impl Executor {
                     });
                 }
                 let (f0, f1) = (cache.get_frame(&key_k0)?, cache.get_frame(&key_k1)?);
+                let vi = (
+                    cache.get_frame(&view_independent_key(&key_k0))?,
+                    cache.get_frame(&view_independent_key(&key_k1))?,
+                );
                 let (cam, prev, next) = (
                     camera(frame)?,
                     neighbour(frame as i64 - 1)?,
@@ -302,6 +352,7 @@ impl Executor {
                             job.ctx.frame_seed(frame),
                             &f0,
                             &f1,
+                            Some((&vi.0, &vi.1)),
                             frame - k0,
                             k1 - k0,
                             cams,

@@ -77,6 +77,28 @@ impl RayCounts {
     }
 }
 
+/// Which lobes a camera ray's first hit contributes (render-spec B7, split radiance).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Lobes {
+    /// Everything: the radiance of a normal render.
+    #[default]
+    All,
+    /// Only the view-dependent part at the first hit: glossy lobe (direct and traced), mirror
+    /// and dielectric paths. Emission, diffuse direct light and indirect diffuse at the first
+    /// hit — the view-independent part, which 3D warping moves correctly — are left out, and a
+    /// shadow ray is traced only where the glossy lobe carries more than
+    /// [`VIEW_DEPENDENT_SHADOW_SHARE`] of the light sample's contribution. Deeper hits are
+    /// shaded in full.
+    ViewDependent,
+}
+
+/// In [`Lobes::ViewDependent`] tracing, a light sample whose glossy contribution is at most
+/// this share of its whole (diffuse + glossy) contribution gets no shadow ray and counts 0.
+/// The GGX lobe of a polished floor (α ≈ 0.03) is below 1e-5 of its peak 30° away from the
+/// mirror direction, so this skips most shadow rays of the first hit; what it drops is at most
+/// 0.1 % of that sample's light, far below a visible difference.
+pub const VIEW_DEPENDENT_SHADOW_SHARE: f32 = 1e-3;
+
 /// Per-pixel mutable state.
 pub struct PathContext {
     pub sampler: Sampler,
@@ -86,6 +108,12 @@ pub struct PathContext {
     /// Index of the current camera sample within the pixel, and the pixel's sample count.
     pub sample_index: u32,
     pub spp: u32,
+    /// The lobes the first hit contributes.
+    pub lobes: Lobes,
+    /// The view-independent part (emission, diffuse direct, indirect diffuse) of the current
+    /// camera sample's first hit, accumulated by [`Tracer::shade`] at depth 0 in
+    /// [`Lobes::All`] (already included in the returned radiance).
+    pub view_independent: Vec3,
 }
 
 /// Read-only everything the integrator needs.
@@ -188,8 +216,16 @@ impl Tracer<'_> {
     ) -> Vec3 {
         let mat = &self.materials[hit.material as usize];
         let mut l = Vec3::ZERO;
-        if mat.emits_towards(hit.front_face) {
-            l += mat.emission * self.emission_weight(hit, wo, emission);
+        // The first hit of a camera ray: its view-independent part is recorded (All) or
+        // left out (ViewDependent).
+        let first = depth == 0;
+        let view_dependent_only = first && ctx.lobes == Lobes::ViewDependent;
+        if mat.emits_towards(hit.front_face) && !view_dependent_only {
+            let e = mat.emission * self.emission_weight(hit, wo, emission);
+            l += e;
+            if first {
+                ctx.view_independent += e;
+            }
         }
         let bsdf = mat.bsdf(hit.uv, &self.scene.textures);
         let can_recurse = depth < self.settings.max_specular_depth;
@@ -215,13 +251,23 @@ impl Tracer<'_> {
 
         let glossy_ray = can_recurse && bsdf.trace_glossy && bsdf.has_glossy;
         if bsdf.has_non_delta() {
-            l += self.direct_light(hit, &bsdf, wo, glossy_ray, ctx);
+            let (direct, diffuse_direct) =
+                self.direct_light(hit, &bsdf, wo, glossy_ray, view_dependent_only, ctx);
+            l += direct;
+            if first {
+                ctx.view_independent += diffuse_direct;
+            }
             if let Some(indirect) = self.indirect
                 && bsdf.diffuse.max_element() > 0.0
+                && !view_dependent_only
             {
                 let e = Vec3::from(indirect.irradiance(hit));
                 if e.is_finite() {
-                    l += bsdf.diffuse * std::f32::consts::FRAC_1_PI * e.max(Vec3::ZERO);
+                    let c = bsdf.diffuse * std::f32::consts::FRAC_1_PI * e.max(Vec3::ZERO);
+                    l += c;
+                    if first {
+                        ctx.view_independent += c;
+                    }
                 }
             }
         }
@@ -299,21 +345,31 @@ impl Tracer<'_> {
         l
     }
 
-    /// Direct light through the diffuse and glossy lobes. With `glossy_mis`, a glossy-lobe ray
-    /// is also traced from this point, and area-light samples weight the glossy part by the
-    /// power heuristic.
+    /// Direct light through the diffuse and glossy lobes, and its diffuse-lobe part. With
+    /// `glossy_mis`, a glossy-lobe ray is also traced from this point, and area-light samples
+    /// weight the glossy part by the power heuristic. With `glossy_only`, only the glossy lobe
+    /// is evaluated (the diffuse part returned is 0) and samples whose glossy share is
+    /// negligible get no shadow ray ([`VIEW_DEPENDENT_SHADOW_SHARE`]); the random numbers
+    /// drawn are the same either way, so the glossy part matches a full render's sample for
+    /// sample.
     fn direct_light(
         &self,
         hit: &SurfaceHit,
         bsdf: &Bsdf,
         wo: Vec3,
         glossy_mis: bool,
+        glossy_only: bool,
         ctx: &mut PathContext,
-    ) -> Vec3 {
+    ) -> (Vec3, Vec3) {
         let p = hit.position;
         let ng = hit.geometric_normal;
         let n = hit.shading_normal;
         let mut l = Vec3::ZERO;
+        let mut l_diffuse = Vec3::ZERO;
+        // Glossy-only: keep a sample whose glossy part is more than a negligible share of it.
+        let glossy_kept = |g: Vec3, whole: Vec3| {
+            g.is_finite() && g.max_element() > VIEW_DEPENDENT_SHADOW_SHARE * whole.max_element()
+        };
 
         for light in &self.lights.punctual {
             let Some(s) = light.illuminate(p) else {
@@ -323,13 +379,24 @@ impl Tracer<'_> {
             if cos <= 0.0 || ng.dot(s.wi) <= 0.0 {
                 continue;
             }
-            let f = bsdf.eval(n, wo, s.wi);
-            let c = f * s.irradiance * cos;
-            if c.max_element() <= 0.0 {
-                continue;
-            }
+            let (fd, fs) = bsdf.eval_parts(n, wo, s.wi);
+            // Same expression order as `eval(..) * irradiance * cos`: a full render's bits.
+            let (c, cd) = if glossy_only {
+                let g = fs * s.irradiance * cos;
+                if !glossy_kept(g, (fd + fs) * s.irradiance * cos) {
+                    continue;
+                }
+                (g, Vec3::ZERO)
+            } else {
+                let c = (fd + fs) * s.irradiance * cos;
+                if c.max_element() <= 0.0 {
+                    continue;
+                }
+                (c, fd * s.irradiance * cos)
+            };
             if self.visible(p, ng, s.wi, s.distance, ctx) {
                 l += c;
+                l_diffuse += cd;
             }
         }
 
@@ -363,24 +430,32 @@ impl Tracer<'_> {
                 if cos_l <= 0.0 {
                     continue;
                 }
-                let f = if glossy_mis {
-                    let (fd, fs) = bsdf.eval_parts(n, wo, wi);
+                let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
+                if glossy_mis {
                     let light_pdf = ls.pdf_area * dist2 / cos_l;
-                    let w = power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
-                    fd + fs * w
-                } else {
-                    bsdf.eval(n, wo, wi)
-                };
-                let c = f * ls.radiance * (cos_x * cos_l * inv_m / (dist2 * ls.pdf_area));
-                if !c.is_finite() || c.max_element() <= 0.0 {
-                    continue;
+                    fs *= power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
                 }
+                let geom = cos_x * cos_l * inv_m / (dist2 * ls.pdf_area);
+                let (c, cd) = if glossy_only {
+                    let g = fs * ls.radiance * geom;
+                    if !glossy_kept(g, (fd + fs) * ls.radiance * geom) {
+                        continue;
+                    }
+                    (g, Vec3::ZERO)
+                } else {
+                    let c = (fd + fs) * ls.radiance * geom;
+                    if !c.is_finite() || c.max_element() <= 0.0 {
+                        continue;
+                    }
+                    (c, fd * ls.radiance * geom)
+                };
                 if self.visible(p, ng, wi, dist, ctx) {
                     l += c;
+                    l_diffuse += cd;
                 }
             }
         }
-        l
+        (l, l_diffuse)
     }
 }
 

@@ -41,7 +41,7 @@ use glimpse_common::{Error, Result};
 use rayon::prelude::*;
 
 pub use accel::{Accel, AccelKind};
-pub use integrator::{IndirectDiffuse, RayCounts};
+pub use integrator::{IndirectDiffuse, Lobes, RayCounts};
 pub use surface::SurfaceHit;
 
 use accel::{Bvh2Accel, CwBvhAccel, SceneTriangles};
@@ -65,6 +65,8 @@ const CHUNK: usize = 64;
 #[derive(Clone, Copy, Debug)]
 struct PixelOutput {
     radiance: [f32; 3],
+    /// The view-independent part of `radiance` (render-spec B7 split; `Lobes::All` only).
+    view_independent: [f32; 3],
     depth: f32,
     object_id: u32,
     class: MaterialClass,
@@ -265,6 +267,86 @@ impl Renderer {
         frame: &mut Frame,
         progress: &(dyn Fn(usize) + Sync),
     ) -> Result<RenderStats> {
+        self.render_lobes(
+            camera,
+            settings,
+            seed,
+            mask,
+            Lobes::All,
+            frame,
+            None,
+            progress,
+        )
+    }
+
+    /// A whole frame and its view-independent part (render-spec B7 split radiance): the
+    /// second frame has the same depth, ids and classes, and as radiance only what the first
+    /// hit of each camera sample emits and reflects diffusely (direct and indirect) — the part
+    /// that 3D warping moves correctly. The first frame is bit-identical to [`Renderer::render`].
+    pub fn render_split(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+    ) -> Result<(Frame, Frame)> {
+        camera.validate()?;
+        let mut frame = Frame::new(*camera);
+        let mut view_independent = Frame::new(*camera);
+        let mask = PixelMask::full(camera.width, camera.height);
+        self.render_lobes(
+            camera,
+            settings,
+            seed,
+            &mask,
+            Lobes::All,
+            &mut frame,
+            Some(&mut view_independent.radiance),
+            &|_| {},
+        )?;
+        view_independent.depth.clone_from(&frame.depth);
+        view_independent.object_id.clone_from(&frame.object_id);
+        view_independent
+            .material_class
+            .clone_from(&frame.material_class);
+        Ok((frame, view_independent))
+    }
+
+    /// As [`Renderer::render_masked`], writing only the view-dependent part of each masked
+    /// pixel ([`Lobes::ViewDependent`]): added to a warped view-independent part it gives the
+    /// pixel, for a fraction of its shadow rays. Same pixel seeds as a full render, so the
+    /// glossy, mirror and glass paths are the full render's, sample for sample.
+    pub fn render_masked_view_dependent(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        mask: &PixelMask,
+        frame: &mut Frame,
+    ) -> Result<RenderStats> {
+        self.render_lobes(
+            camera,
+            settings,
+            seed,
+            mask,
+            Lobes::ViewDependent,
+            frame,
+            None,
+            &|_| {},
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn render_lobes(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        mask: &PixelMask,
+        lobes: Lobes,
+        frame: &mut Frame,
+        mut view_independent: Option<&mut Vec<[f32; 3]>>,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<RenderStats> {
         camera.validate()?;
         validate_settings(settings)?;
         let (w, h) = (camera.width, camera.height);
@@ -311,6 +393,7 @@ impl Renderer {
                             settings,
                             seed,
                             i,
+                            lobes,
                             &mut offsets,
                             &mut counts,
                         )
@@ -321,10 +404,16 @@ impl Renderer {
             })
             .collect();
         frame.camera = *camera;
+        if let Some(vi) = view_independent.as_deref_mut() {
+            vi.resize(n, [0.0; 3]);
+        }
         let mut counts = RayCounts::default();
         for (chunk, (outputs, c)) in indices.chunks(CHUNK).zip(&results) {
             counts.add(c);
             for (&i, o) in chunk.iter().zip(outputs) {
+                if let Some(vi) = view_independent.as_deref_mut() {
+                    vi[i] = o.view_independent;
+                }
                 frame.radiance[i] = o.radiance;
                 frame.depth[i] = o.depth;
                 frame.object_id[i] = o.object_id;
@@ -420,6 +509,7 @@ impl Renderer {
         settings: &RenderSettings,
         seed: u64,
         index: usize,
+        lobes: Lobes,
         offsets: &mut Vec<Vec2>,
         counts: &mut RayCounts,
     ) -> PixelOutput {
@@ -441,6 +531,8 @@ impl Renderer {
             light_offsets,
             sample_index: 0,
             spp,
+            lobes,
+            view_independent: Vec3::ZERO,
         };
 
         let centre = rays.ray(px + 0.5, py + 0.5);
@@ -448,8 +540,10 @@ impl Renderer {
         ctx.counts.primary += 1;
 
         let mut sum = Vec3::ZERO;
+        let mut sum_view_independent = Vec3::ZERO;
         for (s, off) in offsets.iter().enumerate() {
             ctx.sample_index = s as u32;
+            ctx.view_independent = Vec3::ZERO;
             let (ray, hit) = if spp == 1 {
                 (centre, centre_hit)
             } else {
@@ -458,7 +552,12 @@ impl Renderer {
                 (r, tracer.intersect(r.origin, r.direction, 0.0))
             };
             let l = match hit {
-                None => tracer.background,
+                // The background is the same from every viewpoint.
+                None if lobes == Lobes::ViewDependent => Vec3::ZERO,
+                None => {
+                    ctx.view_independent = tracer.background;
+                    tracer.background
+                }
                 Some(hit) => tracer.shade(
                     &hit,
                     -ray.direction,
@@ -470,10 +569,12 @@ impl Renderer {
             };
             // Keep one bad sample from poisoning the pixel.
             sum += Vec3::from(sanitize_radiance(l));
+            sum_view_independent += Vec3::from(sanitize_radiance(ctx.view_independent));
         }
         counts.add(&ctx.counts);
         PixelOutput {
             radiance: sanitize_radiance(sum / spp as f32),
+            view_independent: sanitize_radiance(sum_view_independent / spp as f32),
             depth,
             object_id,
             class,

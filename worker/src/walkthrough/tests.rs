@@ -3,6 +3,7 @@
 use std::sync::Arc;
 
 use glam::{DVec3, Vec3};
+use glimpse_common::frame::MaterialClass;
 use glimpse_common::scene::{Material, PunctualLight, Scene};
 
 use super::*;
@@ -134,6 +135,7 @@ fn a_static_camera_gives_no_difference_and_no_traced_pixels() {
         SEED,
         &key,
         &key,
+        None,
         1,
         2,
         mid,
@@ -177,6 +179,7 @@ fn an_inbetween_is_complete_and_close_to_the_full_render() {
         SEED,
         &k0,
         &k1,
+        None,
         j,
         n,
         cams,
@@ -184,8 +187,11 @@ fn an_inbetween_is_complete_and_close_to_the_full_render() {
         &p,
     )
     .unwrap();
-    assert_eq!(stats.total(), 64 * 48);
-    assert!(stats.ibr > 0, "some pixels come from the warps: {stats:?}");
+    assert_eq!(stats.counts.total(), 64 * 48);
+    assert!(
+        stats.counts.ibr > 0,
+        "some pixels come from the warps: {stats:?}"
+    );
     assert!(
         frame
             .radiance
@@ -211,6 +217,7 @@ fn an_inbetween_is_complete_and_close_to_the_full_render() {
         SEED,
         &k0,
         &k1,
+        None,
         j,
         n,
         cams,
@@ -244,6 +251,7 @@ fn selecting_every_pixel_specular_traces_the_full_frame_exactly() {
         SEED,
         &k0,
         &k1,
+        None,
         1,
         2,
         cams,
@@ -252,7 +260,7 @@ fn selecting_every_pixel_specular_traces_the_full_frame_exactly() {
     )
     .unwrap();
     let full = fx.renderer.render(&c1, &fx.settings, SEED).unwrap();
-    assert_eq!(stats.ibr, 0, "{stats:?}");
+    assert_eq!(stats.counts.ibr, 0, "{stats:?}");
     assert_eq!(frame.radiance, full.radiance);
 }
 
@@ -310,4 +318,231 @@ fn a_scene_without_glossy_or_transmissive_materials_never_runs_the_specular_test
     let k1 = fx.renderer.render(&cam_at(4), &fx.settings, SEED).unwrap();
     let eval = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
     assert!(eval.specular_tested);
+}
+
+// ---- Split radiance: view-independent part warped, view-dependent part traced ---------------
+
+/// A polished dielectric floor (roughness 0.18, like the atrium's) under a point light and an
+/// area light, with a diffuse wall and column to reflect.
+fn glossy_scene() -> Scene {
+    let mut b = SceneBuilder::new();
+    let floor = b.material(Material {
+        base_color: [0.7, 0.6, 0.5],
+        roughness: 0.18,
+        ..Default::default()
+    });
+    let wall = b.material(Material {
+        base_color: [0.3, 0.5, 0.7],
+        roughness: 0.9,
+        ..Default::default()
+    });
+    let lamp = b.material(Material {
+        emission: [20.0, 18.0, 15.0],
+        ..Default::default()
+    });
+    b.mesh(
+        "floor",
+        floor,
+        quad(Vec3::ZERO, Vec3::X * 6.0, Vec3::NEG_Z * 6.0),
+    );
+    b.mesh(
+        "wall",
+        wall,
+        quad(Vec3::new(0.0, 3.0, -4.0), Vec3::X * 6.0, Vec3::Y * 3.0),
+    );
+    b.mesh(
+        "col",
+        wall,
+        column(Vec3::new(-0.8, 0.0, -1.5), 0.3, 2.5, 16, 2),
+    );
+    b.mesh(
+        "lamp",
+        lamp,
+        quad(Vec3::new(0.5, 2.5, -3.9), Vec3::X * 0.6, Vec3::Y * 0.4),
+    );
+    b.light(PunctualLight::Point {
+        position: Vec3::new(1.0, 4.0, 3.0),
+        intensity: [40.0, 40.0, 40.0],
+        range: None,
+    });
+    b.build()
+}
+
+fn glossy_fixture() -> Fixture {
+    Fixture {
+        renderer: Renderer::new(Arc::new(glossy_scene())).unwrap(),
+        settings: RenderSettings::default(),
+    }
+}
+
+#[test]
+fn a_split_keyframe_is_the_full_frame_plus_its_view_independent_part() {
+    let fx = glossy_fixture();
+    let c = camera(0.0);
+    let full = fx.renderer.render(&c, &fx.settings, SEED).unwrap();
+    let (frame, vi) = trace_keyframe(&fx.renderer, &c, &fx.settings, SEED).unwrap();
+    assert_eq!(
+        frame, full,
+        "a keyframe is bit-identical to the full plan's frame"
+    );
+    assert_eq!(vi.depth, full.depth);
+    assert_eq!(vi.object_id, full.object_id);
+    let (mut diffuse, mut glossy) = (0, 0);
+    for i in 0..full.pixel_count() {
+        let (f, v) = (full.radiance[i], vi.radiance[i]);
+        match full.material_class[i] {
+            MaterialClass::Diffuse => {
+                // Lambertian: all of it is view-independent, exactly (unless some of the
+                // pixel's samples hit the floor at its edge).
+                assert!(
+                    v[0] <= f[0] * (1.0 + 1e-5) + 1e-7,
+                    "pixel {i}: {v:?} > {f:?}"
+                );
+                if v == f {
+                    diffuse += 1;
+                }
+            }
+            MaterialClass::Glossy => {
+                for ch in 0..3 {
+                    assert!(
+                        v[ch] <= f[ch] * (1.0 + 1e-5) + 1e-7,
+                        "pixel {i}: {v:?} > {f:?}"
+                    );
+                }
+                if v[0] < 0.99 * f[0] {
+                    glossy += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    assert!(
+        diffuse > 100 && glossy > 100,
+        "{diffuse} diffuse, {glossy} visibly glossy pixels"
+    );
+}
+
+#[test]
+fn the_view_dependent_part_completes_the_view_independent_part_for_fewer_shadow_rays() {
+    let fx = glossy_fixture();
+    let c = camera(0.3);
+    let (full, vi) = fx.renderer.render_split(&c, &fx.settings, SEED).unwrap();
+    let mut glossy = PixelMask::empty(c.width, c.height);
+    for (i, class) in full.material_class.iter().enumerate() {
+        if *class == MaterialClass::Glossy {
+            glossy.set(i, true);
+        }
+    }
+    assert!(glossy.count() > 500, "the floor fills much of the frame");
+    let mut whole = Frame::new(c);
+    let all = fx
+        .renderer
+        .render_masked(&c, &fx.settings, SEED, &glossy, &mut whole)
+        .unwrap();
+    let mut part = Frame::new(c);
+    let vd = fx
+        .renderer
+        .render_masked_view_dependent(&c, &fx.settings, SEED, &glossy, &mut part)
+        .unwrap();
+    let mut worst = 0.0f32;
+    for i in glossy.indices() {
+        for ch in 0..3 {
+            let sum = vi.radiance[i][ch] + part.radiance[i][ch];
+            let f = full.radiance[i][ch];
+            worst = worst.max((sum - f).abs() / (f + 1e-3));
+        }
+    }
+    // Only light samples whose glossy share is under 0.1 % are dropped.
+    assert!(
+        worst < 2e-3,
+        "view-independent + view-dependent vs full: {worst}"
+    );
+    assert_eq!(vd.rays.primary, all.rays.primary);
+    assert_eq!(
+        vd.rays.secondary, all.rays.secondary,
+        "the same glossy paths"
+    );
+    assert!(
+        (vd.rays.shadow as f64) < 0.8 * all.rays.shadow as f64,
+        "shadow rays: {} view-dependent vs {} full",
+        vd.rays.shadow,
+        all.rays.shadow
+    );
+}
+
+#[test]
+fn an_inbetween_with_split_keyframes_traces_only_the_view_dependent_part_of_specular_objects() {
+    let fx = glossy_fixture();
+    let p = params();
+    let (n, j) = (4u32, 1u32);
+    let (k0, v0) = trace_keyframe(&fx.renderer, &cam_at(0), &fx.settings, SEED).unwrap();
+    let (k1, v1) = trace_keyframe(&fx.renderer, &cam_at(n), &fx.settings, SEED).unwrap();
+    let (cp, cj, cn) = (cam_at(j - 1), cam_at(j), cam_at(j + 1));
+    let cams = Neighbours {
+        camera: &cj,
+        prev: Some(&cp),
+        next: Some(&cn),
+    };
+    let full = fx.renderer.render(&cj, &fx.settings, SEED).unwrap();
+    // The floor is the selected specular object.
+    let floor_id = full.object_id[(47 * 64 + 32) as usize];
+    assert_eq!(
+        full.material_class[(47 * 64 + 32) as usize],
+        MaterialClass::Glossy
+    );
+    let assemble = |vi: Option<(&Frame, &Frame)>| {
+        let before = fx.renderer.counters().rays.shadow;
+        let (frame, stats) = assemble_inbetween_frame(
+            &fx.renderer,
+            &fx.settings,
+            SEED,
+            &k0,
+            &k1,
+            vi,
+            j,
+            n,
+            cams,
+            &[floor_id],
+            &p,
+        )
+        .unwrap();
+        (frame, stats, fx.renderer.counters().rays.shadow - before)
+    };
+    let (plain, plain_stats, plain_shadow) = assemble(None);
+    let (split, stats, shadow) = assemble(Some((&v0, &v1)));
+    assert_eq!(plain_stats.view_dependent, 0);
+    assert_eq!(
+        stats.counts, plain_stats.counts,
+        "the same pixels, for the same reasons"
+    );
+    assert!(
+        stats.view_dependent > 0 && stats.view_dependent <= stats.counts.specular,
+        "{stats:?}"
+    );
+    assert!(
+        shadow < plain_shadow,
+        "shadow rays {shadow} with the split vs {plain_shadow}"
+    );
+    assert!(
+        split
+            .radiance
+            .iter()
+            .all(|c| c.iter().all(|v| v.is_finite() && *v >= 0.0))
+    );
+    assert_eq!(split.object_id, full.object_id);
+    // Traced in full, the floor equals the full render; split, its diffuse part carries the
+    // keyframes' sampling noise instead, and stays close.
+    let (db_plain, db_split) = (psnr(&plain, &full), psnr(&split, &full));
+    assert!(
+        db_split > db_plain - 1.0,
+        "split in-between vs full: {db_split:.1} dB, traced in full {db_plain:.1} dB"
+    );
+    // Outside the view-dependent pixels the two are the same frame.
+    let differing = (0..full.pixel_count())
+        .filter(|&i| plain.radiance[i] != split.radiance[i])
+        .count() as u64;
+    assert!(
+        differing <= stats.view_dependent,
+        "{differing} pixels differ"
+    );
 }

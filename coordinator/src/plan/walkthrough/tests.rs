@@ -99,7 +99,30 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
             ..TaskOutcome::default()
         };
         match &task.params {
-            TaskParams::RayTrace { frame, .. } => *run.traces.entry(*frame).or_default() += 1,
+            TaskParams::TraceKeyframe {
+                frame,
+                output_key,
+                view_independent_key: vi,
+            } => {
+                assert_eq!(vi, &view_independent_key(output_key));
+                assert_eq!(task.output_keys, vec![output_key.clone(), vi.clone()]);
+                *run.traces.entry(*frame).or_default() += 1
+            }
+            TaskParams::AssembleInbetween {
+                key_k0,
+                key_k1,
+                specular_objects,
+                ..
+            } => {
+                assert_eq!(specular_objects, &vec![7]);
+                // In-betweens read both keyframes and their view-independent parts.
+                for k in [key_k0, key_k1] {
+                    assert!(task.input_keys.contains(&view_independent_key(k)));
+                }
+                run.assemblies += 1;
+                outcome.measures.insert(walk_measures::SLOW_PX.into(), 3.0);
+            }
+            TaskParams::RayTrace { .. } => panic!("walkthrough keyframes are TraceKeyframe tasks"),
             TaskParams::EvaluateSegment { k0, k1, mid, .. } => {
                 assert_eq!(*mid, k0 + (k1 - k0) / 2);
                 run.evaluations.push((*k0, *k1));
@@ -107,13 +130,6 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
                     .measures
                     .insert(walk_measures::D_GLOBAL.into(), d(*k0, *k1));
                 outcome.measures.insert("specular_object.7".into(), 1.0);
-            }
-            TaskParams::AssembleInbetween {
-                specular_objects, ..
-            } => {
-                assert_eq!(specular_objects, &vec![7]);
-                run.assemblies += 1;
-                outcome.measures.insert(walk_measures::SLOW_PX.into(), 3.0);
             }
             TaskParams::Antialias { .. } => run.antialiased += 1,
             TaskParams::Noop | TaskParams::Dynamic(_) => unreachable!(),
@@ -290,15 +306,18 @@ fn a_missing_measure_fails_the_job_with_a_message() {
 #[test]
 fn cached_keyframes_are_not_traced_again() {
     let k = keys(25);
-    let cached = |key: &str| key == k[0];
-    let (_, step) = WalkState::start(config(25, 25, false), k.clone(), moving(25), &cached);
-    let traced: Vec<u32> = step
-        .new_tasks
-        .iter()
-        .filter_map(|t| match t.params {
-            TaskParams::RayTrace { frame, .. } => Some(frame),
-            _ => None,
-        })
-        .collect();
-    assert_eq!(traced, vec![24]);
+    let traced_with = |cached: &dyn Fn(&str) -> bool| -> Vec<u32> {
+        let (_, step) = WalkState::start(config(25, 25, false), k.clone(), moving(25), cached);
+        step.new_tasks
+            .iter()
+            .filter_map(|t| match t.params {
+                TaskParams::TraceKeyframe { frame, .. } => Some(frame),
+                _ => None,
+            })
+            .collect()
+    };
+    let vi0 = view_independent_key(&k[0]);
+    assert_eq!(traced_with(&|key| key == k[0] || key == vi0), vec![24]);
+    // A frame a `full` run left in the cache has no view-independent part: traced again.
+    assert_eq!(traced_with(&|key| key == k[0]), vec![0, 24]);
 }
