@@ -161,11 +161,39 @@ fn to_frame_size(map: &[f32], mw: usize, mh: usize, w: usize, h: usize) -> Vec<f
     out
 }
 
-/// Evaluate segment (k0 … k1) at its middle frame `mid` (B1, B5, B6).
+/// The images the specular test compares (B5 b) when the keyframes' view-independent parts
+/// are known: both predictions get the same view-independent part (the mean of the two warped
+/// ones) under their own view-dependent part. Warping moves view-independent shading
+/// correctly, so what differs between its two warps is the keyframes' independent sampling
+/// noise, not a specular failure; the test then judges only the view-dependent shading —
+/// what warping gets wrong — in the context (masking) of the whole image.
+fn view_dependent_predictions(
+    full: (&[[f32; 3]], &[[f32; 3]]),
+    view_independent: (&[[f32; 3]], &[[f32; 3]]),
+) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let n = full.0.len();
+    let mut a = vec![[0.0f32; 3]; n];
+    let mut b = vec![[0.0f32; 3]; n];
+    for i in 0..n {
+        let (fa, fb) = (full.0[i], full.1[i]);
+        let (va, vb) = (view_independent.0[i], view_independent.1[i]);
+        for c in 0..3 {
+            let common = 0.5 * (va[c] + vb[c]);
+            a[i][c] = (common + (fa[c] - va[c]).max(0.0)).max(0.0);
+            b[i][c] = (common + (fb[c] - vb[c]).max(0.0)).max(0.0);
+        }
+    }
+    (a, b)
+}
+
+/// Evaluate segment (k0 … k1) at its middle frame `mid` (B1, B5, B6). With the keyframes'
+/// `view_independent` parts, the specular test compares only their view-dependent parts
+/// ([`view_dependent_predictions`]); the global measure always compares the full predictions.
 pub fn evaluate_segment(
     renderer: &Renderer,
     k0: &Frame,
     k1: &Frame,
+    view_independent: Option<(&Frame, &Frame)>,
     mid: Neighbours<'_>,
     params: &WalkParams,
 ) -> Result<SegmentEvaluation, String> {
@@ -190,32 +218,48 @@ pub fn evaluate_segment(
     // The middle frame's pixel flow: mask (a) and the AQM's velocity input.
     let velocity = velocity(&item, &mid, params);
     let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
-    let (from_start, from_end) = if params.aqm_median {
-        rayon::join(
-            || median3x3(&inputs.from_start, w as usize, h as usize),
-            || median3x3(&inputs.from_end, w as usize, h as usize),
+    // P map of the AQM on two predictions (3×3-medianed first with `aqm_median`), at the
+    // frame's size.
+    let p_map = |a: &[[f32; 3]], b: &[[f32; 3]]| -> Result<Vec<f32>, String> {
+        let (a, b) = if params.aqm_median {
+            rayon::join(
+                || median3x3(a, w as usize, h as usize),
+                || median3x3(b, w as usize, h as usize),
+            )
+        } else {
+            (a.to_vec(), b.to_vec())
+        };
+        let report = aqm::compare(
+            &ImageRef::rgb(w as usize, h as usize, &a),
+            &ImageRef::rgb(w as usize, h as usize, &b),
+            Some(&velocity),
+            None,
+            &params.aqm,
         )
-    } else {
-        (inputs.from_start, inputs.from_end)
+        .map_err(|e| format!("AQM of the middle frame: {e}"))?;
+        Ok(to_frame_size(
+            &report.p_map,
+            report.width,
+            report.height,
+            w as usize,
+            h as usize,
+        ))
     };
-    let report = aqm::compare(
-        &ImageRef::rgb(w as usize, h as usize, &from_start),
-        &ImageRef::rgb(w as usize, h as usize, &from_end),
-        Some(&velocity),
-        None,
-        &params.aqm,
-    )
-    .map_err(|e| format!("AQM of the middle frame: {e}"))?;
-    let pmap = to_frame_size(
-        &report.p_map,
-        report.width,
-        report.height,
-        w as usize,
-        h as usize,
-    );
+    let pmap = p_map(&inputs.from_start, &inputs.from_end)?;
     let specular_tested = has_specular_pixels(&item);
     let specular = if specular_tested {
-        select_specular_objects(&pmap, &item, &slow, &params.masks)
+        let spec_pmap = match view_independent {
+            Some((v0, v1)) => {
+                let vi = aqm_inputs(v0, v1, mid.camera, &params.warp);
+                let (a, b) = view_dependent_predictions(
+                    (&inputs.from_start, &inputs.from_end),
+                    (&vi.from_start, &vi.from_end),
+                );
+                p_map(&a, &b)?
+            }
+            None => pmap.clone(),
+        };
+        select_specular_objects(&spec_pmap, &item, &slow, &params.masks)
     } else {
         SpecularSelection::default()
     };

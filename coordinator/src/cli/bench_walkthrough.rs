@@ -21,10 +21,17 @@
 //! exposure`), peak 1, MSE over every pixel, channel and frame; identical sequences give ∞
 //! (`null` in JSON). The quality evaluation runs on rayon, one frame per task.
 //!
+//! With `--noise-floor`, `full` runs a second time with the next seed: two ray-traced renders
+//! of the same frames differ by Monte-Carlo noise alone, and that row's d_AQM is the floor any
+//! sequence with independently sampled pixels (an in-between's warped pixels carry their
+//! keyframes' noise) is measured against.
+//!
 //! Output: a table with ratios against `full` and the issue's targets for the default preset
 //! (≤ 25 % ray traced, ≥ 3× less CPU, mean d_AQM ≤ 5 %), `OUT/pareto.png` (CPU seconds vs mean
-//! d_AQM, one point per configuration and the Pareto front), and with `--json` one JSON object
-//! per configuration per line instead of the table.
+//! d_AQM, one point per configuration and the Pareto front), `OUT/quality.json` (per
+//! configuration its per-frame d_AQM and keyframes), and with `--json` one JSON object per
+//! configuration per line instead of the table (with the mean d_AQM of keyframes and of
+//! in-betweens apart).
 
 use std::path::{Path, PathBuf};
 
@@ -74,6 +81,10 @@ pub struct BenchWalkthroughArgs {
     /// Local worker processes per run (default: one using every core).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// Also run `full` with the next seed (`full@seed<N>`): its d_AQM against `full` is the
+    /// measure's noise floor — what two ray-traced renders of the same frames differ by.
+    #[arg(long)]
+    pub noise_floor: bool,
 }
 
 impl Default for BenchWalkthroughArgs {
@@ -87,6 +98,7 @@ impl Default for BenchWalkthroughArgs {
             presets: vec!["draft".into(), "balanced".into(), "final".into()],
             sweep: ["5", "10", "20", "40"].map(String::from).to_vec(),
             workers: None,
+            noise_floor: false,
         }
     }
 }
@@ -112,6 +124,8 @@ pub struct BenchResult {
     pub pct_ray_traced: f64,
     pub quality: Quality,
     pub keyframes: Option<usize>,
+    /// The keyframes, ascending (walkthrough runs).
+    pub keyframe_list: Option<Vec<u32>>,
 }
 
 impl BenchResult {
@@ -132,7 +146,24 @@ impl BenchResult {
             "psnr_db": finite(self.quality.psnr_db),
             "frames": self.quality.per_frame_d_aqm.len(),
             "keyframes": self.keyframes,
+            "mean_d_aqm_keyframes": self.mean_d_aqm_where(true),
+            "mean_d_aqm_inbetweens": self.mean_d_aqm_where(false),
         })
+    }
+
+    /// Mean d_AQM over the keyframes (`true`) or the other frames; `None` without any (or
+    /// for `full`, which has no keyframes).
+    pub fn mean_d_aqm_where(&self, keyframes: bool) -> Option<f64> {
+        let keys = self.keyframe_list.as_ref()?;
+        let d: Vec<f64> = self
+            .quality
+            .per_frame_d_aqm
+            .iter()
+            .enumerate()
+            .filter(|(f, _)| keys.binary_search(&(*f as u32)).is_ok() == keyframes)
+            .map(|(_, d)| *d)
+            .collect();
+        (!d.is_empty()).then(|| d.iter().sum::<f64>() / d.len() as f64)
     }
 }
 
@@ -263,7 +294,16 @@ pub fn configurations(
 
     let mut full = base.clone();
     full.insert("mode".into(), toml::Value::String("full".into()));
-    push("full".into(), None, full)?;
+    push("full".into(), None, full.clone())?;
+    if args.noise_floor {
+        let seed = full
+            .get("seed")
+            .and_then(toml::Value::as_integer)
+            .unwrap_or(0)
+            .wrapping_add(1);
+        full.insert("seed".into(), toml::Value::Integer(seed));
+        push(format!("full@seed{seed}"), None, full)?;
+    }
 
     for name in &args.presets {
         if name.trim().is_empty() {
@@ -564,6 +604,11 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             wall_s: run.wall_seconds,
             cpu_s: run.cpu_seconds,
             keyframes: run.report["plan"]["keyframes"].as_array().map(Vec::len),
+            keyframe_list: run.report["plan"]["keyframes"].as_array().map(|a| {
+                let mut k: Vec<u32> = a.iter().filter_map(|v| v.as_u64()).map(|v| v as u32).collect();
+                k.sort_unstable();
+                k
+            }),
             quality,
             config: config.clone(),
         });
@@ -699,6 +744,19 @@ pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
     let (results, out) = measure(&args)?;
     let pareto = out.join("pareto.png");
     write_pareto(&results, &pareto)?;
+    let per_frame: Vec<Value> = results
+        .iter()
+        .map(|r| {
+            json!({
+                "name": r.config.name,
+                "keyframes": r.keyframe_list,
+                "d_aqm": r.quality.per_frame_d_aqm,
+            })
+        })
+        .collect();
+    let per_frame_path = out.join("quality.json");
+    std::fs::write(&per_frame_path, serde_json::to_string_pretty(&per_frame)?)
+        .with_context(|| format!("writing {}", per_frame_path.display()))?;
     let full_cpu = results[0].cpu_s;
     if args.json {
         for r in &results {

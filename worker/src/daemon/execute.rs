@@ -287,6 +287,10 @@ impl Executor {
                 ..
             } => {
                 let (k0, k1) = (cache.get_frame(&key_k0)?, cache.get_frame(&key_k1)?);
+                let vi = (
+                    cache.get_frame(&view_independent_key(&key_k0))?,
+                    cache.get_frame(&view_independent_key(&key_k1))?,
+                );
                 let (cam, prev, next) = (
                     camera(mid)?,
                     neighbour(mid as i64 - 1)?,
@@ -300,7 +304,14 @@ impl Executor {
                 let eval = self
                     .pool
                     .install(|| {
-                        walk::evaluate_segment(job.tracer.renderer(), &k0, &k1, cams, &walk_params)
+                        walk::evaluate_segment(
+                            job.tracer.renderer(),
+                            &k0,
+                            &k1,
+                            Some((&vi.0, &vi.1)),
+                            cams,
+                            &walk_params,
+                        )
                     })
                     .map_err(kernel)?;
                 let measures = eval.measures();

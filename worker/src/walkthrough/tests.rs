@@ -125,7 +125,7 @@ fn a_static_camera_gives_no_difference_and_no_traced_pixels() {
         prev: Some(&c),
         next: Some(&c),
     };
-    let eval = evaluate_segment(&fx.renderer, &key, &key, mid, &params()).unwrap();
+    let eval = evaluate_segment(&fx.renderer, &key, &key, None, mid, &params()).unwrap();
     assert_eq!(eval.d_global, 0.0);
     assert!(eval.static_camera);
     assert_eq!(eval.counts.ray_traced(), 0);
@@ -160,7 +160,7 @@ fn an_inbetween_is_complete_and_close_to_the_full_render() {
         prev: Some(&cp),
         next: Some(&cn),
     };
-    let eval = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
+    let eval = evaluate_segment(&fx.renderer, &k0, &k1, None, cams, &p).unwrap();
     assert!(!eval.static_camera);
     assert!((0.0..=100.0).contains(&eval.d_global), "{}", eval.d_global);
     assert_eq!(eval.counts.total(), 64 * 48);
@@ -227,7 +227,7 @@ fn an_inbetween_is_complete_and_close_to_the_full_render() {
     .unwrap();
     assert_eq!(again, frame);
     assert_eq!(stats2, stats);
-    let eval2 = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
+    let eval2 = evaluate_segment(&fx.renderer, &k0, &k1, None, cams, &p).unwrap();
     assert_eq!(eval2, eval);
 }
 
@@ -300,7 +300,7 @@ fn a_scene_without_glossy_or_transmissive_materials_never_runs_the_specular_test
         prev: Some(&cp),
         next: Some(&cn),
     };
-    let eval = evaluate_segment(&renderer, &k0, &k1, cams, &p).unwrap();
+    let eval = evaluate_segment(&renderer, &k0, &k1, None, cams, &p).unwrap();
     assert!(!eval.static_camera);
     assert!(!eval.specular_tested, "no specular material in the scene");
     assert!(eval.specular.decisions.is_empty());
@@ -316,7 +316,7 @@ fn a_scene_without_glossy_or_transmissive_materials_never_runs_the_specular_test
     let fx = fixture();
     let k0 = fx.renderer.render(&cam_at(0), &fx.settings, SEED).unwrap();
     let k1 = fx.renderer.render(&cam_at(4), &fx.settings, SEED).unwrap();
-    let eval = evaluate_segment(&fx.renderer, &k0, &k1, cams, &p).unwrap();
+    let eval = evaluate_segment(&fx.renderer, &k0, &k1, None, cams, &p).unwrap();
     assert!(eval.specular_tested);
 }
 
@@ -545,4 +545,51 @@ fn an_inbetween_with_split_keyframes_traces_only_the_view_dependent_part_of_spec
         differing <= stats.view_dependent,
         "{differing} pixels differ"
     );
+}
+
+#[test]
+fn the_specular_test_ignores_differences_of_the_view_independent_part() {
+    let glossy = [[0.2, 0.1, 0.05], [0.0, 0.0, 0.0], [1.0, 2.0, 3.0]];
+    let vi_a = [[0.5, 0.5, 0.5], [0.1, 0.2, 0.3], [0.0, 0.0, 0.0]];
+    let vi_b = [[0.7, 0.4, 0.6], [0.3, 0.2, 0.1], [0.2, 0.0, 0.1]];
+    let add = |v: &[[f32; 3]; 3], g: &[[f32; 3]; 3]| -> Vec<[f32; 3]> {
+        (0..3)
+            .map(|i| [v[i][0] + g[i][0], v[i][1] + g[i][1], v[i][2] + g[i][2]])
+            .collect()
+    };
+    let (fa, fb) = (add(&vi_a, &glossy), add(&vi_b, &glossy));
+    let (a, b) = view_dependent_predictions((&fa, &fb), (&vi_a, &vi_b));
+    for i in 0..3 {
+        for c in 0..3 {
+            assert!((a[i][c] - b[i][c]).abs() < 1e-6, "same glossy part: {a:?} vs {b:?}");
+            let want = 0.5 * (vi_a[i][c] + vi_b[i][c]) + glossy[i][c];
+            assert!((a[i][c] - want).abs() < 1e-6);
+        }
+    }
+    // A different view-dependent part still differs.
+    let fb2 = add(&vi_b, &[[0.9, 0.1, 0.05], [0.0; 3], [1.0, 2.0, 3.0]]);
+    let (a, b) = view_dependent_predictions((&fa, &fb2), (&vi_a, &vi_b));
+    assert!((a[0][0] - b[0][0]).abs() > 0.6);
+}
+
+#[test]
+fn split_keyframes_change_only_the_specular_selection_of_an_evaluation() {
+    let fx = glossy_fixture();
+    let p = params();
+    let (k0, v0) = trace_keyframe(&fx.renderer, &cam_at(0), &fx.settings, SEED).unwrap();
+    let (k1, v1) = trace_keyframe(&fx.renderer, &cam_at(4), &fx.settings, SEED).unwrap();
+    let (cp, cj, cn) = (cam_at(1), cam_at(2), cam_at(3));
+    let cams = Neighbours {
+        camera: &cj,
+        prev: Some(&cp),
+        next: Some(&cn),
+    };
+    let plain = evaluate_segment(&fx.renderer, &k0, &k1, None, cams, &p).unwrap();
+    let split = evaluate_segment(&fx.renderer, &k0, &k1, Some((&v0, &v1)), cams, &p).unwrap();
+    assert!(plain.specular_tested && split.specular_tested);
+    // The global measure compares the whole predictions either way.
+    assert_eq!(split.counts.holes, plain.counts.holes);
+    assert_eq!(split.counts.slow, plain.counts.slow);
+    let again = evaluate_segment(&fx.renderer, &k0, &k1, Some((&v0, &v1)), cams, &p).unwrap();
+    assert_eq!(again, split, "deterministic");
 }

@@ -199,3 +199,23 @@ fn psnr_is_on_display_mapped_values() {
     let e = sequence_quality(&refs, &short, &params()).unwrap_err();
     assert!(format!("{e:#}").contains("frame 0"), "{e:#}");
 }
+
+#[test]
+fn the_noise_floor_is_full_again_with_the_next_seed() {
+    let (toml, path) = atrium_job();
+    let a = BenchWalkthroughArgs {
+        noise_floor: true,
+        ..args(&["balanced"], &[])
+    };
+    let configs = configurations(&toml, &path, &a).unwrap();
+    let names: Vec<&str> = configs.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(names, ["full", "full@seed2", "balanced"]);
+    let (full, floor) = (
+        JobSpec::parse(&configs[0].toml, &path).unwrap(),
+        JobSpec::parse(&configs[1].toml, &path).unwrap(),
+    );
+    assert_eq!(floor.mode, glimpse_common::job::Mode::Full);
+    assert_eq!((full.seed, floor.seed), (1, 2));
+    assert_eq!(floor.frames, full.frames);
+    assert_eq!(configs[1].split_threshold_pct, None);
+}
