@@ -605,7 +605,11 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             cpu_s: run.cpu_seconds,
             keyframes: run.report["plan"]["keyframes"].as_array().map(Vec::len),
             keyframe_list: run.report["plan"]["keyframes"].as_array().map(|a| {
-                let mut k: Vec<u32> = a.iter().filter_map(|v| v.as_u64()).map(|v| v as u32).collect();
+                let mut k: Vec<u32> = a
+                    .iter()
+                    .filter_map(|v| v.as_u64())
+                    .map(|v| v as u32)
+                    .collect();
                 k.sort_unstable();
                 k
             }),

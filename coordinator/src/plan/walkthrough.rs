@@ -327,12 +327,7 @@ impl WalkState {
                             key_k1: b.clone(),
                             output_key: output_key.clone(),
                         },
-                        input_keys: vec![
-                            view_independent_key(&a),
-                            view_independent_key(&b),
-                            a,
-                            b,
-                        ],
+                        input_keys: vec![view_independent_key(&a), view_independent_key(&b), a, b],
                         output_keys: vec![output_key],
                         priority_offset: 10,
                     });

@@ -561,7 +561,10 @@ fn the_specular_test_ignores_differences_of_the_view_independent_part() {
     let (a, b) = view_dependent_predictions((&fa, &fb), (&vi_a, &vi_b));
     for i in 0..3 {
         for c in 0..3 {
-            assert!((a[i][c] - b[i][c]).abs() < 1e-6, "same glossy part: {a:?} vs {b:?}");
+            assert!(
+                (a[i][c] - b[i][c]).abs() < 1e-6,
+                "same glossy part: {a:?} vs {b:?}"
+            );
             let want = 0.5 * (vi_a[i][c] + vi_b[i][c]) + glossy[i][c];
             assert!((a[i][c] - want).abs() < 1e-6);
         }
