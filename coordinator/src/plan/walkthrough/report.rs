@@ -6,6 +6,8 @@
 //!   holes (c: holes + item-buffer validation failures, the paper's "IBR occlusions"), keyframe
 //!   (100 % for a keyframe) — and their total;
 //! * `table1` — the mean over all frames of each percentage (the paper's Table 1);
+//! * `specular_view_dependent_pct` — of Table 1's specular share, the % of pixels traced for
+//!   their view-dependent part only (glossy, mirror, glass) over a warped view-independent part;
 //! * `segments` — every node of the split tree: k0, k1, mid, depth, d_global, the outcome
 //!   (`split`, `assembled`, `leaf`, `static`, or `pending` while the job runs);
 //! * `splits` — the AQM measure before and after each split: a parent's d_global and its two
@@ -146,6 +148,30 @@ pub fn table1(state: &WalkState) -> ReasonPct {
     }
 }
 
+/// The mean over all frames of the % of pixels traced for their view-dependent part only (on
+/// top of the warped view-independent part; a part of Table 1's specular share).
+pub fn view_dependent_pct(state: &WalkState) -> f64 {
+    let n = state.frames.len();
+    if n == 0 {
+        return 0.0;
+    }
+    let sum: f64 = state
+        .frames
+        .iter()
+        .filter(|s| !s.is_key)
+        .map(|s| {
+            let get = |k: &str| s.counts.get(k).copied().unwrap_or(0.0).max(0.0);
+            let total = get(m::TOTAL_PX);
+            if total > 0.0 {
+                100.0 * get(m::VIEW_DEPENDENT_PX).min(get(m::SPECULAR_PX)) / total
+            } else {
+                0.0
+            }
+        })
+        .sum();
+    sum / n as f64
+}
+
 /// The walkthrough section of `report.json` (see the module docs for its layout).
 pub fn plan_report(state: &WalkState) -> Value {
     let frames: Vec<Value> = (0..state.frames.len() as u32)
@@ -247,6 +273,7 @@ pub fn plan_report(state: &WalkState) -> Value {
             "static copy": roles(FrameRole::StaticCopy),
         },
         "table1": table1(state).to_json(),
+        "specular_view_dependent_pct": view_dependent_pct(state),
         "frames": frames,
         "segments": segments,
         "splits": splits,
@@ -380,6 +407,22 @@ mod tests {
         assert!((t.total() - 501.0 / n).abs() < 1e-12);
         let r = plan_report(&state());
         assert!((r["table1"]["total"].as_f64().unwrap() - 501.0 / n).abs() < 1e-12);
+        assert_eq!(r["specular_view_dependent_pct"], 0.0);
+    }
+
+    #[test]
+    fn the_view_dependent_share_is_part_of_the_specular_share() {
+        let mut st = state();
+        st.frames[1]
+            .counts
+            .insert(m::VIEW_DEPENDENT_PX.into(), 15.0);
+        // Never more than the frame's specular pixels.
+        st.frames[5]
+            .counts
+            .insert(m::VIEW_DEPENDENT_PX.into(), 50.0);
+        let pct = view_dependent_pct(&st);
+        assert!((pct - 25.0 / 11.0).abs() < 1e-12, "{pct}");
+        assert!(pct <= table1(&st).specular);
     }
 
     #[test]
