@@ -9,6 +9,11 @@
 //! Area lights reflected by a glossy lobe are reached both by light sampling and by the traced
 //! glossy ray; the two are combined by multiple importance sampling (power heuristic), which
 //! keeps sharp highlights on smooth floors free of fireflies.
+//!
+//! [`Lobes`] splits a camera ray's first hit: in `All` (every render) its view-independent
+//! part — emission, diffuse direct light, indirect diffuse — is also recorded apart, without
+//! changing a bit of the radiance; `ViewDependent` leaves that part out (walkthrough
+//! in-betweens warp it instead) and skips the shadow rays only it needed.
 
 use glam::{Vec2, Vec3};
 use glimpse_common::render_settings::RenderSettings;

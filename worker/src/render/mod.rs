@@ -17,6 +17,12 @@
 //! then its complement gives exactly the full frame. Per pixel the frame receives the
 //! supersampled radiance plus the item buffer (view depth, object id, material class) of the
 //! pixel-centre primary ray.
+//!
+//! Split radiance (walkthroughs, render-spec B7): [`Renderer::render_split`] also returns each
+//! pixel's view-independent part (emission and diffuse light at the first hit, which 3D
+//! warping moves correctly), and [`Renderer::render_masked_view_dependent`] traces only the
+//! rest ([`Lobes::ViewDependent`]: glossy lobe, mirror and glass paths, same pixel seeds, for a
+//! fraction of the first hit's shadow rays).
 
 pub mod accel;
 pub mod bench;
