@@ -67,6 +67,19 @@ pub enum Mode {
     Full,
 }
 
+/// `indirect`: where a walkthrough or full job's indirect diffuse light comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Indirect {
+    /// Direct light and specular paths only (the ray tracer alone).
+    #[default]
+    None,
+    /// Global illumination from one photon-traced mesh solution of the static scene (its
+    /// budget chosen by the AQM as in dynamic mode, `[photons]` settings), computed once and
+    /// read by every ray trace of the job.
+    Photons,
+}
+
 /// `[quality] preset`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -327,6 +340,10 @@ pub struct JobSpec {
     pub render: RenderSettings,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub photons: Option<PhotonSpec>,
+    /// `indirect = "photons" | "none"` (walkthrough and full jobs; default none). Dynamic
+    /// jobs always take their indirect light from photons.
+    #[serde(default, skip_serializing_if = "is_indirect_none")]
+    pub indirect: Indirect,
     /// `[[motion]]`: objects moved by keys in the job file (dynamic mode), on top of the
     /// scene's own glTF animation.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -339,6 +356,10 @@ pub struct JobSpec {
     /// from "defaulted" when warning about unused fields.
     #[serde(skip)]
     explicit: BTreeSet<String>,
+}
+
+fn is_indirect_none(i: &Indirect) -> bool {
+    *i == Indirect::None
 }
 
 fn default_fps() -> f64 {
@@ -406,8 +427,8 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
     },
     UnusedFieldRule {
         field: "photons",
-        unused: |job, _| job.mode != Mode::Dynamic,
-        why: "only mode \"dynamic\" traces photons",
+        unused: |job, _| job.mode != Mode::Dynamic && job.indirect != Indirect::Photons,
+        why: "only mode \"dynamic\" and jobs with `indirect = \"photons\"` trace photons",
     },
 ];
 
@@ -516,6 +537,15 @@ impl JobSpec {
             }
         }
         self.quality.validate()?;
+        if self.mode == Mode::Dynamic && self.indirect == Indirect::None && self.explicit_indirect()
+        {
+            return invalid(
+                "indirect",
+                "mode \"dynamic\" always takes its indirect light from photons; \
+                 `indirect = \"none\"` is for walkthrough and full jobs"
+                    .into(),
+            );
+        }
         if let Some(p) = &self.photons {
             p.validate()
                 .map_err(|e| Error::invalid(&e.field, e.message))?;
@@ -568,6 +598,16 @@ impl JobSpec {
             .map_err(|e| Error::invalid("job", format!("not a canonical job spec: {e}")))?;
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// Whether the job's indirect diffuse light comes from a photon mesh solution (always in
+    /// dynamic mode; with `indirect = "photons"` in walkthrough and full jobs).
+    pub fn photon_indirect(&self) -> bool {
+        self.mode == Mode::Dynamic || self.indirect == Indirect::Photons
+    }
+
+    fn explicit_indirect(&self) -> bool {
+        self.explicit.contains("indirect")
     }
 
     /// The dynamic mode's photon settings: `[photons]` with every field not written defaulted.

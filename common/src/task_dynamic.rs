@@ -56,20 +56,37 @@ pub enum DynamicTask {
     },
     /// The even/odd noise test of segment `segment` (frames `start..start+len`) at its
     /// central frame `k` with `batches` batches per frame (A7). Answers with `d_aqm`.
+    /// `shared`: a static scene whose one set of batches (photon frame 0, keys from
+    /// [`DynamicTask::shared_batch_key`]) serves every frame; no temporal collection.
     NoiseTest {
         segment: u32,
         start: u32,
         len: u32,
         k: u32,
         batches: u32,
+        #[serde(default, skip_serializing_if = "is_false")]
+        shared: bool,
     },
     /// Render frame `frame` from the mesh solution (A8): every frame's budget is given so the
     /// window may cross into neighbouring segments. Stores the frame under `output_key`.
+    /// With `solution_key` (a static scene) the frame's indirect light is that stored
+    /// solution (see [`DynamicTask::Solve`]) and `budgets` only names what it was built from.
     RenderFrame {
         frame: u32,
         budgets: Vec<FrameBudget>,
         output_key: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        solution_key: Option<String>,
     },
+    /// Reconstruct the static scene's mesh solution (vertex irradiance, A4.2) once from
+    /// batches `0..batches` of its one photon frame (input keys) and store it under
+    /// `output_key`; every frame of a static dynamic job and every ray trace of a walkthrough
+    /// or full job with `indirect = "photons"` reads it.
+    Solve { batches: u32, output_key: String },
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 fn one() -> u32 {
@@ -92,6 +109,25 @@ impl DynamicTask {
         )
         .to_string()
     }
+
+    /// Cache key of batch `batch` of a static scene's one photon set: like
+    /// [`DynamicTask::batch_key`] but without a frame (the batches serve every frame).
+    pub fn shared_batch_key(scope: &str, batch: u32, photons: u64) -> String {
+        crate::cache::CacheKey::derive(
+            "photon-batch-shared",
+            &[scope.as_bytes(), &batch.to_le_bytes(), &photons.to_le_bytes()],
+        )
+        .to_string()
+    }
+
+    /// Cache key of a static scene's mesh solution built from `batches` batches of `photons`.
+    pub fn solution_key(scope: &str, batches: u32, photons: u64) -> String {
+        crate::cache::CacheKey::derive(
+            "photon-solution",
+            &[scope.as_bytes(), &batches.to_le_bytes(), &photons.to_le_bytes()],
+        )
+        .to_string()
+    }
 }
 
 #[cfg(test)]
@@ -106,6 +142,7 @@ mod tests {
             len: 32,
             k: 46,
             batches: 40,
+            shared: false,
         };
         let s = serde_json::to_string(&t).unwrap();
         assert!(s.contains("\"dynamic\":\"noise_test\""), "{s}");
@@ -122,9 +159,17 @@ mod tests {
             DynamicTask::batch_key("scope", 2, 2, 1000),
             DynamicTask::batch_key("scope", 1, 3, 1000),
             DynamicTask::batch_key("scope", 1, 2, 999),
+            DynamicTask::shared_batch_key("scope", 2, 1000),
         ] {
             assert_ne!(k, other);
         }
+        let s = DynamicTask::shared_batch_key("scope", 2, 1000);
+        assert_eq!(s, DynamicTask::shared_batch_key("scope", 2, 1000));
+        assert_ne!(s, DynamicTask::shared_batch_key("scope", 3, 1000));
+        assert_ne!(s, DynamicTask::shared_batch_key("other", 2, 1000));
+        let sol = DynamicTask::solution_key("scope", 8, 1000);
+        assert_ne!(sol, DynamicTask::solution_key("scope", 16, 1000));
+        assert!(crate::cache::CacheKey::parse(&sol).is_ok());
     }
 }
 

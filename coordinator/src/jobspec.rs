@@ -32,6 +32,13 @@ pub struct JobSummary {
     /// Cache key of every fully ray-traced frame (set by [`prepare`]; empty for `noop` jobs
     /// and for jobs rebuilt from the journal).
     pub frame_keys: Vec<String>,
+    /// Dynamic jobs: the scene does not move (no animation, no `[[motion]]`), so one photon
+    /// solution serves every frame (set by [`prepare`]).
+    pub static_scene: bool,
+    /// Walkthrough and full jobs with `indirect = "photons"`: the content scope of their one
+    /// photon mesh solution (set by [`prepare`]; every frame key covers it). Equal for jobs
+    /// that differ only in `mode`, so a walkthrough and a full render share the solution.
+    pub indirect_scope: Option<String>,
 }
 
 /// A job-file error: `field` is the dotted TOML path ("" for a syntax error).
@@ -124,6 +131,8 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         canonical,
         warnings,
         frame_keys: Vec::new(),
+        static_scene: false,
+        indirect_scope: None,
     })
 }
 
@@ -159,13 +168,45 @@ pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> 
     // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
     // covers its animation; moved objects must be rigid), exactly as the workers do.
     let scene = if spec.mode == glimpse_common::job::Mode::Dynamic {
-        spec.load_animated_scene().map_err(from_common)?.0
+        let (scene, animation) = spec.load_animated_scene().map_err(from_common)?;
+        summary.static_scene = animation.is_static();
+        scene
     } else {
         glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?
     };
     spec.validate_for_scene(&scene).map_err(from_common)?;
     summary.warnings.extend(spec.warnings_for_scene(&scene));
-    summary.frame_keys = (0..spec.frames)
+    summary.frame_keys = frame_keys(&spec, &scene, &[])?;
+    if spec.mode != glimpse_common::job::Mode::Dynamic && spec.photon_indirect() {
+        let scope = indirect_scope(&summary.canonical, &summary.frame_keys);
+        summary.frame_keys = frame_keys(&spec, &scene, &[scope.as_bytes()])?;
+        summary.indirect_scope = Some(scope);
+    }
+    Ok(summary)
+}
+
+/// The content scope of a walkthrough or full job's photon solution: the job as written
+/// without its `mode`, and every frame's direct-light ray-trace key (scene digest, cameras,
+/// render settings, seed, code version).
+pub fn indirect_scope(canonical: &Value, direct_frame_keys: &[String]) -> String {
+    let mut job = canonical.clone();
+    if let Some(table) = job.as_object_mut() {
+        table.remove("mode");
+    }
+    let job = job.to_string();
+    let mut parts: Vec<&[u8]> = vec![job.as_bytes()];
+    parts.extend(direct_frame_keys.iter().map(|k| k.as_bytes()));
+    CacheKey::derive("indirect-scope", &parts).to_string()
+}
+
+/// Every frame's ray-trace key; `extra` covers what else the frames depend on (the photon
+/// solution's scope).
+fn frame_keys(
+    spec: &JobSpec,
+    scene: &glimpse_common::scene::Scene,
+    extra: &[&[u8]],
+) -> Result<Vec<String>, JobError> {
+    (0..spec.frames)
         .map(|frame| {
             let camera = spec.camera_at_frame(&scene, frame).map_err(from_common)?;
             Ok(CacheKey::for_frame(&FrameKeyInputs {
@@ -177,12 +218,11 @@ pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> 
                 seed: spec.seed,
                 mask: None,
                 base: None,
-                extra: &[],
+                extra,
             })
             .to_string())
         })
-        .collect::<Result<_, JobError>>()?;
-    Ok(summary)
+        .collect()
 }
 
 #[cfg(test)]

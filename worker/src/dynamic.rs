@@ -6,7 +6,10 @@
 //! * `Segment` → [`segment`] on every frame's initial batch records; report its measures.
 //! * `NoiseTest` → [`noise_test`] on the segment's decoded batch records ([`decode_batch`]);
 //!   report `d_aqm` and `mean_window`.
-//! * `RenderFrame` → [`render_frame`] on the window's records; store the frame.
+//! * `RenderFrame` → [`render_frame`] on the window's records; store the frame. A static
+//!   scene's frames render from its stored solution instead ([`render_with`]).
+//! * `Solve` → [`solve`] on a static scene's one photon set; store the vertex irradiance
+//!   (`VertexIrradiance::to_bytes`).
 //!
 //! Windows never cross a barrier ([`window_barriers`]: an emitter appearing or disappearing,
 //! Φ_Y = 0, a STEP jump), so a light switching on is never smeared across the switch.
@@ -179,7 +182,10 @@ fn reconstruct(
     (e, mean_window(w.as_ref(), k))
 }
 
-fn render_with(
+/// Ray trace a frame with `irradiance` on `mesh` as its indirect diffuse light (how every
+/// photon-lit frame is rendered: dynamic frames, a static scene's frames from its stored
+/// solution).
+pub fn render_with(
     scene: &Arc<Scene>,
     mesh: &Arc<LightingMesh>,
     irradiance: VertexIrradiance,
@@ -196,6 +202,13 @@ fn render_with(
     renderer
         .render(camera, settings, seed)
         .map_err(|e| e.to_string())
+}
+
+/// The `Solve` task: a static scene's mesh solution from every batch of its one photon set
+/// (no temporal collection: the set already serves every frame).
+pub fn solve(mesh: &LightingMesh, records: Vec<BatchRecord>) -> VertexIrradiance {
+    let accums = accumulate(mesh, &[records], None);
+    reconstruct(mesh, &accums, &[], 0, 1, false).0
 }
 
 /// The `Segment` task (A6): segments frames 0..F from their initial photons (`records[f]`:

@@ -13,6 +13,14 @@
 //!    `noise_floor_not_reached` with its stop reason.
 //! 4. When every segment has its N_frame: one [`DynamicTask::RenderFrame`] per frame.
 //!
+//! A **static scene** (known at submission: no animation, no `[[motion]]`) skips the initial
+//! pass and the segmentation: one segment holds every frame, its photon batches are traced
+//! once (photon frame 0, keys from [`DynamicTask::shared_batch_key`], which name no frame),
+//! the noise test runs at the central frame on that one set, one [`DynamicTask::Solve`] task
+//! stores the mesh solution, and every frame's render reads it. The same phase
+//! ([`DynamicState::start_shared`], [`DynamicPlan::advance`]) gives walkthrough and full
+//! jobs with `indirect = "photons"` their global illumination (`super::indirect`).
+//!
 //! The state ([`DynamicState`]) records the paper's Table 2 (per segment N_frame, length, mean
 //! window) and Figure 8b (d_AQM against N_frame at each K). Every quantity it records depends
 //! only on task results, never on their completion order. Every key is a content key
@@ -42,6 +50,8 @@ pub enum Phase {
     Initial,
     Segmenting,
     Budget,
+    /// Shared photons: the mesh solution is being stored.
+    Solve,
     Render,
     Done,
 }
@@ -130,6 +140,17 @@ pub struct DynamicState {
     pub requested: Vec<u32>,
     pub completed: Vec<u32>,
     pub static_scene: bool,
+    /// One photon set for all frames (a static scene known at submission): `requested` and
+    /// `completed` have one entry (photon frame 0) and batch keys name no frame.
+    #[serde(default)]
+    pub shared: bool,
+    /// Shared photons: the stored mesh solution's key, once asked for.
+    #[serde(default)]
+    pub solution_key: Option<String>,
+    /// Shared photons: render the frames from the solution (dynamic jobs) or stop there (the
+    /// photon phase of a walkthrough or full job).
+    #[serde(default)]
+    pub render_frames: bool,
     pub segments: Vec<SegmentState>,
     pub frames_rendered: u32,
     /// Completed tasks and their worker time by task stage (`photons`, `segments`,
@@ -157,8 +178,26 @@ impl DynamicState {
         batches as u64 * self.batch
     }
 
+    /// The photon frame whose batches frame `f` reads (itself, or 0 with shared photons).
+    fn photon_frame(&self, f: u32) -> usize {
+        if self.shared { 0 } else { f as usize }
+    }
+
+    /// The photon frames of `frames`.
+    fn photon_frames(&self, frames: std::ops::Range<u32>) -> std::ops::Range<u32> {
+        if self.shared { 0..1 } else { frames }
+    }
+
+    fn batch_key(&self, frame: u32, batch: u32) -> String {
+        if self.shared {
+            DynamicTask::shared_batch_key(&self.scope, batch, self.batch)
+        } else {
+            DynamicTask::batch_key(&self.scope, frame, batch, self.batch)
+        }
+    }
+
     fn frame_ready(&self, f: u32, batches: u32) -> bool {
-        let f = f as usize;
+        let f = self.photon_frame(f);
         self.completed[f] == self.requested[f] && self.completed[f] >= batches
     }
 
@@ -166,7 +205,7 @@ impl DynamicState {
     fn batch_task(&self, frame: u32, batches: std::ops::Range<u32>) -> NewTask {
         let output_keys: Vec<String> = batches
             .clone()
-            .map(|b| DynamicTask::batch_key(&self.scope, frame, b, self.batch))
+            .map(|b| self.batch_key(frame, b))
             .collect();
         NewTask {
             kind: TaskKind::Photon,
@@ -186,9 +225,9 @@ impl DynamicState {
 
     fn input_batches(&self, frames: std::ops::Range<u32>) -> Vec<String> {
         let mut keys = Vec::new();
-        for f in frames {
+        for f in self.photon_frames(frames) {
             for b in 0..self.requested[f as usize] {
-                keys.push(DynamicTask::batch_key(&self.scope, f, b, self.batch));
+                keys.push(self.batch_key(f, b));
             }
         }
         keys
@@ -205,6 +244,7 @@ impl DynamicState {
                 len: s.len,
                 k: s.k,
                 batches: s.batches,
+                shared: self.shared,
             }),
             input_keys: self.input_batches(s.start..s.end()),
             output_keys: Vec::new(),
@@ -455,9 +495,10 @@ impl DynamicPlan {
             ("n_frame", n.to_string()),
             ("d_aqm_pct", format!("{:.2}", d * 100.0)),
         ];
+        let traced_frames = if state.shared { 1 } else { seg.len as u64 };
         if d < d_thr {
             seg.status = SegStatus::Accepted;
-            seg.photons_traced = n * seg.len as u64;
+            seg.photons_traced = n * traced_frames;
             seg.stop_reason = format!(
                 "accepted: d_AQM {:.2} % < d_thr {:.2} % at N_frame {n}",
                 d * 100.0,
@@ -474,7 +515,7 @@ impl DynamicPlan {
             ));
         } else if seg.doublings >= max_doublings {
             seg.status = SegStatus::NoiseFloorNotReached;
-            seg.photons_traced = n * seg.len as u64;
+            seg.photons_traced = n * traced_frames;
             seg.stop_reason = format!(
                 "cap: max_doublings {max_doublings} reached at N_frame {n} with d_AQM {:.2} % ≥ d_thr {:.2} % (noise_floor_not_reached)",
                 d * 100.0,
@@ -504,7 +545,7 @@ impl DynamicPlan {
                 ),
                 &detail,
             ));
-            for f in start..end {
+            for f in state.photon_frames(start..end) {
                 let have = state.requested[f as usize];
                 if have < new {
                     step.new_tasks.push(state.batch_task(f, have..new));
@@ -514,13 +555,72 @@ impl DynamicPlan {
             Self::maybe_test(state, i, step);
         }
         if state.segments.iter().all(SegmentState::finished) {
-            Self::start_render(state, step);
+            if state.shared {
+                Self::start_solve(state, step);
+            } else {
+                Self::start_render(state, step);
+            }
         }
         Ok(())
     }
 
+    /// Shared photons: one task reconstructs the mesh solution from the accepted batches.
+    fn start_solve(state: &mut DynamicState, step: &mut PlanStep) {
+        state.phase = Phase::Solve;
+        let batches = state.segments[0].batches;
+        let key = DynamicTask::solution_key(&state.scope, batches, state.batch);
+        state.solution_key = Some(key.clone());
+        step.new_tasks.push(NewTask {
+            kind: TaskKind::Reconstruct,
+            stage: "solution".into(),
+            params: TaskParams::Dynamic(DynamicTask::Solve {
+                batches,
+                output_key: key.clone(),
+            }),
+            input_keys: state.input_batches(0..1),
+            output_keys: vec![key],
+            priority_offset: 10,
+        });
+    }
+
+    fn on_solved(state: &mut DynamicState, step: &mut PlanStep) {
+        if state.phase != Phase::Solve {
+            return; // a duplicate result
+        }
+        if state.render_frames {
+            Self::start_render(state, step);
+        } else {
+            state.phase = Phase::Done;
+        }
+    }
+
     fn start_render(state: &mut DynamicState, step: &mut PlanStep) {
         state.phase = Phase::Render;
+        if let (true, Some(solution)) = (state.shared, state.solution_key.clone()) {
+            // Every frame renders from the one stored solution.
+            let budgets = vec![FrameBudget {
+                frame: 0,
+                batches: state.segments[0].batches,
+                fmax: 1,
+            }];
+            for f in 0..state.frames {
+                let key = frame_key(&state.scope, f, &budgets);
+                step.new_tasks.push(NewTask {
+                    kind: TaskKind::RayTrace,
+                    stage: "frames".into(),
+                    params: TaskParams::Dynamic(DynamicTask::RenderFrame {
+                        frame: f,
+                        budgets: budgets.clone(),
+                        output_key: key.clone(),
+                        solution_key: Some(solution.clone()),
+                    }),
+                    input_keys: vec![solution.clone()],
+                    output_keys: vec![key],
+                    priority_offset: 0,
+                });
+            }
+            return;
+        }
         let mut budgets = Vec::with_capacity(state.frames as usize);
         for s in &state.segments {
             for f in s.start..s.end() {
@@ -542,6 +642,7 @@ impl DynamicPlan {
                     frame: f,
                     budgets: budgets[lo..hi].to_vec(),
                     output_key: key.clone(),
+                    solution_key: None,
                 }),
                 input_keys: state.input_batches(lo as u32..hi as u32),
                 output_keys: vec![key],
@@ -572,31 +673,25 @@ impl Plan for DynamicPlan {
         if frames == 0 {
             return fail("a dynamic job needs at least one frame".into());
         }
-        let mut state = DynamicState {
-            phase: Phase::Initial,
-            frames,
-            batch: settings.effective_batch(),
-            initial_batches: settings.initial_batches() as u32,
-            max_doublings: settings.max_doublings,
-            d_thr: settings.d_thr(),
-            max_window: settings.max_window_frames,
-            scope: job_scope(&ctx.summary.canonical, &ctx.summary.frame_keys),
-            requested: vec![0; frames as usize],
-            completed: vec![0; frames as usize],
-            ..Default::default()
-        };
-        let mut step = PlanStep::default();
-        let n0 = state.photons(state.initial_batches);
-        if n0 != settings.initial_per_frame {
+        let scope = job_scope(&ctx.summary.canonical, &ctx.summary.frame_keys);
+        if ctx.summary.static_scene {
+            let (mut state, mut step) =
+                DynamicState::start_shared(&settings, frames, scope, frames / 2, true);
             step.decisions.push(decision(
-                "photons",
+                "segments",
                 format!(
-                    "photons.initial_per_frame {} rounded up to {n0} ({} batches of {}: the even and odd halves need equal batches)",
-                    settings.initial_per_frame, state.initial_batches, state.batch
+                    "static scene: one segment of {frames} frame(s) (K {}); its photons are traced once and serve every frame",
+                    frames / 2
                 ),
-                &[("n0", n0.to_string())],
+                &[("segments", "1".into()), ("static", "true".into())],
             ));
+            state.static_scene = true;
+            Self::save(&state, &mut step);
+            return step;
         }
+        let mut state = DynamicState::new(&settings, frames, scope);
+        let mut step = PlanStep::default();
+        state.note_rounding(&settings, &mut step);
         for f in 0..frames {
             step.new_tasks
                 .push(state.batch_task(f, 0..state.initial_batches));
@@ -611,8 +706,95 @@ impl Plan for DynamicPlan {
             Ok(s) => s,
             Err(e) => return fail(e),
         };
+        let mut step = PlanStep::default();
+        if let Err(e) = Self::advance(&mut state, done, &mut step) {
+            return fail(e);
+        }
+        Self::save(&state, &mut step);
+        step
+    }
+}
+
+impl DynamicState {
+    /// The state of a job of `frames` frames with these settings, before any task.
+    pub fn new(settings: &PhotonSettings, frames: u32, scope: String) -> DynamicState {
+        DynamicState {
+            phase: Phase::Initial,
+            frames,
+            batch: settings.effective_batch(),
+            initial_batches: settings.initial_batches() as u32,
+            max_doublings: settings.max_doublings,
+            d_thr: settings.d_thr(),
+            max_window: settings.max_window_frames,
+            scope,
+            requested: vec![0; frames as usize],
+            completed: vec![0; frames as usize],
+            ..Default::default()
+        }
+    }
+
+    /// A decision when N0 was rounded up to whole even/odd batch pairs.
+    fn note_rounding(&self, settings: &PhotonSettings, step: &mut PlanStep) {
+        let n0 = self.photons(self.initial_batches);
+        if n0 != settings.initial_per_frame {
+            step.decisions.push(decision(
+                "photons",
+                format!(
+                    "photons.initial_per_frame {} rounded up to {n0} ({} batches of {}: the even and odd halves need equal batches)",
+                    settings.initial_per_frame, self.initial_batches, self.batch
+                ),
+                &[("n0", n0.to_string())],
+            ));
+        }
+    }
+
+    /// The shared-photon phase of a static scene: one segment of all `frames` with its noise
+    /// test at frame `k`; the initial batches of photon frame 0 are the first tasks. With
+    /// `render_frames` the frames are rendered from the solution once it is stored;
+    /// otherwise the phase ends at [`Phase::Done`] with [`DynamicState::solution_key`] set.
+    pub fn start_shared(
+        settings: &PhotonSettings,
+        frames: u32,
+        scope: String,
+        k: u32,
+        render_frames: bool,
+    ) -> (DynamicState, PlanStep) {
+        let mut state = DynamicState::new(settings, frames, scope);
+        state.shared = true;
+        state.render_frames = render_frames;
+        state.requested = vec![0];
+        state.completed = vec![0];
+        state.phase = Phase::Budget;
+        state.segments.push(SegmentState {
+            start: 0,
+            len: frames,
+            k: k.min(frames.saturating_sub(1)),
+            batches: state.initial_batches,
+            doublings: 0,
+            status: SegStatus::Tracing,
+            history: Vec::new(),
+            photons_traced: 0,
+            stop_reason: String::new(),
+        });
+        let mut step = PlanStep::default();
+        state.note_rounding(settings, &mut step);
+        step.new_tasks
+            .push(state.batch_task(0, 0..state.initial_batches));
+        state.requested[0] = state.initial_batches;
+        (state, step)
+    }
+}
+
+impl DynamicPlan {
+    /// Apply one completed dynamic task to `state` (tally its time, then the phase's rule);
+    /// new tasks and decisions go to `step`.
+    pub fn advance(
+        state: &mut DynamicState,
+        done: &CompletedTask<'_>,
+        step: &mut PlanStep,
+    ) -> Result<(), String> {
         let TaskParams::Dynamic(task) = &done.params else {
-            return PlanStep::default();
+            return Ok(());
         };
         let tally = state
             .stage_times
@@ -621,16 +803,19 @@ impl Plan for DynamicPlan {
         tally.tasks += 1;
         tally.cpu_seconds += done.task.cpu_seconds;
         tally.wall_seconds += done.task.wall_seconds;
-        let mut step = PlanStep::default();
-        let result = match task {
+        match task {
             DynamicTask::PhotonBatch { frame, count, .. } => {
-                Self::on_batch(&mut state, *frame, *count, &mut step);
+                Self::on_batch(state, *frame, *count, step);
                 Ok(())
             }
-            DynamicTask::Segment { .. } => Self::on_segments(&mut state, done, &mut step),
+            DynamicTask::Segment { .. } => Self::on_segments(state, done, step),
             DynamicTask::NoiseTest {
                 segment, batches, ..
-            } => Self::on_noise(&mut state, *segment as usize, *batches, done, &mut step),
+            } => Self::on_noise(state, *segment as usize, *batches, done, step),
+            DynamicTask::Solve { .. } => {
+                Self::on_solved(state, step);
+                Ok(())
+            }
             DynamicTask::RenderFrame {
                 frame, output_key, ..
             } => {
@@ -639,25 +824,28 @@ impl Plan for DynamicPlan {
                 if state.frames_rendered >= state.frames {
                     state.phase = Phase::Done;
                     let total = state.photons_total();
-                    step.decisions.push(decision(
-                        "frames",
+                    let message = if state.shared {
+                        format!(
+                            "{} frames rendered from one mesh solution; {total} photons traced once for all frames",
+                            state.frames
+                        )
+                    } else {
                         format!(
                             "{} frames rendered; {total} photons traced ({:.0} per frame)",
                             state.frames,
                             total as f64 / state.frames as f64
-                        ),
+                        )
+                    };
+                    step.decisions.push(decision(
+                        "frames",
+                        message,
                         &[("photons_total", total.to_string())],
                     ));
                     step.done = Some(PlanEnd::Succeeded);
                 }
                 Ok(())
             }
-        };
-        if let Err(e) = result {
-            return fail(e);
         }
-        Self::save(&state, &mut step);
-        step
     }
 }
 
@@ -779,6 +967,8 @@ mod tests {
             canonical: json!({ "photons": photons, "frames": frames }),
             warnings: Vec::new(),
             frame_keys: Vec::new(),
+            static_scene: mock.static_scene,
+            indirect_scope: None,
         };
         let mut job = job(frames);
         let dir = std::path::PathBuf::from("/nonexistent");
@@ -1030,22 +1220,70 @@ mod tests {
     }
 
     #[test]
-    fn static_scene_is_one_segment_for_all_frames() {
+    fn static_scene_traces_one_frames_batches_once_for_all_frames() {
         let mock = Mock {
             seg_lens: vec![30, 30, 40],
             static_scene: true,
-            aqm: |_, _| 0.01,
+            // 4 %, 2 %: one doubling.
+            aqm: |_, n| 0.04 * 10_000.0 / n as f64,
             batch: 1000,
         };
         let r = run(json!({}), 100, &mock, fifo);
         assert_eq!(r.end, Some(PlanEnd::Succeeded));
-        assert!(r.state.static_scene);
+        assert!(r.state.static_scene && r.state.shared);
         assert_eq!(r.state.segments.len(), 1);
         let s = &r.state.segments[0];
         assert_eq!((s.start, s.len, s.k), (0, 100, 50));
-        assert_eq!(s.history[0].photons_per_frame, 10_000);
+        let ns: Vec<u64> = s.history.iter().map(|p| p.photons_per_frame).collect();
+        assert_eq!(ns, vec![10_000, 20_000]);
         assert!(r.decisions.iter().any(|d| d.contains("static scene")));
+        // Exactly one frame's batches, each traced once, under keys naming no frame.
+        let mut traced = std::collections::BTreeSet::new();
+        let mut solves = Vec::new();
+        let mut renders = 0;
+        for t in &r.issued {
+            match serde_json::from_str::<TaskParams>(t).unwrap() {
+                TaskParams::Dynamic(DynamicTask::PhotonBatch {
+                    frame,
+                    batch,
+                    count,
+                    photons,
+                    output_keys,
+                }) => {
+                    assert_eq!(frame, 0);
+                    for (i, b) in (batch..batch + count).enumerate() {
+                        assert!(traced.insert(b), "batch {b} twice");
+                        assert_eq!(
+                            output_keys[i],
+                            DynamicTask::shared_batch_key(&r.state.scope, b, photons)
+                        );
+                    }
+                }
+                TaskParams::Dynamic(DynamicTask::Segment { .. }) => {
+                    panic!("a static scene needs no segmentation")
+                }
+                TaskParams::Dynamic(DynamicTask::NoiseTest { shared, .. }) => assert!(shared),
+                TaskParams::Dynamic(DynamicTask::Solve {
+                    batches,
+                    output_key,
+                }) => solves.push((batches, output_key)),
+                TaskParams::Dynamic(DynamicTask::RenderFrame { solution_key, .. }) => {
+                    renders += 1;
+                    assert_eq!(solution_key.as_ref(), solves.first().map(|s| &s.1));
+                }
+                other => panic!("unexpected task {other:?}"),
+            }
+        }
+        assert_eq!(traced, (0..20).collect());
+        assert_eq!(solves.len(), 1);
+        assert_eq!(solves[0].0, 20);
+        assert_eq!(renders, 100);
+        assert_eq!(r.state.photons_total(), 20_000, "photons traced in total");
+        assert_eq!(s.photons_traced, 20_000);
         assert_eq!(r.frames_done.len(), 100);
+        let report = report::plan_report(&r.state);
+        assert_eq!(report["photons"]["total"], 20_000);
+        assert_eq!(report["segments"][0]["photons"], 20_000);
     }
 
     #[test]

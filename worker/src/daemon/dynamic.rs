@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use super::kernels::{Cache, JobContext, KernelError, load_animated_scene};
 use crate::dynamic as kernel;
+use crate::photon::reconstruct::VertexIrradiance;
 use crate::photon::{BatchRecord, LightingMesh, MeshParams};
 
 /// Dynamic jobs kept in memory; older ones are dropped.
@@ -238,6 +239,7 @@ impl DynamicJobs {
                 len,
                 k,
                 batches,
+                shared,
                 ..
             } => {
                 if !(*start..start + len).contains(k) {
@@ -249,7 +251,9 @@ impl DynamicJobs {
                 }
                 let job = self.get(pool, task)?;
                 let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
-                let per_frame = by_frame(records, *start, *len, |_| *batches);
+                // Shared photons: the one set (photon frame 0) is the segment's only frame.
+                let (first, n) = if *shared { (0, 1) } else { (*start, *len) };
+                let per_frame = by_frame(records, first, n, |_| *batches);
                 if cancelled() {
                     return Ok(None);
                 }
@@ -258,12 +262,12 @@ impl DynamicJobs {
                 let spec = job.ctx.spec();
                 let out = pool
                     .install(|| {
-                        let barriers = job.barriers(*start, *len);
+                        let barriers = job.barriers(first, n);
                         kernel::noise_test(
                             &job.mesh,
                             &per_frame,
                             &barriers,
-                            (k - start) as usize,
+                            if *shared { 0 } else { (k - start) as usize },
                             job.photons.temporal,
                             &scene_k,
                             &camera,
@@ -285,10 +289,48 @@ impl DynamicJobs {
                     measures,
                 }))
             }
+            DynamicTask::Solve {
+                batches,
+                output_key,
+            } => {
+                let outputs = vec![output_key.clone()];
+                if cache.contains_blob(output_key) {
+                    return Ok(Some(TaskOutcome {
+                        outputs,
+                        pixels_traced: 0,
+                        measures: [("reused_cached_output".to_string(), 1.0)]
+                            .into_iter()
+                            .collect(),
+                    }));
+                }
+                let job = self.get(pool, task)?;
+                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let mut one = by_frame(records, 0, 1, |_| *batches);
+                if one[0].len() != *batches as usize {
+                    return Err(KernelError::permanent(format!(
+                        "task {}: {} of {batches} photon batches given",
+                        task.task_id,
+                        one[0].len()
+                    )));
+                }
+                if cancelled() {
+                    return Ok(None);
+                }
+                let solution = pool.install(|| kernel::solve(&job.mesh, one.remove(0)));
+                if !cache.contains_blob(output_key) {
+                    cache.put_blob(output_key, &solution.to_bytes())?;
+                }
+                Ok(Some(TaskOutcome {
+                    outputs,
+                    pixels_traced: 0,
+                    measures: BTreeMap::new(),
+                }))
+            }
             DynamicTask::RenderFrame {
                 frame,
                 budgets,
                 output_key,
+                solution_key,
             } => {
                 let outputs = vec![output_key.clone()];
                 if cache.contains(output_key) {
@@ -298,6 +340,35 @@ impl DynamicJobs {
                         measures: [("reused_cached_output".to_string(), 1.0)]
                             .into_iter()
                             .collect(),
+                    }));
+                }
+                if let Some(solution_key) = solution_key {
+                    let job = self.get(pool, task)?;
+                    let solution = self.solution(cache, &job, solution_key)?;
+                    let scene = job.posed(*frame);
+                    let camera = job.ctx.camera_at_frame(*frame, &scene)?;
+                    let out = pool
+                        .install(|| {
+                            kernel::render_with(
+                                &scene,
+                                &job.mesh,
+                                solution,
+                                &camera,
+                                &job.ctx.settings,
+                                job.ctx.frame_seed(*frame),
+                            )
+                        })
+                        .map_err(failed)?;
+                    if cancelled() {
+                        return Ok(None);
+                    }
+                    if !cache.contains(output_key) {
+                        cache.put_frame(output_key, &out)?;
+                    }
+                    return Ok(Some(TaskOutcome {
+                        outputs,
+                        pixels_traced: camera.width as u64 * camera.height as u64,
+                        measures: BTreeMap::new(),
                     }));
                 }
                 let first = budgets.first().map_or(*frame, |b| b.frame);
@@ -351,6 +422,20 @@ impl DynamicJobs {
                 }))
             }
         }
+    }
+}
+
+impl DynamicJobs {
+    /// A stored mesh solution of `job`'s lighting mesh.
+    fn solution(
+        &self,
+        cache: &Cache,
+        job: &DynamicJob,
+        key: &str,
+    ) -> Result<VertexIrradiance, KernelError> {
+        let bytes = cache.get_blob(key)?;
+        VertexIrradiance::from_bytes(&bytes, job.mesh.vertex_count())
+            .map_err(|e| KernelError::task(format!("mesh solution {key} unreadable: {e}")))
     }
 }
 

@@ -5,6 +5,9 @@ use super::accum::{ElemAccum, FIXED_ONE};
 use super::mesh::LightingMesh;
 use super::temporal::Windows;
 
+/// First bytes of a stored mesh solution ([`VertexIrradiance::to_bytes`]).
+const SOLUTION_MAGIC: &[u8; 8] = b"GLMSOL01";
+
 /// One frame's accumulators as reconstruction and temporal collection read them.
 #[derive(Clone, Copy, Debug)]
 pub struct FrameData<'a> {
@@ -119,6 +122,48 @@ impl VertexIrradiance {
             })
             .collect();
         VertexIrradiance { e }
+    }
+
+    /// Stored form (a mesh solution in the cache): magic, vertex count, then E_v as
+    /// little-endian f64 RGB triples, vertices in order (exact round trip).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(16 + self.e.len() * 24);
+        out.extend_from_slice(SOLUTION_MAGIC);
+        out.extend_from_slice(&(self.e.len() as u64).to_le_bytes());
+        for v in &self.e {
+            for x in v {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Read [`Self::to_bytes`]; `vertices` is the mesh's vertex count it must match.
+    pub fn from_bytes(bytes: &[u8], vertices: usize) -> Result<Self, String> {
+        let body = bytes
+            .strip_prefix(SOLUTION_MAGIC)
+            .ok_or("not a mesh solution (bad magic)")?;
+        if body.len() < 8 {
+            return Err("mesh solution truncated".into());
+        }
+        let n = u64::from_le_bytes(body[..8].try_into().expect("8 bytes")) as usize;
+        if n != vertices {
+            return Err(format!(
+                "mesh solution has {n} vertices, the lighting mesh {vertices}"
+            ));
+        }
+        let data = &body[8..];
+        if data.len() != n * 24 {
+            return Err(format!(
+                "mesh solution holds {} bytes for {n} vertices",
+                data.len()
+            ));
+        }
+        let f = |i: usize| f64::from_le_bytes(data[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+        let e = (0..n)
+            .map(|v| [f(3 * v), f(3 * v + 1), f(3 * v + 2)])
+            .collect();
+        Ok(VertexIrradiance { e })
     }
 
     /// Σ_v E_v·A_v: the flux the reconstruction holds, W (RGB).

@@ -6,7 +6,9 @@
 //!   curve (`d_aqm_curve`: d_AQM for every N_frame tried at K) and why the loop stopped
 //!   (`stop.reason`: `threshold_met`, `cap_reached`, or `running` while the job is not there yet;
 //!   `stop.message`: the plan's sentence).
-//! * `photons`: traced in total and per frame.
+//! * `photons`: traced in total and per frame. With `shared_photons` (a static scene) one
+//!   photon set was traced once and serves every frame: `total` counts it once and
+//!   `per_frame` lists, for each frame, the photons of that one set its light is built from.
 //! * `time`: worker time per frame from the per-stage task tallies the state keeps
 //!   (`DynamicState::stage_times`); `null` when the state has none (then `report.json`'s
 //!   `tasks` / `totals.cpu_seconds`, written by the client, are the only timing).
@@ -48,8 +50,15 @@ fn per(x: f64, n: u64) -> Value {
     }
 }
 
+/// Photons traced for frame f's own photon set (with shared photons: the one set every frame
+/// uses).
 fn photons_of_frame(state: &DynamicState, f: u32) -> u64 {
-    state.completed.get(f as usize).copied().unwrap_or(0) as u64 * state.batch
+    state
+        .completed
+        .get(state.photon_frame(f))
+        .copied()
+        .unwrap_or(0) as u64
+        * state.batch
 }
 
 fn time(state: &DynamicState) -> Value {
@@ -62,7 +71,7 @@ fn time(state: &DynamicState) -> Value {
     let wall: f64 = state.stage_times.values().map(|t| t.wall_seconds).sum();
     // The paper's "time of the indirect lighting computation per frame": photon tracing,
     // segmentation and the noise tests, without the final renders.
-    let indirect = cpu("photons") + cpu("segments") + cpu("noise_test");
+    let indirect = cpu("photons") + cpu("segments") + cpu("noise_test") + cpu("solution");
     let tests: u64 = state.segments.iter().map(|s| s.history.len() as u64).sum();
     let by_stage: serde_json::Map<String, Value> = state
         .stage_times
@@ -109,7 +118,11 @@ pub fn plan_report(state: &DynamicState) -> Value {
                     })
                 })
                 .collect();
-            let photons: u64 = (s.start..end).map(|f| photons_of_frame(state, f)).sum();
+            let photons: u64 = if state.shared {
+                state.photons_total()
+            } else {
+                (s.start..end).map(|f| photons_of_frame(state, f)).sum()
+            };
             json!({
                 "segment": i + 1,
                 "start": s.start,
@@ -137,6 +150,7 @@ pub fn plan_report(state: &DynamicState) -> Value {
         "phase": state.phase,
         "frames": state.frames,
         "static_scene": state.static_scene,
+        "shared_photons": state.shared,
         "d_thr_pct": state.d_thr * 100.0,
         "batch_size": state.batch,
         "initial_per_frame": initial,
@@ -187,6 +201,9 @@ mod tests {
             requested: completed.clone(),
             completed,
             static_scene: false,
+            shared: false,
+            solution_key: None,
+            render_frames: false,
             segments: vec![
                 SegmentState {
                     start: 0,
