@@ -61,6 +61,23 @@ pub enum TaskParams {
     },
     /// A dynamic-mode task (photon batch, segmentation, noise test, frame render).
     Dynamic(crate::task_dynamic::DynamicTask),
+    /// A ray-tracing task (`RayTrace`, `EvaluateSegment`, `AssembleInbetween`) of a
+    /// walkthrough or full job with `indirect = "photons"`: run `task` with the stored mesh
+    /// solution `indirect_key` (`DynamicTask::Solve`) as the renderer's indirect diffuse light.
+    WithIndirect {
+        indirect_key: String,
+        task: Box<TaskParams>,
+    },
+}
+
+impl TaskParams {
+    /// The task itself, without a [`TaskParams::WithIndirect`] wrapper.
+    pub fn base(&self) -> &TaskParams {
+        match self {
+            TaskParams::WithIndirect { task, .. } => task.base(),
+            other => other,
+        }
+    }
 }
 
 /// Names of the [`TaskOutcome::measures`] the walkthrough tasks report.
@@ -106,4 +123,29 @@ pub struct TaskOutcome {
     pub pixels_traced: u64,
     /// Kind-specific measures (an AQM d_AQM, …) by name.
     pub measures: std::collections::BTreeMap<String, f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_task_with_indirect_light_round_trips_and_unwraps() {
+        let inner = TaskParams::RayTrace {
+            frame: 3,
+            mask_key: None,
+            base_key: None,
+            output_key: "k".into(),
+        };
+        let t = TaskParams::WithIndirect {
+            indirect_key: "sol".into(),
+            task: Box::new(inner.clone()),
+        };
+        let s = serde_json::to_string(&t).unwrap();
+        assert!(s.contains("\"kind\":\"with_indirect\""), "{s}");
+        let back: TaskParams = serde_json::from_str(&s).unwrap();
+        assert_eq!(back, t);
+        assert_eq!(back.base(), &inner);
+        assert_eq!(inner.base(), &inner);
+    }
 }

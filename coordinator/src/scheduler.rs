@@ -1164,7 +1164,10 @@ fn queue_key(t: &TaskEntry) -> QueueKey {
 }
 
 fn describe(t: &TaskRecord) -> String {
-    match serde_json::from_str::<TaskParams>(&t.params_json) {
+    match serde_json::from_str::<TaskParams>(&t.params_json)
+        .as_ref()
+        .map(TaskParams::base)
+    {
         Ok(TaskParams::RayTrace { frame, .. }) => format!("{} of frame {frame}", t.kind.as_str()),
         _ => t.kind.as_str().to_string(),
     }

@@ -210,7 +210,7 @@ async fn extremes_finish_without_nan_and_stop_at_the_cap_with_a_reason() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_static_scene_in_dynamic_mode_is_detected() {
+async fn a_static_scene_traces_one_photon_set_for_all_frames_deterministically() {
     let tmp = tempfile::tempdir().unwrap();
     let job_dir = tmp.path().join("job");
     glimpse_common::example::write_room(&job_dir).unwrap();
@@ -220,12 +220,19 @@ async fn a_static_scene_in_dynamic_mode_is_detected() {
     assert_succeeded(&r);
     let all = r.events.join("\n");
     assert!(
-        all.contains("1 segment(s), static scene: photons valid for every frame: 0–3"),
+        all.contains("static scene: one segment of 4 frame(s) (K 2); its photons are traced once"),
         "{all}"
     );
-    // Nothing moves and the camera stands still: every frame pools the same photons, so the
-    // frames differ only by their own sample seeds, not by their lighting.
+    // One photon set of 2,000 (or 4,000 after the one doubling allowed), not one per frame.
+    assert!(
+        all.contains("4 frames rendered from one mesh solution; 2000 photons traced once")
+            || all.contains("4 frames rendered from one mesh solution; 4000 photons traced once"),
+        "{all}"
+    );
     for f in &r.frames {
         assert!(f.radiance.iter().flatten().all(|v| v.is_finite()));
     }
+    let three = run(&tmp.path().join("three"), &job_dir, &toml, 3, false).await;
+    assert_succeeded(&three);
+    assert_same(&r, &three, "static scene, 1 vs 3 workers");
 }

@@ -1194,8 +1194,9 @@ mod embedded {
             .job_tasks(job_id)
             .into_iter()
             .map(|t| {
-                let frame = match serde_json::from_str(&t.params_json) {
-                    Ok(glimpse_common::task::TaskParams::RayTrace { frame, .. }) => Some(frame),
+                let params = serde_json::from_str::<glimpse_common::task::TaskParams>(&t.params_json);
+                let frame = match params.as_ref().map(|p| p.base()) {
+                    Ok(glimpse_common::task::TaskParams::RayTrace { frame, .. }) => Some(*frame),
                     _ => None,
                 };
                 let reused_output =

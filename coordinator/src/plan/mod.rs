@@ -9,6 +9,7 @@
 
 mod dynamic;
 mod full;
+mod indirect;
 mod noop;
 mod walkthrough;
 
@@ -19,6 +20,7 @@ use glimpse_common::task::{TaskOutcome, TaskParams};
 
 pub use dynamic::{DynamicPlan, DynamicState};
 pub use full::{FullPlan, frame_in_cache};
+pub use indirect::WithIndirect;
 pub use noop::NoopPlan;
 pub use walkthrough::{WalkState, WalkthroughPlan};
 
@@ -87,12 +89,13 @@ pub trait Plan: Send + Sync {
     }
 }
 
-/// The plan for a job's mode (`full` for "full").
+/// The plan for a job's mode (`full` for "full"). Walkthrough and full plans run behind
+/// [`WithIndirect`], which adds the photon phase of jobs with `indirect = "photons"`.
 pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
     match mode {
         "noop" => Arc::new(NoopPlan),
-        "walkthrough" => Arc::new(WalkthroughPlan),
+        "walkthrough" => Arc::new(WithIndirect::new(Arc::new(WalkthroughPlan))),
         "dynamic" => Arc::new(DynamicPlan),
-        _ => Arc::new(FullPlan),
+        _ => Arc::new(WithIndirect::new(Arc::new(FullPlan))),
     }
 }

@@ -545,7 +545,7 @@ impl WalkState {
                     self.finish(*frame, output_key.clone(), &mut step);
                 }
             }
-            TaskParams::Noop | TaskParams::Dynamic(_) => {}
+            TaskParams::Noop | TaskParams::Dynamic(_) | TaskParams::WithIndirect { .. } => {}
         }
         self.after_changes(&mut step);
         step

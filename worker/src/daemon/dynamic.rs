@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use super::kernels::{Cache, JobContext, KernelError, load_animated_scene};
 use crate::dynamic as kernel;
-use crate::photon::reconstruct::VertexIrradiance;
+use crate::photon::reconstruct::{MeshIndirect, VertexIrradiance};
 use crate::photon::{BatchRecord, LightingMesh, MeshParams};
 
 /// Dynamic jobs kept in memory; older ones are dropped.
@@ -426,6 +426,26 @@ impl DynamicJobs {
 }
 
 impl DynamicJobs {
+    /// The scene and the indirect light of a walkthrough or full job's stored mesh solution
+    /// `key` (the renderer must trace this scene: the mesh indexes its triangles).
+    pub fn indirect_light(
+        &self,
+        pool: &rayon::ThreadPool,
+        cache: &Cache,
+        task: &pb::Task,
+        key: &str,
+    ) -> Result<(Arc<Scene>, Arc<dyn crate::render::IndirectDiffuse>), KernelError> {
+        let job = self.get(pool, task)?;
+        let irradiance = self.solution(cache, &job, key)?;
+        Ok((
+            job.scene.clone(),
+            Arc::new(MeshIndirect {
+                mesh: job.mesh.clone(),
+                irradiance,
+            }),
+        ))
+    }
+
     /// A stored mesh solution of `job`'s lighting mesh.
     fn solution(
         &self,

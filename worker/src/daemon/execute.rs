@@ -43,6 +43,8 @@ pub enum Outcome {
 
 struct LoadedJob {
     job_id: String,
+    /// The mesh solution installed as the renderer's indirect light (`TaskParams::WithIndirect`).
+    indirect: Option<String>,
     ctx: JobContext,
     tracer: Arc<Tracer>,
 }
@@ -153,7 +155,27 @@ impl Executor {
         let params: TaskParams = serde_json::from_str(&task.params_json).map_err(|e| {
             KernelError::permanent(format!("task {}: bad params_json: {e}", task.task_id))
         })?;
+        self.run_params(task, params, None, cancel)
+    }
+
+    /// Run `params`; `indirect`: the key of the mesh solution the renderer takes its indirect
+    /// diffuse light from.
+    fn run_params(
+        &self,
+        task: &pb::Task,
+        params: TaskParams,
+        indirect: Option<&str>,
+        cancel: &AtomicBool,
+    ) -> Result<TaskOutcome, RunError> {
         match params {
+            TaskParams::WithIndirect { indirect_key, task: inner } if indirect.is_none() => {
+                self.run_params(task, *inner, Some(&indirect_key), cancel)
+            }
+            TaskParams::WithIndirect { .. } => Err(KernelError::permanent(format!(
+                "task {}: nested indirect-light wrappers",
+                task.task_id
+            ))
+            .into()),
             TaskParams::Noop => Ok(TaskOutcome::default()),
             TaskParams::Dynamic(dynamic) => {
                 let cache = self.cache.as_ref().map_err(|e| e.clone())?;
@@ -180,11 +202,12 @@ impl Executor {
                 mask_key.as_deref(),
                 base_key.as_deref(),
                 &output_key,
+                indirect,
                 cancel,
             ),
             walk @ (TaskParams::EvaluateSegment { .. }
             | TaskParams::AssembleInbetween { .. }
-            | TaskParams::Antialias { .. }) => self.walkthrough_task(task, walk, cancel),
+            | TaskParams::Antialias { .. }) => self.walkthrough_task(task, walk, indirect, cancel),
         }
     }
 
@@ -194,11 +217,12 @@ impl Executor {
         &self,
         task: &pb::Task,
         params: TaskParams,
+        indirect: Option<&str>,
         cancel: &AtomicBool,
     ) -> Result<TaskOutcome, RunError> {
         use crate::walkthrough::{self as walk, Neighbours, WalkParams};
         let cache = self.cache.as_ref().map_err(|e| e.clone())?;
-        let job = self.loaded_job(task)?;
+        let job = self.loaded_job(task, indirect)?;
         let spec = job.ctx.spec();
         let scene = &job.tracer.scene;
         let quality = spec.quality.walkthrough();
@@ -370,6 +394,7 @@ impl Executor {
         mask_key: Option<&str>,
         base_key: Option<&str>,
         output_key: &str,
+        indirect: Option<&str>,
         cancel: &AtomicBool,
     ) -> Result<TaskOutcome, RunError> {
         let cache = self.cache.as_ref().map_err(|e| e.clone())?;
@@ -390,7 +415,7 @@ impl Executor {
             });
         }
         let load_start = Instant::now();
-        let job = self.loaded_job(task)?;
+        let job = self.loaded_job(task, indirect)?;
         measures.insert(
             "scene_ready_seconds".into(),
             load_start.elapsed().as_secs_f64(),
@@ -464,22 +489,52 @@ impl Executor {
     }
 
     /// The job's parsed spec and traced scene: from memory, or parsed, loaded and built now
-    /// (on the pool, where the BVH build parallelises).
-    fn loaded_job(&self, task: &pb::Task) -> Result<Arc<LoadedJob>, KernelError> {
+    /// (on the pool, where the BVH build parallelises). With `indirect`, the job's own tracer
+    /// with that mesh solution installed (never shared with other jobs).
+    fn loaded_job(
+        &self,
+        task: &pb::Task,
+        indirect: Option<&str>,
+    ) -> Result<Arc<LoadedJob>, KernelError> {
         {
             let mut jobs = self.jobs.lock().expect("job cache lock");
-            if let Some(pos) = jobs.iter().position(|j| j.job_id == task.job_id) {
+            if let Some(pos) = jobs
+                .iter()
+                .position(|j| j.job_id == task.job_id && j.indirect.as_deref() == indirect)
+            {
                 let job = jobs.remove(pos);
                 jobs.push(job.clone());
                 return Ok(job);
             }
         }
         let ctx = JobContext::parse(&task.job_toml, Path::new(&task.base_dir))?;
+        if let Some(key) = indirect {
+            let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+            let (scene, light) = self.dynamic.indirect_light(&self.pool, cache, task, key)?;
+            let tracer = Arc::new(self.pool.install(|| Tracer::new(scene))?.with_indirect(light));
+            tracing::info!(job = %task.job_id, solution = %key, "scene ready with photon indirect light");
+            let job = Arc::new(LoadedJob {
+                job_id: task.job_id.clone(),
+                indirect: Some(key.to_string()),
+                ctx,
+                tracer,
+            });
+            let mut jobs = self.jobs.lock().expect("job cache lock");
+            jobs.push(job.clone());
+            while jobs.len() > JOBS_KEPT {
+                jobs.remove(0);
+            }
+            return Ok(job);
+        }
         let scene = load_scene(&ctx.scene_path, &ctx.load_options)?;
         let shared = {
             let jobs = self.jobs.lock().expect("job cache lock");
             jobs.iter()
-                .find(|j| j.tracer.scene.digest == scene.digest && !scene.digest.is_empty())
+                .find(|j| {
+                    j.indirect.is_none()
+                        && j.tracer.scene.digest == scene.digest
+                        && !scene.digest.is_empty()
+                })
                 .map(|j| j.tracer.clone())
         };
         let tracer = match shared {
@@ -498,6 +553,7 @@ impl Executor {
         );
         let job = Arc::new(LoadedJob {
             job_id: task.job_id.clone(),
+            indirect: None,
             ctx,
             tracer,
         });

@@ -138,6 +138,14 @@ impl Tracer {
         })
     }
 
+    /// The same tracer with an indirect-diffuse provider installed (a photon mesh solution).
+    pub fn with_indirect(self, indirect: Arc<dyn crate::render::IndirectDiffuse>) -> Tracer {
+        Tracer {
+            renderer: RendererImpl(self.renderer.0.with_indirect(indirect)),
+            scene: self.scene,
+        }
+    }
+
     /// Trace the pixels of `mask` into `frame`, leaving the others untouched; returns the
     /// rays cast. Each pixel depends only on (seed, pixel), so tracing a frame in parts gives
     /// exactly the frame traced at once.

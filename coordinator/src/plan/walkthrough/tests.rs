@@ -116,7 +116,9 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
                 outcome.measures.insert(walk_measures::SLOW_PX.into(), 3.0);
             }
             TaskParams::Antialias { .. } => run.antialiased += 1,
-            TaskParams::Noop | TaskParams::Dynamic(_) => unreachable!(),
+            TaskParams::Noop | TaskParams::Dynamic(_) | TaskParams::WithIndirect { .. } => {
+                unreachable!()
+            }
         }
         // The state goes through JSON between steps, as it does in the journal.
         let json = serde_json::to_string(&run.state).unwrap();
