@@ -637,3 +637,33 @@ fn job_file_motion_moves_the_named_object() {
         "{warnings:?}"
     );
 }
+
+#[test]
+fn indirect_field_parses_and_errors_name_it() {
+    use glimpse_common::job::Indirect;
+    let plain = parse(&minimal("")).unwrap();
+    assert_eq!(plain.indirect, Indirect::None);
+    assert!(!plain.photon_indirect());
+    let gi = parse(&minimal("indirect = \"photons\"\n[photons]\nd_thr_pct = 5\n")).unwrap();
+    assert_eq!(gi.indirect, Indirect::Photons);
+    assert!(gi.photon_indirect());
+    // `[photons]` is used by a walkthrough with photon indirect light: no warning.
+    let diffuse = scene_with(None, Material::default());
+    let w = gi.warnings_for_scene(&diffuse).join("\n");
+    assert!(!w.contains("`photons`"), "{w}");
+    // The canonical form of a job without the field is unchanged (its cache keys too).
+    assert!(!plain.canonical_json().contains("indirect"));
+    assert!(gi.canonical_json().contains("\"indirect\":\"photons\""));
+
+    let (field, message) = field_error(&minimal("indirect = \"radiosity\"\n"));
+    assert_eq!(field, "indirect");
+    assert!(message.contains("photons") && message.contains("line 3"), "{message}");
+    let (field, message) = field_error(&minimal("mode = \"dynamic\"\nindirect = \"none\"\n"));
+    assert_eq!(field, "indirect");
+    assert!(message.contains("always"), "{message}");
+    assert!(
+        parse(&minimal("mode = \"dynamic\"\nindirect = \"photons\"\n"))
+            .unwrap()
+            .photon_indirect()
+    );
+}

@@ -219,10 +219,7 @@ async fn a_static_scene_traces_one_photon_set_for_all_frames_deterministically()
     let r = run(&tmp.path().join("static"), &job_dir, &toml, 1, false).await;
     assert_succeeded(&r);
     let all = r.events.join("\n");
-    assert!(
-        all.contains("static scene: one segment of 4 frame(s) (K 2); its photons are traced once"),
-        "{all}"
-    );
+    assert!(all.contains("segment 1 (frames 0–3)"), "one segment: {all}");
     // One photon set of 2,000 (or 4,000 after the one doubling allowed), not one per frame.
     assert!(
         all.contains("4 frames rendered from one mesh solution; 2000 photons traced once")

@@ -31,7 +31,7 @@ fn job(mode: &str, indirect: bool) -> String {
          {{ t = 0.0, from = [0.0, 1.0, 3.2], at = [0.0, 1.1, 0.0], fov_deg = 60 }},\n  \
          {{ t = 1.0, from = [0.6, 1.1, 3.0], at = [0.0, 1.1, 0.0], fov_deg = 60 }},\n]\n\
          [render]\nspp = 2\n[quality]\ninitial_segment = 5\nantialias = false\n\
-         [photons]\ninitial_per_frame = 2000\nbatch_size = 500\nmax_doublings = 1\n"
+         [photons]\ninitial_per_frame = 2000\nbatch_size = 500\nmax_doublings = 1\nelement_size = 0.2\n"
     )
 }
 
@@ -196,4 +196,9 @@ async fn a_walkthrough_with_photon_indirect_light() {
         traced_total += traced;
     }
     assert!(traced_total > 0.0, "no in-between pixel was ray traced");
+    eprintln!(
+        "photon phase: {photons} photons; frame 0 mean {:.4} (GI) vs {:.4} (direct); {lit} of {dark} unlit pixels lit; {traced_total} in-between pixels ray traced",
+        mean(g0),
+        mean(d0)
+    );
 }

@@ -250,3 +250,25 @@ impl crate::render::IndirectDiffuse for MeshIndirect {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stored_solution_round_trips_exactly_and_bad_bytes_are_errors() {
+        let e = VertexIrradiance {
+            e: vec![[0.0, 1.5, f64::MIN_POSITIVE], [1e300, 0.1 + 0.2, 7.0]],
+        };
+        let bytes = e.to_bytes();
+        assert_eq!(VertexIrradiance::from_bytes(&bytes, 2).unwrap(), e);
+        assert!(
+            VertexIrradiance::from_bytes(&bytes, 3)
+                .unwrap_err()
+                .contains("3")
+        );
+        assert!(VertexIrradiance::from_bytes(&bytes[..bytes.len() - 1], 2).is_err());
+        assert!(VertexIrradiance::from_bytes(b"nonsense", 2).is_err());
+        assert!(VertexIrradiance::from_bytes(&[], 0).is_err());
+    }
+}
