@@ -9,6 +9,8 @@
 //! size = [640, 480]
 //! seed = 1
 //! default_light = false             # true: light a scene without lights with a headlight
+//! indirect = "none"                 # walkthrough/full: "photons" adds global illumination from
+//!                                   # one photon mesh solution ([photons] budget), default "none"
 //! [camera]                          # optional if the scene has a camera
 //! keys = [ { t = 0.0, from = [0, 1.6, 8], at = [0, 1.6, 0], fov_deg = 50 }, ... ]
 //! [display]                         # viewing conditions of the AQM
@@ -19,7 +21,7 @@
 //! preset = "balanced"               # draft | balanced | final
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
-//! [photons]                         # dynamic mode: glimpse_common::photon_settings::PhotonSettings
+//! [photons]                         # dynamic mode and indirect = "photons": PhotonSettings
 //! [[motion]]                        # dynamic mode: move a named object by keys
 //! object = "ball"                   # glimpse_common::animation::KeyedMotion
 //! keys = [ { t = 0.0 }, { t = 2.0, translation = [1, 0, 0], rotation_deg = [0, 90, 0] } ]

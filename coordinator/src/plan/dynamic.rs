@@ -860,52 +860,15 @@ mod tests {
 
     use super::*;
     use crate::jobspec::JobSummary;
-    use crate::model::{JobRecord, JobState, TaskRecord, TaskState};
+    use crate::model::{JobRecord, TaskRecord};
+    use crate::plan::test_support;
 
     fn job(frames: u32) -> JobRecord {
-        JobRecord {
-            id: "job-1".into(),
-            name: "t".into(),
-            idempotency_key: String::new(),
-            job_toml: String::new(),
-            base_dir: String::new(),
-            mode: "dynamic".into(),
-            frames,
-            priority: 0,
-            seq: 1,
-            state: JobState::Running,
-            reason: String::new(),
-            submitted_unix_ms: 0,
-            finished_unix_ms: 0,
-            frame_keys: vec![String::new(); frames as usize],
-            plan_state: String::new(),
-        }
+        test_support::job("dynamic", frames)
     }
 
     fn task_record(t: &NewTask) -> TaskRecord {
-        TaskRecord {
-            id: "t".into(),
-            job_id: "job-1".into(),
-            kind: t.kind,
-            stage: t.stage.clone(),
-            params_json: serde_json::to_string(&t.params).unwrap(),
-            input_keys: t.input_keys.clone(),
-            output_keys: t.output_keys.clone(),
-            priority: 0,
-            seq: 0,
-            state: TaskState::Succeeded,
-            attempt: 1,
-            failures: 0,
-            max_attempts: 3,
-            lease: None,
-            failed_workers: Vec::new(),
-            completed_attempt: 1,
-            result_json: String::new(),
-            error: String::new(),
-            worker_id: String::new(),
-            cpu_seconds: 0.0,
-            wall_seconds: 0.0,
-        }
+        test_support::task_record(t, 0.0)
     }
 
     /// What the mock workers answer.

@@ -166,12 +166,7 @@ impl Plan for WithIndirect {
         };
         let mut step = PlanStep::default();
         let (job, summary) = state.inner_view(ctx);
-        let inner_ctx = JobContext {
-            job: &job,
-            summary: &summary,
-            cache_dir: ctx.cache_dir,
-            open_tasks: ctx.open_tasks,
-        };
+        let inner_ctx = inner_context(ctx, &job, &summary);
         if !state.inner_started {
             if let Err(e) = DynamicPlan::advance(&mut state.indirect_phase, done, &mut step) {
                 return fail(format!("indirect photon phase: {e}"));
@@ -218,12 +213,7 @@ impl Plan for WithIndirect {
             Some(Ok(s)) => s,
         };
         let (job, summary) = state.inner_view(ctx);
-        let inner_ctx = JobContext {
-            job: &job,
-            summary: &summary,
-            cache_dir: ctx.cache_dir,
-            open_tasks: ctx.open_tasks,
-        };
+        let inner_ctx = inner_context(ctx, &job, &summary);
         let mut report = if state.inner_started {
             self.inner.report(&inner_ctx)
         } else {
@@ -234,6 +224,20 @@ impl Plan for WithIndirect {
         }
         report["indirect"] = indirect_section(&state.indirect_phase);
         report
+    }
+}
+
+/// `ctx` as the wrapped plan sees it (its job record and summary from [`IndirectState::inner_view`]).
+fn inner_context<'a>(
+    ctx: &JobContext<'a>,
+    job: &'a JobRecord,
+    summary: &'a JobSummary,
+) -> JobContext<'a> {
+    JobContext {
+        job,
+        summary,
+        cache_dir: ctx.cache_dir,
+        open_tasks: ctx.open_tasks,
     }
 }
 
@@ -274,54 +278,9 @@ mod tests {
     use serde_json::json;
 
     use super::*;
-    use crate::model::{JobState, TaskKind, TaskRecord, TaskState};
+    use crate::model::TaskKind;
     use crate::plan::FullPlan;
-
-    fn job(frames: u32) -> JobRecord {
-        JobRecord {
-            id: "job-1".into(),
-            name: "t".into(),
-            idempotency_key: String::new(),
-            job_toml: String::new(),
-            base_dir: String::new(),
-            mode: "full".into(),
-            frames,
-            priority: 0,
-            seq: 1,
-            state: JobState::Running,
-            reason: String::new(),
-            submitted_unix_ms: 0,
-            finished_unix_ms: 0,
-            frame_keys: vec![String::new(); frames as usize],
-            plan_state: String::new(),
-        }
-    }
-
-    fn record(t: &NewTask) -> TaskRecord {
-        TaskRecord {
-            id: "t".into(),
-            job_id: "job-1".into(),
-            kind: t.kind,
-            stage: t.stage.clone(),
-            params_json: serde_json::to_string(&t.params).unwrap(),
-            input_keys: t.input_keys.clone(),
-            output_keys: t.output_keys.clone(),
-            priority: 0,
-            seq: 0,
-            state: TaskState::Succeeded,
-            attempt: 1,
-            failures: 0,
-            max_attempts: 3,
-            lease: None,
-            failed_workers: Vec::new(),
-            completed_attempt: 1,
-            result_json: String::new(),
-            error: String::new(),
-            worker_id: String::new(),
-            cpu_seconds: 0.5,
-            wall_seconds: 0.5,
-        }
-    }
+    use crate::plan::test_support::{job, task_record};
 
     /// Drive a full job of `frames` frames to its end (FIFO); every task issued, in order.
     fn drive(scope: Option<&str>, frames: u32) -> (Vec<NewTask>, Option<PlanEnd>, JobRecord) {
@@ -339,7 +298,7 @@ mod tests {
         };
         let plan = WithIndirect::new(Arc::new(FullPlan));
         let dir = std::path::PathBuf::from("/nonexistent");
-        let mut job = job(frames);
+        let mut job = job("full", frames);
         let ctx = JobContext {
             job: &job,
             summary: &summary,
@@ -365,7 +324,7 @@ mod tests {
                 // 4 %, then 2 %: one doubling.
                 measures.insert(MEASURE_D_AQM.to_string(), 0.04 * 4.0 / *batches as f64);
             }
-            let rec = record(&t);
+            let rec = task_record(&t, 0.5);
             let done = CompletedTask {
                 task: &rec,
                 params: serde_json::from_str(&rec.params_json).unwrap(),

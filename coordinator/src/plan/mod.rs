@@ -11,6 +11,8 @@ mod dynamic;
 mod full;
 mod indirect;
 mod noop;
+#[cfg(test)]
+mod test_support;
 mod walkthrough;
 
 use std::path::Path;

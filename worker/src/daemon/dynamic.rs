@@ -295,13 +295,7 @@ impl DynamicJobs {
             } => {
                 let outputs = vec![output_key.clone()];
                 if cache.contains_blob(output_key) {
-                    return Ok(Some(TaskOutcome {
-                        outputs,
-                        pixels_traced: 0,
-                        measures: [("reused_cached_output".to_string(), 1.0)]
-                            .into_iter()
-                            .collect(),
-                    }));
+                    return Ok(Some(reused(outputs)));
                 }
                 let job = self.get(pool, task)?;
                 let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
@@ -334,13 +328,7 @@ impl DynamicJobs {
             } => {
                 let outputs = vec![output_key.clone()];
                 if cache.contains(output_key) {
-                    return Ok(Some(TaskOutcome {
-                        outputs,
-                        pixels_traced: 0,
-                        measures: [("reused_cached_output".to_string(), 1.0)]
-                            .into_iter()
-                            .collect(),
-                    }));
+                    return Ok(Some(reused(outputs)));
                 }
                 if let Some(solution_key) = solution_key {
                     let job = self.get(pool, task)?;
@@ -456,6 +444,17 @@ impl DynamicJobs {
         let bytes = cache.get_blob(key)?;
         VertexIrradiance::from_bytes(&bytes, job.mesh.vertex_count())
             .map_err(|e| KernelError::task(format!("mesh solution {key} unreadable: {e}")))
+    }
+}
+
+/// The outcome of a task whose outputs were already in the cache (the same content).
+fn reused(outputs: Vec<String>) -> TaskOutcome {
+    TaskOutcome {
+        outputs,
+        pixels_traced: 0,
+        measures: [("reused_cached_output".to_string(), 1.0)]
+            .into_iter()
+            .collect(),
     }
 }
 

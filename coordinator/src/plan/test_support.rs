@@ -1,0 +1,52 @@
+//! Records the plans' unit tests drive their plans with.
+
+use super::NewTask;
+use crate::model::{JobRecord, JobState, TaskRecord, TaskState};
+
+/// A running job of `mode` with `frames` frames and no plan state yet.
+pub fn job(mode: &str, frames: u32) -> JobRecord {
+    JobRecord {
+        id: "job-1".into(),
+        name: "t".into(),
+        idempotency_key: String::new(),
+        job_toml: String::new(),
+        base_dir: String::new(),
+        mode: mode.into(),
+        frames,
+        priority: 0,
+        seq: 1,
+        state: JobState::Running,
+        reason: String::new(),
+        submitted_unix_ms: 0,
+        finished_unix_ms: 0,
+        frame_keys: vec![String::new(); frames as usize],
+        plan_state: String::new(),
+    }
+}
+
+/// `t` as a succeeded task that took `cpu_seconds` of CPU and as many wall seconds.
+pub fn task_record(t: &NewTask, cpu_seconds: f64) -> TaskRecord {
+    TaskRecord {
+        id: "t".into(),
+        job_id: "job-1".into(),
+        kind: t.kind,
+        stage: t.stage.clone(),
+        params_json: serde_json::to_string(&t.params).unwrap(),
+        input_keys: t.input_keys.clone(),
+        output_keys: t.output_keys.clone(),
+        priority: 0,
+        seq: 0,
+        state: TaskState::Succeeded,
+        attempt: 1,
+        failures: 0,
+        max_attempts: 3,
+        lease: None,
+        failed_workers: Vec::new(),
+        completed_attempt: 1,
+        result_json: String::new(),
+        error: String::new(),
+        worker_id: String::new(),
+        cpu_seconds,
+        wall_seconds: cpu_seconds,
+    }
+}
