@@ -115,7 +115,11 @@ impl DynamicTask {
     pub fn shared_batch_key(scope: &str, batch: u32, photons: u64) -> String {
         crate::cache::CacheKey::derive(
             "photon-batch-shared",
-            &[scope.as_bytes(), &batch.to_le_bytes(), &photons.to_le_bytes()],
+            &[
+                scope.as_bytes(),
+                &batch.to_le_bytes(),
+                &photons.to_le_bytes(),
+            ],
         )
         .to_string()
     }
@@ -124,7 +128,11 @@ impl DynamicTask {
     pub fn solution_key(scope: &str, batches: u32, photons: u64) -> String {
         crate::cache::CacheKey::derive(
             "photon-solution",
-            &[scope.as_bytes(), &batches.to_le_bytes(), &photons.to_le_bytes()],
+            &[
+                scope.as_bytes(),
+                &batches.to_le_bytes(),
+                &photons.to_le_bytes(),
+            ],
         )
         .to_string()
     }

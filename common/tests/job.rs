@@ -644,7 +644,10 @@ fn indirect_field_parses_and_errors_name_it() {
     let plain = parse(&minimal("")).unwrap();
     assert_eq!(plain.indirect, Indirect::None);
     assert!(!plain.photon_indirect());
-    let gi = parse(&minimal("indirect = \"photons\"\n[photons]\nd_thr_pct = 5\n")).unwrap();
+    let gi = parse(&minimal(
+        "indirect = \"photons\"\n[photons]\nd_thr_pct = 5\n",
+    ))
+    .unwrap();
     assert_eq!(gi.indirect, Indirect::Photons);
     assert!(gi.photon_indirect());
     // `[photons]` is used by a walkthrough with photon indirect light: no warning.
@@ -657,7 +660,10 @@ fn indirect_field_parses_and_errors_name_it() {
 
     let (field, message) = field_error(&minimal("indirect = \"radiosity\"\n"));
     assert_eq!(field, "indirect");
-    assert!(message.contains("photons") && message.contains("line 3"), "{message}");
+    assert!(
+        message.contains("photons") && message.contains("line 3"),
+        "{message}"
+    );
     let (field, message) = field_error(&minimal("mode = \"dynamic\"\nindirect = \"none\"\n"));
     assert_eq!(field, "indirect");
     assert!(message.contains("always"), "{message}");

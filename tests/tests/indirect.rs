@@ -112,7 +112,10 @@ async fn a_walkthrough_with_photon_indirect_light() {
     assert_eq!(phase["k"], 4, "{phase}");
     assert!(phase["cpu_seconds"].as_f64().unwrap() > 0.0, "{phase}");
     assert!(phase["solution_key"].is_string(), "{phase}");
-    assert!(gi.report["frames"].is_array(), "the walkthrough section stays");
+    assert!(
+        gi.report["frames"].is_array(),
+        "the walkthrough section stays"
+    );
 
     // Without the setting: no photon phase, and direct light only.
     let direct = run(
@@ -126,7 +129,10 @@ async fn a_walkthrough_with_photon_indirect_light() {
     assert_ne!(direct.status.frame_keys, gi.status.frame_keys);
     for (f, (g, d)) in gi.frames.iter().zip(&direct.frames).enumerate() {
         assert!(
-            g.radiance.iter().flatten().all(|v| v.is_finite() && *v >= 0.0),
+            g.radiance
+                .iter()
+                .flatten()
+                .all(|v| v.is_finite() && *v >= 0.0),
             "frame {f}"
         );
         assert!(mean(g) > mean(d) * 1.05, "frame {f}: GI is not brighter");
@@ -138,7 +144,9 @@ async fn a_walkthrough_with_photon_indirect_light() {
         .radiance
         .iter()
         .zip(&d0.object_id)
-        .filter(|(c, id)| c.iter().all(|&v| v == 0.0) && **id != glimpse_common::frame::BACKGROUND_ID)
+        .filter(|(c, id)| {
+            c.iter().all(|&v| v == 0.0) && **id != glimpse_common::frame::BACKGROUND_ID
+        })
         .count();
     let lit = d0
         .radiance
@@ -166,13 +174,19 @@ async fn a_walkthrough_with_photon_indirect_light() {
     .await;
     assert_eq!(gi.status.frame_keys, three.status.frame_keys);
     for (f, (a, b)) in gi.frames.iter().zip(&three.frames).enumerate() {
-        assert!(frames_identical(a, b), "frame {f} differs between 1 and 3 workers");
+        assert!(
+            frames_identical(a, b),
+            "frame {f} differs between 1 and 3 workers"
+        );
     }
 
     // The full render with GI shares the solution: keyframes are its frames, and ray-traced
     // in-between pixels equal its pixels bit for bit.
     let full = run(&tmp.path().join("full"), &job_dir, &job("full", true), 1).await;
-    assert_eq!(full.report["indirect"]["solution_key"], phase["solution_key"]);
+    assert_eq!(
+        full.report["indirect"]["solution_key"],
+        phase["solution_key"]
+    );
     assert_eq!(gi.status.frame_keys[0], full.status.frame_keys[0]);
     assert_eq!(gi.status.frame_keys[8], full.status.frame_keys[8]);
     let mut traced_total = 0.0;

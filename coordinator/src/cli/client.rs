@@ -1194,7 +1194,8 @@ mod embedded {
             .job_tasks(job_id)
             .into_iter()
             .map(|t| {
-                let params = serde_json::from_str::<glimpse_common::task::TaskParams>(&t.params_json);
+                let params =
+                    serde_json::from_str::<glimpse_common::task::TaskParams>(&t.params_json);
                 let frame = match params.as_ref().map(|p| p.base()) {
                     Ok(glimpse_common::task::TaskParams::RayTrace { frame, .. }) => Some(*frame),
                     _ => None,

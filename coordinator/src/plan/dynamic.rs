@@ -203,10 +203,7 @@ impl DynamicState {
 
     /// One task tracing batches `batches` of `frame` (in parallel on its worker).
     fn batch_task(&self, frame: u32, batches: std::ops::Range<u32>) -> NewTask {
-        let output_keys: Vec<String> = batches
-            .clone()
-            .map(|b| self.batch_key(frame, b))
-            .collect();
+        let output_keys: Vec<String> = batches.clone().map(|b| self.batch_key(frame, b)).collect();
         NewTask {
             kind: TaskKind::Photon,
             stage: "photons".into(),

@@ -349,8 +349,9 @@ mod tests {
         let (issued, end, job) = drive(None, 3);
         assert_eq!(end, Some(PlanEnd::Succeeded));
         assert_eq!(issued.len(), 3);
-        assert!(issued.iter().all(|t| t.kind == TaskKind::RayTrace
-            && matches!(t.params, TaskParams::RayTrace { .. })));
+        assert!(issued.iter().all(
+            |t| t.kind == TaskKind::RayTrace && matches!(t.params, TaskParams::RayTrace { .. })
+        ));
         assert!(!job.plan_state.starts_with(MARKER));
     }
 
@@ -367,7 +368,10 @@ mod tests {
             .iter()
             .filter_map(|t| match &t.params {
                 TaskParams::Dynamic(DynamicTask::PhotonBatch {
-                    frame, batch, count, ..
+                    frame,
+                    batch,
+                    count,
+                    ..
                 }) => {
                     assert_eq!(*frame, 0);
                     Some(batch + count)

@@ -168,9 +168,10 @@ impl Executor {
         cancel: &AtomicBool,
     ) -> Result<TaskOutcome, RunError> {
         match params {
-            TaskParams::WithIndirect { indirect_key, task: inner } if indirect.is_none() => {
-                self.run_params(task, *inner, Some(&indirect_key), cancel)
-            }
+            TaskParams::WithIndirect {
+                indirect_key,
+                task: inner,
+            } if indirect.is_none() => self.run_params(task, *inner, Some(&indirect_key), cancel),
             TaskParams::WithIndirect { .. } => Err(KernelError::permanent(format!(
                 "task {}: nested indirect-light wrappers",
                 task.task_id
@@ -511,7 +512,11 @@ impl Executor {
         if let Some(key) = indirect {
             let cache = self.cache.as_ref().map_err(|e| e.clone())?;
             let (scene, light) = self.dynamic.indirect_light(&self.pool, cache, task, key)?;
-            let tracer = Arc::new(self.pool.install(|| Tracer::new(scene))?.with_indirect(light));
+            let tracer = Arc::new(
+                self.pool
+                    .install(|| Tracer::new(scene))?
+                    .with_indirect(light),
+            );
             tracing::info!(job = %task.job_id, solution = %key, "scene ready with photon indirect light");
             let job = Arc::new(LoadedJob {
                 job_id: task.job_id.clone(),
