@@ -208,7 +208,7 @@ fn frame_keys(
 ) -> Result<Vec<String>, JobError> {
     (0..spec.frames)
         .map(|frame| {
-            let camera = spec.camera_at_frame(&scene, frame).map_err(from_common)?;
+            let camera = spec.camera_at_frame(scene, frame).map_err(from_common)?;
             Ok(CacheKey::for_frame(&FrameKeyInputs {
                 kind: "raytrace",
                 scene_digest: &scene.digest,

@@ -388,6 +388,7 @@ impl Executor {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn ray_trace(
         &self,
         task: &pb::Task,
