@@ -664,3 +664,57 @@ pub async fn total_completed(client: &mut JobClient) -> anyhow::Result<u64> {
         .map(|w| w.tasks_completed)
         .sum())
 }
+
+/// A job run to its end by [`run_job`].
+pub struct FinishedJob {
+    pub status: pb::JobStatus,
+    /// The job's frames from the cache (empty unless it succeeded).
+    pub frames: Vec<glimpse_common::frame::Frame>,
+    /// The plan's `report.json` section (`GetJobReport`).
+    pub report: serde_json::Value,
+}
+
+/// Run `job_toml` (relative paths resolve in `job_dir`) on a fresh coordinator in `dir` with
+/// `workers` workers, until it ends or `timeout` passes.
+pub async fn run_job(
+    dir: &Path,
+    job_dir: &Path,
+    job_toml: &str,
+    workers: usize,
+    timeout: Duration,
+) -> anyhow::Result<FinishedJob> {
+    std::fs::create_dir_all(dir)?;
+    let options = CoordinatorOptions::in_dir(dir);
+    let coordinator = Coordinator::start(options.clone(), dir, "coordinator")?;
+    let mut procs = Vec::new();
+    for i in 0..workers {
+        procs.push(start_worker(
+            &coordinator.url(),
+            &WorkerOptions::new(&options.cache),
+            dir,
+            &format!("worker-{i}"),
+        )?);
+    }
+    let mut client = job_client(&coordinator.url(), None);
+    wait_workers(&mut client, workers, Duration::from_secs(30)).await?;
+    let job_id = client
+        .submit_job(submit_request(job_toml, job_dir, "run-job"))
+        .await?
+        .into_inner()
+        .job_id;
+    let status = wait_job_end(&mut client, &job_id, timeout).await?;
+    let frames = if status.state == pb::JobState::Succeeded as i32 {
+        read_frames(&options.cache, &status)?
+    } else {
+        Vec::new()
+    };
+    let report = client
+        .get_job_report(pb::GetJobReportRequest { job_id })
+        .await?
+        .into_inner();
+    Ok(FinishedJob {
+        status,
+        frames,
+        report: serde_json::from_str(&report.report_json)?,
+    })
+}

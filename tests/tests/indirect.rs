@@ -35,52 +35,17 @@ fn job(mode: &str, indirect: bool) -> String {
     )
 }
 
-struct Run {
-    status: pb::JobStatus,
-    frames: Vec<Frame>,
-    report: serde_json::Value,
-}
-
-async fn run(dir: &Path, job_dir: &Path, job_toml: &str, workers: usize) -> Run {
-    std::fs::create_dir_all(dir).unwrap();
-    let options = CoordinatorOptions::in_dir(dir);
-    let coordinator = Coordinator::start(options.clone(), dir, "coordinator").unwrap();
-    let mut procs = Vec::new();
-    for i in 0..workers {
-        procs.push(
-            start_worker(
-                &coordinator.url(),
-                &WorkerOptions::new(&options.cache),
-                dir,
-                &format!("worker-{i}"),
-            )
-            .unwrap(),
-        );
-    }
-    let mut client = job_client(&coordinator.url(), None);
-    wait_workers(&mut client, workers, Duration::from_secs(30))
+async fn run(dir: &Path, job_dir: &Path, job_toml: &str, workers: usize) -> FinishedJob {
+    let r = run_job(dir, job_dir, job_toml, workers, TIMEOUT)
         .await
         .unwrap();
-    let job_id = client
-        .submit_job(submit_request(job_toml, job_dir, "gi"))
-        .await
-        .unwrap()
-        .into_inner()
-        .job_id;
-    let status = wait_job_end(&mut client, &job_id, TIMEOUT).await.unwrap();
-    assert_eq!(status.state, pb::JobState::Succeeded as i32, "{status:?}");
-    let frames = read_frames(&options.cache, &status).unwrap();
-    let report = client
-        .get_job_report(pb::GetJobReportRequest { job_id })
-        .await
-        .unwrap()
-        .into_inner();
-    let report = serde_json::from_str(&report.report_json).unwrap();
-    Run {
-        status,
-        frames,
-        report,
-    }
+    assert_eq!(
+        r.status.state,
+        pb::JobState::Succeeded as i32,
+        "{:?}",
+        r.status
+    );
+    r
 }
 
 fn mean(f: &Frame) -> f64 {

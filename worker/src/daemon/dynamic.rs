@@ -330,58 +330,43 @@ impl DynamicJobs {
                 if cache.contains(output_key) {
                     return Ok(Some(reused(outputs)));
                 }
-                if let Some(solution_key) = solution_key {
-                    let job = self.get(pool, task)?;
+                let job = self.get(pool, task)?;
+                let scene = job.posed(*frame);
+                let camera = job.ctx.camera_at_frame(*frame, &scene)?;
+                let seed = job.ctx.frame_seed(*frame);
+                let out = if let Some(solution_key) = solution_key {
+                    // A static scene: the one stored solution.
                     let solution = self.solution(cache, &job, solution_key)?;
-                    let scene = job.posed(*frame);
-                    let camera = job.ctx.camera_at_frame(*frame, &scene)?;
-                    let out = pool
-                        .install(|| {
-                            kernel::render_with(
-                                &scene,
-                                &job.mesh,
-                                solution,
-                                &camera,
-                                &job.ctx.settings,
-                                job.ctx.frame_seed(*frame),
-                            )
-                        })
-                        .map_err(failed)?;
+                    pool.install(|| {
+                        kernel::render_with(
+                            &scene,
+                            &job.mesh,
+                            solution,
+                            &camera,
+                            &job.ctx.settings,
+                            seed,
+                        )
+                    })
+                } else {
+                    let first = budgets.first().map_or(*frame, |b| b.frame);
+                    let n = budgets.len() as u32;
+                    let own = budgets
+                        .iter()
+                        .position(|b| b.frame == *frame)
+                        .filter(|_| budgets.iter().enumerate().all(|(i, b)| b.frame == first + i as u32))
+                        .ok_or_else(|| {
+                            KernelError::permanent(format!(
+                                "task {}: the budgets do not list consecutive frames around frame {frame}",
+                                task.task_id
+                            ))
+                        })?;
+                    let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                    let per_frame =
+                        by_frame(records, first, n, |f| budgets[(f - first) as usize].batches);
                     if cancelled() {
                         return Ok(None);
                     }
-                    if !cache.contains(output_key) {
-                        cache.put_frame(output_key, &out)?;
-                    }
-                    return Ok(Some(TaskOutcome {
-                        outputs,
-                        pixels_traced: camera.width as u64 * camera.height as u64,
-                        measures: BTreeMap::new(),
-                    }));
-                }
-                let first = budgets.first().map_or(*frame, |b| b.frame);
-                let n = budgets.len() as u32;
-                let own = budgets
-                    .iter()
-                    .position(|b| b.frame == *frame)
-                    .filter(|_| budgets.iter().enumerate().all(|(i, b)| b.frame == first + i as u32))
-                    .ok_or_else(|| {
-                        KernelError::permanent(format!(
-                            "task {}: the budgets do not list consecutive frames around frame {frame}",
-                            task.task_id
-                        ))
-                    })?;
-                let job = self.get(pool, task)?;
-                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
-                let per_frame =
-                    by_frame(records, first, n, |f| budgets[(f - first) as usize].batches);
-                if cancelled() {
-                    return Ok(None);
-                }
-                let scene = job.posed(*frame);
-                let camera = job.ctx.camera_at_frame(*frame, &scene)?;
-                let out = pool
-                    .install(|| {
+                    pool.install(|| {
                         let barriers = job.barriers(first, n);
                         kernel::render_frame(
                             &job.mesh,
@@ -393,10 +378,11 @@ impl DynamicJobs {
                             &scene,
                             &camera,
                             &job.ctx.settings,
-                            job.ctx.frame_seed(*frame),
+                            seed,
                         )
                     })
-                    .map_err(failed)?;
+                }
+                .map_err(failed)?;
                 if cancelled() {
                     return Ok(None);
                 }
