@@ -5,6 +5,9 @@ use super::accum::{ElemAccum, FIXED_ONE};
 use super::mesh::LightingMesh;
 use super::temporal::Windows;
 
+/// First bytes of a stored mesh solution ([`VertexIrradiance::to_bytes`]).
+const SOLUTION_MAGIC: &[u8; 8] = b"GLMSOL01";
+
 /// One frame's accumulators as reconstruction and temporal collection read them.
 #[derive(Clone, Copy, Debug)]
 pub struct FrameData<'a> {
@@ -121,6 +124,48 @@ impl VertexIrradiance {
         VertexIrradiance { e }
     }
 
+    /// Stored form (a mesh solution in the cache): magic, vertex count, then E_v as
+    /// little-endian f64 RGB triples, vertices in order (exact round trip).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(16 + self.e.len() * 24);
+        out.extend_from_slice(SOLUTION_MAGIC);
+        out.extend_from_slice(&(self.e.len() as u64).to_le_bytes());
+        for v in &self.e {
+            for x in v {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Read [`Self::to_bytes`]; `vertices` is the mesh's vertex count it must match.
+    pub fn from_bytes(bytes: &[u8], vertices: usize) -> Result<Self, String> {
+        let body = bytes
+            .strip_prefix(SOLUTION_MAGIC)
+            .ok_or("not a mesh solution (bad magic)")?;
+        if body.len() < 8 {
+            return Err("mesh solution truncated".into());
+        }
+        let n = u64::from_le_bytes(body[..8].try_into().expect("8 bytes")) as usize;
+        if n != vertices {
+            return Err(format!(
+                "mesh solution has {n} vertices, the lighting mesh {vertices}"
+            ));
+        }
+        let data = &body[8..];
+        if data.len() != n * 24 {
+            return Err(format!(
+                "mesh solution holds {} bytes for {n} vertices",
+                data.len()
+            ));
+        }
+        let f = |i: usize| f64::from_le_bytes(data[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+        let e = (0..n)
+            .map(|v| [f(3 * v), f(3 * v + 1), f(3 * v + 2)])
+            .collect();
+        Ok(VertexIrradiance { e })
+    }
+
     /// Σ_v E_v·A_v: the flux the reconstruction holds, W (RGB).
     pub fn total_flux(&self, mesh: &LightingMesh) -> [f64; 3] {
         let mut s = [0.0; 3];
@@ -203,5 +248,27 @@ impl crate::render::IndirectDiffuse for MeshIndirect {
             hit.barycentric.x,
             hit.barycentric.y,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stored_solution_round_trips_exactly_and_bad_bytes_are_errors() {
+        let e = VertexIrradiance {
+            e: vec![[0.0, 1.5, f64::MIN_POSITIVE], [1e300, 0.1 + 0.2, 7.0]],
+        };
+        let bytes = e.to_bytes();
+        assert_eq!(VertexIrradiance::from_bytes(&bytes, 2).unwrap(), e);
+        assert!(
+            VertexIrradiance::from_bytes(&bytes, 3)
+                .unwrap_err()
+                .contains("3")
+        );
+        assert!(VertexIrradiance::from_bytes(&bytes[..bytes.len() - 1], 2).is_err());
+        assert!(VertexIrradiance::from_bytes(b"nonsense", 2).is_err());
+        assert!(VertexIrradiance::from_bytes(&[], 0).is_err());
     }
 }

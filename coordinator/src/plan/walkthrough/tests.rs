@@ -132,7 +132,9 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
                 outcome.measures.insert("specular_object.7".into(), 1.0);
             }
             TaskParams::Antialias { .. } => run.antialiased += 1,
-            TaskParams::Noop | TaskParams::Dynamic(_) => unreachable!(),
+            TaskParams::Noop | TaskParams::Dynamic(_) | TaskParams::WithIndirect { .. } => {
+                unreachable!()
+            }
         }
         // The state goes through JSON between steps, as it does in the journal.
         let json = serde_json::to_string(&run.state).unwrap();
