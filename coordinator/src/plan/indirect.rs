@@ -13,7 +13,7 @@
 //!    vertex irradiance under a content key of the job's indirect scope and N.
 //! 2. **The mode's plan**: started then, with the frame keys kept from submission (they cover
 //!    the indirect scope, so GI frames never alias direct-only ones). Its ray-tracing tasks
-//!    (`RayTrace`, `EvaluateSegment`, `AssembleInbetween`) go out wrapped in
+//!    (`RayTrace`, `TraceKeyframe`, `EvaluateSegment`, `AssembleInbetween`) go out wrapped in
 //!    [`TaskParams::WithIndirect`] naming the solution, and come back unwrapped; the plan's
 //!    warps, AQM and assembly are unchanged. A walkthrough keyframe and a full render of the
 //!    same job (the scope ignores `mode`) use the same solution, so ray-traced in-between
@@ -72,6 +72,7 @@ fn wrap(tasks: &mut [NewTask], solution: &str) {
         if matches!(
             t.params,
             TaskParams::RayTrace { .. }
+                | TaskParams::TraceKeyframe { .. }
                 | TaskParams::EvaluateSegment { .. }
                 | TaskParams::AssembleInbetween { .. }
         ) {
