@@ -13,8 +13,9 @@
 //!    `noise_floor_not_reached` with its stop reason.
 //! 4. When every segment has its N_frame: one [`DynamicTask::RenderFrame`] per frame.
 //!
-//! A **static scene** (known at submission: no animation, no `[[motion]]`) skips the initial
-//! pass and the segmentation: one segment holds every frame, its photon batches are traced
+//! A **static scene** (known at submission: no animation, no `[[motion]]`) with `temporal` on
+//! (off means every frame only its own photons) skips the initial pass and the
+//! segmentation: one segment holds every frame, its photon batches are traced
 //! once (photon frame 0, keys from [`DynamicTask::shared_batch_key`], which name no frame),
 //! the noise test runs at the central frame on that one set, one [`DynamicTask::Solve`] task
 //! stores the mesh solution, and every frame's render reads it. The same phase
@@ -671,7 +672,10 @@ impl Plan for DynamicPlan {
             return fail("a dynamic job needs at least one frame".into());
         }
         let scope = job_scope(&ctx.summary.canonical, &ctx.summary.frame_keys);
-        if ctx.summary.static_scene {
+        // `temporal = false` means every frame only its own photons, even in a static scene
+        // (the baseline of `glimpse bench dynamic`); sharing one set across frames is temporal
+        // collection at its widest.
+        if ctx.summary.static_scene && settings.temporal {
             let (mut state, mut step) =
                 DynamicState::start_shared(&settings, frames, scope, frames / 2, true);
             step.decisions.push(decision(
