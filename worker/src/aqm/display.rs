@@ -79,51 +79,106 @@ pub fn percentile(v: &mut [f32], q: f64) -> f64 {
     a as f64 + frac * (b as f64 - a as f64)
 }
 
-/// The `k`-th smallest (0-based) of the finite non-negative values of `a` ∪ `b`, exactly, in
-/// two parallel histogram passes over the f32 bit patterns (monotone for x ≥ 0): the top 16
-/// bits pick the bucket, then only that bucket is sorted. `None` if there are ≤ k values.
-fn kth_nonnegative(a: &[f32], b: &[f32], k: usize) -> Option<f32> {
-    const CH: usize = 1 << 18;
-    let ok = |v: f32| v.is_finite() && v >= 0.0;
-    let hist = |xs: &[f32]| -> Vec<u32> {
-        xs.par_chunks(CH)
+/// Histogram of the finite non-negative values of `a` ∪ `b` by the top 16 bits of their f32
+/// bit patterns (monotone for x ≥ 0; −0 counts as 0), for exact order statistics: one
+/// parallel pass here, then [`Self::kth_pair`] gathers and sorts only the one or two buckets
+/// it needs. Chunk histograms are added in chunk order and buckets are sorted, so results do
+/// not depend on the thread count.
+pub struct OrderStats<'a> {
+    a: &'a [f32],
+    b: &'a [f32],
+    hist: Vec<u32>,
+    /// Number of finite non-negative values.
+    pub count: usize,
+}
+
+const ORDER_CHUNK: usize = 1 << 17;
+
+#[inline]
+fn order_key(v: f32) -> Option<u32> {
+    (v.is_finite() && v >= 0.0).then(|| (v + 0.0).to_bits() >> 16)
+}
+
+impl<'a> OrderStats<'a> {
+    pub fn new(a: &'a [f32], b: &'a [f32]) -> OrderStats<'a> {
+        const BUCKETS: usize = 1 << 16;
+        let hist = a
+            .par_chunks(ORDER_CHUNK)
+            .chain(b.par_chunks(ORDER_CHUNK))
             .map(|c| {
-                let mut h = vec![0u32; 1 << 16];
+                let mut h = vec![0u32; BUCKETS];
                 for &v in c {
-                    if ok(v) {
-                        h[(v.to_bits() >> 16) as usize] += 1;
+                    if let Some(i) = order_key(v) {
+                        h[i as usize] += 1;
                     }
                 }
                 h
             })
             .reduce(
-                || vec![0u32; 1 << 16],
+                || vec![0u32; BUCKETS],
                 |mut x, y| {
                     x.iter_mut().zip(&y).for_each(|(p, q)| *p += q);
                     x
                 },
-            )
-    };
-    let (ha, hb) = (hist(a), hist(b));
-    let mut seen = 0usize;
-    let mut bucket = None;
-    for i in 0..1 << 16 {
-        let c = (ha[i] + hb[i]) as usize;
-        if seen + c > k {
-            bucket = Some(i as u32);
-            break;
-        }
-        seen += c;
+            );
+        let count = hist.iter().map(|&c| c as usize).sum();
+        OrderStats { a, b, hist, count }
     }
-    let bucket = bucket?;
-    let mut vals: Vec<f32> = a
-        .iter()
-        .chain(b)
-        .copied()
-        .filter(|&v| ok(v) && v.to_bits() >> 16 == bucket)
-        .collect();
-    vals.sort_unstable_by(f32::total_cmp);
-    vals.get(k - seen).copied()
+
+    /// The `k`-th and `(k+1)`-th smallest values (0-based), exactly; the second is the first
+    /// when there are only k + 1 values. `None` if there are ≤ k values.
+    pub fn kth_pair(&self, k: usize) -> Option<(f32, f32)> {
+        if self.count <= k {
+            return None;
+        }
+        let (mut seen, mut below) = (0usize, 0usize);
+        let (mut lo, mut hi) = (None, None);
+        for (i, &c) in self.hist.iter().enumerate() {
+            let c = c as usize;
+            if lo.is_none() && seen + c > k {
+                lo = Some(i as u32);
+                below = seen;
+            }
+            if seen + c > k + 1 {
+                hi = Some(i as u32);
+                break;
+            }
+            seen += c;
+        }
+        let lo = lo?;
+        let hi = hi.unwrap_or(lo);
+        let mut vals: Vec<f32> = self
+            .a
+            .par_chunks(ORDER_CHUNK)
+            .chain(self.b.par_chunks(ORDER_CHUNK))
+            .flat_map_iter(|c| {
+                c.iter()
+                    .copied()
+                    .filter(|&v| order_key(v).is_some_and(|i| i == lo || i == hi))
+            })
+            .collect();
+        vals.sort_unstable_by(|x, y| (x + 0.0).total_cmp(&(y + 0.0)));
+        let first = vals[k - below];
+        Some((first, vals.get(k + 1 - below).copied().unwrap_or(first)))
+    }
+
+    /// The `q` quantile (linear interpolation between order statistics, as [`percentile`]);
+    /// 0 when there are no values.
+    pub fn quantile(&self, q: f64) -> f64 {
+        if self.count == 0 {
+            return 0.0;
+        }
+        let pos = q * (self.count - 1) as f64;
+        let lo = pos.floor() as usize;
+        let frac = pos - lo as f64;
+        match self.kth_pair(lo) {
+            None => 0.0,
+            Some((a, b)) => {
+                let b = if frac > 0.0 { b } else { a };
+                a as f64 + frac * (b as f64 - a as f64)
+            }
+        }
+    }
 }
 
 /// The exposure e shared by both images: the given one, or `1 / Y_white` with `Y_white` the
@@ -136,38 +191,37 @@ pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
     if params.display == DisplayModel::Absolute {
         return 1.0;
     }
-    let count: usize = ya
-        .par_iter()
-        .chain(yb.par_iter())
-        .filter(|v| v.is_finite())
-        .count();
-    if count == 0 {
+    // Sanitised luminance is ≥ 0 or +∞: its finite values are the non-negative ones.
+    let stats = OrderStats::new(ya, yb);
+    if stats.count == 0 {
         return 1.0;
     }
-    let pos = 0.995 * (count - 1) as f64;
+    let pos = 0.995 * (stats.count - 1) as f64;
     let lo = pos.floor() as usize;
     let frac = pos - lo as f64;
-    let Some(a) = kth_nonnegative(ya, yb, lo) else {
+    let Some((a, next)) = stats.kth_pair(lo) else {
         return 1.0;
     };
-    let b = if frac > 0.0 {
-        kth_nonnegative(ya, yb, lo + 1).unwrap_or(a)
-    } else {
-        a
-    };
+    let b = if frac > 0.0 { next } else { a };
     let white = a as f64 + frac * (b as f64 - a as f64);
     if white > 0.0 { 1.0 / white } else { 1.0 }
 }
 
 /// Displayed luminance of every pixel, in place.
 pub fn apply_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
+    y.par_chunks_mut(8192)
+        .for_each(|c| apply_display_serial(c, e, max_finite, params));
+}
+
+/// [`apply_display`] on the calling thread (for passes that fuse it with other steps).
+pub fn apply_display_serial(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
     let e32 = e as f32;
     match params.display {
         DisplayModel::Clipped => {
             let black = params.black_luminance as f32;
             let range = (params.peak_luminance - params.black_luminance) as f32;
             let amb = params.ambient_luminance as f32;
-            y.par_iter_mut().for_each(|v| {
+            y.iter_mut().for_each(|v| {
                 let x = (*v * e32).clamp(0.0, 1.0);
                 let x = if x.is_nan() { 0.0 } else { x };
                 *v = black + range * x + amb;
@@ -175,7 +229,7 @@ pub fn apply_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams)
         }
         DisplayModel::Absolute => {
             let amb = params.ambient_luminance as f32;
-            y.par_iter_mut().for_each(|v| {
+            y.iter_mut().for_each(|v| {
                 let x = if *v == f32::INFINITY { max_finite } else { *v };
                 let l = x * e32;
                 *v = if l.is_finite() { l } else { f32::MAX } + amb;

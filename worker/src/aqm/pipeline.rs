@@ -20,6 +20,12 @@
 //!   real row goes straight into the per-pixel kernel (CSF, Te, |ΔCn|, psychometric
 //!   function, accumulation) while it is in cache. No band image is written and re-read;
 //!   difference channels and the last phase-uncertainty inverse transform only the crop rows.
+//! * Difference groups: the difference channels of one velocity class (five bands of one
+//!   orientation) run their column passes first, then share one pass over the crop rows, so
+//!   the class's CSF inputs (projected speed, `ln(v·k(v))`) are computed once per row from
+//!   the padded velocity instead of stored per class and re-read per band, and the
+//!   accumulator row stays in cache across the five bands. The per-pixel sums are the same,
+//!   in the same order, as one channel at a time.
 //! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
 //!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
 //!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
@@ -30,11 +36,18 @@
 //!   the transforms, band images, CSF and Te maps are f32. The FFT round-off (~1e-7 relative
 //!   to the band energy) is four orders of magnitude below the spec's tightest end-to-end
 //!   tolerance (±1 % on the §6.7 thresholds), which the tests check.
-//! * Work buffers (spectra, padded maps, masks) come from a small pool keyed by size, so the
-//!   walkthrough's and the dynamic planner's repeated comparisons of one size allocate only
-//!   their outputs; workspaces above [`POOL_MAX_PIXELS`] (e.g. 1080p) are freed after use.
-//!   Peak memory at 1080p is two spectra, three padded work maps, four velocity-class maps,
-//!   five crop-size RadialOnly masks and the f64 accumulator, not the 31 band images.
+//! * Work buffers (spectra, padded maps, masks, the accumulator) come from a small pool keyed
+//!   by size, so the walkthrough's and the dynamic planner's repeated comparisons of one size
+//!   allocate (and page-fault) only their outputs; besides small ones, one workspace up to
+//!   [`POOL_MAX_LARGE_PIXELS`] (1080p) is kept, larger ones (4K) are freed after use.
+//!   Peak memory at 1080p is two spectra, three padded work maps, two padded velocity
+//!   planes (and the stored class maps of the masked modes), five crop-size RadialOnly masks,
+//!   the difference groups' three extra tile sets (touched only within each band's support)
+//!   and the f64 accumulator, not the 31 band images.
+//! * The front end fuses per-pixel passes: velocity sanitisation with the eye model, the
+//!   display model with the nonlinearity and the chunk sums of the mean (when no downscale
+//!   sits between them); the exposure's and p95's order statistics come from one histogram
+//!   pass ([`display::OrderStats`]) instead of a sort.
 //!
 //! Channels run in a fixed order, every per-pixel loop is element-wise and every reduction
 //! is over fixed chunks added in order, so the result is bit-identical for any thread count,
@@ -63,7 +76,7 @@ use super::flow::{self, VelocityMap};
 use super::masking::{self, MAX_NEG_LN_1MP};
 use super::nonlinearity;
 use super::{AqmError, AqmReport, ImageRef};
-use glimpse_common::aqm_params::{AqmParams, Boundary, Masking};
+use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, Masking};
 
 /// Compile a per-row kernel twice, for the baseline target and for AVX2, and pick at run
 /// time. Kernels are element-wise f32/f64 arithmetic without FMA (Rust never contracts), so
@@ -182,19 +195,31 @@ fn compare_in_pool(
     // §3.2 sanitisation and luminance.
     let (mut la, bad_a) = display::sanitized_luminance(a.pixels);
     let (mut lb, bad_b) = display::sanitized_luminance(b.pixels);
+    // §3.4 downscale factor (applied below), known now so the per-pixel passes can fuse.
+    let downscale = downscale_factor(w, h, params);
+    // Velocity: non-finite vectors → 0 (counted), then the eye model; one pass unless the
+    // downscale has to average the image velocities first.
     let mut bad_v = 0;
     let mut vel: Option<Vec<[f32; 2]>> = velocity.map(|v| {
-        v.data
-            .iter()
-            .map(|x| {
-                if x[0].is_finite() && x[1].is_finite() {
-                    *x
-                } else {
-                    bad_v += 1;
-                    [0.0, 0.0]
+        let mut out = vec![[0f32; 2]; v.data.len()];
+        bad_v = out
+            .par_chunks_mut(CHUNK)
+            .zip(v.data.par_chunks(CHUNK))
+            .map(|(o, c)| {
+                let mut bad = 0;
+                for (o, x) in o.iter_mut().zip(c) {
+                    let ok = x[0].is_finite() && x[1].is_finite();
+                    bad += !ok as usize;
+                    *o = match (ok, downscale) {
+                        (false, _) => [0.0, 0.0],
+                        (true, None) => flow::retinal_velocity(*x, params),
+                        (true, Some(_)) => *x,
+                    };
                 }
+                bad
             })
-            .collect()
+            .sum();
+        out
     });
     if params.strict {
         for (what, count) in [("image a", bad_a), ("image b", bad_b), ("velocity", bad_v)] {
@@ -206,21 +231,40 @@ fn compare_in_pool(
 
     // §3.3 display model with one exposure for both images.
     let e = display::exposure(&la, &lb, params);
-    let max_fin = display::max_finite(&la, &lb);
-    display::apply_display(&mut la, e, max_fin, params);
-    display::apply_display(&mut lb, e, max_fin, params);
+    let max_fin = if params.display == DisplayModel::Absolute {
+        display::max_finite(&la, &lb)
+    } else {
+        0.0 // unused by the clipped display
+    };
+    // Display model, then (without a downscale in between) the amplitude nonlinearity and
+    // the chunk sums of R for its mean, in one pass.
+    let display_response = |l: &mut [f32], response: bool| -> f64 {
+        let parts: Vec<f64> = l
+            .par_chunks_mut(CHUNK)
+            .map(|c| {
+                display::apply_display_serial(c, e, max_fin, params);
+                if response {
+                    response_row(c);
+                    c.iter().map(|&x| x as f64).sum::<f64>()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        parts.iter().sum::<f64>() / l.len() as f64
+    };
+    let fused = downscale.is_none();
+    let (mean_a, mean_b) = (
+        display_response(&mut la, fused),
+        display_response(&mut lb, fused),
+    );
 
     // §3.4 optional downscale (area average of L, vectors, majority of the mask).
     let mut ppd = params.resolve_ppd(w);
     let (mut w, mut h) = (w, h);
     let mut mask_owned: Option<Vec<bool>> = mask.map(|m| m.to_vec());
-    if params.downscale > 0 {
-        let n = params.downscale as usize;
-        let mut s = n.max(1) as f64 / w.max(h) as f64;
-        if (w.min(h) as f64 * s) < MIN_SIDE as f64 {
-            s = MIN_SIDE as f64 / w.min(h) as f64;
-        }
-        if s < 1.0 {
+    if let Some(s) = downscale {
+        {
             let wo = ((w as f64 * s).round() as usize).max(1);
             let ho = ((h as f64 * s).round() as usize).max(1);
             let ra: Vec<[f32; 1]> = la.iter().map(|&v| [v]).collect();
@@ -251,12 +295,8 @@ fn compare_in_pool(
         }
     }
 
-    // §3.5 amplitude nonlinearity.
-    la.par_chunks_mut(CHUNK).for_each(response_row);
-    lb.par_chunks_mut(CHUNK).for_each(response_row);
-    let (ra, rb) = (la, lb);
-
-    // §3.8 common mean of R over the unpadded images (deterministic chunked sum).
+    // §3.5 amplitude nonlinearity (already applied when fused) and §3.8 the common mean of
+    // R over the unpadded images (deterministic chunked sums).
     let mean = |r: &[f32]| -> f64 {
         let parts: Vec<f64> = r
             .par_chunks(CHUNK)
@@ -264,12 +304,21 @@ fn compare_in_pool(
             .collect();
         parts.iter().sum::<f64>() / r.len() as f64
     };
-    let mu = 0.5 * (mean(&ra) + mean(&rb));
+    let mu = if fused {
+        0.5 * (mean_a + mean_b)
+    } else {
+        la.par_chunks_mut(CHUNK).for_each(response_row);
+        lb.par_chunks_mut(CHUNK).for_each(response_row);
+        0.5 * (mean(&la) + mean(&lb))
+    };
+    let (ra, rb) = (la, lb);
 
-    // Retinal velocity (eye model) at the working resolution.
+    // Retinal velocity (eye model) at the working resolution, unless fused above.
     let retinal: Option<Vec<[f32; 2]>> = vel.map(|mut v| {
-        v.par_iter_mut()
-            .for_each(|x| *x = flow::retinal_velocity(*x, params));
+        if !fused {
+            v.par_iter_mut()
+                .for_each(|x| *x = flow::retinal_velocity(*x, params));
+        }
         v
     });
 
@@ -311,7 +360,6 @@ fn compare_in_pool(
     let acc = run.run();
     report.ffts = run.ffts;
     report.ffts_forward = run.ffts_forward;
-    run.finish();
 
     // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
     // added in chunk order (deterministic for any thread count).
@@ -342,22 +390,39 @@ fn compare_in_pool(
         (t.0 + p.0, t.1 + p.1, t.2 + p.2)
     });
     if valid_pixels > 0 {
-        let mut jv: Vec<f32> = match valid {
-            None => report.jnd_map.clone(),
-            Some(v) => report
-                .jnd_map
-                .iter()
-                .zip(v)
-                .filter(|(_, ok)| **ok)
-                .map(|(&j, _)| j)
-                .collect(),
-        };
         report.mean_p = sum_p / valid_pixels as f64;
         report.mean_jnd = sum_j / valid_pixels as f64;
         report.pct_over_1jnd = 100.0 * over as f64 / valid_pixels as f64;
-        report.p95_jnd = display::percentile(&mut jv, 0.95);
+        // JND values are finite and ≥ 0, so the order statistics see every valid one.
+        report.p95_jnd = match valid {
+            None => display::OrderStats::new(&report.jnd_map, &[]).quantile(0.95),
+            Some(v) => {
+                let mut jv: Vec<f32> = report
+                    .jnd_map
+                    .iter()
+                    .zip(v)
+                    .filter(|(_, ok)| **ok)
+                    .map(|(&j, _)| j)
+                    .collect();
+                display::percentile(&mut jv, 0.95)
+            }
+        };
     }
+    run.finish(acc);
     Ok(report)
+}
+
+/// The §3.4 downscale factor (< 1), or `None` when the image is analysed at full size.
+fn downscale_factor(w: usize, h: usize, params: &AqmParams) -> Option<f64> {
+    if params.downscale == 0 {
+        return None;
+    }
+    let n = params.downscale as usize;
+    let mut s = n.max(1) as f64 / w.max(h) as f64;
+    if (w.min(h) as f64 * s) < MIN_SIDE as f64 {
+        s = MIN_SIDE as f64 / w.min(h) as f64;
+    }
+    (s < 1.0).then_some(s)
 }
 
 /// Smallest 5-smooth number ≥ n (fast FFT sizes).
@@ -577,6 +642,8 @@ impl ClassState {
         }
         self.class = class;
         let Some((vx, vy)) = &self.vel else { return };
+        self.class_h.resize(vx.len(), 0.0);
+        self.class_v.resize(vx.len(), 0.0);
         let vmin = params.drift_velocity as f32;
         let ln_c = (params.csf_c[2] / 3.0).ln() as f32;
         let dir = Self::direction(class);
@@ -589,19 +656,57 @@ impl ClassState {
 
     /// CSF of radial band `k` (0…4, 5 = baseband) for the current class.
     fn sens(&self, k: usize, params: &AqmParams) -> Sens<'_> {
+        self.sens_over(self.class, k, params, &self.class_h, &self.class_v)
+    }
+
+    /// CSF of band `k` for `class`, over the class maps `h`, `v` (any run of pixels; unused
+    /// for a uniform velocity).
+    fn sens_over<'s>(
+        &self,
+        class: usize,
+        k: usize,
+        params: &AqmParams,
+        h: &'s [f32],
+        v: &'s [f32],
+    ) -> Sens<'s> {
         match &self.vel {
             None => {
-                let v = Self::class_speed(self.uniform_v, self.class, params.drift_velocity);
+                let v = Self::class_speed(self.uniform_v, class, params.drift_velocity);
                 let s = csf::sensitivity(params.band_rho[k] * self.ppd, v, params.csf_c);
                 Sens::Const(s as f32)
             }
             Some(_) => Sens::Map {
-                h: &self.class_h,
-                v: &self.class_v,
+                h,
+                v,
                 ln_scale: self.band_csf[k].ln_scale as f32,
                 alpha: self.band_csf[k].alpha as f32,
             },
         }
+    }
+
+    /// The class maps of `class` for the crop pixels `start .. start + h.len()` of the padded
+    /// grid into `h`, `v` (the same values [`Self::set_class`] stores; no-op when uniform).
+    fn class_row(
+        &self,
+        class: usize,
+        params: &AqmParams,
+        start: usize,
+        h: &mut [f32],
+        v: &mut [f32],
+    ) {
+        let Some((vx, vy)) = &self.vel else { return };
+        let n = h.len();
+        let vmin = params.drift_velocity as f32;
+        let ln_c = (params.csf_c[2] / 3.0).ln() as f32;
+        class_maps(
+            &vx[start..start + n],
+            &vy[start..start + n],
+            Self::direction(class),
+            vmin,
+            ln_c,
+            h,
+            v,
+        );
     }
 }
 
@@ -825,6 +930,23 @@ fn with_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32], &mut [f32]) -
     })
 }
 
+thread_local! {
+    /// Per-thread velocity-class rows (h, v) of the difference groups.
+    static CLASS_ROWS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Two work rows of `len` from this thread's class-row buffer (same rule as [`with_rows`]).
+fn with_class_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
+    CLASS_ROWS.with(|b| {
+        let mut b = b.borrow_mut();
+        if b.len() < 2 * len {
+            b.resize(2 * len, 0.0);
+        }
+        let (r0, rest) = b.split_at_mut(len);
+        f(r0, &mut rest[..len])
+    })
+}
+
 /// Rows per rayon task in the fused row loops.
 const MIN_ROWS: usize = 4;
 
@@ -851,11 +973,19 @@ struct Workspace {
     vx: Vec<f32>,
     vy: Vec<f32>,
     te: Vec<Vec<f32>>,
+    /// Column-pass tiles of the bands of a difference group beyond `tmp` and `spec`.
+    tiles: Vec<Vec<Complex>>,
+    /// Σ ln(1 − P) per crop pixel.
+    acc: Vec<f64>,
 }
 
-/// Workspaces of at most this many padded pixels are pooled (≈ 20 MB each at the limit);
-/// larger ones are freed after the comparison.
+/// Workspaces of at most this many padded pixels are pooled freely (≈ 35 MB each at the
+/// limit).
 const POOL_MAX_PIXELS: usize = 1 << 19;
+/// Up to this many padded pixels (1080p pads to 2.9 M; ≈ 64 B each) one more workspace is
+/// kept, so a run of full-HD comparisons does not page-fault ~200 MB of fresh buffers each
+/// time; larger ones (4K) are freed after use.
+const POOL_MAX_LARGE_PIXELS: usize = 1 << 22;
 /// At most this many pooled workspaces (concurrent comparisons of small frames).
 const POOL_MAX: usize = 4;
 
@@ -890,14 +1020,22 @@ impl Workspace {
             vx: Vec::new(),
             vy: Vec::new(),
             te: Vec::new(),
+            tiles: Vec::new(),
+            acc: Vec::new(),
         }
     }
 
     fn give_back(self) {
-        if self.key.0 * self.key.1 > POOL_MAX_PIXELS {
+        let pixels = |w: &Workspace| w.key.0 * w.key.1;
+        let n = pixels(&self);
+        if n > POOL_MAX_LARGE_PIXELS {
             return;
         }
         let mut p = pool().lock().unwrap_or_else(|e| e.into_inner());
+        if n > POOL_MAX_PIXELS {
+            // One large workspace at a time: the newest replaces any older one.
+            p.retain(|w| pixels(w) <= POOL_MAX_PIXELS);
+        }
         if p.len() >= POOL_MAX {
             p.remove(0);
         }
@@ -953,13 +1091,18 @@ impl<'p> Channels<'p> {
         };
         let band_csf =
             std::array::from_fn(|k| BandCsf::new(params.band_rho[k] * ppd, params.csf_c));
-        let (mut class_h, mut class_v) = (Vec::new(), Vec::new());
-        if vel.is_some() {
-            class_h = std::mem::take(&mut ws.class_h);
-            class_v = std::mem::take(&mut ws.class_v);
-            class_h.resize(n, 0.0);
-            class_v.resize(n, 0.0);
-        }
+        let mut acc = std::mem::take(&mut ws.acc);
+        acc.clear();
+        acc.resize(g.h * g.w, 0.0);
+        // Sized on first use (the difference groups do not need stored maps).
+        let (class_h, class_v) = if vel.is_some() {
+            (
+                std::mem::take(&mut ws.class_h),
+                std::mem::take(&mut ws.class_v),
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
         Channels {
             g,
             params,
@@ -980,12 +1123,13 @@ impl<'p> Channels<'p> {
             psy: Psy::new(params),
             ffts: 2,
             ffts_forward: 2,
-            acc: vec![0.0; g.h * g.w],
+            acc,
         }
     }
 
-    /// Return the buffers to the pool.
-    fn finish(mut self) {
+    /// Return the buffers (and the accumulator [`Self::run`] returned) to the pool.
+    fn finish(mut self, acc: Vec<f64>) {
+        self.ws.acc = acc;
         if let Some((vx, vy)) = self.cls.vel.take() {
             self.ws.vx = vx;
             self.ws.vy = vy;
@@ -1011,6 +1155,7 @@ impl<'p> Channels<'p> {
             &mut self.ws.tmp,
         );
         self.ffts += 1;
+
         let sens = self.cls.sens(k, params);
         let inv_mu = (1.0 / self.mu) as f32;
         let sub = if k == BANDS { self.mu as f32 } else { 0.0 };
@@ -1063,6 +1208,7 @@ impl<'p> Channels<'p> {
         );
         self.ffts += 2;
         self.ffts_forward += 1;
+
         f.limit
     }
 
@@ -1149,24 +1295,53 @@ impl<'p> Channels<'p> {
         self.ws.te = te;
     }
 
-    /// A difference-only channel: `IFFT((F_a − F_b)·H)` (Te from `te[k]`, or 1), fused with
-    /// the accumulation; only crop rows are inverse transformed. Needs
-    /// [`Self::use_difference_spectrum`] first.
-    fn difference_channel(&mut self, k: usize, l: usize, masked: bool) {
+    /// The difference channels `IFFT((F_a − F_b)·H_kl)` of `bands` (radial bands, 5 = the
+    /// baseband) of one velocity class: all column passes first (a tile set per band), then
+    /// one pass over the crop rows that computes the class's CSF inputs once per row and runs
+    /// each band's inverse row, |ΔCn|·S/Te and the accumulation in band order (the same
+    /// per-pixel sums as one channel at a time, read from the same maps). Needs
+    /// [`Self::use_difference_spectrum`] first; Te from `te[k]` when `masked`.
+    fn difference_group(&mut self, class: usize, bands: std::ops::Range<usize>, masked: bool) {
         let (g, plan) = (self.g, &*self.plan);
-        let f = Filt::channel(&self.bank, k, l);
-        let (d, inv_n, hp, wp) = (&self.ws.fa, self.inv_n, g.hp, g.wp);
-        plan.inverse_columns(
-            |u0, blk| fill_block(blk, u0 * hp, d, f, inv_n),
-            f.limit,
-            &mut self.ws.tmp,
-        );
-        self.ffts += 1;
-        let sens = self.cls.sens(k, self.params);
+        let (inv_n, hp, wp) = (self.inv_n, g.hp, g.wp);
+        let bank = self.bank.clone();
+        let orient = if class == NORM_CLASS { 0 } else { class };
+        let filts: Vec<Filt<'_>> = bands
+            .clone()
+            .map(|k| Filt::channel(&bank, k, orient))
+            .collect();
+        // Tile sets: tmp, spec, then pooled extras (zeroed pages stay unresident beyond each
+        // band's support).
+        let spectrum_len = self.ws.tmp.len();
+        let extra = filts.len().saturating_sub(2);
+        while self.ws.tiles.len() < extra {
+            self.ws
+                .tiles
+                .push(vec![Complex::new(0.0, 0.0); spectrum_len]);
+        }
+        let mut sets: Vec<Vec<Complex>> = Vec::with_capacity(filts.len());
+        sets.push(std::mem::take(&mut self.ws.tmp));
+        if filts.len() > 1 {
+            sets.push(std::mem::take(&mut self.ws.spec));
+        }
+        sets.extend(self.ws.tiles.drain(..extra));
+        let d = &self.ws.fa;
+        for (f, tiles) in filts.iter().zip(sets.iter_mut()) {
+            let f = *f;
+            plan.inverse_columns(
+                |u0, blk| fill_block(blk, u0 * hp, d, f, inv_n),
+                f.limit,
+                tiles,
+            );
+            self.ffts += 1;
+        }
+
+        let params = self.params;
+        let cls = &self.cls;
         let inv_mu = (1.0 / self.mu) as f32;
         let (w, ox, oy, psy) = (g.w, g.ox, g.oy, self.psy);
-        let tiles = &self.ws.tmp;
-        let te: &[f32] = if masked { &self.ws.te[k] } else { &[] };
+        let te: &[Vec<f32>] = if masked { &self.ws.te } else { &[] };
+        let (sets_ref, filts_ref) = (&sets, &filts);
         self.acc
             .par_chunks_mut(w)
             .enumerate()
@@ -1174,16 +1349,29 @@ impl<'p> Channels<'p> {
             .for_each(|(y, acc_row)| {
                 let r = oy + y;
                 with_rows(wp, |row, sc, work| {
-                    plan.inverse_row(tiles, f.limit, r, row);
-                    sens_row(sens, r * wp + ox, &mut sc[..w], inv_mu);
-                    let te_row: &[f32] = if te.is_empty() {
-                        &[]
-                    } else {
-                        &te[y * w..(y + 1) * w]
-                    };
-                    diff_row(&row[ox..ox + w], sc, te_row, work, acc_row, psy);
+                    with_class_rows(w, |hs, vs| {
+                        cls.class_row(class, params, r * wp + ox, hs, vs);
+                        for ((k, f), tiles) in bands.clone().zip(filts_ref).zip(sets_ref) {
+                            plan.inverse_row(tiles, f.limit, r, row);
+                            let sens = cls.sens_over(class, k, params, hs, vs);
+                            sens_row(sens, 0, &mut sc[..w], inv_mu);
+                            let te_row: &[f32] = if te.is_empty() {
+                                &[]
+                            } else {
+                                &te[k][y * w..(y + 1) * w]
+                            };
+                            diff_row(&row[ox..ox + w], sc, te_row, work, acc_row, psy);
+                        }
+                    })
                 })
             });
+
+        let mut sets = sets.into_iter();
+        self.ws.tmp = sets.next().unwrap_or_default();
+        if filts.len() > 1 {
+            self.ws.spec = sets.next().unwrap_or_default();
+        }
+        self.ws.tiles.extend(sets);
     }
 
     /// Replace F_a by F_a − F_b: the difference channels are linear in it.
@@ -1216,24 +1404,18 @@ impl<'p> Channels<'p> {
                 self.masked_channel(BANDS, 0);
                 self.use_difference_spectrum();
                 for l in 0..ORIENTATIONS {
-                    self.cls.set_class(l, self.params);
-                    for k in 0..BANDS {
-                        self.difference_channel(k, l, true);
-                    }
+                    self.difference_group(l, 0..BANDS, true);
                 }
             }
             Masking::None => {
                 self.use_difference_spectrum();
                 for l in 0..ORIENTATIONS {
-                    self.cls.set_class(l, self.params);
-                    for k in 0..BANDS {
-                        self.difference_channel(k, l, false);
-                    }
+                    self.difference_group(l, 0..BANDS, false);
                 }
-                self.cls.set_class(NORM_CLASS, self.params);
-                self.difference_channel(BANDS, 0, false);
+                self.difference_group(NORM_CLASS, BANDS..BANDS + 1, false);
             }
         }
+
         std::mem::take(&mut self.acc)
     }
 }
