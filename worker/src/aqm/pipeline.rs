@@ -950,13 +950,6 @@ fn with_class_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -
 /// Rows per rayon task in the fused row loops.
 const MIN_ROWS: usize = 4;
 
-/// Which image's spectrum a band comes from.
-#[derive(Clone, Copy, PartialEq)]
-enum Out {
-    A,
-    B,
-}
-
 /// Reusable buffers of one padded size, kept between comparisons (the walkthrough and the
 /// dynamic planner compare many frames of one size).
 struct Workspace {
@@ -1139,123 +1132,109 @@ impl<'p> Channels<'p> {
         self.ws.give_back();
     }
 
-    /// Te map of image `which` through filter `f` (band k) over the whole padded grid, into
-    /// buf_a / buf_b, fused with the band's inverse row pass. With `diff`, image a's raw band
-    /// is kept in `band` and image b's pass turns it into |Cn_a − Cn_b| on the crop rows.
-    fn te_map(&mut self, which: Out, k: usize, f: Filt<'_>, diff: bool) {
+    /// Te maps of both images through filter `f` (band k) over the whole padded grid, into
+    /// buf_a / buf_b: both column passes, then one row pass computing each CSF row once for
+    /// both images, fused with the bands' inverse rows. With `diff`, `band` gets
+    /// |Cn_a − Cn_b| on the crop rows.
+    fn te_maps(&mut self, k: usize, f: Filt<'_>, diff: bool) {
         let (g, plan, params) = (self.g, &*self.plan, self.params);
         let (wp, hp, inv_n) = (g.wp, g.hp, self.inv_n);
-        let src = match which {
-            Out::A => &self.ws.fa,
-            Out::B => &self.ws.fb,
-        };
-        plan.inverse_columns(
-            |u0, blk| fill_block(blk, u0 * hp, src, f, inv_n),
-            f.limit,
-            &mut self.ws.tmp,
-        );
-        self.ffts += 1;
+        for (src, tiles) in [
+            (&self.ws.fa, &mut self.ws.tmp),
+            (&self.ws.fb, &mut self.ws.spec),
+        ] {
+            plan.inverse_columns(
+                |u0, blk| fill_block(blk, u0 * hp, src, f, inv_n),
+                f.limit,
+                tiles,
+            );
+        }
+        self.ffts += 2;
 
         let sens = self.cls.sens(k, params);
         let inv_mu = (1.0 / self.mu) as f32;
         let sub = if k == BANDS { self.mu as f32 } else { 0.0 };
         let s = params.masking_slope[k] as f32;
         let unit = s == 1.0;
-        let tiles = &self.ws.tmp;
-        let out = match which {
-            Out::A => &mut self.ws.buf_a,
-            Out::B => &mut self.ws.buf_b,
-        };
+        let (tiles_a, tiles_b) = (&self.ws.tmp, &self.ws.spec);
         let crop = g.oy..g.oy + g.h;
-        let (ox, w) = (g.ox, g.w);
-        out.par_chunks_mut(wp)
+        let c = g.ox..g.ox + g.w;
+        self.ws
+            .buf_a
+            .par_chunks_mut(wp)
+            .zip(self.ws.buf_b.par_chunks_mut(wp))
             .zip(self.ws.band.par_chunks_mut(wp))
             .enumerate()
             .with_min_len(MIN_ROWS)
-            .for_each(|(r, (te, raw))| {
+            .for_each(|(r, ((te_a, te_b), raw))| {
                 with_rows(wp, |row, sc, _| {
                     sens_row(sens, r * wp, sc, inv_mu);
-                    if diff && which == Out::A {
-                        plan.inverse_row(tiles, f.limit, r, raw);
-                        te_row(raw, sc, sub, s, unit, te);
+                    if diff && crop.contains(&r) {
+                        plan.inverse_row(tiles_a, f.limit, r, raw);
+                        te_row(raw, sc, sub, s, unit, te_a);
+                        plan.inverse_row(tiles_b, f.limit, r, row);
+                        te_row(row, sc, sub, s, unit, te_b);
+                        cn_diff_row(&mut raw[c.clone()], &row[c.clone()], &sc[c.clone()], sub);
                     } else {
-                        plan.inverse_row(tiles, f.limit, r, row);
-                        te_row(row, sc, sub, s, unit, te);
-                        if diff && crop.contains(&r) {
-                            let c = ox..ox + w;
-                            cn_diff_row(&mut raw[c.clone()], &row[c.clone()], &sc[c], sub);
-                        }
+                        plan.inverse_row(tiles_a, f.limit, r, row);
+                        te_row(row, sc, sub, s, unit, te_a);
+                        plan.inverse_row(tiles_b, f.limit, r, row);
+                        te_row(row, sc, sub, s, unit, te_b);
                     }
                 })
             });
     }
 
-    /// Forward transform of the Te map of `which`, phase-uncertainty low-pass of band k and
-    /// the inverse column pass, leaving the tiles in `tmp`; returns the filter (its limit).
-    fn lowpass_columns(&mut self, which: Out, k: usize) -> usize {
-        let f = Filt::lowpass(&self.bank, k);
-        let (inv_n, hp) = (self.inv_n, self.g.hp);
-        let te = match which {
-            Out::A => &mut self.ws.buf_a,
-            Out::B => &mut self.ws.buf_b,
-        };
-        self.plan.filter_columns(
-            te,
-            &mut self.ws.spec,
-            &mut self.ws.tmp,
-            f.limit,
-            |u0, blk| scale_block(blk, u0 * hp, f, inv_n),
-        );
-        self.ffts += 2;
-        self.ffts_forward += 1;
-
-        f.limit
-    }
-
-    /// Phase-uncertainty low-pass of buf_a (crop rows only are valid afterwards).
-    fn smooth_a(&mut self, k: usize) {
-        let limit = self.lowpass_columns(Out::A, k);
-        let (g, plan, wp) = (self.g, &*self.plan, self.g.wp);
-        let tiles = &self.ws.tmp;
-        self.ws.buf_a[g.oy * wp..(g.oy + g.h) * wp]
-            .par_chunks_mut(wp)
-            .enumerate()
-            .with_min_len(MIN_ROWS)
-            .for_each(|(y, row)| plan.inverse_row(tiles, limit, g.oy + y, row));
-    }
-
-    /// The last step of a masked band: Te_b (phase-uncertainty filtered when on) row by row
-    /// over the crop, handed with the crop rows of Te_a, `band` and a work row to
-    /// `op(y, te_a, te_b, band, work, out_row)` for output rows of `w` values.
-    fn finish_b<T: Send>(
+    /// The last step of a masked band: Te_a and Te_b (phase-uncertainty low-passed when on:
+    /// both forward transforms and column passes, then one pass over the crop rows), handed
+    /// row by row over the crop with `band` and a work row to
+    /// `op(te_a, te_b, band, work, out_row)` for output rows of `w` values.
+    fn finish_masks<T: Send>(
         &mut self,
         k: usize,
         out: &mut [T],
-        op: impl Fn(usize, &[f32], &[f32], &[f32], &mut [f32], &mut [T]) + Sync,
+        op: impl Fn(&[f32], &[f32], &[f32], &mut [f32], &mut [T]) + Sync,
     ) {
         let pu = self.params.phase_uncertainty;
-        let limit = if pu {
-            self.lowpass_columns(Out::B, k)
-        } else {
-            0
-        };
         let (g, plan) = (self.g, &*self.plan);
-        let (wp, w, ox, oy) = (g.wp, g.w, g.ox, g.oy);
-        let (tiles, ta, tb, band) = (&self.ws.tmp, &self.ws.buf_a, &self.ws.buf_b, &self.ws.band);
+        let (wp, w, ox, oy, hp, inv_n) = (g.wp, g.w, g.ox, g.oy, g.hp, self.inv_n);
+        let bank = self.bank.clone();
+        let f = Filt::lowpass(&bank, k);
+        if self.ws.tiles.is_empty() {
+            self.ws
+                .tiles
+                .push(vec![Complex::new(0.0, 0.0); self.ws.tmp.len()]);
+        }
+        if pu {
+            for (te, tiles) in [
+                (&mut self.ws.buf_a, &mut self.ws.tmp),
+                (&mut self.ws.buf_b, &mut self.ws.tiles[0]),
+            ] {
+                plan.filter_columns(te, &mut self.ws.spec, tiles, f.limit, |u0, blk| {
+                    scale_block(blk, u0 * hp, f, inv_n)
+                });
+            }
+            self.ffts += 4;
+            self.ffts_forward += 2;
+        }
+
+        let (tiles_a, tiles_b) = (&self.ws.tmp, &self.ws.tiles[0]);
+        let (ta, tb, band) = (&self.ws.buf_a, &self.ws.buf_b, &self.ws.band);
         out.par_chunks_mut(w)
             .enumerate()
             .with_min_len(MIN_ROWS)
             .for_each(|(y, o)| {
                 let r = oy + y;
                 let c = r * wp + ox..r * wp + ox + w;
-                with_rows(wp, |row, work, _| {
-                    let tb_row = if pu {
-                        plan.inverse_row(tiles, limit, r, row);
-                        &row[ox..ox + w]
+                with_rows(wp, |row_a, row_b, work| {
+                    let (a, b) = if pu {
+                        plan.inverse_row(tiles_a, f.limit, r, row_a);
+                        plan.inverse_row(tiles_b, f.limit, r, row_b);
+                        (&row_a[ox..ox + w], &row_b[ox..ox + w])
                     } else {
-                        &tb[c.clone()]
+                        (&ta[c.clone()], &tb[c.clone()])
                     };
-                    op(y, &ta[c.clone()], tb_row, &band[c], work, o)
+                    op(a, b, &band[c], work, o)
                 })
             });
     }
@@ -1265,14 +1244,10 @@ impl<'p> Channels<'p> {
     fn masked_channel(&mut self, k: usize, l: usize) {
         let bank = self.bank.clone();
         let f = Filt::channel(&bank, k, l);
-        self.te_map(Out::A, k, f, true);
-        self.te_map(Out::B, k, f, true);
-        if self.params.phase_uncertainty {
-            self.smooth_a(k);
-        }
+        self.te_maps(k, f, true);
         let psy = self.psy;
         let mut acc = std::mem::take(&mut self.acc);
-        self.finish_b(k, &mut acc, |_, ta, tb, d, work, acc_row| {
+        self.finish_masks(k, &mut acc, |ta, tb, d, work, acc_row| {
             masked_row(d, ta, tb, work, acc_row, psy)
         });
         self.acc = acc;
@@ -1283,15 +1258,11 @@ impl<'p> Channels<'p> {
     fn radial_mask(&mut self, k: usize) {
         let bank = self.bank.clone();
         let f = Filt::radial(&bank, k);
-        self.te_map(Out::A, k, f, false);
-        self.te_map(Out::B, k, f, false);
-        if self.params.phase_uncertainty {
-            self.smooth_a(k);
-        }
+        self.te_maps(k, f, false);
         let mut te = std::mem::take(&mut self.ws.te);
         te.resize_with(BANDS, Vec::new);
         te[k].resize(self.g.h * self.g.w, 0.0);
-        self.finish_b(k, &mut te[k], |_, ta, tb, _, _, o| mutual_row(ta, tb, o));
+        self.finish_masks(k, &mut te[k], |ta, tb, _, _, o| mutual_row(ta, tb, o));
         self.ws.te = te;
     }
 
