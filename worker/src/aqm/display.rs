@@ -312,6 +312,56 @@ mod tests {
     use glimpse_common::aqm_params::AqmParams;
 
     #[test]
+    fn order_stats_match_a_sort() {
+        // Duplicates, −0, values spanning many buckets and several in one bucket, plus
+        // values the statistics must skip (NaN, ±∞, negatives).
+        let mut x = 0x9e37_79b9u32;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            x
+        };
+        let a: Vec<f32> = (0..70_000)
+            .map(|i| match i % 7 {
+                0 => 1.0 + (rnd() % 50) as f32 * 1e-6, // one bucket, many ties
+                1 => -0.0,
+                2 => f32::INFINITY,
+                3 => f32::NAN,
+                4 => -2.5,
+                _ => (rnd() % 1_000_000) as f32 * 0.37,
+            })
+            .collect();
+        let b: Vec<f32> = (0..3_001).map(|i| (i % 17) as f32 * 1e3).collect();
+        let mut want: Vec<f32> = a
+            .iter()
+            .chain(&b)
+            .copied()
+            .filter(|v| v.is_finite() && *v >= 0.0)
+            .map(|v| v + 0.0)
+            .collect();
+        want.sort_by(f32::total_cmp);
+        let stats = OrderStats::new(&a, &b);
+        assert_eq!(stats.count, want.len());
+        for k in [0, 1, 9_999, 10_000, 33_333, want.len() - 2, want.len() - 1] {
+            let (first, second) = stats.kth_pair(k).unwrap();
+            assert_eq!(first + 0.0, want[k], "k = {k}");
+            assert_eq!(
+                second + 0.0,
+                want[(k + 1).min(want.len() - 1)],
+                "k + 1 = {}",
+                k + 1
+            );
+        }
+        assert!(stats.kth_pair(want.len()).is_none());
+        for q in [0.0, 0.5, 0.95, 0.995, 1.0] {
+            let mut v = want.clone();
+            assert_eq!(stats.quantile(q), percentile(&mut v, q), "q = {q}");
+        }
+        assert_eq!(OrderStats::new(&[], &[f32::NAN]).quantile(0.95), 0.0);
+    }
+
+    #[test]
     fn box_weights_sum_to_one_and_average() {
         for (n, m) in [(10, 3), (1024, 256), (7, 7), (5, 2)] {
             for ws in box_weights(n, m) {
