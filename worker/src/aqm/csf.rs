@@ -35,7 +35,8 @@ pub fn peak_sensitivity(v: f64, c: [f64; 3]) -> f64 {
 }
 
 /// The CSF of one band split into a velocity-free part and a velocity part, so a per-pixel
-/// evaluation is one `exp`: `ln S = ln_scale + ln(v·k(v)) − alpha·v`.
+/// evaluation is one `exp`: `S = exp(ln_scale − alpha·v) · v·k(v)`, i.e.
+/// `ln S = ln_scale + ln(v·k(v)) − alpha·v`.
 #[derive(Clone, Copy, Debug)]
 pub struct BandCsf {
     pub ln_scale: f64,

@@ -22,7 +22,7 @@
 //!   difference channels and the last phase-uncertainty inverse transform only the crop rows.
 //! * Difference groups: the difference channels of one velocity class (five bands of one
 //!   orientation) run their column passes first, then share one pass over the crop rows, so
-//!   the class's CSF inputs (projected speed, `ln(v·k(v))`) are computed once per row from
+//!   the class's CSF inputs (projected speed, `v·k(v)`) are computed once per row from
 //!   the padded velocity instead of stored per class and re-read per band, and the
 //!   accumulator row stays in cache across the five bands. The per-pixel sums are the same,
 //!   in the same order, as one channel at a time.
@@ -527,8 +527,9 @@ impl PadGeometry {
     }
 }
 
-/// Per-pixel CSF of one channel: constant (uniform velocity) or `exp(ln_scale + h − α·v)`
-/// over the current velocity class maps.
+/// Per-pixel CSF of one channel: constant (uniform velocity) or `exp(ln_scale − α·v)·h`
+/// over the current velocity class maps (h = v·k(v): one `exp` per pixel and band, no `ln`
+/// beyond the one inside k(v) per pixel and class).
 #[derive(Clone, Copy)]
 enum Sens<'a> {
     Const(f32),
@@ -555,7 +556,7 @@ impl Sens<'_> {
                 let n = out.len();
                 let (h, v) = (&h[start..start + n], &v[start..start + n]);
                 for ((o, &hh), &vv) in out.iter_mut().zip(h).zip(v) {
-                    *o = fastmath::exp(ln_scale + hh - alpha * vv) * mult;
+                    *o = fastmath::exp(ln_scale - alpha * vv) * hh * mult;
                 }
             }
         }
@@ -573,7 +574,7 @@ kernel! {
 
 kernel! {
     /// Velocity-class maps of one run of pixels: `v` = the floored channel speed (projection
-    /// on `dir`, or the speed when `None`), `h = ln(v·k(v))` of the CSF (spec §3.9–3.10).
+    /// on `dir`, or the speed when `None`), `h = v·k(v)` of the CSF (spec §3.9–3.10).
     fn class_maps(
         xs: &[f32],
         ys: &[f32],
@@ -593,7 +594,7 @@ kernel! {
             let lv = fastmath::ln(sp);
             let l10 = (lv + ln_c) * inv_ln10;
             let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
-            *h = lv + fastmath::ln(k);
+            *h = sp * k;
             *v = sp;
         }
     }
@@ -608,7 +609,7 @@ struct ClassState {
     /// Padded retinal velocity (vx, vy), `None` when uniform (then `uniform_v`).
     vel: Option<(Vec<f32>, Vec<f32>)>,
     uniform_v: [f64; 2],
-    /// Current velocity-class maps: h = ln(v·k(v)), v = floored channel speed.
+    /// Current velocity-class maps: h = v·k(v), v = floored channel speed.
     class_h: Vec<f32>,
     class_v: Vec<f32>,
     class: usize,
