@@ -54,6 +54,47 @@ impl BandCsf {
     }
 }
 
+/// The velocity exponentials `exp(−α_k v)` of the five radial bands as powers of one.
+///
+/// With the spec's nominal frequencies (ρ_k halving from band 1 on, ρ_0 = 1.5·ρ_1) the
+/// α_k are 12, 8, 4, 2, 1 times α_4, so `e_4 = exp(−α_4 v)`, `e_{k−1} = e_k²` (k = 4…2) and
+/// `e_0 = e_1·e_2`: one `exp` per pixel for all five bands instead of five. Then
+/// `S_k = scale_k · e_k · v·k(v)` with `scale_k = exp(ln_scale_k)`.
+#[derive(Clone, Copy, Debug)]
+pub struct BandPowers {
+    pub alpha4: f64,
+    pub scale: [f64; 5],
+}
+
+impl BandPowers {
+    /// `None` unless the bands' α are those ratios (relative 1e−9; other `band_rho` keep one
+    /// `exp` per band) and every `scale_k` is comfortably inside the f32 normal range.
+    pub fn new(bands: &[BandCsf]) -> Option<BandPowers> {
+        let a4 = bands.get(4)?.alpha;
+        let ratios = [12.0, 8.0, 4.0, 2.0, 1.0];
+        let mut scale = [0.0; 5];
+        for (k, (s, r)) in scale.iter_mut().zip(ratios).enumerate() {
+            if !(a4 > 0.0 && (bands[k].alpha / a4 - r).abs() < 1e-9 * r) {
+                return None;
+            }
+            *s = bands[k].ln_scale.exp();
+            if !(1e-30..1e30).contains(s) {
+                return None;
+            }
+        }
+        Some(BandPowers { alpha4: a4, scale })
+    }
+
+    /// `exp(−α_k v)` for k = 0…4 by the powers (the reference for the f32 image loop).
+    pub fn exps(&self, v: f64) -> [f64; 5] {
+        let e4 = (-self.alpha4 * v).exp();
+        let e3 = e4 * e4;
+        let e2 = e3 * e3;
+        let e1 = e2 * e2;
+        [e1 * e2, e1, e2, e3, e4]
+    }
+}
+
 /// `ln(v·k(v))`, the velocity factor shared by all bands (v > 0).
 pub fn ln_velocity_factor(v: f64, c2: f64) -> f64 {
     let k = 6.1 + 7.3 * (c2 * v / 3.0).log10().abs().powi(3);
@@ -131,6 +172,28 @@ mod tests {
         assert_eq!(sensitivity(4.0, -1.0, DALY98), 0.0);
         // k(v) is smooth through v = 3/c2 (log term 0).
         assert!(sensitivity(4.0, 3.0 / 1.7, DALY98).is_finite());
+    }
+
+    #[test]
+    fn band_powers_match_the_per_band_exponentials() {
+        let rho = glimpse_common::aqm_params::AqmParams::default().band_rho;
+        for ppd in [1.0, 40.0, 300.0] {
+            let bands: Vec<BandCsf> = rho.iter().map(|r| BandCsf::new(r * ppd, DALY98)).collect();
+            let p = BandPowers::new(&bands).expect("default bands are powers");
+            for v in [0.15, 1.0, 12.0, 80.0] {
+                let e = p.exps(v);
+                for k in 0..5 {
+                    let want = (bands[k].ln_scale - bands[k].alpha * v).exp();
+                    let got = p.scale[k] * e[k];
+                    assert!(rel(got, want) < 1e-9 || want < 1e-280, "{ppd} {v} {k}");
+                }
+            }
+        }
+        // Other nominal frequencies keep one exp per band.
+        let mut odd = rho;
+        odd[2] = 0.2;
+        let bands: Vec<BandCsf> = odd.iter().map(|r| BandCsf::new(r * 40.0, DALY98)).collect();
+        assert!(BandPowers::new(&bands).is_none());
     }
 
     #[test]

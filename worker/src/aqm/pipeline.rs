@@ -25,7 +25,9 @@
 //!   the class's CSF inputs (projected speed, `v·k(v)`) are computed once per row from
 //!   the padded velocity instead of stored per class and re-read per band, and the
 //!   accumulator row stays in cache across the five bands. The per-pixel sums are the same,
-//!   in the same order, as one channel at a time.
+//!   in the same order, as one channel at a time. The five bands' CSF rows come from one
+//!   `exp` per pixel ([`csf::BandPowers`]: the bands' α are 12, 8, 4, 2, 1 × α_4, so the
+//!   other exponentials are squarings and one product; outputs move by ≤ 1e-7 in P).
 //! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
 //!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
 //!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
@@ -614,6 +616,8 @@ struct ClassState {
     class_v: Vec<f32>,
     class: usize,
     band_csf: [BandCsf; 6],
+    /// The radial bands' CSF as powers of one exponential, when the bands allow it.
+    powers: Option<Powers>,
     ppd: f64,
 }
 
@@ -653,6 +657,13 @@ impl ClassState {
             .zip(self.class_v.par_chunks_mut(CHUNK))
             .zip(vx.par_chunks(CHUNK).zip(vy.par_chunks(CHUNK)))
             .for_each(|((hs, vs), (xs, ys))| class_maps(xs, ys, dir, vmin, ln_c, hs, vs));
+    }
+
+    /// [`Powers`] for the five radial bands over class maps (`None` for a uniform velocity,
+    /// which needs no per-pixel CSF, or when the bands' frequencies are not powers of two).
+    fn powers(&self) -> Option<Powers> {
+        self.vel.as_ref()?;
+        self.powers
     }
 
     /// CSF of radial band `k` (0…4, 5 = baseband) for the current class.
@@ -824,6 +835,47 @@ kernel! {
     }
 }
 
+/// f32 constants of [`csf::BandPowers`] for the image loop.
+#[derive(Clone, Copy)]
+struct Powers {
+    alpha4: f32,
+    scale: [f32; BANDS],
+}
+
+/// Powers below this are flushed to 0 before they are squared or multiplied, so the chain
+/// stays in the f32 normal range (no subnormal stalls). A flushed band has
+/// S < 1e−19·scale·v·k(v), which the psychometric step's own 1e−8 flush of x removes.
+const POWER_FLUSH: f32 = 1.0842022e-19; // 2^−63
+
+kernel! {
+    /// The CSF rows of the radial bands 0…4 over one run of class maps with one `exp` per
+    /// pixel ([`csf::BandPowers`]): `out[k·n + j] = scale_k · e_k(v_j) · h_j · mult`,
+    /// n = `h.len()`.
+    fn powers_rows(p: Powers, h: &[f32], v: &[f32], mult: f32, out: &mut [f32]) {
+        let n = h.len();
+        let v = &v[..n];
+        let (o0, rest) = out[..BANDS * n].split_at_mut(n);
+        let (o1, rest) = rest.split_at_mut(n);
+        let (o2, rest) = rest.split_at_mut(n);
+        let (o3, o4) = rest.split_at_mut(n);
+        let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
+        let s = p.scale.map(|s| s * mult);
+        for j in 0..n {
+            let e4 = flush(fastmath::exp(-p.alpha4 * v[j]));
+            let e3 = flush(e4 * e4);
+            let e2 = flush(e3 * e3);
+            let e1 = flush(e2 * e2);
+            let e0 = e1 * e2;
+            let hh = h[j];
+            o0[j] = s[0] * hh * e0;
+            o1[j] = s[1] * hh * e1;
+            o2[j] = s[2] * hh * e2;
+            o3[j] = s[3] * hh * e3;
+            o4[j] = s[4] * hh * e4;
+        }
+    }
+}
+
 kernel! {
     /// `acc −= x^β` with `x = ratio[j]` (already |ΔCn|/Te).
     fn acc_ratio_row(ratio: &[f32], acc: &mut [f64], psy: Psy) {
@@ -936,15 +988,17 @@ thread_local! {
     static CLASS_ROWS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Two work rows of `len` from this thread's class-row buffer (same rule as [`with_rows`]).
-fn with_class_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
+/// Two work rows of `len` and `BANDS` CSF rows of `len` (one slice) from this thread's
+/// class-row buffer (same rule as [`with_rows`]).
+fn with_class_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32], &mut [f32]) -> R) -> R {
     CLASS_ROWS.with(|b| {
         let mut b = b.borrow_mut();
-        if b.len() < 2 * len {
-            b.resize(2 * len, 0.0);
+        if b.len() < (2 + BANDS) * len {
+            b.resize((2 + BANDS) * len, 0.0);
         }
         let (r0, rest) = b.split_at_mut(len);
-        f(r0, &mut rest[..len])
+        let (r1, r2) = rest.split_at_mut(len);
+        f(r0, r1, &mut r2[..BANDS * len])
     })
 }
 
@@ -1110,6 +1164,10 @@ impl<'p> Channels<'p> {
                 class_v,
                 class: usize::MAX,
                 band_csf,
+                powers: csf::BandPowers::new(&band_csf).map(|p| Powers {
+                    alpha4: p.alpha4 as f32,
+                    scale: p.scale.map(|s| s as f32),
+                }),
                 ppd,
             },
             mu,
@@ -1314,6 +1372,12 @@ impl<'p> Channels<'p> {
         let (w, ox, oy, psy) = (g.w, g.ox, g.oy, self.psy);
         let te: &[Vec<f32>] = if masked { &self.ws.te } else { &[] };
         let (sets_ref, filts_ref) = (&sets, &filts);
+        // All five radial bands of a class: their CSF rows from one exp per pixel.
+        let powers = if bands == (0..BANDS) {
+            cls.powers()
+        } else {
+            None
+        };
         self.acc
             .par_chunks_mut(w)
             .enumerate()
@@ -1321,12 +1385,20 @@ impl<'p> Channels<'p> {
             .for_each(|(y, acc_row)| {
                 let r = oy + y;
                 with_rows(wp, |row, sc, work| {
-                    with_class_rows(w, |hs, vs| {
+                    with_class_rows(w, |hs, vs, rows| {
                         cls.class_row(class, params, r * wp + ox, hs, vs);
+                        if let Some(p) = powers {
+                            powers_rows(p, hs, vs, inv_mu, rows);
+                        }
                         for ((k, f), tiles) in bands.clone().zip(filts_ref).zip(sets_ref) {
                             plan.inverse_row(tiles, f.limit, r, row);
-                            let sens = cls.sens_over(class, k, params, hs, vs);
-                            sens_row(sens, 0, &mut sc[..w], inv_mu);
+                            let sc: &[f32] = if powers.is_some() {
+                                &rows[k * w..(k + 1) * w]
+                            } else {
+                                let sens = cls.sens_over(class, k, params, hs, vs);
+                                sens_row(sens, 0, &mut sc[..w], inv_mu);
+                                &sc[..w]
+                            };
                             let te_row: &[f32] = if te.is_empty() {
                                 &[]
                             } else {
