@@ -369,9 +369,29 @@ pub struct BenchAqmArgs {
     /// Timed pairs per measurement at 256² (1080p uses a fifth of it, at least 3).
     #[arg(long, default_value_t = 20)]
     pub reps: usize,
-    /// Only the 256² pair (a quick look).
+    /// Only the 256² pair (a quick look; the same as `--size 256`).
     #[arg(long)]
     pub small_only: bool,
+    /// Only these sizes: `256` (256×256), `1080` (1920×1080) or `WxH`; repeatable.
+    #[arg(long = "size", value_parser = parse_bench_size)]
+    pub sizes: Vec<(usize, usize)>,
+    /// Only these masking modes; repeatable (default: all three).
+    #[arg(long = "masking", value_enum)]
+    pub maskings: Vec<MaskingArg>,
+}
+
+fn parse_bench_size(s: &str) -> Result<(usize, usize), String> {
+    let dims = match s {
+        "256" => Some((256, 256)),
+        "1080" => Some((1920, 1080)),
+        _ => s
+            .split_once(['x', '×'])
+            .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?))),
+    };
+    match dims {
+        Some((w, h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(format!("`{s}`: expected 256, 1080 or WxH (e.g. 640x360)")),
+    }
 }
 
 pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
@@ -383,12 +403,19 @@ pub fn bench_aqm(args: BenchAqmArgs) -> anyhow::Result<()> {
             "size", "masking", "ms/pair", "ffts", "fft bound ms", "ratio", "peak MB"
         );
     }
-    let sizes: &[(usize, usize)] = if args.small_only {
-        &[(256, 256)]
+    let sizes: Vec<(usize, usize)> = if !args.sizes.is_empty() {
+        args.sizes.clone()
+    } else if args.small_only {
+        vec![(256, 256)]
     } else {
-        &[(256, 256), (1920, 1080)]
+        vec![(256, 256), (1920, 1080)]
     };
-    aqm::bench::run(sizes, args.reps, |r| {
+    let modes: Vec<Masking> = if args.maskings.is_empty() {
+        vec![Masking::PerChannel, Masking::RadialOnly, Masking::None]
+    } else {
+        args.maskings.iter().map(|&m| m.into()).collect()
+    };
+    aqm::bench::run(&sizes, &modes, args.reps, |r| {
         if args.json {
             println!("{}", serde_json::to_string(r).unwrap_or_default());
         } else {

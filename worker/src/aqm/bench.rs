@@ -138,10 +138,11 @@ fn fft_bound_in_pool(hp: usize, wp: usize, forward: usize, inverse: usize) -> f6
     (total - copies).max(0.0) * 1e3
 }
 
-/// Run the benchmark for `sizes` (width, height) and every masking mode; `reps` timed pairs
+/// Run the benchmark for `sizes` (width, height) and the masking `modes`; `reps` timed pairs
 /// at ≤ 100k pixels, a fifth of it (≥ 3) above. Rows are handed to `row` as they finish.
 pub fn run(
     sizes: &[(usize, usize)],
+    modes: &[Masking],
     reps: usize,
     mut row: impl FnMut(&BenchRow),
 ) -> Result<(), AqmError> {
@@ -153,7 +154,7 @@ pub fn run(
         } else {
             reps.max(3)
         };
-        for masking in [Masking::PerChannel, Masking::RadialOnly, Masking::None] {
+        for &masking in modes {
             let params = AqmParams {
                 masking,
                 ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
@@ -219,7 +220,8 @@ mod tests {
         } else {
             &[(256, 256)]
         };
-        run(sizes, 10, |r| {
+        let modes = [Masking::PerChannel, Masking::RadialOnly, Masking::None];
+        run(sizes, &modes, 10, |r| {
             println!(
                 "{}×{} {:>12} {:>9.2} ms  ffts {:>4}  bound {:>8.2}  ratio {:>5.2}  rss {:>5.0}",
                 r.width,
@@ -233,6 +235,44 @@ mod tests {
             )
         })
         .unwrap();
+    }
+
+    /// A profiling driver: `AQM_PROFILE=WxH,mode,reps` (mode per-channel, radial-only or
+    /// none) runs only the pipeline, no FFT bound, e.g. under `perf record`.
+    #[test]
+    #[ignore]
+    fn profile_pairs() {
+        let spec =
+            std::env::var("AQM_PROFILE").unwrap_or_else(|_| "256x256,radial-only,200".into());
+        let f: Vec<&str> = spec.split(',').collect();
+        let (w, h) = f[0].split_once('x').unwrap();
+        let (w, h): (usize, usize) = (w.parse().unwrap(), h.parse().unwrap());
+        let masking = [Masking::PerChannel, Masking::RadialOnly, Masking::None]
+            .into_iter()
+            .find(|m| m.name() == f[1])
+            .unwrap();
+        let reps: usize = f[2].parse().unwrap();
+        let (a, b, v) = bench_pair(w, h);
+        let params = AqmParams {
+            masking,
+            ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
+            ..AqmParams::default()
+        };
+        let mut times = Vec::new();
+        for _ in 0..reps {
+            let t = Instant::now();
+            let r = compare(
+                &ImageRef::rgb(w, h, &a),
+                &ImageRef::rgb(w, h, &b),
+                Some(&v),
+                None,
+                &params,
+            )
+            .unwrap();
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box(&r);
+        }
+        println!("{w}x{h} {}: median {:.3} ms", f[1], median(&mut times));
     }
 
     #[test]

@@ -38,6 +38,8 @@ pub struct Fft2d {
     pub half: usize,
     r2c: Arc<dyn RealToComplex<f32>>,
     c2r: Arc<dyn ComplexToReal<f32>>,
+    /// Even widths: the row transforms done here (see [`EvenRows`]) instead of by `r2c`/`c2r`.
+    even: Option<EvenRows>,
     col_fwd: Arc<dyn Fft<f32>>,
     col_inv: Arc<dyn Fft<f32>>,
     scratch_len: usize,
@@ -99,9 +101,13 @@ impl Fft2d {
         let c2r = p.real.plan_fft_inverse(width);
         let col_fwd = p.complex.plan_fft_forward(height);
         let col_inv = p.complex.plan_fft_inverse(height);
+        let even = width
+            .is_multiple_of(2)
+            .then(|| EvenRows::new(width, &mut p.complex));
         let scratch_len = r2c
             .get_scratch_len()
             .max(c2r.get_scratch_len())
+            .max(even.as_ref().map_or(0, EvenRows::scratch_len))
             .max(col_fwd.get_inplace_scratch_len())
             .max(col_inv.get_inplace_scratch_len());
         let plan = Arc::new(Fft2d {
@@ -110,6 +116,7 @@ impl Fft2d {
             half: width / 2 + 1,
             r2c,
             c2r,
+            even,
             col_fwd,
             col_inv,
             scratch_len,
@@ -149,11 +156,21 @@ impl Fft2d {
             .for_each(|(rows_in, rows_out)| {
                 with_scratch(self.scratch_len, |scratch| {
                     for (row_in, row_out) in rows_in.chunks_mut(w).zip(rows_out.chunks_mut(half)) {
-                        // Lengths match by construction; realfft only errs on length.
-                        let _ = self.r2c.process_with_scratch(row_in, row_out, scratch);
+                        self.row_forward(row_in, row_out, scratch);
                     }
                 })
             });
+    }
+
+    /// Real FFT of one row (`input` destroyed) into its `half` bins.
+    fn row_forward(&self, input: &mut [f32], out: &mut [Complex], scratch: &mut [Complex]) {
+        match &self.even {
+            Some(e) => e.forward(input, out, scratch),
+            // Lengths match by construction; realfft only errs on length.
+            None => {
+                let _ = self.r2c.process_with_scratch(input, out, scratch);
+            }
+        }
     }
 
     /// Gather spectrum rows `u0 .. u0 + block.len()/h` from the row-major `rows` (the
@@ -222,8 +239,11 @@ impl Fft2d {
     pub fn inverse_row(&self, tiles: &[Complex], limit: usize, r: usize, out: &mut [f32]) {
         with_buf(&BLOCK_BUF, self.half, |row| {
             self.gather_row(tiles, limit, r, row);
-            with_scratch(self.scratch_len, |scratch| {
-                let _ = self.c2r.process_with_scratch(row, out, scratch);
+            with_scratch(self.scratch_len, |scratch| match &self.even {
+                Some(e) => e.inverse(row, out, scratch),
+                None => {
+                    let _ = self.c2r.process_with_scratch(row, out, scratch);
+                }
             })
         })
     }
@@ -373,9 +393,248 @@ impl Fft2d {
     }
 }
 
+/// Real row transforms of an even length `n`, the algorithm of realfft's
+/// `RealToComplexEven` / `ComplexToRealEven` (a complex FFT of `n/2` points and a twiddle
+/// pass), with the same operations in the same order, so the bits are realfft's. The twiddle
+/// passes are element-wise [`kernel!`]s over a reversed copy of the mirrored half (realfft's
+/// own loop walks both ends at once and stays scalar; it cost as much as the FFT it wraps).
+struct EvenRows {
+    fwd_half: Arc<dyn Fft<f32>>,
+    inv_half: Arc<dyn Fft<f32>>,
+    /// realfft's twiddles: `w^k / 2` (forward) and `conj(w^k)` (inverse), k = 1 … ⌈n/4⌉ − 1.
+    tw_fwd: Vec<Complex>,
+    tw_inv: Vec<Complex>,
+}
+
+thread_local! {
+    /// Reversed copy of the upper half of a row in the twiddle passes.
+    static REV_BUF: RefCell<Vec<Complex>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `w^index` of an `n`-point forward transform, as realfft computes it (f64, rounded).
+fn twiddle(index: usize, n: usize) -> Complex {
+    let angle = -2.0 * std::f64::consts::PI / n as f64 * index as f64;
+    Complex::new(angle.cos() as f32, angle.sin() as f32)
+}
+
+/// View `n` f32 as `n/2` complex values (re, im pairs).
+fn as_complex(x: &mut [f32]) -> &mut [Complex] {
+    let len = x.len() / 2;
+    // SAFETY: `Complex<f32>` is `#[repr(C)]` { re, im } — two f32, alignment 4 — so `len`
+    // complex values occupy exactly the first 2·len f32 of `x`, which the borrow covers.
+    #[allow(unsafe_code)]
+    unsafe {
+        std::slice::from_raw_parts_mut(x.as_mut_ptr().cast::<Complex>(), len)
+    }
+}
+
+/// Copy `src` reversed into `dst` (same length).
+#[inline(always)]
+fn reverse_into(src: &[Complex], dst: &mut [Complex]) {
+    let n = dst.len();
+    let src = &src[..n];
+    for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
+        *d = *s;
+    }
+}
+
+kernel! {
+    /// realfft's `RealToComplexEven` post-processing of bins `lo[j]` and `hi[j]` (the
+    /// mirrored bin, from the reversed copy) with twiddle `tw[j]`.
+    fn r2c_twiddle_pass(lo: &mut [Complex], hi: &mut [Complex], tw: &[Complex]) {
+        let n = lo.len();
+        let (hi, tw) = (&mut hi[..n], &tw[..n]);
+        for ((out, out_rev), t) in lo.iter_mut().zip(hi.iter_mut()).zip(tw) {
+            let sum = *out + *out_rev;
+            let diff = *out - *out_rev;
+            let half = 0.5f32;
+            let twiddled_re_sum = sum * t.re;
+            let twiddled_im_sum = sum * t.im;
+            let twiddled_re_diff = diff * t.re;
+            let twiddled_im_diff = diff * t.im;
+            let half_sum_re = half * sum.re;
+            let half_diff_im = half * diff.im;
+            let output_twiddled_real = twiddled_re_sum.im + twiddled_im_diff.re;
+            let output_twiddled_im = twiddled_im_sum.im - twiddled_re_diff.re;
+            *out = Complex::new(
+                half_sum_re + output_twiddled_real,
+                half_diff_im + output_twiddled_im,
+            );
+            *out_rev = Complex::new(
+                half_sum_re - output_twiddled_real,
+                output_twiddled_im - half_diff_im,
+            );
+        }
+    }
+}
+
+kernel! {
+    /// realfft's `ComplexToRealEven` pre-processing (same layout as [`r2c_twiddle_pass`]).
+    fn c2r_twiddle_pass(lo: &mut [Complex], hi: &mut [Complex], tw: &[Complex]) {
+        let n = lo.len();
+        let (hi, tw) = (&mut hi[..n], &tw[..n]);
+        for ((fft_input, fft_input_rev), t) in lo.iter_mut().zip(hi.iter_mut()).zip(tw) {
+            let sum = *fft_input + *fft_input_rev;
+            let diff = *fft_input - *fft_input_rev;
+            let twiddled_re_sum = sum * t.re;
+            let twiddled_im_sum = sum * t.im;
+            let twiddled_re_diff = diff * t.re;
+            let twiddled_im_diff = diff * t.im;
+            let output_twiddled_real = twiddled_re_sum.im + twiddled_im_diff.re;
+            let output_twiddled_im = twiddled_im_sum.im - twiddled_re_diff.re;
+            *fft_input = Complex::new(sum.re - output_twiddled_real, diff.im - output_twiddled_im);
+            *fft_input_rev =
+                Complex::new(sum.re + output_twiddled_real, -output_twiddled_im - diff.im);
+        }
+    }
+}
+
+kernel! {
+    /// `dst = reverse(src)`.
+    fn reverse_row(src: &[Complex], dst: &mut [Complex]) {
+        reverse_into(src, dst)
+    }
+}
+
+impl EvenRows {
+    fn new(n: usize, planner: &mut FftPlanner<f32>) -> EvenRows {
+        let count = if n.is_multiple_of(4) {
+            n / 4
+        } else {
+            n / 4 + 1
+        };
+        EvenRows {
+            fwd_half: planner.plan_fft_forward(n / 2),
+            inv_half: planner.plan_fft_inverse(n / 2),
+            tw_fwd: (1..count).map(|i| twiddle(i, n) * 0.5).collect(),
+            tw_inv: (1..count).map(|i| twiddle(i, n).conj()).collect(),
+        }
+    }
+
+    fn scratch_len(&self) -> usize {
+        self.fwd_half
+            .get_outofplace_scratch_len()
+            .max(self.inv_half.get_outofplace_scratch_len())
+    }
+
+    /// Run `pass` over the pairs (bin k, bin len−1−k) of `x` (len n/2 + 1, the first and
+    /// last bin excluded) that realfft's loop visits.
+    fn mirrored(
+        x: &mut [Complex],
+        tw: &[Complex],
+        pass: fn(&mut [Complex], &mut [Complex], &[Complex]),
+    ) {
+        let len = x.len();
+        let (left, right) = x.split_at_mut(len / 2);
+        let left = &mut left[1..];
+        let rl = right.len() - 1;
+        let right = &mut right[..rl];
+        let m = tw.len().min(left.len()).min(right.len());
+        if m == 0 {
+            return;
+        }
+        REV_BUF.with(|b| {
+            let mut b = b.borrow_mut();
+            if b.len() < m {
+                b.resize(m, Complex::new(0.0, 0.0));
+            }
+            let rev = &mut b[..m];
+            let tail = &mut right[rl - m..];
+            reverse_row(tail, rev);
+            pass(&mut left[..m], rev, &tw[..m]);
+            reverse_row(rev, tail);
+        })
+    }
+
+    /// Forward real FFT of `input` (len n, destroyed) into `out` (n/2 + 1 bins).
+    fn forward(&self, input: &mut [f32], out: &mut [Complex], scratch: &mut [Complex]) {
+        let h = input.len() / 2;
+        self.fwd_half
+            .process_outofplace_with_scratch(as_complex(input), &mut out[..h], scratch);
+        let first = out[0];
+        out[0] = Complex::new(first.re + first.im, 0.0);
+        out[h] = Complex::new(first.re - first.im, 0.0);
+        Self::mirrored(out, &self.tw_fwd, r2c_twiddle_pass);
+        let len = out.len();
+        if len % 2 == 1 {
+            out[len / 2].im = -out[len / 2].im;
+        }
+    }
+
+    /// Inverse real FFT (unnormalised) of the n/2 + 1 bins `input` (destroyed; the first
+    /// and last bins' imaginary parts are taken as 0) into `out` (len n).
+    fn inverse(&self, input: &mut [Complex], out: &mut [f32], scratch: &mut [Complex]) {
+        let len = input.len();
+        input[0].im = 0.0;
+        input[len - 1].im = 0.0;
+        let (first, last) = (input[0], input[len - 1]);
+        let first_sum = first + last;
+        let first_diff = first - last;
+        input[0] = Complex::new(first_sum.re - first_sum.im, first_diff.re - first_diff.im);
+        Self::mirrored(input, &self.tw_inv, c2r_twiddle_pass);
+        if len % 2 == 1 {
+            let c = input[len / 2];
+            input[len / 2] = (c + c).conj();
+        }
+        let h = out.len() / 2;
+        self.inv_half
+            .process_outofplace_with_scratch(&mut input[..h], as_complex(out), scratch);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn even_rows_give_realfft_bits() {
+        let mut real = RealFftPlanner::<f32>::new();
+        let mut complex = FftPlanner::<f32>::new();
+        for n in [2usize, 4, 6, 8, 10, 30, 64, 70, 288, 2160] {
+            let even = EvenRows::new(n, &mut complex);
+            let (r2c, c2r) = (real.plan_fft_forward(n), real.plan_fft_inverse(n));
+            let sl = even
+                .scratch_len()
+                .max(r2c.get_scratch_len())
+                .max(c2r.get_scratch_len());
+            let mut scratch = vec![Complex::new(0.0, 0.0); sl];
+            let x: Vec<f32> = (0..n)
+                .map(|i| ((i * 29 % 17) as f32 - 8.0) * 0.37)
+                .collect();
+            let (mut a, mut b) = (x.clone(), x.clone());
+            let mut fa = vec![Complex::new(0.0, 0.0); n / 2 + 1];
+            let mut fb = fa.clone();
+            even.forward(&mut a, &mut fa, &mut scratch);
+            r2c.process_with_scratch(&mut b, &mut fb, &mut scratch)
+                .unwrap();
+            assert!(
+                fa.iter()
+                    .zip(&fb)
+                    .all(|(p, q)| p.re.to_bits() == q.re.to_bits()
+                        && p.im.to_bits() == q.im.to_bits()),
+                "forward {n}"
+            );
+            // A spectrum with round-off imaginaries in its first and last bins.
+            let mut sa: Vec<Complex> = fb.clone();
+            sa[0].im = 0.25;
+            let mut sb = sa.clone();
+            sb[0].im = 0.0;
+            sb[n / 2].im = 0.0;
+            let (mut ya, mut yb) = (vec![0f32; n], vec![0f32; n]);
+            even.inverse(&mut sa, &mut ya, &mut scratch);
+            c2r.process_with_scratch(&mut sb, &mut yb, &mut scratch)
+                .unwrap();
+            assert!(
+                ya.iter().zip(&yb).all(|(p, q)| p.to_bits() == q.to_bits()),
+                "inverse {n}"
+            );
+            assert!(
+                ya.iter()
+                    .zip(&x)
+                    .all(|(y, x)| (y / n as f32 - x).abs() < 1e-4)
+            );
+        }
+    }
 
     #[test]
     fn round_trip_and_dc_bin() {

@@ -80,37 +80,6 @@ use super::nonlinearity;
 use super::{AqmError, AqmReport, ImageRef};
 use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, Masking};
 
-/// Compile a per-row kernel twice, for the baseline target and for AVX2, and pick at run
-/// time. Kernels are element-wise f32/f64 arithmetic without FMA (Rust never contracts), so
-/// both builds round identically: a job's numbers do not depend on the worker's CPU; AVX2
-/// only widens the vectors.
-macro_rules! kernel {
-    ($(#[$m:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
-        $(#[$m])*
-        #[allow(clippy::too_many_arguments)]
-        fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
-            fn imp($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx2")]
-                #[allow(clippy::too_many_arguments)]
-                fn avx2($($arg: $ty),*) {
-                    imp($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has AVX2 (checked just above); the only unsafety of
-                    // a target-feature call is running it on a CPU without the feature.
-                    #[allow(unsafe_code)]
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            imp($($arg),*)
-        }
-    };
-}
-
 /// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (spec §5).
 const MIN_SIDE: usize = 64;
 /// Pixels per parallel task in the element-wise loops.
