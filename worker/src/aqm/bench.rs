@@ -259,6 +259,7 @@ mod tests {
             ..AqmParams::default()
         };
         let mut times = Vec::new();
+        let mut sum = 0u64;
         for _ in 0..reps {
             let t = Instant::now();
             let r = compare(
@@ -270,9 +271,29 @@ mod tests {
             )
             .unwrap();
             times.push(t.elapsed().as_secs_f64() * 1e3);
-            std::hint::black_box(&r);
+            sum = r
+                .p_map
+                .iter()
+                .fold(0u64, |s, p| s.rotate_left(5) ^ p.to_bits() as u64);
         }
-        println!("{w}x{h} {}: median {:.3} ms", f[1], median(&mut times));
+        let min = times.iter().copied().fold(f64::MAX, f64::min);
+        println!(
+            "{w}x{h} {}: median {:.3} ms min {min:.3}",
+            f[1],
+            median(&mut times)
+        );
+        let r = compare(
+            &ImageRef::rgb(w, h, &a),
+            &ImageRef::rgb(w, h, &b),
+            Some(&v),
+            None,
+            &params,
+        )
+        .unwrap();
+        println!(
+            "p_map hash {sum:016x} pct_over_1jnd {} mean_p {} mean_jnd {} p95 {}",
+            r.pct_over_1jnd, r.mean_p, r.mean_jnd, r.p95_jnd
+        );
     }
 
     #[test]

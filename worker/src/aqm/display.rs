@@ -11,17 +11,38 @@ pub fn luminance(rgb: [f32; 3]) -> f32 {
 }
 
 /// NaN and −∞ → 0, negatives → 0, +∞ kept (the display clips it). Returns the value and
-/// whether it was non-finite.
-#[inline]
+/// whether it was non-finite. Branch-free (`max` returns the other operand for NaN), so the
+/// loops calling it vectorise.
+#[inline(always)]
 pub fn sanitize(v: f32) -> (f32, bool) {
-    if v.is_nan() {
-        (0.0, true)
-    } else if v == f32::INFINITY {
-        (v, true)
-    } else if v == f32::NEG_INFINITY {
-        (0.0, true)
-    } else {
-        (v.max(0.0), false)
+    (v.max(0.0), !v.is_finite())
+}
+
+kernel! {
+    /// Sanitised luminance of a run of RGB pixels; returns the number with a non-finite value.
+    fn sanitized_rgb_run(o: &mut [f32], c: &[[f32; 3]], bad: &mut usize) {
+        let mut n = 0;
+        for (o, c) in o.iter_mut().zip(c) {
+            let (r, a) = sanitize(c[0]);
+            let (g, b) = sanitize(c[1]);
+            let (bl, d) = sanitize(c[2]);
+            *o = luminance([r, g, bl]);
+            n += (a | b | d) as usize;
+        }
+        *bad = n;
+    }
+}
+
+kernel! {
+    /// Sanitised values of a run of luminance pixels; returns the number non-finite.
+    fn sanitized_run(o: &mut [f32], c: &[f32], bad: &mut usize) {
+        let mut n = 0;
+        for (o, &v) in o.iter_mut().zip(c) {
+            let (x, a) = sanitize(v);
+            *o = x;
+            n += a as usize;
+        }
+        *bad = n;
     }
 }
 
@@ -35,13 +56,7 @@ pub fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
             .zip(p.par_chunks(CH))
             .map(|(o, c)| {
                 let mut bad = 0;
-                for (o, c) in o.iter_mut().zip(c) {
-                    let (r, a) = sanitize(c[0]);
-                    let (g, b) = sanitize(c[1]);
-                    let (bl, d) = sanitize(c[2]);
-                    *o = luminance([r, g, bl]);
-                    bad += (a || b || d) as usize;
-                }
+                sanitized_rgb_run(o, c, &mut bad);
                 bad
             })
             .sum(),
@@ -50,11 +65,7 @@ pub fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
             .zip(p.par_chunks(CH))
             .map(|(o, c)| {
                 let mut bad = 0;
-                for (o, &v) in o.iter_mut().zip(c) {
-                    let (x, a) = sanitize(v);
-                    *o = x;
-                    bad += a as usize;
-                }
+                sanitized_run(o, c, &mut bad);
                 bad
             })
             .sum(),
