@@ -65,64 +65,9 @@ pub fn powf(x: f32, y: f32) -> f32 {
     if x > 0.0 { r } else { 0.0 }
 }
 
-/// 1 − e^s for s ≤ 0 in f64 (relative error < 1e-15; s > 0 is taken as 0, s < −700 as
-/// −700, where the result is 1), branch-free so the final probability loop vectorises
-/// instead of calling libm's `expm1` per pixel.
-#[inline(always)]
-pub fn one_minus_exp_f64(s: f64) -> f64 {
-    let s = s.clamp(-700.0, 0.0);
-    // |s| ≤ 0.5: −expm1(s) from its Taylor series in Horner form, s·(1 + s/2·(1 + s/3·…)),
-    // 18 terms (truncation < 1e-21).
-    let mut t = 1.0f64;
-    let mut k = 18;
-    while k >= 2 {
-        t = 1.0 + s * (1.0 / k as f64) * t;
-        k -= 1;
-    }
-    let small = -(s * t);
-    // Otherwise 1 − 2^k·e^r, s = k·ln2 + r, |r| ≤ ln2/2 (Cody–Waite split ln2).
-    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5·2^52
-    const LN2_HI: f64 = 0.693_147_180_369_123_8;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-    let kt = s * std::f64::consts::LOG2_E + MAGIC;
-    let kf = kt - MAGIC;
-    let ki = kt.to_bits().wrapping_sub(MAGIC.to_bits()) as i64;
-    let r = (s - kf * LN2_HI) - kf * LN2_LO;
-    // e^r, Taylor to degree 13 (truncation < 2e-17 on |r| ≤ 0.347).
-    let mut p = 1.0f64;
-    let mut k = 13;
-    while k >= 1 {
-        p = 1.0 + r * (1.0 / k as f64) * p;
-        k -= 1;
-    }
-    let scale = f64::from_bits(((ki + 1023) as u64) << 52);
-    let big = 1.0 - p * scale;
-    if s > -0.5 { small } else { big }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn one_minus_exp_matches_libm() {
-        let mut worst = 0.0f64;
-        let mut s = 0.0f64;
-        while s > -800.0 {
-            let want = -(s.max(-700.0)).exp_m1();
-            let got = one_minus_exp_f64(s);
-            worst = worst.max((got / want - 1.0).abs());
-            s = if s > -1e-6 {
-                s - 1.37e-9 - s.abs() * 0.01
-            } else {
-                s * 1.0137 - 1e-7
-            };
-        }
-        assert!(worst < 1e-15, "relative error {worst}");
-        assert_eq!(one_minus_exp_f64(0.0), 0.0);
-        assert_eq!(one_minus_exp_f64(-1e6), 1.0);
-        assert_eq!(one_minus_exp_f64(-0.0).to_bits() & !(1 << 63), 0);
-    }
 
     #[test]
     fn exp_and_ln_match_libm() {

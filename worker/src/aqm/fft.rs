@@ -10,14 +10,8 @@
 //! transformed while it is in cache. The inverse takes a closure that *produces* each block
 //! (e.g. spectrum × filter), and [`Fft2d::filter_real`] runs forward → multiply → inverse with
 //! the spectrum never leaving the block, so filtering costs no extra passes over memory.
-//! Inverse column passes leave *tiles* for the row pass, in one of two layouts:
-//! * small sizes (tiles ≤ [`STRIDED_TILES_MAX_BYTES`], i.e. in L2 and the TLB's reach): the
-//!   column FFTs run in place in the transposed layout and the row pass gathers row `r` as
-//!   the strided `tiles[u·height + r]` — no transpose pass at all;
-//! * larger ones: each block is transformed in a thread-local buffer and written tile-major
-//!   (block, row, column-in-block), so the row pass reads contiguous runs (a strided gather
-//!   over 10 MB of tiles would miss the TLB on every value).
-//! Both move the same values: the results are the same bits.
+//! Inverse blocks are written tile-major (block, row, column-in-block) so every rayon task
+//! owns a contiguous output; the row pass gathers rows from the tiles.
 //!
 //! Rows and blocks run in parallel on rayon; every thread keeps its own scratch buffers
 //! (thread-local), so repeated calls allocate nothing. Neither direction normalises: the
@@ -49,8 +43,6 @@ pub struct Fft2d {
     col_fwd: Arc<dyn Fft<f32>>,
     col_inv: Arc<dyn Fft<f32>>,
     scratch_len: usize,
-    /// Tiles in the strided layout (small sizes), else tile-major.
-    strided_tiles: bool,
 }
 
 struct Planners {
@@ -93,9 +85,6 @@ fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Complex]) -> R) -> R {
     with_buf(&SCRATCH, len, f)
 }
 
-/// Tiles up to this size use the strided layout (see the module header).
-pub const STRIDED_TILES_MAX_BYTES: usize = 1 << 20;
-
 /// Rows handed to one rayon task at a time in the row passes.
 const ROWS_PER_TASK: usize = 8;
 /// Spectrum rows (horizontal frequencies) per column-pass block.
@@ -131,8 +120,6 @@ impl Fft2d {
             col_fwd,
             col_inv,
             scratch_len,
-            strided_tiles: (width / 2 + 1) * height * std::mem::size_of::<Complex>()
-                <= STRIDED_TILES_MAX_BYTES,
         });
         // A long-running worker sees few distinct sizes; bound the cache anyway.
         if p.plans.len() >= 16 {
@@ -206,10 +193,14 @@ impl Fft2d {
         self.col_fwd.process_with_scratch(block, scratch);
     }
 
-    /// Inverse column FFTs of `block` (spectrum rows from `u0`) into `tile`: in place when
-    /// the tiles are strided (`block` is then the tile itself), else written tile-major
-    /// (row r, column j at `r·nb + j`).
-    fn inverse_block(&self, block: &mut [Complex], tile: &mut [Complex], scratch: &mut [Complex]) {
+    /// Inverse column FFTs of `block` (spectrum rows from `u0`), written tile-major into
+    /// `tile` (row r, column j at `r·nb + j`).
+    fn inverse_scatter(
+        &self,
+        block: &mut [Complex],
+        tile: &mut [Complex],
+        scratch: &mut [Complex],
+    ) {
         let h = self.height;
         let nb = block.len() / h;
         self.col_inv.process_with_scratch(block, scratch);
@@ -221,42 +212,19 @@ impl Fft2d {
         }
     }
 
-    /// Run `f(block, tile)` for the column block of `tile` (`f` fills `block`): `block` is
-    /// `tile` itself for strided tiles, else a thread-local buffer scattered tile-major.
-    fn column_block(&self, tile: &mut [Complex], f: impl FnOnce(&mut [Complex], &mut [Complex])) {
-        with_scratch(self.scratch_len, |scratch| {
-            if self.strided_tiles {
-                f(tile, scratch);
-                self.col_inv.process_with_scratch(tile, scratch);
-            } else {
-                with_buf(&BLOCK_BUF, tile.len(), |block| {
-                    f(block, scratch);
-                    self.inverse_block(block, tile, scratch);
-                })
-            }
-        })
-    }
-
-    /// Assemble row `r` of the inverse column pass (all horizontal frequencies of vertical
-    /// position `r`) from the tiles into `row`; bins `u ≥ limit` are zero.
+    /// Assemble spectrum row set `r` (all horizontal frequencies of vertical position `r`)
+    /// from the tiles into `row`; bins `u ≥ limit` are zero.
     fn gather_row(&self, tiles: &[Complex], limit: usize, r: usize, row: &mut [Complex]) {
         let (h, half) = (self.height, self.half);
-        // Whole column blocks, as the column pass ran them.
-        let lim = (limit.min(half).div_ceil(BLOCK) * BLOCK).min(half);
-        if self.strided_tiles {
-            for (u, v) in row[..lim].iter_mut().enumerate() {
-                *v = tiles[u * h + r];
-            }
-        } else {
-            let mut u0 = 0;
-            while u0 < lim {
-                let nb = BLOCK.min(half - u0);
-                let t = u0 * h + r * nb;
-                row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
-                u0 += BLOCK;
-            }
+        let lim = limit.min(half);
+        let mut u0 = 0;
+        while u0 < lim {
+            let nb = BLOCK.min(half - u0);
+            let t = u0 * h + r * nb;
+            row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
+            u0 += BLOCK;
         }
-        row[lim..].fill(Complex::new(0.0, 0.0));
+        row[u0.min(half)..].fill(Complex::new(0.0, 0.0));
         // A C2R transform keeps the real part: the DC (and Nyquist) bins of a real signal
         // are real; drop round-off imaginaries.
         row[0].im = 0.0;
@@ -329,7 +297,14 @@ impl Fft2d {
             .par_chunks_mut(h * BLOCK)
             .take(blocks)
             .enumerate()
-            .for_each(|(b, tile)| self.column_block(tile, |block, _| fill(b * BLOCK, block)));
+            .for_each(|(b, tile)| {
+                with_buf(&BLOCK_BUF, tile.len(), |block| {
+                    with_scratch(self.scratch_len, |scratch| {
+                        fill(b * BLOCK, block);
+                        self.inverse_scatter(block, tile, scratch);
+                    })
+                })
+            });
     }
 
     /// Inverse transform (unnormalised: h·w times the true inverse) of the spectrum whose
@@ -407,9 +382,12 @@ impl Fft2d {
             .take(blocks)
             .enumerate()
             .for_each(|(b, tile)| {
-                self.column_block(tile, |block, scratch| {
-                    self.gather_forward(rows, b * BLOCK, block, scratch);
-                    apply(b * BLOCK, block);
+                with_buf(&BLOCK_BUF, tile.len(), |block| {
+                    with_scratch(self.scratch_len, |scratch| {
+                        self.gather_forward(rows, b * BLOCK, block, scratch);
+                        apply(b * BLOCK, block);
+                        self.inverse_scatter(block, tile, scratch);
+                    })
                 })
             });
     }
@@ -660,8 +638,7 @@ mod tests {
 
     #[test]
     fn round_trip_and_dc_bin() {
-        // (360, 800): tiles over STRIDED_TILES_MAX_BYTES, the tile-major layout.
-        for &(h, w) in &[(8, 8), (7, 5), (1, 1), (12, 30), (33, 17), (360, 800)] {
+        for &(h, w) in &[(8, 8), (7, 5), (1, 1), (12, 30), (33, 17)] {
             let plan = Fft2d::get(h, w);
             let img: Vec<f32> = (0..h * w).map(|i| ((i * 37 % 11) as f32) * 0.25).collect();
             let mut inp = img.clone();

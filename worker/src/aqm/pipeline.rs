@@ -343,8 +343,11 @@ fn compare_in_pool(
         .enumerate()
         .map(|(ci, ((ps, js), ss))| {
             let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
-            p_jnd_run(ss, ps, js);
-            for (i, (&p, &j)) in ps.iter().zip(js.iter()).enumerate() {
+            for (i, ((p_out, j_out), &s)) in ps.iter_mut().zip(js.iter_mut()).zip(ss).enumerate() {
+                let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
+                let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
+                *p_out = p;
+                *j_out = j;
                 if valid.is_none_or(|v| v[ci * CHUNK + i]) {
                     sp += p as f64;
                     sj += j as f64;
@@ -378,21 +381,6 @@ fn compare_in_pool(
     }
     run.finish(acc);
     Ok(report)
-}
-
-kernel! {
-    /// §3.13–3.14 per pixel: P = 1 − exp(Σ ln(1 − P_kl)) clamped to [0, 1], and the JND
-    /// −Σ/ln 4 (P ≤ 1 − 1e−12).
-    fn p_jnd_run(ss: &[f64], ps: &mut [f32], js: &mut [f32]) {
-        let n = ss.len();
-        let (ps, js) = (&mut ps[..n], &mut js[..n]);
-        let jmax = -(1e-12f64).ln();
-        let ln4 = 4f64.ln();
-        for ((p, j), &s) in ps.iter_mut().zip(js.iter_mut()).zip(ss) {
-            *p = (fastmath::one_minus_exp_f64(s).clamp(0.0, 1.0) + 0.0) as f32;
-            *j = ((-s).min(jmax) / ln4 + 0.0) as f32;
-        }
-    }
 }
 
 /// The §3.4 downscale factor (< 1), or `None` when the image is analysed at full size.
