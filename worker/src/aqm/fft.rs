@@ -85,6 +85,8 @@ fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Complex]) -> R) -> R {
     with_buf(&SCRATCH, len, f)
 }
 
+const ZERO_BLOCK: [Complex; BLOCK] = [Complex::new(0.0, 0.0); BLOCK];
+
 /// Rows handed to one rayon task at a time in the row passes.
 const ROWS_PER_TASK: usize = 8;
 /// Spectrum rows (horizontal frequencies) per column-pass block.
@@ -204,10 +206,19 @@ impl Fft2d {
         let h = self.height;
         let nb = block.len() / h;
         self.col_inv.process_with_scratch(block, scratch);
-        for j in 0..nb {
-            let col = &block[j * h..(j + 1) * h];
-            for (r, &v) in col.iter().enumerate() {
-                tile[r * nb + j] = v;
+        // Row-major over the output: contiguous writes, `nb` sequential read streams (the
+        // other order rewrites every output line `nb` times, from L2 at 1080p).
+        if nb == BLOCK {
+            for (r, out) in tile.chunks_exact_mut(BLOCK).enumerate() {
+                for (j, o) in out.iter_mut().enumerate() {
+                    *o = block[j * h + r];
+                }
+            }
+        } else {
+            for (r, out) in tile.chunks_exact_mut(nb).enumerate() {
+                for (j, o) in out.iter_mut().enumerate() {
+                    *o = block[j * h + r];
+                }
             }
         }
     }
@@ -221,7 +232,13 @@ impl Fft2d {
         while u0 < lim {
             let nb = BLOCK.min(half - u0);
             let t = u0 * h + r * nb;
-            row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
+            if nb == BLOCK {
+                // A fixed-size copy: inlined vector moves instead of a memmove call per 128 B.
+                let src: &[Complex; BLOCK] = tiles[t..t + BLOCK].try_into().unwrap_or(&ZERO_BLOCK);
+                row[u0..u0 + BLOCK].copy_from_slice(src);
+            } else {
+                row[u0..u0 + nb].copy_from_slice(&tiles[t..t + nb]);
+            }
             u0 += BLOCK;
         }
         row[u0.min(half)..].fill(Complex::new(0.0, 0.0));
