@@ -603,6 +603,59 @@ impl EvenRows {
 mod tests {
     use super::*;
 
+    /// In-process A/B of the 2D transforms with the [`EvenRows`] row passes against
+    /// realfft's (same plans otherwise), interleaved: `cargo test --release -p glimpse-worker
+    /// --lib aqm::fft::tests::ab_even_rows -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn ab_even_rows() {
+        for (h, w, reps) in [(288usize, 288usize, 400), (1350, 2160, 12)] {
+            let new = Fft2d::get(h, w);
+            let old = Fft2d {
+                height: new.height,
+                width: new.width,
+                half: new.half,
+                r2c: new.r2c.clone(),
+                c2r: new.c2r.clone(),
+                even: None,
+                col_fwd: new.col_fwd.clone(),
+                col_inv: new.col_inv.clone(),
+                scratch_len: new.scratch_len,
+            };
+            let img: Vec<f32> = (0..h * w).map(|i| (i % 251) as f32 * 0.01).collect();
+            let mut real = img.clone();
+            let (mut spec, mut tmp) = (new.new_spectrum(), new.new_spectrum());
+            let mut t = [Vec::new(), Vec::new()];
+            let mut outs: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
+            for i in 0..2 * reps {
+                let plan = if i % 2 == 0 { &old } else { &*new };
+                real.copy_from_slice(&img);
+                let start = std::time::Instant::now();
+                plan.forward(&mut real, &mut spec, &mut tmp);
+                plan.inverse(&spec, &mut real, &mut tmp);
+                t[i % 2].push(start.elapsed().as_secs_f64() * 1e3);
+                outs[i % 2] = real.clone();
+            }
+            assert!(
+                outs[0]
+                    .iter()
+                    .zip(&outs[1])
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            for v in &mut t {
+                v.sort_by(f64::total_cmp);
+            }
+            println!(
+                "{h}×{w} forward+inverse: realfft rows median {:.3} ms (min {:.3}), even rows \
+                 median {:.3} ms (min {:.3})",
+                t[0][reps / 2],
+                t[0][0],
+                t[1][reps / 2],
+                t[1][0]
+            );
+        }
+    }
+
     #[test]
     fn even_rows_give_realfft_bits() {
         let mut real = RealFftPlanner::<f32>::new();
