@@ -40,9 +40,9 @@ pub struct BenchRow {
 impl BenchRow {
     /// The target for this row.
     pub fn target(&self) -> &'static str {
-        match (self.masking, self.width) {
-            ("radial-only", 256) => "≤ 10 ms, ≤ 1.5× bound",
-            ("radial-only", _) => "≤ 500 ms, ≤ 1.5× bound",
+        match (self.masking, self.width, self.height) {
+            ("radial-only", 256, 256) => "≤ 10 ms, ≤ 1.5× bound",
+            ("radial-only", 1920, 1080) => "≤ 500 ms, ≤ 1.5× bound",
             _ => "≤ 1.5× bound",
         }
     }
