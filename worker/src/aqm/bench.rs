@@ -9,6 +9,9 @@
 //! 0 elsewhere); it includes the benchmark's own input frames (at 1080p two RGB f32 frames
 //! and a velocity map, ≈ 66 MB).
 //!
+//! `glimpse bench aqm --size 256|1080|WxH --masking MODE` (both repeatable) runs a subset;
+//! the ignored `profile_pairs` test runs only the pipeline (no bound) for `perf`.
+//!
 //! The pipeline's transforms skip the column FFTs of spectrum rows its band filters zero
 //! (exact), so one of its "FFTs" can cost less than one bare FFT; the count is still one.
 

@@ -13,6 +13,11 @@
 //! Inverse blocks are written tile-major (block, row, column-in-block) so every rayon task
 //! owns a contiguous output; the row pass gathers rows from the tiles.
 //!
+//! Row transforms of even widths (every padded width the pipeline picks except odd 5-smooth
+//! ones) use [`EvenRows`]: realfft's algorithm with its twiddle passes as AVX2 kernels, the
+//! same bits as realfft; odd widths use realfft itself. The column scatter after each
+//! inverse column pass writes row by row (contiguous writes, sequential reads).
+//!
 //! Rows and blocks run in parallel on rayon; every thread keeps its own scratch buffers
 //! (thread-local), so repeated calls allocate nothing. Neither direction normalises: the
 //! caller folds 1/(h·w) into its filter. Transforms are f32: the FFT round-off (~1e-7
