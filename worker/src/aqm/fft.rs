@@ -14,7 +14,7 @@
 //! owns a contiguous output; the row pass gathers rows from the tiles.
 //!
 //! Row transforms of even widths (every padded width the pipeline picks except odd 5-smooth
-//! ones) use [`EvenRows`]: realfft's algorithm with its twiddle passes as AVX2 kernels, the
+//! ones) use `EvenRows`: realfft's algorithm with its twiddle passes as AVX2 kernels, the
 //! same bits as realfft; odd widths use realfft itself. The column scatter after each
 //! inverse column pass writes row by row (contiguous writes, sequential reads).
 //!
