@@ -78,7 +78,7 @@ use super::flow::{self, VelocityMap};
 use super::masking::{self, MAX_NEG_LN_1MP};
 use super::nonlinearity;
 use super::{AqmError, AqmReport, ImageRef};
-use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, Masking};
+use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, EyeModel, Masking};
 
 /// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (spec §5).
 const MIN_SIDE: usize = 64;
@@ -178,14 +178,15 @@ fn compare_in_pool(
             .zip(v.data.par_chunks(CHUNK))
             .map(|(o, c)| {
                 let mut bad = 0;
-                for (o, x) in o.iter_mut().zip(c) {
-                    let ok = x[0].is_finite() && x[1].is_finite();
-                    bad += !ok as usize;
-                    *o = match (ok, downscale) {
-                        (false, _) => [0.0, 0.0],
-                        (true, None) => flow::retinal_velocity(*x, params),
-                        (true, Some(_)) => *x,
-                    };
+                match downscale {
+                    None => retinal_run(o, c, params.eye_model, params, &mut bad),
+                    Some(_) => {
+                        for (o, x) in o.iter_mut().zip(c) {
+                            let ok = x[0].is_finite() && x[1].is_finite();
+                            bad += !ok as usize;
+                            *o = if ok { *x } else { [0.0, 0.0] };
+                        }
+                    }
                 }
                 bad
             })
@@ -381,6 +382,51 @@ fn compare_in_pool(
     }
     run.finish(acc);
     Ok(report)
+}
+
+kernel! {
+    /// Non-finite vectors → 0 (counted into `bad`), then [`flow::retinal_velocity`]: the
+    /// same f64 operations, written branch-free per eye model so the loop vectorises
+    /// (libm-free; the same bits).
+    fn retinal_run(
+        o: &mut [[f32; 2]],
+        c: &[[f32; 2]],
+        eye: EyeModel,
+        params: &AqmParams,
+        bad: &mut usize,
+    ) {
+        let (g, d, vmax) = (
+            params.pursuit_gain,
+            params.drift_velocity,
+            params.max_pursuit_velocity,
+        );
+        *bad = match eye {
+            EyeModel::Tracked => retinal_loop(o, c, |_| 0.0),
+            EyeModel::Fixed => retinal_loop(o, c, |s| s),
+            // s > 0 here: s − pursuit_speed(s).
+            EyeModel::DalyPursuit => retinal_loop(o, c, |s| s - (g * s + d).min(vmax)),
+        };
+    }
+}
+
+/// The loop of [`retinal_run`] for one eye model's signed retinal speed; returns the number
+/// of non-finite vectors.
+#[inline(always)]
+fn retinal_loop(o: &mut [[f32; 2]], c: &[[f32; 2]], speed: impl Fn(f64) -> f64) -> usize {
+    let cap = flow::MAX_RETINAL_SPEED;
+    let mut n = 0;
+    for (o, x) in o.iter_mut().zip(c) {
+        let ok = x[0].is_finite() & x[1].is_finite();
+        n += !ok as usize;
+        let (vx, vy) = (x[0] as f64, x[1] as f64);
+        let s = (vx * vx + vy * vy).sqrt();
+        let valid = ok & (s > 0.0) & s.is_finite();
+        let s = if valid { s } else { 1.0 };
+        let r = speed(s).clamp(-cap, cap);
+        let v = [(vx / s * r) as f32, (vy / s * r) as f32];
+        *o = if valid { v } else { [0.0, 0.0] };
+    }
+    n
 }
 
 /// The §3.4 downscale factor (< 1), or `None` when the image is analysed at full size.
@@ -1516,6 +1562,48 @@ mod tests {
             let other = run(&c, &d, &still, m);
             assert!(!same(&first, &other));
             assert!(same(&first, &run(&a, &b, &v, m)), "{m:?}");
+        }
+    }
+
+    #[test]
+    fn retinal_run_equals_retinal_velocity() {
+        let vals = [
+            0.0,
+            -0.0,
+            1e-30,
+            0.3,
+            -2.5,
+            17.0,
+            1e6,
+            -1e30,
+            f32::NAN,
+            f32::INFINITY,
+        ];
+        let c: Vec<[f32; 2]> = vals
+            .iter()
+            .flat_map(|&x| vals.iter().map(move |&y| [x, y]))
+            .collect();
+        for eye in [EyeModel::Tracked, EyeModel::Fixed, EyeModel::DalyPursuit] {
+            let p = AqmParams {
+                eye_model: eye,
+                ..AqmParams::default()
+            };
+            let mut o = vec![[9f32; 2]; c.len()];
+            let mut bad = 0;
+            retinal_run(&mut o, &c, eye, &p, &mut bad);
+            let want_bad = c
+                .iter()
+                .filter(|v| !(v[0].is_finite() && v[1].is_finite()))
+                .count();
+            assert_eq!(bad, want_bad);
+            for (got, x) in o.iter().zip(&c) {
+                let want = flow::retinal_velocity(*x, &p);
+                assert_eq!(
+                    got.map(f32::to_bits),
+                    want.map(f32::to_bits),
+                    "{eye:?} {x:?}"
+                );
+            }
         }
     }
 
