@@ -9,6 +9,9 @@
 //! 0 elsewhere); it includes the benchmark's own input frames (at 1080p two RGB f32 frames
 //! and a velocity map, ≈ 66 MB).
 //!
+//! `glimpse bench aqm --size 256|1080|WxH --masking MODE` (both repeatable) runs a subset;
+//! the ignored `profile_pairs` test runs only the pipeline (no bound) for `perf`.
+//!
 //! The pipeline's transforms skip the column FFTs of spectrum rows its band filters zero
 //! (exact), so one of its "FFTs" can cost less than one bare FFT; the count is still one.
 
@@ -40,9 +43,9 @@ pub struct BenchRow {
 impl BenchRow {
     /// The target for this row.
     pub fn target(&self) -> &'static str {
-        match (self.masking, self.width) {
-            ("radial-only", 256) => "≤ 10 ms, ≤ 1.5× bound",
-            ("radial-only", _) => "≤ 500 ms, ≤ 1.5× bound",
+        match (self.masking, self.width, self.height) {
+            ("radial-only", 256, 256) => "≤ 10 ms, ≤ 1.5× bound",
+            ("radial-only", 1920, 1080) => "≤ 500 ms, ≤ 1.5× bound",
             _ => "≤ 1.5× bound",
         }
     }
@@ -138,10 +141,11 @@ fn fft_bound_in_pool(hp: usize, wp: usize, forward: usize, inverse: usize) -> f6
     (total - copies).max(0.0) * 1e3
 }
 
-/// Run the benchmark for `sizes` (width, height) and every masking mode; `reps` timed pairs
+/// Run the benchmark for `sizes` (width, height) and the masking `modes`; `reps` timed pairs
 /// at ≤ 100k pixels, a fifth of it (≥ 3) above. Rows are handed to `row` as they finish.
 pub fn run(
     sizes: &[(usize, usize)],
+    modes: &[Masking],
     reps: usize,
     mut row: impl FnMut(&BenchRow),
 ) -> Result<(), AqmError> {
@@ -153,7 +157,7 @@ pub fn run(
         } else {
             reps.max(3)
         };
-        for masking in [Masking::PerChannel, Masking::RadialOnly, Masking::None] {
+        for &masking in modes {
             let params = AqmParams {
                 masking,
                 ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
@@ -219,7 +223,8 @@ mod tests {
         } else {
             &[(256, 256)]
         };
-        run(sizes, 10, |r| {
+        let modes = [Masking::PerChannel, Masking::RadialOnly, Masking::None];
+        run(sizes, &modes, 10, |r| {
             println!(
                 "{}×{} {:>12} {:>9.2} ms  ffts {:>4}  bound {:>8.2}  ratio {:>5.2}  rss {:>5.0}",
                 r.width,
@@ -233,6 +238,65 @@ mod tests {
             )
         })
         .unwrap();
+    }
+
+    /// A profiling driver: `AQM_PROFILE=WxH,mode,reps` (mode per-channel, radial-only or
+    /// none) runs only the pipeline, no FFT bound, e.g. under `perf record`.
+    #[test]
+    #[ignore]
+    fn profile_pairs() {
+        let spec =
+            std::env::var("AQM_PROFILE").unwrap_or_else(|_| "256x256,radial-only,200".into());
+        let f: Vec<&str> = spec.split(',').collect();
+        let (w, h) = f[0].split_once('x').unwrap();
+        let (w, h): (usize, usize) = (w.parse().unwrap(), h.parse().unwrap());
+        let masking = [Masking::PerChannel, Masking::RadialOnly, Masking::None]
+            .into_iter()
+            .find(|m| m.name() == f[1])
+            .unwrap();
+        let reps: usize = f[2].parse().unwrap();
+        let (a, b, v) = bench_pair(w, h);
+        let params = AqmParams {
+            masking,
+            ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
+            ..AqmParams::default()
+        };
+        let mut times = Vec::new();
+        let mut sum = 0u64;
+        for _ in 0..reps {
+            let t = Instant::now();
+            let r = compare(
+                &ImageRef::rgb(w, h, &a),
+                &ImageRef::rgb(w, h, &b),
+                Some(&v),
+                None,
+                &params,
+            )
+            .unwrap();
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            sum = r
+                .p_map
+                .iter()
+                .fold(0u64, |s, p| s.rotate_left(5) ^ p.to_bits() as u64);
+        }
+        let min = times.iter().copied().fold(f64::MAX, f64::min);
+        println!(
+            "{w}x{h} {}: median {:.3} ms min {min:.3}",
+            f[1],
+            median(&mut times)
+        );
+        let r = compare(
+            &ImageRef::rgb(w, h, &a),
+            &ImageRef::rgb(w, h, &b),
+            Some(&v),
+            None,
+            &params,
+        )
+        .unwrap();
+        println!(
+            "p_map hash {sum:016x} pct_over_1jnd {} mean_p {} mean_jnd {} p95 {}",
+            r.pct_over_1jnd, r.mean_p, r.mean_jnd, r.p95_jnd
+        );
     }
 
     #[test]
