@@ -70,4 +70,79 @@ fn bench_walkthrough_compares_a_preset_with_full() {
         let bytes = std::fs::read(out.join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }
+    // Each configuration's directory holds the job it ran.
+    for name in ["full", "balanced"] {
+        let job = std::fs::read_to_string(out.join(name).join("job.toml")).unwrap();
+        assert!(
+            job.contains(&format!(
+                "mode = \"{}\"",
+                if name == "full" {
+                    "full"
+                } else {
+                    "walkthrough"
+                }
+            )),
+            "{job}"
+        );
+    }
+
+    // Again with `--reference`: `full` is not rendered but reused (same CPU and wall seconds,
+    // the same zero d_AQM), and the preset row is measured against its frames.
+    let again = tmp.path().join("again");
+    let output = Command::new(&binaries().glimpse)
+        .args(["bench", "walkthrough"])
+        .arg(&job)
+        .args(["--frames", "9", "--scale", "0.1", "--presets", "balanced"])
+        .args(["--sweep", "", "--json", "--reference"])
+        .arg(out.join("full"))
+        .arg("--out")
+        .arg(&again)
+        .output()
+        .expect("run glimpse bench walkthrough --reference");
+    assert!(
+        output.status.success(),
+        "bench --reference failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let rows2: Vec<serde_json::Value> = String::from_utf8(output.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    assert_eq!(rows2[0]["name"], "full");
+    assert_eq!(
+        rows2[0]["reused_from"],
+        out.join("full").display().to_string()
+    );
+    assert_eq!(rows2[0]["cpu_s"], full["cpu_s"]);
+    // Wall seconds as the reference's report recorded them.
+    let full_report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("full/report.json")).unwrap())
+            .unwrap();
+    assert_eq!(rows2[0]["wall_s"], full_report["totals"]["wall_seconds"]);
+    assert_eq!(rows2[0]["mean_d_aqm"], 0.0);
+    assert!(rows2[1]["reused_from"].is_null());
+    assert!(!again.join("full").exists(), "full was rendered again");
+    // Deterministic frames: the preset measures the same against the reused reference.
+    assert_eq!(rows2[1]["mean_d_aqm"], walk["mean_d_aqm"]);
+
+    // A reference of another job is refused, naming its job file.
+    let other = tmp.path().join("other");
+    let output = Command::new(&binaries().glimpse)
+        .args(["bench", "walkthrough"])
+        .arg(&job)
+        .args(["--frames", "8", "--scale", "0.1", "--presets", "balanced"])
+        .args(["--sweep", "", "--json", "--reference"])
+        .arg(out.join("full"))
+        .arg("--out")
+        .arg(&other)
+        .output()
+        .expect("run glimpse bench walkthrough --reference");
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains(&out.join("full").join("job.toml").display().to_string()),
+        "{stderr}"
+    );
+    assert!(stderr.contains("frames"), "{stderr}");
 }

@@ -21,6 +21,14 @@
 //! exposure`), peak 1, MSE over every pixel, channel and frame; identical sequences give ∞
 //! (`null` in JSON). The quality evaluation runs on rayon, one frame per task.
 //!
+//! Each configuration's directory gets the exact job it ran (`OUT/<name>/job.toml`). With
+//! `--reference DIR` the `full` configuration is not run: the `full` run in DIR (an earlier
+//! bench's `OUT/full`: its frames and `report.json` wall and CPU seconds) is reused, so tuning
+//! runs cost only the walkthrough configurations. It is refused when `DIR/job.toml` renders a
+//! different job (the error names the file and the fields); a directory from before that file
+//! existed is accepted with a warning when its frame count and image size match. The table
+//! marks the row (`full (reused from DIR)`; `reused_from` in `--json`).
+//!
 //! With `--noise-floor`, `full` runs a second time with the next seed: two ray-traced renders
 //! of the same frames differ by Monte-Carlo noise alone, and that row's d_AQM is the floor any
 //! sequence with independently sampled pixels (an in-between's warped pixels carry their
@@ -85,6 +93,11 @@ pub struct BenchWalkthroughArgs {
     /// measure's noise floor — what two ray-traced renders of the same frames differ by.
     #[arg(long)]
     pub noise_floor: bool,
+    /// Reuse the `full` configuration of an earlier bench output (its `full/` directory:
+    /// frames, `report.json`) instead of rendering it again; refused when its `job.toml`
+    /// differs from the `full` job this bench would run.
+    #[arg(long, value_name = "DIR")]
+    pub reference: Option<PathBuf>,
 }
 
 impl Default for BenchWalkthroughArgs {
@@ -99,6 +112,7 @@ impl Default for BenchWalkthroughArgs {
             sweep: ["5", "10", "20", "40"].map(String::from).to_vec(),
             workers: None,
             noise_floor: false,
+            reference: None,
         }
     }
 }
@@ -126,6 +140,8 @@ pub struct BenchResult {
     pub keyframes: Option<usize>,
     /// The keyframes, ascending (walkthrough runs).
     pub keyframe_list: Option<Vec<u32>>,
+    /// The run was not made by this bench but reused from this directory (`--reference`).
+    pub reused_from: Option<PathBuf>,
 }
 
 impl BenchResult {
@@ -148,7 +164,16 @@ impl BenchResult {
             "keyframes": self.keyframes,
             "mean_d_aqm_keyframes": self.mean_d_aqm_where(true),
             "mean_d_aqm_inbetweens": self.mean_d_aqm_where(false),
+            "reused_from": self.reused_from.as_ref().map(|d| d.display().to_string()),
         })
+    }
+
+    /// The configuration's name in the table (a reused run says where it came from).
+    pub fn display_name(&self) -> String {
+        match &self.reused_from {
+            Some(dir) => format!("{} (reused from {})", self.config.name, dir.display()),
+            None => self.config.name.clone(),
+        }
     }
 
     /// Mean d_AQM over the keyframes (`true`) or the other frames; `None` without any (or
@@ -535,6 +560,135 @@ fn pct_ray_traced(config: &BenchConfig, run: &LocalRun) -> anyhow::Result<f64> {
         })
 }
 
+/// The file each configuration's directory gets: the exact job it ran (`--reference` checks
+/// it).
+pub const JOB_FILE: &str = "job.toml";
+
+/// The top-level (and `[quality]`) fields on which two jobs' resolved forms differ.
+fn differing_fields(a: &Value, b: &Value) -> Vec<String> {
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return vec!["(the whole job)".into()];
+    };
+    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    let mut out = Vec::new();
+    for k in keys {
+        match (a.get(k), b.get(k)) {
+            (Some(x), Some(y)) if x == y => {}
+            (Some(x), Some(y)) if k == "quality" && x.is_object() && y.is_object() => {
+                out.extend(
+                    differing_fields(x, y)
+                        .into_iter()
+                        .map(|f| format!("quality.{f}")),
+                );
+            }
+            _ => out.push(k.clone()),
+        }
+    }
+    out
+}
+
+/// The `full` run of an earlier bench output `dir` (frames, `report.json` wall and CPU), in
+/// place of running `config` again. With `dir/job.toml` the two jobs must render the same
+/// (else an error naming the file and the differing fields); an older directory without it
+/// is accepted with a warning when its frame count and image size match.
+pub fn reuse_reference(
+    dir: &Path,
+    config: &BenchConfig,
+    job_path: &Path,
+) -> anyhow::Result<LocalRun> {
+    let report_path = dir.join("report.json");
+    let text = std::fs::read_to_string(&report_path)
+        .with_context(|| format!("--reference: reading {}", report_path.display()))?;
+    let report: Value = serde_json::from_str(&text)
+        .with_context(|| format!("--reference: {} is not JSON", report_path.display()))?;
+    let mode = report["mode"].as_str().unwrap_or("");
+    anyhow::ensure!(
+        mode == "full",
+        "--reference: {} is a `{mode}` run, not `full`",
+        report_path.display()
+    );
+    let spec = JobSpec::parse(&config.toml, job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let job_file = dir.join(JOB_FILE);
+    if job_file.is_file() {
+        let theirs = std::fs::read_to_string(&job_file)
+            .with_context(|| format!("--reference: reading {}", job_file.display()))?;
+        // A `full` job renders the same whatever its walkthrough thresholds say.
+        let key = |text: &str| -> anyhow::Result<Value> {
+            let mut v: Value = serde_json::from_str(&run_key(text, job_path)?.0)?;
+            if let Some(q) = v["quality"].as_object_mut() {
+                q.remove("resolved");
+            }
+            Ok(v)
+        };
+        let ours = key(&config.toml)?;
+        let theirs =
+            key(&theirs).with_context(|| format!("--reference: {}", job_file.display()))?;
+        if ours != theirs {
+            let fields = differing_fields(&theirs, &ours);
+            bail!(
+                "--reference: {} differs from the `full` job this bench would run (fields: {}); \
+                 run the bench without --reference, or with the same job, --frames and --scale",
+                job_file.display(),
+                fields.join(", ")
+            );
+        }
+    }
+    let mut frames: Vec<(u64, PathBuf)> = report["frames"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|f| Some((f["frame"].as_u64()?, dir.join(f["exr"].as_str()?))))
+                .collect()
+        })
+        .unwrap_or_default();
+    frames.sort_by_key(|f| f.0);
+    anyhow::ensure!(
+        frames.len() == spec.frames as usize
+            && frames.iter().enumerate().all(|(i, f)| f.0 == i as u64),
+        "--reference: {} has {} frames, the `full` job {}",
+        report_path.display(),
+        frames.len(),
+        spec.frames
+    );
+    if !job_file.is_file() {
+        let first = &frames[0].1;
+        let frame =
+            read_frame(first).with_context(|| format!("--reference: {}", first.display()))?;
+        let size = [frame.camera.width, frame.camera.height];
+        anyhow::ensure!(
+            size == spec.size,
+            "--reference: {} is {}×{}, the `full` job {}×{}",
+            first.display(),
+            size[0],
+            size[1],
+            spec.size[0],
+            spec.size[1]
+        );
+        eprintln!(
+            "bench walkthrough: warning: {} has no {JOB_FILE}; reusing it as `full` because its \
+             frame count ({}) and image size ({}×{}) match — the rest of the job is not checked",
+            dir.display(),
+            spec.frames,
+            size[0],
+            size[1]
+        );
+    }
+    let seconds = |key: &str| {
+        report["totals"][key]
+            .as_f64()
+            .with_context(|| format!("--reference: {} has no totals.{key}", report_path.display()))
+    };
+    Ok(LocalRun {
+        wall_seconds: seconds("wall_seconds")?,
+        cpu_seconds: seconds("cpu_seconds")?,
+        report,
+        report_path,
+        frame_exrs: frames.into_iter().map(|f| f.1).collect(),
+    })
+}
+
 /// Run every configuration and measure it (the bench without its output).
 pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>, PathBuf)> {
     let job_path = args.job.clone().unwrap_or_else(default_job);
@@ -546,12 +700,30 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
         .unwrap_or_else(|| PathBuf::from("glimpse-out/bench-walkthrough"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
 
-    let mut runs: Vec<(BenchConfig, LocalRun)> = Vec::new();
-    for config in configs {
+    let mut runs: Vec<(BenchConfig, LocalRun, Option<PathBuf>)> = Vec::new();
+    for (i, config) in configs.into_iter().enumerate() {
+        if i == 0
+            && let Some(reference) = &args.reference
+        {
+            let run = reuse_reference(reference, &config, &job_path)?;
+            eprintln!(
+                "bench walkthrough: {} reused from {} ({:.1} s wall, {:.1} s CPU)",
+                config.name,
+                reference.display(),
+                run.wall_seconds,
+                run.cpu_seconds
+            );
+            runs.push((config, run, Some(reference.clone())));
+            continue;
+        }
         let dir = out.join(config.name.replace(['@', '/'], "_"));
         if dir.exists() {
             std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
         }
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let job_file = dir.join(JOB_FILE);
+        std::fs::write(&job_file, &config.toml)
+            .with_context(|| format!("writing {}", job_file.display()))?;
         eprintln!("bench walkthrough: running {} …", config.name);
         let run_job = JobFile {
             toml: config.toml.clone(),
@@ -573,10 +745,10 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             "bench walkthrough: {} done in {:.1} s wall, {:.1} s CPU",
             config.name, run.wall_seconds, run.cpu_seconds
         );
-        runs.push((config, run));
+        runs.push((config, run, None));
     }
 
-    let (full_config, full_run) = &runs[0];
+    let (full_config, full_run, _) = &runs[0];
     let spec = JobSpec::parse(&full_config.toml, &job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
     let params = QualityParams::of(&spec);
     eprintln!("bench walkthrough: evaluating quality against full …");
@@ -588,7 +760,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
     let refs = references(full_frames, &params);
 
     let mut results = Vec::with_capacity(runs.len());
-    for (config, run) in &runs {
+    for (config, run, reused_from) in &runs {
         anyhow::ensure!(
             run.frame_exrs.len() == refs.len(),
             "{}: {} frames, full has {}",
@@ -615,6 +787,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             }),
             quality,
             config: config.clone(),
+            reused_from: reused_from.clone(),
         });
     }
     Ok((results, out))
@@ -702,7 +875,7 @@ fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>)
         };
         println!(
             "{:<18} {:>8.1} {:>9.1} {:>7} {:>9.1} {:>8.2} {:>8.2} {:>8} {:>6}",
-            r.config.name,
+            r.display_name(),
             r.wall_s,
             r.cpu_s,
             fmt_opt(ratio(full.cpu_s, r.cpu_s), 2),

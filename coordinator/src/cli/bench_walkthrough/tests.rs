@@ -219,3 +219,87 @@ fn the_noise_floor_is_full_again_with_the_next_seed() {
     assert_eq!(floor.frames, full.frames);
     assert_eq!(configs[1].split_threshold_pct, None);
 }
+
+/// A fake earlier `full` run of `config` in `dir`: `frames` frames of `size`, a report with
+/// its totals, and (optionally) the job file.
+fn fake_reference(dir: &Path, config: &BenchConfig, frames: u32, size: [u32; 2], job: bool) {
+    std::fs::create_dir_all(dir.join("frames")).unwrap();
+    let camera = Camera::look_at(DVec3::ZERO, -DVec3::Z, DVec3::Y, 50.0, size[0], size[1]).unwrap();
+    let mut listed = Vec::new();
+    for f in 0..frames {
+        let exr = format!("frames/{f:04}.exr");
+        glimpse_common::frame_io::write_exr(&dir.join(&exr), &Frame::new(camera)).unwrap();
+        listed.push(json!({ "frame": f, "exr": exr }));
+    }
+    let report = json!({
+        "mode": "full",
+        "frames": listed,
+        "totals": { "wall_seconds": 12.5, "cpu_seconds": 40.25, "frames": frames },
+    });
+    std::fs::write(dir.join("report.json"), report.to_string()).unwrap();
+    if job {
+        std::fs::write(dir.join(JOB_FILE), &config.toml).unwrap();
+    }
+}
+
+#[test]
+fn a_reference_full_run_is_reused_only_for_the_same_job() {
+    let (toml, path) = atrium_job();
+    let a = BenchWalkthroughArgs {
+        frames: Some(3),
+        scale: Some(0.05),
+        ..args(&["balanced"], &[])
+    };
+    let configs = configurations(&toml, &path, &a).unwrap();
+    let full = &configs[0];
+    let size = JobSpec::parse(&full.toml, &path).unwrap().size;
+    let tmp = tempfile::tempdir().unwrap();
+
+    // Same job: its frames in order, wall and CPU from the report.
+    let same = tmp.path().join("same");
+    fake_reference(&same, full, 3, size, true);
+    let run = reuse_reference(&same, full, &path).unwrap();
+    assert_eq!((run.wall_seconds, run.cpu_seconds), (12.5, 40.25));
+    assert_eq!(
+        run.frame_exrs,
+        (0..3)
+            .map(|f| same.join(format!("frames/{f:04}.exr")))
+            .collect::<Vec<_>>()
+    );
+
+    // A walkthrough threshold does not change a `full` job; the seed does.
+    let mut other = full.clone();
+    other.toml = other
+        .toml
+        .replace("preset = \"balanced\"", "preset = \"final\"");
+    assert_ne!(other.toml, full.toml);
+    let dir = tmp.path().join("preset");
+    fake_reference(&dir, &other, 3, size, true);
+    reuse_reference(&dir, full, &path).unwrap();
+    other.toml = other.toml.replace("seed = 1", "seed = 7");
+    let dir = tmp.path().join("seed");
+    fake_reference(&dir, &other, 3, size, true);
+    let e = format!("{:#}", reuse_reference(&dir, full, &path).unwrap_err());
+    assert!(e.contains(&dir.join(JOB_FILE).display().to_string()), "{e}");
+    assert!(e.contains("seed"), "{e}");
+
+    // Without a job file: accepted when frame count and size match, refused otherwise.
+    let old = tmp.path().join("old");
+    fake_reference(&old, full, 3, size, false);
+    reuse_reference(&old, full, &path).unwrap();
+    let short = tmp.path().join("short");
+    fake_reference(&short, full, 2, size, false);
+    let e = format!("{:#}", reuse_reference(&short, full, &path).unwrap_err());
+    assert!(e.contains("2 frames"), "{e}");
+    let small = tmp.path().join("small");
+    fake_reference(&small, full, 3, [size[0] + 1, size[1]], false);
+    let e = format!("{:#}", reuse_reference(&small, full, &path).unwrap_err());
+    assert!(e.contains("0000.exr"), "{e}");
+
+    // Not a bench output at all.
+    let e = format!(
+        "{:#}",
+        reuse_reference(tmp.path(), full, &path).unwrap_err()
+    );
+    assert!(e.contains("report.json"), "{e}");
+}
