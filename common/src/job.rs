@@ -175,6 +175,12 @@ pub struct QualitySpec {
     /// selects an object, pixels.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub specular_min_group_px: Option<u32>,
+    /// Mask (b) per pixel: in each in-between, a selected specular object is ray traced only
+    /// where the view-dependent parts of the two keyframes' warped predictions differ by more
+    /// than this local contrast (|Δ| / adaptation luminance, over a 5×5 window, dilated by
+    /// 2 px); elsewhere the warped blend is kept. 0: the whole object (the paper's rule).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub specular_pixel_contrast: Option<f64>,
     /// Motion-compensated spatiotemporal antialiasing as the last step (B8).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub antialias: Option<bool>,
@@ -193,13 +199,22 @@ pub struct WalkthroughQuality {
     /// Smallest group for rule (i), pixels (older serialised values lack it: 0 reads as 1).
     #[serde(default)]
     pub specular_min_group_px: u32,
+    /// Per-pixel refinement of mask (b), local contrast (0: whole objects; older serialised
+    /// values lack it).
+    #[serde(default)]
+    pub specular_pixel_contrast: f64,
     pub antialias: bool,
 }
 
+/// `balanced`'s [`WalkthroughQuality::specular_pixel_contrast`] (measured with
+/// `glimpse bench walkthrough`; `draft` uses twice it, `final` 0).
+pub const BALANCED_SPECULAR_PIXEL_CONTRAST: f64 = 0.05;
+
 impl QualityPreset {
     /// The preset's walkthrough thresholds. `balanced` is the seed's (25 frames, 10 %,
-    /// 0.5 deg/s, 2 JND, 25 %, antialiased); `draft` warps more and checks less; `final`
-    /// splits earlier and ray traces more.
+    /// 0.5 deg/s, 2 JND, 25 %, antialiased) with selected specular objects ray traced per
+    /// pixel, where their two predictions disagree; `draft` warps more and checks less;
+    /// `final` splits earlier, ray traces more and keeps the paper's whole-object rule.
     pub fn walkthrough(self) -> WalkthroughQuality {
         match self {
             QualityPreset::Draft => WalkthroughQuality {
@@ -209,6 +224,7 @@ impl QualityPreset {
                 specular_jnd: 3.0,
                 specular_fraction: 0.4,
                 specular_min_group_px: 8,
+                specular_pixel_contrast: BALANCED_SPECULAR_PIXEL_CONTRAST * 2.0,
                 antialias: false,
             },
             QualityPreset::Balanced => WalkthroughQuality {
@@ -218,6 +234,7 @@ impl QualityPreset {
                 specular_jnd: 2.0,
                 specular_fraction: 0.25,
                 specular_min_group_px: 1,
+                specular_pixel_contrast: BALANCED_SPECULAR_PIXEL_CONTRAST,
                 antialias: true,
             },
             QualityPreset::Final => WalkthroughQuality {
@@ -227,6 +244,7 @@ impl QualityPreset {
                 specular_jnd: 1.5,
                 specular_fraction: 0.15,
                 specular_min_group_px: 1,
+                specular_pixel_contrast: 0.0,
                 antialias: true,
             },
         }
@@ -246,6 +264,9 @@ impl QualitySpec {
             specular_min_group_px: self
                 .specular_min_group_px
                 .unwrap_or(p.specular_min_group_px),
+            specular_pixel_contrast: self
+                .specular_pixel_contrast
+                .unwrap_or(p.specular_pixel_contrast),
             antialias: self.antialias.unwrap_or(p.antialias),
         }
     }
@@ -291,6 +312,14 @@ impl QualitySpec {
             return bad(
                 "quality.specular_fraction",
                 format!("must be a share in [0, 1], got {v}"),
+            );
+        }
+        if let Some(v) = self.specular_pixel_contrast
+            && !(v.is_finite() && (0.0..=100.0).contains(&v))
+        {
+            return bad(
+                "quality.specular_pixel_contrast",
+                format!("must be a contrast in [0, 100] (0: whole objects), got {v}"),
             );
         }
         if let Some(g) = self.specular_min_group_px

@@ -115,6 +115,9 @@ pub mod walk_measures {
     /// Of the specular pixels, those traced for their view-dependent part only (on top of the
     /// warped view-independent part).
     pub const VIEW_DEPENDENT_PX: &str = "view_dependent_px";
+    /// Pixels of the selected specular objects kept from the warps because the frame's two
+    /// predictions agree there (`quality.specular_pixel_contrast` > 0; counted in `ibr_px`).
+    pub const SPECULAR_WARPED_PX: &str = "specular_warped_px";
     /// Pixels of the frame.
     pub const TOTAL_PX: &str = "total_px";
     /// 1 if the specular test ran (the middle frame shows a specular material), else 0.

@@ -25,13 +25,13 @@ use glimpse_common::task::walk_measures as m;
 use crate::aqm::{self, ImageRef, VelocityMap};
 use crate::render::Renderer;
 use crate::warp::antialias::{AntialiasParams, motion_compensated_filter};
-use crate::warp::composite::{CompositeParams, median3x3};
+use crate::warp::composite::{CompositeParams, composite, median3x3, time_weight_b};
 use crate::warp::masks::{
     self, InbetweenMasks, MaskParams, ReasonCounts, SpecularSelection, global_measure,
     has_specular_pixels, select_specular_objects, slow_mask_from_velocity,
 };
-use crate::warp::reproject::{WarpParams, same_camera};
-use crate::warp::{aqm_inputs, predict_inbetween};
+use crate::warp::reproject::{WarpParams, WarpedFrame, same_camera};
+use crate::warp::{aqm_inputs, warp_both};
 
 /// Everything the walkthrough tasks take from the job.
 #[derive(Clone, Debug)]
@@ -110,6 +110,9 @@ pub struct FrameStats {
     pub counts: ReasonCounts,
     /// Of `counts.specular`, the pixels traced for their view-dependent part only.
     pub view_dependent: u64,
+    /// Pixels of the selected specular objects kept from the warps because the two
+    /// predictions agree there (per-pixel mask b; counted in `counts.ibr`).
+    pub specular_warped: u64,
 }
 
 impl FrameStats {
@@ -327,23 +330,16 @@ pub fn assemble_inbetween_frame(
             k0.clone(),
             FrameStats {
                 counts,
-                view_dependent: 0,
+                ..FrameStats::default()
             },
         ));
     }
     let item = renderer
         .item_buffer(camera)
         .map_err(|e| format!("item buffer of frame: {e}"))?;
-    let comp = predict_inbetween(
-        k0,
-        k1,
-        camera,
-        j,
-        n,
-        Some(&item),
-        &params.warp,
-        &params.composite,
-    );
+    let t_b = time_weight_b(j, n);
+    let (a, b) = warp_both(k0, k1, camera, &params.warp);
+    let comp = composite(&a, &b, t_b, Some(&item), &params.composite);
     let slow = slow_mask_from_velocity(
         &velocity(&item, &cams, params),
         w,
@@ -352,21 +348,40 @@ pub fn assemble_inbetween_frame(
     );
     let mut ids = specular_objects.to_vec();
     ids.sort_unstable();
-    let spec = object_mask(&item, &ids);
+    let objects = object_mask(&item, &ids);
+    // The view-independent warps (same geometry as the frame's, so the same surfaces).
+    let vi_warps = view_independent.map(|(v0, v1)| warp_both(v0, v1, camera, &params.warp));
+    // Mask (b) per pixel: the selected objects where the two predictions' view-dependent
+    // parts disagree (all of them with `specular_pixel_contrast` = 0).
+    let spec = if ids.is_empty() || params.masks.specular_pixel_contrast <= 0.0 {
+        objects.clone()
+    } else {
+        let (vd_a, vd_b) = match &vi_warps {
+            Some((va, vb)) => (
+                view_dependent_part(&a.radiance, &va.radiance),
+                view_dependent_part(&b.radiance, &vb.radiance),
+            ),
+            None => (a.radiance.clone(), b.radiance.clone()),
+        };
+        let agree = surfaces_agree(&a, &b, &params.composite);
+        masks::specular_pixels_to_trace(
+            &objects,
+            &vd_a,
+            &vd_b,
+            &agree,
+            &comp.radiance,
+            &params.masks,
+        )
+    };
     let built = InbetweenMasks::build(&slow, &spec, &comp.holes, &comp.validation);
-    // The view-independent composite (same geometry as the frame's, so the same surfaces and
-    // weights) and the specular pixels it covers.
-    let split = view_independent.map(|(v0, v1)| {
-        let vi = predict_inbetween(
-            v0,
-            v1,
-            camera,
-            j,
-            n,
-            Some(&item),
-            &params.warp,
-            &params.composite,
-        );
+    let specular_warped = objects
+        .indices()
+        .filter(|&i| !built.ray_trace.get(i))
+        .count() as u64;
+    // The view-independent composite (same weights as the frame's) and the specular pixels it
+    // covers.
+    let split = vi_warps.map(|(va, vb)| {
+        let vi = composite(&va, &vb, t_b, Some(&item), &params.composite);
         let mut view_dependent = PixelMask::empty(w, h);
         for i in built.specular.indices() {
             let covered = |c: &crate::warp::Composited| !c.holes.get(i) && !c.validation.get(i);
@@ -408,8 +423,38 @@ pub fn assemble_inbetween_frame(
         FrameStats {
             counts: built.counts,
             view_dependent,
+            specular_warped,
         },
     ))
+}
+
+/// Per pixel, the view-dependent part of a warped prediction: its full radiance minus the
+/// warp of the keyframe's view-independent part.
+fn view_dependent_part(full: &[[f32; 3]], view_independent: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    full.iter()
+        .zip(view_independent)
+        .map(|(f, v)| [f[0] - v[0], f[1] - v[1], f[2] - v[2]])
+        .collect()
+}
+
+/// The pixels where both warps show the same surface (same object, depths within the
+/// composite's agreement tolerance), so their predictions can be compared.
+fn surfaces_agree(a: &WarpedFrame, b: &WarpedFrame, params: &CompositeParams) -> PixelMask {
+    let (w, h) = (a.camera.width, a.camera.height);
+    let mut m = PixelMask::empty(w, h);
+    for i in 0..a.depth.len().min(b.depth.len()) {
+        let (da, db) = (a.depth[i], b.depth[i]);
+        if !a.holes.get(i)
+            && !b.holes.get(i)
+            && a.object_id[i] == b.object_id[i]
+            && da.is_finite()
+            && db.is_finite()
+            && f64::from((da - db).abs()) <= params.depth_agree * f64::from(da.min(db))
+        {
+            m.set(i, true);
+        }
+    }
+    m
 }
 
 /// The `TaskOutcome::measures` of an assembled in-between.
@@ -419,6 +464,7 @@ pub fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
         (m::SLOW_PX, c.slow),
         (m::SPECULAR_PX, c.specular),
         (m::VIEW_DEPENDENT_PX, stats.view_dependent),
+        (m::SPECULAR_WARPED_PX, stats.specular_warped),
         (m::HOLES_PX, c.holes),
         (m::VALIDATION_PX, c.validation),
         (m::IBR_PX, c.ibr),

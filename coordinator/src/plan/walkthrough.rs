@@ -38,7 +38,7 @@ use crate::model::{Decision, TaskKind};
 pub const AA_RADIUS: u32 = 2;
 
 /// What the tree needs of the job.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct WalkConfig {
     pub frames: u32,
     /// N+1, keyframes included (≥ 2).
@@ -46,6 +46,13 @@ pub struct WalkConfig {
     pub split_threshold_pct: f64,
     pub antialias: bool,
     pub aa_radius: u32,
+    /// The thresholds an in-between's assembly depends on beyond its inputs (mask a's speed,
+    /// mask b's per-pixel contrast): they enter its cache key, so a job that changes them does
+    /// not reuse another's in-betweens. (Older plan states lack them: 0.)
+    #[serde(default)]
+    pub slow_flow_deg_s: f64,
+    #[serde(default)]
+    pub specular_pixel_contrast: f64,
 }
 
 /// Where a segment is in its life.
@@ -564,6 +571,8 @@ impl WalkState {
             return;
         };
         let spec = serde_json::to_vec(&seg.specular_objects).unwrap_or_default();
+        let slow = self.config.slow_flow_deg_s.to_le_bytes();
+        let contrast = self.config.specular_pixel_contrast.to_le_bytes();
         for j in seg.k0 + 1..seg.k1 {
             let slot = &self.frames[j as usize];
             if slot.trace_requested || slot.assembled.is_some() {
@@ -578,6 +587,8 @@ impl WalkState {
                     &seg.k0.to_le_bytes(),
                     &seg.k1.to_le_bytes(),
                     &spec,
+                    &slow,
+                    &contrast,
                 ],
             );
             step.new_tasks.push(NewTask {
@@ -625,6 +636,8 @@ fn config_of(ctx: &JobContext<'_>) -> Result<(WalkConfig, Vec<u32>), String> {
         split_threshold_pct: q.split_threshold_pct,
         antialias: q.antialias,
         aa_radius: AA_RADIUS,
+        slow_flow_deg_s: q.slow_flow_deg_s,
+        specular_pixel_contrast: q.specular_pixel_contrast,
     };
     let mut class = Vec::with_capacity(ctx.job.frames as usize);
     match spec.camera_path().map_err(|e| e.to_string())? {

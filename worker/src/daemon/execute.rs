@@ -234,6 +234,7 @@ impl Executor {
                 specular_jnd: quality.specular_jnd,
                 specular_fraction: quality.specular_fraction,
                 specular_min_group_px: quality.specular_min_group_px.max(1),
+                specular_pixel_contrast: quality.specular_pixel_contrast,
                 split_threshold_pct: quality.split_threshold_pct,
                 ..Default::default()
             },

@@ -596,3 +596,157 @@ fn split_keyframes_change_only_the_specular_selection_of_an_evaluation() {
     let again = evaluate_segment(&fx.renderer, &k0, &k1, Some((&v0, &v1)), cams, &p).unwrap();
     assert_eq!(again, split, "deterministic");
 }
+
+/// A 32×16 frame whose selected specular object is the rectangle x 4..28, y 3..13: both
+/// predictions show the same view-dependent shading (plus independent noise) on its left half
+/// (x < 16); on its right half the second one's highlight sits elsewhere.
+fn two_predictions() -> (
+    PixelMask,
+    Vec<[f32; 3]>,
+    Vec<[f32; 3]>,
+    PixelMask,
+    Vec<[f32; 3]>,
+) {
+    let (w, h) = (32u32, 16u32);
+    let object = PixelMask::from_fn(w, h, |x, y| (4..28).contains(&x) && (3..13).contains(&y));
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut noise = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.08
+    };
+    let mut a = vec![[0.0f32; 3]; (w * h) as usize];
+    let mut b = a.clone();
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y * w + x) as usize;
+            let base = 0.2 + 0.01 * x as f32;
+            let highlight = |cx: f32| (-((x as f32 - cx).powi(2)) / 4.0).exp() * 0.8;
+            let (va, vb) = if x < 16 {
+                (base, base)
+            } else {
+                (base + highlight(20.0), base + highlight(25.0))
+            };
+            a[i] = [va + noise(); 3];
+            b[i] = [vb + noise(); 3];
+        }
+    }
+    let agree = PixelMask::full(w, h);
+    let adapt = vec![[0.5f32; 3]; (w * h) as usize];
+    (object, a, b, agree, adapt)
+}
+
+#[test]
+fn per_pixel_specular_traces_only_where_the_two_predictions_disagree() {
+    let (object, a, b, agree, adapt) = two_predictions();
+    let mut p = MaskParams {
+        specular_pixel_contrast: 0.05,
+        ..MaskParams::default()
+    };
+    let traced = masks::specular_pixels_to_trace(&object, &a, &b, &agree, &adapt, &p);
+    let reach = (p.specular_pixel_window_px + p.specular_pixel_dilate_px) as usize;
+    for i in object.indices() {
+        let x = i % 32;
+        if (18..28).contains(&x) {
+            // Around both highlights: always traced.
+            assert!(traced.get(i), "pixel ({x}, {}) not traced", i / 32);
+        }
+        if x + reach < 16 {
+            // Agreeing half, away from the disagreeing one: warped despite the noise.
+            assert!(!traced.get(i), "pixel ({x}, {}) traced", i / 32);
+        }
+    }
+    assert!(traced.indices().all(|i| object.get(i)), "only the object");
+    let half = object.count() / 2;
+    assert!(
+        traced.count() > half / 2 && traced.count() < half + 4 * 10 * reach,
+        "{} of {} pixels traced",
+        traced.count(),
+        object.count()
+    );
+
+    // Where the two warps do not show the same surface, the pixel is traced.
+    let mut partial = agree.clone();
+    partial.set(5 * 32 + 6, false);
+    let t = masks::specular_pixels_to_trace(&object, &a, &b, &partial, &adapt, &p);
+    assert!(t.get(5 * 32 + 6) && !traced.get(5 * 32 + 6));
+
+    // Threshold 0: the whole object (the paper's rule).
+    p.specular_pixel_contrast = 0.0;
+    let whole = masks::specular_pixels_to_trace(&object, &a, &b, &agree, &adapt, &p);
+    assert_eq!(whole, object);
+}
+
+#[test]
+fn an_inbetween_traces_the_specular_pixels_whose_predictions_disagree() {
+    let fx = glossy_fixture();
+    let (n, j) = (4u32, 2u32);
+    let (k0, v0) = trace_keyframe(&fx.renderer, &cam_at(0), &fx.settings, SEED).unwrap();
+    let (k1, v1) = trace_keyframe(&fx.renderer, &cam_at(n), &fx.settings, SEED).unwrap();
+    let (cp, cj, cn) = (cam_at(j - 1), cam_at(j), cam_at(j + 1));
+    let cams = Neighbours {
+        camera: &cj,
+        prev: Some(&cp),
+        next: Some(&cn),
+    };
+    let full = fx.renderer.render(&cj, &fx.settings, SEED).unwrap();
+    let floor_id = full.object_id[(47 * 64 + 32) as usize];
+    let assemble = |contrast: f64| {
+        let mut p = params();
+        p.masks.specular_pixel_contrast = contrast;
+        assemble_inbetween_frame(
+            &fx.renderer,
+            &fx.settings,
+            SEED,
+            &k0,
+            &k1,
+            Some((&v0, &v1)),
+            j,
+            n,
+            cams,
+            &[floor_id],
+            &p,
+        )
+        .unwrap()
+    };
+    let (whole, whole_stats) = assemble(0.0);
+    let (refined, stats) = assemble(0.05);
+    let (_, loose_stats) = assemble(100.0);
+    assert_eq!(whole_stats.specular_warped, 0);
+    // Every pixel keeps one reason; pixels of the object not traced for it are warped.
+    for s in [&whole_stats, &stats, &loose_stats] {
+        assert_eq!(s.counts.total(), 64 * 48);
+        assert_eq!(s.counts.slow, whole_stats.counts.slow);
+    }
+    let object_px = |s: &FrameStats| s.counts.specular + s.specular_warped;
+    assert!(
+        object_px(&stats)
+            <= whole_stats.counts.specular
+                + whole_stats.counts.holes
+                + whole_stats.counts.validation
+    );
+    assert!(
+        stats.counts.specular < whole_stats.counts.specular && stats.specular_warped > 0,
+        "{stats:?} vs {whole_stats:?}"
+    );
+    assert!(
+        loose_stats.counts.specular <= stats.counts.specular,
+        "{loose_stats:?}"
+    );
+    assert!(stats.ray_traced() < whole_stats.ray_traced());
+    // Pixels outside the object, and the object's traced pixels, are the same in both.
+    let differing = (0..full.pixel_count())
+        .filter(|&i| whole.radiance[i] != refined.radiance[i])
+        .count() as u64;
+    assert!(
+        differing <= stats.specular_warped,
+        "{differing} pixels differ"
+    );
+    assert!(
+        refined
+            .radiance
+            .iter()
+            .all(|c| c.iter().all(|v| v.is_finite() && *v >= 0.0))
+    );
+}

@@ -5,7 +5,9 @@
 //!   sees the resampling blur of slowly moving patterns.
 //! * (b) **specular objects** whose two warped predictions differ visibly, decided once per
 //!   segment at its middle frame by [`select_specular_objects`] and applied to that object's
-//!   item-buffer pixels in every in-between of the segment.
+//!   item-buffer pixels in every in-between of the segment — all of them (the paper's rule), or
+//!   with [`MaskParams::specular_pixel_contrast`] > 0 only those where the frame's two
+//!   predictions disagree ([`specular_pixels_to_trace`]).
 //! * (c) **holes** that neither keyframe covers, plus item-buffer validation failures.
 //!
 //! [`InbetweenMasks::build`] assigns every pixel one reason in that priority (the report's
@@ -43,6 +45,14 @@ pub struct MaskParams {
     pub specular_fraction: f64,
     /// Smallest connected group (8-connected pixels) that counts for rule (i).
     pub specular_min_group_px: u32,
+    /// Mask (b) per pixel ([`specular_pixels_to_trace`]): a selected object's pixels are ray
+    /// traced only where the local contrast of its two predictions' difference exceeds this;
+    /// 0 traces the whole object.
+    pub specular_pixel_contrast: f64,
+    /// Radius of the window the per-pixel test averages the difference over, pixels.
+    pub specular_pixel_window_px: u32,
+    /// Radius the per-pixel test's disagreeing pixels are dilated by, pixels.
+    pub specular_pixel_dilate_px: u32,
     /// Split a segment when the global measure exceeds this, percent.
     pub split_threshold_pct: f64,
     pub split_denominator: SplitDenominator,
@@ -55,6 +65,9 @@ impl Default for MaskParams {
             specular_jnd: 2.0,
             specular_fraction: 0.25,
             specular_min_group_px: 1,
+            specular_pixel_contrast: 0.0,
+            specular_pixel_window_px: 2,
+            specular_pixel_dilate_px: 2,
             split_threshold_pct: 10.0,
             split_denominator: SplitDenominator::AllPixels,
         }
@@ -290,6 +303,118 @@ pub fn select_specular_objects(
         })
         .collect();
     SpecularSelection { decisions }
+}
+
+/// Summed-area table of `v` (w × h, row-major): `(w+1)·(h+1)` entries, 0 on the first row and
+/// column.
+fn summed_area(v: &[f64], w: usize, h: usize) -> Vec<f64> {
+    let mut s = vec![0.0; (w + 1) * (h + 1)];
+    for y in 0..h {
+        let mut row = 0.0;
+        for x in 0..w {
+            row += v[y * w + x];
+            s[(y + 1) * (w + 1) + x + 1] = s[y * (w + 1) + x + 1] + row;
+        }
+    }
+    s
+}
+
+/// Σ of the window of radius `r` around (x, y), clipped to the image, from a summed-area table.
+fn window_sum(s: &[f64], w: usize, h: usize, x: usize, y: usize, r: usize) -> f64 {
+    let (x0, y0) = (x.saturating_sub(r), y.saturating_sub(r));
+    let (x1, y1) = ((x + r + 1).min(w), (y + r + 1).min(h));
+    let at = |xx: usize, yy: usize| s[yy * (w + 1) + xx];
+    at(x1, y1) - at(x0, y1) - at(x1, y0) + at(x0, y0)
+}
+
+/// Mask (b) per pixel in one in-between: of `object_mask` (the pixels of the segment's selected
+/// specular objects), the ones to ray trace.
+///
+/// `vd_a`, `vd_b` are the view-dependent parts of the frame predicted from each keyframe (the
+/// warp of its full radiance minus the warp of its view-independent part); `agree` marks the
+/// pixels where both warps show the same surface; `adapt` is the composited frame, whose local
+/// mean luminance is the adaptation level. A pixel is traced when the two predictions cannot
+/// be compared there (not in `agree`) or when |mean Δ| / L_adapt > `specular_pixel_contrast`,
+/// with Δ = Y(vd_a) − Y(vd_b) averaged over the object's comparable pixels in a window of radius
+/// `specular_pixel_window_px` (independent keyframe noise averages out; a moved highlight or
+/// reflection does not) and L_adapt the window's mean luminance (at least 5 % of the frame's
+/// mean). Those pixels are dilated by `specular_pixel_dilate_px` within the object. Where the
+/// predictions agree, the warped blend of the two is used. A contrast of 0 returns the whole
+/// object.
+pub fn specular_pixels_to_trace(
+    object_mask: &PixelMask,
+    vd_a: &[[f32; 3]],
+    vd_b: &[[f32; 3]],
+    agree: &PixelMask,
+    adapt: &[[f32; 3]],
+    params: &MaskParams,
+) -> PixelMask {
+    let (w, h) = (object_mask.width as usize, object_mask.height as usize);
+    let n = w * h;
+    let threshold = params.specular_pixel_contrast;
+    if threshold.is_nan()
+        || threshold <= 0.0
+        || vd_a.len() != n
+        || vd_b.len() != n
+        || adapt.len() != n
+        || agree.len_pixels() != n
+        || object_mask.count() == 0
+    {
+        return object_mask.clone();
+    }
+    let finite = |v: f32| if v.is_finite() { v as f64 } else { 0.0 };
+    let lum = |p: [f32; 3]| finite(crate::aqm::display::luminance(p));
+    let comparable = |i: usize| object_mask.get(i) && agree.get(i);
+    let diff: Vec<f64> = (0..n)
+        .map(|i| {
+            if comparable(i) {
+                lum(vd_a[i]) - lum(vd_b[i])
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let count: Vec<f64> = (0..n).map(|i| f64::from(u8::from(comparable(i)))).collect();
+    let y: Vec<f64> = adapt.iter().map(|&p| lum(p).max(0.0)).collect();
+    let floor = (0.05 * y.iter().sum::<f64>() / n as f64).max(1e-12);
+    let (sd, sc, sy) = (
+        summed_area(&diff, w, h),
+        summed_area(&count, w, h),
+        summed_area(&y, w, h),
+    );
+    let r = params.specular_pixel_window_px as usize;
+    let mut disagree = vec![0.0f64; n];
+    for yy in 0..h {
+        for x in 0..w {
+            let i = yy * w + x;
+            if !object_mask.get(i) {
+                continue;
+            }
+            let hit = if !agree.get(i) {
+                true
+            } else {
+                let c = window_sum(&sc, w, h, x, yy, r).max(1.0);
+                let mean_d = window_sum(&sd, w, h, x, yy, r) / c;
+                let (x0, y0) = (x.saturating_sub(r), yy.saturating_sub(r));
+                let area = (((x + r + 1).min(w) - x0) * ((yy + r + 1).min(h) - y0)) as f64;
+                let l_adapt = (window_sum(&sy, w, h, x, yy, r) / area).max(floor);
+                mean_d.abs() / l_adapt > threshold
+            };
+            disagree[i] = f64::from(u8::from(hit));
+        }
+    }
+    let sdis = summed_area(&disagree, w, h);
+    let dilate = params.specular_pixel_dilate_px as usize;
+    let mut out = PixelMask::empty(object_mask.width, object_mask.height);
+    for yy in 0..h {
+        for x in 0..w {
+            let i = yy * w + x;
+            if object_mask.get(i) && window_sum(&sdis, w, h, x, yy, dilate) > 0.5 {
+                out.set(i, true);
+            }
+        }
+    }
+    out
 }
 
 /// Pixels of one frame by the reason they are ray traced or derived (report Table 1, B9): each

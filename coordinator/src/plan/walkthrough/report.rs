@@ -8,6 +8,9 @@
 //! * `table1` — the mean over all frames of each percentage (the paper's Table 1);
 //! * `specular_view_dependent_pct` — of Table 1's specular share, the % of pixels traced for
 //!   their view-dependent part only (glossy, mirror, glass) over a warped view-independent part;
+//! * `specular_warped_pct` — the % of pixels of selected specular objects kept from the warps
+//!   because the frame's two predictions agree there (`quality.specular_pixel_contrast`; per
+//!   frame under `pixels.specular_warped_px`); not part of Table 1;
 //! * `segments` — every node of the split tree: k0, k1, mid, depth, d_global, the outcome
 //!   (`split`, `assembled`, `leaf`, `static`, or `pending` while the job runs);
 //! * `splits` — the AQM measure before and after each split: a parent's d_global and its two
@@ -148,9 +151,9 @@ pub fn table1(state: &WalkState) -> ReasonPct {
     }
 }
 
-/// The mean over all frames of the % of pixels traced for their view-dependent part only (on
-/// top of the warped view-independent part; a part of Table 1's specular share).
-pub fn view_dependent_pct(state: &WalkState) -> f64 {
+/// The mean over all frames of a per-frame share of the in-betweens' pixels, % (`part` of a
+/// frame's counts, 0 for keyframes and static copies).
+fn mean_inbetween_pct(state: &WalkState, part: &dyn Fn(&dyn Fn(&str) -> f64) -> f64) -> f64 {
     let n = state.frames.len();
     if n == 0 {
         return 0.0;
@@ -163,13 +166,28 @@ pub fn view_dependent_pct(state: &WalkState) -> f64 {
             let get = |k: &str| s.counts.get(k).copied().unwrap_or(0.0).max(0.0);
             let total = get(m::TOTAL_PX);
             if total > 0.0 {
-                100.0 * get(m::VIEW_DEPENDENT_PX).min(get(m::SPECULAR_PX)) / total
+                100.0 * part(&get) / total
             } else {
                 0.0
             }
         })
         .sum();
     sum / n as f64
+}
+
+/// The mean over all frames of the % of pixels traced for their view-dependent part only (on
+/// top of the warped view-independent part; a part of Table 1's specular share).
+pub fn view_dependent_pct(state: &WalkState) -> f64 {
+    mean_inbetween_pct(state, &|get| {
+        get(m::VIEW_DEPENDENT_PX).min(get(m::SPECULAR_PX))
+    })
+}
+
+/// The mean over all frames of the % of pixels of selected specular objects kept from the
+/// warps because the two predictions agree there (per-pixel mask b; not in Table 1, whose
+/// specular share counts the pixels actually traced).
+pub fn specular_warped_pct(state: &WalkState) -> f64 {
+    mean_inbetween_pct(state, &|get| get(m::SPECULAR_WARPED_PX).min(get(m::IBR_PX)))
 }
 
 /// The walkthrough section of `report.json` (see the module docs for its layout).
@@ -265,6 +283,7 @@ pub fn plan_report(state: &WalkState) -> Value {
             "split_threshold_pct": state.config.split_threshold_pct,
             "antialias": state.config.antialias,
             "aa_radius": state.config.aa_radius,
+            "specular_pixel_contrast": state.config.specular_pixel_contrast,
         },
         "keyframes": state.keyframes(),
         "frame_roles": {
@@ -274,6 +293,7 @@ pub fn plan_report(state: &WalkState) -> Value {
         },
         "table1": table1(state).to_json(),
         "specular_view_dependent_pct": view_dependent_pct(state),
+        "specular_warped_pct": specular_warped_pct(state),
         "frames": frames,
         "segments": segments,
         "splits": splits,
@@ -356,6 +376,7 @@ mod tests {
                 split_threshold_pct: 10.0,
                 antialias: true,
                 aa_radius: AA_RADIUS,
+                ..WalkConfig::default()
             },
             camera_class: (0..frames).map(|f| f.min(8)).collect(),
             segments: vec![
@@ -504,6 +525,7 @@ mod tests {
             split_threshold_pct: 10.0,
             antialias: true,
             aa_radius: AA_RADIUS,
+            ..WalkConfig::default()
         };
         let keys = (0..frames).map(|f| format!("full{f}")).collect();
         let no_cache = |_: &str| false;

@@ -11,6 +11,7 @@ fn config(frames: u32, initial_segment: u32, antialias: bool) -> WalkConfig {
         split_threshold_pct: 10.0,
         antialias,
         aa_radius: AA_RADIUS,
+        ..WalkConfig::default()
     }
 }
 
