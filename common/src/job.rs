@@ -208,7 +208,7 @@ pub struct WalkthroughQuality {
 
 /// `balanced`'s [`WalkthroughQuality::specular_pixel_contrast`] (measured with
 /// `glimpse bench walkthrough`; `draft` uses twice it, `final` 0).
-pub const BALANCED_SPECULAR_PIXEL_CONTRAST: f64 = 0.05;
+pub const BALANCED_SPECULAR_PIXEL_CONTRAST: f64 = 0.2;
 
 impl QualityPreset {
     /// The preset's walkthrough thresholds. `balanced` is the seed's (25 frames, 10 %,

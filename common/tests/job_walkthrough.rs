@@ -47,13 +47,18 @@ fn presets_differ_and_order_cost() {
     assert!(f.split_threshold_pct < b.split_threshold_pct);
     assert!(d.initial_segment > f.initial_segment);
     assert!(!d.antialias && f.antialias);
+    // Per-pixel specular tracing: draft warps more, final keeps the paper's whole objects.
+    assert!(d.specular_pixel_contrast > b.specular_pixel_contrast);
+    assert!(b.specular_pixel_contrast > 0.0);
+    assert_eq!(f.specular_pixel_contrast, 0.0);
 }
 
 #[test]
 fn fields_override_the_preset() {
     let q = parse(
         "[quality]\npreset = \"draft\"\ninitial_segment = 9\nsplit_threshold_pct = 4.5\n\
-         slow_flow_deg_s = 0\nspecular_jnd = 1\nspecular_fraction = 0.5\nantialias = true\n",
+         slow_flow_deg_s = 0\nspecular_jnd = 1\nspecular_fraction = 0.5\nantialias = true\n\
+         specular_pixel_contrast = 0\n",
     )
     .unwrap()
     .quality
@@ -63,6 +68,7 @@ fn fields_override_the_preset() {
     assert_eq!(q.slow_flow_deg_s, 0.0);
     assert_eq!(q.specular_jnd, 1.0);
     assert_eq!(q.specular_fraction, 0.5);
+    assert_eq!(q.specular_pixel_contrast, 0.0);
     assert!(q.antialias);
 }
 
@@ -77,6 +83,8 @@ fn bad_values_name_their_field() {
         ("slow_flow_deg_s = inf", "quality.slow_flow_deg_s"),
         ("specular_jnd = 0", "quality.specular_jnd"),
         ("specular_fraction = 1.5", "quality.specular_fraction"),
+        ("specular_pixel_contrast = -0.1", "quality.specular_pixel_contrast"),
+        ("specular_pixel_contrast = nan", "quality.specular_pixel_contrast"),
         ("antialias = 3", "quality.antialias"),
         ("initial_segmnt = 5", "quality.initial_segmnt"),
     ] {

@@ -364,11 +364,18 @@ pub fn assemble_inbetween_frame(
             None => (a.radiance.clone(), b.radiance.clone()),
         };
         let agree = surfaces_agree(&a, &b, &params.composite);
+        let near = near_one_sided(
+            &a,
+            &b,
+            (&k0.camera, &k1.camera),
+            params.masks.specular_one_sided_max_deg,
+        );
         masks::specular_pixels_to_trace(
             &objects,
             &vd_a,
             &vd_b,
             &agree,
+            &near,
             &comp.radiance,
             &params.masks,
         )
@@ -435,6 +442,41 @@ fn view_dependent_part(full: &[[f32; 3]], view_independent: &[[f32; 3]]) -> Vec<
         .zip(view_independent)
         .map(|(f, v)| [f[0] - v[0], f[1] - v[1], f[2] - v[2]])
         .collect()
+}
+
+/// The pixels only one warp covers (`a` warped from `keys.0`, `b` from `keys.1`) whose surface
+/// point that keyframe saw under at most `max_deg` from the frame's view direction.
+fn near_one_sided(
+    a: &WarpedFrame,
+    b: &WarpedFrame,
+    keys: (&Camera, &Camera),
+    max_deg: f64,
+) -> PixelMask {
+    let camera = &a.camera;
+    let (w, h) = (camera.width, camera.height);
+    let mut m = PixelMask::empty(w, h);
+    if max_deg.is_nan() || max_deg <= 0.0 {
+        return m;
+    }
+    let cos_max = max_deg.to_radians().cos();
+    for i in 0..a.holes.len_pixels().min(b.holes.len_pixels()) {
+        let (source, depth) = match (a.holes.get(i), b.holes.get(i)) {
+            (false, true) => (keys.0, a.depth[i]),
+            (true, false) => (keys.1, b.depth[i]),
+            _ => continue,
+        };
+        if !depth.is_finite() {
+            continue;
+        }
+        let (x, y) = ((i % w as usize) as f64 + 0.5, (i / w as usize) as f64 + 0.5);
+        let point = camera.unproject(x, y, f64::from(depth));
+        let (to_source, to_frame) = (source.position - point, camera.position - point);
+        let cos = to_source.normalize_or_zero().dot(to_frame.normalize_or_zero());
+        if cos >= cos_max {
+            m.set(i, true);
+        }
+    }
+    m
 }
 
 /// The pixels where both warps show the same surface (same object, depths within the

@@ -640,11 +640,12 @@ fn two_predictions() -> (
 #[test]
 fn per_pixel_specular_traces_only_where_the_two_predictions_disagree() {
     let (object, a, b, agree, adapt) = two_predictions();
+    let none = PixelMask::empty(32, 16);
     let mut p = MaskParams {
         specular_pixel_contrast: 0.05,
         ..MaskParams::default()
     };
-    let traced = masks::specular_pixels_to_trace(&object, &a, &b, &agree, &adapt, &p);
+    let traced = masks::specular_pixels_to_trace(&object, &a, &b, &agree, &none, &adapt, &p);
     let reach = (p.specular_pixel_window_px + p.specular_pixel_dilate_px) as usize;
     for i in object.indices() {
         let x = i % 32;
@@ -669,12 +670,17 @@ fn per_pixel_specular_traces_only_where_the_two_predictions_disagree() {
     // Where the two warps do not show the same surface, the pixel is traced.
     let mut partial = agree.clone();
     partial.set(5 * 32 + 6, false);
-    let t = masks::specular_pixels_to_trace(&object, &a, &b, &partial, &adapt, &p);
+    let t = masks::specular_pixels_to_trace(&object, &a, &b, &partial, &none, &adapt, &p);
     assert!(t.get(5 * 32 + 6) && !traced.get(5 * 32 + 6));
+    // … unless the one warp that covers it comes from a keyframe near enough to trust alone.
+    let mut near = none.clone();
+    near.set(5 * 32 + 6, true);
+    let t = masks::specular_pixels_to_trace(&object, &a, &b, &partial, &near, &adapt, &p);
+    assert_eq!(t, traced);
 
     // Threshold 0: the whole object (the paper's rule).
     p.specular_pixel_contrast = 0.0;
-    let whole = masks::specular_pixels_to_trace(&object, &a, &b, &agree, &adapt, &p);
+    let whole = masks::specular_pixels_to_trace(&object, &a, &b, &agree, &none, &adapt, &p);
     assert_eq!(whole, object);
 }
 

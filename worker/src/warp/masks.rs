@@ -53,6 +53,11 @@ pub struct MaskParams {
     pub specular_pixel_window_px: u32,
     /// Radius the per-pixel test's disagreeing pixels are dilated by, pixels.
     pub specular_pixel_dilate_px: u32,
+    /// A pixel of a selected object that only one warp covers is kept warped when the surface
+    /// point is seen from that warp's keyframe under at most this angle to the frame's view
+    /// direction, degrees (its view-dependent shading has barely changed); otherwise it is
+    /// traced.
+    pub specular_one_sided_max_deg: f64,
     /// Split a segment when the global measure exceeds this, percent.
     pub split_threshold_pct: f64,
     pub split_denominator: SplitDenominator,
@@ -67,7 +72,8 @@ impl Default for MaskParams {
             specular_min_group_px: 1,
             specular_pixel_contrast: 0.0,
             specular_pixel_window_px: 2,
-            specular_pixel_dilate_px: 2,
+            specular_pixel_dilate_px: 1,
+            specular_one_sided_max_deg: 1.0,
             split_threshold_pct: 10.0,
             split_denominator: SplitDenominator::AllPixels,
         }
@@ -332,9 +338,12 @@ fn window_sum(s: &[f64], w: usize, h: usize, x: usize, y: usize, r: usize) -> f6
 ///
 /// `vd_a`, `vd_b` are the view-dependent parts of the frame predicted from each keyframe (the
 /// warp of its full radiance minus the warp of its view-independent part); `agree` marks the
-/// pixels where both warps show the same surface; `adapt` is the composited frame, whose local
-/// mean luminance is the adaptation level. A pixel is traced when the two predictions cannot
-/// be compared there (not in `agree`) or when |mean Δ| / L_adapt > `specular_pixel_contrast`,
+/// pixels where both warps show the same surface; `near_one_sided` the pixels only one warp
+/// covers, from a keyframe whose view of the point differs little from the frame's (kept
+/// warped: the view-dependent shading has barely changed); `adapt` is the composited frame, whose local mean luminance is the
+/// adaptation level. A pixel is traced when the two predictions cannot be compared there
+/// (neither in `agree` nor in `near_one_sided`) or when |mean Δ| / L_adapt >
+/// `specular_pixel_contrast`,
 /// with Δ = Y(vd_a) − Y(vd_b) averaged over the object's comparable pixels in a window of radius
 /// `specular_pixel_window_px` (independent keyframe noise averages out; a moved highlight or
 /// reflection does not) and L_adapt the window's mean luminance (at least 5 % of the frame's
@@ -346,6 +355,7 @@ pub fn specular_pixels_to_trace(
     vd_a: &[[f32; 3]],
     vd_b: &[[f32; 3]],
     agree: &PixelMask,
+    near_one_sided: &PixelMask,
     adapt: &[[f32; 3]],
     params: &MaskParams,
 ) -> PixelMask {
@@ -358,6 +368,7 @@ pub fn specular_pixels_to_trace(
         || vd_b.len() != n
         || adapt.len() != n
         || agree.len_pixels() != n
+        || near_one_sided.len_pixels() != n
         || object_mask.count() == 0
     {
         return object_mask.clone();
@@ -391,7 +402,7 @@ pub fn specular_pixels_to_trace(
                 continue;
             }
             let hit = if !agree.get(i) {
-                true
+                !near_one_sided.get(i)
             } else {
                 let c = window_sum(&sc, w, h, x, yy, r).max(1.0);
                 let mean_d = window_sum(&sd, w, h, x, yy, r) / c;

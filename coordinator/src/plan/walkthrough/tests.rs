@@ -324,3 +324,24 @@ fn cached_keyframes_are_not_traced_again() {
     // A frame a `full` run left in the cache has no view-independent part: traced again.
     assert_eq!(traced_with(&|key| key == k[0]), vec![0, 24]);
 }
+
+#[test]
+fn in_between_keys_change_with_the_thresholds_their_assembly_reads() {
+    let d = |_, _| 3.0;
+    let with = |slow: f64, contrast: f64| {
+        let cfg = WalkConfig {
+            slow_flow_deg_s: slow,
+            specular_pixel_contrast: contrast,
+            ..config(13, 13, false)
+        };
+        run(cfg, moving(13), d, Order::Fifo).frames_done
+    };
+    let base = with(0.5, 0.2);
+    assert_eq!(base, with(0.5, 0.2), "same thresholds, same keys");
+    for other in [with(0.5, 0.0), with(0.8, 0.2)] {
+        for f in 0..13u32 {
+            let key = f == 0 || f == 12;
+            assert_eq!(base[&f] == other[&f], key, "frame {f}");
+        }
+    }
+}
