@@ -178,7 +178,8 @@ pub struct QualitySpec {
     /// Mask (b) per pixel: in each in-between, a selected specular object is ray traced only
     /// where the view-dependent parts of the two keyframes' warped predictions differ by more
     /// than this local contrast (|Δ| / adaptation luminance, over a 5×5 window, dilated by
-    /// 2 px); elsewhere the warped blend is kept. 0: the whole object (the paper's rule).
+    /// 1 px), and where only one keyframe sees it from more than 2° away from the frame's view;
+    /// elsewhere the warped blend is kept. 0: the whole object (the paper's rule).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub specular_pixel_contrast: Option<f64>,
     /// Motion-compensated spatiotemporal antialiasing as the last step (B8).

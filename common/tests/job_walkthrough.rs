@@ -83,8 +83,14 @@ fn bad_values_name_their_field() {
         ("slow_flow_deg_s = inf", "quality.slow_flow_deg_s"),
         ("specular_jnd = 0", "quality.specular_jnd"),
         ("specular_fraction = 1.5", "quality.specular_fraction"),
-        ("specular_pixel_contrast = -0.1", "quality.specular_pixel_contrast"),
-        ("specular_pixel_contrast = nan", "quality.specular_pixel_contrast"),
+        (
+            "specular_pixel_contrast = -0.1",
+            "quality.specular_pixel_contrast",
+        ),
+        (
+            "specular_pixel_contrast = nan",
+            "quality.specular_pixel_contrast",
+        ),
         ("antialias = 3", "quality.antialias"),
         ("initial_segmnt = 5", "quality.initial_segmnt"),
     ] {

@@ -11,7 +11,10 @@
 //! * [`assemble_inbetween_frame`] — the final in-between: both keyframes warped and composited,
 //!   exactly the union of the masks ray traced with `render_masked`, composited in; selected
 //!   specular pixels get the warped view-independent part plus their traced view-dependent
-//!   part.
+//!   part. With `specular_pixel_contrast` > 0, mask (b) is refined per frame
+//!   ([`masks::specular_pixels_to_trace`]): only the selected objects' pixels where the two
+//!   predictions' view-dependent parts disagree, or that only one keyframe sees from too far
+//!   off the frame's view, are traced; the rest keep the warped blend.
 //! * [`antialias_frame`] — motion-compensated filtering of a finished frame with its neighbours.
 
 use std::collections::BTreeMap;
@@ -471,7 +474,9 @@ fn near_one_sided(
         let (x, y) = ((i % w as usize) as f64 + 0.5, (i / w as usize) as f64 + 0.5);
         let point = camera.unproject(x, y, f64::from(depth));
         let (to_source, to_frame) = (source.position - point, camera.position - point);
-        let cos = to_source.normalize_or_zero().dot(to_frame.normalize_or_zero());
+        let cos = to_source
+            .normalize_or_zero()
+            .dot(to_frame.normalize_or_zero());
         if cos >= cos_max {
             m.set(i, true);
         }

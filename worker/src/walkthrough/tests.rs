@@ -600,13 +600,16 @@ fn split_keyframes_change_only_the_specular_selection_of_an_evaluation() {
 /// A 32×16 frame whose selected specular object is the rectangle x 4..28, y 3..13: both
 /// predictions show the same view-dependent shading (plus independent noise) on its left half
 /// (x < 16); on its right half the second one's highlight sits elsewhere.
-fn two_predictions() -> (
+/// (object, prediction a, prediction b, agree, adaptation frame)
+type Predictions = (
     PixelMask,
     Vec<[f32; 3]>,
     Vec<[f32; 3]>,
     PixelMask,
     Vec<[f32; 3]>,
-) {
+);
+
+fn two_predictions() -> Predictions {
     let (w, h) = (32u32, 16u32);
     let object = PixelMask::from_fn(w, h, |x, y| (4..28).contains(&x) && (3..13).contains(&y));
     let mut state = 0x9e37_79b9_7f4a_7c15u64;

@@ -73,7 +73,7 @@ impl Default for MaskParams {
             specular_pixel_contrast: 0.0,
             specular_pixel_window_px: 2,
             specular_pixel_dilate_px: 1,
-            specular_one_sided_max_deg: 1.0,
+            specular_one_sided_max_deg: 2.0,
             split_threshold_pct: 10.0,
             split_denominator: SplitDenominator::AllPixels,
         }

@@ -151,9 +151,12 @@ pub fn table1(state: &WalkState) -> ReasonPct {
     }
 }
 
+/// A frame's pixel count by measure name (0 when absent).
+type CountOf<'a> = dyn Fn(&str) -> f64 + 'a;
+
 /// The mean over all frames of a per-frame share of the in-betweens' pixels, % (`part` of a
 /// frame's counts, 0 for keyframes and static copies).
-fn mean_inbetween_pct(state: &WalkState, part: &dyn Fn(&dyn Fn(&str) -> f64) -> f64) -> f64 {
+fn mean_inbetween_pct(state: &WalkState, part: &dyn Fn(&CountOf<'_>) -> f64) -> f64 {
     let n = state.frames.len();
     if n == 0 {
         return 0.0;
