@@ -12,9 +12,12 @@
 //!   exactly the union of the masks ray traced with `render_masked`, composited in; selected
 //!   specular pixels get the warped view-independent part plus their traced view-dependent
 //!   part. With `specular_pixel_contrast` > 0, mask (b) is refined per frame
-//!   ([`masks::specular_pixels_to_trace`]): only the selected objects' pixels where the two
-//!   predictions' view-dependent parts disagree, or that only one keyframe sees from too far
-//!   off the frame's view, are traced; the rest keep the warped blend.
+//!   ([`masks::specular_pixels_to_trace`]): each keyframe's view-dependent part on the
+//!   selected objects is warped by the depth of the virtual image it reflects (its reflection
+//!   layer, [`Renderer::reflection_depth`]), so reflections move as they do in the frame, not
+//!   with the surface; only the pixels where the two warped layers disagree, or that only one
+//!   keyframe's layer reaches from too far off the frame's view, are traced; the rest get the
+//!   warped view-independent part under the blend of the two layers.
 //! * [`antialias_frame`] — motion-compensated filtering of a finished frame with its neighbours.
 
 use std::collections::BTreeMap;
@@ -342,7 +345,7 @@ pub fn assemble_inbetween_frame(
         .map_err(|e| format!("item buffer of frame: {e}"))?;
     let t_b = time_weight_b(j, n);
     let (a, b) = warp_both(k0, k1, camera, &params.warp);
-    let comp = composite(&a, &b, t_b, Some(&item), &params.composite);
+    let mut comp = composite(&a, &b, t_b, Some(&item), &params.composite);
     let slow = slow_mask_from_velocity(
         &velocity(&item, &cams, params),
         w,
@@ -354,29 +357,45 @@ pub fn assemble_inbetween_frame(
     let objects = object_mask(&item, &ids);
     // The view-independent warps (same geometry as the frame's, so the same surfaces).
     let vi_warps = view_independent.map(|(v0, v1)| warp_both(v0, v1, camera, &params.warp));
+    let keys = (&k0.camera, &k1.camera);
+    let max_deg = params.masks.specular_one_sided_max_deg;
     // Mask (b) per pixel: the selected objects where the two predictions' view-dependent
-    // parts disagree (all of them with `specular_pixel_contrast` = 0).
+    // parts disagree (all of them with `specular_pixel_contrast` = 0). With the keyframes'
+    // view-independent parts, the predictions are their reflection layers warped by the
+    // depth of what they reflect, and where kept, that blend is the frame's view-dependent
+    // part.
+    let mut reflections = None;
     let spec = if ids.is_empty() || params.masks.specular_pixel_contrast <= 0.0 {
         objects.clone()
-    } else {
-        let (vd_a, vd_b) = match &vi_warps {
-            Some((va, vb)) => (
-                view_dependent_part(&a.radiance, &va.radiance),
-                view_dependent_part(&b.radiance, &vb.radiance),
-            ),
-            None => (a.radiance.clone(), b.radiance.clone()),
-        };
-        let agree = surfaces_agree(&a, &b, &params.composite);
-        let near = near_one_sided(
-            &a,
-            &b,
-            (&k0.camera, &k1.camera),
-            params.masks.specular_one_sided_max_deg,
+    } else if let Some((v0, v1)) = view_independent {
+        let (l0, l1) = rayon::join(
+            || reflection_layer(renderer, k0, v0, &ids),
+            || reflection_layer(renderer, k1, v1, &ids),
         );
+        let (ra, rb) = warp_both(&l0?, &l1?, camera, &params.warp);
+        let both = PixelMask::from_fn(w, h, |x, y| {
+            let i = y as usize * w as usize + x as usize;
+            !ra.holes.get(i) && !rb.holes.get(i)
+        });
+        let near = near_one_sided((&ra.holes, &rb.holes), &item, keys, max_deg);
+        let spec = masks::specular_pixels_to_trace(
+            &objects,
+            &ra.radiance,
+            &rb.radiance,
+            &both,
+            &near,
+            &comp.radiance,
+            &params.masks,
+        );
+        reflections = Some(composite(&ra, &rb, t_b, None, &params.composite));
+        spec
+    } else {
+        let agree = surfaces_agree(&a, &b, &params.composite);
+        let near = near_one_sided((&a.holes, &b.holes), &item, keys, max_deg);
         masks::specular_pixels_to_trace(
             &objects,
-            &vd_a,
-            &vd_b,
+            &a.radiance,
+            &b.radiance,
             &agree,
             &near,
             &comp.radiance,
@@ -401,6 +420,17 @@ pub fn assemble_inbetween_frame(
         }
         (vi, view_dependent)
     });
+    // Kept pixels of the selected objects: the warped view-independent part under the
+    // blend of the warped reflection layers.
+    if let (Some((vi, _)), Some(layer)) = (&split, &reflections) {
+        for i in objects.indices() {
+            let covered = !vi.holes.get(i) && !vi.validation.get(i) && !layer.holes.get(i);
+            if covered && !built.ray_trace.get(i) {
+                let (v, r) = (vi.radiance[i], layer.radiance[i]);
+                comp.radiance[i] = [v[0] + r[0], v[1] + r[1], v[2] + r[2]];
+            }
+        }
+    }
     let mut in_full = built.ray_trace.clone();
     if let Some((_, vd)) = &split {
         for i in vd.indices() {
@@ -438,36 +468,35 @@ pub fn assemble_inbetween_frame(
     ))
 }
 
-/// Per pixel, the view-dependent part of a warped prediction: its full radiance minus the
-/// warp of the keyframe's view-independent part.
-fn view_dependent_part(full: &[[f32; 3]], view_independent: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    full.iter()
-        .zip(view_independent)
-        .map(|(f, v)| [f[0] - v[0], f[1] - v[1], f[2] - v[2]])
-        .collect()
-}
-
-/// The pixels only one warp covers (`a` warped from `keys.0`, `b` from `keys.1`) whose surface
-/// point that keyframe saw under at most `max_deg` from the frame's view direction.
+/// The pixels only one of two warps covers (`holes.0` of the warp from `keys.0`, `holes.1`
+/// from `keys.1`) whose surface point (the frame's `item` buffer) that keyframe saw under at
+/// most `max_deg` from the frame's view direction: its view-dependent shading there has
+/// barely changed.
 fn near_one_sided(
-    a: &WarpedFrame,
-    b: &WarpedFrame,
+    holes: (&PixelMask, &PixelMask),
+    item: &Frame,
     keys: (&Camera, &Camera),
     max_deg: f64,
 ) -> PixelMask {
-    let camera = &a.camera;
+    let camera = &item.camera;
     let (w, h) = (camera.width, camera.height);
     let mut m = PixelMask::empty(w, h);
     if max_deg.is_nan() || max_deg <= 0.0 {
         return m;
     }
     let cos_max = max_deg.to_radians().cos();
-    for i in 0..a.holes.len_pixels().min(b.holes.len_pixels()) {
-        let (source, depth) = match (a.holes.get(i), b.holes.get(i)) {
-            (false, true) => (keys.0, a.depth[i]),
-            (true, false) => (keys.1, b.depth[i]),
+    let n = item
+        .depth
+        .len()
+        .min(holes.0.len_pixels())
+        .min(holes.1.len_pixels());
+    for i in 0..n {
+        let source = match (holes.0.get(i), holes.1.get(i)) {
+            (false, true) => keys.0,
+            (true, false) => keys.1,
             _ => continue,
         };
+        let depth = item.depth[i];
         if !depth.is_finite() {
             continue;
         }
@@ -482,6 +511,48 @@ fn near_one_sided(
         }
     }
     m
+}
+
+/// The object id of every pixel of a reflection layer: one surface for the warp's
+/// connectivity test (a reflection runs across floor tiles of different objects), never
+/// background.
+const REFLECTION_LAYER_ID: u32 = u32::MAX;
+
+/// A keyframe's reflection layer for the objects `ids`: on their pixels, its view-dependent
+/// part (`full` − `view_independent`) at the view depth of the virtual image they reflect
+/// ([`Renderer::reflection_depth`]; their own depth for glass, whose view-dependent part is
+/// mostly what lies behind it); NaN depth, which the warp skips, everywhere else.
+fn reflection_layer(
+    renderer: &Renderer,
+    full: &Frame,
+    view_independent: &Frame,
+    ids: &[u32],
+) -> Result<Frame, String> {
+    let n = full.pixel_count();
+    if view_independent.radiance.len() != n || full.object_id.len() != n {
+        return Err("reflection layer: the keyframe's parts differ in size".into());
+    }
+    let selected = |i: usize| ids.binary_search(&full.object_id[i]).is_ok();
+    let reflected = renderer
+        .reflection_depth(full, &selected)
+        .map_err(|e| format!("reflection depth of a keyframe: {e}"))?;
+    let mut layer = Frame::new(full.camera);
+    for (i, &reflected) in reflected.iter().enumerate() {
+        if !selected(i) {
+            layer.depth[i] = f32::NAN;
+            continue;
+        }
+        let (f, v) = (full.radiance[i], view_independent.radiance[i]);
+        layer.radiance[i] = [f[0] - v[0], f[1] - v[1], f[2] - v[2]];
+        layer.depth[i] = if reflected.is_nan() {
+            full.depth[i]
+        } else {
+            reflected
+        };
+        layer.object_id[i] = REFLECTION_LAYER_ID;
+        layer.material_class[i] = full.material_class[i];
+    }
+    Ok(layer)
 }
 
 /// The pixels where both warps show the same surface (same object, depths within the

@@ -579,7 +579,8 @@ impl WalkState {
                 continue;
             }
             let output_key = derive_key(
-                "walk-inbetween",
+                // v2: kept specular pixels from the warped reflection layers.
+                "walk-inbetween/v2",
                 &[
                     slot.full_key.as_bytes(),
                     a.as_bytes(),

@@ -151,6 +151,21 @@ impl Tracer<'_> {
         ))
     }
 
+    /// Distance from `hit` to the next surface along the mirror reflection of `wo` (the unit
+    /// direction back towards the viewer) about the shading normal (the geometric normal when
+    /// that reflection points into the surface, as the mirror path does); +∞ when it leaves
+    /// the scene.
+    pub fn mirror_distance(&self, hit: &SurfaceHit, wo: Vec3) -> f32 {
+        let (n, ng) = (hit.shading_normal, hit.geometric_normal);
+        let mut r = reflect(wo, n);
+        if r.dot(ng) <= 0.0 {
+            r = reflect(wo, ng);
+        }
+        let origin = hit.position + ng * self.epsilon_at(hit.position);
+        self.intersect(origin, r, 0.0)
+            .map_or(f32::INFINITY, |next| next.t)
+    }
+
     /// Offset distance for a ray leaving point `p`.
     #[inline]
     fn epsilon_at(&self, p: Vec3) -> f32 {

@@ -22,7 +22,8 @@
 //! pixel's view-independent part (emission and diffuse light at the first hit, which 3D
 //! warping moves correctly), and [`Renderer::render_masked_view_dependent`] traces only the
 //! rest ([`Lobes::ViewDependent`]: glossy lobe, mirror and glass paths, same pixel seeds, for a
-//! fraction of the first hit's shadow rays).
+//! fraction of the first hit's shadow rays). [`Renderer::reflection_depth`] gives the depth
+//! of what glossy and mirror pixels reflect, by which in-betweens warp the view-dependent part.
 
 pub mod accel;
 pub mod bench;
@@ -464,6 +465,53 @@ impl Renderer {
             },
         });
         Ok(frame)
+    }
+
+    /// Per pixel of `frame` (a ray-traced frame: its camera and item buffer) that `include`
+    /// selects and that shows a glossy or mirror surface, the view depth of the virtual image
+    /// the surface reflects there: the pixel-centre ray's distance to the surface plus the
+    /// mirror-reflected ray's distance to the next surface, in the frame's depth units (+∞
+    /// when the reflected ray leaves the scene). A planar reflector shows the reflected point
+    /// exactly there on the pixel's ray, so warping the view-dependent part by this depth
+    /// moves reflections as they move (walkthrough reflection layer). Every other pixel: NaN.
+    pub fn reflection_depth(
+        &self,
+        frame: &Frame,
+        include: &(dyn Fn(usize) -> bool + Sync),
+    ) -> Result<Vec<f32>> {
+        let camera = &frame.camera;
+        camera.validate()?;
+        let settings = RenderSettings::default();
+        let tracer = self.tracer(&settings);
+        let rays = CameraRays::new(camera);
+        let w = camera.width as usize;
+        let n = w * camera.height as usize;
+        if frame.material_class.len() != n || frame.object_id.len() != n {
+            return Err(Error::invalid(
+                "frame",
+                "item buffer does not match its camera".to_string(),
+            ));
+        }
+        let reflective =
+            |c: MaterialClass| matches!(c, MaterialClass::Glossy | MaterialClass::Mirror);
+        let depth = (0..n)
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|i| {
+                if !reflective(frame.material_class[i]) || !include(i) {
+                    return f32::NAN;
+                }
+                let ray = rays.ray((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                match self.item(&tracer, ray).0 {
+                    Some(hit) if hit.object_id == frame.object_id[i] => {
+                        let behind = tracer.mirror_distance(&hit, -ray.direction);
+                        (hit.t + behind) * ray.depth_per_t
+                    }
+                    _ => f32::NAN,
+                }
+            })
+            .collect();
+        Ok(depth)
     }
 
     fn record(&self, stats: &RenderStats) {

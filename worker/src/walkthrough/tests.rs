@@ -759,3 +759,114 @@ fn an_inbetween_traces_the_specular_pixels_whose_predictions_disagree() {
             .all(|c| c.iter().all(|v| v.is_finite() && *v >= 0.0))
     );
 }
+
+// ---- Reflection layers: view-dependent parts warped by the depth of what they reflect -------
+
+#[test]
+fn a_mirror_floor_reflects_the_wall_at_its_virtual_image() {
+    // A mirror floor at y = 0 before a wall at z = −4: the wall's mirror image is the plane
+    // z = −4 below the floor, so each floor pixel's reflection depth puts it there, on the
+    // pixel's own ray.
+    let mut b = SceneBuilder::new();
+    let mirror = b.material(Material {
+        base_color: [0.9, 0.9, 0.9],
+        metallic: 1.0,
+        roughness: 0.0,
+        mirror: true,
+        ..Default::default()
+    });
+    let wall = b.material(Material {
+        base_color: [0.3, 0.5, 0.7],
+        roughness: 0.9,
+        ..Default::default()
+    });
+    b.mesh(
+        "floor",
+        mirror,
+        quad(Vec3::ZERO, Vec3::X * 20.0, Vec3::NEG_Z * 8.0),
+    );
+    b.mesh(
+        "wall",
+        wall,
+        quad(Vec3::new(0.0, 10.0, -4.0), Vec3::X * 20.0, Vec3::Y * 10.0),
+    );
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera(0.0);
+    let item = renderer.item_buffer(&cam).unwrap();
+    let depth = renderer.reflection_depth(&item, &|_| true).unwrap();
+    let mut on_floor = 0;
+    for (i, &d) in depth.iter().enumerate() {
+        if item.material_class[i] != MaterialClass::Mirror {
+            assert!(d.is_nan(), "pixel {i}: {d}");
+            continue;
+        }
+        on_floor += 1;
+        assert!(
+            d.is_finite() && d > item.depth[i],
+            "pixel {i}: {d} vs {}",
+            item.depth[i]
+        );
+        let (x, y) = ((i % 64) as f64 + 0.5, (i / 64) as f64 + 0.5);
+        let p = cam.unproject(x, y, f64::from(d));
+        assert!(
+            (p.z + 4.0).abs() < 1e-3 && p.y < 0.0,
+            "pixel {i}: virtual point {p}"
+        );
+    }
+    assert!(on_floor > 64 * 10, "{on_floor} floor pixels");
+    // Excluded pixels are NaN too.
+    let none = renderer.reflection_depth(&item, &|_| false).unwrap();
+    assert!(none.iter().all(|d| d.is_nan()));
+}
+
+#[test]
+fn a_warped_reflection_layer_predicts_the_moved_reflections_better_than_the_surface_warp() {
+    // The glossy floor seen from 0.4 m to the side: its view-dependent part (reflections of
+    // the wall, column and lamp) predicted by warping keyframe 0's by the floor's depth and by
+    // the reflection depth, against the target's own.
+    let fx = glossy_fixture();
+    let settings = RenderSettings {
+        spp: 64,
+        ..RenderSettings::default()
+    };
+    let (k0, v0) = trace_keyframe(&fx.renderer, &cam_at(0), &settings, SEED).unwrap();
+    let target = cam_at(8);
+    let (t_full, t_vi) = fx.renderer.render_split(&target, &settings, SEED).unwrap();
+    let floor_id = t_full.object_id[(47 * 64 + 32) as usize];
+    let vd = |full: &Frame, vi: &Frame| -> Vec<[f32; 3]> {
+        full.radiance
+            .iter()
+            .zip(&vi.radiance)
+            .map(|(f, v)| [f[0] - v[0], f[1] - v[1], f[2] - v[2]])
+            .collect()
+    };
+    let truth = vd(&t_full, &t_vi);
+    let layer = reflection_layer(&fx.renderer, &k0, &v0, &[floor_id]).unwrap();
+    let mut at_surface = layer.clone();
+    at_surface.depth = k0
+        .depth
+        .iter()
+        .zip(&layer.depth)
+        .map(|(&d, &l)| if l.is_nan() { l } else { d })
+        .collect();
+    let warp = |f: &Frame| crate::warp::reproject::warp_frame(f, &target, &WarpParams::default());
+    let (by_reflection, by_surface) = (warp(&layer), warp(&at_surface));
+    let lum = |c: [f32; 3]| f64::from(crate::aqm::display::luminance(c));
+    let (mut err_reflection, mut err_surface, mut n) = (0.0, 0.0, 0usize);
+    for (i, &truth) in truth.iter().enumerate() {
+        if t_full.object_id[i] != floor_id || by_reflection.holes.get(i) || by_surface.holes.get(i)
+        {
+            continue;
+        }
+        err_reflection += (lum(by_reflection.radiance[i]) - lum(truth)).abs();
+        err_surface += (lum(by_surface.radiance[i]) - lum(truth)).abs();
+        n += 1;
+    }
+    assert!(n > 500, "{n} comparable floor pixels");
+    assert!(
+        err_reflection < 0.5 * err_surface,
+        "mean |ΔY| by reflection depth {} vs by surface depth {}",
+        err_reflection / n as f64,
+        err_surface / n as f64
+    );
+}
