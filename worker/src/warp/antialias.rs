@@ -121,6 +121,15 @@ pub fn motion_compensated_filter(
         None
     };
 
+    // Every sample of a neighbour seen from frame k, computed once per neighbour (each is
+    // read by about four output pixels): its depth there and where it projects.
+    let lifted: Vec<Option<Vec<Lifted>>> = (0..frames.len())
+        .map(|f| {
+            (f >= lo && f <= hi && f != k && usable[f])
+                .then(|| lift_into(frames[f], &cams[f], cam_k, near))
+        })
+        .collect();
+
     (0..centre.pixel_count())
         .into_par_iter()
         .map(|i| {
@@ -144,12 +153,11 @@ pub fn motion_compensated_filter(
             let mut sum = [own[0] as f64, own[1] as f64, own[2] as f64];
             let mut wsum = 1.0f64;
             for f in lo..=hi {
-                if f == k || !usable[f] {
+                let Some(lifted) = &lifted[f] else {
                     continue;
-                }
+                };
                 let other = frames[f];
-                let cam_f = &cams[f];
-                let Some(q) = project(cam_f, x, near) else {
+                let Some(q) = project(&cams[f], x, near) else {
                     continue;
                 };
                 let di = f as f64 - k as f64;
@@ -171,28 +179,24 @@ pub fn motion_compensated_filter(
                         if other.object_id[j] != id {
                             continue;
                         }
-                        let ds = other.depth[j];
-                        let Some(y) = point_of(cam_f, sx as u32, sy as u32, ds) else {
-                            continue;
-                        };
                         // Seen from frame k: same surface at p's depth?
-                        match (y, x) {
-                            (Point::At(yw), Point::At(_)) => {
-                                let dk = cam_k.view_depth(yw);
+                        let back = match (lifted[j], x) {
+                            (Lifted::At { depth_k, back }, Point::At(_)) => {
                                 // NaN-safe: only a difference known to be within tolerance passes.
                                 let within =
-                                    (dk - d as f64).abs() <= params.depth_tol_rel * d as f64;
+                                    (depth_k - d as f64).abs() <= params.depth_tol_rel * d as f64;
                                 if !within {
                                     continue;
                                 }
+                                back
                             }
-                            (Point::Dir(_), Point::Dir(_)) => {}
+                            (Lifted::Dir { back }, Point::Dir(_)) => back,
                             _ => continue,
-                        }
-                        let Some(back) = project(cam_k, y, near) else {
+                        };
+                        let Some((bx, by)) = back else {
                             continue;
                         };
-                        let (dx, dy) = (back.x - cx, back.y - cy);
+                        let (dx, dy) = (bx - cx, by - cy);
                         let ws = wt * (-(dx * dx + dy * dy) / (2.0 * sigma_s * sigma_s)).exp();
                         let c = other.radiance[j];
                         if ws.is_nan() || ws <= 0.0 || !c.iter().all(|v| v.is_finite()) {
@@ -210,6 +214,41 @@ pub fn motion_compensated_filter(
                 (sum[1] / wsum) as f32,
                 (sum[2] / wsum) as f32,
             ]
+        })
+        .collect()
+}
+
+/// A neighbour's sample seen from the output frame k: a surface point with its view depth in
+/// k, or a background direction; with its projection into k, if any.
+#[derive(Clone, Copy)]
+enum Lifted {
+    At {
+        depth_k: f64,
+        back: Option<(f64, f64)>,
+    },
+    Dir {
+        back: Option<(f64, f64)>,
+    },
+    Invalid,
+}
+
+/// Every sample of `frame` (camera `cam`) lifted into frame k (`cam_k`).
+fn lift_into(frame: &Frame, cam: &CameraXform, cam_k: &CameraXform, near: f64) -> Vec<Lifted> {
+    let w = frame.width() as usize;
+    (0..frame.pixel_count())
+        .into_par_iter()
+        .map(|j| {
+            let Some(y) = point_of(cam, (j % w) as u32, (j / w) as u32, frame.depth[j]) else {
+                return Lifted::Invalid;
+            };
+            let back = project(cam_k, y, near).map(|b| (b.x, b.y));
+            match y {
+                Point::At(yw) => Lifted::At {
+                    depth_k: cam_k.view_depth(yw),
+                    back,
+                },
+                Point::Dir(_) => Lifted::Dir { back },
+            }
         })
         .collect()
 }
