@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 
 use glimpse_common::aqm_params::AqmParams;
 use glimpse_common::camera::Camera;
-use glimpse_common::frame::{Frame, PixelMask};
+use glimpse_common::frame::{Frame, MaterialClass, PixelMask};
 use glimpse_common::render_settings::RenderSettings;
 use glimpse_common::task::walk_measures as m;
 
@@ -534,8 +534,11 @@ fn reflection_layer(
     }
     let selected = |i: usize| ids.binary_search(&full.object_id[i]).is_ok();
     let reflected = renderer
-        .reflection_depth(full, &selected)
+        .reflection_depth(&full.camera)
         .map_err(|e| format!("reflection depth of a keyframe: {e}"))?;
+    if reflected.len() != n {
+        return Err("reflection layer: reflection depths differ in size".into());
+    }
     let mut layer = Frame::new(full.camera);
     for (i, &reflected) in reflected.iter().enumerate() {
         if !selected(i) {
@@ -544,7 +547,12 @@ fn reflection_layer(
         }
         let (f, v) = (full.radiance[i], view_independent.radiance[i]);
         layer.radiance[i] = [f[0] - v[0], f[1] - v[1], f[2] - v[2]];
-        layer.depth[i] = if reflected.is_nan() {
+        // The keyframe's own class decides (its item buffer is the same pixel-centre ray's).
+        let reflective = matches!(
+            full.material_class[i],
+            MaterialClass::Glossy | MaterialClass::Mirror
+        );
+        layer.depth[i] = if !reflective || reflected.is_nan() {
             full.depth[i]
         } else {
             reflected

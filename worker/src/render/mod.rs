@@ -35,8 +35,8 @@ pub mod sampling;
 pub mod scenes;
 pub mod surface;
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use glam::{Vec2, Vec3};
@@ -100,7 +100,13 @@ pub struct Renderer {
     primary: AtomicU64,
     shadow: AtomicU64,
     secondary: AtomicU64,
+    /// The last few cameras' [`Renderer::reflection_depth`] (an in-between warps the layers
+    /// of the same two keyframes as its segment's other in-betweens).
+    reflection_depths: Mutex<Vec<(Camera, Arc<Vec<f32>>)>>,
 }
+
+/// Cameras whose reflection depths a renderer keeps.
+const REFLECTION_DEPTHS_KEPT: usize = 8;
 
 impl std::fmt::Debug for Renderer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -171,6 +177,7 @@ impl Renderer {
             primary: AtomicU64::new(0),
             shadow: AtomicU64::new(0),
             secondary: AtomicU64::new(0),
+            reflection_depths: Mutex::new(Vec::new()),
         })
     }
 
@@ -467,43 +474,37 @@ impl Renderer {
         Ok(frame)
     }
 
-    /// Per pixel of `frame` (a ray-traced frame: its camera and item buffer) that `include`
-    /// selects and that shows a glossy or mirror surface, the view depth of the virtual image
-    /// the surface reflects there: the pixel-centre ray's distance to the surface plus the
-    /// mirror-reflected ray's distance to the next surface, in the frame's depth units (+∞
-    /// when the reflected ray leaves the scene). A planar reflector shows the reflected point
-    /// exactly there on the pixel's ray, so warping the view-dependent part by this depth
-    /// moves reflections as they move (walkthrough reflection layer). Every other pixel: NaN.
-    pub fn reflection_depth(
-        &self,
-        frame: &Frame,
-        include: &(dyn Fn(usize) -> bool + Sync),
-    ) -> Result<Vec<f32>> {
-        let camera = &frame.camera;
+    /// Per pixel of `camera` whose pixel-centre ray hits a glossy or mirror surface, the view
+    /// depth of the virtual image the surface reflects there: the ray's distance to the
+    /// surface plus the mirror-reflected ray's distance to the next surface, in the item
+    /// buffer's depth units (+∞ when the reflected ray leaves the scene). A planar reflector
+    /// shows the reflected point exactly there on the pixel's ray, so warping the
+    /// view-dependent part by this depth moves reflections as they move (walkthrough
+    /// reflection layers). Every other pixel: NaN. Deterministic (pixel centres only), and
+    /// kept for the last few cameras, so every in-between of a segment shares its keyframes'.
+    pub fn reflection_depth(&self, camera: &Camera) -> Result<Arc<Vec<f32>>> {
         camera.validate()?;
+        if let Some((_, depth)) = self
+            .reflection_depths
+            .lock()
+            .expect("reflection depth lock")
+            .iter()
+            .find(|(c, _)| c == camera)
+        {
+            return Ok(depth.clone());
+        }
         let settings = RenderSettings::default();
         let tracer = self.tracer(&settings);
         let rays = CameraRays::new(camera);
         let w = camera.width as usize;
         let n = w * camera.height as usize;
-        if frame.material_class.len() != n || frame.object_id.len() != n {
-            return Err(Error::invalid(
-                "frame",
-                "item buffer does not match its camera".to_string(),
-            ));
-        }
-        let reflective =
-            |c: MaterialClass| matches!(c, MaterialClass::Glossy | MaterialClass::Mirror);
-        let depth = (0..n)
+        let depth: Vec<f32> = (0..n)
             .into_par_iter()
             .with_min_len(CHUNK)
             .map(|i| {
-                if !reflective(frame.material_class[i]) || !include(i) {
-                    return f32::NAN;
-                }
                 let ray = rays.ray((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-                match self.item(&tracer, ray).0 {
-                    Some(hit) if hit.object_id == frame.object_id[i] => {
+                match self.item(&tracer, ray) {
+                    (Some(hit), (_, _, MaterialClass::Glossy | MaterialClass::Mirror)) => {
                         let behind = tracer.mirror_distance(&hit, -ray.direction);
                         (hit.t + behind) * ray.depth_per_t
                     }
@@ -511,6 +512,15 @@ impl Renderer {
                 }
             })
             .collect();
+        let depth = Arc::new(depth);
+        let mut kept = self
+            .reflection_depths
+            .lock()
+            .expect("reflection depth lock");
+        if kept.len() >= REFLECTION_DEPTHS_KEPT {
+            kept.remove(0);
+        }
+        kept.push((*camera, depth.clone()));
         Ok(depth)
     }
 

@@ -793,7 +793,12 @@ fn a_mirror_floor_reflects_the_wall_at_its_virtual_image() {
     let renderer = Renderer::new(Arc::new(b.build())).unwrap();
     let cam = camera(0.0);
     let item = renderer.item_buffer(&cam).unwrap();
-    let depth = renderer.reflection_depth(&item, &|_| true).unwrap();
+    let depth = renderer.reflection_depth(&cam).unwrap();
+    // Kept: the same camera again gives the same depths without tracing them again.
+    assert!(Arc::ptr_eq(
+        &depth,
+        &renderer.reflection_depth(&cam).unwrap()
+    ));
     let mut on_floor = 0;
     for (i, &d) in depth.iter().enumerate() {
         if item.material_class[i] != MaterialClass::Mirror {
@@ -814,9 +819,6 @@ fn a_mirror_floor_reflects_the_wall_at_its_virtual_image() {
         );
     }
     assert!(on_floor > 64 * 10, "{on_floor} floor pixels");
-    // Excluded pixels are NaN too.
-    let none = renderer.reflection_depth(&item, &|_| false).unwrap();
-    assert!(none.iter().all(|d| d.is_nan()));
 }
 
 #[test]
