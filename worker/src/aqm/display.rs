@@ -2,6 +2,8 @@
 //! area-average downscale (§3.4): radiance in, displayed luminance L (cd/m²) out.
 
 use glimpse_common::aqm_params::{AqmParams, DisplayModel};
+use std::sync::{Mutex, OnceLock};
+
 use rayon::prelude::*;
 
 /// Rec.709 luminance of linear RGB.
@@ -92,48 +94,133 @@ pub fn percentile(v: &mut [f32], q: f64) -> f64 {
 
 /// Histogram of the finite non-negative values of `a` ∪ `b` by the top 16 bits of their f32
 /// bit patterns (monotone for x ≥ 0; −0 counts as 0), for exact order statistics: one
-/// parallel pass here, then [`Self::kth_pair`] gathers and sorts only the one or two buckets
-/// it needs. Chunk histograms are added in chunk order and buckets are sorted, so results do
-/// not depend on the thread count.
+/// parallel pass here, then [`Self::kth_pair`] gathers and selects within only the one or two
+/// buckets it needs. Counts are integers, so the histogram does not depend on how the values
+/// were split between threads; the selection is exact, so neither do the results. The
+/// counters (128 KB per thread) are pooled: fresh ones would page-fault on every call.
 pub struct OrderStats<'a> {
     a: &'a [f32],
     b: &'a [f32],
-    hist: Vec<u32>,
+    /// `parts` histograms side by side while counting; the first one holds the sum.
+    hists: Vec<u32>,
+    parts: usize,
     /// Number of finite non-negative values.
     pub count: usize,
 }
 
-const ORDER_CHUNK: usize = 1 << 17;
+/// Keys of finite non-negative f32 values are below 0x7F80 (0x7F80 is +∞); one more bucket
+/// collects everything else (negative, ∞, NaN) so the counting loop needs no branch.
+const BUCKETS: usize = 0x7F80;
+type Hist = [u32; BUCKETS + 1];
+/// Fewest values per parallel part of the histogram and gather passes.
+const ORDER_CHUNK: usize = 1 << 14;
 
-#[inline]
-fn order_key(v: f32) -> Option<u32> {
-    (v.is_finite() && v >= 0.0).then(|| (v + 0.0).to_bits() >> 16)
+/// Bucket of a value: < [`BUCKETS`] exactly for the finite non-negative ones. `+ 0.0` maps
+/// −0 to +0; negative values keep their sign bit and NaN/∞ their all-ones exponent, so all
+/// of those land on keys ≥ `BUCKETS`.
+#[inline(always)]
+fn bucket(v: f32) -> usize {
+    (((v + 0.0).to_bits() >> 16) as usize).min(BUCKETS)
+}
+
+kernel! {
+    /// Count a run of values into `h`. Four interleaved streams: neighbouring pixels often
+    /// share a bucket, and one stream would chain every increment through the same counter.
+    fn count_run(h: &mut Hist, c: &[f32]) {
+        let q = c.len() / 4;
+        let (c0, rest) = c.split_at(q);
+        let (c1, rest) = rest.split_at(q);
+        let (c2, rest) = rest.split_at(q);
+        let (c3, tail) = rest.split_at(q);
+        for i in 0..q {
+            h[bucket(c0[i])] += 1;
+            h[bucket(c1[i])] += 1;
+            h[bucket(c2[i])] += 1;
+            h[bucket(c3[i])] += 1;
+        }
+        for &v in tail {
+            h[bucket(v)] += 1;
+        }
+    }
+}
+
+kernel! {
+    /// Append the values of `c` in buckets `lo` or `hi` (as +0 for −0) to `out`; blocks of
+    /// 16 are tested at once (hits are rare).
+    fn gather_run(c: &[f32], lo: usize, hi: usize, out: &mut Vec<f32>) {
+        let mut blocks = c.chunks_exact(16);
+        for blk in &mut blocks {
+            let hit = blk.iter().fold(false, |h, &v| {
+                let i = bucket(v);
+                h | (i == lo) | (i == hi)
+            });
+            if hit {
+                for &v in blk {
+                    let i = bucket(v);
+                    if (i == lo) | (i == hi) {
+                        out.push(v + 0.0);
+                    }
+                }
+            }
+        }
+        for &v in blocks.remainder() {
+            let i = bucket(v);
+            if (i == lo) | (i == hi) {
+                out.push(v + 0.0);
+            }
+        }
+    }
+}
+
+fn hist_pool() -> &'static Mutex<Vec<Vec<u32>>> {
+    static POOL: OnceLock<Mutex<Vec<Vec<u32>>>> = OnceLock::new();
+    POOL.get_or_init(|| Mutex::new(Vec::new()))
+}
+
+/// Part `i` of `parts` of `x` (contiguous, in order, covering `x`).
+fn part(x: &[f32], i: usize, parts: usize) -> &[f32] {
+    &x[x.len() * i / parts..x.len() * (i + 1) / parts]
+}
+
+impl Drop for OrderStats<'_> {
+    fn drop(&mut self) {
+        let mut pool = hist_pool().lock().unwrap_or_else(|e| e.into_inner());
+        if pool.len() < 4 {
+            pool.push(std::mem::take(&mut self.hists));
+        }
+    }
 }
 
 impl<'a> OrderStats<'a> {
     pub fn new(a: &'a [f32], b: &'a [f32]) -> OrderStats<'a> {
-        const BUCKETS: usize = 1 << 16;
-        let hist = a
-            .par_chunks(ORDER_CHUNK)
-            .chain(b.par_chunks(ORDER_CHUNK))
-            .map(|c| {
-                let mut h = vec![0u32; BUCKETS];
-                for &v in c {
-                    if let Some(i) = order_key(v) {
-                        h[i as usize] += 1;
-                    }
-                }
-                h
-            })
-            .reduce(
-                || vec![0u32; BUCKETS],
-                |mut x, y| {
-                    x.iter_mut().zip(&y).for_each(|(p, q)| *p += q);
-                    x
-                },
-            );
-        let count = hist.iter().map(|&c| c as usize).sum();
-        OrderStats { a, b, hist, count }
+        let parts = (a.len() + b.len())
+            .div_ceil(ORDER_CHUNK)
+            .clamp(1, rayon::current_num_threads().max(1));
+        let n = BUCKETS + 1;
+        let mut hists = hist_pool()
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .pop()
+            .unwrap_or_default();
+        hists.resize(parts * n, 0);
+        hists.par_chunks_mut(n).enumerate().for_each(|(i, h)| {
+            let h: &mut Hist = h.try_into().expect("one histogram");
+            h.fill(0);
+            count_run(h, part(a, i, parts));
+            count_run(h, part(b, i, parts));
+        });
+        let (first, rest) = hists.split_at_mut(n);
+        for h in rest.chunks(n) {
+            first.iter_mut().zip(h).for_each(|(p, q)| *p += q);
+        }
+        let count = first[..BUCKETS].iter().map(|&c| c as usize).sum();
+        OrderStats {
+            a,
+            b,
+            hists,
+            parts,
+            count,
+        }
     }
 
     /// The `k`-th and `(k+1)`-th smallest values (0-based), exactly; the second is the first
@@ -144,33 +231,35 @@ impl<'a> OrderStats<'a> {
         }
         let (mut seen, mut below) = (0usize, 0usize);
         let (mut lo, mut hi) = (None, None);
-        for (i, &c) in self.hist.iter().enumerate() {
+        for (i, &c) in self.hists[..BUCKETS].iter().enumerate() {
             let c = c as usize;
             if lo.is_none() && seen + c > k {
-                lo = Some(i as u32);
+                lo = Some(i);
                 below = seen;
             }
             if seen + c > k + 1 {
-                hi = Some(i as u32);
+                hi = Some(i);
                 break;
             }
             seen += c;
         }
         let lo = lo?;
         let hi = hi.unwrap_or(lo);
-        let mut vals: Vec<f32> = self
-            .a
-            .par_chunks(ORDER_CHUNK)
-            .chain(self.b.par_chunks(ORDER_CHUNK))
-            .flat_map_iter(|c| {
-                c.iter()
-                    .copied()
-                    .filter(|&v| order_key(v).is_some_and(|i| i == lo || i == hi))
+        let (a, b, parts) = (self.a, self.b, self.parts);
+        let found: Vec<Vec<f32>> = (0..parts)
+            .into_par_iter()
+            .map(|i| {
+                let mut out = Vec::new();
+                gather_run(part(a, i, parts), lo, hi, &mut out);
+                gather_run(part(b, i, parts), lo, hi, &mut out);
+                out
             })
             .collect();
-        vals.sort_unstable_by(|x, y| (x + 0.0).total_cmp(&(y + 0.0)));
-        let first = vals[k - below];
-        Some((first, vals.get(k + 1 - below).copied().unwrap_or(first)))
+        let mut vals = found.concat();
+        // Exact selection (the same two values a full sort would put there).
+        let (_, &mut first, rest) = vals.select_nth_unstable_by(k - below, |x, y| x.total_cmp(y));
+        let second = rest.iter().copied().min_by(f32::total_cmp).unwrap_or(first);
+        Some((first, second))
     }
 
     /// The `q` quantile (linear interpolation between order statistics, as [`percentile`]);

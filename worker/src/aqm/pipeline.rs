@@ -163,17 +163,16 @@ fn compare_in_pool(
         });
     }
 
-    // §3.2 sanitisation and luminance.
-    let (mut la, bad_a) = display::sanitized_luminance(a.pixels);
-    let (mut lb, bad_b) = display::sanitized_luminance(b.pixels);
     // §3.4 downscale factor (applied below), known now so the per-pixel passes can fuse.
     let downscale = downscale_factor(w, h, params);
     // Velocity: non-finite vectors → 0 (counted), then the eye model; one pass unless the
     // downscale has to average the image velocities first.
-    let mut bad_v = 0;
-    let mut vel: Option<Vec<[f32; 2]>> = velocity.map(|v| {
+    let sanitize_velocity = || -> (Option<Vec<[f32; 2]>>, usize) {
+        let Some(v) = velocity else {
+            return (None, 0);
+        };
         let mut out = vec![[0f32; 2]; v.data.len()];
-        bad_v = out
+        let bad = out
             .par_chunks_mut(CHUNK)
             .zip(v.data.par_chunks(CHUNK))
             .map(|(o, c)| {
@@ -191,8 +190,19 @@ fn compare_in_pool(
                 bad
             })
             .sum();
-        out
-    });
+        (Some(out), bad)
+    };
+    // §3.2 sanitisation and luminance of both images and the velocity, as one parallel
+    // region (fewer fork/join waits at small sizes).
+    let (((mut la, bad_a), (mut lb, bad_b)), (mut vel, bad_v)) = rayon::join(
+        || {
+            rayon::join(
+                || display::sanitized_luminance(a.pixels),
+                || display::sanitized_luminance(b.pixels),
+            )
+        },
+        sanitize_velocity,
+    );
     if params.strict {
         for (what, count) in [("image a", bad_a), ("image b", bad_b), ("velocity", bad_v)] {
             if count > 0 {
@@ -226,9 +236,9 @@ fn compare_in_pool(
         parts.iter().sum::<f64>() / l.len() as f64
     };
     let fused = downscale.is_none();
-    let (mean_a, mean_b) = (
-        display_response(&mut la, fused),
-        display_response(&mut lb, fused),
+    let (mean_a, mean_b) = rayon::join(
+        || display_response(&mut la, fused),
+        || display_response(&mut lb, fused),
     );
 
     // §3.4 optional downscale (area average of L, vectors, majority of the mask).
@@ -517,13 +527,23 @@ impl PadGeometry {
         }
     }
 
-    fn pad<T: Copy + Send + Sync>(&self, src: &[T], out: &mut [T]) {
-        out.par_chunks_mut(self.wp)
+    /// Pad both images in one parallel pass: the crop part of every row is a copy, only the
+    /// borders go through the reflection map.
+    fn pad_pair(&self, a: &[f32], b: &[f32], out_a: &mut [f32], out_b: &mut [f32]) {
+        let (w, ox) = (self.w, self.ox);
+        out_a
+            .par_chunks_mut(self.wp)
+            .zip(out_b.par_chunks_mut(self.wp))
             .enumerate()
-            .for_each(|(y, row)| {
-                let sy = self.map_y[y] * self.w;
-                for (x, v) in row.iter_mut().enumerate() {
-                    *v = src[sy + self.map_x[x]];
+            .with_min_len(MIN_ROWS)
+            .for_each(|(y, (ra, rb))| {
+                let sy = self.map_y[y] * w;
+                for (src, row) in [(a, ra), (b, rb)] {
+                    let src = &src[sy..sy + w];
+                    row[ox..ox + w].copy_from_slice(src);
+                    for x in (0..ox).chain(ox + w..row.len()) {
+                        row[x] = src[self.map_x[x]];
+                    }
                 }
             });
     }
@@ -533,12 +553,18 @@ impl PadGeometry {
         xs.par_chunks_mut(self.wp)
             .zip(ys.par_chunks_mut(self.wp))
             .enumerate()
+            .with_min_len(MIN_ROWS)
             .for_each(|(y, (rx, ry))| {
-                let sy = self.map_y[y] * self.w;
-                for ((vx, vy), &mx) in rx.iter_mut().zip(ry.iter_mut()).zip(&self.map_x) {
-                    let v = src[sy + mx];
+                let (w, ox) = (self.w, self.ox);
+                let src = &src[self.map_y[y] * w..][..w];
+                for ((vx, vy), v) in rx[ox..ox + w].iter_mut().zip(&mut ry[ox..ox + w]).zip(src) {
                     *vx = v[0];
                     *vy = v[1];
+                }
+                for x in (0..ox).chain(ox + w..rx.len()) {
+                    let v = src[self.map_x[x]];
+                    rx[x] = v[0];
+                    ry[x] = v[1];
                 }
             });
     }
@@ -1135,8 +1161,7 @@ impl<'p> Channels<'p> {
         let bank = FilterBank::get(g.hp, g.wp);
         let n = g.hp * g.wp;
         let mut ws = Workspace::take(g, plan.spectrum_len());
-        g.pad(ra, &mut ws.buf_a);
-        g.pad(rb, &mut ws.buf_b);
+        g.pad_pair(ra, rb, &mut ws.buf_a, &mut ws.buf_b);
         plan.forward(&mut ws.buf_a, &mut ws.fa, &mut ws.tmp);
         plan.forward(&mut ws.buf_b, &mut ws.fb, &mut ws.tmp);
 
