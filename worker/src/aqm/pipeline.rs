@@ -953,6 +953,106 @@ kernel! {
     }
 }
 
+/// What [`group_row`] needs besides the rows: the class's velocity projection and CSF
+/// constants and the psychometric clamp.
+#[derive(Clone, Copy)]
+struct GroupConsts {
+    powers: Powers,
+    dir: Option<(f32, f32)>,
+    vmin: f32,
+    ln_c: f32,
+    inv_mu: f32,
+    clamp: f32,
+}
+
+kernel! {
+    /// The CSF rows of the five radial bands of a difference group over one crop row straight
+    /// from the padded velocity: [`class_maps`] then [`powers_rows`] per pixel (the same
+    /// operations, so the same bits) without writing the class maps. `out` holds `BANDS`
+    /// rows of `xs.len()`.
+    fn group_sens_rows(g: GroupConsts, xs: &[f32], ys: &[f32], out: &mut [f32]) {
+        match g.dir {
+            Some((c, sn)) => group_sens_loop(g, xs, ys, out, |x, y| (x * c + y * sn).abs()),
+            None => group_sens_loop(g, xs, ys, out, |x, y| (x * x + y * y).sqrt()),
+        }
+    }
+}
+
+/// The loop of [`group_sens_rows`] for one velocity projection `speed`.
+#[inline(always)]
+fn group_sens_loop(
+    g: GroupConsts,
+    xs: &[f32],
+    ys: &[f32],
+    out: &mut [f32],
+    speed: impl Fn(f32, f32) -> f32,
+) {
+    let n = xs.len();
+    let ys = &ys[..n];
+    let (o0, rest) = out[..BANDS * n].split_at_mut(n);
+    let (o1, rest) = rest.split_at_mut(n);
+    let (o2, rest) = rest.split_at_mut(n);
+    let (o3, o4) = rest.split_at_mut(n);
+    let inv_ln10 = std::f32::consts::LOG10_E;
+    let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
+    let s = g.powers.scale.map(|s| s * g.inv_mu);
+    let alpha4 = g.powers.alpha4;
+    for j in 0..n {
+        let sp = speed(xs[j], ys[j]).max(g.vmin);
+        let l10 = (fastmath::ln(sp) + g.ln_c) * inv_ln10;
+        let hh = sp * (6.1 + 7.3 * (l10 * l10 * l10).abs());
+        let e4 = flush(fastmath::exp(-alpha4 * sp));
+        let e3 = flush(e4 * e4);
+        let e2 = flush(e3 * e3);
+        let e1 = flush(e2 * e2);
+        let e0 = e1 * e2;
+        o0[j] = s[0] * hh * e0;
+        o1[j] = s[1] * hh * e1;
+        o2[j] = s[2] * hh * e2;
+        o3[j] = s[3] * hh * e3;
+        o4[j] = s[4] * hh * e4;
+    }
+}
+
+kernel! {
+    /// The five bands of a difference group over one crop row (β = 3.5): `x = |band|·S/Te`
+    /// (Te ≡ 1 when `te` is `None`) and `acc −= x^β` band after band per pixel — the sums
+    /// of [`diff_row`] one band at a time, in the same order, so the same bits, with one
+    /// pass over the accumulator.
+    fn group_acc_row(
+        bands: [&[f32]; BANDS],
+        sens: &[f32],
+        te: Option<[&[f32]; BANDS]>,
+        acc: &mut [f64],
+        clamp: f32,
+    ) {
+        let n = acc.len();
+        let b = bands.map(|b| &b[..n]);
+        let sn: [&[f32]; BANDS] = std::array::from_fn(|k| &sens[k * n..(k + 1) * n]);
+        match te {
+            None => {
+                for j in 0..n {
+                    let mut a = acc[j];
+                    for k in 0..BANDS {
+                        a -= neg_ln_1mp_35(b[k][j].abs() * sn[k][j], clamp) as f64;
+                    }
+                    acc[j] = a;
+                }
+            }
+            Some(te) => {
+                let t = te.map(|t| &t[..n]);
+                for j in 0..n {
+                    let mut a = acc[j];
+                    for k in 0..BANDS {
+                        a -= neg_ln_1mp_35(b[k][j].abs() * sn[k][j] / t[k][j], clamp) as f64;
+                    }
+                    acc[j] = a;
+                }
+            }
+        }
+    }
+}
+
 kernel! {
     /// A masked channel's crop row: `x = d / max(1, min(Te_a, Te_b))` into `work`, then
     /// `acc −= x^β`.
@@ -1040,6 +1140,23 @@ fn with_class_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32], &mut [f
         let (r0, rest) = b.split_at_mut(len);
         let (r1, r2) = rest.split_at_mut(len);
         f(r0, r1, &mut r2[..BANDS * len])
+    })
+}
+
+thread_local! {
+    /// Per-thread padded rows of the five bands of a difference group.
+    static BAND_ROWS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `BANDS` rows of `len` (one slice) from this thread's band-row buffer (same rule as
+/// [`with_rows`]).
+fn with_band_rows<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    BAND_ROWS.with(|b| {
+        let mut b = b.borrow_mut();
+        if b.len() < BANDS * len {
+            b.resize(BANDS * len, 0.0);
+        }
+        f(&mut b[..BANDS * len])
     })
 }
 
@@ -1418,12 +1535,47 @@ impl<'p> Channels<'p> {
         } else {
             None
         };
+        // The common case, all in one kernel per row: velocity-dependent CSF, β = 3.5.
+        let fused = match (powers, &cls.vel) {
+            (Some(p), Some(vel)) if psy.b35 => Some((
+                GroupConsts {
+                    powers: p,
+                    dir: ClassState::direction(class),
+                    vmin: params.drift_velocity as f32,
+                    ln_c: (params.csf_c[2] / 3.0).ln() as f32,
+                    inv_mu,
+                    clamp: psy.clamp,
+                },
+                vel,
+            )),
+            _ => None,
+        };
         self.acc
             .par_chunks_mut(w)
             .enumerate()
             .with_min_len(MIN_ROWS)
             .for_each(|(y, acc_row)| {
                 let r = oy + y;
+                if let Some((gc, (vx, vy))) = fused {
+                    with_band_rows(wp, |rows| {
+                        for ((f, tiles), row) in
+                            filts_ref.iter().zip(sets_ref).zip(rows.chunks_mut(wp))
+                        {
+                            plan.inverse_row(tiles, f.limit, r, row);
+                        }
+                        let rows = &*rows;
+                        let b: [&[f32]; BANDS] =
+                            std::array::from_fn(|k| &rows[k * wp + ox..k * wp + ox + w]);
+                        let t = (!te.is_empty())
+                            .then(|| std::array::from_fn(|k| &te[k][y * w..(y + 1) * w]));
+                        let start = r * wp + ox;
+                        with_class_rows(w, |_, _, sens| {
+                            group_sens_rows(gc, &vx[start..start + w], &vy[start..start + w], sens);
+                            group_acc_row(b, sens, t, acc_row, gc.clamp);
+                        })
+                    });
+                    return;
+                }
                 with_rows(wp, |row, sc, work| {
                     with_class_rows(w, |hs, vs, rows| {
                         cls.class_row(class, params, r * wp + ox, hs, vs);
