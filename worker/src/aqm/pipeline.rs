@@ -222,14 +222,14 @@ fn compare_in_pool(
     // the chunk sums of R for its mean, in one pass.
     let display_response = |l: &mut [f32], response: bool| -> f64 {
         let parts: Vec<f64> = l
-            .par_chunks_mut(CHUNK)
-            .map(|c| {
+            .par_chunks_mut(SUM_LANES * CHUNK)
+            .flat_map_iter(|c| {
                 display::apply_display_serial(c, e, max_fin, params);
                 if response {
                     response_row(c);
-                    c.iter().map(|&x| x as f64).sum::<f64>()
+                    chunk_sums(c)
                 } else {
-                    0.0
+                    vec![0.0; c.len().div_ceil(CHUNK)]
                 }
             })
             .collect();
@@ -311,8 +311,9 @@ fn compare_in_pool(
     let mut report = AqmReport {
         width: w,
         height: h,
-        p_map: vec![0.0; w * h],
-        jnd_map: vec![0.0; w * h],
+        // Filled below (written once, in parallel, rather than zeroed first).
+        p_map: Vec::new(),
+        jnd_map: Vec::new(),
         pct_over_1jnd: 0.0,
         mean_p: 0.0,
         mean_jnd: 0.0,
@@ -331,6 +332,8 @@ fn compare_in_pool(
     };
     if mu.is_nan() || mu < 1e-6 {
         report.black = true;
+        report.p_map = vec![0.0; w * h];
+        report.jnd_map = vec![0.0; w * h];
         return Ok(report);
     }
 
@@ -346,19 +349,22 @@ fn compare_in_pool(
     // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
     // added in chunk order (deterministic for any thread count).
     let valid = mask_owned.as_deref();
+    acc.par_iter()
+        .with_min_len(CHUNK)
+        .map(|&s| {
+            let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
+            let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
+            (p, j)
+        })
+        .unzip_into_vecs(&mut report.p_map, &mut report.jnd_map);
     let parts: Vec<(f64, f64, usize)> = report
         .p_map
-        .par_chunks_mut(CHUNK)
-        .zip(report.jnd_map.par_chunks_mut(CHUNK))
-        .zip(acc.par_chunks(CHUNK))
+        .par_chunks(CHUNK)
+        .zip(report.jnd_map.par_chunks(CHUNK))
         .enumerate()
-        .map(|(ci, ((ps, js), ss))| {
+        .map(|(ci, (ps, js))| {
             let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
-            for (i, ((p_out, j_out), &s)) in ps.iter_mut().zip(js.iter_mut()).zip(ss).enumerate() {
-                let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
-                let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
-                *p_out = p;
-                *j_out = j;
+            for (i, (&p, &j)) in ps.iter().zip(js).enumerate() {
                 if valid.is_none_or(|v| v[ci * CHUNK + i]) {
                     sp += p as f64;
                     sj += j as f64;
@@ -437,6 +443,40 @@ fn retinal_loop(o: &mut [[f32; 2]], c: &[[f32; 2]], speed: impl Fn(f64) -> f64) 
         *o = if valid { v } else { [0.0, 0.0] };
     }
     n
+}
+
+/// Chunks whose sums [`chunk_sums`] adds in lockstep.
+const SUM_LANES: usize = 4;
+
+/// The f64 sum of every `CHUNK` of `x` (the last may be shorter), each added left to right
+/// from the same start as `Iterator::sum`, so the same bits; [`SUM_LANES`] chunks advance in
+/// lockstep, so their adds' latencies overlap instead of forming one chain.
+fn chunk_sums(x: &[f32]) -> Vec<f64> {
+    let zero = std::iter::empty::<f64>().sum::<f64>();
+    let mut out = Vec::with_capacity(x.len().div_ceil(CHUNK));
+    for group in x.chunks(SUM_LANES * CHUNK) {
+        let lanes = group.len().div_ceil(CHUNK);
+        if lanes == SUM_LANES && group.len() == SUM_LANES * CHUNK {
+            let (c0, rest) = group.split_at(CHUNK);
+            let (c1, rest) = rest.split_at(CHUNK);
+            let (c2, c3) = rest.split_at(CHUNK);
+            let mut s = [zero; SUM_LANES];
+            for i in 0..CHUNK {
+                s[0] += c0[i] as f64;
+                s[1] += c1[i] as f64;
+                s[2] += c2[i] as f64;
+                s[3] += c3[i] as f64;
+            }
+            out.extend(s);
+        } else {
+            out.extend(
+                group
+                    .chunks(CHUNK)
+                    .map(|c| c.iter().map(|&v| v as f64).sum::<f64>()),
+            );
+        }
+    }
+    out
 }
 
 /// The §3.4 downscale factor (< 1), or `None` when the image is analysed at full size.
