@@ -1058,37 +1058,39 @@ kernel! {
     /// The five bands of a difference group over one crop row (β = 3.5): `x = |band|·S/Te`
     /// (Te ≡ 1 when `te` is `None`) and `acc −= x^β` band after band per pixel — the sums
     /// of [`diff_row`] one band at a time, in the same order, so the same bits, with one
-    /// pass over the accumulator.
+    /// pass over the accumulator. The f32 part runs first over each band (full-width
+    /// vectors, in place over the CSF rows `sens`), then the f64 accumulation.
     fn group_acc_row(
         bands: [&[f32]; BANDS],
-        sens: &[f32],
+        sens: &mut [f32],
         te: Option<[&[f32]; BANDS]>,
         acc: &mut [f64],
         clamp: f32,
     ) {
         let n = acc.len();
-        let b = bands.map(|b| &b[..n]);
-        let sn: [&[f32]; BANDS] = std::array::from_fn(|k| &sens[k * n..(k + 1) * n]);
-        match te {
-            None => {
-                for j in 0..n {
-                    let mut a = acc[j];
-                    for k in 0..BANDS {
-                        a -= neg_ln_1mp_35(b[k][j].abs() * sn[k][j], clamp) as f64;
+        for (k, xs) in sens[..BANDS * n].chunks_exact_mut(n).enumerate() {
+            let b = &bands[k][..n];
+            match te {
+                None => {
+                    for (x, &v) in xs.iter_mut().zip(b) {
+                        *x = neg_ln_1mp_35(v.abs() * *x, clamp);
                     }
-                    acc[j] = a;
+                }
+                Some(te) => {
+                    let t = &te[k][..n];
+                    for ((x, &v), &t) in xs.iter_mut().zip(b).zip(t) {
+                        *x = neg_ln_1mp_35(v.abs() * *x / t, clamp);
+                    }
                 }
             }
-            Some(te) => {
-                let t = te.map(|t| &t[..n]);
-                for j in 0..n {
-                    let mut a = acc[j];
-                    for k in 0..BANDS {
-                        a -= neg_ln_1mp_35(b[k][j].abs() * sn[k][j] / t[k][j], clamp) as f64;
-                    }
-                    acc[j] = a;
-                }
+        }
+        let t: [&[f32]; BANDS] = std::array::from_fn(|k| &sens[k * n..(k + 1) * n]);
+        for j in 0..n {
+            let mut a = acc[j];
+            for tk in &t {
+                a -= tk[j] as f64;
             }
+            acc[j] = a;
         }
     }
 }
