@@ -958,17 +958,21 @@ kernel! {
 }
 
 kernel! {
-    /// `acc −= x^β` with `x = ratio[j]` (already |ΔCn|/Te).
-    fn acc_ratio_row(ratio: &[f32], acc: &mut [f64], psy: Psy) {
-        let ratio = &ratio[..acc.len()];
+    /// `acc −= x^β` with `x = ratio[j]` (already |ΔCn|/Te); `ratio` is overwritten by
+    /// `x^β` (computed in f32 at full vector width, then summed in f64).
+    fn acc_ratio_row(ratio: &mut [f32], acc: &mut [f64], psy: Psy) {
+        let ratio = &mut ratio[..acc.len()];
         if psy.b35 {
-            for (a, &x) in acc.iter_mut().zip(ratio) {
-                *a -= neg_ln_1mp_35(x, psy.clamp) as f64;
+            for x in ratio.iter_mut() {
+                *x = neg_ln_1mp_35(*x, psy.clamp);
             }
         } else {
-            for (a, &x) in acc.iter_mut().zip(ratio) {
-                *a -= neg_ln_1mp(x, psy.beta, psy.clamp) as f64;
+            for x in ratio.iter_mut() {
+                *x = neg_ln_1mp(*x, psy.beta, psy.clamp);
             }
+        }
+        for (a, &t) in acc.iter_mut().zip(&*ratio) {
+            *a -= t as f64;
         }
     }
 }
