@@ -329,6 +329,41 @@ impl Fft2d {
             });
     }
 
+    /// [`Self::inverse_columns`] of several spectra in one parallel region (one fork/join
+    /// instead of one per spectrum): `fill(i, u0, block)` produces spectrum i's rows,
+    /// `limits[i]` is its support and `tiles[i]` its output. The same per-tile work, so the
+    /// same bits.
+    pub fn inverse_columns_many(
+        &self,
+        fill: impl Fn(usize, usize, &mut [Complex]) + Sync,
+        limits: &[usize],
+        tiles: Vec<&mut [Complex]>,
+    ) {
+        let h = self.height;
+        assert_eq!(limits.len(), tiles.len());
+        let jobs: Vec<(usize, usize, &mut [Complex])> = tiles
+            .into_iter()
+            .zip(limits)
+            .enumerate()
+            .flat_map(|(i, (t, &limit))| {
+                assert_eq!(t.len(), self.spectrum_len());
+                let blocks = limit.min(self.half).div_ceil(BLOCK);
+                t.chunks_mut(h * BLOCK)
+                    .take(blocks)
+                    .enumerate()
+                    .map(move |(b, tile)| (i, b, tile))
+            })
+            .collect();
+        jobs.into_par_iter().for_each(|(i, b, tile)| {
+            with_buf(&BLOCK_BUF, tile.len(), |block| {
+                with_scratch(self.scratch_len, |scratch| {
+                    fill(i, b * BLOCK, block);
+                    self.inverse_scatter(block, tile, scratch);
+                })
+            })
+        });
+    }
+
     /// Inverse transform (unnormalised: h·w times the true inverse) of the spectrum whose
     /// rows `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows). `tmp` is a
     /// spectrum-sized work buffer.

@@ -1401,16 +1401,12 @@ impl<'p> Channels<'p> {
     fn te_maps(&mut self, k: usize, f: Filt<'_>, diff: bool) {
         let (g, plan, params) = (self.g, &*self.plan, self.params);
         let (wp, hp, inv_n) = (g.wp, g.hp, self.inv_n);
-        for (src, tiles) in [
-            (&self.ws.fa, &mut self.ws.tmp),
-            (&self.ws.fb, &mut self.ws.spec),
-        ] {
-            plan.inverse_columns(
-                |u0, blk| fill_block(blk, u0 * hp, src, f, inv_n),
-                f.limit,
-                tiles,
-            );
-        }
+        let srcs = [&self.ws.fa, &self.ws.fb];
+        plan.inverse_columns_many(
+            |i, u0, blk| fill_block(blk, u0 * hp, srcs[i], f, inv_n),
+            &[f.limit; 2],
+            vec![&mut self.ws.tmp[..], &mut self.ws.spec[..]],
+        );
         self.ffts += 2;
 
         let sens = self.cls.sens(k, params);
@@ -1559,15 +1555,13 @@ impl<'p> Channels<'p> {
         }
         sets.extend(self.ws.tiles.drain(..extra));
         let d = &self.ws.fa;
-        for (f, tiles) in filts.iter().zip(sets.iter_mut()) {
-            let f = *f;
-            plan.inverse_columns(
-                |u0, blk| fill_block(blk, u0 * hp, d, f, inv_n),
-                f.limit,
-                tiles,
-            );
-            self.ffts += 1;
-        }
+        let limits: Vec<usize> = filts.iter().map(|f| f.limit).collect();
+        plan.inverse_columns_many(
+            |i, u0, blk| fill_block(blk, u0 * hp, d, filts[i], inv_n),
+            &limits,
+            sets.iter_mut().map(|t| &mut t[..]).collect(),
+        );
+        self.ffts += filts.len();
 
         let params = self.params;
         let cls = &self.cls;
