@@ -28,6 +28,11 @@
 //!   in the same order, as one channel at a time. The five bands' CSF rows come from one
 //!   `exp` per pixel ([`csf::BandPowers`]: the bands' α are 12, 8, 4, 2, 1 × α_4, so the
 //!   other exponentials are squarings and one product; outputs move by ≤ 1e-7 in P).
+//!   With a velocity map and β = 3.5 (the default) a crop row takes two kernels: the class
+//!   maps and the five CSF rows straight from the padded velocity ([`group_sens_rows`]),
+//!   then the five bands' x^β in f32 and one f64 accumulator pass ([`group_acc_row`]). All
+//!   the group's column passes share one parallel region ([`Fft2d::inverse_columns_many`]):
+//!   at 256² a fork/join (10–50 µs on 2 cores) is a sizeable part of a band's cost.
 //! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
 //!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
 //!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
@@ -49,7 +54,9 @@
 //! * The front end fuses per-pixel passes: velocity sanitisation with the eye model, the
 //!   display model with the nonlinearity and the chunk sums of the mean (when no downscale
 //!   sits between them); the exposure's and p95's order statistics come from one histogram
-//!   pass ([`display::OrderStats`]) instead of a sort.
+//!   pass ([`display::OrderStats`]) instead of a sort. Sanitisation of a, b and the velocity
+//!   share one parallel region, the display passes another; the P and JND maps are written
+//!   once in parallel (a zeroed allocation would page-fault serially first).
 //!
 //! Channels run in a fixed order, every per-pixel loop is element-wise and every reduction
 //! is over fixed chunks added in order, so the result is bit-identical for any thread count,
@@ -667,20 +674,23 @@ kernel! {
         hs: &mut [f32],
         vs: &mut [f32],
     ) {
-        let inv_ln10 = std::f32::consts::LOG10_E;
         for (((h, v), &x), &y) in hs.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys) {
             let s = match dir {
                 Some((c, sn)) => (x * c + y * sn).abs(),
                 None => (x * x + y * y).sqrt(),
             };
-            let sp = s.max(vmin);
-            let lv = fastmath::ln(sp);
-            let l10 = (lv + ln_c) * inv_ln10;
-            let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
-            *h = sp * k;
-            *v = sp;
+            (*h, *v) = class_hv(s, vmin, ln_c);
         }
     }
+}
+
+/// A pixel's class maps from its channel speed `s`: `(v·k(v), v)` with v = max(s, vmin).
+#[inline(always)]
+fn class_hv(s: f32, vmin: f32, ln_c: f32) -> (f32, f32) {
+    let sp = s.max(vmin);
+    let l10 = (fastmath::ln(sp) + ln_c) * std::f32::consts::LOG10_E;
+    let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
+    (sp * k, sp)
 }
 
 /// Velocity class: orientation l = 0…5 (projection on θ_l) or 6 (speed, baseband and the
@@ -939,22 +949,31 @@ kernel! {
         let (o1, rest) = rest.split_at_mut(n);
         let (o2, rest) = rest.split_at_mut(n);
         let (o3, o4) = rest.split_at_mut(n);
-        let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
         let s = p.scale.map(|s| s * mult);
         for j in 0..n {
-            let e4 = flush(fastmath::exp(-p.alpha4 * v[j]));
-            let e3 = flush(e4 * e4);
-            let e2 = flush(e3 * e3);
-            let e1 = flush(e2 * e2);
-            let e0 = e1 * e2;
-            let hh = h[j];
-            o0[j] = s[0] * hh * e0;
-            o1[j] = s[1] * hh * e1;
-            o2[j] = s[2] * hh * e2;
-            o3[j] = s[3] * hh * e3;
-            o4[j] = s[4] * hh * e4;
+            let o = band_powers(p.alpha4, s, v[j], h[j]);
+            (o0[j], o1[j], o2[j], o3[j], o4[j]) = (o[0], o[1], o[2], o[3], o[4]);
         }
     }
+}
+
+/// The five radial bands' CSF at one pixel (floored speed `v`, `h = v·k(v)`): `s_k·h·e_k`
+/// with `e_4 = exp(−α_4·v)` and the other `e_k` its squarings and one product.
+#[inline(always)]
+fn band_powers(alpha4: f32, s: [f32; BANDS], v: f32, h: f32) -> [f32; BANDS] {
+    let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
+    let e4 = flush(fastmath::exp(-alpha4 * v));
+    let e3 = flush(e4 * e4);
+    let e2 = flush(e3 * e3);
+    let e1 = flush(e2 * e2);
+    let e0 = e1 * e2;
+    [
+        s[0] * h * e0,
+        s[1] * h * e1,
+        s[2] * h * e2,
+        s[3] * h * e3,
+        s[4] * h * e4,
+    ]
 }
 
 kernel! {
@@ -1037,24 +1056,11 @@ fn group_sens_loop(
     let (o1, rest) = rest.split_at_mut(n);
     let (o2, rest) = rest.split_at_mut(n);
     let (o3, o4) = rest.split_at_mut(n);
-    let inv_ln10 = std::f32::consts::LOG10_E;
-    let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
     let s = g.powers.scale.map(|s| s * g.inv_mu);
-    let alpha4 = g.powers.alpha4;
     for j in 0..n {
-        let sp = speed(xs[j], ys[j]).max(g.vmin);
-        let l10 = (fastmath::ln(sp) + g.ln_c) * inv_ln10;
-        let hh = sp * (6.1 + 7.3 * (l10 * l10 * l10).abs());
-        let e4 = flush(fastmath::exp(-alpha4 * sp));
-        let e3 = flush(e4 * e4);
-        let e2 = flush(e3 * e3);
-        let e1 = flush(e2 * e2);
-        let e0 = e1 * e2;
-        o0[j] = s[0] * hh * e0;
-        o1[j] = s[1] * hh * e1;
-        o2[j] = s[2] * hh * e2;
-        o3[j] = s[3] * hh * e3;
-        o4[j] = s[4] * hh * e4;
+        let (hh, sp) = class_hv(speed(xs[j], ys[j]), g.vmin, g.ln_c);
+        let o = band_powers(g.powers.alpha4, s, sp, hh);
+        (o0[j], o1[j], o2[j], o3[j], o4[j]) = (o[0], o[1], o[2], o[3], o[4]);
     }
 }
 
