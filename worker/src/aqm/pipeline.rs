@@ -28,6 +28,11 @@
 //!   in the same order, as one channel at a time. The five bands' CSF rows come from one
 //!   `exp` per pixel ([`csf::BandPowers`]: the bands' α are 12, 8, 4, 2, 1 × α_4, so the
 //!   other exponentials are squarings and one product; outputs move by ≤ 1e-7 in P).
+//!   With a velocity map and β = 3.5 (the default) a crop row takes two kernels: the class
+//!   maps and the five CSF rows straight from the padded velocity ([`group_sens_rows`]),
+//!   then the five bands' x^β in f32 and one f64 accumulator pass ([`group_acc_row`]). All
+//!   the group's column passes share one parallel region ([`Fft2d::inverse_columns_many`]):
+//!   at 256² a fork/join (10–50 µs on 2 cores) is a sizeable part of a band's cost.
 //! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
 //!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
 //!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
@@ -49,7 +54,9 @@
 //! * The front end fuses per-pixel passes: velocity sanitisation with the eye model, the
 //!   display model with the nonlinearity and the chunk sums of the mean (when no downscale
 //!   sits between them); the exposure's and p95's order statistics come from one histogram
-//!   pass ([`display::OrderStats`]) instead of a sort.
+//!   pass ([`display::OrderStats`]) instead of a sort. Sanitisation of a, b and the velocity
+//!   share one parallel region, the display passes another; the P and JND maps are written
+//!   once in parallel (a zeroed allocation would page-fault serially first).
 //!
 //! Channels run in a fixed order, every per-pixel loop is element-wise and every reduction
 //! is over fixed chunks added in order, so the result is bit-identical for any thread count,
@@ -163,17 +170,16 @@ fn compare_in_pool(
         });
     }
 
-    // §3.2 sanitisation and luminance.
-    let (mut la, bad_a) = display::sanitized_luminance(a.pixels);
-    let (mut lb, bad_b) = display::sanitized_luminance(b.pixels);
     // §3.4 downscale factor (applied below), known now so the per-pixel passes can fuse.
     let downscale = downscale_factor(w, h, params);
     // Velocity: non-finite vectors → 0 (counted), then the eye model; one pass unless the
     // downscale has to average the image velocities first.
-    let mut bad_v = 0;
-    let mut vel: Option<Vec<[f32; 2]>> = velocity.map(|v| {
+    let sanitize_velocity = || -> (Option<Vec<[f32; 2]>>, usize) {
+        let Some(v) = velocity else {
+            return (None, 0);
+        };
         let mut out = vec![[0f32; 2]; v.data.len()];
-        bad_v = out
+        let bad = out
             .par_chunks_mut(CHUNK)
             .zip(v.data.par_chunks(CHUNK))
             .map(|(o, c)| {
@@ -191,8 +197,19 @@ fn compare_in_pool(
                 bad
             })
             .sum();
-        out
-    });
+        (Some(out), bad)
+    };
+    // §3.2 sanitisation and luminance of both images and the velocity, as one parallel
+    // region (fewer fork/join waits at small sizes).
+    let (((mut la, bad_a), (mut lb, bad_b)), (mut vel, bad_v)) = rayon::join(
+        || {
+            rayon::join(
+                || display::sanitized_luminance(a.pixels),
+                || display::sanitized_luminance(b.pixels),
+            )
+        },
+        sanitize_velocity,
+    );
     if params.strict {
         for (what, count) in [("image a", bad_a), ("image b", bad_b), ("velocity", bad_v)] {
             if count > 0 {
@@ -212,23 +229,23 @@ fn compare_in_pool(
     // the chunk sums of R for its mean, in one pass.
     let display_response = |l: &mut [f32], response: bool| -> f64 {
         let parts: Vec<f64> = l
-            .par_chunks_mut(CHUNK)
-            .map(|c| {
+            .par_chunks_mut(SUM_LANES * CHUNK)
+            .flat_map_iter(|c| {
                 display::apply_display_serial(c, e, max_fin, params);
                 if response {
                     response_row(c);
-                    c.iter().map(|&x| x as f64).sum::<f64>()
+                    chunk_sums(c)
                 } else {
-                    0.0
+                    vec![0.0; c.len().div_ceil(CHUNK)]
                 }
             })
             .collect();
         parts.iter().sum::<f64>() / l.len() as f64
     };
     let fused = downscale.is_none();
-    let (mean_a, mean_b) = (
-        display_response(&mut la, fused),
-        display_response(&mut lb, fused),
+    let (mean_a, mean_b) = rayon::join(
+        || display_response(&mut la, fused),
+        || display_response(&mut lb, fused),
     );
 
     // §3.4 optional downscale (area average of L, vectors, majority of the mask).
@@ -301,8 +318,9 @@ fn compare_in_pool(
     let mut report = AqmReport {
         width: w,
         height: h,
-        p_map: vec![0.0; w * h],
-        jnd_map: vec![0.0; w * h],
+        // Filled below (written once, in parallel, rather than zeroed first).
+        p_map: Vec::new(),
+        jnd_map: Vec::new(),
         pct_over_1jnd: 0.0,
         mean_p: 0.0,
         mean_jnd: 0.0,
@@ -321,6 +339,8 @@ fn compare_in_pool(
     };
     if mu.is_nan() || mu < 1e-6 {
         report.black = true;
+        report.p_map = vec![0.0; w * h];
+        report.jnd_map = vec![0.0; w * h];
         return Ok(report);
     }
 
@@ -336,19 +356,22 @@ fn compare_in_pool(
     // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
     // added in chunk order (deterministic for any thread count).
     let valid = mask_owned.as_deref();
+    acc.par_iter()
+        .with_min_len(CHUNK)
+        .map(|&s| {
+            let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
+            let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
+            (p, j)
+        })
+        .unzip_into_vecs(&mut report.p_map, &mut report.jnd_map);
     let parts: Vec<(f64, f64, usize)> = report
         .p_map
-        .par_chunks_mut(CHUNK)
-        .zip(report.jnd_map.par_chunks_mut(CHUNK))
-        .zip(acc.par_chunks(CHUNK))
+        .par_chunks(CHUNK)
+        .zip(report.jnd_map.par_chunks(CHUNK))
         .enumerate()
-        .map(|(ci, ((ps, js), ss))| {
+        .map(|(ci, (ps, js))| {
             let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
-            for (i, ((p_out, j_out), &s)) in ps.iter_mut().zip(js.iter_mut()).zip(ss).enumerate() {
-                let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
-                let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
-                *p_out = p;
-                *j_out = j;
+            for (i, (&p, &j)) in ps.iter().zip(js).enumerate() {
                 if valid.is_none_or(|v| v[ci * CHUNK + i]) {
                     sp += p as f64;
                     sj += j as f64;
@@ -427,6 +450,40 @@ fn retinal_loop(o: &mut [[f32; 2]], c: &[[f32; 2]], speed: impl Fn(f64) -> f64) 
         *o = if valid { v } else { [0.0, 0.0] };
     }
     n
+}
+
+/// Chunks whose sums [`chunk_sums`] adds in lockstep.
+const SUM_LANES: usize = 4;
+
+/// The f64 sum of every `CHUNK` of `x` (the last may be shorter), each added left to right
+/// from the same start as `Iterator::sum`, so the same bits; [`SUM_LANES`] chunks advance in
+/// lockstep, so their adds' latencies overlap instead of forming one chain.
+fn chunk_sums(x: &[f32]) -> Vec<f64> {
+    let zero = std::iter::empty::<f64>().sum::<f64>();
+    let mut out = Vec::with_capacity(x.len().div_ceil(CHUNK));
+    for group in x.chunks(SUM_LANES * CHUNK) {
+        let lanes = group.len().div_ceil(CHUNK);
+        if lanes == SUM_LANES && group.len() == SUM_LANES * CHUNK {
+            let (c0, rest) = group.split_at(CHUNK);
+            let (c1, rest) = rest.split_at(CHUNK);
+            let (c2, c3) = rest.split_at(CHUNK);
+            let mut s = [zero; SUM_LANES];
+            for i in 0..CHUNK {
+                s[0] += c0[i] as f64;
+                s[1] += c1[i] as f64;
+                s[2] += c2[i] as f64;
+                s[3] += c3[i] as f64;
+            }
+            out.extend(s);
+        } else {
+            out.extend(
+                group
+                    .chunks(CHUNK)
+                    .map(|c| c.iter().map(|&v| v as f64).sum::<f64>()),
+            );
+        }
+    }
+    out
 }
 
 /// The §3.4 downscale factor (< 1), or `None` when the image is analysed at full size.
@@ -517,13 +574,23 @@ impl PadGeometry {
         }
     }
 
-    fn pad<T: Copy + Send + Sync>(&self, src: &[T], out: &mut [T]) {
-        out.par_chunks_mut(self.wp)
+    /// Pad both images in one parallel pass: the crop part of every row is a copy, only the
+    /// borders go through the reflection map.
+    fn pad_pair(&self, a: &[f32], b: &[f32], out_a: &mut [f32], out_b: &mut [f32]) {
+        let (w, ox) = (self.w, self.ox);
+        out_a
+            .par_chunks_mut(self.wp)
+            .zip(out_b.par_chunks_mut(self.wp))
             .enumerate()
-            .for_each(|(y, row)| {
-                let sy = self.map_y[y] * self.w;
-                for (x, v) in row.iter_mut().enumerate() {
-                    *v = src[sy + self.map_x[x]];
+            .with_min_len(MIN_ROWS)
+            .for_each(|(y, (ra, rb))| {
+                let sy = self.map_y[y] * w;
+                for (src, row) in [(a, ra), (b, rb)] {
+                    let src = &src[sy..sy + w];
+                    row[ox..ox + w].copy_from_slice(src);
+                    for x in (0..ox).chain(ox + w..row.len()) {
+                        row[x] = src[self.map_x[x]];
+                    }
                 }
             });
     }
@@ -533,12 +600,18 @@ impl PadGeometry {
         xs.par_chunks_mut(self.wp)
             .zip(ys.par_chunks_mut(self.wp))
             .enumerate()
+            .with_min_len(MIN_ROWS)
             .for_each(|(y, (rx, ry))| {
-                let sy = self.map_y[y] * self.w;
-                for ((vx, vy), &mx) in rx.iter_mut().zip(ry.iter_mut()).zip(&self.map_x) {
-                    let v = src[sy + mx];
+                let (w, ox) = (self.w, self.ox);
+                let src = &src[self.map_y[y] * w..][..w];
+                for ((vx, vy), v) in rx[ox..ox + w].iter_mut().zip(&mut ry[ox..ox + w]).zip(src) {
                     *vx = v[0];
                     *vy = v[1];
+                }
+                for x in (0..ox).chain(ox + w..rx.len()) {
+                    let v = src[self.map_x[x]];
+                    rx[x] = v[0];
+                    ry[x] = v[1];
                 }
             });
     }
@@ -601,20 +674,23 @@ kernel! {
         hs: &mut [f32],
         vs: &mut [f32],
     ) {
-        let inv_ln10 = std::f32::consts::LOG10_E;
         for (((h, v), &x), &y) in hs.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys) {
             let s = match dir {
                 Some((c, sn)) => (x * c + y * sn).abs(),
                 None => (x * x + y * y).sqrt(),
             };
-            let sp = s.max(vmin);
-            let lv = fastmath::ln(sp);
-            let l10 = (lv + ln_c) * inv_ln10;
-            let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
-            *h = sp * k;
-            *v = sp;
+            (*h, *v) = class_hv(s, vmin, ln_c);
         }
     }
+}
+
+/// A pixel's class maps from its channel speed `s`: `(v·k(v), v)` with v = max(s, vmin).
+#[inline(always)]
+fn class_hv(s: f32, vmin: f32, ln_c: f32) -> (f32, f32) {
+    let sp = s.max(vmin);
+    let l10 = (fastmath::ln(sp) + ln_c) * std::f32::consts::LOG10_E;
+    let k = 6.1 + 7.3 * (l10 * l10 * l10).abs();
+    (sp * k, sp)
 }
 
 /// Velocity class: orientation l = 0…5 (projection on θ_l) or 6 (speed, baseband and the
@@ -873,36 +949,49 @@ kernel! {
         let (o1, rest) = rest.split_at_mut(n);
         let (o2, rest) = rest.split_at_mut(n);
         let (o3, o4) = rest.split_at_mut(n);
-        let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
         let s = p.scale.map(|s| s * mult);
         for j in 0..n {
-            let e4 = flush(fastmath::exp(-p.alpha4 * v[j]));
-            let e3 = flush(e4 * e4);
-            let e2 = flush(e3 * e3);
-            let e1 = flush(e2 * e2);
-            let e0 = e1 * e2;
-            let hh = h[j];
-            o0[j] = s[0] * hh * e0;
-            o1[j] = s[1] * hh * e1;
-            o2[j] = s[2] * hh * e2;
-            o3[j] = s[3] * hh * e3;
-            o4[j] = s[4] * hh * e4;
+            let o = band_powers(p.alpha4, s, v[j], h[j]);
+            (o0[j], o1[j], o2[j], o3[j], o4[j]) = (o[0], o[1], o[2], o[3], o[4]);
         }
     }
 }
 
+/// The five radial bands' CSF at one pixel (floored speed `v`, `h = v·k(v)`): `s_k·h·e_k`
+/// with `e_4 = exp(−α_4·v)` and the other `e_k` its squarings and one product.
+#[inline(always)]
+fn band_powers(alpha4: f32, s: [f32; BANDS], v: f32, h: f32) -> [f32; BANDS] {
+    let flush = |e: f32| if e < POWER_FLUSH { 0.0 } else { e };
+    let e4 = flush(fastmath::exp(-alpha4 * v));
+    let e3 = flush(e4 * e4);
+    let e2 = flush(e3 * e3);
+    let e1 = flush(e2 * e2);
+    let e0 = e1 * e2;
+    [
+        s[0] * h * e0,
+        s[1] * h * e1,
+        s[2] * h * e2,
+        s[3] * h * e3,
+        s[4] * h * e4,
+    ]
+}
+
 kernel! {
-    /// `acc −= x^β` with `x = ratio[j]` (already |ΔCn|/Te).
-    fn acc_ratio_row(ratio: &[f32], acc: &mut [f64], psy: Psy) {
-        let ratio = &ratio[..acc.len()];
+    /// `acc −= x^β` with `x = ratio[j]` (already |ΔCn|/Te); `ratio` is overwritten by
+    /// `x^β` (computed in f32 at full vector width, then summed in f64).
+    fn acc_ratio_row(ratio: &mut [f32], acc: &mut [f64], psy: Psy) {
+        let ratio = &mut ratio[..acc.len()];
         if psy.b35 {
-            for (a, &x) in acc.iter_mut().zip(ratio) {
-                *a -= neg_ln_1mp_35(x, psy.clamp) as f64;
+            for x in ratio.iter_mut() {
+                *x = neg_ln_1mp_35(*x, psy.clamp);
             }
         } else {
-            for (a, &x) in acc.iter_mut().zip(ratio) {
-                *a -= neg_ln_1mp(x, psy.beta, psy.clamp) as f64;
+            for x in ratio.iter_mut() {
+                *x = neg_ln_1mp(*x, psy.beta, psy.clamp);
             }
+        }
+        for (a, &t) in acc.iter_mut().zip(&*ratio) {
+            *a -= t as f64;
         }
     }
 }
@@ -924,6 +1013,95 @@ kernel! {
             }
         }
         acc_ratio_row(work, acc, psy)
+    }
+}
+
+/// What [`group_row`] needs besides the rows: the class's velocity projection and CSF
+/// constants and the psychometric clamp.
+#[derive(Clone, Copy)]
+struct GroupConsts {
+    powers: Powers,
+    dir: Option<(f32, f32)>,
+    vmin: f32,
+    ln_c: f32,
+    inv_mu: f32,
+    clamp: f32,
+}
+
+kernel! {
+    /// The CSF rows of the five radial bands of a difference group over one crop row straight
+    /// from the padded velocity: [`class_maps`] then [`powers_rows`] per pixel (the same
+    /// operations, so the same bits) without writing the class maps. `out` holds `BANDS`
+    /// rows of `xs.len()`.
+    fn group_sens_rows(g: GroupConsts, xs: &[f32], ys: &[f32], out: &mut [f32]) {
+        match g.dir {
+            Some((c, sn)) => group_sens_loop(g, xs, ys, out, |x, y| (x * c + y * sn).abs()),
+            None => group_sens_loop(g, xs, ys, out, |x, y| (x * x + y * y).sqrt()),
+        }
+    }
+}
+
+/// The loop of [`group_sens_rows`] for one velocity projection `speed`.
+#[inline(always)]
+fn group_sens_loop(
+    g: GroupConsts,
+    xs: &[f32],
+    ys: &[f32],
+    out: &mut [f32],
+    speed: impl Fn(f32, f32) -> f32,
+) {
+    let n = xs.len();
+    let ys = &ys[..n];
+    let (o0, rest) = out[..BANDS * n].split_at_mut(n);
+    let (o1, rest) = rest.split_at_mut(n);
+    let (o2, rest) = rest.split_at_mut(n);
+    let (o3, o4) = rest.split_at_mut(n);
+    let s = g.powers.scale.map(|s| s * g.inv_mu);
+    for j in 0..n {
+        let (hh, sp) = class_hv(speed(xs[j], ys[j]), g.vmin, g.ln_c);
+        let o = band_powers(g.powers.alpha4, s, sp, hh);
+        (o0[j], o1[j], o2[j], o3[j], o4[j]) = (o[0], o[1], o[2], o[3], o[4]);
+    }
+}
+
+kernel! {
+    /// The five bands of a difference group over one crop row (β = 3.5): `x = |band|·S/Te`
+    /// (Te ≡ 1 when `te` is `None`) and `acc −= x^β` band after band per pixel — the sums
+    /// of [`diff_row`] one band at a time, in the same order, so the same bits, with one
+    /// pass over the accumulator. The f32 part runs first over each band (full-width
+    /// vectors, in place over the CSF rows `sens`), then the f64 accumulation.
+    fn group_acc_row(
+        bands: [&[f32]; BANDS],
+        sens: &mut [f32],
+        te: Option<[&[f32]; BANDS]>,
+        acc: &mut [f64],
+        clamp: f32,
+    ) {
+        let n = acc.len();
+        for (k, xs) in sens[..BANDS * n].chunks_exact_mut(n).enumerate() {
+            let b = &bands[k][..n];
+            match te {
+                None => {
+                    for (x, &v) in xs.iter_mut().zip(b) {
+                        *x = neg_ln_1mp_35(v.abs() * *x, clamp);
+                    }
+                }
+                Some(te) => {
+                    let t = &te[k][..n];
+                    for ((x, &v), &t) in xs.iter_mut().zip(b).zip(t) {
+                        *x = neg_ln_1mp_35(v.abs() * *x / t, clamp);
+                    }
+                }
+            }
+        }
+        let t: [&[f32]; BANDS] = std::array::from_fn(|k| &sens[k * n..(k + 1) * n]);
+        for j in 0..n {
+            let mut a = acc[j];
+            for tk in &t {
+                a -= tk[j] as f64;
+            }
+            acc[j] = a;
+        }
     }
 }
 
@@ -1014,6 +1192,23 @@ fn with_class_rows<R>(len: usize, f: impl FnOnce(&mut [f32], &mut [f32], &mut [f
         let (r0, rest) = b.split_at_mut(len);
         let (r1, r2) = rest.split_at_mut(len);
         f(r0, r1, &mut r2[..BANDS * len])
+    })
+}
+
+thread_local! {
+    /// Per-thread padded rows of the five bands of a difference group.
+    static BAND_ROWS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `BANDS` rows of `len` (one slice) from this thread's band-row buffer (same rule as
+/// [`with_rows`]).
+fn with_band_rows<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    BAND_ROWS.with(|b| {
+        let mut b = b.borrow_mut();
+        if b.len() < BANDS * len {
+            b.resize(BANDS * len, 0.0);
+        }
+        f(&mut b[..BANDS * len])
     })
 }
 
@@ -1135,8 +1330,7 @@ impl<'p> Channels<'p> {
         let bank = FilterBank::get(g.hp, g.wp);
         let n = g.hp * g.wp;
         let mut ws = Workspace::take(g, plan.spectrum_len());
-        g.pad(ra, &mut ws.buf_a);
-        g.pad(rb, &mut ws.buf_b);
+        g.pad_pair(ra, rb, &mut ws.buf_a, &mut ws.buf_b);
         plan.forward(&mut ws.buf_a, &mut ws.fa, &mut ws.tmp);
         plan.forward(&mut ws.buf_b, &mut ws.fb, &mut ws.tmp);
 
@@ -1213,16 +1407,12 @@ impl<'p> Channels<'p> {
     fn te_maps(&mut self, k: usize, f: Filt<'_>, diff: bool) {
         let (g, plan, params) = (self.g, &*self.plan, self.params);
         let (wp, hp, inv_n) = (g.wp, g.hp, self.inv_n);
-        for (src, tiles) in [
-            (&self.ws.fa, &mut self.ws.tmp),
-            (&self.ws.fb, &mut self.ws.spec),
-        ] {
-            plan.inverse_columns(
-                |u0, blk| fill_block(blk, u0 * hp, src, f, inv_n),
-                f.limit,
-                tiles,
-            );
-        }
+        let srcs = [&self.ws.fa, &self.ws.fb];
+        plan.inverse_columns_many(
+            |i, u0, blk| fill_block(blk, u0 * hp, srcs[i], f, inv_n),
+            &[f.limit; 2],
+            vec![&mut self.ws.tmp[..], &mut self.ws.spec[..]],
+        );
         self.ffts += 2;
 
         let sens = self.cls.sens(k, params);
@@ -1371,15 +1561,13 @@ impl<'p> Channels<'p> {
         }
         sets.extend(self.ws.tiles.drain(..extra));
         let d = &self.ws.fa;
-        for (f, tiles) in filts.iter().zip(sets.iter_mut()) {
-            let f = *f;
-            plan.inverse_columns(
-                |u0, blk| fill_block(blk, u0 * hp, d, f, inv_n),
-                f.limit,
-                tiles,
-            );
-            self.ffts += 1;
-        }
+        let limits: Vec<usize> = filts.iter().map(|f| f.limit).collect();
+        plan.inverse_columns_many(
+            |i, u0, blk| fill_block(blk, u0 * hp, d, filts[i], inv_n),
+            &limits,
+            sets.iter_mut().map(|t| &mut t[..]).collect(),
+        );
+        self.ffts += filts.len();
 
         let params = self.params;
         let cls = &self.cls;
@@ -1393,12 +1581,47 @@ impl<'p> Channels<'p> {
         } else {
             None
         };
+        // The common case, all in one kernel per row: velocity-dependent CSF, β = 3.5.
+        let fused = match (powers, &cls.vel) {
+            (Some(p), Some(vel)) if psy.b35 => Some((
+                GroupConsts {
+                    powers: p,
+                    dir: ClassState::direction(class),
+                    vmin: params.drift_velocity as f32,
+                    ln_c: (params.csf_c[2] / 3.0).ln() as f32,
+                    inv_mu,
+                    clamp: psy.clamp,
+                },
+                vel,
+            )),
+            _ => None,
+        };
         self.acc
             .par_chunks_mut(w)
             .enumerate()
             .with_min_len(MIN_ROWS)
             .for_each(|(y, acc_row)| {
                 let r = oy + y;
+                if let Some((gc, (vx, vy))) = fused {
+                    with_band_rows(wp, |rows| {
+                        for ((f, tiles), row) in
+                            filts_ref.iter().zip(sets_ref).zip(rows.chunks_mut(wp))
+                        {
+                            plan.inverse_row(tiles, f.limit, r, row);
+                        }
+                        let rows = &*rows;
+                        let b: [&[f32]; BANDS] =
+                            std::array::from_fn(|k| &rows[k * wp + ox..k * wp + ox + w]);
+                        let t = (!te.is_empty())
+                            .then(|| std::array::from_fn(|k| &te[k][y * w..(y + 1) * w]));
+                        let start = r * wp + ox;
+                        with_class_rows(w, |_, _, sens| {
+                            group_sens_rows(gc, &vx[start..start + w], &vy[start..start + w], sens);
+                            group_acc_row(b, sens, t, acc_row, gc.clamp);
+                        })
+                    });
+                    return;
+                }
                 with_rows(wp, |row, sc, work| {
                     with_class_rows(w, |hs, vs, rows| {
                         cls.class_row(class, params, r * wp + ox, hs, vs);
