@@ -51,7 +51,10 @@ pub struct MaskParams {
     pub specular_pixel_contrast: f64,
     /// Radius of the window the per-pixel test averages the difference over, pixels.
     pub specular_pixel_window_px: u32,
-    /// Radius the per-pixel test's disagreeing pixels are dilated by, pixels.
+    /// Radius the per-pixel test's disagreeing pixels are dilated by, pixels. 0 by default:
+    /// the test's window already reaches 2 px around a disagreement, and on the atrium
+    /// (640×360, 101 frames, balanced) a 1-px ring cost 53 CPU s (2.89× → 3.17× less than
+    /// `full` without it) for 0.3 points of mean d_AQM (2.68 → 2.99 %).
     pub specular_pixel_dilate_px: u32,
     /// A pixel of a selected object that only one warp covers is kept warped when the surface
     /// point is seen from that warp's keyframe under at most this angle to the frame's view
@@ -72,7 +75,7 @@ impl Default for MaskParams {
             specular_min_group_px: 1,
             specular_pixel_contrast: 0.0,
             specular_pixel_window_px: 2,
-            specular_pixel_dilate_px: 1,
+            specular_pixel_dilate_px: 0,
             specular_one_sided_max_deg: 2.0,
             split_threshold_pct: 10.0,
             split_denominator: SplitDenominator::AllPixels,
