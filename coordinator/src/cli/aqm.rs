@@ -213,9 +213,15 @@ fn write_map(path: &Path, r: &AqmReport) -> anyhow::Result<()> {
         Encoding::FAST_LOSSLESS,
         channels,
     );
+    // Encoded in memory with one thread (the same bytes every run), then written atomically
+    // like every frame: never a half-written map, nothing left of an earlier file.
+    let mut bytes = Vec::new();
     Image::from_layer(layer)
         .write()
-        .to_file(path)
+        .non_parallel()
+        .to_buffered(std::io::Cursor::new(&mut bytes))
+        .with_context(|| format!("{}: cannot encode the EXR map", path.display()))?;
+    glimpse_common::frame_io::write_file_atomic(path, &bytes)
         .with_context(|| format!("{}: cannot write the EXR map", path.display()))
 }
 
@@ -513,6 +519,13 @@ mod tests {
         // Differences are painted (red/yellow dominate green-less grey on the right).
         let px = png.get_pixel((w - 10) as u32, (h / 2) as u32).0;
         assert!(px[0] > px[2], "{px:?}");
+        // Written again over a larger file: the same bytes as the first time, nothing left over.
+        let first = std::fs::read(dir.path().join("map.exr")).unwrap();
+        std::fs::write(dir.path().join("map.exr"), vec![7u8; first.len() * 3]).unwrap();
+        let mut again = args(&pa, &pb);
+        again.map = Some(dir.path().join("map.exr"));
+        run(again).unwrap();
+        assert!(std::fs::read(dir.path().join("map.exr")).unwrap() == first);
 
         // PNG inputs (sRGB) and a velocity map.
         let qa = dir.path().join("a.png");

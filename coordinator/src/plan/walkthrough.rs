@@ -579,8 +579,8 @@ impl WalkState {
                 continue;
             }
             let output_key = derive_key(
-                // v2: kept specular pixels from the warped reflection layers.
-                "walk-inbetween/v2",
+                // v3: kept specular pixels from the warped reflection layers, no dilation of mask (b).
+                "walk-inbetween/v3",
                 &[
                     slot.full_key.as_bytes(),
                     a.as_bytes(),
