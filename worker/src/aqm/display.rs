@@ -92,12 +92,14 @@ pub fn percentile(v: &mut [f32], q: f64) -> f64 {
     a as f64 + frac * (b as f64 - a as f64)
 }
 
-/// Histogram of the finite non-negative values of `a` ∪ `b` by the top 16 bits of their f32
+/// Histogram of the finite non-negative values of `a` ∪ `b` by the top 12 bits of their f32
 /// bit patterns (monotone for x ≥ 0; −0 counts as 0), for exact order statistics: one
 /// parallel pass here, then [`Self::kth_pair`] gathers and selects within only the one or two
 /// buckets it needs. Counts are integers, so the histogram does not depend on how the values
 /// were split between threads; the selection is exact, so neither do the results. The
-/// counters (128 KB per thread) are pooled: fresh ones would page-fault on every call.
+/// counters (8 KB per thread: they stay in L1 while counting, and clearing, merging and
+/// scanning them costs next to nothing; a bucket spans 1/8 octave, so the gather finds a few
+/// percent of the values at most for natural images) are pooled.
 pub struct OrderStats<'a> {
     a: &'a [f32],
     b: &'a [f32],
@@ -108,9 +110,9 @@ pub struct OrderStats<'a> {
     pub count: usize,
 }
 
-/// Keys of finite non-negative f32 values are below 0x7F80 (0x7F80 is +∞); one more bucket
+/// Keys of finite non-negative f32 values are below 0x7F8 (0x7F8 is +∞); one more bucket
 /// collects everything else (negative, ∞, NaN) so the counting loop needs no branch.
-const BUCKETS: usize = 0x7F80;
+const BUCKETS: usize = 0x7F8;
 type Hist = [u32; BUCKETS + 1];
 /// Fewest values per parallel part of the histogram and gather passes.
 const ORDER_CHUNK: usize = 1 << 14;
@@ -120,7 +122,7 @@ const ORDER_CHUNK: usize = 1 << 14;
 /// of those land on keys ≥ `BUCKETS`.
 #[inline(always)]
 fn bucket(v: f32) -> usize {
-    (((v + 0.0).to_bits() >> 16) as usize).min(BUCKETS)
+    (((v + 0.0).to_bits() >> 20) as usize).min(BUCKETS)
 }
 
 kernel! {

@@ -58,6 +58,40 @@ pub fn ln(x: f32) -> f32 {
     2.0 * t * p + e as f32 * std::f32::consts::LN_2
 }
 
+/// e^x in f64 for x ≤ 0, relative error < 4e-16, branch-free (vectorises); 0 below −700
+/// (callers need e^x only against 1).
+#[inline(always)]
+pub fn exp_f64(x: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5·2^52
+    const LN2_HI: f64 = 0.693_147_180_369_123_8;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    let x = x.clamp(-700.0, 0.0);
+    let t = x * std::f64::consts::LOG2_E + MAGIC;
+    let k = t - MAGIC; // round to nearest
+    let i = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i64;
+    let r = (x - k * LN2_HI) - k * LN2_LO; // |r| ≤ ln2/2
+    // Taylor series of e^r to degree 12: truncation < 2e-17 on |r| ≤ 0.347.
+    let mut p = 1.0 / 479_001_600.0;
+    for c in [
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + c;
+    }
+    let bits = ((i + 1023) as u64) << 52;
+    p * f64::from_bits(bits)
+}
+
 /// x^y for x ≥ 0 (0^y = 0 for y > 0).
 #[inline(always)]
 pub fn powf(x: f32, y: f32) -> f32 {
@@ -94,6 +128,18 @@ mod tests {
         assert_eq!(powf(0.0, 3.5), 0.0);
         assert!((powf(2.0, 0.7) as f64 / 2f64.powf(0.7) - 1.0).abs() < 1e-6);
         assert!(exp(-200.0) < 1e-37);
+        let mut worst = 0.0f64;
+        let mut x = -745.0f64;
+        while x <= 0.0 {
+            let rel = (exp_f64(x) / x.exp() - 1.0).abs();
+            if x >= -700.0 {
+                worst = worst.max(rel);
+            }
+            x += 0.00731;
+        }
+        assert!(worst < 4e-16, "exp_f64 rel error {worst}");
+        assert_eq!(exp_f64(0.0), 1.0);
+        assert!(exp_f64(-745.0) < 1e-300);
         assert!(exp(200.0).is_finite());
     }
 }

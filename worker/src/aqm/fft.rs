@@ -341,19 +341,29 @@ impl Fft2d {
     ) {
         let h = self.height;
         assert_eq!(limits.len(), tiles.len());
-        let jobs: Vec<(usize, usize, &mut [Complex])> = tiles
+        // Block-major: the spectra's tiles of one block run back to back, so a source block
+        // that several spectra filter (a difference group's bands) is read from cache.
+        let mut per_spectrum: Vec<_> = tiles
             .into_iter()
             .zip(limits)
-            .enumerate()
-            .flat_map(|(i, (t, &limit))| {
+            .map(|(t, &limit)| {
                 assert_eq!(t.len(), self.spectrum_len());
                 let blocks = limit.min(self.half).div_ceil(BLOCK);
-                t.chunks_mut(h * BLOCK)
-                    .take(blocks)
-                    .enumerate()
-                    .map(move |(b, tile)| (i, b, tile))
+                t.chunks_mut(h * BLOCK).take(blocks)
             })
             .collect();
+        let most = limits
+            .iter()
+            .map(|&l| l.min(self.half).div_ceil(BLOCK))
+            .max();
+        let mut jobs: Vec<(usize, usize, &mut [Complex])> = Vec::new();
+        for b in 0..most.unwrap_or(0) {
+            for (i, it) in per_spectrum.iter_mut().enumerate() {
+                if let Some(tile) = it.next() {
+                    jobs.push((i, b, tile));
+                }
+            }
+        }
         jobs.into_par_iter().for_each(|(i, b, tile)| {
             with_buf(&BLOCK_BUF, tile.len(), |block| {
                 with_scratch(self.scratch_len, |scratch| {

@@ -210,6 +210,7 @@ fn compare_in_pool(
         },
         sanitize_velocity,
     );
+
     if params.strict {
         for (what, count) in [("image a", bad_a), ("image b", bad_b), ("velocity", bad_v)] {
             if count > 0 {
@@ -220,6 +221,7 @@ fn compare_in_pool(
 
     // §3.3 display model with one exposure for both images.
     let e = display::exposure(&la, &lb, params);
+
     let max_fin = if params.display == DisplayModel::Absolute {
         display::max_finite(&la, &lb)
     } else {
@@ -347,38 +349,55 @@ fn compare_in_pool(
     let geometry = PadGeometry::new(h, w, params);
     report.padded = (geometry.hp, geometry.wp);
     let mut run = Channels::new(&geometry, &ra, &rb, retinal.as_deref(), mu, ppd, params);
+
     // Padded copies live in the workspace now; free the originals before the channel loop.
     drop((ra, rb, retinal));
     let acc = run.run();
+
     report.ffts = run.ffts;
     report.ffts_forward = run.ffts_forward;
 
     // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
     // added in chunk order (deterministic for any thread count).
     let valid = mask_owned.as_deref();
-    acc.par_iter()
-        .with_min_len(CHUNK)
-        .map(|&s| {
-            let p = ((-s.exp_m1()).clamp(0.0, 1.0) + 0.0) as f32;
-            let j = ((-s).min(-(1e-12f64).ln()) / 4f64.ln() + 0.0) as f32;
-            (p, j)
-        })
-        .unzip_into_vecs(&mut report.p_map, &mut report.jnd_map);
+    let n = acc.len();
+    report.p_map = vec![0.0; n];
+    report.jnd_map = vec![0.0; n];
     let parts: Vec<(f64, f64, usize)> = report
         .p_map
-        .par_chunks(CHUNK)
-        .zip(report.jnd_map.par_chunks(CHUNK))
+        .par_chunks_mut(SUM_LANES * CHUNK)
+        .zip(report.jnd_map.par_chunks_mut(SUM_LANES * CHUNK))
+        .zip(acc.par_chunks(SUM_LANES * CHUNK))
         .enumerate()
-        .map(|(ci, (ps, js))| {
-            let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
-            for (i, (&p, &j)) in ps.iter().zip(js).enumerate() {
-                if valid.is_none_or(|v| v[ci * CHUNK + i]) {
-                    sp += p as f64;
-                    sj += j as f64;
-                    over += (p > 0.75) as usize;
-                }
-            }
-            (sp, sj, over)
+        .flat_map_iter(|(gi, ((ps, js), s))| {
+            probability_run(s, ps, js);
+            let base = gi * SUM_LANES * CHUNK;
+            let sums: Vec<(f64, f64, usize)> = match valid {
+                None => chunk_sums(ps)
+                    .into_iter()
+                    .zip(chunk_sums(js))
+                    .zip(ps.chunks(CHUNK))
+                    .map(|((sp, sj), c)| (sp, sj, over_count(c)))
+                    .collect(),
+                Some(v) => ps
+                    .chunks(CHUNK)
+                    .zip(js.chunks(CHUNK))
+                    .enumerate()
+                    .map(|(ci, (ps, js))| {
+                        let (mut sp, mut sj, mut over) = (0f64, 0f64, 0usize);
+                        let v = &v[base + ci * CHUNK..];
+                        for ((&p, &j), &ok) in ps.iter().zip(js).zip(v) {
+                            if ok {
+                                sp += p as f64;
+                                sj += j as f64;
+                                over += (p > 0.75) as usize;
+                            }
+                        }
+                        (sp, sj, over)
+                    })
+                    .collect(),
+            };
+            sums
         })
         .collect();
     let (sum_p, sum_j, over) = parts.iter().fold((0f64, 0f64, 0usize), |t, p| {
@@ -404,6 +423,7 @@ fn compare_in_pool(
         };
     }
     run.finish(acc);
+
     Ok(report)
 }
 
@@ -449,6 +469,38 @@ fn retinal_loop(o: &mut [[f32; 2]], c: &[[f32; 2]], speed: impl Fn(f64) -> f64) 
         let v = [(vx / s * r) as f32, (vy / s * r) as f32];
         *o = if valid { v } else { [0.0, 0.0] };
     }
+    n
+}
+
+kernel! {
+    /// §3.13–3.14 per pixel from `s` = Σ ln(1 − P_kl) ≤ 0: P = 1 − e^s (f64, written
+    /// branch-free so it vectorises; −s·(1 + s/2 + s²/6) near 0, where 1 − e^s cancels) and
+    /// JND = −s / ln 4 (capped at P = 1 − 1e−12), both rounded to f32.
+    fn probability_run(s: &[f64], p: &mut [f32], jnd: &mut [f32]) {
+        let n = s.len();
+        let (p, jnd) = (&mut p[..n], &mut jnd[..n]);
+        let cap = -(1e-12f64).ln();
+        let inv_ln4 = 1.0 / 4f64.ln();
+        for ((p, j), &s) in p.iter_mut().zip(jnd.iter_mut()).zip(s) {
+            let near = -s * (1.0 + s * (0.5 + s * (1.0 / 6.0)));
+            let far = 1.0 - fastmath::exp_f64(s);
+            let q = if s > -1e-5 { near } else { far };
+            *p = (q.clamp(0.0, 1.0) + 0.0) as f32;
+            *j = ((-s).min(cap) * inv_ln4 + 0.0) as f32;
+        }
+    }
+}
+
+kernel! {
+    /// Pixels of `p` above 0.75 (over 1 JND).
+    fn over_count_run(p: &[f32], out: &mut usize) {
+        *out = p.iter().map(|&p| (p > 0.75) as usize).sum();
+    }
+}
+
+fn over_count(p: &[f32]) -> usize {
+    let mut n = 0;
+    over_count_run(p, &mut n);
     n
 }
 
@@ -1212,6 +1264,11 @@ fn with_band_rows<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     })
 }
 
+/// Column-pass tile sets of one batch of difference groups stay within this (full-size
+/// sets; only each band's support becomes resident): 256² frames run all 31 difference
+/// channels as one batch, 1080p one velocity class at a time.
+const TILE_BUDGET_BYTES: usize = 48 << 20;
+
 /// Rows per rayon task in the fused row loops.
 const MIN_ROWS: usize = 4;
 
@@ -1530,130 +1587,175 @@ impl<'p> Channels<'p> {
         self.ws.te = te;
     }
 
-    /// The difference channels `IFFT((F_a − F_b)·H_kl)` of `bands` (radial bands, 5 = the
-    /// baseband) of one velocity class: all column passes first (a tile set per band), then
-    /// one pass over the crop rows that computes the class's CSF inputs once per row and runs
-    /// each band's inverse row, |ΔCn|·S/Te and the accumulation in band order (the same
-    /// per-pixel sums as one channel at a time, read from the same maps). Needs
-    /// [`Self::use_difference_spectrum`] first; Te from `te[k]` when `masked`.
-    fn difference_group(&mut self, class: usize, bands: std::ops::Range<usize>, masked: bool) {
+    /// The difference channels `IFFT((F_a − F_b)·H_kl)` of a batch of velocity classes, each
+    /// `(class, bands)` (radial bands, 5 = the baseband): all the batch's column passes in
+    /// one parallel region (a tile set per band), then one pass over the crop rows that, per
+    /// row and class in order, computes the class's CSF inputs once, runs each band's inverse
+    /// row, |ΔCn|·S/Te and the accumulation in band order — the same per-pixel sums as one
+    /// channel at a time, in the same order, read from the same maps, so the batch size does
+    /// not change a bit. Needs [`Self::use_difference_spectrum`] first; Te from `te[k]` when
+    /// `masked`.
+    fn difference_groups(&mut self, groups: &[(usize, std::ops::Range<usize>)], masked: bool) {
         let (g, plan) = (self.g, &*self.plan);
         let (inv_n, hp, wp) = (self.inv_n, g.hp, g.wp);
         let bank = self.bank.clone();
-        let orient = if class == NORM_CLASS { 0 } else { class };
-        let filts: Vec<Filt<'_>> = bands
-            .clone()
-            .map(|k| Filt::channel(&bank, k, orient))
+        let filts: Vec<Vec<Filt<'_>>> = groups
+            .iter()
+            .map(|(class, bands)| {
+                let orient = if *class == NORM_CLASS { 0 } else { *class };
+                bands
+                    .clone()
+                    .map(|k| Filt::channel(&bank, k, orient))
+                    .collect()
+            })
             .collect();
+        let n_bands: usize = filts.iter().map(Vec::len).sum();
         // Tile sets: tmp, spec, then pooled extras (zeroed pages stay unresident beyond each
         // band's support).
         let spectrum_len = self.ws.tmp.len();
-        let extra = filts.len().saturating_sub(2);
+        let extra = n_bands.saturating_sub(2);
         while self.ws.tiles.len() < extra {
             self.ws
                 .tiles
                 .push(vec![Complex::new(0.0, 0.0); spectrum_len]);
         }
-        let mut sets: Vec<Vec<Complex>> = Vec::with_capacity(filts.len());
+        let mut sets: Vec<Vec<Complex>> = Vec::with_capacity(n_bands);
         sets.push(std::mem::take(&mut self.ws.tmp));
-        if filts.len() > 1 {
+        if n_bands > 1 {
             sets.push(std::mem::take(&mut self.ws.spec));
         }
         sets.extend(self.ws.tiles.drain(..extra));
         let d = &self.ws.fa;
-        let limits: Vec<usize> = filts.iter().map(|f| f.limit).collect();
+        let flat: Vec<Filt<'_>> = filts.iter().flatten().copied().collect();
+        let limits: Vec<usize> = flat.iter().map(|f| f.limit).collect();
         plan.inverse_columns_many(
-            |i, u0, blk| fill_block(blk, u0 * hp, d, filts[i], inv_n),
+            |i, u0, blk| fill_block(blk, u0 * hp, d, flat[i], inv_n),
             &limits,
             sets.iter_mut().map(|t| &mut t[..]).collect(),
         );
-        self.ffts += filts.len();
+        self.ffts += n_bands;
 
         let params = self.params;
         let cls = &self.cls;
         let inv_mu = (1.0 / self.mu) as f32;
         let (w, ox, oy, psy) = (g.w, g.ox, g.oy, self.psy);
         let te: &[Vec<f32>] = if masked { &self.ws.te } else { &[] };
-        let (sets_ref, filts_ref) = (&sets, &filts);
-        // All five radial bands of a class: their CSF rows from one exp per pixel.
-        let powers = if bands == (0..BANDS) {
-            cls.powers()
-        } else {
-            None
-        };
-        // The common case, all in one kernel per row: velocity-dependent CSF, β = 3.5.
-        let fused = match (powers, &cls.vel) {
-            (Some(p), Some(vel)) if psy.b35 => Some((
-                GroupConsts {
-                    powers: p,
-                    dir: ClassState::direction(class),
-                    vmin: params.drift_velocity as f32,
-                    ln_c: (params.csf_c[2] / 3.0).ln() as f32,
-                    inv_mu,
-                    clamp: psy.clamp,
-                },
-                vel,
-            )),
-            _ => None,
-        };
+        // Each class's filters and tile sets, and its fused-kernel constants: all five radial
+        // bands of a class take their CSF rows from one exp per pixel and, with a
+        // velocity-dependent CSF and β = 3.5, run in one kernel per row.
+        let mut first = 0;
+        let per_class: Vec<_> = groups
+            .iter()
+            .zip(&filts)
+            .map(|((class, bands), f)| {
+                let tiles = &sets[first..first + f.len()];
+                first += f.len();
+                let powers = if *bands == (0..BANDS) {
+                    cls.powers()
+                } else {
+                    None
+                };
+                let fused = match (powers, &cls.vel) {
+                    (Some(p), Some(vel)) if psy.b35 => Some((
+                        GroupConsts {
+                            powers: p,
+                            dir: ClassState::direction(*class),
+                            vmin: params.drift_velocity as f32,
+                            ln_c: (params.csf_c[2] / 3.0).ln() as f32,
+                            inv_mu,
+                            clamp: psy.clamp,
+                        },
+                        vel,
+                    )),
+                    _ => None,
+                };
+                (*class, bands.clone(), &f[..], tiles, powers, fused)
+            })
+            .collect();
         self.acc
             .par_chunks_mut(w)
             .enumerate()
             .with_min_len(MIN_ROWS)
             .for_each(|(y, acc_row)| {
                 let r = oy + y;
-                if let Some((gc, (vx, vy))) = fused {
-                    with_band_rows(wp, |rows| {
-                        for ((f, tiles), row) in
-                            filts_ref.iter().zip(sets_ref).zip(rows.chunks_mut(wp))
-                        {
-                            plan.inverse_row(tiles, f.limit, r, row);
-                        }
-                        let rows = &*rows;
-                        let b: [&[f32]; BANDS] =
-                            std::array::from_fn(|k| &rows[k * wp + ox..k * wp + ox + w]);
-                        let t = (!te.is_empty())
-                            .then(|| std::array::from_fn(|k| &te[k][y * w..(y + 1) * w]));
-                        let start = r * wp + ox;
-                        with_class_rows(w, |_, _, sens| {
-                            group_sens_rows(gc, &vx[start..start + w], &vy[start..start + w], sens);
-                            group_acc_row(b, sens, t, acc_row, gc.clamp);
+                for (class, bands, filts, tiles, powers, fused) in &per_class {
+                    if let Some((gc, (vx, vy))) = fused {
+                        with_band_rows(wp, |rows| {
+                            for ((f, tiles), row) in
+                                filts.iter().zip(*tiles).zip(rows.chunks_mut(wp))
+                            {
+                                plan.inverse_row(tiles, f.limit, r, row);
+                            }
+                            let rows = &*rows;
+                            let b: [&[f32]; BANDS] =
+                                std::array::from_fn(|k| &rows[k * wp + ox..k * wp + ox + w]);
+                            let t = (!te.is_empty())
+                                .then(|| std::array::from_fn(|k| &te[k][y * w..(y + 1) * w]));
+                            let start = r * wp + ox;
+                            with_class_rows(w, |_, _, sens| {
+                                group_sens_rows(
+                                    *gc,
+                                    &vx[start..start + w],
+                                    &vy[start..start + w],
+                                    sens,
+                                );
+                                group_acc_row(b, sens, t, acc_row, gc.clamp);
+                            })
+                        });
+                        continue;
+                    }
+                    with_rows(wp, |row, sc, work| {
+                        with_class_rows(w, |hs, vs, rows| {
+                            cls.class_row(*class, params, r * wp + ox, hs, vs);
+                            if let Some(p) = powers {
+                                powers_rows(*p, hs, vs, inv_mu, rows);
+                            }
+                            for ((k, f), tiles) in bands.clone().zip(*filts).zip(*tiles) {
+                                plan.inverse_row(tiles, f.limit, r, row);
+                                let sc: &[f32] = if powers.is_some() {
+                                    &rows[k * w..(k + 1) * w]
+                                } else {
+                                    let sens = cls.sens_over(*class, k, params, hs, vs);
+                                    sens_row(sens, 0, &mut sc[..w], inv_mu);
+                                    &sc[..w]
+                                };
+                                let te_row: &[f32] = if te.is_empty() {
+                                    &[]
+                                } else {
+                                    &te[k][y * w..(y + 1) * w]
+                                };
+                                diff_row(&row[ox..ox + w], sc, te_row, work, acc_row, psy);
+                            }
                         })
-                    });
-                    return;
-                }
-                with_rows(wp, |row, sc, work| {
-                    with_class_rows(w, |hs, vs, rows| {
-                        cls.class_row(class, params, r * wp + ox, hs, vs);
-                        if let Some(p) = powers {
-                            powers_rows(p, hs, vs, inv_mu, rows);
-                        }
-                        for ((k, f), tiles) in bands.clone().zip(filts_ref).zip(sets_ref) {
-                            plan.inverse_row(tiles, f.limit, r, row);
-                            let sc: &[f32] = if powers.is_some() {
-                                &rows[k * w..(k + 1) * w]
-                            } else {
-                                let sens = cls.sens_over(class, k, params, hs, vs);
-                                sens_row(sens, 0, &mut sc[..w], inv_mu);
-                                &sc[..w]
-                            };
-                            let te_row: &[f32] = if te.is_empty() {
-                                &[]
-                            } else {
-                                &te[k][y * w..(y + 1) * w]
-                            };
-                            diff_row(&row[ox..ox + w], sc, te_row, work, acc_row, psy);
-                        }
                     })
-                })
+                }
             });
+        drop(per_class);
 
         let mut sets = sets.into_iter();
         self.ws.tmp = sets.next().unwrap_or_default();
-        if filts.len() > 1 {
+        if n_bands > 1 {
             self.ws.spec = sets.next().unwrap_or_default();
         }
         self.ws.tiles.extend(sets);
+    }
+
+    /// Run the difference channels of `groups` in batches whose tile sets fit
+    /// [`TILE_BUDGET_BYTES`] (at least one class per batch): small frames take every class in
+    /// one column region and one row region, large ones stream one class at a time.
+    fn difference_batches(&mut self, groups: &[(usize, std::ops::Range<usize>)], masked: bool) {
+        let set_bytes = self.ws.tmp.len() * std::mem::size_of::<Complex>();
+        let mut batch_start = 0;
+        let mut bands = 0;
+        for (i, (_, b)) in groups.iter().enumerate() {
+            if i > batch_start && (bands + b.len()) * set_bytes > TILE_BUDGET_BYTES {
+                self.difference_groups(&groups[batch_start..i], masked);
+                batch_start = i;
+                bands = 0;
+            }
+            bands += b.len();
+        }
+        self.difference_groups(&groups[batch_start..], masked);
     }
 
     /// Replace F_a by F_a − F_b: the difference channels are linear in it.
@@ -1685,16 +1787,14 @@ impl<'p> Channels<'p> {
                 }
                 self.masked_channel(BANDS, 0);
                 self.use_difference_spectrum();
-                for l in 0..ORIENTATIONS {
-                    self.difference_group(l, 0..BANDS, true);
-                }
+                let groups: Vec<_> = (0..ORIENTATIONS).map(|l| (l, 0..BANDS)).collect();
+                self.difference_batches(&groups, true);
             }
             Masking::None => {
                 self.use_difference_spectrum();
-                for l in 0..ORIENTATIONS {
-                    self.difference_group(l, 0..BANDS, false);
-                }
-                self.difference_group(NORM_CLASS, BANDS..BANDS + 1, false);
+                let mut groups: Vec<_> = (0..ORIENTATIONS).map(|l| (l, 0..BANDS)).collect();
+                groups.push((NORM_CLASS, BANDS..BANDS + 1));
+                self.difference_batches(&groups, false);
             }
         }
 
