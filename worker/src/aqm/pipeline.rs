@@ -909,31 +909,35 @@ impl<'a> Filt<'a> {
     }
 }
 
-/// `block = src · filter / n` for the spectrum bins `base .. base + block.len()`.
-fn fill_block(block: &mut [Complex], base: usize, src: &[Complex], f: Filt<'_>, inv_n: f32) {
-    let r = base..base + block.len();
-    let s = &src[r.clone()];
-    let a = &f.t1[r.clone()];
-    match f.t2 {
-        None => {
-            for ((o, x), &g) in block.iter_mut().zip(s).zip(a) {
-                *o = x * (g * inv_n);
+kernel! {
+    /// `block = src · filter / n` for the spectrum bins `base .. base + block.len()`.
+    fn fill_block(block: &mut [Complex], base: usize, src: &[Complex], f: Filt<'_>, inv_n: f32) {
+        let r = base..base + block.len();
+        let s = &src[r.clone()];
+        let a = &f.t1[r.clone()];
+        match f.t2 {
+            None => {
+                for ((o, x), &g) in block.iter_mut().zip(s).zip(a) {
+                    *o = x * (g * inv_n);
+                }
             }
-        }
-        Some(t2) => {
-            let b = &t2[r];
-            for (((o, x), &g), &h) in block.iter_mut().zip(s).zip(a).zip(b) {
-                *o = x * (g * h * inv_n);
+            Some(t2) => {
+                let b = &t2[r];
+                for (((o, x), &g), &h) in block.iter_mut().zip(s).zip(a).zip(b) {
+                    *o = x * (g * h * inv_n);
+                }
             }
         }
     }
 }
 
-/// `block *= filter / n` for the bins `base ..`.
-fn scale_block(block: &mut [Complex], base: usize, f: Filt<'_>, inv_n: f32) {
-    let a = &f.t1[base..base + block.len()];
-    for (o, &g) in block.iter_mut().zip(a) {
-        *o *= g * inv_n;
+kernel! {
+    /// `block *= filter / n` for the bins `base ..`.
+    fn scale_block(block: &mut [Complex], base: usize, f: Filt<'_>, inv_n: f32) {
+        let a = &f.t1[base..base + block.len()];
+        for (o, &g) in block.iter_mut().zip(a) {
+            *o *= g * inv_n;
+        }
     }
 }
 
