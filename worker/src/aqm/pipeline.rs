@@ -30,9 +30,12 @@
 //!   other exponentials are squarings and one product; outputs move by ≤ 1e-7 in P).
 //!   With a velocity map and β = 3.5 (the default) a crop row takes two kernels: the class
 //!   maps and the five CSF rows straight from the padded velocity ([`group_sens_rows`]),
-//!   then the five bands' x^β in f32 and one f64 accumulator pass ([`group_acc_row`]). All
-//!   the group's column passes share one parallel region ([`Fft2d::inverse_columns_many`]):
-//!   at 256² a fork/join (10–50 µs on 2 cores) is a sizeable part of a band's cost.
+//!   then the five bands' x^β in f32 and one f64 accumulator pass ([`group_acc_row`]).
+//!   Classes run in batches whose tile sets fit [`TILE_BUDGET_BYTES`]: a batch's column
+//!   passes share one parallel region ([`Fft2d::inverse_columns_many`], block-major, so the
+//!   bands of a class filter the same source block from cache) and its classes one row
+//!   pass. At 256² all 31 difference channels are one batch (a fork/join costs 10–50 µs on
+//!   2 cores); at 1080p one class is.
 //! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
 //!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
 //!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
@@ -49,14 +52,14 @@
 //!   [`POOL_MAX_LARGE_PIXELS`] (1080p) is kept, larger ones (4K) are freed after use.
 //!   Peak memory at 1080p is two spectra, three padded work maps, two padded velocity
 //!   planes (and the stored class maps of the masked modes), five crop-size RadialOnly masks,
-//!   the difference groups' three extra tile sets (touched only within each band's support)
-//!   and the f64 accumulator, not the 31 band images.
+//!   a difference batch's extra tile sets (three at 1080p; touched only within each band's
+//!   support) and the f64 accumulator, not the 31 band images.
 //! * The front end fuses per-pixel passes: velocity sanitisation with the eye model, the
 //!   display model with the nonlinearity and the chunk sums of the mean (when no downscale
 //!   sits between them); the exposure's and p95's order statistics come from one histogram
 //!   pass ([`display::OrderStats`]) instead of a sort. Sanitisation of a, b and the velocity
-//!   share one parallel region, the display passes another; the P and JND maps are written
-//!   once in parallel (a zeroed allocation would page-fault serially first).
+//!   share one parallel region, the display passes another; the P and JND maps, their sums
+//!   and the over-1-JND count come from one vectorised pass ([`probability_run`], f64 exp).
 //!
 //! Channels run in a fixed order, every per-pixel loop is element-wise and every reduction
 //! is over fixed chunks added in order, so the result is bit-identical for any thread count,
