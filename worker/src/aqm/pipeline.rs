@@ -31,11 +31,12 @@
 //!   With a velocity map and β = 3.5 (the default) a crop row takes two kernels: the class
 //!   maps and the five CSF rows straight from the padded velocity ([`group_sens_rows`]),
 //!   then the five bands' x^β in f32 and one f64 accumulator pass ([`group_acc_row`]).
-//!   Classes run in batches whose tile sets fit [`TILE_BUDGET_BYTES`]: a batch's column
-//!   passes share one parallel region ([`Fft2d::inverse_columns_many`], block-major, so the
-//!   bands of a class filter the same source block from cache) and its classes one row
-//!   pass. At 256² all 31 difference channels are one batch (a fork/join costs 10–50 µs on
-//!   2 cores); at 1080p one class is.
+//!   Classes run in batches whose tile sets fit the threads' L2 caches
+//!   ([`tile_budget_bytes`]): a batch's column passes share one parallel region
+//!   ([`Fft2d::inverse_columns_many`], block-major, so the bands of a class filter the same
+//!   source block from cache) and its classes one row pass, which reads the tiles back from
+//!   L2. Small frames batch several classes (a fork/join costs 10–50 µs on 2 cores); from
+//!   256² up a batch is one class.
 //! * Pruned column passes: every filter's support in spectrum rows is tabulated once per size
 //!   ([`FilterBank`]); column FFTs of rows the filter zeroes are skipped. This is exact (the
 //!   skipped FFTs would produce zeros) and roughly halves the cost of the low bands.
@@ -1271,10 +1272,38 @@ fn with_band_rows<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     })
 }
 
-/// Column-pass tile sets of one batch of difference groups stay within this (full-size
-/// sets; only each band's support becomes resident): 256² frames run all 31 difference
-/// channels as one batch, 1080p one velocity class at a time.
-const TILE_BUDGET_BYTES: usize = 48 << 20;
+/// Column-pass tile sets of one batch of difference groups stay within the threads' L2
+/// caches (full-size sets; only each band's support becomes resident), so the row pass
+/// reads them back from L2: on 2 cores with 1 MiB each, 128² frames run the 31 difference
+/// channels in two batches, 256² ones one velocity class per batch (13 % less CPU than all
+/// 31 in one batch, whose 10 MB of tiles the row pass read from L3), 1080p one class per
+/// batch. The batch size does not change a bit of the result.
+fn tile_budget_bytes() -> usize {
+    #[cfg(test)]
+    if let Some(b) = tests::TILE_BUDGET.get() {
+        return b;
+    }
+    static L2_BYTES: OnceLock<usize> = OnceLock::new();
+    let l2 = *L2_BYTES.get_or_init(|| l2_cache_bytes().unwrap_or(1 << 20));
+    l2 * rayon::current_num_threads()
+}
+
+/// The L2 cache size of CPU 0 (Linux sysfs, e.g. `1024K`); `None` elsewhere.
+fn l2_cache_bytes() -> Option<usize> {
+    let text = std::fs::read_to_string("/sys/devices/system/cpu/cpu0/cache/index2/size").ok()?;
+    let text = text.trim();
+    let (digits, unit) = match text.find(|c: char| !c.is_ascii_digit()) {
+        Some(i) => text.split_at(i),
+        None => (text, ""),
+    };
+    let n: usize = digits.parse().ok()?;
+    match unit {
+        "" => Some(n),
+        "K" => Some(n << 10),
+        "M" => Some(n << 20),
+        _ => None,
+    }
+}
 
 /// Rows per rayon task in the fused row loops.
 const MIN_ROWS: usize = 4;
@@ -1748,14 +1777,15 @@ impl<'p> Channels<'p> {
     }
 
     /// Run the difference channels of `groups` in batches whose tile sets fit
-    /// [`TILE_BUDGET_BYTES`] (at least one class per batch): small frames take every class in
-    /// one column region and one row region, large ones stream one class at a time.
+    /// [`tile_budget_bytes`] (at least one class per batch): small frames take several classes
+    /// in one column region and one row region, large ones stream one class at a time.
     fn difference_batches(&mut self, groups: &[(usize, std::ops::Range<usize>)], masked: bool) {
         let set_bytes = self.ws.tmp.len() * std::mem::size_of::<Complex>();
+        let budget = tile_budget_bytes();
         let mut batch_start = 0;
         let mut bands = 0;
         for (i, (_, b)) in groups.iter().enumerate() {
-            if i > batch_start && (bands + b.len()) * set_bytes > TILE_BUDGET_BYTES {
+            if i > batch_start && (bands + b.len()) * set_bytes > budget {
                 self.difference_groups(&groups[batch_start..i], masked);
                 batch_start = i;
                 bands = 0;
@@ -1878,6 +1908,40 @@ mod tests {
                 .install(|| run(&a, &b, &v, m));
             assert!(same(&many, &one), "{m:?}: thread count changed the result");
             assert!(same(&many, &run(&b, &a, &v, m)), "{m:?}: not symmetric");
+        }
+    }
+
+    thread_local! {
+        /// Overrides [`tile_budget_bytes`] on this thread (the batching is decided on the
+        /// calling thread).
+        pub(super) static TILE_BUDGET: std::cell::Cell<Option<usize>> =
+            const { std::cell::Cell::new(None) };
+    }
+
+    #[test]
+    fn batch_size_does_not_change_a_bit() {
+        let (a, b, v) = pair(200, 150, 7);
+        for m in MODES {
+            let with_budget = |budget| {
+                TILE_BUDGET.set(Some(budget));
+                let r = run(&a, &b, &v, m);
+                TILE_BUDGET.set(None);
+                r
+            };
+            let one_class_per_batch = with_budget(0);
+            assert!(one_class_per_batch.mean_p > 0.01, "{m:?}");
+            assert!(
+                same(&one_class_per_batch, &with_budget(usize::MAX)),
+                "{m:?}: batching changed the result"
+            );
+        }
+    }
+
+    #[test]
+    fn l2_size_is_read_when_sysfs_has_it() {
+        if std::path::Path::new("/sys/devices/system/cpu/cpu0/cache/index2/size").exists() {
+            let l2 = l2_cache_bytes().expect("parsable L2 size");
+            assert!((64 << 10..=256 << 20).contains(&l2), "{l2}");
         }
     }
 
