@@ -1288,19 +1288,30 @@ fn tile_budget_bytes() -> usize {
     l2 * rayon::current_num_threads()
 }
 
-/// The L2 cache size of CPU 0 (Linux sysfs, e.g. `1024K`); `None` elsewhere.
+/// The size of CPU 0's level-2 data (or unified) cache from Linux sysfs (`size` is e.g.
+/// `1024K`); `None` elsewhere.
 fn l2_cache_bytes() -> Option<usize> {
-    let text = std::fs::read_to_string("/sys/devices/system/cpu/cpu0/cache/index2/size").ok()?;
-    let text = text.trim();
-    let (digits, unit) = match text.find(|c: char| !c.is_ascii_digit()) {
-        Some(i) => text.split_at(i),
-        None => (text, ""),
-    };
+    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
+    (0..8).find_map(|i| {
+        let read = |f: &str| std::fs::read_to_string(dir.join(format!("index{i}/{f}"))).ok();
+        let is_l2 = read("level")?.trim() == "2" && read("type")?.trim() != "Instruction";
+        is_l2
+            .then(|| parse_cache_size(read("size")?.trim()))
+            .flatten()
+    })
+}
+
+/// `1024K`, `2M` or a plain byte count.
+fn parse_cache_size(text: &str) -> Option<usize> {
+    let (digits, unit) = text.split_at(
+        text.find(|c: char| !c.is_ascii_digit())
+            .unwrap_or(text.len()),
+    );
     let n: usize = digits.parse().ok()?;
     match unit {
         "" => Some(n),
-        "K" => Some(n << 10),
-        "M" => Some(n << 20),
+        "K" => n.checked_mul(1 << 10),
+        "M" => n.checked_mul(1 << 20),
         _ => None,
     }
 }
@@ -1938,9 +1949,13 @@ mod tests {
     }
 
     #[test]
-    fn l2_size_is_read_when_sysfs_has_it() {
-        if std::path::Path::new("/sys/devices/system/cpu/cpu0/cache/index2/size").exists() {
-            let l2 = l2_cache_bytes().expect("parsable L2 size");
+    fn cache_sizes_parse() {
+        assert_eq!(parse_cache_size("1024K"), Some(1 << 20));
+        assert_eq!(parse_cache_size("2M"), Some(2 << 20));
+        assert_eq!(parse_cache_size("524288"), Some(1 << 19));
+        assert_eq!(parse_cache_size("12Q"), None);
+        assert_eq!(parse_cache_size("K"), None);
+        if let Some(l2) = l2_cache_bytes() {
             assert!((64 << 10..=256 << 20).contains(&l2), "{l2}");
         }
     }
