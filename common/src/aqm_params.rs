@@ -83,8 +83,13 @@ pub struct AqmParams {
     /// Reflected ambient light added to every pixel, cd/m².
     pub ambient_luminance: f64,
     pub display: DisplayModel,
-    /// Exposure `e` shared by both images; `None` = Auto (1 / 99.5th percentile of the union).
+    /// Exposure `e` shared by both images; `None` = Auto: the job rule
+    /// ([`crate::display::auto_exposure`]) on the union of both images. A job's AQM calls
+    /// always pass the job's exposure.
     pub exposure: Option<f64>,
+    /// The tone curve of the `Clipped` display (the job's, so the AQM sees the delivered
+    /// frame: `L = L_black + (L_peak − L_black)·Y(curve(e·RGB)) + L_ambient`).
+    pub tone_curve: crate::display::ToneCurve,
     pub eye_model: EyeModel,
     /// Downscale the longer side to this many pixels before the metric (0: off), with
     /// ppd' = ppd·s (the seed's 256×256 trick, §3.4).
@@ -126,6 +131,7 @@ impl Default for AqmParams {
             ambient_luminance: 0.0,
             display: DisplayModel::Clipped,
             exposure: None,
+            tone_curve: crate::display::ToneCurve::Filmic,
             eye_model: EyeModel::DalyPursuit,
             downscale: 0,
             masking: Masking::PerChannel,
@@ -230,10 +236,11 @@ impl AqmParams {
     /// figure, spec §7.5).
     pub fn describe(&self, ppd: f64) -> String {
         format!(
-            "AQM ppd={ppd:.3} display={:?} Lpeak={} Lblack={} Lamb={} exposure={} eye={:?} \
+            "AQM ppd={ppd:.3} display={:?} tone={} Lpeak={} Lblack={} Lamb={} exposure={} eye={:?} \
              downscale={} masking={} phase_uncertainty={} boundary={:?} beta={} slopes={:?} \
              band_rho={:?} csf_c={:?} lut={}",
             self.display,
+            self.tone_curve.name(),
             self.peak_luminance,
             self.black_luminance,
             self.ambient_luminance,

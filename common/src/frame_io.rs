@@ -28,6 +28,7 @@
 //!
 //! Files are written atomically ([`write_file_atomic`]): a reader never sees a partial file.
 
+use crate::display::DisplayTransform;
 use std::fs::File;
 use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
@@ -424,91 +425,11 @@ pub fn read_exr_rgb(path: &Path) -> Result<RgbImage> {
 // ---------------------------------------------------------------------------------------------
 // Preview
 
-/// Linear-light value that the exposure maps the frame's log-average luminance to ("middle grey",
-/// Reinhard et al. 2002's key value).
-pub const PREVIEW_KEY: f64 = 0.18;
-
-/// The exposure multiplier the preview applies: `PREVIEW_KEY / L̄`, where `L̄` is the log-average
-/// (geometric mean) of the Rec. 709 luminance of the lit finite pixels, each floored at 1e-4 of
-/// the 99th-percentile luminance so that a few very dark pixels do not drag it down. Black
-/// pixels (sky, unlit background) do not count: counting them overexposed every frame with a
-/// large black area. A black (or non-finite) frame gets exposure 1.
-pub fn preview_exposure(radiance: &[[f32; 3]]) -> f64 {
-    let mut lums: Vec<f64> = radiance
-        .iter()
-        .map(|p| 0.2126 * p[0] as f64 + 0.7152 * p[1] as f64 + 0.0722 * p[2] as f64)
-        .filter(|l| l.is_finite() && *l > 0.0)
-        .collect();
-    if lums.is_empty() {
-        return 1.0;
-    }
-    let p99_index = ((lums.len() - 1) as f64 * 0.99) as usize;
-    let p99 = *lums
-        .select_nth_unstable_by(p99_index, |a, b| a.total_cmp(b))
-        .1;
-    let floor = (p99 * 1e-4).max(1e-30);
-    let log_sum: f64 = lums.iter().map(|&l| l.max(floor).ln()).sum::<f64>();
-    let log_avg = (log_sum / lums.len() as f64).exp();
-    let exposure = PREVIEW_KEY / log_avg;
-    if exposure.is_finite() && exposure > 0.0 {
-        exposure
-    } else {
-        1.0
-    }
-}
-
-/// The filmic curve (Narkowicz's fit of the ACES RRT+ODT), per channel, on exposed linear values;
-/// maps [0, ∞) to [0, 1).
-pub fn filmic(x: f64) -> f64 {
-    if x == f64::INFINITY {
-        return 1.0;
-    }
-    let x = x.max(0.0);
-    ((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0)
-}
-
-/// The sRGB opto-electronic transfer function (IEC 61966-2-1), [0, 1] → [0, 1].
-pub fn srgb_oetf(v: f64) -> f64 {
-    if v <= 0.003_130_8 {
-        12.92 * v
-    } else {
-        1.055 * v.powf(1.0 / 2.4) - 0.055
-    }
-}
-
-/// Tone maps linear radiance to 8-bit sRGB, row-major RGB triplets: exposure from
-/// [`preview_exposure`], then [`filmic`], then [`srgb_oetf`]. NaN and negative values show black;
-/// +∞ shows white.
-pub fn tone_map_srgb8(radiance: &[[f32; 3]]) -> Vec<u8> {
-    tone_map_srgb8_exposed(radiance, preview_exposure(radiance))
-}
-
-/// [`tone_map_srgb8`] with a given exposure (an animation's frames share one, so the preview
-/// does not flicker with per-frame auto exposure).
-pub fn tone_map_srgb8_exposed(radiance: &[[f32; 3]], exposure: f64) -> Vec<u8> {
-    let mut out = Vec::with_capacity(radiance.len() * 3);
-    for p in radiance {
-        for &c in p {
-            let v = if c.is_nan() {
-                0.0
-            } else {
-                filmic(c as f64 * exposure)
-            };
-            out.push((srgb_oetf(v) * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
-        }
-    }
-    out
-}
-
-/// Writes the frame's radiance as a tone-mapped sRGB PNG (see [`tone_map_srgb8`]), atomically.
-pub fn write_png_preview(path: &Path, frame: &Frame) -> Result<()> {
-    write_png_preview_exposed(path, frame, preview_exposure(&frame.radiance))
-}
-
-/// [`write_png_preview`] with a given exposure (one for every frame of an animation).
-pub fn write_png_preview_exposed(path: &Path, frame: &Frame, exposure: f64) -> Result<()> {
+/// Writes the frame as it is delivered — through `display` ([`DisplayTransform::encode_srgb8`])
+/// — as an 8-bit sRGB PNG, atomically.
+pub fn write_png_preview(path: &Path, frame: &Frame, display: &DisplayTransform) -> Result<()> {
     check_buffers(path, frame)?;
-    let rgb = tone_map_srgb8_exposed(&frame.radiance, exposure);
+    let rgb = display.encode_srgb8(&frame.radiance);
     let image = image::RgbImage::from_raw(frame.camera.width, frame.camera.height, rgb)
         .ok_or_else(|| frame_error(path, "preview buffer has the wrong size"))?;
     let mut bytes = Vec::new();

@@ -114,7 +114,9 @@ pub struct CameraSpec {
     pub keys: Vec<CameraKeySpec>,
 }
 
-/// `[display]`: the viewing conditions the perceptual metric assumes.
+/// `[display]`: how the frames are shown and to whom — the display transform of every
+/// delivered frame and preview and of every AQM call of the job (docs/display.md), and the
+/// viewing geometry the perceptual metric assumes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DisplaySpec {
@@ -122,21 +124,54 @@ pub struct DisplaySpec {
     pub screen_width_m: f64,
     /// Distance from the eye to the screen, metres.
     pub viewing_distance_m: f64,
-    /// Luminance of display white (radiance 1 after exposure), cd/m².
+    /// Luminance of display white, cd/m².
     pub peak_luminance: f64,
+    /// Luminance of display black, cd/m².
+    pub black_luminance: f64,
+    /// Reflected ambient light added to every pixel, cd/m².
+    pub ambient_luminance: f64,
+    /// `"auto"` (one exposure per job from a probe of the first frame's view) or a multiplier.
+    pub exposure: crate::display::ExposureSpec,
+    /// The exposure in stops (2^ev); exclusive with a numeric `exposure`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub exposure_ev: Option<f64>,
+    pub tone_curve: crate::display::ToneCurve,
 }
 
 impl Default for DisplaySpec {
     fn default() -> Self {
+        let aqm = crate::aqm_params::AqmParams::default();
         DisplaySpec {
             screen_width_m: 0.5,
             viewing_distance_m: 0.6,
-            peak_luminance: 100.0,
+            peak_luminance: aqm.peak_luminance,
+            black_luminance: aqm.black_luminance,
+            ambient_luminance: aqm.ambient_luminance,
+            exposure: crate::display::ExposureSpec::Auto,
+            exposure_ev: None,
+            tone_curve: crate::display::ToneCurve::Filmic,
         }
     }
 }
 
 impl DisplaySpec {
+    /// The fixed exposure, if the job sets one (`exposure` or `exposure_ev`); `None`: auto.
+    pub fn fixed_exposure(&self) -> Option<f64> {
+        match (self.exposure, self.exposure_ev) {
+            (crate::display::ExposureSpec::Fixed(e), _) => Some(e),
+            (crate::display::ExposureSpec::Auto, Some(ev)) => Some(ev.exp2()),
+            (crate::display::ExposureSpec::Auto, None) => None,
+        }
+    }
+
+    /// The job's display transform once its exposure is known.
+    pub fn transform(&self, exposure: f64) -> crate::display::DisplayTransform {
+        crate::display::DisplayTransform {
+            exposure,
+            tone_curve: self.tone_curve,
+        }
+    }
+
     /// Pixels per degree of visual angle at the screen centre for an image `width_px` wide
     /// (AQM spec §4.5; the lowest ppd on the screen, so the conservative choice — the AQM's own
     /// display model uses the same, see `worker::aqm::pipeline`).
@@ -447,12 +482,6 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
         why: "mode \"full\" ray traces every frame and never runs the perceptual metric",
     },
     UnusedFieldRule {
-        field: "display",
-        unused: |job, _| job.mode == Mode::Full,
-        why: "mode \"full\" never runs the perceptual metric, which is what the display \
-              conditions are for",
-    },
-    UnusedFieldRule {
         field: "motion",
         unused: |job, _| job.mode != Mode::Dynamic,
         why: "only mode \"dynamic\" moves objects (walkthroughs are of static scenes)",
@@ -466,13 +495,21 @@ pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
 
 impl JobSpec {
     /// The AQM parameters every AQM run of this job uses: `[quality.aqm]`, with the viewing
-    /// geometry and display white of `[display]` (one description of the viewer per job; an
-    /// explicit `[quality.aqm] ppd` still wins).
-    pub fn aqm_params(&self) -> crate::aqm_params::AqmParams {
+    /// geometry, the display range and the display transform of `[display]` (one description
+    /// of the viewer per job; an explicit `[quality.aqm] ppd` still wins). `display` is the
+    /// job's transform with its exposure resolved (`glimpse_worker` computes `auto`).
+    pub fn aqm_params(
+        &self,
+        display: &crate::display::DisplayTransform,
+    ) -> crate::aqm_params::AqmParams {
         crate::aqm_params::AqmParams {
             screen_width_m: self.display.screen_width_m,
             viewing_distance_m: self.display.viewing_distance_m,
             peak_luminance: self.display.peak_luminance,
+            black_luminance: self.display.black_luminance,
+            ambient_luminance: self.display.ambient_luminance,
+            exposure: Some(display.exposure),
+            tone_curve: display.tone_curve,
             ..self.quality.aqm.clone()
         }
     }
@@ -566,6 +603,64 @@ impl JobSpec {
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return invalid(field, format!("must be a positive number, got {v}"));
+            }
+        }
+        let d = &self.display;
+        if !(d.black_luminance.is_finite()
+            && d.black_luminance >= 1e-3
+            && d.black_luminance < d.peak_luminance)
+        {
+            return invalid(
+                "display.black_luminance",
+                format!(
+                    "must be in [0.001, peak_luminance = {}), got {}",
+                    d.peak_luminance, d.black_luminance
+                ),
+            );
+        }
+        if !(d.ambient_luminance.is_finite() && d.ambient_luminance >= 0.0) {
+            return invalid(
+                "display.ambient_luminance",
+                format!("must be finite and ≥ 0, got {}", d.ambient_luminance),
+            );
+        }
+        match (d.exposure, d.exposure_ev) {
+            (crate::display::ExposureSpec::Fixed(_), Some(_)) => {
+                return invalid(
+                    "display.exposure_ev",
+                    "set either a numeric `exposure` or `exposure_ev`, not both".into(),
+                );
+            }
+            (crate::display::ExposureSpec::Fixed(e), None) if !(e.is_finite() && e > 0.0) => {
+                return invalid(
+                    "display.exposure",
+                    format!("must be \"auto\" or a positive number, got {e}"),
+                );
+            }
+            (_, Some(ev)) if !(ev.is_finite() && ev.abs() <= 64.0) => {
+                return invalid(
+                    "display.exposure_ev",
+                    format!("must be a number of stops in [-64, 64], got {ev}"),
+                );
+            }
+            _ => {}
+        }
+        // The display belongs to `[display]` alone: one description of what the viewer sees.
+        for field in [
+            "exposure",
+            "tone_curve",
+            "peak_luminance",
+            "black_luminance",
+            "ambient_luminance",
+            "screen_width_m",
+            "viewing_distance_m",
+        ] {
+            let key = format!("quality.aqm.{field}");
+            if self.explicit.contains(&key) {
+                return invalid(
+                    &key,
+                    format!("the display is set in `[display]`: write `display.{field}` instead"),
+                );
             }
         }
         self.quality.validate()?;

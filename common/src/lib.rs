@@ -3,7 +3,7 @@
 //! The pipeline: a job file ([`job`]) names a scene ([`scene`], loaded by [`gltf_loader`] or
 //! [`obj_loader`]) and a camera path ([`camera_path`]) that yields one [`camera::Camera`] per
 //! frame. Workers render [`frame::Frame`]s and exchange them only through the content-addressed
-//! EXR [`cache`]. [`aqm_params`] carries the perceptual metric's parameters in job files and
+//! EXR [`cache`]. [`display`] is how a frame is shown (previews and the AQM alike). [`aqm_params`] carries the perceptual metric's parameters in job files and
 //! task messages.
 
 pub mod animation;
@@ -11,6 +11,7 @@ pub mod aqm_params;
 pub mod cache;
 pub mod camera;
 pub mod camera_path;
+pub mod display;
 pub mod error;
 pub mod example;
 pub mod frame;

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use glam::{DQuat, DVec3};
 use glimpse_common::cache::{CODE_VERSION, CacheKey, FrameCache, FrameKeyInputs};
 use glimpse_common::camera::Camera;
+use glimpse_common::display::{self, DisplayTransform, ToneCurve};
 use glimpse_common::frame::{Frame, MaterialClass};
 use glimpse_common::frame_io::{self, TEMP_PREFIX};
 use glimpse_common::render_settings::RenderSettings;
@@ -535,7 +536,13 @@ fn png_preview_is_written_and_tone_mapped() {
     frame.radiance[0] = [f32::NAN; 3];
     frame.radiance[1] = [f32::INFINITY; 3];
     let path = dir.path().join("preview.png");
-    frame_io::write_png_preview(&path, &frame).unwrap();
+    let auto = display::auto_exposure(&frame.radiance, None);
+    assert!(auto.warning.is_some(), "the NaN and +inf pixels are reported");
+    let shown = DisplayTransform {
+        exposure: auto.exposure,
+        tone_curve: ToneCurve::Filmic,
+    };
+    frame_io::write_png_preview(&path, &frame, &shown).unwrap();
     let img = image::open(&path).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), (32, 8));
     assert_eq!(img.get_pixel(0, 0).0, [0, 0, 0], "NaN shows black");
@@ -545,13 +552,16 @@ fn png_preview_is_written_and_tone_mapped() {
     assert!(row.windows(2).all(|w| w[0] <= w[1]), "{row:?}");
     assert!(row[0] < 30 && row[29] > 225, "{row:?}");
     // A black frame stays black; a uniform frame maps to the same value whatever its scale.
-    assert!(
-        frame_io::tone_map_srgb8(&[[0.0; 3]; 16])
-            .iter()
-            .all(|&v| v == 0)
-    );
-    let dim = frame_io::tone_map_srgb8(&[[1e-6; 3]; 4]);
-    let bright = frame_io::tone_map_srgb8(&[[1e6; 3]; 4]);
+    let auto_encode = |px: &[[f32; 3]]| {
+        DisplayTransform {
+            exposure: display::auto_exposure(px, None).exposure,
+            tone_curve: ToneCurve::Filmic,
+        }
+        .encode_srgb8(px)
+    };
+    assert!(auto_encode(&[[0.0; 3]; 16]).iter().all(|&v| v == 0));
+    let dim = auto_encode(&[[1e-6; 3]; 4]);
+    let bright = auto_encode(&[[1e6; 3]; 4]);
     assert_eq!(dim, bright);
     assert!(
         dim[0] > 60 && dim[0] < 200,

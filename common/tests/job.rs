@@ -673,3 +673,37 @@ fn indirect_field_parses_and_errors_name_it() {
             .photon_indirect()
     );
 }
+
+#[test]
+fn display_transform_is_parsed_and_validated_in_display_only() {
+    use glimpse_common::display::{ExposureSpec, ToneCurve};
+    let d = parse(&minimal("")).unwrap().display;
+    assert_eq!(d.exposure, ExposureSpec::Auto);
+    assert_eq!(d.tone_curve, ToneCurve::Filmic);
+    assert_eq!(d.fixed_exposure(), None);
+    let d = parse(&minimal("[display]\nexposure = 4\ntone_curve = \"clip\"\n"))
+        .unwrap()
+        .display;
+    assert_eq!((d.fixed_exposure(), d.tone_curve), (Some(4.0), ToneCurve::Clip));
+    let d = parse(&minimal("[display]\nexposure_ev = -2\n")).unwrap().display;
+    assert_eq!(d.fixed_exposure(), Some(0.25));
+    for (extra, field) in [
+        ("[display]\nexposure = 0\n", "display.exposure"),
+        ("[display]\nexposure = -1.5\n", "display.exposure"),
+        ("[display]\nexposure = 2\nexposure_ev = 1\n", "display.exposure_ev"),
+        ("[display]\nexposure_ev = 1e9\n", "display.exposure_ev"),
+        ("[display]\nblack_luminance = 200\n", "display.black_luminance"),
+        ("[display]\nambient_luminance = -1\n", "display.ambient_luminance"),
+        ("[quality.aqm]\nexposure = 2\n", "quality.aqm.exposure"),
+        ("[quality.aqm]\npeak_luminance = 200\n", "quality.aqm.peak_luminance"),
+    ] {
+        let (path, message) = field_error(&minimal(extra));
+        assert_eq!(path, field, "{extra}: {message}");
+    }
+    for bad in [
+        "[display]\nexposure = \"bright\"\n",
+        "[display]\ntone_curve = \"reinhard\"\n",
+    ] {
+        assert!(parse(&minimal(bad)).is_err(), "{bad} accepted");
+    }
+}

@@ -456,8 +456,11 @@ pub fn assemble_inbetween_frame(
         }
         view_dependent = vd.count() as u64;
     }
-    let frame = crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
+    let mut frame = crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
         .map_err(|e| e.to_string())?;
+    renderer
+        .restore_background(camera, settings, seed, &mut frame.radiance)
+        .map_err(|e| format!("background: {e}"))?;
     Ok((
         frame,
         FrameStats {
@@ -602,14 +605,29 @@ pub fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
 }
 
 /// Antialias `frames[k]` with its neighbours in `frames` (consecutive finished frames; B8).
-pub fn antialias_frame(frames: &[&Frame], k: usize, params: &AntialiasParams) -> Option<Frame> {
-    let centre = *frames.get(k)?;
+/// Pixels that see only the background keep it exactly ([`Renderer::restore_background`]
+/// with the frame's `settings` and `seed`): the filter must not blur geometry into them.
+/// `Ok(None)` when `k` is not among `frames`.
+pub fn antialias_frame(
+    renderer: &Renderer,
+    settings: &RenderSettings,
+    seed: u64,
+    frames: &[&Frame],
+    k: usize,
+    params: &AntialiasParams,
+) -> Result<Option<Frame>, String> {
+    let Some(centre) = frames.get(k).copied() else {
+        return Ok(None);
+    };
     let radiance = motion_compensated_filter(frames, k, params);
     let mut out = centre.clone();
     if radiance.len() == out.radiance.len() {
         out.radiance = radiance;
     }
-    Some(out)
+    renderer
+        .restore_background(&out.camera, settings, seed, &mut out.radiance)
+        .map_err(|e| format!("background: {e}"))?;
+    Ok(Some(out))
 }
 
 #[cfg(test)]

@@ -19,6 +19,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use glimpse_common::aqm_params::{AqmParams, DisplayModel, EyeModel, Masking};
+use glimpse_common::display::{DisplayTransform, ToneCurve};
 use glimpse_worker::aqm::{self, AqmReport, ImageRef, VelocityMap};
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -34,6 +35,23 @@ impl From<MaskingArg> for Masking {
             MaskingArg::PerChannel => Masking::PerChannel,
             MaskingArg::RadialOnly => Masking::RadialOnly,
             MaskingArg::None => Masking::None,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum ToneCurveArg {
+    Filmic,
+    Clip,
+    Linear,
+}
+
+impl From<ToneCurveArg> for ToneCurve {
+    fn from(t: ToneCurveArg) -> ToneCurve {
+        match t {
+            ToneCurveArg::Filmic => ToneCurve::Filmic,
+            ToneCurveArg::Clip => ToneCurve::Clip,
+            ToneCurveArg::Linear => ToneCurve::Linear,
         }
     }
 }
@@ -80,9 +98,15 @@ pub struct AqmArgs {
     /// Downscale the longer side to this many pixels first (the seed used 256).
     #[arg(long)]
     pub downscale: Option<u32>,
-    /// Exposure shared by both images (default: auto, 1 / 99.5th percentile).
+    /// Exposure shared by both images (default: auto, the job's rule of docs/display.md on
+    /// both images — the log-average of their lit pixels mapped to 0.18; for two PNG
+    /// inputs, which already are display-encoded, 1).
     #[arg(long)]
     pub exposure: Option<f64>,
+    /// Tone curve of the display (default filmic, the job's default; for two PNG inputs
+    /// clip, since their curve is already applied).
+    #[arg(long, value_enum)]
+    pub tone_curve: Option<ToneCurveArg>,
     /// Display white, cd/m² (default 100).
     #[arg(long)]
     pub peak_luminance: Option<f64>,
@@ -112,20 +136,11 @@ pub struct LinearRgb {
 }
 
 fn srgb_to_linear(v: f32) -> f32 {
-    if v <= 0.04045 {
-        v / 12.92
-    } else {
-        ((v + 0.055) / 1.055).powf(2.4)
-    }
+    glimpse_common::display::srgb_eotf(v)
 }
 
 fn linear_to_srgb(v: f32) -> f32 {
-    let v = v.clamp(0.0, 1.0);
-    if v <= 0.003_130_8 {
-        v * 12.92
-    } else {
-        1.055 * v.powf(1.0 / 2.4) - 0.055
-    }
+    glimpse_common::display::srgb_oetf(v.clamp(0.0, 1.0))
 }
 
 fn is_exr(path: &Path) -> bool {
@@ -239,12 +254,22 @@ fn false_colour(p: f32) -> ([f32; 3], f32) {
     (c, alpha)
 }
 
-fn write_png(path: &Path, a: &LinearRgb, r: &AqmReport) -> anyhow::Result<()> {
-    // Grey image at the map's resolution (box-averaged when the metric downscaled).
+fn write_png(
+    path: &Path,
+    a: &LinearRgb,
+    r: &AqmReport,
+    tone_curve: ToneCurve,
+) -> anyhow::Result<()> {
+    // Grey image as displayed, at the map's resolution (box-averaged when the metric
+    // downscaled).
+    let display = DisplayTransform {
+        exposure: r.exposure,
+        tone_curve,
+    };
     let lum: Vec<[f32; 1]> = a
         .pixels
         .iter()
-        .map(|p| [aqm::display::luminance(*p) * r.exposure as f32])
+        .map(|p| [aqm::display::luminance(display.encode(*p))])
         .collect();
     let grey = if (a.width, a.height) == (r.width, r.height) {
         lum
@@ -285,12 +310,22 @@ pub fn run(args: AqmArgs) -> anyhow::Result<()> {
         .as_deref()
         .map(|p| read_velocity(p, a.width, a.height))
         .transpose()?;
+    // Two PNGs are delivered frames: their exposure and curve are already applied.
+    let display_referred = !is_exr(&args.a) && !is_exr(&args.b);
     let mut params = AqmParams {
         ppd: args.ppd,
         masking: args.masking.into(),
         eye_model: args.eye.into(),
         downscale: args.downscale.unwrap_or(0),
-        exposure: args.exposure,
+        exposure: args.exposure.or(display_referred.then_some(1.0)),
+        tone_curve: args
+            .tone_curve
+            .map(ToneCurve::from)
+            .unwrap_or(if display_referred {
+                ToneCurve::Clip
+            } else {
+                ToneCurve::Filmic
+            }),
         strict: args.strict,
         ..AqmParams::default()
     };
@@ -320,7 +355,7 @@ pub fn run(args: AqmArgs) -> anyhow::Result<()> {
         write_map(path, &report)?;
     }
     if let Some(path) = &args.png {
-        write_png(path, &a, &report)?;
+        write_png(path, &a, &report, params.tone_curve)?;
     }
     if args.json {
         let j = serde_json::json!({
@@ -337,6 +372,7 @@ pub fn run(args: AqmArgs) -> anyhow::Result<()> {
             "sanitized_pixels": report.sanitized_pixels,
             "sanitized_velocities": report.sanitized_velocities,
             "exposure": report.exposure,
+            "tone_curve": params.tone_curve.name(),
             "ffts": report.ffts,
             "params": report.param_string,
         });
@@ -457,6 +493,7 @@ mod tests {
             eye: EyeArg::DalyPursuit,
             downscale: None,
             exposure: None,
+            tone_curve: None,
             peak_luminance: None,
             absolute: false,
             strict: false,

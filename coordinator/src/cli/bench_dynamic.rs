@@ -1,5 +1,5 @@
-//! `glimpse bench dynamic [job.toml]`: the dynamic mode's photon trade (issue 6, "Measure the
-//! trade"), measured in one invocation. Each configuration is a full local run of the job
+//! `glimpse bench dynamic [job.toml]`: the dynamic mode's photon trade, measured in one
+//! invocation. Each configuration is a full local run of the job
 //! through the service ([`run_job_locally`]) with its own output directory and its own cache, so
 //! nothing is reused between configurations:
 //!
@@ -29,28 +29,34 @@
 //!   the reference frame's pixel flow (its depth reprojected into the cameras of the frames
 //!   before and after, at the job's fps and display ppd), as the walkthrough tasks call it;
 //! * `flicker` — temporal flicker of static pixels, percent of display white:
-//!   with e = 1 / (99.5th percentile of the reference's luminance over all its frames) and
-//!   v(Y) = clamp(e·Y, 0, 1) the AQM's clipped display model on Rec.709 luminance Y, a pixel p
+//!   with v(p) the Rec. 709 luminance of what the job's display transform shows of the pixel
+//!   (docs/display.md: its one exposure and tone curve, clipped at white), a pixel p
 //!   is *static* between frames f and f+1 when the reference has the same object id there in
 //!   both, the same view depth (both background, or within 10⁻⁴ relative) and a display value
 //!   that changes by at most [`STATIC_REF_CHANGE`]; flicker = 100 · mean over all static
 //!   (f, p) of |v(I_{f+1}(p)) − v(I_f(p))|. Lighting that really changes (a moving shadow)
 //!   changes the reference and is excluded; what is left is noise that changes from frame to
-//!   frame, which the eye sees as flicker.
+//!   frame, which the eye sees as flicker;
+//! * `mean_flip`, `mean_abs_8bit` — a second opinion the AQM did not write: FLIP and the mean
+//!   |Δ| of the 8-bit values, of each delivered frame (the job's display transform, sRGB)
+//!   against the reference's, averaged over frames.
 //!
-//! The target (issue 6): (b) traces ≥ 4× fewer photons than (a) at equal or lower d_AQM, with
+//! The target: (b) traces ≥ 4× fewer photons than (a) at equal or lower d_AQM, with
 //! lower flicker. The table prints the measured ratio next to it.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use glimpse_common::aqm_params::{AqmParams, DisplayModel};
+use glimpse_common::aqm_params::AqmParams;
+use glimpse_common::display::{DisplayTransform, luminance};
 use glimpse_common::frame::Frame;
 use glimpse_common::job::JobSpec;
-use glimpse_worker::aqm::{self, ImageRef, VelocityMap, display::luminance};
+use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
 use serde_json::{Value, json};
 
 use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
+use crate::cli::delivered::{self, DeliveredError};
+use rayon::prelude::*;
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
 
 /// The reference traces this many times (b)'s largest N_frame per frame, unless
@@ -103,6 +109,10 @@ pub struct ConfigResult {
     pub wall_s: f64,
     pub mean_d_aqm: f64,
     pub d_aqm_per_frame: Vec<f64>,
+    /// Mean FLIP of the delivered 8-bit frames against the reference's ([`delivered`]).
+    pub mean_flip: f64,
+    /// Mean |Δ| of the delivered 8-bit values against the reference's, code values.
+    pub mean_abs_8bit: f64,
     pub flicker: f64,
     pub out: PathBuf,
 }
@@ -116,6 +126,8 @@ impl ConfigResult {
             "cpu_s": self.cpu_s,
             "wall_s": self.wall_s,
             "mean_d_aqm": self.mean_d_aqm,
+            "mean_flip": self.mean_flip,
+            "mean_abs_8bit": self.mean_abs_8bit,
             "flicker": self.flicker,
             "d_thr_pct": self.d_thr_pct,
             "temporal": self.temporal,
@@ -230,18 +242,25 @@ fn edit_job(
 #[derive(Clone, Debug)]
 pub struct Viewing {
     pub aqm: AqmParams,
+    /// The job's display transform (the AQM's display stage; flicker is measured through it).
+    pub display: DisplayTransform,
     pub fps: f64,
     /// Display pixels per degree at the frames' width.
     pub ppd: f64,
 }
 
 impl Viewing {
-    pub fn of_job(spec: &JobSpec, width: u32) -> Viewing {
-        Viewing {
-            aqm: spec.aqm_params(),
+    /// The job's viewing, with its display transform as its workers compute it.
+    pub fn of_job(spec: &JobSpec, width: u32) -> anyhow::Result<Viewing> {
+        let display = glimpse_worker::render::exposure::job_display(spec)
+            .map_err(|e| anyhow::anyhow!("display exposure: {e}"))?
+            .transform;
+        Ok(Viewing {
+            aqm: spec.aqm_params(&display),
+            display,
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(width),
-        }
+        })
     }
 }
 
@@ -314,28 +333,34 @@ pub fn d_aqm_per_frame(
         .collect()
 }
 
-/// The flicker measure's exposure: 1 / the 99.5th percentile of the reference's luminance over
-/// all its frames (1 when that is not positive; the job's fixed exposure when it sets one).
-pub fn flicker_exposure(reference: &[Frame], params: &AqmParams) -> f64 {
-    if let Some(e) = params.exposure {
-        return e;
-    }
-    if params.display == DisplayModel::Absolute {
-        return 1.0;
-    }
-    let mut y: Vec<f32> = reference
-        .iter()
-        .flat_map(|f| f.radiance.iter().map(|&c| luminance(c)))
-        .filter(|v| v.is_finite())
-        .collect();
-    let white = aqm::display::percentile(&mut y, 0.995);
-    if white > 0.0 { 1.0 / white } else { 1.0 }
+/// The mean FLIP and 8-bit error of the delivered frames against the reference's.
+pub fn delivered_error(
+    frames: &[Frame],
+    reference: &[Frame],
+    viewing: &Viewing,
+) -> anyhow::Result<DeliveredError> {
+    check_sizes(frames, reference)?;
+    let per_frame: Vec<DeliveredError> = frames
+        .par_iter()
+        .zip(reference)
+        .enumerate()
+        .map(|(i, (a, r))| {
+            let (w, h) = (a.width() as usize, a.height() as usize);
+            delivered::compare(&r.radiance, &a.radiance, w, h, &viewing.display, viewing.ppd)
+                .with_context(|| format!("FLIP of frame {i}"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let n = per_frame.len().max(1) as f64;
+    Ok(DeliveredError {
+        flip_mean: per_frame.iter().map(|e| e.flip_mean).sum::<f64>() / n,
+        mean_abs_8bit: per_frame.iter().map(|e| e.mean_abs_8bit).sum::<f64>() / n,
+    })
 }
 
-/// Display value of a pixel: clamp(e·Y, 0, 1), non-finite input as 0 (NaN) or 1 (+∞).
-fn display_value(rgb: [f32; 3], e: f32) -> f32 {
-    let y = luminance(rgb) * e;
-    if y.is_nan() { 0.0 } else { y.clamp(0.0, 1.0) }
+/// Display value of a pixel: the luminance of what the job's display shows (docs/display.md),
+/// clipped at white; non-finite input as the display transform sanitises it.
+fn display_value(rgb: [f32; 3], display: &DisplayTransform) -> f32 {
+    luminance(display.encode(rgb).map(|v| v.min(1.0)))
 }
 
 fn same_depth(a: f32, b: f32) -> bool {
@@ -347,9 +372,13 @@ fn same_depth(a: f32, b: f32) -> bool {
 
 /// The flicker of `frames` (module header): percent of display white, mean over static pixels
 /// of consecutive frames; 0 when no pixel is static. Also returns the static pixel count.
-pub fn flicker(frames: &[Frame], reference: &[Frame], exposure: f64) -> anyhow::Result<(f64, u64)> {
+pub fn flicker(
+    frames: &[Frame],
+    reference: &[Frame],
+    display: &DisplayTransform,
+) -> anyhow::Result<(f64, u64)> {
     check_sizes(frames, reference)?;
-    let e = exposure as f32;
+    let e = display;
     let mut sum = 0.0f64;
     let mut count = 0u64;
     for f in 1..frames.len() {
@@ -476,7 +505,6 @@ struct Measurer {
     reference: Vec<Frame>,
     flows: Vec<VelocityMap>,
     viewing: Viewing,
-    exposure: f64,
 }
 
 impl Measurer {
@@ -489,7 +517,9 @@ impl Measurer {
     ) -> anyhow::Result<ConfigResult> {
         let d = d_aqm_per_frame(&run.frames, &self.reference, &self.flows, &self.viewing)
             .with_context(|| format!("configuration {name}"))?;
-        let (flicker, _) = flicker(&run.frames, &self.reference, self.exposure)?;
+        let (flicker, _) = flicker(&run.frames, &self.reference, &self.viewing.display)?;
+        let delivered = delivered_error(&run.frames, &self.reference, &self.viewing)
+            .with_context(|| format!("configuration {name}"))?;
         let photons_total = plan_u64(&run.plan, &["photons", "total"])?;
         let n = run.frames.len().max(1) as f64;
         Ok(ConfigResult {
@@ -502,6 +532,8 @@ impl Measurer {
             wall_s: run.local.wall_seconds,
             mean_d_aqm: d.iter().sum::<f64>() / d.len().max(1) as f64,
             d_aqm_per_frame: d,
+            mean_flip: delivered.flip_mean,
+            mean_abs_8bit: delivered.mean_abs_8bit,
             flicker,
             out: run
                 .local
@@ -554,10 +586,9 @@ fn run_bench(
         },
     )?;
     let width = c.frames.first().map_or(spec.size[0], |f| f.width());
-    let viewing = Viewing::of_job(&spec, width);
+    let viewing = Viewing::of_job(&spec, width)?;
     let m = Measurer {
         flows: reference_flows(&c.frames, &viewing),
-        exposure: flicker_exposure(&c.frames, &viewing.aqm),
         reference: c.frames.clone(),
         viewing,
     };
@@ -681,7 +712,7 @@ pub fn tradeoff_chart(r: &BenchResult) -> Chart {
 
 fn print_table(r: &BenchResult) {
     println!(
-        "{:<24} {:>6} {:>9} {:>13} {:>14} {:>9} {:>8} {:>12} {:>10}",
+        "{:<24} {:>6} {:>9} {:>13} {:>14} {:>9} {:>8} {:>12} {:>8} {:>7} {:>10}",
         "configuration",
         "d_thr%",
         "temporal",
@@ -690,11 +721,13 @@ fn print_table(r: &BenchResult) {
         "CPU s",
         "wall s",
         "mean d_AQM%",
+        "FLIP",
+        "|Δ| 8b",
         "flicker%"
     );
     for c in r.rows() {
         println!(
-            "{:<24} {:>6} {:>9} {:>13.0} {:>14} {:>9.1} {:>8.1} {:>12.3} {:>10.4}",
+            "{:<24} {:>6} {:>9} {:>13.0} {:>14} {:>9.1} {:>8.1} {:>12.3} {:>8.4} {:>7.2} {:>10.4}",
             match c.name.as_str() {
                 "baseline_try" => "  (a) try".to_string(),
                 "baseline" => "(a) baseline".to_string(),
@@ -709,6 +742,8 @@ fn print_table(r: &BenchResult) {
             c.cpu_s,
             c.wall_s,
             c.mean_d_aqm,
+            c.mean_flip,
+            c.mean_abs_8bit,
             c.flicker
         );
     }
@@ -801,6 +836,12 @@ mod tests {
 
     use super::*;
 
+    /// Exposure 2, clipped: the reference's 0.5 is display white.
+    const CLIP_2: DisplayTransform = DisplayTransform {
+        exposure: 2.0,
+        tone_curve: glimpse_common::display::ToneCurve::Clip,
+    };
+
     fn camera(w: u32, h: u32) -> Camera {
         Camera::look_at(DVec3::new(0.0, 0.0, 3.0), DVec3::ZERO, DVec3::Y, 50.0, w, h).unwrap()
     }
@@ -820,8 +861,7 @@ mod tests {
     #[test]
     fn flicker_is_zero_for_a_steady_sequence_and_grows_with_noise() {
         let reference: Vec<Frame> = (0..4).map(|_| frame(|_| 0.5)).collect();
-        let e = flicker_exposure(&reference, &AqmParams::default());
-        assert!((e - 2.0).abs() < 1e-6, "{e}");
+        let e = &CLIP_2;
         let (f0, n) = flicker(&reference, &reference, e).unwrap();
         assert_eq!((f0, n), (0.0, 3 * 32));
         // 0.25 ± 2 %, the sign alternating per frame: v = 0.5 ± 0.01, |Δv| = 0.02 → 2 % of white.
@@ -854,7 +894,7 @@ mod tests {
         let seq: Vec<Frame> = (0..3)
             .map(|f| frame(|p| if p % 8 < 4 { [0.0, 1.0][f % 2] } else { 0.5 }))
             .collect();
-        let e = flicker_exposure(&reference, &AqmParams::default());
+        let e = &CLIP_2;
         let (fl, n) = flicker(&seq, &reference, e).unwrap();
         assert_eq!(n, 2 * 4 * 4, "only the right half is static");
         assert_eq!(fl, 0.0);

@@ -16,10 +16,9 @@
 //! frames: per-frame AQM d_AQM (% of pixels over 1 JND) with the pixel flow of the sequence
 //! (from the full frames' depth and cameras, the job's `[quality.aqm]`, `fps` and `[display]`
 //! ppd — exactly as the worker's segment evaluation calls it), its mean and max over frames,
-//! and PSNR. PSNR is on display-mapped linear RGB: radiance × e clipped to [0, 1], e the AQM's
-//! auto exposure of the full frame (1 / 99.5th percentile luminance, or `[quality.aqm]
-//! exposure`), peak 1, MSE over every pixel, channel and frame; identical sequences give ∞
-//! (`null` in JSON). The quality evaluation runs on rayon, one frame per task.
+//! and PSNR. PSNR is on the delivered display values: the job's one display transform
+//! (docs/display.md; its exposure and tone curve, clipped at white), peak 1, MSE over every
+//! pixel, channel and frame; identical sequences give ∞ (`null` in JSON). The quality evaluation runs on rayon, one frame per task.
 //!
 //! Each configuration's directory gets the exact job it ran (`OUT/<name>/job.toml`). With
 //! `--reference DIR` the `full` configuration is not run: the `full` run in DIR (an earlier
@@ -46,6 +45,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use glimpse_common::aqm_params::AqmParams;
 use glimpse_common::camera::Camera;
+use glimpse_common::display::DisplayTransform;
 use glimpse_common::frame::Frame;
 use glimpse_common::job::{JobSpec, QualityPreset};
 use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
@@ -53,6 +53,7 @@ use rayon::prelude::*;
 use serde_json::{Value, json};
 
 use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
+use crate::cli::delivered::{self, DeliveredError};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
 
 /// The `[quality]` keys a preset run keeps: every other key overrides a preset's threshold.
@@ -62,6 +63,8 @@ const NOT_PRESET_FIELDS: [&str; 2] = ["preset", "aqm"];
 const TARGET_PCT_RAY_TRACED: f64 = 25.0;
 const TARGET_CPU_RATIO: f64 = 3.0;
 const TARGET_MEAN_D_AQM: f64 = 5.0;
+/// Mean FLIP at most this multiple of the noise floor's (two `full` runs, different seeds).
+const TARGET_FLIP_OVER_FLOOR: f64 = 1.5;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchWalkthroughArgs {
@@ -160,6 +163,8 @@ impl BenchResult {
             "max_d_aqm": self.quality.max_d_aqm,
             // null: identical to full (PSNR = ∞).
             "psnr_db": finite(self.quality.psnr_db),
+            "mean_flip": self.quality.mean_flip,
+            "mean_abs_8bit": self.quality.mean_abs_8bit,
             "frames": self.quality.per_frame_d_aqm.len(),
             "keyframes": self.keyframes,
             "mean_d_aqm_keyframes": self.mean_d_aqm_where(true),
@@ -208,6 +213,11 @@ pub struct Quality {
     pub max_d_aqm: f64,
     /// dB; +∞ when the sequences are identical.
     pub psnr_db: f64,
+    /// FLIP of each delivered 8-bit frame against the full one ([`delivered`]).
+    pub per_frame_flip: Vec<f64>,
+    pub mean_flip: f64,
+    /// Mean |Δ| of the delivered 8-bit values against the full frames, code values.
+    pub mean_abs_8bit: f64,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -385,38 +395,36 @@ pub struct Reference {
     pub radiance: Vec<[f32; 3]>,
     /// The sequence's pixel flow at this frame, deg/s.
     pub velocity: VelocityMap,
-    /// Display exposure for PSNR.
-    pub exposure: f64,
 }
 
 /// Everything the comparisons need from the job.
 #[derive(Clone, Debug)]
 pub struct QualityParams {
     pub aqm: AqmParams,
+    /// The job's display transform: the AQM's display stage and the PSNR's values.
+    pub display: DisplayTransform,
     pub fps: f64,
     /// Pixels per degree of the job's display.
     pub ppd: f64,
 }
 
 impl QualityParams {
-    pub fn of(spec: &JobSpec) -> QualityParams {
-        QualityParams {
-            aqm: spec.aqm_params(),
+    /// The job's parameters, with its display transform as its workers compute it.
+    pub fn of(spec: &JobSpec) -> anyhow::Result<QualityParams> {
+        let display = glimpse_worker::render::exposure::job_display(spec)
+            .map_err(|e| anyhow::anyhow!("display exposure: {e}"))?
+            .transform;
+        Ok(QualityParams {
+            aqm: spec.aqm_params(&display),
+            display,
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(spec.size[0]),
-        }
+        })
     }
 }
 
-fn luminance(radiance: &[[f32; 3]]) -> Vec<f32> {
-    radiance
-        .iter()
-        .map(|&p| aqm::display::luminance(p))
-        .collect()
-}
-
 /// The references of a sequence of full frames: pixel flow from each frame's depth and the
-/// cameras of its neighbours (B2), exposure from its luminance.
+/// cameras of its neighbours (B2).
 pub fn references(full: Vec<Frame>, params: &QualityParams) -> Vec<Reference> {
     let cameras: Vec<Camera> = full.iter().map(|f| f.camera).collect();
     full.into_par_iter()
@@ -433,45 +441,53 @@ pub fn references(full: Vec<Frame>, params: &QualityParams) -> Vec<Reference> {
                 params.fps,
                 params.ppd,
             );
-            let y = luminance(&frame.radiance);
-            let exposure = aqm::display::exposure(&y, &y, &params.aqm);
             Reference {
                 width: frame.camera.width as usize,
                 height: frame.camera.height as usize,
                 radiance: frame.radiance,
                 velocity,
-                exposure,
             }
         })
         .collect()
 }
 
 /// Σ squared error of display-mapped RGB (see the module docs) and the number of samples.
-fn squared_error(reference: &Reference, test: &[[f32; 3]]) -> (f64, usize) {
-    let e = reference.exposure;
-    let map = |v: f32| {
-        if v.is_nan() {
-            0.0
-        } else {
-            (v as f64 * e).clamp(0.0, 1.0)
-        }
-    };
+fn squared_error(
+    reference: &Reference,
+    test: &[[f32; 3]],
+    display: &DisplayTransform,
+) -> (f64, usize) {
+    let map = |p: [f32; 3]| display.encode(p).map(|v| v.min(1.0) as f64);
     let sum = reference
         .radiance
         .iter()
         .zip(test)
-        .map(|(a, b)| (0..3).map(|c| (map(a[c]) - map(b[c])).powi(2)).sum::<f64>())
+        .map(|(a, b)| {
+            let (a, b) = (map(*a), map(*b));
+            (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>()
+        })
         .sum();
     (sum, 3 * test.len())
 }
 
-/// d_AQM of `test` against `reference` (%, with the sequence's pixel flow) and its squared
-/// error.
+/// One frame against its reference.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameQuality {
+    /// % of pixels over 1 JND, with the sequence's pixel flow.
+    pub d_aqm: f64,
+    /// Σ squared error of the display values and the number of values.
+    pub squared_error: f64,
+    pub values: usize,
+    pub delivered: DeliveredError,
+}
+
+/// d_AQM of `test` against `reference`, its squared error, and the second opinion on the
+/// delivered frames.
 pub fn compare_frame(
     reference: &Reference,
     test: &[[f32; 3]],
     params: &QualityParams,
-) -> anyhow::Result<(f64, f64, usize)> {
+) -> anyhow::Result<FrameQuality> {
     anyhow::ensure!(
         test.len() == reference.radiance.len(),
         "frame has {} pixels, the full frame {}",
@@ -486,8 +502,21 @@ pub fn compare_frame(
         &params.aqm,
     )
     .map_err(|e| anyhow::anyhow!("AQM: {e}"))?;
-    let (se, n) = squared_error(reference, test);
-    Ok((report.pct_over_1jnd, se, n))
+    let (squared_error, values) = squared_error(reference, test, &params.display);
+    let delivered = delivered::compare(
+        &reference.radiance,
+        test,
+        reference.width,
+        reference.height,
+        &params.display,
+        params.ppd,
+    )?;
+    Ok(FrameQuality {
+        d_aqm: report.pct_over_1jnd,
+        squared_error,
+        values,
+        delivered,
+    })
 }
 
 /// The quality of a sequence (`load(f)` gives frame f's radiance) against the references, one
@@ -497,7 +526,7 @@ pub fn sequence_quality(
     load: &(dyn Fn(usize) -> anyhow::Result<Vec<[f32; 3]>> + Sync),
     params: &QualityParams,
 ) -> anyhow::Result<Quality> {
-    let per_frame: Vec<(f64, f64, usize)> = references
+    let per_frame: Vec<FrameQuality> = references
         .par_iter()
         .enumerate()
         .map(|(f, r)| {
@@ -505,26 +534,33 @@ pub fn sequence_quality(
             compare_frame(r, &test, params).with_context(|| format!("frame {f}"))
         })
         .collect::<anyhow::Result<_>>()?;
-    let d: Vec<f64> = per_frame.iter().map(|p| p.0).collect();
+    let d: Vec<f64> = per_frame.iter().map(|p| p.d_aqm).collect();
+    let flip: Vec<f64> = per_frame.iter().map(|p| p.delivered.flip_mean).collect();
     let (se, n) = per_frame
         .iter()
-        .fold((0.0, 0usize), |(s, n), p| (s + p.1, n + p.2));
+        .fold((0.0, 0usize), |(s, n), p| (s + p.squared_error, n + p.values));
     let mse = if n > 0 { se / n as f64 } else { 0.0 };
     let psnr_db = if mse > 0.0 {
         -10.0 * mse.log10()
     } else {
         f64::INFINITY
     };
-    let mean = if d.is_empty() {
-        0.0
-    } else {
-        d.iter().sum::<f64>() / d.len() as f64
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
     };
+    let abs: Vec<f64> = per_frame.iter().map(|p| p.delivered.mean_abs_8bit).collect();
     Ok(Quality {
-        mean_d_aqm: mean,
+        mean_d_aqm: mean(&d),
         max_d_aqm: d.iter().copied().fold(0.0, f64::max),
         per_frame_d_aqm: d,
         psnr_db,
+        mean_flip: mean(&flip),
+        per_frame_flip: flip,
+        mean_abs_8bit: mean(&abs),
     })
 }
 
@@ -750,7 +786,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
 
     let (full_config, full_run, _) = &runs[0];
     let spec = JobSpec::parse(&full_config.toml, &job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let params = QualityParams::of(&spec);
+    let params = QualityParams::of(&spec)?;
     eprintln!("bench walkthrough: evaluating quality against full …");
     let full_frames: Vec<Frame> = full_run
         .frame_exrs
@@ -808,18 +844,27 @@ pub fn pareto_front(points: &[(f64, f64)]) -> Vec<usize> {
     front
 }
 
-/// `OUT/pareto.png`: CPU seconds vs mean d_AQM, one point per configuration, the front as a
-/// line.
-pub fn write_pareto(results: &[BenchResult], path: &Path) -> anyhow::Result<()> {
+/// Which quality figure a Pareto plot puts on its y axis.
+#[derive(Clone, Copy, Debug)]
+pub enum ParetoAxis {
+    /// Mean d_AQM, %.
+    DAqm,
+    /// Mean FLIP of the delivered frames.
+    Flip,
+}
+
+/// `OUT/pareto.png` (mean d_AQM) or `OUT/pareto-flip.png` (mean FLIP): worker CPU seconds vs
+/// quality, one point per configuration, the front as a line.
+pub fn write_pareto(results: &[BenchResult], axis: ParetoAxis, path: &Path) -> anyhow::Result<()> {
+    let (label, value): (&str, fn(&Quality) -> f64) = match axis {
+        ParetoAxis::DAqm => ("mean d_AQM vs full, %", |q| q.mean_d_aqm),
+        ParetoAxis::Flip => ("mean FLIP vs full (delivered 8-bit)", |q| q.mean_flip),
+    };
     let points: Vec<(f64, f64)> = results
         .iter()
-        .map(|r| (r.cpu_s, r.quality.mean_d_aqm))
+        .map(|r| (r.cpu_s, value(&r.quality)))
         .collect();
-    let mut chart = Chart::new(
-        "walkthrough: worker CPU vs quality",
-        "worker CPU, s",
-        "mean d_AQM vs full, %",
-    );
+    let mut chart = Chart::new("walkthrough: worker CPU vs quality", "worker CPU, s", label);
     for (i, (r, &p)) in results.iter().zip(&points).enumerate() {
         chart.series.push(Series {
             name: r.config.name.clone(),
@@ -837,7 +882,11 @@ pub fn write_pareto(results: &[BenchResult], path: &Path) -> anyhow::Result<()> 
             .fold(0.0, f64::max)
     };
     chart.x_range = Some((0.0, (top(|p| p.0) * 1.1).max(1e-3)));
-    chart.y_range = Some((0.0, (top(|p| p.1) * 1.1).max(1.0)));
+    let y_min = match axis {
+        ParetoAxis::DAqm => 1.0,
+        ParetoAxis::Flip => 0.01,
+    };
+    chart.y_range = Some((0.0, (top(|p| p.1) * 1.1).max(y_min)));
     chart.series.push(Series {
         name: "Pareto front".into(),
         color: [40, 40, 40],
@@ -861,11 +910,21 @@ fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>)
     let full = &results[0];
     let frames = full.quality.per_frame_d_aqm.len();
     println!(
-        "walkthrough bench: {job}, {frames} frames; quality against `full` (d_AQM: % pixels over 1 JND with the sequence's pixel flow; PSNR on display-mapped RGB)"
+        "walkthrough bench: {job}, {frames} frames; quality against `full` (d_AQM: % pixels over 1 JND with the sequence's pixel flow; PSNR on display-mapped RGB; FLIP and |Δ| on the delivered 8-bit frames)"
     );
     println!(
-        "{:<18} {:>8} {:>9} {:>7} {:>9} {:>8} {:>8} {:>8} {:>6}",
-        "config", "wall s", "CPU s", "CPU ×", "% traced", "mean d", "max d", "PSNR dB", "keys"
+        "{:<18} {:>8} {:>9} {:>7} {:>9} {:>8} {:>8} {:>8} {:>7} {:>6} {:>6}",
+        "config",
+        "wall s",
+        "CPU s",
+        "CPU ×",
+        "% traced",
+        "mean d",
+        "max d",
+        "PSNR dB",
+        "FLIP",
+        "|Δ| 8b",
+        "keys"
     );
     for r in results {
         let psnr = if r.quality.psnr_db.is_finite() {
@@ -874,7 +933,7 @@ fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>)
             "∞".into()
         };
         println!(
-            "{:<18} {:>8.1} {:>9.1} {:>7} {:>9.1} {:>8.2} {:>8.2} {:>8} {:>6}",
+            "{:<18} {:>8.1} {:>9.1} {:>7} {:>9.1} {:>8.2} {:>8.2} {:>8} {:>7.4} {:>6.2} {:>6}",
             r.display_name(),
             r.wall_s,
             r.cpu_s,
@@ -883,6 +942,8 @@ fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>)
             r.quality.mean_d_aqm,
             r.quality.max_d_aqm,
             psnr,
+            r.quality.mean_flip,
+            r.quality.mean_abs_8bit,
             r.keyframes
                 .map(|k| k.to_string())
                 .unwrap_or_else(|| "all".into()),
@@ -914,13 +975,31 @@ fn print_table(results: &[BenchResult], job: &str, default_preset: Option<&str>)
         r.quality.mean_d_aqm,
         ok(r.quality.mean_d_aqm <= TARGET_MEAN_D_AQM)
     );
+    match results
+        .iter()
+        .find(|q| q.config.mode == "full" && q.config.name != full.config.name)
+    {
+        Some(floor) => {
+            let limit = TARGET_FLIP_OVER_FLOOR * floor.quality.mean_flip;
+            println!(
+                "  mean FLIP {:.4} ≤ {TARGET_FLIP_OVER_FLOOR}× the noise floor {:.4} ({}): {}",
+                r.quality.mean_flip,
+                floor.quality.mean_flip,
+                floor.config.name,
+                ok(r.quality.mean_flip <= limit)
+            );
+        }
+        None => println!("  mean FLIP against its noise floor: run with --noise-floor"),
+    }
 }
 
 /// `glimpse bench walkthrough`.
 pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
     let (results, out) = measure(&args)?;
     let pareto = out.join("pareto.png");
-    write_pareto(&results, &pareto)?;
+    write_pareto(&results, ParetoAxis::DAqm, &pareto)?;
+    let pareto_flip = out.join("pareto-flip.png");
+    write_pareto(&results, ParetoAxis::Flip, &pareto_flip)?;
     let per_frame: Vec<Value> = results
         .iter()
         .map(|r| {
@@ -928,6 +1007,7 @@ pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
                 "name": r.config.name,
                 "keyframes": r.keyframe_list,
                 "d_aqm": r.quality.per_frame_d_aqm,
+                "flip": r.quality.per_frame_flip,
             })
         })
         .collect();
@@ -946,7 +1026,7 @@ pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
             .and_then(|t| JobSpec::parse(&t, &job).ok())
             .map(|s| preset_name(s.quality.preset));
         print_table(&results, &job.display().to_string(), default_preset);
-        println!("plot: {}", pareto.display());
+        println!("plots: {} {}", pareto.display(), pareto_flip.display());
     }
     Ok(())
 }

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use glimpse_common::job::JobSpec;
 use glimpse_proto::pb;
 use glimpse_proto::pb::job_service_client::JobServiceClient;
 use glimpse_worker::daemon::connect::{self, BearerAuth, Secret};
@@ -931,7 +932,8 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
         let tasks = embedded::task_summaries(&coordinator, &status.job_id);
         coordinator.shutdown().await?;
         ensure_succeeded(&status)?;
-        let frames = export_frames(&status, &cache, &out)?;
+        let display = job_display(job)?;
+        let frames = export_frames(&status, &cache, &out, &display.transform)?;
         let plan: serde_json::Value = serde_json::from_str(&plan_report.report_json)
             .context("the coordinator's job report is not JSON")?;
         let plots = crate::report::write_plots(&plan_report.mode, &plan, &out)?;
@@ -947,6 +949,13 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             wall_seconds: wall.elapsed().as_secs_f64(),
         });
         report["plan"] = plan;
+        report["display"] = serde_json::json!({
+            "exposure": display.transform.exposure,
+            "tone_curve": display.transform.tone_curve.name(),
+            "exposure_rule": if display.auto.is_some() { "auto" } else { "fixed" },
+            "auto_pixels_used": display.auto.as_ref().map(|a| a.pixels_used),
+            "warning": display.auto.as_ref().and_then(|a| a.warning.clone()),
+        });
         report["plots"] = plots
             .iter()
             .map(|p| {
@@ -988,13 +997,13 @@ struct ExportedFrame {
     png: PathBuf,
 }
 
-/// Copy every finished frame out of the cache: `OUT/frames/NNNN.exr` + `NNNN.png`. The PNG
-/// previews share one exposure (the median of the frames' own), so the animation does not
-/// flicker with per-frame auto exposure.
+/// Copy every finished frame out of the cache: `OUT/frames/NNNN.exr` + `NNNN.png`, every PNG
+/// through the job's one display transform (docs/display.md), the one the AQM judged them by.
 fn export_frames(
     status: &pb::JobStatus,
     cache_dir: &Path,
     out: &Path,
+    display: &glimpse_common::display::DisplayTransform,
 ) -> anyhow::Result<Vec<ExportedFrame>> {
     use glimpse_common::frame_io;
     let frames_dir = out.join("frames");
@@ -1002,38 +1011,43 @@ fn export_frames(
         .with_context(|| format!("creating {}", frames_dir.display()))?;
     let cache = glimpse_worker::daemon::kernels::Cache::open(cache_dir)
         .map_err(|e| anyhow::anyhow!("opening cache {}: {e}", cache_dir.display()))?;
-    let read = |index: usize, key: &str| {
-        cache
-            .get_frame(key)
-            .map_err(|e| anyhow::anyhow!("frame {index} ({key}): {e}"))
-    };
     let mut exported = Vec::new();
-    let mut exposures = Vec::new();
     for (index, key) in status.frame_keys.iter().enumerate() {
         anyhow::ensure!(
             !key.is_empty(),
             "frame {index} has no cache key although the job succeeded"
         );
-        let frame = read(index, key)?;
+        let frame = cache
+            .get_frame(key)
+            .map_err(|e| anyhow::anyhow!("frame {index} ({key}): {e}"))?;
         let exr = frames_dir.join(format!("{index:04}.exr"));
         glimpse_worker::daemon::kernels::write_exr(&exr, &frame)
             .map_err(|e| anyhow::anyhow!("{}: {e}", exr.display()))?;
-        exposures.push(frame_io::preview_exposure(&frame.radiance));
+        let png = frames_dir.join(format!("{index:04}.png"));
+        frame_io::write_png_preview(&png, &frame, display)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
         exported.push(ExportedFrame {
             frame: index as u32,
             key: key.clone(),
             exr,
-            png: frames_dir.join(format!("{index:04}.png")),
+            png,
         });
     }
-    exposures.sort_by(f64::total_cmp);
-    let exposure = exposures.get(exposures.len() / 2).copied().unwrap_or(1.0);
-    for f in &exported {
-        let frame = read(f.frame as usize, &f.key)?;
-        frame_io::write_png_preview_exposed(&f.png, &frame, exposure)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", f.png.display()))?;
-    }
     Ok(exported)
+}
+
+/// The job's display transform as its workers computed it (the same deterministic probe).
+fn job_display(job: &JobFile) -> anyhow::Result<glimpse_worker::render::exposure::JobDisplay> {
+    let path = job.base_dir.join(format!("{}.toml", job.name));
+    let spec = JobSpec::parse(&job.toml, &path)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let shown = glimpse_worker::render::exposure::job_display(&spec)
+        .map_err(|e| anyhow::anyhow!("{}: display exposure: {e}", path.display()))?;
+    if let Some(warning) = shown.auto.as_ref().and_then(|a| a.warning.as_ref()) {
+        let exposure = shown.transform.exposure;
+        tracing::warn!(job = %path.display(), exposure, "auto exposure: {warning}");
+    }
+    Ok(shown)
 }
 
 /// One task as the report counts it.

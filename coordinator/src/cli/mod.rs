@@ -9,6 +9,7 @@ pub mod bench;
 pub mod bench_dynamic;
 pub mod bench_walkthrough;
 pub mod client;
+pub mod delivered;
 pub mod example;
 pub mod logging;
 pub mod render;

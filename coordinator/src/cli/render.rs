@@ -182,7 +182,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     }
     let png_path = exr_path.with_extension("png");
 
-    let (scene_path, scene, camera, settings, seed) = if let Some(job_path) = &args.job {
+    let (scene_path, scene, camera, settings, seed, job) = if let Some(job_path) = &args.job {
         let frame = args.frame.unwrap_or(0);
         let job = JobSpec::load(job_path)?;
         let scene = load_scene(&job.scene, args.default_light)?;
@@ -199,7 +199,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         }
         let settings = apply_overrides(&args, job.render.clone());
         let seed = frame_seed(args.seed.unwrap_or(job.seed), frame);
-        (job.scene.clone(), scene, camera, settings, seed)
+        (job.scene.clone(), scene, camera, settings, seed, Some(job))
     } else {
         let path = args
             .scene
@@ -210,7 +210,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         let camera = choose_camera(&args, &scene, w, h)?;
         let settings = apply_overrides(&args, RenderSettings::default());
         let seed = frame_seed(args.seed.unwrap_or(1), 0);
-        (path, scene, camera, settings, seed)
+        (path, scene, camera, settings, seed, None)
     };
     glimpse_worker::render::validate_settings(&settings)?;
 
@@ -246,7 +246,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
             .with_context(|| format!("-o {}: cannot create its directory", exr_path.display()))?;
     }
     write_exr(&exr_path, &frame)?;
-    write_png_preview(&png_path, &frame)?;
+    write_png_preview(&png_path, &frame, &preview_display(job.as_ref(), &renderer, &camera)?)?;
     let rays = stats.rays.total();
     tracing::info!(
         width = camera.width,
@@ -390,4 +390,28 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The preview's display transform: the job's (its fixed exposure, or the `auto` probe of its
+/// frame 0, as its workers compute it; docs/display.md), or without a job the default
+/// `[display]` with the `auto` probe of this view.
+fn preview_display(
+    job: Option<&JobSpec>,
+    renderer: &Renderer,
+    camera: &glimpse_common::camera::Camera,
+) -> anyhow::Result<glimpse_common::display::DisplayTransform> {
+    let display = job.map(|j| j.display.clone()).unwrap_or_default();
+    if let Some(e) = display.fixed_exposure() {
+        return Ok(display.transform(e));
+    }
+    let first = match job {
+        Some(job) => job.camera_at_frame(renderer.scene(), 0)?,
+        None => *camera,
+    };
+    let settings = job.map(|j| j.render.clone()).unwrap_or_default();
+    let auto = glimpse_worker::render::exposure::probe_exposure(renderer, &first, &settings)?;
+    if let Some(warning) = &auto.warning {
+        tracing::warn!(exposure = auto.exposure, "auto exposure: {warning}");
+    }
+    Ok(display.transform(auto.exposure))
 }

@@ -1,16 +1,17 @@
 //! Sanitisation (spec §3.2), luminance, shared exposure and the display model (§3.3), and the
 //! area-average downscale (§3.4): radiance in, displayed luminance L (cd/m²) out.
+//!
+//! The `Clipped` display is the job's display transform: each pixel goes through
+//! [`glimpse_common::display::DisplayTransform::encode`], the same function the delivered
+//! previews are encoded with, so the metric sees the frames as the viewer does.
 
 use glimpse_common::aqm_params::{AqmParams, DisplayModel};
+use glimpse_common::display::DisplayTransform;
 use std::sync::{Mutex, OnceLock};
 
 use rayon::prelude::*;
 
-/// Rec.709 luminance of linear RGB.
-#[inline]
-pub fn luminance(rgb: [f32; 3]) -> f32 {
-    0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2]
-}
+pub use glimpse_common::display::luminance;
 
 /// NaN and −∞ → 0, negatives → 0, +∞ kept (the display clips it). Returns the value and
 /// whether it was non-finite. Branch-free (`max` returns the other operand for NaN), so the
@@ -283,9 +284,9 @@ impl<'a> OrderStats<'a> {
     }
 }
 
-/// The exposure e shared by both images: the given one, or `1 / Y_white` with `Y_white` the
-/// 99.5th percentile (linear interpolation) of the finite values of both images (1 if that is
-/// ≤ 0). The `Absolute` display uses 1 when not given.
+/// The exposure e shared by both images: the given one, or the job's `auto` rule
+/// ([`glimpse_common::display::auto_exposure_of_luminance`]) on the finite positive values of
+/// both images. The `Absolute` display uses 1 when not given.
 pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
     if let Some(e) = params.exposure {
         return e;
@@ -293,51 +294,95 @@ pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
     if params.display == DisplayModel::Absolute {
         return 1.0;
     }
-    // Sanitised luminance is ≥ 0 or +∞: its finite values are the non-negative ones.
-    let stats = OrderStats::new(ya, yb);
-    if stats.count == 0 {
-        return 1.0;
+    let candidates: Vec<f32> = ya.iter().chain(yb).copied().collect();
+    glimpse_common::display::auto_exposure_of_luminance(candidates, Vec::new()).exposure
+}
+
+kernel! {
+    /// Displayed luminance (cd/m²) of a run of RGB pixels through the display transform;
+    /// returns the number with a non-finite channel.
+    fn displayed_rgb_run(
+        o: &mut [f32],
+        c: &[[f32; 3]],
+        t: &DisplayTransform,
+        black: f32,
+        range: f32,
+        bad: &mut usize,
+    ) {
+        let mut n = 0;
+        for (o, c) in o.iter_mut().zip(c) {
+            n += c.iter().any(|v| !v.is_finite()) as usize;
+            *o = black + range * luminance(t.encode(*c));
+        }
+        *bad = n;
     }
-    let pos = 0.995 * (stats.count - 1) as f64;
-    let lo = pos.floor() as usize;
-    let frac = pos - lo as f64;
-    let Some((a, next)) = stats.kth_pair(lo) else {
-        return 1.0;
+}
+
+kernel! {
+    /// [`displayed_rgb_run`] for luminance pixels (a grey pixel: the curve of `e·Y`).
+    fn displayed_luminance_run(
+        o: &mut [f32],
+        c: &[f32],
+        t: &DisplayTransform,
+        black: f32,
+        range: f32,
+        bad: &mut usize,
+    ) {
+        let mut n = 0;
+        for (o, &v) in o.iter_mut().zip(c) {
+            n += !v.is_finite() as usize;
+            *o = black + range * t.encode([v; 3])[0];
+        }
+        *bad = n;
+    }
+}
+
+/// The `Clipped` display (spec §3.3, as revised for Glimpse): displayed luminance
+/// `L = L_black + (L_peak − L_black)·Y(encode(RGB)) + L_ambient` of every pixel, through the
+/// display transform `t` (exposure and tone curve), and the number of pixels with a
+/// non-finite value (sanitised: NaN and −∞ → 0, +∞ → the curve's white).
+pub fn displayed_luminance(
+    pixels: super::Pixels<'_>,
+    t: &DisplayTransform,
+    params: &AqmParams,
+) -> (Vec<f32>, usize) {
+    const CH: usize = 8192;
+    let black = (params.black_luminance + params.ambient_luminance) as f32;
+    let range = (params.peak_luminance - params.black_luminance) as f32;
+    let mut out = vec![0f32; pixels.len()];
+    let bad = match pixels {
+        super::Pixels::Rgb(p) => out
+            .par_chunks_mut(CH)
+            .zip(p.par_chunks(CH))
+            .map(|(o, c)| {
+                let mut bad = 0;
+                displayed_rgb_run(o, c, t, black, range, &mut bad);
+                bad
+            })
+            .sum(),
+        super::Pixels::Luminance(p) => out
+            .par_chunks_mut(CH)
+            .zip(p.par_chunks(CH))
+            .map(|(o, c)| {
+                let mut bad = 0;
+                displayed_luminance_run(o, c, t, black, range, &mut bad);
+                bad
+            })
+            .sum(),
     };
-    let b = if frac > 0.0 { next } else { a };
-    let white = a as f64 + frac * (b as f64 - a as f64);
-    if white > 0.0 { 1.0 / white } else { 1.0 }
+    (out, bad)
 }
 
-/// Displayed luminance of every pixel, in place.
-pub fn apply_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
-    y.par_chunks_mut(8192)
-        .for_each(|c| apply_display_serial(c, e, max_finite, params));
-}
-
-/// [`apply_display`] on the calling thread (for passes that fuse it with other steps).
-pub fn apply_display_serial(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
+/// The `Absolute` display (the spec's §6.7 test configuration): inputs already are
+/// luminance in cd/m², times `e`, plus ambient; +∞ maps to the largest finite input value.
+pub fn apply_absolute_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
     let e32 = e as f32;
-    match params.display {
-        DisplayModel::Clipped => {
-            let black = params.black_luminance as f32;
-            let range = (params.peak_luminance - params.black_luminance) as f32;
-            let amb = params.ambient_luminance as f32;
-            y.iter_mut().for_each(|v| {
-                let x = (*v * e32).clamp(0.0, 1.0);
-                let x = if x.is_nan() { 0.0 } else { x };
-                *v = black + range * x + amb;
-            });
-        }
-        DisplayModel::Absolute => {
-            let amb = params.ambient_luminance as f32;
-            y.iter_mut().for_each(|v| {
-                let x = if *v == f32::INFINITY { max_finite } else { *v };
-                let l = x * e32;
-                *v = if l.is_finite() { l } else { f32::MAX } + amb;
-            });
-        }
-    }
+    let amb = params.ambient_luminance as f32;
+    y.iter_mut().for_each(|v| {
+        let x = if *v == f32::INFINITY { max_finite } else { *v };
+        let l = x * e32;
+        *v = if l.is_finite() { l } else { f32::MAX } + amb;
+    });
 }
 
 /// Largest finite value of two images (0 if none).
@@ -486,21 +531,15 @@ mod tests {
         assert!((percentile(&mut v, 0.995) - 199.0).abs() < 1e-9);
         let mut v = vec![0.0, 10.0];
         assert!((percentile(&mut v, 0.5) - 5.0).abs() < 1e-9);
-        // The histogram selection agrees with sorting, Inf excluded.
-        let a: Vec<f32> = (0..5000)
-            .map(|i| ((i * 7919) % 1000) as f32 * 0.37)
-            .collect();
-        let mut b: Vec<f32> = (0..3001).map(|i| (i as f32).sqrt()).collect();
+        // The standalone exposure is the job rule on both images together, Inf and 0
+        // excluded: here a geometric mean of 1 over the kept values.
+        let a: Vec<f32> = vec![0.5; 3000];
+        let mut b: Vec<f32> = vec![2.0; 3000];
         b[7] = f32::INFINITY;
-        let mut all: Vec<f32> = a
-            .iter()
-            .chain(&b)
-            .copied()
-            .filter(|v| v.is_finite())
-            .collect();
-        let want = percentile(&mut all, 0.995);
+        b[8] = 0.0;
         let p = AqmParams::default();
-        assert!((1.0 / exposure(&a, &b, &p) - want).abs() < 1e-9 * want);
+        let e = exposure(&a, &b, &p);
+        assert!((e - glimpse_common::display::AUTO_KEY).abs() < 1e-3, "{e}");
         assert_eq!(exposure(&[0.0; 4], &[0.0; 4], &p), 1.0);
     }
 }

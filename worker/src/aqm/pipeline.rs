@@ -90,6 +90,7 @@ use super::masking::{self, MAX_NEG_LN_1MP};
 use super::nonlinearity;
 use super::{AqmError, AqmReport, ImageRef};
 use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, EyeModel, Masking};
+use glimpse_common::display::DisplayTransform;
 
 /// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (spec §5).
 const MIN_SIDE: usize = 64;
@@ -203,15 +204,32 @@ fn compare_in_pool(
             .sum();
         (Some(out), bad)
     };
-    // §3.2 sanitisation and luminance of both images and the velocity, as one parallel
-    // region (fewer fork/join waits at small sizes).
-    let (((mut la, bad_a), (mut lb, bad_b)), (mut vel, bad_v)) = rayon::join(
-        || {
-            rayon::join(
+    // §3.3 one exposure for both images: the job's, or (a standalone comparison) the job
+    // rule on both images' sanitised luminance, which costs one more pass.
+    let e = match (params.exposure, params.display) {
+        (Some(e), _) => e,
+        (None, DisplayModel::Absolute) => 1.0,
+        (None, DisplayModel::Clipped) => {
+            let ((ya, _), (yb, _)) = rayon::join(
                 || display::sanitized_luminance(a.pixels),
                 || display::sanitized_luminance(b.pixels),
-            )
-        },
+            );
+            display::exposure(&ya, &yb, params)
+        }
+    };
+    let transform = DisplayTransform {
+        exposure: e,
+        tone_curve: params.tone_curve,
+    };
+    // §3.2 sanitisation with the §3.3 display transform (the delivered frame's luminance on
+    // the display) of both images, and the velocity, as one parallel region (fewer fork/join
+    // waits at small sizes).
+    let image_luminance = |img: &ImageRef<'_>| match params.display {
+        DisplayModel::Clipped => display::displayed_luminance(img.pixels, &transform, params),
+        DisplayModel::Absolute => display::sanitized_luminance(img.pixels),
+    };
+    let (((mut la, bad_a), (mut lb, bad_b)), (mut vel, bad_v)) = rayon::join(
+        || rayon::join(|| image_luminance(a), || image_luminance(b)),
         sanitize_velocity,
     );
 
@@ -223,21 +241,21 @@ fn compare_in_pool(
         }
     }
 
-    // §3.3 display model with one exposure for both images.
-    let e = display::exposure(&la, &lb, params);
-
-    let max_fin = if params.display == DisplayModel::Absolute {
+    let absolute = params.display == DisplayModel::Absolute;
+    let max_fin = if absolute {
         display::max_finite(&la, &lb)
     } else {
         0.0 // unused by the clipped display
     };
-    // Display model, then (without a downscale in between) the amplitude nonlinearity and
-    // the chunk sums of R for its mean, in one pass.
+    // The absolute display, then (without a downscale in between) the amplitude nonlinearity
+    // and the chunk sums of R for its mean, in one pass.
     let display_response = |l: &mut [f32], response: bool| -> f64 {
         let parts: Vec<f64> = l
             .par_chunks_mut(SUM_LANES * CHUNK)
             .flat_map_iter(|c| {
-                display::apply_display_serial(c, e, max_fin, params);
+                if absolute {
+                    display::apply_absolute_display(c, e, max_fin, params);
+                }
                 if response {
                     response_row(c);
                     chunk_sums(c)

@@ -20,7 +20,7 @@ use glimpse_common::task_dynamic::{
 use glimpse_proto::pb;
 use rayon::prelude::*;
 
-use super::kernels::{Cache, JobContext, KernelError, load_animated_scene};
+use super::kernels::{Cache, JobContext, KernelError, Tracer, load_animated_scene};
 use crate::dynamic as kernel;
 use crate::photon::reconstruct::{MeshIndirect, VertexIrradiance};
 use crate::photon::{BatchRecord, LightingMesh, MeshParams};
@@ -260,6 +260,9 @@ impl DynamicJobs {
                 let scene_k = job.posed(*k);
                 let camera = job.ctx.camera_at_frame(*k, &scene_k)?;
                 let spec = job.ctx.spec();
+                let display = job.ctx.display(|| {
+                    pool.install(|| Tracer::new(job.posed(0))).map(Arc::new)
+                })?;
                 let out = pool
                     .install(|| {
                         let barriers = job.barriers(first, n);
@@ -273,7 +276,7 @@ impl DynamicJobs {
                             &camera,
                             &job.ctx.settings,
                             job.ctx.frame_seed(*k),
-                            &spec.aqm_params(),
+                            &spec.aqm_params(&display),
                         )
                     })
                     .map_err(failed)?;

@@ -228,6 +228,9 @@ impl Executor {
         let spec = job.ctx.spec();
         let scene = &job.tracer.scene;
         let quality = spec.quality.walkthrough();
+        let display = self
+            .pool
+            .install(|| job.ctx.display(|| Ok(job.tracer.clone())))?;
         let walk_params = WalkParams {
             masks: crate::warp::masks::MaskParams {
                 slow_flow_deg_s: quality.slow_flow_deg_s,
@@ -240,7 +243,7 @@ impl Executor {
             },
             warp: Default::default(),
             composite: Default::default(),
-            aqm: spec.aqm_params(),
+            aqm: spec.aqm_params(&display),
             fps: spec.fps,
             ppd: spec.display.pixels_per_degree(spec.size[0]),
             aqm_median: true,
@@ -437,7 +440,17 @@ impl Executor {
                 })?;
                 let out = self
                     .pool
-                    .install(|| walk::antialias_frame(&refs, k, &Default::default()))
+                    .install(|| {
+                        walk::antialias_frame(
+                            job.tracer.renderer(),
+                            &job.ctx.settings,
+                            job.ctx.frame_seed(frame),
+                            &refs,
+                            k,
+                            &Default::default(),
+                        )
+                    })
+                    .map_err(kernel)?
                     .ok_or_else(|| kernel("antialiasing produced no frame".into()))?;
                 if !cache.contains(&output_key) {
                     cache.put_frame(&output_key, &out)?;

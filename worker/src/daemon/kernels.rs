@@ -3,9 +3,10 @@
 //! in the daemon deals only in these adapter types, so a kernel's API change is absorbed here.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use glimpse_common::camera::Camera;
+use glimpse_common::display::{DisplayTransform, ExposureSpec};
 use glimpse_common::frame::{Frame, PixelMask};
 use glimpse_common::render_settings::RenderSettings;
 use glimpse_common::scene::{LoadOptions, Scene};
@@ -73,6 +74,8 @@ pub struct JobContext {
     pub settings: RenderSettings,
     pub seed: u64,
     spec: JobSpecImpl,
+    /// The job's display transform, once known (`JobContext::display`).
+    display: OnceLock<DisplayTransform>,
 }
 
 impl JobContext {
@@ -84,7 +87,43 @@ impl JobContext {
             settings: spec.render_settings(),
             seed: spec.seed(),
             spec,
+            display: OnceLock::new(),
         })
+    }
+
+    /// The job's one display transform (docs/display.md): `[display]`'s fixed exposure, or
+    /// the `auto` exposure of the probe render of frame 0 through `first_frame()` (the
+    /// tracer of the scene as it is at frame 0; only called when the exposure is `auto` and
+    /// not yet known). The probe is deterministic, so every worker and every task of the
+    /// job gets the same number; it is computed once per loaded job.
+    pub fn display(
+        &self,
+        first_frame: impl FnOnce() -> Result<Arc<Tracer>, KernelError>,
+    ) -> Result<DisplayTransform, KernelError> {
+        if let Some(d) = self.display.get() {
+            return Ok(*d);
+        }
+        let spec = self.spec();
+        let exposure = match spec.display.fixed_exposure() {
+            Some(e) => e,
+            None => {
+                debug_assert_eq!(spec.display.exposure, ExposureSpec::Auto);
+                let tracer = first_frame()?;
+                let camera = self.camera_at_frame(0, &tracer.scene)?;
+                let auto = crate::render::exposure::probe_exposure(
+                    tracer.renderer(),
+                    &camera,
+                    &self.settings,
+                )
+                .map_err(|e| common_error(e, false))?;
+                if let Some(warning) = &auto.warning {
+                    tracing::warn!(exposure = auto.exposure, %warning, "auto exposure fell back");
+                }
+                auto.exposure
+            }
+        };
+        let display = spec.display.transform(exposure);
+        Ok(*self.display.get_or_init(|| display))
     }
 
     /// The seed of one frame's samples: a function of the job seed and the frame only, so a

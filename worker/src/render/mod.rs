@@ -28,6 +28,7 @@
 pub mod accel;
 pub mod bench;
 pub mod camera;
+pub mod exposure;
 pub mod integrator;
 pub mod light;
 pub mod material;
@@ -565,6 +566,78 @@ impl Renderer {
         }
     }
 
+    /// Sets every pixel of `radiance` (a frame of `camera`) whose primary rays, as
+    /// [`Renderer::render`] draws them for `settings` and `seed`, all miss the scene to exactly
+    /// the value that render gives it: the background. Warping, splatting, hole filling and
+    /// temporal filtering never leave a smear there, so a walkthrough's frames equal the full
+    /// frames bit for bit wherever nothing is in view (docs/display.md). A pixel stops at its
+    /// first hit: one ray for most pixels, `spp` for the background. Returns how many pixels
+    /// are background.
+    pub fn restore_background(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        seed: u64,
+        radiance: &mut [[f32; 3]],
+    ) -> Result<u64> {
+        camera.validate()?;
+        validate_settings(settings)?;
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        if radiance.len() != w * h {
+            return Err(Error::invalid(
+                "frame",
+                format!("frame has {} pixels but the camera is {w}×{h}", radiance.len()),
+            ));
+        }
+        let tracer = self.tracer(settings);
+        let rays = CameraRays::new(camera);
+        let spp = settings.spp.max(1);
+        let restored = radiance
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map_init(Vec::new, |offsets, (c, chunk)| {
+                let mut n = 0u64;
+                for (k, px) in chunk.iter_mut().enumerate() {
+                    let i = c * CHUNK + k;
+                    self.pixel_start(seed, i, spp, offsets);
+                    let (x, y) = ((i % w) as f64, (i / w) as f64);
+                    let all_miss = offsets.iter().all(|off| {
+                        let r = rays.ray(x + off.x as f64, y + off.y as f64);
+                        tracer.intersect(r.origin, r.direction, 0.0).is_none()
+                    });
+                    if all_miss {
+                        *px = background_pixel(tracer.background, spp);
+                        n += 1;
+                    }
+                }
+                n
+            })
+            .sum();
+        Ok(restored)
+    }
+
+    /// A pixel's sampler, its light-group offsets and its primary sample offsets (into
+    /// `offsets`): the one place a pixel's sample sequence starts, so every pass over a pixel
+    /// draws the same rays.
+    fn pixel_start(
+        &self,
+        seed: u64,
+        index: usize,
+        spp: u32,
+        offsets: &mut Vec<Vec2>,
+    ) -> (Sampler, [f32; MAX_LIGHT_GROUPS]) {
+        let mut sampler = Sampler::for_pixel(seed, index);
+        let mut light_offsets = [0.0f32; MAX_LIGHT_GROUPS];
+        for o in light_offsets
+            .iter_mut()
+            .take(self.lights.area_groups.len().min(MAX_LIGHT_GROUPS))
+        {
+            *o = sampler.next_1d();
+        }
+        pixel_offsets(spp, &mut sampler, offsets);
+        (sampler, light_offsets)
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn render_pixel(
         &self,
@@ -579,16 +652,8 @@ impl Renderer {
     ) -> PixelOutput {
         let w = rays.width() as usize;
         let (px, py) = ((index % w) as f64, (index / w) as f64);
-        let mut sampler = Sampler::for_pixel(seed, index);
-        let mut light_offsets = [0.0f32; MAX_LIGHT_GROUPS];
-        for o in light_offsets
-            .iter_mut()
-            .take(self.lights.area_groups.len().min(MAX_LIGHT_GROUPS))
-        {
-            *o = sampler.next_1d();
-        }
         let spp = settings.spp.max(1);
-        pixel_offsets(spp, &mut sampler, offsets);
+        let (sampler, light_offsets) = self.pixel_start(seed, index, spp, offsets);
         let mut ctx = PathContext {
             sampler,
             counts: RayCounts::default(),
@@ -644,6 +709,16 @@ impl Renderer {
             class,
         }
     }
+}
+
+/// What [`Renderer::render`] gives a pixel all of whose `spp` samples see `background`:
+/// the same sum and division, so [`Renderer::restore_background`] matches it bit for bit.
+fn background_pixel(background: Vec3, spp: u32) -> [f32; 3] {
+    let mut sum = Vec3::ZERO;
+    for _ in 0..spp {
+        sum += Vec3::from(sanitize_radiance(background));
+    }
+    sanitize_radiance(sum / spp as f32)
 }
 
 /// The seed of frame `frame` of a job with seed `job_seed`: what every renderer of that frame

@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use glam::{DVec3, Vec3};
-use glimpse_common::frame::MaterialClass;
+use glimpse_common::frame::{BACKGROUND_ID, MaterialClass};
 use glimpse_common::scene::{Material, PunctualLight, Scene};
 
 use super::*;
@@ -265,14 +265,102 @@ fn selecting_every_pixel_specular_traces_the_full_frame_exactly() {
 }
 
 #[test]
+fn background_stays_background_in_inbetweens_and_after_antialiasing() {
+    let fx = Fixture {
+        renderer: Renderer::new(Arc::new(scene())).unwrap(),
+        settings: RenderSettings {
+            spp: 4,
+            background: [0.2, 0.3, 0.5],
+            ..RenderSettings::default()
+        },
+    };
+    // Looking up over the wall and past its ends (sky above and beside it), panning: the
+    // background moves, so warps and the filter gather it from neighbouring pixels.
+    let cam_at = |f: u32| {
+        let x = f as f64 * 0.05;
+        Camera::look_at(
+            DVec3::new(x, 1.5, 4.0),
+            DVec3::new(x + f as f64 * 0.25, 3.0, -2.0),
+            DVec3::Y,
+            50.0,
+            64,
+            48,
+        )
+        .unwrap()
+    };
+    let (n, j) = (4u32, 2u32);
+    let k0 = fx.renderer.render(&cam_at(0), &fx.settings, SEED).unwrap();
+    let k1 = fx.renderer.render(&cam_at(n), &fx.settings, SEED).unwrap();
+    let cams: Vec<Camera> = (j - 1..=j + 1).map(cam_at).collect();
+    let around = Neighbours {
+        camera: &cams[1],
+        prev: Some(&cams[0]),
+        next: Some(&cams[2]),
+    };
+    let (frame, _) = assemble_inbetween_frame(
+        &fx.renderer,
+        &fx.settings,
+        SEED,
+        &k0,
+        &k1,
+        None,
+        j,
+        n,
+        around,
+        &[],
+        &params(),
+    )
+    .unwrap();
+    let full = fx.renderer.render(&cams[1], &fx.settings, SEED).unwrap();
+    // Pixels of the full render whose samples all missed: exactly the background's average.
+    let background = full.radiance[full
+        .object_id
+        .iter()
+        .position(|&id| id == BACKGROUND_ID)
+        .expect("the view shows background")];
+    let mut exact = 0;
+    let mut differ_elsewhere = 0;
+    for (i, (w, f)) in frame.radiance.iter().zip(&full.radiance).enumerate() {
+        if *f == background && full.object_id[i] == BACKGROUND_ID {
+            assert_eq!(w, f, "pixel {i}: the in-between smeared the background");
+            exact += 1;
+        } else if w != f {
+            differ_elsewhere += 1;
+        }
+    }
+    assert!(exact > 200, "{exact} background pixels");
+    assert!(differ_elsewhere > 0, "the in-between is warped, not traced");
+    // A temporal filter over frames that disagree at the silhouettes keeps it too.
+    let frames = [&k0, &frame, &k1];
+    let filtered = antialias_frame(
+        &fx.renderer,
+        &fx.settings,
+        SEED,
+        &frames,
+        1,
+        &AntialiasParams::default(),
+    )
+    .unwrap()
+    .unwrap();
+    for (i, f) in full.radiance.iter().enumerate() {
+        if *f == background && full.object_id[i] == BACKGROUND_ID {
+            assert_eq!(filtered.radiance[i], *f, "pixel {i} after antialiasing");
+        }
+    }
+}
+
+#[test]
 fn antialiasing_a_static_sequence_is_the_identity() {
     let fx = fixture();
     let c = camera(0.0);
     let key = fx.renderer.render(&c, &fx.settings, SEED).unwrap();
     let frames = [&key, &key, &key];
-    let out = antialias_frame(&frames, 1, &AntialiasParams::default()).unwrap();
-    assert_eq!(out.radiance, key.radiance);
-    assert!(antialias_frame(&frames, 5, &AntialiasParams::default()).is_none());
+    let aa = |k| {
+        antialias_frame(&fx.renderer, &fx.settings, SEED, &frames, k, &AntialiasParams::default())
+            .unwrap()
+    };
+    assert_eq!(aa(1).unwrap().radiance, key.radiance);
+    assert!(aa(5).is_none());
 }
 
 /// The scene of [`scene`] with every material diffuse (rough, not metallic, no transmission).

@@ -4,6 +4,7 @@
 use glam::DVec3;
 
 use super::*;
+use glimpse_common::display::ToneCurve;
 
 fn atrium_job() -> (String, PathBuf) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/atrium-walkthrough.toml");
@@ -135,6 +136,10 @@ fn params() -> QualityParams {
             ppd: Some(30.0),
             ..AqmParams::default()
         },
+        display: DisplayTransform {
+            exposure: 2.0,
+            tone_curve: ToneCurve::Clip,
+        },
         fps: 25.0,
         ppd: 30.0,
     }
@@ -152,6 +157,7 @@ fn a_sequence_matches_itself_and_an_altered_one_does_not() {
     assert_eq!(q.per_frame_d_aqm, vec![0.0; 3]);
     assert_eq!(q.mean_d_aqm, 0.0);
     assert!(q.psnr_db.is_infinite());
+    assert_eq!((q.mean_flip, q.mean_abs_8bit), (0.0, 0.0));
 
     // Frame 1 with its checker inverted in the left half: visible there only; PSNR finite.
     let altered = |f: usize| {
@@ -172,21 +178,20 @@ fn a_sequence_matches_itself_and_an_altered_one_does_not() {
     assert_eq!(q.max_d_aqm, q.per_frame_d_aqm[1]);
     assert!((q.mean_d_aqm - q.per_frame_d_aqm[1] / 3.0).abs() < 1e-9);
     assert!(q.psnr_db.is_finite() && q.psnr_db > 0.0);
+    // FLIP, on the delivered frames, sees it too, and only in frame 1.
+    assert_eq!(q.per_frame_flip[0], 0.0);
+    assert!(q.per_frame_flip[1] > 0.01, "{:?}", q.per_frame_flip);
+    assert!(q.mean_abs_8bit > 0.0);
 }
 
 #[test]
 fn psnr_is_on_display_mapped_values() {
-    // One frame: a constant 0.5 reference (exposure 1/0.5 = 2 → displayed 1.0) against 0.25
-    // (displayed 0.5): MSE 0.25 → PSNR 10·log10(4) dB.
+    // One frame: a constant 0.5 reference (the display's exposure 2, clipped → displayed 1.0)
+    // against 0.25 (displayed 0.5): MSE 0.25 → PSNR 10·log10(4) dB.
     let camera = Camera::look_at(DVec3::ZERO, -DVec3::Z, DVec3::Y, 50.0, 8, 8).unwrap();
     let mut full = Frame::new(camera);
     full.radiance.fill([0.5; 3]);
     let refs = references(vec![full], &params());
-    assert!(
-        (refs[0].exposure - 2.0).abs() < 1e-6,
-        "{}",
-        refs[0].exposure
-    );
     let dim = |_: usize| Ok(vec![[0.25f32; 3]; 64]);
     let q = sequence_quality(&refs, &dim, &params()).unwrap();
     assert!(
