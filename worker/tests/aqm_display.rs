@@ -97,10 +97,13 @@ fn pct_visible(a: &Frame, b: &Frame, display: &DisplayTransform) -> f64 {
     .pct_over_1jnd
 }
 
+/// At 128×128 (the size of the original measurement) this prints about 0.2 % for two
+/// converged solutions, 36 % for 40,000 photons and 10.5 % for direct light alone; through the
+/// old emitter-keyed exposure the last two were 4.3 % and 2.3 %.
 #[test]
 fn cornell_noise_and_missing_indirect_light_are_visible_through_the_job_display() {
     let scene = cornell();
-    let cam = camera(std::env::var("SZ").ok().and_then(|s| s.parse().ok()).unwrap_or(96));
+    let cam = camera(128);
     let settings = RenderSettings {
         spp: 16,
         ..RenderSettings::default()
@@ -131,7 +134,7 @@ fn cornell_noise_and_missing_indirect_light_are_visible_through_the_job_display(
          direct only {missing:.1} % of pixels over 1 JND",
         display.exposure
     );
-    assert!(noise > 10.0, "40,000 photons look converged: {noise:.1} %");
+    assert!(noise > 20.0, "40,000 photons look converged: {noise:.1} %");
     assert!(missing > 10.0, "no indirect light looks converged: {missing:.1} %");
     assert!(
         floor < noise / 2.0,
@@ -214,7 +217,7 @@ fn one_exposure_per_job_whatever_its_mode_size_samples_and_seed() {
         let other = job_display(&cornell_job(extra)).unwrap();
         assert_eq!(other.transform, base.transform, "{extra}");
     }
-    let fixed = job_display(&cornell_job("mode = \"full\"\n[display]\nexposure_ev = 2.0")).unwrap();
+    let fixed = job_display(&cornell_job("mode = \"full\"\nframes = 1\n[display]\nexposure_ev = 2.0")).unwrap();
     assert_eq!(fixed.transform.exposure, 4.0);
     assert!(fixed.auto.is_none());
 }
