@@ -303,10 +303,7 @@ mod tests {
             exposure: 2.0,
             tone_curve: ToneCurve::Clip,
         };
-        assert_eq!(
-            t.encode([f32::NAN, -1.0, f32::INFINITY]),
-            [0.0, 0.0, 1.0]
-        );
+        assert_eq!(t.encode([f32::NAN, -1.0, f32::INFINITY]), [0.0, 0.0, 1.0]);
         assert_eq!(t.encode([0.25, 0.5, 1.0]), [0.5, 1.0, 1.0]);
         let lin = DisplayTransform {
             exposure: 1.0,

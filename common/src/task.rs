@@ -147,6 +147,10 @@ pub struct TaskOutcome {
     pub pixels_traced: u64,
     /// Kind-specific measures (an AQM d_AQM, …) by name.
     pub measures: std::collections::BTreeMap<String, f64>,
+    /// Worker CPU seconds by pipeline stage name (`docs/report.md`); empty from workers that
+    /// do not split it.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub stage_cpu_seconds: std::collections::BTreeMap<String, f64>,
 }
 
 #[cfg(test)]

@@ -537,7 +537,10 @@ fn png_preview_is_written_and_tone_mapped() {
     frame.radiance[1] = [f32::INFINITY; 3];
     let path = dir.path().join("preview.png");
     let auto = display::auto_exposure(&frame.radiance, None);
-    assert!(auto.warning.is_some(), "the NaN and +inf pixels are reported");
+    assert!(
+        auto.warning.is_some(),
+        "the NaN and +inf pixels are reported"
+    );
     let shown = DisplayTransform {
         exposure: auto.exposure,
         tone_curve: ToneCurve::Filmic,

@@ -684,18 +684,35 @@ fn display_transform_is_parsed_and_validated_in_display_only() {
     let d = parse(&minimal("[display]\nexposure = 4\ntone_curve = \"clip\"\n"))
         .unwrap()
         .display;
-    assert_eq!((d.fixed_exposure(), d.tone_curve), (Some(4.0), ToneCurve::Clip));
-    let d = parse(&minimal("[display]\nexposure_ev = -2\n")).unwrap().display;
+    assert_eq!(
+        (d.fixed_exposure(), d.tone_curve),
+        (Some(4.0), ToneCurve::Clip)
+    );
+    let d = parse(&minimal("[display]\nexposure_ev = -2\n"))
+        .unwrap()
+        .display;
     assert_eq!(d.fixed_exposure(), Some(0.25));
     for (extra, field) in [
         ("[display]\nexposure = 0\n", "display.exposure"),
         ("[display]\nexposure = -1.5\n", "display.exposure"),
-        ("[display]\nexposure = 2\nexposure_ev = 1\n", "display.exposure_ev"),
+        (
+            "[display]\nexposure = 2\nexposure_ev = 1\n",
+            "display.exposure_ev",
+        ),
         ("[display]\nexposure_ev = 1e9\n", "display.exposure_ev"),
-        ("[display]\nblack_luminance = 200\n", "display.black_luminance"),
-        ("[display]\nambient_luminance = -1\n", "display.ambient_luminance"),
+        (
+            "[display]\nblack_luminance = 200\n",
+            "display.black_luminance",
+        ),
+        (
+            "[display]\nambient_luminance = -1\n",
+            "display.ambient_luminance",
+        ),
         ("[quality.aqm]\nexposure = 2\n", "quality.aqm.exposure"),
-        ("[quality.aqm]\npeak_luminance = 200\n", "quality.aqm.peak_luminance"),
+        (
+            "[quality.aqm]\npeak_luminance = 200\n",
+            "quality.aqm.peak_luminance",
+        ),
     ] {
         let (path, message) = field_error(&minimal(extra));
         assert_eq!(path, field, "{extra}: {message}");

@@ -52,7 +52,28 @@ fn bench_dynamic_json_has_every_configuration_with_finite_measures() {
             assert!(v.is_finite() && v >= 0.0, "{field} of {r}");
         }
         assert!(r["photons_total"].as_u64().unwrap() > 0, "{r}");
+        // Worker CPU by stage: photons shot and reconstructed, frames traced, and the split
+        // adds up to the configuration's CPU.
+        let stages = r["cpu_by_stage"].as_object().expect("cpu_by_stage");
+        for stage in ["photon_trace", "reconstruction", "frame_trace"] {
+            let s = stages.get(stage).and_then(|v| v.as_f64());
+            assert!(s.is_some_and(|s| s > 0.0), "{stage} in {r}");
+        }
+        assert!(!stages.contains_key("keyframe_trace"), "{r}");
+        let sum: f64 = stages.values().filter_map(|v| v.as_f64()).sum();
+        let cpu = r["cpu_s"].as_f64().unwrap();
+        assert!(
+            (sum - cpu).abs() <= 1e-6 * cpu.max(1.0),
+            "{sum} vs {cpu}: {r}"
+        );
     }
+    // The photon-budget loop judges noise with the AQM.
+    assert!(
+        row("temporal")["cpu_by_stage"]["aqm"]
+            .as_f64()
+            .is_some_and(|s| s > 0.0),
+        "{stdout}"
+    );
     let reference = row("reference");
     assert_eq!(reference["mean_d_aqm"], 0.0, "reference against itself");
     assert_eq!(reference["photons_total"], 3 * 160);

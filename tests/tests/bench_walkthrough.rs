@@ -62,6 +62,31 @@ fn bench_walkthrough_compares_a_preset_with_full() {
         serde_json::from_str(&std::fs::read_to_string(out.join("balanced/report.json")).unwrap())
             .unwrap();
     assert!((report["plan"]["table1"]["total"].as_f64().unwrap() - pct).abs() < 1e-9);
+    // Worker CPU by stage: the walkthrough's own stages ran, and they add up to its CPU.
+    let stages = report["cpu_by_stage"].as_object().expect("cpu_by_stage");
+    for stage in ["keyframe_trace", "warp", "aqm", "masked_trace", "composite"] {
+        let s = stages.get(stage).and_then(|v| v.as_f64());
+        assert!(s.is_some_and(|s| s > 0.0), "{stage} in {stages:?}");
+    }
+    assert!(!stages.contains_key("photon_trace"), "{stages:?}");
+    let sum: f64 = stages.values().filter_map(|v| v.as_f64()).sum();
+    let cpu = report["totals"]["cpu_seconds"].as_f64().unwrap();
+    assert!(
+        (sum - cpu).abs() <= 1e-6 * cpu.max(1.0),
+        "{sum} vs {cpu}: {stages:?}"
+    );
+    // The bench row carries the same split; `full` traces frames, no keyframes.
+    assert_eq!(&walk["cpu_by_stage"], &report["cpu_by_stage"]);
+    assert!(
+        full["cpu_by_stage"]["frame_trace"]
+            .as_f64()
+            .is_some_and(|s| s > 0.0),
+        "{full}"
+    );
+    assert!(
+        full["cpu_by_stage"].get("keyframe_trace").is_none(),
+        "{full}"
+    );
     for png in [
         "balanced/fig6a-aqm-per-segment.png",
         "balanced/fig6b-ray-traced-by-reason.png",

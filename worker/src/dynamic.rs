@@ -31,6 +31,7 @@ use crate::photon::reconstruct::{FrameData, MeshIndirect, VertexIrradiance};
 use crate::photon::temporal::{TemporalParams, Windows, collect_windows};
 use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, trace_batch};
 use crate::render::Renderer;
+use crate::stage::{Stage, timed};
 
 /// The longer side of the noise test's images (render-spec A7, paper §5.2).
 pub const NOISE_TEST_SIDE: u32 = 256;
@@ -65,16 +66,18 @@ pub fn trace_batches_bytes(
     batches: std::ops::Range<u32>,
     photons: u32,
 ) -> Vec<Vec<u8>> {
-    let scene = PhotonScene::build(posed);
-    let settings = PhotonSettings {
-        job_seed,
-        batch_size: photons,
-        ..Default::default()
-    };
-    crate::photon::trace_batches(&scene, mesh, &settings, frame, batches)
-        .iter()
-        .map(BatchRecord::to_bytes)
-        .collect()
+    timed(Stage::PhotonTrace, || {
+        let scene = PhotonScene::build(posed);
+        let settings = PhotonSettings {
+            job_seed,
+            batch_size: photons,
+            ..Default::default()
+        };
+        crate::photon::trace_batches(&scene, mesh, &settings, frame, batches)
+            .iter()
+            .map(BatchRecord::to_bytes)
+            .collect()
+    })
 }
 
 /// The emitters present in a posed scene and its total luminous power Φ_Y (what the
@@ -193,22 +196,26 @@ pub fn render_with(
     settings: &RenderSettings,
     seed: u64,
 ) -> Result<Frame, String> {
-    let renderer = Renderer::new(scene.clone())
-        .map_err(|e| e.to_string())?
-        .with_indirect(Arc::new(MeshIndirect {
-            mesh: mesh.clone(),
-            irradiance,
-        }));
-    renderer
-        .render(camera, settings, seed)
-        .map_err(|e| e.to_string())
+    timed(Stage::FrameTrace, || {
+        let renderer = Renderer::new(scene.clone())
+            .map_err(|e| e.to_string())?
+            .with_indirect(Arc::new(MeshIndirect {
+                mesh: mesh.clone(),
+                irradiance,
+            }));
+        renderer
+            .render(camera, settings, seed)
+            .map_err(|e| e.to_string())
+    })
 }
 
 /// The `Solve` task: a static scene's mesh solution from every batch of its one photon set
 /// (no temporal collection: the set already serves every frame).
 pub fn solve(mesh: &LightingMesh, records: Vec<BatchRecord>) -> VertexIrradiance {
-    let accums = accumulate(mesh, &[records], None);
-    reconstruct(mesh, &accums, &[], 0, 1, false).0
+    timed(Stage::Reconstruction, || {
+        let accums = accumulate(mesh, &[records], None);
+        reconstruct(mesh, &accums, &[], 0, 1, false).0
+    })
 }
 
 /// The `Segment` task (A6): segments frames 0..F from their initial photons (`records[f]`:
@@ -228,18 +235,25 @@ pub fn segment(
     let lens: Vec<usize> = if static_scene || nf <= 1 {
         vec![nf.max(1)]
     } else {
-        let accums = accumulate(mesh, records, None);
-        let data: Vec<FrameData> = accums.iter().map(FrameAccum::indirect_data).collect();
-        let mut barriers = barrier_before.to_vec();
-        barriers.resize(nf + 1, false);
-        let mut sp = crate::photon::temporal::SegmentParams::default();
-        sp.max_len = (max_len as usize).max(1);
-        sp.initial_len = sp.initial_len.min(sp.max_len);
-        sp.min_len = sp.min_len.min(sp.initial_len);
-        crate::photon::temporal::segment_frames(&data, &barriers, &TemporalParams::default(), &sp)
+        timed(Stage::Reconstruction, || {
+            let accums = accumulate(mesh, records, None);
+            let data: Vec<FrameData> = accums.iter().map(FrameAccum::indirect_data).collect();
+            let mut barriers = barrier_before.to_vec();
+            barriers.resize(nf + 1, false);
+            let mut sp = crate::photon::temporal::SegmentParams::default();
+            sp.max_len = (max_len as usize).max(1);
+            sp.initial_len = sp.initial_len.min(sp.max_len);
+            sp.min_len = sp.min_len.min(sp.initial_len);
+            crate::photon::temporal::segment_frames(
+                &data,
+                &barriers,
+                &TemporalParams::default(),
+                &sp,
+            )
             .iter()
             .map(|s| s.len)
             .collect()
+        })
     };
     let mut m = std::collections::BTreeMap::new();
     m.insert(MEASURE_SEGMENTS.to_string(), lens.len() as f64);
@@ -294,8 +308,10 @@ pub fn noise_test(
     let mut frames = Vec::with_capacity(2);
     let mut window = 1.0;
     for parity in [0, 1] {
-        let accums = accumulate(mesh, records, Some(parity));
-        let (e, mw) = reconstruct(mesh, &accums, barrier_before, k, fmax, temporal);
+        let (e, mw) = timed(Stage::Reconstruction, || {
+            let accums = accumulate(mesh, records, Some(parity));
+            reconstruct(mesh, &accums, barrier_before, k, fmax, temporal)
+        });
         if parity == 0 {
             window = mw;
         }
@@ -305,13 +321,15 @@ pub fn noise_test(
     params.viewing_distance_m *= small.width as f64 / w_full as f64;
     params.masking = Masking::RadialOnly;
     let (w, h) = (small.width as usize, small.height as usize);
-    let report = compare(
-        &ImageRef::rgb(w, h, &frames[0].radiance),
-        &ImageRef::rgb(w, h, &frames[1].radiance),
-        None,
-        None,
-        &params,
-    )
+    let report = timed(Stage::Aqm, || {
+        compare(
+            &ImageRef::rgb(w, h, &frames[0].radiance),
+            &ImageRef::rgb(w, h, &frames[1].radiance),
+            None,
+            None,
+            &params,
+        )
+    })
     .map_err(|e| e.to_string())?;
     Ok(NoiseOutcome {
         d_aqm: report.pct_over_1jnd / 100.0,
@@ -342,8 +360,10 @@ pub fn render_frame(
             records.len()
         ));
     }
-    let accums = accumulate(mesh, records, None);
-    let (e, _) = reconstruct(mesh, &accums, barrier_before, k, fmax, temporal);
+    let (e, _) = timed(Stage::Reconstruction, || {
+        let accums = accumulate(mesh, records, None);
+        reconstruct(mesh, &accums, barrier_before, k, fmax, temporal)
+    });
     render_with(scene, mesh, e, camera, settings, seed)
 }
 

@@ -4,6 +4,7 @@
 //! * [`aqm`] — the Animation Quality Metric (Daly's VDP with a spatiovelocity CSF).
 //! * [`warp`] — 3D warping of keyframes, compositing, masks, antialiasing (walkthroughs).
 //! * [`photon`] — density-estimation photon tracing with temporal collection (dynamic scenes).
+//! * [`stage`] — worker CPU by pipeline stage, for the job report.
 //! * [`daemon`] — the stateless worker process: register, lease, run a kernel, write the cache,
 //!   report.
 //!
@@ -14,5 +15,6 @@ pub mod daemon;
 pub mod dynamic;
 pub mod photon;
 pub mod render;
+pub mod stage;
 pub mod walkthrough;
 pub mod warp;

@@ -30,6 +30,7 @@ use glimpse_common::task::walk_measures as m;
 
 use crate::aqm::{self, ImageRef, VelocityMap};
 use crate::render::Renderer;
+use crate::stage::{Stage, timed};
 use crate::warp::antialias::{AntialiasParams, motion_compensated_filter};
 use crate::warp::composite::{CompositeParams, composite, median3x3, time_weight_b};
 use crate::warp::masks::{
@@ -220,46 +221,50 @@ pub fn evaluate_segment(
             static_camera: true,
         });
     }
-    let item = renderer
-        .item_buffer(mid.camera)
+    let item = timed(Stage::ItemBuffer, || renderer.item_buffer(mid.camera))
         .map_err(|e| format!("item buffer of the middle frame: {e}"))?;
-    let inputs = aqm_inputs(k0, k1, mid.camera, &params.warp);
+    let inputs = timed(Stage::Warp, || aqm_inputs(k0, k1, mid.camera, &params.warp));
     // The middle frame's pixel flow: mask (a) and the AQM's velocity input.
-    let velocity = velocity(&item, &mid, params);
-    let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
+    let (velocity, slow) = timed(Stage::Masks, || {
+        let velocity = velocity(&item, &mid, params);
+        let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
+        (velocity, slow)
+    });
     // P map of the AQM on two predictions (3×3-medianed first with `aqm_median`), at the
     // frame's size.
-    let p_map = |a: &[[f32; 3]], b: &[[f32; 3]]| -> Result<Vec<f32>, String> {
-        let (a, b) = if params.aqm_median {
-            rayon::join(
-                || median3x3(a, w as usize, h as usize),
-                || median3x3(b, w as usize, h as usize),
+    let p_map = |a: &[[f32; 3]], b: &[[f32; 3]]| {
+        timed(Stage::Aqm, || -> Result<Vec<f32>, String> {
+            let (a, b) = if params.aqm_median {
+                rayon::join(
+                    || median3x3(a, w as usize, h as usize),
+                    || median3x3(b, w as usize, h as usize),
+                )
+            } else {
+                (a.to_vec(), b.to_vec())
+            };
+            let report = aqm::compare(
+                &ImageRef::rgb(w as usize, h as usize, &a),
+                &ImageRef::rgb(w as usize, h as usize, &b),
+                Some(&velocity),
+                None,
+                &params.aqm,
             )
-        } else {
-            (a.to_vec(), b.to_vec())
-        };
-        let report = aqm::compare(
-            &ImageRef::rgb(w as usize, h as usize, &a),
-            &ImageRef::rgb(w as usize, h as usize, &b),
-            Some(&velocity),
-            None,
-            &params.aqm,
-        )
-        .map_err(|e| format!("AQM of the middle frame: {e}"))?;
-        Ok(to_frame_size(
-            &report.p_map,
-            report.width,
-            report.height,
-            w as usize,
-            h as usize,
-        ))
+            .map_err(|e| format!("AQM of the middle frame: {e}"))?;
+            Ok(to_frame_size(
+                &report.p_map,
+                report.width,
+                report.height,
+                w as usize,
+                h as usize,
+            ))
+        })
     };
     let pmap = p_map(&inputs.from_start, &inputs.from_end)?;
     let specular_tested = has_specular_pixels(&item);
     let specular = if specular_tested {
         let spec_pmap = match view_independent {
             Some((v0, v1)) => {
-                let vi = aqm_inputs(v0, v1, mid.camera, &params.warp);
+                let vi = timed(Stage::Warp, || aqm_inputs(v0, v1, mid.camera, &params.warp));
                 let (a, b) = view_dependent_predictions(
                     (&inputs.from_start, &inputs.from_end),
                     (&vi.from_start, &vi.from_end),
@@ -268,12 +273,16 @@ pub fn evaluate_segment(
             }
             None => pmap.clone(),
         };
-        select_specular_objects(&spec_pmap, &item, &slow, &params.masks)
+        timed(Stage::Masks, || {
+            select_specular_objects(&spec_pmap, &item, &slow, &params.masks)
+        })
     } else {
         SpecularSelection::default()
     };
-    let spec_mask = specular.mask(&item);
-    let built = InbetweenMasks::build(&slow, &spec_mask, &inputs.holes, &PixelMask::empty(w, h));
+    let built = timed(Stage::Masks, || {
+        let spec_mask = specular.mask(&item);
+        InbetweenMasks::build(&slow, &spec_mask, &inputs.holes, &PixelMask::empty(w, h))
+    });
     let d_global = global_measure(&pmap, &built.ray_trace, params.masks.split_denominator);
     Ok(SegmentEvaluation {
         d_global,
@@ -340,23 +349,23 @@ pub fn assemble_inbetween_frame(
             },
         ));
     }
-    let item = renderer
-        .item_buffer(camera)
+    let item = timed(Stage::ItemBuffer, || renderer.item_buffer(camera))
         .map_err(|e| format!("item buffer of frame: {e}"))?;
     let t_b = time_weight_b(j, n);
-    let (a, b) = warp_both(k0, k1, camera, &params.warp);
-    let mut comp = composite(&a, &b, t_b, Some(&item), &params.composite);
-    let slow = slow_mask_from_velocity(
-        &velocity(&item, &cams, params),
-        w,
-        h,
-        params.masks.slow_flow_deg_s,
-    );
+    let (a, b) = timed(Stage::Warp, || warp_both(k0, k1, camera, &params.warp));
+    let mut comp = timed(Stage::Composite, || {
+        composite(&a, &b, t_b, Some(&item), &params.composite)
+    });
     let mut ids = specular_objects.to_vec();
     ids.sort_unstable();
-    let objects = object_mask(&item, &ids);
+    let (slow, objects) = timed(Stage::Masks, || {
+        let velocity = velocity(&item, &cams, params);
+        let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
+        (slow, object_mask(&item, &ids))
+    });
     // The view-independent warps (same geometry as the frame's, so the same surfaces).
-    let vi_warps = view_independent.map(|(v0, v1)| warp_both(v0, v1, camera, &params.warp));
+    let vi_warps = view_independent
+        .map(|(v0, v1)| timed(Stage::Warp, || warp_both(v0, v1, camera, &params.warp)));
     let keys = (&k0.camera, &k1.camera);
     let max_deg = params.masks.specular_one_sided_max_deg;
     // Mask (b) per pixel: the selected objects where the two predictions' view-dependent
@@ -368,49 +377,63 @@ pub fn assemble_inbetween_frame(
     let spec = if ids.is_empty() || params.masks.specular_pixel_contrast <= 0.0 {
         objects.clone()
     } else if let Some((v0, v1)) = view_independent {
-        let (l0, l1) = rayon::join(
-            || reflection_layer(renderer, k0, v0, &ids),
-            || reflection_layer(renderer, k1, v1, &ids),
-        );
-        let (ra, rb) = warp_both(&l0?, &l1?, camera, &params.warp);
-        let both = PixelMask::from_fn(w, h, |x, y| {
-            let i = y as usize * w as usize + x as usize;
-            !ra.holes.get(i) && !rb.holes.get(i)
+        let (l0, l1) = timed(Stage::ItemBuffer, || {
+            rayon::join(
+                || reflection_layer(renderer, k0, v0, &ids),
+                || reflection_layer(renderer, k1, v1, &ids),
+            )
         });
-        let near = near_one_sided((&ra.holes, &rb.holes), &item, keys, max_deg);
-        let spec = masks::specular_pixels_to_trace(
-            &objects,
-            &ra.radiance,
-            &rb.radiance,
-            &both,
-            &near,
-            &comp.radiance,
-            &params.masks,
-        );
-        reflections = Some(composite(&ra, &rb, t_b, None, &params.composite));
+        let (l0, l1) = (l0?, l1?);
+        let (ra, rb) = timed(Stage::Warp, || warp_both(&l0, &l1, camera, &params.warp));
+        let spec = timed(Stage::Masks, || {
+            let both = PixelMask::from_fn(w, h, |x, y| {
+                let i = y as usize * w as usize + x as usize;
+                !ra.holes.get(i) && !rb.holes.get(i)
+            });
+            let near = near_one_sided((&ra.holes, &rb.holes), &item, keys, max_deg);
+            masks::specular_pixels_to_trace(
+                &objects,
+                &ra.radiance,
+                &rb.radiance,
+                &both,
+                &near,
+                &comp.radiance,
+                &params.masks,
+            )
+        });
+        reflections = Some(timed(Stage::Composite, || {
+            composite(&ra, &rb, t_b, None, &params.composite)
+        }));
         spec
     } else {
-        let agree = surfaces_agree(&a, &b, &params.composite);
-        let near = near_one_sided((&a.holes, &b.holes), &item, keys, max_deg);
-        masks::specular_pixels_to_trace(
-            &objects,
-            &a.radiance,
-            &b.radiance,
-            &agree,
-            &near,
-            &comp.radiance,
-            &params.masks,
-        )
+        timed(Stage::Masks, || {
+            let agree = surfaces_agree(&a, &b, &params.composite);
+            let near = near_one_sided((&a.holes, &b.holes), &item, keys, max_deg);
+            masks::specular_pixels_to_trace(
+                &objects,
+                &a.radiance,
+                &b.radiance,
+                &agree,
+                &near,
+                &comp.radiance,
+                &params.masks,
+            )
+        })
     };
-    let built = InbetweenMasks::build(&slow, &spec, &comp.holes, &comp.validation);
-    let specular_warped = objects
-        .indices()
-        .filter(|&i| !built.ray_trace.get(i))
-        .count() as u64;
+    let (built, specular_warped) = timed(Stage::Masks, || {
+        let built = InbetweenMasks::build(&slow, &spec, &comp.holes, &comp.validation);
+        let specular_warped = objects
+            .indices()
+            .filter(|&i| !built.ray_trace.get(i))
+            .count() as u64;
+        (built, specular_warped)
+    });
     // The view-independent composite (same weights as the frame's) and the specular pixels it
     // covers.
     let split = vi_warps.map(|(va, vb)| {
-        let vi = composite(&va, &vb, t_b, Some(&item), &params.composite);
+        let vi = timed(Stage::Composite, || {
+            composite(&va, &vb, t_b, Some(&item), &params.composite)
+        });
         let mut view_dependent = PixelMask::empty(w, h);
         for i in built.specular.indices() {
             let covered = |c: &crate::warp::Composited| !c.holes.get(i) && !c.validation.get(i);
@@ -438,15 +461,17 @@ pub fn assemble_inbetween_frame(
         }
     }
     let mut traced = comp.to_frame();
-    renderer
-        .render_masked(camera, settings, seed, &in_full, &mut traced)
-        .map_err(|e| format!("masked ray trace: {e}"))?;
+    timed(Stage::MaskedTrace, || {
+        renderer.render_masked(camera, settings, seed, &in_full, &mut traced)
+    })
+    .map_err(|e| format!("masked ray trace: {e}"))?;
     let mut view_dependent = 0;
     if let Some((vi, vd)) = &split {
         let mut part = comp.to_frame();
-        renderer
-            .render_masked_view_dependent(camera, settings, seed, vd, &mut part)
-            .map_err(|e| format!("view-dependent ray trace: {e}"))?;
+        timed(Stage::MaskedTrace, || {
+            renderer.render_masked_view_dependent(camera, settings, seed, vd, &mut part)
+        })
+        .map_err(|e| format!("view-dependent ray trace: {e}"))?;
         for i in vd.indices() {
             let (a, b) = (vi.radiance[i], part.radiance[i]);
             traced.radiance[i] = [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
@@ -456,11 +481,15 @@ pub fn assemble_inbetween_frame(
         }
         view_dependent = vd.count() as u64;
     }
-    let mut frame = crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
-        .map_err(|e| e.to_string())?;
-    renderer
-        .restore_background(camera, settings, seed, &mut frame.radiance)
-        .map_err(|e| format!("background: {e}"))?;
+    let frame = timed(Stage::Composite, || -> Result<Frame, String> {
+        let mut frame =
+            crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
+                .map_err(|e| e.to_string())?;
+        renderer
+            .restore_background(camera, settings, seed, &mut frame.radiance)
+            .map_err(|e| format!("background: {e}"))?;
+        Ok(frame)
+    })?;
     Ok((
         frame,
         FrameStats {

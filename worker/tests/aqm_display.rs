@@ -64,11 +64,8 @@ fn solution(scene: &Scene, mesh: &Arc<LightingMesh>, seed: u64, n: u32) -> Arc<M
         ..Default::default()
     };
     let records = trace_batches(&ps, mesh, &settings, 0, 0..n / 1000);
-    let acc = FrameAccum::from_batches(
-        0,
-        mesh.element_count(),
-        &records.iter().collect::<Vec<_>>(),
-    );
+    let acc =
+        FrameAccum::from_batches(0, mesh.element_count(), &records.iter().collect::<Vec<_>>());
     let irradiance = VertexIrradiance::reconstruct(mesh, &[acc.indirect_data()], 0, None);
     Arc::new(MeshIndirect {
         mesh: mesh.clone(),
@@ -80,7 +77,10 @@ fn solution(scene: &Scene, mesh: &Arc<LightingMesh>, seed: u64, n: u32) -> Arc<M
 /// viewing conditions of a default job.
 fn pct_visible(a: &Frame, b: &Frame, display: &DisplayTransform) -> f64 {
     let spec = JobSpec::parse(
-        &format!("scene = {:?}\nmode = \"full\"\nframes = 1\n", cornell_path()),
+        &format!(
+            "scene = {:?}\nmode = \"full\"\nframes = 1\n",
+            cornell_path()
+        ),
         Path::new("job.toml"),
     )
     .unwrap();
@@ -135,7 +135,10 @@ fn cornell_noise_and_missing_indirect_light_are_visible_through_the_job_display(
         display.exposure
     );
     assert!(noise > 20.0, "40,000 photons look converged: {noise:.1} %");
-    assert!(missing > 10.0, "no indirect light looks converged: {missing:.1} %");
+    assert!(
+        missing > 10.0,
+        "no indirect light looks converged: {missing:.1} %"
+    );
     assert!(
         floor < noise / 2.0,
         "two converged solutions differ as much as a noisy one: {floor:.1} % vs {noise:.1} %"
@@ -204,7 +207,10 @@ fn cornell_job(extra: &str) -> JobSpec {
 
 #[test]
 fn one_exposure_per_job_whatever_its_mode_size_samples_and_seed() {
-    let base = job_display(&cornell_job("mode = \"full\"\nframes = 4\nsize = [160, 120]")).unwrap();
+    let base = job_display(&cornell_job(
+        "mode = \"full\"\nframes = 4\nsize = [160, 120]",
+    ))
+    .unwrap();
     let auto = base.auto.clone().expect("auto exposure");
     assert!(auto.warning.is_none(), "{auto:?}");
     assert!(auto.exposure.is_finite() && auto.exposure > 0.0);
@@ -217,7 +223,10 @@ fn one_exposure_per_job_whatever_its_mode_size_samples_and_seed() {
         let other = job_display(&cornell_job(extra)).unwrap();
         assert_eq!(other.transform, base.transform, "{extra}");
     }
-    let fixed = job_display(&cornell_job("mode = \"full\"\nframes = 1\n[display]\nexposure_ev = 2.0")).unwrap();
+    let fixed = job_display(&cornell_job(
+        "mode = \"full\"\nframes = 1\n[display]\nexposure_ev = 2.0",
+    ))
+    .unwrap();
     assert_eq!(fixed.transform.exposure, 4.0);
     assert!(fixed.auto.is_none());
 }

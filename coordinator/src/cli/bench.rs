@@ -23,3 +23,35 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Dynamic(args) => crate::cli::bench_dynamic::run(args),
     }
 }
+
+/// Print worker CPU by pipeline stage per configuration (`docs/report.md`): seconds and the
+/// share of the configuration's CPU, stages in the order of the pipelines.
+pub fn print_cpu_by_stage(rows: &[(String, &std::collections::BTreeMap<String, f64>)]) {
+    use glimpse_worker::stage::Stage;
+    let present: Vec<&str> = Stage::ALL
+        .iter()
+        .map(|s| s.name())
+        .filter(|name| rows.iter().any(|(_, by)| by.contains_key(*name)))
+        .collect();
+    if present.is_empty() {
+        return;
+    }
+    println!("worker CPU by stage, s (% of the configuration's CPU):");
+    for (name, by_stage) in rows {
+        let total: f64 = by_stage.values().sum();
+        let cells: Vec<String> = present
+            .iter()
+            .filter_map(|stage| {
+                let s = *by_stage.get(*stage)?;
+                let pct = if total > 0.0 { 100.0 * s / total } else { 0.0 };
+                Some(format!("{stage} {s:.1} ({pct:.0} %)"))
+            })
+            .collect();
+        let cells = if cells.is_empty() {
+            "not split".to_string()
+        } else {
+            cells.join(", ")
+        };
+        println!("  {name}: {cells}");
+    }
+}

@@ -56,8 +56,8 @@ use serde_json::{Value, json};
 
 use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
 use crate::cli::delivered::{self, DeliveredError};
-use rayon::prelude::*;
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
+use rayon::prelude::*;
 
 /// The reference traces this many times (b)'s largest N_frame per frame, unless
 /// `--ref-photons` says otherwise.
@@ -115,6 +115,8 @@ pub struct ConfigResult {
     pub mean_abs_8bit: f64,
     pub flicker: f64,
     pub out: PathBuf,
+    /// Worker CPU seconds by pipeline stage (`docs/report.md`).
+    pub cpu_by_stage: std::collections::BTreeMap<String, f64>,
 }
 
 impl ConfigResult {
@@ -129,6 +131,7 @@ impl ConfigResult {
             "mean_flip": self.mean_flip,
             "mean_abs_8bit": self.mean_abs_8bit,
             "flicker": self.flicker,
+            "cpu_by_stage": self.cpu_by_stage,
             "d_thr_pct": self.d_thr_pct,
             "temporal": self.temporal,
             "d_aqm_per_frame": self.d_aqm_per_frame,
@@ -346,8 +349,15 @@ pub fn delivered_error(
         .enumerate()
         .map(|(i, (a, r))| {
             let (w, h) = (a.width() as usize, a.height() as usize);
-            delivered::compare(&r.radiance, &a.radiance, w, h, &viewing.display, viewing.ppd)
-                .with_context(|| format!("FLIP of frame {i}"))
+            delivered::compare(
+                &r.radiance,
+                &a.radiance,
+                w,
+                h,
+                &viewing.display,
+                viewing.ppd,
+            )
+            .with_context(|| format!("FLIP of frame {i}"))
         })
         .collect::<anyhow::Result<_>>()?;
     let n = per_frame.len().max(1) as f64;
@@ -530,6 +540,7 @@ impl Measurer {
             photons_per_frame: photons_total as f64 / n,
             cpu_s: run.local.cpu_seconds,
             wall_s: run.local.wall_seconds,
+            cpu_by_stage: run.local.cpu_by_stage.clone(),
             mean_d_aqm: d.iter().sum::<f64>() / d.len().max(1) as f64,
             d_aqm_per_frame: d,
             mean_flip: delivered.flip_mean,
@@ -787,6 +798,12 @@ fn print_table(r: &BenchResult) {
             "note: the baseline did not reach (b)'s d_AQM below half the reference's photons; the ratio is a lower bound"
         );
     }
+    let stages: Vec<(String, &std::collections::BTreeMap<String, f64>)> = r
+        .rows()
+        .into_iter()
+        .map(|c| (c.name.clone(), &c.cpu_by_stage))
+        .collect();
+    crate::cli::bench::print_cpu_by_stage(&stages);
     if let Some(p) = &r.plot {
         println!("plot: {}", p.display());
     }

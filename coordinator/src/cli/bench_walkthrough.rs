@@ -40,6 +40,7 @@
 //! configuration per line instead of the table (with the mean d_AQM of keyframes and of
 //! in-betweens apart).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
@@ -145,6 +146,8 @@ pub struct BenchResult {
     pub keyframe_list: Option<Vec<u32>>,
     /// The run was not made by this bench but reused from this directory (`--reference`).
     pub reused_from: Option<PathBuf>,
+    /// Worker CPU seconds by pipeline stage (`docs/report.md`).
+    pub cpu_by_stage: BTreeMap<String, f64>,
 }
 
 impl BenchResult {
@@ -170,6 +173,7 @@ impl BenchResult {
             "mean_d_aqm_keyframes": self.mean_d_aqm_where(true),
             "mean_d_aqm_inbetweens": self.mean_d_aqm_where(false),
             "reused_from": self.reused_from.as_ref().map(|d| d.display().to_string()),
+            "cpu_by_stage": self.cpu_by_stage,
         })
     }
 
@@ -536,9 +540,9 @@ pub fn sequence_quality(
         .collect::<anyhow::Result<_>>()?;
     let d: Vec<f64> = per_frame.iter().map(|p| p.d_aqm).collect();
     let flip: Vec<f64> = per_frame.iter().map(|p| p.delivered.flip_mean).collect();
-    let (se, n) = per_frame
-        .iter()
-        .fold((0.0, 0usize), |(s, n), p| (s + p.squared_error, n + p.values));
+    let (se, n) = per_frame.iter().fold((0.0, 0usize), |(s, n), p| {
+        (s + p.squared_error, n + p.values)
+    });
     let mse = if n > 0 { se / n as f64 } else { 0.0 };
     let psnr_db = if mse > 0.0 {
         -10.0 * mse.log10()
@@ -552,7 +556,10 @@ pub fn sequence_quality(
             v.iter().sum::<f64>() / v.len() as f64
         }
     };
-    let abs: Vec<f64> = per_frame.iter().map(|p| p.delivered.mean_abs_8bit).collect();
+    let abs: Vec<f64> = per_frame
+        .iter()
+        .map(|p| p.delivered.mean_abs_8bit)
+        .collect();
     Ok(Quality {
         mean_d_aqm: mean(&d),
         max_d_aqm: d.iter().copied().fold(0.0, f64::max),
@@ -716,9 +723,12 @@ pub fn reuse_reference(
             .as_f64()
             .with_context(|| format!("--reference: {} has no totals.{key}", report_path.display()))
     };
+    // Older reports have no split: the table then shows none for the reused run.
+    let cpu_by_stage = serde_json::from_value(report["cpu_by_stage"].clone()).unwrap_or_default();
     Ok(LocalRun {
         wall_seconds: seconds("wall_seconds")?,
         cpu_seconds: seconds("cpu_seconds")?,
+        cpu_by_stage,
         report,
         report_path,
         frame_exrs: frames.into_iter().map(|f| f.1).collect(),
@@ -824,6 +834,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             quality,
             config: config.clone(),
             reused_from: reused_from.clone(),
+            cpu_by_stage: run.cpu_by_stage.clone(),
         });
     }
     Ok((results, out))
@@ -1026,6 +1037,11 @@ pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
             .and_then(|t| JobSpec::parse(&t, &job).ok())
             .map(|s| preset_name(s.quality.preset));
         print_table(&results, &job.display().to_string(), default_preset);
+        let stages: Vec<(String, &BTreeMap<String, f64>)> = results
+            .iter()
+            .map(|r| (r.display_name(), &r.cpu_by_stage))
+            .collect();
+        crate::cli::bench::print_cpu_by_stage(&stages);
         println!("plots: {} {}", pareto.display(), pareto_flip.display());
     }
     Ok(())

@@ -848,6 +848,8 @@ pub struct LocalRun {
     pub wall_seconds: f64,
     /// Σ worker CPU seconds over the job's tasks.
     pub cpu_seconds: f64,
+    /// The same CPU by pipeline stage (`report.json`'s `cpu_by_stage`, `docs/report.md`).
+    pub cpu_by_stage: std::collections::BTreeMap<String, f64>,
 }
 
 /// Run one job on this machine: an embedded coordinator, local worker processes, the frames
@@ -972,6 +974,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             .with_context(|| format!("writing {}", report_path.display()))?;
         Ok(LocalRun {
             cpu_seconds: tasks.iter().map(|t| t.cpu_seconds).sum(),
+            cpu_by_stage: cpu_by_stage(&tasks),
             report,
             report_path,
             frame_exrs: frames.into_iter().map(|f| f.exr).collect(),
@@ -1039,8 +1042,8 @@ fn export_frames(
 /// The job's display transform as its workers computed it (the same deterministic probe).
 fn job_display(job: &JobFile) -> anyhow::Result<glimpse_worker::render::exposure::JobDisplay> {
     let path = job.base_dir.join(format!("{}.toml", job.name));
-    let spec = JobSpec::parse(&job.toml, &path)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let spec =
+        JobSpec::parse(&job.toml, &path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let shown = glimpse_worker::render::exposure::job_display(&spec)
         .map_err(|e| anyhow::anyhow!("{}: display exposure: {e}", path.display()))?;
     if let Some(warning) = shown.auto.as_ref().and_then(|a| a.warning.as_ref()) {
@@ -1062,6 +1065,8 @@ pub struct TaskSummary {
     pub worker_id: String,
     /// The worker found the output already in the cache.
     pub reused_output: bool,
+    /// Worker CPU seconds by pipeline stage (`docs/report.md`); empty when not reported.
+    pub stage_cpu_seconds: std::collections::BTreeMap<String, f64>,
 }
 
 struct ReportInput<'a> {
@@ -1135,6 +1140,7 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
         .collect();
     let cpu_total = input.tasks.iter().fold(0.0, |sum, t| sum + t.cpu_seconds);
     json!({
+        "cpu_by_stage": cpu_by_stage(input.tasks),
         "job_file": input.job_file.display().to_string(),
         "job_id": input.status.job_id,
         "mode": input.status.mode,
@@ -1152,6 +1158,30 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
             "wall_seconds": input.wall_seconds,
         },
     })
+}
+
+/// Worker CPU seconds by pipeline stage over `tasks` (`docs/report.md`). A task's CPU its
+/// stages do not account for (a failed attempt, one from a worker that does not split it) is
+/// `other`, so the stages sum to the tasks' CPU.
+fn cpu_by_stage(tasks: &[TaskSummary]) -> std::collections::BTreeMap<String, f64> {
+    let mut by_stage = std::collections::BTreeMap::<String, f64>::new();
+    for t in tasks {
+        let split: f64 = t.stage_cpu_seconds.values().sum();
+        // The stages are read on the pool, the task's CPU around it: never let them exceed it.
+        let scale = if split > t.cpu_seconds && split > 0.0 {
+            t.cpu_seconds.max(0.0) / split
+        } else {
+            1.0
+        };
+        for (stage, seconds) in &t.stage_cpu_seconds {
+            *by_stage.entry(stage.clone()).or_default() += seconds * scale;
+        }
+        let unsplit = t.cpu_seconds - split;
+        if unsplit > 0.0 {
+            *by_stage.entry("other".into()).or_default() += unsplit;
+        }
+    }
+    by_stage
 }
 
 /// The coordinator pieces `run` uses in-process (its library API).
@@ -1214,11 +1244,11 @@ mod embedded {
                     Ok(glimpse_common::task::TaskParams::RayTrace { frame, .. }) => Some(*frame),
                     _ => None,
                 };
-                let reused_output =
-                    serde_json::from_str::<glimpse_common::task::TaskOutcome>(&t.result_json)
-                        .is_ok_and(|o| {
-                            o.measures.get("reused_cached_output").copied() == Some(1.0)
-                        });
+                let outcome =
+                    serde_json::from_str::<glimpse_common::task::TaskOutcome>(&t.result_json).ok();
+                let reused_output = outcome
+                    .as_ref()
+                    .is_some_and(|o| o.measures.get("reused_cached_output").copied() == Some(1.0));
                 TaskSummary {
                     kind: t.kind.as_str().to_string(),
                     state: t.state.as_str().to_string(),
@@ -1228,6 +1258,7 @@ mod embedded {
                     attempts: t.attempt,
                     worker_id: t.worker_id,
                     reused_output,
+                    stage_cpu_seconds: outcome.map(|o| o.stage_cpu_seconds).unwrap_or_default(),
                 }
             })
             .collect()
@@ -1290,8 +1321,17 @@ mod tests {
             attempts: 1,
             worker_id: "w".into(),
             reused_output: false,
+            stage_cpu_seconds: [("frame_trace".to_string(), 1.0)].into_iter().collect(),
         };
-        let tasks = vec![task(1, 1.5), task(2, 2.0)];
+        // A task whose stages claim more than its CPU, and a failed one with no split.
+        let mut over = task(3, 0.5);
+        over.stage_cpu_seconds = [("aqm".to_string(), 0.75), ("warp".to_string(), 0.25)]
+            .into_iter()
+            .collect();
+        let mut failed = task(0, 0.25);
+        failed.state = "failed".into();
+        failed.stage_cpu_seconds.clear();
+        let tasks = vec![task(1, 1.5), task(2, 2.0), over, failed];
         let report = build_report(ReportInput {
             job_file: Path::new("job.toml"),
             status: &status,
@@ -1303,8 +1343,21 @@ mod tests {
             threads: 1,
             wall_seconds: 3.0,
         });
-        assert_eq!(report["tasks"]["ray_trace"]["count"], 2);
-        assert_eq!(report["tasks"]["ray_trace"]["cpu_seconds"], 3.5);
+        assert_eq!(report["tasks"]["ray_trace"]["count"], 4);
+        assert_eq!(report["tasks"]["ray_trace"]["cpu_seconds"], 4.25);
+        let stages = &report["cpu_by_stage"];
+        assert_eq!(stages["frame_trace"], 2.0);
+        assert_eq!(stages["aqm"], 0.375);
+        assert_eq!(stages["warp"], 0.125);
+        // 0.5 + 1.0 unsplit of the two traced frames, 0.25 of the failed attempt.
+        assert_eq!(stages["other"], 1.75);
+        let sum: f64 = stages
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_f64().unwrap())
+            .sum();
+        assert_eq!(sum, report["totals"]["cpu_seconds"].as_f64().unwrap());
         assert_eq!(report["frames"][0]["produced"], "from cache");
         assert_eq!(report["frames"][1]["produced"], "ray traced");
         assert_eq!(report["totals"]["frames_from_cache"], 1);

@@ -246,7 +246,11 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
             .with_context(|| format!("-o {}: cannot create its directory", exr_path.display()))?;
     }
     write_exr(&exr_path, &frame)?;
-    write_png_preview(&png_path, &frame, &preview_display(job.as_ref(), &renderer, &camera)?)?;
+    write_png_preview(
+        &png_path,
+        &frame,
+        &preview_display(job.as_ref(), &renderer, &camera)?,
+    )?;
     let rays = stats.rays.total();
     tracing::info!(
         width = camera.width,

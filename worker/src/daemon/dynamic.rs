@@ -168,6 +168,7 @@ impl DynamicJobs {
                         outputs: output_keys.clone(),
                         pixels_traced: 0,
                         measures,
+                        ..Default::default()
                     }));
                 }
                 let job = self.get(pool, task)?;
@@ -199,6 +200,7 @@ impl DynamicJobs {
                     outputs: output_keys.clone(),
                     pixels_traced: 0,
                     measures,
+                    ..Default::default()
                 }))
             }
             DynamicTask::Segment {
@@ -232,6 +234,7 @@ impl DynamicJobs {
                     outputs: Vec::new(),
                     pixels_traced: 0,
                     measures,
+                    ..Default::default()
                 }))
             }
             DynamicTask::NoiseTest {
@@ -260,9 +263,9 @@ impl DynamicJobs {
                 let scene_k = job.posed(*k);
                 let camera = job.ctx.camera_at_frame(*k, &scene_k)?;
                 let spec = job.ctx.spec();
-                let display = job.ctx.display(|| {
-                    pool.install(|| Tracer::new(job.posed(0))).map(Arc::new)
-                })?;
+                let display = job
+                    .ctx
+                    .display(|| pool.install(|| Tracer::new(job.posed(0))).map(Arc::new))?;
                 let out = pool
                     .install(|| {
                         let barriers = job.barriers(first, n);
@@ -290,6 +293,7 @@ impl DynamicJobs {
                     outputs: Vec::new(),
                     pixels_traced: 0,
                     measures,
+                    ..Default::default()
                 }))
             }
             DynamicTask::Solve {
@@ -321,6 +325,7 @@ impl DynamicJobs {
                     outputs,
                     pixels_traced: 0,
                     measures: BTreeMap::new(),
+                    ..Default::default()
                 }))
             }
             DynamicTask::RenderFrame {
@@ -396,6 +401,7 @@ impl DynamicJobs {
                     outputs,
                     pixels_traced: camera.width as u64 * camera.height as u64,
                     measures: BTreeMap::new(),
+                    ..Default::default()
                 }))
             }
         }
@@ -444,6 +450,7 @@ fn reused(outputs: Vec<String>) -> TaskOutcome {
         measures: [("reused_cached_output".to_string(), 1.0)]
             .into_iter()
             .collect(),
+        ..Default::default()
     }
 }
 

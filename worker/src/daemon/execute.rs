@@ -19,6 +19,7 @@ use glimpse_proto::pb;
 
 use super::kernels::{Cache, JobContext, KernelError, Tracer, load_scene};
 use super::sys;
+use crate::stage::{self, Stage};
 
 /// Rows traced between two looks at the cancellation flag.
 const BAND_ROWS: u32 = 8;
@@ -117,17 +118,20 @@ impl Executor {
     pub fn run(&self, task: &pb::Task, cancel: &AtomicBool) -> Outcome {
         let wall = Instant::now();
         let cpu_before = self.pool_cpu_seconds() + sys::thread_cpu_seconds();
-        let result = catch_unwind(AssertUnwindSafe(|| self.run_inner(task, cancel)))
-            .unwrap_or_else(|panic| {
-                let what = panic
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| panic.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into());
-                Err(RunError::Kernel(KernelError::task(format!(
-                    "kernel panicked: {what}"
-                ))))
-            });
+        // On a thread of the pool, so the stage recorder counts the pool's CPU by stage.
+        let (result, stage_cpu_seconds) = self.pool.install(|| {
+            stage::record(|| catch_unwind(AssertUnwindSafe(|| self.run_inner(task, cancel))))
+        });
+        let result = result.unwrap_or_else(|panic| {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(RunError::Kernel(KernelError::task(format!(
+                "kernel panicked: {what}"
+            ))))
+        });
         let cpu_seconds =
             (self.pool_cpu_seconds() + sys::thread_cpu_seconds() - cpu_before).max(0.0);
         let mut metrics = pb::TaskMetrics {
@@ -136,7 +140,8 @@ impl Executor {
             ..Default::default()
         };
         match result {
-            Ok(outcome) => {
+            Ok(mut outcome) => {
+                outcome.stage_cpu_seconds = stage_cpu_seconds;
                 metrics.pixels_traced = outcome.pixels_traced;
                 metrics.rays = outcome.measures.get("rays").copied().unwrap_or(0.0) as u64;
                 Outcome::Done {
@@ -282,12 +287,14 @@ impl Executor {
                 let (full, view_independent) = self
                     .pool
                     .install(|| {
-                        walk::trace_keyframe(
-                            job.tracer.renderer(),
-                            &cam,
-                            &job.ctx.settings,
-                            job.ctx.frame_seed(frame),
-                        )
+                        stage::timed(Stage::KeyframeTrace, || {
+                            walk::trace_keyframe(
+                                job.tracer.renderer(),
+                                &cam,
+                                &job.ctx.settings,
+                                job.ctx.frame_seed(frame),
+                            )
+                        })
                     })
                     .map_err(kernel)?;
                 if cancel.load(Ordering::Relaxed) {
@@ -348,6 +355,7 @@ impl Executor {
                     outputs: vec![output_key],
                     pixels_traced: 0,
                     measures,
+                    ..Default::default()
                 })
             }
             TaskParams::AssembleInbetween {
@@ -411,6 +419,7 @@ impl Executor {
                     outputs: vec![output_key],
                     pixels_traced: stats.ray_traced(),
                     measures: walk::frame_measures(&stats),
+                    ..Default::default()
                 })
             }
             TaskParams::Antialias {
@@ -441,14 +450,16 @@ impl Executor {
                 let out = self
                     .pool
                     .install(|| {
-                        walk::antialias_frame(
-                            job.tracer.renderer(),
-                            &job.ctx.settings,
-                            job.ctx.frame_seed(frame),
-                            &refs,
-                            k,
-                            &Default::default(),
-                        )
+                        stage::timed(Stage::Antialias, || {
+                            walk::antialias_frame(
+                                job.tracer.renderer(),
+                                &job.ctx.settings,
+                                job.ctx.frame_seed(frame),
+                                &refs,
+                                k,
+                                &Default::default(),
+                            )
+                        })
                     })
                     .map_err(kernel)?
                     .ok_or_else(|| kernel("antialiasing produced no frame".into()))?;
@@ -490,6 +501,7 @@ impl Executor {
                 outputs,
                 pixels_traced: 0,
                 measures,
+                ..Default::default()
             });
         }
         let load_start = Instant::now();
@@ -532,6 +544,11 @@ impl Executor {
             None => None,
         };
         let seed = job.ctx.frame_seed(frame_index);
+        let trace_stage = if mask.is_some() {
+            Stage::MaskedTrace
+        } else {
+            Stage::FrameTrace
+        };
         let mut pixels_traced = 0u64;
         let mut rays = 0u64;
         for band in row_bands(camera.height, BAND_ROWS) {
@@ -544,8 +561,15 @@ impl Executor {
             let band_mask = band_mask(camera.width, camera.height, band, mask.as_ref());
             pixels_traced += band_mask.count() as u64;
             rays += self.pool.install(|| {
-                job.tracer
-                    .render_masked(&camera, &job.ctx.settings, seed, &band_mask, &mut frame)
+                stage::timed(trace_stage, || {
+                    job.tracer.render_masked(
+                        &camera,
+                        &job.ctx.settings,
+                        seed,
+                        &band_mask,
+                        &mut frame,
+                    )
+                })
             })?;
         }
         measures.insert("rays".into(), rays as f64);
@@ -563,6 +587,7 @@ impl Executor {
             outputs,
             pixels_traced,
             measures,
+            ..Default::default()
         })
     }
 

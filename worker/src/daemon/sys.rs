@@ -2,7 +2,8 @@
 //! process (reported per task in `TaskMetrics.cpu_seconds`), and which I/O errors are the
 //! worker's storage's fault rather than the task's.
 //!
-//! The daemon's only `unsafe`: getrusage filling a struct through a valid pointer.
+//! The daemon's only `unsafe`: getrusage and clock_gettime filling a struct through a valid
+//! pointer.
 #![allow(unsafe_code)]
 
 use std::io;
@@ -22,9 +23,18 @@ fn rusage_seconds(who: libc::c_int) -> f64 {
     timeval_seconds(usage.ru_utime) + timeval_seconds(usage.ru_stime)
 }
 
-/// User + system CPU seconds consumed so far by the calling thread.
+/// User + system CPU seconds consumed so far by the calling thread. From
+/// `CLOCK_THREAD_CPUTIME_ID`, which includes the time since the thread was last scheduled
+/// (getrusage's per-thread figure lags by up to a scheduler tick: too coarse for the few
+/// milliseconds of a pipeline stage, `crate::stage`).
 pub fn thread_cpu_seconds() -> f64 {
-    rusage_seconds(libc::RUSAGE_THREAD)
+    // SAFETY: `timespec` is plain old data; clock_gettime writes one through the valid pointer.
+    let mut ts: libc::timespec = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return rusage_seconds(libc::RUSAGE_THREAD);
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 /// User + system CPU seconds consumed so far by the whole process.

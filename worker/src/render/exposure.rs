@@ -58,12 +58,14 @@ pub fn probe_exposure(
                 &mut counts,
             );
             let r = rays.ray((i % w as usize) as f64 + 0.5, (i / w as usize) as f64 + 0.5);
-            let surface = tracer.intersect(r.origin, r.direction, 0.0).is_some_and(|hit| {
-                !scene
-                    .materials
-                    .get(hit.material as usize)
-                    .is_some_and(|m| m.is_emissive())
-            });
+            let surface = tracer
+                .intersect(r.origin, r.direction, 0.0)
+                .is_some_and(|hit| {
+                    !scene
+                        .materials
+                        .get(hit.material as usize)
+                        .is_some_and(|m| m.is_emissive())
+                });
             (out.radiance, surface)
         })
         .collect();

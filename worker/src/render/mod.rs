@@ -586,7 +586,10 @@ impl Renderer {
         if radiance.len() != w * h {
             return Err(Error::invalid(
                 "frame",
-                format!("frame has {} pixels but the camera is {w}×{h}", radiance.len()),
+                format!(
+                    "frame has {} pixels but the camera is {w}×{h}",
+                    radiance.len()
+                ),
             ));
         }
         let tracer = self.tracer(settings);

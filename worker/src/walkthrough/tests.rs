@@ -356,8 +356,15 @@ fn antialiasing_a_static_sequence_is_the_identity() {
     let key = fx.renderer.render(&c, &fx.settings, SEED).unwrap();
     let frames = [&key, &key, &key];
     let aa = |k| {
-        antialias_frame(&fx.renderer, &fx.settings, SEED, &frames, k, &AntialiasParams::default())
-            .unwrap()
+        antialias_frame(
+            &fx.renderer,
+            &fx.settings,
+            SEED,
+            &frames,
+            k,
+            &AntialiasParams::default(),
+        )
+        .unwrap()
     };
     assert_eq!(aa(1).unwrap().radiance, key.radiance);
     assert!(aa(5).is_none());
