@@ -1,4 +1,4 @@
-//! Global illumination for walkthrough and full jobs (`indirect = "photons"`; issue 6 item 6):
+//! Global illumination for walkthrough and full jobs (`indirect = "photons"`):
 //! the static scene's photon mesh solution is computed once, before the mode's own plan runs,
 //! and every ray trace of the job reads it.
 //!
