@@ -485,8 +485,10 @@ pub fn assemble_inbetween_frame(
         let mut frame =
             crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
                 .map_err(|e| e.to_string())?;
+        // The pixels traced in full already hold the full render's value, background or not.
+        let warped = in_full.complement();
         renderer
-            .restore_background(camera, settings, seed, &mut frame.radiance)
+            .restore_background(camera, settings, seed, &mut frame.radiance, Some(&warped))
             .map_err(|e| format!("background: {e}"))?;
         Ok(frame)
     })?;
@@ -653,8 +655,20 @@ pub fn antialias_frame(
     if radiance.len() == out.radiance.len() {
         out.radiance = radiance;
     }
+    // Only the pixels the filter changed: the others are the centre frame's, whose background
+    // its own task restored (a keyframe is traced in full).
+    let changed = PixelMask::from_fn(out.width(), out.height(), |x, y| {
+        let i = out.index(x, y);
+        out.radiance[i].map(f32::to_bits) != centre.radiance[i].map(f32::to_bits)
+    });
     renderer
-        .restore_background(&out.camera, settings, seed, &mut out.radiance)
+        .restore_background(
+            &out.camera,
+            settings,
+            seed,
+            &mut out.radiance,
+            Some(&changed),
+        )
         .map_err(|e| format!("background: {e}"))?;
     Ok(Some(out))
 }

@@ -2,8 +2,9 @@
 //! job spec parsing, scene loading, the ray tracer and the EXR frame cache. Everything else
 //! in the daemon deals only in these adapter types, so a kernel's API change is absorbed here.
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use glimpse_common::camera::Camera;
 use glimpse_common::display::{DisplayTransform, ExposureSpec};
@@ -206,6 +207,19 @@ impl Tracer {
 pub struct Cache {
     dir: PathBuf,
     inner: CacheImpl,
+    /// Frames recently read, decoded, newest last. Most reads repeat: every in-between of a
+    /// segment reads its two keyframes, every antialiased frame its four neighbours. Keys are
+    /// content addresses, so an entry never goes stale; only frames as read from the files are
+    /// kept (never the in-memory frame a task wrote), so a hit is exactly what a read gives.
+    recent: Mutex<VecDeque<(String, Arc<Frame>)>>,
+}
+
+/// Decoded frames kept by [`Cache`], and the bytes they may hold (a 640×360 frame: ~5 MB).
+const RECENT_FRAMES: usize = 16;
+const RECENT_FRAME_BYTES: usize = 256 << 20;
+
+fn frame_bytes(frame: &Frame) -> usize {
+    frame.pixel_count() * (std::mem::size_of::<[f32; 3]>() + 4 + 4 + 1)
 }
 
 impl Cache {
@@ -213,6 +227,7 @@ impl Cache {
         Ok(Cache {
             dir: dir.to_path_buf(),
             inner: CacheImpl::open(dir).map_err(|e| common_error(e, true))?,
+            recent: Mutex::new(VecDeque::new()),
         })
     }
 
@@ -232,9 +247,30 @@ impl Cache {
     }
 
     pub fn get_frame(&self, key: &str) -> Result<Frame, KernelError> {
-        self.inner
+        {
+            let mut recent = self.recent.lock().expect("recent frames lock");
+            if let Some(pos) = recent.iter().position(|(k, _)| k == key) {
+                let hit = recent.remove(pos).expect("position is in range");
+                let frame = Frame::clone(&hit.1);
+                recent.push_back(hit);
+                return Ok(frame);
+            }
+        }
+        let frame = self
+            .inner
             .get_frame(key)
-            .map_err(|e| common_error(e, false))
+            .map_err(|e| common_error(e, false))?;
+        let mut recent = self.recent.lock().expect("recent frames lock");
+        if !recent.iter().any(|(k, _)| k == key) {
+            recent.push_back((key.to_string(), Arc::new(frame.clone())));
+        }
+        let mut bytes: usize = recent.iter().map(|(_, f)| frame_bytes(f)).sum();
+        while recent.len() > RECENT_FRAMES || (bytes > RECENT_FRAME_BYTES && recent.len() > 1) {
+            if let Some((_, old)) = recent.pop_front() {
+                bytes -= frame_bytes(&old);
+            }
+        }
+        Ok(frame)
     }
 
     pub fn get_mask(&self, key: &str) -> Result<PixelMask, KernelError> {
@@ -359,4 +395,51 @@ impl CacheImpl {
 /// Write a frame as an EXR file (for `glimpse run`'s exported frames).
 pub fn write_exr(path: &Path, frame: &Frame) -> Result<(), KernelError> {
     glimpse_common::frame_io::write_exr(path, frame).map_err(|e| common_error(e, true))
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::DVec3;
+    use glimpse_common::cache::{CacheKey, FrameCache};
+
+    use super::*;
+
+    fn frame(shade: f32) -> Frame {
+        let camera = Camera::look_at(DVec3::Z, DVec3::ZERO, DVec3::Y, 40.0, 8, 4).unwrap();
+        let mut f = Frame::new(camera);
+        for (i, px) in f.radiance.iter_mut().enumerate() {
+            *px = [shade, i as f32, 0.5];
+        }
+        f
+    }
+
+    #[test]
+    fn repeated_reads_are_served_from_memory_until_evicted() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache = Cache::open(dir.path()).unwrap();
+        let key = |i: u32| CacheKey::derive("frame", &[&i.to_le_bytes()]).to_string();
+        let file = |k: &str| {
+            FrameCache::open(dir.path())
+                .unwrap()
+                .path_of(&cache_key(k).unwrap())
+        };
+        let first = frame(1.0);
+        cache.put_frame(&key(0), &first).unwrap();
+        let read = cache.get_frame(&key(0)).unwrap();
+        assert_eq!(read.radiance, first.radiance);
+        // The file is gone, the decoded frame is still there, and equal to what was read.
+        std::fs::remove_file(file(&key(0))).unwrap();
+        assert_eq!(cache.get_frame(&key(0)).unwrap(), read);
+        // Enough other frames read push it out: the next read goes to the (now empty) file.
+        for i in 1..=RECENT_FRAMES as u32 {
+            cache.put_frame(&key(i), &frame(i as f32)).unwrap();
+            assert_eq!(cache.get_frame(&key(i)).unwrap().radiance[0][0], i as f32);
+        }
+        assert!(cache.get_frame(&key(0)).is_err());
+        // A frame only written, never read, is not kept: what a task wrote is read back.
+        let written = key(100);
+        cache.put_frame(&written, &frame(7.0)).unwrap();
+        std::fs::remove_file(file(&written)).unwrap();
+        assert!(cache.get_frame(&written).is_err());
+    }
 }

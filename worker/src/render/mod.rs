@@ -571,14 +571,16 @@ impl Renderer {
     /// the value that render gives it: the background. Warping, splatting, hole filling and
     /// temporal filtering never leave a smear there, so a walkthrough's frames equal the full
     /// frames bit for bit wherever nothing is in view (docs/display.md). A pixel stops at its
-    /// first hit: one ray for most pixels, `spp` for the background. Returns how many pixels
-    /// are background.
+    /// first hit: one ray for most pixels, `spp` for the background. With `only`, the other
+    /// pixels are left as they are (the caller knows they already hold the render's value).
+    /// Returns how many pixels are background.
     pub fn restore_background(
         &self,
         camera: &Camera,
         settings: &RenderSettings,
         seed: u64,
         radiance: &mut [[f32; 3]],
+        only: Option<&PixelMask>,
     ) -> Result<u64> {
         camera.validate()?;
         validate_settings(settings)?;
@@ -592,6 +594,14 @@ impl Renderer {
                 ),
             ));
         }
+        if let Some(m) = only
+            && (m.width != camera.width || m.height != camera.height)
+        {
+            return Err(Error::invalid(
+                "mask",
+                format!("mask is {}×{} but the camera is {w}×{h}", m.width, m.height),
+            ));
+        }
         let tracer = self.tracer(settings);
         let rays = CameraRays::new(camera);
         let spp = settings.spp.max(1);
@@ -602,6 +612,9 @@ impl Renderer {
                 let mut n = 0u64;
                 for (k, px) in chunk.iter_mut().enumerate() {
                     let i = c * CHUNK + k;
+                    if only.is_some_and(|m| !m.get(i)) {
+                        continue;
+                    }
                     self.pixel_start(seed, i, spp, offsets);
                     let (x, y) = ((i % w) as f64, (i / w) as f64);
                     let all_miss = offsets.iter().all(|off| {
