@@ -153,8 +153,9 @@ pub struct Process {
     pub log: PathBuf,
 }
 
+/// Send `sig` to process `pid` (one of ours, or a child of one of ours).
 #[allow(unsafe_code)]
-fn signal(pid: u32, sig: libc::c_int) {
+pub fn signal(pid: u32, sig: libc::c_int) {
     // SAFETY: kill(2) on a pid we spawned has no memory effects.
     unsafe {
         libc::kill(pid as libc::pid_t, sig);

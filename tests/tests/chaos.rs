@@ -347,3 +347,106 @@ async fn a_worker_with_an_unusable_cache_is_blocklisted_and_the_job_finishes() {
         "no blocklist line in the job log:\n{log}"
     );
 }
+
+/// The pids of `parent`'s child processes whose command line contains `needle`.
+fn children_with(parent: u32, needle: &str) -> Vec<u32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            // Field 4 (after the parenthesised command) is the parent pid.
+            let ppid = stat
+                .rsplit_once(')')
+                .and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            ppid == Some(parent) && String::from_utf8_lossy(&cmdline).contains(needle)
+        })
+        .collect()
+}
+
+fn exported_frames(out: &Path) -> Vec<glimpse_common::frame::Frame> {
+    (0..FRAMES)
+        .map(|i| {
+            glimpse_common::frame_io::read_exr(&out.join(format!("frames/{i:04}.exr"))).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn glimpse_run_restarts_a_killed_local_worker_and_finishes_bit_identical() {
+    let s = setup();
+    let job = s.job_dir.join("job.toml");
+    let run = |out: &Path, workers: usize, band_delay_ms: u64| {
+        std::process::Command::new(&binaries().glimpse)
+            .arg("run")
+            .arg(&job)
+            .arg("--out")
+            .arg(out)
+            .args([
+                "--workers",
+                &workers.to_string(),
+                "--threads-per-worker",
+                "1",
+            ])
+            .env("GLIMPSE_FAULT_BAND_DELAY_MS", band_delay_ms.to_string())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("start glimpse run")
+    };
+    let reference_out = s.dir.join("reference-run");
+    let reference = run(&reference_out, 1, 0).wait_with_output().unwrap();
+    assert!(
+        reference.status.success(),
+        "{}",
+        String::from_utf8_lossy(&reference.stderr)
+    );
+
+    // Two workers, each task slowed to a few hundred milliseconds; kill -9 one of them once
+    // it has worked for a while.
+    let out = s.dir.join("killed-run");
+    let child = run(&out, 2, 150);
+    let victim = {
+        let deadline = std::time::Instant::now() + TIMEOUT;
+        loop {
+            if let Some(&pid) = children_with(child.id(), "local-0").first() {
+                break pid;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "local-0 never started"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        std::path::Path::new(&format!("/proc/{victim}")).exists(),
+        "local-0 ended before it was killed: the job is too short to test this"
+    );
+    signal(victim, libc::SIGKILL);
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        output.status.success(),
+        "the run failed after a worker died: {stderr}"
+    );
+    assert!(
+        stderr.contains("restarting it"),
+        "no restart logged: {stderr}"
+    );
+    let (a, b) = (exported_frames(&reference_out), exported_frames(&out));
+    for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert!(
+            frames_identical(a, b),
+            "frame {i} differs from the undisturbed run"
+        );
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["state"], "succeeded");
+    assert_eq!(report["totals"]["frames"], FRAMES);
+}

@@ -699,38 +699,60 @@ fn worker_binary() -> PathBuf {
 struct LocalWorker {
     child: tokio::process::Child,
     index: usize,
+    started: Instant,
+    /// Deaths in a row within [`STARTUP_GRACE`] of a start.
+    quick_deaths: u32,
 }
 
-fn spawn_workers(
-    count: usize,
+/// A local worker that dies this soon after its start died at start-up (a bad binary, a
+/// refused token …) rather than at work.
+const STARTUP_GRACE: Duration = Duration::from_secs(10);
+/// Start-up deaths in a row after which `glimpse run` gives up on a worker.
+const MAX_STARTUP_DEATHS: u32 = 5;
+/// Restart back-off: doubles per start-up death from the first, capped (Kubernetes'
+/// CrashLoopBackOff policy, shorter: a local run has no other work to wait for).
+const RESTART_BACKOFF: Duration = Duration::from_millis(500);
+const RESTART_BACKOFF_MAX: Duration = Duration::from_secs(8);
+
+/// How `glimpse run` starts its local workers, kept to restart one that dies.
+struct WorkerLauncher {
+    binary: PathBuf,
+    prefix: Vec<&'static str>,
     threads: usize,
-    url: &str,
-    cache: &Path,
-    logs: &Path,
-    token: &Secret,
-) -> anyhow::Result<Vec<LocalWorker>> {
-    let (binary, prefix) = worker_command();
-    std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
-    let mut workers = Vec::with_capacity(count);
-    for index in 0..count {
-        let log_path = logs.join(format!("worker-{index}.log"));
-        let log = std::fs::File::create(&log_path)
-            .with_context(|| format!("creating {}", log_path.display()))?;
-        let child = tokio::process::Command::new(&binary)
-            .args(&prefix)
+    url: String,
+    cache: PathBuf,
+    logs: PathBuf,
+    token: Secret,
+}
+
+impl WorkerLauncher {
+    fn log_path(&self, index: usize) -> PathBuf {
+        self.logs.join(format!("worker-{index}.log"))
+    }
+
+    /// Start worker `index`; a restart appends to its log.
+    fn spawn(&self, index: usize, quick_deaths: u32) -> anyhow::Result<LocalWorker> {
+        let log_path = self.log_path(index);
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("opening {}", log_path.display()))?;
+        let child = tokio::process::Command::new(&self.binary)
+            .args(&self.prefix)
             .arg("--coordinator")
-            .arg(url)
+            .arg(&self.url)
             .arg("--cache")
-            .arg(cache)
+            .arg(&self.cache)
             .arg("--threads")
-            .arg(threads.to_string())
+            .arg(self.threads.to_string())
             .arg("--name")
             .arg(format!("local-{index}"))
             .arg("--lease-wait-ms")
             .arg("1000")
             .arg("--log-format")
             .arg("json")
-            .env("GLIMPSE_WORKER_TOKEN", token.expose())
+            .env("GLIMPSE_WORKER_TOKEN", self.token.expose())
             .stdin(std::process::Stdio::null())
             .stdout(std::process::Stdio::null())
             .stderr(log)
@@ -739,12 +761,28 @@ fn spawn_workers(
             .with_context(|| {
                 format!(
                     "starting {} (build it with `cargo build --bin glimpse-worker`, or put it on PATH)",
-                    binary.display()
+                    self.binary.display()
                 )
             })?;
-        workers.push(LocalWorker { child, index });
+        Ok(LocalWorker {
+            child,
+            index,
+            started: Instant::now(),
+            quick_deaths,
+        })
     }
-    Ok(workers)
+}
+
+fn spawn_workers(count: usize, launcher: &WorkerLauncher) -> anyhow::Result<Vec<LocalWorker>> {
+    std::fs::create_dir_all(&launcher.logs)
+        .with_context(|| format!("creating {}", launcher.logs.display()))?;
+    (0..count)
+        .map(|index| {
+            // A fresh log per run; restarts append to it.
+            let _ = std::fs::remove_file(launcher.log_path(index));
+            launcher.spawn(index, 0)
+        })
+        .collect()
 }
 
 #[allow(unsafe_code)]
@@ -780,20 +818,6 @@ async fn stop_workers(workers: &mut [LocalWorker], grace: Duration) {
             }
         }
     }
-}
-
-/// Fail fast if a local worker died (bad binary, refused token …) while we wait.
-fn dead_worker(workers: &mut [LocalWorker], logs: &Path) -> Option<String> {
-    for w in workers.iter_mut() {
-        if let Ok(Some(status)) = w.child.try_wait() {
-            return Some(format!(
-                "local worker {} exited ({status}); see {}",
-                w.index,
-                logs.join(format!("worker-{}.log", w.index)).display()
-            ));
-        }
-    }
-    None
 }
 
 pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
@@ -880,9 +904,17 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
                 out.display()
             );
         }
-        let logs = out.join("logs");
-        let mut workers =
-            spawn_workers(worker_count, threads, &url, &cache, &logs, &worker_token)?;
+        let (binary, prefix) = worker_command();
+        let launcher = WorkerLauncher {
+            binary,
+            prefix,
+            threads,
+            url: url.clone(),
+            cache: cache.clone(),
+            logs: out.join("logs"),
+            token: worker_token.clone(),
+        };
+        let mut workers = spawn_workers(worker_count, &launcher)?;
         let result = async {
             let channel = connect::channel(&url, None)?;
             let mut client = JobServiceClient::with_interceptor(channel, BearerAuth::new(None)?);
@@ -911,7 +943,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             let job_id = submitted.job_id.clone();
             let status = tokio::select! {
                 s = watch_job(&mut client, &job_id, 0, opts.quiet) => s?,
-                dead = wait_for_dead_worker(&mut workers, &logs) => bail!(dead),
+                dead = supervise_workers(&mut workers, &launcher) => bail!(dead),
             };
             let plan_report = client
                 .get_job_report(pb::GetJobReportRequest {
@@ -983,10 +1015,44 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
     })
 }
 
-async fn wait_for_dead_worker(workers: &mut [LocalWorker], logs: &Path) -> String {
+/// Keep the local workers running while the job runs: one that dies is started again (its
+/// leased task goes back to the queue when the lease expires or the coordinator sees it gone,
+/// and frames do not depend on which worker traced them). Returns, with the reason, only when
+/// a worker keeps dying at start-up ([`MAX_STARTUP_DEATHS`] in a row) or cannot be started.
+async fn supervise_workers(workers: &mut [LocalWorker], launcher: &WorkerLauncher) -> String {
     loop {
-        if let Some(dead) = dead_worker(workers, logs) {
-            return dead;
+        for w in workers.iter_mut() {
+            let Ok(Some(status)) = w.child.try_wait() else {
+                continue;
+            };
+            let quick = w.started.elapsed() < STARTUP_GRACE;
+            let deaths = if quick { w.quick_deaths + 1 } else { 0 };
+            let log = launcher.log_path(w.index);
+            if deaths >= MAX_STARTUP_DEATHS {
+                return format!(
+                    "local worker {} exited ({status}) {deaths} times within {} s of starting; see {}",
+                    w.index,
+                    STARTUP_GRACE.as_secs(),
+                    log.display()
+                );
+            }
+            let backoff = if deaths == 0 {
+                Duration::ZERO
+            } else {
+                (RESTART_BACKOFF * 2u32.pow(deaths - 1)).min(RESTART_BACKOFF_MAX)
+            };
+            tracing::warn!(
+                worker = w.index,
+                %status,
+                restart_in_ms = backoff.as_millis() as u64,
+                log = %log.display(),
+                "local worker exited; restarting it"
+            );
+            tokio::time::sleep(backoff).await;
+            match launcher.spawn(w.index, deaths) {
+                Ok(restarted) => *w = restarted,
+                Err(err) => return format!("restarting local worker {}: {err:#}", w.index),
+            }
         }
         tokio::time::sleep(Duration::from_millis(250)).await;
     }

@@ -76,8 +76,14 @@ pub struct WorkerArgs {
     #[arg(long, default_value_t = 60)]
     pub drain_timeout_s: u64,
     /// Fault injection for tests: sleep this many milliseconds before each band of rows, so
-    /// a task is reliably "in the middle" when a test kills or pauses the worker.
-    #[arg(long, default_value_t = 0, hide = true)]
+    /// a task is reliably "in the middle" when a test kills or pauses the worker. Also read
+    /// from the environment, so workers that `glimpse run` starts inherit it.
+    #[arg(
+        long,
+        env = "GLIMPSE_FAULT_BAND_DELAY_MS",
+        default_value_t = 0,
+        hide = true
+    )]
     pub fault_band_delay_ms: u64,
     /// Log format on stderr (filter with RUST_LOG, default info).
     #[arg(long, value_enum, default_value_t = LogFormat::Auto)]
