@@ -66,6 +66,13 @@ pub enum Boundary {
     Periodic,
 }
 
+/// Largest explicit mirror padding: the automatic one is at most 1,024 px (a 16,384 px image).
+pub const MAX_PAD_PX: u32 = 4096;
+/// Largest `downscale` target: the largest image side.
+pub const MAX_DOWNSCALE_PX: u32 = 16_384;
+/// Largest CSF lookup table.
+pub const MAX_CSF_LUT_LEVELS: u32 = 1 << 16;
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AqmParams {
@@ -226,8 +233,31 @@ impl AqmParams {
         }
         pos("drift_velocity", self.drift_velocity)?;
         pos("max_pursuit_velocity", self.max_pursuit_velocity)?;
-        if self.csf_lut_levels == 1 {
-            return Err(("csf_lut_levels", "must be 0 (exact) or ≥ 2".into()));
+        if self.csf_lut_levels == 1 || self.csf_lut_levels > MAX_CSF_LUT_LEVELS {
+            return Err((
+                "csf_lut_levels",
+                format!(
+                    "must be 0 (exact) or in 2..={MAX_CSF_LUT_LEVELS}, got {}",
+                    self.csf_lut_levels
+                ),
+            ));
+        }
+        if let Some(p) = self.pad_px
+            && p > MAX_PAD_PX
+        {
+            return Err((
+                "pad_px",
+                format!("must be at most {MAX_PAD_PX} pixels, got {p}"),
+            ));
+        }
+        if self.downscale > MAX_DOWNSCALE_PX {
+            return Err((
+                "downscale",
+                format!(
+                    "must be 0 (off) or a size of at most {MAX_DOWNSCALE_PX} pixels, got {}",
+                    self.downscale
+                ),
+            ));
         }
         Ok(())
     }

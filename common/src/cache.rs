@@ -149,6 +149,32 @@ pub fn camera_bytes(c: &Camera) -> Vec<u8> {
     out
 }
 
+/// The file in a cache's root that names the cache. The coordinator creates it; a worker
+/// reads it from its own view of the cache when it registers, so a worker that looks at
+/// another folder (a wrong `--cache`, an unmounted share) is refused instead of writing
+/// frames that nobody else sees.
+pub const CACHE_ID_FILE: &str = "glimpse-cache-id";
+
+/// The id of the cache rooted at `dir`; `Ok(None)` when it has none (yet).
+pub fn read_cache_id(dir: &Path) -> Result<Option<String>> {
+    let path = dir.join(CACHE_ID_FILE);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let id = text.trim();
+            if id.len() == 32 && id.bytes().all(|b| b.is_ascii_hexdigit()) {
+                Ok(Some(id.to_string()))
+            } else {
+                Err(Error::invalid(
+                    path.display().to_string(),
+                    "is not a Glimpse cache id (32 hex digits)",
+                ))
+            }
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
 /// A frame cache in one directory (local disk or a shared file system).
 #[derive(Clone, Debug)]
 pub struct FrameCache {
@@ -165,6 +191,36 @@ impl FrameCache {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The cache's id ([`CACHE_ID_FILE`]), created if the cache has none. Two processes
+    /// creating it at once agree: the file appears by a link that fails if it exists.
+    pub fn ensure_id(&self) -> Result<String> {
+        if let Some(id) = read_cache_id(&self.dir)? {
+            return Ok(id);
+        }
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default();
+        static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(&now.as_nanos().to_le_bytes());
+        hasher.update(&call.to_le_bytes());
+        hasher.update(&std::process::id().to_le_bytes());
+        hasher.update(self.dir.as_os_str().as_encoded_bytes());
+        let id = hasher.finalize().to_hex()[..32].to_string();
+        let path = self.dir.join(CACHE_ID_FILE);
+        let temp = self.dir.join(format!("{CACHE_ID_FILE}.{id}.tmp"));
+        frame_io::write_file_atomic(&temp, format!("{id}\n").as_bytes())?;
+        let linked = std::fs::hard_link(&temp, &path);
+        let _ = std::fs::remove_file(&temp);
+        match linked {
+            Ok(()) => Ok(id),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => read_cache_id(&self.dir)?
+                .ok_or_else(|| Error::invalid(path.display().to_string(), "vanished while read")),
+            Err(e) => Err(Error::io(path, e)),
+        }
     }
 
     fn shard_dir(&self, key: &CacheKey) -> PathBuf {

@@ -30,7 +30,9 @@
 //!   node animations as a [`SceneAnimation`] bound to the baked meshes and lights (the dynamic
 //!   mode poses the scene per frame with it).
 //! - Malformed files are [`crate::Error::Scene`] naming the file, missing ones
-//!   [`crate::Error::Io`]; nothing panics.
+//!   [`crate::Error::Io`]; nothing panics. The file, its buffers and images are read through
+//!   [`crate::asset`] (confined to the scene's folder, regular files only, bounded) or from
+//!   `data:` URIs; no other URI scheme is followed.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -41,6 +43,7 @@ use gltf::mesh::Mode;
 use crate::animation::{
     AnimNode, Channel, Interpolation, LightBinding, MeshBinding, SceneAnimation, Trs,
 };
+use crate::asset::AssetScope;
 use crate::error::{Error, Result};
 use crate::scene::{
     LoadOptions, Material, Mesh, PunctualLight, Scene, SceneCamera, Texture, TextureRef,
@@ -88,11 +91,8 @@ fn import(
     options: &LoadOptions,
     with_animation: bool,
 ) -> Result<(Scene, SceneAnimation)> {
-    std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
-    let (document, buffers, images) = gltf::import(path).map_err(|e| match e {
-        gltf::Error::Io(io) => Error::io(path, io),
-        other => Error::scene(path, format!("not a valid glTF 2.0 file: {other}")),
-    })?;
+    let (document, buffers, images) = import_files(path)?;
+    check_animation_targets(path, &document)?;
     // Accessors are checked before they are read, but a panic deep in the gltf crate's
     // readers must still come out as an error naming the file.
     let built = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -878,6 +878,202 @@ fn orthonormal_rotation(world: DMat4) -> Option<DQuat> {
         return None;
     }
     Some(DQuat::from_mat3(&DMat3::from_cols(x, y, z)).normalize())
+}
+
+/// A panic inside the gltf crate (its validation, its readers) as an error naming the file.
+fn without_panics<T>(path: &Path, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|panic| {
+        let why = panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default();
+        Error::scene(path, format!("malformed glTF ({what}): {why}"))
+    })
+}
+
+/// `gltf::import`, with every file read through [`crate::asset`]: the glTF (or GLB) itself,
+/// its buffers and its images are regular files of bounded size under the scene's folder, or
+/// `data:` URIs; nothing else is opened.
+fn import_files(
+    path: &Path,
+) -> Result<(
+    gltf::Document,
+    Vec<gltf::buffer::Data>,
+    Vec<gltf::image::Data>,
+)> {
+    let bytes = crate::asset::read_regular(path)?;
+    let scope = AssetScope::of_scene(path)?;
+    let gltf = without_panics(path, "validation", || gltf::Gltf::from_slice(&bytes))?
+        .map_err(|e| Error::scene(path, format!("not a valid glTF 2.0 file: {e}")))?;
+    let gltf::Gltf { document, mut blob } = gltf;
+    let mut buffers = Vec::new();
+    for buffer in document.buffers() {
+        let what = format!("buffer {}", buffer.index());
+        let mut data = match buffer.source() {
+            gltf::buffer::Source::Bin => blob.take().ok_or_else(|| {
+                Error::scene(path, format!("{what}: the file has no binary chunk"))
+            })?,
+            gltf::buffer::Source::Uri(uri) => read_uri(path, &scope, &what, uri)?,
+        };
+        if data.len() < buffer.length() {
+            return Err(Error::scene(
+                path,
+                format!(
+                    "{what}: holds {} bytes, the file says {}",
+                    data.len(),
+                    buffer.length()
+                ),
+            ));
+        }
+        while data.len() % 4 != 0 {
+            data.push(0);
+        }
+        buffers.push(gltf::buffer::Data(data));
+    }
+    let mut images = Vec::new();
+    for image in document.images() {
+        let what = format!("image {}", image.index());
+        let encoded = match image.source() {
+            gltf::image::Source::View { view, .. } => {
+                let data = &buffers[view.buffer().index()].0;
+                let range = view.offset()..view.offset().saturating_add(view.length());
+                data.get(range)
+                    .ok_or_else(|| {
+                        Error::scene(path, format!("{what}: its buffer view is out of range"))
+                    })?
+                    .to_vec()
+            }
+            gltf::image::Source::Uri { uri, .. } => read_uri(path, &scope, &what, uri)?,
+        };
+        let decoded =
+            decode_image(&encoded).map_err(|why| Error::scene(path, format!("{what}: {why}")))?;
+        images.push(image_data(decoded));
+    }
+    Ok((document, buffers, images))
+}
+
+/// The bytes a glTF URI names: a base64 `data:` URI, or a relative reference (percent-encoded,
+/// RFC 3986) to a file in the scene's scope. Other schemes (`file:`, `http:`) are refused.
+fn read_uri(path: &Path, scope: &AssetScope, what: &str, uri: &str) -> Result<Vec<u8>> {
+    use base64::Engine;
+    if let Some(rest) = uri.strip_prefix("data:") {
+        let Some((_, payload)) = rest.split_once(";base64,") else {
+            return Err(Error::scene(
+                path,
+                format!("{what}: a data: URI must be base64-encoded"),
+            ));
+        };
+        return base64::engine::general_purpose::STANDARD
+            .decode(payload)
+            .map_err(|e| Error::scene(path, format!("{what}: bad base64 data: {e}")));
+    }
+    let scheme = uri.split_once(':').map(|(s, _)| s);
+    if scheme.is_some_and(|s| {
+        !s.is_empty()
+            && s.chars()
+                .all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c))
+    }) {
+        return Err(Error::scene(
+            path,
+            format!(
+                "{what} `{}`: URI scheme `{}:` refused: only files in the scene's folder \
+                 (relative references) and data: URIs are read",
+                crate::asset::printable(uri),
+                scheme.unwrap_or_default()
+            ),
+        ));
+    }
+    let reference = crate::asset::percent_decode(uri).ok_or_else(|| {
+        Error::scene(
+            path,
+            format!(
+                "{what} `{}`: the URI has a malformed %-escape or is not UTF-8",
+                crate::asset::printable(uri)
+            ),
+        )
+    })?;
+    scope.read(what, &reference)
+}
+
+/// Decodes a PNG or JPEG held in memory, refusing images beyond the render size limits.
+pub(crate) fn decode_image(bytes: &[u8]) -> std::result::Result<image::DynamicImage, String> {
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| e.to_string())?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(crate::camera::MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(crate::camera::MAX_IMAGE_SIDE);
+    reader.limits(limits);
+    reader
+        .decode()
+        .map_err(|e| format!("cannot decode the image: {e}"))
+}
+
+/// A decoded image in the gltf crate's form (what its own importer makes of it).
+fn image_data(image: image::DynamicImage) -> gltf::image::Data {
+    use gltf::image::Format;
+    use image::DynamicImage as D;
+    let (width, height) = (image.width(), image.height());
+    let (format, pixels) = match image {
+        D::ImageLuma8(i) => (Format::R8, i.into_raw()),
+        D::ImageLumaA8(i) => (Format::R8G8, i.into_raw()),
+        D::ImageRgb8(i) => (Format::R8G8B8, i.into_raw()),
+        D::ImageRgba8(i) => (Format::R8G8B8A8, i.into_raw()),
+        other => (Format::R8G8B8A8, other.to_rgba8().into_raw()),
+    };
+    gltf::image::Data {
+        pixels,
+        format,
+        width,
+        height,
+    }
+}
+
+/// Animation channels and samplers must name nodes and accessors that exist (the gltf crate
+/// would panic reading them).
+fn check_animation_targets(path: &Path, document: &gltf::Document) -> Result<()> {
+    let json = document.as_json();
+    let (nodes, accessors) = (json.nodes.len(), json.accessors.len());
+    for (a, animation) in json.animations.iter().enumerate() {
+        for (c, channel) in animation.channels.iter().enumerate() {
+            let node = channel.target.node.value();
+            if node >= nodes {
+                return Err(Error::scene(
+                    path,
+                    format!(
+                        "animation {a} channel {c} targets node {node}, but the file has {nodes} nodes"
+                    ),
+                ));
+            }
+            let sampler = channel.sampler.value();
+            if sampler >= animation.samplers.len() {
+                return Err(Error::scene(
+                    path,
+                    format!(
+                        "animation {a} channel {c} uses sampler {sampler}, but the animation has {}",
+                        animation.samplers.len()
+                    ),
+                ));
+            }
+        }
+        for (k, sampler) in animation.samplers.iter().enumerate() {
+            for (role, accessor) in [
+                ("input", sampler.input.value()),
+                ("output", sampler.output.value()),
+            ] {
+                if accessor >= accessors {
+                    return Err(Error::scene(
+                        path,
+                        format!(
+                            "animation {a} sampler {k} {role} is accessor {accessor}, but the file has {accessors} accessors"
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The sRGB transfer function, decoded.

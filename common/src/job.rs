@@ -307,9 +307,14 @@ impl QualitySpec {
         }
     }
 
-    /// Range checks of the walkthrough fields, naming the field (`quality.split_threshold_pct`).
+    /// Range checks of the walkthrough fields and of `[quality.aqm]`, naming the field
+    /// (`quality.split_threshold_pct`, `quality.aqm.beta`): a value a worker would refuse must
+    /// fail at submission, not on every worker that leases its task.
     fn validate(&self) -> Result<()> {
         let bad = |field: &str, message: String| Err(Error::invalid(field, message));
+        self.aqm
+            .validate()
+            .map_err(|(field, message)| Error::invalid(format!("quality.aqm.{field}"), message))?;
         if let Some(n) = self.initial_segment
             && !(2..=MAX_FRAMES).contains(&n)
         {

@@ -8,6 +8,7 @@
 
 pub mod animation;
 pub mod aqm_params;
+pub mod asset;
 pub mod cache;
 pub mod camera;
 pub mod camera_path;

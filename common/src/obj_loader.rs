@@ -16,26 +16,55 @@
 //!   box of tinyobjloader/Embree) put the light's power in `Ka`; such a scene has no light, and
 //!   loading it fails with a message that points at that `Ka`, unless
 //!   [`LoadOptions::default_light`] is set. Give it a `Ke` line to light it.
-//! - A missing or malformed MTL file is not fatal when the OBJ is fine: a warning, and every
-//!   object gets the default material. A malformed OBJ is [`crate::Error::Scene`] naming the
-//!   file (and the line, when it can be found); a missing one [`crate::Error::Io`].
+//! - A missing MTL file is not fatal when the OBJ is fine: a warning, and every object gets
+//!   the default material. A malformed MTL line is an error naming the file and line. The OBJ,
+//!   its MTL files and textures are read through [`crate::asset`]: confined to the scene's
+//!   folder, regular files only, bounded. A malformed OBJ is [`crate::Error::Scene`] naming
+//!   the file (and the line, when it can be found); a missing one [`crate::Error::Io`].
 
 use std::path::Path;
 
 use glam::{Vec2, Vec3};
 
+use crate::asset::AssetScope;
 use crate::error::{Error, Result};
 use crate::scene::{LoadOptions, Material, Mesh, Scene, Texture, TextureRef};
 
 pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
-    let text = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::asset::read_regular(path)?;
+    let scope = AssetScope::of_scene(path)?;
     let load_options = tobj::LoadOptions {
         single_index: true,
         triangulate: true,
         ignore_points: true,
         ignore_lines: true,
     };
-    let (models, materials) = tobj::load_obj(path, &load_options).map_err(|e| {
+    // The MTL files go through the scope (confined, regular, bounded) and are checked line by
+    // line first; a refusal or a malformed line is kept here and becomes the load's error.
+    let mtl_error = std::cell::RefCell::new(None::<Error>);
+    let loaded = tobj::load_obj_buf(&mut std::io::Cursor::new(&text), &load_options, |mtl| {
+        let reference = mtl.to_string_lossy();
+        let checked = scope.read("mtllib", &reference).and_then(|bytes| {
+            check_mtl(&bytes).map_err(|(line, why)| {
+                Error::scene(path, format!("mtllib `{reference}`: line {line}: {why}"))
+            })?;
+            Ok(bytes)
+        });
+        match checked {
+            Ok(bytes) => tobj::load_mtl_buf(&mut std::io::Cursor::new(bytes)),
+            Err(Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+                Err(tobj::LoadError::OpenFileFailed)
+            }
+            Err(e) => {
+                mtl_error.borrow_mut().get_or_insert(e);
+                Err(tobj::LoadError::OpenFileFailed)
+            }
+        }
+    });
+    if let Some(e) = mtl_error.into_inner() {
+        return Err(e);
+    }
+    let (models, materials) = loaded.map_err(|e| {
         let at = String::from_utf8_lossy(&text);
         match locate_bad_line(&at) {
             Some((line, why)) => Error::scene(
@@ -45,7 +74,6 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
             None => Error::scene(path, format!("not a valid OBJ file: {e}")),
         }
     })?;
-    let base_dir = path.parent().unwrap_or(Path::new("."));
 
     let mut scene = Scene::default();
     let obj_materials = match materials {
@@ -60,7 +88,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     };
     let mut no_light_hint = String::new();
     for m in &obj_materials {
-        let material = convert_material(path, base_dir, m, &mut scene)?;
+        let material = convert_material(path, &scope, m, &mut scene)?;
         if let Some(ka) = m.ambient
             && !material.is_emissive()
             && ka.iter().any(|&a| a > 1.0)
@@ -158,7 +186,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
 
 fn convert_material(
     path: &Path,
-    base_dir: &Path,
+    scope: &AssetScope,
     m: &tobj::Material,
     scene: &mut Scene,
 ) -> Result<Material> {
@@ -230,7 +258,7 @@ fn convert_material(
         );
     }
     if let Some(file) = &m.diffuse_texture {
-        match load_texture(&base_dir.join(file)) {
+        match load_texture(scope, file) {
             Ok(texture) => {
                 scene.textures.push(texture);
                 material.base_color_texture = Some(TextureRef {
@@ -238,6 +266,8 @@ fn convert_material(
                     uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
                 });
             }
+            // A reference the scope refuses is an error, like every refused reference.
+            Err(e @ Error::Scene { .. }) => return Err(e),
             Err(e) => tracing::warn!(
                 path = %path.display(),
                 "material `{name}`: texture {file} not loaded ({e}): using Kd alone"
@@ -263,19 +293,61 @@ fn parse_colour(v: &str) -> std::result::Result<[f32; 3], String> {
     }
 }
 
-fn load_texture(file: &Path) -> std::result::Result<Texture, String> {
-    let image = image::open(file).map_err(|e| e.to_string())?.to_rgb32f();
+fn load_texture(scope: &AssetScope, file: &str) -> Result<Texture> {
+    let bytes = scope.read("map_Kd", file)?;
+    let image = crate::gltf_loader::decode_image(&bytes)
+        .map_err(|why| Error::invalid(format!("map_Kd `{file}`"), why))?
+        .to_rgb32f();
     let (width, height) = image.dimensions();
     let texels = image
         .pixels()
         .map(|p| p.0.map(crate::gltf_loader::srgb_to_linear))
         .collect();
     Ok(Texture {
-        name: file.display().to_string(),
+        name: file.to_string(),
         width,
         height,
         texels,
     })
+}
+
+/// The first MTL line whose statement tobj would misread (1-based line, why): colours need
+/// one or three numbers (tobj panics on two), scalars one.
+fn check_mtl(bytes: &[u8]) -> std::result::Result<(), (usize, String)> {
+    let text = String::from_utf8_lossy(bytes);
+    for (n, line) in text.lines().enumerate() {
+        let mut words = line.split_whitespace();
+        let Some(key) = words.next() else { continue };
+        let args: Vec<&str> = words.take_while(|w| !w.starts_with('#')).collect();
+        let numbers = |counts: &[usize]| -> Option<String> {
+            if !counts.contains(&args.len()) {
+                let want: Vec<String> = counts.iter().map(|c| c.to_string()).collect();
+                return Some(format!(
+                    "`{key}` needs {} numbers, got {}",
+                    want.join(" or "),
+                    args.len()
+                ));
+            }
+            args.iter()
+                .find(|a| a.parse::<f32>().is_err())
+                .map(|a| format!("`{key}`: `{a}` is not a number"))
+        };
+        let bad = match key {
+            "Ka" | "Kd" | "Ks" | "Ke" => numbers(&[3]),
+            "Tf" => numbers(&[1, 3]),
+            "Ns" | "Ni" | "d" | "Tr" => numbers(&[1]),
+            "illum" => (args.len() != 1 || args[0].parse::<i32>().is_err())
+                .then(|| format!("`illum` needs one integer, got `{}`", args.join(" "))),
+            "newmtl" => args
+                .is_empty()
+                .then(|| "`newmtl` needs a material name".to_string()),
+            _ => None,
+        };
+        if let Some(why) = bad {
+            return Err((n + 1, why));
+        }
+    }
+    Ok(())
 }
 
 /// Find the first OBJ line tobj would refuse (for an error message with a line number).

@@ -7,6 +7,9 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Most photon batches one frame may need at its largest budget.
+pub const MAX_BATCHES_PER_FRAME: u64 = 16_384;
+
 /// `[photons]`: the photon-budget loop's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -98,6 +101,24 @@ impl PhotonSettings {
                 format!("expected 1..=2^32-1 photons, got {}", self.batch_size),
             ));
         }
+        // Every batch is a cache entry and a key in its tracing task's answer: bound how many
+        // one frame may need at the largest budget.
+        let most = self
+            .initial_batches()
+            .checked_shl(self.max_doublings)
+            .unwrap_or(u64::MAX);
+        if most > MAX_BATCHES_PER_FRAME {
+            return Err(err(
+                "batch_size",
+                format!(
+                    "{} photons per batch make up to {most} batches per frame \
+                     (initial_per_frame / batch_size × 2^max_doublings), more than \
+                     {MAX_BATCHES_PER_FRAME}: raise batch_size or lower initial_per_frame or \
+                     max_doublings",
+                    self.batch_size
+                ),
+            ));
+        }
         Ok(())
     }
 
@@ -124,6 +145,25 @@ impl PhotonSettings {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_budget_of_more_batches_per_frame_than_the_bound_is_refused() {
+        // The hostile case: a million photons in batches of one.
+        let s = PhotonSettings {
+            initial_per_frame: 1_000_000,
+            batch_size: 1,
+            ..PhotonSettings::default()
+        };
+        let e = s.validate().unwrap_err();
+        assert_eq!(e.field, "photons.batch_size");
+        assert!(e.message.contains("batches per frame"), "{e}");
+        // The same photons in larger batches are fine.
+        let ok = PhotonSettings {
+            batch_size: 10_000,
+            ..s
+        };
+        ok.validate().unwrap();
+    }
 
     #[test]
     fn defaults_match_the_spec_table() {

@@ -32,6 +32,47 @@ pub struct FrameBudget {
     pub fmax: u32,
 }
 
+/// The photon batches a task reads, as ranges: batches `0..batches[i]` of photon frame
+/// `first_frame + i` (or of the one shared set). The worker derives their cache keys, so a
+/// task's size grows with its frames, never with its photon budget.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BatchInputs {
+    /// The key scope of the job's photons (see [`DynamicTask::batch_key`]).
+    pub scope: String,
+    /// Photons per batch.
+    pub photons: u64,
+    /// A static scene's one photon set ([`DynamicTask::shared_batch_key`]): `batches` has
+    /// one entry and `first_frame` is 0.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub shared: bool,
+    pub first_frame: u32,
+    /// Batches read per photon frame, from `first_frame` on.
+    pub batches: Vec<u32>,
+}
+
+impl BatchInputs {
+    /// Number of batches read.
+    pub fn count(&self) -> usize {
+        self.batches.iter().map(|&b| b as usize).sum()
+    }
+
+    /// The cache keys of the batches read, frame by frame, batch by batch.
+    pub fn keys(&self) -> Vec<String> {
+        let mut keys = Vec::with_capacity(self.count());
+        for (i, &n) in self.batches.iter().enumerate() {
+            let frame = self.first_frame + i as u32;
+            for b in 0..n {
+                keys.push(if self.shared {
+                    DynamicTask::shared_batch_key(&self.scope, b, self.photons)
+                } else {
+                    DynamicTask::batch_key(&self.scope, frame, b, self.photons)
+                });
+            }
+        }
+        keys
+    }
+}
+
 /// A dynamic-mode task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "dynamic", rename_all = "snake_case")]
@@ -53,6 +94,7 @@ pub enum DynamicTask {
         frames: u32,
         batches: u32,
         max_len: u32,
+        inputs: BatchInputs,
     },
     /// The even/odd noise test of segment `segment` (frames `start..start+len`) at its
     /// central frame `k` with `batches` batches per frame (A7). Answers with `d_aqm`.
@@ -66,6 +108,7 @@ pub enum DynamicTask {
         batches: u32,
         #[serde(default, skip_serializing_if = "is_false")]
         shared: bool,
+        inputs: BatchInputs,
     },
     /// Render frame `frame` from the mesh solution (A8): every frame's budget is given so the
     /// window may cross into neighbouring segments. Stores the frame under `output_key`.
@@ -77,12 +120,18 @@ pub enum DynamicTask {
         output_key: String,
         #[serde(default, skip_serializing_if = "Option::is_none")]
         solution_key: Option<String>,
+        /// The batches of the window (none with `solution_key`).
+        inputs: BatchInputs,
     },
     /// Reconstruct the static scene's mesh solution (vertex irradiance, A4.2) once from
     /// batches `0..batches` of its one photon frame (input keys) and store it under
     /// `output_key`; every frame of a static dynamic job and every ray trace of a walkthrough
     /// or full job with `indirect = "photons"` reads it.
-    Solve { batches: u32, output_key: String },
+    Solve {
+        batches: u32,
+        output_key: String,
+        inputs: BatchInputs,
+    },
 }
 
 fn is_false(b: &bool) -> bool {
@@ -151,10 +200,47 @@ mod tests {
             k: 46,
             batches: 40,
             shared: false,
+            inputs: BatchInputs {
+                scope: "scope".into(),
+                photons: 1000,
+                shared: false,
+                first_frame: 30,
+                batches: vec![40; 32],
+            },
         };
         let s = serde_json::to_string(&t).unwrap();
         assert!(s.contains("\"dynamic\":\"noise_test\""), "{s}");
         assert_eq!(serde_json::from_str::<DynamicTask>(&s).unwrap(), t);
+    }
+
+    #[test]
+    fn batch_inputs_name_every_batch_of_their_frames_and_only_those() {
+        let inputs = BatchInputs {
+            scope: "s".into(),
+            photons: 500,
+            shared: false,
+            first_frame: 7,
+            batches: vec![2, 0, 3],
+        };
+        let keys = inputs.keys();
+        assert_eq!(keys.len(), inputs.count());
+        assert_eq!(
+            keys,
+            vec![
+                DynamicTask::batch_key("s", 7, 0, 500),
+                DynamicTask::batch_key("s", 7, 1, 500),
+                DynamicTask::batch_key("s", 9, 0, 500),
+                DynamicTask::batch_key("s", 9, 1, 500),
+                DynamicTask::batch_key("s", 9, 2, 500),
+            ]
+        );
+        let shared = BatchInputs {
+            shared: true,
+            first_frame: 0,
+            batches: vec![2],
+            ..inputs
+        };
+        assert_eq!(shared.keys()[1], DynamicTask::shared_batch_key("s", 1, 500));
     }
 
     #[test]

@@ -658,3 +658,39 @@ fn frames_open_in_the_openexr_reference_library() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn the_cache_id_is_created_once_and_read_back_by_every_viewer() {
+    let dir = tempfile::tempdir().unwrap();
+    assert_eq!(
+        glimpse_common::cache::read_cache_id(dir.path()).unwrap(),
+        None
+    );
+    let cache = FrameCache::open(dir.path()).unwrap();
+    let id = cache.ensure_id().unwrap();
+    assert_eq!(id.len(), 32);
+    // Idempotent, and what another process reading the same folder sees.
+    assert_eq!(cache.ensure_id().unwrap(), id);
+    assert_eq!(
+        glimpse_common::cache::read_cache_id(dir.path()).unwrap(),
+        Some(id.clone())
+    );
+    // Racing creators agree on one id.
+    let other = tempfile::tempdir().unwrap();
+    let ids: Vec<String> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..8)
+            .map(|_| s.spawn(|| FrameCache::open(other.path()).unwrap().ensure_id().unwrap()))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(ids.iter().all(|i| i == &ids[0]), "{ids:?}");
+    assert_ne!(ids[0], id, "two caches got the same id");
+    // A damaged id file is an error naming it, not a silent new id.
+    std::fs::write(
+        dir.path().join(glimpse_common::cache::CACHE_ID_FILE),
+        "garbage",
+    )
+    .unwrap();
+    let err = cache.ensure_id().unwrap_err().to_string();
+    assert!(err.contains("glimpse-cache-id"), "{err}");
+}

@@ -724,3 +724,23 @@ fn display_transform_is_parsed_and_validated_in_display_only() {
         assert!(parse(&minimal(bad)).is_err(), "{bad} accepted");
     }
 }
+
+#[test]
+fn aqm_values_a_worker_would_refuse_fail_at_submission_naming_the_field() {
+    for (table, field) in [
+        ("ppd = -1", "quality.aqm.ppd"),
+        ("beta = 0", "quality.aqm.beta"),
+        ("pad_px = 100000", "quality.aqm.pad_px"),
+        ("downscale = 1000000", "quality.aqm.downscale"),
+        ("csf_lut_levels = 1", "quality.aqm.csf_lut_levels"),
+        ("drift_velocity = -1", "quality.aqm.drift_velocity"),
+    ] {
+        let (got, message) = field_error(&minimal(&format!("[quality.aqm]\n{table}\n")));
+        assert_eq!(got, field, "{table}: {message}");
+    }
+    // The display's own fields are rejected in `[quality.aqm]` (set in `[display]`).
+    let (got, _) = field_error(&minimal("[quality.aqm]\nexposure = -1\n"));
+    assert_eq!(got, "quality.aqm.exposure");
+    // In range: accepted.
+    parse(&minimal("[quality.aqm]\npad_px = 64\nbeta = 4\n")).unwrap();
+}

@@ -981,3 +981,183 @@ fn ignored_features_are_warned_about_not_silent() {
     });
     assert!(logs.contains("MTL"), "{logs}");
 }
+
+/// A message about a refused reference: names it, says refused, shows nothing of the target.
+fn assert_refused(err: &str, reference: &str) {
+    assert!(err.contains(reference), "the reference is not named: {err}");
+    assert!(err.contains("refused"), "{err}");
+    assert!(
+        !err.contains("root:"),
+        "the message shows the target's bytes: {err}"
+    );
+}
+
+#[test]
+fn gltf_references_outside_the_scene_folder_and_special_files_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    let outside_bin = dir.path().join("outside.bin");
+    std::fs::write(&outside_bin, &bin).unwrap();
+    let cases = [
+        "/etc/passwd".to_string(),
+        "file:///etc/passwd".to_string(),
+        "../outside.bin".to_string(),
+        outside_bin.display().to_string(),
+        "/dev/zero".to_string(),
+        "http://example.com/x.bin".to_string(),
+    ];
+    for (i, uri) in cases.iter().enumerate() {
+        let scene_dir = dir.path().join(format!("case{i}"));
+        std::fs::create_dir(&scene_dir).unwrap();
+        let mut doc = doc.clone();
+        doc["buffers"][0]["uri"] = json!(uri);
+        let path = write_gltf(&scene_dir, &doc, &bin);
+        let err = load(&path).unwrap_err().to_string();
+        assert_refused(&err, uri);
+    }
+    // A link inside the folder that leads out of it.
+    let linked = dir.path().join("linked");
+    std::fs::create_dir(&linked).unwrap();
+    let path = write_gltf(&linked, &doc, &bin);
+    std::fs::remove_file(linked.join("synthetic.bin")).unwrap();
+    std::os::unix::fs::symlink(&outside_bin, linked.join("synthetic.bin")).unwrap();
+    assert_refused(&load(&path).unwrap_err().to_string(), "synthetic.bin");
+    // An image URI outside is refused the same way.
+    let image = dir.path().join("image");
+    std::fs::create_dir(&image).unwrap();
+    let mut with_image = doc.clone();
+    with_image["images"] = json!([{"uri": "../../../../etc/hostname"}]);
+    with_image["textures"] = json!([{"source": 0}]);
+    with_image["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = json!({"index": 0});
+    let path = write_gltf(&image, &with_image, &bin);
+    assert_refused(&load(&path).unwrap_err().to_string(), "etc/hostname");
+    // Percent-escapes are decoded; a malformed one is an error, not a panic.
+    let escaped = dir.path().join("escaped");
+    std::fs::create_dir(&escaped).unwrap();
+    let mut doc2 = doc.clone();
+    doc2["buffers"][0]["uri"] = json!("synthetic%2Ebin");
+    load(&write_gltf(&escaped, &doc2, &bin)).expect("a percent-escaped name loads");
+    doc2["buffers"][0]["uri"] = json!("synthetic%ff.bin");
+    let err = load(&write_gltf(&escaped, &doc2, &bin))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("%-escape"), "{err}");
+}
+
+#[test]
+fn obj_references_outside_the_scene_folder_and_special_files_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("outside.mtl"), "newmtl m\nKe 1 1 1\n").unwrap();
+    let obj = |name: &str, mtllib: &str| {
+        let scene_dir = dir.path().join(name);
+        std::fs::create_dir(&scene_dir).unwrap();
+        let path = scene_dir.join("s.obj");
+        std::fs::write(
+            &path,
+            format!("mtllib {mtllib}\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl m\nf 1 2 3\n"),
+        )
+        .unwrap();
+        path
+    };
+    for (name, mtllib) in [
+        ("zero", "/dev/zero"),
+        ("up", "../outside.mtl"),
+        ("passwd", "/etc/passwd"),
+    ] {
+        assert_refused(&load(&obj(name, mtllib)).unwrap_err().to_string(), mtllib);
+    }
+    // A texture outside is refused too.
+    let path = obj("texture", "t.mtl");
+    std::fs::write(
+        path.with_file_name("t.mtl"),
+        "newmtl m\nKe 1 1 1\nmap_Kd /etc/hostname\n",
+    )
+    .unwrap();
+    assert_refused(&load(&path).unwrap_err().to_string(), "/etc/hostname");
+}
+
+#[test]
+fn a_malformed_mtl_line_is_an_error_naming_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("s.obj");
+    std::fs::write(
+        &path,
+        "mtllib s.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl m\nf 1 2 3\n",
+    )
+    .unwrap();
+    // Two numbers for a colour: tobj itself panics on this.
+    std::fs::write(dir.path().join("s.mtl"), "newmtl m\nKe 1 2\n").unwrap();
+    let err = load(&path).unwrap_err().to_string();
+    assert!(err.contains("s.mtl") && err.contains("line 2"), "{err}");
+    assert!(err.contains("Ke"), "{err}");
+}
+
+#[test]
+fn a_scene_that_is_a_device_or_a_fifo_is_refused_without_hanging() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = dir.path().join("zero.gltf");
+    std::os::unix::fs::symlink("/dev/zero", &device).unwrap();
+    let err = load(&device).unwrap_err().to_string();
+    assert!(err.contains("not a regular file"), "{err}");
+    let fifo = dir.path().join("pipe.obj");
+    let status = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let err = load(&fifo).unwrap_err().to_string();
+    assert!(err.contains("not a regular file"), "{err}");
+}
+
+#[test]
+fn broken_gltf_indices_are_errors_naming_the_file_not_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = synthetic_gltf();
+    // An attribute naming an accessor that does not exist (the gltf crate's validation
+    // panics on this).
+    let attribute = dir.path().join("attribute");
+    std::fs::create_dir(&attribute).unwrap();
+    let mut doc1 = doc.clone();
+    doc1["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = json!(77);
+    let err = load(&write_gltf(&attribute, &doc1, &bin)).unwrap_err();
+    assert!(matches!(err, Error::Scene { .. }), "{err}");
+    // An animation channel aimed at a node that does not exist.
+    let channel = dir.path().join("channel");
+    std::fs::create_dir(&channel).unwrap();
+    let mut doc2 = doc.clone();
+    doc2["animations"] = json!([{
+        "channels": [{"sampler": 0, "target": {"node": 99, "path": "translation"}}],
+        "samplers": [{"input": 2, "output": 0}]
+    }]);
+    let path = write_gltf(&channel, &doc2, &bin);
+    let err = glimpse_common::gltf_loader::load_with_animation(&path, &LoadOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("node 99") || err.contains("synthetic.gltf"),
+        "{err}"
+    );
+    assert!(!err.contains("unwrap"), "{err}");
+}
+
+#[test]
+fn a_scene_too_large_for_f32_is_refused_not_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("wide.obj");
+    std::fs::write(
+        &path,
+        "mtllib w.mtl\nv -3e19 0 0\nv 3e19 0 0\nv 0 3e19 0\nusemtl m\nf 1 2 3\n",
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("w.mtl"), "newmtl m\nKe 1 1 1\n").unwrap();
+    let err = load(&path).unwrap_err().to_string();
+    assert!(err.contains("coordinates beyond"), "{err}");
+    // The automatic camera of a wide but accepted scene is finite.
+    let mut scene = glimpse_common::scene::Scene::default();
+    scene.meshes.push(glimpse_common::scene::Mesh {
+        positions: vec![Vec3::splat(-9e14), Vec3::splat(9e14)],
+        ..Default::default()
+    });
+    let camera = scene.auto_camera(64, 64);
+    assert!(camera.position.is_finite());
+}

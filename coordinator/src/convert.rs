@@ -15,6 +15,7 @@ impl From<SchedError> for Status {
             SchedError::NotFound(_) => Status::not_found(err.to_string()),
             SchedError::InvalidArgument { .. } => Status::invalid_argument(err.to_string()),
             SchedError::StaleSession(_) => Status::failed_precondition(err.to_string()),
+            SchedError::AlreadyExists(_) => Status::already_exists(err.to_string()),
             SchedError::Internal(_) => Status::internal(err.to_string()),
         }
     }
@@ -87,6 +88,7 @@ pub fn job_status(v: &JobView) -> pb::JobStatus {
             })
             .collect(),
         reason: r.reason.clone(),
+        waiting: v.waiting.clone(),
         submitted_unix_ms: r.submitted_unix_ms,
         finished_unix_ms: r.finished_unix_ms,
         frame_keys: r.frame_keys.clone(),

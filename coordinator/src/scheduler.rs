@@ -56,6 +56,9 @@ impl Default for Policy {
     }
 }
 
+/// Longest a submission's validation (scene load, frame keys) may take.
+const VALIDATION_TIMEOUT: Duration = Duration::from_secs(300);
+
 /// Errors that cross the RPC boundary; [`crate::convert`] maps them to gRPC codes.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum SchedError {
@@ -66,6 +69,9 @@ pub enum SchedError {
     /// The caller's worker session is unknown or stale: it must register again.
     #[error("{0}")]
     StaleSession(String),
+    /// The request names something that exists with other content (an idempotency key).
+    #[error("{0}")]
+    AlreadyExists(String),
     #[error("{0}")]
     Internal(String),
 }
@@ -86,6 +92,8 @@ pub struct JobView {
     pub record: JobRecord,
     pub frames_done: u32,
     pub stages: Vec<StageView>,
+    /// Why the job makes no progress now ("" when it does or is finished).
+    pub waiting: String,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -231,6 +239,8 @@ struct WorkerEntry {
     last_seen: Instant,
     last_seen_unix_ms: UnixMs,
     running: HashSet<String>,
+    /// Free bytes in the worker's view of the cache, as last reported (`None`: not yet).
+    cache_free_bytes: Option<u64>,
 }
 
 struct State {
@@ -341,6 +351,7 @@ impl Scheduler {
                     last_seen: now,
                     last_seen_unix_ms: 0,
                     running: HashSet::new(),
+                    cache_free_bytes: None,
                 },
             );
         }
@@ -456,18 +467,26 @@ impl Scheduler {
             field: e.field,
             message: e.message,
         })?;
-        if !req.idempotency_key.is_empty()
-            && let Some(id) = self.lock().idempotency.get(&req.idempotency_key)
-        {
+        if let Some(id) = self.lock().resubmitted(&req)? {
             return Ok(SubmitResponse {
-                job_id: id.clone(),
+                job_id: id,
                 created: false,
                 warnings: Vec::new(),
             });
         }
         let (toml, base) = (req.job_toml.clone(), PathBuf::from(&req.base_dir));
-        let summary = tokio::task::spawn_blocking(move || jobspec::prepare(&toml, &base))
+        // Bounded: a submission that cannot be validated in time is refused, not left
+        // hanging (the scene is read from regular files only, but a slow share can stall).
+        let validation = tokio::task::spawn_blocking(move || jobspec::prepare(&toml, &base));
+        let summary = tokio::time::timeout(VALIDATION_TIMEOUT, validation)
             .await
+            .map_err(|_| SchedError::InvalidArgument {
+                field: "scene".into(),
+                message: format!(
+                    "loading the scene and validating the job took longer than {} s: refused",
+                    VALIDATION_TIMEOUT.as_secs()
+                ),
+            })?
             .map_err(|e| SchedError::Internal(format!("job validation panicked: {e}")))?
             .map_err(|e| SchedError::InvalidArgument {
                 field: e.field,
@@ -476,11 +495,9 @@ impl Scheduler {
         let plan = plan::for_mode(&summary.mode);
         let (resp, commit) = {
             let mut st = self.lock();
-            if !req.idempotency_key.is_empty()
-                && let Some(id) = st.idempotency.get(&req.idempotency_key)
-            {
+            if let Some(id) = st.resubmitted(&req)? {
                 return Ok(SubmitResponse {
-                    job_id: id.clone(),
+                    job_id: id,
                     created: false,
                     warnings: summary.warnings,
                 });
@@ -577,7 +594,7 @@ impl Scheduler {
         let st = self.lock();
         st.jobs
             .get(job_id)
-            .map(job_view)
+            .map(|job| self.view_of(&st, job))
             .ok_or_else(|| SchedError::NotFound(format!("job {job_id}")))
     }
 
@@ -618,7 +635,7 @@ impl Scheduler {
             .filter_map(|id| st.jobs.get(id))
             .filter(|j| states.is_empty() || states.contains(&j.record.state))
             .take(limit)
-            .map(job_view)
+            .map(|job| self.view_of(&st, job))
             .collect()
     }
 
@@ -692,6 +709,71 @@ impl Scheduler {
             .collect();
         out.sort_by(|a, b| a.record.id.cmp(&b.record.id));
         out
+    }
+
+    /// Records a worker's free cache space; says so in the coordinator's log when it falls
+    /// below the lease minimum or recovers.
+    fn note_cache_space(&self, st: &mut State, worker_id: &str, free: u64) {
+        let min = self.policy.min_cache_free_bytes;
+        let Some(w) = st.workers.get_mut(worker_id) else {
+            return;
+        };
+        let was_low = w.cache_free_bytes.is_some_and(|f| f < min);
+        w.cache_free_bytes = Some(free);
+        match (was_low, free < min) {
+            (false, true) => tracing::warn!(
+                worker = %worker_id,
+                free_mib = free >> 20,
+                min_mib = min >> 20,
+                "worker's cache is nearly full: it gets no tasks until space is freed"
+            ),
+            (true, false) => {
+                tracing::info!(worker = %worker_id, free_mib = free >> 20, "worker's cache has space again")
+            }
+            _ => {}
+        }
+    }
+
+    /// Why a job that is not finished makes no progress now, or `""`: it has tasks waiting,
+    /// none running, and no live worker that could take one (none connected, or every live
+    /// worker's cache below the lease minimum).
+    fn waiting_reason(&self, st: &State, job: &JobEntry) -> String {
+        if job.record.state.is_terminal() || job.open_tasks == 0 {
+            return String::new();
+        }
+        if job.stages.values().any(|c| c.running > 0) {
+            return String::new();
+        }
+        let now = Instant::now();
+        let live: Vec<&WorkerEntry> = st.workers.values().filter(|w| self.alive(w, now)).collect();
+        if live.is_empty() {
+            return "waiting for a worker: none is connected".into();
+        }
+        let min = self.policy.min_cache_free_bytes;
+        let low: Vec<String> = live
+            .iter()
+            .filter_map(|w| {
+                w.cache_free_bytes
+                    .filter(|f| *f < min)
+                    .map(|f| format!("{} has {} MiB", w.record.id, f >> 20))
+            })
+            .collect();
+        if low.len() == live.len() {
+            return format!(
+                "waiting: every worker's cache has less free space than the {} MiB a lease \
+                 needs ({}); free space in the cache or lower --min-cache-free-mb",
+                min >> 20,
+                low.join(", ")
+            );
+        }
+        String::new()
+    }
+
+    fn view_of(&self, st: &State, job: &JobEntry) -> JobView {
+        JobView {
+            waiting: self.waiting_reason(st, job),
+            ..job_view(job)
+        }
     }
 
     fn alive(&self, w: &WorkerEntry, now: Instant) -> bool {
@@ -776,6 +858,7 @@ impl Scheduler {
                     last_seen: now,
                     last_seen_unix_ms: now_unix_ms(),
                     running: kept,
+                    cache_free_bytes: None,
                 },
             );
             self.update_alive_gauge(&st);
@@ -833,6 +916,7 @@ impl Scheduler {
             {
                 let mut st = self.lock();
                 self.check_session(&mut st, worker_id, epoch)?;
+                self.note_cache_space(&mut st, worker_id, cache_free_bytes);
                 if cache_free_bytes >= self.policy.min_cache_free_bytes
                     && let Some(leased) = self.try_lease(&mut st, worker_id)
                 {
@@ -974,11 +1058,13 @@ impl Scheduler {
         worker_id: &str,
         epoch: u64,
         leases: &[LeaseRef],
+        cache_free_bytes: u64,
     ) -> (Vec<LeaseRef>, bool) {
         let mut st = self.lock();
         if self.check_session(&mut st, worker_id, epoch).is_err() {
             return (Vec::new(), true);
         }
+        self.note_cache_space(&mut st, worker_id, cache_free_bytes);
         let expiry = Instant::now() + self.policy.lease_ttl;
         let mut cancelled = Vec::new();
         for l in leases {
@@ -1193,6 +1279,7 @@ fn job_view(job: &JobEntry) -> JobView {
             })
             .collect(),
         record: job.record.clone(),
+        waiting: String::new(),
     }
 }
 
@@ -1204,6 +1291,51 @@ fn push_log(job: &mut JobEntry, event: JobEvent) {
 }
 
 impl State {
+    /// The job an earlier submission with this request's idempotency key created, if any.
+    /// A key names one submission, as in every idempotent API (Stripe's, Google's AIP-155):
+    /// a retry of the same request gets the job it made; the key with another request is an
+    /// error, never a silent answer about a job the caller did not ask for.
+    fn resubmitted(&self, req: &SubmitRequest) -> Result<Option<String>, SchedError> {
+        if req.idempotency_key.is_empty() {
+            return Ok(None);
+        }
+        let Some(id) = self.idempotency.get(&req.idempotency_key) else {
+            return Ok(None);
+        };
+        let Some(job) = self.jobs.get(id) else {
+            return Ok(Some(id.clone()));
+        };
+        let r = &job.record;
+        let same_name = if req.name.is_empty() {
+            r.name == r.id
+        } else {
+            r.name == req.name
+        };
+        let mut differs = Vec::new();
+        if r.job_toml != req.job_toml {
+            differs.push("job_toml");
+        }
+        if r.base_dir != req.base_dir {
+            differs.push("base_dir");
+        }
+        if !same_name {
+            differs.push("name");
+        }
+        if r.priority != req.priority {
+            differs.push("priority");
+        }
+        if differs.is_empty() {
+            Ok(Some(id.clone()))
+        } else {
+            Err(SchedError::AlreadyExists(format!(
+                "field `idempotency_key`: {:?} already names job {id}, submitted with another \
+                 {}: use a new key for a new job",
+                req.idempotency_key,
+                differs.join(", ")
+            )))
+        }
+    }
+
     fn emit(&mut self, job_id: &str, kind: JobEventKind) -> u64 {
         let Some(job) = self.jobs.get_mut(job_id) else {
             return 0;
@@ -1562,7 +1694,42 @@ impl State {
             };
             self.set_task_terminal(&task_id, TaskState::Failed, tx);
             self.finish_job(&job_id, JobState::Failed, reason, tx);
+        } else if !req.worker_fault && self.blocklisted_everywhere(&job_id, kind, policy) {
+            // Flamenco's rule: a job that no available worker may run any more fails with
+            // its error, instead of waiting forever for a worker that is not blocklisted.
+            let reason = format!(
+                "task {task_id} ({what}) cannot run: every available worker is blocklisted \
+                 for {} tasks in this job after failing them; last error on worker {}: {}",
+                kind.as_str(),
+                req.worker_id,
+                req.error
+            );
+            self.set_task_terminal(&task_id, TaskState::Failed, tx);
+            self.finish_job(&job_id, JobState::Failed, reason, tx);
         }
+    }
+
+    /// There are live workers able to run `kind`, and each is blocklisted for it in `job_id`.
+    fn blocklisted_everywhere(&self, job_id: &str, kind: TaskKind, policy: &Policy) -> bool {
+        let Some(job) = self.jobs.get(job_id) else {
+            return false;
+        };
+        let now = Instant::now();
+        let mut capable = self
+            .workers
+            .values()
+            .filter(|w| {
+                w.connected
+                    && now.duration_since(w.last_seen) <= policy.lease_ttl
+                    && (w.record.capabilities.is_empty() || w.record.capabilities.contains(&kind))
+            })
+            .peekable();
+        capable.peek().is_some()
+            && capable.all(|w| {
+                job.failures_by_worker
+                    .get(&(w.record.id.clone(), kind))
+                    .is_some_and(|n| *n >= policy.blocklist_after)
+            })
     }
 
     /// Ends a job: every open task is cancelled (running ones reach their workers through

@@ -111,6 +111,7 @@ pub struct RunningCoordinator {
     journal_thread: Option<std::thread::JoinHandle<()>>,
     /// `None` only during shutdown.
     scheduler: Option<Arc<Scheduler>>,
+    cache_id: String,
 }
 
 impl RunningCoordinator {
@@ -132,6 +133,10 @@ impl RunningCoordinator {
     /// The scheduler itself (in-process inspection; tests).
     pub fn scheduler(&self) -> &Arc<Scheduler> {
         self.scheduler.as_ref().expect("running")
+    }
+    /// The id of the frame cache, which registering workers must present.
+    pub fn cache_id(&self) -> &str {
+        &self.cache_id
     }
     /// A token that cancels the coordinator when cancelled.
     pub fn cancel_token(&self) -> CancellationToken {
@@ -222,6 +227,14 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         })
         .await??
     };
+    let cache_id = {
+        let dir = config.cache_dir.clone();
+        tokio::task::spawn_blocking(move || {
+            glimpse_common::cache::FrameCache::open(dir)?.ensure_id()
+        })
+        .await?
+        .with_context(|| format!("frame cache {}", config.cache_dir.display()))?
+    };
     let (journal, journal_thread) = Journal::start(store);
     let policy = Policy {
         lease_ttl: config.lease_ttl,
@@ -265,6 +278,7 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         sched: scheduler.clone(),
         cancel: cancel.clone(),
         max_wait: config.max_lease_wait,
+        cache_id: cache_id.clone(),
     };
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = &config.tls {
@@ -333,6 +347,7 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         server: Some(server),
         journal_thread: Some(journal_thread),
         scheduler: Some(scheduler),
+        cache_id,
     })
 }
 
@@ -538,6 +553,30 @@ struct WorkerApi {
     sched: Arc<Scheduler>,
     cancel: CancellationToken,
     max_wait: Duration,
+    /// The frame cache's id ([`glimpse_common::cache::CACHE_ID_FILE`]).
+    cache_id: String,
+}
+
+impl WorkerApi {
+    /// A worker must see the coordinator's frame cache: frames it writes elsewhere would be
+    /// lost to the job.
+    fn check_cache_id(&self, r: &pb::RegisterRequest) -> Result<(), Status> {
+        if r.cache_id == self.cache_id {
+            return Ok(());
+        }
+        let coordinator_cache = self.sched.policy().cache_dir.display().to_string();
+        let seen = if r.cache_id.is_empty() {
+            format!("has no `{}` file", glimpse_common::cache::CACHE_ID_FILE)
+        } else {
+            format!("holds cache id {}", r.cache_id)
+        };
+        Err(Status::failed_precondition(format!(
+            "field `cache_id`: the worker's cache {:?} {seen}, but the coordinator's cache \
+             ({coordinator_cache:?}) has id {}: the worker does not see the shared frame cache; \
+             mount it and point --cache at it",
+            r.cache_dir, self.cache_id
+        )))
+    }
 }
 
 #[tonic::async_trait]
@@ -547,6 +586,7 @@ impl WorkerService for WorkerApi {
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterResponse>, Status> {
         let r = request.into_inner();
+        self.check_cache_id(&r)?;
         let mut capabilities = Vec::new();
         for k in r.capabilities {
             capabilities.push(convert::task_kind_from_pb(k).ok_or_else(|| {
@@ -602,7 +642,9 @@ impl WorkerService for WorkerApi {
             .into_iter()
             .map(|l| convert::lease_ref_from_pb(Some(l)))
             .collect::<Result<Vec<_>, _>>()?;
-        let (cancelled, reregister) = self.sched.heartbeat(&r.worker_id, r.epoch, &leases);
+        let (cancelled, reregister) =
+            self.sched
+                .heartbeat(&r.worker_id, r.epoch, &leases, r.cache_free_bytes);
         Ok(Response::new(pb::HeartbeatResponse {
             cancelled: cancelled.iter().map(convert::lease_ref_to_pb).collect(),
             reregister,

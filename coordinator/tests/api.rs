@@ -39,7 +39,10 @@ async fn wrong_or_missing_tokens_are_unauthenticated() {
             .await
             .is_ok()
     );
-    let reg = pb::RegisterRequest::default();
+    let reg = pb::RegisterRequest {
+        cache_id: c.cache_id().to_string(),
+        ..Default::default()
+    };
     for token in [None, Some("nope"), Some("submit-secret")] {
         let err = workers(&c, token)
             .await
@@ -173,6 +176,22 @@ async fn the_same_idempotency_key_returns_the_same_job_even_after_a_restart() {
         .unwrap()
         .into_inner();
     assert_ne!(other.job_id, first.job_id);
+    // The key with another job is an error naming the key, never the old job.
+    for changed in [
+        pb::SubmitJobRequest {
+            job_toml: full_job(3),
+            ..request.clone()
+        },
+        pb::SubmitJobRequest {
+            priority: 5,
+            ..request.clone()
+        },
+    ] {
+        let err = j.submit_job(changed).await.unwrap_err();
+        assert_eq!(err.code(), tonic::Code::AlreadyExists, "{err:?}");
+        assert!(err.message().contains("idempotency_key"), "{err:?}");
+        assert!(err.message().contains("render-42"), "{err:?}");
+    }
     drop(j);
     c.shutdown().await.unwrap();
     let c = boot(config(dir.path())).await;

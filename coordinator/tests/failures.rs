@@ -68,6 +68,28 @@ async fn a_lone_worker_may_retry_what_it_failed() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_task_that_fails_on_every_worker_fails_its_job_instead_of_waiting_forever() {
+    let dir = tempfile::tempdir().unwrap();
+    // More attempts than the blocklist allows: only the blocklist can end this job.
+    let c = boot(CoordinatorConfig {
+        max_attempts: 10,
+        ..policy(dir.path())
+    })
+    .await;
+    let mut j = jobs(&c, None).await;
+    let id = submit(&mut j, &full_job(1)).await;
+    let mut w = SimWorker::register(&c, None).await;
+    for _ in 0..2 {
+        let t = w.lease().await;
+        w.fail(&t, false).await;
+    }
+    let s = wait_state(&mut j, &id, pb::JobState::Failed).await;
+    assert!(s.reason.contains("every available worker"), "{}", s.reason);
+    assert!(s.reason.contains("simulated failure"), "{}", s.reason);
+    c.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_faulty_worker_is_blocklisted_and_the_job_finishes_elsewhere() {
     let dir = tempfile::tempdir().unwrap();
     let c = boot(policy(dir.path())).await;
@@ -132,5 +154,41 @@ async fn priorities_then_fifo() {
         assert!(w.complete(&t).await);
     }
     assert_eq!(order, [&high, &high, &low, &low, &low2].map(|s| s.clone()));
+    c.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_no_worker_can_take_says_why_in_its_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = boot(policy(dir.path())).await;
+    let mut j = jobs(&c, None).await;
+    let id = submit(&mut j, &full_job(2)).await;
+    let s = job(&mut j, &id).await;
+    assert!(s.waiting.contains("none is connected"), "{s:?}");
+
+    let mut w = SimWorker::register(&c, None).await;
+    // The worker's cache is nearly full: it heartbeats, but may lease nothing.
+    w.client
+        .heartbeat(pb::HeartbeatRequest {
+            worker_id: w.id.clone(),
+            epoch: w.epoch,
+            leases: Vec::new(),
+            cache_free_bytes: 1 << 20,
+        })
+        .await
+        .unwrap();
+    let s = job(&mut j, &id).await;
+    assert_eq!(s.state, pb::JobState::Queued as i32);
+    assert!(s.waiting.contains("less free space"), "{s:?}");
+    assert!(s.waiting.contains(&w.id), "the worker is not named: {s:?}");
+
+    // Space again: the reason goes, the job runs.
+    let t = w.lease().await;
+    assert!(job(&mut j, &id).await.waiting.is_empty());
+    assert!(w.complete(&t).await);
+    let t = w.lease().await;
+    assert!(w.complete(&t).await);
+    let s = wait_state(&mut j, &id, pb::JobState::Succeeded).await;
+    assert!(s.waiting.is_empty());
     c.shutdown().await.unwrap();
 }

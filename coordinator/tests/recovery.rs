@@ -57,6 +57,7 @@ async fn restart_recovers_jobs_tasks_and_leases() {
             capabilities: vec![pb::TaskKind::RayTrace as i32],
             previous_worker_id: a.id.clone(),
             held_leases: vec![lease_ref(&held)],
+            cache_id: c.cache_id().to_string(),
             ..Default::default()
         })
         .await

@@ -153,3 +153,23 @@ fn sqlite_store_conforms_and_persists() {
         .unwrap();
     assert_eq!(mode.to_lowercase(), "wal");
 }
+
+#[test]
+fn a_second_store_on_one_state_file_is_refused_naming_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("state.db");
+    let first = SqliteStore::open(&path).unwrap();
+    let err = match SqliteStore::open(&path) {
+        Ok(_) => panic!("two stores opened one state file"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("in use by another coordinator"), "{err}");
+    assert!(
+        err.contains(&format!("pid {}", std::process::id())),
+        "the holder is not named: {err}"
+    );
+    assert!(err.contains(&path.display().to_string()), "{err}");
+    // The lock goes with its holder.
+    drop(first);
+    SqliteStore::open(&path).expect("reopen after the holder closed");
+}

@@ -114,6 +114,7 @@
                   "--cache", "/cache",
                   "--token-file", "/var/run/glimpse/worker-token",
                   "--drain-timeout-s", "60",
+                  "--stop-grace-s", "80",
                   "--log-format", "json"
                 ],
                 "env": [

@@ -395,8 +395,8 @@ pub fn start_worker(
     Process::spawn(name, cmd, log_dir.join(format!("{name}.log")))
 }
 
-/// Adds `authorization: Bearer <token>`.
-#[derive(Clone)]
+/// Adds `authorization: Bearer <token>` (none by default).
+#[derive(Clone, Default)]
 pub struct Token(Option<String>);
 
 impl tonic::service::Interceptor for Token {

@@ -272,10 +272,15 @@ async fn a_worker_with_an_unusable_cache_is_blocklisted_and_the_job_finishes() {
     let options = CoordinatorOptions::in_dir(&s.dir);
     let coordinator = Coordinator::start(options.clone(), &s.dir, "coordinator").unwrap();
     let mut client = job_client(&coordinator.url(), None);
-    // A cache "directory" that is a regular file: every write fails (also as root, where
-    // permission bits would not stop it).
-    let bad_cache = s.dir.join("not-a-directory");
-    std::fs::write(&bad_cache, b"").unwrap();
+    // The shared cache's id (the worker passes registration), but every shard folder is a
+    // regular file: every write fails (also as root, where permission bits would not stop it).
+    let bad_cache = s.dir.join("poisoned-cache");
+    std::fs::create_dir_all(&bad_cache).unwrap();
+    let id = glimpse_common::cache::CACHE_ID_FILE;
+    std::fs::copy(options.cache.join(id), bad_cache.join(id)).unwrap();
+    for shard in 0..=255u8 {
+        std::fs::write(bad_cache.join(format!("{shard:02x}")), b"").unwrap();
+    }
     let broken = start_worker(
         &coordinator.url(),
         &WorkerOptions::new(&bad_cache),
@@ -449,4 +454,113 @@ fn glimpse_run_restarts_a_killed_local_worker_and_finishes_bit_identical() {
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["state"], "succeeded");
     assert_eq!(report["totals"]["frames"], FRAMES);
+}
+
+/// Is `pid` gone (or a zombie nobody has reaped yet)?
+fn process_gone(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|state| state == "Z" || state == "X"),
+    }
+}
+
+#[test]
+fn kill_9_of_glimpse_run_takes_its_local_workers_with_it() {
+    let s = setup();
+    let mut run = std::process::Command::new(&binaries().glimpse)
+        .arg("run")
+        .arg(s.job_dir.join("job.toml"))
+        .arg("--out")
+        .arg(s.dir.join("orphan-run"))
+        .args(["--workers", "2", "--threads-per-worker", "1"])
+        // Slow enough that the job is far from done when its runner dies.
+        .env("GLIMPSE_FAULT_BAND_DELAY_MS", "300")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start glimpse run");
+    let deadline = std::time::Instant::now() + TIMEOUT;
+    let workers = loop {
+        let found: Vec<u32> = ["local-0", "local-1"]
+            .iter()
+            .filter_map(|name| children_with(run.id(), name).first().copied())
+            .collect();
+        if found.len() == 2 {
+            break found;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the local workers never started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    std::thread::sleep(Duration::from_millis(1000));
+    signal(run.id(), libc::SIGKILL);
+    let _ = run.wait();
+    // Orphaned workers would keep retrying the dead coordinator for minutes.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while !workers.iter().all(|&pid| process_gone(pid)) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "local workers {workers:?} outlived their `glimpse run` by 10 s"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_stops_a_worker_within_its_grace_while_its_report_hangs() {
+    let s = setup();
+    let reference = reference_frames(&s).await;
+    let options = CoordinatorOptions::in_dir(&s.dir);
+    let coordinator = Coordinator::start(options.clone(), &s.dir, "coordinator").unwrap();
+    let mut client = job_client(&coordinator.url(), None);
+    let mut slow = WorkerOptions::new(&options.cache);
+    slow.band_delay_ms = 300;
+    slow.extra = ["--drain-timeout-s", "1", "--stop-grace-s", "3"]
+        .map(String::from)
+        .to_vec();
+    let mut worker = start_worker(&coordinator.url(), &slow, &s.dir, "stopping").unwrap();
+    let job_id = submit(&mut client, &s, "stop-grace").await;
+    wait_running(&mut client, "stopping", Duration::from_secs(30))
+        .await
+        .unwrap();
+    // A coordinator that stops answering (a partition looks the same): the worker finishes
+    // its task, and its completion hangs.
+    coordinator.process.sigstop();
+    assert!(
+        worker.wait_for_log("task done; outputs in the cache", Duration::from_secs(60)),
+        "the worker never finished its task:\n{}",
+        worker.log_text()
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let asked = std::time::Instant::now();
+    worker.sigterm();
+    let status = worker.wait_timeout(Duration::from_secs(15));
+    let took = asked.elapsed();
+    coordinator.process.sigcont();
+    let status = status.unwrap_or_else(|| {
+        panic!(
+            "the worker ignored SIGTERM for 15 s:\n{}",
+            worker.log_text()
+        )
+    });
+    assert!(
+        took < Duration::from_secs(7),
+        "stopped after {took:?}, grace 3 s"
+    );
+    assert_eq!(status.code(), Some(4), "{}", worker.log_text());
+    // Another worker finishes the job with the same frames; nothing was lost.
+    let _b = start_worker(
+        &coordinator.url(),
+        &WorkerOptions::new(&options.cache),
+        &s.dir,
+        "b",
+    )
+    .unwrap();
+    let status = wait_job_end(&mut client, &job_id, TIMEOUT).await.unwrap();
+    assert_same_frames(&options.cache, &status, &reference);
 }

@@ -265,9 +265,11 @@ fn kubernetes_manifests_agree_with_the_binaries() {
             "worker env {name} is not read by glimpse-worker"
         );
     }
-    // The pod's grace period covers the worker's drain timeout.
+    // The pod's grace period covers the worker's own stop grace, which covers its drain.
     let drain: u64 = wf["drain-timeout-s"].parse().unwrap();
-    assert!(wpod["terminationGracePeriodSeconds"].as_u64().unwrap() > drain);
+    let grace: u64 = wf["stop-grace-s"].parse().unwrap();
+    assert!(grace > drain);
+    assert!(wpod["terminationGracePeriodSeconds"].as_u64().unwrap() > grace);
 
     // The autoscaler scales the worker Deployment.
     let hpa = find("HorizontalPodAutoscaler", "glimpse-worker");

@@ -215,8 +215,10 @@ impl Scene {
             min: Vec3::splat(-1.0),
             max: Vec3::splat(1.0),
         });
-        let centre = ((b.min + b.max) * 0.5).as_dvec3();
-        let radius = ((b.max - b.min).length() as f64 * 0.5).max(1e-3);
+        // In f64: the diagonal of a box wider than ~1.8e19 overflows f32.
+        let (min, max) = (b.min.as_dvec3(), b.max.as_dvec3());
+        let centre = (min + max) * 0.5;
+        let radius = ((max - min).length() * 0.5).max(1e-3);
         let yfov_deg: f64 = 45.0;
         let distance = radius / (0.5 * yfov_deg.to_radians()).sin();
         let dir = DVec3::new(0.35, 0.3, 1.0).normalize();
@@ -231,6 +233,9 @@ impl Scene {
         .expect("auto camera from a finite bounding box is valid")
     }
 }
+
+/// Largest distance of a vertex from the origin, metres (a light year is ~9.5e15 m).
+pub const MAX_COORDINATE_M: f32 = 1e15;
 
 /// How to load a scene.
 #[derive(Clone, Debug, Default)]
@@ -406,6 +411,19 @@ impl Scene {
     ) -> crate::Result<Scene> {
         if self.triangle_count() == 0 {
             return Err(crate::Error::scene(path, "the scene has no triangles"));
+        }
+        if let Some(b) = self.bounds() {
+            let extent = b.min.abs().max(b.max.abs()).max_element();
+            if extent > MAX_COORDINATE_M {
+                return Err(crate::Error::scene(
+                    path,
+                    format!(
+                        "the scene reaches {extent:e} m from the origin: coordinates beyond \
+                         ±{MAX_COORDINATE_M:e} m are refused (single-precision ray tracing \
+                         cannot resolve them)"
+                    ),
+                ));
+            }
         }
         if !self.has_lights() {
             if options.default_light {

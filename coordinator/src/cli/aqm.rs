@@ -149,21 +149,15 @@ fn is_exr(path: &Path) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case("exr"))
 }
 
+/// Any RGB (or grey) EXR, through the frame reader's checks: a header whose size is beyond
+/// the render limits is refused before anything is allocated.
 fn read_exr_rgb(path: &Path) -> anyhow::Result<LinearRgb> {
-    let image = exr::prelude::read_first_rgba_layer_from_file(
-        path,
-        |res, _| (res.width(), vec![[0f32; 3]; res.width() * res.height()]),
-        |(w, px): &mut (usize, Vec<[f32; 3]>), pos, (r, g, b, _a): (f32, f32, f32, f32)| {
-            px[pos.y() * *w + pos.x()] = [r, g, b];
-        },
-    )
-    .with_context(|| format!("{}: not a readable RGB OpenEXR file", path.display()))?;
-    let size = image.layer_data.size;
-    let (_, pixels) = image.layer_data.channel_data.pixels;
+    let image = glimpse_common::frame_io::read_exr_rgb(path)
+        .with_context(|| format!("{}: not a readable RGB OpenEXR file", path.display()))?;
     Ok(LinearRgb {
-        width: size.width(),
-        height: size.height(),
-        pixels,
+        width: image.width as usize,
+        height: image.height as usize,
+        pixels: image.pixels,
     })
 }
 
@@ -505,6 +499,29 @@ mod tests {
 
     fn pattern(x: usize, y: usize, amp: f32) -> f32 {
         0.4 + amp * (((x / 3) + (y / 3)) % 2) as f32
+    }
+
+    #[test]
+    fn an_exr_whose_header_claims_a_huge_image_is_refused_before_allocating() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.exr");
+        exr::prelude::write_rgb_file(&path, 8, 8, |_, _| (0.5f32, 0.5f32, 0.5f32)).unwrap();
+        // Make the header's data window 100000 × 100000 (xMax, yMax of the box2i).
+        let mut bytes = std::fs::read(&path).unwrap();
+        let tag = b"dataWindow\0box2i\0";
+        let at = bytes
+            .windows(tag.len())
+            .position(|w| w == tag)
+            .expect("a dataWindow attribute")
+            + tag.len()
+            + 4;
+        for corner in [8, 12] {
+            bytes[at + corner..at + corner + 4].copy_from_slice(&99_999i32.to_le_bytes());
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let err = format!("{:#}", read_linear(&path).unwrap_err());
+        assert!(err.contains("outside the limits"), "{err}");
+        assert!(err.contains("huge.exr"), "{err}");
     }
 
     #[test]

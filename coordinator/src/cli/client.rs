@@ -42,12 +42,23 @@ pub struct ConnectArgs {
     /// PEM CA certificate to verify the coordinator's TLS certificate.
     #[arg(long)]
     pub ca_cert: Option<PathBuf>,
+    /// PEM client certificate for a coordinator that requires one (mutual TLS).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl ConnectArgs {
     fn client(&self) -> anyhow::Result<JobClient> {
         let token = connect::resolve_token(self.token.as_ref(), self.token_file.as_deref())?;
-        let channel = connect::channel(&self.coordinator, self.ca_cert.as_deref())?;
+        let tls = connect::ClientTls::from_flags(
+            self.ca_cert.clone(),
+            self.tls_cert.clone(),
+            self.tls_key.clone(),
+        )?;
+        let channel = connect::channel(&self.coordinator, &tls)?;
         Ok(JobServiceClient::with_interceptor(
             channel,
             BearerAuth::new(token.as_ref())?,
@@ -468,6 +479,7 @@ fn status_json(s: &pb::JobStatus) -> serde_json::Value {
         "frames": s.frames,
         "frames_done": s.frames_done,
         "reason": s.reason,
+        "waiting": s.waiting,
         "submitted_unix_ms": s.submitted_unix_ms,
         "finished_unix_ms": s.finished_unix_ms,
         "idempotency_key": s.idempotency_key,
@@ -492,7 +504,11 @@ fn print_status_table(jobs: &[pb::JobStatus]) {
             s.mode,
             format!("{}/{}", s.frames_done, s.frames),
             s.name,
-            s.reason
+            if s.reason.is_empty() {
+                &s.waiting
+            } else {
+                &s.reason
+            }
         );
     }
 }
@@ -698,6 +714,9 @@ fn worker_binary() -> PathBuf {
 
 struct LocalWorker {
     child: tokio::process::Child,
+    /// The write end of the worker's stdin, held open for the worker's life (taken out of
+    /// `child`, whose `wait` would close it).
+    _lifeline: Option<tokio::process::ChildStdin>,
     index: usize,
     started: Instant,
     /// Deaths in a row within [`STARTUP_GRACE`] of a start.
@@ -738,7 +757,7 @@ impl WorkerLauncher {
             .append(true)
             .open(&log_path)
             .with_context(|| format!("opening {}", log_path.display()))?;
-        let child = tokio::process::Command::new(&self.binary)
+        let mut child = tokio::process::Command::new(&self.binary)
             .args(&self.prefix)
             .arg("--coordinator")
             .arg(&self.url)
@@ -752,8 +771,11 @@ impl WorkerLauncher {
             .arg("1000")
             .arg("--log-format")
             .arg("json")
+            // The worker exits when this pipe closes: it dies with this process, even when
+            // this process is killed with SIGKILL (the pipe is never written).
+            .arg("--exit-with-stdin")
             .env("GLIMPSE_WORKER_TOKEN", self.token.expose())
-            .stdin(std::process::Stdio::null())
+            .stdin(std::process::Stdio::piped())
             .stdout(std::process::Stdio::null())
             .stderr(log)
             .kill_on_drop(true)
@@ -765,6 +787,7 @@ impl WorkerLauncher {
                 )
             })?;
         Ok(LocalWorker {
+            _lifeline: child.stdin.take(),
             child,
             index,
             started: Instant::now(),
@@ -916,7 +939,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
         };
         let mut workers = spawn_workers(worker_count, &launcher)?;
         let result = async {
-            let channel = connect::channel(&url, None)?;
+            let channel = connect::channel(&url, &connect::ClientTls::default())?;
             let mut client = JobServiceClient::with_interceptor(channel, BearerAuth::new(None)?);
             // A job left unfinished by an interrupted earlier run in this directory would
             // compete with this one; its finished frames are in the cache and are reused.

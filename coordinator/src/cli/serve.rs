@@ -268,12 +268,14 @@ async fn connect(url: &str) -> anyhow::Result<Channel> {
 async fn register(
     client: &mut WorkerServiceClient<Channel>,
     name: String,
+    cache_id: &str,
 ) -> anyhow::Result<(String, u64)> {
     let r = client
         .register(pb::RegisterRequest {
             hostname: name,
             threads: 1,
             capabilities: vec![pb::TaskKind::Noop as i32],
+            cache_id: cache_id.to_string(),
             ..Default::default()
         })
         .await?
@@ -341,7 +343,7 @@ async fn bench_run(
     let mut clients = Vec::with_capacity(workers);
     for i in 0..workers {
         let mut c = WorkerServiceClient::new(connect(&url).await?);
-        let (id, epoch) = register(&mut c, format!("sim-{i}")).await?;
+        let (id, epoch) = register(&mut c, format!("sim-{i}"), running.cache_id()).await?;
         clients.push((c, id, epoch));
     }
     let job_id = jobs
@@ -459,8 +461,9 @@ async fn requeue_after_death(
     let mut jobs = JobServiceClient::new(connect(&url).await?);
     let mut dying = WorkerServiceClient::new(connect(&url).await?);
     let mut survivor = WorkerServiceClient::new(connect(&url).await?);
-    let (dying_id, dying_epoch) = register(&mut dying, "dying".into()).await?;
-    let (surv_id, surv_epoch) = register(&mut survivor, "survivor".into()).await?;
+    let (dying_id, dying_epoch) = register(&mut dying, "dying".into(), running.cache_id()).await?;
+    let (surv_id, surv_epoch) =
+        register(&mut survivor, "survivor".into(), running.cache_id()).await?;
     jobs.submit_job(pb::SubmitJobRequest {
         job_toml: format!("{NOOP_JOB}frames = 1\n"),
         ..Default::default()

@@ -33,7 +33,7 @@ use glimpse_common::cache::CacheKey;
 use glimpse_common::photon_settings::PhotonSettings;
 use glimpse_common::task::TaskParams;
 use glimpse_common::task_dynamic::{
-    DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_DARK_FRAMES, MEASURE_MEAN_WINDOW,
+    BatchInputs, DynamicTask, FrameBudget, MEASURE_D_AQM, MEASURE_DARK_FRAMES, MEASURE_MEAN_WINDOW,
     MEASURE_SEG_LEN, MEASURE_SEGMENTS, MEASURE_STATIC,
 };
 use serde::{Deserialize, Serialize};
@@ -221,14 +221,16 @@ impl DynamicState {
         }
     }
 
-    fn input_batches(&self, frames: std::ops::Range<u32>) -> Vec<String> {
-        let mut keys = Vec::new();
-        for f in self.photon_frames(frames) {
-            for b in 0..self.requested[f as usize] {
-                keys.push(self.batch_key(f, b));
-            }
+    /// The batches asked for so far of the photon frames of `frames`, as ranges.
+    fn batch_inputs(&self, frames: std::ops::Range<u32>) -> BatchInputs {
+        let frames = self.photon_frames(frames);
+        BatchInputs {
+            scope: self.scope.clone(),
+            photons: self.batch,
+            shared: self.shared,
+            first_frame: frames.start,
+            batches: frames.map(|f| self.requested[f as usize]).collect(),
         }
-        keys
     }
 
     fn noise_task(&self, i: usize) -> NewTask {
@@ -243,8 +245,9 @@ impl DynamicState {
                 k: s.k,
                 batches: s.batches,
                 shared: self.shared,
+                inputs: self.batch_inputs(s.start..s.end()),
             }),
-            input_keys: self.input_batches(s.start..s.end()),
+            input_keys: Vec::new(),
             output_keys: Vec::new(),
             priority_offset: 10,
         }
@@ -345,8 +348,9 @@ impl DynamicPlan {
                         frames: state.frames,
                         batches: state.initial_batches,
                         max_len: state.max_window,
+                        inputs: state.batch_inputs(0..state.frames),
                     }),
-                    input_keys: state.input_batches(0..state.frames),
+                    input_keys: Vec::new(),
                     output_keys: Vec::new(),
                     priority_offset: 10,
                 });
@@ -574,8 +578,9 @@ impl DynamicPlan {
             params: TaskParams::Dynamic(DynamicTask::Solve {
                 batches,
                 output_key: key.clone(),
+                inputs: state.batch_inputs(0..1),
             }),
-            input_keys: state.input_batches(0..1),
+            input_keys: Vec::new(),
             output_keys: vec![key],
             priority_offset: 10,
         });
@@ -611,6 +616,7 @@ impl DynamicPlan {
                         budgets: budgets.clone(),
                         output_key: key.clone(),
                         solution_key: Some(solution.clone()),
+                        inputs: BatchInputs::default(),
                     }),
                     input_keys: vec![solution.clone()],
                     output_keys: vec![key],
@@ -641,8 +647,9 @@ impl DynamicPlan {
                     budgets: budgets[lo..hi].to_vec(),
                     output_key: key.clone(),
                     solution_key: None,
+                    inputs: state.batch_inputs(lo as u32..hi as u32),
                 }),
-                input_keys: state.input_batches(lo as u32..hi as u32),
+                input_keys: Vec::new(),
                 output_keys: vec![key],
                 priority_offset: 0,
             });
@@ -1230,6 +1237,7 @@ mod tests {
                 TaskParams::Dynamic(DynamicTask::Solve {
                     batches,
                     output_key,
+                    ..
                 }) => solves.push((batches, output_key)),
                 TaskParams::Dynamic(DynamicTask::RenderFrame { solution_key, .. }) => {
                     renders += 1;

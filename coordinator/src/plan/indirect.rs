@@ -384,7 +384,7 @@ mod tests {
         let solution = DynamicTask::solution_key("scope", 8, 500);
         assert!(matches!(
             &issued[first_trace - 1].params,
-            TaskParams::Dynamic(DynamicTask::Solve { batches: 8, output_key }) if *output_key == solution
+            TaskParams::Dynamic(DynamicTask::Solve { batches: 8, output_key, .. }) if *output_key == solution
         ));
         let traces = &issued[first_trace..];
         assert_eq!(traces.len(), 3);

@@ -44,20 +44,89 @@ CREATE TABLE IF NOT EXISTS events (
 
 pub struct SqliteStore {
     conn: Connection,
+    /// Held for the store's life: one coordinator per state file.
+    _lock: StateLock,
 }
 
 impl SqliteStore {
     pub fn open(path: &Path) -> Result<Self, StoreError> {
-        let conn = Connection::open(path)
-            .map_err(|e| StoreError::Backend(format!("{}: {e}", path.display())))?;
-        conn.pragma_update(None, "journal_mode", "WAL")?;
-        conn.pragma_update(None, "synchronous", "NORMAL")?;
-        // Bound the WAL: checkpoint every ~1000 pages (Flamenco's multi-GB WAL lesson).
-        conn.pragma_update(None, "wal_autocheckpoint", 1000)?;
-        conn.pragma_update(None, "journal_size_limit", 64 * 1024 * 1024)?;
-        conn.busy_timeout(std::time::Duration::from_secs(5))?;
-        conn.execute_batch(SCHEMA)?;
-        Ok(SqliteStore { conn })
+        let lock = StateLock::acquire(path)?;
+        let named = |e: rusqlite::Error| StoreError::Backend(format!("{}: {e}", path.display()));
+        let conn = Connection::open(path).map_err(named)?;
+        (|| {
+            conn.pragma_update(None, "journal_mode", "WAL")?;
+            conn.pragma_update(None, "synchronous", "NORMAL")?;
+            // Bound the WAL: checkpoint every ~1000 pages (Flamenco's multi-GB WAL lesson).
+            conn.pragma_update(None, "wal_autocheckpoint", 1000)?;
+            conn.pragma_update(None, "journal_size_limit", 64 * 1024 * 1024)?;
+            conn.busy_timeout(std::time::Duration::from_secs(5))?;
+            conn.execute_batch(SCHEMA)
+        })()
+        .map_err(named)?;
+        Ok(SqliteStore { conn, _lock: lock })
+    }
+}
+
+/// An exclusive lock on a state file, as PostgreSQL's `postmaster.pid` guards a data
+/// directory: `<state>.lock` is locked (`flock`, released by the kernel when the holder dies,
+/// so a crash leaves no stale lock) and names its holder, so a second coordinator on the same
+/// state refuses to start and says who has it. SQLite's own locking would not do: in WAL mode
+/// two processes may both write, each with its own in-memory view of the journal.
+struct StateLock {
+    _file: std::fs::File,
+}
+
+impl StateLock {
+    fn acquire(state: &Path) -> Result<StateLock, StoreError> {
+        use std::io::{Read, Seek, Write};
+        let mut name = state.as_os_str().to_owned();
+        name.push(".lock");
+        let path = std::path::PathBuf::from(name);
+        let io = |e: std::io::Error| StoreError::Backend(format!("{}: {e}", path.display()));
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io)?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                return Err(StoreError::Backend(format!(
+                    "state file {} is in use by another coordinator ({}; lock file {}): stop \
+                     it, or give this one another --state",
+                    state.display(),
+                    if holder.is_empty() {
+                        "holder unknown"
+                    } else {
+                        holder
+                    },
+                    path.display()
+                )));
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|h| h.trim().to_string())
+            .unwrap_or_else(|_| "unknown host".into());
+        let since = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        file.set_len(0).map_err(io)?;
+        file.rewind().map_err(io)?;
+        writeln!(
+            file,
+            "pid {} on {host}, since unix time {since}",
+            std::process::id()
+        )
+        .map_err(io)?;
+        file.sync_all().map_err(io)?;
+        Ok(StateLock { _file: file })
     }
 }
 

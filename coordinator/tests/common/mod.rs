@@ -137,6 +137,7 @@ impl SimWorker {
                 hostname: "sim".into(),
                 threads: 1,
                 capabilities: vec![pb::TaskKind::RayTrace as i32, pb::TaskKind::Noop as i32],
+                cache_id: c.cache_id().to_string(),
                 ..Default::default()
             })
             .await

@@ -1,18 +1,19 @@
 //! Client side of the coordinator connection, shared by the worker daemon and the `glimpse`
 //! client subcommands: a lazily connecting tonic channel (it reconnects by itself after a
-//! coordinator restart), optional TLS with a given CA, and a bearer-token interceptor.
+//! coordinator restart), optional TLS with a given CA (and a client certificate for mutual
+//! TLS), and a bearer-token interceptor.
 //!
 //! Tokens are wrapped in [`Secret`], whose `Debug` and `Display` never show the value, and the
 //! metadata value is marked sensitive so tonic's own logging hides it too.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::Context;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
-use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
 /// A credential (bearer token), on both sides of the connection: the coordinator checks
 /// them, workers and clients present them. `Debug` and `Display` print `***`, so configs can
@@ -81,8 +82,35 @@ pub fn normalize_url(url: &str) -> String {
     }
 }
 
+/// The client side of TLS: the CA that signed the coordinator's certificate and, for a
+/// coordinator that requires client certificates (mutual TLS), this client's certificate
+/// chain and key (PEM files).
+#[derive(Clone, Debug, Default)]
+pub struct ClientTls {
+    pub ca_cert: Option<PathBuf>,
+    pub identity: Option<(PathBuf, PathBuf)>,
+}
+
+impl ClientTls {
+    /// From the `--ca-cert`, `--tls-cert` and `--tls-key` flags.
+    pub fn from_flags(
+        ca_cert: Option<PathBuf>,
+        cert: Option<PathBuf>,
+        key: Option<PathBuf>,
+    ) -> anyhow::Result<ClientTls> {
+        let identity = match (cert, key) {
+            (Some(c), Some(k)) => Some((c, k)),
+            (None, None) => None,
+            _ => anyhow::bail!(
+                "--tls-cert and --tls-key go together (a client certificate and its key)"
+            ),
+        };
+        Ok(ClientTls { ca_cert, identity })
+    }
+}
+
 /// A channel to the coordinator. Connects on first use and reconnects after failures.
-pub fn channel(url: &str, ca_cert: Option<&Path>) -> anyhow::Result<Channel> {
+pub fn channel(url: &str, tls: &ClientTls) -> anyhow::Result<Channel> {
     let url = normalize_url(url);
     let mut endpoint = Endpoint::from_shared(url.clone())
         .with_context(|| format!("bad coordinator URL {url:?}"))?
@@ -92,18 +120,29 @@ pub fn channel(url: &str, ca_cert: Option<&Path>) -> anyhow::Result<Channel> {
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(10))
         .keep_alive_while_idle(true);
-    if url.starts_with("https://") || ca_cert.is_some() {
-        let mut tls = ClientTlsConfig::new();
-        match ca_cert {
+    if url.starts_with("https://") || tls.ca_cert.is_some() || tls.identity.is_some() {
+        anyhow::ensure!(
+            url.starts_with("https://"),
+            "{url}: TLS settings are given, so the coordinator URL must start with https://"
+        );
+        let mut config = ClientTlsConfig::new();
+        match &tls.ca_cert {
             Some(path) => {
                 let pem = std::fs::read(path)
                     .with_context(|| format!("reading CA certificate {}", path.display()))?;
-                tls = tls.ca_certificate(Certificate::from_pem(pem));
+                config = config.ca_certificate(Certificate::from_pem(pem));
             }
             None => anyhow::bail!("{url} uses TLS: pass the coordinator's CA with --ca-cert"),
         }
+        if let Some((cert, key)) = &tls.identity {
+            let cert_pem = std::fs::read(cert)
+                .with_context(|| format!("reading client certificate {}", cert.display()))?;
+            let key_pem = std::fs::read(key)
+                .with_context(|| format!("reading client key {}", key.display()))?;
+            config = config.identity(Identity::from_pem(cert_pem, key_pem));
+        }
         endpoint = endpoint
-            .tls_config(tls)
+            .tls_config(config)
             .context("configuring TLS for the coordinator connection")?;
     }
     Ok(endpoint.connect_lazy())

@@ -207,9 +207,10 @@ impl DynamicJobs {
                 frames,
                 batches,
                 max_len,
+                inputs,
             } => {
                 let job = self.get(pool, task)?;
-                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let records = read_records(pool, cache, &job.mesh, &inputs.keys())?;
                 let per_frame = by_frame(records, 0, *frames, |_| *batches);
                 if cancelled() {
                     return Ok(None);
@@ -243,6 +244,7 @@ impl DynamicJobs {
                 k,
                 batches,
                 shared,
+                inputs,
                 ..
             } => {
                 if !(*start..start + len).contains(k) {
@@ -253,7 +255,7 @@ impl DynamicJobs {
                     )));
                 }
                 let job = self.get(pool, task)?;
-                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let records = read_records(pool, cache, &job.mesh, &inputs.keys())?;
                 // Shared photons: the one set (photon frame 0) is the segment's only frame.
                 let (first, n) = if *shared { (0, 1) } else { (*start, *len) };
                 let per_frame = by_frame(records, first, n, |_| *batches);
@@ -299,13 +301,14 @@ impl DynamicJobs {
             DynamicTask::Solve {
                 batches,
                 output_key,
+                inputs,
             } => {
                 let outputs = vec![output_key.clone()];
                 if cache.contains_blob(output_key) {
                     return Ok(Some(reused(outputs)));
                 }
                 let job = self.get(pool, task)?;
-                let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                let records = read_records(pool, cache, &job.mesh, &inputs.keys())?;
                 let mut one = by_frame(records, 0, 1, |_| *batches);
                 if one[0].len() != *batches as usize {
                     return Err(KernelError::permanent(format!(
@@ -333,6 +336,7 @@ impl DynamicJobs {
                 budgets,
                 output_key,
                 solution_key,
+                inputs,
             } => {
                 let outputs = vec![output_key.clone()];
                 if cache.contains(output_key) {
@@ -368,7 +372,7 @@ impl DynamicJobs {
                                 task.task_id
                             ))
                         })?;
-                    let records = read_records(pool, cache, &job.mesh, &task.input_keys)?;
+                    let records = read_records(pool, cache, &job.mesh, &inputs.keys())?;
                     let per_frame =
                         by_frame(records, first, n, |f| budgets[(f - first) as usize].batches);
                     if cancelled() {

@@ -30,6 +30,12 @@ pub use session::{Exit, WorkerConfig};
 
 /// Exit code when the coordinator refuses the worker's token.
 pub const EXIT_UNAUTHENTICATED: u8 = 2;
+/// Exit code when the coordinator refuses the worker for another reason that a retry cannot
+/// fix (it does not see the coordinator's frame cache).
+pub const EXIT_REFUSED: u8 = 3;
+/// Exit code when the stop grace ran out (or the parent died) before every report was
+/// acknowledged; the finished outputs are in the cache.
+pub const EXIT_STOP_GRACE: u8 = 4;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum LogFormat {
@@ -63,6 +69,13 @@ pub struct WorkerArgs {
     /// PEM CA certificate to verify the coordinator's TLS certificate.
     #[arg(long)]
     pub ca_cert: Option<PathBuf>,
+    /// PEM certificate chain this worker presents to a coordinator that requires client
+    /// certificates (mutual TLS); with --tls-key.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// Name reported to the coordinator (default: the host name).
     #[arg(long)]
     pub name: Option<String>,
@@ -73,8 +86,19 @@ pub struct WorkerArgs {
     #[arg(long, default_value_t = 256 * 1024 * 1024)]
     pub min_free_bytes: u64,
     /// After SIGTERM, seconds the current task may still run before it is released.
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, default_value_t = 20)]
     pub drain_timeout_s: u64,
+    /// After SIGTERM, seconds until the worker exits whatever it is waiting for (a drained
+    /// task, an unacknowledged report to a coordinator that is gone). Finished outputs stay
+    /// in the cache. Must exceed --drain-timeout-s; the default is Kubernetes' default pod
+    /// termination grace period.
+    #[arg(long, default_value_t = 30)]
+    pub stop_grace_s: u64,
+    /// Exit as soon as standard input reaches end of file. A parent that starts the worker
+    /// with a pipe on its stdin (as `glimpse run` does) takes the worker down with it when it
+    /// dies, even by SIGKILL.
+    #[arg(long)]
+    pub exit_with_stdin: bool,
     /// Fault injection for tests: sleep this many milliseconds before each band of rows, so
     /// a task is reliably "in the middle" when a test kills or pauses the worker. Also read
     /// from the environment, so workers that `glimpse run` starts inherit it.
@@ -131,16 +155,25 @@ impl WorkerArgs {
                 .unwrap_or(1)
         });
         anyhow::ensure!(threads >= 1, "--threads must be at least 1");
+        anyhow::ensure!(
+            self.stop_grace_s > self.drain_timeout_s,
+            "--stop-grace-s ({}) must be longer than --drain-timeout-s ({}): the grace covers \
+             the drain and the reports after it",
+            self.stop_grace_s,
+            self.drain_timeout_s
+        );
         Ok(WorkerConfig {
             coordinator: connect::normalize_url(&self.coordinator),
             cache_dir: self.cache,
             threads,
             token: connect::resolve_token(self.token.as_ref(), self.token_file.as_deref())?,
-            ca_cert: self.ca_cert,
+            tls: connect::ClientTls::from_flags(self.ca_cert, self.tls_cert, self.tls_key)?,
             hostname: self.name.unwrap_or_else(hostname),
             lease_wait: Duration::from_millis(self.lease_wait_ms.clamp(10, 60_000)),
             min_free_bytes: self.min_free_bytes,
             drain_timeout: Duration::from_secs(self.drain_timeout_s),
+            stop_grace: Duration::from_secs(self.stop_grace_s),
+            exit_with_stdin: self.exit_with_stdin,
             band_delay: Duration::from_millis(self.fault_band_delay_ms),
         })
     }
@@ -185,6 +218,10 @@ where
         Ok(Exit::Unauthenticated(message)) => {
             eprintln!("glimpse-worker: {message}");
             ExitCode::from(EXIT_UNAUTHENTICATED)
+        }
+        Ok(Exit::Refused(message)) => {
+            eprintln!("glimpse-worker: {message}");
+            ExitCode::from(EXIT_REFUSED)
         }
         Err(err) => {
             eprintln!("glimpse-worker: {err:#}");

@@ -6,7 +6,12 @@
 //! dropped.
 //!
 //! Shutdown: the first SIGTERM/SIGINT stops leasing and lets the current task finish (it is
-//! released instead if the drain timeout passes or a second signal comes); then exit 0.
+//! released instead if the drain timeout passes or a second signal comes); then exit 0. The
+//! stop grace bounds the whole stop, as Kubernetes' termination grace period does: when it
+//! runs out the process exits even if a report is still unacknowledged (the coordinator may
+//! be gone; the outputs stay in the content-addressed cache, so the task's rerun finds them).
+//! With `exit_with_stdin`, the end of standard input (the parent that holds the pipe died)
+//! stops the worker at once.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -38,7 +43,7 @@ pub struct WorkerConfig {
     pub cache_dir: PathBuf,
     pub threads: usize,
     pub token: Option<Secret>,
-    pub ca_cert: Option<PathBuf>,
+    pub tls: super::connect::ClientTls,
     pub hostname: String,
     /// Long-poll wait of one LeaseTask call.
     pub lease_wait: Duration,
@@ -46,6 +51,10 @@ pub struct WorkerConfig {
     pub min_free_bytes: u64,
     /// After SIGTERM, how long the current task may run before it is released.
     pub drain_timeout: Duration,
+    /// After SIGTERM, how long until the process exits whatever it is waiting for.
+    pub stop_grace: Duration,
+    /// Stop at once when standard input reaches end of file (the parent died).
+    pub exit_with_stdin: bool,
     /// Fault injection (chaos tests): sleep this long before each traced band of rows.
     pub band_delay: Duration,
 }
@@ -57,7 +66,12 @@ pub enum Exit {
     Graceful,
     /// The coordinator refused our credentials.
     Unauthenticated(String),
+    /// The coordinator refused to register us for a reason a retry cannot fix.
+    Refused(String),
 }
+
+/// After the parent died, how long the worker waits for its kernel to stop before it exits.
+const PARENT_GONE_GRACE: Duration = Duration::from_secs(1);
 
 struct Session {
     worker_id: String,
@@ -85,7 +99,7 @@ struct Daemon {
     shutdown: CancellationToken,
     /// Stop running work (drain timeout, second signal, fatal error).
     hard_stop: CancellationToken,
-    fatal: Mutex<Option<String>>,
+    fatal: Mutex<Option<Exit>>,
 }
 
 enum RpcClass {
@@ -112,7 +126,7 @@ fn with_timeout<T>(message: T, timeout: Duration) -> tonic::Request<T> {
 
 /// Run the worker until a signal stops it (or the coordinator refuses our credentials).
 pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
-    let channel = super::connect::channel(&config.coordinator, config.ca_cert.as_deref())?;
+    let channel = super::connect::channel(&config.coordinator, &config.tls)?;
     let auth = BearerAuth::new(config.token.as_ref())?;
     let client = WorkerServiceClient::with_interceptor(channel, auth);
     let executor = Arc::new(Executor::new(
@@ -146,7 +160,7 @@ pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
     let _ = heartbeat.await;
     let fatal = daemon.fatal.lock().expect("fatal lock").take();
     Ok(match fatal {
-        Some(message) => Exit::Unauthenticated(message),
+        Some(exit) => exit,
         None => {
             tracing::info!("worker stopped");
             Exit::Graceful
@@ -154,22 +168,73 @@ pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
     })
 }
 
+/// A token cancelled when standard input reaches end of file or fails.
+fn watch_stdin() -> CancellationToken {
+    let gone = CancellationToken::new();
+    let token = gone.clone();
+    std::thread::Builder::new()
+        .name("glimpse-worker-stdin".into())
+        .spawn(move || {
+            use std::io::Read;
+            let mut buf = [0u8; 256];
+            let mut stdin = std::io::stdin().lock();
+            while let Ok(n) = stdin.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+            }
+            token.cancel();
+        })
+        .expect("spawn the stdin watcher");
+    gone
+}
+
+/// Exit the process after `after`, if it is still running then.
+fn exit_after(after: Duration, why: &'static str) {
+    tokio::spawn(async move {
+        tokio::time::sleep(after).await;
+        tracing::error!(
+            after_s = after.as_secs_f64(),
+            "{why}: exiting with reports unacknowledged; finished outputs stay in the cache"
+        );
+        std::process::exit(i32::from(super::EXIT_STOP_GRACE));
+    });
+}
+
 fn spawn_signal_handler(daemon: Arc<Daemon>) -> anyhow::Result<()> {
     use tokio::signal::unix::{SignalKind, signal};
     let mut term = signal(SignalKind::terminate())?;
     let mut int = signal(SignalKind::interrupt())?;
+    let parent_gone = if daemon.config.exit_with_stdin {
+        watch_stdin()
+    } else {
+        CancellationToken::new()
+    };
+    let stop_now = |daemon: &Daemon| {
+        tracing::warn!("standard input closed (the parent process is gone): stopping now");
+        daemon.shutdown.cancel();
+        daemon.hard_stop.cancel();
+        exit_after(PARENT_GONE_GRACE, "parent gone");
+    };
     tokio::spawn(async move {
-        tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = int.recv() => {}
+            _ = parent_gone.cancelled() => return stop_now(&daemon),
+        }
         tracing::info!(
             drain_timeout_s = daemon.config.drain_timeout.as_secs_f64(),
+            stop_grace_s = daemon.config.stop_grace.as_secs_f64(),
             "stop requested: no more leases; finishing the current task"
         );
         daemon.shutdown.cancel();
+        exit_after(daemon.config.stop_grace, "stop grace passed");
         let timeout = daemon.config.drain_timeout;
         tokio::select! {
             _ = term.recv() => tracing::warn!("second stop signal: releasing the current task"),
             _ = int.recv() => tracing::warn!("second stop signal: releasing the current task"),
             _ = tokio::time::sleep(timeout) => tracing::warn!("drain timeout: releasing the current task"),
+            _ = parent_gone.cancelled() => return stop_now(&daemon),
         }
         daemon.hard_stop.cancel();
     });
@@ -204,10 +269,11 @@ impl Daemon {
             status.message()
         );
         tracing::error!(code = ?status.code(), "{message}");
-        self.fatal
-            .lock()
-            .expect("fatal lock")
-            .get_or_insert(message);
+        self.stop_with(Exit::Unauthenticated(message));
+    }
+
+    fn stop_with(&self, exit: Exit) {
+        self.fatal.lock().expect("fatal lock").get_or_insert(exit);
         self.shutdown.cancel();
         self.hard_stop.cancel();
     }
@@ -257,6 +323,14 @@ impl Daemon {
                     pb::TaskKind::Noop as i32,
                 ],
                 cache_dir: self.config.cache_dir.display().to_string(),
+                // Read at every registration: the coordinator may have created it meanwhile.
+                cache_id: match glimpse_common::cache::read_cache_id(&self.config.cache_dir) {
+                    Ok(id) => id.unwrap_or_default(),
+                    Err(err) => {
+                        tracing::warn!(error = %err, "cannot read the cache id");
+                        String::new()
+                    }
+                },
                 version: env!("CARGO_PKG_VERSION").to_string(),
                 previous_worker_id: previous.clone(),
                 held_leases: self.held_leases(),
@@ -292,6 +366,14 @@ impl Daemon {
                 Err(status) => {
                     if let RpcClass::Fatal = classify(&status) {
                         self.set_fatal("register", &status);
+                        return None;
+                    }
+                    if status.code() == Code::FailedPrecondition {
+                        // Registration has no session to be stale: the coordinator refuses
+                        // this worker as it is set up (its cache), and a retry cannot help.
+                        let message = format!("register refused: {}", status.message());
+                        tracing::error!("{message}");
+                        self.stop_with(Exit::Refused(message));
                         return None;
                     }
                     failures += 1;
