@@ -252,6 +252,23 @@ impl FrameCache {
         std::fs::create_dir_all(&shard).map_err(|e| Error::io(&shard, e))
     }
 
+    /// Is the entry under `key` (a frame or a blob) present and intact (its checksum)? A
+    /// damaged one is quarantined, as every read does, and reported as `Err`.
+    pub fn verify(&self, key: &CacheKey) -> std::result::Result<(), String> {
+        let verdict = if self.contains(key) {
+            self.get_frame(key).map(|f| f.is_some())
+        } else if self.contains_blob(key) {
+            self.get_blob(key).map(|b| b.is_some())
+        } else {
+            return Err(format!("{key} is not in the cache"));
+        };
+        match verdict {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(format!("{key} failed verification and was quarantined")),
+            Err(e) => Err(format!("{key}: {e}")),
+        }
+    }
+
     /// Stores a frame under `key`, atomically. Full disk: [`Error::is_disk_full`].
     pub fn put_frame(&self, key: &CacheKey, frame: &Frame) -> Result<()> {
         self.ensure_shard(key)?;

@@ -66,8 +66,8 @@ const SUPPORTED_EXTENSIONS: &[&str] = &[
 ];
 
 pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
-    let (scene, animation) = import(path, options, false)?;
-    if !animation.nodes.is_empty() {
+    let (scene, _, animations) = import(path, options, false)?;
+    if animations > 0 {
         tracing::info!(
             path = %path.display(),
             "the file has animations: loaded in its rest pose (the dynamic mode reads them \
@@ -83,38 +83,31 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
 /// morph-target weight channels are ignored with a warning. When the file animates
 /// anything, [`Scene::digest`] also covers the animation (it determines the posed pixels).
 pub fn load_with_animation(path: &Path, options: &LoadOptions) -> Result<(Scene, SceneAnimation)> {
-    import(path, options, true)
+    import(path, options, true).map(|(scene, animation, _)| (scene, animation))
 }
 
 fn import(
     path: &Path,
     options: &LoadOptions,
     with_animation: bool,
-) -> Result<(Scene, SceneAnimation)> {
+) -> Result<(Scene, SceneAnimation, usize)> {
     let (document, buffers, images) = import_files(path)?;
+    let animations = document.animations().count();
     check_animation_targets(path, &document)?;
     // Accessors are checked before they are read, but a panic deep in the gltf crate's
     // readers must still come out as an error naming the file.
-    let built = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+    let built = without_panics(path, "data", || {
         let mut builder = Builder::new(path, &document, &buffers, &images);
         builder.build()?;
         if with_animation {
             builder.read_animations()?;
         }
         Ok::<_, Error>((builder.scene, builder.animation, builder.has_channels))
-    }))
-    .map_err(|panic| {
-        let what = panic
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_default();
-        Error::scene(path, format!("malformed glTF data: {what}"))
     })?;
     let (scene, mut animation, has_channels) = built?;
     let mut scene = scene.finish_load(path, options, "")?;
     if !with_animation {
-        return Ok((scene, animation));
+        return Ok((scene, animation, animations));
     }
     if !has_channels {
         animation = SceneAnimation::default();
@@ -131,7 +124,7 @@ fn import(
         );
         scene.digest = hasher.finalize().to_hex().to_string();
     }
-    Ok((scene, animation))
+    Ok((scene, animation, animations))
 }
 
 struct Builder<'a> {

@@ -39,6 +39,12 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
         ignore_points: true,
         ignore_lines: true,
     };
+    if let Some((line, why)) = locate_bad_line(&String::from_utf8_lossy(&text)) {
+        return Err(Error::scene(
+            path,
+            format!("not a valid OBJ file: line {line}: {why}"),
+        ));
+    }
     // The MTL files go through the scope (confined, regular, bounded) and are checked line by
     // line first; a refusal or a malformed line is kept here and becomes the load's error.
     let mtl_error = std::cell::RefCell::new(None::<Error>);
@@ -64,16 +70,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     if let Some(e) = mtl_error.into_inner() {
         return Err(e);
     }
-    let (models, materials) = loaded.map_err(|e| {
-        let at = String::from_utf8_lossy(&text);
-        match locate_bad_line(&at) {
-            Some((line, why)) => Error::scene(
-                path,
-                format!("not a valid OBJ file: line {line}: {why} ({e})"),
-            ),
-            None => Error::scene(path, format!("not a valid OBJ file: {e}")),
-        }
-    })?;
+    let (models, materials) =
+        loaded.map_err(|e| Error::scene(path, format!("not a valid OBJ file: {e}")))?;
 
     let mut scene = Scene::default();
     let obj_materials = match materials {
@@ -350,7 +348,9 @@ fn check_mtl(bytes: &[u8]) -> std::result::Result<(), (usize, String)> {
     Ok(())
 }
 
-/// Find the first OBJ line tobj would refuse (for an error message with a line number).
+/// Find the first OBJ line tobj would refuse or misread (an error naming the line): checked
+/// before tobj reads the file, because a face index before the first element overflows
+/// inside tobj instead of being refused.
 fn locate_bad_line(text: &str) -> Option<(usize, String)> {
     let (mut v, mut vt, mut vn) = (0i64, 0i64, 0i64);
     for (n, line) in text.lines().enumerate() {

@@ -26,8 +26,8 @@ pub enum TaskParams {
     /// Evaluate walkthrough segment (k0 … k1) at its middle frame `mid`: warp both ray-traced
     /// keyframes (cache keys `key_k0`, `key_k1`) to `mid`, mask (a) slow flow, (b) specular
     /// objects (decided here, once per segment), (c) holes, run the AQM on the two predictions
-    /// and report the global measure. Measures: see [`walk_measures`]; the worker may store its
-    /// detailed evaluation (JSON) under `output_key`.
+    /// and report the global measure. Measures: see [`walk_measures`]; the worker stores them
+    /// (JSON) as a blob under `output_key`, the task's one output.
     EvaluateSegment {
         k0: u32,
         k1: u32,

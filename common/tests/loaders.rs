@@ -1161,3 +1161,25 @@ fn a_scene_too_large_for_f32_is_refused_not_a_panic() {
     let camera = scene.auto_camera(64, 64);
     assert!(camera.position.is_finite());
 }
+
+#[test]
+fn a_relative_face_index_before_the_first_element_is_an_error_naming_the_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("s.obj");
+    std::fs::write(dir.path().join("s.mtl"), "newmtl m\nKe 1 1 1\n").unwrap();
+    // Normal -4 of one: tobj computed the index, overflowed and panicked.
+    std::fs::write(
+        &path,
+        "mtllib s.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nusemtl m\nf 1//1 2//-4 3//1\n",
+    )
+    .unwrap();
+    let err = load(&path).unwrap_err().to_string();
+    assert!(err.contains("line 7"), "{err}");
+    // In range, relative indices load.
+    std::fs::write(
+        &path,
+        "mtllib s.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nusemtl m\nf -3//-1 -2//-1 -1//-1\n",
+    )
+    .unwrap();
+    load(&path).expect("relative indices in range load");
+}

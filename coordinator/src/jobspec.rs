@@ -56,6 +56,9 @@ fn field_error(field: &str, message: impl Into<String>) -> JobError {
     }
 }
 
+/// The largest image side, as the renderer's limit says.
+const MAX_SIDE: i64 = glimpse_common::camera::MAX_IMAGE_SIDE as i64;
+
 pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
     let table: toml::Table = job_toml.parse().map_err(|e: toml::de::Error| {
         let line = e
@@ -113,12 +116,12 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         let ok = size.as_array().is_some_and(|a| {
             a.len() == 2
                 && a.iter()
-                    .all(|v| v.as_integer().is_some_and(|n| (1..=65536).contains(&n)))
+                    .all(|v| v.as_integer().is_some_and(|n| (1..=MAX_SIDE).contains(&n)))
         });
         if !ok {
             return Err(field_error(
                 "size",
-                format!("expected [width, height] in pixels (1..=65536), got {size}"),
+                format!("expected [width, height] in pixels (1..={MAX_SIDE}), got {size}"),
             ));
         }
     }
@@ -158,13 +161,17 @@ fn from_common(err: glimpse_common::Error) -> JobError {
 }
 
 /// Full validation at submission (blocking: reads the scene). `base_dir` is where relative
-/// paths in the job resolve.
-pub fn prepare(job_toml: &str, base_dir: &Path) -> Result<JobSummary, JobError> {
+/// paths in the job resolve; `job_file` names the file in messages (`job.toml` when it is
+/// empty or not a plain file name).
+pub fn prepare(job_toml: &str, base_dir: &Path, job_file: &str) -> Result<JobSummary, JobError> {
     let mut summary = validate(job_toml)?;
     if summary.mode == "noop" {
         return Ok(summary);
     }
-    let spec = JobSpec::parse(job_toml, &base_dir.join("job.toml")).map_err(from_common)?;
+    let plain = !job_file.is_empty()
+        && Path::new(job_file).file_name() == Some(std::ffi::OsStr::new(job_file));
+    let file = if plain { job_file } else { "job.toml" };
+    let spec = JobSpec::parse(job_toml, &base_dir.join(file)).map_err(from_common)?;
     // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
     // covers its animation; moved objects must be rigid), exactly as the workers do.
     let scene = if spec.mode == glimpse_common::job::Mode::Dynamic {

@@ -41,6 +41,8 @@ pub struct Policy {
     /// A worker reporting less free cache space than this gets no lease.
     pub min_cache_free_bytes: u64,
     pub cache_dir: PathBuf,
+    /// Accept `mode = "noop"` jobs (empty tasks: the dispatch benchmark and protocol tests).
+    pub allow_noop_jobs: bool,
 }
 
 impl Default for Policy {
@@ -52,6 +54,23 @@ impl Default for Policy {
             blocklist_after: 2,
             min_cache_free_bytes: 256 << 20,
             cache_dir: PathBuf::from("cache"),
+            allow_noop_jobs: false,
+        }
+    }
+}
+
+/// Verifies the cached entries among `keys` (missing ones are skipped); damaged ones are
+/// quarantined by the check.
+fn quarantine_damaged(cache_dir: &std::path::Path, keys: &[String]) {
+    let Ok(cache) = glimpse_common::cache::FrameCache::open(cache_dir) else {
+        return;
+    };
+    for key in keys {
+        if let Ok(key) = glimpse_common::cache::CacheKey::parse(key)
+            && (cache.contains(&key) || cache.contains_blob(&key))
+            && let Err(why) = cache.verify(&key)
+        {
+            tracing::warn!("cached frame {why}: it will be rendered again");
         }
     }
 }
@@ -147,6 +166,8 @@ pub struct LeaseRef {
 pub struct SubmitRequest {
     pub job_toml: String,
     pub base_dir: String,
+    /// The job file's name, for messages.
+    pub job_file: String,
     pub idempotency_key: String,
     pub name: String,
     pub priority: i32,
@@ -463,10 +484,18 @@ impl Scheduler {
             });
         }
         // Cheap checks first, then (off the async runtime) the scene and the frame keys.
-        jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
+        let cheap = jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
             field: e.field,
             message: e.message,
         })?;
+        if cheap.mode == "noop" && !self.policy.allow_noop_jobs {
+            return Err(SchedError::InvalidArgument {
+                field: "mode".into(),
+                message: "\"noop\" is internal (the dispatch benchmark's empty tasks): use \
+                          \"full\", \"walkthrough\" or \"dynamic\""
+                    .into(),
+            });
+        }
         if let Some(id) = self.lock().resubmitted(&req)? {
             return Ok(SubmitResponse {
                 job_id: id,
@@ -474,10 +503,21 @@ impl Scheduler {
                 warnings: Vec::new(),
             });
         }
-        let (toml, base) = (req.job_toml.clone(), PathBuf::from(&req.base_dir));
+        let (toml, base, file) = (
+            req.job_toml.clone(),
+            PathBuf::from(&req.base_dir),
+            req.job_file.clone(),
+        );
         // Bounded: a submission that cannot be validated in time is refused, not left
         // hanging (the scene is read from regular files only, but a slow share can stall).
-        let validation = tokio::task::spawn_blocking(move || jobspec::prepare(&toml, &base));
+        let cache_dir = self.policy.cache_dir.clone();
+        let validation = tokio::task::spawn_blocking(move || {
+            let summary = jobspec::prepare(&toml, &base, &file)?;
+            // Frames a plan would reuse must verify: a damaged one is quarantined here, so
+            // the plan sees it missing and renders it again.
+            quarantine_damaged(&cache_dir, &summary.frame_keys);
+            Ok::<_, jobspec::JobError>(summary)
+        });
         let summary = tokio::time::timeout(VALIDATION_TIMEOUT, validation)
             .await
             .map_err(|_| SchedError::InvalidArgument {

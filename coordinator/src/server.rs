@@ -77,6 +77,8 @@ pub struct CoordinatorConfig {
     pub min_cache_free_bytes: u64,
     /// Longest `LeaseTask` long poll honoured.
     pub max_lease_wait: Duration,
+    /// Accept `mode = "noop"` jobs (`glimpse bench dispatch`, protocol tests).
+    pub allow_noop_jobs: bool,
 }
 
 impl Default for CoordinatorConfig {
@@ -96,6 +98,7 @@ impl Default for CoordinatorConfig {
             blocklist_after: policy.blocklist_after,
             min_cache_free_bytes: policy.min_cache_free_bytes,
             max_lease_wait: Duration::from_secs(30),
+            allow_noop_jobs: policy.allow_noop_jobs,
         }
     }
 }
@@ -243,6 +246,7 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         blocklist_after: config.blocklist_after.max(1),
         min_cache_free_bytes: config.min_cache_free_bytes,
         cache_dir: config.cache_dir.clone(),
+        allow_noop_jobs: config.allow_noop_jobs,
     };
     let scheduler = Arc::new(Scheduler::new(policy, journal, snapshot)?);
     let cancel = CancellationToken::new();
@@ -417,6 +421,7 @@ impl JobService for JobApi {
             .submit(SubmitRequest {
                 job_toml: r.job_toml,
                 base_dir: r.base_dir,
+                job_file: r.job_file,
                 idempotency_key: r.idempotency_key,
                 name: r.name,
                 priority: r.priority,
@@ -558,6 +563,27 @@ struct WorkerApi {
 }
 
 impl WorkerApi {
+    /// Every output a worker reports is read back and checked (present, checksum intact)
+    /// before its task counts as done, off the async runtime.
+    async fn verify_outputs(&self, keys: &[String]) -> Result<(), String> {
+        if keys.is_empty() {
+            return Ok(());
+        }
+        let dir = self.sched.policy().cache_dir.clone();
+        let keys = keys.to_vec();
+        tokio::task::spawn_blocking(move || {
+            let cache = glimpse_common::cache::FrameCache::open(&dir).map_err(|e| e.to_string())?;
+            for key in &keys {
+                let key = glimpse_common::cache::CacheKey::parse(key)
+                    .map_err(|e| format!("output key {key:?}: {e}"))?;
+                cache.verify(&key)?;
+            }
+            Ok(())
+        })
+        .await
+        .map_err(|e| format!("verification failed to run: {e}"))?
+    }
+
     /// A worker must see the coordinator's frame cache: frames it writes elsewhere would be
     /// lost to the job.
     fn check_cache_id(&self, r: &pb::RegisterRequest) -> Result<(), Status> {
@@ -657,12 +683,27 @@ impl WorkerService for WorkerApi {
     ) -> Result<Response<pb::CompleteTaskResponse>, Status> {
         let r = request.into_inner();
         let metrics = r.metrics.unwrap_or_default();
+        let lease = convert::lease_ref_from_pb(r.lease.clone())?;
+        if let Err(why) = self.verify_outputs(&r.output_keys).await {
+            // The task runs again (elsewhere if it can); the damaged entry is quarantined.
+            self.sched
+                .fail(FailRequest {
+                    worker_id: r.worker_id,
+                    epoch: r.epoch,
+                    lease,
+                    error: format!("its output does not verify: {why}"),
+                    worker_fault: true,
+                    permanent: false,
+                })
+                .await?;
+            return Ok(Response::new(pb::CompleteTaskResponse { accepted: false }));
+        }
         let accepted = self
             .sched
             .complete(CompleteRequest {
                 worker_id: r.worker_id,
                 epoch: r.epoch,
-                lease: convert::lease_ref_from_pb(r.lease)?,
+                lease,
                 output_keys: r.output_keys,
                 result_json: r.result_json,
                 cpu_seconds: metrics.cpu_seconds,

@@ -153,6 +153,54 @@ async fn malformed_jobs_are_invalid_arguments_naming_the_field() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn warnings_name_the_job_file_the_client_gave() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = boot(config(dir.path())).await;
+    // The box has no mirror: `max_specular_depth` is unused, and said so.
+    let toml = format!("{}[render]\nmax_specular_depth = 3\n", full_job(1));
+    let r = jobs(&c, None)
+        .await
+        .submit_job(pb::SubmitJobRequest {
+            job_toml: toml,
+            base_dir: dir.path().display().to_string(),
+            job_file: "walk.toml".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let warning = r
+        .warnings
+        .iter()
+        .find(|w| w.contains("max_specular_depth"))
+        .unwrap_or_else(|| panic!("no warning: {:?}", r.warnings));
+    assert!(warning.contains("walk.toml"), "{warning}");
+    assert!(!warning.contains("job.toml"), "{warning}");
+    c.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn noop_jobs_are_refused_unless_the_coordinator_allows_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = boot(CoordinatorConfig {
+        allow_noop_jobs: false,
+        ..config(dir.path())
+    })
+    .await;
+    let err = jobs(&c, None)
+        .await
+        .submit_job(pb::SubmitJobRequest {
+            job_toml: noop_job(2),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert!(err.message().contains("field `mode`"), "{err:?}");
+    c.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_same_idempotency_key_returns_the_same_job_even_after_a_restart() {
     let dir = tempfile::tempdir().unwrap();
     let request = pb::SubmitJobRequest {
@@ -359,10 +407,6 @@ async fn frames_already_in_the_cache_are_not_recomputed() {
     let mut w = SimWorker::register(&c, None).await;
     let t = w.lease().await;
     // The worker writes its frame to the cache, then completes.
-    let cache = glimpse_common::cache::FrameCache::open(dir.path().join("cache")).unwrap();
-    let path = cache.path_of(&glimpse_common::cache::CacheKey::parse(&t.output_keys[0]).unwrap());
-    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-    std::fs::write(&path, b"exr").unwrap();
     assert!(w.complete(&t).await);
     jobs(&c, None)
         .await

@@ -116,8 +116,13 @@ async fn a_faulty_worker_is_blocklisted_and_the_job_finishes_elsewhere() {
     assert_eq!(done, 6);
     let s = wait_state(&mut j, &id, pb::JobState::Succeeded).await;
     assert_eq!(s.frames_done, 6);
-    // Worker faults do not use up the tasks' attempts, and a new job is not affected.
-    let id2 = submit(&mut j, &full_job(1)).await;
+    // Worker faults do not use up the tasks' attempts, and a new job is not affected (other
+    // frames: the first job's are in the cache now).
+    let id2 = submit(
+        &mut j,
+        &full_job(1).replace("size = [8, 8]", "size = [8, 6]"),
+    )
+    .await;
     let t = bad.lease().await;
     assert!(bad.complete(&t).await);
     wait_state(&mut j, &id2, pb::JobState::Succeeded).await;
@@ -190,5 +195,45 @@ async fn a_job_no_worker_can_take_says_why_in_its_status() {
     assert!(w.complete(&t).await);
     let s = wait_state(&mut j, &id, pb::JobState::Succeeded).await;
     assert!(s.waiting.is_empty());
+    c.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_completion_whose_outputs_do_not_verify_is_refused_and_the_task_runs_again() {
+    let dir = tempfile::tempdir().unwrap();
+    // Two refusals are two worker faults: keep the one worker off the blocklist.
+    let c = boot(CoordinatorConfig {
+        blocklist_after: 5,
+        ..policy(dir.path())
+    })
+    .await;
+    let mut j = jobs(&c, None).await;
+    let id = submit(&mut j, &full_job(1)).await;
+    let mut w = SimWorker::register(&c, None).await;
+    // Reported done, but nothing was written.
+    let t = w.lease().await;
+    assert!(
+        !w.complete_unwritten(&t, w.epoch).await,
+        "accepted a missing output"
+    );
+    // Written, then damaged (truncated) before the report.
+    let t = w.lease().await;
+    w.write_outputs(&t);
+    let key = glimpse_common::cache::CacheKey::parse(&t.output_keys[0]).unwrap();
+    let cache = glimpse_common::cache::FrameCache::open(&w.cache).unwrap();
+    let path = cache.path_of(&key);
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    assert!(
+        !w.complete_unwritten(&t, w.epoch).await,
+        "accepted a truncated frame"
+    );
+    assert!(!path.exists(), "the damaged entry was not quarantined");
+    assert!(w.cache.join("quarantine").is_dir());
+    // Done properly: accepted.
+    let t = w.lease().await;
+    assert!(w.complete(&t).await);
+    let s = wait_state(&mut j, &id, pb::JobState::Succeeded).await;
+    assert_eq!(s.frames_done, 1);
     c.shutdown().await.unwrap();
 }

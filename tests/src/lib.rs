@@ -272,7 +272,8 @@ impl CoordinatorOptions {
             worker_token: None,
             lease_ttl_ms: 3000,
             heartbeat_ms: 500,
-            extra: Vec::new(),
+            // The protocol tests submit empty ("noop") jobs.
+            extra: vec!["--allow-noop-jobs".into()],
         }
     }
 

@@ -372,6 +372,25 @@ fn children_with(parent: u32, needle: &str) -> Vec<u32> {
         .collect()
 }
 
+/// The pids of `parent`'s children named `names` (one each), once all have started.
+fn wait_for_children(parent: u32, names: &[&str]) -> Vec<u32> {
+    let deadline = std::time::Instant::now() + TIMEOUT;
+    loop {
+        let found: Vec<u32> = names
+            .iter()
+            .filter_map(|name| children_with(parent, name).first().copied())
+            .collect();
+        if found.len() == names.len() {
+            return found;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{names:?} never all started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn exported_frames(out: &Path) -> Vec<glimpse_common::frame::Frame> {
     (0..FRAMES)
         .map(|i| {
@@ -414,19 +433,7 @@ fn glimpse_run_restarts_a_killed_local_worker_and_finishes_bit_identical() {
     // it has worked for a while.
     let out = s.dir.join("killed-run");
     let child = run(&out, 2, 150);
-    let victim = {
-        let deadline = std::time::Instant::now() + TIMEOUT;
-        loop {
-            if let Some(&pid) = children_with(child.id(), "local-0").first() {
-                break pid;
-            }
-            assert!(
-                std::time::Instant::now() < deadline,
-                "local-0 never started"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    };
+    let victim = wait_for_children(child.id(), &["local-0"])[0];
     std::thread::sleep(Duration::from_millis(1500));
     assert!(
         std::path::Path::new(&format!("/proc/{victim}")).exists(),
@@ -482,21 +489,7 @@ fn kill_9_of_glimpse_run_takes_its_local_workers_with_it() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("start glimpse run");
-    let deadline = std::time::Instant::now() + TIMEOUT;
-    let workers = loop {
-        let found: Vec<u32> = ["local-0", "local-1"]
-            .iter()
-            .filter_map(|name| children_with(run.id(), name).first().copied())
-            .collect();
-        if found.len() == 2 {
-            break found;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "the local workers never started"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let workers = wait_for_children(run.id(), &["local-0", "local-1"]);
     std::thread::sleep(Duration::from_millis(1000));
     signal(run.id(), libc::SIGKILL);
     let _ = run.wait();
@@ -563,4 +556,35 @@ async fn sigterm_stops_a_worker_within_its_grace_while_its_report_hangs() {
     .unwrap();
     let status = wait_job_end(&mut client, &job_id, TIMEOUT).await.unwrap();
     assert_same_frames(&options.cache, &status, &reference);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cached_frame_damaged_after_success_is_rendered_again_by_the_rerun() {
+    let s = setup();
+    let options = CoordinatorOptions::in_dir(&s.dir);
+    let coordinator = Coordinator::start(options.clone(), &s.dir, "coordinator").unwrap();
+    let _worker = start_worker(
+        &coordinator.url(),
+        &WorkerOptions::new(&options.cache),
+        &s.dir,
+        "worker",
+    )
+    .unwrap();
+    let mut client = job_client(&coordinator.url(), None);
+    let first = submit(&mut client, &s, "first").await;
+    let status = wait_job_end(&mut client, &first, TIMEOUT).await.unwrap();
+    let reference = read_frames(&options.cache, &status).unwrap();
+    // A frame file truncated on the shared storage after the job succeeded.
+    let damaged = frame_path(&options.cache, &status.frame_keys[3]);
+    let bytes = std::fs::read(&damaged).unwrap();
+    std::fs::write(&damaged, &bytes[..bytes.len() / 3]).unwrap();
+    let second = submit(&mut client, &s, "second").await;
+    let rerun = wait_job_end(&mut client, &second, TIMEOUT).await.unwrap();
+    // The rerun renders it again (and only it); the job's frames all verify.
+    assert_same_frames(&options.cache, &rerun, &reference);
+    assert_eq!(
+        total_completed(&mut client).await.unwrap(),
+        FRAMES as u64 + 1,
+        "more than the damaged frame was rendered again"
+    );
 }

@@ -285,7 +285,25 @@ fn write_png(
         .with_context(|| format!("{}: cannot write the PNG", path.display()))
 }
 
+/// Are `a` and `b` the same file (an output path naming an input)?
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
 pub fn run(args: AqmArgs) -> anyhow::Result<()> {
+    let inputs = [Some(&args.a), Some(&args.b), args.velocity.as_ref()];
+    for output in [&args.map, &args.png].into_iter().flatten() {
+        if let Some(input) = inputs.iter().flatten().find(|i| same_file(i, output)) {
+            bail!(
+                "{}: this output would overwrite the input {}",
+                output.display(),
+                input.display()
+            );
+        }
+    }
     let a = read_linear(&args.a)?;
     let b = read_linear(&args.b)?;
     if (a.width, a.height) != (b.width, b.height) {
@@ -499,6 +517,23 @@ mod tests {
 
     fn pattern(x: usize, y: usize, amp: f32) -> f32 {
         0.4 + amp * (((x / 3) + (y / 3)) % 2) as f32
+    }
+
+    #[test]
+    fn an_output_that_names_an_input_is_refused_and_the_input_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let pa = dir.path().join("a.exr");
+        let pb = dir.path().join("b.exr");
+        for p in [&pa, &pb] {
+            exr::prelude::write_rgb_file(p, 8, 8, |_, _| (0.5f32, 0.5f32, 0.5f32)).unwrap();
+        }
+        let before = std::fs::read(&pb).unwrap();
+        let mut a = args(&pa, &pb);
+        // Through another spelling of the same path.
+        a.map = Some(dir.path().join(".").join("b.exr"));
+        let err = format!("{:#}", run(a).unwrap_err());
+        assert!(err.contains("would overwrite the input"), "{err}");
+        assert_eq!(std::fs::read(&pb).unwrap(), before);
     }
 
     #[test]

@@ -85,9 +85,9 @@ pub struct BenchDynamicArgs {
     /// (default: glimpse-out/bench-dynamic).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// `photons.d_thr_pct` values of the sweep.
+    /// `photons.d_thr_pct` values of the sweep (`--sweep ''`: none).
     #[arg(long, value_delimiter = ',', default_value = "1.5,3,6,12")]
-    pub sweep: Vec<f64>,
+    pub sweep: Vec<String>,
     /// Photons per frame of the reference (default: 32 × (b)'s largest N_frame).
     #[arg(long)]
     pub ref_photons: Option<u64>,
@@ -448,6 +448,7 @@ impl Bench {
             toml,
             base_dir: self.job.base_dir.clone(),
             name: format!("{}-{name}", self.job.name),
+            file_name: self.job.file_name.clone(),
         };
         let out = self.out.join(name);
         // A fresh directory: its own cache and journal, nothing reused from an earlier run.
@@ -828,7 +829,17 @@ pub fn run(args: BenchDynamicArgs) -> anyhow::Result<()> {
         workers: args.workers,
         quiet: args.json,
     };
-    let result = run_bench(&bench, &args.sweep, args.ref_photons)?;
+    let sweep = args
+        .sweep
+        .iter()
+        .filter(|v| !v.trim().is_empty())
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .map_err(|e| anyhow::anyhow!("--sweep: `{v}` is not a d_thr_pct value: {e}"))
+        })
+        .collect::<anyhow::Result<Vec<f64>>>()?;
+    let result = run_bench(&bench, &sweep, args.ref_photons)?;
     let lines: Vec<String> = result
         .rows()
         .iter()

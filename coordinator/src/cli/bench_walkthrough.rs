@@ -775,6 +775,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             toml: config.toml.clone(),
             base_dir: job.base_dir.clone(),
             name: format!("{}-{}", job.name, config.name),
+            file_name: job.file_name.clone(),
         };
         let run = run_job_locally(
             &run_job,

@@ -117,9 +117,15 @@ pub struct JobFile {
     pub base_dir: PathBuf,
     /// The job's name (the file stem).
     pub name: String,
+    /// The job file's name in `base_dir` (for messages).
+    pub file_name: String,
 }
 
 impl JobFile {
+    /// Where the job file is (or, for a bench's edited copy, the file it was made from).
+    pub fn path(&self) -> PathBuf {
+        self.base_dir.join(&self.file_name)
+    }
     pub fn read(path: &Path) -> anyhow::Result<JobFile> {
         read_job_file(path)
     }
@@ -138,10 +144,15 @@ fn read_job_file(path: &Path) -> anyhow::Result<JobFile> {
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
+    let file_name = absolute
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     Ok(JobFile {
         toml,
         base_dir,
         name,
+        file_name,
     })
 }
 
@@ -171,6 +182,7 @@ async fn submit_job(
             .map(str::to_string)
             .unwrap_or_else(fresh_key),
         name: name.unwrap_or(&job.name).to_string(),
+        job_file: job.file_name.clone(),
         ..Default::default()
     };
     let response = client
@@ -657,10 +669,10 @@ pub struct RunArgs {
     pub job: PathBuf,
     /// Local worker processes (default: 1 worker using every core — one scene load and one BVH
     /// in memory, parallel inside each frame, no oversubscription).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub workers: Option<usize>,
     /// Ray-tracing threads per worker (default: cores / workers, at least 1).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub threads_per_worker: Option<usize>,
     /// Output directory: frames/, report.json, the journal (state.db) and, by default, the
     /// cache (default: `glimpse-out/<job file stem>`).
@@ -669,6 +681,15 @@ pub struct RunArgs {
     /// Frame cache directory (default: OUT/cache). Re-running a job reuses the frames there.
     #[arg(long)]
     pub cache: Option<PathBuf>,
+}
+
+/// A count that must be at least 1 (`--workers 0` is an error, not one worker).
+fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 /// How the local farm is laid out: workers × threads covering the cores once.
@@ -961,12 +982,26 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
                     .await
                     .map_err(|s| rpc_error("cancel leftover job", s))?;
             }
-            // A new job every run: frames already in the cache are not traced again.
-            let submitted = submit_job(&mut client, job, None, None).await?;
-            let job_id = submitted.job_id.clone();
-            let status = tokio::select! {
-                s = watch_job(&mut client, &job_id, 0, opts.quiet) => s?,
-                dead = supervise_workers(&mut workers, &launcher) => bail!(dead),
+            // A new job every run: frames already in the cache are not traced again. A frame
+            // damaged in the cache after the job succeeded (it fails verification here, and is
+            // quarantined) is rendered again by one more submission.
+            let mut attempt = 0;
+            let (job_id, status) = loop {
+                attempt += 1;
+                let submitted = submit_job(&mut client, job, None, None).await?;
+                let job_id = submitted.job_id.clone();
+                let status = tokio::select! {
+                    s = watch_job(&mut client, &job_id, 0, opts.quiet) => s?,
+                    dead = supervise_workers(&mut workers, &launcher) => bail!(dead),
+                };
+                let damaged = damaged_frames(&cache, &status).await;
+                if damaged.is_empty() || attempt == 2 {
+                    break (job_id, status);
+                }
+                tracing::warn!(
+                    frames = ?damaged,
+                    "frames failed verification after the job (quarantined): rendering them again"
+                );
             };
             let plan_report = client
                 .get_job_report(pb::GetJobReportRequest {
@@ -995,7 +1030,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             .context("the coordinator's job report is not JSON")?;
         let plots = crate::report::write_plots(&plan_report.mode, &plan, &out)?;
         let mut report = build_report(ReportInput {
-            job_file: &job.base_dir.join(format!("{}.toml", job.name)),
+            job_file: &job.path(),
             status: &status,
             frames: &frames,
             cached_before: &provenance,
@@ -1081,6 +1116,29 @@ async fn supervise_workers(workers: &mut [LocalWorker], launcher: &WorkerLaunche
     }
 }
 
+/// The frames of a succeeded job whose cache entries fail verification (each quarantined).
+async fn damaged_frames(cache_dir: &Path, status: &pb::JobStatus) -> Vec<usize> {
+    if status.state != pb::JobState::Succeeded as i32 {
+        return Vec::new();
+    }
+    let (dir, keys) = (cache_dir.to_path_buf(), status.frame_keys.clone());
+    tokio::task::spawn_blocking(move || {
+        let Ok(cache) = glimpse_common::cache::FrameCache::open(&dir) else {
+            return Vec::new();
+        };
+        keys.iter()
+            .enumerate()
+            .filter(|(_, key)| {
+                glimpse_common::cache::CacheKey::parse(key)
+                    .map_or(true, |key| cache.verify(&key).is_err())
+            })
+            .map(|(frame, _)| frame)
+            .collect()
+    })
+    .await
+    .unwrap_or_default()
+}
+
 /// One exported frame.
 struct ExportedFrame {
     frame: u32,
@@ -1130,7 +1188,7 @@ fn export_frames(
 
 /// The job's display transform as its workers computed it (the same deterministic probe).
 fn job_display(job: &JobFile) -> anyhow::Result<glimpse_worker::render::exposure::JobDisplay> {
-    let path = job.base_dir.join(format!("{}.toml", job.name));
+    let path = job.path();
     let spec =
         JobSpec::parse(&job.toml, &path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let shown = glimpse_worker::render::exposure::job_display(&spec)
@@ -1308,7 +1366,7 @@ mod embedded {
 
     /// Per frame: already in the cache before this run (so the plan will not trace it).
     pub fn frames_already_cached(job: &JobFile, cache: &Path) -> anyhow::Result<Vec<bool>> {
-        let summary = crate::jobspec::prepare(&job.toml, &job.base_dir)
+        let summary = crate::jobspec::prepare(&job.toml, &job.base_dir, &job.file_name)
             .map_err(|e| anyhow::anyhow!("job file: {e}"))?;
         if summary.mode == "noop" {
             return Ok(vec![false; summary.frames as usize]);
@@ -1365,6 +1423,13 @@ mod tests {
         assert_eq!(local_layout(Some(3), None, 2), (3, 1));
         assert_eq!(local_layout(Some(2), Some(3), 2), (2, 3));
         assert_eq!(local_layout(Some(0), None, 0), (1, 1));
+    }
+
+    #[test]
+    fn zero_workers_or_threads_is_an_error_not_one() {
+        assert_eq!(at_least_one("3"), Ok(3));
+        assert!(at_least_one("0").unwrap_err().contains("at least 1"));
+        assert!(at_least_one("-1").is_err());
     }
 
     #[test]

@@ -75,6 +75,9 @@ pub struct ServeArgs {
     /// Workers with less free cache space (MiB) get no lease.
     #[arg(long, default_value_t = 256)]
     pub min_cache_free_mb: u64,
+    /// Accept `mode = "noop"` jobs (empty tasks, for protocol tests).
+    #[arg(long, hide = true)]
+    pub allow_noop_jobs: bool,
 }
 
 impl ServeArgs {
@@ -128,6 +131,7 @@ impl ServeArgs {
             max_attempts: self.max_attempts,
             blocklist_after: self.blocklist_after,
             min_cache_free_bytes: self.min_cache_free_mb << 20,
+            allow_noop_jobs: self.allow_noop_jobs,
             ..CoordinatorConfig::default()
         })
     }
@@ -335,6 +339,7 @@ async fn bench_run(
         listen: "127.0.0.1:0".parse()?,
         state_path: (!in_memory).then(|| dir.path().join("state.db")),
         cache_dir: dir.path().join("cache"),
+        allow_noop_jobs: true,
         ..CoordinatorConfig::default()
     };
     let running = coord.spawn(start(config)).await??;
@@ -452,6 +457,7 @@ async fn requeue_after_death(
         listen: "127.0.0.1:0".parse()?,
         state_path: Some(dir.path().join("state.db")),
         cache_dir: dir.path().join("cache"),
+        allow_noop_jobs: true,
         lease_ttl: ttl,
         heartbeat_interval: ttl / 3,
         ..CoordinatorConfig::default()

@@ -51,6 +51,12 @@ pub struct SqliteStore {
 impl SqliteStore {
     pub fn open(path: &Path) -> Result<Self, StoreError> {
         let lock = StateLock::acquire(path)?;
+        if std::fs::metadata(path).is_ok_and(|m| m.len() == 0) {
+            tracing::warn!(
+                state = %path.display(),
+                "the state file is empty (0 bytes): starting a new journal in it"
+            );
+        }
         let named = |e: rusqlite::Error| StoreError::Backend(format!("{}: {e}", path.display()));
         let conn = Connection::open(path).map_err(named)?;
         (|| {

@@ -25,6 +25,7 @@ pub fn config(dir: &std::path::Path) -> CoordinatorConfig {
         cache_dir: dir.join("cache"),
         lease_ttl: Duration::from_millis(1000),
         heartbeat_interval: Duration::from_millis(250),
+        allow_noop_jobs: true,
         ..CoordinatorConfig::default()
     }
 }
@@ -119,6 +120,8 @@ pub struct SimWorker {
     pub client: Workers,
     pub id: String,
     pub epoch: u64,
+    /// The coordinator's frame cache, where the simulated outputs are written.
+    pub cache: std::path::PathBuf,
 }
 
 pub fn lease_ref(t: &pb::Task) -> pb::LeaseRef {
@@ -147,6 +150,7 @@ impl SimWorker {
             client,
             id: r.worker_id,
             epoch: r.epoch,
+            cache: c.scheduler().policy().cache_dir.clone(),
         }
     }
 
@@ -180,6 +184,35 @@ impl SimWorker {
     }
 
     pub async fn complete_as(&mut self, t: &pb::Task, epoch: u64) -> bool {
+        self.write_outputs(t);
+        self.complete_unwritten(t, epoch).await
+    }
+
+    /// What a worker does before it reports: a (tiny, black) frame under every output key.
+    pub fn write_outputs(&self, t: &pb::Task) {
+        use glimpse_common::cache::{CacheKey, FrameCache};
+        let cache = FrameCache::open(&self.cache).unwrap();
+        let camera = glimpse_common::camera::Camera::look_at(
+            glam::DVec3::new(0.0, 0.0, 1.0),
+            glam::DVec3::ZERO,
+            glam::DVec3::Y,
+            45.0,
+            8,
+            8,
+        )
+        .unwrap();
+        for key in &t.output_keys {
+            let key = CacheKey::parse(key).unwrap();
+            if !cache.contains(&key) {
+                cache
+                    .put_frame(&key, &glimpse_common::frame::Frame::new(camera))
+                    .unwrap();
+            }
+        }
+    }
+
+    /// A completion report without writing the outputs first (a worker that lies).
+    pub async fn complete_unwritten(&mut self, t: &pb::Task, epoch: u64) -> bool {
         self.client
             .complete_task(pb::CompleteTaskRequest {
                 worker_id: self.id.clone(),

@@ -351,6 +351,14 @@ impl Executor {
                     })
                     .map_err(kernel)?;
                 let measures = eval.measures();
+                // The measures are the task's output: stored, so that every reported output
+                // is a cache entry the coordinator can verify.
+                if !cache.contains_blob(&output_key) {
+                    let json = serde_json::to_vec(&measures).map_err(|e| {
+                        KernelError::task(format!("encoding the segment's measures: {e}"))
+                    })?;
+                    cache.put_blob(&output_key, &json)?;
+                }
                 Ok(TaskOutcome {
                     outputs: vec![output_key],
                     pixels_traced: 0,
