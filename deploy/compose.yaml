@@ -1,5 +1,5 @@
 {
-  "name": "glimpse",
+  "version": "3.8",
   "services": {
     "coordinator": {
       "image": "glimpse:latest",

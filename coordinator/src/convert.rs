@@ -157,6 +157,7 @@ pub fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
     pb::WorkerInfo {
         worker_id: w.record.id.clone(),
         hostname: w.record.hostname.clone(),
+        address: w.record.address.clone(),
         threads: w.record.threads,
         capabilities: w
             .record

@@ -212,6 +212,9 @@ pub struct TaskRecord {
 pub struct WorkerRecord {
     pub id: String,
     pub hostname: String,
+    /// The IP address the worker registered from, as the coordinator saw it.
+    #[serde(default)]
+    pub address: String,
     pub threads: u32,
     pub capabilities: Vec<TaskKind>,
     pub epoch: u64,

@@ -181,6 +181,8 @@ pub struct SubmitResponse {
 
 pub struct RegisterRequest {
     pub hostname: String,
+    /// The peer address of the registration ("" when unknown).
+    pub address: String,
     pub threads: u32,
     pub capabilities: Vec<TaskKind>,
     pub previous_worker_id: String,
@@ -883,6 +885,7 @@ impl Scheduler {
             let record = WorkerRecord {
                 id: id.clone(),
                 hostname: req.hostname,
+                address: req.address,
                 threads: req.threads,
                 capabilities: req.capabilities,
                 epoch,

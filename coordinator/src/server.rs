@@ -611,6 +611,10 @@ impl WorkerService for WorkerApi {
         &self,
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterResponse>, Status> {
+        let address = request
+            .remote_addr()
+            .map(|a| a.ip().to_string())
+            .unwrap_or_default();
         let r = request.into_inner();
         self.check_cache_id(&r)?;
         let mut capabilities = Vec::new();
@@ -628,6 +632,7 @@ impl WorkerService for WorkerApi {
             .sched
             .register(RegisterRequest {
                 hostname: r.hostname,
+                address,
                 threads: r.threads,
                 capabilities,
                 previous_worker_id: r.previous_worker_id,

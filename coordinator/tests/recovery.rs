@@ -40,6 +40,8 @@ async fn restart_recovers_jobs_tasks_and_leases() {
         .workers;
     let counted = listed.iter().find(|w| w.worker_id == a.id).unwrap();
     assert_eq!((counted.tasks_completed, counted.tasks_failed), (1, 0));
+    // Where it registered from survives the restart too.
+    assert_eq!(counted.address, "127.0.0.1");
 
     // a's old session is unknown to the new process: its heartbeat asks it to re-register…
     a.client = workers(&c, None).await;

@@ -86,6 +86,7 @@ fn conformance(store: &mut dyn Store) {
         .commit(&[Mutation::PutWorker(WorkerRecord {
             id: "w1".into(),
             hostname: "h".into(),
+            address: "10.0.0.7".into(),
             threads: 2,
             capabilities: vec![TaskKind::RayTrace],
             epoch: 3,

@@ -3,7 +3,8 @@
 //! every mounted volume exists, the paths given to `--cache`/`--state`/token flags lie on the
 //! right mounts, the cache is shared (ReadWriteMany), and tokens come from a Secret.
 //!
-//! The manifests are JSON-compatible YAML, so they parse with serde_json.
+//! The manifests are JSON-compatible YAML, so they parse with serde_json. The Kubernetes ones
+//! are also checked against the API's schemas (`kubernetes-validate`); they cannot run here.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -333,4 +334,59 @@ fn dockerfile_ships_both_binaries_and_the_documented_ports() {
         );
     }
     assert!(text.contains("EXPOSE 50051 9100"));
+}
+
+/// The Kubernetes manifests against the API's own schemas (the `kubernetes-validate` package
+/// from PyPI, installed by `.ci/run`): every item of the list, strictly (unknown fields are
+/// errors), for the oldest Kubernetes the manifests claim (1.30, for `grpc` probes and
+/// `autoscaling/v2`). A deliberately broken copy must fail, so the check can fail.
+#[test]
+fn kubernetes_manifests_pass_the_api_schemas() {
+    let validator = Command::new("kubernetes-validate")
+        .arg("--version")
+        .output();
+    if !validator.is_ok_and(|o| o.status.success()) {
+        eprintln!(
+            "kubernetes manifests: schema check skipped: `kubernetes-validate` is not installed \
+             (python3 -m pip install kubernetes-validate)"
+        );
+        return;
+    }
+    let list = load("k8s/glimpse.yaml");
+    let tmp = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    for (i, item) in list["items"].as_array().unwrap().iter().enumerate() {
+        let path = tmp.path().join(format!("item-{i}.json"));
+        std::fs::write(&path, serde_json::to_string(item).unwrap()).unwrap();
+        files.push(path);
+    }
+    assert!(files.len() >= 5, "the list lost items");
+    let check = |paths: &[PathBuf]| {
+        Command::new("kubernetes-validate")
+            .args(["--strict", "-k", "1.30"])
+            .args(paths)
+            .output()
+            .unwrap()
+    };
+    let out = check(&files);
+    assert!(
+        out.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut broken = list["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|i| i["kind"] == "Deployment")
+        .unwrap()
+        .clone();
+    broken["spec"]["replicas"] = "two".into();
+    let path = tmp.path().join("broken.json");
+    std::fs::write(&path, serde_json::to_string(&broken).unwrap()).unwrap();
+    assert!(
+        !check(&[path]).status.success(),
+        "the schema check accepts a broken manifest"
+    );
 }

@@ -620,7 +620,8 @@ pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|w| {
                     serde_json::json!({
-                        "worker_id": w.worker_id, "hostname": w.hostname, "threads": w.threads,
+                        "worker_id": w.worker_id, "hostname": w.hostname, "address": w.address,
+                        "threads": w.threads,
                         "alive": w.alive, "last_heartbeat_unix_ms": w.last_heartbeat_unix_ms,
                         "running_task_ids": w.running_task_ids,
                         "tasks_completed": w.tasks_completed, "tasks_failed": w.tasks_failed,
@@ -631,8 +632,8 @@ pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
             return Ok(());
         }
         println!(
-            "{:<26} {:<20} {:>7} {:<6} {:>9} {:>9} {:>7} RUNNING",
-            "WORKER", "HOST", "THREADS", "ALIVE", "SEEN", "COMPLETED", "FAILED"
+            "{:<26} {:<20} {:<16} {:>7} {:<6} {:>9} {:>9} {:>7} RUNNING",
+            "WORKER", "HOST", "ADDRESS", "THREADS", "ALIVE", "SEEN", "COMPLETED", "FAILED"
         );
         for w in &workers {
             let seen = if w.last_heartbeat_unix_ms > 0 {
@@ -644,9 +645,10 @@ pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
                 "-".into()
             };
             println!(
-                "{:<26} {:<20} {:>7} {:<6} {:>9} {:>9} {:>7} {}",
+                "{:<26} {:<20} {:<16} {:>7} {:<6} {:>9} {:>9} {:>7} {}",
                 w.worker_id,
                 w.hostname,
+                w.address,
                 w.threads,
                 if w.alive { "yes" } else { "no" },
                 seen,
