@@ -10,7 +10,9 @@
 //! - a worker cut off by `docker network disconnect` past its lease: its task is requeued, its
 //!   late completion is fenced off when it reconnects, every frame is committed once;
 //! - the coordinator container killed and started again on its state volume;
-//! - a worker added while the job runs (`--scale worker=3`) takes tasks.
+//! - a worker added while the job runs (`--scale worker=3`) takes tasks;
+//! - dispatch throughput from a client container across the network, against loopback in one
+//!   process (`glimpse bench dispatch --coordinator`; printed, not a target).
 //!
 //! Skipped, saying so, when no Docker daemon answers or no Compose tool is installed. The cases
 //! take turns: the deployment publishes fixed host ports (50051, 9100).
@@ -131,6 +133,8 @@ impl Cluster {
             .unwrap()
             .clone();
         for flag in [
+            // The dispatch benchmark's empty jobs.
+            "--allow-noop-jobs".to_string(),
             "--lease-ttl-ms".to_string(),
             LEASE_TTL_MS.to_string(),
             "--heartbeat-ms".to_string(),
@@ -585,5 +589,58 @@ fn a_worker_container_added_mid_job_takes_tasks() {
                 "the added worker took no task: {newcomer:?}"
             );
         });
+    });
+}
+
+/// `glimpse bench dispatch --json` output: tasks per second of its first configuration.
+fn saturated_tasks_per_s(json: &str) -> f64 {
+    let v: serde_json::Value = serde_json::from_str(json)
+        .unwrap_or_else(|e| panic!("bench dispatch printed no JSON ({e}):\n{json}"));
+    v[0]["tasks_per_s"].as_f64().unwrap()
+}
+
+#[test]
+fn dispatch_across_the_container_network_against_loopback() {
+    with_docker("dispatch", |tool| {
+        let cluster = Cluster::up(tool, "dispatch", 0, &[]);
+        let args = ["--workers", "10", "--tasks", "2000", "--json"];
+        // The simulated workers in a container of their own on the project network.
+        let root = cluster.dir.path();
+        let remote = ok(Command::new("docker")
+            .args([
+                "run",
+                "--rm",
+                "--network",
+                &cluster.network(),
+                "-v",
+                &format!("{}:/cache:ro", root.join("cache").display()),
+                "-v",
+                &format!("{}:/secrets:ro", root.join("secrets").display()),
+                IMAGE,
+                "bench",
+                "dispatch",
+                "--coordinator",
+                "http://coordinator:50051",
+                "--submit-token-file",
+                "/secrets/submit-token",
+                "--worker-token-file",
+                "/secrets/worker-token",
+                "--cache",
+                "/cache",
+            ])
+            .args(args));
+        let local = ok(Command::new(&binaries().glimpse)
+            .args(["bench", "dispatch"])
+            .args(args));
+        let (across, loopback) = (
+            saturated_tasks_per_s(&remote),
+            saturated_tasks_per_s(&local),
+        );
+        assert!(across > 0.0 && loopback > 0.0);
+        eprintln!(
+            "multihost dispatch: 10 workers, saturated: {across:.0} tasks/s across the container \
+             network, {loopback:.0} tasks/s on loopback in one process ({:.2}×)",
+            across / loopback
+        );
     });
 }

@@ -11,9 +11,10 @@ use anyhow::Context;
 use glimpse_proto::pb;
 use glimpse_proto::pb::job_service_client::JobServiceClient;
 use glimpse_proto::pb::worker_service_client::WorkerServiceClient;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
-use crate::auth::Secret;
+use crate::auth::{AttachToken, Secret};
 use crate::server::{CoordinatorConfig, TlsPaths, start};
 
 fn parse_secret(s: &str) -> Result<Secret, String> {
@@ -180,6 +181,21 @@ pub struct BenchDispatchArgs {
     /// Keep coordinator state in memory (default: a SQLite journal in a temporary directory).
     #[arg(long)]
     pub in_memory: bool,
+    /// Measure against this running coordinator instead of one started in this process (for
+    /// dispatch across a network; it must run with `--allow-noop-jobs`). Its CPU and memory
+    /// are its own, so they are not reported, nor is the requeue time (it needs its own TTL).
+    #[arg(long)]
+    pub coordinator: Option<String>,
+    /// With --coordinator: the file holding its submit token.
+    #[arg(long, requires = "coordinator")]
+    pub submit_token_file: Option<PathBuf>,
+    /// With --coordinator: the file holding its worker token.
+    #[arg(long, requires = "coordinator")]
+    pub worker_token_file: Option<PathBuf>,
+    /// With --coordinator: its frame cache as this process sees it (the simulated workers
+    /// present its id when they register).
+    #[arg(long, requires = "coordinator")]
+    pub cache: Option<PathBuf>,
     /// Offered load (tasks/s over all workers) at which lease latency is measured: each
     /// simulated worker "renders" each no-op task for workers/rate seconds. Throughput is
     /// measured separately with workers that never pause (saturation).
@@ -262,6 +278,9 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 const NOOP_JOB: &str = "mode = \"noop\"\n";
 
+type Jobs = JobServiceClient<InterceptedService<Channel, AttachToken>>;
+type Workers = WorkerServiceClient<InterceptedService<Channel, AttachToken>>;
+
 async fn connect(url: &str) -> anyhow::Result<Channel> {
     Ok(Channel::from_shared(url.to_string())?
         .tcp_nodelay(true)
@@ -269,8 +288,41 @@ async fn connect(url: &str) -> anyhow::Result<Channel> {
         .await?)
 }
 
+/// A coordinator the simulated workers and the client talk to.
+#[derive(Clone)]
+struct Target {
+    url: String,
+    submit_token: Option<Secret>,
+    worker_token: Option<Secret>,
+    cache_id: String,
+}
+
+impl Target {
+    async fn jobs(&self) -> anyhow::Result<Jobs> {
+        Ok(JobServiceClient::with_interceptor(
+            connect(&self.url).await?,
+            AttachToken(self.submit_token.clone()),
+        ))
+    }
+    async fn workers(&self) -> anyhow::Result<Workers> {
+        Ok(WorkerServiceClient::with_interceptor(
+            connect(&self.url).await?,
+            AttachToken(self.worker_token.clone()),
+        ))
+    }
+}
+
+/// Where the bench runs: a coordinator of its own in this process, or a remote one.
+enum Place<'a> {
+    InProcess {
+        coord: &'a tokio::runtime::Handle,
+        in_memory: bool,
+    },
+    Remote(&'a Target),
+}
+
 async fn register(
-    client: &mut WorkerServiceClient<Channel>,
+    client: &mut Workers,
     name: String,
     cache_id: &str,
 ) -> anyhow::Result<(String, u64)> {
@@ -296,15 +348,21 @@ struct RunFigures {
 }
 
 async fn bench_one(
-    coord: &tokio::runtime::Handle,
+    place: &Place<'_>,
     workers: usize,
     tasks: u32,
-    in_memory: bool,
     paced_rate: f64,
 ) -> anyhow::Result<DispatchFigures> {
-    let sat = bench_run(coord, workers, tasks, in_memory, Duration::ZERO).await?;
+    let sat = bench_run(place, workers, tasks, Duration::ZERO).await?;
     let think = Duration::from_secs_f64(workers as f64 / paced_rate);
-    let paced = bench_run(coord, workers, tasks, in_memory, think).await?;
+    let paced = bench_run(place, workers, tasks, think).await?;
+    let journal = match place {
+        Place::InProcess {
+            in_memory: true, ..
+        } => "memory",
+        Place::InProcess { .. } => "sqlite",
+        Place::Remote(_) => "remote",
+    };
     Ok(DispatchFigures {
         workers,
         tasks,
@@ -321,34 +379,76 @@ async fn bench_one(
         coordinator_cpu_us_per_task: sat.cpu_s / tasks as f64 * 1e6,
         tasks_per_coordinator_cpu_s: tasks as f64 / sat.cpu_s,
         process_rss_mb: sat.rss_mb.max(paced.rss_mb),
-        journal: if in_memory { "memory" } else { "sqlite" },
+        journal,
         requeue_after_death_ms: f64::NAN,
         lease_ttl_ms: 0,
     })
 }
 
 async fn bench_run(
-    coord: &tokio::runtime::Handle,
+    place: &Place<'_>,
     workers: usize,
     tasks: u32,
-    in_memory: bool,
     think: Duration,
 ) -> anyhow::Result<RunFigures> {
-    let dir = tempfile::tempdir()?;
-    let config = CoordinatorConfig {
-        listen: "127.0.0.1:0".parse()?,
-        state_path: (!in_memory).then(|| dir.path().join("state.db")),
-        cache_dir: dir.path().join("cache"),
-        allow_noop_jobs: true,
-        ..CoordinatorConfig::default()
-    };
-    let running = coord.spawn(start(config)).await??;
-    let url = running.url();
-    let mut jobs = JobServiceClient::new(connect(&url).await?);
+    match place {
+        Place::Remote(target) => {
+            let (tasks_per_s, lease_ms, complete_ms) =
+                saturate(target, workers, tasks, think).await?;
+            Ok(RunFigures {
+                tasks_per_s,
+                lease_ms,
+                complete_ms,
+                cpu_s: f64::NAN,
+                rss_mb: f64::NAN,
+            })
+        }
+        Place::InProcess { coord, in_memory } => {
+            let dir = tempfile::tempdir()?;
+            let config = CoordinatorConfig {
+                listen: "127.0.0.1:0".parse()?,
+                state_path: (!in_memory).then(|| dir.path().join("state.db")),
+                cache_dir: dir.path().join("cache"),
+                allow_noop_jobs: true,
+                ..CoordinatorConfig::default()
+            };
+            let running = coord.spawn(start(config)).await??;
+            let target = Target {
+                url: running.url(),
+                submit_token: None,
+                worker_token: None,
+                cache_id: running.cache_id().to_string(),
+            };
+            let cpu0 = thread_cpu_seconds(&["glimpse-coord", "glimpse-journal"]);
+            let (tasks_per_s, lease_ms, complete_ms) =
+                saturate(&target, workers, tasks, think).await?;
+            let cpu = thread_cpu_seconds(&["glimpse-coord", "glimpse-journal"]) - cpu0;
+            let rss = rss_mb();
+            running.shutdown().await?;
+            Ok(RunFigures {
+                tasks_per_s,
+                lease_ms,
+                complete_ms,
+                cpu_s: cpu,
+                rss_mb: rss,
+            })
+        }
+    }
+}
+
+/// `workers` simulated workers lease and complete the `tasks` no-op tasks of one job, each
+/// "rendering" for `think`: (tasks per second, lease latencies, completion latencies in ms).
+async fn saturate(
+    target: &Target,
+    workers: usize,
+    tasks: u32,
+    think: Duration,
+) -> anyhow::Result<(f64, Vec<f64>, Vec<f64>)> {
+    let mut jobs = target.jobs().await?;
     let mut clients = Vec::with_capacity(workers);
     for i in 0..workers {
-        let mut c = WorkerServiceClient::new(connect(&url).await?);
-        let (id, epoch) = register(&mut c, format!("sim-{i}"), running.cache_id()).await?;
+        let mut c = target.workers().await?;
+        let (id, epoch) = register(&mut c, format!("sim-{i}"), &target.cache_id).await?;
         clients.push((c, id, epoch));
     }
     let job_id = jobs
@@ -362,7 +462,6 @@ async fn bench_run(
 
     let done = Arc::new(AtomicU64::new(0));
     let finished = Arc::new(AtomicBool::new(false));
-    let cpu0 = thread_cpu_seconds(&["glimpse-coord", "glimpse-journal"]);
     let t0 = Instant::now();
     let mut handles = Vec::with_capacity(workers);
     for (mut c, worker_id, epoch) in clients {
@@ -423,7 +522,6 @@ async fn bench_run(
         complete_ms.extend(c);
     }
     let wall = wall.unwrap_or_else(|| t0.elapsed()).as_secs_f64();
-    let cpu = thread_cpu_seconds(&["glimpse-coord", "glimpse-journal"]) - cpu0;
     let status = jobs
         .get_job(pb::GetJobRequest { job_id })
         .await?
@@ -432,18 +530,9 @@ async fn bench_run(
         status.state == pb::JobState::Succeeded as i32,
         "the no-op job did not succeed: {status:?}"
     );
-    let rss = rss_mb();
     lease_ms.sort_by(f64::total_cmp);
     complete_ms.sort_by(f64::total_cmp);
-    drop(jobs);
-    running.shutdown().await?;
-    Ok(RunFigures {
-        tasks_per_s: tasks as f64 / wall,
-        lease_ms,
-        complete_ms,
-        cpu_s: cpu,
-        rss_mb: rss,
-    })
+    Ok((tasks as f64 / wall, lease_ms, complete_ms))
 }
 
 /// Time from a worker's last sign of life (it leased a task, then died: no heartbeat, no
@@ -463,10 +552,15 @@ async fn requeue_after_death(
         ..CoordinatorConfig::default()
     };
     let running = coord.spawn(start(config)).await??;
-    let url = running.url();
-    let mut jobs = JobServiceClient::new(connect(&url).await?);
-    let mut dying = WorkerServiceClient::new(connect(&url).await?);
-    let mut survivor = WorkerServiceClient::new(connect(&url).await?);
+    let target = Target {
+        url: running.url(),
+        submit_token: None,
+        worker_token: None,
+        cache_id: running.cache_id().to_string(),
+    };
+    let mut jobs = target.jobs().await?;
+    let mut dying = target.workers().await?;
+    let mut survivor = target.workers().await?;
     let (dying_id, dying_epoch) = register(&mut dying, "dying".into(), running.cache_id()).await?;
     let (surv_id, surv_epoch) =
         register(&mut survivor, "survivor".into(), running.cache_id()).await?;
@@ -529,11 +623,36 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
         .build()?;
     let coord = coord_rt.handle().clone();
     let ttl = Duration::from_millis(args.lease_ttl_ms);
+    let remote = match &args.coordinator {
+        None => None,
+        Some(url) => {
+            let token = |file: &Option<PathBuf>| file.as_deref().map(Secret::from_file).transpose();
+            let cache_id = match &args.cache {
+                Some(dir) => glimpse_common::cache::read_cache_id(dir)
+                    .map_err(|e| anyhow::anyhow!("--cache: {e}"))?
+                    .with_context(|| format!("--cache {}: no cache id in it", dir.display()))?,
+                None => String::new(),
+            };
+            Some(Target {
+                url: glimpse_worker::daemon::connect::normalize_url(url),
+                submit_token: token(&args.submit_token_file)?,
+                worker_token: token(&args.worker_token_file)?,
+                cache_id,
+            })
+        }
+    };
+    let place = match &remote {
+        Some(target) => Place::Remote(target),
+        None => Place::InProcess {
+            coord: &coord,
+            in_memory: args.in_memory,
+        },
+    };
     let mut figures = client_rt.block_on(async {
         let mut all = Vec::new();
         for &w in &args.workers {
             anyhow::ensure!(w > 0, "--workers must be positive");
-            let f = bench_one(&coord, w, args.tasks, args.in_memory, args.paced_rate).await?;
+            let f = bench_one(&place, w, args.tasks, args.paced_rate).await?;
             if !args.json {
                 println!(
                     "{:>5} workers: saturated {:>6.0} tasks/s (lease p50 {:.2} ms, p99 {:.2} ms; coordinator CPU {:.0} µs/task = {:.0} tasks per CPU-s)   at {:.0} tasks/s offered: {:.0} tasks/s, lease p50 {:.2} ms, p99 {:.2} ms, complete p50 {:.2} ms, p99 {:.2} ms   RSS {:.0} MB",
@@ -547,20 +666,26 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
         }
         anyhow::Ok(all)
     })?;
-    let requeue = client_rt.block_on(requeue_after_death(&coord, ttl))?;
+    // Against a remote coordinator the lease TTL is its own: not measured there.
+    let requeue = match remote {
+        Some(_) => None,
+        None => Some(client_rt.block_on(requeue_after_death(&coord, ttl))?),
+    };
     for f in &mut figures {
-        f.requeue_after_death_ms = requeue.as_secs_f64() * 1e3;
+        f.requeue_after_death_ms = requeue.map_or(f64::NAN, |r| r.as_secs_f64() * 1e3);
         f.lease_ttl_ms = args.lease_ttl_ms;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&figures)?);
     } else {
-        println!(
-            "requeue after worker death: {:.0} ms with a {} ms lease TTL (target ≤ TTL + 1 s = {} ms)",
-            requeue.as_secs_f64() * 1e3,
-            args.lease_ttl_ms,
-            args.lease_ttl_ms + 1000
-        );
+        if let Some(requeue) = requeue {
+            println!(
+                "requeue after worker death: {:.0} ms with a {} ms lease TTL (target ≤ TTL + 1 s = {} ms)",
+                requeue.as_secs_f64() * 1e3,
+                args.lease_ttl_ms,
+                args.lease_ttl_ms + 1000
+            );
+        }
         if let Some(f) = figures.iter().find(|f| f.workers == 100) {
             println!(
                 "targets at 100 workers: ≥ 5000 tasks/s ({}), p99 < 5 ms ({})",
