@@ -1233,6 +1233,30 @@ impl Scheduler {
 
     /// Requeues every task whose lease has expired and marks silent workers dead. Returns the
     /// number of leases that expired.
+    /// A worker's process is known to have exited (its supervisor saw it): its leases expire
+    /// now instead of after their TTL, and it is no longer alive. Returns the leases expired.
+    pub fn worker_exited(&self, hostname: &str) -> usize {
+        {
+            let mut st = self.lock();
+            let now = Instant::now();
+            let held: Vec<String> = st
+                .workers
+                .values_mut()
+                .filter(|w| w.record.hostname == hostname && w.connected)
+                .flat_map(|w| {
+                    w.connected = false;
+                    w.running.iter().cloned().collect::<Vec<_>>()
+                })
+                .collect();
+            for task_id in held {
+                if let Some(e) = st.running.get_mut(&task_id) {
+                    *e = now;
+                }
+            }
+        }
+        self.expire_leases()
+    }
+
     pub fn expire_leases(&self) -> usize {
         let now = Instant::now();
         let mut st = self.lock();

@@ -7,6 +7,7 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::*;
+use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -213,5 +214,36 @@ async fn long_poll_wakes_when_work_arrives() {
         .unwrap()
         .unwrap();
     assert!(t.is_some(), "the waiting worker received the new task");
+    c.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_known_to_have_exited_loses_its_leases_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    // A long lease: only the exit notice can requeue the task in time.
+    let c = boot(CoordinatorConfig {
+        lease_ttl: Duration::from_secs(30),
+        heartbeat_interval: Duration::from_secs(5),
+        ..config(dir.path())
+    })
+    .await;
+    let mut jobs = jobs(&c, None).await;
+    submit(&mut jobs, &full_job(1)).await;
+    let mut dying = SimWorker::register_named(&c, None, "local-0").await;
+    let mut alive = SimWorker::register_named(&c, None, "local-1").await;
+    let first = dying.lease().await;
+    let noticed = Instant::now();
+    assert_eq!(c.scheduler().worker_exited("local-0"), 1);
+    let second = alive.try_lease(1000).await.expect("the task is free again");
+    assert!(noticed.elapsed() < Duration::from_secs(5));
+    assert_eq!(second.task_id, first.task_id);
+    assert_eq!(second.attempt, 2);
+    assert!(alive.complete(&second).await);
+    let listed = c.scheduler().list_workers();
+    let gone = listed
+        .iter()
+        .find(|w| w.record.hostname == "local-0")
+        .unwrap();
+    assert!(!gone.alive, "the exited worker still counts as alive");
     c.shutdown().await.unwrap();
 }

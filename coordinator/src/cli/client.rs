@@ -768,6 +768,11 @@ struct WorkerLauncher {
 }
 
 impl WorkerLauncher {
+    /// The name local worker `index` registers with.
+    fn name(&self, index: usize) -> String {
+        format!("local-{index}")
+    }
+
     fn log_path(&self, index: usize) -> PathBuf {
         self.logs.join(format!("worker-{index}.log"))
     }
@@ -789,7 +794,7 @@ impl WorkerLauncher {
             .arg("--threads")
             .arg(self.threads.to_string())
             .arg("--name")
-            .arg(format!("local-{index}"))
+            .arg(self.name(index))
             .arg("--lease-wait-ms")
             .arg("1000")
             .arg("--log-format")
@@ -994,7 +999,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
                 let job_id = submitted.job_id.clone();
                 let status = tokio::select! {
                     s = watch_job(&mut client, &job_id, 0, opts.quiet) => s?,
-                    dead = supervise_workers(&mut workers, &launcher) => bail!(dead),
+                    dead = supervise_workers(&mut workers, &launcher, &coordinator) => bail!(dead),
                 };
                 let damaged = damaged_frames(&cache, &status).await;
                 if damaged.is_empty() || attempt == 2 {
@@ -1079,12 +1084,25 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
 /// leased task goes back to the queue when the lease expires or the coordinator sees it gone,
 /// and frames do not depend on which worker traced them). Returns, with the reason, only when
 /// a worker keeps dying at start-up ([`MAX_STARTUP_DEATHS`] in a row) or cannot be started.
-async fn supervise_workers(workers: &mut [LocalWorker], launcher: &WorkerLauncher) -> String {
+async fn supervise_workers(
+    workers: &mut [LocalWorker],
+    launcher: &WorkerLauncher,
+    coordinator: &embedded::Embedded,
+) -> String {
     loop {
         for w in workers.iter_mut() {
             let Ok(Some(status)) = w.child.try_wait() else {
                 continue;
             };
+            // Its tasks need not wait for their leases to expire.
+            let released = coordinator.worker_exited(&launcher.name(w.index));
+            if released > 0 {
+                tracing::info!(
+                    worker = w.index,
+                    tasks = released,
+                    "the dead worker's tasks requeued"
+                );
+            }
             let quick = w.started.elapsed() < STARTUP_GRACE;
             let deaths = if quick { w.quick_deaths + 1 } else { 0 };
             let log = launcher.log_path(w.index);
@@ -1343,6 +1361,10 @@ mod embedded {
     impl Embedded {
         pub fn url(&self) -> String {
             self.0.url()
+        }
+        /// The local worker named `hostname` died: give its tasks to the others now.
+        pub fn worker_exited(&self, hostname: &str) -> usize {
+            self.0.scheduler().worker_exited(hostname)
         }
         pub async fn shutdown(self) -> anyhow::Result<()> {
             self.0.shutdown().await

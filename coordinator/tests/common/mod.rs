@@ -134,10 +134,18 @@ pub fn lease_ref(t: &pb::Task) -> pb::LeaseRef {
 
 impl SimWorker {
     pub async fn register(c: &RunningCoordinator, token: Option<&str>) -> SimWorker {
+        SimWorker::register_named(c, token, "sim").await
+    }
+
+    pub async fn register_named(
+        c: &RunningCoordinator,
+        token: Option<&str>,
+        hostname: &str,
+    ) -> SimWorker {
         let mut client = workers(c, token).await;
         let r = client
             .register(pb::RegisterRequest {
-                hostname: "sim".into(),
+                hostname: hostname.into(),
                 threads: 1,
                 capabilities: vec![pb::TaskKind::RayTrace as i32, pb::TaskKind::Noop as i32],
                 cache_id: c.cache_id().to_string(),
