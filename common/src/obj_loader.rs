@@ -5,8 +5,14 @@
 //! - Polygons (quads, n-gons) are fan-triangulated; CRLF line endings are fine; points and
 //!   lines are skipped. Texture coordinates get v flipped to the glTF convention of
 //!   [`Mesh::uvs`]. Normals are used when every vertex of a group has one.
+//! - A triangle with the same three corners as an earlier one of its object (a face written
+//!   twice, as the shared Cornell boxes' "bottom" faces are) is dropped with one warning per
+//!   object: coincident copies fight over every hit, and the photon solution would split its
+//!   light between them.
 //! - MTL: `Kd` → base colour (`map_Kd` → texture, sRGB-decoded); `Ke` → emitted radiance
-//!   (W·sr⁻¹·m⁻²). Phong `Ks`/`Ns` (when `Ks` > 0 and `illum` ≥ 2) → a glossy lobe: roughness
+//!   (W·sr⁻¹·m⁻²) from the front face only (the side the face's winding points to, as in pbrt
+//!   and Mitsuba: an area light under a ceiling lights the room, not the gap above it); the
+//!   surface is then single-sided. Phong `Ks`/`Ns` (when `Ks` > 0 and `illum` ≥ 2) → a glossy lobe: roughness
 //!   from the Beckmann-equivalent α = √(2/(Ns+2)) (Walter et al. 2007), roughness = √α, and
 //!   metallic = max(Ks)/(max(Ks)+max(Kd)), the specular share of the reflected energy (an
 //!   approximation: the metallic/roughness model cannot hold an independent specular colour).
@@ -141,6 +147,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
                 format!("object `{}`: vertex index {bad} out of range", model.name),
             ));
         }
+        let indices = drop_duplicate_triangles(path, &model.name, &positions, indices);
         if indices.is_empty() {
             continue;
         }
@@ -182,6 +189,34 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     scene.finish_load(path, options, &no_light_hint)
 }
 
+/// `indices` without the triangles whose three corner positions (in any order) repeat an
+/// earlier triangle's; warns once when there were any.
+fn drop_duplicate_triangles(
+    path: &Path,
+    object: &str,
+    positions: &[Vec3],
+    indices: Vec<[u32; 3]>,
+) -> Vec<[u32; 3]> {
+    let mut seen = std::collections::HashSet::with_capacity(indices.len());
+    let before = indices.len();
+    let kept: Vec<[u32; 3]> = indices
+        .into_iter()
+        .filter(|t| {
+            let mut corners = t.map(|i| positions[i as usize].to_array().map(f32::to_bits));
+            corners.sort_unstable();
+            seen.insert(corners)
+        })
+        .collect();
+    if kept.len() < before {
+        tracing::warn!(
+            path = %path.display(),
+            "object `{object}`: {} triangle(s) repeat another triangle's corners and are dropped",
+            before - kept.len()
+        );
+    }
+    kept
+}
+
 fn convert_material(
     path: &Path,
     scope: &AssetScope,
@@ -216,6 +251,7 @@ fn convert_material(
         name: name.clone(),
         base_color: kd,
         emission: ke,
+        double_sided: !ke.iter().any(|&e| e > 0.0),
         ..Material::default()
     };
     let ks_max = ks.iter().cloned().fold(0.0f32, f32::max);

@@ -143,8 +143,12 @@ fn material<'a>(s: &'a Scene, name: &str) -> &'a glimpse_common::scene::Material
 fn cornell_box_original_light_and_albedos_are_exact() {
     let path = shared_scenes_dir().join("cornell-box-mcguire/CornellBox-Original.obj");
     let s = load(&path).unwrap();
-    assert_eq!(s.triangle_count(), 36);
+    // 36 in the file; the two boxes' "bottom" faces repeat a side face's corners.
+    assert_eq!(s.triangle_count(), 32);
     assert_eq!(material(&s, "light").emission, [17.0, 12.0, 4.0]);
+    // It emits from its front (downwards), like pbrt's and Mitsuba's area lights.
+    assert!(!material(&s, "light").double_sided);
+    assert!(material(&s, "floor").double_sided);
     assert_eq!(material(&s, "leftWall").base_color, [0.63, 0.065, 0.05]);
     assert_eq!(material(&s, "rightWall").base_color, [0.14, 0.45, 0.091]);
     for white in ["floor", "ceiling", "backWall", "shortBox", "tallBox"] {
@@ -673,6 +677,35 @@ fn crlf_obj_with_quads_and_ngons_triangulates() {
     );
     assert!(s.materials[s.meshes[2].material as usize].mirror);
     assert!(s.has_lights());
+}
+
+#[test]
+fn a_face_written_twice_is_loaded_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = [
+        "o wall",
+        "v 0 0 0",
+        "v 1 0 0",
+        "v 1 1 0",
+        "v 0 1 0",
+        "v 0 0 0",
+        "f 1 2 3 4",
+        // The same corners again, as new vertices and rotated; then a real second face.
+        "f 5 3 4",
+        "f 2 3 1",
+        "v 2 0 0",
+        "f 2 6 3",
+    ]
+    .join("\n");
+    std::fs::write(dir.path().join("twice.obj"), obj).unwrap();
+    let s = scene::load(
+        &dir.path().join("twice.obj"),
+        &LoadOptions {
+            default_light: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(s.meshes[0].indices.len(), 3, "{:?}", s.meshes[0].indices);
 }
 
 #[test]

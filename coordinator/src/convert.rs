@@ -92,6 +92,7 @@ pub fn job_status(v: &JobView) -> pb::JobStatus {
         submitted_unix_ms: r.submitted_unix_ms,
         finished_unix_ms: r.finished_unix_ms,
         frame_keys: r.frame_keys.clone(),
+        display_exposure: r.display_exposure,
         idempotency_key: r.idempotency_key.clone(),
         priority: r.priority,
     }
@@ -209,5 +210,6 @@ pub fn task_to_pb(t: LeasedTask) -> pb::Task {
         params_json: t.task.params_json,
         input_keys: t.task.input_keys,
         output_keys: t.task.output_keys,
+        display_exposure: t.display_exposure,
     }
 }

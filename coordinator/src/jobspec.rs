@@ -39,6 +39,9 @@ pub struct JobSummary {
     /// photon mesh solution (set by [`prepare`]; every frame key covers it). Equal for jobs
     /// that differ only in `mode`, so a walkthrough and a full render share the solution.
     pub indirect_scope: Option<String>,
+    /// The job's display exposure (docs/display.md): `[display]`'s number, or the `auto`
+    /// probe of frame 0 made once here and journalled (set by [`prepare`]).
+    pub display_exposure: Option<f64>,
 }
 
 /// A job-file error: `field` is the dotted TOML path ("" for a syntax error).
@@ -136,6 +139,7 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         frame_keys: Vec::new(),
         static_scene: false,
         indirect_scope: None,
+        display_exposure: None,
     })
 }
 
@@ -174,15 +178,32 @@ pub fn prepare(job_toml: &str, base_dir: &Path, job_file: &str) -> Result<JobSum
     let spec = JobSpec::parse(job_toml, &base_dir.join(file)).map_err(from_common)?;
     // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
     // covers its animation; moved objects must be rigid), exactly as the workers do.
-    let scene = if spec.mode == glimpse_common::job::Mode::Dynamic {
+    let (scene, animation) = if spec.mode == glimpse_common::job::Mode::Dynamic {
         let (scene, animation) = spec.load_animated_scene().map_err(from_common)?;
         summary.static_scene = animation.is_static();
-        scene
+        (scene, Some(animation))
     } else {
-        glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?
+        let scene =
+            glimpse_common::scene::load(&spec.scene, &spec.load_options()).map_err(from_common)?;
+        (scene, None)
     };
     spec.validate_for_scene(&scene).map_err(from_common)?;
     summary.warnings.extend(spec.warnings_for_scene(&scene));
+    let display =
+        glimpse_worker::render::exposure::display_for_scene(&spec, &scene, animation.as_ref())
+            .map_err(|e| {
+                field_error(
+                    "display.exposure",
+                    format!("the auto exposure's probe: {e}"),
+                )
+            })?;
+    if let Some(warning) = display.auto.as_ref().and_then(|a| a.warning.clone()) {
+        summary.warnings.push(format!(
+            "display.exposure: auto exposure {}: {warning}",
+            display.transform.exposure
+        ));
+    }
+    summary.display_exposure = Some(display.transform.exposure);
     summary.frame_keys = frame_keys(&spec, &scene, &[])?;
     if spec.mode != glimpse_common::job::Mode::Dynamic && spec.photon_indirect() {
         let scope = indirect_scope(&summary.canonical, &summary.frame_keys);

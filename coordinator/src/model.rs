@@ -163,6 +163,10 @@ pub struct JobRecord {
     /// The plan's own state (JSON), journalled with every step so that a plan whose tasks
     /// come from earlier results resumes after a restart.
     pub plan_state: String,
+    /// The job's display exposure (docs/display.md), resolved at submission; `None` for jobs
+    /// journalled before it was.
+    #[serde(default)]
+    pub display_exposure: Option<f64>,
 }
 
 /// The lease a running task is held under.

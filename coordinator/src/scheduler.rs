@@ -152,6 +152,7 @@ pub struct LeasedTask {
     pub task: TaskRecord,
     pub job_toml: String,
     pub base_dir: String,
+    pub display_exposure: Option<f64>,
     pub lease_ttl: Duration,
 }
 
@@ -567,6 +568,7 @@ impl Scheduler {
                 finished_unix_ms: 0,
                 frame_keys: vec![String::new(); summary.frames as usize],
                 plan_state: String::new(),
+                display_exposure: summary.display_exposure,
             };
             let entry = JobEntry {
                 record,
@@ -1085,6 +1087,7 @@ impl Scheduler {
         let leased = LeasedTask {
             job_toml: job.record.job_toml.clone(),
             base_dir: job.record.base_dir.clone(),
+            display_exposure: job.record.display_exposure,
             task: record,
             lease_ttl: self.policy.lease_ttl,
         };

@@ -125,3 +125,38 @@ async fn restart_recovers_jobs_tasks_and_leases() {
     assert!(w.try_lease(200).await.is_none(), "nothing is recomputed");
     c.shutdown().await.unwrap();
 }
+
+/// The job's one display exposure (docs/display.md) is resolved at submission, journalled, and
+/// handed to every task — before and after a restart — so no worker probes it again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_display_exposure_is_resolved_once_and_journalled_with_the_job() {
+    let dir = tempfile::tempdir().unwrap();
+    let toml = full_job(3);
+    let spec =
+        glimpse_common::job::JobSpec::parse(&toml, std::path::Path::new("/work/jobs/job.toml"))
+            .unwrap();
+    let probed = glimpse_worker::render::exposure::job_display(&spec)
+        .unwrap()
+        .transform
+        .exposure;
+    let c = boot(config(dir.path())).await;
+    let mut j = jobs(&c, None).await;
+    let id = submit(&mut j, &toml).await;
+    let fixed = submit(&mut j, &format!("{toml}\n[display]\nexposure = 2.5\n")).await;
+    assert_eq!(job(&mut j, &id).await.display_exposure, Some(probed));
+    assert_eq!(job(&mut j, &fixed).await.display_exposure, Some(2.5));
+    let mut w = SimWorker::register(&c, None).await;
+    let first = w.lease().await;
+    assert_eq!(first.job_id, id);
+    assert_eq!(first.display_exposure, Some(probed));
+    drop(j);
+    c.shutdown().await.unwrap();
+
+    let c = boot(config(dir.path())).await;
+    let mut j = jobs(&c, None).await;
+    assert_eq!(job(&mut j, &id).await.display_exposure, Some(probed));
+    let mut w = SimWorker::register(&c, None).await;
+    let next = w.lease().await;
+    assert_eq!(next.job_id, id);
+    assert_eq!(next.display_exposure, Some(probed));
+}

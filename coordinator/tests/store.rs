@@ -21,6 +21,7 @@ fn job(id: &str, seq: u64, key: &str) -> JobRecord {
         finished_unix_ms: 0,
         frame_keys: vec![String::new(); 2],
         plan_state: String::new(),
+        display_exposure: None,
     }
 }
 

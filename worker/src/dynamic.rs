@@ -27,7 +27,9 @@ use glimpse_common::scene::Scene;
 
 use crate::aqm::{ImageRef, compare};
 use crate::photon::accum::{BatchRecord, FrameAccum};
-use crate::photon::reconstruct::{FrameData, MeshIndirect, VertexIrradiance};
+use crate::photon::reconstruct::{
+    FrameData, MeshIndirect, SurfaceKernel, TemporalKernel, VertexIrradiance,
+};
 use crate::photon::temporal::{TemporalParams, Windows, collect_windows};
 use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, trace_batch};
 use crate::render::Renderer;
@@ -171,6 +173,20 @@ fn mean_window(w: Option<&Windows>, k: usize) -> f64 {
     }
 }
 
+/// Which estimate of the vertex irradiance a task makes (docs/render-spec.md A4.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Estimate {
+    /// The kernel density estimate: what every delivered frame is lit by.
+    Delivered,
+    /// Each vertex's own deposits: what the even/odd noise test judges. Its noise is at least
+    /// the delivered estimate's at every spatial frequency the mesh resolves, and it has no
+    /// kernel whose blur both halves would share, so halves that agree bound the delivered
+    /// solution's noise from above. The density estimate's own halves agree long before its
+    /// low-frequency blotches are invisible (they are smooth, and alike because their kernels
+    /// are wide).
+    Histogram,
+}
+
 fn reconstruct(
     mesh: &LightingMesh,
     accums: &[FrameAccum],
@@ -178,10 +194,21 @@ fn reconstruct(
     k: usize,
     fmax: usize,
     temporal: bool,
+    estimate: Estimate,
 ) -> (VertexIrradiance, f64) {
     let data: Vec<FrameData> = accums.iter().map(FrameAccum::indirect_data).collect();
     let w = windows_at(&data, barrier_before, k, fmax, temporal);
-    let e = VertexIrradiance::reconstruct(mesh, &data, k, w.as_ref());
+    let e = match estimate {
+        Estimate::Delivered => VertexIrradiance::density_estimate(
+            mesh,
+            &data,
+            k,
+            w.as_ref(),
+            TemporalKernel::Box,
+            &SurfaceKernel::default(),
+        ),
+        Estimate::Histogram => VertexIrradiance::reconstruct(mesh, &data, k, w.as_ref()),
+    };
     (e, mean_window(w.as_ref(), k))
 }
 
@@ -214,7 +241,7 @@ pub fn render_with(
 pub fn solve(mesh: &LightingMesh, records: Vec<BatchRecord>) -> VertexIrradiance {
     timed(Stage::Reconstruction, || {
         let accums = accumulate(mesh, &[records], None);
-        reconstruct(mesh, &accums, &[], 0, 1, false).0
+        reconstruct(mesh, &accums, &[], 0, 1, false, Estimate::Delivered).0
     })
 }
 
@@ -310,7 +337,15 @@ pub fn noise_test(
     for parity in [0, 1] {
         let (e, mw) = timed(Stage::Reconstruction, || {
             let accums = accumulate(mesh, records, Some(parity));
-            reconstruct(mesh, &accums, barrier_before, k, fmax, temporal)
+            reconstruct(
+                mesh,
+                &accums,
+                barrier_before,
+                k,
+                fmax,
+                temporal,
+                Estimate::Histogram,
+            )
         });
         if parity == 0 {
             window = mw;
@@ -362,7 +397,15 @@ pub fn render_frame(
     }
     let (e, _) = timed(Stage::Reconstruction, || {
         let accums = accumulate(mesh, records, None);
-        reconstruct(mesh, &accums, barrier_before, k, fmax, temporal)
+        reconstruct(
+            mesh,
+            &accums,
+            barrier_before,
+            k,
+            fmax,
+            temporal,
+            Estimate::Delivered,
+        )
     });
     render_with(scene, mesh, e, camera, settings, seed)
 }

@@ -55,8 +55,16 @@ fn camera(size: u32) -> Camera {
     .unwrap()
 }
 
-/// A mesh solution of the box from `n` photons (batches of 1000) with seed `seed`.
-fn solution(scene: &Scene, mesh: &Arc<LightingMesh>, seed: u64, n: u32) -> Arc<MeshIndirect> {
+/// A mesh solution of the box from `n` photons (batches of 1000) with seed `seed`: the
+/// delivered one (the `Solve` task's density estimate) or, with `histogram`, each vertex's own
+/// deposits (visibly noisy at low counts).
+fn solution(
+    scene: &Scene,
+    mesh: &Arc<LightingMesh>,
+    seed: u64,
+    n: u32,
+    histogram: bool,
+) -> Arc<MeshIndirect> {
     let ps = PhotonScene::build(scene);
     let settings = PhotonSettings {
         job_seed: seed,
@@ -64,9 +72,13 @@ fn solution(scene: &Scene, mesh: &Arc<LightingMesh>, seed: u64, n: u32) -> Arc<M
         ..Default::default()
     };
     let records = trace_batches(&ps, mesh, &settings, 0, 0..n / 1000);
-    let acc =
-        FrameAccum::from_batches(0, mesh.element_count(), &records.iter().collect::<Vec<_>>());
-    let irradiance = VertexIrradiance::reconstruct(mesh, &[acc.indirect_data()], 0, None);
+    let irradiance = if histogram {
+        let acc =
+            FrameAccum::from_batches(0, mesh.element_count(), &records.iter().collect::<Vec<_>>());
+        VertexIrradiance::reconstruct(mesh, &[acc.indirect_data()], 0, None)
+    } else {
+        glimpse_worker::dynamic::solve(mesh, records)
+    };
     Arc::new(MeshIndirect {
         mesh: mesh.clone(),
         irradiance,
@@ -97,13 +109,17 @@ fn pct_visible(a: &Frame, b: &Frame, display: &DisplayTransform) -> f64 {
     .pct_over_1jnd
 }
 
-/// At 128×128 (the size of the original measurement) this prints about 0.2 % for two
-/// converged solutions, 36 % for 40,000 photons and 10.5 % for direct light alone; through the
-/// old emitter-keyed exposure the last two were 4.3 % and 2.3 %.
+/// At 256×256 (5 pixels per degree on the default screen) this prints 0.0 % for two converged
+/// solutions, 50 % for 40,000 photons counted per vertex (the blotchy frame of the original
+/// measurement) and 13 % for direct light alone. The density estimate of the same 40,000
+/// photons shows 0.0 %. At 128×128 the frame is spread over the screen at 2.5 pixels per
+/// degree, below the frequencies the eye is most sensitive to, and direct light alone drops
+/// to 8 % (edges only); through the old emitter-keyed exposure the measurement was 4.3 % and
+/// 2.3 %.
 #[test]
 fn cornell_noise_and_missing_indirect_light_are_visible_through_the_job_display() {
     let scene = cornell();
-    let cam = camera(128);
+    let cam = camera(256);
     let settings = RenderSettings {
         spp: 16,
         ..RenderSettings::default()
@@ -121,18 +137,21 @@ fn cornell_noise_and_missing_indirect_light_are_visible_through_the_job_display(
         };
         r.render(&cam, &settings, 3).unwrap()
     };
-    let converged = frame(Some(solution(&scene, &mesh, 1, 1_000_000)));
-    let converged_again = frame(Some(solution(&scene, &mesh, 2, 1_000_000)));
-    let noisy = frame(Some(solution(&scene, &mesh, 3, 40_000)));
+    let converged = frame(Some(solution(&scene, &mesh, 1, 1_000_000, false)));
+    let converged_again = frame(Some(solution(&scene, &mesh, 2, 1_000_000, false)));
+    let noisy = frame(Some(solution(&scene, &mesh, 3, 40_000, true)));
+    let estimate_40k = frame(Some(solution(&scene, &mesh, 3, 40_000, false)));
     let direct_only = frame(None);
 
     let floor = pct_visible(&converged, &converged_again, &display);
     let noise = pct_visible(&noisy, &converged, &display);
     let missing = pct_visible(&direct_only, &converged, &display);
     eprintln!(
-        "exposure {:.3}: two converged solutions {floor:.1} %, 40k photons {noise:.1} %, \
-         direct only {missing:.1} % of pixels over 1 JND",
-        display.exposure
+        "exposure {:.3}: two converged solutions {floor:.1} %, 40k photons counted per \
+         vertex {noise:.1} % (density estimate {:.1} %), direct only {missing:.1} % of pixels \
+         over 1 JND",
+        display.exposure,
+        pct_visible(&estimate_40k, &converged, &display)
     );
     assert!(noise > 20.0, "40,000 photons look converged: {noise:.1} %");
     assert!(

@@ -1031,7 +1031,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
         let tasks = embedded::task_summaries(&coordinator, &status.job_id);
         coordinator.shutdown().await?;
         ensure_succeeded(&status)?;
-        let display = job_display(job)?;
+        let display = job_display(job, &status)?;
         let frames = export_frames(&status, &cache, &out, &display.transform)?;
         let plan: serde_json::Value = serde_json::from_str(&plan_report.report_json)
             .context("the coordinator's job report is not JSON")?;
@@ -1051,7 +1051,12 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
         report["display"] = serde_json::json!({
             "exposure": display.transform.exposure,
             "tone_curve": display.transform.tone_curve.name(),
-            "exposure_rule": if display.auto.is_some() { "auto" } else { "fixed" },
+            "exposure_rule": if job_is_auto_exposed(job) { "auto" } else { "fixed" },
+            "resolved": if status.display_exposure.is_some() {
+                "at submission, journalled with the job"
+            } else {
+                "probed by the client"
+            },
             "auto_pixels_used": display.auto.as_ref().map(|a| a.pixels_used),
             "warning": display.auto.as_ref().and_then(|a| a.warning.clone()),
         });
@@ -1206,11 +1211,22 @@ fn export_frames(
     Ok(exported)
 }
 
-/// The job's display transform as its workers computed it (the same deterministic probe).
-fn job_display(job: &JobFile) -> anyhow::Result<glimpse_worker::render::exposure::JobDisplay> {
+/// The job's display transform: the exposure the coordinator resolved at submission and
+/// journalled (`JobStatus.display_exposure`), or — for a coordinator that did not send one —
+/// the same deterministic probe made here.
+fn job_display(
+    job: &JobFile,
+    status: &pb::JobStatus,
+) -> anyhow::Result<glimpse_worker::render::exposure::JobDisplay> {
     let path = job.path();
     let spec =
         JobSpec::parse(&job.toml, &path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    if let Some(exposure) = status.display_exposure {
+        return Ok(glimpse_worker::render::exposure::JobDisplay {
+            transform: spec.display.transform(exposure),
+            auto: None,
+        });
+    }
     let shown = glimpse_worker::render::exposure::job_display(&spec)
         .map_err(|e| anyhow::anyhow!("{}: display exposure: {e}", path.display()))?;
     if let Some(warning) = shown.auto.as_ref().and_then(|a| a.warning.as_ref()) {
@@ -1218,6 +1234,11 @@ fn job_display(job: &JobFile) -> anyhow::Result<glimpse_worker::render::exposure
         tracing::warn!(job = %path.display(), exposure, "auto exposure: {warning}");
     }
     Ok(shown)
+}
+
+/// `[display] exposure = "auto"` (the default).
+fn job_is_auto_exposed(job: &JobFile) -> bool {
+    JobSpec::parse(&job.toml, &job.path()).is_ok_and(|s| s.display.fixed_exposure().is_none())
 }
 
 /// One task as the report counts it.

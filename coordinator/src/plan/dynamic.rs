@@ -940,6 +940,7 @@ mod tests {
             frame_keys: Vec::new(),
             static_scene: mock.static_scene,
             indirect_scope: None,
+            display_exposure: None,
         };
         let mut job = job(frames);
         let dir = std::path::PathBuf::from("/nonexistent");

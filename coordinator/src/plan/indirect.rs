@@ -296,6 +296,7 @@ mod tests {
             frame_keys: keys,
             static_scene: false,
             indirect_scope: scope.map(str::to_string),
+            display_exposure: None,
         };
         let plan = WithIndirect::new(Arc::new(FullPlan));
         let dir = std::path::PathBuf::from("/nonexistent");
@@ -405,6 +406,7 @@ mod tests {
             frame_keys: Vec::new(),
             static_scene: false,
             indirect_scope: None,
+            display_exposure: None,
         };
         let dir = std::path::PathBuf::from("/nonexistent");
         let report = plan.report(&JobContext {

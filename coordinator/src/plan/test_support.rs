@@ -21,6 +21,7 @@ pub fn job(mode: &str, frames: u32) -> JobRecord {
         finished_unix_ms: 0,
         frame_keys: vec![String::new(); frames as usize],
         plan_state: String::new(),
+        display_exposure: None,
     }
 }
 

@@ -6,7 +6,6 @@
 //! the same content and is not recomputed.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -41,7 +40,7 @@ pub struct DynamicJob {
 
 impl DynamicJob {
     fn load(task: &pb::Task) -> Result<DynamicJob, KernelError> {
-        let ctx = JobContext::parse(&task.job_toml, Path::new(&task.base_dir))?;
+        let ctx = JobContext::for_task(task)?;
         let (scene, animation) = load_animated_scene(ctx.spec())?;
         let photons = ctx.spec().photon_settings();
         let mesh = LightingMesh::build(

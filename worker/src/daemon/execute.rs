@@ -618,7 +618,7 @@ impl Executor {
                 return Ok(job);
             }
         }
-        let ctx = JobContext::parse(&task.job_toml, Path::new(&task.base_dir))?;
+        let ctx = JobContext::for_task(task)?;
         if let Some(key) = indirect {
             let cache = self.cache.as_ref().map_err(|e| e.clone())?;
             let (scene, light) = self.dynamic.indirect_light(&self.pool, cache, task, key)?;

@@ -11,6 +11,7 @@ use glimpse_common::display::{DisplayTransform, ExposureSpec};
 use glimpse_common::frame::{Frame, PixelMask};
 use glimpse_common::render_settings::RenderSettings;
 use glimpse_common::scene::{LoadOptions, Scene};
+use glimpse_proto::pb;
 
 /// A kernel failure, classified for the coordinator.
 #[derive(Debug, Clone, PartialEq)]
@@ -92,11 +93,22 @@ impl JobContext {
         })
     }
 
+    /// The context of a leased task: its job, with the display exposure the coordinator
+    /// resolved at submission and journalled (when the task carries it, as every task of a
+    /// job submitted since does).
+    pub fn for_task(task: &pb::Task) -> Result<JobContext, KernelError> {
+        let ctx = Self::parse(&task.job_toml, Path::new(&task.base_dir))?;
+        if let Some(exposure) = task.display_exposure.filter(|e| e.is_finite() && *e > 0.0) {
+            let _ = ctx.display.set(ctx.spec().display.transform(exposure));
+        }
+        Ok(ctx)
+    }
+
     /// The job's one display transform (docs/display.md): `[display]`'s fixed exposure, or
     /// the `auto` exposure of the probe render of frame 0 through `first_frame()` (the
     /// tracer of the scene as it is at frame 0; only called when the exposure is `auto` and
-    /// not yet known). The probe is deterministic, so every worker and every task of the
-    /// job gets the same number; it is computed once per loaded job.
+    /// not yet known: a task journalled before the coordinator resolved it). The probe is
+    /// deterministic, by the same rule as the coordinator's.
     pub fn display(
         &self,
         first_frame: impl FnOnce() -> Result<Arc<Tracer>, KernelError>,
@@ -411,6 +423,31 @@ mod tests {
             *px = [shade, i as f32, 0.5];
         }
         f
+    }
+
+    #[test]
+    fn a_task_carrying_the_journalled_exposure_is_shown_with_it_without_a_probe() {
+        let task = pb::Task {
+            job_toml: "scene = \"/nowhere/scene.gltf\"\nmode = \"full\"\nframes = 1\n".into(),
+            base_dir: "/nowhere".into(),
+            display_exposure: Some(7.25),
+            ..Default::default()
+        };
+        let ctx = JobContext::for_task(&task).unwrap();
+        let shown = ctx
+            .display(|| Err(KernelError::task("the probe must not run")))
+            .unwrap();
+        assert_eq!(shown.exposure, 7.25);
+        // Without it (a job journalled before the field existed) the worker probes.
+        let old = pb::Task {
+            display_exposure: None,
+            ..task
+        };
+        let err = JobContext::for_task(&old)
+            .unwrap()
+            .display(|| Err(KernelError::task("the probe ran")))
+            .unwrap_err();
+        assert_eq!(err.message, "the probe ran");
     }
 
     #[test]

@@ -1,5 +1,11 @@
 //! Vertex irradiance from pooled accumulators (render-spec A4.2) and its Gouraud interpolation
 //! at a ray hit (A8): the renderer's indirect-diffuse hook is `VertexIrradiance::at`.
+//!
+//! Two estimates: [`VertexIrradiance::reconstruct`], each vertex's own deposits over its area
+//! (the element-resolution histogram, exact in total flux; diagnostics and tests), and
+//! [`VertexIrradiance::density_estimate`], the kernel density estimate every delivered frame
+//! uses — an adaptive kernel over the surface whose bandwidth shrinks as photons grow
+//! (docs/render-spec.md A4.3).
 
 use super::accum::{ElemAccum, FIXED_ONE};
 use super::mesh::LightingMesh;
@@ -64,6 +70,62 @@ pub fn pooled_corner_flux(
     sum.map(|c| c.map(|x| x * inv))
 }
 
+/// Photon deposits pooled over element `t`'s temporal window (the same frame weights as
+/// [`pooled_corner_flux`]).
+fn pooled_deposits(
+    frames: &[FrameData],
+    t: usize,
+    k: usize,
+    lo: usize,
+    hi: usize,
+    kernel: TemporalKernel,
+) -> f64 {
+    let r = (k - lo).max(hi - k) as f64;
+    frames
+        .iter()
+        .enumerate()
+        .take(hi + 1)
+        .skip(lo)
+        .map(|(f, fd)| {
+            let w = match kernel {
+                TemporalKernel::Box => 1.0,
+                TemporalKernel::Tent => 1.0 - (f as f64 - k as f64).abs() / (r + 1.0),
+            };
+            w * fd.accum[t].n as f64
+        })
+        .sum()
+}
+
+/// The spatial kernel of [`VertexIrradiance::density_estimate`] (docs/render-spec.md A4.3).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SurfaceKernel {
+    /// K = `scale`·N^(2/3): deposits a kernel should hold, N the deposits of the whole
+    /// solution. The exponent is the mean-square-optimal rate of a 2-D density estimate
+    /// (bandwidth ∝ N^(-1/6)), so noise and blur both vanish as N grows.
+    pub scale: f64,
+    /// Fewest deposits a kernel holds, whatever N.
+    pub min_deposits: f64,
+    /// Widest kernel radius, in element edges (bounds the work and the blur of a dim region).
+    pub max_radius_elements: f64,
+}
+
+impl Default for SurfaceKernel {
+    fn default() -> Self {
+        SurfaceKernel {
+            scale: 0.25,
+            min_deposits: 32.0,
+            max_radius_elements: 3.0,
+        }
+    }
+}
+
+impl SurfaceKernel {
+    /// Deposits each kernel holds for a solution of `total` deposits.
+    pub fn deposits_per_kernel(&self, total: f64) -> f64 {
+        (self.scale * total.max(0.0).powf(2.0 / 3.0)).max(self.min_deposits)
+    }
+}
+
 /// Per-vertex irradiance E_v, W/m² (RGB).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct VertexIrradiance {
@@ -101,6 +163,106 @@ impl VertexIrradiance {
             })
             .collect();
         Self::from_corner_flux(mesh, &flux)
+    }
+
+    /// The kernel density estimate of frame `k` (windows as in [`Self::reconstruct`]):
+    /// at each vertex v, E_v = Σ_u w_u·F_u / Σ_u w_u·A_u over the vertices u of v's surface
+    /// within the bandwidth h_v (F_u the pooled flux at u, A_u its area), with Epanechnikov
+    /// weights w_u = 1 − d²/h_v². h_v is the radius holding [`SurfaceKernel::deposits_per_kernel`]
+    /// deposits (at least one element edge, at most `max_radius_elements`). The neighbourhood
+    /// is gathered over the welded mesh, so the kernel never crosses a crease or jumps to
+    /// another object; the ratio form keeps a constant irradiance exact up to a boundary.
+    pub fn density_estimate(
+        mesh: &LightingMesh,
+        frames: &[FrameData],
+        k: usize,
+        windows: Option<&Windows>,
+        temporal: TemporalKernel,
+        kernel: &SurfaceKernel,
+    ) -> Self {
+        use rayon::prelude::*;
+        let range = |t: usize| match windows {
+            Some(w) => w.range(k, t),
+            None => (k, k),
+        };
+        let (flux, deposits): (Vec<[[f64; 3]; 3]>, Vec<f64>) = (0..mesh.element_count())
+            .into_par_iter()
+            .map(|t| {
+                let (lo, hi) = range(t);
+                (
+                    pooled_corner_flux(frames, t, k, lo, hi, temporal),
+                    pooled_deposits(frames, t, k, lo, hi, temporal),
+                )
+            })
+            .unzip();
+        let nv = mesh.vertex_count();
+        let mut vert_flux = vec![[0.0f64; 3]; nv];
+        let mut vert_deposits = vec![0.0f64; nv];
+        for (v, (f, n)) in vert_flux.iter_mut().zip(&mut vert_deposits).enumerate() {
+            for &(t, c) in mesh.incidence(v) {
+                let ft = flux[t as usize][c as usize];
+                for ch in 0..3 {
+                    f[ch] += ft[ch];
+                }
+                *n += deposits[t as usize] / 3.0;
+            }
+        }
+        let want = kernel.deposits_per_kernel(vert_deposits.iter().sum());
+        let h_min = mesh.element_size.max(f64::MIN_POSITIVE);
+        let h_max = h_min * kernel.max_radius_elements.max(1.0);
+        let e = (0..nv)
+            .into_par_iter()
+            .map_init(
+                || Neighbourhood::new(nv),
+                |hood, v| {
+                    if mesh.vert_area[v] <= 0.0 {
+                        return [0.0; 3];
+                    }
+                    // Grow the gathered disc until it holds the deposits wanted.
+                    let mut radius = (4.0 * h_min).min(h_max);
+                    loop {
+                        hood.gather(mesh, v, radius);
+                        let held: f64 = hood
+                            .found
+                            .iter()
+                            .map(|&(_, u)| vert_deposits[u as usize])
+                            .sum();
+                        if held >= want || radius >= h_max {
+                            break;
+                        }
+                        radius = (radius * 2.0).min(h_max);
+                    }
+                    hood.found
+                        .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    let mut held = 0.0;
+                    let mut h2 = radius * radius;
+                    for &(d2, u) in &hood.found {
+                        held += vert_deposits[u as usize];
+                        if held >= want {
+                            h2 = d2;
+                            break;
+                        }
+                    }
+                    // Epanechnikov weights vanish at h: extend it a little past the last
+                    // vertex counted so that vertex still weighs in.
+                    let h2 = (h2 * 1.21).max(h_min * h_min);
+                    let (mut f, mut a) = ([0.0f64; 3], 0.0f64);
+                    for &(d2, u) in &hood.found {
+                        if d2 >= h2 {
+                            break;
+                        }
+                        let w = 1.0 - d2 / h2;
+                        let fu = vert_flux[u as usize];
+                        for ch in 0..3 {
+                            f[ch] += w * fu[ch];
+                        }
+                        a += w * mesh.vert_area[u as usize];
+                    }
+                    if a > 0.0 { f.map(|x| x / a) } else { [0.0; 3] }
+                },
+            )
+            .collect();
+        VertexIrradiance { e }
     }
 
     /// E_v = Σ_{(t,c)→v} Ĉ_{t,c} / A_v, summed in stored incidence order (f64).
@@ -206,6 +368,67 @@ impl VertexIrradiance {
         b2: f32,
     ) -> [f32; 3] {
         self.at(mesh, mesh.global_tri(mesh_index, tri), b1, b2)
+    }
+}
+
+/// The vertices near one vertex, gathered breadth-first over the mesh's elements (one per
+/// worker thread: `stamp` marks what this gathering has seen without clearing a set).
+struct Neighbourhood {
+    stamp: Vec<u32>,
+    generation: u32,
+    queue: Vec<u32>,
+    /// (squared distance in m², vertex), in gathering order.
+    found: Vec<(f64, u32)>,
+}
+
+impl Neighbourhood {
+    fn new(vertices: usize) -> Self {
+        Neighbourhood {
+            stamp: vec![0; vertices],
+            generation: 0,
+            queue: Vec::new(),
+            found: Vec::new(),
+        }
+    }
+
+    /// Every vertex within `radius` of `v` reachable through vertices within it.
+    fn gather(&mut self, mesh: &LightingMesh, v: usize, radius: f64) {
+        self.generation = self.generation.wrapping_add(1);
+        if self.generation == 0 {
+            self.stamp.fill(0);
+            self.generation = 1;
+        }
+        let g = self.generation;
+        let r2 = radius * radius;
+        let at = |u: usize| {
+            let p = mesh.verts[u];
+            glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+        };
+        let centre = at(v);
+        self.queue.clear();
+        self.found.clear();
+        self.stamp[v] = g;
+        self.queue.push(v as u32);
+        self.found.push((0.0, v as u32));
+        let mut head = 0;
+        while head < self.queue.len() {
+            let a = self.queue[head] as usize;
+            head += 1;
+            for &(t, _) in mesh.incidence(a) {
+                for &u in &mesh.elems[t as usize] {
+                    let ui = u as usize;
+                    if self.stamp[ui] == g {
+                        continue;
+                    }
+                    self.stamp[ui] = g;
+                    let d2 = (at(ui) - centre).length_squared();
+                    if d2 < r2 {
+                        self.queue.push(u);
+                        self.found.push((d2, u));
+                    }
+                }
+            }
+        }
     }
 }
 

@@ -10,10 +10,12 @@
 use std::sync::Arc;
 
 use glimpse_common::Result;
+use glimpse_common::animation::SceneAnimation;
 use glimpse_common::camera::Camera;
 use glimpse_common::display::{self, AutoExposure, DisplayTransform};
-use glimpse_common::job::JobSpec;
+use glimpse_common::job::{JobSpec, Mode};
 use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::{Scene, load};
 use rayon::prelude::*;
 
 use super::integrator::{Lobes, RayCounts};
@@ -86,17 +88,34 @@ pub struct JobDisplay {
 /// `glimpse render`, the benches. Loads the scene and builds a BVH when the exposure is
 /// `auto`.
 pub fn job_display(spec: &JobSpec) -> Result<JobDisplay> {
+    if spec.display.fixed_exposure().is_some() {
+        return display_for_scene(spec, &Scene::default(), None);
+    }
+    if spec.mode == Mode::Dynamic {
+        let (scene, animation) = spec.load_animated_scene()?;
+        display_for_scene(spec, &scene, Some(&animation))
+    } else {
+        display_for_scene(spec, &load(&spec.scene, &spec.load_options())?, None)
+    }
+}
+
+/// [`job_display`] on the job's loaded scene (what the coordinator resolves once at submission
+/// and journalled): the probe sees frame 0 as the job renders it — a dynamic job's scene posed
+/// by `animation` at frame 0, any other mode's scene as loaded.
+pub fn display_for_scene(
+    spec: &JobSpec,
+    scene: &Scene,
+    animation: Option<&SceneAnimation>,
+) -> Result<JobDisplay> {
     if let Some(e) = spec.display.fixed_exposure() {
         return Ok(JobDisplay {
             transform: spec.display.transform(e),
             auto: None,
         });
     }
-    let (scene, animation) = spec.load_animated_scene()?;
-    let scene = if animation.is_static() {
-        scene
-    } else {
-        animation.pose_scene(&scene, spec.frame_time(0) as f32)
+    let scene = match animation {
+        Some(a) if !a.is_static() => a.pose_scene(scene, spec.frame_time(0) as f32),
+        _ => scene.clone(),
     };
     let renderer = Renderer::new(Arc::new(scene))?;
     let camera = spec.camera_at_frame(renderer.scene(), 0)?;
