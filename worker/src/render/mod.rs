@@ -605,6 +605,12 @@ impl Renderer {
         let tracer = self.tracer(settings);
         let rays = CameraRays::new(camera);
         let spp = settings.spp.max(1);
+        // Most background rays pass outside the scene's box: a slab test settles them without
+        // a BVH traversal (the box is padded, so no hit the BVH could report lies outside).
+        let bounds = self.scene.bounds().map(|b| {
+            let pad = (b.max - b.min).abs().max_element() * 1e-4 + 1e-6;
+            (b.min - Vec3::splat(pad), b.max + Vec3::splat(pad))
+        });
         let restored = radiance
             .par_chunks_mut(CHUNK)
             .enumerate()
@@ -619,7 +625,8 @@ impl Renderer {
                     let (x, y) = ((i % w) as f64, (i / w) as f64);
                     let all_miss = offsets.iter().all(|off| {
                         let r = rays.ray(x + off.x as f64, y + off.y as f64);
-                        tracer.intersect(r.origin, r.direction, 0.0).is_none()
+                        bounds.is_none_or(|(lo, hi)| misses_box(lo, hi, r.origin, r.direction))
+                            || tracer.intersect(r.origin, r.direction, 0.0).is_none()
                     });
                     if all_miss {
                         *px = background_pixel(tracer.background, spp);
@@ -779,9 +786,49 @@ pub fn validate_settings(s: &RenderSettings) -> Result<()> {
     Ok(())
 }
 
+/// The ray from `origin` along `direction` certainly misses the box `lo..hi` (slab test; an
+/// undecidable case — NaN from a zero direction component on a slab plane — counts as a hit).
+fn misses_box(lo: Vec3, hi: Vec3, origin: Vec3, direction: Vec3) -> bool {
+    let inv = direction.recip();
+    let (t1, t2) = ((lo - origin) * inv, (hi - origin) * inv);
+    if t1.is_nan() || t2.is_nan() {
+        return false;
+    }
+    let t_near = t1.min(t2).max_element().max(0.0);
+    let t_far = t1.max(t2).min_element();
+    t_far < t_near
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_box_test_never_calls_a_ray_that_can_hit_a_miss() {
+        let (lo, hi) = (Vec3::splat(-1.0), Vec3::splat(1.0));
+        let miss =
+            |o: [f32; 3], d: [f32; 3]| misses_box(lo, hi, Vec3::from(o), Vec3::from(d).normalize());
+        assert!(!miss([0.0, 0.0, 5.0], [0.0, 0.0, -1.0]), "straight at it");
+        assert!(!miss([0.0, 0.0, 0.0], [1.0, 2.0, 3.0]), "from inside");
+        assert!(miss([0.0, 0.0, 5.0], [0.0, 0.0, 1.0]), "away from it");
+        assert!(miss([0.0, 3.0, 5.0], [0.0, 0.0, -1.0]), "passing above");
+        assert!(
+            !miss([0.0, 1.0, 5.0], [0.0, 0.0, -1.0]),
+            "grazing its top face"
+        );
+        assert!(
+            !miss([1.0, 0.0, 5.0], [0.0, 0.0, -1.0]),
+            "on a slab plane, zero x"
+        );
+        assert!(
+            !miss([0.9, 0.9, 5.0], [0.02, 0.02, -1.0]),
+            "clipping a corner"
+        );
+        assert!(
+            miss([0.99, 0.99, 5.0], [0.1, 0.1, -1.0]),
+            "missing the corner"
+        );
+    }
 
     #[test]
     fn renderer_is_shareable_across_threads() {
