@@ -71,6 +71,8 @@ pub struct LightingMesh {
     pub mesh_first_tri: Vec<u32>,
     /// The edge target actually used, metres.
     pub element_size: f64,
+    /// The density estimate's neighbour lists, built on first use.
+    pub neighbours: super::reconstruct::NeighbourCache,
 }
 
 #[derive(Hash, PartialEq, Eq)]

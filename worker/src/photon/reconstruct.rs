@@ -105,7 +105,9 @@ pub struct SurfaceKernel {
     pub scale: f64,
     /// Fewest deposits a kernel holds, whatever N.
     pub min_deposits: f64,
-    /// Widest kernel radius, in element edges (bounds the work and the blur of a dim region).
+    /// Widest kernel radius, in element edges: bounds the blur of a dim region (and the
+    /// neighbour lists); a larger one smooths low photon counts into blotches the AQM cannot
+    /// see at low pixels-per-degree.
     pub max_radius_elements: f64,
 }
 
@@ -210,57 +212,41 @@ impl VertexIrradiance {
         let want = kernel.deposits_per_kernel(vert_deposits.iter().sum());
         let h_min = mesh.element_size.max(f64::MIN_POSITIVE);
         let h_max = h_min * kernel.max_radius_elements.max(1.0);
+        let near = Neighbours::of(mesh, h_max);
         let e = (0..nv)
             .into_par_iter()
-            .map_init(
-                || Neighbourhood::new(nv),
-                |hood, v| {
-                    if mesh.vert_area[v] <= 0.0 {
-                        return [0.0; 3];
+            .map(|v| {
+                if mesh.vert_area[v] <= 0.0 {
+                    return [0.0; 3];
+                }
+                let found = near.of_vertex(v);
+                let mut held = 0.0;
+                let mut h2 = h_max * h_max;
+                for &(d2, u) in found {
+                    held += vert_deposits[u as usize];
+                    if held >= want {
+                        h2 = d2 as f64;
+                        break;
                     }
-                    // Grow the gathered disc until it holds the deposits wanted.
-                    let mut radius = (4.0 * h_min).min(h_max);
-                    loop {
-                        hood.gather(mesh, v, radius);
-                        let held: f64 = hood
-                            .found
-                            .iter()
-                            .map(|&(_, u)| vert_deposits[u as usize])
-                            .sum();
-                        if held >= want || radius >= h_max {
-                            break;
-                        }
-                        radius = (radius * 2.0).min(h_max);
+                }
+                // Epanechnikov weights vanish at h: extend it a little past the last vertex
+                // counted so that vertex still weighs in.
+                let h2 = (h2 * 1.21).max(h_min * h_min);
+                let (mut f, mut a) = ([0.0f64; 3], 0.0f64);
+                for &(d2, u) in found {
+                    let d2 = d2 as f64;
+                    if d2 >= h2 {
+                        break;
                     }
-                    hood.found
-                        .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                    let mut held = 0.0;
-                    let mut h2 = radius * radius;
-                    for &(d2, u) in &hood.found {
-                        held += vert_deposits[u as usize];
-                        if held >= want {
-                            h2 = d2;
-                            break;
-                        }
+                    let w = 1.0 - d2 / h2;
+                    let fu = vert_flux[u as usize];
+                    for ch in 0..3 {
+                        f[ch] += w * fu[ch];
                     }
-                    // Epanechnikov weights vanish at h: extend it a little past the last
-                    // vertex counted so that vertex still weighs in.
-                    let h2 = (h2 * 1.21).max(h_min * h_min);
-                    let (mut f, mut a) = ([0.0f64; 3], 0.0f64);
-                    for &(d2, u) in &hood.found {
-                        if d2 >= h2 {
-                            break;
-                        }
-                        let w = 1.0 - d2 / h2;
-                        let fu = vert_flux[u as usize];
-                        for ch in 0..3 {
-                            f[ch] += w * fu[ch];
-                        }
-                        a += w * mesh.vert_area[u as usize];
-                    }
-                    if a > 0.0 { f.map(|x| x / a) } else { [0.0; 3] }
-                },
-            )
+                    a += w * mesh.vert_area[u as usize];
+                }
+                if a > 0.0 { f.map(|x| x / a) } else { [0.0; 3] }
+            })
             .collect();
         VertexIrradiance { e }
     }
@@ -371,65 +357,124 @@ impl VertexIrradiance {
     }
 }
 
-/// The vertices near one vertex, gathered breadth-first over the mesh's elements (one per
-/// worker thread: `stamp` marks what this gathering has seen without clearing a set).
-struct Neighbourhood {
-    stamp: Vec<u32>,
-    generation: u32,
-    queue: Vec<u32>,
-    /// (squared distance in m², vertex), in gathering order.
-    found: Vec<(f64, u32)>,
+/// Every vertex's neighbours within a radius: the vertices reached breadth-first over the
+/// welded elements through vertices within it, sorted by (squared distance, id). Built once
+/// per mesh and radius (the mesh keeps the last one built), since a job reconstructs the same
+/// mesh for every frame and noise test.
+#[derive(Debug)]
+pub struct Neighbours {
+    radius: f64,
+    start: Vec<u32>,
+    /// (squared distance in m², vertex).
+    list: Vec<(f32, u32)>,
 }
 
-impl Neighbourhood {
-    fn new(vertices: usize) -> Self {
-        Neighbourhood {
-            stamp: vec![0; vertices],
-            generation: 0,
-            queue: Vec::new(),
-            found: Vec::new(),
+/// Most neighbour entries a mesh keeps between calls (8 bytes each: 256 MiB).
+const MAX_CACHED_NEIGHBOURS: usize = 32 << 20;
+
+/// The last [`Neighbours`] built for a mesh (a clone of the mesh starts empty).
+#[derive(Debug, Default)]
+pub struct NeighbourCache(std::sync::Mutex<Option<std::sync::Arc<Neighbours>>>);
+
+impl Clone for NeighbourCache {
+    fn clone(&self) -> Self {
+        NeighbourCache::default()
+    }
+}
+
+impl Neighbours {
+    /// The neighbours of `mesh`'s vertices within `radius` metres.
+    pub fn of(mesh: &LightingMesh, radius: f64) -> std::sync::Arc<Neighbours> {
+        let lock = || mesh.neighbours.0.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = lock().as_ref().filter(|n| n.radius == radius) {
+            return n.clone();
         }
+        // Built without the lock held: the build runs on the rayon pool, whose threads may
+        // pick up another task that wants the lock. Two racing builds give equal lists.
+        let built = std::sync::Arc::new(Self::build(mesh, radius));
+        // Kept for the next call unless it is huge (a mesh near `max_elements`).
+        if built.list.len() <= MAX_CACHED_NEIGHBOURS {
+            *lock() = Some(built.clone());
+        }
+        built
     }
 
-    /// Every vertex within `radius` of `v` reachable through vertices within it.
-    fn gather(&mut self, mesh: &LightingMesh, v: usize, radius: f64) {
-        self.generation = self.generation.wrapping_add(1);
-        if self.generation == 0 {
-            self.stamp.fill(0);
-            self.generation = 1;
+    fn of_vertex(&self, v: usize) -> &[(f32, u32)] {
+        &self.list[self.start[v] as usize..self.start[v + 1] as usize]
+    }
+
+    fn build(mesh: &LightingMesh, radius: f64) -> Neighbours {
+        use rayon::prelude::*;
+        let nv = mesh.vertex_count();
+        // Chunks of vertices, each with its own visit stamps (one allocation per chunk).
+        const CHUNK: usize = 1024;
+        let per_vertex: Vec<Vec<(f32, u32)>> = (0..nv.div_ceil(CHUNK))
+            .into_par_iter()
+            .flat_map_iter(|c| {
+                let mut stamp = vec![0u32; nv];
+                let mut queue = Vec::new();
+                (c * CHUNK..((c + 1) * CHUNK).min(nv))
+                    .enumerate()
+                    .map(|(k, v)| gather(mesh, v, radius, &mut stamp, k as u32 + 1, &mut queue))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let mut start = Vec::with_capacity(nv + 1);
+        let mut list = Vec::with_capacity(per_vertex.iter().map(Vec::len).sum());
+        start.push(0);
+        for found in per_vertex {
+            list.extend(found);
+            start.push(list.len() as u32);
         }
-        let g = self.generation;
-        let r2 = radius * radius;
-        let at = |u: usize| {
-            let p = mesh.verts[u];
-            glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)
-        };
-        let centre = at(v);
-        self.queue.clear();
-        self.found.clear();
-        self.stamp[v] = g;
-        self.queue.push(v as u32);
-        self.found.push((0.0, v as u32));
-        let mut head = 0;
-        while head < self.queue.len() {
-            let a = self.queue[head] as usize;
-            head += 1;
-            for &(t, _) in mesh.incidence(a) {
-                for &u in &mesh.elems[t as usize] {
-                    let ui = u as usize;
-                    if self.stamp[ui] == g {
-                        continue;
-                    }
-                    self.stamp[ui] = g;
-                    let d2 = (at(ui) - centre).length_squared();
-                    if d2 < r2 {
-                        self.queue.push(u);
-                        self.found.push((d2, u));
-                    }
+        Neighbours {
+            radius,
+            start,
+            list,
+        }
+    }
+}
+
+/// The vertices within `radius` of `v` reachable through vertices within it, sorted by
+/// (squared distance, id); `stamp[u] == generation` marks what this gathering has seen.
+fn gather(
+    mesh: &LightingMesh,
+    v: usize,
+    radius: f64,
+    stamp: &mut [u32],
+    generation: u32,
+    queue: &mut Vec<u32>,
+) -> Vec<(f32, u32)> {
+    let r2 = radius * radius;
+    let at = |u: usize| {
+        let p = mesh.verts[u];
+        glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+    };
+    let centre = at(v);
+    queue.clear();
+    stamp[v] = generation;
+    queue.push(v as u32);
+    let mut found = vec![(0.0f32, v as u32)];
+    let mut head = 0;
+    while head < queue.len() {
+        let a = queue[head] as usize;
+        head += 1;
+        for &(t, _) in mesh.incidence(a) {
+            for &u in &mesh.elems[t as usize] {
+                let ui = u as usize;
+                if stamp[ui] == generation {
+                    continue;
+                }
+                stamp[ui] = generation;
+                let d2 = (at(ui) - centre).length_squared();
+                if d2 < r2 {
+                    queue.push(u);
+                    found.push((d2 as f32, u));
                 }
             }
         }
     }
+    found.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    found
 }
 
 impl super::accum::FrameAccum {
