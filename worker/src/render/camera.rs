@@ -34,6 +34,13 @@ impl CameraRays {
 
     /// The ray through continuous pixel position (x, y) (pixel centres at integer + ½).
     #[inline]
+    /// The angle one pixel subtends at the image centre, radians: the spread of a pixel's
+    /// ray cone (texture filtering).
+    pub fn pixel_spread(&self) -> f32 {
+        (2.0 * (0.5 * self.camera.yfov_deg.to_radians()).tan() / self.camera.height.max(1) as f64)
+            as f32
+    }
+
     pub fn ray(&self, x: f64, y: f64) -> CameraRay {
         // `ray_through` has unit component along the viewing axis, so 1/|d| is the cosine.
         let d = self.camera.ray_through(x, y);

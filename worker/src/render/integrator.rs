@@ -24,6 +24,7 @@ use super::light::{LightSet, MAX_LIGHT_GROUPS};
 use super::material::{Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract};
 use super::sampling::{Sampler, sample_ggx_half_vector, stratified_1d};
 use super::surface::SurfaceHit;
+use super::texture::MipChain;
 
 /// Indirect diffuse illumination supplied from outside the ray tracer (the photon tracer's
 /// lighting mesh). Without one, diffuse surfaces receive direct light only.
@@ -119,6 +120,10 @@ pub struct PathContext {
     /// camera sample's first hit, accumulated by [`Tracer::shade`] at depth 0 in
     /// [`Lobes::All`] (already included in the returned radiance).
     pub view_independent: Vec3,
+    /// The ray cone of texture filtering (`texture.rs`): its spread, radians (one pixel's
+    /// angle at the camera), and its width at the current ray's origin, metres.
+    pub cone_spread: f32,
+    pub cone_width: f32,
 }
 
 /// Read-only everything the integrator needs.
@@ -133,6 +138,8 @@ pub struct Tracer<'a> {
     pub background: Vec3,
     /// Ray-origin offset scale: 1e-5 of the scene diagonal.
     pub scene_epsilon: f32,
+    /// Each scene texture's mip pyramid.
+    pub mips: &'a [MipChain],
 }
 
 impl Tracer<'_> {
@@ -201,7 +208,14 @@ impl Tracer<'_> {
     ) -> Vec3 {
         match self.intersect(origin, dir, 0.0) {
             None => self.background,
-            Some(hit) => self.shade(&hit, -dir, depth, throughput, emission, ctx),
+            Some(hit) => {
+                // `shade` widens the cone to the hit for the rays it spawns; restore it for
+                // this ray's siblings.
+                let width_here = ctx.cone_width;
+                let l = self.shade(&hit, -dir, depth, throughput, emission, ctx);
+                ctx.cone_width = width_here;
+                l
+            }
         }
     }
 
@@ -247,7 +261,18 @@ impl Tracer<'_> {
                 ctx.view_independent += e;
             }
         }
-        let bsdf = mat.bsdf(hit.uv, &self.scene.textures);
+        ctx.cone_width += ctx.cone_spread * hit.t;
+        let lod = match mat.base_color_texture {
+            Some(tref) => self.mips[tref.texture as usize].lod(
+                &tref,
+                &self.scene.meshes[hit.mesh as usize],
+                hit.triangle as usize,
+                ctx.cone_width,
+                wo.dot(hit.geometric_normal),
+            ),
+            None => 0.0,
+        };
+        let bsdf = mat.bsdf(hit.uv, lod, self.mips);
         let can_recurse = depth < self.settings.max_specular_depth;
         let p = hit.position;
         let ng = hit.geometric_normal;

@@ -13,6 +13,8 @@ use glam::{Vec2, Vec3};
 use glimpse_common::frame::MaterialClass;
 use glimpse_common::scene::{Material, Texture, TextureRef};
 
+use super::texture::MipChain;
+
 use std::f32::consts::FRAC_1_PI;
 
 /// Smallest GGX α: keeps D finite for roughness 0.
@@ -116,11 +118,14 @@ impl ShadingMaterial {
         self.is_emissive() && (front_face || self.double_sided)
     }
 
-    /// The lobes at a hit with texture coordinates `uv`.
-    pub fn bsdf(&self, uv: Vec2, textures: &[Texture]) -> Bsdf {
+    /// The lobes at a hit with texture coordinates `uv`, textures read at level of detail
+    /// `lod` of their pyramids `mips` (`texture.rs`).
+    pub fn bsdf(&self, uv: Vec2, lod: f32, mips: &[MipChain]) -> Bsdf {
         let mut base = self.base_color;
-        if let Some(tref) = self.base_color_texture {
-            base *= sample_texture(&textures[tref.texture as usize], &tref, uv);
+        if let Some(tref) = self.base_color_texture
+            && let Some(chain) = mips.get(tref.texture as usize)
+        {
+            base *= chain.sample(&tref, uv, lod);
         }
         if self.mirror {
             return Bsdf {
@@ -157,37 +162,6 @@ impl ShadingMaterial {
             ior: self.ior,
             transmission_color: self.transmission_color,
         }
-    }
-}
-
-/// Bilinear, repeat-wrapped lookup of a linear-RGB texture (row 0 at the top, glTF UVs).
-pub fn sample_texture(tex: &Texture, tref: &TextureRef, uv: Vec2) -> Vec3 {
-    let m = tref.uv_transform;
-    let u = m[0][0] * uv.x + m[0][1] * uv.y + m[0][2];
-    let v = m[1][0] * uv.x + m[1][1] * uv.y + m[1][2];
-    if !(u.is_finite() && v.is_finite()) {
-        return Vec3::ONE;
-    }
-    let (w, h) = (tex.width as i64, tex.height as i64);
-    let x = u * w as f32 - 0.5;
-    let y = v * h as f32 - 0.5;
-    let x0 = x.floor();
-    let y0 = y.floor();
-    let fx = x - x0;
-    let fy = y - y0;
-    let texel = |xi: i64, yi: i64| -> Vec3 {
-        let xi = xi.rem_euclid(w) as usize;
-        let yi = yi.rem_euclid(h) as usize;
-        Vec3::from(tex.texels[yi * w as usize + xi])
-    };
-    let (xi, yi) = (x0 as i64, y0 as i64);
-    let top = texel(xi, yi).lerp(texel(xi + 1, yi), fx);
-    let bottom = texel(xi, yi + 1).lerp(texel(xi + 1, yi + 1), fx);
-    let c = top.lerp(bottom, fy);
-    if c.is_finite() {
-        c.max(Vec3::ZERO)
-    } else {
-        Vec3::ONE
     }
 }
 
@@ -377,7 +351,7 @@ mod tests {
             ..Default::default()
         };
         let sm = ShadingMaterial::new(&m, &[]);
-        let b = sm.bsdf(Vec2::ZERO, &[]);
+        let b = sm.bsdf(Vec2::ZERO, 0.0, &[]);
         assert_eq!(b.diffuse, Vec3::new(0.5, 0.8, 1.0));
         let n = Vec3::Z;
         let f1 = b.eval(n, Vec3::Z, Vec3::new(0.6, 0.0, 0.8));
@@ -396,7 +370,7 @@ mod tests {
         };
         let sm = ShadingMaterial::new(&m, &[]);
         assert_eq!(sm.class, MaterialClass::Diffuse);
-        let b = sm.bsdf(Vec2::ZERO, &[]);
+        let b = sm.bsdf(Vec2::ZERO, 0.0, &[]);
         assert!(!b.has_glossy);
         assert_eq!(b.diffuse, Vec3::new(0.9, 0.6, 0.3));
     }
@@ -409,7 +383,7 @@ mod tests {
             roughness: 0.3,
             ..Default::default()
         };
-        let b = ShadingMaterial::new(&m, &[]).bsdf(Vec2::ZERO, &[]);
+        let b = ShadingMaterial::new(&m, &[]).bsdf(Vec2::ZERO, 0.0, &[]);
         let n = Vec3::Z;
         let a = Vec3::new(0.3, 0.1, 0.9).normalize();
         let c = Vec3::new(-0.5, 0.2, 0.7).normalize();

@@ -35,6 +35,7 @@ pub mod material;
 pub mod sampling;
 pub mod scenes;
 pub mod surface;
+pub mod texture;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -96,6 +97,7 @@ pub struct Renderer {
     lights: LightSet,
     indirect: Option<Arc<dyn IndirectDiffuse>>,
     scene_epsilon: f32,
+    mips: Vec<texture::MipChain>,
     build_time: Duration,
     pixels: AtomicU64,
     primary: AtomicU64,
@@ -165,7 +167,13 @@ impl Renderer {
             .map(|b| (b.max - b.min).length())
             .filter(|d| d.is_finite())
             .unwrap_or(1.0);
+        let mips = scene
+            .textures
+            .par_iter()
+            .map(texture::MipChain::build)
+            .collect();
         Ok(Renderer {
+            mips,
             scene,
             accel,
             materials,
@@ -546,6 +554,7 @@ impl Renderer {
             settings,
             background: Vec3::from(sanitize_radiance(bg)),
             scene_epsilon: self.scene_epsilon,
+            mips: &self.mips,
         }
     }
 
@@ -685,6 +694,8 @@ impl Renderer {
             spp,
             lobes,
             view_independent: Vec3::ZERO,
+            cone_spread: rays.pixel_spread(),
+            cone_width: 0.0,
         };
 
         let centre = rays.ray(px + 0.5, py + 0.5);
@@ -696,6 +707,7 @@ impl Renderer {
         for (s, off) in offsets.iter().enumerate() {
             ctx.sample_index = s as u32;
             ctx.view_independent = Vec3::ZERO;
+            ctx.cone_width = 0.0;
             let (ray, hit) = if spp == 1 {
                 (centre, centre_hit)
             } else {

@@ -1,0 +1,242 @@
+//! Filtered texture lookups (docs/render-spec.md, texture filtering): each texture's mip
+//! pyramid (2×2 box filter in linear RGB), sampled trilinearly at the level of detail a
+//! ray cone's footprint asks for (Akenine-Möller et al., "Texture Level of Detail Strategies
+//! for Real-Time Ray Tracing", Ray Tracing Gems, 2019), so minified textures neither alias
+//! nor shimmer from frame to frame.
+//!
+//! The cone starts at the camera with the spread of one pixel and widens with distance along
+//! specular bounces (surface curvature is not modelled). A level of detail of 0 or below is
+//! the bilinear lookup of the full-size texture.
+
+use glam::{Vec2, Vec3};
+use glimpse_common::scene::{Mesh, Texture, TextureRef};
+
+/// One level of a pyramid.
+#[derive(Clone, Debug)]
+struct Level {
+    width: usize,
+    height: usize,
+    texels: Vec<[f32; 3]>,
+}
+
+impl Level {
+    /// Bilinear, repeat-wrapped lookup at texture coordinates (u, v) (row 0 at the top).
+    fn bilinear(&self, u: f32, v: f32) -> Vec3 {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let x = u * w as f32 - 0.5;
+        let y = v * h as f32 - 0.5;
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let texel = |xi: i64, yi: i64| -> Vec3 {
+            let xi = xi.rem_euclid(w) as usize;
+            let yi = yi.rem_euclid(h) as usize;
+            Vec3::from(self.texels[yi * self.width + xi])
+        };
+        let (xi, yi) = (x0 as i64, y0 as i64);
+        let top = texel(xi, yi).lerp(texel(xi + 1, yi), fx);
+        let bottom = texel(xi, yi + 1).lerp(texel(xi + 1, yi + 1), fx);
+        top.lerp(bottom, fy)
+    }
+
+    /// The next level: half the size (rounded up, at least 1), each texel the mean of the
+    /// 2×2 block it covers (edge texels repeat where the size is odd).
+    fn halve(&self) -> Level {
+        let (w, h) = (
+            self.width.div_ceil(2).max(1),
+            self.height.div_ceil(2).max(1),
+        );
+        let at = |x: usize, y: usize| {
+            Vec3::from(self.texels[y.min(self.height - 1) * self.width + x.min(self.width - 1)])
+        };
+        let texels = (0..w * h)
+            .map(|i| {
+                let (x, y) = (2 * (i % w), 2 * (i / w));
+                ((at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1)) * 0.25).to_array()
+            })
+            .collect();
+        Level {
+            width: w,
+            height: h,
+            texels,
+        }
+    }
+}
+
+/// A texture's mip pyramid, full size first, down to 1×1.
+#[derive(Clone, Debug)]
+pub struct MipChain {
+    levels: Vec<Level>,
+}
+
+impl MipChain {
+    /// The pyramid of `tex`; non-finite or negative texels are read as 0.
+    pub fn build(tex: &Texture) -> MipChain {
+        let (width, height) = (tex.width.max(1) as usize, tex.height.max(1) as usize);
+        let texels = (0..width * height)
+            .map(|i| {
+                tex.texels.get(i).map_or([0.0; 3], |t| {
+                    t.map(|c| if c.is_finite() { c.max(0.0) } else { 0.0 })
+                })
+            })
+            .collect();
+        let mut levels = vec![Level {
+            width,
+            height,
+            texels,
+        }];
+        while let Some(last) = levels.last()
+            && (last.width > 1 || last.height > 1)
+        {
+            let next = last.halve();
+            levels.push(next);
+        }
+        MipChain { levels }
+    }
+
+    pub fn level_count(&self) -> usize {
+        self.levels.len()
+    }
+
+    /// Trilinear lookup at level of detail `lod` (0: full size; clamped to the pyramid) of
+    /// `uv` through the reference's texture transform. White where the coordinates are not
+    /// finite (a degenerate mesh), as an untextured surface.
+    pub fn sample(&self, tref: &TextureRef, uv: Vec2, lod: f32) -> Vec3 {
+        let m = tref.uv_transform;
+        let u = m[0][0] * uv.x + m[0][1] * uv.y + m[0][2];
+        let v = m[1][0] * uv.x + m[1][1] * uv.y + m[1][2];
+        if !(u.is_finite() && v.is_finite()) {
+            return Vec3::ONE;
+        }
+        let top = (self.levels.len() - 1) as f32;
+        let lod = if lod.is_finite() {
+            lod.clamp(0.0, top)
+        } else {
+            0.0
+        };
+        let lo = lod.floor() as usize;
+        let f = lod - lo as f32;
+        let a = self.levels[lo].bilinear(u, v);
+        let c = if f > 0.0 && lo + 1 < self.levels.len() {
+            a.lerp(self.levels[lo + 1].bilinear(u, v), f)
+        } else {
+            a
+        };
+        if c.is_finite() {
+            c.max(Vec3::ZERO)
+        } else {
+            Vec3::ONE
+        }
+    }
+
+    /// The level of detail of a footprint `cone_width` metres wide hit at incidence cosine
+    /// `cos_incidence` on triangle `tri` of `mesh`: λ = ½·log2(texel area / world area) +
+    /// log2(width / cos). −∞ (full size) when the mesh has no texture coordinates or the
+    /// triangle is degenerate.
+    pub fn lod(
+        &self,
+        tref: &TextureRef,
+        mesh: &Mesh,
+        tri: usize,
+        cone_width: f32,
+        cos_incidence: f32,
+    ) -> f32 {
+        let (Some(uvs), Some(t)) = (mesh.uvs.as_ref(), mesh.indices.get(tri)) else {
+            return f32::NEG_INFINITY;
+        };
+        let corner = |k: usize| -> Option<(Vec3, Vec2)> {
+            let i = t[k] as usize;
+            Some((*mesh.positions.get(i)?, *uvs.get(i)?))
+        };
+        let (Some((p0, t0)), Some((p1, t1)), Some((p2, t2))) = (corner(0), corner(1), corner(2))
+        else {
+            return f32::NEG_INFINITY;
+        };
+        let world = 0.5 * (p1 - p0).cross(p2 - p0).length();
+        let m = tref.uv_transform;
+        let det = (m[0][0] * m[1][1] - m[0][1] * m[1][0]).abs();
+        let base = &self.levels[0];
+        let texel =
+            0.5 * (t1 - t0).perp_dot(t2 - t0).abs() * det * (base.width * base.height) as f32;
+        if !(world > 0.0 && texel > 0.0 && cone_width > 0.0) {
+            return f32::NEG_INFINITY;
+        }
+        0.5 * (texel / world).log2() + (cone_width / cos_incidence.abs().max(1e-3)).log2()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn checker(n: u32) -> Texture {
+        Texture {
+            name: "checker".into(),
+            width: n,
+            height: n,
+            texels: (0..n * n)
+                .map(|i| {
+                    let v = ((i % n + i / n) % 2) as f32;
+                    [v, v, v]
+                })
+                .collect(),
+        }
+    }
+
+    fn identity() -> TextureRef {
+        TextureRef {
+            texture: 0,
+            uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+        }
+    }
+
+    #[test]
+    fn the_pyramid_halves_to_one_texel_keeping_the_mean() {
+        let chain = MipChain::build(&checker(16));
+        assert_eq!(chain.level_count(), 5);
+        let top = chain.sample(&identity(), Vec2::new(0.3, 0.7), 4.0);
+        assert!((top - Vec3::splat(0.5)).abs().max_element() < 1e-6, "{top}");
+        // An odd size rounds up and still ends at 1×1.
+        assert_eq!(MipChain::build(&checker(5)).level_count(), 4);
+    }
+
+    #[test]
+    fn level_zero_is_the_bilinear_lookup_and_levels_blend_linearly() {
+        let chain = MipChain::build(&checker(8));
+        let uv = Vec2::new(1.5 / 8.0, 0.5 / 8.0); // a texel centre: exactly that texel
+        assert_eq!(chain.sample(&identity(), uv, 0.0), Vec3::ONE);
+        assert_eq!(chain.sample(&identity(), uv, -3.0), Vec3::ONE);
+        let half = chain.sample(&identity(), uv, 0.5);
+        let one = chain.sample(&identity(), uv, 1.0);
+        assert!((half - (Vec3::ONE + one) * 0.5).abs().max_element() < 1e-6);
+    }
+
+    #[test]
+    fn the_footprint_sets_the_level() {
+        // A 1 m × 1 m quad mapped once onto a 256² texture: 256 texels per metre.
+        let mesh = Mesh {
+            positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
+            uvs: Some(vec![Vec2::ZERO, Vec2::X, Vec2::Y]),
+            indices: vec![[0, 1, 2]],
+            ..Default::default()
+        };
+        let chain = MipChain::build(&checker(256));
+        let lod = |width: f32, cos: f32| chain.lod(&identity(), &mesh, 0, width, cos);
+        assert!(
+            (lod(1.0 / 256.0, 1.0) - 0.0).abs() < 1e-4,
+            "one texel per footprint"
+        );
+        assert!((lod(4.0 / 256.0, 1.0) - 2.0).abs() < 1e-4, "four texels");
+        assert!(
+            (lod(1.0 / 256.0, 0.25) - 2.0).abs() < 1e-4,
+            "grazing: four times wider"
+        );
+        let no_uvs = Mesh {
+            uvs: None,
+            ..mesh.clone()
+        };
+        assert_eq!(
+            chain.lod(&identity(), &no_uvs, 0, 1.0, 1.0),
+            f32::NEG_INFINITY
+        );
+    }
+}
