@@ -21,6 +21,7 @@
 //! preset = "balanced"               # draft | balanced | final
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
+//! environment = [1.0, 1.0, 1.0]     # a uniform sky lighting every surface (W·sr⁻¹·m⁻²)
 //! [photons]                         # dynamic mode and indirect = "photons": PhotonSettings
 //! [[motion]]                        # dynamic mode: move a named object by keys
 //! object = "ball"                   # glimpse_common::animation::KeyedMotion
@@ -704,6 +705,28 @@ impl JobSpec {
                 format!("must be finite and non-negative, got {:?}", r.background),
             );
         }
+        if let Some(env) = r.environment {
+            if env.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
+                return invalid(
+                    "render.environment",
+                    format!("must be finite and non-negative radiance, got {env:?}"),
+                );
+            }
+            if r.background != [0.0; 3] && r.background != env {
+                return invalid(
+                    "render.environment",
+                    "rays that miss see the environment: leave `render.background` unset".into(),
+                );
+            }
+            if self.mode == Mode::Dynamic || self.indirect == Indirect::Photons {
+                return invalid(
+                    "render.environment",
+                    "the environment lights surfaces directly but is not traced as photons yet: \
+                     use it without `indirect = \"photons\"` and outside dynamic mode"
+                        .into(),
+                );
+            }
+        }
 
         if let Some(path) = self.camera_path()? {
             // Every frame's camera must exist (interpolated `from` and `at` could meet).
@@ -765,6 +788,7 @@ impl JobSpec {
     pub fn load_options(&self) -> LoadOptions {
         LoadOptions {
             default_light: self.default_light,
+            environment_light: self.render.environment.is_some(),
         }
     }
 

@@ -11,8 +11,13 @@ pub struct RenderSettings {
     pub light_samples: u32,
     /// Maximum chain of mirror reflections / refractions.
     pub max_specular_depth: u32,
-    /// Add a constant ambient / environment radiance for background rays (W·sr⁻¹·m⁻²).
+    /// Radiance seen by rays that miss the scene (W·sr⁻¹·m⁻²); it lights nothing.
     pub background: [f32; 3],
+    /// A uniform environment of this radiance (W·sr⁻¹·m⁻²) around the scene: seen by rays
+    /// that miss (instead of `background`) and lighting every surface, sampled with MIS
+    /// against the BSDF. `None`: no environment light.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub environment: Option<[f32; 3]>,
 }
 
 impl Default for RenderSettings {
@@ -22,6 +27,7 @@ impl Default for RenderSettings {
             light_samples: 1,
             max_specular_depth: 6,
             background: [0.0; 3],
+            environment: None,
         }
     }
 }

@@ -744,3 +744,49 @@ fn aqm_values_a_worker_would_refuse_fail_at_submission_naming_the_field() {
     // In range: accepted.
     parse(&minimal("[quality.aqm]\npad_px = 64\nbeta = 4\n")).unwrap();
 }
+
+#[test]
+fn an_environment_light_is_validated_and_lets_a_scene_without_lights_load() {
+    let ok = parse(&minimal("[render]\nenvironment = [0.5, 0.6, 0.7]\n")).unwrap();
+    assert_eq!(ok.render.environment, Some([0.5, 0.6, 0.7]));
+    assert!(ok.load_options().environment_light);
+    assert!(
+        !parse(&minimal(""))
+            .unwrap()
+            .load_options()
+            .environment_light
+    );
+    for (extra, says) in [
+        ("[render]\nenvironment = [1.0, -1.0, 1.0]\n", "non-negative"),
+        (
+            "[render]\nenvironment = [1.0, 1.0, 1.0]\nbackground = [0.2, 0.2, 0.2]\n",
+            "background",
+        ),
+        (
+            "mode = \"dynamic\"\n[render]\nenvironment = [1.0, 1.0, 1.0]\n",
+            "photons",
+        ),
+        (
+            "indirect = \"photons\"\n[render]\nenvironment = [1.0, 1.0, 1.0]\n",
+            "photons",
+        ),
+    ] {
+        let (field, message) = field_error(&minimal(extra));
+        assert_eq!(field, "render.environment", "{extra}");
+        assert!(message.contains(says), "{extra}: {message}");
+    }
+    // A scene with no light of its own loads when the job lights it.
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("dark.obj");
+    std::fs::write(&obj, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
+    let refused = glimpse_common::scene::load(&obj, &Default::default()).unwrap_err();
+    assert!(refused.to_string().contains("environment"), "{refused}");
+    glimpse_common::scene::load(
+        &obj,
+        &glimpse_common::scene::LoadOptions {
+            environment_light: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+}

@@ -19,6 +19,7 @@ fn load_lit(path: &Path) -> Scene {
         path,
         &LoadOptions {
             default_light: true,
+            ..Default::default()
         },
     )
     .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
@@ -702,6 +703,7 @@ fn a_face_written_twice_is_loaded_once() {
         &dir.path().join("twice.obj"),
         &LoadOptions {
             default_light: true,
+            ..Default::default()
         },
     )
     .unwrap();
@@ -835,6 +837,7 @@ fn load_lit_result(path: &Path) -> glimpse_common::Result<Scene> {
         path,
         &LoadOptions {
             default_light: true,
+            ..Default::default()
         },
     )
 }
@@ -918,6 +921,7 @@ fn gltf_animation_is_bound_to_the_baked_meshes() {
     use glimpse_common::gltf_loader::load_with_animation;
     let opts = LoadOptions {
         default_light: true,
+        ..Default::default()
     };
     let path = shared_scenes_dir().join("BoxAnimated/glTF/BoxAnimated.gltf");
     let (scene, anim) = load_with_animation(&path, &opts).unwrap();

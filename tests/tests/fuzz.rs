@@ -274,6 +274,7 @@ fn fuzz_gltf_loader() {
             std::fs::write(path, input).unwrap();
             let options = glimpse_common::scene::LoadOptions {
                 default_light: true,
+                ..Default::default()
             };
             let _ = glimpse_common::gltf_loader::load_with_animation(path, &options);
         })
@@ -291,6 +292,7 @@ fn fuzz_obj_and_mtl_loaders() {
     let mtl = dir.join("scene.mtl");
     let options = glimpse_common::scene::LoadOptions {
         default_light: true,
+        ..Default::default()
     };
     quietly(|| {
         // The OBJ mutated, its MTL fixed…

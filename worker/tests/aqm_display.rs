@@ -36,6 +36,7 @@ fn cornell() -> Arc<Scene> {
             &cornell_path(),
             &LoadOptions {
                 default_light: false,
+                ..Default::default()
             },
         )
         .expect("the shared Cornell box loads"),

@@ -93,6 +93,7 @@ fn photons_per_cpu_second() {
                 std::path::Path::new(&path),
                 &glimpse_common::scene::LoadOptions {
                     default_light: true,
+                    ..Default::default()
                 },
             )
         })

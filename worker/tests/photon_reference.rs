@@ -26,6 +26,7 @@ fn cornell() -> Arc<Scene> {
             &path,
             &LoadOptions {
                 default_light: false,
+                ..Default::default()
             },
         )
         .expect("the shared Cornell box loads"),

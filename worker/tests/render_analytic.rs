@@ -22,6 +22,7 @@ fn settings(spp: u32, light_samples: u32) -> RenderSettings {
         light_samples,
         max_specular_depth: 12,
         background: [0.0; 3],
+        environment: None,
     }
 }
 
@@ -400,6 +401,7 @@ fn glossy_mis_is_unbiased_against_pure_light_sampling() {
             light_samples: 4,
             max_specular_depth: depth,
             background: [0.0; 3],
+            environment: None,
         };
         let f = renderer.render(&cam, &s, 5).unwrap();
         f.radiance.iter().map(|c| c[0] as f64).sum::<f64>() / f.pixel_count() as f64
@@ -412,4 +414,104 @@ fn glossy_mis_is_unbiased_against_pure_light_sampling() {
         rel < 0.03,
         "MIS {mis} vs light sampling {light_only} ({rel:.3})"
     );
+}
+
+/// A uniform environment of radiance L around a convex diffuse object: every point sees the
+/// whole hemisphere of sky, so its radiance is exactly ρ·L (the furnace test), and the rays
+/// that miss see L.
+#[test]
+fn a_diffuse_sphere_in_a_uniform_environment_shows_albedo_times_radiance() {
+    let mut b = SceneBuilder::new();
+    let m = b.material(diffuse([0.5, 0.25, 0.8]));
+    // Face normals: with interpolated ones, sky directions near a facet's horizon lie below
+    // the facet and are (rightly) shadowed, which an exact test cannot allow for.
+    let mut ball = glimpse_worker::render::scenes::sphere(Vec3::ZERO, 1.0, 64, 32);
+    ball.normals = None;
+    b.mesh("ball", m, ball);
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 40.0, 32, 32);
+    let env = [2.0, 1.0, 0.5];
+    let s = RenderSettings {
+        environment: Some(env),
+        ..settings(4, 2)
+    };
+    let f = renderer.render(&cam, &s, 3).unwrap();
+    let (mut on, mut off) = (0, 0);
+    let w = 32usize;
+    // Pixels away from the silhouette (all eight neighbours alike): their samples all hit, or
+    // all miss.
+    let interior = |i: usize| {
+        let (x, y) = ((i % w) as i64, (i / w) as i64);
+        (-1..=1).all(|dy| {
+            (-1..=1).all(|dx| {
+                let (nx, ny) = (x + dx, y + dy);
+                !(0..w as i64).contains(&nx)
+                    || !(0..w as i64).contains(&ny)
+                    || f.object_id[ny as usize * w + nx as usize] == f.object_id[i]
+            })
+        })
+    };
+    for (i, px) in f.radiance.iter().enumerate() {
+        if !interior(i) {
+            continue;
+        }
+        if f.object_id[i] == 0 {
+            assert_eq!(*px, env, "a ray that misses sees the environment");
+            off += 1;
+        } else {
+            let want = [0.5 * env[0], 0.25 * env[1], 0.8 * env[2]];
+            for ch in 0..3 {
+                assert!(
+                    rel_err(px[ch], want[ch]) < 2e-3,
+                    "pixel {i}: {px:?} vs {want:?}"
+                );
+            }
+            on += 1;
+        }
+    }
+    assert!(on > 150 && off > 150, "{on} on the ball, {off} off");
+}
+
+/// A glossy metal ball in the same environment: environment samples and glossy rays share
+/// the light by MIS, so the estimate must not depend on how many environment samples it
+/// takes (a weight that does not sum to one shows as a shift with the sample count).
+#[test]
+fn glossy_light_from_the_environment_is_the_same_with_any_number_of_samples() {
+    let mut b = SceneBuilder::new();
+    let m = b.material(Material {
+        base_color: [0.9, 0.9, 0.9],
+        metallic: 1.0,
+        roughness: 0.4,
+        ..Material::default()
+    });
+    b.mesh(
+        "ball",
+        m,
+        glimpse_worker::render::scenes::sphere(Vec3::ZERO, 1.0, 64, 32),
+    );
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 40.0, 24, 24);
+    let mean = |light_samples: u32| -> f64 {
+        let s = RenderSettings {
+            environment: Some([1.0; 3]),
+            ..settings(256, light_samples)
+        };
+        let f = renderer.render(&cam, &s, 9).unwrap();
+        let on: Vec<f64> = f
+            .radiance
+            .iter()
+            .zip(&f.object_id)
+            .filter(|(_, id)| **id != 0)
+            .map(|(c, _)| c[1] as f64)
+            .collect();
+        on.iter().sum::<f64>() / on.len() as f64
+    };
+    let (one, eight) = (mean(1), mean(8));
+    eprintln!("glossy ball in a white sky: {one:.4} (1 sample) vs {eight:.4} (8 samples)");
+    assert!(
+        (one - eight).abs() < 0.01 * eight,
+        "{one} vs {eight}: the MIS weights do not sum to one"
+    );
+    // Single-scattering GGX loses energy at this roughness, never gains it.
+    assert!(eight < 0.9 * 1.0 + 1e-3 && eight > 0.6, "{eight}");
 }

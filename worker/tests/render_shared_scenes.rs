@@ -45,6 +45,7 @@ fn every_shared_scene_renders_a_lit_nan_free_frame() {
         light_samples: 1,
         max_specular_depth: 4,
         background: [0.0; 3],
+        environment: None,
     };
     let mut failures = Vec::new();
     for path in &files {
@@ -52,6 +53,7 @@ fn every_shared_scene_renders_a_lit_nan_free_frame() {
             path,
             &LoadOptions {
                 default_light: true,
+                ..Default::default()
             },
         ) {
             Ok(s) => s,

@@ -244,6 +244,9 @@ pub struct LoadOptions {
     /// "headlight") and warn, instead of refusing the scene. For viewing test assets that carry
     /// no lights.
     pub default_light: bool,
+    /// The job lights the scene with an environment (`[render] environment`): a scene
+    /// without lights of its own is fine.
+    pub environment_light: bool,
 }
 
 /// Irradiance of the default light on a surface facing it, W·m⁻²: π, so that a white
@@ -425,7 +428,7 @@ impl Scene {
                 ));
             }
         }
-        if !self.has_lights() {
+        if !self.has_lights() && !options.environment_light {
             if options.default_light {
                 tracing::warn!(
                     path = %path.display(),
@@ -439,8 +442,10 @@ impl Scene {
                     path,
                     format!(
                         "the scene has no light: no emissive material on any triangle and no \
-                         punctual light{no_light_hint}; add a light to the scene, or load it with \
-                         the default-light option to view it under a headlight"
+                         punctual light{no_light_hint}; add a light to the scene, light it with an \
+                         environment (`[render] environment = [r, g, b]` in the job, \
+                         `--environment R,G,B` for `glimpse render`), or load it with the \
+                         default-light option to view it under a headlight"
                     ),
                 ));
             }

@@ -63,6 +63,10 @@ pub struct RenderArgs {
     /// Add a default light to scenes that have none, instead of refusing them.
     #[arg(long)]
     pub default_light: bool,
+    /// Light the scene with a uniform environment of radiance `R,G,B` (W·sr⁻¹·m⁻²), which
+    /// rays that miss also see.
+    #[arg(long, value_parser = parse_rgb)]
+    pub environment: Option<[f32; 3]>,
     /// Output EXR file; a PNG preview is written beside it (same name, `.png`).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -103,8 +107,22 @@ pub fn parse_size(text: &str) -> anyhow::Result<(u32, u32)> {
     Ok((w, h))
 }
 
-fn load_scene(path: &Path, default_light: bool) -> anyhow::Result<Scene> {
-    let scene = glimpse_common::scene::load(path, &LoadOptions { default_light })?;
+/// `R,G,B`: three finite, non-negative numbers.
+fn parse_rgb(s: &str) -> Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v[..] {
+        [r, g, b] if v.iter().all(|c| c.is_finite() && *c >= 0.0) => Ok([r, g, b]),
+        _ => Err(format!(
+            "expected three finite, non-negative numbers R,G,B, got {s:?}"
+        )),
+    }
+}
+
+fn load_scene(path: &Path, options: LoadOptions) -> anyhow::Result<Scene> {
+    let scene = glimpse_common::scene::load(path, &options)?;
     Ok(scene)
 }
 
@@ -169,6 +187,9 @@ fn apply_overrides(args: &RenderArgs, mut s: RenderSettings) -> RenderSettings {
     if let Some(v) = args.max_specular_depth {
         s.max_specular_depth = v;
     }
+    if let Some(e) = args.environment {
+        s.environment = Some(e);
+    }
     s
 }
 
@@ -185,7 +206,10 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let (scene_path, scene, camera, settings, seed, job) = if let Some(job_path) = &args.job {
         let frame = args.frame.unwrap_or(0);
         let job = JobSpec::load(job_path)?;
-        let scene = load_scene(&job.scene, args.default_light)?;
+        let mut options = job.load_options();
+        options.default_light |= args.default_light;
+        options.environment_light |= args.environment.is_some();
+        let scene = load_scene(&job.scene, options)?;
         job.validate_for_scene(&scene)?;
         for warning in job.warnings_for_scene(&scene) {
             tracing::warn!(job = %job_path.display(), "{warning}");
@@ -206,7 +230,13 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
             .clone()
             .ok_or_else(|| anyhow!("a scene file (or --job) is required"))?;
         let (w, h) = parse_size(args.size.as_deref().unwrap_or("640x480"))?;
-        let scene = load_scene(&path, args.default_light)?;
+        let scene = load_scene(
+            &path,
+            LoadOptions {
+                default_light: args.default_light,
+                environment_light: args.environment.is_some(),
+            },
+        )?;
         let camera = choose_camera(&args, &scene, w, h)?;
         let settings = apply_overrides(&args, RenderSettings::default());
         let seed = frame_seed(args.seed.unwrap_or(1), 0);
@@ -249,7 +279,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     write_png_preview(
         &png_path,
         &frame,
-        &preview_display(job.as_ref(), &renderer, &camera)?,
+        &preview_display(job.as_ref(), &renderer, &camera, &settings)?,
     )?;
     let rays = stats.rays.total();
     tracing::info!(
@@ -321,7 +351,13 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
     }
     let (scene, name, camera) = match &args.scene {
         Some(path) => {
-            let scene = load_scene(path, true)?;
+            let scene = load_scene(
+                path,
+                LoadOptions {
+                    default_light: true,
+                    ..Default::default()
+                },
+            )?;
             let camera = match scene.cameras.first() {
                 Some(c) => c.to_camera(w, h),
                 None => scene.auto_camera(w, h),
@@ -397,12 +433,14 @@ pub fn bench_raytrace(args: BenchRaytraceArgs) -> anyhow::Result<()> {
 }
 
 /// The preview's display transform: the job's (its fixed exposure, or the `auto` probe of its
-/// frame 0, as its workers compute it; docs/display.md), or without a job the default
-/// `[display]` with the `auto` probe of this view.
+/// frame 0, as its coordinator resolves it; docs/display.md), or without a job the default
+/// `[display]` with the `auto` probe of this view under `settings` (an `--environment` lights
+/// the probe too).
 fn preview_display(
     job: Option<&JobSpec>,
     renderer: &Renderer,
     camera: &glimpse_common::camera::Camera,
+    settings: &RenderSettings,
 ) -> anyhow::Result<glimpse_common::display::DisplayTransform> {
     let display = job.map(|j| j.display.clone()).unwrap_or_default();
     if let Some(e) = display.fixed_exposure() {
@@ -412,7 +450,13 @@ fn preview_display(
         Some(job) => job.camera_at_frame(renderer.scene(), 0)?,
         None => *camera,
     };
-    let settings = job.map(|j| j.render.clone()).unwrap_or_default();
+    let settings = match job {
+        Some(j) => RenderSettings {
+            environment: settings.environment,
+            ..j.render.clone()
+        },
+        None => settings.clone(),
+    };
     let auto = glimpse_worker::render::exposure::probe_exposure(renderer, &first, &settings)?;
     if let Some(warning) = &auto.warning {
         tracing::warn!(exposure = auto.exposure, "auto exposure: {warning}");

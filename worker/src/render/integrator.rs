@@ -124,6 +124,9 @@ pub struct PathContext {
     /// angle at the camera), and its width at the current ray's origin, metres.
     pub cone_spread: f32,
     pub cone_width: f32,
+    /// The shading normal of the last hit that sampled the environment (its sampling density
+    /// for the MIS weight of the glossy ray traced from the same hit).
+    pub environment_normal: Vec3,
 }
 
 /// Read-only everything the integrator needs.
@@ -135,7 +138,10 @@ pub struct Tracer<'a> {
     pub lights: &'a LightSet,
     pub indirect: Option<&'a dyn IndirectDiffuse>,
     pub settings: &'a RenderSettings,
+    /// What rays that miss see: the environment's radiance when there is one.
     pub background: Vec3,
+    /// A uniform environment light of this radiance (`RenderSettings::environment`).
+    pub environment: Option<Vec3>,
     /// Ray-origin offset scale: 1e-5 of the scene diagonal.
     pub scene_epsilon: f32,
     /// Each scene texture's mip pyramid.
@@ -207,7 +213,16 @@ impl Tracer<'_> {
         ctx: &mut PathContext,
     ) -> Vec3 {
         match self.intersect(origin, dir, 0.0) {
-            None => self.background,
+            // A glossy ray into the environment shares its light with the environment's own
+            // samples (power heuristic, as for area lights).
+            None => match (emission, self.environment) {
+                (Emission::Glossy { pdf }, Some(_)) => {
+                    let env_pdf = self.environment_pdf(dir, ctx);
+                    let m = self.settings.light_samples.max(1) as f32;
+                    self.background * power_heuristic(1.0, pdf, m, env_pdf)
+                }
+                _ => self.background,
+            },
             Some(hit) => {
                 // `shade` widens the cone to the hit for the rays it spawns; restore it for
                 // this ray's siblings.
@@ -390,6 +405,12 @@ impl Tracer<'_> {
         l
     }
 
+    /// Density (sr⁻¹) with which [`Tracer::direct_light`] samples direction `wi` of the
+    /// environment at the current hit: cosine-weighted about its shading normal.
+    fn environment_pdf(&self, wi: Vec3, ctx: &PathContext) -> f32 {
+        (ctx.environment_normal.dot(wi)).max(0.0) * std::f32::consts::FRAC_1_PI
+    }
+
     /// Direct light through the diffuse and glossy lobes, and its diffuse-lobe part. With
     /// `glossy_mis`, a glossy-lobe ray is also traced from this point, and area-light samples
     /// weight the glossy part by the power heuristic. With `glossy_only`, only the glossy lobe
@@ -442,6 +463,42 @@ impl Tracer<'_> {
             if self.visible(p, ng, s.wi, s.distance, ctx) {
                 l += c;
                 l_diffuse += cd;
+            }
+        }
+
+        if let Some(env) = self.environment {
+            // One cosine-weighted direction about the shading normal per light sample:
+            // f·L·cos/pdf = f·L·π.
+            ctx.environment_normal = n;
+            let m = self.settings.light_samples.max(1);
+            for _ in 0..m {
+                let wi = crate::render::sampling::cosine_hemisphere(n, ctx.sampler.next_2d());
+                if ng.dot(wi) <= 0.0 {
+                    continue;
+                }
+                let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
+                if glossy_mis {
+                    let env_pdf = self.environment_pdf(wi, ctx);
+                    fs *= power_heuristic(m as f32, env_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
+                }
+                let k = env * (std::f32::consts::PI / m as f32);
+                let (c, cd) = if glossy_only {
+                    let g = fs * k;
+                    if !glossy_kept(g, (fd + fs) * k) {
+                        continue;
+                    }
+                    (g, Vec3::ZERO)
+                } else {
+                    let c = (fd + fs) * k;
+                    if !c.is_finite() || c.max_element() <= 0.0 {
+                        continue;
+                    }
+                    (c, fd * k)
+                };
+                if self.visible(p, ng, wi, f32::INFINITY, ctx) {
+                    l += c;
+                    l_diffuse += cd;
+                }
             }
         }
 

@@ -543,7 +543,10 @@ impl Renderer {
     }
 
     pub(crate) fn tracer<'a>(&'a self, settings: &'a RenderSettings) -> Tracer<'a> {
-        let bg = Vec3::from(settings.background);
+        let environment = settings
+            .environment
+            .map(|e| Vec3::from(sanitize_radiance(Vec3::from(e))));
+        let bg = environment.unwrap_or(Vec3::from(settings.background));
         Tracer {
             scene: &self.scene,
             accel: self.accel.as_ref(),
@@ -553,6 +556,7 @@ impl Renderer {
             indirect: self.indirect.as_deref(),
             settings,
             background: Vec3::from(sanitize_radiance(bg)),
+            environment,
             scene_epsilon: self.scene_epsilon,
             mips: &self.mips,
         }
@@ -696,6 +700,7 @@ impl Renderer {
             view_independent: Vec3::ZERO,
             cone_spread: rays.pixel_spread(),
             cone_width: 0.0,
+            environment_normal: Vec3::Z,
         };
 
         let centre = rays.ray(px + 0.5, py + 0.5);

@@ -106,6 +106,14 @@ pub fn orthonormal_basis(n: Vec3) -> (Vec3, Vec3) {
     )
 }
 
+/// A cosine-weighted direction about the unit normal `n` (density cos θ / π).
+pub fn cosine_hemisphere(n: Vec3, u: Vec2) -> Vec3 {
+    let r = u.x.sqrt();
+    let phi = 2.0 * std::f32::consts::PI * u.y;
+    let (t, b) = orthonormal_basis(n);
+    (t * (r * phi.cos()) + b * (r * phi.sin()) + n * (1.0 - u.x).max(0.0).sqrt()).normalize()
+}
+
 /// A GGX microfacet normal around `n`, distributed as D(h)·(n·h), for roughness α.
 #[inline]
 pub fn sample_ggx_half_vector(n: Vec3, alpha: f32, u: Vec2) -> Vec3 {
