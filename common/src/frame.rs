@@ -27,6 +27,20 @@ pub enum MaterialClass {
 }
 
 impl MaterialClass {
+    /// The class of a surface point with these (sanitised or raw) material parameters.
+    pub fn of_surface(mirror: bool, transmission: f32, metallic: f32, roughness: f32) -> Self {
+        if mirror {
+            MaterialClass::Mirror
+        } else if transmission > 0.0 {
+            MaterialClass::Transmissive
+        } else if roughness < crate::scene::GLOSSY_ROUGHNESS && (metallic > 0.0 || roughness < 0.3)
+        {
+            MaterialClass::Glossy
+        } else {
+            MaterialClass::Diffuse
+        }
+    }
+
     pub fn from_u8(v: u8) -> MaterialClass {
         match v {
             1 => MaterialClass::Glossy,

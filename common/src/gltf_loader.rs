@@ -7,17 +7,24 @@
 //!   determinant) flips the winding so faces keep their orientation. `TRIANGLES`,
 //!   `TRIANGLE_STRIP` and `TRIANGLE_FAN` are converted to triangle lists; points and lines are
 //!   skipped with a warning. Skins and morph targets are ignored (bind pose) with a warning.
-//! - **Materials.** Base colour = `baseColorFactor` × texture (decoded from sRGB to linear RGB
-//!   into [`Scene::textures`], with `KHR_texture_transform`); metallic and roughness factors;
-//!   emission = `emissiveFactor` × `KHR_materials_emissive_strength`, read as radiance in
-//!   W·sr⁻¹·m⁻²; `KHR_materials_transmission` and `KHR_materials_ior` (transmitted light is
-//!   tinted by the base colour, as glTF prescribes). A material with metallic = 1 and
-//!   roughness = 0 is a perfect mirror (`mirror = true`, `mirror_color` = base colour). Our
-//!   material model has no per-texel metallic, roughness, transmission or emission, so those
-//!   textures are averaged into their factors (with a warning). Primitives without a material
-//!   get [`Material::default`] (diffuse 0.8 grey), not glTF's default white metal.
-//!   Alpha modes, `KHR_materials_volume` attenuation and other extensions are ignored with a
-//!   warning; an unsupported *required* extension is an error.
+//! - **Materials.** The metallic-roughness model per texel: base colour = `baseColorFactor` ×
+//!   texture (decoded from sRGB), metalness and roughness factors × the metallic-roughness
+//!   texture (B and G, linear), emission = `emissiveFactor` × `KHR_materials_emissive_strength`
+//!   × the emissive texture (sRGB), read as radiance in W·sr⁻¹·m⁻²;
+//!   `KHR_materials_transmission` factor × texture (R) and `KHR_materials_ior` (transmitted
+//!   light is tinted by the base colour, as glTF prescribes); the tangent-space normal map with
+//!   its scale (the file's `TANGENT`, else MikkTSpace tangents, [`crate::tangents`]);
+//!   `alphaMode` with `alphaCutoff` and the coverage of `baseColorFactor[3]` × the base
+//!   texture's alpha. Every texture keeps its `KHR_texture_transform`, its `texCoord` set
+//!   (0 or 1) and its sampler's wrap modes; each image is decoded once per colour space it is used
+//!   in. The occlusion texture is not read: a ray tracer computes occlusion itself. A material
+//!   with metallic = 1 and roughness = 0 and no metallic-roughness texture is a perfect mirror
+//!   (`mirror = true`, `mirror_color` = base colour). Primitives without a material get
+//!   [`Material::default`] (diffuse 0.8 grey), not glTF's default white metal. Rough points keep
+//!   the whole glTF BRDF (`rough_microfacet`: the dielectric layer's Fresnel over the diffuse
+//!   base, a rough metal's GGX lobe).
+//!   `KHR_materials_volume` attenuation and other extensions are ignored with a warning; an
+//!   unsupported *required* extension is an error.
 //! - **Lights.** `KHR_lights_punctual` point, spot and directional lights. glTF gives point
 //!   and spot intensities in candela (lm·sr⁻¹) and directional ones in lux (lm·m⁻²); we
 //!   convert photometric to radiometric units at **683 lm/W** (the luminous efficacy of
@@ -37,7 +44,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use glam::{DMat3, DMat4, DQuat, DVec3, Vec2, Vec3};
+use glam::{DMat3, DMat4, DQuat, DVec3, Vec2, Vec3, Vec4};
 use gltf::mesh::Mode;
 
 use crate::animation::{
@@ -46,7 +53,8 @@ use crate::animation::{
 use crate::asset::AssetScope;
 use crate::error::{Error, Result};
 use crate::scene::{
-    LoadOptions, Material, Mesh, PunctualLight, Scene, SceneCamera, Texture, TextureRef,
+    AlphaMode, LoadOptions, Material, Mesh, NormalTexture, PunctualLight, Scene, SceneCamera,
+    Texture, TextureRef, TextureWrap,
 };
 
 /// Luminous efficacy used to turn glTF's photometric light units into radiometric ones, lm/W.
@@ -135,8 +143,8 @@ struct Builder<'a> {
     scene: Scene,
     /// glTF material index (None: no material) → index into `scene.materials`.
     material_map: HashMap<Option<usize>, u32>,
-    /// glTF image index → index into `scene.textures`.
-    texture_map: HashMap<usize, u32>,
+    /// (glTF image index, decoded as sRGB) → index into `scene.textures`.
+    texture_map: HashMap<(usize, bool), u32>,
     /// Warnings already given, to say each once per file.
     warned: std::collections::BTreeSet<String>,
     /// Every visited node as an animation node (depth-first, parents first) …
@@ -417,6 +425,9 @@ impl<'a> Builder<'a> {
             if let Some(a) = primitive.get(&Semantic::Normals) {
                 self.check_accessor(&a, &what, "NORMAL", vec3_f32)?;
             }
+            if let Some(a) = primitive.get(&Semantic::Tangents) {
+                self.check_accessor(&a, &what, "TANGENT", |t, d| t == T::F32 && d == D::Vec4)?;
+            }
             for a in primitive
                 .attributes()
                 .filter_map(|(s, a)| matches!(s, Semantic::TexCoords(_)).then_some(a))
@@ -470,20 +481,46 @@ impl<'a> Builder<'a> {
                 None => None,
             };
 
-            let gltf_material = primitive.material();
-            let uv_set = gltf_material
-                .pbr_metallic_roughness()
-                .base_color_texture()
-                .map(|info| {
-                    info.texture_transform()
-                        .and_then(|t| t.tex_coord())
-                        .unwrap_or(info.tex_coord())
-                })
-                .unwrap_or(0);
-            let uvs = reader
-                .read_tex_coords(uv_set)
-                .map(|uv| uv.into_f32().map(Vec2::from).collect::<Vec<Vec2>>())
-                .filter(|uv| uv.len() == vertex_count);
+            let material = self.material(&primitive.material())?;
+            let mat = &self.scene.materials[material as usize];
+            let refs = [
+                mat.base_color_texture,
+                mat.metallic_roughness_texture,
+                mat.emissive_texture,
+                mat.transmission_texture,
+                mat.normal_texture.map(|n| n.texture),
+            ];
+            let normal_map = mat.normal_texture.map(|n| n.texture.tex_coord);
+            let uses = |set: u32| refs.iter().flatten().any(|t| t.tex_coord == set);
+            if refs.iter().flatten().any(|t| t.tex_coord > 1) {
+                self.warn_once(format!(
+                    "{what}: texture coordinate sets above TEXCOORD_1 are not read (set 0 is used)"
+                ));
+            }
+            let read_set = |set: u32| {
+                reader
+                    .read_tex_coords(set)
+                    .map(|uv| uv.into_f32().map(Vec2::from).collect::<Vec<Vec2>>())
+                    .filter(|uv| uv.len() == vertex_count)
+            };
+            let uvs = read_set(0);
+            let uvs1 = if uses(1) { read_set(1) } else { None };
+            let tangents = match normal_map {
+                None => None,
+                Some(_) => reader.read_tangents().map(|ts| {
+                    ts.map(|t| {
+                        let v = (linear * DVec3::new(t[0] as f64, t[1] as f64, t[2] as f64))
+                            .normalize_or_zero()
+                            .as_vec3();
+                        let w = if (t[3] < 0.0) != flip { -1.0 } else { 1.0 };
+                        v.extend(w)
+                    })
+                    .collect::<Vec<Vec4>>()
+                }),
+            };
+            let tangents = tangents.filter(|ts| {
+                ts.len() == vertex_count && ts.iter().all(|t| t.is_finite() && t.w != 0.0)
+            });
 
             let raw: Vec<u32> = match reader.read_indices() {
                 Some(ix) => ix.into_u32().collect(),
@@ -506,7 +543,29 @@ impl<'a> Builder<'a> {
                 continue;
             }
 
-            let material = self.material(&gltf_material)?;
+            let tangents = match (normal_map, tangents) {
+                (None, _) => None,
+                (Some(_), Some(t)) => Some(t),
+                (Some(set), None) => {
+                    let uv = if set == 1 {
+                        uvs1.as_ref()
+                    } else {
+                        uvs.as_ref()
+                    };
+                    match uv {
+                        Some(uv) => {
+                            crate::tangents::generate(&positions, normals.as_deref(), uv, &indices)
+                        }
+                        None => {
+                            self.warn_once(format!(
+                                "{what}: its material's normal map has no texture coordinates: \
+                                 the map is not applied"
+                            ));
+                            None
+                        }
+                    }
+                }
+            };
             let object_id = self.scene.meshes.len() as u32 + 1;
             let name = if mesh.primitives().len() > 1 {
                 format!("{base_name}#{}", primitive.index())
@@ -520,6 +579,8 @@ impl<'a> Builder<'a> {
                 positions,
                 normals,
                 uvs,
+                uvs1,
+                tangents,
                 indices,
             });
         }
@@ -602,72 +663,75 @@ impl<'a> Builder<'a> {
             .map(str::to_string)
             .unwrap_or_else(|| format!("material{gltf_index}"));
         let pbr = m.pbr_metallic_roughness();
-        let [r, g, b, _alpha] = pbr.base_color_factor();
+        let [r, g, b, alpha] = pbr.base_color_factor();
         let base_color = [r, g, b];
 
-        let base_color_texture = match pbr.base_color_texture() {
-            Some(info) => {
-                let texture = self.texture(info.texture().source().index(), true)?;
-                let uv_transform = match info.texture_transform() {
-                    Some(t) => uv_matrix(t.offset(), t.rotation(), t.scale()),
-                    None => IDENTITY_UV,
-                };
-                Some(TextureRef {
+        let base_color_texture = pbr
+            .base_color_texture()
+            .map(|info| self.texture_info(&info, true))
+            .transpose()?;
+        let metallic_roughness_texture = pbr
+            .metallic_roughness_texture()
+            .map(|info| self.texture_info(&info, false))
+            .transpose()?;
+        let metallic = pbr.metallic_factor();
+        let roughness = pbr.roughness_factor();
+
+        let strength = m.emissive_strength().unwrap_or(1.0);
+        let emission = m.emissive_factor().map(|e| e * strength);
+        let emissive_texture = m
+            .emissive_texture()
+            .map(|info| self.texture_info(&info, true))
+            .transpose()?;
+
+        let (transmission, transmission_texture) = match m.transmission() {
+            Some(t) => (
+                t.transmission_factor(),
+                t.transmission_texture()
+                    .map(|info| self.texture_info(&info, false))
+                    .transpose()?,
+            ),
+            None => (0.0, None),
+        };
+        let normal_texture = match m.normal_texture() {
+            Some(n) => {
+                let texture = self.texture(n.texture().source().index(), false)?;
+                let mut tref = TextureRef {
                     texture,
-                    uv_transform,
+                    uv_transform: IDENTITY_UV,
+                    tex_coord: n.tex_coord(),
+                    wrap: wrap_modes(&n.texture().sampler()),
+                };
+                if let Some(t) = n.extension_value("KHR_texture_transform") {
+                    apply_texture_transform_json(&mut tref, t);
+                }
+                Some(NormalTexture {
+                    texture: tref,
+                    scale: n.scale(),
                 })
             }
             None => None,
         };
-
-        let mut metallic = pbr.metallic_factor();
-        let mut roughness = pbr.roughness_factor();
-        if let Some(info) = pbr.metallic_roughness_texture() {
-            let image = info.texture().source().index();
-            // glTF packs roughness in G and metalness in B, linear.
-            roughness *= self.image_mean(image, 1, false);
-            metallic *= self.image_mean(image, 2, false);
-            self.warn_once(format!(
-                "material `{name}`: metallic-roughness texture averaged into its factors"
-            ));
-        }
-
-        let strength = m.emissive_strength().unwrap_or(1.0);
-        let mut emission = m.emissive_factor().map(|e| e * strength);
-        if let Some(info) = m.emissive_texture() {
-            let image = info.texture().source().index();
-            for (c, e) in emission.iter_mut().enumerate() {
-                *e *= self.image_mean(image, c, true);
-            }
-            self.warn_once(format!(
-                "material `{name}`: emissive texture averaged into its emissive factor"
-            ));
-        }
-
-        let mut transmission = 0.0;
-        if let Some(t) = m.transmission() {
-            transmission = t.transmission_factor();
-            if let Some(info) = t.transmission_texture() {
-                transmission *= self.image_mean(info.texture().source().index(), 0, false);
-                self.warn_once(format!(
-                    "material `{name}`: transmission texture averaged into its factor"
-                ));
-            }
-        }
         if m.volume().is_some() {
             self.warn_once(format!(
                 "material `{name}`: KHR_materials_volume (thickness, attenuation) is ignored: \
                  transmissive surfaces are thin-walled"
             ));
         }
-        if !matches!(m.alpha_mode(), gltf::material::AlphaMode::Opaque) {
-            self.warn_once(format!(
-                "material `{name}`: alpha mode {:?} is ignored (rendered opaque)",
-                m.alpha_mode()
-            ));
-        }
+        let alpha_mode = match m.alpha_mode() {
+            gltf::material::AlphaMode::Opaque => AlphaMode::Opaque,
+            gltf::material::AlphaMode::Mask => AlphaMode::Mask {
+                cutoff: m.alpha_cutoff().unwrap_or(0.5),
+            },
+            gltf::material::AlphaMode::Blend => AlphaMode::Blend,
+        };
 
-        let scalars = [metallic, roughness, transmission];
+        let cutoff = match alpha_mode {
+            AlphaMode::Mask { cutoff } => cutoff,
+            _ => 0.0,
+        };
+        let scale = normal_texture.map_or(1.0, |n| n.scale);
+        let scalars = [metallic, roughness, transmission, alpha, cutoff, scale];
         let mut values = base_color
             .iter()
             .chain(emission.iter())
@@ -680,7 +744,10 @@ impl<'a> Builder<'a> {
         }
         let metallic = metallic.clamp(0.0, 1.0);
         let roughness = roughness.clamp(0.0, 1.0);
-        let mirror = metallic == 1.0 && roughness == 0.0 && transmission == 0.0;
+        let mirror = metallic == 1.0
+            && roughness == 0.0
+            && transmission == 0.0
+            && metallic_roughness_texture.is_none();
         Ok(Material {
             name,
             base_color,
@@ -697,19 +764,46 @@ impl<'a> Builder<'a> {
                 .unwrap_or(1.5),
             transmission_color: base_color,
             double_sided: m.double_sided(),
+            metallic_roughness_texture,
+            emissive_texture,
+            transmission_texture,
+            normal_texture,
+            alpha_mode,
+            alpha: alpha.clamp(0.0, 1.0),
+            rough_microfacet: true,
         })
     }
 
-    /// The scene texture for glTF image `image`, decoded to linear RGB once.
+    /// The texture reference of a material's texture slot: its image (decoded once per colour
+    /// space), `KHR_texture_transform`, coordinate set and wrap modes.
+    fn texture_info(&mut self, info: &gltf::texture::Info, srgb: bool) -> Result<TextureRef> {
+        let texture = self.texture(info.texture().source().index(), srgb)?;
+        let (uv_transform, tex_coord) = match info.texture_transform() {
+            Some(t) => (
+                uv_matrix(t.offset(), t.rotation(), t.scale()),
+                t.tex_coord().unwrap_or(info.tex_coord()),
+            ),
+            None => (IDENTITY_UV, info.tex_coord()),
+        };
+        Ok(TextureRef {
+            texture,
+            uv_transform,
+            tex_coord,
+            wrap: wrap_modes(&info.texture().sampler()),
+        })
+    }
+
+    /// The scene texture for glTF image `image`, decoded to linear RGB (and alpha) once per
+    /// colour space: sRGB for colours, as stored for data (normals, roughness, …).
     fn texture(&mut self, image: usize, srgb: bool) -> Result<u32> {
-        if let Some(&i) = self.texture_map.get(&image) {
+        if let Some(&i) = self.texture_map.get(&(image, srgb)) {
             return Ok(i);
         }
         let data = self
             .images
             .get(image)
             .ok_or_else(|| Error::scene(self.path, format!("image {image} was not decoded")))?;
-        let texels = decode_texels(data, srgb).ok_or_else(|| {
+        let (texels, alpha) = decode_texels(data, srgb).ok_or_else(|| {
             Error::scene(
                 self.path,
                 format!("image {image}: unsupported pixel format"),
@@ -727,21 +821,10 @@ impl<'a> Builder<'a> {
             width: data.width,
             height: data.height,
             texels,
+            alpha,
         });
-        self.texture_map.insert(image, index);
+        self.texture_map.insert((image, srgb), index);
         Ok(index)
-    }
-
-    /// Mean of one channel of an image (linear, or sRGB-decoded), 1 when it cannot be read.
-    fn image_mean(&self, image: usize, channel: usize, srgb: bool) -> f32 {
-        let Some(texels) = self.images.get(image).and_then(|d| decode_texels(d, srgb)) else {
-            return 1.0;
-        };
-        if texels.is_empty() {
-            return 1.0;
-        }
-        let sum: f64 = texels.iter().map(|t| t[channel.min(2)] as f64).sum();
-        (sum / texels.len() as f64) as f32
     }
 
     fn add_camera(&mut self, node: &gltf::Node, camera: &gltf::Camera, world: DMat4) {
@@ -1078,8 +1161,9 @@ pub fn srgb_to_linear(v: f32) -> f32 {
     }
 }
 
-/// Texels of a decoded glTF image as linear RGB (grey images replicate their channel).
-fn decode_texels(data: &gltf::image::Data, srgb: bool) -> Option<Vec<[f32; 3]>> {
+/// Texels of a decoded glTF image as linear RGB (grey images replicate their channel), and
+/// its alpha channel (always linear; empty when the image has none).
+fn decode_texels(data: &gltf::image::Data, srgb: bool) -> Option<(Vec<[f32; 3]>, Vec<f32>)> {
     use gltf::image::Format;
     let (channels, bytes_per_channel) = match data.format {
         Format::R8 => (1, 1),
@@ -1098,29 +1182,77 @@ fn decode_texels(data: &gltf::image::Data, srgb: bool) -> Option<Vec<[f32; 3]>> 
     if data.pixels.len() < count * stride {
         return None;
     }
-    let read = |texel: &[u8], c: usize| -> f32 {
+    let raw = |texel: &[u8], c: usize| -> f32 {
         let b = &texel[c * bytes_per_channel..(c + 1) * bytes_per_channel];
-        let v = match bytes_per_channel {
+        match bytes_per_channel {
             1 => b[0] as f32 / 255.0,
             2 => u16::from_ne_bytes([b[0], b[1]]) as f32 / 65535.0,
-            _ => return f32::from_ne_bytes([b[0], b[1], b[2], b[3]]),
-        };
-        if srgb { srgb_to_linear(v) } else { v }
+            _ => f32::from_ne_bytes([b[0], b[1], b[2], b[3]]),
+        }
     };
-    Some(
-        data.pixels
-            .chunks_exact(stride)
-            .take(count)
-            .map(|t| {
-                if channels < 3 {
-                    let g = read(t, 0);
-                    [g, g, g]
-                } else {
-                    [read(t, 0), read(t, 1), read(t, 2)]
-                }
-            })
-            .collect(),
-    )
+    let colour = |texel: &[u8], c: usize| -> f32 {
+        let v = raw(texel, c);
+        if srgb && bytes_per_channel < 4 {
+            srgb_to_linear(v)
+        } else {
+            v
+        }
+    };
+    let texels = data.pixels.chunks_exact(stride).take(count);
+    let rgb = texels
+        .clone()
+        .map(|t| {
+            if channels < 3 {
+                let g = colour(t, 0);
+                [g, g, g]
+            } else {
+                [colour(t, 0), colour(t, 1), colour(t, 2)]
+            }
+        })
+        .collect();
+    let alpha = match channels {
+        2 | 4 => texels.map(|t| raw(t, channels - 1)).collect(),
+        _ => Vec::new(),
+    };
+    Some((rgb, alpha))
+}
+
+/// The sampler's wrap modes (u, v).
+fn wrap_modes(sampler: &gltf::texture::Sampler) -> [TextureWrap; 2] {
+    use gltf::texture::WrappingMode as W;
+    let map = |w: W| match w {
+        W::ClampToEdge => TextureWrap::ClampToEdge,
+        W::MirroredRepeat => TextureWrap::MirroredRepeat,
+        W::Repeat => TextureWrap::Repeat,
+    };
+    [map(sampler.wrap_s()), map(sampler.wrap_t())]
+}
+
+/// `KHR_texture_transform` on a texture slot the crate does not parse it for (`normalTexture`),
+/// read from its JSON; malformed members keep their defaults.
+fn apply_texture_transform_json(tref: &mut TextureRef, value: &serde_json::Value) {
+    let pair = |key: &str, default: [f32; 2]| -> [f32; 2] {
+        value
+            .get(key)
+            .and_then(|v| v.as_array())
+            .and_then(|a| Some([a.first()?.as_f64()? as f32, a.get(1)?.as_f64()? as f32]))
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+            .unwrap_or(default)
+    };
+    let rotation = value
+        .get("rotation")
+        .and_then(|v| v.as_f64())
+        .map(|r| r as f32)
+        .filter(|r| r.is_finite())
+        .unwrap_or(0.0);
+    tref.uv_transform = uv_matrix(
+        pair("offset", [0.0, 0.0]),
+        rotation,
+        pair("scale", [1.0, 1.0]),
+    );
+    if let Some(set) = value.get("texCoord").and_then(|v| v.as_u64()) {
+        tref.tex_coord = set.min(u32::MAX as u64) as u32;
+    }
 }
 
 #[cfg(test)]

@@ -25,6 +25,7 @@ pub mod render_settings;
 pub mod rng;
 pub mod scene;
 pub mod shared_dir;
+pub mod tangents;
 pub mod task;
 pub mod task_dynamic;
 

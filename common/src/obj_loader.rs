@@ -184,6 +184,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
             normals,
             uvs,
             indices,
+            tangents: None,
+            uvs1: None,
         });
     }
     scene.finish_load(path, options, &no_light_hint)
@@ -295,10 +297,8 @@ fn convert_material(
         match load_texture(scope, file) {
             Ok(texture) => {
                 scene.textures.push(texture);
-                material.base_color_texture = Some(TextureRef {
-                    texture: scene.textures.len() as u32 - 1,
-                    uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
-                });
+                material.base_color_texture =
+                    Some(TextureRef::plain(scene.textures.len() as u32 - 1));
             }
             // A reference the scope refuses is an error, like every refused reference.
             Err(e @ Error::Scene { .. }) => return Err(e),
@@ -342,6 +342,7 @@ fn load_texture(scope: &AssetScope, file: &str) -> Result<Texture> {
         width,
         height,
         texels,
+        alpha: Vec::new(),
     })
 }
 

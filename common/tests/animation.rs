@@ -141,6 +141,8 @@ fn unit_quad(name: &str) -> Mesh {
         normals: Some(vec![Vec3::Z; 4]),
         uvs: None,
         indices: vec![[0, 1, 2], [0, 2, 3]],
+        tangents: None,
+        uvs1: None,
     }
 }
 

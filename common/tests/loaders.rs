@@ -1220,3 +1220,102 @@ fn a_relative_face_index_before_the_first_element_is_an_error_naming_the_line() 
     .unwrap();
     load(&path).expect("relative indices in range load");
 }
+
+#[test]
+fn textured_assets_keep_every_material_texture_per_texel() {
+    let dir = shared_scenes_dir();
+    let helmet = load_lit(&dir.join("DamagedHelmet/glTF/DamagedHelmet.gltf"));
+    let m = &helmet.materials[0];
+    let (Some(base), Some(mr), Some(emissive), Some(normal)) = (
+        m.base_color_texture,
+        m.metallic_roughness_texture,
+        m.emissive_texture,
+        m.normal_texture,
+    ) else {
+        panic!(
+            "DamagedHelmet keeps its base, metal-roughness, emissive and normal textures: {m:?}"
+        );
+    };
+    // Colour textures are decoded from sRGB, data textures are not: distinct decodings.
+    let textures = [
+        base.texture,
+        mr.texture,
+        emissive.texture,
+        normal.texture.texture,
+    ];
+    for (i, a) in textures.iter().enumerate() {
+        for b in &textures[i + 1..] {
+            assert_ne!(a, b, "each slot has its own decoded image");
+        }
+    }
+    assert_eq!(m.emission, [1.0; 3], "the factor, not an average");
+    assert!(!m.mirror, "a textured metal is not a perfect mirror");
+    let mesh = &helmet.meshes[0];
+    let tangents = mesh
+        .tangents
+        .as_ref()
+        .expect("MikkTSpace tangents for the normal map");
+    assert_eq!(tangents.len(), mesh.positions.len());
+    let normals = mesh.normals.as_ref().unwrap();
+    for (t, n) in tangents.iter().zip(normals) {
+        assert!(t.w == 1.0 || t.w == -1.0);
+        assert!((t.truncate().length() - 1.0).abs() < 1e-3);
+        assert!(
+            t.truncate().dot(*n).abs() < 0.05,
+            "tangent {t} ⟂ normal {n}"
+        );
+    }
+
+    // The sampler's wrap modes reach the texture references.
+    use glimpse_common::scene::TextureWrap;
+    let settings = load_lit(&dir.join("TextureSettingsTest/glTF/TextureSettingsTest.gltf"));
+    let wraps: std::collections::BTreeSet<String> = settings
+        .materials
+        .iter()
+        .filter_map(|m| m.base_color_texture)
+        .map(|t| format!("{:?}", t.wrap))
+        .collect();
+    for expected in [
+        [TextureWrap::Repeat, TextureWrap::ClampToEdge],
+        [TextureWrap::ClampToEdge, TextureWrap::Repeat],
+        [TextureWrap::Repeat, TextureWrap::MirroredRepeat],
+        [TextureWrap::MirroredRepeat, TextureWrap::Repeat],
+    ] {
+        assert!(
+            wraps.contains(&format!("{expected:?}")),
+            "{expected:?} in {wraps:?}"
+        );
+    }
+
+    // Alpha modes and cut-offs.
+    use glimpse_common::scene::AlphaMode;
+    let alpha = load_lit(&dir.join("AlphaBlendModeTest/glTF/AlphaBlendModeTest.gltf"));
+    let modes: Vec<AlphaMode> = alpha.materials.iter().map(|m| m.alpha_mode).collect();
+    assert!(modes.contains(&AlphaMode::Blend), "{modes:?}");
+    assert!(modes.contains(&AlphaMode::Opaque), "{modes:?}");
+    assert!(
+        modes
+            .iter()
+            .any(|m| matches!(m, AlphaMode::Mask { cutoff } if *cutoff != 0.5)),
+        "a MASK material with its own cut-off: {modes:?}"
+    );
+    assert!(
+        alpha
+            .textures
+            .iter()
+            .any(|t| t.alpha.len() == t.texels.len()),
+        "the alpha channel is decoded"
+    );
+}
+
+#[test]
+fn no_shared_scene_averages_a_texture_into_a_factor() {
+    let mut files = Vec::new();
+    scene_files(&shared_scenes_dir(), &mut files);
+    for path in files {
+        let logs = captured_logs(|| {
+            let _ = load_lit_result(&path);
+        });
+        assert!(!logs.contains("averaged"), "{}: {logs}", path.display());
+    }
+}

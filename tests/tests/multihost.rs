@@ -544,7 +544,18 @@ fn the_coordinator_container_restarts_on_its_state_volume() {
                 &reference,
                 "after a coordinator restart",
             );
-            let ws = workers(&mut client).await.unwrap();
+            // The job may have finished before the kill landed: the workers reconnect on
+            // their own schedule (backoff), so wait for them rather than sample once.
+            let deadline = std::time::Instant::now() + TIMEOUT;
+            let ws = loop {
+                let ws = workers(&mut client).await.unwrap();
+                if ws.iter().filter(|w| w.alive).count() == 3
+                    || std::time::Instant::now() > deadline
+                {
+                    break ws;
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            };
             assert_eq!(
                 ws.iter().filter(|w| w.alive).count(),
                 3,

@@ -44,6 +44,8 @@ fn grid(name: &str, id: u32, p: [Vec3; 4], n: u32) -> Mesh {
         normals: None,
         uvs: None,
         indices,
+        tangents: None,
+        uvs1: None,
     }
 }
 

@@ -482,6 +482,8 @@ fn lambertian_disk_over_a_plane() {
         normals: None,
         uvs: None,
         indices,
+        tangents: None,
+        uvs1: None,
     };
     let scene = Scene {
         meshes: vec![plane(2.0), disk],
@@ -662,6 +664,8 @@ fn mesh_irradiance_feeds_the_renderers_indirect_hook() {
         object_id: 4,
         material: 0,
         t: 1.0,
+        tangent: Default::default(),
+        uv1: Default::default(),
     };
     let got = hook.irradiance(&hit);
     let (elem, _) = mesh.locate(mesh.global_tri(m, 1), 0.0, 0.0);

@@ -17,6 +17,8 @@ fn tri_mesh(p: [Vec3; 3]) -> Mesh {
         normals: None,
         uvs: None,
         indices: vec![[0, 1, 2]],
+        tangents: None,
+        uvs1: None,
     }
 }
 
@@ -170,6 +172,8 @@ fn neighbours_at_different_levels_share_their_common_edge_points() {
         normals: None,
         uvs: None,
         indices: vec![[0, 1, 2], [0, 3, 1]],
+        tangents: None,
+        uvs1: None,
     };
     let scene = scene_of(vec![m]);
     for level in 1..=5u32 {

@@ -309,6 +309,8 @@ fn hostile_scenes_render_without_nan_and_empty_ones_are_refused() {
         normals: None,
         uvs: None,
         indices: vec![[0, 1, 2], [0, 1, 3], [0, 0, 0]],
+        tangents: None,
+        uvs1: None,
     });
     s.meshes.push(Mesh {
         object_id: 100,

@@ -22,6 +22,8 @@ fn ground() -> Arc<Scene> {
         base_color_texture: Some(TextureRef {
             texture: 0,
             uv_transform: [[100.0, 0.0, 0.0], [0.0, 100.0, 0.0]],
+            tex_coord: 0,
+            wrap: Default::default(),
         }),
         ..Material::default()
     });
@@ -49,6 +51,7 @@ fn ground() -> Arc<Scene> {
                 [v, v, v]
             })
             .collect(),
+        alpha: Vec::new(),
     });
     Arc::new(scene)
 }

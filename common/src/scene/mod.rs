@@ -6,7 +6,7 @@
 //! [`crate::obj_loader`]) flatten node hierarchies into world space, so renderers never see a
 //! transform.
 
-use glam::{DVec3, Vec2, Vec3};
+use glam::{DVec3, Vec2, Vec3, Vec4};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
@@ -39,9 +39,18 @@ pub struct Mesh {
     pub positions: Vec<Vec3>,
     /// Per-vertex shading normals (unit); `None`: use face normals.
     pub normals: Option<Vec<Vec3>>,
-    /// Per-vertex texture coordinates of the base-colour texture, glTF convention: (0, 0) is the
-    /// top-left corner of the image, v grows downwards (the OBJ loader flips v to match).
+    /// Per-vertex texture coordinates (`TEXCOORD_0`), glTF convention: (0, 0) is the top-left
+    /// corner of the image, v grows downwards (the OBJ loader flips v to match).
     pub uvs: Option<Vec<Vec2>>,
+    /// The second set (`TEXCOORD_1`), read only when a material's texture asks for it.
+    #[serde(default)]
+    pub uvs1: Option<Vec<Vec2>>,
+    /// Per-vertex tangents for normal mapping: xyz the unit tangent (direction of growing u),
+    /// w = ±1 the handedness (bitangent = w · normal × tangent), as glTF's `TANGENT`. Present
+    /// only when a material of the mesh has a normal map (generated with MikkTSpace when the
+    /// file has none).
+    #[serde(default)]
+    pub tangents: Option<Vec<Vec4>>,
     pub indices: Vec<[u32; 3]>,
 }
 
@@ -66,6 +75,54 @@ pub struct Material {
     /// Transmittance tint applied to refracted light.
     pub transmission_color: [f32; 3],
     pub double_sided: bool,
+    /// Roughness (G channel) and metalness (B), linear, multiplying `roughness` and `metallic`.
+    #[serde(default)]
+    pub metallic_roughness_texture: Option<TextureRef>,
+    /// Linear RGB (sRGB decoded) multiplying `emission`.
+    #[serde(default)]
+    pub emissive_texture: Option<TextureRef>,
+    /// R channel, linear, multiplying `transmission`.
+    #[serde(default)]
+    pub transmission_texture: Option<TextureRef>,
+    /// Tangent-space normal map.
+    #[serde(default)]
+    pub normal_texture: Option<NormalTexture>,
+    /// How coverage (`alpha` × the base-colour texture's alpha) is used.
+    #[serde(default)]
+    pub alpha_mode: AlphaMode,
+    /// Coverage factor (glTF `baseColorFactor[3]`).
+    #[serde(default = "one")]
+    pub alpha: f32,
+    /// Rough (diffuse-class) points keep the full glTF BRDF — the dielectric layer's Fresnel
+    /// reflection over the diffuse base, a metal's GGX lobe — instead of being shaded as pure
+    /// Lambertian with the base colour. glTF materials: true. OBJ `Kd` surfaces and scenes built
+    /// in code: false (their diffuse colour is Lambertian by definition).
+    #[serde(default)]
+    pub rough_microfacet: bool,
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+/// glTF `alphaMode`: what a surface's coverage means.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub enum AlphaMode {
+    /// Coverage is ignored.
+    #[default]
+    Opaque,
+    /// A surface exists where its coverage is at least `cutoff` and nowhere else.
+    Mask { cutoff: f32 },
+    /// Coverage is the fraction of light the surface stops; the rest passes straight through.
+    Blend,
+}
+
+/// A tangent-space normal map: RGB in [0, 1] encodes a unit normal in (tangent, bitangent,
+/// normal) coordinates as `2·rgb − 1`; x and y are scaled by `scale` (glTF `normalTexture`).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct NormalTexture {
+    pub texture: TextureRef,
+    pub scale: f32,
 }
 
 impl Default for Material {
@@ -83,6 +140,13 @@ impl Default for Material {
             ior: 1.5,
             transmission_color: [1.0; 3],
             double_sided: true,
+            metallic_roughness_texture: None,
+            emissive_texture: None,
+            transmission_texture: None,
+            normal_texture: None,
+            alpha_mode: AlphaMode::Opaque,
+            alpha: 1.0,
+            rough_microfacet: false,
         }
     }
 }
@@ -92,18 +156,28 @@ impl Material {
         self.emission.iter().any(|&e| e > 0.0)
     }
 
-    /// The class that decides how far warped predictions of this surface can be trusted.
+    /// The class that decides how far warped predictions of this surface can be trusted, from
+    /// its factors. A textured material's texels can differ: renderers classify each hit with
+    /// [`MaterialClass::of_surface`] and the texel values.
     pub fn class(&self) -> MaterialClass {
-        if self.mirror {
-            MaterialClass::Mirror
-        } else if self.transmission > 0.0 {
-            MaterialClass::Transmissive
-        } else if self.roughness < GLOSSY_ROUGHNESS && (self.metallic > 0.0 || self.roughness < 0.3)
-        {
-            MaterialClass::Glossy
+        MaterialClass::of_surface(
+            self.mirror,
+            self.transmission,
+            self.metallic,
+            self.roughness,
+        )
+    }
+
+    /// The most view-dependent class any texel of the material can have.
+    pub fn most_specular_class(&self) -> MaterialClass {
+        let textured = self.metallic_roughness_texture.is_some();
+        let roughness = if textured { 0.0 } else { self.roughness };
+        let transmission = if self.transmission_texture.is_some() || self.transmission > 0.0 {
+            self.transmission
         } else {
-            MaterialClass::Diffuse
-        }
+            0.0
+        };
+        MaterialClass::of_surface(self.mirror, transmission, self.metallic, roughness)
     }
 }
 
@@ -113,15 +187,46 @@ pub struct TextureRef {
     pub texture: u32,
     /// UV transform (`KHR_texture_transform`) as a 2×3 affine matrix, row-major.
     pub uv_transform: [[f32; 3]; 2],
+    /// Texture-coordinate set: 0 ([`Mesh::uvs`]) or 1 ([`Mesh::uvs1`]).
+    #[serde(default)]
+    pub tex_coord: u32,
+    /// The sampler's wrap modes along u and v (glTF `wrapS`, `wrapT`).
+    #[serde(default)]
+    pub wrap: [TextureWrap; 2],
 }
 
-/// A decoded texture, linear RGB (sRGB decoded), row-major from the top.
+impl TextureRef {
+    /// Texture `texture` at texture coordinates set 0, untransformed, repeating.
+    pub fn plain(texture: u32) -> TextureRef {
+        TextureRef {
+            texture,
+            uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            tex_coord: 0,
+            wrap: [TextureWrap::Repeat; 2],
+        }
+    }
+}
+
+/// How texture coordinates outside [0, 1] are mapped back into the image.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TextureWrap {
+    #[default]
+    Repeat,
+    ClampToEdge,
+    MirroredRepeat,
+}
+
+/// A decoded texture, row-major from the top: linear RGB (colour textures are sRGB decoded,
+/// data textures as stored) and, for images that have one, the alpha channel.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Texture {
     pub name: String,
     pub width: u32,
     pub height: u32,
     pub texels: Vec<[f32; 3]>,
+    /// Linear alpha per texel; empty for images without alpha (opaque).
+    #[serde(default)]
+    pub alpha: Vec<f32>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -187,7 +292,9 @@ impl Scene {
 
     /// Does any material have a view-dependent (glossy, mirror, transmissive) class?
     pub fn has_specular_materials(&self) -> bool {
-        self.materials.iter().any(|m| m.class().is_specular())
+        self.materials
+            .iter()
+            .any(|m| m.most_specular_class().is_specular())
     }
 
     /// Does the scene have any light at all (punctual or emissive triangles)?
@@ -260,7 +367,7 @@ impl Scene {
     /// store it in [`Scene::digest`].
     pub fn compute_digest(&self) -> String {
         let mut h = DigestWriter(blake3::Hasher::new());
-        h.bytes(b"glimpse-scene-v1");
+        h.bytes(b"glimpse-scene-v2");
         h.u64(self.meshes.len() as u64);
         for m in &self.meshes {
             h.u32(m.object_id);
@@ -279,11 +386,22 @@ impl Scene {
                 }
                 None => h.u8(0),
             }
-            match &m.uvs {
-                Some(uvs) => {
+            for set in [&m.uvs, &m.uvs1] {
+                match set {
+                    Some(uvs) => {
+                        h.u8(1);
+                        for uv in uvs {
+                            h.f32s(&uv.to_array());
+                        }
+                    }
+                    None => h.u8(0),
+                }
+            }
+            match &m.tangents {
+                Some(ts) => {
                     h.u8(1);
-                    for uv in uvs {
-                        h.f32s(&uv.to_array());
+                    for t in ts {
+                        h.f32s(&t.to_array());
                     }
                 }
                 None => h.u8(0),
@@ -299,15 +417,7 @@ impl Scene {
         for m in &self.materials {
             h.str(&m.name);
             h.f32s(&m.base_color);
-            match &m.base_color_texture {
-                Some(t) => {
-                    h.u8(1);
-                    h.u32(t.texture);
-                    h.f32s(&t.uv_transform[0]);
-                    h.f32s(&t.uv_transform[1]);
-                }
-                None => h.u8(0),
-            }
+            h.texture_ref(m.base_color_texture.as_ref());
             h.f32s(&m.emission);
             h.f32s(&[m.metallic, m.roughness]);
             h.u8(m.mirror as u8);
@@ -315,6 +425,20 @@ impl Scene {
             h.f32s(&[m.transmission, m.ior]);
             h.f32s(&m.transmission_color);
             h.u8(m.double_sided as u8);
+            h.texture_ref(m.metallic_roughness_texture.as_ref());
+            h.texture_ref(m.emissive_texture.as_ref());
+            h.texture_ref(m.transmission_texture.as_ref());
+            h.texture_ref(m.normal_texture.as_ref().map(|n| &n.texture));
+            h.f32s(&[m.normal_texture.map_or(0.0, |n| n.scale), m.alpha]);
+            h.u8(m.rough_microfacet as u8);
+            match m.alpha_mode {
+                AlphaMode::Opaque => h.u8(0),
+                AlphaMode::Mask { cutoff } => {
+                    h.u8(1);
+                    h.f32s(&[cutoff]);
+                }
+                AlphaMode::Blend => h.u8(2),
+            }
         }
         h.u64(self.textures.len() as u64);
         for t in &self.textures {
@@ -325,6 +449,8 @@ impl Scene {
             for texel in &t.texels {
                 h.f32s(texel);
             }
+            h.u64(t.alpha.len() as u64);
+            h.f32s(&t.alpha);
         }
         h.u64(self.lights.len() as u64);
         for l in &self.lights {
@@ -482,6 +608,21 @@ impl DigestWriter {
     fn f64s(&mut self, vs: &[f64]) {
         for v in vs {
             self.0.update(&v.to_bits().to_le_bytes());
+        }
+    }
+    fn texture_ref(&mut self, t: Option<&TextureRef>) {
+        match t {
+            Some(t) => {
+                self.u8(1);
+                self.u32(t.texture);
+                self.f32s(&t.uv_transform[0]);
+                self.f32s(&t.uv_transform[1]);
+                self.u32(t.tex_coord);
+                for w in t.wrap {
+                    self.u8(w as u8);
+                }
+            }
+            None => self.u8(0),
         }
     }
 }

@@ -176,14 +176,32 @@ impl EmitterTable {
                 }
             }
         }
+        // Emissive textures: a triangle emits its factor times the texture's mean over it
+        // (photons leave it uniformly).
+        let mut emissive_mips = std::collections::HashMap::new();
         let mut gtri = 0u32;
         for m in &scene.meshes {
             let mat = scene.materials.get(m.material as usize);
             let le = mat.map(|m| f3(m.emission)).unwrap_or([0.0; 3]);
             let emissive = luminance(le) > 0.0;
             let double_sided = mat.is_some_and(|m| m.double_sided);
-            for t in &m.indices {
+            let texture = mat
+                .and_then(|m| m.emissive_texture)
+                .filter(|t| scene.textures.get(t.texture as usize).is_some());
+            for (ti, t) in m.indices.iter().enumerate() {
                 if emissive {
+                    let le = match texture {
+                        Some(tref) => {
+                            let chain = emissive_mips.entry(tref.texture).or_insert_with(|| {
+                                crate::render::texture::MipChain::build(
+                                    &scene.textures[tref.texture as usize],
+                                )
+                            });
+                            let mean = crate::render::light::triangle_mean(chain, &tref, m, ti);
+                            [0, 1, 2].map(|c| le[c] * mean[c] as f64)
+                        }
+                        None => le,
+                    };
                     let p = super::mesh::source_triangle(m, t);
                     let cross = (p[1] - p[0]).cross(p[2] - p[0]);
                     let area = 0.5 * cross.length();

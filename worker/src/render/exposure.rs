@@ -19,6 +19,7 @@ use glimpse_common::scene::{Scene, load};
 use rayon::prelude::*;
 
 use super::integrator::{Lobes, RayCounts};
+use super::texture::TexCoords;
 use super::{CameraRays, Renderer, validate_settings};
 
 /// The `auto` exposure of a job whose first frame is seen by `first_camera` (any size: the
@@ -42,7 +43,6 @@ pub fn probe_exposure(
     // depend on whether the job has one.
     tracer.indirect = None;
     let rays = CameraRays::new(&camera);
-    let scene = renderer.scene();
     let n = w as usize * h as usize;
     let pixels: Vec<([f32; 3], bool)> = (0..n)
         .into_par_iter()
@@ -63,10 +63,10 @@ pub fn probe_exposure(
             let surface = tracer
                 .intersect(r.origin, r.direction, 0.0)
                 .is_some_and(|hit| {
-                    !scene
-                        .materials
-                        .get(hit.material as usize)
-                        .is_some_and(|m| m.is_emissive())
+                    // An emitter where it emits: an emissive texture's dark texels are surface.
+                    let m = &renderer.materials[hit.material as usize];
+                    let coords = TexCoords::sharp([hit.uv, hit.uv1]);
+                    m.emission_at(&coords, &renderer.mips).max_element() <= 0.0
                 });
             (out.radiance, surface)
         })

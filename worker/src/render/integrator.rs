@@ -24,7 +24,7 @@ use super::light::{LightSet, MAX_LIGHT_GROUPS};
 use super::material::{Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract};
 use super::sampling::{Sampler, sample_ggx_half_vector, stratified_1d};
 use super::surface::SurfaceHit;
-use super::texture::MipChain;
+use super::texture::{MipChain, TexCoords};
 
 /// Indirect diffuse illumination supplied from outside the ray tracer (the photon tracer's
 /// lighting mesh). Without one, diffuse surfaces receive direct light only.
@@ -269,25 +269,39 @@ impl Tracer<'_> {
         // left out (ViewDependent).
         let first = depth == 0;
         let view_dependent_only = first && ctx.lobes == Lobes::ViewDependent;
+        ctx.cone_width += ctx.cone_spread * hit.t;
+        let coords = mat.is_textured().then(|| {
+            TexCoords::at(
+                &self.scene.meshes[hit.mesh as usize],
+                hit.triangle as usize,
+                [hit.uv, hit.uv1],
+                ctx.cone_width,
+                wo.dot(hit.geometric_normal),
+            )
+        });
         if mat.emits_towards(hit.front_face) && !view_dependent_only {
-            let e = mat.emission * self.emission_weight(hit, wo, emission);
+            let radiance = match &coords {
+                Some(c) => mat.emission_at(c, self.mips),
+                None => mat.emission,
+            };
+            let e = radiance * self.emission_weight(hit, wo, emission);
             l += e;
             if first {
                 ctx.view_independent += e;
             }
         }
-        ctx.cone_width += ctx.cone_spread * hit.t;
-        let lod = match mat.base_color_texture {
-            Some(tref) => self.mips[tref.texture as usize].lod(
-                &tref,
-                &self.scene.meshes[hit.mesh as usize],
-                hit.triangle as usize,
-                ctx.cone_width,
-                wo.dot(hit.geometric_normal),
-            ),
-            None => 0.0,
+        let bsdf = mat.bsdf(coords.as_ref(), self.mips);
+        let mapped;
+        let hit = match (&coords, mat.normal_texture) {
+            (Some(c), Some(_)) => {
+                mapped = SurfaceHit {
+                    shading_normal: mat.shading_normal(hit, wo, c, self.mips),
+                    ..*hit
+                };
+                &mapped
+            }
+            _ => hit,
         };
-        let bsdf = mat.bsdf(hit.uv, lod, self.mips);
         let can_recurse = depth < self.settings.max_specular_depth;
         let p = hit.position;
         let ng = hit.geometric_normal;
@@ -538,18 +552,19 @@ impl Tracer<'_> {
                     fs *= power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
                 }
                 let geom = cos_x * cos_l * inv_m / (dist2 * ls.pdf_area);
+                let radiance = ls.radiance_with(self.mips);
                 let (c, cd) = if glossy_only {
-                    let g = fs * ls.radiance * geom;
-                    if !glossy_kept(g, (fd + fs) * ls.radiance * geom) {
+                    let g = fs * radiance * geom;
+                    if !glossy_kept(g, (fd + fs) * radiance * geom) {
                         continue;
                     }
                     (g, Vec3::ZERO)
                 } else {
-                    let c = (fd + fs) * ls.radiance * geom;
+                    let c = (fd + fs) * radiance * geom;
                     if !c.is_finite() || c.max_element() <= 0.0 {
                         continue;
                     }
-                    (c, fd * ls.radiance * geom)
+                    (c, fd * radiance * geom)
                 };
                 if self.visible(p, ng, wi, dist, ctx) {
                     l += c;

@@ -7,11 +7,12 @@
 //! into one group sampled by power instead, so the cost per shading point stays bounded.
 
 use glam::{Vec2, Vec3};
-use glimpse_common::scene::{PunctualLight, Scene};
+use glimpse_common::scene::{PunctualLight, Scene, TextureRef};
 
 use super::accel::{is_usable_triangle, triangle_positions};
 use super::material::{MAX_RADIANCE, ShadingMaterial};
 use super::sampling::uniform_triangle;
+use super::texture::MipChain;
 
 /// Above this many emissive meshes, all emissive triangles form a single power-sampled group.
 pub const MAX_LIGHT_GROUPS: usize = 8;
@@ -25,9 +26,13 @@ pub struct EmissiveTriangle {
     /// Unit face normal (winding front).
     pub normal: Vec3,
     pub area: f32,
-    /// Emitted radiance, W·sr⁻¹·m⁻².
+    /// Emitted radiance, W·sr⁻¹·m⁻² (the emissive factor where a texture multiplies it).
     pub radiance: Vec3,
     pub double_sided: bool,
+    /// The emissive texture and the corners' coordinates in its set.
+    pub texture: Option<(TextureRef, [Vec2; 3])>,
+    /// Mean of the texture over the triangle (white without one): the selection weight.
+    pub texture_mean: Vec3,
 }
 
 /// A set of emissive triangles sampled together.
@@ -49,6 +54,23 @@ pub struct LightSample {
     pub double_sided: bool,
     /// Probability density per unit area of choosing this point.
     pub pdf_area: f32,
+    /// The emissive texture multiplying `radiance`, and the point's coordinates in it.
+    pub texture: Option<(TextureRef, Vec2)>,
+}
+
+impl LightSample {
+    /// The emitted radiance at the point, its texture (read at full size) applied.
+    #[inline]
+    pub fn radiance_with(&self, mips: &[MipChain]) -> Vec3 {
+        match self.texture {
+            Some((tref, uv)) => mips
+                .get(tref.texture as usize)
+                .map_or(self.radiance, |chain| {
+                    self.radiance * chain.sample(&tref, uv, 0.0)
+                }),
+            None => self.radiance,
+        }
+    }
 }
 
 fn luminance(c: Vec3) -> f32 {
@@ -61,7 +83,10 @@ impl AreaLightGroup {
             .iter()
             .map(|t| {
                 let sides = if t.double_sided { 2.0 } else { 1.0 };
-                t.area as f64 * luminance(t.radiance).max(1e-12) as f64 * sides
+                let emitted = luminance(t.radiance * t.texture_mean)
+                    .max(1e-3 * luminance(t.radiance))
+                    .max(1e-12);
+                t.area as f64 * emitted as f64 * sides
             })
             .collect();
         let total: f64 = weights.iter().sum();
@@ -106,6 +131,9 @@ impl AreaLightGroup {
             radiance: tri.radiance,
             double_sided: tri.double_sided,
             pdf_area: p / tri.area,
+            texture: tri
+                .texture
+                .map(|(tref, uv)| (tref, uv[0] + (uv[1] - uv[0]) * b.x + (uv[2] - uv[0]) * b.y)),
         })
     }
 }
@@ -295,6 +323,49 @@ impl Punctual {
     }
 }
 
+/// The mean of a texture over triangle `tri` of `mesh`: the mean of four lookups (centroid and
+/// the three points halfway to the corners) at the level of detail whose texel covers a
+/// quarter of the triangle.
+pub(crate) fn triangle_mean(
+    chain: &MipChain,
+    tref: &TextureRef,
+    mesh: &glimpse_common::scene::Mesh,
+    tri: usize,
+) -> Vec3 {
+    let set = if tref.tex_coord == 1 {
+        &mesh.uvs1
+    } else {
+        &mesh.uvs
+    };
+    let (Some(uvs), Some(idx)) = (set.as_ref(), mesh.indices.get(tri)) else {
+        return Vec3::ONE;
+    };
+    let (Some(&a), Some(&b), Some(&c)) = (
+        uvs.get(idx[0] as usize),
+        uvs.get(idx[1] as usize),
+        uvs.get(idx[2] as usize),
+    ) else {
+        return Vec3::ONE;
+    };
+    let uv_area = 0.5 * (b - a).perp_dot(c - a).abs();
+    // A footprint of a quarter of the triangle's texture area: ½·log2(area/4) in uv units.
+    let footprint = if uv_area > 0.0 {
+        0.5 * (uv_area / 4.0).log2()
+    } else {
+        f32::NEG_INFINITY
+    };
+    let lod = chain.lod_for(tref, footprint);
+    let centre = (a + b + c) / 3.0;
+    let points = [
+        centre,
+        (centre + a) * 0.5,
+        (centre + b) * 0.5,
+        (centre + c) * 0.5,
+    ];
+    let sum: Vec3 = points.iter().map(|&uv| chain.sample(tref, uv, lod)).sum();
+    sum / 4.0
+}
+
 /// All lights of a scene.
 #[derive(Clone, Debug, Default)]
 pub struct LightSet {
@@ -308,7 +379,13 @@ pub struct LightSet {
 impl LightSet {
     /// `materials` are the sanitised scene materials; `material_of_mesh` the range-checked
     /// material index of every mesh.
-    pub fn new(scene: &Scene, materials: &[ShadingMaterial], material_of_mesh: &[u32]) -> LightSet {
+    /// `mips` are the scene textures' pyramids (emissive textures weight their triangles).
+    pub fn new(
+        scene: &Scene,
+        materials: &[ShadingMaterial],
+        material_of_mesh: &[u32],
+        mips: &[MipChain],
+    ) -> LightSet {
         let mut groups: Vec<Vec<EmissiveTriangle>> = Vec::new();
         let mut mesh_lights: Vec<Option<(u32, Vec<u32>)>> = vec![None; scene.meshes.len()];
         for (mi, mesh) in scene.meshes.iter().enumerate() {
@@ -333,6 +410,22 @@ impl LightSet {
                     continue;
                 }
                 index[ti] = tris.len() as u32;
+                let texture = mat.emissive_texture.and_then(|tref| {
+                    let set = if tref.tex_coord == 1 {
+                        &mesh.uvs1
+                    } else {
+                        &mesh.uvs
+                    };
+                    let uvs = set.as_ref()?;
+                    let corner = |k: usize| uvs.get(idx[k] as usize).copied();
+                    Some((tref, [corner(0)?, corner(1)?, corner(2)?]))
+                });
+                let texture_mean = match texture {
+                    Some((tref, _)) => mips
+                        .get(tref.texture as usize)
+                        .map_or(Vec3::ONE, |chain| triangle_mean(chain, &tref, mesh, ti)),
+                    None => Vec3::ONE,
+                };
                 tris.push(EmissiveTriangle {
                     p0: p[0],
                     e1,
@@ -341,6 +434,8 @@ impl LightSet {
                     area,
                     radiance: mat.emission,
                     double_sided: mat.double_sided,
+                    texture,
+                    texture_mean,
                 });
             }
             if !tris.is_empty() {
@@ -456,6 +551,8 @@ mod tests {
             area: 0.5 * scale * scale,
             radiance: Vec3::ONE,
             double_sided: false,
+            texture: Default::default(),
+            texture_mean: Vec3::ONE,
         };
         let g = AreaLightGroup::new(vec![tri(1.0), tri(2.0)]).unwrap();
         // Triangle areas 0.5 and 2: the first takes the first fifth of the unit interval.

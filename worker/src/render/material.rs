@@ -7,13 +7,16 @@
 //! transmission weight = (1−metallic)·transmission. Surfaces whose material class is
 //! "diffuse" (rough dielectrics and rough metals, see `Material::class`) are shaded as pure
 //! Lambertian with albedo = base colour: a diffuse-class pixel is then exactly
-//! view-independent, which is what 3D warping assumes of it.
+//! view-independent, which is what 3D warping assumes of it — unless the material keeps its
+//! microfacet lobe when rough (`rough_microfacet`, glTF's BRDF): then the lobe is evaluated
+//! towards lights and the environment but not traced.
 
-use glam::{Vec2, Vec3};
+use glam::Vec3;
 use glimpse_common::frame::MaterialClass;
-use glimpse_common::scene::{Material, Texture, TextureRef};
+use glimpse_common::scene::{AlphaMode, Material, NormalTexture, Texture, TextureRef};
 
-use super::texture::MipChain;
+use super::surface::SurfaceHit;
+use super::texture::{MipChain, TexCoords};
 
 use std::f32::consts::FRAC_1_PI;
 
@@ -28,14 +31,24 @@ pub struct ShadingMaterial {
     pub base_color: Vec3,
     pub base_color_texture: Option<TextureRef>,
     pub emission: Vec3,
+    pub emissive_texture: Option<TextureRef>,
     pub metallic: f32,
     pub roughness: f32,
+    /// Roughness in G, metalness in B, multiplying the factors.
+    pub metallic_roughness_texture: Option<TextureRef>,
     pub mirror: bool,
     pub mirror_color: Vec3,
     pub transmission: f32,
+    pub transmission_texture: Option<TextureRef>,
     pub ior: f32,
     pub transmission_color: Vec3,
+    pub normal_texture: Option<NormalTexture>,
+    pub alpha_mode: AlphaMode,
+    pub alpha: f32,
     pub double_sided: bool,
+    /// Rough points keep the microfacet lobe (`Material::rough_microfacet`).
+    pub rough_microfacet: bool,
+    /// The class of the factors; a textured hit has its own ([`ShadingMaterial::class_at`]).
     pub class: MaterialClass,
 }
 
@@ -55,8 +68,31 @@ fn unit3(c: [f32; 3], default: f32) -> Vec3 {
     )
 }
 
+/// A texture reference that can be read: the texture exists with consistent texels and the
+/// transform is finite.
+fn usable(tref: Option<TextureRef>, textures: &[Texture]) -> Option<TextureRef> {
+    tref.filter(|t| {
+        textures.get(t.texture as usize).is_some_and(|tex| {
+            tex.width > 0
+                && tex.height > 0
+                && tex.texels.len() == tex.width as usize * tex.height as usize
+        }) && t.uv_transform.iter().flatten().all(|v| v.is_finite())
+    })
+}
+
 /// Radiance is clamped to a finite range so that sums of many huge emitters stay finite.
 pub const MAX_RADIANCE: f32 = 1e30;
+
+/// The material's parameters at one point, textures applied.
+#[derive(Clone, Copy, Debug)]
+struct Texel {
+    base: Vec3,
+    /// The base-colour texture's value (white without one): it also tints transmitted light.
+    base_texture: Vec3,
+    metallic: f32,
+    roughness: f32,
+    transmission: f32,
+}
 
 impl ShadingMaterial {
     pub fn new(m: &Material, textures: &[Texture]) -> ShadingMaterial {
@@ -67,45 +103,43 @@ impl ShadingMaterial {
                 e.min(MAX_RADIANCE)
             }
         }));
-        let texture = m.base_color_texture.filter(|t| {
-            textures.get(t.texture as usize).is_some_and(|tex| {
-                tex.width > 0
-                    && tex.height > 0
-                    && tex.texels.len() == tex.width as usize * tex.height as usize
-            }) && t.uv_transform.iter().flatten().all(|v| v.is_finite())
-        });
         let ior = if m.ior.is_finite() && m.ior >= 1.0 {
             m.ior.min(10.0)
         } else {
             1.5
         };
-        let sanitized = Material {
-            name: String::new(),
-            base_color: unit3(m.base_color, 0.8).into(),
-            base_color_texture: texture,
-            emission: emission.into(),
-            metallic: unit(m.metallic, 0.0),
-            roughness: unit(m.roughness, 1.0),
-            mirror: m.mirror,
-            mirror_color: unit3(m.mirror_color, 1.0).into(),
-            transmission: unit(m.transmission, 0.0),
-            ior,
-            transmission_color: unit3(m.transmission_color, 1.0).into(),
-            double_sided: m.double_sided,
+        let metallic = unit(m.metallic, 0.0);
+        let roughness = unit(m.roughness, 1.0);
+        let transmission = unit(m.transmission, 0.0);
+        let alpha_mode = match m.alpha_mode {
+            AlphaMode::Mask { cutoff } if !cutoff.is_finite() => AlphaMode::Mask { cutoff: 0.5 },
+            mode => mode,
         };
         ShadingMaterial {
-            base_color: sanitized.base_color.into(),
-            base_color_texture: texture,
+            base_color: unit3(m.base_color, 0.8),
+            base_color_texture: usable(m.base_color_texture, textures),
             emission,
-            metallic: sanitized.metallic,
-            roughness: sanitized.roughness,
-            mirror: sanitized.mirror,
-            mirror_color: sanitized.mirror_color.into(),
-            transmission: sanitized.transmission,
+            emissive_texture: usable(m.emissive_texture, textures),
+            metallic,
+            roughness,
+            metallic_roughness_texture: usable(m.metallic_roughness_texture, textures),
+            mirror: m.mirror,
+            mirror_color: unit3(m.mirror_color, 1.0),
+            transmission,
+            transmission_texture: usable(m.transmission_texture, textures),
             ior,
-            transmission_color: sanitized.transmission_color.into(),
-            double_sided: sanitized.double_sided,
-            class: sanitized.class(),
+            transmission_color: unit3(m.transmission_color, 1.0),
+            normal_texture: m
+                .normal_texture
+                .filter(|n| n.scale.is_finite())
+                .and_then(|n| {
+                    usable(Some(n.texture), textures).map(|texture| NormalTexture { texture, ..n })
+                }),
+            alpha_mode,
+            alpha: unit(m.alpha, 1.0),
+            double_sided: m.double_sided,
+            rough_microfacet: m.rough_microfacet,
+            class: MaterialClass::of_surface(m.mirror, transmission, metallic, roughness),
         }
     }
 
@@ -118,15 +152,105 @@ impl ShadingMaterial {
         self.is_emissive() && (front_face || self.double_sided)
     }
 
-    /// The lobes at a hit with texture coordinates `uv`, textures read at level of detail
-    /// `lod` of their pyramids `mips` (`texture.rs`).
-    pub fn bsdf(&self, uv: Vec2, lod: f32, mips: &[MipChain]) -> Bsdf {
-        let mut base = self.base_color;
-        if let Some(tref) = self.base_color_texture
-            && let Some(chain) = mips.get(tref.texture as usize)
-        {
-            base *= chain.sample(&tref, uv, lod);
+    /// Does shading read any texture (so a hit needs [`TexCoords`])?
+    pub fn is_textured(&self) -> bool {
+        self.base_color_texture.is_some()
+            || self.emissive_texture.is_some()
+            || self.metallic_roughness_texture.is_some()
+            || self.transmission_texture.is_some()
+            || self.normal_texture.is_some()
+    }
+
+    /// Emitted radiance at a point (the emissive texture applied).
+    pub fn emission_at(&self, coords: &TexCoords, mips: &[MipChain]) -> Vec3 {
+        match self.emissive_texture {
+            Some(tref) => self.emission * read(mips, &tref, coords),
+            None => self.emission,
         }
+    }
+
+    fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
+        let mut t = Texel {
+            base: self.base_color,
+            base_texture: Vec3::ONE,
+            metallic: self.metallic,
+            roughness: self.roughness,
+            transmission: self.transmission,
+        };
+        if let Some(tref) = self.base_color_texture {
+            t.base_texture = read(mips, &tref, coords);
+            t.base *= t.base_texture;
+        }
+        if let Some(tref) = self.metallic_roughness_texture {
+            let mr = read(mips, &tref, coords);
+            t.roughness = (t.roughness * mr.y).clamp(0.0, 1.0);
+            t.metallic = (t.metallic * mr.z).clamp(0.0, 1.0);
+        }
+        if let Some(tref) = self.transmission_texture {
+            t.transmission = (t.transmission * read(mips, &tref, coords).x).clamp(0.0, 1.0);
+        }
+        t
+    }
+
+    fn texel_class(&self, t: &Texel) -> MaterialClass {
+        MaterialClass::of_surface(self.mirror, t.transmission, t.metallic, t.roughness)
+    }
+
+    /// The class of the surface at a point: the factors' class, or the texels' where metalness,
+    /// roughness or transmission are textured.
+    pub fn class_at(&self, coords: &TexCoords, mips: &[MipChain]) -> MaterialClass {
+        if self.metallic_roughness_texture.is_none() && self.transmission_texture.is_none() {
+            return self.class;
+        }
+        self.texel_class(&self.texel(coords, mips))
+    }
+
+    /// The shading normal at `hit` seen from direction `wo` with the normal map applied
+    /// (tangent space, glTF: the texel's `2·rgb − 1` with x, y scaled, in the frame of the
+    /// interpolated tangent, the bitangent `w · n × t` and the interpolated normal), on the
+    /// side the ray came from, and tilted back towards the geometric normal just enough that
+    /// the mirror reflection of `wo` stays above the surface ([`ensure_valid_reflection`]).
+    /// The hit's own normal without a map or a usable tangent.
+    pub fn shading_normal(
+        &self,
+        hit: &SurfaceHit,
+        wo: Vec3,
+        coords: &TexCoords,
+        mips: &[MipChain],
+    ) -> Vec3 {
+        let (Some(map), Some(tangent)) = (self.normal_texture, hit.tangent) else {
+            return hit.shading_normal;
+        };
+        // The map is defined in the frame of the front face.
+        let side = if hit.front_face { 1.0 } else { -1.0 };
+        let n = hit.shading_normal * side;
+        let t = (tangent.truncate() - n * n.dot(tangent.truncate())).normalize_or_zero();
+        if t == Vec3::ZERO {
+            return hit.shading_normal;
+        }
+        let b = n.cross(t) * tangent.w;
+        let c = read(mips, &map.texture, coords) * 2.0 - Vec3::ONE;
+        let local = Vec3::new(c.x * map.scale, c.y * map.scale, c.z);
+        let mapped = (t * local.x + b * local.y + n * local.z).normalize_or_zero() * side;
+        if mapped == Vec3::ZERO || !mapped.is_finite() {
+            return hit.shading_normal;
+        }
+        ensure_valid_reflection(hit.geometric_normal, wo, mapped)
+    }
+
+    /// The lobes at a hit whose textures are read at `coords` (`None`: an untextured lookup,
+    /// the factors alone) from their pyramids `mips` (`texture.rs`).
+    pub fn bsdf(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Bsdf {
+        let t = match coords {
+            Some(c) => self.texel(c, mips),
+            None => Texel {
+                base: self.base_color,
+                base_texture: Vec3::ONE,
+                metallic: self.metallic,
+                roughness: self.roughness,
+                transmission: self.transmission,
+            },
+        };
         if self.mirror {
             return Bsdf {
                 diffuse: Vec3::ZERO,
@@ -140,12 +264,17 @@ impl ShadingMaterial {
                 transmission_color: Vec3::ZERO,
             };
         }
-        let transmission = (1.0 - self.metallic) * self.transmission;
-        let has_glossy = self.class != MaterialClass::Diffuse;
+        let class = self.texel_class(&t);
+        let base = t.base;
+        let transmission = (1.0 - t.metallic) * t.transmission;
+        // A diffuse-class point is pure Lambertian (exactly view-independent, as warping
+        // assumes) unless the material asks for the whole BRDF; its lobe is then evaluated
+        // towards lights but never traced.
+        let has_glossy = class != MaterialClass::Diffuse || self.rough_microfacet;
         let (diffuse, specular_f0) = if has_glossy {
-            let f0 = Vec3::splat(DIELECTRIC_F0).lerp(base, self.metallic);
+            let f0 = Vec3::splat(DIELECTRIC_F0).lerp(base, t.metallic);
             (
-                base * ((1.0 - self.metallic) * (1.0 - transmission) * (1.0 - DIELECTRIC_F0)),
+                base * ((1.0 - t.metallic) * (1.0 - transmission) * (1.0 - DIELECTRIC_F0)),
                 f0 * (1.0 - transmission),
             )
         } else {
@@ -154,15 +283,78 @@ impl ShadingMaterial {
         Bsdf {
             diffuse,
             specular_f0,
-            alpha: (self.roughness * self.roughness).max(MIN_ALPHA),
+            alpha: (t.roughness * t.roughness).max(MIN_ALPHA),
             has_glossy,
-            trace_glossy: self.class == MaterialClass::Glossy,
+            trace_glossy: class == MaterialClass::Glossy,
             mirror: None,
             transmission,
             ior: self.ior,
-            transmission_color: self.transmission_color,
+            // glTF tints transmitted light by the base colour, texture included.
+            transmission_color: self.transmission_color * t.base_texture,
         }
     }
+}
+
+/// A shading normal `n` for which the mirror reflection of the unit direction `wo` (towards
+/// the viewer) about it leaves the surface of geometric normal `ng` (both on `wo`'s side):
+/// `n` itself when it does, else `n` rotated towards `ng` in their plane until the reflection
+/// is `min(0.9·(wo·ng), 0.01)` above the surface — Cycles' `ensure_valid_specular_reflection`
+/// (Blender, `intern/cycles/kernel/geom/`), so that normal-mapped glossy surfaces neither go
+/// black where the map tilts away from the viewer nor differ from the reference there.
+pub fn ensure_valid_reflection(ng: Vec3, wo: Vec3, n: Vec3) -> Vec3 {
+    let r = n * (2.0 * n.dot(wo)) - wo;
+    let iz = wo.dot(ng);
+    let threshold = (0.9 * iz).min(0.01);
+    if ng.dot(r) >= threshold {
+        return n;
+    }
+    let x = (n - ng * n.dot(ng)).normalize_or_zero();
+    if x == Vec3::ZERO {
+        return ng;
+    }
+    let ix = wo.dot(x);
+    let (ix2, iz2) = (ix * ix, iz * iz);
+    let a = ix2 + iz2;
+    if a.is_nan() || a <= 0.0 {
+        return ng;
+    }
+    let b = (ix2 * (a - threshold * threshold)).max(0.0).sqrt();
+    let c = iz * threshold + a;
+    let fac = 0.5 / a;
+    let (n1_z2, n2_z2) = (fac * (b + c), fac * (c - b));
+    let ok = |z2: f32| z2 > 1e-5 && z2 <= 1.0 + 1e-5;
+    let at = |z2: f32| ((1.0 - z2).max(0.0).sqrt(), z2.max(0.0).sqrt());
+    let (nx, nz) = match (ok(n1_z2), ok(n2_z2)) {
+        (true, true) => {
+            let (n1, n2) = (at(n1_z2), at(n2_z2));
+            let r1 = 2.0 * (n1.0 * ix + n1.1 * iz) * n1.1 - iz;
+            let r2 = 2.0 * (n2.0 * ix + n2.1 * iz) * n2.1 - iz;
+            if r1 >= 1e-5 && r2 >= 1e-5 {
+                // Both lift the reflection: the shallower one is closer to the original.
+                if r1 < r2 { n1 } else { n2 }
+            } else if r1 > r2 {
+                n1
+            } else {
+                n2
+            }
+        }
+        (true, false) => at(n1_z2),
+        (false, true) => at(n2_z2),
+        (false, false) => return ng,
+    };
+    let out = (x * nx + ng * nz).normalize_or_zero();
+    if out == Vec3::ZERO || !out.is_finite() {
+        ng
+    } else {
+        out
+    }
+}
+
+/// A texture lookup; white when the pyramid is missing.
+#[inline]
+fn read(mips: &[MipChain], tref: &TextureRef, coords: &TexCoords) -> Vec3 {
+    mips.get(tref.texture as usize)
+        .map_or(Vec3::ONE, |chain| chain.lookup(tref, coords))
 }
 
 /// The scattering lobes at one hit.
@@ -318,6 +510,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_valid_reflection_normal_keeps_the_reflection_above_the_surface() {
+        let ng = Vec3::Z;
+        // A normal that already reflects upwards is kept.
+        let wo = Vec3::new(0.0, 0.6, 0.8);
+        let n = Vec3::new(0.0, 0.1, 1.0).normalize();
+        assert_eq!(ensure_valid_reflection(ng, wo, n), n);
+        // Tilted far away from the viewer: the reflection would go into the surface.
+        for tilt in [50f32, 70.0, 89.0] {
+            let t = tilt.to_radians();
+            let n = Vec3::new(0.0, -t.sin(), t.cos());
+            let wo = Vec3::new(0.0, 0.8, 0.6);
+            assert!(reflect(wo, n).dot(ng) < 0.0, "the case under test");
+            let fixed = ensure_valid_reflection(ng, wo, n);
+            assert!((fixed.length() - 1.0).abs() < 1e-5);
+            let r = reflect(wo, fixed);
+            assert!(r.dot(ng) >= 0.0099, "tilt {tilt}: reflection {r}");
+            // Rotated towards ng in the plane of n and ng, not beyond it.
+            assert!(fixed.x.abs() < 1e-6 && fixed.y <= 0.0, "{fixed}");
+        }
+    }
+
+    #[test]
     fn fresnel_matches_known_values() {
         // Normal incidence into glass: ((1 - 1.5) / (1 + 1.5))² = 0.04.
         let (r, cos_t) = fresnel_dielectric(1.0, 1.0 / 1.5);
@@ -351,7 +565,7 @@ mod tests {
             ..Default::default()
         };
         let sm = ShadingMaterial::new(&m, &[]);
-        let b = sm.bsdf(Vec2::ZERO, 0.0, &[]);
+        let b = sm.bsdf(None, &[]);
         assert_eq!(b.diffuse, Vec3::new(0.5, 0.8, 1.0));
         let n = Vec3::Z;
         let f1 = b.eval(n, Vec3::Z, Vec3::new(0.6, 0.0, 0.8));
@@ -370,7 +584,7 @@ mod tests {
         };
         let sm = ShadingMaterial::new(&m, &[]);
         assert_eq!(sm.class, MaterialClass::Diffuse);
-        let b = sm.bsdf(Vec2::ZERO, 0.0, &[]);
+        let b = sm.bsdf(None, &[]);
         assert!(!b.has_glossy);
         assert_eq!(b.diffuse, Vec3::new(0.9, 0.6, 0.3));
     }
@@ -383,7 +597,7 @@ mod tests {
             roughness: 0.3,
             ..Default::default()
         };
-        let b = ShadingMaterial::new(&m, &[]).bsdf(Vec2::ZERO, 0.0, &[]);
+        let b = ShadingMaterial::new(&m, &[]).bsdf(None, &[]);
         let n = Vec3::Z;
         let a = Vec3::new(0.3, 0.1, 0.9).normalize();
         let c = Vec3::new(-0.5, 0.2, 0.7).normalize();

@@ -161,17 +161,17 @@ impl Renderer {
                 }
             })
             .collect();
-        let lights = LightSet::new(&scene, &materials, &material_of_mesh);
+        let mips: Vec<texture::MipChain> = scene
+            .textures
+            .par_iter()
+            .map(texture::MipChain::build)
+            .collect();
+        let lights = LightSet::new(&scene, &materials, &material_of_mesh, &mips);
         let diagonal = scene
             .bounds()
             .map(|b| (b.max - b.min).length())
             .filter(|d| d.is_finite())
             .unwrap_or(1.0);
-        let mips = scene
-            .textures
-            .par_iter()
-            .map(texture::MipChain::build)
-            .collect();
         Ok(Renderer {
             mips,
             scene,
@@ -573,7 +573,12 @@ impl Renderer {
             None => (None, (f32::INFINITY, BACKGROUND_ID, MaterialClass::Diffuse)),
             Some(hit) => {
                 let depth = hit.t * ray.depth_per_t;
-                let class = self.materials[hit.material as usize].class;
+                let mat = &self.materials[hit.material as usize];
+                let class = if mat.is_textured() {
+                    mat.class_at(&texture::TexCoords::sharp([hit.uv, hit.uv1]), &self.mips)
+                } else {
+                    mat.class
+                };
                 (Some(hit), (depth, hit.object_id, class))
             }
         }

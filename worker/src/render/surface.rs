@@ -2,7 +2,7 @@
 //! normals facing the incoming ray, texture coordinates, and which source triangle was hit (the
 //! photon tracer's point location needs mesh, triangle and barycentrics).
 
-use glam::{Vec2, Vec3};
+use glam::{Vec2, Vec3, Vec4};
 use glimpse_common::scene::Scene;
 
 use super::accel::{TriangleSource, triangle_positions};
@@ -20,6 +20,11 @@ pub struct SurfaceHit {
     pub front_face: bool,
     /// Interpolated `TEXCOORD_0` (zero when the mesh has none).
     pub uv: Vec2,
+    /// Interpolated `TEXCOORD_1` (zero when the mesh has none).
+    pub uv1: Vec2,
+    /// Interpolated tangent (xyz, not normalised) and handedness (w), for meshes with
+    /// tangents (normal-mapped materials).
+    pub tangent: Option<Vec4>,
     /// Index into `scene.meshes`.
     pub mesh: u32,
     /// Index into that mesh's `indices`.
@@ -97,19 +102,33 @@ impl SurfaceHit {
             }
         }
 
-        let mut uv = Vec2::ZERO;
-        if let Some(uvs) = &mesh.uvs
-            && let (Some(t0), Some(t1), Some(t2)) = (
-                uvs.get(idx[0] as usize),
-                uvs.get(idx[1] as usize),
-                uvs.get(idx[2] as usize),
-            )
-        {
-            let v = *t0 * b0 + *t1 * b1 + *t2 * b2;
-            if v.is_finite() {
-                uv = v;
+        let interpolate = |set: &Option<Vec<Vec2>>| -> Vec2 {
+            if let Some(uvs) = set
+                && let (Some(t0), Some(t1), Some(t2)) = (
+                    uvs.get(idx[0] as usize),
+                    uvs.get(idx[1] as usize),
+                    uvs.get(idx[2] as usize),
+                )
+            {
+                let v = *t0 * b0 + *t1 * b1 + *t2 * b2;
+                if v.is_finite() {
+                    return v;
+                }
             }
-        }
+            Vec2::ZERO
+        };
+        let uv = interpolate(&mesh.uvs);
+        let uv1 = interpolate(&mesh.uvs1);
+        let tangent = mesh.tangents.as_ref().and_then(|ts| {
+            let (t0, t1, t2) = (
+                ts.get(idx[0] as usize)?,
+                ts.get(idx[1] as usize)?,
+                ts.get(idx[2] as usize)?,
+            );
+            let t = (t0.truncate() * b0 + t1.truncate() * b1 + t2.truncate() * b2)
+                .extend(if t0.w < 0.0 { -1.0 } else { 1.0 });
+            t.is_finite().then_some(t)
+        });
 
         SurfaceHit {
             position,
@@ -117,6 +136,8 @@ impl SurfaceHit {
             shading_normal,
             front_face,
             uv,
+            uv1,
+            tangent,
             mesh: source.mesh,
             triangle: source.triangle,
             barycentric: Vec2::new(b1, b2),

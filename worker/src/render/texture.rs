@@ -6,10 +6,28 @@
 //!
 //! The cone starts at the camera with the spread of one pixel and widens with distance along
 //! specular bounces (surface curvature is not modelled). A level of detail of 0 or below is
-//! the bilinear lookup of the full-size texture.
+//! the bilinear lookup of the full-size texture. Coordinates outside [0, 1] follow the
+//! sampler's wrap modes (repeat, clamp to edge, mirrored repeat), at every level.
 
 use glam::{Vec2, Vec3};
-use glimpse_common::scene::{Mesh, Texture, TextureRef};
+use glimpse_common::scene::{Mesh, Texture, TextureRef, TextureWrap};
+
+/// Texel index `i` of a row or column `n` long under a wrap mode.
+#[inline]
+fn wrap_index(i: i64, n: i64, mode: TextureWrap) -> usize {
+    match mode {
+        TextureWrap::Repeat => i.rem_euclid(n) as usize,
+        TextureWrap::ClampToEdge => i.clamp(0, n - 1) as usize,
+        TextureWrap::MirroredRepeat => {
+            let period = i.rem_euclid(2 * n);
+            (if period < n {
+                period
+            } else {
+                2 * n - 1 - period
+            }) as usize
+        }
+    }
+}
 
 /// One level of a pyramid.
 #[derive(Clone, Debug)]
@@ -20,21 +38,23 @@ struct Level {
 }
 
 impl Level {
-    /// Bilinear, repeat-wrapped lookup at texture coordinates (u, v) (row 0 at the top).
-    fn bilinear(&self, u: f32, v: f32) -> Vec3 {
+    /// Bilinear lookup at texture coordinates (u, v) (row 0 at the top) under `wrap`.
+    fn bilinear(&self, u: f32, v: f32, wrap: [TextureWrap; 2]) -> Vec3 {
         let (w, h) = (self.width as i64, self.height as i64);
         let x = u * w as f32 - 0.5;
         let y = v * h as f32 - 0.5;
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = (x - x0, y - y0);
         let texel = |xi: i64, yi: i64| -> Vec3 {
-            let xi = xi.rem_euclid(w) as usize;
-            let yi = yi.rem_euclid(h) as usize;
+            let xi = wrap_index(xi, w, wrap[0]);
+            let yi = wrap_index(yi, h, wrap[1]);
             Vec3::from(self.texels[yi * self.width + xi])
         };
+        // Saturating: coordinates far outside the texture stay finite integers.
         let (xi, yi) = (x0 as i64, y0 as i64);
-        let top = texel(xi, yi).lerp(texel(xi + 1, yi), fx);
-        let bottom = texel(xi, yi + 1).lerp(texel(xi + 1, yi + 1), fx);
+        let top = texel(xi, yi).lerp(texel(xi.saturating_add(1), yi), fx);
+        let bottom = texel(xi, yi.saturating_add(1))
+            .lerp(texel(xi.saturating_add(1), yi.saturating_add(1)), fx);
         top.lerp(bottom, fy)
     }
 
@@ -60,6 +80,59 @@ impl Level {
             texels,
         }
     }
+}
+
+/// Where a hit reads its textures: the interpolated coordinates of both sets, and per set the
+/// level-of-detail term of the footprint that does not depend on the texture (its size and
+/// transform are added per lookup, [`MipChain::lod_for`]).
+#[derive(Clone, Copy, Debug)]
+pub struct TexCoords {
+    pub uv: [Vec2; 2],
+    /// ½·log2(uv area / world area) + log2(cone width / cos θ) of each set; −∞: full size.
+    pub footprint: [f32; 2],
+}
+
+impl TexCoords {
+    /// Coordinates `uv` (sets 0 and 1) on triangle `tri` of `mesh`, seen by a cone
+    /// `cone_width` metres wide at incidence cosine `cos_incidence`.
+    pub fn at(mesh: &Mesh, tri: usize, uv: [Vec2; 2], cone_width: f32, cos_incidence: f32) -> Self {
+        let footprint = [mesh.uvs.as_ref(), mesh.uvs1.as_ref()]
+            .map(|set| footprint(mesh, set, tri, cone_width, cos_incidence));
+        TexCoords { uv, footprint }
+    }
+
+    /// Full-size lookups at `uv` (sets 0 and 1): no footprint.
+    pub fn sharp(uv: [Vec2; 2]) -> Self {
+        TexCoords {
+            uv,
+            footprint: [f32::NEG_INFINITY; 2],
+        }
+    }
+}
+
+fn footprint(
+    mesh: &Mesh,
+    uvs: Option<&Vec<Vec2>>,
+    tri: usize,
+    cone_width: f32,
+    cos_incidence: f32,
+) -> f32 {
+    let (Some(uvs), Some(t)) = (uvs, mesh.indices.get(tri)) else {
+        return f32::NEG_INFINITY;
+    };
+    let corner = |k: usize| -> Option<(Vec3, Vec2)> {
+        let i = t[k] as usize;
+        Some((*mesh.positions.get(i)?, *uvs.get(i)?))
+    };
+    let (Some((p0, t0)), Some((p1, t1)), Some((p2, t2))) = (corner(0), corner(1), corner(2)) else {
+        return f32::NEG_INFINITY;
+    };
+    let world = 0.5 * (p1 - p0).cross(p2 - p0).length();
+    let uv_area = 0.5 * (t1 - t0).perp_dot(t2 - t0).abs();
+    if !(world > 0.0 && uv_area > 0.0 && cone_width > 0.0) {
+        return f32::NEG_INFINITY;
+    }
+    0.5 * (uv_area / world).log2() + (cone_width / cos_incidence.abs().max(1e-3)).log2()
 }
 
 /// A texture's mip pyramid, full size first, down to 1×1.
@@ -97,9 +170,33 @@ impl MipChain {
         self.levels.len()
     }
 
+    /// The filtered value of `tref` at a hit: the coordinates of its set, through its transform,
+    /// at the level of detail of the hit's footprint on this texture.
+    pub fn lookup(&self, tref: &TextureRef, coords: &TexCoords) -> Vec3 {
+        let set = (tref.tex_coord as usize).min(1);
+        self.sample(
+            tref,
+            coords.uv[set],
+            self.lod_for(tref, coords.footprint[set]),
+        )
+    }
+
+    /// The level of detail of a footprint term (see [`TexCoords::footprint`]) on this texture
+    /// through `tref`'s transform: λ = ½·log2(texel area / world area) + log2(width / cos).
+    pub fn lod_for(&self, tref: &TextureRef, footprint: f32) -> f32 {
+        let m = tref.uv_transform;
+        let det = (m[0][0] * m[1][1] - m[0][1] * m[1][0]).abs();
+        let base = &self.levels[0];
+        let texels = det * (base.width * base.height) as f32;
+        if texels.is_nan() || texels <= 0.0 {
+            return f32::NEG_INFINITY;
+        }
+        footprint + 0.5 * texels.log2()
+    }
+
     /// Trilinear lookup at level of detail `lod` (0: full size; clamped to the pyramid) of
-    /// `uv` through the reference's texture transform. White where the coordinates are not
-    /// finite (a degenerate mesh), as an untextured surface.
+    /// `uv` through the reference's texture transform and wrap modes. White where the
+    /// coordinates are not finite (a degenerate mesh), as an untextured surface.
     pub fn sample(&self, tref: &TextureRef, uv: Vec2, lod: f32) -> Vec3 {
         let m = tref.uv_transform;
         let u = m[0][0] * uv.x + m[0][1] * uv.y + m[0][2];
@@ -115,9 +212,9 @@ impl MipChain {
         };
         let lo = lod.floor() as usize;
         let f = lod - lo as f32;
-        let a = self.levels[lo].bilinear(u, v);
+        let a = self.levels[lo].bilinear(u, v, tref.wrap);
         let c = if f > 0.0 && lo + 1 < self.levels.len() {
-            a.lerp(self.levels[lo + 1].bilinear(u, v), f)
+            a.lerp(self.levels[lo + 1].bilinear(u, v, tref.wrap), f)
         } else {
             a
         };
@@ -126,41 +223,6 @@ impl MipChain {
         } else {
             Vec3::ONE
         }
-    }
-
-    /// The level of detail of a footprint `cone_width` metres wide hit at incidence cosine
-    /// `cos_incidence` on triangle `tri` of `mesh`: λ = ½·log2(texel area / world area) +
-    /// log2(width / cos). −∞ (full size) when the mesh has no texture coordinates or the
-    /// triangle is degenerate.
-    pub fn lod(
-        &self,
-        tref: &TextureRef,
-        mesh: &Mesh,
-        tri: usize,
-        cone_width: f32,
-        cos_incidence: f32,
-    ) -> f32 {
-        let (Some(uvs), Some(t)) = (mesh.uvs.as_ref(), mesh.indices.get(tri)) else {
-            return f32::NEG_INFINITY;
-        };
-        let corner = |k: usize| -> Option<(Vec3, Vec2)> {
-            let i = t[k] as usize;
-            Some((*mesh.positions.get(i)?, *uvs.get(i)?))
-        };
-        let (Some((p0, t0)), Some((p1, t1)), Some((p2, t2))) = (corner(0), corner(1), corner(2))
-        else {
-            return f32::NEG_INFINITY;
-        };
-        let world = 0.5 * (p1 - p0).cross(p2 - p0).length();
-        let m = tref.uv_transform;
-        let det = (m[0][0] * m[1][1] - m[0][1] * m[1][0]).abs();
-        let base = &self.levels[0];
-        let texel =
-            0.5 * (t1 - t0).perp_dot(t2 - t0).abs() * det * (base.width * base.height) as f32;
-        if !(world > 0.0 && texel > 0.0 && cone_width > 0.0) {
-            return f32::NEG_INFINITY;
-        }
-        0.5 * (texel / world).log2() + (cone_width / cos_incidence.abs().max(1e-3)).log2()
     }
 }
 
@@ -179,14 +241,12 @@ mod tests {
                     [v, v, v]
                 })
                 .collect(),
+            alpha: Vec::new(),
         }
     }
 
     fn identity() -> TextureRef {
-        TextureRef {
-            texture: 0,
-            uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
-        }
+        TextureRef::plain(0)
     }
 
     #[test]
@@ -220,7 +280,10 @@ mod tests {
             ..Default::default()
         };
         let chain = MipChain::build(&checker(256));
-        let lod = |width: f32, cos: f32| chain.lod(&identity(), &mesh, 0, width, cos);
+        let lod = |width: f32, cos: f32| {
+            let coords = TexCoords::at(&mesh, 0, [Vec2::ZERO; 2], width, cos);
+            chain.lod_for(&identity(), coords.footprint[0])
+        };
         assert!(
             (lod(1.0 / 256.0, 1.0) - 0.0).abs() < 1e-4,
             "one texel per footprint"
@@ -234,9 +297,39 @@ mod tests {
             uvs: None,
             ..mesh.clone()
         };
+        let coords = TexCoords::at(&no_uvs, 0, [Vec2::ZERO; 2], 1.0, 1.0);
         assert_eq!(
-            chain.lod(&identity(), &no_uvs, 0, 1.0, 1.0),
+            chain.lod_for(&identity(), coords.footprint[0]),
             f32::NEG_INFINITY
         );
+    }
+
+    #[test]
+    fn wrap_modes_repeat_clamp_and_mirror() {
+        // A 4-texel ramp 0, 1, 2, 3 along u.
+        let ramp = Texture {
+            name: "ramp".into(),
+            width: 4,
+            height: 1,
+            texels: (0..4).map(|i| [i as f32; 3]).collect(),
+            alpha: Vec::new(),
+        };
+        let chain = MipChain::build(&ramp);
+        let at = |wrap: TextureWrap, u: f32| {
+            let tref = TextureRef {
+                wrap: [wrap, TextureWrap::Repeat],
+                ..identity()
+            };
+            chain.sample(&tref, Vec2::new(u, 0.5), 0.0).x
+        };
+        // Texel centres are at u = (i + ½)/4; u = 1.125 is texel 4½ along.
+        assert_eq!(at(TextureWrap::Repeat, 1.125), 0.0);
+        assert_eq!(at(TextureWrap::ClampToEdge, 1.125), 3.0);
+        assert_eq!(at(TextureWrap::MirroredRepeat, 1.125), 3.0);
+        assert_eq!(at(TextureWrap::MirroredRepeat, 1.375), 2.0);
+        assert_eq!(at(TextureWrap::ClampToEdge, -0.875), 0.0);
+        assert_eq!(at(TextureWrap::MirroredRepeat, -0.125), 0.0);
+        assert_eq!(at(TextureWrap::MirroredRepeat, -0.375), 1.0);
+        assert_eq!(at(TextureWrap::Repeat, -0.125), 3.0);
     }
 }

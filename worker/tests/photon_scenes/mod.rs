@@ -23,6 +23,8 @@ pub fn quad(name: &str, id: u32, material: u32, p: [Vec3; 4]) -> Mesh {
         normals: Some(vec![n; 4]),
         uvs: None,
         indices: vec![[0, 1, 2], [0, 2, 3]],
+        tangents: None,
+        uvs1: None,
     }
 }
 
@@ -129,6 +131,8 @@ pub fn cube(name: &str, id: u32, material: u32, lo: Vec3, hi: Vec3) -> Mesh {
         normals: None,
         uvs: None,
         indices,
+        tangents: None,
+        uvs1: None,
     }
 }
 

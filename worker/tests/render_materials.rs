@@ -1,0 +1,333 @@
+//! Per-texel glTF materials against known answers: a normal map that encodes a known tilt
+//! shades like a surface with that tilt (both tangent directions, so a flipped bitangent
+//! fails); metalness and roughness read per texel; an emissive texture lights only where it is
+//! bright; `MASK` coverage lets exactly the uncovered half of the shadow rays through, and
+//! `BLEND` the transmitted fraction; camera rays see through a cut-out.
+
+use std::f32::consts::FRAC_1_PI;
+use std::sync::Arc;
+
+use glam::{DVec3, Vec3};
+use glimpse_common::camera::Camera;
+use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::scene::{
+    AlphaMode, Material, Mesh, NormalTexture, PunctualLight, Scene, Texture, TextureRef,
+};
+use glimpse_worker::render::Renderer;
+use glimpse_worker::render::scenes::{SceneBuilder, quad};
+
+/// A `width`×`height` texture from a function of the texel (x, y) giving (rgb, alpha).
+fn texture(width: u32, height: u32, f: impl Fn(u32, u32) -> ([f32; 3], f32)) -> Texture {
+    let texels: Vec<([f32; 3], f32)> = (0..width * height)
+        .map(|i| f(i % width, i / width))
+        .collect();
+    Texture {
+        name: "test".into(),
+        width,
+        height,
+        texels: texels.iter().map(|t| t.0).collect(),
+        alpha: texels.iter().map(|t| t.1).collect(),
+    }
+}
+
+/// A 4 m ground quad at y = 0 facing +y, u along +x and glTF v along +z (so the image's top,
+/// the normal map's +Y, is towards −z), with MikkTSpace tangents.
+fn ground() -> Mesh {
+    let mut mesh = quad(
+        Vec3::ZERO,
+        Vec3::new(2.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -2.0),
+    );
+    mesh.tangents = glimpse_common::tangents::generate(
+        &mesh.positions,
+        mesh.normals.as_deref(),
+        mesh.uvs.as_deref().unwrap(),
+        &mesh.indices,
+    );
+    mesh
+}
+
+/// The camera 1 m above the ground, looking straight down (image up = −z).
+fn down(width: u32, height: u32) -> Camera {
+    Camera::look_at(
+        DVec3::new(0.0, 1.0, 0.0),
+        DVec3::ZERO,
+        DVec3::new(0.0, 0.0, -1.0),
+        40.0,
+        width,
+        height,
+    )
+    .unwrap()
+}
+
+fn settings(spp: u32) -> RenderSettings {
+    RenderSettings {
+        spp,
+        ..RenderSettings::default()
+    }
+}
+
+fn mean(pixels: &[[f32; 3]]) -> Vec3 {
+    pixels.iter().map(|p| Vec3::from(*p)).sum::<Vec3>() / pixels.len() as f32
+}
+
+/// The ground under a sun shining towards `-to_sun`, its material `m` and textures.
+fn lit_ground(m: Material, textures: Vec<Texture>, to_sun: Vec3) -> Arc<Scene> {
+    let mut b = SceneBuilder::new();
+    let id = b.material(m);
+    b.mesh("ground", id, ground());
+    b.light(PunctualLight::Directional {
+        direction: -to_sun.normalize(),
+        irradiance: [1.0; 3],
+    });
+    let mut scene = b.build();
+    scene.textures = textures;
+    Arc::new(scene)
+}
+
+#[test]
+fn a_normal_map_of_a_known_tilt_shades_like_the_tilted_surface() {
+    let tilt = 35f32.to_radians();
+    let to_sun = Vec3::new(0.4, 1.0, -0.7).normalize();
+    let albedo = 0.6;
+    // Tilted towards the tangent (+x), then towards the bitangent (image up: −z).
+    for (local, world) in [
+        (
+            Vec3::new(tilt.sin(), 0.0, tilt.cos()),
+            Vec3::new(tilt.sin(), tilt.cos(), 0.0),
+        ),
+        (
+            Vec3::new(0.0, tilt.sin(), tilt.cos()),
+            Vec3::new(0.0, tilt.cos(), -tilt.sin()),
+        ),
+        (
+            Vec3::new(0.0, -tilt.sin(), tilt.cos()),
+            Vec3::new(0.0, tilt.cos(), tilt.sin()),
+        ),
+    ] {
+        let rgb = ((local + Vec3::ONE) * 0.5).to_array();
+        let m = Material {
+            base_color: [albedo; 3],
+            normal_texture: Some(NormalTexture {
+                texture: TextureRef::plain(0),
+                scale: 1.0,
+            }),
+            ..Material::default()
+        };
+        let scene = lit_ground(m, vec![texture(2, 2, |_, _| (rgb, 1.0))], to_sun);
+        let frame = Renderer::new(scene)
+            .unwrap()
+            .render(&down(8, 8), &settings(1), 1)
+            .unwrap();
+        let expected = albedo * FRAC_1_PI * world.dot(to_sun);
+        let flat = albedo * FRAC_1_PI * Vec3::Y.dot(to_sun);
+        let got = mean(&frame.radiance).x;
+        eprintln!("tilt {local}: {got:.5} (tilted {expected:.5}, untilted {flat:.5})");
+        assert!(
+            (got - expected).abs() < 1e-3 * expected,
+            "normal map {local}: radiance {got}, the tilted surface gives {expected}"
+        );
+    }
+}
+
+#[test]
+fn metalness_and_roughness_are_read_per_texel() {
+    // Left half of the texture: a rough dielectric (G = 1, B = 0); right half: a smooth
+    // metal (G = 0.1, B = 1). Under a sun at the camera's back, the rough half is Lambertian
+    // with the base colour, the metal half reflects the sun away from a camera looking
+    // straight down, so it is much darker — but only if each texel is read.
+    let to_sun = Vec3::new(0.0, 1.0, 0.6).normalize();
+    let m = Material {
+        base_color: [0.8; 3],
+        metallic: 1.0,
+        roughness: 1.0,
+        metallic_roughness_texture: Some(TextureRef::plain(0)),
+        ..Material::default()
+    };
+    // 64 texels across: the bilinear blend stays within a centimetre of the seam.
+    let mr = texture(64, 1, |x, _| {
+        if x < 32 {
+            ([0.0, 1.0, 0.0], 1.0)
+        } else {
+            ([0.0, 0.1, 1.0], 1.0)
+        }
+    });
+    let w = 32;
+    let frame = Renderer::new(lit_ground(m, vec![mr], to_sun))
+        .unwrap()
+        .render(&down(w, w), &settings(4), 3)
+        .unwrap();
+    let half = |left: bool| -> Vec3 {
+        let px: Vec<[f32; 3]> = (0..(w * w) as usize)
+            .filter(|i| {
+                let x = i % w as usize;
+                // Stay clear of the bilinear blend at the seam and the wrap at the edges.
+                if left {
+                    (4..12).contains(&x)
+                } else {
+                    (20..28).contains(&x)
+                }
+            })
+            .map(|i| frame.radiance[i])
+            .collect();
+        mean(&px)
+    };
+    let lambert = 0.8 * FRAC_1_PI * to_sun.y;
+    let (rough, metal) = (half(true).x, half(false).x);
+    eprintln!("rough half {rough:.4} (Lambert {lambert:.4}), metal half {metal:.4}");
+    assert!(
+        (rough - lambert).abs() < 0.02 * lambert,
+        "rough half {rough}"
+    );
+    assert!(
+        metal < 0.2 * lambert,
+        "the metal half is a mirror-like metal: {metal}"
+    );
+}
+
+#[test]
+fn an_emissive_texture_emits_only_where_it_is_bright() {
+    // Emissive factor 2, texture white on its left half, black on its right; no lights: what
+    // the camera sees is the emission itself.
+    let m = Material {
+        base_color: [0.0; 3],
+        emission: [2.0; 3],
+        emissive_texture: Some(TextureRef::plain(0)),
+        ..Material::default()
+    };
+    let tex = texture(64, 1, |x, _| {
+        if x < 32 {
+            ([1.0; 3], 1.0)
+        } else {
+            ([0.0; 3], 1.0)
+        }
+    });
+    let mut b = SceneBuilder::new();
+    let id = b.material(m);
+    b.mesh("ground", id, ground());
+    let mut scene = b.build();
+    scene.textures = vec![tex];
+    let w = 32usize;
+    let frame = Renderer::new(Arc::new(scene))
+        .unwrap()
+        .render(&down(w as u32, w as u32), &settings(1), 1)
+        .unwrap();
+    // The quad spans ±2 m; the view at 1 m with 40° covers ±0.36 m: the centre of the
+    // texture (u = 0.5 at x = 0) is in the middle of the frame. Bright left, dark right.
+    let left = frame.radiance[(w / 2) * w + 2][0];
+    let right = frame.radiance[(w / 2) * w + w - 3][0];
+    assert!((left - 2.0).abs() < 1e-4, "left {left}");
+    assert!(right.abs() < 1e-4, "right {right}");
+}
+
+/// The ground under an occluder 1 m above it (a 4 m quad facing down, material `occluder`,
+/// textures `textures`), a sun straight overhead, and a camera between the two looking down.
+fn shadowed_fraction(occluder: Material, textures: Vec<Texture>) -> f32 {
+    let mut b = SceneBuilder::new();
+    let ground_id = b.material(Material {
+        base_color: [0.5; 3],
+        ..Material::default()
+    });
+    let occluder_id = b.material(occluder);
+    b.mesh("ground", ground_id, ground());
+    b.mesh(
+        "occluder",
+        occluder_id,
+        quad(
+            Vec3::new(0.0, 2.0, 0.0),
+            Vec3::new(2.0, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, 2.0),
+        ),
+    );
+    b.light(PunctualLight::Directional {
+        direction: -Vec3::Y,
+        irradiance: [1.0; 3],
+    });
+    let mut scene = b.build();
+    scene.textures = textures;
+    let frame = Renderer::new(Arc::new(scene))
+        .unwrap()
+        .render(&down(64, 64), &settings(4), 5)
+        .unwrap();
+    let unshadowed = 0.5 * FRAC_1_PI;
+    mean(&frame.radiance).x / unshadowed
+}
+
+#[test]
+fn mask_coverage_passes_exactly_the_uncovered_half_of_the_shadow_rays() {
+    // A 64×64 checker of alpha 0 and 1 (small checks: 6 cm, many in view).
+    let checker = || texture(64, 64, |x, y| ([1.0; 3], ((x + y) % 2) as f32));
+    let tref = TextureRef {
+        uv_transform: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+        ..TextureRef::plain(0)
+    };
+    let occluder = |mode: AlphaMode| Material {
+        base_color_texture: Some(tref),
+        alpha_mode: mode,
+        ..Material::default()
+    };
+    let masked = shadowed_fraction(occluder(AlphaMode::Mask { cutoff: 0.5 }), vec![checker()]);
+    let opaque = shadowed_fraction(occluder(AlphaMode::Opaque), vec![checker()]);
+    eprintln!("lit fraction: MASK {masked:.4}, OPAQUE {opaque:.4}");
+    assert!((masked - 0.5).abs() < 0.02, "MASK lets {masked} through");
+    assert!(opaque.abs() < 1e-6, "OPAQUE ignores alpha: {opaque}");
+    // A cutoff above every texel's coverage removes the whole surface.
+    let gone = shadowed_fraction(
+        Material {
+            alpha: 0.4,
+            ..occluder(AlphaMode::Mask { cutoff: 0.5 })
+        },
+        vec![checker()],
+    );
+    assert!(
+        (gone - 1.0).abs() < 1e-4,
+        "coverage 0.4 < cutoff 0.5: {gone}"
+    );
+}
+
+#[test]
+fn blend_coverage_stops_its_fraction_of_rays_deterministically() {
+    let occluder = Material {
+        alpha: 0.3,
+        alpha_mode: AlphaMode::Blend,
+        ..Material::default()
+    };
+    let lit = shadowed_fraction(occluder.clone(), Vec::new());
+    eprintln!("lit fraction under BLEND coverage 0.3: {lit:.4}");
+    assert!((lit - 0.7).abs() < 0.02, "BLEND 0.3 lets {lit} through");
+    assert_eq!(
+        lit,
+        shadowed_fraction(occluder, Vec::new()),
+        "the same rays make the same decisions"
+    );
+}
+
+#[test]
+fn camera_rays_see_through_a_cut_out() {
+    // A MASK quad in front of a glowing green wall; its left half has coverage 0. The wall
+    // lights only the quad's back: its front is black where it is there.
+    let mut b = SceneBuilder::new();
+    let red = b.material(Material {
+        base_color: [1.0, 0.0, 0.0],
+        base_color_texture: Some(TextureRef::plain(0)),
+        alpha_mode: AlphaMode::Mask { cutoff: 0.5 },
+        ..Material::default()
+    });
+    let green = b.material(Material {
+        emission: [0.0, 1.0, 0.0],
+        ..Material::default()
+    });
+    let wall = |z: f32| quad(Vec3::new(0.0, 0.0, z), Vec3::X * 3.0, Vec3::Y * 3.0);
+    b.mesh("cut-out", red, wall(-1.0));
+    b.mesh("wall", green, wall(-2.0));
+    let mut scene = b.build();
+    scene.textures = vec![texture(64, 1, |x, _| ([1.0; 3], (x >= 32) as u32 as f32))];
+    let cam = Camera::look_at(DVec3::ZERO, DVec3::NEG_Z, DVec3::Y, 60.0, 16, 16).unwrap();
+    let frame = Renderer::new(Arc::new(scene))
+        .unwrap()
+        .render(&cam, &settings(1), 1)
+        .unwrap();
+    let (left, right) = (frame.radiance[8 * 16 + 2], frame.radiance[8 * 16 + 13]);
+    assert_eq!(left, [0.0, 1.0, 0.0], "the wall shows through the cut-out");
+    assert_eq!(right, [0.0; 3], "the covered half is there");
+}
