@@ -11,8 +11,11 @@
 //!   texture (decoded from sRGB), metalness and roughness factors × the metallic-roughness
 //!   texture (B and G, linear), emission = `emissiveFactor` × `KHR_materials_emissive_strength`
 //!   × the emissive texture (sRGB), read as radiance in W·sr⁻¹·m⁻²;
-//!   `KHR_materials_transmission` factor × texture (R) and `KHR_materials_ior` (transmitted
-//!   light is tinted by the base colour, as glTF prescribes); the tangent-space normal map with
+//!   `KHR_materials_transmission` factor × texture (R), `KHR_materials_ior` (the dielectric F0
+//!   and refraction; transmitted light is tinted by the base colour, as glTF prescribes) and
+//!   `KHR_materials_specular` factors (its textures are not read, with a warning);
+//!   `KHR_materials_clearcoat` (weight and roughness, factors × textures; the coat's own normal
+//!   map is not read, with a warning); the tangent-space normal map with
 //!   its scale (the file's `TANGENT`, else MikkTSpace tangents, [`crate::tangents`]);
 //!   `alphaMode` with `alphaCutoff` and the coverage of `baseColorFactor[3]` × the base
 //!   texture's alpha. Every texture keeps its `KHR_texture_transform`, its `texCoord` set
@@ -21,7 +24,7 @@
 //!   with metallic = 1 and roughness = 0 and no metallic-roughness texture is a perfect mirror
 //!   (`mirror = true`, `mirror_color` = base colour). Primitives without a material get
 //!   [`Material::default`] (diffuse 0.8 grey), not glTF's default white metal. Rough points keep
-//!   the whole glTF BRDF (`rough_microfacet`: the dielectric layer's Fresnel over the diffuse
+//!   the whole glTF BRDF (`gltf_brdf`: the dielectric layer's Fresnel over the diffuse
 //!   base, a rough metal's GGX lobe).
 //!   `KHR_materials_volume` attenuation and other extensions are ignored with a warning; an
 //!   unsupported *required* extension is an error.
@@ -69,6 +72,8 @@ const SUPPORTED_EXTENSIONS: &[&str] = &[
     "KHR_materials_transmission",
     "KHR_materials_ior",
     "KHR_materials_emissive_strength",
+    "KHR_materials_specular",
+    "KHR_materials_clearcoat",
     "KHR_materials_volume",
     "KHR_texture_transform",
 ];
@@ -489,6 +494,8 @@ impl<'a> Builder<'a> {
                 mat.emissive_texture,
                 mat.transmission_texture,
                 mat.normal_texture.map(|n| n.texture),
+                mat.clearcoat_texture,
+                mat.clearcoat_roughness_texture,
             ];
             let normal_map = mat.normal_texture.map(|n| n.texture.tex_coord);
             let uses = |set: u32| refs.iter().flatten().any(|t| t.tex_coord == set);
@@ -712,6 +719,35 @@ impl<'a> Builder<'a> {
             }
             None => None,
         };
+        let (specular, specular_color) = match m.specular() {
+            Some(sp) => {
+                if sp.specular_texture().is_some() || sp.specular_color_texture().is_some() {
+                    self.warn_once(format!(
+                        "material `{name}`: KHR_materials_specular textures are not read \
+                         (its factors are)"
+                    ));
+                }
+                (sp.specular_factor(), sp.specular_color_factor())
+            }
+            None => (1.0, [1.0; 3]),
+        };
+        let coat = m.extension_value("KHR_materials_clearcoat");
+        let coat_number = |key: &str, default: f32| -> f32 {
+            coat.and_then(|c| c.get(key))
+                .and_then(|v| v.as_f64())
+                .map_or(default, |v| v as f32)
+        };
+        let clearcoat = coat_number("clearcoatFactor", 0.0);
+        let clearcoat_roughness = coat_number("clearcoatRoughnessFactor", 0.0);
+        let clearcoat_texture = self.json_texture(coat, "clearcoatTexture", false)?;
+        let clearcoat_roughness_texture =
+            self.json_texture(coat, "clearcoatRoughnessTexture", false)?;
+        if coat.is_some_and(|c| c.get("clearcoatNormalTexture").is_some()) {
+            self.warn_once(format!(
+                "material `{name}`: the clear coat's normal map is not read (the coat follows \
+                 the interpolated normal)"
+            ));
+        }
         if m.volume().is_some() {
             self.warn_once(format!(
                 "material `{name}`: KHR_materials_volume (thickness, attenuation) is ignored: \
@@ -731,7 +767,17 @@ impl<'a> Builder<'a> {
             _ => 0.0,
         };
         let scale = normal_texture.map_or(1.0, |n| n.scale);
-        let scalars = [metallic, roughness, transmission, alpha, cutoff, scale];
+        let scalars = [
+            metallic,
+            roughness,
+            transmission,
+            alpha,
+            cutoff,
+            scale,
+            specular,
+            clearcoat,
+            clearcoat_roughness,
+        ];
         let mut values = base_color
             .iter()
             .chain(emission.iter())
@@ -770,7 +816,13 @@ impl<'a> Builder<'a> {
             normal_texture,
             alpha_mode,
             alpha: alpha.clamp(0.0, 1.0),
-            rough_microfacet: true,
+            gltf_brdf: true,
+            clearcoat: clearcoat.clamp(0.0, 1.0),
+            clearcoat_texture,
+            clearcoat_roughness: clearcoat_roughness.clamp(0.0, 1.0),
+            clearcoat_roughness_texture,
+            specular: specular.max(0.0),
+            specular_color: specular_color.map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
         })
     }
 
@@ -791,6 +843,47 @@ impl<'a> Builder<'a> {
             tex_coord,
             wrap: wrap_modes(&info.texture().sampler()),
         })
+    }
+
+    /// A texture slot an extension the crate does not parse holds in its JSON (`{"index": i,
+    /// "texCoord": s, "extensions": {"KHR_texture_transform": …}}`); `None` when absent. A
+    /// slot naming a texture the file does not have is an error.
+    fn json_texture(
+        &mut self,
+        extension: Option<&serde_json::Value>,
+        key: &str,
+        srgb: bool,
+    ) -> Result<Option<TextureRef>> {
+        let Some(slot) = extension.and_then(|e| e.get(key)) else {
+            return Ok(None);
+        };
+        let texture = slot
+            .get("index")
+            .and_then(|i| i.as_u64())
+            .and_then(|i| self.document.textures().nth(i as usize))
+            .ok_or_else(|| {
+                Error::scene(
+                    self.path,
+                    format!("{key} names a texture the file does not have"),
+                )
+            })?;
+        let index = self.texture(texture.source().index(), srgb)?;
+        let mut tref = TextureRef {
+            texture: index,
+            uv_transform: IDENTITY_UV,
+            tex_coord: slot
+                .get("texCoord")
+                .and_then(|v| v.as_u64())
+                .map_or(0, |v| v.min(u32::MAX as u64) as u32),
+            wrap: wrap_modes(&texture.sampler()),
+        };
+        if let Some(t) = slot
+            .get("extensions")
+            .and_then(|e| e.get("KHR_texture_transform"))
+        {
+            apply_texture_transform_json(&mut tref, t);
+        }
+        Ok(Some(tref))
     }
 
     /// The scene texture for glTF image `image`, decoded to linear RGB (and alpha) once per

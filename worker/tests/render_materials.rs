@@ -331,3 +331,68 @@ fn camera_rays_see_through_a_cut_out() {
     assert_eq!(left, [0.0, 1.0, 0.0], "the wall shows through the cut-out");
     assert_eq!(right, [0.0; 3], "the covered half is there");
 }
+
+#[test]
+fn a_clear_coat_over_white_in_a_white_furnace_returns_the_furnace() {
+    // A white Lambertian ball under a clear coat in a uniform environment of radiance 1: the
+    // coat reflects F of the light and passes 1 − F to the base, which returns all of it, so
+    // a smooth (traced) coat shows exactly 1 and a rough (evaluated) one a little less (its
+    // GGX lobe loses what multiple scattering would return). Without the coat's attenuation of
+    // the base, the ball would glow (1 + F) at grazing angles.
+    for (roughness, low) in [(0.0f32, 0.998f32), (0.7, 0.95)] {
+        let mut b = SceneBuilder::new();
+        let m = b.material(Material {
+            base_color: [1.0; 3],
+            clearcoat: 1.0,
+            clearcoat_roughness: roughness,
+            ..Material::default()
+        });
+        b.mesh(
+            "ball",
+            m,
+            glimpse_worker::render::scenes::sphere(Vec3::ZERO, 1.0, 96, 48),
+        );
+        let scene = Arc::new(b.build());
+        let cam = Camera::look_at(
+            DVec3::new(0.0, 0.0, 4.0),
+            DVec3::ZERO,
+            DVec3::Y,
+            30.0,
+            32,
+            32,
+        )
+        .unwrap();
+        let frame = Renderer::new(scene)
+            .unwrap()
+            .render(
+                &cam,
+                &RenderSettings {
+                    spp: 16,
+                    environment: Some([1.0; 3]),
+                    ..RenderSettings::default()
+                },
+                9,
+            )
+            .unwrap();
+        // The ball fills a disc of about 15 px radius; inside 12 px (up to ~53° incidence).
+        // Its mean, because a cosine sample of the sky now and then falls just under a facet
+        // of the tessellated ball and is lost (−1/16 of one pixel).
+        let disc: Vec<[f32; 3]> = (0..32 * 32)
+            .filter(|i| {
+                let (x, y) = ((i % 32) as f32 - 15.5, (i / 32) as f32 - 15.5);
+                x * x + y * y < 144.0
+            })
+            .map(|i| frame.radiance[i])
+            .collect();
+        let m = mean(&disc).x;
+        eprintln!(
+            "coat roughness {roughness}: mean radiance {m:.5} over {} px",
+            disc.len()
+        );
+        assert!(
+            m <= 1.0005,
+            "coat roughness {roughness}: the ball outshines the furnace ({m})"
+        );
+        assert!(m >= low, "coat roughness {roughness}: {m} < {low}");
+    }
+}

@@ -93,12 +93,35 @@ pub struct Material {
     /// Coverage factor (glTF `baseColorFactor[3]`).
     #[serde(default = "one")]
     pub alpha: f32,
-    /// Rough (diffuse-class) points keep the full glTF BRDF — the dielectric layer's Fresnel
-    /// reflection over the diffuse base, a metal's GGX lobe — instead of being shaded as pure
-    /// Lambertian with the base colour. glTF materials: true. OBJ `Kd` surfaces and scenes built
-    /// in code: false (their diffuse colour is Lambertian by definition).
+    /// The material follows the glTF BRDF (glTF materials: true): rough (diffuse-class) points
+    /// keep the whole BRDF — the dielectric layer's Fresnel reflection over the diffuse base, a
+    /// metal's GGX lobe — instead of being shaded as pure Lambertian with the base colour, and
+    /// the dielectric layer's F0 is ((ior − 1)/(ior + 1))² × `specular_color` (clamped to 1),
+    /// weighted by `specular` (`KHR_materials_ior`, `KHR_materials_specular`). OBJ `Kd`
+    /// surfaces and scenes built in code: false (their diffuse colour is a Lambertian albedo
+    /// by definition, and a glossy lobe has F0 = 0.04).
     #[serde(default)]
-    pub rough_microfacet: bool,
+    pub gltf_brdf: bool,
+    /// `KHR_materials_specular` `specularFactor`: the weight of the dielectric layer.
+    #[serde(default = "one")]
+    pub specular: f32,
+    /// `KHR_materials_specular` `specularColorFactor`: the dielectric F0's colour.
+    #[serde(default = "white")]
+    pub specular_color: [f32; 3],
+    /// `KHR_materials_clearcoat`: the coat's weight (× the R channel of its texture) …
+    #[serde(default)]
+    pub clearcoat: f32,
+    #[serde(default)]
+    pub clearcoat_texture: Option<TextureRef>,
+    /// … and its perceptual roughness (× the G channel of its texture).
+    #[serde(default)]
+    pub clearcoat_roughness: f32,
+    #[serde(default)]
+    pub clearcoat_roughness_texture: Option<TextureRef>,
+}
+
+fn white() -> [f32; 3] {
+    [1.0; 3]
 }
 
 fn one() -> f32 {
@@ -146,7 +169,13 @@ impl Default for Material {
             normal_texture: None,
             alpha_mode: AlphaMode::Opaque,
             alpha: 1.0,
-            rough_microfacet: false,
+            gltf_brdf: false,
+            specular: 1.0,
+            specular_color: [1.0; 3],
+            clearcoat: 0.0,
+            clearcoat_texture: None,
+            clearcoat_roughness: 0.0,
+            clearcoat_roughness_texture: None,
         }
     }
 }
@@ -168,8 +197,25 @@ impl Material {
         )
     }
 
+    /// Does the material have a clear coat smooth enough to be glossy (a coat view-dependent
+    /// enough that warping it may be visibly wrong)?
+    pub fn has_glossy_coat(&self) -> bool {
+        self.clearcoat > 0.0
+            && (self.clearcoat_roughness < GLOSSY_ROUGHNESS
+                || self.clearcoat_roughness_texture.is_some())
+    }
+
     /// The most view-dependent class any texel of the material can have.
     pub fn most_specular_class(&self) -> MaterialClass {
+        let class = self.texel_bound_class();
+        if class == MaterialClass::Diffuse && self.has_glossy_coat() {
+            MaterialClass::Glossy
+        } else {
+            class
+        }
+    }
+
+    fn texel_bound_class(&self) -> MaterialClass {
         let textured = self.metallic_roughness_texture.is_some();
         let roughness = if textured { 0.0 } else { self.roughness };
         let transmission = if self.transmission_texture.is_some() || self.transmission > 0.0 {
@@ -430,7 +476,12 @@ impl Scene {
             h.texture_ref(m.transmission_texture.as_ref());
             h.texture_ref(m.normal_texture.as_ref().map(|n| &n.texture));
             h.f32s(&[m.normal_texture.map_or(0.0, |n| n.scale), m.alpha]);
-            h.u8(m.rough_microfacet as u8);
+            h.u8(m.gltf_brdf as u8);
+            h.f32s(&[m.specular]);
+            h.f32s(&m.specular_color);
+            h.f32s(&[m.clearcoat, m.clearcoat_roughness]);
+            h.texture_ref(m.clearcoat_texture.as_ref());
+            h.texture_ref(m.clearcoat_roughness_texture.as_ref());
             match m.alpha_mode {
                 AlphaMode::Opaque => h.u8(0),
                 AlphaMode::Mask { cutoff } => {

@@ -182,10 +182,10 @@ fn run_in_pool(
                         continue;
                     };
                     let mat = &renderer.materials[hit.material as usize];
-                    let bsdf = mat.bsdf(
-                        Some(&crate::render::texture::TexCoords::sharp([hit.uv, hit.uv1])),
-                        &renderer.mips,
-                    );
+                    let coords = mat
+                        .is_textured()
+                        .then(|| crate::render::texture::TexCoords::sharp([hit.uv, hit.uv1]));
+                    let bsdf = mat.bsdf(coords.as_ref(), &renderer.mips);
                     let to_light = light_pos - hit.position;
                     let dist = to_light.length();
                     let wi = to_light / dist.max(1e-12);

@@ -290,7 +290,11 @@ impl Tracer<'_> {
                 ctx.view_independent += e;
             }
         }
-        let bsdf = mat.bsdf(coords.as_ref(), self.mips);
+        let mut bsdf = mat.bsdf(coords.as_ref(), self.mips);
+        if let Some((weight, alpha)) = mat.coat_at(coords.as_ref(), self.mips) {
+            // The coat lies over the base's normal map: it follows the interpolated normal.
+            bsdf = bsdf.with_coat(weight, alpha, hit.shading_normal, wo);
+        }
         let mapped;
         let hit = match (&coords, mat.normal_texture) {
             (Some(c), Some(_)) => {
@@ -355,6 +359,20 @@ impl Tracer<'_> {
                 let o = p + ng * self.epsilon_at(p);
                 let pdf = bsdf.glossy_pdf(n, wo, wi);
                 l += w * self.radiance(o, wi, depth + 1, t, Emission::Glossy { pdf }, ctx);
+            }
+        }
+
+        if let Some(coat) = bsdf.coat
+            && coat.traced
+            && can_recurse
+        {
+            let h = sample_ggx_half_vector(coat.normal, coat.alpha, ctx.sampler.next_2d());
+            let (wi, w) = bsdf.coat_sample_weight(&coat, wo, h);
+            let t = throughput * w;
+            if t.max_element() >= MIN_THROUGHPUT && wi.dot(ng) > 0.0 {
+                ctx.counts.secondary += 1;
+                let o = p + ng * self.epsilon_at(p);
+                l += w * self.radiance(o, wi, depth + 1, t, Emission::Count, ctx);
             }
         }
 
@@ -493,7 +511,10 @@ impl Tracer<'_> {
                 let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
                 if glossy_mis {
                     let env_pdf = self.environment_pdf(wi, ctx);
-                    fs *= power_heuristic(m as f32, env_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
+                    let coat = bsdf.eval_coat(wo, wi);
+                    fs = (fs - coat)
+                        * power_heuristic(m as f32, env_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi))
+                        + coat;
                 }
                 let k = env * (std::f32::consts::PI / m as f32);
                 let (c, cd) = if glossy_only {
@@ -549,7 +570,10 @@ impl Tracer<'_> {
                 let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
                 if glossy_mis {
                     let light_pdf = ls.pdf_area * dist2 / cos_l;
-                    fs *= power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi));
+                    let coat = bsdf.eval_coat(wo, wi);
+                    fs = (fs - coat)
+                        * power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi))
+                        + coat;
                 }
                 let geom = cos_x * cos_l * inv_m / (dist2 * ls.pdf_area);
                 let radiance = ls.radiance_with(self.mips);

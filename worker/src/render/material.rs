@@ -8,7 +8,7 @@
 //! "diffuse" (rough dielectrics and rough metals, see `Material::class`) are shaded as pure
 //! Lambertian with albedo = base colour: a diffuse-class pixel is then exactly
 //! view-independent, which is what 3D warping assumes of it — unless the material keeps its
-//! microfacet lobe when rough (`rough_microfacet`, glTF's BRDF): then the lobe is evaluated
+//! microfacet lobe when rough (`gltf_brdf`, glTF's BRDF): then the lobe is evaluated
 //! towards lights and the environment but not traced.
 
 use glam::Vec3;
@@ -22,6 +22,15 @@ use std::f32::consts::FRAC_1_PI;
 
 /// Smallest GGX α: keeps D finite for roughness 0.
 const MIN_ALPHA: f32 = 1e-3;
+/// A clear coat with a smaller GGX α (roughness below `GLOSSY_ROUGHNESS`) is traced; a rougher
+/// one is only evaluated towards lights and the environment.
+const COAT_TRACED_ALPHA: f32 =
+    glimpse_common::scene::GLOSSY_ROUGHNESS * glimpse_common::scene::GLOSSY_ROUGHNESS;
+/// glTF lobes smoother than this are traced whatever their class (GGX α < 0.49, whose peak an
+/// environment's cosine samples would find only now and then).
+const TRACED_GLTF_ROUGHNESS: f32 = 0.7;
+/// The clear coat's reflectance at normal incidence (IOR 1.5, as glTF fixes it).
+const COAT_F0: f32 = 0.04;
 /// Dielectric specular reflectance at normal incidence (IOR ≈ 1.5).
 const DIELECTRIC_F0: f32 = 0.04;
 
@@ -46,8 +55,17 @@ pub struct ShadingMaterial {
     pub alpha_mode: AlphaMode,
     pub alpha: f32,
     pub double_sided: bool,
-    /// Rough points keep the microfacet lobe (`Material::rough_microfacet`).
-    pub rough_microfacet: bool,
+    /// Rough points keep the microfacet lobe (`Material::gltf_brdf`).
+    pub gltf_brdf: bool,
+    /// The dielectric layer's reflectance at normal incidence (`Material::gltf_brdf`: from the
+    /// IOR and `KHR_materials_specular`; else 0.04) and at grazing incidence (its weight).
+    pub dielectric_f0: Vec3,
+    pub dielectric_f90: f32,
+    /// `KHR_materials_clearcoat`: weight and perceptual roughness, and their textures.
+    pub clearcoat: f32,
+    pub clearcoat_texture: Option<TextureRef>,
+    pub clearcoat_roughness: f32,
+    pub clearcoat_roughness_texture: Option<TextureRef>,
     /// The class of the factors; a textured hit has its own ([`ShadingMaterial::class_at`]).
     pub class: MaterialClass,
 }
@@ -138,7 +156,27 @@ impl ShadingMaterial {
             alpha_mode,
             alpha: unit(m.alpha, 1.0),
             double_sided: m.double_sided,
-            rough_microfacet: m.rough_microfacet,
+            gltf_brdf: m.gltf_brdf,
+            dielectric_f0: if m.gltf_brdf {
+                let r = (ior - 1.0) / (ior + 1.0);
+                let weight = unit(m.specular, 1.0);
+                let colour = Vec3::from(
+                    m.specular_color
+                        .map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
+                );
+                (colour * (r * r)).min(Vec3::ONE) * weight
+            } else {
+                Vec3::splat(DIELECTRIC_F0)
+            },
+            dielectric_f90: if m.gltf_brdf {
+                unit(m.specular, 1.0)
+            } else {
+                1.0
+            },
+            clearcoat: unit(m.clearcoat, 0.0),
+            clearcoat_texture: usable(m.clearcoat_texture, textures),
+            clearcoat_roughness: unit(m.clearcoat_roughness, 0.0),
+            clearcoat_roughness_texture: usable(m.clearcoat_roughness_texture, textures),
             class: MaterialClass::of_surface(m.mirror, transmission, metallic, roughness),
         }
     }
@@ -159,6 +197,26 @@ impl ShadingMaterial {
             || self.metallic_roughness_texture.is_some()
             || self.transmission_texture.is_some()
             || self.normal_texture.is_some()
+            || self.clearcoat_texture.is_some()
+            || self.clearcoat_roughness_texture.is_some()
+    }
+
+    /// The clear coat at a point: its weight and GGX α, `None` without one.
+    pub fn coat_at(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Option<(f32, f32)> {
+        if self.clearcoat <= 0.0 {
+            return None;
+        }
+        let mut weight = self.clearcoat;
+        let mut roughness = self.clearcoat_roughness;
+        if let Some(c) = coords {
+            if let Some(tref) = self.clearcoat_texture {
+                weight *= read(mips, &tref, c).x.clamp(0.0, 1.0);
+            }
+            if let Some(tref) = self.clearcoat_roughness_texture {
+                roughness *= read(mips, &tref, c).y.clamp(0.0, 1.0);
+            }
+        }
+        (weight > 0.0).then(|| (weight, (roughness * roughness).max(MIN_ALPHA)))
     }
 
     /// Emitted radiance at a point (the emissive texture applied).
@@ -197,12 +255,32 @@ impl ShadingMaterial {
     }
 
     /// The class of the surface at a point: the factors' class, or the texels' where metalness,
-    /// roughness or transmission are textured.
+    /// roughness or transmission are textured; at least glossy under a glossy clear coat.
     pub fn class_at(&self, coords: &TexCoords, mips: &[MipChain]) -> MaterialClass {
-        if self.metallic_roughness_texture.is_none() && self.transmission_texture.is_none() {
-            return self.class;
+        let base =
+            if self.metallic_roughness_texture.is_none() && self.transmission_texture.is_none() {
+                self.class
+            } else {
+                self.texel_class(&self.texel(coords, mips))
+            };
+        match self.coat_at(Some(coords), mips) {
+            Some((_, alpha)) if base == MaterialClass::Diffuse && alpha < COAT_TRACED_ALPHA => {
+                MaterialClass::Glossy
+            }
+            _ => base,
         }
-        self.texel_class(&self.texel(coords, mips))
+    }
+
+    /// The class of an untextured hit (see [`ShadingMaterial::class_at`]).
+    pub fn class_untextured(&self) -> MaterialClass {
+        match self.coat_at(None, &[]) {
+            Some((_, alpha))
+                if self.class == MaterialClass::Diffuse && alpha < COAT_TRACED_ALPHA =>
+            {
+                MaterialClass::Glossy
+            }
+            _ => self.class,
+        }
     }
 
     /// The shading normal at `hit` seen from direction `wo` with the normal map applied
@@ -255,6 +333,7 @@ impl ShadingMaterial {
             return Bsdf {
                 diffuse: Vec3::ZERO,
                 specular_f0: Vec3::ZERO,
+                specular_f90: 0.0,
                 alpha: MIN_ALPHA,
                 has_glossy: false,
                 trace_glossy: false,
@@ -262,6 +341,7 @@ impl ShadingMaterial {
                 transmission: 0.0,
                 ior: self.ior,
                 transmission_color: Vec3::ZERO,
+                coat: None,
             };
         }
         let class = self.texel_class(&t);
@@ -270,27 +350,36 @@ impl ShadingMaterial {
         // A diffuse-class point is pure Lambertian (exactly view-independent, as warping
         // assumes) unless the material asks for the whole BRDF; its lobe is then evaluated
         // towards lights but never traced.
-        let has_glossy = class != MaterialClass::Diffuse || self.rough_microfacet;
-        let (diffuse, specular_f0) = if has_glossy {
-            let f0 = Vec3::splat(DIELECTRIC_F0).lerp(base, t.metallic);
+        let has_glossy = class != MaterialClass::Diffuse || self.gltf_brdf;
+        let (diffuse, specular_f0, specular_f90) = if has_glossy {
+            let f0 = self.dielectric_f0.lerp(base, t.metallic);
+            let f90 = self.dielectric_f90 + (1.0 - self.dielectric_f90) * t.metallic;
+            // The diffuse base keeps what the dielectric layer does not reflect.
+            let kept = 1.0 - self.dielectric_f0.max_element();
             (
-                base * ((1.0 - t.metallic) * (1.0 - transmission) * (1.0 - DIELECTRIC_F0)),
+                base * ((1.0 - t.metallic) * (1.0 - transmission) * kept),
                 f0 * (1.0 - transmission),
+                f90 * (1.0 - transmission),
             )
         } else {
-            (base * (1.0 - transmission), Vec3::ZERO)
+            (base * (1.0 - transmission), Vec3::ZERO, 0.0)
         };
         Bsdf {
             diffuse,
             specular_f0,
+            specular_f90,
             alpha: (t.roughness * t.roughness).max(MIN_ALPHA),
             has_glossy,
-            trace_glossy: class == MaterialClass::Glossy,
+            // A glTF lobe of moderate roughness is traced too (with MIS), though the point
+            // warps as diffuse: evaluated towards a sky alone, its peak would sparkle.
+            trace_glossy: class == MaterialClass::Glossy
+                || (self.gltf_brdf && has_glossy && t.roughness < TRACED_GLTF_ROUGHNESS),
             mirror: None,
             transmission,
             ior: self.ior,
             // glTF tints transmitted light by the base colour, texture included.
             transmission_color: self.transmission_color * t.base_texture,
+            coat: None,
         }
     }
 }
@@ -362,8 +451,10 @@ fn read(mips: &[MipChain], tref: &TextureRef, coords: &TexCoords) -> Vec3 {
 pub struct Bsdf {
     /// Lambertian albedo ρ_d (already weighted by the non-metal, non-transmitted fraction).
     pub diffuse: Vec3,
-    /// GGX Fresnel reflectance at normal incidence (zero without a glossy lobe).
+    /// GGX Fresnel reflectance at normal incidence (zero without a glossy lobe) …
     pub specular_f0: Vec3,
+    /// … and at grazing incidence (Schlick's f90).
+    pub specular_f90: f32,
     /// GGX α = roughness².
     pub alpha: f32,
     pub has_glossy: bool,
@@ -375,13 +466,64 @@ pub struct Bsdf {
     pub transmission: f32,
     pub ior: f32,
     pub transmission_color: Vec3,
+    /// The clear coat over everything else, once [`Bsdf::with_coat`] has laid it on.
+    pub coat: Option<Coat>,
+}
+
+/// A clear coat (`KHR_materials_clearcoat`, as the extension defines it): a GGX layer of IOR
+/// 1.5 that reflects `reflectance` = weight × Schlick(0.04, n_c·wo) of the light and passes the
+/// rest to the layers below (whose lobes are scaled by 1 − `reflectance`).
+#[derive(Clone, Copy, Debug)]
+pub struct Coat {
+    pub reflectance: f32,
+    pub alpha: f32,
+    /// The coat's unit normal (the interpolated normal: the base's normal map is under it).
+    pub normal: Vec3,
+    /// Trace the coat's reflection (smooth coats); otherwise it is only evaluated.
+    pub traced: bool,
 }
 
 impl Bsdf {
+    /// The BSDF under a clear coat of `weight` and GGX `alpha` with unit normal `normal`, seen
+    /// from `wo`.
+    pub fn with_coat(mut self, weight: f32, alpha: f32, normal: Vec3, wo: Vec3) -> Bsdf {
+        let cos = normal.dot(wo).max(0.0);
+        let reflectance = weight * schlick(Vec3::splat(COAT_F0), cos).x;
+        let under = 1.0 - reflectance;
+        self.diffuse *= under;
+        self.specular_f0 *= under;
+        self.specular_f90 *= under;
+        self.transmission *= under;
+        if let Some(m) = self.mirror.as_mut() {
+            *m *= under;
+        }
+        self.coat = Some(Coat {
+            reflectance,
+            alpha,
+            normal,
+            traced: alpha < COAT_TRACED_ALPHA,
+        });
+        self
+    }
+
+    /// The coat's reflection weight f·cos/pdf through microfacet normal `h` sampled with pdf
+    /// D(h)(n_c·h), and the reflected direction.
+    pub fn coat_sample_weight(&self, coat: &Coat, wo: Vec3, h: Vec3) -> (Vec3, f32) {
+        let n = coat.normal;
+        let wi = (2.0 * wo.dot(h)) * h - wo;
+        let (cos_i, cos_o, cos_h, o_h) = (n.dot(wi), n.dot(wo), n.dot(h), wo.dot(h));
+        if cos_i <= 0.0 || cos_o <= 0.0 || cos_h <= 0.0 || o_h <= 0.0 {
+            return (wi, 0.0);
+        }
+        let g = smith_g2(cos_o, cos_i, coat.alpha);
+        (wi, coat.reflectance * g * o_h / (cos_o * cos_h))
+    }
+
     /// Does the BSDF respond to light from a direction (diffuse or glossy lobe)?
     pub fn has_non_delta(&self) -> bool {
         self.diffuse.max_element() > 0.0
             || (self.has_glossy && self.specular_f0.max_element() > 0.0)
+            || self.coat.is_some_and(|c| !c.traced)
     }
 
     /// BRDF value f(wo, wi) of the non-delta lobes, sr⁻¹. `n` is the unit shading normal on the
@@ -392,7 +534,24 @@ impl Bsdf {
         d + g
     }
 
-    /// The diffuse and glossy parts of [`Bsdf::eval`] separately.
+    /// The evaluated (untraced) clear coat's part of the glossy lobe, sr⁻¹.
+    #[inline]
+    pub fn eval_coat(&self, wo: Vec3, wi: Vec3) -> Vec3 {
+        let Some(coat) = self.coat.filter(|c| !c.traced) else {
+            return Vec3::ZERO;
+        };
+        let (ci, co) = (coat.normal.dot(wi), coat.normal.dot(wo));
+        let h = (wi + wo).normalize_or_zero();
+        if ci <= 0.0 || co <= 0.0 || h == Vec3::ZERO {
+            return Vec3::ZERO;
+        }
+        let d = ggx_d(coat.normal.dot(h).max(0.0), coat.alpha);
+        let g = smith_g2(co, ci, coat.alpha);
+        Vec3::splat(coat.reflectance * d * g / (4.0 * co * ci))
+    }
+
+    /// The diffuse and glossy parts of [`Bsdf::eval`] separately (the glossy part includes an
+    /// evaluated clear coat).
     #[inline]
     pub fn eval_parts(&self, n: Vec3, wo: Vec3, wi: Vec3) -> (Vec3, Vec3) {
         let cos_i = n.dot(wi);
@@ -402,13 +561,14 @@ impl Bsdf {
         }
         let diffuse = self.diffuse * FRAC_1_PI;
         let mut glossy = Vec3::ZERO;
+        glossy += self.eval_coat(wo, wi);
         if self.has_glossy {
             let h = (wi + wo).normalize_or_zero();
             if h != Vec3::ZERO {
                 let cos_h = n.dot(h).max(0.0);
                 let d = ggx_d(cos_h, self.alpha);
                 let g = smith_g2(cos_o, cos_i, self.alpha);
-                let fr = schlick(self.specular_f0, wo.dot(h).max(0.0));
+                let fr = schlick_f90(self.specular_f0, self.specular_f90, wo.dot(h).max(0.0));
                 glossy = fr * (d * g / (4.0 * cos_o * cos_i));
             }
         }
@@ -441,7 +601,7 @@ impl Bsdf {
             return (wi, Vec3::ZERO);
         }
         let g = smith_g2(cos_o, cos_i, self.alpha);
-        let fr = schlick(self.specular_f0, o_h);
+        let fr = schlick_f90(self.specular_f0, self.specular_f90, o_h);
         (wi, fr * (g * o_h / (cos_o * cos_h)))
     }
 }
@@ -466,6 +626,14 @@ pub fn smith_g2(cos_o: f32, cos_i: f32, alpha: f32) -> f32 {
     } else {
         0.0
     }
+}
+
+/// Schlick's Fresnel with reflectance `f0` at normal and `f90` at grazing incidence.
+#[inline]
+pub fn schlick_f90(f0: Vec3, f90: f32, cos: f32) -> Vec3 {
+    let m = (1.0 - cos).clamp(0.0, 1.0);
+    let m5 = m * m * m * m * m;
+    f0 + (Vec3::splat(f90) - f0) * m5
 }
 
 #[inline]

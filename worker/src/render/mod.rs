@@ -577,7 +577,7 @@ impl Renderer {
                 let class = if mat.is_textured() {
                     mat.class_at(&texture::TexCoords::sharp([hit.uv, hit.uv1]), &self.mips)
                 } else {
-                    mat.class
+                    mat.class_untextured()
                 };
                 (Some(hit), (depth, hit.object_id, class))
             }
