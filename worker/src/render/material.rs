@@ -9,7 +9,7 @@
 //! Lambertian with albedo = base colour: a diffuse-class pixel is then exactly
 //! view-independent, which is what 3D warping assumes of it — unless the material keeps its
 //! microfacet lobe when rough (`gltf_brdf`, glTF's BRDF): then the lobe is evaluated
-//! towards lights and the environment but not traced.
+//! towards lights and the environment, and traced too below roughness 0.7.
 
 use glam::Vec3;
 use glimpse_common::frame::MaterialClass;
@@ -348,8 +348,7 @@ impl ShadingMaterial {
         let base = t.base;
         let transmission = (1.0 - t.metallic) * t.transmission;
         // A diffuse-class point is pure Lambertian (exactly view-independent, as warping
-        // assumes) unless the material asks for the whole BRDF; its lobe is then evaluated
-        // towards lights but never traced.
+        // assumes) unless the material asks for the whole BRDF.
         let has_glossy = class != MaterialClass::Diffuse || self.gltf_brdf;
         let (diffuse, specular_f0, specular_f90) = if has_glossy {
             let f0 = self.dielectric_f0.lerp(base, t.metallic);
