@@ -503,11 +503,11 @@ impl Error {
     /// task may succeed on another worker, and this one should stop taking work.
     pub fn is_disk_full(&self) -> bool {
         match self {
-            Error::Io { source, .. } => {
-                source.kind() == std::io::ErrorKind::StorageFull
-                    || source.kind() == std::io::ErrorKind::QuotaExceeded
+            Error::Io { cause, .. } => {
+                cause.kind() == std::io::ErrorKind::StorageFull
+                    || cause.kind() == std::io::ErrorKind::QuotaExceeded
                     || matches!(
-                        source.raw_os_error(),
+                        cause.raw_os_error(),
                         Some(libc::ENOSPC) | Some(libc::EDQUOT)
                     )
             }

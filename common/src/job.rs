@@ -21,7 +21,11 @@
 //! preset = "balanced"               # draft | balanced | final
 //! [quality.aqm]                     # glimpse_common::aqm_params::AqmParams
 //! [render]                          # glimpse_common::render_settings::RenderSettings
-//! environment = [1.0, 1.0, 1.0]     # a uniform sky lighting every surface (W·sr⁻¹·m⁻²)
+//! environment = [1.0, 1.0, 1.0]     # a uniform sky lighting every surface (W·sr⁻¹·m⁻²),
+//!                                   # or "studio.hdr" / "studio.exr" (equirectangular, relative
+//!                                   # to the job file), or "sky" (the built-in procedural sky)
+//! environment_rotation_deg = 0.0    # about +Y, counter-clockwise seen from above
+//! environment_intensity = 1.0       # factor on the environment's radiance
 //! [photons]                         # dynamic mode and indirect = "photons": PhotonSettings
 //! [[motion]]                        # dynamic mode: move a named object by keys
 //! object = "ball"                   # glimpse_common::animation::KeyedMotion
@@ -49,7 +53,7 @@ use crate::aqm_params::AqmParams;
 use crate::camera::{Camera, validate_size};
 use crate::camera_path::{CameraKey, CameraPath};
 use crate::error::{Error, Result};
-use crate::render_settings::RenderSettings;
+use crate::render_settings::{Environment, RenderSettings};
 use crate::scene::{LoadOptions, Scene};
 
 /// Most frames a job may have.
@@ -541,9 +545,15 @@ impl JobSpec {
         let mut explicit = BTreeSet::new();
         collect_keys(&doc, "", &mut explicit);
         spec.explicit = explicit;
+        let base = job_path.parent().unwrap_or(Path::new(""));
         if spec.scene.is_relative() {
-            let base = job_path.parent().unwrap_or(Path::new(""));
             spec.scene = base.join(&spec.scene);
+        }
+        if let Some(Environment::Image(file)) = &mut spec.render.environment
+            && file.is_relative()
+            && file.as_os_str() != Environment::SKY
+        {
+            *file = base.join(&*file);
         }
         spec.validate().map_err(|e| match e {
             Error::Invalid { field, message } => {
@@ -705,14 +715,11 @@ impl JobSpec {
                 format!("must be finite and non-negative, got {:?}", r.background),
             );
         }
-        if let Some(env) = r.environment {
-            if env.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
-                return invalid(
-                    "render.environment",
-                    format!("must be finite and non-negative radiance, got {env:?}"),
-                );
+        if let Some(env) = &r.environment {
+            if let Err((field, message)) = r.validate_environment() {
+                return invalid(&format!("render.{field}"), message);
             }
-            if r.background != [0.0; 3] && r.background != env {
+            if r.background != [0.0; 3] && *env != Environment::Uniform(r.background) {
                 return invalid(
                     "render.environment",
                     "rays that miss see the environment: leave `render.background` unset".into(),
@@ -788,7 +795,7 @@ impl JobSpec {
     pub fn load_options(&self) -> LoadOptions {
         LoadOptions {
             default_light: self.default_light,
-            environment_light: self.render.environment.is_some(),
+            environment: self.render.environment.clone(),
         }
     }
 

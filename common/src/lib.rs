@@ -13,6 +13,7 @@ pub mod cache;
 pub mod camera;
 pub mod camera_path;
 pub mod display;
+pub mod environment;
 pub mod error;
 pub mod example;
 pub mod frame;

@@ -64,7 +64,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
         });
         match checked {
             Ok(bytes) => tobj::load_mtl_buf(&mut std::io::Cursor::new(bytes)),
-            Err(Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            Err(Error::Io { cause, .. }) if cause.kind() == std::io::ErrorKind::NotFound => {
                 Err(tobj::LoadError::OpenFileFailed)
             }
             Err(e) => {

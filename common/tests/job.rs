@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use glam::{DQuat, DVec3};
 use glimpse_common::Error;
 use glimpse_common::job::{JobSpec, Mode, QualityPreset};
+use glimpse_common::render_settings::Environment;
 use glimpse_common::scene::{Material, Mesh, Scene, SceneCamera};
 
 const ISSUE_EXAMPLE: &str = r#"
@@ -748,13 +749,17 @@ fn aqm_values_a_worker_would_refuse_fail_at_submission_naming_the_field() {
 #[test]
 fn an_environment_light_is_validated_and_lets_a_scene_without_lights_load() {
     let ok = parse(&minimal("[render]\nenvironment = [0.5, 0.6, 0.7]\n")).unwrap();
-    assert_eq!(ok.render.environment, Some([0.5, 0.6, 0.7]));
-    assert!(ok.load_options().environment_light);
+    assert_eq!(
+        ok.render.environment,
+        Some(Environment::Uniform([0.5, 0.6, 0.7]))
+    );
+    assert!(ok.load_options().environment.is_some());
     assert!(
-        !parse(&minimal(""))
+        parse(&minimal(""))
             .unwrap()
             .load_options()
-            .environment_light
+            .environment
+            .is_none()
     );
     for (extra, says) in [
         ("[render]\nenvironment = [1.0, -1.0, 1.0]\n", "non-negative"),
@@ -784,9 +789,124 @@ fn an_environment_light_is_validated_and_lets_a_scene_without_lights_load() {
     glimpse_common::scene::load(
         &obj,
         &glimpse_common::scene::LoadOptions {
-            environment_light: true,
+            environment: Some(Environment::Uniform([1.0; 3])),
             ..Default::default()
         },
     )
     .unwrap();
+}
+
+#[test]
+fn an_image_environment_is_resolved_against_the_job_file_and_validated() {
+    let job = parse(&minimal(
+        "[render]\nenvironment = \"maps/studio.hdr\"\nenvironment_rotation_deg = 90\n\
+         environment_intensity = 2.5\n",
+    ))
+    .unwrap();
+    assert_eq!(
+        job.render.environment,
+        Some(Environment::Image(PathBuf::from(
+            "/jobs/demo/maps/studio.hdr"
+        )))
+    );
+    assert_eq!(job.render.environment_rotation_deg, 90.0);
+    assert_eq!(job.render.environment_intensity, 2.5);
+    assert_eq!(job.load_options().environment, job.render.environment);
+    // The built-in sky is a name, not a file.
+    let sky = parse(&minimal("[render]\nenvironment = \"sky\"\n")).unwrap();
+    assert!(
+        sky.render
+            .environment
+            .as_ref()
+            .is_some_and(Environment::is_sky)
+    );
+    for (extra, field, says) in [
+        (
+            "[render]\nenvironment = \"studio.png\"\n",
+            "render.environment",
+            ".hdr or .exr",
+        ),
+        ("[render]\nenvironment = [1, 2]\n", "render", "[r, g, b]"),
+        (
+            "[render]\nenvironment = \"sky\"\nenvironment_intensity = -1\n",
+            "render.environment_intensity",
+            "non-negative",
+        ),
+        (
+            "[render]\nenvironment = \"sky\"\nenvironment_rotation_deg = nan\n",
+            "render.environment_rotation_deg",
+            "finite",
+        ),
+    ] {
+        match parse(&minimal(extra)) {
+            Err(Error::JobField {
+                field: got,
+                message,
+                ..
+            }) => {
+                assert!(got.starts_with(field), "{extra}: field {got}");
+                assert!(message.contains(says), "{extra}: {message}");
+            }
+            Err(other) => assert!(other.to_string().contains(says), "{extra}: {other}"),
+            Ok(_) => panic!("accepted: {extra}"),
+        }
+    }
+}
+
+/// A scene loaded with an image environment carries the image (and its digest changes with
+/// it); an image that cannot be read is an error naming the file.
+#[test]
+fn the_loader_reads_hdr_and_exr_environments() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("tri.obj");
+    std::fs::write(&obj, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
+    let load = |env: Environment| {
+        glimpse_common::scene::load(
+            &obj,
+            &glimpse_common::scene::LoadOptions {
+                environment: Some(env),
+                ..Default::default()
+            },
+        )
+    };
+    // Radiance .hdr (RGBE), 8×4, a gradient.
+    let hdr = dir.path().join("grad.hdr");
+    let pixels: Vec<image::Rgb<f32>> = (0..32)
+        .map(|i| image::Rgb([i as f32 * 0.5, 1.0, 0.25]))
+        .collect();
+    let file = std::fs::File::create(&hdr).unwrap();
+    image::codecs::hdr::HdrEncoder::new(file)
+        .encode(&pixels, 8, 4)
+        .unwrap();
+    let scene = load(Environment::Image(hdr.clone())).unwrap();
+    let env = scene.environment.as_ref().expect("the image is loaded");
+    assert_eq!((env.width, env.height), (8, 4));
+    assert!(
+        (env.texel(3, 2)[0] - 9.5).abs() < 0.1,
+        "{:?}",
+        env.texel(3, 2)
+    );
+    // OpenEXR, through the frame writer.
+    let exr = dir.path().join("grey.exr");
+    let camera =
+        glimpse_common::camera::Camera::look_at(DVec3::Z, DVec3::ZERO, DVec3::Y, 40.0, 8, 4)
+            .unwrap();
+    let mut frame = glimpse_common::frame::Frame::new(camera);
+    frame.radiance.iter_mut().for_each(|p| *p = [0.5, 0.5, 0.5]);
+    glimpse_common::frame_io::write_exr(&exr, &frame).unwrap();
+    let grey = load(Environment::Image(exr)).unwrap();
+    assert_eq!(grey.environment.as_ref().unwrap().texel(1, 1), [0.5; 3]);
+    assert_ne!(scene.digest, grey.digest);
+    let sky = load(Environment::Image(Environment::SKY.into())).unwrap();
+    assert!(sky.environment.is_some());
+    let uniform = load(Environment::Uniform([1.0; 3])).unwrap();
+    assert!(uniform.environment.is_none());
+    // Missing and unreadable files name themselves.
+    let missing = dir.path().join("nope.hdr");
+    let err = load(Environment::Image(missing.clone())).unwrap_err();
+    assert!(err.to_string().contains("nope.hdr"), "{err}");
+    let junk = dir.path().join("junk.exr");
+    std::fs::write(&junk, b"not an exr").unwrap();
+    let err = load(Environment::Image(junk)).unwrap_err();
+    assert!(err.to_string().contains("junk.exr"), "{err}");
 }

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use glam::{DVec3, Vec3};
 use glimpse_common::camera::Camera;
 use glimpse_common::frame::MaterialClass;
-use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::scene::{Material, PunctualLight, Scene};
 use glimpse_worker::render::scenes::{SceneBuilder, quad};
 use glimpse_worker::render::{IndirectDiffuse, Renderer, SurfaceHit};
@@ -22,7 +22,7 @@ fn settings(spp: u32, light_samples: u32) -> RenderSettings {
         light_samples,
         max_specular_depth: 12,
         background: [0.0; 3],
-        environment: None,
+        ..RenderSettings::default()
     }
 }
 
@@ -401,7 +401,7 @@ fn glossy_mis_is_unbiased_against_pure_light_sampling() {
             light_samples: 4,
             max_specular_depth: depth,
             background: [0.0; 3],
-            environment: None,
+            ..RenderSettings::default()
         };
         let f = renderer.render(&cam, &s, 5).unwrap();
         f.radiance.iter().map(|c| c[0] as f64).sum::<f64>() / f.pixel_count() as f64
@@ -432,7 +432,7 @@ fn a_diffuse_sphere_in_a_uniform_environment_shows_albedo_times_radiance() {
     let cam = camera([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 40.0, 32, 32);
     let env = [2.0, 1.0, 0.5];
     let s = RenderSettings {
-        environment: Some(env),
+        environment: Some(Environment::Uniform(env)),
         ..settings(4, 2)
     };
     let f = renderer.render(&cam, &s, 3).unwrap();
@@ -493,7 +493,7 @@ fn glossy_light_from_the_environment_is_the_same_with_any_number_of_samples() {
     let cam = camera([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 40.0, 24, 24);
     let mean = |light_samples: u32| -> f64 {
         let s = RenderSettings {
-            environment: Some([1.0; 3]),
+            environment: Some(Environment::Uniform([1.0; 3])),
             ..settings(256, light_samples)
         };
         let f = renderer.render(&cam, &s, 9).unwrap();

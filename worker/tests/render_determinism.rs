@@ -126,7 +126,7 @@ fn settings() -> RenderSettings {
         light_samples: 2,
         max_specular_depth: 6,
         background: [0.05, 0.07, 0.1],
-        environment: None,
+        ..RenderSettings::default()
     }
 }
 

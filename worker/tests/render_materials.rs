@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use glam::{DVec3, Vec3};
 use glimpse_common::camera::Camera;
-use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::scene::{
     AlphaMode, Material, Mesh, NormalTexture, PunctualLight, Scene, Texture, TextureRef,
 };
@@ -368,7 +368,7 @@ fn a_clear_coat_over_white_in_a_white_furnace_returns_the_furnace() {
                 &cam,
                 &RenderSettings {
                     spp: 16,
-                    environment: Some([1.0; 3]),
+                    environment: Some(Environment::Uniform([1.0; 3])),
                     ..RenderSettings::default()
                 },
                 9,

@@ -45,7 +45,7 @@ fn every_shared_scene_renders_a_lit_nan_free_frame() {
         light_samples: 1,
         max_specular_depth: 4,
         background: [0.0; 3],
-        environment: None,
+        ..RenderSettings::default()
     };
     let mut failures = Vec::new();
     for path in &files {

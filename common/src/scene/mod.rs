@@ -23,6 +23,10 @@ pub struct Scene {
     pub textures: Vec<Texture>,
     pub lights: Vec<PunctualLight>,
     pub cameras: Vec<SceneCamera>,
+    /// The environment image the job lights the scene with (`[render] environment` naming a
+    /// file or the built-in sky), read by the loader ([`LoadOptions::environment`]).
+    #[serde(default)]
+    pub environment: Option<crate::environment::EnvironmentImage>,
     /// Content digest (blake3 hex) of everything that determines the pixels; part of every
     /// cache key derived from this scene.
     pub digest: String,
@@ -397,9 +401,10 @@ pub struct LoadOptions {
     /// "headlight") and warn, instead of refusing the scene. For viewing test assets that carry
     /// no lights.
     pub default_light: bool,
-    /// The job lights the scene with an environment (`[render] environment`): a scene
-    /// without lights of its own is fine.
-    pub environment_light: bool,
+    /// The environment the job lights the scene with (`[render] environment`, a file path
+    /// already resolved): a scene without lights of its own is fine, and an image environment
+    /// is read into [`Scene::environment`].
+    pub environment: Option<crate::render_settings::Environment>,
 }
 
 /// Irradiance of the default light on a surface facing it, W·m⁻²: π, so that a white
@@ -551,6 +556,19 @@ impl Scene {
             h.f64s(&c.rotation.to_array());
             h.f64s(&[c.yfov_deg, c.aspect_ratio.unwrap_or(0.0)]);
         }
+        // Only scenes lit by an image carry it (every other digest stays as it was).
+        if let Some(env) = &self.environment {
+            h.bytes(b"environment");
+            h.u32(env.width);
+            h.u32(env.height);
+            let bytes: Vec<u8> = env
+                .texels
+                .iter()
+                .flatten()
+                .flat_map(|v| v.to_bits().to_le_bytes())
+                .collect();
+            h.bytes(&bytes);
+        }
         h.0.finalize().to_hex().to_string()
     }
 
@@ -605,7 +623,19 @@ impl Scene {
                 ));
             }
         }
-        if !self.has_lights() && !options.environment_light {
+        if let Some(env) = &options.environment {
+            self.environment = match env {
+                crate::render_settings::Environment::Uniform(_) => None,
+                e if e.is_sky() => Some(crate::environment::sky(
+                    crate::environment::SKY_SIZE[0],
+                    crate::environment::SKY_SIZE[1],
+                )),
+                crate::render_settings::Environment::Image(file) => {
+                    Some(crate::environment::load(file)?)
+                }
+            };
+        }
+        if !self.has_lights() && options.environment.is_none() {
             if options.default_light {
                 tracing::warn!(
                     path = %path.display(),
@@ -620,8 +650,9 @@ impl Scene {
                     format!(
                         "the scene has no light: no emissive material on any triangle and no \
                          punctual light{no_light_hint}; add a light to the scene, light it with an \
-                         environment (`[render] environment = [r, g, b]` in the job, \
-                         `--environment R,G,B` for `glimpse render`), or load it with the \
+                         environment (`[render] environment = [r, g, b]`, a .hdr/.exr file or \
+                         \"sky\" in the job, `--environment R,G,B|FILE|sky` for `glimpse \
+                         render`), or load it with the \
                          default-light option to view it under a headlight"
                     ),
                 ));

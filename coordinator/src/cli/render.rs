@@ -12,7 +12,7 @@ use glimpse_common::camera::{Camera, validate_size};
 use glimpse_common::frame::PixelMask;
 use glimpse_common::frame_io::{write_exr, write_png_preview};
 use glimpse_common::job::JobSpec;
-use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::scene::{LoadOptions, Scene};
 use glimpse_worker::render::{Renderer, frame_seed};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -63,10 +63,16 @@ pub struct RenderArgs {
     /// Add a default light to scenes that have none, instead of refusing them.
     #[arg(long)]
     pub default_light: bool,
-    /// Light the scene with a uniform environment of radiance `R,G,B` (W·sr⁻¹·m⁻²), which
-    /// rays that miss also see.
-    #[arg(long, value_parser = parse_rgb)]
-    pub environment: Option<[f32; 3]>,
+    /// Light the scene with an environment, which rays that miss also see: a uniform radiance
+    /// `R,G,B` (W·sr⁻¹·m⁻²), an equirectangular `.hdr` or `.exr` file, or `sky` (built in).
+    #[arg(long, value_parser = Environment::from_arg)]
+    pub environment: Option<Environment>,
+    /// Turn the environment about the up (+Y) axis, degrees (counter-clockwise from above).
+    #[arg(long, allow_hyphen_values = true)]
+    pub environment_rotation: Option<f32>,
+    /// Scale the environment's radiance.
+    #[arg(long, allow_hyphen_values = true)]
+    pub environment_intensity: Option<f32>,
     /// Output EXR file; a PNG preview is written beside it (same name, `.png`).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -105,20 +111,6 @@ pub fn parse_size(text: &str) -> anyhow::Result<(u32, u32)> {
         .map_err(|_| anyhow!("--size: height {h:?} is not a whole number"))?;
     validate_size(w, h).map_err(|e| anyhow!("--{e}"))?;
     Ok((w, h))
-}
-
-/// `R,G,B`: three finite, non-negative numbers.
-fn parse_rgb(s: &str) -> Result<[f32; 3], String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
-        .collect::<Result<_, _>>()?;
-    match v[..] {
-        [r, g, b] if v.iter().all(|c| c.is_finite() && *c >= 0.0) => Ok([r, g, b]),
-        _ => Err(format!(
-            "expected three finite, non-negative numbers R,G,B, got {s:?}"
-        )),
-    }
 }
 
 fn load_scene(path: &Path, options: LoadOptions) -> anyhow::Result<Scene> {
@@ -187,8 +179,14 @@ fn apply_overrides(args: &RenderArgs, mut s: RenderSettings) -> RenderSettings {
     if let Some(v) = args.max_specular_depth {
         s.max_specular_depth = v;
     }
-    if let Some(e) = args.environment {
-        s.environment = Some(e);
+    if let Some(e) = &args.environment {
+        s.environment = Some(e.clone());
+    }
+    if let Some(v) = args.environment_rotation {
+        s.environment_rotation_deg = v;
+    }
+    if let Some(v) = args.environment_intensity {
+        s.environment_intensity = v;
     }
     s
 }
@@ -208,7 +206,9 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         let job = JobSpec::load(job_path)?;
         let mut options = job.load_options();
         options.default_light |= args.default_light;
-        options.environment_light |= args.environment.is_some();
+        if args.environment.is_some() {
+            options.environment = args.environment.clone();
+        }
         let scene = load_scene(&job.scene, options)?;
         job.validate_for_scene(&scene)?;
         for warning in job.warnings_for_scene(&scene) {
@@ -234,7 +234,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
             &path,
             LoadOptions {
                 default_light: args.default_light,
-                environment_light: args.environment.is_some(),
+                environment: args.environment.clone(),
             },
         )?;
         let camera = choose_camera(&args, &scene, w, h)?;
@@ -243,6 +243,15 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         (path, scene, camera, settings, seed, None)
     };
     glimpse_worker::render::validate_settings(&settings)?;
+    settings
+        .validate_environment()
+        .map_err(|(field, message)| {
+            let flag = match field {
+                "environment_rotation_deg" => "environment-rotation",
+                f => &f.replace('_', "-"),
+            };
+            anyhow!("--{flag}: {message}")
+        })?;
 
     let start = Instant::now();
     let triangles = scene.triangle_count();
@@ -452,7 +461,9 @@ fn preview_display(
     };
     let settings = match job {
         Some(j) => RenderSettings {
-            environment: settings.environment,
+            environment: settings.environment.clone(),
+            environment_rotation_deg: settings.environment_rotation_deg,
+            environment_intensity: settings.environment_intensity,
             ..j.render.clone()
         },
         None => settings.clone(),

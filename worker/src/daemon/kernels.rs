@@ -56,8 +56,8 @@ impl std::fmt::Display for KernelError {
 fn common_error(err: glimpse_common::Error, worker_fault_on_io: bool) -> KernelError {
     use glimpse_common::Error as E;
     match &err {
-        E::Io { source, .. }
-            if worker_fault_on_io || err.is_disk_full() || super::sys::is_storage_fault(source) =>
+        E::Io { cause, .. }
+            if worker_fault_on_io || err.is_disk_full() || super::sys::is_storage_fault(cause) =>
         {
             KernelError::worker(err.to_string())
         }

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::integrator::{Lobes, RayCounts};
 use super::texture::TexCoords;
-use super::{CameraRays, Renderer, validate_settings};
+use super::{CameraRays, Renderer};
 
 /// The `auto` exposure of a job whose first frame is seen by `first_camera` (any size: the
 /// probe has its own, [`display::probe_size`]). Runs on the calling rayon pool.
@@ -37,7 +37,7 @@ pub fn probe_exposure(
         light_samples: 1,
         ..settings.clone()
     };
-    validate_settings(&settings)?;
+    renderer.validate(&settings)?;
     let mut tracer = renderer.tracer(&settings);
     // Direct light only: the photon solution is not known yet, and the exposure must not
     // depend on whether the job has one.

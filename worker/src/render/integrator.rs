@@ -20,6 +20,7 @@ use glimpse_common::render_settings::RenderSettings;
 use glimpse_common::scene::Scene;
 
 use super::accel::{Accel, make_ray};
+use super::environment::EnvironmentLight;
 use super::light::{LightSet, MAX_LIGHT_GROUPS};
 use super::material::{Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract};
 use super::sampling::{Sampler, sample_ggx_half_vector, stratified_1d};
@@ -140,8 +141,8 @@ pub struct Tracer<'a> {
     pub settings: &'a RenderSettings,
     /// What rays that miss see: the environment's radiance when there is one.
     pub background: Vec3,
-    /// A uniform environment light of this radiance (`RenderSettings::environment`).
-    pub environment: Option<Vec3>,
+    /// The environment light (`RenderSettings::environment`).
+    pub environment: Option<EnvironmentLight<'a>>,
     /// Ray-origin offset scale: 1e-5 of the scene diagonal.
     pub scene_epsilon: f32,
     /// Each scene texture's mip pyramid.
@@ -215,20 +216,21 @@ impl Tracer<'_> {
         match self.intersect(origin, dir, 0.0) {
             // A glossy ray into the environment shares its light with the environment's own
             // samples (power heuristic, as for area lights).
-            None => match (emission, self.environment) {
-                (Emission::Glossy { pdf }, Some(_)) => {
-                    let env_pdf = self.environment_pdf(dir, ctx);
+            None => match (emission, &self.environment) {
+                (Emission::Glossy { pdf }, Some(env)) => {
+                    let env_pdf = env.pdf(ctx.environment_normal, dir);
                     let m = self.settings.light_samples.max(1) as f32;
-                    self.background * power_heuristic(1.0, pdf, m, env_pdf)
+                    env.radiance(dir) * power_heuristic(1.0, pdf, m, env_pdf)
                 }
-                _ => self.background,
+                _ => self.miss(dir),
             },
             Some(hit) => {
                 // `shade` widens the cone to the hit for the rays it spawns; restore it for
                 // this ray's siblings.
-                let width_here = ctx.cone_width;
+                let (width_here, normal_here) = (ctx.cone_width, ctx.environment_normal);
                 let l = self.shade(&hit, -dir, depth, throughput, emission, ctx);
                 ctx.cone_width = width_here;
+                ctx.environment_normal = normal_here;
                 l
             }
         }
@@ -437,10 +439,14 @@ impl Tracer<'_> {
         l
     }
 
-    /// Density (sr⁻¹) with which [`Tracer::direct_light`] samples direction `wi` of the
-    /// environment at the current hit: cosine-weighted about its shading normal.
-    fn environment_pdf(&self, wi: Vec3, ctx: &PathContext) -> f32 {
-        (ctx.environment_normal.dot(wi)).max(0.0) * std::f32::consts::FRAC_1_PI
+    /// What a ray along unit `dir` that misses the scene sees: the environment, else the
+    /// background.
+    #[inline]
+    pub fn miss(&self, dir: Vec3) -> Vec3 {
+        match &self.environment {
+            Some(env) => env.radiance(dir),
+            None => self.background,
+        }
     }
 
     /// Direct light through the diffuse and glossy lobes, and its diffuse-lobe part. With
@@ -498,25 +504,25 @@ impl Tracer<'_> {
             }
         }
 
-        if let Some(env) = self.environment {
-            // One cosine-weighted direction about the shading normal per light sample:
-            // f·L·cos/pdf = f·L·π.
+        if let Some(env) = &self.environment {
+            // `m` directions per hit, each weighted L·cos/(pdf·m) (environment.rs).
             ctx.environment_normal = n;
             let m = self.settings.light_samples.max(1);
             for _ in 0..m {
-                let wi = crate::render::sampling::cosine_hemisphere(n, ctx.sampler.next_2d());
+                let Some((wi, k)) = env.sample(n, ctx.sampler.next_2d(), m) else {
+                    continue;
+                };
                 if ng.dot(wi) <= 0.0 {
                     continue;
                 }
                 let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
                 if glossy_mis {
-                    let env_pdf = self.environment_pdf(wi, ctx);
+                    let env_pdf = env.pdf(n, wi);
                     let coat = bsdf.eval_coat(wo, wi);
                     fs = (fs - coat)
                         * power_heuristic(m as f32, env_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi))
                         + coat;
                 }
-                let k = env * (std::f32::consts::PI / m as f32);
                 let (c, cd) = if glossy_only {
                     let g = fs * k;
                     if !glossy_kept(g, (fd + fs) * k) {

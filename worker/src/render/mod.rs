@@ -28,6 +28,7 @@
 pub mod accel;
 pub mod bench;
 pub mod camera;
+pub mod environment;
 pub mod exposure;
 pub mod integrator;
 pub mod light;
@@ -44,7 +45,7 @@ use std::time::Duration;
 use glam::{Vec2, Vec3};
 use glimpse_common::camera::Camera;
 use glimpse_common::frame::{BACKGROUND_ID, Frame, MaterialClass, PixelMask};
-use glimpse_common::render_settings::RenderSettings;
+use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::scene::{Material, Scene};
 use glimpse_common::{Error, Result};
 use rayon::prelude::*;
@@ -55,6 +56,7 @@ pub use surface::SurfaceHit;
 
 use accel::{Bvh2Accel, CwBvhAccel, SceneTriangles};
 use camera::CameraRays;
+use environment::EnvironmentLight;
 use integrator::{PathContext, Tracer, sanitize_radiance};
 use light::{LightSet, MAX_LIGHT_GROUPS};
 use material::ShadingMaterial;
@@ -98,6 +100,8 @@ pub struct Renderer {
     indirect: Option<Arc<dyn IndirectDiffuse>>,
     scene_epsilon: f32,
     mips: Vec<texture::MipChain>,
+    /// The scene's environment image, ready to sample ([`Scene::environment`]).
+    environment: Option<environment::EnvironmentMap>,
     build_time: Duration,
     pixels: AtomicU64,
     primary: AtomicU64,
@@ -172,8 +176,13 @@ impl Renderer {
             .map(|b| (b.max - b.min).length())
             .filter(|d| d.is_finite())
             .unwrap_or(1.0);
+        let environment = scene
+            .environment
+            .as_ref()
+            .map(environment::EnvironmentMap::new);
         Ok(Renderer {
             mips,
+            environment,
             scene,
             accel,
             materials,
@@ -371,7 +380,7 @@ impl Renderer {
         progress: &(dyn Fn(usize) + Sync),
     ) -> Result<RenderStats> {
         camera.validate()?;
-        validate_settings(settings)?;
+        self.validate(settings)?;
         let (w, h) = (camera.width, camera.height);
         if mask.width != w || mask.height != h {
             return Err(Error::invalid(
@@ -542,11 +551,46 @@ impl Renderer {
             .fetch_add(stats.rays.secondary, Ordering::Relaxed);
     }
 
+    /// [`validate_settings`], and an image environment needs the scene loaded with it.
+    pub(crate) fn validate(&self, settings: &RenderSettings) -> Result<()> {
+        validate_settings(settings)?;
+        if let Some(Environment::Image(file)) = &settings.environment
+            && self.environment.is_none()
+        {
+            return Err(Error::invalid(
+                "environment",
+                format!(
+                    "the settings light the scene with `{}` but the scene was loaded without it \
+                     (LoadOptions::environment)",
+                    file.display()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The integrator for `settings` (checked by [`Renderer::validate`]; an image environment
+    /// the scene was loaded without lights nothing).
     pub(crate) fn tracer<'a>(&'a self, settings: &'a RenderSettings) -> Tracer<'a> {
-        let environment = settings
-            .environment
-            .map(|e| Vec3::from(sanitize_radiance(Vec3::from(e))));
-        let bg = environment.unwrap_or(Vec3::from(settings.background));
+        let intensity = settings.environment_intensity;
+        let environment = match &settings.environment {
+            None => None,
+            Some(Environment::Uniform(e)) => {
+                let l = if intensity == 1.0 {
+                    Vec3::from(*e)
+                } else {
+                    Vec3::from(*e) * intensity
+                };
+                Some(EnvironmentLight::Uniform(Vec3::from(sanitize_radiance(l))))
+            }
+            Some(Environment::Image(_)) => self.environment.as_ref().map(|map| {
+                EnvironmentLight::map(map, settings.environment_rotation_deg, intensity)
+            }),
+        };
+        let bg = match environment {
+            Some(EnvironmentLight::Uniform(l)) => l,
+            _ => Vec3::from(settings.background),
+        };
         Tracer {
             scene: &self.scene,
             accel: self.accel.as_ref(),
@@ -601,7 +645,7 @@ impl Renderer {
         only: Option<&PixelMask>,
     ) -> Result<u64> {
         camera.validate()?;
-        validate_settings(settings)?;
+        self.validate(settings)?;
         let (w, h) = (camera.width as usize, camera.height as usize);
         if radiance.len() != w * h {
             return Err(Error::invalid(
@@ -647,7 +691,7 @@ impl Renderer {
                             || tracer.intersect(r.origin, r.direction, 0.0).is_none()
                     });
                     if all_miss {
-                        *px = background_pixel(tracer.background, spp);
+                        *px = background_pixel(&tracer, &rays, x, y, offsets);
                         n += 1;
                     }
                 }
@@ -729,8 +773,9 @@ impl Renderer {
                 // The background is the same from every viewpoint.
                 None if lobes == Lobes::ViewDependent => Vec3::ZERO,
                 None => {
-                    ctx.view_independent = tracer.background;
-                    tracer.background
+                    let l = tracer.miss(ray.direction);
+                    ctx.view_independent = l;
+                    l
                 }
                 Some(hit) => tracer.shade(
                     &hit,
@@ -756,14 +801,26 @@ impl Renderer {
     }
 }
 
-/// What [`Renderer::render`] gives a pixel all of whose `spp` samples see `background`:
-/// the same sum and division, so [`Renderer::restore_background`] matches it bit for bit.
-fn background_pixel(background: Vec3, spp: u32) -> [f32; 3] {
+/// What [`Renderer::render`] gives pixel `(x, y)` all of whose samples (at `offsets`) miss
+/// the scene: the same rays, sum and division, so [`Renderer::restore_background`] matches it
+/// bit for bit.
+fn background_pixel(
+    tracer: &Tracer<'_>,
+    rays: &CameraRays,
+    x: f64,
+    y: f64,
+    offsets: &[Vec2],
+) -> [f32; 3] {
     let mut sum = Vec3::ZERO;
-    for _ in 0..spp {
-        sum += Vec3::from(sanitize_radiance(background));
+    for (s, off) in offsets.iter().enumerate() {
+        let r = if offsets.len() == 1 && s == 0 {
+            rays.ray(x + 0.5, y + 0.5)
+        } else {
+            rays.ray(x + off.x as f64, y + off.y as f64)
+        };
+        sum += Vec3::from(sanitize_radiance(tracer.miss(r.direction)));
     }
-    sanitize_radiance(sum / spp as f32)
+    sanitize_radiance(sum / offsets.len().max(1) as f32)
 }
 
 /// The seed of frame `frame` of a job with seed `job_seed`: what every renderer of that frame
