@@ -377,22 +377,24 @@ impl SceneAnimation {
 
     /// True if nothing moves: photons of any frame are valid for every frame.
     pub fn is_static(&self) -> bool {
-        let animated = |node: usize| {
-            let mut n = Some(node);
-            while let Some(i) = n {
-                if self.nodes[i].is_animated() {
-                    return true;
-                }
-                n = self.nodes[i].parent;
-            }
-            false
-        };
         !self
             .meshes
             .iter()
             .map(|b| b.node)
             .chain(self.lights.iter().map(|b| b.node))
-            .any(animated)
+            .any(|n| self.moves(n))
+    }
+
+    /// Does node `node` move: is it or an ancestor animated?
+    pub fn moves(&self, node: usize) -> bool {
+        let mut n = Some(node);
+        while let Some(i) = n {
+            if self.nodes[i].is_animated() {
+                return true;
+            }
+            n = self.nodes[i].parent;
+        }
+        false
     }
 
     /// World matrices of all nodes at time `t`.

@@ -6,7 +6,11 @@
 //!   world matrix (f64), normals by its inverse transpose; a mirroring transform (negative
 //!   determinant) flips the winding so faces keep their orientation. `TRIANGLES`,
 //!   `TRIANGLE_STRIP` and `TRIANGLE_FAN` are converted to triangle lists; points and lines are
-//!   skipped with a warning. Skins and morph targets are ignored (bind pose) with a warning.
+//!   skipped with a warning. A skinned node's primitives are posed by linear-blend skinning
+//!   ([`crate::skin`], `JOINTS_0`/`WEIGHTS_0`) with its joints at time 0 of the file's
+//!   animations, their rest transforms where no channel drives them (the node's own transform
+//!   is ignored, as glTF prescribes); [`load_with_animation`] refuses skins whose joints
+//!   animate. Morph targets are ignored with a warning.
 //! - **Materials.** The metallic-roughness model per texel: base colour = `baseColorFactor` ×
 //!   texture (decoded from sRGB), metalness and roughness factors × the metallic-roughness
 //!   texture (B and G, linear), emission = `emissiveFactor` × `KHR_materials_emissive_strength`
@@ -36,7 +40,7 @@
 //! - **Cameras.** Perspective cameras instanced by nodes, in node order, named by the camera's
 //!   name, else the node's name, else `camera<index>`; found with [`Scene::find_camera`] by
 //!   name or index. Orthographic cameras are skipped with a warning.
-//! - **Animations.** [`load`] gives the rest pose; [`load_with_animation`] also returns the
+//! - **Animations.** [`load`] gives the rest pose (skins: time 0); [`load_with_animation`] also returns the
 //!   node animations as a [`SceneAnimation`] bound to the baked meshes and lights (the dynamic
 //!   mode poses the scene per frame with it).
 //! - Malformed files are [`crate::Error::Scene`] naming the file, missing ones
@@ -83,8 +87,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     if animations > 0 {
         tracing::info!(
             path = %path.display(),
-            "the file has animations: loaded in its rest pose (the dynamic mode reads them \
-             with `load_with_animation`)"
+            "the file has animations: loaded in its rest pose, skinned meshes posed at time 0 \
+             (the dynamic mode reads them with `load_with_animation`)"
         );
     }
     Ok(scene)
@@ -112,8 +116,12 @@ fn import(
     let built = without_panics(path, "data", || {
         let mut builder = Builder::new(path, &document, &buffers, &images);
         builder.build()?;
-        if with_animation {
+        if with_animation || !builder.skinned.is_empty() {
             builder.read_animations()?;
+        }
+        builder.pose_skins(0.0)?;
+        if with_animation {
+            builder.check_skins_still()?;
         }
         Ok::<_, Error>((builder.scene, builder.animation, builder.has_channels))
     })?;
@@ -157,6 +165,16 @@ struct Builder<'a> {
     /// … and where each glTF node went in `animation.nodes`.
     anim_index: HashMap<usize, usize>,
     has_channels: bool,
+    /// Meshes of skinned nodes, still in their bind (mesh) space until [`Builder::pose_skins`].
+    skinned: Vec<SkinnedMesh>,
+}
+
+/// A scene mesh that a glTF skin deforms.
+struct SkinnedMesh {
+    mesh: usize,
+    /// glTF skin index.
+    skin: usize,
+    influences: crate::skin::Influences,
 }
 
 impl<'a> Builder<'a> {
@@ -178,6 +196,7 @@ impl<'a> Builder<'a> {
             animation: SceneAnimation::default(),
             anim_index: HashMap::new(),
             has_channels: false,
+            skinned: Vec::new(),
         }
     }
 
@@ -227,6 +246,102 @@ impl<'a> Builder<'a> {
         let mut on_path = vec![false; self.document.nodes().len()];
         for node in roots {
             self.visit(&node, DMat4::IDENTITY, None, 0, &mut on_path)?;
+        }
+        Ok(())
+    }
+
+    /// Poses every skinned mesh by its joints at time `t` of the file's animations (their rest
+    /// transforms where no channel drives them): vertices leave mesh space for world space.
+    fn pose_skins(&mut self, t: f32) -> Result<()> {
+        if self.skinned.is_empty() {
+            return Ok(());
+        }
+        let world = self.animation.node_world(t);
+        let buffers = self.buffers;
+        let skinned = std::mem::take(&mut self.skinned);
+        for s in &skinned {
+            let Some(skin) = self.document.skins().nth(s.skin) else {
+                continue;
+            };
+            let what = format!("skin {}", s.skin);
+            let mut joint_world = Vec::with_capacity(skin.joints().len());
+            for joint in skin.joints() {
+                let Some(&n) = self.anim_index.get(&joint.index()) else {
+                    return Err(Error::scene(
+                        self.path,
+                        format!(
+                            "{what}: joint node {} is not in the scene's node hierarchy",
+                            joint.index()
+                        ),
+                    ));
+                };
+                joint_world.push(world[n]);
+            }
+            let inverse_bind: Vec<glam::Mat4> = match skin.inverse_bind_matrices() {
+                Some(a) => {
+                    use gltf::accessor::{DataType as T, Dimensions as D};
+                    self.check_accessor(&a, &what, "inverseBindMatrices", |t, d| {
+                        t == T::F32 && d == D::Mat4
+                    })?;
+                    let reader = skin.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+                    reader
+                        .read_inverse_bind_matrices()
+                        .map(|m| m.map(|c| glam::Mat4::from_cols_array_2d(&c)).collect())
+                        .unwrap_or_default()
+                }
+                None => vec![glam::Mat4::IDENTITY; joint_world.len()],
+            };
+            if inverse_bind.len() < joint_world.len() || inverse_bind.iter().any(|m| !m.is_finite())
+            {
+                return Err(Error::scene(
+                    self.path,
+                    format!(
+                        "{what}: {} finite inverse bind matrices are needed for its joints",
+                        joint_world.len()
+                    ),
+                ));
+            }
+            let matrices = crate::skin::joint_matrices(&joint_world, &inverse_bind);
+            let mesh = &mut self.scene.meshes[s.mesh];
+            crate::skin::deform(mesh, &matrices, &s.influences);
+            if let Some(v) = mesh.positions.iter().position(|p| !p.is_finite()) {
+                return Err(Error::scene(
+                    self.path,
+                    format!(
+                        "{what}: vertex {v} of mesh {:?} has a non-finite posed position",
+                        mesh.name
+                    ),
+                ));
+            }
+        }
+        self.skinned = skinned;
+        Ok(())
+    }
+
+    /// In the dynamic mode: an error naming the first skinned mesh whose joints (or their
+    /// ancestors) animate — it would deform, and the photon lighting mesh keeps its element
+    /// areas fixed.
+    fn check_skins_still(&self) -> Result<()> {
+        for s in &self.skinned {
+            let Some(skin) = self.document.skins().nth(s.skin) else {
+                continue;
+            };
+            let moves = skin.joints().any(|j| {
+                self.anim_index
+                    .get(&j.index())
+                    .is_some_and(|&n| self.animation.moves(n))
+            });
+            if moves {
+                return Err(Error::scene(
+                    self.path,
+                    format!(
+                        "mesh {:?} is skinned and its joints are animated: deforming meshes are \
+                         not supported in dynamic mode (the photon lighting mesh keeps fixed \
+                         element areas); a walkthrough job renders it posed at time 0",
+                        self.scene.meshes[s.mesh].name
+                    ),
+                ));
+            }
         }
         Ok(())
     }
@@ -352,13 +467,13 @@ impl<'a> Builder<'a> {
         self.anim_index.insert(node.index(), anim_node);
         let baked = world.as_mat4();
         let (meshes_before, lights_before) = (self.scene.meshes.len(), self.scene.lights.len());
-        if node.skin().is_some() {
-            self.warn_once(
-                "skins are ignored: skinned meshes are loaded in their bind pose".into(),
-            );
-        }
+        let skin = node.skin().filter(|_| node.mesh().is_some());
         if let Some(mesh) = node.mesh() {
-            self.add_mesh(node, &mesh, world)?;
+            // A skinned mesh's own node transform is ignored: its joints place it.
+            match &skin {
+                Some(skin) => self.add_mesh(node, &mesh, DMat4::IDENTITY, Some(skin.index()))?,
+                None => self.add_mesh(node, &mesh, world, None)?,
+            }
         }
         if let Some(camera) = node.camera() {
             self.add_camera(node, &camera, world);
@@ -366,7 +481,7 @@ impl<'a> Builder<'a> {
         if let Some(light) = node.light() {
             self.add_light(&light, world);
         }
-        for mesh in meshes_before..self.scene.meshes.len() {
+        for mesh in (meshes_before..self.scene.meshes.len()).filter(|_| skin.is_none()) {
             self.animation.meshes.push(MeshBinding {
                 mesh,
                 node: anim_node,
@@ -387,7 +502,15 @@ impl<'a> Builder<'a> {
         Ok(())
     }
 
-    fn add_mesh(&mut self, node: &gltf::Node, mesh: &gltf::Mesh, world: DMat4) -> Result<()> {
+    /// Adds the primitives of `mesh` placed by `world`; those of a node with glTF skin `skin`
+    /// stay in mesh space with their joint influences, for [`Builder::pose_skins`].
+    fn add_mesh(
+        &mut self,
+        node: &gltf::Node,
+        mesh: &gltf::Mesh,
+        world: DMat4,
+        skin: Option<usize>,
+    ) -> Result<()> {
         let linear = DMat3::from_mat4(world);
         let det = linear.determinant();
         if det.abs() < 1e-30 {
@@ -445,6 +568,23 @@ impl<'a> Builder<'a> {
                 self.check_accessor(&a, &what, "indices", |t, d| {
                     d == D::Scalar && matches!(t, T::U8 | T::U16 | T::U32)
                 })?;
+            }
+            if skin.is_some() {
+                if let Some(a) = primitive.get(&Semantic::Joints(0)) {
+                    self.check_accessor(&a, &what, "JOINTS_0", |t, d| {
+                        d == D::Vec4 && matches!(t, T::U8 | T::U16)
+                    })?;
+                }
+                if let Some(a) = primitive.get(&Semantic::Weights(0)) {
+                    self.check_accessor(&a, &what, "WEIGHTS_0", |t, d| {
+                        d == D::Vec4 && matches!(t, T::F32 | T::U8 | T::U16)
+                    })?;
+                }
+                if primitive.get(&Semantic::Joints(1)).is_some() {
+                    self.warn_once(format!(
+                        "{what}: JOINTS_1/WEIGHTS_1 are not read (four influences per vertex)"
+                    ));
+                }
             }
             let buffers = self.buffers;
             let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
@@ -579,6 +719,33 @@ impl<'a> Builder<'a> {
             } else {
                 base_name.clone()
             };
+            if let Some(skin) = skin {
+                let (Some(joints), Some(weights)) = (reader.read_joints(0), reader.read_weights(0))
+                else {
+                    return Err(Error::scene(
+                        self.path,
+                        format!(
+                            "{what}: the node has a skin but the primitive has no JOINTS_0 and WEIGHTS_0"
+                        ),
+                    ));
+                };
+                let joint_count = self
+                    .document
+                    .skins()
+                    .nth(skin)
+                    .map_or(0, |s| s.joints().len());
+                let influences = crate::skin::Influences {
+                    joints: joints.into_u16().collect(),
+                    weights: weights.into_f32().collect(),
+                }
+                .normalised(vertex_count, joint_count)
+                .map_err(|e| Error::scene(self.path, format!("{what}: skin {skin}: {e}")))?;
+                self.skinned.push(SkinnedMesh {
+                    mesh: self.scene.meshes.len(),
+                    skin,
+                    influences,
+                });
+            }
             self.scene.meshes.push(Mesh {
                 object_id,
                 name,

@@ -26,6 +26,7 @@ pub mod render_settings;
 pub mod rng;
 pub mod scene;
 pub mod shared_dir;
+pub mod skin;
 pub mod tangents;
 pub mod task;
 pub mod task_dynamic;

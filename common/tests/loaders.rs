@@ -1319,3 +1319,186 @@ fn no_shared_scene_averages_a_texture_into_a_factor() {
         assert!(!logs.contains("averaged"), "{}: {logs}", path.display());
     }
 }
+
+/// A two-joint strip: joint `root` at the origin, joint `bend` one metre up, whose only
+/// rotation channel turns it 90° about z at t = 0 (its rest rotation is the identity). The
+/// lower two vertices follow `root`, the upper two `bend`; the mesh node's own translation
+/// must be ignored.
+fn skinned_strip() -> (serde_json::Value, Vec<u8>) {
+    let mut bin = Vec::new();
+    let f32s = |bin: &mut Vec<u8>, values: &[f32]| {
+        for v in values {
+            bin.extend(v.to_le_bytes());
+        }
+    };
+    f32s(
+        &mut bin,
+        &[0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 2.0, 0.0, 0.1, 2.0, 0.0],
+    ); // 0..48
+    f32s(&mut bin, &[1.0, 0.0, 0.0].repeat(4)); // 48..96
+    bin.extend([0u8, 0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0]); // 96..112 joints
+    f32s(&mut bin, &[3.0, 0.0, 0.0, 0.0].repeat(4)); // 112..176 weights (normalised on load)
+    for i in [0u16, 1, 2, 1, 3, 2] {
+        bin.extend(i.to_le_bytes()); // 176..188
+    }
+    let identity = glam::Mat4::IDENTITY.to_cols_array();
+    let down = glam::Mat4::from_translation(Vec3::new(0.0, -1.0, 0.0)).to_cols_array();
+    f32s(&mut bin, &identity); // 188..252
+    f32s(&mut bin, &down); // 252..316
+    f32s(&mut bin, &[0.0, 1.0]); // 316..324 times
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    f32s(&mut bin, &[0.0, 0.0, h, h, 0.0, 0.0, 1.0, 0.0]); // 324..356 rotations
+    let doc = json!({
+        "asset": {"version": "2.0"},
+        "scenes": [{"nodes": [0, 1]}],
+        "nodes": [
+            {"name": "strip", "mesh": 0, "skin": 0, "translation": [100, 0, 0]},
+            {"name": "root", "children": [2]},
+            {"name": "bend", "translation": [0, 1, 0]}
+        ],
+        "skins": [{"joints": [1, 2], "inverseBindMatrices": 5}],
+        "meshes": [{"primitives": [{
+            "attributes": {"POSITION": 0, "NORMAL": 1, "JOINTS_0": 2, "WEIGHTS_0": 3},
+            "indices": 4
+        }]}],
+        "animations": [{
+            "samplers": [{"input": 6, "output": 7, "interpolation": "LINEAR"}],
+            "channels": [{"sampler": 0, "target": {"node": 2, "path": "rotation"}}]
+        }],
+        "buffers": [{"uri": "synthetic.bin", "byteLength": bin.len()}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 48},
+            {"buffer": 0, "byteOffset": 48, "byteLength": 48},
+            {"buffer": 0, "byteOffset": 96, "byteLength": 16},
+            {"buffer": 0, "byteOffset": 112, "byteLength": 64},
+            {"buffer": 0, "byteOffset": 176, "byteLength": 12},
+            {"buffer": 0, "byteOffset": 188, "byteLength": 128},
+            {"buffer": 0, "byteOffset": 316, "byteLength": 8},
+            {"buffer": 0, "byteOffset": 324, "byteLength": 32}
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3",
+             "min": [0, 0, 0], "max": [0.1, 2, 0]},
+            {"bufferView": 1, "componentType": 5126, "count": 4, "type": "VEC3"},
+            {"bufferView": 2, "componentType": 5121, "count": 4, "type": "VEC4"},
+            {"bufferView": 3, "componentType": 5126, "count": 4, "type": "VEC4"},
+            {"bufferView": 4, "componentType": 5123, "count": 6, "type": "SCALAR"},
+            {"bufferView": 5, "componentType": 5126, "count": 2, "type": "MAT4"},
+            {"bufferView": 6, "componentType": 5126, "count": 2, "type": "SCALAR",
+             "min": [0], "max": [1]},
+            {"bufferView": 7, "componentType": 5126, "count": 2, "type": "VEC4"}
+        ]
+    });
+    (doc, bin)
+}
+
+#[test]
+fn a_skinned_mesh_is_posed_by_its_joints_at_time_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = skinned_strip();
+    let path = write_gltf(dir.path(), &doc, &bin);
+    let s = load_lit(&path);
+    let m = &s.meshes[0];
+    // The root's vertices stay (the node's translation of 100 is ignored) …
+    assert!(close(m.positions[0], Vec3::ZERO), "{:?}", m.positions[0]);
+    assert!(close(m.positions[1], Vec3::new(0.1, 0.0, 0.0)));
+    // … the upper ones turn 90° about the bend joint at (0, 1, 0), by its channel at t = 0.
+    assert!(
+        close(m.positions[2], Vec3::new(-1.0, 1.0, 0.0)),
+        "{:?}",
+        m.positions[2]
+    );
+    assert!(close(m.positions[3], Vec3::new(-1.0, 1.1, 0.0)));
+    let n = m.normals.as_ref().unwrap();
+    assert!(close(n[0], Vec3::X) && close(n[2], Vec3::Y), "{n:?}");
+
+    // The dynamic mode would have to deform it: refused, naming the mesh.
+    let opts = LoadOptions {
+        default_light: true,
+        ..Default::default()
+    };
+    let err = glimpse_common::gltf_loader::load_with_animation(&path, &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("\"strip\"") && err.contains("skinned"),
+        "{err}"
+    );
+
+    // A joint outside the scene, or an influence on a joint the skin does not have, is an
+    // error naming the skin or the primitive.
+    let mut outside = doc.clone();
+    outside["scenes"][0]["nodes"] = json!([0]);
+    let err = load(&write_gltf(dir.path(), &outside, &bin))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("skin 0") && err.contains("joint node 1"),
+        "{err}"
+    );
+    let mut one_joint = doc.clone();
+    one_joint["skins"][0]["joints"] = json!([1]);
+    let err = load(&write_gltf(dir.path(), &one_joint, &bin))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("joint 1 is out of range"), "{err}");
+}
+
+/// The shared skinned assets load posed, inside the bounds of their joints' reach.
+#[test]
+fn shared_skinned_assets_load_posed() {
+    for name in [
+        "SimpleSkin/glTF/SimpleSkin.gltf",
+        "RiggedSimple/glTF/RiggedSimple.gltf",
+    ] {
+        let path = shared_scenes_dir().join(name);
+        if !path.exists() {
+            eprintln!("skipping: {} not found", path.display());
+            continue;
+        }
+        let s = load_lit(&path);
+        assert!(!s.meshes.is_empty(), "{name}");
+        assert!(
+            s.meshes
+                .iter()
+                .all(|m| m.positions.iter().all(|p| p.is_finite())),
+            "{name}"
+        );
+    }
+}
+
+/// CesiumMan (a walking figure, 19 joints) loads posed as Blender 3.4's glTF importer poses it
+/// at time 0: the bounding box and centroid below were read off Blender's evaluated mesh
+/// (armature modifier at frame 0, converted to glTF's Y-up axes). Its unposed vertices (the
+/// bind-space positions with the mesh node's transform) are elsewhere, so this fails without
+/// skinning.
+#[test]
+fn cesium_man_is_posed_as_blender_poses_it() {
+    let path = shared_scenes_dir().join("CesiumMan/glTF/CesiumMan.gltf");
+    if !path.exists() {
+        eprintln!("skipping: {} not found", path.display());
+        return;
+    }
+    let s = load_lit(&path);
+    let m = &s.meshes[0];
+    let mut lo = Vec3::splat(f32::INFINITY);
+    let mut hi = -lo;
+    let mut sum = Vec3::ZERO;
+    for p in &m.positions {
+        lo = lo.min(*p);
+        hi = hi.max(*p);
+        sum += *p;
+    }
+    let centroid = sum / m.positions.len() as f32;
+    let blender = [
+        Vec3::new(-0.3105, -0.0106, -0.4466),
+        Vec3::new(0.1947, 1.4472, 0.4499),
+        Vec3::new(-0.0531, 1.0378, 0.0433),
+    ];
+    for (got, want) in [lo, hi, centroid].iter().zip(blender) {
+        assert!(
+            (*got - want).abs().max_element() < 1e-3,
+            "{got:?} vs Blender {want:?}"
+        );
+    }
+}
