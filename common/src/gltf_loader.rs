@@ -30,7 +30,9 @@
 //!   [`Material::default`] (diffuse 0.8 grey), not glTF's default white metal. Rough points keep
 //!   the whole glTF BRDF (`gltf_brdf`: the dielectric layer's Fresnel over the diffuse
 //!   base, a rough metal's GGX lobe).
-//!   `KHR_materials_volume` attenuation and other extensions are ignored with a warning; an
+//!   Transmission is thin-walled (no bending) unless `KHR_materials_volume` gives a
+//!   thickness: then the mesh bounds a refracting solid with Beer–Lambert absorption from
+//!   `attenuationColor` and `attenuationDistance`. Other extensions are ignored with a warning; an
 //!   unsupported *required* extension is an error.
 //! - **Lights.** `KHR_lights_punctual` point, spot and directional lights. glTF gives point
 //!   and spot intensities in candela (lm·sr⁻¹) and directional ones in lux (lm·m⁻²); we
@@ -915,12 +917,23 @@ impl<'a> Builder<'a> {
                  the interpolated normal)"
             ));
         }
-        if m.volume().is_some() {
-            self.warn_once(format!(
-                "material `{name}`: KHR_materials_volume (thickness, attenuation) is ignored: \
-                 transmissive surfaces are thin-walled"
-            ));
-        }
+        // glTF: transmission is thin-walled unless a volume with a thickness says the mesh
+        // bounds a solid; the solid's absorption is Beer–Lambert (the thickness texture is a
+        // rasteriser's stand-in for the distance a ray tracer measures, so it is not read).
+        let volume = m.volume().filter(|v| v.thickness_factor() > 0.0);
+        let thin_walled = volume.is_none();
+        let attenuation = volume.map_or([0.0; 3], |v| {
+            let distance = v.attenuation_distance();
+            v.attenuation_color().map(|c| {
+                if distance.is_nan() || distance <= 0.0 || distance.is_infinite() || c >= 1.0 {
+                    0.0
+                } else if c > 0.0 {
+                    -c.ln() / distance
+                } else {
+                    f32::MAX
+                }
+            })
+        });
         let alpha_mode = match m.alpha_mode() {
             gltf::material::AlphaMode::Opaque => AlphaMode::Opaque,
             gltf::material::AlphaMode::Mask => AlphaMode::Mask {
@@ -976,6 +989,8 @@ impl<'a> Builder<'a> {
                 .filter(|i| i.is_finite() && *i >= 1.0)
                 .unwrap_or(1.5),
             transmission_color: base_color,
+            thin_walled,
+            attenuation,
             double_sided: m.double_sided(),
             metallic_roughness_texture,
             emissive_texture,

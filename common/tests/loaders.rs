@@ -1502,3 +1502,46 @@ fn cesium_man_is_posed_as_blender_poses_it() {
         );
     }
 }
+
+/// `KHR_materials_volume` (the shared AttenuationTest): a material with a thickness bounds a
+/// solid whose absorption is −ln(attenuationColor) / attenuationDistance; transmission
+/// without a volume is thin-walled. Checked against the file's JSON, read here on its own.
+#[test]
+fn volumes_become_absorbing_solids_and_other_transmission_thin_walls() {
+    let path = shared_scenes_dir().join("AttenuationTest/glTF/AttenuationTest.gltf");
+    if !path.exists() {
+        eprintln!("skipping: {} not found", path.display());
+        return;
+    }
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    let s = load_lit(&path);
+    let mut solids = 0;
+    for m in json["materials"].as_array().unwrap() {
+        let name = m["name"].as_str().unwrap();
+        let Some(loaded) = s.materials.iter().find(|l| l.name == name) else {
+            continue; // not used by any mesh
+        };
+        let volume = &m["extensions"]["KHR_materials_volume"];
+        let thickness = volume["thicknessFactor"].as_f64().unwrap_or(0.0);
+        if thickness > 0.0 {
+            solids += 1;
+            assert!(!loaded.thin_walled, "{name}");
+            let distance = volume["attenuationDistance"].as_f64().unwrap();
+            for c in 0..3 {
+                let colour = volume["attenuationColor"][c].as_f64().unwrap();
+                let sigma = -colour.ln() / distance;
+                assert!(
+                    (loaded.attenuation[c] as f64 - sigma).abs() < 1e-5,
+                    "{name}: {:?}",
+                    loaded.attenuation
+                );
+            }
+        } else {
+            assert!(
+                loaded.thin_walled && loaded.attenuation == [0.0; 3],
+                "{name}"
+            );
+        }
+    }
+    assert!(solids >= 5, "{solids} volume materials");
+}

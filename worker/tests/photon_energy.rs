@@ -675,3 +675,58 @@ fn mesh_irradiance_feeds_the_renderers_indirect_hook() {
     let far = glimpse_worker::render::SurfaceHit { mesh: 99, ..hit };
     assert_eq!(hook.irradiance(&far), [0.0; 3]);
 }
+
+/// Photons from a point light at the centre of an absorbing glass ball (radius 1 m,
+/// σ = 1 m⁻¹): each pass loses exp(−σ·d) where it leaves the solid, so the escaping share is
+/// τ(1 − F) / (1 − F·τ²) with τ = exp(−σ·r) and F = 0.04 at normal incidence; the rest is
+/// absorbed, and the tallies balance.
+#[test]
+fn an_absorbing_ball_lets_out_what_beer_lambert_says() {
+    let scene = Scene {
+        meshes: vec![glimpse_worker::render::scenes::sphere(
+            Vec3::ZERO,
+            1.0,
+            96,
+            48,
+        )],
+        materials: vec![Material {
+            transmission: 1.0,
+            roughness: 0.0,
+            base_color: [1.0; 3],
+            attenuation: [1.0; 3],
+            ..Default::default()
+        }],
+        lights: vec![point_light(Vec3::ZERO, 1.0)],
+        ..Default::default()
+    };
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 300,
+            ..Default::default()
+        },
+    );
+    let recs = run(&scene, &mesh, &settings(7, false), 20);
+    let (mut emitted, mut escaped, mut balance) = (0.0, 0.0, Vec::new());
+    for r in &recs {
+        let t = &r.tallies;
+        emitted += luminance(t.emitted);
+        escaped += luminance(t.escaped);
+        balance.push(
+            luminance(t.emitted)
+                - luminance(t.absorbed_expected)
+                - luminance(t.truncated)
+                - luminance(t.escaped),
+        );
+    }
+    let (tau, f) = ((-1.0f64).exp(), 0.04);
+    let expected = tau * (1.0 - f) / (1.0 - f * tau * tau);
+    let share = escaped / emitted;
+    eprintln!("escaped {share:.4}, Beer–Lambert {expected:.4}");
+    assert!(
+        (share - expected).abs() < 0.01,
+        "escaped {share:.4} of the light, Beer–Lambert says {expected:.4}"
+    );
+    let (m, sd) = mean_sd(&balance);
+    assert!(m.abs() <= 4.0 * sd / (recs.len() as f64).sqrt() + 1e-9);
+}

@@ -9,7 +9,7 @@ use glimpse_common::camera::Camera;
 use glimpse_common::frame::MaterialClass;
 use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::scene::{Material, PunctualLight, Scene};
-use glimpse_worker::render::scenes::{SceneBuilder, quad};
+use glimpse_worker::render::scenes::{SceneBuilder, quad, sphere};
 use glimpse_worker::render::{IndirectDiffuse, Renderer, SurfaceHit};
 
 fn camera(from: [f64; 3], at: [f64; 3], fov: f64, w: u32, h: u32) -> Camera {
@@ -264,6 +264,90 @@ fn glass_slab_transmits_per_fresnel_at_normal_incidence() {
             "{l:?} vs {expected} (no slab would give {le})"
         );
     }
+}
+
+/// Light crossing an absorbing slab (`KHR_materials_volume`) loses exp(−σ·d) on every pass
+/// through it: T = (1 − R)² τ / (1 − R² τ²) with τ = exp(−σ·0.2 m), per channel; the light
+/// is attenuated where it leaves the solid, never on the way in.
+#[test]
+fn an_absorbing_slab_transmits_per_beer_lambert() {
+    let le = 4.0f32;
+    let sigma = [0.0f32, 1.0, 5.0];
+    let mut b = SceneBuilder::new();
+    let g = b.material(Material {
+        attenuation: sigma,
+        ..glass()
+    });
+    let panel = b.material(Material {
+        base_color: [0.0; 3],
+        emission: [le; 3],
+        double_sided: false,
+        ..Default::default()
+    });
+    glass_box(&mut b, g, Vec3::ZERO, Vec3::new(2.0, 2.0, 0.1));
+    b.mesh(
+        "panel",
+        panel,
+        quad(Vec3::new(0.0, 0.0, -2.0), Vec3::X * 3.0, Vec3::Y * 3.0),
+    );
+    let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+    let cam = camera([0.0, 0.0, 3.0], [0.0, 0.0, 0.0], 2.0, 8, 8);
+    let frame = renderer.render(&cam, &settings(1, 1), 1).unwrap();
+    let r = 0.04f32;
+    for l in &frame.radiance {
+        for c in 0..3 {
+            let tau = (-sigma[c] * 0.2).exp();
+            let expected = le * (1.0 - r).powi(2) * tau / (1.0 - r * r * tau * tau);
+            assert!(
+                rel_err(l[c], expected) < 1e-3,
+                "channel {c}: {l:?} vs {expected}"
+            );
+        }
+    }
+}
+
+/// A thin-walled glass ball (glTF transmission without a volume) lets the world through
+/// unbent; a solid one is a lens that turns it over. Behind the ball only the left half of
+/// a panel shines.
+#[test]
+fn a_thin_walled_ball_does_not_refract_and_a_solid_one_does() {
+    let le = 4.0f32;
+    let left_half_seen = |thin_walled: bool| -> (f32, f32) {
+        let mut b = SceneBuilder::new();
+        let g = b.material(Material {
+            thin_walled,
+            ..glass()
+        });
+        let panel = b.material(Material {
+            base_color: [0.0; 3],
+            emission: [le; 3],
+            double_sided: false,
+            ..Default::default()
+        });
+        b.mesh("ball", g, sphere(Vec3::ZERO, 1.0, 96, 48));
+        b.mesh(
+            "panel",
+            panel,
+            quad(Vec3::new(-3.0, 0.0, -3.0), Vec3::X * 3.0, Vec3::Y * 6.0),
+        );
+        let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+        let cam = camera([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 30.0, 64, 64);
+        let frame = renderer.render(&cam, &settings(1, 1), 1).unwrap();
+        // Rows through the middle, half way between the centre and the ball's rim.
+        let (w, mid) = (64usize, 32usize);
+        let at = |x: usize| frame.radiance[mid * w + x][1];
+        (at(mid - 8), at(mid + 8))
+    };
+    let (left, right) = left_half_seen(true);
+    assert!(
+        left > 0.8 * le && right < 0.1 * le,
+        "thin: left {left}, right {right}"
+    );
+    let (left, right) = left_half_seen(false);
+    assert!(
+        left < 0.1 * le && right > 0.5 * le,
+        "solid: left {left}, right {right}"
+    );
 }
 
 /// Irradiance at `p` (surface normal `n`) from a uniform polygonal emitter of radiance `le`

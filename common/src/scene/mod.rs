@@ -78,6 +78,15 @@ pub struct Material {
     pub ior: f32,
     /// Transmittance tint applied to refracted light.
     pub transmission_color: [f32; 3],
+    /// glTF transmission without `KHR_materials_volume` (or with zero thickness): an
+    /// infinitely thin surface that lets light through without bending it. Otherwise (OBJ
+    /// glass, glTF volumes, scenes built in code) the mesh bounds a solid that refracts.
+    #[serde(default)]
+    pub thin_walled: bool,
+    /// Absorption coefficient inside the solid, m⁻¹ per channel (`KHR_materials_volume`:
+    /// −ln(attenuationColor) / attenuationDistance; Beer–Lambert); zero: clear.
+    #[serde(default)]
+    pub attenuation: [f32; 3],
     pub double_sided: bool,
     /// Roughness (G channel) and metalness (B), linear, multiplying `roughness` and `metallic`.
     #[serde(default)]
@@ -166,6 +175,8 @@ impl Default for Material {
             transmission: 0.0,
             ior: 1.5,
             transmission_color: [1.0; 3],
+            thin_walled: false,
+            attenuation: [0.0; 3],
             double_sided: true,
             metallic_roughness_texture: None,
             emissive_texture: None,

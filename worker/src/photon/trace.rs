@@ -57,6 +57,10 @@ pub struct SurfaceModel {
     pub transmission: f64,
     pub transmission_color: [f64; 3],
     pub ior: f64,
+    /// Transmitted photons go straight through (`Material::thin_walled`).
+    pub thin_walled: bool,
+    /// Absorption inside the solid, m⁻¹ (`Material::attenuation`).
+    pub attenuation: [f64; 3],
     /// GGX α (= roughness²); `None`: a perfect mirror lobe.
     pub alpha: Option<f64>,
     pub kind: SurfaceKind,
@@ -109,6 +113,14 @@ impl SurfaceModel {
             } else {
                 1.5
             },
+            thin_walled: m.thin_walled,
+            attenuation: m.attenuation.map(|a| {
+                if a.is_nan() || a <= 0.0 {
+                    0.0
+                } else {
+                    a as f64
+                }
+            }),
             alpha: (roughness >= 0.1).then_some((roughness * roughness).max(1e-4)),
             kind,
             double_sided: m.double_sided,
@@ -327,7 +339,26 @@ pub fn trace_batch(
             let x = v[0] + (v[1] - v[0]) * b1 + (v[2] - v[0]) * b2;
             let n_in = if front { ng } else { -ng }; // facing the incident side
             let cos_i = cos_g.abs();
-            let entering = front;
+            // A thin wall has air on both sides.
+            let entering = front || surf.thin_walled;
+            if !front && surf.attenuation != [0.0; 3] {
+                // Leaving a solid: Beer–Lambert over the distance crossed inside it, played
+                // as Russian roulette like every other absorption here (the survivor's weight
+                // is renormalised, so the light lost is the photons lost).
+                let d = (x - origin).length();
+                let mut kept = beta;
+                let mut absorbed = [0.0; 3];
+                for ch in 0..3 {
+                    kept[ch] = beta[ch] * (-surf.attenuation[ch] * d).exp();
+                    absorbed[ch] = beta[ch] - kept[ch];
+                }
+                add3(&mut t.absorbed_expected, absorbed);
+                let survive = luminance(kept) / luminance(beta);
+                if rng.next_f64() >= survive {
+                    break;
+                }
+                beta = scale3(kept, 1.0 / survive);
+            }
             let (rd, rs, rt) = surf.albedos(cos_i, entering);
             // 1. Deposit.
             if luminance(rd) > 0.0 {
@@ -396,7 +427,9 @@ pub fn trace_batch(
                 let eta = if entering { 1.0 / surf.ior } else { surf.ior };
                 let c = cos_i;
                 let k = 1.0 - eta * eta * (1.0 - c * c);
-                if k < 0.0 {
+                if surf.thin_walled {
+                    (dir, b, -n_in)
+                } else if k < 0.0 {
                     (reflect(dir, n_in), b, n_in)
                 } else {
                     let d = dir * eta + n_in * (eta * c - k.sqrt());

@@ -231,7 +231,14 @@ impl Tracer<'_> {
                 let l = self.shade(&hit, -dir, depth, throughput, emission, ctx);
                 ctx.cone_width = width_here;
                 ctx.environment_normal = normal_here;
-                l
+                // Leaving a solid through its back face: the light crossed `t` metres of it
+                // (Beer–Lambert).
+                let absorbs = self.materials[hit.material as usize].attenuation;
+                if !hit.front_face && absorbs != Vec3::ZERO {
+                    l * (-absorbs * hit.t).exp()
+                } else {
+                    l
+                }
             }
         }
     }
@@ -398,8 +405,10 @@ impl Tracer<'_> {
         let ng = hit.geometric_normal;
         let n = hit.shading_normal;
         let eps = self.epsilon_at(p);
-        // Entering through the front face, leaving through the back.
-        let eta = if hit.front_face {
+        // Entering through the front face, leaving through the back; a thin wall has air on
+        // both sides.
+        let thin = self.materials[hit.material as usize].thin_walled;
+        let eta = if hit.front_face || thin {
             1.0 / bsdf.ior
         } else {
             bsdf.ior
@@ -423,7 +432,11 @@ impl Tracer<'_> {
             let w_refract = bsdf.transmission_color * (bsdf.transmission * (1.0 - fresnel));
             let t = throughput * w_refract;
             if t.max_element() >= MIN_THROUGHPUT {
-                let mut d = refract(wo, n, eta, cos_t);
+                let mut d = if thin {
+                    -wo
+                } else {
+                    refract(wo, n, eta, cos_t)
+                };
                 if d.dot(ng) >= 0.0 {
                     // The shading normal bent the refraction outwards: refract about the face.
                     let (_, cos_tg) = fresnel_dielectric(ng.dot(wo).max(0.0), eta);

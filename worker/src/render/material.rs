@@ -51,6 +51,10 @@ pub struct ShadingMaterial {
     pub transmission_texture: Option<TextureRef>,
     pub ior: f32,
     pub transmission_color: Vec3,
+    /// A thin wall: transmitted light goes straight through (`Material::thin_walled`).
+    pub thin_walled: bool,
+    /// Absorption inside the solid, m⁻¹ (`Material::attenuation`); zero: clear.
+    pub attenuation: Vec3,
     pub normal_texture: Option<NormalTexture>,
     pub alpha_mode: AlphaMode,
     pub alpha: f32,
@@ -147,6 +151,14 @@ impl ShadingMaterial {
             transmission_texture: usable(m.transmission_texture, textures),
             ior,
             transmission_color: unit3(m.transmission_color, 1.0),
+            thin_walled: m.thin_walled,
+            attenuation: Vec3::from(m.attenuation.map(|a| {
+                if a.is_nan() || a <= 0.0 {
+                    0.0
+                } else {
+                    a.min(f32::MAX)
+                }
+            })),
             normal_texture: m
                 .normal_texture
                 .filter(|n| n.scale.is_finite())
