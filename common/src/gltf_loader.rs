@@ -42,7 +42,8 @@
 //! - **Cameras.** Perspective cameras instanced by nodes, in node order, named by the camera's
 //!   name, else the node's name, else `camera<index>`; found with [`Scene::find_camera`] by
 //!   name or index. Orthographic cameras are skipped with a warning.
-//! - **Animations.** [`load`] gives the rest pose (skins: time 0); [`load_with_animation`] also returns the
+//! - **Animations.** [`load`] poses every node at time 0 of the file's animations;
+//!   [`load_with_animation`] gives the rest pose and also returns the
 //!   node animations as a [`SceneAnimation`] bound to the baked meshes and lights (the dynamic
 //!   mode poses the scene per frame with it).
 //! - Malformed files are [`crate::Error::Scene`] naming the file, missing ones
@@ -89,8 +90,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     if animations > 0 {
         tracing::info!(
             path = %path.display(),
-            "the file has animations: loaded in its rest pose, skinned meshes posed at time 0 \
-             (the dynamic mode reads them with `load_with_animation`)"
+            "the file has animations: loaded posed at time 0 (the dynamic mode plays them, \
+             reading them with `load_with_animation`)"
         );
     }
     Ok(scene)
@@ -118,12 +119,17 @@ fn import(
     let built = without_panics(path, "data", || {
         let mut builder = Builder::new(path, &document, &buffers, &images);
         builder.build()?;
-        if with_animation || !builder.skinned.is_empty() {
-            builder.read_animations()?;
-        }
+        builder.read_animations()?;
         builder.pose_skins(0.0)?;
         if with_animation {
             builder.check_skins_still()?;
+        } else if builder.has_channels {
+            // One pose for a still scene: every node, rigid or a skin's joint, at time 0.
+            builder
+                .animation
+                .validate(&builder.scene)
+                .map_err(|e| Error::scene(path, format!("animation: {e}")))?;
+            builder.scene = builder.animation.pose_scene(&builder.scene, 0.0);
         }
         Ok::<_, Error>((builder.scene, builder.animation, builder.has_channels))
     })?;

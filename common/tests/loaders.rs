@@ -946,6 +946,14 @@ fn gltf_animation_is_bound_to_the_baked_meshes() {
             *r = (r.0.min(y), r.1.max(y));
         }
     }
+    // A still load is the animation's pose at time 0.
+    let still = load_lit(&path);
+    let at_zero = anim.pose_scene(&scene, 0.0);
+    for (a, b) in still.meshes.iter().zip(&at_zero.meshes) {
+        for (p, q) in a.positions.iter().zip(&b.positions) {
+            assert!(close(*p, *q), "{}: {p} vs {q}", a.name);
+        }
+    }
     let mut rises: Vec<f32> = ranges.iter().map(|r| r.1 - r.0).collect();
     rises.sort_by(f32::total_cmp);
     assert!(
