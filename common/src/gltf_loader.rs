@@ -32,7 +32,9 @@
 //!   base, a rough metal's GGX lobe).
 //!   Transmission is thin-walled (no bending) unless `KHR_materials_volume` gives a
 //!   thickness: then the mesh bounds a refracting solid with Beer–Lambert absorption from
-//!   `attenuationColor` and `attenuationDistance`. Other extensions are ignored with a warning; an
+//!   `attenuationColor` and `attenuationDistance`. `KHR_materials_sheen` colour and roughness
+//!   factors (its textures are not read, with a warning). Other extensions are ignored with a
+//!   warning; an
 //!   unsupported *required* extension is an error.
 //! - **Lights.** `KHR_lights_punctual` point, spot and directional lights. glTF gives point
 //!   and spot intensities in candela (lm·sr⁻¹) and directional ones in lux (lm·m⁻²); we
@@ -81,6 +83,7 @@ const SUPPORTED_EXTENSIONS: &[&str] = &[
     "KHR_materials_emissive_strength",
     "KHR_materials_specular",
     "KHR_materials_clearcoat",
+    "KHR_materials_sheen",
     "KHR_materials_volume",
     "KHR_texture_transform",
 ];
@@ -923,6 +926,23 @@ impl<'a> Builder<'a> {
                  the interpolated normal)"
             ));
         }
+        let sheen = m.extension_value("KHR_materials_sheen");
+        let sheen_number = |key: &str| -> Option<f64> { sheen.and_then(|v| v.get(key))?.as_f64() };
+        let sheen_color = sheen
+            .and_then(|v| v.get("sheenColorFactor"))
+            .and_then(|c| c.as_array())
+            .filter(|c| c.len() == 3)
+            .map_or([0.0; 3], |c| {
+                [0, 1, 2].map(|i| c[i].as_f64().map_or(0.0, |x| x as f32))
+            });
+        let sheen_roughness = sheen_number("sheenRoughnessFactor").map_or(0.0, |r| r as f32);
+        if sheen.is_some_and(|v| {
+            v.get("sheenColorTexture").is_some() || v.get("sheenRoughnessTexture").is_some()
+        }) {
+            self.warn_once(format!(
+                "material `{name}`: KHR_materials_sheen textures are not read (its factors are)"
+            ));
+        }
         // glTF: transmission is thin-walled unless a volume with a thickness says the mesh
         // bounds a solid; the solid's absorption is Beer–Lambert (the thickness texture is a
         // rasteriser's stand-in for the distance a ray tracer measures, so it is not read).
@@ -1005,6 +1025,18 @@ impl<'a> Builder<'a> {
             alpha_mode,
             alpha: alpha.clamp(0.0, 1.0),
             gltf_brdf: true,
+            sheen_color: sheen_color.map(|c| {
+                if c.is_finite() {
+                    c.clamp(0.0, 1.0)
+                } else {
+                    0.0
+                }
+            }),
+            sheen_roughness: if sheen_roughness.is_finite() {
+                sheen_roughness.clamp(0.0, 1.0)
+            } else {
+                0.0
+            },
             clearcoat: clearcoat.clamp(0.0, 1.0),
             clearcoat_texture,
             clearcoat_roughness: clearcoat_roughness.clamp(0.0, 1.0),

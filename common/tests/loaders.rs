@@ -1553,3 +1553,23 @@ fn volumes_become_absorbing_solids_and_other_transmission_thin_walls() {
     }
     assert!(solids >= 5, "{solids} volume materials");
 }
+
+/// `KHR_materials_sheen` factors (the shared SheenChair) reach the material as written.
+#[test]
+fn sheen_factors_are_read() {
+    let path = shared_scenes_dir().join("SheenChair/glTF/SheenChair.gltf");
+    if !path.exists() {
+        eprintln!("skipping: {} not found", path.display());
+        return;
+    }
+    let s = load_lit(&path);
+    let velvet = s
+        .materials
+        .iter()
+        .find(|m| m.name == "fabric Mystere Mango Velvet")
+        .expect("the velvet material");
+    assert_eq!(velvet.sheen_color, [1.0, 0.329, 0.1]);
+    assert!((velvet.sheen_roughness - 0.8).abs() < 1e-6);
+    let wood = s.materials.iter().find(|m| m.name == "wood Brown").unwrap();
+    assert_eq!(wood.sheen_color, [0.0; 3]);
+}

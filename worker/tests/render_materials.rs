@@ -396,3 +396,58 @@ fn a_clear_coat_over_white_in_a_white_furnace_returns_the_furnace() {
         assert!(m >= low, "coat roughness {roughness}: {m} < {low}");
     }
 }
+
+/// A `KHR_materials_sheen` ball in a uniform environment of radiance 1, seen from `cos_o`
+/// across a tilted plate: returns the plate's mean radiance.
+fn sheen_plate(base: f32, sheen: f32, roughness: f32, cos_o: f32) -> f32 {
+    let mut b = SceneBuilder::new();
+    let m = b.material(Material {
+        base_color: [base; 3],
+        sheen_color: [sheen; 3],
+        sheen_roughness: roughness,
+        ..Material::default()
+    });
+    // A plate facing +Z, seen along a direction at `cos_o` to its normal from far away.
+    b.mesh("plate", m, quad(Vec3::ZERO, Vec3::X * 50.0, Vec3::Y * 50.0));
+    let scene = Arc::new(b.build());
+    let theta = cos_o.acos();
+    let from = DVec3::new(0.0, -(theta.sin() as f64), theta.cos() as f64) * 40.0;
+    let cam = Camera::look_at(from, DVec3::ZERO, DVec3::Z, 2.0, 16, 16).unwrap();
+    let frame = Renderer::new(scene)
+        .unwrap()
+        .render(
+            &cam,
+            &RenderSettings {
+                spp: 64,
+                environment: Some(Environment::Uniform([1.0; 3])),
+                ..RenderSettings::default()
+            },
+            5,
+        )
+        .unwrap();
+    mean(&frame.radiance).x
+}
+
+#[test]
+fn a_sheen_reflects_its_albedo_and_keeps_a_white_furnace_white() {
+    use glimpse_worker::render::sheen::albedo;
+    for (roughness, cos_o) in [(0.8f32, 0.3f32), (0.5, 0.7), (0.3, 0.15)] {
+        let alpha = roughness * roughness;
+        // Over a black base, what the sheen lobe returns of a uniform sky is its directional
+        // albedo (a quadrature of the extension's BRDF; here the renderer's own sampling
+        // integrates it; 3 %: the table is bilinear) …
+        let alone = sheen_plate(0.0, 1.0, roughness, cos_o);
+        let e = albedo(cos_o, alpha);
+        eprintln!("sheen r {roughness}, cos {cos_o}: {alone:.4} vs albedo {e:.4}");
+        assert!(
+            (alone - e).abs() < 0.03 * e.max(0.05),
+            "r {roughness}, cos {cos_o}: {alone} vs {e}"
+        );
+        // … and over a white base the base keeps the rest: the furnace stays 1.
+        let furnace = sheen_plate(1.0, 1.0, roughness, cos_o);
+        assert!(
+            (furnace - 1.0).abs() < 0.01,
+            "r {roughness}, cos {cos_o}: furnace {furnace}"
+        );
+    }
+}

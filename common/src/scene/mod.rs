@@ -121,6 +121,12 @@ pub struct Material {
     /// `KHR_materials_specular` `specularColorFactor`: the dielectric F0's colour.
     #[serde(default = "white")]
     pub specular_color: [f32; 3],
+    /// `KHR_materials_sheen`: the sheen's linear colour (black: no sheen) …
+    #[serde(default)]
+    pub sheen_color: [f32; 3],
+    /// … and its perceptual roughness.
+    #[serde(default)]
+    pub sheen_roughness: f32,
     /// `KHR_materials_clearcoat`: the coat's weight (× the R channel of its texture) …
     #[serde(default)]
     pub clearcoat: f32,
@@ -187,6 +193,8 @@ impl Default for Material {
             gltf_brdf: false,
             specular: 1.0,
             specular_color: [1.0; 3],
+            sheen_color: [0.0; 3],
+            sheen_roughness: 0.0,
             clearcoat: 0.0,
             clearcoat_texture: None,
             clearcoat_roughness: 0.0,

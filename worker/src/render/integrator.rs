@@ -300,6 +300,10 @@ impl Tracer<'_> {
             }
         }
         let mut bsdf = mat.bsdf(coords.as_ref(), self.mips);
+        if let Some((color, alpha)) = mat.sheen {
+            // The sheen lies on the base, under any coat.
+            bsdf = bsdf.with_sheen(color, alpha, hit.shading_normal, wo);
+        }
         if let Some((weight, alpha)) = mat.coat_at(coords.as_ref(), self.mips) {
             // The coat lies over the base's normal map: it follows the interpolated normal.
             bsdf = bsdf.with_coat(weight, alpha, hit.shading_normal, wo);
@@ -531,7 +535,7 @@ impl Tracer<'_> {
                 let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
                 if glossy_mis {
                     let env_pdf = env.pdf(n, wi);
-                    let coat = bsdf.eval_coat(wo, wi);
+                    let coat = bsdf.eval_unsampled_layers(n, wo, wi);
                     fs = (fs - coat)
                         * power_heuristic(m as f32, env_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi))
                         + coat;
@@ -589,7 +593,7 @@ impl Tracer<'_> {
                 let (fd, mut fs) = bsdf.eval_parts(n, wo, wi);
                 if glossy_mis {
                     let light_pdf = ls.pdf_area * dist2 / cos_l;
-                    let coat = bsdf.eval_coat(wo, wi);
+                    let coat = bsdf.eval_unsampled_layers(n, wo, wi);
                     fs = (fs - coat)
                         * power_heuristic(m as f32, light_pdf, 1.0, bsdf.glossy_pdf(n, wo, wi))
                         + coat;

@@ -65,6 +65,8 @@ pub struct ShadingMaterial {
     /// IOR and `KHR_materials_specular`; else 0.04) and at grazing incidence (its weight).
     pub dielectric_f0: Vec3,
     pub dielectric_f90: f32,
+    /// `KHR_materials_sheen`: colour and α = sheenRoughness²; `None` without a sheen.
+    pub sheen: Option<(Vec3, f32)>,
     /// `KHR_materials_clearcoat`: weight and perceptual roughness, and their textures.
     pub clearcoat: f32,
     pub clearcoat_texture: Option<TextureRef>,
@@ -184,6 +186,11 @@ impl ShadingMaterial {
                 unit(m.specular, 1.0)
             } else {
                 1.0
+            },
+            sheen: {
+                let color = unit3(m.sheen_color, 0.0);
+                let r = unit(m.sheen_roughness, 0.0);
+                (color.max_element() > 0.0).then_some((color, r * r))
             },
             clearcoat: unit(m.clearcoat, 0.0),
             clearcoat_texture: usable(m.clearcoat_texture, textures),
@@ -354,6 +361,7 @@ impl ShadingMaterial {
                 ior: self.ior,
                 transmission_color: Vec3::ZERO,
                 coat: None,
+                sheen: None,
             };
         }
         let class = self.texel_class(&t);
@@ -391,6 +399,7 @@ impl ShadingMaterial {
             // glTF tints transmitted light by the base colour, texture included.
             transmission_color: self.transmission_color * t.base_texture,
             coat: None,
+            sheen: None,
         }
     }
 }
@@ -479,6 +488,17 @@ pub struct Bsdf {
     pub transmission_color: Vec3,
     /// The clear coat over everything else, once [`Bsdf::with_coat`] has laid it on.
     pub coat: Option<Coat>,
+    /// The sheen over the base, once [`Bsdf::with_sheen`] has laid it on.
+    pub sheen: Option<Sheen>,
+}
+
+/// A sheen layer (`KHR_materials_sheen`): the Charlie lobe of `color` and α over the base,
+/// whose lobes keep 1 − max(color)·E(n·wo) of the light (the extension's albedo scaling,
+/// for the view direction).
+#[derive(Clone, Copy, Debug)]
+pub struct Sheen {
+    pub color: Vec3,
+    pub alpha: f32,
 }
 
 /// A clear coat (`KHR_materials_clearcoat`, as the extension defines it): a GGX layer of IOR
@@ -508,12 +528,30 @@ impl Bsdf {
         if let Some(m) = self.mirror.as_mut() {
             *m *= under;
         }
+        if let Some(sheen) = self.sheen.as_mut() {
+            sheen.color *= under;
+        }
         self.coat = Some(Coat {
             reflectance,
             alpha,
             normal,
             traced: alpha < COAT_TRACED_ALPHA,
         });
+        self
+    }
+
+    /// The BSDF under a sheen of `color` and α `alpha` (lay it on before a clear coat, which
+    /// lies over it), shading normal `n`, seen from `wo`.
+    pub fn with_sheen(mut self, color: Vec3, alpha: f32, n: Vec3, wo: Vec3) -> Bsdf {
+        let under = 1.0 - color.max_element() * super::sheen::albedo(n.dot(wo).max(0.0), alpha);
+        self.diffuse *= under;
+        self.specular_f0 *= under;
+        self.specular_f90 *= under;
+        self.transmission *= under;
+        if let Some(m) = self.mirror.as_mut() {
+            *m *= under;
+        }
+        self.sheen = Some(Sheen { color, alpha });
         self
     }
 
@@ -535,6 +573,7 @@ impl Bsdf {
         self.diffuse.max_element() > 0.0
             || (self.has_glossy && self.specular_f0.max_element() > 0.0)
             || self.coat.is_some_and(|c| !c.traced)
+            || self.sheen.is_some()
     }
 
     /// BRDF value f(wo, wi) of the non-delta lobes, sr⁻¹. `n` is the unit shading normal on the
@@ -545,9 +584,24 @@ impl Bsdf {
         d + g
     }
 
+    /// The layers that are evaluated but never sampled by a traced ray — an untraced clear
+    /// coat and a sheen — as their part of the glossy lobe, sr⁻¹ (kept out of MIS weights).
+    #[inline]
+    pub fn eval_unsampled_layers(&self, n: Vec3, wo: Vec3, wi: Vec3) -> Vec3 {
+        let mut f = Vec3::ZERO;
+        if let Some(sheen) = self.sheen {
+            let h = (wi + wo).normalize_or_zero();
+            if h != Vec3::ZERO {
+                let b = super::sheen::brdf(n.dot(wi), n.dot(wo), n.dot(h), sheen.alpha);
+                f += sheen.color * b;
+            }
+        }
+        f + self.eval_coat(wo, wi)
+    }
+
     /// The evaluated (untraced) clear coat's part of the glossy lobe, sr⁻¹.
     #[inline]
-    pub fn eval_coat(&self, wo: Vec3, wi: Vec3) -> Vec3 {
+    fn eval_coat(&self, wo: Vec3, wi: Vec3) -> Vec3 {
         let Some(coat) = self.coat.filter(|c| !c.traced) else {
             return Vec3::ZERO;
         };
@@ -561,8 +615,8 @@ impl Bsdf {
         Vec3::splat(coat.reflectance * d * g / (4.0 * co * ci))
     }
 
-    /// The diffuse and glossy parts of [`Bsdf::eval`] separately (the glossy part includes an
-    /// evaluated clear coat).
+    /// The diffuse and glossy parts of [`Bsdf::eval`] separately (the glossy part includes the
+    /// evaluated layers, [`Bsdf::eval_unsampled_layers`]).
     #[inline]
     pub fn eval_parts(&self, n: Vec3, wo: Vec3, wi: Vec3) -> (Vec3, Vec3) {
         let cos_i = n.dot(wi);
@@ -571,8 +625,7 @@ impl Bsdf {
             return (Vec3::ZERO, Vec3::ZERO);
         }
         let diffuse = self.diffuse * FRAC_1_PI;
-        let mut glossy = Vec3::ZERO;
-        glossy += self.eval_coat(wo, wi);
+        let mut glossy = self.eval_unsampled_layers(n, wo, wi);
         if self.has_glossy {
             let h = (wi + wo).normalize_or_zero();
             if h != Vec3::ZERO {
@@ -580,7 +633,7 @@ impl Bsdf {
                 let d = ggx_d(cos_h, self.alpha);
                 let g = smith_g2(cos_o, cos_i, self.alpha);
                 let fr = schlick_f90(self.specular_f0, self.specular_f90, wo.dot(h).max(0.0));
-                glossy = fr * (d * g / (4.0 * cos_o * cos_i));
+                glossy += fr * (d * g / (4.0 * cos_o * cos_i));
             }
         }
         (diffuse, glossy)
@@ -766,6 +819,31 @@ mod tests {
         let b = sm.bsdf(None, &[]);
         assert!(!b.has_glossy);
         assert_eq!(b.diffuse, Vec3::new(0.9, 0.6, 0.3));
+    }
+
+    /// An evaluated (rough) coat over a glossy base adds its lobe to the base's, which it
+    /// dims by 1 − R: neither replaces the other.
+    #[test]
+    fn a_rough_coat_adds_to_a_glossy_base() {
+        let m = Material {
+            base_color: [0.9; 3],
+            metallic: 1.0,
+            roughness: 0.3,
+            ..Default::default()
+        };
+        let (n, wo) = (Vec3::Z, Vec3::new(0.3, 0.0, 0.95).normalize());
+        let wi = Vec3::new(-0.4, 0.1, 0.9).normalize();
+        let base = ShadingMaterial::new(&m, &[]).bsdf(None, &[]);
+        let coated = base.with_coat(1.0, 0.5, n, wo);
+        let coat = coated.eval_unsampled_layers(n, wo, wi);
+        assert!(coat.max_element() > 0.0);
+        let under = 1.0 - coated.coat.unwrap().reflectance;
+        let expected = base.eval_parts(n, wo, wi).1 * under + coat;
+        let got = coated.eval_parts(n, wo, wi).1;
+        assert!(
+            (got - expected).abs().max_element() < 1e-5,
+            "{got} vs {expected}"
+        );
     }
 
     #[test]

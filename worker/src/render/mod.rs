@@ -35,6 +35,7 @@ pub mod light;
 pub mod material;
 pub mod sampling;
 pub mod scenes;
+pub mod sheen;
 pub mod surface;
 pub mod texture;
 
