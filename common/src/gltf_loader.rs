@@ -32,8 +32,9 @@
 //!   base, a rough metal's GGX lobe).
 //!   Transmission is thin-walled (no bending) unless `KHR_materials_volume` gives a
 //!   thickness: then the mesh bounds a refracting solid with Beer–Lambert absorption from
-//!   `attenuationColor` and `attenuationDistance`. `KHR_materials_sheen` colour and roughness
-//!   factors (its textures are not read, with a warning). Other extensions are ignored with a
+//!   `attenuationColor` and `attenuationDistance`. `KHR_materials_sheen`: colour factor ×
+//!   texture, roughness factor (its texture is not read, with a warning). Other extensions are
+//!   ignored with a
 //!   warning; an
 //!   unsupported *required* extension is an error.
 //! - **Lights.** `KHR_lights_punctual` point, spot and directional lights. glTF gives point
@@ -647,6 +648,7 @@ impl<'a> Builder<'a> {
                 mat.normal_texture.map(|n| n.texture),
                 mat.clearcoat_texture,
                 mat.clearcoat_roughness_texture,
+                mat.sheen_color_texture,
             ];
             let normal_map = mat.normal_texture.map(|n| n.texture.tex_coord);
             let uses = |set: u32| refs.iter().flatten().any(|t| t.tex_coord == set);
@@ -936,11 +938,11 @@ impl<'a> Builder<'a> {
                 [0, 1, 2].map(|i| c[i].as_f64().map_or(0.0, |x| x as f32))
             });
         let sheen_roughness = sheen_number("sheenRoughnessFactor").map_or(0.0, |r| r as f32);
-        if sheen.is_some_and(|v| {
-            v.get("sheenColorTexture").is_some() || v.get("sheenRoughnessTexture").is_some()
-        }) {
+        let sheen_color_texture = self.json_texture(sheen, "sheenColorTexture", true)?;
+        if sheen.is_some_and(|v| v.get("sheenRoughnessTexture").is_some()) {
             self.warn_once(format!(
-                "material `{name}`: KHR_materials_sheen textures are not read (its factors are)"
+                "material `{name}`: the KHR_materials_sheen roughness texture is not read (its \
+                 factor is)"
             ));
         }
         // glTF: transmission is thin-walled unless a volume with a thickness says the mesh
@@ -1032,6 +1034,7 @@ impl<'a> Builder<'a> {
                     0.0
                 }
             }),
+            sheen_color_texture,
             sheen_roughness: if sheen_roughness.is_finite() {
                 sheen_roughness.clamp(0.0, 1.0)
             } else {

@@ -451,3 +451,47 @@ fn a_sheen_reflects_its_albedo_and_keeps_a_white_furnace_white() {
         );
     }
 }
+
+/// The sheen colour texture multiplies the sheen per texel: where it is black there is no
+/// sheen, where it is white the sheen is the factor's, bit for bit.
+#[test]
+fn the_sheen_colour_texture_is_read_per_texel() {
+    let sheen = |textured: bool| Material {
+        base_color: [0.0; 3],
+        sheen_color: [0.9, 0.6, 0.3],
+        sheen_roughness: 0.5,
+        sheen_color_texture: textured.then(|| TextureRef::plain(0)),
+        ..Material::default()
+    };
+    // Black on the left half of the image (u < 0.5), white on the right; fine enough that the
+    // filtered edge stays within a pixel or two of the middle of the view.
+    let halves = texture(256, 4, |x, _| {
+        if x < 128 {
+            ([0.0; 3], 1.0)
+        } else {
+            ([1.0; 3], 1.0)
+        }
+    });
+    let grazing_sun = Vec3::new(0.3, 0.4, 1.0);
+    let render = |scene: Arc<Scene>| {
+        Renderer::new(scene)
+            .unwrap()
+            .render(&down(32, 32), &settings(4), 3)
+            .unwrap()
+    };
+    let textured = render(lit_ground(sheen(true), vec![halves.clone()], grazing_sun));
+    let plain = render(lit_ground(sheen(false), vec![halves], grazing_sun));
+    for y in 4..28 {
+        for x in 2..14 {
+            assert_eq!(
+                textured.radiance[y * 32 + x],
+                [0.0; 3],
+                "({x}, {y}) is black"
+            );
+        }
+        for x in 18..30 {
+            let (a, b) = (textured.radiance[y * 32 + x], plain.radiance[y * 32 + x]);
+            assert!(b[0] > 0.0 && a == b, "({x}, {y}): {a:?} vs {b:?}");
+        }
+    }
+}

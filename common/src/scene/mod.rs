@@ -124,6 +124,9 @@ pub struct Material {
     /// `KHR_materials_sheen`: the sheen's linear colour (black: no sheen) …
     #[serde(default)]
     pub sheen_color: [f32; 3],
+    /// … times this texture (sRGB decoded) …
+    #[serde(default)]
+    pub sheen_color_texture: Option<TextureRef>,
     /// … and its perceptual roughness.
     #[serde(default)]
     pub sheen_roughness: f32,
@@ -194,6 +197,7 @@ impl Default for Material {
             specular: 1.0,
             specular_color: [1.0; 3],
             sheen_color: [0.0; 3],
+            sheen_color_texture: None,
             sheen_roughness: 0.0,
             clearcoat: 0.0,
             clearcoat_texture: None,
@@ -506,6 +510,11 @@ impl Scene {
             h.f32s(&[m.clearcoat, m.clearcoat_roughness]);
             h.texture_ref(m.clearcoat_texture.as_ref());
             h.texture_ref(m.clearcoat_roughness_texture.as_ref());
+            h.u8(m.thin_walled as u8);
+            h.f32s(&m.attenuation);
+            h.f32s(&m.sheen_color);
+            h.f32s(&[m.sheen_roughness]);
+            h.texture_ref(m.sheen_color_texture.as_ref());
             match m.alpha_mode {
                 AlphaMode::Opaque => h.u8(0),
                 AlphaMode::Mask { cutoff } => {

@@ -300,7 +300,7 @@ impl Tracer<'_> {
             }
         }
         let mut bsdf = mat.bsdf(coords.as_ref(), self.mips);
-        if let Some((color, alpha)) = mat.sheen {
+        if let Some((color, alpha)) = mat.sheen_at(coords.as_ref(), self.mips) {
             // The sheen lies on the base, under any coat.
             bsdf = bsdf.with_sheen(color, alpha, hit.shading_normal, wo);
         }

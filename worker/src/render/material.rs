@@ -65,8 +65,10 @@ pub struct ShadingMaterial {
     /// IOR and `KHR_materials_specular`; else 0.04) and at grazing incidence (its weight).
     pub dielectric_f0: Vec3,
     pub dielectric_f90: f32,
-    /// `KHR_materials_sheen`: colour and α = sheenRoughness²; `None` without a sheen.
+    /// `KHR_materials_sheen`: colour and α = sheenRoughness²; `None` without a sheen …
     pub sheen: Option<(Vec3, f32)>,
+    /// … and the texture multiplying its colour.
+    pub sheen_color_texture: Option<TextureRef>,
     /// `KHR_materials_clearcoat`: weight and perceptual roughness, and their textures.
     pub clearcoat: f32,
     pub clearcoat_texture: Option<TextureRef>,
@@ -192,6 +194,7 @@ impl ShadingMaterial {
                 let r = unit(m.sheen_roughness, 0.0);
                 (color.max_element() > 0.0).then_some((color, r * r))
             },
+            sheen_color_texture: usable(m.sheen_color_texture, textures),
             clearcoat: unit(m.clearcoat, 0.0),
             clearcoat_texture: usable(m.clearcoat_texture, textures),
             clearcoat_roughness: unit(m.clearcoat_roughness, 0.0),
@@ -218,6 +221,16 @@ impl ShadingMaterial {
             || self.normal_texture.is_some()
             || self.clearcoat_texture.is_some()
             || self.clearcoat_roughness_texture.is_some()
+            || self.sheen_color_texture.is_some()
+    }
+
+    /// The sheen at a point: its colour (the texture applied) and α, `None` without one.
+    pub fn sheen_at(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Option<(Vec3, f32)> {
+        let (mut color, alpha) = self.sheen?;
+        if let (Some(c), Some(tref)) = (coords, self.sheen_color_texture) {
+            color *= read(mips, &tref, c).clamp(Vec3::ZERO, Vec3::ONE);
+        }
+        (color.max_element() > 0.0).then_some((color, alpha))
     }
 
     /// The clear coat at a point: its weight and GGX α, `None` without one.
