@@ -4,7 +4,8 @@
 //! * **Primary**: one ray through every pixel centre. Bare: obvhs `ray_traverse` with obvhs's
 //!   own `Triangle::intersect` through `primitive_indices` (the crate's documented usage). Ours:
 //!   the renderer's closest-hit query, the surface interaction (barycentrics, normals, UVs),
-//!   the material lookup and a BRDF evaluation towards a light ("primary + shade").
+//!   the material lookup (textures filtered at the pixel cone's footprint, as in a render) and
+//!   a BRDF evaluation towards a light ("primary + shade").
 //! * **Shadow**: one occlusion ray from every primary hit to a light sample. Bare: obvhs
 //!   `ray_traverse_miss`; ours: the renderer's occlusion query.
 //! * **Full render**: a complete 1-spp frame through [`Renderer::render`], all ray kinds.
@@ -118,6 +119,7 @@ fn run_in_pool(
     let bvh2_build_s = bvh2_start.elapsed().as_secs_f64();
 
     let cam_rays = CameraRays::new(camera);
+    let pixel_spread = cam_rays.pixel_spread();
     let w = camera.width as usize;
     let n = w * camera.height as usize;
     let primary: Vec<Ray> = (0..n)
@@ -182,9 +184,16 @@ fn run_in_pool(
                         continue;
                     };
                     let mat = &renderer.materials[hit.material as usize];
-                    let coords = mat
-                        .is_textured()
-                        .then(|| crate::render::texture::TexCoords::sharp([hit.uv, hit.uv1]));
+                    // Textures read at the footprint of the pixel's cone, as a render does.
+                    let coords = mat.is_textured().then(|| {
+                        crate::render::texture::TexCoords::at(
+                            &scene.meshes[hit.mesh as usize],
+                            hit.triangle as usize,
+                            [hit.uv, hit.uv1],
+                            pixel_spread * hit.t,
+                            d.dot(hit.geometric_normal),
+                        )
+                    });
                     let bsdf = mat.bsdf(coords.as_ref(), &renderer.mips);
                     let to_light = light_pos - hit.position;
                     let dist = to_light.length();

@@ -171,6 +171,14 @@ impl Renderer {
             .par_iter()
             .map(texture::MipChain::build)
             .collect();
+        if !mips.is_empty() {
+            let bytes: usize = mips.iter().map(texture::MipChain::texel_bytes).sum();
+            tracing::debug!(
+                textures = mips.len(),
+                mib = bytes as f64 / (1 << 20) as f64,
+                "texture pyramids built"
+            );
+        }
         let lights = LightSet::new(&scene, &materials, &material_of_mesh, &mips);
         let diagonal = scene
             .bounds()

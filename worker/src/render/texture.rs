@@ -12,9 +12,21 @@
 use glam::{Vec2, Vec3};
 use glimpse_common::scene::{Mesh, Texture, TextureRef, TextureWrap};
 
+/// ⌊x⌋ as an integer, saturating; without SSE4.1, `f32::floor` is a library call, and
+/// this runs four times a lookup.
+#[inline]
+fn floor_i64(x: f32) -> i64 {
+    let t = x as i64;
+    if (t as f32) > x { t - 1 } else { t }
+}
+
 /// Texel index `i` of a row or column `n` long under a wrap mode.
 #[inline]
 fn wrap_index(i: i64, n: i64, mode: TextureWrap) -> usize {
+    // Inside the texture every mode is the identity; this skips the divisions below.
+    if (0..n).contains(&i) {
+        return i as usize;
+    }
     match mode {
         TextureWrap::Repeat => i.rem_euclid(n) as usize,
         TextureWrap::ClampToEdge => i.clamp(0, n - 1) as usize,
@@ -29,12 +41,145 @@ fn wrap_index(i: i64, n: i64, mode: TextureWrap) -> usize {
     }
 }
 
+/// How a level holds its texels. Most textures come from 8-bit PNG or JPEG files: their
+/// decoded values are exactly the 256 values of one transfer function (sRGB for colour, linear
+/// for data such as metallic-roughness and normal maps), so they are kept as bytes (4 a texel,
+/// a third of f32 RGB: fewer cache misses, a third of the memory) and decoded through a table.
+/// Anything else (16-bit or float sources, values above 1) keeps f32.
+#[derive(Clone, Debug)]
+enum Texels {
+    Bytes {
+        texels: Vec<[u8; 4]>,
+        /// Linear value of each byte, strictly increasing.
+        decode: &'static [f32; 256],
+    },
+    Float(Vec<[f32; 3]>),
+}
+
+/// One byte encoding: the linear value of each byte (strictly increasing) and, for finding
+/// a value's byte quickly, the greatest byte at or below each of `INDEX_CELLS` equal cells
+/// of [0, 1] (every step between decoded values is wider than a cell, so a value's byte is
+/// its cell's or one of the next two).
+struct ByteTable {
+    decode: [f32; 256],
+    index: Vec<u8>,
+}
+
+const INDEX_CELLS: usize = 4096;
+
+impl ByteTable {
+    fn new(decode: [f32; 256]) -> ByteTable {
+        let index = (0..INDEX_CELLS)
+            .map(|i| {
+                let v = i as f32 / (INDEX_CELLS - 1) as f32;
+                (decode.partition_point(|&x| x <= v).max(1) - 1) as u8
+            })
+            .collect();
+        ByteTable { decode, index }
+    }
+
+    /// The byte whose decoded value is exactly `v`, if there is one.
+    #[inline]
+    fn exact(&self, v: f32) -> Option<u8> {
+        if !(0.0..=1.0).contains(&v) {
+            return None;
+        }
+        let cell = (v * (INDEX_CELLS - 1) as f32) as usize;
+        let b = self.index[cell.min(INDEX_CELLS - 1)];
+        // (b + 2: the cell of a value on a cell boundary may round down by one.)
+        [b, b.saturating_add(1), b.saturating_add(2)]
+            .into_iter()
+            .find(|&b| self.decode[b as usize] == v)
+    }
+}
+
+/// The two byte encodings: sRGB (the loaders' decoding, bit for bit) and linear k/255.
+fn byte_tables() -> &'static [ByteTable; 2] {
+    static TABLES: std::sync::OnceLock<[ByteTable; 2]> = std::sync::OnceLock::new();
+    TABLES.get_or_init(|| {
+        [
+            ByteTable::new(std::array::from_fn(|b| {
+                glimpse_common::gltf_loader::srgb_to_linear(b as f32 / 255.0)
+            })),
+            ByteTable::new(std::array::from_fn(|b| b as f32 / 255.0)),
+        ]
+    })
+}
+
+/// The byte whose decoded value is nearest to `v` (mip levels are quantized like a GPU's).
+fn nearest_byte(decode: &[f32; 256], v: f32) -> u8 {
+    let above = decode.partition_point(|&x| x < v).min(255);
+    if above > 0 && v - decode[above - 1] <= decode[above] - v {
+        (above - 1) as u8
+    } else {
+        above as u8
+    }
+}
+
+impl Texels {
+    /// Bytes when every value is exactly one of an encoding's 256 values, else f32.
+    fn of(texels: &[[f32; 3]]) -> Texels {
+        for table in byte_tables() {
+            let bytes: Option<Vec<[u8; 4]>> = texels
+                .iter()
+                .map(|t| {
+                    Some([
+                        table.exact(t[0])?,
+                        table.exact(t[1])?,
+                        table.exact(t[2])?,
+                        0,
+                    ])
+                })
+                .collect();
+            if let Some(texels) = bytes {
+                return Texels::Bytes {
+                    texels,
+                    decode: &table.decode,
+                };
+            }
+        }
+        Texels::Float(texels.to_vec())
+    }
+
+    /// `texels` in the same encoding as `self`.
+    fn like(&self, texels: &[[f32; 3]]) -> Texels {
+        match self {
+            Texels::Bytes { decode, .. } => Texels::Bytes {
+                texels: texels
+                    .iter()
+                    .map(|t| {
+                        let [r, g, b] = t.map(|c| nearest_byte(decode, c));
+                        [r, g, b, 0]
+                    })
+                    .collect(),
+                decode,
+            },
+            Texels::Float(_) => Texels::Float(texels.to_vec()),
+        }
+    }
+
+    #[inline]
+    fn get(&self, i: usize) -> Vec3 {
+        match self {
+            Texels::Bytes { texels, decode } => {
+                let t = texels[i];
+                Vec3::new(
+                    decode[t[0] as usize],
+                    decode[t[1] as usize],
+                    decode[t[2] as usize],
+                )
+            }
+            Texels::Float(texels) => Vec3::from(texels[i]),
+        }
+    }
+}
+
 /// One level of a pyramid.
 #[derive(Clone, Debug)]
 struct Level {
     width: usize,
     height: usize,
-    texels: Vec<[f32; 3]>,
+    texels: Texels,
 }
 
 impl Level {
@@ -43,43 +188,33 @@ impl Level {
         let (w, h) = (self.width as i64, self.height as i64);
         let x = u * w as f32 - 0.5;
         let y = v * h as f32 - 0.5;
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        let texel = |xi: i64, yi: i64| -> Vec3 {
-            let xi = wrap_index(xi, w, wrap[0]);
-            let yi = wrap_index(yi, h, wrap[1]);
-            Vec3::from(self.texels[yi * self.width + xi])
-        };
         // Saturating: coordinates far outside the texture stay finite integers.
-        let (xi, yi) = (x0 as i64, y0 as i64);
-        let top = texel(xi, yi).lerp(texel(xi.saturating_add(1), yi), fx);
-        let bottom = texel(xi, yi.saturating_add(1))
-            .lerp(texel(xi.saturating_add(1), yi.saturating_add(1)), fx);
+        let (xi, yi) = (floor_i64(x), floor_i64(y));
+        let (fx, fy) = (x - xi as f32, y - yi as f32);
+        let (x1, y1) = (
+            wrap_index(xi.saturating_add(1), w, wrap[0]),
+            wrap_index(yi.saturating_add(1), h, wrap[1]),
+        );
+        let (x0, y0) = (wrap_index(xi, w, wrap[0]), wrap_index(yi, h, wrap[1]));
+        let texel = |x: usize, y: usize| self.texels.get(y * self.width + x);
+        let top = texel(x0, y0).lerp(texel(x1, y0), fx);
+        let bottom = texel(x0, y1).lerp(texel(x1, y1), fx);
         top.lerp(bottom, fy)
     }
+}
 
-    /// The next level: half the size (rounded up, at least 1), each texel the mean of the
-    /// 2×2 block it covers (edge texels repeat where the size is odd).
-    fn halve(&self) -> Level {
-        let (w, h) = (
-            self.width.div_ceil(2).max(1),
-            self.height.div_ceil(2).max(1),
-        );
-        let at = |x: usize, y: usize| {
-            Vec3::from(self.texels[y.min(self.height - 1) * self.width + x.min(self.width - 1)])
-        };
-        let texels = (0..w * h)
-            .map(|i| {
-                let (x, y) = (2 * (i % w), 2 * (i / w));
-                ((at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1)) * 0.25).to_array()
-            })
-            .collect();
-        Level {
-            width: w,
-            height: h,
-            texels,
-        }
-    }
+/// The next level of a `width`×`height` level: half the size (rounded up, at least 1), each
+/// texel the mean of the 2×2 block it covers (edge texels repeat where the size is odd).
+fn halve(width: usize, height: usize, texels: &[[f32; 3]]) -> (usize, usize, Vec<[f32; 3]>) {
+    let (w, h) = (width.div_ceil(2).max(1), height.div_ceil(2).max(1));
+    let at = |x: usize, y: usize| Vec3::from(texels[y.min(height - 1) * width + x.min(width - 1)]);
+    let half = (0..w * h)
+        .map(|i| {
+            let (x, y) = (2 * (i % w), 2 * (i / w));
+            ((at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1)) * 0.25).to_array()
+        })
+        .collect();
+    (w, h, half)
 }
 
 /// Where a hit reads its textures: the interpolated coordinates of both sets, and per set the
@@ -145,29 +280,46 @@ impl MipChain {
     /// The pyramid of `tex`; non-finite or negative texels are read as 0.
     pub fn build(tex: &Texture) -> MipChain {
         let (width, height) = (tex.width.max(1) as usize, tex.height.max(1) as usize);
-        let texels = (0..width * height)
+        let texels: Vec<[f32; 3]> = (0..width * height)
             .map(|i| {
                 tex.texels.get(i).map_or([0.0; 3], |t| {
                     t.map(|c| if c.is_finite() { c.max(0.0) } else { 0.0 })
                 })
             })
             .collect();
+        // The pyramid is filtered in f32 and each level stored in level 0's encoding, so
+        // quantization does not accumulate down the levels.
         let mut levels = vec![Level {
             width,
             height,
-            texels,
+            texels: Texels::of(&texels),
         }];
-        while let Some(last) = levels.last()
-            && (last.width > 1 || last.height > 1)
-        {
-            let next = last.halve();
-            levels.push(next);
+        let (mut w, mut h, mut current) = (width, height, texels);
+        while w > 1 || h > 1 {
+            (w, h, current) = halve(w, h, &current);
+            let texels = levels[0].texels.like(&current);
+            levels.push(Level {
+                width: w,
+                height: h,
+                texels,
+            });
         }
         MipChain { levels }
     }
 
     pub fn level_count(&self) -> usize {
         self.levels.len()
+    }
+
+    /// Memory the texels of every level take, bytes.
+    pub fn texel_bytes(&self) -> usize {
+        self.levels
+            .iter()
+            .map(|l| match &l.texels {
+                Texels::Bytes { texels, .. } => std::mem::size_of_val(texels.as_slice()),
+                Texels::Float(texels) => std::mem::size_of_val(texels.as_slice()),
+            })
+            .sum()
     }
 
     /// The filtered value of `tref` at a hit: the coordinates of its set, through its transform,
@@ -210,7 +362,7 @@ impl MipChain {
         } else {
             0.0
         };
-        let lo = lod.floor() as usize;
+        let lo = lod as usize; // lod ≥ 0: truncation is the floor
         let f = lod - lo as f32;
         let a = self.levels[lo].bilinear(u, v, tref.wrap);
         let c = if f > 0.0 && lo + 1 < self.levels.len() {
@@ -254,9 +406,57 @@ mod tests {
         let chain = MipChain::build(&checker(16));
         assert_eq!(chain.level_count(), 5);
         let top = chain.sample(&identity(), Vec2::new(0.3, 0.7), 4.0);
-        assert!((top - Vec3::splat(0.5)).abs().max_element() < 1e-6, "{top}");
+        // Within half a step of the 8-bit sRGB encoding the levels are stored in (~0.003 at 0.5).
+        assert!(
+            (top - Vec3::splat(0.5)).abs().max_element() < 0.0035,
+            "{top}"
+        );
         // An odd size rounds up and still ends at 1×1.
         assert_eq!(MipChain::build(&checker(5)).level_count(), 4);
+    }
+
+    #[test]
+    fn eight_bit_textures_are_stored_as_bytes_and_read_back_exactly() {
+        let srgb = |b: u8| glimpse_common::gltf_loader::srgb_to_linear(b as f32 / 255.0);
+        let texture = |texels: Vec<[f32; 3]>| Texture {
+            name: "t".into(),
+            width: 2,
+            height: 2,
+            texels,
+            alpha: Vec::new(),
+        };
+        let centre =
+            |i: usize| Vec2::new((0.5 + (i % 2) as f32) / 2.0, (0.5 + (i / 2) as f32) / 2.0);
+        let cases = [
+            // Colour decoded from sRGB bytes, data decoded linearly, and an HDR texture.
+            (
+                vec![
+                    [srgb(0), srgb(17), srgb(255)],
+                    [srgb(128); 3],
+                    [srgb(1); 3],
+                    [srgb(254); 3],
+                ],
+                4,
+            ),
+            (
+                vec![
+                    [0.0, 17.0 / 255.0, 1.0],
+                    [128.0 / 255.0; 3],
+                    [1.0 / 255.0; 3],
+                    [51.0 / 255.0; 3],
+                ],
+                4,
+            ),
+            (vec![[0.0; 3], [3.7; 3], [1e-3; 3], [0.5; 3]], 12),
+        ];
+        for (texels, bytes_per_texel) in cases {
+            let chain = MipChain::build(&texture(texels.clone()));
+            // Levels 2×2 and 1×1.
+            assert_eq!(chain.texel_bytes(), 5 * bytes_per_texel, "{texels:?}");
+            for (i, t) in texels.iter().enumerate() {
+                assert_eq!(chain.sample(&identity(), centre(i), 0.0), Vec3::from(*t));
+            }
+        }
     }
 
     #[test]
