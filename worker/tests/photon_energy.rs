@@ -730,3 +730,52 @@ fn an_absorbing_ball_lets_out_what_beer_lambert_says() {
     let (m, sd) = mean_sd(&balance);
     assert!(m.abs() <= 4.0 * sd / (recs.len() as f64).sqrt() + 1e-9);
 }
+
+/// Rough glass (glTF transmission of roughness 0.5) around a point light, thin-walled and
+/// solid: the photons leave through microfacets, and a lossless dielectric lets out all its
+/// light but what single-scattering GGX loses: head-on, each crossing keeps the lobe's albedo
+/// E = 0.916 (the quadrature in `render_analytic.rs`), so E(1 − F)/(1 − E·F) ≈ 0.913 leaves
+/// with F = 0.04 (the reflected part crosses again); a smooth ball lets out everything.
+#[test]
+fn rough_glass_around_a_light_lets_nearly_all_of_it_out() {
+    for thin_walled in [true, false] {
+        let scene = Scene {
+            meshes: vec![glimpse_worker::render::scenes::sphere(
+                Vec3::ZERO,
+                1.0,
+                96,
+                48,
+            )],
+            materials: vec![Material {
+                transmission: 1.0,
+                roughness: 0.5,
+                gltf_brdf: true,
+                thin_walled,
+                base_color: [1.0; 3],
+                ..Default::default()
+            }],
+            lights: vec![point_light(Vec3::ZERO, 1.0)],
+            ..Default::default()
+        };
+        let mesh = LightingMesh::build(
+            &scene,
+            &MeshParams {
+                target_elements: 300,
+                ..Default::default()
+            },
+        );
+        let recs = run(&scene, &mesh, &settings(3, false), 10);
+        let (emitted, escaped) = recs.iter().fold((0.0, 0.0), |(e, x), r| {
+            (
+                e + luminance(r.tallies.emitted),
+                x + luminance(r.tallies.escaped),
+            )
+        });
+        let share = escaped / emitted;
+        eprintln!("rough glass (thin {thin_walled}): {share:.4} escaped");
+        assert!(
+            (share - 0.913).abs() < 0.015,
+            "thin {thin_walled}: {share:.4} of the light escaped"
+        );
+    }
+}

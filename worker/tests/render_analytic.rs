@@ -599,3 +599,105 @@ fn glossy_light_from_the_environment_is_the_same_with_any_number_of_samples() {
     // Single-scattering GGX loses energy at this roughness, never gains it.
     assert!(eight < 0.9 * 1.0 + 1e-3 && eight > 0.6, "{eight}");
 }
+
+/// glTF glass of roughness `roughness` (its transmission lobe is the microfacet BTDF).
+fn rough_glass(roughness: f32, thin_walled: bool) -> Material {
+    Material {
+        roughness,
+        gltf_brdf: true,
+        thin_walled,
+        ..glass()
+    }
+}
+
+/// A rough thin-walled pane blurs what lies behind it and a smooth one does not, with about
+/// the same light going through: behind the pane only the left half of a panel shines.
+#[test]
+fn a_rough_pane_blurs_the_world_behind_it_and_keeps_its_light() {
+    let le = 4.0f32;
+    let row = |roughness: f32| -> Vec<f32> {
+        let mut b = SceneBuilder::new();
+        let g = b.material(rough_glass(roughness, true));
+        let panel = b.material(Material {
+            base_color: [0.0; 3],
+            emission: [le; 3],
+            double_sided: false,
+            ..Default::default()
+        });
+        b.mesh("pane", g, quad(Vec3::ZERO, Vec3::X * 3.0, Vec3::Y * 3.0));
+        b.mesh(
+            "panel",
+            panel,
+            quad(Vec3::new(-3.0, 0.0, -1.0), Vec3::X * 3.0, Vec3::Y * 6.0),
+        );
+        let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+        let cam = camera([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], 40.0, 64, 16);
+        let frame = renderer.render(&cam, &settings(256, 1), 5).unwrap();
+        (0..64)
+            .map(|x| (0..16).map(|y| frame.radiance[y * 64 + x][1]).sum::<f32>() / 16.0)
+            .collect()
+    };
+    let (smooth, rough) = (row(0.0), row(0.5));
+    // Normal incidence through one interface of IOR 1.5 each way (thin wall): 1 − F ≈ 0.96.
+    let through = le * 0.96;
+    assert!(
+        smooth[8] > 0.95 * through && smooth[28] > 0.95 * through && smooth[36] < 1e-3,
+        "smooth: {smooth:?}"
+    );
+    // Rough: light spreads across the edge (x = 32), both ways.
+    assert!(
+        rough[34] > 0.1 * through && rough[30] < 0.9 * through,
+        "rough: {rough:?}"
+    );
+    // Far from the edge about the same light goes through, less what single-scattering GGX
+    // loses at these angles (8 % head-on at this roughness).
+    let mean = |r: &[f32]| r[2..14].iter().sum::<f32>() / 12.0;
+    let kept = mean(&rough) / mean(&smooth);
+    assert!(kept > 0.8 && kept < 0.97, "{kept}");
+}
+
+/// Single-scattering GGX directional albedo at normal incidence (F = 1), by quadrature
+/// rather than by sampling: E(α) = ∫ D(m)·G2(n, r(m))·(n·m) dω_m over the microfacet normals
+/// whose mirror direction r stays above the surface (tilts below 45°); E(1) = 1 − ln 2.
+fn ggx_albedo_at_normal_incidence(alpha: f64) -> f64 {
+    let a2 = alpha * alpha;
+    let steps = 200_000;
+    let h = std::f64::consts::FRAC_PI_4 / steps as f64;
+    (0..steps)
+        .map(|k| {
+            let theta = (k as f64 + 0.5) * h;
+            let c = theta.cos();
+            let d = a2 / (std::f64::consts::PI * (c * c * (a2 - 1.0) + 1.0).powi(2));
+            let ci = (2.0 * theta).cos();
+            let g2 = 2.0 * ci / (ci + (ci * ci * (1.0 - a2) + a2).sqrt());
+            d * g2 * c * std::f64::consts::TAU * theta.sin() * h
+        })
+        .sum()
+}
+
+/// A rough thin-walled pane seen head-on in a uniform white environment: whatever its
+/// Fresnel split, reflection and transmission are the same microfacet lobe (the second
+/// mirrored through the pane), so the pane shows exactly the lobe's albedo.
+#[test]
+fn a_rough_thin_pane_in_a_white_furnace_shows_the_ggx_albedo() {
+    assert!((ggx_albedo_at_normal_incidence(1.0) - (1.0 - 2f64.ln())).abs() < 1e-6);
+    for roughness in [0.3f32, 0.5, 0.7, 1.0] {
+        let mut b = SceneBuilder::new();
+        let g = b.material(rough_glass(roughness, true));
+        b.mesh("pane", g, quad(Vec3::ZERO, Vec3::X, Vec3::Y));
+        let renderer = Renderer::new(Arc::new(b.build())).unwrap();
+        let cam = camera([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], 2.0, 4, 4);
+        let s = RenderSettings {
+            environment: Some(Environment::Uniform([1.0; 3])),
+            ..settings(4096, 1)
+        };
+        let f = renderer.render(&cam, &s, 4).unwrap();
+        let mean = f.radiance.iter().map(|c| c[1] as f64).sum::<f64>() / 16.0;
+        let want = ggx_albedo_at_normal_incidence((roughness * roughness) as f64);
+        eprintln!("rough pane {roughness}: {mean:.4}, GGX albedo {want:.4}");
+        assert!(
+            (mean - want).abs() < 0.01 * want,
+            "roughness {roughness}: {mean} vs {want}"
+        );
+    }
+}

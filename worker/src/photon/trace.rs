@@ -63,6 +63,8 @@ pub struct SurfaceModel {
     pub attenuation: [f64; 3],
     /// GGX α (= roughness²); `None`: a perfect mirror lobe.
     pub alpha: Option<f64>,
+    /// GGX α of the transmission lobe (glTF: roughness²); `None`: a smooth interface.
+    pub transmission_alpha: Option<f64>,
     pub kind: SurfaceKind,
     pub double_sided: bool,
 }
@@ -122,6 +124,9 @@ impl SurfaceModel {
                 }
             }),
             alpha: (roughness >= 0.1).then_some((roughness * roughness).max(1e-4)),
+            // As the ray tracer (`render::material`): glTF transmission is rough, OBJ glass smooth.
+            transmission_alpha: (m.gltf_brdf && roughness * roughness > 1e-3)
+                .then_some(roughness * roughness),
             kind,
             double_sided: m.double_sided,
         }
@@ -425,23 +430,49 @@ pub fn trace_batch(
             } else if u < pd + ps + pt {
                 let b = scale3(mul3(beta, rt), 1.0 / pt);
                 let eta = if entering { 1.0 / surf.ior } else { surf.ior };
-                let c = cos_i;
+                // Through one GGX microfacet normal when rough (the ray tracer's model); the
+                // event's probability already holds the interface's Fresnel.
+                let (m, weight) = match surf.transmission_alpha {
+                    None => (n_in, 1.0),
+                    Some(alpha) => {
+                        let m = ggx_half(n_in, alpha, rng.next_f64(), rng.next_f64());
+                        let (nv, nm, vm) = (cos_i, n_in.dot(m), -dir.dot(m));
+                        if nm <= 0.0 || vm <= 0.0 {
+                            break; // a facet turned away: the lobe absorbs it
+                        }
+                        (m, vm / (nv.max(1e-12) * nm))
+                    }
+                };
+                let c = -dir.dot(m);
                 let k = 1.0 - eta * eta * (1.0 - c * c);
-                if surf.thin_walled {
-                    (dir, b, -n_in)
+                let (d, side) = if surf.thin_walled && surf.transmission_alpha.is_none() {
+                    (dir, -n_in)
+                } else if surf.thin_walled {
+                    let r = reflect(dir, m);
+                    (r - n_in * (2.0 * r.dot(n_in)), -n_in)
                 } else if k < 0.0 {
-                    (reflect(dir, n_in), b, n_in)
+                    (reflect(dir, m), n_in)
                 } else {
-                    let d = dir * eta + n_in * (eta * c - k.sqrt());
-                    (d.normalize(), b, -n_in)
+                    ((dir * eta + m * (eta * c - k.sqrt())).normalize(), -n_in)
+                };
+                match surf.transmission_alpha {
+                    None => (d, b, side),
+                    Some(alpha) => {
+                        if d.dot(side) <= 0.0 {
+                            break; // left on the wrong side of the surface: absorbed
+                        }
+                        let g = smith_g1(cos_i, alpha) * smith_g1(d.dot(n_in).abs(), alpha);
+                        (d, scale3(b, g * weight), side)
+                    }
                 }
             } else {
                 break; // absorbed
             };
-            // Renormalise (not after glossy events, whose weight may drift by design).
-            let glossy =
-                surf.kind == SurfaceKind::Layered && surf.alpha.is_some() && u >= pd && u < pd + ps;
-            beta = if glossy {
+            // Renormalise (not after microfacet events, whose weight may drift by design).
+            let microfacet = surf.kind == SurfaceKind::Layered
+                && ((surf.alpha.is_some() && u >= pd && u < pd + ps)
+                    || (surf.transmission_alpha.is_some() && u >= pd + ps));
+            beta = if microfacet {
                 new_beta
             } else {
                 let y = luminance(new_beta);

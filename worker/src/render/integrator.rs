@@ -22,7 +22,9 @@ use glimpse_common::scene::Scene;
 use super::accel::{Accel, make_ray};
 use super::environment::EnvironmentLight;
 use super::light::{LightSet, MAX_LIGHT_GROUPS};
-use super::material::{Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract};
+use super::material::{
+    Bsdf, MAX_RADIANCE, ShadingMaterial, fresnel_dielectric, reflect, refract, smith_g2,
+};
 use super::sampling::{Sampler, sample_ggx_half_vector, stratified_1d};
 use super::surface::SurfaceHit;
 use super::texture::{MipChain, TexCoords};
@@ -395,7 +397,11 @@ impl Tracer<'_> {
         l
     }
 
-    /// Fresnel-weighted reflection and refraction at a smooth dielectric interface.
+    /// Fresnel-weighted reflection and refraction at a dielectric interface: smooth, or rough
+    /// through one GGX microfacet normal m sampled with pdf D(m)(n·m), both branches weighted
+    /// by (wo·m)·G2/((n·wo)(n·m)) (Walter et al. 2007, "Microfacet Models for Refraction
+    /// through Rough Surfaces"). A thin wall transmits the reflection mirrored through the
+    /// surface plane (glTF's thin-walled BTDF): straight through when smooth.
     fn dielectric(
         &self,
         hit: &SurfaceHit,
@@ -417,40 +423,60 @@ impl Tracer<'_> {
         } else {
             bsdf.ior
         };
-        let cos_i = n.dot(wo).max(0.0);
+        let alpha = bsdf.transmission_alpha;
+        let (m, microfacet) = if alpha > 0.0 {
+            let m = sample_ggx_half_vector(n, alpha, ctx.sampler.next_2d());
+            let (cos_o, cos_m, o_m) = (n.dot(wo), n.dot(m), wo.dot(m));
+            if cos_o <= 0.0 || cos_m <= 0.0 || o_m <= 0.0 {
+                // A facet turned away from the viewer: the sample carries nothing.
+                return Vec3::ZERO;
+            }
+            (m, o_m / (cos_o * cos_m))
+        } else {
+            (n, 1.0)
+        };
+        // Masking–shadowing of a rough interface towards an outgoing direction.
+        let shadowing = |wi: Vec3| {
+            if alpha > 0.0 {
+                smith_g2(n.dot(wo), n.dot(wi).abs(), alpha)
+            } else {
+                1.0
+            }
+        };
+        let cos_i = m.dot(wo).max(0.0);
         let (fresnel, cos_t) = fresnel_dielectric(cos_i, eta);
         let mut l = Vec3::ZERO;
 
-        let w_reflect = Vec3::splat(bsdf.transmission * fresnel);
+        let mut r = reflect(wo, m);
+        if alpha == 0.0 && r.dot(ng) <= 0.0 {
+            r = reflect(wo, ng);
+        }
+        let w_reflect = Vec3::splat(bsdf.transmission * fresnel * microfacet * shadowing(r));
         let t = throughput * w_reflect;
-        if t.max_element() >= MIN_THROUGHPUT {
-            let mut r = reflect(wo, n);
-            if r.dot(ng) <= 0.0 {
-                r = reflect(wo, ng);
-            }
+        if t.max_element() >= MIN_THROUGHPUT && r.dot(ng) > 0.0 {
             ctx.counts.secondary += 1;
             l += w_reflect * self.radiance(p + ng * eps, r, depth + 1, t, Emission::Count, ctx);
         }
 
         if fresnel < 1.0 {
-            let w_refract = bsdf.transmission_color * (bsdf.transmission * (1.0 - fresnel));
+            let mut d = if thin && alpha > 0.0 {
+                r - n * (2.0 * r.dot(n))
+            } else if thin {
+                -wo
+            } else {
+                refract(wo, m, eta, cos_t)
+            };
+            if alpha == 0.0 && d.dot(ng) >= 0.0 {
+                // The shading normal bent the refraction outwards: refract about the face.
+                let (_, cos_tg) = fresnel_dielectric(ng.dot(wo).max(0.0), eta);
+                d = refract(wo, ng, eta, cos_tg);
+            }
+            let w_refract = bsdf.transmission_color
+                * (bsdf.transmission * (1.0 - fresnel) * microfacet * shadowing(d));
             let t = throughput * w_refract;
-            if t.max_element() >= MIN_THROUGHPUT {
-                let mut d = if thin {
-                    -wo
-                } else {
-                    refract(wo, n, eta, cos_t)
-                };
-                if d.dot(ng) >= 0.0 {
-                    // The shading normal bent the refraction outwards: refract about the face.
-                    let (_, cos_tg) = fresnel_dielectric(ng.dot(wo).max(0.0), eta);
-                    d = refract(wo, ng, eta, cos_tg);
-                }
-                if d.dot(ng) < 0.0 {
-                    ctx.counts.secondary += 1;
-                    l += w_refract
-                        * self.radiance(p - ng * eps, d, depth + 1, t, Emission::Count, ctx);
-                }
+            if t.max_element() >= MIN_THROUGHPUT && d.dot(ng) < 0.0 {
+                ctx.counts.secondary += 1;
+                l += w_refract * self.radiance(p - ng * eps, d, depth + 1, t, Emission::Count, ctx);
             }
         }
         l

@@ -371,6 +371,7 @@ impl ShadingMaterial {
                 trace_glossy: false,
                 mirror: Some(self.mirror_color),
                 transmission: 0.0,
+                transmission_alpha: 0.0,
                 ior: self.ior,
                 transmission_color: Vec3::ZERO,
                 coat: None,
@@ -408,6 +409,13 @@ impl ShadingMaterial {
                 || (self.gltf_brdf && has_glossy && t.roughness < TRACED_GLTF_ROUGHNESS),
             mirror: None,
             transmission,
+            // glTF's transmission lobe is the microfacet BTDF of the material's roughness
+            // (OBJ glass is smooth).
+            transmission_alpha: if self.gltf_brdf && t.roughness * t.roughness > MIN_ALPHA {
+                t.roughness * t.roughness
+            } else {
+                0.0
+            },
             ior: self.ior,
             // glTF tints transmitted light by the base colour, texture included.
             transmission_color: self.transmission_color * t.base_texture,
@@ -495,8 +503,10 @@ pub struct Bsdf {
     pub trace_glossy: bool,
     /// Perfect mirror reflectance.
     pub mirror: Option<Vec3>,
-    /// Weight of the smooth dielectric (Fresnel reflection + refraction).
+    /// Weight of the dielectric (Fresnel reflection + refraction).
     pub transmission: f32,
+    /// GGX α of the dielectric's microfacets (glTF: roughness²); 0: a smooth interface.
+    pub transmission_alpha: f32,
     pub ior: f32,
     pub transmission_color: Vec3,
     /// The clear coat over everything else, once [`Bsdf::with_coat`] has laid it on.
