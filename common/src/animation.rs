@@ -49,6 +49,20 @@ impl Animatable for Vec3 {
     }
 }
 
+/// A morph-target weight.
+impl Animatable for f32 {
+    fn lerp_value(a: Self, b: Self, s: f32) -> Self {
+        a + (b - a) * s
+    }
+    fn hermite(v0: Self, m0: Self, v1: Self, m1: Self, s: f32) -> Self {
+        let (h00, h10, h01, h11) = hermite_basis(s);
+        v0 * h00 + m0 * h10 + v1 * h01 + m1 * h11
+    }
+    fn scaled(self, k: f32) -> Self {
+        self * k
+    }
+}
+
 impl Animatable for Quat {
     /// Spherical linear interpolation along the shorter arc (glTF: "slerp").
     fn lerp_value(a: Self, b: Self, s: f32) -> Self {

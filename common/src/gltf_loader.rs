@@ -10,7 +10,9 @@
 //!   ([`crate::skin`], `JOINTS_0`/`WEIGHTS_0`) with its joints at time 0 of the file's
 //!   animations, their rest transforms where no channel drives them (the node's own transform
 //!   is ignored, as glTF prescribes); [`load_with_animation`] refuses skins whose joints
-//!   animate. Morph targets are ignored with a warning.
+//!   animate. Morph targets displace positions, normals and tangents by their weights at
+//!   time 0 (a channel's, else the node's or the mesh's defaults), before skinning;
+//!   [`load_with_animation`] refuses weights that animate.
 //! - **Materials.** The metallic-roughness model per texel: base colour = `baseColorFactor` ×
 //!   texture (decoded from sRGB), metalness and roughness factors × the metallic-roughness
 //!   texture (B and G, linear), emission = `emissiveFactor` × `KHR_materials_emissive_strength`
@@ -104,7 +106,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
 /// [`load`], plus the file's node animations as a [`SceneAnimation`] bound to the baked
 /// meshes and lights (every node on the way to a mesh or light is an animation node, in
 /// depth-first order, so parents come first). All animations of the file play together;
-/// morph-target weight channels are ignored with a warning. When the file animates
+/// animated morph-target weights are refused (meshes do not deform). When the file animates
 /// anything, [`Scene::digest`] also covers the animation (it determines the posed pixels).
 pub fn load_with_animation(path: &Path, options: &LoadOptions) -> Result<(Scene, SceneAnimation)> {
     import(path, options, true).map(|(scene, animation, _)| (scene, animation))
@@ -127,6 +129,7 @@ fn import(
         builder.pose_skins(0.0)?;
         if with_animation {
             builder.check_skins_still()?;
+            builder.check_morphs_still()?;
         } else if builder.has_channels {
             // One pose for a still scene: every node, rigid or a skin's joint, at time 0.
             builder
@@ -179,6 +182,11 @@ struct Builder<'a> {
     has_channels: bool,
     /// Meshes of skinned nodes, still in their bind (mesh) space until [`Builder::pose_skins`].
     skinned: Vec<SkinnedMesh>,
+    /// Morph-target weights at time 0 of the file's animations, by glTF node index (they
+    /// override the node's and the mesh's default weights).
+    animated_weights: HashMap<usize, Vec<f32>>,
+    /// Names of meshes whose morph-target weights animate (refused in dynamic mode).
+    morphing: Vec<String>,
 }
 
 /// A scene mesh that a glTF skin deforms.
@@ -209,6 +217,8 @@ impl<'a> Builder<'a> {
             anim_index: HashMap::new(),
             has_channels: false,
             skinned: Vec::new(),
+            animated_weights: HashMap::new(),
+            morphing: Vec::new(),
         }
     }
 
@@ -219,6 +229,7 @@ impl<'a> Builder<'a> {
     }
 
     fn build(&mut self) -> Result<()> {
+        self.read_weight_channels()?;
         for ext in self.document.extensions_required() {
             if !SUPPORTED_EXTENSIONS.contains(&ext) {
                 return Err(Error::scene(
@@ -358,9 +369,172 @@ impl<'a> Builder<'a> {
         Ok(())
     }
 
+    /// Applies the primitive's morph targets (glTF 2.0, "Morph Targets": each attribute plus
+    /// the weighted sum of its targets' displacements) to its mesh-space positions, normals
+    /// and tangents, at the node's weights at time 0: a channel's, else the node's, else the
+    /// mesh's defaults, else zero.
+    #[allow(clippy::too_many_arguments)]
+    fn morph(
+        &mut self,
+        node: &gltf::Node,
+        mesh: &gltf::Mesh,
+        primitive: &gltf::Primitive,
+        what: &str,
+        positions: &mut [Vec3],
+        mut normals: Option<&mut Vec<Vec3>>,
+        mut tangents: Option<&mut Vec<Vec4>>,
+    ) -> Result<()> {
+        if primitive.morph_targets().next().is_none() {
+            return Ok(());
+        }
+        let animated = self.animated_weights.get(&node.index()).cloned();
+        if animated.is_some() {
+            let name = node
+                .name()
+                .or(mesh.name())
+                .map(str::to_string)
+                .unwrap_or_else(|| format!("mesh{}", mesh.index()));
+            if !self.morphing.contains(&name) {
+                self.morphing.push(name);
+            }
+        }
+        let weights: Vec<f32> = animated
+            .or_else(|| node.weights().map(<[f32]>::to_vec))
+            .or_else(|| mesh.weights().map(<[f32]>::to_vec))
+            .unwrap_or_default();
+        if let Some(w) = weights.iter().find(|w| !w.is_finite()) {
+            return Err(Error::scene(
+                self.path,
+                format!("{what}: morph-target weight {w} is not finite"),
+            ));
+        }
+        let vertex_count = positions.len();
+        let buffers = self.buffers;
+        let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+        for (k, (dp, dn, dt)) in reader.read_morph_targets().enumerate() {
+            let w = weights.get(k).copied().unwrap_or(0.0);
+            if w == 0.0 {
+                continue;
+            }
+            let displacements = |d: Option<gltf::mesh::util::ReadPositionDisplacements>| {
+                d.map(|d| d.map(Vec3::from).collect::<Vec<Vec3>>())
+            };
+            let (dp, dn, dt) = (displacements(dp), displacements(dn), displacements(dt));
+            for (d, attribute) in [(&dp, "POSITION"), (&dn, "NORMAL"), (&dt, "TANGENT")] {
+                if let Some(d) = d
+                    && d.len() != vertex_count
+                {
+                    return Err(Error::scene(
+                        self.path,
+                        format!(
+                            "{what}: morph target {k} has {} {attribute} displacements for \
+                             {vertex_count} vertices",
+                            d.len()
+                        ),
+                    ));
+                }
+            }
+            for (p, d) in positions.iter_mut().zip(dp.iter().flatten()) {
+                *p += *d * w;
+            }
+            if let Some(ns) = normals.as_mut() {
+                for (n, d) in ns.iter_mut().zip(dn.iter().flatten()) {
+                    *n += *d * w;
+                }
+            }
+            if let Some(ts) = tangents.as_mut() {
+                for (t, d) in ts.iter_mut().zip(dt.iter().flatten()) {
+                    *t += (*d * w).extend(0.0);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// In the dynamic mode: an error naming the first mesh whose morph-target weights animate.
+    fn check_morphs_still(&self) -> Result<()> {
+        match self.morphing.first() {
+            Some(name) => Err(Error::scene(
+                self.path,
+                format!(
+                    "mesh {name:?} has animated morph-target weights: deforming meshes are not \
+                     supported in dynamic mode (the photon lighting mesh keeps fixed element \
+                     areas); a walkthrough job renders it at its weights at time 0"
+                ),
+            )),
+            None => Ok(()),
+        }
+    }
+
+    /// The morph-target weights of every weight channel at time 0, by the node it drives
+    /// (sampled by [`Channel::sample`], each target's weight a channel of its own).
+    fn read_weight_channels(&mut self) -> Result<()> {
+        use gltf::animation::Property;
+        use gltf::animation::util::ReadOutputs;
+        let buffers = self.buffers;
+        for animation in self.document.animations() {
+            for channel in animation.channels() {
+                if channel.target().property() != Property::MorphTargetWeights {
+                    continue;
+                }
+                let what = format!(
+                    "animation {} channel {}",
+                    animation.index(),
+                    channel.index()
+                );
+                let sampler = channel.sampler();
+                use gltf::accessor::DataType as T;
+                self.check_accessor(&sampler.input(), &what, "input", |t, _| t == T::F32)?;
+                self.check_accessor(&sampler.output(), &what, "output", |t, _| {
+                    matches!(t, T::F32 | T::U8 | T::I8 | T::U16 | T::I16)
+                })?;
+                let interpolation = interpolation_of(&sampler);
+                let reader = channel.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+                let (Some(times), Some(ReadOutputs::MorphTargetWeights(values))) =
+                    (reader.read_inputs(), reader.read_outputs())
+                else {
+                    continue;
+                };
+                let times: Vec<f32> = times.collect();
+                let values: Vec<f32> = values.into_f32().collect();
+                let per_key = if interpolation == Interpolation::CubicSpline {
+                    3
+                } else {
+                    1
+                };
+                let series = per_key * times.len();
+                if series == 0 || values.is_empty() || !values.len().is_multiple_of(series) {
+                    return Err(Error::scene(
+                        self.path,
+                        format!(
+                            "{what}: {} morph-target weights for {} keyframes",
+                            values.len(),
+                            times.len()
+                        ),
+                    ));
+                }
+                let targets = values.len() / series;
+                let weights = (0..targets)
+                    .map(|j| {
+                        let c = Channel {
+                            interpolation,
+                            times: times.clone(),
+                            values: (0..series).map(|i| values[i * targets + j]).collect(),
+                        };
+                        c.validate(&what)
+                            .map_err(|e| Error::scene(self.path, e.to_string()))?;
+                        Ok(c.sample(0.0))
+                    })
+                    .collect::<Result<Vec<f32>>>()?;
+                self.animated_weights
+                    .insert(channel.target().node().index(), weights);
+            }
+        }
+        Ok(())
+    }
+
     /// Channels of every animation, onto the animation nodes recorded by `visit`.
     fn read_animations(&mut self) -> Result<()> {
-        use gltf::animation::Interpolation as GltfInterpolation;
         use gltf::animation::util::ReadOutputs;
         let buffers = self.buffers;
         for anim in self.document.animations() {
@@ -376,11 +550,7 @@ impl<'a> Builder<'a> {
                         t == gltf::accessor::DataType::F32
                     })?;
                 }
-                let interpolation = match sampler.interpolation() {
-                    GltfInterpolation::Step => Interpolation::Step,
-                    GltfInterpolation::Linear => Interpolation::Linear,
-                    GltfInterpolation::CubicSpline => Interpolation::CubicSpline,
-                };
+                let interpolation = interpolation_of(&sampler);
                 let reader = channel.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
                 let Some(times) = reader.read_inputs() else {
                     continue;
@@ -409,8 +579,10 @@ impl<'a> Builder<'a> {
                             values: v.into_f32().map(glam::Quat::from_array).collect(),
                         });
                     }
-                    Some(ReadOutputs::MorphTargetWeights(_)) | None => {
-                        self.warn_once(format!("{what}: morph-target weights are not animated"));
+                    // Read by `read_weight_channels`: they pose the meshes at time 0.
+                    Some(ReadOutputs::MorphTargetWeights(_)) => continue,
+                    None => {
+                        self.warn_once(format!("{what}: a channel without outputs is skipped"));
                         continue;
                     }
                 }
@@ -552,9 +724,6 @@ impl<'a> Builder<'a> {
                 ));
                 continue;
             }
-            if primitive.morph_targets().next().is_some() {
-                self.warn_once(format!("{what}: morph targets are ignored"));
-            }
             // The crate's readers assert on mistyped or short accessors: check them first.
             use gltf::accessor::{DataType as T, Dimensions as D};
             use gltf::mesh::Semantic;
@@ -575,6 +744,15 @@ impl<'a> Builder<'a> {
                 self.check_accessor(&a, &what, "TEXCOORD", |t, d| {
                     d == D::Vec2 && matches!(t, T::F32 | T::U8 | T::U16)
                 })?;
+            }
+            for (k, target) in primitive.morph_targets().enumerate() {
+                let name = format!("morph target {k}");
+                for a in [target.positions(), target.normals(), target.tangents()]
+                    .into_iter()
+                    .flatten()
+                {
+                    self.check_accessor(&a, &what, &name, vec3_f32)?;
+                }
             }
             if let Some(a) = primitive.indices() {
                 self.check_accessor(&a, &what, "indices", |t, d| {
@@ -604,8 +782,26 @@ impl<'a> Builder<'a> {
                 self.warn_once(format!("{what}: no POSITION attribute, skipped"));
                 continue;
             };
+            let mut positions: Vec<Vec3> = positions.map(Vec3::from).collect();
+            let vertex_count = positions.len();
+            let mut read_normals = reader
+                .read_normals()
+                .map(|ns| ns.map(Vec3::from).collect::<Vec<Vec3>>());
+            let mut read_tangents = reader
+                .read_tangents()
+                .map(|ts| ts.map(Vec4::from).collect::<Vec<Vec4>>());
+            self.morph(
+                node,
+                mesh,
+                &primitive,
+                &what,
+                &mut positions,
+                read_normals.as_mut(),
+                read_tangents.as_mut(),
+            )?;
             let positions: Vec<Vec3> = positions
-                .map(|p| world.transform_point3(Vec3::from(p).as_dvec3()).as_vec3())
+                .into_iter()
+                .map(|p| world.transform_point3(p.as_dvec3()).as_vec3())
                 .collect();
             if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
                 return Err(Error::scene(
@@ -613,14 +809,14 @@ impl<'a> Builder<'a> {
                     format!("{what}: vertex {i} has a non-finite position"),
                 ));
             }
-            let vertex_count = positions.len();
 
-            let normals = reader.read_normals().map(|ns| {
-                ns.map(|n| {
-                    let t = (normal_matrix * Vec3::from(n).as_dvec3()).normalize_or_zero();
-                    t.as_vec3()
-                })
-                .collect::<Vec<Vec3>>()
+            let normals = read_normals.map(|ns| {
+                ns.into_iter()
+                    .map(|n| {
+                        let t = (normal_matrix * n.as_dvec3()).normalize_or_zero();
+                        t.as_vec3()
+                    })
+                    .collect::<Vec<Vec3>>()
             });
             let normals = match normals {
                 Some(ns)
@@ -667,15 +863,16 @@ impl<'a> Builder<'a> {
             let uvs1 = if uses(1) { read_set(1) } else { None };
             let tangents = match normal_map {
                 None => None,
-                Some(_) => reader.read_tangents().map(|ts| {
-                    ts.map(|t| {
-                        let v = (linear * DVec3::new(t[0] as f64, t[1] as f64, t[2] as f64))
-                            .normalize_or_zero()
-                            .as_vec3();
-                        let w = if (t[3] < 0.0) != flip { -1.0 } else { 1.0 };
-                        v.extend(w)
-                    })
-                    .collect::<Vec<Vec4>>()
+                Some(_) => read_tangents.map(|ts| {
+                    ts.into_iter()
+                        .map(|t| {
+                            let v = (linear * DVec3::new(t[0] as f64, t[1] as f64, t[2] as f64))
+                                .normalize_or_zero()
+                                .as_vec3();
+                            let w = if (t[3] < 0.0) != flip { -1.0 } else { 1.0 };
+                            v.extend(w)
+                        })
+                        .collect::<Vec<Vec4>>()
                 }),
             };
             let tangents = tangents.filter(|ts| {
@@ -1466,6 +1663,16 @@ fn check_animation_targets(path: &Path, document: &gltf::Document) -> Result<()>
         }
     }
     Ok(())
+}
+
+/// A sampler's interpolation as the animation model names it.
+fn interpolation_of(sampler: &gltf::animation::Sampler) -> Interpolation {
+    use gltf::animation::Interpolation as Gltf;
+    match sampler.interpolation() {
+        Gltf::Step => Interpolation::Step,
+        Gltf::Linear => Interpolation::Linear,
+        Gltf::CubicSpline => Interpolation::CubicSpline,
+    }
 }
 
 /// The sRGB transfer function, decoded.

@@ -1586,3 +1586,113 @@ fn sheen_factors_are_read() {
     let wood = s.materials.iter().find(|m| m.name == "wood Brown").unwrap();
     assert_eq!(wood.sheen_color, [0.0; 3]);
 }
+
+/// A triangle with two morph targets: one lifts its apex along +Z (and tilts its normal),
+/// the other moves the apex along +X.
+fn morphed_triangle() -> (serde_json::Value, Vec<u8>) {
+    let mut bin = Vec::new();
+    let f32s = |bin: &mut Vec<u8>, values: &[f32]| {
+        for v in values {
+            bin.extend(v.to_le_bytes());
+        }
+    };
+    f32s(&mut bin, &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]); // 0..36 positions
+    f32s(&mut bin, &[0.0, 0.0, 1.0].repeat(3)); // 36..72 normals
+    f32s(&mut bin, &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]); // 72..108 target 0: apex +2z
+    f32s(&mut bin, &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0]); // 108..144 normal deltas
+    f32s(&mut bin, &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 4.0, 0.0, 0.0]); // 144..180 target 1: apex +4x
+    f32s(&mut bin, &[0.0, 1.0]); // 180..188 times
+    f32s(&mut bin, &[0.5, 0.25, 1.0, 0.0]); // 188..204 weights per key
+    let doc = json!({
+        "asset": {"version": "2.0"},
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"name": "blob", "mesh": 0, "weights": [0.25, 1.0]}],
+        "meshes": [{
+            "weights": [1.0, 0.5],
+            "primitives": [{
+                "attributes": {"POSITION": 0, "NORMAL": 1},
+                "targets": [{"POSITION": 2, "NORMAL": 3}, {"POSITION": 4}]
+            }]
+        }],
+        "animations": [{
+            "samplers": [{"input": 5, "output": 6, "interpolation": "LINEAR"}],
+            "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]
+        }],
+        "buffers": [{"uri": "synthetic.bin", "byteLength": bin.len()}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 36, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 72, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 108, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 144, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 180, "byteLength": 8},
+            {"buffer": 0, "byteOffset": 188, "byteLength": 16}
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"bufferView": 1, "componentType": 5126, "count": 3, "type": "VEC3"},
+            {"bufferView": 2, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0, 0, 0], "max": [0, 0, 2]},
+            {"bufferView": 3, "componentType": 5126, "count": 3, "type": "VEC3"},
+            {"bufferView": 4, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0, 0, 0], "max": [4, 0, 0]},
+            {"bufferView": 5, "componentType": 5126, "count": 2, "type": "SCALAR",
+             "min": [0], "max": [1]},
+            {"bufferView": 6, "componentType": 5126, "count": 4, "type": "SCALAR"}
+        ]
+    });
+    (doc, bin)
+}
+
+#[test]
+fn morph_targets_displace_the_mesh_by_its_weights_at_time_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let (doc, bin) = morphed_triangle();
+    let apex = |doc: &serde_json::Value| -> (Vec3, Vec3) {
+        let s = load_lit(&write_gltf(dir.path(), doc, &bin));
+        let m = &s.meshes[0];
+        (m.positions[2], m.normals.as_ref().unwrap()[2])
+    };
+    // The channel's weights at t = 0 (0.5, 0.25) win over the node's and the mesh's.
+    let (p, n) = apex(&doc);
+    assert!(close(p, Vec3::new(1.0, 1.0, 1.0)), "{p}");
+    assert!(close(n, Vec3::new(0.0, 0.5, 0.5).normalize()), "{n}");
+    // Without the animation, the node's weights (0.25, 1) …
+    let mut still = doc.clone();
+    still.as_object_mut().unwrap().remove("animations");
+    assert!(close(apex(&still).0, Vec3::new(4.0, 1.0, 0.5)));
+    // … and without those, the mesh's (1, 0.5).
+    still["nodes"][0].as_object_mut().unwrap().remove("weights");
+    assert!(close(apex(&still).0, Vec3::new(2.0, 1.0, 2.0)));
+    // No weights anywhere: the base mesh.
+    still["meshes"][0]
+        .as_object_mut()
+        .unwrap()
+        .remove("weights");
+    assert!(close(apex(&still).0, Vec3::new(0.0, 1.0, 0.0)));
+
+    // The dynamic mode would have to deform it: refused, naming the mesh.
+    let opts = LoadOptions {
+        default_light: true,
+        ..Default::default()
+    };
+    let err = glimpse_common::gltf_loader::load_with_animation(
+        &write_gltf(dir.path(), &doc, &bin),
+        &opts,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("\"blob\"") && err.contains("morph"), "{err}");
+    // Static weights are fine there.
+    glimpse_common::gltf_loader::load_with_animation(&write_gltf(dir.path(), &still, &bin), &opts)
+        .unwrap();
+
+    // A target whose displacements do not cover the vertices is an error naming it.
+    let mut short = doc.clone();
+    short["accessors"][4]["count"] = json!(2);
+    let err = load(&write_gltf(dir.path(), &short, &bin))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("morph target 1"), "{err}");
+}
