@@ -19,7 +19,8 @@
 //!   × the emissive texture (sRGB), read as radiance in W·sr⁻¹·m⁻²;
 //!   `KHR_materials_transmission` factor × texture (R), `KHR_materials_ior` (the dielectric F0
 //!   and refraction; transmitted light is tinted by the base colour, as glTF prescribes) and
-//!   `KHR_materials_specular` factors (its textures are not read, with a warning);
+//!   `KHR_materials_specular` (factors × textures: the weight in the alpha channel, the
+//!   colour in RGB);
 //!   `KHR_materials_clearcoat` (weight and roughness, factors × textures; the coat's own normal
 //!   map is not read, with a warning); the tangent-space normal map with
 //!   its scale (the file's `TANGENT`, else MikkTSpace tangents, [`crate::tangents`]);
@@ -845,6 +846,9 @@ impl<'a> Builder<'a> {
                 mat.clearcoat_texture,
                 mat.clearcoat_roughness_texture,
                 mat.sheen_color_texture,
+                mat.sheen_roughness_texture,
+                mat.specular_texture,
+                mat.specular_color_texture,
             ];
             let normal_map = mat.normal_texture.map(|n| n.texture.tex_coord);
             let uses = |set: u32| refs.iter().flatten().any(|t| t.tex_coord == set);
@@ -1096,18 +1100,21 @@ impl<'a> Builder<'a> {
             }
             None => None,
         };
-        let (specular, specular_color) = match m.specular() {
-            Some(sp) => {
-                if sp.specular_texture().is_some() || sp.specular_color_texture().is_some() {
-                    self.warn_once(format!(
-                        "material `{name}`: KHR_materials_specular textures are not read \
-                         (its factors are)"
-                    ));
-                }
-                (sp.specular_factor(), sp.specular_color_factor())
-            }
-            None => (1.0, [1.0; 3]),
-        };
+        let (specular, specular_color, specular_texture, specular_color_texture) =
+            match m.specular() {
+                Some(sp) => (
+                    sp.specular_factor(),
+                    sp.specular_color_factor(),
+                    // The weight is the texture's alpha (linear), the colour its RGB (sRGB).
+                    sp.specular_texture()
+                        .map(|t| self.texture_info(&t, false))
+                        .transpose()?,
+                    sp.specular_color_texture()
+                        .map(|t| self.texture_info(&t, true))
+                        .transpose()?,
+                ),
+                None => (1.0, [1.0; 3], None, None),
+            };
         let coat = m.extension_value("KHR_materials_clearcoat");
         let coat_number = |key: &str, default: f32| -> f32 {
             coat.and_then(|c| c.get(key))
@@ -1136,12 +1143,8 @@ impl<'a> Builder<'a> {
             });
         let sheen_roughness = sheen_number("sheenRoughnessFactor").map_or(0.0, |r| r as f32);
         let sheen_color_texture = self.json_texture(sheen, "sheenColorTexture", true)?;
-        if sheen.is_some_and(|v| v.get("sheenRoughnessTexture").is_some()) {
-            self.warn_once(format!(
-                "material `{name}`: the KHR_materials_sheen roughness texture is not read (its \
-                 factor is)"
-            ));
-        }
+        // Its alpha channel (linear) multiplies the roughness factor.
+        let sheen_roughness_texture = self.json_texture(sheen, "sheenRoughnessTexture", false)?;
         // glTF: transmission is thin-walled unless a volume with a thickness says the mesh
         // bounds a solid; the solid's absorption is Beer–Lambert (the thickness texture is a
         // rasteriser's stand-in for the distance a ray tracer measures, so it is not read).
@@ -1232,6 +1235,7 @@ impl<'a> Builder<'a> {
                 }
             }),
             sheen_color_texture,
+            sheen_roughness_texture,
             sheen_roughness: if sheen_roughness.is_finite() {
                 sheen_roughness.clamp(0.0, 1.0)
             } else {
@@ -1243,6 +1247,8 @@ impl<'a> Builder<'a> {
             clearcoat_roughness_texture,
             specular: specular.max(0.0),
             specular_color: specular_color.map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
+            specular_texture,
+            specular_color_texture,
         })
     }
 

@@ -483,12 +483,15 @@ fn gltf_hierarchy_transforms_primitives_lights_and_cameras() {
     changed.materials[0].base_color[0] = 0.5;
     assert_ne!(changed.compute_digest(), s.digest);
     // Every material parameter that changes pixels changes the digest (and so the cache keys).
-    let edits: [fn(&mut glimpse_common::scene::Material); 5] = [
+    let edits: [fn(&mut glimpse_common::scene::Material); 8] = [
         |m| m.thin_walled = !m.thin_walled,
         |m| m.attenuation[2] += 1.0,
         |m| m.sheen_color[0] += 0.5,
         |m| m.sheen_roughness += 0.5,
         |m| m.sheen_color_texture = Some(glimpse_common::scene::TextureRef::plain(0)),
+        |m| m.sheen_roughness_texture = Some(glimpse_common::scene::TextureRef::plain(0)),
+        |m| m.specular_texture = Some(glimpse_common::scene::TextureRef::plain(0)),
+        |m| m.specular_color_texture = Some(glimpse_common::scene::TextureRef::plain(0)),
     ];
     for edit in edits {
         let mut changed = s.clone();

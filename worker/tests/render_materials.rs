@@ -495,3 +495,90 @@ fn the_sheen_colour_texture_is_read_per_texel() {
         }
     }
 }
+
+/// The `KHR_materials_specular` textures (weight in alpha, colour in RGB) and the sheen
+/// roughness texture (alpha) multiply their factors per texel: on the half of the ground where
+/// the texture holds a value v, the frame equals, bit for bit, the frame of the same material
+/// with the factor set to v and no texture; on the other half (v = 1) it equals the factor's.
+#[test]
+fn specular_and_sheen_roughness_textures_are_read_per_texel() {
+    let srgb = |b: u8| glimpse_common::gltf_loader::srgb_to_linear(b as f32 / 255.0);
+    let grazing_sun = Vec3::new(0.3, 0.4, 1.0);
+    let render = |m: Material, textures: Vec<Texture>| {
+        Renderer::new(lit_ground(m, textures, grazing_sun))
+            .unwrap()
+            .render(&down(32, 32), &settings(4), 3)
+            .unwrap()
+    };
+    // A glossy black dielectric (its light is all the dielectric layer's), with a sheen.
+    let base = Material {
+        base_color: [0.0; 3],
+        roughness: 0.4,
+        gltf_brdf: true,
+        sheen_color: [0.5; 3],
+        sheen_roughness: 0.8,
+        ..Material::default()
+    };
+    let v = 77.0 / 255.0;
+    let yellow = [1.0, srgb(200), 0.0];
+    // Left half (u < 0.5): the test value, right half: 1.
+    let halves = |left: ([f32; 3], f32)| {
+        texture(
+            256,
+            4,
+            move |x, _| if x < 128 { left } else { ([1.0; 3], 1.0) },
+        )
+    };
+    type Edit = fn(&mut Material, f32, [f32; 3]);
+    type Case = (&'static str, ([f32; 3], f32), Edit, Edit);
+    let cases: [Case; 3] = [
+        (
+            "specular weight",
+            ([1.0; 3], v),
+            |m, _, _| m.specular_texture = Some(TextureRef::plain(0)),
+            |m, v, _| m.specular = v,
+        ),
+        (
+            "specular colour",
+            (yellow, 1.0),
+            |m, _, _| m.specular_color_texture = Some(TextureRef::plain(0)),
+            |m, _, c| m.specular_color = c,
+        ),
+        (
+            "sheen roughness",
+            ([1.0; 3], v),
+            |m, _, _| {
+                m.sheen_roughness = 1.0;
+                m.sheen_roughness_texture = Some(TextureRef::plain(0));
+            },
+            |m, v, _| m.sheen_roughness = v,
+        ),
+    ];
+    for (name, left, textured, factor) in cases {
+        let mut with_texture = base.clone();
+        textured(&mut with_texture, v, yellow);
+        let mut with_factor = base.clone();
+        factor(&mut with_factor, v, yellow);
+        // The right half's factor: what the textured material has times 1.
+        let mut with_one = with_texture.clone();
+        with_one.specular_texture = None;
+        with_one.specular_color_texture = None;
+        with_one.sheen_roughness_texture = None;
+        let t = render(with_texture, vec![halves(left)]);
+        let (l, r) = (
+            render(with_factor, Vec::new()),
+            render(with_one, Vec::new()),
+        );
+        for y in 4..28 {
+            for x in 2..14 {
+                let i = y * 32 + x;
+                assert_eq!(t.radiance[i], l.radiance[i], "{name}: ({x}, {y}) left");
+                assert_ne!(t.radiance[i], r.radiance[i], "{name}: ({x}, {y}) differs");
+            }
+            for x in 18..30 {
+                let i = y * 32 + x;
+                assert_eq!(t.radiance[i], r.radiance[i], "{name}: ({x}, {y}) right");
+            }
+        }
+    }
+}

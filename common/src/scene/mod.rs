@@ -121,15 +121,23 @@ pub struct Material {
     /// `KHR_materials_specular` `specularColorFactor`: the dielectric F0's colour.
     #[serde(default = "white")]
     pub specular_color: [f32; 3],
+    /// `specularTexture`: its alpha multiplies `specular` …
+    #[serde(default)]
+    pub specular_texture: Option<TextureRef>,
+    /// … and `specularColorTexture` (sRGB decoded) `specular_color`.
+    #[serde(default)]
+    pub specular_color_texture: Option<TextureRef>,
     /// `KHR_materials_sheen`: the sheen's linear colour (black: no sheen) …
     #[serde(default)]
     pub sheen_color: [f32; 3],
     /// … times this texture (sRGB decoded) …
     #[serde(default)]
     pub sheen_color_texture: Option<TextureRef>,
-    /// … and its perceptual roughness.
+    /// … and its perceptual roughness, times the alpha of this texture.
     #[serde(default)]
     pub sheen_roughness: f32,
+    #[serde(default)]
+    pub sheen_roughness_texture: Option<TextureRef>,
     /// `KHR_materials_clearcoat`: the coat's weight (× the R channel of its texture) …
     #[serde(default)]
     pub clearcoat: f32,
@@ -196,8 +204,11 @@ impl Default for Material {
             gltf_brdf: false,
             specular: 1.0,
             specular_color: [1.0; 3],
+            specular_texture: None,
+            specular_color_texture: None,
             sheen_color: [0.0; 3],
             sheen_color_texture: None,
+            sheen_roughness_texture: None,
             sheen_roughness: 0.0,
             clearcoat: 0.0,
             clearcoat_texture: None,
@@ -515,6 +526,9 @@ impl Scene {
             h.f32s(&m.sheen_color);
             h.f32s(&[m.sheen_roughness]);
             h.texture_ref(m.sheen_color_texture.as_ref());
+            h.texture_ref(m.sheen_roughness_texture.as_ref());
+            h.texture_ref(m.specular_texture.as_ref());
+            h.texture_ref(m.specular_color_texture.as_ref());
             match m.alpha_mode {
                 AlphaMode::Opaque => h.u8(0),
                 AlphaMode::Mask { cutoff } => {

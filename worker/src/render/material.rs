@@ -65,10 +65,18 @@ pub struct ShadingMaterial {
     /// IOR and `KHR_materials_specular`; else 0.04) and at grazing incidence (its weight).
     pub dielectric_f0: Vec3,
     pub dielectric_f90: f32,
-    /// `KHR_materials_sheen`: colour and α = sheenRoughness²; `None` without a sheen …
+    /// What per-texel `KHR_materials_specular` needs: ((ior − 1)/(ior + 1))², the factors,
+    /// and the textures (weight in alpha, colour in RGB).
+    pub ior_f0: f32,
+    pub specular: f32,
+    pub specular_color: Vec3,
+    pub specular_texture: Option<TextureRef>,
+    pub specular_color_texture: Option<TextureRef>,
+    /// `KHR_materials_sheen`: colour and perceptual roughness; `None` without a sheen …
     pub sheen: Option<(Vec3, f32)>,
-    /// … and the texture multiplying its colour.
+    /// … and the textures multiplying its colour (RGB) and roughness (alpha).
     pub sheen_color_texture: Option<TextureRef>,
+    pub sheen_roughness_texture: Option<TextureRef>,
     /// `KHR_materials_clearcoat`: weight and perceptual roughness, and their textures.
     pub clearcoat: f32,
     pub clearcoat_texture: Option<TextureRef>,
@@ -118,6 +126,15 @@ struct Texel {
     metallic: f32,
     roughness: f32,
     transmission: f32,
+    /// The dielectric layer's F0 and f90 (`KHR_materials_specular` textures applied).
+    dielectric_f0: Vec3,
+    dielectric_f90: f32,
+}
+
+/// The glTF dielectric layer's F0: ((ior − 1)/(ior + 1))² × the specular colour (clamped to
+/// 1), weighted by the specular factor (`KHR_materials_ior`, `KHR_materials_specular`).
+fn dielectric_f0(ior_f0: f32, specular_color: Vec3, specular: f32) -> Vec3 {
+    (specular_color * ior_f0).min(Vec3::ONE) * specular
 }
 
 impl ShadingMaterial {
@@ -137,6 +154,12 @@ impl ShadingMaterial {
         let metallic = unit(m.metallic, 0.0);
         let roughness = unit(m.roughness, 1.0);
         let transmission = unit(m.transmission, 0.0);
+        let ior_f0 = ((ior - 1.0) / (ior + 1.0)).powi(2);
+        let specular = unit(m.specular, 1.0);
+        let specular_color = Vec3::from(
+            m.specular_color
+                .map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
+        );
         let alpha_mode = match m.alpha_mode {
             AlphaMode::Mask { cutoff } if !cutoff.is_finite() => AlphaMode::Mask { cutoff: 0.5 },
             mode => mode,
@@ -174,27 +197,24 @@ impl ShadingMaterial {
             double_sided: m.double_sided,
             gltf_brdf: m.gltf_brdf,
             dielectric_f0: if m.gltf_brdf {
-                let r = (ior - 1.0) / (ior + 1.0);
-                let weight = unit(m.specular, 1.0);
-                let colour = Vec3::from(
-                    m.specular_color
-                        .map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
-                );
-                (colour * (r * r)).min(Vec3::ONE) * weight
+                dielectric_f0(ior_f0, specular_color, specular)
             } else {
                 Vec3::splat(DIELECTRIC_F0)
             },
-            dielectric_f90: if m.gltf_brdf {
-                unit(m.specular, 1.0)
-            } else {
-                1.0
-            },
+            dielectric_f90: if m.gltf_brdf { specular } else { 1.0 },
+            ior_f0,
+            specular,
+            specular_color,
+            specular_texture: usable(m.specular_texture, textures).filter(|_| m.gltf_brdf),
+            specular_color_texture: usable(m.specular_color_texture, textures)
+                .filter(|_| m.gltf_brdf),
             sheen: {
                 let color = unit3(m.sheen_color, 0.0);
                 let r = unit(m.sheen_roughness, 0.0);
-                (color.max_element() > 0.0).then_some((color, r * r))
+                (color.max_element() > 0.0).then_some((color, r))
             },
             sheen_color_texture: usable(m.sheen_color_texture, textures),
+            sheen_roughness_texture: usable(m.sheen_roughness_texture, textures),
             clearcoat: unit(m.clearcoat, 0.0),
             clearcoat_texture: usable(m.clearcoat_texture, textures),
             clearcoat_roughness: unit(m.clearcoat_roughness, 0.0),
@@ -222,15 +242,23 @@ impl ShadingMaterial {
             || self.clearcoat_texture.is_some()
             || self.clearcoat_roughness_texture.is_some()
             || self.sheen_color_texture.is_some()
+            || self.sheen_roughness_texture.is_some()
+            || self.specular_texture.is_some()
+            || self.specular_color_texture.is_some()
     }
 
     /// The sheen at a point: its colour (the texture applied) and α, `None` without one.
     pub fn sheen_at(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Option<(Vec3, f32)> {
-        let (mut color, alpha) = self.sheen?;
-        if let (Some(c), Some(tref)) = (coords, self.sheen_color_texture) {
-            color *= read(mips, &tref, c).clamp(Vec3::ZERO, Vec3::ONE);
+        let (mut color, mut roughness) = self.sheen?;
+        if let Some(c) = coords {
+            if let Some(tref) = self.sheen_color_texture {
+                color *= read(mips, &tref, c).clamp(Vec3::ZERO, Vec3::ONE);
+            }
+            if let Some(tref) = self.sheen_roughness_texture {
+                roughness *= read_alpha(mips, &tref, c);
+            }
         }
-        (color.max_element() > 0.0).then_some((color, alpha))
+        (color.max_element() > 0.0).then_some((color, roughness * roughness))
     }
 
     /// The clear coat at a point: its weight and GGX α, `None` without one.
@@ -266,7 +294,21 @@ impl ShadingMaterial {
             metallic: self.metallic,
             roughness: self.roughness,
             transmission: self.transmission,
+            dielectric_f0: self.dielectric_f0,
+            dielectric_f90: self.dielectric_f90,
         };
+        if self.specular_texture.is_some() || self.specular_color_texture.is_some() {
+            let mut weight = self.specular;
+            let mut colour = self.specular_color;
+            if let Some(tref) = self.specular_texture {
+                weight *= read_alpha(mips, &tref, coords);
+            }
+            if let Some(tref) = self.specular_color_texture {
+                colour *= read(mips, &tref, coords);
+            }
+            t.dielectric_f0 = dielectric_f0(self.ior_f0, colour, weight);
+            t.dielectric_f90 = weight;
+        }
         if let Some(tref) = self.base_color_texture {
             t.base_texture = read(mips, &tref, coords);
             t.base *= t.base_texture;
@@ -359,6 +401,8 @@ impl ShadingMaterial {
                 metallic: self.metallic,
                 roughness: self.roughness,
                 transmission: self.transmission,
+                dielectric_f0: self.dielectric_f0,
+                dielectric_f90: self.dielectric_f90,
             },
         };
         if self.mirror {
@@ -385,10 +429,10 @@ impl ShadingMaterial {
         // assumes) unless the material asks for the whole BRDF.
         let has_glossy = class != MaterialClass::Diffuse || self.gltf_brdf;
         let (diffuse, specular_f0, specular_f90) = if has_glossy {
-            let f0 = self.dielectric_f0.lerp(base, t.metallic);
-            let f90 = self.dielectric_f90 + (1.0 - self.dielectric_f90) * t.metallic;
+            let f0 = t.dielectric_f0.lerp(base, t.metallic);
+            let f90 = t.dielectric_f90 + (1.0 - t.dielectric_f90) * t.metallic;
             // The diffuse base keeps what the dielectric layer does not reflect.
-            let kept = 1.0 - self.dielectric_f0.max_element();
+            let kept = 1.0 - t.dielectric_f0.max_element();
             (
                 base * ((1.0 - t.metallic) * (1.0 - transmission) * kept),
                 f0 * (1.0 - transmission),
@@ -478,6 +522,13 @@ pub fn ensure_valid_reflection(ng: Vec3, wo: Vec3, n: Vec3) -> Vec3 {
     } else {
         out
     }
+}
+
+/// A texture's alpha; opaque when the pyramid is missing.
+#[inline]
+fn read_alpha(mips: &[MipChain], tref: &TextureRef, coords: &TexCoords) -> f32 {
+    mips.get(tref.texture as usize)
+        .map_or(1.0, |chain| chain.lookup_alpha(tref, coords))
 }
 
 /// A texture lookup; white when the pyramid is missing.

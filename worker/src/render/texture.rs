@@ -9,7 +9,7 @@
 //! the bilinear lookup of the full-size texture. Coordinates outside [0, 1] follow the
 //! sampler's wrap modes (repeat, clamp to edge, mirrored repeat), at every level.
 
-use glam::{Vec2, Vec3};
+use glam::{Vec2, Vec3, Vec4};
 use glimpse_common::scene::{Mesh, Texture, TextureRef, TextureWrap};
 
 /// ⌊x⌋ as an integer, saturating; without SSE4.1, `f32::floor` is a library call, and
@@ -48,12 +48,16 @@ fn wrap_index(i: i64, n: i64, mode: TextureWrap) -> usize {
 /// Anything else (16-bit or float sources, values above 1) keeps f32.
 #[derive(Clone, Debug)]
 enum Texels {
+    /// RGB in one of two encodings, and alpha in 8-bit linear.
     Bytes {
         texels: Vec<[u8; 4]>,
-        /// Linear value of each byte, strictly increasing.
+        /// Linear value of each colour byte, strictly increasing.
         decode: &'static [f32; 256],
+        /// Linear value of each alpha byte (k/255).
+        alpha: &'static [f32; 256],
     },
-    Float(Vec<[f32; 3]>),
+    /// RGB and alpha.
+    Float(Vec<[f32; 4]>),
 }
 
 /// One byte encoding: the linear value of each byte (strictly increasing) and, for finding
@@ -117,8 +121,10 @@ fn nearest_byte(decode: &[f32; 256], v: f32) -> u8 {
 }
 
 impl Texels {
-    /// Bytes when every value is exactly one of an encoding's 256 values, else f32.
-    fn of(texels: &[[f32; 3]]) -> Texels {
+    /// Bytes when every colour value is exactly one of an encoding's 256 values and every
+    /// alpha one of 8-bit linear's (alpha is never sRGB), else f32.
+    fn of(texels: &[[f32; 4]]) -> Texels {
+        let linear = &byte_tables()[1];
         for table in byte_tables() {
             let bytes: Option<Vec<[u8; 4]>> = texels
                 .iter()
@@ -127,7 +133,7 @@ impl Texels {
                         table.exact(t[0])?,
                         table.exact(t[1])?,
                         table.exact(t[2])?,
-                        0,
+                        linear.exact(t[3])?,
                     ])
                 })
                 .collect();
@@ -135,6 +141,7 @@ impl Texels {
                 return Texels::Bytes {
                     texels,
                     decode: &table.decode,
+                    alpha: &linear.decode,
                 };
             }
         }
@@ -142,17 +149,22 @@ impl Texels {
     }
 
     /// `texels` in the same encoding as `self`.
-    fn like(&self, texels: &[[f32; 3]]) -> Texels {
+    fn like(&self, texels: &[[f32; 4]]) -> Texels {
         match self {
-            Texels::Bytes { decode, .. } => Texels::Bytes {
+            Texels::Bytes { decode, alpha, .. } => Texels::Bytes {
                 texels: texels
                     .iter()
                     .map(|t| {
-                        let [r, g, b] = t.map(|c| nearest_byte(decode, c));
-                        [r, g, b, 0]
+                        [
+                            nearest_byte(decode, t[0]),
+                            nearest_byte(decode, t[1]),
+                            nearest_byte(decode, t[2]),
+                            nearest_byte(alpha, t[3]),
+                        ]
                     })
                     .collect(),
                 decode,
+                alpha,
             },
             Texels::Float(_) => Texels::Float(texels.to_vec()),
         }
@@ -161,7 +173,7 @@ impl Texels {
     #[inline]
     fn get(&self, i: usize) -> Vec3 {
         match self {
-            Texels::Bytes { texels, decode } => {
+            Texels::Bytes { texels, decode, .. } => {
                 let t = texels[i];
                 Vec3::new(
                     decode[t[0] as usize],
@@ -169,8 +181,35 @@ impl Texels {
                     decode[t[2] as usize],
                 )
             }
-            Texels::Float(texels) => Vec3::from(texels[i]),
+            Texels::Float(texels) => Vec4::from(texels[i]).truncate(),
         }
+    }
+
+    #[inline]
+    fn alpha(&self, i: usize) -> f32 {
+        match self {
+            Texels::Bytes { texels, alpha, .. } => alpha[texels[i][3] as usize],
+            Texels::Float(texels) => texels[i][3],
+        }
+    }
+}
+
+/// What a filtered lookup blends: colour or alpha.
+trait Blend: Copy {
+    fn blend(self, other: Self, f: f32) -> Self;
+}
+
+impl Blend for Vec3 {
+    #[inline]
+    fn blend(self, other: Self, f: f32) -> Self {
+        self.lerp(other, f)
+    }
+}
+
+impl Blend for f32 {
+    #[inline]
+    fn blend(self, other: Self, f: f32) -> Self {
+        self + (other - self) * f
     }
 }
 
@@ -183,8 +222,16 @@ struct Level {
 }
 
 impl Level {
-    /// Bilinear lookup at texture coordinates (u, v) (row 0 at the top) under `wrap`.
-    fn bilinear(&self, u: f32, v: f32, wrap: [TextureWrap; 2]) -> Vec3 {
+    /// Bilinear lookup of `fetch` (colour or alpha of texel i) at texture coordinates (u, v)
+    /// (row 0 at the top) under `wrap`.
+    #[inline]
+    fn bilinear<T: Blend>(
+        &self,
+        u: f32,
+        v: f32,
+        wrap: [TextureWrap; 2],
+        fetch: impl Fn(&Texels, usize) -> T,
+    ) -> T {
         let (w, h) = (self.width as i64, self.height as i64);
         let x = u * w as f32 - 0.5;
         let y = v * h as f32 - 0.5;
@@ -196,18 +243,18 @@ impl Level {
             wrap_index(yi.saturating_add(1), h, wrap[1]),
         );
         let (x0, y0) = (wrap_index(xi, w, wrap[0]), wrap_index(yi, h, wrap[1]));
-        let texel = |x: usize, y: usize| self.texels.get(y * self.width + x);
-        let top = texel(x0, y0).lerp(texel(x1, y0), fx);
-        let bottom = texel(x0, y1).lerp(texel(x1, y1), fx);
-        top.lerp(bottom, fy)
+        let texel = |x: usize, y: usize| fetch(&self.texels, y * self.width + x);
+        let top = texel(x0, y0).blend(texel(x1, y0), fx);
+        let bottom = texel(x0, y1).blend(texel(x1, y1), fx);
+        top.blend(bottom, fy)
     }
 }
 
 /// The next level of a `width`×`height` level: half the size (rounded up, at least 1), each
 /// texel the mean of the 2×2 block it covers (edge texels repeat where the size is odd).
-fn halve(width: usize, height: usize, texels: &[[f32; 3]]) -> (usize, usize, Vec<[f32; 3]>) {
+fn halve(width: usize, height: usize, texels: &[[f32; 4]]) -> (usize, usize, Vec<[f32; 4]>) {
     let (w, h) = (width.div_ceil(2).max(1), height.div_ceil(2).max(1));
-    let at = |x: usize, y: usize| Vec3::from(texels[y.min(height - 1) * width + x.min(width - 1)]);
+    let at = |x: usize, y: usize| Vec4::from(texels[y.min(height - 1) * width + x.min(width - 1)]);
     let half = (0..w * h)
         .map(|i| {
             let (x, y) = (2 * (i % w), 2 * (i / w));
@@ -277,14 +324,20 @@ pub struct MipChain {
 }
 
 impl MipChain {
-    /// The pyramid of `tex`; non-finite or negative texels are read as 0.
+    /// The pyramid of `tex` (colour and alpha; alpha 1 where the image has none);
+    /// non-finite or negative texels are read as 0.
     pub fn build(tex: &Texture) -> MipChain {
         let (width, height) = (tex.width.max(1) as usize, tex.height.max(1) as usize);
-        let texels: Vec<[f32; 3]> = (0..width * height)
+        let clean = |c: f32| if c.is_finite() { c.max(0.0) } else { 0.0 };
+        let texels: Vec<[f32; 4]> = (0..width * height)
             .map(|i| {
-                tex.texels.get(i).map_or([0.0; 3], |t| {
-                    t.map(|c| if c.is_finite() { c.max(0.0) } else { 0.0 })
-                })
+                let [r, g, b] = tex.texels.get(i).map_or([0.0; 3], |t| t.map(clean));
+                let a = if tex.alpha.is_empty() {
+                    1.0
+                } else {
+                    tex.alpha.get(i).map_or(0.0, |&a| clean(a).min(1.0))
+                };
+                [r, g, b, a]
             })
             .collect();
         // The pyramid is filtered in f32 and each level stored in level 0's encoding, so
@@ -333,6 +386,16 @@ impl MipChain {
         )
     }
 
+    /// The filtered alpha of `tref` at a hit (1 where the image has no alpha), as
+    /// [`MipChain::lookup`] filters colour.
+    pub fn lookup_alpha(&self, tref: &TextureRef, coords: &TexCoords) -> f32 {
+        let set = (tref.tex_coord as usize).min(1);
+        let lod = self.lod_for(tref, coords.footprint[set]);
+        self.filtered(tref, coords.uv[set], lod, Texels::alpha)
+            .filter(|a| a.is_finite())
+            .map_or(1.0, |a| a.clamp(0.0, 1.0))
+    }
+
     /// The level of detail of a footprint term (see [`TexCoords::footprint`]) on this texture
     /// through `tref`'s transform: λ = ½·log2(texel area / world area) + log2(width / cos).
     pub fn lod_for(&self, tref: &TextureRef, footprint: f32) -> f32 {
@@ -350,11 +413,27 @@ impl MipChain {
     /// `uv` through the reference's texture transform and wrap modes. White where the
     /// coordinates are not finite (a degenerate mesh), as an untextured surface.
     pub fn sample(&self, tref: &TextureRef, uv: Vec2, lod: f32) -> Vec3 {
+        match self.filtered(tref, uv, lod, Texels::get) {
+            Some(c) if c.is_finite() => c.max(Vec3::ZERO),
+            _ => Vec3::ONE,
+        }
+    }
+
+    /// The trilinear lookup of `fetch` behind [`MipChain::sample`]; `None` where the
+    /// coordinates are not finite.
+    #[inline]
+    fn filtered<T: Blend>(
+        &self,
+        tref: &TextureRef,
+        uv: Vec2,
+        lod: f32,
+        fetch: impl Fn(&Texels, usize) -> T + Copy,
+    ) -> Option<T> {
         let m = tref.uv_transform;
         let u = m[0][0] * uv.x + m[0][1] * uv.y + m[0][2];
         let v = m[1][0] * uv.x + m[1][1] * uv.y + m[1][2];
         if !(u.is_finite() && v.is_finite()) {
-            return Vec3::ONE;
+            return None;
         }
         let top = (self.levels.len() - 1) as f32;
         let lod = if lod.is_finite() {
@@ -364,17 +443,12 @@ impl MipChain {
         };
         let lo = lod as usize; // lod ≥ 0: truncation is the floor
         let f = lod - lo as f32;
-        let a = self.levels[lo].bilinear(u, v, tref.wrap);
-        let c = if f > 0.0 && lo + 1 < self.levels.len() {
-            a.lerp(self.levels[lo + 1].bilinear(u, v, tref.wrap), f)
+        let a = self.levels[lo].bilinear(u, v, tref.wrap, fetch);
+        Some(if f > 0.0 && lo + 1 < self.levels.len() {
+            a.blend(self.levels[lo + 1].bilinear(u, v, tref.wrap, fetch), f)
         } else {
             a
-        };
-        if c.is_finite() {
-            c.max(Vec3::ZERO)
-        } else {
-            Vec3::ONE
-        }
+        })
     }
 }
 
@@ -447,7 +521,7 @@ mod tests {
                 ],
                 4,
             ),
-            (vec![[0.0; 3], [3.7; 3], [1e-3; 3], [0.5; 3]], 12),
+            (vec![[0.0; 3], [3.7; 3], [1e-3; 3], [0.5; 3]], 16),
         ];
         for (texels, bytes_per_texel) in cases {
             let chain = MipChain::build(&texture(texels.clone()));
@@ -457,6 +531,28 @@ mod tests {
                 assert_eq!(chain.sample(&identity(), centre(i), 0.0), Vec3::from(*t));
             }
         }
+        // Alpha: 8-bit linear values stay bytes, anything else makes the texture f32; both
+        // read back exactly.
+        for (alpha, bytes_per_texel) in [
+            (vec![0.0, 77.0 / 255.0, 1.0, 128.0 / 255.0], 4),
+            (vec![0.0, 0.3, 1.0, 0.5], 16),
+        ] {
+            let chain = MipChain::build(&Texture {
+                alpha: alpha.clone(),
+                ..texture(vec![[srgb(9); 3]; 4])
+            });
+            assert_eq!(chain.texel_bytes(), 5 * bytes_per_texel, "{alpha:?}");
+            for (i, a) in alpha.iter().enumerate() {
+                let read = chain.filtered(&identity(), centre(i), 0.0, Texels::alpha);
+                assert_eq!(read, Some(*a));
+            }
+        }
+        // No alpha channel reads as opaque.
+        let opaque = MipChain::build(&texture(vec![[0.5; 3]; 4]));
+        assert_eq!(
+            opaque.filtered(&identity(), centre(1), 0.0, Texels::alpha),
+            Some(1.0)
+        );
     }
 
     #[test]
