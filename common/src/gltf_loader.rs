@@ -21,8 +21,8 @@
 //!   and refraction; transmitted light is tinted by the base colour, as glTF prescribes) and
 //!   `KHR_materials_specular` (factors × textures: the weight in the alpha channel, the
 //!   colour in RGB);
-//!   `KHR_materials_clearcoat` (weight and roughness, factors × textures; the coat's own normal
-//!   map is not read, with a warning); the tangent-space normal map with
+//!   `KHR_materials_clearcoat` (weight and roughness, factors × textures, and the coat's own
+//!   normal map); the tangent-space normal map with
 //!   its scale (the file's `TANGENT`, else MikkTSpace tangents, [`crate::tangents`]);
 //!   `alphaMode` with `alphaCutoff` and the coverage of `baseColorFactor[3]` × the base
 //!   texture's alpha. Every texture keeps its `KHR_texture_transform`, its `texCoord` set
@@ -845,12 +845,17 @@ impl<'a> Builder<'a> {
                 mat.normal_texture.map(|n| n.texture),
                 mat.clearcoat_texture,
                 mat.clearcoat_roughness_texture,
+                mat.clearcoat_normal_texture.map(|n| n.texture),
                 mat.sheen_color_texture,
                 mat.sheen_roughness_texture,
                 mat.specular_texture,
                 mat.specular_color_texture,
             ];
-            let normal_map = mat.normal_texture.map(|n| n.texture.tex_coord);
+            // Tangents for the normal maps (the base's set, else the coat's).
+            let normal_map = mat
+                .normal_texture
+                .or(mat.clearcoat_normal_texture)
+                .map(|n| n.texture.tex_coord);
             let uses = |set: u32| refs.iter().flatten().any(|t| t.tex_coord == set);
             if refs.iter().flatten().any(|t| t.tex_coord > 1) {
                 self.warn_once(format!(
@@ -1126,12 +1131,14 @@ impl<'a> Builder<'a> {
         let clearcoat_texture = self.json_texture(coat, "clearcoatTexture", false)?;
         let clearcoat_roughness_texture =
             self.json_texture(coat, "clearcoatRoughnessTexture", false)?;
-        if coat.is_some_and(|c| c.get("clearcoatNormalTexture").is_some()) {
-            self.warn_once(format!(
-                "material `{name}`: the clear coat's normal map is not read (the coat follows \
-                 the interpolated normal)"
-            ));
-        }
+        let clearcoat_normal_texture = self
+            .json_texture(coat, "clearcoatNormalTexture", false)?
+            .map(|texture| NormalTexture {
+                texture,
+                scale: coat
+                    .and_then(|c| c.get("clearcoatNormalTexture")?.get("scale")?.as_f64())
+                    .map_or(1.0, |s| s as f32),
+            });
         let sheen = m.extension_value("KHR_materials_sheen");
         let sheen_number = |key: &str| -> Option<f64> { sheen.and_then(|v| v.get(key))?.as_f64() };
         let sheen_color = sheen
@@ -1245,6 +1252,7 @@ impl<'a> Builder<'a> {
             clearcoat_texture,
             clearcoat_roughness: clearcoat_roughness.clamp(0.0, 1.0),
             clearcoat_roughness_texture,
+            clearcoat_normal_texture,
             specular: specular.max(0.0),
             specular_color: specular_color.map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
             specular_texture,

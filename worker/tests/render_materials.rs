@@ -582,3 +582,68 @@ fn specular_and_sheen_roughness_textures_are_read_per_texel() {
         }
     }
 }
+
+/// A clear coat with its own normal map of a known tilt (`clearcoatNormalTexture`) over a
+/// black base reflects a sun as a coat tilted that way: each pixel's radiance is the coat lobe
+/// (weight × Schlick(0.04) × GGX D·G2/(4 cos cos)) about the tilted normal, times the sun's
+/// irradiance on the surface.
+#[test]
+fn a_clear_coat_follows_its_own_normal_map() {
+    use glimpse_worker::render::material::{ggx_d, schlick, smith_g2};
+    let tilt = 25f32.to_radians();
+    let n_coat = Vec3::new(tilt.sin(), tilt.cos(), 0.0);
+    // Near the mirror direction of a view from above about the tilted normal.
+    let to_sun = Vec3::new(0.75, 0.66, 0.0).normalize();
+    let local = Vec3::new(tilt.sin(), 0.0, tilt.cos()); // towards the tangent (+x)
+    let rgb = ((local + Vec3::ONE) * 0.5).to_array();
+    let m = Material {
+        base_color: [0.0; 3],
+        clearcoat: 1.0,
+        clearcoat_roughness: 0.8, // evaluated, not traced: a closed form per pixel
+        clearcoat_normal_texture: Some(NormalTexture {
+            texture: TextureRef::plain(0),
+            scale: 1.0,
+        }),
+        ..Material::default()
+    };
+    let scene = lit_ground(m, vec![texture(2, 2, |_, _| (rgb, 1.0))], to_sun);
+    let cam = Camera::look_at(
+        DVec3::new(0.0, 1.0, 0.0),
+        DVec3::ZERO,
+        DVec3::new(0.0, 0.0, -1.0),
+        20.0,
+        48,
+        48,
+    )
+    .unwrap();
+    let frame = Renderer::new(scene)
+        .unwrap()
+        .render(&cam, &settings(16), 1)
+        .unwrap();
+    let alpha = 0.8f32 * 0.8;
+    let lobe = |n: Vec3, wo: Vec3| {
+        let h = (wo + to_sun).normalize();
+        let (co, ci) = (n.dot(wo), n.dot(to_sun));
+        let reflectance = schlick(Vec3::splat(0.04), co).x;
+        reflectance * ggx_d(n.dot(h), alpha) * smith_g2(co, ci, alpha) / (4.0 * co * ci)
+            * Vec3::Y.dot(to_sun)
+    };
+    let (mut got, mut tilted, mut flat) = (0.0f64, 0.0f64, 0.0f64);
+    for y in 0..48u32 {
+        for x in 0..48u32 {
+            let i = frame.index(x, y);
+            let p = cam
+                .unproject(x as f64 + 0.5, y as f64 + 0.5, frame.depth[i] as f64)
+                .as_vec3();
+            let wo = (Vec3::Y - p).normalize();
+            got += frame.radiance[i][0] as f64;
+            tilted += lobe(n_coat, wo) as f64;
+            flat += lobe(Vec3::Y, wo) as f64;
+        }
+    }
+    eprintln!("coat normal map: {got:.4} (tilted coat {tilted:.4}, untilted {flat:.4})");
+    assert!(
+        (got - tilted).abs() < 0.01 * tilted && (flat - tilted).abs() > 0.2 * tilted,
+        "coat normal map: {got}, the tilted coat gives {tilted}, an untilted one {flat}"
+    );
+}

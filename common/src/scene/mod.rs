@@ -148,6 +148,10 @@ pub struct Material {
     pub clearcoat_roughness: f32,
     #[serde(default)]
     pub clearcoat_roughness_texture: Option<TextureRef>,
+    /// The coat's own tangent-space normal map (`clearcoatNormalTexture`); without one the
+    /// coat follows the interpolated normal.
+    #[serde(default)]
+    pub clearcoat_normal_texture: Option<NormalTexture>,
 }
 
 fn white() -> [f32; 3] {
@@ -214,6 +218,7 @@ impl Default for Material {
             clearcoat_texture: None,
             clearcoat_roughness: 0.0,
             clearcoat_roughness_texture: None,
+            clearcoat_normal_texture: None,
         }
     }
 }
@@ -521,6 +526,8 @@ impl Scene {
             h.f32s(&[m.clearcoat, m.clearcoat_roughness]);
             h.texture_ref(m.clearcoat_texture.as_ref());
             h.texture_ref(m.clearcoat_roughness_texture.as_ref());
+            h.texture_ref(m.clearcoat_normal_texture.as_ref().map(|n| &n.texture));
+            h.f32s(&[m.clearcoat_normal_texture.map_or(0.0, |n| n.scale)]);
             h.u8(m.thin_walled as u8);
             h.f32s(&m.attenuation);
             h.f32s(&m.sheen_color);

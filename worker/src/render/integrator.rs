@@ -307,8 +307,13 @@ impl Tracer<'_> {
             bsdf = bsdf.with_sheen(color, alpha, hit.shading_normal, wo);
         }
         if let Some((weight, alpha)) = mat.coat_at(coords.as_ref(), self.mips) {
-            // The coat lies over the base's normal map: it follows the interpolated normal.
-            bsdf = bsdf.with_coat(weight, alpha, hit.shading_normal, wo);
+            // The coat lies over the base's normal map: it follows its own map, else the
+            // interpolated normal.
+            let normal = match (&coords, mat.clearcoat_normal_texture) {
+                (Some(c), Some(_)) => mat.coat_normal(hit, wo, c, self.mips),
+                _ => hit.shading_normal,
+            };
+            bsdf = bsdf.with_coat(weight, alpha, normal, wo);
         }
         let mapped;
         let hit = match (&coords, mat.normal_texture) {

@@ -82,6 +82,7 @@ pub struct ShadingMaterial {
     pub clearcoat_texture: Option<TextureRef>,
     pub clearcoat_roughness: f32,
     pub clearcoat_roughness_texture: Option<TextureRef>,
+    pub clearcoat_normal_texture: Option<NormalTexture>,
     /// The class of the factors; a textured hit has its own ([`ShadingMaterial::class_at`]).
     pub class: MaterialClass,
 }
@@ -219,6 +220,12 @@ impl ShadingMaterial {
             clearcoat_texture: usable(m.clearcoat_texture, textures),
             clearcoat_roughness: unit(m.clearcoat_roughness, 0.0),
             clearcoat_roughness_texture: usable(m.clearcoat_roughness_texture, textures),
+            clearcoat_normal_texture: m
+                .clearcoat_normal_texture
+                .filter(|n| n.scale.is_finite())
+                .and_then(|n| {
+                    usable(Some(n.texture), textures).map(|texture| NormalTexture { texture, ..n })
+                }),
             class: MaterialClass::of_surface(m.mirror, transmission, metallic, roughness),
         }
     }
@@ -241,6 +248,7 @@ impl ShadingMaterial {
             || self.normal_texture.is_some()
             || self.clearcoat_texture.is_some()
             || self.clearcoat_roughness_texture.is_some()
+            || self.clearcoat_normal_texture.is_some()
             || self.sheen_color_texture.is_some()
             || self.sheen_roughness_texture.is_some()
             || self.specular_texture.is_some()
@@ -370,24 +378,19 @@ impl ShadingMaterial {
         coords: &TexCoords,
         mips: &[MipChain],
     ) -> Vec3 {
-        let (Some(map), Some(tangent)) = (self.normal_texture, hit.tangent) else {
-            return hit.shading_normal;
-        };
-        // The map is defined in the frame of the front face.
-        let side = if hit.front_face { 1.0 } else { -1.0 };
-        let n = hit.shading_normal * side;
-        let t = (tangent.truncate() - n * n.dot(tangent.truncate())).normalize_or_zero();
-        if t == Vec3::ZERO {
-            return hit.shading_normal;
-        }
-        let b = n.cross(t) * tangent.w;
-        let c = read(mips, &map.texture, coords) * 2.0 - Vec3::ONE;
-        let local = Vec3::new(c.x * map.scale, c.y * map.scale, c.z);
-        let mapped = (t * local.x + b * local.y + n * local.z).normalize_or_zero() * side;
-        if mapped == Vec3::ZERO || !mapped.is_finite() {
-            return hit.shading_normal;
-        }
-        ensure_valid_reflection(hit.geometric_normal, wo, mapped)
+        mapped_normal(self.normal_texture, hit, wo, coords, mips)
+    }
+
+    /// The clear coat's normal at a hit: its own normal map applied as
+    /// [`ShadingMaterial::shading_normal`] applies the base's, else the interpolated normal.
+    pub fn coat_normal(
+        &self,
+        hit: &SurfaceHit,
+        wo: Vec3,
+        coords: &TexCoords,
+        mips: &[MipChain],
+    ) -> Vec3 {
+        mapped_normal(self.clearcoat_normal_texture, hit, wo, coords, mips)
     }
 
     /// The lobes at a hit whose textures are read at `coords` (`None`: an untextured lookup,
@@ -522,6 +525,35 @@ pub fn ensure_valid_reflection(ng: Vec3, wo: Vec3, n: Vec3) -> Vec3 {
     } else {
         out
     }
+}
+
+/// `hit`'s normal through the tangent-space normal map `map` (see
+/// [`ShadingMaterial::shading_normal`]); the hit's own normal without a map or a usable tangent.
+fn mapped_normal(
+    map: Option<NormalTexture>,
+    hit: &SurfaceHit,
+    wo: Vec3,
+    coords: &TexCoords,
+    mips: &[MipChain],
+) -> Vec3 {
+    let (Some(map), Some(tangent)) = (map, hit.tangent) else {
+        return hit.shading_normal;
+    };
+    // The map is defined in the frame of the front face.
+    let side = if hit.front_face { 1.0 } else { -1.0 };
+    let n = hit.shading_normal * side;
+    let t = (tangent.truncate() - n * n.dot(tangent.truncate())).normalize_or_zero();
+    if t == Vec3::ZERO {
+        return hit.shading_normal;
+    }
+    let b = n.cross(t) * tangent.w;
+    let c = read(mips, &map.texture, coords) * 2.0 - Vec3::ONE;
+    let local = Vec3::new(c.x * map.scale, c.y * map.scale, c.z);
+    let mapped = (t * local.x + b * local.y + n * local.z).normalize_or_zero() * side;
+    if mapped == Vec3::ZERO || !mapped.is_finite() {
+        return hit.shading_normal;
+    }
+    ensure_valid_reflection(hit.geometric_normal, wo, mapped)
 }
 
 /// A texture's alpha; opaque when the pyramid is missing.
