@@ -1689,15 +1689,6 @@ fn interpolation_of(sampler: &gltf::animation::Sampler) -> Interpolation {
     }
 }
 
-/// The sRGB transfer function, decoded.
-pub fn srgb_to_linear(v: f32) -> f32 {
-    if v <= 0.04045 {
-        v / 12.92
-    } else {
-        ((v + 0.055) / 1.055).powf(2.4)
-    }
-}
-
 /// Texels of a decoded glTF image as linear RGB (grey images replicate their channel), and
 /// its alpha channel (always linear; empty when the image has none).
 fn decode_texels(data: &gltf::image::Data, srgb: bool) -> Option<(Vec<[f32; 3]>, Vec<f32>)> {
@@ -1730,7 +1721,7 @@ fn decode_texels(data: &gltf::image::Data, srgb: bool) -> Option<(Vec<[f32; 3]>,
     let colour = |texel: &[u8], c: usize| -> f32 {
         let v = raw(texel, c);
         if srgb && bytes_per_channel < 4 {
-            srgb_to_linear(v)
+            crate::display::srgb_eotf(v)
         } else {
             v
         }
@@ -1821,8 +1812,9 @@ mod tests {
 
     #[test]
     fn srgb_decoding_hits_known_points() {
-        assert_eq!(srgb_to_linear(0.0), 0.0);
-        assert!((srgb_to_linear(1.0) - 1.0).abs() < 1e-6);
-        assert!((srgb_to_linear(0.5) - 0.214_041).abs() < 1e-5);
+        use crate::display::srgb_eotf;
+        assert_eq!(srgb_eotf(0.0), 0.0);
+        assert!((srgb_eotf(1.0) - 1.0).abs() < 1e-6);
+        assert!((srgb_eotf(0.5) - 0.214_041).abs() < 1e-5);
     }
 }

@@ -335,7 +335,7 @@ fn load_texture(scope: &AssetScope, file: &str) -> Result<Texture> {
     let (width, height) = image.dimensions();
     let texels = image
         .pixels()
-        .map(|p| p.0.map(crate::gltf_loader::srgb_to_linear))
+        .map(|p| p.0.map(crate::display::srgb_eotf))
         .collect();
     Ok(Texture {
         name: file.to_string(),

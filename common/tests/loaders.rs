@@ -901,7 +901,7 @@ fn textures_are_decoded_to_linear_rgb_with_their_transform() {
     assert_eq!(t.uv_transform, [[2.0, 0.0, 0.5], [0.0, 3.0, 0.25]]);
     let tex = &s.textures[t.texture as usize];
     assert_eq!((tex.width, tex.height), (2, 1));
-    let srgb = |v: f32| glimpse_common::gltf_loader::srgb_to_linear(v / 255.0);
+    let srgb = |v: f32| glimpse_common::display::srgb_eotf(v / 255.0);
     assert_eq!(tex.texels[0], [srgb(128.0), 0.0, 1.0]);
     assert_eq!(tex.texels[1], [1.0; 3]);
     assert!((tex.texels[0][0] - 0.2158605).abs() < 1e-5);

@@ -502,7 +502,7 @@ fn the_sheen_colour_texture_is_read_per_texel() {
 /// with the factor set to v and no texture; on the other half (v = 1) it equals the factor's.
 #[test]
 fn specular_and_sheen_roughness_textures_are_read_per_texel() {
-    let srgb = |b: u8| glimpse_common::gltf_loader::srgb_to_linear(b as f32 / 255.0);
+    let srgb = |b: u8| glimpse_common::display::srgb_eotf(b as f32 / 255.0);
     let grazing_sun = Vec3::new(0.3, 0.4, 1.0);
     let render = |m: Material, textures: Vec<Texture>| {
         Renderer::new(lit_ground(m, textures, grazing_sun))

@@ -135,10 +135,6 @@ pub struct LinearRgb {
     pub pixels: Vec<[f32; 3]>,
 }
 
-fn srgb_to_linear(v: f32) -> f32 {
-    glimpse_common::display::srgb_eotf(v)
-}
-
 fn linear_to_srgb(v: f32) -> f32 {
     glimpse_common::display::srgb_oetf(v.clamp(0.0, 1.0))
 }
@@ -174,9 +170,9 @@ pub fn read_linear(path: &Path) -> anyhow::Result<LinearRgb> {
         .pixels()
         .map(|p| {
             [
-                srgb_to_linear(p.0[0]),
-                srgb_to_linear(p.0[1]),
-                srgb_to_linear(p.0[2]),
+                glimpse_common::display::srgb_eotf(p.0[0]),
+                glimpse_common::display::srgb_eotf(p.0[1]),
+                glimpse_common::display::srgb_eotf(p.0[2]),
             ]
         })
         .collect();

@@ -172,7 +172,7 @@ fn pick(cdf: &[f32], u: f32) -> (usize, f32, f32) {
 }
 
 fn luminance(c: Vec3) -> f32 {
-    let l = 0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z;
+    let l = glimpse_common::display::luminance(c.to_array());
     if l.is_finite() { l.max(0.0) } else { 0.0 }
 }
 

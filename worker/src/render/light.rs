@@ -74,7 +74,7 @@ impl LightSample {
 }
 
 fn luminance(c: Vec3) -> f32 {
-    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+    glimpse_common::display::luminance(c.to_array())
 }
 
 impl AreaLightGroup {

@@ -103,7 +103,7 @@ fn byte_tables() -> &'static [ByteTable; 2] {
     TABLES.get_or_init(|| {
         [
             ByteTable::new(std::array::from_fn(|b| {
-                glimpse_common::gltf_loader::srgb_to_linear(b as f32 / 255.0)
+                glimpse_common::display::srgb_eotf(b as f32 / 255.0)
             })),
             ByteTable::new(std::array::from_fn(|b| b as f32 / 255.0)),
         ]
@@ -491,7 +491,7 @@ mod tests {
 
     #[test]
     fn eight_bit_textures_are_stored_as_bytes_and_read_back_exactly() {
-        let srgb = |b: u8| glimpse_common::gltf_loader::srgb_to_linear(b as f32 / 255.0);
+        let srgb = |b: u8| glimpse_common::display::srgb_eotf(b as f32 / 255.0);
         let texture = |texels: Vec<[f32; 3]>| Texture {
             name: "t".into(),
             width: 2,
