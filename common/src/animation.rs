@@ -3,10 +3,11 @@
 //!
 //! Loaders bake meshes into world space at rest ([`crate::scene::Scene`] never carries a
 //! transform). An animation therefore yields, per mesh and time, a *delta* transform
-//! `D(t) = world(t) · baked⁻¹` that carries the baked positions to their posed positions. The
-//! dynamic mode poses the scene per frame ([`SceneAnimation::pose_scene`]) and rebuilds its BVH;
-//! the lighting mesh stays keyed by source triangle, which an affine delta preserves (the
-//! barycentrics of a point do not change).
+//! `D(t) = world(t) · baked⁻¹` that carries the baked positions to their posed positions; a
+//! skin whose joints animate is posed from its bind geometry ([`crate::skin::SkinBinding`]).
+//! The dynamic mode poses the scene per frame ([`SceneAnimation::pose_scene`]) and rebuilds its
+//! BVH; the lighting mesh stays keyed by source triangle (a point keeps its barycentrics), its
+//! element areas following each triangle's posed area.
 //!
 //! Two sources feed the model: glTF node animations (hooked in by the glTF loader) and keyed
 //! object motion from the job file ([`KeyedMotion`]).
@@ -307,6 +308,9 @@ pub struct SceneAnimation {
     pub nodes: Vec<AnimNode>,
     pub meshes: Vec<MeshBinding>,
     pub lights: Vec<LightBinding>,
+    /// Meshes that deform: skins whose joints animate (posed from their bind geometry).
+    #[serde(default)]
+    pub skins: Vec<crate::skin::SkinBinding>,
 }
 
 impl SceneAnimation {
@@ -345,6 +349,16 @@ impl SceneAnimation {
                 ));
             }
         }
+        for s in &self.skins {
+            let Some(mesh) = scene.meshes.get(s.mesh) else {
+                return Err(crate::Error::invalid(
+                    "animation",
+                    format!("skin binding: mesh {} out of range", s.mesh),
+                ));
+            };
+            s.check(mesh, self.nodes.len())
+                .map_err(|e| crate::Error::invalid("animation", e))?;
+        }
         for b in &self.lights {
             if b.light >= scene.lights.len() || b.node >= self.nodes.len() {
                 return Err(crate::Error::invalid(
@@ -359,44 +373,18 @@ impl SceneAnimation {
         Ok(())
     }
 
-    /// The dynamic mode keeps lighting-mesh areas fixed, so moved meshes must stay rigid: an
-    /// error names the first object whose node (or an ancestor) animates its scale.
-    pub fn check_rigid(&self, scene: &Scene) -> crate::Result<()> {
-        for b in &self.meshes {
-            let mut n = Some(b.node);
-            while let Some(i) = n {
-                let node = &self.nodes[i];
-                let scales = node.scale.as_ref().is_some_and(|c| {
-                    let first = c.sample(f32::NEG_INFINITY);
-                    c.values
-                        .iter()
-                        .any(|v| (*v - first).abs().max_element() > 1e-6)
-                });
-                if scales {
-                    let name = scene.meshes.get(b.mesh).map_or("?", |m| m.name.as_str());
-                    return Err(crate::Error::invalid(
-                        "animation",
-                        format!(
-                            "object {name:?}: scale animation (node {:?}) is not supported in \
-                             dynamic mode (lighting-mesh areas are fixed)",
-                            node.name
-                        ),
-                    ));
-                }
-                n = node.parent;
-            }
-        }
-        Ok(())
-    }
-
     /// True if nothing moves: photons of any frame are valid for every frame.
     pub fn is_static(&self) -> bool {
-        !self
-            .meshes
+        !self.bound_nodes().any(|n| self.moves(n))
+    }
+
+    /// Every node that places something: a mesh, a light or a skin's joint.
+    fn bound_nodes(&self) -> impl Iterator<Item = usize> + '_ {
+        self.meshes
             .iter()
             .map(|b| b.node)
             .chain(self.lights.iter().map(|b| b.node))
-            .any(|n| self.moves(n))
+            .chain(self.skins.iter().flat_map(|s| s.joints.iter().copied()))
     }
 
     /// Does node `node` move: is it or an ancestor animated?
@@ -428,7 +416,10 @@ impl SceneAnimation {
     /// Per scene mesh, the delta transform from its baked to its posed position at `t`
     /// (identity for meshes no node moves).
     pub fn mesh_transforms(&self, scene: &Scene, t: f32) -> Vec<Mat4> {
-        let world = self.node_world(t);
+        self.mesh_transforms_in(scene, &self.node_world(t))
+    }
+
+    fn mesh_transforms_in(&self, scene: &Scene, world: &[Mat4]) -> Vec<Mat4> {
         let mut out = vec![Mat4::IDENTITY; scene.meshes.len()];
         for b in &self.meshes {
             if let Some(slot) = out.get_mut(b.mesh) {
@@ -450,12 +441,23 @@ impl SceneAnimation {
         out
     }
 
-    /// The scene posed at time `t`: moved meshes and lights in world space.
+    /// The scene posed at time `t`: moved meshes and lights in world space, skins deformed by
+    /// their joints.
     pub fn pose_scene(&self, scene: &Scene, t: f32) -> Scene {
         let mut posed = scene.clone();
-        for (mesh, m) in posed.meshes.iter_mut().zip(self.mesh_transforms(scene, t)) {
+        let world = self.node_world(t);
+        for (mesh, m) in posed
+            .meshes
+            .iter_mut()
+            .zip(self.mesh_transforms_in(scene, &world))
+        {
             if m != Mat4::IDENTITY {
                 apply_to_mesh(mesh, &m);
+            }
+        }
+        for skin in &self.skins {
+            if let Some(mesh) = posed.meshes.get_mut(skin.mesh) {
+                skin.pose(mesh, &world);
             }
         }
         for (light, m) in posed.lights.iter_mut().zip(self.light_transforms(scene, t)) {
@@ -479,11 +481,7 @@ impl SceneAnimation {
             }
             false
         };
-        self.meshes
-            .iter()
-            .map(|b| b.node)
-            .chain(self.lights.iter().map(|b| b.node))
-            .any(jumps)
+        self.bound_nodes().any(jumps)
     }
 
     /// Add job-file keyed motion: one root node per entry, bound to every mesh named
@@ -583,7 +581,7 @@ impl SceneAnimation {
 /// Load a scene with its animation: glTF files with their node animations
 /// ([`crate::gltf_loader::load_with_animation`], whose digest then covers the animation), other
 /// formats static. The dynamic mode loads every scene this way (coordinator and workers alike,
-/// so both see the same digest); the moved meshes must stay rigid ([`SceneAnimation::check_rigid`]).
+/// so both see the same digest).
 pub fn load_animated(
     path: &std::path::Path,
     options: &crate::scene::LoadOptions,
@@ -599,9 +597,6 @@ pub fn load_animated(
             SceneAnimation::default(),
         ),
     };
-    animation
-        .check_rigid(&scene)
-        .map_err(|e| crate::Error::scene(path, e.to_string()))?;
     Ok((scene, animation))
 }
 

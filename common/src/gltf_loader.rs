@@ -127,9 +127,8 @@ fn import(
         let mut builder = Builder::new(path, &document, &buffers, &images);
         builder.build()?;
         builder.read_animations()?;
-        builder.pose_skins(0.0)?;
+        builder.pose_skins(0.0, with_animation)?;
         if with_animation {
-            builder.check_skins_still()?;
             builder.check_morphs_still()?;
         } else if builder.has_channels {
             // One pose for a still scene: every node, rigid or a skin's joint, at time 0.
@@ -276,7 +275,9 @@ impl<'a> Builder<'a> {
 
     /// Poses every skinned mesh by its joints at time `t` of the file's animations (their rest
     /// transforms where no channel drives them): vertices leave mesh space for world space.
-    fn pose_skins(&mut self, t: f32) -> Result<()> {
+    /// With `keep_animated`, a skin whose joints animate is also kept as a
+    /// [`crate::skin::SkinBinding`] in the animation, to be posed at every other time.
+    fn pose_skins(&mut self, t: f32, keep_animated: bool) -> Result<()> {
         if self.skinned.is_empty() {
             return Ok(());
         }
@@ -289,6 +290,7 @@ impl<'a> Builder<'a> {
             };
             let what = format!("skin {}", s.skin);
             let mut joint_world = Vec::with_capacity(skin.joints().len());
+            let mut joint_nodes = Vec::with_capacity(skin.joints().len());
             for joint in skin.joints() {
                 let Some(&n) = self.anim_index.get(&joint.index()) else {
                     return Err(Error::scene(
@@ -300,6 +302,7 @@ impl<'a> Builder<'a> {
                     ));
                 };
                 joint_world.push(world[n]);
+                joint_nodes.push(n);
             }
             let inverse_bind: Vec<glam::Mat4> = match skin.inverse_bind_matrices() {
                 Some(a) => {
@@ -327,6 +330,17 @@ impl<'a> Builder<'a> {
             }
             let matrices = crate::skin::joint_matrices(&joint_world, &inverse_bind);
             let mesh = &mut self.scene.meshes[s.mesh];
+            if keep_animated && joint_nodes.iter().any(|&n| self.animation.moves(n)) {
+                self.animation.skins.push(crate::skin::SkinBinding {
+                    mesh: s.mesh,
+                    joints: joint_nodes,
+                    inverse_bind: inverse_bind.clone(),
+                    influences: s.influences.clone(),
+                    bind_positions: mesh.positions.clone(),
+                    bind_normals: mesh.normals.clone(),
+                    bind_tangents: mesh.tangents.clone(),
+                });
+            }
             crate::skin::deform(mesh, &matrices, &s.influences);
             if let Some(v) = mesh.positions.iter().position(|p| !p.is_finite()) {
                 return Err(Error::scene(
@@ -339,34 +353,6 @@ impl<'a> Builder<'a> {
             }
         }
         self.skinned = skinned;
-        Ok(())
-    }
-
-    /// In the dynamic mode: an error naming the first skinned mesh whose joints (or their
-    /// ancestors) animate — it would deform, and the photon lighting mesh keeps its element
-    /// areas fixed.
-    fn check_skins_still(&self) -> Result<()> {
-        for s in &self.skinned {
-            let Some(skin) = self.document.skins().nth(s.skin) else {
-                continue;
-            };
-            let moves = skin.joints().any(|j| {
-                self.anim_index
-                    .get(&j.index())
-                    .is_some_and(|&n| self.animation.moves(n))
-            });
-            if moves {
-                return Err(Error::scene(
-                    self.path,
-                    format!(
-                        "mesh {:?} is skinned and its joints are animated: deforming meshes are \
-                         not supported in dynamic mode (the photon lighting mesh keeps fixed \
-                         element areas); a walkthrough job renders it posed at time 0",
-                        self.scene.meshes[s.mesh].name
-                    ),
-                ));
-            }
-        }
         Ok(())
     }
 

@@ -725,14 +725,6 @@ impl JobSpec {
                     "rays that miss see the environment: leave `render.background` unset".into(),
                 );
             }
-            if self.mode == Mode::Dynamic || self.indirect == Indirect::Photons {
-                return invalid(
-                    "render.environment",
-                    "the environment lights surfaces directly but is not traced as photons yet: \
-                     use it without `indirect = \"photons\"` and outside dynamic mode"
-                        .into(),
-                );
-            }
         }
 
         if let Some(path) = self.camera_path()? {

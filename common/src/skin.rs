@@ -5,11 +5,12 @@
 //! tangents its linear part.
 
 use glam::{Mat3, Mat4, Vec3, Vec4};
+use serde::{Deserialize, Serialize};
 
 use crate::scene::Mesh;
 
 /// Which joints move each vertex of one mesh, and by how much.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Influences {
     /// Per vertex, four indices into the skin's joint list.
     pub joints: Vec<[u16; 4]>,
@@ -46,6 +47,75 @@ impl Influences {
             }
         }
         Ok(self)
+    }
+}
+
+/// A scene mesh whose skin animates: what posing it at any time needs (the dynamic mode poses
+/// it per frame, [`crate::animation::SceneAnimation::pose_scene`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SkinBinding {
+    /// Index into [`crate::scene::Scene::meshes`].
+    pub mesh: usize,
+    /// Per joint, its node in [`crate::animation::SceneAnimation::nodes`].
+    pub joints: Vec<usize>,
+    pub inverse_bind: Vec<Mat4>,
+    pub influences: Influences,
+    /// The mesh's vertices in bind (mesh) space, morph targets applied.
+    pub bind_positions: Vec<Vec3>,
+    pub bind_normals: Option<Vec<Vec3>>,
+    pub bind_tangents: Option<Vec<Vec4>>,
+}
+
+impl SkinBinding {
+    /// `mesh` posed by its joints' world matrices `node_world` (indexed like the animation's
+    /// nodes): its bind-space vertices deformed.
+    pub fn pose(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
+        let joint_world: Vec<Mat4> = self.joints.iter().map(|&j| node_world[j]).collect();
+        let matrices = joint_matrices(&joint_world, &self.inverse_bind);
+        mesh.positions.clone_from(&self.bind_positions);
+        mesh.normals.clone_from(&self.bind_normals);
+        mesh.tangents.clone_from(&self.bind_tangents);
+        deform(mesh, &matrices, &self.influences);
+    }
+
+    /// An error naming what does not fit: a joint outside `nodes` nodes, too few inverse bind
+    /// matrices, or bind geometry and influences that do not cover `mesh`'s vertices.
+    pub fn check(&self, mesh: &Mesh, nodes: usize) -> Result<(), String> {
+        let n = mesh.positions.len();
+        if let Some(j) = self.joints.iter().find(|&&j| j >= nodes) {
+            return Err(format!(
+                "skin joint node {j} is out of range ({nodes} nodes)"
+            ));
+        }
+        if self.inverse_bind.len() < self.joints.len() {
+            return Err(format!(
+                "{} inverse bind matrices for {} joints",
+                self.inverse_bind.len(),
+                self.joints.len()
+            ));
+        }
+        let covers = self.bind_positions.len() == n
+            && self.influences.joints.len() == n
+            && self.influences.weights.len() == n
+            && self.bind_normals.as_ref().is_none_or(|v| v.len() == n)
+            && self.bind_tangents.as_ref().is_none_or(|v| v.len() == n);
+        let in_range = self
+            .influences
+            .joints
+            .iter()
+            .zip(&self.influences.weights)
+            .all(|(js, ws)| {
+                js.iter()
+                    .zip(ws)
+                    .all(|(&j, &w)| w <= 0.0 || (j as usize) < self.joints.len())
+            });
+        if !covers || !in_range {
+            return Err(format!(
+                "the skin's bind geometry or influences do not fit mesh {:?} ({n} vertices)",
+                mesh.name
+            ));
+        }
+        Ok(())
     }
 }
 

@@ -198,6 +198,7 @@ fn posing_moves_bound_meshes_relative_to_their_baked_pose() {
             node: 1,
             baked,
         }],
+        skins: Vec::new(),
     };
     anim.validate(&scene).unwrap();
     assert!(!anim.is_static());
@@ -229,16 +230,6 @@ fn posing_moves_bound_meshes_relative_to_their_baked_pose() {
         _ => unreachable!(),
     }
     assert!(SceneAnimation::default().is_static());
-    anim.check_rigid(&scene).unwrap();
-    // A scale channel makes the object non-rigid: refused, naming it.
-    let mut scaled = anim.clone();
-    scaled.nodes[0].scale = Some(vec_channel(
-        Interpolation::Linear,
-        &[0.0, 1.0],
-        &[Vec3::ONE, Vec3::new(1.0, 2.0, 1.0)],
-    ));
-    let err = scaled.check_rigid(&scene).unwrap_err().to_string();
-    assert!(err.contains("\"a\""), "{err}");
 }
 
 #[test]

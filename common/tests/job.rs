@@ -767,18 +767,18 @@ fn an_environment_light_is_validated_and_lets_a_scene_without_lights_load() {
             "[render]\nenvironment = [1.0, 1.0, 1.0]\nbackground = [0.2, 0.2, 0.2]\n",
             "background",
         ),
-        (
-            "mode = \"dynamic\"\n[render]\nenvironment = [1.0, 1.0, 1.0]\n",
-            "photons",
-        ),
-        (
-            "indirect = \"photons\"\n[render]\nenvironment = [1.0, 1.0, 1.0]\n",
-            "photons",
-        ),
     ] {
         let (field, message) = field_error(&minimal(extra));
         assert_eq!(field, "render.environment", "{extra}");
         assert!(message.contains(says), "{extra}: {message}");
+    }
+    // Photons trace the environment too: dynamic jobs and photon indirect light take it.
+    for extra in [
+        "mode = \"dynamic\"\n[render]\nenvironment = [1.0, 1.0, 1.0]\n",
+        "indirect = \"photons\"\n[render]\nenvironment = [1.0, 1.0, 1.0]\n",
+    ] {
+        let spec = parse(&minimal(extra));
+        assert!(spec.is_ok(), "{extra}: {:?}", spec.err());
     }
     // A scene with no light of its own loads when the job lights it.
     let dir = tempfile::tempdir().unwrap();

@@ -1436,18 +1436,34 @@ fn a_skinned_mesh_is_posed_by_its_joints_at_time_zero() {
     let n = m.normals.as_ref().unwrap();
     assert!(close(n[0], Vec3::X) && close(n[2], Vec3::Y), "{n:?}");
 
-    // The dynamic mode would have to deform it: refused, naming the mesh.
+    // The dynamic mode plays the skin: time 0 is the still pose, and at t = 0.5 the bend joint
+    // has turned half-way from 90° to 180° about z (slerp: 135°), carrying the tip at bind
+    // (0, 2, 0), one unit above the joint, to (0, 1, 0) + (−sin 135°, cos 135°, 0).
     let opts = LoadOptions {
         default_light: true,
         ..Default::default()
     };
-    let err = glimpse_common::gltf_loader::load_with_animation(&path, &opts)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("\"strip\"") && err.contains("skinned"),
-        "{err}"
+    let (rest, animation) = glimpse_common::gltf_loader::load_with_animation(&path, &opts).unwrap();
+    assert!(!animation.is_static(), "an animated skin moves the scene");
+    assert_eq!(animation.skins.len(), 1);
+    let at0 = animation.pose_scene(&rest, 0.0);
+    for (a, b) in at0.meshes[0].positions.iter().zip(&m.positions) {
+        assert!(close(*a, *b), "{a:?} vs the still pose {b:?}");
+    }
+    let mid = animation.pose_scene(&rest, 0.5);
+    let (s45, c45) = (
+        std::f32::consts::FRAC_1_SQRT_2,
+        std::f32::consts::FRAC_1_SQRT_2,
     );
+    let tip = &mid.meshes[0];
+    assert!(close(tip.positions[0], Vec3::ZERO), "the root stays");
+    assert!(
+        close(tip.positions[2], Vec3::new(-s45, 1.0 - c45, 0.0)),
+        "{:?}",
+        tip.positions[2]
+    );
+    let n = tip.normals.as_ref().unwrap();
+    assert!(close(n[2], Vec3::new(-c45, s45, 0.0)), "{:?}", n[2]);
 
     // A joint outside the scene, or an influence on a joint the skin does not have, is an
     // error naming the skin or the primitive.
@@ -1524,6 +1540,67 @@ fn cesium_man_is_posed_as_blender_poses_it() {
             (*got - want).abs().max_element() < 1e-3,
             "{got:?} vs Blender {want:?}"
         );
+    }
+}
+
+/// The bounding box (low, high corner) and centroid of every vertex of `scene`.
+fn extent(scene: &glimpse_common::scene::Scene) -> [Vec3; 3] {
+    let mut lo = Vec3::splat(f32::INFINITY);
+    let mut hi = -lo;
+    let (mut sum, mut n) = (Vec3::ZERO, 0usize);
+    for m in &scene.meshes {
+        for p in &m.positions {
+            lo = lo.min(*p);
+            hi = hi.max(*p);
+            sum += *p;
+            n += 1;
+        }
+    }
+    [lo, hi, sum / n as f32]
+}
+
+/// CesiumMan walking: the dynamic mode's pose at 0.5 s and 1.25 s (frames 12 and 30 of
+/// Blender's 24 fps timeline, where the file has keys) matches Blender 3.4's evaluated mesh
+/// (its glTF importer's armature at those frames, converted to glTF's Y-up axes): the skin
+/// follows its joints' animation, not just their pose at time 0.
+#[test]
+fn cesium_man_walks_as_blender_animates_it() {
+    let path = shared_scenes_dir().join("CesiumMan/glTF/CesiumMan.gltf");
+    if !path.exists() {
+        eprintln!("skipping: {} not found", path.display());
+        return;
+    }
+    let opts = LoadOptions {
+        default_light: true,
+        ..Default::default()
+    };
+    let (rest, animation) = glimpse_common::gltf_loader::load_with_animation(&path, &opts).unwrap();
+    let blender = [
+        (
+            0.5,
+            [
+                Vec3::new(-0.2547, 0.0175, -0.4057),
+                Vec3::new(0.1899, 1.502, 0.3718),
+                Vec3::new(-0.0106, 1.0754, 0.0202),
+            ],
+        ),
+        (
+            1.25,
+            [
+                Vec3::new(-0.2359, 0.0091, -0.2633),
+                Vec3::new(0.1907, 1.494, 0.23),
+                Vec3::new(-0.0303, 1.082, 0.0441),
+            ],
+        ),
+    ];
+    for (t, want) in blender {
+        let got = extent(&animation.pose_scene(&rest, t));
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (*g - w).abs().max_element() < 1e-3,
+                "t = {t}: {got:?} vs Blender {want:?}"
+            );
+        }
     }
 }
 

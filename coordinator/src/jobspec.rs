@@ -177,7 +177,7 @@ pub fn prepare(job_toml: &str, base_dir: &Path, job_file: &str) -> Result<JobSum
     let file = if plain { job_file } else { "job.toml" };
     let spec = JobSpec::parse(job_toml, &base_dir.join(file)).map_err(from_common)?;
     // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
-    // covers its animation; moved objects must be rigid), exactly as the workers do.
+    // covers its animation), exactly as the workers do.
     let (scene, animation) = if spec.mode == glimpse_common::job::Mode::Dynamic {
         let (scene, animation) = spec.load_animated_scene().map_err(from_common)?;
         summary.static_scene = animation.is_static();

@@ -33,6 +33,7 @@ use crate::photon::reconstruct::{
 use crate::photon::temporal::{TemporalParams, Windows, collect_windows};
 use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, trace_batch};
 use crate::render::Renderer;
+use crate::render::environment::SharedEnvironment;
 use crate::stage::{Stage, timed};
 
 /// The longer side of the noise test's images (render-spec A7, paper §5.2).
@@ -42,13 +43,14 @@ pub const NOISE_TEST_SIDE: u32 = 256;
 /// frame's time) into `mesh`; the `BatchRecord` bytes to store under the task's output key.
 pub fn trace_batch_bytes(
     posed: &Scene,
+    environment: Option<&SharedEnvironment>,
     mesh: &LightingMesh,
     job_seed: u64,
     frame: u32,
     batch: u32,
     photons: u32,
 ) -> Vec<u8> {
-    let scene = PhotonScene::build(posed);
+    let scene = PhotonScene::build_lit(posed, environment);
     let settings = PhotonSettings {
         job_seed,
         batch_size: photons,
@@ -62,6 +64,7 @@ pub fn trace_batch_bytes(
 /// same as [`trace_batch_bytes`] would give.
 pub fn trace_batches_bytes(
     posed: &Scene,
+    environment: Option<&SharedEnvironment>,
     mesh: &LightingMesh,
     job_seed: u64,
     frame: u32,
@@ -69,7 +72,7 @@ pub fn trace_batches_bytes(
     photons: u32,
 ) -> Vec<Vec<u8>> {
     timed(Stage::PhotonTrace, || {
-        let scene = PhotonScene::build(posed);
+        let scene = PhotonScene::build_lit(posed, environment);
         let settings = PhotonSettings {
             job_seed,
             batch_size: photons,
@@ -82,17 +85,14 @@ pub fn trace_batches_bytes(
     })
 }
 
-/// The emitters present in a posed scene and its total luminous power Φ_Y (what the
-/// barriers compare between frames).
-pub fn frame_emitters(posed: &Scene) -> (Vec<crate::photon::emit::EmitterKey>, f64) {
-    let (centre, radius) = match posed.bounds() {
-        Some(b) => {
-            let (lo, hi) = (b.min.as_dvec3(), b.max.as_dvec3());
-            ((lo + hi) * 0.5, (0.5 * (hi - lo).length()).max(1e-6))
-        }
-        None => (glam::DVec3::ZERO, 1.0),
-    };
-    let table = crate::photon::emit::EmitterTable::build(posed, centre, radius);
+/// The emitters present in a posed scene lit also by `environment`, and its total luminous
+/// power Φ_Y (what the barriers compare between frames).
+pub fn frame_emitters(
+    posed: &Scene,
+    environment: Option<&SharedEnvironment>,
+) -> (Vec<crate::photon::emit::EmitterKey>, f64) {
+    let (centre, radius) = crate::photon::emit::bounding_sphere(posed);
+    let table = crate::photon::emit::EmitterTable::build(posed, environment, centre, radius);
     (table.keys(), table.phi_y)
 }
 
@@ -214,7 +214,7 @@ fn reconstruct(
 
 /// Ray trace a frame with `irradiance` on `mesh` as its indirect diffuse light (how every
 /// photon-lit frame is rendered: dynamic frames, a static scene's frames from its stored
-/// solution).
+/// solution). Where `scene` deforms the mesh, the irradiance follows its posed areas.
 pub fn render_with(
     scene: &Arc<Scene>,
     mesh: &Arc<LightingMesh>,
@@ -223,6 +223,10 @@ pub fn render_with(
     settings: &RenderSettings,
     seed: u64,
 ) -> Result<Frame, String> {
+    let irradiance = match mesh.posed_vertex_areas(scene) {
+        Some(area) => irradiance.on_posed_areas(mesh, &area),
+        None => irradiance,
+    };
     timed(Stage::FrameTrace, || {
         let renderer = Renderer::new(scene.clone())
             .map_err(|e| e.to_string())?
@@ -494,7 +498,8 @@ mod tests {
                 let scene = room(f);
                 (0..batches)
                     .map(|b| {
-                        decode_batch(&trace_batch_bytes(&scene, mesh, 7, f, b, 10), mesh).unwrap()
+                        decode_batch(&trace_batch_bytes(&scene, None, mesh, 7, f, b, 10), mesh)
+                            .unwrap()
                     })
                     .collect()
             })
@@ -532,9 +537,9 @@ mod tests {
     fn batches_are_deterministic_and_decode() {
         let mesh = mesh();
         let scene = room(1);
-        let a = trace_batch_bytes(&scene, &mesh, 7, 1, 3, 300);
-        assert_eq!(a, trace_batch_bytes(&scene, &mesh, 7, 1, 3, 300));
-        assert_ne!(a, trace_batch_bytes(&scene, &mesh, 7, 1, 4, 300));
+        let a = trace_batch_bytes(&scene, None, &mesh, 7, 1, 3, 300);
+        assert_eq!(a, trace_batch_bytes(&scene, None, &mesh, 7, 1, 3, 300));
+        assert_ne!(a, trace_batch_bytes(&scene, None, &mesh, 7, 1, 4, 300));
         let rec = decode_batch(&a, &mesh).unwrap();
         assert_eq!((rec.frame, rec.batch, rec.photons), (1, 3, 300));
         assert!(!rec.indirect.is_empty());
@@ -671,7 +676,7 @@ mod tests {
         let scenes: Vec<Scene> = (0..6)
             .map(|f| with_light(room(0), if f < 3 { 0.0 } else { 4.0 }))
             .collect();
-        let emitters: Vec<_> = scenes.iter().map(frame_emitters).collect();
+        let emitters: Vec<_> = scenes.iter().map(|s| frame_emitters(s, None)).collect();
         let barriers = window_barriers(&emitters, &[]);
         assert_eq!(barriers.len(), 7);
         assert!(barriers[3], "the switch is a barrier: {barriers:?}");
@@ -682,8 +687,11 @@ mod tests {
             .map(|(f, sc)| {
                 (0..8)
                     .map(|b| {
-                        decode_batch(&trace_batch_bytes(sc, &mesh, 7, f as u32, b, 200), &mesh)
-                            .unwrap()
+                        decode_batch(
+                            &trace_batch_bytes(sc, None, &mesh, 7, f as u32, b, 200),
+                            &mesh,
+                        )
+                        .unwrap()
                     })
                     .collect()
             })
@@ -765,13 +773,16 @@ mod tests {
                 .map(|f| {
                     (0..2)
                         .map(|b| {
-                            decode_batch(&trace_batch_bytes(&scene, &mesh, 9, f, b, photons), &mesh)
-                                .unwrap()
+                            decode_batch(
+                                &trace_batch_bytes(&scene, None, &mesh, 9, f, b, photons),
+                                &mesh,
+                            )
+                            .unwrap()
                         })
                         .collect()
                 })
                 .collect();
-            let emitters = vec![frame_emitters(&scene); 3];
+            let emitters = vec![frame_emitters(&scene, None); 3];
             let barriers = window_barriers(&emitters, &[]);
             let scene = Arc::new(scene);
             let frame = render_frame(

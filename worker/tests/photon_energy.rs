@@ -1,13 +1,16 @@
 //! Photon energy (render-spec A11.3–7): conservation in a closed box, irradiance under
-//! a point light, variance ∝ 1/N, and the extremes.
+//! a point light and under an environment, variance ∝ 1/N, and the extremes.
 
 mod photon_scenes;
 
 use glam::Vec3;
+use glimpse_common::environment::EnvironmentImage;
+use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::scene::{Material, Scene};
 use glimpse_worker::photon::accum::{ElemAccum, FIXED_ONE, luminance};
 use glimpse_worker::photon::reconstruct::VertexIrradiance;
 use glimpse_worker::photon::*;
+use glimpse_worker::render::environment::SharedEnvironment;
 use photon_scenes::*;
 
 fn settings(seed: u64, direct: bool) -> PhotonSettings {
@@ -776,6 +779,239 @@ fn rough_glass_around_a_light_lets_nearly_all_of_it_out() {
         assert!(
             (share - 0.913).abs() < 0.015,
             "thin {thin_walled}: {share:.4} of the light escaped"
+        );
+    }
+}
+
+/// `image` as the photon tracer's environment (the settings name an image file; the scene
+/// carries its pixels, as a loaded scene would).
+fn image_environment(image: &EnvironmentImage, rotation_deg: f32) -> SharedEnvironment {
+    let settings = RenderSettings {
+        environment: Some(Environment::Image("env.exr".into())),
+        environment_rotation_deg: rotation_deg,
+        ..Default::default()
+    };
+    SharedEnvironment::new(Some(image), &settings).expect("an image environment")
+}
+
+/// The direct (first-hit) luminance power the photons bring to `scene`'s surfaces, W, and its
+/// standard error over batches.
+fn direct_power(scene: &Scene, environment: &SharedEnvironment, batches: u32) -> (f64, f64) {
+    let mesh = LightingMesh::build(
+        scene,
+        &MeshParams {
+            target_elements: 200,
+            ..Default::default()
+        },
+    );
+    let ps = PhotonScene::build_lit(scene, Some(environment));
+    let recs = trace_batches(&ps, &mesh, &settings(77, true), 0, 0..batches);
+    let per_batch: Vec<f64> = recs
+        .iter()
+        .map(|r| luminance(r.tallies.deposited_direct) * r.phi_y / r.photons as f64)
+        .collect();
+    let (m, sd) = mean_sd(&per_batch);
+    (m, sd / (per_batch.len() as f64).sqrt())
+}
+
+/// A one-sided plane under an environment that is 2 above the horizon and 0.5 below receives
+/// E = π·L of the half it faces (luminance: the image is grey), whichever way it faces and
+/// however the image is turned: the environment's photons arrive from where its light is.
+#[test]
+fn a_plane_under_a_two_tone_environment_gets_pi_l_of_the_half_it_faces() {
+    let (w, h) = (64u32, 32u32);
+    let image = EnvironmentImage {
+        width: w,
+        height: h,
+        texels: (0..w * h)
+            .map(|i| if i / w < h / 2 { [2.0; 3] } else { [0.5; 3] })
+            .collect(),
+    };
+    let half = 0.5f32;
+    for (rotation, facing_up) in [(0.0, true), (0.0, false), (70.0, true)] {
+        let mut plane = plane(half);
+        if !facing_up {
+            for t in &mut plane.indices {
+                t.swap(1, 2);
+            }
+            plane.normals = Some(vec![Vec3::NEG_Y; 4]);
+        }
+        let scene = Scene {
+            meshes: vec![plane],
+            materials: vec![Material {
+                double_sided: false,
+                ..grey(0.5)
+            }],
+            environment: Some(image.clone()),
+            ..Default::default()
+        };
+        let (power, err) = direct_power(&scene, &image_environment(&image, rotation), 200);
+        let area = (2.0 * half as f64).powi(2);
+        let want = std::f64::consts::PI * if facing_up { 2.0 } else { 0.5 } * area;
+        eprintln!(
+            "facing up {facing_up}, turned {rotation}°: {power:.4} ± {err:.4} W, π·L·A = {want:.4}"
+        );
+        // The bilinear horizon blurs ±½ texel (≈0.3 % of the cosine-weighted light).
+        assert!(
+            (power - want).abs() < 4.0 * err + 0.01 * want,
+            "{power:.4} ± {err:.4} W on the plane, π·L·A = {want:.4}"
+        );
+    }
+}
+
+/// A convex body in any environment intercepts (A/4)·∫L dω (Cauchy: its mean projected
+/// area is a quarter of its surface): a ball under the procedural sky, whose sun holds most
+/// of the light, and under a uniform environment.
+#[test]
+fn a_ball_intercepts_a_quarter_of_its_area_times_the_environments_integral() {
+    let ball = glimpse_worker::render::scenes::sphere(Vec3::new(0.3, 1.0, -0.2), 0.5, 48, 24);
+    let area: f64 = ball
+        .indices
+        .iter()
+        .map(|t| {
+            let p = t.map(|i| ball.positions[i as usize].as_dvec3());
+            0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length()
+        })
+        .sum();
+    let sky = glimpse_common::environment::sky(256, 128);
+    // ∫L dω by quadrature of the image's own bilinear radiance, on a grid finer than its texels.
+    let light = image_environment(&sky, 0.0);
+    let (qw, qh) = (1024, 512);
+    let mut integral = 0.0f64;
+    for y in 0..qh {
+        for x in 0..qw {
+            let uv = glam::Vec2::new((x as f32 + 0.5) / qw as f32, (y as f32 + 0.5) / qh as f32);
+            let d = glimpse_common::environment::direction_of(uv);
+            let solid = std::f64::consts::TAU / qw as f64 * std::f64::consts::PI / qh as f64
+                * (1.0 - (d.y * d.y) as f64).max(0.0).sqrt();
+            let l = light.light().expect("a light").radiance(d);
+            integral += luminance(l.to_array().map(f64::from)) * solid;
+        }
+    }
+    let uniform = SharedEnvironment::new(
+        None,
+        &RenderSettings {
+            environment: Some(Environment::Uniform([0.2, 0.4, 0.6])),
+            ..Default::default()
+        },
+    )
+    .expect("a uniform environment");
+    let uniform_integral = 4.0 * std::f64::consts::PI * luminance([0.2, 0.4, 0.6]);
+    for (environment, integral, what) in [
+        (&light, integral, "sky"),
+        (&uniform, uniform_integral, "uniform"),
+    ] {
+        let scene = Scene {
+            meshes: vec![ball.clone()],
+            materials: vec![grey(0.5)],
+            environment: Some(sky.clone()),
+            ..Default::default()
+        };
+        let (power, err) = direct_power(&scene, environment, 200);
+        let want = area / 4.0 * integral;
+        eprintln!("{what}: {power:.4} ± {err:.4} W on the ball, A/4·∫L dω = {want:.4}");
+        assert!(
+            (power - want).abs() < 4.0 * err + 0.005 * want,
+            "{what}: {power:.4} ± {err:.4} W on the ball, A/4·∫L dω = {want:.4}"
+        );
+    }
+}
+
+/// A grid plane [−1, 1]² facing up, `n`×`n` quads.
+fn grid_plane(n: u32) -> glimpse_common::scene::Mesh {
+    let mut positions = Vec::new();
+    for j in 0..=n {
+        for i in 0..=n {
+            let (x, z) = (i as f32 / n as f32, j as f32 / n as f32);
+            positions.push(Vec3::new(2.0 * x - 1.0, 0.0, 2.0 * z - 1.0));
+        }
+    }
+    let mut indices = Vec::new();
+    let at = |i: u32, j: u32| j * (n + 1) + i;
+    for j in 0..n {
+        for i in 0..n {
+            indices.push([at(i, j), at(i, j + 1), at(i + 1, j + 1)]);
+            indices.push([at(i, j), at(i + 1, j + 1), at(i + 1, j)]);
+        }
+    }
+    glimpse_common::scene::Mesh {
+        object_id: 1,
+        name: "grid".into(),
+        material: 0,
+        normals: Some(vec![Vec3::Y; positions.len()]),
+        positions,
+        uvs: None,
+        uvs1: None,
+        tangents: None,
+        indices,
+    }
+}
+
+/// A plane that deforms (stretched along x by 0.75 at one edge to 1.75 at the other, as a skin
+/// or a scale animation would) under a light straight above it keeps irradiance E₀ = the
+/// light's everywhere: the flux its stretched triangles catch spreads over their posed areas,
+/// not their rest areas (which would make the stretched edge 1.75× too bright).
+#[test]
+fn a_deformed_plane_keeps_the_irradiance_of_its_posed_area() {
+    let rest = Scene {
+        meshes: vec![grid_plane(8)],
+        materials: vec![grey(0.5)],
+        lights: vec![glimpse_common::scene::PunctualLight::Directional {
+            direction: Vec3::NEG_Y,
+            irradiance: [1.0; 3],
+        }],
+        ..Default::default()
+    };
+    let mesh = LightingMesh::build(
+        &rest,
+        &MeshParams {
+            target_elements: 2000,
+            ..Default::default()
+        },
+    );
+    let mut posed = rest.clone();
+    for p in &mut posed.meshes[0].positions {
+        p.x *= 1.25 + 0.5 * p.z;
+    }
+    let areas = mesh
+        .posed_vertex_areas(&posed)
+        .expect("the stretched plane has other areas");
+    let total: f64 = areas.iter().sum();
+    let rest_total: f64 = mesh.vert_area.iter().sum();
+    assert!(
+        (total / rest_total - 1.25).abs() < 1e-6,
+        "{total} / {rest_total}"
+    );
+    assert!(
+        mesh.posed_vertex_areas(&rest).is_none(),
+        "at rest: unchanged"
+    );
+
+    let ps = PhotonScene::build(&posed);
+    let recs = trace_batches(&ps, &mesh, &settings(9, true), 0, 0..400);
+    let acc = FrameAccum::from_batches(0, mesh.element_count(), &recs.iter().collect::<Vec<_>>());
+    let e = VertexIrradiance::reconstruct(&mesh, &[acc.direct_data()], 0, None)
+        .on_posed_areas(&mesh, &areas);
+    // Interior vertices (boundary ones have half a hat), by the stretch at their rest place.
+    let (mut narrow, mut wide) = (Vec::new(), Vec::new());
+    for (v, p) in mesh.verts.iter().enumerate() {
+        if p[0].abs() > 0.95 || p[2].abs() > 0.95 {
+            continue;
+        }
+        let y = luminance(e.e[v]);
+        if p[2] < -0.5 {
+            narrow.push(y);
+        } else if p[2] > 0.5 {
+            wide.push(y);
+        }
+    }
+    let (n, sn) = mean_sd(&narrow);
+    let (w, sw) = mean_sd(&wide);
+    eprintln!("E on the narrowed edge {n:.4} ± {sn:.4}, on the widened edge {w:.4} ± {sw:.4}");
+    for (m, what) in [(n, "narrowed"), (w, "widened")] {
+        assert!(
+            (m - 1.0).abs() < 0.03,
+            "{what} edge: E = {m:.4}, the light gives 1"
         );
     }
 }

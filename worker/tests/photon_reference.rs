@@ -11,12 +11,14 @@ use std::f64::consts::PI;
 use std::sync::Arc;
 
 use glam::DVec3;
+use glimpse_common::render_settings::{Environment, RenderSettings};
 use glimpse_common::rng::Pcg32;
 use glimpse_common::scene::{LoadOptions, Scene, load};
 use glimpse_common::shared_dir::shared_scenes_dir;
 use glimpse_worker::dynamic;
 use glimpse_worker::photon::reconstruct::VertexIrradiance;
 use glimpse_worker::photon::*;
+use glimpse_worker::render::environment::SharedEnvironment;
 use rayon::prelude::*;
 
 fn cornell() -> Arc<Scene> {
@@ -46,6 +48,8 @@ struct Tri {
 
 struct Reference {
     tris: Vec<Tri>,
+    /// A uniform environment's radiance (W·sr⁻¹·m⁻²), lighting what sees the sky.
+    sky: Option<[f64; 3]>,
     /// Emissive triangles and their cumulative areas (uniform sampling by area).
     lights: Vec<usize>,
     light_cdf: Vec<f64>,
@@ -89,6 +93,7 @@ impl Reference {
             .collect();
         Reference {
             tris,
+            sky: None,
             lights,
             light_cdf,
         }
@@ -130,9 +135,25 @@ impl Reference {
     }
 
     /// Direct irradiance at `x` (normal `n`, facing the side the light may come from) from
-    /// the emitters, one light sample.
+    /// the emitters and the sky, one sample of each.
     fn direct_irradiance(&self, x: DVec3, n: DVec3, rng: &mut Pcg32) -> [f64; 3] {
-        let total = *self.light_cdf.last().expect("the box has a light");
+        let mut e = self.emitter_irradiance(x, n, rng);
+        if let Some(sky) = self.sky {
+            // Cosine-weighted: E = π·L where the direction escapes.
+            let d = cosine_dir(n, rng);
+            if self.intersect(x + n * 1e-6, d, f64::INFINITY).is_none() {
+                for ch in 0..3 {
+                    e[ch] += PI * sky[ch];
+                }
+            }
+        }
+        e
+    }
+
+    fn emitter_irradiance(&self, x: DVec3, n: DVec3, rng: &mut Pcg32) -> [f64; 3] {
+        let Some(&total) = self.light_cdf.last() else {
+            return [0.0; 3];
+        };
         let u = rng.next_f64() * total;
         let k = self
             .light_cdf
@@ -270,9 +291,15 @@ fn probe(reference: &Reference, name: &str, target: DVec3) -> Probe {
 }
 
 /// The production photon solution of the box (the static scene's `Solve` task) from
-/// `photons` photons.
-fn solution(scene: &Scene, mesh: &LightingMesh, photons: u32, seed: u64) -> VertexIrradiance {
-    let ps = PhotonScene::build(scene);
+/// `photons` photons, lit also by `environment`.
+fn solution(
+    scene: &Scene,
+    environment: Option<&SharedEnvironment>,
+    mesh: &LightingMesh,
+    photons: u32,
+    seed: u64,
+) -> VertexIrradiance {
+    let ps = PhotonScene::build_lit(scene, environment);
     let settings = PhotonSettings {
         job_seed: seed,
         batch_size: 1000,
@@ -302,18 +329,80 @@ fn the_cornell_mesh_solution_matches_a_path_traced_reference() {
         ("tall box top", DVec3::new(-0.34, 1.2, -0.29)),
         ("short box front", DVec3::new(0.24, 0.3, 0.66)),
     ];
+    compare_at_probes(
+        &scene,
+        &reference,
+        &mesh,
+        None,
+        &targets,
+        2_000_000,
+        (0.03, 0.10),
+    );
+}
+
+/// The open Cornell box with its lamp off, lit only by a uniform white sky through its open
+/// front: the environment's photons must give the indirect light the reference's paths
+/// (cosine-weighted towards the sky) give.
+#[test]
+fn the_cornell_box_under_a_sky_matches_a_path_traced_reference() {
+    let mut dark = (*cornell()).clone();
+    for m in &mut dark.materials {
+        m.emission = [0.0; 3];
+    }
+    let sky = [1.0f32; 3];
+    let mut reference = Reference::new(&dark);
+    reference.sky = Some(sky.map(f64::from));
+    let settings = RenderSettings {
+        environment: Some(Environment::Uniform(sky)),
+        ..Default::default()
+    };
+    let environment = SharedEnvironment::new(None, &settings).expect("a uniform sky");
+    let mesh = LightingMesh::build(&dark, &MeshParams::default());
+    let targets = [
+        ("back wall", DVec3::new(0.5, 1.0, -1.04)),
+        ("left wall", DVec3::new(-1.01, 1.0, 0.4)),
+        ("right wall", DVec3::new(1.0, 1.3, -0.3)),
+        ("floor back right", DVec3::new(0.6, 0.0, -0.6)),
+        ("ceiling back left", DVec3::new(-0.6, 1.99, -0.6)),
+        ("ceiling front", DVec3::new(0.0, 1.99, 0.6)),
+        ("short box top", DVec3::new(0.33, 0.6, 0.38)),
+        ("tall box top", DVec3::new(-0.34, 1.2, -0.29)),
+    ];
+    compare_at_probes(
+        &dark,
+        &reference,
+        &mesh,
+        Some(&environment),
+        &targets,
+        4_000_000,
+        (0.04, 0.12),
+    );
+}
+
+/// The photon solution against the reference's indirect irradiance at probes towards
+/// `targets`: the geometric mean ratio within `tolerance.0` of 1 and every point within
+/// `tolerance.1`.
+fn compare_at_probes(
+    scene: &Scene,
+    reference: &Reference,
+    mesh: &LightingMesh,
+    environment: Option<&SharedEnvironment>,
+    targets: &[(&str, DVec3)],
+    photons: u32,
+    tolerance: (f64, f64),
+) {
     let probes: Vec<Probe> = targets
         .iter()
-        .map(|(name, t)| probe(&reference, name, *t))
+        .map(|(name, t)| probe(reference, name, *t))
         .collect();
     let truth: Vec<[f64; 3]> = probes
         .iter()
         .enumerate()
         .map(|(i, p)| reference.indirect_irradiance(p.x, p.n, 64_000, 0xc0ffee + i as u64))
         .collect();
-    let e = solution(&scene, &mesh, 2_000_000, 7);
+    let e = solution(scene, environment, mesh, photons, 7);
     let at = |p: &Probe| {
-        e.at(&mesh, p.tri as u32, p.b1 as f32, p.b2 as f32)
+        e.at(mesh, p.tri as u32, p.b1 as f32, p.b2 as f32)
             .map(f64::from)
     };
 
@@ -340,11 +429,11 @@ fn the_cornell_mesh_solution_matches_a_path_traced_reference() {
         100.0 * worst
     );
     assert!(
-        (mean_ratio - 1.0).abs() < 0.03,
+        (mean_ratio - 1.0).abs() < tolerance.0,
         "the mesh solution is biased: {mean_ratio:.4} × the path-traced irradiance"
     );
     assert!(
-        worst < 0.10,
+        worst < tolerance.1,
         "a point is {:.1} % off the path-traced irradiance",
         100.0 * worst
     );

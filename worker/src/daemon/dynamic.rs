@@ -23,6 +23,7 @@ use super::kernels::{Cache, JobContext, KernelError, Tracer, load_animated_scene
 use crate::dynamic as kernel;
 use crate::photon::reconstruct::{MeshIndirect, VertexIrradiance};
 use crate::photon::{BatchRecord, LightingMesh, MeshParams};
+use crate::render::environment::SharedEnvironment;
 
 /// Dynamic jobs kept in memory; older ones are dropped.
 const JOBS_KEPT: usize = 2;
@@ -36,6 +37,8 @@ pub struct DynamicJob {
     animation: SceneAnimation,
     mesh: Arc<LightingMesh>,
     photons: PhotonSettings,
+    /// The job's environment as a photon emitter (its map built once per job).
+    environment: Option<SharedEnvironment>,
 }
 
 impl DynamicJob {
@@ -57,8 +60,10 @@ impl DynamicJob {
             animated = !animation.is_static(),
             "dynamic job ready"
         );
+        let environment = SharedEnvironment::new(scene.environment.as_ref(), &ctx.settings);
         Ok(DynamicJob {
             job_id: task.job_id.clone(),
+            environment,
             ctx,
             scene: Arc::new(scene),
             animation,
@@ -84,7 +89,7 @@ impl DynamicJob {
     fn barriers(&self, first: u32, n: u32) -> Vec<bool> {
         let emitters: Vec<_> = (first..first + n)
             .into_par_iter()
-            .map(|f| kernel::frame_emitters(&self.posed(f)))
+            .map(|f| kernel::frame_emitters(&self.posed(f), self.environment.as_ref()))
             .collect();
         let jumps: Vec<bool> = (first..first + n)
             .map(|f| {
@@ -179,6 +184,7 @@ impl DynamicJobs {
                 let bytes = pool.install(|| {
                     kernel::trace_batches_bytes(
                         &posed,
+                        job.environment.as_ref(),
                         &job.mesh,
                         seed,
                         *frame,
@@ -217,7 +223,9 @@ impl DynamicJobs {
                 let (measures, dark) = pool.install(|| {
                     let barriers = job.barriers(0, *frames);
                     let dark = (0..*frames)
-                        .filter(|&f| kernel::frame_emitters(&job.posed(f)).1 <= 0.0)
+                        .filter(|&f| {
+                            kernel::frame_emitters(&job.posed(f), job.environment.as_ref()).1 <= 0.0
+                        })
                         .count();
                     let m = kernel::segment(
                         &job.mesh,

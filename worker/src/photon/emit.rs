@@ -1,6 +1,13 @@
-//! The emitter table of one frame (render-spec A2.1): punctual lights and emissive triangles
-//! with their RGB flux, picked in proportion to luminance flux through an alias table, and photon
-//! emission from each kind.
+//! The emitter table of one frame (render-spec A2.1): punctual lights, emissive triangles and
+//! the environment with their RGB flux, picked in proportion to luminance flux through an alias
+//! table, and photon emission from each kind.
+//!
+//! The environment emits as a directional light from every direction at once: a photon's
+//! arrival direction ω is drawn by the environment's luminance ([`crate::render::environment::EnvironmentLight::sample_arrival`])
+//! and its origin uniformly on the scene's bounding disc facing ω, outside the scene. A disc of
+//! radius R intercepts πR²·L(ω) dω from each direction, so the environment's flux is
+//! Φ = πR²·∫L dω and a photon's weight is L(ω)·πR² / (p(ω)·Y(Φ)) (docs/render-spec.md
+//! "Environment light").
 
 use std::f64::consts::PI;
 
@@ -9,6 +16,7 @@ use glimpse_common::rng::Pcg32;
 use glimpse_common::scene::{PunctualLight, Scene};
 
 use super::accum::luminance;
+use crate::render::environment::SharedEnvironment;
 
 /// Which scene entity an emitter comes from (stable across frames: used to detect emitters
 /// appearing or disappearing, a temporal barrier).
@@ -16,6 +24,7 @@ use super::accum::luminance;
 pub enum EmitterKey {
     Light(u32),
     Triangle(u32),
+    Environment,
 }
 
 #[derive(Clone, Debug)]
@@ -41,6 +50,11 @@ pub enum EmitterKind {
         p2: DVec3,
         normal: DVec3,
         double_sided: bool,
+    },
+    Environment {
+        environment: SharedEnvironment,
+        centre: DVec3,
+        radius: f64,
     },
 }
 
@@ -96,6 +110,18 @@ fn dv(v: Vec3) -> DVec3 {
     v.as_dvec3()
 }
 
+/// The scene's bounding sphere (centre, radius in metres) that directional lights and the
+/// environment shine onto; a unit sphere at the origin for an empty scene.
+pub fn bounding_sphere(scene: &Scene) -> (DVec3, f64) {
+    match scene.bounds() {
+        Some(b) => {
+            let (lo, hi) = (b.min.as_dvec3(), b.max.as_dvec3());
+            ((lo + hi) * 0.5, (0.5 * (hi - lo).length()).max(1e-6))
+        }
+        None => (DVec3::ZERO, 1.0),
+    }
+}
+
 /// An orthonormal basis around unit `n` (Duff et al. 2017).
 pub(crate) fn basis(n: DVec3) -> (DVec3, DVec3) {
     let s = if n.z >= 0.0 { 1.0 } else { -1.0 };
@@ -116,10 +142,30 @@ pub(crate) fn cosine_dir(n: DVec3, u1: f64, u2: f64) -> DVec3 {
 }
 
 impl EmitterTable {
-    /// Build the table for a (posed) scene. `bounds_centre`/`radius` is the scene bounding
-    /// sphere used by directional lights.
-    pub fn build(scene: &Scene, centre: DVec3, radius: f64) -> Self {
+    /// Build the table for a (posed) scene lit also by `environment`. `centre`/`radius` is
+    /// the scene bounding sphere used by directional lights and the environment.
+    pub fn build(
+        scene: &Scene,
+        environment: Option<&SharedEnvironment>,
+        centre: DVec3,
+        radius: f64,
+    ) -> Self {
         let mut emitters = Vec::new();
+        if let Some(shared) = environment
+            && let Some(light) = shared.light()
+        {
+            let r = radius.max(1e-6);
+            let integral = light.integral().to_array();
+            emitters.push(Emitter {
+                key: EmitterKey::Environment,
+                flux: f3(integral).map(|i| PI * r * r * i),
+                kind: EmitterKind::Environment {
+                    environment: shared.clone(),
+                    centre,
+                    radius: r,
+                },
+            });
+        }
         for (li, light) in scene.lights.iter().enumerate() {
             let key = EmitterKey::Light(li as u32);
             match light {
@@ -352,6 +398,40 @@ impl EmitterTable {
                     normal: DVec3::ZERO,
                 }
             }
+            EmitterKind::Environment {
+                environment,
+                centre,
+                radius,
+            } => {
+                let light = environment.light();
+                let arrival =
+                    light.and_then(|l| l.sample_arrival(glam::Vec2::new(u1 as f32, u2 as f32)));
+                let (v1, v2) = (rng.next_f64(), rng.next_f64());
+                let Some((wi, radiance, pdf)) = arrival.filter(|a| a.2 > 0.0) else {
+                    // A direction the map cannot draw: the photon carries nothing.
+                    return EmittedPhoton {
+                        origin: *centre,
+                        dir: DVec3::Y,
+                        beta: [0.0; 3],
+                        normal: DVec3::ZERO,
+                    };
+                };
+                let wi = dv(wi).normalize();
+                let r = radius * v1.sqrt();
+                let phi = 2.0 * PI * v2;
+                let (t, b) = basis(wi);
+                let origin = *centre
+                    + wi * (radius * (1.0 + 1e-3))
+                    + t * (r * phi.cos())
+                    + b * (r * phi.sin());
+                let k = PI * radius * radius / (pdf as f64 * y);
+                EmittedPhoton {
+                    origin,
+                    dir: -wi,
+                    beta: f3(radiance.to_array()).map(|l| l * k),
+                    normal: DVec3::ZERO,
+                }
+            }
             EmitterKind::Area {
                 p0,
                 p1,
@@ -402,6 +482,7 @@ mod tests {
     fn emitters_are_picked_in_proportion_to_power() {
         let t = EmitterTable::build(
             &scene_with(vec![point(1.0), point(0.0), point(2.0), point(7.0)]),
+            None,
             DVec3::ZERO,
             1.0,
         );
@@ -438,7 +519,7 @@ mod tests {
             inner_cone_rad: 0.3,
             outer_cone_rad: 0.7,
         };
-        let t = EmitterTable::build(&scene_with(vec![spot]), DVec3::ZERO, 1.0);
+        let t = EmitterTable::build(&scene_with(vec![spot]), None, DVec3::ZERO, 1.0);
         let flux = t.emitters[0].flux;
         let y = luminance(flux);
         let mut rng = Pcg32::new(3, 4);
@@ -467,7 +548,7 @@ mod tests {
             irradiance: [2.0; 3],
         };
         let (centre, r) = (DVec3::new(1.0, 2.0, 3.0), 5.0);
-        let t = EmitterTable::build(&scene_with(vec![dir]), centre, r);
+        let t = EmitterTable::build(&scene_with(vec![dir]), None, centre, r);
         assert!((t.phi_y - 2.0 * PI * r * r).abs() < 1e-9);
         let mut rng = Pcg32::new(5, 6);
         for _ in 0..10_000 {

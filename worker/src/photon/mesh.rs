@@ -3,9 +3,11 @@
 //! area shares (⅓ of the adjacent element areas), and O(1) point location from a source-triangle
 //! hit (barycentrics) to an element and its corner weights.
 //!
-//! The mesh is built once, from the rest pose. Elements are keyed by source triangle, so a rigidly
-//! moving object keeps its elements (and areas) in every frame; the ray caster only ever
-//! intersects source triangles.
+//! The mesh is built once, from the rest pose. Elements are keyed by source triangle, so a moving
+//! object keeps its elements in every frame; the ray caster only ever intersects source
+//! triangles. An element is a fixed piece of its source triangle's barycentric subdivision, so
+//! when a triangle deforms (a skin, a scale animation) each of its elements scales by the
+//! triangle's own area ratio ([`LightingMesh::posed_vertex_areas`]).
 
 use std::collections::HashMap;
 
@@ -388,6 +390,49 @@ impl LightingMesh {
 
     pub fn vertex_count(&self) -> usize {
         self.verts.len()
+    }
+
+    /// The vertex areas A_v (m²) on `posed`, the scene at a frame's time, or `None` when every
+    /// source triangle keeps its rest area (rigid motion, or a scene that does not match the
+    /// mesh). Each element scales by its source triangle's posed/rest area ratio.
+    pub fn posed_vertex_areas(&self, posed: &Scene) -> Option<Vec<f64>> {
+        if posed.meshes.len() != self.mesh_first_tri.len()
+            || posed.triangle_count() != self.src_tri.len()
+        {
+            return None;
+        }
+        let mut ratios = Vec::with_capacity(self.src_tri.len());
+        let mut deformed = false;
+        for m in &posed.meshes {
+            for t in &m.indices {
+                let info = self.src_tri[ratios.len()];
+                let first = info.first_elem as usize;
+                let elems = first..first + (1usize << (2 * info.level as usize));
+                let rest: f64 = self.elem_area[elems].iter().sum();
+                let p = source_triangle(m, t);
+                let ratio = if rest > 0.0 {
+                    tri_area(p[0], p[1], p[2]) / rest
+                } else {
+                    1.0
+                };
+                deformed |= (ratio - 1.0).abs() > 1e-6;
+                ratios.push(ratio);
+            }
+        }
+        if !deformed {
+            return None;
+        }
+        let mut area = vec![0.0; self.vertex_count()];
+        for (info, ratio) in self.src_tri.iter().zip(&ratios) {
+            let first = info.first_elem as usize;
+            for e in first..first + (1usize << (2 * info.level as usize)) {
+                let a = self.elem_area[e] * ratio / 3.0;
+                for &v in &self.elems[e] {
+                    area[v as usize] += a;
+                }
+            }
+        }
+        Some(area)
     }
 
     pub fn element_count(&self) -> usize {

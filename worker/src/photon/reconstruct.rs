@@ -314,6 +314,18 @@ impl VertexIrradiance {
         Ok(VertexIrradiance { e })
     }
 
+    /// The irradiance on the mesh deformed to vertex areas `posed_area`
+    /// ([`LightingMesh::posed_vertex_areas`]): the flux a vertex gathered spreads over its posed
+    /// area, E_v·A_v/A'_v. (The density estimate's kernel keeps its rest-pose neighbourhood:
+    /// exact where the area ratio is constant over a kernel, as under a uniform stretch.)
+    pub fn on_posed_areas(mut self, mesh: &LightingMesh, posed_area: &[f64]) -> Self {
+        for ((e, &rest), &posed) in self.e.iter_mut().zip(&mesh.vert_area).zip(posed_area) {
+            let k = if posed > 0.0 { rest / posed } else { 0.0 };
+            *e = e.map(|x| x * k);
+        }
+        self
+    }
+
     /// Σ_v E_v·A_v: the flux the reconstruction holds, W (RGB).
     pub fn total_flux(&self, mesh: &LightingMesh) -> [f64; 3] {
         let mut s = [0.0; 3];

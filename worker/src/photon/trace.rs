@@ -14,6 +14,7 @@ use super::accel::{AccelChoice, RayCast, SharedAccelCaster};
 use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_sparse};
 use super::emit::{EmitterTable, basis, cosine_dir};
 use super::mesh::LightingMesh;
+use crate::render::environment::SharedEnvironment;
 
 /// Seed tag of photon batches (other purposes use other tags).
 pub const TAG_PHOTON: u64 = 0x5048_4f54_4f4e_0001;
@@ -193,13 +194,22 @@ pub struct PhotonScene {
 }
 
 impl PhotonScene {
-    /// Build from a posed scene (world space at the frame's time).
+    /// Build from a posed scene (world space at the frame's time) lit by its own emitters.
     pub fn build(scene: &Scene) -> Self {
-        Self::build_with(scene, AccelChoice::default())
+        Self::build_with(scene, None, AccelChoice::default())
     }
 
-    /// [`Self::build`] with a choice of BVH layout.
-    pub fn build_with(scene: &Scene, accel: AccelChoice) -> Self {
+    /// Build from a posed scene lit by its emitters and by `environment` (the job's).
+    pub fn build_lit(scene: &Scene, environment: Option<&SharedEnvironment>) -> Self {
+        Self::build_with(scene, environment, AccelChoice::default())
+    }
+
+    /// [`Self::build_lit`] with a choice of BVH layout.
+    pub fn build_with(
+        scene: &Scene,
+        environment: Option<&SharedEnvironment>,
+        accel: AccelChoice,
+    ) -> Self {
         let mut tri_verts = Vec::with_capacity(scene.triangle_count());
         let mut tri_normal = Vec::with_capacity(scene.triangle_count());
         let mut tri_surface = Vec::with_capacity(scene.triangle_count());
@@ -223,36 +233,16 @@ impl PhotonScene {
                 tri_surface.push(s);
             }
         }
-        let (centre, radius, diag) = match scene.bounds() {
-            Some(b) => {
-                let (lo, hi) = (b.min.as_dvec3(), b.max.as_dvec3());
-                let d = (hi - lo).length();
-                ((lo + hi) * 0.5, (0.5 * d).max(1e-6), d.max(1e-6))
-            }
-            None => (DVec3::ZERO, 1.0, 1.0),
-        };
+        let (centre, radius) = super::emit::bounding_sphere(scene);
+        let diag = 2.0 * radius;
         PhotonScene {
             caster: Box::new(SharedAccelCaster::build(scene, tri_verts.clone(), accel)),
             tri_verts,
             tri_normal,
             tri_surface,
             surfaces,
-            emitters: EmitterTable::build(scene, centre, radius),
+            emitters: EmitterTable::build(scene, environment, centre, radius),
             epsilon: 1e-5 * diag,
-        }
-    }
-
-    /// Build frame time `t` of an animated scene: pose it, then build (BVH rebuilt per frame;
-    /// refitting is a later optimisation).
-    pub fn build_posed(
-        scene: &Scene,
-        animation: &glimpse_common::animation::SceneAnimation,
-        t: f32,
-    ) -> Self {
-        if animation.is_static() {
-            Self::build(scene)
-        } else {
-            Self::build(&animation.pose_scene(scene, t))
         }
     }
 

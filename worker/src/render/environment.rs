@@ -10,9 +10,13 @@
 //! reconstruction over the texel (docs/render-spec.md "Environment light"), so every
 //! direction whose radiance is non-zero can be sampled, in proportion to its light on average.
 
+use std::sync::Arc;
+
 use glam::{Vec2, Vec3};
 use glimpse_common::environment::{EnvironmentImage, direction_of, uv_of};
+use glimpse_common::render_settings::{Environment, RenderSettings};
 
+use super::integrator::sanitize_radiance;
 use super::sampling::cosine_hemisphere;
 
 /// Share of an image environment's samples drawn from its luminance distribution; the rest
@@ -35,6 +39,8 @@ pub struct EnvironmentMap {
     columns: Vec<f32>,
     /// Whether any texel has light (a black image is never sampled).
     samplable: bool,
+    /// ∫ L dω over the sphere (texel radiance × texel solid angle), W·m⁻².
+    integral: Vec3,
 }
 
 impl EnvironmentMap {
@@ -68,6 +74,17 @@ impl EnvironmentMap {
             columns.extend(cumulative(&weights, sum));
         }
         let total: f64 = row_weights.iter().sum();
+        // A row between elevations e0 > e1 subtends (2π/W)(sin e0 − sin e1) per texel.
+        let mut integral = [0.0f64; 3];
+        for y in 0..h {
+            let e = |y: usize| std::f64::consts::PI * (0.5 - y as f64 / h as f64);
+            let solid = std::f64::consts::TAU / w as f64 * (e(y).sin() - e(y + 1).sin());
+            for t in &texels[y * w..(y + 1) * w] {
+                for (acc, c) in integral.iter_mut().zip(t.to_array()) {
+                    *acc += c as f64 * solid;
+                }
+            }
+        }
         EnvironmentMap {
             width: w,
             height: h,
@@ -75,6 +92,7 @@ impl EnvironmentMap {
             rows: cumulative(&row_weights, total),
             columns,
             samplable: total > 0.0 && total.is_finite(),
+            integral: Vec3::from(integral.map(|c| c as f32)),
         }
     }
 
@@ -137,6 +155,16 @@ impl EnvironmentMap {
     }
 }
 
+impl std::fmt::Debug for EnvironmentMap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EnvironmentMap")
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("integral", &self.integral)
+            .finish_non_exhaustive()
+    }
+}
+
 /// The cumulative distribution of `weights` (sum `sum`): `weights.len() + 1` values from 0 to
 /// exactly 1; uniform when the sum is zero.
 fn cumulative(weights: &[f64], sum: f64) -> Vec<f32> {
@@ -188,6 +216,58 @@ pub enum EnvironmentLight<'a> {
         cos: f32,
         intensity: f32,
     },
+}
+
+/// The environment `settings` light a scene with, `map` being the scene's image read by
+/// [`EnvironmentMap::new`] (an image environment whose map is missing lights nothing). The one
+/// place settings become a light: the renderer and the photon tracer both ask here.
+pub fn light_of<'a>(
+    map: Option<&'a EnvironmentMap>,
+    settings: &RenderSettings,
+) -> Option<EnvironmentLight<'a>> {
+    let intensity = settings.environment_intensity;
+    match &settings.environment {
+        None => None,
+        Some(Environment::Uniform(e)) => {
+            let l = if intensity == 1.0 {
+                Vec3::from(*e)
+            } else {
+                Vec3::from(*e) * intensity
+            };
+            Some(EnvironmentLight::Uniform(Vec3::from(sanitize_radiance(l))))
+        }
+        Some(Environment::Image(_)) => {
+            map.map(|map| EnvironmentLight::map(map, settings.environment_rotation_deg, intensity))
+        }
+    }
+}
+
+/// An environment light that owns its map: what a kernel keeps from frame to frame (the photon
+/// tracer's emitter table), lent out as an [`EnvironmentLight`] where it is used.
+#[derive(Clone, Debug)]
+pub struct SharedEnvironment {
+    map: Option<Arc<EnvironmentMap>>,
+    settings: RenderSettings,
+}
+
+impl SharedEnvironment {
+    /// The environment of `settings` over `image` (the scene's, [`glimpse_common::scene::Scene::environment`]);
+    /// `None` when the settings have none.
+    pub fn new(image: Option<&EnvironmentImage>, settings: &RenderSettings) -> Option<Self> {
+        settings.environment.as_ref()?;
+        let map = match settings.environment {
+            Some(Environment::Image(_)) => image.map(|i| Arc::new(EnvironmentMap::new(i))),
+            _ => None,
+        };
+        Some(SharedEnvironment {
+            map,
+            settings: settings.clone(),
+        })
+    }
+
+    pub fn light(&self) -> Option<EnvironmentLight<'_>> {
+        light_of(self.map.as_deref(), &self.settings)
+    }
 }
 
 impl<'a> EnvironmentLight<'a> {
@@ -250,6 +330,35 @@ impl<'a> EnvironmentLight<'a> {
                     return None;
                 }
                 Some((wi, self.radiance(wi) * (c / (pdf * m))))
+            }
+        }
+    }
+
+    /// ∫ L dω over the whole sphere, W·m⁻²: the power an environment pours through a unit
+    /// area facing it from every side (a disc of area A intercepts A·∫L dω).
+    pub fn integral(&self) -> Vec3 {
+        match *self {
+            EnvironmentLight::Uniform(l) => l * (4.0 * std::f32::consts::PI),
+            EnvironmentLight::Map { map, intensity, .. } => map.integral * intensity,
+        }
+    }
+
+    /// A direction light arrives from (unit, world), drawn by luminance over the whole sphere
+    /// (uniformly for a uniform environment): the direction, its radiance and its density
+    /// (sr⁻¹). What the photon tracer emits from; `None` for a black image.
+    pub fn sample_arrival(&self, u: Vec2) -> Option<(Vec3, Vec3, f32)> {
+        match *self {
+            EnvironmentLight::Uniform(l) => {
+                let z = 1.0 - 2.0 * u.x;
+                let r = (1.0 - z * z).max(0.0).sqrt();
+                let phi = std::f32::consts::TAU * u.y;
+                let d = Vec3::new(r * phi.cos(), z, r * phi.sin());
+                Some((d, l, 0.25 * std::f32::consts::FRAC_1_PI))
+            }
+            EnvironmentLight::Map { map, sin, cos, .. } => {
+                let (local, pdf) = map.sample(u)?;
+                let wi = Self::to_world(sin, cos, local);
+                Some((wi, self.radiance(wi), pdf))
             }
         }
     }

@@ -581,21 +581,7 @@ impl Renderer {
     /// The integrator for `settings` (checked by [`Renderer::validate`]; an image environment
     /// the scene was loaded without lights nothing).
     pub(crate) fn tracer<'a>(&'a self, settings: &'a RenderSettings) -> Tracer<'a> {
-        let intensity = settings.environment_intensity;
-        let environment = match &settings.environment {
-            None => None,
-            Some(Environment::Uniform(e)) => {
-                let l = if intensity == 1.0 {
-                    Vec3::from(*e)
-                } else {
-                    Vec3::from(*e) * intensity
-                };
-                Some(EnvironmentLight::Uniform(Vec3::from(sanitize_radiance(l))))
-            }
-            Some(Environment::Image(_)) => self.environment.as_ref().map(|map| {
-                EnvironmentLight::map(map, settings.environment_rotation_deg, intensity)
-            }),
-        };
+        let environment = environment::light_of(self.environment.as_ref(), settings);
         let bg = match environment {
             Some(EnvironmentLight::Uniform(l)) => l,
             _ => Vec3::from(settings.background),
