@@ -308,9 +308,13 @@ pub struct SceneAnimation {
     pub nodes: Vec<AnimNode>,
     pub meshes: Vec<MeshBinding>,
     pub lights: Vec<LightBinding>,
-    /// Meshes that deform: skins whose joints animate (posed from their bind geometry).
+    /// Meshes that deform: skins whose joints animate, or whose mesh morphs (posed from their
+    /// bind geometry).
     #[serde(default)]
     pub skins: Vec<crate::skin::SkinBinding>,
+    /// Meshes whose morph-target weights animate (blended before skinning or the node's motion).
+    #[serde(default)]
+    pub morphs: Vec<crate::morph::MorphBinding>,
 }
 
 impl SceneAnimation {
@@ -359,6 +363,16 @@ impl SceneAnimation {
             s.check(mesh, self.nodes.len())
                 .map_err(|e| crate::Error::invalid("animation", e))?;
         }
+        for m in &self.morphs {
+            let Some(mesh) = scene.meshes.get(m.mesh) else {
+                return Err(crate::Error::invalid(
+                    "animation",
+                    format!("morph binding: mesh {} out of range", m.mesh),
+                ));
+            };
+            m.check(mesh)
+                .map_err(|e| crate::Error::invalid("animation", e))?;
+        }
         for b in &self.lights {
             if b.light >= scene.lights.len() || b.node >= self.nodes.len() {
                 return Err(crate::Error::invalid(
@@ -375,7 +389,7 @@ impl SceneAnimation {
 
     /// True if nothing moves: photons of any frame are valid for every frame.
     pub fn is_static(&self) -> bool {
-        !self.bound_nodes().any(|n| self.moves(n))
+        self.morphs.is_empty() && !self.bound_nodes().any(|n| self.moves(n))
     }
 
     /// Every node that places something: a mesh, a light or a skin's joint.
@@ -446,6 +460,14 @@ impl SceneAnimation {
     pub fn pose_scene(&self, scene: &Scene, t: f32) -> Scene {
         let mut posed = scene.clone();
         let world = self.node_world(t);
+        // Morphs first (in the space the mesh is baked in), then the node's motion or the skin.
+        let mut morphed = vec![false; posed.meshes.len()];
+        for morph in &self.morphs {
+            if let Some(mesh) = posed.meshes.get_mut(morph.mesh) {
+                morph.pose(mesh, t);
+                morphed[morph.mesh] = true;
+            }
+        }
         for (mesh, m) in posed
             .meshes
             .iter_mut()
@@ -457,7 +479,11 @@ impl SceneAnimation {
         }
         for skin in &self.skins {
             if let Some(mesh) = posed.meshes.get_mut(skin.mesh) {
-                skin.pose(mesh, &world);
+                if morphed[skin.mesh] {
+                    skin.deform(mesh, &world);
+                } else {
+                    skin.pose(mesh, &world);
+                }
             }
         }
         for (light, m) in posed.lights.iter_mut().zip(self.light_transforms(scene, t)) {
@@ -482,6 +508,11 @@ impl SceneAnimation {
             false
         };
         self.bound_nodes().any(jumps)
+            || self
+                .morphs
+                .iter()
+                .flat_map(|m| &m.weights)
+                .any(|c| c.has_step_in(t0, t1))
     }
 
     /// Add job-file keyed motion: one root node per entry, bound to every mesh named

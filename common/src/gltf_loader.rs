@@ -9,10 +9,11 @@
 //!   skipped with a warning. A skinned node's primitives are posed by linear-blend skinning
 //!   ([`crate::skin`], `JOINTS_0`/`WEIGHTS_0`) with its joints at time 0 of the file's
 //!   animations, their rest transforms where no channel drives them (the node's own transform
-//!   is ignored, as glTF prescribes); [`load_with_animation`] refuses skins whose joints
-//!   animate. Morph targets displace positions, normals and tangents by their weights at
-//!   time 0 (a channel's, else the node's or the mesh's defaults), before skinning;
-//!   [`load_with_animation`] refuses weights that animate.
+//!   is ignored, as glTF prescribes). Morph targets displace positions, normals and tangents
+//!   by their weights at time 0 (a channel's, else the node's or the mesh's defaults), before
+//!   skinning. [`load_with_animation`] keeps skins whose joints animate
+//!   ([`crate::skin::SkinBinding`]) and weights that animate ([`MorphBinding`]) to be posed
+//!   at every frame's time.
 //! - **Materials.** The metallic-roughness model per texel: base colour = `baseColorFactor` ×
 //!   texture (decoded from sRGB), metalness and roughness factors × the metallic-roughness
 //!   texture (B and G, linear), emission = `emissiveFactor` × `KHR_materials_emissive_strength`
@@ -68,6 +69,7 @@ use crate::animation::{
 };
 use crate::asset::AssetScope;
 use crate::error::{Error, Result};
+use crate::morph::{MorphBinding, MorphTarget};
 use crate::scene::{
     AlphaMode, LoadOptions, Material, Mesh, NormalTexture, PunctualLight, Scene, SceneCamera,
     Texture, TextureRef, TextureWrap,
@@ -106,8 +108,8 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
 
 /// [`load`], plus the file's node animations as a [`SceneAnimation`] bound to the baked
 /// meshes and lights (every node on the way to a mesh or light is an animation node, in
-/// depth-first order, so parents come first). All animations of the file play together;
-/// animated morph-target weights are refused (meshes do not deform). When the file animates
+/// depth-first order, so parents come first), the skins and morphs that animate. All
+/// animations of the file play together. When the file animates
 /// anything, [`Scene::digest`] also covers the animation (it determines the posed pixels).
 pub fn load_with_animation(path: &Path, options: &LoadOptions) -> Result<(Scene, SceneAnimation)> {
     import(path, options, true).map(|(scene, animation, _)| (scene, animation))
@@ -125,12 +127,11 @@ fn import(
     // readers must still come out as an error naming the file.
     let built = without_panics(path, "data", || {
         let mut builder = Builder::new(path, &document, &buffers, &images);
+        builder.keep_animated = with_animation;
         builder.build()?;
         builder.read_animations()?;
-        builder.pose_skins(0.0, with_animation)?;
-        if with_animation {
-            builder.check_morphs_still()?;
-        } else if builder.has_channels {
+        builder.pose_skins(0.0)?;
+        if !with_animation && builder.has_channels {
             // One pose for a still scene: every node, rigid or a skin's joint, at time 0.
             builder
                 .animation
@@ -145,7 +146,7 @@ fn import(
     if !with_animation {
         return Ok((scene, animation, animations));
     }
-    if !has_channels {
+    if !has_channels && animation.morphs.is_empty() {
         animation = SceneAnimation::default();
     } else {
         animation
@@ -182,11 +183,11 @@ struct Builder<'a> {
     has_channels: bool,
     /// Meshes of skinned nodes, still in their bind (mesh) space until [`Builder::pose_skins`].
     skinned: Vec<SkinnedMesh>,
-    /// Morph-target weights at time 0 of the file's animations, by glTF node index (they
+    /// Morph-target weight channels of the file's animations, by glTF node index (they
     /// override the node's and the mesh's default weights).
-    animated_weights: HashMap<usize, Vec<f32>>,
-    /// Names of meshes whose morph-target weights animate (refused in dynamic mode).
-    morphing: Vec<String>,
+    animated_weights: HashMap<usize, Vec<Channel<f32>>>,
+    /// Keep what animates beyond rigid motion (skins, morphs) for posing at other times.
+    keep_animated: bool,
 }
 
 /// A scene mesh that a glTF skin deforms.
@@ -218,7 +219,7 @@ impl<'a> Builder<'a> {
             has_channels: false,
             skinned: Vec::new(),
             animated_weights: HashMap::new(),
-            morphing: Vec::new(),
+            keep_animated: false,
         }
     }
 
@@ -275,9 +276,10 @@ impl<'a> Builder<'a> {
 
     /// Poses every skinned mesh by its joints at time `t` of the file's animations (their rest
     /// transforms where no channel drives them): vertices leave mesh space for world space.
-    /// With `keep_animated`, a skin whose joints animate is also kept as a
-    /// [`crate::skin::SkinBinding`] in the animation, to be posed at every other time.
-    fn pose_skins(&mut self, t: f32, keep_animated: bool) -> Result<()> {
+    /// With [`Builder::keep_animated`], a skin whose joints animate or whose mesh morphs is
+    /// also kept as a [`crate::skin::SkinBinding`] in the animation, to be posed at every other
+    /// time.
+    fn pose_skins(&mut self, t: f32) -> Result<()> {
         if self.skinned.is_empty() {
             return Ok(());
         }
@@ -330,7 +332,10 @@ impl<'a> Builder<'a> {
             }
             let matrices = crate::skin::joint_matrices(&joint_world, &inverse_bind);
             let mesh = &mut self.scene.meshes[s.mesh];
-            if keep_animated && joint_nodes.iter().any(|&n| self.animation.moves(n)) {
+            let morphs = self.animation.morphs.iter().any(|m| m.mesh == s.mesh);
+            if self.keep_animated
+                && (morphs || joint_nodes.iter().any(|&n| self.animation.moves(n)))
+            {
                 self.animation.skins.push(crate::skin::SkinBinding {
                     mesh: s.mesh,
                     joints: joint_nodes,
@@ -359,7 +364,8 @@ impl<'a> Builder<'a> {
     /// Applies the primitive's morph targets (glTF 2.0, "Morph Targets": each attribute plus
     /// the weighted sum of its targets' displacements) to its mesh-space positions, normals
     /// and tangents, at the node's weights at time 0: a channel's, else the node's, else the
-    /// mesh's defaults, else zero.
+    /// mesh's defaults, else zero. Returns the targets' displacements when the weights animate
+    /// and the loader keeps them ([`Builder::keep_animated`]), for a [`MorphBinding`].
     #[allow(clippy::too_many_arguments)]
     fn morph(
         &mut self,
@@ -370,21 +376,15 @@ impl<'a> Builder<'a> {
         positions: &mut [Vec3],
         mut normals: Option<&mut Vec<Vec3>>,
         mut tangents: Option<&mut Vec<Vec4>>,
-    ) -> Result<()> {
+    ) -> Result<Option<Vec<MorphTarget>>> {
         if primitive.morph_targets().next().is_none() {
-            return Ok(());
+            return Ok(None);
         }
-        let animated = self.animated_weights.get(&node.index()).cloned();
-        if animated.is_some() {
-            let name = node
-                .name()
-                .or(mesh.name())
-                .map(str::to_string)
-                .unwrap_or_else(|| format!("mesh{}", mesh.index()));
-            if !self.morphing.contains(&name) {
-                self.morphing.push(name);
-            }
-        }
+        let animated: Option<Vec<f32>> = self
+            .animated_weights
+            .get(&node.index())
+            .map(|channels| channels.iter().map(|c| c.sample(0.0)).collect());
+        let keep = self.keep_animated && animated.is_some();
         let weights: Vec<f32> = animated
             .or_else(|| node.weights().map(<[f32]>::to_vec))
             .or_else(|| mesh.weights().map(<[f32]>::to_vec))
@@ -395,19 +395,54 @@ impl<'a> Builder<'a> {
                 format!("{what}: morph-target weight {w} is not finite"),
             ));
         }
-        let vertex_count = positions.len();
-        let buffers = self.buffers;
-        let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
-        for (k, (dp, dn, dt)) in reader.read_morph_targets().enumerate() {
-            let w = weights.get(k).copied().unwrap_or(0.0);
+        let targets = self.morph_targets(primitive, what, positions.len())?;
+        for (target, w) in targets.iter().zip(&weights) {
+            let w = *w;
             if w == 0.0 {
                 continue;
             }
-            let displacements = |d: Option<gltf::mesh::util::ReadPositionDisplacements>| {
-                d.map(|d| d.map(Vec3::from).collect::<Vec<Vec3>>())
+            for (p, d) in positions.iter_mut().zip(target.positions.iter().flatten()) {
+                *p += *d * w;
+            }
+            if let Some(ns) = normals.as_mut() {
+                for (n, d) in ns.iter_mut().zip(target.normals.iter().flatten()) {
+                    *n += *d * w;
+                }
+            }
+            if let Some(ts) = tangents.as_mut() {
+                for (t, d) in ts.iter_mut().zip(target.tangents.iter().flatten()) {
+                    *t += (*d * w).extend(0.0);
+                }
+            }
+        }
+        Ok(keep.then_some(targets))
+    }
+
+    /// The primitive's morph targets in mesh space; an error names a target whose
+    /// displacements do not cover the `vertex_count` vertices.
+    fn morph_targets(
+        &self,
+        primitive: &gltf::Primitive,
+        what: &str,
+        vertex_count: usize,
+    ) -> Result<Vec<MorphTarget>> {
+        let buffers = self.buffers;
+        let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+        let displacements = |d: Option<gltf::mesh::util::ReadPositionDisplacements>| {
+            d.map(|d| d.map(Vec3::from).collect::<Vec<Vec3>>())
+        };
+        let mut out = Vec::new();
+        for (k, (dp, dn, dt)) in reader.read_morph_targets().enumerate() {
+            let target = MorphTarget {
+                positions: displacements(dp),
+                normals: displacements(dn),
+                tangents: displacements(dt),
             };
-            let (dp, dn, dt) = (displacements(dp), displacements(dn), displacements(dt));
-            for (d, attribute) in [(&dp, "POSITION"), (&dn, "NORMAL"), (&dt, "TANGENT")] {
+            for (d, attribute) in [
+                (&target.positions, "POSITION"),
+                (&target.normals, "NORMAL"),
+                (&target.tangents, "TANGENT"),
+            ] {
                 if let Some(d) = d
                     && d.len() != vertex_count
                 {
@@ -421,40 +456,13 @@ impl<'a> Builder<'a> {
                     ));
                 }
             }
-            for (p, d) in positions.iter_mut().zip(dp.iter().flatten()) {
-                *p += *d * w;
-            }
-            if let Some(ns) = normals.as_mut() {
-                for (n, d) in ns.iter_mut().zip(dn.iter().flatten()) {
-                    *n += *d * w;
-                }
-            }
-            if let Some(ts) = tangents.as_mut() {
-                for (t, d) in ts.iter_mut().zip(dt.iter().flatten()) {
-                    *t += (*d * w).extend(0.0);
-                }
-            }
+            out.push(target);
         }
-        Ok(())
+        Ok(out)
     }
 
-    /// In the dynamic mode: an error naming the first mesh whose morph-target weights animate.
-    fn check_morphs_still(&self) -> Result<()> {
-        match self.morphing.first() {
-            Some(name) => Err(Error::scene(
-                self.path,
-                format!(
-                    "mesh {name:?} has animated morph-target weights: deforming meshes are not \
-                     supported in dynamic mode (the photon lighting mesh keeps fixed element \
-                     areas); a walkthrough job renders it at its weights at time 0"
-                ),
-            )),
-            None => Ok(()),
-        }
-    }
-
-    /// The morph-target weights of every weight channel at time 0, by the node it drives
-    /// (sampled by [`Channel::sample`], each target's weight a channel of its own).
+    /// The morph-target weight channels of the file's animations, by the node they drive
+    /// (each target's weight a channel of its own).
     fn read_weight_channels(&mut self) -> Result<()> {
         use gltf::animation::Property;
         use gltf::animation::util::ReadOutputs;
@@ -510,9 +518,9 @@ impl<'a> Builder<'a> {
                         };
                         c.validate(&what)
                             .map_err(|e| Error::scene(self.path, e.to_string()))?;
-                        Ok(c.sample(0.0))
+                        Ok(c)
                     })
-                    .collect::<Result<Vec<f32>>>()?;
+                    .collect::<Result<Vec<Channel<f32>>>>()?;
                 self.animated_weights
                     .insert(channel.target().node().index(), weights);
             }
@@ -566,7 +574,7 @@ impl<'a> Builder<'a> {
                             values: v.into_f32().map(glam::Quat::from_array).collect(),
                         });
                     }
-                    // Read by `read_weight_channels`: they pose the meshes at time 0.
+                    // Read by `read_weight_channels` (morphs, not node motion).
                     Some(ReadOutputs::MorphTargetWeights(_)) => continue,
                     None => {
                         self.warn_once(format!("{what}: a channel without outputs is skipped"));
@@ -777,7 +785,17 @@ impl<'a> Builder<'a> {
             let mut read_tangents = reader
                 .read_tangents()
                 .map(|ts| ts.map(Vec4::from).collect::<Vec<Vec4>>());
-            self.morph(
+            // The unmorphed vertices, kept where the weights animate (for a MorphBinding).
+            let unmorphed = (self.keep_animated
+                && self.animated_weights.contains_key(&node.index()))
+            .then(|| {
+                (
+                    positions.clone(),
+                    read_normals.clone(),
+                    read_tangents.clone(),
+                )
+            });
+            let targets = self.morph(
                 node,
                 mesh,
                 &primitive,
@@ -895,6 +913,7 @@ impl<'a> Builder<'a> {
                 continue;
             }
 
+            let file_tangents = tangents.is_some();
             let tangents = match (normal_map, tangents) {
                 (None, _) => None,
                 (Some(_), Some(t)) => Some(t),
@@ -950,6 +969,42 @@ impl<'a> Builder<'a> {
                     skin,
                     influences,
                 });
+            }
+            if let (Some(targets), Some((base_p, base_n, base_t))) = (targets, unmorphed) {
+                // The same transforms as the morphed vertices above, before normalising.
+                let point = |p: Vec3| world.transform_point3(p.as_dvec3()).as_vec3();
+                let along = |m: &DMat3, d: Vec3| (*m * d.as_dvec3()).as_vec3();
+                let binding = MorphBinding {
+                    mesh: self.scene.meshes.len(),
+                    positions: base_p.into_iter().map(point).collect(),
+                    normals: base_n
+                        .filter(|_| normals.is_some())
+                        .map(|ns| ns.into_iter().map(|n| along(&normal_matrix, n)).collect()),
+                    tangents: base_t.filter(|_| file_tangents).map(|ts| {
+                        ts.into_iter()
+                            .map(|t| {
+                                let w = if (t.w < 0.0) != flip { -1.0 } else { 1.0 };
+                                along(&linear, t.truncate()).extend(w)
+                            })
+                            .collect()
+                    }),
+                    targets: targets
+                        .into_iter()
+                        .map(|t| MorphTarget {
+                            positions: t
+                                .positions
+                                .map(|d| d.into_iter().map(|d| along(&linear, d)).collect()),
+                            normals: t
+                                .normals
+                                .map(|d| d.into_iter().map(|d| along(&normal_matrix, d)).collect()),
+                            tangents: t
+                                .tangents
+                                .map(|d| d.into_iter().map(|d| along(&linear, d)).collect()),
+                        })
+                        .collect(),
+                    weights: self.animated_weights[&node.index()].clone(),
+                };
+                self.animation.morphs.push(binding);
             }
             self.scene.meshes.push(Mesh {
                 object_id,

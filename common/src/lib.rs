@@ -20,6 +20,7 @@ pub mod frame;
 pub mod frame_io;
 pub mod gltf_loader;
 pub mod job;
+pub mod morph;
 pub mod obj_loader;
 pub mod photon_settings;
 pub mod render_settings;

@@ -70,11 +70,17 @@ impl SkinBinding {
     /// `mesh` posed by its joints' world matrices `node_world` (indexed like the animation's
     /// nodes): its bind-space vertices deformed.
     pub fn pose(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
-        let joint_world: Vec<Mat4> = self.joints.iter().map(|&j| node_world[j]).collect();
-        let matrices = joint_matrices(&joint_world, &self.inverse_bind);
         mesh.positions.clone_from(&self.bind_positions);
         mesh.normals.clone_from(&self.bind_normals);
         mesh.tangents.clone_from(&self.bind_tangents);
+        self.deform(mesh, node_world);
+    }
+
+    /// `mesh`, whose vertices are in bind space already (a morph set them), posed by its
+    /// joints' world matrices `node_world`.
+    pub fn deform(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
+        let joint_world: Vec<Mat4> = self.joints.iter().map(|&j| node_world[j]).collect();
+        let matrices = joint_matrices(&joint_world, &self.inverse_bind);
         deform(mesh, &matrices, &self.influences);
     }
 

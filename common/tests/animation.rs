@@ -199,6 +199,7 @@ fn posing_moves_bound_meshes_relative_to_their_baked_pose() {
             baked,
         }],
         skins: Vec::new(),
+        morphs: Vec::new(),
     };
     anim.validate(&scene).unwrap();
     assert!(!anim.is_static());

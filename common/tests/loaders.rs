@@ -1726,7 +1726,7 @@ fn morphed_triangle() -> (serde_json::Value, Vec<u8>) {
 }
 
 #[test]
-fn morph_targets_displace_the_mesh_by_its_weights_at_time_zero() {
+fn morph_targets_displace_the_mesh_by_their_weights() {
     let dir = tempfile::tempdir().unwrap();
     let (doc, bin) = morphed_triangle();
     let apex = |doc: &serde_json::Value| -> (Vec3, Vec3) {
@@ -1752,18 +1752,42 @@ fn morph_targets_displace_the_mesh_by_its_weights_at_time_zero() {
         .remove("weights");
     assert!(close(apex(&still).0, Vec3::new(0.0, 1.0, 0.0)));
 
-    // The dynamic mode would have to deform it: refused, naming the mesh.
+    // The dynamic mode plays the weights: at t = 0.5 they are half-way, (0.75, 0.125), so the
+    // apex is (0, 1, 0) + 0.75·(0, 0, 2) + 0.125·(4, 0, 0) and its normal (0, 0.75, 0.25)
+    // before the node's transform (here a translation by 10 along x and a stretch by 2 along
+    // y, whose inverse transpose halves a normal's y).
     let opts = LoadOptions {
         default_light: true,
         ..Default::default()
     };
-    let err = glimpse_common::gltf_loader::load_with_animation(
-        &write_gltf(dir.path(), &doc, &bin),
+    let mut placed = doc.clone();
+    placed["nodes"][0]["translation"] = json!([10, 0, 0]);
+    placed["nodes"][0]["scale"] = json!([1, 2, 1]);
+    let (rest, animation) = glimpse_common::gltf_loader::load_with_animation(
+        &write_gltf(dir.path(), &placed, &bin),
         &opts,
     )
-    .unwrap_err()
-    .to_string();
-    assert!(err.contains("\"blob\"") && err.contains("morph"), "{err}");
+    .unwrap();
+    assert!(!animation.is_static(), "animated weights move the scene");
+    let at0 = animation.pose_scene(&rest, 0.0);
+    assert_eq!(at0.meshes[0].positions, rest.meshes[0].positions);
+    assert!(close(
+        rest.meshes[0].positions[2],
+        Vec3::new(11.0, 2.0, 1.0)
+    ));
+    let mid = animation.pose_scene(&rest, 0.5);
+    let m = &mid.meshes[0];
+    assert!(
+        close(m.positions[2], Vec3::new(10.5, 2.0, 1.5)),
+        "{}",
+        m.positions[2]
+    );
+    let n = m.normals.as_ref().unwrap()[2];
+    assert!(close(n, Vec3::new(0.0, 0.375, 0.25).normalize()), "{n}");
+    assert!(
+        close(m.positions[0], Vec3::new(10.0, 0.0, 0.0)),
+        "the base stays"
+    );
     // Static weights are fine there.
     glimpse_common::gltf_loader::load_with_animation(&write_gltf(dir.path(), &still, &bin), &opts)
         .unwrap();
