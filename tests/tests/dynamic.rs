@@ -233,3 +233,42 @@ async fn a_static_scene_traces_one_photon_set_for_all_frames_deterministically()
     assert_succeeded(&three);
     assert_same(&r, &three, "static scene, 1 vs 3 workers");
 }
+
+/// A skinned figure that walks, lit only by the procedural sky (the shared CesiumMan, no light
+/// of its own): the job succeeds with the environment's photons, the figure moves from frame
+/// to frame, and the frames are bit-identical with 1 and 3 workers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_walking_skin_under_the_sky_renders_the_same_on_any_number_of_workers() {
+    let scene =
+        glimpse_common::shared_dir::shared_scenes_dir().join("CesiumMan/glTF/CesiumMan.gltf");
+    if !scene.exists() {
+        eprintln!("skipping: {} not found", scene.display());
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let job_dir = tmp.path().join("job");
+    std::fs::create_dir_all(&job_dir).unwrap();
+    let toml = job_toml("")
+        .replace(
+            "scene = \"room-dynamic.gltf\"",
+            &format!("scene = {:?}", scene.display().to_string()),
+        )
+        .replace(
+            "[render]\nspp = 1\n",
+            "[render]\nspp = 1\nenvironment = \"sky\"\n",
+        )
+        + "[camera]\nkeys = [{ t = 0.0, from = [1.6, 1.0, 2.6], at = [0.0, 0.7, 0.0], \
+           fov_deg = 35.0 }]\n";
+    std::fs::write(job_dir.join("job.toml"), &toml).unwrap();
+    let one = run(&tmp.path().join("one"), &job_dir, &toml, 1, false).await;
+    assert_succeeded(&one);
+    let all = one.events.join("\n");
+    assert!(all.contains("photons traced"), "{all}");
+    assert!(!frames_identical(
+        &one.frames[0],
+        &one.frames[FRAMES as usize - 1]
+    ));
+    let three = run(&tmp.path().join("three"), &job_dir, &toml, 3, false).await;
+    assert_succeeded(&three);
+    assert_same(&one, &three, "walking skin, 1 vs 3 workers");
+}
