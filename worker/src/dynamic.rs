@@ -31,7 +31,7 @@ use crate::photon::reconstruct::{
     FrameData, MeshIndirect, SurfaceKernel, TemporalKernel, VertexIrradiance,
 };
 use crate::photon::temporal::{TemporalParams, Windows, collect_windows};
-use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, trace_batch};
+use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, PhotonShared, trace_batch};
 use crate::render::Renderer;
 use crate::render::environment::SharedEnvironment;
 use crate::stage::{Stage, timed};
@@ -43,14 +43,14 @@ pub const NOISE_TEST_SIDE: u32 = 256;
 /// frame's time) into `mesh`; the `BatchRecord` bytes to store under the task's output key.
 pub fn trace_batch_bytes(
     posed: &Scene,
-    environment: Option<&SharedEnvironment>,
+    shared: &PhotonShared,
     mesh: &LightingMesh,
     job_seed: u64,
     frame: u32,
     batch: u32,
     photons: u32,
 ) -> Vec<u8> {
-    let scene = PhotonScene::build_lit(posed, environment);
+    let scene = PhotonScene::build_lit(posed, shared);
     let settings = PhotonSettings {
         job_seed,
         batch_size: photons,
@@ -64,7 +64,7 @@ pub fn trace_batch_bytes(
 /// same as [`trace_batch_bytes`] would give.
 pub fn trace_batches_bytes(
     posed: &Scene,
-    environment: Option<&SharedEnvironment>,
+    shared: &PhotonShared,
     mesh: &LightingMesh,
     job_seed: u64,
     frame: u32,
@@ -72,7 +72,7 @@ pub fn trace_batches_bytes(
     photons: u32,
 ) -> Vec<Vec<u8>> {
     timed(Stage::PhotonTrace, || {
-        let scene = PhotonScene::build_lit(posed, environment);
+        let scene = PhotonScene::build_lit(posed, shared);
         let settings = PhotonSettings {
             job_seed,
             batch_size: photons,
@@ -498,8 +498,11 @@ mod tests {
                 let scene = room(f);
                 (0..batches)
                     .map(|b| {
-                        decode_batch(&trace_batch_bytes(&scene, None, mesh, 7, f, b, 10), mesh)
-                            .unwrap()
+                        decode_batch(
+                            &trace_batch_bytes(&scene, &PhotonShared::default(), mesh, 7, f, b, 10),
+                            mesh,
+                        )
+                        .unwrap()
                     })
                     .collect()
             })
@@ -537,9 +540,15 @@ mod tests {
     fn batches_are_deterministic_and_decode() {
         let mesh = mesh();
         let scene = room(1);
-        let a = trace_batch_bytes(&scene, None, &mesh, 7, 1, 3, 300);
-        assert_eq!(a, trace_batch_bytes(&scene, None, &mesh, 7, 1, 3, 300));
-        assert_ne!(a, trace_batch_bytes(&scene, None, &mesh, 7, 1, 4, 300));
+        let a = trace_batch_bytes(&scene, &PhotonShared::default(), &mesh, 7, 1, 3, 300);
+        assert_eq!(
+            a,
+            trace_batch_bytes(&scene, &PhotonShared::default(), &mesh, 7, 1, 3, 300)
+        );
+        assert_ne!(
+            a,
+            trace_batch_bytes(&scene, &PhotonShared::default(), &mesh, 7, 1, 4, 300)
+        );
         let rec = decode_batch(&a, &mesh).unwrap();
         assert_eq!((rec.frame, rec.batch, rec.photons), (1, 3, 300));
         assert!(!rec.indirect.is_empty());
@@ -688,7 +697,15 @@ mod tests {
                 (0..8)
                     .map(|b| {
                         decode_batch(
-                            &trace_batch_bytes(sc, None, &mesh, 7, f as u32, b, 200),
+                            &trace_batch_bytes(
+                                sc,
+                                &PhotonShared::default(),
+                                &mesh,
+                                7,
+                                f as u32,
+                                b,
+                                200,
+                            ),
                             &mesh,
                         )
                         .unwrap()
@@ -774,7 +791,15 @@ mod tests {
                     (0..2)
                         .map(|b| {
                             decode_batch(
-                                &trace_batch_bytes(&scene, None, &mesh, 9, f, b, photons),
+                                &trace_batch_bytes(
+                                    &scene,
+                                    &PhotonShared::default(),
+                                    &mesh,
+                                    9,
+                                    f,
+                                    b,
+                                    photons,
+                                ),
                                 &mesh,
                             )
                             .unwrap()

@@ -133,7 +133,7 @@ fn photons_per_cpu_second() {
 
 fn measure(scene: &Scene, mesh: &LightingMesh, accel: accel::AccelChoice) {
     let t0 = std::time::Instant::now();
-    let ps = PhotonScene::build_with(scene, None, accel);
+    let ps = PhotonScene::build_with(scene, &PhotonShared::default(), accel);
     let build_s = t0.elapsed().as_secs_f64();
     let s = PhotonSettings {
         job_seed: 1,

@@ -804,7 +804,11 @@ fn direct_power(scene: &Scene, environment: &SharedEnvironment, batches: u32) ->
             ..Default::default()
         },
     );
-    let ps = PhotonScene::build_lit(scene, Some(environment));
+    let shared = PhotonShared {
+        environment: Some(environment.clone()),
+        ..Default::default()
+    };
+    let ps = PhotonScene::build_lit(scene, &shared);
     let recs = trace_batches(&ps, &mesh, &settings(77, true), 0, 0..batches);
     let per_batch: Vec<f64> = recs
         .iter()
@@ -1014,4 +1018,56 @@ fn a_deformed_plane_keeps_the_irradiance_of_its_posed_area() {
             "{what} edge: E = {m:.4}, the light gives 1"
         );
     }
+}
+
+/// The closed box with a checkered base-colour texture (albedo 0.2 and 0.8 in squares a
+/// quarter of a wall wide, the factor 1): photons scatter by the texel they land on, so the
+/// box holds Φ/(1 − ρ̄) with ρ̄ = 0.5, the texture's mean — not the factor's 1, which would
+/// keep every photon until it is truncated.
+#[test]
+fn a_textured_box_scatters_by_its_texels() {
+    let size = 16u32;
+    let checker = glimpse_common::scene::Texture {
+        name: "checker".into(),
+        width: size,
+        height: size,
+        texels: (0..size * size)
+            .map(|i| {
+                let (x, y) = (i % size / 2, i / size / 2);
+                if (x + y) % 2 == 0 { [0.2; 3] } else { [0.8; 3] }
+            })
+            .collect(),
+        alpha: Vec::new(),
+    };
+    let mut scene = closed_box(2.0, 1.0, 5.0);
+    scene.textures = vec![checker];
+    scene.materials[0].base_color_texture = Some(glimpse_common::scene::TextureRef::plain(0));
+    for wall in &mut scene.meshes {
+        wall.uvs = Some(vec![
+            glam::Vec2::new(0.0, 0.0),
+            glam::Vec2::new(1.0, 0.0),
+            glam::Vec2::new(1.0, 1.0),
+            glam::Vec2::new(0.0, 1.0),
+        ]);
+    }
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 1500,
+            ..Default::default()
+        },
+    );
+    let recs = run(&scene, &mesh, &settings(13, true), 60);
+    let incident: Vec<f64> = recs
+        .iter()
+        .map(|r| luminance(r.tallies.deposited_direct) + luminance(r.tallies.deposited_indirect))
+        .collect();
+    let (m, sd) = mean_sd(&incident);
+    let err = sd / (incident.len() as f64).sqrt();
+    let want = 1000.0 / (1.0 - 0.5);
+    eprintln!("incident per 1000 photons: {m:.1} ± {err:.1}, Φ/(1 − ρ̄) = {want}");
+    assert!(
+        (m - want).abs() < 4.0 * err + 0.02 * want,
+        "incident {m:.1} ± {err:.1} per 1000 photons, Φ/(1 − ρ̄) = {want}"
+    );
 }

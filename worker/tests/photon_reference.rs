@@ -299,7 +299,11 @@ fn solution(
     photons: u32,
     seed: u64,
 ) -> VertexIrradiance {
-    let ps = PhotonScene::build_lit(scene, environment);
+    let shared = PhotonShared {
+        environment: environment.cloned(),
+        ..Default::default()
+    };
+    let ps = PhotonScene::build_lit(scene, &shared);
     let settings = PhotonSettings {
         job_seed: seed,
         batch_size: 1000,

@@ -22,8 +22,7 @@ use rayon::prelude::*;
 use super::kernels::{Cache, JobContext, KernelError, Tracer, load_animated_scene};
 use crate::dynamic as kernel;
 use crate::photon::reconstruct::{MeshIndirect, VertexIrradiance};
-use crate::photon::{BatchRecord, LightingMesh, MeshParams};
-use crate::render::environment::SharedEnvironment;
+use crate::photon::{BatchRecord, LightingMesh, MeshParams, PhotonShared};
 
 /// Dynamic jobs kept in memory; older ones are dropped.
 const JOBS_KEPT: usize = 2;
@@ -37,8 +36,9 @@ pub struct DynamicJob {
     animation: SceneAnimation,
     mesh: Arc<LightingMesh>,
     photons: PhotonSettings,
-    /// The job's environment as a photon emitter (its map built once per job).
-    environment: Option<SharedEnvironment>,
+    /// What the job's photon scenes share: the environment as an emitter and the texture
+    /// pyramids (built once per job).
+    photon_shared: PhotonShared,
 }
 
 impl DynamicJob {
@@ -60,10 +60,10 @@ impl DynamicJob {
             animated = !animation.is_static(),
             "dynamic job ready"
         );
-        let environment = SharedEnvironment::new(scene.environment.as_ref(), &ctx.settings);
+        let photon_shared = PhotonShared::new(&scene, &ctx.settings);
         Ok(DynamicJob {
             job_id: task.job_id.clone(),
-            environment,
+            photon_shared,
             ctx,
             scene: Arc::new(scene),
             animation,
@@ -89,7 +89,9 @@ impl DynamicJob {
     fn barriers(&self, first: u32, n: u32) -> Vec<bool> {
         let emitters: Vec<_> = (first..first + n)
             .into_par_iter()
-            .map(|f| kernel::frame_emitters(&self.posed(f), self.environment.as_ref()))
+            .map(|f| {
+                kernel::frame_emitters(&self.posed(f), self.photon_shared.environment.as_ref())
+            })
             .collect();
         let jumps: Vec<bool> = (first..first + n)
             .map(|f| {
@@ -184,7 +186,7 @@ impl DynamicJobs {
                 let bytes = pool.install(|| {
                     kernel::trace_batches_bytes(
                         &posed,
-                        job.environment.as_ref(),
+                        &job.photon_shared,
                         &job.mesh,
                         seed,
                         *frame,
@@ -224,7 +226,11 @@ impl DynamicJobs {
                     let barriers = job.barriers(0, *frames);
                     let dark = (0..*frames)
                         .filter(|&f| {
-                            kernel::frame_emitters(&job.posed(f), job.environment.as_ref()).1 <= 0.0
+                            kernel::frame_emitters(
+                                &job.posed(f),
+                                job.photon_shared.environment.as_ref(),
+                            )
+                            .1 <= 0.0
                         })
                         .count();
                     let m = kernel::segment(

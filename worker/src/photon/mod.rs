@@ -22,4 +22,4 @@ pub mod trace;
 
 pub use accum::{BatchRecord, ElemAccum, FrameAccum, Tallies};
 pub use mesh::{LightingMesh, MeshParams};
-pub use trace::{PhotonScene, PhotonSettings, trace_batch, trace_batches};
+pub use trace::{PhotonScene, PhotonSettings, PhotonShared, trace_batch, trace_batches};

@@ -5,7 +5,10 @@
 
 use std::f64::consts::PI;
 
-use glam::{DVec3, Vec3};
+use std::sync::Arc;
+
+use glam::{DVec3, Vec2, Vec3};
+use glimpse_common::render_settings::RenderSettings;
 use glimpse_common::rng::{Pcg32, derive_seed};
 use glimpse_common::scene::{Material, Scene};
 use rayon::prelude::*;
@@ -15,6 +18,8 @@ use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_spar
 use super::emit::{EmitterTable, basis, cosine_dir};
 use super::mesh::LightingMesh;
 use crate::render::environment::SharedEnvironment;
+use crate::render::material::{ShadingMaterial, Texel};
+use crate::render::texture::{MipChain, TexCoords};
 
 /// Seed tag of photon batches (other purposes use other tags).
 pub const TAG_PHOTON: u64 = 0x5048_4f54_4f4e_0001;
@@ -66,6 +71,8 @@ pub struct SurfaceModel {
     pub alpha: Option<f64>,
     /// GGX α of the transmission lobe (glTF: roughness²); `None`: a smooth interface.
     pub transmission_alpha: Option<f64>,
+    /// Whether transmission is as rough as the surface (glTF; OBJ glass is smooth).
+    pub rough_transmission: bool,
     pub kind: SurfaceKind,
     pub double_sided: bool,
 }
@@ -128,9 +135,42 @@ impl SurfaceModel {
             // As the ray tracer (`render::material`): glTF transmission is rough, OBJ glass smooth.
             transmission_alpha: (m.gltf_brdf && roughness * roughness > 1e-3)
                 .then_some(roughness * roughness),
+            rough_transmission: m.gltf_brdf,
             kind,
             double_sided: m.double_sided,
         }
+    }
+
+    /// This model at a point whose textures give `texel` (the renderer's reading of the
+    /// material there): its base colour, metalness, roughness and transmission, and the
+    /// transmitted tint by the base texture.
+    pub fn textured(&self, texel: &Texel) -> SurfaceModel {
+        let unit = |x: f32| {
+            if x.is_finite() {
+                x.clamp(0.0, 1.0) as f64
+            } else {
+                0.0
+            }
+        };
+        let mut m = *self;
+        m.base = texel.base.to_array().map(unit);
+        m.metallic = unit(texel.metallic);
+        m.transmission = unit(texel.transmission);
+        for (c, t) in m
+            .transmission_color
+            .iter_mut()
+            .zip(texel.base_texture.to_array())
+        {
+            *c *= unit(t);
+        }
+        let roughness = unit(texel.roughness);
+        m.alpha = (roughness >= 0.1).then_some((roughness * roughness).max(1e-4));
+        m.transmission_alpha = (self.rough_transmission && roughness * roughness > 1e-3)
+            .then_some(roughness * roughness);
+        if m.kind == SurfaceKind::Lambert && (m.metallic > 0.0 || m.transmission > 0.0) {
+            m.kind = SurfaceKind::Layered;
+        }
+        m
     }
 
     /// (ρ_d, ρ_s, ρ_t) at a hit with incidence cosine `cos_i` (≥ 0), each channel of the sum
@@ -180,6 +220,29 @@ impl SurfaceModel {
     }
 }
 
+/// What a job's photon scenes share from frame to frame, built once per job: the environment
+/// light and the texture pyramids (the renderer's, `render::texture`).
+#[derive(Clone, Default)]
+pub struct PhotonShared {
+    pub environment: Option<SharedEnvironment>,
+    pub mips: Arc<Vec<MipChain>>,
+}
+
+impl PhotonShared {
+    /// For `scene` (any pose: poses share textures) lit as `settings` say.
+    pub fn new(scene: &Scene, settings: &RenderSettings) -> Self {
+        PhotonShared {
+            environment: SharedEnvironment::new(scene.environment.as_ref(), settings),
+            mips: Arc::new(scene.textures.par_iter().map(MipChain::build).collect()),
+        }
+    }
+}
+
+/// A material whose textures vary how it scatters: read per hit.
+struct TexturedSurface {
+    shading: ShadingMaterial,
+}
+
 /// One frame's scene as the photon tracer sees it: posed triangles in a BVH, per-triangle
 /// geometry and material, and the emitter table.
 pub struct PhotonScene {
@@ -188,28 +251,33 @@ pub struct PhotonScene {
     tri_normal: Vec<DVec3>,
     tri_surface: Vec<u32>,
     surfaces: Vec<SurfaceModel>,
+    /// Per surface, its textures where they vary how it scatters.
+    textured: Vec<Option<TexturedSurface>>,
+    /// Per triangle, its corners' texture coordinates (sets 0 and 1) where its surface is
+    /// textured, else empty.
+    tri_uv: Vec<Option<[[Vec2; 3]; 2]>>,
+    mips: Arc<Vec<MipChain>>,
     pub emitters: EmitterTable,
     /// Ray-origin offset ε = 1e-5·diag, metres.
     pub epsilon: f64,
 }
 
 impl PhotonScene {
-    /// Build from a posed scene (world space at the frame's time) lit by its own emitters.
+    /// Build from a posed scene (world space at the frame's time) lit by its own emitters
+    /// (its texture pyramids built here).
     pub fn build(scene: &Scene) -> Self {
-        Self::build_with(scene, None, AccelChoice::default())
+        let shared = PhotonShared::new(scene, &RenderSettings::default());
+        Self::build_with(scene, &shared, AccelChoice::default())
     }
 
-    /// Build from a posed scene lit by its emitters and by `environment` (the job's).
-    pub fn build_lit(scene: &Scene, environment: Option<&SharedEnvironment>) -> Self {
-        Self::build_with(scene, environment, AccelChoice::default())
+    /// Build from a posed scene lit by its emitters and the job's `shared` environment, its
+    /// textures read from `shared`'s pyramids.
+    pub fn build_lit(scene: &Scene, shared: &PhotonShared) -> Self {
+        Self::build_with(scene, shared, AccelChoice::default())
     }
 
     /// [`Self::build_lit`] with a choice of BVH layout.
-    pub fn build_with(
-        scene: &Scene,
-        environment: Option<&SharedEnvironment>,
-        accel: AccelChoice,
-    ) -> Self {
+    pub fn build_with(scene: &Scene, shared: &PhotonShared, accel: AccelChoice) -> Self {
         let mut tri_verts = Vec::with_capacity(scene.triangle_count());
         let mut tri_normal = Vec::with_capacity(scene.triangle_count());
         let mut tri_surface = Vec::with_capacity(scene.triangle_count());
@@ -220,17 +288,43 @@ impl PhotonScene {
             .collect();
         let fallback = surfaces.len() as u32;
         surfaces.push(SurfaceModel::from_material(&Material::default()));
+        // Textures are read where the pyramids are there for them (the shared ones are the
+        // scene's own).
+        let has_pyramids = shared.mips.len() == scene.textures.len();
+        let mut textured: Vec<Option<TexturedSurface>> = scene
+            .materials
+            .iter()
+            .map(|m| {
+                let shading = ShadingMaterial::new(m, &scene.textures);
+                (has_pyramids && shading.scatters_by_texture())
+                    .then_some(TexturedSurface { shading })
+            })
+            .collect();
+        textured.push(None);
+        let mut tri_uv = Vec::new();
+        let any_textured = textured.iter().any(Option::is_some);
         for m in &scene.meshes {
             let s = if (m.material as usize) < scene.materials.len() {
                 m.material
             } else {
                 fallback
             };
+            let reads = any_textured && textured[s as usize].is_some();
             for t in &m.indices {
                 let pd = super::mesh::source_triangle(m, t);
                 tri_normal.push((pd[1] - pd[0]).cross(pd[2] - pd[0]).normalize_or_zero());
                 tri_verts.push(pd);
                 tri_surface.push(s);
+                if any_textured {
+                    let corners = |set: Option<&Vec<Vec2>>| {
+                        t.map(|i| {
+                            set.and_then(|uv| uv.get(i as usize))
+                                .copied()
+                                .unwrap_or(Vec2::ZERO)
+                        })
+                    };
+                    tri_uv.push(reads.then(|| [corners(m.uvs.as_ref()), corners(m.uvs1.as_ref())]));
+                }
             }
         }
         let (centre, radius) = super::emit::bounding_sphere(scene);
@@ -241,9 +335,28 @@ impl PhotonScene {
             tri_normal,
             tri_surface,
             surfaces,
-            emitters: EmitterTable::build(scene, environment, centre, radius),
+            textured,
+            tri_uv,
+            mips: shared.mips.clone(),
+            emitters: EmitterTable::build(scene, shared.environment.as_ref(), centre, radius),
             epsilon: 1e-5 * diag,
         }
+    }
+
+    /// The surface model of triangle `tri` at barycentrics `(b1, b2)`: its material's, with
+    /// base colour, metalness, roughness and transmission read from their textures where it
+    /// has them (full-resolution bilinear lookups: photons land at random points, so their
+    /// mean is the texture's mean over the surface).
+    fn surface_at(&self, tri: usize, b1: f64, b2: f64) -> SurfaceModel {
+        let s = self.tri_surface[tri] as usize;
+        let model = self.surfaces[s];
+        let (Some(textured), Some(Some(uv))) = (&self.textured[s], self.tri_uv.get(tri)) else {
+            return model;
+        };
+        let (b1, b2) = (b1 as f32, b2 as f32);
+        let at = |c: &[Vec2; 3]| c[0] * (1.0 - b1 - b2) + c[1] * b1 + c[2] * b2;
+        let coords = TexCoords::sharp([at(&uv[0]), at(&uv[1])]);
+        model.textured(&textured.shading.texel(&coords, &self.mips))
     }
 
     /// Replace the ray caster (e.g. by the shared render accel over the same triangles).
@@ -325,7 +438,7 @@ pub fn trace_batch(
             };
             let tri = hit.tri as usize;
             let ng = scene.tri_normal[tri];
-            let surf = &scene.surfaces[scene.tri_surface[tri] as usize];
+            let surf = &scene.surface_at(tri, hit.b1 as f64, hit.b2 as f64);
             let cos_g = dir.dot(ng);
             let front = cos_g < 0.0;
             // Hit point from the barycentrics (more accurate than origin + t·dir).

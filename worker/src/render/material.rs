@@ -120,16 +120,16 @@ pub const MAX_RADIANCE: f32 = 1e30;
 
 /// The material's parameters at one point, textures applied.
 #[derive(Clone, Copy, Debug)]
-struct Texel {
-    base: Vec3,
+pub struct Texel {
+    pub base: Vec3,
     /// The base-colour texture's value (white without one): it also tints transmitted light.
-    base_texture: Vec3,
-    metallic: f32,
-    roughness: f32,
-    transmission: f32,
+    pub base_texture: Vec3,
+    pub metallic: f32,
+    pub roughness: f32,
+    pub transmission: f32,
     /// The dielectric layer's F0 and f90 (`KHR_materials_specular` textures applied).
-    dielectric_f0: Vec3,
-    dielectric_f90: f32,
+    pub dielectric_f0: Vec3,
+    pub dielectric_f90: f32,
 }
 
 /// The glTF dielectric layer's F0: ((ior − 1)/(ior + 1))² × the specular colour (clamped to
@@ -295,7 +295,17 @@ impl ShadingMaterial {
         }
     }
 
-    fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
+    /// Whether a texture varies how the point scatters light (base colour, metalness,
+    /// roughness, transmission): what the photon tracer reads per hit.
+    pub fn scatters_by_texture(&self) -> bool {
+        !self.mirror
+            && (self.base_color_texture.is_some()
+                || self.metallic_roughness_texture.is_some()
+                || self.transmission_texture.is_some())
+    }
+
+    /// The material's parameters at `coords`, read from their pyramids `mips`.
+    pub fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
         let mut t = Texel {
             base: self.base_color,
             base_texture: Vec3::ONE,
