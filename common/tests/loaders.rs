@@ -1559,47 +1559,79 @@ fn extent(scene: &glimpse_common::scene::Scene) -> [Vec3; 3] {
     [lo, hi, sum / n as f32]
 }
 
-/// CesiumMan walking: the dynamic mode's pose at 0.5 s and 1.25 s (frames 12 and 30 of
-/// Blender's 24 fps timeline, where the file has keys) matches Blender 3.4's evaluated mesh
-/// (its glTF importer's armature at those frames, converted to glTF's Y-up axes): the skin
+/// The shared skinned assets in motion: the dynamic mode's pose of CesiumMan (walking, 19
+/// joints) at 0.5 s and 1.25 s and of RiggedSimple (a bending cylinder, 2 joints) at 0.75 s and
+/// 1.5 s — times where the files have keys, frames 12, 30, 18 and 36 of Blender's 24 fps
+/// timeline — matches Blender 3.4's evaluated mesh (its glTF importer's armature at those
+/// frames, converted to glTF's Y-up axes): bounding box and centroid to 10⁻³ m. The skin
 /// follows its joints' animation, not just their pose at time 0.
 #[test]
-fn cesium_man_walks_as_blender_animates_it() {
-    let path = shared_scenes_dir().join("CesiumMan/glTF/CesiumMan.gltf");
-    if !path.exists() {
-        eprintln!("skipping: {} not found", path.display());
-        return;
-    }
+fn skinned_assets_move_as_blender_animates_them() {
+    let v = Vec3::new;
+    let assets = [
+        (
+            "CesiumMan/glTF/CesiumMan.gltf",
+            [
+                (
+                    0.5,
+                    [
+                        v(-0.2547, 0.0175, -0.4057),
+                        v(0.1899, 1.502, 0.3718),
+                        v(-0.0106, 1.0754, 0.0202),
+                    ],
+                ),
+                (
+                    1.25,
+                    [
+                        v(-0.2359, 0.0091, -0.2633),
+                        v(0.1907, 1.494, 0.23),
+                        v(-0.0303, 1.082, 0.0441),
+                    ],
+                ),
+            ],
+        ),
+        (
+            "RiggedSimple/glTF/RiggedSimple.gltf",
+            [
+                (
+                    0.75,
+                    [
+                        v(-1.0, -4.5751, -1.0),
+                        v(2.2982, 4.365, 1.0),
+                        v(0.7553, -0.1577, 0.0),
+                    ],
+                ),
+                (
+                    1.5,
+                    [
+                        v(-1.0, -4.5751, -1.0),
+                        v(1.933, 4.4772, 1.0),
+                        v(0.6032, -0.098, 0.0),
+                    ],
+                ),
+            ],
+        ),
+    ];
     let opts = LoadOptions {
         default_light: true,
         ..Default::default()
     };
-    let (rest, animation) = glimpse_common::gltf_loader::load_with_animation(&path, &opts).unwrap();
-    let blender = [
-        (
-            0.5,
-            [
-                Vec3::new(-0.2547, 0.0175, -0.4057),
-                Vec3::new(0.1899, 1.502, 0.3718),
-                Vec3::new(-0.0106, 1.0754, 0.0202),
-            ],
-        ),
-        (
-            1.25,
-            [
-                Vec3::new(-0.2359, 0.0091, -0.2633),
-                Vec3::new(0.1907, 1.494, 0.23),
-                Vec3::new(-0.0303, 1.082, 0.0441),
-            ],
-        ),
-    ];
-    for (t, want) in blender {
-        let got = extent(&animation.pose_scene(&rest, t));
-        for (g, w) in got.iter().zip(want) {
-            assert!(
-                (*g - w).abs().max_element() < 1e-3,
-                "t = {t}: {got:?} vs Blender {want:?}"
-            );
+    for (asset, poses) in assets {
+        let path = shared_scenes_dir().join(asset);
+        if !path.exists() {
+            eprintln!("skipping: {} not found", path.display());
+            continue;
+        }
+        let (rest, animation) =
+            glimpse_common::gltf_loader::load_with_animation(&path, &opts).unwrap();
+        for (t, want) in poses {
+            let got = extent(&animation.pose_scene(&rest, t));
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    (*g - w).abs().max_element() < 1e-3,
+                    "{asset} at {t} s: {got:?} vs Blender {want:?}"
+                );
+            }
         }
     }
 }
