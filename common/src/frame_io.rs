@@ -1,4 +1,5 @@
-//! Frames on disk: a [`Frame`] as one OpenEXR file, and a tone-mapped sRGB PNG preview.
+//! Frames on disk: a [`Frame`] as one OpenEXR file, a tone-mapped sRGB PNG preview, and a job's
+//! frames as one animated PNG ([`AnimatedPreview`]).
 //!
 //! This is the format of the frame cache ([`crate::cache`]) and of `glimpse render -o out.exr`.
 //! Workers share frames only through these files, so the format is exact: warping and the AQM
@@ -437,6 +438,140 @@ pub fn write_png_preview(path: &Path, frame: &Frame, display: &DisplayTransform)
         .write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Png)
         .map_err(|e| frame_error(path, format!("PNG encoding failed: {e}")))?;
     write_file_atomic(path, &bytes)
+}
+
+/// A job's delivered frames as one animated PNG (APNG, playable in every browser), written
+/// frame by frame through the job's display transform at its frame rate, looping. The file
+/// appears complete or not at all: it is written beside `path` and renamed by
+/// [`AnimatedPreview::finish`] (dropped unfinished, nothing is left behind).
+pub struct AnimatedPreview {
+    path: PathBuf,
+    temp: PathBuf,
+    writer: Option<png::Writer<std::io::BufWriter<File>>>,
+    size: (u32, u32),
+    frames: u32,
+    written: u32,
+}
+
+/// An APNG frame delay as png's (numerator, denominator) seconds: exactly 1/fps for a whole
+/// frame rate, else to the millisecond.
+fn frame_delay(fps: f64) -> (u16, u16) {
+    if fps.fract() == 0.0 && (1.0..=65535.0).contains(&fps) {
+        (1, fps as u16)
+    } else {
+        let ms = (1000.0 / fps).round();
+        (
+            if ms.is_finite() {
+                ms.clamp(1.0, 65535.0) as u16
+            } else {
+                1000
+            },
+            1000,
+        )
+    }
+}
+
+impl AnimatedPreview {
+    /// Starts `path` for `frames` frames of `width`×`height` shown at `fps` frames per second.
+    pub fn create(path: &Path, width: u32, height: u32, frames: u32, fps: f64) -> Result<Self> {
+        if frames == 0 || width == 0 || height == 0 {
+            return Err(frame_error(
+                path,
+                "an animated preview needs at least one frame and pixel",
+            ));
+        }
+        let temp = temp_path_for(path);
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&temp)
+            .map_err(|e| Error::io(path, e))?;
+        let png_error = |e: png::EncodingError| frame_error(path, format!("APNG encoding: {e}"));
+        let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
+        encoder.set_animated(frames, 0).map_err(png_error)?;
+        let (num, den) = frame_delay(fps);
+        encoder.set_frame_delay(num, den).map_err(png_error)?;
+        let writer = encoder.write_header().map_err(|e| {
+            let _ = std::fs::remove_file(&temp);
+            png_error(e)
+        })?;
+        Ok(AnimatedPreview {
+            path: path.to_path_buf(),
+            temp,
+            writer: Some(writer),
+            size: (width, height),
+            frames,
+            written: 0,
+        })
+    }
+
+    /// Appends `frame` as the viewer sees it through `display`.
+    pub fn push(&mut self, frame: &Frame, display: &DisplayTransform) -> Result<()> {
+        check_buffers(&self.path, frame)?;
+        if (frame.camera.width, frame.camera.height) != self.size || self.written >= self.frames {
+            return Err(frame_error(
+                &self.path,
+                format!(
+                    "frame {} of the animated preview is {}×{}, the preview {}×{} of {} frames",
+                    self.written,
+                    frame.camera.width,
+                    frame.camera.height,
+                    self.size.0,
+                    self.size.1,
+                    self.frames
+                ),
+            ));
+        }
+        let rgb = display.encode_srgb8(&frame.radiance);
+        let writer = self
+            .writer
+            .as_mut()
+            .expect("an unfinished preview has its writer");
+        writer
+            .write_image_data(&rgb)
+            .map_err(|e| frame_error(&self.path, format!("APNG encoding: {e}")))?;
+        self.written += 1;
+        Ok(())
+    }
+
+    /// Closes the file and moves it into place; every frame must have been pushed.
+    pub fn finish(mut self) -> Result<()> {
+        if self.written != self.frames {
+            return Err(frame_error(
+                &self.path,
+                format!("{} of {} frames written", self.written, self.frames),
+            ));
+        }
+        let writer = self
+            .writer
+            .take()
+            .expect("an unfinished preview has its writer");
+        let done = writer
+            .finish()
+            .map_err(|e| frame_error(&self.path, format!("APNG encoding: {e}")))
+            .and_then(|()| {
+                File::open(&self.temp)
+                    .and_then(|f| f.sync_all())
+                    .and_then(|()| std::fs::rename(&self.temp, &self.path))
+                    .map_err(|e| Error::io(&self.path, e))
+            });
+        if done.is_err() {
+            let _ = std::fs::remove_file(&self.temp);
+        }
+        done
+    }
+}
+
+impl Drop for AnimatedPreview {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            self.writer = None;
+            let _ = std::fs::remove_file(&self.temp);
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -89,6 +89,43 @@ fn read_report(out: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
 
+/// One frame of an animated PNG: its delay (numerator, denominator seconds) and RGB bytes.
+type ApngFrame = ((u16, u16), Vec<u8>);
+
+/// An animated PNG decoded; `None` when the file is not animated.
+fn decode_apng(path: &Path) -> Option<Vec<ApngFrame>> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .unwrap();
+    let count = reader.info().animation_control?.num_frames;
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let mut frames = Vec::new();
+    for _ in 0..count {
+        let info = reader.next_frame(&mut buf).unwrap();
+        let control = reader
+            .info()
+            .frame_control
+            .expect("each frame has its fcTL");
+        frames.push((
+            (control.delay_num, control.delay_den),
+            buf[..info.buffer_size()].to_vec(),
+        ));
+    }
+    Some(frames)
+}
+
+fn decode_png(path: &Path) -> Vec<u8> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    buf.truncate(info.buffer_size());
+    buf
+}
+
 fn glimpse_run(job: &Path, out: &Path, workers: usize) -> std::process::Output {
     let output = Command::new(&binaries().glimpse)
         .arg("run")
@@ -142,6 +179,27 @@ fn glimpse_run_writes_frames_and_report_then_reuses_the_cache() {
         assert!(frames_identical(&exported, &cached), "frame {f}");
     }
     let first_exr = std::fs::read(out.join("frames/0003.exr")).unwrap();
+    // The animated preview: every frame in order, each the frame's own PNG, shown for
+    // 1/fps s (the job runs at `fps = FRAMES`).
+    assert_eq!(report["preview"]["apng"], "preview.png");
+    let animation = decode_apng(&out.join("preview.png")).expect("preview.png is animated");
+    assert_eq!(animation.len(), FRAMES as usize);
+    for (f, (delay, rgb)) in animation.iter().enumerate() {
+        assert_eq!(*delay, (1, FRAMES as u16), "frame {f}");
+        assert!(
+            *rgb == decode_png(&out.join(format!("frames/{f:04}.png"))),
+            "frame {f} of the animation is not the frame's preview"
+        );
+    }
+    let ffmpeg = Command::new("ffmpeg").arg("-version").output().is_ok();
+    if ffmpeg {
+        assert_eq!(report["preview"]["mp4"], "preview.mp4");
+        assert!(std::fs::metadata(out.join("preview.mp4")).unwrap().len() > 0);
+    } else {
+        eprintln!("no ffmpeg on the PATH: the MP4 preview is not checked");
+        assert!(report["preview"]["mp4"].is_null());
+        assert!(!out.join("preview.mp4").exists());
+    }
 
     // The same job again in the same directory: nothing is traced, every frame comes from
     // the cache, and the exported frames are the same.

@@ -1032,7 +1032,11 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
         coordinator.shutdown().await?;
         ensure_succeeded(&status)?;
         let display = job_display(job, &status)?;
-        let frames = export_frames(&status, &cache, &out, &display.transform)?;
+        let fps = JobSpec::parse(&job.toml, &job.path())
+            .map(|spec| spec.fps)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", job.path().display()))?;
+        let frames = export_frames(&status, &cache, &out, &display.transform, fps)?;
+        let mp4 = export_mp4(&out, fps);
         let plan: serde_json::Value = serde_json::from_str(&plan_report.report_json)
             .context("the coordinator's job report is not JSON")?;
         let plots = crate::report::write_plots(&plan_report.mode, &plan, &out)?;
@@ -1059,6 +1063,11 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             },
             "auto_pixels_used": display.auto.as_ref().map(|a| a.pixels_used),
             "warning": display.auto.as_ref().and_then(|a| a.warning.clone()),
+        });
+        report["preview"] = serde_json::json!({
+            "apng": PREVIEW_APNG,
+            "mp4": mp4.as_ref().map(|_| PREVIEW_MP4),
+            "fps": fps,
         });
         report["plots"] = plots
             .iter()
@@ -1172,13 +1181,20 @@ struct ExportedFrame {
     png: PathBuf,
 }
 
+/// The animated preview of a job's frames (`OUT/preview.png`, an APNG).
+const PREVIEW_APNG: &str = "preview.png";
+/// … and its video, when an `ffmpeg` executable is on the PATH.
+const PREVIEW_MP4: &str = "preview.mp4";
+
 /// Copy every finished frame out of the cache: `OUT/frames/NNNN.exr` + `NNNN.png`, every PNG
-/// through the job's one display transform (docs/display.md), the one the AQM judged them by.
+/// through the job's one display transform (docs/display.md), the one the AQM judged them by,
+/// and all of them as one animated PNG at the job's `fps` (`OUT/preview.png`).
 fn export_frames(
     status: &pb::JobStatus,
     cache_dir: &Path,
     out: &Path,
     display: &glimpse_common::display::DisplayTransform,
+    fps: f64,
 ) -> anyhow::Result<Vec<ExportedFrame>> {
     use glimpse_common::frame_io;
     let frames_dir = out.join("frames");
@@ -1186,6 +1202,7 @@ fn export_frames(
         .with_context(|| format!("creating {}", frames_dir.display()))?;
     let cache = glimpse_worker::daemon::kernels::Cache::open(cache_dir)
         .map_err(|e| anyhow::anyhow!("opening cache {}: {e}", cache_dir.display()))?;
+    let mut preview: Option<frame_io::AnimatedPreview> = None;
     let mut exported = Vec::new();
     for (index, key) in status.frame_keys.iter().enumerate() {
         anyhow::ensure!(
@@ -1201,6 +1218,22 @@ fn export_frames(
         let png = frames_dir.join(format!("{index:04}.png"));
         frame_io::write_png_preview(&png, &frame, display)
             .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
+        let animated = match preview.as_mut() {
+            Some(p) => p,
+            None => preview.insert(
+                frame_io::AnimatedPreview::create(
+                    &out.join(PREVIEW_APNG),
+                    frame.camera.width,
+                    frame.camera.height,
+                    status.frame_keys.len() as u32,
+                    fps,
+                )
+                .map_err(|e| anyhow::anyhow!("{e}"))?,
+            ),
+        };
+        animated
+            .push(&frame, display)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         exported.push(ExportedFrame {
             frame: index as u32,
             key: key.clone(),
@@ -1208,7 +1241,51 @@ fn export_frames(
             png,
         });
     }
+    if let Some(p) = preview {
+        p.finish().map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
     Ok(exported)
+}
+
+/// `OUT/preview.mp4` from the exported PNG frames by an `ffmpeg` on the PATH (H.264, yuv420p,
+/// even-sized as the codec needs); `None`, saying why in the log, when there is no ffmpeg or
+/// it fails (the APNG is the preview that is always there).
+fn export_mp4(out: &Path, fps: f64) -> Option<PathBuf> {
+    let target = out.join(PREVIEW_MP4);
+    let result = std::process::Command::new("ffmpeg")
+        .args(["-y", "-loglevel", "error", "-framerate"])
+        .arg(format!("{fps}"))
+        .arg("-i")
+        .arg(out.join("frames").join("%04d.png"))
+        .args([
+            "-vf",
+            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+            "-c:v",
+            "libx264",
+            "-pix_fmt",
+            "yuv420p",
+        ])
+        .arg(&target)
+        .output();
+    match result {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            tracing::info!("no ffmpeg on the PATH: {PREVIEW_MP4} not written ({PREVIEW_APNG} is)");
+            None
+        }
+        Err(e) => {
+            tracing::warn!("ffmpeg could not run ({e}): {PREVIEW_MP4} not written");
+            None
+        }
+        Ok(o) if !o.status.success() => {
+            tracing::warn!(
+                stderr = %String::from_utf8_lossy(&o.stderr).trim(),
+                "ffmpeg failed: {PREVIEW_MP4} not written"
+            );
+            let _ = std::fs::remove_file(&target);
+            None
+        }
+        Ok(_) => Some(target),
+    }
 }
 
 /// The job's display transform: the exposure the coordinator resolved at submission and
