@@ -429,15 +429,25 @@ pub fn read_exr_rgb(path: &Path) -> Result<RgbImage> {
 /// Writes the frame as it is delivered — through `display` ([`DisplayTransform::encode_srgb8`])
 /// — as an 8-bit sRGB PNG, atomically.
 pub fn write_png_preview(path: &Path, frame: &Frame, display: &DisplayTransform) -> Result<()> {
-    check_buffers(path, frame)?;
+    let bytes = encode_png_preview(path, frame, display)?;
+    write_file_atomic(path, &bytes)
+}
+
+/// The PNG bytes [`write_png_preview`] writes; errors name `what` (the file or frame).
+pub fn encode_png_preview(
+    what: &Path,
+    frame: &Frame,
+    display: &DisplayTransform,
+) -> Result<Vec<u8>> {
+    check_buffers(what, frame)?;
     let rgb = display.encode_srgb8(&frame.radiance);
     let image = image::RgbImage::from_raw(frame.camera.width, frame.camera.height, rgb)
-        .ok_or_else(|| frame_error(path, "preview buffer has the wrong size"))?;
+        .ok_or_else(|| frame_error(what, "preview buffer has the wrong size"))?;
     let mut bytes = Vec::new();
     image
         .write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|e| frame_error(path, format!("PNG encoding failed: {e}")))?;
-    write_file_atomic(path, &bytes)
+        .map_err(|e| frame_error(what, format!("PNG encoding failed: {e}")))?;
+    Ok(bytes)
 }
 
 /// A job's delivered frames as one animated PNG (APNG, playable in every browser), written
@@ -511,27 +521,28 @@ impl AnimatedPreview {
     /// Appends `frame` as the viewer sees it through `display`.
     pub fn push(&mut self, frame: &Frame, display: &DisplayTransform) -> Result<()> {
         check_buffers(&self.path, frame)?;
-        if (frame.camera.width, frame.camera.height) != self.size || self.written >= self.frames {
+        let size = (frame.camera.width, frame.camera.height);
+        self.push_srgb8(size, &display.encode_srgb8(&frame.radiance))
+    }
+
+    /// Appends a frame already encoded for the display: `size` pixels of 8-bit sRGB, RGB.
+    pub fn push_srgb8(&mut self, size: (u32, u32), rgb: &[u8]) -> Result<()> {
+        let pixels = size.0 as usize * size.1 as usize;
+        if size != self.size || rgb.len() != 3 * pixels || self.written >= self.frames {
             return Err(frame_error(
                 &self.path,
                 format!(
                     "frame {} of the animated preview is {}×{}, the preview {}×{} of {} frames",
-                    self.written,
-                    frame.camera.width,
-                    frame.camera.height,
-                    self.size.0,
-                    self.size.1,
-                    self.frames
+                    self.written, size.0, size.1, self.size.0, self.size.1, self.frames
                 ),
             ));
         }
-        let rgb = display.encode_srgb8(&frame.radiance);
         let writer = self
             .writer
             .as_mut()
             .expect("an unfinished preview has its writer");
         writer
-            .write_image_data(&rgb)
+            .write_image_data(rgb)
             .map_err(|e| frame_error(&self.path, format!("APNG encoding: {e}")))?;
         self.written += 1;
         Ok(())

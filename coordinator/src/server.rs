@@ -409,6 +409,9 @@ struct JobApi {
 
 type EventStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::JobEvent, Status>> + Send>>;
 
+/// Largest `ExportChunk` payload (well under tonic's 4 MiB message limit).
+const EXPORT_CHUNK_BYTES: usize = 1 << 20;
+
 #[tonic::async_trait]
 impl JobService for JobApi {
     async fn submit_job(
@@ -482,6 +485,83 @@ impl JobService for JobApi {
     }
 
     type WatchJobStream = EventStream;
+    type ExportFramesStream =
+        Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::ExportChunk, Status>> + Send>>;
+
+    async fn export_frames(
+        &self,
+        request: Request<pb::ExportFramesRequest>,
+    ) -> Result<Response<Self::ExportFramesStream>, Status> {
+        let job_id = request.into_inner().job_id;
+        let record = self.sched.get_job(&job_id)?.record;
+        if record.state != crate::model::JobState::Succeeded {
+            return Err(Status::failed_precondition(format!(
+                "field `job_id`: job {job_id} is {:?}: only a succeeded job's frames can be exported",
+                record.state
+            )));
+        }
+        let job_path = std::path::Path::new(&record.base_dir).join("job.toml");
+        let spec = glimpse_common::job::JobSpec::parse(&record.job_toml, &job_path)
+            .map_err(|e| Status::internal(format!("job {job_id}: its job file: {e}")))?;
+        let exposure = record.display_exposure.ok_or_else(|| {
+            Status::failed_precondition(format!(
+                "field `job_id`: job {job_id} has no journalled display exposure (it was \
+                 submitted to a coordinator that did not resolve one)"
+            ))
+        })?;
+        let display = spec.display.transform(exposure);
+        let fps = spec.fps;
+        let cache_dir = self.sched.policy().cache_dir.clone();
+        let keys = record.frame_keys;
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(async move {
+            let frames = keys.len() as u32;
+            for (index, key) in keys.into_iter().enumerate() {
+                let dir = cache_dir.clone();
+                // Reading and encoding a frame is CPU and disk work: off the runtime.
+                let png = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, Status> {
+                    let lost = |e: String| Status::data_loss(format!("frame {index}: {e}"));
+                    let cache = glimpse_common::cache::FrameCache::open(&dir)
+                        .map_err(|e| lost(e.to_string()))?;
+                    let parsed = glimpse_common::cache::CacheKey::parse(&key)
+                        .map_err(|e| lost(e.to_string()))?;
+                    let frame = cache
+                        .get_frame(&parsed)
+                        .map_err(|e| lost(e.to_string()))?
+                        .ok_or_else(|| lost(format!("{key} is not in the coordinator's cache")))?;
+                    glimpse_common::frame_io::encode_png_preview(
+                        std::path::Path::new(&key),
+                        &frame,
+                        &display,
+                    )
+                    .map_err(|e| lost(e.to_string()))
+                })
+                .await
+                .unwrap_or_else(|e| Err(Status::internal(format!("frame {index}: {e}"))));
+                let png = match png {
+                    Ok(png) => png,
+                    Err(status) => {
+                        let _ = tx.send(Err(status)).await;
+                        return;
+                    }
+                };
+                let chunks: Vec<&[u8]> = png.chunks(EXPORT_CHUNK_BYTES).collect();
+                for (c, data) in chunks.iter().enumerate() {
+                    let chunk = pb::ExportChunk {
+                        frame: index as u32,
+                        data: data.to_vec(),
+                        frame_end: c + 1 == chunks.len(),
+                        frames,
+                        fps,
+                    };
+                    if tx.send(Ok(chunk)).await.is_err() {
+                        return; // the client left
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
 
     async fn watch_job(
         &self,

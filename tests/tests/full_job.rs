@@ -221,3 +221,94 @@ fn glimpse_run_writes_frames_and_report_then_reuses_the_cache() {
         first_exr
     );
 }
+
+/// `glimpse export` against a running coordinator, with no access to its cache: the PNG
+/// sequence and the animated PNG are the cached frames as the viewer sees them (through the
+/// job's journalled display transform), at the job's fps; an MP4 when ffmpeg is there; an
+/// unknown job is an error naming it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn glimpse_export_writes_the_frames_the_viewer_sees_from_the_coordinator() {
+    let frames_n = 4u32;
+    let tmp = tempfile::tempdir().unwrap();
+    let job_toml = full_job_toml(frames_n, 32, 24, 2);
+    let job = write_box_job(&tmp.path().join("job"), &job_toml);
+    let farm = tmp.path().join("farm");
+    std::fs::create_dir_all(&farm).unwrap();
+    let options = CoordinatorOptions::in_dir(&farm);
+    let coordinator = Coordinator::start(options.clone(), &farm, "coordinator").unwrap();
+    let _worker = start_worker(
+        &coordinator.url(),
+        &WorkerOptions::new(&options.cache),
+        &farm,
+        "worker-0",
+    )
+    .unwrap();
+    let mut client = job_client(&coordinator.url(), None);
+    let job_id = client
+        .submit_job(submit_request(&job_toml, job.parent().unwrap(), "export"))
+        .await
+        .unwrap()
+        .into_inner()
+        .job_id;
+    let status = wait_job_end(&mut client, &job_id, Duration::from_secs(120))
+        .await
+        .unwrap();
+    assert_eq!(status.state, pb::JobState::Succeeded as i32, "{status:?}");
+    let spec = glimpse_common::job::JobSpec::parse(&job_toml, &job).unwrap();
+    let display = spec
+        .display
+        .transform(status.display_exposure.expect("the exposure is journalled"));
+    let seen: Vec<Vec<u8>> = read_frames(&options.cache, &status)
+        .unwrap()
+        .iter()
+        .map(|f| display.encode_srgb8(&f.radiance))
+        .collect();
+    let export = |job: &str, format: &str, out: &Path| {
+        Command::new(&binaries().glimpse)
+            .args(["export", job, "--format", format, "--coordinator"])
+            .arg(coordinator.url())
+            .arg("--out")
+            .arg(out)
+            .output()
+            .expect("run glimpse export")
+    };
+    let ok = |o: std::process::Output| {
+        assert!(
+            o.status.success(),
+            "glimpse export failed: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+
+    let sequence = tmp.path().join("sequence");
+    ok(export(&job_id, "png-sequence", &sequence));
+    for (f, rgb) in seen.iter().enumerate() {
+        let png = decode_png(&sequence.join(format!("frames/{f:04}.png")));
+        assert!(
+            png == *rgb,
+            "exported frame {f} is not what the viewer sees"
+        );
+    }
+    let animated = tmp.path().join("animated");
+    ok(export(&job_id, "apng", &animated));
+    let frames = decode_apng(&animated.join("preview.png")).expect("an animated PNG");
+    assert_eq!(frames.len(), frames_n as usize);
+    for (f, (delay, rgb)) in frames.iter().enumerate() {
+        assert_eq!(*delay, (1, frames_n as u16), "frame {f}: 1/fps s");
+        assert!(
+            *rgb == seen[f],
+            "frame {f} of the animation is not what the viewer sees"
+        );
+    }
+    let video = tmp.path().join("video");
+    if Command::new("ffmpeg").arg("-version").output().is_ok() {
+        ok(export(&job_id, "mp4", &video));
+        assert!(std::fs::metadata(video.join("preview.mp4")).unwrap().len() > 0);
+    } else {
+        eprintln!("no ffmpeg on the PATH: `glimpse export --format mp4` is not checked");
+    }
+    let unknown = export("job-nope", "apng", &tmp.path().join("nope"));
+    assert!(!unknown.status.success());
+    let said = String::from_utf8_lossy(&unknown.stderr);
+    assert!(said.contains("job-nope"), "{said}");
+}

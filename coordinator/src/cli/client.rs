@@ -51,7 +51,7 @@ pub struct ConnectArgs {
 }
 
 impl ConnectArgs {
-    fn client(&self) -> anyhow::Result<JobClient> {
+    pub(crate) fn client(&self) -> anyhow::Result<JobClient> {
         let token = connect::resolve_token(self.token.as_ref(), self.token_file.as_deref())?;
         let tls = connect::ClientTls::from_flags(
             self.ca_cert.clone(),
@@ -67,7 +67,7 @@ impl ConnectArgs {
 }
 
 /// A refused or failed RPC, printed as `<what>: <gRPC code>: <server message>`.
-fn rpc_error(what: &str, status: tonic::Status) -> anyhow::Error {
+pub(crate) fn rpc_error(what: &str, status: tonic::Status) -> anyhow::Error {
     let code = status.code();
     let hint = match code {
         tonic::Code::Unavailable => " (is the coordinator running at that address?)",
@@ -79,7 +79,7 @@ fn rpc_error(what: &str, status: tonic::Status) -> anyhow::Error {
     anyhow::anyhow!("{what}: {code:?}: {}{hint}", status.message())
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -1182,7 +1182,7 @@ struct ExportedFrame {
 }
 
 /// The animated preview of a job's frames (`OUT/preview.png`, an APNG).
-const PREVIEW_APNG: &str = "preview.png";
+pub(crate) const PREVIEW_APNG: &str = "preview.png";
 /// … and its video, when an `ffmpeg` executable is on the PATH.
 const PREVIEW_MP4: &str = "preview.mp4";
 
@@ -1250,7 +1250,7 @@ fn export_frames(
 /// `OUT/preview.mp4` from the exported PNG frames by an `ffmpeg` on the PATH (H.264, yuv420p,
 /// even-sized as the codec needs); `None`, saying why in the log, when there is no ffmpeg or
 /// it fails (the APNG is the preview that is always there).
-fn export_mp4(out: &Path, fps: f64) -> Option<PathBuf> {
+pub(crate) fn export_mp4(out: &Path, fps: f64) -> Option<PathBuf> {
     let target = out.join(PREVIEW_MP4);
     let result = std::process::Command::new("ffmpeg")
         .args(["-y", "-loglevel", "error", "-framerate"])

@@ -11,6 +11,7 @@ pub mod bench_walkthrough;
 pub mod client;
 pub mod delivered;
 pub mod example;
+pub mod export;
 pub mod logging;
 pub mod render;
 pub mod serve;
@@ -54,6 +55,8 @@ pub enum Command {
     Cancel(client::CancelArgs),
     /// List the workers a coordinator knows.
     Workers(client::WorkersArgs),
+    /// Write a succeeded job's frames from the coordinator as an animated PNG, an MP4 or PNGs.
+    Export(export::ExportArgs),
     /// Run a worker (the same as `glimpse-worker …`; `glimpse run` uses it when the separate
     /// binary is not built).
     #[command(hide = true)]
@@ -82,6 +85,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Status(args) => client::status(args),
         Command::Cancel(args) => client::cancel(args),
         Command::Workers(args) => client::workers(args),
+        Command::Export(args) => export::run(args),
         Command::Worker { .. } => unreachable!("handled above"),
     };
     match result {
