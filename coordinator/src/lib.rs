@@ -11,6 +11,8 @@
 pub mod auth;
 pub mod cli;
 pub mod convert;
+pub mod dashboard;
+pub mod delivered;
 pub mod jobspec;
 pub mod journal;
 pub mod model;

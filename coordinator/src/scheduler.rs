@@ -283,6 +283,8 @@ struct State {
     next_worker: u64,
     next_lease: u64,
     boot: String,
+    /// Bumped on every job event: what the dashboard's live views wait on.
+    changes: tokio::sync::watch::Sender<u64>,
 }
 
 /// The coordinator's state machine. Cheap to share (`Arc`).
@@ -322,6 +324,7 @@ impl Scheduler {
             next_worker: 1,
             next_lease: 1,
             boot: boot_nonce(),
+            changes: tokio::sync::watch::channel(0).0,
         };
         for job in snapshot.jobs {
             let summary = jobspec::validate(&job.job_toml).map_err(|e| {
@@ -632,6 +635,29 @@ impl Scheduler {
         self.work_available.notify_waiters();
         Self::durable(commit).await?;
         Ok(resp)
+    }
+
+    /// A receiver that sees a new value whenever any job has an event (progress, a decision,
+    /// a log line, its end).
+    pub fn subscribe_changes(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.lock().changes.subscribe()
+    }
+
+    /// The most recent log lines of job `job_id` (up to `lines`), oldest first.
+    pub fn recent_logs(&self, job_id: &str, lines: usize) -> Vec<LogLine> {
+        let st = self.lock();
+        let Some(job) = st.jobs.get(job_id) else {
+            return Vec::new();
+        };
+        let skip = job.logs.len().saturating_sub(lines);
+        job.logs
+            .iter()
+            .skip(skip)
+            .filter_map(|e| match &e.kind {
+                JobEventKind::Log(l) => Some(l.clone()),
+                _ => None,
+            })
+            .collect()
     }
 
     pub fn get_job(&self, job_id: &str) -> Result<JobView, SchedError> {
@@ -1412,6 +1438,7 @@ impl State {
         };
         let sequence = job.next_event_seq;
         job.next_event_seq += 1;
+        self.changes.send_modify(|n| *n = n.wrapping_add(1));
         let event = JobEvent { sequence, kind };
         if matches!(event.kind, JobEventKind::Log(_)) {
             push_log(job, event.clone());

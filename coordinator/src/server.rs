@@ -69,6 +69,8 @@ pub struct CoordinatorConfig {
     pub heartbeat_interval: Duration,
     /// Prometheus `/metrics` (and `/healthz`) address; `None`: no metrics endpoint.
     pub metrics_listen: Option<SocketAddr>,
+    /// The web dashboard's address (`crate::dashboard`); `None`: no dashboard.
+    pub http_listen: Option<SocketAddr>,
     /// Failures after which a task, and its job, fail.
     pub max_attempts: u32,
     /// Failures of one task kind in one job after which a worker is blocklisted for them.
@@ -94,6 +96,7 @@ impl Default for CoordinatorConfig {
             lease_ttl: policy.lease_ttl,
             heartbeat_interval: policy.heartbeat_interval,
             metrics_listen: None,
+            http_listen: None,
             max_attempts: policy.max_attempts,
             blocklist_after: policy.blocklist_after,
             min_cache_free_bytes: policy.min_cache_free_bytes,
@@ -108,6 +111,7 @@ impl Default for CoordinatorConfig {
 pub struct RunningCoordinator {
     addr: SocketAddr,
     metrics_addr: Option<SocketAddr>,
+    http_addr: Option<SocketAddr>,
     tls: bool,
     cancel: CancellationToken,
     server: Option<tokio::task::JoinHandle<Result<(), tonic::transport::Error>>>,
@@ -132,6 +136,10 @@ impl RunningCoordinator {
     }
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
         self.metrics_addr
+    }
+    /// The dashboard's bound address, when it was asked for.
+    pub fn http_addr(&self) -> Option<SocketAddr> {
+        self.http_addr
     }
     /// The scheduler itself (in-process inspection; tests).
     pub fn scheduler(&self) -> &Arc<Scheduler> {
@@ -262,6 +270,19 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         None => None,
     };
 
+    let http_addr = match config.http_listen {
+        Some(at) => Some(
+            crate::dashboard::serve(
+                at,
+                scheduler.clone(),
+                config.submit_token.clone(),
+                cancel.clone(),
+            )
+            .await?,
+        ),
+        None => None,
+    };
+
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     for name in ["", "glimpse.v1.JobService", "glimpse.v1.WorkerService"] {
         health_reporter
@@ -346,6 +367,7 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
     Ok(RunningCoordinator {
         addr,
         metrics_addr,
+        http_addr,
         tls: config.tls.is_some(),
         cancel,
         server: Some(server),
@@ -500,17 +522,8 @@ impl JobService for JobApi {
                 record.state
             )));
         }
-        let job_path = std::path::Path::new(&record.base_dir).join("job.toml");
-        let spec = glimpse_common::job::JobSpec::parse(&record.job_toml, &job_path)
-            .map_err(|e| Status::internal(format!("job {job_id}: its job file: {e}")))?;
-        let exposure = record.display_exposure.ok_or_else(|| {
-            Status::failed_precondition(format!(
-                "field `job_id`: job {job_id} has no journalled display exposure (it was \
-                 submitted to a coordinator that did not resolve one)"
-            ))
-        })?;
-        let display = spec.display.transform(exposure);
-        let fps = spec.fps;
+        let (display, fps) = crate::delivered::job_display(&record)
+            .map_err(|e| Status::failed_precondition(format!("field `job_id`: {e}")))?;
         let cache_dir = self.sched.policy().cache_dir.clone();
         let keys = record.frame_keys;
         let (tx, rx) = mpsc::channel(4);
@@ -519,22 +532,9 @@ impl JobService for JobApi {
             for (index, key) in keys.into_iter().enumerate() {
                 let dir = cache_dir.clone();
                 // Reading and encoding a frame is CPU and disk work: off the runtime.
-                let png = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, Status> {
-                    let lost = |e: String| Status::data_loss(format!("frame {index}: {e}"));
-                    let cache = glimpse_common::cache::FrameCache::open(&dir)
-                        .map_err(|e| lost(e.to_string()))?;
-                    let parsed = glimpse_common::cache::CacheKey::parse(&key)
-                        .map_err(|e| lost(e.to_string()))?;
-                    let frame = cache
-                        .get_frame(&parsed)
-                        .map_err(|e| lost(e.to_string()))?
-                        .ok_or_else(|| lost(format!("{key} is not in the coordinator's cache")))?;
-                    glimpse_common::frame_io::encode_png_preview(
-                        std::path::Path::new(&key),
-                        &frame,
-                        &display,
-                    )
-                    .map_err(|e| lost(e.to_string()))
+                let png = tokio::task::spawn_blocking(move || {
+                    crate::delivered::frame_png(&dir, &key, &display)
+                        .map_err(|e| Status::data_loss(format!("frame {index}: {e}")))
                 })
                 .await
                 .unwrap_or_else(|e| Err(Status::internal(format!("frame {index}: {e}"))));

@@ -954,6 +954,9 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
                 "coordinator at {url}; {worker_count} local worker(s) × {threads} thread(s); output in {}",
                 out.display()
             );
+            if let Some(dashboard) = embedded::dashboard_url(&coordinator) {
+                eprintln!("dashboard at {dashboard}");
+            }
         }
         let (binary, prefix) = worker_command();
         let launcher = WorkerLauncher {
@@ -1481,9 +1484,15 @@ mod embedded {
             state_path: Some(state.to_path_buf()),
             cache_dir: cache.to_path_buf(),
             worker_token: Some(crate::auth::Secret::new(worker_token.expose())),
+            http_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
             ..CoordinatorConfig::default()
         };
         Ok(Embedded(crate::server::start(config).await?))
+    }
+
+    /// `http://ADDR/`, the read-only dashboard of the run.
+    pub fn dashboard_url(coordinator: &Embedded) -> Option<String> {
+        coordinator.0.http_addr().map(|a| format!("http://{a}/"))
     }
 
     /// Per frame: already in the cache before this run (so the plan will not trace it).

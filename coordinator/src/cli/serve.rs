@@ -42,6 +42,11 @@ pub struct ServeArgs {
     /// Serve Prometheus metrics at http://ADDR/metrics.
     #[arg(long)]
     pub metrics: Option<SocketAddr>,
+    /// Serve the web dashboard at http://ADDR/ (off unless asked for; bind a loopback address
+    /// unless others should see it). It is read-only; cancelling a job from it needs the
+    /// submit token.
+    #[arg(long)]
+    pub http: Option<SocketAddr>,
     /// File holding the token clients must present (or env GLIMPSE_SUBMIT_TOKEN).
     #[arg(long)]
     pub submit_token_file: Option<PathBuf>,
@@ -129,6 +134,7 @@ impl ServeArgs {
             lease_ttl,
             heartbeat_interval,
             metrics_listen: self.metrics,
+            http_listen: self.http,
             max_attempts: self.max_attempts,
             blocklist_after: self.blocklist_after,
             min_cache_free_bytes: self.min_cache_free_mb << 20,
@@ -149,6 +155,9 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         eprintln!("glimpse coordinator listening on {}", running.url());
         if let Some(m) = running.metrics_addr() {
             eprintln!("metrics at http://{m}/metrics");
+        }
+        if let Some(d) = running.http_addr() {
+            eprintln!("dashboard at http://{d}/");
         }
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         tokio::select! {
