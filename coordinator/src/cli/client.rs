@@ -287,10 +287,11 @@ struct ProgressView {
 
 impl ProgressView {
     fn new(quiet: bool) -> ProgressView {
-        let style =
-            ProgressStyle::with_template("{prefix:>12} [{bar:32}] {pos}/{len} {msg} ({elapsed})")
-                .expect("valid template")
-                .progress_chars("=> ");
+        let style = ProgressStyle::with_template(
+            "{prefix:>12} [{bar:32}] {pos}/{len} {msg} ({elapsed}, ETA {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> ");
         let multi = MultiProgress::new();
         if quiet {
             multi.set_draw_target(indicatif::ProgressDrawTarget::hidden());
