@@ -8,6 +8,7 @@
 //! and build every element with `textContent`, so a name holding markup shows as text. Nothing
 //! the request names becomes a file path: jobs are looked up by id in the scheduler and frames
 //! by index in the job's record, so no request reaches a file outside the job's outputs.
+//! Pages, API and security: docs/dashboard.md.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
