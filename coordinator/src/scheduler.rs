@@ -113,6 +113,8 @@ pub struct JobView {
     pub stages: Vec<StageView>,
     /// Why the job makes no progress now ("" when it does or is finished).
     pub waiting: String,
+    /// CPU time the workers reported for the job's completed tasks, in seconds.
+    pub worker_cpu_seconds: f64,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -144,6 +146,9 @@ pub struct WorkerView {
     pub alive: bool,
     pub last_heartbeat_unix_ms: UnixMs,
     pub running_task_ids: Vec<String>,
+    /// The unfinished jobs and task kinds the worker is blocklisted for (it failed them
+    /// `Policy::blocklist_after` times), in job order.
+    pub blocklisted: Vec<(String, TaskKind)>,
 }
 
 /// A lease handed to a worker.
@@ -241,6 +246,8 @@ struct JobEntry {
     stages: BTreeMap<String, StageCounts>,
     /// Failures per (worker, kind).
     failures_by_worker: HashMap<(String, TaskKind), u32>,
+    /// CPU seconds of the completed tasks (as their workers reported them).
+    cpu_seconds: f64,
     next_event_seq: u64,
     events: broadcast::Sender<Arc<JobEvent>>,
     logs: VecDeque<JobEvent>,
@@ -347,6 +354,7 @@ impl Scheduler {
                     open_tasks: 0,
                     stages: BTreeMap::new(),
                     failures_by_worker: HashMap::new(),
+                    cpu_seconds: 0.0,
                     next_event_seq: 1,
                     events: broadcast::channel(EVENT_BUFFER).0,
                     logs: VecDeque::new(),
@@ -412,6 +420,7 @@ impl Scheduler {
                     .or_default() += 1;
             }
             if task.state == TaskState::Succeeded {
+                job.cpu_seconds += task.cpu_seconds;
                 for key in &task.output_keys {
                     state
                         .produced_by
@@ -581,6 +590,7 @@ impl Scheduler {
                 open_tasks: 0,
                 stages: BTreeMap::new(),
                 failures_by_worker: HashMap::new(),
+                cpu_seconds: 0.0,
                 next_event_seq: 1,
                 events: broadcast::channel(EVENT_BUFFER).0,
                 logs: VecDeque::new(),
@@ -775,9 +785,29 @@ impl Scheduler {
                 alive: self.alive(w, now),
                 last_heartbeat_unix_ms: w.last_seen_unix_ms,
                 running_task_ids: w.running.iter().cloned().collect(),
+                blocklisted: self.blocklisted_for(&st, &w.record.id),
             })
             .collect();
         out.sort_by(|a, b| a.record.id.cmp(&b.record.id));
+        out
+    }
+
+    /// The unfinished jobs and task kinds `worker_id` is blocklisted for, in job order.
+    fn blocklisted_for(&self, st: &State, worker_id: &str) -> Vec<(String, TaskKind)> {
+        let mut out = Vec::new();
+        for id in st.job_order.values() {
+            let Some(job) = st.jobs.get(id).filter(|j| !j.record.state.is_terminal()) else {
+                continue;
+            };
+            let mut kinds: Vec<TaskKind> = job
+                .failures_by_worker
+                .iter()
+                .filter(|((w, _), n)| w == worker_id && **n >= self.policy.blocklist_after)
+                .map(|((_, kind), _)| *kind)
+                .collect();
+            kinds.sort_by_key(|k| k.as_str());
+            out.extend(kinds.into_iter().map(|k| (id.clone(), k)));
+        }
         out
     }
 
@@ -1376,6 +1406,7 @@ fn job_view(job: &JobEntry) -> JobView {
             .collect(),
         record: job.record.clone(),
         waiting: String::new(),
+        worker_cpu_seconds: job.cpu_seconds,
     }
 }
 
@@ -1678,6 +1709,9 @@ impl State {
         metrics::counter!("glimpse_tasks_completed_total", "kind" => t.record.kind.as_str())
             .increment(1);
         let job_id = t.record.job_id.clone();
+        if let Some(job) = self.jobs.get_mut(&job_id) {
+            job.cpu_seconds += req.cpu_seconds;
+        }
         for key in req.output_keys {
             self.produced_by.insert(key, req.worker_id.clone());
         }

@@ -4,6 +4,7 @@
 mod common;
 
 use common::*;
+use glimpse_coordinator::model::TaskKind;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;
 
@@ -107,6 +108,14 @@ async fn a_faulty_worker_is_blocklisted_and_the_job_finishes_elsewhere() {
         bad.try_lease(200).await.is_none(),
         "a blocklisted worker got a task"
     );
+    // The workers' views (the dashboard's workers table) say so while the job runs.
+    let blocklisted = |id: &str| {
+        let workers = c.scheduler().list_workers();
+        let w = workers.iter().find(|w| w.record.id == id).unwrap();
+        w.blocklisted.to_vec()
+    };
+    assert_eq!(blocklisted(&bad.id), vec![(id.clone(), TaskKind::RayTrace)]);
+    assert!(blocklisted(&good.id).is_empty());
     let mut done = 0;
     while let Some(t) = good.try_lease(300).await {
         assert!(good.complete(&t).await);
@@ -116,6 +125,15 @@ async fn a_faulty_worker_is_blocklisted_and_the_job_finishes_elsewhere() {
     assert_eq!(done, 6);
     let s = wait_state(&mut j, &id, pb::JobState::Succeeded).await;
     assert_eq!(s.frames_done, 6);
+    // A finished job blocklists nobody; its CPU time is its completed tasks' (the simulated
+    // worker reports 0.01 s each), not the failed attempts'.
+    assert!(blocklisted(&bad.id).is_empty());
+    let view = c.scheduler().get_job(&id).unwrap();
+    assert!(
+        (view.worker_cpu_seconds - 0.06).abs() < 1e-9,
+        "{}",
+        view.worker_cpu_seconds
+    );
     // Worker faults do not use up the tasks' attempts, and a new job is not affected (other
     // frames: the first job's are in the cache now).
     let id2 = submit(

@@ -5,7 +5,6 @@
 //! the target directory (`target/tmp/dashboard-job.png`). Without a browser the tests say so
 //! and pass.
 
-use std::io::{Read, Write};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -40,43 +39,6 @@ impl Drop for Browser {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
-}
-
-/// `GET path` on 127.0.0.1:`port`, the body (read up to its Content-Length: the DevTools
-/// server keeps connections open).
-fn http_get(port: u16, path: &str) -> Option<String> {
-    let mut conn = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    conn.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(
-        conn,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n"
-    )
-    .ok()?;
-    let mut raw = Vec::new();
-    let mut buf = [0u8; 8192];
-    loop {
-        let n = conn.read(&mut buf).ok()?;
-        if n == 0 {
-            break;
-        }
-        raw.extend_from_slice(&buf[..n]);
-        let text = String::from_utf8_lossy(&raw);
-        if let Some((head, body)) = text.split_once("\r\n\r\n") {
-            let length = head
-                .lines()
-                .find_map(|l| {
-                    let (k, v) = l.split_once(':')?;
-                    k.eq_ignore_ascii_case("content-length")
-                        .then(|| v.trim().parse::<usize>().ok())?
-                })
-                .unwrap_or(usize::MAX);
-            if body.len() >= length {
-                return Some(body[..length].to_string());
-            }
-        }
-    }
-    let text = String::from_utf8_lossy(&raw).into_owned();
-    text.split_once("\r\n\r\n").map(|(_, b)| b.to_string())
 }
 
 impl Browser {
@@ -198,7 +160,10 @@ async fn a_job_page_follows_the_job_to_the_end_without_reloading() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let (coordinator, http) = farm(tmp.path());
-    let job_toml = full_job_toml(4, 48, 36, 2);
+    // A small walkthrough (two segments of five frames), so the page has a split tree to draw.
+    let job_toml = full_job_toml(9, 48, 32, 2).replace("mode = \"full\"", "mode = \"walkthrough\"")
+        + "[quality]\ninitial_segment = 5\nantialias = true\n";
+    assert!(job_toml.contains("walkthrough"));
     let job_dir = tmp.path().join("job");
     write_box_job(&job_dir, &job_toml);
     let mut client = job_client(&coordinator.url(), Some(TOKEN));
@@ -229,14 +194,18 @@ async fn a_job_page_follows_the_job_to_the_end_without_reloading() {
         .unwrap()
         .into_inner();
     assert_eq!(status.state, pb::JobState::Succeeded as i32);
-    // Thumbnails of the frames done, loaded; the plan report; the playing animation.
+    // Thumbnails of the frames done, loaded; the plan report and its charts (the split tree
+    // with a line per segment evaluated, the ray-traced pixels by frame); the playing
+    // animation.
     browser.wait_for(
-        "[...document.querySelectorAll('#thumbs img')].filter(i => i.complete && i.naturalWidth === 48).length === 4",
+        "[...document.querySelectorAll('#thumbs img')].filter(i => i.complete && i.naturalWidth === 48).length === 9",
     );
     assert_eq!(
         browser.eval("document.getElementById('report') !== null"),
         Value::Bool(true)
     );
+    browser.wait_for("document.querySelectorAll('#split-tree svg line[stroke-width]').length >= 2");
+    browser.wait_for("document.querySelectorAll('#ray-traced svg rect').length >= 2");
     browser.wait_for("document.getElementById('player')?.naturalWidth === 48");
     let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard-job.png");
     browser.screenshot(&shot);

@@ -312,3 +312,77 @@ async fn glimpse_export_writes_the_frames_the_viewer_sees_from_the_coordinator()
     let said = String::from_utf8_lossy(&unknown.stderr);
     assert!(said.contains("job-nope"), "{said}");
 }
+
+#[test]
+fn glimpse_run_keep_serving_serves_the_finished_job_until_interrupted() {
+    use std::io::BufRead;
+    let tmp = tempfile::tempdir().unwrap();
+    let job = write_box_job(&tmp.path().join("job"), &full_job_toml(2, 16, 12, 1));
+    let out = tmp.path().join("out");
+    let mut child = Command::new(&binaries().glimpse)
+        .arg("run")
+        .arg(&job)
+        .arg("--out")
+        .arg(&out)
+        .args(["--threads-per-worker", "1", "--keep-serving"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start glimpse run");
+    // The run says where the dashboard keeps serving once the job's outputs are written; the
+    // rest of its messages are drained (a closed pipe would fail its last line).
+    let (lines, said) = std::sync::mpsc::channel();
+    let stderr = child.stderr.take().unwrap();
+    let drain = std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = lines.send(line);
+        }
+    });
+    let mut seen = Vec::new();
+    let page = loop {
+        let Ok(line) = said.recv_timeout(Duration::from_secs(300)) else {
+            let _ = child.kill();
+            panic!("no keep-serving line:\n{}", seen.join("\n"));
+        };
+        if let Some(at) = line.find("keeps serving the job at http://") {
+            let url = line[at + "keeps serving the job at ".len()..]
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .to_string();
+            break url;
+        }
+        seen.push(line);
+    };
+    assert!(out.join("report.json").is_file(), "the outputs come first");
+    // http://127.0.0.1:PORT/jobs/ID: the job's state from the live dashboard.
+    let rest = page
+        .strip_prefix("http://127.0.0.1:")
+        .expect("a loopback URL");
+    let (port, path) = rest.split_once('/').unwrap();
+    let port: u16 = port.parse().unwrap();
+    let state: serde_json::Value = serde_json::from_str(
+        &http_get(port, &format!("/api/{path}")).expect("the dashboard answers"),
+    )
+    .unwrap();
+    assert_eq!(state["job"]["state"], "succeeded", "{state}");
+    assert!(
+        state["job"]["worker_cpu_seconds"].as_f64().unwrap() > 0.0,
+        "{state}"
+    );
+    assert!(http_get(port, &format!("/api/{path}/frames/1")).is_some());
+    // Ctrl-C ends it cleanly.
+    signal(child.id(), libc::SIGINT);
+    let status = child.wait().unwrap();
+    drain.join().unwrap();
+    let rest: Vec<String> = said.try_iter().collect();
+    assert!(status.success(), "{status}:\n{}", rest.join("\n"));
+    assert!(
+        rest.iter().any(|l| l.contains("frames in")),
+        "{}",
+        rest.join("\n")
+    );
+    assert!(http_get(port, "/").is_none(), "the dashboard still answers");
+}

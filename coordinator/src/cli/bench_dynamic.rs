@@ -466,6 +466,7 @@ impl Bench {
                 workers: self.workers,
                 threads_per_worker: None,
                 quiet: self.quiet,
+                keep_serving: false,
             },
         )
         .with_context(|| format!("running configuration {name}"))?;

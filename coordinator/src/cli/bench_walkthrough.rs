@@ -785,6 +785,7 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
                 workers: args.workers,
                 threads_per_worker: None,
                 quiet: true,
+                keep_serving: false,
             },
         )
         .with_context(|| format!("configuration {}", config.name))?;

@@ -684,6 +684,10 @@ pub struct RunArgs {
     /// Frame cache directory (default: OUT/cache). Re-running a job reuses the frames there.
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// After the job, keep the dashboard serving (its page, the frames, the animation) until
+    /// Ctrl-C; without it the dashboard ends with the run.
+    #[arg(long)]
+    pub keep_serving: bool,
 }
 
 /// A count that must be at least 1 (`--workers 0` is an error, not one worker).
@@ -889,13 +893,19 @@ pub fn run_local(args: RunArgs) -> anyhow::Result<()> {
             workers: args.workers,
             threads_per_worker: args.threads_per_worker,
             quiet: false,
+            keep_serving: args.keep_serving,
         },
     )?;
     eprintln!(
-        "{} frames in {}; report {}",
+        "{} frames in {}; report {}{}",
         run.frame_exrs.len(),
         run.report_path.with_file_name("frames").display(),
-        run.report_path.display()
+        run.report_path.display(),
+        if args.keep_serving {
+            ""
+        } else {
+            " (the dashboard ended with the run: --keep-serving keeps it up)"
+        }
     );
     Ok(())
 }
@@ -911,6 +921,8 @@ pub struct LocalRunOptions {
     pub threads_per_worker: Option<usize>,
     /// No progress on stderr (benchmarks running many configurations).
     pub quiet: bool,
+    /// After the job, keep the dashboard serving until Ctrl-C (`glimpse run --keep-serving`).
+    pub keep_serving: bool,
 }
 
 /// A finished local run.
@@ -1033,68 +1045,127 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
             }
         };
         let tasks = embedded::task_summaries(&coordinator, &status.job_id);
-        coordinator.shutdown().await?;
-        ensure_succeeded(&status)?;
-        let display = job_display(job, &status)?;
-        let fps = JobSpec::parse(&job.toml, &job.path())
-            .map(|spec| spec.fps)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", job.path().display()))?;
-        let frames = export_frames(&status, &cache, &out, &display.transform, fps)?;
-        let mp4 = export_mp4(&out, fps);
-        let plan: serde_json::Value = serde_json::from_str(&plan_report.report_json)
-            .context("the coordinator's job report is not JSON")?;
-        let plots = crate::report::write_plots(&plan_report.mode, &plan, &out)?;
-        let mut report = build_report(ReportInput {
-            job_file: &job.path(),
-            status: &status,
-            frames: &frames,
-            cached_before: &provenance,
-            plan: &plan,
-            tasks: &tasks,
-            workers: worker_count,
-            threads,
-            wall_seconds: wall.elapsed().as_secs_f64(),
-        });
-        report["plan"] = plan;
-        report["display"] = serde_json::json!({
-            "exposure": display.transform.exposure,
-            "tone_curve": display.transform.tone_curve.name(),
-            "exposure_rule": if job_is_auto_exposed(job) { "auto" } else { "fixed" },
-            "resolved": if status.display_exposure.is_some() {
-                "at submission, journalled with the job"
-            } else {
-                "probed by the client"
+        let delivered = deliver(
+            job,
+            &out,
+            &cache,
+            Finished {
+                status: &status,
+                plan_report: &plan_report,
+                tasks: &tasks,
+                cached_before: &provenance,
+                workers: worker_count,
+                threads,
+                started: wall,
             },
-            "auto_pixels_used": display.auto.as_ref().map(|a| a.pixels_used),
-            "warning": display.auto.as_ref().and_then(|a| a.warning.clone()),
-        });
-        report["preview"] = serde_json::json!({
-            "apng": PREVIEW_APNG,
-            "mp4": mp4.as_ref().map(|_| PREVIEW_MP4),
-            "fps": fps,
-        });
-        report["plots"] = plots
-            .iter()
-            .map(|p| {
-                p.strip_prefix(&out)
-                    .unwrap_or(p)
-                    .display()
-                    .to_string()
-                    .into()
-            })
-            .collect::<Vec<serde_json::Value>>()
-            .into();
-        let report_path = out.join("report.json");
-        std::fs::write(&report_path, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("writing {}", report_path.display()))?;
-        Ok(LocalRun {
-            cpu_seconds: tasks.iter().map(|t| t.cpu_seconds).sum(),
-            cpu_by_stage: cpu_by_stage(&tasks),
-            report,
-            report_path,
-            frame_exrs: frames.into_iter().map(|f| f.exr).collect(),
-            wall_seconds: wall.elapsed().as_secs_f64(),
+        );
+        // The run's dashboard stays up for the user to look at the job, until Ctrl-C.
+        if opts.keep_serving
+            && let Some(dashboard) = embedded::dashboard_url(&coordinator)
+        {
+            // Listening before saying so: a Ctrl-C right after the message is not lost.
+            let mut interrupt =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
+            if let Err(e) = &delivered {
+                eprintln!("{e:#}");
+            }
+            eprintln!(
+                "output in {}; the dashboard keeps serving the job at {dashboard}jobs/{} \
+                 (Ctrl-C stops it)",
+                out.display(),
+                status.job_id
+            );
+            interrupt.recv().await;
+        }
+        coordinator.shutdown().await?;
+        delivered
+    })
+}
+
+/// A finished job of [`run_job_locally`], as [`deliver`] needs it.
+struct Finished<'a> {
+    status: &'a pb::JobStatus,
+    plan_report: &'a pb::JobReport,
+    tasks: &'a [TaskSummary],
+    /// Per frame: the cache held it before the job was submitted.
+    cached_before: &'a [bool],
+    workers: usize,
+    threads: usize,
+    started: Instant,
+}
+
+/// A succeeded job's outputs in `out` (frames, previews, plots, `report.json`); an error for a
+/// job that did not succeed.
+fn deliver(job: &JobFile, out: &Path, cache: &Path, run: Finished<'_>) -> anyhow::Result<LocalRun> {
+    let Finished {
+        status,
+        plan_report,
+        tasks,
+        cached_before,
+        workers,
+        threads,
+        started,
+    } = run;
+    ensure_succeeded(status)?;
+    let display = job_display(job, status)?;
+    let fps = JobSpec::parse(&job.toml, &job.path())
+        .map(|spec| spec.fps)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", job.path().display()))?;
+    let frames = export_frames(status, cache, out, &display.transform, fps)?;
+    let mp4 = export_mp4(out, fps);
+    let plan: serde_json::Value = serde_json::from_str(&plan_report.report_json)
+        .context("the coordinator's job report is not JSON")?;
+    let plots = crate::report::write_plots(&plan_report.mode, &plan, out)?;
+    let mut report = build_report(ReportInput {
+        job_file: &job.path(),
+        status,
+        frames: &frames,
+        cached_before,
+        plan: &plan,
+        tasks,
+        workers,
+        threads,
+        wall_seconds: started.elapsed().as_secs_f64(),
+    });
+    report["plan"] = plan;
+    report["display"] = serde_json::json!({
+        "exposure": display.transform.exposure,
+        "tone_curve": display.transform.tone_curve.name(),
+        "exposure_rule": if job_is_auto_exposed(job) { "auto" } else { "fixed" },
+        "resolved": if status.display_exposure.is_some() {
+            "at submission, journalled with the job"
+        } else {
+            "probed by the client"
+        },
+        "auto_pixels_used": display.auto.as_ref().map(|a| a.pixels_used),
+        "warning": display.auto.as_ref().and_then(|a| a.warning.clone()),
+    });
+    report["preview"] = serde_json::json!({
+        "apng": PREVIEW_APNG,
+        "mp4": mp4.as_ref().map(|_| PREVIEW_MP4),
+        "fps": fps,
+    });
+    report["plots"] = plots
+        .iter()
+        .map(|p| {
+            p.strip_prefix(out)
+                .unwrap_or(p)
+                .display()
+                .to_string()
+                .into()
         })
+        .collect::<Vec<serde_json::Value>>()
+        .into();
+    let report_path = out.join("report.json");
+    std::fs::write(&report_path, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", report_path.display()))?;
+    Ok(LocalRun {
+        cpu_seconds: tasks.iter().map(|t| t.cpu_seconds).sum(),
+        cpu_by_stage: cpu_by_stage(tasks),
+        report,
+        report_path,
+        frame_exrs: frames.into_iter().map(|f| f.exr).collect(),
+        wall_seconds: started.elapsed().as_secs_f64(),
     })
 }
 

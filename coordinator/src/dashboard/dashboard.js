@@ -43,6 +43,11 @@ function seconds(ms) {
     : s >= 60 ? `${Math.floor(s / 60)} min ${s % 60} s` : `${s} s`;
 }
 
+// Worker CPU time, from seconds.
+function cpu(s) {
+  return s >= 3600 ? `${(s / 3600).toFixed(1)} h` : s >= 60 ? `${(s / 60).toFixed(1)} min` : `${s.toFixed(1)} s`;
+}
+
 function progress(job) {
   const pct = job.frames ? (100 * job.frames_done) / job.frames : 0;
   return el("span", {}, el("span", { class: "bar" }, el("span", { style: `width:${pct}%` })),
@@ -84,18 +89,20 @@ function renderFarm(app, s) {
     const tasks = j.stages.map((st) => `${st.stage} ${st.done}/${st.total}` +
       (st.running ? ` (${st.running} running)` : "") + (st.failed ? ` (${st.failed} failed)` : "")).join(", ");
     return [el("a", { href: `/jobs/${encodeURIComponent(j.id)}`, text: j.id }), j.name, j.mode,
-      stateCell(j.state), progress(j), tasks, elapsed, eta, cancelButton(j)];
+      stateCell(j.state), progress(j), tasks, elapsed, eta, cpu(j.worker_cpu_seconds), cancelButton(j)];
   });
   const workers = s.workers.map((w) => [w.id, `${w.host} ${w.address}`, w.threads,
     w.alive ? "alive" : "gone", w.running.join(", ") || "idle",
     `${w.tasks_completed} done, ${w.tasks_failed} failed`,
-    `${seconds(s.now_unix_ms - w.last_heartbeat_unix_ms)} ago`]);
+    `${seconds(s.now_unix_ms - w.last_heartbeat_unix_ms)} ago`,
+    el("span", { class: w.blocklisted.length ? "blocklisted" : "muted",
+      text: w.blocklisted.map((b) => `${b.kind} in ${b.job_id}`).join(", ") || "no" })]);
   app.replaceChildren(
     el("h2", { text: "Jobs" }),
-    jobs.length ? table(["job", "name", "mode", "state", "frames", "tasks", "elapsed", "ETA", ""], jobs)
+    jobs.length ? table(["job", "name", "mode", "state", "frames", "tasks", "elapsed", "ETA", "worker CPU", ""], jobs)
       : el("p", { class: "muted", text: "No jobs yet." }),
     el("h2", { text: "Workers" }),
-    workers.length ? table(["worker", "host", "threads", "state", "current task", "tasks", "last heartbeat"], workers)
+    workers.length ? table(["worker", "host", "threads", "state", "current task", "tasks", "last heartbeat", "blocklisted"], workers)
       : el("p", { class: "muted", text: "No workers have registered." }));
 }
 
@@ -237,7 +244,7 @@ function renderJob(app, s) {
   const thumbs = el("div", { class: "thumbs", id: "thumbs" },
     ...ready.map((f) => el("figure", {}, el("img", { src: frameUrl(f), alt: `frame ${f}` }), `${f}`)));
   const sections = [
-    el("p", {}, stateCell(j.state), " ", progress(j), ` · ${j.mode} · elapsed ${elapsed} · ETA ${eta} · worker CPU ${s.worker_cpu_seconds.toFixed(1)} s `,
+    el("p", {}, stateCell(j.state), " ", progress(j), ` · ${j.mode} · elapsed ${elapsed} · ETA ${eta} · worker CPU ${cpu(j.worker_cpu_seconds)} `,
       cancelButton(j), j.reason ? el("div", { class: "muted", text: j.reason }) : null,
       j.waiting ? el("div", { class: "muted", text: j.waiting }) : null),
   ];

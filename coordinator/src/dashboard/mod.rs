@@ -126,6 +126,7 @@ fn job_json(v: &JobView) -> Value {
         "submitted_unix_ms": r.submitted_unix_ms,
         "finished_unix_ms": r.finished_unix_ms,
         "display_exposure": r.display_exposure,
+        "worker_cpu_seconds": v.worker_cpu_seconds,
     })
 }
 
@@ -145,6 +146,9 @@ fn farm_json(sched: &Scheduler) -> Value {
                 "tasks_completed": w.record.tasks_completed,
                 "tasks_failed": w.record.tasks_failed,
                 "last_heartbeat_unix_ms": w.last_heartbeat_unix_ms,
+                "blocklisted": w.blocklisted.iter().map(|(job, kind)| json!({
+                    "job_id": job, "kind": kind.as_str(),
+                })).collect::<Vec<Value>>(),
             })
         })
         .collect();
@@ -175,13 +179,11 @@ fn one_job_json(sched: &Scheduler, id: &str) -> Option<Value> {
         })
         .collect();
     let report = sched.job_report(id).map(|(_, r)| r).unwrap_or(Value::Null);
-    let cpu: f64 = sched.job_tasks(id).iter().map(|t| t.cpu_seconds).sum();
     Some(json!({
         "job": job_json(&view),
         "tasks": tasks,
         "log": log,
         "report": report,
-        "worker_cpu_seconds": cpu,
         "now_unix_ms": crate::model::now_unix_ms(),
     }))
 }
