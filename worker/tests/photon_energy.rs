@@ -1071,3 +1071,143 @@ fn a_textured_box_scatters_by_its_texels() {
         "incident {m:.1} ± {err:.1} per 1000 photons, Φ/(1 − ρ̄) = {want}"
     );
 }
+
+/// The share of a point light's photons that a black glTF plane 1 m below it sends back up
+/// through its layers, against the quadrature over the plane of each layer's glTF reflectance
+/// (`f(cos)`: per channel) times the solid angle it covers, plus the half that leaves upwards.
+fn layered_plane_escape(material: Material, reflectance: impl Fn(f64) -> [f64; 3]) {
+    let h = 3.0f32;
+    let scene = Scene {
+        meshes: vec![plane(h)],
+        materials: vec![material],
+        lights: vec![point_light(Vec3::new(0.0, 1.0, 0.0), 1.0)],
+        ..Default::default()
+    };
+    let mesh = LightingMesh::build(
+        &scene,
+        &MeshParams {
+            target_elements: 200,
+            ..Default::default()
+        },
+    );
+    let batches = 300;
+    let recs = run(&scene, &mesh, &settings(31, false), batches);
+    let (mut emitted, mut escaped) = ([0.0; 3], [0.0; 3]);
+    for r in &recs {
+        for ch in 0..3 {
+            emitted[ch] += r.tallies.emitted[ch];
+            escaped[ch] += r.tallies.escaped[ch];
+        }
+    }
+    // The plane's solid angle seen from the light, cell by cell.
+    let n = 600;
+    let cell = 2.0 * h as f64 / n as f64;
+    let (mut hit, mut back) = (0.0, [0.0; 3]);
+    for i in 0..n {
+        for j in 0..n {
+            let (x, z) = (
+                -(h as f64) + (i as f64 + 0.5) * cell,
+                -(h as f64) + (j as f64 + 0.5) * cell,
+            );
+            let r2 = x * x + z * z + 1.0;
+            let cos = 1.0 / r2.sqrt();
+            let share = cos / r2 * cell * cell / (4.0 * std::f64::consts::PI);
+            hit += share;
+            let f = reflectance(cos);
+            for ch in 0..3 {
+                back[ch] += share * f[ch];
+            }
+        }
+    }
+    let photons = (batches * 1000) as f64;
+    for ch in 0..3 {
+        let got = escaped[ch] / emitted[ch];
+        let want = 1.0 - hit + back[ch];
+        // Each photon escapes or not: binomial noise.
+        let sd = (want * (1.0 - want) / photons).sqrt();
+        eprintln!(
+            "channel {ch}: {got:.5} escaped, quadrature {want:.5} (reflected {:.5})",
+            back[ch]
+        );
+        assert!(
+            (got - want).abs() < 4.0 * sd,
+            "channel {ch}: {got:.5} of the light escaped, the layers say {want:.5}"
+        );
+    }
+}
+
+/// glTF's Schlick Fresnel F0 + (f90 − F0)(1 − cos)⁵.
+fn schlick(f0: f64, f90: f64, cos: f64) -> f64 {
+    f0 + (f90 - f0) * (1.0 - cos).powi(5)
+}
+
+/// A black glTF base reflects only its dielectric layer, as `KHR_materials_specular` sets it
+/// (here a red specular colour: F0 = 0.04 in red only, f90 = 1 in every channel); with the
+/// specular factor 0 it reflects nothing at all.
+#[test]
+fn a_black_plane_reflects_its_specular_layer() {
+    let black = Material {
+        base_color: [0.0; 3],
+        roughness: 0.0,
+        gltf_brdf: true,
+        ..Default::default()
+    };
+    layered_plane_escape(
+        Material {
+            specular_color: [1.0, 0.0, 0.0],
+            ..black.clone()
+        },
+        |c| {
+            [
+                schlick(0.04, 1.0, c),
+                schlick(0.0, 1.0, c),
+                schlick(0.0, 1.0, c),
+            ]
+        },
+    );
+    layered_plane_escape(
+        Material {
+            specular: 0.0,
+            ..black
+        },
+        |_| [0.0; 3],
+    );
+}
+
+/// A smooth clear coat (`KHR_materials_clearcoat`, F0 = 0.04) over a black base whose own
+/// layer reflects nothing: the coat's Fresnel, weighted by its factor, is all that comes back.
+#[test]
+fn a_clear_coat_reflects_its_fresnel_over_a_black_base() {
+    let weight = 0.75;
+    layered_plane_escape(
+        Material {
+            base_color: [0.0; 3],
+            roughness: 0.0,
+            specular: 0.0,
+            gltf_brdf: true,
+            clearcoat: weight as f32,
+            clearcoat_roughness: 0.0,
+            ..Default::default()
+        },
+        |c| [weight * schlick(0.04, 1.0, c); 3],
+    );
+}
+
+/// A white sheen (`KHR_materials_sheen`) on a black base returns the sheen lobe's directional
+/// albedo at each incidence (the renderer's table).
+#[test]
+fn a_sheen_returns_its_directional_albedo() {
+    let roughness = 0.5f32;
+    layered_plane_escape(
+        Material {
+            base_color: [0.0; 3],
+            roughness: 0.0,
+            specular: 0.0,
+            gltf_brdf: true,
+            sheen_color: [1.0; 3],
+            sheen_roughness: roughness,
+            ..Default::default()
+        },
+        |c| [glimpse_worker::render::sheen::albedo(c as f32, roughness * roughness) as f64; 3],
+    );
+}

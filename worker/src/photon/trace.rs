@@ -55,14 +55,19 @@ pub fn batch_rng(job_seed: u64, frame: u32, batch: u32) -> Pcg32 {
     )
 }
 
-/// How a material scatters photons.
-#[derive(Clone, Copy, Debug)]
+/// How a material scatters photons: the renderer's material model (`render::material`) reduced
+/// to the albedo of each lobe at the incidence angle, and each lobe's direction distribution.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SurfaceModel {
     pub base: [f64; 3],
     pub metallic: f64,
     pub transmission: f64,
     pub transmission_color: [f64; 3],
     pub ior: f64,
+    /// The dielectric layer's Fresnel reflectance at normal incidence, per channel, and at
+    /// grazing incidence (`KHR_materials_ior`, `KHR_materials_specular`; the renderer's).
+    pub f0: [f64; 3],
+    pub f90: f64,
     /// Transmitted photons go straight through (`Material::thin_walled`).
     pub thin_walled: bool,
     /// Absorption inside the solid, m⁻¹ (`Material::attenuation`).
@@ -73,87 +78,112 @@ pub struct SurfaceModel {
     pub transmission_alpha: Option<f64>,
     /// Whether transmission is as rough as the surface (glTF; OBJ glass is smooth).
     pub rough_transmission: bool,
+    /// A clear coat over everything: its weight and GGX α (`KHR_materials_clearcoat`).
+    pub coat: Option<(f64, f64)>,
+    /// A sheen on the base, under any coat: its colour and α (`KHR_materials_sheen`).
+    pub sheen: Option<([f64; 3], f64)>,
     pub kind: SurfaceKind,
     pub double_sided: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SurfaceKind {
-    /// Pure Lambertian (rough dielectric: the class `Diffuse` with no metal).
+    /// Pure Lambertian (an OBJ rough dielectric: the class `Diffuse` with no metal).
     Lambert,
     /// A perfect mirror (`Material::mirror`).
     Mirror,
-    /// glTF metal/rough with a specular lobe and optional transmission.
+    /// A dielectric layer (Fresnel-weighted GGX or mirror reflection) over a diffuse base, a
+    /// metal, or a transmitting dielectric: glTF's BRDF, and OBJ's glossy and glass materials.
     Layered,
 }
 
+/// What each lobe of a surface returns of the light arriving at one incidence angle, per
+/// channel (their sum is at most 1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Albedos {
+    /// Scattered diffusely: the base's Lambertian lobe, and the sheen's reflection (played as
+    /// diffuse: the sheen is a soft lobe and the photons only carry its energy onwards).
+    pub diffuse: [f64; 3],
+    /// Reflected by the base's glossy (GGX) or mirror lobe.
+    pub specular: [f64; 3],
+    /// Transmitted through the base.
+    pub transmission: [f64; 3],
+    /// Reflected by the clear coat (white, through the coat's own GGX lobe).
+    pub coat: f64,
+}
+
 impl SurfaceModel {
+    /// The model of `m` at its factors (no texture read).
     pub fn from_material(m: &Material) -> Self {
-        let f = |c: [f32; 3]| {
-            c.map(|x| {
-                if x.is_finite() {
-                    x.clamp(0.0, 1.0) as f64
-                } else {
-                    0.0
-                }
-            })
-        };
-        let base = f(m.base_color);
-        let metallic = (m.metallic as f64).clamp(0.0, 1.0);
-        let transmission = (m.transmission as f64).clamp(0.0, 1.0);
+        Self::from_shading(&ShadingMaterial::new(m, &[]))
+    }
+
+    /// The model of the renderer's sanitised material at its factors.
+    pub fn from_shading(m: &ShadingMaterial) -> Self {
         let kind = if m.mirror {
             SurfaceKind::Mirror
-        } else if m.class() == glimpse_common::frame::MaterialClass::Diffuse && metallic == 0.0 {
+        } else if m.class_untextured() == glimpse_common::frame::MaterialClass::Diffuse
+            && m.metallic == 0.0
+            && m.transmission == 0.0
+            && !m.gltf_brdf
+        {
             SurfaceKind::Lambert
         } else {
             SurfaceKind::Layered
         };
-        let roughness = (m.roughness as f64).clamp(0.0, 1.0);
-        SurfaceModel {
-            base: if kind == SurfaceKind::Mirror {
-                f(m.mirror_color)
+        let model = SurfaceModel {
+            base: if m.mirror {
+                v3(m.mirror_color)
             } else {
-                base
+                v3(m.base_color)
             },
-            metallic,
-            transmission,
-            transmission_color: f(m.transmission_color),
+            metallic: unit(m.metallic),
+            transmission: unit(m.transmission),
+            transmission_color: v3(m.transmission_color),
             ior: if m.ior.is_finite() && m.ior > 1.0 {
                 m.ior as f64
             } else {
                 1.5
             },
+            f0: [0.0; 3],
+            f90: 1.0,
             thin_walled: m.thin_walled,
-            attenuation: m.attenuation.map(|a| {
+            attenuation: m.attenuation.to_array().map(|a| {
                 if a.is_nan() || a <= 0.0 {
                     0.0
                 } else {
                     a as f64
                 }
             }),
-            alpha: (roughness >= 0.1).then_some((roughness * roughness).max(1e-4)),
-            // As the ray tracer (`render::material`): glTF transmission is rough, OBJ glass smooth.
-            transmission_alpha: (m.gltf_brdf && roughness * roughness > 1e-3)
-                .then_some(roughness * roughness),
+            alpha: None,
+            transmission_alpha: None,
+            // As the ray tracer: glTF transmission is rough, OBJ glass smooth.
             rough_transmission: m.gltf_brdf,
+            coat: None,
+            sheen: None,
             kind,
             double_sided: m.double_sided,
+        };
+        let mut model =
+            model.with_layers(&m.factors(), m.coat_at(None, &[]), m.sheen_at(None, &[]));
+        if m.mirror {
+            model.base = v3(m.mirror_color);
         }
+        model
     }
 
-    /// This model at a point whose textures give `texel` (the renderer's reading of the
-    /// material there): its base colour, metalness, roughness and transmission, and the
+    /// This model at a point whose material reads `texel` (the renderer's reading of its
+    /// textures there), with the clear coat and sheen found there: base colour, metalness,
+    /// roughness, transmission and the dielectric layer's Fresnel from the texel, the
     /// transmitted tint by the base texture.
-    pub fn textured(&self, texel: &Texel) -> SurfaceModel {
-        let unit = |x: f32| {
-            if x.is_finite() {
-                x.clamp(0.0, 1.0) as f64
-            } else {
-                0.0
-            }
-        };
-        let mut m = *self;
-        m.base = texel.base.to_array().map(unit);
+    pub fn textured(
+        &self,
+        texel: &Texel,
+        coat: Option<(f32, f32)>,
+        sheen: Option<(Vec3, f32)>,
+    ) -> SurfaceModel {
+        let mut m = self.with_layers(texel, coat, sheen);
+        m.base = v3(texel.base);
         m.metallic = unit(texel.metallic);
         m.transmission = unit(texel.transmission);
         for (c, t) in m
@@ -163,61 +193,132 @@ impl SurfaceModel {
         {
             *c *= unit(t);
         }
-        let roughness = unit(texel.roughness);
-        m.alpha = (roughness >= 0.1).then_some((roughness * roughness).max(1e-4));
-        m.transmission_alpha = (self.rough_transmission && roughness * roughness > 1e-3)
-            .then_some(roughness * roughness);
         if m.kind == SurfaceKind::Lambert && (m.metallic > 0.0 || m.transmission > 0.0) {
             m.kind = SurfaceKind::Layered;
         }
         m
     }
 
-    /// (ρ_d, ρ_s, ρ_t) at a hit with incidence cosine `cos_i` (≥ 0), each channel of the sum
-    /// clamped to ≤ 1.
-    pub fn albedos(&self, cos_i: f64, entering: bool) -> ([f64; 3], [f64; 3], [f64; 3]) {
-        match self.kind {
+    /// The roughness-dependent lobes, the dielectric layer's Fresnel, the coat and the sheen.
+    fn with_layers(
+        &self,
+        texel: &Texel,
+        coat: Option<(f32, f32)>,
+        sheen: Option<(Vec3, f32)>,
+    ) -> SurfaceModel {
+        let mut m = *self;
+        let roughness = unit(texel.roughness);
+        m.alpha = (roughness >= 0.1).then_some((roughness * roughness).max(1e-4));
+        m.transmission_alpha = (self.rough_transmission && roughness * roughness > 1e-3)
+            .then_some(roughness * roughness);
+        m.f0 = v3(texel.dielectric_f0);
+        m.f90 = unit(texel.dielectric_f90);
+        m.coat = coat
+            .filter(|(w, a)| *w > 0.0 && a.is_finite())
+            .map(|(w, a)| (unit(w), a.clamp(1e-4, 1.0) as f64));
+        m.sheen = sheen
+            .filter(|(c, a)| c.max_element() > 0.0 && a.is_finite())
+            .map(|(c, a)| (v3(c), a.clamp(0.0, 1.0) as f64));
+        if m.kind == SurfaceKind::Lambert && (m.coat.is_some() || m.sheen.is_some()) {
+            m.kind = SurfaceKind::Layered;
+        }
+        m
+    }
+
+    /// Each lobe's albedo at a hit with incidence cosine `cos_i` (≥ 0), `entering` the
+    /// surface from its front (or through a thin wall): the renderer's weights
+    /// (`render::material::Bsdf`, with its sheen and clear coat) at that angle.
+    pub fn albedos(&self, cos_i: f64, entering: bool) -> Albedos {
+        let (mut d, mut s, mut t) = match self.kind {
             SurfaceKind::Lambert => (self.base, [0.0; 3], [0.0; 3]),
             SurfaceKind::Mirror => ([0.0; 3], self.base, [0.0; 3]),
             SurfaceKind::Layered => {
-                let f0 = ((self.ior - 1.0) / (self.ior + 1.0)).powi(2);
                 let (eta_i, eta_t) = if entering {
                     (1.0, self.ior)
                 } else {
                     (self.ior, 1.0)
                 };
-                // Schlick on the denser side's cosine; total internal reflection → F = 1.
+                // The interface of a transmitting base: Schlick by the IOR on the denser
+                // side's cosine, total internal reflection → F = 1.
                 let sin_t2 = (eta_i / eta_t).powi(2) * (1.0 - cos_i * cos_i).max(0.0);
-                let fres = if self.transmission > 0.0 && sin_t2 >= 1.0 {
+                let c = if eta_i > eta_t {
+                    (1.0 - sin_t2).max(0.0).sqrt()
+                } else {
+                    cos_i
+                };
+                let interface = if sin_t2 >= 1.0 {
                     1.0
                 } else {
-                    let c = if eta_i > eta_t {
-                        (1.0 - sin_t2).max(0.0).sqrt()
-                    } else {
-                        cos_i
-                    };
-                    f0 + (1.0 - f0) * (1.0 - c).powi(5)
+                    let f0 = ((self.ior - 1.0) / (self.ior + 1.0)).powi(2);
+                    f0 + (1.0 - f0) * (1.0 - c).clamp(0.0, 1.0).powi(5)
                 };
-                let m = self.metallic;
+                // The opaque base's dielectric layer (its F0 and f90 from the specular
+                // extension), seen from outside.
+                let m5 = (1.0 - cos_i).clamp(0.0, 1.0).powi(5);
+                let (m, tr) = (self.metallic, self.transmission);
+                // The diffuse base keeps what the dielectric layer does not reflect (the
+                // renderer's rule: 1 − max F0).
+                let kept = 1.0 - self.f0.iter().copied().fold(0.0, f64::max);
                 let mut d = [0.0; 3];
                 let mut s = [0.0; 3];
                 let mut t = [0.0; 3];
                 for ch in 0..3 {
-                    d[ch] = self.base[ch] * (1.0 - m) * (1.0 - self.transmission);
-                    s[ch] = m * self.base[ch] + (1.0 - m) * fres;
-                    t[ch] =
-                        (1.0 - m) * self.transmission * (1.0 - fres) * self.transmission_color[ch];
-                    let sum = d[ch] + s[ch] + t[ch];
-                    if sum > 1.0 {
-                        d[ch] /= sum;
-                        s[ch] /= sum;
-                        t[ch] /= sum;
-                    }
+                    let layer = self.f0[ch] + (self.f90 - self.f0[ch]) * m5;
+                    d[ch] = self.base[ch] * (1.0 - m) * (1.0 - tr) * kept;
+                    s[ch] = m * self.base[ch] + (1.0 - m) * ((1.0 - tr) * layer + tr * interface);
+                    t[ch] = (1.0 - m) * tr * (1.0 - interface) * self.transmission_color[ch];
                 }
                 (d, s, t)
             }
+        };
+        // The sheen lies on the base and the coat over both (the renderer's order): each
+        // takes its share of the light, the layers under it get the rest.
+        if let Some((color, alpha)) = self.sheen {
+            let e = crate::render::sheen::albedo(cos_i as f32, alpha as f32) as f64;
+            let under = 1.0 - color.iter().copied().fold(0.0, f64::max) * e;
+            for ch in 0..3 {
+                d[ch] = d[ch] * under + color[ch] * e;
+                s[ch] *= under;
+                t[ch] *= under;
+            }
+        }
+        let mut coat = 0.0;
+        if let Some((weight, _)) = self.coat {
+            coat = crate::render::material::coat_reflectance(weight as f32, cos_i as f32) as f64;
+            for ch in 0..3 {
+                d[ch] *= 1.0 - coat;
+                s[ch] *= 1.0 - coat;
+                t[ch] *= 1.0 - coat;
+            }
+        }
+        for ch in 0..3 {
+            let under = d[ch] + s[ch] + t[ch];
+            if under + coat > 1.0 {
+                let k = (1.0 - coat) / under;
+                d[ch] *= k;
+                s[ch] *= k;
+                t[ch] *= k;
+            }
+        }
+        Albedos {
+            diffuse: d,
+            specular: s,
+            transmission: t,
+            coat,
         }
     }
+}
+
+fn unit(x: f32) -> f64 {
+    if x.is_finite() {
+        x.clamp(0.0, 1.0) as f64
+    } else {
+        0.0
+    }
+}
+
+fn v3(c: Vec3) -> [f64; 3] {
+    c.to_array().map(unit)
 }
 
 /// What a job's photon scenes share from frame to frame, built once per job: the environment
@@ -356,7 +457,12 @@ impl PhotonScene {
         let (b1, b2) = (b1 as f32, b2 as f32);
         let at = |c: &[Vec2; 3]| c[0] * (1.0 - b1 - b2) + c[1] * b1 + c[2] * b2;
         let coords = TexCoords::sharp([at(&uv[0]), at(&uv[1])]);
-        model.textured(&textured.shading.texel(&coords, &self.mips))
+        let shading = &textured.shading;
+        model.textured(
+            &shading.texel(&coords, &self.mips),
+            shading.coat_at(Some(&coords), &self.mips),
+            shading.sheen_at(Some(&coords), &self.mips),
+        )
     }
 
     /// Replace the ray caster (e.g. by the shared render accel over the same triangles).
@@ -386,6 +492,21 @@ fn ggx_half(n: DVec3, alpha: f64, u1: f64, u2: f64) -> DVec3 {
     let phi = 2.0 * PI * u2;
     let (t, b) = basis(n);
     (t * (sin_t * phi.cos()) + b * (sin_t * phi.sin()) + n * cos_t).normalize()
+}
+
+/// A reflection of the photon travelling along `dir` through a GGX microfacet of `alpha`
+/// about `n` (on the incident side): the direction and the weight G·(v·h)/((n·v)(n·h)) of
+/// sampling h ∝ D(h)(n·h); `None` when it would leave below the surface (absorbed).
+fn ggx_reflection(dir: DVec3, n: DVec3, alpha: f64, rng: &mut Pcg32) -> Option<(DVec3, f64)> {
+    let h = ggx_half(n, alpha, rng.next_f64(), rng.next_f64());
+    let wo = -dir;
+    let wi = reflect(dir, h);
+    let (nv, nl, nh, vh) = (n.dot(wo), n.dot(wi), n.dot(h), wo.dot(h));
+    if nl <= 0.0 || nv <= 0.0 || nh <= 0.0 || vh <= 0.0 {
+        return None;
+    }
+    let g = smith_g1(nv, alpha) * smith_g1(nl, alpha);
+    Some((wi, g * vh / (nv * nh)))
 }
 
 fn smith_g1(n_dot: f64, alpha: f64) -> f64 {
@@ -467,7 +588,13 @@ pub fn trace_batch(
                 }
                 beta = scale3(kept, 1.0 / survive);
             }
-            let (rd, rs, rt) = surf.albedos(cos_i, entering);
+            let albedos = surf.albedos(cos_i, entering);
+            let (rd, rs, rt, rc) = (
+                albedos.diffuse,
+                albedos.specular,
+                albedos.transmission,
+                albedos.coat,
+            );
             // 1. Deposit.
             if luminance(rd) > 0.0 {
                 if front || surf.double_sided {
@@ -494,7 +621,7 @@ pub fn trace_batch(
             // Expected absorption at this interaction.
             let mut absorbed = [0.0; 3];
             for ch in 0..3 {
-                absorbed[ch] = beta[ch] * (1.0 - rd[ch] - rs[ch] - rt[ch]).max(0.0);
+                absorbed[ch] = beta[ch] * (1.0 - rd[ch] - rs[ch] - rt[ch] - rc).max(0.0);
             }
             add3(&mut t.absorbed_expected, absorbed);
             // 2. Choose an event by luminance.
@@ -502,11 +629,12 @@ pub fn trace_batch(
             let pd = luminance(mul3(beta, rd)) / yb;
             let ps = luminance(mul3(beta, rs)) / yb;
             let pt = luminance(mul3(beta, rt)) / yb;
-            let sum = pd + ps + pt;
-            let (pd, ps, pt) = if sum > 1.0 {
-                (pd / sum, ps / sum, pt / sum)
+            let pc = rc;
+            let sum = pd + ps + pt + pc;
+            let (pd, ps, pt, pc) = if sum > 1.0 {
+                (pd / sum, ps / sum, pt / sum, pc / sum)
             } else {
-                (pd, ps, pt)
+                (pd, ps, pt, pc)
             };
             let u = rng.next_f64();
             let (new_dir, new_beta, offset_n) = if u < pd {
@@ -517,20 +645,22 @@ pub fn trace_batch(
                 match surf.alpha.filter(|_| surf.kind == SurfaceKind::Layered) {
                     None => (reflect(dir, n_in), b, n_in),
                     Some(alpha) => {
-                        let h = ggx_half(n_in, alpha, rng.next_f64(), rng.next_f64());
-                        let wo = -dir;
-                        let wi = reflect(dir, h);
-                        let (nv, nl, nh, vh) = (n_in.dot(wo), n_in.dot(wi), n_in.dot(h), wo.dot(h));
-                        if nl <= 0.0 || nv <= 0.0 || nh <= 0.0 || vh <= 0.0 {
-                            // Sampled below the surface: the lobe absorbs it.
+                        // Sampled below the surface: the lobe absorbs it.
+                        let Some((wi, k)) = ggx_reflection(dir, n_in, alpha, &mut rng) else {
                             break;
-                        }
-                        let g = smith_g1(nv, alpha) * smith_g1(nl, alpha);
-                        let k = g * vh / (nv * nh);
+                        };
                         (wi, scale3(b, k), n_in)
                     }
                 }
-            } else if u < pd + ps + pt {
+            } else if u < pd + ps + pc {
+                // The clear coat: white, through its own GGX lobe.
+                let b = scale3(beta, rc / pc);
+                let alpha = surf.coat.map_or(1e-4, |(_, a)| a);
+                let Some((wi, k)) = ggx_reflection(dir, n_in, alpha, &mut rng) else {
+                    break;
+                };
+                (wi, scale3(b, k), n_in)
+            } else if u < pd + ps + pc + pt {
                 let b = scale3(mul3(beta, rt), 1.0 / pt);
                 let eta = if entering { 1.0 / surf.ior } else { surf.ior };
                 // Through one GGX microfacet normal when rough (the ray tracer's model); the
@@ -574,7 +704,8 @@ pub fn trace_batch(
             // Renormalise (not after microfacet events, whose weight may drift by design).
             let microfacet = surf.kind == SurfaceKind::Layered
                 && ((surf.alpha.is_some() && u >= pd && u < pd + ps)
-                    || (surf.transmission_alpha.is_some() && u >= pd + ps));
+                    || (u >= pd + ps && u < pd + ps + pc)
+                    || (surf.transmission_alpha.is_some() && u >= pd + ps + pc));
             beta = if microfacet {
                 new_beta
             } else {

@@ -296,17 +296,24 @@ impl ShadingMaterial {
     }
 
     /// Whether a texture varies how the point scatters light (base colour, metalness,
-    /// roughness, transmission): what the photon tracer reads per hit.
+    /// roughness, transmission, specular, clear coat, sheen): what the photon tracer reads per
+    /// hit.
     pub fn scatters_by_texture(&self) -> bool {
         !self.mirror
             && (self.base_color_texture.is_some()
                 || self.metallic_roughness_texture.is_some()
-                || self.transmission_texture.is_some())
+                || self.transmission_texture.is_some()
+                || self.specular_texture.is_some()
+                || self.specular_color_texture.is_some()
+                || self.clearcoat_texture.is_some()
+                || self.clearcoat_roughness_texture.is_some()
+                || self.sheen_color_texture.is_some()
+                || self.sheen_roughness_texture.is_some())
     }
 
-    /// The material's parameters at `coords`, read from their pyramids `mips`.
-    pub fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
-        let mut t = Texel {
+    /// The material's parameters where no texture is read: its factors.
+    pub fn factors(&self) -> Texel {
+        Texel {
             base: self.base_color,
             base_texture: Vec3::ONE,
             metallic: self.metallic,
@@ -314,7 +321,12 @@ impl ShadingMaterial {
             transmission: self.transmission,
             dielectric_f0: self.dielectric_f0,
             dielectric_f90: self.dielectric_f90,
-        };
+        }
+    }
+
+    /// The material's parameters at `coords`, read from their pyramids `mips`.
+    pub fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
+        let mut t = self.factors();
         if self.specular_texture.is_some() || self.specular_color_texture.is_some() {
             let mut weight = self.specular;
             let mut colour = self.specular_color;
@@ -408,15 +420,7 @@ impl ShadingMaterial {
     pub fn bsdf(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Bsdf {
         let t = match coords {
             Some(c) => self.texel(c, mips),
-            None => Texel {
-                base: self.base_color,
-                base_texture: Vec3::ONE,
-                metallic: self.metallic,
-                roughness: self.roughness,
-                transmission: self.transmission,
-                dielectric_f0: self.dielectric_f0,
-                dielectric_f90: self.dielectric_f90,
-            },
+            None => self.factors(),
         };
         if self.mirror {
             return Bsdf {
@@ -580,6 +584,23 @@ fn read(mips: &[MipChain], tref: &TextureRef, coords: &TexCoords) -> Vec3 {
         .map_or(Vec3::ONE, |chain| chain.lookup(tref, coords))
 }
 
+/// The share of light a clear coat of `weight` reflects at incidence cosine `cos` (glTF
+/// `KHR_materials_clearcoat`: weight × Schlick's Fresnel of F0 = 0.04); the layers under it
+/// get the rest.
+#[inline]
+pub fn coat_reflectance(weight: f32, cos: f32) -> f32 {
+    weight * schlick(Vec3::splat(COAT_F0), cos.max(0.0)).x
+}
+
+/// The share of light a sheen of `color` and α `alpha` takes at incidence cosine `cos`, which
+/// the layers under it do not get (glTF `KHR_materials_sheen`'s albedo scaling:
+/// max(colour) × the sheen lobe's directional albedo). The sheen reflects its colour times
+/// that albedo.
+#[inline]
+pub fn sheen_cover(color: Vec3, alpha: f32, cos: f32) -> f32 {
+    color.max_element() * super::sheen::albedo(cos.max(0.0), alpha)
+}
+
 /// The scattering lobes at one hit.
 #[derive(Clone, Copy, Debug)]
 pub struct Bsdf {
@@ -634,8 +655,7 @@ impl Bsdf {
     /// The BSDF under a clear coat of `weight` and GGX `alpha` with unit normal `normal`, seen
     /// from `wo`.
     pub fn with_coat(mut self, weight: f32, alpha: f32, normal: Vec3, wo: Vec3) -> Bsdf {
-        let cos = normal.dot(wo).max(0.0);
-        let reflectance = weight * schlick(Vec3::splat(COAT_F0), cos).x;
+        let reflectance = coat_reflectance(weight, normal.dot(wo));
         let under = 1.0 - reflectance;
         self.diffuse *= under;
         self.specular_f0 *= under;
@@ -659,7 +679,7 @@ impl Bsdf {
     /// The BSDF under a sheen of `color` and α `alpha` (lay it on before a clear coat, which
     /// lies over it), shading normal `n`, seen from `wo`.
     pub fn with_sheen(mut self, color: Vec3, alpha: f32, n: Vec3, wo: Vec3) -> Bsdf {
-        let under = 1.0 - color.max_element() * super::sheen::albedo(n.dot(wo).max(0.0), alpha);
+        let under = 1.0 - sheen_cover(color, alpha, n.dot(wo));
         self.diffuse *= under;
         self.specular_f0 *= under;
         self.specular_f90 *= under;
