@@ -10,8 +10,10 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Rec. 709 / sRGB luminance weights of linear RGB.
-pub const LUMA: [f32; 3] = [0.2126, 0.7152, 0.0722];
+/// Rec. 709 / sRGB luminance weights of linear RGB (the photon tracer's f64 arithmetic) …
+pub const LUMA_F64: [f64; 3] = [0.2126, 0.7152, 0.0722];
+/// … and as everything else uses them.
+pub const LUMA: [f32; 3] = [LUMA_F64[0] as f32, LUMA_F64[1] as f32, LUMA_F64[2] as f32];
 
 /// Rec. 709 luminance of linear RGB.
 #[inline(always)]

@@ -239,8 +239,13 @@ struct DispatchFigures {
 
 /// CPU seconds used so far by this process's threads whose name starts with one of
 /// `prefixes` (the coordinator's runtime and journal threads, not the simulated workers).
-fn thread_cpu_seconds(prefixes: &[&str]) -> f64 {
-    let ticks = 100.0; // USER_HZ on Linux
+#[allow(unsafe_code)]
+fn named_threads_cpu_seconds(prefixes: &[&str]) -> f64 {
+    // SAFETY: sysconf only reads a system constant.
+    let ticks = match unsafe { libc::sysconf(libc::_SC_CLK_TCK) } {
+        t if t > 0 => t as f64,
+        _ => 100.0, // Linux's USER_HZ
+    };
     let mut total = 0.0;
     let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
         return f64::NAN;
@@ -428,10 +433,10 @@ async fn bench_run(
                 worker_token: None,
                 cache_id: running.cache_id().to_string(),
             };
-            let cpu0 = thread_cpu_seconds(&["glimpse-coord", "glimpse-journal"]);
+            let cpu0 = named_threads_cpu_seconds(&["glimpse-coord", "glimpse-journal"]);
             let (tasks_per_s, lease_ms, complete_ms) =
                 saturate(&target, workers, tasks, think).await?;
-            let cpu = thread_cpu_seconds(&["glimpse-coord", "glimpse-journal"]) - cpu0;
+            let cpu = named_threads_cpu_seconds(&["glimpse-coord", "glimpse-journal"]) - cpu0;
             let rss = rss_mb();
             running.shutdown().await?;
             Ok(RunFigures {

@@ -290,7 +290,7 @@ impl Daemon {
     /// A current session: registers (again) when there is none or it went stale. `None` when
     /// the worker is stopping hard before it could register.
     async fn ensure_session(&self) -> Option<(String, u64)> {
-        let mut backoff = Duration::from_millis(100);
+        let mut delays = retry_delays();
         let mut failures = 0u32;
         loop {
             if !self.stale.load(Ordering::SeqCst)
@@ -384,10 +384,9 @@ impl Daemon {
             }
             drop(_guard);
             tokio::select! {
-                _ = tokio::time::sleep(backoff) => {}
+                _ = tokio::time::sleep(next_delay(&mut delays)) => {}
                 _ = self.hard_stop.cancelled() => return None,
             }
-            backoff = (backoff * 2).min(Duration::from_secs(3));
         }
     }
 
@@ -450,6 +449,7 @@ impl Daemon {
 
     async fn lease_loop(self: Arc<Self>) {
         let mut failures = 0u32;
+        let mut delays = retry_delays();
         let mut low_space_logged = false;
         while !self.shutdown.is_cancelled() {
             let session = tokio::select! {
@@ -505,6 +505,7 @@ impl Daemon {
             match result {
                 Ok(response) => {
                     failures = 0;
+                    delays = retry_delays();
                     if let Some(task) = response.into_inner().task {
                         self.run_task(task).await;
                     }
@@ -522,9 +523,8 @@ impl Daemon {
                     if failures == 1 || failures.is_power_of_two() {
                         tracing::warn!(code = ?status.code(), error = %status.message(), failures, "lease request failed");
                     }
-                    let backoff = Duration::from_millis(100 * (1 << failures.min(5)));
                     tokio::select! {
-                        _ = tokio::time::sleep(backoff) => {}
+                        _ = tokio::time::sleep(next_delay(&mut delays)) => {}
                         _ = self.shutdown.cancelled() => return,
                     }
                 }
@@ -617,7 +617,7 @@ impl Daemon {
         Fut: std::future::Future<Output = Result<(), tonic::Status>>,
     {
         let start = Instant::now();
-        let mut backoff = Duration::from_millis(100);
+        let mut delays = retry_delays();
         let mut stale_answers = 0u32;
         let mut failures = 0u32;
         loop {
@@ -662,8 +662,7 @@ impl Daemon {
                 tracing::error!("{what}: giving up after {failures} attempts");
                 return;
             }
-            tokio::time::sleep(backoff).await;
-            backoff = (backoff * 2).min(Duration::from_secs(5));
+            tokio::time::sleep(next_delay(&mut delays)).await;
         }
     }
 
@@ -749,5 +748,51 @@ impl Daemon {
                 tracing::warn!(task = %task.task_id, code = ?status.code(), error = %status.message(), "release failed; the lease will expire")
             }
         }
+    }
+}
+
+/// The daemon's one retry policy for calls the coordinator did not answer: exponential from
+/// 100 ms, capped at 3 s, each delay with jitter (up to its own length again), so a farm's
+/// workers do not retry in step after a coordinator restart; endless (callers decide when to
+/// give up).
+fn retry_delays() -> backon::ExponentialBackoff {
+    use backon::BackoffBuilder;
+    backon::ExponentialBuilder::new()
+        .with_min_delay(Duration::from_millis(100))
+        .with_max_delay(RETRY_CAP)
+        .with_jitter()
+        .without_max_times()
+        .build()
+}
+
+/// The longest wait between two attempts of [`retry_delays`] before jitter.
+const RETRY_CAP: Duration = Duration::from_secs(3);
+
+/// The next delay of `delays` (endless, so never exhausted; the cap if it were).
+fn next_delay(delays: &mut backon::ExponentialBackoff) -> Duration {
+    delays.next().unwrap_or(RETRY_CAP)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retry_delays_grow_to_the_cap_with_jitter_and_never_end() {
+        let delays: Vec<Duration> = retry_delays().take(40).collect();
+        assert_eq!(delays.len(), 40, "the policy gave up");
+        // Each delay is its step (100 ms doubling to the cap) plus jitter below the step.
+        for (k, d) in delays.iter().enumerate() {
+            let step = Duration::from_millis(100)
+                .saturating_mul(1 << k.min(20))
+                .min(RETRY_CAP);
+            assert!(
+                *d >= step && *d <= step * 2,
+                "delay {k}: {d:?} for a step of {step:?}"
+            );
+        }
+        // Jittered: two workers' sequences are not in step.
+        let other: Vec<Duration> = retry_delays().take(40).collect();
+        assert_ne!(delays, other);
     }
 }

@@ -7,9 +7,10 @@ use std::ops::AddAssign;
 /// Fixed-point unit: one deposit of weight 1.0 is 2²⁴.
 pub const FIXED_ONE: f64 = 16_777_216.0;
 
-/// Luminance of linear RGB (Rec. 709).
+/// Luminance of linear RGB (Rec. 709, `glimpse_common::display::LUMA_F64`).
 pub fn luminance(c: [f64; 3]) -> f64 {
-    0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+    let w = glimpse_common::display::LUMA_F64;
+    w[0] * c[0] + w[1] * c[1] + w[2] * c[2]
 }
 
 fn to_fixed(x: f64) -> i64 {

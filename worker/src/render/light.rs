@@ -7,6 +7,7 @@
 //! into one group sampled by power instead, so the cost per shading point stays bounded.
 
 use glam::{Vec2, Vec3};
+use glimpse_common::display::luminance;
 use glimpse_common::scene::{PunctualLight, Scene, TextureRef};
 
 use super::accel::{is_usable_triangle, triangle_positions};
@@ -73,18 +74,14 @@ impl LightSample {
     }
 }
 
-fn luminance(c: Vec3) -> f32 {
-    glimpse_common::display::luminance(c.to_array())
-}
-
 impl AreaLightGroup {
     fn new(triangles: Vec<EmissiveTriangle>) -> Option<AreaLightGroup> {
         let weights: Vec<f64> = triangles
             .iter()
             .map(|t| {
                 let sides = if t.double_sided { 2.0 } else { 1.0 };
-                let emitted = luminance(t.radiance * t.texture_mean)
-                    .max(1e-3 * luminance(t.radiance))
+                let emitted = luminance((t.radiance * t.texture_mean).to_array())
+                    .max(1e-3 * luminance(t.radiance.to_array()))
                     .max(1e-12);
                 t.area as f64 * emitted as f64 * sides
             })
