@@ -1,8 +1,9 @@
 //! The `walkthrough` plan (paper §4.1, render-spec B1, B6, B9, B10): the coordinator owns the
 //! keyframe-split tree.
 //!
-//! 1. The frames are cut into initial segments of `initial_segment` = N+1 frames (keyframes
-//!    included; the last segment may be shorter).
+//! 1. The frames are cut into initial segments of at most `initial_segment` = N+1 frames
+//!    (keyframes included), as few as that allows and of nearly equal length (101 frames with
+//!    N = 24 give five segments of 21 frames, not four of 25 and one of 5).
 //! 2. Every keyframe is ray traced once (a [`TaskParams::TraceKeyframe`] of the whole frame
 //!    under the same content key as the `full` plan's frame, plus its view-independent part),
 //!    even when two segments share it.
@@ -186,7 +187,11 @@ impl WalkState {
             state.request_key(0, cached, &mut step);
         }
         while k0 < last {
-            let mut k1 = (k0 + n).min(last);
+            // The frames left are cut into as few segments of at most `n` steps as they need,
+            // of (nearly) equal length: no short trailing segment spends a keyframe on a few
+            // frames.
+            let remaining = last - k0;
+            let mut k1 = k0 + remaining.div_ceil(remaining.div_ceil(n));
             if state.static_span(k0, k1) {
                 // A static stretch is one segment, however long: one keyframe for all of it.
                 let c = state.camera_class[k0 as usize];

@@ -678,13 +678,21 @@ impl Renderer {
                     if only.is_some_and(|m| !m.get(i)) {
                         continue;
                     }
-                    self.pixel_start(seed, i, spp, offsets);
                     let (x, y) = ((i % w) as f64, (i / w) as f64);
-                    let all_miss = offsets.iter().all(|off| {
+                    let misses = |off: Vec2| {
                         let r = rays.ray(x + off.x as f64, y + off.y as f64);
                         bounds.is_none_or(|(lo, hi)| misses_box(lo, hi, r.origin, r.direction))
                             || tracer.intersect(r.origin, r.direction, 0.0).is_none()
-                    });
+                    };
+                    // Most pixels hit at their first sample: settled without drawing the rest.
+                    if self
+                        .first_offset(seed, i, spp)
+                        .is_some_and(|off| !misses(off))
+                    {
+                        continue;
+                    }
+                    self.pixel_start(seed, i, spp, offsets);
+                    let all_miss = offsets.iter().all(|&off| misses(off));
                     if all_miss {
                         *px = background_pixel(&tracer, &rays, x, y, offsets);
                         n += 1;
@@ -716,6 +724,16 @@ impl Renderer {
         }
         pixel_offsets(spp, &mut sampler, offsets);
         (sampler, light_offsets)
+    }
+
+    /// The first primary sample offset [`Renderer::pixel_start`] gives pixel `index`, drawn
+    /// alone where the pattern allows (`None` otherwise).
+    fn first_offset(&self, seed: u64, index: usize, spp: u32) -> Option<Vec2> {
+        let mut sampler = Sampler::for_pixel(seed, index);
+        for _ in 0..self.lights.area_groups.len().min(MAX_LIGHT_GROUPS) {
+            sampler.next_1d();
+        }
+        sampling::first_pixel_offset(spp, &mut sampler)
     }
 
     #[allow(clippy::too_many_arguments)]

@@ -75,6 +75,25 @@ pub fn pixel_offsets(spp: u32, sampler: &mut Sampler, out: &mut Vec<Vec2>) {
     }
 }
 
+/// The first offset [`pixel_offsets`] gives for `spp` samples from the same sampler state,
+/// without drawing the others; `None` when it depends on them (N-rooks, whose rows are
+/// shuffled first).
+pub fn first_pixel_offset(spp: u32, sampler: &mut Sampler) -> Option<Vec2> {
+    let spp = spp.max(1);
+    if spp == 1 {
+        return Some(Vec2::splat(0.5));
+    }
+    let side = (spp as f64).sqrt().round() as u32;
+    (side * side == spp).then(|| {
+        let xi = sampler.next_2d();
+        let inv = 1.0 / side as f32;
+        Vec2::new(
+            (xi.x * inv).min(ONE_MINUS_EPS),
+            (xi.y * inv).min(ONE_MINUS_EPS),
+        )
+    })
+}
+
 /// The largest f32 below 1.
 pub const ONE_MINUS_EPS: f32 = 1.0 - f32::EPSILON / 2.0;
 
@@ -129,6 +148,21 @@ pub fn sample_ggx_half_vector(n: Vec3, alpha: f32, u: Vec2) -> Vec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_first_pixel_offset_alone_is_the_first_of_all() {
+        for spp in [1, 4, 16, 64, 5, 12] {
+            for pixel in [0, 7, 1000] {
+                let mut all = Vec::new();
+                pixel_offsets(spp, &mut Sampler::for_pixel(3, pixel), &mut all);
+                let first = first_pixel_offset(spp, &mut Sampler::for_pixel(3, pixel));
+                match first {
+                    Some(f) => assert_eq!(f, all[0], "spp {spp}, pixel {pixel}"),
+                    None => assert_ne!(spp, (spp as f64).sqrt().round().powi(2) as u32),
+                }
+            }
+        }
+    }
 
     #[test]
     fn pixel_offsets_are_stratified_and_in_range() {

@@ -191,10 +191,17 @@ fn keyframe_set_follows_the_aqm_and_shared_keyframes_are_traced_once() {
 }
 
 #[test]
-fn a_trailing_short_segment_and_a_threshold_at_equality() {
-    // 30 frames in segments of 25: (0,24), (24,29). d == threshold does not split.
+fn initial_segments_share_the_frames_evenly_and_a_threshold_at_equality() {
+    // 30 frames in segments of up to 25: (0,15), (15,29), not (0,24), (24,29). d == threshold
+    // does not split.
     let r = run(config(30, 25, false), moving(30), |_, _| 10.0, Order::Lifo);
-    assert_eq!(r.state.keyframes(), vec![0, 24, 29]);
+    assert_eq!(r.state.keyframes(), vec![0, 15, 29]);
+    // 101 frames in segments of up to 25: five of 21.
+    let r = run(config(101, 25, false), moving(101), |_, _| 1.0, Order::Fifo);
+    assert_eq!(r.state.keyframes(), vec![0, 20, 40, 60, 80, 100]);
+    // A multiple of the segment length is cut as before.
+    let r = run(config(49, 25, false), moving(49), |_, _| 1.0, Order::Fifo);
+    assert_eq!(r.state.keyframes(), vec![0, 24, 48]);
 }
 
 #[test]
