@@ -167,6 +167,19 @@ impl Tracer<'_> {
         ))
     }
 
+    /// Whether a unit-direction ray from `origin` hits any surface — exactly when
+    /// [`Tracer::intersect`] (from distance 0) finds one, as an any-hit query (no closest hit,
+    /// no surface interaction).
+    #[inline]
+    pub fn hits_anything(&self, origin: Vec3, dir: Vec3) -> bool {
+        origin.is_finite()
+            && dir.is_finite()
+            && dir != Vec3::ZERO
+            && self
+                .accel
+                .occluded(&make_ray(origin, dir, 0.0, f32::INFINITY))
+    }
+
     /// Distance from `hit` to the next surface along the mirror reflection of `wo` (the unit
     /// direction back towards the viewer) about the shading normal (the geometric normal when
     /// that reflection points into the surface, as the mirror path does); +∞ when it leaves

@@ -682,7 +682,7 @@ impl Renderer {
                     let misses = |off: Vec2| {
                         let r = rays.ray(x + off.x as f64, y + off.y as f64);
                         bounds.is_none_or(|(lo, hi)| misses_box(lo, hi, r.origin, r.direction))
-                            || tracer.intersect(r.origin, r.direction, 0.0).is_none()
+                            || !tracer.hits_anything(r.origin, r.direction)
                     };
                     // Most pixels hit at their first sample: settled without drawing the rest.
                     if self
