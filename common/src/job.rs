@@ -196,7 +196,8 @@ impl DisplaySpec {
 #[serde(default, deny_unknown_fields)]
 pub struct QualitySpec {
     pub preset: QualityPreset,
-    /// Frames per initial walkthrough segment, N+1 (keyframes included; ≥ 2).
+    /// Frames per initial walkthrough segment at most, N+1 (keyframes included; ≥ 2); the
+    /// frames are shared evenly among as few segments as that allows.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub initial_segment: Option<u32>,
     /// Split a segment when the AQM global measure at its middle frame exceeds this, percent.
