@@ -1146,16 +1146,11 @@ fn schlick(f0: f64, f90: f64, cos: f64) -> f64 {
 /// specular factor 0 it reflects nothing at all.
 #[test]
 fn a_black_plane_reflects_its_specular_layer() {
-    let black = Material {
-        base_color: [0.0; 3],
-        roughness: 0.0,
-        gltf_brdf: true,
-        ..Default::default()
-    };
     layered_plane_escape(
         Material {
+            specular: 1.0,
             specular_color: [1.0, 0.0, 0.0],
-            ..black.clone()
+            ..unreflecting_black()
         },
         |c| {
             [
@@ -1165,13 +1160,18 @@ fn a_black_plane_reflects_its_specular_layer() {
             ]
         },
     );
-    layered_plane_escape(
-        Material {
-            specular: 0.0,
-            ..black
-        },
-        |_| [0.0; 3],
-    );
+    layered_plane_escape(unreflecting_black(), |_| [0.0; 3]);
+}
+
+/// A black glTF base whose own dielectric layer reflects nothing (specular factor 0).
+fn unreflecting_black() -> Material {
+    Material {
+        base_color: [0.0; 3],
+        roughness: 0.0,
+        specular: 0.0,
+        gltf_brdf: true,
+        ..Default::default()
+    }
 }
 
 /// A smooth clear coat (`KHR_materials_clearcoat`, F0 = 0.04) over a black base whose own
@@ -1181,13 +1181,9 @@ fn a_clear_coat_reflects_its_fresnel_over_a_black_base() {
     let weight = 0.75;
     layered_plane_escape(
         Material {
-            base_color: [0.0; 3],
-            roughness: 0.0,
-            specular: 0.0,
-            gltf_brdf: true,
             clearcoat: weight as f32,
             clearcoat_roughness: 0.0,
-            ..Default::default()
+            ..unreflecting_black()
         },
         |c| [weight * schlick(0.04, 1.0, c); 3],
     );
@@ -1200,13 +1196,9 @@ fn a_sheen_returns_its_directional_albedo() {
     let roughness = 0.5f32;
     layered_plane_escape(
         Material {
-            base_color: [0.0; 3],
-            roughness: 0.0,
-            specular: 0.0,
-            gltf_brdf: true,
             sheen_color: [1.0; 3],
             sheen_roughness: roughness,
-            ..Default::default()
+            ..unreflecting_black()
         },
         |c| [glimpse_worker::render::sheen::albedo(c as f32, roughness * roughness) as f64; 3],
     );
