@@ -521,6 +521,13 @@ async fn sigterm_stops_a_worker_within_its_grace_while_its_report_hangs() {
     wait_running(&mut client, "stopping", Duration::from_secs(30))
         .await
         .unwrap();
+    // The coordinator counts the task running when it grants the lease; the worker must
+    // have the grant too before the coordinator stops answering.
+    assert!(
+        worker.wait_for_log("task leased", Duration::from_secs(30)),
+        "the worker never received its lease:\n{}",
+        worker.log_text()
+    );
     // A coordinator that stops answering (a partition looks the same): the worker finishes
     // its task, and its completion hangs.
     coordinator.process.sigstop();
