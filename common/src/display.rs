@@ -193,6 +193,29 @@ pub struct AutoExposure {
     pub warning: Option<String>,
 }
 
+/// A job's display transform and, for an `auto` exposure, how it was found.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobDisplay {
+    pub transform: DisplayTransform,
+    /// `None` when `[display]` fixes the exposure.
+    pub auto: Option<AutoExposure>,
+}
+
+/// Renders a job's `auto` exposure probe (docs/display.md). The coordinator resolves each
+/// job's display once, at submission, but has no renderer of its own: whoever starts it
+/// hands it one (the `glimpse` binary hands it the workers' renderer). Without one the
+/// workers resolve the display themselves, by the same deterministic rule.
+pub trait ExposureProbe: Send + Sync + std::fmt::Debug {
+    /// The display transform of `spec` seen through frame 0 of `scene` (a dynamic job's
+    /// scene posed by `animation`).
+    fn display_for_scene(
+        &self,
+        spec: &crate::job::JobSpec,
+        scene: &crate::scene::Scene,
+        animation: Option<&crate::animation::SceneAnimation>,
+    ) -> crate::Result<JobDisplay>;
+}
+
 /// The `auto` rule: `AUTO_KEY / L̄`, with `L̄` the log-average (geometric mean) of the
 /// luminance of the candidate pixels — finite, positive, and `surface` where given (the
 /// probe marks background and emitters false) — after trimming `AUTO_TRIM` of them at each

@@ -4,7 +4,8 @@
 //! [`obj_loader`]) and a camera path ([`camera_path`]) that yields one [`camera::Camera`] per
 //! frame. Workers render [`frame::Frame`]s and exchange them only through the content-addressed
 //! EXR [`cache`]. [`display`] is how a frame is shown (previews and the AQM alike). [`aqm_params`] carries the perceptual metric's parameters in job files and
-//! task messages.
+//! task messages. [`rpc`] (channel, TLS, bearer tokens) and [`telemetry`] (logging) are the
+//! plumbing every process shares.
 
 pub mod animation;
 pub mod aqm_params;
@@ -25,11 +26,13 @@ pub mod obj_loader;
 pub mod photon_settings;
 pub mod render_settings;
 pub mod rng;
+pub mod rpc;
 pub mod scene;
 pub mod shared_dir;
 pub mod skin;
 pub mod tangents;
 pub mod task;
 pub mod task_dynamic;
+pub mod telemetry;
 
 pub use error::{Error, Result};

@@ -13,6 +13,7 @@
 use std::path::Path;
 
 use glimpse_common::cache::{CacheKey, FrameKeyInputs};
+use glimpse_common::display::ExposureProbe;
 use glimpse_common::job::JobSpec;
 use serde_json::Value;
 
@@ -166,8 +167,14 @@ fn from_common(err: glimpse_common::Error) -> JobError {
 
 /// Full validation at submission (blocking: reads the scene). `base_dir` is where relative
 /// paths in the job resolve; `job_file` names the file in messages (`job.toml` when it is
-/// empty or not a plain file name).
-pub fn prepare(job_toml: &str, base_dir: &Path, job_file: &str) -> Result<JobSummary, JobError> {
+/// empty or not a plain file name). `probe` resolves an `auto` exposure (without one it is
+/// left to the workers).
+pub fn prepare(
+    job_toml: &str,
+    base_dir: &Path,
+    job_file: &str,
+    probe: Option<&dyn ExposureProbe>,
+) -> Result<JobSummary, JobError> {
     let mut summary = validate(job_toml)?;
     if summary.mode == "noop" {
         return Ok(summary);
@@ -189,21 +196,25 @@ pub fn prepare(job_toml: &str, base_dir: &Path, job_file: &str) -> Result<JobSum
     };
     spec.validate_for_scene(&scene).map_err(from_common)?;
     summary.warnings.extend(spec.warnings_for_scene(&scene));
-    let display =
-        glimpse_worker::render::exposure::display_for_scene(&spec, &scene, animation.as_ref())
+    if let Some(probe) = probe {
+        let display = probe
+            .display_for_scene(&spec, &scene, animation.as_ref())
             .map_err(|e| {
                 field_error(
                     "display.exposure",
                     format!("the auto exposure's probe: {e}"),
                 )
             })?;
-    if let Some(warning) = display.auto.as_ref().and_then(|a| a.warning.clone()) {
-        summary.warnings.push(format!(
-            "display.exposure: auto exposure {}: {warning}",
-            display.transform.exposure
-        ));
+        if let Some(warning) = display.auto.as_ref().and_then(|a| a.warning.clone()) {
+            summary.warnings.push(format!(
+                "display.exposure: auto exposure {}: {warning}",
+                display.transform.exposure
+            ));
+        }
+        summary.display_exposure = Some(display.transform.exposure);
+    } else {
+        summary.display_exposure = spec.display.fixed_exposure();
     }
-    summary.display_exposure = Some(display.transform.exposure);
     summary.frame_keys = frame_keys(&spec, &scene, &[])?;
     if spec.mode != glimpse_common::job::Mode::Dynamic && spec.photon_indirect() {
         let scope = indirect_scope(&summary.canonical, &summary.frame_keys);

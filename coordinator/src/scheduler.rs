@@ -20,6 +20,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use glimpse_common::display::ExposureProbe;
 use glimpse_common::task::{TaskOutcome, TaskParams};
 use tokio::sync::{Notify, broadcast};
 
@@ -43,6 +44,8 @@ pub struct Policy {
     pub cache_dir: PathBuf,
     /// Accept `mode = "noop"` jobs (empty tasks: the dispatch benchmark and protocol tests).
     pub allow_noop_jobs: bool,
+    /// Resolves each job's `auto` exposure at submission (`None`: the workers do).
+    pub exposure_probe: Option<Arc<dyn ExposureProbe>>,
 }
 
 impl Default for Policy {
@@ -55,6 +58,7 @@ impl Default for Policy {
             min_cache_free_bytes: 256 << 20,
             cache_dir: PathBuf::from("cache"),
             allow_noop_jobs: false,
+            exposure_probe: None,
         }
     }
 }
@@ -526,8 +530,9 @@ impl Scheduler {
         // Bounded: a submission that cannot be validated in time is refused, not left
         // hanging (the scene is read from regular files only, but a slow share can stall).
         let cache_dir = self.policy.cache_dir.clone();
+        let probe = self.policy.exposure_probe.clone();
         let validation = tokio::task::spawn_blocking(move || {
-            let summary = jobspec::prepare(&toml, &base, &file)?;
+            let summary = jobspec::prepare(&toml, &base, &file, probe.as_deref())?;
             // Frames a plan would reuse must verify: a damaged one is quarantined here, so
             // the plan sees it missing and renders it again.
             quarantine_damaged(&cache_dir, &summary.frame_keys);

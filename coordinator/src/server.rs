@@ -33,13 +33,14 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
-use crate::auth::{BearerAuth, Secret};
 use crate::convert;
 use crate::journal::Journal;
 use crate::scheduler::{
     CompleteRequest, FailRequest, JobEvent, JobEventKind, Policy, RegisterRequest, Scheduler,
     SubmitRequest,
 };
+use glimpse_common::display::ExposureProbe;
+use glimpse_common::rpc::{RequireToken, Secret};
 
 /// PEM files for TLS.
 #[derive(Clone, Debug)]
@@ -81,6 +82,9 @@ pub struct CoordinatorConfig {
     pub max_lease_wait: Duration,
     /// Accept `mode = "noop"` jobs (`glimpse bench dispatch`, protocol tests).
     pub allow_noop_jobs: bool,
+    /// Renders each job's `auto` exposure probe at submission, so the display is journalled
+    /// with the job; `None` leaves it to the workers (the dashboard then shows no frames).
+    pub exposure_probe: Option<Arc<dyn ExposureProbe>>,
 }
 
 impl Default for CoordinatorConfig {
@@ -102,6 +106,7 @@ impl Default for CoordinatorConfig {
             min_cache_free_bytes: policy.min_cache_free_bytes,
             max_lease_wait: Duration::from_secs(30),
             allow_noop_jobs: policy.allow_noop_jobs,
+            exposure_probe: None,
         }
     }
 }
@@ -255,6 +260,7 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         min_cache_free_bytes: config.min_cache_free_bytes,
         cache_dir: config.cache_dir.clone(),
         allow_noop_jobs: config.allow_noop_jobs,
+        exposure_probe: config.exposure_probe.clone(),
     };
     let scheduler = Arc::new(Scheduler::new(policy, journal, snapshot)?);
     let cancel = CancellationToken::new();
@@ -326,11 +332,11 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         .add_service(reflection)
         .add_service(JobServiceServer::with_interceptor(
             job_api,
-            BearerAuth::new(config.submit_token.clone(), "submit"),
+            RequireToken::new(config.submit_token.clone(), "submit"),
         ))
         .add_service(WorkerServiceServer::with_interceptor(
             worker_api,
-            BearerAuth::new(config.worker_token.clone(), "worker"),
+            RequireToken::new(config.worker_token.clone(), "worker"),
         ));
     let shutdown = cancel.clone();
     let server = tokio::spawn(async move {

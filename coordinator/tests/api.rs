@@ -7,7 +7,7 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::*;
-use glimpse_coordinator::auth::Secret;
+use glimpse_common::rpc::Secret;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;
 
@@ -342,7 +342,7 @@ async fn hundred_submissions_and_hundred_watchers_all_complete() {
     let mk = || {
         glimpse_proto::pb::job_service_client::JobServiceClient::with_interceptor(
             channel.clone(),
-            glimpse_coordinator::auth::AttachToken(None),
+            glimpse_common::rpc::AttachToken::default(),
         )
     };
     let mut submits = Vec::new();

@@ -7,7 +7,7 @@ mod common;
 use std::net::SocketAddr;
 
 use common::*;
-use glimpse_coordinator::auth::Secret;
+use glimpse_common::rpc::Secret;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};

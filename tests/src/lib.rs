@@ -12,6 +12,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use glimpse_common::rpc::{AttachToken, Secret};
 use glimpse_proto::pb;
 use glimpse_proto::pb::job_service_client::JobServiceClient;
 use tonic::codegen::InterceptedService;
@@ -50,7 +51,13 @@ fn newest_source(root: &Path) -> std::time::SystemTime {
         }
     }
     let mut newest = std::time::UNIX_EPOCH;
-    for dir in ["proto", "common/src", "worker/src", "coordinator/src"] {
+    for dir in [
+        "proto",
+        "common/src",
+        "worker/src",
+        "coordinator/src",
+        "coordinator/cli/src",
+    ] {
         walk(&root.join(dir), &mut newest);
     }
     for file in [
@@ -60,6 +67,7 @@ fn newest_source(root: &Path) -> std::time::SystemTime {
         "common/Cargo.toml",
         "worker/Cargo.toml",
         "coordinator/Cargo.toml",
+        "coordinator/cli/Cargo.toml",
     ] {
         if let Ok(m) = std::fs::metadata(root.join(file)).and_then(|m| m.modified()) {
             newest = newest.max(m);
@@ -103,7 +111,7 @@ pub fn binaries() -> &'static Binaries {
                     "-p",
                     "glimpse-tests",
                     "-p",
-                    "glimpse-coordinator",
+                    "glimpse-cli",
                 ])
                 .args([
                     "-p",
@@ -396,23 +404,7 @@ pub fn start_worker(
     Process::spawn(name, cmd, log_dir.join(format!("{name}.log")))
 }
 
-/// Adds `authorization: Bearer <token>` (none by default).
-#[derive(Clone, Default)]
-pub struct Token(Option<String>);
-
-impl tonic::service::Interceptor for Token {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = &self.0 {
-            req.metadata_mut().insert(
-                "authorization",
-                format!("Bearer {t}").parse().expect("ascii token"),
-            );
-        }
-        Ok(req)
-    }
-}
-
-pub type JobClient = JobServiceClient<InterceptedService<Channel, Token>>;
+pub type JobClient = JobServiceClient<InterceptedService<Channel, AttachToken>>;
 
 /// A job-API client (connects lazily).
 pub fn job_client(url: &str, token: Option<&str>) -> JobClient {
@@ -420,7 +412,11 @@ pub fn job_client(url: &str, token: Option<&str>) -> JobClient {
         .expect("url")
         .connect_timeout(Duration::from_secs(5))
         .connect_lazy();
-    JobServiceClient::with_interceptor(channel, Token(token.map(str::to_string)))
+    let token = token.map(Secret::new);
+    JobServiceClient::with_interceptor(
+        channel,
+        AttachToken::new(token.as_ref()).expect("header-safe token"),
+    )
 }
 
 pub fn submit_request(job_toml: &str, base_dir: &Path, key: &str) -> pb::SubmitJobRequest {

@@ -416,6 +416,9 @@ fn fuzz_rpc_boundary() {
         listen: "127.0.0.1:0".parse().unwrap(),
         state_path: Some(tmp.path().join("state.db")),
         cache_dir: tmp.path().join("cache"),
+        exposure_probe: Some(std::sync::Arc::new(
+            glimpse_worker::render::exposure::RendererProbe,
+        )),
         ..Default::default()
     };
     let coordinator = runtime

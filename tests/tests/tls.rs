@@ -78,7 +78,7 @@ fn tls_client(url: &str, ca: &Path, identity: Option<&(PathBuf, PathBuf)>) -> Jo
         .tls_config(tls)
         .unwrap()
         .connect_lazy();
-    JobServiceClient::with_interceptor(channel, Token::default())
+    JobServiceClient::with_interceptor(channel, glimpse_common::rpc::AttachToken::default())
 }
 
 async fn registered_names(client: &mut JobClient) -> Vec<String> {

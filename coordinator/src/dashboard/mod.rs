@@ -21,7 +21,7 @@ use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
-use glimpse_worker::daemon::connect::Secret;
+use glimpse_common::rpc::Secret;
 use serde_json::{Value, json};
 use tokio_util::sync::CancellationToken;
 
@@ -291,7 +291,6 @@ async fn frame_png(State(d): State<Dashboard>, Path((id, frame)): Path<(String, 
 
 /// Whether `headers` carry `Authorization: Bearer <token>` with the submit token.
 fn authorised(headers: &HeaderMap, token: &Option<Secret>) -> bool {
-    use subtle::ConstantTimeEq;
     let Some(token) = token else { return false };
     let Some(given) = headers
         .get(header::AUTHORIZATION)
@@ -300,7 +299,7 @@ fn authorised(headers: &HeaderMap, token: &Option<Secret>) -> bool {
     else {
         return false;
     };
-    bool::from(given.as_bytes().ct_eq(token.expose().as_bytes()))
+    token.matches(given)
 }
 
 async fn cancel_job(

@@ -4,7 +4,7 @@
 
 use std::time::{Duration, Instant};
 
-use glimpse_coordinator::auth::{AttachToken, Secret};
+use glimpse_common::rpc::{AttachToken, Secret};
 use glimpse_coordinator::server::{CoordinatorConfig, RunningCoordinator, start};
 use glimpse_proto::pb;
 use glimpse_proto::pb::job_service_client::JobServiceClient;
@@ -26,6 +26,9 @@ pub fn config(dir: &std::path::Path) -> CoordinatorConfig {
         lease_ttl: Duration::from_millis(1000),
         heartbeat_interval: Duration::from_millis(250),
         allow_noop_jobs: true,
+        exposure_probe: Some(std::sync::Arc::new(
+            glimpse_worker::render::exposure::RendererProbe,
+        )),
         ..CoordinatorConfig::default()
     }
 }
@@ -43,11 +46,17 @@ pub async fn channel(c: &RunningCoordinator) -> Channel {
 }
 
 pub async fn jobs(c: &RunningCoordinator, token: Option<&str>) -> Jobs {
-    JobServiceClient::with_interceptor(channel(c).await, AttachToken(token.map(Secret::new)))
+    JobServiceClient::with_interceptor(
+        channel(c).await,
+        AttachToken::new(token.map(Secret::new).as_ref()).unwrap(),
+    )
 }
 
 pub async fn workers(c: &RunningCoordinator, token: Option<&str>) -> Workers {
-    WorkerServiceClient::with_interceptor(channel(c).await, AttachToken(token.map(Secret::new)))
+    WorkerServiceClient::with_interceptor(
+        channel(c).await,
+        AttachToken::new(token.map(Secret::new).as_ref()).unwrap(),
+    )
 }
 
 /// A small room with an area light (Wavefront OBJ), written once per test process.

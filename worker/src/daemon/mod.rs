@@ -8,24 +8,22 @@
 //! * [`execute`] — running one task: parameters, per-job scene + BVH cache, cancellable tracing.
 //! * [`dynamic`] — the dynamic-mode tasks (photon batches, segmentation, noise tests, frames).
 //! * [`kernels`] — the adapter to the job spec, scene loaders, ray tracer and frame cache.
-//! * [`connect`] — the coordinator channel, TLS and bearer tokens (shared with `glimpse`).
 //! * [`sys`] — CPU time and free disk space from the OS.
 
-pub mod connect;
 pub mod dynamic;
 pub mod execute;
 pub mod kernels;
 pub mod session;
 pub mod sys;
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
 
-use connect::Secret;
+use glimpse_common::rpc::{self as connect, Secret};
+use glimpse_common::telemetry::{LogFormat, init_logging};
 pub use session::{Exit, WorkerConfig};
 
 /// Exit code when the coordinator refuses the worker's token.
@@ -36,14 +34,6 @@ pub const EXIT_REFUSED: u8 = 3;
 /// Exit code when the stop grace ran out (or the parent died) before every report was
 /// acknowledged; the finished outputs are in the cache.
 pub const EXIT_STOP_GRACE: u8 = 4;
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum LogFormat {
-    /// Text on a terminal, JSON otherwise.
-    Auto,
-    Text,
-    Json,
-}
 
 /// A stateless Glimpse worker: leases tasks from a coordinator and writes their results to the
 /// shared frame cache.
@@ -112,27 +102,6 @@ pub struct WorkerArgs {
     /// Log format on stderr (filter with RUST_LOG, default info).
     #[arg(long, value_enum, default_value_t = LogFormat::Auto)]
     pub log_format: LogFormat,
-}
-
-/// `tracing` on stderr for the worker and the `glimpse` command line: human-readable on a
-/// terminal, JSON otherwise or on request; filtered by `RUST_LOG` (default `info`). A second
-/// init (tests calling `run` twice) keeps the first subscriber.
-pub fn init_logging(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let json = match format {
-        LogFormat::Auto => !std::io::stderr().is_terminal(),
-        LogFormat::Text => false,
-        LogFormat::Json => true,
-    };
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    let _ = if json {
-        builder.json().flatten_event(true).try_init()
-    } else {
-        builder.try_init()
-    };
 }
 
 fn hostname() -> String {

@@ -26,10 +26,10 @@ use tonic::Code;
 use tonic::codegen::InterceptedService;
 use tonic::transport::Channel;
 
-use super::connect::{BearerAuth, Secret};
 use super::execute::{Executor, Outcome};
+use glimpse_common::rpc::{AttachToken, Secret};
 
-type Client = WorkerServiceClient<InterceptedService<Channel, BearerAuth>>;
+type Client = WorkerServiceClient<InterceptedService<Channel, AttachToken>>;
 
 /// How long a completion is retried before it is given up (the coordinator will have
 /// requeued the task long before).
@@ -43,7 +43,7 @@ pub struct WorkerConfig {
     pub cache_dir: PathBuf,
     pub threads: usize,
     pub token: Option<Secret>,
-    pub tls: super::connect::ClientTls,
+    pub tls: glimpse_common::rpc::ClientTls,
     pub hostname: String,
     /// Long-poll wait of one LeaseTask call.
     pub lease_wait: Duration,
@@ -126,8 +126,8 @@ fn with_timeout<T>(message: T, timeout: Duration) -> tonic::Request<T> {
 
 /// Run the worker until a signal stops it (or the coordinator refuses our credentials).
 pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
-    let channel = super::connect::channel(&config.coordinator, &config.tls)?;
-    let auth = BearerAuth::new(config.token.as_ref())?;
+    let channel = glimpse_common::rpc::channel(&config.coordinator, &config.tls)?;
+    let auth = AttachToken::new(config.token.as_ref())?;
     let client = WorkerServiceClient::with_interceptor(channel, auth);
     let executor = Arc::new(Executor::new(
         config.threads,

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use glimpse_common::Result;
 use glimpse_common::animation::SceneAnimation;
 use glimpse_common::camera::Camera;
-use glimpse_common::display::{self, AutoExposure, DisplayTransform};
+use glimpse_common::display::{self, AutoExposure, ExposureProbe, JobDisplay};
 use glimpse_common::job::{JobSpec, Mode};
 use glimpse_common::render_settings::RenderSettings;
 use glimpse_common::scene::{Scene, load};
@@ -75,14 +75,6 @@ pub fn probe_exposure(
     Ok(display::auto_exposure(&radiance, Some(&surface)))
 }
 
-/// A job's display transform and, for an `auto` exposure, how it was found.
-#[derive(Clone, Debug, PartialEq)]
-pub struct JobDisplay {
-    pub transform: DisplayTransform,
-    /// `None` when `[display]` fixes the exposure.
-    pub auto: Option<AutoExposure>,
-}
-
 /// The display transform of `spec`, as every worker of the job computes it (the probe of
 /// the scene posed at frame 0), for the callers that deliver frames outside a task: export,
 /// `glimpse render`, the benches. Loads the scene and builds a BVH when the exposure is
@@ -124,6 +116,21 @@ pub fn display_for_scene(
         transform: spec.display.transform(auto.exposure),
         auto: Some(auto),
     })
+}
+
+/// The coordinator's [`ExposureProbe`]: this renderer's [`display_for_scene`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RendererProbe;
+
+impl ExposureProbe for RendererProbe {
+    fn display_for_scene(
+        &self,
+        spec: &JobSpec,
+        scene: &Scene,
+        animation: Option<&SceneAnimation>,
+    ) -> Result<JobDisplay> {
+        display_for_scene(spec, scene, animation)
+    }
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@
 //!   `tasks` / `totals.cpu_seconds`, written by the client, are the only timing).
 //!
 //! d_AQM values are percentages here (`d_aqm_pct`), as the plots and decisions print them.
-//! `crate::report::dynamic::write_plots` draws Figure 8b and the photons-per-frame chart from
+//! `glimpse_cli::report::dynamic::write_plots` draws Figure 8b and the photons-per-frame chart from
 //! this value, so its field names are that module's input format.
 
 use serde_json::{Value, json};

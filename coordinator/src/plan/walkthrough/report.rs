@@ -18,7 +18,7 @@
 //! * `bottomed_out` — the segments where the recursion reached 2 frames;
 //! * `tasks` — how many ray-trace, evaluate, assemble and antialias tasks the plan created.
 //!
-//! `crate::report::walkthrough` draws Figures 6a and 6b from this value, and
+//! `glimpse_cli::report::walkthrough` draws Figures 6a and 6b from this value, and
 //! `glimpse bench walkthrough` reads `table1.total` as the job's % of pixels ray traced.
 
 use serde_json::{Value, json};

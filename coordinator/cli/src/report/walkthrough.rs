@@ -1,5 +1,5 @@
 //! The walkthrough job's plots (paper Figure 6, render-spec B9), drawn with [`crate::plot`] from
-//! the plan section of `report.json` ([`crate::plan::walkthrough::report::plan_report`]):
+//! the plan section of `report.json` ([`glimpse_coordinator::plan::walkthrough::report::plan_report`]):
 //!
 //! * `fig6a-aqm-per-segment.png` — the AQM global measure of every evaluated segment as a
 //!   horizontal bar over its frames (k0 … k1), coloured by split depth, with the split

@@ -14,8 +14,9 @@ use glimpse_proto::pb::worker_service_client::WorkerServiceClient;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
-use crate::auth::{AttachToken, Secret};
-use crate::server::{CoordinatorConfig, TlsPaths, start};
+use glimpse_common::rpc::{AttachToken, Secret};
+use glimpse_coordinator::server::{CoordinatorConfig, TlsPaths, start};
+use glimpse_worker::render::exposure::RendererProbe;
 
 fn parse_secret(s: &str) -> Result<Secret, String> {
     if s.trim().is_empty() {
@@ -138,6 +139,7 @@ impl ServeArgs {
             max_attempts: self.max_attempts,
             blocklist_after: self.blocklist_after,
             min_cache_free_bytes: self.min_cache_free_mb << 20,
+            exposure_probe: Some(std::sync::Arc::new(RendererProbe)),
             allow_noop_jobs: self.allow_noop_jobs,
             ..CoordinatorConfig::default()
         })
@@ -315,13 +317,13 @@ impl Target {
     async fn jobs(&self) -> anyhow::Result<Jobs> {
         Ok(JobServiceClient::with_interceptor(
             connect(&self.url).await?,
-            AttachToken(self.submit_token.clone()),
+            AttachToken::new(self.submit_token.as_ref())?,
         ))
     }
     async fn workers(&self) -> anyhow::Result<Workers> {
         Ok(WorkerServiceClient::with_interceptor(
             connect(&self.url).await?,
-            AttachToken(self.worker_token.clone()),
+            AttachToken::new(self.worker_token.as_ref())?,
         ))
     }
 }
@@ -648,7 +650,7 @@ pub fn bench_dispatch(args: BenchDispatchArgs) -> anyhow::Result<()> {
                 None => String::new(),
             };
             Some(Target {
-                url: glimpse_worker::daemon::connect::normalize_url(url),
+                url: glimpse_common::rpc::normalize_url(url),
                 submit_token: token(&args.submit_token_file)?,
                 worker_token: token(&args.worker_token_file)?,
                 cache_id,

@@ -1,5 +1,5 @@
 //! The dynamic mode's plots, drawn from its `report.json` `plan` section
-//! (`crate::plan::dynamic::report::plan_report`) with [`crate::plot`]:
+//! (`glimpse_coordinator::plan::dynamic::report::plan_report`) with [`crate::plot`]:
 //!
 //! * `fig8b-daqm-vs-photons.png` — the paper's Figure 8b: d_AQM of the even/odd noise test at
 //!   each segment's central frame K against N_frame (log₂ axis), one line per segment, and the

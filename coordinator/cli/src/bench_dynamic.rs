@@ -54,8 +54,8 @@ use glimpse_common::job::JobSpec;
 use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
 use serde_json::{Value, json};
 
-use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
-use crate::cli::delivered::{self, DeliveredError};
+use crate::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
+use crate::delivered::{self, DeliveredError};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
 use rayon::prelude::*;
 
@@ -805,7 +805,7 @@ fn print_table(r: &BenchResult) {
         .into_iter()
         .map(|c| (c.name.clone(), &c.cpu_by_stage))
         .collect();
-    crate::cli::bench::print_cpu_by_stage(&stages);
+    crate::bench::print_cpu_by_stage(&stages);
     if let Some(p) = &r.plot {
         println!("plot: {}", p.display());
     }

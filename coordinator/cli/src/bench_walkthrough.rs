@@ -53,8 +53,8 @@ use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
-use crate::cli::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
-use crate::cli::delivered::{self, DeliveredError};
+use crate::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
+use crate::delivered::{self, DeliveredError};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
 
 /// The `[quality]` keys a preset run keeps: every other key overrides a preset's threshold.
@@ -1043,7 +1043,7 @@ pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
             .iter()
             .map(|r| (r.display_name(), &r.cpu_by_stage))
             .collect();
-        crate::cli::bench::print_cpu_by_stage(&stages);
+        crate::bench::print_cpu_by_stage(&stages);
         println!("plots: {} {}", pareto.display(), pareto_flip.display());
     }
     Ok(())

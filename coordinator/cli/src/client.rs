@@ -14,14 +14,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use glimpse_common::job::JobSpec;
+use glimpse_common::rpc::{self as connect, AttachToken, Secret};
 use glimpse_proto::pb;
 use glimpse_proto::pb::job_service_client::JobServiceClient;
-use glimpse_worker::daemon::connect::{self, BearerAuth, Secret};
+use glimpse_worker::render::exposure::RendererProbe;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tonic::codegen::InterceptedService;
 use tonic::transport::Channel;
 
-type JobClient = JobServiceClient<InterceptedService<Channel, BearerAuth>>;
+type JobClient = JobServiceClient<InterceptedService<Channel, AttachToken>>;
 
 /// Where the coordinator is and how to authenticate.
 #[derive(Debug, Clone, clap::Args)]
@@ -61,7 +62,7 @@ impl ConnectArgs {
         let channel = connect::channel(&self.coordinator, &tls)?;
         Ok(JobServiceClient::with_interceptor(
             channel,
-            BearerAuth::new(token.as_ref())?,
+            AttachToken::new(token.as_ref())?,
         ))
     }
 }
@@ -984,7 +985,7 @@ pub fn run_job_locally(job: &JobFile, opts: &LocalRunOptions) -> anyhow::Result<
         let mut workers = spawn_workers(worker_count, &launcher)?;
         let result = async {
             let channel = connect::channel(&url, &connect::ClientTls::default())?;
-            let mut client = JobServiceClient::with_interceptor(channel, BearerAuth::new(None)?);
+            let mut client = JobServiceClient::with_interceptor(channel, AttachToken::new(None)?);
             // A job left unfinished by an interrupted earlier run in this directory would
             // compete with this one; its finished frames are in the cache and are reused.
             let leftovers = client
@@ -1369,12 +1370,12 @@ pub(crate) fn export_mp4(out: &Path, fps: f64) -> Option<PathBuf> {
 fn job_display(
     job: &JobFile,
     status: &pb::JobStatus,
-) -> anyhow::Result<glimpse_worker::render::exposure::JobDisplay> {
+) -> anyhow::Result<glimpse_common::display::JobDisplay> {
     let path = job.path();
     let spec =
         JobSpec::parse(&job.toml, &path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     if let Some(exposure) = status.display_exposure {
-        return Ok(glimpse_worker::render::exposure::JobDisplay {
+        return Ok(glimpse_common::display::JobDisplay {
             transform: spec.display.transform(exposure),
             auto: None,
         });
@@ -1527,7 +1528,7 @@ fn cpu_by_stage(tasks: &[TaskSummary]) -> std::collections::BTreeMap<String, f64
 /// The coordinator pieces `run` uses in-process (its library API).
 mod embedded {
     use super::*;
-    use crate::server::{CoordinatorConfig, RunningCoordinator};
+    use glimpse_coordinator::server::{CoordinatorConfig, RunningCoordinator};
 
     pub struct Embedded(RunningCoordinator);
 
@@ -1555,11 +1556,12 @@ mod embedded {
             listen: std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
             state_path: Some(state.to_path_buf()),
             cache_dir: cache.to_path_buf(),
-            worker_token: Some(crate::auth::Secret::new(worker_token.expose())),
+            worker_token: Some(worker_token),
             http_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+            exposure_probe: Some(std::sync::Arc::new(RendererProbe)),
             ..CoordinatorConfig::default()
         };
-        Ok(Embedded(crate::server::start(config).await?))
+        Ok(Embedded(glimpse_coordinator::server::start(config).await?))
     }
 
     /// `http://ADDR/`, the read-only dashboard of the run.
@@ -1569,15 +1571,20 @@ mod embedded {
 
     /// Per frame: already in the cache before this run (so the plan will not trace it).
     pub fn frames_already_cached(job: &JobFile, cache: &Path) -> anyhow::Result<Vec<bool>> {
-        let summary = crate::jobspec::prepare(&job.toml, &job.base_dir, &job.file_name)
-            .map_err(|e| anyhow::anyhow!("job file: {e}"))?;
+        let summary = glimpse_coordinator::jobspec::prepare(
+            &job.toml,
+            &job.base_dir,
+            &job.file_name,
+            Some(&RendererProbe),
+        )
+        .map_err(|e| anyhow::anyhow!("job file: {e}"))?;
         if summary.mode == "noop" {
             return Ok(vec![false; summary.frames as usize]);
         }
         Ok(summary
             .frame_keys
             .iter()
-            .map(|key| crate::plan::frame_in_cache(cache, key))
+            .map(|key| glimpse_coordinator::plan::frame_in_cache(cache, key))
             .collect())
     }
 

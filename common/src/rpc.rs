@@ -1,7 +1,8 @@
-//! Client side of the coordinator connection, shared by the worker daemon and the `glimpse`
-//! client subcommands: a lazily connecting tonic channel (it reconnects by itself after a
-//! coordinator restart), optional TLS with a given CA (and a client certificate for mutual
-//! TLS), and a bearer-token interceptor.
+//! The RPC plumbing both ends of a coordinator connection share: the client's lazily
+//! connecting tonic channel (it reconnects by itself after a coordinator restart) with
+//! optional TLS (a given CA, and a client certificate for mutual TLS); bearer tokens, attached
+//! by clients and workers ([`AttachToken`]) and checked by the coordinator in constant time
+//! ([`RequireToken`]).
 //!
 //! Tokens are wrapped in [`Secret`], whose `Debug` and `Display` never show the value, and the
 //! metadata value is marked sensitive so tonic's own logging hides it too.
@@ -11,9 +12,11 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::Context;
+use subtle::ConstantTimeEq;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
+use tonic::{Request, Status};
 
 /// A credential (bearer token), on both sides of the connection: the coordinator checks
 /// them, workers and clients present them. `Debug` and `Display` print `***`, so configs can
@@ -28,6 +31,11 @@ impl Secret {
     /// The token text (for building an `authorization` header; never log it).
     pub fn expose(&self) -> &str {
         &self.0
+    }
+    /// Whether `presented` is this token, compared in constant time so the time taken does
+    /// not reveal a matching prefix.
+    pub fn matches(&self, presented: &str) -> bool {
+        bool::from(presented.as_bytes().ct_eq(self.0.as_bytes()))
     }
     /// Reads a token file, trimming whitespace; an empty file is an error.
     pub fn from_file(path: &Path) -> anyhow::Result<Secret> {
@@ -148,14 +156,15 @@ pub fn channel(url: &str, tls: &ClientTls) -> anyhow::Result<Channel> {
     Ok(endpoint.connect_lazy())
 }
 
-/// Adds `authorization: Bearer <token>` to every request when a token is set.
+/// Adds `authorization: Bearer <token>` to every request when a token is set (clients and
+/// workers).
 #[derive(Clone, Default)]
-pub struct BearerAuth {
+pub struct AttachToken {
     header: Option<MetadataValue<Ascii>>,
 }
 
-impl BearerAuth {
-    pub fn new(token: Option<&Secret>) -> anyhow::Result<BearerAuth> {
+impl AttachToken {
+    pub fn new(token: Option<&Secret>) -> anyhow::Result<AttachToken> {
         let header = match token {
             Some(token) => {
                 let mut value = MetadataValue::try_from(format!("Bearer {}", token.expose()))
@@ -169,21 +178,63 @@ impl BearerAuth {
             }
             None => None,
         };
-        Ok(BearerAuth { header })
+        Ok(AttachToken { header })
     }
 }
 
-impl Interceptor for BearerAuth {
-    fn call(
-        &mut self,
-        mut request: tonic::Request<()>,
-    ) -> Result<tonic::Request<()>, tonic::Status> {
+impl Interceptor for AttachToken {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
         if let Some(value) = &self.header {
             request
                 .metadata_mut()
                 .insert("authorization", value.clone());
         }
         Ok(request)
+    }
+}
+
+/// The coordinator's check of `authorization: Bearer <token>` against the expected token
+/// (`None`: open), compared by [`Secret::matches`].
+#[derive(Clone, Debug)]
+pub struct RequireToken {
+    expected: Option<Secret>,
+    role: &'static str,
+}
+
+impl RequireToken {
+    /// `role` names the token in errors (`submit`, `worker`).
+    pub fn new(expected: Option<Secret>, role: &'static str) -> Self {
+        RequireToken { expected, role }
+    }
+
+    /// Whether `presented` is the expected token (always true when none is expected).
+    pub fn accepts(&self, presented: &str) -> bool {
+        self.expected.as_ref().is_none_or(|e| e.matches(presented))
+    }
+}
+
+impl Interceptor for RequireToken {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        if self.expected.is_none() {
+            return Ok(req);
+        }
+        let header = req
+            .metadata()
+            .get("authorization")
+            .ok_or_else(|| Status::unauthenticated(format!("missing {} token", self.role)))?;
+        let presented = header
+            .to_str()
+            .ok()
+            .and_then(|h| h.strip_prefix("Bearer "))
+            .ok_or_else(|| Status::unauthenticated("authorization must be `Bearer <token>`"))?;
+        if self.accepts(presented) {
+            Ok(req)
+        } else {
+            Err(Status::unauthenticated(format!(
+                "wrong {} token",
+                self.role
+            )))
+        }
     }
 }
 
@@ -217,10 +268,10 @@ mod tests {
 
     #[test]
     fn interceptor_sets_the_header() {
-        let mut auth = BearerAuth::new(Some(&Secret::new("abc"))).unwrap();
+        let mut auth = AttachToken::new(Some(&Secret::new("abc"))).unwrap();
         let req = auth.call(tonic::Request::new(())).unwrap();
         assert_eq!(req.metadata().get("authorization").unwrap(), "Bearer abc");
-        let mut none = BearerAuth::new(None).unwrap();
+        let mut none = AttachToken::new(None).unwrap();
         assert!(
             none.call(tonic::Request::new(()))
                 .unwrap()
@@ -229,5 +280,23 @@ mod tests {
                 .is_none()
         );
         assert_eq!(normalize_url("127.0.0.1:1"), "http://127.0.0.1:1");
+    }
+
+    #[test]
+    fn the_check_wants_the_exact_token() {
+        let check = RequireToken::new(Some(Secret::new("abc")), "submit");
+        assert!(check.accepts("abc"));
+        assert!(!check.accepts("abd") && !check.accepts("abcd") && !check.accepts(""));
+        assert!(RequireToken::new(None, "submit").accepts(""));
+        let mut check = check;
+        let mut attach = AttachToken::new(Some(&Secret::new("abc"))).unwrap();
+        assert!(check.call(attach.call(Request::new(())).unwrap()).is_ok());
+        let mut wrong = AttachToken::new(Some(&Secret::new("abx"))).unwrap();
+        let err = check
+            .call(wrong.call(Request::new(())).unwrap())
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::Unauthenticated);
+        assert!(err.message().contains("submit"), "{err}");
+        assert!(check.call(Request::new(())).is_err());
     }
 }

@@ -1,4 +1,8 @@
-//! The `glimpse` subcommands. Each lives in its own module; this one only dispatches.
+//! The `glimpse` command line, the one crate that uses both the coordinator library and the
+//! worker library: `glimpse run` starts both in one process, `glimpse serve` the coordinator
+//! (handing it the workers' renderer for the exposure probe), `glimpse render`/`aqm` call the
+//! kernels directly. Each subcommand lives in its own module; this one only dispatches.
+//! [`report`] draws a finished job's plots with [`plot`].
 
 use std::process::ExitCode;
 
@@ -13,7 +17,9 @@ pub mod delivered;
 pub mod example;
 pub mod export;
 pub mod logging;
+pub mod plot;
 pub mod render;
+pub mod report;
 pub mod serve;
 
 #[derive(Debug, Parser)]
