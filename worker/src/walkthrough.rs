@@ -352,146 +352,53 @@ pub fn assemble_inbetween_frame(
     let item = timed(Stage::ItemBuffer, || renderer.item_buffer(camera))
         .map_err(|e| format!("item buffer of frame: {e}"))?;
     let t_b = time_weight_b(j, n);
-    let (a, b) = timed(Stage::Warp, || warp_both(k0, k1, camera, &params.warp));
-    let mut comp = timed(Stage::Composite, || {
-        composite(&a, &b, t_b, Some(&item), &params.composite)
+    let warps = timed(Stage::Warp, || warp_both(k0, k1, camera, &params.warp));
+    let comp = timed(Stage::Composite, || {
+        composite(&warps.0, &warps.1, t_b, Some(&item), &params.composite)
     });
+    let mut assembly = Assembly {
+        renderer,
+        settings,
+        seed,
+        camera,
+        params,
+        item,
+        t_b,
+        warps,
+        comp,
+    };
     let mut ids = specular_objects.to_vec();
     ids.sort_unstable();
     let (slow, objects) = timed(Stage::Masks, || {
-        let velocity = velocity(&item, &cams, params);
+        let velocity = velocity(&assembly.item, &cams, params);
         let slow = slow_mask_from_velocity(&velocity, w, h, params.masks.slow_flow_deg_s);
-        (slow, object_mask(&item, &ids))
+        (slow, object_mask(&assembly.item, &ids))
     });
     // The view-independent warps (same geometry as the frame's, so the same surfaces).
     let vi_warps = view_independent
         .map(|(v0, v1)| timed(Stage::Warp, || warp_both(v0, v1, camera, &params.warp)));
-    let keys = (&k0.camera, &k1.camera);
-    let max_deg = params.masks.specular_one_sided_max_deg;
-    // Mask (b) per pixel: the selected objects where the two predictions' view-dependent
-    // parts disagree (all of them with `specular_pixel_contrast` = 0). With the keyframes'
-    // view-independent parts, the predictions are their reflection layers warped by the
-    // depth of what they reflect, and where kept, that blend is the frame's view-dependent
-    // part.
-    let mut reflections = None;
-    let spec = if ids.is_empty() || params.masks.specular_pixel_contrast <= 0.0 {
-        objects.clone()
-    } else if let Some((v0, v1)) = view_independent {
-        let (l0, l1) = timed(Stage::ItemBuffer, || {
-            rayon::join(
-                || reflection_layer(renderer, k0, v0, &ids),
-                || reflection_layer(renderer, k1, v1, &ids),
-            )
-        });
-        let (l0, l1) = (l0?, l1?);
-        let (ra, rb) = timed(Stage::Warp, || warp_both(&l0, &l1, camera, &params.warp));
-        let spec = timed(Stage::Masks, || {
-            let both = PixelMask::from_fn(w, h, |x, y| {
-                let i = y as usize * w as usize + x as usize;
-                !ra.holes.get(i) && !rb.holes.get(i)
-            });
-            let near = near_one_sided((&ra.holes, &rb.holes), &item, keys, max_deg);
-            masks::specular_pixels_to_trace(
-                &objects,
-                &ra.radiance,
-                &rb.radiance,
-                &both,
-                &near,
-                &comp.radiance,
-                &params.masks,
-            )
-        });
-        reflections = Some(timed(Stage::Composite, || {
-            composite(&ra, &rb, t_b, None, &params.composite)
-        }));
-        spec
-    } else {
-        timed(Stage::Masks, || {
-            let agree = surfaces_agree(&a, &b, &params.composite);
-            let near = near_one_sided((&a.holes, &b.holes), &item, keys, max_deg);
-            masks::specular_pixels_to_trace(
-                &objects,
-                &a.radiance,
-                &b.radiance,
-                &agree,
-                &near,
-                &comp.radiance,
-                &params.masks,
-            )
-        })
-    };
+    let (spec, reflections) =
+        assembly.specular_to_trace((k0, k1), view_independent, &ids, &objects)?;
     let (built, specular_warped) = timed(Stage::Masks, || {
-        let built = InbetweenMasks::build(&slow, &spec, &comp.holes, &comp.validation);
+        let built = InbetweenMasks::build(
+            &slow,
+            &spec,
+            &assembly.comp.holes,
+            &assembly.comp.validation,
+        );
         let specular_warped = objects
             .indices()
             .filter(|&i| !built.ray_trace.get(i))
             .count() as u64;
         (built, specular_warped)
     });
-    // The view-independent composite (same weights as the frame's) and the specular pixels it
-    // covers.
-    let split = vi_warps.map(|(va, vb)| {
-        let vi = timed(Stage::Composite, || {
-            composite(&va, &vb, t_b, Some(&item), &params.composite)
-        });
-        let mut view_dependent = PixelMask::empty(w, h);
-        for i in built.specular.indices() {
-            let covered = |c: &crate::warp::Composited| !c.holes.get(i) && !c.validation.get(i);
-            if covered(&comp) && covered(&vi) {
-                view_dependent.set(i, true);
-            }
-        }
-        (vi, view_dependent)
-    });
-    // Kept pixels of the selected objects: the warped view-independent part under the
-    // blend of the warped reflection layers.
-    if let (Some((vi, _)), Some(layer)) = (&split, &reflections) {
-        for i in objects.indices() {
-            let covered = !vi.holes.get(i) && !vi.validation.get(i) && !layer.holes.get(i);
-            if covered && !built.ray_trace.get(i) {
-                let (v, r) = (vi.radiance[i], layer.radiance[i]);
-                comp.radiance[i] = [v[0] + r[0], v[1] + r[1], v[2] + r[2]];
-            }
-        }
+    let split = vi_warps.map(|warps| assembly.view_independent_split(warps, &built));
+    if let (Some(split), Some(layer)) = (&split, &reflections) {
+        assembly.keep_warped_reflections(&split.composite, layer, &objects, &built);
     }
-    let mut in_full = built.ray_trace.clone();
-    if let Some((_, vd)) = &split {
-        for i in vd.indices() {
-            in_full.set(i, false);
-        }
-    }
-    let mut traced = comp.to_frame();
-    timed(Stage::MaskedTrace, || {
-        renderer.render_masked(camera, settings, seed, &in_full, &mut traced)
-    })
-    .map_err(|e| format!("masked ray trace: {e}"))?;
-    let mut view_dependent = 0;
-    if let Some((vi, vd)) = &split {
-        let mut part = comp.to_frame();
-        timed(Stage::MaskedTrace, || {
-            renderer.render_masked_view_dependent(camera, settings, seed, vd, &mut part)
-        })
-        .map_err(|e| format!("view-dependent ray trace: {e}"))?;
-        for i in vd.indices() {
-            let (a, b) = (vi.radiance[i], part.radiance[i]);
-            traced.radiance[i] = [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
-            traced.depth[i] = part.depth[i];
-            traced.object_id[i] = part.object_id[i];
-            traced.material_class[i] = part.material_class[i];
-        }
-        view_dependent = vd.count() as u64;
-    }
-    let frame = timed(Stage::Composite, || -> Result<Frame, String> {
-        let mut frame =
-            crate::warp::assemble_inbetween(&comp, &traced, &built.ray_trace, Some(&item))
-                .map_err(|e| e.to_string())?;
-        // The pixels traced in full already hold the full render's value, background or not.
-        let warped = in_full.complement();
-        renderer
-            .restore_background(camera, settings, seed, &mut frame.radiance, Some(&warped))
-            .map_err(|e| format!("background: {e}"))?;
-        Ok(frame)
-    })?;
+    let traced = assembly.trace(&built, split.as_ref())?;
+    let view_dependent = traced.view_dependent;
+    let frame = assembly.finish(traced, &built)?;
     Ok((
         frame,
         FrameStats {
@@ -500,6 +407,249 @@ pub fn assemble_inbetween_frame(
             specular_warped,
         },
     ))
+}
+
+/// An in-between being assembled: what its steps share — the renderer and the frame's
+/// settings, seed and camera, its item buffer, the keyframes' warps and their composite.
+struct Assembly<'a> {
+    renderer: &'a Renderer,
+    settings: &'a RenderSettings,
+    seed: u64,
+    camera: &'a Camera,
+    params: &'a WalkParams,
+    item: Frame,
+    /// The composite's weight of the warp from the segment's end.
+    t_b: f64,
+    /// The warps from the segment's start and end keyframes.
+    warps: (WarpedFrame, WarpedFrame),
+    comp: crate::warp::Composited,
+}
+
+/// The view-independent composite of an in-between (same weights as the frame's) and the
+/// specular pixels it covers, which get only their view-dependent part traced.
+struct ViewIndependentSplit {
+    composite: crate::warp::Composited,
+    view_dependent: PixelMask,
+}
+
+/// The ray-traced pixels of an in-between: the frame with them (`traced`) and the pixels
+/// traced in full (`in_full`); `view_dependent` of them got only their view-dependent part.
+struct TracedPixels {
+    traced: Frame,
+    in_full: PixelMask,
+    view_dependent: u64,
+}
+
+impl Assembly<'_> {
+    /// Mask (b) per pixel: the selected objects where the two predictions' view-dependent
+    /// parts disagree (all of them with `specular_pixel_contrast` = 0). With the keyframes'
+    /// view-independent parts, the predictions are their reflection layers warped by the
+    /// depth of what they reflect, and where kept, that blend (also returned) is the frame's
+    /// view-dependent part.
+    fn specular_to_trace(
+        &self,
+        keyframes: (&Frame, &Frame),
+        view_independent: Option<(&Frame, &Frame)>,
+        ids: &[u32],
+        objects: &PixelMask,
+    ) -> Result<(PixelMask, Option<crate::warp::Composited>), String> {
+        if ids.is_empty() || self.params.masks.specular_pixel_contrast <= 0.0 {
+            Ok((objects.clone(), None))
+        } else if let Some(view_independent) = view_independent {
+            self.specular_from_reflection_layers(keyframes, view_independent, ids, objects)
+                .map(|(spec, reflections)| (spec, Some(reflections)))
+        } else {
+            Ok((self.specular_from_surfaces(keyframes, objects), None))
+        }
+    }
+
+    /// Mask (b) from the keyframes' reflection layers warped to the frame, with the
+    /// composite of the two warped layers.
+    fn specular_from_reflection_layers(
+        &self,
+        (k0, k1): (&Frame, &Frame),
+        (v0, v1): (&Frame, &Frame),
+        ids: &[u32],
+        objects: &PixelMask,
+    ) -> Result<(PixelMask, crate::warp::Composited), String> {
+        let (renderer, params) = (self.renderer, self.params);
+        let (w, h) = (self.camera.width, self.camera.height);
+        let (l0, l1) = timed(Stage::ItemBuffer, || {
+            rayon::join(
+                || reflection_layer(renderer, k0, v0, ids),
+                || reflection_layer(renderer, k1, v1, ids),
+            )
+        });
+        let (l0, l1) = (l0?, l1?);
+        let (ra, rb) = timed(Stage::Warp, || {
+            warp_both(&l0, &l1, self.camera, &params.warp)
+        });
+        let spec = timed(Stage::Masks, || {
+            let both = PixelMask::from_fn(w, h, |x, y| {
+                let i = y as usize * w as usize + x as usize;
+                !ra.holes.get(i) && !rb.holes.get(i)
+            });
+            let near = near_one_sided(
+                (&ra.holes, &rb.holes),
+                &self.item,
+                (&k0.camera, &k1.camera),
+                params.masks.specular_one_sided_max_deg,
+            );
+            masks::specular_pixels_to_trace(
+                objects,
+                &ra.radiance,
+                &rb.radiance,
+                &both,
+                &near,
+                &self.comp.radiance,
+                &params.masks,
+            )
+        });
+        let reflections = timed(Stage::Composite, || {
+            composite(&ra, &rb, self.t_b, None, &params.composite)
+        });
+        Ok((spec, reflections))
+    }
+
+    /// Mask (b) from the frame's own two warps where they show the same surface.
+    fn specular_from_surfaces(&self, (k0, k1): (&Frame, &Frame), objects: &PixelMask) -> PixelMask {
+        let (a, b) = (&self.warps.0, &self.warps.1);
+        let params = self.params;
+        timed(Stage::Masks, || {
+            let agree = surfaces_agree(a, b, &params.composite);
+            let near = near_one_sided(
+                (&a.holes, &b.holes),
+                &self.item,
+                (&k0.camera, &k1.camera),
+                params.masks.specular_one_sided_max_deg,
+            );
+            masks::specular_pixels_to_trace(
+                objects,
+                &a.radiance,
+                &b.radiance,
+                &agree,
+                &near,
+                &self.comp.radiance,
+                &params.masks,
+            )
+        })
+    }
+
+    /// The view-independent composite and the specular pixels it and the frame's composite
+    /// both cover.
+    fn view_independent_split(
+        &self,
+        (va, vb): (WarpedFrame, WarpedFrame),
+        built: &InbetweenMasks,
+    ) -> ViewIndependentSplit {
+        let (w, h) = (self.camera.width, self.camera.height);
+        let vi = timed(Stage::Composite, || {
+            composite(&va, &vb, self.t_b, Some(&self.item), &self.params.composite)
+        });
+        let mut view_dependent = PixelMask::empty(w, h);
+        for i in built.specular.indices() {
+            let covered = |c: &crate::warp::Composited| !c.holes.get(i) && !c.validation.get(i);
+            if covered(&self.comp) && covered(&vi) {
+                view_dependent.set(i, true);
+            }
+        }
+        ViewIndependentSplit {
+            composite: vi,
+            view_dependent,
+        }
+    }
+
+    /// Kept pixels of the selected objects: the warped view-independent part under the
+    /// blend of the warped reflection layers.
+    fn keep_warped_reflections(
+        &mut self,
+        vi: &crate::warp::Composited,
+        layer: &crate::warp::Composited,
+        objects: &PixelMask,
+        built: &InbetweenMasks,
+    ) {
+        for i in objects.indices() {
+            let covered = !vi.holes.get(i) && !vi.validation.get(i) && !layer.holes.get(i);
+            if covered && !built.ray_trace.get(i) {
+                let (v, r) = (vi.radiance[i], layer.radiance[i]);
+                self.comp.radiance[i] = [v[0] + r[0], v[1] + r[1], v[2] + r[2]];
+            }
+        }
+    }
+
+    /// Ray trace the mask's pixels: in full, except the split's view-dependent pixels, which
+    /// get their traced view-dependent part over the warped view-independent one.
+    fn trace(
+        &self,
+        built: &InbetweenMasks,
+        split: Option<&ViewIndependentSplit>,
+    ) -> Result<TracedPixels, String> {
+        let (renderer, camera, settings, seed) =
+            (self.renderer, self.camera, self.settings, self.seed);
+        let mut in_full = built.ray_trace.clone();
+        if let Some(split) = split {
+            for i in split.view_dependent.indices() {
+                in_full.set(i, false);
+            }
+        }
+        let mut traced = self.comp.to_frame();
+        timed(Stage::MaskedTrace, || {
+            renderer.render_masked(camera, settings, seed, &in_full, &mut traced)
+        })
+        .map_err(|e| format!("masked ray trace: {e}"))?;
+        let mut view_dependent = 0;
+        if let Some(ViewIndependentSplit {
+            composite: vi,
+            view_dependent: vd,
+        }) = split
+        {
+            let mut part = self.comp.to_frame();
+            timed(Stage::MaskedTrace, || {
+                renderer.render_masked_view_dependent(camera, settings, seed, vd, &mut part)
+            })
+            .map_err(|e| format!("view-dependent ray trace: {e}"))?;
+            for i in vd.indices() {
+                let (a, b) = (vi.radiance[i], part.radiance[i]);
+                traced.radiance[i] = [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
+                traced.depth[i] = part.depth[i];
+                traced.object_id[i] = part.object_id[i];
+                traced.material_class[i] = part.material_class[i];
+            }
+            view_dependent = vd.count() as u64;
+        }
+        Ok(TracedPixels {
+            traced,
+            in_full,
+            view_dependent,
+        })
+    }
+
+    /// The traced pixels composited into the warped frame; the warped pixels get the
+    /// background back exactly.
+    fn finish(self, traced: TracedPixels, built: &InbetweenMasks) -> Result<Frame, String> {
+        timed(Stage::Composite, || -> Result<Frame, String> {
+            let mut frame = crate::warp::assemble_inbetween(
+                &self.comp,
+                &traced.traced,
+                &built.ray_trace,
+                Some(&self.item),
+            )
+            .map_err(|e| e.to_string())?;
+            // The pixels traced in full already hold the full render's value, background or
+            // not.
+            let warped = traced.in_full.complement();
+            self.renderer
+                .restore_background(
+                    self.camera,
+                    self.settings,
+                    self.seed,
+                    &mut frame.radiance,
+                    Some(&warped),
+                )
+                .map_err(|e| format!("background: {e}"))?;
+            Ok(frame)
+        })
+    }
 }
 
 /// The pixels only one of two warps covers (`holes.0` of the warp from `keys.0`, `holes.1`

@@ -13,13 +13,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use glimpse_common::camera::Camera;
+use glimpse_common::display::DisplayTransform;
 use glimpse_common::frame::{Frame, PixelMask};
+use glimpse_common::job::JobSpec;
 use glimpse_common::task::{TaskOutcome, TaskParams, view_independent_key};
+use glimpse_common::task_dynamic::DynamicTask;
 use glimpse_proto::pb;
 
 use super::kernels::{Cache, JobContext, KernelError, Tracer, load_scene};
 use super::sys;
 use crate::stage::{self, Stage};
+use crate::walkthrough::{self as walk, Neighbours, WalkParams};
 
 /// Rows traced between two looks at the cancellation flag.
 const BAND_ROWS: u32 = 8;
@@ -164,7 +169,7 @@ impl Executor {
     }
 
     /// Run `params`; `indirect`: the key of the mesh solution the renderer takes its indirect
-    /// diffuse light from.
+    /// diffuse light from. One function per task kind.
     fn run_params(
         &self,
         task: &pb::Task,
@@ -183,20 +188,7 @@ impl Executor {
             ))
             .into()),
             TaskParams::Noop => Ok(TaskOutcome::default()),
-            TaskParams::Dynamic(dynamic) => {
-                let cache = self.cache.as_ref().map_err(|e| e.clone())?;
-                // Fault injection (chaos tests): a dynamic task has no row bands, so it sleeps
-                // once before it starts.
-                if !self.band_delay.is_zero() {
-                    std::thread::sleep(self.band_delay);
-                }
-                if cancel.load(Ordering::Relaxed) {
-                    return Err(RunError::Cancelled);
-                }
-                self.dynamic
-                    .run(&self.pool, cache, task, &dynamic, cancel)?
-                    .ok_or(RunError::Cancelled)
-            }
+            TaskParams::Dynamic(dynamic) => self.dynamic_task(task, &dynamic, cancel),
             TaskParams::RayTrace {
                 frame,
                 mask_key,
@@ -204,10 +196,12 @@ impl Executor {
                 output_key,
             } => self.ray_trace(
                 task,
-                frame,
-                mask_key.as_deref(),
-                base_key.as_deref(),
-                &output_key,
+                &RayTrace {
+                    frame,
+                    mask_key: mask_key.as_deref(),
+                    base_key: base_key.as_deref(),
+                    output_key: &output_key,
+                },
                 indirect,
                 cancel,
             ),
@@ -218,8 +212,30 @@ impl Executor {
         }
     }
 
-    /// The walkthrough task kinds (`crate::walkthrough`): evaluate a segment at its middle
-    /// frame, assemble an in-between, antialias a finished frame.
+    /// A dynamic-mode task (`TaskParams::Dynamic`), run by [`super::dynamic::DynamicJobs`].
+    fn dynamic_task(
+        &self,
+        task: &pb::Task,
+        dynamic: &DynamicTask,
+        cancel: &AtomicBool,
+    ) -> Result<TaskOutcome, RunError> {
+        let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+        // Fault injection (chaos tests): a dynamic task has no row bands, so it sleeps
+        // once before it starts.
+        if !self.band_delay.is_zero() {
+            std::thread::sleep(self.band_delay);
+        }
+        if cancel.load(Ordering::Relaxed) {
+            return Err(RunError::Cancelled);
+        }
+        self.dynamic
+            .run(&self.pool, cache, task, dynamic, cancel)?
+            .ok_or(RunError::Cancelled)
+    }
+
+    /// The walkthrough task kinds (`crate::walkthrough`): trace a keyframe, evaluate a segment
+    /// at its middle frame, assemble an in-between, antialias a finished frame. The job and
+    /// its walkthrough parameters are made ready first, whichever the kind.
     fn walkthrough_task(
         &self,
         task: &pb::Task,
@@ -227,44 +243,8 @@ impl Executor {
         indirect: Option<&str>,
         cancel: &AtomicBool,
     ) -> Result<TaskOutcome, RunError> {
-        use crate::walkthrough::{self as walk, Neighbours, WalkParams};
-        let cache = self.cache.as_ref().map_err(|e| e.clone())?;
-        let job = self.loaded_job(task, indirect)?;
-        let spec = job.ctx.spec();
-        let scene = &job.tracer.scene;
-        let quality = spec.quality.walkthrough();
-        let display = self
-            .pool
-            .install(|| job.ctx.display(|| Ok(job.tracer.clone())))?;
-        let walk_params = WalkParams {
-            masks: crate::warp::masks::MaskParams {
-                slow_flow_deg_s: quality.slow_flow_deg_s,
-                specular_jnd: quality.specular_jnd,
-                specular_fraction: quality.specular_fraction,
-                specular_min_group_px: quality.specular_min_group_px.max(1),
-                specular_pixel_contrast: quality.specular_pixel_contrast,
-                split_threshold_pct: quality.split_threshold_pct,
-                ..Default::default()
-            },
-            warp: Default::default(),
-            composite: Default::default(),
-            aqm: spec.aqm_params(&display),
-            fps: spec.fps,
-            ppd: spec.display.pixels_per_degree(spec.size[0]),
-            aqm_median: true,
-        };
-        let camera = |frame: u32| job.ctx.camera_at_frame(frame, scene);
-        let neighbour =
-            |frame: i64| -> Result<Option<glimpse_common::camera::Camera>, KernelError> {
-                if frame < 0 || frame >= spec.frames as i64 {
-                    Ok(None)
-                } else {
-                    camera(frame as u32).map(Some)
-                }
-            };
-        let kernel =
-            |e: String| RunError::Kernel(KernelError::task(format!("task {}: {e}", task.task_id)));
-        if cancel.load(Ordering::Relaxed) {
+        let walk = self.walk_task(task, indirect, cancel)?;
+        if walk.cancelled() {
             return Err(RunError::Cancelled);
         }
         match params {
@@ -272,100 +252,14 @@ impl Executor {
                 frame,
                 output_key,
                 view_independent_key,
-            } => {
-                let outputs = vec![output_key.clone(), view_independent_key.clone()];
-                if cache.contains(&output_key) && cache.contains(&view_independent_key) {
-                    return Ok(TaskOutcome {
-                        outputs,
-                        measures: [("reused_cached_output".to_string(), 1.0)]
-                            .into_iter()
-                            .collect(),
-                        ..Default::default()
-                    });
-                }
-                let cam = camera(frame)?;
-                let (full, view_independent) = self
-                    .pool
-                    .install(|| {
-                        stage::timed(Stage::KeyframeTrace, || {
-                            walk::trace_keyframe(
-                                job.tracer.renderer(),
-                                &cam,
-                                &job.ctx.settings,
-                                job.ctx.frame_seed(frame),
-                            )
-                        })
-                    })
-                    .map_err(kernel)?;
-                if cancel.load(Ordering::Relaxed) {
-                    return Err(RunError::Cancelled);
-                }
-                // The part first: a keyframe visible in the cache always has it.
-                for (key, f) in [
-                    (&view_independent_key, &view_independent),
-                    (&output_key, &full),
-                ] {
-                    if !cache.contains(key) {
-                        cache.put_frame(key, f)?;
-                    }
-                }
-                Ok(TaskOutcome {
-                    outputs,
-                    pixels_traced: full.pixel_count() as u64,
-                    ..Default::default()
-                })
-            }
+            } => walk.trace_keyframe(frame, output_key, view_independent_key),
             TaskParams::EvaluateSegment {
                 mid,
                 key_k0,
                 key_k1,
                 output_key,
                 ..
-            } => {
-                let (k0, k1) = (cache.get_frame(&key_k0)?, cache.get_frame(&key_k1)?);
-                let vi = (
-                    cache.get_frame(&view_independent_key(&key_k0))?,
-                    cache.get_frame(&view_independent_key(&key_k1))?,
-                );
-                let (cam, prev, next) = (
-                    camera(mid)?,
-                    neighbour(mid as i64 - 1)?,
-                    neighbour(mid as i64 + 1)?,
-                );
-                let cams = Neighbours {
-                    camera: &cam,
-                    prev: prev.as_ref(),
-                    next: next.as_ref(),
-                };
-                let eval = self
-                    .pool
-                    .install(|| {
-                        walk::evaluate_segment(
-                            job.tracer.renderer(),
-                            &k0,
-                            &k1,
-                            Some((&vi.0, &vi.1)),
-                            cams,
-                            &walk_params,
-                        )
-                    })
-                    .map_err(kernel)?;
-                let measures = eval.measures();
-                // The measures are the task's output: stored, so that every reported output
-                // is a cache entry the coordinator can verify.
-                if !cache.contains_blob(&output_key) {
-                    let json = serde_json::to_vec(&measures).map_err(|e| {
-                        KernelError::task(format!("encoding the segment's measures: {e}"))
-                    })?;
-                    cache.put_blob(&output_key, &json)?;
-                }
-                Ok(TaskOutcome {
-                    outputs: vec![output_key],
-                    pixels_traced: 0,
-                    measures,
-                    ..Default::default()
-                })
-            }
+            } => walk.evaluate_segment(mid, &key_k0, &key_k1, output_key),
             TaskParams::AssembleInbetween {
                 frame,
                 k0,
@@ -374,127 +268,63 @@ impl Executor {
                 key_k1,
                 specular_objects,
                 output_key,
-            } => {
-                if cache.contains(&output_key) {
-                    return Ok(TaskOutcome {
-                        outputs: vec![output_key],
-                        measures: [("reused_cached_output".to_string(), 1.0)]
-                            .into_iter()
-                            .collect(),
-                        ..Default::default()
-                    });
-                }
-                let (f0, f1) = (cache.get_frame(&key_k0)?, cache.get_frame(&key_k1)?);
-                let vi = (
-                    cache.get_frame(&view_independent_key(&key_k0))?,
-                    cache.get_frame(&view_independent_key(&key_k1))?,
-                );
-                let (cam, prev, next) = (
-                    camera(frame)?,
-                    neighbour(frame as i64 - 1)?,
-                    neighbour(frame as i64 + 1)?,
-                );
-                let cams = Neighbours {
-                    camera: &cam,
-                    prev: prev.as_ref(),
-                    next: next.as_ref(),
-                };
-                let (out, stats) = self
-                    .pool
-                    .install(|| {
-                        walk::assemble_inbetween_frame(
-                            job.tracer.renderer(),
-                            &job.ctx.settings,
-                            job.ctx.frame_seed(frame),
-                            &f0,
-                            &f1,
-                            Some((&vi.0, &vi.1)),
-                            frame - k0,
-                            k1 - k0,
-                            cams,
-                            &specular_objects,
-                            &walk_params,
-                        )
-                    })
-                    .map_err(kernel)?;
-                if cancel.load(Ordering::Relaxed) {
-                    return Err(RunError::Cancelled);
-                }
-                if !cache.contains(&output_key) {
-                    cache.put_frame(&output_key, &out)?;
-                }
-                Ok(TaskOutcome {
-                    outputs: vec![output_key],
-                    pixels_traced: stats.ray_traced(),
-                    measures: walk::frame_measures(&stats),
-                    ..Default::default()
-                })
-            }
+            } => walk.assemble_inbetween(
+                &Inbetween {
+                    frame,
+                    k0,
+                    k1,
+                    key_k0: &key_k0,
+                    key_k1: &key_k1,
+                    specular_objects: &specular_objects,
+                },
+                output_key,
+            ),
             TaskParams::Antialias {
                 frame,
                 first_frame,
                 neighbour_keys,
                 output_key,
                 ..
-            } => {
-                if cache.contains(&output_key) {
-                    return Ok(TaskOutcome {
-                        outputs: vec![output_key],
-                        ..Default::default()
-                    });
-                }
-                let frames = neighbour_keys
-                    .iter()
-                    .map(|k| cache.get_frame(k))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let refs: Vec<&Frame> = frames.iter().collect();
-                let k = frame.checked_sub(first_frame).map(|k| k as usize).filter(|&k| k < refs.len()).ok_or_else(|| {
-                    RunError::Kernel(KernelError::permanent(format!(
-                        "task {}: frame {frame} is not among its {} neighbours from {first_frame}",
-                        task.task_id,
-                        refs.len()
-                    )))
-                })?;
-                let out = self
-                    .pool
-                    .install(|| {
-                        stage::timed(Stage::Antialias, || {
-                            walk::antialias_frame(
-                                job.tracer.renderer(),
-                                &job.ctx.settings,
-                                job.ctx.frame_seed(frame),
-                                &refs,
-                                k,
-                                &Default::default(),
-                            )
-                        })
-                    })
-                    .map_err(kernel)?
-                    .ok_or_else(|| kernel("antialiasing produced no frame".into()))?;
-                if !cache.contains(&output_key) {
-                    cache.put_frame(&output_key, &out)?;
-                }
-                Ok(TaskOutcome {
-                    outputs: vec![output_key],
-                    ..Default::default()
-                })
-            }
+            } => walk.antialias(frame, first_frame, &neighbour_keys, output_key),
             _ => unreachable!("only walkthrough tasks reach walkthrough_task"),
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// What every walkthrough task needs: the cache, the loaded job (its display transform
+    /// computed) and the walkthrough parameters from the job's quality settings.
+    fn walk_task<'a>(
+        &'a self,
+        task: &'a pb::Task,
+        indirect: Option<&str>,
+        cancel: &'a AtomicBool,
+    ) -> Result<WalkTask<'a>, RunError> {
+        let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+        let job = self.loaded_job(task, indirect)?;
+        let display = self
+            .pool
+            .install(|| job.ctx.display(|| Ok(job.tracer.clone())))?;
+        let params = walk_params(job.ctx.spec(), &display);
+        Ok(WalkTask {
+            pool: &self.pool,
+            cache,
+            task,
+            cancel,
+            job,
+            params,
+        })
+    }
+
+    /// A `RayTrace` task: the frame (or the pixels of its mask, over its base frame) traced in
+    /// row bands, looking at the cancellation flag between two bands.
     fn ray_trace(
         &self,
         task: &pb::Task,
-        frame_index: u32,
-        mask_key: Option<&str>,
-        base_key: Option<&str>,
-        output_key: &str,
+        trace: &RayTrace<'_>,
         indirect: Option<&str>,
         cancel: &AtomicBool,
     ) -> Result<TaskOutcome, RunError> {
         let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+        let output_key = trace.output_key;
         let mut measures = BTreeMap::new();
         let mut outputs = vec![output_key.to_string()];
         for key in &task.output_keys {
@@ -518,68 +348,17 @@ impl Executor {
             "scene_ready_seconds".into(),
             load_start.elapsed().as_secs_f64(),
         );
-        let camera = job.ctx.camera_at_frame(frame_index, &job.tracer.scene)?;
-        let mut frame = match base_key {
-            Some(key) => {
-                let mut base = cache.get_frame(key)?;
-                if base.width() != camera.width || base.height() != camera.height {
-                    return Err(KernelError::permanent(format!(
-                        "base frame {key} is {}×{}, the camera is {}×{}",
-                        base.width(),
-                        base.height(),
-                        camera.width,
-                        camera.height
-                    ))
-                    .into());
-                }
-                base.camera = camera;
-                base
-            }
+        let camera = job.ctx.camera_at_frame(trace.frame, &job.tracer.scene)?;
+        let mut frame = match trace.base_key {
+            Some(key) => base_frame(cache, key, camera)?,
             None => Frame::new(camera),
         };
-        let mask = match mask_key {
-            Some(key) => {
-                let mask = cache.get_mask(key)?;
-                if mask.width != camera.width || mask.height != camera.height {
-                    return Err(KernelError::permanent(format!(
-                        "mask {key} is {}×{}, the camera is {}×{}",
-                        mask.width, mask.height, camera.width, camera.height
-                    ))
-                    .into());
-                }
-                Some(mask)
-            }
+        let mask = match trace.mask_key {
+            Some(key) => Some(trace_mask(cache, key, &camera)?),
             None => None,
         };
-        let seed = job.ctx.frame_seed(frame_index);
-        let trace_stage = if mask.is_some() {
-            Stage::MaskedTrace
-        } else {
-            Stage::FrameTrace
-        };
-        let mut pixels_traced = 0u64;
-        let mut rays = 0u64;
-        for band in row_bands(camera.height, BAND_ROWS) {
-            if !self.band_delay.is_zero() {
-                std::thread::sleep(self.band_delay);
-            }
-            if cancel.load(Ordering::Relaxed) {
-                return Err(RunError::Cancelled);
-            }
-            let band_mask = band_mask(camera.width, camera.height, band, mask.as_ref());
-            pixels_traced += band_mask.count() as u64;
-            rays += self.pool.install(|| {
-                stage::timed(trace_stage, || {
-                    job.tracer.render_masked(
-                        &camera,
-                        &job.ctx.settings,
-                        seed,
-                        &band_mask,
-                        &mut frame,
-                    )
-                })
-            })?;
-        }
+        let (pixels_traced, rays) =
+            self.trace_in_bands(&job, trace.frame, mask.as_ref(), &mut frame, cancel)?;
         measures.insert("rays".into(), rays as f64);
         if cancel.load(Ordering::Relaxed) {
             return Err(RunError::Cancelled);
@@ -597,6 +376,46 @@ impl Executor {
             measures,
             ..Default::default()
         })
+    }
+
+    /// Trace the pixels of `mask` (all without one) of frame `frame_index` into `frame`,
+    /// [`BAND_ROWS`] rows at a time so a cancellation stops the work within one band.
+    /// Returns the pixels traced and the rays cast.
+    fn trace_in_bands(
+        &self,
+        job: &LoadedJob,
+        frame_index: u32,
+        mask: Option<&PixelMask>,
+        frame: &mut Frame,
+        cancel: &AtomicBool,
+    ) -> Result<(u64, u64), RunError> {
+        // The camera of the frame traced (a base frame was given it).
+        let camera = frame.camera;
+        let seed = job.ctx.frame_seed(frame_index);
+        let trace_stage = if mask.is_some() {
+            Stage::MaskedTrace
+        } else {
+            Stage::FrameTrace
+        };
+        let mut pixels_traced = 0u64;
+        let mut rays = 0u64;
+        for band in row_bands(camera.height, BAND_ROWS) {
+            if !self.band_delay.is_zero() {
+                std::thread::sleep(self.band_delay);
+            }
+            if cancel.load(Ordering::Relaxed) {
+                return Err(RunError::Cancelled);
+            }
+            let band_mask = band_mask(camera.width, camera.height, band, mask);
+            pixels_traced += band_mask.count() as u64;
+            rays += self.pool.install(|| {
+                stage::timed(trace_stage, || {
+                    job.tracer
+                        .render_masked(&camera, &job.ctx.settings, seed, &band_mask, frame)
+                })
+            })?;
+        }
+        Ok((pixels_traced, rays))
     }
 
     /// The job's parsed spec and traced scene: from memory, or parsed, loaded and built now
@@ -619,28 +438,40 @@ impl Executor {
             }
         }
         let ctx = JobContext::for_task(task)?;
-        if let Some(key) = indirect {
-            let cache = self.cache.as_ref().map_err(|e| e.clone())?;
-            let (scene, light) = self.dynamic.indirect_light(&self.pool, cache, task, key)?;
-            let tracer = Arc::new(
-                self.pool
-                    .install(|| Tracer::new(scene))?
-                    .with_indirect(light),
-            );
-            tracing::info!(job = %task.job_id, solution = %key, "scene ready with photon indirect light");
-            let job = Arc::new(LoadedJob {
-                job_id: task.job_id.clone(),
-                indirect: Some(key.to_string()),
-                ctx,
-                tracer,
-            });
-            let mut jobs = self.jobs.lock().expect("job cache lock");
-            jobs.push(job.clone());
-            while jobs.len() > JOBS_KEPT {
-                jobs.remove(0);
-            }
-            return Ok(job);
+        let tracer = match indirect {
+            Some(key) => self.tracer_with_indirect(task, key)?,
+            None => self.shared_tracer(task, &ctx)?,
+        };
+        let job = Arc::new(LoadedJob {
+            job_id: task.job_id.clone(),
+            indirect: indirect.map(str::to_string),
+            ctx,
+            tracer,
+        });
+        let mut jobs = self.jobs.lock().expect("job cache lock");
+        jobs.push(job.clone());
+        while jobs.len() > JOBS_KEPT {
+            jobs.remove(0);
         }
+        Ok(job)
+    }
+
+    /// The job's own tracer with its stored mesh solution `key` as the indirect light.
+    fn tracer_with_indirect(&self, task: &pb::Task, key: &str) -> Result<Arc<Tracer>, KernelError> {
+        let cache = self.cache.as_ref().map_err(|e| e.clone())?;
+        let (scene, light) = self.dynamic.indirect_light(&self.pool, cache, task, key)?;
+        let tracer = Arc::new(
+            self.pool
+                .install(|| Tracer::new(scene))?
+                .with_indirect(light),
+        );
+        tracing::info!(job = %task.job_id, solution = %key, "scene ready with photon indirect light");
+        Ok(tracer)
+    }
+
+    /// The job's scene loaded, and the tracer of a kept job with the same scene digest (built
+    /// now when there is none).
+    fn shared_tracer(&self, task: &pb::Task, ctx: &JobContext) -> Result<Arc<Tracer>, KernelError> {
         let scene = load_scene(&ctx.scene_path, &ctx.load_options)?;
         let shared = {
             let jobs = self.jobs.lock().expect("job cache lock");
@@ -666,18 +497,366 @@ impl Executor {
             triangles = tracer.scene.triangle_count(),
             "scene ready"
         );
-        let job = Arc::new(LoadedJob {
-            job_id: task.job_id.clone(),
-            indirect: None,
-            ctx,
-            tracer,
-        });
-        let mut jobs = self.jobs.lock().expect("job cache lock");
-        jobs.push(job.clone());
-        while jobs.len() > JOBS_KEPT {
-            jobs.remove(0);
+        Ok(tracer)
+    }
+}
+
+/// The parameters of a `RayTrace` task.
+struct RayTrace<'a> {
+    frame: u32,
+    mask_key: Option<&'a str>,
+    base_key: Option<&'a str>,
+    output_key: &'a str,
+}
+
+/// The base frame `key` a masked trace draws over, with the camera of the frame traced.
+fn base_frame(cache: &Cache, key: &str, camera: Camera) -> Result<Frame, RunError> {
+    let mut base = cache.get_frame(key)?;
+    if base.width() != camera.width || base.height() != camera.height {
+        return Err(KernelError::permanent(format!(
+            "base frame {key} is {}×{}, the camera is {}×{}",
+            base.width(),
+            base.height(),
+            camera.width,
+            camera.height
+        ))
+        .into());
+    }
+    base.camera = camera;
+    Ok(base)
+}
+
+/// The mask `key` of the pixels to trace; it must be the camera's size.
+fn trace_mask(cache: &Cache, key: &str, camera: &Camera) -> Result<PixelMask, RunError> {
+    let mask = cache.get_mask(key)?;
+    if mask.width != camera.width || mask.height != camera.height {
+        return Err(KernelError::permanent(format!(
+            "mask {key} is {}×{}, the camera is {}×{}",
+            mask.width, mask.height, camera.width, camera.height
+        ))
+        .into());
+    }
+    Ok(mask)
+}
+
+/// The walkthrough parameters of a job: its quality settings' masks, its display's AQM.
+fn walk_params(spec: &JobSpec, display: &DisplayTransform) -> WalkParams {
+    let quality = spec.quality.walkthrough();
+    WalkParams {
+        masks: crate::warp::masks::MaskParams {
+            slow_flow_deg_s: quality.slow_flow_deg_s,
+            specular_jnd: quality.specular_jnd,
+            specular_fraction: quality.specular_fraction,
+            specular_min_group_px: quality.specular_min_group_px.max(1),
+            specular_pixel_contrast: quality.specular_pixel_contrast,
+            split_threshold_pct: quality.split_threshold_pct,
+            ..Default::default()
+        },
+        warp: Default::default(),
+        composite: Default::default(),
+        aqm: spec.aqm_params(display),
+        fps: spec.fps,
+        ppd: spec.display.pixels_per_degree(spec.size[0]),
+        aqm_median: true,
+    }
+}
+
+/// An `AssembleInbetween` task's frame `frame` of segment `k0..k1` and the segment's
+/// keyframes and specular objects.
+struct Inbetween<'a> {
+    frame: u32,
+    k0: u32,
+    k1: u32,
+    key_k0: &'a str,
+    key_k1: &'a str,
+    specular_objects: &'a [u32],
+}
+
+/// Two keyframes from the cache with their view-independent parts.
+struct Keyframes {
+    k0: Frame,
+    k1: Frame,
+    view_independent: (Frame, Frame),
+}
+
+impl Keyframes {
+    fn view_independent(&self) -> Option<(&Frame, &Frame)> {
+        Some((&self.view_independent.0, &self.view_independent.1))
+    }
+}
+
+/// A frame's camera and those of the frames before and after it (none at the job's ends).
+struct CameraWithNeighbours {
+    camera: Camera,
+    prev: Option<Camera>,
+    next: Option<Camera>,
+}
+
+impl CameraWithNeighbours {
+    fn neighbours(&self) -> Neighbours<'_> {
+        Neighbours {
+            camera: &self.camera,
+            prev: self.prev.as_ref(),
+            next: self.next.as_ref(),
         }
-        Ok(job)
+    }
+}
+
+/// One walkthrough task with what it runs on: the executor's pool and cache, its job, and
+/// the job's walkthrough parameters. One method per task kind.
+struct WalkTask<'a> {
+    pool: &'a rayon::ThreadPool,
+    cache: &'a Cache,
+    task: &'a pb::Task,
+    cancel: &'a AtomicBool,
+    job: Arc<LoadedJob>,
+    params: WalkParams,
+}
+
+impl WalkTask<'_> {
+    fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
+    }
+
+    /// A kernel's error message as this task's (retryable) failure.
+    fn kernel(&self, e: String) -> RunError {
+        RunError::Kernel(KernelError::task(format!(
+            "task {}: {e}",
+            self.task.task_id
+        )))
+    }
+
+    fn camera(&self, frame: u32) -> Result<Camera, KernelError> {
+        self.job.ctx.camera_at_frame(frame, &self.job.tracer.scene)
+    }
+
+    /// The camera of frame `frame`; none outside the job's frames.
+    fn neighbour(&self, frame: i64) -> Result<Option<Camera>, KernelError> {
+        if frame < 0 || frame >= self.job.ctx.spec().frames as i64 {
+            Ok(None)
+        } else {
+            self.camera(frame as u32).map(Some)
+        }
+    }
+
+    fn cameras_around(&self, frame: u32) -> Result<CameraWithNeighbours, KernelError> {
+        Ok(CameraWithNeighbours {
+            camera: self.camera(frame)?,
+            prev: self.neighbour(frame as i64 - 1)?,
+            next: self.neighbour(frame as i64 + 1)?,
+        })
+    }
+
+    fn keyframes(&self, key_k0: &str, key_k1: &str) -> Result<Keyframes, KernelError> {
+        let (k0, k1) = (self.cache.get_frame(key_k0)?, self.cache.get_frame(key_k1)?);
+        let view_independent = (
+            self.cache.get_frame(&view_independent_key(key_k0))?,
+            self.cache.get_frame(&view_independent_key(key_k1))?,
+        );
+        Ok(Keyframes {
+            k0,
+            k1,
+            view_independent,
+        })
+    }
+
+    /// `TraceKeyframe`: the keyframe traced in full, stored with its view-independent part.
+    fn trace_keyframe(
+        &self,
+        frame: u32,
+        output_key: String,
+        view_independent_key: String,
+    ) -> Result<TaskOutcome, RunError> {
+        let (cache, job) = (self.cache, &self.job);
+        let outputs = vec![output_key.clone(), view_independent_key.clone()];
+        if cache.contains(&output_key) && cache.contains(&view_independent_key) {
+            return Ok(reused(outputs));
+        }
+        let cam = self.camera(frame)?;
+        let (full, view_independent) = self
+            .pool
+            .install(|| {
+                stage::timed(Stage::KeyframeTrace, || {
+                    walk::trace_keyframe(
+                        job.tracer.renderer(),
+                        &cam,
+                        &job.ctx.settings,
+                        job.ctx.frame_seed(frame),
+                    )
+                })
+            })
+            .map_err(|e| self.kernel(e))?;
+        if self.cancelled() {
+            return Err(RunError::Cancelled);
+        }
+        // The part first: a keyframe visible in the cache always has it.
+        for (key, f) in [
+            (&view_independent_key, &view_independent),
+            (&output_key, &full),
+        ] {
+            if !cache.contains(key) {
+                cache.put_frame(key, f)?;
+            }
+        }
+        Ok(TaskOutcome {
+            outputs,
+            pixels_traced: full.pixel_count() as u64,
+            ..Default::default()
+        })
+    }
+
+    /// `EvaluateSegment`: the segment's measures at its middle frame `mid`, stored as the
+    /// task's output.
+    fn evaluate_segment(
+        &self,
+        mid: u32,
+        key_k0: &str,
+        key_k1: &str,
+        output_key: String,
+    ) -> Result<TaskOutcome, RunError> {
+        let cache = self.cache;
+        let keys = self.keyframes(key_k0, key_k1)?;
+        let cams = self.cameras_around(mid)?;
+        let eval = self
+            .pool
+            .install(|| {
+                walk::evaluate_segment(
+                    self.job.tracer.renderer(),
+                    &keys.k0,
+                    &keys.k1,
+                    keys.view_independent(),
+                    cams.neighbours(),
+                    &self.params,
+                )
+            })
+            .map_err(|e| self.kernel(e))?;
+        let measures = eval.measures();
+        // The measures are the task's output: stored, so that every reported output
+        // is a cache entry the coordinator can verify.
+        if !cache.contains_blob(&output_key) {
+            let json = serde_json::to_vec(&measures)
+                .map_err(|e| KernelError::task(format!("encoding the segment's measures: {e}")))?;
+            cache.put_blob(&output_key, &json)?;
+        }
+        Ok(TaskOutcome {
+            outputs: vec![output_key],
+            pixels_traced: 0,
+            measures,
+            ..Default::default()
+        })
+    }
+
+    /// `AssembleInbetween`: the in-between frame from the segment's two keyframes.
+    fn assemble_inbetween(
+        &self,
+        inbetween: &Inbetween<'_>,
+        output_key: String,
+    ) -> Result<TaskOutcome, RunError> {
+        let (cache, job) = (self.cache, &self.job);
+        if cache.contains(&output_key) {
+            return Ok(reused(vec![output_key]));
+        }
+        let Inbetween { frame, k0, k1, .. } = *inbetween;
+        let keys = self.keyframes(inbetween.key_k0, inbetween.key_k1)?;
+        let cams = self.cameras_around(frame)?;
+        let (out, stats) = self
+            .pool
+            .install(|| {
+                walk::assemble_inbetween_frame(
+                    job.tracer.renderer(),
+                    &job.ctx.settings,
+                    job.ctx.frame_seed(frame),
+                    &keys.k0,
+                    &keys.k1,
+                    keys.view_independent(),
+                    frame - k0,
+                    k1 - k0,
+                    cams.neighbours(),
+                    inbetween.specular_objects,
+                    &self.params,
+                )
+            })
+            .map_err(|e| self.kernel(e))?;
+        if self.cancelled() {
+            return Err(RunError::Cancelled);
+        }
+        if !cache.contains(&output_key) {
+            cache.put_frame(&output_key, &out)?;
+        }
+        Ok(TaskOutcome {
+            outputs: vec![output_key],
+            pixels_traced: stats.ray_traced(),
+            measures: walk::frame_measures(&stats),
+            ..Default::default()
+        })
+    }
+
+    /// `Antialias`: frame `frame` filtered with its neighbours (`neighbour_keys`, from frame
+    /// `first_frame` on).
+    fn antialias(
+        &self,
+        frame: u32,
+        first_frame: u32,
+        neighbour_keys: &[String],
+        output_key: String,
+    ) -> Result<TaskOutcome, RunError> {
+        let (cache, job) = (self.cache, &self.job);
+        if cache.contains(&output_key) {
+            return Ok(TaskOutcome {
+                outputs: vec![output_key],
+                ..Default::default()
+            });
+        }
+        let frames = neighbour_keys
+            .iter()
+            .map(|k| cache.get_frame(k))
+            .collect::<Result<Vec<_>, _>>()?;
+        let refs: Vec<&Frame> = frames.iter().collect();
+        let k = frame
+            .checked_sub(first_frame)
+            .map(|k| k as usize)
+            .filter(|&k| k < refs.len())
+            .ok_or_else(|| {
+                RunError::Kernel(KernelError::permanent(format!(
+                    "task {}: frame {frame} is not among its {} neighbours from {first_frame}",
+                    self.task.task_id,
+                    refs.len()
+                )))
+            })?;
+        let out = self
+            .pool
+            .install(|| {
+                stage::timed(Stage::Antialias, || {
+                    walk::antialias_frame(
+                        job.tracer.renderer(),
+                        &job.ctx.settings,
+                        job.ctx.frame_seed(frame),
+                        &refs,
+                        k,
+                        &Default::default(),
+                    )
+                })
+            })
+            .map_err(|e| self.kernel(e))?
+            .ok_or_else(|| self.kernel("antialiasing produced no frame".into()))?;
+        if !cache.contains(&output_key) {
+            cache.put_frame(&output_key, &out)?;
+        }
+        Ok(TaskOutcome {
+            outputs: vec![output_key],
+            ..Default::default()
+        })
+    }
+}
+
+/// The outcome of a task whose outputs were already in the cache (the same content).
+fn reused(outputs: Vec<String>) -> TaskOutcome {
+    TaskOutcome {
+        outputs,
+        measures: [("reused_cached_output".to_string(), 1.0)]
+            .into_iter()
+            .collect(),
+        ..Default::default()
     }
 }
 

@@ -120,10 +120,16 @@ fn tri_area(a: DVec3, b: DVec3, c: DVec3) -> f64 {
     0.5 * (b - a).cross(c - a).length()
 }
 
-impl LightingMesh {
-    /// Build the lighting mesh of `scene` (its rest pose).
-    pub fn build(scene: &Scene, params: &MeshParams) -> LightingMesh {
-        // Source triangles, scene order.
+/// The scene's source triangles, in scene order: where each mesh's start, their longest
+/// edges and their total area.
+struct SourceTriangles {
+    mesh_first_tri: Vec<u32>,
+    max_edges: Vec<f64>,
+    total_area: f64,
+}
+
+impl SourceTriangles {
+    fn of(scene: &Scene) -> SourceTriangles {
         let mut mesh_first_tri = Vec::with_capacity(scene.meshes.len());
         let mut max_edges = Vec::new();
         let mut total_area = 0.0;
@@ -139,206 +145,328 @@ impl LightingMesh {
                 total_area += tri_area(p[0], p[1], p[2]);
             }
         }
+        SourceTriangles {
+            mesh_first_tri,
+            max_edges,
+            total_area,
+        }
+    }
+}
+
+/// The edge target `h` and each source triangle's dyadic level: `h` from the parameters,
+/// grown until the element count fits `max_elements`. `diag`: the scene's bounding-box
+/// diagonal (the edge target of a scene without area).
+fn subdivision_levels(sources: &SourceTriangles, diag: f64, params: &MeshParams) -> (f64, Vec<u8>) {
+    let total_area = sources.total_area;
+    let mut h = match params.element_size {
+        Some(s) if s > 0.0 && s.is_finite() => s,
+        _ if total_area > 0.0 => {
+            (4.0 * total_area / (3f64.sqrt() * params.target_elements.max(1) as f64)).sqrt()
+        }
+        _ => diag,
+    };
+    let level_of = |e: f64, h: f64| -> u8 {
+        if e <= h || !(e / h).is_finite() {
+            0
+        } else {
+            ((e / h).log2().ceil() as i64).clamp(0, params.max_level as i64) as u8
+        }
+    };
+    let mut levels: Vec<u8>;
+    loop {
+        levels = sources.max_edges.iter().map(|&e| level_of(e, h)).collect();
+        let total: u64 = levels.iter().map(|&l| 1u64 << (2 * l as u64)).sum();
+        if total as usize <= params.max_elements.max(1) || levels.iter().all(|&l| l == 0) {
+            break;
+        }
+        h *= (total as f64 / params.max_elements as f64).sqrt() * 1.0001;
+    }
+    (h, levels)
+}
+
+/// The lighting mesh's vertices so far, and the welded ones by key.
+#[derive(Default)]
+struct Welder {
+    keys: HashMap<VertKey, u32>,
+    positions: Vec<DVec3>,
+}
+
+impl Welder {
+    /// The vertex at `pos`: the one already made for `key`, else a new one (always new
+    /// without a key).
+    fn vertex(&mut self, key: Option<VertKey>, pos: DVec3) -> u32 {
+        let positions = &mut self.positions;
+        match key {
+            Some(k) => *self.keys.entry(k).or_insert_with(|| {
+                positions.push(pos);
+                (positions.len() - 1) as u32
+            }),
+            None => {
+                positions.push(pos);
+                (positions.len() - 1) as u32
+            }
+        }
+    }
+}
+
+/// One scene mesh's smoothing structure: its vertices welded by exact position (canonical
+/// ids), its triangles' face normals, the triangles on each edge, and the smoothing groups
+/// (triangles joined across edges whose normals differ by less than the crease angle).
+struct SmoothingTopology {
+    canon: Vec<u32>,
+    face_n: Vec<DVec3>,
+    edge_tris: HashMap<(u32, u32), Vec<u32>>,
+    uf: UnionFind,
+    cos_crease: f64,
+}
+
+impl SmoothingTopology {
+    fn of(m: &glimpse_common::scene::Mesh, cos_crease: f64) -> SmoothingTopology {
+        // Canonical source vertices: weld by exact position.
+        let mut canon_of_pos: HashMap<[u32; 3], u32> = HashMap::new();
+        let canon: Vec<u32> = m
+            .positions
+            .iter()
+            .map(|p| {
+                let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+                let next = canon_of_pos.len() as u32;
+                *canon_of_pos.entry(key).or_insert(next)
+            })
+            .collect();
+        let ntri = m.indices.len();
+        let face_n: Vec<DVec3> = m
+            .indices
+            .iter()
+            .map(|t| {
+                let p = source_triangle(m, t);
+                (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero()
+            })
+            .collect();
+        // Edge → triangles.
+        let mut edge_tris: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
+        for (ti, t) in m.indices.iter().enumerate() {
+            for e in 0..3 {
+                let cv = |k: usize| canon.get(t[k] as usize).copied().unwrap_or(u32::MAX - 1);
+                let (a, b) = (cv(e), cv((e + 1) % 3));
+                if a != b {
+                    edge_tris
+                        .entry((a.min(b), a.max(b)))
+                        .or_default()
+                        .push(ti as u32);
+                }
+            }
+        }
+        let mut topology = SmoothingTopology {
+            canon,
+            face_n,
+            edge_tris,
+            uf: UnionFind((0..ntri as u32).collect()),
+            cos_crease,
+        };
+        topology.join_smooth_neighbours();
+        topology
+    }
+
+    /// Union the triangles of every edge that meet smoothly, edges in key order.
+    fn join_smooth_neighbours(&mut self) {
+        let mut edge_list: Vec<(&(u32, u32), &Vec<u32>)> = self.edge_tris.iter().collect();
+        edge_list.sort_by_key(|(k, _)| **k);
+        for (_, tris) in &edge_list {
+            for (x, &a) in tris.iter().enumerate() {
+                for &b in &tris[x + 1..] {
+                    if self.smooth(a as usize, b as usize) {
+                        self.uf.union(a, b);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Whether triangles `a` and `b` meet smoothly (both have a normal, within the crease
+    /// angle).
+    fn smooth(&self, a: usize, b: usize) -> bool {
+        let (na, nb) = (self.face_n[a], self.face_n[b]);
+        na != DVec3::ZERO && nb != DVec3::ZERO && na.dot(nb) >= self.cos_crease
+    }
+
+    /// Representative triangle for the edge as seen from triangle `ti`.
+    fn edge_rep(&self, lo: u32, hi: u32, ti: u32) -> u32 {
+        self.edge_tris
+            .get(&(lo, hi))
+            .map(|tris| {
+                tris.iter()
+                    .copied()
+                    .filter(|&o| o == ti || self.smooth(o as usize, ti as usize))
+                    .min()
+                    .unwrap_or(ti)
+            })
+            .unwrap_or(ti)
+    }
+}
+
+/// A source triangle being subdivided: its scene mesh (index and data), its index in the
+/// mesh, its vertex indices and its dyadic level.
+struct GridTriangle<'a> {
+    mesh_index: u32,
+    mesh: &'a glimpse_common::scene::Mesh,
+    index: u32,
+    vertices: &'a [u32; 3],
+    level: u8,
+}
+
+/// The weld key of grid vertex (i, j) of an `n`×`n` grid on `source` (`c`: the canonical ids
+/// of its corners, `comp`: its smoothing group): a corner or edge point is shared with the
+/// smooth neighbours on that feature; an interior point (or one on an edge collapsed to a
+/// point) has none.
+fn grid_vertex_key(
+    source: &GridTriangle<'_>,
+    topology: &SmoothingTopology,
+    (i, j, n): (u32, u32, u32),
+    c: [u32; 3],
+    comp: u32,
+) -> Option<VertKey> {
+    let mi32 = source.mesh_index;
+    // Which source feature does (i, j) lie on?
+    let corner = if i == 0 && j == 0 {
+        Some(0)
+    } else if i == n && j == 0 {
+        Some(1)
+    } else if i == 0 && j == n {
+        Some(2)
+    } else {
+        None
+    };
+    let edge = if corner.is_some() {
+        None
+    } else if j == 0 {
+        Some((0usize, 1usize, i))
+    } else if i == 0 {
+        Some((0, 2, j))
+    } else if i + j == n {
+        Some((1, 2, j))
+    } else {
+        None
+    };
+    if let Some(k) = corner {
+        Some(VertKey::Corner(mi32, c[k], comp))
+    } else if let Some((a, b, param)) = edge {
+        let (ca, cb) = (c[a], c[b]);
+        if ca == cb {
+            None
+        } else {
+            let mut num = if ca < cb { param } else { n - param };
+            let mut den = n;
+            while num % 2 == 0 && den > 1 {
+                num /= 2;
+                den /= 2;
+            }
+            let (lo, hi) = (ca.min(cb), ca.max(cb));
+            Some(VertKey::Edge(
+                mi32,
+                lo,
+                hi,
+                num,
+                den,
+                topology.edge_rep(lo, hi, source.index),
+            ))
+        }
+    } else {
+        None
+    }
+}
+
+impl LightingMesh {
+    /// Build the lighting mesh of `scene` (its rest pose).
+    pub fn build(scene: &Scene, params: &MeshParams) -> LightingMesh {
+        let sources = SourceTriangles::of(scene);
         let diag = scene
             .bounds()
             .map(|b| (b.max - b.min).as_dvec3().length())
             .unwrap_or(1.0)
             .max(1e-9);
-        let mut h = match params.element_size {
-            Some(s) if s > 0.0 && s.is_finite() => s,
-            _ if total_area > 0.0 => {
-                (4.0 * total_area / (3f64.sqrt() * params.target_elements.max(1) as f64)).sqrt()
-            }
-            _ => diag,
-        };
-        let level_of = |e: f64, h: f64| -> u8 {
-            if e <= h || !(e / h).is_finite() {
-                0
-            } else {
-                ((e / h).log2().ceil() as i64).clamp(0, params.max_level as i64) as u8
-            }
-        };
-        let mut levels: Vec<u8>;
-        loop {
-            levels = max_edges.iter().map(|&e| level_of(e, h)).collect();
-            let total: u64 = levels.iter().map(|&l| 1u64 << (2 * l as u64)).sum();
-            if total as usize <= params.max_elements.max(1) || levels.iter().all(|&l| l == 0) {
-                break;
-            }
-            h *= (total as f64 / params.max_elements as f64).sqrt() * 1.0001;
-        }
+        let (h, levels) = subdivision_levels(&sources, diag, params);
 
         let cos_crease = params.crease_angle_deg.to_radians().cos();
         let degenerate_area = 1e-12 * diag * diag;
         let mut out = LightingMesh {
-            mesh_first_tri,
+            mesh_first_tri: sources.mesh_first_tri,
             element_size: h,
             ..Default::default()
         };
-        let mut keys: HashMap<VertKey, u32> = HashMap::new();
-        let mut positions: Vec<DVec3> = Vec::new();
-
+        let mut welder = Welder::default();
         for (mi, m) in scene.meshes.iter().enumerate() {
-            let mi32 = mi as u32;
-            // Canonical source vertices: weld by exact position.
-            let mut canon_of_pos: HashMap<[u32; 3], u32> = HashMap::new();
-            let canon: Vec<u32> = m
-                .positions
-                .iter()
-                .map(|p| {
-                    let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
-                    let next = canon_of_pos.len() as u32;
-                    *canon_of_pos.entry(key).or_insert(next)
-                })
-                .collect();
-            let ntri = m.indices.len();
-            let face_n: Vec<DVec3> = m
-                .indices
-                .iter()
-                .map(|t| {
-                    let p = source_triangle(m, t);
-                    (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero()
-                })
-                .collect();
-            let smooth = |a: usize, b: usize| {
-                let (na, nb) = (face_n[a], face_n[b]);
-                na != DVec3::ZERO && nb != DVec3::ZERO && na.dot(nb) >= cos_crease
-            };
-            // Edge → triangles.
-            let mut edge_tris: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
+            let mut topology = SmoothingTopology::of(m, cos_crease);
             for (ti, t) in m.indices.iter().enumerate() {
-                for e in 0..3 {
-                    let cv = |k: usize| canon.get(t[k] as usize).copied().unwrap_or(u32::MAX - 1);
-                    let (a, b) = (cv(e), cv((e + 1) % 3));
-                    if a != b {
-                        edge_tris
-                            .entry((a.min(b), a.max(b)))
-                            .or_default()
-                            .push(ti as u32);
-                    }
-                }
-            }
-            let mut uf = UnionFind((0..ntri as u32).collect());
-            let mut edge_list: Vec<(&(u32, u32), &Vec<u32>)> = edge_tris.iter().collect();
-            edge_list.sort_by_key(|(k, _)| **k);
-            for (_, tris) in &edge_list {
-                for (x, &a) in tris.iter().enumerate() {
-                    for &b in &tris[x + 1..] {
-                        if smooth(a as usize, b as usize) {
-                            uf.union(a, b);
-                        }
-                    }
-                }
-            }
-            // Representative triangle for the edge as seen from triangle `ti`.
-            let edge_rep = |lo: u32, hi: u32, ti: u32| -> u32 {
-                edge_tris
-                    .get(&(lo, hi))
-                    .map(|tris| {
-                        tris.iter()
-                            .copied()
-                            .filter(|&o| o == ti || smooth(o as usize, ti as usize))
-                            .min()
-                            .unwrap_or(ti)
-                    })
-                    .unwrap_or(ti)
-            };
-
-            for (ti, t) in m.indices.iter().enumerate() {
-                let gtri = out.src_tri.len();
-                let level = levels[gtri];
-                let n = 1u32 << level;
-                let p = source_triangle(m, t);
-                // Out-of-range indices map to a private canonical id (never welded).
-                let c = t.map(|i| canon.get(i as usize).copied().unwrap_or(u32::MAX - 1));
-                let comp = uf.find(ti as u32);
-                // Grid vertex ids, index (i, j) → j*(n+1)+i.
-                let stride = (n + 1) as usize;
-                let mut grid = vec![u32::MAX; stride * stride];
-                for j in 0..=n {
-                    for i in 0..=(n - j) {
-                        let pos = p[0]
-                            + (p[1] - p[0]) * (i as f64 / n as f64)
-                            + (p[2] - p[0]) * (j as f64 / n as f64);
-                        // Which source feature does (i, j) lie on?
-                        let corner = if i == 0 && j == 0 {
-                            Some(0)
-                        } else if i == n && j == 0 {
-                            Some(1)
-                        } else if i == 0 && j == n {
-                            Some(2)
-                        } else {
-                            None
-                        };
-                        let edge = if corner.is_some() {
-                            None
-                        } else if j == 0 {
-                            Some((0usize, 1usize, i))
-                        } else if i == 0 {
-                            Some((0, 2, j))
-                        } else if i + j == n {
-                            Some((1, 2, j))
-                        } else {
-                            None
-                        };
-                        let key = if let Some(k) = corner {
-                            Some(VertKey::Corner(mi32, c[k], comp))
-                        } else if let Some((a, b, param)) = edge {
-                            let (ca, cb) = (c[a], c[b]);
-                            if ca == cb {
-                                None
-                            } else {
-                                let mut num = if ca < cb { param } else { n - param };
-                                let mut den = n;
-                                while num % 2 == 0 && den > 1 {
-                                    num /= 2;
-                                    den /= 2;
-                                }
-                                let (lo, hi) = (ca.min(cb), ca.max(cb));
-                                Some(VertKey::Edge(
-                                    mi32,
-                                    lo,
-                                    hi,
-                                    num,
-                                    den,
-                                    edge_rep(lo, hi, ti as u32),
-                                ))
-                            }
-                        } else {
-                            None
-                        };
-                        let id = match key {
-                            Some(k) => *keys.entry(k).or_insert_with(|| {
-                                positions.push(pos);
-                                (positions.len() - 1) as u32
-                            }),
-                            None => {
-                                positions.push(pos);
-                                (positions.len() - 1) as u32
-                            }
-                        };
-                        grid[j as usize * stride + i as usize] = id;
-                    }
-                }
-                out.src_tri.push(SrcTriInfo {
+                let level = levels[out.src_tri.len()];
+                let source = GridTriangle {
+                    mesh_index: mi as u32,
+                    mesh: m,
+                    index: ti as u32,
+                    vertices: t,
                     level,
-                    first_elem: out.elems.len() as u32,
-                });
-                let g = |i: u32, j: u32| grid[j as usize * stride + i as usize];
-                for j in 0..n {
-                    for i in 0..(n - j) {
-                        out.elems.push([g(i, j), g(i + 1, j), g(i, j + 1)]);
-                        out.elem_mesh.push(mi32);
-                        if i + j + 2 <= n {
-                            out.elems.push([g(i + 1, j), g(i + 1, j + 1), g(i, j + 1)]);
-                            out.elem_mesh.push(mi32);
-                        }
-                    }
+                };
+                out.subdivide(&source, &mut topology, &mut welder);
+            }
+        }
+        out.set_areas_normals_incidence(&welder.positions, degenerate_area);
+        out
+    }
+
+    /// Append the elements of source triangle `source` (4^level of them, its dyadic grid),
+    /// welding the grid's vertices on the triangle's corners and edges to those of its
+    /// smooth neighbours.
+    fn subdivide(
+        &mut self,
+        source: &GridTriangle<'_>,
+        topology: &mut SmoothingTopology,
+        welder: &mut Welder,
+    ) {
+        let (m, t, ti) = (source.mesh, source.vertices, source.index);
+        let level = source.level;
+        let n = 1u32 << level;
+        let p = source_triangle(m, t);
+        // Out-of-range indices map to a private canonical id (never welded).
+        let c = t.map(|i| {
+            topology
+                .canon
+                .get(i as usize)
+                .copied()
+                .unwrap_or(u32::MAX - 1)
+        });
+        let comp = topology.uf.find(ti);
+        // Grid vertex ids, index (i, j) → j*(n+1)+i.
+        let stride = (n + 1) as usize;
+        let mut grid = vec![u32::MAX; stride * stride];
+        for j in 0..=n {
+            for i in 0..=(n - j) {
+                let pos = p[0]
+                    + (p[1] - p[0]) * (i as f64 / n as f64)
+                    + (p[2] - p[0]) * (j as f64 / n as f64);
+                let key = grid_vertex_key(source, topology, (i, j, n), c, comp);
+                grid[j as usize * stride + i as usize] = welder.vertex(key, pos);
+            }
+        }
+        self.src_tri.push(SrcTriInfo {
+            level,
+            first_elem: self.elems.len() as u32,
+        });
+        let g = |i: u32, j: u32| grid[j as usize * stride + i as usize];
+        for j in 0..n {
+            for i in 0..(n - j) {
+                self.elems.push([g(i, j), g(i + 1, j), g(i, j + 1)]);
+                self.elem_mesh.push(source.mesh_index);
+                if i + j + 2 <= n {
+                    self.elems.push([g(i + 1, j), g(i + 1, j + 1), g(i, j + 1)]);
+                    self.elem_mesh.push(source.mesh_index);
                 }
             }
         }
+    }
 
-        // Areas, normals, incidence.
+    /// Vertex positions, element areas (0 below `degenerate_area`), vertex areas and normals,
+    /// and the vertex → element incidence, from the welded vertex `positions`.
+    fn set_areas_normals_incidence(&mut self, positions: &[DVec3], degenerate_area: f64) {
+        let out = self;
         let nv = positions.len();
         out.verts = positions
             .iter()
@@ -385,7 +513,6 @@ impl LightingMesh {
                 *slot += 1;
             }
         }
-        out
     }
 
     pub fn vertex_count(&self) -> usize {

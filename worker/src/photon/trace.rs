@@ -13,7 +13,7 @@ use glimpse_common::rng::{Pcg32, derive_seed};
 use glimpse_common::scene::{Material, Scene};
 use rayon::prelude::*;
 
-use super::accel::{AccelChoice, RayCast, SharedAccelCaster};
+use super::accel::{AccelChoice, Hit, RayCast, SharedAccelCaster};
 use super::accum::{BatchRecord, ElemAccum, Tallies, add3, luminance, reduce_sparse};
 use super::emit::{EmitterTable, basis, cosine_dir};
 use super::mesh::LightingMesh;
@@ -534,61 +534,101 @@ pub fn trace_batch(
         return rec;
     }
     let mut rng = batch_rng(settings.job_seed, frame, batch);
-    let mut indirect: Vec<(u32, ElemAccum)> = Vec::new();
-    let mut direct: Vec<(u32, ElemAccum)> = Vec::new();
+    let tracer = BatchTracer {
+        scene,
+        mesh,
+        settings,
+    };
+    let mut deposits = Deposits::default();
     let t = &mut rec.tallies;
-    let eps = scene.epsilon;
     for _ in 0..settings.batch_size {
-        let e = scene.emitters.emit(&mut rng);
-        let mut beta = e.beta;
-        add3(&mut t.emitted, beta);
-        let mut origin = e.origin + e.normal * eps;
-        let mut dir = e.dir;
-        let mut depth = 0u32;
+        tracer.trace_photon(&mut rng, t, &mut deposits);
+    }
+    rec.indirect = reduce_sparse(deposits.indirect);
+    rec.direct = reduce_sparse(deposits.direct);
+    rec
+}
+
+/// What every photon of a batch is traced against.
+struct BatchTracer<'a> {
+    scene: &'a PhotonScene,
+    mesh: &'a LightingMesh,
+    settings: &'a PhotonSettings,
+}
+
+/// A batch's deposits so far, per element (reduced once, at the end of the batch).
+#[derive(Default)]
+struct Deposits {
+    indirect: Vec<(u32, ElemAccum)>,
+    direct: Vec<(u32, ElemAccum)>,
+}
+
+/// A photon in flight: its weight, where and which way it leaves, and the surface
+/// interactions it has had.
+struct Photon {
+    beta: [f64; 3],
+    origin: DVec3,
+    dir: DVec3,
+    depth: u32,
+}
+
+/// A photon's hit on a surface: the surface model there and the geometry its events need.
+struct Interaction {
+    hit: Hit,
+    surf: SurfaceModel,
+    /// The hit point.
+    x: DVec3,
+    /// The geometric normal facing the incident side.
+    n_in: DVec3,
+    cos_i: f64,
+    /// The photon arrives on the front side.
+    front: bool,
+    /// The photon goes from air into the surface's material.
+    entering: bool,
+}
+
+/// Where an event sends the photon: its new direction and weight, the normal its origin is
+/// offset along, and whether the event was a microfacet one (whose weight is not
+/// renormalised).
+struct Scatter {
+    dir: DVec3,
+    beta: [f64; 3],
+    offset_n: DVec3,
+    microfacet: bool,
+}
+
+impl BatchTracer<'_> {
+    /// One photon from emission until it is absorbed, escapes or reaches the depth limit.
+    #[inline]
+    fn trace_photon(&self, rng: &mut Pcg32, t: &mut Tallies, deposits: &mut Deposits) {
+        let (scene, settings) = (self.scene, self.settings);
+        let eps = scene.epsilon;
+        let e = scene.emitters.emit(rng);
+        add3(&mut t.emitted, e.beta);
+        let mut p = Photon {
+            beta: e.beta,
+            origin: e.origin + e.normal * eps,
+            dir: e.dir,
+            depth: 0,
+        };
         loop {
-            if luminance(beta) <= 0.0 {
+            if luminance(p.beta) <= 0.0 {
                 break;
             }
             let Some(hit) = scene.caster.closest(
-                Vec3::new(origin.x as f32, origin.y as f32, origin.z as f32),
-                Vec3::new(dir.x as f32, dir.y as f32, dir.z as f32),
+                Vec3::new(p.origin.x as f32, p.origin.y as f32, p.origin.z as f32),
+                Vec3::new(p.dir.x as f32, p.dir.y as f32, p.dir.z as f32),
                 f32::INFINITY,
             ) else {
-                add3(&mut t.escaped, beta);
+                add3(&mut t.escaped, p.beta);
                 break;
             };
-            let tri = hit.tri as usize;
-            let ng = scene.tri_normal[tri];
-            let surf = &scene.surface_at(tri, hit.b1 as f64, hit.b2 as f64);
-            let cos_g = dir.dot(ng);
-            let front = cos_g < 0.0;
-            // Hit point from the barycentrics (more accurate than origin + t·dir).
-            let v = &scene.tri_verts[tri];
-            let (b1, b2) = (hit.b1 as f64, hit.b2 as f64);
-            let x = v[0] + (v[1] - v[0]) * b1 + (v[2] - v[0]) * b2;
-            let n_in = if front { ng } else { -ng }; // facing the incident side
-            let cos_i = cos_g.abs();
-            // A thin wall has air on both sides.
-            let entering = front || surf.thin_walled;
-            if !front && surf.attenuation != [0.0; 3] {
-                // Leaving a solid: Beer–Lambert over the distance crossed inside it, played
-                // as Russian roulette like every other absorption here (the survivor's weight
-                // is renormalised, so the light lost is the photons lost).
-                let d = (x - origin).length();
-                let mut kept = beta;
-                let mut absorbed = [0.0; 3];
-                for ch in 0..3 {
-                    kept[ch] = beta[ch] * (-surf.attenuation[ch] * d).exp();
-                    absorbed[ch] = beta[ch] - kept[ch];
-                }
-                add3(&mut t.absorbed_expected, absorbed);
-                let survive = luminance(kept) / luminance(beta);
-                if rng.next_f64() >= survive {
-                    break;
-                }
-                beta = scale3(kept, 1.0 / survive);
+            let at = self.interaction(hit, p.dir);
+            if !at.front && at.surf.attenuation != [0.0; 3] && !survive_inside(&mut p, &at, rng, t)
+            {
+                break;
             }
-            let albedos = surf.albedos(cos_i, entering);
+            let albedos = at.surf.albedos(at.cos_i, at.entering);
             let (rd, rs, rt, rc) = (
                 albedos.diffuse,
                 albedos.specular,
@@ -597,137 +637,229 @@ pub fn trace_batch(
             );
             // 1. Deposit.
             if luminance(rd) > 0.0 {
-                if front || surf.double_sided {
-                    if depth >= 1 || settings.deposit_direct {
-                        let (elem, w) = mesh.locate(hit.tri, hit.b1, hit.b2);
-                        if mesh.elem_area[elem as usize] > 0.0 {
-                            let mut a = ElemAccum::default();
-                            a.deposit(beta, w);
-                            if depth >= 1 {
-                                indirect.push((elem, a));
-                                add3(&mut t.deposited_indirect, beta);
-                            } else {
-                                direct.push((elem, a));
-                                add3(&mut t.deposited_direct, beta);
-                            }
-                        } else {
-                            add3(&mut t.lost, beta);
-                        }
-                    }
-                } else {
-                    add3(&mut t.backface, beta);
-                }
+                self.deposit(&at, &p, t, deposits);
             }
             // Expected absorption at this interaction.
             let mut absorbed = [0.0; 3];
             for ch in 0..3 {
-                absorbed[ch] = beta[ch] * (1.0 - rd[ch] - rs[ch] - rt[ch] - rc).max(0.0);
+                absorbed[ch] = p.beta[ch] * (1.0 - rd[ch] - rs[ch] - rt[ch] - rc).max(0.0);
             }
             add3(&mut t.absorbed_expected, absorbed);
             // 2. Choose an event by luminance.
-            let yb = luminance(beta);
-            let pd = luminance(mul3(beta, rd)) / yb;
-            let ps = luminance(mul3(beta, rs)) / yb;
-            let pt = luminance(mul3(beta, rt)) / yb;
-            let pc = rc;
-            let sum = pd + ps + pt + pc;
-            let (pd, ps, pt, pc) = if sum > 1.0 {
-                (pd / sum, ps / sum, pt / sum, pc / sum)
-            } else {
-                (pd, ps, pt, pc)
-            };
-            let u = rng.next_f64();
-            let (new_dir, new_beta, offset_n) = if u < pd {
-                let b = scale3(mul3(beta, rd), 1.0 / pd);
-                (cosine_dir(n_in, rng.next_f64(), rng.next_f64()), b, n_in)
-            } else if u < pd + ps {
-                let b = scale3(mul3(beta, rs), 1.0 / ps);
-                match surf.alpha.filter(|_| surf.kind == SurfaceKind::Layered) {
-                    None => (reflect(dir, n_in), b, n_in),
-                    Some(alpha) => {
-                        // Sampled below the surface: the lobe absorbs it.
-                        let Some((wi, k)) = ggx_reflection(dir, n_in, alpha, &mut rng) else {
-                            break;
-                        };
-                        (wi, scale3(b, k), n_in)
-                    }
-                }
-            } else if u < pd + ps + pc {
-                // The clear coat: white, through its own GGX lobe.
-                let b = scale3(beta, rc / pc);
-                let alpha = surf.coat.map_or(1e-4, |(_, a)| a);
-                let Some((wi, k)) = ggx_reflection(dir, n_in, alpha, &mut rng) else {
-                    break;
-                };
-                (wi, scale3(b, k), n_in)
-            } else if u < pd + ps + pc + pt {
-                let b = scale3(mul3(beta, rt), 1.0 / pt);
-                let eta = if entering { 1.0 / surf.ior } else { surf.ior };
-                // Through one GGX microfacet normal when rough (the ray tracer's model); the
-                // event's probability already holds the interface's Fresnel.
-                let (m, weight) = match surf.transmission_alpha {
-                    None => (n_in, 1.0),
-                    Some(alpha) => {
-                        let m = ggx_half(n_in, alpha, rng.next_f64(), rng.next_f64());
-                        let (nv, nm, vm) = (cos_i, n_in.dot(m), -dir.dot(m));
-                        if nm <= 0.0 || vm <= 0.0 {
-                            break; // a facet turned away: the lobe absorbs it
-                        }
-                        (m, vm / (nv.max(1e-12) * nm))
-                    }
-                };
-                let c = -dir.dot(m);
-                let k = 1.0 - eta * eta * (1.0 - c * c);
-                let (d, side) = if surf.thin_walled && surf.transmission_alpha.is_none() {
-                    (dir, -n_in)
-                } else if surf.thin_walled {
-                    let r = reflect(dir, m);
-                    (r - n_in * (2.0 * r.dot(n_in)), -n_in)
-                } else if k < 0.0 {
-                    (reflect(dir, m), n_in)
-                } else {
-                    ((dir * eta + m * (eta * c - k.sqrt())).normalize(), -n_in)
-                };
-                match surf.transmission_alpha {
-                    None => (d, b, side),
-                    Some(alpha) => {
-                        if d.dot(side) <= 0.0 {
-                            break; // left on the wrong side of the surface: absorbed
-                        }
-                        let g = smith_g1(cos_i, alpha) * smith_g1(d.dot(n_in).abs(), alpha);
-                        (d, scale3(b, g * weight), side)
-                    }
-                }
-            } else {
-                break; // absorbed
+            let Some(event) = scatter(&p, &at, &albedos, rng) else {
+                break;
             };
             // Renormalise (not after microfacet events, whose weight may drift by design).
-            let microfacet = surf.kind == SurfaceKind::Layered
-                && ((surf.alpha.is_some() && u >= pd && u < pd + ps)
-                    || (u >= pd + ps && u < pd + ps + pc)
-                    || (surf.transmission_alpha.is_some() && u >= pd + ps + pc));
-            beta = if microfacet {
-                new_beta
+            p.beta = if event.microfacet {
+                event.beta
             } else {
-                let y = luminance(new_beta);
+                let y = luminance(event.beta);
                 if y > 0.0 {
-                    scale3(new_beta, 1.0 / y)
+                    scale3(event.beta, 1.0 / y)
                 } else {
-                    new_beta
+                    event.beta
                 }
             };
-            depth += 1;
-            if depth >= settings.max_depth {
-                add3(&mut t.truncated, beta);
+            p.depth += 1;
+            if p.depth >= settings.max_depth {
+                add3(&mut t.truncated, p.beta);
                 break;
             }
-            origin = x + offset_n * eps;
-            dir = new_dir;
+            p.origin = at.x + event.offset_n * eps;
+            p.dir = event.dir;
         }
     }
-    rec.indirect = reduce_sparse(indirect);
-    rec.direct = reduce_sparse(direct);
-    rec
+
+    /// The surface and geometry at `hit` of a photon travelling along `dir`.
+    #[inline]
+    fn interaction(&self, hit: Hit, dir: DVec3) -> Interaction {
+        let scene = self.scene;
+        let tri = hit.tri as usize;
+        let ng = scene.tri_normal[tri];
+        let surf = scene.surface_at(tri, hit.b1 as f64, hit.b2 as f64);
+        let cos_g = dir.dot(ng);
+        let front = cos_g < 0.0;
+        // Hit point from the barycentrics (more accurate than origin + t·dir).
+        let v = &scene.tri_verts[tri];
+        let (b1, b2) = (hit.b1 as f64, hit.b2 as f64);
+        let x = v[0] + (v[1] - v[0]) * b1 + (v[2] - v[0]) * b2;
+        let n_in = if front { ng } else { -ng }; // facing the incident side
+        let cos_i = cos_g.abs();
+        // A thin wall has air on both sides.
+        let entering = front || surf.thin_walled;
+        Interaction {
+            hit,
+            surf,
+            x,
+            n_in,
+            cos_i,
+            front,
+            entering,
+        }
+    }
+
+    /// Bucket the photon's weight into the element under the hit (indirect after the first
+    /// bounce; direct only when asked for), or tally why it is not.
+    #[inline]
+    fn deposit(&self, at: &Interaction, p: &Photon, t: &mut Tallies, deposits: &mut Deposits) {
+        let (mesh, settings) = (self.mesh, self.settings);
+        let (beta, depth, hit) = (p.beta, p.depth, &at.hit);
+        if at.front || at.surf.double_sided {
+            if depth >= 1 || settings.deposit_direct {
+                let (elem, w) = mesh.locate(hit.tri, hit.b1, hit.b2);
+                if mesh.elem_area[elem as usize] > 0.0 {
+                    let mut a = ElemAccum::default();
+                    a.deposit(beta, w);
+                    if depth >= 1 {
+                        deposits.indirect.push((elem, a));
+                        add3(&mut t.deposited_indirect, beta);
+                    } else {
+                        deposits.direct.push((elem, a));
+                        add3(&mut t.deposited_direct, beta);
+                    }
+                } else {
+                    add3(&mut t.lost, beta);
+                }
+            }
+        } else {
+            add3(&mut t.backface, beta);
+        }
+    }
+}
+
+/// Leaving a solid: Beer–Lambert over the distance crossed inside it, played as Russian
+/// roulette like every other absorption here (the survivor's weight is renormalised, so the
+/// light lost is the photons lost). `false`: absorbed.
+#[inline]
+fn survive_inside(p: &mut Photon, at: &Interaction, rng: &mut Pcg32, t: &mut Tallies) -> bool {
+    let beta = p.beta;
+    let d = (at.x - p.origin).length();
+    let mut kept = beta;
+    let mut absorbed = [0.0; 3];
+    for ch in 0..3 {
+        kept[ch] = beta[ch] * (-at.surf.attenuation[ch] * d).exp();
+        absorbed[ch] = beta[ch] - kept[ch];
+    }
+    add3(&mut t.absorbed_expected, absorbed);
+    let survive = luminance(kept) / luminance(beta);
+    if rng.next_f64() >= survive {
+        return false;
+    }
+    p.beta = scale3(kept, 1.0 / survive);
+    true
+}
+
+/// The event at an interaction, chosen by luminance among the lobes' albedos: diffuse,
+/// specular, clear coat, transmission; `None`: absorbed.
+#[inline]
+fn scatter(p: &Photon, at: &Interaction, albedos: &Albedos, rng: &mut Pcg32) -> Option<Scatter> {
+    let (beta, dir, n_in, surf) = (p.beta, p.dir, at.n_in, &at.surf);
+    let (rd, rs, rt, rc) = (
+        albedos.diffuse,
+        albedos.specular,
+        albedos.transmission,
+        albedos.coat,
+    );
+    let yb = luminance(beta);
+    let pd = luminance(mul3(beta, rd)) / yb;
+    let ps = luminance(mul3(beta, rs)) / yb;
+    let pt = luminance(mul3(beta, rt)) / yb;
+    let pc = rc;
+    let sum = pd + ps + pt + pc;
+    let (pd, ps, pt, pc) = if sum > 1.0 {
+        (pd / sum, ps / sum, pt / sum, pc / sum)
+    } else {
+        (pd, ps, pt, pc)
+    };
+    let u = rng.next_f64();
+    let (new_dir, new_beta, offset_n) = if u < pd {
+        let b = scale3(mul3(beta, rd), 1.0 / pd);
+        (cosine_dir(n_in, rng.next_f64(), rng.next_f64()), b, n_in)
+    } else if u < pd + ps {
+        let b = scale3(mul3(beta, rs), 1.0 / ps);
+        match surf.alpha.filter(|_| surf.kind == SurfaceKind::Layered) {
+            None => (reflect(dir, n_in), b, n_in),
+            Some(alpha) => {
+                // Sampled below the surface: the lobe absorbs it.
+                let (wi, k) = ggx_reflection(dir, n_in, alpha, rng)?;
+                (wi, scale3(b, k), n_in)
+            }
+        }
+    } else if u < pd + ps + pc {
+        // The clear coat: white, through its own GGX lobe.
+        let b = scale3(beta, rc / pc);
+        let alpha = surf.coat.map_or(1e-4, |(_, a)| a);
+        let (wi, k) = ggx_reflection(dir, n_in, alpha, rng)?;
+        (wi, scale3(b, k), n_in)
+    } else if u < pd + ps + pc + pt {
+        let b = scale3(mul3(beta, rt), 1.0 / pt);
+        transmit(dir, at, b, rng)?
+    } else {
+        return None; // absorbed
+    };
+    let microfacet = surf.kind == SurfaceKind::Layered
+        && ((surf.alpha.is_some() && u >= pd && u < pd + ps)
+            || (u >= pd + ps && u < pd + ps + pc)
+            || (surf.transmission_alpha.is_some() && u >= pd + ps + pc));
+    Some(Scatter {
+        dir: new_dir,
+        beta: new_beta,
+        offset_n,
+        microfacet,
+    })
+}
+
+/// A transmission event of a photon travelling along `dir` with weight `b` (already the
+/// event's): the refracted (or, past the critical angle, reflected) direction, its weight,
+/// and the side it leaves on; `None`: the rough lobe absorbs it.
+#[inline]
+fn transmit(
+    dir: DVec3,
+    at: &Interaction,
+    b: [f64; 3],
+    rng: &mut Pcg32,
+) -> Option<(DVec3, [f64; 3], DVec3)> {
+    let (surf, n_in, cos_i) = (&at.surf, at.n_in, at.cos_i);
+    let eta = if at.entering {
+        1.0 / surf.ior
+    } else {
+        surf.ior
+    };
+    // Through one GGX microfacet normal when rough (the ray tracer's model); the
+    // event's probability already holds the interface's Fresnel.
+    let (m, weight) = match surf.transmission_alpha {
+        None => (n_in, 1.0),
+        Some(alpha) => {
+            let m = ggx_half(n_in, alpha, rng.next_f64(), rng.next_f64());
+            let (nv, nm, vm) = (cos_i, n_in.dot(m), -dir.dot(m));
+            if nm <= 0.0 || vm <= 0.0 {
+                return None; // a facet turned away: the lobe absorbs it
+            }
+            (m, vm / (nv.max(1e-12) * nm))
+        }
+    };
+    let c = -dir.dot(m);
+    let k = 1.0 - eta * eta * (1.0 - c * c);
+    let (d, side) = if surf.thin_walled && surf.transmission_alpha.is_none() {
+        (dir, -n_in)
+    } else if surf.thin_walled {
+        let r = reflect(dir, m);
+        (r - n_in * (2.0 * r.dot(n_in)), -n_in)
+    } else if k < 0.0 {
+        (reflect(dir, m), n_in)
+    } else {
+        ((dir * eta + m * (eta * c - k.sqrt())).normalize(), -n_in)
+    };
+    match surf.transmission_alpha {
+        None => Some((d, b, side)),
+        Some(alpha) => {
+            if d.dot(side) <= 0.0 {
+                return None; // left on the wrong side of the surface: absorbed
+            }
+            let g = smith_g1(cos_i, alpha) * smith_g1(d.dot(n_in).abs(), alpha);
+            Some((d, scale3(b, g * weight), side))
+        }
+    }
 }
 
 /// Trace batches `batches` of one frame on the current rayon pool; records come back in

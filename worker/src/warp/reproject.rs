@@ -390,23 +390,68 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
     let near = near_plane(&source.depth, params.near_rel);
     let alpha_px = 1.0 / src.focal_px();
     let spacing_per_depth = alpha_px / params.normal_dot_view.abs().max(0.1);
-    let ids = &source.object_id;
+    let surfels = Surfels {
+        source,
+        src: &src,
+        spacing_per_depth,
+    };
 
     // Pass 0: per row, world points of this row and the next (for connectivity), then the
     // projections and mesh connectivity of this row.
-    let surfel = |i: usize| -> Surfel {
+    let samples = project_samples(&surfels, &dst, near, params.kappa);
+    let mesh = Mesh { samples, width: sw };
+    let empty = || -> Vec<AtomicU64> {
+        (0..tn)
+            .into_par_iter()
+            .map(|_| AtomicU64::new(u64::MAX))
+            .collect()
+    };
+    let (zbuf, pbuf) = (empty(), empty());
+
+    // Pass 1: depth test of every primitive.
+    if sw >= 2 && sh >= 2 {
+        depth_test_triangles(&mesh, sh, (tw, th), params.max_triangle_px, &zbuf);
+    }
+    if params.point_splats {
+        depth_test_points(&mesh.samples, (tw, th), &pbuf);
+    }
+
+    // Pass 2: re-evaluate each pixel's winner, straight into the output buffers.
+    resolve_winners(
+        &Winners {
+            source,
+            mesh: &mesh,
+            zbuf: &zbuf,
+            pbuf: &pbuf,
+        },
+        target,
+    )
+}
+
+/// The keyframe's samples in world space: [`Surfels::surfel`] of each pixel.
+struct Surfels<'a> {
+    source: &'a Frame,
+    src: &'a CameraXform,
+    /// s_p / d_p: the expected sample spacing on a surface per metre of depth.
+    spacing_per_depth: f64,
+}
+
+impl Surfels<'_> {
+    #[inline]
+    fn surfel(&self, i: usize) -> Surfel {
+        let sw = self.source.width() as usize;
         let (x, y) = ((i % sw) as f64 + 0.5, (i / sw) as f64 + 0.5);
-        let d = source.depth[i];
+        let d = self.source.depth[i];
         if d == f32::INFINITY {
             Surfel {
-                world: src.ray_through(x, y),
+                world: self.src.ray_through(x, y),
                 spacing: 0.0,
                 kind: BACKGROUND,
             }
         } else if d.is_finite() && d > 0.0 {
             Surfel {
-                world: src.unproject(x, y, d as f64),
-                spacing: d as f64 * spacing_per_depth,
+                world: self.src.unproject(x, y, d as f64),
+                spacing: d as f64 * self.spacing_per_depth,
                 kind: FINITE,
             }
         } else {
@@ -416,8 +461,15 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                 kind: INVALID,
             }
         }
-    };
-    let kappa = params.kappa;
+    }
+}
+
+/// Pass 0: every keyframe sample's mesh connectivity and its projection into `dst`, a row
+/// at a time in parallel.
+fn project_samples(surfels: &Surfels<'_>, dst: &CameraXform, near: f64, kappa: f64) -> Vec<Sample> {
+    let source = surfels.source;
+    let (sw, sh) = (source.width() as usize, source.height() as usize);
+    let ids = &source.object_id;
     let blank = Sample {
         tx: 0.0,
         ty: 0.0,
@@ -426,14 +478,14 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
         projected: false,
         conn: 0,
     };
-    let mut samples = vec![blank; n];
+    let mut samples = vec![blank; sw * sh];
     samples
         .par_chunks_mut(sw.max(1))
         .enumerate()
         .for_each(|(y, row)| {
-            let here: Vec<Surfel> = (0..sw).map(|x| surfel(y * sw + x)).collect();
+            let here: Vec<Surfel> = (0..sw).map(|x| surfels.surfel(y * sw + x)).collect();
             let below: Vec<Surfel> = if y + 1 < sh {
-                (0..sw).map(|x| surfel((y + 1) * sw + x)).collect()
+                (0..sw).map(|x| surfels.surfel((y + 1) * sw + x)).collect()
             } else {
                 Vec::new()
             };
@@ -479,69 +531,93 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
                 }
             }
         });
-    let mesh = Mesh { samples, width: sw };
-    let s = &mesh.samples[..];
-    let empty = || -> Vec<AtomicU64> {
-        (0..tn)
-            .into_par_iter()
-            .map(|_| AtomicU64::new(u64::MAX))
-            .collect()
-    };
-    let (zbuf, pbuf) = (empty(), empty());
+    samples
+}
 
-    // Pass 1: depth test of every primitive.
-    if sw >= 2 && sh >= 2 {
-        (0..sh - 1).into_par_iter().for_each(|y| {
-            for x in 0..sw - 1 {
-                let q = y * sw + x;
-                for (half, tri) in mesh.quad_triangles(q).into_iter().enumerate() {
-                    let Some(v) = tri else { continue };
-                    let Some([x0, x1, y0, y1]) = pixel_box(s, v, tw, th, params.max_triangle_px)
-                    else {
-                        continue;
-                    };
-                    let Some(r) = orient(s, v) else { continue };
-                    let prim = (2 * q + half) as u32;
-                    // 1/d′ is linear in screen space: d′ = Σe / Σ(e_k / d_k).
-                    let background = s[r.v[0]].kind == BACKGROUND;
-                    let inv = r.v.map(|k| 1.0 / s[k].depth as f64);
-                    for py in y0..=y1 {
-                        for px in x0..=x1 {
-                            if let Some((e, sum)) = edge_values(s, &r, px, py) {
-                                let depth = if background {
-                                    f32::INFINITY
-                                } else {
-                                    (sum / (e[0] * inv[0] + e[1] * inv[1] + e[2] * inv[2])) as f32
-                                };
-                                if depth > 0.0 {
-                                    zbuf[py * tw + px]
-                                        .fetch_min(key(depth, prim), Ordering::Relaxed);
-                                }
+/// Pass 1, triangles: every mesh triangle's depth at the target pixel centres it covers,
+/// `fetch_min`ed into `zbuf` (so the result is independent of the thread order). `sh`: the
+/// keyframe's rows (at least 2).
+fn depth_test_triangles(
+    mesh: &Mesh,
+    sh: usize,
+    (tw, th): (usize, usize),
+    max_triangle_px: f64,
+    zbuf: &[AtomicU64],
+) {
+    let (s, sw) = (&mesh.samples[..], mesh.width);
+    (0..sh - 1).into_par_iter().for_each(|y| {
+        for x in 0..sw - 1 {
+            let q = y * sw + x;
+            for (half, tri) in mesh.quad_triangles(q).into_iter().enumerate() {
+                let Some(v) = tri else { continue };
+                let Some([x0, x1, y0, y1]) = pixel_box(s, v, tw, th, max_triangle_px) else {
+                    continue;
+                };
+                let Some(r) = orient(s, v) else { continue };
+                let prim = (2 * q + half) as u32;
+                // 1/d′ is linear in screen space: d′ = Σe / Σ(e_k / d_k).
+                let background = s[r.v[0]].kind == BACKGROUND;
+                let inv = r.v.map(|k| 1.0 / s[k].depth as f64);
+                for py in y0..=y1 {
+                    for px in x0..=x1 {
+                        if let Some((e, sum)) = edge_values(s, &r, px, py) {
+                            let depth = if background {
+                                f32::INFINITY
+                            } else {
+                                (sum / (e[0] * inv[0] + e[1] * inv[1] + e[2] * inv[2])) as f32
+                            };
+                            if depth > 0.0 {
+                                zbuf[py * tw + px].fetch_min(key(depth, prim), Ordering::Relaxed);
                             }
                         }
                     }
                 }
             }
-        });
-    }
-    if params.point_splats {
-        (0..n).into_par_iter().for_each(|i| {
-            let p = &s[i];
-            if !p.projected {
-                return;
-            }
-            let (fx, fy) = (floor_i(p.tx as f64), floor_i(p.ty as f64));
-            if fx >= 0 && fy >= 0 && fx < tw as i64 && fy < th as i64 {
-                let t = fy as usize * tw + fx as usize;
-                pbuf[t].fetch_min(key(p.depth, (2 * n + i) as u32), Ordering::Relaxed);
-            }
-        });
-    }
+        }
+    });
+}
 
-    // Pass 2: re-evaluate each pixel's winner, straight into the output buffers.
+/// Pass 1, points: every projected sample splatted into the target pixel containing it,
+/// `fetch_min`ed into `pbuf` (primitive ids after the triangles').
+fn depth_test_points(s: &[Sample], (tw, th): (usize, usize), pbuf: &[AtomicU64]) {
+    let n = s.len();
+    (0..n).into_par_iter().for_each(|i| {
+        let p = &s[i];
+        if !p.projected {
+            return;
+        }
+        let (fx, fy) = (floor_i(p.tx as f64), floor_i(p.ty as f64));
+        if fx >= 0 && fy >= 0 && fx < tw as i64 && fy < th as i64 {
+            let t = fy as usize * tw + fx as usize;
+            pbuf[t].fetch_min(key(p.depth, (2 * n + i) as u32), Ordering::Relaxed);
+        }
+    });
+}
+
+/// What pass 2 reads: the keyframe, its projected mesh and the two depth buffers of pass 1.
+struct Winners<'a> {
+    source: &'a Frame,
+    mesh: &'a Mesh,
+    zbuf: &'a [AtomicU64],
+    pbuf: &'a [AtomicU64],
+}
+
+/// One target pixel of the output, as pass 2 writes it.
+struct PixelOut<'a> {
+    rgb: &'a mut [f32; 3],
+    depth: &'a mut f32,
+    id: &'a mut u32,
+    class: &'a mut MaterialClass,
+    stretch: &'a mut f32,
+    flow: &'a mut [f32; 2],
+    is_hole: &'a mut bool,
+}
+
+/// Pass 2: each target pixel's winning primitive re-evaluated into the output frame.
+fn resolve_winners(winners: &Winners<'_>, target: &Camera) -> WarpedFrame {
+    let tn = target.width as usize * target.height as usize;
     let mut out = WarpedFrame::all_holes(target);
     let mut hole = vec![true; tn];
-    let centre = |i: usize| ((i % sw) as f64 + 0.5, (i / sw) as f64 + 0.5);
     (
         out.radiance.par_iter_mut(),
         out.depth.par_iter_mut(),
@@ -554,69 +630,16 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
         .into_par_iter()
         .enumerate()
         .for_each(|(t, (rgb, depth, id, class, stretch, flow, is_hole))| {
-            let (kt, kp) = (
-                zbuf[t].load(Ordering::Relaxed),
-                pbuf[t].load(Ordering::Relaxed),
-            );
-            let (tx, ty) = ((t % tw) as f64 + 0.5, (t / tw) as f64 + 0.5);
-            // The triangle's winner, re-evaluated (it was drawn in pass 1 by the same
-            // arithmetic, so this succeeds).
-            let tri = (kt != u64::MAX)
-                .then(|| {
-                    let prim = (kt & 0xFFFF_FFFF) as usize;
-                    let v = mesh.quad_triangles(prim / 2)[prim % 2]?;
-                    let r = orient(s, v)?;
-                    let l = coverage(s, &r, t % tw, t / tw)?;
-                    Some((r, l))
-                })
-                .flatten();
-            // A point wins only where no triangle covers the centre, or if it is of another
-            // object and nearer.
-            if kp != u64::MAX {
-                let i = (kp & 0xFFFF_FFFF) as usize - 2 * n;
-                let point_wins = match &tri {
-                    None => true,
-                    Some((r, _)) => {
-                        let dt = f32::from_bits((kt >> 32) as u32);
-                        ids[i] != ids[r.v[0]] && s[i].depth < dt
-                    }
-                };
-                if point_wins {
-                    let (sx, sy) = centre(i);
-                    *rgb = source.radiance[i];
-                    *depth = s[i].depth;
-                    *id = ids[i];
-                    *class = source.material_class[i];
-                    *stretch = 1.0;
-                    *flow = [(s[i].tx as f64 - sx) as f32, (s[i].ty as f64 - sy) as f32];
-                    *is_hole = false;
-                    return;
-                }
-            }
-            let Some((r, l)) = tri else { return };
-            let (w, _) = perspective(s, r.v, l);
-            let mut acc = [0.0f64; 3];
-            let (mut sx, mut sy) = (0.0, 0.0);
-            let mut best = 0;
-            for k in 0..3 {
-                let c = source.radiance[r.v[k]];
-                for ch in 0..3 {
-                    acc[ch] += w[k] * c[ch] as f64;
-                }
-                let (cx, cy) = centre(r.v[k]);
-                sx += w[k] * cx;
-                sy += w[k] * cy;
-                if w[k] > w[best] {
-                    best = k;
-                }
-            }
-            *rgb = [acc[0] as f32, acc[1] as f32, acc[2] as f32];
-            *depth = f32::from_bits((kt >> 32) as u32);
-            *id = ids[r.v[0]];
-            *class = source.material_class[r.v[best]];
-            *stretch = r.area2 as f32;
-            *flow = [(tx - sx) as f32, (ty - sy) as f32];
-            *is_hole = false;
+            let pixel = PixelOut {
+                rgb,
+                depth,
+                id,
+                class,
+                stretch,
+                flow,
+                is_hole,
+            };
+            winners.resolve_pixel(t, target.width as usize, pixel);
         });
     let mut holes = PixelMask::empty(target.width, target.height);
     for (t, &h) in hole.iter().enumerate() {
@@ -627,6 +650,82 @@ pub fn warp_frame(source: &Frame, target: &Camera, params: &WarpParams) -> Warpe
     }
     out.holes = holes;
     out
+}
+
+impl Winners<'_> {
+    /// Target pixel `t` (of a row `tw` wide): the point's sample or the triangle's
+    /// interpolation, whichever won; untouched (a hole) when nothing reached it.
+    #[inline]
+    fn resolve_pixel(&self, t: usize, tw: usize, out: PixelOut<'_>) {
+        let (source, mesh) = (self.source, self.mesh);
+        let s = &mesh.samples[..];
+        let ids = &source.object_id;
+        let (sw, n) = (mesh.width, s.len());
+        let centre = |i: usize| ((i % sw) as f64 + 0.5, (i / sw) as f64 + 0.5);
+        let (kt, kp) = (
+            self.zbuf[t].load(Ordering::Relaxed),
+            self.pbuf[t].load(Ordering::Relaxed),
+        );
+        let (tx, ty) = ((t % tw) as f64 + 0.5, (t / tw) as f64 + 0.5);
+        // The triangle's winner, re-evaluated (it was drawn in pass 1 by the same
+        // arithmetic, so this succeeds).
+        let tri = (kt != u64::MAX)
+            .then(|| {
+                let prim = (kt & 0xFFFF_FFFF) as usize;
+                let v = mesh.quad_triangles(prim / 2)[prim % 2]?;
+                let r = orient(s, v)?;
+                let l = coverage(s, &r, t % tw, t / tw)?;
+                Some((r, l))
+            })
+            .flatten();
+        // A point wins only where no triangle covers the centre, or if it is of another
+        // object and nearer.
+        if kp != u64::MAX {
+            let i = (kp & 0xFFFF_FFFF) as usize - 2 * n;
+            let point_wins = match &tri {
+                None => true,
+                Some((r, _)) => {
+                    let dt = f32::from_bits((kt >> 32) as u32);
+                    ids[i] != ids[r.v[0]] && s[i].depth < dt
+                }
+            };
+            if point_wins {
+                let (sx, sy) = centre(i);
+                *out.rgb = source.radiance[i];
+                *out.depth = s[i].depth;
+                *out.id = ids[i];
+                *out.class = source.material_class[i];
+                *out.stretch = 1.0;
+                *out.flow = [(s[i].tx as f64 - sx) as f32, (s[i].ty as f64 - sy) as f32];
+                *out.is_hole = false;
+                return;
+            }
+        }
+        let Some((r, l)) = tri else { return };
+        let (w, _) = perspective(s, r.v, l);
+        let mut acc = [0.0f64; 3];
+        let (mut sx, mut sy) = (0.0, 0.0);
+        let mut best = 0;
+        for k in 0..3 {
+            let c = source.radiance[r.v[k]];
+            for ch in 0..3 {
+                acc[ch] += w[k] * c[ch] as f64;
+            }
+            let (cx, cy) = centre(r.v[k]);
+            sx += w[k] * cx;
+            sy += w[k] * cy;
+            if w[k] > w[best] {
+                best = k;
+            }
+        }
+        *out.rgb = [acc[0] as f32, acc[1] as f32, acc[2] as f32];
+        *out.depth = f32::from_bits((kt >> 32) as u32);
+        *out.id = ids[r.v[0]];
+        *out.class = source.material_class[r.v[best]];
+        *out.stretch = r.area2 as f32;
+        *out.flow = [(tx - sx) as f32, (ty - sy) as f32];
+        *out.is_hole = false;
+    }
 }
 
 /// B3.6: the keyframe itself. Pixels with an invalid depth (NaN, ≤ 0) are holes.
