@@ -407,118 +407,29 @@ impl SceneBuilder {
 
     /// Serialises to glTF JSON and the binary buffer (positions, normals, indices per mesh).
     fn to_gltf(&self, bin_name: &str) -> (Vec<u8>, Vec<u8>) {
-        let mut bin: Vec<u8> = Vec::new();
-        let mut views = Vec::new();
-        let mut accessors = Vec::new();
-        let mut meshes = Vec::new();
-        let mut nodes = Vec::new();
-        let mut push_view = |bin: &mut Vec<u8>, bytes: &[u8], target: u32| -> usize {
-            let offset = bin.len();
-            bin.extend_from_slice(bytes);
-            while !bin.len().is_multiple_of(4) {
-                bin.push(0);
-            }
-            let mut view = json!({ "buffer": 0, "byteOffset": offset, "byteLength": bytes.len() });
-            // Animation data has no buffer target (0 here).
-            if target != 0 {
-                view["target"] = json!(target);
-            }
-            views.push(view);
-            views.len() - 1
-        };
-        for mesh in self.meshes.iter().filter(|m| !m.indices.is_empty()) {
-            let mut bytes = Vec::with_capacity(mesh.positions.len() * 12);
-            let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-            for p in &mesh.positions {
-                lo = lo.min(*p);
-                hi = hi.max(*p);
-                for c in p.to_array() {
-                    bytes.extend_from_slice(&c.to_le_bytes());
-                }
-            }
-            let pos_view = push_view(&mut bin, &bytes, 34962);
-            let bytes: Vec<u8> = mesh
-                .normals
-                .iter()
-                .flat_map(|n| n.to_array())
-                .flat_map(f32::to_le_bytes)
-                .collect();
-            let nrm_view = push_view(&mut bin, &bytes, 34962);
-            let bytes: Vec<u8> = mesh.indices.iter().flat_map(|i| i.to_le_bytes()).collect();
-            let idx_view = push_view(&mut bin, &bytes, 34963);
-            let f = |v: Vec3| v.to_array().map(|c| c as f64);
-            accessors.push(json!({
-                "bufferView": pos_view, "componentType": 5126, "count": mesh.positions.len(),
-                "type": "VEC3", "min": f(lo), "max": f(hi)
-            }));
-            accessors.push(json!({
-                "bufferView": nrm_view, "componentType": 5126, "count": mesh.normals.len(),
-                "type": "VEC3"
-            }));
-            accessors.push(json!({
-                "bufferView": idx_view, "componentType": 5125, "count": mesh.indices.len(),
-                "type": "SCALAR"
-            }));
-            let a = accessors.len();
-            meshes.push(json!({
-                "name": mesh.name,
-                "primitives": [{
-                    "attributes": { "POSITION": a - 3, "NORMAL": a - 2 },
-                    "indices": a - 1,
-                    "material": mesh.material,
-                    "mode": 4
-                }]
-            }));
-            nodes.push(json!({ "name": mesh.name, "mesh": meshes.len() - 1 }));
-        }
-        let mut animations = Vec::new();
+        let mut buffers = GltfBuffers::default();
         let drawn: Vec<&MeshBuilder> = self
             .meshes
             .iter()
             .filter(|m| !m.indices.is_empty())
             .collect();
+        let mut meshes = Vec::new();
+        let mut nodes = Vec::new();
+        for mesh in &drawn {
+            meshes.push(buffers.push_mesh(mesh));
+            nodes.push(json!({ "name": mesh.name, "mesh": meshes.len() - 1 }));
+        }
+        let mut animations = Vec::new();
         for motion in &self.motions {
             let node = drawn
                 .iter()
                 .position(|m| m.name == motion.mesh)
                 .unwrap_or_else(|| panic!("example motion of unknown mesh {}", motion.mesh));
-            let bytes: Vec<u8> = motion.times.iter().flat_map(|t| t.to_le_bytes()).collect();
-            let time_view = push_view(&mut bin, &bytes, 0);
-            let bytes: Vec<u8> = motion
-                .offsets
-                .iter()
-                .flatten()
-                .flat_map(|c| c.to_le_bytes())
-                .collect();
-            let value_view = push_view(&mut bin, &bytes, 0);
-            let (t0, t1) = (motion.times[0], motion.times[motion.times.len() - 1]);
-            accessors.push(json!({
-                "bufferView": time_view, "componentType": 5126, "count": motion.times.len(),
-                "type": "SCALAR", "min": [t0], "max": [t1]
-            }));
-            accessors.push(json!({
-                "bufferView": value_view, "componentType": 5126, "count": motion.offsets.len(),
-                "type": "VEC3"
-            }));
-            let a = accessors.len();
-            animations.push(json!({
-                "name": format!("{}_motion", motion.mesh),
-                "samplers": [{ "input": a - 2, "output": a - 1, "interpolation": "LINEAR" }],
-                "channels": [{ "sampler": 0, "target": { "node": node, "path": "translation" } }]
-            }));
+            animations.push(buffers.push_motion(motion, node));
         }
         let mut cameras = Vec::new();
         for (name, cam) in &self.cameras {
-            cameras.push(json!({
-                "name": name,
-                "type": "perspective",
-                "perspective": {
-                    "yfov": cam.yfov_deg.to_radians(),
-                    "aspectRatio": cam.width as f64 / cam.height as f64,
-                    "znear": 0.05,
-                    "zfar": 200.0
-                }
-            }));
+            cameras.push(camera_json(name, cam));
             let q = cam.rotation;
             nodes.push(json!({
                 "name": name,
@@ -529,30 +440,7 @@ impl SceneBuilder {
         }
         let mut lights = Vec::new();
         for light in &self.point_lights {
-            let mut l = json!({
-                "name": light.name,
-                "type": "point",
-                "color": light.colour,
-                "intensity": light.candela
-            });
-            if let Some(range) = light.range {
-                l["range"] = json!(range);
-            }
-            let mut node = json!({
-                "name": light.name,
-                "translation": light.position.to_array(),
-                "extensions": { "KHR_lights_punctual": { "light": lights.len() } }
-            });
-            if let Some(cone) = light.spot {
-                l["type"] = json!("spot");
-                l["spot"] = json!({
-                    "innerConeAngle": cone.inner_rad,
-                    "outerConeAngle": cone.outer_rad
-                });
-                // Spots shine along the node's −z: turn −z to −y (−90° about x).
-                let h = std::f64::consts::FRAC_1_SQRT_2;
-                node["rotation"] = json!([-h, 0.0, 0.0, h]);
-            }
+            let (l, node) = light.to_json(lights.len());
             lights.push(l);
             nodes.push(node);
         }
@@ -564,6 +452,11 @@ impl SceneBuilder {
         if !lights.is_empty() {
             extensions_used.insert(0, "KHR_lights_punctual");
         }
+        let GltfBuffers {
+            bin,
+            views,
+            accessors,
+        } = buffers;
         let mut gltf = json!({
             "asset": { "version": "2.0", "generator": "glimpse example (generated by code)" },
             "extensionsUsed": extensions_used,
@@ -601,6 +494,156 @@ impl SceneBuilder {
 
     fn triangle_count(&self) -> usize {
         self.meshes.iter().map(MeshBuilder::triangle_count).sum()
+    }
+}
+
+/// The binary buffer of a glTF file being written, with its buffer views and accessors.
+#[derive(Default)]
+struct GltfBuffers {
+    bin: Vec<u8>,
+    views: Vec<Value>,
+    accessors: Vec<Value>,
+}
+
+impl GltfBuffers {
+    /// Appends `bytes` (padded to 4 bytes) as a buffer view with buffer `target` (0: none);
+    /// returns the view's index.
+    fn push_view(&mut self, bytes: &[u8], target: u32) -> usize {
+        let bin = &mut self.bin;
+        let offset = bin.len();
+        bin.extend_from_slice(bytes);
+        while !bin.len().is_multiple_of(4) {
+            bin.push(0);
+        }
+        let mut view = json!({ "buffer": 0, "byteOffset": offset, "byteLength": bytes.len() });
+        // Animation data has no buffer target (0 here).
+        if target != 0 {
+            view["target"] = json!(target);
+        }
+        self.views.push(view);
+        self.views.len() - 1
+    }
+
+    /// Appends a mesh's positions, normals and indices (views and accessors); returns the
+    /// glTF mesh.
+    fn push_mesh(&mut self, mesh: &MeshBuilder) -> Value {
+        let mut bytes = Vec::with_capacity(mesh.positions.len() * 12);
+        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        for p in &mesh.positions {
+            lo = lo.min(*p);
+            hi = hi.max(*p);
+            for c in p.to_array() {
+                bytes.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        let pos_view = self.push_view(&bytes, 34962);
+        let bytes: Vec<u8> = mesh
+            .normals
+            .iter()
+            .flat_map(|n| n.to_array())
+            .flat_map(f32::to_le_bytes)
+            .collect();
+        let nrm_view = self.push_view(&bytes, 34962);
+        let bytes: Vec<u8> = mesh.indices.iter().flat_map(|i| i.to_le_bytes()).collect();
+        let idx_view = self.push_view(&bytes, 34963);
+        let f = |v: Vec3| v.to_array().map(|c| c as f64);
+        self.accessors.push(json!({
+            "bufferView": pos_view, "componentType": 5126, "count": mesh.positions.len(),
+            "type": "VEC3", "min": f(lo), "max": f(hi)
+        }));
+        self.accessors.push(json!({
+            "bufferView": nrm_view, "componentType": 5126, "count": mesh.normals.len(),
+            "type": "VEC3"
+        }));
+        self.accessors.push(json!({
+            "bufferView": idx_view, "componentType": 5125, "count": mesh.indices.len(),
+            "type": "SCALAR"
+        }));
+        let a = self.accessors.len();
+        json!({
+            "name": mesh.name,
+            "primitives": [{
+                "attributes": { "POSITION": a - 3, "NORMAL": a - 2 },
+                "indices": a - 1,
+                "material": mesh.material,
+                "mode": 4
+            }]
+        })
+    }
+
+    /// Appends a motion's key times and offsets (views and accessors); returns the glTF
+    /// animation of the motion, moving node `node`.
+    fn push_motion(&mut self, motion: &MotionSpec, node: usize) -> Value {
+        let bytes: Vec<u8> = motion.times.iter().flat_map(|t| t.to_le_bytes()).collect();
+        let time_view = self.push_view(&bytes, 0);
+        let bytes: Vec<u8> = motion
+            .offsets
+            .iter()
+            .flatten()
+            .flat_map(|c| c.to_le_bytes())
+            .collect();
+        let value_view = self.push_view(&bytes, 0);
+        let (t0, t1) = (motion.times[0], motion.times[motion.times.len() - 1]);
+        self.accessors.push(json!({
+            "bufferView": time_view, "componentType": 5126, "count": motion.times.len(),
+            "type": "SCALAR", "min": [t0], "max": [t1]
+        }));
+        self.accessors.push(json!({
+            "bufferView": value_view, "componentType": 5126, "count": motion.offsets.len(),
+            "type": "VEC3"
+        }));
+        let a = self.accessors.len();
+        json!({
+            "name": format!("{}_motion", motion.mesh),
+            "samplers": [{ "input": a - 2, "output": a - 1, "interpolation": "LINEAR" }],
+            "channels": [{ "sampler": 0, "target": { "node": node, "path": "translation" } }]
+        })
+    }
+}
+
+/// The glTF perspective camera of `cam`.
+fn camera_json(name: &str, cam: &Camera) -> Value {
+    json!({
+        "name": name,
+        "type": "perspective",
+        "perspective": {
+            "yfov": cam.yfov_deg.to_radians(),
+            "aspectRatio": cam.width as f64 / cam.height as f64,
+            "znear": 0.05,
+            "zfar": 200.0
+        }
+    })
+}
+
+impl PointLightSpec {
+    /// The `KHR_lights_punctual` light, which will be light `index` of the file, and the
+    /// node that places it.
+    fn to_json(&self, index: usize) -> (Value, Value) {
+        let mut l = json!({
+            "name": self.name,
+            "type": "point",
+            "color": self.colour,
+            "intensity": self.candela
+        });
+        if let Some(range) = self.range {
+            l["range"] = json!(range);
+        }
+        let mut node = json!({
+            "name": self.name,
+            "translation": self.position.to_array(),
+            "extensions": { "KHR_lights_punctual": { "light": index } }
+        });
+        if let Some(cone) = self.spot {
+            l["type"] = json!("spot");
+            l["spot"] = json!({
+                "innerConeAngle": cone.inner_rad,
+                "outerConeAngle": cone.outer_rad
+            });
+            // Spots shine along the node's −z: turn −z to −y (−90° about x).
+            let h = std::f64::consts::FRAC_1_SQRT_2;
+            node["rotation"] = json!([-h, 0.0, 0.0, h]);
+        }
+        (l, node)
     }
 }
 
@@ -681,7 +724,50 @@ fn build_atrium() -> SceneBuilder {
     };
     let v = DVec3::new;
 
-    // Floor: 1 m tiles, checkered in two polished stones, over courtyard and arcades.
+    // The meshes and lights are added in a fixed order: it is the order of the file's nodes.
+    add_atrium_floor(&mut s);
+    for (side, sx) in [("west", -1.0), ("east", 1.0)] {
+        for (storey, &(y0, y_spring, y_slab, y_slab_top)) in STOREYS.iter().enumerate() {
+            let arcade = ArcadeStorey {
+                side,
+                sx,
+                storey,
+                y0,
+                y_spring,
+                y_slab,
+                y_slab_top,
+            };
+            arcade.add_columns(&mut s);
+            arcade.add_arches(&mut s);
+            arcade.add_slab(&mut s);
+            arcade.add_outer_wall(&mut s);
+            arcade.add_lights(&mut s);
+        }
+        add_atrium_railing(&mut s, side, sx);
+    }
+    add_atrium_end_walls(&mut s);
+    add_atrium_plinths(&mut s);
+    add_atrium_sky(&mut s);
+    add_atrium_lanterns(&mut s);
+
+    s.cameras.push((
+        "entrance".into(),
+        Camera::look_at(
+            v(0.0, 1.7, 10.5),
+            v(-1.0, 1.9, 0.0),
+            DVec3::Y,
+            55.0,
+            640,
+            360,
+        )
+        .expect("the entrance camera is valid"),
+    ));
+    s
+}
+
+/// Floor: 1 m tiles, checkered in two polished stones, over courtyard and arcades.
+fn add_atrium_floor(s: &mut SceneBuilder) {
+    let v = DVec3::new;
     for (parity, material) in [(0, "floor_cream"), (1, "floor_terracotta")] {
         let floor = s.mesh(format!("floor_{}", &material[6..]), material);
         for i in 0..(2.0 * HALF_W) as i32 {
@@ -702,146 +788,196 @@ fn build_atrium() -> SceneBuilder {
             }
         }
     }
+}
 
-    for (side, sx) in [("west", -1.0), ("east", 1.0)] {
-        let col_x = sx * COL_X;
-        for (storey, &(y0, y_spring, y_slab, y_slab_top)) in STOREYS.iter().enumerate() {
-            // Columns: plinth, shaft, capital.
-            for k in 0..N_COLUMNS {
-                let z = FIRST_COL_Z + BAY * k as f64;
-                let c = s.mesh(format!("column_{side}_{storey}_{k}"), "stone");
-                c.cuboid(
-                    v(col_x - 0.3, y0, z - 0.3),
-                    v(col_x + 0.3, y0 + 0.3, z + 0.3),
-                );
-                c.cylinder(v(col_x, y0 + 0.3, z), 0.21, y_spring - 0.2 - (y0 + 0.3), 24);
-                c.cuboid(
-                    v(col_x - 0.3, y_spring - 0.2, z - 0.3),
-                    v(col_x + 0.3, y_spring, z + 0.3),
-                );
-            }
-            // Arches between the columns, lintels from the end columns to the end walls.
-            let arches = s.mesh(format!("arcade_{side}_{storey}"), "stone");
-            let (x_front, x_back) = (col_x - sx * ARCADE_T, col_x + sx * ARCADE_T);
-            for k in 0..N_COLUMNS - 1 {
-                let z0 = FIRST_COL_Z + BAY * k as f64;
-                arches.arch_wall(
-                    x_front,
-                    x_back,
-                    z0,
-                    z0 + BAY,
-                    y_spring,
-                    y_slab,
-                    0.5 * BAY - 0.3,
-                    16,
-                );
-            }
-            let (x_lo, x_hi) = (col_x - ARCADE_T, col_x + ARCADE_T);
-            arches.cuboid(
-                v(x_lo, y_spring, -HALF_L),
-                v(x_hi, y_slab, FIRST_COL_Z - 0.3),
-            );
-            let last = FIRST_COL_Z + BAY * (N_COLUMNS - 1) as f64;
-            arches.cuboid(v(x_lo, y_spring, last + 0.3), v(x_hi, y_slab, HALF_L));
-            arches.cuboid(v(x_lo, y0, -HALF_L), v(x_hi, y_spring, -HALF_L + 0.6));
-            arches.cuboid(v(x_lo, y0, HALF_L - 0.6), v(x_hi, y_spring, HALF_L));
+/// One storey of the arcade on one long side of the atrium.
+struct ArcadeStorey {
+    /// `west` or `east`, for mesh and light names.
+    side: &'static str,
+    /// −1 on the west side, +1 on the east side.
+    sx: f64,
+    /// 0 for the ground floor, 1 for the gallery.
+    storey: usize,
+    /// The levels of [`STOREYS`]: floor, spring of the arches, underside and top of the slab.
+    y0: f64,
+    y_spring: f64,
+    y_slab: f64,
+    y_slab_top: f64,
+}
 
-            // The slab above this storey (gallery floor, then roof), over the arcade.
-            let (sx_lo, sx_hi) = if sx < 0.0 {
-                (-HALF_W, -COL_X + ARCADE_T)
-            } else {
-                (COL_X - ARCADE_T, HALF_W)
-            };
-            s.mesh(format!("slab_{side}_{storey}"), "stone")
-                .cuboid(v(sx_lo, y_slab, -HALF_L), v(sx_hi, y_slab_top, HALF_L));
-
-            // Outer wall of this storey, with pilasters facing the columns.
-            let wall_material = if storey == 0 {
-                "plaster_ochre"
-            } else {
-                "plaster_rose"
-            };
-            let wall = s.mesh(format!("wall_{side}_{storey}"), wall_material);
-            let wx = sx * HALF_W;
-            wall.quad(
-                [
-                    v(wx, y0, -HALF_L),
-                    v(wx, y_slab, -HALF_L),
-                    v(wx, y_slab, HALF_L),
-                    v(wx, y0, HALF_L),
-                ],
-                v(-sx, 0.0, 0.0),
-            );
-            let pilasters = s.mesh(format!("pilasters_{side}_{storey}"), "stone");
-            for k in 0..N_COLUMNS {
-                let z = FIRST_COL_Z + BAY * k as f64;
-                let (px0, px1) = if sx < 0.0 {
-                    (wx, wx + 0.15)
-                } else {
-                    (wx - 0.15, wx)
-                };
-                pilasters.cuboid(v(px0, y0, z - 0.25), v(px1, y_slab, z + 0.25));
-            }
-
-            // Lights in the arcade ceiling, one per bay: a small bright emissive lamp (an area
-            // light, so it is seen and reflected in the glossy floor) with a downward spot light
-            // just below it that carries most of the light noise-free. The spots' cones keep the
-            // ceiling dark around the lamps, and their range bounds the shadow rays per point.
-            let lx = sx * 0.5 * (COL_X + HALF_W);
-            let y = y_slab - 0.01;
-            let (material, candela) = if storey == 0 {
-                ("light_warm", ARCADE_SPOT_CANDELA[0])
-            } else {
-                ("light_gallery", ARCADE_SPOT_CANDELA[1])
-            };
-            let lamps = s.mesh(format!("lamps_{side}_{storey}"), material);
-            let h = 0.5 * LAMP_SIZE;
-            for k in 0..N_COLUMNS - 1 {
-                let zc = FIRST_COL_Z + BAY * (k as f64 + 0.5);
-                lamps.quad(
-                    [
-                        v(lx - h, y, zc - h),
-                        v(lx + h, y, zc - h),
-                        v(lx + h, y, zc + h),
-                        v(lx - h, y, zc + h),
-                    ],
-                    DVec3::NEG_Y,
-                );
-            }
-            for k in 0..N_COLUMNS - 1 {
-                let zc = FIRST_COL_Z + BAY * (k as f64 + 0.5);
-                s.point_lights.push(PointLightSpec {
-                    name: format!("spot_{side}_{storey}_{k}"),
-                    position: v(lx, y - 0.03, zc),
-                    colour: [1.0, 0.78, 0.52],
-                    candela,
-                    spot: Some(SpotCone {
-                        inner_rad: 55f64.to_radians(),
-                        outer_rad: 80f64.to_radians(),
-                    }),
-                    range: Some(ARCADE_SPOT_RANGE),
-                });
-            }
-        }
-
-        // Glass railings between the upper columns.
-        let (y0, ..) = STOREYS[1];
-        let rail = s.mesh(format!("railing_{side}"), "glass");
-        for k in 0..N_COLUMNS - 1 {
-            let z0 = FIRST_COL_Z + BAY * k as f64 + 0.3;
-            rail.cuboid(
-                v(col_x - 0.03, y0, z0),
-                v(col_x + 0.03, y0 + 1.0, z0 + BAY - 0.6),
-            );
-        }
-        let handrail = s.mesh(format!("handrail_{side}"), "bronze");
-        handrail.cuboid(
-            v(col_x - 0.05, STOREYS[1].0 + 1.0, FIRST_COL_Z),
-            v(col_x + 0.05, STOREYS[1].0 + 1.06, -FIRST_COL_Z),
-        );
+impl ArcadeStorey {
+    fn col_x(&self) -> f64 {
+        self.sx * COL_X
     }
 
-    // End walls. The far one (z = −L) is cool blue and carries the mirror.
+    /// Columns: plinth, shaft, capital.
+    fn add_columns(&self, s: &mut SceneBuilder) {
+        let v = DVec3::new;
+        let (side, storey, col_x, y0, y_spring) =
+            (self.side, self.storey, self.col_x(), self.y0, self.y_spring);
+        for k in 0..N_COLUMNS {
+            let z = FIRST_COL_Z + BAY * k as f64;
+            let c = s.mesh(format!("column_{side}_{storey}_{k}"), "stone");
+            c.cuboid(
+                v(col_x - 0.3, y0, z - 0.3),
+                v(col_x + 0.3, y0 + 0.3, z + 0.3),
+            );
+            c.cylinder(v(col_x, y0 + 0.3, z), 0.21, y_spring - 0.2 - (y0 + 0.3), 24);
+            c.cuboid(
+                v(col_x - 0.3, y_spring - 0.2, z - 0.3),
+                v(col_x + 0.3, y_spring, z + 0.3),
+            );
+        }
+    }
+
+    /// Arches between the columns, lintels from the end columns to the end walls.
+    fn add_arches(&self, s: &mut SceneBuilder) {
+        let v = DVec3::new;
+        let (sx, col_x, y0, y_spring, y_slab) =
+            (self.sx, self.col_x(), self.y0, self.y_spring, self.y_slab);
+        let arches = s.mesh(format!("arcade_{}_{}", self.side, self.storey), "stone");
+        let (x_front, x_back) = (col_x - sx * ARCADE_T, col_x + sx * ARCADE_T);
+        for k in 0..N_COLUMNS - 1 {
+            let z0 = FIRST_COL_Z + BAY * k as f64;
+            arches.arch_wall(
+                x_front,
+                x_back,
+                z0,
+                z0 + BAY,
+                y_spring,
+                y_slab,
+                0.5 * BAY - 0.3,
+                16,
+            );
+        }
+        let (x_lo, x_hi) = (col_x - ARCADE_T, col_x + ARCADE_T);
+        arches.cuboid(
+            v(x_lo, y_spring, -HALF_L),
+            v(x_hi, y_slab, FIRST_COL_Z - 0.3),
+        );
+        let last = FIRST_COL_Z + BAY * (N_COLUMNS - 1) as f64;
+        arches.cuboid(v(x_lo, y_spring, last + 0.3), v(x_hi, y_slab, HALF_L));
+        arches.cuboid(v(x_lo, y0, -HALF_L), v(x_hi, y_spring, -HALF_L + 0.6));
+        arches.cuboid(v(x_lo, y0, HALF_L - 0.6), v(x_hi, y_spring, HALF_L));
+    }
+
+    /// The slab above this storey (gallery floor, then roof), over the arcade.
+    fn add_slab(&self, s: &mut SceneBuilder) {
+        let v = DVec3::new;
+        let (sx_lo, sx_hi) = if self.sx < 0.0 {
+            (-HALF_W, -COL_X + ARCADE_T)
+        } else {
+            (COL_X - ARCADE_T, HALF_W)
+        };
+        s.mesh(format!("slab_{}_{}", self.side, self.storey), "stone")
+            .cuboid(
+                v(sx_lo, self.y_slab, -HALF_L),
+                v(sx_hi, self.y_slab_top, HALF_L),
+            );
+    }
+
+    /// Outer wall of this storey, with pilasters facing the columns.
+    fn add_outer_wall(&self, s: &mut SceneBuilder) {
+        let v = DVec3::new;
+        let (side, storey, sx, y0, y_slab) =
+            (self.side, self.storey, self.sx, self.y0, self.y_slab);
+        let wall_material = if storey == 0 {
+            "plaster_ochre"
+        } else {
+            "plaster_rose"
+        };
+        let wall = s.mesh(format!("wall_{side}_{storey}"), wall_material);
+        let wx = sx * HALF_W;
+        wall.quad(
+            [
+                v(wx, y0, -HALF_L),
+                v(wx, y_slab, -HALF_L),
+                v(wx, y_slab, HALF_L),
+                v(wx, y0, HALF_L),
+            ],
+            v(-sx, 0.0, 0.0),
+        );
+        let pilasters = s.mesh(format!("pilasters_{side}_{storey}"), "stone");
+        for k in 0..N_COLUMNS {
+            let z = FIRST_COL_Z + BAY * k as f64;
+            let (px0, px1) = if sx < 0.0 {
+                (wx, wx + 0.15)
+            } else {
+                (wx - 0.15, wx)
+            };
+            pilasters.cuboid(v(px0, y0, z - 0.25), v(px1, y_slab, z + 0.25));
+        }
+    }
+
+    /// Lights in the arcade ceiling, one per bay: a small bright emissive lamp (an area
+    /// light, so it is seen and reflected in the glossy floor) with a downward spot light
+    /// just below it that carries most of the light noise-free. The spots' cones keep the
+    /// ceiling dark around the lamps, and their range bounds the shadow rays per point.
+    fn add_lights(&self, s: &mut SceneBuilder) {
+        let v = DVec3::new;
+        let (side, storey) = (self.side, self.storey);
+        let lx = self.sx * 0.5 * (COL_X + HALF_W);
+        let y = self.y_slab - 0.01;
+        let (material, candela) = if storey == 0 {
+            ("light_warm", ARCADE_SPOT_CANDELA[0])
+        } else {
+            ("light_gallery", ARCADE_SPOT_CANDELA[1])
+        };
+        let lamps = s.mesh(format!("lamps_{side}_{storey}"), material);
+        let h = 0.5 * LAMP_SIZE;
+        for k in 0..N_COLUMNS - 1 {
+            let zc = FIRST_COL_Z + BAY * (k as f64 + 0.5);
+            lamps.quad(
+                [
+                    v(lx - h, y, zc - h),
+                    v(lx + h, y, zc - h),
+                    v(lx + h, y, zc + h),
+                    v(lx - h, y, zc + h),
+                ],
+                DVec3::NEG_Y,
+            );
+        }
+        for k in 0..N_COLUMNS - 1 {
+            let zc = FIRST_COL_Z + BAY * (k as f64 + 0.5);
+            s.point_lights.push(PointLightSpec {
+                name: format!("spot_{side}_{storey}_{k}"),
+                position: v(lx, y - 0.03, zc),
+                colour: [1.0, 0.78, 0.52],
+                candela,
+                spot: Some(SpotCone {
+                    inner_rad: 55f64.to_radians(),
+                    outer_rad: 80f64.to_radians(),
+                }),
+                range: Some(ARCADE_SPOT_RANGE),
+            });
+        }
+    }
+}
+
+/// Glass railings between the upper columns on one side (`sx` −1 west, +1 east), and their
+/// bronze handrail.
+fn add_atrium_railing(s: &mut SceneBuilder, side: &str, sx: f64) {
+    let v = DVec3::new;
+    let col_x = sx * COL_X;
+    let (y0, ..) = STOREYS[1];
+    let rail = s.mesh(format!("railing_{side}"), "glass");
+    for k in 0..N_COLUMNS - 1 {
+        let z0 = FIRST_COL_Z + BAY * k as f64 + 0.3;
+        rail.cuboid(
+            v(col_x - 0.03, y0, z0),
+            v(col_x + 0.03, y0 + 1.0, z0 + BAY - 0.6),
+        );
+    }
+    let handrail = s.mesh(format!("handrail_{side}"), "bronze");
+    handrail.cuboid(
+        v(col_x - 0.05, STOREYS[1].0 + 1.0, FIRST_COL_Z),
+        v(col_x + 0.05, STOREYS[1].0 + 1.06, -FIRST_COL_Z),
+    );
+}
+
+/// End walls. The far one (z = −L) is cool blue and carries the bronze-framed mirror.
+fn add_atrium_end_walls(s: &mut SceneBuilder) {
+    let v = DVec3::new;
     s.mesh("wall_far", "plaster_blue").quad(
         [
             v(-HALF_W, 0.0, -HALF_L),
@@ -876,8 +1012,11 @@ fn build_atrium() -> SceneBuilder {
     frame.cuboid(v(-mx - t, my1, zb), v(mx + t, my1 + t, zf));
     frame.cuboid(v(-mx - t, my0, zb), v(-mx, my1, zf));
     frame.cuboid(v(mx, my0, zb), v(mx + t, my1, zf));
+}
 
-    // Two plinths in the courtyard: a chrome sphere and a glass sphere.
+/// Two plinths in the courtyard: a chrome sphere and a glass sphere.
+fn add_atrium_plinths(s: &mut SceneBuilder) {
+    let v = DVec3::new;
     let chrome_at = v(-2.0, 0.9, -2.5);
     let glass_at = v(2.2, 0.9, 1.5);
     for (name, at) in [("plinth_chrome", chrome_at), ("plinth_glass", glass_at)] {
@@ -888,10 +1027,13 @@ fn build_atrium() -> SceneBuilder {
         .sphere(chrome_at + v(0.0, 0.55, 0.0), 0.55, 48, 24);
     s.mesh("sphere_glass", "glass")
         .sphere(glass_at + v(0.0, 0.6, 0.0), 0.6, 48, 24);
+}
 
-    // The sky: the open roof as a large, cool, downward-facing area light, in four sections
-    // along the courtyard so that each gets its own shadow samples (the renderer samples every
-    // emissive mesh separately): a wall near one end is not lit by samples from the far end.
+/// The sky: the open roof as a large, cool, downward-facing area light, in four sections
+/// along the courtyard so that each gets its own shadow samples (the renderer samples every
+/// emissive mesh separately): a wall near one end is not lit by samples from the far end.
+fn add_atrium_sky(s: &mut SceneBuilder) {
+    let v = DVec3::new;
     let x = COL_X - ARCADE_T;
     for i in 0..SKY_SECTIONS {
         let z0 = -HALF_L + 2.0 * HALF_L * i as f64 / SKY_SECTIONS as f64;
@@ -906,10 +1048,12 @@ fn build_atrium() -> SceneBuilder {
             DVec3::NEG_Y,
         );
     }
+}
 
-    // Three lanterns high over the courtyard: neutral-cool point lights that give the columns
-    // crisp shadows and carry most of the courtyard's light noise-free (the sky's large area
-    // light is noisy at low sample counts, so it only fills).
+/// Three lanterns high over the courtyard: neutral-cool point lights that give the columns
+/// crisp shadows and carry most of the courtyard's light noise-free (the sky's large area
+/// light is noisy at low sample counts, so it only fills).
+fn add_atrium_lanterns(s: &mut SceneBuilder) {
     for (name, z) in [
         ("lantern_far", -8.0),
         ("lantern_centre", 0.0),
@@ -917,27 +1061,13 @@ fn build_atrium() -> SceneBuilder {
     ] {
         s.point_lights.push(PointLightSpec {
             name: name.into(),
-            position: v(0.0, 8.0, z),
+            position: DVec3::new(0.0, 8.0, z),
             colour: [0.86, 0.92, 1.0],
             candela: LANTERN_CANDELA,
             spot: None,
             range: None,
         });
     }
-
-    s.cameras.push((
-        "entrance".into(),
-        Camera::look_at(
-            v(0.0, 1.7, 10.5),
-            v(-1.0, 1.9, 0.0),
-            DVec3::Y,
-            55.0,
-            640,
-            360,
-        )
-        .expect("the entrance camera is valid"),
-    ));
-    s
 }
 
 /// Writes the atrium as `atrium.gltf` + `atrium.bin` into `dir` (created if needed) and returns

@@ -699,8 +699,12 @@ impl<'a> Builder<'a> {
             ));
             return Ok(());
         }
-        let normal_matrix = linear.inverse().transpose();
-        let flip = det < 0.0;
+        let placement = Placement {
+            world,
+            linear,
+            normal_matrix: linear.inverse().transpose(),
+            flip: det < 0.0,
+        };
         let base_name = node
             .name()
             .or(mesh.name())
@@ -708,317 +712,376 @@ impl<'a> Builder<'a> {
             .unwrap_or_else(|| format!("mesh{}", mesh.index()));
 
         for primitive in mesh.primitives() {
-            let what = format!("mesh {} primitive {}", mesh.index(), primitive.index());
-            let mode = primitive.mode();
-            if !matches!(
-                mode,
-                Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
-            ) {
-                self.warn_once(format!(
-                    "{what}: {mode:?} primitives are skipped (only triangles are rendered)"
-                ));
-                continue;
-            }
-            // The crate's readers assert on mistyped or short accessors: check them first.
-            use gltf::accessor::{DataType as T, Dimensions as D};
-            use gltf::mesh::Semantic;
-            let vec3_f32 = |t, d| t == T::F32 && d == D::Vec3;
-            if let Some(a) = primitive.get(&Semantic::Positions) {
-                self.check_accessor(&a, &what, "POSITION", vec3_f32)?;
-            }
-            if let Some(a) = primitive.get(&Semantic::Normals) {
-                self.check_accessor(&a, &what, "NORMAL", vec3_f32)?;
-            }
-            if let Some(a) = primitive.get(&Semantic::Tangents) {
-                self.check_accessor(&a, &what, "TANGENT", |t, d| t == T::F32 && d == D::Vec4)?;
-            }
-            for a in primitive
-                .attributes()
-                .filter_map(|(s, a)| matches!(s, Semantic::TexCoords(_)).then_some(a))
-            {
-                self.check_accessor(&a, &what, "TEXCOORD", |t, d| {
-                    d == D::Vec2 && matches!(t, T::F32 | T::U8 | T::U16)
-                })?;
-            }
-            for (k, target) in primitive.morph_targets().enumerate() {
-                let name = format!("morph target {k}");
-                for a in [target.positions(), target.normals(), target.tangents()]
-                    .into_iter()
-                    .flatten()
-                {
-                    self.check_accessor(&a, &what, &name, vec3_f32)?;
-                }
-            }
-            if let Some(a) = primitive.indices() {
-                self.check_accessor(&a, &what, "indices", |t, d| {
-                    d == D::Scalar && matches!(t, T::U8 | T::U16 | T::U32)
-                })?;
-            }
-            if skin.is_some() {
-                if let Some(a) = primitive.get(&Semantic::Joints(0)) {
-                    self.check_accessor(&a, &what, "JOINTS_0", |t, d| {
-                        d == D::Vec4 && matches!(t, T::U8 | T::U16)
-                    })?;
-                }
-                if let Some(a) = primitive.get(&Semantic::Weights(0)) {
-                    self.check_accessor(&a, &what, "WEIGHTS_0", |t, d| {
-                        d == D::Vec4 && matches!(t, T::F32 | T::U8 | T::U16)
-                    })?;
-                }
-                if primitive.get(&Semantic::Joints(1)).is_some() {
-                    self.warn_once(format!(
-                        "{what}: JOINTS_1/WEIGHTS_1 are not read (four influences per vertex)"
-                    ));
-                }
-            }
-            let buffers = self.buffers;
-            let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
-            let Some(positions) = reader.read_positions() else {
-                self.warn_once(format!("{what}: no POSITION attribute, skipped"));
-                continue;
-            };
-            let mut positions: Vec<Vec3> = positions.map(Vec3::from).collect();
-            let vertex_count = positions.len();
-            let mut read_normals = reader
-                .read_normals()
-                .map(|ns| ns.map(Vec3::from).collect::<Vec<Vec3>>());
-            let mut read_tangents = reader
-                .read_tangents()
-                .map(|ts| ts.map(Vec4::from).collect::<Vec<Vec4>>());
-            // The unmorphed vertices, kept where the weights animate (for a MorphBinding).
-            let unmorphed = (self.keep_animated
-                && self.animated_weights.contains_key(&node.index()))
-            .then(|| {
-                (
-                    positions.clone(),
-                    read_normals.clone(),
-                    read_tangents.clone(),
-                )
-            });
-            let targets = self.morph(
-                node,
-                mesh,
-                &primitive,
-                &what,
-                &mut positions,
-                read_normals.as_mut(),
-                read_tangents.as_mut(),
-            )?;
-            let positions: Vec<Vec3> = positions
-                .into_iter()
-                .map(|p| world.transform_point3(p.as_dvec3()).as_vec3())
-                .collect();
-            if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
-                return Err(Error::scene(
-                    self.path,
-                    format!("{what}: vertex {i} has a non-finite position"),
-                ));
-            }
+            self.add_primitive(node, mesh, &primitive, &placement, skin, &base_name)?;
+        }
+        Ok(())
+    }
 
-            let normals = read_normals.map(|ns| {
-                ns.into_iter()
-                    .map(|n| {
-                        let t = (normal_matrix * n.as_dvec3()).normalize_or_zero();
-                        t.as_vec3()
-                    })
-                    .collect::<Vec<Vec3>>()
-            });
-            let normals = match normals {
-                Some(ns)
-                    if ns.len() == vertex_count
-                        && ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO) =>
-                {
-                    Some(ns)
-                }
-                Some(_) => {
-                    self.warn_once(format!(
-                        "{what}: unusable NORMAL attribute, using face normals"
-                    ));
-                    None
-                }
-                None => None,
-            };
+    /// Adds one primitive of [`Builder::add_mesh`] as a scene mesh: morphed at time 0, placed,
+    /// triangulated, with its material, texture coordinates and tangents and, for a skinned
+    /// node, its joint influences. A primitive that is not made of triangles, has no positions
+    /// or has only degenerate triangles is skipped.
+    fn add_primitive(
+        &mut self,
+        node: &gltf::Node,
+        mesh: &gltf::Mesh,
+        primitive: &gltf::Primitive,
+        placement: &Placement,
+        skin: Option<usize>,
+        base_name: &str,
+    ) -> Result<()> {
+        let what = format!("mesh {} primitive {}", mesh.index(), primitive.index());
+        let mode = primitive.mode();
+        if !matches!(
+            mode,
+            Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+        ) {
+            self.warn_once(format!(
+                "{what}: {mode:?} primitives are skipped (only triangles are rendered)"
+            ));
+            return Ok(());
+        }
+        self.check_primitive_accessors(primitive, &what, skin.is_some())?;
+        let buffers = self.buffers;
+        let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+        let Some(mut vertices) = Vertices::read(&reader) else {
+            self.warn_once(format!("{what}: no POSITION attribute, skipped"));
+            return Ok(());
+        };
+        let vertex_count = vertices.positions.len();
+        // The unmorphed vertices, kept where the weights animate (for a MorphBinding).
+        let unmorphed = (self.keep_animated && self.animated_weights.contains_key(&node.index()))
+            .then(|| vertices.clone());
+        let targets = self.morph(
+            node,
+            mesh,
+            primitive,
+            &what,
+            &mut vertices.positions,
+            vertices.normals.as_mut(),
+            vertices.tangents.as_mut(),
+        )?;
+        let positions = self.place_positions(&what, placement, vertices.positions)?;
+        let normals = self.place_normals(&what, placement, vertices.normals, vertex_count);
 
-            let material = self.material(&primitive.material())?;
-            let mat = &self.scene.materials[material as usize];
-            let refs = [
-                mat.base_color_texture,
-                mat.metallic_roughness_texture,
-                mat.emissive_texture,
-                mat.transmission_texture,
-                mat.normal_texture.map(|n| n.texture),
-                mat.clearcoat_texture,
-                mat.clearcoat_roughness_texture,
-                mat.clearcoat_normal_texture.map(|n| n.texture),
-                mat.sheen_color_texture,
-                mat.sheen_roughness_texture,
-                mat.specular_texture,
-                mat.specular_color_texture,
-            ];
-            // Tangents for the normal maps (the base's set, else the coat's).
-            let normal_map = mat
-                .normal_texture
-                .or(mat.clearcoat_normal_texture)
-                .map(|n| n.texture.tex_coord);
-            let uses = |set: u32| refs.iter().flatten().any(|t| t.tex_coord == set);
-            if refs.iter().flatten().any(|t| t.tex_coord > 1) {
-                self.warn_once(format!(
-                    "{what}: texture coordinate sets above TEXCOORD_1 are not read (set 0 is used)"
-                ));
-            }
-            let read_set = |set: u32| {
-                reader
-                    .read_tex_coords(set)
-                    .map(|uv| uv.into_f32().map(Vec2::from).collect::<Vec<Vec2>>())
-                    .filter(|uv| uv.len() == vertex_count)
-            };
-            let uvs = read_set(0);
-            let uvs1 = if uses(1) { read_set(1) } else { None };
-            let tangents = match normal_map {
-                None => None,
-                Some(_) => read_tangents.map(|ts| {
-                    ts.into_iter()
-                        .map(|t| {
-                            let v = (linear * DVec3::new(t[0] as f64, t[1] as f64, t[2] as f64))
-                                .normalize_or_zero()
-                                .as_vec3();
-                            let w = if (t[3] < 0.0) != flip { -1.0 } else { 1.0 };
-                            v.extend(w)
-                        })
-                        .collect::<Vec<Vec4>>()
-                }),
-            };
-            let tangents = tangents.filter(|ts| {
+        let material = self.material(&primitive.material())?;
+        let sets = self.tex_coord_use(material, &what);
+        let read_set = |set: u32| {
+            reader
+                .read_tex_coords(set)
+                .map(|uv| uv.into_f32().map(Vec2::from).collect::<Vec<Vec2>>())
+                .filter(|uv| uv.len() == vertex_count)
+        };
+        let uvs = read_set(0);
+        let uvs1 = if sets.set1 { read_set(1) } else { None };
+        let tangents = sets
+            .normal_map
+            .and(vertices.tangents)
+            .map(|ts| placement.tangents(ts))
+            .filter(|ts| {
                 ts.len() == vertex_count && ts.iter().all(|t| t.is_finite() && t.w != 0.0)
             });
 
-            let raw: Vec<u32> = match reader.read_indices() {
-                Some(ix) => ix.into_u32().collect(),
-                None => (0..vertex_count as u32).collect(),
-            };
-            if let Some(&bad) = raw.iter().find(|&&i| i as usize >= vertex_count) {
-                return Err(Error::scene(
-                    self.path,
-                    format!("{what}: index {bad} is out of range ({vertex_count} vertices)"),
-                ));
-            }
-            let mut indices = triangles(mode, &raw);
-            if flip {
-                for t in &mut indices {
-                    t.swap(1, 2);
-                }
-            }
-            indices.retain(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2]);
-            if indices.is_empty() {
-                continue;
-            }
+        let raw: Vec<u32> = match reader.read_indices() {
+            Some(ix) => ix.into_u32().collect(),
+            None => (0..vertex_count as u32).collect(),
+        };
+        let indices = self.triangle_list(&what, mode, &raw, vertex_count, placement.flip)?;
+        if indices.is_empty() {
+            return Ok(());
+        }
 
-            let file_tangents = tangents.is_some();
-            let tangents = match (normal_map, tangents) {
-                (None, _) => None,
-                (Some(_), Some(t)) => Some(t),
-                (Some(set), None) => {
-                    let uv = if set == 1 {
-                        uvs1.as_ref()
-                    } else {
-                        uvs.as_ref()
-                    };
-                    match uv {
-                        Some(uv) => {
-                            crate::tangents::generate(&positions, normals.as_deref(), uv, &indices)
-                        }
-                        None => {
-                            self.warn_once(format!(
-                                "{what}: its material's normal map has no texture coordinates: \
-                                 the map is not applied"
-                            ));
-                            None
-                        }
-                    }
-                }
-            };
-            let object_id = self.scene.meshes.len() as u32 + 1;
-            let name = if mesh.primitives().len() > 1 {
+        let mut scene_mesh = Mesh {
+            object_id: self.scene.meshes.len() as u32 + 1,
+            name: if mesh.primitives().len() > 1 {
                 format!("{base_name}#{}", primitive.index())
             } else {
-                base_name.clone()
-            };
-            if let Some(skin) = skin {
-                let (Some(joints), Some(weights)) = (reader.read_joints(0), reader.read_weights(0))
-                else {
-                    return Err(Error::scene(
-                        self.path,
-                        format!(
-                            "{what}: the node has a skin but the primitive has no JOINTS_0 and WEIGHTS_0"
-                        ),
-                    ));
-                };
-                let joint_count = self
-                    .document
-                    .skins()
-                    .nth(skin)
-                    .map_or(0, |s| s.joints().len());
-                let influences = crate::skin::Influences {
-                    joints: joints.into_u16().collect(),
-                    weights: weights.into_f32().collect(),
-                }
-                .normalised(vertex_count, joint_count)
-                .map_err(|e| Error::scene(self.path, format!("{what}: skin {skin}: {e}")))?;
-                self.skinned.push(SkinnedMesh {
-                    mesh: self.scene.meshes.len(),
-                    skin,
-                    influences,
-                });
-            }
-            if let (Some(targets), Some((base_p, base_n, base_t))) = (targets, unmorphed) {
-                // The same transforms as the morphed vertices above, before normalising.
-                let point = |p: Vec3| world.transform_point3(p.as_dvec3()).as_vec3();
-                let along = |m: &DMat3, d: Vec3| (*m * d.as_dvec3()).as_vec3();
-                let binding = MorphBinding {
-                    mesh: self.scene.meshes.len(),
-                    positions: base_p.into_iter().map(point).collect(),
-                    normals: base_n
-                        .filter(|_| normals.is_some())
-                        .map(|ns| ns.into_iter().map(|n| along(&normal_matrix, n)).collect()),
-                    tangents: base_t.filter(|_| file_tangents).map(|ts| {
-                        ts.into_iter()
-                            .map(|t| {
-                                let w = if (t.w < 0.0) != flip { -1.0 } else { 1.0 };
-                                along(&linear, t.truncate()).extend(w)
-                            })
-                            .collect()
-                    }),
-                    targets: targets
-                        .into_iter()
-                        .map(|t| MorphTarget {
-                            positions: t
-                                .positions
-                                .map(|d| d.into_iter().map(|d| along(&linear, d)).collect()),
-                            normals: t
-                                .normals
-                                .map(|d| d.into_iter().map(|d| along(&normal_matrix, d)).collect()),
-                            tangents: t
-                                .tangents
-                                .map(|d| d.into_iter().map(|d| along(&linear, d)).collect()),
-                        })
-                        .collect(),
-                    weights: self.animated_weights[&node.index()].clone(),
-                };
-                self.animation.morphs.push(binding);
-            }
-            self.scene.meshes.push(Mesh {
-                object_id,
-                name,
-                material,
-                positions,
-                normals,
-                uvs,
-                uvs1,
-                tangents,
-                indices,
+                base_name.to_string()
+            },
+            material,
+            positions,
+            normals,
+            uvs,
+            uvs1,
+            tangents: None,
+            indices,
+        };
+        let file_tangents = tangents.is_some();
+        scene_mesh.tangents =
+            self.normal_map_tangents(&what, sets.normal_map, tangents, &scene_mesh);
+        if let Some(skin) = skin {
+            let influences = self.skin_influences(
+                &what,
+                skin,
+                reader.read_joints(0),
+                reader.read_weights(0),
+                vertex_count,
+            )?;
+            self.skinned.push(SkinnedMesh {
+                mesh: self.scene.meshes.len(),
+                skin,
+                influences,
             });
         }
+        if let (Some(targets), Some(mut base)) = (targets, unmorphed) {
+            // Only the attributes the mesh keeps are morphed at other times.
+            if scene_mesh.normals.is_none() {
+                base.normals = None;
+            }
+            if !file_tangents {
+                base.tangents = None;
+            }
+            let weights = self.animated_weights[&node.index()].clone();
+            let binding = placement.morph_binding(self.scene.meshes.len(), base, targets, weights);
+            self.animation.morphs.push(binding);
+        }
+        self.scene.meshes.push(scene_mesh);
         Ok(())
+    }
+
+    /// Checks the types and extents of the primitive's accessors before reading them: the
+    /// crate's readers assert on mistyped or short accessors. `skinned`: also the joint
+    /// influences (warning that a second set is not read).
+    fn check_primitive_accessors(
+        &mut self,
+        primitive: &gltf::Primitive,
+        what: &str,
+        skinned: bool,
+    ) -> Result<()> {
+        use gltf::accessor::{DataType as T, Dimensions as D};
+        use gltf::mesh::Semantic;
+        let vec3_f32 = |t, d| t == T::F32 && d == D::Vec3;
+        if let Some(a) = primitive.get(&Semantic::Positions) {
+            self.check_accessor(&a, what, "POSITION", vec3_f32)?;
+        }
+        if let Some(a) = primitive.get(&Semantic::Normals) {
+            self.check_accessor(&a, what, "NORMAL", vec3_f32)?;
+        }
+        if let Some(a) = primitive.get(&Semantic::Tangents) {
+            self.check_accessor(&a, what, "TANGENT", |t, d| t == T::F32 && d == D::Vec4)?;
+        }
+        for a in primitive
+            .attributes()
+            .filter_map(|(s, a)| matches!(s, Semantic::TexCoords(_)).then_some(a))
+        {
+            self.check_accessor(&a, what, "TEXCOORD", |t, d| {
+                d == D::Vec2 && matches!(t, T::F32 | T::U8 | T::U16)
+            })?;
+        }
+        for (k, target) in primitive.morph_targets().enumerate() {
+            let name = format!("morph target {k}");
+            for a in [target.positions(), target.normals(), target.tangents()]
+                .into_iter()
+                .flatten()
+            {
+                self.check_accessor(&a, what, &name, vec3_f32)?;
+            }
+        }
+        if let Some(a) = primitive.indices() {
+            self.check_accessor(&a, what, "indices", |t, d| {
+                d == D::Scalar && matches!(t, T::U8 | T::U16 | T::U32)
+            })?;
+        }
+        if skinned {
+            if let Some(a) = primitive.get(&Semantic::Joints(0)) {
+                self.check_accessor(&a, what, "JOINTS_0", |t, d| {
+                    d == D::Vec4 && matches!(t, T::U8 | T::U16)
+                })?;
+            }
+            if let Some(a) = primitive.get(&Semantic::Weights(0)) {
+                self.check_accessor(&a, what, "WEIGHTS_0", |t, d| {
+                    d == D::Vec4 && matches!(t, T::F32 | T::U8 | T::U16)
+                })?;
+            }
+            if primitive.get(&Semantic::Joints(1)).is_some() {
+                self.warn_once(format!(
+                    "{what}: JOINTS_1/WEIGHTS_1 are not read (four influences per vertex)"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// `positions` placed by `placement`; an error names the first one that is not finite.
+    fn place_positions(
+        &self,
+        what: &str,
+        placement: &Placement,
+        positions: Vec<Vec3>,
+    ) -> Result<Vec<Vec3>> {
+        let positions: Vec<Vec3> = positions.into_iter().map(|p| placement.point(p)).collect();
+        if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+            return Err(Error::scene(
+                self.path,
+                format!("{what}: vertex {i} has a non-finite position"),
+            ));
+        }
+        Ok(positions)
+    }
+
+    /// The file's normals placed by the inverse transpose and normalised; `None` (face
+    /// normals, with a warning) when they do not cover the `vertex_count` vertices or one is
+    /// zero or not finite.
+    fn place_normals(
+        &mut self,
+        what: &str,
+        placement: &Placement,
+        normals: Option<Vec<Vec3>>,
+        vertex_count: usize,
+    ) -> Option<Vec<Vec3>> {
+        let normals = normals.map(|ns| {
+            ns.into_iter()
+                .map(|n| {
+                    let t = (placement.normal_matrix * n.as_dvec3()).normalize_or_zero();
+                    t.as_vec3()
+                })
+                .collect::<Vec<Vec3>>()
+        });
+        match normals {
+            Some(ns)
+                if ns.len() == vertex_count
+                    && ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO) =>
+            {
+                Some(ns)
+            }
+            Some(_) => {
+                self.warn_once(format!(
+                    "{what}: unusable NORMAL attribute, using face normals"
+                ));
+                None
+            }
+            None => None,
+        }
+    }
+
+    /// The texture coordinate sets scene material `material` reads; warns once that sets
+    /// above `TEXCOORD_1` are not read.
+    fn tex_coord_use(&mut self, material: u32, what: &str) -> TexCoordUse {
+        let mat = &self.scene.materials[material as usize];
+        let refs = [
+            mat.base_color_texture,
+            mat.metallic_roughness_texture,
+            mat.emissive_texture,
+            mat.transmission_texture,
+            mat.normal_texture.map(|n| n.texture),
+            mat.clearcoat_texture,
+            mat.clearcoat_roughness_texture,
+            mat.clearcoat_normal_texture.map(|n| n.texture),
+            mat.sheen_color_texture,
+            mat.sheen_roughness_texture,
+            mat.specular_texture,
+            mat.specular_color_texture,
+        ];
+        // Tangents for the normal maps (the base's set, else the coat's).
+        let normal_map = mat
+            .normal_texture
+            .or(mat.clearcoat_normal_texture)
+            .map(|n| n.texture.tex_coord);
+        if refs.iter().flatten().any(|t| t.tex_coord > 1) {
+            self.warn_once(format!(
+                "{what}: texture coordinate sets above TEXCOORD_1 are not read (set 0 is used)"
+            ));
+        }
+        TexCoordUse {
+            normal_map,
+            set1: refs.iter().flatten().any(|t| t.tex_coord == 1),
+        }
+    }
+
+    /// The triangle list of a primitive drawn in `mode` from its `raw` indices (an error
+    /// names one out of range), wound the other way under a mirroring transform (`flip`) so
+    /// faces keep their orientation, without degenerate triangles.
+    fn triangle_list(
+        &self,
+        what: &str,
+        mode: Mode,
+        raw: &[u32],
+        vertex_count: usize,
+        flip: bool,
+    ) -> Result<Vec<[u32; 3]>> {
+        if let Some(&bad) = raw.iter().find(|&&i| i as usize >= vertex_count) {
+            return Err(Error::scene(
+                self.path,
+                format!("{what}: index {bad} is out of range ({vertex_count} vertices)"),
+            ));
+        }
+        let mut indices = triangles(mode, raw);
+        if flip {
+            for t in &mut indices {
+                t.swap(1, 2);
+            }
+        }
+        indices.retain(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2]);
+        Ok(indices)
+    }
+
+    /// The tangents of `mesh` for a normal map in texture coordinate set `normal_map`: the
+    /// file's (`file`, already placed) when usable, else MikkTSpace tangents generated from
+    /// the map's coordinates; without those the map is not applied (with a warning).
+    fn normal_map_tangents(
+        &mut self,
+        what: &str,
+        normal_map: Option<u32>,
+        file: Option<Vec<Vec4>>,
+        mesh: &Mesh,
+    ) -> Option<Vec<Vec4>> {
+        match (normal_map, file) {
+            (None, _) => None,
+            (Some(_), Some(t)) => Some(t),
+            (Some(set), None) => {
+                let uv = if set == 1 {
+                    mesh.uvs1.as_ref()
+                } else {
+                    mesh.uvs.as_ref()
+                };
+                match uv {
+                    Some(uv) => crate::tangents::generate(
+                        &mesh.positions,
+                        mesh.normals.as_deref(),
+                        uv,
+                        &mesh.indices,
+                    ),
+                    None => {
+                        self.warn_once(format!(
+                            "{what}: its material's normal map has no texture coordinates: \
+                             the map is not applied"
+                        ));
+                        None
+                    }
+                }
+            }
+        }
+    }
+
+    /// The normalised joint influences of a primitive of a node with glTF skin `skin`, from
+    /// its `JOINTS_0` and `WEIGHTS_0`; an error when it has none or they do not fit the skin.
+    fn skin_influences(
+        &self,
+        what: &str,
+        skin: usize,
+        joints: Option<gltf::mesh::util::ReadJoints<'_>>,
+        weights: Option<gltf::mesh::util::ReadWeights<'_>>,
+        vertex_count: usize,
+    ) -> Result<crate::skin::Influences> {
+        let (Some(joints), Some(weights)) = (joints, weights) else {
+            return Err(Error::scene(
+                self.path,
+                format!(
+                    "{what}: the node has a skin but the primitive has no JOINTS_0 and WEIGHTS_0"
+                ),
+            ));
+        };
+        let joint_count = self
+            .document
+            .skins()
+            .nth(skin)
+            .map_or(0, |s| s.joints().len());
+        crate::skin::Influences {
+            joints: joints.into_u16().collect(),
+            weights: weights.into_f32().collect(),
+        }
+        .normalised(vertex_count, joint_count)
+        .map_err(|e| Error::scene(self.path, format!("{what}: skin {skin}: {e}")))
     }
 
     fn check_accessor(
@@ -1100,6 +1163,7 @@ impl<'a> Builder<'a> {
         let [r, g, b, alpha] = pbr.base_color_factor();
         let base_color = [r, g, b];
 
+        // The textures are read in this order, which sets their indices in the scene.
         let base_color_texture = pbr
             .base_color_texture()
             .map(|info| self.texture_info(&info, true))
@@ -1110,113 +1174,14 @@ impl<'a> Builder<'a> {
             .transpose()?;
         let metallic = pbr.metallic_factor();
         let roughness = pbr.roughness_factor();
-
-        let strength = m.emissive_strength().unwrap_or(1.0);
-        let emission = m.emissive_factor().map(|e| e * strength);
-        let emissive_texture = m
-            .emissive_texture()
-            .map(|info| self.texture_info(&info, true))
-            .transpose()?;
-
-        let (transmission, transmission_texture) = match m.transmission() {
-            Some(t) => (
-                t.transmission_factor(),
-                t.transmission_texture()
-                    .map(|info| self.texture_info(&info, false))
-                    .transpose()?,
-            ),
-            None => (0.0, None),
-        };
-        let normal_texture = match m.normal_texture() {
-            Some(n) => {
-                let texture = self.texture(n.texture().source().index(), false)?;
-                let mut tref = TextureRef {
-                    texture,
-                    uv_transform: IDENTITY_UV,
-                    tex_coord: n.tex_coord(),
-                    wrap: wrap_modes(&n.texture().sampler()),
-                };
-                if let Some(t) = n.extension_value("KHR_texture_transform") {
-                    apply_texture_transform_json(&mut tref, t);
-                }
-                Some(NormalTexture {
-                    texture: tref,
-                    scale: n.scale(),
-                })
-            }
-            None => None,
-        };
-        let (specular, specular_color, specular_texture, specular_color_texture) =
-            match m.specular() {
-                Some(sp) => (
-                    sp.specular_factor(),
-                    sp.specular_color_factor(),
-                    // The weight is the texture's alpha (linear), the colour its RGB (sRGB).
-                    sp.specular_texture()
-                        .map(|t| self.texture_info(&t, false))
-                        .transpose()?,
-                    sp.specular_color_texture()
-                        .map(|t| self.texture_info(&t, true))
-                        .transpose()?,
-                ),
-                None => (1.0, [1.0; 3], None, None),
-            };
-        let coat = m.extension_value("KHR_materials_clearcoat");
-        let coat_number = |key: &str, default: f32| -> f32 {
-            coat.and_then(|c| c.get(key))
-                .and_then(|v| v.as_f64())
-                .map_or(default, |v| v as f32)
-        };
-        let clearcoat = coat_number("clearcoatFactor", 0.0);
-        let clearcoat_roughness = coat_number("clearcoatRoughnessFactor", 0.0);
-        let clearcoat_texture = self.json_texture(coat, "clearcoatTexture", false)?;
-        let clearcoat_roughness_texture =
-            self.json_texture(coat, "clearcoatRoughnessTexture", false)?;
-        let clearcoat_normal_texture = self
-            .json_texture(coat, "clearcoatNormalTexture", false)?
-            .map(|texture| NormalTexture {
-                texture,
-                scale: coat
-                    .and_then(|c| c.get("clearcoatNormalTexture")?.get("scale")?.as_f64())
-                    .map_or(1.0, |s| s as f32),
-            });
-        let sheen = m.extension_value("KHR_materials_sheen");
-        let sheen_number = |key: &str| -> Option<f64> { sheen.and_then(|v| v.get(key))?.as_f64() };
-        let sheen_color = sheen
-            .and_then(|v| v.get("sheenColorFactor"))
-            .and_then(|c| c.as_array())
-            .filter(|c| c.len() == 3)
-            .map_or([0.0; 3], |c| {
-                [0, 1, 2].map(|i| c[i].as_f64().map_or(0.0, |x| x as f32))
-            });
-        let sheen_roughness = sheen_number("sheenRoughnessFactor").map_or(0.0, |r| r as f32);
-        let sheen_color_texture = self.json_texture(sheen, "sheenColorTexture", true)?;
-        // Its alpha channel (linear) multiplies the roughness factor.
-        let sheen_roughness_texture = self.json_texture(sheen, "sheenRoughnessTexture", false)?;
-        // glTF: transmission is thin-walled unless a volume with a thickness says the mesh
-        // bounds a solid; the solid's absorption is Beer–Lambert (the thickness texture is a
-        // rasteriser's stand-in for the distance a ray tracer measures, so it is not read).
-        let volume = m.volume().filter(|v| v.thickness_factor() > 0.0);
-        let thin_walled = volume.is_none();
-        let attenuation = volume.map_or([0.0; 3], |v| {
-            let distance = v.attenuation_distance();
-            v.attenuation_color().map(|c| {
-                if distance.is_nan() || distance <= 0.0 || distance.is_infinite() || c >= 1.0 {
-                    0.0
-                } else if c > 0.0 {
-                    -c.ln() / distance
-                } else {
-                    f32::MAX
-                }
-            })
-        });
-        let alpha_mode = match m.alpha_mode() {
-            gltf::material::AlphaMode::Opaque => AlphaMode::Opaque,
-            gltf::material::AlphaMode::Mask => AlphaMode::Mask {
-                cutoff: m.alpha_cutoff().unwrap_or(0.5),
-            },
-            gltf::material::AlphaMode::Blend => AlphaMode::Blend,
-        };
+        let (emission, emissive_texture) = self.material_emission(m)?;
+        let (transmission, transmission_texture) = self.material_transmission(m)?;
+        let normal_texture = self.material_normal_texture(m)?;
+        let specular = self.specular_layer(m)?;
+        let coat = self.clearcoat_layer(m)?;
+        let sheen = self.sheen_layer(m)?;
+        let (thin_walled, attenuation) = volume_of(m);
+        let alpha_mode = alpha_mode_of(m);
 
         let cutoff = match alpha_mode {
             AlphaMode::Mask { cutoff } => cutoff,
@@ -1230,9 +1195,9 @@ impl<'a> Builder<'a> {
             alpha,
             cutoff,
             scale,
-            specular,
-            clearcoat,
-            clearcoat_roughness,
+            specular.factor,
+            coat.factor,
+            coat.roughness,
         ];
         let mut values = base_color
             .iter()
@@ -1275,29 +1240,157 @@ impl<'a> Builder<'a> {
             alpha_mode,
             alpha: alpha.clamp(0.0, 1.0),
             gltf_brdf: true,
-            sheen_color: sheen_color.map(|c| {
+            sheen_color: sheen.color,
+            sheen_color_texture: sheen.color_texture,
+            sheen_roughness_texture: sheen.roughness_texture,
+            sheen_roughness: sheen.roughness,
+            clearcoat: coat.factor.clamp(0.0, 1.0),
+            clearcoat_texture: coat.texture,
+            clearcoat_roughness: coat.roughness.clamp(0.0, 1.0),
+            clearcoat_roughness_texture: coat.roughness_texture,
+            clearcoat_normal_texture: coat.normal_texture,
+            specular: specular.factor.max(0.0),
+            specular_color: specular
+                .color
+                .map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
+            specular_texture: specular.texture,
+            specular_color_texture: specular.color_texture,
+        })
+    }
+
+    /// The material's emission (`emissiveFactor` × `KHR_materials_emissive_strength`, not
+    /// yet checked) and emissive texture (sRGB).
+    fn material_emission(&mut self, m: &gltf::Material) -> Result<([f32; 3], Option<TextureRef>)> {
+        let strength = m.emissive_strength().unwrap_or(1.0);
+        let emission = m.emissive_factor().map(|e| e * strength);
+        let emissive_texture = m
+            .emissive_texture()
+            .map(|info| self.texture_info(&info, true))
+            .transpose()?;
+        Ok((emission, emissive_texture))
+    }
+
+    /// `KHR_materials_transmission`: the factor (not yet checked) and texture; 0 without it.
+    fn material_transmission(&mut self, m: &gltf::Material) -> Result<(f32, Option<TextureRef>)> {
+        Ok(match m.transmission() {
+            Some(t) => (
+                t.transmission_factor(),
+                t.transmission_texture()
+                    .map(|info| self.texture_info(&info, false))
+                    .transpose()?,
+            ),
+            None => (0.0, None),
+        })
+    }
+
+    /// The material's tangent-space normal map with its scale (its texture is read as data,
+    /// not sRGB).
+    fn material_normal_texture(&mut self, m: &gltf::Material) -> Result<Option<NormalTexture>> {
+        let Some(n) = m.normal_texture() else {
+            return Ok(None);
+        };
+        let texture = self.texture(n.texture().source().index(), false)?;
+        let mut tref = TextureRef {
+            texture,
+            uv_transform: IDENTITY_UV,
+            tex_coord: n.tex_coord(),
+            wrap: wrap_modes(&n.texture().sampler()),
+        };
+        if let Some(t) = n.extension_value("KHR_texture_transform") {
+            apply_texture_transform_json(&mut tref, t);
+        }
+        Ok(Some(NormalTexture {
+            texture: tref,
+            scale: n.scale(),
+        }))
+    }
+
+    /// `KHR_materials_specular`; glTF's defaults (weight 1, white) without it.
+    fn specular_layer(&mut self, m: &gltf::Material) -> Result<SpecularLayer> {
+        let Some(sp) = m.specular() else {
+            return Ok(SpecularLayer {
+                factor: 1.0,
+                color: [1.0; 3],
+                texture: None,
+                color_texture: None,
+            });
+        };
+        Ok(SpecularLayer {
+            factor: sp.specular_factor(),
+            color: sp.specular_color_factor(),
+            // The weight is the texture's alpha (linear), the colour its RGB (sRGB).
+            texture: sp
+                .specular_texture()
+                .map(|t| self.texture_info(&t, false))
+                .transpose()?,
+            color_texture: sp
+                .specular_color_texture()
+                .map(|t| self.texture_info(&t, true))
+                .transpose()?,
+        })
+    }
+
+    /// `KHR_materials_clearcoat`, read from its JSON (the crate does not parse it); no coat
+    /// without it.
+    fn clearcoat_layer(&mut self, m: &gltf::Material) -> Result<ClearcoatLayer> {
+        let coat = m.extension_value("KHR_materials_clearcoat");
+        let coat_number = |key: &str, default: f32| -> f32 {
+            coat.and_then(|c| c.get(key))
+                .and_then(|v| v.as_f64())
+                .map_or(default, |v| v as f32)
+        };
+        let factor = coat_number("clearcoatFactor", 0.0);
+        let roughness = coat_number("clearcoatRoughnessFactor", 0.0);
+        let texture = self.json_texture(coat, "clearcoatTexture", false)?;
+        let roughness_texture = self.json_texture(coat, "clearcoatRoughnessTexture", false)?;
+        let normal_texture = self
+            .json_texture(coat, "clearcoatNormalTexture", false)?
+            .map(|texture| NormalTexture {
+                texture,
+                scale: coat
+                    .and_then(|c| c.get("clearcoatNormalTexture")?.get("scale")?.as_f64())
+                    .map_or(1.0, |s| s as f32),
+            });
+        Ok(ClearcoatLayer {
+            factor,
+            roughness,
+            texture,
+            roughness_texture,
+            normal_texture,
+        })
+    }
+
+    /// `KHR_materials_sheen`, read from its JSON (the crate does not parse it); no sheen
+    /// without it.
+    fn sheen_layer(&mut self, m: &gltf::Material) -> Result<SheenLayer> {
+        let sheen = m.extension_value("KHR_materials_sheen");
+        let sheen_number = |key: &str| -> Option<f64> { sheen.and_then(|v| v.get(key))?.as_f64() };
+        let color = sheen
+            .and_then(|v| v.get("sheenColorFactor"))
+            .and_then(|c| c.as_array())
+            .filter(|c| c.len() == 3)
+            .map_or([0.0; 3], |c| {
+                [0, 1, 2].map(|i| c[i].as_f64().map_or(0.0, |x| x as f32))
+            });
+        let roughness = sheen_number("sheenRoughnessFactor").map_or(0.0, |r| r as f32);
+        let color_texture = self.json_texture(sheen, "sheenColorTexture", true)?;
+        // Its alpha channel (linear) multiplies the roughness factor.
+        let roughness_texture = self.json_texture(sheen, "sheenRoughnessTexture", false)?;
+        Ok(SheenLayer {
+            color: color.map(|c| {
                 if c.is_finite() {
                     c.clamp(0.0, 1.0)
                 } else {
                     0.0
                 }
             }),
-            sheen_color_texture,
-            sheen_roughness_texture,
-            sheen_roughness: if sheen_roughness.is_finite() {
-                sheen_roughness.clamp(0.0, 1.0)
+            roughness: if roughness.is_finite() {
+                roughness.clamp(0.0, 1.0)
             } else {
                 0.0
             },
-            clearcoat: clearcoat.clamp(0.0, 1.0),
-            clearcoat_texture,
-            clearcoat_roughness: clearcoat_roughness.clamp(0.0, 1.0),
-            clearcoat_roughness_texture,
-            clearcoat_normal_texture,
-            specular: specular.max(0.0),
-            specular_color: specular_color.map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
-            specular_texture,
-            specular_color_texture,
+            color_texture,
+            roughness_texture,
         })
     }
 
@@ -1478,6 +1571,181 @@ impl<'a> Builder<'a> {
             return;
         }
         self.scene.lights.push(converted);
+    }
+}
+
+/// How a node's world transform places a primitive's vertices.
+struct Placement {
+    world: DMat4,
+    /// The linear part of `world`, for directions (tangents, displacements).
+    linear: DMat3,
+    /// The inverse transpose of `linear`, for normals.
+    normal_matrix: DMat3,
+    /// Whether `world` mirrors (negative determinant): windings and tangent handedness flip.
+    flip: bool,
+}
+
+impl Placement {
+    fn point(&self, p: Vec3) -> Vec3 {
+        self.world.transform_point3(p.as_dvec3()).as_vec3()
+    }
+
+    /// The placed handedness (±1) of a tangent whose w is `w`.
+    fn handedness(&self, w: f32) -> f32 {
+        if (w < 0.0) != self.flip { -1.0 } else { 1.0 }
+    }
+
+    /// The file's tangents placed: directions by the linear part, normalised.
+    fn tangents(&self, tangents: Vec<Vec4>) -> Vec<Vec4> {
+        tangents
+            .into_iter()
+            .map(|t| {
+                let v = (self.linear * DVec3::new(t[0] as f64, t[1] as f64, t[2] as f64))
+                    .normalize_or_zero()
+                    .as_vec3();
+                v.extend(self.handedness(t[3]))
+            })
+            .collect()
+    }
+
+    /// The [`MorphBinding`] of scene mesh `mesh`: its unmorphed vertices `base` and the
+    /// targets' displacements under the same transforms as the morphed vertices, before
+    /// normalising.
+    fn morph_binding(
+        &self,
+        mesh: usize,
+        base: Vertices,
+        targets: Vec<MorphTarget>,
+        weights: Vec<Channel<f32>>,
+    ) -> MorphBinding {
+        let along = |m: &DMat3, d: Vec3| (*m * d.as_dvec3()).as_vec3();
+        MorphBinding {
+            mesh,
+            positions: base.positions.into_iter().map(|p| self.point(p)).collect(),
+            normals: base.normals.map(|ns| {
+                ns.into_iter()
+                    .map(|n| along(&self.normal_matrix, n))
+                    .collect()
+            }),
+            tangents: base.tangents.map(|ts| {
+                ts.into_iter()
+                    .map(|t| along(&self.linear, t.truncate()).extend(self.handedness(t.w)))
+                    .collect()
+            }),
+            targets: targets
+                .into_iter()
+                .map(|t| MorphTarget {
+                    positions: t
+                        .positions
+                        .map(|d| d.into_iter().map(|d| along(&self.linear, d)).collect()),
+                    normals: t.normals.map(|d| {
+                        d.into_iter()
+                            .map(|d| along(&self.normal_matrix, d))
+                            .collect()
+                    }),
+                    tangents: t
+                        .tangents
+                        .map(|d| d.into_iter().map(|d| along(&self.linear, d)).collect()),
+                })
+                .collect(),
+            weights,
+        }
+    }
+}
+
+/// A primitive's `POSITION`, `NORMAL` and `TANGENT` as the file stores them (mesh space).
+#[derive(Clone)]
+struct Vertices {
+    positions: Vec<Vec3>,
+    normals: Option<Vec<Vec3>>,
+    tangents: Option<Vec<Vec4>>,
+}
+
+impl Vertices {
+    /// Reads the attributes; `None` when the primitive has no positions.
+    fn read<'a, 's, F>(reader: &gltf::mesh::Reader<'a, 's, F>) -> Option<Self>
+    where
+        F: Clone + Fn(gltf::Buffer<'a>) -> Option<&'s [u8]>,
+    {
+        let positions = reader.read_positions()?.map(Vec3::from).collect();
+        Some(Vertices {
+            positions,
+            normals: reader.read_normals().map(|ns| ns.map(Vec3::from).collect()),
+            tangents: reader
+                .read_tangents()
+                .map(|ts| ts.map(Vec4::from).collect()),
+        })
+    }
+}
+
+/// Which texture coordinate sets a primitive's material reads.
+struct TexCoordUse {
+    /// The set of the normal map that needs tangents (the base's, else the coat's).
+    normal_map: Option<u32>,
+    /// Whether some texture reads `TEXCOORD_1`.
+    set1: bool,
+}
+
+/// A material's `KHR_materials_specular` layer as the file gives it.
+struct SpecularLayer {
+    /// The weight, checked and clamped with the material's other factors.
+    factor: f32,
+    color: [f32; 3],
+    texture: Option<TextureRef>,
+    color_texture: Option<TextureRef>,
+}
+
+/// A material's `KHR_materials_clearcoat` layer; the factors are checked and clamped with
+/// the material's other factors.
+struct ClearcoatLayer {
+    factor: f32,
+    roughness: f32,
+    texture: Option<TextureRef>,
+    roughness_texture: Option<TextureRef>,
+    /// The coat's own normal map.
+    normal_texture: Option<NormalTexture>,
+}
+
+/// A material's `KHR_materials_sheen` layer, its factors already made finite and clamped to
+/// [0, 1].
+struct SheenLayer {
+    color: [f32; 3],
+    roughness: f32,
+    color_texture: Option<TextureRef>,
+    roughness_texture: Option<TextureRef>,
+}
+
+/// `KHR_materials_volume`: whether transmission is thin-walled, and else the solid's
+/// Beer–Lambert absorption coefficients from `attenuationColor` and `attenuationDistance`.
+fn volume_of(m: &gltf::Material) -> (bool, [f32; 3]) {
+    // glTF: transmission is thin-walled unless a volume with a thickness says the mesh
+    // bounds a solid; the solid's absorption is Beer–Lambert (the thickness texture is a
+    // rasteriser's stand-in for the distance a ray tracer measures, so it is not read).
+    let volume = m.volume().filter(|v| v.thickness_factor() > 0.0);
+    let thin_walled = volume.is_none();
+    let attenuation = volume.map_or([0.0; 3], |v| {
+        let distance = v.attenuation_distance();
+        v.attenuation_color().map(|c| {
+            if distance.is_nan() || distance <= 0.0 || distance.is_infinite() || c >= 1.0 {
+                0.0
+            } else if c > 0.0 {
+                -c.ln() / distance
+            } else {
+                f32::MAX
+            }
+        })
+    });
+    (thin_walled, attenuation)
+}
+
+/// The material's `alphaMode`, a mask with its `alphaCutoff` (0.5 by default).
+fn alpha_mode_of(m: &gltf::Material) -> AlphaMode {
+    match m.alpha_mode() {
+        gltf::material::AlphaMode::Opaque => AlphaMode::Opaque,
+        gltf::material::AlphaMode::Mask => AlphaMode::Mask {
+            cutoff: m.alpha_cutoff().unwrap_or(0.5),
+        },
+        gltf::material::AlphaMode::Blend => AlphaMode::Blend,
     }
 }
 

@@ -576,7 +576,19 @@ impl JobSpec {
     /// Range checks; errors are [`Error::Invalid`] naming the field (`parse` adds file and
     /// line). Also builds the camera path.
     fn validate(&mut self) -> Result<()> {
-        let invalid = |field: &str, message: String| Err(Error::invalid(field, message));
+        self.validate_scene_file()?;
+        self.validate_timing()?;
+        validate_size(self.size[0], self.size[1])?;
+        self.validate_display()?;
+        self.validate_no_display_in_quality()?;
+        self.quality.validate()?;
+        self.validate_indirect()?;
+        self.validate_render()?;
+        self.validate_camera_path()
+    }
+
+    /// `scene`: present, with a file extension the loaders know.
+    fn validate_scene_file(&self) -> Result<()> {
         if self.scene.as_os_str().is_empty() {
             return invalid("scene", "must name a scene file".into());
         }
@@ -594,6 +606,11 @@ impl JobSpec {
                 ),
             );
         }
+        Ok(())
+    }
+
+    /// `frames` and `fps`.
+    fn validate_timing(&self) -> Result<()> {
         if self.frames == 0 || self.frames > MAX_FRAMES {
             return invalid(
                 "frames",
@@ -609,7 +626,11 @@ impl JobSpec {
                 ),
             );
         }
-        validate_size(self.size[0], self.size[1])?;
+        Ok(())
+    }
+
+    /// `[display]`: the viewing geometry, the luminances and the exposure.
+    fn validate_display(&self) -> Result<()> {
         for (field, v) in [
             ("display.screen_width_m", self.display.screen_width_m),
             (
@@ -642,27 +663,27 @@ impl JobSpec {
             );
         }
         match (d.exposure, d.exposure_ev) {
-            (crate::display::ExposureSpec::Fixed(_), Some(_)) => {
-                return invalid(
-                    "display.exposure_ev",
-                    "set either a numeric `exposure` or `exposure_ev`, not both".into(),
-                );
-            }
+            (crate::display::ExposureSpec::Fixed(_), Some(_)) => invalid(
+                "display.exposure_ev",
+                "set either a numeric `exposure` or `exposure_ev`, not both".into(),
+            ),
             (crate::display::ExposureSpec::Fixed(e), None) if !(e.is_finite() && e > 0.0) => {
-                return invalid(
+                invalid(
                     "display.exposure",
                     format!("must be \"auto\" or a positive number, got {e}"),
-                );
+                )
             }
-            (_, Some(ev)) if !(ev.is_finite() && ev.abs() <= 64.0) => {
-                return invalid(
-                    "display.exposure_ev",
-                    format!("must be a number of stops in [-64, 64], got {ev}"),
-                );
-            }
-            _ => {}
+            (_, Some(ev)) if !(ev.is_finite() && ev.abs() <= 64.0) => invalid(
+                "display.exposure_ev",
+                format!("must be a number of stops in [-64, 64], got {ev}"),
+            ),
+            _ => Ok(()),
         }
-        // The display belongs to `[display]` alone: one description of what the viewer sees.
+    }
+
+    /// The display belongs to `[display]` alone: one description of what the viewer sees, so
+    /// its fields may not be written under `[quality.aqm]`.
+    fn validate_no_display_in_quality(&self) -> Result<()> {
         for field in [
             "exposure",
             "tone_curve",
@@ -680,7 +701,11 @@ impl JobSpec {
                 );
             }
         }
-        self.quality.validate()?;
+        Ok(())
+    }
+
+    /// `indirect` against the mode, and the `[photons]` settings.
+    fn validate_indirect(&self) -> Result<()> {
         if self.mode == Mode::Dynamic && self.indirect == Indirect::None && self.explicit_indirect()
         {
             return invalid(
@@ -694,6 +719,11 @@ impl JobSpec {
             p.validate()
                 .map_err(|e| Error::invalid(&e.field, e.message))?;
         }
+        Ok(())
+    }
+
+    /// `[render]`: sample counts, depth, background and environment.
+    fn validate_render(&self) -> Result<()> {
         let r = &self.render;
         if r.spp == 0 || r.spp > 65_536 {
             return invalid("render.spp", format!("must be in 1..=65536, got {}", r.spp));
@@ -727,9 +757,13 @@ impl JobSpec {
                 );
             }
         }
+        Ok(())
+    }
 
+    /// `[camera]`: the path builds, and every frame's camera exists (interpolated `from` and
+    /// `at` could meet).
+    fn validate_camera_path(&self) -> Result<()> {
         if let Some(path) = self.camera_path()? {
-            // Every frame's camera must exist (interpolated `from` and `at` could meet).
             for frame in 0..self.frames {
                 let t = self.frame_time(frame);
                 if path.camera_at(t, self.size[0], self.size[1]).is_err() {
@@ -970,6 +1004,11 @@ impl JobSpec {
         hasher.update(value.to_string().as_bytes());
         hasher.finalize().to_hex().to_string()
     }
+}
+
+/// A failed range check: an [`Error::Invalid`] naming `field`.
+fn invalid(field: &str, message: String) -> Result<()> {
+    Err(Error::invalid(field, message))
 }
 
 /// 1-based line of byte offset `pos`.

@@ -39,13 +39,44 @@ use crate::scene::{LoadOptions, Material, Mesh, Scene, Texture, TextureRef};
 pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     let text = crate::asset::read_regular(path)?;
     let scope = AssetScope::of_scene(path)?;
+    let (models, materials) = parse_obj(path, &scope, &text)?;
+
+    let mut scene = Scene::default();
+    let obj_materials = match materials {
+        Ok(m) => m,
+        Err(e) => {
+            tracing::warn!(
+                path = %path.display(),
+                "could not load the MTL file ({e}): every object gets the default material"
+            );
+            Vec::new()
+        }
+    };
+    let no_light_hint = add_materials(path, &scope, &obj_materials, &mut scene)?;
+    let mut default_material = None;
+    for model in models {
+        add_model(
+            path,
+            model,
+            obj_materials.len(),
+            &mut default_material,
+            &mut scene,
+        )?;
+    }
+    scene.finish_load(path, options, &no_light_hint)
+}
+
+/// Parses the OBJ `text` and its MTL files with `tobj`, after checking it line by line (an
+/// error names the first bad line); the MTL files' own result is kept apart, as a missing MTL
+/// file is not fatal.
+fn parse_obj(path: &Path, scope: &AssetScope, text: &[u8]) -> Result<ObjContents> {
     let load_options = tobj::LoadOptions {
         single_index: true,
         triangulate: true,
         ignore_points: true,
         ignore_lines: true,
     };
-    if let Some((line, why)) = locate_bad_line(&String::from_utf8_lossy(&text)) {
+    if let Some((line, why)) = locate_bad_line(&String::from_utf8_lossy(text)) {
         return Err(Error::scene(
             path,
             format!("not a valid OBJ file: line {line}: {why}"),
@@ -54,7 +85,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     // The MTL files go through the scope (confined, regular, bounded) and are checked line by
     // line first; a refusal or a malformed line is kept here and becomes the load's error.
     let mtl_error = std::cell::RefCell::new(None::<Error>);
-    let loaded = tobj::load_obj_buf(&mut std::io::Cursor::new(&text), &load_options, |mtl| {
+    let loaded = tobj::load_obj_buf(&mut std::io::Cursor::new(text), &load_options, |mtl| {
         let reference = mtl.to_string_lossy();
         let checked = scope.read("mtllib", &reference).and_then(|bytes| {
             check_mtl(&bytes).map_err(|(line, why)| {
@@ -76,23 +107,20 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     if let Some(e) = mtl_error.into_inner() {
         return Err(e);
     }
-    let (models, materials) =
-        loaded.map_err(|e| Error::scene(path, format!("not a valid OBJ file: {e}")))?;
+    loaded.map_err(|e| Error::scene(path, format!("not a valid OBJ file: {e}")))
+}
 
-    let mut scene = Scene::default();
-    let obj_materials = match materials {
-        Ok(m) => m,
-        Err(e) => {
-            tracing::warn!(
-                path = %path.display(),
-                "could not load the MTL file ({e}): every object gets the default material"
-            );
-            Vec::new()
-        }
-    };
+/// Converts the MTL materials into `scene.materials` (same indices). Returns a hint for the
+/// "no light" error when a material's `Ka` looks like emission, warning about each such one.
+fn add_materials(
+    path: &Path,
+    scope: &AssetScope,
+    obj_materials: &[tobj::Material],
+    scene: &mut Scene,
+) -> Result<String> {
     let mut no_light_hint = String::new();
-    for m in &obj_materials {
-        let material = convert_material(path, &scope, m, &mut scene)?;
+    for m in obj_materials {
+        let material = convert_material(path, scope, m, scene)?;
         if let Some(ka) = m.ambient
             && !material.is_emissive()
             && ka.iter().any(|&a| a > 1.0)
@@ -112,84 +140,99 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
         }
         scene.materials.push(material);
     }
-    let mut default_material = None;
-
-    for model in models {
-        let mesh = model.mesh;
-        let vertex_count = mesh.positions.len() / 3;
-        let positions: Vec<Vec3> = mesh
-            .positions
-            .chunks_exact(3)
-            .map(|p| Vec3::new(p[0], p[1], p[2]))
-            .collect();
-        if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
-            return Err(Error::scene(
-                path,
-                format!(
-                    "object `{}`: vertex {i} has a non-finite position",
-                    model.name
-                ),
-            ));
-        }
-        let indices: Vec<[u32; 3]> = mesh
-            .indices
-            .chunks_exact(3)
-            .map(|t| [t[0], t[1], t[2]])
-            .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
-            .collect();
-        if let Some(bad) = indices
-            .iter()
-            .flatten()
-            .find(|&&i| i as usize >= vertex_count)
-        {
-            return Err(Error::scene(
-                path,
-                format!("object `{}`: vertex index {bad} out of range", model.name),
-            ));
-        }
-        let indices = drop_duplicate_triangles(path, &model.name, &positions, indices);
-        if indices.is_empty() {
-            continue;
-        }
-        let normals = (mesh.normals.len() == mesh.positions.len())
-            .then(|| {
-                mesh.normals
-                    .chunks_exact(3)
-                    .map(|n| Vec3::new(n[0], n[1], n[2]).normalize_or_zero())
-                    .collect::<Vec<Vec3>>()
-            })
-            .filter(|ns| ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO));
-        let uvs =
-            (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty()).then(|| {
-                mesh.texcoords
-                    .chunks_exact(2)
-                    .map(|t| Vec2::new(t[0], 1.0 - t[1]))
-                    .collect::<Vec<Vec2>>()
-            });
-        let material = match mesh.material_id {
-            Some(i) if i < obj_materials.len() => i as u32,
-            _ => *default_material.get_or_insert_with(|| {
-                scene.materials.push(Material {
-                    name: "default".into(),
-                    ..Material::default()
-                });
-                scene.materials.len() as u32 - 1
-            }),
-        };
-        scene.meshes.push(Mesh {
-            object_id: scene.meshes.len() as u32 + 1,
-            name: model.name,
-            material,
-            positions,
-            normals,
-            uvs,
-            indices,
-            tangents: None,
-            uvs1: None,
-        });
-    }
-    scene.finish_load(path, options, &no_light_hint)
+    Ok(no_light_hint)
 }
+
+/// Adds an OBJ object/group × material as a scene mesh (skipped when no triangle is left).
+/// Objects without a known material share one default material, added on first use
+/// (`default_material` remembers its index).
+fn add_model(
+    path: &Path,
+    model: tobj::Model,
+    obj_material_count: usize,
+    default_material: &mut Option<u32>,
+    scene: &mut Scene,
+) -> Result<()> {
+    let mesh = model.mesh;
+    let vertex_count = mesh.positions.len() / 3;
+    let positions: Vec<Vec3> = mesh
+        .positions
+        .chunks_exact(3)
+        .map(|p| Vec3::new(p[0], p[1], p[2]))
+        .collect();
+    if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+        return Err(Error::scene(
+            path,
+            format!(
+                "object `{}`: vertex {i} has a non-finite position",
+                model.name
+            ),
+        ));
+    }
+    let indices: Vec<[u32; 3]> = mesh
+        .indices
+        .chunks_exact(3)
+        .map(|t| [t[0], t[1], t[2]])
+        .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
+        .collect();
+    if let Some(bad) = indices
+        .iter()
+        .flatten()
+        .find(|&&i| i as usize >= vertex_count)
+    {
+        return Err(Error::scene(
+            path,
+            format!("object `{}`: vertex index {bad} out of range", model.name),
+        ));
+    }
+    let indices = drop_duplicate_triangles(path, &model.name, &positions, indices);
+    if indices.is_empty() {
+        return Ok(());
+    }
+    let normals = (mesh.normals.len() == mesh.positions.len())
+        .then(|| {
+            mesh.normals
+                .chunks_exact(3)
+                .map(|n| Vec3::new(n[0], n[1], n[2]).normalize_or_zero())
+                .collect::<Vec<Vec3>>()
+        })
+        .filter(|ns| ns.iter().all(|n| n.is_finite() && *n != Vec3::ZERO));
+    let uvs = (mesh.texcoords.len() / 2 == vertex_count && !mesh.texcoords.is_empty()).then(|| {
+        mesh.texcoords
+            .chunks_exact(2)
+            .map(|t| Vec2::new(t[0], 1.0 - t[1]))
+            .collect::<Vec<Vec2>>()
+    });
+    let material = match mesh.material_id {
+        Some(i) if i < obj_material_count => i as u32,
+        _ => *default_material.get_or_insert_with(|| {
+            scene.materials.push(Material {
+                name: "default".into(),
+                ..Material::default()
+            });
+            scene.materials.len() as u32 - 1
+        }),
+    };
+    scene.meshes.push(Mesh {
+        object_id: scene.meshes.len() as u32 + 1,
+        name: model.name,
+        material,
+        positions,
+        normals,
+        uvs,
+        indices,
+        tangents: None,
+        uvs1: None,
+    });
+    Ok(())
+}
+
+/// What `tobj` reads from an OBJ file: its models, and its materials or why they could not
+/// be read.
+type ObjContents = (
+    Vec<tobj::Model>,
+    std::result::Result<Vec<tobj::Material>, tobj::LoadError>,
+);
 
 /// `indices` without the triangles whose three corner positions (in any order) repeat an
 /// earlier triangle's; warns once when there were any.

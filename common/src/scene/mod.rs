@@ -456,167 +456,33 @@ impl Scene {
     /// textures, lights and cameras, fed in a fixed order as little-endian bytes. Loaders
     /// store it in [`Scene::digest`].
     pub fn compute_digest(&self) -> String {
+        // The digest is a cache key: the bytes fed and their order must never change (the
+        // `DigestWriter` methods each feed one item, in the order below).
         let mut h = DigestWriter(blake3::Hasher::new());
         h.bytes(b"glimpse-scene-v2");
         h.u64(self.meshes.len() as u64);
         for m in &self.meshes {
-            h.u32(m.object_id);
-            h.str(&m.name);
-            h.u32(m.material);
-            h.u64(m.positions.len() as u64);
-            for p in &m.positions {
-                h.f32s(&p.to_array());
-            }
-            match &m.normals {
-                Some(ns) => {
-                    h.u8(1);
-                    for n in ns {
-                        h.f32s(&n.to_array());
-                    }
-                }
-                None => h.u8(0),
-            }
-            for set in [&m.uvs, &m.uvs1] {
-                match set {
-                    Some(uvs) => {
-                        h.u8(1);
-                        for uv in uvs {
-                            h.f32s(&uv.to_array());
-                        }
-                    }
-                    None => h.u8(0),
-                }
-            }
-            match &m.tangents {
-                Some(ts) => {
-                    h.u8(1);
-                    for t in ts {
-                        h.f32s(&t.to_array());
-                    }
-                }
-                None => h.u8(0),
-            }
-            h.u64(m.indices.len() as u64);
-            for t in &m.indices {
-                h.u32(t[0]);
-                h.u32(t[1]);
-                h.u32(t[2]);
-            }
+            h.mesh(m);
         }
         h.u64(self.materials.len() as u64);
         for m in &self.materials {
-            h.str(&m.name);
-            h.f32s(&m.base_color);
-            h.texture_ref(m.base_color_texture.as_ref());
-            h.f32s(&m.emission);
-            h.f32s(&[m.metallic, m.roughness]);
-            h.u8(m.mirror as u8);
-            h.f32s(&m.mirror_color);
-            h.f32s(&[m.transmission, m.ior]);
-            h.f32s(&m.transmission_color);
-            h.u8(m.double_sided as u8);
-            h.texture_ref(m.metallic_roughness_texture.as_ref());
-            h.texture_ref(m.emissive_texture.as_ref());
-            h.texture_ref(m.transmission_texture.as_ref());
-            h.texture_ref(m.normal_texture.as_ref().map(|n| &n.texture));
-            h.f32s(&[m.normal_texture.map_or(0.0, |n| n.scale), m.alpha]);
-            h.u8(m.gltf_brdf as u8);
-            h.f32s(&[m.specular]);
-            h.f32s(&m.specular_color);
-            h.f32s(&[m.clearcoat, m.clearcoat_roughness]);
-            h.texture_ref(m.clearcoat_texture.as_ref());
-            h.texture_ref(m.clearcoat_roughness_texture.as_ref());
-            h.texture_ref(m.clearcoat_normal_texture.as_ref().map(|n| &n.texture));
-            h.f32s(&[m.clearcoat_normal_texture.map_or(0.0, |n| n.scale)]);
-            h.u8(m.thin_walled as u8);
-            h.f32s(&m.attenuation);
-            h.f32s(&m.sheen_color);
-            h.f32s(&[m.sheen_roughness]);
-            h.texture_ref(m.sheen_color_texture.as_ref());
-            h.texture_ref(m.sheen_roughness_texture.as_ref());
-            h.texture_ref(m.specular_texture.as_ref());
-            h.texture_ref(m.specular_color_texture.as_ref());
-            match m.alpha_mode {
-                AlphaMode::Opaque => h.u8(0),
-                AlphaMode::Mask { cutoff } => {
-                    h.u8(1);
-                    h.f32s(&[cutoff]);
-                }
-                AlphaMode::Blend => h.u8(2),
-            }
+            h.material(m);
         }
         h.u64(self.textures.len() as u64);
         for t in &self.textures {
-            h.str(&t.name);
-            h.u32(t.width);
-            h.u32(t.height);
-            h.u64(t.texels.len() as u64);
-            for texel in &t.texels {
-                h.f32s(texel);
-            }
-            h.u64(t.alpha.len() as u64);
-            h.f32s(&t.alpha);
+            h.texture(t);
         }
         h.u64(self.lights.len() as u64);
         for l in &self.lights {
-            match l {
-                PunctualLight::Point {
-                    position,
-                    intensity,
-                    range,
-                } => {
-                    h.u8(0);
-                    h.f32s(&position.to_array());
-                    h.f32s(intensity);
-                    h.f32s(&[range.unwrap_or(f32::INFINITY)]);
-                }
-                PunctualLight::Spot {
-                    position,
-                    direction,
-                    intensity,
-                    range,
-                    inner_cone_rad,
-                    outer_cone_rad,
-                } => {
-                    h.u8(1);
-                    h.f32s(&position.to_array());
-                    h.f32s(&direction.to_array());
-                    h.f32s(intensity);
-                    h.f32s(&[
-                        range.unwrap_or(f32::INFINITY),
-                        *inner_cone_rad,
-                        *outer_cone_rad,
-                    ]);
-                }
-                PunctualLight::Directional {
-                    direction,
-                    irradiance,
-                } => {
-                    h.u8(2);
-                    h.f32s(&direction.to_array());
-                    h.f32s(irradiance);
-                }
-            }
+            h.light(l);
         }
         h.u64(self.cameras.len() as u64);
         for c in &self.cameras {
-            h.str(&c.name);
-            h.f64s(&c.position.to_array());
-            h.f64s(&c.rotation.to_array());
-            h.f64s(&[c.yfov_deg, c.aspect_ratio.unwrap_or(0.0)]);
+            h.camera(c);
         }
         // Only scenes lit by an image carry it (every other digest stays as it was).
         if let Some(env) = &self.environment {
-            h.bytes(b"environment");
-            h.u32(env.width);
-            h.u32(env.height);
-            let bytes: Vec<u8> = env
-                .texels
-                .iter()
-                .flatten()
-                .flat_map(|v| v.to_bits().to_le_bytes())
-                .collect();
-            h.bytes(&bytes);
+            h.environment(env);
         }
         h.0.finalize().to_hex().to_string()
     }
@@ -755,6 +621,175 @@ impl DigestWriter {
             }
             None => self.u8(0),
         }
+    }
+
+    /// One mesh for [`Scene::compute_digest`]: id, name, material, then the vertex
+    /// attributes (each optional one after a presence byte) and the triangles.
+    fn mesh(&mut self, m: &Mesh) {
+        self.u32(m.object_id);
+        self.str(&m.name);
+        self.u32(m.material);
+        self.u64(m.positions.len() as u64);
+        for p in &m.positions {
+            self.f32s(&p.to_array());
+        }
+        match &m.normals {
+            Some(ns) => {
+                self.u8(1);
+                for n in ns {
+                    self.f32s(&n.to_array());
+                }
+            }
+            None => self.u8(0),
+        }
+        for set in [&m.uvs, &m.uvs1] {
+            match set {
+                Some(uvs) => {
+                    self.u8(1);
+                    for uv in uvs {
+                        self.f32s(&uv.to_array());
+                    }
+                }
+                None => self.u8(0),
+            }
+        }
+        match &m.tangents {
+            Some(ts) => {
+                self.u8(1);
+                for t in ts {
+                    self.f32s(&t.to_array());
+                }
+            }
+            None => self.u8(0),
+        }
+        self.u64(m.indices.len() as u64);
+        for t in &m.indices {
+            self.u32(t[0]);
+            self.u32(t[1]);
+            self.u32(t[2]);
+        }
+    }
+
+    /// One material for [`Scene::compute_digest`]: every factor and texture slot, in a fixed
+    /// order.
+    fn material(&mut self, m: &Material) {
+        self.str(&m.name);
+        self.f32s(&m.base_color);
+        self.texture_ref(m.base_color_texture.as_ref());
+        self.f32s(&m.emission);
+        self.f32s(&[m.metallic, m.roughness]);
+        self.u8(m.mirror as u8);
+        self.f32s(&m.mirror_color);
+        self.f32s(&[m.transmission, m.ior]);
+        self.f32s(&m.transmission_color);
+        self.u8(m.double_sided as u8);
+        self.texture_ref(m.metallic_roughness_texture.as_ref());
+        self.texture_ref(m.emissive_texture.as_ref());
+        self.texture_ref(m.transmission_texture.as_ref());
+        self.texture_ref(m.normal_texture.as_ref().map(|n| &n.texture));
+        self.f32s(&[m.normal_texture.map_or(0.0, |n| n.scale), m.alpha]);
+        self.u8(m.gltf_brdf as u8);
+        self.f32s(&[m.specular]);
+        self.f32s(&m.specular_color);
+        self.f32s(&[m.clearcoat, m.clearcoat_roughness]);
+        self.texture_ref(m.clearcoat_texture.as_ref());
+        self.texture_ref(m.clearcoat_roughness_texture.as_ref());
+        self.texture_ref(m.clearcoat_normal_texture.as_ref().map(|n| &n.texture));
+        self.f32s(&[m.clearcoat_normal_texture.map_or(0.0, |n| n.scale)]);
+        self.u8(m.thin_walled as u8);
+        self.f32s(&m.attenuation);
+        self.f32s(&m.sheen_color);
+        self.f32s(&[m.sheen_roughness]);
+        self.texture_ref(m.sheen_color_texture.as_ref());
+        self.texture_ref(m.sheen_roughness_texture.as_ref());
+        self.texture_ref(m.specular_texture.as_ref());
+        self.texture_ref(m.specular_color_texture.as_ref());
+        match m.alpha_mode {
+            AlphaMode::Opaque => self.u8(0),
+            AlphaMode::Mask { cutoff } => {
+                self.u8(1);
+                self.f32s(&[cutoff]);
+            }
+            AlphaMode::Blend => self.u8(2),
+        }
+    }
+
+    /// One texture for [`Scene::compute_digest`]: name, size, texels and alpha.
+    fn texture(&mut self, t: &Texture) {
+        self.str(&t.name);
+        self.u32(t.width);
+        self.u32(t.height);
+        self.u64(t.texels.len() as u64);
+        for texel in &t.texels {
+            self.f32s(texel);
+        }
+        self.u64(t.alpha.len() as u64);
+        self.f32s(&t.alpha);
+    }
+
+    /// One punctual light for [`Scene::compute_digest`]: its kind (0 point, 1 spot,
+    /// 2 directional), then its parameters.
+    fn light(&mut self, l: &PunctualLight) {
+        match l {
+            PunctualLight::Point {
+                position,
+                intensity,
+                range,
+            } => {
+                self.u8(0);
+                self.f32s(&position.to_array());
+                self.f32s(intensity);
+                self.f32s(&[range.unwrap_or(f32::INFINITY)]);
+            }
+            PunctualLight::Spot {
+                position,
+                direction,
+                intensity,
+                range,
+                inner_cone_rad,
+                outer_cone_rad,
+            } => {
+                self.u8(1);
+                self.f32s(&position.to_array());
+                self.f32s(&direction.to_array());
+                self.f32s(intensity);
+                self.f32s(&[
+                    range.unwrap_or(f32::INFINITY),
+                    *inner_cone_rad,
+                    *outer_cone_rad,
+                ]);
+            }
+            PunctualLight::Directional {
+                direction,
+                irradiance,
+            } => {
+                self.u8(2);
+                self.f32s(&direction.to_array());
+                self.f32s(irradiance);
+            }
+        }
+    }
+
+    /// One scene camera for [`Scene::compute_digest`].
+    fn camera(&mut self, c: &SceneCamera) {
+        self.str(&c.name);
+        self.f64s(&c.position.to_array());
+        self.f64s(&c.rotation.to_array());
+        self.f64s(&[c.yfov_deg, c.aspect_ratio.unwrap_or(0.0)]);
+    }
+
+    /// The environment image that lights the scene, for [`Scene::compute_digest`].
+    fn environment(&mut self, env: &crate::environment::EnvironmentImage) {
+        self.bytes(b"environment");
+        self.u32(env.width);
+        self.u32(env.height);
+        let bytes: Vec<u8> = env
+            .texels
+            .iter()
+            .flatten()
+            .flat_map(|v| v.to_bits().to_le_bytes())
+            .collect();
+        self.bytes(&bytes);
     }
 }
 
