@@ -1438,6 +1438,7 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
         .filter(|t| t.state == "succeeded")
         .filter_map(|t| t.frame.map(|f| (f, t)))
         .collect();
+    let walkthrough = crate::report::walkthrough::parse(input.plan);
     let mut traced = 0u64;
     let mut from_cache = 0u64;
     let frames: Vec<_> = input
@@ -1450,8 +1451,9 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
                 .copied()
                 .unwrap_or(false)
                 || frame_task.get(&f.frame).is_some_and(|t| t.reused_output);
-            let produced = crate::report::walkthrough::produced(input.plan, f.frame, cached)
-                .unwrap_or_else(|| if cached { "from cache" } else { "ray traced" }.into());
+            let produced =
+                crate::report::walkthrough::produced(walkthrough.as_ref(), f.frame, cached)
+                    .unwrap_or_else(|| if cached { "from cache" } else { "ray traced" }.into());
             if cached {
                 from_cache += 1;
             } else {

@@ -10,10 +10,7 @@ use clap::{Parser, Subcommand};
 
 pub mod aqm;
 pub mod bench;
-pub mod bench_dynamic;
-pub mod bench_walkthrough;
 pub mod client;
-pub mod delivered;
 pub mod example;
 pub mod export;
 pub mod logging;

@@ -15,6 +15,10 @@ mod noop;
 mod test_support;
 mod walkthrough;
 
+/// The plans' typed `report.json` sections: the plans write them, `glimpse` reads them back.
+pub use dynamic::report::{DynamicReport, SegmentReport as DynamicSegmentReport};
+pub use walkthrough::report::{RayTracedPct, WalkthroughReport};
+
 use std::path::Path;
 use std::sync::Arc;
 

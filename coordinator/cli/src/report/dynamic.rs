@@ -1,5 +1,5 @@
 //! The dynamic mode's plots, drawn from its `report.json` `plan` section
-//! (`glimpse_coordinator::plan::dynamic::report::plan_report`) with [`crate::plot`]:
+//! (the typed [`DynamicReport`] the plan writes) with [`crate::plot`]:
 //!
 //! * `fig8b-daqm-vs-photons.png` — the paper's Figure 8b: d_AQM of the even/odd noise test at
 //!   each segment's central frame K against N_frame (log₂ axis), one line per segment, and the
@@ -11,6 +11,7 @@
 
 use std::path::{Path, PathBuf};
 
+use glimpse_coordinator::plan::{DynamicReport, DynamicSegmentReport};
 use serde_json::Value;
 
 use crate::plot::{Chart, HLine, PALETTE, Series, SeriesKind};
@@ -27,21 +28,19 @@ fn color(i: usize) -> [u8; 3] {
     PALETTE[i % PALETTE.len()]
 }
 
-fn segments(plan: &Value) -> &[Value] {
-    plan["segments"].as_array().map_or(&[], Vec::as_slice)
+/// The dynamic section of a `report.json` `plan` value; `None` when it is not one.
+pub fn parse(plan: &Value) -> Option<DynamicReport> {
+    DynamicReport::from_value(plan).ok()
 }
 
 /// A legend entry (the legend fits about 20 characters).
-fn label(seg: &Value, i: usize) -> String {
-    format!(
-        "seg {}, K = {}",
-        seg["segment"].as_u64().unwrap_or(i as u64 + 1),
-        seg["k"]
-    )
+fn label(seg: &DynamicSegmentReport, i: usize) -> String {
+    let n = if seg.segment > 0 { seg.segment } else { i + 1 };
+    format!("seg {n}, K = {}", seg.k)
 }
 
 /// Figure 8b, or `None` when no segment has a noise-test result.
-pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
+pub fn fig8b_chart(plan: &DynamicReport) -> Option<Chart> {
     let mut chart = Chart::new(
         "Figure 8b: noise-test d_AQM at K vs N_frame",
         "N_frame, photons per frame (log2)",
@@ -50,12 +49,11 @@ pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
     chart.width = WIDTH;
     chart.height = HEIGHT;
     chart.x_log2 = true;
-    for (i, seg) in segments(plan).iter().enumerate() {
-        let points: Vec<(f64, f64)> = seg["d_aqm_curve"]
-            .as_array()
-            .map_or(&[][..], Vec::as_slice)
+    for (i, seg) in plan.segments.iter().enumerate() {
+        let points: Vec<(f64, f64)> = seg
+            .d_aqm_curve
             .iter()
-            .filter_map(|p| Some((p["n_frame"].as_f64()?, p["d_aqm_pct"].as_f64()?)))
+            .map(|p| (p.n_frame as f64, p.d_aqm_pct))
             .filter(|(n, d)| *n > 0.0 && d.is_finite())
             .collect();
         if points.is_empty() {
@@ -71,7 +69,7 @@ pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
     if chart.series.is_empty() {
         return None;
     }
-    if let Some(d_thr) = plan["d_thr_pct"].as_f64().filter(|d| d.is_finite()) {
+    if let Some(d_thr) = Some(plan.d_thr_pct).filter(|d| d.is_finite() && *d > 0.0) {
         chart.hlines.push(HLine {
             y: d_thr,
             label: format!("d_thr {d_thr} %"),
@@ -97,28 +95,21 @@ pub fn fig8b_chart(plan: &Value) -> Option<Chart> {
 }
 
 /// Photons per frame as bars coloured by segment, or `None` without frames.
-pub fn photons_chart(plan: &Value) -> Option<Chart> {
-    let per_frame: Vec<f64> = plan["photons"]["per_frame"]
-        .as_array()?
-        .iter()
-        .map(|v| v.as_f64().unwrap_or(0.0))
-        .collect();
+pub fn photons_chart(plan: &DynamicReport) -> Option<Chart> {
+    let per_frame: Vec<f64> = plan.photons.per_frame.iter().map(|&n| n as f64).collect();
     if per_frame.is_empty() {
         return None;
     }
     let mut chart = Chart::new(
-        format!("Photons per frame ({} in total)", plan["photons"]["total"]),
+        format!("Photons per frame ({} in total)", plan.photons.total),
         "frame",
         "photons",
     );
     chart.width = WIDTH;
     chart.height = HEIGHT;
     let mut covered = vec![false; per_frame.len()];
-    for (i, seg) in segments(plan).iter().enumerate() {
-        let (Some(start), Some(end)) = (seg["start"].as_u64(), seg["end"].as_u64()) else {
-            continue;
-        };
-        let points: Vec<(f64, f64)> = (start as usize..=end as usize)
+    for (i, seg) in plan.segments.iter().enumerate() {
+        let points: Vec<(f64, f64)> = (seg.start as usize..=seg.end as usize)
             .filter(|&f| f < per_frame.len())
             .map(|f| {
                 covered[f] = true;
@@ -151,8 +142,11 @@ pub fn photons_chart(plan: &Value) -> Option<Chart> {
     Some(chart)
 }
 
-/// Writes the dynamic mode's plots into `out`; returns the paths written.
+/// Writes the dynamic mode's plots of a `report.json` `plan` value into `out`; returns the
+/// paths written.
 pub fn write_plots(plan: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let plan = parse(plan).unwrap_or_default();
+    let plan = &plan;
     let mut written = Vec::new();
     for (name, chart) in [
         (FIG8B_PNG, fig8b_chart(plan)),
@@ -172,6 +166,10 @@ mod tests {
     use serde_json::json;
 
     use super::*;
+
+    fn photons_chart(plan: &Value) -> Option<Chart> {
+        super::photons_chart(&parse(plan)?)
+    }
 
     fn plan() -> Value {
         json!({

@@ -1,5 +1,5 @@
 //! The walkthrough job's plots (paper Figure 6, render-spec B9), drawn with [`crate::plot`] from
-//! the plan section of `report.json` ([`glimpse_coordinator::plan::walkthrough::report::plan_report`]):
+//! the plan section of `report.json` (the typed [`WalkthroughReport`] the plan writes):
 //!
 //! * `fig6a-aqm-per-segment.png` — the AQM global measure of every evaluated segment as a
 //!   horizontal bar over its frames (k0 … k1), coloured by split depth, with the split
@@ -12,6 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use glimpse_coordinator::plan::{RayTracedPct, WalkthroughReport};
 use serde_json::Value;
 
 use crate::plot::{Chart, HLine, PALETTE, Series, SeriesKind};
@@ -22,19 +23,46 @@ pub const FIG6B: &str = "fig6b-ray-traced-by-reason.png";
 const WIDTH: u32 = 960;
 const HEIGHT: u32 = 480;
 
-/// The reasons of Figure 6b, bottom to top: (key in `ray_traced_pct`, label, colour).
-const REASONS: [(&str, &str, [u8; 3]); 4] = [
-    ("slow_motion", "slow motion", [230, 159, 0]),
-    ("specular", "specular", [0, 114, 178]),
-    ("holes", "holes (IBR occlusions)", [213, 94, 0]),
-    ("keyframe", "keyframe", [120, 120, 120]),
+/// A reason a pixel is ray traced, as Figure 6b stacks them.
+#[derive(Clone, Copy)]
+enum Reason {
+    SlowMotion,
+    Specular,
+    Holes,
+    Keyframe,
+}
+
+impl Reason {
+    fn of(self, pct: &RayTracedPct) -> f64 {
+        match self {
+            Reason::SlowMotion => pct.slow_motion,
+            Reason::Specular => pct.specular,
+            Reason::Holes => pct.holes,
+            Reason::Keyframe => pct.keyframe,
+        }
+    }
+}
+
+/// The reasons of Figure 6b, bottom to top: (reason, label, colour).
+const REASONS: [(Reason, &str, [u8; 3]); 4] = [
+    (Reason::SlowMotion, "slow motion", [230, 159, 0]),
+    (Reason::Specular, "specular", [0, 114, 178]),
+    (Reason::Holes, "holes (IBR occlusions)", [213, 94, 0]),
+    (Reason::Keyframe, "keyframe", [120, 120, 120]),
 ];
 
-fn last_frame(plan: &Value) -> f64 {
-    plan["config"]["frames"]
-        .as_f64()
-        .or_else(|| plan["frames"].as_array().map(|f| f.len() as f64))
-        .map_or(1.0, |n| (n - 1.0).max(1.0))
+/// The walkthrough section of a `report.json` `plan` value; `None` when it is not one (a
+/// different mode's section, or no section).
+pub fn parse(plan: &Value) -> Option<WalkthroughReport> {
+    WalkthroughReport::from_value(plan).ok()
+}
+
+fn last_frame(plan: &WalkthroughReport) -> f64 {
+    let n = match plan.config.frames {
+        0 => plan.frames.len(),
+        n => n as usize,
+    };
+    (n as f64 - 1.0).max(1.0)
 }
 
 /// A chart over the job's frames.
@@ -47,29 +75,26 @@ fn frame_chart(title: &str, y_label: &str) -> Chart {
 }
 
 /// Figure 6a.
-pub fn fig6a(plan: &Value) -> Chart {
-    let threshold = plan["config"]["split_threshold_pct"].as_f64();
+pub fn fig6a(plan: &WalkthroughReport) -> Chart {
+    let threshold = Some(plan.config.split_threshold_pct).filter(|t| *t > 0.0);
     let mut chart = frame_chart(
         "Figure 6a: AQM global measure per segment",
         "d_AQM, % of pixels over 1 JND",
     );
     let mut by_depth: Vec<Vec<(f64, f64)>> = Vec::new();
     let mut top: f64 = threshold.unwrap_or(0.0);
-    for s in plan["segments"].as_array().into_iter().flatten() {
-        let (Some(k0), Some(k1), Some(d)) = (
-            s["k0"].as_f64(),
-            s["k1"].as_f64(),
-            s["d_global"].as_f64().filter(|d| d.is_finite()),
-        ) else {
+    for s in &plan.segments {
+        let Some(d) = s.d_global.filter(|d| d.is_finite()) else {
             continue;
         };
-        let depth = s["depth"].as_u64().unwrap_or(0) as usize;
+        let (k0, k1) = (s.k0 as f64, s.k1 as f64);
+        let depth = s.depth as usize;
         if by_depth.len() <= depth {
             by_depth.resize(depth + 1, Vec::new());
         }
         // One bar over the segment's frames, marked at its ends and its middle frame (where
         // the AQM ran); NaN ends it.
-        let mid = s["mid"].as_f64().unwrap_or((k0 + k1) / 2.0);
+        let mid = s.mid as f64;
         by_depth[depth].extend([(k0, d), (mid, d), (k1, d), (k1, f64::NAN)]);
         top = top.max(d);
     }
@@ -101,21 +126,16 @@ pub fn fig6a(plan: &Value) -> Chart {
 }
 
 /// Figure 6b.
-pub fn fig6b(plan: &Value) -> Chart {
+pub fn fig6b(plan: &WalkthroughReport) -> Chart {
     let mut chart = frame_chart(
         "Figure 6b: pixels ray traced per frame, by reason",
         "ray traced, % of pixels",
     );
-    let frames: Vec<&Value> = plan["frames"].as_array().into_iter().flatten().collect();
-    for (key, label, color) in REASONS {
-        let points: Vec<(f64, f64)> = frames
+    for (reason, label, color) in REASONS {
+        let points: Vec<(f64, f64)> = plan
+            .frames
             .iter()
-            .filter_map(|f| {
-                Some((
-                    f["frame"].as_f64()?,
-                    f["ray_traced_pct"][key].as_f64().unwrap_or(0.0),
-                ))
-            })
+            .map(|f| (f.frame as f64, reason.of(&f.ray_traced_pct)))
             .collect();
         chart.series.push(Series {
             name: label.into(),
@@ -124,7 +144,8 @@ pub fn fig6b(plan: &Value) -> Chart {
             points,
         });
     }
-    if let Some(mean) = plan["table1"]["total"].as_f64() {
+    if !plan.frames.is_empty() {
+        let mean = plan.table1.total;
         chart.hlines.push(HLine {
             y: mean,
             label: format!("mean {mean:.1} %"),
@@ -136,8 +157,11 @@ pub fn fig6b(plan: &Value) -> Chart {
     chart
 }
 
-/// Write Figures 6a and 6b into `out`; returns the paths written.
+/// Write Figures 6a and 6b of a `report.json` `plan` value into `out`; returns the paths
+/// written.
 pub fn write_plots(plan: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let plan = parse(plan).unwrap_or_default();
+    let plan = &plan;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut written = Vec::new();
     for (name, chart) in [(FIG6A, fig6a(plan)), (FIG6B, fig6b(plan))] {
@@ -150,21 +174,17 @@ pub fn write_plots(plan: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-/// How frame `frame` was produced, for `report.json`'s per-frame `produced`, from a plan
-/// section written by `plan_report`: `keyframe`, `warped (+N % ray traced)`, `static copy`,
-/// or `from cache` for a keyframe the cache already held (`cached`). `None` when `plan` is not
-/// a walkthrough section or lacks the frame.
-pub fn produced(plan: &Value, frame: u32, cached: bool) -> Option<String> {
-    if plan["mode"] != "walkthrough" {
-        return None;
-    }
-    let f = plan["frames"].as_array()?.get(frame as usize)?;
-    Some(match f["role"].as_str()? {
+/// How frame `frame` was produced, for `report.json`'s per-frame `produced`, from the
+/// walkthrough section ([`parse`]): `keyframe`, `warped (+N % ray traced)`, `static copy`, or
+/// `from cache` for a keyframe the cache already held (`cached`). `None` without a walkthrough
+/// section or when it lacks the frame.
+pub fn produced(plan: Option<&WalkthroughReport>, frame: u32, cached: bool) -> Option<String> {
+    let plan = plan.filter(|p| p.mode == "walkthrough")?;
+    let f = plan.frames.get(frame as usize)?;
+    Some(match f.role.as_str() {
+        "" => return None,
         "keyframe" if cached => "from cache".into(),
-        "in-between" => {
-            let pct = f["ray_traced_pct"]["total"].as_f64().unwrap_or(0.0);
-            format!("warped (+{pct:.1} % ray traced)")
-        }
+        "in-between" => format!("warped (+{:.1} % ray traced)", f.ray_traced_pct.total),
         role => role.into(),
     })
 }
@@ -173,6 +193,10 @@ pub fn produced(plan: &Value, frame: u32, cached: bool) -> Option<String> {
 mod tests {
     use super::*;
     use serde_json::json;
+
+    fn produced(plan: &Value, frame: u32, cached: bool) -> Option<String> {
+        super::produced(parse(plan).as_ref(), frame, cached)
+    }
 
     /// A plan section as `plan_report` writes it: 9 frames, 0–8 split at 4 (d 25 → 6, 8).
     fn plan() -> Value {

@@ -14,22 +14,128 @@
 //!   `tasks` / `totals.cpu_seconds`, written by the client, are the only timing).
 //!
 //! d_AQM values are percentages here (`d_aqm_pct`), as the plots and decisions print them.
-//! `glimpse_cli::report::dynamic::write_plots` draws Figure 8b and the photons-per-frame chart from
-//! this value, so its field names are that module's input format.
+//! The section is the serde type [`DynamicReport`]: this module writes it, and its readers
+//! (`glimpse_cli::report::dynamic::write_plots`, which draws Figure 8b and the photons-per-frame
+//! chart, and `glimpse bench dynamic`) parse it back with [`DynamicReport::from_value`]. Every
+//! field defaults, so a partial or older report still parses.
 
-use serde_json::{Value, json};
+use std::collections::BTreeMap;
 
-use super::{DynamicState, SegStatus};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::{DynamicState, Phase, SegStatus};
+
+/// The dynamic plan's section of `report.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DynamicReport {
+    /// Always `dynamic`.
+    pub mode: String,
+    pub phase: Phase,
+    pub frames: u32,
+    pub static_scene: bool,
+    pub shared_photons: bool,
+    pub d_thr_pct: f64,
+    pub batch_size: u64,
+    pub initial_per_frame: u64,
+    pub max_doublings: u32,
+    /// The largest N_frame the loop may reach: N0 · 2^max_doublings.
+    pub n_max: u64,
+    pub max_window_frames: u32,
+    pub segments: Vec<SegmentReport>,
+    pub photons: PhotonCounts,
+    /// `None` when the plan state holds no per-stage tallies.
+    pub time: Option<TimeReport>,
+}
+
+impl DynamicReport {
+    /// The report parsed back from `report.json`'s `plan` value.
+    pub fn from_value(plan: &Value) -> serde_json::Result<DynamicReport> {
+        DynamicReport::deserialize(plan)
+    }
+}
+
+/// One segment: the paper's Table 2 row and Figure 8b curve.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SegmentReport {
+    /// 1-based.
+    pub segment: usize,
+    pub start: u32,
+    /// The segment's last frame (inclusive).
+    pub end: u32,
+    pub frames: u32,
+    /// The central frame the noise test looks at.
+    pub k: u32,
+    pub n_frame: u64,
+    pub fmax: u32,
+    pub mean_window_at_k: Option<f64>,
+    pub doublings: u32,
+    /// `tracing`, `testing`, `accepted` or `noise_floor_not_reached`.
+    pub status: String,
+    pub stop: StopReport,
+    pub d_aqm_curve: Vec<CurvePoint>,
+    pub photons: u64,
+}
+
+/// Why a segment's doubling loop ended.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct StopReport {
+    /// `threshold_met`, `cap_reached` or `running`.
+    pub reason: String,
+    /// The plan's own sentence (`SegmentState::stop_reason`).
+    pub message: String,
+}
+
+/// One noise test at K: photons per frame tried and the d_AQM it gave.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CurvePoint {
+    pub n_frame: u64,
+    pub d_aqm_pct: f64,
+    pub mean_window: Option<f64>,
+}
+
+/// Photons traced, in total and per frame.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PhotonCounts {
+    pub total: u64,
+    pub mean_per_frame: Option<f64>,
+    pub min_per_frame: Option<u64>,
+    pub max_per_frame: Option<u64>,
+    pub per_frame: Vec<u64>,
+}
+
+/// Worker time from the plan's per-stage tallies.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TimeReport {
+    /// Always `plan_state`.
+    pub source: String,
+    pub cpu_seconds: f64,
+    pub task_wall_seconds: f64,
+    pub cpu_seconds_per_frame: Option<f64>,
+    pub indirect_cpu_seconds_per_frame: Option<f64>,
+    pub render_cpu_seconds_per_frame: Option<f64>,
+    pub noise_test_cpu_seconds_per_iteration: Option<f64>,
+    pub by_stage: BTreeMap<String, super::StageTally>,
+}
 
 /// Why a segment's doubling loop ended: a reason code and the plan's own sentence
 /// (`SegmentState::stop_reason`).
-fn stop(s: &super::SegmentState) -> Value {
+fn stop(s: &super::SegmentState) -> StopReport {
     let reason = match s.status {
         SegStatus::Accepted => "threshold_met",
         SegStatus::NoiseFloorNotReached => "cap_reached",
         SegStatus::Tracing | SegStatus::Testing => "running",
     };
-    json!({ "reason": reason, "message": s.stop_reason })
+    StopReport {
+        reason: reason.into(),
+        message: s.stop_reason.clone(),
+    }
 }
 
 fn status_name(s: SegStatus) -> &'static str {
@@ -41,13 +147,9 @@ fn status_name(s: SegStatus) -> &'static str {
     }
 }
 
-/// `x / n`, or `null` when there is nothing to divide by.
-fn per(x: f64, n: u64) -> Value {
-    if n == 0 || !x.is_finite() {
-        Value::Null
-    } else {
-        json!(x / n as f64)
-    }
+/// `x / n`, or `None` (`null`) when there is nothing to divide by.
+fn per(x: f64, n: u64) -> Option<f64> {
+    (n != 0 && x.is_finite()).then(|| x / n as f64)
 }
 
 /// Photons traced for frame f's own photon set (with shared photons: the one set every frame
@@ -61,9 +163,9 @@ fn photons_of_frame(state: &DynamicState, f: u32) -> u64 {
         * state.batch
 }
 
-fn time(state: &DynamicState) -> Value {
+fn time(state: &DynamicState) -> Option<TimeReport> {
     if state.stage_times.is_empty() {
-        return Value::Null;
+        return None;
     }
     let frames = state.frames as u64;
     let cpu = |stage: &str| state.stage_times.get(stage).map_or(0.0, |t| t.cpu_seconds);
@@ -73,71 +175,59 @@ fn time(state: &DynamicState) -> Value {
     // segmentation and the noise tests, without the final renders.
     let indirect = cpu("photons") + cpu("segments") + cpu("noise_test") + cpu("solution");
     let tests: u64 = state.segments.iter().map(|s| s.history.len() as u64).sum();
-    let by_stage: serde_json::Map<String, Value> = state
-        .stage_times
-        .iter()
-        .map(|(stage, t)| {
-            (
-                stage.clone(),
-                json!({
-                    "tasks": t.tasks,
-                    "cpu_seconds": t.cpu_seconds,
-                    "wall_seconds": t.wall_seconds,
-                }),
-            )
-        })
-        .collect();
-    json!({
-        "source": "plan_state",
-        "cpu_seconds": total,
-        "task_wall_seconds": wall,
-        "cpu_seconds_per_frame": per(total, frames),
-        "indirect_cpu_seconds_per_frame": per(indirect, frames),
-        "render_cpu_seconds_per_frame": per(cpu("frames"), frames),
-        "noise_test_cpu_seconds_per_iteration": per(cpu("noise_test"), tests),
-        "by_stage": by_stage,
+    Some(TimeReport {
+        source: "plan_state".into(),
+        cpu_seconds: total,
+        task_wall_seconds: wall,
+        cpu_seconds_per_frame: per(total, frames),
+        indirect_cpu_seconds_per_frame: per(indirect, frames),
+        render_cpu_seconds_per_frame: per(cpu("frames"), frames),
+        noise_test_cpu_seconds_per_iteration: per(cpu("noise_test"), tests),
+        by_stage: state.stage_times.clone().into_iter().collect(),
     })
 }
 
-/// The dynamic plan's `report.json` section (see the module header for its fields).
+/// The dynamic plan's `report.json` section (see the module header for its fields) as JSON.
 pub fn plan_report(state: &DynamicState) -> Value {
-    let segments: Vec<Value> = state
+    serde_json::to_value(build(state)).unwrap_or(Value::Null)
+}
+
+/// The dynamic plan's `report.json` section of `state`.
+pub fn build(state: &DynamicState) -> DynamicReport {
+    let segments: Vec<SegmentReport> = state
         .segments
         .iter()
         .enumerate()
         .map(|(i, s)| {
             let end = s.start + s.len;
-            let curve: Vec<Value> = s
-                .history
-                .iter()
-                .map(|p| {
-                    json!({
-                        "n_frame": p.photons_per_frame,
-                        "d_aqm_pct": p.d_aqm * 100.0,
-                        "mean_window": p.mean_window,
-                    })
-                })
-                .collect();
             let photons: u64 = if state.shared {
                 state.photons_total()
             } else {
                 (s.start..end).map(|f| photons_of_frame(state, f)).sum()
             };
-            json!({
-                "segment": i + 1,
-                "start": s.start,
-                "end": end.saturating_sub(1),
-                "frames": s.len,
-                "k": s.k,
-                "n_frame": s.batches as u64 * state.batch,
-                "fmax": s.len,
-                "mean_window_at_k": s.history.last().and_then(|p| p.mean_window),
-                "doublings": s.doublings,
-                "status": status_name(s.status),
-                "stop": stop(s),
-                "d_aqm_curve": curve,
-                "photons": photons,
-            })
+            SegmentReport {
+                segment: i + 1,
+                start: s.start,
+                end: end.saturating_sub(1),
+                frames: s.len,
+                k: s.k,
+                n_frame: s.batches as u64 * state.batch,
+                fmax: s.len,
+                mean_window_at_k: s.history.last().and_then(|p| p.mean_window),
+                doublings: s.doublings,
+                status: status_name(s.status).into(),
+                stop: stop(s),
+                d_aqm_curve: s
+                    .history
+                    .iter()
+                    .map(|p| CurvePoint {
+                        n_frame: p.photons_per_frame,
+                        d_aqm_pct: p.d_aqm * 100.0,
+                        mean_window: p.mean_window,
+                    })
+                    .collect(),
+                photons,
+            }
         })
         .collect();
     let per_frame: Vec<u64> = (0..state.frames)
@@ -145,37 +235,38 @@ pub fn plan_report(state: &DynamicState) -> Value {
         .collect();
     let total = state.photons_total();
     let initial = state.initial_batches as u64 * state.batch;
-    json!({
-        "mode": "dynamic",
-        "phase": state.phase,
-        "frames": state.frames,
-        "static_scene": state.static_scene,
-        "shared_photons": state.shared,
-        "d_thr_pct": state.d_thr * 100.0,
-        "batch_size": state.batch,
-        "initial_per_frame": initial,
-        "max_doublings": state.max_doublings,
-        "n_max": 1u64
+    DynamicReport {
+        mode: "dynamic".into(),
+        phase: state.phase,
+        frames: state.frames,
+        static_scene: state.static_scene,
+        shared_photons: state.shared,
+        d_thr_pct: state.d_thr * 100.0,
+        batch_size: state.batch,
+        initial_per_frame: initial,
+        max_doublings: state.max_doublings,
+        n_max: 1u64
             .checked_shl(state.max_doublings)
             .and_then(|m| initial.checked_mul(m))
             .unwrap_or(u64::MAX),
-        "max_window_frames": state.max_window,
-        "segments": segments,
-        "photons": {
-            "total": total,
-            "mean_per_frame": per(total as f64, state.frames as u64),
-            "min_per_frame": per_frame.iter().min(),
-            "max_per_frame": per_frame.iter().max(),
-            "per_frame": per_frame,
+        max_window_frames: state.max_window,
+        segments,
+        photons: PhotonCounts {
+            total,
+            mean_per_frame: per(total as f64, state.frames as u64),
+            min_per_frame: per_frame.iter().min().copied(),
+            max_per_frame: per_frame.iter().max().copied(),
+            per_frame,
         },
-        "time": time(state),
-    })
+        time: time(state),
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::super::{NoisePoint, Phase, SegmentState, StageTally};
     use super::*;
+    use serde_json::json;
 
     fn point(n: u64, d: f64, w: f64) -> NoisePoint {
         NoisePoint {

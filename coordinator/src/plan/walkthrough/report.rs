@@ -18,10 +18,16 @@
 //! * `bottomed_out` — the segments where the recursion reached 2 frames;
 //! * `tasks` — how many ray-trace, evaluate, assemble and antialias tasks the plan created.
 //!
-//! `glimpse_cli::report::walkthrough` draws Figures 6a and 6b from this value, and
-//! `glimpse bench walkthrough` reads `table1.total` as the job's % of pixels ray traced.
+//! The section is the serde type [`WalkthroughReport`]: this module writes it, and its readers
+//! (`glimpse_cli::report::walkthrough`, which draws Figures 6a and 6b, and `glimpse bench
+//! walkthrough`, which reads `table1.total` as the job's % of pixels ray traced) parse it back
+//! with [`WalkthroughReport::from_value`], so writer and readers share one definition. Every
+//! field defaults, so a partial or older report still parses.
 
-use serde_json::{Value, json};
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 use super::{Segment, SegmentState, WalkState};
 use glimpse_common::task::walk_measures as m;
@@ -61,16 +67,132 @@ impl ReasonPct {
     pub fn total(&self) -> f64 {
         self.slow_motion + self.specular + self.holes + self.keyframe
     }
+}
 
-    fn to_json(self) -> Value {
-        json!({
-            "slow_motion": self.slow_motion,
-            "specular": self.specular,
-            "holes": self.holes,
-            "keyframe": self.keyframe,
-            "total": self.total(),
-        })
+/// [`ReasonPct`] as the report writes it, with its total.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RayTracedPct {
+    pub slow_motion: f64,
+    pub specular: f64,
+    pub holes: f64,
+    pub keyframe: f64,
+    pub total: f64,
+}
+
+impl From<ReasonPct> for RayTracedPct {
+    fn from(p: ReasonPct) -> Self {
+        RayTracedPct {
+            slow_motion: p.slow_motion,
+            specular: p.specular,
+            holes: p.holes,
+            keyframe: p.keyframe,
+            total: p.total(),
+        }
     }
+}
+
+/// The walkthrough plan's section of `report.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct WalkthroughReport {
+    /// Always `walkthrough`.
+    pub mode: String,
+    pub config: ReportConfig,
+    pub keyframes: Vec<u32>,
+    pub frame_roles: RoleCounts,
+    /// The paper's Table 1: the mean over all frames of each percentage.
+    pub table1: RayTracedPct,
+    pub specular_view_dependent_pct: f64,
+    pub specular_warped_pct: f64,
+    pub frames: Vec<FrameReport>,
+    pub segments: Vec<SegmentReport>,
+    pub splits: Vec<SplitReport>,
+    /// `[k0, k1]` of the segments where the recursion reached 2 frames.
+    pub bottomed_out: Vec<[u32; 2]>,
+    pub tasks: TaskCounts,
+}
+
+impl WalkthroughReport {
+    /// The report parsed back from `report.json`'s `plan` value.
+    pub fn from_value(plan: &Value) -> serde_json::Result<WalkthroughReport> {
+        WalkthroughReport::deserialize(plan)
+    }
+}
+
+/// The walkthrough settings the plan ran with.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ReportConfig {
+    pub frames: u32,
+    pub initial_segment: u32,
+    pub split_threshold_pct: f64,
+    pub antialias: bool,
+    pub aa_radius: u32,
+    pub specular_pixel_contrast: f64,
+}
+
+/// How many frames have each role.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RoleCounts {
+    pub keyframe: usize,
+    #[serde(rename = "in-between")]
+    pub inbetween: usize,
+    #[serde(rename = "static copy")]
+    pub static_copy: usize,
+}
+
+/// One frame: its role, the segment that produced it, the % of its pixels ray traced per
+/// reason, and its pixel counts by measure name.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FrameReport {
+    pub frame: u32,
+    /// `keyframe`, `in-between` or `static copy` ([`FrameRole::as_str`]).
+    pub role: String,
+    /// `[k0, k1]`; `None` for a keyframe.
+    pub segment: Option<[u32; 2]>,
+    pub ray_traced_pct: RayTracedPct,
+    pub pixels: BTreeMap<String, f64>,
+}
+
+/// One node of the split tree.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SegmentReport {
+    pub k0: u32,
+    pub k1: u32,
+    pub mid: u32,
+    pub depth: u32,
+    /// The AQM's global measure of the segment's two predictions, %; `None` if not evaluated.
+    pub d_global: Option<f64>,
+    /// `split`, `assembled`, `leaf`, `static` or `pending`.
+    pub outcome: String,
+    pub specular_objects: Vec<u32>,
+}
+
+/// A split: the parent's measure and its two children's (`None` for a child never evaluated).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SplitReport {
+    pub k0: u32,
+    pub k1: u32,
+    pub mid: u32,
+    pub depth: u32,
+    pub d_global_before: Option<f64>,
+    pub d_global_after: [Option<f64>; 2],
+}
+
+/// How many tasks of each kind the plan created.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TaskCounts {
+    /// Keyframes found in the cache were not traced again; they are counted here.
+    pub ray_trace: usize,
+    pub evaluate: usize,
+    pub assemble: usize,
+    pub antialias: usize,
 }
 
 fn outcome(state: SegmentState) -> &'static str {
@@ -193,43 +315,72 @@ pub fn specular_warped_pct(state: &WalkState) -> f64 {
     mean_inbetween_pct(state, &|get| get(m::SPECULAR_WARPED_PX).min(get(m::IBR_PX)))
 }
 
-/// The walkthrough section of `report.json` (see the module docs for its layout).
+/// The walkthrough section of `report.json` (see the module docs for its layout) as JSON.
 pub fn plan_report(state: &WalkState) -> Value {
-    let frames: Vec<Value> = (0..state.frames.len() as u32)
+    serde_json::to_value(build(state)).unwrap_or(Value::Null)
+}
+
+/// The walkthrough section of `report.json` of `state`.
+pub fn build(state: &WalkState) -> WalkthroughReport {
+    let frames: Vec<FrameReport> = (0..state.frames.len() as u32)
         .map(|f| {
             let (role, seg) = frame_role(state, f);
-            let slot = &state.frames[f as usize];
-            let pixels: serde_json::Map<String, Value> = slot
-                .counts
-                .iter()
-                .map(|(k, v)| (k.clone(), json!(v)))
-                .collect();
-            json!({
-                "frame": f,
-                "role": role.as_str(),
-                "segment": seg.map(|s| json!([s.k0, s.k1])),
-                "ray_traced_pct": frame_pct(state, f).to_json(),
-                "pixels": pixels,
-            })
+            FrameReport {
+                frame: f,
+                role: role.as_str().into(),
+                segment: seg.map(|s| [s.k0, s.k1]),
+                ray_traced_pct: frame_pct(state, f).into(),
+                pixels: state.frames[f as usize].counts.clone(),
+            }
         })
         .collect();
-
-    let segments: Vec<Value> = state
+    let segments: Vec<SegmentReport> = state
         .segments
         .iter()
-        .map(|s| {
-            json!({
-                "k0": s.k0,
-                "k1": s.k1,
-                "mid": s.mid(),
-                "depth": s.depth,
-                "d_global": s.d_global,
-                "outcome": outcome(s.state),
-                "specular_objects": s.specular_objects,
-            })
+        .map(|s| SegmentReport {
+            k0: s.k0,
+            k1: s.k1,
+            mid: s.mid(),
+            depth: s.depth,
+            d_global: s.d_global,
+            outcome: outcome(s.state).into(),
+            specular_objects: s.specular_objects.clone(),
         })
         .collect();
+    let roles = |r: FrameRole| {
+        (0..state.frames.len() as u32)
+            .filter(|&f| frame_role(state, f).0 == r)
+            .count()
+    };
+    WalkthroughReport {
+        mode: "walkthrough".into(),
+        config: ReportConfig {
+            frames: state.config.frames,
+            initial_segment: state.config.initial_segment,
+            split_threshold_pct: state.config.split_threshold_pct,
+            antialias: state.config.antialias,
+            aa_radius: state.config.aa_radius,
+            specular_pixel_contrast: state.config.specular_pixel_contrast,
+        },
+        keyframes: state.keyframes(),
+        frame_roles: RoleCounts {
+            keyframe: roles(FrameRole::Keyframe),
+            inbetween: roles(FrameRole::Inbetween),
+            static_copy: roles(FrameRole::StaticCopy),
+        },
+        table1: table1(state).into(),
+        specular_view_dependent_pct: view_dependent_pct(state),
+        specular_warped_pct: specular_warped_pct(state),
+        frames,
+        segments,
+        splits: splits(state),
+        bottomed_out: state.bottomed_out.iter().map(|&(a, b)| [a, b]).collect(),
+        tasks: task_counts(state),
+    }
+}
 
+/// Every split with the measure before and after it (Figure 6a).
+fn splits(state: &WalkState) -> Vec<SplitReport> {
     let child_d = |a: u32, b: u32| {
         state
             .segments
@@ -237,26 +388,29 @@ pub fn plan_report(state: &WalkState) -> Value {
             .find(|c| c.k0 == a && c.k1 == b)
             .and_then(|c| c.d_global)
     };
-    let splits: Vec<Value> = state
+    state
         .segments
         .iter()
         .filter(|s| s.state == SegmentState::Split)
         .map(|s| {
             let mid = s.mid();
-            json!({
-                "k0": s.k0,
-                "k1": s.k1,
-                "mid": mid,
-                "depth": s.depth,
-                "d_global_before": s.d_global,
-                "d_global_after": [child_d(s.k0, mid), child_d(mid, s.k1)],
-            })
+            SplitReport {
+                k0: s.k0,
+                k1: s.k1,
+                mid,
+                depth: s.depth,
+                d_global_before: s.d_global,
+                d_global_after: [child_d(s.k0, mid), child_d(mid, s.k1)],
+            }
         })
-        .collect();
+        .collect()
+}
 
+/// How many tasks of each kind the plan created.
+fn task_counts(state: &WalkState) -> TaskCounts {
     let count_frames =
         |p: &dyn Fn(&super::FrameSlot) -> bool| state.frames.iter().filter(|s| p(s)).count();
-    let evaluated = state
+    let evaluate = state
         .segments
         .iter()
         .filter(|s| {
@@ -266,49 +420,18 @@ pub fn plan_report(state: &WalkState) -> Value {
             )
         })
         .count();
-    let assembled = (0..state.frames.len() as u32)
+    let assemble = (0..state.frames.len() as u32)
         .filter(|&f| frame_role(state, f).0 == FrameRole::Inbetween)
         .filter(|&f| {
             producing_segment(state, f).is_some_and(|s| s.state == SegmentState::Assembling)
         })
         .count();
-    let roles = |r: FrameRole| {
-        (0..state.frames.len() as u32)
-            .filter(|&f| frame_role(state, f).0 == r)
-            .count()
-    };
-
-    json!({
-        "mode": "walkthrough",
-        "config": {
-            "frames": state.config.frames,
-            "initial_segment": state.config.initial_segment,
-            "split_threshold_pct": state.config.split_threshold_pct,
-            "antialias": state.config.antialias,
-            "aa_radius": state.config.aa_radius,
-            "specular_pixel_contrast": state.config.specular_pixel_contrast,
-        },
-        "keyframes": state.keyframes(),
-        "frame_roles": {
-            "keyframe": roles(FrameRole::Keyframe),
-            "in-between": roles(FrameRole::Inbetween),
-            "static copy": roles(FrameRole::StaticCopy),
-        },
-        "table1": table1(state).to_json(),
-        "specular_view_dependent_pct": view_dependent_pct(state),
-        "specular_warped_pct": specular_warped_pct(state),
-        "frames": frames,
-        "segments": segments,
-        "splits": splits,
-        "bottomed_out": state.bottomed_out.iter().map(|&(a, b)| json!([a, b])).collect::<Vec<_>>(),
-        "tasks": {
-            // Keyframes found in the cache were not traced again; they are counted here.
-            "ray_trace": count_frames(&|s| s.trace_requested),
-            "evaluate": evaluated,
-            "assemble": assembled,
-            "antialias": count_frames(&|s| s.aa_requested),
-        },
-    })
+    TaskCounts {
+        ray_trace: count_frames(&|s| s.trace_requested),
+        evaluate,
+        assemble,
+        antialias: count_frames(&|s| s.aa_requested),
+    }
 }
 
 #[cfg(test)]
@@ -317,6 +440,7 @@ mod tests {
 
     use super::super::{AA_RADIUS, FrameSlot, WalkConfig};
     use super::*;
+    use serde_json::json;
 
     fn seg(k0: u32, k1: u32, depth: u32, state: SegmentState, d: Option<f64>) -> Segment {
         Segment {

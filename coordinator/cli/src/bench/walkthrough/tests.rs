@@ -4,10 +4,13 @@
 use glam::DVec3;
 
 use super::*;
-use glimpse_common::display::ToneCurve;
+use glimpse_common::aqm_params::AqmParams;
+use glimpse_common::camera::Camera;
+use glimpse_common::display::{DisplayTransform, ToneCurve};
+use glimpse_common::frame::Frame;
 
 fn atrium_job() -> (String, PathBuf) {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/atrium-walkthrough.toml");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/atrium-walkthrough.toml");
     (std::fs::read_to_string(&path).unwrap(), path)
 }
 
@@ -129,9 +132,9 @@ fn plane_frame(x: f64, w: u32, h: u32) -> Frame {
     frame
 }
 
-fn params() -> QualityParams {
+fn params() -> Viewing {
     // The AQM's own ppd default follows the image width (under 1 ppd at 48 px): fix it.
-    QualityParams {
+    Viewing {
         aqm: AqmParams {
             ppd: Some(30.0),
             ..AqmParams::default()

@@ -3,7 +3,7 @@
 //!
 //! Every configuration is the same job (default `examples/atrium-walkthrough.toml`, optionally
 //! shortened to its first `--frames` frames and resized by `--scale`) run end to end with
-//! [`run_job_locally`] into its own output directory and its own frame cache
+//! [`run_configuration`] into its own output directory and its own frame cache
 //! (`OUT/<name>/`, emptied first, so nothing is reused across configurations):
 //!
 //! * `full` — every frame ray traced (the reference);
@@ -44,18 +44,16 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use glimpse_common::aqm_params::AqmParams;
-use glimpse_common::camera::Camera;
-use glimpse_common::display::DisplayTransform;
-use glimpse_common::frame::Frame;
 use glimpse_common::job::{JobSpec, QualityPreset};
-use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
-use rayon::prelude::*;
 use serde_json::{Value, json};
 
-use crate::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
-use crate::delivered::{self, DeliveredError};
+use super::harness::{
+    JOB_FILE, Quality, Viewing, read_frame, read_frames, references, run_configuration,
+    sequence_quality, set_mode, shrink,
+};
+use crate::client::{JobFile, LocalRun};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
+use glimpse_coordinator::plan::WalkthroughReport;
 
 /// The `[quality]` keys a preset run keeps: every other key overrides a preset's threshold.
 const NOT_PRESET_FIELDS: [&str; 2] = ["preset", "aqm"];
@@ -209,21 +207,6 @@ fn ratio(a: f64, b: f64) -> Option<f64> {
     (b > 0.0).then(|| a / b)
 }
 
-/// The quality of a sequence against the full frames.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Quality {
-    pub per_frame_d_aqm: Vec<f64>,
-    pub mean_d_aqm: f64,
-    pub max_d_aqm: f64,
-    /// dB; +∞ when the sequences are identical.
-    pub psnr_db: f64,
-    /// FLIP of each delivered 8-bit frame against the full one ([`delivered`]).
-    pub per_frame_flip: Vec<f64>,
-    pub mean_flip: f64,
-    /// Mean |Δ| of the delivered 8-bit values against the full frames, code values.
-    pub mean_abs_8bit: f64,
-}
-
 // ---------------------------------------------------------------------------------------------
 // Configurations
 // ---------------------------------------------------------------------------------------------
@@ -243,37 +226,6 @@ fn preset_name(p: QualityPreset) -> &'static str {
         QualityPreset::Balanced => "balanced",
         QualityPreset::Final => "final",
     }
-}
-
-/// The job shortened to `frames` and resized by `scale`.
-fn shrink(table: &mut toml::Table, frames: Option<u32>, scale: Option<f64>) -> anyhow::Result<()> {
-    if let Some(n) = frames {
-        anyhow::ensure!(n >= 1, "--frames must be at least 1");
-        let have = table
-            .get("frames")
-            .and_then(toml::Value::as_integer)
-            .unwrap_or(i64::MAX);
-        table.insert("frames".into(), toml::Value::Integer(have.min(n as i64)));
-    }
-    if let Some(s) = scale {
-        anyhow::ensure!(
-            s.is_finite() && s > 0.0,
-            "--scale must be a positive number, got {s}"
-        );
-        let size = match table.get("size").and_then(toml::Value::as_array) {
-            Some(a) => {
-                let dim = |i: usize| a.get(i).and_then(toml::Value::as_integer);
-                match (dim(0), dim(1)) {
-                    (Some(w), Some(h)) => [w, h],
-                    _ => bail!("job field `size` must be [width, height]"),
-                }
-            }
-            None => [640, 480],
-        };
-        let scaled = size.map(|d| toml::Value::Integer(((d as f64 * s).round() as i64).max(1)));
-        table.insert("size".into(), toml::Value::Array(scaled.to_vec()));
-    }
-    Ok(())
 }
 
 fn quality_table(table: &mut toml::Table) -> &mut toml::Table {
@@ -332,7 +284,7 @@ pub fn configurations(
     };
 
     let mut full = base.clone();
-    full.insert("mode".into(), toml::Value::String("full".into()));
+    set_mode(&mut full, "full");
     push("full".into(), None, full.clone())?;
     if args.noise_floor {
         let seed = full
@@ -350,7 +302,7 @@ pub fn configurations(
         }
         let preset = preset_name(parse_preset(name)?);
         let mut t = base.clone();
-        t.insert("mode".into(), toml::Value::String("walkthrough".into()));
+        set_mode(&mut t, "walkthrough");
         let q = quality_table(&mut t);
         q.retain(|key, _| NOT_PRESET_FIELDS.contains(&key));
         q.insert("preset".into(), toml::Value::String(preset.into()));
@@ -367,7 +319,7 @@ pub fn configurations(
             .parse()
             .with_context(|| format!("--sweep: `{value}` is not a number"))?;
         let mut t = base.clone();
-        t.insert("mode".into(), toml::Value::String("walkthrough".into()));
+        set_mode(&mut t, "walkthrough");
         let q = quality_table(&mut t);
         q.insert("preset".into(), toml::Value::String(job_preset.into()));
         q.insert("split_threshold_pct".into(), toml::Value::Float(pct));
@@ -389,193 +341,6 @@ fn fmt_pct(v: f64) -> String {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Quality against the full frames
-// ---------------------------------------------------------------------------------------------
-
-/// One full frame, ready to compare against.
-pub struct Reference {
-    pub width: usize,
-    pub height: usize,
-    pub radiance: Vec<[f32; 3]>,
-    /// The sequence's pixel flow at this frame, deg/s.
-    pub velocity: VelocityMap,
-}
-
-/// Everything the comparisons need from the job.
-#[derive(Clone, Debug)]
-pub struct QualityParams {
-    pub aqm: AqmParams,
-    /// The job's display transform: the AQM's display stage and the PSNR's values.
-    pub display: DisplayTransform,
-    pub fps: f64,
-    /// Pixels per degree of the job's display.
-    pub ppd: f64,
-}
-
-impl QualityParams {
-    /// The job's parameters, with its display transform as its workers compute it.
-    pub fn of(spec: &JobSpec) -> anyhow::Result<QualityParams> {
-        let display = glimpse_worker::render::exposure::job_display(spec)
-            .map_err(|e| anyhow::anyhow!("display exposure: {e}"))?
-            .transform;
-        Ok(QualityParams {
-            aqm: spec.aqm_params(&display),
-            display,
-            fps: spec.fps,
-            ppd: spec.display.pixels_per_degree(spec.size[0]),
-        })
-    }
-}
-
-/// The references of a sequence of full frames: pixel flow from each frame's depth and the
-/// cameras of its neighbours (B2).
-pub fn references(full: Vec<Frame>, params: &QualityParams) -> Vec<Reference> {
-    let cameras: Vec<Camera> = full.iter().map(|f| f.camera).collect();
-    full.into_par_iter()
-        .enumerate()
-        .map(|(i, frame)| {
-            let prev = i.checked_sub(1).map(|j| &cameras[j]);
-            let next = cameras.get(i + 1);
-            let velocity = aqm::pixel_flow(
-                &frame.depth,
-                &frame.camera,
-                prev,
-                next,
-                None,
-                params.fps,
-                params.ppd,
-            );
-            Reference {
-                width: frame.camera.width as usize,
-                height: frame.camera.height as usize,
-                radiance: frame.radiance,
-                velocity,
-            }
-        })
-        .collect()
-}
-
-/// Σ squared error of display-mapped RGB (see the module docs) and the number of samples.
-fn squared_error(
-    reference: &Reference,
-    test: &[[f32; 3]],
-    display: &DisplayTransform,
-) -> (f64, usize) {
-    let map = |p: [f32; 3]| display.encode(p).map(|v| v.min(1.0) as f64);
-    let sum = reference
-        .radiance
-        .iter()
-        .zip(test)
-        .map(|(a, b)| {
-            let (a, b) = (map(*a), map(*b));
-            (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>()
-        })
-        .sum();
-    (sum, 3 * test.len())
-}
-
-/// One frame against its reference.
-#[derive(Clone, Copy, Debug)]
-pub struct FrameQuality {
-    /// % of pixels over 1 JND, with the sequence's pixel flow.
-    pub d_aqm: f64,
-    /// Σ squared error of the display values and the number of values.
-    pub squared_error: f64,
-    pub values: usize,
-    pub delivered: DeliveredError,
-}
-
-/// d_AQM of `test` against `reference`, its squared error, and the second opinion on the
-/// delivered frames.
-pub fn compare_frame(
-    reference: &Reference,
-    test: &[[f32; 3]],
-    params: &QualityParams,
-) -> anyhow::Result<FrameQuality> {
-    anyhow::ensure!(
-        test.len() == reference.radiance.len(),
-        "frame has {} pixels, the full frame {}",
-        test.len(),
-        reference.radiance.len()
-    );
-    let report = aqm::compare(
-        &ImageRef::rgb(reference.width, reference.height, &reference.radiance),
-        &ImageRef::rgb(reference.width, reference.height, test),
-        Some(&reference.velocity),
-        None,
-        &params.aqm,
-    )
-    .map_err(|e| anyhow::anyhow!("AQM: {e}"))?;
-    let (squared_error, values) = squared_error(reference, test, &params.display);
-    let delivered = delivered::compare(
-        &reference.radiance,
-        test,
-        reference.width,
-        reference.height,
-        &params.display,
-        params.ppd,
-    )?;
-    Ok(FrameQuality {
-        d_aqm: report.pct_over_1jnd,
-        squared_error,
-        values,
-        delivered,
-    })
-}
-
-/// The quality of a sequence (`load(f)` gives frame f's radiance) against the references, one
-/// frame per rayon task.
-pub fn sequence_quality(
-    references: &[Reference],
-    load: &(dyn Fn(usize) -> anyhow::Result<Vec<[f32; 3]>> + Sync),
-    params: &QualityParams,
-) -> anyhow::Result<Quality> {
-    let per_frame: Vec<FrameQuality> = references
-        .par_iter()
-        .enumerate()
-        .map(|(f, r)| {
-            let test = load(f)?;
-            compare_frame(r, &test, params).with_context(|| format!("frame {f}"))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    let d: Vec<f64> = per_frame.iter().map(|p| p.d_aqm).collect();
-    let flip: Vec<f64> = per_frame.iter().map(|p| p.delivered.flip_mean).collect();
-    let (se, n) = per_frame.iter().fold((0.0, 0usize), |(s, n), p| {
-        (s + p.squared_error, n + p.values)
-    });
-    let mse = if n > 0 { se / n as f64 } else { 0.0 };
-    let psnr_db = if mse > 0.0 {
-        -10.0 * mse.log10()
-    } else {
-        f64::INFINITY
-    };
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
-    let abs: Vec<f64> = per_frame
-        .iter()
-        .map(|p| p.delivered.mean_abs_8bit)
-        .collect();
-    Ok(Quality {
-        mean_d_aqm: mean(&d),
-        max_d_aqm: d.iter().copied().fold(0.0, f64::max),
-        per_frame_d_aqm: d,
-        psnr_db,
-        mean_flip: mean(&flip),
-        per_frame_flip: flip,
-        mean_abs_8bit: mean(&abs),
-    })
-}
-
-fn read_frame(path: &Path) -> anyhow::Result<Frame> {
-    glimpse_common::frame_io::read_exr(path).map_err(|e| anyhow::anyhow!("{e}"))
-}
-
-// ---------------------------------------------------------------------------------------------
 // Running
 // ---------------------------------------------------------------------------------------------
 
@@ -584,28 +349,34 @@ fn default_job() -> PathBuf {
     if local.is_file() {
         return local;
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/atrium-walkthrough.toml")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/atrium-walkthrough.toml")
+}
+
+/// A run's walkthrough plan section (`None` for `full`).
+fn walkthrough_report(run: &LocalRun) -> Option<WalkthroughReport> {
+    run.report
+        .get("plan")
+        .and_then(crate::report::walkthrough::parse)
+        .filter(|p| p.mode == "walkthrough")
 }
 
 /// The % of pixels ray traced of a run: the plan section's Table 1 total (100 for `full`).
-fn pct_ray_traced(config: &BenchConfig, run: &LocalRun) -> anyhow::Result<f64> {
+fn pct_ray_traced(
+    config: &BenchConfig,
+    run: &LocalRun,
+    plan: Option<&WalkthroughReport>,
+) -> anyhow::Result<f64> {
     if config.mode == "full" {
         return Ok(100.0);
     }
-    run.report["plan"]["table1"]["total"]
-        .as_f64()
-        .with_context(|| {
-            format!(
-                "{}: report {} has no plan.table1.total",
-                config.name,
-                run.report_path.display()
-            )
-        })
+    plan.map(|p| p.table1.total).with_context(|| {
+        format!(
+            "{}: report {} has no walkthrough plan section",
+            config.name,
+            run.report_path.display()
+        )
+    })
 }
-
-/// The file each configuration's directory gets: the exact job it ran (`--reference` checks
-/// it).
-pub const JOB_FILE: &str = "job.toml";
 
 /// The top-level (and `[quality]`) fields on which two jobs' resolved forms differ.
 fn differing_fields(a: &Value, b: &Value) -> Vec<String> {
@@ -763,32 +534,8 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
             continue;
         }
         let dir = out.join(config.name.replace(['@', '/'], "_"));
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
-        }
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let job_file = dir.join(JOB_FILE);
-        std::fs::write(&job_file, &config.toml)
-            .with_context(|| format!("writing {}", job_file.display()))?;
         eprintln!("bench walkthrough: running {} …", config.name);
-        let run_job = JobFile {
-            toml: config.toml.clone(),
-            base_dir: job.base_dir.clone(),
-            name: format!("{}-{}", job.name, config.name),
-            file_name: job.file_name.clone(),
-        };
-        let run = run_job_locally(
-            &run_job,
-            &LocalRunOptions {
-                out: dir.clone(),
-                cache: Some(dir.join("cache")),
-                workers: args.workers,
-                threads_per_worker: None,
-                quiet: true,
-                keep_serving: false,
-            },
-        )
-        .with_context(|| format!("configuration {}", config.name))?;
+        let run = run_configuration(&job, &config.name, &config.toml, &dir, args.workers, true)?;
         eprintln!(
             "bench walkthrough: {} done in {:.1} s wall, {:.1} s CPU",
             config.name, run.wall_seconds, run.cpu_seconds
@@ -798,14 +545,9 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
 
     let (full_config, full_run, _) = &runs[0];
     let spec = JobSpec::parse(&full_config.toml, &job_path).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let params = QualityParams::of(&spec)?;
+    let params = Viewing::of_job(&spec)?;
     eprintln!("bench walkthrough: evaluating quality against full …");
-    let full_frames: Vec<Frame> = full_run
-        .frame_exrs
-        .par_iter()
-        .map(|p| read_frame(p))
-        .collect::<anyhow::Result<_>>()?;
-    let refs = references(full_frames, &params);
+    let refs = references(read_frames(&full_run.frame_exrs)?, &params);
 
     let mut results = Vec::with_capacity(runs.len());
     for (config, run, reused_from) in &runs {
@@ -819,17 +561,14 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
         let load = |f: usize| read_frame(&run.frame_exrs[f]).map(|fr| fr.radiance);
         let quality = sequence_quality(&refs, &load, &params)
             .with_context(|| format!("quality of {}", config.name))?;
+        let plan = walkthrough_report(run);
         results.push(BenchResult {
-            pct_ray_traced: pct_ray_traced(config, run)?,
+            pct_ray_traced: pct_ray_traced(config, run, plan.as_ref())?,
             wall_s: run.wall_seconds,
             cpu_s: run.cpu_seconds,
-            keyframes: run.report["plan"]["keyframes"].as_array().map(Vec::len),
-            keyframe_list: run.report["plan"]["keyframes"].as_array().map(|a| {
-                let mut k: Vec<u32> = a
-                    .iter()
-                    .filter_map(|v| v.as_u64())
-                    .map(|v| v as u32)
-                    .collect();
+            keyframes: plan.as_ref().map(|p| p.keyframes.len()),
+            keyframe_list: plan.map(|p| {
+                let mut k = p.keyframes;
                 k.sort_unstable();
                 k
             }),

@@ -1,7 +1,7 @@
 //! `glimpse bench dynamic [job.toml]`: the dynamic mode's photon trade, measured in one
 //! invocation. Each configuration is a full local run of the job
-//! through the service ([`run_job_locally`]) with its own output directory and its own cache, so
-//! nothing is reused between configurations:
+//! through the service ([`run_configuration`]) with its own output directory and its own cache,
+//! so nothing is reused between configurations:
 //!
 //! * **(b) `temporal`** — the job as written: temporal photon collection and the AQM
 //!   photon-budget loop (`[photons]` as in the file).
@@ -47,17 +47,18 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use glimpse_common::aqm_params::AqmParams;
 use glimpse_common::display::{DisplayTransform, luminance};
 use glimpse_common::frame::Frame;
 use glimpse_common::job::JobSpec;
-use glimpse_worker::aqm::{self, ImageRef, VelocityMap};
 use serde_json::{Value, json};
 
-use crate::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
-use crate::delivered::{self, DeliveredError};
+use super::harness::{
+    Reference, Viewing, read_frames, references, run_configuration, sequence_quality, set_mode,
+    shrink,
+};
+use crate::client::{JobFile, LocalRun};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
-use rayon::prelude::*;
+use glimpse_coordinator::plan::DynamicReport;
 
 /// The reference traces this many times (b)'s largest N_frame per frame, unless
 /// `--ref-photons` says otherwise.
@@ -109,7 +110,7 @@ pub struct ConfigResult {
     pub wall_s: f64,
     pub mean_d_aqm: f64,
     pub d_aqm_per_frame: Vec<f64>,
-    /// Mean FLIP of the delivered 8-bit frames against the reference's ([`delivered`]).
+    /// Mean FLIP of the delivered 8-bit frames against the reference's (`super::delivered`).
     pub mean_flip: f64,
     /// Mean |Δ| of the delivered 8-bit values against the reference's, code values.
     pub mean_abs_8bit: f64,
@@ -189,31 +190,8 @@ fn edit_job(
     edits: &Edits,
 ) -> anyhow::Result<String> {
     let mut doc: toml::Table = toml::from_str(text).context("parsing the job")?;
-    doc.insert("mode".into(), toml::Value::String("dynamic".into()));
-    if let Some(n) = frames {
-        let have = doc.get("frames").and_then(|v| v.as_integer()).unwrap_or(0);
-        if have <= 0 {
-            bail!("the job has no `frames`");
-        }
-        doc.insert("frames".into(), toml::Value::Integer(have.min(n as i64)));
-    }
-    if let Some(s) = scale {
-        if !(s.is_finite() && s > 0.0) {
-            bail!("--scale must be a positive number, got {s}");
-        }
-        let size: Vec<i64> = match doc.get("size").and_then(|v| v.as_array()) {
-            Some(a) => a.iter().filter_map(|v| v.as_integer()).collect(),
-            None => vec![640, 480],
-        };
-        if size.len() != 2 {
-            bail!("the job's `size` is not [width, height]");
-        }
-        let scaled: Vec<toml::Value> = size
-            .iter()
-            .map(|&v| toml::Value::Integer(((v as f64 * s).round() as i64).max(1)))
-            .collect();
-        doc.insert("size".into(), toml::Value::Array(scaled));
-    }
+    set_mode(&mut doc, "dynamic");
+    shrink(&mut doc, frames, scale)?;
     if *edits == Edits::default() {
         return Ok(toml::to_string(&doc)?);
     }
@@ -241,51 +219,6 @@ fn edit_job(
 // Measures
 // ---------------------------------------------------------------------------------------------
 
-/// What the measures need of the job: AQM parameters, fps, display ppd.
-#[derive(Clone, Debug)]
-pub struct Viewing {
-    pub aqm: AqmParams,
-    /// The job's display transform (the AQM's display stage; flicker is measured through it).
-    pub display: DisplayTransform,
-    pub fps: f64,
-    /// Display pixels per degree at the frames' width.
-    pub ppd: f64,
-}
-
-impl Viewing {
-    /// The job's viewing, with its display transform as its workers compute it.
-    pub fn of_job(spec: &JobSpec, width: u32) -> anyhow::Result<Viewing> {
-        let display = glimpse_worker::render::exposure::job_display(spec)
-            .map_err(|e| anyhow::anyhow!("display exposure: {e}"))?
-            .transform;
-        Ok(Viewing {
-            aqm: spec.aqm_params(&display),
-            display,
-            fps: spec.fps,
-            ppd: spec.display.pixels_per_degree(width),
-        })
-    }
-}
-
-/// Pixel flow of every reference frame (its depth into the cameras of its neighbours).
-pub fn reference_flows(reference: &[Frame], viewing: &Viewing) -> Vec<VelocityMap> {
-    (0..reference.len())
-        .map(|f| {
-            let prev = f.checked_sub(1).map(|p| &reference[p].camera);
-            let next = reference.get(f + 1).map(|n| &n.camera);
-            aqm::pixel_flow(
-                &reference[f].depth,
-                &reference[f].camera,
-                prev,
-                next,
-                None,
-                viewing.fps,
-                viewing.ppd,
-            )
-        })
-        .collect()
-}
-
 fn check_sizes(frames: &[Frame], reference: &[Frame]) -> anyhow::Result<()> {
     if frames.len() != reference.len() {
         bail!(
@@ -306,65 +239,6 @@ fn check_sizes(frames: &[Frame], reference: &[Frame]) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// d_AQM (percent of pixels above 1 JND) of every frame against its reference frame.
-pub fn d_aqm_per_frame(
-    frames: &[Frame],
-    reference: &[Frame],
-    flows: &[VelocityMap],
-    viewing: &Viewing,
-) -> anyhow::Result<Vec<f64>> {
-    check_sizes(frames, reference)?;
-    frames
-        .iter()
-        .zip(reference)
-        .zip(flows)
-        .enumerate()
-        .map(|(i, ((a, r), v))| {
-            let (w, h) = (a.width() as usize, a.height() as usize);
-            let report = aqm::compare(
-                &ImageRef::rgb(w, h, &a.radiance),
-                &ImageRef::rgb(w, h, &r.radiance),
-                Some(v),
-                None,
-                &viewing.aqm,
-            )
-            .with_context(|| format!("AQM of frame {i}"))?;
-            Ok(report.pct_over_1jnd)
-        })
-        .collect()
-}
-
-/// The mean FLIP and 8-bit error of the delivered frames against the reference's.
-pub fn delivered_error(
-    frames: &[Frame],
-    reference: &[Frame],
-    viewing: &Viewing,
-) -> anyhow::Result<DeliveredError> {
-    check_sizes(frames, reference)?;
-    let per_frame: Vec<DeliveredError> = frames
-        .par_iter()
-        .zip(reference)
-        .enumerate()
-        .map(|(i, (a, r))| {
-            let (w, h) = (a.width() as usize, a.height() as usize);
-            delivered::compare(
-                &r.radiance,
-                &a.radiance,
-                w,
-                h,
-                &viewing.display,
-                viewing.ppd,
-            )
-            .with_context(|| format!("FLIP of frame {i}"))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    let n = per_frame.len().max(1) as f64;
-    Ok(DeliveredError {
-        flip_mean: per_frame.iter().map(|e| e.flip_mean).sum::<f64>() / n,
-        mean_abs_8bit: per_frame.iter().map(|e| e.mean_abs_8bit).sum::<f64>() / n,
-    })
 }
 
 /// Display value of a pixel: the luminance of what the job's display shows (docs/display.md),
@@ -437,54 +311,30 @@ struct Bench {
 struct Run {
     local: LocalRun,
     frames: Vec<Frame>,
-    plan: Value,
+    plan: DynamicReport,
 }
 
 impl Bench {
     fn run(&self, name: &str, edits: &Edits) -> anyhow::Result<Run> {
         let toml = edit_job(&self.job.toml, self.frames, self.scale, edits)
             .with_context(|| format!("configuration {name}"))?;
-        let job = JobFile {
-            toml,
-            base_dir: self.job.base_dir.clone(),
-            name: format!("{}-{name}", self.job.name),
-            file_name: self.job.file_name.clone(),
-        };
-        let out = self.out.join(name);
-        // A fresh directory: its own cache and journal, nothing reused from an earlier run.
-        if out.exists() {
-            std::fs::remove_dir_all(&out).with_context(|| format!("clearing {}", out.display()))?;
-        }
         if !self.quiet {
             eprintln!("bench dynamic: running {name} …");
         }
-        let local = run_job_locally(
-            &job,
-            &LocalRunOptions {
-                out: out.clone(),
-                cache: Some(out.join("cache")),
-                workers: self.workers,
-                threads_per_worker: None,
-                quiet: self.quiet,
-                keep_serving: false,
-            },
-        )
-        .with_context(|| format!("running configuration {name}"))?;
-        let frames = local
-            .frame_exrs
-            .iter()
-            .map(|p| {
-                glimpse_common::frame_io::read_exr(p)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
-            })
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        let plan = local.report.get("plan").cloned().unwrap_or(Value::Null);
-        if plan.get("photons").and_then(|p| p.get("total")).is_none() {
-            bail!(
-                "configuration {name}: report {} has no `plan.photons.total` (did the job run in dynamic mode?)",
-                local.report_path.display()
-            );
-        }
+        let out = self.out.join(name);
+        let local = run_configuration(&self.job, name, &toml, &out, self.workers, self.quiet)?;
+        let frames = read_frames(&local.frame_exrs)?;
+        let plan = local
+            .report
+            .get("plan")
+            .and_then(crate::report::dynamic::parse)
+            .filter(|p| p.mode == "dynamic")
+            .with_context(|| {
+                format!(
+                    "configuration {name}: report {} has no dynamic plan section (did the job run in dynamic mode?)",
+                    local.report_path.display()
+                )
+            })?;
         // The cache holds every photon batch: drop it, the frames are exported.
         let _ = std::fs::remove_dir_all(out.join("cache"));
         Ok(Run {
@@ -495,27 +345,12 @@ impl Bench {
     }
 }
 
-fn plan_u64(plan: &Value, path: &[&str]) -> anyhow::Result<u64> {
-    let mut v = plan;
-    for p in path {
-        v = &v[*p];
-    }
-    v.as_u64()
-        .with_context(|| format!("plan report has no `{}`", path.join(".")))
-}
-
-/// Largest N_frame of any segment of a run.
-fn max_n_frame(plan: &Value) -> u64 {
-    plan["segments"]
-        .as_array()
-        .map(|s| s.iter().filter_map(|s| s["n_frame"].as_u64()).max())
-        .unwrap_or_default()
-        .unwrap_or(0)
-}
-
+/// The reference run, ready to measure the other configurations against.
 struct Measurer {
-    reference: Vec<Frame>,
-    flows: Vec<VelocityMap>,
+    /// The reference frames as delivered (flicker needs their depth and object ids).
+    frames: Vec<Frame>,
+    /// The same frames with their pixel flow, for the per-frame quality.
+    references: Vec<Reference>,
     viewing: Viewing,
 }
 
@@ -527,12 +362,12 @@ impl Measurer {
         temporal: bool,
         d_thr_pct: Option<f64>,
     ) -> anyhow::Result<ConfigResult> {
-        let d = d_aqm_per_frame(&run.frames, &self.reference, &self.flows, &self.viewing)
+        check_sizes(&run.frames, &self.frames).with_context(|| format!("configuration {name}"))?;
+        let load = |f: usize| Ok(run.frames[f].radiance.clone());
+        let quality = sequence_quality(&self.references, &load, &self.viewing)
             .with_context(|| format!("configuration {name}"))?;
-        let (flicker, _) = flicker(&run.frames, &self.reference, &self.viewing.display)?;
-        let delivered = delivered_error(&run.frames, &self.reference, &self.viewing)
-            .with_context(|| format!("configuration {name}"))?;
-        let photons_total = plan_u64(&run.plan, &["photons", "total"])?;
+        let (flicker, _) = flicker(&run.frames, &self.frames, &self.viewing.display)?;
+        let photons_total = run.plan.photons.total;
         let n = run.frames.len().max(1) as f64;
         Ok(ConfigResult {
             name: name.into(),
@@ -543,10 +378,10 @@ impl Measurer {
             cpu_s: run.local.cpu_seconds,
             wall_s: run.local.wall_seconds,
             cpu_by_stage: run.local.cpu_by_stage.clone(),
-            mean_d_aqm: d.iter().sum::<f64>() / d.len().max(1) as f64,
-            d_aqm_per_frame: d,
-            mean_flip: delivered.flip_mean,
-            mean_abs_8bit: delivered.mean_abs_8bit,
+            mean_d_aqm: quality.mean_d_aqm,
+            d_aqm_per_frame: quality.per_frame_d_aqm,
+            mean_flip: quality.mean_flip,
+            mean_abs_8bit: quality.mean_abs_8bit,
             flicker,
             out: run
                 .local
@@ -581,13 +416,22 @@ fn run_bench(
         &bench.job.base_dir.join(format!("{}.toml", bench.job.name)),
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let b_thr = b.plan["d_thr_pct"].as_f64().unwrap_or(3.0);
-    let n0 = plan_u64(&b.plan, &["initial_per_frame"])?.max(1);
-    let batch = plan_u64(&b.plan, &["batch_size"])?.max(1);
+    let b_thr = b.plan.d_thr_pct;
+    let n0 = b.plan.initial_per_frame.max(1);
+    let batch = b.plan.batch_size.max(1);
 
     // (c): temporal off, many photons per frame.
     let n_ref = ref_photons
-        .unwrap_or_else(|| REF_FACTOR * max_n_frame(&b.plan).max(n0))
+        .unwrap_or_else(|| {
+            REF_FACTOR
+                * b.plan
+                    .segments
+                    .iter()
+                    .map(|s| s.n_frame)
+                    .max()
+                    .unwrap_or(0)
+                    .max(n0)
+        })
         .max(2 * batch);
     let c = bench.run(
         "reference",
@@ -598,11 +442,10 @@ fn run_bench(
             ..Default::default()
         },
     )?;
-    let width = c.frames.first().map_or(spec.size[0], |f| f.width());
-    let viewing = Viewing::of_job(&spec, width)?;
+    let viewing = Viewing::of_job(&spec)?;
     let m = Measurer {
-        flows: reference_flows(&c.frames, &viewing),
-        reference: c.frames.clone(),
+        references: references(c.frames.clone(), &viewing),
+        frames: c.frames.clone(),
         viewing,
     };
     let reference = m.measure("reference", &c, false, None)?;

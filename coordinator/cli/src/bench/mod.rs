@@ -1,26 +1,38 @@
-//! `glimpse bench …`: benchmarks that print ratios measured in one run.
+//! `glimpse bench …`: benchmarks that print ratios measured in one run (docs/BENCHMARKS.md
+//! holds the figures). The kernel benches (`raytrace`, `aqm`) time one kernel against its
+//! bare bound; `dispatch` drives the coordinator with simulated workers; the two plan benches
+//! (`walkthrough`, `dynamic`) run whole jobs through [`harness`], which owns what they share:
+//! editing the job, running one configuration, the reference and the per-frame quality.
+
+pub mod aqm;
+pub mod delivered;
+pub mod dispatch;
+pub mod dynamic;
+pub mod harness;
+pub mod raytrace;
+pub mod walkthrough;
 
 #[derive(Debug, clap::Subcommand)]
 pub enum BenchCommand {
     /// Ray-tracer throughput against bare obvhs traversal.
-    Raytrace(crate::render::BenchRaytraceArgs),
+    Raytrace(raytrace::BenchRaytraceArgs),
     /// AQM time per pair against its FFT bound.
-    Aqm(crate::aqm::BenchAqmArgs),
+    Aqm(aqm::BenchAqmArgs),
     /// Dispatch throughput and lease latency through the real gRPC path.
-    Dispatch(crate::serve::BenchDispatchArgs),
+    Dispatch(dispatch::BenchDispatchArgs),
     /// Walkthrough mode against `full`: time, CPU and quality per preset and threshold.
-    Walkthrough(crate::bench_walkthrough::BenchWalkthroughArgs),
+    Walkthrough(walkthrough::BenchWalkthroughArgs),
     /// Dynamic mode: temporal photon reuse against per-frame photons and a reference.
-    Dynamic(crate::bench_dynamic::BenchDynamicArgs),
+    Dynamic(dynamic::BenchDynamicArgs),
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
-        BenchCommand::Raytrace(args) => crate::render::bench_raytrace(args),
-        BenchCommand::Aqm(args) => crate::aqm::bench_aqm(args),
-        BenchCommand::Dispatch(args) => crate::serve::bench_dispatch(args),
-        BenchCommand::Walkthrough(args) => crate::bench_walkthrough::run(args),
-        BenchCommand::Dynamic(args) => crate::bench_dynamic::run(args),
+        BenchCommand::Raytrace(args) => raytrace::run(args),
+        BenchCommand::Aqm(args) => aqm::run(args),
+        BenchCommand::Dispatch(args) => dispatch::run(args),
+        BenchCommand::Walkthrough(args) => walkthrough::run(args),
+        BenchCommand::Dynamic(args) => dynamic::run(args),
     }
 }
 
