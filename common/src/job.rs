@@ -72,6 +72,35 @@ pub enum Mode {
     Dynamic,
     /// Every frame fully ray traced (the reference).
     Full,
+    /// No rendering: `frames` empty tasks. The dispatch benchmark's and the protocol tests'
+    /// job, which a coordinator accepts only when told to (`glimpse serve --allow-noop-jobs`).
+    Noop,
+}
+
+impl Mode {
+    /// Every mode, in the order error messages list them.
+    pub const ALL: [Mode; 4] = [Mode::Full, Mode::Walkthrough, Mode::Dynamic, Mode::Noop];
+
+    /// The mode's name in a job file (`mode = "…"`), in the journal and on the wire.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Walkthrough => "walkthrough",
+            Mode::Dynamic => "dynamic",
+            Mode::Full => "full",
+            Mode::Noop => "noop",
+        }
+    }
+
+    /// The mode named `name` (exactly as [`Mode::as_str`] writes it).
+    pub fn from_name(name: &str) -> Option<Mode> {
+        Mode::ALL.into_iter().find(|m| m.as_str() == name)
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// `indirect`: where a walkthrough or full job's indirect diffuse light comes from.

@@ -73,7 +73,7 @@ pub fn job_status(v: &JobView) -> pb::JobStatus {
         job_id: r.id.clone(),
         name: r.name.clone(),
         state: job_state_to_pb(r.state) as i32,
-        mode: r.mode.clone(),
+        mode: r.mode.as_str().into(),
         frames: r.frames,
         frames_done: v.frames_done,
         stages: v
@@ -87,13 +87,13 @@ pub fn job_status(v: &JobView) -> pb::JobStatus {
                 failed: s.failed,
             })
             .collect(),
-        reason: r.reason.clone(),
+        reason: r.reason.clone().unwrap_or_default(),
         waiting: v.waiting.clone(),
         submitted_unix_ms: r.submitted_unix_ms,
         finished_unix_ms: r.finished_unix_ms,
         frame_keys: r.frame_keys.clone(),
         display_exposure: r.display_exposure,
-        idempotency_key: r.idempotency_key.clone(),
+        idempotency_key: r.idempotency_key.clone().unwrap_or_default(),
         priority: r.priority,
     }
 }

@@ -14,18 +14,12 @@ use std::path::Path;
 
 use glimpse_common::cache::{CacheKey, FrameKeyInputs};
 use glimpse_common::display::ExposureProbe;
-use glimpse_common::job::JobSpec;
+use glimpse_common::job::{JobSpec, MAX_FRAMES, Mode};
 use serde_json::Value;
-
-/// Upper bound on frames per job (a typo guard; 10 minutes at 60 fps is 36,000).
-pub const MAX_FRAMES: u32 = 1_000_000;
-
-/// Modes a job file may name. `noop` is the dispatch benchmark's job: `frames` no-op tasks.
-pub const MODES: [&str; 4] = ["full", "walkthrough", "dynamic", "noop"];
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct JobSummary {
-    pub mode: String,
+    pub mode: Mode,
     pub frames: u32,
     /// The job as sorted JSON (every field).
     pub canonical: Value,
@@ -80,14 +74,11 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
         }
     })?;
     let mode = match table.get("mode") {
-        None => "walkthrough".to_string(),
-        Some(toml::Value::String(m)) if MODES.contains(&m.as_str()) => m.clone(),
-        Some(other) => {
-            return Err(field_error(
-                "mode",
-                format!("expected one of {MODES:?}, got {other}"),
-            ));
-        }
+        None => Mode::default(),
+        Some(value) => value.as_str().and_then(Mode::from_name).ok_or_else(|| {
+            let names = Mode::ALL.map(Mode::as_str);
+            field_error("mode", format!("expected one of {names:?}, got {value}"))
+        })?,
     };
     let frames = match table.get("frames") {
         None => {
@@ -104,7 +95,7 @@ pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
             ));
         }
     };
-    if mode != "noop" {
+    if mode != Mode::Noop {
         match table.get("scene") {
             Some(toml::Value::String(s)) if !s.trim().is_empty() => {}
             None => return Err(field_error("scene", "missing (path of the scene file)")),
@@ -176,7 +167,7 @@ pub fn prepare(
     probe: Option<&dyn ExposureProbe>,
 ) -> Result<JobSummary, JobError> {
     let mut summary = validate(job_toml)?;
-    if summary.mode == "noop" {
+    if summary.mode == Mode::Noop {
         return Ok(summary);
     }
     let plain = !job_file.is_empty()
@@ -185,7 +176,7 @@ pub fn prepare(
     let spec = JobSpec::parse(job_toml, &base_dir.join(file)).map_err(from_common)?;
     // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
     // covers its animation), exactly as the workers do.
-    let (scene, animation) = if spec.mode == glimpse_common::job::Mode::Dynamic {
+    let (scene, animation) = if spec.mode == Mode::Dynamic {
         let (scene, animation) = spec.load_animated_scene().map_err(from_common)?;
         summary.static_scene = animation.is_static();
         (scene, Some(animation))
@@ -216,7 +207,7 @@ pub fn prepare(
         summary.display_exposure = spec.display.fixed_exposure();
     }
     summary.frame_keys = frame_keys(&spec, &scene, &[])?;
-    if spec.mode != glimpse_common::job::Mode::Dynamic && spec.photon_indirect() {
+    if spec.mode != Mode::Dynamic && spec.photon_indirect() {
         let scope = indirect_scope(&summary.canonical, &summary.frame_keys);
         summary.frame_keys = frame_keys(&spec, &scene, &[scope.as_bytes()])?;
         summary.indirect_scope = Some(scope);
@@ -288,7 +279,7 @@ mod tests {
         assert_eq!((s.mode.as_str(), s.frames), ("full", 12));
         assert!(s.warnings.is_empty());
         let s = validate("scene = \"a.gltf\"\nmode = \"dynamic\"\nframes = 12\n").unwrap();
-        assert_eq!(s.mode, "dynamic");
+        assert_eq!(s.mode, Mode::Dynamic);
         assert!(s.warnings.is_empty(), "{:?}", s.warnings);
     }
 }

@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use glimpse_common::job::Mode;
 use serde::{Deserialize, Serialize};
 
 /// Milliseconds since the Unix epoch (wall clock; used for display and journal timestamps).
@@ -143,19 +144,21 @@ impl TaskKind {
 pub struct JobRecord {
     pub id: String,
     pub name: String,
-    /// Empty: none (every submission creates a job).
-    pub idempotency_key: String,
+    /// The caller's key for this submission; `None`: every submission creates a job.
+    #[serde(default, deserialize_with = "empty_is_none")]
+    pub idempotency_key: Option<String>,
     pub job_toml: String,
     pub base_dir: String,
-    /// The plan's name (`full`, …).
-    pub mode: String,
+    /// Which plan renders the job.
+    pub mode: Mode,
     pub frames: u32,
     pub priority: i32,
     /// Global submission order (FIFO among equal priorities).
     pub seq: u64,
     pub state: JobState,
-    /// Why the job failed or was cancelled.
-    pub reason: String,
+    /// Why the job failed or was cancelled (`None` while it has not).
+    #[serde(default, deserialize_with = "empty_is_none")]
+    pub reason: Option<String>,
     pub submitted_unix_ms: UnixMs,
     pub finished_unix_ms: UnixMs,
     /// Cache key of every finished frame ("" while not done), one per frame.
@@ -167,6 +170,11 @@ pub struct JobRecord {
     /// journalled before it was.
     #[serde(default)]
     pub display_exposure: Option<f64>,
+}
+
+/// An optional string that journals written before it was optional hold as `""` for none.
+fn empty_is_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+    Ok(Option::<String>::deserialize(d)?.filter(|s| !s.is_empty()))
 }
 
 /// The lease a running task is held under.

@@ -252,17 +252,7 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         .with_context(|| format!("frame cache {}", config.cache_dir.display()))?
     };
     let (journal, journal_thread) = Journal::start(store);
-    let policy = Policy {
-        lease_ttl: config.lease_ttl,
-        heartbeat_interval: config.heartbeat_interval,
-        max_attempts: config.max_attempts.max(1),
-        blocklist_after: config.blocklist_after.max(1),
-        min_cache_free_bytes: config.min_cache_free_bytes,
-        cache_dir: config.cache_dir.clone(),
-        allow_noop_jobs: config.allow_noop_jobs,
-        exposure_probe: config.exposure_probe.clone(),
-    };
-    let scheduler = Arc::new(Scheduler::new(policy, journal, snapshot)?);
+    let scheduler = Arc::new(Scheduler::new(policy_of(&config), journal, snapshot)?);
     let cancel = CancellationToken::new();
 
     let listener = tokio::net::TcpListener::bind(config.listen)
@@ -289,77 +279,14 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         None => None,
     };
 
-    let (health_reporter, health_service) = tonic_health::server::health_reporter();
-    for name in ["", "glimpse.v1.JobService", "glimpse.v1.WorkerService"] {
-        health_reporter
-            .set_service_status(name, tonic_health::ServingStatus::Serving)
-            .await;
-    }
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .context("gRPC reflection service")?;
-
-    let job_api = JobApi {
-        sched: scheduler.clone(),
-        cancel: cancel.clone(),
-    };
-    let worker_api = WorkerApi {
-        sched: scheduler.clone(),
-        cancel: cancel.clone(),
-        max_wait: config.max_lease_wait,
-        cache_id: cache_id.clone(),
-    };
-    let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = &config.tls {
-        let cert = std::fs::read(&tls.cert)
-            .with_context(|| format!("TLS certificate {}", tls.cert.display()))?;
-        let key =
-            std::fs::read(&tls.key).with_context(|| format!("TLS key {}", tls.key.display()))?;
-        let mut tls_config = tonic::transport::ServerTlsConfig::new()
-            .identity(tonic::transport::Identity::from_pem(cert, key));
-        if let Some(ca) = &tls.client_ca {
-            let ca = std::fs::read(ca).with_context(|| format!("client CA {}", ca.display()))?;
-            tls_config = tls_config.client_ca_root(tonic::transport::Certificate::from_pem(ca));
-        }
-        builder = builder
-            .tls_config(tls_config)
-            .context("TLS configuration")?;
-    }
-    let router = builder
-        .add_service(health_service)
-        .add_service(reflection)
-        .add_service(JobServiceServer::with_interceptor(
-            job_api,
-            RequireToken::new(config.submit_token.clone(), "submit"),
-        ))
-        .add_service(WorkerServiceServer::with_interceptor(
-            worker_api,
-            RequireToken::new(config.worker_token.clone(), "worker"),
-        ));
+    let router = grpc_router(&config, &scheduler, &cancel, &cache_id).await?;
     let shutdown = cancel.clone();
     let server = tokio::spawn(async move {
         router
             .serve_with_incoming_shutdown(incoming, shutdown.cancelled_owned())
             .await
     });
-
-    // The lease reaper: frequent enough that a dead worker's task is requeued well within
-    // one second of its lease expiring.
-    let reaper_sched = scheduler.clone();
-    let reaper_cancel = cancel.clone();
-    let tick = (config.lease_ttl / 10).clamp(Duration::from_millis(10), Duration::from_millis(250));
-    tokio::spawn(async move {
-        let mut interval = tokio::time::interval(tick);
-        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        loop {
-            tokio::select! {
-                _ = reaper_cancel.cancelled() => break,
-                _ = interval.tick() => { reaper_sched.expire_leases(); }
-            }
-        }
-    });
+    spawn_lease_reaper(scheduler.clone(), config.lease_ttl, cancel.clone());
 
     tracing::info!(
         %addr,
@@ -381,6 +308,98 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         scheduler: Some(scheduler),
         cache_id,
     })
+}
+
+/// The scheduler's policy from the coordinator's configuration.
+fn policy_of(config: &CoordinatorConfig) -> Policy {
+    Policy {
+        lease_ttl: config.lease_ttl,
+        heartbeat_interval: config.heartbeat_interval,
+        max_attempts: config.max_attempts.max(1),
+        blocklist_after: config.blocklist_after.max(1),
+        min_cache_free_bytes: config.min_cache_free_bytes,
+        cache_dir: config.cache_dir.clone(),
+        allow_noop_jobs: config.allow_noop_jobs,
+        exposure_probe: config.exposure_probe.clone(),
+    }
+}
+
+/// The gRPC services — health, reflection, the job API and the worker API, each behind its
+/// token check — over TLS when configured.
+async fn grpc_router(
+    config: &CoordinatorConfig,
+    scheduler: &Arc<Scheduler>,
+    cancel: &CancellationToken,
+    cache_id: &str,
+) -> anyhow::Result<tonic::transport::server::Router> {
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    for name in ["", "glimpse.v1.JobService", "glimpse.v1.WorkerService"] {
+        health_reporter
+            .set_service_status(name, tonic_health::ServingStatus::Serving)
+            .await;
+    }
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("gRPC reflection service")?;
+    let job_api = JobApi {
+        sched: scheduler.clone(),
+        cancel: cancel.clone(),
+    };
+    let worker_api = WorkerApi {
+        sched: scheduler.clone(),
+        cancel: cancel.clone(),
+        max_wait: config.max_lease_wait,
+        cache_id: cache_id.to_string(),
+    };
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &config.tls {
+        builder = builder
+            .tls_config(server_tls(tls)?)
+            .context("TLS configuration")?;
+    }
+    Ok(builder
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(JobServiceServer::with_interceptor(
+            job_api,
+            RequireToken::new(config.submit_token.clone(), "submit"),
+        ))
+        .add_service(WorkerServiceServer::with_interceptor(
+            worker_api,
+            RequireToken::new(config.worker_token.clone(), "worker"),
+        )))
+}
+
+/// The server's TLS identity, and the CA its clients' certificates must chain to if set.
+fn server_tls(tls: &TlsPaths) -> anyhow::Result<tonic::transport::ServerTlsConfig> {
+    let cert = std::fs::read(&tls.cert)
+        .with_context(|| format!("TLS certificate {}", tls.cert.display()))?;
+    let key = std::fs::read(&tls.key).with_context(|| format!("TLS key {}", tls.key.display()))?;
+    let mut tls_config = tonic::transport::ServerTlsConfig::new()
+        .identity(tonic::transport::Identity::from_pem(cert, key));
+    if let Some(ca) = &tls.client_ca {
+        let ca = std::fs::read(ca).with_context(|| format!("client CA {}", ca.display()))?;
+        tls_config = tls_config.client_ca_root(tonic::transport::Certificate::from_pem(ca));
+    }
+    Ok(tls_config)
+}
+
+/// The lease reaper: frequent enough that a dead worker's task is requeued well within one
+/// second of its lease expiring.
+fn spawn_lease_reaper(scheduler: Arc<Scheduler>, lease_ttl: Duration, cancel: CancellationToken) {
+    let tick = (lease_ttl / 10).clamp(Duration::from_millis(10), Duration::from_millis(250));
+    tokio::spawn(async move {
+        let mut interval = tokio::time::interval(tick);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = cancel.cancelled() => break,
+                _ = interval.tick() => { scheduler.expire_leases(); }
+            }
+        }
+    });
 }
 
 /// Serves `GET /metrics` (Prometheus text) and `GET /healthz` over plain HTTP/1.1.
@@ -453,7 +472,7 @@ impl JobService for JobApi {
                 job_toml: r.job_toml,
                 base_dir: r.base_dir,
                 job_file: r.job_file,
-                idempotency_key: r.idempotency_key,
+                idempotency_key: Some(r.idempotency_key).filter(|k| !k.is_empty()),
                 name: r.name,
                 priority: r.priority,
             })

@@ -1580,7 +1580,7 @@ mod embedded {
             Some(&RendererProbe),
         )
         .map_err(|e| anyhow::anyhow!("job file: {e}"))?;
-        if summary.mode == "noop" {
+        if summary.mode == glimpse_common::job::Mode::Noop {
             return Ok(vec![false; summary.frames as usize]);
         }
         Ok(summary

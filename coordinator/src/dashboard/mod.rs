@@ -121,7 +121,7 @@ fn job_json(v: &JobView) -> Value {
             "stage": s.stage, "done": s.done, "total": s.total,
             "running": s.running, "failed": s.failed,
         })).collect::<Vec<Value>>(),
-        "reason": r.reason,
+        "reason": r.reason.as_deref().unwrap_or(""),
         "waiting": v.waiting,
         "submitted_unix_ms": r.submitted_unix_ms,
         "finished_unix_ms": r.finished_unix_ms,

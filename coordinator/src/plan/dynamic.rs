@@ -933,7 +933,7 @@ mod tests {
         mut pick: impl FnMut(usize) -> usize,
     ) -> Run {
         let summary = JobSummary {
-            mode: "dynamic".into(),
+            mode: glimpse_common::job::Mode::Dynamic,
             frames,
             canonical: json!({ "photons": photons, "frames": frames }),
             warnings: Vec::new(),

@@ -289,7 +289,7 @@ mod tests {
             .map(|f| glimpse_common::cache::CacheKey::derive("t", &[&f.to_le_bytes()]).to_string())
             .collect();
         let summary = JobSummary {
-            mode: "full".into(),
+            mode: glimpse_common::job::Mode::Full,
             frames,
             canonical: json!({ "photons": { "initial_per_frame": 2000, "batch_size": 500 } }),
             warnings: Vec::new(),
@@ -399,7 +399,7 @@ mod tests {
         }
         let plan = WithIndirect::new(Arc::new(FullPlan));
         let summary = JobSummary {
-            mode: "full".into(),
+            mode: glimpse_common::job::Mode::Full,
             frames: 3,
             canonical: json!({}),
             warnings: Vec::new(),

@@ -22,6 +22,7 @@ pub use walkthrough::report::{RayTracedPct, WalkthroughReport};
 use std::path::Path;
 use std::sync::Arc;
 
+use glimpse_common::job::Mode;
 use glimpse_common::task::{TaskOutcome, TaskParams};
 
 pub use dynamic::{DynamicPlan, DynamicState};
@@ -95,13 +96,13 @@ pub trait Plan: Send + Sync {
     }
 }
 
-/// The plan for a job's mode (`full` for "full"). Walkthrough and full plans run behind
-/// [`WithIndirect`], which adds the photon phase of jobs with `indirect = "photons"`.
-pub fn for_mode(mode: &str) -> Arc<dyn Plan> {
+/// The plan for a job's mode. Walkthrough and full plans run behind [`WithIndirect`], which
+/// adds the photon phase of jobs with `indirect = "photons"`.
+pub fn for_mode(mode: Mode) -> Arc<dyn Plan> {
     match mode {
-        "noop" => Arc::new(NoopPlan),
-        "walkthrough" => Arc::new(WithIndirect::new(Arc::new(WalkthroughPlan))),
-        "dynamic" => Arc::new(DynamicPlan),
-        _ => Arc::new(WithIndirect::new(Arc::new(FullPlan))),
+        Mode::Noop => Arc::new(NoopPlan),
+        Mode::Walkthrough => Arc::new(WithIndirect::new(Arc::new(WalkthroughPlan))),
+        Mode::Dynamic => Arc::new(DynamicPlan),
+        Mode::Full => Arc::new(WithIndirect::new(Arc::new(FullPlan))),
     }
 }

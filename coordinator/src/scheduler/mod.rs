@@ -297,7 +297,7 @@ impl Scheduler {
             });
         }
         let summary = submission::validate_job(&req, &self.policy).await?;
-        let plan = plan::for_mode(&summary.mode);
+        let plan = plan::for_mode(summary.mode);
         let (resp, commit) = {
             let mut st = self.lock();
             if let Some(id) = st.resubmitted(&req)? {

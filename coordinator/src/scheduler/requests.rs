@@ -29,7 +29,8 @@ pub struct SubmitRequest {
     pub base_dir: String,
     /// The job file's name, for messages.
     pub job_file: String,
-    pub idempotency_key: String,
+    /// The caller's key for this submission (`None`: always a new job).
+    pub idempotency_key: Option<String>,
     pub name: String,
     pub priority: i32,
 }

@@ -40,12 +40,11 @@ impl State {
             SchedError::Internal(format!("journalled job {} no longer parses: {e}", job.id))
         })?;
         self.next_job_seq = self.next_job_seq.max(job.seq + 1);
-        if !job.idempotency_key.is_empty() {
-            self.idempotency
-                .insert(job.idempotency_key.clone(), job.id.clone());
+        if let Some(key) = &job.idempotency_key {
+            self.idempotency.insert(key.clone(), job.id.clone());
         }
         self.job_order.insert(job.seq, job.id.clone());
-        let plan = plan::for_mode(&summary.mode);
+        let plan = plan::for_mode(summary.mode);
         self.jobs
             .insert(job.id.clone(), JobEntry::new(job, summary, plan));
         Ok(())

@@ -12,6 +12,7 @@ use crate::journal::Commit;
 use crate::model::{JobRecord, JobState, LogLevel, now_unix_ms};
 use crate::plan::{JobContext, Plan};
 use crate::store::Mutation;
+use glimpse_common::job::Mode;
 
 /// Longest a submission's validation (scene load, frame keys) may take.
 const VALIDATION_TIMEOUT: Duration = Duration::from_secs(300);
@@ -45,7 +46,7 @@ pub(super) fn check_request(req: &SubmitRequest, policy: &Policy) -> Result<(), 
         field: e.field,
         message: e.message,
     })?;
-    if cheap.mode == "noop" && !policy.allow_noop_jobs {
+    if cheap.mode == Mode::Noop && !policy.allow_noop_jobs {
         return Err(SchedError::InvalidArgument {
             field: "mode".into(),
             message: "\"noop\" is internal (the dispatch benchmark's empty tasks): use \
@@ -108,10 +109,10 @@ impl Scheduler {
         st.next_job_seq += 1;
         let id = format!("job-{seq:06}-{}", &st.boot[..4]);
         let idempotency_key = req.idempotency_key.clone();
-        let record = new_job_record(&id, seq, req, &summary, plan.name());
+        let record = new_job_record(&id, seq, req, &summary);
         let entry = JobEntry::new(record, summary.clone(), plan.clone());
-        if !idempotency_key.is_empty() {
-            st.idempotency.insert(idempotency_key, id.clone());
+        if let Some(key) = idempotency_key {
+            st.idempotency.insert(key, id.clone());
         }
         st.job_order.insert(seq, id.clone());
         st.jobs.insert(id.clone(), entry);
@@ -159,13 +160,7 @@ impl Scheduler {
 }
 
 /// The record of a newly submitted job `id` (submission number `seq`), queued.
-fn new_job_record(
-    id: &str,
-    seq: u64,
-    req: SubmitRequest,
-    summary: &JobSummary,
-    mode: &str,
-) -> JobRecord {
+fn new_job_record(id: &str, seq: u64, req: SubmitRequest, summary: &JobSummary) -> JobRecord {
     JobRecord {
         id: id.to_string(),
         name: if req.name.is_empty() {
@@ -176,12 +171,12 @@ fn new_job_record(
         idempotency_key: req.idempotency_key,
         job_toml: req.job_toml,
         base_dir: req.base_dir,
-        mode: mode.to_string(),
+        mode: summary.mode,
         frames: summary.frames,
         priority: req.priority,
         seq,
         state: JobState::Queued,
-        reason: String::new(),
+        reason: None,
         submitted_unix_ms: now_unix_ms(),
         finished_unix_ms: 0,
         frame_keys: vec![String::new(); summary.frames as usize],
@@ -196,10 +191,10 @@ impl State {
     /// a retry of the same request gets the job it made; the key with another request is an
     /// error, never a silent answer about a job the caller did not ask for.
     pub(super) fn resubmitted(&self, req: &SubmitRequest) -> Result<Option<String>, SchedError> {
-        if req.idempotency_key.is_empty() {
+        let Some(key) = &req.idempotency_key else {
             return Ok(None);
-        }
-        let Some(id) = self.idempotency.get(&req.idempotency_key) else {
+        };
+        let Some(id) = self.idempotency.get(key) else {
             return Ok(None);
         };
         let Some(job) = self.jobs.get(id) else {
@@ -230,7 +225,7 @@ impl State {
             Err(SchedError::AlreadyExists(format!(
                 "field `idempotency_key`: {:?} already names job {id}, submitted with another \
                  {}: use a new key for a new job",
-                req.idempotency_key,
+                key,
                 differs.join(", ")
             )))
         }

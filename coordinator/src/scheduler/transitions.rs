@@ -382,10 +382,10 @@ impl State {
         };
         let job = self.jobs.get_mut(job_id).expect("checked");
         job.record.state = state;
-        job.record.reason = reason;
+        tracing::info!(job = %job_id, state = state.as_str(), reason = %reason, "job ended");
+        job.record.reason = Some(reason).filter(|r| !r.is_empty());
         job.record.finished_unix_ms = now_unix_ms();
         metrics::counter!("glimpse_jobs_finished_total", "state" => state.as_str()).increment(1);
-        tracing::info!(job = %job_id, state = state.as_str(), reason = %job.record.reason, "job ended");
         self.log(job_id, level, message, tx);
         tx.push(Mutation::PutJob(self.jobs[job_id].record.clone()));
         self.progress(job_id);

@@ -22,22 +22,22 @@ impl MemoryStore {
         let mut keys: HashMap<&str, &str> = HashMap::new();
         for m in batch {
             if let Mutation::PutJob(job) = m {
-                if job.idempotency_key.is_empty() {
+                let Some(key) = job.idempotency_key.as_deref() else {
                     continue;
-                }
+                };
                 let owner = keys
-                    .get(job.idempotency_key.as_str())
+                    .get(key)
                     .copied()
-                    .or_else(|| self.keys.get(&job.idempotency_key).map(String::as_str));
+                    .or_else(|| self.keys.get(key).map(String::as_str));
                 if let Some(owner) = owner
                     && owner != job.id
                 {
                     return Err(StoreError::DuplicateIdempotencyKey {
-                        key: job.idempotency_key.clone(),
+                        key: key.to_string(),
                         job_id: owner.to_string(),
                     });
                 }
-                keys.insert(&job.idempotency_key, &job.id);
+                keys.insert(key, &job.id);
             }
         }
         Ok(())
@@ -59,9 +59,8 @@ impl Store for MemoryStore {
         for m in batch {
             match m {
                 Mutation::PutJob(job) => {
-                    if !job.idempotency_key.is_empty() {
-                        self.keys
-                            .insert(job.idempotency_key.clone(), job.id.clone());
+                    if let Some(key) = &job.idempotency_key {
+                        self.keys.insert(key.clone(), job.id.clone());
                     }
                     let seq = *self.job_seq.entry(job.id.clone()).or_insert(job.seq);
                     self.jobs.insert(seq, job.clone());

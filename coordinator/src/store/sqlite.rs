@@ -193,7 +193,7 @@ impl Store for SqliteStore {
             for m in batch {
                 match m {
                     Mutation::PutJob(job) => {
-                        let key = (!job.idempotency_key.is_empty()).then_some(&job.idempotency_key);
+                        let key = job.idempotency_key.as_deref();
                         let result = put_job.execute(params![
                             job.id,
                             job.seq as i64,
@@ -207,12 +207,12 @@ impl Store for SqliteStore {
                             let owner: Option<String> = tx
                                 .query_row(
                                     "SELECT id FROM jobs WHERE idempotency_key = ?1",
-                                    params![job.idempotency_key],
+                                    params![key],
                                     |r| r.get(0),
                                 )
                                 .optional()?;
                             return Err(StoreError::DuplicateIdempotencyKey {
-                                key: job.idempotency_key.clone(),
+                                key: key.unwrap_or_default().to_string(),
                                 job_id: owner.unwrap_or_default(),
                             });
                         }
