@@ -3,7 +3,7 @@
 //! every mounted volume exists, the paths given to `--cache`/`--state`/token flags lie on the
 //! right mounts, the cache is shared (ReadWriteMany), and tokens come from a Secret.
 //!
-//! The manifests are JSON-compatible YAML, so they parse with serde_json. The Kubernetes ones
+//! The manifests are YAML, read with serde-saphyr into `serde_json::Value`s. The Kubernetes ones
 //! are also checked against the API's schemas (`kubernetes-validate`); they cannot run here.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -20,7 +20,7 @@ fn deploy_dir() -> PathBuf {
 fn load(rel: &str) -> Value {
     let path = deploy_dir().join(rel);
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    serde_saphyr::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 fn help(binary: &Path, args: &[&str]) -> String {
@@ -86,29 +86,90 @@ fn under(path: &str, mount: &str) -> bool {
     Path::new(path).starts_with(mount)
 }
 
-#[test]
-fn kubernetes_manifests_agree_with_the_binaries() {
-    let serve_help = help(&binaries().glimpse, &["serve"]);
-    let global_help = help(&binaries().glimpse, &[]);
-    let worker_help = help(&binaries().worker, &[]);
+/// The items of `deploy/k8s/glimpse.yaml`, a `kind: List`.
+fn k8s_items() -> Vec<Value> {
     let list = load("k8s/glimpse.yaml");
     assert_eq!(list["kind"], "List");
-    let items = list["items"].as_array().unwrap();
-    let find = |kind: &str, name: &str| -> &Value {
-        items
+    list["items"]
+        .as_array()
+        .expect("the List has items")
+        .clone()
+}
+
+fn find<'a>(items: &'a [Value], kind: &str, name: &str) -> &'a Value {
+    items
+        .iter()
+        .find(|i| i["kind"] == kind && i["metadata"]["name"] == name)
+        .unwrap_or_else(|| panic!("no {kind} {name}"))
+}
+
+/// A list of named entries (container ports, volume mounts) as name → `field`.
+fn by_name<T>(list: &Value, field: impl Fn(&Value) -> T) -> BTreeMap<String, T> {
+    list.as_array()
+        .unwrap()
+        .iter()
+        .map(|e| (e["name"].as_str().unwrap().to_string(), field(e)))
+        .collect()
+}
+
+/// A container's volume mounts: volume name → mount path.
+fn mounts_of(container: &Value) -> BTreeMap<String, String> {
+    by_name(&container["volumeMounts"], |m| {
+        m["mountPath"].as_str().unwrap().to_string()
+    })
+}
+
+/// The Secret behind a pod's `tokens` volume and the file names it projects.
+fn token_secret(pod: &Value) -> (String, Vec<String>) {
+    let v = pod["volumes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|v| v["name"] == "tokens")
+        .unwrap();
+    (
+        v["secret"]["secretName"]
+            .as_str()
+            .expect("tokens come from a Secret")
+            .to_string(),
+        v["secret"]["items"]
+            .as_array()
+            .unwrap()
             .iter()
-            .find(|i| i["kind"] == kind && i["metadata"]["name"] == name)
-            .unwrap_or_else(|| panic!("no {kind} {name}"))
-    };
+            .map(|i| i["path"].as_str().unwrap().to_string())
+            .collect(),
+    )
+}
 
-    // The shared cache is ReadWriteMany.
-    let cache_pvc = find("PersistentVolumeClaim", "glimpse-cache");
+/// The claim behind a pod's `cache` volume.
+fn cache_claim(pod: &Value) -> Value {
+    pod["volumes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|v| v["name"] == "cache")
+        .unwrap()["persistentVolumeClaim"]["claimName"]
+        .clone()
+}
+
+/// What the workers and the Service must agree with.
+struct Coordinator {
+    grpc_port: u16,
+    /// Container port name → number.
+    ports: BTreeMap<String, u64>,
+    token_secret: String,
+}
+
+/// The shared cache is ReadWriteMany.
+fn check_cache_claim(items: &[Value]) {
+    let cache_pvc = find(items, "PersistentVolumeClaim", "glimpse-cache");
     assert!(strings(&cache_pvc["spec"]["accessModes"]).contains(&"ReadWriteMany".to_string()));
+}
 
-    // Coordinator: StatefulSet with a journal volume claim.
-    let sts = find("StatefulSet", "glimpse-coordinator");
-    let pod = &sts["spec"]["template"]["spec"];
-    let c = &pod["containers"][0];
+/// The coordinator runs `glimpse serve` with flags from `glimpse [serve] --help`.
+fn coordinator_flags(c: &Value) -> BTreeMap<String, String> {
+    let serve_help = help(&binaries().glimpse, &["serve"]);
+    let global_help = help(&binaries().glimpse, &[]);
     assert_eq!(strings(&c["command"]), ["/usr/local/bin/glimpse"]);
     let args = strings(&c["args"]);
     assert_eq!(args[0], "serve");
@@ -119,19 +180,18 @@ fn kubernetes_manifests_agree_with_the_binaries() {
             "coordinator: --{flag} not in `glimpse serve --help`"
         );
     }
+    f
+}
+
+/// The container ports are the ones `--listen` and `--metrics` give, and the probes ask the
+/// gRPC one. Returns the gRPC port and the container ports by name.
+fn check_coordinator_ports(
+    c: &Value,
+    f: &BTreeMap<String, String>,
+) -> (u16, BTreeMap<String, u64>) {
     let grpc_port = port_of(&f["listen"]);
     let metrics_port = port_of(&f["metrics"]);
-    let ports: BTreeMap<String, u64> = c["ports"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| {
-            (
-                p["name"].as_str().unwrap().to_string(),
-                p["containerPort"].as_u64().unwrap(),
-            )
-        })
-        .collect();
+    let ports = by_name(&c["ports"], |p| p["containerPort"].as_u64().unwrap());
     assert_eq!(ports["grpc"], grpc_port as u64);
     assert_eq!(ports["metrics"], metrics_port as u64);
     for probe in ["readinessProbe", "livenessProbe"] {
@@ -140,17 +200,15 @@ fn kubernetes_manifests_agree_with_the_binaries() {
             "{probe} must hit the gRPC health service"
         );
     }
-    let mounts: BTreeMap<String, String> = c["volumeMounts"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            (
-                m["name"].as_str().unwrap().to_string(),
-                m["mountPath"].as_str().unwrap().to_string(),
-            )
-        })
-        .collect();
+    (grpc_port, ports)
+}
+
+/// Every mount is a defined volume (or the journal's claim template), the paths of `--state`,
+/// `--cache` and the token flags lie on the right mounts, the token files are in the Secret and
+/// the cache is the shared claim. Returns the tokens' Secret.
+fn check_coordinator_mounts(sts: &Value, c: &Value, f: &BTreeMap<String, String>) -> String {
+    let pod = &sts["spec"]["template"]["spec"];
+    let mounts = mounts_of(c);
     let mut volumes: BTreeSet<String> = pod["volumes"]
         .as_array()
         .unwrap()
@@ -173,26 +231,6 @@ fn kubernetes_manifests_agree_with_the_binaries() {
     assert!(under(&f["cache"], &mounts["cache"]));
     assert!(under(&f["submit-token-file"], &mounts["tokens"]));
     assert!(under(&f["worker-token-file"], &mounts["tokens"]));
-    let token_secret = |pod: &Value| -> (String, Vec<String>) {
-        let v = pod["volumes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|v| v["name"] == "tokens")
-            .unwrap();
-        (
-            v["secret"]["secretName"]
-                .as_str()
-                .expect("tokens come from a Secret")
-                .to_string(),
-            v["secret"]["items"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|i| i["path"].as_str().unwrap().to_string())
-                .collect(),
-        )
-    };
     let (secret, paths) = token_secret(pod);
     for flag in ["submit-token-file", "worker-token-file"] {
         let file = Path::new(&f[flag]).strip_prefix(&mounts["tokens"]).unwrap();
@@ -201,19 +239,28 @@ fn kubernetes_manifests_agree_with_the_binaries() {
             "{flag} file not in the Secret"
         );
     }
-    let cache_claim = |pod: &Value| {
-        pod["volumes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|v| v["name"] == "cache")
-            .unwrap()["persistentVolumeClaim"]["claimName"]
-            .clone()
-    };
     assert_eq!(cache_claim(pod), "glimpse-cache");
+    secret
+}
 
-    // The Service exposes the named container ports.
-    let svc = find("Service", "glimpse-coordinator");
+/// Coordinator: a StatefulSet with a journal volume claim.
+fn check_coordinator(items: &[Value]) -> Coordinator {
+    let sts = find(items, "StatefulSet", "glimpse-coordinator");
+    let c = &sts["spec"]["template"]["spec"]["containers"][0];
+    let f = coordinator_flags(c);
+    let (grpc_port, ports) = check_coordinator_ports(c, &f);
+    let token_secret = check_coordinator_mounts(sts, c, &f);
+    Coordinator {
+        grpc_port,
+        ports,
+        token_secret,
+    }
+}
+
+/// The Service exposes the named container ports and selects the coordinator's pods.
+fn check_service(items: &[Value], coordinator: &Coordinator) {
+    let ports = &coordinator.ports;
+    let svc = find(items, "Service", "glimpse-coordinator");
     for p in svc["spec"]["ports"].as_array().unwrap() {
         let target = p["targetPort"].as_str().unwrap();
         assert!(
@@ -222,14 +269,18 @@ fn kubernetes_manifests_agree_with_the_binaries() {
         );
         assert_eq!(p["port"].as_u64().unwrap(), ports[target]);
     }
+    let sts = find(items, "StatefulSet", "glimpse-coordinator");
     assert_eq!(
         svc["spec"]["selector"],
         sts["spec"]["template"]["metadata"]["labels"]
     );
+}
 
-    // Workers: flags in `glimpse-worker --help`, pointed at the Service's gRPC port, on the
-    // same cache claim, token from the same Secret.
-    let dep = find("Deployment", "glimpse-worker");
+/// Workers: flags in `glimpse-worker --help`, pointed at the Service's gRPC port, on the
+/// same cache claim, token from the same Secret, env read by the worker.
+fn check_workers(items: &[Value], coordinator: &Coordinator) {
+    let worker_help = help(&binaries().worker, &[]);
+    let dep = find(items, "Deployment", "glimpse-worker");
     let wpod = &dep["spec"]["template"]["spec"];
     let w = &wpod["containers"][0];
     assert_eq!(strings(&w["command"]), ["/usr/local/bin/glimpse-worker"]);
@@ -237,24 +288,14 @@ fn kubernetes_manifests_agree_with_the_binaries() {
     assert_flags_in_help(&wf, &worker_help, "worker");
     assert_eq!(
         wf["coordinator"],
-        format!("http://glimpse-coordinator:{grpc_port}")
+        format!("http://glimpse-coordinator:{}", coordinator.grpc_port)
     );
-    let wmounts: BTreeMap<String, String> = w["volumeMounts"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            (
-                m["name"].as_str().unwrap().to_string(),
-                m["mountPath"].as_str().unwrap().to_string(),
-            )
-        })
-        .collect();
+    let wmounts = mounts_of(w);
     assert!(under(&wf["cache"], &wmounts["cache"]));
     assert!(under(&wf["token-file"], &wmounts["tokens"]));
     assert_eq!(cache_claim(wpod), "glimpse-cache");
     let (wsecret, wpaths) = token_secret(wpod);
-    assert_eq!(wsecret, secret);
+    assert_eq!(wsecret, coordinator.token_secret);
     let wfile = Path::new(&wf["token-file"])
         .strip_prefix(&wmounts["tokens"])
         .unwrap();
@@ -266,16 +307,32 @@ fn kubernetes_manifests_agree_with_the_binaries() {
             "worker env {name} is not read by glimpse-worker"
         );
     }
-    // The pod's grace period covers the worker's own stop grace, which covers its drain.
+    check_worker_grace(wpod, &wf);
+}
+
+/// The pod's grace period covers the worker's own stop grace, which covers its drain.
+fn check_worker_grace(wpod: &Value, wf: &BTreeMap<String, String>) {
     let drain: u64 = wf["drain-timeout-s"].parse().unwrap();
     let grace: u64 = wf["stop-grace-s"].parse().unwrap();
     assert!(grace > drain);
     assert!(wpod["terminationGracePeriodSeconds"].as_u64().unwrap() > grace);
+}
 
-    // The autoscaler scales the worker Deployment.
-    let hpa = find("HorizontalPodAutoscaler", "glimpse-worker");
+/// The autoscaler scales the worker Deployment.
+fn check_autoscaler(items: &[Value]) {
+    let hpa = find(items, "HorizontalPodAutoscaler", "glimpse-worker");
     assert_eq!(hpa["spec"]["scaleTargetRef"]["kind"], "Deployment");
     assert_eq!(hpa["spec"]["scaleTargetRef"]["name"], "glimpse-worker");
+}
+
+#[test]
+fn kubernetes_manifests_agree_with_the_binaries() {
+    let items = k8s_items();
+    check_cache_claim(&items);
+    let coordinator = check_coordinator(&items);
+    check_service(&items, &coordinator);
+    check_workers(&items, &coordinator);
+    check_autoscaler(&items);
 }
 
 #[test]

@@ -124,10 +124,10 @@ impl Cluster {
             std::fs::create_dir_all(root.join(d)).unwrap();
         }
         // The coordinator's command is the deployment's, with a short lease for the faults.
-        let base: serde_json::Value = serde_json::from_str(
+        let base: serde_json::Value = serde_saphyr::from_str(
             &std::fs::read_to_string(repo().join("deploy/compose.yaml")).unwrap(),
         )
-        .unwrap();
+        .expect("deploy/compose.yaml is YAML");
         let mut command: Vec<serde_json::Value> = base["services"]["coordinator"]["command"]
             .as_array()
             .unwrap()
@@ -158,6 +158,7 @@ impl Cluster {
                 "worker": {"image": IMAGE, "volumes": mounts, "environment": env},
             }
         });
+        // Written as JSON, which is YAML too.
         std::fs::write(
             root.join("ci-override.yaml"),
             serde_json::to_string_pretty(&overlay).unwrap(),
