@@ -15,7 +15,9 @@
 //! * [`csf`] — spatiovelocity CSF (and Daly's static CSF for reference);
 //! * [`masking`] — threshold elevation and the psychometric function;
 //! * [`flow`] — pixel flow and the retinal-velocity eye models; [`geometry`] — ppd;
-//! * [`pipeline`] — the streaming channel loop that ties them together.
+//! * [`pipeline`] — the streaming channel loop that ties them together, after its front end
+//!   (`front_end`: checks, display, downscale, response, eye model); `cache_size` gives the
+//!   L2 size that sizes its batches.
 
 /// Compile a per-row kernel twice, for the baseline target and for AVX2, and pick at run
 /// time. Kernels are element-wise f32/f64 arithmetic without FMA (Rust never contracts), so
@@ -49,12 +51,14 @@ macro_rules! kernel {
 }
 
 pub mod bench;
+mod cache_size;
 pub mod cortex;
 pub mod csf;
 pub mod display;
 pub mod fastmath;
 pub mod fft;
 pub mod flow;
+mod front_end;
 pub mod geometry;
 pub mod masking;
 pub mod nonlinearity;

@@ -80,22 +80,22 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use rayon::prelude::*;
 
+use super::cache_size::l2_cache_bytes;
 use super::cortex::{BANDS, FilterBank, ORIENTATIONS};
 use super::csf::{self, BandCsf};
 use super::display;
 use super::fastmath;
 use super::fft::{Complex, Fft2d};
 use super::flow::{self, VelocityMap};
+use super::front_end::{FrontEnd, Working, front_end, mean_response, validate};
 use super::masking::{self, MAX_NEG_LN_1MP};
-use super::nonlinearity;
 use super::{AqmError, AqmReport, ImageRef};
-use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, EyeModel, Masking};
-use glimpse_common::display::DisplayTransform;
+use glimpse_common::aqm_params::{AqmParams, Boundary, Masking};
 
 /// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (spec §5).
 const MIN_SIDE: usize = 64;
 /// Pixels per parallel task in the element-wise loops.
-const CHUNK: usize = 8192;
+pub(crate) const CHUNK: usize = 8192;
 
 /// Compare two renderings of the same frame. `velocity` is the image-plane velocity of the
 /// frame (deg/s, x right, y down; `None`: static), `mask` the pixels counted in the
@@ -122,209 +122,44 @@ fn compare_in_pool(
     mask: Option<&[bool]>,
     params: &AqmParams,
 ) -> Result<AqmReport, AqmError> {
-    params
-        .validate()
-        .map_err(|(field, message)| AqmError::Param { field, message })?;
+    validate(a, b, velocity, mask, params)?;
     let (w, h) = (a.width, a.height);
-    if w == 0 || h == 0 {
-        return Err(AqmError::Empty {
-            width: w,
-            height: h,
-        });
-    }
-    if b.width != w || b.height != h {
-        return Err(AqmError::SizeMismatch {
-            what: "image b",
-            got_w: b.width,
-            got_h: b.height,
-            want_w: w,
-            want_h: h,
-        });
-    }
-    for (what, img) in [("image a", a), ("image b", b)] {
-        if img.pixels.len() != w * h {
-            return Err(AqmError::BadLength {
-                what,
-                got: img.pixels.len(),
-                want: w * h,
-                width: w,
-                height: h,
-            });
-        }
-    }
-    if let Some(v) = velocity
-        && (v.width != w || v.height != h || v.data.len() != w * h)
-    {
-        return Err(AqmError::SizeMismatch {
-            what: "velocity",
-            got_w: v.width,
-            got_h: v.height,
-            want_w: w,
-            want_h: h,
-        });
-    }
-    if let Some(m) = mask
-        && m.len() != w * h
-    {
-        return Err(AqmError::BadLength {
-            what: "mask",
-            got: m.len(),
-            want: w * h,
-            width: w,
-            height: h,
-        });
-    }
-
     // §3.4 downscale factor (applied below), known now so the per-pixel passes can fuse.
     let downscale = downscale_factor(w, h, params);
-    // Velocity: non-finite vectors → 0 (counted), then the eye model; one pass unless the
-    // downscale has to average the image velocities first.
-    let sanitize_velocity = || -> (Option<Vec<[f32; 2]>>, usize) {
-        let Some(v) = velocity else {
-            return (None, 0);
-        };
-        let mut out = vec![[0f32; 2]; v.data.len()];
-        let bad = out
-            .par_chunks_mut(CHUNK)
-            .zip(v.data.par_chunks(CHUNK))
-            .map(|(o, c)| {
-                let mut bad = 0;
-                match downscale {
-                    None => retinal_run(o, c, params.eye_model, params, &mut bad),
-                    Some(_) => {
-                        for (o, x) in o.iter_mut().zip(c) {
-                            let ok = x[0].is_finite() && x[1].is_finite();
-                            bad += !ok as usize;
-                            *o = if ok { *x } else { [0.0, 0.0] };
-                        }
-                    }
-                }
-                bad
-            })
-            .sum();
-        (Some(out), bad)
-    };
-    // §3.3 one exposure for both images: the job's, or (a standalone comparison) the job
-    // rule on both images' sanitised luminance, which costs one more pass.
-    let e = match (params.exposure, params.display) {
-        (Some(e), _) => e,
-        (None, DisplayModel::Absolute) => 1.0,
-        (None, DisplayModel::Clipped) => {
-            let ((ya, _), (yb, _)) = rayon::join(
-                || display::sanitized_luminance(a.pixels),
-                || display::sanitized_luminance(b.pixels),
-            );
-            display::exposure(&ya, &yb, params)
-        }
-    };
-    let transform = DisplayTransform {
+    let FrontEnd {
+        la,
+        lb,
+        vel,
+        bad: [bad_a, bad_b, bad_v],
         exposure: e,
-        tone_curve: params.tone_curve,
-    };
-    // §3.2 sanitisation with the §3.3 display transform (the delivered frame's luminance on
-    // the display) of both images, and the velocity, as one parallel region (fewer fork/join
-    // waits at small sizes).
-    let image_luminance = |img: &ImageRef<'_>| match params.display {
-        DisplayModel::Clipped => display::displayed_luminance(img.pixels, &transform, params),
-        DisplayModel::Absolute => display::sanitized_luminance(img.pixels),
-    };
-    let (((mut la, bad_a), (mut lb, bad_b)), (mut vel, bad_v)) = rayon::join(
-        || rayon::join(|| image_luminance(a), || image_luminance(b)),
-        sanitize_velocity,
-    );
-
-    if params.strict {
-        for (what, count) in [("image a", bad_a), ("image b", bad_b), ("velocity", bad_v)] {
-            if count > 0 {
-                return Err(AqmError::NonFinite { what, count });
-            }
-        }
-    }
-
-    let absolute = params.display == DisplayModel::Absolute;
-    let max_fin = if absolute {
-        display::max_finite(&la, &lb)
-    } else {
-        0.0 // unused by the clipped display
-    };
-    // The absolute display, then (without a downscale in between) the amplitude nonlinearity
-    // and the chunk sums of R for its mean, in one pass.
-    let display_response = |l: &mut [f32], response: bool| -> f64 {
-        let parts: Vec<f64> = l
-            .par_chunks_mut(SUM_LANES * CHUNK)
-            .flat_map_iter(|c| {
-                if absolute {
-                    display::apply_absolute_display(c, e, max_fin, params);
-                }
-                if response {
-                    response_row(c);
-                    chunk_sums(c)
-                } else {
-                    vec![0.0; c.len().div_ceil(CHUNK)]
-                }
-            })
-            .collect();
-        parts.iter().sum::<f64>() / l.len() as f64
-    };
+        means,
+    } = front_end(a, b, velocity, downscale, params)?;
     let fused = downscale.is_none();
-    let (mean_a, mean_b) = rayon::join(
-        || display_response(&mut la, fused),
-        || display_response(&mut lb, fused),
-    );
 
     // §3.4 optional downscale (area average of L, vectors, majority of the mask).
-    let mut ppd = params.resolve_ppd(w);
-    let (mut w, mut h) = (w, h);
-    let mut mask_owned: Option<Vec<bool>> = mask.map(|m| m.to_vec());
+    let mut frame = Working {
+        w,
+        h,
+        ppd: params.resolve_ppd(w),
+        la,
+        lb,
+        vel,
+        mask: mask.map(|m| m.to_vec()),
+    };
     if let Some(s) = downscale {
-        {
-            let wo = ((w as f64 * s).round() as usize).max(1);
-            let ho = ((h as f64 * s).round() as usize).max(1);
-            let ra: Vec<[f32; 1]> = la.iter().map(|&v| [v]).collect();
-            la = display::box_resample(&ra, h, w, ho, wo)
-                .into_iter()
-                .map(|v| v[0])
-                .collect();
-            let rb: Vec<[f32; 1]> = lb.iter().map(|&v| [v]).collect();
-            lb = display::box_resample(&rb, h, w, ho, wo)
-                .into_iter()
-                .map(|v| v[0])
-                .collect();
-            if let Some(v) = vel.take() {
-                vel = Some(display::box_resample(&v, h, w, ho, wo));
-            }
-            if let Some(m) = mask_owned.take() {
-                let mf: Vec<[f32; 1]> = m.iter().map(|&b| [b as u8 as f32]).collect();
-                mask_owned = Some(
-                    display::box_resample(&mf, h, w, ho, wo)
-                        .into_iter()
-                        .map(|v| v[0] >= 0.5)
-                        .collect(),
-                );
-            }
-            ppd = super::geometry::downscaled_ppd(ppd, s);
-            w = wo;
-            h = ho;
-        }
+        frame.downscale(s);
     }
+    let Working {
+        w,
+        h,
+        ppd,
+        la: mut ra,
+        lb: mut rb,
+        vel,
+        mask: mask_owned,
+    } = frame;
 
-    // §3.5 amplitude nonlinearity (already applied when fused) and §3.8 the common mean of
-    // R over the unpadded images (deterministic chunked sums).
-    let mean = |r: &[f32]| -> f64 {
-        let parts: Vec<f64> = r
-            .par_chunks(CHUNK)
-            .map(|c| c.iter().map(|&x| x as f64).sum::<f64>())
-            .collect();
-        parts.iter().sum::<f64>() / r.len() as f64
-    };
-    let mu = if fused {
-        0.5 * (mean_a + mean_b)
-    } else {
-        la.par_chunks_mut(CHUNK).for_each(response_row);
-        lb.par_chunks_mut(CHUNK).for_each(response_row);
-        0.5 * (mean(&la) + mean(&lb))
-    };
-    let (ra, rb) = (la, lb);
+    let mu = mean_response(&mut ra, &mut rb, fused.then_some(means));
 
     // Retinal velocity (eye model) at the working resolution, unless fused above.
     let retinal: Option<Vec<[f32; 2]>> = vel.map(|mut v| {
@@ -368,6 +203,7 @@ fn compare_in_pool(
         return Ok(report);
     }
 
+    // §3.6–3.12 pad, forward transforms and the 31 channels streamed into Σ ln(1 − P_kl).
     let geometry = PadGeometry::new(h, w, params);
     report.padded = (geometry.hp, geometry.wp);
     let mut run = Channels::new(&geometry, &ra, &rb, retinal.as_deref(), mu, ppd, params);
@@ -379,16 +215,53 @@ fn compare_in_pool(
     report.ffts = run.ffts;
     report.ffts_forward = run.ffts_forward;
 
-    // §3.13–3.14 probability, JND and summaries: maps in parallel, per-chunk partial sums
-    // added in chunk order (deterministic for any thread count).
-    let valid = mask_owned.as_deref();
+    summarize(&mut report, &acc, mask_owned.as_deref());
+    run.finish(acc);
+
+    Ok(report)
+}
+
+/// §3.13–3.14 probability, JND and summaries from `acc` = Σ ln(1 − P_kl) per pixel, over
+/// the `valid` pixels (`None`: all).
+fn summarize(report: &mut AqmReport, acc: &[f64], valid: Option<&[bool]>) {
     let n = acc.len();
     report.p_map = vec![0.0; n];
     report.jnd_map = vec![0.0; n];
-    let parts: Vec<(f64, f64, usize)> = report
-        .p_map
+    let (sum_p, sum_j, over) = probability_maps(acc, valid, &mut report.p_map, &mut report.jnd_map);
+    let valid_pixels = report.valid_pixels;
+    if valid_pixels > 0 {
+        report.mean_p = sum_p / valid_pixels as f64;
+        report.mean_jnd = sum_j / valid_pixels as f64;
+        report.pct_over_1jnd = 100.0 * over as f64 / valid_pixels as f64;
+        // JND values are finite and ≥ 0, so the order statistics see every valid one.
+        report.p95_jnd = match valid {
+            None => display::OrderStats::new(&report.jnd_map, &[]).quantile(0.95),
+            Some(v) => {
+                let mut jv: Vec<f32> = report
+                    .jnd_map
+                    .iter()
+                    .zip(v)
+                    .filter(|(_, ok)| **ok)
+                    .map(|(&j, _)| j)
+                    .collect();
+                display::percentile(&mut jv, 0.95)
+            }
+        };
+    }
+}
+
+/// The P and JND maps from `acc` into `p_map`, `jnd_map`, and over the `valid` pixels
+/// their sums and the over-1-JND count: maps in parallel, per-chunk partial sums added in
+/// chunk order (deterministic for any thread count).
+fn probability_maps(
+    acc: &[f64],
+    valid: Option<&[bool]>,
+    p_map: &mut [f32],
+    jnd_map: &mut [f32],
+) -> (f64, f64, usize) {
+    let parts: Vec<(f64, f64, usize)> = p_map
         .par_chunks_mut(SUM_LANES * CHUNK)
-        .zip(report.jnd_map.par_chunks_mut(SUM_LANES * CHUNK))
+        .zip(jnd_map.par_chunks_mut(SUM_LANES * CHUNK))
         .zip(acc.par_chunks(SUM_LANES * CHUNK))
         .enumerate()
         .flat_map_iter(|(gi, ((ps, js), s))| {
@@ -422,76 +295,9 @@ fn compare_in_pool(
             sums
         })
         .collect();
-    let (sum_p, sum_j, over) = parts.iter().fold((0f64, 0f64, 0usize), |t, p| {
+    parts.iter().fold((0f64, 0f64, 0usize), |t, p| {
         (t.0 + p.0, t.1 + p.1, t.2 + p.2)
-    });
-    if valid_pixels > 0 {
-        report.mean_p = sum_p / valid_pixels as f64;
-        report.mean_jnd = sum_j / valid_pixels as f64;
-        report.pct_over_1jnd = 100.0 * over as f64 / valid_pixels as f64;
-        // JND values are finite and ≥ 0, so the order statistics see every valid one.
-        report.p95_jnd = match valid {
-            None => display::OrderStats::new(&report.jnd_map, &[]).quantile(0.95),
-            Some(v) => {
-                let mut jv: Vec<f32> = report
-                    .jnd_map
-                    .iter()
-                    .zip(v)
-                    .filter(|(_, ok)| **ok)
-                    .map(|(&j, _)| j)
-                    .collect();
-                display::percentile(&mut jv, 0.95)
-            }
-        };
-    }
-    run.finish(acc);
-
-    Ok(report)
-}
-
-kernel! {
-    /// Non-finite vectors → 0 (counted into `bad`), then [`flow::retinal_velocity`]: the
-    /// same f64 operations, written branch-free per eye model so the loop vectorises
-    /// (libm-free; the same bits).
-    fn retinal_run(
-        o: &mut [[f32; 2]],
-        c: &[[f32; 2]],
-        eye: EyeModel,
-        params: &AqmParams,
-        bad: &mut usize,
-    ) {
-        let (g, d, vmax) = (
-            params.pursuit_gain,
-            params.drift_velocity,
-            params.max_pursuit_velocity,
-        );
-        *bad = match eye {
-            EyeModel::Tracked => retinal_loop(o, c, |_| 0.0),
-            EyeModel::Fixed => retinal_loop(o, c, |s| s),
-            // s > 0 here: s − pursuit_speed(s).
-            EyeModel::DalyPursuit => retinal_loop(o, c, |s| s - (g * s + d).min(vmax)),
-        };
-    }
-}
-
-/// The loop of [`retinal_run`] for one eye model's signed retinal speed; returns the number
-/// of non-finite vectors.
-#[inline(always)]
-fn retinal_loop(o: &mut [[f32; 2]], c: &[[f32; 2]], speed: impl Fn(f64) -> f64) -> usize {
-    let cap = flow::MAX_RETINAL_SPEED;
-    let mut n = 0;
-    for (o, x) in o.iter_mut().zip(c) {
-        let ok = x[0].is_finite() & x[1].is_finite();
-        n += !ok as usize;
-        let (vx, vy) = (x[0] as f64, x[1] as f64);
-        let s = (vx * vx + vy * vy).sqrt();
-        let valid = ok & (s > 0.0) & s.is_finite();
-        let s = if valid { s } else { 1.0 };
-        let r = speed(s).clamp(-cap, cap);
-        let v = [(vx / s * r) as f32, (vy / s * r) as f32];
-        *o = if valid { v } else { [0.0, 0.0] };
-    }
-    n
+    })
 }
 
 kernel! {
@@ -527,12 +333,12 @@ fn over_count(p: &[f32]) -> usize {
 }
 
 /// Chunks whose sums [`chunk_sums`] adds in lockstep.
-const SUM_LANES: usize = 4;
+pub(crate) const SUM_LANES: usize = 4;
 
 /// The f64 sum of every `CHUNK` of `x` (the last may be shorter), each added left to right
 /// from the same start as `Iterator::sum`, so the same bits; [`SUM_LANES`] chunks advance in
 /// lockstep, so their adds' latencies overlap instead of forming one chain.
-fn chunk_sums(x: &[f32]) -> Vec<f64> {
+pub(crate) fn chunk_sums(x: &[f32]) -> Vec<f64> {
     let zero = std::iter::empty::<f64>().sum::<f64>();
     let mut out = Vec::with_capacity(x.len().div_ceil(CHUNK));
     for group in x.chunks(SUM_LANES * CHUNK) {
@@ -723,15 +529,6 @@ impl Sens<'_> {
                     *o = fastmath::exp(ln_scale - alpha * vv) * hh * mult;
                 }
             }
-        }
-    }
-}
-
-kernel! {
-    /// The amplitude nonlinearity in place.
-    fn response_row(l: &mut [f32]) {
-        for v in l.iter_mut() {
-            *v = nonlinearity::response_f32(*v);
         }
     }
 }
@@ -1306,34 +1103,6 @@ fn tile_budget_bytes() -> usize {
     l2 * rayon::current_num_threads()
 }
 
-/// The size of CPU 0's level-2 data (or unified) cache from Linux sysfs (`size` is e.g.
-/// `1024K`); `None` elsewhere.
-fn l2_cache_bytes() -> Option<usize> {
-    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
-    (0..8).find_map(|i| {
-        let read = |f: &str| std::fs::read_to_string(dir.join(format!("index{i}/{f}"))).ok();
-        let is_l2 = read("level")?.trim() == "2" && read("type")?.trim() != "Instruction";
-        is_l2
-            .then(|| parse_cache_size(read("size")?.trim()))
-            .flatten()
-    })
-}
-
-/// `1024K`, `2M` or a plain byte count.
-fn parse_cache_size(text: &str) -> Option<usize> {
-    let (digits, unit) = text.split_at(
-        text.find(|c: char| !c.is_ascii_digit())
-            .unwrap_or(text.len()),
-    );
-    let n: usize = digits.parse().ok()?;
-    match unit {
-        "" => Some(n),
-        "K" => n.checked_mul(1 << 10),
-        "M" => n.checked_mul(1 << 20),
-        _ => None,
-    }
-}
-
 /// Rows per rayon task in the fused row loops.
 const MIN_ROWS: usize = 4;
 
@@ -1421,6 +1190,73 @@ impl Workspace {
         }
         p.push(self);
     }
+}
+
+/// One velocity class of a difference batch, as its row pass needs it.
+struct ClassPass<'a> {
+    class: usize,
+    /// Radial bands (5 = the baseband).
+    bands: std::ops::Range<usize>,
+    filts: &'a [Filt<'a>],
+    tiles: &'a [Vec<Complex>],
+    /// The bands' CSF rows from one exp per pixel, when all five radial bands run.
+    powers: Option<Powers>,
+    /// The fused kernels' constants and the padded velocity (vx, vy), with a
+    /// velocity-dependent CSF and β = 3.5.
+    fused: Option<(GroupConsts, &'a VelocityPlanes)>,
+}
+
+/// Padded retinal velocity planes (vx, vy).
+type VelocityPlanes = (Vec<f32>, Vec<f32>);
+
+/// Each class's filters and tile sets (`sets`, band after band), and its fused-kernel
+/// constants: all five radial bands of a class take their CSF rows from one exp per pixel
+/// and, with a velocity-dependent CSF and β = 3.5, run in one kernel per row.
+fn class_passes<'a>(
+    groups: &[(usize, std::ops::Range<usize>)],
+    filts: &'a [Vec<Filt<'a>>],
+    sets: &'a [Vec<Complex>],
+    cls: &'a ClassState,
+    params: &AqmParams,
+    psy: Psy,
+    inv_mu: f32,
+) -> Vec<ClassPass<'a>> {
+    let mut first = 0;
+    groups
+        .iter()
+        .zip(filts)
+        .map(|((class, bands), f)| {
+            let tiles = &sets[first..first + f.len()];
+            first += f.len();
+            let powers = if *bands == (0..BANDS) {
+                cls.powers()
+            } else {
+                None
+            };
+            let fused = match (powers, &cls.vel) {
+                (Some(p), Some(vel)) if psy.b35 => Some((
+                    GroupConsts {
+                        powers: p,
+                        dir: ClassState::direction(*class),
+                        vmin: params.drift_velocity as f32,
+                        ln_c: (params.csf_c[2] / 3.0).ln() as f32,
+                        inv_mu,
+                        clamp: psy.clamp,
+                    },
+                    vel,
+                )),
+                _ => None,
+            };
+            ClassPass {
+                class: *class,
+                bands: bands.clone(),
+                filts: &f[..],
+                tiles,
+                powers,
+                fused,
+            }
+        })
+        .collect()
 }
 
 struct Channels<'p> {
@@ -1661,8 +1497,6 @@ impl<'p> Channels<'p> {
     /// not change a bit. Needs [`Self::use_difference_spectrum`] first; Te from `te[k]` when
     /// `masked`.
     fn difference_groups(&mut self, groups: &[(usize, std::ops::Range<usize>)], masked: bool) {
-        let (g, plan) = (self.g, &*self.plan);
-        let (inv_n, hp, wp) = (self.inv_n, g.hp, g.wp);
         let bank = self.bank.clone();
         let filts: Vec<Vec<Filt<'_>>> = groups
             .iter()
@@ -1675,8 +1509,23 @@ impl<'p> Channels<'p> {
             })
             .collect();
         let n_bands: usize = filts.iter().map(Vec::len).sum();
-        // Tile sets: tmp, spec, then pooled extras (zeroed pages stay unresident beyond each
-        // band's support).
+        let sets = self.difference_columns(&filts, n_bands);
+        self.difference_rows(groups, &filts, &sets, masked);
+
+        let mut sets = sets.into_iter();
+        self.ws.tmp = sets.next().unwrap_or_default();
+        if n_bands > 1 {
+            self.ws.spec = sets.next().unwrap_or_default();
+        }
+        self.ws.tiles.extend(sets);
+    }
+
+    /// The column passes of a batch's `n_bands` difference channels (`filts`, per class) in
+    /// one parallel region; returns their tile sets, band after band: tmp, spec, then pooled
+    /// extras (zeroed pages stay unresident beyond each band's support).
+    fn difference_columns(&mut self, filts: &[Vec<Filt<'_>>], n_bands: usize) -> Vec<Vec<Complex>> {
+        let (g, plan) = (self.g, &*self.plan);
+        let (inv_n, hp) = (self.inv_n, g.hp);
         let spectrum_len = self.ws.tmp.len();
         let extra = n_bands.saturating_sub(2);
         while self.ws.tiles.len() < extra {
@@ -1699,55 +1548,35 @@ impl<'p> Channels<'p> {
             sets.iter_mut().map(|t| &mut t[..]).collect(),
         );
         self.ffts += n_bands;
+        sets
+    }
 
-        let params = self.params;
-        let cls = &self.cls;
+    /// The row pass of a difference batch over the crop rows: per row and class in order,
+    /// the class's CSF inputs once, then each band's inverse row, |ΔCn|·S/Te and the
+    /// accumulation in band order (Te from `te[k]` when `masked`).
+    fn difference_rows(
+        &mut self,
+        groups: &[(usize, std::ops::Range<usize>)],
+        filts: &[Vec<Filt<'_>>],
+        sets: &[Vec<Complex>],
+        masked: bool,
+    ) {
+        let (g, plan, params, cls) = (self.g, &*self.plan, self.params, &self.cls);
         let inv_mu = (1.0 / self.mu) as f32;
-        let (w, ox, oy, psy) = (g.w, g.ox, g.oy, self.psy);
+        let (w, ox, oy, wp, psy) = (g.w, g.ox, g.oy, g.wp, self.psy);
         let te: &[Vec<f32>] = if masked { &self.ws.te } else { &[] };
-        // Each class's filters and tile sets, and its fused-kernel constants: all five radial
-        // bands of a class take their CSF rows from one exp per pixel and, with a
-        // velocity-dependent CSF and β = 3.5, run in one kernel per row.
-        let mut first = 0;
-        let per_class: Vec<_> = groups
-            .iter()
-            .zip(&filts)
-            .map(|((class, bands), f)| {
-                let tiles = &sets[first..first + f.len()];
-                first += f.len();
-                let powers = if *bands == (0..BANDS) {
-                    cls.powers()
-                } else {
-                    None
-                };
-                let fused = match (powers, &cls.vel) {
-                    (Some(p), Some(vel)) if psy.b35 => Some((
-                        GroupConsts {
-                            powers: p,
-                            dir: ClassState::direction(*class),
-                            vmin: params.drift_velocity as f32,
-                            ln_c: (params.csf_c[2] / 3.0).ln() as f32,
-                            inv_mu,
-                            clamp: psy.clamp,
-                        },
-                        vel,
-                    )),
-                    _ => None,
-                };
-                (*class, bands.clone(), &f[..], tiles, powers, fused)
-            })
-            .collect();
+        let per_class = class_passes(groups, filts, sets, cls, params, psy, inv_mu);
         self.acc
             .par_chunks_mut(w)
             .enumerate()
             .with_min_len(MIN_ROWS)
             .for_each(|(y, acc_row)| {
                 let r = oy + y;
-                for (class, bands, filts, tiles, powers, fused) in &per_class {
-                    if let Some((gc, (vx, vy))) = fused {
+                for c in &per_class {
+                    if let Some((gc, (vx, vy))) = &c.fused {
                         with_band_rows(wp, |rows| {
                             for ((f, tiles), row) in
-                                filts.iter().zip(*tiles).zip(rows.chunks_mut(wp))
+                                c.filts.iter().zip(c.tiles).zip(rows.chunks_mut(wp))
                             {
                                 plan.inverse_row(tiles, f.limit, r, row);
                             }
@@ -1771,16 +1600,16 @@ impl<'p> Channels<'p> {
                     }
                     with_rows(wp, |row, sc, work| {
                         with_class_rows(w, |hs, vs, rows| {
-                            cls.class_row(*class, params, r * wp + ox, hs, vs);
-                            if let Some(p) = powers {
-                                powers_rows(*p, hs, vs, inv_mu, rows);
+                            cls.class_row(c.class, params, r * wp + ox, hs, vs);
+                            if let Some(p) = c.powers {
+                                powers_rows(p, hs, vs, inv_mu, rows);
                             }
-                            for ((k, f), tiles) in bands.clone().zip(*filts).zip(*tiles) {
+                            for ((k, f), tiles) in c.bands.clone().zip(c.filts).zip(c.tiles) {
                                 plan.inverse_row(tiles, f.limit, r, row);
-                                let sc: &[f32] = if powers.is_some() {
+                                let sc: &[f32] = if c.powers.is_some() {
                                     &rows[k * w..(k + 1) * w]
                                 } else {
-                                    let sens = cls.sens_over(*class, k, params, hs, vs);
+                                    let sens = cls.sens_over(c.class, k, params, hs, vs);
                                     sens_row(sens, 0, &mut sc[..w], inv_mu);
                                     &sc[..w]
                                 };
@@ -1795,14 +1624,6 @@ impl<'p> Channels<'p> {
                     })
                 }
             });
-        drop(per_class);
-
-        let mut sets = sets.into_iter();
-        self.ws.tmp = sets.next().unwrap_or_default();
-        if n_bands > 1 {
-            self.ws.spec = sets.next().unwrap_or_default();
-        }
-        self.ws.tiles.extend(sets);
     }
 
     /// Run the difference channels of `groups` in batches whose tile sets fit
@@ -1967,18 +1788,6 @@ mod tests {
     }
 
     #[test]
-    fn cache_sizes_parse() {
-        assert_eq!(parse_cache_size("1024K"), Some(1 << 20));
-        assert_eq!(parse_cache_size("2M"), Some(2 << 20));
-        assert_eq!(parse_cache_size("524288"), Some(1 << 19));
-        assert_eq!(parse_cache_size("12Q"), None);
-        assert_eq!(parse_cache_size("K"), None);
-        if let Some(l2) = l2_cache_bytes() {
-            assert!((64 << 10..=256 << 20).contains(&l2), "{l2}");
-        }
-    }
-
-    #[test]
     fn pooled_workspaces_carry_no_state_between_comparisons() {
         let (a, b, v) = pair(90, 66, 5);
         let (c, d, _) = pair(90, 66, 11);
@@ -1989,48 +1798,6 @@ mod tests {
             let other = run(&c, &d, &still, m);
             assert!(!same(&first, &other));
             assert!(same(&first, &run(&a, &b, &v, m)), "{m:?}");
-        }
-    }
-
-    #[test]
-    fn retinal_run_equals_retinal_velocity() {
-        let vals = [
-            0.0,
-            -0.0,
-            1e-30,
-            0.3,
-            -2.5,
-            17.0,
-            1e6,
-            -1e30,
-            f32::NAN,
-            f32::INFINITY,
-        ];
-        let c: Vec<[f32; 2]> = vals
-            .iter()
-            .flat_map(|&x| vals.iter().map(move |&y| [x, y]))
-            .collect();
-        for eye in [EyeModel::Tracked, EyeModel::Fixed, EyeModel::DalyPursuit] {
-            let p = AqmParams {
-                eye_model: eye,
-                ..AqmParams::default()
-            };
-            let mut o = vec![[9f32; 2]; c.len()];
-            let mut bad = 0;
-            retinal_run(&mut o, &c, eye, &p, &mut bad);
-            let want_bad = c
-                .iter()
-                .filter(|v| !(v[0].is_finite() && v[1].is_finite()))
-                .count();
-            assert_eq!(bad, want_bad);
-            for (got, x) in o.iter().zip(&c) {
-                let want = flow::retinal_velocity(*x, &p);
-                assert_eq!(
-                    got.map(f32::to_bits),
-                    want.map(f32::to_bits),
-                    "{eye:?} {x:?}"
-                );
-            }
         }
     }
 
