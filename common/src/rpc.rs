@@ -81,7 +81,7 @@ pub fn resolve_token(
         .map(Secret::new))
 }
 
-/// `127.0.0.1:7300` → `http://127.0.0.1:7300`; URLs with a scheme are kept.
+/// `127.0.0.1:50051` → `http://127.0.0.1:50051`; URLs with a scheme are kept.
 pub fn normalize_url(url: &str) -> String {
     if url.contains("://") {
         url.to_string()

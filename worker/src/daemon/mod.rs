@@ -40,7 +40,7 @@ pub const EXIT_STOP_GRACE: u8 = 4;
 #[derive(Parser)]
 #[command(name = "glimpse-worker", version)]
 pub struct WorkerArgs {
-    /// Coordinator gRPC URL, e.g. http://127.0.0.1:7300 (https:// with --ca-cert for TLS).
+    /// Coordinator gRPC URL, e.g. http://127.0.0.1:50051 (https:// with --ca-cert for TLS).
     #[arg(long, env = "GLIMPSE_COORDINATOR")]
     pub coordinator: String,
     /// The shared frame cache directory (the same storage the coordinator and other workers
