@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// How the threshold elevation (visual masking) is computed (spec §3.11).
+/// How the threshold elevation (visual masking) is computed (docs/aqm-spec.md §3.11).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Masking {
@@ -29,7 +29,7 @@ impl Masking {
     }
 }
 
-/// Retinal-velocity model: how much of the image motion the eye follows (spec §4.4).
+/// Retinal-velocity model: how much of the image motion the eye follows (docs/aqm-spec.md §4.4).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum EyeModel {
@@ -42,7 +42,7 @@ pub enum EyeModel {
     DalyPursuit,
 }
 
-/// Radiance → displayed luminance (spec §3.3).
+/// Radiance → displayed luminance (docs/aqm-spec.md §3.3).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum DisplayModel {
@@ -55,7 +55,7 @@ pub enum DisplayModel {
     Absolute,
 }
 
-/// Image borders (spec §3.6).
+/// Image borders (docs/aqm-spec.md §3.6).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Boundary {
@@ -263,7 +263,7 @@ impl AqmParams {
     }
 
     /// One line naming every parameter that changes the result (report it with every AQM
-    /// figure, spec §7.5).
+    /// figure, docs/aqm-spec.md §7.5).
     pub fn describe(&self, ppd: f64) -> String {
         format!(
             "AQM ppd={ppd:.3} display={:?} tone={} Lpeak={} Lblack={} Lamb={} exposure={} eye={:?} \
@@ -290,7 +290,7 @@ impl AqmParams {
     }
 }
 
-/// Centre-pixel pixels per degree (exact), the default (spec §4.5, as cvvdp reports it).
+/// Centre-pixel pixels per degree (exact), the default (docs/aqm-spec.md §4.5, as cvvdp reports it).
 pub fn ppd_centre(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
     let pitch = width_m / width_px;
     1.0 / (2.0 * (pitch / (2.0 * distance_m)).atan()).to_degrees()
@@ -301,7 +301,7 @@ pub fn ppd_small_angle(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
     distance_m * width_px / width_m * std::f64::consts::PI / 180.0
 }
 
-/// Average pixels per degree over the screen width (render-spec B2, HDR-VDP-2 style).
+/// Average pixels per degree over the screen width (docs/render-spec.md B2, HDR-VDP-2 style).
 pub fn ppd_average(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
     width_px / (2.0 * (width_m / (2.0 * distance_m)).atan()).to_degrees()
 }

@@ -207,7 +207,7 @@ impl DisplaySpec {
     }
 
     /// Pixels per degree of visual angle at the screen centre for an image `width_px` wide
-    /// (AQM spec §4.5; the lowest ppd on the screen, so the conservative choice — the AQM's own
+    /// (docs/aqm-spec.md §4.5; the lowest ppd on the screen, so the conservative choice — the AQM's own
     /// display model uses the same, see `worker::aqm::pipeline`).
     pub fn pixels_per_degree(&self, width_px: u32) -> f64 {
         crate::aqm_params::ppd_centre(
@@ -218,7 +218,7 @@ impl DisplaySpec {
     }
 }
 
-/// `[quality]`: the preset and the walkthrough thresholds (paper §4, render-spec B1–B8). Each
+/// `[quality]`: the preset and the walkthrough thresholds (paper §4, docs/render-spec.md B1–B8). Each
 /// threshold is an `Option` that overrides the preset's value; [`QualitySpec::walkthrough`]
 /// resolves them.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

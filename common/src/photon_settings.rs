@@ -1,4 +1,4 @@
-//! `[photons]` job fields for dynamic mode (render-spec Part A, defaults table): the photon
+//! `[photons]` job fields for dynamic mode (docs/render-spec.md Part A, defaults table): the photon
 //! budget loop's start, threshold and cap, the temporal window cap, the lighting-mesh element
 //! size and the batch size.
 //!

@@ -22,7 +22,7 @@ pub enum TaskParams {
     /// Does nothing (dispatch benchmark).
     Noop,
 
-    // ---- Walkthrough mode (paper §4, render-spec B1–B8) ----------------------------------
+    // ---- Walkthrough mode (paper §4, docs/render-spec.md B1–B8) ----------------------------------
     /// Evaluate walkthrough segment (k0 … k1) at its middle frame `mid`: warp both ray-traced
     /// keyframes (cache keys `key_k0`, `key_k1`) to `mid`, mask (a) slow flow, (b) specular
     /// objects (decided here, once per segment), (c) holes, run the AQM on the two predictions

@@ -1,4 +1,4 @@
-//! Dynamic-mode task parameters (render-spec A9): photon batches, segmentation, the even/odd
+//! Dynamic-mode task parameters (docs/render-spec.md A9): photon batches, segmentation, the even/odd
 //! AQM noise test of a segment's central frame, and final frame renders. Folded into
 //! [`crate::task::TaskParams`] as `TaskParams::Dynamic(DynamicTask)`.
 //!

@@ -1,4 +1,4 @@
-//! Job specification: the format, defaults, field-naming errors with lines, camera
+//! Job specification: the documented format (common/src/job.rs), defaults, field-naming errors with lines, camera
 //! paths per frame, warnings for fields a scene cannot use, canonical hashing.
 
 use std::path::{Path, PathBuf};

@@ -1,6 +1,6 @@
 //! `glimpse bench dynamic` end to end on a tiny dynamic job (3 frames of 32×24, a few hundred
 //! photons): every configuration runs through a real embedded coordinator and worker process,
-//! and the `--json` lines carry the measures the issue asks for.
+//! and the `--json` lines carry the measures docs/BENCHMARKS.md reports.
 
 use std::process::Command;
 

@@ -36,7 +36,7 @@ use crate::render::Renderer;
 use crate::render::environment::SharedEnvironment;
 use crate::stage::{Stage, timed};
 
-/// The longer side of the noise test's images (render-spec A7, paper §5.2).
+/// The longer side of the noise test's images (docs/render-spec.md A7, paper §5.2).
 pub const NOISE_TEST_SIDE: u32 = 256;
 
 /// Trace batch `batch` (of `photons` photons) of frame `frame` on `posed` (the scene at the

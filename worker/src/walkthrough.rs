@@ -1,4 +1,4 @@
-//! Worker-side bodies of the walkthrough tasks (paper §4.1, render-spec B1–B8), built from the
+//! Worker-side bodies of the walkthrough tasks (paper §4.1, docs/render-spec.md B1–B8), built from the
 //! kernels in [`crate::warp`], [`crate::aqm`] and [`crate::render`]; the daemon dispatches
 //! `TaskParams::{EvaluateSegment, AssembleInbetween, Antialias}` to them after loading the
 //! frames from the cache.

@@ -1,4 +1,4 @@
-//! Numerical stability at the extremes (aqm-spec §5): black and constant frames, tiny and huge
+//! Numerical stability at the extremes (docs/aqm-spec.md §5): black and constant frames, tiny and huge
 //! images, values up to 1e30, NaN/Inf (sanitised and counted, or an error in strict mode),
 //! zero and 1e6 deg/s velocity, ppd 1…300, bad sizes.
 

@@ -1,4 +1,4 @@
-//! Pixel flow (aqm-spec §4, render-spec B2/B11.2): static camera, own camera, sideways
+//! Pixel flow (docs/aqm-spec.md §4, docs/render-spec.md B2/B11.2): static camera, own camera, sideways
 //! translation over a plane, pure rotation, background, the §4.3 worked example.
 
 use glam::{DQuat, DVec3};

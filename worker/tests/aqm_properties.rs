@@ -1,4 +1,4 @@
-//! Qualitative properties of aqm-spec §6.8: exact zero, symmetry, monotonicity in distortion,
+//! Qualitative properties of docs/aqm-spec.md §6.8: exact zero, symmetry, monotonicity in distortion,
 //! velocity lowering high-frequency sensitivity, downscaling, determinism, the per-pixel CSF
 //! path agreeing with the exact one.
 

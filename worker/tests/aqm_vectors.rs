@@ -1,4 +1,4 @@
-//! End-to-end test vectors of aqm-spec §6.7 (252², ppd 32, display bypassed, periodic
+//! End-to-end test vectors of docs/aqm-spec.md §6.7 (252², ppd 32, display bypassed, periodic
 //! boundary, per-channel masking with phase uncertainty, L0 = 50 cd/m²).
 
 use glimpse_worker::aqm::{

@@ -1,4 +1,4 @@
-//! Determinism (render-spec A9, A11.8–9): bit-identical accumulators for any thread count, batch
+//! Determinism (docs/render-spec.md A9, A11.8–9): bit-identical accumulators for any thread count, batch
 //! order and batch-to-worker assignment; incremental = direct; even + odd = full.
 
 mod photon_scenes;

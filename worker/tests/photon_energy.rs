@@ -1,4 +1,4 @@
-//! Photon energy (render-spec A11.3–7): conservation in a closed box, irradiance under
+//! Photon energy (docs/render-spec.md A11.3–7): conservation in a closed box, irradiance under
 //! a point light and under an environment, variance ∝ 1/N, and the extremes.
 
 mod photon_scenes;

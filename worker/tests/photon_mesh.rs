@@ -1,4 +1,4 @@
-//! Lighting mesh (render-spec A3, A11.1–2): point location, welding, areas.
+//! Lighting mesh (docs/render-spec.md A3, A11.1–2): point location, welding, areas.
 
 mod photon_scenes;
 

@@ -1,4 +1,4 @@
-//! Specular photon paths (render-spec A2.2): a mirror and a glass slab deliver the flux that
+//! Specular photon paths (docs/render-spec.md A2.2): a mirror and a glass slab deliver the flux that
 //! geometry and Fresnel (Schlick) predict, as indirect (depth ≥ 1) deposits.
 
 mod photon_scenes;

@@ -1,4 +1,4 @@
-//! Temporal photon collection (render-spec A5–A6, A11.10–11): windows grow to their cap in
+//! Temporal photon collection (docs/render-spec.md A5–A6, A11.10–11): windows grow to their cap in
 //! static scenes, shrink next to a moving object, never cross a light switching on or any
 //! declared barrier; segments merge, split and respect barriers.
 

@@ -1,4 +1,4 @@
-//! Motion-compensated spatiotemporal antialiasing (render-spec B8, test B11.10).
+//! Motion-compensated spatiotemporal antialiasing (docs/render-spec.md B8, test B11.10).
 
 #![allow(clippy::needless_range_loop)]
 

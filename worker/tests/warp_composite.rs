@@ -1,4 +1,4 @@
-//! Compositing the two warped keyframes (render-spec B4, test B11.6), validation against the
+//! Compositing the two warped keyframes (docs/render-spec.md B4, test B11.6), validation against the
 //! item buffer (B3.5), AQM hole filling (B6) and the final in-between assembly (B7).
 
 #![allow(clippy::needless_range_loop)]

@@ -1,4 +1,4 @@
-//! The masks of an in-between (render-spec B5, tests B11.7, B11.8, B11.11) and the split rule
+//! The masks of an in-between (docs/render-spec.md B5, tests B11.7, B11.8, B11.11) and the split rule
 //! (B6, B11.9 first half).
 
 #![allow(clippy::needless_range_loop)]

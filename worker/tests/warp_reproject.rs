@@ -1,4 +1,4 @@
-//! 3D warping (render-spec B3, tests B11.1, B11.3–B11.5): identity, analytic
+//! 3D warping (docs/render-spec.md B3, tests B11.1, B11.3–B11.5): identity, analytic
 //! reprojection of a plane, true holes behind a column, no false holes under expansion and
 //! obliquity, determinism across thread counts, degenerate inputs.
 

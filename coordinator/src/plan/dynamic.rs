@@ -1,4 +1,4 @@
-//! The `dynamic` plan: the photon-budget loop of render-spec A1/A6/A7 (paper §5.1–5.2) as a
+//! The `dynamic` plan: the photon-budget loop of docs/render-spec.md A1/A6/A7 (paper §5.1–5.2) as a
 //! pure state machine whose state lives in `JobRecord::plan_state`.
 //!
 //! 1. Initial pass: N0 photons for every frame, one [`DynamicTask::PhotonBatch`] task per

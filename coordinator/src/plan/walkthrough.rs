@@ -1,4 +1,4 @@
-//! The `walkthrough` plan (paper §4.1, render-spec B1, B6, B9, B10): the coordinator owns the
+//! The `walkthrough` plan (paper §4.1, docs/render-spec.md B1, B6, B9, B10): the coordinator owns the
 //! keyframe-split tree.
 //!
 //! 1. The frames are cut into initial segments of at most `initial_segment` = N+1 frames
@@ -35,7 +35,7 @@ use serde::{Deserialize, Serialize};
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep, frame_in_cache};
 use crate::model::{Decision, TaskKind};
 
-/// Half-width of the antialiasing window, frames (render-spec B8: M = 2).
+/// Half-width of the antialiasing window, frames (docs/render-spec.md B8: M = 2).
 pub const AA_RADIUS: u32 = 2;
 
 /// What the tree needs of the job.

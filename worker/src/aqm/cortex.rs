@@ -1,4 +1,4 @@
-//! The cortex transform (spec §3.7): 5 difference-of-mesa radial bands × 6 fan orientation
+//! The cortex transform (docs/aqm-spec.md §3.7): 5 difference-of-mesa radial bands × 6 fan orientation
 //! filters plus a Gaussian baseband, 31 channels, all on the normalised frequency plane
 //! (cy/px, independent of ppd).
 //!

@@ -1,5 +1,5 @@
 //! The spatiovelocity contrast sensitivity function (Kelly 1979 / Daly 1998, the seed's eq. 2;
-//! spec §3.10), the reference static VDP CSF of Daly 1993, and the per-band factorisation the
+//! docs/aqm-spec.md §3.10), the reference static VDP CSF of Daly 1993, and the per-band factorisation the
 //! pipeline evaluates per pixel.
 //!
 //! `S(ρ, v) = c0·c2·v·k(v)·(2π c1 ρ)²·exp(−4π c1 ρ (c2 v + 2)/45.9)`,

@@ -1,4 +1,4 @@
-//! Sanitisation (spec §3.2), luminance, shared exposure and the display model (§3.3), and the
+//! Sanitisation (docs/aqm-spec.md §3.2), luminance, shared exposure and the display model (§3.3), and the
 //! area-average downscale (§3.4): radiance in, displayed luminance L (cd/m²) out.
 //!
 //! The `Clipped` display is the job's display transform: each pixel goes through
@@ -337,7 +337,7 @@ kernel! {
     }
 }
 
-/// The `Clipped` display (spec §3.3, as revised for Glimpse): displayed luminance
+/// The `Clipped` display (docs/aqm-spec.md §3.3, as revised for Glimpse): displayed luminance
 /// `L = L_black + (L_peak − L_black)·Y(encode(RGB)) + L_ambient` of every pixel, through the
 /// display transform `t` (exposure and tone curve), and the number of pixels with a
 /// non-finite value (sanitised: NaN and −∞ → 0, +∞ → the curve's white).

@@ -1,4 +1,4 @@
-//! Pixel flow and retinal velocity (spec §4, render-spec B2).
+//! Pixel flow and retinal velocity (docs/aqm-spec.md §4, docs/render-spec.md B2).
 //!
 //! [`pixel_flow`] reprojects frame t's depth buffer into the cameras of t−1 and t+1 (either may
 //! be missing at a sequence end) and turns the two displacements into an image-plane
@@ -147,7 +147,7 @@ pub fn pursuit_speed(s: f64, params: &AqmParams) -> f64 {
     (params.pursuit_gain * s + params.drift_velocity).min(params.max_pursuit_velocity)
 }
 
-/// Signed retinal speed along the image motion, `speed_I − speed_E` (spec §6.5's v_R row).
+/// Signed retinal speed along the image motion, `speed_I − speed_E` (docs/aqm-spec.md §6.5's v_R row).
 pub fn retinal_speed_signed(s: f64, params: &AqmParams) -> f64 {
     match params.eye_model {
         EyeModel::Tracked => 0.0,

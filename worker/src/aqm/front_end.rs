@@ -1,4 +1,4 @@
-//! The pipeline's front end (AQM spec §3.2–3.5, §3.8): input checks, sanitisation, the
+//! The pipeline's front end (docs/aqm-spec.md §3.2–3.5, §3.8): input checks, sanitisation, the
 //! shared exposure and the display model, the optional downscale, the amplitude nonlinearity
 //! and the common mean of R, and the velocity through the eye model. Per-pixel passes are
 //! fused where no downscale sits between them (see [`super::pipeline`]).

@@ -1,4 +1,4 @@
-//! Viewing geometry: pixels per visual degree of a display (spec §4.5). The formulas live in
+//! Viewing geometry: pixels per visual degree of a display (docs/aqm-spec.md §4.5). The formulas live in
 //! `glimpse_common::aqm_params` (the coordinator needs them too); the AQM uses the
 //! centre-pixel value by default.
 

@@ -1,4 +1,4 @@
-//! Threshold elevation (visual masking, spec §3.11) and the psychometric function (§3.12).
+//! Threshold elevation (visual masking, docs/aqm-spec.md §3.11) and the psychometric function (§3.12).
 //!
 //! `Te(m; s) = (1 + (k1·(k2·|m|)^s)^4)^(1/4)` with Daly's k1 = 0.0153, k2 = 392.5 (W = 6,
 //! Q = 0.7; the rounded values the spec's vectors use), and
@@ -9,7 +9,7 @@ use super::fastmath;
 
 pub const K1: f64 = 0.0153;
 pub const K2: f64 = 392.5;
-/// `ln(1 − P_kl)` is clamped at this (P_kl ≤ 1 − 1e−15, spec §3.13).
+/// `ln(1 − P_kl)` is clamped at this (P_kl ≤ 1 − 1e−15, docs/aqm-spec.md §3.13).
 pub const MAX_NEG_LN_1MP: f64 = 34.538_776_394_910_684;
 
 /// Te(m; s) in f64 (reference).

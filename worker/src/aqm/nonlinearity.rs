@@ -1,4 +1,4 @@
-//! The amplitude nonlinearity (spec §3.5): each pixel's luminance L (cd/m²) compressed to
+//! The amplitude nonlinearity (docs/aqm-spec.md §3.5): each pixel's luminance L (cd/m²) compressed to
 //! "CRT units" R ∈ [0, 100), `R = 100 / (1 + 12.6·L^−0.37)` (Daly 1993 with the pixel adapted
 //! to itself, renormalised as in HDR-VDP-1). The bands of the cortex transform live in R.
 

@@ -1,4 +1,4 @@
-//! The AQM pipeline (spec §2–§3): display → (downscale) → nonlinearity → pad → FFT →
+//! The AQM pipeline (docs/aqm-spec.md §2–§3): display → (downscale) → nonlinearity → pad → FFT →
 //! 31 cortex channels streamed one at a time → CSF-normalised contrast → masking →
 //! psychometric function → probability summation → maps and summaries.
 //!
@@ -67,7 +67,7 @@
 //! and symmetric in (a, b).
 //!
 //! ppd: a `ppd` parameter is used as given; otherwise the display geometry gives the
-//! *centre-pixel* ppd (AQM spec §4.5), not the average over the width that render-spec B2
+//! *centre-pixel* ppd (docs/aqm-spec.md §4.5), not the average over the width that docs/render-spec.md B2
 //! writes. Reason: the centre pixel subtends the largest angle, so its ppd is the lowest on
 //! the screen and maps every cy/px to the lowest cpd — the more sensitive, conservative side
 //! of the CSF for the high bands — and it is the value cvvdp reports and FLIP's small-angle
@@ -92,7 +92,7 @@ use super::masking::{self, MAX_NEG_LN_1MP};
 use super::{AqmError, AqmReport, ImageRef};
 use glimpse_common::aqm_params::{AqmParams, Boundary, Masking};
 
-/// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (spec §5).
+/// Smallest side analysed: the baseband needs ≈ 1/σ ≈ 72 px (docs/aqm-spec.md §5).
 const MIN_SIDE: usize = 64;
 /// Pixels per parallel task in the element-wise loops.
 pub(crate) const CHUNK: usize = 8192;
@@ -535,7 +535,7 @@ impl Sens<'_> {
 
 kernel! {
     /// Velocity-class maps of one run of pixels: `v` = the floored channel speed (projection
-    /// on `dir`, or the speed when `None`), `h = v·k(v)` of the CSF (spec §3.9–3.10).
+    /// on `dir`, or the speed when `None`), `h = v·k(v)` of the CSF (docs/aqm-spec.md §3.9–3.10).
     fn class_maps(
         xs: &[f32],
         ys: &[f32],
@@ -593,7 +593,7 @@ impl ClassState {
         }
     }
 
-    /// Floored channel speed of a velocity vector for a class (spec §3.9).
+    /// Floored channel speed of a velocity vector for a class (docs/aqm-spec.md §3.9).
     fn class_speed(v: [f64; 2], class: usize, vmin: f64) -> f64 {
         let s = match Self::direction(class) {
             Some((c, s)) => (v[0] * c as f64 + v[1] * s as f64).abs(),

@@ -1,4 +1,4 @@
-//! Dynamic-mode tasks in the daemon (`TaskParams::Dynamic`, render-spec A9): the job's scene is
+//! Dynamic-mode tasks in the daemon (`TaskParams::Dynamic`, docs/render-spec.md A9): the job's scene is
 //! loaded once with its animation and its lighting mesh built once (both kept per job, like the
 //! executor's tracers), each task's batch records are read from the shared cache, and the pure
 //! task bodies of [`crate::dynamic`] run on the executor's rayon pool. Outputs (photon records,

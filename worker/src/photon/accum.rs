@@ -1,4 +1,4 @@
-//! Photon accumulators (render-spec A4.1): per element and corner, fixed-point i64 with unit
+//! Photon accumulators (docs/render-spec.md A4.1): per element and corner, fixed-point i64 with unit
 //! 2⁻²⁴, so merging batches is integer addition — associative, hence bit-identical in any order
 //! and under any parallel split — plus per-batch energy tallies (f64, merged in batch order).
 

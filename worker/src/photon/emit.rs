@@ -1,4 +1,4 @@
-//! The emitter table of one frame (render-spec A2.1): punctual lights, emissive triangles and
+//! The emitter table of one frame (docs/render-spec.md A2.1): punctual lights, emissive triangles and
 //! the environment with their RGB flux, picked in proportion to luminance flux through an alias
 //! table, and photon emission from each kind.
 //!

@@ -1,4 +1,4 @@
-//! The lighting mesh (render-spec A3): every source triangle of the scene regularly subdivided
+//! The lighting mesh (docs/render-spec.md A3): every source triangle of the scene regularly subdivided
 //! (dyadic levels) to a target element size, vertices welded within smoothing groups, vertex
 //! area shares (⅓ of the adjacent element areas), and O(1) point location from a source-triangle
 //! hit (barycentrics) to an element and its corner weights.

@@ -1,4 +1,4 @@
-//! Density-estimation photon tracing for dynamic scenes (render-spec Part A, paper §5).
+//! Density-estimation photon tracing for dynamic scenes (docs/render-spec.md Part A, paper §5).
 //!
 //! The worker-side kernels the coordinator's photon-budget loop calls:
 //! * [`mesh`] — the dense lighting mesh (A3): dyadic subdivision, welding, vertex areas, point

@@ -1,4 +1,4 @@
-//! Vertex irradiance from pooled accumulators (render-spec A4.2) and its Gouraud interpolation
+//! Vertex irradiance from pooled accumulators (docs/render-spec.md A4.2) and its Gouraud interpolation
 //! at a ray hit (A8): the renderer's indirect-diffuse hook is `VertexIrradiance::at`.
 //!
 //! Two estimates: [`VertexIrradiance::reconstruct`], each vertex's own deposits over its area

@@ -1,4 +1,4 @@
-//! Temporal photon collection (render-spec A5) and segmentation (A6).
+//! Temporal photon collection (docs/render-spec.md A5) and segmentation (A6).
 //!
 //! For each frame k and lighting-mesh element t the window W_t(k) of frames whose photons are
 //! pooled grows k-1, k+1, k-2, … while the energy-based stochastic error metric finds no change

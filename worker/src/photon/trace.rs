@@ -1,4 +1,4 @@
-//! The photon tracing kernel (render-spec A2): photons from the frame's emitter table, traced
+//! The photon tracing kernel (docs/render-spec.md A2): photons from the frame's emitter table, traced
 //! through the posed scene with diffuse, mirror, glossy (GGX) and dielectric (Fresnel) events
 //! chosen by luminance (Russian roulette), each deposit bucketed into the lighting-mesh element
 //! under the hit by its barycentric corner weights; the photon is discarded right after.

@@ -86,7 +86,7 @@ impl RayCounts {
     }
 }
 
-/// Which lobes a camera ray's first hit contributes (render-spec B7, split radiance).
+/// Which lobes a camera ray's first hit contributes (docs/render-spec.md B7, split radiance).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Lobes {
     /// Everything: the radiance of a normal render.

@@ -18,7 +18,7 @@
 //! supersampled radiance plus the item buffer (view depth, object id, material class) of the
 //! pixel-centre primary ray.
 //!
-//! Split radiance (walkthroughs, render-spec B7): [`Renderer::render_split`] also returns each
+//! Split radiance (walkthroughs, docs/render-spec.md B7): [`Renderer::render_split`] also returns each
 //! pixel's view-independent part (emission and diffuse light at the first hit, which 3D
 //! warping moves correctly), and [`Renderer::render_masked_view_dependent`] traces only the
 //! rest ([`Lobes::ViewDependent`]: glossy lobe, mirror and glass paths, same pixel seeds, for a
@@ -77,7 +77,7 @@ const CHUNK: usize = 64;
 #[derive(Clone, Copy, Debug)]
 struct PixelOutput {
     radiance: [f32; 3],
-    /// The view-independent part of `radiance` (render-spec B7 split; `Lobes::All` only).
+    /// The view-independent part of `radiance` (docs/render-spec.md B7 split; `Lobes::All` only).
     view_independent: [f32; 3],
     depth: f32,
     object_id: u32,
@@ -320,7 +320,7 @@ impl Renderer {
         )
     }
 
-    /// A whole frame and its view-independent part (render-spec B7 split radiance): the
+    /// A whole frame and its view-independent part (docs/render-spec.md B7 split radiance): the
     /// second frame has the same depth, ids and classes, and as radiance only what the first
     /// hit of each camera sample emits and reflects diffusely (direct and indirect) — the part
     /// that 3D warping moves correctly. The first frame is bit-identical to [`Renderer::render`].

@@ -1,4 +1,4 @@
-//! Motion-compensated spatiotemporal antialiasing (render-spec B8, after Shinya's pixel-tracing
+//! Motion-compensated spatiotemporal antialiasing (docs/render-spec.md B8, after Shinya's pixel-tracing
 //! filter and paper §4.1's last step).
 //!
 //! The scene is static, so a world point stays put while the camera moves. For output pixel p

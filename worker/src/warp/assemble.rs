@@ -1,4 +1,4 @@
-//! The final in-between frame (render-spec B7): the composite of the two warped keyframes with
+//! The final in-between frame (docs/render-spec.md B7): the composite of the two warped keyframes with
 //! the ray-traced pixels of its mask put in, checked complete.
 //!
 //! The masked ray-trace task traces exactly the pixels of [`InbetweenMasks::ray_trace`]

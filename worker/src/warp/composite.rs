@@ -1,5 +1,5 @@
 //! Compositing the two warped keyframes k′ (from k0) and k″ (from kN) into in-between j
-//! (render-spec B4), with validation against frame j's item buffer (B3.5) and the identical hole
+//! (docs/render-spec.md B4), with validation against frame j's item buffer (B3.5) and the identical hole
 //! filling the AQM needs (B6).
 //!
 //! Per pixel: both holes → hole; one hole → the other; the two *agree* (same id, depths within
@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::reproject::WarpedFrame;
 
-/// Parameters of compositing and validation, with the render-spec defaults.
+/// Parameters of compositing and validation, with the docs/render-spec.md defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CompositeParams {

@@ -1,4 +1,4 @@
-//! Pixel-flow geometry for warping (render-spec B2): where a pixel of one camera lands in
+//! Pixel-flow geometry for warping (docs/render-spec.md B2): where a pixel of one camera lands in
 //! another, given its view depth.
 //!
 //! [`CameraXform`] is [`Camera::unproject`] / [`Camera::project`] with the per-camera constants

@@ -1,5 +1,5 @@
 //! The pixels of an in-between frame that warping cannot do well, in the paper's order
-//! (§4.1 step 4, render-spec B5), and the split rule (B6).
+//! (§4.1 step 4, docs/render-spec.md B5), and the split rule (B6).
 //!
 //! * (a) **slow pixel flow**: |PF| below [`MaskParams::slow_flow_deg_s`] (0.5 deg/s): the eye
 //!   sees the resampling blur of slowly moving patterns.
@@ -13,7 +13,7 @@
 //! [`InbetweenMasks::build`] assigns every pixel one reason in that priority (the report's
 //! Table 1 counts); [`global_measure`] is the AQM share that decides a split.
 //!
-//! JND scale [aqm-spec §3.14]: P(n JND) = 1 − 4⁻ⁿ, so 1 JND = 0.75, 2 JND = 0.9375.
+//! JND scale [docs/aqm-spec.md §3.14]: P(n JND) = 1 − 4⁻ⁿ, so 1 JND = 0.75, 2 JND = 0.9375.
 
 use std::collections::{BTreeMap, VecDeque};
 

@@ -1,5 +1,5 @@
 //! 3D warping, compositing, masks and motion-compensated antialiasing for walkthroughs
-//! (paper §4, render-spec Part B).
+//! (paper §4, docs/render-spec.md Part B).
 //!
 //! How an in-between frame j of a segment (k0 … kN) is made, and which module does each step:
 //!

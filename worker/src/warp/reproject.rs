@@ -1,4 +1,4 @@
-//! 3D warping of a ray-traced keyframe into another camera (render-spec B3).
+//! 3D warping of a ray-traced keyframe into another camera (docs/render-spec.md B3).
 //!
 //! * **Reconstruction mesh** (B3.1): each 2×2 block of keyframe samples is a quad split into two
 //!   triangles along a connected diagonal; a triangle is drawn only if its three edges connect
@@ -39,7 +39,7 @@ use serde::{Deserialize, Serialize};
 
 use super::flow::{CameraXform, near_plane};
 
-/// Parameters of the 3D warp (B3), with the render-spec defaults.
+/// Parameters of the 3D warp (B3), with the docs/render-spec.md defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct WarpParams {

@@ -1,4 +1,4 @@
-//! The walkthrough job's plots (paper Figure 6, render-spec B9), drawn with [`crate::plot`] from
+//! The walkthrough job's plots (paper Figure 6, docs/render-spec.md B9), drawn with [`crate::plot`] from
 //! the plan section of `report.json` (the typed [`WalkthroughReport`] the plan writes):
 //!
 //! * `fig6a-aqm-per-segment.png` — the AQM global measure of every evaluated segment as a

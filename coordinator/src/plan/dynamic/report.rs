@@ -1,4 +1,4 @@
-//! The dynamic plan's section of `report.json` (render-spec A7.8), built from its
+//! The dynamic plan's section of `report.json` (docs/render-spec.md A7.8), built from its
 //! [`DynamicState`] alone:
 //!
 //! * `segments`: one row per segment — the paper's Table 2 (`n_frame`, `fmax` = the segment's

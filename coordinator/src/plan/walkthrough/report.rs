@@ -1,4 +1,4 @@
-//! The walkthrough plan's section of `report.json` (render-spec B9), built from the finished
+//! The walkthrough plan's section of `report.json` (docs/render-spec.md B9), built from the finished
 //! [`WalkState`]:
 //!
 //! * `frames` — per frame its role (`keyframe`, `in-between`, `static copy`), the segment that
