@@ -471,39 +471,8 @@ impl Chart {
             INK.stroke_width(1),
         ))?;
 
-        // Legend: a sample of each named series as it is drawn, then its name.
         let left = (width - legend_width) as i32 + 4;
-        for (i, s) in named.iter().enumerate() {
-            let mid = plot_y.start + 10 + i as i32 * 22;
-            if mid + 10 > height as i32 {
-                break;
-            }
-            let color = rgb(s.color);
-            if s.kind == SeriesKind::StackedBars {
-                root.draw(&Rectangle::new(
-                    [(left + 4, mid - 6), (left + 24, mid + 6)],
-                    color.filled(),
-                ))?;
-            }
-            if matches!(s.kind, SeriesKind::Line | SeriesKind::LinePoints) {
-                root.draw(&PathElement::new(
-                    [(left, mid), (left + 28, mid)],
-                    color.stroke_width(LINE_WIDTH),
-                ))?;
-            }
-            if matches!(s.kind, SeriesKind::Points | SeriesKind::LinePoints) {
-                root.draw(&Circle::new(
-                    (left + 14, mid),
-                    MARKER_RADIUS,
-                    color.filled(),
-                ))?;
-            }
-            root.draw(&Text::new(
-                s.name.clone(),
-                (left + 36, mid),
-                text_style(LEGEND_PX).pos(Pos::new(HPos::Left, VPos::Center)),
-            ))?;
-        }
+        draw_legend(root, &named, left, plot_y.start, height)?;
         Ok(())
     }
 
@@ -831,6 +800,49 @@ fn superscript(n: i64) -> String {
             d => char::from_u32(0x2070 + d.to_digit(10).unwrap_or(0)).unwrap_or(d),
         })
         .collect()
+}
+
+/// The legend: a sample of each named series as it is drawn, then its name, one row each in a
+/// column from `left`, starting level with the plot's top edge `top`.
+fn draw_legend<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    named: &[&Series],
+    left: i32,
+    top: i32,
+    height: u32,
+) -> DrawResult<DB> {
+    for (i, s) in named.iter().enumerate() {
+        let mid = top + 10 + i as i32 * 22;
+        if mid + 10 > height as i32 {
+            break;
+        }
+        let color = rgb(s.color);
+        if s.kind == SeriesKind::StackedBars {
+            root.draw(&Rectangle::new(
+                [(left + 4, mid - 6), (left + 24, mid + 6)],
+                color.filled(),
+            ))?;
+        }
+        if matches!(s.kind, SeriesKind::Line | SeriesKind::LinePoints) {
+            root.draw(&PathElement::new(
+                [(left, mid), (left + 28, mid)],
+                color.stroke_width(LINE_WIDTH),
+            ))?;
+        }
+        if matches!(s.kind, SeriesKind::Points | SeriesKind::LinePoints) {
+            root.draw(&Circle::new(
+                (left + 14, mid),
+                MARKER_RADIUS,
+                color.filled(),
+            ))?;
+        }
+        root.draw(&Text::new(
+            s.name.clone(),
+            (left + 36, mid),
+            text_style(LEGEND_PX).pos(Pos::new(HPos::Left, VPos::Center)),
+        ))?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
