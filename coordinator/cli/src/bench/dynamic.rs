@@ -53,8 +53,8 @@ use glimpse_common::job::JobSpec;
 use serde_json::{Value, json};
 
 use super::harness::{
-    Reference, Viewing, read_frames, references, run_configuration, sequence_quality, set_mode,
-    shrink,
+    BenchJobArgs, Reference, Viewing, read_frames, references, run_configuration, sequence_quality,
+    set_mode, shrink,
 };
 use crate::client::{JobFile, LocalRun};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
@@ -71,30 +71,14 @@ pub const TARGET_RATIO: f64 = 4.0;
 
 #[derive(Debug, clap::Args)]
 pub struct BenchDynamicArgs {
-    /// The dynamic job (default: examples/room-dynamic.toml).
-    pub job: Option<PathBuf>,
-    /// Render only the first N frames.
-    #[arg(long)]
-    pub frames: Option<u32>,
-    /// Scale the image size (0.5: half width and height).
-    #[arg(long)]
-    pub scale: Option<f64>,
-    /// One JSON object per configuration per line on stdout.
-    #[arg(long)]
-    pub json: bool,
-    /// Output directory: one subdirectory per configuration, tradeoff.png, bench.json
-    /// (default: glimpse-out/bench-dynamic).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub run: BenchJobArgs,
     /// `photons.d_thr_pct` values of the sweep (`--sweep ''`: none).
     #[arg(long, value_delimiter = ',', default_value = "1.5,3,6,12")]
     pub sweep: Vec<String>,
     /// Photons per frame of the reference (default: 32 × (b)'s largest N_frame).
     #[arg(long)]
     pub ref_photons: Option<u64>,
-    /// Local worker processes per run.
-    #[arg(long)]
-    pub workers: Option<usize>,
 }
 
 /// One measured configuration.
@@ -656,22 +640,24 @@ fn print_table(r: &BenchResult) {
 
 pub fn run(args: BenchDynamicArgs) -> anyhow::Result<()> {
     let path = args
+        .run
         .job
         .clone()
         .unwrap_or_else(|| PathBuf::from("examples/room-dynamic.toml"));
     let job = JobFile::read(&path)?;
     let out = args
+        .run
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("glimpse-out/bench-dynamic"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let bench = Bench {
         job,
-        frames: args.frames,
-        scale: args.scale,
+        frames: args.run.frames,
+        scale: args.run.scale,
         out: out.clone(),
-        workers: args.workers,
-        quiet: args.json,
+        workers: args.run.workers,
+        quiet: args.run.json,
     };
     let sweep = args
         .sweep
@@ -691,7 +677,7 @@ pub fn run(args: BenchDynamicArgs) -> anyhow::Result<()> {
         .collect();
     std::fs::write(out.join("bench.json"), lines.join("\n") + "\n")
         .with_context(|| format!("writing {}", out.join("bench.json").display()))?;
-    if args.json {
+    if args.run.json {
         for l in lines {
             println!("{l}");
         }

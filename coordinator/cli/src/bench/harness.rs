@@ -19,6 +19,30 @@ use rayon::prelude::*;
 use super::delivered::{self, DeliveredError};
 use crate::client::{JobFile, LocalRun, LocalRunOptions, run_job_locally};
 
+/// What every plan bench is asked: which job, how much of it, where to, on how many workers.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct BenchJobArgs {
+    /// The job file (default: the bench's example, examples/atrium-walkthrough.toml or
+    /// examples/room-dynamic.toml).
+    pub job: Option<PathBuf>,
+    /// Only the first N frames of the job.
+    #[arg(long)]
+    pub frames: Option<u32>,
+    /// Scale the image size by S (e.g. 0.5: half width and height).
+    #[arg(long)]
+    pub scale: Option<f64>,
+    /// Print one JSON object per configuration (one per line) instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Output directory: one subdirectory per configuration (emptied first) and the plots
+    /// (default: glimpse-out/bench-walkthrough or glimpse-out/bench-dynamic).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Local worker processes per run (default: one using every core).
+    #[arg(long)]
+    pub workers: Option<usize>,
+}
+
 // ---------------------------------------------------------------------------------------------
 // Job editing
 // ---------------------------------------------------------------------------------------------

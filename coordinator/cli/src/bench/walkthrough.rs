@@ -48,8 +48,8 @@ use glimpse_common::job::{JobSpec, QualityPreset};
 use serde_json::{Value, json};
 
 use super::harness::{
-    JOB_FILE, Quality, Viewing, read_frame, read_frames, references, run_configuration,
-    sequence_quality, set_mode, shrink,
+    BenchJobArgs, JOB_FILE, Quality, Viewing, read_frame, read_frames, references,
+    run_configuration, sequence_quality, set_mode, shrink,
 };
 use crate::client::{JobFile, LocalRun};
 use crate::plot::{Chart, PALETTE, Series, SeriesKind};
@@ -67,30 +67,14 @@ const TARGET_FLIP_OVER_FLOOR: f64 = 1.5;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchWalkthroughArgs {
-    /// The job file (default: examples/atrium-walkthrough.toml).
-    pub job: Option<PathBuf>,
-    /// Only the first N frames of the job.
-    #[arg(long)]
-    pub frames: Option<u32>,
-    /// Scale the image size by S (e.g. 0.5: half width and height).
-    #[arg(long)]
-    pub scale: Option<f64>,
-    /// Print one JSON object per configuration (one per line) instead of the table.
-    #[arg(long)]
-    pub json: bool,
-    /// Output directory: one subdirectory per configuration (emptied first) and pareto.png
-    /// (default: glimpse-out/bench-walkthrough).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub run: BenchJobArgs,
     /// Walkthrough presets to run.
     #[arg(long, value_delimiter = ',', default_value = "draft,balanced,final")]
     pub presets: Vec<String>,
     /// `split_threshold_pct` values to sweep at the job's preset (`--sweep ''`: none).
     #[arg(long, value_delimiter = ',', default_value = "5,10,20,40")]
     pub sweep: Vec<String>,
-    /// Local worker processes per run (default: one using every core).
-    #[arg(long)]
-    pub workers: Option<usize>,
     /// Also run `full` with the next seed (`full@seed<N>`): its d_AQM against `full` is the
     /// measure's noise floor — what two ray-traced renders of the same frames differ by.
     #[arg(long)]
@@ -105,14 +89,9 @@ pub struct BenchWalkthroughArgs {
 impl Default for BenchWalkthroughArgs {
     fn default() -> Self {
         BenchWalkthroughArgs {
-            job: None,
-            frames: None,
-            scale: None,
-            json: false,
-            out: None,
+            run: BenchJobArgs::default(),
             presets: vec!["draft".into(), "balanced".into(), "final".into()],
             sweep: ["5", "10", "20", "40"].map(String::from).to_vec(),
-            workers: None,
             noise_floor: false,
             reference: None,
         }
@@ -257,7 +236,7 @@ pub fn configurations(
 ) -> anyhow::Result<Vec<BenchConfig>> {
     let mut base: toml::Table = toml::from_str(job_toml)
         .with_context(|| format!("parsing job file {}", job_path.display()))?;
-    shrink(&mut base, args.frames, args.scale)?;
+    shrink(&mut base, args.run.frames, args.run.scale)?;
     let job_preset = JobSpec::parse(job_toml, job_path)
         .map_err(|e| anyhow::anyhow!("{e}"))?
         .quality
@@ -508,10 +487,11 @@ pub fn reuse_reference(
 
 /// Run every configuration and measure it (the bench without its output).
 pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>, PathBuf)> {
-    let job_path = args.job.clone().unwrap_or_else(default_job);
+    let job_path = args.run.job.clone().unwrap_or_else(default_job);
     let job = JobFile::read(&job_path)?;
     let configs = configurations(&job.toml, &job_path, args)?;
     let out = args
+        .run
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("glimpse-out/bench-walkthrough"));
@@ -535,7 +515,14 @@ pub fn measure(args: &BenchWalkthroughArgs) -> anyhow::Result<(Vec<BenchResult>,
         }
         let dir = out.join(config.name.replace(['@', '/'], "_"));
         eprintln!("bench walkthrough: running {} …", config.name);
-        let run = run_configuration(&job, &config.name, &config.toml, &dir, args.workers, true)?;
+        let run = run_configuration(
+            &job,
+            &config.name,
+            &config.toml,
+            &dir,
+            args.run.workers,
+            true,
+        )?;
         eprintln!(
             "bench walkthrough: {} done in {:.1} s wall, {:.1} s CPU",
             config.name, run.wall_seconds, run.cpu_seconds
@@ -767,12 +754,12 @@ pub fn run(args: BenchWalkthroughArgs) -> anyhow::Result<()> {
     std::fs::write(&per_frame_path, serde_json::to_string_pretty(&per_frame)?)
         .with_context(|| format!("writing {}", per_frame_path.display()))?;
     let full_cpu = results[0].cpu_s;
-    if args.json {
+    if args.run.json {
         for r in &results {
             println!("{}", r.to_json(full_cpu));
         }
     } else {
-        let job = args.job.clone().unwrap_or_else(default_job);
+        let job = args.run.job.clone().unwrap_or_else(default_job);
         let default_preset = std::fs::read_to_string(&job)
             .ok()
             .and_then(|t| JobSpec::parse(&t, &job).ok())

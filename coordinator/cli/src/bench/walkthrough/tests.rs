@@ -26,8 +26,11 @@ fn args(presets: &[&str], sweep: &[&str]) -> BenchWalkthroughArgs {
 fn configurations_cover_full_presets_and_the_sweep_once_each() {
     let (toml, path) = atrium_job();
     let mut a = BenchWalkthroughArgs {
-        frames: Some(30),
-        scale: Some(0.1),
+        run: BenchJobArgs {
+            frames: Some(30),
+            scale: Some(0.1),
+            ..BenchJobArgs::default()
+        },
         ..BenchWalkthroughArgs::default()
     };
     a.sweep = ["5", "10", "20", "40"].map(String::from).to_vec();
@@ -91,7 +94,10 @@ fn bad_arguments_are_named() {
     let e = configurations(&toml, &path, &args(&[], &["ten"])).unwrap_err();
     assert!(format!("{e:#}").contains("ten"), "{e:#}");
     let bad_scale = BenchWalkthroughArgs {
-        scale: Some(0.0),
+        run: BenchJobArgs {
+            scale: Some(0.0),
+            ..BenchJobArgs::default()
+        },
         ..args(&[], &[])
     };
     assert!(configurations(&toml, &path, &bad_scale).is_err());
@@ -254,8 +260,11 @@ fn fake_reference(dir: &Path, config: &BenchConfig, frames: u32, size: [u32; 2],
 fn a_reference_full_run_is_reused_only_for_the_same_job() {
     let (toml, path) = atrium_job();
     let a = BenchWalkthroughArgs {
-        frames: Some(3),
-        scale: Some(0.05),
+        run: BenchJobArgs {
+            frames: Some(3),
+            scale: Some(0.05),
+            ..BenchJobArgs::default()
+        },
         ..args(&["balanced"], &[])
     };
     let configs = configurations(&toml, &path, &a).unwrap();
