@@ -1,6 +1,6 @@
 //! Micro-benchmark of the 3D warp (not a timed test): a wall with a column, warped after a
 //! sideways camera step. Run it in release, on one core, with
-//! `cargo test --release -p glimpse-worker --test warp_bench -- --ignored --nocapture`.
+//! `cargo test --release -p glimpse-worker --test kernels warp_bench -- --ignored --nocapture`.
 //!
 //! Measured 2026-12-12 on the shared 2-vCPU development VM (Xeon, load average ≈ 15 from other
 //! builds, so wall time is 3–4× the CPU time and caches are cold at every time slice):

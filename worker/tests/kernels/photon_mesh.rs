@@ -1,12 +1,10 @@
 //! Lighting mesh (docs/render-spec.md A3, A11.1–2): point location, welding, areas.
 
-mod photon_scenes;
-
+use crate::photon_scenes::*;
 use glam::Vec3;
 use glimpse_common::rng::Pcg32;
 use glimpse_common::scene::{Mesh, Scene};
 use glimpse_worker::photon::{LightingMesh, MeshParams};
-use photon_scenes::*;
 
 fn tri_mesh(p: [Vec3; 3]) -> Mesh {
     Mesh {

@@ -1,13 +1,11 @@
 //! Specular photon paths (docs/render-spec.md A2.2): a mirror and a glass slab deliver the flux that
 //! geometry and Fresnel (Schlick) predict, as indirect (depth ≥ 1) deposits.
 
-mod photon_scenes;
-
+use crate::photon_scenes::*;
 use glam::Vec3;
 use glimpse_common::scene::{Material, Scene};
 use glimpse_worker::photon::accum::luminance;
 use glimpse_worker::photon::*;
-use photon_scenes::*;
 
 fn settings(seed: u64) -> PhotonSettings {
     PhotonSettings {

@@ -7,7 +7,7 @@
 //! differ visibly from a well-converged solution — they did not when the AQM exposed for the
 //! emitter.
 //!
-//! `cargo test -p glimpse-worker --test aqm_display -- --nocapture` prints the figures.
+//! `cargo test -p glimpse-worker --test kernels aqm_display -- --nocapture` prints the figures.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

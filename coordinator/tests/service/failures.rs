@@ -1,9 +1,7 @@
 //! Failure policy: a failed task is retried on another worker, a task out of attempts fails
 //! its job with a reason, a worker failing a kind of task repeatedly is blocklisted for it.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use glimpse_coordinator::model::TaskKind;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;

@@ -306,15 +306,15 @@ fn child_writer_process() {
 fn concurrent_writers_of_one_key_processes() {
     let dir = tempfile::tempdir().unwrap();
     let exe = std::env::current_exe().unwrap();
+    // The helper test's name in this binary: its module path without the crate's name.
+    let helper = module_path!()
+        .split_once("::")
+        .map_or(String::new(), |(_, module)| format!("{module}::"))
+        + "child_writer_process";
     let children: Vec<_> = (0..3)
         .map(|_| {
             std::process::Command::new(&exe)
-                .args([
-                    "--exact",
-                    "child_writer_process",
-                    "--ignored",
-                    "--test-threads=1",
-                ])
+                .args(["--exact", helper.as_str(), "--ignored", "--test-threads=1"])
                 .env(CHILD_ENV, dir.path())
                 .stdout(std::process::Stdio::null())
                 .spawn()

@@ -1,8 +1,7 @@
 //! Photon energy (docs/render-spec.md A11.3–7): conservation in a closed box, irradiance under
 //! a point light and under an environment, variance ∝ 1/N, and the extremes.
 
-mod photon_scenes;
-
+use crate::photon_scenes::*;
 use glam::Vec3;
 use glimpse_common::environment::EnvironmentImage;
 use glimpse_common::render_settings::{Environment, RenderSettings};
@@ -11,7 +10,6 @@ use glimpse_worker::photon::accum::{ElemAccum, FIXED_ONE, luminance};
 use glimpse_worker::photon::reconstruct::VertexIrradiance;
 use glimpse_worker::photon::*;
 use glimpse_worker::render::environment::SharedEnvironment;
-use photon_scenes::*;
 
 fn settings(seed: u64, direct: bool) -> PhotonSettings {
     PhotonSettings {

@@ -4,7 +4,7 @@
 //! here — a path tracer with next-event estimation over the scene's own triangles, brute-force
 //! intersection, no code shared with the photon tracer or the renderer.
 //!
-//! `cargo test -p glimpse-worker --release --test photon_reference -- --nocapture` prints
+//! `cargo test -p glimpse-worker --release --test kernels photon_reference -- --nocapture` prints
 //! every point.
 
 use std::f64::consts::PI;

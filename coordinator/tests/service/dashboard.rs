@@ -2,11 +2,9 @@
 //! changes nothing without the submit token, that requests cannot reach files, and that the
 //! page script never parses data as markup.
 
-mod common;
-
 use std::net::SocketAddr;
 
-use common::*;
+use crate::common::*;
 use glimpse_common::rpc::Secret;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;

@@ -1,5 +1,5 @@
 //! Micro-benchmark of the 3D warp, not a timed test (it asserts nothing about time). Run in
-//! release: `cargo test --release -p glimpse-worker --test warp_bench -- --ignored --nocapture`.
+//! release: `cargo test --release -p glimpse-worker --test kernels warp_bench -- --ignored --nocapture`.
 
 #![allow(clippy::needless_range_loop)]
 

@@ -2,11 +2,9 @@
 //! events, closed at the end), many concurrent clients, frames already cached, health,
 //! reflection and metrics.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use glimpse_common::rpc::Secret;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;

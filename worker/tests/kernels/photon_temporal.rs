@@ -2,8 +2,7 @@
 //! static scenes, shrink next to a moving object, never cross a light switching on or any
 //! declared barrier; segments merge, split and respect barriers.
 
-mod photon_scenes;
-
+use crate::photon_scenes::*;
 use glam::Vec3;
 use glimpse_common::animation::{KeyedMotion, MotionKey, SceneAnimation};
 use glimpse_common::scene::Scene;
@@ -11,7 +10,6 @@ use glimpse_worker::photon::accum::{ElemAccum, FIXED_ONE};
 use glimpse_worker::photon::reconstruct::FrameData;
 use glimpse_worker::photon::temporal::*;
 use glimpse_worker::photon::*;
-use photon_scenes::*;
 
 fn settings(direct: bool) -> PhotonSettings {
     PhotonSettings {

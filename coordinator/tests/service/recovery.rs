@@ -1,11 +1,9 @@
 //! Coordinator restart: state comes back from the SQLite file; running tasks wait one TTL
 //! for their worker to re-register, then requeue; completed tasks stay completed.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use glimpse_proto::pb;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -1,13 +1,11 @@
 //! Determinism (docs/render-spec.md A9, A11.8–9): bit-identical accumulators for any thread count, batch
 //! order and batch-to-worker assignment; incremental = direct; even + odd = full.
 
-mod photon_scenes;
-
+use crate::photon_scenes::*;
 use glam::Vec3;
 use glimpse_common::rng::Pcg32;
 use glimpse_common::scene::Material;
 use glimpse_worker::photon::*;
-use photon_scenes::*;
 
 fn room() -> glimpse_common::scene::Scene {
     let mut s = closed_box(3.0, 0.6, 8.0);

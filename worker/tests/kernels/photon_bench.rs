@@ -1,16 +1,14 @@
 //! Photon-tracing throughput, measured once in release (not a timed test: it asserts nothing
 //! about speed). Run:
-//! `cargo test --release -p glimpse-worker --test photon_bench -- --ignored --nocapture`
+//! `cargo test --release -p glimpse-worker --test kernels photon_bench -- --ignored --nocapture`
 //!
 //! Reports photons per CPU-second of one thread (from /proc/thread-self/schedstat, so a busy
 //! machine does not distort it) on a ~57k-triangle room, bucketing into the lighting mesh.
 
-mod photon_scenes;
-
+use crate::photon_scenes::*;
 use glam::Vec3;
 use glimpse_common::scene::{Mesh, Scene};
 use glimpse_worker::photon::*;
-use photon_scenes::*;
 
 fn thread_cpu_ns() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;

@@ -2,11 +2,9 @@
 //! overwrite, completions are idempotent, heartbeats renew leases and carry cancellations,
 //! low cache space withholds work.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use glimpse_coordinator::server::CoordinatorConfig;
 use glimpse_proto::pb;
 
