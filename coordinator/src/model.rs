@@ -213,7 +213,9 @@ pub struct TaskRecord {
     /// The attempt whose completion was accepted (0: none).
     pub completed_attempt: u32,
     pub result_json: String,
-    pub error: String,
+    /// The last failure's message (`None` once the task succeeds, or when it never failed).
+    #[serde(default, deserialize_with = "empty_is_none")]
+    pub error: Option<String>,
     pub worker_id: String,
     pub cpu_seconds: f64,
     pub wall_seconds: f64,
@@ -274,4 +276,36 @@ pub struct EventRecord {
     /// Monotone per job.
     pub sequence: u64,
     pub body: EventBody,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The task record as a journal written before `error` was optional holds it.
+    fn journalled_task(error: &str) -> String {
+        serde_json::json!({
+            "id": "t1", "job_id": "j1", "kind": "ray_trace", "stage": "frames",
+            "params_json": "{}", "input_keys": [], "output_keys": [], "priority": 0,
+            "seq": 1, "state": "queued", "attempt": 0, "failures": 0, "max_attempts": 3,
+            "lease": null, "failed_workers": [], "completed_attempt": 0, "result_json": "",
+            "error": error, "worker_id": "", "cpu_seconds": 0.0, "wall_seconds": 0.0,
+        })
+        .to_string()
+    }
+
+    #[test]
+    fn empty_strings_of_older_journals_read_as_none() {
+        let t: TaskRecord = serde_json::from_str(&journalled_task("")).unwrap();
+        assert_eq!(t.error, None);
+        let t: TaskRecord = serde_json::from_str(&journalled_task("disk full")).unwrap();
+        assert_eq!(t.error.as_deref(), Some("disk full"));
+        // And what is written now reads back the same.
+        let again: TaskRecord = serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
+        assert_eq!(again, t);
+        let none = TaskRecord { error: None, ..t };
+        let again: TaskRecord =
+            serde_json::from_str(&serde_json::to_string(&none).unwrap()).unwrap();
+        assert_eq!(again.error, None);
+    }
 }

@@ -164,7 +164,7 @@ fn one_job_json(sched: &Scheduler, id: &str) -> Option<Value> {
             json!({
                 "id": t.id, "kind": t.kind.as_str(), "stage": t.stage, "state": t.state.as_str(),
                 "attempt": t.attempt, "worker_id": t.worker_id,
-                "cpu_seconds": t.cpu_seconds, "wall_seconds": t.wall_seconds, "error": t.error,
+                "cpu_seconds": t.cpu_seconds, "wall_seconds": t.wall_seconds, "error": t.error.as_deref().unwrap_or(""),
             })
         })
         .collect();

@@ -45,7 +45,7 @@ pub fn task_record(t: &NewTask, cpu_seconds: f64) -> TaskRecord {
         failed_workers: Vec::new(),
         completed_attempt: 1,
         result_json: String::new(),
-        error: String::new(),
+        error: None,
         worker_id: String::new(),
         cpu_seconds,
         wall_seconds: cpu_seconds,

@@ -181,7 +181,7 @@ mod tests {
             failed_workers: Vec::new(),
             completed_attempt: 0,
             result_json: String::new(),
-            error: String::new(),
+            error: None,
             worker_id: worker_id.into(),
             cpu_seconds: 0.0,
             wall_seconds: 0.0,

@@ -177,7 +177,7 @@ impl State {
         t.record.result_json = req.result_json;
         t.record.cpu_seconds = req.cpu_seconds;
         t.record.wall_seconds = req.wall_seconds;
-        t.record.error.clear();
+        t.record.error = None;
         if let Some(at) = t.leased_at {
             metrics::histogram!("glimpse_task_duration_seconds", "kind" => t.record.kind.as_str())
                 .record(at.elapsed().as_secs_f64());
@@ -241,7 +241,7 @@ impl State {
         let t = self.tasks.get_mut(&task_id).expect("checked by the caller");
         let kind = t.record.kind;
         let job_id = t.record.job_id.clone();
-        t.record.error = req.error.clone();
+        t.record.error = Some(req.error.clone()).filter(|e| !e.is_empty());
         if !t.record.failed_workers.contains(&req.worker_id) {
             t.record.failed_workers.push(req.worker_id.clone());
         }
@@ -415,7 +415,7 @@ fn new_task_record(job_id: &str, seq: u64, job_priority: i32, nt: NewTask) -> Ta
         failed_workers: Vec::new(),
         completed_attempt: 0,
         result_json: String::new(),
-        error: String::new(),
+        error: None,
         worker_id: String::new(),
         cpu_seconds: 0.0,
         wall_seconds: 0.0,

@@ -44,7 +44,7 @@ fn task(id: &str, job: &str, seq: u64) -> TaskRecord {
         failed_workers: vec![],
         completed_attempt: 0,
         result_json: String::new(),
-        error: String::new(),
+        error: None,
         worker_id: String::new(),
         cpu_seconds: 0.0,
         wall_seconds: 0.0,
