@@ -419,7 +419,9 @@ pub type PhotonSpec = crate::photon_settings::PhotonSettings;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
-    /// The scene file, resolved against the job file's directory.
+    /// The scene file, resolved against the job file's directory (required in every mode but
+    /// `noop`, whose jobs render nothing).
+    #[serde(default)]
     pub scene: PathBuf,
     #[serde(default)]
     pub mode: Mode,
@@ -576,7 +578,7 @@ impl JobSpec {
         collect_keys(&doc, "", &mut explicit);
         spec.explicit = explicit;
         let base = job_path.parent().unwrap_or(Path::new(""));
-        if spec.scene.is_relative() {
+        if spec.scene.is_relative() && !spec.scene.as_os_str().is_empty() {
             spec.scene = base.join(&spec.scene);
         }
         if let Some(Environment::Image(file)) = &mut spec.render.environment
@@ -616,8 +618,11 @@ impl JobSpec {
         self.validate_camera_path()
     }
 
-    /// `scene`: present, with a file extension the loaders know.
+    /// `scene`: present (but in `noop` jobs), with a file extension the loaders know.
     fn validate_scene_file(&self) -> Result<()> {
+        if self.mode == Mode::Noop {
+            return Ok(());
+        }
         if self.scene.as_os_str().is_empty() {
             return invalid("scene", "must name a scene file".into());
         }

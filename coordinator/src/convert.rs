@@ -67,10 +67,23 @@ pub fn task_kind_from_pb(k: i32) -> Option<TaskKind> {
     })
 }
 
+/// An optional id on the wire: the empty string for none (proto3 has no optional strings
+/// here; docs/protocol.md).
+pub fn on_wire<T: AsRef<str>>(id: &Option<T>) -> String {
+    id.as_ref()
+        .map(|i| i.as_ref().to_string())
+        .unwrap_or_default()
+}
+
+/// An optional id from the wire: the empty string is none.
+pub fn from_wire<T: From<String>>(id: String) -> Option<T> {
+    (!id.is_empty()).then(|| T::from(id))
+}
+
 pub fn job_status(v: &JobView) -> pb::JobStatus {
     let r = &v.record;
     pb::JobStatus {
-        job_id: r.id.clone(),
+        job_id: r.id.to_string(),
         name: r.name.clone(),
         state: job_state_to_pb(r.state) as i32,
         mode: r.mode.as_str().into(),
@@ -91,7 +104,12 @@ pub fn job_status(v: &JobView) -> pb::JobStatus {
         waiting: v.waiting.clone(),
         submitted_unix_ms: r.submitted_unix_ms,
         finished_unix_ms: r.finished_unix_ms,
-        frame_keys: r.frame_keys.clone(),
+        // On the wire a frame not done yet has the empty key (docs/protocol.md).
+        frame_keys: r
+            .frame_keys
+            .iter()
+            .map(|k| k.clone().unwrap_or_default())
+            .collect(),
         display_exposure: r.display_exposure,
         idempotency_key: r.idempotency_key.clone().unwrap_or_default(),
         priority: r.priority,
@@ -112,8 +130,8 @@ pub fn log_line_to_pb(l: &LogLine) -> pb::LogLine {
         unix_ms: l.unix_ms,
         level: log_level_to_pb(l.level) as i32,
         message: l.message.clone(),
-        worker_id: l.worker_id.clone(),
-        task_id: l.task_id.clone(),
+        worker_id: on_wire(&l.worker_id),
+        task_id: on_wire(&l.task_id),
     }
 }
 
@@ -131,8 +149,8 @@ pub fn log_line_from_pb(l: pb::LogLine) -> LogLine {
             _ => LogLevel::Info,
         },
         message: l.message,
-        worker_id: l.worker_id,
-        task_id: l.task_id,
+        worker_id: from_wire(l.worker_id),
+        task_id: from_wire(l.task_id),
     }
 }
 
@@ -156,7 +174,7 @@ pub fn job_event(e: &JobEvent) -> pb::JobEvent {
 
 pub fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
     pb::WorkerInfo {
-        worker_id: w.record.id.clone(),
+        worker_id: w.record.id.to_string(),
         hostname: w.record.hostname.clone(),
         address: w.record.address.clone(),
         threads: w.record.threads,
@@ -168,7 +186,7 @@ pub fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
             .collect(),
         alive: w.alive,
         last_heartbeat_unix_ms: w.last_heartbeat_unix_ms,
-        running_task_ids: w.running_task_ids.clone(),
+        running_task_ids: w.running_task_ids.iter().map(|t| t.to_string()).collect(),
         tasks_completed: w.record.tasks_completed,
         tasks_failed: w.record.tasks_failed,
     }
@@ -177,16 +195,16 @@ pub fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
 pub fn lease_ref_from_pb(l: Option<pb::LeaseRef>) -> Result<LeaseRef, Status> {
     let l = l.ok_or_else(|| Status::invalid_argument("field `lease`: missing"))?;
     Ok(LeaseRef {
-        lease_id: l.lease_id,
-        task_id: l.task_id,
+        lease_id: l.lease_id.into(),
+        task_id: l.task_id.into(),
         attempt: l.attempt,
     })
 }
 
 pub fn lease_ref_to_pb(l: &LeaseRef) -> pb::LeaseRef {
     pb::LeaseRef {
-        lease_id: l.lease_id.clone(),
-        task_id: l.task_id.clone(),
+        lease_id: l.lease_id.to_string(),
+        task_id: l.task_id.to_string(),
         attempt: l.attempt,
     }
 }
@@ -196,11 +214,11 @@ pub fn task_to_pb(t: LeasedTask) -> pb::Task {
         .task
         .lease
         .as_ref()
-        .map(|l| l.lease_id.clone())
+        .map(|l| l.lease_id.to_string())
         .unwrap_or_default();
     pb::Task {
-        task_id: t.task.id,
-        job_id: t.task.job_id,
+        task_id: t.task.id.into(),
+        job_id: t.task.job_id.into(),
         kind: task_kind_to_pb(t.task.kind) as i32,
         attempt: t.task.attempt,
         lease_id,

@@ -1,9 +1,9 @@
 //! Validation of a submitted job file on the coordinator. Errors name the field so
 //! `SubmitJob` answers `InvalidArgument: field \`frames\`: …`.
 //!
-//! Two levels: [`validate`] checks, from the TOML alone, what dispatch depends on (mode,
-//! frame count); it is also how a restarted coordinator re-reads journalled jobs. [`prepare`]
-//! (at submission) parses the full job model (`glimpse_common::job::JobSpec`), loads the
+//! Two levels: [`validate`] parses the job model (`glimpse_common::job::JobSpec`, the one
+//! parser) from the text alone; it is also how a restarted coordinator re-reads journalled
+//! jobs. [`prepare`] (at submission) also loads the
 //! scene from the shared filesystem (a missing or broken scene is an error now, not after
 //! every worker failed on it; dynamic jobs load it with its animation), collects the
 //! scene-dependent warnings and derives every
@@ -14,14 +14,15 @@ use std::path::Path;
 
 use glimpse_common::cache::{CacheKey, FrameKeyInputs};
 use glimpse_common::display::ExposureProbe;
-use glimpse_common::job::{JobSpec, MAX_FRAMES, Mode};
+use glimpse_common::job::{JobSpec, Mode};
 use serde_json::Value;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct JobSummary {
-    pub mode: Mode,
-    pub frames: u32,
-    /// The job as sorted JSON (every field).
+    /// The job as parsed and range-checked: the one job model, which the plans read.
+    pub spec: JobSpec,
+    /// The job as written, as sorted JSON (every field the file sets, none defaulted): what
+    /// the content scopes of photon solutions hash, so that equal job files share them.
     pub canonical: Value,
     pub warnings: Vec<String>,
     /// Cache key of every fully ray-traced frame (set by [`prepare`]; empty for `noop` jobs
@@ -39,6 +40,16 @@ pub struct JobSummary {
     pub display_exposure: Option<f64>,
 }
 
+impl JobSummary {
+    pub fn mode(&self) -> Mode {
+        self.spec.mode
+    }
+
+    pub fn frames(&self) -> u32 {
+        self.spec.frames
+    }
+}
+
 /// A job-file error: `field` is the dotted TOML path ("" for a syntax error).
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 #[error("{}{message}", if field.is_empty() { String::new() } else { format!("field `{field}`: ") })]
@@ -54,80 +65,19 @@ fn field_error(field: &str, message: impl Into<String>) -> JobError {
     }
 }
 
-/// The largest image side, as the renderer's limit says.
-const MAX_SIDE: i64 = glimpse_common::camera::MAX_IMAGE_SIDE as i64;
-
-pub fn validate(job_toml: &str) -> Result<JobSummary, JobError> {
-    let table: toml::Table = job_toml.parse().map_err(|e: toml::de::Error| {
-        let line = e
-            .span()
-            .map(|s| {
-                job_toml[..s.start.min(job_toml.len())]
-                    .lines()
-                    .count()
-                    .max(1)
-            })
-            .unwrap_or(1);
-        JobError {
-            field: String::new(),
-            message: format!("line {line}: {}", e.message()),
-        }
-    })?;
-    let mode = match table.get("mode") {
-        None => Mode::default(),
-        Some(value) => value.as_str().and_then(Mode::from_name).ok_or_else(|| {
-            let names = Mode::ALL.map(Mode::as_str);
-            field_error("mode", format!("expected one of {names:?}, got {value}"))
-        })?,
-    };
-    let frames = match table.get("frames") {
-        None => {
-            return Err(field_error(
-                "frames",
-                "missing (the number of frames to render)",
-            ));
-        }
-        Some(toml::Value::Integer(n)) if (1..=MAX_FRAMES as i64).contains(n) => *n as u32,
-        Some(other) => {
-            return Err(field_error(
-                "frames",
-                format!("expected an integer in 1..={MAX_FRAMES}, got {other}"),
-            ));
-        }
-    };
-    if mode != Mode::Noop {
-        match table.get("scene") {
-            Some(toml::Value::String(s)) if !s.trim().is_empty() => {}
-            None => return Err(field_error("scene", "missing (path of the scene file)")),
-            Some(other) => {
-                return Err(field_error(
-                    "scene",
-                    format!("expected a path string, got {other}"),
-                ));
-            }
-        }
-    }
-    if let Some(size) = table.get("size") {
-        let ok = size.as_array().is_some_and(|a| {
-            a.len() == 2
-                && a.iter()
-                    .all(|v| v.as_integer().is_some_and(|n| (1..=MAX_SIDE).contains(&n)))
-        });
-        if !ok {
-            return Err(field_error(
-                "size",
-                format!("expected [width, height] in pixels (1..={MAX_SIDE}), got {size}"),
-            ));
-        }
-    }
-    let warnings = Vec::new();
+/// Parses and range-checks the job (`glimpse_common::job::JobSpec::parse`, which resolves
+/// relative paths against `job_path`'s directory) without reading the scene: how a submission
+/// is first checked and how a restarted coordinator re-reads its journalled jobs.
+pub fn validate(job_toml: &str, job_path: &Path) -> Result<JobSummary, JobError> {
+    let spec = JobSpec::parse(job_toml, job_path).map_err(from_common)?;
+    let table: toml::Table = toml::from_str(job_toml)
+        .map_err(|e| field_error("", format!("cannot canonicalise the job: {e}")))?;
     let canonical = serde_json::to_value(&table)
         .map_err(|e| field_error("", format!("cannot canonicalise the job: {e}")))?;
     Ok(JobSummary {
-        mode,
-        frames,
+        spec,
         canonical,
-        warnings,
+        warnings: Vec::new(),
         frame_keys: Vec::new(),
         static_scene: false,
         indirect_scope: None,
@@ -166,14 +116,14 @@ pub fn prepare(
     job_file: &str,
     probe: Option<&dyn ExposureProbe>,
 ) -> Result<JobSummary, JobError> {
-    let mut summary = validate(job_toml)?;
-    if summary.mode == Mode::Noop {
-        return Ok(summary);
-    }
     let plain = !job_file.is_empty()
         && Path::new(job_file).file_name() == Some(std::ffi::OsStr::new(job_file));
     let file = if plain { job_file } else { "job.toml" };
-    let spec = JobSpec::parse(job_toml, &base_dir.join(file)).map_err(from_common)?;
+    let mut summary = validate(job_toml, &base_dir.join(file))?;
+    if summary.mode() == Mode::Noop {
+        return Ok(summary);
+    }
+    let spec = summary.spec.clone();
     // Dynamic jobs load the scene's animation and the job's `[[motion]]` too (the glTF digest
     // covers its animation), exactly as the workers do.
     let (scene, animation) = if spec.mode == Mode::Dynamic {
@@ -259,27 +209,55 @@ fn frame_keys(
 mod tests {
     use super::*;
 
+    fn check(text: &str) -> Result<JobSummary, JobError> {
+        validate(text, Path::new("/jobs/job.toml"))
+    }
+
     #[test]
     fn names_the_bad_field() {
-        let err = validate("scene = \"a.gltf\"\nframes = -3\n").unwrap_err();
+        let err = check("scene = \"a.gltf\"\nframes = -3\n").unwrap_err();
         assert_eq!(err.field, "frames");
-        let err = validate("frames = 3\n").unwrap_err();
+        let err = check("frames = 3\n").unwrap_err();
         assert_eq!(err.field, "scene");
-        let err = validate("scene = \"a\"\nframes = 3\nmode = \"fast\"\n").unwrap_err();
+        let err = check("scene = \"a.obj\"\n").unwrap_err();
+        assert_eq!(err.field, "frames");
+        let err = check("scene = \"a.obj\"\nframes = 3\nmode = \"fast\"\n").unwrap_err();
         assert_eq!(err.field, "mode");
-        let err = validate("scene = \"a\"\nframes = 3\nsize = [0, 2]\n").unwrap_err();
+        let err = check("scene = \"a.obj\"\nframes = 3\nsize = [0, 2]\n").unwrap_err();
         assert_eq!(err.field, "size");
-        let err = validate("scene = \nframes = 3\n").unwrap_err();
+        let err =
+            check("scene = \"a.obj\"\nframes = 3\n[photons]\nd_thr_pct = -1.0\n").unwrap_err();
+        assert_eq!(err.field, "photons.d_thr_pct");
+        let err = check("scene = \nframes = 3\n").unwrap_err();
         assert!(err.message.starts_with("line 1"), "{err}");
     }
 
     #[test]
+    fn a_noop_job_needs_no_scene_and_others_do() {
+        let s = check("mode = \"noop\"\nframes = 4\n").unwrap();
+        assert_eq!((s.mode(), s.frames()), (Mode::Noop, 4));
+        let err = check("mode = \"full\"\nframes = 4\n").unwrap_err();
+        assert_eq!(err.field, "scene");
+    }
+
+    #[test]
+    fn the_plans_read_the_parsed_job() {
+        let s = check(
+            "scene = \"a.obj\"\nmode = \"dynamic\"\nframes = 2\n[photons]\nmax_doublings = 2\n",
+        )
+        .unwrap();
+        assert_eq!(s.spec.photon_settings().max_doublings, 2);
+        assert_eq!(s.spec.scene, Path::new("/jobs/a.obj"));
+        assert_eq!(s.canonical["photons"]["max_doublings"], 2);
+    }
+
+    #[test]
     fn accepts_a_full_job() {
-        let s = validate("scene = \"a.gltf\"\nmode = \"full\"\nframes = 12\n").unwrap();
-        assert_eq!((s.mode.as_str(), s.frames), ("full", 12));
+        let s = check("scene = \"a.gltf\"\nmode = \"full\"\nframes = 12\n").unwrap();
+        assert_eq!((s.mode().as_str(), s.frames()), ("full", 12));
         assert!(s.warnings.is_empty());
-        let s = validate("scene = \"a.gltf\"\nmode = \"dynamic\"\nframes = 12\n").unwrap();
-        assert_eq!(s.mode, Mode::Dynamic);
+        let s = check("scene = \"a.gltf\"\nmode = \"dynamic\"\nframes = 12\n").unwrap();
+        assert_eq!(s.mode(), Mode::Dynamic);
         assert!(s.warnings.is_empty(), "{:?}", s.warnings);
     }
 }

@@ -12,6 +12,7 @@
 pub mod convert;
 pub mod dashboard;
 pub mod delivered;
+pub mod ids;
 pub mod jobspec;
 pub mod journal;
 pub mod model;

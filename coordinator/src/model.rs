@@ -7,6 +7,8 @@ use std::collections::BTreeMap;
 use glimpse_common::job::Mode;
 use serde::{Deserialize, Serialize};
 
+pub use crate::ids::{JobId, LeaseId, TaskId, WorkerId};
+
 /// Milliseconds since the Unix epoch (wall clock; used for display and journal timestamps).
 pub type UnixMs = i64;
 
@@ -142,7 +144,7 @@ impl TaskKind {
 /// One job as journalled.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JobRecord {
-    pub id: String,
+    pub id: JobId,
     pub name: String,
     /// The caller's key for this submission; `None`: every submission creates a job.
     #[serde(default, deserialize_with = "empty_is_none")]
@@ -161,8 +163,10 @@ pub struct JobRecord {
     pub reason: Option<String>,
     pub submitted_unix_ms: UnixMs,
     pub finished_unix_ms: UnixMs,
-    /// Cache key of every finished frame ("" while not done), one per frame.
-    pub frame_keys: Vec<String>,
+    /// Cache key of every frame, `None` while it is not done. Journals written before it was
+    /// optional hold `""` for none.
+    #[serde(deserialize_with = "empty_are_none")]
+    pub frame_keys: Vec<Option<String>>,
     /// The plan's own state (JSON), journalled with every step so that a plan whose tasks
     /// come from earlier results resumes after a restart.
     pub plan_state: String,
@@ -173,15 +177,29 @@ pub struct JobRecord {
 }
 
 /// An optional string that journals written before it was optional hold as `""` for none.
-fn empty_is_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
-    Ok(Option::<String>::deserialize(d)?.filter(|s| !s.is_empty()))
+fn empty_is_none<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: From<String>,
+{
+    Ok(Option::<String>::deserialize(d)?
+        .filter(|s| !s.is_empty())
+        .map(T::from))
+}
+
+/// [`empty_is_none`] for every element of a list.
+fn empty_are_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<Option<String>>, D::Error> {
+    Ok(Vec::<Option<String>>::deserialize(d)?
+        .into_iter()
+        .map(|k| k.filter(|k| !k.is_empty()))
+        .collect())
 }
 
 /// The lease a running task is held under.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Lease {
-    pub lease_id: String,
-    pub worker_id: String,
+    pub lease_id: LeaseId,
+    pub worker_id: WorkerId,
     /// The holder's session epoch when the lease was granted (or re-bound on re-register).
     pub epoch: u64,
     pub granted_unix_ms: UnixMs,
@@ -190,8 +208,8 @@ pub struct Lease {
 /// One task as journalled.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TaskRecord {
-    pub id: String,
-    pub job_id: String,
+    pub id: TaskId,
+    pub job_id: JobId,
     pub kind: TaskKind,
     /// Plan stage for progress display ("frames", "keyframes", "aqm", …).
     pub stage: String,
@@ -209,14 +227,16 @@ pub struct TaskRecord {
     pub max_attempts: u32,
     pub lease: Option<Lease>,
     /// Workers this task failed on; it is not retried there while others can run it.
-    pub failed_workers: Vec<String>,
+    pub failed_workers: Vec<WorkerId>,
     /// The attempt whose completion was accepted (0: none).
     pub completed_attempt: u32,
     pub result_json: String,
     /// The last failure's message (`None` once the task succeeds, or when it never failed).
     #[serde(default, deserialize_with = "empty_is_none")]
     pub error: Option<String>,
-    pub worker_id: String,
+    /// The worker of the latest lease (`None` while it never had one).
+    #[serde(default, deserialize_with = "empty_is_none")]
+    pub worker_id: Option<WorkerId>,
     pub cpu_seconds: f64,
     pub wall_seconds: f64,
 }
@@ -224,7 +244,7 @@ pub struct TaskRecord {
 /// A worker as journalled (so ids and epochs survive a coordinator restart).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct WorkerRecord {
-    pub id: String,
+    pub id: WorkerId,
     pub hostname: String,
     /// The IP address the worker registered from, as the coordinator saw it.
     #[serde(default)]
@@ -258,8 +278,11 @@ pub struct LogLine {
     pub unix_ms: UnixMs,
     pub level: LogLevel,
     pub message: String,
-    pub worker_id: String,
-    pub task_id: String,
+    /// The worker and task the line came from (`None`: the coordinator's own line).
+    #[serde(default, deserialize_with = "empty_is_none")]
+    pub worker_id: Option<WorkerId>,
+    #[serde(default, deserialize_with = "empty_is_none")]
+    pub task_id: Option<TaskId>,
 }
 
 /// A journalled job event; progress snapshots are derived, never journalled.
@@ -272,7 +295,7 @@ pub enum EventBody {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EventRecord {
-    pub job_id: String,
+    pub job_id: JobId,
     /// Monotone per job.
     pub sequence: u64,
     pub body: EventBody,
@@ -297,7 +320,8 @@ mod tests {
     #[test]
     fn empty_strings_of_older_journals_read_as_none() {
         let t: TaskRecord = serde_json::from_str(&journalled_task("")).unwrap();
-        assert_eq!(t.error, None);
+        assert_eq!((t.error.as_ref(), t.worker_id.as_ref()), (None, None));
+        assert_eq!(t.id, "t1");
         let t: TaskRecord = serde_json::from_str(&journalled_task("disk full")).unwrap();
         assert_eq!(t.error.as_deref(), Some("disk full"));
         // And what is written now reads back the same.
@@ -307,5 +331,18 @@ mod tests {
         let again: TaskRecord =
             serde_json::from_str(&serde_json::to_string(&none).unwrap()).unwrap();
         assert_eq!(again.error, None);
+    }
+
+    #[test]
+    fn frames_not_done_in_older_journals_read_as_none() {
+        let job = serde_json::json!({
+            "id": "job-1", "name": "t", "job_toml": "", "base_dir": "", "mode": "full",
+            "frames": 2, "priority": 0, "seq": 1, "state": "running",
+            "submitted_unix_ms": 0, "finished_unix_ms": 0,
+            "frame_keys": ["", "ab12"], "plan_state": "",
+        });
+        let job: JobRecord = serde_json::from_value(job).unwrap();
+        assert_eq!(job.frame_keys, [None, Some("ab12".to_string())]);
+        assert_eq!((job.idempotency_key, job.reason), (None, None));
     }
 }

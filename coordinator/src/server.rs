@@ -478,7 +478,7 @@ impl JobService for JobApi {
             })
             .await?;
         Ok(Response::new(pb::SubmitJobResponse {
-            job_id: resp.job_id,
+            job_id: resp.job_id.into(),
             created: resp.created,
             warnings: resp.warnings,
         }))
@@ -558,6 +558,9 @@ impl JobService for JobApi {
                 let dir = cache_dir.clone();
                 // Reading and encoding a frame is CPU and disk work: off the runtime.
                 let png = tokio::task::spawn_blocking(move || {
+                    let key = key.ok_or_else(|| {
+                        Status::data_loss(format!("frame {index}: the job has no key for it"))
+                    })?;
                     crate::delivered::frame_png(&dir, &key, &display)
                         .map_err(|e| Status::data_loss(format!("frame {index}: {e}")))
                 })
@@ -740,13 +743,13 @@ impl WorkerService for WorkerApi {
                 address,
                 threads: r.threads,
                 capabilities,
-                previous_worker_id: r.previous_worker_id,
+                previous_worker_id: convert::from_wire(r.previous_worker_id),
                 held_leases,
             })
             .await?;
         let policy = self.sched.policy();
         Ok(Response::new(pb::RegisterResponse {
-            worker_id: resp.worker_id,
+            worker_id: resp.worker_id.into(),
             epoch: resp.epoch,
             heartbeat_interval_ms: policy.heartbeat_interval.as_millis() as u32,
             lease_ttl_ms: policy.lease_ttl.as_millis() as u32,
@@ -798,7 +801,7 @@ impl WorkerService for WorkerApi {
             // The task runs again (elsewhere if it can); the damaged entry is quarantined.
             self.sched
                 .fail(FailRequest {
-                    worker_id: r.worker_id,
+                    worker_id: r.worker_id.into(),
                     epoch: r.epoch,
                     lease,
                     error: format!("its output does not verify: {why}"),
@@ -811,7 +814,7 @@ impl WorkerService for WorkerApi {
         let accepted = self
             .sched
             .complete(CompleteRequest {
-                worker_id: r.worker_id,
+                worker_id: r.worker_id.into(),
                 epoch: r.epoch,
                 lease,
                 output_keys: r.output_keys,
@@ -830,7 +833,7 @@ impl WorkerService for WorkerApi {
         let r = request.into_inner();
         self.sched
             .fail(FailRequest {
-                worker_id: r.worker_id,
+                worker_id: r.worker_id.into(),
                 epoch: r.epoch,
                 lease: convert::lease_ref_from_pb(r.lease)?,
                 error: r.error,

@@ -320,8 +320,8 @@ fn fuzz_job_parser_and_validator() {
     quietly(|| {
         fuzz("job", seeds("job", &extra), 4, |input| {
             let text = String::from_utf8_lossy(input);
-            let _ = glimpse_common::job::JobSpec::parse(&text, &path);
-            let _ = glimpse_coordinator::jobspec::validate(&text);
+            // The coordinator's check is the job model's parser (JobSpec::parse) and more.
+            let _ = glimpse_coordinator::jobspec::validate(&text, &path);
         })
     });
 }

@@ -1580,8 +1580,8 @@ mod embedded {
             Some(&RendererProbe),
         )
         .map_err(|e| anyhow::anyhow!("job file: {e}"))?;
-        if summary.mode == glimpse_common::job::Mode::Noop {
-            return Ok(vec![false; summary.frames as usize]);
+        if summary.mode() == glimpse_common::job::Mode::Noop {
+            return Ok(vec![false; summary.frames() as usize]);
         }
         Ok(summary
             .frame_keys
@@ -1615,7 +1615,7 @@ mod embedded {
                     cpu_seconds: t.cpu_seconds,
                     wall_seconds: t.wall_seconds,
                     attempts: t.attempt,
-                    worker_id: t.worker_id,
+                    worker_id: t.worker_id.map(String::from).unwrap_or_default(),
                     reused_output,
                     stage_cpu_seconds: outcome.map(|o| o.stage_cpu_seconds).unwrap_or_default(),
                 }

@@ -116,7 +116,7 @@ fn job_json(v: &JobView) -> Value {
         "mode": r.mode,
         "frames": r.frames,
         "frames_done": v.frames_done,
-        "frames_ready": r.frame_keys.iter().map(|k| !k.is_empty()).collect::<Vec<bool>>(),
+        "frames_ready": r.frame_keys.iter().map(Option::is_some).collect::<Vec<bool>>(),
         "stages": v.stages.iter().map(|s| json!({
             "stage": s.stage, "done": s.done, "total": s.total,
             "running": s.running, "failed": s.failed,
@@ -257,12 +257,7 @@ async fn frame_png(State(d): State<Dashboard>, Path((id, frame)): Path<(String, 
         return not_found("job");
     };
     let record = view.record;
-    let Some(key) = record
-        .frame_keys
-        .get(frame as usize)
-        .filter(|k| !k.is_empty())
-        .cloned()
-    else {
+    let Some(key) = record.frame_keys.get(frame as usize).cloned().flatten() else {
         return not_found("frame");
     };
     let display = match crate::delivered::job_display(&record) {

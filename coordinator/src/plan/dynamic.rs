@@ -310,18 +310,6 @@ fn fail(msg: String) -> PlanStep {
     }
 }
 
-/// The job's `[photons]` settings from its canonical form.
-pub fn photon_settings(canonical: &serde_json::Value) -> Result<PhotonSettings, String> {
-    let s: PhotonSettings = match canonical.get("photons") {
-        Some(v) => {
-            serde_json::from_value(v.clone()).map_err(|e| format!("field `photons`: {e}"))?
-        }
-        None => PhotonSettings::default(),
-    };
-    s.validate().map_err(|e| e.to_string())?;
-    Ok(s)
-}
-
 impl DynamicPlan {
     fn load(ctx: &JobContext<'_>) -> Result<DynamicState, String> {
         serde_json::from_str(&ctx.job.plan_state)
@@ -670,10 +658,7 @@ impl Plan for DynamicPlan {
     }
 
     fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep {
-        let settings = match photon_settings(&ctx.summary.canonical) {
-            Ok(s) => s,
-            Err(e) => return fail(e),
-        };
+        let settings = ctx.summary.spec.photon_settings();
         let frames = ctx.job.frames;
         if frames == 0 {
             return fail("a dynamic job needs at least one frame".into());
@@ -933,14 +918,8 @@ mod tests {
         mut pick: impl FnMut(usize) -> usize,
     ) -> Run {
         let summary = JobSummary {
-            mode: glimpse_common::job::Mode::Dynamic,
-            frames,
-            canonical: json!({ "photons": photons, "frames": frames }),
-            warnings: Vec::new(),
-            frame_keys: Vec::new(),
             static_scene: mock.static_scene,
-            indirect_scope: None,
-            display_exposure: None,
+            ..test_support::summary("dynamic", frames, photons)
         };
         let mut job = job(frames);
         let dir = std::path::PathBuf::from("/nonexistent");
@@ -1282,18 +1261,13 @@ mod tests {
     }
 
     #[test]
-    fn bad_settings_and_bad_results_fail_with_a_reason() {
+    fn bad_results_fail_with_a_reason() {
         let mock = Mock {
             seg_lens: vec![2],
             static_scene: false,
             aqm: |_, _| f64::NAN,
             batch: 1000,
         };
-        let r = run(json!({ "d_thr_pct": -1.0 }), 2, &mock, fifo);
-        let Some(PlanEnd::Failed(msg)) = r.end else {
-            panic!("{:?}", r.end)
-        };
-        assert!(msg.contains("photons.d_thr_pct"), "{msg}");
         let r = run(json!({}), 2, &mock, fifo);
         let Some(PlanEnd::Failed(msg)) = r.end else {
             panic!("{:?}", r.end)

@@ -29,7 +29,7 @@ use glimpse_common::task::TaskParams;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::dynamic::{DynamicPlan, DynamicState, Phase, photon_settings};
+use super::dynamic::{DynamicPlan, DynamicState, Phase};
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
 use crate::jobspec::JobSummary;
 use crate::model::{Decision, JobRecord};
@@ -133,10 +133,7 @@ impl Plan for WithIndirect {
         let Some(scope) = ctx.summary.indirect_scope.clone() else {
             return self.inner.initial_tasks(ctx);
         };
-        let settings = match photon_settings(&ctx.summary.canonical) {
-            Ok(s) => s,
-            Err(e) => return fail(e),
-        };
+        let settings = ctx.summary.spec.photon_settings();
         let frames = ctx.job.frames;
         let k = frames / 2;
         let (phase, mut step) = DynamicState::start_shared(&settings, frames, scope, k, false);
@@ -281,7 +278,7 @@ mod tests {
     use super::*;
     use crate::model::TaskKind;
     use crate::plan::FullPlan;
-    use crate::plan::test_support::{job, task_record};
+    use crate::plan::test_support::{self, job, task_record};
 
     /// Drive a full job of `frames` frames to its end (FIFO); every task issued, in order.
     fn drive(scope: Option<&str>, frames: u32) -> (Vec<NewTask>, Option<PlanEnd>, JobRecord) {
@@ -289,14 +286,13 @@ mod tests {
             .map(|f| glimpse_common::cache::CacheKey::derive("t", &[&f.to_le_bytes()]).to_string())
             .collect();
         let summary = JobSummary {
-            mode: glimpse_common::job::Mode::Full,
-            frames,
-            canonical: json!({ "photons": { "initial_per_frame": 2000, "batch_size": 500 } }),
-            warnings: Vec::new(),
             frame_keys: keys,
-            static_scene: false,
             indirect_scope: scope.map(str::to_string),
-            display_exposure: None,
+            ..test_support::summary(
+                "full",
+                frames,
+                json!({ "initial_per_frame": 2000, "batch_size": 500 }),
+            )
         };
         let plan = WithIndirect::new(Arc::new(FullPlan));
         let dir = std::path::PathBuf::from("/nonexistent");
@@ -398,16 +394,7 @@ mod tests {
             assert!(t.input_keys.contains(&solution));
         }
         let plan = WithIndirect::new(Arc::new(FullPlan));
-        let summary = JobSummary {
-            mode: glimpse_common::job::Mode::Full,
-            frames: 3,
-            canonical: json!({}),
-            warnings: Vec::new(),
-            frame_keys: Vec::new(),
-            static_scene: false,
-            indirect_scope: None,
-            display_exposure: None,
-        };
+        let summary = test_support::summary("full", 3, json!({}));
         let dir = std::path::PathBuf::from("/nonexistent");
         let report = plan.report(&JobContext {
             job: &job,

@@ -1,7 +1,21 @@
 //! Records the plans' unit tests drive their plans with.
 
 use super::NewTask;
+use crate::jobspec::{self, JobSummary};
 use crate::model::{JobRecord, JobState, TaskRecord, TaskState};
+
+/// The summary of a job of `mode` with `frames` frames and `[photons]` = `photons`, as
+/// [`jobspec::validate`] makes it (no scene read: no frame keys, nothing else derived).
+pub fn summary(mode: &str, frames: u32, photons: serde_json::Value) -> JobSummary {
+    let job = serde_json::json!({
+        "scene": "scene.obj",
+        "mode": mode,
+        "frames": frames,
+        "photons": photons,
+    });
+    let text = toml::to_string(&job).expect("a TOML table");
+    jobspec::validate(&text, std::path::Path::new("/jobs/job.toml")).expect("a valid job")
+}
 
 /// A running job of `mode` with `frames` frames and no plan state yet.
 pub fn job(mode: &str, frames: u32) -> JobRecord {
@@ -19,7 +33,7 @@ pub fn job(mode: &str, frames: u32) -> JobRecord {
         reason: None,
         submitted_unix_ms: 0,
         finished_unix_ms: 0,
-        frame_keys: vec![String::new(); frames as usize],
+        frame_keys: vec![None; frames as usize],
         plan_state: String::new(),
         display_exposure: None,
     }
@@ -46,7 +60,7 @@ pub fn task_record(t: &NewTask, cpu_seconds: f64) -> TaskRecord {
         completed_attempt: 1,
         result_json: String::new(),
         error: None,
-        worker_id: String::new(),
+        worker_id: None,
         cpu_seconds,
         wall_seconds: cpu_seconds,
     }

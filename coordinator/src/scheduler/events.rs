@@ -8,7 +8,7 @@ use tokio::sync::broadcast;
 
 use super::views::job_view;
 use super::{JobEntry, JobView, State};
-use crate::model::{Decision, EventBody, EventRecord, LogLevel, LogLine, now_unix_ms};
+use crate::model::{Decision, EventBody, EventRecord, JobId, LogLevel, LogLine, now_unix_ms};
 use crate::store::Mutation;
 
 /// Log lines kept per job for late watchers.
@@ -48,7 +48,7 @@ pub(super) fn push_log(job: &mut JobEntry, event: JobEvent) {
 }
 
 impl State {
-    fn emit(&mut self, job_id: &str, kind: JobEventKind) -> u64 {
+    fn emit(&mut self, job_id: &JobId, kind: JobEventKind) -> u64 {
         let Some(job) = self.jobs.get_mut(job_id) else {
             return 0;
         };
@@ -66,7 +66,7 @@ impl State {
     }
 
     /// Broadcasts the job's status to its watchers (if any).
-    pub(super) fn progress(&mut self, job_id: &str) {
+    pub(super) fn progress(&mut self, job_id: &JobId) {
         let Some(job) = self.jobs.get(job_id) else {
             return;
         };
@@ -79,7 +79,7 @@ impl State {
 
     pub(super) fn log(
         &mut self,
-        job_id: &str,
+        job_id: &JobId,
         level: LogLevel,
         message: String,
         tx: &mut Vec<Mutation>,
@@ -90,26 +90,26 @@ impl State {
                 unix_ms: now_unix_ms(),
                 level,
                 message,
-                worker_id: String::new(),
-                task_id: String::new(),
+                worker_id: None,
+                task_id: None,
             },
             tx,
         );
     }
 
-    pub(super) fn log_line(&mut self, job_id: &str, line: LogLine, tx: &mut Vec<Mutation>) {
+    pub(super) fn log_line(&mut self, job_id: &JobId, line: LogLine, tx: &mut Vec<Mutation>) {
         let sequence = self.emit(job_id, JobEventKind::Log(line.clone()));
         tx.push(Mutation::AppendEvent(EventRecord {
-            job_id: job_id.to_string(),
+            job_id: job_id.clone(),
             sequence,
             body: EventBody::Log(line),
         }));
     }
 
-    pub(super) fn decision(&mut self, job_id: &str, d: Decision, tx: &mut Vec<Mutation>) {
+    pub(super) fn decision(&mut self, job_id: &JobId, d: Decision, tx: &mut Vec<Mutation>) {
         let sequence = self.emit(job_id, JobEventKind::Decision(d.clone()));
         tx.push(Mutation::AppendEvent(EventRecord {
-            job_id: job_id.to_string(),
+            job_id: job_id.clone(),
             sequence,
             body: EventBody::Decision(d),
         }));

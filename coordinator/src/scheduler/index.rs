@@ -6,7 +6,7 @@
 use std::cmp::Reverse;
 use std::collections::{BTreeSet, HashMap};
 
-use crate::model::TaskKind;
+use crate::model::{TaskId, TaskKind, WorkerId};
 
 /// Candidates of equal priority scanned for a cache-locality match.
 const AFFINITY_SCAN: usize = 16;
@@ -18,11 +18,11 @@ pub(super) struct QueueKey {
     priority: Reverse<i32>,
     job_seq: u64,
     task_seq: u64,
-    task_id: String,
+    task_id: TaskId,
 }
 
 impl QueueKey {
-    pub(super) fn new(priority: i32, job_seq: u64, task_seq: u64, task_id: String) -> Self {
+    pub(super) fn new(priority: i32, job_seq: u64, task_seq: u64, task_id: TaskId) -> Self {
         QueueKey {
             priority: Reverse(priority),
             job_seq,
@@ -31,7 +31,7 @@ impl QueueKey {
         }
     }
 
-    pub(super) fn task_id(&self) -> &str {
+    pub(super) fn task_id(&self) -> &TaskId {
         &self.task_id
     }
 }
@@ -42,7 +42,7 @@ pub(super) struct DispatchIndex {
     queue: BTreeSet<QueueKey>,
     queued_by_kind: [u64; TaskKind::ALL.len()],
     /// Which worker wrote each cache key (for locality).
-    producer_of_key: HashMap<String, String>,
+    producer_of_key: HashMap<String, WorkerId>,
 }
 
 impl DispatchIndex {
@@ -80,7 +80,7 @@ impl DispatchIndex {
     }
 
     /// Remembers that `worker_id` wrote the cache entry `key`.
-    pub(super) fn record_producer(&mut self, key: String, worker_id: String) {
+    pub(super) fn record_producer(&mut self, key: String, worker_id: WorkerId) {
         self.producer_of_key.insert(key, worker_id);
     }
 
@@ -91,8 +91,8 @@ impl DispatchIndex {
     pub(super) fn pick<'a>(
         &self,
         worker_id: &str,
-        inputs_of: impl Fn(&str) -> &'a [String],
-        mut eligible: impl FnMut(&str) -> bool,
+        inputs_of: impl Fn(&TaskId) -> &'a [String],
+        mut eligible: impl FnMut(&TaskId) -> bool,
     ) -> Option<QueueKey> {
         let mut chosen: Option<&QueueKey> = None;
         let mut scanned = 0;
@@ -130,12 +130,12 @@ mod tests {
     #[derive(Default)]
     struct Fixture {
         index: DispatchIndex,
-        inputs: HashMap<String, Vec<String>>,
+        inputs: HashMap<TaskId, Vec<String>>,
     }
 
     impl Fixture {
-        fn push(&mut self, priority: i32, job_seq: u64, task_seq: u64, inputs: &[&str]) -> String {
-            let id = format!("job{job_seq}.{task_seq}");
+        fn push(&mut self, priority: i32, job_seq: u64, task_seq: u64, inputs: &[&str]) -> TaskId {
+            let id = TaskId::from(format!("job{job_seq}.{task_seq}"));
             self.inputs
                 .insert(id.clone(), inputs.iter().map(|k| k.to_string()).collect());
             let key = QueueKey::new(priority, job_seq, task_seq, id.clone());
@@ -143,25 +143,29 @@ mod tests {
             id
         }
 
-        fn pick_where(&self, worker: &str, eligible: impl FnMut(&str) -> bool) -> Option<String> {
+        fn pick_where(
+            &self,
+            worker: &str,
+            eligible: impl FnMut(&TaskId) -> bool,
+        ) -> Option<TaskId> {
             self.index
                 .pick(worker, |id| self.inputs[id].as_slice(), eligible)
-                .map(|key| key.task_id().to_string())
+                .map(|key| key.task_id().clone())
         }
 
-        fn pick(&self, worker: &str) -> Option<String> {
+        fn pick(&self, worker: &str) -> Option<TaskId> {
             self.pick_where(worker, |_| true)
         }
 
         /// Picks and dequeues until the queue is empty.
-        fn drain(&mut self, worker: &str) -> Vec<String> {
+        fn drain(&mut self, worker: &str) -> Vec<TaskId> {
             let mut order = Vec::new();
             while let Some(key) = self
                 .index
                 .pick(worker, |id| self.inputs[id].as_slice(), |_| true)
             {
                 assert!(self.index.remove(&key, TaskKind::RayTrace));
-                order.push(key.task_id().to_string());
+                order.push(key.task_id().clone());
             }
             order
         }
@@ -218,7 +222,7 @@ mod tests {
 
     /// `non_local` tasks whose input another worker wrote, then one whose input "me" wrote;
     /// returns the queue, the first task's id and the local task's id.
-    fn local_task_after(non_local: usize) -> (Fixture, String, String) {
+    fn local_task_after(non_local: usize) -> (Fixture, TaskId, TaskId) {
         let mut f = Fixture::default();
         let first = f.push(0, 1, 0, &["x"]);
         for seq in 1..non_local as u64 {
@@ -249,10 +253,10 @@ mod tests {
         }
         let mine = f.push(0, 1, 1000, &["mine"]);
         f.index.record_producer("mine".into(), "me".into());
-        let blocked: Vec<String> = (1..=2 * AFFINITY_SCAN as u64)
-            .map(|seq| format!("job1.{seq}"))
+        let blocked: Vec<TaskId> = (1..=2 * AFFINITY_SCAN as u64)
+            .map(|seq| TaskId::from(format!("job1.{seq}")))
             .collect();
-        let picked = f.pick_where("me", |id| !blocked.iter().any(|b| b == id));
+        let picked = f.pick_where("me", |id| !blocked.contains(id));
         assert_eq!(picked, Some(mine));
     }
 
@@ -272,7 +276,7 @@ mod tests {
         let first_eligible = f.push(0, 1, 2, &["b"]);
         let _third = f.push(0, 1, 3, &["c"]);
         f.index.record_producer("b".into(), "other".into());
-        let picked = f.pick_where("me", |id| id != ineligible);
+        let picked = f.pick_where("me", |id| *id != ineligible);
         assert_eq!(picked, Some(first_eligible));
     }
 

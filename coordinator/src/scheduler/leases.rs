@@ -7,13 +7,13 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use super::LeaseRef;
-use crate::model::{TaskRecord, TaskState};
+use crate::model::{TaskId, TaskRecord, TaskState};
 
 /// The expiry instant of every running task's lease. A lease lasts one TTL from its grant
 /// or its latest renewal.
 pub(super) struct LeaseExpiries {
     ttl: Duration,
-    expiry_by_task: HashMap<String, Instant>,
+    expiry_by_task: HashMap<TaskId, Instant>,
 }
 
 impl LeaseExpiries {
@@ -25,32 +25,31 @@ impl LeaseExpiries {
     }
 
     /// Starts `task_id`'s lease at `now`: it expires one TTL later.
-    pub(super) fn grant(&mut self, task_id: &str, now: Instant) {
-        self.expiry_by_task
-            .insert(task_id.to_string(), now + self.ttl);
+    pub(super) fn grant(&mut self, task_id: &TaskId, now: Instant) {
+        self.expiry_by_task.insert(task_id.clone(), now + self.ttl);
     }
 
     /// Extends `task_id`'s lease to one TTL after `now` (a heartbeat naming it).
-    pub(super) fn renew(&mut self, task_id: &str, now: Instant) {
+    pub(super) fn renew(&mut self, task_id: &TaskId, now: Instant) {
         self.grant(task_id, now);
     }
 
     /// Makes `task_id`'s lease, if it has one, expire at `now` (its worker is known gone).
-    pub(super) fn expire(&mut self, task_id: &str, now: Instant) {
+    pub(super) fn expire(&mut self, task_id: &TaskId, now: Instant) {
         if let Some(expiry) = self.expiry_by_task.get_mut(task_id) {
             *expiry = now;
         }
     }
 
     /// Forgets `task_id`'s lease (the task is no longer running).
-    pub(super) fn remove(&mut self, task_id: &str) {
+    pub(super) fn remove(&mut self, task_id: &TaskId) {
         self.expiry_by_task.remove(task_id);
     }
 
     /// The tasks whose lease has expired at `now` (an expiry at `now` included), sorted by
     /// task id so they are handled in a deterministic order.
-    pub(super) fn expired(&self, now: Instant) -> Vec<String> {
-        let mut expired: Vec<String> = self
+    pub(super) fn expired(&self, now: Instant) -> Vec<TaskId> {
+        let mut expired: Vec<TaskId> = self
             .expiry_by_task
             .iter()
             .filter(|(_, expiry)| **expiry <= now)
@@ -103,7 +102,7 @@ mod tests {
     fn a_lease_expires_exactly_one_ttl_after_its_grant() {
         let t0 = Instant::now();
         let mut leases = LeaseExpiries::new(TTL);
-        leases.grant("t1", t0);
+        leases.grant(&TaskId::from("t1"), t0);
         assert!(leases.expired(t0).is_empty());
         assert!(
             leases
@@ -118,8 +117,8 @@ mod tests {
     fn renewing_extends_a_lease_from_the_renewal() {
         let t0 = Instant::now();
         let mut leases = LeaseExpiries::new(TTL);
-        leases.grant("t1", t0);
-        leases.renew("t1", t0 + secs(5));
+        leases.grant(&TaskId::from("t1"), t0);
+        leases.renew(&TaskId::from("t1"), t0 + secs(5));
         assert!(leases.expired(t0 + TTL).is_empty());
         assert!(
             leases
@@ -133,12 +132,12 @@ mod tests {
     fn expire_and_remove() {
         let t0 = Instant::now();
         let mut leases = LeaseExpiries::new(TTL);
-        leases.grant("t1", t0);
-        leases.grant("t2", t0);
-        leases.expire("t1", t0 + secs(1));
-        leases.expire("unknown", t0 + secs(1));
+        leases.grant(&TaskId::from("t1"), t0);
+        leases.grant(&TaskId::from("t2"), t0);
+        leases.expire(&TaskId::from("t1"), t0 + secs(1));
+        leases.expire(&TaskId::from("unknown"), t0 + secs(1));
         assert_eq!(leases.expired(t0 + secs(1)), vec!["t1".to_string()]);
-        leases.remove("t1");
+        leases.remove(&TaskId::from("t1"));
         assert!(leases.expired(t0 + secs(1)).is_empty());
         assert_eq!(leases.expired(t0 + TTL), vec!["t2".to_string()]);
     }
@@ -148,9 +147,9 @@ mod tests {
         let t0 = Instant::now();
         let mut leases = LeaseExpiries::new(TTL);
         for id in ["job-2.7", "job-1.3", "job-2.10", "job-1.1", "job-3.5"] {
-            leases.grant(id, t0);
+            leases.grant(&TaskId::from(id), t0);
         }
-        leases.renew("job-3.5", t0 + secs(1));
+        leases.renew(&TaskId::from("job-3.5"), t0 + secs(1));
         assert_eq!(
             leases.expired(t0 + TTL),
             vec!["job-1.1", "job-1.3", "job-2.10", "job-2.7"]
@@ -182,7 +181,7 @@ mod tests {
             completed_attempt: 0,
             result_json: String::new(),
             error: None,
-            worker_id: worker_id.into(),
+            worker_id: Some(worker_id.into()),
             cpu_seconds: 0.0,
             wall_seconds: 0.0,
         }

@@ -119,11 +119,11 @@ struct JobEntry {
     summary: JobSummary,
     plan: Arc<dyn Plan>,
     /// The job's tasks in creation order.
-    task_ids: Vec<String>,
+    task_ids: Vec<TaskId>,
     open_tasks: usize,
     stages: BTreeMap<String, StageCounts>,
     /// Failures per (worker, kind).
-    failures_by_worker: HashMap<(String, TaskKind), u32>,
+    failures_by_worker: HashMap<(WorkerId, TaskKind), u32>,
     /// CPU seconds of the completed tasks (as their workers reported them).
     cpu_seconds: f64,
     next_event_seq: u64,
@@ -177,7 +177,7 @@ struct WorkerEntry {
     connected: bool,
     last_seen: Instant,
     last_seen_unix_ms: UnixMs,
-    running: HashSet<String>,
+    running: HashSet<TaskId>,
     /// Free bytes in the worker's view of the cache, as last reported (`None`: not yet).
     cache_free_bytes: Option<u64>,
 }
@@ -190,15 +190,16 @@ impl WorkerEntry {
 }
 
 struct State {
-    jobs: HashMap<String, JobEntry>,
-    job_order: BTreeMap<u64, String>,
-    idempotency: HashMap<String, String>,
-    tasks: HashMap<String, TaskEntry>,
+    jobs: HashMap<JobId, JobEntry>,
+    job_order: BTreeMap<u64, JobId>,
+    /// Idempotency key → the job it created.
+    idempotency: HashMap<String, JobId>,
+    tasks: HashMap<TaskId, TaskEntry>,
     /// The queued tasks in dispatch order, and who produced each cache key.
     index: DispatchIndex,
     /// When the lease of each running task expires.
     leases: LeaseExpiries,
-    workers: HashMap<String, WorkerEntry>,
+    workers: HashMap<WorkerId, WorkerEntry>,
     next_job_seq: u64,
     next_task_seq: u64,
     next_worker: u64,
@@ -297,7 +298,7 @@ impl Scheduler {
             });
         }
         let summary = submission::validate_job(&req, &self.policy).await?;
-        let plan = plan::for_mode(summary.mode);
+        let plan = plan::for_mode(summary.mode());
         let (resp, commit) = {
             let mut st = self.lock();
             if let Some(id) = st.resubmitted(&req)? {
@@ -396,14 +397,15 @@ impl Scheduler {
             if job.record.state.is_terminal() {
                 return Ok(job_view(job));
             }
+            let job_id = job.record.id.clone();
             let reason = if reason.is_empty() {
                 "cancelled by the user".to_string()
             } else {
                 format!("cancelled: {reason}")
             };
             let mut tx = Vec::new();
-            st.finish_job(job_id, JobState::Cancelled, reason, &mut tx);
-            (job_view(&st.jobs[job_id]), self.journal.write(tx))
+            st.finish_job(&job_id, JobState::Cancelled, reason, &mut tx);
+            (job_view(&st.jobs[&job_id]), self.journal.write(tx))
         };
         Self::durable(commit).await?;
         Ok(view)
@@ -477,28 +479,23 @@ impl Scheduler {
             let mut st = self.lock();
             let now = Instant::now();
             let mut tx = Vec::new();
-            let previous = (!req.previous_worker_id.is_empty())
-                .then_some(req.previous_worker_id.as_str())
-                .filter(|id| st.workers.contains_key(*id))
-                .map(str::to_string);
+            let previous = req
+                .previous_worker_id
+                .filter(|id| st.workers.contains_key(id));
             let id = match previous {
                 Some(id) => id,
                 None => {
                     let n = st.next_worker;
                     st.next_worker += 1;
-                    format!("w-{}-{n}", st.boot)
+                    WorkerId::from(format!("w-{}-{n}", st.boot))
                 }
             };
             let epoch = st.workers.get(&id).map_or(1, |w| w.record.epoch + 1);
             let (completed, failed) = st.workers.get(&id).map_or((0, 0), |w| {
                 (w.record.tasks_completed, w.record.tasks_failed)
             });
-            let held: HashSet<&str> = req
-                .held_leases
-                .iter()
-                .map(|l| l.lease_id.as_str())
-                .collect();
-            let previous_running: Vec<String> = st
+            let held: HashSet<&LeaseId> = req.held_leases.iter().map(|l| &l.lease_id).collect();
+            let previous_running: Vec<TaskId> = st
                 .workers
                 .get(&id)
                 .map(|w| w.running.iter().cloned().collect())
@@ -510,7 +507,7 @@ impl Scheduler {
                         && t.record
                             .lease
                             .as_ref()
-                            .is_some_and(|l| held.contains(l.lease_id.as_str()))
+                            .is_some_and(|l| held.contains(&l.lease_id))
                 });
                 if holds {
                     st.tasks.get_mut(&task_id).expect("checked").recovered = false;
@@ -633,9 +630,9 @@ impl Scheduler {
         let Some(job) = st.jobs.get(&t.job_id) else {
             return false;
         };
-        let blocked = |w: &str| {
+        let blocked = |w: &WorkerId| {
             job.failures_by_worker
-                .get(&(w.to_string(), t.kind))
+                .get(&(w.clone(), t.kind))
                 .is_some_and(|n| *n >= self.policy.blocklist_after)
         };
         if blocked(&worker.record.id) {
@@ -666,17 +663,17 @@ impl Scheduler {
             |task_id| self.eligible(st, &st.tasks[task_id], worker),
         )?;
         let now = Instant::now();
-        let lease_id = format!("l-{}-{}", st.boot, st.next_lease);
+        let lease_id = LeaseId::from(format!("l-{}-{}", st.boot, st.next_lease));
         st.next_lease += 1;
         let epoch = st.workers[worker_id].record.epoch;
-        let task_id = key.task_id().to_string();
+        let task_id = key.task_id().clone();
         let task = st.tasks.get_mut(&task_id).expect("queued task exists");
         task.record.state = TaskState::Running;
         task.record.attempt += 1;
-        task.record.worker_id = worker_id.to_string();
+        task.record.worker_id = Some(WorkerId::from(worker_id));
         task.record.lease = Some(Lease {
             lease_id,
-            worker_id: worker_id.to_string(),
+            worker_id: WorkerId::from(worker_id),
             epoch,
             granted_unix_ms: now_unix_ms(),
         });
@@ -775,7 +772,7 @@ impl Scheduler {
             {
                 return Ok(true);
             }
-            if !Self::lease_is_current(&st, &req.worker_id, req.epoch, &req.lease) {
+            if !Self::lease_is_current(&st, req.worker_id.as_str(), req.epoch, &req.lease) {
                 metrics::counter!("glimpse_completions_rejected_total").increment(1);
                 tracing::warn!(task = %req.lease.task_id, lease = %req.lease.lease_id,
                     worker = %req.worker_id, "rejected a completion whose lease is not current");
@@ -799,7 +796,7 @@ impl Scheduler {
     pub async fn fail(&self, req: FailRequest) -> Result<(), SchedError> {
         let commit = {
             let mut st = self.lock();
-            if !Self::lease_is_current(&st, &req.worker_id, req.epoch, &req.lease) {
+            if !Self::lease_is_current(&st, req.worker_id.as_str(), req.epoch, &req.lease) {
                 return Ok(());
             }
             let mut tx = Vec::new();
@@ -838,8 +835,8 @@ impl Scheduler {
         let job_id = st.tasks[&lease.task_id].record.job_id.clone();
         let mut tx = Vec::new();
         for mut line in lines {
-            line.worker_id = worker_id.to_string();
-            line.task_id = lease.task_id.clone();
+            line.worker_id = Some(WorkerId::from(worker_id));
+            line.task_id = Some(lease.task_id.clone());
             st.log_line(&job_id, line, &mut tx);
         }
         self.journal.write_async(tx);
@@ -851,7 +848,7 @@ impl Scheduler {
         {
             let mut st = self.lock();
             let now = Instant::now();
-            let held: Vec<String> = st
+            let held: Vec<TaskId> = st
                 .workers
                 .values_mut()
                 .filter(|w| w.record.hostname == hostname && w.connected)
@@ -885,7 +882,7 @@ impl Scheduler {
             }
             let recovered = t.recovered;
             metrics::counter!("glimpse_lease_expiries_total").increment(1);
-            let worker = t.record.worker_id.clone();
+            let worker = t.record.worker_id.clone().unwrap_or_default();
             tracing::warn!(task = %task_id, %worker, "lease expired; requeueing");
             st.requeue(task_id, "lease expired", !recovered, &mut tx);
             if let Some(t) = st.tasks.get(task_id)

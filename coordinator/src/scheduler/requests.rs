@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use crate::model::{TaskKind, TaskRecord};
+use crate::model::{JobId, LeaseId, TaskId, TaskKind, TaskRecord, WorkerId};
 
 /// A lease handed to a worker.
 #[derive(Clone, Debug, PartialEq)]
@@ -19,8 +19,8 @@ pub struct LeasedTask {
 /// A worker's reference to one lease.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct LeaseRef {
-    pub lease_id: String,
-    pub task_id: String,
+    pub lease_id: LeaseId,
+    pub task_id: TaskId,
     pub attempt: u32,
 }
 
@@ -36,7 +36,7 @@ pub struct SubmitRequest {
 }
 
 pub struct SubmitResponse {
-    pub job_id: String,
+    pub job_id: JobId,
     pub created: bool,
     pub warnings: Vec<String>,
 }
@@ -47,17 +47,18 @@ pub struct RegisterRequest {
     pub address: String,
     pub threads: u32,
     pub capabilities: Vec<TaskKind>,
-    pub previous_worker_id: String,
+    /// The id this worker had before (`None`: a first registration).
+    pub previous_worker_id: Option<WorkerId>,
     pub held_leases: Vec<LeaseRef>,
 }
 
 pub struct RegisterResponse {
-    pub worker_id: String,
+    pub worker_id: WorkerId,
     pub epoch: u64,
 }
 
 pub struct CompleteRequest {
-    pub worker_id: String,
+    pub worker_id: WorkerId,
     pub epoch: u64,
     pub lease: LeaseRef,
     pub output_keys: Vec<String>,
@@ -67,7 +68,7 @@ pub struct CompleteRequest {
 }
 
 pub struct FailRequest {
-    pub worker_id: String,
+    pub worker_id: WorkerId,
     pub epoch: u64,
     pub lease: LeaseRef,
     pub error: String,

@@ -36,7 +36,8 @@ impl State {
     }
 
     fn restore_job(&mut self, job: JobRecord) -> Result<(), SchedError> {
-        let summary = jobspec::validate(&job.job_toml).map_err(|e| {
+        let job_path = std::path::Path::new(&job.base_dir).join("job.toml");
+        let summary = jobspec::validate(&job.job_toml, &job_path).map_err(|e| {
             SchedError::Internal(format!("journalled job {} no longer parses: {e}", job.id))
         })?;
         self.next_job_seq = self.next_job_seq.max(job.seq + 1);
@@ -44,7 +45,7 @@ impl State {
             self.idempotency.insert(key.clone(), job.id.clone());
         }
         self.job_order.insert(job.seq, job.id.clone());
-        let plan = plan::for_mode(summary.mode);
+        let plan = plan::for_mode(summary.mode());
         self.jobs
             .insert(job.id.clone(), JobEntry::new(job, summary, plan));
         Ok(())
@@ -114,9 +115,10 @@ impl State {
         }
         if task.state == TaskState::Succeeded {
             job.cpu_seconds += task.cpu_seconds;
-            for key in &task.output_keys {
-                self.index
-                    .record_producer(key.clone(), task.worker_id.clone());
+            if let Some(worker) = &task.worker_id {
+                for key in &task.output_keys {
+                    self.index.record_producer(key.clone(), worker.clone());
+                }
             }
         }
         let job_seq = job.record.seq;
@@ -135,7 +137,9 @@ impl State {
                 // Wait one TTL for the worker to re-register and claim it.
                 entry.recovered = true;
                 self.leases.grant(&entry.record.id, now);
-                if let Some(w) = self.workers.get_mut(&entry.record.worker_id) {
+                if let Some(w) =
+                    (entry.record.worker_id.as_ref()).and_then(|w| self.workers.get_mut(w))
+                {
                     w.running.insert(entry.record.id.clone());
                 }
             }

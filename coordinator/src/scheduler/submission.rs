@@ -9,7 +9,7 @@ use std::time::Duration;
 use super::{JobEntry, Policy, SchedError, Scheduler, State, SubmitRequest, SubmitResponse};
 use crate::jobspec::{self, JobSummary};
 use crate::journal::Commit;
-use crate::model::{JobRecord, JobState, LogLevel, now_unix_ms};
+use crate::model::{JobId, JobRecord, JobState, LogLevel, now_unix_ms};
 use crate::plan::{JobContext, Plan};
 use crate::store::Mutation;
 use glimpse_common::job::Mode;
@@ -42,11 +42,13 @@ pub(super) fn check_request(req: &SubmitRequest, policy: &Policy) -> Result<(), 
             message: format!("must be an absolute path, got {:?}", req.base_dir),
         });
     }
-    let cheap = jobspec::validate(&req.job_toml).map_err(|e| SchedError::InvalidArgument {
-        field: e.field,
-        message: e.message,
-    })?;
-    if cheap.mode == Mode::Noop && !policy.allow_noop_jobs {
+    let job_path = Path::new(&req.base_dir).join("job.toml");
+    let cheap =
+        jobspec::validate(&req.job_toml, &job_path).map_err(|e| SchedError::InvalidArgument {
+            field: e.field,
+            message: e.message,
+        })?;
+    if cheap.mode() == Mode::Noop && !policy.allow_noop_jobs {
         return Err(SchedError::InvalidArgument {
             field: "mode".into(),
             message: "\"noop\" is internal (the dispatch benchmark's empty tasks): use \
@@ -107,7 +109,7 @@ impl Scheduler {
     ) -> (SubmitResponse, Commit) {
         let seq = st.next_job_seq;
         st.next_job_seq += 1;
-        let id = format!("job-{seq:06}-{}", &st.boot[..4]);
+        let id = JobId::from(format!("job-{seq:06}-{}", &st.boot[..4]));
         let idempotency_key = req.idempotency_key.clone();
         let record = new_job_record(&id, seq, req, &summary);
         let entry = JobEntry::new(record, summary.clone(), plan.clone());
@@ -136,7 +138,7 @@ impl Scheduler {
             format!(
                 "job submitted: mode {}, {} frames, {} tasks",
                 plan.name(),
-                summary.frames,
+                summary.frames(),
                 n_tasks
             ),
             &mut tx,
@@ -160,9 +162,9 @@ impl Scheduler {
 }
 
 /// The record of a newly submitted job `id` (submission number `seq`), queued.
-fn new_job_record(id: &str, seq: u64, req: SubmitRequest, summary: &JobSummary) -> JobRecord {
+fn new_job_record(id: &JobId, seq: u64, req: SubmitRequest, summary: &JobSummary) -> JobRecord {
     JobRecord {
-        id: id.to_string(),
+        id: id.clone(),
         name: if req.name.is_empty() {
             id.to_string()
         } else {
@@ -171,15 +173,15 @@ fn new_job_record(id: &str, seq: u64, req: SubmitRequest, summary: &JobSummary) 
         idempotency_key: req.idempotency_key,
         job_toml: req.job_toml,
         base_dir: req.base_dir,
-        mode: summary.mode,
-        frames: summary.frames,
+        mode: summary.mode(),
+        frames: summary.frames(),
         priority: req.priority,
         seq,
         state: JobState::Queued,
         reason: None,
         submitted_unix_ms: now_unix_ms(),
         finished_unix_ms: 0,
-        frame_keys: vec![String::new(); summary.frames as usize],
+        frame_keys: vec![None; summary.frames() as usize],
         plan_state: String::new(),
         display_exposure: summary.display_exposure,
     }
@@ -190,7 +192,7 @@ impl State {
     /// A key names one submission, as in every idempotent API (Stripe's, Google's AIP-155):
     /// a retry of the same request gets the job it made; the key with another request is an
     /// error, never a silent answer about a job the caller did not ask for.
-    pub(super) fn resubmitted(&self, req: &SubmitRequest) -> Result<Option<String>, SchedError> {
+    pub(super) fn resubmitted(&self, req: &SubmitRequest) -> Result<Option<JobId>, SchedError> {
         let Some(key) = &req.idempotency_key else {
             return Ok(None);
         };
@@ -202,7 +204,7 @@ impl State {
         };
         let r = &job.record;
         let same_name = if req.name.is_empty() {
-            r.name == r.id
+            r.name == r.id.as_str()
         } else {
             r.name == req.name
         };

@@ -9,14 +9,16 @@ use glimpse_common::task::{TaskOutcome, TaskParams};
 use tokio::sync::broadcast;
 
 use super::{CompleteRequest, FailRequest, Policy, State, TaskEntry};
-use crate::model::{JobState, LogLevel, TaskKind, TaskRecord, TaskState, now_unix_ms};
+use crate::model::{
+    JobId, JobState, LogLevel, TaskId, TaskKind, TaskRecord, TaskState, WorkerId, now_unix_ms,
+};
 use crate::plan::{CompletedTask, JobContext, NewTask, PlanEnd, PlanStep};
 use crate::store::Mutation;
 
 impl State {
     /// Applies a plan step: new tasks queued, frames recorded, decisions announced, maybe
     /// the job's end. Pushes the job record last-written to `tx` when it changed.
-    pub(super) fn apply_step(&mut self, job_id: &str, step: PlanStep, tx: &mut Vec<Mutation>) {
+    pub(super) fn apply_step(&mut self, job_id: &JobId, step: PlanStep, tx: &mut Vec<Mutation>) {
         let now = Instant::now();
         for d in step.decisions {
             self.decision(job_id, d, tx);
@@ -26,7 +28,7 @@ impl State {
         let mut changed = false;
         for (frame, key) in step.frames_done {
             if let Some(slot) = job.record.frame_keys.get_mut(frame as usize) {
-                *slot = key;
+                *slot = Some(key);
                 changed = true;
             }
         }
@@ -77,7 +79,7 @@ impl State {
     /// Moves a non-terminal task to a terminal state, keeping counters right.
     pub(super) fn set_task_terminal(
         &mut self,
-        task_id: &str,
+        task_id: &TaskId,
         to: TaskState,
         tx: &mut Vec<Mutation>,
     ) {
@@ -101,7 +103,7 @@ impl State {
         tx.push(Mutation::PutTask(self.tasks[task_id].record.clone()));
         if from == TaskState::Running {
             self.leases.remove(task_id);
-            if let Some(w) = self.workers.get_mut(&worker) {
+            if let Some(w) = worker.as_ref().and_then(|w| self.workers.get_mut(w)) {
                 w.running.remove(task_id);
             }
         }
@@ -122,7 +124,7 @@ impl State {
     /// Gives a running task back to the queue; `counts` charges the failure to the task.
     pub(super) fn requeue(
         &mut self,
-        task_id: &str,
+        task_id: &TaskId,
         why: &str,
         counts: bool,
         tx: &mut Vec<Mutation>,
@@ -149,7 +151,7 @@ impl State {
         self.index.publish_queue_depth(kind);
         metrics::counter!("glimpse_tasks_requeued_total", "kind" => kind.as_str()).increment(1);
         self.leases.remove(task_id);
-        if let Some(w) = self.workers.get_mut(&worker) {
+        if let Some(w) = worker.as_ref().and_then(|w| self.workers.get_mut(w)) {
             w.running.remove(task_id);
         }
         if let Some(job) = self.jobs.get_mut(&job_id) {
@@ -159,7 +161,10 @@ impl State {
         self.log(
             &job_id,
             LogLevel::Warn,
-            format!("task {task_id} requeued: {why} (worker {worker})"),
+            format!(
+                "task {task_id} requeued: {why} (worker {})",
+                worker.as_ref().map_or("", WorkerId::as_str)
+            ),
             tx,
         );
         self.progress(&job_id);
@@ -322,7 +327,7 @@ impl State {
     }
 
     /// There are live workers able to run `kind`, and each is blocklisted for it in `job_id`.
-    fn blocklisted_everywhere(&self, job_id: &str, kind: TaskKind, policy: &Policy) -> bool {
+    fn blocklisted_everywhere(&self, job_id: &JobId, kind: TaskKind, policy: &Policy) -> bool {
         let Some(job) = self.jobs.get(job_id) else {
             return false;
         };
@@ -347,7 +352,7 @@ impl State {
     /// the next heartbeat answer), the end is journalled and announced.
     pub(super) fn finish_job(
         &mut self,
-        job_id: &str,
+        job_id: &JobId,
         state: JobState,
         reason: String,
         tx: &mut Vec<Mutation>,
@@ -358,7 +363,7 @@ impl State {
         if job.record.state.is_terminal() {
             return;
         }
-        let open: Vec<String> = job
+        let open: Vec<TaskId> = job
             .task_ids
             .iter()
             .filter(|id| {
@@ -396,10 +401,10 @@ impl State {
 }
 
 /// The record of a task a plan step adds to job `job_id` (priority `job_priority`), queued.
-fn new_task_record(job_id: &str, seq: u64, job_priority: i32, nt: NewTask) -> TaskRecord {
+fn new_task_record(job_id: &JobId, seq: u64, job_priority: i32, nt: NewTask) -> TaskRecord {
     TaskRecord {
-        id: format!("{job_id}.{seq}"),
-        job_id: job_id.to_string(),
+        id: TaskId::from(format!("{job_id}.{seq}")),
+        job_id: job_id.clone(),
         kind: nt.kind,
         stage: nt.stage,
         params_json: serde_json::to_string(&nt.params).expect("task params serialise"),
@@ -416,7 +421,7 @@ fn new_task_record(job_id: &str, seq: u64, job_priority: i32, nt: NewTask) -> Ta
         completed_attempt: 0,
         result_json: String::new(),
         error: None,
-        worker_id: String::new(),
+        worker_id: None,
         cpu_seconds: 0.0,
         wall_seconds: 0.0,
     }

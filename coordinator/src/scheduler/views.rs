@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use super::{JobEntry, Policy, State, WorkerEntry};
-use crate::model::{JobRecord, TaskKind, UnixMs, WorkerRecord};
+use crate::model::{JobId, JobRecord, TaskId, TaskKind, UnixMs, WorkerId, WorkerRecord};
 
 /// One stage's counters as shown to clients.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -34,21 +34,16 @@ pub struct WorkerView {
     pub record: WorkerRecord,
     pub alive: bool,
     pub last_heartbeat_unix_ms: UnixMs,
-    pub running_task_ids: Vec<String>,
+    pub running_task_ids: Vec<TaskId>,
     /// The unfinished jobs and task kinds the worker is blocklisted for (it failed them
     /// `Policy::blocklist_after` times), in job order.
-    pub blocklisted: Vec<(String, TaskKind)>,
+    pub blocklisted: Vec<(JobId, TaskKind)>,
 }
 
 /// The job's status without its waiting reason (which needs the workers: [`view_of`]).
 pub(super) fn job_view(job: &JobEntry) -> JobView {
     JobView {
-        frames_done: job
-            .record
-            .frame_keys
-            .iter()
-            .filter(|k| !k.is_empty())
-            .count() as u32,
+        frames_done: job.record.frame_keys.iter().flatten().count() as u32,
         stages: job
             .stages
             .iter()
@@ -133,7 +128,11 @@ pub(super) fn worker_views(st: &State, policy: &Policy) -> Vec<WorkerView> {
 
 /// The unfinished jobs and task kinds `worker_id` is blocklisted for (failed
 /// `blocklist_after` times), in job order.
-fn blocklisted_for(st: &State, worker_id: &str, blocklist_after: u32) -> Vec<(String, TaskKind)> {
+fn blocklisted_for(
+    st: &State,
+    worker_id: &WorkerId,
+    blocklist_after: u32,
+) -> Vec<(JobId, TaskKind)> {
     let mut out = Vec::new();
     for id in st.job_order.values() {
         let Some(job) = st.jobs.get(id).filter(|j| !j.record.state.is_terminal()) else {

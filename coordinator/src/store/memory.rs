@@ -4,17 +4,18 @@
 use std::collections::{BTreeMap, HashMap};
 
 use super::{Mutation, Snapshot, Store, StoreError};
-use crate::model::{EventRecord, JobRecord, TaskRecord, WorkerRecord};
+use crate::model::{EventRecord, JobId, JobRecord, TaskId, TaskRecord, WorkerId, WorkerRecord};
 
 #[derive(Default)]
 pub struct MemoryStore {
     jobs: BTreeMap<u64, JobRecord>,
-    job_seq: HashMap<String, u64>,
-    keys: HashMap<String, String>,
+    job_seq: HashMap<JobId, u64>,
+    /// Idempotency key → its job.
+    keys: HashMap<String, JobId>,
     tasks: BTreeMap<u64, TaskRecord>,
-    task_seq: HashMap<String, u64>,
-    workers: BTreeMap<String, WorkerRecord>,
-    events: BTreeMap<(String, u64), EventRecord>,
+    task_seq: HashMap<TaskId, u64>,
+    workers: BTreeMap<WorkerId, WorkerRecord>,
+    events: BTreeMap<(JobId, u64), EventRecord>,
 }
 
 impl MemoryStore {
@@ -28,16 +29,16 @@ impl MemoryStore {
                 let owner = keys
                     .get(key)
                     .copied()
-                    .or_else(|| self.keys.get(key).map(String::as_str));
+                    .or_else(|| self.keys.get(key).map(JobId::as_str));
                 if let Some(owner) = owner
-                    && owner != job.id
+                    && owner != job.id.as_str()
                 {
                     return Err(StoreError::DuplicateIdempotencyKey {
                         key: key.to_string(),
                         job_id: owner.to_string(),
                     });
                 }
-                keys.insert(key, &job.id);
+                keys.insert(key, job.id.as_str());
             }
         }
         Ok(())

@@ -195,7 +195,7 @@ impl Store for SqliteStore {
                     Mutation::PutJob(job) => {
                         let key = job.idempotency_key.as_deref();
                         let result = put_job.execute(params![
-                            job.id,
+                            job.id.as_str(),
                             job.seq as i64,
                             key,
                             job.state.as_str(),
@@ -220,21 +220,21 @@ impl Store for SqliteStore {
                     }
                     Mutation::PutTask(task) => {
                         put_task.execute(params![
-                            task.id,
-                            task.job_id,
+                            task.id.as_str(),
+                            task.job_id.as_str(),
                             task.seq as i64,
                             task.state.as_str(),
                             task.attempt,
-                            task.worker_id,
+                            task.worker_id.as_ref().map_or("", |w| w.as_str()),
                             serde_json::to_string(task)?
                         ])?;
                     }
                     Mutation::PutWorker(w) => {
-                        put_worker.execute(params![w.id, serde_json::to_string(w)?])?;
+                        put_worker.execute(params![w.id.as_str(), serde_json::to_string(w)?])?;
                     }
                     Mutation::AppendEvent(e) => {
                         put_event.execute(params![
-                            e.job_id,
+                            e.job_id.as_str(),
                             e.sequence as i64,
                             serde_json::to_string(e)?
                         ])?;

@@ -112,7 +112,10 @@ async fn a_faulty_worker_is_blocklisted_and_the_job_finishes_elsewhere() {
         let w = workers.iter().find(|w| w.record.id == id).unwrap();
         w.blocklisted.to_vec()
     };
-    assert_eq!(blocklisted(&bad.id), vec![(id.clone(), TaskKind::RayTrace)]);
+    assert_eq!(
+        blocklisted(&bad.id),
+        vec![(id.clone().into(), TaskKind::RayTrace)]
+    );
     assert!(blocklisted(&good.id).is_empty());
     let mut done = 0;
     while let Some(t) = good.try_lease(300).await {

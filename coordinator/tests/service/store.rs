@@ -19,7 +19,7 @@ fn job(id: &str, seq: u64, key: &str) -> JobRecord {
         reason: None,
         submitted_unix_ms: 1,
         finished_unix_ms: 0,
-        frame_keys: vec![String::new(); 2],
+        frame_keys: vec![None; 2],
         plan_state: String::new(),
         display_exposure: None,
     }
@@ -45,7 +45,7 @@ fn task(id: &str, job: &str, seq: u64) -> TaskRecord {
         completed_attempt: 0,
         result_json: String::new(),
         error: None,
-        worker_id: String::new(),
+        worker_id: None,
         cpu_seconds: 0.0,
         wall_seconds: 0.0,
     }
@@ -66,8 +66,8 @@ fn conformance(store: &mut dyn Store) {
                     unix_ms: 5,
                     level: LogLevel::Info,
                     message: "hello".into(),
-                    worker_id: String::new(),
-                    task_id: String::new(),
+                    worker_id: None,
+                    task_id: None,
                 }),
             }),
         ])
