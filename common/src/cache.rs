@@ -92,11 +92,31 @@ impl CacheKey {
     pub fn as_str(&self) -> &str {
         &self.0
     }
+
+    /// The key's hex digits as bytes (what a key derived from it hashes).
+    pub fn as_bytes(&self) -> &[u8] {
+        self.0.as_bytes()
+    }
 }
 
 impl fmt::Display for CacheKey {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(&self.0)
+    }
+}
+
+/// A key is its hex string in JSON (task records, journals, plan state); reading one checks it
+/// as [`CacheKey::parse`] does.
+impl serde::Serialize for CacheKey {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(&self.0)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for CacheKey {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<CacheKey, D::Error> {
+        let s = String::deserialize(d)?;
+        CacheKey::parse(&s).map_err(serde::de::Error::custom)
     }
 }
 

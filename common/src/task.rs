@@ -92,10 +92,8 @@ impl TaskParams {
 
 /// The cache key of the view-independent part of the walkthrough keyframe stored under
 /// `keyframe_key` (written by [`TaskParams::TraceKeyframe`], read by in-between assembly).
-pub fn view_independent_key(keyframe_key: &str) -> String {
+pub fn view_independent_key(keyframe_key: &str) -> crate::cache::CacheKey {
     crate::cache::CacheKey::derive("walk-view-independent", &[keyframe_key.as_bytes()])
-        .as_str()
-        .to_string()
 }
 
 /// Names of the [`TaskOutcome::measures`] the walkthrough tasks report.

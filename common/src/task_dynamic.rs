@@ -62,11 +62,12 @@ impl BatchInputs {
         for (i, &n) in self.batches.iter().enumerate() {
             let frame = self.first_frame + i as u32;
             for b in 0..n {
-                keys.push(if self.shared {
+                let key = if self.shared {
                     DynamicTask::shared_batch_key(&self.scope, b, self.photons)
                 } else {
                     DynamicTask::batch_key(&self.scope, frame, b, self.photons)
-                });
+                };
+                keys.push(key.to_string());
             }
         }
         keys
@@ -146,7 +147,7 @@ impl DynamicTask {
     /// Cache key of a photon batch record: a content key of (`scope`, frame, batch, photons),
     /// where `scope` is a content key of everything else the photons depend on (scene and
     /// animation digest, job settings, seed; see the dynamic plan).
-    pub fn batch_key(scope: &str, frame: u32, batch: u32, photons: u64) -> String {
+    pub fn batch_key(scope: &str, frame: u32, batch: u32, photons: u64) -> crate::cache::CacheKey {
         crate::cache::CacheKey::derive(
             "photon-batch",
             &[
@@ -156,12 +157,11 @@ impl DynamicTask {
                 &photons.to_le_bytes(),
             ],
         )
-        .to_string()
     }
 
     /// Cache key of batch `batch` of a static scene's one photon set: like
     /// [`DynamicTask::batch_key`] but without a frame (the batches serve every frame).
-    pub fn shared_batch_key(scope: &str, batch: u32, photons: u64) -> String {
+    pub fn shared_batch_key(scope: &str, batch: u32, photons: u64) -> crate::cache::CacheKey {
         crate::cache::CacheKey::derive(
             "photon-batch-shared",
             &[
@@ -170,11 +170,10 @@ impl DynamicTask {
                 &photons.to_le_bytes(),
             ],
         )
-        .to_string()
     }
 
     /// Cache key of a static scene's mesh solution built from `batches` batches of `photons`.
-    pub fn solution_key(scope: &str, batches: u32, photons: u64) -> String {
+    pub fn solution_key(scope: &str, batches: u32, photons: u64) -> crate::cache::CacheKey {
         crate::cache::CacheKey::derive(
             "photon-solution",
             &[
@@ -183,7 +182,6 @@ impl DynamicTask {
                 &photons.to_le_bytes(),
             ],
         )
-        .to_string()
     }
 }
 
@@ -227,11 +225,11 @@ mod tests {
         assert_eq!(
             keys,
             vec![
-                DynamicTask::batch_key("s", 7, 0, 500),
-                DynamicTask::batch_key("s", 7, 1, 500),
-                DynamicTask::batch_key("s", 9, 0, 500),
-                DynamicTask::batch_key("s", 9, 1, 500),
-                DynamicTask::batch_key("s", 9, 2, 500),
+                DynamicTask::batch_key("s", 7, 0, 500).to_string(),
+                DynamicTask::batch_key("s", 7, 1, 500).to_string(),
+                DynamicTask::batch_key("s", 9, 0, 500).to_string(),
+                DynamicTask::batch_key("s", 9, 1, 500).to_string(),
+                DynamicTask::batch_key("s", 9, 2, 500).to_string(),
             ]
         );
         let shared = BatchInputs {
@@ -240,13 +238,19 @@ mod tests {
             batches: vec![2],
             ..inputs
         };
-        assert_eq!(shared.keys()[1], DynamicTask::shared_batch_key("s", 1, 500));
+        assert_eq!(
+            shared.keys()[1],
+            DynamicTask::shared_batch_key("s", 1, 500).to_string()
+        );
     }
 
     #[test]
     fn batch_keys_are_content_keys() {
         let k = DynamicTask::batch_key("scope", 1, 2, 1000);
-        assert!(crate::cache::CacheKey::parse(&k).is_ok(), "{k}");
+        assert_eq!(
+            crate::cache::CacheKey::parse(k.as_str()).ok(),
+            Some(k.clone())
+        );
         assert_eq!(k, DynamicTask::batch_key("scope", 1, 2, 1000));
         for other in [
             DynamicTask::batch_key("scope2", 1, 2, 1000),
@@ -263,7 +267,7 @@ mod tests {
         assert_ne!(s, DynamicTask::shared_batch_key("other", 2, 1000));
         let sol = DynamicTask::solution_key("scope", 8, 1000);
         assert_ne!(sol, DynamicTask::solution_key("scope", 16, 1000));
-        assert!(crate::cache::CacheKey::parse(&sol).is_ok());
+        assert_eq!(crate::cache::CacheKey::parse(sol.as_str()).ok(), Some(sol));
     }
 }
 

@@ -1,6 +1,7 @@
 //! The one place gRPC messages ([`glimpse_proto::pb`]) are mapped to and from the
 //! coordinator's domain types, and [`SchedError`] to gRPC status codes.
 
+use glimpse_common::cache::CacheKey;
 use glimpse_proto::pb;
 use tonic::Status;
 
@@ -80,6 +81,13 @@ pub fn from_wire<T: From<String>>(id: String) -> Option<T> {
     (!id.is_empty()).then(|| T::from(id))
 }
 
+/// Cache keys from the wire, each checked ([`CacheKey::parse`]: 64 hex digits).
+pub fn cache_keys(keys: &[String]) -> Result<Vec<CacheKey>, String> {
+    keys.iter()
+        .map(|k| CacheKey::parse(k).map_err(|e| format!("output key {k:?}: {e}")))
+        .collect()
+}
+
 pub fn job_status(v: &JobView) -> pb::JobStatus {
     let r = &v.record;
     pb::JobStatus {
@@ -108,7 +116,7 @@ pub fn job_status(v: &JobView) -> pb::JobStatus {
         frame_keys: r
             .frame_keys
             .iter()
-            .map(|k| k.clone().unwrap_or_default())
+            .map(|k| k.as_ref().map(CacheKey::to_string).unwrap_or_default())
             .collect(),
         display_exposure: r.display_exposure,
         idempotency_key: r.idempotency_key.clone().unwrap_or_default(),
@@ -226,8 +234,8 @@ pub fn task_to_pb(t: LeasedTask) -> pb::Task {
         job_toml: t.job_toml,
         base_dir: t.base_dir,
         params_json: t.task.params_json,
-        input_keys: t.task.input_keys,
-        output_keys: t.task.output_keys,
+        input_keys: t.task.input_keys.iter().map(CacheKey::to_string).collect(),
+        output_keys: t.task.output_keys.iter().map(CacheKey::to_string).collect(),
         display_exposure: t.display_exposure,
     }
 }

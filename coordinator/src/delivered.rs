@@ -28,15 +28,14 @@ pub fn job_display(record: &JobRecord) -> Result<(DisplayTransform, f64), String
 /// PNG. CPU and disk work: call it off the async runtime.
 pub fn frame_png(
     cache_dir: &Path,
-    key: &str,
+    key: &glimpse_common::cache::CacheKey,
     display: &DisplayTransform,
 ) -> Result<Vec<u8>, String> {
     let cache = glimpse_common::cache::FrameCache::open(cache_dir).map_err(|e| e.to_string())?;
-    let parsed = glimpse_common::cache::CacheKey::parse(key).map_err(|e| e.to_string())?;
     let frame = cache
-        .get_frame(&parsed)
+        .get_frame(key)
         .map_err(|e| e.to_string())?
         .ok_or_else(|| format!("{key} is not in the cache"))?;
-    glimpse_common::frame_io::encode_png_preview(Path::new(key), &frame, display)
+    glimpse_common::frame_io::encode_png_preview(Path::new(key.as_str()), &frame, display)
         .map_err(|e| e.to_string())
 }

@@ -27,7 +27,7 @@ pub struct JobSummary {
     pub warnings: Vec<String>,
     /// Cache key of every fully ray-traced frame (set by [`prepare`]; empty for `noop` jobs
     /// and for jobs rebuilt from the journal).
-    pub frame_keys: Vec<String>,
+    pub frame_keys: Vec<CacheKey>,
     /// Dynamic jobs: the scene does not move (no animation, no `[[motion]]`), so one photon
     /// solution serves every frame (set by [`prepare`]).
     pub static_scene: bool,
@@ -168,14 +168,14 @@ pub fn prepare(
 /// The content scope of a walkthrough or full job's photon solution: the job as written
 /// without its `mode`, and every frame's direct-light ray-trace key (scene digest, cameras,
 /// render settings, seed, code version).
-pub fn indirect_scope(canonical: &Value, direct_frame_keys: &[String]) -> String {
+pub fn indirect_scope(canonical: &Value, direct_frame_keys: &[CacheKey]) -> String {
     let mut job = canonical.clone();
     if let Some(table) = job.as_object_mut() {
         table.remove("mode");
     }
     let job = job.to_string();
     let mut parts: Vec<&[u8]> = vec![job.as_bytes()];
-    parts.extend(direct_frame_keys.iter().map(|k| k.as_bytes()));
+    parts.extend(direct_frame_keys.iter().map(|k| k.as_str().as_bytes()));
     CacheKey::derive("indirect-scope", &parts).to_string()
 }
 
@@ -185,7 +185,7 @@ fn frame_keys(
     spec: &JobSpec,
     scene: &glimpse_common::scene::Scene,
     extra: &[&[u8]],
-) -> Result<Vec<String>, JobError> {
+) -> Result<Vec<CacheKey>, JobError> {
     (0..spec.frames)
         .map(|frame| {
             let camera = spec.camera_at_frame(scene, frame).map_err(from_common)?;
@@ -199,8 +199,7 @@ fn frame_keys(
                 mask: None,
                 base: None,
                 extra,
-            })
-            .to_string())
+            }))
         })
         .collect()
 }

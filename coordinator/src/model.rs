@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use glimpse_common::cache::CacheKey;
 use glimpse_common::job::Mode;
 use serde::{Deserialize, Serialize};
 
@@ -166,7 +167,7 @@ pub struct JobRecord {
     /// Cache key of every frame, `None` while it is not done. Journals written before it was
     /// optional hold `""` for none.
     #[serde(deserialize_with = "empty_are_none")]
-    pub frame_keys: Vec<Option<String>>,
+    pub frame_keys: Vec<Option<CacheKey>>,
     /// The plan's own state (JSON), journalled with every step so that a plan whose tasks
     /// come from earlier results resumes after a restart.
     pub plan_state: String,
@@ -188,11 +189,18 @@ where
 }
 
 /// [`empty_is_none`] for every element of a list.
-fn empty_are_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<Option<String>>, D::Error> {
-    Ok(Vec::<Option<String>>::deserialize(d)?
+/// Frame keys, of which journals written before they were optional hold `""` for none.
+fn empty_are_none<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<Vec<Option<CacheKey>>, D::Error> {
+    Vec::<Option<String>>::deserialize(d)?
         .into_iter()
-        .map(|k| k.filter(|k| !k.is_empty()))
-        .collect())
+        .map(|k| match k.filter(|k| !k.is_empty()) {
+            None => Ok(None),
+            Some(k) => CacheKey::parse(&k).map(Some),
+        })
+        .collect::<Result<_, _>>()
+        .map_err(serde::de::Error::custom)
 }
 
 /// The lease a running task is held under.
@@ -214,8 +222,8 @@ pub struct TaskRecord {
     /// Plan stage for progress display ("frames", "keyframes", "aqm", …).
     pub stage: String,
     pub params_json: String,
-    pub input_keys: Vec<String>,
-    pub output_keys: Vec<String>,
+    pub input_keys: Vec<CacheKey>,
+    pub output_keys: Vec<CacheKey>,
     pub priority: i32,
     /// Global creation order.
     pub seq: u64,
@@ -339,10 +347,13 @@ mod tests {
             "id": "job-1", "name": "t", "job_toml": "", "base_dir": "", "mode": "full",
             "frames": 2, "priority": 0, "seq": 1, "state": "running",
             "submitted_unix_ms": 0, "finished_unix_ms": 0,
-            "frame_keys": ["", "ab12"], "plan_state": "",
+            "frame_keys": ["", "ab".repeat(32)], "plan_state": "",
         });
         let job: JobRecord = serde_json::from_value(job).unwrap();
-        assert_eq!(job.frame_keys, [None, Some("ab12".to_string())]);
+        assert_eq!(
+            job.frame_keys,
+            [None, Some(CacheKey::parse(&"ab".repeat(32)).unwrap())]
+        );
         assert_eq!((job.idempotency_key, job.reason), (None, None));
     }
 }

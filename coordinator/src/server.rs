@@ -25,6 +25,7 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use anyhow::Context;
+use glimpse_common::cache::CacheKey;
 use glimpse_proto::pb;
 use glimpse_proto::pb::job_service_server::{JobService, JobServiceServer};
 use glimpse_proto::pb::worker_service_server::{WorkerService, WorkerServiceServer};
@@ -673,7 +674,7 @@ struct WorkerApi {
 impl WorkerApi {
     /// Every output a worker reports is read back and checked (present, checksum intact)
     /// before its task counts as done, off the async runtime.
-    async fn verify_outputs(&self, keys: &[String]) -> Result<(), String> {
+    async fn verify_outputs(&self, keys: &[CacheKey]) -> Result<(), String> {
         if keys.is_empty() {
             return Ok(());
         }
@@ -682,9 +683,7 @@ impl WorkerApi {
         tokio::task::spawn_blocking(move || {
             let cache = glimpse_common::cache::FrameCache::open(&dir).map_err(|e| e.to_string())?;
             for key in &keys {
-                let key = glimpse_common::cache::CacheKey::parse(key)
-                    .map_err(|e| format!("output key {key:?}: {e}"))?;
-                cache.verify(&key)?;
+                cache.verify(key)?;
             }
             Ok(())
         })
@@ -797,27 +796,34 @@ impl WorkerService for WorkerApi {
         let r = request.into_inner();
         let metrics = r.metrics.unwrap_or_default();
         let lease = convert::lease_ref_from_pb(r.lease.clone())?;
-        if let Err(why) = self.verify_outputs(&r.output_keys).await {
-            // The task runs again (elsewhere if it can); the damaged entry is quarantined.
-            self.sched
-                .fail(FailRequest {
-                    worker_id: r.worker_id.into(),
-                    epoch: r.epoch,
-                    lease,
-                    error: format!("its output does not verify: {why}"),
-                    worker_fault: true,
-                    permanent: false,
-                })
-                .await?;
-            return Ok(Response::new(pb::CompleteTaskResponse { accepted: false }));
-        }
+        let verified = match convert::cache_keys(&r.output_keys) {
+            Ok(keys) => self.verify_outputs(&keys).await.map(|()| keys),
+            Err(why) => Err(why),
+        };
+        let output_keys = match verified {
+            Ok(keys) => keys,
+            Err(why) => {
+                // The task runs again (elsewhere if it can); the damaged entry is quarantined.
+                self.sched
+                    .fail(FailRequest {
+                        worker_id: r.worker_id.into(),
+                        epoch: r.epoch,
+                        lease,
+                        error: format!("its output does not verify: {why}"),
+                        worker_fault: true,
+                        permanent: false,
+                    })
+                    .await?;
+                return Ok(Response::new(pb::CompleteTaskResponse { accepted: false }));
+            }
+        };
         let accepted = self
             .sched
             .complete(CompleteRequest {
                 worker_id: r.worker_id.into(),
                 epoch: r.epoch,
                 lease,
-                output_keys: r.output_keys,
+                output_keys,
                 result_json: r.result_json,
                 cpu_seconds: metrics.cpu_seconds,
                 wall_seconds: metrics.wall_seconds,

@@ -147,7 +147,7 @@ pub struct DynamicState {
     pub shared: bool,
     /// Shared photons: the stored mesh solution's key, once asked for.
     #[serde(default)]
-    pub solution_key: Option<String>,
+    pub solution_key: Option<CacheKey>,
     /// Shared photons: render the frames from the solution (dynamic jobs) or stop there (the
     /// photon phase of a walkthrough or full job).
     #[serde(default)]
@@ -189,7 +189,7 @@ impl DynamicState {
         if self.shared { 0..1 } else { frames }
     }
 
-    fn batch_key(&self, frame: u32, batch: u32) -> String {
+    fn batch_key(&self, frame: u32, batch: u32) -> CacheKey {
         if self.shared {
             DynamicTask::shared_batch_key(&self.scope, batch, self.batch)
         } else {
@@ -204,7 +204,8 @@ impl DynamicState {
 
     /// One task tracing batches `batches` of `frame` (in parallel on its worker).
     fn batch_task(&self, frame: u32, batches: std::ops::Range<u32>) -> NewTask {
-        let output_keys: Vec<String> = batches.clone().map(|b| self.batch_key(frame, b)).collect();
+        let output_keys: Vec<CacheKey> =
+            batches.clone().map(|b| self.batch_key(frame, b)).collect();
         NewTask {
             kind: TaskKind::Photon,
             stage: "photons".into(),
@@ -213,7 +214,7 @@ impl DynamicState {
                 batch: batches.start,
                 count: batches.len() as u32,
                 photons: self.batch,
-                output_keys: output_keys.clone(),
+                output_keys: output_keys.iter().map(CacheKey::to_string).collect(),
             }),
             input_keys: Vec::new(),
             output_keys,
@@ -272,23 +273,22 @@ impl DynamicState {
 
 /// Cache key of dynamic frame `frame`'s final image: a content key of the job scope, the
 /// frame and the photon budgets of its window (which batches its reconstruction reads).
-pub fn frame_key(scope: &str, frame: u32, budgets: &[FrameBudget]) -> String {
+pub fn frame_key(scope: &str, frame: u32, budgets: &[FrameBudget]) -> CacheKey {
     let budgets = serde_json::to_vec(budgets).expect("budgets serialise");
     CacheKey::derive(
         "dynamic-frame",
         &[scope.as_bytes(), &frame.to_le_bytes(), &budgets],
     )
-    .to_string()
 }
 
 /// The content scope of a dynamic job's photons and frames: the job as written (canonical
 /// form: settings, seed, fps, size) and every frame's ray-trace key (scene and animation
 /// digest, camera, render settings, seed, code version). Equal jobs on equal scenes share it,
 /// so a re-run reuses every cached batch and frame.
-pub fn job_scope(canonical: &serde_json::Value, frame_keys: &[String]) -> String {
+pub fn job_scope(canonical: &serde_json::Value, frame_keys: &[CacheKey]) -> String {
     let canonical = canonical.to_string();
     let mut parts: Vec<&[u8]> = vec![canonical.as_bytes()];
-    parts.extend(frame_keys.iter().map(|k| k.as_bytes()));
+    parts.extend(frame_keys.iter().map(|k| k.as_str().as_bytes()));
     CacheKey::derive("dynamic-scope", &parts).to_string()
 }
 
@@ -565,7 +565,7 @@ impl DynamicPlan {
             stage: "solution".into(),
             params: TaskParams::Dynamic(DynamicTask::Solve {
                 batches,
-                output_key: key.clone(),
+                output_key: key.to_string(),
                 inputs: state.batch_inputs(0..1),
             }),
             input_keys: Vec::new(),
@@ -602,8 +602,8 @@ impl DynamicPlan {
                     params: TaskParams::Dynamic(DynamicTask::RenderFrame {
                         frame: f,
                         budgets: budgets.clone(),
-                        output_key: key.clone(),
-                        solution_key: Some(solution.clone()),
+                        output_key: key.to_string(),
+                        solution_key: Some(solution.to_string()),
                         inputs: BatchInputs::default(),
                     }),
                     input_keys: vec![solution.clone()],
@@ -633,7 +633,7 @@ impl DynamicPlan {
                 params: TaskParams::Dynamic(DynamicTask::RenderFrame {
                     frame: f,
                     budgets: budgets[lo..hi].to_vec(),
-                    output_key: key.clone(),
+                    output_key: key.to_string(),
                     solution_key: None,
                     inputs: state.batch_inputs(lo as u32..hi as u32),
                 }),
@@ -809,10 +809,11 @@ impl DynamicPlan {
                 Self::on_solved(state, step);
                 Ok(())
             }
-            DynamicTask::RenderFrame {
-                frame, output_key, ..
-            } => {
-                step.frames_done.push((*frame, output_key.clone()));
+            DynamicTask::RenderFrame { frame, .. } => {
+                let key = done
+                    .only_output()
+                    .ok_or_else(|| format!("frame {frame}'s task names no one output"))?;
+                step.frames_done.push((*frame, key.clone()));
                 state.frames_rendered += 1;
                 if state.frames_rendered >= state.frames {
                     state.phase = Phase::Done;
@@ -906,7 +907,7 @@ mod tests {
         state: DynamicState,
         issued: Vec<String>,
         decisions: Vec<String>,
-        frames_done: Vec<(u32, String)>,
+        frames_done: Vec<(u32, CacheKey)>,
         end: Option<PlanEnd>,
     }
 
@@ -1152,11 +1153,12 @@ mod tests {
     #[test]
     fn keys_are_content_keys_of_the_job() {
         let canonical = json!({ "frames": 2, "photons": {} });
-        let keys = vec!["a".to_string(), "b".to_string()];
+        let key = |name: &str| CacheKey::derive("test", &[name.as_bytes()]);
+        let keys = vec![key("a"), key("b")];
         let scope = job_scope(&canonical, &keys);
         assert!(CacheKey::parse(&scope).is_ok());
         assert_eq!(scope, job_scope(&canonical, &keys));
-        assert_ne!(scope, job_scope(&canonical, &["a".into(), "c".into()]));
+        assert_ne!(scope, job_scope(&canonical, &[key("a"), key("c")]));
         assert_ne!(scope, job_scope(&json!({ "frames": 2, "seed": 3 }), &keys));
         let b = |batches| FrameBudget {
             frame: 0,
@@ -1164,7 +1166,6 @@ mod tests {
             fmax: 2,
         };
         let f = frame_key(&scope, 0, &[b(2)]);
-        assert!(CacheKey::parse(&f).is_ok());
         assert_eq!(f, frame_key(&scope, 0, &[b(2)]));
         assert_ne!(f, frame_key(&scope, 0, &[b(4)]));
         assert_ne!(f, frame_key(&scope, 1, &[b(2)]));
@@ -1206,7 +1207,7 @@ mod tests {
                         assert!(traced.insert(b), "batch {b} twice");
                         assert_eq!(
                             output_keys[i],
-                            DynamicTask::shared_batch_key(&r.state.scope, b, photons)
+                            DynamicTask::shared_batch_key(&r.state.scope, b, photons).to_string()
                         );
                     }
                 }

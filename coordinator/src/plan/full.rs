@@ -13,11 +13,8 @@ use crate::model::{Decision, TaskKind};
 pub struct FullPlan;
 
 /// Whether the frame cache already holds `key`.
-pub fn frame_in_cache(cache_dir: &Path, key: &str) -> bool {
-    let Ok(key) = CacheKey::parse(key) else {
-        return false;
-    };
-    FrameCache::open(cache_dir).is_ok_and(|cache| cache.contains(&key))
+pub fn frame_in_cache(cache_dir: &Path, key: &CacheKey) -> bool {
+    FrameCache::open(cache_dir).is_ok_and(|cache| cache.contains(key))
 }
 
 impl Plan for FullPlan {
@@ -43,7 +40,7 @@ impl Plan for FullPlan {
                     frame,
                     mask_key: None,
                     base_key: None,
-                    output_key: key.clone(),
+                    output_key: key.to_string(),
                 },
                 input_keys: Vec::new(),
                 output_keys: vec![key],
@@ -71,11 +68,9 @@ impl Plan for FullPlan {
 
     fn on_task_complete(&self, ctx: &JobContext<'_>, done: &CompletedTask<'_>) -> PlanStep {
         let mut step = PlanStep::default();
-        if let TaskParams::RayTrace {
-            frame, output_key, ..
-        } = &done.params
+        if let (TaskParams::RayTrace { frame, .. }, Some(key)) = (&done.params, done.only_output())
         {
-            step.frames_done.push((*frame, output_key.clone()));
+            step.frames_done.push((*frame, key.clone()));
         }
         if ctx.open_tasks == 0 {
             step.done = Some(PlanEnd::Succeeded);

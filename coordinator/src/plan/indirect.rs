@@ -25,6 +25,7 @@
 
 use std::sync::Arc;
 
+use glimpse_common::cache::CacheKey;
 use glimpse_common::task::TaskParams;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -52,7 +53,7 @@ impl WithIndirect {
 struct IndirectState {
     indirect_phase: DynamicState,
     /// The job's frame keys from submission (a restarted coordinator's summary has none).
-    frame_keys: Vec<String>,
+    frame_keys: Vec<CacheKey>,
     /// The wrapped plan has started.
     inner_started: bool,
     /// The wrapped plan's `plan_state`.
@@ -67,7 +68,7 @@ fn fail(msg: String) -> PlanStep {
 }
 
 /// Wrap the ray-tracing tasks of the wrapped plan so workers render with the solution.
-fn wrap(tasks: &mut [NewTask], solution: &str) {
+fn wrap(tasks: &mut [NewTask], solution: &CacheKey) {
     for t in tasks {
         if matches!(
             t.params,
@@ -81,7 +82,7 @@ fn wrap(tasks: &mut [NewTask], solution: &str) {
                 indirect_key: solution.to_string(),
                 task,
             };
-            t.input_keys.push(solution.to_string());
+            t.input_keys.push(solution.clone());
         }
     }
 }
@@ -282,8 +283,8 @@ mod tests {
 
     /// Drive a full job of `frames` frames to its end (FIFO); every task issued, in order.
     fn drive(scope: Option<&str>, frames: u32) -> (Vec<NewTask>, Option<PlanEnd>, JobRecord) {
-        let keys: Vec<String> = (0..frames)
-            .map(|f| glimpse_common::cache::CacheKey::derive("t", &[&f.to_le_bytes()]).to_string())
+        let keys: Vec<CacheKey> = (0..frames)
+            .map(|f| CacheKey::derive("t", &[&f.to_le_bytes()]))
             .collect();
         let summary = JobSummary {
             frame_keys: keys,
@@ -381,7 +382,7 @@ mod tests {
         let solution = DynamicTask::solution_key("scope", 8, 500);
         assert!(matches!(
             &issued[first_trace - 1].params,
-            TaskParams::Dynamic(DynamicTask::Solve { batches: 8, output_key, .. }) if *output_key == solution
+            TaskParams::Dynamic(DynamicTask::Solve { batches: 8, output_key, .. }) if *output_key == solution.to_string()
         ));
         let traces = &issued[first_trace..];
         assert_eq!(traces.len(), 3);
@@ -389,7 +390,7 @@ mod tests {
             let TaskParams::WithIndirect { indirect_key, task } = &t.params else {
                 panic!("{:?}", t.params)
             };
-            assert_eq!(indirect_key, &solution);
+            assert_eq!(indirect_key, &solution.to_string());
             assert!(matches!(**task, TaskParams::RayTrace { .. }));
             assert!(t.input_keys.contains(&solution));
         }

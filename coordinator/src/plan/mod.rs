@@ -22,6 +22,7 @@ pub use walkthrough::report::{RayTracedPct, WalkthroughReport};
 use std::path::Path;
 use std::sync::Arc;
 
+use glimpse_common::cache::CacheKey;
 use glimpse_common::job::Mode;
 use glimpse_common::task::{TaskOutcome, TaskParams};
 
@@ -51,8 +52,8 @@ pub struct NewTask {
     /// Progress stage ("frames", "keyframes", "aqm", …).
     pub stage: String,
     pub params: TaskParams,
-    pub input_keys: Vec<String>,
-    pub output_keys: Vec<String>,
+    pub input_keys: Vec<CacheKey>,
+    pub output_keys: Vec<CacheKey>,
     /// Added to the job's priority (a plan runs critical-path tasks first).
     pub priority_offset: i32,
 }
@@ -69,7 +70,7 @@ pub struct PlanStep {
     pub new_tasks: Vec<NewTask>,
     pub decisions: Vec<Decision>,
     /// Frames finished by this step: (frame index, cache key).
-    pub frames_done: Vec<(u32, String)>,
+    pub frames_done: Vec<(u32, CacheKey)>,
     /// Replaces `JobRecord::plan_state` when set.
     pub plan_state: Option<String>,
     /// The job ends after this step.
@@ -81,6 +82,16 @@ pub struct CompletedTask<'a> {
     pub task: &'a TaskRecord,
     pub params: TaskParams,
     pub outcome: TaskOutcome,
+}
+
+impl CompletedTask<'_> {
+    /// The cache key of the task's one output (a frame task's frame), as its record holds it.
+    pub fn only_output(&self) -> Option<&CacheKey> {
+        match self.task.output_keys.as_slice() {
+            [key] => Some(key),
+            _ => None,
+        }
+    }
 }
 
 pub trait Plan: Send + Sync {

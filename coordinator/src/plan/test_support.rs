@@ -4,6 +4,11 @@ use super::NewTask;
 use crate::jobspec::{self, JobSummary};
 use crate::model::{JobRecord, JobState, TaskRecord, TaskState};
 
+/// The cache key named `name` in a test (a real content key, so it parses).
+pub fn key(name: &str) -> glimpse_common::cache::CacheKey {
+    glimpse_common::cache::CacheKey::derive("test", &[name.as_bytes()])
+}
+
 /// The summary of a job of `mode` with `frames` frames and `[photons]` = `photons`, as
 /// [`jobspec::validate`] makes it (no scene read: no frame keys, nothing else derived).
 pub fn summary(mode: &str, frames: u32, photons: serde_json::Value) -> JobSummary {

@@ -100,20 +100,20 @@ impl Segment {
 }
 
 /// One frame of the job.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FrameSlot {
     /// Key of the fully ray-traced frame (the `full` plan's).
-    pub full_key: String,
+    pub full_key: CacheKey,
     /// A ray trace of this frame as a keyframe was asked for.
     pub trace_requested: bool,
     /// The frame is a ray-traced keyframe.
     pub is_key: bool,
     /// The frame before antialiasing (keyframe, assembled in-between or static copy).
-    pub assembled: Option<String>,
+    pub assembled: Option<CacheKey>,
     /// The antialias task was created.
     pub aa_requested: bool,
     /// The finished frame.
-    pub final_key: Option<String>,
+    pub final_key: Option<CacheKey>,
     /// Per-reason pixel counts reported by the assembly (Table 1; empty for keyframes and
     /// static copies).
     pub counts: BTreeMap<String, f64>,
@@ -132,8 +132,19 @@ pub struct WalkState {
     pub bottomed_out: Vec<(u32, u32)>,
 }
 
-fn derive_key(kind: &str, parts: &[&[u8]]) -> String {
-    CacheKey::derive(kind, parts).as_str().to_string()
+impl FrameSlot {
+    /// A frame whose full ray trace is `full_key`, nothing asked for yet.
+    pub fn new(full_key: CacheKey) -> FrameSlot {
+        FrameSlot {
+            full_key,
+            trace_requested: false,
+            is_key: false,
+            assembled: None,
+            aa_requested: false,
+            final_key: None,
+            counts: BTreeMap::new(),
+        }
+    }
 }
 
 fn decision(stage: &str, message: String, detail: &[(&str, String)]) -> Decision {
@@ -153,21 +164,15 @@ impl WalkState {
     /// says a key is already in the frame cache.
     pub fn start(
         config: WalkConfig,
-        full_keys: Vec<String>,
+        full_keys: Vec<CacheKey>,
         camera_class: Vec<u32>,
-        cached: &dyn Fn(&str) -> bool,
+        cached: &dyn Fn(&CacheKey) -> bool,
     ) -> (WalkState, PlanStep) {
         let n_frames = config.frames as usize;
         let mut state = WalkState {
             camera_class,
             segments: Vec::new(),
-            frames: full_keys
-                .into_iter()
-                .map(|full_key| FrameSlot {
-                    full_key,
-                    ..FrameSlot::default()
-                })
-                .collect(),
+            frames: full_keys.into_iter().map(FrameSlot::new).collect(),
             bottomed_out: Vec::new(),
             config,
         };
@@ -232,7 +237,7 @@ impl WalkState {
         k0: u32,
         k1: u32,
         depth: u32,
-        cached: &dyn Fn(&str) -> bool,
+        cached: &dyn Fn(&CacheKey) -> bool,
         step: &mut PlanStep,
     ) {
         let is_static = self.static_span(k0, k1);
@@ -276,7 +281,7 @@ impl WalkState {
         }
     }
 
-    fn request_key(&mut self, k: u32, cached: &dyn Fn(&str) -> bool, step: &mut PlanStep) {
+    fn request_key(&mut self, k: u32, cached: &dyn Fn(&CacheKey) -> bool, step: &mut PlanStep) {
         let slot = &mut self.frames[k as usize];
         if slot.trace_requested {
             return;
@@ -284,7 +289,7 @@ impl WalkState {
         slot.trace_requested = true;
         slot.is_key = true;
         let key = slot.full_key.clone();
-        let vi_key = view_independent_key(&key);
+        let vi_key = view_independent_key(key.as_str());
         // In-betweens warp the keyframe's view-independent part too: reuse needs both.
         if cached(&key) && cached(&vi_key) {
             slot.assembled = Some(key);
@@ -295,8 +300,8 @@ impl WalkState {
             stage: "keyframes".into(),
             params: TaskParams::TraceKeyframe {
                 frame: k,
-                output_key: key.clone(),
-                view_independent_key: vi_key.clone(),
+                output_key: key.to_string(),
+                view_independent_key: vi_key.to_string(),
             },
             input_keys: Vec::new(),
             output_keys: vec![key, vi_key],
@@ -304,7 +309,7 @@ impl WalkState {
         });
     }
 
-    fn assembled(&self, f: u32) -> Option<&String> {
+    fn assembled(&self, f: u32) -> Option<&CacheKey> {
         self.frames[f as usize].assembled.as_ref()
     }
 
@@ -324,7 +329,7 @@ impl WalkState {
             match s.state {
                 SegmentState::Keys => {
                     let mid = s.mid();
-                    let output_key = derive_key(
+                    let output_key = CacheKey::derive(
                         "walk-eval",
                         &[a.as_bytes(), b.as_bytes(), &mid.to_le_bytes()],
                     );
@@ -335,11 +340,16 @@ impl WalkState {
                             k0: s.k0,
                             k1: s.k1,
                             mid,
-                            key_k0: a.clone(),
-                            key_k1: b.clone(),
-                            output_key: output_key.clone(),
+                            key_k0: a.to_string(),
+                            key_k1: b.to_string(),
+                            output_key: output_key.to_string(),
                         },
-                        input_keys: vec![view_independent_key(&a), view_independent_key(&b), a, b],
+                        input_keys: vec![
+                            view_independent_key(a.as_str()),
+                            view_independent_key(b.as_str()),
+                            a,
+                            b,
+                        ],
                         output_keys: vec![output_key],
                         priority_offset: 10,
                     });
@@ -356,11 +366,11 @@ impl WalkState {
         }
     }
 
-    fn fill_static(&mut self, k0: u32, k1: u32, key: &str) {
+    fn fill_static(&mut self, k0: u32, k1: u32, key: &CacheKey) {
         for f in k0 + 1..=k1 {
             let slot = &mut self.frames[f as usize];
             if !slot.trace_requested && slot.assembled.is_none() {
-                slot.assembled = Some(key.to_string());
+                slot.assembled = Some(key.clone());
             }
         }
     }
@@ -389,24 +399,24 @@ impl WalkState {
                 self.finish(f, key, step);
                 continue;
             }
-            let neighbour_keys: Vec<String> = (lo..=hi)
-                .map(|g| self.assembled(g).cloned().unwrap_or_default())
+            let neighbour_keys: Vec<CacheKey> = (lo..=hi)
+                .filter_map(|g| self.assembled(g).cloned())
                 .collect();
             let mut parts: Vec<&[u8]> = vec![key.as_bytes()];
             let first = lo.to_le_bytes();
             parts.push(&first);
             parts.extend(neighbour_keys.iter().map(|k| k.as_bytes()));
-            let output_key = derive_key("walk-antialias", &parts);
+            let output_key = CacheKey::derive("walk-antialias", &parts);
             self.frames[f as usize].aa_requested = true;
             step.new_tasks.push(NewTask {
                 kind: TaskKind::Composite,
                 stage: "antialias".into(),
                 params: TaskParams::Antialias {
                     frame: f,
-                    key,
+                    key: key.to_string(),
                     first_frame: lo,
-                    neighbour_keys: neighbour_keys.clone(),
-                    output_key: output_key.clone(),
+                    neighbour_keys: neighbour_keys.iter().map(CacheKey::to_string).collect(),
+                    output_key: output_key.to_string(),
                 },
                 input_keys: neighbour_keys,
                 output_keys: vec![output_key],
@@ -415,7 +425,7 @@ impl WalkState {
         }
     }
 
-    fn finish(&mut self, f: u32, key: String, step: &mut PlanStep) {
+    fn finish(&mut self, f: u32, key: CacheKey, step: &mut PlanStep) {
         self.frames[f as usize].final_key = Some(key.clone());
         step.frames_done.push((f, key));
     }
@@ -443,23 +453,21 @@ impl WalkState {
         )
     }
 
-    /// One completed task.
+    /// One completed task: its parameters, the cache keys it wrote (its record's, first the
+    /// frame) and its outcome.
     pub fn on_complete(
         &mut self,
         params: &TaskParams,
+        outputs: &[CacheKey],
         outcome: &TaskOutcome,
-        cached: &dyn Fn(&str) -> bool,
+        cached: &dyn Fn(&CacheKey) -> bool,
     ) -> PlanStep {
         let mut step = PlanStep::default();
+        let output = outputs.first();
         match params {
-            TaskParams::RayTrace {
-                frame, output_key, ..
-            }
-            | TaskParams::TraceKeyframe {
-                frame, output_key, ..
-            } => {
-                if let Some(slot) = self.frames.get_mut(*frame as usize) {
-                    slot.assembled = Some(output_key.clone());
+            TaskParams::RayTrace { frame, .. } | TaskParams::TraceKeyframe { frame, .. } => {
+                if let (Some(slot), Some(key)) = (self.frames.get_mut(*frame as usize), output) {
+                    slot.assembled = Some(key.clone());
                 }
             }
             TaskParams::EvaluateSegment { k0, k1, mid, .. } => {
@@ -541,25 +549,22 @@ impl WalkState {
                     self.assembly_tasks(&seg, &mut step);
                 }
             }
-            TaskParams::AssembleInbetween {
-                frame, output_key, ..
-            } => {
-                if let Some(slot) = self.frames.get_mut(*frame as usize)
+            TaskParams::AssembleInbetween { frame, .. } => {
+                if let (Some(slot), Some(key)) = (self.frames.get_mut(*frame as usize), output)
                     && slot.assembled.is_none()
                 {
-                    slot.assembled = Some(output_key.clone());
+                    slot.assembled = Some(key.clone());
                     slot.counts = outcome.measures.clone();
                 }
             }
-            TaskParams::Antialias {
-                frame, output_key, ..
-            } => {
-                if self
-                    .frames
-                    .get(*frame as usize)
-                    .is_some_and(|s| s.final_key.is_none())
+            TaskParams::Antialias { frame, .. } => {
+                if let Some(key) = output
+                    && self
+                        .frames
+                        .get(*frame as usize)
+                        .is_some_and(|s| s.final_key.is_none())
                 {
-                    self.finish(*frame, output_key.clone(), &mut step);
+                    self.finish(*frame, key.clone(), &mut step);
                 }
             }
             TaskParams::Noop | TaskParams::Dynamic(_) | TaskParams::WithIndirect { .. } => {}
@@ -583,7 +588,7 @@ impl WalkState {
             if slot.trace_requested || slot.assembled.is_some() {
                 continue;
             }
-            let output_key = derive_key(
+            let output_key = CacheKey::derive(
                 // v3: kept specular pixels from the warped reflection layers, no dilation of mask (b).
                 "walk-inbetween/v3",
                 &[
@@ -604,16 +609,16 @@ impl WalkState {
                     frame: j,
                     k0: seg.k0,
                     k1: seg.k1,
-                    key_k0: a.clone(),
-                    key_k1: b.clone(),
+                    key_k0: a.to_string(),
+                    key_k1: b.to_string(),
                     specular_objects: seg.specular_objects.clone(),
-                    output_key: output_key.clone(),
+                    output_key: output_key.to_string(),
                 },
                 input_keys: vec![
                     a.clone(),
                     b.clone(),
-                    view_independent_key(&a),
-                    view_independent_key(&b),
+                    view_independent_key(a.as_str()),
+                    view_independent_key(b.as_str()),
                 ],
                 output_keys: vec![output_key],
                 priority_offset: 5,
@@ -688,7 +693,7 @@ impl Plan for WalkthroughPlan {
                 };
             }
         };
-        let cached = |k: &str| frame_in_cache(ctx.cache_dir, k);
+        let cached = |k: &CacheKey| frame_in_cache(ctx.cache_dir, k);
         let (state, step) =
             WalkState::start(config, ctx.summary.frame_keys.clone(), class, &cached);
         with_state(step, &state)
@@ -706,8 +711,8 @@ impl Plan for WalkthroughPlan {
                 };
             }
         };
-        let cached = |k: &str| frame_in_cache(ctx.cache_dir, k);
-        let step = state.on_complete(&done.params, &done.outcome, &cached);
+        let cached = |k: &CacheKey| frame_in_cache(ctx.cache_dir, k);
+        let step = state.on_complete(&done.params, &done.task.output_keys, &done.outcome, &cached);
         with_state(step, &state)
     }
 

@@ -6,6 +6,8 @@
 use std::cmp::Reverse;
 use std::collections::{BTreeSet, HashMap};
 
+use glimpse_common::cache::CacheKey;
+
 use crate::model::{TaskId, TaskKind, WorkerId};
 
 /// Candidates of equal priority scanned for a cache-locality match.
@@ -42,7 +44,7 @@ pub(super) struct DispatchIndex {
     queue: BTreeSet<QueueKey>,
     queued_by_kind: [u64; TaskKind::ALL.len()],
     /// Which worker wrote each cache key (for locality).
-    producer_of_key: HashMap<String, WorkerId>,
+    producer_of_key: HashMap<CacheKey, WorkerId>,
 }
 
 impl DispatchIndex {
@@ -80,7 +82,7 @@ impl DispatchIndex {
     }
 
     /// Remembers that `worker_id` wrote the cache entry `key`.
-    pub(super) fn record_producer(&mut self, key: String, worker_id: WorkerId) {
+    pub(super) fn record_producer(&mut self, key: CacheKey, worker_id: WorkerId) {
         self.producer_of_key.insert(key, worker_id);
     }
 
@@ -91,7 +93,7 @@ impl DispatchIndex {
     pub(super) fn pick<'a>(
         &self,
         worker_id: &str,
-        inputs_of: impl Fn(&TaskId) -> &'a [String],
+        inputs_of: impl Fn(&TaskId) -> &'a [CacheKey],
         mut eligible: impl FnMut(&TaskId) -> bool,
     ) -> Option<QueueKey> {
         let mut chosen: Option<&QueueKey> = None;
@@ -126,18 +128,23 @@ impl DispatchIndex {
 mod tests {
     use super::*;
 
+    /// The cache key named `name` in a test.
+    fn key(name: &str) -> CacheKey {
+        CacheKey::derive("test", &[name.as_bytes()])
+    }
+
     /// A queue of tasks with their input keys, for `pick`'s `inputs_of`.
     #[derive(Default)]
     struct Fixture {
         index: DispatchIndex,
-        inputs: HashMap<TaskId, Vec<String>>,
+        inputs: HashMap<TaskId, Vec<CacheKey>>,
     }
 
     impl Fixture {
         fn push(&mut self, priority: i32, job_seq: u64, task_seq: u64, inputs: &[&str]) -> TaskId {
             let id = TaskId::from(format!("job{job_seq}.{task_seq}"));
             self.inputs
-                .insert(id.clone(), inputs.iter().map(|k| k.to_string()).collect());
+                .insert(id.clone(), inputs.iter().map(|k| key(k)).collect());
             let key = QueueKey::new(priority, job_seq, task_seq, id.clone());
             self.index.push(key, TaskKind::RayTrace);
             id
@@ -207,8 +214,8 @@ mod tests {
         let _first = f.push(0, 1, 1, &["a"]);
         let _second = f.push(0, 1, 2, &["b"]);
         let mine = f.push(0, 1, 3, &["c", "d"]);
-        f.index.record_producer("a".into(), "other".into());
-        f.index.record_producer("d".into(), "me".into());
+        f.index.record_producer(key("a"), "other".into());
+        f.index.record_producer(key("d"), "me".into());
         assert_eq!(f.pick("me"), Some(mine));
     }
 
@@ -229,8 +236,8 @@ mod tests {
             f.push(0, 1, seq, &["x"]);
         }
         let local = f.push(0, 1, non_local as u64, &["mine"]);
-        f.index.record_producer("x".into(), "other".into());
-        f.index.record_producer("mine".into(), "me".into());
+        f.index.record_producer(key("x"), "other".into());
+        f.index.record_producer(key("mine"), "me".into());
         (f, first, local)
     }
 
@@ -252,7 +259,7 @@ mod tests {
             f.push(0, 1, seq, &["x"]);
         }
         let mine = f.push(0, 1, 1000, &["mine"]);
-        f.index.record_producer("mine".into(), "me".into());
+        f.index.record_producer(key("mine"), "me".into());
         let blocked: Vec<TaskId> = (1..=2 * AFFINITY_SCAN as u64)
             .map(|seq| TaskId::from(format!("job1.{seq}")))
             .collect();
@@ -265,7 +272,7 @@ mod tests {
         let mut f = Fixture::default();
         let urgent = f.push(1, 1, 1, &["x"]);
         let _mine_but_lower = f.push(0, 1, 2, &["mine"]);
-        f.index.record_producer("mine".into(), "me".into());
+        f.index.record_producer(key("mine"), "me".into());
         assert_eq!(f.pick("me"), Some(urgent));
     }
 
@@ -275,7 +282,7 @@ mod tests {
         let ineligible = f.push(0, 1, 1, &["a"]);
         let first_eligible = f.push(0, 1, 2, &["b"]);
         let _third = f.push(0, 1, 3, &["c"]);
-        f.index.record_producer("b".into(), "other".into());
+        f.index.record_producer(key("b"), "other".into());
         let picked = f.pick_where("me", |id| *id != ineligible);
         assert_eq!(picked, Some(first_eligible));
     }

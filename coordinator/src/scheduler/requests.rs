@@ -4,6 +4,8 @@
 
 use std::time::Duration;
 
+use glimpse_common::cache::CacheKey;
+
 use crate::model::{JobId, LeaseId, TaskId, TaskKind, TaskRecord, WorkerId};
 
 /// A lease handed to a worker.
@@ -61,7 +63,7 @@ pub struct CompleteRequest {
     pub worker_id: WorkerId,
     pub epoch: u64,
     pub lease: LeaseRef,
-    pub output_keys: Vec<String>,
+    pub output_keys: Vec<CacheKey>,
     pub result_json: String,
     pub cpu_seconds: f64,
     pub wall_seconds: f64,

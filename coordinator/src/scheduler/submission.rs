@@ -19,14 +19,13 @@ const VALIDATION_TIMEOUT: Duration = Duration::from_secs(300);
 
 /// Verifies the cached entries among `keys` (missing ones are skipped); damaged ones are
 /// quarantined by the check.
-fn quarantine_damaged(cache_dir: &Path, keys: &[String]) {
+fn quarantine_damaged(cache_dir: &Path, keys: &[glimpse_common::cache::CacheKey]) {
     let Ok(cache) = glimpse_common::cache::FrameCache::open(cache_dir) else {
         return;
     };
     for key in keys {
-        if let Ok(key) = glimpse_common::cache::CacheKey::parse(key)
-            && (cache.contains(&key) || cache.contains_blob(&key))
-            && let Err(why) = cache.verify(&key)
+        if (cache.contains(key) || cache.contains_blob(key))
+            && let Err(why) = cache.verify(key)
         {
             tracing::warn!("cached frame {why}: it will be rendered again");
         }

@@ -33,7 +33,10 @@ fn task(id: &str, job: &str, seq: u64) -> TaskRecord {
         stage: "frames".into(),
         params_json: "{\"kind\":\"noop\"}".into(),
         input_keys: vec![],
-        output_keys: vec![format!("frame-{id}")],
+        output_keys: vec![glimpse_common::cache::CacheKey::derive(
+            "frame",
+            &[id.as_bytes()],
+        )],
         priority: 0,
         seq,
         state: TaskState::Queued,

@@ -650,8 +650,10 @@ impl WalkTask<'_> {
     fn keyframes(&self, key_k0: &str, key_k1: &str) -> Result<Keyframes, KernelError> {
         let (k0, k1) = (self.cache.get_frame(key_k0)?, self.cache.get_frame(key_k1)?);
         let view_independent = (
-            self.cache.get_frame(&view_independent_key(key_k0))?,
-            self.cache.get_frame(&view_independent_key(key_k1))?,
+            self.cache
+                .get_frame(view_independent_key(key_k0).as_str())?,
+            self.cache
+                .get_frame(view_independent_key(key_k1).as_str())?,
         );
         Ok(Keyframes {
             k0,

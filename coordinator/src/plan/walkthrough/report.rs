@@ -440,6 +440,8 @@ mod tests {
 
     use super::super::{AA_RADIUS, FrameSlot, WalkConfig};
     use super::*;
+    use crate::plan::test_support::key;
+    use glimpse_common::cache::CacheKey;
     use serde_json::json;
 
     fn seg(k0: u32, k1: u32, depth: u32, state: SegmentState, d: Option<f64>) -> Segment {
@@ -480,11 +482,10 @@ mod tests {
         let frames = 11;
         let mut slots: Vec<FrameSlot> = (0..frames)
             .map(|f| FrameSlot {
-                full_key: format!("k{f}"),
-                assembled: Some(format!("a{f}")),
-                final_key: Some(format!("f{f}")),
+                assembled: Some(key(&format!("a{f}"))),
+                final_key: Some(key(&format!("f{f}"))),
                 aa_requested: f < 8,
-                ..FrameSlot::default()
+                ..FrameSlot::new(key(&format!("k{f}")))
             })
             .collect();
         for k in [0, 4, 6, 8] {
@@ -654,8 +655,8 @@ mod tests {
             aa_radius: AA_RADIUS,
             ..WalkConfig::default()
         };
-        let keys = (0..frames).map(|f| format!("full{f}")).collect();
-        let no_cache = |_: &str| false;
+        let keys = (0..frames).map(|f| key(&format!("full{f}"))).collect();
+        let no_cache = |_: &CacheKey| false;
         let (mut st, step) = WalkState::start(cfg, keys, class, &no_cache);
         let mut pending: std::collections::VecDeque<_> = step.new_tasks.into();
         let mut tasks = 0;
@@ -676,7 +677,7 @@ mod tests {
                 measures,
                 ..TaskOutcome::default()
             };
-            let step = st.on_complete(&task.params, &outcome, &no_cache);
+            let step = st.on_complete(&task.params, &task.output_keys, &outcome, &no_cache);
             pending.extend(step.new_tasks);
         }
         (st, tasks)

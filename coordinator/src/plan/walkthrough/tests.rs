@@ -15,9 +15,9 @@ fn config(frames: u32, initial_segment: u32, antialias: bool) -> WalkConfig {
     }
 }
 
-fn keys(frames: u32) -> Vec<String> {
+fn keys(frames: u32) -> Vec<CacheKey> {
     (0..frames)
-        .map(|f| derive_key("frame", &[&f.to_le_bytes()]))
+        .map(|f| CacheKey::derive("frame", &[&f.to_le_bytes()]))
         .collect()
 }
 
@@ -38,14 +38,14 @@ struct Run {
     evaluations: Vec<(u32, u32)>,
     assemblies: usize,
     antialiased: usize,
-    frames_done: BTreeMap<u32, String>,
+    frames_done: BTreeMap<u32, CacheKey>,
     decisions: Vec<String>,
     succeeded: bool,
 }
 
 /// Drive the plan to the end: `d(k0, k1)` is the mock AQM's global measure.
 fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Order) -> Run {
-    let no_cache = |_: &str| false;
+    let no_cache = |_: &CacheKey| false;
     let (state, step) = WalkState::start(cfg.clone(), keys(cfg.frames), class, &no_cache);
     let mut run = Run {
         state,
@@ -96,7 +96,7 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
         };
         let task = pending.remove(i);
         let mut outcome = TaskOutcome {
-            outputs: task.output_keys.clone(),
+            outputs: task.output_keys.iter().map(CacheKey::to_string).collect(),
             ..TaskOutcome::default()
         };
         match &task.params {
@@ -105,8 +105,10 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
                 output_key,
                 view_independent_key: vi,
             } => {
-                assert_eq!(vi, &view_independent_key(output_key));
-                assert_eq!(task.output_keys, vec![output_key.clone(), vi.clone()]);
+                assert_eq!(vi, view_independent_key(output_key).as_str());
+                let written: Vec<String> =
+                    task.output_keys.iter().map(CacheKey::to_string).collect();
+                assert_eq!(written, vec![output_key.clone(), vi.clone()]);
                 *run.traces.entry(*frame).or_default() += 1
             }
             TaskParams::AssembleInbetween {
@@ -140,7 +142,7 @@ fn run(cfg: WalkConfig, class: Vec<u32>, d: impl Fn(u32, u32) -> f64, order: Ord
         // The state goes through JSON between steps, as it does in the journal.
         let json = serde_json::to_string(&run.state).unwrap();
         let mut state: WalkState = serde_json::from_str(&json).unwrap();
-        let step = state.on_complete(&task.params, &outcome, &no_cache);
+        let step = state.on_complete(&task.params, &task.output_keys, &outcome, &no_cache);
         run.state = state;
         absorb(&mut run, &mut pending, step);
     }
@@ -290,16 +292,21 @@ fn the_tree_is_the_same_in_any_completion_order() {
 
 #[test]
 fn a_missing_measure_fails_the_job_with_a_message() {
-    let no_cache = |_: &str| false;
+    let no_cache = |_: &CacheKey| false;
     let (mut state, _) = WalkState::start(config(25, 25, false), keys(25), moving(25), &no_cache);
     for f in [0, 24] {
         let p = TaskParams::RayTrace {
             frame: f,
             mask_key: None,
             base_key: None,
-            output_key: keys(25)[f as usize].clone(),
+            output_key: keys(25)[f as usize].to_string(),
         };
-        state.on_complete(&p, &TaskOutcome::default(), &no_cache);
+        state.on_complete(
+            &p,
+            &keys(25)[f as usize..=f as usize],
+            &TaskOutcome::default(),
+            &no_cache,
+        );
     }
     let p = TaskParams::EvaluateSegment {
         k0: 0,
@@ -309,14 +316,14 @@ fn a_missing_measure_fails_the_job_with_a_message() {
         key_k1: String::new(),
         output_key: String::new(),
     };
-    let step = state.on_complete(&p, &TaskOutcome::default(), &no_cache);
+    let step = state.on_complete(&p, &[], &TaskOutcome::default(), &no_cache);
     assert!(matches!(step.done, Some(PlanEnd::Failed(m)) if m.contains("d_global")));
 }
 
 #[test]
 fn cached_keyframes_are_not_traced_again() {
     let k = keys(25);
-    let traced_with = |cached: &dyn Fn(&str) -> bool| -> Vec<u32> {
+    let traced_with = |cached: &dyn Fn(&CacheKey) -> bool| -> Vec<u32> {
         let (_, step) = WalkState::start(config(25, 25, false), k.clone(), moving(25), cached);
         step.new_tasks
             .iter()
@@ -326,10 +333,10 @@ fn cached_keyframes_are_not_traced_again() {
             })
             .collect()
     };
-    let vi0 = view_independent_key(&k[0]);
-    assert_eq!(traced_with(&|key| key == k[0] || key == vi0), vec![24]);
+    let vi0 = view_independent_key(k[0].as_str());
+    assert_eq!(traced_with(&|key| *key == k[0] || *key == vi0), vec![24]);
     // A frame a `full` run left in the cache has no view-independent part: traced again.
-    assert_eq!(traced_with(&|key| key == k[0]), vec![0, 24]);
+    assert_eq!(traced_with(&|key| *key == k[0]), vec![0, 24]);
 }
 
 #[test]
