@@ -31,17 +31,18 @@ use crate::photon::reconstruct::{
     FrameData, MeshIndirect, SurfaceKernel, TemporalKernel, VertexIrradiance,
 };
 use crate::photon::temporal::{TemporalParams, Windows, collect_windows};
-use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, PhotonShared, trace_batch};
+use crate::photon::{LightingMesh, PhotonScene, PhotonSettings, PhotonShared};
 use crate::render::Renderer;
 use crate::render::environment::SharedEnvironment;
 use crate::stage::{Stage, timed};
 
 /// The longer side of the noise test's images (docs/render-spec.md A7, paper §5.2).
-pub const NOISE_TEST_SIDE: u32 = 256;
+const NOISE_TEST_SIDE: u32 = 256;
 
 /// Trace batch `batch` (of `photons` photons) of frame `frame` on `posed` (the scene at the
 /// frame's time) into `mesh`; the `BatchRecord` bytes to store under the task's output key.
-pub fn trace_batch_bytes(
+#[cfg(test)]
+fn trace_batch_bytes(
     posed: &Scene,
     shared: &PhotonShared,
     mesh: &LightingMesh,
@@ -56,13 +57,13 @@ pub fn trace_batch_bytes(
         batch_size: photons,
         ..Default::default()
     };
-    trace_batch(&scene, mesh, &settings, frame, batch).to_bytes()
+    crate::photon::trace_batch(&scene, mesh, &settings, frame, batch).to_bytes()
 }
 
 /// Trace batches `batches` of frame `frame` on `posed` in parallel on the current rayon pool
 /// (one photon scene for all of them); the records' bytes in batch order. Each batch is the
-/// same as [`trace_batch_bytes`] would give.
-pub fn trace_batches_bytes(
+/// same as the test helper `trace_batch_bytes` would give.
+pub(crate) fn trace_batches_bytes(
     posed: &Scene,
     shared: &PhotonShared,
     mesh: &LightingMesh,
@@ -87,7 +88,7 @@ pub fn trace_batches_bytes(
 
 /// The emitters present in a posed scene lit also by `environment`, and its total luminous
 /// power Φ_Y (what the barriers compare between frames).
-pub fn frame_emitters(
+pub(crate) fn frame_emitters(
     posed: &Scene,
     environment: Option<&SharedEnvironment>,
 ) -> (Vec<crate::photon::emit::EmitterKey>, f64) {
@@ -98,7 +99,7 @@ pub fn frame_emitters(
 
 /// `barrier_before[i]` for consecutive frames given by their emitters
 /// ([`frame_emitters`]) and `jumps[i]` (a STEP key between frame i-1 and i).
-pub fn window_barriers(
+pub(crate) fn window_barriers(
     emitters: &[(Vec<crate::photon::emit::EmitterKey>, f64)],
     jumps: &[bool],
 ) -> Vec<bool> {
@@ -110,7 +111,7 @@ pub fn window_barriers(
 }
 
 /// Decode a stored batch record.
-pub fn decode_batch(bytes: &[u8], mesh: &LightingMesh) -> Result<BatchRecord, String> {
+pub(crate) fn decode_batch(bytes: &[u8], mesh: &LightingMesh) -> Result<BatchRecord, String> {
     BatchRecord::from_bytes(bytes, mesh.element_count()).map_err(|e| e.0)
 }
 
@@ -215,7 +216,7 @@ fn reconstruct(
 /// Ray trace a frame with `irradiance` on `mesh` as its indirect diffuse light (how every
 /// photon-lit frame is rendered: dynamic frames, a static scene's frames from its stored
 /// solution). Where `scene` deforms the mesh, the irradiance follows its posed areas.
-pub fn render_with(
+pub(crate) fn render_with(
     scene: &Arc<Scene>,
     mesh: &Arc<LightingMesh>,
     irradiance: VertexIrradiance,
@@ -254,7 +255,7 @@ pub fn solve(mesh: &LightingMesh, records: Vec<BatchRecord>) -> VertexIrradiance
 /// may be empty), with segments at most `max_len` frames. A `static_scene` (no animation, the
 /// daemon knows from the scene) is one segment. Returns the task's `TaskOutcome::measures`:
 /// `segments`, `seg_len.<i>`, `static`.
-pub fn segment(
+pub(crate) fn segment(
     mesh: &LightingMesh,
     records: &[Vec<BatchRecord>],
     barrier_before: &[bool],
@@ -297,11 +298,11 @@ pub fn segment(
 
 /// The result of a noise test.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct NoiseOutcome {
+pub(crate) struct NoiseOutcome {
     /// d_AQM as a fraction (0.03 = 3 %).
-    pub d_aqm: f64,
+    pub(crate) d_aqm: f64,
     /// Mean temporal window (frames) at K over the mesh elements, even half.
-    pub mean_window: f64,
+    pub(crate) mean_window: f64,
 }
 
 /// The even/odd noise test of a segment (A7): `records[i]` holds every batch of the
@@ -312,7 +313,7 @@ pub struct NoiseOutcome {
 /// side, and compared with the AQM at a proportionally reduced viewing distance and radial-only
 /// masking.
 #[allow(clippy::too_many_arguments)]
-pub fn noise_test(
+pub(crate) fn noise_test(
     mesh: &Arc<LightingMesh>,
     records: &[Vec<BatchRecord>],
     barrier_before: &[bool],
@@ -381,7 +382,7 @@ pub fn noise_test(
 /// segment's length; direct lighting and
 /// specular paths from the ray tracer, indirect diffuse from the reconstructed mesh.
 #[allow(clippy::too_many_arguments)]
-pub fn render_frame(
+pub(crate) fn render_frame(
     mesh: &Arc<LightingMesh>,
     records: &[Vec<BatchRecord>],
     barrier_before: &[bool],

@@ -16,5 +16,5 @@ pub mod dynamic;
 pub mod photon;
 pub mod render;
 pub mod stage;
-pub mod walkthrough;
+pub(crate) mod walkthrough;
 pub mod warp;

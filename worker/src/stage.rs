@@ -82,7 +82,7 @@ impl Stage {
 }
 
 /// CPU seconds by stage name (the form tasks report; only stages that ran).
-pub type StageSeconds = BTreeMap<String, f64>;
+type StageSeconds = BTreeMap<String, f64>;
 
 struct Open {
     stage: Stage,
@@ -114,7 +114,7 @@ fn pool_cpu_seconds() -> f64 {
 
 /// Run `task`, recording the CPU of the stages it marks; what no stage marks is
 /// [`Stage::Other`]. Nested `record` calls do not record again (the outer one keeps counting).
-pub fn record<R>(task: impl FnOnce() -> R) -> (R, StageSeconds) {
+pub(crate) fn record<R>(task: impl FnOnce() -> R) -> (R, StageSeconds) {
     let nested = RECORDER.with(|r| r.borrow().is_some());
     if nested {
         return (task(), StageSeconds::new());
@@ -133,7 +133,7 @@ pub fn record<R>(task: impl FnOnce() -> R) -> (R, StageSeconds) {
 
 /// Run `work` as `stage` (a no-op wrapper outside [`record`], or on another thread than the
 /// one recording: the pool's CPU is counted as a whole by the recording thread).
-pub fn timed<R>(stage: Stage, work: impl FnOnce() -> R) -> R {
+pub(crate) fn timed<R>(stage: Stage, work: impl FnOnce() -> R) -> R {
     let recording = RECORDER.with(|r| r.borrow().is_some());
     if !recording {
         return work();

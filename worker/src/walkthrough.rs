@@ -42,46 +42,46 @@ use crate::warp::{aqm_inputs, warp_both};
 
 /// Everything the walkthrough tasks take from the job.
 #[derive(Clone, Debug)]
-pub struct WalkParams {
-    pub masks: MaskParams,
-    pub warp: WarpParams,
-    pub composite: CompositeParams,
-    pub aqm: AqmParams,
+pub(crate) struct WalkParams {
+    pub(crate) masks: MaskParams,
+    pub(crate) warp: WarpParams,
+    pub(crate) composite: CompositeParams,
+    pub(crate) aqm: AqmParams,
     /// Frame rate of the job.
-    pub fps: f64,
+    pub(crate) fps: f64,
     /// Pixels per degree of the viewing conditions (`DisplaySpec::pixels_per_degree`).
-    pub ppd: f64,
+    pub(crate) ppd: f64,
     /// 3×3-median both predictions before the AQM compares them ([`median3x3`]): the two
     /// keyframes carry independent Monte-Carlo noise, and isolated outliers in it would
     /// otherwise read as visible differences (and select glossy objects by rule (i)).
-    pub aqm_median: bool,
+    pub(crate) aqm_median: bool,
 }
 
 /// The cameras around a target frame (pixel flow needs j−1 and j+1; `None` at sequence ends).
 #[derive(Clone, Copy, Debug)]
-pub struct Neighbours<'a> {
-    pub camera: &'a Camera,
-    pub prev: Option<&'a Camera>,
-    pub next: Option<&'a Camera>,
+pub(crate) struct Neighbours<'a> {
+    pub(crate) camera: &'a Camera,
+    pub(crate) prev: Option<&'a Camera>,
+    pub(crate) next: Option<&'a Camera>,
 }
 
 /// The result of evaluating a segment at its middle frame.
 #[derive(Clone, Debug, PartialEq)]
-pub struct SegmentEvaluation {
+pub(crate) struct SegmentEvaluation {
     /// AQM global measure, % (B6).
-    pub d_global: f64,
+    pub(crate) d_global: f64,
     /// Masked pixels at the middle frame per reason (disjoint, priority a → b → c).
-    pub counts: ReasonCounts,
+    pub(crate) counts: ReasonCounts,
     /// Whether the specular test ran (the middle frame shows a specular material).
-    pub specular_tested: bool,
-    pub specular: SpecularSelection,
+    pub(crate) specular_tested: bool,
+    pub(crate) specular: SpecularSelection,
     /// The warps and the AQM were skipped: all three cameras are equal.
-    pub static_camera: bool,
+    pub(crate) static_camera: bool,
 }
 
 impl SegmentEvaluation {
     /// The `TaskOutcome::measures` the plan reads (`glimpse_common::task::walk_measures`).
-    pub fn measures(&self) -> BTreeMap<String, f64> {
+    pub(crate) fn measures(&self) -> BTreeMap<String, f64> {
         let mut out = BTreeMap::new();
         out.insert(m::D_GLOBAL.into(), self.d_global);
         out.insert(m::SLOW_PX.into(), self.counts.slow as f64);
@@ -112,26 +112,26 @@ impl SegmentEvaluation {
 
 /// What one assembled in-between traced.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct FrameStats {
+pub(crate) struct FrameStats {
     /// Per-reason pixel counts (Table 1).
-    pub counts: ReasonCounts,
+    pub(crate) counts: ReasonCounts,
     /// Of `counts.specular`, the pixels traced for their view-dependent part only.
-    pub view_dependent: u64,
+    pub(crate) view_dependent: u64,
     /// Pixels of the selected specular objects kept from the warps because the two
     /// predictions agree there (per-pixel mask b; counted in `counts.ibr`).
-    pub specular_warped: u64,
+    pub(crate) specular_warped: u64,
 }
 
 impl FrameStats {
     /// Pixels ray traced (in full or their view-dependent part).
-    pub fn ray_traced(&self) -> u64 {
+    pub(crate) fn ray_traced(&self) -> u64 {
         self.counts.ray_traced()
     }
 }
 
 /// Ray trace keyframe `camera` whole: the frame (bit-identical to [`Renderer::render`], so it
 /// is the `full` plan's frame) and its view-independent part ([`Renderer::render_split`]).
-pub fn trace_keyframe(
+pub(crate) fn trace_keyframe(
     renderer: &Renderer,
     camera: &Camera,
     settings: &RenderSettings,
@@ -199,7 +199,7 @@ fn view_dependent_predictions(
 /// Evaluate segment (k0 … k1) at its middle frame `mid` (B1, B5, B6). With the keyframes'
 /// `view_independent` parts, the specular test compares only their view-dependent parts
 /// ([`view_dependent_predictions`]); the global measure always compares the full predictions.
-pub fn evaluate_segment(
+pub(crate) fn evaluate_segment(
     renderer: &Renderer,
     k0: &Frame,
     k1: &Frame,
@@ -320,7 +320,7 @@ fn object_mask(item: &Frame, ids: &[u32]) -> PixelMask {
 /// ([`Renderer::render_masked_view_dependent`], same pixel seeds, a fraction of the shadow
 /// rays). Without them, mask (b) is traced in full.
 #[allow(clippy::too_many_arguments)]
-pub fn assemble_inbetween_frame(
+pub(crate) fn assemble_inbetween_frame(
     renderer: &Renderer,
     settings: &RenderSettings,
     seed: u64,
@@ -768,7 +768,7 @@ fn surfaces_agree(a: &WarpedFrame, b: &WarpedFrame, params: &CompositeParams) ->
 }
 
 /// The `TaskOutcome::measures` of an assembled in-between.
-pub fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
+pub(crate) fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
     let c = &stats.counts;
     [
         (m::SLOW_PX, c.slow),
@@ -789,7 +789,7 @@ pub fn frame_measures(stats: &FrameStats) -> BTreeMap<String, f64> {
 /// Pixels that see only the background keep it exactly ([`Renderer::restore_background`]
 /// with the frame's `settings` and `seed`): the filter must not blur geometry into them.
 /// `Ok(None)` when `k` is not among `frames`.
-pub fn antialias_frame(
+pub(crate) fn antialias_frame(
     renderer: &Renderer,
     settings: &RenderSettings,
     seed: u64,

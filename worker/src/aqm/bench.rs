@@ -35,9 +35,9 @@ pub struct BenchRow {
     pub fft_bound_millis: f64,
     pub ratio: f64,
     pub peak_rss_mb: f64,
-    pub padded: [usize; 2],
-    pub threads: usize,
-    pub reps: usize,
+    pub(crate) padded: [usize; 2],
+    pub(crate) threads: usize,
+    pub(super) reps: usize,
 }
 
 impl BenchRow {
@@ -53,7 +53,7 @@ impl BenchRow {
 
 /// A textured frame with a mild vignette (radiance ≈ 0…1), the same with 6 % noise, and a
 /// camera-pan velocity map (non-uniform, 0…12 deg/s).
-pub fn bench_pair(w: usize, h: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, VelocityMap) {
+fn bench_pair(w: usize, h: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, VelocityMap) {
     let mut a = vec![[0f32; 3]; w * h];
     let mut b = vec![[0f32; 3]; w * h];
     let mut v = VelocityMap::zeros(w, h);
@@ -92,7 +92,7 @@ fn reset_peak_rss() {
 }
 
 /// Peak resident set size of this process in MiB (VmHWM; 0 when unavailable).
-pub fn peak_rss_mb() -> f64 {
+fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
@@ -112,7 +112,7 @@ fn median(v: &mut [f64]) -> f64 {
 /// Time in ms of `forward` + `inverse` bare 2D FFTs of `hp × wp`, same plans and threads as
 /// the pipeline. The forward transform destroys its input, so each one starts from a fresh
 /// copy; the copies are timed separately and subtracted.
-pub fn fft_bound_millis(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
+fn fft_bound_millis(hp: usize, wp: usize, forward: usize, inverse: usize) -> f64 {
     // On a pool thread, like `compare`.
     rayon::scope(|_| fft_bound_in_pool(hp, wp, forward, inverse))
 }

@@ -4,7 +4,7 @@
 
 /// The size of CPU 0's level-2 data (or unified) cache from Linux sysfs (`size` is e.g.
 /// `1024K`); `None` elsewhere.
-pub(crate) fn l2_cache_bytes() -> Option<usize> {
+pub(super) fn l2_cache_bytes() -> Option<usize> {
     let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
     (0..8).find_map(|i| {
         let read = |f: &str| std::fs::read_to_string(dir.join(format!("index{i}/{f}"))).ok();

@@ -14,11 +14,11 @@ use std::sync::{Arc, Mutex, OnceLock};
 use rayon::prelude::*;
 
 /// Radial DOM bands (k = 1…5) and orientations (l = 1…6).
-pub const BANDS: usize = 5;
-pub const ORIENTATIONS: usize = 6;
+pub(super) const BANDS: usize = 5;
+pub(super) const ORIENTATIONS: usize = 6;
 
 /// Mesa filter with half-amplitude frequency `rho_h`, transition width (2/3)·rho_h.
-pub fn mesa(rho: f64, rho_h: f64) -> f64 {
+pub(super) fn mesa(rho: f64, rho_h: f64) -> f64 {
     let t = 2.0 / 3.0 * rho_h;
     if rho <= rho_h - t / 2.0 {
         1.0
@@ -30,12 +30,12 @@ pub fn mesa(rho: f64, rho_h: f64) -> f64 {
 }
 
 /// Upper edge of the last mesa, the baseband cut-off: (4/3)·2^−5 cy/px.
-pub const BASE_EDGE: f64 = 4.0 / 3.0 / 32.0;
+const BASE_EDGE: f64 = 4.0 / 3.0 / 32.0;
 /// Baseband Gaussian σ = edge / 3.
-pub const BASE_SIGMA: f64 = BASE_EDGE / 3.0;
+const BASE_SIGMA: f64 = BASE_EDGE / 3.0;
 
 /// The baseband: a Gaussian truncated at the upper edge of the last mesa.
-pub fn base(rho: f64) -> f64 {
+pub(crate) fn base(rho: f64) -> f64 {
     if rho < BASE_EDGE {
         (-rho * rho / (2.0 * BASE_SIGMA * BASE_SIGMA)).exp()
     } else {
@@ -44,7 +44,7 @@ pub fn base(rho: f64) -> f64 {
 }
 
 /// DOM band k = 1…5 (clamped at 0 against round-off).
-pub fn dom(k: usize, rho: f64) -> f64 {
+fn dom(k: usize, rho: f64) -> f64 {
     assert!((1..=BANDS).contains(&k));
     let hi = mesa(rho, 2f64.powi(-(k as i32 - 1)));
     let lo = if k < BANDS {
@@ -56,7 +56,7 @@ pub fn dom(k: usize, rho: f64) -> f64 {
 }
 
 /// Fan filter l = 1…6 for a frequency vector at angle `theta` (radians).
-pub fn fan(l: usize, theta: f64) -> f64 {
+fn fan(l: usize, theta: f64) -> f64 {
     assert!((1..=ORIENTATIONS).contains(&l));
     let centre = (l - 1) as f64 * PI / ORIENTATIONS as f64;
     let width = PI / ORIENTATIONS as f64;
@@ -70,7 +70,7 @@ pub fn fan(l: usize, theta: f64) -> f64 {
 }
 
 /// Signed frequency (cycles per sample) of FFT index `i` of an `n`-point transform.
-pub fn freq(i: usize, n: usize) -> f64 {
+fn freq(i: usize, n: usize) -> f64 {
     if i < n.div_ceil(2) {
         i as f64 / n as f64
     } else {
@@ -83,22 +83,20 @@ type BankCache = HashMap<(usize, usize), Arc<FilterBank>>;
 type ProfileRow = (Vec<[f32; 6]>, Vec<[f32; 6]>);
 
 /// Radial and fan profiles tabulated on one padded size's half-spectrum grid (f32).
-pub struct FilterBank {
-    pub height: usize,
-    pub width: usize,
+pub(super) struct FilterBank {
     /// `radial[k-1]` = dom_k for k = 1…5, `radial[5]` = base.
-    pub radial: [Vec<f32>; 6],
+    pub(crate) radial: [Vec<f32>; 6],
     /// `fans[l-1]` = fan_l.
-    pub fans: [Vec<f32>; 6],
+    pub(super) fans: [Vec<f32>; 6],
     /// `lowpass[k-1]` = mesa(ρ; 2^−(k−1)) = Σ_{i ≥ k} dom_i + base, k = 1…5: the
     /// phase-uncertainty filter of band k.
-    pub lowpass: [Vec<f32>; 5],
+    pub(super) lowpass: [Vec<f32>; 5],
     /// Support of each table in spectrum rows: row `u ≥ limit` is all zero (the FFTs skip
     /// those columns). `radial_limit[k]`, `lowpass_limit[k]`, and `channel_limit[k][l]` for
     /// the product dom_k · fan_l.
-    pub radial_limit: [usize; 6],
-    pub lowpass_limit: [usize; 5],
-    pub channel_limit: [[usize; 6]; 5],
+    pub(super) radial_limit: [usize; 6],
+    pub(super) lowpass_limit: [usize; 5],
+    pub(super) channel_limit: [[usize; 6]; 5],
 }
 
 /// 1 + the last spectrum row (of `height` bins each) where `f(i)` is nonzero; 0 if none.
@@ -111,7 +109,7 @@ fn row_limit(n: usize, height: usize, f: impl Fn(usize) -> bool) -> usize {
 
 impl FilterBank {
     /// The cached bank for a padded `height × width` grid.
-    pub fn get(height: usize, width: usize) -> Arc<FilterBank> {
+    pub(crate) fn get(height: usize, width: usize) -> Arc<FilterBank> {
         static CACHE: OnceLock<Mutex<BankCache>> = OnceLock::new();
         let cache = CACHE.get_or_init(|| Mutex::new(HashMap::new()));
         if let Some(b) = cache
@@ -186,8 +184,6 @@ impl FilterBank {
             std::array::from_fn(|l| row_limit(n, height, |i| radial[k][i] * fans[l][i] != 0.0))
         });
         FilterBank {
-            height,
-            width,
             radial,
             fans,
             lowpass,

@@ -22,12 +22,14 @@ pub fn sensitivity(rho_cpd: f64, v: f64, c: [f64; 3]) -> f64 {
 }
 
 /// Frequency of peak sensitivity at velocity v, cpd: 45.9 / (2π c1 (c2 v + 2)).
-pub fn peak_frequency(v: f64, c: [f64; 3]) -> f64 {
+#[cfg(test)]
+fn peak_frequency(v: f64, c: [f64; 3]) -> f64 {
     45.9 / (2.0 * PI * c[1] * (c[2] * v + 2.0))
 }
 
 /// Peak sensitivity at velocity v: e^−2 · c0 · c2 · v · k(v) · ρ_max(v)².
-pub fn peak_sensitivity(v: f64, c: [f64; 3]) -> f64 {
+#[cfg(test)]
+fn peak_sensitivity(v: f64, c: [f64; 3]) -> f64 {
     let [c0, _, c2] = c;
     let k = 6.1 + 7.3 * (c2 * v / 3.0).log10().abs().powi(3);
     let rho_max = 45.9 / (c2 * v + 2.0);
@@ -38,13 +40,13 @@ pub fn peak_sensitivity(v: f64, c: [f64; 3]) -> f64 {
 /// evaluation is one `exp`: `S = exp(ln_scale − alpha·v) · v·k(v)`, i.e.
 /// `ln S = ln_scale + ln(v·k(v)) − alpha·v`.
 #[derive(Clone, Copy, Debug)]
-pub struct BandCsf {
-    pub ln_scale: f64,
-    pub alpha: f64,
+pub(super) struct BandCsf {
+    pub(super) ln_scale: f64,
+    pub(crate) alpha: f64,
 }
 
 impl BandCsf {
-    pub fn new(rho_cpd: f64, c: [f64; 3]) -> BandCsf {
+    pub(crate) fn new(rho_cpd: f64, c: [f64; 3]) -> BandCsf {
         let [c0, c1, c2] = c;
         let a = 2.0 * PI * c1 * rho_cpd;
         BandCsf {
@@ -61,15 +63,15 @@ impl BandCsf {
 /// `e_0 = e_1·e_2`: one `exp` per pixel for all five bands instead of five. Then
 /// `S_k = scale_k · e_k · v·k(v)` with `scale_k = exp(ln_scale_k)`.
 #[derive(Clone, Copy, Debug)]
-pub struct BandPowers {
-    pub alpha4: f64,
-    pub scale: [f64; 5],
+pub(super) struct BandPowers {
+    pub(super) alpha4: f64,
+    pub(crate) scale: [f64; 5],
 }
 
 impl BandPowers {
     /// `None` unless the bands' α are those ratios (relative 1e−9; other `band_rho` keep one
     /// `exp` per band) and every `scale_k` is comfortably inside the f32 normal range.
-    pub fn new(bands: &[BandCsf]) -> Option<BandPowers> {
+    pub(crate) fn new(bands: &[BandCsf]) -> Option<BandPowers> {
         let a4 = bands.get(4)?.alpha;
         let ratios = [12.0, 8.0, 4.0, 2.0, 1.0];
         let mut scale = [0.0; 5];
@@ -86,7 +88,8 @@ impl BandPowers {
     }
 
     /// `exp(−α_k v)` for k = 0…4 by the powers (the reference for the f32 image loop).
-    pub fn exps(&self, v: f64) -> [f64; 5] {
+    #[cfg(test)]
+    fn exps(&self, v: f64) -> [f64; 5] {
         let e4 = (-self.alpha4 * v).exp();
         let e3 = e4 * e4;
         let e2 = e3 * e3;
@@ -96,7 +99,8 @@ impl BandPowers {
 }
 
 /// `ln(v·k(v))`, the velocity factor shared by all bands (v > 0).
-pub fn ln_velocity_factor(v: f64, c2: f64) -> f64 {
+#[cfg(test)]
+fn ln_velocity_factor(v: f64, c2: f64) -> f64 {
     let k = 6.1 + 7.3 * (c2 * v / 3.0).log10().abs().powi(3);
     (v * k).ln()
 }
@@ -104,7 +108,8 @@ pub fn ln_velocity_factor(v: f64, c2: f64) -> f64 {
 /// Daly's static VDP CSF (reference only; the AQM replaces it), HDR-VDP-1 constants:
 /// `rho` cpd, `theta` radians, `lum` adaptation cd/m², `area` i² in deg², `distance_m`,
 /// `eccentricity` deg.
-pub fn daly_static(
+#[cfg(test)]
+fn daly_static(
     rho: f64,
     theta: f64,
     lum: f64,

@@ -17,7 +17,7 @@ pub use glimpse_common::display::luminance;
 /// whether it was non-finite. Branch-free (`max` returns the other operand for NaN), so the
 /// loops calling it vectorise.
 #[inline(always)]
-pub fn sanitize(v: f32) -> (f32, bool) {
+fn sanitize(v: f32) -> (f32, bool) {
     (v.max(0.0), !v.is_finite())
 }
 
@@ -50,7 +50,7 @@ kernel! {
 }
 
 /// Sanitised luminance of one image and the number of pixels that had a non-finite value.
-pub fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
+pub(super) fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
     const CH: usize = 8192;
     let mut out = vec![0f32; pixels.len()];
     let bad = match pixels {
@@ -77,7 +77,7 @@ pub fn sanitized_luminance(pixels: super::Pixels<'_>) -> (Vec<f32>, usize) {
 }
 
 /// Linear-interpolated percentile `q` ∈ [0, 1] of `v` (reordered in place).
-pub fn percentile(v: &mut [f32], q: f64) -> f64 {
+pub(super) fn percentile(v: &mut [f32], q: f64) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
@@ -101,14 +101,14 @@ pub fn percentile(v: &mut [f32], q: f64) -> f64 {
 /// counters (8 KB per thread: they stay in L1 while counting, and clearing, merging and
 /// scanning them costs next to nothing; a bucket spans 1/8 octave, so the gather finds a few
 /// percent of the values at most for natural images) are pooled.
-pub struct OrderStats<'a> {
+pub(super) struct OrderStats<'a> {
     a: &'a [f32],
     b: &'a [f32],
     /// `parts` histograms side by side while counting; the first one holds the sum.
     hists: Vec<u32>,
     parts: usize,
     /// Number of finite non-negative values.
-    pub count: usize,
+    pub(crate) count: usize,
 }
 
 /// Keys of finite non-negative f32 values are below 0x7F8 (0x7F8 is +∞); one more bucket
@@ -195,7 +195,7 @@ impl Drop for OrderStats<'_> {
 }
 
 impl<'a> OrderStats<'a> {
-    pub fn new(a: &'a [f32], b: &'a [f32]) -> OrderStats<'a> {
+    pub(crate) fn new(a: &'a [f32], b: &'a [f32]) -> OrderStats<'a> {
         let parts = (a.len() + b.len())
             .div_ceil(ORDER_CHUNK)
             .clamp(1, rayon::current_num_threads().max(1));
@@ -228,7 +228,7 @@ impl<'a> OrderStats<'a> {
 
     /// The `k`-th and `(k+1)`-th smallest values (0-based), exactly; the second is the first
     /// when there are only k + 1 values. `None` if there are ≤ k values.
-    pub fn kth_pair(&self, k: usize) -> Option<(f32, f32)> {
+    fn kth_pair(&self, k: usize) -> Option<(f32, f32)> {
         if self.count <= k {
             return None;
         }
@@ -267,7 +267,7 @@ impl<'a> OrderStats<'a> {
 
     /// The `q` quantile (linear interpolation between order statistics, as [`percentile`]);
     /// 0 when there are no values.
-    pub fn quantile(&self, q: f64) -> f64 {
+    pub(super) fn quantile(&self, q: f64) -> f64 {
         if self.count == 0 {
             return 0.0;
         }
@@ -287,7 +287,7 @@ impl<'a> OrderStats<'a> {
 /// The exposure e shared by both images: the given one, or the job's `auto` rule
 /// ([`glimpse_common::display::auto_exposure_of_luminance`]) on the finite positive values of
 /// both images. The `Absolute` display uses 1 when not given.
-pub fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
+pub(crate) fn exposure(ya: &[f32], yb: &[f32], params: &AqmParams) -> f64 {
     if let Some(e) = params.exposure {
         return e;
     }
@@ -375,7 +375,7 @@ pub fn displayed_luminance(
 
 /// The `Absolute` display (the spec's §6.7 test configuration): inputs already are
 /// luminance in cd/m², times `e`, plus ambient; +∞ maps to the largest finite input value.
-pub fn apply_absolute_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
+pub(super) fn apply_absolute_display(y: &mut [f32], e: f64, max_finite: f32, params: &AqmParams) {
     let e32 = e as f32;
     let amb = params.ambient_luminance as f32;
     y.iter_mut().for_each(|v| {
@@ -386,7 +386,7 @@ pub fn apply_absolute_display(y: &mut [f32], e: f64, max_finite: f32, params: &A
 }
 
 /// Largest finite value of two images (0 if none).
-pub fn max_finite(a: &[f32], b: &[f32]) -> f32 {
+pub(super) fn max_finite(a: &[f32], b: &[f32]) -> f32 {
     a.iter()
         .chain(b)
         .copied()
@@ -396,7 +396,7 @@ pub fn max_finite(a: &[f32], b: &[f32]) -> f32 {
 
 /// Area-average (box-integration) resampling weights from `n_in` to `n_out` samples:
 /// for each output sample, the (input index, weight) pairs, weights summing to 1.
-pub fn box_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
+fn box_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
     let scale = n_in as f64 / n_out as f64;
     (0..n_out)
         .map(|o| {

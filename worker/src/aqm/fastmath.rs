@@ -11,7 +11,7 @@
 /// Rounding uses the 1.5·2²³ magic constant instead of `f32::round` (a libm call without
 /// SSE4.1), and the integer part is read from the same bits, so the body is plain SSE2.
 #[inline(always)]
-pub fn exp2(x: f32) -> f32 {
+pub(super) fn exp2(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0; // 1.5·2^23
     let x = x.clamp(-126.0, 127.0);
     let t = x + MAGIC;
@@ -33,13 +33,13 @@ pub fn exp2(x: f32) -> f32 {
 
 /// e^x, relative error < 2e-7·(1 + |x|) (f32 range reduction); underflows to ~1e-38 for x < −87 (callers treat that as 0).
 #[inline(always)]
-pub fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     exp2(x * std::f32::consts::LOG2_E)
 }
 
 /// ln x for finite x > 0 (normal range), absolute error < 2e-7 near 1, relative elsewhere.
 #[inline(always)]
-pub fn ln(x: f32) -> f32 {
+pub(crate) fn ln(x: f32) -> f32 {
     let bits = x.to_bits();
     let e = ((bits >> 23) & 0xff) as i32 - 127;
     let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000); // [1, 2)
@@ -61,7 +61,7 @@ pub fn ln(x: f32) -> f32 {
 /// e^x in f64 for x ≤ 0, relative error < 4e-16, branch-free (vectorises); 0 below −700
 /// (callers need e^x only against 1).
 #[inline(always)]
-pub fn exp_f64(x: f64) -> f64 {
+pub(super) fn exp_f64(x: f64) -> f64 {
     const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5·2^52
     const LN2_HI: f64 = 0.693_147_180_369_123_8;
     const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
@@ -94,7 +94,7 @@ pub fn exp_f64(x: f64) -> f64 {
 
 /// x^y for x ≥ 0 (0^y = 0 for y > 0).
 #[inline(always)]
-pub fn powf(x: f32, y: f32) -> f32 {
+pub(crate) fn powf(x: f32, y: f32) -> f32 {
     let r = exp2(y * ln(x.max(1e-37)) * std::f32::consts::LOG2_E);
     if x > 0.0 { r } else { 0.0 }
 }

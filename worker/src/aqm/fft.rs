@@ -8,7 +8,7 @@
 //! Each transform is a row pass (real FFTs of the rows) and a column pass (complex FFTs over
 //! `fy`) done in blocks of [`BLOCK`] spectrum rows: a block is gathered (the transpose), then
 //! transformed while it is in cache. The inverse takes a closure that *produces* each block
-//! (e.g. spectrum × filter), and [`Fft2d::filter_real`] runs forward → multiply → inverse with
+//! (e.g. spectrum × filter), and `Fft2d::filter_real` runs forward → multiply → inverse with
 //! the spectrum never leaving the block, so filtering costs no extra passes over memory.
 //! Inverse blocks are written tile-major (block, row, column-in-block) so every rayon task
 //! owns a contiguous output; the row pass gathers rows from the tiles.
@@ -33,14 +33,14 @@ use realfft::num_complex::Complex32;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::{Fft, FftPlanner};
 
-pub type Complex = Complex32;
+pub(super) type Complex = Complex32;
 
 /// A planned 2D real FFT of one size.
-pub struct Fft2d {
-    pub height: usize,
-    pub width: usize,
+pub(super) struct Fft2d {
+    pub(crate) height: usize,
+    pub(crate) width: usize,
     /// Half-spectrum width, `width/2 + 1`.
-    pub half: usize,
+    pub(crate) half: usize,
     r2c: Arc<dyn RealToComplex<f32>>,
     c2r: Arc<dyn ComplexToReal<f32>>,
     /// Even widths: the row transforms done here (see [`EvenRows`]) instead of by `r2c`/`c2r`.
@@ -95,11 +95,11 @@ const ZERO_BLOCK: [Complex; BLOCK] = [Complex::new(0.0, 0.0); BLOCK];
 /// Rows handed to one rayon task at a time in the row passes.
 const ROWS_PER_TASK: usize = 8;
 /// Spectrum rows (horizontal frequencies) per column-pass block.
-pub const BLOCK: usize = 16;
+const BLOCK: usize = 16;
 
 impl Fft2d {
     /// The cached plan for `height × width` (planned once per size per process).
-    pub fn get(height: usize, width: usize) -> Arc<Fft2d> {
+    pub(crate) fn get(height: usize, width: usize) -> Arc<Fft2d> {
         let mut p = planners().lock().unwrap_or_else(|e| e.into_inner());
         if let Some(plan) = p.plans.get(&(height, width)) {
             return plan.clone();
@@ -136,20 +136,13 @@ impl Fft2d {
         plan
     }
 
-    /// Number of real samples.
-    pub fn len(&self) -> usize {
-        self.height * self.width
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
     /// Number of half-spectrum bins.
-    pub fn spectrum_len(&self) -> usize {
+    pub(super) fn spectrum_len(&self) -> usize {
         self.half * self.height
     }
 
     /// A zeroed spectrum buffer.
-    pub fn new_spectrum(&self) -> Vec<Complex> {
+    pub(super) fn new_spectrum(&self) -> Vec<Complex> {
         vec![Complex::new(0.0, 0.0); self.spectrum_len()]
     }
 
@@ -258,7 +251,7 @@ impl Fft2d {
     /// Row `r` of the inverse transform whose column pass ([`Self::inverse_columns`], same
     /// `limit`) left `tiles`, into `out` (len `width`). Allocation-free (thread-local
     /// buffers); call it from any thread, e.g. inside the caller's own parallel row loop.
-    pub fn inverse_row(&self, tiles: &[Complex], limit: usize, r: usize, out: &mut [f32]) {
+    pub(super) fn inverse_row(&self, tiles: &[Complex], limit: usize, r: usize, out: &mut [f32]) {
         with_buf(&BLOCK_BUF, self.half, |row| {
             self.gather_row(tiles, limit, r, row);
             with_scratch(self.scratch_len, |scratch| match &self.even {
@@ -285,7 +278,7 @@ impl Fft2d {
 
     /// Forward transform. `input` (len h·w) is destroyed; `tmp` is a spectrum-sized work
     /// buffer.
-    pub fn forward(&self, input: &mut [f32], spectrum: &mut [Complex], tmp: &mut [Complex]) {
+    pub(crate) fn forward(&self, input: &mut [f32], spectrum: &mut [Complex], tmp: &mut [Complex]) {
         let h = self.height;
         assert_eq!(input.len(), h * self.width);
         assert_eq!(spectrum.len(), self.spectrum_len());
@@ -306,7 +299,7 @@ impl Fft2d {
     /// `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows), into `tiles` (a
     /// spectrum-sized buffer) for [`Self::inverse_row`]. Spectrum rows `u ≥ limit` must be
     /// zero (a band filter's support): their blocks are skipped, which is exact.
-    pub fn inverse_columns(
+    fn inverse_columns(
         &self,
         fill: impl Fn(usize, &mut [Complex]) + Sync,
         limit: usize,
@@ -333,7 +326,7 @@ impl Fft2d {
     /// instead of one per spectrum): `fill(i, u0, block)` produces spectrum i's rows,
     /// `limits[i]` is its support and `tiles[i]` its output. The same per-tile work, so the
     /// same bits.
-    pub fn inverse_columns_many(
+    pub(super) fn inverse_columns_many(
         &self,
         fill: impl Fn(usize, usize, &mut [Complex]) + Sync,
         limits: &[usize],
@@ -377,7 +370,7 @@ impl Fft2d {
     /// Inverse transform (unnormalised: h·w times the true inverse) of the spectrum whose
     /// rows `u0 ..` are produced by `fill(u0, block)` (`block.len()/h` rows). `tmp` is a
     /// spectrum-sized work buffer.
-    pub fn inverse_with(
+    fn inverse_with(
         &self,
         fill: impl Fn(usize, &mut [Complex]) + Sync,
         output: &mut [f32],
@@ -387,7 +380,7 @@ impl Fft2d {
     }
 
     /// [`Self::inverse_with`] for a spectrum that is zero in rows `u ≥ limit`.
-    pub fn inverse_with_limit(
+    fn inverse_with_limit(
         &self,
         fill: impl Fn(usize, &mut [Complex]) + Sync,
         limit: usize,
@@ -400,7 +393,7 @@ impl Fft2d {
     }
 
     /// Inverse transform of a stored spectrum (not modified).
-    pub fn inverse(&self, spectrum: &[Complex], output: &mut [f32], tmp: &mut [Complex]) {
+    pub(crate) fn inverse(&self, spectrum: &[Complex], output: &mut [f32], tmp: &mut [Complex]) {
         let h = self.height;
         assert_eq!(spectrum.len(), self.spectrum_len());
         self.inverse_with(
@@ -414,7 +407,8 @@ impl Fft2d {
     /// spectrum rows, inverse transform (one forward + one inverse FFT; the spectrum stays in
     /// cache). The filter is zero in rows `u ≥ limit` (those column FFTs are skipped).
     /// `tmp_a`, `tmp_b` are spectrum-sized work buffers.
-    pub fn filter_real(
+    #[cfg(test)]
+    fn filter_real(
         &self,
         image: &mut [f32],
         tmp_a: &mut [Complex],
@@ -426,10 +420,10 @@ impl Fft2d {
         self.inverse_rows(tmp_b, limit, image);
     }
 
-    /// The first half of [`Self::filter_real`]: forward rows of `image` (destroyed), then per
+    /// The first half of `Self::filter_real`: forward rows of `image` (destroyed), then per
     /// block forward columns, `apply`, inverse columns into the tiles `tmp_b`; finish with
     /// [`Self::inverse_row`] (same `limit`) per row.
-    pub fn filter_columns(
+    pub(super) fn filter_columns(
         &self,
         image: &mut [f32],
         tmp_a: &mut [Complex],

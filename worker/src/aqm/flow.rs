@@ -75,7 +75,7 @@ pub fn displacement(
 }
 
 /// Combine the displacements into t+1 (`next`) and t−1 (`prev`) to px per frame (§4.2).
-pub fn combine(next: Option<[f64; 2]>, prev: Option<[f64; 2]>) -> [f64; 2] {
+pub(crate) fn combine(next: Option<[f64; 2]>, prev: Option<[f64; 2]>) -> [f64; 2] {
     let norm = |v: [f64; 2]| (v[0] * v[0] + v[1] * v[1]).sqrt();
     match (next, prev) {
         (Some(p), Some(m)) => {
@@ -140,15 +140,15 @@ pub fn pixel_flow(
 }
 
 /// Cap on |v_R| that only keeps numbers finite (S underflows to 0 long before).
-pub const MAX_RETINAL_SPEED: f64 = 1000.0;
+pub(super) const MAX_RETINAL_SPEED: f64 = 1000.0;
 
 /// Daly's smooth-pursuit eye speed for image speed `s` (deg/s).
-pub fn pursuit_speed(s: f64, params: &AqmParams) -> f64 {
+pub(super) fn pursuit_speed(s: f64, params: &AqmParams) -> f64 {
     (params.pursuit_gain * s + params.drift_velocity).min(params.max_pursuit_velocity)
 }
 
 /// Signed retinal speed along the image motion, `speed_I − speed_E` (docs/aqm-spec.md §6.5's v_R row).
-pub fn retinal_speed_signed(s: f64, params: &AqmParams) -> f64 {
+fn retinal_speed_signed(s: f64, params: &AqmParams) -> f64 {
     match params.eye_model {
         EyeModel::Tracked => 0.0,
         EyeModel::Fixed => s,
@@ -164,7 +164,7 @@ pub fn retinal_speed_signed(s: f64, params: &AqmParams) -> f64 {
 
 /// Retinal velocity vector from image velocity (deg/s); non-finite input → (0, 0). The
 /// per-channel drift floor is applied later, after projection on each orientation.
-pub fn retinal_velocity(v: [f32; 2], params: &AqmParams) -> [f32; 2] {
+pub(super) fn retinal_velocity(v: [f32; 2], params: &AqmParams) -> [f32; 2] {
     let (vx, vy) = (v[0] as f64, v[1] as f64);
     if !(vx.is_finite() && vy.is_finite()) {
         return [0.0, 0.0];

@@ -77,12 +77,12 @@ pub(crate) fn validate(
 }
 
 /// What the front end hands on, at the input resolution.
-pub(crate) struct FrontEnd {
+pub(super) struct FrontEnd {
     /// Displayed luminance of a and b; already the response R when no downscale follows.
     pub(crate) la: Vec<f32>,
-    pub(crate) lb: Vec<f32>,
+    pub(super) lb: Vec<f32>,
     /// Sanitised velocity; already retinal when no downscale follows.
-    pub(crate) vel: Option<Vec<[f32; 2]>>,
+    pub(super) vel: Option<Vec<[f32; 2]>>,
     /// Non-finite values sanitised in a, b and the velocity.
     pub(crate) bad: [usize; 3],
     pub(crate) exposure: f64,
@@ -92,7 +92,7 @@ pub(crate) struct FrontEnd {
 
 /// §3.2–3.3 (and §3.5 when `downscale` is `None`): sanitisation, the shared exposure, the
 /// display model and, fused, the amplitude nonlinearity with the chunk sums of its mean.
-pub(crate) fn front_end(
+pub(super) fn front_end(
     a: &ImageRef<'_>,
     b: &ImageRef<'_>,
     velocity: Option<&VelocityMap>,
@@ -221,19 +221,19 @@ fn display_response(
 }
 
 /// The images, velocity and mask at the working resolution, with its ppd.
-pub(crate) struct Working {
+pub(super) struct Working {
     pub(crate) w: usize,
     pub(crate) h: usize,
     pub(crate) ppd: f64,
     pub(crate) la: Vec<f32>,
-    pub(crate) lb: Vec<f32>,
-    pub(crate) vel: Option<Vec<[f32; 2]>>,
+    pub(super) lb: Vec<f32>,
+    pub(super) vel: Option<Vec<[f32; 2]>>,
     pub(crate) mask: Option<Vec<bool>>,
 }
 
 impl Working {
     /// §3.4 downscale by `s` < 1: area average of L and the vectors, majority of the mask.
-    pub(crate) fn downscale(&mut self, s: f64) {
+    pub(super) fn downscale(&mut self, s: f64) {
         let (w, h) = (self.w, self.h);
         let wo = ((w as f64 * s).round() as usize).max(1);
         let ho = ((h as f64 * s).round() as usize).max(1);
@@ -267,7 +267,7 @@ impl Working {
 
 /// §3.5 amplitude nonlinearity (already applied when `fused` holds the front end's means)
 /// and §3.8 the common mean of R over the unpadded images (deterministic chunked sums).
-pub(crate) fn mean_response(la: &mut [f32], lb: &mut [f32], fused: Option<(f64, f64)>) -> f64 {
+pub(super) fn mean_response(la: &mut [f32], lb: &mut [f32], fused: Option<(f64, f64)>) -> f64 {
     let mean = |r: &[f32]| -> f64 {
         let parts: Vec<f64> = r
             .par_chunks(CHUNK)

@@ -2,11 +2,7 @@
 //! `glimpse_common::aqm_params` (the coordinator needs them too); the AQM uses the
 //! centre-pixel value by default.
 
-pub use glimpse_common::aqm_params::{
-    ppd_average, ppd_centre, ppd_small_angle, width_from_diagonal,
-};
-
 /// The ppd after downscaling by `s` (the image keeps its visual angle: ppd' = ppd·s).
-pub fn downscaled_ppd(ppd: f64, s: f64) -> f64 {
+pub(super) fn downscaled_ppd(ppd: f64, s: f64) -> f64 {
     ppd * s
 }

@@ -7,13 +7,14 @@
 
 use super::fastmath;
 
-pub const K1: f64 = 0.0153;
-pub const K2: f64 = 392.5;
+const K1: f64 = 0.0153;
+const K2: f64 = 392.5;
 /// `ln(1 − P_kl)` is clamped at this (P_kl ≤ 1 − 1e−15, docs/aqm-spec.md §3.13).
-pub const MAX_NEG_LN_1MP: f64 = 34.538_776_394_910_684;
+pub(super) const MAX_NEG_LN_1MP: f64 = 34.538_776_394_910_684;
 
 /// Te(m; s) in f64 (reference).
-pub fn threshold_elevation(m: f64, s: f64) -> f64 {
+#[cfg(test)]
+fn threshold_elevation(m: f64, s: f64) -> f64 {
     let y = K1 * (K2 * m.abs()).powf(s);
     (1.0 + y.powi(4)).powf(0.25)
 }
@@ -21,7 +22,7 @@ pub fn threshold_elevation(m: f64, s: f64) -> f64 {
 /// Te for the image loops (f32). Large arguments use Te ≈ y (exact to f32) so y⁴ cannot
 /// overflow.
 #[inline(always)]
-pub fn threshold_elevation_f32(m: f32, s: f32, unit_slope: bool) -> f32 {
+pub(super) fn threshold_elevation_f32(m: f32, s: f32, unit_slope: bool) -> f32 {
     let a = (K2 as f32) * m.abs();
     let y = if unit_slope {
         (K1 as f32) * a
@@ -34,13 +35,14 @@ pub fn threshold_elevation_f32(m: f32, s: f32, unit_slope: bool) -> f32 {
 }
 
 /// The psychometric function P(x) = 1 − exp(−x^β), x = |ΔCn|/Te.
-pub fn psychometric(x: f64, beta: f64) -> f64 {
+#[cfg(test)]
+pub(super) fn psychometric(x: f64, beta: f64) -> f64 {
     -(-x.abs().powf(beta)).exp_m1()
 }
 
 /// x^β for the image loops; β = 3.5 (the default) is x³·√x.
 #[inline(always)]
-pub fn pow_beta(x: f32, beta: f32, is_3_5: bool) -> f32 {
+pub(super) fn pow_beta(x: f32, beta: f32, is_3_5: bool) -> f32 {
     if is_3_5 {
         x * x * x * x.sqrt()
     } else {
@@ -49,7 +51,8 @@ pub fn pow_beta(x: f32, beta: f32, is_3_5: bool) -> f32 {
 }
 
 /// JND from probability: J = ln(1 − P)/ln(0.25), P clamped to ≤ 1 − 1e−12.
-pub fn jnd(p: f64) -> f64 {
+#[cfg(test)]
+pub(crate) fn jnd(p: f64) -> f64 {
     let p = p.clamp(0.0, 1.0 - 1e-12);
     (-p).ln_1p() / 0.25f64.ln() + 0.0
 }

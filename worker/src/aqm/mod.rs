@@ -52,17 +52,17 @@ macro_rules! kernel {
 
 pub mod bench;
 mod cache_size;
-pub mod cortex;
+pub(crate) mod cortex;
 pub mod csf;
 pub mod display;
-pub mod fastmath;
-pub mod fft;
+pub(crate) mod fastmath;
+pub(crate) mod fft;
 pub mod flow;
 mod front_end;
-pub mod geometry;
-pub mod masking;
-pub mod nonlinearity;
-pub mod pipeline;
+pub(crate) mod geometry;
+pub(crate) mod masking;
+pub(crate) mod nonlinearity;
+pub(crate) mod pipeline;
 
 pub use flow::{VelocityMap, pixel_flow};
 pub use glimpse_common::aqm_params::{AqmParams, Boundary, DisplayModel, EyeModel, Masking};
@@ -78,23 +78,20 @@ pub enum Pixels<'a> {
 }
 
 impl Pixels<'_> {
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         match self {
             Pixels::Rgb(p) => p.len(),
             Pixels::Luminance(p) => p.len(),
         }
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 }
 
 /// One input image.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageRef<'a> {
-    pub width: usize,
-    pub height: usize,
-    pub pixels: Pixels<'a>,
+    pub(crate) width: usize,
+    pub(crate) height: usize,
+    pub(crate) pixels: Pixels<'a>,
 }
 
 impl<'a> ImageRef<'a> {
@@ -169,16 +166,14 @@ pub struct AqmReport {
     pub valid_pixels: usize,
     /// Exposure applied to both images.
     pub exposure: f64,
-    /// Common mean of R over both images (contrast normaliser).
-    pub mean_response: f64,
     /// Both frames black (μ ≈ 0): P ≡ 0 by definition.
     pub black: bool,
     /// Padded FFT size (height, width).
-    pub padded: (usize, usize),
+    pub(crate) padded: (usize, usize),
     /// 2D FFTs run (forward + inverse).
     pub ffts: usize,
     /// Of which forward.
-    pub ffts_forward: usize,
+    pub(crate) ffts_forward: usize,
     /// One line with every parameter that shaped the result.
     pub param_string: String,
 }

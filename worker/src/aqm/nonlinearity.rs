@@ -3,7 +3,8 @@
 //! to itself, renormalised as in HDR-VDP-1). The bands of the cortex transform live in R.
 
 /// R(L) in f64 (reference). L = 0 gives 0 exactly (0^−0.37 = ∞).
-pub fn response(l: f64) -> f64 {
+#[cfg(test)]
+pub(crate) fn response(l: f64) -> f64 {
     if l.is_nan() || l <= 0.0 {
         return 0.0;
     }
@@ -11,14 +12,15 @@ pub fn response(l: f64) -> f64 {
 }
 
 /// Local log-slope g(L) = d ln R / d ln L = 0.37·(1 − R/100).
-pub fn log_slope(l: f64) -> f64 {
+#[cfg(test)]
+fn log_slope(l: f64) -> f64 {
     0.37 * (1.0 - response(l) / 100.0)
 }
 
 /// R(L) for the image loops (f32 result, f32 fast power; relative error < 1e-6). Branch-free
 /// (a select) so the loops calling it vectorise; L ≤ 0 or NaN gives 0.
 #[inline(always)]
-pub fn response_f32(l: f32) -> f32 {
+pub(super) fn response_f32(l: f32) -> f32 {
     let x = l.max(f32::MIN_POSITIVE);
     let p = super::fastmath::exp2(-0.37 * super::fastmath::ln(x) * std::f32::consts::LOG2_E);
     let r = 100.0 / (1.0 + 12.6 * p);

@@ -189,7 +189,6 @@ fn compare_in_pool(
         sanitized_velocities: bad_v,
         valid_pixels,
         exposure: e,
-        mean_response: mu,
         black: false,
         padded: (h, w),
         ffts: 0,
@@ -333,12 +332,12 @@ fn over_count(p: &[f32]) -> usize {
 }
 
 /// Chunks whose sums [`chunk_sums`] adds in lockstep.
-pub(crate) const SUM_LANES: usize = 4;
+pub(super) const SUM_LANES: usize = 4;
 
 /// The f64 sum of every `CHUNK` of `x` (the last may be shorter), each added left to right
 /// from the same start as `Iterator::sum`, so the same bits; [`SUM_LANES`] chunks advance in
 /// lockstep, so their adds' latencies overlap instead of forming one chain.
-pub(crate) fn chunk_sums(x: &[f32]) -> Vec<f64> {
+pub(super) fn chunk_sums(x: &[f32]) -> Vec<f64> {
     let zero = std::iter::empty::<f64>().sum::<f64>();
     let mut out = Vec::with_capacity(x.len().div_ceil(CHUNK));
     for group in x.chunks(SUM_LANES * CHUNK) {

@@ -30,7 +30,7 @@ use crate::photon::{BatchRecord, LightingMesh, MeshParams, PhotonShared};
 const JOBS_KEPT: usize = 2;
 
 /// A dynamic job as its tasks need it.
-pub struct DynamicJob {
+struct DynamicJob {
     job_id: String,
     ctx: JobContext,
     /// The scene at rest.
@@ -109,7 +109,7 @@ impl DynamicJob {
 
 /// The per-job cache of dynamic jobs.
 #[derive(Default)]
-pub struct DynamicJobs {
+pub(super) struct DynamicJobs {
     /// Most recently used last.
     jobs: Mutex<Vec<Arc<DynamicJob>>>,
 }
@@ -138,7 +138,7 @@ impl DynamicJobs {
     }
 
     /// Run one dynamic task. `Ok(None)`: cancelled, nothing written.
-    pub fn run(
+    pub(crate) fn run(
         &self,
         pool: &rayon::ThreadPool,
         cache: &Cache,
@@ -590,7 +590,7 @@ struct FrameShot<'a> {
 impl DynamicJobs {
     /// The scene and the indirect light of a walkthrough or full job's stored mesh solution
     /// `key` (the renderer must trace this scene: the mesh indexes its triangles).
-    pub fn indirect_light(
+    pub(super) fn indirect_light(
         &self,
         pool: &rayon::ThreadPool,
         cache: &Cache,

@@ -33,7 +33,7 @@ const JOBS_KEPT: usize = 2;
 
 /// How a task run ended.
 #[derive(Debug)]
-pub enum Outcome {
+pub(super) enum Outcome {
     Done {
         output_keys: Vec<String>,
         result_json: String,
@@ -56,7 +56,7 @@ struct LoadedJob {
 }
 
 /// Runs tasks on a dedicated rayon pool; keeps the loaded scenes of recent jobs.
-pub struct Executor {
+pub(super) struct Executor {
     pool: rayon::ThreadPool,
     cache_dir: std::path::PathBuf,
     cache: Result<Cache, KernelError>,
@@ -72,7 +72,7 @@ pub struct Executor {
 impl Executor {
     /// `threads` rayon threads. A cache that cannot be opened is not fatal: every task then
     /// fails as a worker fault, so the coordinator sees it and stops sending work here.
-    pub fn new(
+    pub(crate) fn new(
         threads: usize,
         cache_dir: &Path,
         band_delay: std::time::Duration,
@@ -97,14 +97,14 @@ impl Executor {
         })
     }
 
-    pub fn threads(&self) -> usize {
+    pub(crate) fn threads(&self) -> usize {
         self.pool.current_num_threads()
     }
 
     /// Free bytes on the cache's file system (0 when it cannot be asked). Measured on the
     /// configured path even when the cache is unusable (not a directory, not writable), so
     /// such a worker still leases, fails as a worker fault and is blocklisted.
-    pub fn cache_free_bytes(&self) -> u64 {
+    pub(super) fn cache_free_bytes(&self) -> u64 {
         match &self.cache {
             Ok(cache) => cache.free_bytes().unwrap_or(0),
             Err(_) => glimpse_common::cache::free_bytes(&self.cache_dir).unwrap_or(0),
@@ -120,7 +120,7 @@ impl Executor {
     }
 
     /// Run one task to its end. Blocking.
-    pub fn run(&self, task: &pb::Task, cancel: &AtomicBool) -> Outcome {
+    pub(crate) fn run(&self, task: &pb::Task, cancel: &AtomicBool) -> Outcome {
         let wall = Instant::now();
         let cpu_before = self.pool_cpu_seconds() + sys::thread_cpu_seconds();
         // On a thread of the pool, so the stage recorder counts the pool's CPU by stage.

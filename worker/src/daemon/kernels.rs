@@ -16,29 +16,29 @@ use glimpse_proto::pb;
 /// A kernel failure, classified for the coordinator.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KernelError {
-    pub message: String,
+    pub(crate) message: String,
     /// The worker's storage is at fault (disk full, unwritable cache), not the task.
-    pub worker_fault: bool,
+    pub(super) worker_fault: bool,
     /// Retrying cannot help (the job's input is invalid).
-    pub permanent: bool,
+    pub(super) permanent: bool,
 }
 
 impl KernelError {
-    pub fn task(message: impl Into<String>) -> Self {
+    pub(crate) fn task(message: impl Into<String>) -> Self {
         KernelError {
             message: message.into(),
             worker_fault: false,
             permanent: false,
         }
     }
-    pub fn permanent(message: impl Into<String>) -> Self {
+    pub(super) fn permanent(message: impl Into<String>) -> Self {
         KernelError {
             message: message.into(),
             worker_fault: false,
             permanent: true,
         }
     }
-    pub fn worker(message: impl Into<String>) -> Self {
+    pub(crate) fn worker(message: impl Into<String>) -> Self {
         KernelError {
             message: message.into(),
             worker_fault: true,
@@ -70,18 +70,18 @@ fn common_error(err: glimpse_common::Error, worker_fault_on_io: bool) -> KernelE
 }
 
 /// A parsed job: what a ray-trace task needs from the job file.
-pub struct JobContext {
-    pub scene_path: PathBuf,
-    pub load_options: LoadOptions,
-    pub settings: RenderSettings,
-    pub seed: u64,
+pub(super) struct JobContext {
+    pub(super) scene_path: PathBuf,
+    pub(crate) load_options: LoadOptions,
+    pub(crate) settings: RenderSettings,
+    pub(crate) seed: u64,
     spec: JobSpecImpl,
     /// The job's display transform, once known (`JobContext::display`).
     display: OnceLock<DisplayTransform>,
 }
 
 impl JobContext {
-    pub fn parse(job_toml: &str, base_dir: &Path) -> Result<JobContext, KernelError> {
+    pub(crate) fn parse(job_toml: &str, base_dir: &Path) -> Result<JobContext, KernelError> {
         let spec = JobSpecImpl::parse(job_toml, base_dir).map_err(|e| common_error(e, false))?;
         Ok(JobContext {
             scene_path: spec.scene_path(),
@@ -96,7 +96,7 @@ impl JobContext {
     /// The context of a leased task: its job, with the display exposure the coordinator
     /// resolved at submission and journalled (when the task carries it, as every task of a
     /// job submitted since does).
-    pub fn for_task(task: &pb::Task) -> Result<JobContext, KernelError> {
+    pub(super) fn for_task(task: &pb::Task) -> Result<JobContext, KernelError> {
         let ctx = Self::parse(&task.job_toml, Path::new(&task.base_dir))?;
         if let Some(exposure) = task.display_exposure.filter(|e| e.is_finite() && *e > 0.0) {
             let _ = ctx.display.set(ctx.spec().display.transform(exposure));
@@ -109,7 +109,7 @@ impl JobContext {
     /// tracer of the scene as it is at frame 0; only called when the exposure is `auto` and
     /// not yet known: a task journalled before the coordinator resolved it). The probe is
     /// deterministic, by the same rule as the coordinator's.
-    pub fn display(
+    pub(crate) fn display(
         &self,
         first_frame: impl FnOnce() -> Result<Arc<Tracer>, KernelError>,
     ) -> Result<DisplayTransform, KernelError> {
@@ -141,29 +141,29 @@ impl JobContext {
 
     /// The seed of one frame's samples: a function of the job seed and the frame only, so a
     /// frame is the same whichever worker traces it.
-    pub fn frame_seed(&self, frame: u32) -> u64 {
+    pub(crate) fn frame_seed(&self, frame: u32) -> u64 {
         glimpse_common::rng::derive_seed(&[self.seed, frame as u64])
     }
 
     /// The whole parsed job (quality, display, frame rate) for tasks beyond ray tracing.
-    pub fn spec(&self) -> &glimpse_common::job::JobSpec {
+    pub(crate) fn spec(&self) -> &glimpse_common::job::JobSpec {
         &self.spec.0
     }
 
-    pub fn camera_at_frame(&self, frame: u32, scene: &Scene) -> Result<Camera, KernelError> {
+    pub(crate) fn camera_at_frame(&self, frame: u32, scene: &Scene) -> Result<Camera, KernelError> {
         self.spec
             .camera_at_frame(frame, scene)
             .map_err(|e| common_error(e, false))
     }
 }
 
-pub fn load_scene(path: &Path, options: &LoadOptions) -> Result<Scene, KernelError> {
+pub(super) fn load_scene(path: &Path, options: &LoadOptions) -> Result<Scene, KernelError> {
     glimpse_common::scene::load(path, options).map_err(|e| common_error(e, false))
 }
 
 /// The job's scene with its animation and `[[motion]]` keys (dynamic mode;
 /// `JobSpec::load_animated_scene`).
-pub fn load_animated_scene(
+pub(crate) fn load_animated_scene(
     spec: &glimpse_common::job::JobSpec,
 ) -> Result<(Scene, glimpse_common::animation::SceneAnimation), KernelError> {
     spec.load_animated_scene()
@@ -171,19 +171,19 @@ pub fn load_animated_scene(
 }
 
 /// A scene with its acceleration structure built, ready to trace.
-pub struct Tracer {
-    pub scene: Arc<Scene>,
+pub(crate) struct Tracer {
+    pub(crate) scene: Arc<Scene>,
     renderer: RendererImpl,
 }
 
 impl Tracer {
     /// The ray tracer itself, for kernels that combine it with others (walkthrough tasks).
-    pub fn renderer(&self) -> &crate::render::Renderer {
+    pub(crate) fn renderer(&self) -> &crate::render::Renderer {
         &self.renderer.0
     }
 
     /// Builds the BVH; runs on the calling rayon pool.
-    pub fn new(scene: Arc<Scene>) -> Result<Tracer, KernelError> {
+    pub(crate) fn new(scene: Arc<Scene>) -> Result<Tracer, KernelError> {
         Ok(Tracer {
             renderer: RendererImpl::new(scene.clone()).map_err(|e| common_error(e, false))?,
             scene,
@@ -191,7 +191,7 @@ impl Tracer {
     }
 
     /// The same tracer with an indirect-diffuse provider installed (a photon mesh solution).
-    pub fn with_indirect(self, indirect: Arc<dyn crate::render::IndirectDiffuse>) -> Tracer {
+    pub(crate) fn with_indirect(self, indirect: Arc<dyn crate::render::IndirectDiffuse>) -> Tracer {
         Tracer {
             renderer: RendererImpl(self.renderer.0.with_indirect(indirect)),
             scene: self.scene,
@@ -201,7 +201,7 @@ impl Tracer {
     /// Trace the pixels of `mask` into `frame`, leaving the others untouched; returns the
     /// rays cast. Each pixel depends only on (seed, pixel), so tracing a frame in parts gives
     /// exactly the frame traced at once.
-    pub fn render_masked(
+    pub(crate) fn render_masked(
         &self,
         camera: &Camera,
         settings: &RenderSettings,
@@ -217,7 +217,6 @@ impl Tracer {
 
 /// The shared EXR frame cache as the worker uses it.
 pub struct Cache {
-    dir: PathBuf,
     inner: CacheImpl,
     /// Frames recently read, decoded, newest last. Most reads repeat: every in-between of a
     /// segment reads its two keyframes, every antialiased frame its four neighbours. Keys are
@@ -237,22 +236,17 @@ fn frame_bytes(frame: &Frame) -> usize {
 impl Cache {
     pub fn open(dir: &Path) -> Result<Cache, KernelError> {
         Ok(Cache {
-            dir: dir.to_path_buf(),
             inner: CacheImpl::open(dir).map_err(|e| common_error(e, true))?,
             recent: Mutex::new(VecDeque::new()),
         })
     }
 
-    pub fn dir(&self) -> &Path {
-        &self.dir
-    }
-
-    pub fn contains(&self, key: &str) -> bool {
+    pub(crate) fn contains(&self, key: &str) -> bool {
         self.inner.contains(key)
     }
 
     /// Write atomically; storage failures are the worker's fault.
-    pub fn put_frame(&self, key: &str, frame: &Frame) -> Result<(), KernelError> {
+    pub(super) fn put_frame(&self, key: &str, frame: &Frame) -> Result<(), KernelError> {
         self.inner
             .put_frame(key, frame)
             .map_err(|e| common_error(e, true))
@@ -285,17 +279,17 @@ impl Cache {
         Ok(frame)
     }
 
-    pub fn get_mask(&self, key: &str) -> Result<PixelMask, KernelError> {
+    pub(super) fn get_mask(&self, key: &str) -> Result<PixelMask, KernelError> {
         self.inner.get_mask(key).map_err(|e| common_error(e, false))
     }
 
     /// Is there a blob (photon records, …) under `key`?
-    pub fn contains_blob(&self, key: &str) -> bool {
+    pub(super) fn contains_blob(&self, key: &str) -> bool {
         cache_key(key).is_ok_and(|k| self.inner.0.contains_blob(&k))
     }
 
     /// Write a blob atomically; storage failures are the worker's fault.
-    pub fn put_blob(&self, key: &str, data: &[u8]) -> Result<(), KernelError> {
+    pub(super) fn put_blob(&self, key: &str, data: &[u8]) -> Result<(), KernelError> {
         cache_key(key)
             .and_then(|k| self.inner.0.put_blob(&k, data))
             .map_err(|e| common_error(e, true))
@@ -303,7 +297,7 @@ impl Cache {
 
     /// The blob under `key`; a missing one fails the task (retryable: its producer may be
     /// rerun).
-    pub fn get_blob(&self, key: &str) -> Result<Vec<u8>, KernelError> {
+    pub(super) fn get_blob(&self, key: &str) -> Result<Vec<u8>, KernelError> {
         let k = cache_key(key).map_err(|e| common_error(e, false))?;
         self.inner
             .0
@@ -312,7 +306,7 @@ impl Cache {
             .ok_or_else(|| KernelError::task(format!("no blob under key {key} in the cache")))
     }
 
-    pub fn free_bytes(&self) -> Result<u64, KernelError> {
+    pub(super) fn free_bytes(&self) -> Result<u64, KernelError> {
         self.inner.0.free_bytes().map_err(|e| common_error(e, true))
     }
 }

@@ -10,11 +10,11 @@
 //! * [`kernels`] — the adapter to the job spec, scene loaders, ray tracer and frame cache.
 //! * [`sys`] — CPU time and free disk space from the OS.
 
-pub mod dynamic;
-pub mod execute;
+pub(crate) mod dynamic;
+pub(crate) mod execute;
 pub mod kernels;
-pub mod session;
-pub mod sys;
+pub(crate) mod session;
+pub(crate) mod sys;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -24,71 +24,71 @@ use clap::Parser;
 
 use glimpse_common::rpc::{self as connect, Secret};
 use glimpse_common::telemetry::{LogFormat, init_logging};
-pub use session::{Exit, WorkerConfig};
+pub(crate) use session::{Exit, WorkerConfig};
 
 /// Exit code when the coordinator refuses the worker's token.
-pub const EXIT_UNAUTHENTICATED: u8 = 2;
+const EXIT_UNAUTHENTICATED: u8 = 2;
 /// Exit code when the coordinator refuses the worker for another reason that a retry cannot
 /// fix (it does not see the coordinator's frame cache).
-pub const EXIT_REFUSED: u8 = 3;
+const EXIT_REFUSED: u8 = 3;
 /// Exit code when the stop grace ran out (or the parent died) before every report was
 /// acknowledged; the finished outputs are in the cache.
-pub const EXIT_STOP_GRACE: u8 = 4;
+pub(crate) const EXIT_STOP_GRACE: u8 = 4;
 
 /// A stateless Glimpse worker: leases tasks from a coordinator and writes their results to the
 /// shared frame cache.
 #[derive(Parser)]
 #[command(name = "glimpse-worker", version)]
-pub struct WorkerArgs {
+struct WorkerArgs {
     /// Coordinator gRPC URL, e.g. http://127.0.0.1:50051 (https:// with --ca-cert for TLS).
     #[arg(long, env = "GLIMPSE_COORDINATOR")]
-    pub coordinator: String,
+    pub(crate) coordinator: String,
     /// The shared frame cache directory (the same storage the coordinator and other workers
     /// see, e.g. an NFS mount).
     #[arg(long, env = "GLIMPSE_CACHE")]
-    pub cache: PathBuf,
+    pub(crate) cache: PathBuf,
     /// Ray-tracing threads (default: all cores).
     #[arg(long, env = "GLIMPSE_WORKER_THREADS")]
-    pub threads: Option<usize>,
+    pub(crate) threads: Option<usize>,
     /// File holding the worker token (takes precedence over GLIMPSE_WORKER_TOKEN).
     #[arg(long)]
-    pub token_file: Option<PathBuf>,
+    token_file: Option<PathBuf>,
     /// Worker token; prefer --token-file or the environment over the command line.
     #[arg(long, env = "GLIMPSE_WORKER_TOKEN", hide_env_values = true)]
-    pub token: Option<Secret>,
+    pub(crate) token: Option<Secret>,
     /// PEM CA certificate to verify the coordinator's TLS certificate.
     #[arg(long)]
-    pub ca_cert: Option<PathBuf>,
+    ca_cert: Option<PathBuf>,
     /// PEM certificate chain this worker presents to a coordinator that requires client
     /// certificates (mutual TLS); with --tls-key.
     #[arg(long, requires = "tls_key")]
-    pub tls_cert: Option<PathBuf>,
+    tls_cert: Option<PathBuf>,
     /// PEM private key of --tls-cert.
     #[arg(long, requires = "tls_cert")]
-    pub tls_key: Option<PathBuf>,
+    tls_key: Option<PathBuf>,
     /// Name reported to the coordinator (default: the host name).
     #[arg(long)]
-    pub name: Option<String>,
+    pub(crate) name: Option<String>,
     /// Longest wait of one lease request, milliseconds.
     #[arg(long, default_value_t = 5000)]
-    pub lease_wait_ms: u64,
+    lease_wait_ms: u64,
     /// Do not lease while the cache has fewer free bytes than this.
     #[arg(long, default_value_t = 256 * 1024 * 1024)]
-    pub min_free_bytes: u64,
+    pub(crate) min_free_bytes: u64,
     /// After SIGTERM, seconds the current task may still run before it is released.
     #[arg(long, default_value_t = 20)]
-    pub drain_timeout_s: u64,
+    pub(crate) drain_timeout_s: u64,
     /// After SIGTERM, seconds until the worker exits whatever it is waiting for (a drained
     /// task, an unacknowledged report to a coordinator that is gone). Finished outputs stay
     /// in the cache. Must exceed --drain-timeout-s; the default is Kubernetes' default pod
     /// termination grace period.
     #[arg(long, default_value_t = 30)]
-    pub stop_grace_s: u64,
+    pub(crate) stop_grace_s: u64,
     /// Exit as soon as standard input reaches end of file. A parent that starts the worker
     /// with a pipe on its stdin (as `glimpse run` does) takes the worker down with it when it
     /// dies, even by SIGKILL.
     #[arg(long)]
-    pub exit_with_stdin: bool,
+    pub(crate) exit_with_stdin: bool,
     /// Fault injection for tests: sleep this many milliseconds before each band of rows, so
     /// a task is reliably "in the middle" when a test kills or pauses the worker. Also read
     /// from the environment, so workers that `glimpse run` starts inherit it.
@@ -98,10 +98,10 @@ pub struct WorkerArgs {
         default_value_t = 0,
         hide = true
     )]
-    pub fault_band_delay_ms: u64,
+    fault_band_delay_ms: u64,
     /// Log format on stderr (filter with RUST_LOG, default info).
     #[arg(long, value_enum, default_value_t = LogFormat::Auto)]
-    pub log_format: LogFormat,
+    log_format: LogFormat,
 }
 
 fn hostname() -> String {
@@ -117,7 +117,7 @@ fn hostname() -> String {
 }
 
 impl WorkerArgs {
-    pub fn into_config(self) -> anyhow::Result<WorkerConfig> {
+    fn into_config(self) -> anyhow::Result<WorkerConfig> {
         let threads = self.threads.unwrap_or_else(|| {
             std::thread::available_parallelism()
                 .map(|n| n.get())

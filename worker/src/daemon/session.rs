@@ -38,30 +38,30 @@ const RPC_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// What the daemon needs to run.
 #[derive(Clone, Debug)]
-pub struct WorkerConfig {
-    pub coordinator: String,
-    pub cache_dir: PathBuf,
-    pub threads: usize,
-    pub token: Option<Secret>,
-    pub tls: glimpse_common::rpc::ClientTls,
-    pub hostname: String,
+pub(crate) struct WorkerConfig {
+    pub(crate) coordinator: String,
+    pub(super) cache_dir: PathBuf,
+    pub(crate) threads: usize,
+    pub(super) token: Option<Secret>,
+    pub(super) tls: glimpse_common::rpc::ClientTls,
+    pub(super) hostname: String,
     /// Long-poll wait of one LeaseTask call.
-    pub lease_wait: Duration,
+    pub(super) lease_wait: Duration,
     /// Do not lease while the cache has less free space than this.
-    pub min_free_bytes: u64,
+    pub(super) min_free_bytes: u64,
     /// After SIGTERM, how long the current task may run before it is released.
-    pub drain_timeout: Duration,
+    pub(super) drain_timeout: Duration,
     /// After SIGTERM, how long until the process exits whatever it is waiting for.
-    pub stop_grace: Duration,
+    pub(super) stop_grace: Duration,
     /// Stop at once when standard input reaches end of file (the parent died).
-    pub exit_with_stdin: bool,
+    pub(super) exit_with_stdin: bool,
     /// Fault injection (chaos tests): sleep this long before each traced band of rows.
-    pub band_delay: Duration,
+    pub(super) band_delay: Duration,
 }
 
 /// Why the daemon stopped.
 #[derive(Debug, PartialEq, Eq)]
-pub enum Exit {
+pub(crate) enum Exit {
     /// Asked to stop; the current lease was finished or released.
     Graceful,
     /// The coordinator refused our credentials.
@@ -125,7 +125,7 @@ fn with_timeout<T>(message: T, timeout: Duration) -> tonic::Request<T> {
 }
 
 /// Run the worker until a signal stops it (or the coordinator refuses our credentials).
-pub async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
+pub(crate) async fn run(config: WorkerConfig) -> anyhow::Result<Exit> {
     let channel = glimpse_common::rpc::channel(&config.coordinator, &config.tls)?;
     let auth = AttachToken::new(config.token.as_ref())?;
     let client = WorkerServiceClient::with_interceptor(channel, auth);

@@ -27,7 +27,7 @@ fn rusage_seconds(who: libc::c_int) -> f64 {
 /// `CLOCK_THREAD_CPUTIME_ID`, which includes the time since the thread was last scheduled
 /// (getrusage's per-thread figure lags by up to a scheduler tick: too coarse for the few
 /// milliseconds of a pipeline stage, `crate::stage`).
-pub fn thread_cpu_seconds() -> f64 {
+pub(crate) fn thread_cpu_seconds() -> f64 {
     // SAFETY: `timespec` is plain old data; clock_gettime writes one through the valid pointer.
     let mut ts: libc::timespec = unsafe { std::mem::zeroed() };
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
@@ -38,13 +38,14 @@ pub fn thread_cpu_seconds() -> f64 {
 }
 
 /// User + system CPU seconds consumed so far by the whole process.
-pub fn process_cpu_seconds() -> f64 {
+#[cfg(test)]
+fn process_cpu_seconds() -> f64 {
     rusage_seconds(libc::RUSAGE_SELF)
 }
 
 /// Does this I/O error mean the worker's storage is at fault (full, read-only, no
 /// permission, not a directory, over quota) rather than the task?
-pub fn is_storage_fault(err: &io::Error) -> bool {
+pub(super) fn is_storage_fault(err: &io::Error) -> bool {
     matches!(
         err.raw_os_error(),
         Some(

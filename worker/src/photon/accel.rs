@@ -12,17 +12,17 @@ use crate::render::accel::{Accel, Bvh2Accel, CwBvhAccel, SceneTriangles, make_ra
 
 /// Closest hit on a source triangle.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Hit {
+pub(crate) struct Hit {
     /// Global source-triangle index (scene order).
-    pub tri: u32,
-    pub t: f32,
+    pub(crate) tri: u32,
+    pub(crate) t: f32,
     /// Barycentric weights of the triangle's second and third vertex.
-    pub b1: f32,
-    pub b2: f32,
+    pub(crate) b1: f32,
+    pub(crate) b2: f32,
 }
 
 /// What the photon tracer needs from an acceleration structure.
-pub trait RayCast: Send + Sync {
+pub(super) trait RayCast: Send + Sync {
     /// Closest hit along `origin + t·dir`, t ∈ [0, tmax].
     fn closest(&self, origin: Vec3, dir: Vec3, tmax: f32) -> Option<Hit>;
 }
@@ -37,7 +37,7 @@ pub enum AccelChoice {
 
 /// The render accel over a (posed) scene, with the scene-order triangle numbering of the
 /// lighting mesh.
-pub struct SharedAccelCaster {
+pub(super) struct SharedAccelCaster {
     accel: Option<Box<dyn Accel>>,
     mesh_first_tri: Vec<u32>,
     /// World positions per global source triangle (f64), for barycentrics.
@@ -46,7 +46,7 @@ pub struct SharedAccelCaster {
 
 impl SharedAccelCaster {
     /// `tri_verts` are the scene's triangles in scene order (as the lighting mesh numbers them).
-    pub fn build(scene: &Scene, tri_verts: Vec<[DVec3; 3]>, choice: AccelChoice) -> Self {
+    pub(crate) fn build(scene: &Scene, tri_verts: Vec<[DVec3; 3]>, choice: AccelChoice) -> Self {
         let input = SceneTriangles::collect(scene);
         let accel: Option<Box<dyn Accel>> = if input.triangles.is_empty() {
             None

@@ -59,16 +59,6 @@ impl ElemAccum {
         }
         t
     }
-
-    /// Σ Y(β̃) as f64.
-    pub fn s_f64(&self) -> f64 {
-        self.s as f64 / FIXED_ONE
-    }
-
-    /// Σ Y(β̃)² as f64.
-    pub fn q_f64(&self) -> f64 {
-        self.q as f64 / FIXED_ONE
-    }
 }
 
 impl AddAssign<&ElemAccum> for ElemAccum {
@@ -95,14 +85,14 @@ pub struct Tallies {
     /// Weight left when the depth limit stopped a photon.
     pub truncated: [f64; 3],
     /// Weight arriving at the back of single-sided diffuse surfaces (not deposited).
-    pub backface: [f64; 3],
+    pub(super) backface: [f64; 3],
     pub deposited_indirect: [f64; 3],
     pub deposited_direct: [f64; 3],
     /// Deposits that fell on degenerate elements.
     pub lost: [f64; 3],
 }
 
-pub(crate) fn add3(a: &mut [f64; 3], b: [f64; 3]) {
+pub(super) fn add3(a: &mut [f64; 3], b: [f64; 3]) {
     for ch in 0..3 {
         a[ch] += b[ch];
     }
@@ -124,7 +114,7 @@ impl AddAssign<&Tallies> for Tallies {
 /// The result of one photon task: one batch of one frame, sparse (hit elements only, sorted).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct BatchRecord {
-    pub frame: u32,
+    pub(crate) frame: u32,
     pub batch: u32,
     /// Photons this batch stands for (N_f counts these, even when Φ_Y = 0 and none were traced).
     pub photons: u32,
@@ -140,11 +130,11 @@ pub struct BatchRecord {
 /// Dense accumulators of one frame (one parity or both): the sum of its batches.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FrameAccum {
-    pub frame: u32,
+    pub(crate) frame: u32,
     /// N_f: photons summed over the merged batches.
     pub photons: u64,
     pub phi_y: f64,
-    pub batches: u32,
+    pub(crate) batches: u32,
     pub indirect: Vec<ElemAccum>,
     pub direct: Vec<ElemAccum>,
     /// Summed in the order batches were added (add them in ascending batch index).
@@ -206,7 +196,7 @@ impl FrameAccum {
 }
 
 /// Sort a list of single deposits by element and reduce it (integer sums: order-free).
-pub(crate) fn reduce_sparse(mut v: Vec<(u32, ElemAccum)>) -> Vec<(u32, ElemAccum)> {
+pub(super) fn reduce_sparse(mut v: Vec<(u32, ElemAccum)>) -> Vec<(u32, ElemAccum)> {
     v.sort_unstable_by_key(|(e, _)| *e);
     let mut out: Vec<(u32, ElemAccum)> = Vec::new();
     for (e, a) in v {
@@ -224,7 +214,7 @@ const RECORD_MAGIC: &[u8; 8] = b"GLPHOT01";
 /// Why a byte string is not a batch record.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 #[error("photon batch record: {0}")]
-pub struct RecordFormatError(pub String);
+pub struct RecordFormatError(pub(crate) String);
 
 struct Reader<'a> {
     b: &'a [u8],

@@ -28,7 +28,7 @@ pub enum EmitterKey {
 }
 
 #[derive(Clone, Debug)]
-pub enum EmitterKind {
+pub(crate) enum EmitterKind {
     Point {
         position: DVec3,
     },
@@ -60,10 +60,10 @@ pub enum EmitterKind {
 
 #[derive(Clone, Debug)]
 pub struct Emitter {
-    pub key: EmitterKey,
+    pub(crate) key: EmitterKey,
     /// RGB flux, W.
-    pub flux: [f64; 3],
-    pub kind: EmitterKind,
+    pub(super) flux: [f64; 3],
+    pub(crate) kind: EmitterKind,
 }
 
 impl Emitter {
@@ -81,19 +81,19 @@ impl Emitter {
 pub struct EmitterTable {
     pub emitters: Vec<Emitter>,
     /// Φ_Y: total luminance flux, W.
-    pub phi_y: f64,
+    pub(crate) phi_y: f64,
     alias_prob: Vec<f64>,
     alias_idx: Vec<u32>,
 }
 
 /// An emitted photon: origin, unit direction and weight β̃ (Y(β̃) = 1 unless a spot falloff or
 /// a textured emitter scales it).
-pub struct EmittedPhoton {
-    pub origin: DVec3,
-    pub dir: DVec3,
-    pub beta: [f64; 3],
+pub(crate) struct EmittedPhoton {
+    pub(crate) origin: DVec3,
+    pub(crate) dir: DVec3,
+    pub(crate) beta: [f64; 3],
     /// The geometric normal of an area emitter (to offset the origin), else zero.
-    pub normal: DVec3,
+    pub(crate) normal: DVec3,
 }
 
 fn f3(c: [f32; 3]) -> [f64; 3] {
@@ -112,7 +112,7 @@ fn dv(v: Vec3) -> DVec3 {
 
 /// The scene's bounding sphere (centre, radius in metres) that directional lights and the
 /// environment shine onto; a unit sphere at the origin for an empty scene.
-pub fn bounding_sphere(scene: &Scene) -> (DVec3, f64) {
+pub(crate) fn bounding_sphere(scene: &Scene) -> (DVec3, f64) {
     match scene.bounds() {
         Some(b) => {
             let (lo, hi) = (b.min.as_dvec3(), b.max.as_dvec3());
@@ -134,7 +134,7 @@ pub(crate) fn basis(n: DVec3) -> (DVec3, DVec3) {
 }
 
 /// Cosine-weighted direction about unit `n`.
-pub(crate) fn cosine_dir(n: DVec3, u1: f64, u2: f64) -> DVec3 {
+pub(super) fn cosine_dir(n: DVec3, u1: f64, u2: f64) -> DVec3 {
     let r = u1.sqrt();
     let phi = 2.0 * PI * u2;
     let (t, b) = basis(n);
@@ -144,7 +144,7 @@ pub(crate) fn cosine_dir(n: DVec3, u1: f64, u2: f64) -> DVec3 {
 impl EmitterTable {
     /// Build the table for a (posed) scene lit also by `environment`. `centre`/`radius` is
     /// the scene bounding sphere used by directional lights and the environment.
-    pub fn build(
+    pub(crate) fn build(
         scene: &Scene,
         environment: Option<&SharedEnvironment>,
         centre: DVec3,
@@ -336,7 +336,7 @@ impl EmitterTable {
     }
 
     /// Emit one photon. Call only when the table is non-empty (Φ_Y > 0).
-    pub fn emit(&self, rng: &mut Pcg32) -> EmittedPhoton {
+    pub(crate) fn emit(&self, rng: &mut Pcg32) -> EmittedPhoton {
         let e = &self.emitters[self.pick(rng.next_f64())];
         let y = luminance(e.flux);
         let beta0 = e.flux.map(|c| c / y);

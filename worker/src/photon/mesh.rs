@@ -65,16 +65,16 @@ pub struct LightingMesh {
     /// A_v = Σ_{t∋v} A_t / 3.
     pub vert_area: Vec<f64>,
     /// (element, corner) pairs per vertex, sorted; CSR with `vert_incidence_start`.
-    pub vert_incidence: Vec<(u32, u8)>,
-    pub vert_incidence_start: Vec<u32>,
+    vert_incidence: Vec<(u32, u8)>,
+    vert_incidence_start: Vec<u32>,
     /// One entry per source triangle, in scene order (mesh by mesh).
     pub src_tri: Vec<SrcTriInfo>,
     /// Global index of each scene mesh's first source triangle.
-    pub mesh_first_tri: Vec<u32>,
+    pub(super) mesh_first_tri: Vec<u32>,
     /// The edge target actually used, metres.
-    pub element_size: f64,
+    pub(crate) element_size: f64,
     /// The density estimate's neighbour lists, built on first use.
-    pub neighbours: super::reconstruct::NeighbourCache,
+    pub(crate) neighbours: super::reconstruct::NeighbourCache,
 }
 
 #[derive(Hash, PartialEq, Eq)]
@@ -106,7 +106,7 @@ impl UnionFind {
 
 /// The positions of triangle `t` of `m`, in f64; an out-of-range index or a non-finite
 /// position gives a degenerate triangle at the origin (level 0, area 0: deposits are `lost`).
-pub fn source_triangle(m: &glimpse_common::scene::Mesh, t: &[u32; 3]) -> [DVec3; 3] {
+pub(super) fn source_triangle(m: &glimpse_common::scene::Mesh, t: &[u32; 3]) -> [DVec3; 3] {
     let p = t.map(|i| m.positions.get(i as usize).copied());
     match p {
         [Some(a), Some(b), Some(c)] if a.is_finite() && b.is_finite() && c.is_finite() => {
@@ -564,11 +564,6 @@ impl LightingMesh {
 
     pub fn element_count(&self) -> usize {
         self.elems.len()
-    }
-
-    /// Number of source triangles (the scene's triangles, in scene order).
-    pub fn source_triangle_count(&self) -> usize {
-        self.src_tri.len()
     }
 
     /// Global source-triangle index of triangle `tri` of scene mesh `mesh`.

@@ -15,11 +15,11 @@
 pub mod accel;
 pub mod accum;
 pub mod emit;
-pub mod mesh;
+pub(crate) mod mesh;
 pub mod reconstruct;
 pub mod temporal;
-pub mod trace;
+pub(crate) mod trace;
 
-pub use accum::{BatchRecord, ElemAccum, FrameAccum, Tallies};
+pub use accum::{BatchRecord, FrameAccum, Tallies};
 pub use mesh::{LightingMesh, MeshParams};
 pub use trace::{PhotonScene, PhotonSettings, PhotonShared, trace_batch, trace_batches};

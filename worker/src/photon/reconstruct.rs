@@ -38,7 +38,7 @@ pub enum TemporalKernel {
 /// Pooled corner flux Ĉ_{t,c}(W) in W (RGB) for element `t` over frames `lo..=hi` around `k`
 /// (A4.2): Σ Φ_Y(f)·C̃(f) / Σ N_f, frames ascending, with the kernel's frame weights applied
 /// to both sums.
-pub fn pooled_corner_flux(
+fn pooled_corner_flux(
     frames: &[FrameData],
     t: usize,
     k: usize,
@@ -98,17 +98,17 @@ fn pooled_deposits(
 
 /// The spatial kernel of [`VertexIrradiance::density_estimate`] (docs/render-spec.md A4.3).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SurfaceKernel {
+pub(crate) struct SurfaceKernel {
     /// K = `scale`·N^(2/3): deposits a kernel should hold, N the deposits of the whole
     /// solution. The exponent is the mean-square-optimal rate of a 2-D density estimate
     /// (bandwidth ∝ N^(-1/6)), so noise and blur both vanish as N grows.
-    pub scale: f64,
+    pub(crate) scale: f64,
     /// Fewest deposits a kernel holds, whatever N.
-    pub min_deposits: f64,
+    min_deposits: f64,
     /// Widest kernel radius, in element edges: bounds the blur of a dim region (and the
     /// neighbour lists); a larger one smooths low photon counts into blotches the AQM cannot
     /// see at low pixels-per-degree.
-    pub max_radius_elements: f64,
+    max_radius_elements: f64,
 }
 
 impl Default for SurfaceKernel {
@@ -123,7 +123,7 @@ impl Default for SurfaceKernel {
 
 impl SurfaceKernel {
     /// Deposits each kernel holds for a solution of `total` deposits.
-    pub fn deposits_per_kernel(&self, total: f64) -> f64 {
+    fn deposits_per_kernel(&self, total: f64) -> f64 {
         (self.scale * total.max(0.0).powf(2.0 / 3.0)).max(self.min_deposits)
     }
 }
@@ -174,7 +174,7 @@ impl VertexIrradiance {
     /// deposits (at least one element edge, at most `max_radius_elements`). The neighbourhood
     /// is gathered over the welded mesh, so the kernel never crosses a crease or jumps to
     /// another object; the ratio form keeps a constant irradiance exact up to a boundary.
-    pub fn density_estimate(
+    pub(crate) fn density_estimate(
         mesh: &LightingMesh,
         frames: &[FrameData],
         k: usize,
@@ -252,7 +252,7 @@ impl VertexIrradiance {
     }
 
     /// E_v = Σ_{(t,c)→v} Ĉ_{t,c} / A_v, summed in stored incidence order (f64).
-    pub fn from_corner_flux(mesh: &LightingMesh, flux: &[[[f64; 3]; 3]]) -> Self {
+    fn from_corner_flux(mesh: &LightingMesh, flux: &[[[f64; 3]; 3]]) -> Self {
         let e = (0..mesh.vertex_count())
             .map(|v| {
                 let a = mesh.vert_area[v];
@@ -274,7 +274,7 @@ impl VertexIrradiance {
 
     /// Stored form (a mesh solution in the cache): magic, vertex count, then E_v as
     /// little-endian f64 RGB triples, vertices in order (exact round trip).
-    pub fn to_bytes(&self) -> Vec<u8> {
+    pub(crate) fn to_bytes(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(16 + self.e.len() * 24);
         out.extend_from_slice(SOLUTION_MAGIC);
         out.extend_from_slice(&(self.e.len() as u64).to_le_bytes());
@@ -287,7 +287,7 @@ impl VertexIrradiance {
     }
 
     /// Read [`Self::to_bytes`]; `vertices` is the mesh's vertex count it must match.
-    pub fn from_bytes(bytes: &[u8], vertices: usize) -> Result<Self, String> {
+    pub(crate) fn from_bytes(bytes: &[u8], vertices: usize) -> Result<Self, String> {
         let body = bytes
             .strip_prefix(SOLUTION_MAGIC)
             .ok_or("not a mesh solution (bad magic)")?;
@@ -374,7 +374,7 @@ impl VertexIrradiance {
 /// per mesh and radius (the mesh keeps the last one built), since a job reconstructs the same
 /// mesh for every frame and noise test.
 #[derive(Debug)]
-pub struct Neighbours {
+pub(crate) struct Neighbours {
     radius: f64,
     start: Vec<u32>,
     /// (squared distance in m², vertex).
@@ -386,7 +386,7 @@ const MAX_CACHED_NEIGHBOURS: usize = 32 << 20;
 
 /// The last [`Neighbours`] built for a mesh (a clone of the mesh starts empty).
 #[derive(Debug, Default)]
-pub struct NeighbourCache(std::sync::Mutex<Option<std::sync::Arc<Neighbours>>>);
+pub(crate) struct NeighbourCache(std::sync::Mutex<Option<std::sync::Arc<Neighbours>>>);
 
 impl Clone for NeighbourCache {
     fn clone(&self) -> Self {
@@ -396,7 +396,7 @@ impl Clone for NeighbourCache {
 
 impl Neighbours {
     /// The neighbours of `mesh`'s vertices within `radius` metres.
-    pub fn of(mesh: &LightingMesh, radius: f64) -> std::sync::Arc<Neighbours> {
+    pub(crate) fn of(mesh: &LightingMesh, radius: f64) -> std::sync::Arc<Neighbours> {
         let lock = || mesh.neighbours.0.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(n) = lock().as_ref().filter(|n| n.radius == radius) {
             return n.clone();

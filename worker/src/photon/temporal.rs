@@ -17,11 +17,11 @@ use super::reconstruct::FrameData;
 #[derive(Clone, Debug)]
 pub struct TemporalParams {
     /// z-score of the test (3.0).
-    pub z: f64,
+    pub(crate) z: f64,
     /// Relative tolerance: changes below τ·x̂ never cut a window (0.02).
-    pub tau_rel: f64,
+    tau_rel: f64,
     /// Below this many deposits in U there is no evidence: accept (4).
-    pub n_min: u64,
+    n_min: u64,
 }
 
 impl Default for TemporalParams {
@@ -69,21 +69,17 @@ impl Windows {
         let (a, b) = self.range(k, t);
         b - a + 1
     }
-
-    pub fn is_empty(&self) -> bool {
-        self.count == 0
-    }
 }
 
 /// Per-frame diagnostics (A5.3), over active elements (Σ_W n ≥ 1).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct WindowDiagnostics {
     /// hist[s] = number of active elements whose window has s frames.
-    pub hist: Vec<u32>,
+    hist: Vec<u32>,
     pub active: u32,
     pub reached_cap: u32,
-    pub cut_by_test: u32,
-    pub cut_by_range: u32,
+    cut_by_test: u32,
+    cut_by_range: u32,
     /// Mean number of deposits collected per active element.
     pub mean_collected: f64,
 }
@@ -343,7 +339,7 @@ impl Segment {
 }
 
 /// Coverage c(S) (A6 step 2), from the initial photons.
-pub fn coverage(
+pub(crate) fn coverage(
     frames: &[FrameData],
     barrier_before: &[bool],
     start: usize,

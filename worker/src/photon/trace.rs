@@ -22,7 +22,7 @@ use crate::render::material::{ShadingMaterial, Texel};
 use crate::render::texture::{MipChain, TexCoords};
 
 /// Seed tag of photon batches (other purposes use other tags).
-pub const TAG_PHOTON: u64 = 0x5048_4f54_4f4e_0001;
+const TAG_PHOTON: u64 = 0x5048_4f54_4f4e_0001;
 
 /// Settings of the photon kernel.
 #[derive(Clone, Debug)]
@@ -48,7 +48,7 @@ impl Default for PhotonSettings {
 }
 
 /// The RNG of one batch: seeded from (job seed, frame), streamed by the batch index.
-pub fn batch_rng(job_seed: u64, frame: u32, batch: u32) -> Pcg32 {
+fn batch_rng(job_seed: u64, frame: u32, batch: u32) -> Pcg32 {
     Pcg32::new(
         derive_seed(&[TAG_PHOTON, job_seed, frame as u64]),
         batch as u64,
@@ -58,36 +58,36 @@ pub fn batch_rng(job_seed: u64, frame: u32, batch: u32) -> Pcg32 {
 /// How a material scatters photons: the renderer's material model (`render::material`) reduced
 /// to the albedo of each lobe at the incidence angle, and each lobe's direction distribution.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SurfaceModel {
-    pub base: [f64; 3],
-    pub metallic: f64,
-    pub transmission: f64,
-    pub transmission_color: [f64; 3],
-    pub ior: f64,
+struct SurfaceModel {
+    pub(crate) base: [f64; 3],
+    pub(crate) metallic: f64,
+    pub(crate) transmission: f64,
+    pub(crate) transmission_color: [f64; 3],
+    pub(crate) ior: f64,
     /// The dielectric layer's Fresnel reflectance at normal incidence, per channel, and at
     /// grazing incidence (`KHR_materials_ior`, `KHR_materials_specular`; the renderer's).
-    pub f0: [f64; 3],
-    pub f90: f64,
+    pub(crate) f0: [f64; 3],
+    pub(crate) f90: f64,
     /// Transmitted photons go straight through (`Material::thin_walled`).
-    pub thin_walled: bool,
+    pub(crate) thin_walled: bool,
     /// Absorption inside the solid, m⁻¹ (`Material::attenuation`).
-    pub attenuation: [f64; 3],
+    pub(crate) attenuation: [f64; 3],
     /// GGX α (= roughness²); `None`: a perfect mirror lobe.
-    pub alpha: Option<f64>,
+    pub(crate) alpha: Option<f64>,
     /// GGX α of the transmission lobe (glTF: roughness²); `None`: a smooth interface.
-    pub transmission_alpha: Option<f64>,
+    pub(crate) transmission_alpha: Option<f64>,
     /// Whether transmission is as rough as the surface (glTF; OBJ glass is smooth).
-    pub rough_transmission: bool,
+    rough_transmission: bool,
     /// A clear coat over everything: its weight and GGX α (`KHR_materials_clearcoat`).
-    pub coat: Option<(f64, f64)>,
+    pub(crate) coat: Option<(f64, f64)>,
     /// A sheen on the base, under any coat: its colour and α (`KHR_materials_sheen`).
-    pub sheen: Option<([f64; 3], f64)>,
-    pub kind: SurfaceKind,
-    pub double_sided: bool,
+    pub(crate) sheen: Option<([f64; 3], f64)>,
+    pub(crate) kind: SurfaceKind,
+    pub(crate) double_sided: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SurfaceKind {
+enum SurfaceKind {
     /// Pure Lambertian (an OBJ rough dielectric: the class `Diffuse` with no metal).
     Lambert,
     /// A perfect mirror (`Material::mirror`).
@@ -100,26 +100,26 @@ pub enum SurfaceKind {
 /// What each lobe of a surface returns of the light arriving at one incidence angle, per
 /// channel (their sum is at most 1).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Albedos {
+struct Albedos {
     /// Scattered diffusely: the base's Lambertian lobe, and the sheen's reflection (played as
     /// diffuse: the sheen is a soft lobe and the photons only carry its energy onwards).
-    pub diffuse: [f64; 3],
+    pub(crate) diffuse: [f64; 3],
     /// Reflected by the base's glossy (GGX) or mirror lobe.
-    pub specular: [f64; 3],
+    pub(crate) specular: [f64; 3],
     /// Transmitted through the base.
-    pub transmission: [f64; 3],
+    pub(crate) transmission: [f64; 3],
     /// Reflected by the clear coat (white, through the coat's own GGX lobe).
-    pub coat: f64,
+    pub(crate) coat: f64,
 }
 
 impl SurfaceModel {
     /// The model of `m` at its factors (no texture read).
-    pub fn from_material(m: &Material) -> Self {
+    fn from_material(m: &Material) -> Self {
         Self::from_shading(&ShadingMaterial::new(m, &[]))
     }
 
     /// The model of the renderer's sanitised material at its factors.
-    pub fn from_shading(m: &ShadingMaterial) -> Self {
+    fn from_shading(m: &ShadingMaterial) -> Self {
         let kind = if m.mirror {
             SurfaceKind::Mirror
         } else if m.class_untextured() == glimpse_common::frame::MaterialClass::Diffuse
@@ -176,7 +176,7 @@ impl SurfaceModel {
     /// textures there), with the clear coat and sheen found there: base colour, metalness,
     /// roughness, transmission and the dielectric layer's Fresnel from the texel, the
     /// transmitted tint by the base texture.
-    pub fn textured(
+    pub(crate) fn textured(
         &self,
         texel: &Texel,
         coat: Option<(f32, f32)>,
@@ -228,7 +228,7 @@ impl SurfaceModel {
     /// Each lobe's albedo at a hit with incidence cosine `cos_i` (≥ 0), `entering` the
     /// surface from its front (or through a thin wall): the renderer's weights
     /// (`render::material::Bsdf`, with its sheen and clear coat) at that angle.
-    pub fn albedos(&self, cos_i: f64, entering: bool) -> Albedos {
+    fn albedos(&self, cos_i: f64, entering: bool) -> Albedos {
         let (mut d, mut s, mut t) = match self.kind {
             SurfaceKind::Lambert => (self.base, [0.0; 3], [0.0; 3]),
             SurfaceKind::Mirror => ([0.0; 3], self.base, [0.0; 3]),
@@ -331,7 +331,7 @@ pub struct PhotonShared {
 
 impl PhotonShared {
     /// For `scene` (any pose: poses share textures) lit as `settings` say.
-    pub fn new(scene: &Scene, settings: &RenderSettings) -> Self {
+    pub(crate) fn new(scene: &Scene, settings: &RenderSettings) -> Self {
         PhotonShared {
             environment: SharedEnvironment::new(scene.environment.as_ref(), settings),
             mips: Arc::new(scene.textures.par_iter().map(MipChain::build).collect()),
@@ -360,7 +360,7 @@ pub struct PhotonScene {
     mips: Arc<Vec<MipChain>>,
     pub emitters: EmitterTable,
     /// Ray-origin offset ε = 1e-5·diag, metres.
-    pub epsilon: f64,
+    epsilon: f64,
 }
 
 impl PhotonScene {
@@ -463,12 +463,6 @@ impl PhotonScene {
             shading.coat_at(Some(&coords), &self.mips),
             shading.sheen_at(Some(&coords), &self.mips),
         )
-    }
-
-    /// Replace the ray caster (e.g. by the shared render accel over the same triangles).
-    pub fn with_caster(mut self, caster: Box<dyn RayCast>) -> Self {
-        self.caster = caster;
-        self
     }
 }
 

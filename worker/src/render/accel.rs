@@ -12,7 +12,7 @@
 //! queries, so primary, secondary and shadow rays all see through their uncovered parts
 //! ([`AlphaTest`]). Scenes without them skip the test.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use glam::{Vec2, Vec3, Vec3A};
 use glimpse_common::scene::{AlphaMode, Scene, TextureRef, TextureWrap};
@@ -27,20 +27,20 @@ use obvhs::{
 
 /// Where a BVH triangle came from: `scene.meshes[mesh].indices[triangle]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct TriangleSource {
-    pub mesh: u32,
-    pub triangle: u32,
+pub(crate) struct TriangleSource {
+    pub(crate) mesh: u32,
+    pub(crate) triangle: u32,
 }
 
 /// A closest hit: the BVH slot of the triangle and the ray parameter.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Hit {
-    pub prim: u32,
-    pub t: f32,
+pub(crate) struct Hit {
+    pub(crate) prim: u32,
+    pub(crate) t: f32,
 }
 
 /// The two queries a renderer needs.
-pub trait Accel: Send + Sync {
+pub(crate) trait Accel: Send + Sync {
     /// The nearest triangle with `ray.tmin ≤ t ≤ ray.tmax`.
     fn closest_hit(&self, ray: &Ray) -> Option<Hit>;
     /// Is anything hit with `ray.tmin ≤ t < ray.tmax`?
@@ -61,11 +61,11 @@ pub enum AccelKind {
 }
 
 /// The scene's usable triangles in scene order, with non-finite and zero-area ones dropped.
-pub struct SceneTriangles {
-    pub triangles: Vec<Triangle>,
-    pub sources: Vec<TriangleSource>,
+pub(crate) struct SceneTriangles {
+    pub(crate) triangles: Vec<Triangle>,
+    pub(crate) sources: Vec<TriangleSource>,
     /// The coverage test of alpha-tested triangles, `None` when the scene has none.
-    pub alpha: Option<AlphaTest>,
+    pub(crate) alpha: Option<AlphaTest>,
 }
 
 /// Coverage of one alpha-tested triangle.
@@ -133,7 +133,7 @@ impl AlphaMap {
 /// transparency), decided by a hash of the ray and the triangle, so the same ray always
 /// gets the same answer and frames stay bit-identical across runs and workers.
 #[derive(Clone, Debug)]
-pub struct AlphaTest {
+pub(crate) struct AlphaTest {
     /// Per triangle (scene order as collected, BVH order once built): index into `covered`,
     /// or `u32::MAX` for an opaque triangle.
     slot: Vec<u32>,
@@ -206,7 +206,7 @@ fn ray_hash(ray: &Ray, triangle: u32) -> f32 {
 }
 
 impl SceneTriangles {
-    pub fn collect(scene: &Scene) -> SceneTriangles {
+    pub(crate) fn collect(scene: &Scene) -> SceneTriangles {
         let mut triangles = Vec::with_capacity(scene.triangle_count());
         let mut sources = Vec::with_capacity(scene.triangle_count());
         for (mi, mesh) in scene.meshes.iter().enumerate() {
@@ -326,7 +326,7 @@ impl AlphaTest {
 }
 
 /// The three positions of an index triple, `None` if an index is out of range.
-pub fn triangle_positions(positions: &[Vec3], idx: &[u32; 3]) -> Option<[Vec3; 3]> {
+pub(super) fn triangle_positions(positions: &[Vec3], idx: &[u32; 3]) -> Option<[Vec3; 3]> {
     Some([
         *positions.get(idx[0] as usize)?,
         *positions.get(idx[1] as usize)?,
@@ -335,7 +335,7 @@ pub fn triangle_positions(positions: &[Vec3], idx: &[u32; 3]) -> Option<[Vec3; 3
 }
 
 /// Finite vertices and a non-degenerate (normalisable) face normal.
-pub fn is_usable_triangle(p: [Vec3; 3]) -> bool {
+pub(super) fn is_usable_triangle(p: [Vec3; 3]) -> bool {
     if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
         return false;
     }
@@ -345,7 +345,7 @@ pub fn is_usable_triangle(p: [Vec3; 3]) -> bool {
 }
 
 /// A BVH with its triangles in BVH order.
-pub struct BvhAccel<B> {
+pub(crate) struct BvhAccel<B> {
     bvh: B,
     tris: Vec<RtTriangle>,
     sources: Vec<TriangleSource>,
@@ -353,12 +353,10 @@ pub struct BvhAccel<B> {
     order: Vec<u32>,
     /// The any-hit test of alpha-tested slots.
     alpha: Option<AlphaTest>,
-    /// Wall time of the BVH build (excluding triangle collection).
-    pub build_time: Duration,
 }
 
-pub type CwBvhAccel = BvhAccel<CwBvh>;
-pub type Bvh2Accel = BvhAccel<Bvh2>;
+pub(crate) type CwBvhAccel = BvhAccel<CwBvh>;
+pub(crate) type Bvh2Accel = BvhAccel<Bvh2>;
 
 fn reorder(
     input: &SceneTriangles,
@@ -377,14 +375,12 @@ fn reorder(
 
 impl CwBvhAccel {
     /// Build a CWBVH (obvhs "medium" preset). `input` must not be empty.
-    pub fn build(input: &SceneTriangles) -> CwBvhAccel {
-        let start = Instant::now();
+    pub(crate) fn build(input: &SceneTriangles) -> CwBvhAccel {
         let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
             &input.triangles,
             BvhBuildParams::medium_build(),
             &mut Duration::default(),
         );
-        let build_time = start.elapsed();
         let (tris, sources, order) = reorder(input, &bvh.primitive_indices);
         BvhAccel {
             alpha: input.alpha.as_ref().map(|a| a.reorder(&order)),
@@ -392,26 +388,23 @@ impl CwBvhAccel {
             tris,
             sources,
             order,
-            build_time,
         }
     }
 
     /// The BVH itself, for benchmarks against bare obvhs traversal.
-    pub fn bvh(&self) -> &CwBvh {
+    pub(super) fn bvh(&self) -> &CwBvh {
         &self.bvh
     }
 }
 
 impl Bvh2Accel {
     /// Build a binary BVH (obvhs "medium" preset). `input` must not be empty.
-    pub fn build(input: &SceneTriangles) -> Bvh2Accel {
-        let start = Instant::now();
+    pub(crate) fn build(input: &SceneTriangles) -> Bvh2Accel {
         let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(
             &input.triangles,
             BvhBuildParams::medium_build(),
             &mut Duration::default(),
         );
-        let build_time = start.elapsed();
         let (tris, sources, order) = reorder(input, &bvh.primitive_indices);
         BvhAccel {
             alpha: input.alpha.as_ref().map(|a| a.reorder(&order)),
@@ -419,12 +412,7 @@ impl Bvh2Accel {
             tris,
             sources,
             order,
-            build_time,
         }
-    }
-
-    pub fn bvh(&self) -> &Bvh2 {
-        &self.bvh
     }
 }
 
@@ -436,7 +424,7 @@ const BARY_SLACK: f32 = 1e-6;
 /// Möller–Trumbore on obvhs's precomputed layout, with inclusive, slightly widened edges.
 /// Returns `t`, or ∞ for a miss.
 #[inline(always)]
-pub fn intersect_triangle(tri: &RtTriangle, ray: &Ray) -> f32 {
+fn intersect_triangle(tri: &RtTriangle, ray: &Ray) -> f32 {
     let c = tri.v0 - ray.origin;
     let r = ray.direction.cross(c);
     let det = tri.ng.dot(ray.direction);
@@ -552,7 +540,7 @@ impl Accel for Bvh2Accel {
 /// A ray from `origin` along `direction` over `[tmin, tmax]`, with a safe inverse direction
 /// (obvhs needs finite components).
 #[inline]
-pub fn make_ray(origin: Vec3, direction: Vec3, tmin: f32, tmax: f32) -> Ray {
+pub(crate) fn make_ray(origin: Vec3, direction: Vec3, tmin: f32, tmax: f32) -> Ray {
     Ray::new(Vec3A::from(origin), Vec3A::from(direction), tmin, tmax)
 }
 

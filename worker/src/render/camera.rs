@@ -7,28 +7,28 @@ use glimpse_common::camera::Camera;
 /// A camera ray: origin, unit direction, and `depth_per_t` — view depth per unit of ray
 /// distance (the cosine between the ray and the viewing axis).
 #[derive(Clone, Copy, Debug)]
-pub struct CameraRay {
-    pub origin: Vec3,
-    pub direction: Vec3,
-    pub depth_per_t: f32,
+pub(super) struct CameraRay {
+    pub(crate) origin: Vec3,
+    pub(crate) direction: Vec3,
+    pub(super) depth_per_t: f32,
 }
 
 /// Generates rays for one camera.
 #[derive(Clone, Copy, Debug)]
-pub struct CameraRays {
+pub(super) struct CameraRays {
     camera: Camera,
     origin: Vec3,
 }
 
 impl CameraRays {
-    pub fn new(camera: &Camera) -> CameraRays {
+    pub(crate) fn new(camera: &Camera) -> CameraRays {
         CameraRays {
             camera: *camera,
             origin: camera.position.as_vec3(),
         }
     }
 
-    pub fn width(&self) -> u32 {
+    pub(crate) fn width(&self) -> u32 {
         self.camera.width
     }
 
@@ -36,12 +36,12 @@ impl CameraRays {
     #[inline]
     /// The angle one pixel subtends at the image centre, radians: the spread of a pixel's
     /// ray cone (texture filtering).
-    pub fn pixel_spread(&self) -> f32 {
+    pub(super) fn pixel_spread(&self) -> f32 {
         (2.0 * (0.5 * self.camera.yfov_deg.to_radians()).tan() / self.camera.height.max(1) as f64)
             as f32
     }
 
-    pub fn ray(&self, x: f64, y: f64) -> CameraRay {
+    pub(crate) fn ray(&self, x: f64, y: f64) -> CameraRay {
         // `ray_through` has unit component along the viewing axis, so 1/|d| is the cosine.
         let d = self.camera.ray_through(x, y);
         let len = d.length();

@@ -21,7 +21,7 @@ use super::sampling::cosine_hemisphere;
 
 /// Share of an image environment's samples drawn from its luminance distribution; the rest
 /// are cosine-weighted about the shading normal.
-pub const MAP_SAMPLE_SHARE: f32 = 0.5;
+const MAP_SAMPLE_SHARE: f32 = 0.5;
 
 /// The mean of a bilinear reconstruction over one texel, as weights of the texel and its two
 /// neighbours along each axis: over the texel's outer halves the reconstruction leans
@@ -221,7 +221,7 @@ pub enum EnvironmentLight<'a> {
 /// The environment `settings` light a scene with, `map` being the scene's image read by
 /// [`EnvironmentMap::new`] (an image environment whose map is missing lights nothing). The one
 /// place settings become a light: the renderer and the photon tracer both ask here.
-pub fn light_of<'a>(
+pub(super) fn light_of<'a>(
     map: Option<&'a EnvironmentMap>,
     settings: &RenderSettings,
 ) -> Option<EnvironmentLight<'a>> {
@@ -308,7 +308,7 @@ impl<'a> EnvironmentLight<'a> {
 
     /// One of `m` direct-light samples at a point with shading normal `n`: the direction and
     /// its weight L·cos/(pdf·m). `None` when the sample falls below the surface.
-    pub fn sample(&self, n: Vec3, u: Vec2, m: u32) -> Option<(Vec3, Vec3)> {
+    pub(crate) fn sample(&self, n: Vec3, u: Vec2, m: u32) -> Option<(Vec3, Vec3)> {
         let m = m.max(1) as f32;
         match *self {
             // f·L·cos/pdf = f·L·π for cosine-weighted directions.
@@ -336,7 +336,7 @@ impl<'a> EnvironmentLight<'a> {
 
     /// ∫ L dω over the whole sphere, W·m⁻²: the power an environment pours through a unit
     /// area facing it from every side (a disc of area A intercepts A·∫L dω).
-    pub fn integral(&self) -> Vec3 {
+    pub(crate) fn integral(&self) -> Vec3 {
         match *self {
             EnvironmentLight::Uniform(l) => l * (4.0 * std::f32::consts::PI),
             EnvironmentLight::Map { map, intensity, .. } => map.integral * intensity,
@@ -346,7 +346,7 @@ impl<'a> EnvironmentLight<'a> {
     /// A direction light arrives from (unit, world), drawn by luminance over the whole sphere
     /// (uniformly for a uniform environment): the direction, its radiance and its density
     /// (sr⁻¹). What the photon tracer emits from; `None` for a black image.
-    pub fn sample_arrival(&self, u: Vec2) -> Option<(Vec3, Vec3, f32)> {
+    pub(crate) fn sample_arrival(&self, u: Vec2) -> Option<(Vec3, Vec3, f32)> {
         match *self {
             EnvironmentLight::Uniform(l) => {
                 let z = 1.0 - 2.0 * u.x;
@@ -365,7 +365,7 @@ impl<'a> EnvironmentLight<'a> {
 
     /// Density (sr⁻¹) with which [`EnvironmentLight::sample`] draws `wi` at a point with
     /// shading normal `n`.
-    pub fn pdf(&self, n: Vec3, wi: Vec3) -> f32 {
+    pub(crate) fn pdf(&self, n: Vec3, wi: Vec3) -> f32 {
         let cosine = n.dot(wi).max(0.0) * std::f32::consts::FRAC_1_PI;
         match *self {
             EnvironmentLight::Uniform(_) => cosine,

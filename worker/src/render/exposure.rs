@@ -94,7 +94,7 @@ pub fn job_display(spec: &JobSpec) -> Result<JobDisplay> {
 /// [`job_display`] on the job's loaded scene (what the coordinator resolves once at submission
 /// and journalled): the probe sees frame 0 as the job renders it — a dynamic job's scene posed
 /// by `animation` at frame 0, any other mode's scene as loaded.
-pub fn display_for_scene(
+fn display_for_scene(
     spec: &JobSpec,
     scene: &Scene,
     animation: Option<&SceneAnimation>,

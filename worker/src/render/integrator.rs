@@ -39,7 +39,7 @@ pub trait IndirectDiffuse: Send + Sync {
 
 /// How a path counts the emission of the surface it hits next.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Emission {
+pub(crate) enum Emission {
     /// Fully: camera, mirror and glass paths (light sampling cannot reach these).
     Count,
     /// With the multiple-importance weight of a glossy-lobe sample drawn with this solid-angle
@@ -76,7 +76,7 @@ pub struct RayCounts {
 }
 
 impl RayCounts {
-    pub fn add(&mut self, o: &RayCounts) {
+    pub(crate) fn add(&mut self, o: &RayCounts) {
         self.primary += o.primary;
         self.shadow += o.shadow;
         self.secondary += o.secondary;
@@ -88,7 +88,7 @@ impl RayCounts {
 
 /// Which lobes a camera ray's first hit contributes (docs/render-spec.md B7, split radiance).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum Lobes {
+pub(crate) enum Lobes {
     /// Everything: the radiance of a normal render.
     #[default]
     All,
@@ -106,55 +106,55 @@ pub enum Lobes {
 /// The GGX lobe of a polished floor (α ≈ 0.03) is below 1e-5 of its peak 30° away from the
 /// mirror direction, so this skips most shadow rays of the first hit; what it drops is at most
 /// 0.1 % of that sample's light, far below a visible difference.
-pub const VIEW_DEPENDENT_SHADOW_SHARE: f32 = 1e-3;
+const VIEW_DEPENDENT_SHADOW_SHARE: f32 = 1e-3;
 
 /// Per-pixel mutable state.
-pub struct PathContext {
-    pub sampler: Sampler,
-    pub counts: RayCounts,
+pub(crate) struct PathContext {
+    pub(super) sampler: Sampler,
+    pub(crate) counts: RayCounts,
     /// Cranley–Patterson rotation of each area-light group's strata for this pixel.
-    pub light_offsets: [f32; MAX_LIGHT_GROUPS],
+    pub(super) light_offsets: [f32; MAX_LIGHT_GROUPS],
     /// Index of the current camera sample within the pixel, and the pixel's sample count.
-    pub sample_index: u32,
-    pub spp: u32,
+    pub(super) sample_index: u32,
+    pub(crate) spp: u32,
     /// The lobes the first hit contributes.
-    pub lobes: Lobes,
+    pub(crate) lobes: Lobes,
     /// The view-independent part (emission, diffuse direct, indirect diffuse) of the current
     /// camera sample's first hit, accumulated by [`Tracer::shade`] at depth 0 in
     /// [`Lobes::All`] (already included in the returned radiance).
-    pub view_independent: Vec3,
+    pub(crate) view_independent: Vec3,
     /// The ray cone of texture filtering (`texture.rs`): its spread, radians (one pixel's
     /// angle at the camera), and its width at the current ray's origin, metres.
-    pub cone_spread: f32,
-    pub cone_width: f32,
+    pub(super) cone_spread: f32,
+    pub(super) cone_width: f32,
     /// The shading normal of the last hit that sampled the environment (its sampling density
     /// for the MIS weight of the glossy ray traced from the same hit).
-    pub environment_normal: Vec3,
+    pub(super) environment_normal: Vec3,
 }
 
 /// Read-only everything the integrator needs.
-pub struct Tracer<'a> {
-    pub scene: &'a Scene,
-    pub accel: &'a dyn Accel,
-    pub materials: &'a [ShadingMaterial],
-    pub material_of_mesh: &'a [u32],
-    pub lights: &'a LightSet,
-    pub indirect: Option<&'a dyn IndirectDiffuse>,
-    pub settings: &'a RenderSettings,
+pub(crate) struct Tracer<'a> {
+    pub(crate) scene: &'a Scene,
+    pub(crate) accel: &'a dyn Accel,
+    pub(crate) materials: &'a [ShadingMaterial],
+    pub(super) material_of_mesh: &'a [u32],
+    pub(crate) lights: &'a LightSet,
+    pub(crate) indirect: Option<&'a dyn IndirectDiffuse>,
+    pub(crate) settings: &'a RenderSettings,
     /// What rays that miss see: the environment's radiance when there is one.
-    pub background: Vec3,
+    pub(crate) background: Vec3,
     /// The environment light (`RenderSettings::environment`).
-    pub environment: Option<EnvironmentLight<'a>>,
+    pub(crate) environment: Option<EnvironmentLight<'a>>,
     /// Ray-origin offset scale: 1e-5 of the scene diagonal.
-    pub scene_epsilon: f32,
+    pub(super) scene_epsilon: f32,
     /// Each scene texture's mip pyramid.
-    pub mips: &'a [MipChain],
+    pub(crate) mips: &'a [MipChain],
 }
 
 impl Tracer<'_> {
     /// Closest hit of a unit-direction ray, as a surface interaction.
     #[inline]
-    pub fn intersect(&self, origin: Vec3, dir: Vec3, tmin: f32) -> Option<SurfaceHit> {
+    pub(super) fn intersect(&self, origin: Vec3, dir: Vec3, tmin: f32) -> Option<SurfaceHit> {
         if !(origin.is_finite() && dir.is_finite()) || dir == Vec3::ZERO {
             return None;
         }
@@ -171,7 +171,7 @@ impl Tracer<'_> {
     /// [`Tracer::intersect`] (from distance 0) finds one, as an any-hit query (no closest hit,
     /// no surface interaction).
     #[inline]
-    pub fn hits_anything(&self, origin: Vec3, dir: Vec3) -> bool {
+    pub(super) fn hits_anything(&self, origin: Vec3, dir: Vec3) -> bool {
         origin.is_finite()
             && dir.is_finite()
             && dir != Vec3::ZERO
@@ -184,7 +184,7 @@ impl Tracer<'_> {
     /// direction back towards the viewer) about the shading normal (the geometric normal when
     /// that reflection points into the surface, as the mirror path does); +∞ when it leaves
     /// the scene.
-    pub fn mirror_distance(&self, hit: &SurfaceHit, wo: Vec3) -> f32 {
+    pub(super) fn mirror_distance(&self, hit: &SurfaceHit, wo: Vec3) -> f32 {
         let (n, ng) = (hit.shading_normal, hit.geometric_normal);
         let mut r = reflect(wo, n);
         if r.dot(ng) <= 0.0 {
@@ -219,7 +219,7 @@ impl Tracer<'_> {
     }
 
     /// Radiance arriving at `origin` from direction `-dir` (unit `dir`).
-    pub fn radiance(
+    pub(crate) fn radiance(
         &self,
         origin: Vec3,
         dir: Vec3,
@@ -278,7 +278,7 @@ impl Tracer<'_> {
     }
 
     /// Outgoing radiance at `hit` towards `wo`.
-    pub fn shade(
+    pub(crate) fn shade(
         &self,
         hit: &SurfaceHit,
         wo: Vec3,
@@ -503,7 +503,7 @@ impl Tracer<'_> {
     /// What a ray along unit `dir` that misses the scene sees: the environment, else the
     /// background.
     #[inline]
-    pub fn miss(&self, dir: Vec3) -> Vec3 {
+    pub(super) fn miss(&self, dir: Vec3) -> Vec3 {
         match &self.environment {
             Some(env) => env.radiance(dir),
             None => self.background,
@@ -669,7 +669,7 @@ impl Tracer<'_> {
 
 /// Make a radiance value safe to store: NaN → 0, clamped to [0, MAX_RADIANCE].
 #[inline]
-pub fn sanitize_radiance(c: Vec3) -> [f32; 3] {
+pub(super) fn sanitize_radiance(c: Vec3) -> [f32; 3] {
     c.to_array().map(|v| {
         if v.is_nan() {
             0.0

@@ -16,30 +16,30 @@ use super::sampling::uniform_triangle;
 use super::texture::MipChain;
 
 /// Above this many emissive meshes, all emissive triangles form a single power-sampled group.
-pub const MAX_LIGHT_GROUPS: usize = 8;
+pub(super) const MAX_LIGHT_GROUPS: usize = 8;
 
 /// One emissive triangle.
 #[derive(Clone, Copy, Debug)]
-pub struct EmissiveTriangle {
-    pub p0: Vec3,
-    pub e1: Vec3,
-    pub e2: Vec3,
+pub(super) struct EmissiveTriangle {
+    pub(crate) p0: Vec3,
+    pub(crate) e1: Vec3,
+    pub(crate) e2: Vec3,
     /// Unit face normal (winding front).
-    pub normal: Vec3,
-    pub area: f32,
+    pub(crate) normal: Vec3,
+    pub(crate) area: f32,
     /// Emitted radiance, W·sr⁻¹·m⁻² (the emissive factor where a texture multiplies it).
-    pub radiance: Vec3,
-    pub double_sided: bool,
+    pub(crate) radiance: Vec3,
+    pub(crate) double_sided: bool,
     /// The emissive texture and the corners' coordinates in its set.
-    pub texture: Option<(TextureRef, [Vec2; 3])>,
+    pub(crate) texture: Option<(TextureRef, [Vec2; 3])>,
     /// Mean of the texture over the triangle (white without one): the selection weight.
-    pub texture_mean: Vec3,
+    texture_mean: Vec3,
 }
 
 /// A set of emissive triangles sampled together.
 #[derive(Clone, Debug)]
-pub struct AreaLightGroup {
-    pub triangles: Vec<EmissiveTriangle>,
+pub(super) struct AreaLightGroup {
+    pub(crate) triangles: Vec<EmissiveTriangle>,
     /// Cumulative selection probabilities, last = 1.
     cdf: Vec<f32>,
     /// Selection probability of each triangle.
@@ -48,21 +48,21 @@ pub struct AreaLightGroup {
 
 /// A point on an area light chosen for a shadow ray.
 #[derive(Clone, Copy, Debug)]
-pub struct LightSample {
-    pub position: Vec3,
-    pub normal: Vec3,
-    pub radiance: Vec3,
-    pub double_sided: bool,
+pub(super) struct LightSample {
+    pub(crate) position: Vec3,
+    pub(crate) normal: Vec3,
+    pub(crate) radiance: Vec3,
+    pub(crate) double_sided: bool,
     /// Probability density per unit area of choosing this point.
-    pub pdf_area: f32,
+    pub(super) pdf_area: f32,
     /// The emissive texture multiplying `radiance`, and the point's coordinates in it.
-    pub texture: Option<(TextureRef, Vec2)>,
+    pub(crate) texture: Option<(TextureRef, Vec2)>,
 }
 
 impl LightSample {
     /// The emitted radiance at the point, its texture (read at full size) applied.
     #[inline]
-    pub fn radiance_with(&self, mips: &[MipChain]) -> Vec3 {
+    pub(super) fn radiance_with(&self, mips: &[MipChain]) -> Vec3 {
         match self.texture {
             Some((tref, uv)) => mips
                 .get(tref.texture as usize)
@@ -109,7 +109,7 @@ impl AreaLightGroup {
     /// Choose a point: `u.x` picks the triangle (and is reused within it, keeping
     /// stratification), `u.y` the rest.
     #[inline]
-    pub fn sample(&self, u: Vec2) -> Option<LightSample> {
+    pub(crate) fn sample(&self, u: Vec2) -> Option<LightSample> {
         let i = self
             .cdf
             .partition_point(|&c| c <= u.x)
@@ -137,18 +137,18 @@ impl AreaLightGroup {
 
 /// A punctual light's contribution at a shading point.
 #[derive(Clone, Copy, Debug)]
-pub struct PunctualSample {
+pub(super) struct PunctualSample {
     /// Unit direction from the shading point towards the light.
-    pub wi: Vec3,
+    pub(crate) wi: Vec3,
     /// Distance to the light (∞ for directional lights).
-    pub distance: f32,
+    pub(crate) distance: f32,
     /// Irradiance on a surface facing the light, W·m⁻² (multiply by BRDF·cosθ).
-    pub irradiance: Vec3,
+    pub(crate) irradiance: Vec3,
 }
 
 /// A sanitised punctual light.
 #[derive(Clone, Copy, Debug)]
-pub enum Punctual {
+pub(crate) enum Punctual {
     Point {
         position: Vec3,
         intensity: Vec3,
@@ -198,7 +198,7 @@ fn distance_falloff(d2: f32, range: Option<f32>) -> f32 {
 }
 
 impl Punctual {
-    pub fn new(light: &PunctualLight) -> Option<Punctual> {
+    pub(crate) fn new(light: &PunctualLight) -> Option<Punctual> {
         let finite = |v: glam::Vec3| v.is_finite();
         match *light {
             PunctualLight::Point {
@@ -256,7 +256,7 @@ impl Punctual {
 
     /// The light's contribution at `p`, `None` when it gives nothing there.
     #[inline]
-    pub fn illuminate(&self, p: Vec3) -> Option<PunctualSample> {
+    pub(super) fn illuminate(&self, p: Vec3) -> Option<PunctualSample> {
         match *self {
             Punctual::Point {
                 position,
@@ -365,9 +365,9 @@ pub(crate) fn triangle_mean(
 
 /// All lights of a scene.
 #[derive(Clone, Debug, Default)]
-pub struct LightSet {
-    pub area_groups: Vec<AreaLightGroup>,
-    pub punctual: Vec<Punctual>,
+pub(crate) struct LightSet {
+    pub(super) area_groups: Vec<AreaLightGroup>,
+    pub(crate) punctual: Vec<Punctual>,
     /// Per scene mesh: its area-light group and, per mesh triangle, the index in that group
     /// (`u32::MAX` for a triangle that is not a light). `None` for non-emissive meshes.
     mesh_lights: Vec<Option<(u32, Vec<u32>)>>,
@@ -377,7 +377,7 @@ impl LightSet {
     /// `materials` are the sanitised scene materials; `material_of_mesh` the range-checked
     /// material index of every mesh.
     /// `mips` are the scene textures' pyramids (emissive textures weight their triangles).
-    pub fn new(
+    pub(crate) fn new(
         scene: &Scene,
         materials: &[ShadingMaterial],
         material_of_mesh: &[u32],
@@ -489,7 +489,7 @@ impl LightSet {
 
     /// Area density with which light sampling picks a point on triangle `triangle` of mesh
     /// `mesh` (within its group), if that triangle is an area light.
-    pub fn area_pdf(&self, mesh: u32, triangle: u32) -> Option<f32> {
+    pub(super) fn area_pdf(&self, mesh: u32, triangle: u32) -> Option<f32> {
         let (g, index) = self.mesh_lights.get(mesh as usize)?.as_ref()?;
         let i = *index.get(triangle as usize)?;
         let group = self.area_groups.get(*g as usize)?;

@@ -13,7 +13,7 @@
 
 use glam::Vec3;
 use glimpse_common::frame::MaterialClass;
-use glimpse_common::scene::{AlphaMode, Material, NormalTexture, Texture, TextureRef};
+use glimpse_common::scene::{Material, NormalTexture, Texture, TextureRef};
 
 use super::surface::SurfaceHit;
 use super::texture::{MipChain, TexCoords};
@@ -36,55 +36,53 @@ const DIELECTRIC_F0: f32 = 0.04;
 
 /// A sanitised scene material.
 #[derive(Clone, Debug)]
-pub struct ShadingMaterial {
-    pub base_color: Vec3,
-    pub base_color_texture: Option<TextureRef>,
-    pub emission: Vec3,
-    pub emissive_texture: Option<TextureRef>,
-    pub metallic: f32,
-    pub roughness: f32,
+pub(crate) struct ShadingMaterial {
+    pub(crate) base_color: Vec3,
+    pub(super) base_color_texture: Option<TextureRef>,
+    pub(crate) emission: Vec3,
+    pub(crate) emissive_texture: Option<TextureRef>,
+    pub(crate) metallic: f32,
+    pub(crate) roughness: f32,
     /// Roughness in G, metalness in B, multiplying the factors.
-    pub metallic_roughness_texture: Option<TextureRef>,
-    pub mirror: bool,
-    pub mirror_color: Vec3,
-    pub transmission: f32,
-    pub transmission_texture: Option<TextureRef>,
-    pub ior: f32,
-    pub transmission_color: Vec3,
+    metallic_roughness_texture: Option<TextureRef>,
+    pub(crate) mirror: bool,
+    pub(crate) mirror_color: Vec3,
+    pub(crate) transmission: f32,
+    transmission_texture: Option<TextureRef>,
+    pub(crate) ior: f32,
+    pub(crate) transmission_color: Vec3,
     /// A thin wall: transmitted light goes straight through (`Material::thin_walled`).
-    pub thin_walled: bool,
+    pub(crate) thin_walled: bool,
     /// Absorption inside the solid, m⁻¹ (`Material::attenuation`); zero: clear.
-    pub attenuation: Vec3,
-    pub normal_texture: Option<NormalTexture>,
-    pub alpha_mode: AlphaMode,
-    pub alpha: f32,
-    pub double_sided: bool,
+    pub(crate) attenuation: Vec3,
+    pub(super) normal_texture: Option<NormalTexture>,
+    pub(crate) double_sided: bool,
     /// Rough points keep the microfacet lobe (`Material::gltf_brdf`).
-    pub gltf_brdf: bool,
+    pub(crate) gltf_brdf: bool,
     /// The dielectric layer's reflectance at normal incidence (`Material::gltf_brdf`: from the
     /// IOR and `KHR_materials_specular`; else 0.04) and at grazing incidence (its weight).
-    pub dielectric_f0: Vec3,
-    pub dielectric_f90: f32,
+    pub(crate) dielectric_f0: Vec3,
+    pub(crate) dielectric_f90: f32,
     /// What per-texel `KHR_materials_specular` needs: ((ior − 1)/(ior + 1))², the factors,
     /// and the textures (weight in alpha, colour in RGB).
-    pub ior_f0: f32,
-    pub specular: f32,
-    pub specular_color: Vec3,
-    pub specular_texture: Option<TextureRef>,
-    pub specular_color_texture: Option<TextureRef>,
+    ior_f0: f32,
+    pub(crate) specular: f32,
+    specular_color: Vec3,
+    specular_texture: Option<TextureRef>,
+    specular_color_texture: Option<TextureRef>,
     /// `KHR_materials_sheen`: colour and perceptual roughness; `None` without a sheen …
-    pub sheen: Option<(Vec3, f32)>,
+    pub(crate) sheen: Option<(Vec3, f32)>,
     /// … and the textures multiplying its colour (RGB) and roughness (alpha).
-    pub sheen_color_texture: Option<TextureRef>,
-    pub sheen_roughness_texture: Option<TextureRef>,
+    sheen_color_texture: Option<TextureRef>,
+    sheen_roughness_texture: Option<TextureRef>,
     /// `KHR_materials_clearcoat`: weight and perceptual roughness, and their textures.
-    pub clearcoat: f32,
-    pub clearcoat_texture: Option<TextureRef>,
-    pub clearcoat_roughness: f32,
-    pub clearcoat_roughness_texture: Option<TextureRef>,
-    pub clearcoat_normal_texture: Option<NormalTexture>,
+    clearcoat: f32,
+    clearcoat_texture: Option<TextureRef>,
+    clearcoat_roughness: f32,
+    clearcoat_roughness_texture: Option<TextureRef>,
+    pub(super) clearcoat_normal_texture: Option<NormalTexture>,
     /// The class of the factors; a textured hit has its own ([`ShadingMaterial::class_at`]).
-    pub class: MaterialClass,
+    pub(crate) class: MaterialClass,
 }
 
 fn unit(v: f32, default: f32) -> f32 {
@@ -116,20 +114,20 @@ fn usable(tref: Option<TextureRef>, textures: &[Texture]) -> Option<TextureRef> 
 }
 
 /// Radiance is clamped to a finite range so that sums of many huge emitters stay finite.
-pub const MAX_RADIANCE: f32 = 1e30;
+pub(super) const MAX_RADIANCE: f32 = 1e30;
 
 /// The material's parameters at one point, textures applied.
 #[derive(Clone, Copy, Debug)]
-pub struct Texel {
-    pub base: Vec3,
+pub(crate) struct Texel {
+    pub(crate) base: Vec3,
     /// The base-colour texture's value (white without one): it also tints transmitted light.
-    pub base_texture: Vec3,
-    pub metallic: f32,
-    pub roughness: f32,
-    pub transmission: f32,
+    pub(crate) base_texture: Vec3,
+    pub(crate) metallic: f32,
+    pub(crate) roughness: f32,
+    pub(crate) transmission: f32,
     /// The dielectric layer's F0 and f90 (`KHR_materials_specular` textures applied).
-    pub dielectric_f0: Vec3,
-    pub dielectric_f90: f32,
+    pub(crate) dielectric_f0: Vec3,
+    pub(crate) dielectric_f90: f32,
 }
 
 /// The glTF dielectric layer's F0: ((ior − 1)/(ior + 1))² × the specular colour (clamped to
@@ -139,7 +137,7 @@ fn dielectric_f0(ior_f0: f32, specular_color: Vec3, specular: f32) -> Vec3 {
 }
 
 impl ShadingMaterial {
-    pub fn new(m: &Material, textures: &[Texture]) -> ShadingMaterial {
+    pub(crate) fn new(m: &Material, textures: &[Texture]) -> ShadingMaterial {
         let emission = Vec3::from(m.emission.map(|e| {
             if e.is_nan() || e <= 0.0 {
                 0.0
@@ -161,10 +159,6 @@ impl ShadingMaterial {
             m.specular_color
                 .map(|c| if c.is_finite() { c.max(0.0) } else { 1.0 }),
         );
-        let alpha_mode = match m.alpha_mode {
-            AlphaMode::Mask { cutoff } if !cutoff.is_finite() => AlphaMode::Mask { cutoff: 0.5 },
-            mode => mode,
-        };
         ShadingMaterial {
             base_color: unit3(m.base_color, 0.8),
             base_color_texture: usable(m.base_color_texture, textures),
@@ -193,8 +187,6 @@ impl ShadingMaterial {
                 .and_then(|n| {
                     usable(Some(n.texture), textures).map(|texture| NormalTexture { texture, ..n })
                 }),
-            alpha_mode,
-            alpha: unit(m.alpha, 1.0),
             double_sided: m.double_sided,
             gltf_brdf: m.gltf_brdf,
             dielectric_f0: if m.gltf_brdf {
@@ -230,17 +222,17 @@ impl ShadingMaterial {
         }
     }
 
-    pub fn is_emissive(&self) -> bool {
+    pub(super) fn is_emissive(&self) -> bool {
         self.emission.max_element() > 0.0
     }
 
     /// Does the surface emit towards a ray that hit the given side?
-    pub fn emits_towards(&self, front_face: bool) -> bool {
+    pub(super) fn emits_towards(&self, front_face: bool) -> bool {
         self.is_emissive() && (front_face || self.double_sided)
     }
 
     /// Does shading read any texture (so a hit needs [`TexCoords`])?
-    pub fn is_textured(&self) -> bool {
+    pub(super) fn is_textured(&self) -> bool {
         self.base_color_texture.is_some()
             || self.emissive_texture.is_some()
             || self.metallic_roughness_texture.is_some()
@@ -256,7 +248,11 @@ impl ShadingMaterial {
     }
 
     /// The sheen at a point: its colour (the texture applied) and α, `None` without one.
-    pub fn sheen_at(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Option<(Vec3, f32)> {
+    pub(crate) fn sheen_at(
+        &self,
+        coords: Option<&TexCoords>,
+        mips: &[MipChain],
+    ) -> Option<(Vec3, f32)> {
         let (mut color, mut roughness) = self.sheen?;
         if let Some(c) = coords {
             if let Some(tref) = self.sheen_color_texture {
@@ -270,7 +266,11 @@ impl ShadingMaterial {
     }
 
     /// The clear coat at a point: its weight and GGX α, `None` without one.
-    pub fn coat_at(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Option<(f32, f32)> {
+    pub(crate) fn coat_at(
+        &self,
+        coords: Option<&TexCoords>,
+        mips: &[MipChain],
+    ) -> Option<(f32, f32)> {
         if self.clearcoat <= 0.0 {
             return None;
         }
@@ -288,7 +288,7 @@ impl ShadingMaterial {
     }
 
     /// Emitted radiance at a point (the emissive texture applied).
-    pub fn emission_at(&self, coords: &TexCoords, mips: &[MipChain]) -> Vec3 {
+    pub(super) fn emission_at(&self, coords: &TexCoords, mips: &[MipChain]) -> Vec3 {
         match self.emissive_texture {
             Some(tref) => self.emission * read(mips, &tref, coords),
             None => self.emission,
@@ -298,7 +298,7 @@ impl ShadingMaterial {
     /// Whether a texture varies how the point scatters light (base colour, metalness,
     /// roughness, transmission, specular, clear coat, sheen): what the photon tracer reads per
     /// hit.
-    pub fn scatters_by_texture(&self) -> bool {
+    pub(crate) fn scatters_by_texture(&self) -> bool {
         !self.mirror
             && (self.base_color_texture.is_some()
                 || self.metallic_roughness_texture.is_some()
@@ -312,7 +312,7 @@ impl ShadingMaterial {
     }
 
     /// The material's parameters where no texture is read: its factors.
-    pub fn factors(&self) -> Texel {
+    pub(crate) fn factors(&self) -> Texel {
         Texel {
             base: self.base_color,
             base_texture: Vec3::ONE,
@@ -325,7 +325,7 @@ impl ShadingMaterial {
     }
 
     /// The material's parameters at `coords`, read from their pyramids `mips`.
-    pub fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
+    pub(crate) fn texel(&self, coords: &TexCoords, mips: &[MipChain]) -> Texel {
         let mut t = self.factors();
         if self.specular_texture.is_some() || self.specular_color_texture.is_some() {
             let mut weight = self.specular;
@@ -360,7 +360,7 @@ impl ShadingMaterial {
 
     /// The class of the surface at a point: the factors' class, or the texels' where metalness,
     /// roughness or transmission are textured; at least glossy under a glossy clear coat.
-    pub fn class_at(&self, coords: &TexCoords, mips: &[MipChain]) -> MaterialClass {
+    pub(super) fn class_at(&self, coords: &TexCoords, mips: &[MipChain]) -> MaterialClass {
         let base =
             if self.metallic_roughness_texture.is_none() && self.transmission_texture.is_none() {
                 self.class
@@ -376,7 +376,7 @@ impl ShadingMaterial {
     }
 
     /// The class of an untextured hit (see [`ShadingMaterial::class_at`]).
-    pub fn class_untextured(&self) -> MaterialClass {
+    pub(crate) fn class_untextured(&self) -> MaterialClass {
         match self.coat_at(None, &[]) {
             Some((_, alpha))
                 if self.class == MaterialClass::Diffuse && alpha < COAT_TRACED_ALPHA =>
@@ -393,7 +393,7 @@ impl ShadingMaterial {
     /// side the ray came from, and tilted back towards the geometric normal just enough that
     /// the mirror reflection of `wo` stays above the surface ([`ensure_valid_reflection`]).
     /// The hit's own normal without a map or a usable tangent.
-    pub fn shading_normal(
+    pub(super) fn shading_normal(
         &self,
         hit: &SurfaceHit,
         wo: Vec3,
@@ -405,7 +405,7 @@ impl ShadingMaterial {
 
     /// The clear coat's normal at a hit: its own normal map applied as
     /// [`ShadingMaterial::shading_normal`] applies the base's, else the interpolated normal.
-    pub fn coat_normal(
+    pub(super) fn coat_normal(
         &self,
         hit: &SurfaceHit,
         wo: Vec3,
@@ -417,7 +417,7 @@ impl ShadingMaterial {
 
     /// The lobes at a hit whose textures are read at `coords` (`None`: an untextured lookup,
     /// the factors alone) from their pyramids `mips` (`texture.rs`).
-    pub fn bsdf(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Bsdf {
+    pub(super) fn bsdf(&self, coords: Option<&TexCoords>, mips: &[MipChain]) -> Bsdf {
         let t = match coords {
             Some(c) => self.texel(c, mips),
             None => self.factors(),
@@ -492,7 +492,7 @@ impl ShadingMaterial {
 /// is `min(0.9·(wo·ng), 0.01)` above the surface — Cycles' `ensure_valid_specular_reflection`
 /// (Blender, `intern/cycles/kernel/geom/`), so that normal-mapped glossy surfaces neither go
 /// black where the map tilts away from the viewer nor differ from the reference there.
-pub fn ensure_valid_reflection(ng: Vec3, wo: Vec3, n: Vec3) -> Vec3 {
+fn ensure_valid_reflection(ng: Vec3, wo: Vec3, n: Vec3) -> Vec3 {
     let r = n * (2.0 * n.dot(wo)) - wo;
     let iz = wo.dot(ng);
     let threshold = (0.9 * iz).min(0.01);
@@ -588,7 +588,7 @@ fn read(mips: &[MipChain], tref: &TextureRef, coords: &TexCoords) -> Vec3 {
 /// `KHR_materials_clearcoat`: weight × Schlick's Fresnel of F0 = 0.04); the layers under it
 /// get the rest.
 #[inline]
-pub fn coat_reflectance(weight: f32, cos: f32) -> f32 {
+pub(crate) fn coat_reflectance(weight: f32, cos: f32) -> f32 {
     weight * schlick(Vec3::splat(COAT_F0), cos.max(0.0)).x
 }
 
@@ -597,64 +597,64 @@ pub fn coat_reflectance(weight: f32, cos: f32) -> f32 {
 /// max(colour) × the sheen lobe's directional albedo). The sheen reflects its colour times
 /// that albedo.
 #[inline]
-pub fn sheen_cover(color: Vec3, alpha: f32, cos: f32) -> f32 {
+fn sheen_cover(color: Vec3, alpha: f32, cos: f32) -> f32 {
     color.max_element() * super::sheen::albedo(cos.max(0.0), alpha)
 }
 
 /// The scattering lobes at one hit.
 #[derive(Clone, Copy, Debug)]
-pub struct Bsdf {
+pub(crate) struct Bsdf {
     /// Lambertian albedo ρ_d (already weighted by the non-metal, non-transmitted fraction).
-    pub diffuse: Vec3,
+    pub(crate) diffuse: Vec3,
     /// GGX Fresnel reflectance at normal incidence (zero without a glossy lobe) …
-    pub specular_f0: Vec3,
+    specular_f0: Vec3,
     /// … and at grazing incidence (Schlick's f90).
-    pub specular_f90: f32,
+    specular_f90: f32,
     /// GGX α = roughness².
-    pub alpha: f32,
-    pub has_glossy: bool,
+    pub(crate) alpha: f32,
+    pub(super) has_glossy: bool,
     /// Trace reflection rays through the glossy lobe (glossy-class materials only).
-    pub trace_glossy: bool,
+    pub(super) trace_glossy: bool,
     /// Perfect mirror reflectance.
-    pub mirror: Option<Vec3>,
+    pub(crate) mirror: Option<Vec3>,
     /// Weight of the dielectric (Fresnel reflection + refraction).
-    pub transmission: f32,
+    pub(crate) transmission: f32,
     /// GGX α of the dielectric's microfacets (glTF: roughness²); 0: a smooth interface.
-    pub transmission_alpha: f32,
-    pub ior: f32,
-    pub transmission_color: Vec3,
+    pub(crate) transmission_alpha: f32,
+    pub(crate) ior: f32,
+    pub(crate) transmission_color: Vec3,
     /// The clear coat over everything else, once [`Bsdf::with_coat`] has laid it on.
-    pub coat: Option<Coat>,
+    pub(crate) coat: Option<Coat>,
     /// The sheen over the base, once [`Bsdf::with_sheen`] has laid it on.
-    pub sheen: Option<Sheen>,
+    pub(crate) sheen: Option<Sheen>,
 }
 
 /// A sheen layer (`KHR_materials_sheen`): the Charlie lobe of `color` and α over the base,
 /// whose lobes keep 1 − max(color)·E(n·wo) of the light (the extension's albedo scaling,
 /// for the view direction).
 #[derive(Clone, Copy, Debug)]
-pub struct Sheen {
-    pub color: Vec3,
-    pub alpha: f32,
+pub(crate) struct Sheen {
+    pub(crate) color: Vec3,
+    pub(crate) alpha: f32,
 }
 
 /// A clear coat (`KHR_materials_clearcoat`, as the extension defines it): a GGX layer of IOR
 /// 1.5 that reflects `reflectance` = weight × Schlick(0.04, n_c·wo) of the light and passes the
 /// rest to the layers below (whose lobes are scaled by 1 − `reflectance`).
 #[derive(Clone, Copy, Debug)]
-pub struct Coat {
-    pub reflectance: f32,
-    pub alpha: f32,
+pub(crate) struct Coat {
+    pub(crate) reflectance: f32,
+    pub(crate) alpha: f32,
     /// The coat's unit normal (the interpolated normal: the base's normal map is under it).
-    pub normal: Vec3,
+    pub(crate) normal: Vec3,
     /// Trace the coat's reflection (smooth coats); otherwise it is only evaluated.
-    pub traced: bool,
+    pub(crate) traced: bool,
 }
 
 impl Bsdf {
     /// The BSDF under a clear coat of `weight` and GGX `alpha` with unit normal `normal`, seen
     /// from `wo`.
-    pub fn with_coat(mut self, weight: f32, alpha: f32, normal: Vec3, wo: Vec3) -> Bsdf {
+    pub(super) fn with_coat(mut self, weight: f32, alpha: f32, normal: Vec3, wo: Vec3) -> Bsdf {
         let reflectance = coat_reflectance(weight, normal.dot(wo));
         let under = 1.0 - reflectance;
         self.diffuse *= under;
@@ -678,7 +678,7 @@ impl Bsdf {
 
     /// The BSDF under a sheen of `color` and α `alpha` (lay it on before a clear coat, which
     /// lies over it), shading normal `n`, seen from `wo`.
-    pub fn with_sheen(mut self, color: Vec3, alpha: f32, n: Vec3, wo: Vec3) -> Bsdf {
+    pub(super) fn with_sheen(mut self, color: Vec3, alpha: f32, n: Vec3, wo: Vec3) -> Bsdf {
         let under = 1.0 - sheen_cover(color, alpha, n.dot(wo));
         self.diffuse *= under;
         self.specular_f0 *= under;
@@ -693,7 +693,7 @@ impl Bsdf {
 
     /// The coat's reflection weight f·cos/pdf through microfacet normal `h` sampled with pdf
     /// D(h)(n_c·h), and the reflected direction.
-    pub fn coat_sample_weight(&self, coat: &Coat, wo: Vec3, h: Vec3) -> (Vec3, f32) {
+    pub(super) fn coat_sample_weight(&self, coat: &Coat, wo: Vec3, h: Vec3) -> (Vec3, f32) {
         let n = coat.normal;
         let wi = (2.0 * wo.dot(h)) * h - wo;
         let (cos_i, cos_o, cos_h, o_h) = (n.dot(wi), n.dot(wo), n.dot(h), wo.dot(h));
@@ -705,7 +705,7 @@ impl Bsdf {
     }
 
     /// Does the BSDF respond to light from a direction (diffuse or glossy lobe)?
-    pub fn has_non_delta(&self) -> bool {
+    pub(super) fn has_non_delta(&self) -> bool {
         self.diffuse.max_element() > 0.0
             || (self.has_glossy && self.specular_f0.max_element() > 0.0)
             || self.coat.is_some_and(|c| !c.traced)
@@ -715,7 +715,7 @@ impl Bsdf {
     /// BRDF value f(wo, wi) of the non-delta lobes, sr⁻¹. `n` is the unit shading normal on the
     /// side of `wo`; both directions point away from the surface.
     #[inline]
-    pub fn eval(&self, n: Vec3, wo: Vec3, wi: Vec3) -> Vec3 {
+    pub(crate) fn eval(&self, n: Vec3, wo: Vec3, wi: Vec3) -> Vec3 {
         let (d, g) = self.eval_parts(n, wo, wi);
         d + g
     }
@@ -723,7 +723,7 @@ impl Bsdf {
     /// The layers that are evaluated but never sampled by a traced ray — an untraced clear
     /// coat and a sheen — as their part of the glossy lobe, sr⁻¹ (kept out of MIS weights).
     #[inline]
-    pub fn eval_unsampled_layers(&self, n: Vec3, wo: Vec3, wi: Vec3) -> Vec3 {
+    pub(super) fn eval_unsampled_layers(&self, n: Vec3, wo: Vec3, wi: Vec3) -> Vec3 {
         let mut f = Vec3::ZERO;
         if let Some(sheen) = self.sheen {
             let h = (wi + wo).normalize_or_zero();
@@ -754,7 +754,7 @@ impl Bsdf {
     /// The diffuse and glossy parts of [`Bsdf::eval`] separately (the glossy part includes the
     /// evaluated layers, [`Bsdf::eval_unsampled_layers`]).
     #[inline]
-    pub fn eval_parts(&self, n: Vec3, wo: Vec3, wi: Vec3) -> (Vec3, Vec3) {
+    pub(super) fn eval_parts(&self, n: Vec3, wo: Vec3, wi: Vec3) -> (Vec3, Vec3) {
         let cos_i = n.dot(wi);
         let cos_o = n.dot(wo);
         if cos_i <= 0.0 || cos_o <= 0.0 {
@@ -778,7 +778,7 @@ impl Bsdf {
     /// Solid-angle density of sampling `wi` through the glossy lobe (half vectors distributed
     /// as D(h)·(n·h)).
     #[inline]
-    pub fn glossy_pdf(&self, n: Vec3, wo: Vec3, wi: Vec3) -> f32 {
+    pub(super) fn glossy_pdf(&self, n: Vec3, wo: Vec3, wi: Vec3) -> f32 {
         let h = (wi + wo).normalize_or_zero();
         let o_h = wo.dot(h);
         let cos_h = n.dot(h);
@@ -791,7 +791,7 @@ impl Bsdf {
     /// Weight f·cos/pdf of a glossy-lobe reflection through microfacet normal `h` sampled with
     /// pdf D(h)(n·h); zero when the reflected direction leaves the hemisphere.
     #[inline]
-    pub fn glossy_sample_weight(&self, n: Vec3, wo: Vec3, h: Vec3) -> (Vec3, Vec3) {
+    pub(super) fn glossy_sample_weight(&self, n: Vec3, wo: Vec3, h: Vec3) -> (Vec3, Vec3) {
         let wi = (2.0 * wo.dot(h)) * h - wo;
         let cos_i = n.dot(wi);
         let cos_o = n.dot(wo);
@@ -830,7 +830,7 @@ pub fn smith_g2(cos_o: f32, cos_i: f32, alpha: f32) -> f32 {
 
 /// Schlick's Fresnel with reflectance `f0` at normal and `f90` at grazing incidence.
 #[inline]
-pub fn schlick_f90(f0: Vec3, f90: f32, cos: f32) -> Vec3 {
+fn schlick_f90(f0: Vec3, f90: f32, cos: f32) -> Vec3 {
     let m = (1.0 - cos).clamp(0.0, 1.0);
     let m5 = m * m * m * m * m;
     f0 + (Vec3::splat(f90) - f0) * m5
@@ -847,7 +847,7 @@ pub fn schlick(f0: Vec3, cos: f32) -> Vec3 {
 /// the incident angle on the incident side, `eta` = n_incident / n_transmitted. Returns
 /// (reflectance, cos of the transmitted angle); reflectance 1 on total internal reflection.
 #[inline]
-pub fn fresnel_dielectric(cos_i: f32, eta: f32) -> (f32, f32) {
+pub(super) fn fresnel_dielectric(cos_i: f32, eta: f32) -> (f32, f32) {
     let cos_i = cos_i.clamp(0.0, 1.0);
     let sin2_t = eta * eta * (1.0 - cos_i * cos_i);
     if sin2_t >= 1.0 {
@@ -862,14 +862,14 @@ pub fn fresnel_dielectric(cos_i: f32, eta: f32) -> (f32, f32) {
 /// Refract unit `wo` (pointing away from the surface, on the side of unit `n`) with relative
 /// index `eta` = n_incident / n_transmitted, given the transmitted cosine.
 #[inline]
-pub fn refract(wo: Vec3, n: Vec3, eta: f32, cos_t: f32) -> Vec3 {
+pub(super) fn refract(wo: Vec3, n: Vec3, eta: f32, cos_t: f32) -> Vec3 {
     let cos_i = n.dot(wo);
     (-wo * eta + n * (eta * cos_i - cos_t)).normalize_or(-n)
 }
 
 /// Mirror `wo` about unit `n`.
 #[inline]
-pub fn reflect(wo: Vec3, n: Vec3) -> Vec3 {
+pub(crate) fn reflect(wo: Vec3, n: Vec3) -> Vec3 {
     (2.0 * n.dot(wo)) * n - wo
 }
 

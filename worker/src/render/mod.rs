@@ -25,19 +25,19 @@
 //! fraction of the first hit's shadow rays). [`Renderer::reflection_depth`] gives the depth
 //! of what glossy and mirror pixels reflect, by which in-betweens warp the view-dependent part.
 
-pub mod accel;
+pub(crate) mod accel;
 pub mod bench;
-pub mod camera;
+pub(crate) mod camera;
 pub mod environment;
 pub mod exposure;
-pub mod integrator;
-pub mod light;
+pub(crate) mod integrator;
+pub(crate) mod light;
 pub mod material;
-pub mod sampling;
+pub(crate) mod sampling;
 pub mod scenes;
 pub mod sheen;
-pub mod surface;
-pub mod texture;
+pub(crate) mod surface;
+pub(crate) mod texture;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -51,8 +51,10 @@ use glimpse_common::scene::{Material, Scene};
 use glimpse_common::{Error, Result};
 use rayon::prelude::*;
 
-pub use accel::{Accel, AccelKind};
-pub use integrator::{IndirectDiffuse, Lobes, RayCounts};
+pub(crate) use accel::Accel;
+pub use accel::AccelKind;
+pub use integrator::IndirectDiffuse;
+pub(crate) use integrator::{Lobes, RayCounts};
 pub use surface::SurfaceHit;
 
 use accel::{Bvh2Accel, CwBvhAccel, SceneTriangles};
@@ -64,11 +66,11 @@ use material::ShadingMaterial;
 use sampling::{Sampler, pixel_offsets};
 
 /// Largest supported samples per pixel.
-pub const MAX_SPP: u32 = 65_536;
+const MAX_SPP: u32 = 65_536;
 /// Largest supported shadow samples per area light.
-pub const MAX_LIGHT_SAMPLES: u32 = 4_096;
+const MAX_LIGHT_SAMPLES: u32 = 4_096;
 /// Largest supported specular depth.
-pub const MAX_SPECULAR_DEPTH: u32 = 64;
+const MAX_SPECULAR_DEPTH: u32 = 64;
 
 /// Pixels per parallel work item.
 const CHUNK: usize = 64;
@@ -224,47 +226,21 @@ impl Renderer {
     }
 
     /// The acceleration structure (for benchmarks and other kernels that trace rays).
-    pub fn accel(&self) -> &dyn Accel {
+    pub(crate) fn accel(&self) -> &dyn Accel {
         self.accel.as_ref()
     }
 
-    pub fn triangle_count(&self) -> usize {
+    pub(crate) fn triangle_count(&self) -> usize {
         self.accel.triangle_count()
     }
 
-    /// Closest hit of the ray from `origin` along unit `dir` (for other kernels that trace rays
-    /// through the same BVH, e.g. photon tracing).
-    pub fn intersect(&self, origin: Vec3, dir: Vec3) -> Option<SurfaceHit> {
-        let settings = RenderSettings::default();
-        self.tracer(&settings).intersect(origin, dir, 0.0)
-    }
-
-    /// Is the segment from `origin` along unit `dir` blocked before `tmax`?
-    pub fn occluded(&self, origin: Vec3, dir: Vec3, tmax: f32) -> bool {
-        if !(origin.is_finite() && dir.is_finite()) || tmax.is_nan() || tmax <= 0.0 {
-            return false;
-        }
-        self.accel
-            .occluded(&accel::make_ray(origin, dir, 0.0, tmax))
-    }
-
-    /// The sanitised material of a hit (`hit.material`).
-    pub fn shading_material(&self, hit: &SurfaceHit) -> &ShadingMaterial {
-        &self.materials[hit.material as usize]
-    }
-
-    /// The lights as the renderer samples them.
-    pub fn lights(&self) -> &LightSet {
-        &self.lights
-    }
-
     /// Ray-origin offset for secondary rays leaving `p` (scene-scaled plus f32 precision).
-    pub fn ray_epsilon(&self, p: Vec3) -> f32 {
+    pub(crate) fn ray_epsilon(&self, p: Vec3) -> f32 {
         self.scene_epsilon + p.abs().max_element() * 1e-6
     }
 
     /// Rays and pixels traced by this renderer so far, over all calls.
-    pub fn counters(&self) -> RenderStats {
+    pub(crate) fn counters(&self) -> RenderStats {
         RenderStats {
             pixels: self.pixels.load(Ordering::Relaxed),
             rays: RayCounts {
@@ -324,7 +300,7 @@ impl Renderer {
     /// second frame has the same depth, ids and classes, and as radiance only what the first
     /// hit of each camera sample emits and reflects diffusely (direct and indirect) — the part
     /// that 3D warping moves correctly. The first frame is bit-identical to [`Renderer::render`].
-    pub fn render_split(
+    pub(crate) fn render_split(
         &self,
         camera: &Camera,
         settings: &RenderSettings,
@@ -356,7 +332,7 @@ impl Renderer {
     /// pixel ([`Lobes::ViewDependent`]): added to a warped view-independent part it gives the
     /// pixel, for a fraction of its shadow rays. Same pixel seeds as a full render, so the
     /// glossy, mirror and glass paths are the full render's, sample for sample.
-    pub fn render_masked_view_dependent(
+    pub(crate) fn render_masked_view_dependent(
         &self,
         camera: &Camera,
         settings: &RenderSettings,
@@ -509,7 +485,7 @@ impl Renderer {
     /// view-dependent part by this depth moves reflections as they move (walkthrough
     /// reflection layers). Every other pixel: NaN. Deterministic (pixel centres only), and
     /// kept for the last few cameras, so every in-between of a segment shares its keyframes'.
-    pub fn reflection_depth(&self, camera: &Camera) -> Result<Arc<Vec<f32>>> {
+    pub(crate) fn reflection_depth(&self, camera: &Camera) -> Result<Arc<Vec<f32>>> {
         camera.validate()?;
         if let Some((_, depth)) = self
             .reflection_depths

@@ -8,15 +8,15 @@ use glam::{Vec2, Vec3};
 use glimpse_common::rng::{Pcg32, derive_seed};
 
 /// Tag separating the ray tracer's pixel streams from every other use of the job seed.
-pub const TAG_PIXEL: u64 = 0x5049_5845_4c00_0001;
+const TAG_PIXEL: u64 = 0x5049_5845_4c00_0001;
 
 /// The random stream of one pixel.
-pub struct Sampler {
+pub(super) struct Sampler {
     rng: Pcg32,
 }
 
 impl Sampler {
-    pub fn for_pixel(seed: u64, pixel_index: usize) -> Sampler {
+    pub(super) fn for_pixel(seed: u64, pixel_index: usize) -> Sampler {
         Sampler {
             rng: Pcg32::new(derive_seed(&[TAG_PIXEL, seed, pixel_index as u64]), 0),
         }
@@ -24,12 +24,12 @@ impl Sampler {
 
     /// Uniform in [0, 1).
     #[inline]
-    pub fn next_1d(&mut self) -> f32 {
+    pub(super) fn next_1d(&mut self) -> f32 {
         self.rng.next_f32()
     }
 
     #[inline]
-    pub fn next_2d(&mut self) -> Vec2 {
+    pub(super) fn next_2d(&mut self) -> Vec2 {
         let x = self.next_1d();
         Vec2::new(x, self.next_1d())
     }
@@ -38,7 +38,7 @@ impl Sampler {
 /// Sub-pixel positions (offsets in [0, 1)²) for `spp` samples: one sample at the pixel centre
 /// when `spp = 1`; a jittered √spp × √spp grid when `spp` is a square; otherwise jittered
 /// N-rooks (one sample per row and per column stratum).
-pub fn pixel_offsets(spp: u32, sampler: &mut Sampler, out: &mut Vec<Vec2>) {
+pub(super) fn pixel_offsets(spp: u32, sampler: &mut Sampler, out: &mut Vec<Vec2>) {
     out.clear();
     let spp = spp.max(1);
     if spp == 1 {
@@ -78,7 +78,7 @@ pub fn pixel_offsets(spp: u32, sampler: &mut Sampler, out: &mut Vec<Vec2>) {
 /// The first offset [`pixel_offsets`] gives for `spp` samples from the same sampler state,
 /// without drawing the others; `None` when it depends on them (N-rooks, whose rows are
 /// shuffled first).
-pub fn first_pixel_offset(spp: u32, sampler: &mut Sampler) -> Option<Vec2> {
+pub(super) fn first_pixel_offset(spp: u32, sampler: &mut Sampler) -> Option<Vec2> {
     let spp = spp.max(1);
     if spp == 1 {
         return Some(Vec2::splat(0.5));
@@ -95,12 +95,12 @@ pub fn first_pixel_offset(spp: u32, sampler: &mut Sampler) -> Option<Vec2> {
 }
 
 /// The largest f32 below 1.
-pub const ONE_MINUS_EPS: f32 = 1.0 - f32::EPSILON / 2.0;
+const ONE_MINUS_EPS: f32 = 1.0 - f32::EPSILON / 2.0;
 
 /// Stratum `k` of `n` along one dimension, jittered by `xi` and rotated by `offset`
 /// (Cranley–Patterson), so strata stay disjoint while their placement varies per pixel.
 #[inline]
-pub fn stratified_1d(k: u32, n: u32, xi: f32, offset: f32) -> f32 {
+pub(super) fn stratified_1d(k: u32, n: u32, xi: f32, offset: f32) -> f32 {
     let u = (k as f32 + xi) / n.max(1) as f32 + offset;
     let u = u - u.floor();
     u.min(ONE_MINUS_EPS)
@@ -108,14 +108,14 @@ pub fn stratified_1d(k: u32, n: u32, xi: f32, offset: f32) -> f32 {
 
 /// Uniform point on a triangle as barycentric weights (b1, b2) of vertices 1 and 2.
 #[inline]
-pub fn uniform_triangle(u: Vec2) -> Vec2 {
+pub(super) fn uniform_triangle(u: Vec2) -> Vec2 {
     let su = u.x.sqrt();
     Vec2::new(su * (1.0 - u.y), su * u.y)
 }
 
 /// An orthonormal basis (t, b) around unit `n` (Duff et al. 2017).
 #[inline]
-pub fn orthonormal_basis(n: Vec3) -> (Vec3, Vec3) {
+fn orthonormal_basis(n: Vec3) -> (Vec3, Vec3) {
     let sign = 1.0f32.copysign(n.z);
     let a = -1.0 / (sign + n.z);
     let b = n.x * n.y * a;
@@ -126,7 +126,7 @@ pub fn orthonormal_basis(n: Vec3) -> (Vec3, Vec3) {
 }
 
 /// A cosine-weighted direction about the unit normal `n` (density cos θ / π).
-pub fn cosine_hemisphere(n: Vec3, u: Vec2) -> Vec3 {
+pub(super) fn cosine_hemisphere(n: Vec3, u: Vec2) -> Vec3 {
     let r = u.x.sqrt();
     let phi = 2.0 * std::f32::consts::PI * u.y;
     let (t, b) = orthonormal_basis(n);
@@ -135,7 +135,7 @@ pub fn cosine_hemisphere(n: Vec3, u: Vec2) -> Vec3 {
 
 /// A GGX microfacet normal around `n`, distributed as D(h)·(n·h), for roughness α.
 #[inline]
-pub fn sample_ggx_half_vector(n: Vec3, alpha: f32, u: Vec2) -> Vec3 {
+pub(super) fn sample_ggx_half_vector(n: Vec3, alpha: f32, u: Vec2) -> Vec3 {
     let a2 = alpha * alpha;
     let cos2 = ((1.0 - u.x) / (1.0 + (a2 - 1.0) * u.x)).clamp(0.0, 1.0);
     let cos_t = cos2.sqrt();

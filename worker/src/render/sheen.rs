@@ -10,7 +10,7 @@ use std::sync::OnceLock;
 /// normal of the light (`cos_i`), the view (`cos_o`) and their half vector (`cos_h`), and
 /// α = sheenRoughness².
 #[inline]
-pub fn brdf(cos_i: f32, cos_o: f32, cos_h: f32, alpha: f32) -> f32 {
+pub(super) fn brdf(cos_i: f32, cos_o: f32, cos_h: f32, alpha: f32) -> f32 {
     if cos_i <= 0.0 || cos_o <= 0.0 {
         return 0.0;
     }

@@ -42,7 +42,7 @@ pub struct SurfaceHit {
 impl SurfaceHit {
     /// Build the interaction for a hit of the unit-direction ray (`origin`, `dir`) at `t` on
     /// `source`. `material` is the mesh's range-checked material index.
-    pub fn new(
+    pub(crate) fn new(
         scene: &Scene,
         source: TriangleSource,
         material: u32,

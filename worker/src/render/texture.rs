@@ -268,23 +268,29 @@ fn halve(width: usize, height: usize, texels: &[[f32; 4]]) -> (usize, usize, Vec
 /// level-of-detail term of the footprint that does not depend on the texture (its size and
 /// transform are added per lookup, [`MipChain::lod_for`]).
 #[derive(Clone, Copy, Debug)]
-pub struct TexCoords {
-    pub uv: [Vec2; 2],
+pub(crate) struct TexCoords {
+    pub(crate) uv: [Vec2; 2],
     /// ½·log2(uv area / world area) + log2(cone width / cos θ) of each set; −∞: full size.
-    pub footprint: [f32; 2],
+    pub(super) footprint: [f32; 2],
 }
 
 impl TexCoords {
     /// Coordinates `uv` (sets 0 and 1) on triangle `tri` of `mesh`, seen by a cone
     /// `cone_width` metres wide at incidence cosine `cos_incidence`.
-    pub fn at(mesh: &Mesh, tri: usize, uv: [Vec2; 2], cone_width: f32, cos_incidence: f32) -> Self {
+    pub(crate) fn at(
+        mesh: &Mesh,
+        tri: usize,
+        uv: [Vec2; 2],
+        cone_width: f32,
+        cos_incidence: f32,
+    ) -> Self {
         let footprint = [mesh.uvs.as_ref(), mesh.uvs1.as_ref()]
             .map(|set| footprint(mesh, set, tri, cone_width, cos_incidence));
         TexCoords { uv, footprint }
     }
 
     /// Full-size lookups at `uv` (sets 0 and 1): no footprint.
-    pub fn sharp(uv: [Vec2; 2]) -> Self {
+    pub(crate) fn sharp(uv: [Vec2; 2]) -> Self {
         TexCoords {
             uv,
             footprint: [f32::NEG_INFINITY; 2],
@@ -326,7 +332,7 @@ pub struct MipChain {
 impl MipChain {
     /// The pyramid of `tex` (colour and alpha; alpha 1 where the image has none);
     /// non-finite or negative texels are read as 0.
-    pub fn build(tex: &Texture) -> MipChain {
+    pub(crate) fn build(tex: &Texture) -> MipChain {
         let (width, height) = (tex.width.max(1) as usize, tex.height.max(1) as usize);
         let clean = |c: f32| if c.is_finite() { c.max(0.0) } else { 0.0 };
         let texels: Vec<[f32; 4]> = (0..width * height)
@@ -360,12 +366,13 @@ impl MipChain {
         MipChain { levels }
     }
 
-    pub fn level_count(&self) -> usize {
+    #[cfg(test)]
+    fn level_count(&self) -> usize {
         self.levels.len()
     }
 
     /// Memory the texels of every level take, bytes.
-    pub fn texel_bytes(&self) -> usize {
+    pub(super) fn texel_bytes(&self) -> usize {
         self.levels
             .iter()
             .map(|l| match &l.texels {
@@ -377,7 +384,7 @@ impl MipChain {
 
     /// The filtered value of `tref` at a hit: the coordinates of its set, through its transform,
     /// at the level of detail of the hit's footprint on this texture.
-    pub fn lookup(&self, tref: &TextureRef, coords: &TexCoords) -> Vec3 {
+    pub(super) fn lookup(&self, tref: &TextureRef, coords: &TexCoords) -> Vec3 {
         let set = (tref.tex_coord as usize).min(1);
         self.sample(
             tref,
@@ -388,7 +395,7 @@ impl MipChain {
 
     /// The filtered alpha of `tref` at a hit (1 where the image has no alpha), as
     /// [`MipChain::lookup`] filters colour.
-    pub fn lookup_alpha(&self, tref: &TextureRef, coords: &TexCoords) -> f32 {
+    pub(super) fn lookup_alpha(&self, tref: &TextureRef, coords: &TexCoords) -> f32 {
         let set = (tref.tex_coord as usize).min(1);
         let lod = self.lod_for(tref, coords.footprint[set]);
         self.filtered(tref, coords.uv[set], lod, Texels::alpha)
@@ -398,7 +405,7 @@ impl MipChain {
 
     /// The level of detail of a footprint term (see [`TexCoords::footprint`]) on this texture
     /// through `tref`'s transform: λ = ½·log2(texel area / world area) + log2(width / cos).
-    pub fn lod_for(&self, tref: &TextureRef, footprint: f32) -> f32 {
+    pub(super) fn lod_for(&self, tref: &TextureRef, footprint: f32) -> f32 {
         let m = tref.uv_transform;
         let det = (m[0][0] * m[1][1] - m[0][1] * m[1][0]).abs();
         let base = &self.levels[0];
@@ -412,7 +419,7 @@ impl MipChain {
     /// Trilinear lookup at level of detail `lod` (0: full size; clamped to the pyramid) of
     /// `uv` through the reference's texture transform and wrap modes. White where the
     /// coordinates are not finite (a degenerate mesh), as an untextured surface.
-    pub fn sample(&self, tref: &TextureRef, uv: Vec2, lod: f32) -> Vec3 {
+    pub(crate) fn sample(&self, tref: &TextureRef, uv: Vec2, lod: f32) -> Vec3 {
         match self.filtered(tref, uv, lod, Texels::get) {
             Some(c) if c.is_finite() => c.max(Vec3::ZERO),
             _ => Vec3::ONE,

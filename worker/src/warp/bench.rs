@@ -91,7 +91,7 @@ pub fn bench_warp(width: u32, height: u32, runs: u32) -> WarpBench {
 
 /// CPU time of the calling thread (user + system), from `/proc/thread-self/stat`; `None` where
 /// that is unavailable. Resolution: one clock tick (10 ms); sum over several runs.
-pub fn thread_cpu_time() -> Option<Duration> {
+fn thread_cpu_time() -> Option<Duration> {
     let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
     // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
     let rest = &stat[stat.rfind(')')? + 2..];

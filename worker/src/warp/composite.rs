@@ -42,7 +42,7 @@ impl Default for CompositeParams {
 /// An in-between frame predicted from its two keyframes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Composited {
-    pub camera: Camera,
+    pub(crate) camera: Camera,
     /// Linear RGB radiance (0 in holes).
     pub radiance: Vec<[f32; 3]>,
     /// View depth, +∞ for background and holes.
@@ -64,7 +64,7 @@ impl Composited {
 
     /// The composite as a frame, e.g. the base a masked ray-trace task starts from. Hole and
     /// validation pixels are black background (they are in the mask to be traced).
-    pub fn to_frame(&self) -> Frame {
+    pub(crate) fn to_frame(&self) -> Frame {
         let mut frame = Frame {
             camera: self.camera,
             radiance: self.radiance.clone(),
@@ -239,7 +239,7 @@ pub fn composite(
 /// B3.5: non-hole pixels whose id differs from the item buffer's, or whose depth differs by
 /// more than `depth_rel` of the item buffer's depth. An item buffer of another size fails every
 /// pixel (the composite cannot be trusted against it).
-pub fn validation_failures(c: &Composited, item: &Frame, depth_rel: f64) -> PixelMask {
+fn validation_failures(c: &Composited, item: &Frame, depth_rel: f64) -> PixelMask {
     let (w, h) = (c.camera.width, c.camera.height);
     let n = c.pixel_count();
     if item.pixel_count() != n || item.width() != w || item.depth.len() != n {
@@ -316,7 +316,7 @@ pub fn fill_holes_for_aqm(a: &WarpedFrame, b: &WarpedFrame) -> (Vec<[f32; 3]>, V
 /// glossy and area-light sampling, which differ between the two keyframes' noise) so that the
 /// AQM measures warping error rather than sampling noise, while edges, highlights and
 /// reflections wider than a pixel survive.
-pub fn median3x3(values: &[[f32; 3]], w: usize, h: usize) -> Vec<[f32; 3]> {
+pub(crate) fn median3x3(values: &[[f32; 3]], w: usize, h: usize) -> Vec<[f32; 3]> {
     let mut out = vec![[0.0f32; 3]; values.len()];
     if w == 0 || h == 0 || values.len() != w * h {
         return values.to_vec();

@@ -15,28 +15,26 @@ use rayon::prelude::*;
 
 /// A camera with its projection constants precomputed.
 #[derive(Clone, Copy, Debug)]
-pub struct CameraXform {
-    pub position: DVec3,
+pub(super) struct CameraXform {
+    pub(crate) position: DVec3,
     to_world: DMat3,
     to_local: DMat3,
     focal: f64,
     cx: f64,
     cy: f64,
-    pub width: u32,
-    pub height: u32,
 }
 
 /// A point projected into a camera: continuous pixel position and view depth (+∞ for
 /// directions).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ScreenPoint {
-    pub x: f64,
-    pub y: f64,
-    pub depth: f64,
+pub(super) struct ScreenPoint {
+    pub(crate) x: f64,
+    pub(crate) y: f64,
+    pub(crate) depth: f64,
 }
 
 impl CameraXform {
-    pub fn new(camera: &Camera) -> CameraXform {
+    pub(crate) fn new(camera: &Camera) -> CameraXform {
         let to_world = DMat3::from_quat(camera.rotation);
         let (cx, cy) = camera.principal_point();
         CameraXform {
@@ -46,18 +44,16 @@ impl CameraXform {
             focal: camera.focal_px(),
             cx,
             cy,
-            width: camera.width,
-            height: camera.height,
         }
     }
 
     /// Focal length in pixels; `1 / focal` is the angular size of a centre pixel in radians.
-    pub fn focal_px(&self) -> f64 {
+    pub(super) fn focal_px(&self) -> f64 {
         self.focal
     }
 
     /// Direction through pixel position (x, y), with unit component along the viewing axis.
-    pub fn ray_through(&self, x: f64, y: f64) -> DVec3 {
+    pub(crate) fn ray_through(&self, x: f64, y: f64) -> DVec3 {
         self.to_world
             * DVec3::new(
                 (x - self.cx) / self.focal,
@@ -67,12 +63,12 @@ impl CameraXform {
     }
 
     /// The world point at pixel position (x, y) and view depth `depth` (finite).
-    pub fn unproject(&self, x: f64, y: f64, depth: f64) -> DVec3 {
+    pub(crate) fn unproject(&self, x: f64, y: f64, depth: f64) -> DVec3 {
         self.position + depth * self.ray_through(x, y)
     }
 
     /// Project a world point; `None` if its view depth is not above `near`.
-    pub fn project(&self, point: DVec3, near: f64) -> Option<ScreenPoint> {
+    pub(crate) fn project(&self, point: DVec3, near: f64) -> Option<ScreenPoint> {
         let local = self.to_local * (point - self.position);
         let depth = -local.z;
         if depth.is_nan() || depth <= near || !depth.is_finite() {
@@ -86,7 +82,7 @@ impl CameraXform {
     }
 
     /// Project a direction (a point at infinity): rotation only; depth +∞.
-    pub fn project_direction(&self, dir: DVec3) -> Option<ScreenPoint> {
+    pub(crate) fn project_direction(&self, dir: DVec3) -> Option<ScreenPoint> {
         let local = self.to_local * dir;
         let depth = -local.z;
         if depth.is_nan() || depth <= 1e-12 || !depth.is_finite() {
@@ -100,13 +96,14 @@ impl CameraXform {
     }
 
     /// View depth of a world point in this camera (may be ≤ 0 behind it).
-    pub fn view_depth(&self, point: DVec3) -> f64 {
+    pub(super) fn view_depth(&self, point: DVec3) -> f64 {
         -(self.to_local * (point - self.position)).z
     }
 
     /// Reproject pixel centre (px, py) of this camera at view depth `depth` (+∞: background)
     /// into `other`. `near` as in [`CameraXform::project`].
-    pub fn reproject_pixel(
+    #[cfg(test)]
+    fn reproject_pixel(
         &self,
         px: u32,
         py: u32,
@@ -128,7 +125,8 @@ impl CameraXform {
 /// Displacement in pixels (x right, y down) of every pixel of `camera` (with view depths
 /// `depth`, row-major) when seen from `other`: Δ(p) = project(p) − centre(p); `None` where the
 /// point is behind `other` or the depth is invalid.
-pub fn displacement_field(
+#[cfg(test)]
+fn displacement_field(
     camera: &Camera,
     depth: &[f32],
     other: &Camera,
@@ -153,7 +151,7 @@ pub fn displacement_field(
 
 /// Near-plane distance for reprojecting a frame: `near_rel` × the largest finite depth in it
 /// (a stand-in for the scene diagonal of B2), never below 1e-9 m.
-pub fn near_plane(depth: &[f32], near_rel: f64) -> f64 {
+pub(super) fn near_plane(depth: &[f32], near_rel: f64) -> f64 {
     let max_depth = depth
         .par_iter()
         .copied()

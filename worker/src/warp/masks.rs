@@ -139,9 +139,9 @@ pub enum SpecularReason {
 /// The decision for one specular candidate at a segment's middle frame (logged).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SpecularDecision {
-    pub object_id: u32,
+    pub(crate) object_id: u32,
     /// The object's pixels the test looked at (not already taken by mask a).
-    pub pixels: u64,
+    pub(crate) pixels: u64,
     /// Largest JND over those pixels.
     pub max_jnd: f64,
     /// Share of those pixels over 1 JND.
@@ -164,7 +164,8 @@ impl SpecularSelection {
             .is_ok_and(|i| self.decisions[i].reason.is_some())
     }
 
-    pub fn selected_ids(&self) -> Vec<u32> {
+    #[cfg(test)]
+    pub(crate) fn selected_ids(&self) -> Vec<u32> {
         self.decisions
             .iter()
             .filter(|d| d.reason.is_some())
@@ -353,7 +354,7 @@ fn window_sum(s: &[f64], w: usize, h: usize, x: usize, y: usize, r: usize) -> f6
 /// mean). Those pixels are dilated by `specular_pixel_dilate_px` within the object. Where the
 /// predictions agree, the warped blend of the two is used. A contrast of 0 returns the whole
 /// object.
-pub fn specular_pixels_to_trace(
+pub(crate) fn specular_pixels_to_trace(
     object_mask: &PixelMask,
     vd_a: &[[f32; 3]],
     vd_b: &[[f32; 3]],

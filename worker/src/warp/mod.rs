@@ -26,19 +26,20 @@
 // The kernels walk several per-pixel buffers in step; index loops say that most plainly.
 #![allow(clippy::needless_range_loop)]
 
-pub mod antialias;
-pub mod assemble;
+pub(crate) mod antialias;
+pub(crate) mod assemble;
 pub mod bench;
 pub mod composite;
-pub mod flow;
+pub(crate) mod flow;
 pub mod masks;
-pub mod predict;
-pub mod reproject;
+mod predict;
+pub(crate) mod reproject;
 pub mod synthetic;
 
 pub use antialias::{AntialiasParams, motion_compensated_filter};
 pub use assemble::{AssemblyError, assemble_inbetween};
 pub use composite::{CompositeParams, Composited, composite, time_weight_b};
-pub use masks::{InbetweenMasks, MaskParams, ReasonCounts, SpecularSelection};
-pub use predict::{AqmInputs, aqm_inputs, predict_inbetween, warp_both};
+pub use masks::ReasonCounts;
+pub(crate) use predict::warp_both;
+pub use predict::{aqm_inputs, predict_inbetween};
 pub use reproject::{WarpParams, WarpedFrame, warp_frame};

@@ -9,7 +9,7 @@ use super::composite::{CompositeParams, Composited, composite, fill_holes_for_aq
 use super::reproject::{WarpParams, WarpedFrame, warp_frame};
 
 /// Warp both keyframes into `target`, in parallel: (k′ from `k0`, k″ from `kn`).
-pub fn warp_both(
+pub(crate) fn warp_both(
     k0: &Frame,
     kn: &Frame,
     target: &Camera,

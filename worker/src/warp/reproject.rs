@@ -74,7 +74,7 @@ impl Default for WarpParams {
 #[derive(Clone, Debug, PartialEq)]
 pub struct WarpedFrame {
     /// The target camera.
-    pub camera: Camera,
+    pub(crate) camera: Camera,
     /// Linear RGB radiance (0 in holes).
     pub radiance: Vec<[f32; 3]>,
     /// View depth in the target camera, metres; +∞ for background and holes.
@@ -108,23 +108,20 @@ impl WarpedFrame {
         }
     }
 
-    pub fn width(&self) -> u32 {
+    pub(crate) fn width(&self) -> u32 {
         self.camera.width
     }
-    pub fn height(&self) -> u32 {
+    pub(crate) fn height(&self) -> u32 {
         self.camera.height
     }
     pub fn pixel_count(&self) -> usize {
         self.radiance.len()
     }
-    pub fn is_hole(&self, i: usize) -> bool {
-        self.holes.get(i)
-    }
 }
 
 /// True when two cameras are the same to within 1e-9 in every entry of their camera-to-world
 /// matrices and intrinsics (B3.6).
-pub fn same_camera(a: &Camera, b: &Camera) -> bool {
+pub(crate) fn same_camera(a: &Camera, b: &Camera) -> bool {
     if a.width != b.width || a.height != b.height || (a.yfov_deg - b.yfov_deg).abs() >= 1e-9 {
         return false;
     }

@@ -16,11 +16,11 @@ pub type Texture = Arc<dyn Fn(DVec3) -> [f32; 3] + Send + Sync>;
 #[derive(Clone)]
 pub struct Quad {
     pub id: u32,
-    pub origin: DVec3,
-    pub u: DVec3,
-    pub v: DVec3,
+    pub(crate) origin: DVec3,
+    pub(crate) u: DVec3,
+    pub(crate) v: DVec3,
     pub material: MaterialClass,
-    pub texture: Texture,
+    pub(crate) texture: Texture,
 }
 
 impl Quad {
