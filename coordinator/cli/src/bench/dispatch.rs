@@ -1,7 +1,7 @@
 //! `glimpse bench dispatch`: no-op tasks through the real gRPC path with simulated workers —
 //! dispatch throughput, lease latency and the coordinator's own CPU per task.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -14,7 +14,7 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 use glimpse_common::rpc::{AttachToken, Secret};
-use glimpse_coordinator::server::{CoordinatorConfig, start};
+use glimpse_coordinator::server::{CoordinatorConfig, RunningCoordinator, start};
 
 #[derive(Debug, clap::Args)]
 pub struct BenchDispatchArgs {
@@ -155,6 +155,16 @@ struct Target {
 }
 
 impl Target {
+    /// A coordinator the bench started itself (no tokens).
+    fn own(running: &RunningCoordinator) -> Target {
+        Target {
+            url: running.url(),
+            submit_token: None,
+            worker_token: None,
+            cache_id: running.cache_id().to_string(),
+        }
+    }
+
     async fn jobs(&self) -> anyhow::Result<Jobs> {
         Ok(JobServiceClient::with_interceptor(
             connect(&self.url).await?,
@@ -167,6 +177,18 @@ impl Target {
             AttachToken::new(self.worker_token.as_ref())?,
         ))
     }
+}
+
+/// The bench's own coordinator, on a free loopback port with its files in `dir`, accepting
+/// its no-op jobs; `durable`: journalled in SQLite, else in memory.
+fn own_config(dir: &Path, durable: bool) -> anyhow::Result<CoordinatorConfig> {
+    Ok(CoordinatorConfig {
+        listen: "127.0.0.1:0".parse()?,
+        state_path: durable.then(|| dir.join("state.db")),
+        cache_dir: dir.join("cache"),
+        allow_noop_jobs: true,
+        ..CoordinatorConfig::default()
+    })
 }
 
 /// Where the bench runs: a coordinator of its own in this process, or a remote one.
@@ -262,20 +284,9 @@ async fn bench_run(
         }
         Place::InProcess { coord, in_memory } => {
             let dir = tempfile::tempdir()?;
-            let config = CoordinatorConfig {
-                listen: "127.0.0.1:0".parse()?,
-                state_path: (!in_memory).then(|| dir.path().join("state.db")),
-                cache_dir: dir.path().join("cache"),
-                allow_noop_jobs: true,
-                ..CoordinatorConfig::default()
-            };
+            let config = own_config(dir.path(), !in_memory)?;
             let running = coord.spawn(start(config)).await??;
-            let target = Target {
-                url: running.url(),
-                submit_token: None,
-                worker_token: None,
-                cache_id: running.cache_id().to_string(),
-            };
+            let target = Target::own(&running);
             let cpu0 = named_threads_cpu_seconds(&["glimpse-coord", "glimpse-journal"]);
             let (tasks_per_s, lease_ms, complete_ms) =
                 saturate(&target, workers, tasks, think).await?;
@@ -400,21 +411,12 @@ async fn requeue_after_death(
 ) -> anyhow::Result<Duration> {
     let dir = tempfile::tempdir()?;
     let config = CoordinatorConfig {
-        listen: "127.0.0.1:0".parse()?,
-        state_path: Some(dir.path().join("state.db")),
-        cache_dir: dir.path().join("cache"),
-        allow_noop_jobs: true,
         lease_ttl: ttl,
         heartbeat_interval: ttl / 3,
-        ..CoordinatorConfig::default()
+        ..own_config(dir.path(), true)?
     };
     let running = coord.spawn(start(config)).await??;
-    let target = Target {
-        url: running.url(),
-        submit_token: None,
-        worker_token: None,
-        cache_id: running.cache_id().to_string(),
-    };
+    let target = Target::own(&running);
     let mut jobs = target.jobs().await?;
     let mut dying = target.workers().await?;
     let mut survivor = target.workers().await?;
