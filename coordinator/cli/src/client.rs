@@ -1403,7 +1403,8 @@ pub struct TaskSummary {
     pub cpu_seconds: f64,
     pub wall_seconds: f64,
     pub attempts: u32,
-    pub worker_id: String,
+    /// The worker of its latest attempt (`None`: never leased).
+    pub worker_id: Option<String>,
     /// The worker found the output already in the cache.
     pub reused_output: bool,
     /// Worker CPU seconds by pipeline stage (`docs/report.md`); empty when not reported.
@@ -1467,7 +1468,7 @@ fn build_report(input: ReportInput<'_>) -> serde_json::Value {
                 "exr": f.exr.file_name().map(|n| format!("frames/{}", n.to_string_lossy())),
                 "png": f.png.file_name().map(|n| format!("frames/{}", n.to_string_lossy())),
                 "cpu_seconds": task.map(|t| t.cpu_seconds),
-                "worker_id": task.map(|t| t.worker_id.clone()),
+                "worker_id": task.and_then(|t| t.worker_id.clone()),
                 "attempts": task.map(|t| t.attempts),
             })
         })
@@ -1615,7 +1616,7 @@ mod embedded {
                     cpu_seconds: t.cpu_seconds,
                     wall_seconds: t.wall_seconds,
                     attempts: t.attempt,
-                    worker_id: t.worker_id.map(String::from).unwrap_or_default(),
+                    worker_id: t.worker_id.map(String::from),
                     reused_output,
                     stage_cpu_seconds: outcome.map(|o| o.stage_cpu_seconds).unwrap_or_default(),
                 }
@@ -1685,7 +1686,7 @@ mod tests {
             cpu_seconds: cpu,
             wall_seconds: 0.5,
             attempts: 1,
-            worker_id: "w".into(),
+            worker_id: Some("w".into()),
             reused_output: false,
             stage_cpu_seconds: [("frame_trace".to_string(), 1.0)].into_iter().collect(),
         };
