@@ -22,12 +22,13 @@
 /// Compile a per-row kernel twice, for the baseline target and for AVX2, and pick at run
 /// time. Kernels are element-wise f32/f64 arithmetic without FMA (Rust never contracts), so
 /// both builds round identically: a job's numbers do not depend on the worker's CPU; AVX2
-/// only widens the vectors.
+/// only widens the vectors. A visibility before `fn` (`pub(super) fn …`) is the dispatching
+/// function's.
 macro_rules! kernel {
-    ($(#[$m:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
         $(#[$m])*
         #[allow(clippy::too_many_arguments)]
-        fn $name($($arg: $ty),*) {
+        $vis fn $name($($arg: $ty),*) {
             #[inline(always)]
             #[allow(clippy::too_many_arguments)]
             fn imp($($arg: $ty),*) $body
