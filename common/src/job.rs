@@ -40,7 +40,7 @@
 //! reported by [`JobSpec::warnings_for_scene`], never silently ignored.
 //!
 //! Adding a field: put it (with `#[serde(default)]` semantics) into the table's struct, a check
-//! into [`JobSpec::validate`] if it has a range, and a rule into [`UNUSED_FIELD_RULES`] if some
+//! into `JobSpec::validate` if it has a range, and a rule into [`UNUSED_FIELD_RULES`] if some
 //! scenes or modes cannot use it.
 
 use std::collections::BTreeSet;

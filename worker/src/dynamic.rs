@@ -2,16 +2,16 @@
 //! built from the photon kernels ([`crate::photon`]), the renderer and the AQM, so the daemon
 //! dispatches each task kind with one call:
 //!
-//! * `PhotonBatch` → [`trace_batches_bytes`] on the frame's posed scene; store the bytes.
-//! * `Segment` → [`segment`] on every frame's initial batch records; report its measures.
-//! * `NoiseTest` → [`noise_test`] on the segment's decoded batch records ([`decode_batch`]);
+//! * `PhotonBatch` → `trace_batches_bytes` on the frame's posed scene; store the bytes.
+//! * `Segment` → `segment` on every frame's initial batch records; report its measures.
+//! * `NoiseTest` → `noise_test` on the segment's decoded batch records (`decode_batch`);
 //!   report `d_aqm` and `mean_window`.
-//! * `RenderFrame` → [`render_frame`] on the window's records; store the frame. A static
-//!   scene's frames render from its stored solution instead ([`render_with`]).
+//! * `RenderFrame` → `render_frame` on the window's records; store the frame. A static
+//!   scene's frames render from its stored solution instead (`render_with`).
 //! * `Solve` → [`solve`] on a static scene's one photon set; store the vertex irradiance
 //!   (`VertexIrradiance::to_bytes`).
 //!
-//! Windows never cross a barrier ([`window_barriers`]: an emitter appearing or disappearing,
+//! Windows never cross a barrier (`window_barriers`: an emitter appearing or disappearing,
 //! Φ_Y = 0, a STEP jump), so a light switching on is never smeared across the switch.
 //!
 //! Everything is a pure function of its inputs (seeds from job seed, frame, batch), so results

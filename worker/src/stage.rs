@@ -1,7 +1,7 @@
 //! Worker CPU split by pipeline stage (keyframe trace, warp, AQM, photon trace, …), so a job's
 //! report shows where its time went (`docs/report.md`).
 //!
-//! A task runs inside [`record`]; the kernels mark their stages with [`timed`]. Time is
+//! A task runs inside `record`; the kernels mark their stages with `timed`. Time is
 //! *exclusive*: a stage nested in another is charged to the inner one only, and CPU the task
 //! spent outside every marked stage (cache reads and writes, scene set-up) is charged to
 //! [`Stage::Other`], so the stages of a task sum to its CPU. CPU is that of every thread of the

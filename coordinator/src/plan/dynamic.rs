@@ -122,7 +122,7 @@ impl SegmentState {
 
 /// The plan's state in `JobRecord::plan_state` (serde-stable; report code reads it).
 ///
-/// Per segment see [`SegmentState`]. Job-wide: `photons_total()` photons traced,
+/// Per segment see `SegmentState`. Job-wide: `photons_total()` photons traced,
 /// `completed[f] × batch` photons traced for frame f, `static_scene` when the scene does not
 /// move (one segment, photons valid for every frame), `phase` where the job is.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -137,7 +137,7 @@ pub struct DynamicState {
     pub max_window: u32,
     /// Prefix of every photon-batch cache key (hash of the job's canonical form).
     pub scope: String,
-    /// Per frame: batches 0..requested[f] asked for, completed[f] of them done.
+    /// Per frame: batches `0..requested[f]` asked for, `completed[f]` of them done.
     pub requested: Vec<u32>,
     pub completed: Vec<u32>,
     pub static_scene: bool,
@@ -744,7 +744,7 @@ impl DynamicState {
     /// The shared-photon phase of a static scene: one segment of all `frames` with its noise
     /// test at frame `k`; the initial batches of photon frame 0 are the first tasks. With
     /// `render_frames` the frames are rendered from the solution once it is stored;
-    /// otherwise the phase ends at [`Phase::Done`] with [`DynamicState::solution_key`] set.
+    /// otherwise the phase ends at `Phase::Done` with [`DynamicState::solution_key`] set.
     pub fn start_shared(
         settings: &PhotonSettings,
         frames: u32,

@@ -10,7 +10,7 @@ use std::f64::consts::PI;
 /// Spatiovelocity CSF constants (c0, c1, c2) of Daly 1998 for the VDP scale.
 pub const DALY98: [f64; 3] = [1.14, 0.67, 1.7];
 
-/// S(ρ [cpd], v [deg/s]). For v ≤ 0 the limit 0 (v·|log v|³ → 0); ρ = 0 gives 0.
+/// S(ρ \[cpd\], v \[deg/s\]). For v ≤ 0 the limit 0 (v·|log v|³ → 0); ρ = 0 gives 0.
 pub fn sensitivity(rho_cpd: f64, v: f64, c: [f64; 3]) -> f64 {
     let [c0, c1, c2] = c;
     if v.is_nan() || v <= 0.0 || rho_cpd.is_nan() || rho_cpd <= 0.0 {

@@ -7,7 +7,7 @@
 //! Background pixels (depth +∞) reproject as directions (rotation-only flow). Pixels of
 //! animated objects can be forced to 0 (the seed: smooth pursuit tracks them).
 //!
-//! [`retinal_velocity`] applies the eye model: `Tracked` (0), `Fixed` (v_I) or Daly's smooth
+//! `retinal_velocity` applies the eye model: `Tracked` (0), `Fixed` (v_I) or Daly's smooth
 //! pursuit (gain 0.82, drift 0.15 deg/s, 80 deg/s cap).
 //! Axes: x right (columns), y down (rows), as the FFT frequency axes.
 

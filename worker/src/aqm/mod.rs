@@ -9,15 +9,15 @@
 //!
 //! Module map, in pipeline order:
 //! * [`display`] — sanitisation, luminance, shared exposure, display model, downscale;
-//! * [`nonlinearity`] — amplitude nonlinearity L → R;
-//! * [`fft`] — cached f32 real 2D FFT plans with per-thread scratch;
-//! * [`cortex`] — the 31-channel cortex transform filters;
+//! * `nonlinearity` — amplitude nonlinearity L → R;
+//! * `fft` — cached f32 real 2D FFT plans with per-thread scratch;
+//! * `cortex` — the 31-channel cortex transform filters;
 //! * [`csf`] — spatiovelocity CSF (and Daly's static CSF for reference);
-//! * [`masking`] — threshold elevation and the psychometric function;
-//! * [`flow`] — pixel flow and the retinal-velocity eye models; [`geometry`] — ppd;
-//! * [`pipeline`] — the streaming channel loop that ties them together, after its front end
-//!   (`front_end`: checks, display, downscale, response, eye model); `cache_size` gives the
-//!   L2 size that sizes its batches.
+//! * `masking` — threshold elevation and the psychometric function;
+//! * [`flow`] — pixel flow and the retinal-velocity eye models; `geometry` — ppd;
+//! * `pipeline` — the streaming channel loop that ties them together ([`compare`]), after its
+//!   front end (`front_end`: checks, display, downscale, response, eye model); `cache_size`
+//!   gives the L2 size that sizes its batches.
 
 /// Compile a per-row kernel twice, for the baseline target and for AVX2, and pick at run
 /// time. Kernels are element-wise f32/f64 arithmetic without FMA (Rust never contracts), so

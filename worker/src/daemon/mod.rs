@@ -4,11 +4,11 @@
 //! leases, heartbeats, runs each task on a dedicated rayon pool, writes the task's outputs
 //! atomically to the cache under their content keys and only then reports completion.
 //!
-//! * [`session`] — the protocol loop (register, lease, heartbeat, report, shutdown).
-//! * [`execute`] — running one task: parameters, per-job scene + BVH cache, cancellable tracing.
-//! * [`dynamic`] — the dynamic-mode tasks (photon batches, segmentation, noise tests, frames).
+//! * `session` — the protocol loop (register, lease, heartbeat, report, shutdown).
+//! * `execute` — running one task: parameters, per-job scene + BVH cache, cancellable tracing.
+//! * `dynamic` — the dynamic-mode tasks (photon batches, segmentation, noise tests, frames).
 //! * [`kernels`] — the adapter to the job spec, scene loaders, ray tracer and frame cache.
-//! * [`sys`] — CPU time and free disk space from the OS.
+//! * `sys` — CPU time and free disk space from the OS.
 
 pub(crate) mod dynamic;
 pub(crate) mod execute;

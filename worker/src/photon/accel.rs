@@ -1,5 +1,5 @@
 //! Ray casting for the photon tracer: a small trait over the shared render accel
-//! ([`crate::render::accel`], obvhs CWBVH or BVH2 with robust shared-edge hits and
+//! (`crate::render::accel`, obvhs CWBVH or BVH2 with robust shared-edge hits and
 //! deterministic tie-breaks), reporting hits as global source-triangle index + barycentrics.
 //!
 //! Dynamic scenes rebuild the BVH per frame from the posed triangles (refit is a later

@@ -3,11 +3,11 @@
 //! table, and photon emission from each kind.
 //!
 //! The environment emits as a directional light from every direction at once: a photon's
-//! arrival direction ω is drawn by the environment's luminance ([`crate::render::environment::EnvironmentLight::sample_arrival`])
-//! and its origin uniformly on the scene's bounding disc facing ω, outside the scene. A disc of
-//! radius R intercepts πR²·L(ω) dω from each direction, so the environment's flux is
-//! Φ = πR²·∫L dω and a photon's weight is L(ω)·πR² / (p(ω)·Y(Φ)) (docs/render-spec.md
-//! "Environment light").
+//! arrival direction ω is drawn by the environment's luminance (`sample_arrival` of
+//! [`crate::render::environment::EnvironmentLight`]) and its origin uniformly on the scene's
+//! bounding disc facing ω, outside the scene. A disc of radius R intercepts πR²·L(ω) dω from
+//! each direction, so the environment's flux is Φ = πR²·∫L dω and a photon's weight is
+//! L(ω)·πR² / (p(ω)·Y(Φ)) (docs/render-spec.md "Environment light").
 
 use std::f64::consts::PI;
 

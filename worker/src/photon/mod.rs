@@ -1,11 +1,11 @@
 //! Density-estimation photon tracing for dynamic scenes (docs/render-spec.md Part A, paper §5).
 //!
 //! The worker-side kernels the coordinator's photon-budget loop calls:
-//! * [`mesh`] — the dense lighting mesh (A3): dyadic subdivision, welding, vertex areas, point
-//!   location.
+//! * `mesh` ([`LightingMesh`]) — the dense lighting mesh (A3): dyadic subdivision, welding,
+//!   vertex areas, point location.
 //! * [`emit`] — the per-frame emitter table (A2.1).
-//! * [`trace`] — the photon kernel (A2.2): one batch of one frame, seeded from (job seed, frame,
-//!   batch), bucketing into [`accum`] fixed-point element accumulators (A4.1).
+//! * `trace` ([`trace_batch`]) — the photon kernel (A2.2): one batch of one frame, seeded from
+//!   (job seed, frame, batch), bucketing into [`accum`] fixed-point element accumulators (A4.1).
 //! * [`temporal`] — temporal photon collection with the energy-based error metric (A5),
 //!   barriers, and segmentation (A6).
 //! * [`reconstruct`] — vertex irradiance from pooled accumulators (A4.2) and its interpolation at

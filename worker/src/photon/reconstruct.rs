@@ -3,7 +3,7 @@
 //!
 //! Two estimates: [`VertexIrradiance::reconstruct`], each vertex's own deposits over its area
 //! (the element-resolution histogram, exact in total flux; diagnostics and tests), and
-//! [`VertexIrradiance::density_estimate`], the kernel density estimate every delivered frame
+//! `VertexIrradiance::density_estimate`, the kernel density estimate every delivered frame
 //! uses — an adaptive kernel over the surface whose bandwidth shrinks as photons grow
 //! (docs/render-spec.md A4.3).
 

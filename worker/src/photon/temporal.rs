@@ -74,7 +74,7 @@ impl Windows {
 /// Per-frame diagnostics (A5.3), over active elements (Σ_W n ≥ 1).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct WindowDiagnostics {
-    /// hist[s] = number of active elements whose window has s frames.
+    /// `hist[s]` = number of active elements whose window has s frames.
     hist: Vec<u32>,
     pub active: u32,
     pub reached_cap: u32,

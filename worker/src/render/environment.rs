@@ -4,7 +4,7 @@
 //! An image is importance-sampled by its luminance (a piecewise-constant 2D distribution over
 //! its texels, rows weighted by their solid angle, as pbrt-v3's `InfiniteAreaLight`). Each
 //! direct-light sample is drawn from a mixture of that distribution and a cosine lobe about the
-//! shading normal ([`MAP_SAMPLE_SHARE`]), weighted by the mixture's density (the balance
+//! shading normal (`MAP_SAMPLE_SHARE`), weighted by the mixture's density (the balance
 //! heuristic of the two): a small bright sun is found by the map, a broad sky by the cosine
 //! lobe. Radiance is read bilinearly; a texel's sampling weight is the mean luminance of that
 //! reconstruction over the texel (docs/render-spec.md "Environment light"), so every

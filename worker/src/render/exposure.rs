@@ -118,7 +118,7 @@ fn display_for_scene(
     })
 }
 
-/// The coordinator's [`ExposureProbe`]: this renderer's [`display_for_scene`].
+/// The coordinator's [`ExposureProbe`]: this renderer's `display_for_scene`.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct RendererProbe;
 

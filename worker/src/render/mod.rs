@@ -1,15 +1,15 @@
 //! The ray tracer: renders [`Frame`]s of a [`Scene`] on an obvhs BVH, whole or only the pixels
 //! of a [`PixelMask`].
 //!
-//! * [`accel`] — the BVH (CWBVH by default) with closest-hit and occlusion queries.
-//! * [`camera`] — camera rays and the ray-distance → view-depth factor.
-//! * [`sampling`] — per-pixel random streams, stratified pixel and light samples.
-//! * [`surface`] — the surface interaction at a hit.
+//! * `accel` — the BVH (CWBVH by default) with closest-hit and occlusion queries.
+//! * `camera` — camera rays and the ray-distance → view-depth factor.
+//! * `sampling` — per-pixel random streams, stratified pixel and light samples.
+//! * `surface` — the surface interaction at a hit.
 //! * [`material`] — Lambert + GGX lobes, mirror, smooth dielectric.
-//! * [`light`] — area lights (emissive triangles) and punctual lights.
-//! * [`integrator`] — direct lighting, specular recursion, the [`IndirectDiffuse`] hook.
+//! * `light` — area lights (emissive triangles) and punctual lights.
+//! * `integrator` — direct lighting, specular recursion, the [`IndirectDiffuse`] hook.
 //! * [`scenes`] — scenes built in code for tests and the benchmark.
-//! * [`bench`] — throughput against bare obvhs traversal (`glimpse bench raytrace`).
+//! * [`bench`](mod@bench) — throughput against bare obvhs traversal (`glimpse bench raytrace`).
 //!
 //! A [`Renderer`] is built once per scene (the BVH build is the expensive part) and shared by
 //! all threads. Every pixel draws its random numbers from a stream seeded by (seed, pixel
@@ -18,11 +18,11 @@
 //! supersampled radiance plus the item buffer (view depth, object id, material class) of the
 //! pixel-centre primary ray.
 //!
-//! Split radiance (walkthroughs, docs/render-spec.md B7): [`Renderer::render_split`] also returns each
-//! pixel's view-independent part (emission and diffuse light at the first hit, which 3D
-//! warping moves correctly), and [`Renderer::render_masked_view_dependent`] traces only the
-//! rest ([`Lobes::ViewDependent`]: glossy lobe, mirror and glass paths, same pixel seeds, for a
-//! fraction of the first hit's shadow rays). [`Renderer::reflection_depth`] gives the depth
+//! Split radiance (walkthroughs, docs/render-spec.md B7): `Renderer::render_split` also returns
+//! each pixel's view-independent part (emission and diffuse light at the first hit, which 3D
+//! warping moves correctly), and `Renderer::render_masked_view_dependent` traces only the
+//! rest (`Lobes::ViewDependent`: glossy lobe, mirror and glass paths, same pixel seeds, for a
+//! fraction of the first hit's shadow rays). `Renderer::reflection_depth` gives the depth
 //! of what glossy and mirror pixels reflect, by which in-betweens warp the view-dependent part.
 
 pub(crate) mod accel;

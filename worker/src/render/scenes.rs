@@ -40,7 +40,7 @@ impl SceneBuilder {
     }
 }
 
-/// A parallelogram `centre ± u ± v`, two triangles, front face along `u × v`, UVs over [0,1]².
+/// A parallelogram `centre ± u ± v`, two triangles, front face along `u × v`, UVs over \[0,1\]².
 pub fn quad(centre: Vec3, u: Vec3, v: Vec3) -> Mesh {
     let n = u.cross(v).normalize_or(Vec3::Z);
     Mesh {

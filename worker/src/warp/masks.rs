@@ -7,7 +7,7 @@
 //!   segment at its middle frame by [`select_specular_objects`] and applied to that object's
 //!   item-buffer pixels in every in-between of the segment — all of them (the paper's rule), or
 //!   with [`MaskParams::specular_pixel_contrast`] > 0 only those where the frame's two
-//!   predictions disagree ([`specular_pixels_to_trace`]).
+//!   predictions disagree (`specular_pixels_to_trace`).
 //! * (c) **holes** that neither keyframe covers, plus item-buffer validation failures.
 //!
 //! [`InbetweenMasks::build`] assigns every pixel one reason in that priority (the report's
@@ -45,7 +45,7 @@ pub struct MaskParams {
     pub specular_fraction: f64,
     /// Smallest connected group (8-connected pixels) that counts for rule (i).
     pub specular_min_group_px: u32,
-    /// Mask (b) per pixel ([`specular_pixels_to_trace`]): a selected object's pixels are ray
+    /// Mask (b) per pixel (`specular_pixels_to_trace`): a selected object's pixels are ray
     /// traced only where the local contrast of its two predictions' difference exceeds this;
     /// 0 traces the whole object.
     pub specular_pixel_contrast: f64,

@@ -13,7 +13,7 @@
 //!   coverage; 1/d′ linear in screen space, attributes by perspective-correct barycentrics.
 //!   Every valid sample is also splatted as a point into the pixel containing its projection.
 //!   Where a triangle covers the pixel centre, a point replaces it only if it is of another
-//!   object and nearer [D]: in minified and grazing regions many points of the triangle's own
+//!   object and nearer \[D\]: in minified and grazing regions many points of the triangle's own
 //!   surface fall into one pixel, and the nearest of them is an off-centre sample (at 80°
 //!   obliquity the depth changes by >10 % across a pixel), while the triangle is interpolated
 //!   exactly at the centre.

@@ -69,7 +69,7 @@ impl ReasonPct {
     }
 }
 
-/// [`ReasonPct`] as the report writes it, with its total.
+/// `ReasonPct` as the report writes it, with its total.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RayTracedPct {

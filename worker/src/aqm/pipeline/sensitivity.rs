@@ -258,7 +258,8 @@ fn band_powers(alpha4: f32, s: [f32; BANDS], v: f32, h: f32) -> [f32; BANDS] {
     ]
 }
 
-/// What [`group_row`] needs besides the rows: the class's velocity projection and CSF
+/// What the fused row kernels of a difference group ([`group_sens_rows`], then
+/// `group_acc_row`) need besides the rows: the class's velocity projection and CSF
 /// constants and the psychometric clamp.
 #[derive(Clone, Copy)]
 pub(super) struct GroupConsts {
