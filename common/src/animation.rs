@@ -223,7 +223,7 @@ impl Default for Trs {
 }
 
 impl Trs {
-    pub fn matrix(&self) -> Mat4 {
+    fn matrix(&self) -> Mat4 {
         Mat4::from_scale_rotation_translation(self.scale, self.rotation, self.translation)
     }
 }
@@ -245,7 +245,7 @@ pub struct AnimNode {
 }
 
 impl AnimNode {
-    pub fn local_trs(&self, t: f32) -> Trs {
+    fn local_trs(&self, t: f32) -> Trs {
         Trs {
             translation: self
                 .translation
@@ -402,7 +402,7 @@ impl SceneAnimation {
     }
 
     /// Does node `node` move: is it or an ancestor animated?
-    pub fn moves(&self, node: usize) -> bool {
+    pub(crate) fn moves(&self, node: usize) -> bool {
         let mut n = Some(node);
         while let Some(i) = n {
             if self.nodes[i].is_animated() {
@@ -414,7 +414,7 @@ impl SceneAnimation {
     }
 
     /// World matrices of all nodes at time `t`.
-    pub fn node_world(&self, t: f32) -> Vec<Mat4> {
+    pub(crate) fn node_world(&self, t: f32) -> Vec<Mat4> {
         let mut world: Vec<Mat4> = Vec::with_capacity(self.nodes.len());
         for n in &self.nodes {
             let local = n.local_matrix(t);
@@ -425,12 +425,6 @@ impl SceneAnimation {
             world.push(m);
         }
         world
-    }
-
-    /// Per scene mesh, the delta transform from its baked to its posed position at `t`
-    /// (identity for meshes no node moves).
-    pub fn mesh_transforms(&self, scene: &Scene, t: f32) -> Vec<Mat4> {
-        self.mesh_transforms_in(scene, &self.node_world(t))
     }
 
     fn mesh_transforms_in(&self, scene: &Scene, world: &[Mat4]) -> Vec<Mat4> {
@@ -444,7 +438,7 @@ impl SceneAnimation {
     }
 
     /// Per punctual light, the delta transform at `t`.
-    pub fn light_transforms(&self, scene: &Scene, t: f32) -> Vec<Mat4> {
+    fn light_transforms(&self, scene: &Scene, t: f32) -> Vec<Mat4> {
         let world = self.node_world(t);
         let mut out = vec![Mat4::IDENTITY; scene.lights.len()];
         for b in &self.lights {
@@ -656,7 +650,7 @@ pub struct MotionKey {
 }
 
 /// Transform a mesh in place by an affine matrix (normals by the inverse transpose).
-pub fn apply_to_mesh(mesh: &mut crate::scene::Mesh, m: &Mat4) {
+fn apply_to_mesh(mesh: &mut crate::scene::Mesh, m: &Mat4) {
     for p in &mut mesh.positions {
         *p = m.transform_point3(*p);
     }
@@ -674,7 +668,7 @@ pub fn apply_to_mesh(mesh: &mut crate::scene::Mesh, m: &Mat4) {
 }
 
 /// Transform a punctual light in place.
-pub fn apply_to_light(light: &mut PunctualLight, m: &Mat4) {
+fn apply_to_light(light: &mut PunctualLight, m: &Mat4) {
     match light {
         PunctualLight::Point { position, .. } => *position = m.transform_point3(*position),
         PunctualLight::Spot {

@@ -67,11 +67,11 @@ pub enum Boundary {
 }
 
 /// Largest explicit mirror padding: the automatic one is at most 1,024 px (a 16,384 px image).
-pub const MAX_PAD_PX: u32 = 4096;
+const MAX_PAD_PX: u32 = 4096;
 /// Largest `downscale` target: the largest image side.
-pub const MAX_DOWNSCALE_PX: u32 = 16_384;
+const MAX_DOWNSCALE_PX: u32 = 16_384;
 /// Largest CSF lookup table.
-pub const MAX_CSF_LUT_LEVELS: u32 = 1 << 16;
+const MAX_CSF_LUT_LEVELS: u32 = 1 << 16;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -297,17 +297,20 @@ pub fn ppd_centre(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
 }
 
 /// Small-angle pixels per degree (FLIP's formula).
-pub fn ppd_small_angle(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
+#[cfg(test)]
+fn ppd_small_angle(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
     distance_m * width_px / width_m * std::f64::consts::PI / 180.0
 }
 
 /// Average pixels per degree over the screen width (docs/render-spec.md B2, HDR-VDP-2 style).
-pub fn ppd_average(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
+#[cfg(test)]
+fn ppd_average(width_px: f64, width_m: f64, distance_m: f64) -> f64 {
     width_px / (2.0 * (width_m / (2.0 * distance_m)).atan()).to_degrees()
 }
 
 /// Screen width in metres of a display with diagonal `inches` and aspect `w_px / h_px`.
-pub fn width_from_diagonal(inches: f64, aspect: f64) -> f64 {
+#[cfg(test)]
+fn width_from_diagonal(inches: f64, aspect: f64) -> f64 {
     0.0254 * inches * aspect / (1.0 + aspect * aspect).sqrt()
 }
 

@@ -16,13 +16,13 @@ use std::path::{Component, Path, PathBuf};
 use crate::error::{Error, Result};
 
 /// Largest file a scene may consist of or refer to.
-pub const MAX_ASSET_BYTES: u64 = 2 << 30;
+const MAX_ASSET_BYTES: u64 = 2 << 30;
 
 /// Extra folders references may point into (besides the scene's own).
-pub const ASSET_ROOTS_ENV: &str = "GLIMPSE_ASSET_ROOTS";
+const ASSET_ROOTS_ENV: &str = "GLIMPSE_ASSET_ROOTS";
 
 /// Reads `path` if it is a regular file of at most [`MAX_ASSET_BYTES`].
-pub fn read_regular(path: &Path) -> Result<Vec<u8>> {
+pub(crate) fn read_regular(path: &Path) -> Result<Vec<u8>> {
     read_regular_capped(path, MAX_ASSET_BYTES)
 }
 
@@ -61,7 +61,7 @@ fn too_large(cap: u64) -> String {
 
 /// The folders one scene's references may resolve into.
 #[derive(Clone, Debug)]
-pub struct AssetScope {
+pub(crate) struct AssetScope {
     /// The scene file, for messages.
     scene: PathBuf,
     /// The scene's folder, canonical: relative references resolve from here.
@@ -72,7 +72,7 @@ pub struct AssetScope {
 
 impl AssetScope {
     /// The scope of the scene file `scene` (which must exist).
-    pub fn of_scene(scene: &Path) -> Result<AssetScope> {
+    pub(crate) fn of_scene(scene: &Path) -> Result<AssetScope> {
         let folder = match scene.parent() {
             Some(p) if !p.as_os_str().is_empty() => p,
             _ => Path::new("."),
@@ -95,7 +95,7 @@ impl AssetScope {
 
     /// The file a reference written in the scene names, once it is known to lie inside the
     /// scope. `what` says which reference it is (`buffer 0`, `mtllib`), for messages.
-    pub fn resolve(&self, what: &str, reference: &str) -> Result<PathBuf> {
+    fn resolve(&self, what: &str, reference: &str) -> Result<PathBuf> {
         let refuse = |why: &str| {
             Error::scene(
                 &self.scene,
@@ -136,7 +136,7 @@ impl AssetScope {
     }
 
     /// [`Self::resolve`], then [`read_regular`].
-    pub fn read(&self, what: &str, reference: &str) -> Result<Vec<u8>> {
+    pub(crate) fn read(&self, what: &str, reference: &str) -> Result<Vec<u8>> {
         let path = self.resolve(what, reference)?;
         read_regular(&path).map_err(|e| match e {
             Error::Scene { message, .. } => Error::scene(
@@ -163,7 +163,7 @@ pub(crate) fn printable(reference: &str) -> String {
 
 /// Decodes `%XX` escapes of a URI path (RFC 3986 §2.1); `None` if an escape is malformed or
 /// the result is not UTF-8.
-pub fn percent_decode(uri: &str) -> Option<String> {
+pub(crate) fn percent_decode(uri: &str) -> Option<String> {
     let bytes = uri.as_bytes();
     let mut out = Vec::with_capacity(bytes.len());
     let mut i = 0;

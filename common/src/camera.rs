@@ -12,9 +12,9 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 
 /// Largest image side we accept: bigger frames are refused with a clear limit.
-pub const MAX_IMAGE_SIDE: u32 = 16_384;
+pub(crate) const MAX_IMAGE_SIDE: u32 = 16_384;
 /// Largest pixel count we accept (about 8K × 8K).
-pub const MAX_IMAGE_PIXELS: u64 = 67_108_864;
+pub(crate) const MAX_IMAGE_PIXELS: u64 = 67_108_864;
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
@@ -104,7 +104,8 @@ impl Camera {
     pub fn forward(&self) -> DVec3 {
         self.rotation * DVec3::NEG_Z
     }
-    pub fn up(&self) -> DVec3 {
+    #[cfg(test)]
+    fn up(&self) -> DVec3 {
         self.rotation * DVec3::Y
     }
     pub fn right(&self) -> DVec3 {

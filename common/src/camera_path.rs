@@ -24,28 +24,28 @@ use crate::error::{Error, Result};
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CameraKey {
     /// Time, seconds.
-    pub t: f64,
+    pub(crate) t: f64,
     /// Camera position, metres.
-    pub from: DVec3,
+    pub(crate) from: DVec3,
     /// The point looked at, metres.
-    pub at: DVec3,
+    pub(crate) at: DVec3,
     /// Vertical field of view, degrees, in (0, 180).
-    pub fov_deg: f64,
+    pub(crate) fov_deg: f64,
     /// Approximate up direction (default +y).
-    pub up: DVec3,
+    pub(crate) up: DVec3,
 }
 
 /// The camera pose at one instant, before it gets an image size.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct CameraPose {
-    pub from: DVec3,
-    pub at: DVec3,
-    pub up: DVec3,
-    pub fov_deg: f64,
+struct CameraPose {
+    from: DVec3,
+    at: DVec3,
+    up: DVec3,
+    fov_deg: f64,
 }
 
 impl CameraPose {
-    pub fn camera(&self, width: u32, height: u32) -> Result<Camera> {
+    fn camera(&self, width: u32, height: u32) -> Result<Camera> {
         Camera::look_at(self.from, self.at, self.up, self.fov_deg, width, height)
     }
 }
@@ -60,7 +60,7 @@ impl CameraPath {
     /// Validates the keys: at least one; finite values; times strictly increasing; fov in
     /// (0, 180); `from` ≠ `at`; `up` non-zero and not parallel to the view direction.
     /// Errors are [`Error::Invalid`] naming the key (`camera.keys[2].fov_deg`).
-    pub fn new(keys: Vec<CameraKey>) -> Result<CameraPath> {
+    pub(crate) fn new(keys: Vec<CameraKey>) -> Result<CameraPath> {
         if keys.is_empty() {
             return Err(Error::invalid(
                 "camera.keys",
@@ -123,22 +123,17 @@ impl CameraPath {
         Ok(CameraPath { keys })
     }
 
-    /// A path that holds one pose forever.
-    pub fn fixed(key: CameraKey) -> Result<CameraPath> {
-        CameraPath::new(vec![key])
-    }
-
     pub fn keys(&self) -> &[CameraKey] {
         &self.keys
     }
 
     /// Time of the first and the last key, seconds.
-    pub fn time_range(&self) -> (f64, f64) {
+    pub(crate) fn time_range(&self) -> (f64, f64) {
         (self.keys[0].t, self.keys[self.keys.len() - 1].t)
     }
 
     /// The pose at time `t` (seconds); holds the end keys outside the keyed range.
-    pub fn pose_at(&self, t: f64) -> CameraPose {
+    fn pose_at(&self, t: f64) -> CameraPose {
         let keys = &self.keys;
         let n = keys.len();
         let pose = |k: &CameraKey| CameraPose {

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 /// Rec. 709 / sRGB luminance weights of linear RGB (the photon tracer's f64 arithmetic) …
 pub const LUMA_F64: [f64; 3] = [0.2126, 0.7152, 0.0722];
 /// … and as everything else uses them.
-pub const LUMA: [f32; 3] = [LUMA_F64[0] as f32, LUMA_F64[1] as f32, LUMA_F64[2] as f32];
+const LUMA: [f32; 3] = [LUMA_F64[0] as f32, LUMA_F64[1] as f32, LUMA_F64[2] as f32];
 
 /// Rec. 709 luminance of linear RGB.
 #[inline(always)]
@@ -31,7 +31,7 @@ pub enum ToneCurve {
     /// Per channel `clamp(x, 0, 1)`: a display that clips at white.
     Clip,
     /// No curve and no clip: an HDR-linear delivery (the EXR itself). The AQM models an
-    /// unclipped display (values capped at [`LINEAR_CAP`] so its FFTs stay finite); the 8-bit
+    /// unclipped display (values capped at `LINEAR_CAP` so its FFTs stay finite); the 8-bit
     /// preview clips at white.
     Linear,
 }
@@ -45,18 +45,9 @@ impl ToneCurve {
         }
     }
 
-    pub fn parse(s: &str) -> Option<ToneCurve> {
-        match s {
-            "filmic" => Some(ToneCurve::Filmic),
-            "clip" => Some(ToneCurve::Clip),
-            "linear" => Some(ToneCurve::Linear),
-            _ => None,
-        }
-    }
-
     /// The curve at one exposed, sanitised (≥ 0, or +∞) channel value.
     #[inline(always)]
-    pub fn apply(self, x: f32) -> f32 {
+    fn apply(self, x: f32) -> f32 {
         match self {
             ToneCurve::Filmic => filmic(x),
             ToneCurve::Clip => x.min(1.0),
@@ -66,12 +57,12 @@ impl ToneCurve {
 }
 
 /// The largest display-relative value [`ToneCurve::Linear`] passes on (+∞ becomes this).
-pub const LINEAR_CAP: f32 = 1e6;
+const LINEAR_CAP: f32 = 1e6;
 
 /// The filmic curve (Narkowicz 2015, "ACES filmic tone mapping curve") on an exposed value
 /// x ≥ 0; maps [0, ∞] to [0, 1]. Branch-free apart from +∞, so loops over it vectorise.
 #[inline(always)]
-pub fn filmic(x: f32) -> f32 {
+fn filmic(x: f32) -> f32 {
     if x == f32::INFINITY {
         return 1.0;
     }
@@ -181,7 +172,7 @@ impl DisplayTransform {
 pub const AUTO_KEY: f64 = 0.18;
 /// Share of the candidate pixels trimmed at each end before the log-average (fireflies at the
 /// top, unlit corners at the bottom).
-pub const AUTO_TRIM: f64 = 0.01;
+const AUTO_TRIM: f64 = 0.01;
 
 /// An `auto` exposure and what went into it.
 #[derive(Clone, Debug, PartialEq)]
@@ -279,14 +270,14 @@ pub fn auto_exposure_of_luminance(mut lums: Vec<f32>, mut warnings: Vec<String>)
 
 /// Longer side, in pixels, of the probe render that the `auto` exposure is computed from:
 /// fixed, so the exposure does not depend on the job's size or on a bench's scale.
-pub const PROBE_LONG_SIDE: u32 = 256;
+const PROBE_LONG_SIDE: u32 = 256;
 /// Samples per pixel of the probe render.
 pub const PROBE_SPP: u32 = 4;
 /// Seed of the probe render: fixed, so jobs that differ only in their seed share an exposure.
 pub const PROBE_SEED: u64 = 0x6578_706f_7375_7265;
 
 /// The probe's size for a job `width × height`: the same aspect, longer side
-/// [`PROBE_LONG_SIDE`] whatever the job's own size, so a job and its scaled-down bench
+/// `PROBE_LONG_SIDE` whatever the job's own size, so a job and its scaled-down bench
 /// configurations share one exposure.
 pub fn probe_size(width: u32, height: u32) -> (u32, u32) {
     let (w, h) = (width.max(1) as f64, height.max(1) as f64);

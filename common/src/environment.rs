@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::{Error, Result};
 
 /// Largest accepted environment image side, texels.
-pub const MAX_SIDE: u32 = 16_384;
+const MAX_SIDE: u32 = 16_384;
 
 /// An equirectangular radiance map, W·sr⁻¹·m⁻² per texel, linear RGB, rows top (zenith) first.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -62,7 +62,7 @@ pub fn uv_of(d: Vec3) -> Vec2 {
 /// Reads an equirectangular environment from a `.hdr` (Radiance RGBE) or `.exr` file. Errors
 /// name the file; NaN or negative texels (some EXR filters leave them) count as black, an
 /// infinite one is refused.
-pub fn load(path: &Path) -> Result<EnvironmentImage> {
+pub(crate) fn load(path: &Path) -> Result<EnvironmentImage> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -143,7 +143,7 @@ const SKY_SUN_U: f32 = 0.375;
 const SKY_SUN_ELEVATION_DEG: f32 = 35.0;
 /// The sun's angular radius: larger than the real one (0.27°), so that its disc spans several
 /// texels of the map and shadows are soft.
-pub const SKY_SUN_RADIUS_DEG: f32 = 2.5;
+const SKY_SUN_RADIUS_DEG: f32 = 2.5;
 const SKY_SUN_RADIANCE: [f32; 3] = [2000.0, 1900.0, 1700.0];
 const SKY_ZENITH: [f32; 3] = [0.30, 0.48, 0.95];
 const SKY_HORIZON: [f32; 3] = [0.85, 0.90, 1.00];
@@ -151,7 +151,7 @@ const SKY_GROUND: [f32; 3] = [0.26, 0.23, 0.20];
 
 /// The built-in procedural sky (`[render] environment = "sky"`), generated in code so examples
 /// and tests need no third-party image: a blue gradient from horizon to zenith, a uniform
-/// grey-brown ground below the horizon, and a sun disc of radius [`SKY_SUN_RADIUS_DEG`] 35°
+/// grey-brown ground below the horizon, and a sun disc of radius `SKY_SUN_RADIUS_DEG` 35°
 /// above the horizon. A white horizontal surface in the open receives about 1.9 W·m⁻² from the
 /// sky and 6.5 from the sun. Texels at the sun's rim hold its covered fraction (4×4 samples).
 pub fn sky(width: u32, height: u32) -> EnvironmentImage {
@@ -194,7 +194,7 @@ pub fn sky(width: u32, height: u32) -> EnvironmentImage {
 }
 
 /// The built-in sky's resolution: about 0.35° per texel.
-pub const SKY_SIZE: [u32; 2] = [1024, 512];
+pub(crate) const SKY_SIZE: [u32; 2] = [1024, 512];
 
 #[cfg(test)]
 mod tests {

@@ -46,7 +46,7 @@ impl Error {
         }
     }
 
-    pub fn scene(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+    pub(crate) fn scene(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         Error::Scene {
             path: path.into(),
             message: message.into(),

@@ -39,9 +39,9 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 
 /// File stem of the atrium (`atrium.gltf`, `atrium.bin`).
-pub const ATRIUM_NAME: &str = "atrium";
+const ATRIUM_NAME: &str = "atrium";
 /// File stem of the test room.
-pub const ROOM_NAME: &str = "room";
+const ROOM_NAME: &str = "room";
 
 /// A material of the generated scenes (glTF metallic-roughness plus the KHR extensions).
 #[derive(Clone, Debug)]
@@ -1179,7 +1179,7 @@ pub fn write_room(dir: &Path) -> Result<PathBuf> {
 // The dynamic room
 
 /// File stem of the dynamic-mode room (`room-dynamic.gltf`, `room-dynamic.bin`).
-pub const ROOM_DYNAMIC_NAME: &str = "room-dynamic";
+const ROOM_DYNAMIC_NAME: &str = "room-dynamic";
 
 /// Seconds the dynamic room's ball takes to cross the room.
 pub const ROOM_DYNAMIC_SECONDS: f32 = 2.0;

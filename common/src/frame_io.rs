@@ -13,7 +13,7 @@
 //! | `id` | u32 | item buffer: object id, 0 = background |
 //! | `class` | u32 | [`MaterialClass`] as its `u8` value (0 diffuse, 1 glossy, 2 mirror, 3 transmissive) |
 //!
-//! Header: one string attribute `glimpse.frame` ([`FRAME_ATTRIBUTE`]; a single attribute keeps
+//! Header: one string attribute `glimpse.frame` (`FRAME_ATTRIBUTE`; a single attribute keeps
 //! the header bytes deterministic), one `key=value` per line:
 //! ```text
 //! format=1                                   (FRAME_FORMAT_VERSION)
@@ -43,11 +43,11 @@ use crate::error::{Error, Result};
 use crate::frame::{Frame, MaterialClass};
 
 /// Version of the EXR frame layout above; bumped on any change.
-pub const FRAME_FORMAT_VERSION: i32 = 1;
+const FRAME_FORMAT_VERSION: i32 = 1;
 
 /// The one custom header attribute (a string), so that the header's bytes are deterministic:
 /// the `exr` crate writes custom attributes in hash-map order.
-pub const FRAME_ATTRIBUTE: &str = "glimpse.frame";
+const FRAME_ATTRIBUTE: &str = "glimpse.frame";
 
 /// Lossless and deterministic: ZIP over 16 scanlines, chunks in increasing order (so the bytes
 /// do not depend on how many threads compressed them).

@@ -49,13 +49,13 @@
 //! - **Cameras.** Perspective cameras instanced by nodes, in node order, named by the camera's
 //!   name, else the node's name, else `camera<index>`; found with [`Scene::find_camera`] by
 //!   name or index. Orthographic cameras are skipped with a warning.
-//! - **Animations.** [`load`] poses every node at time 0 of the file's animations;
+//! - **Animations.** `load` poses every node at time 0 of the file's animations;
 //!   [`load_with_animation`] gives the rest pose and also returns the
 //!   node animations as a [`SceneAnimation`] bound to the baked meshes and lights (the dynamic
 //!   mode poses the scene per frame with it).
 //! - Malformed files are [`crate::Error::Scene`] naming the file, missing ones
 //!   [`crate::Error::Io`]; nothing panics. The file, its buffers and images are read through
-//!   [`crate::asset`] (confined to the scene's folder, regular files only, bounded) or from
+//!   `crate::asset` (confined to the scene's folder, regular files only, bounded) or from
 //!   `data:` URIs; no other URI scheme is followed.
 
 use std::collections::HashMap;
@@ -76,7 +76,7 @@ use crate::scene::{
 };
 
 /// Luminous efficacy used to turn glTF's photometric light units into radiometric ones, lm/W.
-pub const LUMENS_PER_WATT: f32 = 683.0;
+const LUMENS_PER_WATT: f32 = 683.0;
 
 /// Deepest node hierarchy accepted (the traversal recurses).
 const MAX_NODE_DEPTH: usize = 256;
@@ -94,7 +94,7 @@ const SUPPORTED_EXTENSIONS: &[&str] = &[
     "KHR_texture_transform",
 ];
 
-pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
+pub(crate) fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     let (scene, _, animations) = import(path, options, false)?;
     if animations > 0 {
         tracing::info!(
@@ -106,7 +106,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
     Ok(scene)
 }
 
-/// [`load`], plus the file's node animations as a [`SceneAnimation`] bound to the baked
+/// `load`, plus the file's node animations as a [`SceneAnimation`] bound to the baked
 /// meshes and lights (every node on the way to a mesh or light is an animation node, in
 /// depth-first order, so parents come first), the skins and morphs that animate. All
 /// animations of the file play together. When the file animates

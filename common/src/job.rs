@@ -40,7 +40,7 @@
 //! reported by [`JobSpec::warnings_for_scene`], never silently ignored.
 //!
 //! Adding a field: put it (with `#[serde(default)]` semantics) into the table's struct, a check
-//! into `JobSpec::validate` if it has a range, and a rule into [`UNUSED_FIELD_RULES`] if some
+//! into `JobSpec::validate` if it has a range, and a rule into `UNUSED_FIELD_RULES` if some
 //! scenes or modes cannot use it.
 
 use std::collections::BTreeSet;
@@ -57,9 +57,9 @@ use crate::render_settings::{Environment, RenderSettings};
 use crate::scene::{LoadOptions, Scene};
 
 /// Most frames a job may have.
-pub const MAX_FRAMES: u32 = 1_000_000;
+const MAX_FRAMES: u32 = 1_000_000;
 /// Highest frame rate accepted, frames per second.
-pub const MAX_FPS: f64 = 1000.0;
+const MAX_FPS: f64 = 1000.0;
 
 /// How a job renders its frames.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -79,7 +79,7 @@ pub enum Mode {
 
 impl Mode {
     /// Every mode, in the order error messages list them.
-    pub const ALL: [Mode; 4] = [Mode::Full, Mode::Walkthrough, Mode::Dynamic, Mode::Noop];
+    const ALL: [Mode; 4] = [Mode::Full, Mode::Walkthrough, Mode::Dynamic, Mode::Noop];
 
     /// The mode's name in a job file (`mode = "…"`), in the journal and on the wire.
     pub fn as_str(self) -> &'static str {
@@ -131,11 +131,11 @@ pub enum QualityPreset {
 #[serde(deny_unknown_fields)]
 pub struct CameraKeySpec {
     /// Time, seconds.
-    pub t: f64,
+    t: f64,
     pub from: [f64; 3],
-    pub at: [f64; 3],
+    at: [f64; 3],
     /// Vertical field of view, degrees.
-    pub fov_deg: f64,
+    fov_deg: f64,
     /// Up direction; default [0, 1, 0].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub up: Option<[f64; 3]>,
@@ -161,14 +161,14 @@ pub struct DisplaySpec {
     /// Luminance of display white, cd/m².
     pub peak_luminance: f64,
     /// Luminance of display black, cd/m².
-    pub black_luminance: f64,
+    black_luminance: f64,
     /// Reflected ambient light added to every pixel, cd/m².
-    pub ambient_luminance: f64,
+    ambient_luminance: f64,
     /// `"auto"` (one exposure per job from a probe of the first frame's view) or a multiplier.
     pub exposure: crate::display::ExposureSpec,
     /// The exposure in stops (2^ev); exclusive with a numeric `exposure`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub exposure_ev: Option<f64>,
+    exposure_ev: Option<f64>,
     pub tone_curve: crate::display::ToneCurve,
 }
 
@@ -231,30 +231,30 @@ pub struct QualitySpec {
     pub initial_segment: Option<u32>,
     /// Split a segment when the AQM global measure at its middle frame exceeds this, percent.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub split_threshold_pct: Option<f64>,
+    split_threshold_pct: Option<f64>,
     /// Mask (a): pixels whose flow is slower than this are ray traced, deg/s.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub slow_flow_deg_s: Option<f64>,
+    slow_flow_deg_s: Option<f64>,
     /// Mask (b) rule (i): a connected group of a specular object over this many JND selects it.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub specular_jnd: Option<f64>,
+    specular_jnd: Option<f64>,
     /// Mask (b) rule (ii): more than this share (0..1) of its pixels over 1 JND selects it.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub specular_fraction: Option<f64>,
+    specular_fraction: Option<f64>,
     /// Mask (b) rule (i): the smallest 8-connected group of pixels over `specular_jnd` that
     /// selects an object, pixels.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub specular_min_group_px: Option<u32>,
+    specular_min_group_px: Option<u32>,
     /// Mask (b) per pixel: in each in-between, a selected specular object is ray traced only
     /// where the view-dependent parts of the two keyframes' warped predictions differ by more
     /// than this local contrast (|Δ| / adaptation luminance, over a 5×5 window, dilated by
     /// 1 px), and where only one keyframe sees it from more than 2° away from the frame's view;
     /// elsewhere the warped blend is kept. 0: the whole object (the paper's rule).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub specular_pixel_contrast: Option<f64>,
+    specular_pixel_contrast: Option<f64>,
     /// Motion-compensated spatiotemporal antialiasing as the last step (B8).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub antialias: Option<bool>,
+    antialias: Option<bool>,
     /// `[quality.aqm]`.
     pub aqm: AqmParams,
 }
@@ -279,7 +279,7 @@ pub struct WalkthroughQuality {
 
 /// `balanced`'s [`WalkthroughQuality::specular_pixel_contrast`] (measured with
 /// `glimpse bench walkthrough`; `draft` uses twice it, `final` 0).
-pub const BALANCED_SPECULAR_PIXEL_CONTRAST: f64 = 0.2;
+const BALANCED_SPECULAR_PIXEL_CONTRAST: f64 = 0.2;
 
 impl QualityPreset {
     /// The preset's walkthrough thresholds. `balanced` is the seed's (25 frames, 10 %,
@@ -413,7 +413,7 @@ impl QualitySpec {
 /// `[photons]`: the dynamic mode's photon settings, exactly
 /// [`crate::photon_settings::PhotonSettings`] (its fields, defaults and ranges);
 /// [`JobSpec::photon_settings`] is the one place a job's settings are resolved.
-pub type PhotonSpec = crate::photon_settings::PhotonSettings;
+type PhotonSpec = crate::photon_settings::PhotonSettings;
 
 /// A validated job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -483,10 +483,10 @@ fn default_seed() -> u64 {
 
 /// A field some scenes or modes cannot use: when the user set `field` (or anything under it)
 /// and `unused` holds, [`JobSpec::warnings_for_scene`] says so.
-pub struct UnusedFieldRule {
-    pub field: &'static str,
-    pub unused: fn(&JobSpec, &Scene) -> bool,
-    pub why: &'static str,
+struct UnusedFieldRule {
+    field: &'static str,
+    unused: fn(&JobSpec, &Scene) -> bool,
+    why: &'static str,
 }
 
 fn has_reflective_or_refractive(scene: &Scene) -> bool {
@@ -507,7 +507,7 @@ fn has_emissive_triangles(scene: &Scene) -> bool {
 }
 
 /// Fields that only some scenes or modes use.
-pub const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
+const UNUSED_FIELD_RULES: &[UnusedFieldRule] = &[
     UnusedFieldRule {
         field: "render.max_specular_depth",
         unused: |_, scene| !has_reflective_or_refractive(scene),
@@ -883,11 +883,6 @@ impl JobSpec {
             })
             .collect();
         CameraPath::new(keys).map(Some)
-    }
-
-    /// Was `field` (a dotted key, or a table) written in the job file?
-    pub fn is_set(&self, field: &str) -> bool {
-        self.explicit.contains(field)
     }
 
     fn job_error(&self, field: &str, message: String) -> Error {

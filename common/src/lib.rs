@@ -9,13 +9,13 @@
 
 pub mod animation;
 pub mod aqm_params;
-pub mod asset;
+pub(crate) mod asset;
 pub mod cache;
 pub mod camera;
 pub mod camera_path;
 pub mod display;
 pub mod environment;
-pub mod error;
+pub(crate) mod error;
 pub mod example;
 pub mod frame;
 pub mod frame_io;

@@ -16,35 +16,35 @@ use crate::scene::Mesh;
 
 /// One target's displacements, one per vertex, in the baked space.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct MorphTarget {
-    pub positions: Option<Vec<Vec3>>,
-    pub normals: Option<Vec<Vec3>>,
-    pub tangents: Option<Vec<Vec3>>,
+pub(crate) struct MorphTarget {
+    pub(crate) positions: Option<Vec<Vec3>>,
+    pub(crate) normals: Option<Vec<Vec3>>,
+    pub(crate) tangents: Option<Vec<Vec3>>,
 }
 
 /// A scene mesh whose morph-target weights animate.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MorphBinding {
     /// Index into [`crate::scene::Scene::meshes`].
-    pub mesh: usize,
+    pub(crate) mesh: usize,
     /// Positions with every weight zero.
-    pub positions: Vec<Vec3>,
+    pub(crate) positions: Vec<Vec3>,
     /// Normals with every weight zero, transformed, not normalised; `None` where the mesh has
     /// none (face normals).
-    pub normals: Option<Vec<Vec3>>,
+    pub(crate) normals: Option<Vec<Vec3>>,
     /// The file's tangents with every weight zero (xyz transformed, not normalised; w the
     /// handedness); `None` where the mesh has none or generated them (they stay as generated
     /// at time 0).
-    pub tangents: Option<Vec<Vec4>>,
-    pub targets: Vec<MorphTarget>,
+    pub(crate) tangents: Option<Vec<Vec4>>,
+    pub(crate) targets: Vec<MorphTarget>,
     /// Each target's weight over time, in target order.
-    pub weights: Vec<Channel<f32>>,
+    pub(crate) weights: Vec<Channel<f32>>,
 }
 
 impl MorphBinding {
     /// `mesh`'s vertices at time `t`: the base plus each target's displacements times its
     /// weight; a normal or tangent that degenerates keeps the base direction.
-    pub fn pose(&self, mesh: &mut Mesh, t: f32) {
+    pub(crate) fn pose(&self, mesh: &mut Mesh, t: f32) {
         let weights: Vec<f32> = self.weights.iter().map(|c| c.sample(t)).collect();
         let blend = |base: &[Vec3], of: fn(&MorphTarget) -> Option<&Vec<Vec3>>| -> Vec<Vec3> {
             let mut out = base.to_vec();
@@ -78,7 +78,7 @@ impl MorphBinding {
 
     /// An error saying what does not fit `mesh`: a base or a displacement that does not cover
     /// its vertices, or a weight channel per target missing.
-    pub fn check(&self, mesh: &Mesh) -> Result<(), String> {
+    pub(crate) fn check(&self, mesh: &Mesh) -> Result<(), String> {
         let n = mesh.positions.len();
         let fits = |v: Option<usize>| v.is_none_or(|len| len == n);
         let ok = self.positions.len() == n

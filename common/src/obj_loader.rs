@@ -24,7 +24,7 @@
 //!   [`LoadOptions::default_light`] is set. Give it a `Ke` line to light it.
 //! - A missing MTL file is not fatal when the OBJ is fine: a warning, and every object gets
 //!   the default material. A malformed MTL line is an error naming the file and line. The OBJ,
-//!   its MTL files and textures are read through [`crate::asset`]: confined to the scene's
+//!   its MTL files and textures are read through `crate::asset`: confined to the scene's
 //!   folder, regular files only, bounded. A malformed OBJ is [`crate::Error::Scene`] naming
 //!   the file (and the line, when it can be found); a missing one [`crate::Error::Io`].
 

@@ -3,12 +3,12 @@
 //! size and the batch size.
 //!
 //! A job's `[photons]` table deserialises into [`PhotonSettings`]; every field has the spec's
-//! default. [`PhotonSettings::validate`] names the offending field (`photons.<name>`).
+//! default. `PhotonSettings::validate` names the offending field (`photons.<name>`).
 
 use serde::{Deserialize, Serialize};
 
 /// Most photon batches one frame may need at its largest budget.
-pub const MAX_BATCHES_PER_FRAME: u64 = 16_384;
+const MAX_BATCHES_PER_FRAME: u64 = 16_384;
 
 /// `[photons]`: the photon-budget loop's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -28,7 +28,7 @@ pub struct PhotonSettings {
     /// Temporal photon collection on (off: each frame uses only its own photons).
     pub temporal: bool,
     /// Photons per batch task B.
-    pub batch_size: u64,
+    batch_size: u64,
 }
 
 impl Default for PhotonSettings {
@@ -48,9 +48,9 @@ impl Default for PhotonSettings {
 /// A `[photons]` field is out of range; `field` is the dotted path (`photons.d_thr_pct`).
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 #[error("field `{field}`: {message}")]
-pub struct PhotonSettingsError {
-    pub field: String,
-    pub message: String,
+pub(crate) struct PhotonSettingsError {
+    pub(crate) field: String,
+    pub(crate) message: String,
 }
 
 fn err(field: &str, message: String) -> PhotonSettingsError {
@@ -62,7 +62,7 @@ fn err(field: &str, message: String) -> PhotonSettingsError {
 
 impl PhotonSettings {
     /// Checks every field's range.
-    pub fn validate(&self) -> Result<(), PhotonSettingsError> {
+    pub(crate) fn validate(&self) -> Result<(), PhotonSettingsError> {
         if self.initial_per_frame == 0 || self.initial_per_frame > 1 << 32 {
             return Err(err(
                 "initial_per_frame",

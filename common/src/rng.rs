@@ -2,7 +2,7 @@
 //! pixel / batch …), so results never depend on thread count or scheduling.
 
 /// SplitMix64 finaliser: a good 64-bit mix for deriving seeds.
-pub fn splitmix64(mut x: u64) -> u64 {
+fn splitmix64(mut x: u64) -> u64 {
     x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);

@@ -95,8 +95,8 @@ pub fn normalize_url(url: &str) -> String {
 /// chain and key (PEM files).
 #[derive(Clone, Debug, Default)]
 pub struct ClientTls {
-    pub ca_cert: Option<PathBuf>,
-    pub identity: Option<(PathBuf, PathBuf)>,
+    ca_cert: Option<PathBuf>,
+    identity: Option<(PathBuf, PathBuf)>,
 }
 
 impl ClientTls {
@@ -208,7 +208,7 @@ impl RequireToken {
     }
 
     /// Whether `presented` is the expected token (always true when none is expected).
-    pub fn accepts(&self, presented: &str) -> bool {
+    fn accepts(&self, presented: &str) -> bool {
         self.expected.as_ref().is_none_or(|e| e.matches(presented))
     }
 }

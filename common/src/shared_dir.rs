@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 /// The `shared/` directory: `$GLIMPSE_SHARED_DIR`, else `<workspace>/../shared`.
-pub fn shared_dir() -> PathBuf {
+fn shared_dir() -> PathBuf {
     if let Some(dir) = std::env::var_os("GLIMPSE_SHARED_DIR") {
         return PathBuf::from(dir);
     }

@@ -11,18 +11,18 @@ use crate::scene::Mesh;
 
 /// Which joints move each vertex of one mesh, and by how much.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Influences {
+pub(crate) struct Influences {
     /// Per vertex, four indices into the skin's joint list.
-    pub joints: Vec<[u16; 4]>,
+    pub(crate) joints: Vec<[u16; 4]>,
     /// Per vertex, the four weights (normalised to sum 1 by [`Influences::normalised`]).
-    pub weights: Vec<[f32; 4]>,
+    pub(crate) weights: Vec<[f32; 4]>,
 }
 
 impl Influences {
     /// Checks the influences against a vertex count and a joint count, and normalises each
     /// vertex's weights to sum to one (glTF requires it; exporters round). A vertex whose
     /// weights are all zero stays where the mesh puts it (identity). Errors say what is wrong.
-    pub fn normalised(mut self, vertices: usize, joints: usize) -> Result<Self, String> {
+    pub(crate) fn normalised(mut self, vertices: usize, joints: usize) -> Result<Self, String> {
         if self.joints.len() != vertices || self.weights.len() != vertices {
             return Err(format!(
                 "JOINTS_0/WEIGHTS_0 have {}/{} entries for {vertices} vertices",
@@ -55,21 +55,21 @@ impl Influences {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SkinBinding {
     /// Index into [`crate::scene::Scene::meshes`].
-    pub mesh: usize,
+    pub(crate) mesh: usize,
     /// Per joint, its node in [`crate::animation::SceneAnimation::nodes`].
-    pub joints: Vec<usize>,
-    pub inverse_bind: Vec<Mat4>,
-    pub influences: Influences,
+    pub(crate) joints: Vec<usize>,
+    pub(crate) inverse_bind: Vec<Mat4>,
+    pub(crate) influences: Influences,
     /// The mesh's vertices in bind (mesh) space, morph targets applied.
-    pub bind_positions: Vec<Vec3>,
-    pub bind_normals: Option<Vec<Vec3>>,
-    pub bind_tangents: Option<Vec<Vec4>>,
+    pub(crate) bind_positions: Vec<Vec3>,
+    pub(crate) bind_normals: Option<Vec<Vec3>>,
+    pub(crate) bind_tangents: Option<Vec<Vec4>>,
 }
 
 impl SkinBinding {
     /// `mesh` posed by its joints' world matrices `node_world` (indexed like the animation's
     /// nodes): its bind-space vertices deformed.
-    pub fn pose(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
+    pub(crate) fn pose(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
         mesh.positions.clone_from(&self.bind_positions);
         mesh.normals.clone_from(&self.bind_normals);
         mesh.tangents.clone_from(&self.bind_tangents);
@@ -78,7 +78,7 @@ impl SkinBinding {
 
     /// `mesh`, whose vertices are in bind space already (a morph set them), posed by its
     /// joints' world matrices `node_world`.
-    pub fn deform(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
+    pub(crate) fn deform(&self, mesh: &mut Mesh, node_world: &[Mat4]) {
         let joint_world: Vec<Mat4> = self.joints.iter().map(|&j| node_world[j]).collect();
         let matrices = joint_matrices(&joint_world, &self.inverse_bind);
         deform(mesh, &matrices, &self.influences);
@@ -86,7 +86,7 @@ impl SkinBinding {
 
     /// An error naming what does not fit: a joint outside `nodes` nodes, too few inverse bind
     /// matrices, or bind geometry and influences that do not cover `mesh`'s vertices.
-    pub fn check(&self, mesh: &Mesh, nodes: usize) -> Result<(), String> {
+    pub(crate) fn check(&self, mesh: &Mesh, nodes: usize) -> Result<(), String> {
         let n = mesh.positions.len();
         if let Some(j) = self.joints.iter().find(|&&j| j >= nodes) {
             return Err(format!(
@@ -126,7 +126,7 @@ impl SkinBinding {
 }
 
 /// The skinning matrix of every joint: `world(joint) · inverse_bind(joint)`.
-pub fn joint_matrices(joint_world: &[Mat4], inverse_bind: &[Mat4]) -> Vec<Mat4> {
+pub(crate) fn joint_matrices(joint_world: &[Mat4], inverse_bind: &[Mat4]) -> Vec<Mat4> {
     joint_world
         .iter()
         .zip(inverse_bind)
@@ -137,7 +137,7 @@ pub fn joint_matrices(joint_world: &[Mat4], inverse_bind: &[Mat4]) -> Vec<Mat4> 
 /// Poses `mesh`, whose vertices are in its own (bind) space, by `matrices` (one per joint).
 /// A vertex with no weight keeps its position; a normal or tangent that degenerates keeps its
 /// bind-space direction.
-pub fn deform(mesh: &mut Mesh, matrices: &[Mat4], influences: &Influences) {
+pub(crate) fn deform(mesh: &mut Mesh, matrices: &[Mat4], influences: &Influences) {
     let blended = |v: usize| -> Option<Mat4> {
         let (js, ws) = (&influences.joints[v], &influences.weights[v]);
         let mut m = Mat4::ZERO;

@@ -52,7 +52,7 @@ pub struct BatchInputs {
 
 impl BatchInputs {
     /// Number of batches read.
-    pub fn count(&self) -> usize {
+    fn count(&self) -> usize {
         self.batches.iter().map(|&b| b as usize).sum()
     }
 

@@ -22,7 +22,7 @@ impl From<SchedError> for Status {
     }
 }
 
-pub fn job_state_to_pb(s: JobState) -> pb::JobState {
+fn job_state_to_pb(s: JobState) -> pb::JobState {
     match s {
         JobState::Queued => pb::JobState::Queued,
         JobState::Running => pb::JobState::Running,
@@ -32,7 +32,7 @@ pub fn job_state_to_pb(s: JobState) -> pb::JobState {
     }
 }
 
-pub fn job_state_from_pb(s: i32) -> Option<JobState> {
+pub(crate) fn job_state_from_pb(s: i32) -> Option<JobState> {
     Some(match pb::JobState::try_from(s).ok()? {
         pb::JobState::Queued => JobState::Queued,
         pb::JobState::Running => JobState::Running,
@@ -43,7 +43,7 @@ pub fn job_state_from_pb(s: i32) -> Option<JobState> {
     })
 }
 
-pub fn task_kind_to_pb(k: TaskKind) -> pb::TaskKind {
+fn task_kind_to_pb(k: TaskKind) -> pb::TaskKind {
     match k {
         TaskKind::RayTrace => pb::TaskKind::RayTrace,
         TaskKind::Warp => pb::TaskKind::Warp,
@@ -55,7 +55,7 @@ pub fn task_kind_to_pb(k: TaskKind) -> pb::TaskKind {
     }
 }
 
-pub fn task_kind_from_pb(k: i32) -> Option<TaskKind> {
+pub(crate) fn task_kind_from_pb(k: i32) -> Option<TaskKind> {
     Some(match pb::TaskKind::try_from(k).ok()? {
         pb::TaskKind::RayTrace => TaskKind::RayTrace,
         pb::TaskKind::Warp => TaskKind::Warp,
@@ -70,25 +70,25 @@ pub fn task_kind_from_pb(k: i32) -> Option<TaskKind> {
 
 /// An optional id on the wire: the empty string for none (proto3 has no optional strings
 /// here; docs/protocol.md).
-pub fn on_wire<T: AsRef<str>>(id: &Option<T>) -> String {
+fn on_wire<T: AsRef<str>>(id: &Option<T>) -> String {
     id.as_ref()
         .map(|i| i.as_ref().to_string())
         .unwrap_or_default()
 }
 
 /// An optional id from the wire: the empty string is none.
-pub fn from_wire<T: From<String>>(id: String) -> Option<T> {
+pub(crate) fn from_wire<T: From<String>>(id: String) -> Option<T> {
     (!id.is_empty()).then(|| T::from(id))
 }
 
 /// Cache keys from the wire, each checked ([`CacheKey::parse`]: 64 hex digits).
-pub fn cache_keys(keys: &[String]) -> Result<Vec<CacheKey>, String> {
+pub(crate) fn cache_keys(keys: &[String]) -> Result<Vec<CacheKey>, String> {
     keys.iter()
         .map(|k| CacheKey::parse(k).map_err(|e| format!("output key {k:?}: {e}")))
         .collect()
 }
 
-pub fn job_status(v: &JobView) -> pb::JobStatus {
+pub(crate) fn job_status(v: &JobView) -> pb::JobStatus {
     let r = &v.record;
     pb::JobStatus {
         job_id: r.id.to_string(),
@@ -133,7 +133,7 @@ fn log_level_to_pb(l: LogLevel) -> pb::LogLevel {
     }
 }
 
-pub fn log_line_to_pb(l: &LogLine) -> pb::LogLine {
+fn log_line_to_pb(l: &LogLine) -> pb::LogLine {
     pb::LogLine {
         unix_ms: l.unix_ms,
         level: log_level_to_pb(l.level) as i32,
@@ -143,7 +143,7 @@ pub fn log_line_to_pb(l: &LogLine) -> pb::LogLine {
     }
 }
 
-pub fn log_line_from_pb(l: pb::LogLine) -> LogLine {
+pub(crate) fn log_line_from_pb(l: pb::LogLine) -> LogLine {
     LogLine {
         unix_ms: if l.unix_ms == 0 {
             crate::model::now_unix_ms()
@@ -162,7 +162,7 @@ pub fn log_line_from_pb(l: pb::LogLine) -> LogLine {
     }
 }
 
-pub fn job_event(e: &JobEvent) -> pb::JobEvent {
+pub(crate) fn job_event(e: &JobEvent) -> pb::JobEvent {
     use pb::job_event::Event;
     let event = match &e.kind {
         JobEventKind::Snapshot(v) => Event::Snapshot(job_status(v)),
@@ -180,7 +180,7 @@ pub fn job_event(e: &JobEvent) -> pb::JobEvent {
     }
 }
 
-pub fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
+pub(crate) fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
     pb::WorkerInfo {
         worker_id: w.record.id.to_string(),
         hostname: w.record.hostname.clone(),
@@ -200,7 +200,7 @@ pub fn worker_info(w: &WorkerView) -> pb::WorkerInfo {
     }
 }
 
-pub fn lease_ref_from_pb(l: Option<pb::LeaseRef>) -> Result<LeaseRef, Status> {
+pub(crate) fn lease_ref_from_pb(l: Option<pb::LeaseRef>) -> Result<LeaseRef, Status> {
     let l = l.ok_or_else(|| Status::invalid_argument("field `lease`: missing"))?;
     Ok(LeaseRef {
         lease_id: l.lease_id.into(),
@@ -209,7 +209,7 @@ pub fn lease_ref_from_pb(l: Option<pb::LeaseRef>) -> Result<LeaseRef, Status> {
     })
 }
 
-pub fn lease_ref_to_pb(l: &LeaseRef) -> pb::LeaseRef {
+pub(crate) fn lease_ref_to_pb(l: &LeaseRef) -> pb::LeaseRef {
     pb::LeaseRef {
         lease_id: l.lease_id.to_string(),
         task_id: l.task_id.to_string(),
@@ -217,7 +217,7 @@ pub fn lease_ref_to_pb(l: &LeaseRef) -> pb::LeaseRef {
     }
 }
 
-pub fn task_to_pb(t: LeasedTask) -> pb::Task {
+pub(crate) fn task_to_pb(t: LeasedTask) -> pb::Task {
     let lease_id = t
         .task
         .lease

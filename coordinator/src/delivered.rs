@@ -10,7 +10,7 @@ use crate::model::JobRecord;
 
 /// The job's display transform (its `[display]` at the journalled exposure) and frame rate;
 /// an error for a job journalled without an exposure.
-pub fn job_display(record: &JobRecord) -> Result<(DisplayTransform, f64), String> {
+pub(crate) fn job_display(record: &JobRecord) -> Result<(DisplayTransform, f64), String> {
     let exposure = record.display_exposure.ok_or_else(|| {
         format!(
             "job {} has no journalled display exposure (it was submitted to a coordinator \
@@ -26,7 +26,7 @@ pub fn job_display(record: &JobRecord) -> Result<(DisplayTransform, f64), String
 
 /// The frame cached under `key` in `cache_dir`, encoded through `display` as an 8-bit sRGB
 /// PNG. CPU and disk work: call it off the async runtime.
-pub fn frame_png(
+pub(crate) fn frame_png(
     cache_dir: &Path,
     key: &glimpse_common::cache::CacheKey,
     display: &DisplayTransform,

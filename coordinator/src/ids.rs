@@ -1,6 +1,6 @@
 //! The coordinator's identifiers, one type each, so a task id cannot be passed where a job id
 //! is wanted. On the wire and in the journal they are plain strings (`#[serde(transparent)]`,
-//! so journals written before these types read unchanged); [`crate::convert`] maps them.
+//! so journals written before these types read unchanged); `crate::convert` maps them.
 //! Each borrows as `str`, so maps keyed by an id are looked up with the `&str` a request
 //! carries.
 

@@ -20,24 +20,24 @@ use serde_json::Value;
 #[derive(Clone, Debug, PartialEq)]
 pub struct JobSummary {
     /// The job as parsed and range-checked: the one job model, which the plans read.
-    pub spec: JobSpec,
+    pub(crate) spec: JobSpec,
     /// The job as written, as sorted JSON (every field the file sets, none defaulted): what
     /// the content scopes of photon solutions hash, so that equal job files share them.
-    pub canonical: Value,
-    pub warnings: Vec<String>,
+    pub(crate) canonical: Value,
+    pub(crate) warnings: Vec<String>,
     /// Cache key of every fully ray-traced frame (set by [`prepare`]; empty for `noop` jobs
     /// and for jobs rebuilt from the journal).
     pub frame_keys: Vec<CacheKey>,
     /// Dynamic jobs: the scene does not move (no animation, no `[[motion]]`), so one photon
     /// solution serves every frame (set by [`prepare`]).
-    pub static_scene: bool,
+    pub(crate) static_scene: bool,
     /// Walkthrough and full jobs with `indirect = "photons"`: the content scope of their one
     /// photon mesh solution (set by [`prepare`]; every frame key covers it). Equal for jobs
     /// that differ only in `mode`, so a walkthrough and a full render share the solution.
-    pub indirect_scope: Option<String>,
+    pub(crate) indirect_scope: Option<String>,
     /// The job's display exposure (docs/display.md): `[display]`'s number, or the `auto`
     /// probe of frame 0 made once here and journalled (set by [`prepare`]).
-    pub display_exposure: Option<f64>,
+    pub(crate) display_exposure: Option<f64>,
 }
 
 impl JobSummary {
@@ -54,8 +54,8 @@ impl JobSummary {
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 #[error("{}{message}", if field.is_empty() { String::new() } else { format!("field `{field}`: ") })]
 pub struct JobError {
-    pub field: String,
-    pub message: String,
+    pub(crate) field: String,
+    pub(crate) message: String,
 }
 
 fn field_error(field: &str, message: impl Into<String>) -> JobError {
@@ -168,7 +168,7 @@ pub fn prepare(
 /// The content scope of a walkthrough or full job's photon solution: the job as written
 /// without its `mode`, and every frame's direct-light ray-trace key (scene digest, cameras,
 /// render settings, seed, code version).
-pub fn indirect_scope(canonical: &Value, direct_frame_keys: &[CacheKey]) -> String {
+fn indirect_scope(canonical: &Value, direct_frame_keys: &[CacheKey]) -> String {
     let mut job = canonical.clone();
     if let Some(table) = job.as_object_mut() {
         table.remove("mode");

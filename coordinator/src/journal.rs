@@ -15,7 +15,7 @@ use tokio::sync::oneshot;
 use crate::store::{Mutation, Store, StoreError};
 
 /// Resolves when a batch is durable.
-pub type Commit = oneshot::Receiver<Result<(), String>>;
+pub(crate) type Commit = oneshot::Receiver<Result<(), String>>;
 
 struct Batch {
     mutations: Vec<Mutation>,
@@ -26,13 +26,13 @@ struct Batch {
 const MAX_GROUP: usize = 4096;
 
 #[derive(Clone)]
-pub struct Journal {
+pub(crate) struct Journal {
     tx: mpsc::Sender<Batch>,
 }
 
 impl Journal {
     /// Starts the writer thread over `store`. It ends when every `Journal` clone is dropped.
-    pub fn start(store: Box<dyn Store>) -> (Journal, std::thread::JoinHandle<()>) {
+    pub(crate) fn start(store: Box<dyn Store>) -> (Journal, std::thread::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel::<Batch>();
         let handle = std::thread::Builder::new()
             .name("glimpse-journal".into())
@@ -42,7 +42,7 @@ impl Journal {
     }
 
     /// Queues `mutations`; the returned [`Commit`] resolves once they are durable.
-    pub fn write(&self, mutations: Vec<Mutation>) -> Commit {
+    pub(crate) fn write(&self, mutations: Vec<Mutation>) -> Commit {
         let (done, commit) = oneshot::channel();
         if mutations.is_empty() {
             let _ = done.send(Ok(()));
@@ -61,7 +61,7 @@ impl Journal {
     /// Queues `mutations` without waiting for them (changes that are safe to lose in a crash,
     /// such as a lease grant: its worker's completion would then be rejected and the task
     /// re-run, which content-addressed outputs make harmless).
-    pub fn write_async(&self, mutations: Vec<Mutation>) {
+    pub(crate) fn write_async(&self, mutations: Vec<Mutation>) {
         if !mutations.is_empty() {
             let _ = self.tx.send(Batch {
                 mutations,

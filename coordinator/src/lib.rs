@@ -4,17 +4,17 @@
 //!
 //! How the pieces fit: [`server::start`] opens the [`store`] (SQLite journal or memory),
 //! rebuilds the [`scheduler`] from it and serves the gRPC API; RPCs are mapped to domain
-//! types ([`model`]) in [`convert`]; the scheduler turns jobs into tasks through their
+//! types ([`model`]) in `convert`; the scheduler turns jobs into tasks through their
 //! [`plan`], leases tasks to workers, and writes every change through the group-committing
-//! [`journal`]. [`jobspec`] validates submitted job files; [`dashboard`]
+//! `journal`. [`jobspec`] validates submitted job files; `dashboard`
 //! serves the jobs' pages.
 
-pub mod convert;
-pub mod dashboard;
-pub mod delivered;
+pub(crate) mod convert;
+pub(crate) mod dashboard;
+pub(crate) mod delivered;
 pub mod ids;
 pub mod jobspec;
-pub mod journal;
+pub(crate) mod journal;
 pub mod model;
 pub mod plan;
 pub mod scheduler;

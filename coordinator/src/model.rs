@@ -1,6 +1,6 @@
 //! The coordinator's domain types: jobs, tasks, leases, workers and job events, as the
 //! scheduler holds them in memory and the [`crate::store`] journals them. The gRPC messages
-//! are mapped to and from these in [`crate::convert`] only.
+//! are mapped to and from these in `crate::convert` only.
 
 use std::collections::BTreeMap;
 
@@ -8,12 +8,12 @@ use glimpse_common::cache::CacheKey;
 use glimpse_common::job::Mode;
 use serde::{Deserialize, Serialize};
 
-pub use crate::ids::{JobId, LeaseId, TaskId, WorkerId};
+pub(crate) use crate::ids::{JobId, LeaseId, TaskId, WorkerId};
 
 /// Milliseconds since the Unix epoch (wall clock; used for display and journal timestamps).
-pub type UnixMs = i64;
+pub(crate) type UnixMs = i64;
 
-pub fn now_unix_ms() -> UnixMs {
+pub(crate) fn now_unix_ms() -> UnixMs {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_millis() as i64)
@@ -31,13 +31,13 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub fn is_terminal(self) -> bool {
+    pub(crate) fn is_terminal(self) -> bool {
         matches!(
             self,
             JobState::Succeeded | JobState::Failed | JobState::Cancelled
         )
     }
-    pub fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             JobState::Queued => "queued",
             JobState::Running => "running",
@@ -45,16 +45,6 @@ impl JobState {
             JobState::Failed => "failed",
             JobState::Cancelled => "cancelled",
         }
-    }
-    pub fn parse(s: &str) -> Option<Self> {
-        Some(match s {
-            "queued" => JobState::Queued,
-            "running" => JobState::Running,
-            "succeeded" => JobState::Succeeded,
-            "failed" => JobState::Failed,
-            "cancelled" => JobState::Cancelled,
-            _ => return None,
-        })
     }
 }
 
@@ -73,7 +63,7 @@ pub enum TaskState {
 }
 
 impl TaskState {
-    pub fn is_terminal(self) -> bool {
+    pub(crate) fn is_terminal(self) -> bool {
         matches!(
             self,
             TaskState::Succeeded | TaskState::Failed | TaskState::Cancelled
@@ -87,16 +77,6 @@ impl TaskState {
             TaskState::Failed => "failed",
             TaskState::Cancelled => "cancelled",
         }
-    }
-    pub fn parse(s: &str) -> Option<Self> {
-        Some(match s {
-            "queued" => TaskState::Queued,
-            "running" => TaskState::Running,
-            "succeeded" => TaskState::Succeeded,
-            "failed" => TaskState::Failed,
-            "cancelled" => TaskState::Cancelled,
-            _ => return None,
-        })
     }
 }
 
@@ -114,7 +94,7 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
-    pub const ALL: [TaskKind; 7] = [
+    pub(crate) const ALL: [TaskKind; 7] = [
         TaskKind::RayTrace,
         TaskKind::Warp,
         TaskKind::Photon,
@@ -134,10 +114,7 @@ impl TaskKind {
             TaskKind::Noop => "noop",
         }
     }
-    pub fn parse(s: &str) -> Option<Self> {
-        TaskKind::ALL.into_iter().find(|k| k.as_str() == s)
-    }
-    pub fn index(self) -> usize {
+    pub(crate) fn index(self) -> usize {
         self as usize
     }
 }
@@ -276,9 +253,9 @@ pub enum LogLevel {
 /// A decision a plan took from a task result ("segment 3 split, d_AQM 14.2 %").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Decision {
-    pub stage: String,
-    pub message: String,
-    pub detail: BTreeMap<String, String>,
+    pub(crate) stage: String,
+    pub(crate) message: String,
+    pub(crate) detail: BTreeMap<String, String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -55,7 +55,7 @@ pub struct TlsPaths {
 /// Everything a coordinator is started with. `Debug` is safe to log: tokens are [`Secret`]s.
 #[derive(Clone, Debug)]
 pub struct CoordinatorConfig {
-    /// gRPC address; port 0 picks a free port (see [`RunningCoordinator::addr`]).
+    /// gRPC address; port 0 picks a free port (see [`RunningCoordinator::url`]).
     pub listen: SocketAddr,
     /// SQLite journal; `None` keeps state in memory only.
     pub state_path: Option<PathBuf>,
@@ -128,10 +128,6 @@ pub struct RunningCoordinator {
 }
 
 impl RunningCoordinator {
-    /// The bound gRPC address.
-    pub fn addr(&self) -> SocketAddr {
-        self.addr
-    }
     /// `http://ADDR` (or `https://` with TLS), for clients and workers.
     pub fn url(&self) -> String {
         format!(
@@ -155,13 +151,9 @@ impl RunningCoordinator {
     pub fn cache_id(&self) -> &str {
         &self.cache_id
     }
-    /// A token that cancels the coordinator when cancelled.
-    pub fn cancel_token(&self) -> CancellationToken {
-        self.cancel.clone()
-    }
 
-    /// Resolves when the server stops (after [`Self::cancel_token`] is cancelled).
-    pub async fn wait(&mut self) -> anyhow::Result<()> {
+    /// Resolves when the server stops (after its cancellation token is cancelled).
+    async fn wait(&mut self) -> anyhow::Result<()> {
         if let Some(server) = self.server.take() {
             server.await.context("coordinator task")??;
         }
@@ -202,7 +194,7 @@ const DURATION_BUCKETS: [f64; 16] = [
 
 /// The process-wide Prometheus recorder (installed on first use; `metrics` has one global
 /// recorder, so coordinators started in one process share it).
-pub fn metrics_handle() -> &'static metrics_exporter_prometheus::PrometheusHandle {
+fn metrics_handle() -> &'static metrics_exporter_prometheus::PrometheusHandle {
     static HANDLE: OnceLock<metrics_exporter_prometheus::PrometheusHandle> = OnceLock::new();
     HANDLE.get_or_init(|| {
         let recorder = metrics_exporter_prometheus::PrometheusBuilder::new()

@@ -239,35 +239,6 @@ impl Material {
             self.roughness,
         )
     }
-
-    /// Does the material have a clear coat smooth enough to be glossy (a coat view-dependent
-    /// enough that warping it may be visibly wrong)?
-    pub fn has_glossy_coat(&self) -> bool {
-        self.clearcoat > 0.0
-            && (self.clearcoat_roughness < GLOSSY_ROUGHNESS
-                || self.clearcoat_roughness_texture.is_some())
-    }
-
-    /// The most view-dependent class any texel of the material can have.
-    pub fn most_specular_class(&self) -> MaterialClass {
-        let class = self.texel_bound_class();
-        if class == MaterialClass::Diffuse && self.has_glossy_coat() {
-            MaterialClass::Glossy
-        } else {
-            class
-        }
-    }
-
-    fn texel_bound_class(&self) -> MaterialClass {
-        let textured = self.metallic_roughness_texture.is_some();
-        let roughness = if textured { 0.0 } else { self.roughness };
-        let transmission = if self.transmission_texture.is_some() || self.transmission > 0.0 {
-            self.transmission
-        } else {
-            0.0
-        };
-        MaterialClass::of_surface(self.mirror, transmission, self.metallic, roughness)
-    }
 }
 
 #[derive(Clone, Copy, Debug, Serialize, Deserialize)]
@@ -379,13 +350,6 @@ impl Scene {
         self.meshes.iter().map(|m| m.indices.len()).sum()
     }
 
-    /// Does any material have a view-dependent (glossy, mirror, transmissive) class?
-    pub fn has_specular_materials(&self) -> bool {
-        self.materials
-            .iter()
-            .any(|m| m.most_specular_class().is_specular())
-    }
-
     /// Does the scene have any light at all (punctual or emissive triangles)?
     pub fn has_lights(&self) -> bool {
         !self.lights.is_empty()
@@ -431,12 +395,12 @@ impl Scene {
 }
 
 /// Largest distance of a vertex from the origin, metres (a light year is ~9.5e15 m).
-pub const MAX_COORDINATE_M: f32 = 1e15;
+const MAX_COORDINATE_M: f32 = 1e15;
 
 /// How to load a scene.
 #[derive(Clone, Debug, Default)]
 pub struct LoadOptions {
-    /// When the scene has no light at all, add [`Scene::default_light`] (one directional
+    /// When the scene has no light at all, add `Scene::default_light` (one directional
     /// "headlight") and warn, instead of refusing the scene. For viewing test assets that carry
     /// no lights.
     pub default_light: bool,
@@ -448,7 +412,7 @@ pub struct LoadOptions {
 
 /// Irradiance of the default light on a surface facing it, W·m⁻²: π, so that a white
 /// Lambertian surface facing it has radiance 1.
-pub const DEFAULT_LIGHT_IRRADIANCE: f32 = std::f32::consts::PI;
+const DEFAULT_LIGHT_IRRADIANCE: f32 = std::f32::consts::PI;
 
 impl Scene {
     /// The blake3 digest (hex) of everything in the scene that can change a pixel or a camera
@@ -503,7 +467,7 @@ impl Scene {
     /// [`DEFAULT_LIGHT_IRRADIANCE`] travelling along the view direction of the scene's first
     /// camera, or of [`Scene::auto_camera`] when it has none (a "headlight": everything the
     /// camera sees is lit, nothing else is added).
-    pub fn default_light(&self) -> PunctualLight {
+    fn default_light(&self) -> PunctualLight {
         let direction = match self.cameras.first() {
             Some(c) => c.rotation * DVec3::NEG_Z,
             None => self.auto_camera(64, 64).forward(),

@@ -45,7 +45,7 @@ struct Dashboard {
 }
 
 /// Serves the dashboard on `at` until `cancel`; the bound address.
-pub async fn serve(
+pub(crate) async fn serve(
     at: SocketAddr,
     sched: Arc<Scheduler>,
     submit_token: Option<Secret>,

@@ -41,12 +41,12 @@ use serde::{Deserialize, Serialize};
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
 use crate::model::{Decision, TaskKind};
 
-pub struct DynamicPlan;
+pub(super) struct DynamicPlan;
 
 /// Where the job is.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Phase {
+pub(super) enum Phase {
     #[default]
     Initial,
     Segmenting,
@@ -60,7 +60,7 @@ pub enum Phase {
 /// A segment's budget status.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum SegStatus {
+enum SegStatus {
     /// Waiting for its frames' batches.
     Tracing,
     /// A noise test is out.
@@ -73,11 +73,11 @@ pub enum SegStatus {
 
 /// One noise test: N_frame and its d_AQM (Figure 8b).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct NoisePoint {
-    pub photons_per_frame: u64,
-    pub d_aqm: f64,
+pub(super) struct NoisePoint {
+    pub(super) photons_per_frame: u64,
+    pub(super) d_aqm: f64,
     /// Mean temporal window at K (frames), when the worker reported it.
-    pub mean_window: Option<f64>,
+    mean_window: Option<f64>,
 }
 
 /// One segment (a row of Table 2). Serde-stable: report code reads these fields from
@@ -91,21 +91,21 @@ pub struct NoisePoint {
 /// * photons traced: `photons_traced` (all frames of the segment, once finished);
 /// * stop reason: `stop_reason` (a sentence; empty while the loop runs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SegmentState {
-    pub start: u32,
-    pub len: u32,
-    pub k: u32,
+pub(super) struct SegmentState {
+    start: u32,
+    len: u32,
+    pub(super) k: u32,
     /// Current (final once accepted or capped) batches per frame.
-    pub batches: u32,
-    pub doublings: u32,
-    pub status: SegStatus,
-    pub history: Vec<NoisePoint>,
+    pub(super) batches: u32,
+    pub(super) doublings: u32,
+    status: SegStatus,
+    pub(super) history: Vec<NoisePoint>,
     /// Photons traced for the segment's frames (N_frame × len), set when it finishes.
     #[serde(default)]
-    pub photons_traced: u64,
+    photons_traced: u64,
     /// Why the budget loop stopped for this segment (empty while it runs).
     #[serde(default)]
-    pub stop_reason: String,
+    pub(super) stop_reason: String,
 }
 
 impl SegmentState {
@@ -126,52 +126,52 @@ impl SegmentState {
 /// `completed[f] × batch` photons traced for frame f, `static_scene` when the scene does not
 /// move (one segment, photons valid for every frame), `phase` where the job is.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct DynamicState {
-    pub phase: Phase,
-    pub frames: u32,
+pub(super) struct DynamicState {
+    pub(super) phase: Phase,
+    frames: u32,
     /// Effective batch size B (photons).
-    pub batch: u64,
-    pub initial_batches: u32,
-    pub max_doublings: u32,
-    pub d_thr: f64,
-    pub max_window: u32,
+    pub(super) batch: u64,
+    pub(super) initial_batches: u32,
+    max_doublings: u32,
+    pub(super) d_thr: f64,
+    max_window: u32,
     /// Prefix of every photon-batch cache key (hash of the job's canonical form).
-    pub scope: String,
+    scope: String,
     /// Per frame: batches `0..requested[f]` asked for, `completed[f]` of them done.
-    pub requested: Vec<u32>,
-    pub completed: Vec<u32>,
-    pub static_scene: bool,
+    requested: Vec<u32>,
+    completed: Vec<u32>,
+    static_scene: bool,
     /// One photon set for all frames (a static scene known at submission): `requested` and
     /// `completed` have one entry (photon frame 0) and batch keys name no frame.
     #[serde(default)]
-    pub shared: bool,
+    shared: bool,
     /// Shared photons: the stored mesh solution's key, once asked for.
     #[serde(default)]
-    pub solution_key: Option<CacheKey>,
+    pub(super) solution_key: Option<CacheKey>,
     /// Shared photons: render the frames from the solution (dynamic jobs) or stop there (the
     /// photon phase of a walkthrough or full job).
     #[serde(default)]
-    pub render_frames: bool,
-    pub segments: Vec<SegmentState>,
-    pub frames_rendered: u32,
+    render_frames: bool,
+    pub(super) segments: Vec<SegmentState>,
+    frames_rendered: u32,
     /// Completed tasks and their worker time by task stage (`photons`, `segments`,
     /// `noise_test`, `frames`), for the report's time per frame. Summed in completion order,
     /// so only these sums may differ (in their last bits) between runs.
     #[serde(default)]
-    pub stage_times: std::collections::BTreeMap<String, StageTally>,
+    pub(super) stage_times: std::collections::BTreeMap<String, StageTally>,
 }
 
 /// Completed tasks of one stage and their summed CPU and wall seconds.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct StageTally {
-    pub tasks: u32,
-    pub cpu_seconds: f64,
-    pub wall_seconds: f64,
+pub(super) struct StageTally {
+    pub(super) tasks: u32,
+    pub(super) cpu_seconds: f64,
+    pub(super) wall_seconds: f64,
 }
 
 impl DynamicState {
     /// Photons traced so far, all frames.
-    pub fn photons_total(&self) -> u64 {
+    pub(super) fn photons_total(&self) -> u64 {
         self.completed.iter().map(|&c| c as u64 * self.batch).sum()
     }
 
@@ -273,7 +273,7 @@ impl DynamicState {
 
 /// Cache key of dynamic frame `frame`'s final image: a content key of the job scope, the
 /// frame and the photon budgets of its window (which batches its reconstruction reads).
-pub fn frame_key(scope: &str, frame: u32, budgets: &[FrameBudget]) -> CacheKey {
+fn frame_key(scope: &str, frame: u32, budgets: &[FrameBudget]) -> CacheKey {
     let budgets = serde_json::to_vec(budgets).expect("budgets serialise");
     CacheKey::derive(
         "dynamic-frame",
@@ -285,7 +285,7 @@ pub fn frame_key(scope: &str, frame: u32, budgets: &[FrameBudget]) -> CacheKey {
 /// form: settings, seed, fps, size) and every frame's ray-trace key (scene and animation
 /// digest, camera, render settings, seed, code version). Equal jobs on equal scenes share it,
 /// so a re-run reuses every cached batch and frame.
-pub fn job_scope(canonical: &serde_json::Value, frame_keys: &[CacheKey]) -> String {
+fn job_scope(canonical: &serde_json::Value, frame_keys: &[CacheKey]) -> String {
     let canonical = canonical.to_string();
     let mut parts: Vec<&[u8]> = vec![canonical.as_bytes()];
     parts.extend(frame_keys.iter().map(|k| k.as_str().as_bytes()));
@@ -710,7 +710,7 @@ impl Plan for DynamicPlan {
 
 impl DynamicState {
     /// The state of a job of `frames` frames with these settings, before any task.
-    pub fn new(settings: &PhotonSettings, frames: u32, scope: String) -> DynamicState {
+    fn new(settings: &PhotonSettings, frames: u32, scope: String) -> DynamicState {
         DynamicState {
             phase: Phase::Initial,
             frames,
@@ -745,7 +745,7 @@ impl DynamicState {
     /// test at frame `k`; the initial batches of photon frame 0 are the first tasks. With
     /// `render_frames` the frames are rendered from the solution once it is stored;
     /// otherwise the phase ends at `Phase::Done` with [`DynamicState::solution_key`] set.
-    pub fn start_shared(
+    pub(super) fn start_shared(
         settings: &PhotonSettings,
         frames: u32,
         scope: String,
@@ -781,7 +781,7 @@ impl DynamicState {
 impl DynamicPlan {
     /// Apply one completed dynamic task to `state` (tally its time, then the phase's rule);
     /// new tasks and decisions go to `step`.
-    pub fn advance(
+    pub(super) fn advance(
         state: &mut DynamicState,
         done: &CompletedTask<'_>,
         step: &mut PlanStep,
@@ -843,7 +843,7 @@ impl DynamicPlan {
     }
 }
 
-pub mod report;
+pub(super) mod report;
 
 #[cfg(test)]
 mod tests {

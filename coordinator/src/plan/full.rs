@@ -10,7 +10,7 @@ use glimpse_common::task::TaskParams;
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
 use crate::model::{Decision, TaskKind};
 
-pub struct FullPlan;
+pub(super) struct FullPlan;
 
 /// Whether the frame cache already holds `key`.
 pub fn frame_in_cache(cache_dir: &Path, key: &CacheKey) -> bool {

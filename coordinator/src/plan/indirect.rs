@@ -39,12 +39,12 @@ use crate::model::{Decision, JobRecord};
 const MARKER: &str = "{\"indirect_phase\":";
 
 /// A mode's plan with an optional photon phase in front (see the module header).
-pub struct WithIndirect {
+pub(super) struct WithIndirect {
     inner: Arc<dyn Plan>,
 }
 
 impl WithIndirect {
-    pub fn new(inner: Arc<dyn Plan>) -> WithIndirect {
+    pub(super) fn new(inner: Arc<dyn Plan>) -> WithIndirect {
         WithIndirect { inner }
     }
 }

@@ -4,7 +4,7 @@
 //! plans whose tasks depend on earlier results (walkthrough: an AQM result decides a split;
 //! dynamic: another decides photon doubling) survive coordinator restarts.
 //!
-//! Plans are pure: they read the job and the completed task and return a [`PlanStep`]; state
+//! Plans are pure: they read the job and the completed task and return a `PlanStep`; state
 //! they need across steps lives in `JobRecord::plan_state` (JSON), which the step replaces.
 
 mod dynamic;
@@ -26,67 +26,68 @@ use glimpse_common::cache::CacheKey;
 use glimpse_common::job::Mode;
 use glimpse_common::task::{TaskOutcome, TaskParams};
 
-pub use dynamic::{DynamicPlan, DynamicState};
-pub use full::{FullPlan, frame_in_cache};
-pub use indirect::WithIndirect;
-pub use noop::NoopPlan;
-pub use walkthrough::{WalkState, WalkthroughPlan};
+use dynamic::DynamicPlan;
+use full::FullPlan;
+pub use full::frame_in_cache;
+use indirect::WithIndirect;
+use noop::NoopPlan;
+use walkthrough::WalkthroughPlan;
 
 use crate::jobspec::JobSummary;
 use crate::model::{Decision, JobRecord, TaskKind, TaskRecord};
 
 /// What a plan sees of its job.
-pub struct JobContext<'a> {
-    pub job: &'a JobRecord,
-    pub summary: &'a JobSummary,
+pub(crate) struct JobContext<'a> {
+    pub(crate) job: &'a JobRecord,
+    pub(crate) summary: &'a JobSummary,
     /// The shared frame cache as the coordinator sees it (to skip frames already there).
-    pub cache_dir: &'a Path,
+    pub(crate) cache_dir: &'a Path,
     /// Tasks of the job not yet terminal, not counting the one just completed.
-    pub open_tasks: usize,
+    pub(crate) open_tasks: usize,
 }
 
 /// A task a plan asks for.
 #[derive(Clone, Debug, PartialEq)]
-pub struct NewTask {
-    pub kind: TaskKind,
+pub(crate) struct NewTask {
+    pub(crate) kind: TaskKind,
     /// Progress stage ("frames", "keyframes", "aqm", …).
-    pub stage: String,
-    pub params: TaskParams,
-    pub input_keys: Vec<CacheKey>,
-    pub output_keys: Vec<CacheKey>,
+    pub(crate) stage: String,
+    pub(crate) params: TaskParams,
+    pub(crate) input_keys: Vec<CacheKey>,
+    pub(crate) output_keys: Vec<CacheKey>,
     /// Added to the job's priority (a plan runs critical-path tasks first).
-    pub priority_offset: i32,
+    pub(crate) priority_offset: i32,
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub enum PlanEnd {
+pub(crate) enum PlanEnd {
     Succeeded,
     Failed(String),
 }
 
 /// What a plan decided from the spec or from one result.
 #[derive(Clone, Debug, Default, PartialEq)]
-pub struct PlanStep {
-    pub new_tasks: Vec<NewTask>,
-    pub decisions: Vec<Decision>,
+pub(crate) struct PlanStep {
+    pub(crate) new_tasks: Vec<NewTask>,
+    pub(crate) decisions: Vec<Decision>,
     /// Frames finished by this step: (frame index, cache key).
-    pub frames_done: Vec<(u32, CacheKey)>,
+    pub(crate) frames_done: Vec<(u32, CacheKey)>,
     /// Replaces `JobRecord::plan_state` when set.
-    pub plan_state: Option<String>,
+    pub(crate) plan_state: Option<String>,
     /// The job ends after this step.
-    pub done: Option<PlanEnd>,
+    pub(crate) done: Option<PlanEnd>,
 }
 
 /// A completed task as the plan receives it.
-pub struct CompletedTask<'a> {
-    pub task: &'a TaskRecord,
-    pub params: TaskParams,
-    pub outcome: TaskOutcome,
+pub(crate) struct CompletedTask<'a> {
+    pub(crate) task: &'a TaskRecord,
+    pub(crate) params: TaskParams,
+    pub(crate) outcome: TaskOutcome,
 }
 
 impl CompletedTask<'_> {
     /// The cache key of the task's one output (a frame task's frame), as its record holds it.
-    pub fn only_output(&self) -> Option<&CacheKey> {
+    fn only_output(&self) -> Option<&CacheKey> {
         match self.task.output_keys.as_slice() {
             [key] => Some(key),
             _ => None,
@@ -94,7 +95,7 @@ impl CompletedTask<'_> {
     }
 }
 
-pub trait Plan: Send + Sync {
+pub(crate) trait Plan: Send + Sync {
     fn name(&self) -> &'static str;
     /// The first tasks of a job (and frames found already done).
     fn initial_tasks(&self, ctx: &JobContext<'_>) -> PlanStep;
@@ -109,7 +110,7 @@ pub trait Plan: Send + Sync {
 
 /// The plan for a job's mode. Walkthrough and full plans run behind [`WithIndirect`], which
 /// adds the photon phase of jobs with `indirect = "photons"`.
-pub fn for_mode(mode: Mode) -> Arc<dyn Plan> {
+pub(crate) fn for_mode(mode: Mode) -> Arc<dyn Plan> {
     match mode {
         Mode::Noop => Arc::new(NoopPlan),
         Mode::Walkthrough => Arc::new(WithIndirect::new(Arc::new(WalkthroughPlan))),

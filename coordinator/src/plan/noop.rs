@@ -6,7 +6,7 @@ use glimpse_common::task::TaskParams;
 use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep};
 use crate::model::TaskKind;
 
-pub struct NoopPlan;
+pub(super) struct NoopPlan;
 
 impl Plan for NoopPlan {
     fn name(&self) -> &'static str {

@@ -5,13 +5,13 @@ use crate::jobspec::{self, JobSummary};
 use crate::model::{JobRecord, JobState, TaskRecord, TaskState};
 
 /// The cache key named `name` in a test (a real content key, so it parses).
-pub fn key(name: &str) -> glimpse_common::cache::CacheKey {
+pub(super) fn key(name: &str) -> glimpse_common::cache::CacheKey {
     glimpse_common::cache::CacheKey::derive("test", &[name.as_bytes()])
 }
 
 /// The summary of a job of `mode` with `frames` frames and `[photons]` = `photons`, as
 /// [`jobspec::validate`] makes it (no scene read: no frame keys, nothing else derived).
-pub fn summary(mode: &str, frames: u32, photons: serde_json::Value) -> JobSummary {
+pub(super) fn summary(mode: &str, frames: u32, photons: serde_json::Value) -> JobSummary {
     let job = serde_json::json!({
         "scene": "scene.obj",
         "mode": mode,
@@ -23,7 +23,7 @@ pub fn summary(mode: &str, frames: u32, photons: serde_json::Value) -> JobSummar
 }
 
 /// A running job of `mode` with `frames` frames and no plan state yet.
-pub fn job(mode: &str, frames: u32) -> JobRecord {
+pub(super) fn job(mode: &str, frames: u32) -> JobRecord {
     JobRecord {
         id: "job-1".into(),
         name: "t".into(),
@@ -45,7 +45,7 @@ pub fn job(mode: &str, frames: u32) -> JobRecord {
 }
 
 /// `t` as a succeeded task that took `cpu_seconds` of CPU and as many wall seconds.
-pub fn task_record(t: &NewTask, cpu_seconds: f64) -> TaskRecord {
+pub(super) fn task_record(t: &NewTask, cpu_seconds: f64) -> TaskRecord {
     TaskRecord {
         id: "t".into(),
         job_id: "job-1".into(),

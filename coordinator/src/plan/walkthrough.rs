@@ -36,30 +36,30 @@ use super::{CompletedTask, JobContext, NewTask, Plan, PlanEnd, PlanStep, frame_i
 use crate::model::{Decision, TaskKind};
 
 /// Half-width of the antialiasing window, frames (docs/render-spec.md B8: M = 2).
-pub const AA_RADIUS: u32 = 2;
+const AA_RADIUS: u32 = 2;
 
 /// What the tree needs of the job.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct WalkConfig {
-    pub frames: u32,
+struct WalkConfig {
+    frames: u32,
     /// N+1, keyframes included (≥ 2).
-    pub initial_segment: u32,
-    pub split_threshold_pct: f64,
-    pub antialias: bool,
-    pub aa_radius: u32,
+    initial_segment: u32,
+    split_threshold_pct: f64,
+    antialias: bool,
+    aa_radius: u32,
     /// The thresholds an in-between's assembly depends on beyond its inputs (mask a's speed,
     /// mask b's per-pixel contrast): they enter its cache key, so a job that changes them does
     /// not reuse another's in-betweens. (Older plan states lack them: 0.)
     #[serde(default)]
-    pub slow_flow_deg_s: f64,
+    slow_flow_deg_s: f64,
     #[serde(default)]
-    pub specular_pixel_contrast: f64,
+    specular_pixel_contrast: f64,
 }
 
 /// Where a segment is in its life.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum SegmentState {
+enum SegmentState {
     /// Waiting for its keyframes.
     Keys,
     /// Its evaluation task is out.
@@ -76,65 +76,65 @@ pub enum SegmentState {
 
 /// One node of the split tree (also the Figure 6a record).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Segment {
-    pub k0: u32,
-    pub k1: u32,
+struct Segment {
+    k0: u32,
+    k1: u32,
     /// 0 for the initial segments.
-    pub depth: u32,
-    pub state: SegmentState,
+    depth: u32,
+    state: SegmentState,
     /// AQM global measure at `mid`, % (once evaluated).
-    pub d_global: Option<f64>,
+    d_global: Option<f64>,
     /// Specular objects the evaluation selected (applied to every in-between).
-    pub specular_objects: Vec<u32>,
+    specular_objects: Vec<u32>,
     /// The evaluation's other measures (masked pixel counts at `mid`).
-    pub measures: BTreeMap<String, f64>,
+    measures: BTreeMap<String, f64>,
 }
 
 impl Segment {
-    pub fn mid(&self) -> u32 {
+    fn mid(&self) -> u32 {
         self.k0 + (self.k1 - self.k0) / 2
     }
-    pub fn label(&self) -> String {
+    fn label(&self) -> String {
         format!("segment {}–{} (depth {})", self.k0, self.k1, self.depth)
     }
 }
 
 /// One frame of the job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct FrameSlot {
+struct FrameSlot {
     /// Key of the fully ray-traced frame (the `full` plan's).
-    pub full_key: CacheKey,
+    full_key: CacheKey,
     /// A ray trace of this frame as a keyframe was asked for.
-    pub trace_requested: bool,
+    trace_requested: bool,
     /// The frame is a ray-traced keyframe.
-    pub is_key: bool,
+    is_key: bool,
     /// The frame before antialiasing (keyframe, assembled in-between or static copy).
-    pub assembled: Option<CacheKey>,
+    assembled: Option<CacheKey>,
     /// The antialias task was created.
-    pub aa_requested: bool,
+    aa_requested: bool,
     /// The finished frame.
-    pub final_key: Option<CacheKey>,
+    final_key: Option<CacheKey>,
     /// Per-reason pixel counts reported by the assembly (Table 1; empty for keyframes and
     /// static copies).
-    pub counts: BTreeMap<String, f64>,
+    counts: BTreeMap<String, f64>,
 }
 
 /// The whole plan state (serialised into `JobRecord::plan_state`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct WalkState {
-    pub config: WalkConfig,
+pub(super) struct WalkState {
+    config: WalkConfig,
     /// Per frame, the first frame of its run of identical cameras.
-    pub camera_class: Vec<u32>,
+    camera_class: Vec<u32>,
     /// Every segment ever created, sorted by (k0, k1).
-    pub segments: Vec<Segment>,
-    pub frames: Vec<FrameSlot>,
+    segments: Vec<Segment>,
+    frames: Vec<FrameSlot>,
     /// Segments where the recursion bottomed out (split to 2 frames), sorted.
-    pub bottomed_out: Vec<(u32, u32)>,
+    bottomed_out: Vec<(u32, u32)>,
 }
 
 impl FrameSlot {
     /// A frame whose full ray trace is `full_key`, nothing asked for yet.
-    pub fn new(full_key: CacheKey) -> FrameSlot {
+    fn new(full_key: CacheKey) -> FrameSlot {
         FrameSlot {
             full_key,
             trace_requested: false,
@@ -162,7 +162,7 @@ impl WalkState {
     /// The initial state and first step. `full_keys[f]` is frame f's ray-trace key;
     /// `camera_class[f]` is equal for consecutive frames with identical cameras; `cached(key)`
     /// says a key is already in the frame cache.
-    pub fn start(
+    fn start(
         config: WalkConfig,
         full_keys: Vec<CacheKey>,
         camera_class: Vec<u32>,
@@ -455,7 +455,7 @@ impl WalkState {
 
     /// One completed task: its parameters, the cache keys it wrote (its record's, first the
     /// frame) and its outcome.
-    pub fn on_complete(
+    fn on_complete(
         &mut self,
         params: &TaskParams,
         outputs: &[CacheKey],
@@ -627,7 +627,7 @@ impl WalkState {
     }
 
     /// The keyframes (ray-traced frames), ascending.
-    pub fn keyframes(&self) -> Vec<u32> {
+    fn keyframes(&self) -> Vec<u32> {
         (0..self.config.frames)
             .filter(|&f| self.frames[f as usize].is_key)
             .collect()
@@ -635,7 +635,7 @@ impl WalkState {
 }
 
 /// The plan behind `mode = "walkthrough"`.
-pub struct WalkthroughPlan;
+pub(super) struct WalkthroughPlan;
 
 fn config_of(ctx: &JobContext<'_>) -> Result<(WalkConfig, Vec<u32>), String> {
     let job_path = Path::new(&ctx.job.base_dir).join("job.toml");
@@ -724,6 +724,6 @@ impl Plan for WalkthroughPlan {
     }
 }
 
-pub mod report;
+pub(super) mod report;
 #[cfg(test)]
 mod tests;

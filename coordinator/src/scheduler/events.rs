@@ -17,7 +17,7 @@ const LOG_BACKLOG: usize = 1000;
 pub(super) const EVENT_BUFFER: usize = 1024;
 
 #[derive(Clone, Debug, PartialEq)]
-pub enum JobEventKind {
+pub(crate) enum JobEventKind {
     Snapshot(JobView),
     Progress(JobView),
     Decision(Decision),
@@ -25,18 +25,18 @@ pub enum JobEventKind {
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub struct JobEvent {
-    pub sequence: u64,
-    pub kind: JobEventKind,
+pub(crate) struct JobEvent {
+    pub(crate) sequence: u64,
+    pub(crate) kind: JobEventKind,
 }
 
 /// What `WatchJob` starts from: the current state, recent log lines, and the live feed
 /// (subscribed under the same lock, so nothing falls between them).
-pub struct Watch {
-    pub snapshot: JobEvent,
-    pub backlog: Vec<JobEvent>,
+pub(crate) struct Watch {
+    pub(crate) snapshot: JobEvent,
+    pub(crate) backlog: Vec<JobEvent>,
     /// `None` when the job has already ended.
-    pub live: Option<broadcast::Receiver<Arc<JobEvent>>>,
+    pub(crate) live: Option<broadcast::Receiver<Arc<JobEvent>>>,
 }
 
 /// Appends a log event to the job's backlog, dropping the oldest beyond [`LOG_BACKLOG`].

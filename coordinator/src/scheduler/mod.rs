@@ -1,5 +1,5 @@
 //! The scheduler: jobs, tasks, workers and leases in memory, every change journalled
-//! through [`Journal`]. This is the coordinator's state machine; [`crate::server`] exposes it
+//! through `Journal`. This is the coordinator's state machine; [`crate::server`] exposes it
 //! over gRPC.
 //!
 //! Scheduling: queued tasks are ordered by priority (higher first), then by job submission,
@@ -43,12 +43,12 @@ use crate::model::*;
 use crate::plan::{self, JobContext, Plan};
 use crate::store::{Mutation, Snapshot};
 
-pub use events::{JobEvent, JobEventKind, Watch};
-pub use requests::{
+pub(crate) use events::{JobEvent, JobEventKind, Watch};
+pub(crate) use requests::{
     CompleteRequest, FailRequest, LeaseRef, LeasedTask, RegisterRequest, RegisterResponse,
     SubmitRequest, SubmitResponse,
 };
-pub use views::{JobView, StageView, WorkerView};
+pub use views::{JobView, WorkerView};
 
 use events::EVENT_BUFFER;
 use index::{DispatchIndex, QueueKey};
@@ -59,19 +59,19 @@ use views::{job_view, view_of};
 /// Scheduling and failure policy.
 #[derive(Clone, Debug)]
 pub struct Policy {
-    pub lease_ttl: Duration,
-    pub heartbeat_interval: Duration,
+    pub(crate) lease_ttl: Duration,
+    pub(crate) heartbeat_interval: Duration,
     /// Failures (task faults and lease expiries) after which a task, and its job, fail.
-    pub max_attempts: u32,
+    pub(crate) max_attempts: u32,
     /// Failures of one task kind in one job after which a worker gets no more of them.
-    pub blocklist_after: u32,
+    pub(crate) blocklist_after: u32,
     /// A worker reporting less free cache space than this gets no lease.
-    pub min_cache_free_bytes: u64,
+    pub(crate) min_cache_free_bytes: u64,
     pub cache_dir: PathBuf,
     /// Accept `mode = "noop"` jobs (empty tasks: the dispatch benchmark and protocol tests).
-    pub allow_noop_jobs: bool,
+    pub(crate) allow_noop_jobs: bool,
     /// Resolves each job's `auto` exposure at submission (`None`: the workers do).
-    pub exposure_probe: Option<Arc<dyn ExposureProbe>>,
+    pub(crate) exposure_probe: Option<Arc<dyn ExposureProbe>>,
 }
 
 impl Default for Policy {
@@ -89,7 +89,7 @@ impl Default for Policy {
     }
 }
 
-/// Errors that cross the RPC boundary; [`crate::convert`] maps them to gRPC codes.
+/// Errors that cross the RPC boundary; `crate::convert` maps them to gRPC codes.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum SchedError {
     #[error("{0} not found")]
@@ -250,7 +250,11 @@ fn boot_nonce() -> String {
 
 impl Scheduler {
     /// Rebuilds the index from `snapshot` (what the store held) and starts scheduling.
-    pub fn new(policy: Policy, journal: Journal, snapshot: Snapshot) -> Result<Self, SchedError> {
+    pub(crate) fn new(
+        policy: Policy,
+        journal: Journal,
+        snapshot: Snapshot,
+    ) -> Result<Self, SchedError> {
         let state = State::restore(snapshot, policy.lease_ttl, Instant::now())?;
         for kind in TaskKind::ALL {
             state.index.publish_queue_depth(kind);
@@ -287,7 +291,7 @@ impl Scheduler {
     // Job API
     // ---------------------------------------------------------------------------------
 
-    pub async fn submit(&self, req: SubmitRequest) -> Result<SubmitResponse, SchedError> {
+    pub(crate) async fn submit(&self, req: SubmitRequest) -> Result<SubmitResponse, SchedError> {
         // Cheap checks first, then (off the async runtime) the scene and the frame keys.
         submission::check_request(&req, &self.policy)?;
         if let Some(id) = self.lock().resubmitted(&req)? {
@@ -317,12 +321,12 @@ impl Scheduler {
 
     /// A receiver that sees a new value whenever any job has an event (progress, a decision,
     /// a log line, its end).
-    pub fn subscribe_changes(&self) -> tokio::sync::watch::Receiver<u64> {
+    pub(crate) fn subscribe_changes(&self) -> tokio::sync::watch::Receiver<u64> {
         self.lock().changes.subscribe()
     }
 
     /// The most recent log lines of job `job_id` (up to `lines`), oldest first.
-    pub fn recent_logs(&self, job_id: &str, lines: usize) -> Vec<LogLine> {
+    pub(crate) fn recent_logs(&self, job_id: &str, lines: usize) -> Vec<LogLine> {
         let st = self.lock();
         let Some(job) = st.jobs.get(job_id) else {
             return Vec::new();
@@ -347,7 +351,10 @@ impl Scheduler {
     }
 
     /// The job's plan report (`Plan::report`) and its mode.
-    pub fn job_report(&self, job_id: &str) -> Result<(String, serde_json::Value), SchedError> {
+    pub(crate) fn job_report(
+        &self,
+        job_id: &str,
+    ) -> Result<(String, serde_json::Value), SchedError> {
         let st = self.lock();
         let job = st
             .jobs
@@ -375,7 +382,7 @@ impl Scheduler {
             .collect()
     }
 
-    pub fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {
+    pub(crate) fn list_jobs(&self, states: &[JobState], limit: usize) -> Vec<JobView> {
         let st = self.lock();
         let limit = if limit == 0 { usize::MAX } else { limit };
         st.job_order
@@ -387,7 +394,11 @@ impl Scheduler {
             .collect()
     }
 
-    pub async fn cancel_job(&self, job_id: &str, reason: &str) -> Result<JobView, SchedError> {
+    pub(crate) async fn cancel_job(
+        &self,
+        job_id: &str,
+        reason: &str,
+    ) -> Result<JobView, SchedError> {
         let (view, commit) = {
             let mut st = self.lock();
             let job = st
@@ -411,7 +422,7 @@ impl Scheduler {
         Ok(view)
     }
 
-    pub fn watch(&self, job_id: &str, backlog_lines: usize) -> Result<Watch, SchedError> {
+    pub(crate) fn watch(&self, job_id: &str, backlog_lines: usize) -> Result<Watch, SchedError> {
         let st = self.lock();
         let job = st
             .jobs
@@ -435,7 +446,7 @@ impl Scheduler {
     }
 
     /// A current snapshot (for a watcher that fell behind the live feed).
-    pub fn snapshot_event(&self, job_id: &str) -> Option<JobEvent> {
+    pub(crate) fn snapshot_event(&self, job_id: &str) -> Option<JobEvent> {
         let st = self.lock();
         st.jobs.get(job_id).map(|job| JobEvent {
             sequence: job.next_event_seq - 1,
@@ -474,7 +485,10 @@ impl Scheduler {
     // Worker API
     // ---------------------------------------------------------------------------------
 
-    pub async fn register(&self, req: RegisterRequest) -> Result<RegisterResponse, SchedError> {
+    pub(crate) async fn register(
+        &self,
+        req: RegisterRequest,
+    ) -> Result<RegisterResponse, SchedError> {
         let (resp, commit) = {
             let mut st = self.lock();
             let now = Instant::now();
@@ -588,7 +602,7 @@ impl Scheduler {
 
     /// Long poll for a task: returns one as soon as the worker may run one, or `None` after
     /// `wait`.
-    pub async fn lease(
+    pub(crate) async fn lease(
         &self,
         worker_id: &str,
         epoch: u64,
@@ -715,7 +729,7 @@ impl Scheduler {
 
     /// Renews the leases the worker names; answers the ones it must abandon, and whether it
     /// must register again.
-    pub fn heartbeat(
+    pub(crate) fn heartbeat(
         &self,
         worker_id: &str,
         epoch: u64,
@@ -757,7 +771,7 @@ impl Scheduler {
 
     /// Accepts a completion if its lease is current (or was accepted before: idempotent per
     /// `(task, attempt)`); returns whether it is accepted.
-    pub async fn complete(&self, req: CompleteRequest) -> Result<bool, SchedError> {
+    pub(crate) async fn complete(&self, req: CompleteRequest) -> Result<bool, SchedError> {
         let commit = {
             let mut st = self.lock();
             let Some(task) = st.tasks.get(&req.lease.task_id) else {
@@ -793,7 +807,7 @@ impl Scheduler {
         Ok(true)
     }
 
-    pub async fn fail(&self, req: FailRequest) -> Result<(), SchedError> {
+    pub(crate) async fn fail(&self, req: FailRequest) -> Result<(), SchedError> {
         let commit = {
             let mut st = self.lock();
             if !Self::lease_is_current(&st, req.worker_id.as_str(), req.epoch, &req.lease) {
@@ -807,7 +821,7 @@ impl Scheduler {
         Self::durable(commit).await
     }
 
-    pub async fn release(
+    pub(crate) async fn release(
         &self,
         worker_id: &str,
         epoch: u64,
@@ -827,7 +841,13 @@ impl Scheduler {
     }
 
     /// Appends worker log lines to a job's log (only while the lease is current).
-    pub fn report_log(&self, worker_id: &str, epoch: u64, lease: &LeaseRef, lines: Vec<LogLine>) {
+    pub(crate) fn report_log(
+        &self,
+        worker_id: &str,
+        epoch: u64,
+        lease: &LeaseRef,
+        lines: Vec<LogLine>,
+    ) {
         let mut st = self.lock();
         if !Self::lease_is_current(&st, worker_id, epoch, lease) {
             return;
@@ -866,7 +886,7 @@ impl Scheduler {
 
     /// Requeues every task whose lease has expired and marks silent workers dead. Returns the
     /// number of leases that expired.
-    pub fn expire_leases(&self) -> usize {
+    pub(crate) fn expire_leases(&self) -> usize {
         let now = Instant::now();
         let mut st = self.lock();
         let expired = st.leases.expired(now);

@@ -9,22 +9,22 @@ use crate::model::{JobId, JobRecord, TaskId, TaskKind, UnixMs, WorkerId, WorkerR
 
 /// One stage's counters as shown to clients.
 #[derive(Clone, Debug, Default, PartialEq)]
-pub struct StageView {
-    pub stage: String,
-    pub done: u64,
-    pub total: u64,
-    pub running: u64,
-    pub failed: u64,
+pub(crate) struct StageView {
+    pub(crate) stage: String,
+    pub(crate) done: u64,
+    pub(crate) total: u64,
+    pub(crate) running: u64,
+    pub(crate) failed: u64,
 }
 
 /// A job's status as shown to clients.
 #[derive(Clone, Debug, PartialEq)]
 pub struct JobView {
-    pub record: JobRecord,
-    pub frames_done: u32,
-    pub stages: Vec<StageView>,
+    pub(crate) record: JobRecord,
+    pub(crate) frames_done: u32,
+    pub(crate) stages: Vec<StageView>,
     /// Why the job makes no progress now ("" when it does or is finished).
-    pub waiting: String,
+    pub(crate) waiting: String,
     /// CPU time the workers reported for the job's completed tasks, in seconds.
     pub worker_cpu_seconds: f64,
 }
@@ -33,8 +33,8 @@ pub struct JobView {
 pub struct WorkerView {
     pub record: WorkerRecord,
     pub alive: bool,
-    pub last_heartbeat_unix_ms: UnixMs,
-    pub running_task_ids: Vec<TaskId>,
+    pub(crate) last_heartbeat_unix_ms: UnixMs,
+    pub(crate) running_task_ids: Vec<TaskId>,
     /// The unfinished jobs and task kinds the worker is blocklisted for (it failed them
     /// `Policy::blocklist_after` times), in job order.
     pub blocklisted: Vec<(JobId, TaskKind)>,

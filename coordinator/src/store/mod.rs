@@ -66,7 +66,7 @@ pub trait Store: Send + 'static {
 }
 
 /// Opens the store a coordinator is configured with: SQLite at `path`, or in memory.
-pub fn open(path: Option<&std::path::Path>) -> Result<Box<dyn Store>, StoreError> {
+pub(crate) fn open(path: Option<&std::path::Path>) -> Result<Box<dyn Store>, StoreError> {
     match path {
         Some(path) => Ok(Box::new(SqliteStore::open(path)?)),
         None => Ok(Box::new(MemoryStore::default())),

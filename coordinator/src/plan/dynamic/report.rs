@@ -32,21 +32,21 @@ use super::{DynamicState, Phase, SegStatus};
 pub struct DynamicReport {
     /// Always `dynamic`.
     pub mode: String,
-    pub phase: Phase,
-    pub frames: u32,
-    pub static_scene: bool,
-    pub shared_photons: bool,
+    phase: Phase,
+    frames: u32,
+    static_scene: bool,
+    shared_photons: bool,
     pub d_thr_pct: f64,
     pub batch_size: u64,
     pub initial_per_frame: u64,
-    pub max_doublings: u32,
+    max_doublings: u32,
     /// The largest N_frame the loop may reach: N0 · 2^max_doublings.
-    pub n_max: u64,
-    pub max_window_frames: u32,
+    n_max: u64,
+    max_window_frames: u32,
     pub segments: Vec<SegmentReport>,
     pub photons: PhotonCounts,
     /// `None` when the plan state holds no per-stage tallies.
-    pub time: Option<TimeReport>,
+    time: Option<TimeReport>,
 }
 
 impl DynamicReport {
@@ -65,28 +65,28 @@ pub struct SegmentReport {
     pub start: u32,
     /// The segment's last frame (inclusive).
     pub end: u32,
-    pub frames: u32,
+    frames: u32,
     /// The central frame the noise test looks at.
     pub k: u32,
     pub n_frame: u64,
-    pub fmax: u32,
-    pub mean_window_at_k: Option<f64>,
-    pub doublings: u32,
+    fmax: u32,
+    mean_window_at_k: Option<f64>,
+    doublings: u32,
     /// `tracing`, `testing`, `accepted` or `noise_floor_not_reached`.
-    pub status: String,
-    pub stop: StopReport,
+    status: String,
+    stop: StopReport,
     pub d_aqm_curve: Vec<CurvePoint>,
-    pub photons: u64,
+    photons: u64,
 }
 
 /// Why a segment's doubling loop ended.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
-pub struct StopReport {
+struct StopReport {
     /// `threshold_met`, `cap_reached` or `running`.
-    pub reason: String,
+    reason: String,
     /// The plan's own sentence (`SegmentState::stop_reason`).
-    pub message: String,
+    message: String,
 }
 
 /// One noise test at K: photons per frame tried and the d_AQM it gave.
@@ -95,7 +95,7 @@ pub struct StopReport {
 pub struct CurvePoint {
     pub n_frame: u64,
     pub d_aqm_pct: f64,
-    pub mean_window: Option<f64>,
+    mean_window: Option<f64>,
 }
 
 /// Photons traced, in total and per frame.
@@ -103,25 +103,25 @@ pub struct CurvePoint {
 #[serde(default)]
 pub struct PhotonCounts {
     pub total: u64,
-    pub mean_per_frame: Option<f64>,
-    pub min_per_frame: Option<u64>,
-    pub max_per_frame: Option<u64>,
+    mean_per_frame: Option<f64>,
+    min_per_frame: Option<u64>,
+    max_per_frame: Option<u64>,
     pub per_frame: Vec<u64>,
 }
 
 /// Worker time from the plan's per-stage tallies.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
-pub struct TimeReport {
+struct TimeReport {
     /// Always `plan_state`.
-    pub source: String,
-    pub cpu_seconds: f64,
-    pub task_wall_seconds: f64,
-    pub cpu_seconds_per_frame: Option<f64>,
-    pub indirect_cpu_seconds_per_frame: Option<f64>,
-    pub render_cpu_seconds_per_frame: Option<f64>,
-    pub noise_test_cpu_seconds_per_iteration: Option<f64>,
-    pub by_stage: BTreeMap<String, super::StageTally>,
+    source: String,
+    cpu_seconds: f64,
+    task_wall_seconds: f64,
+    cpu_seconds_per_frame: Option<f64>,
+    indirect_cpu_seconds_per_frame: Option<f64>,
+    render_cpu_seconds_per_frame: Option<f64>,
+    noise_test_cpu_seconds_per_iteration: Option<f64>,
+    by_stage: BTreeMap<String, super::StageTally>,
 }
 
 /// Why a segment's doubling loop ended: a reason code and the plan's own sentence
@@ -188,12 +188,12 @@ fn time(state: &DynamicState) -> Option<TimeReport> {
 }
 
 /// The dynamic plan's `report.json` section (see the module header for its fields) as JSON.
-pub fn plan_report(state: &DynamicState) -> Value {
+pub(super) fn plan_report(state: &DynamicState) -> Value {
     serde_json::to_value(build(state)).unwrap_or(Value::Null)
 }
 
 /// The dynamic plan's `report.json` section of `state`.
-pub fn build(state: &DynamicState) -> DynamicReport {
+fn build(state: &DynamicState) -> DynamicReport {
     let segments: Vec<SegmentReport> = state
         .segments
         .iter()

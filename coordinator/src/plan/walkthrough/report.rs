@@ -34,7 +34,7 @@ use glimpse_common::task::walk_measures as m;
 
 /// The role of a frame in the walkthrough.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum FrameRole {
+enum FrameRole {
     /// Ray traced in full.
     Keyframe,
     /// Derived from the two keyframes of its segment by warping (plus masked ray tracing).
@@ -44,7 +44,7 @@ pub enum FrameRole {
 }
 
 impl FrameRole {
-    pub fn as_str(self) -> &'static str {
+    fn as_str(self) -> &'static str {
         match self {
             FrameRole::Keyframe => "keyframe",
             FrameRole::Inbetween => "in-between",
@@ -55,16 +55,16 @@ impl FrameRole {
 
 /// % of a frame's pixels ray traced, per reason (disjoint; B9's priority order).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct ReasonPct {
-    pub slow_motion: f64,
-    pub specular: f64,
+struct ReasonPct {
+    slow_motion: f64,
+    specular: f64,
     /// Holes and validation failures ("IBR occlusions").
-    pub holes: f64,
-    pub keyframe: f64,
+    holes: f64,
+    keyframe: f64,
 }
 
 impl ReasonPct {
-    pub fn total(&self) -> f64 {
+    fn total(&self) -> f64 {
         self.slow_motion + self.specular + self.holes + self.keyframe
     }
 }
@@ -100,17 +100,17 @@ pub struct WalkthroughReport {
     pub mode: String,
     pub config: ReportConfig,
     pub keyframes: Vec<u32>,
-    pub frame_roles: RoleCounts,
+    frame_roles: RoleCounts,
     /// The paper's Table 1: the mean over all frames of each percentage.
     pub table1: RayTracedPct,
-    pub specular_view_dependent_pct: f64,
-    pub specular_warped_pct: f64,
+    specular_view_dependent_pct: f64,
+    specular_warped_pct: f64,
     pub frames: Vec<FrameReport>,
     pub segments: Vec<SegmentReport>,
-    pub splits: Vec<SplitReport>,
+    splits: Vec<SplitReport>,
     /// `[k0, k1]` of the segments where the recursion reached 2 frames.
-    pub bottomed_out: Vec<[u32; 2]>,
-    pub tasks: TaskCounts,
+    bottomed_out: Vec<[u32; 2]>,
+    tasks: TaskCounts,
 }
 
 impl WalkthroughReport {
@@ -125,22 +125,22 @@ impl WalkthroughReport {
 #[serde(default)]
 pub struct ReportConfig {
     pub frames: u32,
-    pub initial_segment: u32,
+    initial_segment: u32,
     pub split_threshold_pct: f64,
-    pub antialias: bool,
-    pub aa_radius: u32,
-    pub specular_pixel_contrast: f64,
+    antialias: bool,
+    aa_radius: u32,
+    specular_pixel_contrast: f64,
 }
 
 /// How many frames have each role.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default)]
-pub struct RoleCounts {
-    pub keyframe: usize,
+struct RoleCounts {
+    keyframe: usize,
     #[serde(rename = "in-between")]
-    pub inbetween: usize,
+    inbetween: usize,
     #[serde(rename = "static copy")]
-    pub static_copy: usize,
+    static_copy: usize,
 }
 
 /// One frame: its role, the segment that produced it, the % of its pixels ray traced per
@@ -152,9 +152,9 @@ pub struct FrameReport {
     /// `keyframe`, `in-between` or `static copy` ([`FrameRole::as_str`]).
     pub role: String,
     /// `[k0, k1]`; `None` for a keyframe.
-    pub segment: Option<[u32; 2]>,
+    segment: Option<[u32; 2]>,
     pub ray_traced_pct: RayTracedPct,
-    pub pixels: BTreeMap<String, f64>,
+    pixels: BTreeMap<String, f64>,
 }
 
 /// One node of the split tree.
@@ -168,31 +168,31 @@ pub struct SegmentReport {
     /// The AQM's global measure of the segment's two predictions, %; `None` if not evaluated.
     pub d_global: Option<f64>,
     /// `split`, `assembled`, `leaf`, `static` or `pending`.
-    pub outcome: String,
-    pub specular_objects: Vec<u32>,
+    outcome: String,
+    specular_objects: Vec<u32>,
 }
 
 /// A split: the parent's measure and its two children's (`None` for a child never evaluated).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
-pub struct SplitReport {
-    pub k0: u32,
-    pub k1: u32,
-    pub mid: u32,
-    pub depth: u32,
-    pub d_global_before: Option<f64>,
-    pub d_global_after: [Option<f64>; 2],
+struct SplitReport {
+    k0: u32,
+    k1: u32,
+    mid: u32,
+    depth: u32,
+    d_global_before: Option<f64>,
+    d_global_after: [Option<f64>; 2],
 }
 
 /// How many tasks of each kind the plan created.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default)]
-pub struct TaskCounts {
+struct TaskCounts {
     /// Keyframes found in the cache were not traced again; they are counted here.
-    pub ray_trace: usize,
-    pub evaluate: usize,
-    pub assemble: usize,
-    pub antialias: usize,
+    ray_trace: usize,
+    evaluate: usize,
+    assemble: usize,
+    antialias: usize,
 }
 
 fn outcome(state: SegmentState) -> &'static str {
@@ -216,7 +216,7 @@ fn producing_segment(state: &WalkState, f: u32) -> Option<&Segment> {
 }
 
 /// The role of frame `f` and the segment that produced it (`None` for a keyframe).
-pub fn frame_role(state: &WalkState, f: u32) -> (FrameRole, Option<&Segment>) {
+fn frame_role(state: &WalkState, f: u32) -> (FrameRole, Option<&Segment>) {
     if state.frames[f as usize].is_key {
         return (FrameRole::Keyframe, None);
     }
@@ -227,7 +227,7 @@ pub fn frame_role(state: &WalkState, f: u32) -> (FrameRole, Option<&Segment>) {
 }
 
 /// The % of frame `f`'s pixels ray traced per reason.
-pub fn frame_pct(state: &WalkState, f: u32) -> ReasonPct {
+fn frame_pct(state: &WalkState, f: u32) -> ReasonPct {
     let slot = &state.frames[f as usize];
     if slot.is_key {
         return ReasonPct {
@@ -251,7 +251,7 @@ pub fn frame_pct(state: &WalkState, f: u32) -> ReasonPct {
 }
 
 /// The mean over all frames of each percentage (Table 1).
-pub fn table1(state: &WalkState) -> ReasonPct {
+fn table1(state: &WalkState) -> ReasonPct {
     let n = state.frames.len();
     if n == 0 {
         return ReasonPct::default();
@@ -302,7 +302,7 @@ fn mean_inbetween_pct(state: &WalkState, part: &dyn Fn(&CountOf<'_>) -> f64) -> 
 
 /// The mean over all frames of the % of pixels traced for their view-dependent part only (on
 /// top of the warped view-independent part; a part of Table 1's specular share).
-pub fn view_dependent_pct(state: &WalkState) -> f64 {
+fn view_dependent_pct(state: &WalkState) -> f64 {
     mean_inbetween_pct(state, &|get| {
         get(m::VIEW_DEPENDENT_PX).min(get(m::SPECULAR_PX))
     })
@@ -311,17 +311,17 @@ pub fn view_dependent_pct(state: &WalkState) -> f64 {
 /// The mean over all frames of the % of pixels of selected specular objects kept from the
 /// warps because the two predictions agree there (per-pixel mask b; not in Table 1, whose
 /// specular share counts the pixels actually traced).
-pub fn specular_warped_pct(state: &WalkState) -> f64 {
+fn specular_warped_pct(state: &WalkState) -> f64 {
     mean_inbetween_pct(state, &|get| get(m::SPECULAR_WARPED_PX).min(get(m::IBR_PX)))
 }
 
 /// The walkthrough section of `report.json` (see the module docs for its layout) as JSON.
-pub fn plan_report(state: &WalkState) -> Value {
+pub(super) fn plan_report(state: &WalkState) -> Value {
     serde_json::to_value(build(state)).unwrap_or(Value::Null)
 }
 
 /// The walkthrough section of `report.json` of `state`.
-pub fn build(state: &WalkState) -> WalkthroughReport {
+fn build(state: &WalkState) -> WalkthroughReport {
     let frames: Vec<FrameReport> = (0..state.frames.len() as u32)
         .map(|f| {
             let (role, seg) = frame_role(state, f);
