@@ -245,7 +245,11 @@ pub async fn start(config: CoordinatorConfig) -> anyhow::Result<RunningCoordinat
         .with_context(|| format!("frame cache {}", config.cache_dir.display()))?
     };
     let (journal, journal_thread) = Journal::start(store);
-    let scheduler = Arc::new(Scheduler::new(policy_of(&config), journal, snapshot)?);
+    // Rebuilding re-parses every journalled job (every frame's camera): off the runtime.
+    let policy = policy_of(&config);
+    let scheduler = Arc::new(
+        tokio::task::spawn_blocking(move || Scheduler::new(policy, journal, snapshot)).await??,
+    );
     let cancel = CancellationToken::new();
 
     let listener = tokio::net::TcpListener::bind(config.listen)

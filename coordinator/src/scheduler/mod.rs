@@ -293,7 +293,7 @@ impl Scheduler {
 
     pub(crate) async fn submit(&self, req: SubmitRequest) -> Result<SubmitResponse, SchedError> {
         // Cheap checks first, then (off the async runtime) the scene and the frame keys.
-        submission::check_request(&req, &self.policy)?;
+        submission::check_request(&req, &self.policy).await?;
         if let Some(id) = self.lock().resubmitted(&req)? {
             return Ok(SubmitResponse {
                 job_id: id,

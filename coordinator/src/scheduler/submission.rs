@@ -33,8 +33,9 @@ fn quarantine_damaged(cache_dir: &Path, keys: &[glimpse_common::cache::CacheKey]
 }
 
 /// The checks that need neither the scene nor the lock: an absolute base directory, a job
-/// file that parses, and a mode the policy accepts.
-pub(super) fn check_request(req: &SubmitRequest, policy: &Policy) -> Result<(), SchedError> {
+/// file that parses, and a mode the policy accepts. Parsing checks every frame's camera (up
+/// to `MAX_FRAMES` of them), so it runs off the async runtime.
+pub(super) async fn check_request(req: &SubmitRequest, policy: &Policy) -> Result<(), SchedError> {
     if !req.base_dir.is_empty() && !Path::new(&req.base_dir).is_absolute() {
         return Err(SchedError::InvalidArgument {
             field: "base_dir".into(),
@@ -42,8 +43,11 @@ pub(super) fn check_request(req: &SubmitRequest, policy: &Policy) -> Result<(), 
         });
     }
     let job_path = Path::new(&req.base_dir).join("job.toml");
-    let cheap =
-        jobspec::validate(&req.job_toml, &job_path).map_err(|e| SchedError::InvalidArgument {
+    let toml = req.job_toml.clone();
+    let cheap = tokio::task::spawn_blocking(move || jobspec::validate(&toml, &job_path))
+        .await
+        .map_err(|e| SchedError::Internal(format!("job validation panicked: {e}")))?
+        .map_err(|e| SchedError::InvalidArgument {
             field: e.field,
             message: e.message,
         })?;
