@@ -261,18 +261,21 @@ mod tests {
             ppd: Some(ppd_centre(w as f64, 0.5313, 0.6)),
             ..AqmParams::default()
         };
-        let mut times = Vec::new();
-        let mut sum = 0u64;
-        for _ in 0..reps {
-            let t = Instant::now();
-            let r = compare(
+        let run = || {
+            compare(
                 &ImageRef::rgb(w, h, &a),
                 &ImageRef::rgb(w, h, &b),
                 Some(&v),
                 None,
                 &params,
             )
-            .unwrap();
+            .unwrap()
+        };
+        let mut times = Vec::new();
+        let mut sum = 0u64;
+        for _ in 0..reps {
+            let t = Instant::now();
+            let r = run();
             times.push(t.elapsed().as_secs_f64() * 1e3);
             sum = r
                 .p_map
@@ -285,14 +288,7 @@ mod tests {
             f[1],
             median(&mut times)
         );
-        let r = compare(
-            &ImageRef::rgb(w, h, &a),
-            &ImageRef::rgb(w, h, &b),
-            Some(&v),
-            None,
-            &params,
-        )
-        .unwrap();
+        let r = run();
         println!(
             "p_map hash {sum:016x} pct_over_1jnd {} mean_p {} mean_jnd {} p95 {}",
             r.pct_over_1jnd, r.mean_p, r.mean_jnd, r.p95_jnd
